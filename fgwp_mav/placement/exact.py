@@ -1,0 +1,636 @@
+"""The exact F-GWP solver: a weighted Euclidean 1-center with a box and a minimum separation.
+
+Problem (venue metres, ``a_i = 10 ** ((K - SNR_i) / 20)``)::
+
+    minimise  s   over x, s
+    subject to  |x - p_i| <= a_i s      (coverage: FAP i gets SNR_i at power 20 log10 s)
+                lo <= x <= hi           (venue box)
+                |x - p_i| >= d          (minimum FGW-FAP separation; non-convex)
+
+Algorithm: an active-set (LP-type, Elzinga-Hearn style) method. A small working set ``W`` of
+constraints is solved *exactly* by enumerating its stationary points; the point that is best for
+``W`` is checked against every constraint in one vectorised pass, and the most violated one joins
+``W``. Without separation the restricted problem is convex, so ``W`` keeps only the current
+basis (at most four constraints in 3-D) plus the newcomer and the newcomer must be active. Once a
+separation constraint is violated, ``W`` only grows and every subset is enumerated, so each
+restricted problem is solved globally and the first point feasible for all constraints is the
+global optimum of the whole problem.
+
+Stationary points of a subset ``T`` (FAP points ``p_t`` for coverage or separation, plus box faces
+that fix some coordinates) come from one linear system and one quadratic: with ``sigma = s^2`` and
+``q = |y|^2`` (``y`` the free coordinates), every sphere ``|x - p_t|^2 = sigma a_t^2`` (or ``= d^2``)
+is linear in ``(y, q, sigma)``, and stationarity puts ``y`` in the affine hull of the points, so
+``y = sum beta_t p_t`` with ``sum beta_t = 1``. That leaves a line in ``(beta, q, sigma)`` and the
+condition ``q = beta^T G beta``, a quadratic in ``sigma``. All subsets of a step are solved at
+once in numpy (padded 5x5 systems).
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+from numpy.typing import NDArray
+
+COVERAGE, SEPARATION, FACE = 0, 1, 2
+_REL_TOL = 1e-11  # relative tolerance on s for "violated"
+_LEN_TOL = 1e-10  # normalised length tolerance for separation and box
+
+
+@dataclass(frozen=True)
+class Active:
+    """One active constraint at the optimum: kind, FAP index (or face axis/side), multiplier."""
+
+    kind: str  # "coverage" | "separation" | "venue_min" | "venue_max"
+    index: int  # FAP index, or axis 0..2 for faces
+    multiplier: float
+
+
+@dataclass(frozen=True)
+class CenterResult:
+    """Result of :func:`weighted_center`.
+
+    ``s`` is the minimum of ``max_i |x - p_i| / a_i`` (so the power is ``20 log10 s``);
+    ``feasible`` is False only when no point of the venue keeps the separation from every FAP.
+    """
+
+    x: NDArray[np.float64]
+    s: float
+    feasible: bool
+    separation_active: bool
+    iterations: int
+    active: tuple[Active, ...]
+    dual_weights: NDArray[np.float64]
+    kkt_residual: float
+    message: str = ""
+    candidates_evaluated: int = 0
+
+
+_EMPTY3 = np.zeros((0, 3))
+_ROLL1 = np.array([1, 2, 0])
+_ROLL2 = np.array([2, 0, 1])
+_EYE3 = np.eye(3)
+
+
+def _decode(code: int, n: int) -> tuple[int, int]:
+    if code < n:
+        return COVERAGE, code
+    if code < 2 * n:
+        return SEPARATION, code - n
+    return FACE, code - 2 * n  # face = 2 * axis + side (0: min, 1: max)
+
+
+class _Table:
+    """Every constraint of one problem as rows of arrays (normalised units).
+
+    Codes: coverage of FAP i = i, separation of FAP i = n + i, venue face f = 2n + f with
+    f = 2 * axis + side (side 0: min, 1: max). The last row is a zero dummy for empty slots.
+    """
+
+    def __init__(self, P: NDArray[np.float64], alpha: NDArray[np.float64], d: float, faces_val: NDArray[np.float64]):
+        n = len(P)
+        self.n = n
+        m = 2 * n + 6
+        self.pt = np.zeros((m + 1, 3))
+        self.pt[:n] = P
+        self.pt[n : 2 * n] = P
+        self.alpha = np.zeros(m + 1)
+        self.alpha[:n] = alpha
+        self.e = np.zeros(m + 1)
+        self.e[n : 2 * n] = -d * d
+        self.fval = np.zeros(m + 1)
+        self.fval[2 * n : 2 * n + 6] = faces_val
+        self.kind = np.full(m + 1, -1)
+        self.kind[:n] = COVERAGE
+        self.kind[n : 2 * n] = SEPARATION
+        self.kind[2 * n : 2 * n + 6] = FACE
+        self.key = np.zeros(m + 1, dtype=np.int64)  # FAP index, or face axis
+        self.key[:n] = np.arange(n)
+        self.key[n : 2 * n] = np.arange(n)
+        self.key[2 * n : 2 * n + 6] = np.arange(6) // 2
+
+
+@lru_cache(maxsize=64)
+def _combinations(m: int, r: int) -> NDArray[np.int64]:
+    """All r-combinations of range(m) as an (count, r) array."""
+    if r == 0:
+        return np.zeros((1, 0), dtype=np.int64)
+    return np.array(list(itertools.combinations(range(m), r)), dtype=np.int64).reshape(-1, r)
+
+
+class _SigTable:
+    """A stand-in table for a working-set signature: kind and key per position (+ dummy)."""
+
+    def __init__(self, sig: tuple[tuple[int, int], ...]):
+        self.kind = np.array([k for k, _ in sig] + [-1], dtype=np.int64)
+        self.key = np.array([k for _, k in sig] + [-1], dtype=np.int64)
+
+
+@lru_cache(maxsize=4096)
+def _subset_slots(sig: tuple[tuple[int, int], ...], must_last: bool) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """Candidate subsets of a working set with signature ``sig`` as positions (see _slots)."""
+    pos = _padded_subsets(len(sig), must_last)
+    st = _SigTable(sig)
+    # position -1 must read the dummy entry, which is the last one
+    return _slots(np.where(pos < 0, len(sig), pos), st, dummy=len(sig))
+
+
+def _slots(combos: NDArray[np.int64], table, dummy: int) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """Turn rows of indices (``dummy`` = empty) into (point_slots (n,4), face_slots (n,3)).
+
+    Keeps rows with at least one coverage constraint, at most one face per axis and distinct FAPs.
+    Empty slots are -1.
+    """
+    kind = table.kind[combos]  # -1 for the dummy
+    key = table.key[combos]
+    is_face = kind == FACE
+    is_pt = (kind == COVERAGE) | (kind == SEPARATION)
+    ok = (kind == COVERAGE).any(axis=1)
+    r = combos.shape[1]
+    for a in range(r):
+        for b in range(a + 1, r):
+            same = key[:, a] == key[:, b]
+            ok &= ~(is_pt[:, a] & is_pt[:, b] & same)
+            ok &= ~(is_face[:, a] & is_face[:, b] & same)
+    combos, is_face, is_pt, key = combos[ok], is_face[ok], is_pt[ok], key[ok]
+    order = np.argsort(~is_pt, axis=1, kind="stable")
+    ps = np.take_along_axis(np.where(is_pt, combos, -1), order, axis=1)
+    pslots = np.full((len(combos), 4), -1, dtype=np.int64)
+    pslots[:, : min(r, 4)] = ps[:, :4]
+    fslots = np.full((len(combos), 3), -1, dtype=np.int64)
+    for ax in range(3):
+        mask = is_face & (key == ax)
+        fslots[:, ax] = np.where(mask, combos, -1).max(axis=1)
+    return pslots, fslots
+
+
+def _stationary_points(
+    table: _Table, pslots: NDArray[np.int64], fslots: NDArray[np.int64]
+) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
+    """Stationary points of every subset at once: ``(x (m, 3), subset row (m,))``.
+
+    Relative to the subset's first FAP point ``p0`` with ``D_t = p_t - p0`` (free coordinates),
+    the differences of the sphere equations give ``H gamma = b0 - sigma dalpha / 2`` with
+    ``H = D D^T``; the first sphere then gives a quadratic in ``sigma``.
+    """
+    n = len(pslots)
+    if n == 0:
+        return _EMPTY3, np.zeros(0, dtype=np.int64)
+    P = table.pt[pslots]  # (n, 4, 3); the -1 slots read the zero dummy row
+    valid = pslots >= 0
+    v1 = valid[:, 1:].astype(float)
+    alpha = table.alpha[pslots]
+    ce = table.e[pslots]
+    has_faces = bool((fslots >= 0).any())
+    if has_faces:
+        fixed = (fslots >= 0).astype(float)  # (n, 3)
+        free = 1.0 - fixed
+        fval = table.fval[fslots] * fixed
+        ce = ce + (((fval[:, None, :] - P) ** 2) * fixed[:, None, :]).sum(-1)
+        ce *= valid
+        P0 = P[:, :1, :] * free[:, None, :]
+        D = (P[:, 1:, :] - P[:, :1, :]) * (free[:, None, :] * v1[:, :, None])
+    else:
+        P0 = P[:, :1, :]
+        D = (P[:, 1:, :] - P0) * v1[:, :, None]
+    H = D @ D.transpose(0, 2, 1)
+    H += _EYE3 * (1.0 - v1)[:, :, None]
+    b0 = 0.5 * ((D * D).sum(-1) + (ce[:, 1:] - ce[:, :1])) * v1
+    dal = (alpha[:, 1:] - alpha[:, :1]) * v1
+    # adjugate by row cross products, all three at once: cof[:, i] = H[i+1] x H[i+2]
+    R1 = H[:, _ROLL1, :]
+    R2 = H[:, _ROLL2, :]
+    cof = R1[:, :, _ROLL1] * R2[:, :, _ROLL2] - R1[:, :, _ROLL2] * R2[:, :, _ROLL1]
+    det = (H[:, 0, :] * cof[:, 0, :]).sum(-1)
+    ok = np.abs(det) > 1e-10 * (H[:, 0, 0] * H[:, 1, 1] * H[:, 2, 2])
+    det = np.where(ok, det, 1.0)
+    # H is symmetric, so is its adjugate: inv = cof / det
+    rhs = np.stack([b0, dal], axis=2)  # (n, 3, 2)
+    g = (cof @ rhs) / det[:, None, None]
+    g0, g1 = g[:, :, 0], -0.5 * g[:, :, 1]
+    A = -0.5 * (g1 * dal).sum(-1)
+    B = -(g0 * dal).sum(-1) - alpha[:, 0]
+    C = (g0 * b0).sum(-1) + ce[:, 0]
+    sig = _quadratic_roots(A, B, C)  # (n, 2)
+    good = (ok[:, None] & (sig >= -1e-12) & (sig < np.inf)).ravel()  # nan compares False
+    gam = g0[:, None, :] + np.maximum(sig, 0.0)[:, :, None] * g1[:, None, :]  # (n, 2, 3)
+    x = P0 + gam @ D  # (n, 2, 3)
+    if has_faces:
+        x = x + fval[:, None, :]
+    return x.reshape(-1, 3)[good], np.repeat(np.arange(n), 2)[good]
+
+
+def _quadratic_roots(A: NDArray[np.float64], B: NDArray[np.float64], C: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Roots of ``A s^2 + B s + C``, shape (n, 2), numerically stable; non-finite where none.
+
+    With ``A = 0`` the second root is the linear one, ``-C / B``.
+    """
+    # callers hold np.errstate(all="ignore")
+    disc = B * B - 4.0 * A * C
+    disc = np.where(disc >= -1e-12 * B * B, np.maximum(disc, 0.0), np.nan)
+    qq = -0.5 * (B + np.copysign(np.sqrt(disc), B))
+    return np.stack([qq / A, C / qq], axis=1)
+
+
+@lru_cache(maxsize=64)
+def _padded_subsets(w: int, must_last: bool) -> NDArray[np.int64]:
+    """Positions of the subsets of a working set of size ``w`` (size 1..4), padded with -1.
+
+    With ``must_last`` only subsets holding the last position ``w - 1``.
+    """
+    rows = []
+    if must_last:
+        for r in range(0, min(3, w - 1) + 1):
+            c = _combinations(w - 1, r)
+            rows.append(np.hstack([c, np.full((len(c), 1), w - 1), np.full((len(c), 3 - r), -1)]))
+    else:
+        for r in range(1, min(4, w) + 1):
+            c = _combinations(w, r)
+            rows.append(np.hstack([c, np.full((len(c), 4 - r), -1)]))
+    return np.vstack(rows).astype(np.int64)
+
+
+_ROW_PAIRS = np.repeat(np.arange(4096), 2)
+
+
+@lru_cache(maxsize=64)
+def _coverage_subsets(w: int):
+    """Subsets (size 1..4) of ``w`` coverage constraints: positions (``w`` = empty slot),
+    validity of slots 1..3, and the identity padding of H for empty slots."""
+    pos = _padded_subsets(w, False)
+    pos = np.where(pos < 0, w, pos)
+    v1 = (pos[:, 1:] < w).astype(float)
+    return pos, v1, v1[:, :, None], np.eye(3) * (1.0 - v1)[:, :, None]
+
+
+class _Solver:
+    """State of one exact solve (normalised units)."""
+
+    def __init__(self, P, a, lo, hi, d):
+        self.P, self.a, self.lo, self.hi, self.d = P, a, lo, hi, d
+        self.n = n = len(P)
+        self.inv_a = 1.0 / a
+        self.alpha = a * a
+        self.faces_val = np.array([lo[0], hi[0], lo[1], hi[1], lo[2], hi[2]])
+        self._table: _Table | None = None
+        self.dummy = 2 * n + 6
+        self.evaluated = 0
+
+    @property
+    def table(self) -> _Table:
+        if self._table is None:
+            self._table = _Table(self.P, self.alpha, self.d, self.faces_val)
+        return self._table
+
+    # --- candidates -------------------------------------------------------------------------
+    def candidates(self, codes: list[int], must_last: bool):
+        """Stationary points of the subsets of ``codes`` and the constraint codes of each."""
+        t = self.table
+        sig = []
+        label: dict[int, int] = {}
+        for c in codes:
+            kd = int(t.kind[c])
+            key = int(t.key[c]) if kd == FACE else label.setdefault(int(t.key[c]), len(label))
+            sig.append((kd, key))
+        ppos, fpos = _subset_slots(tuple(sig), must_last)
+        ext = np.array(codes, dtype=np.int64)
+        pslots = np.where(ppos >= 0, ext[ppos], -1)
+        fslots = np.where(fpos >= 0, ext[fpos], -1)
+        X, rows = _stationary_points(t, pslots, fslots)
+        members = np.hstack([pslots, fslots])[rows]
+        return X, members
+
+    def evaluate(self, X, codes: list[int]):
+        """f_W (max coverage value over W) and feasibility for W's separation and faces."""
+        c = np.asarray(codes)
+        t = self.table
+        kinds = t.kind[c]
+        cov = c[kinds == COVERAGE]
+        vals = np.sqrt(((X[:, None, :] - self.P[cov][None]) ** 2).sum(-1)) * self.inv_a[cov][None]
+        f = vals.max(axis=1)
+        feas = np.ones(len(X), dtype=bool)
+        sep = c[kinds == SEPARATION] - self.n
+        sep_dist = None
+        if len(sep):
+            sep_dist = np.sqrt(((X[:, None, :] - self.P[sep][None]) ** 2).sum(-1))
+            feas &= (sep_dist >= self.d - _LEN_TOL).all(axis=1)
+        for fc in c[kinds == FACE] - 2 * self.n:
+            ax, side = divmod(int(fc), 2)
+            if side == 0:
+                feas &= X[:, ax] >= self.faces_val[fc] - _LEN_TOL
+            else:
+                feas &= X[:, ax] <= self.faces_val[fc] + _LEN_TOL
+        self.evaluated += len(X)
+        return f, feas, vals, cov, sep, sep_dist
+
+    def pick(self, f, feas, vals, cov, sep, sep_dist) -> int:
+        """Index of the best feasible candidate (-1: none). Among ties where a FAP pinned on its
+        separation sphere fixes ``s``, prefer the point best for the other FAPs."""
+        if not feas.any():
+            return -1
+        key = np.where(feas, f, np.inf)
+        best = int(np.argmin(key))
+        if sep_dist is not None:
+            tie = feas & (f <= f[best] * (1 + 1e-9) + 1e-15)
+            if tie.sum() > 1:
+                pinned = np.zeros_like(vals, dtype=bool)
+                for col, j in enumerate(sep):
+                    on = np.abs(sep_dist[:, col] - self.d) <= 1e-7
+                    pinned |= (cov[None, :] == j) & on[:, None]
+                v2 = np.where(pinned, -np.inf, vals).max(axis=1)
+                best = int(np.argmin(np.where(tie, v2, np.inf)))
+        return best
+
+    def values(self, x):
+        diff = self.P - x
+        dist = np.sqrt((diff * diff).sum(-1))
+        return dist, dist * self.inv_a
+
+    # --- phases -----------------------------------------------------------------------------
+    def convex(self, max_it: int):
+        """Box + coverage only: W = current basis plus the worst violators.
+
+        Returns ``x, s, basis, iterations, beta`` where ``beta`` are the barycentric weights of
+        ``x`` over the basis FAPs when the basis has no venue face (else None).
+        """
+        n = self.n
+        x = np.minimum(np.maximum(self.P.mean(axis=0), self.lo), self.hi)
+        _, v = self.values(x)
+        k = min(n, 6)
+        top = np.argsort(-v)[:k] if n <= 64 else np.argpartition(-v, k - 1)[:k]
+        codes = [int(i) for i in top]
+        it = 0
+        while True:
+            it += 1
+            if it > max_it:
+                raise RuntimeError("exact solver: iteration limit (please report this scenario)")
+            beta = None
+            if max(codes) < n:  # coverage only: the lean path
+                x, fW, basis, beta = self._coverage_step(codes)
+            else:
+                X, members = self.candidates(codes, must_last=False)
+                f, feas, *_ = self.evaluate(X, codes)
+                best = self.pick(f, feas, None, None, None, None)
+                if best < 0:
+                    raise RuntimeError("exact solver: no stationary point for the working set")
+                x, fW = X[best], float(f[best])
+                basis = [int(c) for c in members[best] if c >= 0]
+            _, v = self.values(x)
+            viol = np.concatenate([(v - fW * (1 + _REL_TOL)) * self.a,
+                                   np.stack([self.lo - x, x - self.hi], axis=1).ravel() - _LEN_TOL])
+            m = len(viol)
+            worst = np.argsort(-viol)[:4] if m <= 64 else np.argpartition(-viol, 3)[:4]
+            worst = [int(i) for i in worst if viol[i] > 0]
+            if not worst:
+                return x, fW, basis, it, beta
+            add = [i if i < n else 2 * n + (i - n) for i in worst]
+            codes = basis + [c for c in add if c not in basis]
+
+    def _coverage_step(self, codes: list[int]):
+        """Exact optimum over a working set of coverage constraints only (no box, no separation)."""
+        w = len(codes)
+        pos, v1, v1e, pad = _coverage_subsets(w)
+        Pw = np.zeros((w + 1, 3))
+        Pw[:w] = self.P[codes]
+        alw = np.zeros(w + 1)
+        alw[:w] = self.alpha[codes]
+        Pp = Pw[pos]
+        al = alw[pos]
+        P0 = Pp[:, :1, :]
+        D = (Pp[:, 1:, :] - P0) * v1e
+        H = D @ D.transpose(0, 2, 1) + pad
+        b0 = 0.5 * (D * D).sum(-1)
+        dal = (al[:, 1:] - al[:, :1]) * v1
+        R1 = H[:, _ROLL1, :]
+        R2 = H[:, _ROLL2, :]
+        cof = R1[:, :, _ROLL1] * R2[:, :, _ROLL2] - R1[:, :, _ROLL2] * R2[:, :, _ROLL1]
+        det = (H[:, 0, :] * cof[:, 0, :]).sum(-1)
+        ok = np.abs(det) > 1e-10 * (H[:, 0, 0] * H[:, 1, 1] * H[:, 2, 2])
+        g = (cof @ np.stack([b0, dal], axis=2)) / np.where(ok, det, 1.0)[:, None, None]
+        g0, g1 = g[:, :, 0], -0.5 * g[:, :, 1]
+        sig = _quadratic_roots(-0.5 * (g1 * dal).sum(-1), -(g0 * dal).sum(-1) - al[:, 0],
+                               (g0 * b0).sum(-1))
+        good = (ok[:, None] & (sig >= -1e-12) & (sig < np.inf)).ravel()
+        gam = (g0[:, None, :] + np.maximum(sig, 0.0)[:, :, None] * g1[:, None, :]).reshape(-1, 3)[good]
+        rows = _ROW_PAIRS[: 2 * len(pos)][good]
+        X = P0[rows, 0, :] + np.einsum("mi,mij->mj", gam, D[rows])
+        diff = X[:, None, :] - Pw[None, :w, :]
+        f = (np.sqrt((diff * diff).sum(-1)) * self.inv_a[codes][None]).max(axis=1)
+        best = int(np.argmin(f))
+        self.evaluated += len(X)
+        r = rows[best]
+        beta = np.concatenate([[1.0 - gam[best].sum()], gam[best]])
+        members = [codes[i] for i in pos[r] if i < w]
+        return X[best], float(f[best]), members, beta[: len(members)]
+
+    def nonconvex(self, basis: list[int], x: NDArray[np.float64], max_it: int):
+        """Separation binding: W only grows; a pool keeps every stationary point found so far,
+        so each restricted problem is solved globally and only subsets holding the newcomer are
+        new. Returns x, s, basis, iterations, feasible."""
+        n = self.n
+        dist, _ = self.values(x)
+        h = n + int(np.argmax(self.d - dist))
+        codes = list(basis)
+        pool_X = np.zeros((0, 3))
+        pool_m = np.zeros((0, 7), dtype=np.int64)
+        x_prev = x
+        it = 0
+        while True:
+            it += 1
+            if it > max_it:
+                raise RuntimeError("exact solver: iteration limit (please report this scenario)")
+            codes.append(h)
+            if len(codes) == len(basis) + 1:
+                # first round: every subset of W
+                X, members = self.candidates(codes, must_last=False)
+            else:
+                X, members = self.candidates(codes, must_last=True)
+            probes = _sphere_probes([c for c in codes if n <= c < 2 * n], n, self.P, self.d, x_prev)
+            pool_X = np.vstack([pool_X, X, probes])
+            pool_m = np.vstack([pool_m, members, np.full((len(probes), 7), -1)])
+            f, feas, vals, cov, sep, sep_dist = self.evaluate(pool_X, codes)
+            keep = feas  # a point infeasible for W stays infeasible as W grows
+            pool_X, pool_m = pool_X[keep], pool_m[keep]
+            f, vals = f[keep], vals[keep]
+            sep_dist = sep_dist[keep] if sep_dist is not None else None
+            best = self.pick(f, np.ones(len(f), dtype=bool), vals, cov, sep, sep_dist)
+            if best < 0:
+                return x_prev, float("nan"), codes, it, False
+            x, fW = pool_X[best], float(f[best])
+            x_prev = x
+            dist, v = self.values(x)
+            viol = np.concatenate([(v - fW * (1 + _REL_TOL)) * self.a,
+                                   self.d - dist - _LEN_TOL,
+                                   np.stack([self.lo - x, x - self.hi], axis=1).ravel() - _LEN_TOL])
+            viol[codes] = -np.inf
+            k = int(np.argmax(viol))
+            if viol[k] <= 0:
+                m = pool_m[best]
+                mem = [int(c) for c in m if c >= 0] or list(codes)
+                return x, fW, mem, it, True
+            h = k
+
+
+def weighted_center(
+    points_m: NDArray[np.float64],
+    radius_per_s_m: NDArray[np.float64],
+    box_min_m: NDArray[np.float64],
+    box_max_m: NDArray[np.float64],
+    min_separation_m: float,
+    *,
+    max_iterations: int | None = None,
+) -> CenterResult:
+    """Minimise ``s = max_i |x - p_i| / a_i`` over the box, keeping ``|x - p_i| >= d``.
+
+    ``radius_per_s_m`` is ``a_i``: FAP i's coverage radius per unit of ``s``. Returns the global
+    optimum (see the module docstring) with its active set, multipliers and dual weights.
+    """
+    with np.errstate(all="ignore"):
+        return _weighted_center(points_m, radius_per_s_m, box_min_m, box_max_m, min_separation_m,
+                                max_iterations)
+
+
+def _weighted_center(points_m, radius_per_s_m, box_min_m, box_max_m, min_separation_m,
+                     max_iterations) -> CenterResult:
+    p_raw = np.asarray(points_m, dtype=float)
+    n = len(p_raw)
+    lo_raw = np.asarray(box_min_m, dtype=float)
+    hi_raw = np.asarray(box_max_m, dtype=float)
+    # normalise: venue centre at the origin, unit length scale, largest radius 1
+    centre = 0.5 * (lo_raw + hi_raw)
+    length = float(max((hi_raw - lo_raw).max(), (p_raw.max(axis=0) - p_raw.min(axis=0)).max(), 1e-9))
+    a_raw = np.asarray(radius_per_s_m, dtype=float)
+    a_ref = float(a_raw.max())
+    solver = _Solver((p_raw - centre) / length, a_raw / a_ref, (lo_raw - centre) / length,
+                     (hi_raw - centre) / length, min_separation_m / length)
+    max_it = max_iterations or (4 * n + 60)
+    x, fW, basis, iterations, beta = solver.convex(max_it)
+    dist, _ = solver.values(x)
+    separation_active = bool((solver.d - dist).max() > _LEN_TOL)
+    feasible = True
+    message = "optimal; separation not binding (convex problem, dual certificate)"
+    if separation_active:
+        x, fW, basis, it2, feasible = solver.nonconvex(basis, x, max_it)
+        iterations += it2
+        message = (
+            "optimal; separation binding (global over every stationary point of the active set)"
+            if feasible
+            else "no point of the venue keeps the minimum separation from every FAP"
+        )
+    _, v = solver.values(x)
+    s_norm = float(v.max())
+    solver.x_final = x
+    if beta is not None and not separation_active:
+        active, weights, resid = _certificate_from_barycentre(basis, beta, solver)
+    else:
+        active, weights, resid = _certificate(basis, solver)
+    return CenterResult(
+        x=x * length + centre,
+        s=s_norm * length / a_ref,
+        feasible=feasible,
+        separation_active=separation_active,
+        iterations=iterations,
+        active=active,
+        dual_weights=weights,
+        kkt_residual=resid,
+        message=message,
+        candidates_evaluated=solver.evaluated,
+    )
+
+
+_PROBE_DIRS = np.array(
+    [[0, 0, 1], [0, 0, -1], [1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0]], dtype=float
+)
+
+
+def _sphere_probes(codes: list[int], n: int, P: NDArray[np.float64], d: float, x_prev: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Points on each separation sphere of the working set: towards the last point, the venue
+    centre and the six axis directions. They cover the case where a FAP pinned on its sphere
+    fixes ``s`` and the optimum is a whole region of the sphere (e.g. a single FAP)."""
+    out = []
+    for c in codes:
+        if n <= c < 2 * n:
+            pj = P[c - n]
+            dirs = [x_prev - pj, -pj]
+            ds = [u / np.linalg.norm(u) for u in dirs if np.linalg.norm(u) > 1e-12]
+            out.append(pj + d * np.vstack(ds + [_PROBE_DIRS]) if ds else pj + d * _PROBE_DIRS)
+    return np.vstack(out) if out else np.zeros((0, 3))
+
+
+def _certificate(basis: list[int], sv: "_Solver"):
+    """KKT multipliers of the active set at the optimum (least squares) and the dual weights.
+
+    Lifted problem: min sigma s.t. |x-p_i|^2 - sigma a_i^2 <= 0, d^2 - |x-p_j|^2 <= 0, box.
+    Stationarity: sum mu_i 2(x-p_i) - sum nu_j 2(x-p_j) + sum lambda_f n_f = 0, sum mu_i a_i^2 = 1.
+    """
+    t, n, x = sv.table, sv.n, sv.x_final
+    codes = np.array(basis, dtype=np.int64)
+    kind = t.kind[codes]
+    sign = np.where(kind == COVERAGE, 2.0, np.where(kind == SEPARATION, -2.0, 0.0))
+    cols = np.zeros((len(codes), 4))
+    cols[:, :3] = sign[:, None] * (x - t.pt[codes])
+    face = kind == FACE
+    f = codes[face] - 2 * n
+    cols[np.nonzero(face)[0], f // 2] = np.where(f % 2 == 0, -1.0, 1.0)
+    cols[:, 3] = t.alpha[codes]
+    A = cols.T
+    b = np.array([0.0, 0.0, 0.0, 1.0])
+    try:  # normal equations (at most 4 unknowns); least squares if they are singular
+        mult = np.linalg.solve(A.T @ A, A.T @ b)
+    except np.linalg.LinAlgError:
+        mult = np.linalg.lstsq(A, b, rcond=None)[0]
+    resid = float(np.linalg.norm(A @ mult - b))
+    weights = np.zeros(n)
+    cov = kind == COVERAGE
+    np.add.at(weights, codes[cov], np.maximum(mult[cov], 0.0))
+    total = weights.sum()
+    if total > 0:
+        weights /= total
+    names = {COVERAGE: "coverage", SEPARATION: "separation"}
+    active = []
+    for c, k, m in zip(codes.tolist(), kind.tolist(), mult.tolist()):
+        if k == FACE:
+            ax, side = divmod(c - 2 * n, 2)
+            active.append(Active("venue_min" if side == 0 else "venue_max", ax, m))
+        else:
+            active.append(Active(names[k], int(t.key[c]), m))
+    return tuple(active), weights, resid
+
+
+def _certificate_from_barycentre(basis: list[int], beta: NDArray[np.float64], sv: "_Solver"):
+    """The certificate when only coverage constraints are active: the stationary point is
+    ``x = sum beta_t p_t`` with ``sum beta_t = 1``, so the multipliers are
+    ``mu_t = beta_t / sum(beta a^2)`` (lifted problem, as in :func:`_certificate`)."""
+    idx = np.array(basis, dtype=np.int64)
+    scale = float((beta * sv.alpha[idx]).sum())
+    mu = beta / scale
+    resid = float(np.linalg.norm(2.0 * (mu[:, None] * (sv.x_final - sv.P[idx])).sum(0)))
+    weights = np.zeros(sv.n)
+    weights[idx] = np.maximum(beta, 0.0)
+    weights /= weights.sum()
+    active = tuple(Active("coverage", int(i), float(m)) for i, m in zip(basis, mu))
+    return active, weights, resid
+
+
+def dual_lower_bound_s(
+    points_m: NDArray[np.float64],
+    radius_per_s_m: NDArray[np.float64],
+    box_min_m: NDArray[np.float64],
+    box_max_m: NDArray[np.float64],
+    weights: NDArray[np.float64],
+) -> float:
+    """Weak-duality lower bound on ``min_x max_i |x - p_i| / a_i`` over the box (no separation).
+
+    For any ``w >= 0`` (not all zero): with ``x^ = clip(sum w p / sum w)``, the bound is
+    ``sqrt( sum w |x^ - p|^2 / sum w a^2 )``.
+    """
+    w = np.clip(np.asarray(weights, dtype=float), 0.0, None)
+    p = np.asarray(points_m, dtype=float)
+    if w.sum() <= 0:
+        return 0.0
+    xh = np.clip((w[:, None] * p).sum(0) / w.sum(), box_min_m, box_max_m)
+    num = float((w * ((p - xh) ** 2).sum(-1)).sum())
+    den = float((w * np.asarray(radius_per_s_m, dtype=float) ** 2).sum())
+    return float(np.sqrt(num / den))
