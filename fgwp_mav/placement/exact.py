@@ -30,9 +30,13 @@ from __future__ import annotations
 import itertools
 from dataclasses import dataclass
 from functools import lru_cache
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
+
+if TYPE_CHECKING:
+    from .problem import MethodResult, PlacementProblem
 
 COVERAGE, SEPARATION, FACE = 0, 1, 2
 _REL_TOL = 1e-11  # relative tolerance on s for "violated"
@@ -41,7 +45,12 @@ _LEN_TOL = 1e-10  # normalised length tolerance for separation and box
 
 @dataclass(frozen=True)
 class Active:
-    """One active constraint at the optimum: kind, FAP index (or face axis/side), multiplier."""
+    """One active constraint at the optimum: kind, FAP index (or face axis), multiplier.
+
+    Multipliers belong to the lifted problem in venue units: minimise ``sigma = s^2`` subject to
+    ``|x - p_i|^2 - sigma a_i^2 <= 0`` (coverage), ``d^2 - |x - p_j|^2 <= 0`` (separation) and
+    the box faces; coverage multipliers satisfy ``sum mu_i a_i^2 = 1``.
+    """
 
     kind: str  # "coverage" | "separation" | "venue_min" | "venue_max"
     index: int  # FAP index, or axis 0..2 for faces
@@ -167,7 +176,7 @@ def _slots(combos: NDArray[np.int64], table, dummy: int) -> tuple[NDArray[np.int
 
 
 def _stationary_points(
-    table: _Table, pslots: NDArray[np.int64], fslots: NDArray[np.int64]
+    table: _Table, pslots: NDArray[np.int64], fslots: NDArray[np.int64], degenerate_out: list | None = None
 ) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
     """Stationary points of every subset at once: ``(x (m, 3), subset row (m,))``.
 
@@ -205,6 +214,8 @@ def _stationary_points(
     cof = R1[:, :, _ROLL1] * R2[:, :, _ROLL2] - R1[:, :, _ROLL2] * R2[:, :, _ROLL1]
     det = (H[:, 0, :] * cof[:, 0, :]).sum(-1)
     ok = np.abs(det) > 1e-10 * (H[:, 0, 0] * H[:, 1, 1] * H[:, 2, 2])
+    if degenerate_out is not None:
+        degenerate_out.append(~ok)
     det = np.where(ok, det, 1.0)
     # H is symmetric, so is its adjugate: inv = cof / det
     rhs = np.stack([b0, dal], axis=2)  # (n, 3, 2)
@@ -220,6 +231,86 @@ def _stationary_points(
     if has_faces:
         x = x + fval[:, None, :]
     return x.reshape(-1, 3)[good], np.repeat(np.arange(n), 2)[good]
+
+
+_CONIC_ANGLES = np.linspace(0.0, 2.0 * np.pi, 12, endpoint=False)
+
+
+def _lifted_points(table: _Table, pslots: NDArray[np.int64], fslots: NDArray[np.int64]) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
+    """Points where every constraint of a subset is tight, without the affine-hull condition.
+
+    Needed for stationary points with affinely dependent FAPs (coplanar four, collinear three, a
+    FAP both covering and pinned at its separation), where the separation multipliers cancel
+    the coverage ones and ``x`` leaves the affine hull. In ``u = (x, q = |x|^2, sigma)`` every
+    sphere and face is linear: with a one-dimensional solution set ``q = |x|^2`` leaves at most
+    two points (e.g. a mirror pair off a plane of FAPs); with a two-dimensional one the points
+    form a conic (e.g. a circle around a line of FAPs), on which every point is equally good
+    for the subset, and the conic is sampled.
+    """
+    n = len(pslots)
+    if n == 0:
+        return _EMPTY3, np.zeros(0, dtype=np.int64)
+    P = table.pt[pslots]
+    valid = (pslots >= 0).astype(float)
+    A = np.zeros((n, 7, 5))
+    b = np.zeros((n, 7))
+    A[:, :4, :3] = -2.0 * P * valid[:, :, None]
+    A[:, :4, 3] = valid
+    A[:, :4, 4] = -table.alpha[pslots] * valid
+    b[:, :4] = (-(P * P).sum(-1) - table.e[pslots]) * valid
+    fixed = (fslots >= 0).astype(float)
+    for ax in range(3):
+        A[:, 4 + ax, ax] = fixed[:, ax]
+        b[:, 4 + ax] = table.fval[fslots[:, ax]] * fixed[:, ax]
+    U, S, Vh = np.linalg.svd(A)  # (n,7,7), (n,5), (n,5,5)
+    tol = 1e-10 * np.maximum(S[:, :1], 1e-300)
+    rank = (S > tol).sum(-1)
+    Sinv = np.where(S > tol, 1.0 / np.where(S > tol, S, 1.0), 0.0)
+    up = np.einsum("nji,nj,nkj,nk->ni", Vh, Sinv, U[:, :, :5], b)  # least-norm particular solution
+    xs, rows = [], []
+    # one-dimensional solution sets: a quadratic
+    one = np.nonzero(rank == 4)[0]
+    if len(one):
+        nv = Vh[one, 4, :]
+        xp, qp = up[one, :3], up[one, 3]
+        nx, nq = nv[:, :3], nv[:, 3]
+        roots = _quadratic_roots((nx * nx).sum(-1), 2.0 * (xp * nx).sum(-1) - nq, (xp * xp).sum(-1) - qp)
+        for r in range(2):
+            t = roots[:, r]
+            sig = up[one, 4] + t * nv[:, 4]
+            good = np.isfinite(t) & (sig >= -1e-12)
+            xs.append((xp + t[:, None] * nx)[good])
+            rows.append(one[good])
+    # two-dimensional solution sets: sample the conic |x|^2 = q
+    two = np.nonzero(rank == 3)[0]
+    if len(two):
+        N = Vh[two, 3:5, :]  # (m, 2, 5)
+        xp, qp = up[two, :3], up[two, 3]
+        Nx, Nq = N[:, :, :3], N[:, :, 3]
+        Q = Nx @ Nx.transpose(0, 2, 1)  # (m, 2, 2)
+        lin = 2.0 * (Nx @ xp[:, :, None])[:, :, 0] - Nq  # (m, 2)
+        c = (xp * xp).sum(-1) - qp
+        det = Q[:, 0, 0] * Q[:, 1, 1] - Q[:, 0, 1] ** 2
+        okq = det > 1e-14
+        detq = np.where(okq, det, 1.0)
+        Qi = np.stack([np.stack([Q[:, 1, 1], -Q[:, 0, 1]], -1), np.stack([-Q[:, 0, 1], Q[:, 0, 0]], -1)], -2) / detq[:, None, None]
+        tc = -0.5 * (Qi @ lin[:, :, None])[:, :, 0]
+        R = (tc * (Q @ tc[:, :, None])[:, :, 0]).sum(-1) - c
+        okq &= R >= 0
+        if okq.any():
+            m_ok = np.nonzero(okq)[0]
+            L = np.linalg.cholesky(Q[m_ok] + 1e-300 * np.eye(2))
+            circ = np.stack([np.cos(_CONIC_ANGLES), np.sin(_CONIC_ANGLES)], -1)  # (12, 2)
+            # t = tc + sqrt(R) L^-T e(theta)
+            LiT = np.linalg.inv(L).transpose(0, 2, 1)
+            T = tc[m_ok, None, :] + np.sqrt(R[m_ok])[:, None, None] * np.einsum("mij,aj->mai", LiT, circ)
+            u = up[two[m_ok], None, :] + np.einsum("mai,mik->mak", T, N[m_ok])
+            good = u[:, :, 4] >= -1e-12
+            xs.append(u[:, :, :3][good])
+            rows.append(np.repeat(two[m_ok], len(_CONIC_ANGLES)).reshape(-1, len(_CONIC_ANGLES))[good])
+    if not xs:
+        return _EMPTY3, np.zeros(0, dtype=np.int64)
+    return np.vstack(xs), np.concatenate(rows)
 
 
 def _quadratic_roots(A: NDArray[np.float64], B: NDArray[np.float64], C: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -285,8 +376,12 @@ class _Solver:
         return self._table
 
     # --- candidates -------------------------------------------------------------------------
-    def candidates(self, codes: list[int], must_last: bool):
-        """Stationary points of the subsets of ``codes`` and the constraint codes of each."""
+    def candidates(self, codes: list[int], must_last: bool, degenerate: bool = False):
+        """Stationary points of the subsets of ``codes`` and the constraint codes of each.
+
+        With ``degenerate`` (the non-convex phase), subsets whose FAPs are affinely dependent
+        also get the points of :func:`_lifted_points`.
+        """
         t = self.table
         sig = []
         label: dict[int, int] = {}
@@ -298,7 +393,13 @@ class _Solver:
         ext = np.array(codes, dtype=np.int64)
         pslots = np.where(ppos >= 0, ext[ppos], -1)
         fslots = np.where(fpos >= 0, ext[fpos], -1)
-        X, rows = _stationary_points(t, pslots, fslots)
+        deg: list = [] if degenerate else None
+        X, rows = _stationary_points(t, pslots, fslots, deg)
+        if degenerate and deg[0].any():
+            idx = np.nonzero(deg[0])[0]
+            X2, r2 = _lifted_points(t, pslots[idx], fslots[idx])
+            X = np.vstack([X, X2])
+            rows = np.concatenate([rows, idx[r2]])
         members = np.hstack([pslots, fslots])[rows]
         return X, members
 
@@ -444,9 +545,9 @@ class _Solver:
             codes.append(h)
             if len(codes) == len(basis) + 1:
                 # first round: every subset of W
-                X, members = self.candidates(codes, must_last=False)
+                X, members = self.candidates(codes, must_last=False, degenerate=True)
             else:
-                X, members = self.candidates(codes, must_last=True)
+                X, members = self.candidates(codes, must_last=True, degenerate=True)
             probes = _sphere_probes([c for c in codes if n <= c < 2 * n], n, self.P, self.d, x_prev)
             pool_X = np.vstack([pool_X, X, probes])
             pool_m = np.vstack([pool_m, members, np.full((len(probes), 7), -1)])
@@ -526,6 +627,11 @@ def _weighted_center(points_m, radius_per_s_m, box_min_m, box_max_m, min_separat
         active, weights, resid = _certificate_from_barycentre(basis, beta, solver)
     else:
         active, weights, resid = _certificate(basis, solver)
+    # multipliers of the lifted problem in venue units (metres; sigma = s^2)
+    active = tuple(
+        Active(c.kind, c.index, c.multiplier / a_ref**2 * (length if c.kind.startswith("venue") else 1.0))
+        for c in active
+    )
     return CenterResult(
         x=x * length + centre,
         s=s_norm * length / a_ref,
@@ -634,3 +740,46 @@ def dual_lower_bound_s(
     num = float((w * ((p - xh) ** 2).sum(-1)).sum())
     den = float((w * np.asarray(radius_per_s_m, dtype=float) ** 2).sum())
     return float(np.sqrt(num / den))
+
+
+def solve_exact(problem: "PlacementProblem") -> "MethodResult":
+    """The exact F-GWP: global minimum common power and the position that attains it."""
+    from ..scenario import ActiveConstraint, Certificate
+    from .problem import MethodResult
+
+    a = problem.radius_per_s_m
+    r = weighted_center(problem.positions_m, a, problem.box_min_m, problem.box_max_m,
+                        problem.min_separation_m)
+    power = 20.0 * np.log10(r.s) if r.s > 0 else -np.inf
+    s_lb = dual_lower_bound_s(problem.positions_m, a, problem.box_min_m, problem.box_max_m, r.dual_weights)
+    lb = 20.0 * np.log10(s_lb) if s_lb > 0 else -np.inf
+    axes = ("x", "y", "z")
+    active = [
+        ActiveConstraint(
+            kind=c.kind,  # type: ignore[arg-type]
+            fap_id=problem.ids[c.index] if c.kind in ("coverage", "separation") else None,
+            axis=axes[c.index] if c.kind.startswith("venue") else None,
+            multiplier=c.multiplier,
+        )
+        for c in r.active
+    ]
+    cert = Certificate(
+        kind="separation" if r.separation_active else "convex_dual",
+        active=active,
+        dual_weights={problem.ids[i]: float(w) for i, w in enumerate(r.dual_weights) if w > 0},
+        lower_bound_dbm=float(lb),
+        gap_db=float(power - lb),
+        kkt_residual=r.kkt_residual,
+    )
+    warnings = [] if r.feasible else [r.message]
+    return MethodResult(
+        position_m=r.x,
+        tx_power_dbm=float(power),
+        success=True,
+        message=r.message,
+        iterations=r.iterations,
+        function_evaluations=r.candidates_evaluated,
+        infeasible=not r.feasible,
+        certificate=cert,
+        warnings=warnings,
+    )
