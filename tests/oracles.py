@@ -23,7 +23,8 @@ def cvx_min_power_dbm(points, a, lo, hi) -> tuple[float, np.ndarray]:
     prob.solve(solver=cp.CLARABEL, tol_gap_abs=1e-12, tol_gap_rel=1e-12, tol_feas=1e-12,
                max_iter=500)
     s = float(t.value) * scale / np.max(a)
-    return 20 * np.log10(s), np.asarray(x.value) * scale + c
+    p_db = 20 * np.log10(s) if s > 1e-12 else -np.inf  # a lone FAP inside the box: 0 m
+    return p_db, np.asarray(x.value) * scale + c
 
 
 def sampled_min_power_dbm(points, a, lo, hi, d, rng, samples=20000, polish=30) -> float:

@@ -40,7 +40,8 @@ if TYPE_CHECKING:
 
 COVERAGE, SEPARATION, FACE = 0, 1, 2
 _REL_TOL = 1e-11  # relative tolerance on s for "violated"
-_LEN_TOL = 1e-10  # normalised length tolerance for separation and box
+_LEN_TOL = 1e-10  # normalised length tolerance for the box
+_SEP_RTOL = 1e-9  # relative tolerance on the separation
 
 
 @dataclass(frozen=True)
@@ -416,7 +417,7 @@ class _Solver:
         sep_dist = None
         if len(sep):
             sep_dist = np.sqrt(((X[:, None, :] - self.P[sep][None]) ** 2).sum(-1))
-            feas &= (sep_dist >= self.d - _LEN_TOL).all(axis=1)
+            feas &= (sep_dist >= self.d * (1.0 - _SEP_RTOL)).all(axis=1)
         for fc in c[kinds == FACE] - 2 * self.n:
             ax, side = divmod(int(fc), 2)
             if side == 0:
@@ -563,7 +564,7 @@ class _Solver:
             x_prev = x
             dist, v = self.values(x)
             viol = np.concatenate([(v - fW * (1 + _REL_TOL)) * self.a,
-                                   self.d - dist - _LEN_TOL,
+                                   self.d * (1.0 - _SEP_RTOL) - dist,
                                    np.stack([self.lo - x, x - self.hi], axis=1).ravel() - _LEN_TOL])
             viol[codes] = -np.inf
             k = int(np.argmax(viol))
@@ -609,7 +610,7 @@ def _weighted_center(points_m, radius_per_s_m, box_min_m, box_max_m, min_separat
     max_it = max_iterations or (4 * n + 60)
     x, fW, basis, iterations, beta = solver.convex(max_it)
     dist, _ = solver.values(x)
-    separation_active = bool((solver.d - dist).max() > _LEN_TOL)
+    separation_active = bool((solver.d * (1.0 - _SEP_RTOL) - dist).max() > 0)
     feasible = True
     message = "optimal; separation not binding (convex problem, dual certificate)"
     if separation_active:

@@ -1,0 +1,233 @@
+"""`fgwp-mav bench`: the paper's computational evaluation, every method side by side in one run.
+
+Venue 15 x 15 x 20 m, N FAPs uniformly at random in it, required SNR uniform in [11, 40] dB, ten
+networks per N, a fixed seed. Per method and N: the median execution time with a 95 % interval,
+the peak memory increment of one solve (tracemalloc), the power difference to exact, and the
+ratios to exact. Every method is timed at the same layer: its solver function on the same
+``PlacementProblem`` (numpy arrays in, result out).
+"""
+
+from __future__ import annotations
+
+import csv
+import gc
+import math
+import time
+import tracemalloc
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Sequence
+
+import numpy as np
+
+from .placement import METHODS, PlacementProblem
+from .placement.problem import MethodResult
+from .scenario import Scenario
+
+PAPER_SIZES = (2, 4, 6, 8, 10, 15, 20)
+SCALE_SIZES = (100, 1000, 10000)
+VENUE_MIN = (-7.5, -7.5, 0.0)
+VENUE_MAX = (7.5, 7.5, 20.0)
+
+
+def random_scenario(n: int, rng: np.random.Generator, min_separation_m: float = 1.0) -> Scenario:
+    """One network of the paper's evaluation: N FAPs in the venue, SNR uniform in [11, 40] dB."""
+    pos = rng.uniform(VENUE_MIN, VENUE_MAX, (n, 3))
+    snr = rng.uniform(11.0, 40.0, n)
+    return Scenario.model_validate(
+        {
+            "venue": {"min": VENUE_MIN, "max": VENUE_MAX},
+            "radio": {"p_min_dbm": 0.0, "p_max_dbm": 30.0},
+            "min_separation_m": min_separation_m,
+            "faps": [
+                {"id": f"fap{i + 1}", "position": pos[i].tolist(), "snr_db": float(snr[i])} for i in range(n)
+            ],
+        }
+    )
+
+
+def median_ci(samples: Sequence[float], confidence: float = 0.95) -> tuple[float, float, float]:
+    """Median and a distribution-free confidence interval (binomial order statistics)."""
+    x = np.sort(np.asarray(samples, dtype=float))
+    n = len(x)
+    med = float(np.median(x))
+    if n < 6:
+        return med, float(x[0]), float(x[-1])
+    from scipy.stats import binom
+
+    alpha = 1.0 - confidence
+    lo = int(binom.ppf(alpha / 2, n, 0.5))
+    hi = int(binom.isf(alpha / 2, n, 0.5))
+    return med, float(x[max(lo - 1, 0)]), float(x[min(hi, n - 1)])
+
+
+def time_call(fn: Callable[[], object], min_time_s: float, max_repeats: int) -> list[float]:
+    """Repeat ``fn`` until ``min_time_s`` has passed (at least once); per-call seconds."""
+    out: list[float] = []
+    start = time.perf_counter()
+    gc_was = gc.isenabled()
+    gc.disable()
+    try:
+        while True:
+            t0 = time.perf_counter()
+            fn()
+            out.append(time.perf_counter() - t0)
+            if len(out) >= max_repeats or time.perf_counter() - start >= min_time_s:
+                return out
+    finally:
+        if gc_was:
+            gc.enable()
+
+
+def peak_memory_bytes(fn: Callable[[], object]) -> int:
+    """Peak memory allocated during one call of ``fn`` (tracemalloc), above what it started with."""
+    gc.collect()
+    tracemalloc.start()
+    try:
+        base = tracemalloc.get_traced_memory()[0]
+        tracemalloc.reset_peak()
+        fn()
+        return max(0, tracemalloc.get_traced_memory()[1] - base)
+    finally:
+        tracemalloc.stop()
+
+
+@dataclass
+class Row:
+    method: str
+    n: int
+    networks: int = 0
+    median_ms: float = math.nan
+    ci_low_ms: float = math.nan
+    ci_high_ms: float = math.nan
+    peak_mem_kib: float = math.nan
+    dp_median_db: float = math.nan
+    dp_max_db: float = math.nan
+    dp_min_db: float = math.nan
+    time_ratio: float = math.nan  # median time / exact's
+    mem_ratio: float = math.nan
+    optimal: int = 0
+    separation_binding: int = 0
+    note: str = ""
+    samples_ms: list[float] = field(default_factory=list, repr=False)
+
+
+CSV_FIELDS = [
+    "method", "n", "networks", "median_ms", "ci_low_ms", "ci_high_ms", "peak_mem_kib", "time_ratio",
+    "mem_ratio", "dp_median_db", "dp_min_db", "dp_max_db", "optimal", "separation_binding", "note",
+]
+
+
+def run_bench(
+    sizes: Sequence[int] = PAPER_SIZES + SCALE_SIZES,
+    methods: Sequence[str] = ("exact", "slsqp", "gwp"),
+    networks: int = 10,
+    seed: int = 2024,
+    min_separation_m: float = 1.0,
+    max_seconds: float = 60.0,
+    min_time_s: float = 0.2,
+    progress: Callable[[str, int], None] | None = None,
+) -> list[Row]:
+    """Run the evaluation; ``progress(label, advance)`` is called after each (method, network)."""
+    from .placement.exact import solve_exact  # noqa: F401  (exact must be there to compare)
+
+    if "exact" not in methods:
+        methods = ["exact", *methods]
+    rng = np.random.default_rng(seed)
+    rows: list[Row] = []
+    last: dict[str, tuple[int, float]] = {}  # method -> (n, median seconds) for the skip estimate
+    for n in sizes:
+        problems = [PlacementProblem.from_scenario(random_scenario(n, rng, min_separation_m)) for _ in range(networks)]
+        exact_power: list[float] = []
+        exact_row: Row | None = None
+        for method in methods:
+            row = Row(method=method, n=n)
+            solver = METHODS[method]
+            if method != "exact" and method in last:
+                n0, t0 = last[method]
+                est = t0 * (n / n0) ** 1.5 * networks
+                if est > max_seconds:
+                    row.note = f"skipped: estimated {est:.0f} s for {networks} networks (> {max_seconds:g} s)"
+                    rows.append(row)
+                    if progress:
+                        progress(f"{method} N={n} skipped", networks)
+                    continue
+            per_network: list[float] = []
+            mems: list[float] = []
+            dps: list[float] = []
+            for k, prob in enumerate(problems):
+                result: MethodResult = solver(prob)
+                repeats = 200 if method == "exact" else 3
+                times = time_call(lambda: solver(prob), min_time_s if method == "exact" else 0.0, repeats)
+                row.samples_ms.extend(t * 1e3 for t in times)
+                per_network.append(float(np.median(times)))
+                mems.append(peak_memory_bytes(lambda: solver(prob)) / 1024.0)
+                power = max(result.tx_power_dbm, prob.p_min_dbm)
+                if method == "exact":
+                    exact_power.append(power)
+                    cert = result.certificate
+                    if cert is not None and cert.kind == "separation":
+                        row.separation_binding += 1
+                else:
+                    dps.append(power - exact_power[k])
+                row.optimal += int(result.success and not result.infeasible)
+                if progress:
+                    progress(f"{method} N={n}", 1)
+            row.networks = len(problems)
+            row.median_ms, row.ci_low_ms, row.ci_high_ms = (v * 1e3 for v in median_ci(per_network))
+            row.peak_mem_kib = float(np.median(mems))
+            if dps:
+                row.dp_median_db = float(np.median(dps))
+                row.dp_min_db = float(np.min(dps))
+                row.dp_max_db = float(np.max(dps))
+            else:
+                row.dp_median_db = row.dp_min_db = row.dp_max_db = 0.0
+            if method == "exact":
+                exact_row = row
+            if exact_row is not None:
+                row.time_ratio = row.median_ms / exact_row.median_ms
+                row.mem_ratio = row.peak_mem_kib / max(exact_row.peak_mem_kib, 1e-9)
+            last[method] = (n, float(np.median(per_network)))
+            rows.append(row)
+    return rows
+
+
+def write_csv(rows: Sequence[Row], path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with path.open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=CSV_FIELDS)
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: getattr(r, k) for k in CSV_FIELDS})
+
+
+def write_plot(rows: Sequence[Row], path: Path) -> None:
+    """Time and memory against N, log scales, one line per method (like the paper's figure)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax_t, ax_m) = plt.subplots(1, 2, figsize=(11, 4.2))
+    for method in dict.fromkeys(r.method for r in rows):
+        rs = [r for r in rows if r.method == method and not math.isnan(r.median_ms)]
+        if not rs:
+            continue
+        n = [r.n for r in rs]
+        med = np.array([r.median_ms for r in rs])
+        lo = med - np.array([r.ci_low_ms for r in rs])
+        hi = np.array([r.ci_high_ms for r in rs]) - med
+        ax_t.errorbar(n, med, yerr=[lo, hi], marker="o", capsize=3, label=method)
+        ax_m.plot(n, [r.peak_mem_kib / 1024.0 for r in rs], marker="o", label=method)
+    for ax, label in ((ax_t, "execution time (ms), median and 95 % CI"), (ax_m, "peak memory increment (MB)")):
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlabel("number of FAPs N")
+        ax.set_ylabel(label)
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend()
+    fig.suptitle("F-GWP placement: exact vs the paper's SLSQP F-GWP vs GWP")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)

@@ -1,0 +1,218 @@
+"""The `fgwp-mav` command."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Sequence
+
+from pydantic import ValidationError
+
+EXIT_OK = 0
+EXIT_BAD_INPUT = 1
+EXIT_INFEASIBLE = 2
+EXIT_OVER_CAPACITY = 3
+EXIT_SOLVER_FAILED = 4
+
+
+def _validation_line(err: ValidationError) -> str:
+    """One line naming the first offending field (and how many more there are)."""
+    errors = err.errors(include_url=False)
+    first = errors[0]
+    loc = ".".join(str(p) for p in first["loc"]) or "(top level)"
+    msg = first["msg"].removeprefix("Value error, ")
+    more = f" (+{len(errors) - 1} more)" if len(errors) > 1 else ""
+    return f"{loc}: {msg}{more}"
+
+
+def _load_scenario(path: str):
+    from .scenario import Scenario
+
+    try:
+        text = sys.stdin.read() if path == "-" else Path(path).read_text()
+    except OSError as e:
+        raise _BadInput(f"{path}: {e.strerror or e}") from None
+    try:
+        data = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise _BadInput(f"{path}: invalid JSON at line {e.lineno} column {e.colno}: {e.msg}") from None
+    try:
+        return Scenario.model_validate(data)
+    except ValidationError as e:
+        raise _BadInput(f"{path}: {_validation_line(e)}") from None
+
+
+class _BadInput(Exception):
+    pass
+
+
+def _print_placement(placement, console) -> None:
+    from rich.table import Table
+
+    x, y, z = placement.position
+    console.print(
+        f"[bold]FGW[/bold] at x={x:.3f} y={y:.3f} z={z:.3f} m   "
+        f"P_T={placement.tx_power_dbm:.4f} dBm (dispatch {placement.dispatch_tx_power_dbm:g} dBm)   "
+        f"status [bold]{placement.status}[/bold]   method {placement.method}   "
+        f"{placement.diagnostics.solve_time_s * 1e3:.3f} ms"
+    )
+    t = Table(show_edge=False)
+    for col in ("FAP", "demand Mbit/s", "req. SNR dB", "dist m", "SNR dB", "margin dB", "MCS", "served"):
+        t.add_column(col, justify="right")
+    for f in placement.faps:
+        t.add_row(
+            f.id,
+            "-" if f.demand_bps is None else f"{f.demand_bps / 1e6:g}",
+            f"{f.required_snr_db:.2f}",
+            f"{f.distance_m:.3f}",
+            f"{f.dispatch_snr_db:.2f}",
+            f"{f.dispatch_margin_db:.2f}",
+            str(f.mcs),
+            "yes" if f.served else "[red]NO[/red]",
+        )
+    console.print(t)
+    for w in placement.warnings:
+        console.print(f"[yellow]warning:[/yellow] {w}")
+
+
+def cmd_solve(args: argparse.Namespace) -> int:
+    from rich.console import Console
+
+    from .placement import solve
+    from .scenario import PlacementStatus
+
+    scenario = _load_scenario(args.scenario)
+    placement = solve(scenario, method=args.method)
+    if args.json:
+        sys.stdout.write(placement.model_dump_json(indent=2) + "\n")
+    else:
+        _print_placement(placement, Console())
+    return {
+        PlacementStatus.OPTIMAL: EXIT_OK,
+        PlacementStatus.INFEASIBLE: EXIT_INFEASIBLE,
+        PlacementStatus.DEMAND_EXCEEDS_CAPACITY: EXIT_OVER_CAPACITY,
+        PlacementStatus.SOLVER_FAILED: EXIT_SOLVER_FAILED,
+    }[placement.status]
+
+
+def _int_list(text: str) -> list[int]:
+    try:
+        vals = [int(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
+    if not vals or any(v < 1 for v in vals):
+        raise argparse.ArgumentTypeError("sizes must be positive integers")
+    return vals
+
+
+def _method_list(text: str) -> list[str]:
+    from .placement import METHODS
+
+    vals = [v.strip() for v in text.split(",") if v.strip()]
+    bad = [v for v in vals if v not in METHODS]
+    if bad or not vals:
+        raise argparse.ArgumentTypeError(f"unknown method(s) {bad}; choose from {', '.join(METHODS)}")
+    return vals
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+    from rich.table import Table
+
+    from .bench import run_bench, write_csv, write_plot
+
+    console = Console(stderr=True)
+    methods = list(dict.fromkeys(["exact", *args.methods]))
+    total = len(args.sizes) * len(methods) * args.networks
+    with Progress(TextColumn("{task.description:<22}"), BarColumn(), MofNCompleteColumn(),
+                  TimeElapsedColumn(), console=console, disable=args.no_progress) as prog:
+        task = prog.add_task("bench", total=total)
+        rows = run_bench(
+            sizes=args.sizes, methods=methods, networks=args.networks, seed=args.seed,
+            min_separation_m=args.min_separation_m, max_seconds=args.max_seconds,
+            min_time_s=args.min_time_s,
+            progress=lambda label, k: prog.update(task, advance=k, description=label),
+        )
+    out = Path(args.out)
+    write_csv(rows, out / "bench.csv")
+    plot_note = ""
+    if not args.no_plot:
+        try:
+            write_plot(rows, out / "bench.png")
+        except ImportError:
+            plot_note = " (no plot: install the 'bench' extra for matplotlib)"
+    t = Table(title=f"fgwp-mav bench: {args.networks} networks per N, seed {args.seed}, "
+                    f"min separation {args.min_separation_m:g} m")
+    for col in ("method", "N", "median ms", "95% CI ms", "x exact", "peak KiB", "x exact mem",
+                "dP median dB", "dP range dB", "ok", "sep.", "note"):
+        t.add_column(col, justify="right")
+    for r in rows:
+        if r.note.startswith("skipped"):
+            t.add_row(r.method, str(r.n), *["-"] * 9, r.note)
+            continue
+        t.add_row(
+            r.method, str(r.n), f"{r.median_ms:.4g}", f"{r.ci_low_ms:.3g}-{r.ci_high_ms:.3g}",
+            f"{r.time_ratio:.3g}", f"{r.peak_mem_kib:.4g}", f"{r.mem_ratio:.3g}",
+            f"{r.dp_median_db:+.2e}", f"{r.dp_min_db:+.2g}..{r.dp_max_db:+.2g}", f"{r.optimal}/{r.networks}",
+            str(r.separation_binding) if r.method == "exact" else "", r.note,
+        )
+    Console(width=max(Console().width, 150)).print(t)
+    console.print(f"wrote {out / 'bench.csv'}" + ("" if args.no_plot or plot_note else f" and {out / 'bench.png'}") + plot_note)
+    return EXIT_OK
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from . import __version__
+    from .bench import PAPER_SIZES, SCALE_SIZES
+
+    p = argparse.ArgumentParser(prog="fgwp-mav", description="Flying-gateway placement (F-GWP) for flying networks.")
+    p.add_argument("--version", action="version", version=f"fgwp-mav {__version__}")
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    s = sub.add_parser("solve", help="place the FGW for a scenario JSON file", description=(
+        "Exit codes: 0 optimal, 1 bad input, 2 infeasible (p_max not enough), "
+        "3 demand exceeds capacity, 4 a baseline solver failed."))
+    s.add_argument("scenario", help="Scenario JSON file ('-' for standard input)")
+    s.add_argument("--method", choices=["exact", "slsqp", "gwp"], default="exact")
+    s.add_argument("--json", action="store_true", help="print the Placement as JSON")
+    s.set_defaults(func=cmd_solve)
+
+    b = sub.add_parser("bench", help="the paper's computational evaluation, all methods side by side")
+    b.add_argument("--sizes", type=_int_list, default=list(PAPER_SIZES + SCALE_SIZES),
+                   help="comma-separated N values (default: 2,4,6,8,10,15,20,100,1000,10000)")
+    b.add_argument("--methods", type=_method_list, default=["exact", "slsqp", "gwp"],
+                   help="comma-separated methods (exact is always run: it is the reference)")
+    b.add_argument("--networks", type=int, default=10, help="random networks per N (default 10)")
+    b.add_argument("--seed", type=int, default=2024)
+    b.add_argument("--min-separation-m", type=float, default=1.0)
+    b.add_argument("--max-seconds", type=float, default=60.0,
+                   help="skip a baseline at a size whose estimated run exceeds this (default 60)")
+    b.add_argument("--min-time-s", type=float, default=0.2,
+                   help="time each exact solve by repeating it for at least this long")
+    b.add_argument("--out", default="bench-out", help="folder for bench.csv and bench.png")
+    b.add_argument("--no-plot", action="store_true")
+    b.add_argument("--no-progress", action="store_true")
+    b.set_defaults(func=cmd_bench)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if getattr(args, "networks", 1) < 1:
+        parser.error("--networks must be at least 1")
+    try:
+        return int(args.func(args))
+    except _BadInput as e:
+        print(f"fgwp-mav {args.command}: error: {e}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

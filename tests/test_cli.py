@@ -1,0 +1,112 @@
+"""The `fgwp-mav` command as a user runs it: a real process, exit codes, JSON, errors."""
+
+import csv
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+EXAMPLE = ROOT / "configs" / "porto-city-park.json"
+
+
+def run(*args, stdin=None):
+    return subprocess.run([sys.executable, "-m", "fgwp_mav.cli", *args], input=stdin, capture_output=True,
+                          text=True, cwd=ROOT, timeout=300)
+
+
+def write(tmp_path, data):
+    p = tmp_path / "s.json"
+    p.write_text(json.dumps(data))
+    return str(p)
+
+
+def two_faps(snr=40.0, **radio):
+    return {"venue": {"min": [-7.5, -7.5, -10.0], "max": [7.5, 7.5, 10.0]}, "radio": radio,
+            "faps": [{"id": "a", "position": [-7, 0, 0], "snr_db": snr},
+                     {"id": "b", "position": [7, 0, 0], "snr_db": snr}]}
+
+
+def test_solve_example_table():
+    r = run("solve", str(EXAMPLE))
+    assert r.returncode == 0, r.stderr
+    assert "FGW" in r.stdout and "fap5" in r.stdout and "optimal" in r.stdout
+
+
+@pytest.mark.parametrize("method", ["exact", "slsqp", "gwp"])
+def test_solve_json_each_method(method):
+    r = run("solve", str(EXAMPLE), "--json", "--method", method)
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    assert out["method"] == method and out["status"] == "optimal"
+    assert len(out["faps"]) == 5 and len(out["position"]) == 3
+
+
+def test_exit_2_infeasible(tmp_path):
+    r = run("solve", write(tmp_path, two_faps(p_max_dbm=10.0)), "--json")
+    assert r.returncode == 2
+    out = json.loads(r.stdout)
+    assert out["status"] == "infeasible" and set(out["underserved"]) == {"a", "b"}
+
+
+def test_exit_3_over_capacity(tmp_path):
+    data = two_faps()
+    data["faps"][0] = {"id": "a", "position": [-7, 0, 0], "demand_bps": 5e8}
+    r = run("solve", write(tmp_path, data), "--json")
+    assert r.returncode == 3
+    assert json.loads(r.stdout)["over_capacity"] == ["a"]
+
+
+@pytest.mark.parametrize(
+    "text, needle",
+    [
+        ('{"venue": {"min": [0,0,0], "max": [1,1,1]}, "faps": []}', "faps:"),
+        ('{"venue": {"min": [0,0,0], "max": [1,1,1]}, "faps": [{"id": "x", "position": [0,0,0]}]}', "faps.0:"),
+        ('{"venue": {"min": [0,0,0], "max": [1,1,1]}, "fap": []}', "fap"),
+        ('{"venue": ', "invalid JSON"),
+        ('{"venue": {"min": [0,0,NaN], "max": [1,1,1]}, "faps": [{"id": "x", "position": [0,0,0], "snr_db": 3}]}',
+         "venue.min.2"),
+    ],
+)
+def test_exit_1_bad_input_one_line(text, needle):
+    r = run("solve", "-", stdin=text)
+    assert r.returncode == 1
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and needle in lines[0], r.stderr
+    assert "Traceback" not in r.stderr
+
+
+def test_missing_file():
+    r = run("solve", "/no/such/file.json")
+    assert r.returncode == 1 and "No such file" in r.stderr
+
+
+def test_bench_smoke(tmp_path):
+    r = run("bench", "--sizes", "2,4", "--networks", "3", "--out", str(tmp_path), "--no-progress",
+            "--min-time-s", "0.01")
+    assert r.returncode == 0, r.stderr
+    rows = list(csv.DictReader((tmp_path / "bench.csv").open()))
+    assert {(row["method"], row["n"]) for row in rows} == {(m, n) for m in ("exact", "slsqp", "gwp") for n in ("2", "4")}
+    for row in rows:
+        assert float(row["median_ms"]) > 0 and float(row["peak_mem_kib"]) > 0
+        if row["method"] == "exact":
+            assert float(row["time_ratio"]) == 1.0
+        else:
+            assert float(row["dp_min_db"]) >= -1.0  # baselines never far below exact
+    assert (tmp_path / "bench.png").stat().st_size > 10_000
+
+
+def test_bench_skips_a_baseline_that_would_be_too_slow(tmp_path):
+    r = run("bench", "--sizes", "2,200", "--networks", "2", "--methods", "gwp", "--max-seconds", "0.5",
+            "--out", str(tmp_path), "--no-progress", "--no-plot", "--min-time-s", "0.01")
+    assert r.returncode == 0, r.stderr
+    rows = {(row["method"], row["n"]): row for row in csv.DictReader((tmp_path / "bench.csv").open())}
+    assert rows[("gwp", "200")]["note"].startswith("skipped")
+    assert float(rows[("exact", "200")]["median_ms"]) > 0
+
+
+def test_bad_bench_arguments():
+    r = run("bench", "--sizes", "2,x")
+    assert r.returncode == 2 and "comma-separated integers" in r.stderr

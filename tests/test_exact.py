@@ -1,0 +1,166 @@
+"""The exact solver against independent oracles: closed forms, cvxpy + Clarabel, sampling."""
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from fgwp_mav import Scenario, solve
+from fgwp_mav.placement import PlacementProblem
+from fgwp_mav.placement.exact import dual_lower_bound_s, weighted_center
+from fgwp_mav.radio import k_db
+from oracles import cvx_min_power_dbm, sampled_min_power_dbm
+
+K = k_db()
+BOX = (np.array([-7.5, -7.5, -10.0]), np.array([7.5, 7.5, 10.0]))
+
+
+def radii(snr):
+    return 10 ** ((K - np.asarray(snr, dtype=float)) / 20)
+
+
+def power(r):
+    return 20 * math.log10(r.s)
+
+
+def scenario(faps, lo=(-7.5, -7.5, -10.0), hi=(7.5, 7.5, 10.0), sep=1.0, **radio):
+    return Scenario.model_validate({
+        "venue": {"min": list(lo), "max": list(hi)},
+        "radio": radio,
+        "min_separation_m": sep,
+        "faps": [{"id": f"f{i}", "position": list(p), **req} for i, (p, req) in enumerate(faps)],
+    })
+
+
+def independent_lower_bound_dbm(points, snr, lo, hi, weights):
+    """The certificate's documented formula, written again from the docstring."""
+    w = np.array(weights)
+    xh = np.clip((w[:, None] * points).sum(0) / w.sum(), lo, hi)
+    num = (w * ((points - xh) ** 2).sum(1)).sum()
+    den = (w * 10 ** ((K - np.asarray(snr)) / 10)).sum()
+    return 10 * math.log10(num / den) if num > 0 else -math.inf
+
+
+def test_two_faps_equal_snr_midpoint():
+    p = np.array([[-4.0, 1.0, 2.0], [3.0, -2.0, 5.0]])
+    r = weighted_center(p, radii([20, 20]), *BOX, 1e-3)
+    D = np.linalg.norm(p[1] - p[0])
+    assert np.allclose(r.x, p.mean(0), atol=1e-9)
+    assert power(r) == pytest.approx(20 * math.log10(D / 2) + 20 - K, abs=1e-9)
+
+
+def test_two_faps_weighted_point():
+    # w_i d_i equal along the segment: d_0 = D w_1 / (w_0 + w_1)
+    p = np.array([[0.0, 0.0, 0.0], [6.0, 0.0, 0.0]])
+    snr = np.array([26.0, 20.0])
+    w = 10 ** (snr / 20)
+    r = weighted_center(p, radii(snr), *BOX, 1e-3)
+    d0 = 6.0 * w[1] / (w[0] + w[1])
+    assert np.allclose(r.x, [d0, 0, 0], atol=1e-9)
+    assert power(r) == pytest.approx(20 * math.log10(d0) + 26 - K, abs=1e-9)
+
+
+def test_equal_snr_is_minimum_enclosing_ball_of_regular_tetrahedron():
+    t = np.array([[1, 1, 1], [1, -1, -1], [-1, 1, -1], [-1, -1, 1]], dtype=float) * 2.0 + [0.5, -1.0, 2.0]
+    r = weighted_center(t, radii([25] * 4), *BOX, 1e-3)
+    assert np.allclose(r.x, [0.5, -1.0, 2.0], atol=1e-9)
+    assert power(r) == pytest.approx(20 * math.log10(2.0 * math.sqrt(3)) + 25 - K, abs=1e-9)
+    assert len([a for a in r.active if a.kind == "coverage"]) == 4
+
+
+def test_equal_snr_interior_point_not_active():
+    # an obtuse triangle: the ball is the one on the longest side, the third point is inside
+    p = np.array([[-3.0, 0, 0], [3.0, 0, 0], [0.0, 0.5, 0]])
+    r = weighted_center(p, radii([20, 20, 20]), *BOX, 1e-3)
+    assert np.allclose(r.x, [0, 0, 0], atol=1e-9)
+    assert {a.index for a in r.active} == {0, 1}
+
+
+@st.composite
+def instances(draw):
+    n = draw(st.integers(1, 25))
+    seed = draw(st.integers(0, 2**32 - 1))
+    rng = np.random.default_rng(seed)
+    lo = rng.uniform(-10, 0, 3)
+    hi = lo + rng.uniform(0.5, 20, 3)
+    shape = draw(st.sampled_from(["box", "outside", "coincident", "collinear", "coplanar", "single"]))
+    if shape == "outside":
+        p = rng.uniform(lo - 15, hi + 15, (n, 3))
+    elif shape == "coincident":
+        p = rng.uniform(lo, hi, (n, 3))
+        p[n // 2:] = p[0]
+    elif shape == "collinear":
+        p = rng.uniform(lo, hi, 3) + np.outer(rng.uniform(-1, 1, n), rng.normal(size=3)) * 5
+    elif shape == "coplanar":
+        p = rng.uniform(lo, hi, (n, 3))
+        p[:, 2] = lo[2] + 0.3
+    elif shape == "single":
+        p = rng.uniform(lo - 2, hi + 2, (1, 3))
+    else:
+        p = rng.uniform(lo, hi, (n, 3))
+    snr = rng.uniform(11, 40, len(p))
+    if draw(st.booleans()):
+        snr[:] = snr[0]
+    return p, snr, lo, hi, shape
+
+
+@settings(max_examples=120, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(instances())
+def test_exact_matches_convex_oracle_without_separation(inst):
+    p, snr, lo, hi, _ = inst
+    r = weighted_center(p, radii(snr), lo, hi, 1e-6)
+    oracle, _ = cvx_min_power_dbm(p, radii(snr), lo, hi)
+    if math.isfinite(oracle) and oracle > -200:
+        assert power(r) == pytest.approx(oracle, abs=1e-6)
+    assert np.all(r.x >= lo - 1e-9) and np.all(r.x <= hi + 1e-9)
+    # the certificate: a dual lower bound the caller can recompute, and a zero gap
+    lb = independent_lower_bound_dbm(p, snr, lo, hi, r.dual_weights)
+    assert lb <= power(r) + 1e-9
+    if not r.separation_active:  # (a lone FAP inside the box: the 1 um separation binds)
+        assert power(r) - lb <= 1e-6
+        assert 20 * math.log10(dual_lower_bound_s(p, radii(snr), lo, hi, r.dual_weights)) == pytest.approx(lb, abs=1e-9)
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(instances(), st.sampled_from([0.5, 1.0, 2.0]))
+def test_exact_with_separation_beats_every_sampled_point(inst, sep):
+    p, snr, lo, hi, _ = inst
+    a = radii(snr)
+    r = weighted_center(p, a, lo, hi, sep)
+    if not r.feasible:
+        return
+    d = np.linalg.norm(p - r.x, axis=1)
+    assert d.min() >= sep * (1 - 1e-7)
+    assert np.all(r.x >= lo - 1e-9) and np.all(r.x <= hi + 1e-9)
+    # never below the relaxation without separation, never above any feasible point found by sampling
+    assert power(r) >= cvx_min_power_dbm(p, a, lo, hi)[0] - 1e-6
+    ub = sampled_min_power_dbm(p, a, lo, hi, sep, np.random.default_rng(0), samples=3000, polish=3)
+    assert power(r) <= ub + 1e-6
+
+
+def test_single_fap_sits_on_its_separation_sphere():
+    s = scenario([((1.0, 2.0, 3.0), {"snr_db": 30.0})], sep=1.5)
+    pl = solve(s)
+    assert pl.faps[0].distance_m == pytest.approx(1.5, abs=1e-9)
+    assert pl.required_tx_power_dbm == pytest.approx(20 * math.log10(1.5) + 30 - K, abs=1e-9)
+    assert pl.position != (1.0, 2.0, 3.0)
+
+
+def test_pinned_fap_keeps_the_others_best():
+    # a 40 dB FAP next to an 11 dB one: the optimum without separation is 0.17 m from the first;
+    # with 1 m the first fixes P and the FGW sits on its sphere towards the second
+    s = scenario([((0.0, 0.0, 0.0), {"snr_db": 40.0}), ((5.0, 0.0, 0.0), {"snr_db": 11.0})])
+    pl = solve(s)
+    assert pl.required_tx_power_dbm == pytest.approx(40 - K, abs=1e-9)
+    assert np.allclose(pl.position, (1.0, 0.0, 0.0), atol=1e-7)
+    assert pl.diagnostics.certificate.kind == "separation"
+
+
+def test_fap_outside_the_box_is_warned_and_fgw_stays_inside():
+    s = scenario([((20.0, 0.0, 0.0), {"snr_db": 20.0}), ((-2.0, 1.0, 0.0), {"snr_db": 20.0})])
+    pl = solve(s)
+    assert any("outside the venue" in w for w in pl.warnings)
+    assert pl.position[0] <= 7.5 + 1e-9
+    assert any(a.kind == "venue_max" and a.axis == "x" for a in pl.diagnostics.certificate.active)
