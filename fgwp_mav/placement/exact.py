@@ -319,10 +319,9 @@ def _quadratic_roots(A: NDArray[np.float64], B: NDArray[np.float64], C: NDArray[
 
     With ``A = 0`` the second root is the linear one, ``-C / B``.
     """
-    # callers hold np.errstate(all="ignore")
-    disc = B * B - 4.0 * A * C
-    disc = np.where(disc >= -1e-12 * B * B, np.maximum(disc, 0.0), np.nan)
-    qq = -0.5 * (B + np.copysign(np.sqrt(disc), B))
+    # Callers hold np.errstate(all="ignore"). A negative discriminant is clamped to zero: the
+    # extra point that gives is still a real point, judged like every other candidate.
+    qq = -0.5 * (B + np.copysign(np.sqrt(np.maximum(B * B - 4.0 * A * C, 0.0)), B))
     return np.stack([qq / A, C / qq], axis=1)
 
 
@@ -380,20 +379,24 @@ class _Solver:
     def candidates(self, codes: list[int], must_last: bool, degenerate: bool = False):
         """Stationary points of the subsets of ``codes`` and the constraint codes of each.
 
-        With ``degenerate`` (the non-convex phase), subsets whose FAPs are affinely dependent
-        also get the points of :func:`_lifted_points`.
+        ``must_last``: only subsets holding the last code (the non-convex phase, where the
+        subsets are built directly, see :meth:`_subsets_with_newcomer`). With ``degenerate``,
+        subsets whose FAPs are affinely dependent also get the points of :func:`_lifted_points`.
         """
         t = self.table
-        sig = []
-        label: dict[int, int] = {}
-        for c in codes:
-            kd = int(t.kind[c])
-            key = int(t.key[c]) if kd == FACE else label.setdefault(int(t.key[c]), len(label))
-            sig.append((kd, key))
-        ppos, fpos = _subset_slots(tuple(sig), must_last)
-        ext = np.array(codes, dtype=np.int64)
-        pslots = np.where(ppos >= 0, ext[ppos], -1)
-        fslots = np.where(fpos >= 0, ext[fpos], -1)
+        if must_last:
+            pslots, fslots = _slots(self._subsets_with_newcomer(codes), t, self.dummy)
+        else:
+            sig = []
+            label: dict[int, int] = {}
+            for c in codes:
+                kd = int(t.kind[c])
+                key = int(t.key[c]) if kd == FACE else label.setdefault(int(t.key[c]), len(label))
+                sig.append((kd, key))
+            ppos, fpos = _subset_slots(tuple(sig), False)
+            ext = np.array(codes, dtype=np.int64)
+            pslots = np.where(ppos >= 0, ext[ppos], -1)
+            fslots = np.where(fpos >= 0, ext[fpos], -1)
         deg: list = [] if degenerate else None
         X, rows = _stationary_points(t, pslots, fslots, deg)
         if degenerate and deg[0].any():
@@ -404,28 +407,109 @@ class _Solver:
         members = np.hstack([pslots, fslots])[rows]
         return X, members
 
+    def _subsets_with_newcomer(self, codes: list[int]) -> NDArray[np.int64]:
+        """Subsets of at most four constraints that hold the newcomer ``codes[-1]``, as rows of
+        codes padded with the dummy. Built from the few coverage/face constraints and the many
+        separation ones apart, and only with separation spheres that meet each other (and the
+        newcomer's): a stationary point lies on all of its spheres at once."""
+        t, d = self.table, self.d
+        h = codes[-1]
+        others = np.array(codes[:-1], dtype=np.int64)
+        kinds = t.kind[others]
+        Q = others[kinds != SEPARATION]
+        R = others[kinds == SEPARATION]
+        h_sep = t.kind[h] == SEPARATION
+        h_cov = t.kind[h] == COVERAGE
+        if h_sep and len(R):
+            R = R[((t.pt[R] - t.pt[h]) ** 2).sum(-1) <= (2 * d) ** 2 * (1 + 1e-9)]
+        adj = None
+        if len(R) > 1:
+            diff = t.pt[R][:, None, :] - t.pt[R][None, :, :]
+            adj = (diff * diff).sum(-1) <= (2 * d) ** 2 * (1 + 1e-9)
+        blocks = []
+        for r_s in range(0, min(3, len(R)) + 1):
+            if r_s == 0:
+                rs = np.zeros((1, 0), dtype=np.int64)
+            elif r_s == 1:
+                rs = R[:, None]
+            else:
+                pairs = np.argwhere(np.triu(adj, 1))
+                if r_s == 2:
+                    rs = R[pairs]
+                else:
+                    k = np.arange(len(R))
+                    ok = (k[None, :] > pairs[:, 1:2]) & adj[pairs[:, 0]][:, k] & adj[pairs[:, 1]][:, k]
+                    pi, kk = np.nonzero(ok)
+                    rs = np.column_stack([R[pairs[pi, 0]], R[pairs[pi, 1]], R[kk]])
+            if not len(rs):
+                continue
+            for r_q in range(0, 3 - r_s + 1):
+                if r_q > len(Q):
+                    break
+                if r_q == 0 and not h_cov:
+                    continue  # no coverage constraint at all
+                qs = Q[_combinations(len(Q), r_q)]
+                rows = np.hstack([
+                    np.full((len(qs) * len(rs), 1), h),
+                    np.repeat(qs, len(rs), axis=0),
+                    np.tile(rs, (len(qs), 1)),
+                ])
+                blocks.append(np.hstack([rows, np.full((len(rows), 4 - rows.shape[1]), self.dummy)]))
+        if not blocks:
+            return np.zeros((0, 4), dtype=np.int64)
+        return np.vstack(blocks)
+
     def evaluate(self, X, codes: list[int]):
-        """f_W (max coverage value over W) and feasibility for W's separation and faces."""
+        """f_W (max coverage value over W) and feasibility for W's separation and faces,
+        with the per-constraint values that the tie-break needs."""
         c = np.asarray(codes)
         t = self.table
         kinds = t.kind[c]
         cov = c[kinds == COVERAGE]
         vals = np.sqrt(((X[:, None, :] - self.P[cov][None]) ** 2).sum(-1)) * self.inv_a[cov][None]
         f = vals.max(axis=1)
+        sep = c[kinds == SEPARATION] - self.n
+        sep_dist = np.sqrt(((X[:, None, :] - self.P[sep][None]) ** 2).sum(-1)) if len(sep) else None
+        feas = self.feasible(X, codes)
+        self.evaluated += len(X)
+        return f, feas, vals, cov, sep, sep_dist
+
+    def screen(self, X, codes: list[int]):
+        """The fast form of :meth:`evaluate` for many points: feasibility first (separation by
+        one matrix product), f_W only for the feasible ones (inf elsewhere)."""
+        feas = self.feasible(X, codes)
+        f = np.full(len(X), np.inf)
+        if feas.any():
+            c = np.asarray(codes)
+            cov = c[self.table.kind[c] == COVERAGE]
+            Xf = X[feas]
+            f[feas] = (np.sqrt(((Xf[:, None, :] - self.P[cov][None]) ** 2).sum(-1)) * self.inv_a[cov][None]).max(axis=1)
+        self.evaluated += len(X)
+        return f, feas
+
+    def feasible(self, X, codes: list[int]) -> NDArray[np.bool_]:
+        c = np.asarray(codes)
+        kinds = self.table.kind[c]
         feas = np.ones(len(X), dtype=bool)
         sep = c[kinds == SEPARATION] - self.n
-        sep_dist = None
         if len(sep):
-            sep_dist = np.sqrt(((X[:, None, :] - self.P[sep][None]) ** 2).sum(-1))
-            feas &= (sep_dist >= self.d * (1.0 - _SEP_RTOL)).all(axis=1)
+            Ps = self.P[sep]
+            xx = (X * X).sum(-1)[:, None]
+            pp = (Ps * Ps).sum(-1)[None, :]
+            d2 = xx - 2.0 * (X @ Ps.T) + pp  # one matrix product; rounding ~1e-16 (xx + pp)
+            thr = (self.d * (1.0 - _SEP_RTOL)) ** 2
+            ok = d2 >= thr
+            unsure = np.nonzero((np.abs(d2 - thr) <= 1e-12 * (xx + pp)).any(axis=1))[0]
+            if len(unsure):  # too close to call: the exact distances for those rows
+                ok[unsure] = ((X[unsure, None, :] - Ps[None]) ** 2).sum(-1) >= thr
+            feas &= ok.all(axis=1)
         for fc in c[kinds == FACE] - 2 * self.n:
             ax, side = divmod(int(fc), 2)
             if side == 0:
                 feas &= X[:, ax] >= self.faces_val[fc] - _LEN_TOL
             else:
                 feas &= X[:, ax] <= self.faces_val[fc] + _LEN_TOL
-        self.evaluated += len(X)
-        return f, feas, vals, cov, sep, sep_dist
+        return feas
 
     def pick(self, f, feas, vals, cov, sep, sep_dist) -> int:
         """Index of the best feasible candidate (-1: none). Among ties where a FAP pinned on its
@@ -458,7 +542,7 @@ class _Solver:
         ``x`` over the basis FAPs when the basis has no venue face (else None).
         """
         n = self.n
-        x = np.minimum(np.maximum(self.P.mean(axis=0), self.lo), self.hi)
+        x = np.minimum(np.maximum(self.P.sum(axis=0) / n, self.lo), self.hi)
         _, v = self.values(x)
         k = min(n, 6)
         top = np.argsort(-v)[:k] if n <= 64 else np.argpartition(-v, k - 1)[:k]
@@ -480,8 +564,9 @@ class _Solver:
                 x, fW = X[best], float(f[best])
                 basis = [int(c) for c in members[best] if c >= 0]
             _, v = self.values(x)
-            viol = np.concatenate([(v - fW * (1 + _REL_TOL)) * self.a,
-                                   np.stack([self.lo - x, x - self.hi], axis=1).ravel() - _LEN_TOL])
+            viol = (v - fW * (1 + _REL_TOL)) * self.a
+            if (x < self.lo - _LEN_TOL).any() or (x > self.hi + _LEN_TOL).any():
+                viol = np.concatenate([viol, np.stack([self.lo - x, x - self.hi], axis=1).ravel() - _LEN_TOL])
             m = len(viol)
             worst = np.argsort(-viol)[:4] if m <= 64 else np.argpartition(-viol, 3)[:4]
             worst = [int(i) for i in worst if viol[i] > 0]
@@ -510,7 +595,7 @@ class _Solver:
         cof = R1[:, :, _ROLL1] * R2[:, :, _ROLL2] - R1[:, :, _ROLL2] * R2[:, :, _ROLL1]
         det = (H[:, 0, :] * cof[:, 0, :]).sum(-1)
         ok = np.abs(det) > 1e-10 * (H[:, 0, 0] * H[:, 1, 1] * H[:, 2, 2])
-        g = (cof @ np.stack([b0, dal], axis=2)) / np.where(ok, det, 1.0)[:, None, None]
+        g = (cof @ np.stack([b0, dal], axis=2)) / (det + ~ok)[:, None, None]  # bad rows: dropped below
         g0, g1 = g[:, :, 0], -0.5 * g[:, :, 1]
         sig = _quadratic_roots(-0.5 * (g1 * dal).sum(-1), -(g0 * dal).sum(-1) - al[:, 0],
                                (g0 * b0).sum(-1))
@@ -537,7 +622,11 @@ class _Solver:
         codes = list(basis)
         pool_X = np.zeros((0, 3))
         pool_m = np.zeros((0, 7), dtype=np.int64)
+        pool_f = np.zeros(0)
         x_prev = x
+
+        def h_is_sep(c: int) -> bool:
+            return n <= c < 2 * n
         it = 0
         while True:
             it += 1
@@ -549,17 +638,35 @@ class _Solver:
                 X, members = self.candidates(codes, must_last=False, degenerate=True)
             else:
                 X, members = self.candidates(codes, must_last=True, degenerate=True)
-            probes = _sphere_probes([c for c in codes if n <= c < 2 * n], n, self.P, self.d, x_prev)
-            pool_X = np.vstack([pool_X, X, probes])
-            pool_m = np.vstack([pool_m, members, np.full((len(probes), 7), -1)])
-            f, feas, vals, cov, sep, sep_dist = self.evaluate(pool_X, codes)
-            keep = feas  # a point infeasible for W stays infeasible as W grows
-            pool_X, pool_m = pool_X[keep], pool_m[keep]
-            f, vals = f[keep], vals[keep]
-            sep_dist = sep_dist[keep] if sep_dist is not None else None
-            best = self.pick(f, np.ones(len(f), dtype=bool), vals, cov, sep, sep_dist)
-            if best < 0:
+            if len(pool_X):  # the pool only needs the newcomer: it is feasible for the rest of W
+                kind = int(self.table.kind[h])
+                if kind == COVERAGE:
+                    dh = np.sqrt(((pool_X - self.P[h]) ** 2).sum(-1)) * self.inv_a[h]
+                    pool_f = np.maximum(pool_f, dh)
+                else:
+                    if kind == SEPARATION:
+                        keep = ((pool_X - self.P[h - n]) ** 2).sum(-1) >= (self.d * (1.0 - _SEP_RTOL)) ** 2
+                    else:
+                        ax, side = divmod(h - 2 * n, 2)
+                        fv = self.faces_val[h - 2 * n]
+                        keep = pool_X[:, ax] >= fv - _LEN_TOL if side == 0 else pool_X[:, ax] <= fv + _LEN_TOL
+                    pool_X, pool_m, pool_f = pool_X[keep], pool_m[keep], pool_f[keep]
+            probes = _sphere_probes([h] if h_is_sep(h) else [], n, self.P, self.d, x_prev) if len(pool_X) else \
+                _sphere_probes([c for c in codes if n <= c < 2 * n], n, self.P, self.d, x_prev)
+            Xn = np.vstack([X, probes])
+            mn = np.vstack([members, np.full((len(probes), 7), -1)])
+            f, feas = self.screen(Xn, codes)
+            pool_X = np.vstack([pool_X, Xn[feas]])
+            pool_m = np.vstack([pool_m, mn[feas]])
+            pool_f = np.concatenate([pool_f, f[feas]])
+            if not len(pool_f):
                 return x_prev, float("nan"), codes, it, False
+            best = int(np.argmin(pool_f))
+            tie = np.nonzero(pool_f <= pool_f[best] * (1 + 1e-9) + 1e-15)[0]
+            if len(tie) > 1:  # a FAP pinned on its sphere fixes s: break the tie for the others
+                ft, feat, vals, cov, sep, sep_dist = self.evaluate(pool_X[tie], codes)
+                best = int(tie[self.pick(ft, feat, vals, cov, sep, sep_dist)])
+            f = pool_f
             x, fW = pool_X[best], float(f[best])
             x_prev = x
             dist, v = self.values(x)
@@ -713,7 +820,8 @@ def _certificate_from_barycentre(basis: list[int], beta: NDArray[np.float64], sv
     idx = np.array(basis, dtype=np.int64)
     scale = float((beta * sv.alpha[idx]).sum())
     mu = beta / scale
-    resid = float(np.linalg.norm(2.0 * (mu[:, None] * (sv.x_final - sv.P[idx])).sum(0)))
+    g = 2.0 * (mu @ (sv.x_final - sv.P[idx]))
+    resid = float(np.sqrt(g @ g))
     weights = np.zeros(sv.n)
     weights[idx] = np.maximum(beta, 0.0)
     weights /= weights.sum()
