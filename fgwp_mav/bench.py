@@ -156,12 +156,17 @@ def run_bench(
             mems: list[float] = []
             dps: list[float] = []
             for k, prob in enumerate(problems):
+                t0 = time.perf_counter()
                 result: MethodResult = solver(prob)
-                repeats = 200 if method == "exact" else 3
-                times = time_call(lambda: solver(prob), min_time_s if method == "exact" else 0.0, repeats)
+                first = time.perf_counter() - t0
+                if method == "exact":
+                    times = time_call(lambda: solver(prob), min_time_s, 200)
+                else:  # slow baselines: up to 3 runs, fewer when one run takes over a second
+                    times = [first] + (time_call(lambda: solver(prob), 0.0, 2) if first < 1.0 else [])
                 row.samples_ms.extend(t * 1e3 for t in times)
                 per_network.append(float(np.median(times)))
-                mems.append(peak_memory_bytes(lambda: solver(prob)) / 1024.0)
+                if first < 0.5 or k < 3:  # tracemalloc slows a run ~2x: 3 networks are enough there
+                    mems.append(peak_memory_bytes(lambda: solver(prob)) / 1024.0)
                 power = max(result.tx_power_dbm, prob.p_min_dbm)
                 if method == "exact":
                     exact_power.append(power)

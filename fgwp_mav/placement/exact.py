@@ -449,6 +449,12 @@ class _Solver:
                 if r_q == 0 and not h_cov:
                     continue  # no coverage constraint at all
                 qs = Q[_combinations(len(Q), r_q)]
+                if h_sep and r_s == 2 and r_q == 1:
+                    # three spheres fix the point by themselves: one coverage constraint is enough
+                    # (it only sets sigma, and every candidate is judged against all of W anyway)
+                    qs = qs[t.kind[qs[:, 0]] == COVERAGE][:1]
+                    if not len(qs):
+                        continue
                 rows = np.hstack([
                     np.full((len(qs) * len(rs), 1), h),
                     np.repeat(qs, len(rs), axis=0),
@@ -612,6 +618,36 @@ class _Solver:
         members = [codes[i] for i in pos[r] if i < w]
         return X[best], float(f[best]), members, beta[: len(members)]
 
+    def _admit(self, h, codes, n_basis, pool_X, pool_m, pool_f, x_prev):
+        """Add constraint ``h`` to the working set: update the pool for it, add the stationary
+        points of the subsets holding it (and sphere probes), keep those feasible for W."""
+        n = self.n
+        codes.append(h)
+        first = len(codes) == n_basis + 1
+        X, members = self.candidates(codes, must_last=not first, degenerate=True)
+        if len(pool_X):  # the pool only needs the newcomer: it is feasible for the rest of W
+            kind = int(self.table.kind[h])
+            if kind == COVERAGE:
+                dh = np.sqrt(((pool_X - self.P[h]) ** 2).sum(-1)) * self.inv_a[h]
+                pool_f = np.maximum(pool_f, dh)
+            else:
+                if kind == SEPARATION:
+                    keep = ((pool_X - self.P[h - n]) ** 2).sum(-1) >= (self.d * (1.0 - _SEP_RTOL)) ** 2
+                else:
+                    ax, side = divmod(h - 2 * n, 2)
+                    fv = self.faces_val[h - 2 * n]
+                    keep = pool_X[:, ax] >= fv - _LEN_TOL if side == 0 else pool_X[:, ax] <= fv + _LEN_TOL
+                pool_X, pool_m, pool_f = pool_X[keep], pool_m[keep], pool_f[keep]
+            seps = [h] if n <= h < 2 * n else []
+        else:
+            seps = [c for c in codes if n <= c < 2 * n]
+        probes = _sphere_probes(seps, n, self.P, self.d, x_prev)
+        Xn = np.vstack([X, probes])
+        mn = np.vstack([members, np.full((len(probes), 7), -1)])
+        f, feas = self.screen(Xn, codes)
+        return (np.vstack([pool_X, Xn[feas]]), np.vstack([pool_m, mn[feas]]),
+                np.concatenate([pool_f, f[feas]]))
+
     def nonconvex(self, basis: list[int], x: NDArray[np.float64], max_it: int):
         """Separation binding: W only grows; a pool keeps every stationary point found so far,
         so each restricted problem is solved globally and only subsets holding the newcomer are
@@ -624,41 +660,14 @@ class _Solver:
         pool_m = np.zeros((0, 7), dtype=np.int64)
         pool_f = np.zeros(0)
         x_prev = x
-
-        def h_is_sep(c: int) -> bool:
-            return n <= c < 2 * n
         it = 0
+        newcomers = [h]
         while True:
             it += 1
             if it > max_it:
                 raise RuntimeError("exact solver: iteration limit (please report this scenario)")
-            codes.append(h)
-            if len(codes) == len(basis) + 1:
-                # first round: every subset of W
-                X, members = self.candidates(codes, must_last=False, degenerate=True)
-            else:
-                X, members = self.candidates(codes, must_last=True, degenerate=True)
-            if len(pool_X):  # the pool only needs the newcomer: it is feasible for the rest of W
-                kind = int(self.table.kind[h])
-                if kind == COVERAGE:
-                    dh = np.sqrt(((pool_X - self.P[h]) ** 2).sum(-1)) * self.inv_a[h]
-                    pool_f = np.maximum(pool_f, dh)
-                else:
-                    if kind == SEPARATION:
-                        keep = ((pool_X - self.P[h - n]) ** 2).sum(-1) >= (self.d * (1.0 - _SEP_RTOL)) ** 2
-                    else:
-                        ax, side = divmod(h - 2 * n, 2)
-                        fv = self.faces_val[h - 2 * n]
-                        keep = pool_X[:, ax] >= fv - _LEN_TOL if side == 0 else pool_X[:, ax] <= fv + _LEN_TOL
-                    pool_X, pool_m, pool_f = pool_X[keep], pool_m[keep], pool_f[keep]
-            probes = _sphere_probes([h] if h_is_sep(h) else [], n, self.P, self.d, x_prev) if len(pool_X) else \
-                _sphere_probes([c for c in codes if n <= c < 2 * n], n, self.P, self.d, x_prev)
-            Xn = np.vstack([X, probes])
-            mn = np.vstack([members, np.full((len(probes), 7), -1)])
-            f, feas = self.screen(Xn, codes)
-            pool_X = np.vstack([pool_X, Xn[feas]])
-            pool_m = np.vstack([pool_m, mn[feas]])
-            pool_f = np.concatenate([pool_f, f[feas]])
+            for h in newcomers:
+                pool_X, pool_m, pool_f = self._admit(h, codes, len(basis), pool_X, pool_m, pool_f, x_prev)
             if not len(pool_f):
                 return x_prev, float("nan"), codes, it, False
             best = int(np.argmin(pool_f))
@@ -679,7 +688,7 @@ class _Solver:
                 m = pool_m[best]
                 mem = [int(c) for c in m if c >= 0] or list(codes)
                 return x, fW, mem, it, True
-            h = k
+            newcomers = [k]  # (adding every sphere the point is inside at once grows W far more)
 
 
 def weighted_center(
