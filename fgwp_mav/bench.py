@@ -170,8 +170,7 @@ def run_bench(
                 power = max(result.tx_power_dbm, prob.p_min_dbm)
                 if method == "exact":
                     exact_power.append(power)
-                    cert = result.certificate
-                    if cert is not None and cert.kind == "separation":
+                    if result.certificate is not None and result.certificate.separation:
                         row.separation_binding += 1
                 else:
                     dps.append(power - exact_power[k])

@@ -8,7 +8,6 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from fgwp_mav import Scenario, solve
-from fgwp_mav.placement import PlacementProblem
 from fgwp_mav.placement.exact import dual_lower_bound_s, weighted_center
 from fgwp_mav.radio import k_db
 from oracles import cvx_min_power_dbm, sampled_min_power_dbm

@@ -9,20 +9,29 @@ Problem (venue metres, ``a_i = 10 ** ((K - SNR_i) / 20)``)::
 
 Algorithm: an active-set (LP-type, Elzinga-Hearn style) method. A small working set ``W`` of
 constraints is solved *exactly* by enumerating its stationary points; the point that is best for
-``W`` is checked against every constraint in one vectorised pass, and the most violated one joins
-``W``. Without separation the restricted problem is convex, so ``W`` keeps only the current
-basis (at most four constraints in 3-D) plus the newcomer and the newcomer must be active. Once a
-separation constraint is violated, ``W`` only grows and every subset is enumerated, so each
-restricted problem is solved globally and the first point feasible for all constraints is the
-global optimum of the whole problem.
+``W`` is checked against every constraint in one vectorised pass, and the worst violators join
+``W``.
+
+* Convex phase (coverage and box): ``W`` is the current basis (at most four constraints in 3-D)
+  plus up to four violators, and every subset of ``W`` is solved at once. The restricted optimum
+  rises strictly at each step, so the method ends, at the global optimum, usually in one or two
+  steps. Its dual weights give a certificate (:func:`dual_lower_bound_s`).
+* Separation phase (when the convex optimum is closer than ``d`` to a FAP): ``W`` only grows, one
+  most-violated constraint at a time, and a pool keeps every stationary point of every subset of
+  ``W`` found so far (only subsets holding the newcomer are new). The best pool point is the
+  global optimum of the restricted problem (a relaxation of the whole), so the first one feasible
+  for all constraints is the global optimum of the whole problem.
 
 Stationary points of a subset ``T`` (FAP points ``p_t`` for coverage or separation, plus box faces
-that fix some coordinates) come from one linear system and one quadratic: with ``sigma = s^2`` and
-``q = |y|^2`` (``y`` the free coordinates), every sphere ``|x - p_t|^2 = sigma a_t^2`` (or ``= d^2``)
-is linear in ``(y, q, sigma)``, and stationarity puts ``y`` in the affine hull of the points, so
-``y = sum beta_t p_t`` with ``sum beta_t = 1``. That leaves a line in ``(beta, q, sigma)`` and the
-condition ``q = beta^T G beta``, a quadratic in ``sigma``. All subsets of a step are solved at
-once in numpy (padded 5x5 systems).
+that fix some coordinates): with ``sigma = s^2``, every sphere ``|x - p_t|^2 = sigma a_t^2`` (or
+``= d^2``) is linear in ``x``, ``|x|^2`` and ``sigma``, and stationarity puts ``x`` in the affine
+hull of the points, ``x = p_0 + sum gamma_t (p_t - p_0)``. The differences of the sphere equations
+give ``H gamma = b0 - sigma dalpha / 2`` (``H`` the 3x3 Gram matrix of the ``p_t - p_0``, inverted
+by its adjugate), and the first sphere a quadratic in ``sigma``: one linear system and one
+quadratic per subset, all subsets of a step in one batch of numpy operations. Affinely dependent
+subsets (coplanar, collinear, a FAP both covering and pinned at its sphere), where separation
+multipliers cancel coverage ones and ``x`` leaves the affine hull, are solved in the lifted space
+instead (:func:`_lifted_points`).
 """
 
 from __future__ import annotations
@@ -82,14 +91,6 @@ _EMPTY3 = np.zeros((0, 3))
 _ROLL1 = np.array([1, 2, 0])
 _ROLL2 = np.array([2, 0, 1])
 _EYE3 = np.eye(3)
-
-
-def _decode(code: int, n: int) -> tuple[int, int]:
-    if code < n:
-        return COVERAGE, code
-    if code < 2 * n:
-        return SEPARATION, code - n
-    return FACE, code - 2 * n  # face = 2 * axis + side (0: min, 1: max)
 
 
 class _Table:
@@ -364,6 +365,10 @@ class _Solver:
         self.n = n = len(P)
         self.inv_a = 1.0 / a
         self.alpha = a * a
+        self.P_ext = np.zeros((n + 1, 3))  # a zero row at index n for empty subset slots
+        self.P_ext[:n] = P
+        self.alpha_ext = np.zeros(n + 1)
+        self.alpha_ext[:n] = self.alpha
         self.faces_val = np.array([lo[0], hi[0], lo[1], hi[1], lo[2], hi[2]])
         self._table: _Table | None = None
         self.dummy = 2 * n + 6
@@ -585,12 +590,9 @@ class _Solver:
         """Exact optimum over a working set of coverage constraints only (no box, no separation)."""
         w = len(codes)
         pos, v1, v1e, pad = _coverage_subsets(w)
-        Pw = np.zeros((w + 1, 3))
-        Pw[:w] = self.P[codes]
-        alw = np.zeros(w + 1)
-        alw[:w] = self.alpha[codes]
-        Pp = Pw[pos]
-        al = alw[pos]
+        idx = np.array(codes + [self.n])[pos]  # empty slots read the zero row at index n
+        Pp = self.P_ext[idx]
+        al = self.alpha_ext[idx]
         P0 = Pp[:, :1, :]
         D = (Pp[:, 1:, :] - P0) * v1e
         H = D @ D.transpose(0, 2, 1) + pad
@@ -609,14 +611,19 @@ class _Solver:
         gam = (g0[:, None, :] + np.maximum(sig, 0.0)[:, :, None] * g1[:, None, :]).reshape(-1, 3)[good]
         rows = _ROW_PAIRS[: 2 * len(pos)][good]
         X = P0[rows, 0, :] + np.einsum("mi,mij->mj", gam, D[rows])
-        diff = X[:, None, :] - Pw[None, :w, :]
-        f = (np.sqrt((diff * diff).sum(-1)) * self.inv_a[codes][None]).max(axis=1)
-        best = int(np.argmin(f))
+        # pick by f^2 from one matrix product (rounding far below the gaps between candidates),
+        # then the exact f of the winner
+        Pc = self.P[codes]
+        ia2 = self.inv_a[codes] ** 2
+        f2 = (((X * X).sum(-1)[:, None] - 2.0 * (X @ Pc.T) + (Pc * Pc).sum(-1)[None, :]) * ia2).max(axis=1)
+        best = int(np.argmin(f2))
+        xb = X[best]
+        fb = float(np.sqrt((((xb - Pc) ** 2).sum(-1) * ia2).max()))
         self.evaluated += len(X)
         r = rows[best]
         beta = np.concatenate([[1.0 - gam[best].sum()], gam[best]])
         members = [codes[i] for i in pos[r] if i < w]
-        return X[best], float(f[best]), members, beta[: len(members)]
+        return xb, fb, members, beta[: len(members)]
 
     def _admit(self, h, codes, n_basis, pool_X, pool_m, pool_f, x_prev):
         """Add constraint ``h`` to the working set: update the pool for it, add the stationary
@@ -850,20 +857,24 @@ def dual_lower_bound_s(
     For any ``w >= 0`` (not all zero): with ``x^ = clip(sum w p / sum w)``, the bound is
     ``sqrt( sum w |x^ - p|^2 / sum w a^2 )``.
     """
-    w = np.clip(np.asarray(weights, dtype=float), 0.0, None)
-    p = np.asarray(points_m, dtype=float)
-    if w.sum() <= 0:
+    w = np.asarray(weights, dtype=float)
+    on = np.nonzero(w > 0)[0]  # the weights live on the active FAPs only
+    if not len(on):
         return 0.0
-    xh = np.clip((w[:, None] * p).sum(0) / w.sum(), box_min_m, box_max_m)
-    num = float((w * ((p - xh) ** 2).sum(-1)).sum())
-    den = float((w * np.asarray(radius_per_s_m, dtype=float) ** 2).sum())
+    w = w[on]
+    p = np.asarray(points_m, dtype=float)[on]
+    xh = np.minimum(np.maximum((w @ p) / w.sum(), box_min_m), box_max_m)
+    num = float(w @ ((p - xh) ** 2).sum(-1))
+    den = float(w @ np.asarray(radius_per_s_m, dtype=float)[on] ** 2)
     return float(np.sqrt(num / den))
 
 
 def solve_exact(problem: "PlacementProblem") -> "MethodResult":
-    """The exact F-GWP: global minimum common power and the position that attains it."""
-    from ..scenario import ActiveConstraint, Certificate
-    from .problem import MethodResult
+    """The exact F-GWP: global minimum common power and the position that attains it.
+
+    The certificate stays plain data here (``CertificateData``); ``build_placement`` dresses it.
+    """
+    from .problem import CertificateData, MethodResult
 
     a = problem.radius_per_s_m
     r = weighted_center(problem.positions_m, a, problem.box_min_m, problem.box_max_m,
@@ -871,25 +882,14 @@ def solve_exact(problem: "PlacementProblem") -> "MethodResult":
     power = 20.0 * np.log10(r.s) if r.s > 0 else -np.inf
     s_lb = dual_lower_bound_s(problem.positions_m, a, problem.box_min_m, problem.box_max_m, r.dual_weights)
     lb = 20.0 * np.log10(s_lb) if s_lb > 0 else -np.inf
-    axes = ("x", "y", "z")
-    active = [
-        ActiveConstraint(
-            kind=c.kind,  # type: ignore[arg-type]
-            fap_id=problem.ids[c.index] if c.kind in ("coverage", "separation") else None,
-            axis=axes[c.index] if c.kind.startswith("venue") else None,
-            multiplier=c.multiplier,
-        )
-        for c in r.active
-    ]
-    cert = Certificate(
-        kind="separation" if r.separation_active else "convex_dual",
-        active=active,
-        dual_weights={problem.ids[i]: float(w) for i, w in enumerate(r.dual_weights) if w > 0},
+    cert = CertificateData(
+        separation=r.separation_active,
+        active=r.active,
+        dual_weights=r.dual_weights,
         lower_bound_dbm=float(lb),
         gap_db=float(power - lb),
         kkt_residual=r.kkt_residual,
     )
-    warnings = [] if r.feasible else [r.message]
     return MethodResult(
         position_m=r.x,
         tx_power_dbm=float(power),
@@ -899,5 +899,5 @@ def solve_exact(problem: "PlacementProblem") -> "MethodResult":
         function_evaluations=r.candidates_evaluated,
         infeasible=not r.feasible,
         certificate=cert,
-        warnings=warnings,
+        warnings=[] if r.feasible else [r.message],
     )

@@ -13,7 +13,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ..radio import MCS_TABLES, McsTable, dispatch_power_dbm, k_db, required_snr_for_demand, snr_db
-from ..scenario import Certificate, Diagnostics, FapResult, Placement, PlacementStatus, Scenario
+from ..scenario import ActiveConstraint, Certificate, Diagnostics, FapResult, Placement, PlacementStatus, Scenario
 
 POWER_TOL_DB = 1e-9
 
@@ -90,6 +90,37 @@ class PlacementProblem:
         )
 
 
+@dataclass(frozen=True)
+class CertificateData:
+    """The exact solver's certificate as plain data (see ``scenario.Certificate``)."""
+
+    separation: bool
+    active: tuple  # of exact.Active
+    dual_weights: NDArray[np.float64]
+    lower_bound_dbm: float
+    gap_db: float
+    kkt_residual: float
+
+    def to_model(self, ids: tuple[str, ...]) -> Certificate:
+        axes = ("x", "y", "z")
+        return Certificate(
+            kind="separation" if self.separation else "convex_dual",
+            active=[
+                ActiveConstraint(
+                    kind=c.kind,
+                    fap_id=ids[c.index] if c.kind in ("coverage", "separation") else None,
+                    axis=axes[c.index] if c.kind.startswith("venue") else None,
+                    multiplier=c.multiplier,
+                )
+                for c in self.active
+            ],
+            dual_weights={ids[i]: float(w) for i, w in enumerate(self.dual_weights) if w > 0},
+            lower_bound_dbm=self.lower_bound_dbm,
+            gap_db=self.gap_db,
+            kkt_residual=self.kkt_residual,
+        )
+
+
 @dataclass
 class MethodResult:
     """What a solver found, before it is judged and dressed as a Placement.
@@ -106,7 +137,7 @@ class MethodResult:
     iterations: int
     function_evaluations: int | None = None
     infeasible: bool = False
-    certificate: Certificate | None = None
+    certificate: CertificateData | None = None
     warnings: list[str] = field(default_factory=list)
 
 
@@ -203,6 +234,6 @@ def build_placement(problem: PlacementProblem, result: MethodResult, method: str
             iterations=result.iterations,
             solve_time_s=solve_time_s,
             function_evaluations=result.function_evaluations,
-            certificate=result.certificate,
+            certificate=None if result.certificate is None else result.certificate.to_model(problem.ids),
         ),
     )
