@@ -122,7 +122,7 @@ def test_exact_matches_convex_oracle_without_separation(inst):
         assert 20 * math.log10(dual_lower_bound_s(p, radii(snr), lo, hi, r.dual_weights)) == pytest.approx(lb, abs=1e-9)
 
 
-@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=80, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(instances(), st.sampled_from([0.5, 1.0, 2.0]))
 def test_exact_with_separation_beats_every_sampled_point(inst, sep):
     p, snr, lo, hi, _ = inst
@@ -137,6 +137,17 @@ def test_exact_with_separation_beats_every_sampled_point(inst, sep):
     assert power(r) >= cvx_min_power_dbm(p, a, lo, hi)[0] - 1e-6
     ub = sampled_min_power_dbm(p, a, lo, hi, sep, np.random.default_rng(0), samples=3000, polish=3)
     assert power(r) <= ub + 1e-6
+
+
+def test_optimum_on_the_circle_of_two_separation_spheres():
+    # found by hypothesis: both FAPs closer than 2 d; the optimum lies where both spheres meet,
+    # with the higher-SNR FAP pinned (s = w0 d), which needs the coverage + separation subsets
+    p = np.array([[0.04674285, 0.13296161, 0.21899778], [0.49651576, 0.55403559, 0.88352903]])
+    snr = np.array([15.42541038, 13.65999539])
+    lo, hi = np.array([-0.02509815, -9.34175893, -0.88743913]), np.array([1.11789728, 1.39729413, 2.12733168])
+    r = weighted_center(p, radii(snr), lo, hi, 0.5)
+    assert np.allclose(np.linalg.norm(p - r.x, axis=1), [0.5, 0.5], atol=1e-9)
+    assert power(r) == pytest.approx(20 * math.log10(0.5) + snr[0] - K, abs=1e-9)
 
 
 def test_single_fap_sits_on_its_separation_sphere():

@@ -151,8 +151,8 @@ def _subset_slots(sig: tuple[tuple[int, int], ...], must_last: bool) -> tuple[ND
 def _slots(combos: NDArray[np.int64], table, dummy: int) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
     """Turn rows of indices (``dummy`` = empty) into (point_slots (n,4), face_slots (n,3)).
 
-    Keeps rows with at least one coverage constraint, at most one face per axis and distinct FAPs.
-    Empty slots are -1.
+    Keeps rows with at least one coverage constraint and at most one face per axis; a FAP appears
+    at most once per kind. Empty slots are -1.
     """
     kind = table.kind[combos]  # -1 for the dummy
     key = table.key[combos]
@@ -162,8 +162,10 @@ def _slots(combos: NDArray[np.int64], table, dummy: int) -> tuple[NDArray[np.int
     r = combos.shape[1]
     for a in range(r):
         for b in range(a + 1, r):
+            # one face per axis; a FAP may appear twice only as coverage + separation (a FAP
+            # pinned on its sphere: an affinely dependent subset, solved by _lifted_points)
             same = key[:, a] == key[:, b]
-            ok &= ~(is_pt[:, a] & is_pt[:, b] & same)
+            ok &= ~(is_pt[:, a] & is_pt[:, b] & same & (kind[:, a] == kind[:, b]))
             ok &= ~(is_face[:, a] & is_face[:, b] & same)
     combos, is_face, is_pt, key = combos[ok], is_face[ok], is_pt[ok], key[ok]
     order = np.argsort(~is_pt, axis=1, kind="stable")
@@ -320,9 +322,10 @@ def _quadratic_roots(A: NDArray[np.float64], B: NDArray[np.float64], C: NDArray[
 
     With ``A = 0`` the second root is the linear one, ``-C / B``.
     """
-    # Callers hold np.errstate(all="ignore"). A negative discriminant is clamped to zero: the
-    # extra point that gives is still a real point, judged like every other candidate.
-    qq = -0.5 * (B + np.copysign(np.sqrt(np.maximum(B * B - 4.0 * A * C, 0.0)), B))
+    # Callers hold np.errstate(all="ignore"). A slightly negative discriminant (rounding) is
+    # taken as zero; a clearly negative one has no real root (nan).
+    disc = B * B - 4.0 * A * C
+    qq = -0.5 * (B + np.copysign(np.sqrt(np.where(disc >= -1e-9 * B * B, np.maximum(disc, 0.0), np.nan)), B))
     return np.stack([qq / A, C / qq], axis=1)
 
 
@@ -371,6 +374,7 @@ class _Solver:
         self.alpha_ext[:n] = self.alpha
         self.faces_val = np.array([lo[0], hi[0], lo[1], hi[1], lo[2], hi[2]])
         self._table: _Table | None = None
+        self._tree = None
         self.dummy = 2 * n + 6
         self.evaluated = 0
 
@@ -432,7 +436,10 @@ class _Solver:
             diff = t.pt[R][:, None, :] - t.pt[R][None, :, :]
             adj = (diff * diff).sum(-1) <= (2 * d) ** 2 * (1 + 1e-9)
         blocks = []
-        for r_s in range(0, min(3, len(R)) + 1):
+        # with a coverage newcomer, three spheres give the points they gave already (with another
+        # coverage constraint, which only sets sigma): those are in the pool, updated for h
+        max_s = 2 if h_cov else 3
+        for r_s in range(0, min(max_s, len(R)) + 1):
             if r_s == 0:
                 rs = np.zeros((1, 0), dtype=np.int64)
             elif r_s == 1:
@@ -485,16 +492,17 @@ class _Solver:
         self.evaluated += len(X)
         return f, feas, vals, cov, sep, sep_dist
 
-    def screen(self, X, codes: list[int]):
-        """The fast form of :meth:`evaluate` for many points: feasibility first (separation by
-        one matrix product), f_W only for the feasible ones (inf elsewhere)."""
-        feas = self.feasible(X, codes)
-        f = np.full(len(X), np.inf)
-        if feas.any():
-            c = np.asarray(codes)
-            cov = c[self.table.kind[c] == COVERAGE]
-            Xf = X[feas]
-            f[feas] = (np.sqrt(((Xf[:, None, :] - self.P[cov][None]) ** 2).sum(-1)) * self.inv_a[cov][None]).max(axis=1)
+    def screen(self, X, codes: list[int], f_max: float = np.inf):
+        """The fast form of :meth:`evaluate` for many points: f_W first (few coverage
+        constraints), then feasibility (separation by one matrix product) only for the points
+        with ``f_W <= f_max`` (a known upper bound: the others can never win)."""
+        c = np.asarray(codes)
+        cov = c[self.table.kind[c] == COVERAGE]
+        f = (np.sqrt(((X[:, None, :] - self.P[cov][None]) ** 2).sum(-1)) * self.inv_a[cov][None]).max(axis=1)
+        feas = f <= f_max * (1 + 1e-12)
+        idx = np.nonzero(feas)[0]
+        if len(idx):
+            feas[idx] = self.feasible(X[idx], codes)
         self.evaluated += len(X)
         return f, feas
 
@@ -503,6 +511,10 @@ class _Solver:
         kinds = self.table.kind[c]
         feas = np.ones(len(X), dtype=bool)
         sep = c[kinds == SEPARATION] - self.n
+        if len(sep) > 16 and len(X):  # only spheres that reach the points' bounding box
+            Ps = self.P[sep]
+            near = ((Ps >= X.min(axis=0) - self.d) & (Ps <= X.max(axis=0) + self.d)).all(axis=1)
+            sep = sep[near]
         if len(sep):
             Ps = self.P[sep]
             xx = (X * X).sum(-1)[:, None]
@@ -510,9 +522,10 @@ class _Solver:
             d2 = xx - 2.0 * (X @ Ps.T) + pp  # one matrix product; rounding ~1e-16 (xx + pp)
             thr = (self.d * (1.0 - _SEP_RTOL)) ** 2
             ok = d2 >= thr
-            unsure = np.nonzero((np.abs(d2 - thr) <= 1e-12 * (xx + pp)).any(axis=1))[0]
-            if len(unsure):  # too close to call: the exact distances for those rows
-                ok[unsure] = ((X[unsure, None, :] - Ps[None]) ** 2).sum(-1) >= thr
+            # too close to call (a candidate on its own spheres): exact distances for those pairs
+            ui, uj = np.nonzero(np.abs(d2 - thr) <= 1e-12 * (xx + pp))
+            if len(ui):
+                ok[ui, uj] = ((X[ui] - Ps[uj]) ** 2).sum(-1) >= thr
             feas &= ok.all(axis=1)
         for fc in c[kinds == FACE] - 2 * self.n:
             ax, side = divmod(int(fc), 2)
@@ -625,7 +638,7 @@ class _Solver:
         members = [codes[i] for i in pos[r] if i < w]
         return xb, fb, members, beta[: len(members)]
 
-    def _admit(self, h, codes, n_basis, pool_X, pool_m, pool_f, x_prev):
+    def _admit(self, h, codes, n_basis, pool_X, pool_m, pool_f, x_prev, f_max=np.inf):
         """Add constraint ``h`` to the working set: update the pool for it, add the stationary
         points of the subsets holding it (and sphere probes), keep those feasible for W."""
         n = self.n
@@ -651,9 +664,72 @@ class _Solver:
         probes = _sphere_probes(seps, n, self.P, self.d, x_prev)
         Xn = np.vstack([X, probes])
         mn = np.vstack([members, np.full((len(probes), 7), -1)])
-        f, feas = self.screen(Xn, codes)
+        f, feas = self.screen(Xn, codes, f_max)
         return (np.vstack([pool_X, Xn[feas]]), np.vstack([pool_m, mn[feas]]),
                 np.concatenate([pool_f, f[feas]]))
+
+    def _sampled_upper_bound(self, x0, basis: list[int], samples: int = 512):
+        """A first upper bound: the best of points around the convex optimum that keep the
+        separation from every FAP (k-d tree) and lie in the venue. Only a bound for pruning:
+        the answer still comes from the stationary points."""
+        if self._tree is None:
+            from scipy.spatial import cKDTree
+
+            self._tree = cKDTree(self.P)
+        rng = np.random.default_rng(0)
+        u = rng.normal(size=(samples, 3))
+        u /= np.linalg.norm(u, axis=1, keepdims=True)
+        r = self.d * np.geomspace(1.0, 64.0, samples)
+        X = np.minimum(np.maximum(x0 + r[:, None] * u, self.lo), self.hi)
+        near, _ = self._tree.query(X, k=1)
+        X = X[near >= self.d * (1.0 + 1e-9)]
+        if not len(X):
+            return None, np.inf
+        cov = np.array([c for c in basis if c < self.n])
+        fb = (np.sqrt(((X[:, None, :] - self.P[cov][None]) ** 2).sum(-1)) * self.inv_a[cov][None]).max(axis=1)
+        best_x, best_f = None, np.inf
+        for i in np.argsort(fb)[:4]:
+            _, v = self.values(X[i])
+            f = float(v.max())
+            if f < best_f:
+                best_x, best_f = X[i].copy(), f
+        return best_x, best_f
+
+    def _tie_break(self, X, codes: list[int]) -> int:
+        """Among points of equal f_W: the one with the lowest value over the FAPs that are not
+        pinned on their own separation sphere (the largest second-smallest margin)."""
+        c = np.asarray(codes)
+        kinds = self.table.kind[c]
+        cov = c[kinds == COVERAGE]
+        both = np.intersect1d(cov, c[kinds == SEPARATION] - self.n)
+        vals = np.sqrt(((X[:, None, :] - self.P[cov][None]) ** 2).sum(-1)) * self.inv_a[cov][None]
+        for j in both:
+            on = np.abs(np.sqrt(((X - self.P[j]) ** 2).sum(-1)) - self.d) <= 1e-7
+            vals[on, int(np.nonzero(cov == j)[0][0])] = -np.inf
+        return int(np.argmin(vals.max(axis=1)))
+
+    def _upper_bound(self, pool_X, pool_f, ub_x, ub_f, k: int = 16):
+        """The best of the ``k`` lowest pool points that meet every constraint, if it beats the
+        current bound: ``(x, f)``. Separation is checked with a k-d tree of the FAPs."""
+        if self._tree is None:
+            from scipy.spatial import cKDTree
+
+            self._tree = cKDTree(self.P)
+        m = min(k, len(pool_f))
+        idx = np.argpartition(pool_f, m - 1)[:m] if len(pool_f) > m else np.arange(len(pool_f))
+        idx = idx[pool_f[idx] < ub_f]
+        if not len(idx):
+            return ub_x, ub_f
+        idx = idx[np.argsort(pool_f[idx])]
+        X = pool_X[idx]
+        near, _ = self._tree.query(X, k=1)
+        ok = (near >= self.d * (1.0 - _SEP_RTOL)) & (X >= self.lo - _LEN_TOL).all(1) & (X <= self.hi + _LEN_TOL).all(1)
+        for i in np.nonzero(ok)[0][:2]:
+            _, v = self.values(X[i])
+            f = float(v.max())
+            if f < ub_f:
+                ub_x, ub_f = X[i].copy(), f
+        return ub_x, ub_f
 
     def nonconvex(self, basis: list[int], x: NDArray[np.float64], max_it: int):
         """Separation binding: W only grows; a pool keeps every stationary point found so far,
@@ -667,6 +743,7 @@ class _Solver:
         pool_m = np.zeros((0, 7), dtype=np.int64)
         pool_f = np.zeros(0)
         x_prev = x
+        ub_x, ub_f = self._sampled_upper_bound(x, basis)
         it = 0
         newcomers = [h]
         while True:
@@ -674,14 +751,25 @@ class _Solver:
             if it > max_it:
                 raise RuntimeError("exact solver: iteration limit (please report this scenario)")
             for h in newcomers:
-                pool_X, pool_m, pool_f = self._admit(h, codes, len(basis), pool_X, pool_m, pool_f, x_prev)
+                pool_X, pool_m, pool_f = self._admit(h, codes, len(basis), pool_X, pool_m, pool_f, x_prev, ub_f)
             if not len(pool_f):
                 return x_prev, float("nan"), codes, it, False
+            # an upper bound from the best pool points that happen to be feasible for everything:
+            # pool points above it can never win (their f_W only grows with W), so they go
+            ub_x, ub_f = self._upper_bound(pool_X, pool_f, ub_x, ub_f)
+            if ub_x is not None:
+                keep = pool_f <= ub_f * (1 + 1e-12)
+                if not keep.all():
+                    pool_X, pool_m, pool_f = pool_X[keep], pool_m[keep], pool_f[keep]
+                if not len(pool_f) or pool_f.min() >= ub_f * (1 - 1e-12):
+                    # the bound is the restricted optimum: its point is a global optimum
+                    pool_X = np.vstack([pool_X, ub_x])
+                    pool_m = np.vstack([pool_m, np.full((1, 7), -1)])
+                    pool_f = np.append(pool_f, ub_f)
             best = int(np.argmin(pool_f))
             tie = np.nonzero(pool_f <= pool_f[best] * (1 + 1e-9) + 1e-15)[0]
             if len(tie) > 1:  # a FAP pinned on its sphere fixes s: break the tie for the others
-                ft, feat, vals, cov, sep, sep_dist = self.evaluate(pool_X[tie], codes)
-                best = int(tie[self.pick(ft, feat, vals, cov, sep, sep_dist)])
+                best = int(tie[self._tie_break(pool_X[tie], codes)])
             f = pool_f
             x, fW = pool_X[best], float(f[best])
             x_prev = x
