@@ -668,33 +668,6 @@ class _Solver:
         return (np.vstack([pool_X, Xn[feas]]), np.vstack([pool_m, mn[feas]]),
                 np.concatenate([pool_f, f[feas]]))
 
-    def _sampled_upper_bound(self, x0, basis: list[int], samples: int = 512):
-        """A first upper bound: the best of points around the convex optimum that keep the
-        separation from every FAP (k-d tree) and lie in the venue. Only a bound for pruning:
-        the answer still comes from the stationary points."""
-        if self._tree is None:
-            from scipy.spatial import cKDTree
-
-            self._tree = cKDTree(self.P)
-        rng = np.random.default_rng(0)
-        u = rng.normal(size=(samples, 3))
-        u /= np.linalg.norm(u, axis=1, keepdims=True)
-        r = self.d * np.geomspace(1.0, 64.0, samples)
-        X = np.minimum(np.maximum(x0 + r[:, None] * u, self.lo), self.hi)
-        near, _ = self._tree.query(X, k=1)
-        X = X[near >= self.d * (1.0 + 1e-9)]
-        if not len(X):
-            return None, np.inf
-        cov = np.array([c for c in basis if c < self.n])
-        fb = (np.sqrt(((X[:, None, :] - self.P[cov][None]) ** 2).sum(-1)) * self.inv_a[cov][None]).max(axis=1)
-        best_x, best_f = None, np.inf
-        for i in np.argsort(fb)[:4]:
-            _, v = self.values(X[i])
-            f = float(v.max())
-            if f < best_f:
-                best_x, best_f = X[i].copy(), f
-        return best_x, best_f
-
     def _tie_break(self, X, codes: list[int]) -> int:
         """Among points of equal f_W: the one with the lowest value over the FAPs that are not
         pinned on their own separation sphere (the largest second-smallest margin)."""
@@ -743,7 +716,7 @@ class _Solver:
         pool_m = np.zeros((0, 7), dtype=np.int64)
         pool_f = np.zeros(0)
         x_prev = x
-        ub_x, ub_f = self._sampled_upper_bound(x, basis)
+        ub_x, ub_f = None, np.inf
         it = 0
         newcomers = [h]
         while True:
@@ -755,8 +728,10 @@ class _Solver:
             if not len(pool_f):
                 return x_prev, float("nan"), codes, it, False
             # an upper bound from the best pool points that happen to be feasible for everything:
-            # pool points above it can never win (their f_W only grows with W), so they go
-            ub_x, ub_f = self._upper_bound(pool_X, pool_f, ub_x, ub_f)
+            # pool points above it can never win (their f_W only grows with W), so they go. It
+            # pays only once W is large (dense FAPs); for small W its k-d tree costs more.
+            if len(codes) > 24:
+                ub_x, ub_f = self._upper_bound(pool_X, pool_f, ub_x, ub_f)
             if ub_x is not None:
                 keep = pool_f <= ub_f * (1 + 1e-12)
                 if not keep.all():
