@@ -118,81 +118,87 @@ CSV_FIELDS = [
 ]
 
 
+def _measure(solver: Callable[[PlacementProblem], MethodResult], prob: PlacementProblem, exact: bool,
+             min_time_s: float, with_memory: bool) -> tuple[MethodResult, list[float], float | None]:
+    """One network, one method: its result, per-run seconds and (optionally) peak KiB."""
+    t0 = time.perf_counter()
+    result = solver(prob)
+    first = time.perf_counter() - t0
+    if exact:
+        times = time_call(lambda: solver(prob), min_time_s, 200)
+    else:  # slow baselines: up to 3 runs, fewer when one run takes over a second
+        times = [first] + (time_call(lambda: solver(prob), 0.0, 2) if first < 1.0 else [])
+    mem = peak_memory_bytes(lambda: solver(prob)) / 1024.0 if with_memory or first < 0.5 else None
+    return result, times, mem
+
+
 def run_bench(
     sizes: Sequence[int] = PAPER_SIZES + SCALE_SIZES,
     methods: Sequence[str] = ("exact", "slsqp", "gwp"),
     networks: int = 10,
     seed: int = 2024,
+    min_time_s: float = 0.2,
     min_separation_m: float = 1.0,
     max_seconds: float = 60.0,
-    min_time_s: float = 0.2,
     progress: Callable[[str, int], None] | None = None,
 ) -> list[Row]:
-    """Run the evaluation; ``progress(label, advance)`` is called after each (method, network)."""
-    from .placement.exact import solve_exact  # noqa: F401  (exact must be there to compare)
+    """Run the evaluation; ``progress(label, advance)`` is called after each (method, network).
 
-    if "exact" not in methods:
-        methods = ["exact", *methods]
+    The methods take turns on each network (exact, then each baseline, on the same arrays), so
+    a burst of load on this shared machine hits them alike and the ratios stay fair.
+    """
+    methods = list(dict.fromkeys(["exact", *methods]))
     rng = np.random.default_rng(seed)
     rows: list[Row] = []
     last: dict[str, tuple[int, float]] = {}  # method -> (n, median seconds) for the skip estimate
     for n in sizes:
         problems = [PlacementProblem.from_scenario(random_scenario(n, rng, min_separation_m)) for _ in range(networks)]
-        exact_power: list[float] = []
-        exact_row: Row | None = None
-        for method in methods:
-            row = Row(method=method, n=n)
-            solver = METHODS[method]
-            if method != "exact" and method in last:
-                n0, t0 = last[method]
+        by_method = {m: Row(method=m, n=n) for m in methods}
+        running = []
+        for m in methods:
+            if m != "exact" and m in last:
+                n0, t0 = last[m]
                 est = t0 * (n / n0) ** 1.5 * networks
                 if est > max_seconds:
-                    row.note = f"skipped: estimated {est:.0f} s for {networks} networks (> {max_seconds:g} s)"
-                    rows.append(row)
+                    by_method[m].note = f"skipped: estimated {est:.0f} s for {networks} networks (> {max_seconds:g} s)"
                     if progress:
-                        progress(f"{method} N={n} skipped", networks)
+                        progress(f"{m} N={n} skipped", networks)
                     continue
-            per_network: list[float] = []
-            mems: list[float] = []
-            dps: list[float] = []
-            for k, prob in enumerate(problems):
-                t0 = time.perf_counter()
-                result: MethodResult = solver(prob)
-                first = time.perf_counter() - t0
-                if method == "exact":
-                    times = time_call(lambda: solver(prob), min_time_s, 200)
-                else:  # slow baselines: up to 3 runs, fewer when one run takes over a second
-                    times = [first] + (time_call(lambda: solver(prob), 0.0, 2) if first < 1.0 else [])
+            running.append(m)
+        per_network: dict[str, list[float]] = {m: [] for m in running}
+        mems: dict[str, list[float]] = {m: [] for m in running}
+        dps: dict[str, list[float]] = {m: [] for m in running}
+        for k, prob in enumerate(problems):
+            exact_power = math.nan
+            for m in running:
+                row = by_method[m]
+                result, times, mem = _measure(METHODS[m], prob, m == "exact", min_time_s, with_memory=k < 3)
                 row.samples_ms.extend(t * 1e3 for t in times)
-                per_network.append(float(np.median(times)))
-                if first < 0.5 or k < 3:  # tracemalloc slows a run ~2x: 3 networks are enough there
-                    mems.append(peak_memory_bytes(lambda: solver(prob)) / 1024.0)
+                per_network[m].append(float(np.median(times)))
+                if mem is not None:  # tracemalloc slows a run ~2x: slow ones on 3 networks only
+                    mems[m].append(mem)
                 power = max(result.tx_power_dbm, prob.p_min_dbm)
-                if method == "exact":
-                    exact_power.append(power)
+                if m == "exact":
+                    exact_power = power
                     if result.certificate is not None and result.certificate.separation:
                         row.separation_binding += 1
                 else:
-                    dps.append(power - exact_power[k])
+                    dps[m].append(power - exact_power)
                 row.optimal += int(result.success and not result.infeasible)
                 if progress:
-                    progress(f"{method} N={n}", 1)
+                    progress(f"{m} N={n}", 1)
+        exact_row = by_method["exact"]
+        for m in running:
+            row = by_method[m]
             row.networks = len(problems)
-            row.median_ms, row.ci_low_ms, row.ci_high_ms = (v * 1e3 for v in median_ci(per_network))
-            row.peak_mem_kib = float(np.median(mems))
-            if dps:
-                row.dp_median_db = float(np.median(dps))
-                row.dp_min_db = float(np.min(dps))
-                row.dp_max_db = float(np.max(dps))
-            else:
-                row.dp_median_db = row.dp_min_db = row.dp_max_db = 0.0
-            if method == "exact":
-                exact_row = row
-            if exact_row is not None:
-                row.time_ratio = row.median_ms / exact_row.median_ms
-                row.mem_ratio = row.peak_mem_kib / max(exact_row.peak_mem_kib, 1e-9)
-            last[method] = (n, float(np.median(per_network)))
-            rows.append(row)
+            row.median_ms, row.ci_low_ms, row.ci_high_ms = (v * 1e3 for v in median_ci(per_network[m]))
+            row.peak_mem_kib = float(np.median(mems[m]))
+            d = dps[m] or [0.0]
+            row.dp_median_db, row.dp_min_db, row.dp_max_db = float(np.median(d)), float(np.min(d)), float(np.max(d))
+            row.time_ratio = row.median_ms / exact_row.median_ms
+            row.mem_ratio = row.peak_mem_kib / max(exact_row.peak_mem_kib, 1e-9)
+            last[m] = (n, float(np.median(per_network[m])))
+        rows.extend(by_method[m] for m in methods)
     return rows
 
 

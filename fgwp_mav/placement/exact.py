@@ -477,21 +477,6 @@ class _Solver:
             return np.zeros((0, 4), dtype=np.int64)
         return np.vstack(blocks)
 
-    def evaluate(self, X, codes: list[int]):
-        """f_W (max coverage value over W) and feasibility for W's separation and faces,
-        with the per-constraint values that the tie-break needs."""
-        c = np.asarray(codes)
-        t = self.table
-        kinds = t.kind[c]
-        cov = c[kinds == COVERAGE]
-        vals = np.sqrt(((X[:, None, :] - self.P[cov][None]) ** 2).sum(-1)) * self.inv_a[cov][None]
-        f = vals.max(axis=1)
-        sep = c[kinds == SEPARATION] - self.n
-        sep_dist = np.sqrt(((X[:, None, :] - self.P[sep][None]) ** 2).sum(-1)) if len(sep) else None
-        feas = self.feasible(X, codes)
-        self.evaluated += len(X)
-        return f, feas, vals, cov, sep, sep_dist
-
     def screen(self, X, codes: list[int], f_max: float = np.inf):
         """The fast form of :meth:`evaluate` for many points: f_W first (few coverage
         constraints), then feasibility (separation by one matrix product) only for the points
@@ -535,24 +520,6 @@ class _Solver:
                 feas &= X[:, ax] <= self.faces_val[fc] + _LEN_TOL
         return feas
 
-    def pick(self, f, feas, vals, cov, sep, sep_dist) -> int:
-        """Index of the best feasible candidate (-1: none). Among ties where a FAP pinned on its
-        separation sphere fixes ``s``, prefer the point best for the other FAPs."""
-        if not feas.any():
-            return -1
-        key = np.where(feas, f, np.inf)
-        best = int(np.argmin(key))
-        if sep_dist is not None:
-            tie = feas & (f <= f[best] * (1 + 1e-9) + 1e-15)
-            if tie.sum() > 1:
-                pinned = np.zeros_like(vals, dtype=bool)
-                for col, j in enumerate(sep):
-                    on = np.abs(sep_dist[:, col] - self.d) <= 1e-7
-                    pinned |= (cov[None, :] == j) & on[:, None]
-                v2 = np.where(pinned, -np.inf, vals).max(axis=1)
-                best = int(np.argmin(np.where(tie, v2, np.inf)))
-        return best
-
     def values(self, x):
         diff = self.P - x
         dist = np.sqrt((diff * diff).sum(-1))
@@ -581,10 +548,10 @@ class _Solver:
                 x, fW, basis, beta = self._coverage_step(codes)
             else:
                 X, members = self.candidates(codes, must_last=False)
-                f, feas, *_ = self.evaluate(X, codes)
-                best = self.pick(f, feas, None, None, None, None)
-                if best < 0:
+                f, feas = self.screen(X, codes)
+                if not feas.any():
                     raise RuntimeError("exact solver: no stationary point for the working set")
+                best = int(np.argmin(np.where(feas, f, np.inf)))
                 x, fW = X[best], float(f[best])
                 basis = [int(c) for c in members[best] if c >= 0]
             _, v = self.values(x)

@@ -4,7 +4,8 @@
 the original GWP did: SLSQP minimises the largest sphere violation ``t`` over the venue box
 (``|x - p_i|^2 - r_i^2 <= t`` for every FAP, and ``|x - p_i|^2 >= d^2`` for the separation),
 started at the FAP centroid, then at the previous step's point. The first power whose test ends
-with ``t <= 0`` is the answer, with the point the test found.
+with ``t <= 0`` is the answer, with the point the test found; when none does up to ``p_max``, the
+point with the smallest violation seen.
 """
 
 from __future__ import annotations
@@ -60,6 +61,6 @@ def solve_gwp(problem: PlacementProblem) -> MethodResult:
             return MethodResult(position_m=xk, tx_power_dbm=power, success=True,
                                 message=f"spheres meet at {power:g} dBm (step {k + 1})",
                                 iterations=k + 1, function_evaluations=nfev)
-    return MethodResult(position_m=x, tx_power_dbm=problem.p_max_dbm, success=True,
+    return MethodResult(position_m=best_x, tx_power_dbm=problem.p_max_dbm, success=True,
                         message=f"spheres do not meet at p_max = {problem.p_max_dbm:g} dBm",
                         iterations=steps, function_evaluations=nfev, infeasible=True)
