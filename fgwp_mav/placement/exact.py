@@ -50,7 +50,7 @@ if TYPE_CHECKING:
 COVERAGE, SEPARATION, FACE = 0, 1, 2
 _REL_TOL = 1e-11  # relative tolerance on s for "violated"
 _LEN_TOL = 1e-10  # normalised length tolerance for the box
-_SEP_RTOL = 1e-9  # relative tolerance on the separation
+_SEP_RTOL = 1e-7  # relative tolerance on the separation (candidates carry ~1e-9 rounding)
 
 
 @dataclass(frozen=True)
@@ -777,10 +777,10 @@ def _weighted_center(points_m, radius_per_s_m, box_min_m, box_max_m, min_separat
     _, v = solver.values(x)
     s_norm = float(v.max())
     solver.x_final = x
-    if beta is not None and not separation_active:
+    if beta is not None and not separation_active and beta.min() >= -1e-12:
         active, weights, resid = _certificate_from_barycentre(basis, beta, solver)
     else:
-        active, weights, resid = _certificate(basis, solver)
+        active, weights, resid = _certificate(solver, separation_active)
     # multipliers of the lifted problem in venue units (metres; sigma = s^2)
     active = tuple(
         Active(c.kind, c.index, c.multiplier / a_ref**2 * (length if c.kind.startswith("venue") else 1.0))
@@ -819,32 +819,39 @@ def _sphere_probes(codes: list[int], n: int, P: NDArray[np.float64], d: float, x
     return np.vstack(out) if out else np.zeros((0, 3))
 
 
-def _certificate(basis: list[int], sv: "_Solver"):
-    """KKT multipliers of the active set at the optimum (least squares) and the dual weights.
+def _certificate(sv: "_Solver", separation: bool):
+    """KKT multipliers at the optimum and the dual weights.
 
-    Lifted problem: min sigma s.t. |x-p_i|^2 - sigma a_i^2 <= 0, d^2 - |x-p_j|^2 <= 0, box.
-    Stationarity: sum mu_i 2(x-p_i) - sum nu_j 2(x-p_j) + sum lambda_f n_f = 0, sum mu_i a_i^2 = 1.
+    The active constraints are all those tight at ``x`` (not only the subset that produced it:
+    at a corner, say, more FAPs can be tight than the subset had). Lifted problem:
+    min sigma s.t. |x-p_i|^2 - sigma a_i^2 <= 0, d^2 - |x-p_j|^2 <= 0, box. Stationarity:
+    sum mu_i 2(x-p_i) - sum nu_j 2(x-p_j) + sum lambda_f n_f = 0 and sum mu_i a_i^2 = 1, with every
+    multiplier >= 0 (non-negative least squares); ``resid`` is what is left of that system.
     """
+    from scipy.optimize import nnls
+
     t, n, x = sv.table, sv.n, sv.x_final
-    codes = np.array(basis, dtype=np.int64)
+    dist, v = sv.values(x)
+    f = v.max()
+    cov = np.nonzero(v >= f * (1 - 1e-9))[0]
+    sep = np.nonzero(np.abs(dist - sv.d) <= 2 * _SEP_RTOL * sv.d)[0] if separation else np.zeros(0, np.int64)
+    faces = [2 * ax + side for ax in range(3) for side, bound in ((0, sv.lo[ax]), (1, sv.hi[ax]))
+             if abs(x[ax] - bound) <= 1e-10]
+    codes = np.concatenate([cov, n + sep, 2 * n + np.array(faces, dtype=np.int64)]).astype(np.int64)
     kind = t.kind[codes]
     sign = np.where(kind == COVERAGE, 2.0, np.where(kind == SEPARATION, -2.0, 0.0))
     cols = np.zeros((len(codes), 4))
     cols[:, :3] = sign[:, None] * (x - t.pt[codes])
     face = kind == FACE
-    f = codes[face] - 2 * n
-    cols[np.nonzero(face)[0], f // 2] = np.where(f % 2 == 0, -1.0, 1.0)
+    fc = codes[face] - 2 * n
+    cols[np.nonzero(face)[0], fc // 2] = np.where(fc % 2 == 0, -1.0, 1.0)
     cols[:, 3] = t.alpha[codes]
     A = cols.T
     b = np.array([0.0, 0.0, 0.0, 1.0])
-    try:  # normal equations (at most 4 unknowns); least squares if they are singular
-        mult = np.linalg.solve(A.T @ A, A.T @ b)
-    except np.linalg.LinAlgError:
-        mult = np.linalg.lstsq(A, b, rcond=None)[0]
-    resid = float(np.linalg.norm(A @ mult - b))
+    mult, resid = nnls(A, b)
     weights = np.zeros(n)
-    cov = kind == COVERAGE
-    np.add.at(weights, codes[cov], np.maximum(mult[cov], 0.0))
+    covm = kind == COVERAGE
+    weights[codes[covm]] = mult[covm]
     total = weights.sum()
     if total > 0:
         weights /= total
@@ -856,7 +863,7 @@ def _certificate(basis: list[int], sv: "_Solver"):
             active.append(Active("venue_min" if side == 0 else "venue_max", ax, m))
         else:
             active.append(Active(names[k], int(t.key[c]), m))
-    return tuple(active), weights, resid
+    return tuple(active), weights, float(resid)
 
 
 def _certificate_from_barycentre(basis: list[int], beta: NDArray[np.float64], sv: "_Solver"):
