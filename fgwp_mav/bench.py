@@ -211,6 +211,26 @@ def write_csv(rows: Sequence[Row], path: Path) -> None:
             w.writerow({k: getattr(r, k) for k in CSV_FIELDS})
 
 
+def write_markdown(rows: Sequence[Row], path: Path) -> None:
+    """The table as Markdown (for a README or a report)."""
+    lines = [
+        "| method | N | median ms (95 % CI) | × exact | peak KiB | P_T − exact dB (median, range) | sep. binding |",
+        "|---|---:|---:|---:|---:|---:|---:|",
+    ]
+    for r in rows:
+        if r.note:
+            lines.append(f"| {r.method} | {r.n} | {r.note} | | | | |")
+            continue
+        dp = "0" if r.method == "exact" else f"{r.dp_median_db:+.2g} ({r.dp_min_db:+.2g} … {r.dp_max_db:+.2g})"
+        sep = f"{r.separation_binding}/{r.networks}" if r.method == "exact" else ""
+        lines.append(
+            f"| {r.method} | {r.n} | {r.median_ms:.3g} ({r.ci_low_ms:.3g}–{r.ci_high_ms:.3g}) | "
+            f"{r.time_ratio:.3g} | {r.peak_mem_kib:.0f} | {dp} | {sep} |"
+        )
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text("\n".join(lines) + "\n")
+
+
 def write_plot(rows: Sequence[Row], path: Path) -> None:
     """Time and memory against N, log scales, one line per method (like the paper's figure)."""
     import matplotlib

@@ -122,7 +122,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
     from rich.table import Table
 
-    from .bench import run_bench, write_csv, write_plot
+    from .bench import run_bench, write_csv, write_markdown, write_plot
 
     console = Console(stderr=True)
     methods = list(dict.fromkeys(["exact", *args.methods]))
@@ -138,6 +138,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
         )
     out = Path(args.out)
     write_csv(rows, out / "bench.csv")
+    write_markdown(rows, out / "bench.md")
     plot_note = ""
     if not args.no_plot:
         try:
@@ -160,7 +161,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
             str(r.separation_binding) if r.method == "exact" else "", r.note,
         )
     Console(width=max(Console().width, 150)).print(t)
-    console.print(f"wrote {out / 'bench.csv'}" + ("" if args.no_plot or plot_note else f" and {out / 'bench.png'}") + plot_note)
+    written = [out / "bench.csv", out / "bench.md"] + ([] if args.no_plot or plot_note else [out / "bench.png"])
+    console.print("wrote " + ", ".join(str(p) for p in written) + plot_note)
     return EXIT_OK
 
 
@@ -192,7 +194,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="skip a baseline at a size whose estimated run exceeds this (default 60)")
     b.add_argument("--min-time-s", type=float, default=0.2,
                    help="time each exact solve by repeating it for at least this long")
-    b.add_argument("--out", default="bench-out", help="folder for bench.csv and bench.png")
+    b.add_argument("--out", default="bench-out", help="folder for bench.csv, bench.md and bench.png")
     b.add_argument("--no-plot", action="store_true")
     b.add_argument("--no-progress", action="store_true")
     b.set_defaults(func=cmd_bench)

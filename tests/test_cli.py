@@ -96,6 +96,8 @@ def test_bench_smoke(tmp_path):
         else:
             assert float(row["dp_min_db"]) >= -1.0  # baselines never far below exact
     assert (tmp_path / "bench.png").stat().st_size > 10_000
+    md = (tmp_path / "bench.md").read_text()
+    assert md.count("| exact |") == 2 and "| slsqp | 4 |" in md
 
 
 def test_bench_skips_a_baseline_that_would_be_too_slow(tmp_path):
