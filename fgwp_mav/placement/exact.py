@@ -179,6 +179,19 @@ def _slots(combos: NDArray[np.int64], table, dummy: int) -> tuple[NDArray[np.int
     return pslots, fslots
 
 
+def _solve_gram(H: NDArray[np.float64], b0: NDArray[np.float64], dal: NDArray[np.float64]):
+    """Solve ``H g = [b0, dal]`` for a stack of symmetric 3x3 ``H`` by the adjugate (row cross
+    products, all three at once: ``cof[:, i] = H[i+1] x H[i+2]``). ``ok`` flags the systems that
+    are not (nearly) singular, by the Hadamard ratio; the others' ``g`` is garbage."""
+    R1 = H[:, _ROLL1, :]
+    R2 = H[:, _ROLL2, :]
+    cof = R1[:, :, _ROLL1] * R2[:, :, _ROLL2] - R1[:, :, _ROLL2] * R2[:, :, _ROLL1]
+    det = (H[:, 0, :] * cof[:, 0, :]).sum(-1)
+    ok = np.abs(det) > 1e-10 * (H[:, 0, 0] * H[:, 1, 1] * H[:, 2, 2])
+    g = (cof @ np.stack([b0, dal], axis=2)) / (det + ~ok)[:, None, None]
+    return g, ok
+
+
 def _stationary_points(
     table: _Table, pslots: NDArray[np.int64], fslots: NDArray[np.int64], degenerate_out: list | None = None
 ) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
@@ -212,18 +225,9 @@ def _stationary_points(
     H += _EYE3 * (1.0 - v1)[:, :, None]
     b0 = 0.5 * ((D * D).sum(-1) + (ce[:, 1:] - ce[:, :1])) * v1
     dal = (alpha[:, 1:] - alpha[:, :1]) * v1
-    # adjugate by row cross products, all three at once: cof[:, i] = H[i+1] x H[i+2]
-    R1 = H[:, _ROLL1, :]
-    R2 = H[:, _ROLL2, :]
-    cof = R1[:, :, _ROLL1] * R2[:, :, _ROLL2] - R1[:, :, _ROLL2] * R2[:, :, _ROLL1]
-    det = (H[:, 0, :] * cof[:, 0, :]).sum(-1)
-    ok = np.abs(det) > 1e-10 * (H[:, 0, 0] * H[:, 1, 1] * H[:, 2, 2])
+    g, ok = _solve_gram(H, b0, dal)
     if degenerate_out is not None:
         degenerate_out.append(~ok)
-    det = np.where(ok, det, 1.0)
-    # H is symmetric, so is its adjugate: inv = cof / det
-    rhs = np.stack([b0, dal], axis=2)  # (n, 3, 2)
-    g = (cof @ rhs) / det[:, None, None]
     g0, g1 = g[:, :, 0], -0.5 * g[:, :, 1]
     A = -0.5 * (g1 * dal).sum(-1)
     B = -(g0 * dal).sum(-1) - alpha[:, 0]
@@ -578,12 +582,7 @@ class _Solver:
         H = D @ D.transpose(0, 2, 1) + pad
         b0 = 0.5 * (D * D).sum(-1)
         dal = (al[:, 1:] - al[:, :1]) * v1
-        R1 = H[:, _ROLL1, :]
-        R2 = H[:, _ROLL2, :]
-        cof = R1[:, :, _ROLL1] * R2[:, :, _ROLL2] - R1[:, :, _ROLL2] * R2[:, :, _ROLL1]
-        det = (H[:, 0, :] * cof[:, 0, :]).sum(-1)
-        ok = np.abs(det) > 1e-10 * (H[:, 0, 0] * H[:, 1, 1] * H[:, 2, 2])
-        g = (cof @ np.stack([b0, dal], axis=2)) / (det + ~ok)[:, None, None]  # bad rows: dropped below
+        g, ok = _solve_gram(H, b0, dal)
         g0, g1 = g[:, :, 0], -0.5 * g[:, :, 1]
         sig = _quadratic_roots(-0.5 * (g1 * dal).sum(-1), -(g0 * dal).sum(-1) - al[:, 0],
                                (g0 * b0).sum(-1))
@@ -914,8 +913,13 @@ def solve_exact(problem: "PlacementProblem") -> "MethodResult":
     from .problem import CertificateData, MethodResult
 
     a = problem.radius_per_s_m
-    r = weighted_center(problem.positions_m, a, problem.box_min_m, problem.box_max_m,
-                        problem.min_separation_m)
+    try:
+        r = weighted_center(problem.positions_m, a, problem.box_min_m, problem.box_max_m,
+                            problem.min_separation_m)
+    except (RuntimeError, np.linalg.LinAlgError) as e:  # never seen; reported, not raised
+        return MethodResult(position_m=np.clip(problem.positions_m.mean(axis=0), problem.box_min_m,
+                                               problem.box_max_m),
+                            tx_power_dbm=problem.p_max_dbm, success=False, message=str(e), iterations=0)
     power = 20.0 * np.log10(r.s) if r.s > 0 else -np.inf
     s_lb = dual_lower_bound_s(problem.positions_m, a, problem.box_min_m, problem.box_max_m, r.dual_weights)
     lb = 20.0 * np.log10(s_lb) if s_lb > 0 else -np.inf
