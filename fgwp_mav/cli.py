@@ -53,13 +53,15 @@ def _print_placement(placement, console) -> None:
 
     x, y, z = placement.position
     console.print(
-        f"[bold]FGW[/bold] at x={x:.3f} y={y:.3f} z={z:.3f} m   "
-        f"P_T={placement.tx_power_dbm:.4f} dBm (dispatch {placement.dispatch_tx_power_dbm:g} dBm)   "
-        f"status [bold]{placement.status}[/bold]   method {placement.method}   "
-        f"{placement.diagnostics.solve_time_s * 1e3:.3f} ms"
+        f"[bold]{placement.status}[/bold]  FGW at x={x:.3f} y={y:.3f} z={z:.3f} m  "
+        f"P_T={placement.tx_power_dbm:.4f} dBm (dispatch {placement.dispatch_tx_power_dbm:g} dBm)"
+    )
+    console.print(
+        f"method {placement.method}, {placement.diagnostics.solve_time_s * 1e3:.3f} ms, "
+        f"{placement.diagnostics.message}"
     )
     t = Table(show_edge=False)
-    for col in ("FAP", "demand Mbit/s", "req. SNR dB", "dist m", "SNR dB", "margin dB", "MCS", "served"):
+    for col in ("FAP", "Mbit/s", "need dB", "dist m", "SNR dB", "margin", "MCS", "served"):
         t.add_column(col, justify="right")
     for f in placement.faps:
         t.add_row(

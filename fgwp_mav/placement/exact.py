@@ -125,10 +125,17 @@ class _Table:
 
 @lru_cache(maxsize=64)
 def _combinations(m: int, r: int) -> NDArray[np.int64]:
-    """All r-combinations of range(m) as an (count, r) array."""
+    """All r-combinations of range(m) as an (count, r) array (cached, read-only)."""
     if r == 0:
-        return np.zeros((1, 0), dtype=np.int64)
-    return np.array(list(itertools.combinations(range(m), r)), dtype=np.int64).reshape(-1, r)
+        return _frozen(np.zeros((1, 0), dtype=np.int64))
+    return _frozen(np.array(list(itertools.combinations(range(m), r)), dtype=np.int64).reshape(-1, r))
+
+
+def _frozen(*arrays):
+    """Mark cached arrays read-only, so that no caller can change what later callers get."""
+    for arr in arrays:
+        arr.setflags(write=False)
+    return arrays[0] if len(arrays) == 1 else arrays
 
 
 class _SigTable:
@@ -145,7 +152,7 @@ def _subset_slots(sig: tuple[tuple[int, int], ...], must_last: bool) -> tuple[ND
     pos = _padded_subsets(len(sig), must_last)
     st = _SigTable(sig)
     # position -1 must read the dummy entry, which is the last one
-    return _slots(np.where(pos < 0, len(sig), pos), st, dummy=len(sig))
+    return _frozen(*_slots(np.where(pos < 0, len(sig), pos), st, dummy=len(sig)))
 
 
 def _slots(combos: NDArray[np.int64], table, dummy: int) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
@@ -348,7 +355,7 @@ def _padded_subsets(w: int, must_last: bool) -> NDArray[np.int64]:
         for r in range(1, min(4, w) + 1):
             c = _combinations(w, r)
             rows.append(np.hstack([c, np.full((len(c), 4 - r), -1)]))
-    return np.vstack(rows).astype(np.int64)
+    return _frozen(np.vstack(rows).astype(np.int64))
 
 
 _ROW_PAIRS = np.repeat(np.arange(4096), 2)
@@ -361,7 +368,7 @@ def _coverage_subsets(w: int):
     pos = _padded_subsets(w, False)
     pos = np.where(pos < 0, w, pos)
     v1 = (pos[:, 1:] < w).astype(float)
-    return pos, v1, v1[:, :, None], np.eye(3) * (1.0 - v1)[:, :, None]
+    return _frozen(pos, v1, v1[:, :, None], np.eye(3) * (1.0 - v1)[:, :, None])
 
 
 class _Solver:
