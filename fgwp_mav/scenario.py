@@ -6,9 +6,8 @@ trust their inputs.
 
 from __future__ import annotations
 
-import math
 from enum import StrEnum
-from typing import Annotated, Any, Literal
+from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
@@ -183,15 +182,3 @@ class Placement(_Out):
     over_capacity: list[str] = Field(description="FAPs whose demand exceeds the MCS table's capacity")
     warnings: list[str]
     diagnostics: Diagnostics
-
-    def summary(self) -> dict[str, Any]:
-        return {
-            "status": str(self.status),
-            "position": self.position,
-            "tx_power_dbm": self.tx_power_dbm,
-            "dispatch_tx_power_dbm": self.dispatch_tx_power_dbm,
-        }
-
-
-def is_finite_vec(v: tuple[float, ...]) -> bool:
-    return all(math.isfinite(c) for c in v)

@@ -177,14 +177,11 @@ def build_placement(problem: PlacementProblem, result: MethodResult, method: str
         )
         for i in range(problem.n)
     ]
-    outside = [
-        problem.ids[i]
-        for i in range(problem.n)
-        if np.any(problem.positions_m[i] < problem.box_min_m) or np.any(problem.positions_m[i] > problem.box_max_m)
-    ]
+    out_mask = ((problem.positions_m < problem.box_min_m) | (problem.positions_m > problem.box_max_m)).any(axis=1)
+    outside = [problem.ids[i] for i in np.nonzero(out_mask)[0]]
     if outside:
         warnings.append(f"FAPs outside the venue box (the FGW stays inside): {', '.join(outside)}")
-    too_close = [problem.ids[i] for i in range(problem.n) if d[i] < problem.min_separation_m - 1e-6]
+    too_close = [problem.ids[i] for i in np.nonzero(d < problem.min_separation_m - 1e-6)[0]]
     if too_close:
         warnings.append(
             f"FGW closer than min_separation_m={problem.min_separation_m:g} m to: {', '.join(too_close)}"
