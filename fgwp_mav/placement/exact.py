@@ -650,7 +650,7 @@ class _Solver:
         both = np.intersect1d(cov, c[kinds == SEPARATION] - self.n)
         vals = np.sqrt(((X[:, None, :] - self.P[cov][None]) ** 2).sum(-1)) * self.inv_a[cov][None]
         for j in both:
-            on = np.abs(np.sqrt(((X - self.P[j]) ** 2).sum(-1)) - self.d) <= 1e-7
+            on = np.abs(np.sqrt(((X - self.P[j]) ** 2).sum(-1)) - self.d) <= 2 * _SEP_RTOL * self.d
             vals[on, int(np.nonzero(cov == j)[0][0])] = -np.inf
         return int(np.argmin(vals.max(axis=1)))
 
@@ -691,13 +691,11 @@ class _Solver:
         x_prev = x
         ub_x, ub_f = None, np.inf
         it = 0
-        newcomers = [h]
         while True:
             it += 1
             if it > max_it:
                 raise RuntimeError("exact solver: iteration limit (please report this scenario)")
-            for h in newcomers:
-                pool_X, pool_m, pool_f = self._admit(h, codes, len(basis), pool_X, pool_m, pool_f, x_prev, ub_f)
+            pool_X, pool_m, pool_f = self._admit(h, codes, len(basis), pool_X, pool_m, pool_f, x_prev, ub_f)
             if not len(pool_f):
                 return x_prev, float("nan"), codes, it, False
             # an upper bound from the best pool points that happen to be feasible for everything:
@@ -718,8 +716,7 @@ class _Solver:
             tie = np.nonzero(pool_f <= pool_f[best] * (1 + 1e-9) + 1e-15)[0]
             if len(tie) > 1:  # a FAP pinned on its sphere fixes s: break the tie for the others
                 best = int(tie[self._tie_break(pool_X[tie], codes)])
-            f = pool_f
-            x, fW = pool_X[best], float(f[best])
+            x, fW = pool_X[best], float(pool_f[best])
             x_prev = x
             dist, v = self.values(x)
             viol = np.concatenate([(v - fW * (1 + _REL_TOL)) * self.a,
@@ -731,7 +728,7 @@ class _Solver:
                 m = pool_m[best]
                 mem = [int(c) for c in m if c >= 0] or list(codes)
                 return x, fW, mem, it, True
-            newcomers = [k]  # (adding every sphere the point is inside at once grows W far more)
+            h = k  # one at a time: adding every sphere the point is inside at once grows W far more
 
 
 def weighted_center(
