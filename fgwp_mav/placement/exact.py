@@ -511,7 +511,12 @@ class _Solver:
             Ps = self.P[sep]
             near = ((Ps >= X.min(axis=0) - self.d) & (Ps <= X.max(axis=0) + self.d)).all(axis=1)
             sep = sep[near]
-        if len(sep):
+        if len(sep) and len(X) * len(sep) > 200_000:  # big batches: a k-d tree of the spheres
+            from scipy.spatial import cKDTree
+
+            near, _ = cKDTree(self.P[sep]).query(X, k=1, distance_upper_bound=self.d * (1.0 - _SEP_RTOL))
+            feas &= ~np.isfinite(near)
+        elif len(sep):
             Ps = self.P[sep]
             xx = (X * X).sum(-1)[:, None]
             pp = (Ps * Ps).sum(-1)[None, :]
