@@ -385,7 +385,6 @@ class _Solver:
         self.alpha_ext[:n] = self.alpha
         self.faces_val = np.array([lo[0], hi[0], lo[1], hi[1], lo[2], hi[2]])
         self._table: _Table | None = None
-        self._tree = None
         self.dummy = 2 * n + 6
         self.evaluated = 0
 
@@ -488,19 +487,14 @@ class _Solver:
             return np.zeros((0, 4), dtype=np.int64)
         return np.vstack(blocks)
 
-    def screen(self, X, codes: list[int], f_max: float = np.inf):
-        """The fast form of :meth:`evaluate` for many points: f_W first (few coverage
-        constraints), then feasibility (separation by one matrix product) only for the points
-        with ``f_W <= f_max`` (a known upper bound: the others can never win)."""
+    def screen(self, X, codes: list[int]):
+        """f_W (max over W's coverage constraints) of many points, and their feasibility for W's
+        separation and faces."""
         c = np.asarray(codes)
         cov = c[self.table.kind[c] == COVERAGE]
         f = (np.sqrt(((X[:, None, :] - self.P[cov][None]) ** 2).sum(-1)) * self.inv_a[cov][None]).max(axis=1)
-        feas = f <= f_max * (1 + 1e-12)
-        idx = np.nonzero(feas)[0]
-        if len(idx):
-            feas[idx] = self.feasible(X[idx], codes)
         self.evaluated += len(X)
-        return f, feas
+        return f, self.feasible(X, codes)
 
     def feasible(self, X, codes: list[int]) -> NDArray[np.bool_]:
         c = np.asarray(codes)
@@ -616,7 +610,7 @@ class _Solver:
         members = [codes[i] for i in pos[r] if i < w]
         return xb, fb, members, beta[: len(members)]
 
-    def _admit(self, h, codes, n_basis, pool_X, pool_m, pool_f, x_prev, f_max=np.inf):
+    def _admit(self, h, codes, n_basis, pool_X, pool_m, pool_f, x_prev):
         """Add constraint ``h`` to the working set: update the pool for it, add the stationary
         points of the subsets holding it (and sphere probes), keep those feasible for W."""
         n = self.n
@@ -642,7 +636,7 @@ class _Solver:
         probes = _sphere_probes(seps, n, self.P, self.d, x_prev)
         Xn = np.vstack([X, probes])
         mn = np.vstack([members, np.full((len(probes), 7), -1)])
-        f, feas = self.screen(Xn, codes, f_max)
+        f, feas = self.screen(Xn, codes)
         return (np.vstack([pool_X, Xn[feas]]), np.vstack([pool_m, mn[feas]]),
                 np.concatenate([pool_f, f[feas]]))
 
@@ -659,29 +653,6 @@ class _Solver:
             vals[on, int(np.nonzero(cov == j)[0][0])] = -np.inf
         return int(np.argmin(vals.max(axis=1)))
 
-    def _upper_bound(self, pool_X, pool_f, ub_x, ub_f, k: int = 16):
-        """The best of the ``k`` lowest pool points that meet every constraint, if it beats the
-        current bound: ``(x, f)``. Separation is checked with a k-d tree of the FAPs."""
-        if self._tree is None:
-            from scipy.spatial import cKDTree
-
-            self._tree = cKDTree(self.P)
-        m = min(k, len(pool_f))
-        idx = np.argpartition(pool_f, m - 1)[:m] if len(pool_f) > m else np.arange(len(pool_f))
-        idx = idx[pool_f[idx] < ub_f]
-        if not len(idx):
-            return ub_x, ub_f
-        idx = idx[np.argsort(pool_f[idx])]
-        X = pool_X[idx]
-        near, _ = self._tree.query(X, k=1)
-        ok = (near >= self.d * (1.0 - _SEP_RTOL)) & (X >= self.lo - _LEN_TOL).all(1) & (X <= self.hi + _LEN_TOL).all(1)
-        for i in np.nonzero(ok)[0][:2]:
-            _, v = self.values(X[i])
-            f = float(v.max())
-            if f < ub_f:
-                ub_x, ub_f = X[i].copy(), f
-        return ub_x, ub_f
-
     def nonconvex(self, basis: list[int], x: NDArray[np.float64], max_it: int):
         """Separation binding: W only grows; a pool keeps every stationary point found so far,
         so each restricted problem is solved globally and only subsets holding the newcomer are
@@ -694,29 +665,14 @@ class _Solver:
         pool_m = np.zeros((0, 7), dtype=np.int64)
         pool_f = np.zeros(0)
         x_prev = x
-        ub_x, ub_f = None, np.inf
         it = 0
         while True:
             it += 1
             if it > max_it:
                 raise RuntimeError("exact solver: iteration limit (please report this scenario)")
-            pool_X, pool_m, pool_f = self._admit(h, codes, len(basis), pool_X, pool_m, pool_f, x_prev, ub_f)
+            pool_X, pool_m, pool_f = self._admit(h, codes, len(basis), pool_X, pool_m, pool_f, x_prev)
             if not len(pool_f):
                 return x_prev, float("nan"), codes, it, False
-            # an upper bound from the best pool points that happen to be feasible for everything:
-            # pool points above it can never win (their f_W only grows with W), so they go. It
-            # pays only once W is large (dense FAPs); for small W its k-d tree costs more.
-            if len(codes) > 24:
-                ub_x, ub_f = self._upper_bound(pool_X, pool_f, ub_x, ub_f)
-            if ub_x is not None:
-                keep = pool_f <= ub_f * (1 + 1e-12)
-                if not keep.all():
-                    pool_X, pool_m, pool_f = pool_X[keep], pool_m[keep], pool_f[keep]
-                if not len(pool_f) or pool_f.min() >= ub_f * (1 - 1e-12):
-                    # the bound is the restricted optimum: its point is a global optimum
-                    pool_X = np.vstack([pool_X, ub_x])
-                    pool_m = np.vstack([pool_m, np.full((1, 7), -1)])
-                    pool_f = np.append(pool_f, ub_f)
             best = int(np.argmin(pool_f))
             tie = np.nonzero(pool_f <= pool_f[best] * (1 + 1e-9) + 1e-15)[0]
             if len(tie) > 1:  # a FAP pinned on its sphere fixes s: break the tie for the others
