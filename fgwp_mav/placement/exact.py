@@ -531,8 +531,9 @@ class _Solver:
         return feas
 
     def values(self, x):
+        """Distances from ``x`` to every FAP and their coverage values ``|x - p_i| / a_i``."""
         diff = self.P - x
-        dist = np.sqrt((diff * diff).sum(-1))
+        dist = np.sqrt(np.einsum("ij,ij->i", diff, diff))
         return dist, dist * self.inv_a
 
     # --- phases -----------------------------------------------------------------------------
