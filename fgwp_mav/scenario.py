@@ -87,7 +87,7 @@ class Scenario(_Strict):
     """The input of a placement: venue, radio, separation and the FAPs."""
 
     venue: Venue
-    radio: Radio = Radio()
+    radio: Radio = Field(default_factory=Radio)  # type: ignore[arg-type]
     min_separation_m: FiniteFloat = Field(1.0, gt=0)
     snr_margin_db: FiniteFloat = Field(0.0, ge=0)
     faps: list[Fap] = Field(min_length=1)

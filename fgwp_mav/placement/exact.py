@@ -385,6 +385,7 @@ class _Solver:
         self.alpha_ext[:n] = self.alpha
         self.faces_val = np.array([lo[0], hi[0], lo[1], hi[1], lo[2], hi[2]])
         self._table: _Table | None = None
+        self.x_final: NDArray[np.float64] = np.zeros(3)  # the answer, for the certificate
         self.dummy = 2 * n + 6
         self.evaluated = 0
 
@@ -416,9 +417,9 @@ class _Solver:
             ext = np.array(codes, dtype=np.int64)
             pslots = np.where(ppos >= 0, ext[ppos], -1)
             fslots = np.where(fpos >= 0, ext[fpos], -1)
-        deg: list = [] if degenerate else None
+        deg: list | None = [] if degenerate else None
         X, rows = _stationary_points(t, pslots, fslots, deg)
-        if degenerate and deg[0].any():
+        if deg is not None and deg[0].any():
             idx = np.nonzero(deg[0])[0]
             X2, r2 = _lifted_points(t, pslots[idx], fslots[idx])
             X = np.vstack([X, X2])
@@ -441,7 +442,7 @@ class _Solver:
         h_cov = t.kind[h] == COVERAGE
         if h_sep and len(R):
             R = R[((t.pt[R] - t.pt[h]) ** 2).sum(-1) <= (2 * d) ** 2 * (1 + 1e-9)]
-        adj = None
+        adj = np.zeros((len(R), len(R)), dtype=bool)
         if len(R) > 1:
             diff = t.pt[R][:, None, :] - t.pt[R][None, :, :]
             adj = (diff * diff).sum(-1) <= (2 * d) ** 2 * (1 + 1e-9)
@@ -570,8 +571,8 @@ class _Solver:
             if (x < self.lo - _LEN_TOL).any() or (x > self.hi + _LEN_TOL).any():
                 viol = np.concatenate([viol, np.stack([self.lo - x, x - self.hi], axis=1).ravel() - _LEN_TOL])
             m = len(viol)
-            worst = np.argsort(-viol)[:4] if m <= 64 else np.argpartition(-viol, 3)[:4]
-            worst = [int(i) for i in worst if viol[i] > 0]
+            order = np.argsort(-viol)[:4] if m <= 64 else np.argpartition(-viol, 3)[:4]
+            worst = [int(i) for i in order if viol[i] > 0]
             if not worst:
                 return x, fW, basis, it, beta
             add = [i if i < n else 2 * n + (i - n) for i in worst]

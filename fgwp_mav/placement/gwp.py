@@ -34,7 +34,9 @@ def _feasibility(problem: PlacementProblem, power_dbm: float, start: np.ndarray)
                      (z[0] - px) ** 2 + (z[1] - py) ** 2 + (z[2] - pz) ** 2 - d2})
     x0 = np.asarray(start, dtype=float)
     t0 = float((((problem.positions_m - x0) ** 2).sum(-1) - r2).max())
-    bounds = [(float(lo), float(hi)) for lo, hi in zip(problem.box_min_m, problem.box_max_m)]
+    bounds: list[tuple[float | None, float | None]] = [
+        (float(lo), float(hi)) for lo, hi in zip(problem.box_min_m, problem.box_max_m)
+    ]
     bounds.append((None, None))
     res = minimize(lambda z: z[3], np.concatenate([x0, [t0]]), method="SLSQP", bounds=bounds,
                    constraints=cons, options={"maxiter": 100})

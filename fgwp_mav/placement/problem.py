@@ -8,6 +8,7 @@ per-FAP links, the dispatch power and the status, the same way for every method.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Literal
 
 import numpy as np
 from numpy.typing import NDArray
@@ -102,7 +103,7 @@ class CertificateData:
     kkt_residual: float
 
     def to_model(self, ids: tuple[str, ...]) -> Certificate:
-        axes = ("x", "y", "z")
+        axes: tuple[Literal["x"], Literal["y"], Literal["z"]] = ("x", "y", "z")
         return Certificate(
             kind="separation" if self.separation else "convex_dual",
             active=[
