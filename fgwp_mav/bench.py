@@ -14,7 +14,7 @@ import gc
 import math
 import time
 import tracemalloc
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Sequence
 
@@ -109,7 +109,6 @@ class Row:
     optimal: int = 0
     separation_binding: int = 0
     note: str = ""
-    samples_ms: list[float] = field(default_factory=list, repr=False)
 
 
 CSV_FIELDS = [
@@ -173,7 +172,6 @@ def run_bench(
             for m in running:
                 row = by_method[m]
                 result, times, mem = _measure(METHODS[m], prob, m == "exact", min_time_s, with_memory=k < 3)
-                row.samples_ms.extend(t * 1e3 for t in times)
                 per_network[m].append(float(np.median(times)))
                 if mem is not None:  # tracemalloc slows a run ~2x: slow ones on 3 networks only
                     mems[m].append(mem)

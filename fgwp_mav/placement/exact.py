@@ -376,6 +376,7 @@ class _Solver:
 
     def __init__(self, P, a, lo, hi, d):
         self.P, self.a, self.lo, self.hi, self.d = P, a, lo, hi, d
+        self.d_min = d * (1.0 - _SEP_RTOL)  # the separation as checked (candidates carry rounding)
         self.n = n = len(P)
         self.inv_a = 1.0 / a
         self.alpha = a * a
@@ -509,14 +510,14 @@ class _Solver:
         if len(sep) and len(X) * len(sep) > 200_000:  # big batches: a k-d tree of the spheres
             from scipy.spatial import cKDTree
 
-            near, _ = cKDTree(self.P[sep]).query(X, k=1, distance_upper_bound=self.d * (1.0 - _SEP_RTOL))
+            near, _ = cKDTree(self.P[sep]).query(X, k=1, distance_upper_bound=self.d_min)
             feas &= ~np.isfinite(near)
         elif len(sep):
             Ps = self.P[sep]
             xx = (X * X).sum(-1)[:, None]
             pp = (Ps * Ps).sum(-1)[None, :]
             d2 = xx - 2.0 * (X @ Ps.T) + pp  # one matrix product; rounding ~1e-16 (xx + pp)
-            thr = (self.d * (1.0 - _SEP_RTOL)) ** 2
+            thr = self.d_min**2
             ok = d2 >= thr
             # too close to call (a candidate on its own spheres): exact distances for those pairs
             ui, uj = np.nonzero(np.abs(d2 - thr) <= 1e-12 * (xx + pp))
@@ -620,17 +621,11 @@ class _Solver:
         first = len(codes) == n_basis + 1
         X, members = self.candidates(codes, must_last=not first, degenerate=True)
         if len(pool_X):  # the pool only needs the newcomer: it is feasible for the rest of W
-            kind = int(self.table.kind[h])
-            if kind == COVERAGE:
+            if h < n:  # coverage: f_W may rise
                 dh = np.sqrt(((pool_X - self.P[h]) ** 2).sum(-1)) * self.inv_a[h]
                 pool_f = np.maximum(pool_f, dh)
-            else:
-                if kind == SEPARATION:
-                    keep = ((pool_X - self.P[h - n]) ** 2).sum(-1) >= (self.d * (1.0 - _SEP_RTOL)) ** 2
-                else:
-                    ax, side = divmod(h - 2 * n, 2)
-                    fv = self.faces_val[h - 2 * n]
-                    keep = pool_X[:, ax] >= fv - _LEN_TOL if side == 0 else pool_X[:, ax] <= fv + _LEN_TOL
+            else:  # separation or face: some points leave
+                keep = self.feasible(pool_X, [h])
                 pool_X, pool_m, pool_f = pool_X[keep], pool_m[keep], pool_f[keep]
             seps = [h] if n <= h < 2 * n else []
         else:
@@ -683,7 +678,7 @@ class _Solver:
             x_prev = x
             dist, v = self.values(x)
             viol = np.concatenate([(v - fW * (1 + _REL_TOL)) * self.a,
-                                   self.d * (1.0 - _SEP_RTOL) - dist,
+                                   self.d_min - dist,
                                    np.stack([self.lo - x, x - self.hi], axis=1).ravel() - _LEN_TOL])
             viol[codes] = -np.inf
             k = int(np.argmax(viol))
@@ -728,19 +723,19 @@ def _weighted_center(points_m, radius_per_s_m, box_min_m, box_max_m, min_separat
                      (hi_raw - centre) / length, min_separation_m / length)
     max_it = max_iterations or (4 * n + 60)
     x, fW, basis, iterations, beta = solver.convex(max_it)
-    dist, _ = solver.values(x)
-    separation_active = bool((solver.d * (1.0 - _SEP_RTOL) - dist).max() > 0)
+    dist, v = solver.values(x)
+    separation_active = bool((solver.d_min - dist).max() > 0)
     feasible = True
     message = "optimal; separation not binding (convex problem, dual certificate)"
     if separation_active:
         x, fW, basis, it2, feasible = solver.nonconvex(basis, x, max_it)
+        _, v = solver.values(x)
         iterations += it2
         message = (
             "optimal; separation binding (global over every stationary point of the active set)"
             if feasible
             else "no point of the venue keeps the minimum separation from every FAP"
         )
-    _, v = solver.values(x)
     s_norm = float(v.max())
     solver.x_final = x
     if beta is not None and not separation_active and beta.min() >= -1e-12:
