@@ -1,6 +1,7 @@
 """The exact solver against independent oracles: closed forms, cvxpy + Clarabel, sampling."""
 
 import math
+from contextlib import contextmanager
 
 import numpy as np
 import pytest
@@ -8,6 +9,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from fgwp_mav import Scenario, solve
+from fgwp_mav.placement import exact as exact_module
 from fgwp_mav.placement.exact import dual_lower_bound_s, weighted_center
 from fgwp_mav.radio import k_db
 from oracles import cvx_min_power_dbm, sampled_min_power_dbm
@@ -193,3 +195,80 @@ def test_certificate_at_a_corner_uses_the_tight_fap():
     assert power(r) - lb <= 1e-6
     assert all(m.multiplier >= 0 for m in r.active)
     assert r.kkt_residual <= 1e-9
+
+
+# --- the region method of the separation phase (dense networks) --------------------------------
+
+
+@contextmanager
+def separation_phase(method: str):
+    """Force the separation phase's method: "region" (Delaunay, from the first step) or
+    "incremental" (never the region method)."""
+    saved = (exact_module._REGION_AFTER, exact_module._REGION_MIN_N)
+    if method == "region":
+        exact_module._REGION_AFTER, exact_module._REGION_MIN_N = 0, 0
+    else:
+        exact_module._REGION_AFTER, exact_module._REGION_MIN_N = 10**9, 10**9
+    try:
+        yield
+    finally:
+        exact_module._REGION_AFTER, exact_module._REGION_MIN_N = saved
+
+
+@st.composite
+def dense_instances(draw):
+    """Networks where the separation spheres cover much of the venue (1 to 8 spheres over a
+    point on average), some with repeated or coplanar FAPs (the region method falls back)."""
+    n = draw(st.integers(6, 300))
+    rng = np.random.default_rng(draw(st.integers(0, 2**32 - 1)))
+    lo = rng.uniform(-10, 0, 3)
+    hi = lo + rng.uniform(1.0, 15, 3)
+    p = rng.uniform(lo, hi, (n, 3))
+    shape = draw(st.sampled_from(["box", "box", "box", "coincident", "coplanar"]))
+    if shape == "coincident":
+        p[n - n // 4:] = p[0]
+    elif shape == "coplanar":
+        p[:, 2] = lo[2] + 0.3
+    cover = draw(st.sampled_from([1.0, 3.0, 8.0]))
+    sep = float((cover * np.prod(hi - lo) / n / (4 / 3 * math.pi)) ** (1 / 3))
+    snr = rng.uniform(11, 40, n)
+    return p, snr, lo, hi, sep
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(dense_instances())
+def test_region_method_matches_the_incremental_one(inst):
+    p, snr, lo, hi, sep = inst
+    a = radii(snr)
+    with separation_phase("incremental"):
+        ref = weighted_center(p, a, lo, hi, sep)
+    with separation_phase("region"):
+        r = weighted_center(p, a, lo, hi, sep)
+    assert r.feasible == ref.feasible
+    if not ref.feasible:
+        return
+    assert power(r) == pytest.approx(power(ref), abs=1e-7)  # dB
+    assert np.linalg.norm(p - r.x, axis=1).min() >= sep * (1 - 1e-7)
+    assert np.all(r.x >= lo - 1e-9) and np.all(r.x <= hi + 1e-9)
+
+
+def test_region_method_on_a_dense_network_beats_every_sampled_point():
+    rng = np.random.default_rng(7)
+    lo, hi = np.array([-4.0, -4.0, 0.0]), np.array([4.0, 4.0, 6.0])
+    p = rng.uniform(lo, hi, (400, 3))
+    a = radii(rng.uniform(11, 40, 400))
+    with separation_phase("region"):
+        r = weighted_center(p, a, lo, hi, 0.9)
+    assert r.feasible and r.separation_active
+    assert np.linalg.norm(p - r.x, axis=1).min() >= 0.9 * (1 - 1e-7)
+    ub = sampled_min_power_dbm(p, a, lo, hi, 0.9, np.random.default_rng(1), samples=20000, polish=5)
+    assert power(r) <= ub + 1e-6
+
+
+def test_region_method_reports_a_venue_with_no_free_point():
+    rng = np.random.default_rng(3)
+    lo, hi = np.zeros(3), np.full(3, 2.0)
+    p = rng.uniform(lo, hi, (40, 3))
+    with separation_phase("region"):
+        r = weighted_center(p, radii(rng.uniform(11, 40, 40)), lo, hi, 3.0)
+    assert not r.feasible

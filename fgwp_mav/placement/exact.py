@@ -51,6 +51,13 @@ COVERAGE, SEPARATION, FACE = 0, 1, 2
 _REL_TOL = 1e-11  # relative tolerance on s for "violated"
 _LEN_TOL = 1e-10  # normalised length tolerance for the box
 _SEP_RTOL = 1e-7  # relative tolerance on the separation (candidates carry ~1e-9 rounding)
+# dense networks: after this many incremental steps (and with this many FAPs) the separation
+# phase goes over to the region method (_Solver.region), whose first level is s_lb (1 + step)
+_REGION_AFTER = 12
+_REGION_MIN_N = 200
+_REGION_STEP = 0.02
+_REGION_GROWTH = 2.0  # the step grows by this factor while the level holds no feasible point
+_REGION_MARGIN = 1.0  # FAPs triangulated beyond the core, in units of d (keeps the hull away)
 
 
 @dataclass(frozen=True)
@@ -389,6 +396,7 @@ class _Solver:
         self.x_final: NDArray[np.float64] = np.zeros(3)  # the answer, for the certificate
         self.dummy = 2 * n + 6
         self.evaluated = 0
+        self._dist_cache: tuple[tuple[int, ...], NDArray[np.float64]] | None = None
 
     @property
     def table(self) -> _Table:
@@ -663,10 +671,20 @@ class _Solver:
         pool_f = np.zeros(0)
         x_prev = x
         it = 0
+        s_lb = float(self.values(x)[1].max())
+        try_region = n >= _REGION_MIN_N
         while True:
             it += 1
             if it > max_it:
                 raise RuntimeError("exact solver: iteration limit (please report this scenario)")
+            if try_region and it > _REGION_AFTER:
+                if len(pool_f):
+                    s_lb = max(s_lb, float(pool_f.min()))
+                res = self.region([c for c in codes if c < n], s_lb, x_prev, max_it)
+                if res is not None:
+                    xr, fr, mem, it_r, ok = res
+                    return xr, fr, mem, it + it_r, ok
+                try_region = False  # degenerate: go on incrementally
             pool_X, pool_m, pool_f = self._admit(h, codes, len(basis), pool_X, pool_m, pool_f, x_prev)
             if not len(pool_f):
                 return x_prev, float("nan"), codes, it, False
@@ -687,6 +705,161 @@ class _Solver:
                 mem = [int(c) for c in m if c >= 0] or list(codes)
                 return x, fW, mem, it, True
             h = k  # one at a time: adding every sphere the point is inside at once grows W far more
+
+    # --- separation phase for dense networks: the free space from a Delaunay triangulation ----
+    def region(self, cov: list[int], s_lb: float, x_prev: NDArray[np.float64], max_it: int):
+        """Separation phase by region: every constraint that can matter, at once.
+
+        For a level ``s`` the candidates live in ``L(s) = {x in box : f_Q(x) <= s}`` (``Q`` the
+        coverage constraints known to matter) and only the spheres that meet ``L(s)`` (the
+        *core*) can exclude one. A feasible stationary point lies on spheres whose Voronoi
+        cell, face or edge reaches distance ``d`` from its FAPs; the Delaunay triangulation of
+        the core and a margin around it names those few singles, pairs and triples
+        (:func:`_free_structures`), so the dense arrangement of spheres is never enumerated.
+        Within ``L(s)`` the enumeration is complete, so its best feasible point is the optimum
+        for ``Q``; a coverage violator joins ``Q`` and the step is redone. ``s`` starts just
+        above ``s_lb`` (a lower bound on the optimum) and grows until ``L(s)`` holds a feasible
+        point. Returns ``None`` when qhull cannot triangulate (degenerate input): the caller
+        goes on with the incremental phase.
+        """
+        n = self.n
+        cov = list(dict.fromkeys(int(c) for c in cov))
+        s_lb = max(s_lb, 1e-9)  # (a lone FAP: s may start at zero)
+        faces_all = [2 * n + f for f in range(6)]
+        step = _REGION_STEP
+        ub = np.inf  # f (all FAPs) at the best feasible point known
+        tri: _FreeSpace | None = None
+        it = 0
+        while True:
+            it += 1
+            if it > max_it:
+                raise RuntimeError("exact solver: iteration limit (please report this scenario)")
+            ci = np.array(cov, dtype=np.int64)
+            s_try = min(s_lb * (1.0 + step), ub)
+            if tri is None or s_try > tri.s_big:
+                tri = _free_structures(self, self._core(ci, s_try, _REGION_MARGIN * self.d), s_try)
+                if tri is None:
+                    return None
+            core = self._core(ci, s_try, 0.0)
+            ub = min(ub, self._vertex_bound(core, cov, ci, s_try, tri))
+            if ub < s_try:  # a free vertex below the level: the level comes down to it
+                s_try = ub
+                core = self._core(ci, s_try, 0.0)
+            X, members = self._region_candidates(core, cov, ci, s_try, tri, x_prev)
+            codes = cov + [n + int(j) for j in core] + faces_all
+            f, feas = self.screen(X, codes)
+            ok = feas & (f <= s_try * (1.0 + 1e-12))
+            if not ok.any():
+                if self._f(self._corners(), ci).max() <= s_try:  # L(s) is the whole venue
+                    return x_prev, float("nan"), codes, it, False
+                s_lb, step = s_try, _REGION_GROWTH * step  # nothing feasible below s_try
+                continue
+            idx = np.nonzero(ok)[0]
+            best = int(idx[np.argmin(f[idx])])
+            tie = idx[f[idx] <= f[best] * (1 + 1e-9) + 1e-15]
+            if len(tie) > 1:  # a FAP pinned on its sphere fixes s: break the tie for the others
+                best = int(tie[self._tie_break(X[tie], codes)])
+            x, fW = X[best], float(f[best])
+            _, v = self.values(x)
+            ub = min(ub, float(v.max()))
+            k = int(np.argmax(v))
+            if v[k] > fW * (1 + _REL_TOL) and k not in cov:
+                cov.append(k)
+                s_lb = max(s_lb, fW)  # f_Q' >= f_Q everywhere: its minimum is no lower
+                continue
+            mem = [int(c) for c in members[best] if c >= 0] or list(codes)
+            return x, fW, mem, it, True
+
+    def _vertex_bound(self, core, cov, ci, s, tri: "_FreeSpace") -> float:
+        """``f`` (every FAP) at the best free vertex of three spheres inside ``L(s)``, or inf:
+        a cheap upper bound that usually lands right next to the optimum."""
+        n, t = self.n, self.table
+        in_core = np.zeros(n, dtype=bool)
+        in_core[core] = True
+        tris = tri.tris[in_core[tri.tris].all(axis=1)]
+        if not len(tris):
+            return np.inf
+        rows = np.hstack([n + tris, np.full((len(tris), 1), cov[0])])
+        pslots, fslots = _slots(rows, t, self.dummy)
+        X, _ = _stationary_points(t, pslots, fslots)
+        if not len(X):
+            return np.inf
+        f, feas = self.screen(X, cov + [n + int(j) for j in core] + [2 * n + k for k in range(6)])
+        X = X[feas & (f <= s)]
+        if not len(X):
+            return np.inf
+        diff = X[:, None, :] - self.P[None]
+        return float((np.sqrt(np.einsum("mjk,mjk->mj", diff, diff)) * self.inv_a[None]).max(axis=1).min())
+
+    def _core(self, ci: NDArray[np.int64], s: float, extra: float) -> NDArray[np.int64]:
+        """FAPs whose sphere (radius ``d + extra``) can meet ``L(s)``: within reach of every
+        coverage ball ``B(p_i, a_i s)`` of ``ci`` and of the venue."""
+        key = tuple(ci.tolist())
+        if self._dist_cache is None or self._dist_cache[0] != key:
+            Pc = self.P[ci]
+            diff = self.P[:, None, :] - Pc[None]
+            self._dist_cache = (key, np.sqrt(np.einsum("ijk,ijk->ij", diff, diff)))
+        dist = self._dist_cache[1]
+        r = self.d + extra
+        ok = (dist <= self.a[ci][None, :] * s + r * (1 + 1e-9)).all(axis=1)
+        ok &= ((self.P >= self.lo - r) & (self.P <= self.hi + r)).all(axis=1)
+        return np.nonzero(ok)[0]
+
+    def _f(self, X: NDArray[np.float64], ci: NDArray[np.int64]) -> NDArray[np.float64]:
+        """``f_Q``: the largest coverage value over the FAPs ``ci``, for many points."""
+        diff = X[:, None, :] - self.P[ci][None]
+        return (np.sqrt(np.einsum("mjk,mjk->mj", diff, diff)) * self.inv_a[ci][None]).max(axis=1)
+
+    def _corners(self) -> NDArray[np.float64]:
+        return np.array([[(self.lo, self.hi)[(k >> ax) & 1][ax] for ax in range(3)] for k in range(8)])
+
+    def _region_candidates(self, core, cov, ci, s, tri: "_FreeSpace", x_prev):
+        """Stationary points of every subset that can be optimal inside ``L(s)``: coverage
+        and venue faces, with none, one free sphere, one free pair or one free triple."""
+        n, t = self.n, self.table
+        in_core = np.zeros(n, dtype=bool)
+        in_core[core] = True
+        verts = tri.verts[in_core[tri.verts]]
+        edges = tri.edges[in_core[tri.edges].all(axis=1)]
+        tris = tri.tris[in_core[tri.tris].all(axis=1)]
+        faces = []
+        for ax in range(3):
+            for side, val in ((0, self.lo[ax]), (1, self.hi[ax])):
+                if (np.abs(self.P[ci, ax] - val) <= self.a[ci] * s * (1 + 1e-9)).all():
+                    faces.append(2 * n + 2 * ax + side)
+        Qf = np.array(cov + faces, dtype=np.int64)
+        blocks = []
+
+        def cross(struct, r_max):
+            for r in range(1, r_max + 1):
+                if r > len(Qf):
+                    break
+                qs = Qf[_combinations(len(Qf), r)]
+                qs = qs[(t.kind[qs] == COVERAGE).any(axis=1)]
+                if not len(qs) or not len(struct):
+                    continue
+                rows = np.hstack([np.repeat(struct, len(qs), axis=0), np.tile(qs, (len(struct), 1))])
+                blocks.append(np.hstack([rows, np.full((len(rows), 4 - rows.shape[1]), self.dummy)]))
+
+        cross(np.zeros((1, 0), dtype=np.int64), 4)
+        cross(n + verts[:, None], 3)
+        cross(n + edges, 2)
+        if len(tris):
+            rows = np.hstack([n + tris, np.full((len(tris), 1), cov[0])])
+            blocks.append(rows)
+        combos = np.vstack(blocks)
+        pslots, fslots = _slots(combos, t, self.dummy)
+        deg: list = []
+        X, rows = _stationary_points(t, pslots, fslots, deg)
+        if deg[0].any():
+            idx = np.nonzero(deg[0])[0]
+            X2, r2 = _lifted_points(t, pslots[idx], fslots[idx])
+            X = np.vstack([X, X2])
+            rows = np.concatenate([rows, idx[r2]])
+        members = np.hstack([pslots, fslots])[rows]
+        pinned = [n + i for i in cov if in_core[i]]
+        probes = _sphere_probes(pinned, n, self.P, self.d, x_prev)
+        return np.vstack([X, probes]), np.vstack([members, np.full((len(probes), 7), -1)])
 
 
 def weighted_center(
@@ -778,6 +951,88 @@ def _sphere_probes(codes: list[int], n: int, P: NDArray[np.float64], d: float, x
             ds = [u / np.linalg.norm(u) for u in dirs if np.linalg.norm(u) > 1e-12]
             out.append(pj + d * np.vstack(ds + [_PROBE_DIRS]) if ds else pj + d * _PROBE_DIRS)
     return np.vstack(out) if out else np.zeros((0, 3))
+
+
+@dataclass(frozen=True)
+class _FreeSpace:
+    """What the Delaunay triangulation of some FAPs says about the free space (points at least
+    ``d`` from every FAP) around them: the FAPs (``points``), and as FAP indices the single
+    spheres, pairs and triples whose Voronoi cell, face or edge reaches distance ``d`` (only
+    they can hold a feasible point on exactly those spheres). ``s_big`` is the level the FAPs
+    were chosen for."""
+
+    points: NDArray[np.int64]
+    verts: NDArray[np.int64]
+    edges: NDArray[np.int64]
+    tris: NDArray[np.int64]
+    s_big: float
+
+
+_TET_FACES = np.array([[1, 2, 3], [0, 2, 3], [0, 1, 3], [0, 1, 2]])  # face k is opposite vertex k
+_TRI_EDGES = np.array([[0, 1], [0, 2], [1, 2]])
+
+
+def _unique_rows(rows: NDArray[np.int64], m: int) -> NDArray[np.int64]:
+    """The distinct rows of small non-negative integers (< m), each sorted, via one int64 key."""
+    rows = np.sort(rows, axis=1)
+    w = rows.shape[1]
+    key = np.zeros(len(rows), dtype=np.int64)
+    for k in range(w):
+        key = key * m + rows[:, k]
+    key = np.unique(key)
+    out = np.empty((len(key), w), dtype=np.int64)
+    for k in range(w - 1, -1, -1):
+        key, out[:, k] = np.divmod(key, m)
+    return out
+
+
+def _free_structures(sv: "_Solver", points: NDArray[np.int64], s_big: float) -> _FreeSpace | None:
+    """Triangulate the FAPs ``points`` and keep what can hold a free point (see _FreeSpace).
+
+    With fewer FAPs the Voronoi cells only grow, so a local triangulation over-approximates the
+    free structures of the whole network, never misses one: a face of the whole network's
+    triangulation among these FAPs is a face of theirs, and its Voronoi parts are larger. A
+    cell, face or edge is free when one of its Voronoi vertices (a circumcentre) is at least
+    ``d`` from its FAPs, or when it is unbounded (on the hull). ``None`` when qhull refuses
+    (flat or repeated FAPs): the caller falls back to the incremental method.
+    """
+    from scipy.spatial import Delaunay
+    from scipy.spatial import QhullError
+
+    if len(points) < 5:
+        return None
+    pts = sv.P[points]
+    try:
+        dt = Delaunay(pts)
+    except (QhullError, ValueError):
+        return None
+    if len(dt.coplanar):  # repeated or nearly repeated FAPs were left out
+        return None
+    S = dt.simplices
+    A = pts[S[:, 0]]
+    b, c, e = pts[S[:, 1]] - A, pts[S[:, 2]] - A, pts[S[:, 3]] - A
+    cxe, exb, bxc = np.cross(c, e), np.cross(e, b), np.cross(b, c)
+    det = (b * cxe).sum(-1)
+    num = (b * b).sum(-1)[:, None] * cxe + (c * c).sum(-1)[:, None] * exb + (e * e).sum(-1)[:, None] * bxc
+    off = num / (2.0 * det)[:, None]
+    r2 = (off * off).sum(-1)
+    free = ~(r2 < (sv.d_min * (1 - 1e-9)) ** 2)  # nan/inf (flat tetrahedra): free
+    tris = [S[free][:, _TET_FACES].reshape(-1, 3)]
+    hull_t, hull_k = np.nonzero(dt.neighbors < 0)
+    if len(hull_t):
+        tris.append(S[hull_t[:, None], _TET_FACES[hull_k]])
+    tri_arr = _unique_rows(np.vstack(tris), len(pts))
+    edges = _unique_rows(tri_arr[:, _TRI_EDGES].reshape(-1, 2), len(pts))
+    verts = np.unique(tri_arr)
+    d2 = (2.0 * sv.d) ** 2 * (1 + 1e-9)
+    g = points  # local -> FAP index
+
+    def meet(u, v):  # the two spheres intersect
+        return ((pts[u] - pts[v]) ** 2).sum(-1) <= d2
+
+    ge = g[edges[meet(edges[:, 0], edges[:, 1])]]
+    tri_ok = meet(tri_arr[:, 0], tri_arr[:, 1]) & meet(tri_arr[:, 0], tri_arr[:, 2]) & meet(tri_arr[:, 1], tri_arr[:, 2])
+    return _FreeSpace(points=points, verts=g[verts], edges=ge, tris=g[tri_arr[tri_ok]], s_big=s_big)
 
 
 def _certificate(sv: "_Solver", separation: bool):
