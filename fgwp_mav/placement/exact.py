@@ -53,7 +53,7 @@ _LEN_TOL = 1e-10  # normalised length tolerance for the box
 _SEP_RTOL = 1e-7  # relative tolerance on the separation (candidates carry ~1e-9 rounding)
 # dense networks: after this many incremental steps (and with this many FAPs) the separation
 # phase goes over to the region method (_Solver.region), whose first level is s_lb (1 + step)
-_REGION_AFTER = 12
+_REGION_AFTER = 25
 _REGION_MIN_N = 200
 _REGION_STEP = 0.02
 _REGION_GROWTH = 2.0  # the step grows by this factor while the level holds no feasible point

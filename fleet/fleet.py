@@ -1,0 +1,163 @@
+"""The whole fleet link in one object: endpoint, registry and micro-service clients, with their
+background tasks under one ``asyncio.TaskGroup``.
+
+    async with Fleet.open(FleetConfig(link=LinkConfig(listen=parse_endpoint("udpin:0.0.0.0:14550")),
+                                      origin=GeoPoint(41.1687, -8.6790, 100.0))) as fleet:
+        await fleet.wait_for_vehicles({1, 2, 3}, timeout_s=10)
+        result = await fleet.params.set(2, 191, "WIFI_TXPWR", 12.0)
+
+Background tasks: our GCS HEARTBEAT (1 Hz), the registry's heartbeat-timeout watchdog, the
+setpoint ticker, and (with signing) the timestamp persister. Leaving the block cancels them all
+and closes the socket.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import AsyncIterator, Callable, Iterable
+
+from .commands import CommandClient
+from .frames import GeoPoint
+from .link import LinkConfig, MavLink, Transport
+from .modes import MAV_AUTOPILOT_INVALID, MAV_TYPE_GCS, Flavour
+from .offboard import AltitudeFrame, Offboard
+from .params import ParamClient
+from .registry import Registry
+from .signing import Signer, SigningKey, TimestampStore
+
+log = logging.getLogger("fleet")
+
+MAV_STATE_ACTIVE = 4
+
+
+@dataclass(frozen=True)
+class FleetConfig:
+    """Everything the fleet link needs (units in the names; timeouts explicit)."""
+
+    link: LinkConfig = field(default_factory=LinkConfig)
+    origin: GeoPoint = GeoPoint(41.1687, -8.6790, 100.0)
+    heartbeat_period_s: float = 1.0
+    heartbeat_timeout_s: float = 3.0
+    demand_stale_s: float = 5.0
+    watchdog_period_s: float = 0.2
+    param_timeout_s: float = 0.5
+    param_retries: int = 3
+    command_timeout_s: float = 0.5
+    command_retries: int = 3
+    setpoint_rate_hz: float = 10.0
+    altitude_frame: AltitudeFrame = AltitudeFrame.RELATIVE
+    min_offboard_stream_s: float = 1.0
+    mode_timeout_s: float = 3.0
+    signing_key_file: Path | None = None
+    signing_timestamp_file: Path | None = None  # default: the key file's name + ".timestamp"
+    signing_link_id: int = 0
+    signing_persist_period_s: float = 60.0
+
+
+class Fleet:
+    """Endpoint + registry + params + commands + offboard. Build with :meth:`open`."""
+
+    def __init__(self, config: FleetConfig, clock: Callable[[], float] = time.monotonic):
+        self.config = config
+        self.clock = clock
+        signer = None
+        if config.signing_key_file is not None:
+            key = SigningKey.from_file(config.signing_key_file)
+            ts_file = config.signing_timestamp_file or Path(str(config.signing_key_file) + ".timestamp")
+            signer = Signer(key, TimestampStore(ts_file), link_id=config.signing_link_id)
+        self.link = MavLink(config.link, signer=signer, clock=clock)
+        self.registry = Registry(config.origin, heartbeat_timeout_s=config.heartbeat_timeout_s,
+                                 demand_stale_s=config.demand_stale_s, clock=clock)
+        self.registry.attach(self.link)
+        self.params = ParamClient(self.link, flavour_of=self._flavour, timeout_s=config.param_timeout_s,
+                                  retries=config.param_retries, clock=clock)
+        self.commands = CommandClient(self.link, timeout_s=config.command_timeout_s,
+                                      retries=config.command_retries, clock=clock)
+        self.offboard = Offboard(self.link, self.registry, self.commands, rate_hz=config.setpoint_rate_hz,
+                                 altitude_frame=config.altitude_frame, min_stream_s=config.min_offboard_stream_s,
+                                 mode_timeout_s=config.mode_timeout_s, clock=clock)
+
+    def _flavour(self, system_id: int) -> Flavour:
+        v = self.registry.systems.get(system_id)
+        return v.flavour if v is not None else Flavour.OTHER
+
+    @classmethod
+    @contextlib.asynccontextmanager
+    async def open(cls, config: FleetConfig, transport: Transport | None = None) -> AsyncIterator["Fleet"]:
+        fleet = cls(config)
+        await fleet.link.open(transport)
+        tasks: list[asyncio.Task] = []
+        body_error: BaseException | None = None
+        try:
+            async with asyncio.TaskGroup() as tg:
+                tasks.append(tg.create_task(fleet._heartbeats(), name="fleet-heartbeat"))
+                tasks.append(tg.create_task(fleet._watchdog(), name="fleet-watchdog"))
+                tasks.append(tg.create_task(fleet.offboard.run(), name="fleet-setpoints"))
+                if fleet.link.signer is not None:
+                    tasks.append(tg.create_task(fleet._persist_signing(), name="fleet-signing"))
+                try:
+                    yield fleet
+                except BaseException as e:
+                    body_error = e
+                    raise
+                finally:
+                    for t in tasks:
+                        t.cancel()
+        except BaseExceptionGroup as eg:
+            # the caller's own exception comes out as itself, not wrapped by the TaskGroup
+            if body_error is not None and len(eg.exceptions) == 1 and eg.exceptions[0] is body_error:
+                raise body_error from None
+            raise
+        finally:
+            if fleet.link.signer is not None:
+                try:
+                    fleet.link.signer.persist()
+                except OSError as e:
+                    log.error("could not save the signing timestamp: %s", e)
+            fleet.link.close()
+
+    # --- background tasks ---
+    def send_heartbeat(self) -> None:
+        msg = self.link.codec.heartbeat_encode(MAV_TYPE_GCS, MAV_AUTOPILOT_INVALID, 0, 0, MAV_STATE_ACTIVE)
+        self.link.send(msg)
+
+    async def _heartbeats(self) -> None:
+        while True:
+            self.send_heartbeat()
+            await asyncio.sleep(self.config.heartbeat_period_s)
+
+    async def _watchdog(self) -> None:
+        while True:
+            self.registry.check_timeouts()
+            await asyncio.sleep(self.config.watchdog_period_s)
+
+    async def _persist_signing(self) -> None:
+        assert self.link.signer is not None
+        while True:
+            await asyncio.sleep(self.config.signing_persist_period_s)
+            try:
+                await asyncio.to_thread(self.link.signer.persist)
+            except OSError as e:
+                log.error("could not save the signing timestamp: %s", e)
+
+    # --- helpers ---
+    async def wait_for_vehicles(self, system_ids: Iterable[int], timeout_s: float,
+                                need_position: bool = False) -> set[int]:
+        """Wait until every system in ``system_ids`` is alive (and has a position, if asked).
+        Returns the ones still missing at the timeout (empty: all there)."""
+        want = set(system_ids)
+        deadline = self.clock() + timeout_s
+        while True:
+            missing = set()
+            for s in want:
+                v = self.registry.vehicle(s)
+                if v is None or not v.alive or (need_position and v.position is None):
+                    missing.add(s)
+            if not missing or self.clock() >= deadline:
+                return missing
+            await asyncio.sleep(0.02)

@@ -1,0 +1,208 @@
+"""Offboard position control: setpoint streams, the PX4 OFFBOARD / ArduPilot GUIDED switch, and
+arm, takeoff and hold helpers.
+
+One ticker task sends every stream's SET_POSITION_TARGET_GLOBAL_INT (position-only type mask
+0x0DF8) at ``rate_hz``; changing a target changes what the next tick sends, it never restarts the
+stream. PX4 is switched to OFFBOARD only after at least ``min_stream_s`` of streaming (PX4 wants
+more than 1 s at more than 2 Hz), and every mode change is confirmed from the heartbeat's custom
+mode, not from the ACK alone.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import time
+from collections import Counter
+from dataclasses import dataclass
+from enum import StrEnum
+from typing import Callable
+
+from .commands import (MAV_CMD_COMPONENT_ARM_DISARM, MAV_CMD_DO_SET_MODE, MAV_CMD_NAV_TAKEOFF, CommandClient,
+                       CommandResult)
+from .frames import GeoPoint
+from .link import MavLink
+from .modes import MAV_COMP_ID_AUTOPILOT1, Flavour, is_hold, is_offboard, set_mode_params
+from .registry import Registry
+
+log = logging.getLogger("fleet.offboard")
+
+TYPE_MASK_POSITION_ONLY = 0x0DF8
+MAV_FRAME_GLOBAL_INT = 5
+MAV_FRAME_GLOBAL_RELATIVE_ALT_INT = 6
+
+
+class AltitudeFrame(StrEnum):
+    RELATIVE = "relative"  # metres above home (MAV_FRAME_GLOBAL_RELATIVE_ALT_INT)
+    AMSL = "amsl"  # metres above mean sea level (MAV_FRAME_GLOBAL_INT)
+
+
+class ModeStatus(StrEnum):
+    CONFIRMED = "confirmed"  # the heartbeat shows the mode
+    REJECTED = "rejected"  # the command was not accepted
+    NOT_CONFIRMED = "not_confirmed"  # accepted, but the heartbeat did not show it in time
+    NO_VEHICLE = "no_vehicle"  # no autopilot heard for that system
+    NO_STREAM = "no_stream"  # offboard asked before any setpoint was set
+
+
+@dataclass(frozen=True)
+class ModeResult:
+    status: ModeStatus
+    system_id: int
+    mode: str
+    elapsed_s: float
+    command: CommandResult | None = None
+    detail: str = ""
+
+    @property
+    def ok(self) -> bool:
+        return self.status is ModeStatus.CONFIRMED
+
+
+@dataclass
+class SetpointStream:
+    system_id: int
+    component_id: int
+    target: GeoPoint  # AMSL
+    started_s: float
+    sent: int = 0
+    skipped: int = 0  # ticks with nothing sent (relative frame without a home altitude yet)
+
+
+class Offboard:
+    """Setpoint streams for many vehicles and the mode changes around them."""
+
+    def __init__(self, link: MavLink, registry: Registry, commands: CommandClient, *, rate_hz: float = 10.0,
+                 altitude_frame: AltitudeFrame = AltitudeFrame.RELATIVE, min_stream_s: float = 1.0,
+                 mode_timeout_s: float = 3.0, clock: Callable[[], float] = time.monotonic):
+        self.link, self.registry, self.commands = link, registry, commands
+        self.rate_hz = rate_hz
+        self.altitude_frame = AltitudeFrame(altitude_frame)
+        self.min_stream_s = min_stream_s
+        self.mode_timeout_s = mode_timeout_s
+        self.clock = clock
+        self.streams: dict[int, SetpointStream] = {}
+        self.counters: Counter = Counter()
+        self._t0 = clock()
+
+    # --- streams ---
+    def set_target(self, system_id: int, target: GeoPoint, component_id: int = MAV_COMP_ID_AUTOPILOT1) -> None:
+        """Stream ``target`` (AMSL) to the vehicle from now on; starts a stream if none runs."""
+        s = self.streams.get(system_id)
+        if s is None:
+            self.streams[system_id] = SetpointStream(system_id, component_id, target, self.clock())
+            self._send(self.streams[system_id])  # the first setpoint at once
+        else:
+            s.target = target
+
+    def stop(self, system_id: int) -> None:
+        self.streams.pop(system_id, None)
+
+    def stream_age_s(self, system_id: int) -> float | None:
+        s = self.streams.get(system_id)
+        return None if s is None else self.clock() - s.started_s
+
+    def _send(self, s: SetpointStream) -> None:
+        if self.altitude_frame is AltitudeFrame.RELATIVE:
+            v = self.registry.systems.get(s.system_id)
+            if v is None or v.home_amsl_m is None:
+                s.skipped += 1
+                self.counters["no_home"] += 1
+                return
+            frame, alt = MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, s.target.alt_amsl_m - v.home_amsl_m
+        else:
+            frame, alt = MAV_FRAME_GLOBAL_INT, s.target.alt_amsl_m
+        t_ms = int((self.clock() - self._t0) * 1000) & 0xFFFFFFFF
+        msg = self.link.codec.set_position_target_global_int_encode(
+            t_ms, s.system_id, s.component_id, frame, TYPE_MASK_POSITION_ONLY,
+            int(round(s.target.lat_deg * 1e7)), int(round(s.target.lon_deg * 1e7)), float(alt),
+            0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+        self.link.send(msg, s.system_id, s.component_id)
+        s.sent += 1
+        self.counters["setpoints"] += 1
+
+    def tick(self) -> None:
+        """Send one setpoint on every stream."""
+        for s in list(self.streams.values()):
+            self._send(s)
+
+    async def run(self) -> None:
+        """The ticker: one tick every 1 / rate_hz, on a fixed schedule (no drift)."""
+        period = 1.0 / self.rate_hz
+        loop = asyncio.get_running_loop()
+        next_t = loop.time()
+        while True:
+            next_t += period
+            self.tick()
+            delay = next_t - loop.time()
+            if delay < 0:  # fell behind (a stalled loop): skip ahead, do not burst
+                self.counters["tick_late"] += 1
+                next_t = loop.time()
+                delay = 0
+            await asyncio.sleep(delay)
+
+    # --- modes ---
+    async def _wait_mode(self, system_id: int, check: Callable[[Flavour, int, int], bool], timeout_s: float) -> bool:
+        deadline = self.clock() + timeout_s
+        while True:
+            v = self.registry.vehicle(system_id)
+            ap = v.autopilot if v else None
+            if v is not None and ap is not None and check(v.flavour, ap.base_mode, ap.custom_mode):
+                return True
+            if self.clock() >= deadline:
+                return False
+            await asyncio.sleep(0.02)
+
+    async def _set_mode(self, system_id: int, mode: str, check: Callable[[Flavour, int, int], bool],
+                        timeout_s: float | None) -> ModeResult:
+        t0 = self.clock()
+        v = self.registry.vehicle(system_id)
+        if v is None or v.autopilot_component is None:
+            return ModeResult(ModeStatus.NO_VEHICLE, system_id, mode, 0.0, detail="no autopilot heartbeat heard")
+        ap = v.autopilot
+        if ap is not None and check(v.flavour, ap.base_mode, ap.custom_mode):
+            return ModeResult(ModeStatus.CONFIRMED, system_id, mode, 0.0, detail="already in mode")
+        try:
+            params = set_mode_params(v.flavour, mode)
+        except ValueError as e:
+            return ModeResult(ModeStatus.REJECTED, system_id, mode, 0.0, detail=str(e))
+        res = await self.commands.long(system_id, v.autopilot_component, MAV_CMD_DO_SET_MODE, params)
+        if not res.ok:
+            return ModeResult(ModeStatus.REJECTED, system_id, mode, self.clock() - t0, res, f"DO_SET_MODE {res.status}")
+        ok = await self._wait_mode(system_id, check, self.mode_timeout_s if timeout_s is None else timeout_s)
+        status = ModeStatus.CONFIRMED if ok else ModeStatus.NOT_CONFIRMED
+        detail = "heartbeat shows the mode" if ok else "ACK accepted, heartbeat never showed the mode"
+        return ModeResult(status, system_id, mode, self.clock() - t0, res, detail)
+
+    async def start(self, system_id: int, timeout_s: float | None = None) -> ModeResult:
+        """Switch to offboard control (PX4 OFFBOARD, ArduPilot GUIDED), after enough streaming."""
+        s = self.streams.get(system_id)
+        if s is None:
+            return ModeResult(ModeStatus.NO_STREAM, system_id, "offboard", 0.0,
+                              detail="set a target first: PX4 needs setpoints before OFFBOARD")
+        v = self.registry.vehicle(system_id)
+        if v is not None and v.flavour is Flavour.PX4:
+            wait = self.min_stream_s - (self.clock() - s.started_s)
+            if wait > 0:
+                await asyncio.sleep(wait)
+        return await self._set_mode(system_id, "offboard", is_offboard, timeout_s)
+
+    async def hold(self, system_id: int, timeout_s: float | None = None) -> ModeResult:
+        """Hold position (PX4 AUTO.LOITER, ArduPilot LOITER), confirmed from the heartbeat."""
+        return await self._set_mode(system_id, "hold", is_hold, timeout_s)
+
+    async def arm(self, system_id: int, arm: bool = True) -> CommandResult:
+        v = self.registry.vehicle(system_id)
+        comp = v.autopilot_component if v and v.autopilot_component else MAV_COMP_ID_AUTOPILOT1
+        return await self.commands.long(system_id, comp, MAV_CMD_COMPONENT_ARM_DISARM, [1.0 if arm else 0.0])
+
+    async def takeoff(self, system_id: int, altitude_rel_m: float) -> CommandResult:
+        """MAV_CMD_NAV_TAKEOFF to ``altitude_rel_m`` above home (param 7; PX4 reads it as AMSL
+        when given a lat/lon, so none is given)."""
+        v = self.registry.vehicle(system_id)
+        comp = v.autopilot_component if v and v.autopilot_component else MAV_COMP_ID_AUTOPILOT1
+        alt = altitude_rel_m
+        if v is not None and v.flavour is Flavour.PX4 and v.home_amsl_m is not None:
+            alt = v.home_amsl_m + altitude_rel_m  # PX4: param 7 is AMSL
+        nan = float("nan")
+        return await self.commands.long(system_id, comp, MAV_CMD_NAV_TAKEOFF, [0.0, 0.0, 0.0, nan, nan, nan, alt])

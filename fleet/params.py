@@ -1,0 +1,231 @@
+"""The parameter micro-service, client side: set with confirmation, read back, retries.
+
+PARAM_SET is answered by a PARAM_VALUE broadcast carrying the value the vehicle now holds (the old
+one when it refused). Without an echo in time the value is read back with PARAM_REQUEST_READ
+before the write is retried (ArduPilot may not echo). Expected outcomes come back as a typed
+:class:`ParamResult`, never as exceptions: confirmed, rejected (with the value the vehicle kept),
+or timed out.
+
+Integer parameters travel in the float field: PX4 copies the integer's bytes (byte-wise), ArduPilot
+casts. The encoding follows the target system's flavour unless given.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import math
+import struct
+import time
+from collections import Counter
+from dataclasses import dataclass
+from enum import IntEnum, StrEnum
+from typing import Any, Callable, Iterable
+
+from .link import Address, MavLink
+from .modes import Flavour
+
+log = logging.getLogger("fleet.params")
+
+PARAM_ID_LEN = 16
+
+
+class ParamType(IntEnum):
+    UINT8 = 1
+    INT8 = 2
+    UINT16 = 3
+    INT16 = 4
+    UINT32 = 5
+    INT32 = 6
+    REAL32 = 9
+
+
+class Encoding(StrEnum):
+    BYTEWISE = "bytewise"  # PX4: the integer's bytes in the float
+    CAST = "cast"  # ArduPilot: the integer's value as a float
+
+
+class ParamStatus(StrEnum):
+    CONFIRMED = "confirmed"
+    REJECTED = "rejected"
+    TIMED_OUT = "timed_out"
+
+
+_INT_FMT = {ParamType.UINT8: "<B", ParamType.INT8: "<b", ParamType.UINT16: "<H", ParamType.INT16: "<h",
+            ParamType.UINT32: "<I", ParamType.INT32: "<i"}
+
+
+@dataclass(frozen=True)
+class ParamResult:
+    status: ParamStatus
+    system_id: int
+    component_id: int
+    name: str
+    requested: float | int | None
+    value: float | int | None  # what the vehicle holds, as last heard (None: never heard)
+    attempts: int
+    elapsed_s: float
+    detail: str = ""
+
+    @property
+    def ok(self) -> bool:
+        return self.status is ParamStatus.CONFIRMED
+
+
+def encoding_for(flavour: Flavour) -> Encoding:
+    return Encoding.BYTEWISE if flavour is Flavour.PX4 else Encoding.CAST
+
+
+def encode_value(value: float | int, ptype: ParamType, encoding: Encoding) -> float:
+    """The float that goes in PARAM_SET.param_value."""
+    if ptype is ParamType.REAL32:
+        return float(value)
+    iv = int(value)
+    if encoding is Encoding.CAST:
+        return float(iv)
+    raw = struct.pack(_INT_FMT[ptype], iv).ljust(4, b"\x00")
+    return struct.unpack("<f", raw)[0]
+
+
+def decode_value(raw: float, ptype: ParamType, encoding: Encoding) -> float | int:
+    """The parameter's value from PARAM_VALUE.param_value."""
+    if ptype is ParamType.REAL32:
+        return raw
+    if encoding is Encoding.CAST:
+        return int(raw) if math.isfinite(raw) else 0
+    b = struct.pack("<f", raw)
+    size = struct.calcsize(_INT_FMT[ptype])
+    return struct.unpack(_INT_FMT[ptype], b[:size])[0]
+
+
+def _f32(x: float) -> float:
+    return struct.unpack("<f", struct.pack("<f", x))[0]
+
+
+def same_value(a: float | int, b: float | int, ptype: ParamType) -> bool:
+    if ptype is ParamType.REAL32:
+        try:
+            return _f32(float(a)) == _f32(float(b))
+        except (OverflowError, struct.error):
+            return False
+    return int(a) == int(b)
+
+
+def _name(raw: Any) -> str:
+    if isinstance(raw, (bytes, bytearray)):
+        raw = raw.decode("ascii", "replace")
+    return str(raw).rstrip("\x00")
+
+
+class ParamClient:
+    """Set and read parameters of many vehicles concurrently."""
+
+    def __init__(self, link: MavLink, *, flavour_of: Callable[[int], Flavour] = lambda s: Flavour.OTHER,
+                 timeout_s: float = 0.5, retries: int = 3, clock: Callable[[], float] = time.monotonic):
+        self.link = link
+        self.flavour_of = flavour_of
+        self.timeout_s = timeout_s
+        self.retries = retries
+        self.clock = clock
+        self.counters: Counter = Counter()
+        self._waiters: dict[tuple[int, int, str], list[asyncio.Future]] = {}
+        self._locks: dict[tuple[int, int, str], asyncio.Lock] = {}
+        self.last_values: dict[tuple[int, int, str], tuple[float, int, float]] = {}  # raw, type, t
+        link.subscribe(self._on_param_value, ("PARAM_VALUE",))
+
+    def _on_param_value(self, m: Any, addr: Address, now: float) -> None:
+        key = (m.get_srcSystem(), m.get_srcComponent(), _name(m.param_id))
+        self.last_values[key] = (float(m.param_value), int(m.param_type), now)
+        for fut in self._waiters.pop(key, ()):
+            if not fut.done():
+                fut.set_result((float(m.param_value), int(m.param_type)))
+
+    async def _wait_value(self, key: tuple[int, int, str], send: Callable[[], int], timeout_s: float):
+        fut: asyncio.Future = asyncio.get_running_loop().create_future()
+        self._waiters.setdefault(key, []).append(fut)
+        try:
+            send()
+            return await asyncio.wait_for(fut, timeout_s)
+        except asyncio.TimeoutError:
+            return None
+        finally:
+            lst = self._waiters.get(key)
+            if lst and fut in lst:
+                lst.remove(fut)
+                if not lst:
+                    del self._waiters[key]
+
+    def _lock(self, key: tuple[int, int, str]) -> asyncio.Lock:
+        lock = self._locks.get(key)
+        if lock is None:
+            lock = self._locks[key] = asyncio.Lock()
+        return lock
+
+    async def set(self, system_id: int, component_id: int, name: str, value: float | int,
+                  ptype: ParamType = ParamType.REAL32, *, encoding: Encoding | None = None,
+                  timeout_s: float | None = None, retries: int | None = None) -> ParamResult:
+        """Write a parameter and confirm it (echo, else read-back); retry as configured."""
+        if len(name) > PARAM_ID_LEN:
+            raise ValueError(f"parameter name {name!r} is longer than {PARAM_ID_LEN} characters")
+        enc = encoding or encoding_for(self.flavour_of(system_id))
+        timeout = self.timeout_s if timeout_s is None else timeout_s
+        tries = (self.retries if retries is None else retries) + 1
+        key = (system_id, component_id, name)
+        raw = encode_value(value, ptype, enc)
+        codec = self.link.codec
+        t0 = self.clock()
+        kept: float | int | None = None
+        detail = ""
+        async with self._lock(key):
+            for attempt in range(1, tries + 1):
+                self.counters["set_sent"] += 1
+                if attempt > 1:
+                    self.counters["set_retry"] += 1
+                msg = codec.param_set_encode(system_id, component_id, name.encode(), raw, int(ptype))
+                got = await self._wait_value(key, lambda: self.link.send(msg, system_id, component_id), timeout)
+                how = "echo"
+                if got is None:  # no echo: read it back before writing again
+                    self.counters["readback"] += 1
+                    req = codec.param_request_read_encode(system_id, component_id, name.encode(), -1)
+                    got = await self._wait_value(key, lambda: self.link.send(req, system_id, component_id), timeout)
+                    how = "read-back"
+                if got is None:
+                    detail = f"no PARAM_VALUE after {attempt} attempt(s)"
+                    continue
+                held = decode_value(got[0], ptype, enc)
+                kept = held
+                if same_value(held, value, ptype):
+                    return ParamResult(ParamStatus.CONFIRMED, system_id, component_id, name, value, held,
+                                       attempt, self.clock() - t0, f"confirmed by {how}")
+                detail = f"vehicle holds {held!r} after writing {value!r}"
+            status = ParamStatus.TIMED_OUT if kept is None else ParamStatus.REJECTED
+            self.counters[f"set_{status}"] += 1
+            log.warning("system %d component %d: %s = %r %s (%s)", system_id, component_id, name, value,
+                        status, detail)
+            return ParamResult(status, system_id, component_id, name, value, kept, tries, self.clock() - t0, detail)
+
+    async def get(self, system_id: int, component_id: int, name: str, ptype: ParamType = ParamType.REAL32, *,
+                  encoding: Encoding | None = None, timeout_s: float | None = None,
+                  retries: int | None = None) -> ParamResult:
+        """Read a parameter (PARAM_REQUEST_READ by name)."""
+        enc = encoding or encoding_for(self.flavour_of(system_id))
+        timeout = self.timeout_s if timeout_s is None else timeout_s
+        tries = (self.retries if retries is None else retries) + 1
+        key = (system_id, component_id, name)
+        t0 = self.clock()
+        for attempt in range(1, tries + 1):
+            req = self.link.codec.param_request_read_encode(system_id, component_id, name.encode(), -1)
+            got = await self._wait_value(key, lambda: self.link.send(req, system_id, component_id), timeout)
+            if got is not None:
+                return ParamResult(ParamStatus.CONFIRMED, system_id, component_id, name, None,
+                                   decode_value(got[0], ptype, enc), attempt, self.clock() - t0, "read")
+        return ParamResult(ParamStatus.TIMED_OUT, system_id, component_id, name, None, None, tries,
+                           self.clock() - t0, f"no PARAM_VALUE after {tries} request(s)")
+
+    async def set_many(self, targets: Iterable[tuple[int, int]], name: str, value: float | int,
+                       ptype: ParamType = ParamType.REAL32, **kw: Any) -> dict[tuple[int, int], ParamResult]:
+        """The same parameter on many (system, component) at once; every result, keyed."""
+        targets = list(dict.fromkeys(targets))
+        async with asyncio.TaskGroup() as tg:
+            tasks = {t: tg.create_task(self.set(t[0], t[1], name, value, ptype, **kw)) for t in targets}
+        return {t: task.result() for t, task in tasks.items()}
