@@ -15,6 +15,7 @@ demo: $(VENV)/.installed
 	$(BIN)/fgwp-mav solve configs/porto-city-park.json
 
 test: $(VENV)/.installed
+	$(BIN)/ruff check --select F,E9 fgwp_mav fleet sim tests
 	$(BIN)/python -m pytest -q
 
 bench: $(VENV)/.installed

@@ -140,6 +140,7 @@ class Registry:
         self.systems: dict[int, VehicleState] = {}
         self.counters: Counter = Counter()
         self._listeners: list[RegistryEvent] = []
+        self._last_warned: dict[tuple[int, str], float] = {}
 
     def attach(self, link: MavLink) -> Callable[[], None]:
         return link.subscribe(self.on_message, self.MESSAGE_TYPES)
@@ -172,8 +173,15 @@ class Registry:
         return v
 
     def _reject(self, what: str, sysid: int, reason: str) -> None:
+        """Count a dropped value; log it at most every 10 s per system and kind (no log floods)."""
         self.counters[f"invalid_{what}"] += 1
-        log.warning("system %d: %s dropped: %s", sysid, what, reason)
+        now = self.clock()
+        key = (sysid, what)
+        last = self._last_warned.get(key)
+        if last is None or now - last >= 10.0:
+            self._last_warned[key] = now
+            log.warning("system %d: %s dropped: %s (%d so far)", sysid, what, reason,
+                        self.counters[f"invalid_{what}"])
 
     # --- message handlers ---
     def on_message(self, m: Any, addr: Address, now: float) -> None:
