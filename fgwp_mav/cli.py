@@ -168,6 +168,24 @@ def cmd_bench(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def cmd_bench_fleet(args: argparse.Namespace) -> int:
+    from rich.console import Console
+
+    from fleet.bench import markdown, run_fleet_bench, write_fleet_bench
+
+    if args.vehicles < 1 or args.vehicles > 250:
+        raise _BadInput("--vehicles must be in 1..250 (MAVLink system ids)")
+    if args.seconds <= 0 or args.rate_hz <= 0:
+        raise _BadInput("--seconds and --rate-hz must be positive")
+    console = Console(stderr=True)
+    console.print(f"fgwp-mav bench-fleet: {args.vehicles} vehicles, {args.seconds:g} s per phase ...")
+    res = run_fleet_bench(args.vehicles, args.seconds, args.rate_hz)
+    written = write_fleet_bench(res, Path(args.out))
+    print(markdown(res))
+    console.print("wrote " + ", ".join(str(p) for p in written))
+    return EXIT_OK
+
+
 def build_parser() -> argparse.ArgumentParser:
     from . import __version__
     from .bench import PAPER_SIZES, SCALE_SIZES
@@ -200,6 +218,13 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--no-plot", action="store_true")
     b.add_argument("--no-progress", action="store_true")
     b.set_defaults(func=cmd_bench)
+
+    f = sub.add_parser("bench-fleet", help="the MAVLink fleet link: receive rate, setpoint CPU, param round trips")
+    f.add_argument("--vehicles", type=int, default=100)
+    f.add_argument("--seconds", type=float, default=3.0, help="length of the receive and setpoint phases")
+    f.add_argument("--rate-hz", type=float, default=10.0, help="setpoint rate per vehicle")
+    f.add_argument("--out", default="bench-out", help="folder for bench-fleet.json and bench-fleet.md")
+    f.set_defaults(func=cmd_bench_fleet)
     return p
 
 

@@ -332,17 +332,29 @@ class MavLink:
         peer.datagrams += 1
         self.counters["datagrams"] += 1
         rx = self._rx
-        try:
-            msgs = rx.parse_buffer(data)
-        except Exception as e:  # pymavlink is robust_parsing; anything else is still ours to count
-            self._drop(peer, "parse_error")
-            log.debug("parse error from %s: %r", addr, e)
-            msgs = None
-        if rx.buf_len():  # a frame cut short at the end of the datagram
-            self._drop(peer, "truncated")
-        rx.buf = bytearray()
-        rx.buf_index = 0
-        rx.expected_length = mavlink2.HEADER_LEN_V1 + 2
+        n = len(data)
+        if n >= 12 and data[0] == 0xFD and not data[2] & 0xFE and n == data[1] + (25 if data[2] & 1 else 12):
+            # the usual datagram: exactly one MAVLink 2 frame; decode it without the byte parser
+            try:
+                msgs = [rx.decode(bytearray(data))]
+            except mavlink2.MAVError as e:
+                msgs = [mavlink2.MAVLink_bad_data(bytearray(data), e.message)]
+            except Exception as e:
+                self._drop(peer, "parse_error")
+                log.debug("decode error from %s: %r", addr, e)
+                msgs = None
+        else:
+            try:
+                msgs = rx.parse_buffer(data)
+            except Exception as e:  # pymavlink is robust_parsing; anything else is still ours to count
+                self._drop(peer, "parse_error")
+                log.debug("parse error from %s: %r", addr, e)
+                msgs = None
+            if rx.buf_len():  # a frame cut short at the end of the datagram
+                self._drop(peer, "truncated")
+            rx.buf = bytearray()
+            rx.buf_index = 0
+            rx.expected_length = mavlink2.HEADER_LEN_V1 + 2
         if msgs:
             for m in msgs:
                 self._handle(m, addr, now, peer)

@@ -48,12 +48,25 @@ class Timed(Generic[T]):
         return now_s - self.at_s
 
 
-@dataclass(frozen=True)
 class Position:
-    """A position in both frames."""
+    """A position in both frames; the venue (ENU) one is computed when first asked for, so the
+    receive path only stores what arrived."""
 
-    enu: EnuPoint
-    geo: GeoPoint
+    __slots__ = ("geo", "_origin", "_enu")
+
+    def __init__(self, geo: GeoPoint, origin: GeoPoint):
+        self.geo = geo
+        self._origin = origin
+        self._enu: EnuPoint | None = None
+
+    @property
+    def enu(self) -> EnuPoint:
+        if self._enu is None:
+            self._enu = geodetic_to_enu(self.geo, self._origin)
+        return self._enu
+
+    def __repr__(self) -> str:
+        return f"Position(geo={self.geo!r})"
 
 
 @dataclass
@@ -229,7 +242,7 @@ class Registry:
             self._reject("position", sysid, why or "")
             return
         v = self._system(sysid)
-        v.position = Timed(Position(geodetic_to_enu(geo, self.origin), geo), now)
+        v.position = Timed(Position(geo, self.origin), now)
         v.home_amsl_m = alt - m.relative_alt * 1e-3
 
     def _target(self, m: Any, sysid: int, now: float) -> None:
@@ -250,7 +263,7 @@ class Registry:
         if geo is None:
             self._reject("target", sysid, why or "")
             return
-        v.target = Timed(Position(geodetic_to_enu(geo, self.origin), geo), now)
+        v.target = Timed(Position(geo, self.origin), now)
 
     def _named_value(self, m: Any, sysid: int, compid: int, now: float) -> None:
         name = m.name

@@ -112,3 +112,23 @@ def test_bench_skips_a_baseline_that_would_be_too_slow(tmp_path):
 def test_bad_bench_arguments():
     r = run("bench", "--sizes", "2,x")
     assert r.returncode == 2 and "comma-separated integers" in r.stderr
+
+
+def test_bench_fleet_smoke(tmp_path):
+    """A small real run: a second process plays 5 vehicles over UDP; every figure is checked."""
+    r = subprocess.run([sys.executable, "-m", "fgwp_mav.cli", "bench-fleet", "--vehicles", "5", "--seconds", "0.5",
+                        "--out", str(tmp_path)], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    res = json.loads((tmp_path / "bench-fleet.json").read_text())
+    assert res["notes"] == []
+    assert res["decoder_alone_msgs_per_s"] > 1000 and res["link_in_process_msgs_per_s"] > 1000
+    assert res["udp_msgs_handled"] > 100 and res["udp_msgs_handled"] <= res["udp_msgs_sent"]
+    assert 9.0 <= res["setpoints_received_per_vehicle_per_s"] <= 11.0
+    assert 0 < res["param_rtt_median_ms"] < 50 and len(res["param_all_confirmed_runs"]) == 15
+    assert "PARAM_SET round trip" in r.stdout
+
+
+def test_bench_fleet_bad_flags_exit_1_naming_the_flag():
+    r = subprocess.run([sys.executable, "-m", "fgwp_mav.cli", "bench-fleet", "--vehicles", "0"],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 1 and "--vehicles" in r.stderr and "Traceback" not in r.stderr
