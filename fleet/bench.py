@@ -32,7 +32,7 @@ from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
 
 from .fleet import Fleet, FleetConfig  # noqa: E402
 from .frames import GeoPoint  # noqa: E402
-from .link import LinkConfig, MavLink, parse_endpoint  # noqa: E402
+from .link import LinkConfig, parse_endpoint  # noqa: E402
 
 ORIGIN = GeoPoint(41.1687, -8.6790, 100.0)
 
@@ -135,8 +135,9 @@ def _vehicles_main(gcs: tuple[str, int], n: int, blast_s: float, run_s: float, d
         stats = {"blasted": 0}
         vs = []
         for i in range(n):
-            _, v = await loop.create_datagram_endpoint(lambda i=i: _Vehicle(i + 1, gcs, stats, received),
-                                                       local_addr=("127.0.0.1", 0))
+            def factory(i: int = i) -> _Vehicle:
+                return _Vehicle(i + 1, gcs, stats, received)
+            _, v = await loop.create_datagram_endpoint(factory, local_addr=("127.0.0.1", 0))
             vs.append(v)
         for v in vs:
             v.heartbeat()

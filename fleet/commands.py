@@ -100,7 +100,7 @@ class CommandClient:
         else:
             self.counters["ack_unexpected"] += 1
 
-    async def long(self, system_id: int, component_id: int, command: int, params: Sequence[float] = (),
+    async def command_long(self, system_id: int, component_id: int, command: int, params: Sequence[float] = (),
                    **kw: Any) -> CommandResult:
         """COMMAND_LONG with up to seven params."""
         p = [float(x) for x in params] + [0.0] * (7 - len(params))
@@ -110,7 +110,7 @@ class CommandClient:
             return codec.command_long_encode(system_id, component_id, command, confirmation % 256, *p[:7])
         return await self._run(system_id, component_id, command, build, **kw)
 
-    async def int(self, system_id: int, component_id: int, command: int, params: Sequence[float] = (),
+    async def command_int(self, system_id: int, component_id: int, command: int, params: Sequence[float] = (),
                   x: int = 0, y: int = 0, z: float = 0.0, frame: int = 0, **kw: Any) -> CommandResult:
         """COMMAND_INT: params 1-4, then x/y (degE7 or scaled) and z."""
         p = [float(v) for v in params] + [0.0] * (4 - len(params))

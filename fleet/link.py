@@ -367,9 +367,9 @@ class MavLink:
                     else "bad_length" if "length" in reason else "bad_frame")
             self._drop(peer, kind)
             if kind == "bad_crc":
-                for c in self.components.values():
-                    if c.address == addr:
-                        c.bad_crc += 1
+                for comp in self.components.values():
+                    if comp.address == addr:
+                        comp.bad_crc += 1
             return
         hdr = m._header
         sysid, compid = hdr.srcSystem, hdr.srcComponent
@@ -381,9 +381,9 @@ class MavLink:
             if why is not None:
                 self._drop(peer, "unsigned" if why == "unsigned" else "replayed" if why.startswith("replayed")
                            else "bad_signature")
-                c = self.components.get((sysid, compid))
-                if c is not None:
-                    c.rejected_signature += 1
+                rej = self.components.get((sysid, compid))
+                if rej is not None:
+                    rej.rejected_signature += 1
                 return
         if sysid == self.config.system_id and compid == self.config.component_id:
             self._drop(peer, "own_echo")

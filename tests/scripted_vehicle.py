@@ -42,7 +42,10 @@ class Component:
 
 
 class ScriptedVehicle(asyncio.DatagramProtocol):
-    def __init__(self, sysid: int, gcs: tuple[str, int], *, autopilot: int = PX4, key: bytes | None = None):
+    def __init__(self, sysid: int, gcs: tuple[str, int] | None, *, autopilot: int = PX4, key: bytes | None = None,
+                 port: int = 0):
+        """``gcs=None``: wait to be contacted and answer whoever last sent (a udpout peer of ours)."""
+        self.port = port
         self.sysid, self.gcs = sysid, gcs
         self.components: dict[int, Component] = {}
         self.add_component(1, 2, autopilot)  # a quadrotor autopilot
@@ -79,7 +82,7 @@ class ScriptedVehicle(asyncio.DatagramProtocol):
 
     async def start(self) -> "ScriptedVehicle":
         loop = asyncio.get_running_loop()
-        await loop.create_datagram_endpoint(lambda: self, local_addr=("127.0.0.1", 0))
+        await loop.create_datagram_endpoint(lambda: self, local_addr=("127.0.0.1", self.port))
         return self
 
     def connection_made(self, transport: Any) -> None:
@@ -102,7 +105,7 @@ class ScriptedVehicle(asyncio.DatagramProtocol):
         self.send_raw(buf)
 
     def send_raw(self, buf: bytes) -> None:
-        if self.transport is None or self.rng.random() < self.loss:
+        if self.transport is None or self.gcs is None or self.rng.random() < self.loss:
             return
         if self.reorder:
             self._held.append(buf)
@@ -130,6 +133,8 @@ class ScriptedVehicle(asyncio.DatagramProtocol):
 
     # --- receiving ---
     def datagram_received(self, data: bytes, addr: Any) -> None:
+        if self.gcs is None:
+            self.gcs = addr[:2]
         mav = self.components[1].mav
         try:
             msgs = mav.parse_buffer(data) or []

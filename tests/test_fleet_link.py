@@ -254,7 +254,7 @@ def test_command_ack_in_progress_then_accepted():
         async with fleet_and_vehicles(1) as (fleet, (v,)):
             await _ready(fleet, [v])
             v.command_script[MAV_CMD_COMPONENT_ARM_DISARM] = [5]  # IN_PROGRESS, then (default) nothing
-            task = asyncio.create_task(fleet.commands.long(1, 1, MAV_CMD_COMPONENT_ARM_DISARM, [1]))
+            task = asyncio.create_task(fleet.commands.command_long(1, 1, MAV_CMD_COMPONENT_ARM_DISARM, [1]))
             assert await until(lambda: any(m.get_type() == "COMMAND_LONG" for m in v.received))
             await asyncio.sleep(0.7)  # beyond the 0.5 s ACK timeout: IN_PROGRESS keeps it waiting
             assert not task.done()
@@ -270,7 +270,7 @@ def test_command_temporarily_rejected_is_retried():
         async with fleet_and_vehicles(1) as (fleet, (v,)):
             await _ready(fleet, [v])
             v.command_script[MAV_CMD_COMPONENT_ARM_DISARM] = [1, 1, 0]
-            r = await fleet.commands.long(1, 1, MAV_CMD_COMPONENT_ARM_DISARM, [1])
+            r = await fleet.commands.command_long(1, 1, MAV_CMD_COMPONENT_ARM_DISARM, [1])
             assert r.status is CommandStatus.ACCEPTED and r.attempts == 3
     run(main())
 
@@ -280,7 +280,7 @@ def test_command_without_ack_is_resent_with_rising_confirmation():
         async with fleet_and_vehicles(1, cfg=config(command_timeout_s=0.05, command_retries=3)) as (fleet, (v,)):
             await _ready(fleet, [v])
             v.loss = 1.0  # the vehicle hears but its replies are lost
-            r = await fleet.commands.long(1, 1, MAV_CMD_COMPONENT_ARM_DISARM, [1])
+            r = await fleet.commands.command_long(1, 1, MAV_CMD_COMPONENT_ARM_DISARM, [1])
             assert r.status is CommandStatus.TIMED_OUT and r.attempts == 4
             confs = [m.confirmation for m in v.received if m.get_type() == "COMMAND_LONG"]
             assert confs == [0, 1, 2, 3]
@@ -292,7 +292,7 @@ def test_command_denied_is_returned_at_once():
         async with fleet_and_vehicles(1) as (fleet, (v,)):
             await _ready(fleet, [v])
             v.command_script[MAV_CMD_COMPONENT_ARM_DISARM] = [2]
-            r = await fleet.commands.long(1, 1, MAV_CMD_COMPONENT_ARM_DISARM, [1])
+            r = await fleet.commands.command_long(1, 1, MAV_CMD_COMPONENT_ARM_DISARM, [1])
             assert r.status is CommandStatus.DENIED and r.attempts == 1
     run(main())
 
@@ -395,4 +395,42 @@ def test_garbage_unknown_systems_and_floods_are_counted_and_others_still_served(
                 assert c["handler_error"] == 0
             finally:
                 stranger.close()
+    run(main())
+
+
+def test_udpout_peer_gets_our_heartbeat_first_and_answers():
+    async def main():
+        v = await ScriptedVehicle(4, None).start()  # listens; knows nobody yet
+        try:
+            cfg = FleetConfig(link=LinkConfig(peers=(parse_endpoint(f"udpout:127.0.0.1:{v.address[1]}"),)), origin=ORIGIN)
+            async with Fleet.open(cfg) as fleet:
+                assert await until(lambda: v.gcs is not None, 2.5)  # our 1 Hz heartbeat reached it
+                v.components[191].params["WIFI_TXPWR"] = Param(1.0)
+                v.heartbeat(1)
+                v.heartbeat(191)
+                assert await until(lambda: fleet.registry.vehicle(4) is not None)
+                r = await fleet.params.set(4, 191, "WIFI_TXPWR", 9.0)
+                assert r.ok
+        finally:
+            v.close()
+    run(main())
+
+
+def test_command_int_and_ardupilot_guided_arm_takeoff():
+    async def main():
+        async with fleet_and_vehicles(1, autopilot=ARDUPILOT) as (fleet, (v,)):
+            v.position(41.1687, -8.6790, 100.5, rel_alt_m=0.5)
+            await _ready(fleet, [v])
+            r = await fleet.commands.command_int(1, 1, 192, [-1, 1, 0, 0], x=411688000, y=-86791000, z=20.0, frame=6)
+            assert r.ok  # MAV_CMD_DO_REPOSITION, acknowledged
+            cmd_int = [m for m in v.received if m.get_type() == "COMMAND_INT"][-1]
+            assert (cmd_int.x, cmd_int.y, cmd_int.frame) == (411688000, -86791000, 6)
+            fleet.offboard.set_target(1, GeoPoint(41.1688, -8.6791, 120.0))
+            res = await fleet.offboard.start(1)  # ArduPilot: no 1 s wait needed
+            assert res.ok and fleet.registry.vehicle(1).mode == "GUIDED" and res.elapsed_s < 0.9
+            assert (await fleet.offboard.arm(1)).ok
+            t = await fleet.offboard.takeoff(1, 15.0)
+            assert t.ok
+            takeoff = [m for m in v.received if m.get_type() == "COMMAND_LONG" and m.command == 22][-1]
+            assert takeoff.param7 == pytest.approx(15.0)  # ArduPilot: relative to home
     run(main())
