@@ -59,6 +59,20 @@ class FleetConfig:
     signing_persist_period_s: float = 60.0
 
 
+@dataclass(frozen=True)
+class VehicleLinkStats:
+    system_id: int
+    components: list[int]
+    packets: int
+    lost: int
+    loss_ratio: float
+    out_of_order: int
+    bad_crc: int
+    rejected_signature: int
+    last_seen_age_s: float | None
+    address_conflict: bool
+
+
 class Fleet:
     """Endpoint + registry + params + commands + offboard. Build with :meth:`open`."""
 
@@ -146,6 +160,21 @@ class Fleet:
                 log.error("could not save the signing timestamp: %s", e)
 
     # --- helpers ---
+    def vehicle_link_stats(self, system_id: int) -> VehicleLinkStats:
+        """Link health of one system, summed over its components."""
+        now = self.clock()
+        comps = [c for (s, _), c in self.link.components.items() if s == system_id]
+        packets = sum(c.packets for c in comps)
+        lost = sum(c.lost for c in comps)
+        return VehicleLinkStats(
+            system_id=system_id, components=sorted(c.component_id for c in comps), packets=packets, lost=lost,
+            loss_ratio=lost / (packets + lost) if packets + lost else 0.0,
+            out_of_order=sum(c.out_of_order for c in comps), bad_crc=sum(c.bad_crc for c in comps),
+            rejected_signature=sum(c.rejected_signature for c in comps),
+            last_seen_age_s=min((c.age_s(now) for c in comps), default=None),
+            address_conflict=any(c.conflict_address is not None for c in comps),
+        )
+
     async def wait_for_vehicles(self, system_ids: Iterable[int], timeout_s: float,
                                 need_position: bool = False) -> set[int]:
         """Wait until every system in ``system_ids`` is alive (and has a position, if asked).

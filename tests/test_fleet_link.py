@@ -434,3 +434,23 @@ def test_command_int_and_ardupilot_guided_arm_takeoff():
             takeoff = [m for m in v.received if m.get_type() == "COMMAND_LONG" and m.command == 22][-1]
             assert takeoff.param7 == pytest.approx(15.0)  # ArduPilot: relative to home
     run(main())
+
+
+def test_per_vehicle_link_statistics_count_sequence_gaps_as_loss():
+    async def main():
+        async with fleet_and_vehicles(1) as (fleet, (v,)):
+            v.heartbeat(1)
+            assert await until(lambda: fleet.registry.vehicle(1) is not None)
+            mav = v.components[1].mav
+            for i in range(10):
+                msg = mav.heartbeat_encode(2, 12, 1, 0, 4)
+                if i in (3, 4, 7):  # never sent: three sequence numbers missing
+                    msg.pack(mav)
+                    mav.seq = (mav.seq + 1) % 256
+                    continue
+                v.send(1, msg)
+            assert await until(lambda: fleet.vehicle_link_stats(1).packets == 8)
+            st = fleet.vehicle_link_stats(1)
+            assert st.lost == 3 and st.loss_ratio == pytest.approx(3 / 11) and st.components == [1]
+            assert 0 <= st.last_seen_age_s < 1.0 and not st.address_conflict
+    run(main())
