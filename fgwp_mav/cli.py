@@ -186,6 +186,18 @@ def cmd_bench_fleet(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def cmd_sim(args: argparse.Namespace) -> int:
+    from sim.config import SimConfigError
+    from sim.runner import main as sim_main
+
+    try:
+        return sim_main(args)
+    except SimConfigError as e:
+        raise _BadInput(str(e)) from None
+    except OSError as e:  # e.g. a fixed port already in use
+        raise _BadInput(f"cannot open the vehicles' sockets: {e}") from None
+
+
 def build_parser() -> argparse.ArgumentParser:
     from . import __version__
     from .bench import PAPER_SIZES, SCALE_SIZES
@@ -225,6 +237,19 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--rate-hz", type=float, default=10.0, help="setpoint rate per vehicle")
     f.add_argument("--out", default="bench-out", help="folder for bench-fleet.json and bench-fleet.md")
     f.set_defaults(func=cmd_bench_fleet)
+
+    m = sub.add_parser("sim", help="run a simulated MAVLink fleet (FGW = system 1, FAPs = 2..N+1) until interrupted")
+    m.add_argument("--config", help="TOML fleet description (faults, profiles; see configs/sim-fleet.toml)")
+    m.add_argument("--faps", type=int, help="number of FAPs (0: a lone vehicle on the ground, for a MAVSDK client)")
+    m.add_argument("--gcs", help="HOST:PORT the vehicles send to (default 127.0.0.1:14550)")
+    m.add_argument("--flavour", choices=["px4", "ardupilot"])
+    m.add_argument("--origin", help="LAT,LON,ALT of the venue origin (alt in metres AMSL)")
+    m.add_argument("--scenario", help="Scenario JSON: FAPs hover at its positions with its demands")
+    m.add_argument("--speed", type=float, help="simulated seconds per real second (default 1)")
+    m.add_argument("--seed", type=int)
+    m.add_argument("--duration-s", type=float, help="stop after this many real seconds")
+    m.add_argument("--status-period-s", type=float, default=1.0)
+    m.set_defaults(func=cmd_sim)
     return p
 
 

@@ -24,6 +24,7 @@ os.environ.setdefault("MAVLINK20", "1")  # before any pymavlink import: MAVLink 
 
 from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
 
+from .fastpack import pack as fast_pack  # noqa: E402
 from .signing import Signer, SigningKey, Verifier, timestamp_now  # noqa: E402
 
 log = logging.getLogger("fleet.link")
@@ -439,9 +440,7 @@ class MavLink:
         """Frame ``msg`` (our system/component ids, next sequence number, signed if keyed)."""
         if self.signer is not None:
             self._tx.signing.timestamp = self.signer.next_timestamp()
-        buf = msg.pack(self._tx)
-        self._tx.seq = (self._tx.seq + 1) % 256
-        return buf
+        return fast_pack(msg, self._tx)  # pymavlink's own framing when signed; advances seq
 
     def addresses_for(self, system_id: int, component_id: int = 0) -> list[Address]:
         """Where a message for (system, component) goes: the address that component was last

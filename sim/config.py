@@ -1,0 +1,272 @@
+"""The simulated fleet's description: a TOML file (``fgwp-mav sim --config``) validated with
+pydantic (unknown keys and bad values fail naming the key), plus the command-line flags on top.
+
+    [sim]
+    gcs = "127.0.0.1:14550"        # where every vehicle sends (as SITL does)
+    flavour = "px4"                # or "ardupilot"
+    origin = { lat = 41.1687, lon = -8.6790, alt = 100.0 }
+    speed = 1.0                    # simulated seconds per real second
+    faps = 3                       # FAPs when no [[fap]] tables and no scenario
+    scenario = "porto-city-park.json"   # optional: FAPs hover at its positions with its demands
+
+    [fgw]
+    position = [0.0, 0.0, 10.0]
+
+    [[fap]]
+    system_id = 2
+    position = [3.0, -2.0, 8.0]
+    demand = { kind = "random_walk", start_mbps = 40, sigma_mbps = 3 }
+    moves = [[20.0, [4.0, -1.0, 9.0]]]      # the FAP's own placement algorithm moves it at t = 20 s
+
+    [link]                         # every vehicle's link
+    loss = 0.02
+
+    [[faults]]
+    at_s = 30
+    vehicle = 3
+    kind = "crash"
+    duration_s = 10
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import tomllib
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from fleet.frames import GeoPoint
+from fleet.modes import Flavour
+
+from .demand import Constant, Piecewise, RandomWalk, Trace
+from .faults import FaultEvent, LinkFaults
+from .fleet import RadioSettings, SimFleet, TelemetryRates
+from .motion import MotionLimits
+from .vehicle import VehicleSpec
+
+Vec3 = tuple[float, float, float]
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+
+class Origin(_Strict):
+    lat: float = Field(41.1687, ge=-90, le=90)
+    lon: float = Field(-8.6790, ge=-180, le=180)
+    alt: float = Field(100.0, ge=-1000, le=10000)
+
+
+class DemandCfg(_Strict):
+    kind: Literal["constant", "piecewise", "random_walk", "trace"] = "constant"
+    mbps: float | None = Field(None, ge=0)
+    points: list[tuple[float, float]] | None = None
+    start_mbps: float | None = Field(None, ge=0)
+    sigma_mbps: float = Field(2.0, ge=0)
+    min_mbps: float = Field(0.0, ge=0)
+    max_mbps: float = Field(500.0, ge=0)
+    step_s: float = Field(1.0, gt=0)
+    seed: int = 0
+    file: str | None = None
+
+    @model_validator(mode="after")
+    def _fields_for_kind(self) -> "DemandCfg":
+        need = {"constant": "mbps", "piecewise": "points", "random_walk": "start_mbps", "trace": "file"}[self.kind]
+        if getattr(self, need) is None:
+            raise ValueError(f"demand kind {self.kind!r} needs {need!r}")
+        return self
+
+    def build(self, base: Path) -> Any:
+        if self.kind == "constant":
+            return Constant(float(self.mbps))  # type: ignore[arg-type]
+        if self.kind == "piecewise":
+            return Piecewise(list(self.points or []))
+        if self.kind == "random_walk":
+            return RandomWalk(float(self.start_mbps), self.sigma_mbps, self.min_mbps, self.max_mbps,  # type: ignore[arg-type]
+                              self.step_s, self.seed)
+        return Trace.from_file(base / str(self.file))
+
+
+class LinkCfg(_Strict):
+    loss: float = Field(0.0, ge=0, le=1)
+    delay_s: float = Field(0.0, ge=0)
+    jitter_s: float = Field(0.0, ge=0)
+    duplicate: float = Field(0.0, ge=0, le=1)
+    reorder: float = Field(0.0, ge=0, le=1)
+    corrupt: float = Field(0.0, ge=0, le=1)
+
+    def build(self) -> LinkFaults:
+        return LinkFaults(**self.model_dump())
+
+
+class VehicleCfg(_Strict):
+    system_id: int | None = Field(None, ge=1, le=250)
+    position: Vec3 | None = None
+    airborne: bool = True
+    flavour: Flavour | None = None
+    tx_power_dbm: float | None = None
+    demand: DemandCfg | None = None
+    moves: list[tuple[float, Vec3]] = []
+    link: LinkCfg | None = None
+
+
+class FaultCfg(_Strict):
+    at_s: float = Field(ge=0)
+    vehicle: int = Field(ge=1, le=250)
+    kind: Literal["crash", "reboot", "gps_jump", "gps_nan", "demand_spike", "link"]
+    duration_s: float = Field(0.0, ge=0)
+    params: dict[str, float] = {}
+
+
+class RadioCfg(_Strict):
+    frequency_hz: float = Field(5.25e9, gt=0)
+    noise_dbm: float = -85.0
+    p_min_dbm: float = 0.0
+    p_max_dbm: float = 20.0
+    tx_power_step_db: float = Field(1.0, gt=0)
+    mcs_table: str = "vht160"
+
+
+class RatesCfg(_Strict):
+    heartbeat_hz: float = Field(1.0, ge=0)
+    position_hz: float = Field(10.0, ge=0)
+    target_hz: float = Field(4.0, ge=0)
+    status_hz: float = Field(1.0, ge=0)
+    demand_hz: float = Field(1.0, ge=0)
+    home_hz: float = Field(0.2, ge=0)
+
+
+class MotionCfg(_Strict):
+    max_speed_m_s: float = Field(8.0, gt=0)
+    max_climb_m_s: float = Field(3.0, gt=0)
+    max_accel_m_s2: float = Field(4.0, gt=0)
+
+
+class SimSection(_Strict):
+    gcs: str = "127.0.0.1:14550"
+    flavour: Flavour = Flavour.PX4
+    origin: Origin = Origin()
+    speed: float = Field(1.0, gt=0, le=1000)
+    faps: int | None = Field(None, ge=0, le=249)
+    scenario: str | None = None
+    seed: int = 0
+    bind_host: str = "127.0.0.1"
+    base_port: int | None = Field(None, ge=1024, le=65000)
+    signing_key_file: str | None = None
+    default_demand_mbps: float = Field(50.0, ge=0)
+
+    @field_validator("gcs")
+    @classmethod
+    def _hostport(cls, v: str) -> str:
+        parse_hostport(v)
+        return v
+
+
+class SimConfig(_Strict):
+    sim: SimSection = SimSection()
+    fgw: VehicleCfg = VehicleCfg()
+    fap: list[VehicleCfg] = []
+    link: LinkCfg = LinkCfg()
+    radio: RadioCfg = RadioCfg()
+    rates: RatesCfg = RatesCfg()
+    motion: MotionCfg = MotionCfg()
+    faults: list[FaultCfg] = []
+    venue_min: Vec3 = (-7.5, -7.5, 5.0)
+    venue_max: Vec3 = (7.5, 7.5, 25.0)
+
+
+class SimConfigError(ValueError):
+    """A fleet description that cannot be used (one line, naming the file and the key)."""
+
+
+def parse_hostport(text: str) -> tuple[str, int]:
+    host, _, port = text.strip().rpartition(":")
+    if not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise ValueError(f"{text!r}: expected HOST:PORT")
+    return host, int(port)
+
+
+def load_config(path: str | Path | None) -> tuple[SimConfig, Path]:
+    if path is None:
+        return SimConfig(), Path.cwd()
+    p = Path(path)
+    try:
+        data = tomllib.loads(p.read_text())
+    except OSError as e:
+        raise SimConfigError(f"{p}: {e.strerror or e}") from None
+    except tomllib.TOMLDecodeError as e:
+        raise SimConfigError(f"{p}: {e}") from None
+    try:
+        return SimConfig.model_validate(data), p.parent
+    except ValidationError as e:
+        err = e.errors()[0]
+        loc = ".".join(str(x) for x in err["loc"])
+        raise SimConfigError(f"{p}: {loc}: {err['msg']}") from None
+
+
+def build_fleet(cfg: SimConfig, base: Path, *, gcs: list[tuple[str, int]] | None = None) -> SimFleet:
+    """The FGW as system 1 and the FAPs as systems 2..N+1, from the config (and its scenario)."""
+    s = cfg.sim
+    lo, hi = np.array(cfg.venue_min), np.array(cfg.venue_max)
+    fap_cfgs = list(cfg.fap)
+    if s.scenario and not fap_cfgs:
+        from fgwp_mav.scenario import Scenario
+
+        sp = Path(s.scenario) if Path(s.scenario).is_absolute() else base / s.scenario
+        try:
+            sc = Scenario.model_validate(json.loads(sp.read_text()))
+        except (OSError, ValueError) as e:
+            raise SimConfigError(f"scenario {sp}: {str(e).splitlines()[0]}") from None
+        lo, hi = np.array(sc.venue.min), np.array(sc.venue.max)
+        for f in sc.faps[: (s.faps if s.faps is not None else None)]:
+            mbps = f.demand_bps / 1e6 if f.demand_bps is not None else s.default_demand_mbps
+            fap_cfgs.append(VehicleCfg(position=tuple(f.position), demand=DemandCfg(kind="constant", mbps=mbps)))
+    n = len(fap_cfgs) if fap_cfgs else (3 if s.faps is None else s.faps)
+    rng = np.random.default_rng(s.seed)
+    specs = []
+    radio = cfg.radio
+    lone = n == 0
+
+    def spec(sysid: int, role: str, c: VehicleCfg, default_pos: Vec3) -> VehicleSpec:
+        return VehicleSpec(
+            system_id=sysid, flavour=c.flavour or s.flavour, role=role,
+            start_enu_m=tuple(c.position) if c.position else default_pos,  # type: ignore[arg-type]
+            airborne=c.airborne and not (lone and role == "fgw" and c.position is None),
+            tx_power_dbm=radio.p_max_dbm if c.tx_power_dbm is None else c.tx_power_dbm,
+            tx_power_range_dbm=(radio.p_min_dbm, radio.p_max_dbm), tx_power_step_db=radio.tx_power_step_db,
+            demand=c.demand.build(base) if c.demand else None, moves=[(t, tuple(p)) for t, p in c.moves],
+            link=(c.link or cfg.link).build(),
+        )
+    centre = tuple(float(x) for x in (lo + hi) / 2)
+    specs.append(spec(1, "fgw", cfg.fgw, centre if not lone else (0.0, 0.0, 0.0)))  # type: ignore[arg-type]
+    used = {1}
+    for k in range(n):
+        c = fap_cfgs[k] if k < len(fap_cfgs) else VehicleCfg()
+        sysid = c.system_id or (k + 2)
+        if sysid in used:
+            raise SimConfigError(f"fap.{k}.system_id: {sysid} is already taken")
+        used.add(sysid)
+        if c.demand is None:
+            c = c.model_copy(update={"demand": DemandCfg(kind="constant", mbps=s.default_demand_mbps)})
+        default = tuple(float(x) for x in rng.uniform(lo, hi))
+        specs.append(spec(sysid, "fap", c, default))  # type: ignore[arg-type]
+    key = None
+    if s.signing_key_file:
+        from fleet.signing import SigningKey
+
+        key = SigningKey.from_file(base / s.signing_key_file).secret
+    events = [FaultEvent(f.at_s, f.vehicle, f.kind, f.duration_s, dict(f.params)) for f in cfg.faults]
+    for ev in events:
+        if ev.vehicle not in used:
+            raise SimConfigError(f"faults: vehicle {ev.vehicle} is not in the fleet")
+    o = s.origin
+    if not all(math.isfinite(x) for x in (o.lat, o.lon, o.alt)):
+        raise SimConfigError("sim.origin: must be finite")
+    return SimFleet(specs, gcs=gcs or [parse_hostport(s.gcs)], origin=GeoPoint(o.lat, o.lon, o.alt), speed=s.speed,
+                    rates=TelemetryRates(**cfg.rates.model_dump()), limits=MotionLimits(**cfg.motion.model_dump()),
+                    radio=RadioSettings(radio.frequency_hz, radio.noise_dbm, radio.mcs_table), events=events,
+                    seed=s.seed, signing_key=key, bind_host=s.bind_host, base_port=s.base_port)
