@@ -186,6 +186,25 @@ def cmd_bench_fleet(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def cmd_bench_sim(args: argparse.Namespace) -> int:
+    from sim.bench import markdown, run_sim_bench, write
+
+    cases = []
+    for item in args.cases.split(","):
+        try:
+            n, speed, rates = item.split(":")
+            cases.append((int(n), float(speed), rates))
+            if rates not in ("full", "reduced") or not 1 <= int(n) <= 5000 or float(speed) <= 0:
+                raise ValueError
+        except ValueError:
+            raise _BadInput(f"--cases {item!r}: expected VEHICLES:SPEED:full|reduced") from None
+    rows = run_sim_bench(cases, args.seconds)
+    written = write(rows, Path(args.out))
+    print(markdown(rows))
+    print("wrote " + ", ".join(str(p) for p in written), file=sys.stderr)
+    return EXIT_OK
+
+
 def cmd_sim(args: argparse.Namespace) -> int:
     from sim.config import SimConfigError
     from sim.runner import main as sim_main
@@ -237,6 +256,13 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--rate-hz", type=float, default=10.0, help="setpoint rate per vehicle")
     f.add_argument("--out", default="bench-out", help="folder for bench-fleet.json and bench-fleet.md")
     f.set_defaults(func=cmd_bench_fleet)
+
+    bs = sub.add_parser("bench-sim", help="the simulated fleet's CPU cost at scale")
+    bs.add_argument("--cases", default="100:1:full,1000:10:reduced",
+                    help="comma-separated VEHICLES:SPEED:full|reduced (default 100:1:full,1000:10:reduced)")
+    bs.add_argument("--seconds", type=float, default=5.0, help="real seconds per case")
+    bs.add_argument("--out", default="bench-out")
+    bs.set_defaults(func=cmd_bench_sim)
 
     m = sub.add_parser("sim", help="run a simulated MAVLink fleet (FGW = system 1, FAPs = 2..N+1) until interrupted")
     m.add_argument("--config", help="TOML fleet description (faults, profiles; see configs/sim-fleet.toml)")
