@@ -73,7 +73,9 @@ class ParamResult:
 
 
 def encoding_for(flavour: Flavour) -> Encoding:
-    return Encoding.BYTEWISE if flavour is Flavour.PX4 else Encoding.CAST
+    """ArduPilot casts; PX4 and everything else (MAVSDK's param server among them) copy the bytes,
+    the encoding the MAVLink parameter protocol describes as the default."""
+    return Encoding.CAST if flavour is Flavour.ARDUPILOT else Encoding.BYTEWISE
 
 
 def encode_value(value: float | int, ptype: ParamType, encoding: Encoding) -> float:
@@ -109,6 +111,15 @@ def same_value(a: float | int, b: float | int, ptype: ParamType) -> bool:
         except (OverflowError, struct.error):
             return False
     return int(a) == int(b)
+
+
+def _reported_type(reported: int, asked: ParamType) -> ParamType:
+    """Decode with the type the vehicle says it holds (a write of the wrong type is answered
+    with the old value in its own type); fall back to the type asked for."""
+    try:
+        return ParamType(reported)
+    except ValueError:
+        return asked
 
 
 def _name(raw: Any) -> str:
@@ -192,7 +203,7 @@ class ParamClient:
                 if got is None:
                     detail = f"no PARAM_VALUE after {attempt} attempt(s)"
                     continue
-                held = decode_value(got[0], ptype, enc)
+                held = decode_value(got[0], _reported_type(got[1], ptype), enc)
                 kept = held
                 if same_value(held, value, ptype):
                     return ParamResult(ParamStatus.CONFIRMED, system_id, component_id, name, value, held,
@@ -218,7 +229,8 @@ class ParamClient:
             got = await self._wait_value(key, lambda: self.link.send(req, system_id, component_id), timeout)
             if got is not None:
                 return ParamResult(ParamStatus.CONFIRMED, system_id, component_id, name, None,
-                                   decode_value(got[0], ptype, enc), attempt, self.clock() - t0, "read")
+                                   decode_value(got[0], _reported_type(got[1], ptype), enc), attempt,
+                                   self.clock() - t0, "read")
         return ParamResult(ParamStatus.TIMED_OUT, system_id, component_id, name, None, None, tries,
                            self.clock() - t0, f"no PARAM_VALUE after {tries} request(s)")
 
