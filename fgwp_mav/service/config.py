@@ -1,0 +1,196 @@
+"""The service's configuration: pydantic models loaded from TOML. Unknown keys and bad values fail
+at start-up with one line naming the key; ``FGWP_<SECTION>__<KEY>`` environment variables override
+the file (e.g. ``FGWP_MAVLINK__LISTEN=udpin:0.0.0.0:14550``).
+
+See ``configs/porto-city-park.toml`` for every key with its default.
+"""
+
+from __future__ import annotations
+
+import os
+import tomllib
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from fleet.link import parse_endpoint
+
+Vec3 = tuple[float, float, float]
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+
+class Origin(_Strict):
+    lat: float = Field(ge=-90, le=90)
+    lon: float = Field(ge=-180, le=180)
+    alt: float = Field(ge=-1000, le=10000, description="metres AMSL")
+
+
+class VenueCfg(_Strict):
+    origin: Origin = Origin(lat=41.1687, lon=-8.6790, alt=100.0)
+    min: Vec3 = (-7.5, -7.5, 5.0)
+    max: Vec3 = (7.5, 7.5, 25.0)
+
+    @model_validator(mode="after")
+    def _box(self) -> "VenueCfg":
+        for a, b, ax in zip(self.min, self.max, "xyz"):
+            if not a < b:
+                raise ValueError(f"min.{ax} ({a}) must be below max.{ax} ({b})")
+        return self
+
+
+class RadioCfg(_Strict):
+    frequency_hz: float = Field(5.25e9, gt=0)
+    noise_dbm: float = -85.0
+    p_min_dbm: float = 0.0
+    p_max_dbm: float = 20.0
+    tx_power_step_db: float = Field(1.0, gt=0)
+    tx_power_param: str = Field("WIFI_TXPWR", min_length=1, max_length=16)
+    tx_power_component: int = Field(191, ge=1, le=255)
+    mcs_table: str = "vht160"
+    snr_margin_db: float = Field(0.0, ge=0)
+
+    @model_validator(mode="after")
+    def _range(self) -> "RadioCfg":
+        if self.p_min_dbm > self.p_max_dbm:
+            raise ValueError(f"p_min_dbm ({self.p_min_dbm}) must not exceed p_max_dbm ({self.p_max_dbm})")
+        return self
+
+
+class MavlinkCfg(_Strict):
+    listen: str | None = "udpin:127.0.0.1:14550"
+    peers: list[str] = []
+    system_id: int = Field(255, ge=1, le=255)
+    component_id: int = Field(190, ge=1, le=255)
+    signing_key_file: str | None = None
+    max_datagrams_per_s_per_peer: float = Field(5000.0, gt=0)
+
+    @field_validator("listen")
+    @classmethod
+    def _listen(cls, v: str | None) -> str | None:
+        if v is not None and parse_endpoint(v).mode != "udpin":
+            raise ValueError("listen must be udpin:HOST:PORT")
+        return v
+
+    @field_validator("peers")
+    @classmethod
+    def _peers(cls, v: list[str]) -> list[str]:
+        for p in v:
+            if parse_endpoint(p).mode != "udpout":
+                raise ValueError(f"{p!r}: peers are udpout:HOST:PORT")
+        return v
+
+
+class FleetCfg(_Strict):
+    gateway: int = Field(1, ge=1, le=255, description="the FGW's system id")
+    access_points: list[int] | Literal["auto"] = [2, 3, 4]
+    heartbeat_timeout_s: float = Field(3.0, gt=0)
+    position_stale_s: float = Field(3.0, gt=0)
+    demand_stale_s: float = Field(5.0, gt=0)
+    setpoint_rate_hz: float = Field(10.0, gt=2.0, le=100.0)
+    altitude_frame: Literal["relative", "amsl"] = "relative"
+    fgw_backend: Literal["mavlink", "mavsdk"] = "mavlink"
+    fgw_mavsdk_url: str = "udpin://127.0.0.1:14541"
+    param_timeout_s: float = Field(0.5, gt=0)
+    param_retries: int = Field(3, ge=0, le=20)
+    command_timeout_s: float = Field(0.5, gt=0)
+    command_retries: int = Field(3, ge=0, le=20)
+
+    @model_validator(mode="after")
+    def _ids(self) -> "FleetCfg":
+        if isinstance(self.access_points, list):
+            if self.gateway in self.access_points:
+                raise ValueError(f"access_points: the gateway {self.gateway} cannot also be a FAP")
+            if len(set(self.access_points)) != len(self.access_points):
+                raise ValueError("access_points: duplicate system ids")
+        return self
+
+
+class PlannerCfg(_Strict):
+    period_s: float = Field(1.0, gt=0)
+    min_separation_m: float = Field(1.0, gt=0)
+    move_threshold_m: float = Field(0.3, ge=0, description="no re-dispatch for smaller FGW moves")
+    power_threshold_db: float = Field(0.5, ge=0, description="no re-dispatch for smaller power changes")
+    demand_change_ratio: float = Field(0.1, ge=0, description="a relative demand change that triggers a plan at once")
+    target_move_m: float = Field(0.5, ge=0, description="a FAP target move that triggers a plan at once")
+    stale_demand: Literal["last", "exclude"] = "last"
+    stale_demand_max_s: float = Field(30.0, gt=0, description="with 'last': beyond this age the FAP is excluded")
+
+
+class DispatchCfg(_Strict):
+    arrival_tolerance_m: float = Field(0.3, gt=0)
+    arrival_timeout_s: float = Field(60.0, gt=0)
+    mode_timeout_s: float = Field(3.0, gt=0)
+    lost_fgw_policy: Literal["hold", "p_max"] = "hold"
+
+
+class LogCfg(_Strict):
+    decision_log: str | None = "decisions.jsonl"
+    level: Literal["debug", "info", "warning", "error"] = "info"
+    format: Literal["text", "json"] = "text"
+
+
+class MetricsCfg(_Strict):
+    listen: str | None = None  # HOST:PORT for a Prometheus text endpoint
+
+
+class ServiceConfig(_Strict):
+    venue: VenueCfg = VenueCfg()
+    radio: RadioCfg = RadioCfg()
+    mavlink: MavlinkCfg = MavlinkCfg()
+    fleet: FleetCfg = FleetCfg()
+    planner: PlannerCfg = PlannerCfg()
+    dispatch: DispatchCfg = DispatchCfg()
+    log: LogCfg = LogCfg()
+    metrics: MetricsCfg = MetricsCfg()
+
+
+class ConfigError(ValueError):
+    """A configuration that cannot be used: one line naming the file and the key."""
+
+
+ENV_PREFIX = "FGWP_"
+
+
+def _env_overrides(data: dict[str, Any], environ: dict[str, str]) -> dict[str, Any]:
+    for k, raw in environ.items():
+        if not k.startswith(ENV_PREFIX) or "__" not in k:
+            continue
+        section, _, key = k[len(ENV_PREFIX):].lower().partition("__")
+        try:
+            value: Any = tomllib.loads(f"v = {raw}")["v"]
+        except tomllib.TOMLDecodeError:
+            value = raw  # a bare string
+        data.setdefault(section, {})[key] = value
+    return data
+
+
+def load_config(path: str | Path | None, environ: dict[str, str] | None = None) -> ServiceConfig:
+    """The configuration from ``path`` (None: the defaults, the embedded demo fleet) plus the
+    environment's overrides."""
+    data: dict[str, Any] = {}
+    where = "defaults"
+    if path is not None:
+        p = Path(path)
+        where = str(p)
+        try:
+            data = tomllib.loads(p.read_text())
+        except OSError as e:
+            raise ConfigError(f"{p}: {e.strerror or e}") from None
+        except tomllib.TOMLDecodeError as e:
+            raise ConfigError(f"{p}: {e}") from None
+        base = p.parent
+        ml = data.get("mavlink", {})
+        if isinstance(ml, dict) and ml.get("signing_key_file"):
+            ml["signing_key_file"] = str((base / ml["signing_key_file"]).resolve())
+    data = _env_overrides(data, dict(os.environ if environ is None else environ))
+    try:
+        return ServiceConfig.model_validate(data)
+    except ValidationError as e:
+        err = e.errors()[0]
+        loc = ".".join(str(x) for x in err["loc"]) or "(top)"
+        msg = err["msg"].removeprefix("Value error, ")
+        raise ConfigError(f"{where}: {loc}: {msg}") from None

@@ -1,0 +1,219 @@
+"""Dispatch: turn a Plan into setpoints and TX-power parameters, make-before-break.
+
+* **Power up** (the new power is above what some UAV holds): raise it on every UAV first, wait for
+  the confirmations, then move the FGW.
+* **Power down**: move the FGW first at the old power, and lower the power only once it has
+  arrived (within ``arrival_tolerance_m``); if it never arrives, the power stays up.
+
+Why no link drops during a move: along the straight path from the old position to the new one the
+distance to each FAP never exceeds the larger of its two end distances (distance is convex), and
+the power during the move is the larger of the two powers, so each FAP's SNR on the way is at
+least the smaller of its two end SNRs, both of which serve it.
+
+**Hysteresis**: no re-dispatch when the FGW would move less than ``move_threshold_m`` and the power
+would change by less than ``power_threshold_db``.
+
+The dispatcher talks to the fleet through a small :class:`FleetPort`, so the FGW may be driven by
+the pymavlink fleet link or by MAVSDK.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Protocol
+
+from fleet.fleet import Fleet
+from fleet.frames import GeoPoint
+from fleet.offboard import ModeResult
+from fleet.params import ParamResult, ParamType
+
+from .config import ServiceConfig
+from .planner import Plan
+
+log = logging.getLogger("fgwp_mav.dispatch")
+
+
+class FleetPort(Protocol):
+    """What the dispatcher needs from the fleet."""
+
+    async def set_power(self, systems: list[int], power_dbm: float) -> dict[int, ParamResult]: ...
+
+    async def read_power(self, systems: list[int]) -> dict[int, ParamResult]: ...
+
+    def set_fgw_target(self, target: GeoPoint) -> None: ...
+
+    async def start_offboard(self) -> ModeResult: ...
+
+    async def hold_fgw(self) -> ModeResult: ...
+
+    def fgw_offboard(self) -> bool: ...
+
+    def fgw_position_enu(self) -> tuple[float, float, float] | None: ...
+
+    def fgw_alive(self) -> bool: ...
+
+
+class MavlinkPort:
+    """The FGW and the FAPs through the pymavlink fleet link."""
+
+    def __init__(self, fleet: Fleet, cfg: ServiceConfig):
+        self.fleet, self.cfg = fleet, cfg
+        self.gw = cfg.fleet.gateway
+
+    async def set_power(self, systems: list[int], power_dbm: float) -> dict[int, ParamResult]:
+        r = self.cfg.radio
+        res = await self.fleet.params.set_many([(s, r.tx_power_component) for s in systems], r.tx_power_param,
+                                               power_dbm, ParamType.REAL32)
+        return {s: v for (s, _), v in res.items()}
+
+    async def read_power(self, systems: list[int]) -> dict[int, ParamResult]:
+        r = self.cfg.radio
+        async with asyncio.TaskGroup() as tg:
+            tasks = {s: tg.create_task(self.fleet.params.get(s, r.tx_power_component, r.tx_power_param))
+                     for s in systems}
+        return {s: t.result() for s, t in tasks.items()}
+
+    def set_fgw_target(self, target: GeoPoint) -> None:
+        self.fleet.offboard.set_target(self.gw, target)
+
+    async def start_offboard(self) -> ModeResult:
+        return await self.fleet.offboard.start(self.gw)
+
+    async def hold_fgw(self) -> ModeResult:
+        return await self.fleet.offboard.hold(self.gw)
+
+    def fgw_offboard(self) -> bool:
+        from fleet.modes import is_offboard
+
+        v = self.fleet.registry.vehicle(self.gw)
+        ap = v.autopilot if v else None
+        return bool(v and ap and is_offboard(v.flavour, ap.base_mode, ap.custom_mode))
+
+    def fgw_position_enu(self) -> tuple[float, float, float] | None:
+        v = self.fleet.registry.vehicle(self.gw)
+        return v.position.value.enu.as_tuple() if v and v.position else None
+
+    def fgw_alive(self) -> bool:
+        v = self.fleet.registry.vehicle(self.gw)
+        return bool(v and v.alive)
+
+
+@dataclass
+class DispatchOutcome:
+    action: str  # unchanged | raise_then_move | move_then_lower | move | power
+    power_dbm: float | None
+    target_enu_m: tuple[float, float, float] | None
+    power_results: dict[int, ParamResult] = field(default_factory=dict)
+    lowered: dict[int, ParamResult] = field(default_factory=dict)
+    mode: ModeResult | None = None
+    arrived: bool | None = None
+    sent_s: float = 0.0  # plan -> every setpoint and PARAM_SET sent
+    elapsed_s: float = 0.0
+    detail: str = ""
+
+    @property
+    def all_confirmed(self) -> bool:
+        res = list(self.power_results.values()) + list(self.lowered.values())
+        mode_ok = self.mode is None or self.mode.ok
+        return mode_ok and all(r.ok for r in res)
+
+
+class Dispatcher:
+    """Holds what every UAV was last confirmed to have (power) and where the FGW was sent."""
+
+    def __init__(self, port: FleetPort, cfg: ServiceConfig, clock: Callable[[], float] = time.monotonic):
+        self.port, self.cfg, self.clock = port, cfg, clock
+        self.power_dbm: dict[int, float] = {}  # confirmed, per system
+        self.target_enu: tuple[float, float, float] | None = None
+        self.target_geo: GeoPoint | None = None
+
+    def uavs(self, plan: Plan) -> list[int]:
+        return [self.cfg.fleet.gateway] + [f.system_id for f in plan.faps]
+
+    def reason_to_dispatch(self, plan: Plan) -> str | None:
+        """None: within the hysteresis (or nothing to do)."""
+        if plan.tx_power_dbm is None or plan.fgw_target_enu_m is None:
+            return None
+        p = self.cfg.planner
+        uavs = self.uavs(plan)
+        if any(s not in self.power_dbm for s in uavs):
+            return "power unknown on some UAV"
+        if any(abs(self.power_dbm[s] - plan.tx_power_dbm) >= max(p.power_threshold_db, 1e-9) for s in uavs):
+            return "power change"
+        if self.target_enu is None or math.dist(self.target_enu, plan.fgw_target_enu_m) >= max(p.move_threshold_m, 1e-9):
+            return "FGW move"
+        if not self.port.fgw_offboard():
+            return "FGW not under offboard control"
+        return None
+
+    async def seed(self, systems: list[int]) -> None:
+        """After a (re)start: learn every UAV's TX power from the vehicles themselves."""
+        res = await self.port.read_power(systems)
+        for s, r in res.items():
+            if r.ok and r.value is not None:
+                self.power_dbm[s] = float(r.value)
+
+    async def wait_arrival(self, target: tuple[float, float, float], timeout_s: float) -> bool:
+        tol = self.cfg.dispatch.arrival_tolerance_m
+        deadline = self.clock() + timeout_s
+        while True:
+            pos = self.port.fgw_position_enu()
+            if pos is not None and math.dist(pos, target) <= tol:
+                return True
+            if self.clock() >= deadline:
+                return False
+            await asyncio.sleep(0.05)
+
+    async def _set_power(self, systems: list[int], power: float) -> dict[int, ParamResult]:
+        res = await self.port.set_power(systems, power)
+        for s, r in res.items():
+            if r.value is not None:
+                self.power_dbm[s] = float(r.value)  # what the vehicle holds, confirmed or not
+        return res
+
+    async def apply(self, plan: Plan, wait_arrival: bool = False) -> DispatchOutcome:
+        """Dispatch ``plan`` make-before-break (see the module docstring). Cancellable at any
+        point: a cancelled power-down never lowers the power."""
+        t0 = self.clock()
+        power, target, geo = plan.tx_power_dbm, plan.fgw_target_enu_m, plan.fgw_target_geo
+        if power is None or target is None or geo is None:
+            return DispatchOutcome("unchanged", None, None, detail="nothing to dispatch")
+        uavs = self.uavs(plan)
+        out = DispatchOutcome("move", power, target)
+        unknown = [s for s in uavs if s not in self.power_dbm]
+        if unknown:  # ask the vehicles; what stays unknown goes to p_max first (always safe)
+            await self.seed(unknown)
+            still = [s for s in unknown if s not in self.power_dbm]
+            if still:
+                out.power_results.update(await self._set_power(still, self.cfg.radio.p_max_dbm))
+        up = [s for s in uavs if self.power_dbm.get(s, -math.inf) < power - 1e-9]
+        down = [s for s in uavs if self.power_dbm.get(s, math.inf) > power + 1e-9 and s in self.power_dbm]
+        if up:
+            out.action = "raise_then_move" if not down else "raise_then_move_then_lower"
+            out.power_results.update(await self._set_power(up, power))  # every UAV below: raise first
+            if not all(r.ok for r in out.power_results.values()):
+                out.detail = "not every UAV confirmed the higher power; moving anyway (the rest already hold it)"
+        elif down:
+            out.action = "move_then_lower"
+        self.port.set_fgw_target(geo)
+        self.target_enu, self.target_geo = target, geo
+        out.sent_s = self.clock() - t0
+        if not self.port.fgw_offboard():
+            out.mode = await self.port.start_offboard()
+            if not out.mode.ok:
+                out.detail = f"offboard: {out.mode.status} ({out.mode.detail})"
+        if down:
+            out.arrived = await self.wait_arrival(target, self.cfg.dispatch.arrival_timeout_s)
+            if out.arrived:
+                out.lowered = await self._set_power(down, power)
+            else:
+                out.detail = "the FGW did not arrive: the power stays up"
+        elif wait_arrival:
+            out.arrived = await self.wait_arrival(target, self.cfg.dispatch.arrival_timeout_s)
+        out.elapsed_s = self.clock() - t0
+        return out
+

@@ -1,0 +1,145 @@
+"""The planner: a fleet snapshot in, a Scenario for the placement core, a Plan out. Pure (no I/O).
+
+Which FAPs are planned for:
+
+* the configured ``access_points`` (or, with ``"auto"``, every autopilot heard except the gateway
+  that reports a demand);
+* alive (heartbeat within the timeout) and with a position younger than ``position_stale_s``;
+  the FAP's own target (POSITION_TARGET_GLOBAL_INT: where its placement algorithm is sending it)
+  is used when it is as fresh, else its position;
+* with a demand: a fresh one, or, with ``stale_demand = "last"``, the last one heard for up to
+  ``stale_demand_max_s`` (then the FAP is left out); with ``"exclude"`` a stale demand leaves it
+  out at once. A zero demand keeps the FAP's link at the lowest MCS.
+
+Everything left out is listed with the reason.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+from fleet.frames import EnuPoint, GeoPoint, enu_to_geodetic
+from fleet.registry import VehicleSnapshot
+
+from ..placement import solve
+from ..scenario import Placement, PlacementStatus, Scenario
+from .config import ServiceConfig
+
+ZERO_DEMAND_BPS = 1.0  # a FAP with no traffic still keeps its link, at MCS 0
+
+
+@dataclass(frozen=True)
+class PlannedFap:
+    system_id: int
+    position_enu_m: tuple[float, float, float]
+    from_target: bool
+    demand_mbps: float
+    demand_age_s: float | None
+    stale_demand: bool
+
+
+@dataclass(frozen=True)
+class Plan:
+    """What to dispatch, and why."""
+
+    faps: list[PlannedFap]
+    excluded: dict[int, str]  # system id -> reason
+    placement: Placement | None  # None: nothing to plan for
+    fgw_target_enu_m: tuple[float, float, float] | None
+    fgw_target_geo: GeoPoint | None
+    tx_power_dbm: float | None  # what to dispatch (rounded up to the radio's step)
+    solve_time_s: float = 0.0
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def status(self) -> str:
+        return self.placement.status.value if self.placement else "no_faps"
+
+
+def fap_ids(cfg: ServiceConfig, snapshot: dict[int, VehicleSnapshot]) -> list[int]:
+    ap = cfg.fleet.access_points
+    if ap == "auto":
+        return sorted(s for s, v in snapshot.items() if s != cfg.fleet.gateway and v.demand_mbps is not None)
+    return list(ap)
+
+
+def select_faps(cfg: ServiceConfig, snapshot: dict[int, VehicleSnapshot]) -> tuple[list[PlannedFap], dict[int, str]]:
+    f, p = cfg.fleet, cfg.planner
+    faps, excluded = [], {}
+    for sid in fap_ids(cfg, snapshot):
+        v = snapshot.get(sid)
+        if v is None:
+            excluded[sid] = "never heard"
+            continue
+        if not v.alive:
+            excluded[sid] = "lost (no heartbeat)"
+            continue
+        if v.position_enu_m is None or v.position_age_s is None or v.position_age_s > f.position_stale_s:
+            excluded[sid] = "no fresh position"
+            continue
+        use_target = v.target_enu_m is not None and v.target_age_s is not None and v.target_age_s <= f.position_stale_s
+        pos = v.target_enu_m if use_target else v.position_enu_m
+        if v.demand_mbps is None:
+            excluded[sid] = "no demand report"
+            continue
+        stale = v.demand_stale
+        if stale and (p.stale_demand == "exclude" or (v.demand_age_s or math.inf) > p.stale_demand_max_s):
+            excluded[sid] = f"demand stale ({v.demand_age_s:.1f} s old)"
+            continue
+        faps.append(PlannedFap(sid, tuple(pos), use_target, float(v.demand_mbps), v.demand_age_s, stale))  # type: ignore[arg-type]
+    return faps, excluded
+
+
+def scenario_for(cfg: ServiceConfig, faps: list[PlannedFap]) -> Scenario:
+    r = cfg.radio
+    return Scenario.model_validate({
+        "venue": {"min": cfg.venue.min, "max": cfg.venue.max},
+        "radio": {"frequency_hz": r.frequency_hz, "noise_dbm": r.noise_dbm, "p_min_dbm": r.p_min_dbm,
+                  "p_max_dbm": r.p_max_dbm, "tx_power_step_db": r.tx_power_step_db, "mcs_table": r.mcs_table},
+        "min_separation_m": cfg.planner.min_separation_m,
+        "snr_margin_db": r.snr_margin_db,
+        "faps": [{"id": f"fap{x.system_id}", "position": list(x.position_enu_m),
+                  "demand_bps": max(x.demand_mbps * 1e6, ZERO_DEMAND_BPS)} for x in faps],
+    })
+
+
+def origin_of(cfg: ServiceConfig) -> GeoPoint:
+    o = cfg.venue.origin
+    return GeoPoint(o.lat, o.lon, o.alt)
+
+
+def plan(cfg: ServiceConfig, snapshot: dict[int, VehicleSnapshot]) -> Plan:
+    """The F-GWP plan for this snapshot (exact solver). Infeasible: ``p_max`` and the position
+    with the smallest shortfall, the under-served FAPs in ``placement.underserved``."""
+    faps, excluded = select_faps(cfg, snapshot)
+    if not faps:
+        return Plan([], excluded, None, None, None, None, notes=["no FAP to plan for"])
+    placement = solve(scenario_for(cfg, faps), method="exact")
+    notes = list(placement.warnings)
+    if placement.status is PlacementStatus.DEMAND_EXCEEDS_CAPACITY:
+        notes.append("demand exceeds capacity: " + ", ".join(placement.over_capacity))
+    if placement.status is PlacementStatus.INFEASIBLE:
+        notes.append("infeasible even at p_max; under-served: " + ", ".join(placement.underserved))
+    pos = tuple(float(x) for x in placement.position)
+    geo = enu_to_geodetic(EnuPoint(*pos), origin_of(cfg))
+    return Plan(faps, excluded, placement, pos, geo, float(placement.dispatch_tx_power_dbm),  # type: ignore[arg-type]
+                placement.diagnostics.solve_time_s, notes)
+
+
+def significant_change(cfg: ServiceConfig, last: Plan | None, snapshot: dict[int, VehicleSnapshot]) -> str | None:
+    """A reason to plan at once (before the period): the set of FAPs changed, a demand moved by
+    more than ``demand_change_ratio``, a FAP target moved by more than ``target_move_m``."""
+    if last is None:
+        return "first plan"
+    faps, excluded = select_faps(cfg, snapshot)
+    if {f.system_id for f in faps} != {f.system_id for f in last.faps}:
+        return "FAP set changed"
+    old = {f.system_id: f for f in last.faps}
+    for f in faps:
+        o = old[f.system_id]
+        if abs(f.demand_mbps - o.demand_mbps) > cfg.planner.demand_change_ratio * max(o.demand_mbps, 1e-9):
+            return f"demand of {f.system_id} changed"
+        if math.dist(f.position_enu_m, o.position_enu_m) > cfg.planner.target_move_m:
+            return f"FAP {f.system_id} moved"
+    return None
