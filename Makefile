@@ -12,7 +12,7 @@ $(VENV)/.installed: pyproject.toml
 	touch $@
 
 demo: $(VENV)/.installed
-	$(BIN)/fgwp-mav solve configs/porto-city-park.json
+	$(BIN)/fgwp-mav demo
 
 test: $(VENV)/.installed
 	$(BIN)/ruff check --select F,E9 fgwp_mav fleet sim tests
@@ -22,4 +22,4 @@ bench: $(VENV)/.installed
 	$(BIN)/fgwp-mav bench --out bench-out
 
 clean:
-	rm -rf $(VENV) bench-out .pytest_cache .hypothesis
+	rm -rf $(VENV) bench-out demo-out .pytest_cache .hypothesis

@@ -186,6 +186,69 @@ def cmd_bench_fleet(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _service_config(path: str | None):
+    import logging
+
+    from .service.config import ConfigError, load_config
+
+    try:
+        cfg = load_config(path)
+    except ConfigError as e:
+        raise _BadInput(str(e)) from None
+    except ValueError as e:  # e.g. an endpoint string
+        raise _BadInput(str(e).splitlines()[0]) from None
+    fmt = ('{"t":"%(asctime)s","level":"%(levelname)s","logger":"%(name)s","msg":"%(message)s"}'
+           if cfg.log.format == "json" else "%(asctime)s %(levelname)s %(name)s: %(message)s")
+    logging.basicConfig(level=cfg.log.level.upper(), format=fmt)
+    return cfg
+
+
+def cmd_daemon(args: argparse.Namespace) -> int:
+    import asyncio
+
+    from .service.daemon import run_daemon
+
+    cfg = _service_config(args.config)
+    try:
+        return asyncio.run(run_daemon(cfg, live=not args.no_live and sys.stdout.isatty()))
+    except OSError as e:
+        raise _BadInput(f"cannot open {cfg.mavlink.listen}: {e}") from None
+
+
+def cmd_dispatch(args: argparse.Namespace) -> int:
+    import asyncio
+    import json as _json
+
+    from rich.console import Console
+
+    from .service.oneshot import dispatch_once, summary_table
+
+    cfg = _service_config(args.config)
+    if args.timeout <= 0:
+        raise _BadInput("--timeout must be positive")
+    try:
+        res = asyncio.run(dispatch_once(cfg, args.timeout, args.wait_arrival))
+    except OSError as e:
+        raise _BadInput(f"cannot open {cfg.mavlink.listen}: {e}") from None
+    if args.json:
+        print(_json.dumps({"exit_code": res.exit_code, "reason": res.reason, **res.summary}, default=str))
+    else:
+        Console(width=max(Console().width, 120)).print(summary_table(res))
+    if res.exit_code:
+        print(f"fgwp-mav dispatch: {res.reason}", file=sys.stderr)
+    return res.exit_code
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    import asyncio
+
+    from .service.demo import print_summary, run_demo
+
+    summary = asyncio.run(run_demo(args.duration_s, args.speed, Path(args.out), live=sys.stdout.isatty()))
+    print_summary(summary)
+    return 0 if all(summary["served"].values()) else 2
+
+
 def cmd_bench_sim(args: argparse.Namespace) -> int:
     from sim.bench import markdown, run_sim_bench, write
 
@@ -263,6 +326,26 @@ def build_parser() -> argparse.ArgumentParser:
     bs.add_argument("--seconds", type=float, default=5.0, help="real seconds per case")
     bs.add_argument("--out", default="bench-out")
     bs.set_defaults(func=cmd_bench_sim)
+
+    dmn = sub.add_parser("daemon", help="the edge daemon: telemetry -> F-GWP -> setpoints and TX power")
+    dmn.add_argument("--config", help="TOML service configuration (default: the built-in demo fleet's)")
+    dmn.add_argument("--no-live", action="store_true", help="no live status view (logs only)")
+    dmn.set_defaults(func=cmd_daemon)
+
+    dsp = sub.add_parser("dispatch", help="one shot: wait for the FAPs, plan, dispatch, confirm, exit", description=(
+        "Exit codes: 0 all confirmed, 1 bad configuration, 2 plan infeasible / over capacity (p_max dispatched), "
+        "3 FAPs or FGW not heard in time, 4 not everything confirmed."))
+    dsp.add_argument("--config", help="TOML service configuration")
+    dsp.add_argument("--json", action="store_true")
+    dsp.add_argument("--timeout", type=float, default=10.0, help="seconds to wait for the FAPs (default 10)")
+    dsp.add_argument("--wait-arrival", action="store_true", help="also wait until the FGW is at its target")
+    dsp.set_defaults(func=cmd_dispatch)
+
+    dm = sub.add_parser("demo", help="the daemon against the built-in simulated fleet, live; summary and PNG")
+    dm.add_argument("--duration-s", type=float, default=40.0)
+    dm.add_argument("--speed", type=float, default=2.0, help="simulated seconds per real second")
+    dm.add_argument("--out", default="demo-out")
+    dm.set_defaults(func=cmd_demo)
 
     m = sub.add_parser("sim", help="run a simulated MAVLink fleet (FGW = system 1, FAPs = 2..N+1) until interrupted")
     m.add_argument("--config", help="TOML fleet description (faults, profiles; see configs/sim-fleet.toml)")

@@ -266,11 +266,17 @@ class SimVehicle(asyncio.DatagramProtocol):
             self._dests_until = self.fleet.now_s + 1.0
         if self.pipe_out.faults.active:
             for a in self._dests:
-                self.pipe_out.send(buf, lambda d, a=a: self.transport.sendto(d, a))
+                self.pipe_out.send(buf, lambda d, a=a: self._send_late(d, a))
         else:
             sendto = self.transport.sendto
             for a in self._dests:
                 sendto(buf, a)
+
+    def _send_late(self, data: bytes, addr: tuple[str, int]) -> None:
+        """A delayed datagram (link faults): the socket may have closed meanwhile."""
+        t = self.transport
+        if t is not None and not t.is_closing():
+            t.sendto(data, addr)
 
     # --- geodesy ---
     def geo(self, enu: np.ndarray) -> GeoPoint:
@@ -401,7 +407,9 @@ class SimVehicle(asyncio.DatagramProtocol):
         if c == CMD_DO_SET_MODE:
             result = self._set_mode_cmd(m.param1, m.param2, m.param3)
         elif c == CMD_ARM_DISARM:
-            result = self._arm(m.param1 >= 0.5, int(m.param2) == 21196)
+            # MAVSDK sends unused command params as NaN (its Action.arm() has param2 = NaN); PX4
+            # reads that as "not forced" (lroundf(NaN) != 21196) instead of failing on it
+            result = self._arm(m.param1 >= 0.5, math.isfinite(m.param2) and int(m.param2) == 21196)
         elif c == CMD_NAV_TAKEOFF:
             result = self._takeoff(m.param7 if not is_int else m.z)
         elif c == CMD_NAV_LAND:

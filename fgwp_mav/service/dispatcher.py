@@ -130,6 +130,14 @@ class Dispatcher:
         self.power_dbm: dict[int, float] = {}  # confirmed, per system
         self.target_enu: tuple[float, float, float] | None = None
         self.target_geo: GeoPoint | None = None
+        self.on_phase: Callable[[str, Plan], None] | None = None  # "raised", "moving", "lowered", "done"
+
+    def _phase(self, name: str, plan: Plan) -> None:
+        if self.on_phase is not None:
+            try:
+                self.on_phase(name, plan)
+            except Exception:
+                log.exception("phase listener failed")
 
     def uavs(self, plan: Plan) -> list[int]:
         return [self.cfg.fleet.gateway] + [f.system_id for f in plan.faps]
@@ -199,8 +207,11 @@ class Dispatcher:
                 out.detail = "not every UAV confirmed the higher power; moving anyway (the rest already hold it)"
         elif down:
             out.action = "move_then_lower"
+        if up:
+            self._phase("raised", plan)
         self.port.set_fgw_target(geo)
         self.target_enu, self.target_geo = target, geo
+        self._phase("moving", plan)
         out.sent_s = self.clock() - t0
         if not self.port.fgw_offboard():
             out.mode = await self.port.start_offboard()
@@ -209,11 +220,14 @@ class Dispatcher:
         if down:
             out.arrived = await self.wait_arrival(target, self.cfg.dispatch.arrival_timeout_s)
             if out.arrived:
+                self._phase("arrived", plan)
                 out.lowered = await self._set_power(down, power)
+                self._phase("lowered", plan)
             else:
                 out.detail = "the FGW did not arrive: the power stays up"
         elif wait_arrival:
             out.arrived = await self.wait_arrival(target, self.cfg.dispatch.arrival_timeout_s)
         out.elapsed_s = self.clock() - t0
+        self._phase("done", plan)
         return out
 

@@ -1,0 +1,177 @@
+"""``fgwp-mav demo`` (``make demo``): the daemon against the built-in simulated fleet, live.
+
+No hardware and no configuration: an FGW and five FAPs over the paper's 15 x 15 x 20 m venue at
+Porto City Park, in this process but over real UDP on loopback. On the way a demand rises, a FAP's
+own placement algorithm moves it, and a FAP's link turns lossy; the daemon re-plans each time,
+make-before-break. At the end: a summary and ``demo-out/demo.png`` (the venue from above and from
+the side: FAPs, their links coloured by margin, the FGW's path and final position).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import math
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from fleet.frames import GeoPoint
+from sim.demand import Constant, Piecewise
+from sim.faults import FaultEvent
+from sim.fleet import SimFleet
+from sim.vehicle import VehicleSpec
+
+from .config import ServiceConfig
+from .daemon import Daemon, status_table
+
+DEMO_FAPS = [  # system id, position (ENU m), demand profile (Mbit/s against simulated s), own moves
+    (2, (-5.0, -4.0, 8.0), Constant(40.0), []),
+    (3, (5.5, -3.0, 10.0), Piecewise([(0.0, 30.0), (20.0, 90.0)]), []),
+    (4, (1.0, 6.0, 9.0), Constant(50.0), [(35.0, (3.5, 5.0, 12.0))]),
+    (5, (-6.0, 5.0, 20.0), Constant(25.0), []),
+    (6, (6.0, 6.5, 18.0), Constant(35.0), []),
+]
+
+
+def demo_config(decision_log: str | None) -> ServiceConfig:
+    return ServiceConfig.model_validate({
+        "mavlink": {"listen": "udpin:127.0.0.1:0"},
+        "fleet": {"gateway": 1, "access_points": [s for s, *_ in DEMO_FAPS]},
+        "planner": {"period_s": 1.0},
+        "log": {"decision_log": decision_log},
+    })
+
+
+def demo_fleet(gcs: tuple[str, int], speed: float) -> SimFleet:
+    specs = [VehicleSpec(1, role="fgw", start_enu_m=(0.0, 0.0, 6.0))]
+    specs += [VehicleSpec(s, start_enu_m=p, demand=d, moves=list(m)) for s, p, d, m in DEMO_FAPS]
+    events = [FaultEvent(50.0, 5, "link", 15.0, {"loss": 0.2, "delay_s": 0.05, "jitter_s": 0.05})]
+    return SimFleet(specs, gcs=[gcs], origin=GeoPoint(41.1687, -8.6790, 100.0), speed=speed, events=events)
+
+
+async def run_demo(duration_s: float = 40.0, speed: float = 2.0, out_dir: Path = Path("demo-out"),
+                   live: bool = True) -> dict[str, Any]:
+    out_dir.mkdir(parents=True, exist_ok=True)
+    cfg = demo_config(str(out_dir / "decisions.jsonl"))
+    (out_dir / "decisions.jsonl").unlink(missing_ok=True)
+    daemon = Daemon(cfg)
+    box: dict[str, Any] = {}
+
+    def ready(d: Daemon) -> None:
+        assert d.fleet is not None
+        box["sim"] = demo_fleet(d.fleet.link.local_address, speed)
+
+    task = asyncio.create_task(daemon.run(ready=ready))
+    while "sim" not in box:
+        await asyncio.sleep(0.01)
+    sim: SimFleet = box["sim"]
+    await sim.start()
+    sim_task = asyncio.create_task(sim.run())
+    path: list[tuple[float, float, float]] = []
+    t0 = time.monotonic()
+    live_cm = contextlib.nullcontext()
+    if live:
+        from rich.live import Live
+        live_cm = Live(status_table(daemon), refresh_per_second=4)  # type: ignore[assignment]
+    try:
+        with live_cm as lv:
+            while time.monotonic() - t0 < duration_s and not task.done():
+                await asyncio.sleep(0.2)
+                if sim.fgw is not None:
+                    path.append(tuple(float(x) for x in sim.fgw.position_enu))  # type: ignore[arg-type]
+                if lv is not None:
+                    lv.update(status_table(daemon))
+    finally:
+        daemon.stop()
+        with contextlib.suppress(Exception):
+            await asyncio.wait_for(task, 15.0)
+        sim_task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await sim_task
+        sim.close()
+    links = sim.links()
+    summary = {
+        "simulated_s": round(sim.clock.now(), 1),
+        "plans": daemon.state.plans, "dispatches": daemon.state.dispatches,
+        "final_plan": {"status": daemon.state.last_plan.status if daemon.state.last_plan else None,
+                       "fgw_target_enu_m": daemon.state.last_plan.fgw_target_enu_m if daemon.state.last_plan else None,
+                       "tx_power_dbm": daemon.state.last_plan.tx_power_dbm if daemon.state.last_plan else None},
+        "fgw_final_enu_m": path[-1] if path else None,
+        "fgw_mode_after_stop": sim.fgw.mode if sim.fgw else None,
+        "tx_power_dbm": sim.tx_powers_dbm(),
+        "served": {ls.fap_id: ls.served for ls in links},
+        "margin_db": {ls.fap_id: round(ls.margin_db, 2) for ls in links},
+        "lowest_margin_during_run_db": {k: round(v, 2) for k, v in sim.monitor.min_margin_db.items()},
+        "ever_unserved_samples": dict(sim.monitor.unserved_samples),
+        "alarms": daemon.state.alarms,
+    }
+    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2, default=str) + "\n")
+    try:
+        plot_demo(sim, path, out_dir / "demo.png", daemon)
+        summary["picture"] = str(out_dir / "demo.png")
+    except ImportError:
+        summary["picture"] = None
+    return summary
+
+
+def plot_demo(sim: SimFleet, path: list[tuple[float, float, float]], png: Path, daemon: Daemon) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib import cm, colors
+
+    cfg = daemon.cfg
+    links = {ls.fap_id: ls for ls in sim.links()}
+    fig, axes = plt.subplots(1, 2, figsize=(12, 5.5))
+    norm = colors.Normalize(vmin=-3.0, vmax=15.0)
+    cmap = cm.RdYlGn
+    P = np.array(path) if path else np.zeros((0, 3))
+    fgw = sim.fgw.position_enu if sim.fgw else None
+    for ax, (i, j), name in zip(axes, [(0, 1), (0, 2)], ["from above (east, north)", "from the side (east, up)"]):
+        lo, hi = cfg.venue.min, cfg.venue.max
+        ax.add_patch(plt.Rectangle((lo[i], lo[j]), hi[i] - lo[i], hi[j] - lo[j], fill=False, ls="--", color="grey"))
+        for v in sim.faps:
+            p = v.position_enu
+            ls = links.get(v.sysid)
+            if fgw is not None and ls is not None:
+                ax.plot([p[i], fgw[i]], [p[j], fgw[j]], color=cmap(norm(ls.margin_db)), lw=2.5, zorder=1)
+            ax.scatter(p[i], p[j], s=80, marker="^", color="tab:blue", zorder=3)
+            ax.annotate(f"FAP {v.sysid}" + (f"\n{ls.margin_db:+.1f} dB" if ls else ""), (p[i], p[j]),
+                        textcoords="offset points", xytext=(6, 4), fontsize=8)
+        if len(P):
+            ax.plot(P[:, i], P[:, j], color="black", lw=1, ls=":", label="FGW path", zorder=2)
+        if fgw is not None:
+            ax.scatter(fgw[i], fgw[j], s=160, marker="*", color="gold", edgecolor="black", zorder=4,
+                       label=f"FGW final ({sim.fgw.tx_power_dbm:g} dBm)")
+        ax.set_title(name)
+        ax.set_aspect("equal")
+        ax.set_xlabel("m")
+        ax.grid(alpha=0.3)
+    axes[0].legend(loc="lower left", fontsize=8)
+    fig.colorbar(cm.ScalarMappable(norm=norm, cmap=cmap), ax=axes, label="link margin (dB)", shrink=0.8)
+    fig.suptitle("fgwp-mav demo: F-GWP placement on the simulated fleet")
+    fig.savefig(png, dpi=110)
+    plt.close(fig)
+
+
+def print_summary(s: dict[str, Any]) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    t = Table(title=f"fgwp-mav demo: {s['plans']} plans, {s['dispatches']} dispatches over {s['simulated_s']} simulated s")
+    for c in ("FAP", "served", "margin now (dB)", "lowest margin during the run (dB)"):
+        t.add_column(c, justify="right")
+    for k in sorted(s["served"]):
+        t.add_row(str(k), "yes" if s["served"][k] else "NO", f"{s['margin_db'][k]:+.2f}",
+                  f"{s['lowest_margin_during_run_db'].get(k, math.nan):+.2f}")
+    fp = s["final_plan"]
+    tgt = fp.get("fgw_target_enu_m")
+    t.caption = (f"final plan {fp.get('status')}: FGW at " + ("(%.2f, %.2f, %.2f) m" % tuple(tgt) if tgt else "-")
+                 + f", {fp.get('tx_power_dbm')} dBm on every UAV; FGW after stop: {s['fgw_mode_after_stop']}; "
+                 + f"picture: {s.get('picture')}")
+    Console().print(t)

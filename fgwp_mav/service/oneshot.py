@@ -1,0 +1,142 @@
+"""``fgwp-mav dispatch``: connect, wait for the FAPs, plan once, dispatch, confirm, report, exit.
+
+Exit codes: 0 every UAV confirmed (and the FGW arrived, with ``--wait-arrival``); 2 the plan is
+infeasible or a demand exceeds capacity (``p_max`` and the best position were still dispatched);
+3 FAPs or the FGW not heard within the timeout (named); 4 dispatched but not everything confirmed
+(the reason is printed). A power-down always waits for the FGW's arrival (make-before-break).
+
+The setpoint stream ends when the command exits, so the FGW is handed over first: when it has
+arrived it is switched to hold (it holds the target); when it has not, PX4 gets a
+MAV_CMD_DO_REPOSITION to the target (it finishes the move on its own) and ArduPilot's GUIDED target
+persists anyway.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+from fleet.fleet import Fleet
+from fleet.modes import Flavour
+
+from .config import ServiceConfig
+from .daemon import fleet_config, outcome_summary, plan_summary
+from .dispatcher import Dispatcher, MavlinkPort
+from .planner import Plan, fap_ids, plan
+
+EXIT_OK, EXIT_INFEASIBLE, EXIT_MISSING, EXIT_UNCONFIRMED = 0, 2, 3, 4
+MAV_CMD_DO_REPOSITION = 192
+MAV_FRAME_GLOBAL_INT = 5
+
+
+@dataclass
+class OneShotResult:
+    exit_code: int
+    reason: str
+    plan: Plan | None = None
+    summary: dict[str, Any] = field(default_factory=dict)
+    elapsed_s: float = 0.0
+
+
+async def _wait_heard(fleet: Fleet, cfg: ServiceConfig, timeout_s: float) -> tuple[list[int], list[str]]:
+    """FAPs heard with position and demand, and what is missing at the timeout."""
+    deadline = time.monotonic() + timeout_s
+    gw = cfg.fleet.gateway
+    auto = cfg.fleet.access_points == "auto"
+    while True:
+        snap = fleet.registry.snapshot()
+        ids = fap_ids(cfg, snap)
+        ready = [s for s in ids if s in snap and snap[s].alive and snap[s].position_enu_m is not None
+                 and snap[s].demand_mbps is not None]
+        missing = [f"FAP {s}" for s in ids if s not in ready]
+        g = snap.get(gw)
+        if g is None or not g.alive or g.position_enu_m is None:
+            missing.insert(0, f"FGW {gw}")
+        done = not missing and not auto and ids
+        if done or time.monotonic() >= deadline:
+            if auto and not ready:
+                missing.append("no FAP reported a demand")
+            return ready, missing
+        await asyncio.sleep(0.05)
+
+
+async def dispatch_once(cfg: ServiceConfig, timeout_s: float = 10.0, wait_arrival: bool = False) -> OneShotResult:
+    t0 = time.monotonic()
+    async with Fleet.open(fleet_config(cfg)) as fleet:
+        ready, missing = await _wait_heard(fleet, cfg, timeout_s)
+        if missing:
+            return OneShotResult(EXIT_MISSING, "not heard within %g s: %s" % (timeout_s, ", ".join(missing)),
+                                 elapsed_s=time.monotonic() - t0)
+        snap = fleet.registry.snapshot()
+        p = plan(cfg, snap)
+        summary = plan_summary(p, snap)
+        if p.tx_power_dbm is None:
+            return OneShotResult(EXIT_MISSING, "nothing to plan: " + "; ".join(p.notes), p, summary,
+                                 time.monotonic() - t0)
+        port = MavlinkPort(fleet, cfg)
+        d = Dispatcher(port, cfg)
+        out = await d.apply(p, wait_arrival=wait_arrival)
+        summary.update(outcome_summary(out, "one-shot"))
+        await _hand_over(fleet, cfg, p, out.arrived if out.arrived is not None else _arrived(fleet, cfg, p))
+        reason, code = "all confirmed", EXIT_OK
+        if not out.all_confirmed:
+            bad = {s: r.status.value for s, r in {**out.power_results, **out.lowered}.items() if not r.ok}
+            reason = f"not confirmed: {bad or ''} {out.detail}".strip()
+            if out.mode is not None and not out.mode.ok:
+                reason += f"; offboard {out.mode.status}"
+            code = EXIT_UNCONFIRMED
+        elif wait_arrival and not out.arrived:
+            reason, code = "the FGW did not arrive in time", EXIT_UNCONFIRMED
+        elif p.status != "optimal":
+            reason, code = f"plan {p.status}: " + "; ".join(p.notes), EXIT_INFEASIBLE
+        return OneShotResult(code, reason, p, summary, time.monotonic() - t0)
+
+
+def _arrived(fleet: Fleet, cfg: ServiceConfig, p: Plan) -> bool:
+    v = fleet.registry.vehicle(cfg.fleet.gateway)
+    if v is None or v.position is None or p.fgw_target_enu_m is None:
+        return False
+    return math.dist(v.position.value.enu.as_tuple(), p.fgw_target_enu_m) <= cfg.dispatch.arrival_tolerance_m
+
+
+async def _hand_over(fleet: Fleet, cfg: ServiceConfig, p: Plan, arrived: bool) -> None:
+    gw = cfg.fleet.gateway
+    v = fleet.registry.vehicle(gw)
+    if v is None or p.fgw_target_geo is None:
+        return
+    if arrived:
+        await fleet.offboard.hold(gw)
+    elif v.flavour is Flavour.PX4:
+        g = p.fgw_target_geo
+        await fleet.commands.command_int(gw, v.autopilot_component or 1, MAV_CMD_DO_REPOSITION,
+                                         [-1.0, 1.0, 0.0, float("nan")], x=int(round(g.lat_deg * 1e7)),
+                                         y=int(round(g.lon_deg * 1e7)), z=g.alt_amsl_m, frame=MAV_FRAME_GLOBAL_INT)
+    fleet.offboard.stop(gw)
+
+
+def summary_table(res: OneShotResult) -> Any:
+    from rich.table import Table
+
+    s = res.summary
+    t = Table(title=f"fgwp-mav dispatch: {res.reason} (exit {res.exit_code}, {res.elapsed_s:.1f} s)")
+    for col in ("system", "role", "position (m)", "demand Mbit/s", "margin dB", "TX power", "confirmed"):
+        t.add_column(col, justify="right")
+    conf = s.get("confirmed", {})
+    margins = s.get("margins_db", {})
+    snap = s.get("snapshot", {})
+    for sid, v in sorted(snap.items(), key=lambda kv: int(kv[0])):
+        pos = v.get("position")
+        role = "FGW" if res.plan and int(sid) not in [f.system_id for f in res.plan.faps] else "FAP"
+        c = conf.get(sid, {})
+        t.add_row(sid, role, "-" if pos is None else "(%.1f, %.1f, %.1f)" % tuple(pos),
+                  "-" if v.get("demand_mbps") is None else f"{v['demand_mbps']:.1f}",
+                  "-" if f"fap{sid}" not in margins else f"{margins[f'fap{sid}']:+.2f}",
+                  "-" if c.get("value") is None else f"{c['value']:g} dBm", c.get("status", "-"))
+    tgt = s.get("fgw_target_enu_m")
+    if tgt:
+        t.caption = (f"plan {s.get('status')}: FGW to ({tgt[0]:.2f}, {tgt[1]:.2f}, {tgt[2]:.2f}) m at "
+                     f"{s.get('tx_power_dbm')} dBm; action {s.get('action')}; arrived {s.get('arrived')}")
+    return t
