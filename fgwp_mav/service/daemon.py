@@ -203,7 +203,7 @@ class Daemon:
     async def _dispatch(self, p: Plan, entry: dict[str, Any], why: str) -> None:
         assert self.dispatcher is not None
         try:
-            out = await self.dispatcher.apply(p)
+            out = await self.dispatcher.apply(p, wait_arrival=True)  # the transition lasts until arrival
         except asyncio.CancelledError:
             entry["action"] = "cancelled by a newer plan"
             await self.decisions.write(entry)
