@@ -264,3 +264,37 @@ def test_decision_log_lines_are_complete_json(tmp_path):
         assert set(e["confirmed"]) == {"1", "2", "3", "4"} and all(c["status"] == "confirmed" for c in e["confirmed"].values())
         assert e["snapshot"]["2"]["demand_mbps"] is not None and e["solve_ms"] > 0 and math.isfinite(e["sent_ms"])
     run(main(), 60)
+
+
+def test_mavsdk_backend_for_the_fgw_converges():
+    from test_sim import _free_udp_port
+
+    async def main():
+        port = _free_udp_port()
+        specs = fap_specs(4, seed=6)
+        cfg = service_cfg(list(range(2, 6)), fleet={"fgw_backend": "mavsdk", "fgw_mavsdk_url": f"udpin://127.0.0.1:{port}"})
+        d = Daemon(cfg)
+        box: dict[str, Any] = {}
+
+        def ready(dd: Daemon) -> None:
+            sim = SimFleet(specs, gcs=[dd.fleet.link.local_address, ("127.0.0.1", port)], origin=ORIGIN, speed=3.0)
+            box["sim"] = sim
+            box["start"] = asyncio.ensure_future(sim.start())
+
+        task = asyncio.create_task(d.run(ready=ready))
+        assert await until(lambda: "start" in box, 5.0)
+        await box["start"]
+        sim: SimFleet = box["sim"]
+        sim_task = asyncio.create_task(sim.run())
+        try:
+            ok, why = await converged(d, sim, cfg, 25.0)
+            assert ok, why
+            assert sim.fgw.mode == "OFFBOARD"
+            assert sim.fgw.counters.get("param_set", 0) >= 1  # the FGW's power went through MAVSDK
+        finally:
+            d.stop()
+            await asyncio.wait_for(task, 20.0)
+            sim_task.cancel()
+            sim.close()
+        assert sim.fgw.mode == "AUTO.LOITER"
+    run(main(), 90)

@@ -85,6 +85,7 @@ class Daemon:
         self.cfg = cfg
         self.clock = clock
         self.state = DaemonState()
+        self._custom_port = port_factory
         self.port_factory = port_factory or (lambda fl: MavlinkPort(fl, cfg))
         self.fleet: Fleet | None = None
         self.dispatcher: Dispatcher | None = None
@@ -100,7 +101,17 @@ class Daemon:
     async def run(self, *, ready: Callable[["Daemon"], None] | None = None) -> None:
         async with Fleet.open(fleet_config(self.cfg)) as fleet:
             self.fleet = fleet
-            port = self.port_factory(fleet)
+            mavsdk_port = None
+            if self.cfg.fleet.fgw_backend == "mavsdk" and self._custom_port is None:
+                from .mavsdk_port import MavsdkPort
+
+                if ready:
+                    ready(self)  # the FGW must be out there before MAVSDK can find it
+                    ready = None
+                mavsdk_port = await MavsdkPort.connect(fleet, self.cfg)
+                port: FleetPort = mavsdk_port
+            else:
+                port = self.port_factory(fleet)
             self.dispatcher = Dispatcher(port, self.cfg, self.clock)
             fleet.registry.on_event(self._on_vehicle_event)
             if ready:
@@ -116,12 +127,14 @@ class Daemon:
             finally:
                 await self._shutdown(port)
                 self.decisions.close()
+                if mavsdk_port is not None:
+                    await mavsdk_port.close()
 
     async def _shutdown(self, port: FleetPort) -> None:
         """Hold the FGW before the stream stops (PX4 would fail-safe otherwise)."""
         assert self.fleet is not None
         gw = self.cfg.fleet.gateway
-        if gw in self.fleet.offboard.streams and port.fgw_alive():
+        if port.fgw_alive() and (gw in self.fleet.offboard.streams or port.fgw_offboard()):
             try:
                 res = await asyncio.wait_for(port.hold_fgw(), self.cfg.dispatch.mode_timeout_s + 2.0)
                 log.info("shutdown: FGW hold %s (%s)", res.status, res.detail)
