@@ -1,0 +1,233 @@
+"""The service as real processes: `fgwp-mav sim`, `fgwp-mav daemon` (killed and restarted
+mid-flight), `fgwp-mav dispatch`, a key-less injector process; and the demo."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fleet import Fleet, FleetConfig, LinkConfig, parse_endpoint
+from test_fleet_link import run, until
+from test_service import ORIGIN
+from test_sim import _free_udp_port
+
+ROOT = Path(__file__).resolve().parents[1]
+PY = sys.executable
+KEY = bytes(range(7, 39))
+
+
+def sim_toml(tmp: Path, gcs_port: int, base_port: int, *, speed: float = 2.0, key: str | None = None) -> Path:
+    p = tmp / "sim.toml"
+    p.write_text(textwrap.dedent(f"""
+        [sim]
+        gcs = "127.0.0.1:{gcs_port}"
+        speed = {speed}
+        base_port = {base_port}
+        {"signing_key_file = '" + key + "'" if key else ""}
+        [fgw]
+        position = [0.0, 0.0, 6.0]
+        [[fap]]
+        system_id = 2
+        position = [-6.0, -5.0, 8.0]
+        demand = {{ kind = "constant", mbps = 120.0 }}
+        [[fap]]
+        system_id = 3
+        position = [6.0, -4.0, 20.0]
+        demand = {{ kind = "constant", mbps = 90.0 }}
+        [[fap]]
+        system_id = 4
+        position = [2.0, 6.5, 12.0]
+        demand = {{ kind = "constant", mbps = 60.0 }}
+    """))
+    return p
+
+
+def service_toml(tmp: Path, port: int, *, key: str | None = None, log: Path | None = None, faps="[2, 3, 4]") -> Path:
+    p = tmp / "service.toml"
+    p.write_text(textwrap.dedent(f"""
+        [mavlink]
+        listen = "udpin:127.0.0.1:{port}"
+        {"signing_key_file = '" + key + "'" if key else ""}
+        [fleet]
+        gateway = 1
+        access_points = {faps}
+        [planner]
+        period_s = 0.5
+        [log]
+        decision_log = "{log or (tmp / 'decisions.jsonl')}"
+    """))
+    return p
+
+
+def start(*args: str, **kw) -> subprocess.Popen:
+    return subprocess.Popen([PY, "-m", "fgwp_mav.cli", *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, cwd=ROOT, **kw)
+
+
+def stop(p: subprocess.Popen, sig=signal.SIGTERM) -> tuple[str, str]:
+    if p.poll() is None:
+        p.send_signal(sig)
+    try:
+        return p.communicate(timeout=20)
+    except subprocess.TimeoutExpired:
+        p.kill()
+        return p.communicate()
+
+
+async def observer(base_port: int, n: int):
+    """Our own fleet link, talking first to each simulated vehicle's socket (udpout peers), so it
+    sees what the vehicles report without being the daemon."""
+    cfg = FleetConfig(link=LinkConfig(peers=tuple(parse_endpoint(f"udpout:127.0.0.1:{base_port + s}")
+                                                  for s in range(1, n + 1)), system_id=200), origin=ORIGIN)
+    return Fleet.open(cfg)
+
+
+def last_target(log: Path) -> tuple[list[float], float] | None:
+    if not log.exists():
+        return None
+    for line in reversed(log.read_text().splitlines()):
+        e = json.loads(line)
+        if e.get("all_confirmed") and e.get("arrived"):
+            return e["fgw_target_enu_m"], e["tx_power_dbm"]
+    return None
+
+
+def test_daemon_killed_mid_flight_restarts_and_recovers(tmp_path):
+    port, base = _free_udp_port(), 20000 + (os.getpid() % 2000) * 10
+    log = tmp_path / "decisions.jsonl"
+    sim = start("sim", "--config", str(sim_toml(tmp_path, port, base, speed=1.0)), "--status-period-s", "5")
+    svc = service_toml(tmp_path, port, log=log)
+    daemon = start("daemon", "--config", str(svc), "--no-live")
+
+    async def main():
+        async with await observer(base, 4) as obs:
+            assert not await obs.wait_for_vehicles([1, 2, 3, 4], 10.0, need_position=True)
+            # wait until the FGW is on its way (offboard, moving), then kill the daemon hard
+            assert await until(lambda: obs.registry.vehicle(1).mode == "OFFBOARD", 15.0)
+            await asyncio.sleep(0.5)
+            daemon.send_signal(signal.SIGKILL)
+            daemon.wait(10)
+            # PX4 without setpoints: AUTO.LOITER after COM_OF_LOSS_T, mid-flight
+            assert await until(lambda: obs.registry.vehicle(1).mode == "AUTO.LOITER", 5.0)
+            p_mid = np.array(obs.registry.snapshot()[1].position_enu_m)
+            restarted = start("daemon", "--config", str(svc), "--no-live")
+            try:
+                assert await until(lambda: last_target(log) is not None, 30.0), "never converged after restart"
+                target, power = last_target(log)
+                pos = np.array(obs.registry.snapshot()[1].position_enu_m)
+                assert np.linalg.norm(pos - target) < 0.5
+                assert np.linalg.norm(p_mid - target) > 0.3  # it really was stopped mid-flight
+                for s in (1, 2, 3, 4):  # every UAV holds the dispatched power (read by us)
+                    r = await obs.params.get(s, 191, "WIFI_TXPWR")
+                    assert r.ok and r.value == power, (s, r)
+            finally:
+                out, err = stop(restarted)
+            assert restarted.returncode == 0, err[-2000:]
+            assert await until(lambda: obs.registry.vehicle(1).mode == "AUTO.LOITER", 5.0)  # held on SIGTERM
+    try:
+        run(main(), 90)
+    finally:
+        stop(daemon)
+        stop(sim, signal.SIGINT)
+
+
+def test_signed_fleet_ignores_a_keyless_injector_and_counts_it(tmp_path):
+    keyf = tmp_path / "fleet.key"
+    keyf.write_text(KEY.hex())
+    port, base = _free_udp_port(), 22000 + (os.getpid() % 2000) * 10
+    sim = start("sim", "--config", str(sim_toml(tmp_path, port, base, speed=2.0, key=str(keyf))), "--status-period-s", "5")
+    svc = service_toml(tmp_path, port, key=str(keyf))
+    metrics_port = _free_udp_port()
+    svc.write_text(svc.read_text() + f'\n[metrics]\nlisten = "127.0.0.1:{metrics_port}"\n')
+    daemon = start("daemon", "--config", str(svc), "--no-live")
+    injector = textwrap.dedent(f"""
+        import os, socket, time
+        os.environ["MAVLINK20"] = "1"
+        from pymavlink.dialects.v20 import common as m
+        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        fake = m.MAVLink(None, 2, 191)
+        wrong = m.MAVLink(None, 2, 1)
+        wrong.signing.secret_key = bytes(32); wrong.signing.sign_outgoing = True
+        wrong.signing.timestamp = int((time.time() - 1420070400) * 100000)
+        for i in range(200):
+            s.sendto(fake.named_value_float_encode(0, b"DEM_MBPS", 900.0).pack(fake), ("127.0.0.1", {port}))
+            s.sendto(wrong.global_position_int_encode(0, 411000000, -86000000, 500000, 400000, 0, 0, 0, 0).pack(wrong),
+                     ("127.0.0.1", {port}))
+            time.sleep(0.005)
+    """)
+    try:
+        log = tmp_path / "decisions.jsonl"
+        deadline = time.time() + 30
+        while time.time() < deadline and last_target(log) is None:
+            time.sleep(0.2)
+        before = last_target(log)
+        assert before is not None, stop(daemon)[1][-3000:]
+        r = subprocess.run([PY, "-c", injector], timeout=30)  # a process without the key
+        assert r.returncode == 0
+        time.sleep(1.5)
+        import urllib.request
+
+        text = urllib.request.urlopen(f"http://127.0.0.1:{metrics_port}/metrics", timeout=5).read().decode()
+        assert 'fgwp_link_dropped_total{reason="unsigned"} 200' in text, text
+        assert 'fgwp_link_dropped_total{reason="bad_signature"} 200' in text, text
+        lines = [json.loads(x) for x in log.read_text().splitlines()]
+        assert all((e["snapshot"].get("2") or {}).get("demand_mbps") in (None, 120.0) for e in lines)
+        assert last_target(log) == before  # nothing moved
+    finally:
+        out, err = stop(daemon)
+        stop(sim, signal.SIGINT)
+    assert daemon.returncode == 0, err[-2000:]
+
+
+def test_dispatch_one_shot_confirms_prints_json_and_names_missing_faps(tmp_path):
+    port, base = _free_udp_port(), 24000 + (os.getpid() % 2000) * 10
+    sim = start("sim", "--config", str(sim_toml(tmp_path, port, base, speed=3.0)), "--status-period-s", "5")
+    try:
+        svc = service_toml(tmp_path, port)
+        r = subprocess.run([PY, "-m", "fgwp_mav.cli", "dispatch", "--config", str(svc), "--json", "--wait-arrival",
+                            "--timeout", "10"], capture_output=True, text=True, timeout=90, cwd=ROOT)
+        assert r.returncode == 0, r.stderr[-3000:]
+        out = json.loads(r.stdout)
+        assert out["all_confirmed"] and out["arrived"] and out["status"] == "optimal"
+        assert set(out["confirmed"]) == {"1", "2", "3", "4"}
+        assert all(c["value"] == out["tx_power_dbm"] for c in out["confirmed"].values())
+        svc2 = service_toml(tmp_path, port, faps="[2, 3, 4, 9]")
+        r = subprocess.run([PY, "-m", "fgwp_mav.cli", "dispatch", "--config", str(svc2), "--timeout", "1.5"],
+                           capture_output=True, text=True, timeout=60, cwd=ROOT)
+        assert r.returncode == 3 and "FAP 9" in r.stderr and "FAP 2" not in r.stderr
+        svc3 = service_toml(tmp_path, port, faps='"auto"')
+        r = subprocess.run([PY, "-m", "fgwp_mav.cli", "dispatch", "--config", str(svc3), "--json", "--timeout", "2"],
+                           capture_output=True, text=True, timeout=60, cwd=ROOT)
+        assert r.returncode == 0, r.stderr[-2000:]
+        assert json.loads(r.stdout)["faps"] == [2, 3, 4]
+    finally:
+        stop(sim, signal.SIGINT)
+
+
+def test_daemon_bad_config_one_line_naming_the_key(tmp_path):
+    f = tmp_path / "bad.toml"
+    f.write_text("[planner]\nperiod_s = -1\n")
+    r = subprocess.run([PY, "-m", "fgwp_mav.cli", "daemon", "--config", str(f)], capture_output=True, text=True,
+                       timeout=30, cwd=ROOT)
+    assert r.returncode == 1 and "planner.period_s" in r.stderr and "Traceback" not in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1
+
+
+def test_demo_smoke(tmp_path):
+    r = subprocess.run([PY, "-m", "fgwp_mav.cli", "demo", "--duration-s", "12", "--speed", "3", "--out", str(tmp_path)],
+                       capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
+    s = json.loads((tmp_path / "summary.json").read_text())
+    assert s["dispatches"] >= 1 and all(s["served"].values()) and s["fgw_mode_after_stop"] == "AUTO.LOITER"
+    assert (tmp_path / "demo.png").stat().st_size > 20_000
+    assert "fgwp-mav demo" in r.stdout
