@@ -249,6 +249,18 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return 0 if all(summary["served"].values()) else 2
 
 
+def cmd_bench_service(args: argparse.Namespace) -> int:
+    from .service.bench import markdown, run_service_bench, write
+
+    if args.repeats < 4 or args.seconds <= 0 or not 2 <= args.small <= 250 or not 2 <= args.big <= 250:
+        raise _BadInput("--repeats >= 4, --seconds > 0, --small and --big in 2..250")
+    res = run_service_bench(args.repeats, args.seconds, args.small, args.big)
+    written = write(res, Path(args.out))
+    print(markdown(res))
+    print("wrote " + ", ".join(str(p) for p in written), file=sys.stderr)
+    return EXIT_OK if not res.notes else 4
+
+
 def cmd_bench_sim(args: argparse.Namespace) -> int:
     from sim.bench import markdown, run_sim_bench, write
 
@@ -319,6 +331,14 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--rate-hz", type=float, default=10.0, help="setpoint rate per vehicle")
     f.add_argument("--out", default="bench-out", help="folder for bench-fleet.json and bench-fleet.md")
     f.set_defaults(func=cmd_bench_fleet)
+
+    bsv = sub.add_parser("bench-service", help="the daemon: plan-to-wire latency, confirmations, CPU at 100 vehicles")
+    bsv.add_argument("--repeats", type=int, default=200)
+    bsv.add_argument("--seconds", type=float, default=10.0, help="length of the CPU measurement")
+    bsv.add_argument("--small", type=int, default=20, help="vehicles for the latency figures")
+    bsv.add_argument("--big", type=int, default=100, help="vehicles for the CPU figure")
+    bsv.add_argument("--out", default="bench-out")
+    bsv.set_defaults(func=cmd_bench_service)
 
     bs = sub.add_parser("bench-sim", help="the simulated fleet's CPU cost at scale")
     bs.add_argument("--cases", default="100:1:full,1000:10:reduced",

@@ -14,7 +14,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-import pytest
 
 from fleet import Fleet, FleetConfig, LinkConfig, parse_endpoint
 from test_fleet_link import run, until
@@ -231,3 +230,12 @@ def test_demo_smoke(tmp_path):
     assert s["dispatches"] >= 1 and all(s["served"].values()) and s["fgw_mode_after_stop"] == "AUTO.LOITER"
     assert (tmp_path / "demo.png").stat().st_size > 20_000
     assert "fgwp-mav demo" in r.stdout
+
+
+def test_bench_service_smoke(tmp_path):
+    r = subprocess.run([PY, "-m", "fgwp_mav.cli", "bench-service", "--repeats", "8", "--seconds", "1", "--small", "4",
+                        "--big", "6", "--out", str(tmp_path)], capture_output=True, text=True, timeout=180, cwd=ROOT)
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
+    res = json.loads((tmp_path / "bench-service.json").read_text())
+    assert res["notes"] == [] and 0 < res["plan_to_wire_ms"] < 100 and 0 < res["all_confirmed_ms"] < 500
+    assert 0 < res["daemon_cpu_share"] < 1 and res["daemon_messages_per_s"] > 50

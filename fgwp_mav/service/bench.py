@@ -1,0 +1,188 @@
+"""``fgwp-mav bench-service``: the daemon's own costs, against the simulated fleet.
+
+* **plan-to-wire**: registry snapshot -> plan (exact solver) -> every PARAM_SET and the FGW's
+  setpoint framed and handed to the socket, for 20 vehicles (no waiting for any answer);
+* **all confirmed**: the TX power of every vehicle confirmed (PARAM_SET -> PARAM_VALUE echoes) on
+  loopback, 20 vehicles;
+* **daemon CPU**: the daemon with 100 vehicles sending telemetry at 10 Hz, the simulated fleet in
+  another process, after the placement has converged.
+
+Medians over repeats; the breakdown of plan-to-wire (snapshot, solve, send) is reported too.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import os
+import signal
+import statistics
+import subprocess
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+from fleet.fleet import Fleet
+from fleet.params import ParamType
+
+from .config import ServiceConfig
+from .daemon import Daemon, fleet_config
+from .planner import plan
+
+
+@dataclass
+class ServiceBench:
+    vehicles_small: int = 20
+    snapshot_ms: float = 0.0
+    plan_ms: float = 0.0
+    send_ms: float = 0.0
+    plan_to_wire_ms: float = 0.0
+    plan_to_wire_p95_ms: float = 0.0
+    all_confirmed_ms: float = 0.0
+    all_confirmed_p95_ms: float = 0.0
+    vehicles_big: int = 100
+    daemon_cpu_share: float = 0.0
+    daemon_messages_per_s: float = 0.0
+    notes: list[str] = field(default_factory=list)
+
+
+def _free_port() -> int:
+    import socket
+
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    p = s.getsockname()[1]
+    s.close()
+    return p
+
+
+def _sim(faps: int, port: int, extra: list[str]) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "fgwp_mav.cli", "sim", "--faps", str(faps), "--gcs",
+                             f"127.0.0.1:{port}", "--status-period-s", "30", *extra],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+
+def _cfg(port: int, faps: int, decision_log: str | None = None) -> ServiceConfig:
+    return ServiceConfig.model_validate({"mavlink": {"listen": f"udpin:127.0.0.1:{port}"},
+                                         "fleet": {"access_points": list(range(2, faps + 2))},
+                                         "log": {"decision_log": decision_log}})
+
+
+async def _small(res: ServiceBench, repeats: int) -> None:
+    n = res.vehicles_small
+    port = _free_port()
+    cfg = _cfg(port, n - 1)
+    sim = _sim(n - 1, port, [])
+    try:
+        async with Fleet.open(fleet_config(cfg)) as fleet:
+            missing = await fleet.wait_for_vehicles(range(1, n + 1), 15.0, need_position=True)
+            if missing:
+                res.notes.append(f"vehicles never heard: {sorted(missing)}")
+                return
+            await asyncio.sleep(1.5)  # demands reported
+            r = cfg.radio
+            snaps, plans, sends, totals = [], [], [], []
+            for i in range(repeats):
+                t0 = time.perf_counter()
+                snap = fleet.registry.snapshot()
+                t1 = time.perf_counter()
+                p = plan(cfg, snap)
+                t2 = time.perf_counter()
+                if p.tx_power_dbm is None or p.fgw_target_geo is None:
+                    res.notes.append("no plan: " + "; ".join(p.notes))
+                    return
+                codec = fleet.link.codec
+                for s in range(1, n + 1):
+                    fleet.link.send(codec.param_set_encode(s, r.tx_power_component, r.tx_power_param.encode(),
+                                                           p.tx_power_dbm, int(ParamType.REAL32)), s, r.tx_power_component)
+                fleet.offboard.set_target(cfg.fleet.gateway, p.fgw_target_geo)
+                t3 = time.perf_counter()
+                snaps.append(t1 - t0)
+                plans.append(t2 - t1)
+                sends.append(t3 - t2)
+                totals.append(t3 - t0)
+                await asyncio.sleep(0.01)
+            res.snapshot_ms = statistics.median(snaps) * 1e3
+            res.plan_ms = statistics.median(plans) * 1e3
+            res.send_ms = statistics.median(sends) * 1e3
+            res.plan_to_wire_ms = statistics.median(totals) * 1e3
+            res.plan_to_wire_p95_ms = sorted(totals)[int(0.95 * (len(totals) - 1))] * 1e3
+            conf = []
+            for i in range(repeats // 4):
+                t0 = time.perf_counter()
+                out = await fleet.params.set_many([(s, r.tx_power_component) for s in range(1, n + 1)],
+                                                  r.tx_power_param, float(i % 20))
+                conf.append(time.perf_counter() - t0)
+                if not all(x.ok for x in out.values()):
+                    res.notes.append(f"run {i}: not every vehicle confirmed")
+            res.all_confirmed_ms = statistics.median(conf) * 1e3
+            res.all_confirmed_p95_ms = sorted(conf)[int(0.95 * (len(conf) - 1))] * 1e3
+            fleet.offboard.stop(cfg.fleet.gateway)
+    finally:
+        sim.send_signal(signal.SIGINT)
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            sim.wait(10)
+
+
+async def _big(res: ServiceBench, seconds: float) -> None:
+    n = res.vehicles_big
+    port = _free_port()
+    cfg = _cfg(port, n - 1)
+    sim = _sim(n - 1, port, [])
+    d = Daemon(cfg)
+    task = asyncio.create_task(d.run())
+    try:
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and (d.state.last_outcome is None or not d.state.last_outcome.all_confirmed):
+            await asyncio.sleep(0.2)
+        if d.state.last_outcome is None:
+            res.notes.append("the daemon never dispatched")
+        assert d.fleet is not None
+        m0, c0, w0 = d.fleet.link.counters["messages"], time.process_time(), time.monotonic()
+        await asyncio.sleep(seconds)
+        res.daemon_cpu_share = (time.process_time() - c0) / (time.monotonic() - w0)
+        res.daemon_messages_per_s = (d.fleet.link.counters["messages"] - m0) / (time.monotonic() - w0)
+    finally:
+        d.stop()
+        with contextlib.suppress(Exception):
+            await asyncio.wait_for(task, 15)
+        sim.send_signal(signal.SIGINT)
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            sim.wait(10)
+
+
+def run_service_bench(repeats: int = 200, seconds: float = 10.0, small: int = 20, big: int = 100) -> ServiceBench:
+    res = ServiceBench(vehicles_small=small, vehicles_big=big)
+    asyncio.run(_small(res, repeats))
+    asyncio.run(_big(res, seconds))
+    return res
+
+
+def markdown(r: ServiceBench) -> str:
+    return "\n".join([
+        "| measure | median | p95 | target |",
+        "|---|---:|---:|---:|",
+        f"| snapshot -> plan -> every PARAM_SET and the setpoint sent, {r.vehicles_small} vehicles | "
+        f"{r.plan_to_wire_ms:.2f} ms | {r.plan_to_wire_p95_ms:.2f} ms | <= 5 ms |",
+        f"|   of which: snapshot / plan (exact) / framing and send | {r.snapshot_ms:.2f} / {r.plan_ms:.2f} / "
+        f"{r.send_ms:.2f} ms | | |",
+        f"| every TX power confirmed, {r.vehicles_small} vehicles on loopback | {r.all_confirmed_ms:.1f} ms | "
+        f"{r.all_confirmed_p95_ms:.1f} ms | <= 50 ms |",
+        f"| daemon CPU, {r.vehicles_big} vehicles at 10 Hz telemetry ({r.daemon_messages_per_s:,.0f} msg/s) | "
+        f"{r.daemon_cpu_share:.1%} of one core | | < 25 % |",
+    ] + ([""] + [f"note: {x}" for x in r.notes] if r.notes else [])) + "\n"
+
+
+def write(r: ServiceBench, out_dir: Path) -> list[Path]:
+    out_dir.mkdir(parents=True, exist_ok=True)
+    j, md = out_dir / "bench-service.json", out_dir / "bench-service.md"
+    j.write_text(json.dumps(asdict(r), indent=2) + "\n")
+    md.write_text(markdown(r))
+    return [j, md]
+
+
+if __name__ == "__main__":  # pragma: no cover
+    os.environ.setdefault("MAVLINK20", "1")
+    print(markdown(run_service_bench()))
