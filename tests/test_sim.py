@@ -110,8 +110,10 @@ def test_px4_offboard_needs_a_stream_then_flies_there_and_holds_when_setpoints_s
             res = await fleet.offboard.start(1)
             assert res.ok and v.mode == "OFFBOARD"
             assert await until(lambda: np.linalg.norm(v.position_enu - [6.0, -4.0, 14.0]) < 0.05, 8.0)
+            # what GLOBAL_POSITION_INT says (cm resolution), once the next report is in
+            assert await until(lambda: np.allclose(fleet.registry.snapshot()[1].position_enu_m, (6.0, -4.0, 14.0),
+                                                   atol=0.06), 2.0)
             snap = fleet.registry.snapshot()[1]
-            assert np.allclose(snap.position_enu_m, (6.0, -4.0, 14.0), atol=0.1)  # GLOBAL_POSITION_INT, cm
             assert np.allclose(snap.target_enu_m, (6.0, -4.0, 14.0), atol=0.05)  # its POSITION_TARGET
             fleet.offboard.stop(1)  # silence: COM_OF_LOSS_T (1 s) later, AUTO.LOITER
             assert await until(lambda: v.mode == "AUTO.LOITER", 2.0)
