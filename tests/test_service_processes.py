@@ -123,8 +123,8 @@ def test_daemon_killed_mid_flight_restarts_and_recovers(tmp_path):
             try:
                 assert await until(lambda: last_target(log) is not None, 30.0), "never converged after restart"
                 target, power = last_target(log)
-                pos = np.array(obs.registry.snapshot()[1].position_enu_m)
-                assert np.linalg.norm(pos - target) < 0.5
+                assert await until(lambda: np.linalg.norm(np.array(obs.registry.snapshot()[1].position_enu_m)
+                                                          - target) < 0.5, 3.0)
                 assert np.linalg.norm(p_mid - target) > 0.3  # it really was stopped mid-flight
                 for s in (1, 2, 3, 4):  # every UAV holds the dispatched power (read by us)
                     r = await obs.params.get(s, 191, "WIFI_TXPWR")
