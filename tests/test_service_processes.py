@@ -228,6 +228,7 @@ def test_demo_smoke(tmp_path):
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
     s = json.loads((tmp_path / "summary.json").read_text())
     assert s["dispatches"] >= 1 and all(s["served"].values()) and s["fgw_mode_after_stop"] == "AUTO.LOITER"
+    assert s["lowest_margin_while_moving_db"] and min(s["lowest_margin_while_moving_db"].values()) >= 0
     assert (tmp_path / "demo.png").stat().st_size > 20_000
     assert "fgwp-mav demo" in r.stdout
 

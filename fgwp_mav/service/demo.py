@@ -70,6 +70,21 @@ async def run_demo(duration_s: float = 40.0, speed: float = 2.0, out_dir: Path =
         await asyncio.sleep(0.01)
     sim: SimFleet = box["sim"]
     await sim.start()
+    # the lowest margin of each FAP while the FGW moves (make-before-break), apart from the
+    # moments between an event (a demand rise, a FAP's own move) and the re-plan that answers it
+    moving: dict[int, float] = {}
+    watch = {"on": False}
+
+    def on_phase(name: str, _p: Any) -> None:
+        if name == "moving":
+            watch["on"] = True
+            start = {ls.fap_id: ls.served for ls in sim.links()}
+            watch["served"] = start  # type: ignore[assignment]
+        elif name == "done":
+            watch["on"] = False
+
+    assert daemon.dispatcher is not None
+    daemon.dispatcher.on_phase = on_phase
     sim_task = asyncio.create_task(sim.run())
     path: list[tuple[float, float, float]] = []
     t0 = time.monotonic()
@@ -83,6 +98,10 @@ async def run_demo(duration_s: float = 40.0, speed: float = 2.0, out_dir: Path =
                 await asyncio.sleep(0.2)
                 if sim.fgw is not None:
                     path.append(tuple(float(x) for x in sim.fgw.position_enu))  # type: ignore[arg-type]
+                if watch["on"]:
+                    for ls in sim.links():
+                        if watch.get("served", {}).get(ls.fap_id):  # type: ignore[union-attr]
+                            moving[ls.fap_id] = min(moving.get(ls.fap_id, math.inf), ls.margin_db)
                 if lv is not None:
                     lv.update(status_table(daemon))
     finally:
@@ -106,6 +125,7 @@ async def run_demo(duration_s: float = 40.0, speed: float = 2.0, out_dir: Path =
         "served": {ls.fap_id: ls.served for ls in links},
         "margin_db": {ls.fap_id: round(ls.margin_db, 2) for ls in links},
         "lowest_margin_during_run_db": {k: round(v, 2) for k, v in sim.monitor.min_margin_db.items()},
+        "lowest_margin_while_moving_db": {k: round(v, 2) for k, v in moving.items()},
         "ever_unserved_samples": dict(sim.monitor.unserved_samples),
         "alarms": daemon.state.alarms,
     }
@@ -164,14 +184,16 @@ def print_summary(s: dict[str, Any]) -> None:
     from rich.table import Table
 
     t = Table(title=f"fgwp-mav demo: {s['plans']} plans, {s['dispatches']} dispatches over {s['simulated_s']} simulated s")
-    for c in ("FAP", "served", "margin now (dB)", "lowest margin during the run (dB)"):
+    for c in ("FAP", "served", "margin now (dB)", "lowest while the FGW moved (dB)", "lowest overall (dB)"):
         t.add_column(c, justify="right")
     for k in sorted(s["served"]):
         t.add_row(str(k), "yes" if s["served"][k] else "NO", f"{s['margin_db'][k]:+.2f}",
+                  f"{s['lowest_margin_while_moving_db'].get(k, math.nan):+.2f}",
                   f"{s['lowest_margin_during_run_db'].get(k, math.nan):+.2f}")
     fp = s["final_plan"]
     tgt = fp.get("fgw_target_enu_m")
     t.caption = (f"final plan {fp.get('status')}: FGW at " + ("(%.2f, %.2f, %.2f) m" % tuple(tgt) if tgt else "-")
                  + f", {fp.get('tx_power_dbm')} dBm on every UAV; FGW after stop: {s['fgw_mode_after_stop']}; "
-                 + f"picture: {s.get('picture')}")
+                 + f"picture: {s.get('picture')}. 'Lowest overall' includes the moments between an event "
+                 + "(a demand rise, a FAP's own move) and the re-plan that answers it.")
     Console().print(t)
