@@ -32,13 +32,13 @@ from __future__ import annotations
 
 import json
 import math
-import tomllib
 from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from fgwp_mav.tomlio import one_line, read_toml
 from fleet.frames import GeoPoint
 from fleet.modes import Flavour
 
@@ -194,18 +194,11 @@ def load_config(path: str | Path | None) -> tuple[SimConfig, Path]:
     if path is None:
         return SimConfig(), Path.cwd()
     p = Path(path)
-    try:
-        data = tomllib.loads(p.read_text())
-    except OSError as e:
-        raise SimConfigError(f"{p}: {e.strerror or e}") from None
-    except tomllib.TOMLDecodeError as e:
-        raise SimConfigError(f"{p}: {e}") from None
+    data = read_toml(p, SimConfigError)
     try:
         return SimConfig.model_validate(data), p.parent
     except ValidationError as e:
-        err = e.errors()[0]
-        loc = ".".join(str(x) for x in err["loc"])
-        raise SimConfigError(f"{p}: {loc}: {err['msg']}") from None
+        raise SimConfigError(one_line(e, str(p))) from None
 
 
 def build_fleet(cfg: SimConfig, base: Path, *, gcs: list[tuple[str, int]] | None = None) -> SimFleet:

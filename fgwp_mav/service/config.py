@@ -16,6 +16,8 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from fleet.link import parse_endpoint
 
+from ..tomlio import one_line, read_toml
+
 Vec3 = tuple[float, float, float]
 
 
@@ -176,12 +178,7 @@ def load_config(path: str | Path | None, environ: dict[str, str] | None = None) 
     if path is not None:
         p = Path(path)
         where = str(p)
-        try:
-            data = tomllib.loads(p.read_text())
-        except OSError as e:
-            raise ConfigError(f"{p}: {e.strerror or e}") from None
-        except tomllib.TOMLDecodeError as e:
-            raise ConfigError(f"{p}: {e}") from None
+        data = read_toml(p, ConfigError)
         base = p.parent
         ml = data.get("mavlink", {})
         if isinstance(ml, dict) and ml.get("signing_key_file"):
@@ -190,7 +187,4 @@ def load_config(path: str | Path | None, environ: dict[str, str] | None = None) 
     try:
         return ServiceConfig.model_validate(data)
     except ValidationError as e:
-        err = e.errors()[0]
-        loc = ".".join(str(x) for x in err["loc"]) or "(top)"
-        msg = err["msg"].removeprefix("Value error, ")
-        raise ConfigError(f"{where}: {loc}: {msg}") from None
+        raise ConfigError(one_line(e, where)) from None
