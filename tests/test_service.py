@@ -298,3 +298,41 @@ def test_mavsdk_backend_for_the_fgw_converges():
             sim.close()
         assert sim.fgw.mode == "AUTO.LOITER"
     run(main(), 90)
+
+
+def test_path_keeps_the_separation_or_detours_or_refuses():
+    from fgwp_mav.service.path import safe_path, segment_clearance_m
+
+    lo, hi = (-7.5, -7.5, 5.0), (7.5, 7.5, 25.0)
+    assert safe_path((-5, 0, 10), (5, 0, 10), [(0, 3, 10)], 1.0, lo, hi) == [(5.0, 0.0, 10.0)]  # clear
+    path = safe_path((-5, 0, 10), (5, 0, 10), [(0, 0.2, 10)], 1.0, lo, hi)  # a FAP on the way
+    assert path is not None and len(path) == 2 and path[-1] == (5.0, 0.0, 10.0)
+    w = path[0]
+    assert segment_clearance_m((-5, 0, 10), w, [(0, 0.2, 10)])[0] >= 1.0
+    assert segment_clearance_m(w, (5, 0, 10), [(0, 0.2, 10)])[0] >= 1.0
+    wall = [(0, y, z) for y in np.arange(-7.5, 7.6, 0.5) for z in np.arange(5, 25.1, 0.5)]  # no way through
+    assert safe_path((-5, 0, 10), (5, 0, 10), wall, 1.0, lo, hi) is None
+    # a FAP already too close to the start does not block leaving it
+    assert safe_path((0, 0, 10), (5, 0, 10), [(0.5, 0, 10)], 1.0, lo, hi) == [(5.0, 0.0, 10.0)]
+
+
+def test_daemon_detours_around_a_fap_on_the_way():
+    async def main():
+        specs = [VehicleSpec(1, role="fgw", start_enu_m=(-6.0, 0.0, 10.0)),
+                 VehicleSpec(2, start_enu_m=(0.0, 0.0, 10.0), demand=Constant(20.0)),  # right on the way
+                 VehicleSpec(3, start_enu_m=(7.0, 0.0, 10.0), demand=Constant(150.0)),
+                 VehicleSpec(4, start_enu_m=(7.0, 1.5, 11.0), demand=Constant(150.0))]
+        cfg = service_cfg([2, 3, 4])
+        closest: list[float] = []
+        async with daemon_and_sim(specs, cfg, speed=3.0) as (d, sim):
+            async def watch():
+                while True:
+                    closest.append(float(np.linalg.norm(sim.fgw.position_enu - sim.by_id[2].position_enu)))
+                    await asyncio.sleep(0.01)
+            w = asyncio.create_task(watch())
+            ok, why = await converged(d, sim, cfg, 25.0)
+            w.cancel()
+            assert ok, why
+            assert d.state.last_outcome is not None
+        assert min(closest) >= 0.95  # never closer than the separation (1 m), with the motion's slack
+    run(main(), 60)

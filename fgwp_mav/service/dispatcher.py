@@ -10,6 +10,11 @@ distance to each FAP never exceeds the larger of its two end distances (distance
 the power during the move is the larger of the two powers, so each FAP's SNR on the way is at
 least the smaller of its two end SNRs, both of which serve it.
 
+**Separation on the way** (:mod:`path`): the straight path is used when it keeps the minimum
+separation from every FAP; otherwise the FGW goes round through one waypoint, with every UAV at
+``p_max`` for the way round (the waypoint is outside the convexity argument); with no safe path
+it stays where it is and the dispatch says so.
+
 **Hysteresis**: no re-dispatch when the FGW would move less than ``move_threshold_m`` and the power
 would change by less than ``power_threshold_db``.
 
@@ -27,11 +32,12 @@ from dataclasses import dataclass, field
 from typing import Callable, Protocol
 
 from fleet.fleet import Fleet
-from fleet.frames import GeoPoint
+from fleet.frames import EnuPoint, GeoPoint, enu_to_geodetic
 from fleet.offboard import ModeResult
 from fleet.params import ParamResult, ParamType
 
 from .config import ServiceConfig
+from .path import safe_path
 from .planner import Plan
 
 log = logging.getLogger("fgwp_mav.dispatch")
@@ -209,6 +215,39 @@ class Dispatcher:
             out.action = "move_then_lower"
         if up:
             self._phase("raised", plan)
+        start = self.port.fgw_position_enu()
+        path = [target] if start is None else safe_path(
+            start, target, [f.position_enu_m for f in plan.faps], self.cfg.planner.min_separation_m,
+            self.cfg.venue.min, self.cfg.venue.max)
+        if path is None:
+            out.action += " blocked"
+            out.detail = "no path keeps the minimum separation from every FAP: the FGW stays"
+            log.error("%s", out.detail)
+            out.elapsed_s = self.clock() - t0
+            self._phase("done", plan)
+            return out
+        if len(path) > 1:
+            # a detour: the waypoint is outside the convexity argument, so every UAV goes to
+            # p_max for the way round, and comes down once the FGW is at the target
+            out.action = "detour_" + out.action
+            p_max = self.cfg.radio.p_max_dbm
+            low = [s for s in uavs if self.power_dbm.get(s, -math.inf) < p_max - 1e-9]
+            if low:
+                out.power_results.update(await self._set_power(low, p_max))
+            way = path[0]
+            way_geo = enu_to_geodetic(EnuPoint(*way), GeoPoint(self.cfg.venue.origin.lat, self.cfg.venue.origin.lon,
+                                                               self.cfg.venue.origin.alt))
+            self.port.set_fgw_target(way_geo)
+            self._phase("moving", plan)
+            if not self.port.fgw_offboard():
+                out.mode = await self.port.start_offboard()
+            if not await self.wait_arrival(way, self.cfg.dispatch.arrival_timeout_s):
+                out.detail = "the FGW did not reach the detour's waypoint: the power stays at p_max"
+                out.arrived = False
+                out.elapsed_s = self.clock() - t0
+                self._phase("done", plan)
+                return out
+            down = [s for s in uavs if self.power_dbm.get(s, math.inf) > power + 1e-9 and s in self.power_dbm]
         self.port.set_fgw_target(geo)
         self.target_enu, self.target_geo = target, geo
         self._phase("moving", plan)
