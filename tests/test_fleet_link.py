@@ -17,13 +17,10 @@ from fleet.link import LinkConfig, parse_endpoint
 from fleet.modes import Flavour
 from fleet.offboard import ModeStatus
 from fleet.params import ParamStatus, ParamType
+from aio import run, until
 from scripted_vehicle import ARDUPILOT, PX4, Param, ScriptedVehicle, px4_int_bits
 
 ORIGIN = GeoPoint(41.1687, -8.6790, 100.0)
-
-
-def run(coro, timeout_s: float = 30.0):
-    return asyncio.run(asyncio.wait_for(coro, timeout_s))
 
 
 def config(**kw) -> FleetConfig:
@@ -41,15 +38,6 @@ async def fleet_and_vehicles(n: int = 1, autopilot: int = PX4, cfg: FleetConfig 
         finally:
             for v in vs:
                 v.close()
-
-
-async def until(pred, timeout_s: float = 3.0, step_s: float = 0.01) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if pred():
-            return True
-        await asyncio.sleep(step_s)
-    return pred()
 
 
 # --- heartbeat, registry -----------------------------------------------------------------------

@@ -14,7 +14,8 @@ from fleet.fleet import Fleet, FleetConfig
 from fleet.link import LinkConfig, MavLink, parse_endpoint
 from fleet.signing import ONE_MINUTE_TICKS, Signer, SigningKey, SigningKeyError, TimestampStore
 from scripted_vehicle import ScriptedVehicle
-from test_fleet_link import ORIGIN, run, until
+from aio import run, until
+from test_fleet_link import ORIGIN
 
 KEY = bytes(range(1, 33))
 OTHER_KEY = bytes(range(101, 133))

@@ -33,6 +33,8 @@ from mavsdk.asyncio.plugins.telemetry_server import (
     TelemetryServerAsync,
     VelocityNed,
 )
+import aio
+from aio import free_udp_port, until
 from scripted_vehicle import PX4, Param, ScriptedVehicle, px4_int_bits
 
 from fleet.fleet import Fleet, FleetConfig
@@ -50,17 +52,8 @@ HERE = (41.16960, -8.67820, 112.5, 12.5)  # lat, lon, alt AMSL, alt above home (
 
 
 def run(coro, timeout_s: float = 20.0):
-    """Every test has an overall deadline."""
-    return asyncio.run(asyncio.wait_for(coro, timeout_s))
-
-
-async def until(pred, timeout_s: float = 3.0, step_s: float = 0.01) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if pred():
-            return True
-        await asyncio.sleep(step_s)
-    return pred()
+    """Every test here has a 20 s overall deadline."""
+    return aio.run(coro, timeout_s)
 
 
 async def position_where(mv: MavsdkVehicle, pred=lambda p: True, timeout_s: float = 3.0):
@@ -73,13 +66,6 @@ async def position_where(mv: MavsdkVehicle, pred=lambda p: True, timeout_s: floa
         if time.monotonic() >= deadline:
             return None
         await asyncio.sleep(0.01)
-
-
-def free_udp_port() -> int:
-    """A port nothing listens on right now (MAVSDK's udpin cannot report an ephemeral port)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def f32(x: float) -> float:

@@ -23,7 +23,7 @@ from sim.demand import Constant, Piecewise
 from sim.faults import FaultEvent, LinkFaults
 from sim.fleet import SimFleet
 from sim.vehicle import VehicleSpec
-from test_fleet_link import run, until
+from aio import free_udp_port, run, until
 
 ORIGIN = GeoPoint(41.1687, -8.6790, 100.0)
 LO, HI = (-7.5, -7.5, 5.0), (7.5, 7.5, 25.0)
@@ -267,10 +267,9 @@ def test_decision_log_lines_are_complete_json(tmp_path):
 
 
 def test_mavsdk_backend_for_the_fgw_converges():
-    from test_sim import _free_udp_port
-
+    
     async def main():
-        port = _free_udp_port()
+        port = free_udp_port()
         specs = fap_specs(4, seed=6)
         cfg = service_cfg(list(range(2, 6)), fleet={"fgw_backend": "mavsdk", "fgw_mavsdk_url": f"udpin://127.0.0.1:{port}"})
         d = Daemon(cfg)

@@ -16,9 +16,8 @@ from pathlib import Path
 import numpy as np
 
 from fleet import Fleet, FleetConfig, LinkConfig, parse_endpoint
-from test_fleet_link import run, until
+from aio import free_udp_port, run, until
 from test_service import ORIGIN
-from test_sim import _free_udp_port
 
 ROOT = Path(__file__).resolve().parents[1]
 PY = sys.executable
@@ -102,7 +101,7 @@ def last_target(log: Path) -> tuple[list[float], float] | None:
 
 
 def test_daemon_killed_mid_flight_restarts_and_recovers(tmp_path):
-    port, base = _free_udp_port(), 20000 + (os.getpid() % 2000) * 10
+    port, base = free_udp_port(), 20000 + (os.getpid() % 2000) * 10
     log = tmp_path / "decisions.jsonl"
     sim = start("sim", "--config", str(sim_toml(tmp_path, port, base, speed=1.0)), "--status-period-s", "5")
     svc = service_toml(tmp_path, port, log=log)
@@ -143,10 +142,10 @@ def test_daemon_killed_mid_flight_restarts_and_recovers(tmp_path):
 def test_signed_fleet_ignores_a_keyless_injector_and_counts_it(tmp_path):
     keyf = tmp_path / "fleet.key"
     keyf.write_text(KEY.hex())
-    port, base = _free_udp_port(), 22000 + (os.getpid() % 2000) * 10
+    port, base = free_udp_port(), 22000 + (os.getpid() % 2000) * 10
     sim = start("sim", "--config", str(sim_toml(tmp_path, port, base, speed=2.0, key=str(keyf))), "--status-period-s", "5")
     svc = service_toml(tmp_path, port, key=str(keyf))
-    metrics_port = _free_udp_port()
+    metrics_port = free_udp_port()
     svc.write_text(svc.read_text() + f'\n[metrics]\nlisten = "127.0.0.1:{metrics_port}"\n')
     daemon = start("daemon", "--config", str(svc), "--no-live")
     injector = textwrap.dedent(f"""
@@ -189,7 +188,7 @@ def test_signed_fleet_ignores_a_keyless_injector_and_counts_it(tmp_path):
 
 
 def test_dispatch_one_shot_confirms_prints_json_and_names_missing_faps(tmp_path):
-    port, base = _free_udp_port(), 24000 + (os.getpid() % 2000) * 10
+    port, base = free_udp_port(), 24000 + (os.getpid() % 2000) * 10
     sim = start("sim", "--config", str(sim_toml(tmp_path, port, base, speed=3.0)), "--status-period-s", "5")
     try:
         svc = service_toml(tmp_path, port)

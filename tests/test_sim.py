@@ -29,7 +29,7 @@ from sim.fleet import SimFleet
 from sim.motion import MotionLimits, step
 from sim.radio import link_states
 from sim.vehicle import VehicleSpec
-from test_fleet_link import run, until
+from aio import free_udp_port, run, until
 
 ORIGIN = GeoPoint(41.1687, -8.6790, 100.0)
 ROOT = Path(__file__).resolve().parents[1]
@@ -255,7 +255,7 @@ def test_pymavlink_mavutil_flies_an_ardupilot_vehicle():
     from pymavlink import mavutil
 
     async def main():
-        sock_port = _free_udp_port()
+        sock_port = free_udp_port()
         spec = VehicleSpec(1, flavour="ardupilot", role="fgw", start_enu_m=(0, 0, 0), airborne=False)
         sim = SimFleet([spec], gcs=[("127.0.0.1", sock_port)], origin=ORIGIN, speed=3.0)
         await sim.start()
@@ -270,20 +270,12 @@ def test_pymavlink_mavutil_flies_an_ardupilot_vehicle():
     run(main(), 60)
 
 
-def _free_udp_port() -> int:
-    import socket
-
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
-    return port
-
-
 def _mavutil_session(port: int, mavutil) -> None:
     m = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=255)
-    hb = m.wait_heartbeat(timeout=5)
+    # the vehicle's autopilot heartbeat (its onboard computer, component 191, sends one too)
+    hb = m.recv_match(type="HEARTBEAT", condition="HEARTBEAT.autopilot != 8", blocking=True, timeout=5)
     assert hb is not None and hb.autopilot == mavutil.mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA
+    m.target_system, m.target_component = hb.get_srcSystem(), hb.get_srcComponent()
     assert m.flightmode == "STABILIZE"
 
     def cmd(command, *p):

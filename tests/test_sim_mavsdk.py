@@ -27,7 +27,6 @@ import asyncio
 import contextlib
 import logging
 import math
-import socket
 import time
 from typing import Any, Awaitable, Callable
 
@@ -41,6 +40,8 @@ from mavsdk.asyncio.plugins.param import ParamAsync, ParamError, ProtocolVersion
 from mavsdk.asyncio.plugins.param import ParamResult as MavParamResult
 from mavsdk.asyncio.plugins.telemetry import FlightMode, LandedState, TelemetryAsync
 
+import aio
+from aio import free_udp_port, run
 from fleet.frames import EnuPoint, GeoPoint, enu_to_geodetic, geodetic_to_enu
 from fleet.mavsdk_backend import MavsdkVehicle, set_mavsdk_timeout
 from fleet.offboard import ModeStatus
@@ -59,25 +60,9 @@ SIM_UID = 0x5A1E000000000000  # the sim's AUTOPILOT_VERSION uid, plus the system
 _NOT_DESTROYED: list[Mavsdk] = []  # instances with a call still running at teardown (never destroyed)
 
 
-def run(coro: Awaitable[Any], timeout_s: float = 30.0) -> Any:
-    """Every test has an overall deadline."""
-    return asyncio.run(asyncio.wait_for(coro, timeout_s))
-
-
-async def until(pred: Callable[[], bool], timeout_s: float = 3.0, step_s: float = 0.005) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if pred():
-            return True
-        await asyncio.sleep(step_s)
-    return pred()
-
-
-def free_udp_port() -> int:
-    """A port nothing listens on right now (MAVSDK's udpin cannot report an ephemeral port)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+def until(pred: Callable[[], bool], timeout_s: float = 3.0, step_s: float = 0.005) -> Awaitable[bool]:
+    """:func:`aio.until`, polling twice as often (mode changes are short-lived here)."""
+    return aio.until(pred, timeout_s, step_s)
 
 
 def geo(e: float, n: float, u: float) -> GeoPoint:

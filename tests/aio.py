@@ -1,0 +1,31 @@
+"""Shared helpers of the asyncio tests: an overall deadline, polling a condition, a free port."""
+
+from __future__ import annotations
+
+import asyncio
+import socket
+import time
+from typing import Any, Awaitable, Callable
+
+
+def run(coro: Awaitable[Any], timeout_s: float = 30.0) -> Any:
+    """Run ``coro`` with an overall deadline (every asyncio test has one)."""
+    return asyncio.run(asyncio.wait_for(coro, timeout_s))
+
+
+async def until(pred: Callable[[], bool], timeout_s: float = 3.0, step_s: float = 0.01) -> bool:
+    """Poll ``pred`` until it holds or ``timeout_s`` passes; its last value."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if pred():
+            return True
+        await asyncio.sleep(step_s)
+    return pred()
+
+
+def free_udp_port() -> int:
+    """A loopback UDP port nothing listens on right now (MAVSDK's udpin cannot report an
+    ephemeral port, and the processes under test need one fixed in advance)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
