@@ -3,7 +3,7 @@ PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 
-.PHONY: demo test bench clean
+.PHONY: demo test bench evaluate clean
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -11,15 +11,23 @@ $(VENV)/.installed: pyproject.toml
 	$(BIN)/python -m pip install --quiet -e '.[test,bench]'
 	touch $@
 
+# ns-3 (520 MB) and Dask for `fgwp-mav evaluate` and its tests; the demo does not need them
+$(VENV)/.evaluate: $(VENV)/.installed
+	$(BIN)/python -m pip install --quiet -e '.[evaluate]'
+	touch $@
+
 demo: $(VENV)/.installed
 	$(BIN)/fgwp-mav demo
 
-test: $(VENV)/.installed
+test: $(VENV)/.evaluate
 	$(BIN)/ruff check --select F,E9 fgwp_mav fleet sim tests
 	$(BIN)/python -m pytest -q
 
 bench: $(VENV)/.installed
 	$(BIN)/fgwp-mav bench --out bench-out
 
+evaluate: $(VENV)/.evaluate
+	$(BIN)/fgwp-mav evaluate --out evaluate-out
+
 clean:
-	rm -rf $(VENV) bench-out demo-out .pytest_cache .hypothesis
+	rm -rf $(VENV) bench-out demo-out evaluate-out .pytest_cache .hypothesis

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import signal
 import sys
 from pathlib import Path
 from typing import Sequence
@@ -15,6 +16,7 @@ EXIT_BAD_INPUT = 1
 EXIT_INFEASIBLE = 2
 EXIT_OVER_CAPACITY = 3
 EXIT_SOLVER_FAILED = 4
+EXIT_RUNS_FAILED = 5
 
 
 def _validation_line(err: ValidationError) -> str:
@@ -292,6 +294,117 @@ def cmd_sim(args: argparse.Namespace) -> int:
         raise _BadInput(f"cannot open the vehicles' sockets: {e}") from None
 
 
+def _method_list_eval(text: str) -> list[str]:
+    from .evaluate.sweep import ALL_METHODS
+
+    items = [t.strip() for t in text.split(",") if t.strip()]
+    if items == ["all"]:
+        return list(ALL_METHODS)
+    bad = [t for t in items if t not in ALL_METHODS]
+    if bad or not items:
+        raise argparse.ArgumentTypeError(f"unknown method {bad[0] if bad else text!r}; choose from {', '.join(ALL_METHODS)} or all")
+    return list(dict.fromkeys(items))
+
+
+def _sigterm_as_interrupt(signum, frame) -> None:
+    # SIGTERM ends a sweep like Ctrl-C: the workers are stopped and finished runs stay in the store
+    raise KeyboardInterrupt
+
+
+def _load_given_placement(path: str):
+    from .evaluate.sweep import GivenPlacement
+
+    try:
+        data = json.loads(Path(path).read_text())
+    except OSError as e:
+        raise _BadInput(f"{path}: {e.strerror or e}") from None
+    except json.JSONDecodeError as e:
+        raise _BadInput(f"{path}: invalid JSON at line {e.lineno} column {e.colno}: {e.msg}") from None
+    try:
+        return GivenPlacement.model_validate(data)
+    except ValidationError as e:
+        raise _BadInput(f"{path}: {_validation_line(e)}") from None
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+    from .evaluate import report
+    from .evaluate.netsim import NetworkSetup
+    from .evaluate.sweep import EvaluationError, RunStore, Settings, bench_cases, plan_runs, run_evaluation, scenario_case
+
+    console = Console(stderr=True)
+    signal.signal(signal.SIGTERM, _sigterm_as_interrupt)
+    try:
+        setup = NetworkSetup(packet_size_bytes=args.packet_size, duration_s=args.duration_s, rng_seed=args.rng_seed)
+        settings = Settings(seed=args.seed, load=args.load, min_separation_m=args.min_separation_m, setup=setup)
+    except (ValueError, EvaluationError) as e:
+        raise _BadInput(str(e)) from None
+    if args.scenario:
+        cases = [scenario_case(Path(f).stem, _load_scenario(f)) for f in args.scenario]
+        names = [c.name for c in cases]
+        if len(set(names)) != len(names):
+            raise _BadInput("two --scenario files share a name; rename one")
+    else:
+        cases = bench_cases(args.sizes, args.networks, args.seed, args.min_separation_m)
+    given = {}
+    for item in args.placement or []:
+        name, sep, path = item.partition("=")
+        if not sep or not name or not path:
+            raise _BadInput(f"--placement {item!r}: write NAME=FILE")
+        if not args.scenario or len(args.scenario) != 1:
+            raise _BadInput("--placement needs exactly one --scenario (the network it places)")
+        given[name] = _load_given_placement(path)
+    runs = list(range(1, args.runs + 1))
+    out = Path(args.out)
+    try:
+        planned = plan_runs(cases, args.methods, runs, settings, given)
+        store = RunStore(out, settings, restart=args.restart)
+    except EvaluationError as e:
+        raise _BadInput(str(e)) from None
+    if args.report_only:
+        records = [store.records[p.key] for p in planned if store.done(p)]
+        console.print(f"{len(records)} of {len(planned)} runs are in {store.path}")
+        outcome = None
+    else:
+        label = "evaluate" if not args.dask else f"evaluate on {args.dask}"
+        with Progress(TextColumn("{task.description:<34}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                      TimeRemainingColumn(), console=console, disable=args.no_progress) as prog:
+            task = prog.add_task(label, total=len(planned))
+
+            def progress(done: int, total: int, what: str) -> None:
+                prog.update(task, completed=done, description=what[:34])
+
+            try:
+                outcome = run_evaluation(planned, store, workers=args.workers, dask_address=args.dask, progress=progress)
+            except EvaluationError as e:
+                raise _BadInput(str(e)) from None
+        records = outcome.records
+        console.print(f"{outcome.ran} runs simulated, {outcome.reused} kept from {store.path}, "
+                      f"{len(outcome.failed)} failed")
+        for key, why in outcome.failed[:10]:
+            console.print(f"[red]failed[/red] {key[0]} {key[1]} run {key[2]}: {why}")
+    if not records:
+        console.print("no finished runs to report")
+        return EXIT_RUNS_FAILED if outcome and outcome.failed else EXIT_OK
+    title = (f"fgwp-mav evaluate: load {settings.load:g}, {setup.duration_s:g} s, "
+             f"{len({r['run'] for r in records})} runs")
+    rows = report.summarize(records)
+    report.write_runs_csv(records, out / "runs.csv")
+    report.write_flows_csv(records, out / "flows.csv")
+    report.write_summary(rows, out / "summary.csv", out / "summary.md", title)
+    written = [out / "runs.csv", out / "flows.csv", out / "summary.csv", out / "summary.md"]
+    if not args.no_plot:
+        try:
+            written += report.write_plots(records, out, title)
+        except ImportError:
+            console.print("no plots: install the 'bench' extra for matplotlib")
+    Console(width=max(Console().width, 150)).print(report.summary_table(rows, title))
+    console.print("wrote " + ", ".join(str(p) for p in written))
+    return EXIT_RUNS_FAILED if outcome and outcome.failed else EXIT_OK
+
+
 def build_parser() -> argparse.ArgumentParser:
     from . import __version__
     from .bench import PAPER_SIZES, SCALE_SIZES
@@ -379,6 +492,40 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--duration-s", type=float, help="stop after this many real seconds")
     m.add_argument("--status-period-s", type=float, default=1.0)
     m.set_defaults(func=cmd_sim)
+
+    ev = sub.add_parser("evaluate", help="the paper's network evaluation in ns-3: throughput and delay per method",
+                        description=(
+        "Simulate every placement method's network in ns-3 (802.11ac, 160 MHz, Friis, IdealWifiManager, "
+        "UDP Poisson traffic from each FAP to the FGW at its demand) and compare throughput, delay and "
+        "power. Needs the evaluate extra. Finished runs are kept in OUT/runs.jsonl: run the same command "
+        "again to resume. Exit codes: 0 done, 1 bad input, 5 some runs failed (re-run to retry them)."))
+    ev.add_argument("--sizes", type=_int_list, default=[2, 4, 6, 8, 10, 15, 20],
+                    help="comma-separated N values of the bench networks (default: 2,4,6,8,10,15,20)")
+    ev.add_argument("--networks", type=int, default=10, help="random networks per N (default 10)")
+    ev.add_argument("--scenario", action="append", metavar="FILE",
+                    help="evaluate this Scenario JSON instead of the bench networks (repeatable)")
+    ev.add_argument("--placement", action="append", metavar="NAME=FILE",
+                    help="also evaluate a placement made elsewhere (Placement JSON, or position and tx_power_dbm) "
+                         "for the one --scenario (repeatable)")
+    ev.add_argument("--methods", type=_method_list_eval, default="all",
+                    help="comma-separated: exact, slsqp, gwp, centroid_pmax, centroid_exact_power (default all)")
+    ev.add_argument("--runs", type=int, default=20, help="ns-3 runs per network and method: RngRun 1..RUNS (default 20)")
+    ev.add_argument("--rng-seed", type=int, default=20, help="ns-3 RngSeed (default 20, as in the paper)")
+    ev.add_argument("--seed", type=int, default=2024, help="seed of the bench networks (default 2024)")
+    ev.add_argument("--load", type=float, default=0.5,
+                    help="an SNR-only FAP offers LOAD x the fair share of its MCS, R/N (default 0.5)")
+    ev.add_argument("--duration-s", type=float, default=5.0, help="traffic time per run in simulated s (default 5)")
+    ev.add_argument("--packet-size", type=int, default=1400, help="UDP payload bytes (default 1400)")
+    ev.add_argument("--min-separation-m", type=float, default=1.0)
+    ev.add_argument("--workers", type=int, default=None,
+                    help="local worker processes (default: one per core; each holds ns-3, about 700 MB)")
+    ev.add_argument("--dask", metavar="ADDRESS", help="run on this Dask scheduler (tcp://host:8786) instead")
+    ev.add_argument("--out", default="evaluate-out", help="folder for runs.jsonl, CSVs, summary and plots")
+    ev.add_argument("--restart", action="store_true", help="discard the runs kept in OUT and start over")
+    ev.add_argument("--report-only", action="store_true", help="rebuild the outputs from OUT without running")
+    ev.add_argument("--no-plot", action="store_true")
+    ev.add_argument("--no-progress", action="store_true")
+    ev.set_defaults(func=cmd_evaluate)
     return p
 
 
@@ -387,6 +534,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if getattr(args, "networks", 1) < 1:
         parser.error("--networks must be at least 1")
+    if getattr(args, "runs", 1) < 1:
+        parser.error("--runs must be at least 1")
+    if getattr(args, "workers", None) is not None and args.workers < 1:
+        parser.error("--workers must be at least 1")
     try:
         return int(args.func(args))
     except _BadInput as e:
