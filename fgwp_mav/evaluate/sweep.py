@@ -26,6 +26,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import uuid
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -347,10 +348,11 @@ def _dask_results(specs: list[tuple[PlannedRun, RunSpec]], address: str,
     except (OSError, TimeoutError) as e:
         raise EvaluationError(f"Dask scheduler {address}: cannot connect ({e})") from None
     try:
+        sweep_id = uuid.uuid4().hex[:8]  # keys readable on the dashboard, unique across sweeps
         futures = {}
         for planned, spec in specs:
-            fut = client.submit(simulate, spec, pure=False, key=f"fgwp-{planned.case}-{planned.method}-{planned.run}-{os.getpid()}")
-            futures[fut] = planned
+            key = f"fgwp-{planned.case}-{planned.method}-{planned.run}-{sweep_id}"
+            futures[client.submit(simulate, spec, pure=False, key=key)] = planned
         try:
             for fut in as_completed(list(futures)):
                 planned = futures[fut]
