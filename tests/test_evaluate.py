@@ -255,6 +255,10 @@ def test_ns3_run_delivers_in_range_loses_out_of_range_and_is_repeatable() -> Non
     assert [f.tx_packets for f in other.flows] != [f.tx_packets for f in r.flows]
     with pytest.raises(ValueError, match="far"):
         simulate(replace(spec, demand_bps=(1e6, 0.0, 1e6)))
+    with pytest.raises(ValueError, match="tx_power_dbm"):
+        simulate(replace(spec, tx_power_dbm=float("nan")))
+    with pytest.raises(ValueError, match="finite"):
+        simulate(replace(spec, fgw_position_m=(0.0, float("inf"), 1.0)))
 
 
 @ns3

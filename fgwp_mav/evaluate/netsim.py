@@ -222,6 +222,16 @@ def simulate(spec: RunSpec) -> RunResult:
     bad = [i for i, d in zip(spec.fap_ids, spec.demand_bps) if not (d > 0 and math.isfinite(d))]
     if bad:
         raise ValueError(f"demand_bps must be finite and > 0; not so for {', '.join(bad)}")
+    # ns-3 aborts the whole process on a bad attribute value, so everything is checked here first
+    coords = [c for p in (*spec.fap_positions_m, spec.fgw_position_m) for c in p]
+    if len(spec.fgw_position_m) != 3 or any(len(p) != 3 for p in spec.fap_positions_m):
+        raise ValueError("positions must be (x, y, z) in metres")
+    if not all(math.isfinite(c) for c in coords):
+        raise ValueError("positions must be finite")
+    if not math.isfinite(spec.tx_power_dbm):
+        raise ValueError(f"tx_power_dbm must be finite, not {spec.tx_power_dbm}")
+    if spec.rng_run < 1:
+        raise ValueError(f"rng_run must be 1 or more, not {spec.rng_run}")
     with _lock:
         ns = _import_ns3()
         import cppyy  # type: ignore[import-not-found]
