@@ -337,7 +337,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     console = Console(stderr=True)
     signal.signal(signal.SIGTERM, _sigterm_as_interrupt)
     try:
-        setup = NetworkSetup(packet_size_bytes=args.packet_size, duration_s=args.duration_s, rng_seed=args.rng_seed)
+        setup = NetworkSetup(packet_size_bytes=args.packet_size, duration_s=args.duration_s, rng_seed=args.rng_seed,
+                             implementation_loss_db=args.implementation_loss_db)
         settings = Settings(seed=args.seed, load=args.load, min_separation_m=args.min_separation_m, setup=setup)
     except (ValueError, EvaluationError) as e:
         raise _BadInput(str(e)) from None
@@ -403,6 +404,53 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     Console(width=max(Console().width, 150)).print(report.summary_table(rows, title))
     console.print("wrote " + ", ".join(str(p) for p in written))
     return EXIT_RUNS_FAILED if outcome and outcome.failed else EXIT_OK
+
+
+def cmd_evaluate_link(args: argparse.Namespace) -> int:
+    from rich.console import Console
+    from rich.table import Table
+
+    from .evaluate.netsim import NetworkSetup, link_curve
+    from .radio import MCS_TABLES
+
+    try:
+        setup = NetworkSetup(mcs_table=args.mcs_table, duration_s=args.duration_s,
+                             implementation_loss_db=args.implementation_loss_db)
+    except ValueError as e:
+        raise _BadInput(str(e)) from None
+    lo, hi = args.snr_range
+    table = MCS_TABLES[args.mcs_table]
+    snrs = [lo + i for i in range(int(hi - lo) + 1)]
+    curve = link_curve(snrs, setup)
+    t = Table(title=f"one saturated FAP in ns-3 ({args.mcs_table}, implementation loss {args.implementation_loss_db:g} dB) "
+                    f"beside the {table.name} MCS table")
+    for c in ("SNR dB", "table MCS", "table PHY Mbit/s", "ns-3 UDP Mbit/s"):
+        t.add_column(c, justify="right")
+    rows = []
+    for snr, thr in curve:
+        mcs = int(table.mcs_for_snr(snr))
+        phy = table.phy_rate_bps[list(table.mcs).index(mcs)] / 1e6 if mcs >= 0 else 0.0
+        rows.append((snr, mcs, phy, thr / 1e6))
+        t.add_row(f"{snr:g}", str(mcs) if mcs >= 0 else "-", f"{phy:g}", f"{thr / 1e6:.1f}")
+    Console().print(t)
+    if args.csv:
+        import csv
+
+        with open(args.csv, "w", newline="") as fh:
+            w = csv.writer(fh)
+            w.writerow(["snr_db", "table_mcs", "table_phy_mbps", "ns3_udp_mbps"])
+            w.writerows([(f"{a:g}", b, f"{c:g}", f"{d:.3f}") for a, b, c, d in rows])
+    return EXIT_OK
+
+
+def _snr_range(text: str) -> tuple[float, float]:
+    try:
+        lo, hi = (float(x) for x in text.split(":"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: write LOW:HIGH in dB, e.g. 2:42") from None
+    if not lo <= hi or hi - lo > 200:
+        raise argparse.ArgumentTypeError(f"{text!r}: LOW must not exceed HIGH (at most 200 dB apart)")
+    return lo, hi
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -516,6 +564,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="an SNR-only FAP offers LOAD x the fair share of its MCS, R/N (default 0.5)")
     ev.add_argument("--duration-s", type=float, default=5.0, help="traffic time per run in simulated s (default 5)")
     ev.add_argument("--packet-size", type=int, default=1400, help="UDP payload bytes (default 1400)")
+    ev.add_argument("--implementation-loss-db", type=float, default=0.0,
+                    help="dB the receivers lose beyond ns-3's ideal decoder (default 0, as in the paper; "
+                         "about 10 lines ns-3's MCS thresholds up with the placement's MCS table)")
     ev.add_argument("--min-separation-m", type=float, default=1.0)
     ev.add_argument("--workers", type=int, default=None,
                     help="local worker processes (default: one per core; each holds ns-3, about 700 MB)")
@@ -526,6 +577,14 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--no-plot", action="store_true")
     ev.add_argument("--no-progress", action="store_true")
     ev.set_defaults(func=cmd_evaluate)
+
+    el = sub.add_parser("evaluate-link", help="ns-3's throughput at each SNR beside the MCS table (one saturated FAP)")
+    el.add_argument("--snr-range", type=_snr_range, default=(2.0, 42.0), help="LOW:HIGH dB in 1 dB steps (default 2:42)")
+    el.add_argument("--mcs-table", choices=["vht160", "vht80", "vht40", "vht20"], default="vht160")
+    el.add_argument("--implementation-loss-db", type=float, default=0.0)
+    el.add_argument("--duration-s", type=float, default=0.15, help="saturated traffic time per SNR (default 0.15)")
+    el.add_argument("--csv", help="also write the curve to this CSV file")
+    el.set_defaults(func=cmd_evaluate_link)
     return p
 
 

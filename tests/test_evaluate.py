@@ -50,6 +50,9 @@ def test_noise_figure_makes_ns3_noise_the_scenario_noise() -> None:
     assert NetworkSetup(noise_dbm=-85.0).noise_figure_db() == pytest.approx(6.934, abs=1e-3)
     assert NetworkSetup(mcs_table="vht20", noise_dbm=-95.0).noise_figure_db() == pytest.approx(
         -95.0 - (10 * math.log10(1.380649e-23 * 290 * 20e6) + 30), abs=1e-9)
+    assert NetworkSetup(implementation_loss_db=10.0).noise_figure_db() == pytest.approx(16.934, abs=1e-3)
+    with pytest.raises(ValueError, match="implementation_loss_db"):
+        NetworkSetup(implementation_loss_db=-1.0)
     with pytest.raises(ValueError, match="mcs_table"):
         NetworkSetup(mcs_table="he160")
     with pytest.raises(ValueError, match="packet_size_bytes"):
@@ -275,6 +278,23 @@ def test_ns3_rate_follows_the_snr() -> None:
         got.append(r.throughput_bps)
     assert got[0] < got[1] < got[2]
     assert got[2] < 780e6  # never above the top 1-SS, 160 MHz, 800 ns PHY rate
+    # 10 dB of implementation loss: 8 dB by the link budget is -2 dB at the decoder, nothing decodes
+    lossy = NetworkSetup(duration_s=0.2, implementation_loss_db=10.0)
+    from fgwp_mav.evaluate.netsim import link_curve
+
+    (_, at8), (_, at20) = link_curve([8.0, 20.0], lossy)
+    assert at8 == 0.0 and 0 < at20 < got[1]
+
+
+@ns3
+def test_evaluate_link_prints_the_curve_and_writes_csv(tmp_path: Path) -> None:
+    r = _cli("evaluate-link", "--snr-range", "3:5", "--csv", str(tmp_path / "c.csv"), "--duration-s", "0.05")
+    assert r.returncode == 0, r.stderr
+    rows = (tmp_path / "c.csv").read_text().splitlines()
+    assert rows[0] == "snr_db,table_mcs,table_phy_mbps,ns3_udp_mbps" and len(rows) == 4
+    assert float(rows[1].split(",")[3]) == 0.0 and float(rows[3].split(",")[3]) > 50  # 3 dB: nothing; 5 dB: MCS 1
+    r = _cli("evaluate-link", "--snr-range", "9:3")
+    assert r.returncode == 2 and "LOW must not exceed HIGH" in r.stderr
 
 
 @ns3

@@ -59,6 +59,10 @@ class NetworkSetup:
     duration_s: float = 5.0
     drain_s: float = 0.5
     rng_seed: int = 20
+    # dB the receivers lose beyond ns-3's ideal AWGN decoder, added to the noise figure. ns-3's
+    # IdealWifiManager decodes each MCS 7-13 dB below the minimum SNRs of the MCS table the
+    # placement uses (measured: docs/evaluate/README.md); about 10 dB lines the two up.
+    implementation_loss_db: float = 0.0
 
     def __post_init__(self) -> None:
         if self.mcs_table not in CHANNELS:
@@ -67,15 +71,17 @@ class NetworkSetup:
             raise ValueError(f"packet_size_bytes {self.packet_size_bytes}: must be 12..65507 (UDP payload)")
         if not self.duration_s > 0 or self.start_s < 0 or self.drain_s < 0:
             raise ValueError("duration_s must be > 0 and start_s, drain_s >= 0")
+        if not 0 <= self.implementation_loss_db <= 40:
+            raise ValueError(f"implementation_loss_db {self.implementation_loss_db}: must be 0..40 dB")
 
     @property
     def width_mhz(self) -> int:
         return CHANNELS[self.mcs_table][1]
 
     def noise_figure_db(self) -> float:
-        """The receiver noise figure that makes ns-3's noise floor ``noise_dbm``."""
+        """The receiver noise figure that makes ns-3's noise floor ``noise_dbm`` (+ implementation loss)."""
         ktb_dbm = 10.0 * math.log10(BOLTZMANN_J_PER_K * NS3_NOISE_TEMPERATURE_K * self.width_mhz * 1e6 * 1e3)
-        return self.noise_dbm - ktb_dbm
+        return self.noise_dbm - ktb_dbm + self.implementation_loss_db
 
 
 @dataclass(frozen=True)
@@ -355,3 +361,21 @@ def _run(ns, flows_cpp, spec: RunSpec, t0: float) -> RunResult:
         mean_delay_s=sum(delay_sum) / total_rx if total_rx else float("nan"),
         events_wall_s=time.perf_counter() - t0,
     )
+
+
+def link_curve(snr_values_db, setup: NetworkSetup, tx_power_dbm: float = 10.0,
+               offered_bps: float = 950e6) -> list[tuple[float, float]]:
+    """(SNR by the link budget, ns-3 UDP throughput) of one saturated FAP at each SNR.
+
+    Shows which rate ns-3's IdealWifiManager and error model reach at a given SNR, to set side by
+    side with the MCS table the placement plans with (``fgwp-mav evaluate-link``).
+    """
+    from ..radio import k_db, max_distance_m
+
+    k = k_db(setup.frequency_hz, setup.noise_dbm)
+    out = []
+    for snr in snr_values_db:
+        d = float(max_distance_m(tx_power_dbm, float(snr), k))
+        spec = RunSpec(("fap",), ((d, 0.0, 10.0),), (offered_bps,), (0.0, 0.0, 10.0), tx_power_dbm, 1, setup)
+        out.append((float(snr), simulate(spec).throughput_bps))
+    return out
