@@ -61,7 +61,7 @@ class NetworkSetup:
     rng_seed: int = 20
     # dB the receivers lose beyond ns-3's ideal AWGN decoder, added to the noise figure. ns-3's
     # IdealWifiManager decodes each MCS 7-13 dB below the minimum SNRs of the MCS table the
-    # placement uses (measured: docs/evaluate/README.md); about 10 dB lines the two up.
+    # placement uses (measured: README, "Network evaluation"); about 10 dB lines the two up.
     implementation_loss_db: float = 0.0
 
     def __post_init__(self) -> None:

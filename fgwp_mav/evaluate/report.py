@@ -199,6 +199,8 @@ def write_plots(records: Sequence[dict], folder: Path, title: str) -> list[Path]
     fig.savefig(written[-1], dpi=110)
     plt.close(fig)
 
+    from matplotlib.ticker import FuncFormatter, LogLocator, NullFormatter
+
     plt, fig, axes = _grid(len(sizes))
     for ax, n in zip(axes, sizes):
         for m in methods:
@@ -206,8 +208,12 @@ def write_plots(records: Sequence[dict], folder: Path, title: str) -> list[Path]
             x = np.sort(x[~np.isnan(x)])
             if x.size:
                 color, ls = _STYLE.get(m, (None, "-"))
-                ax.step(x, np.arange(1, x.size + 1) / x.size, where="post", label=m, color=color, ls=ls)
+                ax.step(np.r_[x[0], x], np.r_[0.0, np.arange(1, x.size + 1) / x.size], where="post", label=m,
+                        color=color, ls=ls)
         ax.set_xscale("log")
+        ax.xaxis.set_major_locator(LogLocator(subs=(1.0, 2.0, 5.0)))
+        ax.xaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
+        ax.xaxis.set_minor_formatter(NullFormatter())
         ax.set_title(f"N = {n}")
         ax.set_xlabel("mean delay at the FGW (ms)")
         ax.set_ylabel("CDF")
