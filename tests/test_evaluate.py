@@ -137,6 +137,13 @@ def test_store_keeps_finished_runs_drops_a_torn_line_and_refuses_other_settings(
         RunStore(tmp_path, Settings(setup=NetworkSetup(duration_s=2.0)))
     with pytest.raises(EvaluationError, match="load"):
         RunStore(tmp_path, Settings(load=0.8))
+    # a manifest written before a setup field existed still matches while that field is at its default
+    manifest = json.loads((tmp_path / "evaluation.json").read_text())
+    del manifest["settings"]["setup"]["implementation_loss_db"]
+    (tmp_path / "evaluation.json").write_text(json.dumps(manifest))
+    assert len(RunStore(tmp_path, Settings()).records) == 4
+    with pytest.raises(EvaluationError, match="implementation_loss_db: stored 0.0, now 10.0"):
+        RunStore(tmp_path, Settings(setup=NetworkSetup(implementation_loss_db=10.0)))
     RunStore(tmp_path, Settings(load=0.8), restart=True)
     assert not (tmp_path / "runs.jsonl").exists()
 

@@ -94,9 +94,25 @@ class PlannedRun:
 
     @property
     def digest(self) -> str:
-        """Fingerprint of the network as simulated: a stored run is reused only if it matches."""
-        text = json.dumps(asdict(self.spec), sort_keys=True, allow_nan=True)
+        """Fingerprint of the network as simulated: a stored run is reused only if it matches.
+
+        Setup fields at their default are left out, so a field added later with a neutral
+        default keeps the runs stored before it.
+        """
+        spec = asdict(self.spec)
+        spec["setup"] = _non_default_setup(spec["setup"])
+        text = json.dumps(spec, sort_keys=True, allow_nan=True)
         return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def _non_default_setup(setup: dict) -> dict:
+    default = asdict(NetworkSetup())
+    return {k: v for k, v in setup.items() if k not in default or v != default[k]}
+
+
+def _comparable(settings: dict) -> dict:
+    """Settings with any setup field the manifest predates filled in with its default."""
+    return {**settings, "setup": {**asdict(NetworkSetup()), **settings.get("setup", {})}}
 
 
 def bench_cases(sizes: Sequence[int], networks: int, seed: int, min_separation_m: float = 1.0) -> list[NetworkCase]:
@@ -251,7 +267,7 @@ class RunStore:
                 have = json.loads(self.manifest.read_text())
             except (OSError, json.JSONDecodeError) as e:
                 raise EvaluationError(f"{self.manifest}: unreadable ({e}); use --restart or another --out") from None
-            diff = _diff(have.get("settings", {}), wanted["settings"])
+            diff = _diff(_comparable(have.get("settings", {})), _comparable(wanted["settings"]))
             if diff:
                 raise EvaluationError(
                     f"{folder} holds runs made with other settings ({'; '.join(diff)}); "
