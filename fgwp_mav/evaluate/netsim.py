@@ -179,8 +179,8 @@ def _import_ns3():
             os.dup2(err.fileno(), 2)
             os.chdir(empty)
             try:
-                from ns import ns  # type: ignore[import-not-found]
-                import cppyy  # type: ignore[import-not-found]
+                from ns import ns  # type: ignore[import-not-found,import-untyped]
+                import cppyy  # type: ignore[import-not-found,import-untyped]
             except ImportError as e:
                 raise ImportError(
                     f"ns-3 is not installed ({e}); install the evaluate extra: pip install 'fgwp-mav[evaluate]'"
@@ -240,7 +240,7 @@ def simulate(spec: RunSpec) -> RunResult:
         raise ValueError(f"rng_run must be 1 or more, not {spec.rng_run}")
     with _lock:
         ns = _import_ns3()
-        import cppyy  # type: ignore[import-not-found]
+        import cppyy  # type: ignore[import-not-found,import-untyped]
 
         t0 = time.perf_counter()
         try:
@@ -321,9 +321,10 @@ def _run(ns, flows_cpp, spec: RunSpec, t0: float) -> RunResult:
     last_rx = [-math.inf] * n
     for entry in monitor.GetFlowStats():
         five = classifier.FindFlow(entry.first)
-        i = address_of.get(str(five.sourceAddress))
-        if i is None or five.destinationPort != _PORT:
+        source = address_of.get(str(five.sourceAddress))
+        if source is None or five.destinationPort != _PORT:
             continue
+        i = source
         st = entry.second
         tx[i] += int(st.txPackets)
         rx[i] += int(st.rxPackets)

@@ -10,7 +10,7 @@ import csv
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence
+from typing import Iterable, Sequence
 
 import numpy as np
 
@@ -35,11 +35,12 @@ def _ms(x: float | None) -> float:
     return float("nan") if x is None or (isinstance(x, float) and math.isnan(x)) else 1e3 * x
 
 
-def _order(methods: Sequence[str]) -> list[str]:
+def _order(methods: Iterable[str]) -> list[str]:
     from .sweep import ALL_METHODS
 
-    known = [m for m in ALL_METHODS if m in methods]
-    return known + sorted(set(methods) - set(known))
+    have = set(methods)
+    known = [m for m in ALL_METHODS if m in have]
+    return known + sorted(have - set(known))
 
 
 def write_runs_csv(records: Sequence[dict], path: Path) -> None:

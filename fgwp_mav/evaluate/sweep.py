@@ -137,6 +137,7 @@ def traffic_demand_bps(scenario: Scenario, load: float) -> list[float]:
         if f.demand_bps is not None:
             out.append(float(f.demand_bps))
             continue
+        assert f.snr_db is not None  # a Fap has exactly one of demand_bps and snr_db
         mcs = int(table.mcs_for_snr(f.snr_db))
         if mcs < 0:
             raise EvaluationError(
@@ -148,27 +149,29 @@ def traffic_demand_bps(scenario: Scenario, load: float) -> list[float]:
     return out
 
 
-def _placements(scenario: Scenario, methods: Sequence[str]) -> dict[str, tuple[str, tuple[float, float, float], float]]:
+Vec3 = tuple[float, float, float]
+
+
+def _vec3(v: Sequence[float]) -> Vec3:
+    x, y, z = (float(c) for c in v)
+    return (x, y, z)
+
+
+def _placements(scenario: Scenario, methods: Sequence[str]) -> dict[str, tuple[str, Vec3, float]]:
     """method -> (status, FGW position, dispatched TX power) for one network."""
-    out: dict[str, tuple[str, tuple[float, float, float], float]] = {}
-    need_exact = "exact" in methods or "centroid_exact_power" in methods
-    exact = solve(scenario, "exact") if need_exact else None
-    centroid = tuple(float(v) for v in np.mean([f.position for f in scenario.faps], axis=0))
-    radio = scenario.radio
+    out: dict[str, tuple[str, Vec3, float]] = {}
+    exact = solve(scenario, "exact") if {"exact", "centroid_exact_power"} & set(methods) else None
+    centroid = _vec3(np.mean([f.position for f in scenario.faps], axis=0))
     for m in methods:
-        if m == "exact":
-            p = exact
-        elif m in SOLVER_METHODS:
-            p = solve(scenario, m)  # type: ignore[arg-type]
+        if m in SOLVER_METHODS:
+            p = exact if m == "exact" and exact is not None else solve(scenario, m)  # type: ignore[arg-type]
+            out[m] = (str(p.status), _vec3(p.position), float(p.dispatch_tx_power_dbm))
         elif m == "centroid_pmax":
-            out[m] = ("baseline", centroid, float(radio.p_max_dbm))
-            continue
-        elif m == "centroid_exact_power":
-            out[m] = ("baseline", centroid, float(exact.dispatch_tx_power_dbm))  # type: ignore[union-attr]
-            continue
+            out[m] = ("baseline", centroid, float(scenario.radio.p_max_dbm))
+        elif m == "centroid_exact_power" and exact is not None:
+            out[m] = ("baseline", centroid, float(exact.dispatch_tx_power_dbm))
         else:
             raise EvaluationError(f"unknown method {m!r}; choose from {', '.join(ALL_METHODS)}")
-        out[m] = (str(p.status), tuple(float(v) for v in p.position), float(p.dispatch_tx_power_dbm))
     return out
 
 
@@ -203,7 +206,9 @@ class GivenPlacement(BaseModel):
 
     @property
     def power_dbm(self) -> float:
-        return float(self.dispatch_tx_power_dbm if self.dispatch_tx_power_dbm is not None else self.tx_power_dbm)
+        power = self.dispatch_tx_power_dbm if self.dispatch_tx_power_dbm is not None else self.tx_power_dbm
+        assert power is not None  # the validator asks for one of them
+        return float(power)
 
 
 def plan_runs(cases: Sequence[NetworkCase], methods: Sequence[str], runs: Sequence[int],
@@ -231,7 +236,7 @@ def plan_runs(cases: Sequence[NetworkCase], methods: Sequence[str], runs: Sequen
         demand = tuple(traffic_demand_bps(sc, settings.load))
         placed = _placements(sc, methods)
         for g, gp in given.items():
-            placed[g] = ("given", tuple(float(v) for v in gp.position), gp.power_dbm)
+            placed[g] = ("given", _vec3(gp.position), gp.power_dbm)
         per_case.append((case, setup, demand, placed))
     planned: list[PlannedRun] = []
     for r in runs:
@@ -240,7 +245,7 @@ def plan_runs(cases: Sequence[NetworkCase], methods: Sequence[str], runs: Sequen
                 status, pos, power = placed[m]
                 spec = RunSpec(
                     fap_ids=tuple(f.id for f in case.scenario.faps),
-                    fap_positions_m=tuple(tuple(map(float, f.position)) for f in case.scenario.faps),
+                    fap_positions_m=tuple(_vec3(f.position) for f in case.scenario.faps),
                     demand_bps=demand, fgw_position_m=pos, tx_power_dbm=power, rng_run=r, setup=setup,
                 )
                 planned.append(PlannedRun(case.name, case.n, m, r, status, spec,
