@@ -361,9 +361,12 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     out = Path(args.out)
     try:
         planned = plan_runs(cases, args.methods, runs, settings, given)
-        store = RunStore(out, settings, restart=args.restart)
+        store = RunStore(out, settings, restart=args.restart, read_only=args.report_only)
     except EvaluationError as e:
         raise _BadInput(str(e)) from None
+    if store.unreadable_lines:
+        console.print(f"[yellow]warning[/yellow]: {store.unreadable_lines} unreadable lines in {store.path} "
+                      "were skipped (left in the file); their runs are simulated again")
     if args.report_only:
         records = [store.records[p.key] for p in planned if store.done(p)]
         console.print(f"{len(records)} of {len(planned)} runs are in {store.path}")
@@ -381,6 +384,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
                 outcome = run_evaluation(planned, store, workers=args.workers, dask_address=args.dask, progress=progress)
             except EvaluationError as e:
                 raise _BadInput(str(e)) from None
+            finally:
+                store.close()
         records = outcome.records
         console.print(f"{outcome.ran} runs simulated, {outcome.reused} kept from {store.path}, "
                       f"{len(outcome.failed)} failed")

@@ -123,16 +123,32 @@ def test_store_keeps_finished_runs_drops_a_torn_line_and_refuses_other_settings(
     store = RunStore(tmp_path, Settings())
     for p in planned[:3]:
         store.append(p, _fake_result(p.spec))
-    with open(store.path, "ab") as fh:  # a crash in the middle of a line
+    # one writer at a time; a read-only store (--report-only) may look on
+    with pytest.raises(EvaluationError, match="another sweep is writing"):
+        RunStore(tmp_path, Settings())
+    assert len(RunStore(tmp_path, Settings(), read_only=True).records) == 3
+    store.close()
+    with open(tmp_path / "runs.jsonl", "ab") as fh:  # a crash in the middle of a line
         fh.write(b'{"case": "N4-01", "method": "gwp", "ru')
+    peek = RunStore(tmp_path, Settings(), read_only=True)
+    assert len(peek.records) == 3 and not (tmp_path / "runs.jsonl").read_bytes().endswith(b"\n")
+    with pytest.raises(EvaluationError, match="read-only"):
+        peek.append(planned[3], _fake_result(planned[3].spec))
     again = RunStore(tmp_path, Settings())
     assert [again.done(p) for p in planned] == [True, True, True, False]
-    assert store.path.read_bytes().endswith(b"\n")  # the torn line is cut off the file
+    assert (tmp_path / "runs.jsonl").read_bytes().endswith(b"\n")  # the writer cuts the torn line off
     again.append(planned[3], _fake_result(planned[3].spec))
-    assert len(RunStore(tmp_path, Settings()).records) == 4
+    again.close()
+    # a damaged line in the middle is skipped and counted, not fatal, and stays in the file
+    lines = (tmp_path / "runs.jsonl").read_text().splitlines(keepends=True)
+    (tmp_path / "runs.jsonl").write_text(lines[0] + "{not json}\n" + "".join(lines[1:]))
+    damaged = RunStore(tmp_path, Settings())
+    assert len(damaged.records) == 4 and damaged.unreadable_lines == 1
+    assert "{not json}" in (tmp_path / "runs.jsonl").read_text()
     # a run of a changed network is not reused, even under the same key
     moved = replace(planned[0], spec=replace(planned[0].spec, tx_power_dbm=planned[0].spec.tx_power_dbm + 1))
-    assert moved.key == planned[0].key and not again.done(moved)
+    assert moved.key == planned[0].key and not damaged.done(moved)
+    damaged.close()
     with pytest.raises(EvaluationError, match=r"setup\.duration_s: stored 5\.0, now 2\.0"):
         RunStore(tmp_path, Settings(setup=NetworkSetup(duration_s=2.0)))
     with pytest.raises(EvaluationError, match="load"):
@@ -141,10 +157,12 @@ def test_store_keeps_finished_runs_drops_a_torn_line_and_refuses_other_settings(
     manifest = json.loads((tmp_path / "evaluation.json").read_text())
     del manifest["settings"]["setup"]["implementation_loss_db"]
     (tmp_path / "evaluation.json").write_text(json.dumps(manifest))
-    assert len(RunStore(tmp_path, Settings()).records) == 4
+    old = RunStore(tmp_path, Settings())
+    assert len(old.records) == 4
+    old.close()
     with pytest.raises(EvaluationError, match="implementation_loss_db: stored 0.0, now 10.0"):
         RunStore(tmp_path, Settings(setup=NetworkSetup(implementation_loss_db=10.0)))
-    RunStore(tmp_path, Settings(load=0.8), restart=True)
+    RunStore(tmp_path, Settings(load=0.8), restart=True).close()
     assert not (tmp_path / "runs.jsonl").exists()
 
 
@@ -161,6 +179,7 @@ def test_run_evaluation_reports_each_failed_run_and_keeps_the_rest(tmp_path: Pat
     store = RunStore(tmp_path, Settings())
     seen = []
     out = run_evaluation(planned, store, progress=lambda d, t, w: seen.append((d, t)))
+    store.close()
     assert out.ran == 1 and out.reused == 0
     assert out.failed == [(("N4-01", "gwp", 1), "RuntimeError: ns-3 aborted")]
     assert [r["method"] for r in out.records] == ["exact"]
@@ -179,6 +198,7 @@ def test_summary_figures_from_known_records(tmp_path: Path) -> None:
         good = p.method == "exact" or p.run == 1
         recs.append(store.append(p, _fake_result(p.spec, delivered=1.0 if good else 0.5,
                                                  delay_s=0.001 * p.run)))
+    store.close()
     rows = {r.method: r for r in report.summarize(recs)}
     ex, cp = rows["exact"], rows["centroid_pmax"]
     assert ex.runs == cp.runs == 2
@@ -217,6 +237,7 @@ def test_cli_bad_input_names_the_field(tmp_path: Path) -> None:
     store = RunStore(tmp_path / "o", Settings())
     p = plan_runs(bench_cases([2], 1, seed=2024), ["exact"], [1], Settings())[0]
     store.append(p, _fake_result(p.spec))
+    store.close()
     r = _cli("evaluate", "--sizes", "2", "--networks", "1", "--runs", "1", "--load", "0.7",
              "--out", str(tmp_path / "o"), "--report-only")
     assert r.returncode == 1 and "load: stored 0.5, now 0.7" in r.stderr

@@ -259,48 +259,90 @@ class RunStore:
     A line cut short by a crash is dropped (and cut off the file) when the store is opened.
     """
 
-    def __init__(self, folder: Path, settings: Settings, restart: bool = False) -> None:
+    def __init__(self, folder: Path, settings: Settings, restart: bool = False, read_only: bool = False) -> None:
+        """Open (or create) the store in ``folder``.
+
+        A writer takes ``folder/runs.lock`` so two sweeps cannot append to one store; a
+        ``read_only`` store (``--report-only``, safe beside a running sweep) changes no file.
+        """
         self.folder = folder
         self.path = folder / "runs.jsonl"
         self.manifest = folder / "evaluation.json"
-        folder.mkdir(parents=True, exist_ok=True)
+        self.read_only = read_only
+        self.unreadable_lines = 0
+        self._lock_file = None
         wanted = {"settings": settings.to_dict()}
-        if restart:
-            self.path.unlink(missing_ok=True)
-        if self.manifest.exists() and self.path.exists() and not restart:
-            try:
-                have = json.loads(self.manifest.read_text())
-            except (OSError, json.JSONDecodeError) as e:
-                raise EvaluationError(f"{self.manifest}: unreadable ({e}); use --restart or another --out") from None
-            diff = _diff(_comparable(have.get("settings", {})), _comparable(wanted["settings"]))
-            if diff:
-                raise EvaluationError(
-                    f"{folder} holds runs made with other settings ({'; '.join(diff)}); "
-                    "use the same settings to resume, --restart to discard them, or another --out"
-                )
-        self.manifest.write_text(json.dumps({**wanted, "ns3": ns3_version()}, indent=2) + "\n")
+        if not read_only:
+            folder.mkdir(parents=True, exist_ok=True)
+            self._take_lock()
+            if restart:
+                self.path.unlink(missing_ok=True)
+        try:
+            self._check_manifest(wanted, restart)
+        except EvaluationError:
+            self.close()
+            raise
+        if not read_only:
+            self.manifest.write_text(json.dumps({**wanted, "ns3": ns3_version()}, indent=2) + "\n")
         self.records: dict[tuple[str, str, int], dict] = {}
         self._load()
+
+    def _check_manifest(self, wanted: dict, restart: bool) -> None:
+        if not (self.manifest.exists() and self.path.exists()) or restart:
+            return
+        try:
+            have = json.loads(self.manifest.read_text())
+        except (OSError, json.JSONDecodeError) as e:
+            raise EvaluationError(f"{self.manifest}: unreadable ({e}); use --restart or another --out") from None
+        diff = _diff(_comparable(have.get("settings", {})), _comparable(wanted["settings"]))
+        if diff:
+            raise EvaluationError(
+                f"{self.folder} holds runs made with other settings ({'; '.join(diff)}); "
+                "use the same settings to resume, --restart to discard them, or another --out"
+            )
+
+    def _take_lock(self) -> None:
+        import fcntl
+
+        fh = open(self.folder / "runs.lock", "a+")
+        try:
+            fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            fh.close()
+            raise EvaluationError(f"{self.folder}: another sweep is writing to it; wait for it or use another --out") from None
+        self._lock_file = fh
+
+    def close(self) -> None:
+        if self._lock_file is not None:
+            self._lock_file.close()  # closing the file releases the lock
+            self._lock_file = None
 
     def _load(self) -> None:
         if not self.path.exists():
             return
         data = self.path.read_bytes()
         good = data.rfind(b"\n") + 1  # a crash may leave a partial last line
-        if good < len(data):
+        if good < len(data) and not self.read_only:
             with open(self.path, "r+b") as fh:
                 fh.truncate(good)
         for line in data[:good].splitlines():
             if not line.strip():
                 continue
-            rec = json.loads(line)
-            self.records[(rec["case"], rec["method"], int(rec["run"]))] = rec
+            try:
+                rec = json.loads(line)
+                key = (rec["case"], rec["method"], int(rec["run"]))
+            except (ValueError, KeyError, TypeError):
+                self.unreadable_lines += 1  # kept in the file, not used; the run is simulated again
+                continue
+            self.records[key] = rec
 
     def done(self, planned: PlannedRun) -> bool:
         rec = self.records.get(planned.key)
         return rec is not None and rec.get("digest") == planned.digest
 
     def append(self, planned: PlannedRun, result: RunResult) -> dict:
+        if self.read_only:
+            raise EvaluationError(f"{self.path}: opened read-only")
         rec = {
             "case": planned.case, "n": planned.n, "method": planned.method, "run": planned.run,
             "digest": planned.digest, "status": planned.status, "fgw_position_m": list(planned.spec.fgw_position_m),
