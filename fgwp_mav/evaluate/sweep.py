@@ -30,7 +30,7 @@ import uuid
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Callable, Iterator, Sequence
+from typing import IO, Callable, Iterator, Sequence
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, model_validator
@@ -270,7 +270,7 @@ class RunStore:
         self.manifest = folder / "evaluation.json"
         self.read_only = read_only
         self.unreadable_lines = 0
-        self._lock_file = None
+        self._lock_file: IO[str] | None = None
         wanted = {"settings": settings.to_dict()}
         if not read_only:
             folder.mkdir(parents=True, exist_ok=True)
