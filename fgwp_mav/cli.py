@@ -395,7 +395,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         console.print("no finished runs to report")
         return EXIT_RUNS_FAILED if outcome and outcome.failed else EXIT_OK
     title = (f"fgwp-mav evaluate: load {settings.load:g}, {setup.duration_s:g} s, "
-             f"{len({r['run'] for r in records})} runs")
+             f"{len({r['run'] for r in records})} runs"
+             + (f", implementation loss {setup.implementation_loss_db:g} dB" if setup.implementation_loss_db else ""))
     rows = report.summarize(records)
     report.write_runs_csv(records, out / "runs.csv")
     report.write_flows_csv(records, out / "flows.csv")
