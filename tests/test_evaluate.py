@@ -175,6 +175,7 @@ def test_run_evaluation_reports_each_failed_run_and_keeps_the_rest(tmp_path: Pat
         for p, spec in specs:
             yield p, (RuntimeError("ns-3 aborted") if p.method == "gwp" else _fake_result(spec))
 
+    real_local = sweep._local_results
     monkeypatch.setattr(sweep, "_local_results", fake_local)
     store = RunStore(tmp_path, Settings())
     seen = []
@@ -184,6 +185,15 @@ def test_run_evaluation_reports_each_failed_run_and_keeps_the_rest(tmp_path: Pat
     assert out.failed == [(("N4-01", "gwp", 1), "RuntimeError: ns-3 aborted")]
     assert [r["method"] for r in out.records] == ["exact"]
     assert seen[-1] == (2, 2)
+    # without ns-3, a local sweep stops at once with what to install (not one failure per run)
+    import importlib.util
+
+    real_find_spec = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "ns" else real_find_spec(name, *a))
+    monkeypatch.setattr(sweep, "_local_results", real_local)
+    with pytest.raises(EvaluationError, match=r"fgwp-mav\[evaluate\]"):
+        run_evaluation(planned, RunStore(tmp_path / "none", Settings()))
+    monkeypatch.setattr(importlib.util, "find_spec", real_find_spec)
     # the next call only retries the failed run
     monkeypatch.setattr(sweep, "_local_results", lambda specs, workers: ((p, _fake_result(s)) for p, s in specs))
     out = run_evaluation(planned, RunStore(tmp_path, Settings()))
@@ -400,3 +410,32 @@ def test_a_placement_made_elsewhere_is_evaluated_beside_the_methods(tmp_path: Pa
     assert r.returncode == 1 and "tx_power_dbm" in r.stderr
     r = _cli("evaluate", "--placement", f"p={tmp_path / 'p.json'}", "--out", str(tmp_path / "o"))
     assert r.returncode == 1 and "exactly one --scenario" in r.stderr
+
+
+@ns3
+def test_a_sweep_stopped_by_sigterm_stops_its_workers_and_resumes(tmp_path: Path) -> None:
+    import os
+    import signal
+    import time
+
+    out = tmp_path / "ev"
+    args = [sys.executable, "-m", "fgwp_mav.cli", "evaluate", "--sizes", "6", "--networks", "2", "--runs", "3",
+            "--duration-s", "0.3", "--workers", "2", "--out", str(out), "--no-progress", "--no-plot"]
+    proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    store = out / "runs.jsonl"
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and (not store.exists() or len(store.read_text().splitlines()) < 3):
+        assert proc.poll() is None, proc.communicate()
+        time.sleep(0.1)
+    children = subprocess.run(["pgrep", "-P", str(proc.pid)], capture_output=True, text=True).stdout.split()
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err
+    kept = len(store.read_text().splitlines())
+    assert 3 <= kept < 30
+    time.sleep(0.5)
+    for pid in children:  # the pool's workers are gone too, not left simulating
+        assert not os.path.exists(f"/proc/{pid}") or "zombie" in Path(f"/proc/{pid}/status").read_text().lower()
+    r = subprocess.run(args, capture_output=True, text=True, timeout=240)
+    assert r.returncode == 0, r.stderr
+    assert f"{30 - kept} runs simulated, {kept} kept" in r.stderr

@@ -24,6 +24,7 @@ at ``load = 1`` that is the paper's model of a full cell, which saturates the 80
 from __future__ import annotations
 
 import hashlib
+import importlib.util
 import json
 import os
 import uuid
@@ -451,6 +452,9 @@ def run_evaluation(
         if dask_address:
             results = _dask_results(specs, dask_address, connect_timeout_s)
         else:
+            if importlib.util.find_spec("ns") is None:  # else every run would fail the same way
+                raise EvaluationError("ns-3 is not installed here; install the evaluate extra: "
+                                      "pip install 'fgwp-mav[evaluate]'")
             workers = max(1, workers or (os.cpu_count() or 1))
             results = _local_results(specs, min(workers, len(specs)))
         for p, res in results:
