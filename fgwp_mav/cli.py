@@ -29,9 +29,8 @@ def _validation_line(err: ValidationError) -> str:
     return f"{loc}: {msg}{more}"
 
 
-def _load_scenario(path: str):
-    from .scenario import Scenario
-
+def _load_json_model(path: str, model):
+    """Read ``path`` ('-': standard input) as JSON into the pydantic ``model``; one-line errors."""
     try:
         text = sys.stdin.read() if path == "-" else Path(path).read_text()
     except OSError as e:
@@ -41,9 +40,15 @@ def _load_scenario(path: str):
     except json.JSONDecodeError as e:
         raise _BadInput(f"{path}: invalid JSON at line {e.lineno} column {e.colno}: {e.msg}") from None
     try:
-        return Scenario.model_validate(data)
+        return model.model_validate(data)
     except ValidationError as e:
         raise _BadInput(f"{path}: {_validation_line(e)}") from None
+
+
+def _load_scenario(path: str):
+    from .scenario import Scenario
+
+    return _load_json_model(path, Scenario)
 
 
 class _BadInput(Exception):
@@ -314,16 +319,7 @@ def _sigterm_as_interrupt(signum, frame) -> None:
 def _load_given_placement(path: str):
     from .evaluate.sweep import GivenPlacement
 
-    try:
-        data = json.loads(Path(path).read_text())
-    except OSError as e:
-        raise _BadInput(f"{path}: {e.strerror or e}") from None
-    except json.JSONDecodeError as e:
-        raise _BadInput(f"{path}: invalid JSON at line {e.lineno} column {e.colno}: {e.msg}") from None
-    try:
-        return GivenPlacement.model_validate(data)
-    except ValidationError as e:
-        raise _BadInput(f"{path}: {_validation_line(e)}") from None
+    return _load_json_model(path, GivenPlacement)
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:

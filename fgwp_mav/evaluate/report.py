@@ -175,56 +175,57 @@ _STYLE = {"exact": ("C0", "-"), "slsqp": ("C1", "--"), "gwp": ("C2", ":"),
           "centroid_pmax": ("C3", "-."), "centroid_exact_power": ("C4", (0, (5, 1, 1, 1)))}
 
 
+def _per_n_figure(records, sizes, methods, value_of, curve, xlabel: str, ylabel: str, title: str, path: Path,
+                  log_x: bool) -> Path:
+    """One panel per N, one distribution curve per method (the paper's figure layout)."""
+    from matplotlib.ticker import FuncFormatter, LogLocator, NullFormatter
+
+    plt, fig, axes = _grid(len(sizes))
+    for ax, n in zip(axes, sizes):
+        for m in methods:
+            x = np.array([value_of(r) for r in records if r["n"] == n and r["method"] == m], dtype=float)
+            x = np.sort(x[~np.isnan(x)])
+            if x.size:
+                color, ls = _STYLE.get(m, (None, "-"))
+                xs, ys = curve(x)
+                ax.step(xs, ys, where="post", label=m, color=color, ls=ls)
+        if log_x:
+            ax.set_xscale("log")
+            ax.xaxis.set_major_locator(LogLocator(subs=(1.0, 2.0, 5.0)))
+            ax.xaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
+            ax.xaxis.set_minor_formatter(NullFormatter())
+        ax.set_title(f"N = {n}")
+        ax.set_xlabel(xlabel)
+        ax.set_ylabel(ylabel)
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8)
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def write_plots(records: Sequence[dict], folder: Path, title: str) -> list[Path]:
     """throughput_ccdf.png, delay_cdf.png (one panel per N) and power_throughput.png."""
     sizes = sorted({r["n"] for r in records})
     methods = _order({r["method"] for r in records})
     written = []
 
-    plt, fig, axes = _grid(len(sizes))
-    for ax, n in zip(axes, sizes):
-        for m in methods:
-            x = np.sort([r["result"]["throughput_bps"] / 1e6 for r in records if r["n"] == n and r["method"] == m])
-            if x.size:
-                color, ls = _STYLE.get(m, (None, "-"))
-                ccdf = 1.0 - np.arange(1, x.size + 1) / x.size  # P(X > x) at each sample
-                ax.step(np.r_[x[0], x], np.r_[1.0, ccdf], where="post", label=m, color=color, ls=ls)
-        ax.set_title(f"N = {n}")
-        ax.set_xlabel("aggregate throughput at the FGW (Mbit/s)")
-        ax.set_ylabel("CCDF")
-        ax.grid(alpha=0.3)
-    axes[0].legend(fontsize=8)
-    fig.suptitle(f"{title}: throughput CCDF", fontsize=10)
-    fig.tight_layout()
-    written.append(folder / "throughput_ccdf.png")
-    fig.savefig(written[-1], dpi=110)
-    plt.close(fig)
+    def throughput_ccdf(x):
+        ccdf = 1.0 - np.arange(1, x.size + 1) / x.size  # P(X > x) at each sample
+        return np.r_[x[0], x], np.r_[1.0, ccdf]
 
-    from matplotlib.ticker import FuncFormatter, LogLocator, NullFormatter
+    def delay_cdf(x):
+        return np.r_[x[0], x], np.r_[0.0, np.arange(1, x.size + 1) / x.size]
 
-    plt, fig, axes = _grid(len(sizes))
-    for ax, n in zip(axes, sizes):
-        for m in methods:
-            x = np.array([_ms(r["result"]["mean_delay_s"]) for r in records if r["n"] == n and r["method"] == m])
-            x = np.sort(x[~np.isnan(x)])
-            if x.size:
-                color, ls = _STYLE.get(m, (None, "-"))
-                ax.step(np.r_[x[0], x], np.r_[0.0, np.arange(1, x.size + 1) / x.size], where="post", label=m,
-                        color=color, ls=ls)
-        ax.set_xscale("log")
-        ax.xaxis.set_major_locator(LogLocator(subs=(1.0, 2.0, 5.0)))
-        ax.xaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
-        ax.xaxis.set_minor_formatter(NullFormatter())
-        ax.set_title(f"N = {n}")
-        ax.set_xlabel("mean delay at the FGW (ms)")
-        ax.set_ylabel("CDF")
-        ax.grid(alpha=0.3)
-    axes[0].legend(fontsize=8)
-    fig.suptitle(f"{title}: delay CDF", fontsize=10)
-    fig.tight_layout()
-    written.append(folder / "delay_cdf.png")
-    fig.savefig(written[-1], dpi=110)
-    plt.close(fig)
+    written.append(_per_n_figure(
+        records, sizes, methods, lambda r: r["result"]["throughput_bps"] / 1e6, throughput_ccdf,
+        "aggregate throughput at the FGW (Mbit/s)", "CCDF", f"{title}: throughput CCDF",
+        folder / "throughput_ccdf.png", log_x=False))
+    written.append(_per_n_figure(
+        records, sizes, methods, lambda r: _ms(r["result"]["mean_delay_s"]), delay_cdf,
+        "mean delay at the FGW (ms)", "CDF", f"{title}: delay CDF", folder / "delay_cdf.png", log_x=True))
 
     rows = [r for r in summarize(records) if r.n is not None]
     plt, fig, (ax_p, ax_t) = _grid(2)
