@@ -176,15 +176,18 @@ def _placements(scenario: Scenario, methods: Sequence[str]) -> dict[str, tuple[s
     return out
 
 
-def _served_by_model(scenario: Scenario, position, power_dbm: float) -> int:
+def _served_by_model(scenario: Scenario, placed: dict[str, tuple[str, Vec3, float]]) -> dict[str, int]:
+    """method -> FAPs whose link budget meets their requirement at that method's position and power."""
     from ..placement import PlacementProblem
 
     prob = PlacementProblem.from_scenario(scenario)
-    d = np.sqrt(((prob.positions_m - np.asarray(position)) ** 2).sum(-1))
     k = k_db(scenario.radio.frequency_hz, scenario.radio.noise_dbm)
-    with np.errstate(divide="ignore"):
+    out = {}
+    for m, (_, position, power_dbm) in placed.items():
+        d = np.sqrt(((prob.positions_m - np.asarray(position)) ** 2).sum(-1))
         snr = snr_db(power_dbm, np.maximum(d, 1e-9), k)
-    return int((snr >= prob.required_snr_db - 1e-9).sum())
+        out[m] = int((snr >= prob.required_snr_db - 1e-9).sum())
+    return out
 
 
 class GivenPlacement(BaseModel):
@@ -238,19 +241,16 @@ def plan_runs(cases: Sequence[NetworkCase], methods: Sequence[str], runs: Sequen
         placed = _placements(sc, methods)
         for g, gp in given.items():
             placed[g] = ("given", _vec3(gp.position), gp.power_dbm)
-        per_case.append((case, setup, demand, placed))
+        faps = (tuple(f.id for f in sc.faps), tuple(_vec3(f.position) for f in sc.faps))
+        per_case.append((case, setup, demand, faps, placed, _served_by_model(sc, placed)))
     planned: list[PlannedRun] = []
     for r in runs:
-        for case, setup, demand, placed in per_case:
+        for case, setup, demand, (ids, positions), placed, served in per_case:
             for m in names:
                 status, pos, power = placed[m]
-                spec = RunSpec(
-                    fap_ids=tuple(f.id for f in case.scenario.faps),
-                    fap_positions_m=tuple(_vec3(f.position) for f in case.scenario.faps),
-                    demand_bps=demand, fgw_position_m=pos, tx_power_dbm=power, rng_run=r, setup=setup,
-                )
-                planned.append(PlannedRun(case.name, case.n, m, r, status, spec,
-                                          _served_by_model(case.scenario, pos, power)))
+                spec = RunSpec(fap_ids=ids, fap_positions_m=positions, demand_bps=demand, fgw_position_m=pos,
+                               tx_power_dbm=power, rng_run=r, setup=setup)
+                planned.append(PlannedRun(case.name, case.n, m, r, status, spec, served[m]))
     return planned
 
 
