@@ -116,14 +116,20 @@ def _int_list(text: str) -> list[int]:
     return vals
 
 
-def _method_list(text: str) -> list[str]:
-    from .placement import METHODS
+def _method_list_of(choices, allow_all: bool = False):
+    """An argparse type: comma-separated names from ``choices`` (and ``all`` if allowed), deduplicated."""
+    def parse(text: str) -> list[str]:
+        items = [t.strip() for t in text.split(",") if t.strip()]
+        if allow_all and items == ["all"]:
+            return list(choices)
+        bad = [t for t in items if t not in choices]
+        if bad or not items:
+            more = " or all" if allow_all else ""
+            raise argparse.ArgumentTypeError(
+                f"unknown method {bad[0] if bad else text!r}; choose from {', '.join(choices)}{more}")
+        return list(dict.fromkeys(items))
 
-    vals = [v.strip() for v in text.split(",") if v.strip()]
-    bad = [v for v in vals if v not in METHODS]
-    if bad or not vals:
-        raise argparse.ArgumentTypeError(f"unknown method(s) {bad}; choose from {', '.join(METHODS)}")
-    return vals
+    return parse
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
@@ -299,18 +305,6 @@ def cmd_sim(args: argparse.Namespace) -> int:
         raise _BadInput(f"cannot open the vehicles' sockets: {e}") from None
 
 
-def _method_list_eval(text: str) -> list[str]:
-    from .evaluate.sweep import ALL_METHODS
-
-    items = [t.strip() for t in text.split(",") if t.strip()]
-    if items == ["all"]:
-        return list(ALL_METHODS)
-    bad = [t for t in items if t not in ALL_METHODS]
-    if bad or not items:
-        raise argparse.ArgumentTypeError(f"unknown method {bad[0] if bad else text!r}; choose from {', '.join(ALL_METHODS)} or all")
-    return list(dict.fromkeys(items))
-
-
 def _sigterm_as_interrupt(signum, frame) -> None:
     # SIGTERM ends a sweep like Ctrl-C: the workers are stopped and finished runs stay in the store
     raise KeyboardInterrupt
@@ -328,7 +322,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
     from .evaluate import report
     from .evaluate.netsim import NetworkSetup
-    from .evaluate.sweep import EvaluationError, RunStore, Settings, bench_cases, plan_runs, run_evaluation, scenario_case
+    from .evaluate.sweep import EvaluationError, RunStore, Settings, bench_cases, plan_runs, run_evaluation, NetworkCase
 
     console = Console(stderr=True)
     signal.signal(signal.SIGTERM, _sigterm_as_interrupt)
@@ -339,7 +333,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     except (ValueError, EvaluationError) as e:
         raise _BadInput(str(e)) from None
     if args.scenario:
-        cases = [scenario_case(Path(f).stem, _load_scenario(f)) for f in args.scenario]
+        cases = [NetworkCase(Path(f).stem, _load_scenario(f)) for f in args.scenario]
         names = [c.name for c in cases]
         if len(set(names)) != len(names):
             raise _BadInput("two --scenario files share a name; rename one")
@@ -431,7 +425,7 @@ def cmd_evaluate_link(args: argparse.Namespace) -> int:
     rows = []
     for snr, thr in curve:
         mcs = int(table.mcs_for_snr(snr))
-        phy = table.phy_rate_bps[list(table.mcs).index(mcs)] / 1e6 if mcs >= 0 else 0.0
+        phy = table.phy_rate_for_snr_bps(snr) / 1e6
         rows.append((snr, mcs, phy, thr / 1e6))
         t.add_row(f"{snr:g}", str(mcs) if mcs >= 0 else "-", f"{phy:g}", f"{thr / 1e6:.1f}")
     Console().print(t)
@@ -458,6 +452,8 @@ def _snr_range(text: str) -> tuple[float, float]:
 def build_parser() -> argparse.ArgumentParser:
     from . import __version__
     from .bench import PAPER_SIZES, SCALE_SIZES
+    from .evaluate.sweep import ALL_METHODS
+    from .placement import METHODS
 
     p = argparse.ArgumentParser(prog="fgwp-mav", description="Flying-gateway placement (F-GWP) for flying networks.")
     p.add_argument("--version", action="version", version=f"fgwp-mav {__version__}")
@@ -474,7 +470,7 @@ def build_parser() -> argparse.ArgumentParser:
     b = sub.add_parser("bench", help="the paper's computational evaluation, all methods side by side")
     b.add_argument("--sizes", type=_int_list, default=list(PAPER_SIZES + SCALE_SIZES),
                    help="comma-separated N values (default: 2,4,6,8,10,15,20,100,1000,10000)")
-    b.add_argument("--methods", type=_method_list, default=["exact", "slsqp", "gwp"],
+    b.add_argument("--methods", type=_method_list_of(list(METHODS)), default=["exact", "slsqp", "gwp"],
                    help="comma-separated methods (exact is always run: it is the reference)")
     b.add_argument("--networks", type=int, default=10, help="random networks per N (default 10)")
     b.add_argument("--seed", type=int, default=2024)
@@ -557,7 +553,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--placement", action="append", metavar="NAME=FILE",
                     help="also evaluate a placement made elsewhere (Placement JSON, or position and tx_power_dbm) "
                          "for the one --scenario (repeatable)")
-    ev.add_argument("--methods", type=_method_list_eval, default="all",
+    ev.add_argument("--methods", type=_method_list_of(ALL_METHODS, allow_all=True), default="all",
                     help="comma-separated: exact, slsqp, gwp, centroid_pmax, centroid_exact_power (default all)")
     ev.add_argument("--runs", type=int, default=20, help="ns-3 runs per network and method: RngRun 1..RUNS (default 20)")
     ev.add_argument("--rng-seed", type=int, default=20, help="ns-3 RngSeed (default 20, as in the paper)")

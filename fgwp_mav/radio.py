@@ -115,6 +115,11 @@ class McsTable:
         pos = np.searchsorted(table, np.asarray(snr, dtype=float), side="right") - 1
         return np.where(pos >= 0, np.asarray(self.mcs)[np.maximum(pos, 0)], -1)
 
+    def phy_rate_for_snr_bps(self, snr: float) -> float:
+        """PHY rate of the highest MCS whose minimum SNR is met (0 where even MCS 0 is not)."""
+        pos = int(np.searchsorted(np.asarray(self.min_snr_db), float(snr), side="right")) - 1
+        return self.phy_rate_bps[pos] if pos >= 0 else 0.0
+
     def required_row(self, demand_bps: ArrayLike, n_faps: int) -> NDArray[np.int64]:
         """Row of the lowest MCS with ``demand * N <= rate`` (fair share); ``-1`` beyond capacity."""
         need = np.asarray(demand_bps, dtype=float) * n_faps

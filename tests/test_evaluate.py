@@ -18,12 +18,12 @@ from fgwp_mav.evaluate.netsim import FlowResult, NetworkSetup, RunResult, RunSpe
 from fgwp_mav.evaluate.sweep import (
     ALL_METHODS,
     EvaluationError,
+    NetworkCase,
     RunStore,
     Settings,
     bench_cases,
     plan_runs,
     run_evaluation,
-    scenario_case,
     traffic_demand_bps,
 )
 from fgwp_mav.placement import solve
@@ -372,7 +372,7 @@ def test_evaluate_on_a_dask_local_cluster_gives_the_local_results(tmp_path: Path
 
     from fgwp_mav.evaluate.netsim import simulate
 
-    case = scenario_case("porto", Scenario.model_validate_json((REPO / "configs/porto-city-park.json").read_text()))
+    case = NetworkCase("porto", Scenario.model_validate_json((REPO / "configs/porto-city-park.json").read_text()))
     settings = Settings(setup=NetworkSetup(duration_s=0.3))
     planned = plan_runs([case], ["exact", "centroid_pmax"], [1], settings)
     with LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
@@ -391,7 +391,7 @@ def test_a_placement_made_elsewhere_is_evaluated_beside_the_methods(tmp_path: Pa
     from fgwp_mav.evaluate.sweep import GivenPlacement
 
     sc = Scenario.model_validate_json((REPO / "configs/porto-city-park.json").read_text())
-    case = scenario_case("porto", sc)
+    case = NetworkCase("porto", sc)
     solved = _cli("solve", str(REPO / "configs/porto-city-park.json"), "--json")
     assert solved.returncode == 0, solved.stderr
     given = {"solved": GivenPlacement.model_validate_json(solved.stdout),

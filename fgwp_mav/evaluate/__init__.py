@@ -17,12 +17,11 @@ from .sweep import (
     bench_cases,
     plan_runs,
     run_evaluation,
-    scenario_case,
     traffic_demand_bps,
 )
 
 __all__ = [
     "ALL_METHODS", "PAPER_SIZES", "EvaluationError", "FlowResult", "NetworkCase", "NetworkSetup",
     "PlannedRun", "RunResult", "RunSpec", "RunStore", "Settings", "bench_cases", "plan_runs",
-    "run_evaluation", "scenario_case", "simulate", "traffic_demand_bps",
+    "run_evaluation", "simulate", "traffic_demand_bps",
 ]

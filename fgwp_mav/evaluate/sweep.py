@@ -2,7 +2,7 @@
 
 Who does what:
 
-- ``bench_cases`` / ``scenario_case`` give the networks: the bench's random networks (venue
+- ``bench_cases`` (or a ``NetworkCase`` of a user's Scenario) gives the networks: the bench's random networks (venue
   15 x 15 x 20 m, SNR uniform in 11..40 dB), each drawn from its own seed ``(seed, N, k)`` so a
   network is the same whatever sizes are asked for, or a user's Scenario file.
 - ``plan_runs`` places the FGW for every network and method (in this process: milliseconds) and
@@ -125,10 +125,6 @@ def bench_cases(sizes: Sequence[int], networks: int, seed: int, min_separation_m
     ]
 
 
-def scenario_case(name: str, scenario: Scenario) -> NetworkCase:
-    return NetworkCase(name, scenario)
-
-
 def traffic_demand_bps(scenario: Scenario, load: float) -> list[float]:
     """What each FAP offers: its ``demand_bps``, else ``load`` x the fair share its SNR names."""
     table = MCS_TABLES[scenario.radio.mcs_table]
@@ -139,14 +135,13 @@ def traffic_demand_bps(scenario: Scenario, load: float) -> list[float]:
             out.append(float(f.demand_bps))
             continue
         assert f.snr_db is not None  # a Fap has exactly one of demand_bps and snr_db
-        mcs = int(table.mcs_for_snr(f.snr_db))
-        if mcs < 0:
+        rate = table.phy_rate_for_snr_bps(f.snr_db)
+        if rate <= 0:
             raise EvaluationError(
                 f"FAP {f.id!r}: snr_db {f.snr_db} is below MCS 0 of {table.name}, so it names no traffic; "
                 "give it a demand_bps"
             )
-        row = list(table.mcs).index(mcs)
-        out.append(load * table.phy_rate_bps[row] / n)
+        out.append(load * rate / n)
     return out
 
 
