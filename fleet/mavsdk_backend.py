@@ -55,24 +55,29 @@ import time
 from collections.abc import Awaitable, Callable
 from typing import Any, Self, TypeVar
 
-from mavsdk.asyncio import (
-    Autopilot,
-    ComponentType,
-    Configuration,
-    Mavsdk,
-    MavsdkConnectionError,
-    System,
-)
-from mavsdk.asyncio.plugins.action import ActionAsync, ActionError, ActionResult
-from mavsdk.asyncio.plugins.offboard import (
-    OffboardAsync,
-    OffboardError,
-    OffboardResult,
-    PositionGlobalYaw,
-)
-from mavsdk.asyncio.plugins.param import ParamAsync, ParamError, ProtocolVersion
-from mavsdk.asyncio.plugins.param import ParamResult as MavParamResult
-from mavsdk.asyncio.plugins.telemetry import FlightMode, TelemetryAsync
+from .optional import MAVSDK_MISSING
+
+try:
+    from mavsdk.asyncio import (
+        Autopilot,
+        ComponentType,
+        Configuration,
+        Mavsdk,
+        MavsdkConnectionError,
+        System,
+    )
+    from mavsdk.asyncio.plugins.action import ActionAsync, ActionError, ActionResult
+    from mavsdk.asyncio.plugins.offboard import (
+        OffboardAsync,
+        OffboardError,
+        OffboardResult,
+        PositionGlobalYaw,
+    )
+    from mavsdk.asyncio.plugins.param import ParamAsync, ParamError, ProtocolVersion
+    from mavsdk.asyncio.plugins.param import ParamResult as MavParamResult
+    from mavsdk.asyncio.plugins.telemetry import FlightMode, TelemetryAsync
+except ImportError as e:  # the optional `mavsdk` extra
+    raise ModuleNotFoundError(MAVSDK_MISSING, name="mavsdk") from e
 
 from .frames import GeoPoint, geodetic_to_enu, plausible_geo
 from .modes import MAV_COMP_ID_AUTOPILOT1

@@ -22,6 +22,8 @@ from typing import Any
 
 import pymap3d
 import pytest
+pytest.importorskip("mavsdk.asyncio", reason="needs the mavsdk extra: pip install 'fgwp-mav[mavsdk]'")
+
 from mavsdk.asyncio import Autopilot, ComponentType, Configuration, Mavsdk
 from mavsdk.asyncio.plugins.action_server import ActionServerAsync, AllowableFlightModes
 from mavsdk.asyncio.plugins.action_server import FlightMode as ServerFlightMode

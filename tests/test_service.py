@@ -267,7 +267,8 @@ def test_decision_log_lines_are_complete_json(tmp_path):
 
 
 def test_mavsdk_backend_for_the_fgw_converges():
-    
+    pytest.importorskip("mavsdk.asyncio", reason="needs the mavsdk extra: pip install 'fgwp-mav[mavsdk]'")
+
     async def main():
         port = free_udp_port()
         specs = fap_specs(4, seed=6)

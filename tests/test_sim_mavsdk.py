@@ -32,6 +32,8 @@ from typing import Any, Awaitable, Callable
 
 import numpy as np
 import pytest
+pytest.importorskip("mavsdk.asyncio", reason="needs the mavsdk extra: pip install 'fgwp-mav[mavsdk]'")
+
 from mavsdk.asyncio import Autopilot, ComponentType, Configuration, Mavsdk, System, Vehicle
 from mavsdk.asyncio.plugins.action import ActionAsync, ActionError, ActionResult
 from mavsdk.asyncio.plugins.info import InfoAsync

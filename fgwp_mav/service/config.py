@@ -15,6 +15,7 @@ from typing import Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from fleet.link import parse_endpoint
+from fleet.optional import MAVSDK_MISSING, mavsdk_installed
 
 from ..tomlio import one_line, read_toml
 
@@ -100,6 +101,13 @@ class FleetCfg(_Strict):
     param_retries: int = Field(3, ge=0, le=20)
     command_timeout_s: float = Field(0.5, gt=0)
     command_retries: int = Field(3, ge=0, le=20)
+
+    @field_validator("fgw_backend")
+    @classmethod
+    def _mavsdk_installed(cls, v: str) -> str:
+        if v == "mavsdk" and not mavsdk_installed():
+            raise ValueError(MAVSDK_MISSING)
+        return v
 
     @model_validator(mode="after")
     def _ids(self) -> "FleetCfg":
