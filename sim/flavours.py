@@ -1,7 +1,7 @@
 """PX4 and ArduPilot as the simulated vehicles play them: heartbeat fields, mode numbers, default
 parameters and the rules that decide a command's answer, as data plus a few small functions.
 
-Rules followed (see ../shared/reference/mavlink.md):
+Rules followed (the autopilots' behaviour as documented in docs/fleet.md, "PX4 and ArduPilot"):
 
 * PX4 accepts OFFBOARD only after more than 1 s of setpoints at more than 2 Hz (otherwise the mode
   change is TEMPORARILY_REJECTED, as PX4's commander answers a denied transition) and leaves it for

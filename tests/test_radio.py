@@ -1,4 +1,4 @@
-"""Golden link-budget values from shared/reference/radio.md and the fair-share rule."""
+"""Golden link-budget values (docs/radio.md, "Golden distances") and the fair-share rule."""
 
 import math
 
@@ -24,7 +24,7 @@ def test_k_golden_values():
     assert k_db(speed_of_light_m_s=3e8) == pytest.approx(38.155, abs=5e-4)
 
 
-# radio.md golden distances (K = 38.155 dB, c = 3e8), rounded to 0.1 m
+# docs/radio.md golden distances (K = 38.155 dB, c = 3e8), rounded to 0.1 m
 GOLDEN = {
     0: {11: 22.8, 20: 8.1, 27: 3.6, 34: 1.6, 40: 0.8},
     10: {11: 72.1, 20: 25.6, 27: 11.4, 34: 5.1, 40: 2.6},
