@@ -244,6 +244,8 @@ class MavLink:
         self.components: dict[tuple[int, int], ComponentLinkStats] = {}
         self._subs: dict[str, list[Handler]] = {}
         self._subs_all: list[Handler] = []
+        # raw-frame observers (the tlog): ("rx" | "tx", bytes, UNIX time s), before parsing / as sent
+        self.frame_observers: list[Callable[[str, bytes, float], None]] = []
         self._transport: Transport | None = None
         self._rx = mavlink2.MAVLink(_Sink())
         self._rx.robust_parsing = True
@@ -323,6 +325,8 @@ class MavLink:
 
     def datagram_received(self, data: bytes, addr: Address) -> None:
         """Feed one datagram (the transport calls this). Never raises."""
+        for obs in self.frame_observers:
+            obs("rx", data, time.time())
         now = self.clock()
         peer = self._peer(addr, now)
         peer.last_seen_s = now
@@ -473,6 +477,8 @@ class MavLink:
             self.counters["no_route"] += 1
             return 0
         buf = self.pack(msg)
+        for obs in self.frame_observers:
+            obs("tx", buf, time.time())
         for a in addrs:
             try:
                 self._transport.send(buf, a)

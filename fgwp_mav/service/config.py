@@ -133,6 +133,11 @@ class LogCfg(_Strict):
     decision_log: str | None = "decisions.jsonl"
     level: Literal["debug", "info", "warning", "error"] = "info"
     format: Literal["text", "json"] = "text"
+    tlog_dir: str | None = None  # record every MAVLink frame received and sent here (.tlog files)
+    tlog_max_mb: float = Field(100.0, gt=0, description="a new tlog file beyond this size")
+    tlog_keep: int = Field(20, ge=1, description="tlog files kept in tlog_dir (the oldest are deleted)")
+    tlog_min_free_mb: float = Field(200.0, ge=0, description="recording stops below this free disk space")
+    tlog_mode: Literal["always", "while_armed"] = "always"
 
 
 class MetricsCfg(_Strict):

@@ -32,11 +32,13 @@ from fleet.fleet import Fleet, FleetConfig
 from fleet.link import LinkConfig, parse_endpoint
 from fleet.offboard import AltitudeFrame
 from fleet.registry import VehicleSnapshot
+from fleet.tlog import TlogRecorder, metrics_lines as tlog_metrics_lines
 
 from .config import ServiceConfig
 from .decision_log import DecisionLog
 from .dispatcher import DispatchOutcome, Dispatcher, FleetPort, MavlinkPort
 from .planner import Plan, origin_of, plan, significant_change
+from .tlog_wiring import start_tlog
 
 log = logging.getLogger("fgwp_mav.daemon")
 
@@ -90,6 +92,7 @@ class Daemon:
         self.fleet: Fleet | None = None
         self.dispatcher: Dispatcher | None = None
         self.decisions = DecisionLog(cfg.log.decision_log)
+        self.tlog: TlogRecorder | None = None
         self._transition: asyncio.Task | None = None
         self._stop = asyncio.Event()
         self._wake = asyncio.Event()
@@ -101,6 +104,7 @@ class Daemon:
     async def run(self, *, ready: Callable[["Daemon"], None] | None = None) -> None:
         async with Fleet.open(fleet_config(self.cfg)) as fleet:
             self.fleet = fleet
+            self.tlog = start_tlog(self.cfg, fleet, self._alarm)
             mavsdk_port = None
             if self.cfg.fleet.fgw_backend == "mavsdk" and self._custom_port is None:
                 from .mavsdk_port import MavsdkPort
@@ -126,6 +130,8 @@ class Daemon:
                         self._transition.cancel()
             finally:
                 await self._shutdown(port)
+                if self.tlog is not None:
+                    await asyncio.to_thread(self.tlog.stop)
                 self.decisions.close()
                 if mavsdk_port is not None:
                     await mavsdk_port.close()
@@ -330,6 +336,8 @@ def metrics_text(d: Daemon) -> str:
         for k, n in sorted(d.fleet.link.counters.items()):
             if k not in ("datagrams", "messages", "sent"):
                 lines.append(f'fgwp_link_dropped_total{{reason="{k}"}} {n}')
+    if d.tlog is not None:
+        lines += tlog_metrics_lines(d.tlog)
     return "\n".join(lines) + "\n"
 
 

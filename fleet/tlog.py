@@ -1,0 +1,389 @@
+"""Recording the fleet's raw MAVLink traffic as ``.tlog`` files (the format QGroundControl,
+MAVProxy and pymavlink read): each record is an 8-byte big-endian UNIX timestamp in microseconds
+followed by one raw MAVLink frame, exactly as it was received or sent.
+
+* One file per run (per flight with ``mode = "while_armed"``), named by its start time in UTC
+  (``2026-12-15T12-30-00Z.tlog``, sortable); a new file when one reaches ``max_mb``; at most
+  ``keep`` of our files in the directory (the oldest are deleted).
+* Off the event loop: the link's frame observer only appends ``(t, bytes)`` to a bounded deque
+  (full: the frame is counted as dropped, never waited for); a writer thread turns each batch into
+  whole records and writes it with one ``write`` at least every ``flush_period_s``, so a SIGKILL
+  loses at most that much and leaves a file of whole records.
+* Below ``min_free_mb`` of free disk space recording stops (alarm, records counted as dropped)
+  and resumes by itself when space returns.
+
+Nothing here raises into the receive path: write errors are counted, logged and alarmed, and the
+writer tries again with a new file at the next batch.
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+import os
+import re
+import shutil
+import struct
+import threading
+import time
+from collections import Counter
+from dataclasses import dataclass
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any, Callable, Iterator, Literal
+
+log = logging.getLogger("fleet.tlog")
+
+MAVLINK2_MAGIC = 0xFD
+MAVLINK1_MAGIC = 0xFE
+MAVLINK2_SIGNED_FLAG = 0x01
+_TS = struct.Struct(">Q")
+NAME_RE = re.compile(r"^\d{4}-\d\d-\d\dT\d\d-\d\d-\d\dZ(_\d+)?\.tlog$")
+
+Alarm = Callable[[str], None]
+
+
+@dataclass(frozen=True)
+class TlogConfig:
+    """Where and how to record (units in the names)."""
+
+    dir: Path
+    max_mb: float = 100.0
+    keep: int = 20
+    min_free_mb: float = 200.0
+    mode: Literal["always", "while_armed"] = "always"
+    queue_max_frames: int = 100_000
+    flush_period_s: float = 0.25
+    fsync_period_s: float = 1.0
+
+
+# --- pure functions ----------------------------------------------------------------------------
+
+
+def split_frames(data: bytes) -> tuple[list[bytes], int]:
+    """The whole MAVLink 1/2 frames in one datagram, by their framing (no CRC check), and the
+    number of bytes that belong to none (junk, or a frame cut short)."""
+    n = len(data)
+    if n >= 12 and data[0] == MAVLINK2_MAGIC and n == data[1] + (25 if data[2] & MAVLINK2_SIGNED_FLAG else 12):
+        return [bytes(data)], 0  # the usual datagram: exactly one MAVLink 2 frame
+    frames: list[bytes] = []
+    i = junk = 0
+    while i < n:
+        magic = data[i]
+        if magic == MAVLINK2_MAGIC and i + 3 <= n:
+            size = data[i + 1] + (25 if data[i + 2] & MAVLINK2_SIGNED_FLAG else 12)
+        elif magic == MAVLINK1_MAGIC and i + 2 <= n:
+            size = data[i + 1] + 8
+        else:
+            i += 1
+            junk += 1
+            continue
+        if i + size > n:  # cut short: the rest is junk
+            junk += n - i
+            break
+        frames.append(bytes(data[i:i + size]))
+        i += size
+    return frames, junk
+
+
+def encode_records(items: list[tuple[float, bytes]], last_us: int = 0) -> tuple[bytes, int, int]:
+    """``(t_s, frame)`` items as tlog records: (the bytes, the record count, the last timestamp in
+    µs). Timestamps never go backwards (a stepped wall clock is clamped to the previous one)."""
+    out = bytearray()
+    count = 0
+    for t, frame in items:
+        us = max(int(t * 1e6), last_us)
+        last_us = us
+        out += _TS.pack(us)
+        out += frame
+        count += 1
+    return bytes(out), count, last_us
+
+
+def file_name(t_s: float) -> str:
+    """``2026-12-15T12-30-00Z.tlog`` for a UNIX time."""
+    return datetime.fromtimestamp(t_s, timezone.utc).strftime("%Y-%m-%dT%H-%M-%SZ") + ".tlog"
+
+
+def read_records(path: str | os.PathLike[str]) -> Iterator[tuple[int, bytes]]:
+    """Every ``(t_us, frame)`` of a tlog written here (one whole frame per record). A record cut
+    short at the end of the file (a crash mid-write elsewhere) ends the iteration."""
+    data = Path(path).read_bytes()
+    i, n = 0, len(data)
+    while i + 8 < n:
+        (us,) = _TS.unpack_from(data, i)
+        j = i + 8
+        magic = data[j]
+        if magic == MAVLINK2_MAGIC and j + 3 <= n:
+            size = data[j + 1] + (25 if data[j + 2] & MAVLINK2_SIGNED_FLAG else 12)
+        elif magic == MAVLINK1_MAGIC and j + 2 <= n:
+            size = data[j + 1] + 8
+        else:
+            raise ValueError(f"{path}: no MAVLink frame at byte {j}")
+        if j + size > n:
+            return
+        yield us, data[j:j + size]
+        i = j + size
+
+
+def free_bytes(path: Path) -> int:
+    """Free disk space where ``path`` lives or will live (the default seam)."""
+    p = path.absolute()
+    while not p.exists() and p.parent != p:
+        p = p.parent
+    return shutil.disk_usage(p).free
+
+
+# --- the recorder ------------------------------------------------------------------------------
+
+
+class TlogRecorder:
+    """Feed it with :meth:`observe` (a :class:`fleet.link.MavLink` frame observer); it writes on
+    its own thread. :meth:`start` / :meth:`stop` (blocking: call ``stop`` off the event loop)."""
+
+    def __init__(self, config: TlogConfig, *, alarm: Alarm | None = None,
+                 free_bytes_fn: Callable[[Path], int] = free_bytes, wall_clock: Callable[[], float] = time.time):
+        self.config = config
+        self.alarm_fn = alarm
+        self.free_bytes_fn = free_bytes_fn
+        self.wall_clock = wall_clock
+        self.counters: Counter = Counter()  # records, bytes, dropped_queue_full, dropped_low_disk, junk_bytes, errors, files
+        self.current_path: Path | None = None
+        self.low_disk = False
+        self.gate_open = config.mode == "always"
+        self._armed_systems: set[int] = set()
+        self._queue: collections.deque[Any] = collections.deque()
+        self._max = config.queue_max_frames
+        self._wake = threading.Event()
+        self._stopping = False
+        self._thread: threading.Thread | None = None
+        self._file: Any = None
+        self._file_bytes = 0
+        self._last_us = 0
+        self._last_fsync_s = 0.0
+        self._error_alarmed = False
+        self._detach: list[Callable[[], None]] = []
+
+    # --- receive path (event loop): only appends ---
+    def observe(self, direction: str, data: bytes, t_s: float) -> None:
+        """A frame observer: queue ``data`` for the writer. Never blocks, never raises."""
+        if not self.gate_open:
+            return
+        if len(self._queue) >= self._max:
+            self.counters["dropped_queue_full"] += 1
+            return
+        self._queue.append((t_s, data))
+
+    # --- arming gate (while_armed) ---
+    def on_heartbeat(self, system_id: int, armed: bool) -> None:
+        """Track which systems report armed; with ``while_armed`` the gate follows "any armed".
+        A disarm ends the flight's file (the next arming starts a new one)."""
+        if armed:
+            self._armed_systems.add(system_id)
+        else:
+            self._armed_systems.discard(system_id)
+        if self.config.mode != "while_armed":
+            return
+        now_open = bool(self._armed_systems)
+        if now_open != self.gate_open:
+            self.gate_open = now_open
+            log.info("tlog: %s", "a vehicle armed: recording" if now_open else "all disarmed: file closed")
+            if not now_open:
+                self._queue.append(None)  # end of flight: the writer closes the file
+
+    def attach(self, link: Any, registry: Any) -> None:
+        """Observe ``link``'s frames; with ``while_armed``, follow ``registry``'s armed state."""
+        link.frame_observers.append(self.observe)
+        self._detach.append(lambda: link.frame_observers.remove(self.observe))
+        if self.config.mode == "while_armed":
+            def on_hb(m: Any, addr: Any, now: float) -> None:
+                v = registry.vehicle(m.get_srcSystem())
+                if v is not None and v.autopilot_component == m.get_srcComponent():
+                    self.on_heartbeat(v.system_id, v.armed)
+            self._detach.append(link.subscribe(on_hb, ["HEARTBEAT"]))
+
+    # --- lifecycle ---
+    def start(self) -> "TlogRecorder":
+        self._thread = threading.Thread(target=self._run, name="tlog-writer", daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self, timeout_s: float = 5.0) -> None:
+        """Detach, write what is queued, close the file (blocking; run it off the event loop)."""
+        for undo in self._detach:
+            try:
+                undo()
+            except ValueError:
+                pass
+        self._detach.clear()
+        self._stopping = True
+        self._wake.set()
+        if self._thread is not None:
+            self._thread.join(timeout_s)
+            if self._thread.is_alive():
+                log.error("tlog: the writer did not finish in %.1f s", timeout_s)
+            self._thread = None
+
+    @property
+    def recording(self) -> bool:
+        return self.gate_open and not self.low_disk
+
+    # --- writer thread ---
+    def _alarm(self, text: str) -> None:
+        log.warning("tlog: %s", text)
+        if self.alarm_fn is not None:
+            try:
+                self.alarm_fn(text)
+            except Exception:  # e.g. the event loop already closed
+                log.debug("tlog alarm not delivered: %s", text)
+
+    def _run(self) -> None:
+        period = self.config.flush_period_s
+        while True:
+            self._wake.wait(period)
+            stopping = self._stopping
+            try:
+                self._write_batch()
+            except Exception:  # a bug here must not kill recording silently
+                self.counters["errors"] += 1
+                log.exception("tlog writer failed")
+            if stopping:
+                break
+        self._close()
+
+    def _drain(self) -> list[Any]:
+        q, items = self._queue, []
+        pop = q.popleft
+        for _ in range(len(q)):
+            items.append(pop())
+        return items
+
+    def _write_batch(self) -> None:
+        items = self._drain()
+        start = 0
+        for k, it in enumerate(items + [None]):
+            if it is None:  # an end-of-flight marker (or the end of the batch)
+                self._write_items(items[start:k])
+                start = k + 1
+                if k < len(items):
+                    self._close()
+        if self._file is not None and self.wall_clock() - self._last_fsync_s >= self.config.fsync_period_s:
+            self._fsync()
+
+    def _write_items(self, items: list[tuple[float, bytes]]) -> None:
+        if not items:
+            return
+        frames: list[tuple[float, bytes]] = []
+        for t, data in items:
+            fs, junk = split_frames(data)
+            if junk:
+                self.counters["junk_bytes"] += junk
+            frames.extend((t, f) for f in fs)
+        blob, count, last_us = encode_records(frames, self._last_us)
+        if not self._space_for(len(blob)):
+            self.counters["dropped_low_disk"] += count
+            return
+        try:
+            if self._file is not None and self._file_bytes and self._file_bytes + len(blob) > self.config.max_mb * 1e6:
+                self._close()  # rotation
+            if self._file is None:
+                self._open(items[0][0])
+            self._file.write(blob)  # one write of whole records (unbuffered file)
+        except OSError as e:
+            self.counters["errors"] += 1
+            self.counters["dropped_error"] += count
+            if not self._error_alarmed:
+                self._error_alarmed = True
+                self._alarm(f"cannot write {self.current_path or self.config.dir}: {e.strerror or e}; "
+                            "retrying with a new file")
+            self._close(quiet=True)
+            return
+        if self._error_alarmed:
+            self._error_alarmed = False
+            self._alarm(f"writing again to {self.current_path}")
+        self._last_us = last_us
+        self._file_bytes += len(blob)
+        self.counters["records"] += count
+        self.counters["bytes"] += len(blob)
+
+    def _space_for(self, nbytes: int) -> bool:
+        try:
+            free = self.free_bytes_fn(self.config.dir)
+        except OSError as e:
+            free = 0
+            log.debug("tlog: free space of %s unknown: %s", self.config.dir, e)
+        low = free - nbytes < self.config.min_free_mb * 1e6
+        if low and not self.low_disk:
+            self.low_disk = True
+            self._alarm(f"recording stopped: {free / 1e6:.0f} MB free in {self.config.dir}, "
+                        f"below log.tlog_min_free_mb = {self.config.min_free_mb:g}")
+        elif not low and self.low_disk:
+            self.low_disk = False
+            self._alarm(f"recording resumed: {free / 1e6:.0f} MB free in {self.config.dir}")
+        return not low
+
+    def _open(self, t_s: float) -> None:
+        d = self.config.dir
+        d.mkdir(parents=True, exist_ok=True)
+        name = file_name(t_s)
+        path, k = d / name, 0
+        while path.exists():
+            k += 1
+            path = d / name.replace(".tlog", f"_{k:02d}.tlog")
+        self._file = open(path, "xb", buffering=0)
+        self.current_path = path
+        self._file_bytes = 0
+        self._last_fsync_s = self.wall_clock()
+        self.counters["files"] += 1
+        log.info("tlog: recording to %s", path)
+        self._prune()
+
+    def _prune(self) -> None:
+        """Keep at most ``keep`` of our files (by name: oldest first); never the current one."""
+        try:
+            ours = sorted(p for p in self.config.dir.iterdir() if NAME_RE.match(p.name) and p != self.current_path)
+        except OSError as e:
+            self.counters["errors"] += 1
+            log.warning("tlog: cannot list %s: %s", self.config.dir, e.strerror or e)
+            return
+        extra = len(ours) + 1 - self.config.keep
+        for p in ours[:max(extra, 0)]:
+            try:
+                p.unlink()
+                self.counters["files_deleted"] += 1
+            except OSError as e:
+                self.counters["errors"] += 1
+                log.warning("tlog: cannot delete %s: %s", p, e.strerror or e)
+
+    def _fsync(self) -> None:
+        try:
+            os.fsync(self._file.fileno())
+        except OSError as e:
+            self.counters["errors"] += 1
+            log.warning("tlog: fsync of %s failed: %s", self.current_path, e.strerror or e)
+        self._last_fsync_s = self.wall_clock()
+
+    def _close(self, quiet: bool = False) -> None:
+        f, self._file = self._file, None
+        if f is None:
+            return
+        try:
+            if not quiet:
+                os.fsync(f.fileno())
+            f.close()
+        except OSError as e:
+            self.counters["errors"] += 1
+            log.warning("tlog: closing %s failed: %s", self.current_path, e.strerror or e)
+
+
+def metrics_lines(rec: TlogRecorder) -> list[str]:
+    """Prometheus text lines of a recorder's counters (names kept stable for the exporter)."""
+    c = rec.counters
+    lines = ["# TYPE fgwp_tlog_records_total counter", f"fgwp_tlog_records_total {c['records']}",
+             "# TYPE fgwp_tlog_bytes_total counter", f"fgwp_tlog_bytes_total {c['bytes']}",
+             "# TYPE fgwp_tlog_dropped_total counter"]
+    for reason in ("queue_full", "low_disk", "error"):
+        lines.append(f'fgwp_tlog_dropped_total{{reason="{reason}"}} {c["dropped_" + reason]}')
+    lines += ["# TYPE fgwp_tlog_errors_total counter", f"fgwp_tlog_errors_total {c['errors']}",
+              "# TYPE fgwp_tlog_recording gauge", f"fgwp_tlog_recording {int(rec.recording)}"]
+    return lines

@@ -1,0 +1,195 @@
+"""tlog recording (fleet/tlog.py) and replay (fgwp_mav/service/replay.py).
+
+The files are read back with pymavlink's own tlog reader (``mavutil.mavlink_connection``), not with
+ours; the replayed plans are compared with the decision log the live daemon wrote."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+os.environ.setdefault("MAVLINK20", "1")
+
+import pytest  # noqa: E402
+from pymavlink import mavutil  # noqa: E402
+from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
+
+from fleet.tlog import (TlogConfig, TlogRecorder, encode_records, file_name, metrics_lines,  # noqa: E402
+                        read_records, split_frames)
+from fgwp_mav.service.daemon import metrics_text  # noqa: E402
+from aio import free_udp_port, run, until  # noqa: E402
+from test_service import daemon_and_sim, fap_specs, service_cfg  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+GCS_SYSTEM, GCS_COMPONENT = 255, 190
+
+
+def read_with_pymavlink(path: Path) -> list[Any]:
+    """Every message pymavlink's tlog reader finds in ``path`` (BAD_DATA included)."""
+    mlog = mavutil.mavlink_connection(str(path))
+    out = []
+    while True:
+        m = mlog.recv_match()
+        if m is None:
+            break
+        out.append(m)
+    mlog.close()
+    return out
+
+
+def frame(seq: int, sysid: int = 2, compid: int = 1, signed: bool = False) -> bytes:
+    mav = mavlink2.MAVLink(None, srcSystem=sysid, srcComponent=compid)
+    mav.seq = seq
+    if signed:
+        mav.signing.secret_key = bytes(32)
+        mav.signing.sign_outgoing = True
+        mav.signing.timestamp = 1
+    return bytes(mav.heartbeat_encode(mavlink2.MAV_TYPE_QUADROTOR, mavlink2.MAV_AUTOPILOT_PX4, 0, 0, 4).pack(mav))
+
+
+# --- pure parts ----------------------------------------------------------------------------------
+
+
+def test_split_frames_keeps_whole_frames_and_counts_junk():
+    a, b, s = frame(1), frame(2, 3), frame(3, signed=True)
+    assert split_frames(a) == ([a], 0)
+    assert split_frames(a + s + b) == ([a, s, b], 0)
+    assert split_frames(b"\x00\x01" + a + b[:5]) == ([a], 7)  # junk before, a frame cut short after
+    assert split_frames(b"") == ([], 0)
+
+
+def test_records_never_go_backwards_and_names_sort_by_time():
+    blob, n, last = encode_records([(10.0, b"\xfd"), (9.5, b"\xfd"), (11.0, b"\xfd")])
+    stamps = [int.from_bytes(blob[i:i + 8], "big") for i in (0, 9, 18)]
+    assert n == 3 and stamps == [10_000_000, 10_000_000, 11_000_000] and last == 11_000_000
+    assert file_name(1_797_337_800.0) == "2026-12-15T12-30-00Z.tlog"
+    assert sorted([file_name(100.0), file_name(3600.0 * 24 * 400)]) == [file_name(100.0), file_name(3600.0 * 24 * 400)]
+
+
+# --- the recorder on its own ---------------------------------------------------------------------
+
+
+def test_recorder_rotates_keeps_n_files_and_counts(tmp_path):
+    cfg = TlogConfig(tmp_path / "t", max_mb=0.002, keep=3, min_free_mb=0, flush_period_s=0.02)
+    (tmp_path / "t").mkdir()
+    (tmp_path / "t" / "notes.txt").write_text("not ours")  # never deleted
+    rec = TlogRecorder(cfg).start()
+    t0 = 1_797_337_800.0
+    for i in range(200):  # 200 x (8 + 21) bytes = 5.8 kB: at least 3 files of <= 2 kB
+        rec.observe("rx", frame(i % 256), t0 + i)
+        if i % 20 == 19:
+            time.sleep(0.03)  # several batches, several files (one per second of names)
+    rec.stop()
+    files = sorted(p for p in (tmp_path / "t").iterdir() if p.suffix == ".tlog")
+    assert len(files) == 3 and (tmp_path / "t" / "notes.txt").exists()
+    assert rec.counters["files"] >= 3 and rec.counters["files_deleted"] == rec.counters["files"] - 3
+    assert all(p.stat().st_size <= 2000 for p in files)
+    assert rec.counters["records"] == 200 and rec.counters["bytes"] == 200 * 29
+    seqs = [m.get_seq() for p in files for m in read_with_pymavlink(p)]
+    assert seqs == sorted(seqs) and seqs[-1] == 199 and len(seqs) < 200  # the oldest files are gone
+    text = "\n".join(metrics_lines(rec))
+    assert "fgwp_tlog_records_total 200" in text and 'fgwp_tlog_dropped_total{reason="queue_full"} 0' in text
+
+
+def test_recorder_stops_below_min_free_with_an_alarm_and_resumes(tmp_path):
+    free = {"bytes": 10_000_000_000}
+    alarms: list[str] = []
+    cfg = TlogConfig(tmp_path, min_free_mb=500, flush_period_s=0.02)
+    rec = TlogRecorder(cfg, alarm=alarms.append, free_bytes_fn=lambda p: free["bytes"]).start()
+    t0 = time.time()
+
+    def feed(first: int, n: int) -> None:
+        for i in range(first, first + n):
+            rec.observe("rx", frame(i), t0 + i * 1e-3)
+
+    feed(0, 10)
+    assert run(until(lambda: rec.counters["records"] == 10, 5.0), 10)
+    free["bytes"] = 400_000_000  # below 500 MB
+    feed(10, 10)
+    assert run(until(lambda: rec.counters["dropped_low_disk"] == 10, 5.0), 10)
+    assert not rec.recording and any("recording stopped" in a and "tlog_min_free_mb" in a for a in alarms)
+    free["bytes"] = 900_000_000
+    feed(20, 10)
+    assert run(until(lambda: rec.counters["records"] == 20, 5.0), 10)
+    rec.stop()
+    assert rec.recording and any("resumed" in a for a in alarms)
+    seqs = [m.get_seq() for m in read_with_pymavlink(rec.current_path)]
+    assert seqs == list(range(10)) + list(range(20, 30))
+
+
+def test_a_full_queue_drops_and_counts_never_blocks(tmp_path):
+    rec = TlogRecorder(TlogConfig(tmp_path, min_free_mb=0, queue_max_frames=50))  # writer not started
+    t = time.perf_counter()
+    for i in range(1000):
+        rec.observe("rx", frame(i % 256), 1.0)
+    assert time.perf_counter() - t < 0.5
+    assert rec.counters["dropped_queue_full"] == 950
+    rec.start()
+    rec.stop()
+    assert rec.counters["records"] == 50
+
+
+def test_while_armed_records_only_flights_one_file_each(tmp_path):
+    rec = TlogRecorder(TlogConfig(tmp_path, min_free_mb=0, mode="while_armed", flush_period_s=0.02)).start()
+    t0 = 1_797_337_800.0
+    rec.observe("rx", frame(0), t0)  # nobody armed: not recorded
+    rec.on_heartbeat(2, True)
+    rec.observe("rx", frame(1), t0 + 1)
+    rec.on_heartbeat(3, True)
+    rec.on_heartbeat(2, False)  # 3 still armed
+    rec.observe("rx", frame(2), t0 + 2)
+    rec.on_heartbeat(3, False)  # all disarmed: the flight's file ends
+    rec.observe("rx", frame(3), t0 + 3)
+    rec.on_heartbeat(2, True)
+    rec.observe("rx", frame(4), t0 + 5)
+    rec.stop()
+    files = sorted(tmp_path.glob("*.tlog"))
+    assert [[m.get_seq() for m in read_with_pymavlink(p)] for p in files] == [[1, 2], [4]]
+
+
+# --- the daemon records a sim run ----------------------------------------------------------------
+
+
+def test_daemon_tlog_has_every_vehicle_and_our_setpoints_param_sets_and_heartbeats_in_order(tmp_path):
+    faps = [2, 3, 4]
+
+    async def main():
+        cfg = service_cfg(faps, log={"tlog_dir": str(tmp_path / "tlogs"), "tlog_min_free_mb": 0,
+                                     "decision_log": str(tmp_path / "decisions.jsonl")})
+        async with daemon_and_sim(fap_specs(3, seed=5), cfg, speed=4.0) as (d, sim):
+            assert await until(lambda: d.state.dispatches >= 1, 20.0), "no dispatch"
+            assert await until(lambda: d.tlog.counters["records"] > 200, 5.0)
+            text = metrics_text(d)
+            assert "fgwp_tlog_records_total" in text and "fgwp_tlog_recording 1" in text
+        return d
+
+    d = run(main(), 60)
+    files = list((tmp_path / "tlogs").glob("*.tlog"))
+    assert len(files) == 1
+    msgs = read_with_pymavlink(files[0])
+    assert not [m for m in msgs if m.get_type() == "BAD_DATA"]
+    stamps = [m._timestamp for m in msgs]
+    assert stamps == sorted(stamps) and abs(stamps[0] - time.time()) < 120
+    ours = [m for m in msgs if (m.get_srcSystem(), m.get_srcComponent()) == (GCS_SYSTEM, GCS_COMPONENT)]
+    kinds = {m.get_type() for m in ours}
+    assert {"HEARTBEAT", "SET_POSITION_TARGET_GLOBAL_INT", "PARAM_SET"} <= kinds, kinds
+    for s in [1, *faps]:
+        types = {m.get_type() for m in msgs if m.get_srcSystem() == s}
+        assert {"HEARTBEAT", "GLOBAL_POSITION_INT"} <= types, (s, types)
+    # every vehicle's own sequence numbers in order (nothing reordered by the writer)
+    for s in [1, *faps]:
+        seqs = [m.get_seq() for m in msgs if m.get_srcSystem() == s and m.get_srcComponent() == 1]
+        back = sum(1 for a, b in zip(seqs, seqs[1:]) if (b - a) % 256 > 128)
+        assert back == 0, (s, seqs[:20])
+    # every frame a vehicle sent while recording is there (the link counted a few more after the stop)
+    for (s, c), comp in d.fleet.link.components.items():
+        n = sum(1 for m in msgs if (m.get_srcSystem(), m.get_srcComponent()) == (s, c))
+        assert 0 <= comp.packets - n <= 20, (s, c, comp.packets, n)
+    assert d.tlog.counters["dropped_queue_full"] == 0 and d.tlog.counters["records"] == len(msgs)
