@@ -193,3 +193,37 @@ def test_daemon_tlog_has_every_vehicle_and_our_setpoints_param_sets_and_heartbea
         n = sum(1 for m in msgs if (m.get_srcSystem(), m.get_srcComponent()) == (s, c))
         assert 0 <= comp.packets - n <= 20, (s, c, comp.packets, n)
     assert d.tlog.counters["dropped_queue_full"] == 0 and d.tlog.counters["records"] == len(msgs)
+
+
+def test_sigkill_of_a_real_daemon_leaves_a_readable_tlog_missing_at_most_a_second(tmp_path):
+    from test_service_processes import service_toml, sim_toml, start, stop
+
+    port, base = free_udp_port(), 26000 + (os.getpid() % 2000) * 10
+    tdir = tmp_path / "tlogs"
+    svc = service_toml(tmp_path, port)
+    svc.write_text(svc.read_text() + f'tlog_dir = "{tdir}"\ntlog_min_free_mb = 0\n')  # [log] is the last table
+    sim = start("sim", "--config", str(sim_toml(tmp_path, port, base, speed=1.0)), "--status-period-s", "5")
+    daemon = start("daemon", "--config", str(svc), "--no-live")
+
+    def span_s() -> float:
+        files = list(tdir.glob("*.tlog")) if tdir.exists() else []
+        recs = list(read_records(files[0])) if files else []
+        return (recs[-1][0] - recs[0][0]) / 1e6 if len(recs) > 1 else 0.0
+
+    try:
+        assert run(until(lambda: span_s() >= 3.0 or daemon.poll() is not None, 30.0, 0.2), 40) and daemon.poll() is None
+        killed_at = time.time()
+        daemon.send_signal(signal.SIGKILL)
+        daemon.wait(10)
+    finally:
+        stop(daemon)
+        stop(sim, signal.SIGINT)
+    [path] = tdir.glob("*.tlog")
+    recs = list(read_records(path))
+    assert sum(8 + len(f) for _, f in recs) == path.stat().st_size  # whole records only
+    msgs = read_with_pymavlink(path)
+    assert len(msgs) == len(recs) and not [m for m in msgs if m.get_type() == "BAD_DATA"]
+    lost_s = killed_at - msgs[-1]._timestamp
+    print(f"tlog lost at SIGKILL: {lost_s:.3f} s")
+    assert -0.1 < lost_s <= 1.0, f"the last record is {lost_s:.2f} s before the SIGKILL"
+    assert {m.get_srcSystem() for m in msgs} >= {1, 2, 3, 4, GCS_SYSTEM}
