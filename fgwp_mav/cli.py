@@ -17,6 +17,7 @@ EXIT_INFEASIBLE = 2
 EXIT_OVER_CAPACITY = 3
 EXIT_SOLVER_FAILED = 4
 EXIT_RUNS_FAILED = 5
+EXIT_REPLAY_DIFFERS = 6
 
 
 def _validation_line(err: ValidationError) -> str:
@@ -305,6 +306,28 @@ def cmd_sim(args: argparse.Namespace) -> int:
         raise _BadInput(f"cannot open the vehicles' sockets: {e}") from None
 
 
+def cmd_replay(args: argparse.Namespace) -> int:
+    from .service.replay import ReplayError, plan_json, plan_line, read_recorded_decisions, replay, summary_json, summary_line
+
+    cfg = _service_config(args.config)
+    if cfg.log.level != "debug":  # the replayed registry's "appeared"/"lost" lines are not news
+        import logging
+
+        logging.getLogger("fleet").setLevel(logging.WARNING)
+    if args.speed is not None and args.speed <= 0:
+        raise _BadInput("--speed must be positive")
+    try:
+        decisions = read_recorded_decisions(args.decisions) if args.decisions else None
+        out = (lambda rp: print(json.dumps(plan_json(rp), default=str), flush=True)) if args.json else \
+            (lambda rp: print(plan_line(rp), flush=True))
+        res = replay(cfg, args.tlog, decisions, method=args.method, speed=None if args.fast else (args.speed or 1.0),
+                     on_plan=out)
+    except ReplayError as e:
+        raise _BadInput(str(e)) from None
+    print(json.dumps({"summary": summary_json(res, args.method)}) if args.json else summary_line(res, args.method))
+    return EXIT_REPLAY_DIFFERS if res.compared > res.matching else EXIT_OK
+
+
 def _sigterm_as_interrupt(signum, frame) -> None:
     # SIGTERM ends a sweep like Ctrl-C: the workers are stopped and finished runs stay in the store
     raise KeyboardInterrupt
@@ -525,6 +548,20 @@ def build_parser() -> argparse.ArgumentParser:
     dm.add_argument("--speed", type=float, default=2.0, help="simulated seconds per real second")
     dm.add_argument("--out", default="demo-out")
     dm.set_defaults(func=cmd_demo)
+
+    rp = sub.add_parser("replay", help="re-plan a recorded run (tlog) offline, beside its decision log", description=(
+        "Feed the fleet's frames of RUN.tlog through the registry and the planner (nothing is sent) and print the "
+        "plans, each beside the decision the run recorded (with --decisions: planned at those instants). "
+        "Exit codes: 0 done (all as recorded), 1 bad input, 6 some replayed plans differ from the recorded ones."))
+    rp.add_argument("tlog", nargs="+", help="the run's .tlog file(s), in order (rotated files of one run)")
+    rp.add_argument("--config", help="TOML service configuration to replay under (default: the built-in one)")
+    rp.add_argument("--decisions", help="the run's decision log (JSONL): plan at its instants and compare")
+    rp.add_argument("--method", choices=["exact", "slsqp", "gwp"], default="exact")
+    pace = rp.add_mutually_exclusive_group()
+    pace.add_argument("--speed", type=float, help="recorded seconds per real second (default 1)")
+    pace.add_argument("--fast", action="store_true", help="as fast as possible")
+    rp.add_argument("--json", action="store_true", help="one JSON object per plan, then a summary")
+    rp.set_defaults(func=cmd_replay)
 
     m = sub.add_parser("sim", help="run a simulated MAVLink fleet (FGW = system 1, FAPs = 2..N+1) until interrupted")
     m.add_argument("--config", help="TOML fleet description (faults, profiles; see configs/sim-fleet.toml)")

@@ -5,8 +5,8 @@ ours; the replayed plans are compared with the decision log the live daemon wrot
 
 from __future__ import annotations
 
-import asyncio
 import json
+import math
 import os
 import signal
 import subprocess
@@ -17,7 +17,6 @@ from typing import Any
 
 os.environ.setdefault("MAVLINK20", "1")
 
-import pytest  # noqa: E402
 from pymavlink import mavutil  # noqa: E402
 from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
 
@@ -227,3 +226,80 @@ def test_sigkill_of_a_real_daemon_leaves_a_readable_tlog_missing_at_most_a_secon
     print(f"tlog lost at SIGKILL: {lost_s:.3f} s")
     assert -0.1 < lost_s <= 1.0, f"the last record is {lost_s:.2f} s before the SIGKILL"
     assert {m.get_srcSystem() for m in msgs} >= {1, 2, 3, 4, GCS_SYSTEM}
+
+
+# --- replay ------------------------------------------------------------------------------------
+
+
+def _toml(tmp: Path, name: str, tdir: Path, log: Path, *, p_max_dbm: float = 20.0) -> Path:
+    p = tmp / name
+    p.write_text(f"""
+[mavlink]
+listen = "udpin:127.0.0.1:0"
+[fleet]
+access_points = [2, 3, 4, 5]
+[planner]
+period_s = 0.5
+[radio]
+p_max_dbm = {p_max_dbm}
+[log]
+decision_log = "{log}"
+tlog_dir = "{tdir}"
+tlog_min_free_mb = 0
+""")
+    return p
+
+
+def test_replay_of_a_recorded_sim_run_matches_its_decision_log_and_not_with_another_config(tmp_path):
+    from fgwp_mav.service.config import load_config
+    from fgwp_mav.service.replay import read_recorded_decisions, replay
+    from sim.demand import Piecewise
+
+    tdir, log = tmp_path / "tlogs", tmp_path / "decisions.jsonl"
+    cfg_path = _toml(tmp_path, "service.toml", tdir, log)
+    cfg = load_config(cfg_path, environ={})
+    specs = fap_specs(4, seed=3, demands={3: Piecewise([(0.0, 20.0), (12.0, 140.0)])})
+    specs[4].moves = [(20.0, (5.0, 5.0, 18.0))]  # FAP 5's own algorithm moves it
+
+    async def main():
+        async with daemon_and_sim(specs, cfg, speed=4.0) as (d, sim):
+            assert await until(lambda: sim.clock.now() > 30.0, 20.0)
+            assert await until(lambda: d.state.dispatches >= 2, 10.0)
+
+    run(main(), 60)
+    [tlog] = tdir.glob("*.tlog")
+    recorded = read_recorded_decisions(log)
+    assert len(recorded) >= 10 and len({d.tx_power_dbm for d in recorded}) >= 2  # the demand rise shows
+
+    res = replay(cfg, [tlog], recorded)
+    assert res.compared == len(recorded) and res.decisions_outside == 0
+    bad = [(p.reason, p.comparison.differences, p.comparison.snapshot_differences)
+           for p in res.plans if not p.comparison.matches]
+    assert not bad, bad[:3]
+    assert all(not p.comparison.snapshot_differences for p in res.plans)
+    assert res.own_frames > 0 and res.frames_fed > 0 and res.link_counters.get("own_echo", 0) == 0
+
+    # another config: p_max below what the run needed at its peak -> other powers (and positions)
+    peak = max(d.required_tx_power_dbm for d in recorded if d.required_tx_power_dbm is not None)
+    other = load_config(_toml(tmp_path, "other.toml", tdir, log, p_max_dbm=max(0.0, math.floor(peak) - 2)), environ={})
+    res2 = replay(other, [tlog], recorded)
+    assert res2.compared == len(recorded) and 0 < res2.matching < res2.compared
+    assert any("power" in "".join(p.comparison.differences) for p in res2.plans)
+    # another min_separation: the same inputs, the plans differ somewhere (a FAP the FGW sat next to)
+    sep = load_config(cfg_path, environ={"FGWP_PLANNER__MIN_SEPARATION_M": "6.0"})
+    res3 = replay(sep, [tlog], recorded)
+    assert res3.matching < res3.compared
+    assert all(not p.comparison.snapshot_differences for p in res3.plans)  # only the decisions changed
+
+    # the command: --fast --json, exit 0 when all as recorded, 6 when some differ; nothing sent
+    def cli(cfg_file: Path, *extra: str) -> subprocess.CompletedProcess:
+        return subprocess.run([sys.executable, "-m", "fgwp_mav.cli", "replay", str(tlog), "--config", str(cfg_file),
+                               "--decisions", str(log), "--fast", *extra], capture_output=True, text=True, cwd=ROOT,
+                              timeout=120)
+
+    done = cli(cfg_path, "--json")
+    assert done.returncode == 0, done.stderr[-2000:]
+    rows = [json.loads(line) for line in done.stdout.splitlines()]
+    assert rows[-1]["summary"]["matching"] == len(recorded) and all(r["match"] for r in rows[:-1])
+    differ = cli(tmp_path / "other.toml")
+    assert differ.returncode == 6 and "DIFFERS" in differ.stdout and "differ" in differ.stdout.splitlines()[-1]

@@ -109,13 +109,14 @@ def origin_of(cfg: ServiceConfig) -> GeoPoint:
     return GeoPoint(o.lat, o.lon, o.alt)
 
 
-def plan(cfg: ServiceConfig, snapshot: dict[int, VehicleSnapshot]) -> Plan:
-    """The F-GWP plan for this snapshot (exact solver). Infeasible: ``p_max`` and the position
-    with the smallest shortfall, the under-served FAPs in ``placement.underserved``."""
+def plan(cfg: ServiceConfig, snapshot: dict[int, VehicleSnapshot], method: str = "exact") -> Plan:
+    """The F-GWP plan for this snapshot (exact solver; replay may ask for another ``method``).
+    Infeasible: ``p_max`` and the position with the smallest shortfall, the under-served FAPs in
+    ``placement.underserved``."""
     faps, excluded = select_faps(cfg, snapshot)
     if not faps:
         return Plan([], excluded, None, None, None, None, notes=["no FAP to plan for"])
-    placement = solve(scenario_for(cfg, faps), method="exact")
+    placement = solve(scenario_for(cfg, faps), method=method)  # type: ignore[arg-type]
     notes = list(placement.warnings)
     if placement.status is PlacementStatus.DEMAND_EXCEEDS_CAPACITY:
         notes.append("demand exceeds capacity: " + ", ".join(placement.over_capacity))
