@@ -100,6 +100,32 @@ def encode_records(items: list[tuple[float, bytes]], last_us: int = 0) -> tuple[
     return bytes(out), count, last_us
 
 
+def encode_datagrams(items: list[tuple[float, bytes]], last_us: int = 0) -> tuple[bytes, int, int, int]:
+    """``(t_s, datagram)`` items as tlog records, one per whole frame (as :func:`encode_records`,
+    after :func:`split_frames`): (the bytes, the record count, the last µs timestamp, junk bytes)."""
+    out = bytearray()
+    pack = _TS.pack
+    count = junk = 0
+    for t, data in items:
+        us = int(t * 1e6)
+        if us < last_us:
+            us = last_us
+        last_us = us
+        n = len(data)
+        if n >= 12 and data[0] == MAVLINK2_MAGIC and n == data[1] + (25 if data[2] & MAVLINK2_SIGNED_FLAG else 12):
+            out += pack(us)
+            out += data
+            count += 1
+            continue
+        frames, j = split_frames(data)
+        junk += j
+        for f in frames:
+            out += pack(us)
+            out += f
+            count += 1
+    return bytes(out), count, last_us, junk
+
+
 def file_name(t_s: float) -> str:
     """``2026-12-15T12-30-00Z.tlog`` for a UNIX time."""
     return datetime.fromtimestamp(t_s, timezone.utc).strftime("%Y-%m-%dT%H-%M-%SZ") + ".tlog"
@@ -273,13 +299,9 @@ class TlogRecorder:
     def _write_items(self, items: list[tuple[float, bytes]]) -> None:
         if not items:
             return
-        frames: list[tuple[float, bytes]] = []
-        for t, data in items:
-            fs, junk = split_frames(data)
-            if junk:
-                self.counters["junk_bytes"] += junk
-            frames.extend((t, f) for f in fs)
-        blob, count, last_us = encode_records(frames, self._last_us)
+        blob, count, last_us, junk = encode_datagrams(items, self._last_us)
+        if junk:
+            self.counters["junk_bytes"] += junk
         if not self._space_for(len(blob)):
             self.counters["dropped_low_disk"] += count
             return
