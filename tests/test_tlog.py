@@ -303,3 +303,49 @@ def test_replay_of_a_recorded_sim_run_matches_its_decision_log_and_not_with_anot
     assert rows[-1]["summary"]["matching"] == len(recorded) and all(r["match"] for r in rows[:-1])
     differ = cli(tmp_path / "other.toml")
     assert differ.returncode == 6 and "DIFFERS" in differ.stdout and "differ" in differ.stdout.splitlines()[-1]
+
+
+def test_replay_of_a_signed_fleet_checks_signatures_on_the_replay_clock(tmp_path):
+    from fgwp_mav.service.config import ServiceConfig
+    from fgwp_mav.service.replay import replay
+    from fleet.signing import timestamp_now
+
+    key = bytes(range(32))
+    (tmp_path / "fleet.key").write_text(key.hex())
+    t0 = time.time() - 7200.0  # two hours ago: a live verifier would call every stream stale
+    signed = mavlink2.MAVLink(None, srcSystem=2, srcComponent=1)
+    signed.signing.secret_key, signed.signing.sign_outgoing = key, True
+    signed.signing.timestamp = timestamp_now(lambda: t0)
+    injector = mavlink2.MAVLink(None, srcSystem=2, srcComponent=1)  # no key
+    items = []
+    for i in range(10):
+        codec = signed if i % 2 == 0 else injector
+        items.append((t0 + i * 0.1, bytes(codec.heartbeat_encode(2, 12, 0, 0, 4).pack(codec))))
+    blob, _, _ = encode_records(items)
+    (tmp_path / "run.tlog").write_bytes(blob)
+    cfg = {"fleet": {"access_points": [2, 3]}, "log": {"decision_log": None}}
+    res = replay(ServiceConfig.model_validate({**cfg, "mavlink": {"signing_key_file": str(tmp_path / "fleet.key")}}),
+                 [tmp_path / "run.tlog"])
+    assert res.link_counters.get("unsigned") == 5 and res.link_counters.get("messages") == 5
+    assert not res.link_counters.get("replayed") and not res.link_counters.get("bad_signature")
+    keyless = replay(ServiceConfig.model_validate(cfg), [tmp_path / "run.tlog"])
+    assert keyless.link_counters.get("messages") == 10  # without the key nothing is checked
+
+
+def test_replay_bad_input_is_one_line_naming_the_file(tmp_path, capsys):
+    from fgwp_mav.cli import main
+
+    (tmp_path / "junk.tlog").write_bytes(b"\x00" * 8 + b"not mavlink")
+    (tmp_path / "d.jsonl").write_text('{"t": 1.0}\n')
+    blob, _, _ = encode_records([(1.0, frame(0))])
+    (tmp_path / "ok.tlog").write_bytes(blob)
+    cases = [([str(tmp_path / "missing.tlog")], "missing.tlog"),
+             ([str(tmp_path / "junk.tlog")], "no MAVLink frame at byte 8"),
+             ([str(tmp_path / "ok.tlog"), "--decisions", str(tmp_path / "d.jsonl")], "d.jsonl line 1"),
+             ([str(tmp_path / "ok.tlog"), "--speed", "0"], "--speed")]
+    for argv, needle in cases:
+        assert main(["replay", *argv]) == 1, argv
+        err = capsys.readouterr().err
+        assert needle in err and len(err.strip().splitlines()) == 1, (argv, err)
+    assert main(["replay", str(tmp_path / "ok.tlog"), "--fast"]) == 0
+    assert "replayed 0.0 s: 1 fleet frames" in capsys.readouterr().out

@@ -14,6 +14,10 @@ offline (nothing is sent anywhere), beside the decisions the run's decision log 
 * **Compared**: the FAP set, the status, the dispatched and the required power (to 1e-6 dB) and
   the FGW target (to 1 mm); the replayed snapshot's positions against the recorded ones, to tell a
   changed input from a changed decision.
+* **Signed fleets**: with ``signing_key_file`` the signatures are checked as live (against the
+  replay clock), so frames the daemon rejected (e.g. an injector's) are rejected again. Frames the
+  live link dropped for flooding are replayed (replay has no per-address rate limit: the tlog keeps
+  no addresses).
 
 The decision log is read by :func:`read_recorded_decisions` alone (today's one-line-per-plan
 format), so another format needs only that function changed.
@@ -30,6 +34,7 @@ from typing import Any, Callable, Iterable, Iterator
 
 from fleet.link import LinkConfig, MavLink
 from fleet.registry import Registry, VehicleSnapshot
+from fleet.signing import SigningKey, SigningKeyError, Verifier, timestamp_now
 from fleet.tlog import MAVLINK1_MAGIC, MAVLINK2_MAGIC, read_records
 
 from .config import ServiceConfig
@@ -238,6 +243,12 @@ def replay(cfg: ServiceConfig, tlogs: Iterable[str | Path], decisions: list[Reco
     allowed = None if f.access_points == "auto" else frozenset([f.gateway, *f.access_points])
     link = MavLink(LinkConfig(system_id=m.system_id, component_id=m.component_id, allowed_systems=allowed,
                               max_datagrams_per_s_per_peer=1e12), clock=clock)
+    if m.signing_key_file:  # a signed fleet: check signatures as live, "now" being the replay clock
+        try:
+            key = SigningKey.from_file(m.signing_key_file)
+        except SigningKeyError as e:
+            raise ReplayError(f"mavlink.signing_key_file: {e}") from None
+        link._verifier = Verifier(key, lambda: timestamp_now(clock))  # the link's own one reads the wall clock
     registry = Registry(origin_of(cfg), heartbeat_timeout_s=f.heartbeat_timeout_s, demand_stale_s=f.demand_stale_s,
                         clock=clock)
     registry.attach(link)
