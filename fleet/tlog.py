@@ -178,6 +178,7 @@ class TlogRecorder:
         self.low_disk = False
         self.gate_open = config.mode == "always"
         self._armed_systems: set[int] = set()
+        self._last_unrecorded: tuple[float, bytes] | None = None
         self._queue: collections.deque[Any] = collections.deque()
         self._max = config.queue_max_frames
         self._wake = threading.Event()
@@ -194,6 +195,7 @@ class TlogRecorder:
     def observe(self, direction: str, data: bytes, t_s: float) -> None:
         """A frame observer: queue ``data`` for the writer. Never blocks, never raises."""
         if not self.gate_open:
+            self._last_unrecorded = (t_s, data)  # an arming heartbeat opens the gate: it is kept
             return
         if len(self._queue) >= self._max:
             self.counters["dropped_queue_full"] += 1
@@ -213,6 +215,9 @@ class TlogRecorder:
         now_open = bool(self._armed_systems)
         if now_open != self.gate_open:
             self.gate_open = now_open
+            if now_open and self._last_unrecorded is not None:
+                self._queue.append(self._last_unrecorded)  # the datagram that carried the arming
+            self._last_unrecorded = None
             log.info("tlog: %s", "a vehicle armed: recording" if now_open else "all disarmed: file closed")
             if not now_open:
                 self._queue.append(None)  # end of flight: the writer closes the file

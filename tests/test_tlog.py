@@ -138,19 +138,21 @@ def test_a_full_queue_drops_and_counts_never_blocks(tmp_path):
 def test_while_armed_records_only_flights_one_file_each(tmp_path):
     rec = TlogRecorder(TlogConfig(tmp_path, min_free_mb=0, mode="while_armed", flush_period_s=0.02)).start()
     t0 = 1_797_337_800.0
-    rec.observe("rx", frame(0), t0)  # nobody armed: not recorded
+    rec.observe("rx", frame(-1 % 256), t0 - 1)  # nobody armed: not recorded
+    rec.observe("rx", frame(0), t0)  # (the arming heartbeat)
     rec.on_heartbeat(2, True)
     rec.observe("rx", frame(1), t0 + 1)
     rec.on_heartbeat(3, True)
     rec.on_heartbeat(2, False)  # 3 still armed
     rec.observe("rx", frame(2), t0 + 2)
     rec.on_heartbeat(3, False)  # all disarmed: the flight's file ends
-    rec.observe("rx", frame(3), t0 + 3)
+    rec.observe("rx", frame(3), t0 + 3)  # (the next arming heartbeat)
     rec.on_heartbeat(2, True)
     rec.observe("rx", frame(4), t0 + 5)
     rec.stop()
     files = sorted(tmp_path.glob("*.tlog"))
-    assert [[m.get_seq() for m in read_with_pymavlink(p)] for p in files] == [[1, 2], [4]]
+    # each flight from the datagram that armed (the last one seen before the gate opened) on
+    assert [[m.get_seq() for m in read_with_pymavlink(p)] for p in files] == [[0, 1, 2], [3, 4]]
 
 
 # --- the daemon records a sim run ----------------------------------------------------------------
@@ -349,3 +351,39 @@ def test_replay_bad_input_is_one_line_naming_the_file(tmp_path, capsys):
         assert needle in err and len(err.strip().splitlines()) == 1, (argv, err)
     assert main(["replay", str(tmp_path / "ok.tlog"), "--fast"]) == 0
     assert "replayed 0.0 s: 1 fleet frames" in capsys.readouterr().out
+
+
+def test_while_armed_follows_the_registrys_armed_state_through_the_link(tmp_path):
+    from fleet.frames import GeoPoint
+    from fleet.link import LinkConfig, MavLink
+    from fleet.registry import Registry
+
+    link = MavLink(LinkConfig())
+    registry = Registry(GeoPoint(41.1687, -8.6790, 100.0))
+    registry.attach(link)
+    rec = TlogRecorder(TlogConfig(tmp_path, min_free_mb=0, mode="while_armed", flush_period_s=0.02))
+    rec.attach(link, registry)
+    rec.start()
+    codecs = {(s, c): mavlink2.MAVLink(None, srcSystem=s, srcComponent=c) for s in (2, 3) for c in (1, 191)}
+
+    def hb(s: int, armed: bool, comp: int = 1) -> None:
+        c = codecs[(s, comp)]
+        autopilot = mavlink2.MAV_AUTOPILOT_PX4 if comp == 1 else mavlink2.MAV_AUTOPILOT_INVALID
+        mode = mavlink2.MAV_MODE_FLAG_SAFETY_ARMED if armed else 0
+        link.datagram_received(bytes(c.heartbeat_encode(2, autopilot, mode, 0, 4).pack(c)), ("127.0.0.1", 14000 + s))
+
+    hb(2, False)
+    hb(3, False)
+    assert not rec.gate_open
+    hb(2, True)
+    assert rec.gate_open
+    hb(2, True, comp=191)  # a companion computer's heartbeat says nothing about arming
+    hb(3, False)
+    hb(2, False)
+    assert not rec.gate_open
+    rec.stop()
+    assert link.frame_observers == []
+    [path] = tmp_path.glob("*.tlog")
+    got = [(m.get_srcSystem(), m.get_srcComponent(), m.base_mode) for m in read_with_pymavlink(path)]
+    armed = mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
+    assert got == [(2, 1, armed), (2, 191, armed), (3, 1, 0), (2, 1, 0)]  # from the arming heartbeat on
