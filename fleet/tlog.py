@@ -126,6 +126,31 @@ def encode_datagrams(items: list[tuple[float, bytes]], last_us: int = 0) -> tupl
     return bytes(out), count, last_us, junk
 
 
+def record_end(blob: bytes, pos: int) -> int:
+    """Where the tlog record that starts at ``pos`` of ``blob`` (our own encoding) ends."""
+    j = pos + 8
+    if blob[j] == MAVLINK2_MAGIC:
+        return j + blob[j + 1] + (25 if blob[j + 2] & MAVLINK2_SIGNED_FLAG else 12)
+    return j + blob[j + 1] + 8
+
+
+def record_cut(blob: bytes, pos: int, room: int) -> tuple[int, int]:
+    """The end of the whole records from ``pos`` that fit in ``room`` bytes, and their number."""
+    end = pos
+    n = 0
+    while end < len(blob):
+        e = record_end(blob, end)
+        if e - pos > room:
+            break
+        end, n = e, n + 1
+    return end, n
+
+
+def count_records(blob: bytes, pos: int) -> int:
+    """The records of ``blob`` from ``pos`` on."""
+    return record_cut(blob, pos, len(blob))[1]
+
+
 def file_name(t_s: float) -> str:
     """``2026-12-15T12-30-00Z.tlog`` for a UNIX time."""
     return datetime.fromtimestamp(t_s, timezone.utc).strftime("%Y-%m-%dT%H-%M-%SZ") + ".tlog"
@@ -310,28 +335,49 @@ class TlogRecorder:
         if not self._space_for(len(blob)):
             self.counters["dropped_low_disk"] += count
             return
+        self._last_us = last_us
+        max_bytes = int(self.config.max_mb * 1e6)
+        pos = 0
+        while pos < len(blob):
+            room = max_bytes - self._file_bytes if self._file is not None else max_bytes
+            if pos == 0 and len(blob) <= room:
+                end, n = len(blob), count  # the usual batch: it fits
+            else:
+                end, n = record_cut(blob, pos, room)
+            if n == 0:  # not even one record fits: rotate (a record bigger than a file gets one alone)
+                if self._file is not None and self._file_bytes:
+                    self._close()
+                    continue
+                end, n = record_end(blob, pos), 1
+            if not self._write_chunk(blob[pos:end], n):
+                self.counters["dropped_error"] += count_records(blob, end)
+                return
+            pos = end
+            if pos < len(blob):
+                self._close()  # rotation within the batch
+
+    def _write_chunk(self, chunk: bytes, records: int) -> bool:
+        """Write whole records to the current file (opened here if needed); False on an error."""
         try:
-            if self._file is not None and self._file_bytes and self._file_bytes + len(blob) > self.config.max_mb * 1e6:
-                self._close()  # rotation
             if self._file is None:
-                self._open(items[0][0])
-            self._file.write(blob)  # one write of whole records (unbuffered file)
+                self._open(_TS.unpack_from(chunk, 0)[0] / 1e6)
+            self._file.write(chunk)  # one write of whole records (unbuffered file)
         except OSError as e:
             self.counters["errors"] += 1
-            self.counters["dropped_error"] += count
+            self.counters["dropped_error"] += records
             if not self._error_alarmed:
                 self._error_alarmed = True
                 self._alarm(f"cannot write {self.current_path or self.config.dir}: {e.strerror or e}; "
                             "retrying with a new file")
             self._close(quiet=True)
-            return
+            return False
         if self._error_alarmed:
             self._error_alarmed = False
             self._alarm(f"writing again to {self.current_path}")
-        self._last_us = last_us
-        self._file_bytes += len(blob)
-        self.counters["records"] += count
-        self.counters["bytes"] += len(blob)
+        self._file_bytes += len(chunk)
+        self.counters["records"] += records
+        self.counters["bytes"] += len(chunk)
+        return True
 
     def _space_for(self, nbytes: int) -> bool:
         try:

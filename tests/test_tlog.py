@@ -76,25 +76,25 @@ def test_records_never_go_backwards_and_names_sort_by_time():
 
 
 def test_recorder_rotates_keeps_n_files_and_counts(tmp_path):
-    cfg = TlogConfig(tmp_path / "t", max_mb=0.002, keep=3, min_free_mb=0, flush_period_s=0.02)
+    cfg = TlogConfig(tmp_path / "t", max_mb=0.002, keep=3, min_free_mb=0)
     (tmp_path / "t").mkdir()
     (tmp_path / "t" / "notes.txt").write_text("not ours")  # never deleted
-    rec = TlogRecorder(cfg).start()
+    rec = TlogRecorder(cfg)
     t0 = 1_797_337_800.0
-    for i in range(200):  # 200 x (8 + 21) bytes = 5.8 kB: at least 3 files of <= 2 kB
+    for i in range(300):  # 300 x (8 + 21) bytes = 8.7 kB: 5 files of <= 2 kB (68 records each)
         rec.observe("rx", frame(i % 256), t0 + i)
-        if i % 20 == 19:
-            time.sleep(0.03)  # several batches, several files (one per second of names)
-    rec.stop()
+    rec.start()
+    rec.stop()  # one batch, cut into files at record boundaries
     files = sorted(p for p in (tmp_path / "t").iterdir() if p.suffix == ".tlog")
     assert len(files) == 3 and (tmp_path / "t" / "notes.txt").exists()
-    assert rec.counters["files"] >= 3 and rec.counters["files_deleted"] == rec.counters["files"] - 3
-    assert all(p.stat().st_size <= 2000 for p in files)
-    assert rec.counters["records"] == 200 and rec.counters["bytes"] == 200 * 29
-    seqs = [m.get_seq() for p in files for m in read_with_pymavlink(p)]
-    assert seqs == sorted(seqs) and seqs[-1] == 199 and len(seqs) < 200  # the oldest files are gone
+    assert rec.counters["files"] == 5 and rec.counters["files_deleted"] == 2
+    assert all(1900 < p.stat().st_size <= 2000 for p in files[:-1])
+    assert rec.counters["records"] == 300 and rec.counters["bytes"] == 300 * 29
+    stamps = [m._timestamp for p in files for m in read_with_pymavlink(p)]
+    assert stamps == [t0 + i for i in range(300 - len(stamps), 300)]  # the newest, in order, none lost
+    assert files[0].name == file_name(stamps[0])  # each file named by its first record
     text = "\n".join(metrics_lines(rec))
-    assert "fgwp_tlog_records_total 200" in text and 'fgwp_tlog_dropped_total{reason="queue_full"} 0' in text
+    assert "fgwp_tlog_records_total 300" in text and 'fgwp_tlog_dropped_total{reason="queue_full"} 0' in text
 
 
 def test_recorder_stops_below_min_free_with_an_alarm_and_resumes(tmp_path):
@@ -387,3 +387,22 @@ def test_while_armed_follows_the_registrys_armed_state_through_the_link(tmp_path
     got = [(m.get_srcSystem(), m.get_srcComponent(), m.base_mode) for m in read_with_pymavlink(path)]
     armed = mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
     assert got == [(2, 1, armed), (2, 191, armed), (3, 1, 0), (2, 1, 0)]  # from the arming heartbeat on
+
+
+def test_a_write_error_is_counted_alarmed_and_retried_with_a_new_file(tmp_path):
+    blocker = tmp_path / "tlogs"
+    blocker.write_text("a file where the directory should be")
+    alarms: list[str] = []
+    rec = TlogRecorder(TlogConfig(blocker, min_free_mb=0, flush_period_s=0.02), alarm=alarms.append).start()
+    t0 = time.time()
+    for i in range(5):
+        rec.observe("rx", frame(i), t0 + i * 1e-3)
+    assert run(until(lambda: rec.counters["dropped_error"] == 5, 5.0), 10)
+    assert rec.counters["errors"] >= 1 and any("cannot write" in a and str(blocker) in a for a in alarms)
+    blocker.unlink()  # the operator fixes it: the next batch goes to a new file
+    for i in range(5, 8):
+        rec.observe("rx", frame(i), t0 + i * 1e-3)
+    assert run(until(lambda: rec.counters["records"] == 3, 5.0), 10)
+    rec.stop()
+    assert any("writing again" in a for a in alarms)
+    assert [m.get_seq() for m in read_with_pymavlink(rec.current_path)] == [5, 6, 7]
