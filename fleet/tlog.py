@@ -30,7 +30,11 @@ from collections import Counter
 from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any, Callable, Iterator, Literal
+from typing import TYPE_CHECKING, Any, Callable, Iterator, Literal
+
+if TYPE_CHECKING:
+    from .link import MavLink
+    from .registry import Registry
 
 log = logging.getLogger("fleet.tlog")
 
@@ -247,7 +251,7 @@ class TlogRecorder:
             if not now_open:
                 self._queue.append(None)  # end of flight: the writer closes the file
 
-    def attach(self, link: Any, registry: Any) -> None:
+    def attach(self, link: "MavLink", registry: "Registry") -> None:
         """Observe ``link``'s frames; with ``while_armed``, follow ``registry``'s armed state."""
         link.frame_observers.append(self.observe)
         self._detach.append(lambda: link.frame_observers.remove(self.observe))
