@@ -293,6 +293,15 @@ def test_replay_of_a_recorded_sim_run_matches_its_decision_log_and_not_with_anot
     assert res3.matching < res3.compared
     assert all(not p.comparison.snapshot_differences for p in res3.plans)  # only the decisions changed
 
+    # without the decision log: the daemon's own schedule (period and significant changes)
+    own = replay(cfg, [tlog])
+    assert own.compared == 0 and abs(len(own.plans) - len(recorded)) <= max(3, len(recorded) // 4)
+    reasons = {p.reason for p in own.plans}
+    assert "first plan" in reasons and "period" in reasons and {"FAP 5 moved", "demand of 3 changed"} & reasons
+    last = own.plans[-1].plan
+    assert sorted(f.system_id for f in last.faps) == sorted(recorded[-1].faps)
+    assert last.tx_power_dbm == recorded[-1].tx_power_dbm
+
     # the command: --fast --json, exit 0 when all as recorded, 6 when some differ; nothing sent
     def cli(cfg_file: Path, *extra: str) -> subprocess.CompletedProcess:
         return subprocess.run([sys.executable, "-m", "fgwp_mav.cli", "replay", str(tlog), "--config", str(cfg_file),
