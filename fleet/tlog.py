@@ -169,12 +169,11 @@ def read_records(path: str | os.PathLike[str]) -> Iterator[tuple[int, bytes]]:
         (us,) = _TS.unpack_from(data, i)
         j = i + 8
         magic = data[j]
-        if magic == MAVLINK2_MAGIC and j + 3 <= n:
-            size = data[j + 1] + (25 if data[j + 2] & MAVLINK2_SIGNED_FLAG else 12)
-        elif magic == MAVLINK1_MAGIC and j + 2 <= n:
-            size = data[j + 1] + 8
-        else:
+        if magic not in (MAVLINK1_MAGIC, MAVLINK2_MAGIC):
             raise ValueError(f"{path}: no MAVLink frame at byte {j}")
+        if j + 3 > n:
+            return
+        size = data[j + 1] + (8 if magic == MAVLINK1_MAGIC else 25 if data[j + 2] & MAVLINK2_SIGNED_FLAG else 12)
         if j + size > n:
             return
         yield us, data[j:j + size]
