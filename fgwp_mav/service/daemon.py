@@ -33,6 +33,7 @@ from fleet.link import LinkConfig, parse_endpoint
 from fleet.offboard import AltitudeFrame
 from fleet.registry import VehicleSnapshot
 
+from .alarms import Alarm, AlarmLog
 from .config import ServiceConfig
 from .decision_log import DecisionLog
 from .dispatcher import DispatchOutcome, Dispatcher, FleetPort, MavlinkPort
@@ -72,7 +73,9 @@ class DaemonState:
     last_plan_s: float | None = None
     last_outcome: DispatchOutcome | None = None
     last_reason: str = ""
-    alarms: list[str] = field(default_factory=list)
+    alarms: list[str] = field(default_factory=list)  # the plain-text view of the last few
+    alarm_log: AlarmLog = field(default_factory=AlarmLog)  # structured, bounded (service/alarms.py)
+    planner_beat_s: float | None = None  # the planner loop's heartbeat (monotonic), for the watchdog
     solve_ms: list[float] = field(default_factory=list)
     fgw_lost: bool = False
     stopping: bool = False
@@ -146,15 +149,24 @@ class Daemon:
         if v.system_id == self.cfg.fleet.gateway:
             if what == "lost":
                 self.state.fgw_lost = True
-                self._alarm(f"FGW (system {v.system_id}) lost: policy {self.cfg.dispatch.lost_fgw_policy}")
+                self._alarm(f"FGW (system {v.system_id}) lost: policy {self.cfg.dispatch.lost_fgw_policy}",
+                            "fgw_lost", v.system_id, True)
             elif what == "returned":
                 self.state.fgw_lost = False
-                self._alarm(f"FGW (system {v.system_id}) back: planning again")
+                self._alarm(f"FGW (system {v.system_id}) back: planning again", "fgw_lost", v.system_id, False)
+        elif what in ("lost", "returned"):
+            self._alarm(f"FAP (system {v.system_id}) " + ("lost: left out of the plan" if what == "lost" else "back"),
+                        "fap_lost", v.system_id, what == "lost")
         self._wake.set()  # a FAP lost or back: plan at once
 
-    def _alarm(self, text: str) -> None:
+    def _alarm(self, text: str, kind: str = "other", system_id: int | None = None,
+               active: bool | None = None) -> None:
+        """Raise (``active`` True), clear (False) or report (None) an alarm of ``kind`` (see
+        :data:`alarms.ALARM_KINDS`), kept in ``state.alarm_log`` and, as text, ``state.alarms``."""
         log.warning("ALARM %s", text)
-        self.state.alarms = (self.state.alarms + [f"{time.strftime('%H:%M:%S')} {text}"])[-5:]
+        a = Alarm(time.time(), kind, text, system_id, active)
+        self.state.alarm_log.add(a)
+        self.state.alarms = (self.state.alarms + [a.line()])[-5:]
 
     def snapshot(self) -> dict[int, VehicleSnapshot]:
         assert self.fleet is not None
@@ -165,6 +177,7 @@ class Daemon:
         cfg = self.cfg
         next_t = self.clock()
         while True:
+            self.state.planner_beat_s = time.monotonic()
             try:
                 await asyncio.wait_for(self._wake.wait(), 0.1)
             except asyncio.TimeoutError:
@@ -181,7 +194,7 @@ class Daemon:
             except Exception as e:  # a bug must not take the service down: logged, counted, alarmed
                 self.state.errors += 1
                 log.exception("planning failed")
-                self._alarm(f"planning failed: {e!r}")
+                self._alarm(f"planning failed: {e!r}", "planning")
 
     async def _plan_once(self, snap: dict[int, VehicleSnapshot], reason: str) -> None:
         assert self.dispatcher is not None
@@ -224,7 +237,7 @@ class Daemon:
         except Exception as e:
             self.state.errors += 1
             log.exception("dispatch failed")
-            self._alarm(f"dispatch failed: {e!r}")
+            self._alarm(f"dispatch failed: {e!r}", "dispatch")
             return
         self.state.dispatches += 1
         self.state.last_outcome = out
