@@ -83,6 +83,7 @@ class Offboard:
         self.clock = clock
         self.streams: dict[int, SetpointStream] = {}
         self.counters: Counter = Counter()
+        self.ticked_s: float | None = None
         self._t0 = clock()
 
     # --- streams ---
@@ -134,6 +135,7 @@ class Offboard:
         while True:
             next_t += period
             self.tick()
+            self.ticked_s = time.monotonic()  # the ticker's heartbeat (the service's watchdog)
             delay = next_t - loop.time()
             if delay < 0:  # fell behind (a stalled loop): skip ahead, do not burst
                 self.counters["tick_late"] += 1

@@ -142,6 +142,7 @@ def test_daemon_killed_mid_flight_restarts_and_recovers(tmp_path):
 def test_signed_fleet_ignores_a_keyless_injector_and_counts_it(tmp_path):
     keyf = tmp_path / "fleet.key"
     keyf.write_text(KEY.hex())
+    keyf.chmod(0o600)  # the service refuses a world-readable key
     port, base = free_udp_port(), 22000 + (os.getpid() % 2000) * 10
     sim = start("sim", "--config", str(sim_toml(tmp_path, port, base, speed=2.0, key=str(keyf))), "--status-period-s", "5")
     svc = service_toml(tmp_path, port, key=str(keyf))

@@ -139,6 +139,21 @@ class MetricsCfg(_Strict):
     listen: str | None = None  # HOST:PORT for a Prometheus text endpoint
 
 
+class WebCfg(_Strict):
+    listen: str | None = None  # HOST:PORT of the operator's page and JSON API (off when absent)
+    token_file: str | None = None  # required when listen is not loopback; not world-readable
+
+    @model_validator(mode="after")
+    def _exposed(self) -> "WebCfg":
+        if self.listen is not None:
+            from .web import is_loopback, split_listen
+
+            host, _ = split_listen(self.listen)
+            if not is_loopback(host) and not self.token_file:
+                raise ValueError(f"listen {self.listen!r} is not loopback: set web.token_file")
+        return self
+
+
 class ServiceConfig(_Strict):
     venue: VenueCfg = VenueCfg()
     radio: RadioCfg = RadioCfg()
@@ -148,6 +163,7 @@ class ServiceConfig(_Strict):
     dispatch: DispatchCfg = DispatchCfg()
     log: LogCfg = LogCfg()
     metrics: MetricsCfg = MetricsCfg()
+    web: WebCfg = WebCfg()
 
 
 class ConfigError(ValueError):
@@ -183,8 +199,18 @@ def load_config(path: str | Path | None, environ: dict[str, str] | None = None) 
         ml = data.get("mavlink", {})
         if isinstance(ml, dict) and ml.get("signing_key_file"):
             ml["signing_key_file"] = str((base / ml["signing_key_file"]).resolve())
+        wb = data.get("web", {})
+        if isinstance(wb, dict) and wb.get("token_file"):
+            wb["token_file"] = str((base / wb["token_file"]).resolve())
     data = _env_overrides(data, dict(os.environ if environ is None else environ))
     try:
-        return ServiceConfig.model_validate(data)
+        cfg = ServiceConfig.model_validate(data)
     except ValidationError as e:
         raise ConfigError(one_line(e, where)) from None
+    from .secret_files import private_file_problem
+
+    for key, secret in (("mavlink.signing_key_file", cfg.mavlink.signing_key_file),
+                        ("web.token_file", cfg.web.token_file)):
+        if secret and (problem := private_file_problem(secret, key)):
+            raise ConfigError(f"{where}: {problem}")
+    return cfg

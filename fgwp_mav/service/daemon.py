@@ -37,6 +37,7 @@ from .alarms import Alarm, AlarmLog
 from .config import ServiceConfig
 from .decision_log import DecisionLog
 from .dispatcher import DispatchOutcome, Dispatcher, FleetPort, MavlinkPort
+from .observe import RecentDecisions
 from .planner import Plan, origin_of, plan, significant_change
 
 log = logging.getLogger("fgwp_mav.daemon")
@@ -92,7 +93,7 @@ class Daemon:
         self.port_factory = port_factory or (lambda fl: MavlinkPort(fl, cfg))
         self.fleet: Fleet | None = None
         self.dispatcher: Dispatcher | None = None
-        self.decisions = DecisionLog(cfg.log.decision_log)
+        self.decisions = RecentDecisions(DecisionLog(cfg.log.decision_log))  # + an in-memory ring for the views
         self._transition: asyncio.Task | None = None
         self._stop = asyncio.Event()
         self._wake = asyncio.Event()
@@ -276,111 +277,47 @@ def outcome_summary(out: DispatchOutcome, why: str) -> dict[str, Any]:
     }
 
 
-# --- status view and metrics --------------------------------------------------------------------
-
-
-def status_table(d: Daemon) -> Any:
-    from rich.table import Table
-
-    st, cfg = d.state, d.cfg
-    snap = d.snapshot() if d.fleet else {}
-    p = st.last_plan
-    title = "fgwp-mav daemon"
-    if p is not None:
-        age = d.clock() - (st.last_plan_s or 0)
-        tgt = p.fgw_target_enu_m
-        title += (f" | plan {p.status} {p.tx_power_dbm} dBm -> "
-                  f"({tgt[0]:.1f}, {tgt[1]:.1f}, {tgt[2]:.1f})" if tgt else f" | plan {p.status}")
-        title += f" | age {age:.1f} s | plans {st.plans} dispatches {st.dispatches}"
-    t = Table(title=title, caption=" ; ".join(st.alarms[-2:]) or None)
-    for col in ("system", "role", "alive", "mode", "position (m)", "demand Mbit/s", "TX dBm", "margin dB", "loss"):
-        t.add_column(col, justify="right")
-    margins = {f.id: f.dispatch_margin_db for f in p.placement.faps} if p and p.placement else {}
-    for s, v in sorted(snap.items()):
-        role = "FGW" if s == cfg.fleet.gateway else "FAP"
-        pos = "-" if v.position_enu_m is None else "(%.1f, %.1f, %.1f)" % v.position_enu_m
-        pw = d.dispatcher.power_dbm.get(s) if d.dispatcher else None
-        ls = d.fleet.vehicle_link_stats(s) if d.fleet else None
-        m = margins.get(f"fap{s}")
-        t.add_row(str(s), role, "yes" if v.alive else "LOST", v.mode, pos,
-                  "-" if v.demand_mbps is None else f"{v.demand_mbps:.1f}" + (" (stale)" if v.demand_stale else ""),
-                  "-" if pw is None else f"{pw:g}", "-" if m is None else f"{m:+.1f}",
-                  "-" if ls is None else f"{ls.loss_ratio:.0%}")
-    return t
-
-
-async def status_view(d: Daemon, period_s: float = 0.5) -> None:
-    from rich.live import Live
-
-    with Live(status_table(d), refresh_per_second=4, transient=False) as live:
-        while True:
-            await asyncio.sleep(period_s)
-            live.update(status_table(d))
-
-
-def metrics_text(d: Daemon) -> str:
-    st = d.state
-    lines = ["# TYPE fgwp_plans_total counter", f"fgwp_plans_total {st.plans}",
-             "# TYPE fgwp_dispatches_total counter", f"fgwp_dispatches_total {st.dispatches}"]
-    if st.solve_ms:
-        lines += ["# TYPE fgwp_solve_seconds gauge", f"fgwp_solve_seconds {st.solve_ms[-1] / 1e3:.6f}"]
-    if st.last_plan_s is not None:
-        lines += ["# TYPE fgwp_plan_age_seconds gauge", f"fgwp_plan_age_seconds {d.clock() - st.last_plan_s:.3f}"]
-    if st.last_plan is not None and st.last_plan.tx_power_dbm is not None:
-        lines += ["# TYPE fgwp_dispatch_power_dbm gauge", f"fgwp_dispatch_power_dbm {st.last_plan.tx_power_dbm}"]
-    if d.fleet is not None:
-        lines += ["# TYPE fgwp_vehicle_alive gauge", "# TYPE fgwp_vehicle_loss_ratio gauge",
-                  "# TYPE fgwp_vehicle_last_seen_seconds gauge"]
-        for s, v in sorted(d.fleet.registry.vehicles.items()):
-            ls = d.fleet.vehicle_link_stats(s)
-            lines.append(f'fgwp_vehicle_alive{{system="{s}"}} {int(v.alive)}')
-            lines.append(f'fgwp_vehicle_loss_ratio{{system="{s}"}} {ls.loss_ratio:.4f}')
-            if ls.last_seen_age_s is not None:
-                lines.append(f'fgwp_vehicle_last_seen_seconds{{system="{s}"}} {ls.last_seen_age_s:.3f}')
-        c = d.fleet.params.counters
-        lines += ["# TYPE fgwp_param_retries_total counter", f"fgwp_param_retries_total {c['set_retry']}",
-                  "# TYPE fgwp_link_dropped_total counter"]
-        for k, n in sorted(d.fleet.link.counters.items()):
-            if k not in ("datagrams", "messages", "sent"):
-                lines.append(f'fgwp_link_dropped_total{{reason="{k}"}} {n}')
-    return "\n".join(lines) + "\n"
-
-
-async def serve_metrics(d: Daemon, host: str, port: int) -> None:
-    async def handle(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
-        try:
-            await asyncio.wait_for(reader.readuntil(b"\r\n\r\n"), 5.0)
-            body = metrics_text(d).encode()
-            writer.write(b"HTTP/1.1 200 OK\r\nContent-Type: text/plain; version=0.0.4\r\n"
-                         + f"Content-Length: {len(body)}\r\nConnection: close\r\n\r\n".encode() + body)
-            await writer.drain()
-        except (asyncio.TimeoutError, asyncio.IncompleteReadError, ConnectionError):
-            pass
-        finally:
-            writer.close()
-
-    server = await asyncio.start_server(handle, host, port)
-    async with server:
-        await server.serve_forever()
+# --- the views, metrics and systemd: service/view.py, service/metrics.py, service/web.py,
+# service/systemd.py (metric families of other modules go into metrics.DaemonCollector) ---------
 
 
 async def run_daemon(cfg: ServiceConfig, *, live: bool = False) -> int:
+    from .metrics import serve_metrics
+    from .observe import Observer
+    from .systemd import Notifier, supervise
+    from .view import status_view
+
     d = Daemon(cfg)
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):
         with contextlib.suppress(NotImplementedError, RuntimeError):
             loop.add_signal_handler(sig, d.stop)
-    async with asyncio.TaskGroup() as tg:
-        main = tg.create_task(d.run())
-        extras = []
-        if live:
-            extras.append(tg.create_task(status_view(d)))
-        if cfg.metrics.listen:
-            host, _, port = cfg.metrics.listen.rpartition(":")
-            extras.append(tg.create_task(serve_metrics(d, host, int(port))))
-        await asyncio.wait([main])
-        for t in extras:
-            t.cancel()
+    obs = Observer(d)
+    link_open = asyncio.Event()
+    notifier = Notifier.from_env()
+    try:
+        async with asyncio.TaskGroup() as tg:
+            main = tg.create_task(d.run(ready=lambda _d: link_open.set()))
+            extras = [tg.create_task(obs.run(), name="observer")]
+            if notifier is not None:
+                extras.append(tg.create_task(supervise(d, notifier, link_open), name="systemd"))
+            if live:
+                extras.append(tg.create_task(status_view(d, obs), name="view"))
+            if cfg.metrics.listen:
+                host, _, port = cfg.metrics.listen.rpartition(":")
+                extras.append(tg.create_task(serve_metrics(d, host, int(port), obs), name="metrics"))
+            if cfg.web.listen:
+                from .secret_files import read_token
+                from .web import serve_web
+
+                token = read_token(cfg.web.token_file) if cfg.web.token_file else None
+                extras.append(tg.create_task(serve_web(d, obs, cfg.web.listen, token), name="web"))
+            await asyncio.wait([main])
+            for t in extras:
+                t.cancel()
+    finally:
+        if notifier is not None:
+            notifier.close()
     return 0
 
 

@@ -26,7 +26,8 @@ from sim.fleet import SimFleet
 from sim.vehicle import VehicleSpec
 
 from .config import ServiceConfig
-from .daemon import Daemon, status_table
+from .daemon import Daemon
+from .view import status_table
 
 DEMO_FAPS = [  # system id, position (ENU m), demand profile (Mbit/s against simulated s), own moves
     (2, (-5.0, -4.0, 8.0), Constant(40.0), []),

@@ -1,0 +1,128 @@
+"""Prometheus metrics of the daemon (``[metrics] listen``): a ``prometheus_client`` collector that
+reads the daemon's state at scrape time, served by aiohttp on the event loop (the state is only
+ever read from the loop's thread).
+
+The names of the former hand-written exposition are kept (``fgwp_plans_total``,
+``fgwp_dispatches_total``, ``fgwp_solve_seconds``, ``fgwp_plan_age_seconds``,
+``fgwp_dispatch_power_dbm``, ``fgwp_vehicle_alive``, ``fgwp_vehicle_loss_ratio`` (lifetime),
+``fgwp_vehicle_last_seen_seconds``, ``fgwp_param_retries_total``, ``fgwp_link_dropped_total``);
+added: ``fgwp_vehicle_loss_ratio_10s``, ``fgwp_fap_margin_db``, ``fgwp_vehicle_tx_power_dbm``,
+``fgwp_alarms_total``, ``fgwp_alarms_active``, ``fgwp_errors_total``.
+``configs/grafana-fgwp-mav.json`` is a dashboard for them.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+from typing import TYPE_CHECKING, Iterator
+
+from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, generate_latest
+from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, Metric
+from prometheus_client.registry import Collector
+
+from .observe import Observer
+
+if TYPE_CHECKING:
+    from .daemon import Daemon
+
+log = logging.getLogger("fgwp_mav.metrics")
+
+
+class DaemonCollector(Collector):
+    """Every metric, computed from the daemon (and the observer's loss window) when scraped."""
+
+    def __init__(self, d: "Daemon", obs: Observer | None = None):
+        self.d = d
+        self.obs = obs
+
+    def collect(self) -> Iterator[Metric]:
+        d, st = self.d, self.d.state
+        yield CounterMetricFamily("fgwp_plans_total", "plans computed", value=st.plans)
+        yield CounterMetricFamily("fgwp_dispatches_total", "plans dispatched", value=st.dispatches)
+        yield CounterMetricFamily("fgwp_errors_total", "planning/dispatch failures", value=st.errors)
+        if st.solve_ms:
+            yield GaugeMetricFamily("fgwp_solve_seconds", "the last F-GWP solve time", value=st.solve_ms[-1] / 1e3)
+        if st.last_plan_s is not None:
+            yield GaugeMetricFamily("fgwp_plan_age_seconds", "since the last plan", value=d.clock() - st.last_plan_s)
+        p = st.last_plan
+        if p is not None and p.tx_power_dbm is not None:
+            yield GaugeMetricFamily("fgwp_dispatch_power_dbm", "the last plan's common TX power", value=p.tx_power_dbm)
+        if p is not None and p.placement is not None:
+            m = GaugeMetricFamily("fgwp_fap_margin_db", "each FAP's link margin in the last plan", labels=["system"])
+            for f in p.placement.faps:
+                m.add_metric([f.id.removeprefix("fap")], f.dispatch_margin_db)
+            yield m
+        alarms = st.alarm_log
+        total = CounterMetricFamily("fgwp_alarms_total", "alarms raised, by kind", labels=["kind"])
+        for kind, n in sorted(alarms.counts.items()):
+            total.add_metric([kind], n)
+        yield total
+        active = GaugeMetricFamily("fgwp_alarms_active", "alarm states raised and not cleared", labels=["kind"])
+        by_kind: dict[str, int] = {}
+        for a in alarms.active():
+            by_kind[a.kind] = by_kind.get(a.kind, 0) + 1
+        for kind, n in sorted(by_kind.items()):
+            active.add_metric([kind], n)
+        yield active
+        if d.fleet is None:
+            return
+        alive = GaugeMetricFamily("fgwp_vehicle_alive", "heartbeat within the timeout", labels=["system"])
+        loss = GaugeMetricFamily("fgwp_vehicle_loss_ratio", "lost / (received + lost) since start", labels=["system"])
+        loss10 = GaugeMetricFamily("fgwp_vehicle_loss_ratio_10s", "loss ratio over the last 10 s", labels=["system"])
+        seen = GaugeMetricFamily("fgwp_vehicle_last_seen_seconds", "since the last frame", labels=["system"])
+        power = GaugeMetricFamily("fgwp_vehicle_tx_power_dbm", "confirmed TX power", labels=["system"])
+        for s, v in sorted(d.fleet.registry.vehicles.items()):
+            ls = d.fleet.vehicle_link_stats(s)
+            alive.add_metric([str(s)], int(v.alive))
+            loss.add_metric([str(s)], ls.loss_ratio)
+            w = self.obs.loss_10s(s) if self.obs is not None else None
+            if w is not None:
+                loss10.add_metric([str(s)], w)
+            if ls.last_seen_age_s is not None:
+                seen.add_metric([str(s)], ls.last_seen_age_s)
+            pw = d.dispatcher.power_dbm.get(s) if d.dispatcher is not None else None
+            if pw is not None:
+                power.add_metric([str(s)], pw)
+        yield from (alive, loss, loss10, seen, power)
+        c = d.fleet.params.counters
+        yield CounterMetricFamily("fgwp_param_retries_total", "PARAM_SET retries", value=c["set_retry"])
+        dropped = CounterMetricFamily("fgwp_link_dropped_total", "frames dropped, by reason", labels=["reason"])
+        for k, n in sorted(d.fleet.link.counters.items()):
+            if k not in ("datagrams", "messages", "sent"):
+                dropped.add_metric([k], n)
+        yield dropped
+        # --- metrics of other modules: add them here, as families read from the daemon ---
+
+
+def registry_for(d: "Daemon", obs: Observer | None = None) -> CollectorRegistry:
+    reg = CollectorRegistry(auto_describe=False)
+    reg.register(DaemonCollector(d, obs))
+    return reg
+
+
+def metrics_text(d: "Daemon", obs: Observer | None = None) -> str:
+    """The Prometheus text exposition of the daemon now."""
+    return generate_latest(registry_for(d, obs)).decode()
+
+
+async def serve_metrics(d: "Daemon", host: str, port: int, obs: Observer | None = None) -> None:
+    """``GET /metrics`` (and ``/``) on host:port until cancelled."""
+    from aiohttp import web
+
+    reg = registry_for(d, obs)
+
+    async def handle(_r: web.Request) -> web.Response:
+        return web.Response(body=generate_latest(reg), headers={"Content-Type": CONTENT_TYPE_LATEST})
+
+    app = web.Application()
+    app.router.add_get("/metrics", handle)
+    app.router.add_get("/", handle)
+    runner = web.AppRunner(app, access_log=None, shutdown_timeout=1.0)
+    await runner.setup()
+    try:
+        await web.TCPSite(runner, host, port).start()
+        log.info("metrics on http://%s:%d/metrics", host, port)
+        await asyncio.Event().wait()
+    finally:
+        await runner.cleanup()

@@ -1,0 +1,161 @@
+"""The operator's web page and its read-only JSON API (aiohttp), on ``[web] listen``.
+
+* ``GET /`` the page (static files shipped in the package: plain JS and SVG, no build step);
+* ``GET /api/status`` everything the page shows (:func:`observe.status`);
+* ``GET /api/decisions?since=UNIX_S`` the last decisions (reason, action, result), newest last;
+* ``GET /api/events`` the status as server-sent events: at once on a plan or a sample (once a
+  second), and at least every 0.5 s.
+
+Nothing here changes anything: every other method is 405. With a token (required when ``listen``
+is not loopback) every request needs ``Authorization: Bearer TOKEN`` or ``?token=TOKEN``; else 401.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import hmac
+import ipaddress
+import json
+import logging
+from importlib import resources
+from typing import TYPE_CHECKING, Any, Awaitable, Callable
+
+from aiohttp import web
+
+from .observe import Observer, finite_or_none, status
+
+if TYPE_CHECKING:
+    from .daemon import Daemon
+
+log = logging.getLogger("fgwp_mav.web")
+
+STATIC_FILES = {"app.js": "text/javascript", "style.css": "text/css", "index.html": "text/html"}
+SSE_MAX_GAP_S = 0.5
+
+
+def is_loopback(host: str) -> bool:
+    """True for 127.0.0.0/8, ::1 and ``localhost``."""
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:
+        return False
+
+
+def split_listen(listen: str) -> tuple[str, int]:
+    """``HOST:PORT`` -> (host, port)."""
+    host, sep, port = listen.rpartition(":")
+    if not sep or not host or not port.isdigit() or not 0 <= int(port) <= 65535:
+        raise ValueError(f"{listen!r}: expected HOST:PORT")
+    return host.strip("[]"), int(port)
+
+
+def _static(name: str) -> bytes:
+    return resources.files("fgwp_mav.service").joinpath("static", name).read_bytes()
+
+
+def _dumps(doc: Any) -> str:
+    return json.dumps(finite_or_none(doc), default=str, allow_nan=False, separators=(",", ":"))
+
+
+def make_app(d: "Daemon", obs: Observer, token: str | None = None) -> web.Application:
+    """The aiohttp application for daemon ``d`` (``token``: required on every request)."""
+
+    @web.middleware
+    async def auth(request: web.Request, handler: Callable[[web.Request], Awaitable[web.StreamResponse]]) -> web.StreamResponse:
+        if token is not None:
+            got = request.query.get("token")
+            h = request.headers.get("Authorization", "")
+            if h.startswith("Bearer "):
+                got = h[len("Bearer "):].strip()
+            if got is None or not hmac.compare_digest(got.encode(), token.encode()):
+                obs.counters["web_unauthorized"] += 1
+                return web.json_response({"error": "unauthorized: a bearer token or ?token= is required"},
+                                         status=401, headers={"WWW-Authenticate": "Bearer"})
+        return await handler(request)
+
+    async def page(_r: web.Request) -> web.Response:
+        return web.Response(body=_static("index.html"), content_type="text/html", charset="utf-8",
+                            headers={"Cache-Control": "no-cache"})
+
+    async def static(r: web.Request) -> web.Response:
+        name = r.match_info["name"]
+        if name not in STATIC_FILES:
+            raise web.HTTPNotFound()
+        return web.Response(body=_static(name), content_type=STATIC_FILES[name], charset="utf-8")
+
+    async def api_status(_r: web.Request) -> web.Response:
+        return web.Response(text=_dumps(status(d, obs)), content_type="application/json")
+
+    async def api_decisions(r: web.Request) -> web.Response:
+        since: float | None = None
+        if "since" in r.query:
+            try:
+                since = float(r.query["since"])
+            except ValueError:
+                return web.json_response({"error": f"since={r.query['since']!r}: expected unix seconds"}, status=400)
+        ring = getattr(d.decisions, "since", None)
+        entries = ring(since) if ring is not None else []
+        return web.Response(text=_dumps({"decisions": entries}), content_type="application/json")
+
+    async def events(r: web.Request) -> web.StreamResponse:
+        resp = web.StreamResponse(headers={"Content-Type": "text/event-stream", "Cache-Control": "no-cache",
+                                           "X-Accel-Buffering": "no"})
+        await resp.prepare(r)
+        try:
+            while True:
+                await resp.write(f"data: {_dumps(status(d, obs))}\n\n".encode())
+                await obs.wait_change(SSE_MAX_GAP_S)
+        except (ConnectionResetError, ConnectionError):
+            pass
+        return resp
+
+    app = web.Application(middlewares=[auth])
+    app.router.add_get("/", page)
+    app.router.add_get("/static/{name}", static)
+    app.router.add_get("/api/status", api_status)
+    app.router.add_get("/api/decisions", api_decisions)
+    app.router.add_get("/api/events", events)
+    return app
+
+
+class WebServer:
+    """The page on ``host:port`` for as long as it is open (``async with`` or start/close)."""
+
+    def __init__(self, d: "Daemon", obs: Observer, listen: str, token: str | None = None):
+        self.host, self.port = split_listen(listen)
+        self.token = token
+        self._runner = web.AppRunner(make_app(d, obs, token), access_log=None, shutdown_timeout=1.0)
+        self.url = ""
+
+    async def start(self) -> str:
+        """Listen; the page's URL (with ``?token=`` when a token is needed)."""
+        await self._runner.setup()
+        site = web.TCPSite(self._runner, self.host, self.port)
+        await site.start()
+        host, port = self._runner.addresses[0][:2]
+        self.port = port
+        shown = f"[{host}]" if ":" in host else host
+        self.url = f"http://{shown}:{port}/" + (f"?token={self.token}" if self.token else "")
+        return self.url
+
+    async def close(self) -> None:
+        await self._runner.cleanup()
+
+    async def __aenter__(self) -> "WebServer":
+        await self.start()
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        await self.close()
+
+
+async def serve_web(d: "Daemon", obs: Observer, listen: str, token: str | None = None,
+                    on_url: Callable[[str], None] | None = None) -> None:
+    """Serve until cancelled; the URL is logged (and given to ``on_url``) once listening."""
+    async with WebServer(d, obs, listen, token) as srv:
+        log.info("operator's page: %s", srv.url)
+        if on_url is not None:
+            on_url(srv.url)
+        await asyncio.Event().wait()
