@@ -117,3 +117,99 @@ def test_web_config_needs_a_token_off_loopback_and_a_private_token_file(tmp_path
         load_config(cfg, environ={})
     key.chmod(0o640)
     assert load_config(cfg, environ={}).mavlink.signing_key_file == str(key)
+
+
+# --- in a real browser ---------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def browser(tmp_path_factory):
+    if not (CHROMIUM.exists() and CHROMEDRIVER.exists()):
+        pytest.skip(f"no {CHROMIUM} / {CHROMEDRIVER}: {INSTALL_HINT}")
+    os.environ["SE_OFFLINE"] = "1"  # Selenium Manager must never download a browser or a driver
+    from selenium import webdriver
+    from selenium.webdriver.chrome.service import Service
+
+    opts = webdriver.ChromeOptions()
+    opts.binary_location = str(CHROMIUM)
+    for a in ("--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+              "--disable-background-networking", "--disable-component-update", "--disable-sync",
+              "--window-size=1400,1250", f"--user-data-dir={tmp_path_factory.mktemp('chromium')}"):
+        opts.add_argument(a)
+    drv = webdriver.Chrome(service=Service(executable_path=str(CHROMEDRIVER)), options=opts)
+    drv.set_page_load_timeout(30)
+    yield drv
+    drv.quit()
+
+
+def _enu(drv, css: str) -> tuple[float, ...] | None:
+    from selenium.common.exceptions import NoSuchElementException, StaleElementReferenceException
+
+    try:
+        raw = drv.find_element("css selector", css).get_attribute("data-enu")
+    except (NoSuchElementException, StaleElementReferenceException):
+        return None
+    return tuple(float(x) for x in raw.split(",")) if raw else None
+
+
+def _text(drv, css: str) -> str:
+    from selenium.common.exceptions import StaleElementReferenceException
+
+    try:
+        return " | ".join(e.text for e in drv.find_elements("css selector", css))
+    except StaleElementReferenceException:
+        return ""
+
+
+@pytest.mark.browser
+def test_page_in_chromium_shows_the_fleet_moves_the_fgw_and_raises_alarms(browser, tmp_path):
+    from sim.faults import FaultEvent
+
+    drv = browser
+
+    async def poll(pred, timeout_s: float) -> bool:  # selenium is blocking: off the event loop
+        deadline = asyncio.get_running_loop().time() + timeout_s
+        while asyncio.get_running_loop().time() < deadline:
+            if await asyncio.to_thread(pred):
+                return True
+            await asyncio.sleep(0.1)
+        return await asyncio.to_thread(pred)
+
+    async def main():
+        specs = fap_specs(4, seed=3)
+        specs[1].moves = [(18.0, (6.5, 6.5, 22.0))]  # FAP 2's own algorithm moves it across the venue
+        events = [FaultEvent(30.0, 5, "crash", 0.0)]  # FAP 5 lost for good
+        cfg = service_cfg([2, 3, 4, 5], fleet={"heartbeat_timeout_s": 1.0})
+        async with daemon_and_sim(specs, cfg, speed=4.0, events=events) as (d, sim):
+            obs = Observer(d, period_s=0.5)
+            sampler = asyncio.create_task(obs.run())
+            async with WebServer(d, obs, "127.0.0.1:0", token="browser-token") as srv:
+                await asyncio.to_thread(drv.get, base(srv) + "/?token=wrong")
+                assert "unauthorized" in await asyncio.to_thread(lambda: drv.page_source)
+                await asyncio.to_thread(drv.get, srv.url)
+                ids = ["#top-fap-2", "#top-fap-3", "#top-fap-4", "#top-fap-5", "#top-fgw", "#side-fgw"]
+                assert await poll(lambda: all(_enu(drv, i) for i in ids), 30.0), drv.page_source[:2000]
+                before = _enu(drv, "#top-fgw")
+                assert before is not None
+                # to its first target, and again when the FAP's move re-plans it: the marker follows
+                assert await poll(lambda: (e := _enu(drv, "#top-fgw")) is not None and abs(e[0] - before[0])
+                                  + abs(e[1] - before[1]) > 1.0, 40.0), (before, _enu(drv, "#top-fgw"))
+                truth = sim.fgw.position_enu
+                shown = _enu(drv, "#top-fgw")
+                assert abs(shown[0] - truth[0]) + abs(shown[1] - truth[1]) < 2.0, (shown, truth)
+                # the lost FAP: an alarm at the top, 'lost' in its row (not its last mode)
+                assert await poll(lambda: "FAP (system 5) lost" in _text(drv, "#alarms .alarm.fap_lost"), 40.0)
+                assert await poll(lambda: "lost" in _text(drv, "#row-5"), 10.0)
+                # the operator override (the real latch is i11a's; here raised as the daemon would)
+                d._alarm("FGW (system 1): the pilot switched to POSCTL; the service holds off",
+                         kind="operator_override", system_id=1, active=True)
+                assert await poll(lambda: "pilot switched" in _text(drv, "#alarms .alarm.operator_override.active"), 10.0)
+                assert await poll(lambda: _text(drv, "#decisions tbody tr") != "", 10.0)
+                assert await poll(lambda: "dBm" in _text(drv, "#plan-line"), 5.0)
+                shot = Path(os.environ.get("FGWP_SCREENSHOT_DIR", tmp_path)) / "web.png"
+                shot.parent.mkdir(parents=True, exist_ok=True)
+                assert await asyncio.to_thread(drv.save_screenshot, str(shot))
+                assert shot.stat().st_size > 10_000
+            sampler.cancel()
+
+    run(main(), 150)

@@ -7,7 +7,8 @@
   second), and at least every 0.5 s.
 
 Nothing here changes anything: every other method is 405. With a token (required when ``listen``
-is not loopback) every request needs ``Authorization: Bearer TOKEN`` or ``?token=TOKEN``; else 401.
+is not loopback) the page and every API request need ``Authorization: Bearer TOKEN`` or
+``?token=TOKEN``, else 401 (the shipped JS and CSS under ``/static/`` hold no data and need none).
 """
 
 from __future__ import annotations
@@ -64,7 +65,7 @@ def make_app(d: "Daemon", obs: Observer, token: str | None = None) -> web.Applic
 
     @web.middleware
     async def auth(request: web.Request, handler: Callable[[web.Request], Awaitable[web.StreamResponse]]) -> web.StreamResponse:
-        if token is not None:
+        if token is not None and not request.path.startswith("/static/"):  # the shipped JS/CSS hold no data
             got = request.query.get("token")
             h = request.headers.get("Authorization", "")
             if h.startswith("Bearer "):

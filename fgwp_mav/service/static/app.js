@@ -8,7 +8,7 @@ const q = (path, extra) => {
   return path + (s ? "?" + s : "");
 };
 const NS = "http://www.w3.org/2000/svg";
-const PX_PER_M = 22, PAD_M = 1.5;
+const PX_PER_M = 22, PAD_M = 1.5, LABEL_PX = 70;  // room right of the venue for the labels
 // matplotlib's RdYlGn, normalised over [-3, 15] dB: the scale of demo.png (service/demo.py)
 const RDYLGN = ["#a50026", "#d73027", "#f46d43", "#fdae61", "#fee08b", "#ffffbf",
                 "#d9ef8b", "#a6d96a", "#66bd63", "#1a9850", "#006837"];
@@ -34,7 +34,7 @@ const sgn = (x, d = 1) => (x === null || x === undefined) ? "-" : (x >= 0 ? "+" 
 // one projection of the venue: axes i (right) and j (up) of ENU, to scale
 function view(svg, st, i, j) {
   const lo = st.venue.min, hi = st.venue.max;
-  const w = (hi[i] - lo[i] + 2 * PAD_M) * PX_PER_M, h = (hi[j] - lo[j] + 2 * PAD_M) * PX_PER_M;
+  const w = (hi[i] - lo[i] + 2 * PAD_M) * PX_PER_M + LABEL_PX, h = (hi[j] - lo[j] + 2 * PAD_M) * PX_PER_M;
   svg.setAttribute("width", w); svg.setAttribute("height", h);
   svg.setAttribute("viewBox", `0 0 ${w} ${h}`);
   const X = p => (p[i] - lo[i] + PAD_M) * PX_PER_M, Y = p => (hi[j] - p[j] + PAD_M) * PX_PER_M;
