@@ -66,8 +66,8 @@ def render(doc: dict[str, Any]) -> Group:
         is_active = (a["kind"], a["system_id"], a["t"]) in active
         style = "bold white on red" if is_active else ("green" if a.get("active") is False else "yellow")
         lines.append(Text(f"ALARM {a['kind']}: {a['text']}", style=style))
-    t = Table(box=box.SIMPLE_HEAD, padding=(0, 1), pad_edge=False, expand=False)
-    for col in ("id", "role", "mode", "armed", "batt", "ENU m", "demand", "TX set/ok", "margin", "MCS",
+    t = Table(box=box.SIMPLE_HEAD, padding=(0, 1), pad_edge=False, collapse_padding=True, show_edge=False)
+    for col in ("id", "role", "mode", "armed", "batt", "ENU m", "Mbit/s", "TX set/ok", "margin", "MCS",
                 "loss 10s", "heard"):
         t.add_column(col, justify="right", no_wrap=True)
     for v in doc["vehicles"]:
