@@ -220,8 +220,9 @@ def cmd_daemon(args: argparse.Namespace) -> int:
     import asyncio
 
     from .service.daemon import run_daemon
+    from .service.locate import config_path
 
-    cfg = _service_config(args.config)
+    cfg = _service_config(config_path(args.config))
     try:
         return asyncio.run(run_daemon(cfg, live=not args.no_live and sys.stdout.isatty()))
     except OSError as e:
@@ -234,9 +235,10 @@ def cmd_dispatch(args: argparse.Namespace) -> int:
 
     from rich.console import Console
 
+    from .service.locate import config_path
     from .service.oneshot import dispatch_once, summary_table
 
-    cfg = _service_config(args.config)
+    cfg = _service_config(config_path(args.config))
     if args.timeout <= 0:
         raise _BadInput("--timeout must be positive")
     try:
@@ -507,14 +509,15 @@ def build_parser() -> argparse.ArgumentParser:
     bs.set_defaults(func=cmd_bench_sim)
 
     dmn = sub.add_parser("daemon", help="the edge daemon: telemetry -> F-GWP -> setpoints and TX power")
-    dmn.add_argument("--config", help="TOML service configuration (default: the built-in demo fleet's)")
+    dmn.add_argument("--config", help="TOML service configuration (default: $FGWP_CONFIG, else "
+                     "/etc/fgwp-mav/config.toml if it exists, else the built-in demo fleet's)")
     dmn.add_argument("--no-live", action="store_true", help="no live status view (logs only)")
     dmn.set_defaults(func=cmd_daemon)
 
     dsp = sub.add_parser("dispatch", help="one shot: wait for the FAPs, plan, dispatch, confirm, exit", description=(
         "Exit codes: 0 all confirmed, 1 bad configuration, 2 plan infeasible / over capacity (p_max dispatched), "
         "3 FAPs or FGW not heard in time, 4 not everything confirmed."))
-    dsp.add_argument("--config", help="TOML service configuration")
+    dsp.add_argument("--config", help="TOML service configuration (default: as for the daemon)")
     dsp.add_argument("--json", action="store_true")
     dsp.add_argument("--timeout", type=float, default=10.0, help="seconds to wait for the FAPs (default 10)")
     dsp.add_argument("--wait-arrival", action="store_true", help="also wait until the FGW is at its target")
