@@ -2,9 +2,26 @@
 
 from __future__ import annotations
 
+import fcntl
+import os
+import pty
+import re
+import shutil
+import signal
+import struct
+import subprocess
+import sys
+import termios
+import threading
+import time
+
+import pytest
+
 from fgwp_mav.service.alarms import Alarm, AlarmLog
-from fgwp_mav.service.daemon import Daemon
 from fgwp_mav.service.config import ServiceConfig
+from fgwp_mav.service.daemon import Daemon
+from aio import free_udp_port
+from test_service_processes import ROOT, service_toml, sim_toml, start, stop
 
 
 def test_alarm_log_keeps_states_events_and_a_bounded_history():
@@ -30,25 +47,6 @@ def test_daemon_alarm_keeps_the_text_view_and_the_structured_one():
 
 
 # --- the live view in a real terminal ------------------------------------------------------------
-
-import fcntl  # noqa: E402
-import os  # noqa: E402
-import pty  # noqa: E402
-import re  # noqa: E402
-import shutil  # noqa: E402
-import signal  # noqa: E402
-import struct  # noqa: E402
-import subprocess  # noqa: E402
-import sys  # noqa: E402
-import termios  # noqa: E402
-import threading  # noqa: E402
-import time  # noqa: E402
-from pathlib import Path  # noqa: E402
-
-import pytest  # noqa: E402
-
-from aio import free_udp_port  # noqa: E402
-from test_service_processes import ROOT, service_toml, sim_toml, start, stop  # noqa: E402
 
 HEADER = re.compile(r"\bid\s+role\s+mode\s+armed\b")
 LOG_LINE = re.compile(r"^\s*(\d\d:\d\d:\d\d\s+)?(INFO|WARNING|ERROR)\s")

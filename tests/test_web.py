@@ -7,7 +7,6 @@ import asyncio
 import contextlib
 import json
 import os
-import shutil
 from pathlib import Path
 from typing import Any
 
@@ -39,6 +38,14 @@ async def served(n_faps: int = 3, token: str | None = None, speed: float = 4.0, 
             sampler.cancel()
             with contextlib.suppress(asyncio.CancelledError):
                 await sampler
+
+
+def free_tcp_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
 
 
 def base(srv: WebServer) -> str:
@@ -213,3 +220,72 @@ def test_page_in_chromium_shows_the_fleet_moves_the_fgw_and_raises_alarms(browse
             sampler.cancel()
 
     run(main(), 150)
+
+
+def test_metrics_keep_their_names_and_values_and_add_loss_margins_alarms():
+    from prometheus_client.parser import text_string_to_metric_families
+
+    from fgwp_mav.service.metrics import serve_metrics
+
+    async def main():
+        async with served(3) as (d, sim, srv):
+            assert await until(lambda: d.state.dispatches >= 1, 20.0)
+            d._alarm("FGW (system 1): the pilot switched to POSCTL", "operator_override", 1, True)
+            port = free_tcp_port()
+            task = asyncio.create_task(serve_metrics(d, "127.0.0.1", port, None))
+            try:
+                async with aiohttp.ClientSession() as http:
+                    text = ""
+
+                    async def scrape() -> bool:
+                        nonlocal text
+                        with contextlib.suppress(aiohttp.ClientError):
+                            async with http.get(f"http://127.0.0.1:{port}/metrics") as r:
+                                text = await r.text()
+                                return r.status == 200
+                        return False
+
+                    for _ in range(50):
+                        if await scrape():
+                            break
+                        await asyncio.sleep(0.1)
+                    async with http.post(f"http://127.0.0.1:{port}/metrics") as r:
+                        assert r.status == 405
+            finally:
+                task.cancel()
+                with contextlib.suppress(asyncio.CancelledError):
+                    await task
+            samples = {(s.name, tuple(sorted(s.labels.items()))): s.value
+                       for fam in text_string_to_metric_families(text) for s in fam.samples}
+            names = {n for n, _ in samples}
+            for name in ("fgwp_plans_total", "fgwp_dispatches_total", "fgwp_solve_seconds", "fgwp_plan_age_seconds",
+                         "fgwp_dispatch_power_dbm", "fgwp_vehicle_alive", "fgwp_vehicle_loss_ratio",
+                         "fgwp_vehicle_last_seen_seconds", "fgwp_param_retries_total", "fgwp_fap_margin_db",
+                         "fgwp_vehicle_tx_power_dbm", "fgwp_alarms_total", "fgwp_alarms_active"):
+                assert name in names, (name, sorted(names))
+            assert samples[("fgwp_plans_total", ())] >= 1
+            assert samples[("fgwp_dispatch_power_dbm", ())] == d.state.last_plan.tx_power_dbm
+            assert samples[("fgwp_vehicle_alive", (("system", "2"),))] == 1
+            assert samples[("fgwp_vehicle_tx_power_dbm", (("system", "3"),))] == sim.tx_powers_dbm()[3]
+            assert samples[("fgwp_alarms_active", (("kind", "operator_override"),))] == 1
+            assert samples[("fgwp_alarms_total", (("kind", "operator_override"),))] == 1
+
+    run(main(), 60)
+
+
+def test_web_port_in_use_is_an_error_line_and_an_alarm_not_a_crash(caplog):
+    import socket
+
+    from fgwp_mav.service.web import serve_web
+
+    async def main():
+        async with served(3) as (d, sim, srv):
+            with socket.socket() as busy:
+                busy.bind(("127.0.0.1", 0))
+                busy.listen()
+                port = busy.getsockname()[1]
+                await asyncio.wait_for(serve_web(d, Observer(d), f"127.0.0.1:{port}"), 10.0)  # returns
+            assert any("web page not served" in a for a in d.state.alarms)
+
+    run(main(), 60)
+    assert any("cannot listen" in r.getMessage() for r in caplog.records)

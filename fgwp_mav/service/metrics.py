@@ -121,7 +121,12 @@ async def serve_metrics(d: "Daemon", host: str, port: int, obs: Observer | None 
     runner = web.AppRunner(app, access_log=None, shutdown_timeout=1.0)
     await runner.setup()
     try:
-        await web.TCPSite(runner, host, port).start()
+        try:
+            await web.TCPSite(runner, host, port).start()
+        except OSError as e:
+            log.error("metrics.listen %s:%d: cannot listen: %s", host, port, e.strerror or e)
+            d._alarm(f"metrics not served: metrics.listen {host}:{port}: {e.strerror or e}", "other")
+            return
         log.info("metrics on http://%s:%d/metrics", host, port)
         await asyncio.Event().wait()
     finally:

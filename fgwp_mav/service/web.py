@@ -154,9 +154,20 @@ class WebServer:
 
 async def serve_web(d: "Daemon", obs: Observer, listen: str, token: str | None = None,
                     on_url: Callable[[str], None] | None = None) -> None:
-    """Serve until cancelled; the URL is logged (and given to ``on_url``) once listening."""
-    async with WebServer(d, obs, listen, token) as srv:
+    """Serve until cancelled; the URL is logged (and given to ``on_url``) once listening. A port
+    that cannot be opened is an error line and an alarm; the daemon flies on without its page."""
+    srv = WebServer(d, obs, listen, token)
+    try:
+        await srv.start()
+    except OSError as e:
+        await srv.close()
+        log.error("web.listen %s: cannot listen: %s", listen, e.strerror or e)
+        d._alarm(f"web page not served: web.listen {listen}: {e.strerror or e}", "other")
+        return
+    try:
         log.info("operator's page: %s", srv.url)
         if on_url is not None:
             on_url(srv.url)
         await asyncio.Event().wait()
+    finally:
+        await srv.close()
