@@ -259,7 +259,9 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
     from .service.demo import print_summary, run_demo
 
-    summary = asyncio.run(run_demo(args.duration_s, args.speed, Path(args.out), live=sys.stdout.isatty()))
+    web = None if args.web == "off" else args.web
+    summary = asyncio.run(run_demo(args.duration_s, args.speed, Path(args.out), live=sys.stdout.isatty(),
+                                   web_listen=web))
     print_summary(summary)
     return 0 if all(summary["served"].values()) else 2
 
@@ -527,6 +529,8 @@ def build_parser() -> argparse.ArgumentParser:
     dm.add_argument("--duration-s", type=float, default=40.0)
     dm.add_argument("--speed", type=float, default=2.0, help="simulated seconds per real second")
     dm.add_argument("--out", default="demo-out")
+    dm.add_argument("--web", default="127.0.0.1:8080", help="HOST:PORT of the operator's page while the demo "
+                    "runs (another port if taken; 'off': none)")
     dm.set_defaults(func=cmd_demo)
 
     m = sub.add_parser("sim", help="run a simulated MAVLink fleet (FGW = system 1, FAPs = 2..N+1) until interrupted")

@@ -289,3 +289,36 @@ def test_web_port_in_use_is_an_error_line_and_an_alarm_not_a_crash(caplog):
 
     run(main(), 60)
     assert any("cannot listen" in r.getMessage() for r in caplog.records)
+
+
+def test_demo_prints_the_page_url_and_serves_it_while_it_runs(tmp_path):
+    import re
+    import subprocess
+    import sys
+    import time
+    import urllib.request
+
+    p = subprocess.Popen([sys.executable, "-m", "fgwp_mav.cli", "demo", "--duration-s", "6", "--speed", "3",
+                          "--out", str(tmp_path), "--web", "127.0.0.1:0"], stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True, cwd=ROOT)
+    try:
+        line = ""
+        for line in p.stdout:  # the URL comes first, before the summary
+            if "operator's page" in line:
+                break
+        m = re.search(r"(http://127\.0\.0\.1:\d+/)", line)
+        assert m, line
+        deadline = time.monotonic() + 8.0
+        vehicles = []
+        while time.monotonic() < deadline and len(vehicles) < 6:
+            with urllib.request.urlopen(m.group(1) + "api/status", timeout=5) as r:
+                vehicles = json.loads(r.read())["vehicles"]
+        assert len(vehicles) == 6, vehicles
+        with urllib.request.urlopen(m.group(1), timeout=5) as r:
+            assert b"fgwp-mav" in r.read()
+        out, err = p.communicate(timeout=60)
+        assert p.returncode in (0, 2), err[-2000:]
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.communicate()

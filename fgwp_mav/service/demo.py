@@ -4,7 +4,8 @@ No hardware and no configuration: an FGW and five FAPs over the paper's 15 x 15 
 Porto City Park, in this process but over real UDP on loopback. On the way a demand rises, a FAP's
 own placement algorithm moves it, and a FAP's link turns lossy; the daemon re-plans each time,
 make-before-break. At the end: a summary and ``demo-out/demo.png`` (the venue from above and from
-the side: FAPs, their links coloured by margin, the FGW's path and final position).
+the side: FAPs, their links coloured by margin, the FGW's path and final position). While it
+runs, the operator's web page is served (``--web``, default ``127.0.0.1:8080``; its URL is printed).
 """
 
 from __future__ import annotations
@@ -27,7 +28,9 @@ from sim.vehicle import VehicleSpec
 
 from .config import ServiceConfig
 from .daemon import Daemon
+from .observe import Observer
 from .view import status_table
+from .web import WebServer
 
 DEMO_FAPS = [  # system id, position (ENU m), demand profile (Mbit/s against simulated s), own moves
     (2, (-5.0, -4.0, 8.0), Constant(40.0), []),
@@ -54,8 +57,23 @@ def demo_fleet(gcs: tuple[str, int], speed: float) -> SimFleet:
     return SimFleet(specs, gcs=[gcs], origin=GeoPoint(41.1687, -8.6790, 100.0), speed=speed, events=events)
 
 
+async def _demo_page(daemon: Daemon, obs: Observer, listen: str | None) -> WebServer | None:
+    """The operator's page for the demo on ``listen`` (another free port if that one is taken)."""
+    if listen is None:
+        return None
+    srv = WebServer(daemon, obs, listen)
+    try:
+        await srv.start()
+    except OSError:
+        await srv.close()
+        srv = WebServer(daemon, obs, f"{srv.host}:0")
+        await srv.start()
+    print(f"fgwp-mav demo: the operator's page is at {srv.url} while the demo runs", flush=True)
+    return srv
+
+
 async def run_demo(duration_s: float = 40.0, speed: float = 2.0, out_dir: Path = Path("demo-out"),
-                   live: bool = True) -> dict[str, Any]:
+                   live: bool = True, web_listen: str | None = "127.0.0.1:8080") -> dict[str, Any]:
     out_dir.mkdir(parents=True, exist_ok=True)
     cfg = demo_config(str(out_dir / "decisions.jsonl"))
     (out_dir / "decisions.jsonl").unlink(missing_ok=True)
@@ -71,6 +89,9 @@ async def run_demo(duration_s: float = 40.0, speed: float = 2.0, out_dir: Path =
         await asyncio.sleep(0.01)
     sim: SimFleet = box["sim"]
     await sim.start()
+    obs = Observer(daemon)
+    obs_task = asyncio.create_task(obs.run())
+    page = await _demo_page(daemon, obs, web_listen)
     # the lowest margin of each FAP while the FGW moves (make-before-break), apart from the
     # moments between an event (a demand rise, a FAP's own move) and the re-plan that answers it
     moving: dict[int, float] = {}
@@ -92,7 +113,7 @@ async def run_demo(duration_s: float = 40.0, speed: float = 2.0, out_dir: Path =
     live_cm = contextlib.nullcontext()
     if live:
         from rich.live import Live
-        live_cm = Live(status_table(daemon), refresh_per_second=4)  # type: ignore[assignment]
+        live_cm = Live(status_table(daemon, obs), refresh_per_second=4)  # type: ignore[assignment]
     try:
         with live_cm as lv:
             while time.monotonic() - t0 < duration_s and not task.done():
@@ -104,8 +125,13 @@ async def run_demo(duration_s: float = 40.0, speed: float = 2.0, out_dir: Path =
                         if watch.get("served", {}).get(ls.fap_id):  # type: ignore[union-attr]
                             moving[ls.fap_id] = min(moving.get(ls.fap_id, math.inf), ls.margin_db)
                 if lv is not None:
-                    lv.update(status_table(daemon))
+                    lv.update(status_table(daemon, obs))
     finally:
+        if page is not None:
+            await page.close()
+        obs_task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await obs_task
         daemon.stop()
         with contextlib.suppress(Exception):
             await asyncio.wait_for(task, 15.0)
