@@ -225,14 +225,18 @@ def test_page_in_chromium_shows_the_fleet_moves_the_fgw_and_raises_alarms(browse
 def test_metrics_keep_their_names_and_values_and_add_loss_margins_alarms():
     from prometheus_client.parser import text_string_to_metric_families
 
-    from fgwp_mav.service.metrics import serve_metrics
+    from fgwp_mav.service.metrics import METRIC_NAMES, serve_metrics
 
     async def main():
         async with served(3) as (d, sim, srv):
             assert await until(lambda: d.state.dispatches >= 1, 20.0)
             d._alarm("FGW (system 1): the pilot switched to POSCTL", "operator_override", 1, True)
             port = free_tcp_port()
-            task = asyncio.create_task(serve_metrics(d, "127.0.0.1", port, None))
+            obs = Observer(d, period_s=0.2)
+            obs.sample()
+            assert await until(lambda: d.fleet.vehicle_link_stats(2).packets > 0, 5.0)
+            await asyncio.sleep(0.3)
+            task = asyncio.create_task(serve_metrics(d, "127.0.0.1", port, obs))
             try:
                 async with aiohttp.ClientSession() as http:
                     text = ""
@@ -258,11 +262,10 @@ def test_metrics_keep_their_names_and_values_and_add_loss_margins_alarms():
             samples = {(s.name, tuple(sorted(s.labels.items()))): s.value
                        for fam in text_string_to_metric_families(text) for s in fam.samples}
             names = {n for n, _ in samples}
-            for name in ("fgwp_plans_total", "fgwp_dispatches_total", "fgwp_solve_seconds", "fgwp_plan_age_seconds",
-                         "fgwp_dispatch_power_dbm", "fgwp_vehicle_alive", "fgwp_vehicle_loss_ratio",
-                         "fgwp_vehicle_last_seen_seconds", "fgwp_param_retries_total", "fgwp_fap_margin_db",
-                         "fgwp_vehicle_tx_power_dbm", "fgwp_alarms_total", "fgwp_alarms_active"):
+            for name in set(METRIC_NAMES) - {"fgwp_link_dropped_total"}:  # nothing dropped on a clean link
                 assert name in names, (name, sorted(names))
+            assert samples[("fgwp_vehicle_loss_ratio_10s", (("system", "2"),))] == 0.0
+            assert names <= set(METRIC_NAMES), names - set(METRIC_NAMES)  # the list is complete
             assert samples[("fgwp_plans_total", ())] >= 1
             assert samples[("fgwp_dispatch_power_dbm", ())] == d.state.last_plan.tx_power_dbm
             assert samples[("fgwp_vehicle_alive", (("system", "2"),))] == 1
@@ -322,3 +325,17 @@ def test_demo_prints_the_page_url_and_serves_it_while_it_runs(tmp_path):
         if p.poll() is None:
             p.kill()
             p.communicate()
+
+
+def test_grafana_dashboard_uses_only_exported_metrics():
+    import re
+
+    from fgwp_mav.service.metrics import METRIC_NAMES
+
+    dash = json.loads((ROOT / "configs" / "grafana-fgwp-mav.json").read_text())
+    exprs = [t["expr"] for p in dash["panels"] for t in p["targets"]]
+    used = {m for e in exprs for m in re.findall(r"\bfgwp_[a-z0-9_]+", e)}
+    assert used and used <= set(METRIC_NAMES), used - set(METRIC_NAMES)
+    titles = " ".join(p["title"].lower() for p in dash["panels"])
+    for what in ("power", "margin", "plan time", "loss", "alarms"):
+        assert what in titles, what

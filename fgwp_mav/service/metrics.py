@@ -28,6 +28,14 @@ if TYPE_CHECKING:
 
 log = logging.getLogger("fgwp_mav.metrics")
 
+METRIC_NAMES = (  # every family DaemonCollector can export (the Grafana dashboard uses only these)
+    "fgwp_plans_total", "fgwp_dispatches_total", "fgwp_errors_total", "fgwp_solve_seconds",
+    "fgwp_plan_age_seconds", "fgwp_dispatch_power_dbm", "fgwp_fap_margin_db", "fgwp_alarms_total",
+    "fgwp_alarms_active", "fgwp_vehicle_alive", "fgwp_vehicle_loss_ratio", "fgwp_vehicle_loss_ratio_10s",
+    "fgwp_vehicle_last_seen_seconds", "fgwp_vehicle_tx_power_dbm", "fgwp_param_retries_total",
+    "fgwp_link_dropped_total",
+)
+
 
 class DaemonCollector(Collector):
     """Every metric, computed from the daemon (and the observer's loss window) when scraped."""
