@@ -7,6 +7,7 @@ import asyncio
 import contextlib
 import json
 import os
+import time
 from pathlib import Path
 from typing import Any
 
@@ -92,11 +93,29 @@ def test_status_api_decisions_since_read_only_and_token():
                     for path in ("/api/status", "/api/decisions", "/"):
                         async with http.request(method, base(srv) + path, headers=auth) as r:
                             assert r.status == 405, (method, path)
-                # the live stream: a status within 1 s
+                # the live stream: every status within 1 s, a new decision at once
+                decided: dict[int, float] = {}
+                d.decisions.listeners.append(lambda e: decided.setdefault(e["seq"], time.monotonic()))
+                delays, gaps, last_at = [], [], None
                 async with http.get(base(srv) + "/api/events", headers=auth) as r:
                     assert r.headers["Content-Type"].startswith("text/event-stream")
-                    line = await asyncio.wait_for(r.content.readline(), 2.0)
-                    assert json.loads(line.decode().removeprefix("data: "))["vehicles"]
+                    t_end = time.monotonic() + 4.0
+                    while time.monotonic() < t_end:
+                        line = await asyncio.wait_for(r.content.readline(), 2.0)
+                        if not line.startswith(b"data: "):
+                            continue
+                        now = time.monotonic()
+                        gaps.append(now - last_at if last_at else 0.0)
+                        last_at = now
+                        doc = json.loads(line.decode().removeprefix("data: "))
+                        assert doc["vehicles"]
+                        seq = (doc["last_decision"] or {}).get("seq")
+                        if seq in decided:
+                            delays.append(now - decided.pop(seq))
+                assert delays, "no decision seen on the stream"
+                assert max(gaps) < 1.0 and max(delays) < 1.0, (max(gaps), max(delays))
+                print(f"SSE: {len(gaps)} events in 4 s, largest gap {max(gaps) * 1e3:.0f} ms, "
+                      f"decision to event {min(delays) * 1e3:.1f} .. {max(delays) * 1e3:.1f} ms")
 
     run(main(), 60)
 
