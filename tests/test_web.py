@@ -137,6 +137,9 @@ def test_web_config_needs_a_token_off_loopback_and_a_private_token_file(tmp_path
     assert "\n" not in str(e.value) and "web.token_file" in str(e.value)
     tok.chmod(0o600)
     assert load_config(cfg, environ={}).web.token_file == str(tok)
+    tok.write_text(" \n")
+    with pytest.raises(ConfigError, match="token_file.*empty"):
+        load_config(cfg, environ={})
     cfg.write_text('[mavlink]\nsigning_key_file = "fleet.key"\n')
     key.chmod(0o644)
     with pytest.raises(ConfigError, match="mavlink.signing_key_file.*world-readable"):

@@ -213,4 +213,6 @@ def load_config(path: str | Path | None, environ: dict[str, str] | None = None) 
                         ("web.token_file", cfg.web.token_file)):
         if secret and (problem := private_file_problem(secret, key)):
             raise ConfigError(f"{where}: {problem}")
+    if cfg.web.token_file and not Path(cfg.web.token_file).read_text(encoding="utf-8", errors="replace").strip():
+        raise ConfigError(f"{where}: web.token_file: {cfg.web.token_file} is empty")
     return cfg
