@@ -361,3 +361,24 @@ def test_grafana_dashboard_uses_only_exported_metrics():
     titles = " ".join(p["title"].lower() for p in dash["panels"])
     for what in ("power", "margin", "plan time", "loss", "alarms"):
         assert what in titles, what
+
+
+def test_metric_lines_of_other_modules_are_carried_over():
+    from prometheus_client import CollectorRegistry, generate_latest
+    from prometheus_client.registry import Collector
+
+    from fgwp_mav.service.metrics import families_from_text
+
+    lines = ["# TYPE fgwp_tlog_records_total counter", "fgwp_tlog_records_total 42",
+             "# TYPE fgwp_tlog_dropped_total counter", 'fgwp_tlog_dropped_total{reason="low_disk"} 3',
+             "# TYPE fgwp_tlog_recording gauge", "fgwp_tlog_recording 1"]
+
+    class Lines(Collector):
+        def collect(self):
+            yield from families_from_text(lines)
+
+    reg = CollectorRegistry()
+    reg.register(Lines())
+    text = generate_latest(reg).decode()
+    for line in lines[1::2]:
+        assert line in text, text

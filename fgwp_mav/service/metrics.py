@@ -100,7 +100,20 @@ class DaemonCollector(Collector):
             if k not in ("datagrams", "messages", "sent"):
                 dropped.add_metric([k], n)
         yield dropped
-        # --- metrics of other modules: add them here, as families read from the daemon ---
+        # --- metrics of other modules: add them here, as families read from the daemon, or as their
+        # Prometheus text lines through families_from_text ---
+        tlog = getattr(d, "tlog", None)  # the tlog recorder (fleet/tlog.py), where the daemon has one
+        if tlog is not None:
+            from fleet.tlog import metrics_lines
+
+            yield from families_from_text(metrics_lines(tlog))
+
+
+def families_from_text(lines: list[str]) -> Iterator[Metric]:
+    """Metric families from Prometheus text-exposition lines (a module that writes its own)."""
+    from prometheus_client.parser import text_string_to_metric_families
+
+    yield from text_string_to_metric_families("\n".join(lines) + "\n")
 
 
 def registry_for(d: "Daemon", obs: Observer | None = None) -> CollectorRegistry:
