@@ -132,6 +132,9 @@ def test_live_view_in_tmux_keeps_log_lines_above_the_table(tmp_path):
         assert "Traceback" not in screen
     finally:
         subprocess.run([*tmux, "kill-server"], capture_output=True)
+        sock = os.path.join(os.environ.get("TMUX_TMPDIR", "/tmp"), f"tmux-{os.getuid()}", session)
+        if os.path.exists(sock):
+            os.unlink(sock)  # our server's socket, left behind by kill-server
         stop(sim, signal.SIGINT)
         (tmp_path / "screen.txt").write_text(screen)
 
