@@ -1,0 +1,384 @@
+"""The operator's web page and JSON API against the daemon on the simulated fleet (real UDP and
+real HTTP on loopback), and in a real browser: the system Chromium driven by selenium."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+import aiohttp
+import pytest
+
+from fgwp_mav.service.config import ConfigError, load_config
+from fgwp_mav.service.observe import Observer, window_loss
+from fgwp_mav.service.web import WebServer, is_loopback
+from aio import run, until
+from test_service import daemon_and_sim, fap_specs, service_cfg
+
+ROOT = Path(__file__).resolve().parents[1]
+CHROMIUM, CHROMEDRIVER = Path("/usr/bin/chromium"), Path("/usr/bin/chromedriver")
+INSTALL_HINT = "needs Debian's Chromium: sudo apt-get install -y chromium chromium-driver"
+
+
+@contextlib.asynccontextmanager
+async def served(n_faps: int = 3, token: str | None = None, speed: float = 4.0, **over: Any):
+    specs = fap_specs(n_faps, seed=3)
+    cfg = service_cfg([s.system_id for s in specs[1:]], planner={"period_s": 0.5}, **over)
+    async with daemon_and_sim(specs, cfg, speed=speed) as (d, sim):
+        obs = Observer(d, period_s=0.5)
+        sampler = asyncio.create_task(obs.run())
+        try:
+            async with WebServer(d, obs, "127.0.0.1:0", token) as srv:
+                yield d, sim, srv
+        finally:
+            sampler.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await sampler
+
+
+def free_tcp_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def base(srv: WebServer) -> str:
+    return f"http://127.0.0.1:{srv.port}"
+
+
+def test_window_loss_is_over_the_window_not_the_lifetime():
+    # 50 lost early, none in the last 10 s: the window shows 0, the lifetime would show ~5 %
+    samples = [(0.0, 0, 0), (5.0, 500, 50), (20.0, 2000, 50), (25.0, 2500, 50)]
+    assert window_loss(samples, 30.0, 3000, 50) == 0.0
+    assert window_loss(samples[:2], 12.0, 1000, 60) == pytest.approx(10 / 510)  # base: the sample at 5 s
+    assert window_loss([], 1.0, 10, 0) is None
+    assert window_loss([(0.0, 10, 0)], 0.5, 10, 0) is None  # nothing in the window
+
+
+def test_status_api_decisions_since_read_only_and_token():
+    async def main():
+        async with served(3, token="s3cret-token") as (d, sim, srv):
+            assert await until(lambda: d.state.dispatches >= 1, 20.0)
+            auth = {"Authorization": "Bearer s3cret-token"}
+            async with aiohttp.ClientSession() as http:
+                for h, q in (({}, ""), ({"Authorization": "Bearer wrong"}, ""), ({}, "?token=nope")):
+                    async with http.get(base(srv) + "/api/status" + q, headers=h) as r:
+                        assert r.status == 401, (h, q)
+                async with http.get(base(srv) + "/api/status?token=s3cret-token") as r:
+                    assert r.status == 200
+                async with http.get(base(srv) + "/api/status", headers=auth) as r:
+                    assert r.status == 200
+                    st = await r.json()
+                roles = {v["system_id"]: v["role"] for v in st["vehicles"]}
+                assert roles == {1: "fgw", 2: "fap", 3: "fap", 4: "fap"}
+                assert st["plan"]["status"] and st["plan"]["tx_power_dbm"] is not None
+                fap = next(v for v in st["vehicles"] if v["system_id"] == 2)
+                assert fap["margin_db"] is not None and fap["mcs"] is not None and fap["position_geo"]["lat"] > 41
+                assert fap["tx_power_confirmed_dbm"] == sim.tx_powers_dbm()[2]
+                async with http.get(base(srv) + "/api/decisions", headers=auth) as r:
+                    ds = (await r.json())["decisions"]
+                assert ds and all("reason" in e and "action" in e and "snapshot" not in e for e in ds)
+                async with http.get(base(srv) + f"/api/decisions?since={ds[-1]['t']}", headers=auth) as r:
+                    assert all(e["t"] > ds[-1]["t"] for e in (await r.json())["decisions"])
+                async with http.get(base(srv) + "/api/decisions?since=yesterday", headers=auth) as r:
+                    assert r.status == 400 and "since" in (await r.json())["error"]
+                for method in ("POST", "PUT", "DELETE", "PATCH"):
+                    for path in ("/api/status", "/api/decisions", "/"):
+                        async with http.request(method, base(srv) + path, headers=auth) as r:
+                            assert r.status == 405, (method, path)
+                # the live stream: every status within 1 s, a new decision at once
+                decided: dict[int, float] = {}
+                d.decisions.listeners.append(lambda e: decided.setdefault(e["seq"], time.monotonic()))
+                delays, gaps, last_at = [], [], None
+                async with http.get(base(srv) + "/api/events", headers=auth) as r:
+                    assert r.headers["Content-Type"].startswith("text/event-stream")
+                    t_end = time.monotonic() + 4.0
+                    while time.monotonic() < t_end:
+                        line = await asyncio.wait_for(r.content.readline(), 2.0)
+                        if not line.startswith(b"data: "):
+                            continue
+                        now = time.monotonic()
+                        gaps.append(now - last_at if last_at else 0.0)
+                        last_at = now
+                        doc = json.loads(line.decode().removeprefix("data: "))
+                        assert doc["vehicles"]
+                        seq = (doc["last_decision"] or {}).get("seq")
+                        if seq in decided:
+                            delays.append(now - decided.pop(seq))
+                assert delays, "no decision seen on the stream"
+                assert max(gaps) < 1.0 and max(delays) < 1.0, (max(gaps), max(delays))
+                print(f"SSE: {len(gaps)} events in 4 s, largest gap {max(gaps) * 1e3:.0f} ms, "
+                      f"decision to event {min(delays) * 1e3:.1f} .. {max(delays) * 1e3:.1f} ms")
+
+    run(main(), 60)
+
+
+def test_web_config_needs_a_token_off_loopback_and_a_private_token_file(tmp_path):
+    assert is_loopback("127.0.0.1") and is_loopback("::1") and not is_loopback("0.0.0.0")
+    tok = tmp_path / "web.token"
+    tok.write_text("abc\n")
+    key = tmp_path / "fleet.key"
+    key.write_text("00" * 32)
+    cfg = tmp_path / "svc.toml"
+    cfg.write_text('[web]\nlisten = "0.0.0.0:8080"\n')
+    with pytest.raises(ConfigError, match="web.*token_file"):
+        load_config(cfg, environ={})
+    cfg.write_text('[web]\nlisten = "0.0.0.0:8080"\ntoken_file = "web.token"\n')
+    tok.chmod(0o644)
+    with pytest.raises(ConfigError, match="world-readable") as e:
+        load_config(cfg, environ={})
+    assert "\n" not in str(e.value) and "web.token_file" in str(e.value)
+    tok.chmod(0o600)
+    assert load_config(cfg, environ={}).web.token_file == str(tok)
+    tok.write_text(" \n")
+    with pytest.raises(ConfigError, match="token_file.*empty"):
+        load_config(cfg, environ={})
+    cfg.write_text('[mavlink]\nsigning_key_file = "fleet.key"\n')
+    key.chmod(0o644)
+    with pytest.raises(ConfigError, match="mavlink.signing_key_file.*world-readable"):
+        load_config(cfg, environ={})
+    key.chmod(0o640)
+    assert load_config(cfg, environ={}).mavlink.signing_key_file == str(key)
+
+
+# --- in a real browser ---------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def browser(tmp_path_factory):
+    if not (CHROMIUM.exists() and CHROMEDRIVER.exists()):
+        pytest.skip(f"no {CHROMIUM} / {CHROMEDRIVER}: {INSTALL_HINT}")
+    os.environ["SE_OFFLINE"] = "1"  # Selenium Manager must never download a browser or a driver
+    from selenium import webdriver
+    from selenium.webdriver.chrome.service import Service
+
+    opts = webdriver.ChromeOptions()
+    opts.binary_location = str(CHROMIUM)
+    for a in ("--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+              "--disable-background-networking", "--disable-component-update", "--disable-sync",
+              "--window-size=1400,1250", f"--user-data-dir={tmp_path_factory.mktemp('chromium')}"):
+        opts.add_argument(a)
+    drv = webdriver.Chrome(service=Service(executable_path=str(CHROMEDRIVER)), options=opts)
+    drv.set_page_load_timeout(30)
+    yield drv
+    drv.quit()
+
+
+def _enu(drv, css: str) -> tuple[float, ...] | None:
+    from selenium.common.exceptions import NoSuchElementException, StaleElementReferenceException
+
+    try:
+        raw = drv.find_element("css selector", css).get_attribute("data-enu")
+    except (NoSuchElementException, StaleElementReferenceException):
+        return None
+    return tuple(float(x) for x in raw.split(",")) if raw else None
+
+
+def _text(drv, css: str) -> str:
+    from selenium.common.exceptions import StaleElementReferenceException
+
+    try:
+        return " | ".join(e.text for e in drv.find_elements("css selector", css))
+    except StaleElementReferenceException:
+        return ""
+
+
+@pytest.mark.browser
+def test_page_in_chromium_shows_the_fleet_moves_the_fgw_and_raises_alarms(browser, tmp_path):
+    from sim.faults import FaultEvent
+
+    drv = browser
+
+    async def poll(pred, timeout_s: float) -> bool:  # selenium is blocking: off the event loop
+        deadline = asyncio.get_running_loop().time() + timeout_s
+        while asyncio.get_running_loop().time() < deadline:
+            if await asyncio.to_thread(pred):
+                return True
+            await asyncio.sleep(0.1)
+        return await asyncio.to_thread(pred)
+
+    async def main():
+        specs = fap_specs(4, seed=3)
+        specs[1].moves = [(18.0, (6.5, 6.5, 22.0))]  # FAP 2's own algorithm moves it across the venue
+        events = [FaultEvent(30.0, 5, "crash", 0.0)]  # FAP 5 lost for good
+        cfg = service_cfg([2, 3, 4, 5], fleet={"heartbeat_timeout_s": 1.0})
+        async with daemon_and_sim(specs, cfg, speed=4.0, events=events) as (d, sim):
+            obs = Observer(d, period_s=0.5)
+            sampler = asyncio.create_task(obs.run())
+            async with WebServer(d, obs, "127.0.0.1:0", token="browser-token") as srv:
+                await asyncio.to_thread(drv.get, base(srv) + "/?token=wrong")
+                assert "unauthorized" in await asyncio.to_thread(lambda: drv.page_source)
+                await asyncio.to_thread(drv.get, srv.url)
+                ids = ["#top-fap-2", "#top-fap-3", "#top-fap-4", "#top-fap-5", "#top-fgw", "#side-fgw"]
+                assert await poll(lambda: all(_enu(drv, i) for i in ids), 30.0), drv.page_source[:2000]
+                before = _enu(drv, "#top-fgw")
+                assert before is not None
+                # to its first target, and again when the FAP's move re-plans it: the marker follows
+                assert await poll(lambda: (e := _enu(drv, "#top-fgw")) is not None and abs(e[0] - before[0])
+                                  + abs(e[1] - before[1]) > 1.0, 40.0), (before, _enu(drv, "#top-fgw"))
+                truth = sim.fgw.position_enu
+                shown = _enu(drv, "#top-fgw")
+                assert abs(shown[0] - truth[0]) + abs(shown[1] - truth[1]) < 2.0, (shown, truth)
+                # the lost FAP: an alarm at the top, 'lost' in its row (not its last mode)
+                assert await poll(lambda: "FAP (system 5) lost" in _text(drv, "#alarms .alarm.fap_lost"), 40.0)
+                assert await poll(lambda: "lost" in _text(drv, "#row-5"), 10.0)
+                # the operator override (the real latch is i11a's; here raised as the daemon would)
+                d._alarm("FGW (system 1): the pilot switched to POSCTL; the service holds off",
+                         kind="operator_override", system_id=1, active=True)
+                assert await poll(lambda: "pilot switched" in _text(drv, "#alarms .alarm.operator_override.active"), 10.0)
+                assert await poll(lambda: _text(drv, "#decisions tbody tr") != "", 10.0)
+                assert await poll(lambda: "dBm" in _text(drv, "#plan-line"), 5.0)
+                shot = Path(os.environ.get("FGWP_SCREENSHOT_DIR", tmp_path)) / "web.png"
+                shot.parent.mkdir(parents=True, exist_ok=True)
+                assert await asyncio.to_thread(drv.save_screenshot, str(shot))
+                assert shot.stat().st_size > 10_000
+            sampler.cancel()
+
+    run(main(), 150)
+
+
+def test_metrics_keep_their_names_and_values_and_add_loss_margins_alarms():
+    from prometheus_client.parser import text_string_to_metric_families
+
+    from fgwp_mav.service.metrics import METRIC_NAMES, serve_metrics
+
+    async def main():
+        async with served(3) as (d, sim, srv):
+            assert await until(lambda: d.state.dispatches >= 1, 20.0)
+            d._alarm("FGW (system 1): the pilot switched to POSCTL", "operator_override", 1, True)
+            port = free_tcp_port()
+            obs = Observer(d, period_s=0.2)
+            obs.sample()
+            assert await until(lambda: d.fleet.vehicle_link_stats(2).packets > 0, 5.0)
+            await asyncio.sleep(0.3)
+            task = asyncio.create_task(serve_metrics(d, "127.0.0.1", port, obs))
+            try:
+                async with aiohttp.ClientSession() as http:
+                    text = ""
+
+                    async def scrape() -> bool:
+                        nonlocal text
+                        with contextlib.suppress(aiohttp.ClientError):
+                            async with http.get(f"http://127.0.0.1:{port}/metrics") as r:
+                                text = await r.text()
+                                return r.status == 200
+                        return False
+
+                    for _ in range(50):
+                        if await scrape():
+                            break
+                        await asyncio.sleep(0.1)
+                    async with http.post(f"http://127.0.0.1:{port}/metrics") as r:
+                        assert r.status == 405
+            finally:
+                task.cancel()
+                with contextlib.suppress(asyncio.CancelledError):
+                    await task
+            samples = {(s.name, tuple(sorted(s.labels.items()))): s.value
+                       for fam in text_string_to_metric_families(text) for s in fam.samples}
+            names = {n for n, _ in samples}
+            for name in set(METRIC_NAMES) - {"fgwp_link_dropped_total"}:  # nothing dropped on a clean link
+                assert name in names, (name, sorted(names))
+            assert samples[("fgwp_vehicle_loss_ratio_10s", (("system", "2"),))] == 0.0
+            assert names <= set(METRIC_NAMES), names - set(METRIC_NAMES)  # the list is complete
+            assert samples[("fgwp_plans_total", ())] >= 1
+            assert samples[("fgwp_dispatch_power_dbm", ())] == d.state.last_plan.tx_power_dbm
+            assert samples[("fgwp_vehicle_alive", (("system", "2"),))] == 1
+            assert samples[("fgwp_vehicle_tx_power_dbm", (("system", "3"),))] == sim.tx_powers_dbm()[3]
+            assert samples[("fgwp_alarms_active", (("kind", "operator_override"),))] == 1
+            assert samples[("fgwp_alarms_total", (("kind", "operator_override"),))] == 1
+
+    run(main(), 60)
+
+
+def test_web_port_in_use_is_an_error_line_and_an_alarm_not_a_crash(caplog):
+    import socket
+
+    from fgwp_mav.service.web import serve_web
+
+    async def main():
+        async with served(3) as (d, sim, srv):
+            with socket.socket() as busy:
+                busy.bind(("127.0.0.1", 0))
+                busy.listen()
+                port = busy.getsockname()[1]
+                await asyncio.wait_for(serve_web(d, Observer(d), f"127.0.0.1:{port}"), 10.0)  # returns
+            assert any("web page not served" in a for a in d.state.alarms)
+
+    run(main(), 60)
+    assert any("cannot listen" in r.getMessage() for r in caplog.records)
+
+
+def test_demo_prints_the_page_url_and_serves_it_while_it_runs(tmp_path):
+    import re
+    import subprocess
+    import sys
+    import time
+    import urllib.request
+
+    p = subprocess.Popen([sys.executable, "-m", "fgwp_mav.cli", "demo", "--duration-s", "6", "--speed", "3",
+                          "--out", str(tmp_path), "--web", "127.0.0.1:0"], stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True, cwd=ROOT)
+    try:
+        line = ""
+        for line in p.stdout:  # the URL comes first, before the summary
+            if "operator's page" in line:
+                break
+        m = re.search(r"(http://127\.0\.0\.1:\d+/)", line)
+        assert m, line
+        deadline = time.monotonic() + 8.0
+        vehicles = []
+        while time.monotonic() < deadline and len(vehicles) < 6:
+            with urllib.request.urlopen(m.group(1) + "api/status", timeout=5) as r:
+                vehicles = json.loads(r.read())["vehicles"]
+        assert len(vehicles) == 6, vehicles
+        with urllib.request.urlopen(m.group(1), timeout=5) as r:
+            assert b"fgwp-mav" in r.read()
+        out, err = p.communicate(timeout=60)
+        assert p.returncode in (0, 2), err[-2000:]
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.communicate()
+
+
+def test_grafana_dashboard_uses_only_exported_metrics():
+    import re
+
+    from fgwp_mav.service.metrics import METRIC_NAMES
+
+    dash = json.loads((ROOT / "configs" / "grafana-fgwp-mav.json").read_text())
+    exprs = [t["expr"] for p in dash["panels"] for t in p["targets"]]
+    used = {m for e in exprs for m in re.findall(r"\bfgwp_[a-z0-9_]+", e)}
+    assert used and used <= set(METRIC_NAMES), used - set(METRIC_NAMES)
+    titles = " ".join(p["title"].lower() for p in dash["panels"])
+    for what in ("power", "margin", "plan time", "loss", "alarms"):
+        assert what in titles, what
+
+
+def test_metric_lines_of_other_modules_are_carried_over():
+    from prometheus_client import CollectorRegistry, generate_latest
+    from prometheus_client.registry import Collector
+
+    from fgwp_mav.service.metrics import families_from_text
+
+    lines = ["# TYPE fgwp_tlog_records_total counter", "fgwp_tlog_records_total 42",
+             "# TYPE fgwp_tlog_dropped_total counter", 'fgwp_tlog_dropped_total{reason="low_disk"} 3',
+             "# TYPE fgwp_tlog_recording gauge", "fgwp_tlog_recording 1"]
+
+    class Lines(Collector):
+        def collect(self):
+            yield from families_from_text(lines)
+
+    reg = CollectorRegistry()
+    reg.register(Lines())
+    text = generate_latest(reg).decode()
+    for line in lines[1::2]:
+        assert line in text, text
