@@ -22,7 +22,7 @@ from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
 
 from fleet.tlog import (TlogConfig, TlogRecorder, encode_records, file_name, metrics_lines,  # noqa: E402
                         read_records, split_frames)
-from fgwp_mav.service.daemon import metrics_text  # noqa: E402
+from fgwp_mav.service.metrics import metrics_text  # noqa: E402
 from aio import free_udp_port, run, until  # noqa: E402
 from test_service import daemon_and_sim, fap_specs, service_cfg  # noqa: E402
 
