@@ -1,4 +1,5 @@
-"""The whole fleet link in one object: endpoint, registry and micro-service clients, with their
+"""The whole fleet link in one object: endpoint, registry and micro-service clients (params,
+commands, mission/fence, offboard), with their
 background tasks under one ``asyncio.TaskGroup``.
 
     async with Fleet.open(FleetConfig(link=LinkConfig(listen=parse_endpoint("udpin:0.0.0.0:14550")),
@@ -24,6 +25,7 @@ from typing import AsyncIterator, Callable, Iterable
 from .commands import CommandClient
 from .frames import GeoPoint
 from .link import LinkConfig, MavLink, Transport
+from .mission import MissionClient
 from .modes import MAV_AUTOPILOT_INVALID, MAV_TYPE_GCS, Flavour
 from .offboard import AltitudeFrame, Offboard
 from .params import ParamClient
@@ -90,6 +92,8 @@ class Fleet:
         self.registry.attach(self.link)
         self.params = ParamClient(self.link, flavour_of=self._flavour, timeout_s=config.param_timeout_s,
                                   retries=config.param_retries, clock=clock)
+        self.mission = MissionClient(self.link, timeout_s=config.param_timeout_s, retries=max(config.param_retries, 5),
+                                     clock=clock)
         self.commands = CommandClient(self.link, timeout_s=config.command_timeout_s,
                                       retries=config.command_retries, clock=clock)
         self.offboard = Offboard(self.link, self.registry, self.commands, rate_hz=config.setpoint_rate_hz,

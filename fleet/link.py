@@ -222,6 +222,9 @@ class LinkConfig:
     conflict_window_s: float = 2.0  # both addresses heard within this: a conflict
 
 
+OWN_SYSTEM_ID = "OWN_SYSTEM_ID"  # subscribe to this pseudo-type: frames of another GCS using our system id
+
+
 class _Sink:
     def write(self, b: bytes) -> None:  # pymavlink wants a file; we send ourselves
         pass
@@ -386,8 +389,15 @@ class MavLink:
                 if rej is not None:
                     rej.rejected_signature += 1
                 return
-        if sysid == self.config.system_id and compid == self.config.component_id:
-            self._drop(peer, "own_echo")
+        if sysid == self.config.system_id:
+            # our own frames come back only from our address or with a sequence number we just used
+            if compid == self.config.component_id and (addr == self.local_address
+                                                       or 0 < (self._tx.seq - hdr.seq) % 256 <= 64):
+                self._drop(peer, "own_echo")
+                return
+            self._drop(peer, "own_system_id")  # another ground station with our system id
+            for h in self._subs.get(OWN_SYSTEM_ID, ()):
+                self._call(h, m, addr, now)
             return
         allowed = self.config.allowed_systems
         if allowed is not None and sysid not in allowed:

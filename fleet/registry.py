@@ -1,7 +1,9 @@
 """The vehicle registry: who is out there, in what mode, where, with what demand, and how fresh.
 
 Fed by :class:`fleet.link.MavLink` (HEARTBEAT, GLOBAL_POSITION_INT, POSITION_TARGET_GLOBAL_INT,
-NAMED_VALUE_FLOAT). A vehicle appears on its first autopilot heartbeat (``autopilot`` other than
+NAMED_VALUE_FLOAT; for health SYS_STATUS, BATTERY_STATUS, GPS_RAW_INT, EXTENDED_SYS_STATE and
+STATUSTEXT, stored as they come: the last :data:`STATUSTEXT_KEEP` texts per vehicle are kept and
+logged, at most :data:`STATUSTEXT_LOG_BURST` per 10 s per vehicle). A vehicle appears on its first autopilot heartbeat (``autopilot`` other than
 MAV_AUTOPILOT_INVALID), is lost after ``heartbeat_timeout_s`` without one, and comes back when
 heartbeats return. Components (autopilot 1, onboard computer 191, ...) are tracked apart.
 
@@ -18,7 +20,7 @@ from __future__ import annotations
 import logging
 import math
 import time
-from collections import Counter
+from collections import Counter, deque
 from dataclasses import dataclass, field
 from typing import Any, Callable, Generic, TypeVar
 
@@ -35,6 +37,20 @@ DEMAND_NAME = "DEM_MBPS"
 MAV_FRAME_GLOBAL_INT = 5  # AMSL
 MAV_FRAME_GLOBAL_RELATIVE_ALT_INT = 6  # above home
 POSITION_IGNORE_BITS = 0b111  # type_mask bits X, Y, Z
+STATUSTEXT_KEEP = 20
+STATUSTEXT_LOG_BURST = 5
+MAV_LANDED_STATE_UNDEFINED, MAV_LANDED_STATE_ON_GROUND = 0, 1
+_SEVERITY_LEVEL = (logging.CRITICAL, logging.CRITICAL, logging.CRITICAL, logging.ERROR, logging.WARNING,
+                   logging.INFO, logging.INFO, logging.DEBUG)  # MAV_SEVERITY 0 (emergency) .. 7 (debug)
+
+
+@dataclass(frozen=True)
+class StatusText:
+    """One STATUSTEXT: MAV_SEVERITY (0 emergency .. 7 debug), the text, when (registry clock)."""
+
+    severity: int
+    text: str
+    t: float
 
 
 @dataclass(frozen=True)
@@ -102,6 +118,29 @@ class VehicleState:
     target: Timed[Position] | None = None
     demand_mbps: Timed[float] | None = None
     demand_component: int | None = None
+    battery_pct: float | None = None
+    battery_v: float | None = None
+    gps_fix: int | None = None  # GPS_FIX_TYPE (3: 3D fix)
+    satellites: int | None = None
+    sensors_present: int | None = None
+    sensors_enabled: int | None = None
+    sensors_health: int | None = None
+    landed_state: int | None = None  # MAV_LANDED_STATE, from EXTENDED_SYS_STATE
+    statustexts: deque[StatusText] = field(default_factory=lambda: deque(maxlen=STATUSTEXT_KEEP))
+    statustext_log: tuple[float, int] = (0.0, 0)  # start of the 10 s window, texts logged in it
+
+    @property
+    def sensors_healthy(self) -> bool | None:
+        """Every present and enabled sensor healthy (None: no SYS_STATUS yet)."""
+        if self.sensors_health is None or self.sensors_present is None or self.sensors_enabled is None:
+            return None
+        return not (self.sensors_present & self.sensors_enabled & ~self.sensors_health)
+
+    @property
+    def landed(self) -> bool | None:
+        if self.landed_state is None or self.landed_state == MAV_LANDED_STATE_UNDEFINED:
+            return None
+        return self.landed_state == MAV_LANDED_STATE_ON_GROUND
 
     @property
     def autopilot(self) -> ComponentState | None:
@@ -134,6 +173,12 @@ class VehicleSnapshot:
     demand_mbps: float | None
     demand_age_s: float | None
     demand_stale: bool
+    battery_pct: float | None = None
+    battery_v: float | None = None
+    gps_fix: int | None = None
+    satellites: int | None = None
+    sensors_healthy: bool | None = None
+    landed: bool | None = None
 
 
 RegistryEvent = Callable[[str, VehicleState], None]  # ("appeared" | "lost" | "returned", vehicle)
@@ -142,7 +187,8 @@ RegistryEvent = Callable[[str, VehicleState], None]  # ("appeared" | "lost" | "r
 class Registry:
     """Per-vehicle state built from what the link hears."""
 
-    MESSAGE_TYPES = ("HEARTBEAT", "GLOBAL_POSITION_INT", "POSITION_TARGET_GLOBAL_INT", "NAMED_VALUE_FLOAT")
+    MESSAGE_TYPES = ("HEARTBEAT", "GLOBAL_POSITION_INT", "POSITION_TARGET_GLOBAL_INT", "NAMED_VALUE_FLOAT",
+                     "SYS_STATUS", "BATTERY_STATUS", "GPS_RAW_INT", "EXTENDED_SYS_STATE", "STATUSTEXT")
 
     def __init__(self, origin: GeoPoint, *, heartbeat_timeout_s: float = 3.0, demand_stale_s: float = 5.0,
                  clock: Callable[[], float] = time.monotonic):
@@ -208,6 +254,46 @@ class Registry:
             self._target(m, sysid, now)
         elif t == "NAMED_VALUE_FLOAT":
             self._named_value(m, sysid, compid, now)
+        else:
+            self._health(t, m, sysid, compid, now)
+
+    def _health(self, t: str, m: Any, sysid: int, compid: int, now: float) -> None:
+        """Battery, GPS, sensors, landed state (the autopilot's) and status texts (any component's)."""
+        v = self._system(sysid)
+        if t != "STATUSTEXT" and compid != (v.autopilot_component or 1):
+            return
+        if t == "SYS_STATUS":
+            v.sensors_present, v.sensors_enabled = m.onboard_control_sensors_present, m.onboard_control_sensors_enabled
+            v.sensors_health = m.onboard_control_sensors_health
+            v.battery_pct = float(m.battery_remaining) if 0 <= m.battery_remaining <= 100 else None
+            v.battery_v = m.voltage_battery / 1000.0 if m.voltage_battery != 0xFFFF else None
+        elif t == "BATTERY_STATUS":
+            if m.id == 0:
+                if 0 <= m.battery_remaining <= 100:
+                    v.battery_pct = float(m.battery_remaining)
+                cells = [c for c in m.voltages if c != 0xFFFF]
+                if cells:
+                    v.battery_v = sum(cells) / 1000.0
+        elif t == "GPS_RAW_INT":
+            v.gps_fix = int(m.fix_type)
+            v.satellites = int(m.satellites_visible) if m.satellites_visible != 255 else None
+        elif t == "EXTENDED_SYS_STATE":
+            v.landed_state = int(m.landed_state)
+        elif t == "STATUSTEXT":
+            text = m.text
+            if isinstance(text, (bytes, bytearray)):
+                text = text.decode("utf-8", "replace")
+            st = StatusText(int(m.severity), text.rstrip("\x00"), now)
+            v.statustexts.append(st)
+            start, n = v.statustext_log
+            if now - start >= 10.0:
+                start, n = now, 0
+            if n < STATUSTEXT_LOG_BURST:
+                log.log(_SEVERITY_LEVEL[min(max(st.severity, 0), 7)], "system %d says (severity %d): %s",
+                        sysid, st.severity, st.text)
+            else:
+                self.counters["statustext_not_logged"] += 1
+            v.statustext_log = (start, n + 1)
 
     def _heartbeat(self, m: Any, sysid: int, compid: int, now: float) -> None:
         v = self._system(sysid)
@@ -309,5 +395,7 @@ class Registry:
                 demand_mbps=dem.value if dem else None,
                 demand_age_s=dem.age_s(now) if dem else None,
                 demand_stale=dem is None or dem.age_s(now) > self.demand_stale_s,
+                battery_pct=v.battery_pct, battery_v=v.battery_v, gps_fix=v.gps_fix, satellites=v.satellites,
+                sensors_healthy=v.sensors_healthy, landed=v.landed,
             )
         return out

@@ -18,6 +18,9 @@ pydantic (unknown keys and bad values fail naming the key), plus the command-lin
     demand = { kind = "random_walk", start_mbps = 40, sigma_mbps = 3 }
     moves = [[20.0, [4.0, -1.0, 9.0]]]      # the FAP's own placement algorithm moves it at t = 20 s
 
+    params = { NAV_DLL_ACT = 0 }              # autopilot parameters (a misconfigured vehicle)
+    battery_pct = 95                          # and battery_drain_pct_per_min = 0.5 while flying
+
     [link]                         # every vehicle's link
     loss = 0.02
 
@@ -112,12 +115,15 @@ class VehicleCfg(_Strict):
     demand: DemandCfg | None = None
     moves: list[tuple[float, Vec3]] = []
     link: LinkCfg | None = None
+    params: dict[str, float] = {}  # autopilot parameters, e.g. { NAV_DLL_ACT = 2 } (a misconfigured vehicle)
+    battery_pct: float = Field(95.0, ge=0, le=100)
+    battery_drain_pct_per_min: float = Field(0.5, ge=0)
 
 
 class FaultCfg(_Strict):
     at_s: float = Field(ge=0)
     vehicle: int = Field(ge=1, le=250)
-    kind: Literal["crash", "reboot", "gps_jump", "gps_nan", "demand_spike", "link"]
+    kind: Literal["crash", "reboot", "gps_jump", "gps_nan", "demand_spike", "link", "battery"]
     duration_s: float = Field(0.0, ge=0)
     params: dict[str, float] = {}
 
@@ -225,6 +231,12 @@ def build_fleet(cfg: SimConfig, base: Path, *, gcs: list[tuple[str, int]] | None
     lone = n == 0
 
     def spec(sysid: int, role: str, c: VehicleCfg, default_pos: Vec3) -> VehicleSpec:
+        from .flavours import rules_for
+
+        unknown = sorted(set(c.params) - set(rules_for(c.flavour or s.flavour).params))
+        if unknown:
+            raise SimConfigError(f"system {sysid} params: {', '.join(unknown)} not simulated for "
+                                 f"{(c.flavour or s.flavour).value}")
         return VehicleSpec(
             system_id=sysid, flavour=c.flavour or s.flavour, role=role,
             start_enu_m=tuple(c.position) if c.position else default_pos,  # type: ignore[arg-type]
@@ -232,7 +244,8 @@ def build_fleet(cfg: SimConfig, base: Path, *, gcs: list[tuple[str, int]] | None
             tx_power_dbm=radio.p_max_dbm if c.tx_power_dbm is None else c.tx_power_dbm,
             tx_power_range_dbm=(radio.p_min_dbm, radio.p_max_dbm), tx_power_step_db=radio.tx_power_step_db,
             demand=c.demand.build(base) if c.demand else None, moves=[(t, tuple(p)) for t, p in c.moves],
-            link=(c.link or cfg.link).build(),
+            link=(c.link or cfg.link).build(), params=dict(c.params), battery_pct=c.battery_pct,
+            battery_drain_pct_per_min=c.battery_drain_pct_per_min,
         )
     centre = tuple(float(x) for x in (lo + hi) / 2)
     specs.append(spec(1, "fgw", cfg.fgw, centre if not lone else (0.0, 0.0, 0.0)))  # type: ignore[arg-type]

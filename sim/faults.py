@@ -9,7 +9,7 @@ import random
 from dataclasses import dataclass, field
 from typing import Callable, Literal
 
-FaultKind = Literal["crash", "reboot", "gps_jump", "gps_nan", "demand_spike", "link"]
+FaultKind = Literal["crash", "reboot", "gps_jump", "gps_nan", "demand_spike", "link", "battery"]
 
 
 @dataclass

@@ -72,6 +72,10 @@ PX4_RULES = FlavourRules(
         "MPC_XY_VEL_MAX": (12.0, ParamType.REAL32),
         "NAV_DLL_ACT": (0, ParamType.INT32),
         "SYS_AUTOSTART": (4001, ParamType.INT32),
+        "GF_ACTION": (2, ParamType.INT32),  # hold
+        "GF_MAX_HOR_DIST": (0.0, ParamType.REAL32),  # 0: off
+        "GF_MAX_VER_DIST": (0.0, ParamType.REAL32),  # 0: off
+        "COM_RC_OVERRIDE": (1, ParamType.INT32),  # bit 0 auto modes; bit 1 (offboard) off by default
     },
 )
 
@@ -84,6 +88,12 @@ ARDUPILOT_RULES = FlavourRules(
         "WPNAV_SPEED": (1000.0, ParamType.REAL32),
         "SYSID_MYGCS": (255, ParamType.INT16),
         "FENCE_ENABLE": (0, ParamType.INT8),
+        "FENCE_ACTION": (1, ParamType.INT8),  # RTL or land
+        "FENCE_TYPE": (7, ParamType.INT8),  # altitude max | circle | polygon
+        "FENCE_ALT_MAX": (100.0, ParamType.REAL32),
+        "FENCE_ALT_MIN": (-10.0, ParamType.REAL32),
+        "FENCE_RADIUS": (300.0, ParamType.REAL32),
+        "FS_GCS_ENABLE": (0, ParamType.INT8),  # off
     },
 )
 

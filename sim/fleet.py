@@ -166,6 +166,10 @@ class SimFleet:
             v.gps_jump, v.gps_jump_until = np.array([d * math.cos(ang), d * math.sin(ang), 0.0]), until
         elif e.kind == "gps_nan":
             v.gps_nan_until = until
+        elif e.kind == "battery":  # params: pct (the charge now), drain_pct_per_min (optional)
+            v.battery_pct = float(e.params.get("pct", 20.0))
+            if "drain_pct_per_min" in e.params:
+                v.spec.battery_drain_pct_per_min = float(e.params["drain_pct_per_min"])
         elif e.kind == "demand_spike":
             v.spike_factor, v.spike_until = float(e.params.get("factor", 3.0)), until
         elif e.kind == "link":

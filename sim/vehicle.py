@@ -31,6 +31,7 @@ from fleet.params import Encoding, ParamType, decode_value, encode_value  # noqa
 
 from .faults import FaultyPipe, LinkFaults  # noqa: E402
 from .flavours import FlavourRules, px4_offboard_ready, rules_for  # noqa: E402
+from .mission import SimFence  # noqa: E402
 
 if TYPE_CHECKING:
     from .fleet import SimFleet
@@ -49,6 +50,9 @@ MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE = 1 << 0
 MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST = 1 << 12
 MAV_PROTOCOL_CAPABILITY_COMMAND_INT = 1 << 3
 INT32_MAX = 2**31 - 1
+SENSORS_PRESENT = (mavlink2.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink2.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+                   | mavlink2.MAV_SYS_STATUS_SENSOR_3D_MAG | mavlink2.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
+                   | mavlink2.MAV_SYS_STATUS_SENSOR_GPS | mavlink2.MAV_SYS_STATUS_SENSOR_BATTERY)
 TXPWR = "WIFI_TXPWR"
 
 CMD_NAV_LAND, CMD_NAV_TAKEOFF, CMD_DO_SET_MODE, CMD_DO_REPOSITION = 21, 22, 176, 192
@@ -89,6 +93,9 @@ class VehicleSpec:
     link: LinkFaults = field(default_factory=LinkFaults)
     geofence_min_enu_m: tuple[float, float, float] | None = None
     geofence_max_enu_m: tuple[float, float, float] | None = None
+    params: dict[str, float] = field(default_factory=dict)  # autopilot parameters other than the flavour's defaults
+    battery_pct: float = 95.0  # at boot
+    battery_drain_pct_per_min: float = 0.5  # while flying
 
 
 class SimVehicle(asyncio.DatagramProtocol):
@@ -118,6 +125,10 @@ class SimVehicle(asyncio.DatagramProtocol):
         self._dests_until = -math.inf
         self.home_enu = np.array([spec.start_enu_m[0], spec.start_enu_m[1], 0.0])
         self.boot_s = fleet.clock.now()
+        self.fence = SimFence(self)  # kept across reboots, as the autopilots keep it in storage
+        self.battery_pct = float(spec.battery_pct)
+        self._battery_warned = 100.0
+        self._status_s: float | None = None
         self._reset_state()
 
     # --- state ---
@@ -144,6 +155,11 @@ class SimVehicle(asyncio.DatagramProtocol):
 
     def _default_params(self) -> dict[int, dict[str, SimParam]]:
         ap = {name: SimParam(v, t, v) for name, (v, t) in self.rules.params.items()}
+        for name, value in self.spec.params.items():
+            if name not in ap:
+                raise ValueError(f"system {self.sysid}: parameter {name!r} is not one the simulated "
+                                 f"{self.rules.flavour.value} vehicle has")
+            ap[name].value = int(value) if ap[name].ptype is not ParamType.REAL32 else float(value)
         lo, hi = self.spec.tx_power_range_dbm
         cc = {TXPWR: SimParam(float(self.spec.tx_power_dbm), ParamType.REAL32, float(self.spec.tx_power_dbm),
                               lo, hi, self.spec.tx_power_step_db)}
@@ -322,6 +338,8 @@ class SimVehicle(asyncio.DatagramProtocol):
             return
         comp = self._for_me(m)
         if comp is None:
+            return
+        if t.startswith("MISSION_") and comp == 1 and self.fence.handle(m):
             return
         if t == "PARAM_SET":
             self._param_set(comp, m)
@@ -623,10 +641,46 @@ class SimVehicle(asyncio.DatagramProtocol):
             self.fleet.clock.boot_ms(self.boot_s), 6, 0x0DF8, int(round(g.lat_deg * 1e7)), int(round(g.lon_deg * 1e7)),
             float(tgt[2] - self.home_enu[2]), 0, 0, 0, 0, 0, 0, 0, 0))
 
+    def statustext(self, severity: int, text: str) -> None:
+        """A STATUSTEXT from the autopilot (logged by the sim too)."""
+        log.info("system %d STATUSTEXT %d: %s", self.sysid, severity, text)
+        self.emit(1, self.codecs[1].statustext_encode(severity, text.encode()[:50]))
+
+    def _drain_battery(self) -> None:
+        now = self.now
+        if self._status_s is not None and self.armed and not self.landed:
+            self.battery_pct = max(self.battery_pct - self.spec.battery_drain_pct_per_min * (now - self._status_s) / 60.0, 0.0)
+        self._status_s = now
+        for level, sev, text in ((15.0, mavlink2.MAV_SEVERITY_CRITICAL, "Critical battery level!"),
+                                 (30.0, mavlink2.MAV_SEVERITY_WARNING, "Low battery level!")):
+            if self.battery_pct < level <= self._battery_warned:
+                self._battery_warned = self.battery_pct
+                self.statustext(sev, f"{text} {self.battery_pct:.0f}% remaining")
+                break
+
     def send_status(self) -> None:
+        """SYS_STATUS (sensors, battery), GPS_RAW_INT, EXTENDED_SYS_STATE, the fence check and
+        FENCE_STATUS, at the status rate; the battery drains while flying."""
         ap = self.codecs[1]
-        self.emit(1, ap.sys_status_encode(0, 0, 0, 250, 15800, -1, 90, 0, 0, 0, 0, 0, 0))
+        self._drain_battery()
+        gps_ok = self.now >= self.gps_nan_until
+        sensors = SENSORS_PRESENT if gps_ok else SENSORS_PRESENT & ~mavlink2.MAV_SYS_STATUS_SENSOR_GPS
+        if self.battery_pct < 15.0:
+            sensors &= ~mavlink2.MAV_SYS_STATUS_SENSOR_BATTERY
+        mv = int(4 * (3.5 + 0.7 * self.battery_pct / 100.0) * 1000)  # a 4S pack
+        self.emit(1, ap.sys_status_encode(SENSORS_PRESENT, SENSORS_PRESENT, sensors, 250, mv, 1200,
+                                          int(round(self.battery_pct)), 0, 0, 0, 0, 0, 0))
+        if gps_ok:
+            g = self.geo(self._reported_enu())
+            self.emit(1, ap.gps_raw_int_encode(self.fleet.clock.boot_ms(self.boot_s) * 1000, 3,
+                                               int(round(g.lat_deg * 1e7)), int(round(g.lon_deg * 1e7)),
+                                               int(round(g.alt_amsl_m * 1000)), 80, 120, 0, 65535, 14))
+        else:
+            self.emit(1, ap.gps_raw_int_encode(self.fleet.clock.boot_ms(self.boot_s) * 1000, 1, 0, 0, 0,
+                                               65535, 65535, 65535, 65535, 3))
         self.emit(1, ap.extended_sys_state_encode(0, 1 if self.landed else 2))
+        self.fence.check()
+        self.fence.send_status()
 
     def send_demand(self) -> None:
         d = self.spec.demand
@@ -655,7 +709,8 @@ class SimVehicle(asyncio.DatagramProtocol):
 
     def _autopilot_version(self) -> None:
         caps = (MAV_PROTOCOL_CAPABILITY_MAVLINK2 | MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_GLOBAL_INT
-                | MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+                | MAV_PROTOCOL_CAPABILITY_COMMAND_INT | mavlink2.MAV_PROTOCOL_CAPABILITY_MISSION_INT
+                | mavlink2.MAV_PROTOCOL_CAPABILITY_MISSION_FENCE
                 | (MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE if self.rules.encoding is Encoding.BYTEWISE
                    else MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST))
         uid = struct.unpack("<Q", struct.pack("<Q", 0x5A1E000000000000 + self.sysid))[0]

@@ -139,6 +139,18 @@ class MetricsCfg(_Strict):
     listen: str | None = None  # HOST:PORT for a Prometheus text endpoint
 
 
+class SafetyCfg(_Strict):
+    failsafe_policy: Literal["warn", "require"] = Field(
+        "warn", description="'require': a FGW whose setpoint-loss action is none, whose GCS failsafe is off or "
+                            "whose SYSID_MYGCS is not our system_id is not flown")
+    fence: Literal["off", "check", "upload"] = Field(
+        "check", description="the venue as the FGW's geofence: 'check' reads it back and reports, 'upload' sends it "
+                             "(and the altitude limits) and compares before the first setpoint")
+    fgw_battery_min_pct: float = Field(25.0, ge=0, le=100, description="below it: alarm, the FGW is sent nowhere new")
+    preflight_timeout_s: float = Field(10.0, gt=0, description="for the audit's parameter reads and the fence transfer")
+    fence_margin_m: float = Field(2.0, ge=0, description="the uploaded fence: the venue box grown by this, up and sideways")
+
+
 class ServiceConfig(_Strict):
     venue: VenueCfg = VenueCfg()
     radio: RadioCfg = RadioCfg()
@@ -148,6 +160,7 @@ class ServiceConfig(_Strict):
     dispatch: DispatchCfg = DispatchCfg()
     log: LogCfg = LogCfg()
     metrics: MetricsCfg = MetricsCfg()
+    safety: SafetyCfg = SafetyCfg()
 
 
 class ConfigError(ValueError):

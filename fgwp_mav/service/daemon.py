@@ -37,6 +37,7 @@ from .config import ServiceConfig
 from .decision_log import DecisionLog
 from .dispatcher import DispatchOutcome, Dispatcher, FleetPort, MavlinkPort
 from .planner import Plan, origin_of, plan, significant_change
+from .preflight import Preflight, health_text
 
 log = logging.getLogger("fgwp_mav.daemon")
 
@@ -89,6 +90,7 @@ class Daemon:
         self.port_factory = port_factory or (lambda fl: MavlinkPort(fl, cfg))
         self.fleet: Fleet | None = None
         self.dispatcher: Dispatcher | None = None
+        self.preflight: Preflight | None = None
         self.decisions = DecisionLog(cfg.log.decision_log)
         self._transition: asyncio.Task | None = None
         self._stop = asyncio.Event()
@@ -114,6 +116,8 @@ class Daemon:
                 port = self.port_factory(fleet)
             self.dispatcher = Dispatcher(port, self.cfg, self.clock)
             fleet.registry.on_event(self._on_vehicle_event)
+            self.preflight = Preflight(fleet, self.cfg, self._alarm, self.clock)
+            self.preflight.start()
             if ready:
                 ready(self)
             try:
@@ -125,6 +129,7 @@ class Daemon:
                     if self._transition is not None:
                         self._transition.cancel()
             finally:
+                self.preflight.close()
                 await self._shutdown(port)
                 self.decisions.close()
                 if mavsdk_port is not None:
@@ -199,6 +204,11 @@ class Daemon:
                 res = await self.dispatcher._set_power([f.system_id for f in p.faps], cfg.radio.p_max_dbm)
                 entry["action"] = "FGW lost: FAPs to p_max"
                 entry["confirmed"] = {str(s): r.status.value for s, r in res.items()}
+            await self.decisions.write(entry)
+            return
+        block = self.preflight.gate(snap) if self.preflight is not None else None
+        if block is not None:  # not fit to fly: no setpoint, no mode command, powers as they are
+            entry["action"] = f"none: FGW not flown: {block}"
             await self.decisions.write(entry)
             return
         why = self.dispatcher.reason_to_dispatch(p)
@@ -279,8 +289,12 @@ def status_table(d: Daemon) -> Any:
         title += (f" | plan {p.status} {p.tx_power_dbm} dBm -> "
                   f"({tgt[0]:.1f}, {tgt[1]:.1f}, {tgt[2]:.1f})" if tgt else f" | plan {p.status}")
         title += f" | age {age:.1f} s | plans {st.plans} dispatches {st.dispatches}"
-    t = Table(title=title, caption=" ; ".join(st.alarms[-2:]) or None)
-    for col in ("system", "role", "alive", "mode", "position (m)", "demand Mbit/s", "TX dBm", "margin dB", "loss"):
+    caption = " ; ".join(st.alarms[-2:])
+    if d.preflight is not None:
+        caption = d.preflight.summary() + (" ; " + caption if caption else "")
+    t = Table(title=title, caption=caption or None)
+    for col in ("system", "role", "alive", "mode", "position (m)", "demand Mbit/s", "TX dBm", "margin dB", "loss",
+                "battery GPS"):
         t.add_column(col, justify="right")
     margins = {f.id: f.dispatch_margin_db for f in p.placement.faps} if p and p.placement else {}
     for s, v in sorted(snap.items()):
@@ -292,7 +306,7 @@ def status_table(d: Daemon) -> Any:
         t.add_row(str(s), role, "yes" if v.alive else "LOST", v.mode, pos,
                   "-" if v.demand_mbps is None else f"{v.demand_mbps:.1f}" + (" (stale)" if v.demand_stale else ""),
                   "-" if pw is None else f"{pw:g}", "-" if m is None else f"{m:+.1f}",
-                  "-" if ls is None else f"{ls.loss_ratio:.0%}")
+                  "-" if ls is None else f"{ls.loss_ratio:.0%}", health_text(v))
     return t
 
 
@@ -330,6 +344,8 @@ def metrics_text(d: Daemon) -> str:
         for k, n in sorted(d.fleet.link.counters.items()):
             if k not in ("datagrams", "messages", "sent"):
                 lines.append(f'fgwp_link_dropped_total{{reason="{k}"}} {n}')
+    if d.preflight is not None:
+        lines += d.preflight.metrics_lines()
     return "\n".join(lines) + "\n"
 
 

@@ -3,7 +3,10 @@
 Exit codes: 0 every UAV confirmed (and the FGW arrived, with ``--wait-arrival``); 2 the plan is
 infeasible or a demand exceeds capacity (``p_max`` and the best position were still dispatched);
 3 FAPs or the FGW not heard within the timeout (named); 4 dispatched but not everything confirmed
-(the reason is printed). A power-down always waits for the FGW's arrival (make-before-break).
+(the reason is printed); 7 the FGW is not fit to fly (preflight, see docs/preflight.md: a blocking
+failsafe finding with ``failsafe_policy = "require"``, the fence upload not confirmed with ``fence =
+"upload"``, the FGW disarmed, landed or below ``fgw_battery_min_pct``): nothing was sent to it and
+no power was changed. A power-down always waits for the FGW's arrival (make-before-break).
 
 The setpoint stream ends when the command exits, so the FGW is handed over first: when it has
 arrived it is switched to hold (it holds the target); when it has not, PX4 gets a
@@ -26,8 +29,10 @@ from .config import ServiceConfig
 from .daemon import fleet_config, outcome_summary, plan_summary
 from .dispatcher import Dispatcher, MavlinkPort
 from .planner import Plan, fap_ids, plan
+from .preflight import Preflight
 
 EXIT_OK, EXIT_INFEASIBLE, EXIT_MISSING, EXIT_UNCONFIRMED = 0, 2, 3, 4
+EXIT_PREFLIGHT = 7  # the FGW is not fit to fly: not flown
 MAV_CMD_DO_REPOSITION = 192
 MAV_FRAME_GLOBAL_INT = 5
 
@@ -76,6 +81,15 @@ async def dispatch_once(cfg: ServiceConfig, timeout_s: float = 10.0, wait_arriva
         if p.tx_power_dbm is None:
             return OneShotResult(EXIT_MISSING, "nothing to plan: " + "; ".join(p.notes), p, summary,
                                  time.monotonic() - t0)
+        pre = Preflight(fleet, cfg)
+        pre.watch_identity()
+        await pre.prepare_fgw()
+        block = pre.gate(fleet.registry.snapshot())
+        summary["preflight"] = pre.to_json()
+        pre.close()
+        if block is not None:
+            summary["action"] = "none: FGW not flown"
+            return OneShotResult(EXIT_PREFLIGHT, f"FGW not flown: {block}", p, summary, time.monotonic() - t0)
         port = MavlinkPort(fleet, cfg)
         d = Dispatcher(port, cfg)
         out = await d.apply(p, wait_arrival=wait_arrival)

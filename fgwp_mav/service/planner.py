@@ -4,7 +4,8 @@ Which FAPs are planned for:
 
 * the configured ``access_points`` (or, with ``"auto"``, every autopilot heard except the gateway
   that reports a demand);
-* alive (heartbeat within the timeout) and with a position younger than ``position_stale_s``;
+* alive (heartbeat within the timeout), armed and not landed (EXTENDED_SYS_STATE), and with a
+  position younger than ``position_stale_s``;
   the FAP's own target (POSITION_TARGET_GLOBAL_INT: where its placement algorithm is sending it)
   is used when it is as fresh, else its position;
 * with a demand: a fresh one, or, with ``stale_demand = "last"``, the last one heard for up to
@@ -74,6 +75,9 @@ def select_faps(cfg: ServiceConfig, snapshot: dict[int, VehicleSnapshot]) -> tup
             continue
         if not v.alive:
             excluded[sid] = "lost (no heartbeat)"
+            continue
+        if not v.armed or v.landed:  # on the ground: nothing to serve from there
+            excluded[sid] = "disarmed" if not v.armed else "landed"
             continue
         if v.position_enu_m is None or v.position_age_s is None or v.position_age_s > f.position_stale_s:
             excluded[sid] = "no fresh position"
