@@ -16,7 +16,7 @@ import asyncio
 import logging
 import os
 import time
-from collections import Counter
+from collections import Counter, deque
 from dataclasses import dataclass, field
 from typing import Any, Callable, Iterable, Literal, Protocol
 
@@ -251,6 +251,7 @@ class MavLink:
         self._rx = mavlink2.MAVLink(_Sink())
         self._rx.robust_parsing = True
         self._tx = mavlink2.MAVLink(_Sink(), srcSystem=config.system_id, srcComponent=config.component_id)
+        self._recent_sent: deque[bytes] = deque(maxlen=64)  # to tell our echoes from another GCS with our id
         self.key = key
         self.signer = signer if signer is not None else (Signer(key) if key is not None else None)
         if self.signer is not None:
@@ -390,9 +391,9 @@ class MavLink:
                     rej.rejected_signature += 1
                 return
         if sysid == self.config.system_id:
-            # our own frames come back only from our address or with a sequence number we just used
+            # our own frames come back from our own address, or byte for byte as we just sent them
             if compid == self.config.component_id and (addr == self.local_address
-                                                       or 0 < (self._tx.seq - hdr.seq) % 256 <= 64):
+                                                       or bytes(m.get_msgbuf()) in self._recent_sent):
                 self._drop(peer, "own_echo")
                 return
             self._drop(peer, "own_system_id")  # another ground station with our system id
@@ -450,7 +451,9 @@ class MavLink:
         """Frame ``msg`` (our system/component ids, next sequence number, signed if keyed)."""
         if self.signer is not None:
             self._tx.signing.timestamp = self.signer.next_timestamp()
-        return fast_pack(msg, self._tx)  # pymavlink's own framing when signed; advances seq
+        buf = fast_pack(msg, self._tx)  # pymavlink's own framing when signed; advances seq
+        self._recent_sent.append(bytes(buf))
+        return buf
 
     def addresses_for(self, system_id: int, component_id: int = 0) -> list[Address]:
         """Where a message for (system, component) goes: the address that component was last

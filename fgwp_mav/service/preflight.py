@@ -425,6 +425,9 @@ class Preflight:
         flavour = self._flavour()
         self.audit = None
         self.fence = None
+        mode = self.cfg.safety.fence
+        if mode == "upload":  # first, so that the audit judges the fence as it will fly
+            await self._fence(flavour, mode)
         values = await self._read(audit_params(flavour))
         self.audit = a = judge(self.gw, flavour, values, self._ctx(), self.clock())
         if a.ok:
@@ -433,11 +436,13 @@ class Preflight:
             self.alarm(f"FGW {self.gw} failsafe {f.param} = {f.value}: {f.bad_text}: {f.why}"
                        + (" (not flown: failsafe_policy require)" if f.blocking
                           and self.cfg.safety.failsafe_policy == "require" else ""))
-        mode = self.cfg.safety.fence
-        if mode != "off":
-            self.fence = await (self._upload_fence(flavour) if mode == "upload" else self._check_fence(flavour))
-            (log.info if self.fence.ok else self.alarm)(f"FGW {self.gw} fence {mode}: "
-                                                        + ("ok" if self.fence.ok else "NOT ok") + f": {self.fence.detail}")
+        if mode == "check":
+            await self._fence(flavour, mode)
+
+    async def _fence(self, flavour: Flavour, mode: str) -> None:
+        self.fence = await (self._upload_fence(flavour) if mode == "upload" else self._check_fence(flavour))
+        (log.info if self.fence.ok else self.alarm)(f"FGW {self.gw} fence {mode}: "
+                                                    + ("ok" if self.fence.ok else "NOT ok") + f": {self.fence.detail}")
 
     async def _check_fence(self, flavour: Flavour, mode: str = "check",
                            transfer: dict[str, Any] | None = None, detail_prefix: str = "") -> FenceReport:
