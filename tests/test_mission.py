@@ -193,3 +193,61 @@ def test_against_mavsdk_geofence_both_ways():
                     assert math.isclose(it.y * 1e-7, p.longitude_deg, abs_tol=2e-7)
     logging.getLogger("mavsdk").setLevel(logging.WARNING)
     run(main(), 50)
+
+
+class _OldStyleVehicle(asyncio.DatagramProtocol):
+    """A pymavlink-scripted vehicle that asks for fence items with the deprecated MISSION_REQUEST,
+    asks for item 0 twice (as a vehicle whose first answer was lost would), and ACKs."""
+
+    def __init__(self):
+        self.mav = mavlink2.MAVLink(None, srcSystem=9, srcComponent=1)
+        self.rx = mavlink2.MAVLink(None)
+        self.got: list = []
+        self.count = 0
+        self.asked_twice = False
+
+    def connection_made(self, transport):
+        self.t = transport
+
+    def send(self, msg, addr):
+        self.t.sendto(msg.pack(self.mav), addr)
+
+    def datagram_received(self, data, addr):
+        for m in self.rx.parse_buffer(data) or []:
+            t = m.get_type()
+            if t == "MISSION_COUNT" and m.mission_type == FENCE:
+                self.count, self.got = m.count, []
+                self.send(self.mav.mission_request_encode(m.get_srcSystem(), m.get_srcComponent(), 0, FENCE), addr)
+            elif t == "MISSION_ITEM_INT" and m.mission_type == FENCE:
+                if m.seq == len(self.got):
+                    self.got.append(m)
+                if m.seq == 0 and not self.asked_twice:
+                    self.asked_twice = True
+                    self.send(self.mav.mission_request_encode(m.get_srcSystem(), m.get_srcComponent(), 0, FENCE), addr)
+                    continue
+                if len(self.got) < self.count:
+                    self.send(self.mav.mission_request_encode(m.get_srcSystem(), m.get_srcComponent(), len(self.got),
+                                                              FENCE), addr)
+                else:
+                    self.send(self.mav.mission_ack_encode(m.get_srcSystem(), m.get_srcComponent(),
+                                                          mavlink2.MAV_MISSION_ACCEPTED, FENCE), addr)
+
+
+def test_upload_to_a_scripted_vehicle_answering_mission_request():
+    async def main():
+        loop = asyncio.get_running_loop()
+        t, veh = await loop.create_datagram_endpoint(_OldStyleVehicle, local_addr=("127.0.0.1", 0))
+        try:
+            port = t.get_extra_info("sockname")[1]
+            cfg = FleetConfig(link=LinkConfig(listen=parse_endpoint("udpin:127.0.0.1:0"),
+                                              peers=(parse_endpoint(f"udpout:127.0.0.1:{port}"),)), origin=ORIGIN)
+            async with Fleet.open(cfg) as fleet:
+                items = venue_fence_items(ServiceConfig())
+                r = await fleet.mission.upload(9, 1, items)
+                assert r.ok, r
+                assert fleet.mission.counters["request_not_int"] >= 5  # 4 items + the repeated request
+                assert [m.seq for m in veh.got] == [0, 1, 2, 3]
+                assert all(MissionItem.from_message(m).same(it) for m, it in zip(veh.got, items))
+        finally:
+            t.close()
+    run(main(), 15)

@@ -251,3 +251,32 @@ def test_dispatch_exits_7_when_require_finds_the_fgw_unfit(tmp_path):
         assert out["preflight"]["fence"]["mode"] == "check" and out["preflight"]["fence"]["contains_venue"] is False
     finally:
         stop(sim, signal.SIGINT)
+
+
+def test_the_gate_names_why_the_fgw_is_not_flown():
+    from fgwp_mav.service.preflight import FailsafeAudit, FenceReport, Preflight
+    from fleet.registry import VehicleSnapshot
+
+    def snap(armed=True, landed=False, battery=80.0):
+        return {1: VehicleSnapshot(1, Flavour.PX4, "AUTO.LOITER", armed, True, (0.0, 0.0, 10.0), 0.1, None, None,
+                                   None, None, True, battery_pct=battery, landed=landed)}
+
+    alarms: list[str] = []
+    pre = Preflight(None, service_cfg([2], safety={"failsafe_policy": "require", "fence": "upload"}),  # type: ignore[arg-type]
+                    alarms.append)
+    assert pre.gate(snap(armed=False)) == "disarmed"
+    assert pre.gate(snap(landed=True)) == "landed"
+    assert "battery 20%" in pre.gate(snap(battery=20.0))
+    assert "preflight not finished" in pre.gate(snap())
+    pre.prepared.set()
+    pre.audit = judge(1, Flavour.PX4, {**PX4_GOOD, "NAV_DLL_ACT": 0}, CTX)
+    assert "NAV_DLL_ACT" in pre.gate(snap())
+    pre.audit = judge(1, Flavour.PX4, PX4_GOOD, CTX)
+    assert "fence upload not confirmed" in pre.gate(snap())
+    pre.fence = FenceReport("upload", True, True, "ok")
+    assert pre.gate(snap()) is None and pre.blocked is None
+    assert sum("not flown" in a for a in alarms) == 6  # one alarm per change of reason
+    warn = Preflight(None, service_cfg([2]), alarms.append)  # type: ignore[arg-type]
+    warn.audit = judge(1, Flavour.PX4, {**PX4_GOOD, "NAV_DLL_ACT": 0}, CTX)
+    assert warn.gate(snap()) is None  # "warn": flown (the finding is an alarm only)
+    assert isinstance(warn.audit, FailsafeAudit)
