@@ -265,8 +265,10 @@ class Registry:
         if t == "SYS_STATUS":
             v.sensors_present, v.sensors_enabled = m.onboard_control_sensors_present, m.onboard_control_sensors_enabled
             v.sensors_health = m.onboard_control_sensors_health
-            v.battery_pct = float(m.battery_remaining) if 0 <= m.battery_remaining <= 100 else None
-            v.battery_v = m.voltage_battery / 1000.0 if m.voltage_battery != 0xFFFF else None
+            if 0 <= m.battery_remaining <= 100:  # -1 / UINT16_MAX: not known here (BATTERY_STATUS may know)
+                v.battery_pct = float(m.battery_remaining)
+            if m.voltage_battery != 0xFFFF:
+                v.battery_v = m.voltage_battery / 1000.0
         elif t == "BATTERY_STATUS":
             if m.id == 0:
                 if 0 <= m.battery_remaining <= 100:

@@ -280,3 +280,32 @@ def test_the_gate_names_why_the_fgw_is_not_flown():
     warn.audit = judge(1, Flavour.PX4, {**PX4_GOOD, "NAV_DLL_ACT": 0}, CTX)
     assert warn.gate(snap()) is None  # "warn": flown (the finding is an alarm only)
     assert isinstance(warn.audit, FailsafeAudit)
+
+
+def test_registry_reads_battery_status_statustext_and_rate_limits_the_log():
+    from fleet.frames import GeoPoint
+    from fleet.registry import STATUSTEXT_KEEP, Registry
+
+    reg = Registry(GeoPoint(41.1687, -8.6790, 100.0), clock=lambda: 0.0)
+    mav = mavlink2.MAVLink(None, srcSystem=5, srcComponent=1)
+
+    def feed(msg, t=0.0):
+        m = mavlink2.MAVLink(None).parse_char(msg.pack(mav))
+        reg.on_message(m, ("127.0.0.1", 1), t)
+
+    feed(mav.heartbeat_encode(2, 12, 129, 0, 4))
+    feed(mav.battery_status_encode(0, 0, 0, 0, [15600] + [65535] * 9, 100, 0, 0, 47))
+    feed(mav.extended_sys_state_encode(0, 1))
+    feed(mav.gps_raw_int_encode(0, 2, 0, 0, 0, 0, 0, 0, 0, 255))
+    snap = reg.snapshot(0.0)[5]
+    assert snap.battery_pct == 47.0 and snap.battery_v == 15.6 and snap.landed is True
+    assert snap.gps_fix == 2 and snap.satellites is None and snap.sensors_healthy is None
+    feed(mav.sys_status_encode(7, 7, 5, 0, 65535, -1, -1, 0, 0, 0, 0, 0, 0))
+    snap = reg.snapshot(0.0)[5]
+    assert snap.sensors_healthy is False and snap.battery_pct == 47.0 and snap.battery_v == 15.6  # -1: unknown there
+    for k in range(STATUSTEXT_KEEP + 5):
+        feed(mav.statustext_encode(mavlink2.MAV_SEVERITY_WARNING, f"text {k}".encode()), t=0.1 * k)
+    texts = reg.vehicle(5).statustexts
+    assert len(texts) == STATUSTEXT_KEEP and texts[-1].text == f"text {STATUSTEXT_KEEP + 4}"
+    assert texts[-1].severity == mavlink2.MAV_SEVERITY_WARNING
+    assert reg.counters["statustext_not_logged"] == STATUSTEXT_KEEP + 5 - 5

@@ -37,7 +37,7 @@ from typing import Any, Callable
 from pymavlink.dialects.v20 import common as mavlink2
 
 from fleet.fleet import Fleet
-from fleet.frames import EnuPoint, geodetic_to_enu, enu_to_geodetic, GeoPoint
+from fleet.frames import EnuPoint, GeoPoint, enu_to_geodetic, geodetic_to_enu
 from fleet.link import OWN_SYSTEM_ID, Address
 from fleet.mission import MissionItem, MissionResult
 from fleet.modes import Flavour
@@ -339,7 +339,6 @@ class Preflight:
         self.prepared = asyncio.Event()  # the FGW's audit (and fence) done since it last appeared
         self.gcs_id_conflicts: dict[Address, int] = {}  # address -> component id
         self.blocked: str | None = None  # the gate's last answer
-        self._battery_low = False
         self._tasks: set[asyncio.Task] = set()
         self._undo: list[Callable[[], None]] = []
 
@@ -506,10 +505,7 @@ class Preflight:
                 return "disarmed"
             if v.landed:
                 return "landed"
-            low = v.battery_pct is not None and v.battery_pct < s.fgw_battery_min_pct
-            if low != self._battery_low:
-                self._battery_low = low
-            if low:
+            if v.battery_pct is not None and v.battery_pct < s.fgw_battery_min_pct:
                 return (f"battery {v.battery_pct:.0f}% below fgw_battery_min_pct {s.fgw_battery_min_pct:g}%: "
                         "sent nowhere new, powers held; the pilot decides")
         need_audit = s.failsafe_policy == "require"
