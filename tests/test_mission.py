@@ -1,6 +1,7 @@
 """The fence side of the MAVLink mission protocol: our client (fleet.mission) against the simulated
 vehicles (sim.mission), with loss on the link, and both against an independent implementation
-(MAVSDK 4.x's geofence plugin as the ground station); the sim enforcing the uploaded fence."""
+(MAVSDK 4.x's geofence plugin as the ground station; skipped without the mavsdk extra) and a
+pymavlink-scripted vehicle; the sim enforcing the uploaded fence."""
 
 from __future__ import annotations
 
@@ -11,8 +12,6 @@ import math
 
 import pymap3d
 import pytest
-from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
-from mavsdk.asyncio.plugins.geofence import FenceType, GeofenceAsync, GeofenceData, Point, Polygon
 from pymavlink.dialects.v20 import common as mavlink2
 
 from aio import free_udp_port, run, until
@@ -162,6 +161,10 @@ def test_inside_polygon_rule():
 def test_against_mavsdk_geofence_both_ways():
     """MAVSDK (an independent client) uploads a fence to the sim, we download it; we upload the
     venue fence, MAVSDK downloads it."""
+    pytest.importorskip("mavsdk.asyncio", reason="needs the mavsdk extra: pip install 'fgwp-mav[mavsdk]'")
+    from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
+    from mavsdk.asyncio.plugins.geofence import FenceType, GeofenceAsync, GeofenceData, Point, Polygon
+
     async def main():
         port = free_udp_port()
         async with fleet_and_sim(extra_gcs=[("127.0.0.1", port)]) as (fleet, sim):
