@@ -724,8 +724,8 @@ class SimVehicle(asyncio.DatagramProtocol):
     def reboot(self, down_s: float) -> None:
         """Silent for ``down_s``, then back with default parameters and a new EKF origin."""
         airborne = not self.landed
-        self.crashed_until = self.now + down_s
         self._reset_state()
+        self.crashed_until = self.now + down_s  # after the reset, which clears it
         self.armed, self.landed = airborne, not airborne
         self.mode = self.rules.hold_mode if airborne else self.rules.ground_mode
         self.hold_here()

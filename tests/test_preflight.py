@@ -86,11 +86,13 @@ def test_warn_flies_a_misconfigured_px4_fgw_and_reports_the_audit():
 
 
 @pytest.mark.parametrize("flavour,bad", [("px4", {"NAV_DLL_ACT": 0}), ("ardupilot", {"SYSID_MYGCS": 254, "FS_GCS_ENABLE": 1})])
-def test_require_keeps_a_misconfigured_fgw_on_hold(flavour, bad):
+def test_require_keeps_a_misconfigured_fgw_on_hold(flavour, bad, tmp_path):
+    log = tmp_path / "decisions.jsonl"
+
     async def main():
         specs = fap_specs(2, seed=4, flavour=flavour)
         specs[0].params.update(bad)
-        cfg = service_cfg([2, 3], safety={"failsafe_policy": "require"})
+        cfg = service_cfg([2, 3], safety={"failsafe_policy": "require"}, log={"decision_log": str(log)})
         async with daemon_and_sim(specs, cfg) as (d, sim):
             assert await until(lambda: d.preflight.blocked is not None and d.state.plans >= 3, 20.0)
             assert "failsafe audit" in d.preflight.blocked and next(iter(bad)) in d.preflight.blocked
@@ -102,6 +104,9 @@ def test_require_keeps_a_misconfigured_fgw_on_hold(flavour, bad):
             assert 'fgwp_fgw_flight_blocked{system="1"} 1' in metrics_text(d)
             assert any("not flown" in a for a in d.state.alarms)
     run(main(), 60)
+    entries = [json.loads(line) for line in log.read_text().splitlines()]
+    held = [e for e in entries if e["action"].startswith("none: FGW not flown: failsafe audit")]
+    assert held and next(iter(bad)) in held[-1]["action"] and held[-1]["fgw_target_enu_m"] is not None
 
 
 def test_require_flies_a_well_configured_fgw_with_the_fence_uploaded_over_a_lossy_link():
@@ -309,3 +314,19 @@ def test_registry_reads_battery_status_statustext_and_rate_limits_the_log():
     assert len(texts) == STATUSTEXT_KEEP and texts[-1].text == f"text {STATUSTEXT_KEEP + 4}"
     assert texts[-1].severity == mavlink2.MAV_SEVERITY_WARNING
     assert reg.counters["statustext_not_logged"] == STATUSTEXT_KEEP + 5 - 5
+
+
+def test_a_rebooted_fgw_is_audited_again_before_it_is_flown_again():
+    async def main():
+        specs = fap_specs(2, seed=9)
+        specs[0].params.update({"NAV_DLL_ACT": 2, "COM_RC_OVERRIDE": 3})  # kept across the reboot (its storage)
+        events = [FaultEvent(10.0, 1, "reboot", params={"down_s": 20.0})]  # 5 s of real time at speed 4
+        cfg = service_cfg([2, 3], safety={"failsafe_policy": "require"})
+        async with daemon_and_sim(specs, cfg, events=events) as (d, sim):
+            assert await until(lambda: d.preflight.audit is not None and d.state.dispatches >= 1, 20.0)
+            first = d.preflight.audit.at_s
+            assert await until(lambda: d.preflight.audit is not None and d.preflight.audit.at_s > first, 20.0)
+            assert d.preflight.audit.ok and d.fleet.registry.vehicle(1).times_lost == 1
+            n = d.state.dispatches
+            assert await until(lambda: d.state.dispatches > n, 20.0)  # flown again once audited
+    run(main(), 60)
