@@ -443,8 +443,10 @@ class Preflight:
         (log.info if self.fence.ok else self.alarm)(f"FGW {self.gw} fence {mode}: "
                                                     + ("ok" if self.fence.ok else "NOT ok") + f": {self.fence.detail}")
 
-    async def _check_fence(self, flavour: Flavour, mode: str = "check",
-                           transfer: dict[str, Any] | None = None, detail_prefix: str = "") -> FenceReport:
+    async def _check_fence(self, flavour: Flavour, mode: str = "check", transfer: dict[str, Any] | None = None,
+                           detail_prefix: str = "", sent: list[MissionItem] | None = None) -> FenceReport:
+        """Download the fence and read the altitude parameters; with ``sent``, the download must
+        equal it item by item."""
         down = await self.fleet.mission.download(self.gw, self._component(), FENCE)
         params = await self._read(FENCE_READ.get(flavour, {}))
         tr = dict(transfer or {})
@@ -454,8 +456,11 @@ class Preflight:
                                0, params, tr)
         inside, why = fence_contains_venue(down.items, self.cfg)
         alt_ok, alt_why = altitude_fence_ok(flavour, params, self.cfg)
-        return FenceReport(mode, inside and alt_ok, inside, f"{detail_prefix}{why}; {alt_why}", len(down.items),
-                           params, tr)
+        same = sent is None or (len(down.items) == len(sent) and all(a.same(b) for a, b in zip(sent, down.items)))
+        if not same:
+            why = f"the fence read back ({len(down.items)} items) differs from the one sent ({len(sent or [])})"
+        return FenceReport(mode, inside and alt_ok and same, inside, f"{detail_prefix}{why}; {alt_why}",
+                           len(down.items), params, tr)
 
     async def _upload_fence(self, flavour: Flavour) -> FenceReport:
         comp = self._component()
@@ -471,13 +476,7 @@ class Preflight:
             r = await self.fleet.params.set(self.gw, comp, name, value, ptype)
             if not r.ok:
                 set_failed.append(f"{name} {r.status}")
-        rep = await self._check_fence(flavour, "upload", tr, "uploaded and read back: ")
-        if rep.transfer.get("download", {}).get("status") == "ok":
-            down = await self.fleet.mission.download(self.gw, comp, FENCE)  # the comparison, item by item
-            same = down.ok and len(down.items) == len(items) and all(a.same(b) for a, b in zip(items, down.items))
-            if not same:
-                rep = FenceReport("upload", False, rep.contains_venue, "the fence read back differs from the one sent",
-                                  len(down.items), rep.params, rep.transfer)
+        rep = await self._check_fence(flavour, "upload", tr, "uploaded and read back: ", items)
         mismatch = [n for n, (value, ptype) in want.items()
                     if rep.params.get(n) is None or not same_value(rep.params[n], value, ptype)]  # type: ignore[arg-type]
         if set_failed or mismatch:
