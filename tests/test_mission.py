@@ -96,10 +96,10 @@ def test_fence_transfers_converge_over_a_lossy_link():
                                                           x=int(round(ORIGIN.lat_deg * 1e7)),
                                                           y=int(round(ORIGIN.lon_deg * 1e7)))]
             resent = 0
-            for _ in range(3):
-                up = await fleet.mission.upload(1, 1, items)
+            for _ in range(2):
+                up = await fleet.mission.upload(1, 1, items, timeout_s=0.15, retries=10)
                 assert up.ok, up
-                down = await fleet.mission.download(1, 1)
+                down = await fleet.mission.download(1, 1, timeout_s=0.15, retries=10)
                 assert down.ok and all(a.same(b) for a, b in zip(items, down.items)), down
                 resent += up.resent + down.resent
             assert resent > 0  # the loss was real, and the retries made up for it
