@@ -16,7 +16,7 @@ import asyncio
 import logging
 import os
 import time
-from collections import Counter
+from collections import Counter, deque
 from dataclasses import dataclass, field
 from typing import Any, Callable, Iterable, Literal, Protocol
 
@@ -222,6 +222,9 @@ class LinkConfig:
     conflict_window_s: float = 2.0  # both addresses heard within this: a conflict
 
 
+OWN_SYSTEM_ID = "OWN_SYSTEM_ID"  # subscribe to this pseudo-type: frames of another GCS using our system id
+
+
 class _Sink:
     def write(self, b: bytes) -> None:  # pymavlink wants a file; we send ourselves
         pass
@@ -250,6 +253,7 @@ class MavLink:
         self._rx = mavlink2.MAVLink(_Sink())
         self._rx.robust_parsing = True
         self._tx = mavlink2.MAVLink(_Sink(), srcSystem=config.system_id, srcComponent=config.component_id)
+        self._recent_sent: deque[bytes] = deque(maxlen=64)  # to tell our echoes from another GCS with our id
         self.key = key
         self.signer = signer if signer is not None else (Signer(key) if key is not None else None)
         if self.signer is not None:
@@ -390,8 +394,15 @@ class MavLink:
                 if rej is not None:
                     rej.rejected_signature += 1
                 return
-        if sysid == self.config.system_id and compid == self.config.component_id:
-            self._drop(peer, "own_echo")
+        if sysid == self.config.system_id:
+            # our own frames come back from our own address, or byte for byte as we just sent them
+            if compid == self.config.component_id and (addr == self.local_address
+                                                       or bytes(m.get_msgbuf()) in self._recent_sent):
+                self._drop(peer, "own_echo")
+                return
+            self._drop(peer, "own_system_id")  # another ground station with our system id
+            for h in self._subs.get(OWN_SYSTEM_ID, ()):
+                self._call(h, m, addr, now)
             return
         allowed = self.config.allowed_systems
         if allowed is not None and sysid not in allowed:
@@ -444,7 +455,9 @@ class MavLink:
         """Frame ``msg`` (our system/component ids, next sequence number, signed if keyed)."""
         if self.signer is not None:
             self._tx.signing.timestamp = self.signer.next_timestamp()
-        return fast_pack(msg, self._tx)  # pymavlink's own framing when signed; advances seq
+        buf = fast_pack(msg, self._tx)  # pymavlink's own framing when signed; advances seq
+        self._recent_sent.append(bytes(buf))
+        return buf
 
     def addresses_for(self, system_id: int, component_id: int = 0) -> list[Address]:
         """Where a message for (system, component) goes: the address that component was last

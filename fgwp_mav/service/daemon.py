@@ -41,6 +41,7 @@ from .dispatcher import DispatchOutcome, Dispatcher, FleetPort, MavlinkPort
 from .observe import RecentDecisions
 from .planner import Plan, origin_of, plan, significant_change
 from .tlog_wiring import start_tlog
+from .preflight import Preflight
 
 log = logging.getLogger("fgwp_mav.daemon")
 
@@ -95,6 +96,7 @@ class Daemon:
         self.port_factory = port_factory or (lambda fl: MavlinkPort(fl, cfg))
         self.fleet: Fleet | None = None
         self.dispatcher: Dispatcher | None = None
+        self.preflight: Preflight | None = None
         self.decisions = RecentDecisions(DecisionLog(cfg.log.decision_log))  # + an in-memory ring for the views
         self.tlog: TlogRecorder | None = None
         self._transition: asyncio.Task | None = None
@@ -122,6 +124,8 @@ class Daemon:
                 port = self.port_factory(fleet)
             self.dispatcher = Dispatcher(port, self.cfg, self.clock)
             fleet.registry.on_event(self._on_vehicle_event)
+            self.preflight = Preflight(fleet, self.cfg, self._alarm, self.clock)
+            self.preflight.start()
             if ready:
                 ready(self)
             try:
@@ -133,6 +137,7 @@ class Daemon:
                     if self._transition is not None:
                         self._transition.cancel()
             finally:
+                self.preflight.close()
                 await self._shutdown(port)
                 if self.tlog is not None:
                     await asyncio.to_thread(self.tlog.stop)
@@ -219,6 +224,11 @@ class Daemon:
                 res = await self.dispatcher._set_power([f.system_id for f in p.faps], cfg.radio.p_max_dbm)
                 entry["action"] = "FGW lost: FAPs to p_max"
                 entry["confirmed"] = {str(s): r.status.value for s, r in res.items()}
+            await self.decisions.write(entry)
+            return
+        block = self.preflight.gate(snap) if self.preflight is not None else None
+        if block is not None:  # not fit to fly: no setpoint, no mode command, powers as they are
+            entry["action"] = f"none: FGW not flown: {block}"
             await self.decisions.write(entry)
             return
         why = self.dispatcher.reason_to_dispatch(p)

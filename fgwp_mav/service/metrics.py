@@ -102,6 +102,9 @@ class DaemonCollector(Collector):
         yield dropped
         # --- metrics of other modules: add them here, as families read from the daemon, or as their
         # Prometheus text lines through families_from_text ---
+        pre = getattr(d, "preflight", None)  # the failsafe audit, fence and flight gate (service/preflight.py)
+        if pre is not None:
+            yield from families_from_text(pre.metrics_lines())
         tlog = getattr(d, "tlog", None)  # the tlog recorder (fleet/tlog.py), where the daemon has one
         if tlog is not None:
             from fleet.tlog import metrics_lines

@@ -220,4 +220,7 @@ def status(d: "Daemon", obs: Observer | None = None) -> dict[str, Any]:
         "history": list(obs.history) if obs is not None else [],
         "stopping": st.stopping,
     }
+    pre = getattr(d, "preflight", None)  # the failsafe audit, the fence and the flight gate (service/preflight.py)
+    if pre is not None:
+        doc["preflight"] = {"summary": pre.summary(), **pre.to_json()}
     return finite_or_none(doc)

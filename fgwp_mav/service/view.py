@@ -61,6 +61,9 @@ def render(doc: dict[str, Any]) -> Group:
     else:
         dec.append("-")
     lines: list[Any] = [head, dec]
+    pre = doc.get("preflight")
+    if pre:
+        lines.append(Text(pre["summary"], style="bold red" if pre.get("blocked") else "dim"))
     active = {(a["kind"], a["system_id"], a["t"]) for a in doc.get("active_alarms", [])}
     for a in list(reversed(doc.get("alarms", [])[:3])):
         is_active = (a["kind"], a["system_id"], a["t"]) in active
