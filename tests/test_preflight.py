@@ -18,7 +18,19 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 
 from aio import free_udp_port, run, until
-from fgwp_mav.service.daemon import metrics_text, status_table
+from fgwp_mav.service.metrics import metrics_text
+from fgwp_mav.service.observe import status
+from prometheus_client.parser import text_string_to_metric_families
+
+
+def prom(text: str) -> dict[str, float]:
+    """Every sample of a Prometheus exposition as 'name{a="x",b="y"}' -> value (labels sorted)."""
+    out = {}
+    for fam in text_string_to_metric_families(text):
+        for smp in fam.samples:
+            labels = ",".join(f'{k}="{v}"' for k, v in sorted(smp.labels.items()))
+            out[smp.name + ("{" + labels + "}" if labels else "")] = smp.value
+    return out
 from fgwp_mav.service.preflight import AuditContext, judge
 from fleet.modes import Flavour
 from sim.demand import Constant, Piecewise
@@ -72,16 +84,15 @@ def test_warn_flies_a_misconfigured_px4_fgw_and_reports_the_audit():
             assert {f.param for f in pre.audit.findings} == {"NAV_DLL_ACT", "COM_RC_OVERRIDE"}
             assert any("NAV_DLL_ACT" in a for a in d.state.alarms)
             text = metrics_text(d)
-            assert 'fgwp_failsafe_audit_ok{system="1"} 0' in text
-            assert 'fgwp_failsafe_finding{system="1",param="NAV_DLL_ACT",blocking="1"} 1' in text
+            assert prom(text).get('fgwp_failsafe_audit_ok{system="1"}') == 0
+            assert prom(text).get('fgwp_failsafe_finding{blocking="1",param="NAV_DLL_ACT",system="1"}') == 1
             # fence "check" (the default): the sim's FGW has no fence, reported, not blocking
             assert await until(lambda: pre.fence is not None, 5.0)
             assert not pre.fence.ok and not pre.fence.contains_venue and "no fence" in pre.fence.detail
-            assert 'fgwp_fence_contains_venue{system="1"} 0' in text or 'fgwp_fence_contains_venue{system="1"} 0' in metrics_text(d)
-            assert 'fgwp_vehicle_battery_pct{system="1"}' in text
+            assert prom(text).get('fgwp_fence_contains_venue{system="1"}') == 0 or prom(metrics_text(d)).get('fgwp_fence_contains_venue{system="1"}') == 0
+            assert 'fgwp_vehicle_battery_pct{system="1"}' in prom(text)
             assert pre.blocked is None
-            caption = status_table(d).caption
-            assert "NAV_DLL_ACT" in caption
+            assert "NAV_DLL_ACT" in status(d)["preflight"]["summary"]
     run(main(), 60)
 
 
@@ -101,7 +112,7 @@ def test_require_keeps_a_misconfigured_fgw_on_hold(flavour, bad, tmp_path):
             assert sim.fgw.last_setpoint_s == -math.inf  # not one setpoint
             assert sim.fgw.mode == sim.fgw.rules.hold_mode  # not one mode command
             assert sim.fgw.counters.get("param_set", 0) == 0  # nor a power change
-            assert 'fgwp_fgw_flight_blocked{system="1"} 1' in metrics_text(d)
+            assert prom(metrics_text(d)).get('fgwp_fgw_flight_blocked{system="1"}') == 1
             assert any("not flown" in a for a in d.state.alarms)
     run(main(), 60)
     entries = [json.loads(line) for line in log.read_text().splitlines()]
@@ -126,7 +137,7 @@ def test_require_flies_a_well_configured_fgw_with_the_fence_uploaded_over_a_loss
             assert p["FENCE_TYPE"].value & 4
             # every setpoint the service sent is inside the fence: the FGW never breached
             assert sim.fgw.fence.breach_count == 0
-            assert 'fgwp_fence_ok{system="1",mode="upload"} 1' in metrics_text(d)
+            assert prom(metrics_text(d)).get('fgwp_fence_ok{mode="upload",system="1"}') == 1
     run(main(), 80)
 
 
@@ -146,7 +157,7 @@ def test_another_gcs_with_our_system_id_is_an_alarm_once_naming_the_address():
                 assert await until(lambda: any(f"{here[0]}:{here[1]}" in a for a in d.state.alarms), 5.0)
                 assert sum("another ground station" in a for a in d.state.alarms) == 1
                 assert d.fleet.link.counters["own_system_id"] >= 5
-                assert "OTHER GCS" in d.preflight.summary() and "fgwp_gcs_id_conflicts 1" in metrics_text(d)
+                assert "OTHER GCS" in d.preflight.summary() and prom(metrics_text(d)).get("fgwp_gcs_id_conflicts") == 1
                 assert d.preflight.to_json()["gcs_id_conflicts"] == [f"{here[0]}:{here[1]}"]
             finally:
                 sock.close()
@@ -267,8 +278,14 @@ def test_the_gate_names_why_the_fgw_is_not_flown():
                                    None, None, True, battery_pct=battery, landed=landed)}
 
     alarms: list[str] = []
+    kinds: list[str] = []
+
+    def alarm(text: str, kind: str = "other", system_id: int | None = None) -> None:
+        alarms.append(text)
+        kinds.append(kind)
+
     pre = Preflight(None, service_cfg([2], safety={"failsafe_policy": "require", "fence": "upload"}),  # type: ignore[arg-type]
-                    alarms.append)
+                    alarm)
     assert pre.gate(snap(armed=False)) == "disarmed"
     assert pre.gate(snap(landed=True)) == "landed"
     assert "battery 20%" in pre.gate(snap(battery=20.0))
@@ -281,7 +298,8 @@ def test_the_gate_names_why_the_fgw_is_not_flown():
     pre.fence = FenceReport("upload", True, True, "ok")
     assert pre.gate(snap()) is None and pre.blocked is None
     assert sum("not flown" in a for a in alarms) == 6  # one alarm per change of reason
-    warn = Preflight(None, service_cfg([2]), alarms.append)  # type: ignore[arg-type]
+    assert kinds.count("battery") == 1 and kinds.count("failsafe_audit") == 5
+    warn = Preflight(None, service_cfg([2]), alarm)  # type: ignore[arg-type]
     warn.audit = judge(1, Flavour.PX4, {**PX4_GOOD, "NAV_DLL_ACT": 0}, CTX)
     assert warn.gate(snap()) is None  # "warn": flown (the finding is an alarm only)
     assert isinstance(warn.audit, FailsafeAudit)

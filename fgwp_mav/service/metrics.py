@@ -34,6 +34,13 @@ METRIC_NAMES = (  # every family DaemonCollector can export (the Grafana dashboa
     "fgwp_alarms_active", "fgwp_vehicle_alive", "fgwp_vehicle_loss_ratio", "fgwp_vehicle_loss_ratio_10s",
     "fgwp_vehicle_last_seen_seconds", "fgwp_vehicle_tx_power_dbm", "fgwp_param_retries_total",
     "fgwp_link_dropped_total",
+    # the preflight (service/preflight.py)
+    "fgwp_failsafe_audit_ok", "fgwp_failsafe_finding", "fgwp_fence_ok", "fgwp_fence_contains_venue",
+    "fgwp_fgw_flight_blocked", "fgwp_gcs_id_conflicts", "fgwp_vehicle_battery_pct", "fgwp_vehicle_battery_volts",
+    "fgwp_vehicle_gps_fix", "fgwp_vehicle_satellites", "fgwp_vehicle_sensors_healthy",
+    # the tlog recorder (fleet/tlog.py)
+    "fgwp_tlog_records_total", "fgwp_tlog_bytes_total", "fgwp_tlog_dropped_total", "fgwp_tlog_errors_total",
+    "fgwp_tlog_recording",
 )
 
 
