@@ -43,6 +43,7 @@ class CommandStatus(StrEnum):
     FAILED = "failed"
     CANCELLED = "cancelled"
     TIMED_OUT = "timed_out"
+    REFUSED = "refused"  # not sent: the system's identity is in conflict (two vehicles, one id)
 
 
 _FROM_RESULT = {
@@ -77,8 +78,10 @@ class CommandClient:
 
     def __init__(self, link: MavLink, *, timeout_s: float = 0.5, retries: int = 3,
                  in_progress_timeout_s: float = 5.0, busy_retries: int = 3, busy_delay_s: float = 0.3,
-                 clock: Callable[[], float] = time.monotonic):
+                 clock: Callable[[], float] = time.monotonic, refuse: Callable[[int], str | None] = lambda s: None):
+        """``refuse(system_id)``: a reason not to command that system at all (None: go ahead)."""
         self.link = link
+        self.refuse = refuse
         self.timeout_s = timeout_s
         self.retries = retries
         self.in_progress_timeout_s = in_progress_timeout_s
@@ -122,6 +125,10 @@ class CommandClient:
 
     async def _run(self, system_id: int, component_id: int, command: int, build: Callable[[int], Any], *,
                    timeout_s: float | None = None, retries: int | None = None) -> CommandResult:
+        why = self.refuse(system_id)
+        if why is not None:
+            self.counters["refused"] += 1
+            return CommandResult(CommandStatus.REFUSED, command, system_id, component_id, 0, 0.0, detail=why)
         key = (system_id, component_id, command)
         timeout = self.timeout_s if timeout_s is None else timeout_s
         sends_left = (self.retries if retries is None else retries) + 1

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import dataclasses
 import logging
 import time
 from dataclasses import dataclass, field
@@ -23,12 +24,13 @@ from typing import AsyncIterator, Callable, Iterable
 
 from .commands import CommandClient
 from .frames import GeoPoint
-from .link import LinkConfig, MavLink, Transport
+from .link import Alarm, LinkConfig, MavLink
 from .modes import MAV_AUTOPILOT_INVALID, MAV_TYPE_GCS, Flavour
 from .offboard import AltitudeFrame, Offboard
 from .params import ParamClient
 from .registry import Registry
 from .signing import Signer, SigningKey, TimestampStore
+from .transport import Transport, TransportFactory
 
 log = logging.getLogger("fleet")
 
@@ -57,6 +59,7 @@ class FleetConfig:
     signing_timestamp_file: Path | None = None  # default: the key file's name + ".timestamp"
     signing_link_id: int = 0
     signing_persist_period_s: float = 60.0
+    transport_factory: TransportFactory | None = None  # None: the real transports (tests: in memory)
 
 
 @dataclass(frozen=True)
@@ -84,17 +87,26 @@ class Fleet:
             key = SigningKey.from_file(config.signing_key_file)
             ts_file = config.signing_timestamp_file or Path(str(config.signing_key_file) + ".timestamp")
             signer = Signer(key, TimestampStore(ts_file), link_id=config.signing_link_id)
-        self.link = MavLink(config.link, signer=signer, clock=clock)
+        # an address on a link is replaced only once it has been silent for the heartbeat timeout
+        link_cfg = dataclasses.replace(config.link, conflict_window_s=config.heartbeat_timeout_s)
+        self.link = MavLink(link_cfg, signer=signer, clock=clock, transport_factory=config.transport_factory)
         self.registry = Registry(config.origin, heartbeat_timeout_s=config.heartbeat_timeout_s,
                                  demand_stale_s=config.demand_stale_s, clock=clock)
         self.registry.attach(self.link)
         self.params = ParamClient(self.link, flavour_of=self._flavour, timeout_s=config.param_timeout_s,
-                                  retries=config.param_retries, clock=clock)
+                                  retries=config.param_retries, clock=clock, refuse=self.registry.identity_conflict)
         self.commands = CommandClient(self.link, timeout_s=config.command_timeout_s,
-                                      retries=config.command_retries, clock=clock)
+                                      retries=config.command_retries, clock=clock,
+                                      refuse=self.registry.identity_conflict)
         self.offboard = Offboard(self.link, self.registry, self.commands, rate_hz=config.setpoint_rate_hz,
                                  altitude_frame=config.altitude_frame, min_stream_s=config.min_offboard_stream_s,
                                  mode_timeout_s=config.mode_timeout_s, clock=clock)
+
+    def on_alarm(self, listener: Alarm) -> None:
+        """Call ``listener(kind, text)`` for every alarm of the link (address conflicts, a vehicle
+        that moved, a link down) and of the registry (flavour changes, identity conflicts)."""
+        self.link.alarm_listeners.append(listener)
+        self.registry.alarm_listeners.append(listener)
 
     def _flavour(self, system_id: int) -> Flavour:
         v = self.registry.systems.get(system_id)

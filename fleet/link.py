@@ -1,10 +1,21 @@
-"""One asyncio MAVLink 2 endpoint for a whole fleet: the only module with sockets.
+"""One asyncio MAVLink 2 endpoint for a whole fleet, over any number of links.
 
-pymavlink is the codec (parse and pack); the socket is asyncio's, behind a small transport seam
-(:class:`UdpTransport` for real UDP, :class:`MemoryNetwork` for in-process unit tests), as httpx
-does for HTTP. Replies go to the address each (system, component) was last heard from; one
-(system, component) heard from two addresses at once is flagged as a conflict and keeps its first
-address until that one falls silent.
+pymavlink is the codec (parse and pack); the links are :mod:`fleet.transport`'s (UDP, TCP, serial,
+in memory), all through the same receive and send path. Replies go to the link and address each
+(system, component) was last heard on:
+
+- a second *link* carrying the same vehicle is redundancy: the same frame arriving over both is
+  processed once (a window of (sequence, CRC) per component) and the duplicate confirms that link
+  as a route; when a link dies the vehicle is reached over the other at once;
+- a second *address on the same link* for one (system, component) is a conflict: its frames are
+  quarantined (dropped, counted in ``counters["address_conflict"]``, never applied, never
+  answered) with one alarm naming both addresses, until the first address has been silent for
+  ``conflict_window_s`` (the heartbeat timeout); then the vehicle is taken at its new address
+  (a reboot with a new source port), with an alarm saying so.
+
+Every frame received and sent is shown to the raw frame observers (:attr:`MavLink.raw_observers`,
+e.g. a tlog writer); frames from the fleet go out unchanged to the ``forward`` endpoints (a second
+ground station), and what comes back from them is routed to the fleet by target system/component.
 
 Nothing heard over the air raises: every frame that cannot be used is dropped and counted, in
 :attr:`MavLink.counters` and per peer address, with the reason.
@@ -12,13 +23,12 @@ Nothing heard over the air raises: every frame that cannot be used is dropped an
 
 from __future__ import annotations
 
-import asyncio
 import logging
 import os
 import time
 from collections import Counter
 from dataclasses import dataclass, field
-from typing import Any, Callable, Iterable, Literal, Protocol
+from typing import Any, Callable, Iterable
 
 os.environ.setdefault("MAVLINK20", "1")  # before any pymavlink import: MAVLink 2 everywhere
 
@@ -26,126 +36,29 @@ from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
 
 from .fastpack import pack as fast_pack  # noqa: E402
 from .signing import Signer, SigningKey, Verifier, timestamp_now  # noqa: E402
+from .transport import (LinkUrl, StreamFramer, Transport, TransportFactory, TransportStats,  # noqa: E402
+                        UdpTransport, open_transport, parse_link_url)
 
 log = logging.getLogger("fleet.link")
 
 Address = tuple[str, int]
 Message = Any  # a pymavlink MAVLink_message
 Handler = Callable[[Message, Address, float], None]
+RawObserver = Callable[[str, bytes, str, float], None]  # ("rx" | "tx", frame bytes, link name, t_s)
+Alarm = Callable[[str, str], None]  # (kind, text)
 
 MAV_COMP_ID_MISSIONPLANNER = 190
 MAVLINK_IFLAG_SIGNED = 0x01
 
 
-# --- endpoints ---------------------------------------------------------------------------------
+# --- endpoints and transports (fleet/transport.py) ----------------------------------------------
 
-
-@dataclass(frozen=True)
-class Endpoint:
-    """``udpin:HOST:PORT`` (listen there; vehicles send to it) or ``udpout:HOST:PORT`` (a peer
-    we send to first)."""
-
-    mode: Literal["udpin", "udpout"]
-    host: str
-    port: int
-
-    @property
-    def address(self) -> Address:
-        return (self.host, self.port)
-
-    def __str__(self) -> str:
-        return f"{self.mode}:{self.host}:{self.port}"
+Endpoint = LinkUrl  # the one validated endpoint type (kept under its old name)
 
 
 def parse_endpoint(text: str) -> Endpoint:
-    """Parse ``udpin:HOST:PORT`` / ``udpout:HOST:PORT`` (``udpin://HOST:PORT`` also accepted)."""
-    t = text.strip()
-    for mode in ("udpin", "udpout"):
-        for sep in ("://", ":"):
-            if t.startswith(mode + sep):
-                rest = t[len(mode) + len(sep):]
-                host, _, port = rest.rpartition(":")
-                low = 0 if mode == "udpin" else 1  # udpin port 0: any free port
-                if not host or not port.isdigit() or not low <= int(port) < 65536:
-                    raise ValueError(f"endpoint {text!r}: expected {mode}:HOST:PORT with a port in {low}..65535")
-                return Endpoint(mode, host.strip("[]"), int(port))  # type: ignore[arg-type]
-    raise ValueError(f"endpoint {text!r}: expected udpin:HOST:PORT or udpout:HOST:PORT")
-
-
-# --- transports --------------------------------------------------------------------------------
-
-
-class Transport(Protocol):
-    """What :class:`MavLink` needs from a socket."""
-
-    local_address: Address
-
-    def send(self, data: bytes, addr: Address) -> None: ...
-
-    def close(self) -> None: ...
-
-
-class _UdpProtocol(asyncio.DatagramProtocol):
-    def __init__(self, on_datagram: Callable[[bytes, Address], None], on_error: Callable[[Exception], None]):
-        self.on_datagram = on_datagram
-        self.on_error = on_error
-
-    def datagram_received(self, data: bytes, addr: Any) -> None:
-        self.on_datagram(data, (addr[0], addr[1]))
-
-    def error_received(self, exc: Exception) -> None:  # e.g. ICMP port unreachable from a peer
-        self.on_error(exc)
-
-
-class UdpTransport:
-    """A real UDP socket (asyncio datagram endpoint). Sends never block."""
-
-    def __init__(self, transport: asyncio.DatagramTransport):
-        self._t = transport
-        sock = transport.get_extra_info("sockname")
-        self.local_address: Address = (sock[0], sock[1])
-
-    @classmethod
-    async def open(cls, bind: Address, on_datagram: Callable[[bytes, Address], None],
-                   on_error: Callable[[Exception], None]) -> "UdpTransport":
-        loop = asyncio.get_running_loop()
-        t, _ = await loop.create_datagram_endpoint(lambda: _UdpProtocol(on_datagram, on_error), local_addr=bind)
-        return cls(t)  # type: ignore[arg-type]
-
-    def send(self, data: bytes, addr: Address) -> None:
-        self._t.sendto(data, addr)
-
-    def close(self) -> None:
-        self._t.close()
-
-
-class MemoryNetwork:
-    """An in-process datagram network for unit tests: endpoints by fake address, delivery on
-    the event loop's next turn (as a socket would), optional drop filter."""
-
-    def __init__(self) -> None:
-        self.endpoints: dict[Address, "MemoryTransport"] = {}
-        self.drop: Callable[[bytes, Address, Address], bool] | None = None
-
-    def open(self, addr: Address, on_datagram: Callable[[bytes, Address], None]) -> "MemoryTransport":
-        t = MemoryTransport(self, addr, on_datagram)
-        self.endpoints[addr] = t
-        return t
-
-
-class MemoryTransport:
-    def __init__(self, net: MemoryNetwork, addr: Address, on_datagram: Callable[[bytes, Address], None]):
-        self.net, self.local_address, self.on_datagram = net, addr, on_datagram
-        self.closed = False
-
-    def send(self, data: bytes, addr: Address) -> None:
-        dst = self.net.endpoints.get(addr)
-        if dst is None or dst.closed or (self.net.drop and self.net.drop(data, self.local_address, addr)):
-            return
-        asyncio.get_running_loop().call_soon(dst.on_datagram, bytes(data), self.local_address)
-
-    def close(self) -> None:
-        self.closed = True
+    """Parse a link URL (:func:`fleet.transport.parse_link_url`: MAVSDK's and pymavlink's forms)."""
+    return parse_link_url(text)
 
 
 # --- per-peer and per-component state ----------------------------------------------------------
@@ -182,12 +95,22 @@ class PeerStats:
 
 
 @dataclass
+class Route:
+    """How one (system, component) is reached over one link."""
+
+    address: Address
+    last_seen_s: float
+    trusted: bool = True  # False: a second link not yet confirmed by an identical frame
+
+
+@dataclass
 class ComponentLinkStats:
-    """One (system, component): packets, sequence gaps (loss), rejected frames, last seen."""
+    """One (system, component): packets, sequence gaps (loss), rejected frames, last seen, and its
+    route on each link it is heard on."""
 
     system_id: int
     component_id: int
-    address: Address
+    address: Address  # on the link it is reached over (see ``link``)
     first_seen_s: float
     last_seen_s: float
     packets: int = 0
@@ -195,9 +118,13 @@ class ComponentLinkStats:
     out_of_order: int = 0  # repeated or late sequence numbers
     bad_crc: int = 0  # attributed through the address this component was heard from
     rejected_signature: int = 0
+    duplicates: int = 0  # the same frame over a second link (or twice)
     last_seq: int = -1
     conflict_address: Address | None = None
     conflict_seen_s: float = 0.0
+    link: str = ""
+    routes: dict[str, Route] = field(default_factory=dict)
+    recent: dict[int, tuple[int, float, str]] = field(default_factory=dict)  # seq -> (crc, t, link) accepted
 
     @property
     def loss_ratio(self) -> float:
@@ -210,21 +137,69 @@ class ComponentLinkStats:
 
 @dataclass(frozen=True)
 class LinkConfig:
-    """Settings of one fleet endpoint."""
+    """Settings of the fleet endpoint: its links, forwards and limits.
+
+    ``listen``/``peers`` are the one-UDP-socket shorthand (a udpin to bind, udpout peers to send to
+    from the same socket); ``links`` are further links of any kind. No link at all: one UDP socket
+    on an ephemeral port."""
 
     listen: Endpoint | None = None
     peers: tuple[Endpoint, ...] = ()
+    links: tuple[Endpoint, ...] = ()
+    forward: tuple[Endpoint, ...] = ()  # every frame from the fleet goes out to these, unchanged
+    forward_commands: bool = True  # False: what comes back from a forward endpoint is dropped
     system_id: int = 255
     component_id: int = MAV_COMP_ID_MISSIONPLANNER
     allowed_systems: frozenset[int] | None = None  # None: every system id heard
     max_datagrams_per_s_per_peer: float = 5000.0
     max_peers: int = 4096
-    conflict_window_s: float = 2.0  # both addresses heard within this: a conflict
+    conflict_window_s: float = 2.0  # an address silent this long may be replaced by a new one
+    duplicate_window_s: float = 1.0  # the same (seq, CRC) within this is one frame heard twice
+    log_every_s: float = 10.0  # per-peer log lines at most this often (the rest counted)
+
+
+@dataclass
+class LinkInfo:
+    """One link of the fleet endpoint, for the metrics."""
+
+    name: str
+    transport: Transport
+    forward: bool = False
+    frames: int = 0  # MAVLink frames decoded from it
+    duplicates: int = 0
+    up_peers: set = field(default_factory=set)
+
+    @property
+    def stats(self) -> TransportStats:
+        return self.transport.stats
 
 
 class _Sink:
     def write(self, b: bytes) -> None:  # pymavlink wants a file; we send ourselves
         pass
+
+
+class RateLimitedLog:
+    """A log line per key at most every ``every_s``; the ones in between are counted and said in
+    the next line ("(12 similar suppressed)")."""
+
+    def __init__(self, logger: logging.Logger, every_s: float, clock: Callable[[], float]):
+        self.logger, self.every_s, self.clock = logger, every_s, clock
+        self._last: dict[Any, tuple[float, int]] = {}
+        self.suppressed = 0
+
+    def __call__(self, level: int, key: Any, fmt: str, *args: Any) -> None:
+        now = self.clock()
+        last = self._last.get(key)
+        if last is not None and now - last[0] < self.every_s:
+            self._last[key] = (last[0], last[1] + 1)
+            self.suppressed += 1
+            return
+        n = last[1] if last is not None else 0
+        if len(self._last) > 4096:
+            self._last.clear()
+        self._last[key] = (now, 0)
+        self.logger.log(level, fmt + (f" ({n} similar suppressed)" if n else ""), *args)
 
 
 class MavLink:
@@ -236,18 +211,27 @@ class MavLink:
     """
 
     def __init__(self, config: LinkConfig, *, key: SigningKey | None = None, signer: Signer | None = None,
-                 clock: Callable[[], float] = time.monotonic):
+                 clock: Callable[[], float] = time.monotonic, transport_factory: TransportFactory | None = None):
         self.config = config
         self.clock = clock
         self.counters: Counter = Counter()
         self.peers: dict[Address, PeerStats] = {}
         self.components: dict[tuple[int, int], ComponentLinkStats] = {}
+        self.links: dict[str, LinkInfo] = {}  # fleet links then forwards, by name (the URL)
+        self.raw_observers: list[RawObserver] = []
+        self.alarm_listeners: list[Alarm] = []
+        self.transport_factory = transport_factory or open_transport
         self._subs: dict[str, list[Handler]] = {}
         self._subs_all: list[Handler] = []
-        self._transport: Transport | None = None
+        self._fleet_links: list[LinkInfo] = []
+        self._forwards: list[LinkInfo] = []
+        self._forward_peers: dict[str, set[Address]] = {}
+        self._open = False
         self._rx = mavlink2.MAVLink(_Sink())
         self._rx.robust_parsing = True
+        self._fwd_rx = mavlink2.MAVLink(_Sink())
         self._tx = mavlink2.MAVLink(_Sink(), srcSystem=config.system_id, srcComponent=config.component_id)
+        self._log = RateLimitedLog(log, config.log_every_s, clock)
         self.key = key
         self.signer = signer if signer is not None else (Signer(key) if key is not None else None)
         if self.signer is not None:
@@ -261,23 +245,60 @@ class MavLink:
 
     # --- lifecycle ---
     async def open(self, transport: Transport | None = None) -> "MavLink":
-        """Open the UDP socket (or use ``transport``, e.g. a MemoryTransport's)."""
-        if transport is not None:
-            self._transport = transport
-        else:
-            bind = self.config.listen.address if self.config.listen else ("0.0.0.0", 0)
-            self._transport = await UdpTransport.open(bind, self.datagram_received, self._socket_error)
+        """Open every configured link and forward (or only ``transport``, e.g. one end of
+        :func:`fleet.transport.memory_pair`). A link that cannot be opened raises ``OSError``
+        naming it; the ones already open are closed."""
+        cfg = self.config
+        try:
+            if transport is not None:
+                await self._add(str(transport.url or "memory"), transport, forward=False)
+            else:
+                if cfg.listen is not None or cfg.peers or not cfg.links:
+                    bind = cfg.listen.address if cfg.listen is not None else ("0.0.0.0", 0)
+                    udp = UdpTransport(cfg.listen, bind=bind, peers=tuple(p.address for p in cfg.peers))
+                    await self._add(str(cfg.listen) if cfg.listen else "udp", udp, forward=False)
+                for url in cfg.links:
+                    await self._add(str(url), self.transport_factory(url), forward=False)
+            for url in cfg.forward:
+                await self._add(str(url), self.transport_factory(url), forward=True)
+        except BaseException:
+            self.close()
+            raise
+        self._open = True
         return self
+
+    async def _add(self, name: str, t: Transport, *, forward: bool) -> None:
+        while name in self.links:
+            name += "'"
+        info = LinkInfo(name, t, forward=forward)
+        if forward:
+            self._forward_peers[name] = set()
+            recv = lambda data, addr, n=name: self._forward_received(data, addr, n)  # noqa: E731
+        else:
+            recv = lambda data, addr, n=name: self._receive(data, addr, n)  # noqa: E731
+        try:
+            await t.start(recv, lambda what, peer, n=name: self._link_state(n, what, peer))
+        except OSError as e:
+            raise OSError(e.errno, f"cannot open link {name}: {e.strerror or e}") from None
+        self.links[name] = info
+        (self._forwards if forward else self._fleet_links).append(info)
 
     @property
     def local_address(self) -> Address:
-        assert self._transport is not None, "link not open"
-        return self._transport.local_address
+        """The local address of the first fleet link."""
+        assert self._fleet_links, "link not open"
+        return self._fleet_links[0].transport.local_address
 
     def close(self) -> None:
-        if self._transport is not None:
-            self._transport.close()
-            self._transport = None
+        for info in self.links.values():
+            try:
+                info.transport.close()
+            except Exception:  # closing must go on for the others
+                log.exception("closing %s", info.name)
+        self.links.clear()
+        self._fleet_links.clear()
+        self._forwards.clear()
+        self._open = False
 
     @property
     def codec(self) -> Any:
@@ -300,6 +321,46 @@ class MavLink:
                 self._subs[t].remove(handler)
         return undo
 
+    def alarm(self, kind: str, text: str) -> None:
+        """Tell the alarm listeners (the daemon) and log a warning."""
+        log.warning("%s", text)
+        for fn in self.alarm_listeners:
+            try:
+                fn(kind, text)
+            except Exception:
+                self.counters["listener_error"] += 1
+                log.exception("alarm listener failed")
+
+    # --- link state ---
+    def _link_state(self, name: str, what: str, peer: Address) -> None:
+        info = self.links.get(name)
+        if info is None:
+            return
+        if what == "up":
+            info.up_peers.add(peer)
+            return
+        info.up_peers.discard(peer)
+        self.counters["link_down"] += 1
+        moved = []
+        for c in self.components.values():
+            r = c.routes.get(name)
+            if r is not None and r.address == peer:
+                del c.routes[name]
+                if c.link == name:
+                    moved.append(c)
+                    self._elect(c)
+        if moved:
+            self.alarm("link_down", f"link {name}: {peer} lost; "
+                       + ", ".join(f"{c.system_id}/{c.component_id} now via {c.link or 'nothing'}" for c in moved))
+
+    def _elect(self, c: ComponentLinkStats) -> None:
+        """Reach ``c`` over its most recently heard trusted route."""
+        best = max(((n, r) for n, r in c.routes.items() if r.trusted), key=lambda nr: nr[1].last_seen_s, default=None)
+        if best is None:
+            c.link = ""
+        else:
+            c.link, c.address = best[0], best[1].address
+
     # --- receive path ---
     def _socket_error(self, exc: Exception) -> None:
         self.counters["socket_error"] += 1
@@ -321,9 +382,17 @@ class MavLink:
         self.counters[reason] += 1
         peer.dropped[reason] += 1
 
-    def datagram_received(self, data: bytes, addr: Address) -> None:
-        """Feed one datagram (the transport calls this). Never raises."""
+    def datagram_received(self, data: bytes, addr: Address, link: str | None = None) -> None:
+        """Feed one datagram or frame as if it came over ``link`` (default: the first). Never raises."""
+        if link is None:
+            link = self._fleet_links[0].name if self._fleet_links else "udp"
+        self._receive(data, addr, link)
+
+    def _receive(self, data: bytes, addr: Address, link: str) -> None:
+        """One datagram (UDP) or frame (streams) from ``addr`` over ``link``."""
         now = self.clock()
+        if self.raw_observers:
+            self._observe("rx", data, link, now)
         peer = self._peer(addr, now)
         peer.last_seen_s = now
         assert peer.bucket is not None
@@ -357,10 +426,20 @@ class MavLink:
             rx.buf_index = 0
             rx.expected_length = mavlink2.HEADER_LEN_V1 + 2
         if msgs:
+            info = self.links.get(link)
             for m in msgs:
-                self._handle(m, addr, now, peer)
+                self._handle(m, addr, now, peer, link, info)
 
-    def _handle(self, m: Message, addr: Address, now: float, peer: PeerStats) -> None:
+    def _observe(self, direction: str, data: bytes, link: str, now: float) -> None:
+        for fn in self.raw_observers:
+            try:
+                fn(direction, data, link, now)
+            except Exception:
+                self.counters["observer_error"] += 1
+                log.exception("raw frame observer %r failed", fn)
+
+    def _handle(self, m: Message, addr: Address, now: float, peer: PeerStats, link: str = "",
+                info: LinkInfo | None = None) -> None:
         t = m.get_type()
         if t == "BAD_DATA":
             reason = str(getattr(m, "reason", ""))
@@ -377,14 +456,23 @@ class MavLink:
         if t.startswith("UNKNOWN"):
             self._drop(peer, "unknown_msg_id")
             return
+        key = (sysid, compid)
+        c = self.components.get(key)
+        seq, crc = hdr.seq, m._crc
+        if c is not None:
+            prev = c.recent.get(seq)
+            if (prev is not None and prev[0] == crc and prev[2] != link
+                    and now - prev[1] <= self.config.duplicate_window_s):
+                # the same frame over a second link (on the same link it is a replay: see below)
+                self._duplicate(c, link, addr, now, peer, info)
+                return
         if self._verifier is not None:
             why = self._verifier.check(m._msgbuf, sysid, compid, bool(hdr.incompat_flags & MAVLINK_IFLAG_SIGNED), hdr.msgId)
             if why is not None:
                 self._drop(peer, "unsigned" if why == "unsigned" else "replayed" if why.startswith("replayed")
                            else "bad_signature")
-                rej = self.components.get((sysid, compid))
-                if rej is not None:
-                    rej.rejected_signature += 1
+                if c is not None:
+                    c.rejected_signature += 1
                 return
         if sysid == self.config.system_id and compid == self.config.component_id:
             self._drop(peer, "own_echo")
@@ -393,40 +481,107 @@ class MavLink:
         if allowed is not None and sysid not in allowed:
             self._drop(peer, "unknown_system")
             return
-        self.counters["messages"] += 1
-        key = (sysid, compid)
-        c = self.components.get(key)
         if c is None:
-            c = self.components[key] = ComponentLinkStats(sysid, compid, addr, now, now)
-        elif c.address != addr:
-            if now - c.last_seen_s <= self.config.conflict_window_s:
-                if c.conflict_address != addr:
-                    self.counters["address_conflict"] += 1
-                    log.warning("system %d component %d heard from %s and %s at once; keeping %s",
-                                sysid, compid, c.address, addr, c.address)
-                c.conflict_address, c.conflict_seen_s = addr, now
-                # frames from the second address still count and dispatch; replies keep going
-                # to the first one
+            c = self.components[key] = ComponentLinkStats(sysid, compid, addr, now, now, link=link)
+            c.routes[link] = Route(addr, now)
+        else:
+            r = c.routes.get(link)
+            if r is None or r.address != addr or not r.trusted:
+                if not self._admit(c, r, link, addr, now, peer):
+                    return
             else:
-                log.info("system %d component %d moved from %s to %s", sysid, compid, c.address, addr)
-                c.address, c.conflict_address = addr, None
-        if c.address == addr:
-            c.last_seen_s = now
-            seq = hdr.seq
-            if c.last_seq >= 0:
-                gap = (seq - c.last_seq - 1) % 256
-                if gap < 128:
-                    c.lost += gap
-                    c.last_seq = seq
-                else:
-                    c.out_of_order += 1
-            else:
+                r.last_seen_s = now
+            if c.link != link and (not c.link or c.routes[c.link].last_seen_s < now - 0.5):
+                self._elect(c)  # the route in use fell quiet: reach it over the one just heard
+        c.last_seen_s = now
+        recent = c.recent
+        recent[seq] = (crc, now, link)
+        if c.last_seq >= 0:
+            gap = (seq - c.last_seq - 1) % 256
+            if gap < 128:
+                c.lost += gap
                 c.last_seq = seq
+            else:
+                c.out_of_order += 1
+        else:
+            c.last_seq = seq
         c.packets += 1
+        self.counters["messages"] += 1
+        if info is not None:
+            info.frames += 1
+        if self._forwards:
+            self._forward_out(bytes(m._msgbuf))
         for h in self._subs.get(t, ()):
             self._call(h, m, addr, now)
         for h in self._subs_all:
             self._call(h, m, addr, now)
+
+    def _fresh(self, r: Route | None, now: float) -> bool:
+        return r is not None and r.trusted and now - r.last_seen_s <= self.config.conflict_window_s
+
+    def _admit(self, c: ComponentLinkStats, r: Route | None, link: str, addr: Address, now: float,
+               peer: PeerStats) -> bool:
+        """A frame from a route not (yet) trusted: a conflicting address on the same link is
+        quarantined; a new link is trusted once an identical frame confirmed it, or once the
+        vehicle is heard nowhere else."""
+        if r is not None and r.trusted and r.address != addr:
+            if self._fresh(r, now):
+                self._quarantine(c, r, link, addr, now, peer)
+                return False
+            old = r.address
+            r.address, r.last_seen_s = addr, now
+            c.conflict_address = None
+            if c.link == link:
+                c.address = addr
+            self.counters["moved"] += 1
+            self._log(logging.WARNING, ("moved", c.system_id, c.component_id),
+                      "system %d component %d moved from %s to %s on %s (the old address silent for %.1f s)",
+                      c.system_id, c.component_id, old, addr, link, self.config.conflict_window_s)
+            for fn in self.alarm_listeners:
+                try:
+                    fn("moved", f"system {c.system_id} component {c.component_id} moved from {old} to {addr} on {link}")
+                except Exception:
+                    self.counters["listener_error"] += 1
+            return True
+        elsewhere = any(self._fresh(o, now) for n, o in c.routes.items() if n != link)
+        if elsewhere:  # heard on another link right now: this one must first carry the same frames
+            c.routes[link] = Route(addr, now, trusted=False)
+            self._drop(peer, "unconfirmed_link")
+            return False
+        c.routes[link] = Route(addr, now)
+        if c.link != link:
+            self._elect(c)
+        return True
+
+    def _quarantine(self, c: ComponentLinkStats, r: Route, link: str, addr: Address, now: float,
+                    peer: PeerStats) -> None:
+        """A frame for ``c`` from a second address on the same link while the first is heard."""
+        self._drop(peer, "address_conflict")
+        if c.conflict_address != addr:
+            self.alarm("address_conflict",
+                       f"system {c.system_id} component {c.component_id} heard from {r.address} and {addr} "
+                       f"at once on {link}; frames from {addr} quarantined")
+        else:
+            self._log(logging.INFO, ("conflict", c.system_id, c.component_id),
+                      "system %d component %d: still heard from %s besides %s on %s (quarantined)",
+                      c.system_id, c.component_id, addr, r.address, link)
+        c.conflict_address, c.conflict_seen_s = addr, now
+
+    def _duplicate(self, c: ComponentLinkStats, link: str, addr: Address, now: float, peer: PeerStats,
+                   info: LinkInfo | None) -> None:
+        """The same frame again (over a second link): counted, dropped, and it confirms the route."""
+        r = c.routes.get(link)
+        if r is not None and r.address != addr and self._fresh(r, now):
+            self._quarantine(c, r, link, addr, now, peer)  # a copy from a second address: still a conflict
+            return
+        self._drop(peer, "duplicate")
+        c.duplicates += 1
+        if info is not None:
+            info.duplicates += 1
+        if r is None or not r.trusted:
+            c.routes[link] = Route(addr, now)
+        elif r.address == addr:
+            r.last_seen_s = now
 
     def _call(self, h: Handler, m: Message, addr: Address, now: float) -> None:
         try:
@@ -435,6 +590,41 @@ class MavLink:
             self.counters["handler_error"] += 1
             log.exception("handler %r failed on %s from %s", h, m.get_type(), addr)
 
+    # --- forwarding (a second ground station beside us) ---
+    def _forward_out(self, frame: bytes) -> None:
+        for info in self._forwards:
+            t = info.transport
+            for p in t.default_peers() or self._forward_peers[info.name]:
+                t.send(frame, p)
+
+    def _forward_received(self, data: bytes, addr: Address, name: str) -> None:
+        """Frames from a forward endpoint: to the fleet by target system/component (broadcast:
+        everyone), or dropped and counted when ``forward_commands`` is off."""
+        self._forward_peers[name].add(addr)
+        if len(self._forward_peers[name]) > 64:
+            self._forward_peers[name] = {addr}
+        now = self.clock()
+        if self.raw_observers:
+            self._observe("rx", data, name, now)
+        frames = StreamFramer().feed(data)
+        for frame in frames:
+            if not self.config.forward_commands:
+                self.counters["forward_dropped"] += 1
+                continue
+            try:
+                m = self._fwd_rx.decode(bytearray(frame))
+            except Exception:
+                self.counters["forward_bad_frame"] += 1
+                continue
+            target_sys = int(getattr(m, "target_system", 0) or 0)
+            target_comp = int(getattr(m, "target_component", 0) or 0)
+            routes = self.routes_for(target_sys, target_comp)
+            if not routes:
+                self.counters["forward_no_route"] += 1
+                continue
+            self.counters["forwarded_in"] += 1
+            self._send_raw(frame, routes, now)
+
     # --- send path ---
     def pack(self, msg: Message) -> bytes:
         """Frame ``msg`` (our system/component ids, next sequence number, signed if keyed)."""
@@ -442,42 +632,63 @@ class MavLink:
             self._tx.signing.timestamp = self.signer.next_timestamp()
         return fast_pack(msg, self._tx)  # pymavlink's own framing when signed; advances seq
 
-    def addresses_for(self, system_id: int, component_id: int = 0) -> list[Address]:
-        """Where a message for (system, component) goes: the address that component was last
-        heard from; for component 0, every address of the system; unknown: the udpout peers."""
+    def _default_routes(self) -> list[tuple[str, Address]]:
+        return [(i.name, a) for i in self._fleet_links for a in i.transport.default_peers()]
+
+    def routes_for(self, system_id: int, component_id: int = 0) -> list[tuple[str, Address]]:
+        """Where a message for (system, component) goes, as (link, address): the route that
+        component was last heard on; for component 0, every component's of the system; for
+        system 0, every known route and every link's default peers; unknown: the default peers
+        (udpout peers, connected streams)."""
+        comps = self.components
         if system_id:
             if component_id:
-                c = self.components.get((system_id, component_id))
-                if c is not None:
-                    return [c.address]
+                c = comps.get((system_id, component_id))
+                if c is not None and c.link:
+                    return [(c.link, c.address)]
             else:
-                addrs = {c.address for (s, _), c in self.components.items() if s == system_id}
-                if addrs:
-                    return sorted(addrs)
-            return [p.address for p in self.config.peers]
-        return self.broadcast_addresses()
+                routes = {(c.link, c.address) for (s, _), c in comps.items() if s == system_id and c.link}
+                if routes:
+                    return sorted(routes)
+            return self._default_routes()
+        routes = {(c.link, c.address) for c in comps.values() if c.link}
+        routes.update(self._default_routes())
+        return sorted(routes)
+
+    def addresses_for(self, system_id: int, component_id: int = 0) -> list[Address]:
+        """The addresses of :meth:`routes_for`."""
+        return [a for _, a in self.routes_for(system_id, component_id)]
 
     def broadcast_addresses(self) -> list[Address]:
-        addrs = {c.address for c in self.components.values()}
-        addrs.update(p.address for p in self.config.peers)
-        return sorted(addrs)
+        return self.addresses_for(0, 0)
+
+    def _send_raw(self, buf: bytes, routes: list[tuple[str, Address]], now: float) -> int:
+        sent = 0
+        for name, a in routes:
+            info = self.links.get(name)
+            if info is None:
+                self.counters["send_closed"] += 1
+                continue
+            try:
+                info.transport.send(buf, a)
+                sent += 1
+            except OSError as e:
+                self.counters["send_error"] += 1
+                self._log(logging.DEBUG, ("send", name), "send to %s over %s failed: %s", a, name, e)
+            if self.raw_observers:
+                self._observe("tx", buf, name, now)
+        return sent
 
     def send(self, msg: Message, system_id: int = 0, component_id: int = 0) -> int:
         """Send to one (system, component), a whole system (component 0) or everyone (0, 0).
-        Returns the number of datagrams sent (0: no route, counted as ``no_route``)."""
-        if self._transport is None:
+        Returns the number of frames sent (0: no route, counted as ``no_route``)."""
+        if not self._open:
             self.counters["send_closed"] += 1
             return 0
-        addrs = self.addresses_for(system_id, component_id)
-        if not addrs:
+        routes = self.routes_for(system_id, component_id)
+        if not routes:
             self.counters["no_route"] += 1
             return 0
-        buf = self.pack(msg)
-        for a in addrs:
-            try:
-                self._transport.send(buf, a)
-            except OSError as e:
-                self.counters["send_error"] += 1
-                log.debug("send to %s failed: %s", a, e)
-        self.counters["sent"] += len(addrs)
-        return len(addrs)
+        n = self._send_raw(self.pack(msg), routes, self.clock())
+        self.counters["sent"] += n
+        return n

@@ -103,6 +103,10 @@ class Offboard:
         return None if s is None else self.clock() - s.started_s
 
     def _send(self, s: SetpointStream) -> None:
+        if self.registry.identity_conflict(s.system_id) is not None:  # two vehicles claim this id
+            s.skipped += 1
+            self.counters["refused"] += 1
+            return
         if self.altitude_frame is AltitudeFrame.RELATIVE:
             v = self.registry.systems.get(s.system_id)
             if v is None or v.home_amsl_m is None:

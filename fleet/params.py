@@ -49,6 +49,7 @@ class ParamStatus(StrEnum):
     CONFIRMED = "confirmed"
     REJECTED = "rejected"
     TIMED_OUT = "timed_out"
+    REFUSED = "refused"  # not sent: the system's identity is in conflict (two vehicles, one id)
 
 
 _INT_FMT = {ParamType.UINT8: "<B", ParamType.INT8: "<b", ParamType.UINT16: "<H", ParamType.INT16: "<h",
@@ -132,9 +133,12 @@ class ParamClient:
     """Set and read parameters of many vehicles concurrently."""
 
     def __init__(self, link: MavLink, *, flavour_of: Callable[[int], Flavour] = lambda s: Flavour.OTHER,
-                 timeout_s: float = 0.5, retries: int = 3, clock: Callable[[], float] = time.monotonic):
+                 timeout_s: float = 0.5, retries: int = 3, clock: Callable[[], float] = time.monotonic,
+                 refuse: Callable[[int], str | None] = lambda s: None):
+        """``refuse(system_id)``: a reason not to talk to that system at all (None: go ahead)."""
         self.link = link
         self.flavour_of = flavour_of
+        self.refuse = refuse
         self.timeout_s = timeout_s
         self.retries = retries
         self.clock = clock
@@ -178,6 +182,10 @@ class ParamClient:
         """Write a parameter and confirm it (echo, else read-back); retry as configured."""
         if len(name) > PARAM_ID_LEN:
             raise ValueError(f"parameter name {name!r} is longer than {PARAM_ID_LEN} characters")
+        why = self.refuse(system_id)
+        if why is not None:
+            self.counters["refused"] += 1
+            return ParamResult(ParamStatus.REFUSED, system_id, component_id, name, value, None, 0, 0.0, why)
         enc = encoding or encoding_for(self.flavour_of(system_id))
         timeout = self.timeout_s if timeout_s is None else timeout_s
         tries = (self.retries if retries is None else retries) + 1
@@ -219,6 +227,10 @@ class ParamClient:
                   encoding: Encoding | None = None, timeout_s: float | None = None,
                   retries: int | None = None) -> ParamResult:
         """Read a parameter (PARAM_REQUEST_READ by name)."""
+        why = self.refuse(system_id)
+        if why is not None:
+            self.counters["refused"] += 1
+            return ParamResult(ParamStatus.REFUSED, system_id, component_id, name, None, None, 0, 0.0, why)
         enc = encoding or encoding_for(self.flavour_of(system_id))
         timeout = self.timeout_s if timeout_s is None else timeout_s
         tries = (self.retries if retries is None else retries) + 1

@@ -9,6 +9,12 @@ Positions are kept in the venue frame (ENU metres around ``origin``) and as geod
 vehicle's target (POSITION_TARGET_GLOBAL_INT: where its own controller, e.g. the FAP placement
 algorithm, is sending it) is converted the same way. LOCAL_POSITION_NED is ignored on purpose.
 
+Identity: a vehicle's flavour is fixed by its first autopilot HEARTBEAT (or AUTOPILOT_VERSION); a
+later heartbeat claiming another autopilot is an alarm and is not applied, never a
+re-classification. Two different AUTOPILOT_VERSION uids for one system id are an alarm naming both,
+and :meth:`Registry.identity_conflict` refuses that system to every command path until
+:meth:`Registry.resolve_identity` (an operator's decision).
+
 Implausible values (NaN, out-of-range lat/lon/alt, negative or non-finite demand) are dropped and
 counted in :attr:`Registry.counters`, and logged naming the system.
 """
@@ -102,6 +108,8 @@ class VehicleState:
     target: Timed[Position] | None = None
     demand_mbps: Timed[float] | None = None
     demand_component: int | None = None
+    uid: int | None = None  # AUTOPILOT_VERSION.uid of its autopilot (0 or None: not reported)
+    conflicting_uid: int | None = None  # a second uid heard for this system id
 
     @property
     def autopilot(self) -> ComponentState | None:
@@ -137,12 +145,14 @@ class VehicleSnapshot:
 
 
 RegistryEvent = Callable[[str, VehicleState], None]  # ("appeared" | "lost" | "returned", vehicle)
+RegistryAlarm = Callable[[str, str], None]  # (kind, text): "flavour_change", "identity_conflict"
 
 
 class Registry:
     """Per-vehicle state built from what the link hears."""
 
-    MESSAGE_TYPES = ("HEARTBEAT", "GLOBAL_POSITION_INT", "POSITION_TARGET_GLOBAL_INT", "NAMED_VALUE_FLOAT")
+    MESSAGE_TYPES = ("HEARTBEAT", "GLOBAL_POSITION_INT", "POSITION_TARGET_GLOBAL_INT", "NAMED_VALUE_FLOAT",
+                     "AUTOPILOT_VERSION")
 
     def __init__(self, origin: GeoPoint, *, heartbeat_timeout_s: float = 3.0, demand_stale_s: float = 5.0,
                  clock: Callable[[], float] = time.monotonic):
@@ -153,6 +163,8 @@ class Registry:
         self.systems: dict[int, VehicleState] = {}
         self.counters: Counter = Counter()
         self._listeners: list[RegistryEvent] = []
+        self.alarm_listeners: list[RegistryAlarm] = []
+        self._flavour_warned: set[tuple[int, int]] = set()
         self._last_warned: dict[tuple[int, str], float] = {}
 
     def attach(self, link: MavLink) -> Callable[[], None]:
@@ -169,6 +181,30 @@ class Registry:
             except Exception:
                 self.counters["listener_error"] += 1
                 log.exception("registry listener failed")
+
+    def _alarm(self, kind: str, text: str) -> None:
+        self.counters[f"alarm_{kind}"] += 1
+        log.warning("%s", text)
+        for fn in self.alarm_listeners:
+            try:
+                fn(kind, text)
+            except Exception:
+                self.counters["listener_error"] += 1
+                log.exception("registry alarm listener failed")
+
+    def identity_conflict(self, system_id: int) -> str | None:
+        """Why ``system_id`` must not be commanded (two AUTOPILOT_VERSION uids), else None."""
+        v = self.systems.get(system_id)
+        if v is None or v.conflicting_uid is None:
+            return None
+        return (f"system {system_id}: two vehicles claim this id (AUTOPILOT_VERSION uid {v.uid:#x} and "
+                f"{v.conflicting_uid:#x}); not commanded until resolved")
+
+    def resolve_identity(self, system_id: int, uid: int) -> None:
+        """An operator's decision: ``uid`` is the vehicle ``system_id`` stands for."""
+        v = self._system(system_id)
+        v.uid, v.conflicting_uid = uid, None
+        log.warning("system %d: identity resolved to uid %#x", system_id, uid)
 
     @property
     def vehicles(self) -> dict[int, VehicleState]:
@@ -208,9 +244,34 @@ class Registry:
             self._target(m, sysid, now)
         elif t == "NAMED_VALUE_FLOAT":
             self._named_value(m, sysid, compid, now)
+        elif t == "AUTOPILOT_VERSION":
+            self._autopilot_version(m, sysid, compid)
+
+    def _autopilot_version(self, m: Any, sysid: int, compid: int) -> None:
+        uid = int(m.uid)
+        if not uid:
+            return  # a vehicle without a hardware uid: nothing to compare
+        v = self._system(sysid)
+        if v.uid is None:
+            v.uid = uid
+        elif uid != v.uid and uid != v.conflicting_uid:
+            first = v.conflicting_uid is None
+            v.conflicting_uid = uid
+            if first:
+                self._alarm("identity_conflict", f"system {sysid}: two AUTOPILOT_VERSION uids, {v.uid:#x} and "
+                            f"{uid:#x} (two vehicles with one system id); neither is commanded until resolved")
 
     def _heartbeat(self, m: Any, sysid: int, compid: int, now: float) -> None:
         v = self._system(sysid)
+        if (v.known and m.autopilot != MAV_AUTOPILOT_INVALID and compid == v.autopilot_component
+                and flavour_of(m.autopilot) is not v.flavour):
+            # the flavour is fixed by the first autopilot heartbeat: another one is not this vehicle
+            self.counters["flavour_change"] += 1
+            if (sysid, m.autopilot) not in self._flavour_warned:
+                self._flavour_warned.add((sysid, m.autopilot))
+                self._alarm("flavour_change", f"system {sysid}: a heartbeat claims autopilot {m.autopilot} "
+                            f"({flavour_of(m.autopilot).value}) but the vehicle is {v.flavour.value}; not applied")
+            return
         c = v.components.get(compid)
         if c is None:
             c = v.components[compid] = ComponentState(compid, m.type, m.autopilot, m.base_mode, m.custom_mode,

@@ -2,7 +2,8 @@
 pydantic (unknown keys and bad values fail naming the key), plus the command-line flags on top.
 
     [sim]
-    gcs = "127.0.0.1:14550"        # where every vehicle sends (as SITL does)
+    gcs = "127.0.0.1:14550"        # where every vehicle sends (as SITL does); several: "A:P,B:Q"
+    # link = "tcpin://127.0.0.1:5760"   # or: the whole fleet on one link (tcpin/tcpout/serial), like a radio
     flavour = "px4"                # or "ardupilot"
     origin = { lat = 41.1687, lon = -8.6790, alt = 100.0 }
     speed = 1.0                    # simulated seconds per real second
@@ -41,6 +42,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 from fgwp_mav.tomlio import one_line, read_toml
 from fleet.frames import GeoPoint
 from fleet.modes import Flavour
+from fleet.transport import LinkUrlField
 
 from .demand import Constant, Piecewise, RandomWalk, Trace
 from .faults import FaultEvent, LinkFaults
@@ -158,11 +160,12 @@ class SimSection(_Strict):
     base_port: int | None = Field(None, ge=1024, le=65000)
     signing_key_file: str | None = None
     default_demand_mbps: float = Field(50.0, ge=0)
+    link: LinkUrlField | None = None  # one link for the whole fleet (tcpin/tcpout/serial/udp), instead of a socket each
 
     @field_validator("gcs")
     @classmethod
     def _hostport(cls, v: str) -> str:
-        parse_hostport(v)
+        parse_gcs_list(v)
         return v
 
 
@@ -185,9 +188,27 @@ class SimConfigError(ValueError):
 
 def parse_hostport(text: str) -> tuple[str, int]:
     host, _, port = text.strip().rpartition(":")
-    if not host or not port.isdigit() or not 0 < int(port) < 65536:
+    if not host or not port.isdigit() or not 0 < int(port) < 65536 or "," in text:
         raise ValueError(f"{text!r}: expected HOST:PORT")
     return host, int(port)
+
+
+def parse_gcs_list(text: str) -> list[tuple[str, int]]:
+    """``HOST:PORT[,HOST:PORT...]`` (each also as ``udpout://HOST:PORT``): every ground station the
+    vehicles send to."""
+    from fleet.transport import parse_link_url
+
+    out = []
+    for item in text.split(","):
+        item = item.strip()
+        if "://" in item or item.startswith("udpout:"):
+            url = parse_link_url(item)
+            if url.mode != "udpout":
+                raise ValueError(f"{item!r}: a ground station to send to is udpout://HOST:PORT")
+            out.append(url.address)
+        else:
+            out.append(parse_hostport(item))
+    return out
 
 
 def load_config(path: str | Path | None) -> tuple[SimConfig, Path]:
@@ -259,7 +280,7 @@ def build_fleet(cfg: SimConfig, base: Path, *, gcs: list[tuple[str, int]] | None
     o = s.origin
     if not all(math.isfinite(x) for x in (o.lat, o.lon, o.alt)):
         raise SimConfigError("sim.origin: must be finite")
-    return SimFleet(specs, gcs=gcs or [parse_hostport(s.gcs)], origin=GeoPoint(o.lat, o.lon, o.alt), speed=s.speed,
+    return SimFleet(specs, gcs=gcs or parse_gcs_list(s.gcs), link=s.link, origin=GeoPoint(o.lat, o.lon, o.alt), speed=s.speed,
                     rates=TelemetryRates(**cfg.rates.model_dump()), limits=MotionLimits(**cfg.motion.model_dump()),
                     radio=RadioSettings(radio.frequency_hz, radio.noise_dbm, radio.mcs_table), events=events,
                     seed=s.seed, signing_key=key, bind_host=s.bind_host, base_port=s.base_port)

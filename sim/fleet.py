@@ -1,7 +1,8 @@
 """A whole simulated fleet in one process: the FGW (system 1) and N FAPs (systems 2 ... N+1).
 
 Physics is vectorised over all vehicles (:func:`sim.motion.step`); each vehicle keeps its own
-UDP socket and protocol state (:class:`sim.vehicle.SimVehicle`). Telemetry streams go out at
+link (a UDP socket each, or a port on one shared link: :mod:`sim.links`) and protocol state
+(:class:`sim.vehicle.SimVehicle`). Telemetry streams go out at
 their configured rates in simulated time, scripted faults fire at their simulated times, and
 the radio model (:mod:`sim.radio`) watches every FAP <-> FGW link.
 """
@@ -20,9 +21,11 @@ import pymap3d
 
 from fleet.frames import GeoPoint
 from fleet.modes import MAV_COMP_ID_ONBOARD_COMPUTER
+from fleet.transport import LinkUrl, TransportFactory, UdpTransport, open_transport
 
 from .clock import SimClock
 from .faults import FaultEvent, LinkFaults
+from .links import SharedLink
 from .motion import MotionLimits, step
 from .radio import LinkMonitor, LinkState, link_arrays, link_states
 from .vehicle import TXPWR, SimVehicle, VehicleSpec
@@ -66,7 +69,8 @@ class SimFleet:
                  speed: float = 1.0, rates: TelemetryRates = TelemetryRates(), limits: MotionLimits = MotionLimits(),
                  radio: RadioSettings = RadioSettings(), events: list[FaultEvent] | None = None, seed: int = 0,
                  signing_key: bytes | None = None, bind_host: str = "127.0.0.1", base_port: int | None = None,
-                 physics_dt_s: float = 0.05, unique_ids: bool = True):
+                 physics_dt_s: float = 0.05, unique_ids: bool = True, link: LinkUrl | None = None,
+                 transport_factory: TransportFactory | None = None):
         if unique_ids and len({s.system_id for s in specs}) != len(specs):
             raise ValueError("two simulated vehicles share a system id")
         if any(not 1 <= s.system_id <= 255 for s in specs):
@@ -75,6 +79,9 @@ class SimFleet:
         self.now_s = self.clock.now()  # read once per loop turn; vehicles use it
         self.origin = origin
         self.gcs_addresses = list(gcs)
+        self.link_url = link  # None: a UDP socket per vehicle; else every vehicle on this one link
+        self.transport_factory = transport_factory or open_transport
+        self.shared_link: SharedLink | None = None
         self.rates = rates
         self.limits = limits
         self.radio = radio
@@ -111,16 +118,26 @@ class SimFleet:
 
     # --- lifecycle ---
     async def start(self) -> "SimFleet":
-        loop = asyncio.get_running_loop()
+        if self.link_url is not None:
+            self.shared_link = SharedLink(self.transport_factory(self.link_url))
+            for v in self.vehicles:
+                await v.attach(self.shared_link.port())
+            await self.shared_link.start()
+            return self
         for v in self.vehicles:
             port = 0 if self.base_port is None else self.base_port + v.sysid
-            await loop.create_datagram_endpoint(lambda v=v: v, local_addr=(self.bind_host, port))
+            await v.attach(UdpTransport(None, bind=(self.bind_host, port)))
         return self
+
+    @property
+    def shared_link_address(self) -> tuple[str, int] | None:
+        return self.shared_link.transport.local_address if self.shared_link is not None else None
 
     def close(self) -> None:
         for v in self.vehicles:
-            if v.transport is not None:
-                v.transport.close()
+            v.detach()
+        if self.shared_link is not None:
+            self.shared_link.transport.close()
 
     # --- views ---
     @property

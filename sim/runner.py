@@ -11,13 +11,13 @@ from typing import TextIO
 
 from fleet.modes import Flavour
 
-from .config import SimConfig, SimConfigError, build_fleet, load_config, parse_hostport
+from .config import SimConfig, SimConfigError, build_fleet, load_config, parse_gcs_list
 from .fleet import SimFleet
 
 
 def apply_flags(cfg: SimConfig, *, faps: int | None = None, gcs: str | None = None, flavour: str | None = None,
                 origin: str | None = None, scenario: str | None = None, speed: float | None = None,
-                seed: int | None = None) -> SimConfig:
+                seed: int | None = None, link: str | None = None) -> SimConfig:
     """Command-line flags override the config file's [sim] section."""
     s = cfg.sim.model_copy()
     upd: dict = {}
@@ -27,7 +27,7 @@ def apply_flags(cfg: SimConfig, *, faps: int | None = None, gcs: str | None = No
         upd["faps"] = faps
     if gcs is not None:
         try:
-            parse_hostport(gcs)
+            parse_gcs_list(gcs)
         except ValueError as e:
             raise SimConfigError(f"--gcs {e}") from None
         upd["gcs"] = gcs
@@ -47,6 +47,13 @@ def apply_flags(cfg: SimConfig, *, faps: int | None = None, gcs: str | None = No
         upd["speed"] = speed
     if seed is not None:
         upd["seed"] = seed
+    if link is not None:
+        from fleet.transport import parse_link_url
+
+        try:
+            upd["link"] = str(parse_link_url(link))
+        except ValueError as e:
+            raise SimConfigError(f"--link {e}") from None
     data = cfg.model_dump()
     data["sim"] = {**s.model_dump(), **upd}
     if faps is not None and cfg.fap and faps != len(cfg.fap):
@@ -85,9 +92,13 @@ async def run(cfg: SimConfig, base: Path, *, duration_s: float | None = None, st
             loop.add_signal_handler(sig, stop.set)
         except (NotImplementedError, RuntimeError):
             pass
-    ids = ", ".join(f"{v.sysid}:{v.address[1]}" for v in fleet.vehicles)
-    print(f"fgwp-mav sim: {len(fleet.vehicles)} vehicles ({cfg.sim.flavour}), sending to "
-          f"{', '.join(f'{h}:{p}' for h, p in fleet.gcs_addresses)}; system:port {ids}", file=out, flush=True)
+    if fleet.link_url is not None:
+        print(f"fgwp-mav sim: {len(fleet.vehicles)} vehicles ({cfg.sim.flavour}), all on one link "
+              f"{fleet.link_url} (local {fleet.shared_link_address})", file=out, flush=True)
+    else:
+        ids = ", ".join(f"{v.sysid}:{v.address[1]}" for v in fleet.vehicles)
+        print(f"fgwp-mav sim: {len(fleet.vehicles)} vehicles ({cfg.sim.flavour}), sending to "
+              f"{', '.join(f'{h}:{p}' for h, p in fleet.gcs_addresses)}; system:port {ids}", file=out, flush=True)
     tty = out.isatty()
     t_end = None if duration_s is None else time.monotonic() + duration_s
     try:
@@ -115,5 +126,5 @@ async def run(cfg: SimConfig, base: Path, *, duration_s: float | None = None, st
 def main(args) -> int:
     cfg, base = load_config(args.config)
     cfg = apply_flags(cfg, faps=args.faps, gcs=args.gcs, flavour=args.flavour, origin=args.origin,
-                      scenario=args.scenario, speed=args.speed, seed=args.seed)
+                      scenario=args.scenario, speed=args.speed, seed=args.seed, link=getattr(args, "link", None))
     return asyncio.run(run(cfg, base, duration_s=args.duration_s, status_period_s=args.status_period_s))

@@ -9,7 +9,6 @@ vehicle decides where to go (its target row in the fleet's arrays).
 
 from __future__ import annotations
 
-import asyncio
 import logging
 import math
 import os
@@ -91,7 +90,7 @@ class VehicleSpec:
     geofence_max_enu_m: tuple[float, float, float] | None = None
 
 
-class SimVehicle(asyncio.DatagramProtocol):
+class SimVehicle:
     """A simulated UAV. Created and driven by :class:`sim.fleet.SimFleet`."""
 
     def __init__(self, spec: VehicleSpec, fleet: "SimFleet", index: int):
@@ -217,13 +216,25 @@ class SimVehicle(asyncio.DatagramProtocol):
     def _count(self, what: str) -> None:
         self.counters[what] = self.counters.get(what, 0) + 1
 
-    # --- socket ---
-    def connection_made(self, transport: Any) -> None:
+    # --- link (a transport of fleet.transport's seam) ---
+    async def attach(self, transport: Any) -> None:
+        """Start speaking over ``transport`` (its own UDP socket, or a port on a shared link)."""
+        await transport.start(self.datagram_received, self._link_state)
         self.transport = transport
+
+    def detach(self) -> None:
+        if self.transport is not None:
+            self.transport.close()
+            self.transport = None
+
+    def _link_state(self, what: str, peer: tuple[str, int]) -> None:
+        self._dests_until = -math.inf  # a stream came or went: recompute where to send
+        if what == "down":
+            self.peers.pop(peer, None)
 
     @property
     def address(self) -> tuple[str, int]:
-        return self.transport.get_extra_info("sockname")[:2]
+        return self.transport.local_address
 
     def datagram_received(self, data: bytes, addr: Any) -> None:
         if self.fleet.clock.now() < self.crashed_until:
@@ -260,7 +271,8 @@ class SimVehicle(asyncio.DatagramProtocol):
         self.fleet.stats.messages_sent += 1
         if self.fleet.now_s >= self._dests_until:
             horizon = self.fleet.now_s - 10.0
-            dests = set(self.fleet.gcs_addresses)
+            shared = self.fleet.link_url is not None  # one link: its far ends, not the --gcs list
+            dests = set(self.transport.default_peers()) if shared else set(self.fleet.gcs_addresses)
             dests.update(a for a, t in self.peers.items() if t >= horizon)
             self._dests = list(dests)
             self._dests_until = self.fleet.now_s + 1.0
@@ -268,15 +280,15 @@ class SimVehicle(asyncio.DatagramProtocol):
             for a in self._dests:
                 self.pipe_out.send(buf, lambda d, a=a: self._send_late(d, a))
         else:
-            sendto = self.transport.sendto
+            send = self.transport.send
             for a in self._dests:
-                sendto(buf, a)
+                send(buf, a)
 
     def _send_late(self, data: bytes, addr: tuple[str, int]) -> None:
         """A delayed datagram (link faults): the socket may have closed meanwhile."""
         t = self.transport
-        if t is not None and not t.is_closing():
-            t.sendto(data, addr)
+        if t is not None:
+            t.send(data, addr)
 
     # --- geodesy ---
     def geo(self, enu: np.ndarray) -> GeoPoint:

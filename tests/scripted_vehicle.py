@@ -1,4 +1,5 @@
-"""A scripted MAVLink vehicle for the fleet tests: real UDP, pymavlink codec, behaviour set per test.
+"""A scripted MAVLink vehicle for the fleet tests: pymavlink codec, behaviour set per test, over any
+:mod:`fleet.transport` link (real UDP by default; TCP, a pty, or an in-memory end when given one).
 
 Each component (autopilot 1, onboard computer 191) has its own pymavlink codec, so sequence
 numbers and signing are per component as on a real UAV. The test decides what it answers: param
@@ -8,7 +9,6 @@ and reordering on the way out.
 
 from __future__ import annotations
 
-import asyncio
 import os
 import random
 import struct
@@ -17,6 +17,8 @@ from typing import Any, Callable
 
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
+
+from fleet.transport import LinkUrl, Transport, UdpTransport  # noqa: E402
 
 PX4, ARDUPILOT = 12, 3
 
@@ -41,11 +43,13 @@ class Component:
     params: dict[str, Param] = field(default_factory=dict)
 
 
-class ScriptedVehicle(asyncio.DatagramProtocol):
+class ScriptedVehicle:
     def __init__(self, sysid: int, gcs: tuple[str, int] | None, *, autopilot: int = PX4, key: bytes | None = None,
-                 port: int = 0):
-        """``gcs=None``: wait to be contacted and answer whoever last sent (a udpout peer of ours)."""
+                 port: int = 0, link: Transport | None = None):
+        """``gcs=None``: wait to be contacted and answer whoever last sent (a udpout peer of ours).
+        ``link``: the transport to speak over (default: a UDP socket on 127.0.0.1:``port``)."""
         self.port = port
+        self.link: Transport = link if link is not None else UdpTransport(LinkUrl("udpin", "127.0.0.1", port))
         self.sysid, self.gcs = sysid, gcs
         self.components: dict[int, Component] = {}
         self.add_component(1, 2, autopilot)  # a quadrotor autopilot
@@ -61,7 +65,7 @@ class ScriptedVehicle(asyncio.DatagramProtocol):
         self.reorder = False
         self.rng = random.Random(sysid)
         self._held: list[bytes] = []
-        self.transport: asyncio.DatagramTransport | None = None
+        self.started = False
         self.key = key
         self.ts = 0
         if key:
@@ -81,21 +85,18 @@ class ScriptedVehicle(asyncio.DatagramProtocol):
         return c
 
     async def start(self) -> "ScriptedVehicle":
-        loop = asyncio.get_running_loop()
-        await loop.create_datagram_endpoint(lambda: self, local_addr=("127.0.0.1", self.port))
+        await self.link.start(self.datagram_received, lambda what, peer: None)
+        self.started = True
         return self
-
-    def connection_made(self, transport: Any) -> None:
-        self.transport = transport
 
     @property
     def address(self) -> tuple[str, int]:
-        assert self.transport is not None
-        return self.transport.get_extra_info("sockname")[:2]
+        return self.link.local_address
 
     def close(self) -> None:
-        if self.transport:
-            self.transport.close()
+        if self.started:
+            self.link.close()
+            self.started = False
 
     # --- sending ---
     def send(self, compid: int, msg: Any) -> None:
@@ -105,16 +106,19 @@ class ScriptedVehicle(asyncio.DatagramProtocol):
         self.send_raw(buf)
 
     def send_raw(self, buf: bytes) -> None:
-        if self.transport is None or self.gcs is None or self.rng.random() < self.loss:
+        if self.gcs is None:
+            peers = self.link.default_peers()  # a stream we opened: its far end
+            self.gcs = peers[0] if peers else None
+        if not self.started or self.gcs is None or self.rng.random() < self.loss:
             return
         if self.reorder:
             self._held.append(buf)
             if len(self._held) >= 2:
                 for b in reversed(self._held):
-                    self.transport.sendto(b, self.gcs)
+                    self.link.send(b, self.gcs)
                 self._held.clear()
             return
-        self.transport.sendto(buf, self.gcs)
+        self.link.send(buf, self.gcs)
 
     def heartbeat(self, compid: int = 1) -> None:
         c = self.components[compid]

@@ -15,6 +15,7 @@ from typing import Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from fleet.link import parse_endpoint
+from fleet.transport import LinkUrlField
 
 from ..tomlio import one_line, read_toml
 
@@ -65,6 +66,9 @@ class RadioCfg(_Strict):
 class MavlinkCfg(_Strict):
     listen: str | None = "udpin:127.0.0.1:14550"
     peers: list[str] = []
+    links: list[LinkUrlField] = Field([], description="further links: udpin/udpout/tcpin/tcpout/serial URLs")
+    forward: list[LinkUrlField] = Field([], description="every fleet frame goes out to these, unchanged")
+    forward_commands: bool = True
     system_id: int = Field(255, ge=1, le=255)
     component_id: int = Field(190, ge=1, le=255)
     signing_key_file: str | None = None
@@ -73,8 +77,10 @@ class MavlinkCfg(_Strict):
     @field_validator("listen")
     @classmethod
     def _listen(cls, v: str | None) -> str | None:
-        if v is not None and parse_endpoint(v).mode != "udpin":
-            raise ValueError("listen must be udpin:HOST:PORT")
+        # any link but udpout: udpin is the one UDP socket that ``peers`` share; tcpin/tcpout/serial
+        # make it the one-link shorthand of ``links``
+        if v is not None and parse_endpoint(v).mode == "udpout":
+            raise ValueError("listen cannot be udpout (a peer we send to: put it in peers or links)")
         return v
 
     @field_validator("peers")
@@ -157,7 +163,9 @@ class ConfigError(ValueError):
 ENV_PREFIX = "FGWP_"
 
 
-def _env_overrides(data: dict[str, Any], environ: dict[str, str]) -> dict[str, Any]:
+def _env_overrides(data: dict[str, Any], environ: dict[str, str],
+                   sources: dict[tuple[str, str], str] | None = None) -> dict[str, Any]:
+    """Apply ``FGWP_<SECTION>__<KEY>`` variables; ``sources`` gets (section, key) -> variable."""
     for k, raw in environ.items():
         if not k.startswith(ENV_PREFIX) or "__" not in k:
             continue
@@ -167,6 +175,8 @@ def _env_overrides(data: dict[str, Any], environ: dict[str, str]) -> dict[str, A
         except tomllib.TOMLDecodeError:
             value = raw  # a bare string
         data.setdefault(section, {})[key] = value
+        if sources is not None:
+            sources[(section, key)] = k
     return data
 
 
@@ -183,8 +193,12 @@ def load_config(path: str | Path | None, environ: dict[str, str] | None = None) 
         ml = data.get("mavlink", {})
         if isinstance(ml, dict) and ml.get("signing_key_file"):
             ml["signing_key_file"] = str((base / ml["signing_key_file"]).resolve())
-    data = _env_overrides(data, dict(os.environ if environ is None else environ))
+    sources: dict[tuple[str, str], str] = {}
+    data = _env_overrides(data, dict(os.environ if environ is None else environ), sources)
     try:
         return ServiceConfig.model_validate(data)
     except ValidationError as e:
+        loc = tuple(str(x) for x in e.errors()[0]["loc"][:2])
+        if loc in sources:  # the value came from the environment, not the file
+            where = f"environment variable {sources[loc]}"  # type: ignore[index]
         raise ConfigError(one_line(e, where)) from None

@@ -30,6 +30,7 @@ from typing import Any, Callable
 
 from fleet.fleet import Fleet, FleetConfig
 from fleet.link import LinkConfig, parse_endpoint
+from fleet.link_metrics import link_metrics_lines
 from fleet.offboard import AltitudeFrame
 from fleet.registry import VehicleSnapshot
 
@@ -48,8 +49,12 @@ def fleet_config(cfg: ServiceConfig) -> FleetConfig:
         allowed = frozenset([f.gateway, *f.access_points])
     from pathlib import Path
 
+    listen = parse_endpoint(m.listen) if m.listen else None
+    links = tuple(m.links)
+    if listen is not None and listen.mode != "udpin":  # `listen` as the one-link shorthand of any kind
+        listen, links = None, (listen, *links)
     return FleetConfig(
-        link=LinkConfig(listen=parse_endpoint(m.listen) if m.listen else None,
+        link=LinkConfig(listen=listen, links=links, forward=tuple(m.forward), forward_commands=m.forward_commands,
                         peers=tuple(parse_endpoint(p) for p in m.peers), system_id=m.system_id,
                         component_id=m.component_id, allowed_systems=allowed,
                         max_datagrams_per_s_per_peer=m.max_datagrams_per_s_per_peer),
@@ -114,6 +119,7 @@ class Daemon:
                 port = self.port_factory(fleet)
             self.dispatcher = Dispatcher(port, self.cfg, self.clock)
             fleet.registry.on_event(self._on_vehicle_event)
+            fleet.on_alarm(lambda kind, text: self._alarm(text))  # address/identity conflicts, links down
             if ready:
                 ready(self)
             try:
@@ -330,6 +336,7 @@ def metrics_text(d: Daemon) -> str:
         for k, n in sorted(d.fleet.link.counters.items()):
             if k not in ("datagrams", "messages", "sent"):
                 lines.append(f'fgwp_link_dropped_total{{reason="{k}"}} {n}')
+        lines += link_metrics_lines(d.fleet.link)
     return "\n".join(lines) + "\n"
 
 
