@@ -19,11 +19,13 @@ from fleet.commands import MAV_CMD_COMPONENT_ARM_DISARM, CommandStatus
 from fleet.fleet import Fleet, FleetConfig
 from fleet.frames import GeoPoint
 from fleet.link import LinkConfig
+from fleet.link_metrics import link_metrics_lines
 from fleet.modes import Flavour
 from fleet.params import ParamStatus
 from fleet.transport import (LinkUrl, LinkUrlField, StreamFramer, TcpClientTransport, TcpServerTransport,
                              memory_pair, parse_link_url)
 from fgwp_mav.service.config import ConfigError, load_config
+from fgwp_mav.service.daemon import fleet_config
 from aio import run, until
 from scripted_vehicle import ARDUPILOT, PX4, Param, ScriptedVehicle, mavlink2
 
@@ -96,6 +98,19 @@ def test_a_bad_link_in_the_config_names_the_key_and_where_it_came_from(tmp_path)
     with pytest.raises(ConfigError) as e:
         load_config(p, environ={"FGWP_MAVLINK__FORWARD": '["qgc"]'})
     assert "FGWP_MAVLINK__FORWARD" in str(e.value) and "mavlink.forward.0" in str(e.value)
+
+
+def test_the_service_config_builds_every_link_and_forward(tmp_path):
+    p = tmp_path / "c.toml"
+    p.write_text('[mavlink]\nlisten = "tcp:127.0.0.1:5760"\nlinks = ["/dev/ttyUSB0,57600"]\n'
+                 'forward = ["udpout://127.0.0.1:14551"]\nforward_commands = false\n')
+    link = fleet_config(load_config(p, environ={})).link
+    assert link.listen is None  # a non-UDP listen is the one-link shorthand of links
+    assert [str(u) for u in link.links] == ["tcpout://127.0.0.1:5760", "serial:///dev/ttyUSB0:57600"]
+    assert [str(u) for u in link.forward] == ["udpout://127.0.0.1:14551"] and not link.forward_commands
+    p.write_text('[mavlink]\nlisten = "udpin:127.0.0.1:14550"\n')
+    link = fleet_config(load_config(p, environ={})).link
+    assert str(link.listen) == "udpin://127.0.0.1:14550" and link.links == () and link.forward_commands
 
 
 # --- stream framing ----------------------------------------------------------------------------
@@ -213,6 +228,11 @@ def test_the_same_frame_over_two_links_is_processed_once_and_a_dead_link_fails_o
             infos = list(fleet.link.links.values())
             assert sum(i.frames for i in infos) == fleet.link.counters["messages"]
             assert (await fleet.params.set(2, 191, "WIFI_TXPWR", 5.0)).ok
+            text = "\n".join(link_metrics_lines(fleet.link))
+            for name in ("udpin://mem:1", "udpin://mem:2"):
+                assert f'fgwp_link_frames_total{{link="{name}",role="fleet"}}' in text
+            dups = [int(x.rsplit(" ", 1)[1]) for x in text.splitlines() if x.startswith("fgwp_link_duplicates_total{")]
+            assert sum(dups) == c.duplicates + sum(o.duplicates for k, o in fleet.link.components.items() if k != (2, 191))
             used = c.link
             dead = end_a if used.endswith(":1") else end_b
             alarms = []
