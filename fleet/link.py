@@ -23,6 +23,7 @@ Nothing heard over the air raises: every frame that cannot be used is dropped an
 
 from __future__ import annotations
 
+import asyncio
 import logging
 import os
 import time
@@ -48,6 +49,7 @@ RawObserver = Callable[[str, bytes, str, float], None]  # ("rx" | "tx", frame by
 Alarm = Callable[[str, str], None]  # (kind, text)
 
 MAV_COMP_ID_MISSIONPLANNER = 190
+FORWARD_DATAGRAM_BYTES = 1200  # forwarded frames packed up to this (below any MTU) into one datagram
 MAVLINK_IFLAG_SIGNED = 0x01
 
 
@@ -226,6 +228,9 @@ class MavLink:
         self._fleet_links: list[LinkInfo] = []
         self._forwards: list[LinkInfo] = []
         self._forward_peers: dict[str, set[Address]] = {}
+        self._fwd_buf = bytearray()
+        self._fwd_scheduled = False
+        self._loop: asyncio.AbstractEventLoop | None = None
         self._open = False
         self._rx = mavlink2.MAVLink(_Sink())
         self._rx.robust_parsing = True
@@ -249,6 +254,7 @@ class MavLink:
         :func:`fleet.transport.memory_pair`). A link that cannot be opened raises ``OSError``
         naming it; the ones already open are closed."""
         cfg = self.config
+        self._loop = asyncio.get_running_loop()
         try:
             if transport is not None:
                 await self._add(str(transport.url or "memory"), transport, forward=False)
@@ -510,7 +516,7 @@ class MavLink:
         if info is not None:
             info.frames += 1
         if self._forwards:
-            self._forward_out(bytes(m._msgbuf))
+            self._forward_out(m._msgbuf)
         for h in self._subs.get(t, ()):
             self._call(h, m, addr, now)
         for h in self._subs_all:
@@ -592,10 +598,30 @@ class MavLink:
 
     # --- forwarding (a second ground station beside us) ---
     def _forward_out(self, frame: bytes) -> None:
+        """Queue ``frame`` for every forward endpoint. Frames are sent unchanged, packed several to a
+        datagram (up to :data:`FORWARD_DATAGRAM_BYTES`) and flushed at the end of the event-loop turn:
+        one send per burst instead of per frame; every MAVLink reader parses such datagrams."""
+        buf = self._fwd_buf
+        buf += frame
+        if len(buf) >= FORWARD_DATAGRAM_BYTES:
+            self._flush_forward()
+        elif not self._fwd_scheduled and self._loop is not None:
+            self._fwd_scheduled = True
+            self._loop.call_soon(self._flush_forward)
+
+    def _flush_forward(self) -> None:
+        self._fwd_scheduled = False
+        if not self._fwd_buf:
+            return
+        data = bytes(self._fwd_buf)
+        self._fwd_buf.clear()
+        now = self.clock()
         for info in self._forwards:
             t = info.transport
             for p in t.default_peers() or self._forward_peers[info.name]:
-                t.send(frame, p)
+                t.send(data, p)
+            if self.raw_observers:
+                self._observe("tx", data, info.name, now)
 
     def _forward_received(self, data: bytes, addr: Address, name: str) -> None:
         """Frames from a forward endpoint: to the fleet by target system/component (broadcast:

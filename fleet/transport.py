@@ -26,6 +26,7 @@ import asyncio
 import contextlib
 import logging
 import re
+import socket
 from dataclasses import dataclass
 from typing import Annotated, Any, Callable, Literal, Protocol
 
@@ -241,21 +242,6 @@ class Transport(Protocol):
     def close(self) -> None: ...
 
 
-class _UdpProtocol(asyncio.DatagramProtocol):
-    def __init__(self, owner: "UdpTransport"):
-        self.owner = owner
-
-    def datagram_received(self, data: bytes, addr: Any) -> None:
-        o = self.owner
-        o.stats.rx_frames += 1
-        o.stats.rx_bytes += len(data)
-        o.on_receive(data, (addr[0], addr[1]))
-
-    def error_received(self, exc: Exception) -> None:  # e.g. ICMP port unreachable from a peer
-        self.owner.stats.errors += 1
-        log.debug("udp %s: %s", self.owner.url, exc)
-
-
 def _ignore_receive(data: bytes, peer: Address) -> None:
     pass
 
@@ -264,34 +250,92 @@ def _ignore_state(what: str, peer: Address) -> None:
     pass
 
 
+UDP_READS_PER_WAKEUP = 256  # datagrams read per readiness event (one epoll round trip for a burst)
+UDP_RCVBUF_BYTES = 4 * 1024 * 1024
+
+
 class UdpTransport:
     """``udpin`` (bind there, answer whoever sends) or ``udpout`` (bind anywhere, send to the peer
-    first). ``peers``: extra udpout peers sharing the socket (the ``[mavlink] peers`` shorthand)."""
+    first). ``peers``: extra udpout peers sharing the socket (the ``[mavlink] peers`` shorthand).
+
+    A non-blocking socket watched with ``loop.add_reader``; each wake-up drains up to
+    :data:`UDP_READS_PER_WAKEUP` datagrams, where asyncio's datagram transport pays one selector
+    round trip per datagram (about half the cost of a small MAVLink message). Sends never block:
+    a full socket buffer drops the datagram and counts it."""
 
     def __init__(self, url: LinkUrl | None, *, bind: Address | None = None, peers: tuple[Address, ...] = ()):
         self.url = url
         if bind is None:
             bind = url.address if url is not None and url.mode == "udpin" else ("0.0.0.0", 0)
         self._bind = bind
-        self._peers = list(peers) + ([url.address] if url is not None and url.mode == "udpout" else [])
-        self._t: asyncio.DatagramTransport | None = None
+        self._wanted_peers = list(peers) + ([url.address] if url is not None and url.mode == "udpout" else [])
+        self._peers: list[Address] = []
+        self._sock: socket.socket | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
         self.local_address: Address = bind
         self.stats = TransportStats()
         self.on_receive: Receive = _ignore_receive
 
     async def start(self, on_receive: Receive, on_state: StateChange) -> None:
         self.on_receive = on_receive
-        loop = asyncio.get_running_loop()
-        t, _ = await loop.create_datagram_endpoint(lambda: _UdpProtocol(self), local_addr=self._bind)
-        self._t = t
-        sock = t.get_extra_info("sockname")
-        self.local_address = (sock[0], sock[1])
+        loop = self._loop = asyncio.get_running_loop()
+        try:
+            infos = await loop.getaddrinfo(self._bind[0], self._bind[1], type=socket.SOCK_DGRAM)
+            family, _, _, _, sockaddr = infos[0]
+            # peers resolved once here: a hostname in sendto would resolve (and block) on every send
+            self._peers = []
+            for host, port in self._wanted_peers:
+                pi = await loop.getaddrinfo(host, port, family=family, type=socket.SOCK_DGRAM)
+                self._peers.append((pi[0][4][0], pi[0][4][1]))
+        except socket.gaierror as e:
+            raise OSError(e.errno, f"cannot resolve: {e.strerror}") from None
+        sock = socket.socket(family, socket.SOCK_DGRAM)
+        try:
+            sock.setblocking(False)
+            with contextlib.suppress(OSError):
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, UDP_RCVBUF_BYTES)
+            sock.bind(sockaddr)
+        except OSError:
+            sock.close()
+            raise
+        self._sock = sock
+        name = sock.getsockname()
+        self.local_address = (name[0], name[1])
+        loop.add_reader(sock.fileno(), self._read_ready)
+
+    def _read_ready(self) -> None:
+        sock = self._sock
+        if sock is None:
+            return
+        stats, deliver = self.stats, self.on_receive
+        recv = sock.recvfrom
+        for _ in range(UDP_READS_PER_WAKEUP):
+            try:
+                data, addr = recv(65535)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError as e:  # e.g. ICMP port unreachable from a peer, reported on the next read
+                stats.errors += 1
+                log.debug("udp %s: %s", self.url, e)
+                continue
+            stats.rx_frames += 1
+            stats.rx_bytes += len(data)
+            deliver(data, (addr[0], addr[1]))
 
     def send(self, data: bytes, peer: Address) -> None:
-        if self._t is None:
+        sock = self._sock
+        if sock is None:
             self.stats.dropped_tx += 1
             return
-        self._t.sendto(data, peer)
+        try:
+            sock.sendto(data, peer)
+        except (BlockingIOError, InterruptedError):
+            self.stats.dropped_tx += 1
+            return
+        except OSError as e:  # unreachable network, a refused port: counted, never raised at the caller
+            self.stats.errors += 1
+            log.debug("udp %s: send to %s: %s", self.url, peer, e)
+            return
         self.stats.tx_frames += 1
         self.stats.tx_bytes += len(data)
 
@@ -299,9 +343,12 @@ class UdpTransport:
         return list(self._peers)
 
     def close(self) -> None:
-        if self._t is not None:
-            self._t.close()
-            self._t = None
+        sock, self._sock = self._sock, None
+        if sock is not None:
+            if self._loop is not None and not self._loop.is_closed():
+                with contextlib.suppress(Exception):
+                    self._loop.remove_reader(sock.fileno())
+            sock.close()
 
 
 class _Stream:

@@ -1,0 +1,190 @@
+"""``fgwp-mav bench-fleet --links``: the receive path's cost over each transport, as a ratio to
+pymavlink's bare decoder measured in the same run (these machines are noisy; a ratio holds).
+
+For each case a second process blasts the same fleet traffic mix at the link for a few seconds,
+and the receiving process counts MAVLink messages handled (decoded, deduplicated, routed and
+dispatched to the registry and the clients) per CPU-second of its own:
+
+* ``udp``: N vehicle sockets to one ``udpin`` link (the field's Wi-Fi case);
+* ``udp+forward``: the same with one ``forward`` endpoint (a second ground station) receiving
+  every frame again, unchanged;
+* ``tcp``: one TCP stream carrying every vehicle (SITL, mavlink-router in front);
+* ``pty``: one pseudo-terminal carrying every vehicle (a telemetry radio on a serial port).
+
+``observer_factory`` adds a raw frame observer to the link (e.g. a tlog writer) for a case with
+recording on; the CLI does not set it yet (recording is another module's).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import multiprocessing as mp
+import os
+import socket
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+from .bench import ORIGIN, decoder_alone_msgs_per_s, traffic_mix
+from .fleet import Fleet, FleetConfig
+from .link import LinkConfig, RawObserver
+from .transport import LinkUrl, parse_link_url
+
+CASES = ("udp", "udp+forward", "tcp", "pty")
+
+
+@dataclass
+class LinkCase:
+    name: str
+    msgs_handled: int = 0
+    msgs_per_cpu_s: float = 0.0
+    ratio_to_decoder: float = 0.0
+    forwarded_frames: int = 0
+    note: str = ""
+
+
+@dataclass
+class LinksBenchResult:
+    vehicles: int
+    seconds: float
+    decoder_alone_msgs_per_s: float = 0.0
+    cases: list[LinkCase] = field(default_factory=list)
+
+
+def _blast_main(kind: str, target: Any, n: int, seconds: float, datagrams: list[bytes], info: Any,
+                ready: Any, go: Any) -> None:
+    """The sending process: blocking sockets / pty writes in a plain loop, as fast as it can."""
+    if kind == "pty":
+        master, slave = os.openpty()
+        import tty
+
+        tty.setraw(slave)
+        info.put(os.ttyname(slave))
+        ready.set()
+        go.wait(30)
+        blob = b"".join(datagrams)
+        t_end = time.monotonic() + seconds
+        sent = 0
+        while time.monotonic() < t_end:
+            os.write(master, blob)  # blocks when the line is full, as a radio's buffer would
+            sent += len(datagrams)
+        info.put(sent)
+        time.sleep(1.0)
+        os.close(master)
+        os.close(slave)
+        return
+    if kind == "tcp":
+        s = socket.create_connection(target)
+        ready.set()
+        go.wait(30)
+        blob = b"".join(datagrams)
+        t_end = time.monotonic() + seconds
+        sent = 0
+        while time.monotonic() < t_end:
+            s.sendall(blob)
+            sent += len(datagrams)
+        info.put(sent)
+        time.sleep(1.0)
+        s.close()
+        return
+    socks = []
+    for _ in range(n):
+        u = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        u.bind(("127.0.0.1", 0))
+        socks.append(u)
+    ready.set()
+    go.wait(30)
+    per = max(1, len(datagrams) // n)
+    t_end = time.monotonic() + seconds
+    sent = 0
+    while time.monotonic() < t_end:
+        for k, d in enumerate(datagrams):
+            try:
+                socks[(k // per) % n].sendto(d, target)
+            except BlockingIOError:
+                pass
+        sent += len(datagrams)
+        time.sleep(0)  # let the receiver have the core now and then (2 cores, shared)
+    info.put(sent)
+    for u in socks:
+        u.close()
+
+
+async def _case(kind: str, n: int, seconds: float, datagrams: list[bytes],
+                observer_factory: Callable[[], RawObserver] | None) -> LinkCase:
+    ctx = mp.get_context("spawn")
+    info, ready, go = ctx.Queue(), ctx.Event(), ctx.Event()
+    res = LinkCase(kind)
+    forward_sink = None
+    links: tuple[LinkUrl, ...] = ()
+    forward: tuple[LinkUrl, ...] = ()
+    proc = None
+    if kind == "pty":
+        proc = ctx.Process(target=_blast_main, args=(kind, None, n, seconds, datagrams, info, ready, go), daemon=True)
+        proc.start()
+        slave = await asyncio.to_thread(info.get, True, 20)
+        links = (parse_link_url(f"serial://{slave}:115200"),)
+    elif kind == "tcp":
+        links = (parse_link_url("tcpin://127.0.0.1:0"),)
+    else:
+        links = (parse_link_url("udpin://127.0.0.1:0"),)
+    if kind == "udp+forward":
+        forward_sink = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)  # a station that reads nothing
+        forward_sink.bind(("127.0.0.1", 0))
+        forward = (LinkUrl("udpout", "127.0.0.1", forward_sink.getsockname()[1]),)
+    cfg = FleetConfig(link=LinkConfig(links=links, forward=forward, max_datagrams_per_s_per_peer=1e12), origin=ORIGIN)
+    try:
+        async with Fleet.open(cfg) as fleet:
+            if observer_factory is not None:
+                fleet.link.raw_observers.append(observer_factory())
+            if proc is None:
+                target = fleet.link.local_address
+                proc = ctx.Process(target=_blast_main, args=(kind, target, n, seconds, datagrams, info, ready, go),
+                                   daemon=True)
+                proc.start()
+            while not ready.is_set():
+                await asyncio.sleep(0.02)
+            await asyncio.sleep(0.2)  # the TCP connection accepted
+            m0, c0 = fleet.link.counters["messages"], time.process_time()
+            go.set()
+            await asyncio.sleep(seconds)
+            res.msgs_handled = fleet.link.counters["messages"] - m0
+            res.msgs_per_cpu_s = res.msgs_handled / max(time.process_time() - c0, 1e-9)
+            res.forwarded_frames = sum(i.stats.tx_frames for i in fleet.link.links.values() if i.forward)
+            if res.msgs_handled == 0:
+                res.note = "nothing arrived"
+    finally:
+        if proc is not None:
+            proc.join(5)
+            if proc.is_alive():
+                proc.terminate()
+        if forward_sink is not None:
+            forward_sink.close()
+    return res
+
+
+def run_links_bench(vehicles: int = 100, seconds: float = 3.0, cases: tuple[str, ...] = CASES,
+                    observer_factory: Callable[[], RawObserver] | None = None) -> LinksBenchResult:
+    """The decoder baseline, then each case; ratios to the baseline."""
+    res = LinksBenchResult(vehicles, seconds)
+    datagrams = traffic_mix(vehicles)
+    res.decoder_alone_msgs_per_s = decoder_alone_msgs_per_s(datagrams)
+    for kind in cases:
+        c = asyncio.run(_case(kind, vehicles, seconds, datagrams, observer_factory))
+        c.ratio_to_decoder = c.msgs_per_cpu_s / res.decoder_alone_msgs_per_s
+        res.cases.append(c)
+    return res
+
+
+def markdown(r: LinksBenchResult) -> str:
+    lines = [f"| receive path ({r.vehicles} vehicles, {r.seconds:g} s each) | msg per CPU-s | of the bare decoder |",
+             "|---|---:|---:|",
+             f"| pymavlink decoder alone (baseline) | {r.decoder_alone_msgs_per_s:,.0f} | 100 % |"]
+    base = next((c for c in r.cases if c.name == "udp"), None)
+    for c in r.cases:
+        extra = ""
+        if c.name == "udp+forward" and base is not None and base.msgs_per_cpu_s:
+            extra = f" ({c.msgs_per_cpu_s / base.msgs_per_cpu_s - 1:+.0%} against udp; {c.forwarded_frames:,} forwarded)"
+        lines.append(f"| {c.name}{extra} | {c.msgs_per_cpu_s:,.0f} | {c.ratio_to_decoder:.0%} |"
+                     + (f" {c.note}" if c.note else ""))
+    return "\n".join(lines) + "\n"
