@@ -191,6 +191,19 @@ def cmd_bench_fleet(args: argparse.Namespace) -> int:
     if args.seconds <= 0 or args.rate_hz <= 0:
         raise _BadInput("--seconds and --rate-hz must be positive")
     console = Console(stderr=True)
+    if args.links:  # the receive path over each transport, as ratios to the bare decoder
+        from dataclasses import asdict
+
+        from fleet import bench_links
+
+        console.print(f"fgwp-mav bench-fleet --links: {args.vehicles} vehicles, {args.seconds:g} s per case ...")
+        lres = bench_links.run_links_bench(args.vehicles, args.seconds)
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "bench-links.json").write_text(json.dumps(asdict(lres), indent=2) + "\n")
+        (out / "bench-links.md").write_text(bench_links.markdown(lres))
+        print(bench_links.markdown(lres))
+        return EXIT_OK
     console.print(f"fgwp-mav bench-fleet: {args.vehicles} vehicles, {args.seconds:g} s per phase ...")
     res = run_fleet_bench(args.vehicles, args.seconds, args.rate_hz)
     written = write_fleet_bench(res, Path(args.out))
@@ -489,6 +502,8 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--seconds", type=float, default=3.0, help="length of the receive and setpoint phases")
     f.add_argument("--rate-hz", type=float, default=10.0, help="setpoint rate per vehicle")
     f.add_argument("--out", default="bench-out", help="folder for bench-fleet.json and bench-fleet.md")
+    f.add_argument("--links", action="store_true",
+                   help="instead: the receive path over udp, udp+forward, tcp and a pty (bench-links.json/.md)")
     f.set_defaults(func=cmd_bench_fleet)
 
     bsv = sub.add_parser("bench-service", help="the daemon: plan-to-wire latency, confirmations, CPU at 100 vehicles")

@@ -35,6 +35,7 @@ os.environ.setdefault("MAVLINK20", "1")  # before any pymavlink import: MAVLink 
 
 from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
 
+from .fastdecode import decode as fast_decode  # noqa: E402
 from .fastpack import pack as fast_pack  # noqa: E402
 from .signing import Signer, SigningKey, Verifier, timestamp_now  # noqa: E402
 from .transport import (LinkUrl, StreamFramer, Transport, TransportFactory, TransportStats,  # noqa: E402
@@ -412,7 +413,8 @@ class MavLink:
         if n >= 12 and data[0] == 0xFD and not data[2] & 0xFE and n == data[1] + (25 if data[2] & 1 else 12):
             # the usual datagram: exactly one MAVLink 2 frame; decode it without the byte parser
             try:
-                msgs = [rx.decode(bytearray(data))]
+                m = fast_decode(data)
+                msgs = [m if m is not None else rx.decode(bytearray(data))]
             except mavlink2.MAVError as e:
                 msgs = [mavlink2.MAVLink_bad_data(bytearray(data), e.message)]
             except Exception as e:

@@ -520,3 +520,48 @@ def test_serial_line_with_every_fap_beside_the_fgw_on_udp():
             line.close()
             os.close(slave)
     run(main())
+
+
+# --- the fast decoder --------------------------------------------------------------------------
+
+
+def test_the_fast_decoder_builds_what_pymavlink_builds():
+    from fleet.bench import traffic_mix
+    from fleet.fastdecode import decode as fast_decode
+
+    mav = mavlink2.MAVLink(None, srcSystem=7, srcComponent=191)
+    extra = [mav.param_value_encode(b"WIFI_TXPWR", 12.5, 9, 3, 1), mav.command_ack_encode(176, 0, 0, 0, 255, 190),
+             mav.named_value_float_encode(5, b"DEM_MBPS", 0.0), mav.heartbeat_encode(0, 0, 0, 0, 0)]
+    frames = traffic_mix(3) + [bytes(m.pack(mav)) for m in extra]
+    ref = mavlink2.MAVLink(None)
+    checked = 0
+    for f in frames:
+        a, b = fast_decode(f), ref.decode(bytearray(f))
+        assert a is not None
+        assert a.to_dict() == b.to_dict() and a.get_type() == b.get_type()
+        assert vars(a._header) == vars(b._header) and a._crc == b._crc and a._msgbuf == b._msgbuf
+        assert a._payload == b._payload
+        checked += 1
+    assert checked == len(frames)
+    bad = bytearray(frames[0])
+    bad[-1] ^= 0xFF
+    assert fast_decode(bytes(bad)) is None  # pymavlink then says why
+    arrays = mav.autopilot_version_encode(0, 0, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, 1)
+    assert fast_decode(bytes(arrays.pack(mav))) is None  # arrays: pymavlink's
+
+
+def test_bench_fleet_links_measures_every_transport_as_a_ratio(tmp_path):
+    import json
+    import subprocess
+    import sys
+
+    r = subprocess.run([sys.executable, "-m", "fgwp_mav.cli", "bench-fleet", "--links", "--vehicles", "5",
+                        "--seconds", "0.5", "--out", str(tmp_path)], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr[-2000:]
+    res = json.loads((tmp_path / "bench-links.json").read_text())
+    cases = {c["name"]: c for c in res["cases"]}
+    assert set(cases) == {"udp", "udp+forward", "tcp", "pty"}
+    for c in cases.values():
+        assert c["msgs_handled"] > 100 and c["ratio_to_decoder"] > 0, c
+    assert cases["udp+forward"]["forwarded_frames"] > 0 and cases["udp"]["forwarded_frames"] == 0
+    assert "| pty |" in r.stdout
