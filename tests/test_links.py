@@ -345,6 +345,7 @@ def test_a_vehicle_rebooted_with_a_new_port_is_taken_after_the_heartbeat_timeout
                     task.cancel()
                 assert any(k == "moved" and str(new.address) in t for k, t in alarms)
                 assert fleet.link.counters["moved"] == 1
+                assert 'fgwp_link_events_total{event="moved"} 1' in link_metrics_lines(fleet.link)
             finally:
                 new.close()
     run(main())

@@ -30,7 +30,7 @@ from typing import Any, Callable
 
 from fleet.fleet import Fleet, FleetConfig
 from fleet.link import LinkConfig, parse_endpoint
-from fleet.link_metrics import link_metrics_lines
+from fleet.link_metrics import LINK_EVENTS, link_metrics_lines
 from fleet.offboard import AltitudeFrame
 from fleet.registry import VehicleSnapshot
 
@@ -334,7 +334,7 @@ def metrics_text(d: Daemon) -> str:
         lines += ["# TYPE fgwp_param_retries_total counter", f"fgwp_param_retries_total {c['set_retry']}",
                   "# TYPE fgwp_link_dropped_total counter"]
         for k, n in sorted(d.fleet.link.counters.items()):
-            if k not in ("datagrams", "messages", "sent"):
+            if k not in ("datagrams", "messages", "sent", *LINK_EVENTS):
                 lines.append(f'fgwp_link_dropped_total{{reason="{k}"}} {n}')
         lines += link_metrics_lines(d.fleet.link)
     return "\n".join(lines) + "\n"
