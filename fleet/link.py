@@ -191,18 +191,23 @@ class RateLimitedLog:
         self._last: dict[Any, tuple[float, int]] = {}
         self.suppressed = 0
 
-    def __call__(self, level: int, key: Any, fmt: str, *args: Any) -> None:
+    def allow(self, key: Any) -> int | None:
+        """None: suppress this one (counted); else go ahead, with how many were suppressed since."""
         now = self.clock()
         last = self._last.get(key)
         if last is not None and now - last[0] < self.every_s:
             self._last[key] = (last[0], last[1] + 1)
             self.suppressed += 1
-            return
-        n = last[1] if last is not None else 0
+            return None
         if len(self._last) > 4096:
             self._last.clear()
         self._last[key] = (now, 0)
-        self.logger.log(level, fmt + (f" ({n} similar suppressed)" if n else ""), *args)
+        return last[1] if last is not None else 0
+
+    def __call__(self, level: int, key: Any, fmt: str, *args: Any) -> None:
+        n = self.allow(key)
+        if n is not None:
+            self.logger.log(level, fmt + (f" ({n} similar suppressed)" if n else ""), *args)
 
 
 class MavLink:
@@ -328,8 +333,16 @@ class MavLink:
                 self._subs[t].remove(handler)
         return undo
 
-    def alarm(self, kind: str, text: str) -> None:
-        """Tell the alarm listeners (the daemon) and log a warning."""
+    def alarm(self, kind: str, text: str, key: Any = None) -> None:
+        """Tell the alarm listeners (the daemon) and log a warning; with ``key``, at most once per
+        ``log_every_s`` for that key (the rest counted, and said in the next one)."""
+        if key is not None:
+            n = self._log.allow(key)
+            if n is None:
+                self.counters["alarm_suppressed"] += 1
+                return
+            if n:
+                text += f" ({n} similar suppressed)"
         log.warning("%s", text)
         for fn in self.alarm_listeners:
             try:
@@ -542,14 +555,9 @@ class MavLink:
             if c.link == link:
                 c.address = addr
             self.counters["moved"] += 1
-            self._log(logging.WARNING, ("moved", c.system_id, c.component_id),
-                      "system %d component %d moved from %s to %s on %s (the old address silent for %.1f s)",
-                      c.system_id, c.component_id, old, addr, link, self.config.conflict_window_s)
-            for fn in self.alarm_listeners:
-                try:
-                    fn("moved", f"system {c.system_id} component {c.component_id} moved from {old} to {addr} on {link}")
-                except Exception:
-                    self.counters["listener_error"] += 1
+            self.alarm("moved", f"system {c.system_id} component {c.component_id} moved from {old} to {addr} on "
+                       f"{link} (the old address silent for {self.config.conflict_window_s:.1f} s)",
+                       key=("moved", c.system_id, c.component_id))
             return True
         elsewhere = any(self._fresh(o, now) for n, o in c.routes.items() if n != link)
         if elsewhere:  # heard on another link right now: this one must first carry the same frames
@@ -565,10 +573,11 @@ class MavLink:
                     peer: PeerStats) -> None:
         """A frame for ``c`` from a second address on the same link while the first is heard."""
         self._drop(peer, "address_conflict")
-        if c.conflict_address != addr:
+        if c.conflict_address != addr:  # a new pair: one alarm (rate-limited per component: a port sweep)
             self.alarm("address_conflict",
                        f"system {c.system_id} component {c.component_id} heard from {r.address} and {addr} "
-                       f"at once on {link}; frames from {addr} quarantined")
+                       f"at once on {link}; frames from {addr} quarantined",
+                       key=("conflict-alarm", c.system_id, c.component_id))
         else:
             self._log(logging.INFO, ("conflict", c.system_id, c.component_id),
                       "system %d component %d: still heard from %s besides %s on %s (quarantined)",

@@ -566,3 +566,25 @@ def test_bench_fleet_links_measures_every_transport_as_a_ratio(tmp_path):
         assert c["msgs_handled"] > 100 and c["ratio_to_decoder"] > 0, c
     assert cases["udp+forward"]["forwarded_frames"] > 0 and cases["udp"]["forwarded_frames"] == 0
     assert "| pty |" in r.stdout
+
+
+def test_a_port_sweep_raises_rate_limited_alarms_and_every_frame_is_counted():
+    async def main():
+        async with Fleet.open(udp_config()) as fleet:
+            alarms = []
+            fleet.on_alarm(lambda kind, text: alarms.append(text))
+            v = await ScriptedVehicle(1, fleet.link.local_address).start()
+            spoofers = [await ScriptedVehicle(1, fleet.link.local_address).start() for _ in range(16)]
+            try:
+                await _ready(fleet, [v], need=(1,))
+                for _ in range(5):
+                    for sp in spoofers:  # 16 ports in turn: each frame a "new" conflicting address
+                        sp.heartbeat(1)
+                assert await until(lambda: fleet.link.counters["address_conflict"] == 80)
+                assert len(alarms) == 1  # not one per frame: the rest counted, said in the next
+                assert fleet.link.counters["alarm_suppressed"] == 79
+            finally:
+                v.close()
+                for sp in spoofers:
+                    sp.close()
+    run(main())
