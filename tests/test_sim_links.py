@@ -105,3 +105,39 @@ def test_sim_as_a_tcp_client_of_the_fleet_reconnects_when_the_fleet_restarts(tmp
                 await task
             sim.close()
     run(main(), 40.0)
+
+
+def test_the_simulated_fleet_on_one_serial_line_a_pty(tmp_path):
+    import os
+    import tty
+
+    from test_links import PtyLine
+
+    async def main():
+        master, slave = os.openpty()
+        tty.setraw(slave)
+        line = PtyLine(master)  # the ground side of the radio: the pty master
+        sim = build_fleet(apply_flags(SimConfig(), faps=2, speed=5.0, link=f"serial://{os.ttyname(slave)}:57600"),
+                          tmp_path)
+        url = LinkUrl("serial", device="/dev/radio-ground-side", baud=57600)
+        cfg = FleetConfig(link=LinkConfig(links=(url,)), origin=ORIGIN, transport_factory=lambda u: line.port())
+        try:
+            async with Fleet.open(cfg) as fleet:
+                line.start()
+                await sim.start()
+                task = asyncio.create_task(sim.run())
+                try:
+                    assert not await fleet.wait_for_vehicles({1, 2, 3}, 10.0, need_position=True)
+                    assert {c.link for c in fleet.link.components.values()} == {str(url)}
+                    rs = await fleet.params.set_many([(2, 191), (3, 191)], "WIFI_TXPWR", 9.0)
+                    assert all(r.ok for r in rs.values()), rs
+                    assert sim.shared_link.transport.stats.rx_frames >= 2  # PARAM_SETs came over the line
+                finally:
+                    task.cancel()
+                    with contextlib.suppress(asyncio.CancelledError):
+                        await task
+        finally:
+            sim.close()
+            line.close()
+            os.close(slave)
+    run(main(), 40.0)
