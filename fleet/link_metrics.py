@@ -6,7 +6,7 @@ Names (stable; the label ``link`` is the link's URL, ``role`` is ``fleet`` or ``
 ``fgwp_link_reconnects_total``, ``fgwp_link_tx_dropped_total``, ``fgwp_link_duplicates_total``
 (frames already heard over another link) and ``fgwp_link_up`` (connected stream peers, or 1 for UDP);
 ``fgwp_link_events_total{event=...}`` counts what is not a drop: a vehicle ``moved`` to a new address,
-a ``link_down``, a frame from a forward endpoint ``forwarded_in`` to the fleet.
+a ``link_down``, a frame from a forward endpoint ``forwarded_in`` to the fleet, an ``alarm_suppressed``.
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ _NAMES = (("frames", "frames"), ("rx_bytes", "rx_bytes"), ("tx_frames", "tx_fram
           ("duplicates", "duplicates"))
 
 
-LINK_EVENTS = ("moved", "link_down", "forwarded_in")  # MavLink.counters keys that are not drop reasons
+LINK_EVENTS = ("moved", "link_down", "forwarded_in", "alarm_suppressed")  # MavLink.counters keys, not drops
 
 
 def _label(text: str) -> str:

@@ -163,6 +163,9 @@ class Offboard:
         v = self.registry.vehicle(system_id)
         if v is None or v.autopilot_component is None:
             return ModeResult(ModeStatus.NO_VEHICLE, system_id, mode, 0.0, detail="no autopilot heartbeat heard")
+        why = self.registry.identity_conflict(system_id)
+        if why is not None:  # two vehicles claim this id: its mode says nothing of either
+            return ModeResult(ModeStatus.REJECTED, system_id, mode, 0.0, detail=why)
         ap = v.autopilot
         if ap is not None and check(v.flavour, ap.base_mode, ap.custom_mode):
             return ModeResult(ModeStatus.CONFIRMED, system_id, mode, 0.0, detail="already in mode")

@@ -377,6 +377,9 @@ def test_two_autopilot_uids_for_one_system_id_refuse_every_command():
             fleet.offboard.set_target(3, GeoPoint(41.1687, -8.6790, 110.0))
             assert await until(lambda: fleet.offboard.counters["refused"] >= 2)
             assert not any(m.get_type() == "SET_POSITION_TARGET_GLOBAL_INT" for m in v.received)
+            hold = await fleet.offboard.hold(3)
+            assert not hold.ok and "two vehicles claim" in hold.detail
+            fleet.offboard.stop(3)
             fleet.registry.resolve_identity(3, 0xA1)
             assert (await fleet.params.set(3, 191, "WIFI_TXPWR", 9.0)).ok
     run(main())
