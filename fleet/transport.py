@@ -320,7 +320,11 @@ class UdpTransport:
                 continue
             stats.rx_frames += 1
             stats.rx_bytes += len(data)
-            deliver(data, (addr[0], addr[1]))
+            try:
+                deliver(data, (addr[0], addr[1]))
+            except Exception:  # the receiver's bug must not stop the rest of the burst
+                stats.errors += 1
+                log.exception("udp %s: receiver failed on a datagram from %s", self.url, addr)
 
     def send(self, data: bytes, peer: Address) -> None:
         sock = self._sock

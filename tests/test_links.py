@@ -22,7 +22,7 @@ from fleet.link import LinkConfig
 from fleet.link_metrics import link_metrics_lines
 from fleet.modes import Flavour
 from fleet.params import ParamStatus
-from fleet.transport import (LinkUrl, LinkUrlField, StreamFramer, TcpClientTransport, TcpServerTransport,
+from fleet.transport import (LinkUrl, LinkUrlField, StreamFramer, TcpClientTransport, TcpServerTransport, UdpTransport,
                              memory_pair, parse_link_url)
 from fgwp_mav.service.config import ConfigError, load_config
 from fgwp_mav.service.daemon import fleet_config
@@ -485,7 +485,8 @@ class PtyPort:
         self.on_receive = on_receive
 
     def send(self, data, peer):
-        os.write(self.line.fd, data)
+        with contextlib.suppress(OSError):  # the line was closed (unplugged)
+            os.write(self.line.fd, data)
 
     def default_peers(self):
         return [("fleet", 0)]
@@ -590,4 +591,43 @@ def test_a_port_sweep_raises_rate_limited_alarms_and_every_frame_is_counted():
                 v.close()
                 for sp in spoofers:
                     sp.close()
+    run(main())
+
+
+def test_serial_unplugged_mid_flight_the_faps_fail_over_to_udp_and_the_line_is_reopened():
+    async def main():
+        master, slave = os.openpty()
+        tty.setraw(slave)
+        name = os.ttyname(slave)
+        line = PtyLine(master)
+        serial_name = f"serial://{name}:57600"
+        cfg = FleetConfig(link=LinkConfig(listen=parse_link_url("udpin://127.0.0.1:0"),
+                                          links=(parse_link_url(serial_name),)), origin=ORIGIN)
+        async with Fleet.open(cfg) as fleet:
+            line.start()
+            udp_url = LinkUrl("udpout", *fleet.link.local_address)
+            faps = [await ScriptedVehicle(s, ("tee", 0), link=Tee(line.port(), UdpTransport(udp_url))).start()
+                    for s in (2, 3)]
+            for v in faps:
+                v.components[191].params["WIFI_TXPWR"] = Param(0.0)
+            await _ready(fleet, faps)
+            for v in faps:  # both links carry the same frames: both become routes
+                v.heartbeat(191)
+            assert await until(lambda: all(len(fleet.link.components[(s, 191)].routes) == 2 for s in (2, 3))), \
+                {s: fleet.link.components[(s, 191)].routes for s in (2, 3)}
+            for v in faps:
+                for c in fleet.link.components.values():
+                    if c.system_id == v.sysid:
+                        c.link = serial_name  # reach them over the radio, as if it had been heard last
+                        c.address = c.routes[serial_name].address
+            line.close()  # the radio is unplugged: the daemon's serial end sees EIO / hang-up
+            os.close(slave)
+            info = fleet.link.links[serial_name]
+            assert await until(lambda: fleet.link.counters["link_down"] >= 1, 5.0)
+            assert all(fleet.link.components[(s, 191)].link.startswith("udpin://") for s in (2, 3))
+            rs = await fleet.params.set_many([(2, 191), (3, 191)], "WIFI_TXPWR", 12.0)
+            assert all(r.ok for r in rs.values())
+            assert await until(lambda: info.stats.errors >= 1, 5.0)  # reopening, with back-off, fails for now
+            for v in faps:
+                v.close()
     run(main())
