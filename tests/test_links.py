@@ -631,3 +631,16 @@ def test_serial_unplugged_mid_flight_the_faps_fail_over_to_udp_and_the_line_is_r
             for v in faps:
                 v.close()
     run(main())
+
+
+def test_the_daemon_refuses_a_bad_link_at_start_up_in_one_line_naming_the_variable(tmp_path):
+    import subprocess
+    import sys
+
+    env = {**os.environ, "FGWP_MAVLINK__LINKS": '["serial:///dev/ttyUSB0"]'}
+    r = subprocess.run([sys.executable, "-m", "fgwp_mav.cli", "daemon", "--no-live"], capture_output=True, text=True,
+                       timeout=60, env=env, cwd=tmp_path)
+    assert r.returncode == 1, r.stderr
+    err = r.stderr.strip()
+    assert "Traceback" not in err and len(err.splitlines()) == 1, err
+    assert "FGWP_MAVLINK__LINKS" in err and "mavlink.links.0" in err and "baud rate is required" in err
