@@ -104,6 +104,10 @@ class Offboard:
         return None if s is None else self.clock() - s.started_s
 
     def _send(self, s: SetpointStream) -> None:
+        if self.registry.identity_conflict(s.system_id) is not None:  # two vehicles claim this id
+            s.skipped += 1
+            self.counters["refused"] += 1
+            return
         if self.altitude_frame is AltitudeFrame.RELATIVE:
             v = self.registry.systems.get(s.system_id)
             if v is None or v.home_amsl_m is None:
@@ -161,6 +165,9 @@ class Offboard:
         v = self.registry.vehicle(system_id)
         if v is None or v.autopilot_component is None:
             return ModeResult(ModeStatus.NO_VEHICLE, system_id, mode, 0.0, detail="no autopilot heartbeat heard")
+        why = self.registry.identity_conflict(system_id)
+        if why is not None:  # two vehicles claim this id: its mode says nothing of either
+            return ModeResult(ModeStatus.REJECTED, system_id, mode, 0.0, detail=why)
         ap = v.autopilot
         if ap is not None and check(v.flavour, ap.base_mode, ap.custom_mode):
             return ModeResult(ModeStatus.CONFIRMED, system_id, mode, 0.0, detail="already in mode")

@@ -252,8 +252,20 @@ class TlogRecorder:
 
     def attach(self, link: "MavLink", registry: "Registry") -> None:
         """Observe ``link``'s frames; with ``while_armed``, follow ``registry``'s armed state."""
-        link.frame_observers.append(self.observe)
-        self._detach.append(lambda: link.frame_observers.remove(self.observe))
+        last_tx: list[bytes | None] = [None]
+
+        def on_raw(direction: str, data: bytes, link_name: str, t_s: float) -> None:
+            info = link.links.get(link_name)
+            if info is not None and info.forward:
+                return  # a forward carries copies of fleet frames; what comes back is recorded as sent to the fleet
+            if direction == "tx":
+                if data is last_tx[0]:
+                    return  # one frame sent over several routes: one record
+                last_tx[0] = data
+            self.observe(direction, data, time.time())  # the link's clock is monotonic: UNIX time here
+
+        link.raw_observers.append(on_raw)
+        self._detach.append(lambda: link.raw_observers.remove(on_raw))
         if self.config.mode == "while_armed":
             def on_hb(m: Any, addr: Any, now: float) -> None:
                 v = registry.vehicle(m.get_srcSystem())

@@ -391,7 +391,7 @@ def test_while_armed_follows_the_registrys_armed_state_through_the_link(tmp_path
     hb(2, False)
     assert not rec.gate_open
     rec.stop()
-    assert link.frame_observers == []
+    assert link.raw_observers == []
     [path] = tmp_path.glob("*.tlog")
     got = [(m.get_srcSystem(), m.get_srcComponent(), m.base_mode) for m in read_with_pymavlink(path)]
     armed = mavlink2.MAV_MODE_FLAG_SAFETY_ARMED

@@ -13,7 +13,8 @@ from dataclasses import asdict, dataclass
 from typing import Any, Iterable
 
 ALARM_KINDS = ("fgw_lost", "fap_lost", "operator_override", "failsafe_audit", "duplicate_id", "battery",
-               "infeasible", "decision_log", "address_conflict", "planning", "dispatch", "other")
+               "infeasible", "decision_log", "address_conflict", "identity_conflict", "flavour_change", "link_down", "moved",
+               "tlog", "planning", "dispatch", "other")
 
 
 @dataclass(frozen=True)

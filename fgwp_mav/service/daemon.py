@@ -53,8 +53,12 @@ def fleet_config(cfg: ServiceConfig) -> FleetConfig:
         allowed = frozenset([f.gateway, *f.access_points])
     from pathlib import Path
 
+    listen = parse_endpoint(m.listen) if m.listen else None
+    links = tuple(m.links)
+    if listen is not None and listen.mode != "udpin":  # `listen` as the one-link shorthand of any kind
+        listen, links = None, (listen, *links)
     return FleetConfig(
-        link=LinkConfig(listen=parse_endpoint(m.listen) if m.listen else None,
+        link=LinkConfig(listen=listen, links=links, forward=tuple(m.forward), forward_commands=m.forward_commands,
                         peers=tuple(parse_endpoint(p) for p in m.peers), system_id=m.system_id,
                         component_id=m.component_id, allowed_systems=allowed,
                         max_datagrams_per_s_per_peer=m.max_datagrams_per_s_per_peer),
@@ -126,6 +130,7 @@ class Daemon:
             fleet.registry.on_event(self._on_vehicle_event)
             self.preflight = Preflight(fleet, self.cfg, self._alarm, self.clock)
             self.preflight.start()
+            fleet.on_alarm(lambda kind, text: self._alarm(text, kind=kind))  # address/identity conflicts, links down
             if ready:
                 ready(self)
             try:

@@ -38,6 +38,10 @@ METRIC_NAMES = (  # every family DaemonCollector can export (the Grafana dashboa
     "fgwp_failsafe_audit_ok", "fgwp_failsafe_finding", "fgwp_fence_ok", "fgwp_fence_contains_venue",
     "fgwp_fgw_flight_blocked", "fgwp_gcs_id_conflicts", "fgwp_vehicle_battery_pct", "fgwp_vehicle_battery_volts",
     "fgwp_vehicle_gps_fix", "fgwp_vehicle_satellites", "fgwp_vehicle_sensors_healthy",
+    # per link (fleet/link_metrics.py)
+    "fgwp_link_frames_total", "fgwp_link_rx_bytes_total", "fgwp_link_tx_frames_total", "fgwp_link_tx_bytes_total",
+    "fgwp_link_errors_total", "fgwp_link_reconnects_total", "fgwp_link_tx_dropped_total",
+    "fgwp_link_duplicates_total", "fgwp_link_up", "fgwp_link_events_total",
     # the tlog recorder (fleet/tlog.py)
     "fgwp_tlog_records_total", "fgwp_tlog_bytes_total", "fgwp_tlog_dropped_total", "fgwp_tlog_errors_total",
     "fgwp_tlog_recording",
@@ -103,10 +107,13 @@ class DaemonCollector(Collector):
         c = d.fleet.params.counters
         yield CounterMetricFamily("fgwp_param_retries_total", "PARAM_SET retries", value=c["set_retry"])
         dropped = CounterMetricFamily("fgwp_link_dropped_total", "frames dropped, by reason", labels=["reason"])
+        from fleet.link_metrics import LINK_EVENTS, link_metrics_lines
+
         for k, n in sorted(d.fleet.link.counters.items()):
-            if k not in ("datagrams", "messages", "sent"):
+            if k not in ("datagrams", "messages", "sent", *LINK_EVENTS):
                 dropped.add_metric([k], n)
         yield dropped
+        yield from families_from_text(link_metrics_lines(d.fleet.link))  # per link (fleet/link_metrics.py)
         # --- metrics of other modules: add them here, as families read from the daemon, or as their
         # Prometheus text lines through families_from_text ---
         pre = getattr(d, "preflight", None)  # the failsafe audit, fence and flight gate (service/preflight.py)

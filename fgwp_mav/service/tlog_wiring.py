@@ -25,7 +25,7 @@ def tlog_config(cfg: ServiceConfig) -> TlogConfig | None:
                       min_free_mb=lg.tlog_min_free_mb, mode=lg.tlog_mode)
 
 
-def start_tlog(cfg: ServiceConfig, fleet: Fleet, alarm: Callable[[str], None]) -> TlogRecorder | None:
+def start_tlog(cfg: ServiceConfig, fleet: Fleet, alarm: Callable[..., None]) -> TlogRecorder | None:
     """Start recording ``fleet``'s link (call on the event loop). The writer thread's alarms are
     handed to ``alarm`` on this loop."""
     tc = tlog_config(cfg)
@@ -34,7 +34,7 @@ def start_tlog(cfg: ServiceConfig, fleet: Fleet, alarm: Callable[[str], None]) -
     loop = asyncio.get_running_loop()
 
     def alarm_on_loop(text: str) -> None:
-        loop.call_soon_threadsafe(alarm, f"tlog: {text}")
+        loop.call_soon_threadsafe(lambda: alarm(f"tlog: {text}", kind="tlog"))
 
     rec = TlogRecorder(tc, alarm=alarm_on_loop)
     rec.attach(fleet.link, fleet.registry)
