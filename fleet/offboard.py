@@ -142,25 +142,27 @@ class Offboard:
             await asyncio.sleep(delay)
 
     # --- modes ---
-    async def _wait_mode(self, system_id: int, check: Callable[[Flavour, int, int], bool], timeout_s: float) -> bool:
+    async def _wait_mode(self, system_id: int, check: Callable[[Flavour, int, int], bool], timeout_s: float,
+                         heard_after_s: float = -float("inf")) -> bool:
         deadline = self.clock() + timeout_s
         while True:
             v = self.registry.vehicle(system_id)
             ap = v.autopilot if v else None
-            if v is not None and ap is not None and check(v.flavour, ap.base_mode, ap.custom_mode):
+            if (v is not None and ap is not None and ap.last_heartbeat_s > heard_after_s
+                    and check(v.flavour, ap.base_mode, ap.custom_mode)):
                 return True
             if self.clock() >= deadline:
                 return False
             await asyncio.sleep(0.02)
 
     async def _set_mode(self, system_id: int, mode: str, check: Callable[[Flavour, int, int], bool],
-                        timeout_s: float | None) -> ModeResult:
+                        timeout_s: float | None, fresh: bool = False) -> ModeResult:
         t0 = self.clock()
         v = self.registry.vehicle(system_id)
         if v is None or v.autopilot_component is None:
             return ModeResult(ModeStatus.NO_VEHICLE, system_id, mode, 0.0, detail="no autopilot heartbeat heard")
         ap = v.autopilot
-        if ap is not None and check(v.flavour, ap.base_mode, ap.custom_mode):
+        if not fresh and ap is not None and check(v.flavour, ap.base_mode, ap.custom_mode):
             return ModeResult(ModeStatus.CONFIRMED, system_id, mode, 0.0, detail="already in mode")
         try:
             params = set_mode_params(v.flavour, mode)
@@ -169,9 +171,11 @@ class Offboard:
         res = await self.commands.command_long(system_id, v.autopilot_component, MAV_CMD_DO_SET_MODE, params)
         if not res.ok:
             return ModeResult(ModeStatus.REJECTED, system_id, mode, self.clock() - t0, res, f"DO_SET_MODE {res.status}")
-        ok = await self._wait_mode(system_id, check, self.mode_timeout_s if timeout_s is None else timeout_s)
+        ok = await self._wait_mode(system_id, check, self.mode_timeout_s if timeout_s is None else timeout_s,
+                                   t0 if fresh else -float("inf"))
         status = ModeStatus.CONFIRMED if ok else ModeStatus.NOT_CONFIRMED
-        detail = "heartbeat shows the mode" if ok else "ACK accepted, heartbeat never showed the mode"
+        detail = ("a heartbeat heard after the command shows the mode" if fresh else "heartbeat shows the mode") \
+            if ok else "ACK accepted, heartbeat never showed the mode"
         return ModeResult(status, system_id, mode, self.clock() - t0, res, detail)
 
     async def start(self, system_id: int, timeout_s: float | None = None) -> ModeResult:
@@ -187,9 +191,11 @@ class Offboard:
                 await asyncio.sleep(wait)
         return await self._set_mode(system_id, "offboard", is_offboard, timeout_s)
 
-    async def hold(self, system_id: int, timeout_s: float | None = None) -> ModeResult:
-        """Hold position (PX4 AUTO.LOITER, ArduPilot LOITER), confirmed from the heartbeat."""
-        return await self._set_mode(system_id, "hold", is_hold, timeout_s)
+    async def hold(self, system_id: int, timeout_s: float | None = None, *, fresh: bool = False) -> ModeResult:
+        """Hold position (PX4 AUTO.LOITER, ArduPilot LOITER), confirmed from the heartbeat.
+        ``fresh``: always send the command (never "already in mode" from a cached heartbeat) and
+        confirm only from a heartbeat received after it was sent."""
+        return await self._set_mode(system_id, "hold", is_hold, timeout_s, fresh)
 
     async def arm(self, system_id: int, arm: bool = True) -> CommandResult:
         v = self.registry.vehicle(system_id)

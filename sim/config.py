@@ -117,9 +117,10 @@ class VehicleCfg(_Strict):
 class FaultCfg(_Strict):
     at_s: float = Field(ge=0)
     vehicle: int = Field(ge=1, le=250)
-    kind: Literal["crash", "reboot", "gps_jump", "gps_nan", "demand_spike", "link"]
+    kind: Literal["crash", "reboot", "gps_jump", "gps_nan", "demand_spike", "link", "pilot"]
     duration_s: float = Field(0.0, ge=0)
     params: dict[str, float] = {}
+    mode: str = Field("", max_length=32, description="pilot: the mode the pilot switches to (e.g. POSCTL)")
 
 
 class RadioCfg(_Strict):
@@ -252,7 +253,7 @@ def build_fleet(cfg: SimConfig, base: Path, *, gcs: list[tuple[str, int]] | None
         from fleet.signing import SigningKey
 
         key = SigningKey.from_file(base / s.signing_key_file).secret
-    events = [FaultEvent(f.at_s, f.vehicle, f.kind, f.duration_s, dict(f.params)) for f in cfg.faults]
+    events = [FaultEvent(f.at_s, f.vehicle, f.kind, f.duration_s, dict(f.params), f.mode) for f in cfg.faults]
     for ev in events:
         if ev.vehicle not in used:
             raise SimConfigError(f"faults: vehicle {ev.vehicle} is not in the fleet")

@@ -1,5 +1,6 @@
 """Fault injection: per link (loss, delay and jitter, duplication, reordering, bit corruption) and
-per vehicle (crash, reboot, GPS glitch, demand spike), scriptable in simulated time.
+per vehicle (crash, reboot, GPS glitch, demand spike, a pilot taking over), scriptable in simulated
+time.
 """
 
 from __future__ import annotations
@@ -9,7 +10,7 @@ import random
 from dataclasses import dataclass, field
 from typing import Callable, Literal
 
-FaultKind = Literal["crash", "reboot", "gps_jump", "gps_nan", "demand_spike", "link"]
+FaultKind = Literal["crash", "reboot", "gps_jump", "gps_nan", "demand_spike", "link", "pilot"]
 
 
 @dataclass
@@ -33,13 +34,18 @@ class LinkFaults:
 class FaultEvent:
     """One scripted fault: at ``at_s`` (simulated), on system ``vehicle``, for ``duration_s``
     (0: for good, or instantaneous). ``params``: ``jump_m`` (gps_jump), ``factor`` (demand_spike),
-    the :class:`LinkFaults` fields (link), ``down_s`` (reboot: how long it is silent)."""
+    the :class:`LinkFaults` fields (link), ``down_s`` (reboot: how long it is silent).
+
+    ``pilot``: the pilot takes the vehicle over (as from the RC) and switches it to ``mode`` (the
+    flavour's name: POSCTL, AUTO.LAND, AUTO.RTL, OFFBOARD, LOITER, RTL, GUIDED, ...); with params
+    ``x``, ``y``, ``z`` (venue ENU metres) the pilot then flies it to that waypoint."""
 
     at_s: float
     vehicle: int
     kind: FaultKind
     duration_s: float = 0.0
     params: dict[str, float] = field(default_factory=dict)
+    mode: str = ""  # pilot: the mode the pilot switches to
 
 
 class FaultyPipe:

@@ -168,6 +168,10 @@ class SimFleet:
             v.gps_nan_until = until
         elif e.kind == "demand_spike":
             v.spike_factor, v.spike_until = float(e.params.get("factor", 3.0)), until
+        elif e.kind == "pilot":
+            p = e.params
+            way = (p["x"], p["y"], p["z"]) if all(k in p for k in "xyz") else None
+            v.pilot_take_over(e.mode, way)
         elif e.kind == "link":
             old = v.spec.link
             new = LinkFaults(**{k: float(x) for k, x in e.params.items()})

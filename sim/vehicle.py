@@ -404,7 +404,8 @@ class SimVehicle(asyncio.DatagramProtocol):
 
     def _command(self, m: Any, is_int: bool) -> None:
         c = m.command
-        if c == CMD_DO_SET_MODE:
+        if c == CMD_DO_SET_MODE:  # from any ground station (any socket, any system id)
+            self._count(f"set_mode_from_{m.get_srcSystem()}")
             result = self._set_mode_cmd(m.param1, m.param2, m.param3)
         elif c == CMD_ARM_DISARM:
             # MAVSDK sends unused command params as NaN (its Action.arm() has param2 = NaN); PX4
@@ -476,6 +477,18 @@ class SimVehicle(asyncio.DatagramProtocol):
             self.mode = mode
             return MAV_RESULT_ACCEPTED
         return MAV_RESULT_DENIED
+
+    def pilot_take_over(self, mode: str, waypoint_enu_m: tuple[float, float, float] | None = None) -> int:
+        """The pilot switches the mode (as from the RC: the flavour's rules still apply, e.g. PX4
+        refuses OFFBOARD without a live setpoint stream), then flies to ``waypoint_enu_m``."""
+        self._count("pilot_mode_changes")
+        result = self.request_mode(mode)
+        log.info("system %d: pilot switched to %s (%s)", self.sysid, mode,
+                 "accepted" if result == MAV_RESULT_ACCEPTED else f"refused {result}")
+        if result == MAV_RESULT_ACCEPTED and waypoint_enu_m is not None and self.mode == mode \
+                and mode not in (self.rules.land_mode, "AUTO.RTL", "RTL"):
+            self.set_target(np.asarray(waypoint_enu_m, float))
+        return result
 
     def _arm(self, arm: bool, force: bool) -> int:
         if arm:

@@ -139,6 +139,12 @@ class MetricsCfg(_Strict):
     listen: str | None = None  # HOST:PORT for a Prometheus text endpoint
 
 
+class SafetyCfg(_Strict):
+    override_resume: Literal["mode", "never"] = Field(
+        "mode", description="after an operator override: 'mode' resumes when the FGW is put back in "
+                            "OFFBOARD/GUIDED (position confirmed); 'never' until the daemon is restarted")
+
+
 class ServiceConfig(_Strict):
     venue: VenueCfg = VenueCfg()
     radio: RadioCfg = RadioCfg()
@@ -148,6 +154,7 @@ class ServiceConfig(_Strict):
     dispatch: DispatchCfg = DispatchCfg()
     log: LogCfg = LogCfg()
     metrics: MetricsCfg = MetricsCfg()
+    safety: SafetyCfg = SafetyCfg()
 
 
 class ConfigError(ValueError):

@@ -12,8 +12,12 @@ transition, the status view and the optional metrics endpoint.
   it comes back, and the plan is redone at once), ``p_max`` also raises every FAP to ``p_max`` so
   that a returning FGW finds them reachable wherever it is. Infeasible demand: ``p_max`` and the
   smallest-shortfall position, the under-served FAPs reported. Stale demand: see the planner.
-* **Shutdown**: the FGW is switched to hold (and that is confirmed, with a timeout) before the
-  setpoint stream stops; a restart rebuilds its state from telemetry and the vehicles' parameters.
+* **Shutdown**: the FGW is switched to hold (always sent, and confirmed from a heartbeat heard
+  after the command, with a timeout) before the setpoint stream stops; a restart rebuilds its
+  state from telemetry and the vehicles' parameters.
+* **Operator override** (:mod:`safety`): a mode change of the FGW the service did not make is
+  latched: no mode command from then on (not at shutdown either), the network follows the pilot
+  (the power the FGW's actual position needs), hand-back by ``[safety] override_resume``.
 """
 
 from __future__ import annotations
@@ -37,6 +41,7 @@ from .config import ServiceConfig
 from .decision_log import DecisionLog
 from .dispatcher import DispatchOutcome, Dispatcher, FleetPort, MavlinkPort
 from .planner import Plan, origin_of, plan, significant_change
+from .safety import FOLLOW_WAKE_M, FgwMotion, SafePort, Safety, follow_lookahead_m, follow_power_dbm
 
 log = logging.getLogger("fgwp_mav.daemon")
 
@@ -77,6 +82,8 @@ class DaemonState:
     fgw_lost: bool = False
     stopping: bool = False
     errors: int = 0
+    follow_from_enu_m: tuple[float, float, float] | None = None  # where the last follow plan saw the FGW
+    follow_moved: bool = False  # latched and the FGW moved FOLLOW_WAKE_M since: plan at once
 
 
 class Daemon:
@@ -90,6 +97,7 @@ class Daemon:
         self.fleet: Fleet | None = None
         self.dispatcher: Dispatcher | None = None
         self.decisions = DecisionLog(cfg.log.decision_log)
+        self.safety = Safety(cfg)
         self._transition: asyncio.Task | None = None
         self._stop = asyncio.Event()
         self._wake = asyncio.Event()
@@ -112,6 +120,11 @@ class Daemon:
                 port: FleetPort = mavsdk_port
             else:
                 port = self.port_factory(fleet)
+            gw = self.cfg.fleet.gateway
+            unwatch = self.safety.attach(fleet.link)
+            port = SafePort(port, self.safety, self._planned_fap_positions, lambda: fleet.offboard.stop(gw))
+            self.safety.on_event(self._on_safety_event)
+            self.safety.on_position(self._on_fgw_position)
             self.dispatcher = Dispatcher(port, self.cfg, self.clock)
             fleet.registry.on_event(self._on_vehicle_event)
             if ready:
@@ -126,6 +139,7 @@ class Daemon:
                         self._transition.cancel()
             finally:
                 await self._shutdown(port)
+                unwatch()
                 self.decisions.close()
                 if mavsdk_port is not None:
                     await mavsdk_port.close()
@@ -134,7 +148,9 @@ class Daemon:
         """Hold the FGW before the stream stops (PX4 would fail-safe otherwise)."""
         assert self.fleet is not None
         gw = self.cfg.fleet.gateway
-        if port.fgw_alive() and (gw in self.fleet.offboard.streams or port.fgw_offboard()):
+        if self.safety.latched:
+            log.warning("shutdown: operator override latched: no mode command sent to the FGW")
+        elif port.fgw_alive() and (gw in self.fleet.offboard.streams or port.fgw_offboard()):
             try:
                 res = await asyncio.wait_for(port.hold_fgw(), self.cfg.dispatch.mode_timeout_s + 2.0)
                 log.info("shutdown: FGW hold %s (%s)", res.status, res.detail)
@@ -151,6 +167,30 @@ class Daemon:
                 self.state.fgw_lost = False
                 self._alarm(f"FGW (system {v.system_id}) back: planning again")
         self._wake.set()  # a FAP lost or back: plan at once
+
+    def _planned_fap_positions(self) -> list[tuple[float, float, float]]:
+        p = self.state.last_plan
+        return [f.position_enu_m for f in p.faps] if p else []
+
+    def _on_safety_event(self, what: str, s: Safety) -> None:
+        if what == "latched":
+            self._alarm(s.alarm_text())
+            if self._transition is not None and not self._transition.done():
+                self._transition.cancel()  # a cancelled power-down never lowers the power
+        elif what == "resumed":
+            self._alarm(f"operator hand-back: FGW (system {s.gw}) in {s.latch.last.mode if s.latch.last else '?'}, "
+                        "position confirmed: dispatching the plan again")
+            if self.dispatcher is not None:
+                self.dispatcher.target_enu = None  # the FGW is wherever the pilot left it: dispatch again
+        self.state.follow_from_enu_m = None
+        self._wake.set()
+
+    def _on_fgw_position(self, m: FgwMotion) -> None:
+        last = self.state.follow_from_enu_m
+        if self.safety.latched and last is not None and math.dist(m.enu_m, last) >= FOLLOW_WAKE_M:
+            self.state.follow_from_enu_m = None
+            self.state.follow_moved = True
+            self._wake.set()
 
     def _alarm(self, text: str) -> None:
         log.warning("ALARM %s", text)
@@ -173,6 +213,9 @@ class Daemon:
             snap = self.snapshot()
             now = self.clock()
             reason = significant_change(cfg, self.state.last_plan, snap)
+            if reason is None and self.state.follow_moved:
+                reason = "FGW moved (operator override)"
+            self.state.follow_moved = False
             if reason is None and now < next_t:
                 continue
             next_t = now + cfg.planner.period_s
@@ -202,6 +245,9 @@ class Daemon:
             await self.decisions.write(entry)
             return
         why = self.dispatcher.reason_to_dispatch(p)
+        if self.safety.latched:
+            await self._follow(p, entry, why)
+            return
         if why is None:
             entry["action"] = "unchanged (hysteresis)"
             await self.decisions.write(entry)
@@ -210,11 +256,47 @@ class Daemon:
             self._transition.cancel()  # a power-down in progress never lowers once cancelled
             with contextlib.suppress(asyncio.CancelledError, Exception):
                 await self._transition
+        if self.safety.latched:  # the pilot took over meanwhile
+            await self._follow(p, entry, why)
+            return
         self.state.last_reason = why
         self._transition = asyncio.create_task(self._dispatch(p, entry, why), name="transition")
 
+    async def _follow(self, p: Plan, entry: dict[str, Any], why: str | None) -> None:
+        """Latched: nothing to the FGW; the common power follows the FGW's actual position (raised
+        before it is needed, with the look-ahead of :func:`safety.follow_lookahead_m`)."""
+        assert self.dispatcher is not None
+        cfg, d, m = self.cfg, self.dispatcher, self.safety.motion
+        pos = m.enu_m if m is not None else None
+        look = follow_lookahead_m(m.speed_m_s if m is not None else 0.0, cfg.planner.period_s)
+        faps = [(f.position_enu_m, f.demand_mbps) for f in p.faps]
+        power = follow_power_dbm(pos, faps, cfg, look)
+        self.state.follow_from_enu_m = pos
+        entry["action"] = "none: operator override"
+        entry["would"] = {"dispatch": why or "unchanged (hysteresis)", "fgw_target_enu_m": p.fgw_target_enu_m,
+                          "tx_power_dbm": p.tx_power_dbm}
+        entry["override"] = {"reason": self.safety.latch.reason, "pilot_mode": self.safety.latch.pilot_mode,
+                             "fgw_position_enu_m": pos, "lookahead_m": round(look, 3),
+                             "needed_here_dbm": follow_power_dbm(pos, faps, cfg, 0.0), "follow_power_dbm": power}
+        if p.faps:
+            uavs = d.uavs(p)
+            up = [s for s in uavs if d.power_dbm.get(s, -math.inf) < power - 1e-9]
+            step = max(cfg.planner.power_threshold_db, cfg.radio.tx_power_step_db)
+            down = [s for s in uavs if s in d.power_dbm and d.power_dbm[s] >= power + step - 1e-9]
+            res = {}
+            if up:  # raise first: the look-ahead covers the way until the next plan
+                res.update(await d._set_power(up, power))
+            if down and not up:  # never below what the position (plus the look-ahead) needs
+                res.update(await d._set_power(down, power))
+            if res:
+                entry["action"] = f"operator override: power {'raised' if up else 'lowered'} to {power:g} dBm for the FGW's position"
+                entry["confirmed"] = {str(s): r.status.value for s, r in res.items()}
+        await self.decisions.write(entry)
+
     async def _dispatch(self, p: Plan, entry: dict[str, Any], why: str) -> None:
         assert self.dispatcher is not None
+        if self.safety.latched:
+            return
         try:
             out = await self.dispatcher.apply(p, wait_arrival=True)  # the transition lasts until arrival
         except asyncio.CancelledError:
@@ -273,6 +355,8 @@ def status_table(d: Daemon) -> Any:
     snap = d.snapshot() if d.fleet else {}
     p = st.last_plan
     title = "fgwp-mav daemon"
+    if d.safety.latched:
+        title += f" | OPERATOR OVERRIDE (FGW in {d.safety.latch.pilot_mode}): no mode command, power follows the FGW"
     if p is not None:
         age = d.clock() - (st.last_plan_s or 0)
         tgt = p.fgw_target_enu_m
@@ -315,6 +399,11 @@ def metrics_text(d: Daemon) -> str:
         lines += ["# TYPE fgwp_plan_age_seconds gauge", f"fgwp_plan_age_seconds {d.clock() - st.last_plan_s:.3f}"]
     if st.last_plan is not None and st.last_plan.tx_power_dbm is not None:
         lines += ["# TYPE fgwp_dispatch_power_dbm gauge", f"fgwp_dispatch_power_dbm {st.last_plan.tx_power_dbm}"]
+    lines += ["# TYPE fgwp_operator_override gauge",
+              f'fgwp_operator_override{{system="{d.cfg.fleet.gateway}"}} {int(d.safety.latched)}',
+              "# TYPE fgwp_operator_overrides_total counter", f"fgwp_operator_overrides_total {d.safety.latch.times}",
+              "# TYPE fgwp_setpoints_refused_total counter",
+              f"fgwp_setpoints_refused_total {d.safety.counters['setpoint_refused']}"]
     if d.fleet is not None:
         lines += ["# TYPE fgwp_vehicle_alive gauge", "# TYPE fgwp_vehicle_loss_ratio gauge",
                   "# TYPE fgwp_vehicle_last_seen_seconds gauge"]

@@ -90,7 +90,7 @@ class MavlinkPort:
         return await self.fleet.offboard.start(self.gw)
 
     async def hold_fgw(self) -> ModeResult:
-        return await self.fleet.offboard.hold(self.gw)
+        return await self.fleet.offboard.hold(self.gw, fresh=True)  # sent and confirmed afresh, never assumed
 
     def fgw_offboard(self) -> bool:
         from fleet.modes import is_offboard

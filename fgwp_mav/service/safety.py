@@ -1,0 +1,403 @@
+"""The operator-override safety core: the pilot always wins.
+
+The dispatcher commands the FGW only through a :class:`SafePort`, which asks :class:`Safety`
+first. :class:`Safety` knows what the service itself commanded (its own DO_SET_MODE, its hold at
+shutdown, ``dispatch``'s hand-over) and watches the FGW's heartbeats. Any change of the FGW's mode
+the service did not ask for is an **operator override** (:func:`classify_mode_change`):
+
+* leaving offboard control (PX4 custom main mode != OFFBOARD, ArduPilot mode != GUIDED) for
+  anything but the hold the service itself commanded;
+* entering a landing, return or failsafe mode (PX4 AUTO.RTL, AUTO.LAND, AUTO.PRECLAND; ArduPilot
+  RTL, LAND, SMART_RTL, BRAKE) or a pilot's mode (POSCTL, ALT_HOLD, ...) while armed;
+* a disarm;
+* (the daemon, not ``dispatch``) an armed FGW first seen in such a mode: someone else flies it.
+
+The override is **latched** (:class:`OverrideLatch`): from then on no mode command of any kind
+goes to the FGW, not at shutdown either, and no position setpoint except, for PX4, a stream of
+the FGW's *current* position (updated on every GLOBAL_POSITION_INT, so that a pilot who switches
+back to Offboard gets a vehicle that holds where it is: PX4 refuses Offboard without a live
+stream). ArduPilot gets no setpoint at all. The latch opens again only with
+``[safety] override_resume = "mode"``, when the pilot (or another ground station) puts the FGW
+back in OFFBOARD / GUIDED and a GLOBAL_POSITION_INT received *after* that heartbeat confirms
+where it is; with ``"never"`` only a restart of the daemon clears it.
+
+A last-line rule holds whatever the planner says: no setpoint outside the venue box or within
+``min_separation_m`` of a planned FAP (:func:`setpoint_violation`): refused, logged, counted.
+The one exception is the latched PX4 stream of the FGW's current position (a hold where it
+already is, not a move).
+
+While latched the network follows the pilot (:func:`follow_power_dbm`): the common TX power is
+what the FGW's actual position needs, with a look-ahead sphere (see there).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+import time
+from collections import Counter
+from dataclasses import dataclass
+from enum import StrEnum
+from typing import Any, Callable, Literal, Sequence
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
+
+from fleet.frames import GeoPoint, geodetic_to_enu, plausible_geo  # noqa: E402
+from fleet.modes import Flavour, decode_mode, flavour_of  # noqa: E402
+from fleet.offboard import ModeResult, ModeStatus  # noqa: E402
+from fleet.params import ParamResult  # noqa: E402
+
+from ..radio import MCS_TABLES, dispatch_power_dbm, k_db, required_snr_for_demand, required_tx_power_dbm  # noqa: E402
+from .config import ServiceConfig  # noqa: E402
+
+log = logging.getLogger("fgwp_mav.safety")
+
+Vec3 = tuple[float, float, float]
+
+# the wake-up distance while latched: the planner runs again at once when the FGW has moved this far
+FOLLOW_WAKE_M = 0.5
+# the fixed part of the look-ahead radius (covers FOLLOW_WAKE_M plus the plan -> PARAM_SET round trip)
+FOLLOW_MARGIN_M = 1.0
+SEPARATION_TOLERANCE_M = 1e-3  # the solver places the FGW on the separation sphere, to rounding
+VENUE_TOLERANCE_M = 1e-6
+
+
+class ModeClass(StrEnum):
+    OFFBOARD = "offboard"  # follows the service's setpoints (PX4 OFFBOARD, ArduPilot GUIDED)
+    HOLD = "hold"  # the service's own hold (PX4 AUTO.LOITER, ArduPilot LOITER)
+    TAKEOFF = "takeoff"  # PX4 AUTO.TAKEOFF
+    RETURN_OR_LAND = "return_or_land"  # landing, return and failsafe modes
+    OTHER = "other"  # a pilot's mode (POSCTL, ALT_HOLD, ...) or anything else
+
+RETURN_OR_LAND_MODES = {Flavour.PX4: frozenset({"AUTO.RTL", "AUTO.LAND", "AUTO.PRECLAND"}),
+                        Flavour.ARDUPILOT: frozenset({"RTL", "LAND", "SMART_RTL", "BRAKE"})}
+
+
+def classify_mode(flavour: Flavour, base_mode: int, custom_mode: int) -> tuple[str, ModeClass]:
+    """The mode's name and what it means for the service."""
+    name = decode_mode(flavour, base_mode, custom_mode)
+    if flavour is Flavour.PX4:
+        if name == "OFFBOARD":
+            return name, ModeClass.OFFBOARD
+        if name == "AUTO.LOITER":
+            return name, ModeClass.HOLD
+        if name == "AUTO.TAKEOFF":
+            return name, ModeClass.TAKEOFF
+    elif flavour is Flavour.ARDUPILOT:
+        if name == "GUIDED":
+            return name, ModeClass.OFFBOARD
+        if name == "LOITER":
+            return name, ModeClass.HOLD
+    if name in RETURN_OR_LAND_MODES.get(flavour, frozenset()):
+        return name, ModeClass.RETURN_OR_LAND
+    return name, ModeClass.OTHER
+
+
+@dataclass(frozen=True)
+class ModeObservation:
+    """One autopilot heartbeat of the FGW, as the safety core sees it."""
+
+    mode: str
+    mode_class: ModeClass
+    armed: bool
+    at_s: float
+
+
+def observation(flavour: Flavour, base_mode: int, custom_mode: int, at_s: float) -> ModeObservation:
+    name, cls = classify_mode(flavour, base_mode, custom_mode)
+    return ModeObservation(name, cls, bool(base_mode & mavlink2.MAV_MODE_FLAG_SAFETY_ARMED), at_s)
+
+
+Commanded = Literal["offboard", "hold"] | None
+
+
+def classify_mode_change(prev: ModeObservation | None, new: ModeObservation, commanded: Commanded, *,
+                         first_sight_counts: bool = True) -> str | None:
+    """Is ``prev`` -> ``new`` an operator override? The reason, or None.
+
+    ``commanded``: the last mode the service itself asked for. ``prev`` None: the first heartbeat
+    heard (``first_sight_counts``: an armed FGW found in a pilot's or a return/land mode is someone
+    else's)."""
+    foreign = (ModeClass.OTHER, ModeClass.RETURN_OR_LAND)
+    if prev is None:
+        if first_sight_counts and new.armed and new.mode_class in foreign:
+            return f"FGW found armed in {new.mode}: a pilot or another ground station flies it"
+        return None
+    if prev.armed and not new.armed:
+        return f"FGW disarmed (in {new.mode})"
+    if new.mode == prev.mode:
+        return None
+    if new.mode_class is ModeClass.RETURN_OR_LAND:
+        return f"FGW switched to {new.mode} (landing, return or failsafe), not by the service"
+    if prev.mode_class is ModeClass.OFFBOARD and new.mode_class is not ModeClass.OFFBOARD:
+        if commanded == "hold" and new.mode_class is ModeClass.HOLD:
+            return None
+        return f"FGW left offboard control for {new.mode}, not by the service"
+    if new.armed and new.mode_class is ModeClass.OTHER:
+        return f"FGW switched to {new.mode}, not by the service"
+    return None
+
+
+@dataclass
+class OverrideLatch:
+    """What the service commanded, what the FGW did, and whether the pilot has it (pure state)."""
+
+    resume: Literal["mode", "never"] = "mode"
+    first_sight_counts: bool = True
+    latched: bool = False
+    reason: str = ""
+    since_s: float | None = None
+    times: int = 0  # overrides so far
+    commanded: Commanded = None
+    last: ModeObservation | None = None
+    resume_seen_s: float | None = None  # OFFBOARD/GUIDED seen while latched, waiting for a fresh position
+
+    def command(self, mode: Literal["offboard", "hold"]) -> bool:
+        """The service is about to command ``mode``: False (and nothing may be sent) when latched."""
+        if self.latched:
+            return False
+        self.commanded = mode
+        return True
+
+    def observe_mode(self, obs: ModeObservation) -> Literal["latched"] | None:
+        prev, self.last = self.last, obs
+        if self.latched:
+            if self.resume == "mode" and obs.mode_class is ModeClass.OFFBOARD and obs.armed:
+                if self.resume_seen_s is None:
+                    self.resume_seen_s = obs.at_s
+            else:
+                self.resume_seen_s = None
+            return None
+        why = classify_mode_change(prev, obs, self.commanded, first_sight_counts=self.first_sight_counts)
+        if why is None:
+            return None
+        self.latched, self.reason, self.since_s, self.resume_seen_s = True, why, obs.at_s, None
+        self.times += 1
+        self.commanded = None
+        return "latched"
+
+    def observe_position(self, at_s: float) -> Literal["resumed"] | None:
+        """A GLOBAL_POSITION_INT of the FGW at ``at_s``: the hand-back completes when it is newer
+        than the heartbeat that showed OFFBOARD/GUIDED."""
+        if self.latched and self.resume_seen_s is not None and at_s > self.resume_seen_s:
+            self.latched, self.resume_seen_s = False, None
+            self.commanded = "offboard"  # the pilot chose it; leaving it again is an override
+            return "resumed"
+        return None
+
+    @property
+    def pilot_mode(self) -> str | None:
+        return self.last.mode if self.latched and self.last else None
+
+
+# --- pure rules -----------------------------------------------------------------------------------
+
+
+def setpoint_violation(target_enu_m: Sequence[float], fap_positions_enu_m: Sequence[Sequence[float]],
+                       venue_min: Sequence[float], venue_max: Sequence[float], min_separation_m: float) -> str | None:
+    """Why a setpoint must not be sent (outside the venue box, or within ``min_separation_m`` of a
+    FAP), or None."""
+    for x, lo, hi, ax in zip(target_enu_m, venue_min, venue_max, "xyz"):
+        if not math.isfinite(x) or x < lo - VENUE_TOLERANCE_M or x > hi + VENUE_TOLERANCE_M:
+            return f"setpoint {ax} = {x:.3f} m outside the venue [{lo:g}, {hi:g}]"
+    for i, f in enumerate(fap_positions_enu_m):
+        d = math.dist(target_enu_m, f)
+        if d < min_separation_m - SEPARATION_TOLERANCE_M:
+            return f"setpoint {d:.2f} m from a FAP at ({f[0]:.1f}, {f[1]:.1f}, {f[2]:.1f}), under the {min_separation_m:g} m separation"
+    return None
+
+
+def follow_lookahead_m(fgw_speed_m_s: float, period_s: float) -> float:
+    """The look-ahead radius while the pilot flies: the distance the FGW covers in one planning
+    period at its current speed, plus :data:`FOLLOW_MARGIN_M` (the planner also runs at once every
+    :data:`FOLLOW_WAKE_M` of travel, so this margin covers the travel between two plans)."""
+    return max(fgw_speed_m_s, 0.0) * period_s + FOLLOW_MARGIN_M
+
+
+def follow_power_dbm(fgw_position_enu_m: Sequence[float] | None, faps: Sequence[tuple[Sequence[float], float]],
+                     cfg: ServiceConfig, lookahead_m: float) -> float:
+    """The common TX power the FGW's *actual* position needs, with a look-ahead sphere: the worst
+    case over every point within ``lookahead_m`` of the FGW, i.e. each FAP's required SNR at its
+    distance plus ``lookahead_m`` (the farthest point of the sphere from that FAP). ``faps``:
+    (position, demand in Mbit/s). Rounded up to the radio step, clamped to [p_min, p_max]; no
+    position or a demand over capacity: p_max (when in doubt, raise)."""
+    r = cfg.radio
+    if fgw_position_enu_m is None or not faps:
+        return r.p_max_dbm
+    table = MCS_TABLES[r.mcs_table]
+    demand_bps = [max(d * 1e6, 1.0) for _, d in faps]
+    req, _ = required_snr_for_demand(demand_bps, len(faps), table)
+    if any(not math.isfinite(float(x)) for x in req):
+        return r.p_max_dbm
+    dist = [math.dist(fgw_position_enu_m, p) + lookahead_m for p, _ in faps]
+    need = required_tx_power_dbm(dist, [float(x) + r.snr_margin_db for x in req], k_db(r.frequency_hz, r.noise_dbm))
+    return dispatch_power_dbm(float(max(need)), r.tx_power_step_db, r.p_min_dbm, r.p_max_dbm)
+
+
+# --- the watcher ---------------------------------------------------------------------------------
+
+
+SafetyEvent = Callable[[str, "Safety"], None]  # ("latched" | "resumed", safety)
+
+
+@dataclass
+class FgwMotion:
+    """The FGW's last reported position and speed (GLOBAL_POSITION_INT)."""
+
+    geo: GeoPoint
+    enu_m: Vec3
+    speed_m_s: float
+    at_s: float
+
+
+class Safety:
+    """Watches the FGW's heartbeats and positions on the link; holds the latch and the counters."""
+
+    def __init__(self, cfg: ServiceConfig, *, first_sight_counts: bool = True,
+                 clock: Callable[[], float] = time.monotonic):
+        self.cfg = cfg
+        self.gw = cfg.fleet.gateway
+        self.clock = clock
+        self.latch = OverrideLatch(resume=cfg.safety.override_resume, first_sight_counts=first_sight_counts)
+        self.counters: Counter = Counter()
+        self.flavour: Flavour = Flavour.OTHER
+        self.motion: FgwMotion | None = None
+        self._listeners: list[SafetyEvent] = []
+        self._position_listeners: list[Callable[[FgwMotion], None]] = []
+
+    @property
+    def latched(self) -> bool:
+        return self.latch.latched
+
+    def on_event(self, fn: SafetyEvent) -> None:
+        self._listeners.append(fn)
+
+    def on_position(self, fn: Callable[[FgwMotion], None]) -> None:
+        self._position_listeners.append(fn)
+
+    def _emit(self, what: str) -> None:
+        for fn in self._listeners:
+            try:
+                fn(what, self)
+            except Exception:
+                self.counters["listener_error"] += 1
+                log.exception("safety listener failed")
+
+    def attach(self, link: Any) -> Callable[[], None]:
+        return link.subscribe(self.on_message, ("HEARTBEAT", "GLOBAL_POSITION_INT"))
+
+    def on_message(self, m: Any, addr: Any, now: float) -> None:
+        if m.get_srcSystem() != self.gw:
+            return
+        if m.get_type() == "HEARTBEAT":
+            if m.autopilot == mavlink2.MAV_AUTOPILOT_INVALID or m.type == mavlink2.MAV_TYPE_GCS:
+                return
+            self.flavour = flavour_of(m.autopilot)
+            self.observe_mode(observation(self.flavour, m.base_mode, m.custom_mode, now))
+        else:
+            self._position(m, now)
+
+    def observe_mode(self, obs: ModeObservation) -> None:
+        if self.latch.observe_mode(obs) == "latched":
+            self.counters["override"] += 1
+            log.warning("operator override: %s; from now on no mode command and %s", self.latch.reason,
+                        "only a stream of the FGW's own position" if self.flavour is Flavour.PX4 else "no setpoint")
+            self._emit("latched")
+
+    def _position(self, m: Any, now: float) -> None:
+        lat, lon, alt = m.lat * 1e-7, m.lon * 1e-7, m.alt * 1e-3
+        if plausible_geo(lat, lon, alt) is not None:
+            self.counters["position_dropped"] += 1
+            return
+        geo = GeoPoint(lat, lon, alt)
+        o = self.cfg.venue.origin
+        enu = geodetic_to_enu(geo, GeoPoint(o.lat, o.lon, o.alt)).as_tuple()
+        speed = math.sqrt(m.vx ** 2 + m.vy ** 2 + m.vz ** 2) / 100.0
+        self.motion = FgwMotion(geo, enu, speed, now)
+        for fn in self._position_listeners:
+            fn(self.motion)
+        if self.latch.observe_position(now) == "resumed":
+            log.warning("operator hand-back: FGW in %s, position confirmed: planning and dispatching again",
+                        self.latch.last.mode if self.latch.last else "?")
+            self.counters["resumed"] += 1
+            self._emit("resumed")
+
+    def alarm_text(self) -> str:
+        then = ("the service resumes when the FGW is put back in OFFBOARD/GUIDED"
+                if self.latch.resume == "mode" else "override_resume = \"never\": restart the daemon to resume")
+        return f"operator override on the FGW (system {self.gw}): {self.latch.reason}; {then}"
+
+
+class SafePort:
+    """A :class:`dispatcher.FleetPort` that asks :class:`Safety` before it commands the FGW."""
+
+    def __init__(self, inner: Any, safety: Safety, fap_positions: Callable[[], list[Vec3]],
+                 stop_stream: Callable[[], None] | None = None):
+        self.inner, self.safety, self.fap_positions = inner, safety, fap_positions
+        self.stop_stream = stop_stream
+        self.cfg = safety.cfg
+        safety.on_event(self._on_event)
+        safety.on_position(self._on_position)
+
+    # FAP powers are always the service's business
+    async def set_power(self, systems: list[int], power_dbm: float) -> dict[int, ParamResult]:
+        return await self.inner.set_power(systems, power_dbm)
+
+    async def read_power(self, systems: list[int]) -> dict[int, ParamResult]:
+        return await self.inner.read_power(systems)
+
+    def set_fgw_target(self, target: GeoPoint) -> None:
+        s = self.safety
+        if s.latched:
+            s.counters["setpoint_suppressed"] += 1
+            return
+        o = self.cfg.venue.origin
+        enu = geodetic_to_enu(target, GeoPoint(o.lat, o.lon, o.alt)).as_tuple()
+        why = setpoint_violation(enu, self.fap_positions(), self.cfg.venue.min, self.cfg.venue.max,
+                                 self.cfg.planner.min_separation_m)
+        if why is not None:
+            s.counters["setpoint_refused"] += 1
+            log.error("setpoint refused (%d so far): %s", s.counters["setpoint_refused"], why)
+            return
+        self.inner.set_fgw_target(target)
+
+    def _refused(self, mode: str) -> ModeResult:
+        self.safety.counters["mode_command_refused"] += 1
+        return ModeResult(ModeStatus.REJECTED, self.safety.gw, mode, 0.0,
+                          detail=f"not sent: operator override latched ({self.safety.latch.reason})")
+
+    async def start_offboard(self) -> ModeResult:
+        if not self.safety.latch.command("offboard"):
+            return self._refused("offboard")
+        return await self.inner.start_offboard()
+
+    async def hold_fgw(self) -> ModeResult:
+        if not self.safety.latch.command("hold"):
+            return self._refused("hold")
+        return await self.inner.hold_fgw()
+
+    def fgw_offboard(self) -> bool:
+        return bool(self.inner.fgw_offboard())
+
+    def fgw_position_enu(self) -> tuple[float, float, float] | None:
+        return self.inner.fgw_position_enu()
+
+    def fgw_alive(self) -> bool:
+        return bool(self.inner.fgw_alive())
+
+    # --- while latched: PX4 holds where it is, ArduPilot gets nothing ---
+    def _on_event(self, what: str, s: Safety) -> None:
+        if what != "latched":
+            return
+        if s.flavour is Flavour.PX4 and s.motion is not None:
+            self.inner.set_fgw_target(s.motion.geo)
+        elif s.flavour is not Flavour.PX4 and self.stop_stream is not None:
+            self.stop_stream()
+
+    def _on_position(self, motion: FgwMotion) -> None:
+        s = self.safety
+        if s.latched and s.flavour is Flavour.PX4:
+            s.counters["hold_stream_updates"] += 1
+            self.inner.set_fgw_target(motion.geo)
