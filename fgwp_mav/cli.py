@@ -513,7 +513,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     dsp = sub.add_parser("dispatch", help="one shot: wait for the FAPs, plan, dispatch, confirm, exit", description=(
         "Exit codes: 0 all confirmed, 1 bad configuration, 2 plan infeasible / over capacity (p_max dispatched), "
-        "3 FAPs or FGW not heard in time, 4 not everything confirmed."))
+        "3 FAPs or FGW not heard in time, 4 not everything confirmed, 6 operator override (the FGW was "
+        "switched away from offboard while dispatch ran: it stopped at once and left the mode alone)."))
     dsp.add_argument("--config", help="TOML service configuration")
     dsp.add_argument("--json", action="store_true")
     dsp.add_argument("--timeout", type=float, default=10.0, help="seconds to wait for the FAPs (default 10)")

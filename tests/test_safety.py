@@ -244,6 +244,9 @@ async def pilot_takeover_scenario(flavour: str, *, hand_back: bool = True, follo
         sim.close()
     out["final_mode"] = fgw.mode
     out["mode_commands_total"] = fgw.counters.get("set_mode_from_255", 0)
+    fap_modes = {f.sysid: f.counters.get("set_mode_from_255", 0) for f in sim.faps}
+    if any(fap_modes.values()):  # the FAPs' flight modes are not the service's business
+        v.append(f"mode commands to FAPs: {fap_modes}")
     return out
 
 
@@ -274,8 +277,10 @@ def test_mutation_without_the_latch_the_scenario_fails(monkeypatch):
 
 
 def test_last_line_refuses_a_mutated_planner_target(monkeypatch):
-    """A planner bug that puts the target on a FAP: the FGW never gets that setpoint."""
+    """A planner bug that puts the target on a FAP, and a path check that lets it through: the
+    FGW never gets that setpoint."""
     from fgwp_mav.service import daemon as daemon_mod
+    from fgwp_mav.service import dispatcher as dispatcher_mod
     real_plan = daemon_mod.plan
 
     def bad_plan(cfg, snap):
@@ -288,6 +293,7 @@ def test_last_line_refuses_a_mutated_planner_target(monkeypatch):
         return replace(p, fgw_target_enu_m=tgt, fgw_target_geo=enu_to_geodetic(EnuPoint(*tgt), ORIGIN))
 
     monkeypatch.setattr(daemon_mod, "plan", bad_plan)
+    monkeypatch.setattr(dispatcher_mod, "safe_path", lambda start, target, *a: [target])
 
     async def main():
         specs = [VehicleSpec(1, role="fgw", start_enu_m=(0.0, -5.0, 12.0))]
@@ -371,3 +377,44 @@ def test_shutdown_hold_is_sent_and_confirmed_from_a_fresh_heartbeat():
                 t.cancel()
                 sim.close()
     run(main(), 30)
+
+
+def test_dispatch_exits_with_its_own_code_when_the_pilot_takes_over(tmp_path):
+    """``fgwp-mav dispatch`` as a real process: it switches the FGW to offboard (what the operator
+    asked for); the pilot takes over mid-move; it stops at once, leaves the mode, exits 6."""
+    from fgwp_mav.service.oneshot import EXIT_OVERRIDE
+    from aio import free_udp_port
+    from test_service_processes import PY, ROOT, service_toml
+
+    port = free_udp_port()
+    svc = service_toml(tmp_path, port)
+
+    async def main():
+        specs = [VehicleSpec(1, role="fgw", start_enu_m=(-6.0, 6.0, 7.0))]
+        specs += [VehicleSpec(i, start_enu_m=p, demand=Constant(dm)) for i, (p, dm) in enumerate(FAPS, 2)]
+        sim = SimFleet(specs, gcs=[("127.0.0.1", port)], origin=ORIGIN, speed=1.0,
+                       limits=MotionLimits(max_speed_m_s=1.0))
+        await sim.start()
+        st = asyncio.create_task(sim.run())
+        proc = await asyncio.create_subprocess_exec(PY, "-m", "fgwp_mav.cli", "dispatch", "--config", str(svc),
+                                                    "--wait-arrival", "--json", cwd=ROOT,
+                                                    stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE)
+        try:
+            fgw = sim.fgw
+            assert await until(lambda: fgw.mode == "OFFBOARD", 30.0), fgw.mode
+            sent = fgw.counters.get("set_mode_from_255", 0)
+            fgw.pilot_take_over("POSCTL", (-6.0, -6.0, 12.0))
+            out, err = await asyncio.wait_for(proc.communicate(), 30.0)
+            assert proc.returncode == EXIT_OVERRIDE, (proc.returncode, err.decode()[-2000:])
+            assert "operator override" in err.decode()
+            assert fgw.mode == "POSCTL" and fgw.counters.get("set_mode_from_255", 0) == sent  # left alone
+            last = fgw.last_setpoint_s
+            await asyncio.sleep(0.3)
+            assert fgw.last_setpoint_s == last  # and no setpoint stream either
+        finally:
+            if proc.returncode is None:
+                proc.kill()
+                await proc.wait()
+            st.cancel()
+            sim.close()
+    run(main(), 60)

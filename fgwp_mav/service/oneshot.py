@@ -3,7 +3,13 @@
 Exit codes: 0 every UAV confirmed (and the FGW arrived, with ``--wait-arrival``); 2 the plan is
 infeasible or a demand exceeds capacity (``p_max`` and the best position were still dispatched);
 3 FAPs or the FGW not heard within the timeout (named); 4 dispatched but not everything confirmed
-(the reason is printed). A power-down always waits for the FGW's arrival (make-before-break).
+(the reason is printed); 6 an operator override: the FGW was switched away from offboard control
+(or landed, returned, disarmed) while the command ran, so it stopped at once, left the mode alone
+and sent nothing more to the FGW. A power-down always waits for the FGW's arrival
+(make-before-break).
+
+Taking control is what the operator asked for: ``dispatch`` may switch the FGW to offboard at its
+start, whatever mode it is in (:mod:`safety`, ``first_sight_counts=False``).
 
 The setpoint stream ends when the command exits, so the FGW is handed over first: when it has
 arrived it is switched to hold (it holds the target); when it has not, PX4 gets a
@@ -26,8 +32,10 @@ from .config import ServiceConfig
 from .daemon import fleet_config, outcome_summary, plan_summary
 from .dispatcher import Dispatcher, MavlinkPort
 from .planner import Plan, fap_ids, plan
+from .safety import SafePort, Safety
 
 EXIT_OK, EXIT_INFEASIBLE, EXIT_MISSING, EXIT_UNCONFIRMED = 0, 2, 3, 4
+EXIT_OVERRIDE = 6  # the pilot (or another ground station) took the FGW while dispatch ran
 MAV_CMD_DO_REPOSITION = 192
 MAV_FRAME_GLOBAL_INT = 5
 
@@ -76,11 +84,29 @@ async def dispatch_once(cfg: ServiceConfig, timeout_s: float = 10.0, wait_arriva
         if p.tx_power_dbm is None:
             return OneShotResult(EXIT_MISSING, "nothing to plan: " + "; ".join(p.notes), p, summary,
                                  time.monotonic() - t0)
-        port = MavlinkPort(fleet, cfg)
+        gw = cfg.fleet.gateway
+        safety = Safety(cfg, first_sight_counts=False)
+        unwatch = safety.attach(fleet.link)
+        port = SafePort(MavlinkPort(fleet, cfg), safety, lambda: [f.position_enu_m for f in p.faps],
+                        lambda: fleet.offboard.stop(gw))
         d = Dispatcher(port, cfg)
-        out = await d.apply(p, wait_arrival=wait_arrival)
+        applying = asyncio.ensure_future(d.apply(p, wait_arrival=wait_arrival))
+        safety.on_event(lambda what, s: applying.cancel() if what == "latched" else None)
+        try:
+            out = await applying
+        except asyncio.CancelledError:
+            if not safety.latched:
+                raise
+        if safety.latched:  # stop at once: no hand-over, no mode command, no setpoint
+            unwatch()
+            fleet.offboard.stop(gw)
+            summary["override"] = safety.latch.reason
+            return OneShotResult(EXIT_OVERRIDE, f"operator override: {safety.latch.reason}; the FGW's mode "
+                                 "was left alone", p, summary, time.monotonic() - t0)
         summary.update(outcome_summary(out, "one-shot"))
-        await _hand_over(fleet, cfg, p, out.arrived if out.arrived is not None else _arrived(fleet, cfg, p))
+        if safety.latch.command("hold"):  # the hand-over (hold or DO_REPOSITION) is the service's own
+            await _hand_over(fleet, cfg, p, out.arrived if out.arrived is not None else _arrived(fleet, cfg, p))
+        unwatch()
         reason, code = "all confirmed", EXIT_OK
         if not out.all_confirmed:
             bad = {s: r.status.value for s, r in {**out.power_results, **out.lowered}.items() if not r.ok}
@@ -108,7 +134,7 @@ async def _hand_over(fleet: Fleet, cfg: ServiceConfig, p: Plan, arrived: bool) -
     if v is None or p.fgw_target_geo is None:
         return
     if arrived:
-        await fleet.offboard.hold(gw)
+        await fleet.offboard.hold(gw, fresh=True)  # sent and confirmed afresh
     elif v.flavour is Flavour.PX4:
         g = p.fgw_target_geo
         await fleet.commands.command_int(gw, v.autopilot_component or 1, MAV_CMD_DO_REPOSITION,
