@@ -26,6 +26,13 @@ pydantic (unknown keys and bad values fail naming the key), plus the command-lin
     vehicle = 3
     kind = "crash"
     duration_s = 10
+
+    [[faults]]                     # the pilot takes the FGW over (as from the RC) and flies it away
+    at_s = 45
+    vehicle = 1
+    kind = "pilot"
+    mode = "POSCTL"                # PX4: POSCTL, AUTO.LAND, AUTO.RTL, OFFBOARD...; ArduPilot: LOITER, RTL, GUIDED...
+    params = { x = -6.0, y = -6.0, z = 14.0 }   # optional waypoint (venue ENU metres)
 """
 
 from __future__ import annotations

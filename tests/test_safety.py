@@ -28,7 +28,7 @@ from sim.motion import MotionLimits
 from sim.radio import link_states
 from sim.vehicle import VehicleSpec
 from aio import run, until
-from test_service import ORIGIN, converged, service_cfg
+from test_service import ORIGIN, converged, real_time_offboard_loss, service_cfg
 
 ARMED = mavlink2.MAV_MODE_FLAG_SAFETY_ARMED | mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
 PX4 = {"OFFBOARD": px4_custom_mode(6), "POSCTL": px4_custom_mode(3), "AUTO.LOITER": px4_custom_mode(4, 3),
@@ -179,6 +179,7 @@ async def pilot_takeover_scenario(flavour: str, *, hand_back: bool = True, follo
     def ready(dd: Daemon) -> None:
         box["sim"] = SimFleet(specs, gcs=[dd.fleet.link.local_address], origin=ORIGIN, speed=4.0,
                               limits=MotionLimits(max_speed_m_s=2.0))
+        real_time_offboard_loss(box["sim"], 4.0)
 
     task = asyncio.create_task(d.run(ready=ready))
     assert await until(lambda: "sim" in box or task.done(), 5.0)
@@ -283,8 +284,8 @@ def test_last_line_refuses_a_mutated_planner_target(monkeypatch):
     from fgwp_mav.service import dispatcher as dispatcher_mod
     real_plan = daemon_mod.plan
 
-    def bad_plan(cfg, snap):
-        p = real_plan(cfg, snap)
+    def bad_plan(cfg, snap, previous=None):
+        p = real_plan(cfg, snap, previous)
         if not p.faps:
             return p
         from dataclasses import replace

@@ -47,6 +47,15 @@ def service_cfg(faps: list[int], **over: Any) -> ServiceConfig:
     return ServiceConfig.model_validate(data)
 
 
+def real_time_offboard_loss(sim: SimFleet, speed: float, loss_s: float = 1.0) -> None:
+    """PX4's setpoint-loss failsafe after ``loss_s`` *real* seconds: the daemon streams in real time,
+    the sim runs ``speed`` times faster, and a failsafe is an operator override (the service would
+    not take the FGW back), so a loaded machine's stall must not look like one."""
+    for v in sim.vehicles:
+        if "COM_OF_LOSS_T" in v.params[1]:
+            v.params[1]["COM_OF_LOSS_T"].value = loss_s * speed
+
+
 @contextlib.asynccontextmanager
 async def daemon_and_sim(specs: list[VehicleSpec], cfg: ServiceConfig, speed: float = 4.0, events=None,
                          signing_key: bytes | None = None):
@@ -56,6 +65,7 @@ async def daemon_and_sim(specs: list[VehicleSpec], cfg: ServiceConfig, speed: fl
     def ready(dd: Daemon) -> None:
         box["sim"] = SimFleet(specs, gcs=[dd.fleet.link.local_address], origin=ORIGIN, speed=speed, events=events,
                               signing_key=signing_key)
+        real_time_offboard_loss(box["sim"], speed)
 
     task = asyncio.create_task(d.run(ready=ready))
     assert await until(lambda: "sim" in box or task.done(), 5.0)
@@ -277,6 +287,7 @@ def test_mavsdk_backend_for_the_fgw_converges():
 
         def ready(dd: Daemon) -> None:
             sim = SimFleet(specs, gcs=[dd.fleet.link.local_address, ("127.0.0.1", port)], origin=ORIGIN, speed=3.0)
+            real_time_offboard_loss(sim, 3.0)
             box["sim"] = sim
             box["start"] = asyncio.ensure_future(sim.start())
 

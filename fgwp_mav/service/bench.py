@@ -6,6 +6,10 @@
   loopback, 20 vehicles;
 * **daemon CPU**: the daemon with 100 vehicles sending telemetry at 10 Hz, the simulated fleet in
   another process, after the placement has converged.
+* **calm flight**: FGW moves per hour on one recorded demand trace (one FAP's demand random-walks
+  around the MCS 2 threshold, 3 x 58.5 Mbit/s, one value per planning period), replayed through the
+  planner with today's move rule (``move_rule = "optimal"``, no MCS hysteresis) and with the calm
+  rule, side by side in the same run (:func:`calm.replay_moves`).
 
 Medians over repeats; the breakdown of plan-to-wire (snapshot, solve, send) is reported too.
 """
@@ -45,6 +49,12 @@ class ServiceBench:
     vehicles_big: int = 100
     daemon_cpu_share: float = 0.0
     daemon_messages_per_s: float = 0.0
+    calm_trace_periods: int = 0
+    moves_per_hour_optimal: float = 0.0
+    moves_per_hour_calm: float = 0.0
+    path_m_per_hour_optimal: float = 0.0
+    path_m_per_hour_calm: float = 0.0
+    calm_trace: list[float] = field(default_factory=list, repr=False)
     notes: list[str] = field(default_factory=list)
 
 
@@ -153,10 +163,50 @@ async def _big(res: ServiceBench, seconds: float) -> None:
             sim.wait(10)
 
 
+CALM_FAPS = {2: (-6.0, -2.0, 10.0), 3: (5.0, -4.0, 12.0), 4: (1.0, 6.0, 9.0)}
+CALM_OTHER_DEMANDS_MBPS = {3: 40.0, 4: 30.0}
+
+
+def calm_trace(periods: int, seed: int = 3) -> list[float]:
+    """FAP 2's demand, one value per planning period: a random walk around 58.5 Mbit/s (the MCS 2
+    threshold of three FAPs sharing the channel), sigma 1.5 Mbit/s a step, kept in [52, 65]."""
+    import numpy as np
+
+    rng = np.random.default_rng(seed)
+    x, out = 58.5, []
+    for _ in range(periods):
+        x = float(np.clip(x + rng.normal(0.0, 1.5), 52.0, 65.0))
+        out.append(round(x, 3))
+    return out
+
+
+def calm_flight(res: ServiceBench, period_s: float = 1.0, periods: int = 3600) -> None:
+    """Moves per hour, today's rule against the calm rule, on the same recorded trace."""
+    from .calm import replay_moves
+
+    trace = calm_trace(periods)
+    demands = [{2: x, **CALM_OTHER_DEMANDS_MBPS} for x in trace]
+    hours = periods * period_s / 3600.0
+    out = {}
+    for rule, ratio in (("optimal", 0.0), ("calm", None)):
+        planner: dict = {"move_rule": rule, "period_s": period_s}
+        if ratio is not None:
+            planner["mcs_down_ratio"] = ratio
+        cfg = ServiceConfig.model_validate({"fleet": {"access_points": sorted(CALM_FAPS)}, "planner": planner,
+                                            "log": {"decision_log": None}})
+        out[rule] = replay_moves(cfg, CALM_FAPS, demands, (0.0, 0.0, 10.0))
+    res.calm_trace_periods, res.calm_trace = periods, trace
+    res.moves_per_hour_optimal = out["optimal"]["moves"] / hours
+    res.moves_per_hour_calm = out["calm"]["moves"] / hours
+    res.path_m_per_hour_optimal = out["optimal"]["path_m"] / hours
+    res.path_m_per_hour_calm = out["calm"]["path_m"] / hours
+
+
 def run_service_bench(repeats: int = 200, seconds: float = 10.0, small: int = 20, big: int = 100) -> ServiceBench:
     res = ServiceBench(vehicles_small=small, vehicles_big=big)
     asyncio.run(_small(res, repeats))
     asyncio.run(_big(res, seconds))
+    calm_flight(res)
     return res
 
 
@@ -172,6 +222,9 @@ def markdown(r: ServiceBench) -> str:
         f"{r.all_confirmed_p95_ms:.1f} ms | <= 50 ms |",
         f"| daemon CPU, {r.vehicles_big} vehicles at 10 Hz telemetry ({r.daemon_messages_per_s:,.0f} msg/s) | "
         f"{r.daemon_cpu_share:.1%} of one core | | < 25 % |",
+        f"| FGW moves per hour, demand dithering around an MCS threshold ({r.calm_trace_periods} periods): "
+        f"today's rule / calm flight | {r.moves_per_hour_optimal:.0f} / {r.moves_per_hour_calm:.0f} "
+        f"({r.path_m_per_hour_optimal:.0f} m / {r.path_m_per_hour_calm:.0f} m flown) | | calm <= 1 |",
     ] + ([""] + [f"note: {x}" for x in r.notes] if r.notes else [])) + "\n"
 
 

@@ -120,6 +120,11 @@ class PlannerCfg(_Strict):
     target_move_m: float = Field(0.5, ge=0, description="a FAP target move that triggers a plan at once")
     stale_demand: Literal["last", "exclude"] = "last"
     stale_demand_max_s: float = Field(30.0, gt=0, description="with 'last': beyond this age the FAP is excluded")
+    move_rule: Literal["calm", "optimal"] = Field(
+        "calm", description="calm: the FGW moves only when its position no longer serves the plan or the move "
+                            "saves power_threshold_db; optimal: always to the max-margin point")
+    stay_margin_db: float = Field(0.0, ge=0, description="calm: every FAP needs this margin at the FGW's position to stay")
+    mcs_down_ratio: float = Field(0.1, ge=0, lt=1, description="a FAP steps down an MCS only this far below the threshold")
 
 
 class DispatchCfg(_Strict):

@@ -40,6 +40,7 @@ from fleet.registry import VehicleSnapshot
 from .config import ServiceConfig
 from .decision_log import DecisionLog
 from .dispatcher import DispatchOutcome, Dispatcher, FleetPort, MavlinkPort
+from .calm import calm_plan
 from .planner import Plan, origin_of, plan, significant_change
 from .safety import FOLLOW_WAKE_M, FgwMotion, SafePort, Safety, follow_lookahead_m, follow_power_dbm
 
@@ -230,7 +231,9 @@ class Daemon:
         assert self.dispatcher is not None
         cfg = self.cfg
         t0 = time.perf_counter()
-        p = await asyncio.to_thread(plan, cfg, snap) if len(snap) > 200 else plan(cfg, snap)
+        last = self.state.last_plan
+        p = await asyncio.to_thread(plan, cfg, snap, last) if len(snap) > 200 else plan(cfg, snap, last)
+        p, _ = calm_plan(cfg, p, self.dispatcher.target_enu)  # calm flight: move only when it buys something
         plan_ms = (time.perf_counter() - t0) * 1e3
         self.state.plans += 1
         self.state.last_plan, self.state.last_plan_s = p, self.clock()

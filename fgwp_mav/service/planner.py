@@ -37,6 +37,7 @@ class PlannedFap:
     demand_mbps: float
     demand_age_s: float | None
     stale_demand: bool
+    mcs_demand_mbps: float | None = None  # the demand the MCS choice uses (calm.hold_mcs); None: demand_mbps
 
 
 @dataclass(frozen=True)
@@ -100,7 +101,7 @@ def scenario_for(cfg: ServiceConfig, faps: list[PlannedFap]) -> Scenario:
         "min_separation_m": cfg.planner.min_separation_m,
         "snr_margin_db": r.snr_margin_db,
         "faps": [{"id": f"fap{x.system_id}", "position": list(x.position_enu_m),
-                  "demand_bps": max(x.demand_mbps * 1e6, ZERO_DEMAND_BPS)} for x in faps],
+                  "demand_bps": max((x.mcs_demand_mbps or x.demand_mbps) * 1e6, ZERO_DEMAND_BPS)} for x in faps],
     })
 
 
@@ -109,14 +110,18 @@ def origin_of(cfg: ServiceConfig) -> GeoPoint:
     return GeoPoint(o.lat, o.lon, o.alt)
 
 
-def plan(cfg: ServiceConfig, snapshot: dict[int, VehicleSnapshot]) -> Plan:
+def plan(cfg: ServiceConfig, snapshot: dict[int, VehicleSnapshot], previous: Plan | None = None) -> Plan:
     """The F-GWP plan for this snapshot (exact solver). Infeasible: ``p_max`` and the position
-    with the smallest shortfall, the under-served FAPs in ``placement.underserved``."""
+    with the smallest shortfall, the under-served FAPs in ``placement.underserved``. ``previous``:
+    the last plan, for the MCS hysteresis (:func:`calm.hold_mcs`)."""
+    from .calm import hold_mcs
+
     faps, excluded = select_faps(cfg, snapshot)
     if not faps:
         return Plan([], excluded, None, None, None, None, notes=["no FAP to plan for"])
+    faps, held = hold_mcs(cfg, faps, previous)
     placement = solve(scenario_for(cfg, faps), method="exact")
-    notes = list(placement.warnings)
+    notes = list(placement.warnings) + held
     if placement.status is PlacementStatus.DEMAND_EXCEEDS_CAPACITY:
         notes.append("demand exceeds capacity: " + ", ".join(placement.over_capacity))
     if placement.status is PlacementStatus.INFEASIBLE:
