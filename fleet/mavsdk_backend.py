@@ -579,8 +579,8 @@ class MavsdkVehicle:
         return None if self._stream_started_s is None else time.monotonic() - self._stream_started_s
 
     async def _change_mode(self, mode: str, want: FlightMode, call: Callable[[], Awaitable[Any]],
-                           timeout_s: float | None, t0: float) -> ModeResult:
-        if self._mode == want:
+                           timeout_s: float | None, t0: float, fresh: bool = False) -> ModeResult:
+        if self._mode == want and not fresh:
             return ModeResult(ModeStatus.CONFIRMED, self._system_id, mode, 0.0, detail="already in mode")
         try:
             await self._call(call, self.call_timeout_s)
@@ -629,14 +629,15 @@ class MavsdkVehicle:
                 await asyncio.sleep(wait)
         return await self._change_mode("offboard", FlightMode.OFFBOARD, self._offboard.start, timeout_s, t0)
 
-    async def hold(self, *, timeout_s: float | None = None) -> ModeResult:
+    async def hold(self, *, timeout_s: float | None = None, fresh: bool = False) -> ModeResult:
         """Hold position (MAVSDK ``action.hold()``: DO_SET_MODE PX4 AUTO.LOITER), confirmed when the
         flight mode reads HOLD. MAVSDK keeps streaming the last setpoint meanwhile (as the
         pymavlink Offboard does); ``start_offboard()`` goes back to it. Results as for
-        :meth:`start_offboard` (COMMAND_DENIED etc. -> REJECTED)."""
+        :meth:`start_offboard` (COMMAND_DENIED etc. -> REJECTED). ``fresh``: sent even when the
+        flight mode already reads HOLD (the caller confirms it from a fresh heartbeat)."""
         self._require_open()
         t0 = time.monotonic()
         if not await self.is_connected():
             return ModeResult(ModeStatus.NO_VEHICLE, self._system_id, "hold", 0.0,
                               detail="MAVSDK: no heartbeat within its 3 s timeout")
-        return await self._change_mode("hold", FlightMode.HOLD, self._action.hold, timeout_s, t0)
+        return await self._change_mode("hold", FlightMode.HOLD, self._action.hold, timeout_s, t0, fresh)

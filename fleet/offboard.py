@@ -178,6 +178,11 @@ class Offboard:
             if ok else "ACK accepted, heartbeat never showed the mode"
         return ModeResult(status, system_id, mode, self.clock() - t0, res, detail)
 
+    async def confirm_hold(self, system_id: int, heard_after_s: float, timeout_s: float | None = None) -> bool:
+        """Does a heartbeat heard after ``heard_after_s`` (this clock) show hold, within the timeout?"""
+        return await self._wait_mode(system_id, is_hold, self.mode_timeout_s if timeout_s is None else timeout_s,
+                                     heard_after_s)
+
     async def start(self, system_id: int, timeout_s: float | None = None) -> ModeResult:
         """Switch to offboard control (PX4 OFFBOARD, ArduPilot GUIDED), after enough streaming."""
         s = self.streams.get(system_id)

@@ -13,7 +13,7 @@ import logging
 from fleet.fleet import Fleet
 from fleet.frames import GeoPoint
 from fleet.mavsdk_backend import MavsdkVehicle
-from fleet.offboard import AltitudeFrame, ModeResult
+from fleet.offboard import AltitudeFrame, ModeResult, ModeStatus
 from fleet.params import ParamResult, ParamType
 
 from .config import ServiceConfig
@@ -83,7 +83,13 @@ class MavsdkPort:
         return await self.fgw.start_offboard()
 
     async def hold_fgw(self) -> ModeResult:
-        return await self.fgw.hold()
+        """Always sent; confirmed from a heartbeat the fleet link heard after the command."""
+        t0 = self.fleet.offboard.clock()
+        res = await self.fgw.hold(fresh=True)
+        if res.ok and not await self.fleet.offboard.confirm_hold(self.gw, t0):
+            return ModeResult(ModeStatus.NOT_CONFIRMED, self.gw, "hold", res.elapsed_s,
+                              detail="no fresh heartbeat showed the hold")
+        return res
 
     def fgw_offboard(self) -> bool:
         m = self.fgw.flight_mode
