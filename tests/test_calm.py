@@ -71,3 +71,37 @@ def test_calm_rule_stays_while_served_and_moves_when_not_or_when_it_saves_power(
     # today's rule: never stays
     assert calm_plan(cfg_for("optimal"), p, near)[1] is None
     assert math.isclose(calm_plan(cfg, p, None)[0].fgw_target_enu_m[0], p.fgw_target_enu_m[0])
+
+
+async def _dithering_moves(rule: str, ratio: float) -> tuple[int, list]:
+    """The daemon against the sim, FAP 2's demand dithering across the MCS 2 threshold every 2
+    simulated seconds for 20 s: how many times the FGW was sent somewhere new after its first move."""
+    import asyncio
+
+    from sim.demand import Constant, Piecewise
+    from sim.vehicle import VehicleSpec
+    from aio import until
+    from test_service import daemon_and_sim, service_cfg
+
+    dither = Piecewise([(2.0 * i, 54.0 if i % 2 else 63.0) for i in range(11)])
+    specs = [VehicleSpec(1, role="fgw", start_enu_m=(0.0, 0.0, 10.0))]
+    specs += [VehicleSpec(s, start_enu_m=p, demand=dither if s == 2 else Constant(CALM_OTHER_DEMANDS_MBPS[s]))
+              for s, p in CALM_FAPS.items()]
+    cfg = service_cfg(sorted(CALM_FAPS), planner={"move_rule": rule, "mcs_down_ratio": ratio})
+    targets: list = []
+    async with daemon_and_sim(specs, cfg, speed=6.0) as (d, sim):
+        def on_phase(name: str, p) -> None:
+            if name == "moving" and (not targets or max(abs(a - b) for a, b in zip(targets[-1], p.fgw_target_enu_m)) > 1e-3):
+                targets.append(p.fgw_target_enu_m)
+        d.dispatcher.on_phase = on_phase
+        assert await until(lambda: sim.clock.now() > 22.0, 20.0)
+    return max(len(targets) - 1, 0), targets
+
+
+def test_daemon_demand_dithering_at_most_one_move_and_today_shuttles():
+    from aio import run
+
+    calm, t1 = run(_dithering_moves("calm", 0.1), 60)
+    assert calm <= 1, t1
+    today, t2 = run(_dithering_moves("optimal", 0.0), 60)
+    assert today > 1, t2  # the same demand under today's rule: the check can fail
