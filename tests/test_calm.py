@@ -76,7 +76,6 @@ def test_calm_rule_stays_while_served_and_moves_when_not_or_when_it_saves_power(
 async def _dithering_moves(rule: str, ratio: float) -> tuple[int, list]:
     """The daemon against the sim, FAP 2's demand dithering across the MCS 2 threshold every 2
     simulated seconds for 20 s: how many times the FGW was sent somewhere new after its first move."""
-    import asyncio
 
     from sim.demand import Constant, Piecewise
     from sim.vehicle import VehicleSpec

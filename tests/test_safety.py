@@ -8,6 +8,7 @@ import asyncio
 import contextlib
 import math
 import socket
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -112,6 +113,24 @@ def test_latch_refuses_commands_and_hands_back_only_after_a_fresh_position():
     assert never.observe_position(4.0) is None and never.latched  # "never": until a restart
 
 
+def test_an_accepted_offboard_command_a_pilot_undid_before_any_heartbeat_showed_it():
+    """ArduPilot at 1 Hz heartbeats: GUIDED accepted, the pilot switches to LOITER before the next
+    heartbeat; the service never saw GUIDED, yet must not send GUIDED again."""
+    latch = OverrideLatch()
+    latch.observe_mode(ardu("LOITER", 0.0))
+    assert latch.command("offboard")
+    latch.offboard_accepted(1.0)
+    assert latch.offboard_pending
+    assert latch.observe_mode(ardu("LOITER", 1.3)) is None  # may predate the switch (link jitter)
+    assert latch.observe_mode(ardu("LOITER", 2.2)) == "latched" and "LOITER" in latch.reason
+    ok = OverrideLatch()
+    ok.observe_mode(ardu("LOITER", 0.0))
+    ok.command("offboard")
+    ok.offboard_accepted(1.0)
+    assert ok.observe_mode(ardu("GUIDED", 1.5)) is None and not ok.offboard_pending
+    assert ok.observe_mode(ardu("GUIDED", 2.5)) is None and not ok.latched
+
+
 def test_setpoint_violation_venue_and_separation():
     lo, hi = (-7.5, -7.5, 5.0), (7.5, 7.5, 25.0)
     faps = [(0.0, 0.0, 10.0)]
@@ -159,7 +178,7 @@ def send_set_mode(address: tuple[str, int], mode: str, system_id: int = 200) -> 
 
 
 FAPS = [((-6.0, 0.0, 10.0), 100.0), ((6.0, 0.0, 10.0), 100.0), ((0.0, 6.0, 10.0), 100.0)]
-PILOT_WAYPOINT = (-6.0, -6.0, 14.0)
+PILOT_WAYPOINT = (-7.0, -7.0, 22.0)  # 12 dBm needed there, 9-10 where the pilot takes over
 
 
 async def pilot_takeover_scenario(flavour: str, *, hand_back: bool = True, follow_s: float = 30.0) -> dict[str, Any]:
@@ -170,7 +189,10 @@ async def pilot_takeover_scenario(flavour: str, *, hand_back: bool = True, follo
     specs = [VehicleSpec(1, flavour=flavour, role="fgw", start_enu_m=(-6.0, 6.0, 7.0))]
     specs += [VehicleSpec(i, flavour=flavour, start_enu_m=p, demand=Constant(d)) for i, (p, d) in enumerate(FAPS, 2)]
     # 25 Hz real = 6 Hz at the sim's speed 4: PX4 wants > 2 Hz (simulated) before OFFBOARD
-    cfg = service_cfg([2, 3, 4], fleet={"setpoint_rate_hz": 25.0})
+    import json
+    import tempfile
+    log_path = Path(tempfile.mkdtemp()) / "decisions.jsonl"
+    cfg = service_cfg([2, 3, 4], fleet={"setpoint_rate_hz": 25.0}, log={"decision_log": str(log_path)})
     d = Daemon(cfg)
     box: dict[str, Any] = {}
     out: dict[str, Any] = {"violations": []}
@@ -243,6 +265,11 @@ async def pilot_takeover_scenario(flavour: str, *, hand_back: bool = True, follo
         with contextlib.suppress(asyncio.CancelledError):
             await sim_task
         sim.close()
+    entries = [json.loads(x) for x in log_path.read_text().splitlines()]
+    latched = [e for e in entries if str(e.get("action", "")).startswith(("none: operator override", "operator override"))]
+    out["decisions_latched"] = len(latched)
+    if not latched or not all("would" in e and "follow_power_dbm" in e["override"] for e in latched):
+        v.append("no decision-log entry per plan saying what the service would have done")
     out["final_mode"] = fgw.mode
     out["mode_commands_total"] = fgw.counters.get("set_mode_from_255", 0)
     fap_modes = {f.sysid: f.counters.get("set_mode_from_255", 0) for f in sim.faps}

@@ -60,6 +60,9 @@ Vec3 = tuple[float, float, float]
 FOLLOW_WAKE_M = 0.5
 # the fixed part of the look-ahead radius (covers FOLLOW_WAKE_M plus the plan -> PARAM_SET round trip)
 FOLLOW_MARGIN_M = 1.0
+# an accepted offboard command whose mode no heartbeat shows this long after the ACK: the FGW is
+# treated as having been in offboard (a pilot may have switched it away before its next heartbeat)
+OFFBOARD_ACK_GRACE_S = 1.0
 SEPARATION_TOLERANCE_M = 1e-3  # the solver places the FGW on the separation sphere, to rounding
 VENUE_TOLERANCE_M = 1e-6
 
@@ -153,6 +156,7 @@ class OverrideLatch:
     commanded: Commanded = None
     last: ModeObservation | None = None
     resume_seen_s: float | None = None  # OFFBOARD/GUIDED seen while latched, waiting for a fresh position
+    offboard_accepted_s: float | None = None  # the service's offboard command ACKed, no heartbeat shows it yet
 
     def command(self, mode: Literal["offboard", "hold"]) -> bool:
         """The service is about to command ``mode``: False (and nothing may be sent) when latched."""
@@ -161,8 +165,27 @@ class OverrideLatch:
         self.commanded = mode
         return True
 
+    def offboard_accepted(self, at_s: float) -> None:
+        """The FGW ACKed the service's offboard command (COMMAND_ACK ACCEPTED)."""
+        if not self.latched and self.commanded == "offboard" and self.offboard_accepted_s is None:
+            self.offboard_accepted_s = at_s
+
+    @property
+    def offboard_pending(self) -> bool:
+        """An offboard command accepted whose mode no heartbeat has shown yet: no second one."""
+        return self.offboard_accepted_s is not None
+
     def observe_mode(self, obs: ModeObservation) -> Literal["latched"] | None:
         prev, self.last = self.last, obs
+        if obs.mode_class is ModeClass.OFFBOARD:
+            self.offboard_accepted_s = None
+        elif self.offboard_accepted_s is not None and not self.latched:
+            if obs.at_s - self.offboard_accepted_s < OFFBOARD_ACK_GRACE_S:
+                return None  # may have been sent before the switch: wait for a later one
+            # accepted, then never shown: it switched and someone switched it away (or it never
+            # took the command): either way hands off
+            prev = ModeObservation("OFFBOARD (accepted)", ModeClass.OFFBOARD, obs.armed, self.offboard_accepted_s)
+            self.offboard_accepted_s = None
         if self.latched:
             if self.resume == "mode" and obs.mode_class is ModeClass.OFFBOARD and obs.armed:
                 if self.resume_seen_s is None:
@@ -286,10 +309,15 @@ class Safety:
                 log.exception("safety listener failed")
 
     def attach(self, link: Any) -> Callable[[], None]:
-        return link.subscribe(self.on_message, ("HEARTBEAT", "GLOBAL_POSITION_INT"))
+        return link.subscribe(self.on_message, ("HEARTBEAT", "GLOBAL_POSITION_INT", "COMMAND_ACK"))
 
     def on_message(self, m: Any, addr: Any, now: float) -> None:
         if m.get_srcSystem() != self.gw:
+            return
+        if m.get_type() == "COMMAND_ACK":
+            if (m.command == mavlink2.MAV_CMD_DO_SET_MODE and m.result == mavlink2.MAV_RESULT_ACCEPTED
+                    and getattr(m, "target_system", 0) in (0, self.cfg.mavlink.system_id)):
+                self.latch.offboard_accepted(now)
             return
         if m.get_type() == "HEARTBEAT":
             if m.autopilot == mavlink2.MAV_AUTOPILOT_INVALID or m.type == mavlink2.MAV_TYPE_GCS:
@@ -369,6 +397,10 @@ class SafePort:
                           detail=f"not sent: operator override latched ({self.safety.latch.reason})")
 
     async def start_offboard(self) -> ModeResult:
+        if self.safety.latch.offboard_pending:  # one accepted command at a time: never a second one
+            self.safety.counters["offboard_pending"] += 1
+            return ModeResult(ModeStatus.NOT_CONFIRMED, self.safety.gw, "offboard", 0.0,
+                              detail="not sent: the last offboard command was accepted, no heartbeat shows it yet")
         if not self.safety.latch.command("offboard"):
             return self._refused("offboard")
         return await self.inner.start_offboard()
