@@ -284,7 +284,9 @@ def test_pilot_takes_over_mid_transition_the_service_never_fights_and_the_networ
     assert not out["violations"], out
     assert out["samples"] > 50  # the radio model really looked, every sim step
     pw = out["power_dbm"]
-    assert pw["after_lowest"] > pw["lowest"], pw  # raised as the pilot flew away
+    # it followed the FGW: down from p_max to what the pilot's path needs (never below: the monitor),
+    # and up to the far point's 12 dBm (the take-over point needs 9-10)
+    assert pw["lowest"] < pw["at_takeover"] and pw["end"] >= 12.0, pw
     assert out["resumed"]
     assert 'fgwp_operator_override{system="1"} 0' in out["metrics_after"]
     assert "fgwp_operator_overrides_total 1" in out["metrics_after"]

@@ -32,6 +32,7 @@ what the FGW's actual position needs, with a look-ahead sphere (see there).
 
 from __future__ import annotations
 
+import asyncio
 import logging
 import math
 import os
@@ -167,7 +168,8 @@ class OverrideLatch:
 
     def offboard_accepted(self, at_s: float) -> None:
         """The FGW ACKed the service's offboard command (COMMAND_ACK ACCEPTED)."""
-        if not self.latched and self.commanded == "offboard" and self.offboard_accepted_s is None:
+        already = self.last is not None and self.last.mode_class is ModeClass.OFFBOARD  # e.g. a duplicate ACK
+        if not self.latched and not already and self.commanded == "offboard" and self.offboard_accepted_s is None:
             self.offboard_accepted_s = at_s
 
     @property
@@ -289,6 +291,7 @@ class Safety:
         self.motion: FgwMotion | None = None
         self._listeners: list[SafetyEvent] = []
         self._position_listeners: list[Callable[[FgwMotion], None]] = []
+        self._heard: asyncio.Event | None = None  # set on the FGW's next autopilot heartbeat
 
     @property
     def latched(self) -> bool:
@@ -327,10 +330,32 @@ class Safety:
         else:
             self._position(m, now)
 
+    async def wait_offboard_pending(self, timeout_s: float) -> bool | None:
+        """Wait until the pending offboard command is resolved by a heartbeat: True (it shows
+        offboard), False (latched), None (no answer within ``timeout_s``)."""
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + timeout_s
+        while self.latch.offboard_pending and not self.latched:
+            if self._heard is None:
+                self._heard = asyncio.Event()
+            try:
+                await asyncio.wait_for(self._heard.wait(), max(deadline - loop.time(), 0.0))
+            except asyncio.TimeoutError:
+                return None
+        return not self.latched
+
     def observe_mode(self, obs: ModeObservation) -> None:
+        try:
+            self._observe_mode(obs)
+        finally:
+            if self._heard is not None:
+                self._heard.set()
+                self._heard = None
+
+    def _observe_mode(self, obs: ModeObservation) -> None:
         if self.latch.observe_mode(obs) == "latched":
             self.counters["override"] += 1
-            log.warning("operator override: %s; from now on no mode command and %s", self.latch.reason,
+            log.info("operator override latched: %s; from now on no mode command and %s", self.latch.reason,
                         "only a stream of the FGW's own position" if self.flavour is Flavour.PX4 else "no setpoint")
             self._emit("latched")
 
@@ -347,7 +372,7 @@ class Safety:
         for fn in self._position_listeners:
             fn(self.motion)
         if self.latch.observe_position(now) == "resumed":
-            log.warning("operator hand-back: FGW in %s, position confirmed: planning and dispatching again",
+            log.info("operator hand-back: FGW in %s, position confirmed: planning and dispatching again",
                         self.latch.last.mode if self.latch.last else "?")
             self.counters["resumed"] += 1
             self._emit("resumed")
@@ -399,8 +424,14 @@ class SafePort:
     async def start_offboard(self) -> ModeResult:
         if self.safety.latch.offboard_pending:  # one accepted command at a time: never a second one
             self.safety.counters["offboard_pending"] += 1
+            ok = await self.safety.wait_offboard_pending(self.cfg.dispatch.mode_timeout_s)
+            if ok:
+                return ModeResult(ModeStatus.CONFIRMED, self.safety.gw, "offboard", 0.0,
+                                  detail="the heartbeat shows the mode (the earlier, accepted command)")
+            if ok is False:
+                return self._refused("offboard")
             return ModeResult(ModeStatus.NOT_CONFIRMED, self.safety.gw, "offboard", 0.0,
-                              detail="not sent: the last offboard command was accepted, no heartbeat shows it yet")
+                              detail="not sent: the last offboard command was accepted, no heartbeat shows it")
         if not self.safety.latch.command("offboard"):
             return self._refused("offboard")
         return await self.inner.start_offboard()
