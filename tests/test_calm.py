@@ -90,6 +90,8 @@ async def _dithering_moves(rule: str, ratio: float) -> tuple[int, list]:
     targets: list = []
     async with daemon_and_sim(specs, cfg, speed=6.0) as (d, sim):
         def on_phase(name: str, p) -> None:
+            if len(p.faps) < len(CALM_FAPS):
+                return  # a FAP not heard yet: a changing FAP set is a reason to move
             if name == "moving" and (not targets or max(abs(a - b) for a, b in zip(targets[-1], p.fgw_target_enu_m)) > 1e-3):
                 targets.append(p.fgw_target_enu_m)
         d.dispatcher.on_phase = on_phase
