@@ -34,6 +34,8 @@ METRIC_NAMES = (  # every family DaemonCollector can export (the Grafana dashboa
     "fgwp_alarms_active", "fgwp_vehicle_alive", "fgwp_vehicle_loss_ratio", "fgwp_vehicle_loss_ratio_10s",
     "fgwp_vehicle_last_seen_seconds", "fgwp_vehicle_tx_power_dbm", "fgwp_param_retries_total",
     "fgwp_link_dropped_total",
+    # the operator-override latch (service/safety.py)
+    "fgwp_operator_override", "fgwp_operator_overrides_total", "fgwp_setpoints_refused_total",
     # the preflight (service/preflight.py)
     "fgwp_failsafe_audit_ok", "fgwp_failsafe_finding", "fgwp_fence_ok", "fgwp_fence_contains_venue",
     "fgwp_fgw_flight_blocked", "fgwp_gcs_id_conflicts", "fgwp_vehicle_battery_pct", "fgwp_vehicle_battery_volts",
@@ -116,6 +118,14 @@ class DaemonCollector(Collector):
         yield from families_from_text(link_metrics_lines(d.fleet.link))  # per link (fleet/link_metrics.py)
         # --- metrics of other modules: add them here, as families read from the daemon, or as their
         # Prometheus text lines through families_from_text ---
+        safety = getattr(d, "safety", None)  # the operator-override latch and the setpoint rule (service/safety.py)
+        if safety is not None:
+            yield from families_from_text([
+                "# TYPE fgwp_operator_override gauge",
+                f'fgwp_operator_override{{system="{d.cfg.fleet.gateway}"}} {int(safety.latched)}',
+                "# TYPE fgwp_operator_overrides_total counter", f"fgwp_operator_overrides_total {safety.latch.times}",
+                "# TYPE fgwp_setpoints_refused_total counter",
+                f"fgwp_setpoints_refused_total {safety.counters['setpoint_refused']}"])
         pre = getattr(d, "preflight", None)  # the failsafe audit, fence and flight gate (service/preflight.py)
         if pre is not None:
             yield from families_from_text(pre.metrics_lines())

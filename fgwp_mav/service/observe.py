@@ -220,6 +220,10 @@ def status(d: "Daemon", obs: Observer | None = None) -> dict[str, Any]:
         "history": list(obs.history) if obs is not None else [],
         "stopping": st.stopping,
     }
+    safety = getattr(d, "safety", None)
+    if safety is not None:
+        doc["override"] = ({"latched": True, "pilot_mode": safety.latch.pilot_mode, "reason": safety.latch.reason,
+                            "text": safety.alarm_text()} if safety.latched else {"latched": False})
     pre = getattr(d, "preflight", None)  # the failsafe audit, the fence and the flight gate (service/preflight.py)
     if pre is not None:
         doc["preflight"] = {"summary": pre.summary(), **pre.to_json()}

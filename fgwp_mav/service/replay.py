@@ -37,6 +37,7 @@ from fleet.registry import Registry, VehicleSnapshot
 from fleet.signing import SigningKey, SigningKeyError, Verifier, timestamp_now
 from fleet.tlog import MAVLINK1_MAGIC, MAVLINK2_MAGIC, read_records
 
+from .calm import calm_plan
 from .config import ServiceConfig
 from .planner import Plan, origin_of, plan, significant_change
 
@@ -233,6 +234,18 @@ class _ReplayClock:
         return self.now_s
 
 
+def would_dispatch(cfg: ServiceConfig, p: Plan, target_enu_m: Any, power_dbm: float | None) -> bool:
+    """Would the daemon's dispatcher send plan ``p``, given where it last sent the FGW and at what
+    power (:meth:`Dispatcher.reason_to_dispatch` without the vehicles' confirmations)?"""
+    if p.tx_power_dbm is None or p.fgw_target_enu_m is None:
+        return False
+    if target_enu_m is None or power_dbm is None:
+        return True
+    t = cfg.planner
+    return (abs(p.tx_power_dbm - power_dbm) >= max(t.power_threshold_db, 1e-9)
+            or math.dist(target_enu_m, p.fgw_target_enu_m) >= max(t.move_threshold_m, 1e-9))
+
+
 def replay(cfg: ServiceConfig, tlogs: Iterable[str | Path], decisions: list[RecordedDecision] | None = None, *,
            method: str = "exact", speed: float | None = None, on_plan: Callable[[ReplayedPlan], None] | None = None,
            sleep: Callable[[float], None] = time.sleep) -> ReplayResult:
@@ -261,11 +274,16 @@ def replay(cfg: ServiceConfig, tlogs: Iterable[str | Path], decisions: list[Reco
     next_period_s = -math.inf
     wall0 = time.monotonic()
 
+    sent: dict[str, Any] = {"target": None, "power": None}  # what the daemon's dispatcher would hold
+
     def plan_at(at_s: float, reason: str, rec: RecordedDecision | None) -> None:
         nonlocal last
         clock.now_s = at_s
         snap = registry.snapshot(at_s)
-        p = plan(cfg, snap, method=method)
+        p = plan(cfg, snap, last, method=method)  # the previous plan: the MCS hysteresis, as the daemon
+        p, _ = calm_plan(cfg, p, sent["target"])  # calm flight, from where the FGW was last sent
+        if would_dispatch(cfg, p, sent["target"], sent["power"]):
+            sent["target"], sent["power"] = p.fgw_target_enu_m, p.tx_power_dbm
         last = p
         rp = ReplayedPlan(at_s, reason, p, snap, rec, compare(p, snap, rec) if rec is not None else None)
         res.plans.append(rp)

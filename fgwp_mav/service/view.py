@@ -61,6 +61,10 @@ def render(doc: dict[str, Any]) -> Group:
     else:
         dec.append("-")
     lines: list[Any] = [head, dec]
+    ov = doc.get("override")
+    if ov and ov.get("latched"):
+        lines.append(Text(f"OPERATOR OVERRIDE (FGW in {ov['pilot_mode']}): no mode command, power follows the FGW",
+                          style="bold white on red"))
     pre = doc.get("preflight")
     if pre:
         lines.append(Text(pre["summary"], style="bold red" if pre.get("blocked") else "dim"))
