@@ -334,7 +334,9 @@ def test_registry_reads_battery_status_statustext_and_rate_limits_the_log():
     assert reg.counters["statustext_not_logged"] == STATUSTEXT_KEEP + 5 - 5
 
 
-def test_a_rebooted_fgw_is_audited_again_before_it_is_flown_again():
+def test_a_rebooted_fgw_is_audited_again_and_flown_only_once_handed_back():
+    from test_safety import send_set_mode
+
     async def main():
         specs = fap_specs(2, seed=9)
         specs[0].params.update({"NAV_DLL_ACT": 2, "COM_RC_OVERRIDE": 3})  # kept across the reboot (its storage)
@@ -345,6 +347,15 @@ def test_a_rebooted_fgw_is_audited_again_before_it_is_flown_again():
             first = d.preflight.audit.at_s
             assert await until(lambda: d.preflight.audit is not None and d.preflight.audit.at_s > first, 20.0)
             assert d.preflight.audit.ok and d.fleet.registry.vehicle(1).times_lost == 1
+            # the reboot took the FGW out of offboard without the service asking: an override, so it is
+            # not flown again until someone hands it back (the pilot always wins), audit or not
+            assert d.safety.latched
             n = d.state.dispatches
-            assert await until(lambda: d.state.dispatches > n, 20.0)  # flown again once audited
+            for _ in range(20):  # another ground station hands it back (PX4 takes it once the hold stream runs)
+                send_set_mode(sim.fgw.address, "OFFBOARD")
+                if await until(lambda: sim.fgw.mode == "OFFBOARD", 1.0):
+                    break
+            ok = await until(lambda: d.state.dispatches > n, 20.0)
+            assert ok, (sim.fgw.mode, sim.fgw.counters, d.safety.latched, d.state.last_reason, d.state.alarms)  # flown again: audited and handed back
+            assert d.preflight.audit.ok
     run(main(), 60)

@@ -17,7 +17,32 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from fgwp_mav.service import safety
 from fgwp_mav.service.config import ServiceConfig
-from fgwp_mav.service.daemon import Daemon, metrics_text, status_table
+from fgwp_mav.service.daemon import Daemon
+from fgwp_mav.service.metrics import metrics_text
+from fgwp_mav.service.view import status_table
+
+
+def prom(text: str) -> dict[str, float]:
+    """Every sample of a Prometheus exposition as 'name{a="x"}' -> value (labels sorted)."""
+    from prometheus_client.parser import text_string_to_metric_families
+
+    out = {}
+    for fam in text_string_to_metric_families(text):
+        for smp in fam.samples:
+            labels = ",".join(f'{k}="{v}"' for k, v in sorted(smp.labels.items()))
+            out[smp.name + ("{" + labels + "}" if labels else "")] = smp.value
+    return out
+
+
+def view_text(d) -> str:
+    """The terminal view of ``d`` as plain text."""
+    import io
+
+    from rich.console import Console
+
+    c = Console(width=160, record=True, file=io.StringIO())
+    c.print(status_table(d))
+    return c.export_text()
 from fgwp_mav.service.safety import (ModeClass, ModeObservation, OverrideLatch, classify_mode, classify_mode_change,
                                      follow_power_dbm, observation, setpoint_violation)
 from fleet import Fleet, FleetConfig, LinkConfig, parse_endpoint
@@ -237,14 +262,14 @@ async def pilot_takeover_scenario(flavour: str, *, hand_back: bool = True, follo
         out["unserved"] = dict(sim.monitor.unserved_samples)
         out["samples"] = sim.monitor.samples
         out["metrics"] = metrics_text(d)
-        out["title"] = str(status_table(d).title)
+        out["title"] = view_text(d)
         if out["mode_commands"]:
             v.append(f"{out['mode_commands']} mode commands sent to the FGW during the override")
         if modes != {pilot_mode}:
             v.append(f"the FGW left the pilot's mode: {modes}")
         if sim.monitor.ever_unserved:
             v.append(f"the power fell below what the FGW's position needs: {out['unserved']}")
-        if 'fgwp_operator_override{system="1"} 1' not in out["metrics"] or "OVERRIDE" not in out["title"]:
+        if prom(out["metrics"]).get('fgwp_operator_override{system="1"}') != 1 or "OVERRIDE" not in out["title"]:
             v.append("the override is not shown in the metrics / status")
         if out["moved_m"] < 5.0:
             v.append(f"the pilot did not really fly the FGW away ({out['moved_m']:.1f} m)")
@@ -288,8 +313,8 @@ def test_pilot_takes_over_mid_transition_the_service_never_fights_and_the_networ
     # and up to the far point's 12 dBm (the take-over point needs 9-10)
     assert pw["lowest"] < pw["at_takeover"] and pw["end"] >= 12.0, pw
     assert out["resumed"]
-    assert 'fgwp_operator_override{system="1"} 0' in out["metrics_after"]
-    assert "fgwp_operator_overrides_total 1" in out["metrics_after"]
+    assert prom(out["metrics_after"]).get('fgwp_operator_override{system="1"}') == 0
+    assert prom(out["metrics_after"]).get("fgwp_operator_overrides_total") == 1
     assert out["final_mode"] == ("AUTO.LOITER" if flavour == "px4" else "LOITER")  # resumed: shutdown holds
 
 
