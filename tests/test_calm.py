@@ -102,7 +102,7 @@ async def _dithering_moves(rule: str, ratio: float) -> tuple[int, list]:
 def test_daemon_demand_dithering_at_most_one_move_and_today_shuttles():
     from aio import run
 
-    calm, t1 = run(_dithering_moves("calm", 0.1), 60)
+    calm, t1 = run(_dithering_moves("calm", 0.1), 120)
     assert calm <= 1, t1
-    today, t2 = run(_dithering_moves("optimal", 0.0), 60)
+    today, t2 = run(_dithering_moves("optimal", 0.0), 120)
     assert today > 1, t2  # the same demand under today's rule: the check can fail

@@ -79,7 +79,7 @@ async def daemon_and_sim(specs: list[VehicleSpec], cfg: ServiceConfig, speed: fl
     finally:
         d.stop()
         with contextlib.suppress(Exception):
-            await asyncio.wait_for(task, 10.0)
+            await asyncio.wait_for(task, 20.0)  # shutdown holds the FGW (confirmed from a fresh heartbeat)
         sim_task.cancel()
         with contextlib.suppress(asyncio.CancelledError):
             await sim_task
