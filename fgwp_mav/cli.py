@@ -59,20 +59,25 @@ def _print_placement(placement, console) -> None:
     from rich.table import Table
 
     x, y, z = placement.position
+    many = len(placement.positions) > 1
     console.print(
-        f"[bold]{placement.status}[/bold]  FGW at x={x:.3f} y={y:.3f} z={z:.3f} m  "
+        f"[bold]{placement.status}[/bold]  {'FGW 0' if many else 'FGW'} at x={x:.3f} y={y:.3f} z={z:.3f} m  "
         f"P_T={placement.tx_power_dbm:.4f} dBm (dispatch {placement.dispatch_tx_power_dbm:g} dBm)"
     )
+    if many:
+        for k, ((gx, gy, gz), need) in enumerate(zip(placement.positions, placement.gateway_tx_power_dbm)):
+            console.print(f"FGW {k} at x={gx:.3f} y={gy:.3f} z={gz:.3f} m, its cell needs {need:.4f} dBm")
     console.print(
         f"method {placement.method}, {placement.diagnostics.solve_time_s * 1e3:.3f} ms, "
         f"{placement.diagnostics.message}"
     )
     t = Table(show_edge=False)
-    for col in ("FAP", "Mbit/s", "need dB", "dist m", "SNR dB", "margin", "MCS", "served"):
+    for col in ("FAP",) + (("FGW",) if many else ()) + ("Mbit/s", "need dB", "dist m", "SNR dB", "margin", "MCS", "served"):
         t.add_column(col, justify="right")
     for f in placement.faps:
         t.add_row(
             f.id,
+            *((str(f.gateway),) if many else ()),
             "-" if f.demand_bps is None else f"{f.demand_bps / 1e6:g}",
             f"{f.required_snr_db:.2f}",
             f"{f.distance_m:.3f}",
@@ -93,7 +98,11 @@ def cmd_solve(args: argparse.Namespace) -> int:
     from .scenario import PlacementStatus
 
     scenario = _load_scenario(args.scenario)
-    placement = solve(scenario, method=args.method)
+    gateways = scenario.gateways if args.gateways is None else args.gateways
+    if gateways > 1 and args.method != "exact":
+        where = "--gateways" if args.gateways is not None else f"{args.scenario}: gateways"
+        raise _BadInput(f"{where} {gateways}: only --method exact places several FGWs")
+    placement = solve(scenario, method=args.method, gateways=args.gateways)
     if args.json:
         sys.stdout.write(placement.model_dump_json(indent=2) + "\n")
     else:
@@ -104,6 +113,16 @@ def cmd_solve(args: argparse.Namespace) -> int:
         PlacementStatus.DEMAND_EXCEEDS_CAPACITY: EXIT_OVER_CAPACITY,
         PlacementStatus.SOLVER_FAILED: EXIT_SOLVER_FAILED,
     }[placement.status]
+
+
+def _positive_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
+    return v
 
 
 def _int_list(text: str) -> list[int]:
@@ -465,6 +484,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("scenario", help="Scenario JSON file ('-' for standard input)")
     s.add_argument("--method", choices=["exact", "slsqp", "gwp"], default="exact")
     s.add_argument("--json", action="store_true", help="print the Placement as JSON")
+    s.add_argument("--gateways", type=_positive_int, default=None,
+                   help="number of FGWs (overrides the scenario's 'gateways')")
     s.set_defaults(func=cmd_solve)
 
     b = sub.add_parser("bench", help="the paper's computational evaluation, all methods side by side")

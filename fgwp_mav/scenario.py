@@ -6,10 +6,11 @@ trust their inputs.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from enum import StrEnum
 from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, field_serializer, field_validator, model_validator
 
 from .radio import (
     DEFAULT_FREQUENCY_HZ,
@@ -90,6 +91,7 @@ class Scenario(_Strict):
     radio: Radio = Field(default_factory=Radio)  # type: ignore[arg-type]
     min_separation_m: FiniteFloat = Field(1.0, gt=0)
     snr_margin_db: FiniteFloat = Field(0.0, ge=0)
+    gateways: int = Field(1, ge=1, description="number of FGWs; each FAP is served by its nearest")
     faps: list[Fap] = Field(min_length=1)
 
     @field_validator("faps")
@@ -115,9 +117,10 @@ class _Out(BaseModel):
 
 
 class FapResult(_Out):
-    """How one FAP's link fares with the FGW at ``Placement.position``."""
+    """How one FAP's link fares with the FGW that serves it (``Placement.positions[gateway]``)."""
 
     id: str
+    gateway: int = Field(0, description="index in Placement.positions of the FGW serving this FAP")
     demand_bps: float | None
     required_mcs: int | None = Field(description="MCS the demand needs (fair share); None if SNR given")
     required_snr_db: float = Field(description="including the scenario's SNR margin")
@@ -148,14 +151,20 @@ class Certificate(_Out):
     When separation is binding (``kind = "separation"``), the answer is the best of every
     stationary point of the active set found by the solver (see docs), and the gap is the
     price of the separation.
+
+    With several FGWs (``kind = "k_center"``, see ``placement.multi``) ``lower_bound_dbm`` is the
+    proven optimum of the relaxation the branch and bound ended on (a subset of the FAPs) and
+    ``gap_db`` is 0 (up to ~1e-9 dB) when the search ended; ``nodes`` counts its nodes.
     """
 
-    kind: Literal["convex_dual", "separation"]
+    kind: Literal["convex_dual", "separation", "k_center"]
     active: list[ActiveConstraint]
     dual_weights: dict[str, float]
     lower_bound_dbm: float
     gap_db: float
     kkt_residual: float
+    nodes: int | None = None
+    complete: bool = Field(True, description="False when a time budget stopped the search")
 
 
 class Diagnostics(_Out):
@@ -169,16 +178,38 @@ class Diagnostics(_Out):
 
 
 class Placement(_Out):
-    """Where the FGW must fly and the common TX power, with per-FAP links and diagnostics."""
+    """Where the FGW must fly and the common TX power, with per-FAP links and diagnostics.
+
+    With several FGWs, ``positions`` holds one point per FGW (``position`` is the first) and
+    ``gateway_tx_power_dbm`` the power each FGW's own cell needs; the TX power stays common.
+    ``faps`` is a sequence of ``FapResult`` (built lazily from the solver's arrays).
+    """
 
     status: PlacementStatus
     method: str
     position: tuple[float, float, float]
+    positions: list[tuple[float, float, float]] = Field(default_factory=list)
+    gateway_tx_power_dbm: list[float] = Field(default_factory=list)
     tx_power_dbm: float = Field(description="the minimum common P_T, clamped to [p_min, p_max]")
     required_tx_power_dbm: float = Field(description="unclamped power the position needs")
     dispatch_tx_power_dbm: float = Field(description="tx_power_dbm rounded up to the radio's step")
-    faps: list[FapResult]
+    faps: Sequence[FapResult]
     underserved: list[str] = Field(description="FAPs not served at the dispatched power")
     over_capacity: list[str] = Field(description="FAPs whose demand exceeds the MCS table's capacity")
     warnings: list[str]
     diagnostics: Diagnostics
+
+    @model_validator(mode="before")
+    @classmethod
+    def _one_gateway_by_default(cls, data: object) -> object:
+        """A Placement given without ``positions`` (one FGW) gets ``[position]``."""
+        if isinstance(data, dict) and "position" in data:
+            data = dict(data)
+            data.setdefault("positions", [data["position"]])
+            if "required_tx_power_dbm" in data:
+                data.setdefault("gateway_tx_power_dbm", [data["required_tx_power_dbm"]])
+        return data
+
+    @field_serializer("faps")
+    def _faps_as_list(self, faps: Sequence[FapResult]) -> list[FapResult]:
+        return list(faps)

@@ -8,6 +8,7 @@ from typing import Callable, Literal
 from ..scenario import Placement, Scenario
 from .exact import solve_exact, weighted_center
 from .gwp import solve_gwp
+from .multi import DEFAULT_TIME_BUDGET_S, solve_multi
 from .problem import MethodResult, PlacementProblem, build_placement
 from .slsqp import solve_slsqp
 
@@ -19,15 +20,31 @@ METHODS: dict[str, Callable[[PlacementProblem], MethodResult]] = {
 }
 
 
-def solve(scenario: Scenario, method: Method = "exact") -> Placement:
-    """Place the FGW for ``scenario`` with ``method`` ("exact" (default), "slsqp" or "gwp")."""
+def solve(
+    scenario: Scenario,
+    method: Method = "exact",
+    *,
+    gateways: int | None = None,
+    time_budget_s: float = DEFAULT_TIME_BUDGET_S,
+) -> Placement:
+    """Place the FGW(s) for ``scenario`` with ``method`` ("exact" (default), "slsqp" or "gwp").
+
+    ``gateways`` overrides ``scenario.gateways``. With more than one FGW only "exact" applies
+    (the K-center branch and bound of ``placement.multi``, stopped after ``time_budget_s`` with
+    the best placement and a proven lower bound in the certificate).
+    """
     try:
         run = METHODS[method]
     except KeyError:
         raise ValueError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}") from None
+    k = scenario.gateways if gateways is None else gateways
+    if k < 1:
+        raise ValueError(f"gateways must be at least 1, got {k}")
+    if k > 1 and method != "exact":
+        raise ValueError(f"method {method!r} places one FGW; use 'exact' for {k} gateways")
     problem = PlacementProblem.from_scenario(scenario)
     t0 = time.perf_counter()
-    result = run(problem)
+    result = run(problem) if k == 1 else solve_multi(problem, k, time_budget_s)
     elapsed = time.perf_counter() - t0
     return build_placement(problem, result, method, elapsed)
 

@@ -7,8 +7,9 @@ per-FAP links, the dispatch power and the status, the same way for every method.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Literal, overload
 
 import numpy as np
 from numpy.typing import NDArray
@@ -122,6 +123,22 @@ class CertificateData:
         )
 
 
+@dataclass(frozen=True)
+class MultiCertificateData:
+    """The K-center search's certificate as plain data (see ``placement.multi``)."""
+
+    lower_bound_dbm: float
+    gap_db: float
+    complete: bool
+    repaired: bool
+    nodes: int
+    relaxation_size: int
+
+    def to_model(self) -> Certificate:
+        return Certificate(kind="k_center", active=[], dual_weights={}, lower_bound_dbm=self.lower_bound_dbm,
+                           gap_db=self.gap_db, kkt_residual=0.0, nodes=self.nodes, complete=self.complete)
+
+
 @dataclass
 class MethodResult:
     """What a solver found, before it is judged and dressed as a Placement.
@@ -140,12 +157,75 @@ class MethodResult:
     infeasible: bool = False
     certificate: CertificateData | None = None
     warnings: list[str] = field(default_factory=list)
+    # several FGWs: (K, 3) positions, the FGW serving each FAP, each FGW's own power need
+    positions_m: NDArray[np.float64] | None = None
+    gateway: NDArray[np.int64] | None = None
+    gateway_power_dbm: NDArray[np.float64] | None = None
+    multi_certificate: MultiCertificateData | None = None
+
+
+class FapResults(Sequence[FapResult]):
+    """The per-FAP results as columns, with a ``FapResult`` built only when one is read.
+
+    The solver made every value itself, so the views are built with ``model_construct`` (no
+    re-validation); a view is cached once built. Behaves as a read-only list of FapResult.
+    """
+
+    __slots__ = ("_cols", "_n", "_cache")
+
+    def __init__(self, cols: dict[str, list], n: int):
+        self._cols = cols
+        self._n = n
+        self._cache: dict[int, FapResult] = {}
+
+    def __len__(self) -> int:
+        return self._n
+
+    @overload
+    def __getitem__(self, i: int) -> FapResult: ...
+    @overload
+    def __getitem__(self, i: slice) -> list[FapResult]: ...
+    def __getitem__(self, i):
+        if isinstance(i, slice):
+            return [self[j] for j in range(*i.indices(self._n))]
+        i = int(i)
+        if i < 0:
+            i += self._n
+        if not 0 <= i < self._n:
+            raise IndexError(f"FAP result index {i} out of range ({self._n} FAPs)")
+        hit = self._cache.get(i)
+        if hit is None:
+            hit = FapResult.model_construct(**{k: v[i] for k, v in self._cols.items()})
+            self._cache[i] = hit
+        return hit
+
+    def __iter__(self):
+        for i in range(self._n):
+            yield self[i]
+
+    def __eq__(self, other: object) -> bool:
+        if isinstance(other, (FapResults, list, tuple)):
+            return len(self) == len(other) and all(a == b for a, b in zip(self, other))
+        return NotImplemented
+
+    def __repr__(self) -> str:
+        return f"FapResults({list(self)!r})"
 
 
 def build_placement(problem: PlacementProblem, result: MethodResult, method: str, solve_time_s: float) -> Placement:
     """Judge a method's result with the radio model and build the public Placement."""
     pos = np.asarray(result.position_m, dtype=float)
-    needed = problem.required_power_dbm(pos)
+    X = pos[None, :] if result.positions_m is None else np.asarray(result.positions_m, dtype=float)
+    if len(X) == 1:
+        d = np.sqrt(((problem.positions_m - X[0]) ** 2).sum(-1))
+        gw = np.zeros(problem.n, dtype=np.int64)
+    else:
+        dk = np.sqrt(((problem.positions_m[:, None, :] - X[None, :, :]) ** 2).sum(-1))
+        gw = dk.argmin(axis=1)
+        d = dk[np.arange(problem.n), gw]
+    with np.errstate(divide="ignore"):
+        per_fap_need = 20.0 * np.log10(d) + problem.required_snr_db - problem.k_db
+    needed = float(per_fap_need.max())
     warnings = list(result.warnings)
     tx = float(min(max(result.tx_power_dbm, problem.p_min_dbm), problem.p_max_dbm))
     if result.tx_power_dbm < problem.p_min_dbm - POWER_TOL_DB and method == "exact":
@@ -154,30 +234,33 @@ def build_placement(problem: PlacementProblem, result: MethodResult, method: str
             f"{problem.p_min_dbm:g} dBm at the max-margin position"
         )
     dispatch = dispatch_power_dbm(tx, problem.tx_power_step_db, problem.p_min_dbm, problem.p_max_dbm)
-    d = np.sqrt(((problem.positions_m - pos) ** 2).sum(-1))
     snr_at = snr_db(tx, d, problem.k_db)
     snr_disp = snr_db(dispatch, d, problem.k_db)
     margin = snr_at - problem.required_snr_db
     dmargin = snr_disp - problem.required_snr_db
     served = dmargin >= -1e-6
     achieved_mcs = problem.table.mcs_for_snr(snr_disp - problem.snr_margin_db)
-    faps = [
-        FapResult(
-            id=problem.ids[i],
-            demand_bps=None if np.isnan(problem.demand_bps[i]) else float(problem.demand_bps[i]),
-            required_mcs=None if problem.required_mcs[i] < 0 else int(problem.required_mcs[i]),
-            required_snr_db=float(problem.required_snr_db[i]),
-            distance_m=float(d[i]),
-            snr_db=float(snr_at[i]),
-            margin_db=float(margin[i]),
-            dispatch_snr_db=float(snr_disp[i]),
-            dispatch_margin_db=float(dmargin[i]),
-            mcs=int(achieved_mcs[i]),
-            served=bool(served[i]),
-            shortfall_db=float(max(0.0, -dmargin[i])) if not served[i] else 0.0,
-        )
-        for i in range(problem.n)
-    ]
+    n = problem.n
+    has_demand = ~np.isnan(problem.demand_bps)
+    shortfall = np.where(served, 0.0, np.maximum(0.0, -dmargin))
+    faps = FapResults(
+        {
+            "id": list(problem.ids),
+            "gateway": gw.tolist(),
+            "demand_bps": _none_where(problem.demand_bps, has_demand),
+            "required_mcs": [None if m < 0 else m for m in problem.required_mcs.tolist()],
+            "required_snr_db": problem.required_snr_db.tolist(),
+            "distance_m": d.tolist(),
+            "snr_db": snr_at.tolist(),
+            "margin_db": margin.tolist(),
+            "dispatch_snr_db": snr_disp.tolist(),
+            "dispatch_margin_db": dmargin.tolist(),
+            "mcs": achieved_mcs.tolist(),
+            "served": served.tolist(),
+            "shortfall_db": shortfall.tolist(),
+        },
+        n,
+    )
     out_mask = ((problem.positions_m < problem.box_min_m) | (problem.positions_m > problem.box_max_m)).any(axis=1)
     outside = [problem.ids[i] for i in np.nonzero(out_mask)[0]]
     if outside:
@@ -187,14 +270,23 @@ def build_placement(problem: PlacementProblem, result: MethodResult, method: str
         warnings.append(
             f"FGW closer than min_separation_m={problem.min_separation_m:g} m to: {', '.join(too_close)}"
         )
-    if np.any(pos < problem.box_min_m - 1e-6) or np.any(pos > problem.box_max_m + 1e-6):
+    if len(X) > 1:
+        dx = np.sqrt(((X[:, None, :] - X[None, :, :]) ** 2).sum(-1))
+        iu = np.triu_indices(len(X), 1)
+        close = [(int(i), int(j)) for i, j in zip(*iu) if dx[i, j] < problem.min_separation_m - 1e-6]
+        if close:
+            warnings.append(
+                f"FGWs closer than min_separation_m={problem.min_separation_m:g} m: "
+                + ", ".join(f"{i}-{j}" for i, j in close)
+            )
+    if np.any(X < problem.box_min_m - 1e-6) or np.any(X > problem.box_max_m + 1e-6):
         warnings.append("FGW position is outside the venue box")
     if result.tx_power_dbm < needed - 1e-6 and method != "exact":
         warnings.append(
             f"{method} returned {result.tx_power_dbm:.4f} dBm but its position needs {needed:.4f} dBm"
         )
     over = [problem.ids[i] for i in np.nonzero(problem.over_capacity)[0]]
-    underserved = [f.id for f in faps if not f.served]
+    underserved = [problem.ids[i] for i in np.nonzero(~served)[0]]
 
     if over:
         status = PlacementStatus.DEMAND_EXCEEDS_CAPACITY
@@ -212,26 +304,46 @@ def build_placement(problem: PlacementProblem, result: MethodResult, method: str
     if status is PlacementStatus.INFEASIBLE and underserved:
         warnings.append(
             "p_max is not enough; under-served: "
-            + ", ".join(f"{f.id} ({f.shortfall_db:.2f} dB short)" for f in faps if not f.served)
+            + ", ".join(f"{problem.ids[i]} ({shortfall[i]:.2f} dB short)" for i in np.nonzero(~served)[0])
         )
-    return Placement(
+    if result.gateway_power_dbm is not None:
+        gateway_power = [float(v) for v in result.gateway_power_dbm]
+    else:
+        cells = np.full(len(X), -np.inf)
+        np.maximum.at(cells, gw, per_fap_need)
+        gateway_power = cells.tolist()
+    if result.multi_certificate is not None:
+        certificate = result.multi_certificate.to_model()
+    elif result.certificate is not None:
+        certificate = result.certificate.to_model(problem.ids)
+    else:
+        certificate = None
+    # every value below was made here from validated input: built without re-validation
+    return Placement.model_construct(
         status=status,
         method=method,
-        position=(float(pos[0]), float(pos[1]), float(pos[2])),
+        position=(float(X[0, 0]), float(X[0, 1]), float(X[0, 2])),
+        positions=[(float(x[0]), float(x[1]), float(x[2])) for x in X],
+        gateway_tx_power_dbm=gateway_power,
         tx_power_dbm=tx,
-        required_tx_power_dbm=float(needed),
+        required_tx_power_dbm=needed,
         dispatch_tx_power_dbm=dispatch,
         faps=faps,
         underserved=underserved,
         over_capacity=over,
         warnings=warnings,
-        diagnostics=Diagnostics(
+        diagnostics=Diagnostics.model_construct(
             solver=method,
             success=result.success,
             message=result.message,
             iterations=result.iterations,
             solve_time_s=solve_time_s,
             function_evaluations=result.function_evaluations,
-            certificate=None if result.certificate is None else result.certificate.to_model(problem.ids),
+            certificate=certificate,
         ),
     )
+
+
+def _none_where(values: NDArray[np.float64], present: NDArray[np.bool_]) -> list[float | None]:
+    """``values`` as floats, None where not ``present``."""
+    return [v if p else None for v, p in zip(values.tolist(), present.tolist())]
