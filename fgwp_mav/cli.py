@@ -159,6 +159,10 @@ def cmd_bench(args: argparse.Namespace) -> int:
     from .bench import run_bench, write_csv, write_markdown, write_plot
 
     console = Console(stderr=True)
+    if args.gateways or args.end_to_end:
+        _bench_gateways_and_end_to_end(args, console)
+        if args.no_methods:
+            return EXIT_OK
     methods = list(dict.fromkeys(["exact", *args.methods]))
     total = len(args.sizes) * len(methods) * args.networks
     with Progress(TextColumn("{task.description:<22}"), BarColumn(), MofNCompleteColumn(),
@@ -198,6 +202,27 @@ def cmd_bench(args: argparse.Namespace) -> int:
     written = [out / "bench.csv", out / "bench.md"] + ([] if args.no_plot or plot_note else [out / "bench.png"])
     console.print("wrote " + ", ".join(str(p) for p in written) + plot_note)
     return EXIT_OK
+
+
+def _bench_gateways_and_end_to_end(args: argparse.Namespace, console) -> None:
+    """The multi-gateway and solve()-end-to-end tables of ``fgwp-mav bench`` (bench_multi)."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from .bench_multi import run_end_to_end, run_multi_bench, write_multi
+
+    gateways = args.gateways or []
+    total = len(gateways) * len(args.gateway_sizes) * args.networks + (
+        args.networks + 9 if args.end_to_end else 0)
+    with Progress(TextColumn("{task.description:<22}"), BarColumn(), MofNCompleteColumn(),
+                  TimeElapsedColumn(), console=console, disable=args.no_progress) as prog:
+        task = prog.add_task("bench", total=total)
+        step = lambda label, k: prog.update(task, advance=k, description=label)  # noqa: E731
+        multi = run_multi_bench(gateways, args.gateway_sizes, args.networks, args.seed,
+                                min_separation_m=args.min_separation_m, progress=step) if gateways else []
+        e2e = run_end_to_end(args.seed, networks=args.networks, progress=step) if args.end_to_end else []
+    written = write_multi(multi, e2e, Path(args.out))
+    console.print(Path(written[-1]).read_text())
+    console.print("wrote " + ", ".join(str(p) for p in written))
 
 
 def cmd_bench_fleet(args: argparse.Namespace) -> int:
@@ -503,6 +528,14 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--out", default="bench-out", help="folder for bench.csv, bench.md and bench.png")
     b.add_argument("--no-plot", action="store_true")
     b.add_argument("--no-progress", action="store_true")
+    b.add_argument("--gateways", type=_int_list, default=None,
+                   help="also bench K FGWs, e.g. 2,3 (bench-multi.md): time, gap, power saved vs K = 1")
+    b.add_argument("--gateway-sizes", type=_int_list, default=[10, 20, 50, 100],
+                   help="N values of the multi-gateway bench (default 10,20,50,100)")
+    b.add_argument("--end-to-end", action="store_true",
+                   help="also time solve() end to end against the core and SLSQP, and N = 10 000 (bench-multi.md)")
+    b.add_argument("--no-methods", action="store_true",
+                   help="with --gateways / --end-to-end: skip the per-method table")
     b.set_defaults(func=cmd_bench)
 
     f = sub.add_parser("bench-fleet", help="the MAVLink fleet link: receive rate, setpoint CPU, param round trips")
