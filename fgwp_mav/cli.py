@@ -135,17 +135,19 @@ def _int_list(text: str) -> list[int]:
     return vals
 
 
-def _method_list_of(choices, allow_all: bool = False):
-    """An argparse type: comma-separated names from ``choices`` (and ``all`` if allowed), deduplicated."""
+def _method_list_of(choices, allow_all: bool = False, more=()):
+    """An argparse type: comma-separated names from ``choices`` (and ``all`` if allowed: every one
+    of ``choices``) or from ``more`` (only by name), deduplicated."""
     def parse(text: str) -> list[str]:
         items = [t.strip() for t in text.split(",") if t.strip()]
         if allow_all and items == ["all"]:
             return list(choices)
-        bad = [t for t in items if t not in choices]
+        choices_all = [*choices, *more]
+        bad = [t for t in items if t not in choices_all]
         if bad or not items:
-            more = " or all" if allow_all else ""
+            or_all = " or all" if allow_all else ""
             raise argparse.ArgumentTypeError(
-                f"unknown method {bad[0] if bad else text!r}; choose from {', '.join(choices)}{more}")
+                f"unknown method {bad[0] if bad else text!r}; choose from {', '.join(choices_all)}{or_all}")
         return list(dict.fromkeys(items))
 
     return parse
@@ -496,7 +498,7 @@ def _snr_range(text: str) -> tuple[float, float]:
 def build_parser() -> argparse.ArgumentParser:
     from . import __version__
     from .bench import PAPER_SIZES, SCALE_SIZES
-    from .evaluate.sweep import ALL_METHODS
+    from .evaluate.sweep import ALL_METHODS, GATEWAY_METHODS
     from .placement import METHODS
 
     p = argparse.ArgumentParser(prog="fgwp-mav", description="Flying-gateway placement (F-GWP) for flying networks.")
@@ -607,8 +609,10 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--placement", action="append", metavar="NAME=FILE",
                     help="also evaluate a placement made elsewhere (Placement JSON, or position and tx_power_dbm) "
                          "for the one --scenario (repeatable)")
-    ev.add_argument("--methods", type=_method_list_of(ALL_METHODS, allow_all=True), default="all",
-                    help="comma-separated: exact, slsqp, gwp, centroid_pmax, centroid_exact_power (default all)")
+    ev.add_argument("--methods", type=_method_list_of(ALL_METHODS, allow_all=True, more=list(GATEWAY_METHODS)),
+                    default="all",
+                    help="comma-separated: exact, slsqp, gwp, centroid_pmax, centroid_exact_power (default all); "
+                         "exact_k2, exact_k3: two or three FGWs placed exactly, each a sink")
     ev.add_argument("--runs", type=int, default=20, help="ns-3 runs per network and method: RngRun 1..RUNS (default 20)")
     ev.add_argument("--rng-seed", type=int, default=20, help="ns-3 RngSeed (default 20, as in the paper)")
     ev.add_argument("--seed", type=int, default=2024, help="seed of the bench networks (default 2024)")

@@ -439,3 +439,54 @@ def test_a_sweep_stopped_by_sigterm_stops_its_workers_and_resumes(tmp_path: Path
     r = subprocess.run(args, capture_output=True, text=True, timeout=240)
     assert r.returncode == 0, r.stderr
     assert f"{30 - kept} runs simulated, {kept} kept" in r.stderr
+
+
+# --- several FGWs (issue 16): each FGW a sink ----------------------------------------------------
+
+def test_plan_runs_with_two_gateways_sends_each_fap_to_its_fgw() -> None:
+    sc = _scenario([{"id": "a", "position": [-40, 0, 10], "snr_db": 20},
+                    {"id": "b", "position": [-38, 2, 10], "snr_db": 20},
+                    {"id": "c", "position": [40, 0, 10], "snr_db": 20},
+                    {"id": "d", "position": [38, -2, 10], "snr_db": 20}])
+    planned = plan_runs([NetworkCase("two", sc)], ["exact", "exact_k2"], [1], Settings())
+    by = {p.method: p for p in planned}
+    two = by["exact_k2"].spec
+    assert len(two.more_fgw_positions_m) == 1 and two.fap_gateway[0] == two.fap_gateway[1] != two.fap_gateway[2]
+    assert two.tx_power_dbm < by["exact"].spec.tx_power_dbm  # two FGWs close by need less power
+    assert by["exact_k2"].served_by_model == 4
+    # one FGW: the fingerprint of a run is what it was before several FGWs existed
+    assert by["exact"].spec.more_fgw_positions_m == () and "more_fgw" not in json.dumps(by["exact"].digest)
+    with pytest.raises(EvaluationError, match="exact_k2"):
+        plan_runs([NetworkCase("two", sc)], ["exact_k9"], [1], Settings())
+
+
+@ns3
+def test_ns3_two_gateways_each_a_sink() -> None:
+    from fgwp_mav.evaluate.netsim import simulate
+
+    k = k_db(5.25e9, -85.0)
+    near = float(max_distance_m(10.0, 25.0, k))  # SNR 25 dB at 10 dBm
+    setup = NetworkSetup(duration_s=0.3)
+    faps = ((-300.0 + near, 0.0, 10.0), (300.0 - near, 0.0, 10.0))
+    spec = RunSpec(("west", "east"), faps, (20e6, 20e6), (-300.0, 0.0, 10.0), 10.0, 1, setup,
+                   more_fgw_positions_m=((300.0, 0.0, 10.0),), fap_gateway=(0, 1))
+    r = simulate(spec)
+    for f in r.flows:  # each FAP reaches its own FGW; the other one is ~586 m away (SNR < 0 dB)
+        assert f.rx_packets >= 0.99 * f.tx_packets > 0
+    alone = simulate(replace(spec, fap_gateway=(0, 0)))
+    assert alone.flows[1].rx_packets == 0 < alone.flows[0].rx_packets
+    with pytest.raises(ValueError, match="fap_gateway"):
+        simulate(replace(spec, fap_gateway=(0, 2)))
+
+
+@ns3
+def test_evaluate_compares_one_and_two_gateways(tmp_path: Path) -> None:
+    out = tmp_path / "ev"
+    r = _cli("evaluate", "--sizes", "4", "--networks", "1", "--runs", "1", "--duration-s", "0.3",
+             "--methods", "exact,exact_k2", "--workers", "1", "--out", str(out), "--no-progress")
+    assert r.returncode == 0, r.stderr
+    recs = [json.loads(x) for x in (out / "runs.jsonl").read_text().splitlines()]
+    assert {x["method"] for x in recs} == {"exact", "exact_k2"}
+    two = next(x for x in recs if x["method"] == "exact_k2")
+    assert all(f["rx_packets"] >= 0.95 * f["tx_packets"] for f in two["result"]["flows"])
+    assert "exact_k2" in (out / "summary.md").read_text()

@@ -95,6 +95,10 @@ class RunSpec:
     tx_power_dbm: float
     rng_run: int
     setup: NetworkSetup = field(default_factory=NetworkSetup)
+    # several FGWs, each a sink: the ones after the first, and the FGW each FAP sends to
+    # (0 is fgw_position_m, k >= 1 is more_fgw_positions_m[k - 1]); empty: one FGW
+    more_fgw_positions_m: tuple[tuple[float, float, float], ...] = ()
+    fap_gateway: tuple[int, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -238,6 +242,11 @@ def simulate(spec: RunSpec) -> RunResult:
         raise ValueError(f"tx_power_dbm must be finite, not {spec.tx_power_dbm}")
     if spec.rng_run < 1:
         raise ValueError(f"rng_run must be 1 or more, not {spec.rng_run}")
+    k = 1 + len(spec.more_fgw_positions_m)
+    if any(len(p) != 3 or not all(math.isfinite(c) for c in p) for p in spec.more_fgw_positions_m):
+        raise ValueError("more_fgw_positions_m must be finite (x, y, z) in metres")
+    if spec.fap_gateway and (len(spec.fap_gateway) != n or any(not 0 <= g < k for g in spec.fap_gateway)):
+        raise ValueError(f"fap_gateway must give one FGW index in 0..{k - 1} per FAP")
     with _lock:
         ns = _import_ns3()
         import cppyy  # type: ignore[import-not-found,import-untyped]
@@ -256,8 +265,9 @@ def _run(ns, flows_cpp, spec: RunSpec, t0: float) -> RunResult:
     ns.RngSeedManager.SetSeed(s.rng_seed)
     ns.RngSeedManager.SetRun(spec.rng_run)
 
+    more = len(spec.more_fgw_positions_m)
     nodes = ns.NodeContainer()
-    nodes.Create(n + 1)  # node 0 is the FGW, node i the FAP i-1
+    nodes.Create(n + 1 + more)  # node 0 is the FGW, node i the FAP i-1, node n + k FGW k >= 1
     wifi = ns.WifiHelper()
     wifi.SetStandard(ns.WIFI_STANDARD_80211ac)
     wifi.SetRemoteStationManager("ns3::IdealWifiManager")
@@ -283,7 +293,7 @@ def _run(ns, flows_cpp, spec: RunSpec, t0: float) -> RunResult:
 
     positions = ns.ListPositionAllocator()
     positions.Add(ns.Vector(*map(float, spec.fgw_position_m)))
-    for p in spec.fap_positions_m:
+    for p in (*spec.fap_positions_m, *spec.more_fgw_positions_m):
         positions.Add(ns.Vector(*map(float, p)))
     mobility = ns.MobilityHelper()
     mobility.SetPositionAllocator(positions)
@@ -298,12 +308,15 @@ def _run(ns, flows_cpp, spec: RunSpec, t0: float) -> RunResult:
 
     sink = ns.PacketSinkHelper("ns3::UdpSocketFactory",
                                ns.InetSocketAddress(ns.Ipv4Address.GetAny(), _PORT).ConvertTo())
-    sink.Install(nodes.Get(0)).Start(ns.Seconds(0.0))
-    fgw_address = interfaces.GetAddress(0)
+    fgw_nodes = [0] + [n + k for k in range(1, more + 1)]
+    for node in fgw_nodes:
+        sink.Install(nodes.Get(node)).Start(ns.Seconds(0.0))
+    fgw_address = [interfaces.GetAddress(node) for node in fgw_nodes]
+    gateway_of = spec.fap_gateway or (0,) * n
     stop_s = s.start_s + s.duration_s
     address_of: dict[str, int] = {}
     for i in range(n):
-        flows_cpp.StartPoissonFlow(nodes.Get(i + 1), fgw_address, _PORT, float(spec.demand_bps[i]),
+        flows_cpp.StartPoissonFlow(nodes.Get(i + 1), fgw_address[gateway_of[i]], _PORT, float(spec.demand_bps[i]),
                                    s.packet_size_bytes, s.start_s, stop_s, 10_000 + i)
         address_of[str(interfaces.GetAddress(i + 1))] = i
 

@@ -46,6 +46,8 @@ PAPER_SIZES = (2, 4, 6, 8, 10, 15, 20)
 SOLVER_METHODS = ("exact", "slsqp", "gwp")
 BASELINES = ("centroid_pmax", "centroid_exact_power")
 ALL_METHODS = SOLVER_METHODS + BASELINES
+# several FGWs (placement.multi), each a sink in ns-3; asked for by name, not part of "all"
+GATEWAY_METHODS = {"exact_k2": 2, "exact_k3": 3}
 
 
 class EvaluationError(Exception):
@@ -102,6 +104,9 @@ class PlannedRun:
         """
         spec = asdict(self.spec)
         spec["setup"] = _non_default_setup(spec["setup"])
+        for key in ("more_fgw_positions_m", "fap_gateway"):  # one FGW: as stored before they existed
+            if not spec[key]:
+                del spec[key]
         text = json.dumps(spec, sort_keys=True, allow_nan=True)
         return hashlib.sha256(text.encode()).hexdigest()[:16]
 
@@ -153,8 +158,13 @@ def _vec3(v: Sequence[float]) -> Vec3:
     return (x, y, z)
 
 
-def _placements(scenario: Scenario, methods: Sequence[str]) -> dict[str, tuple[str, Vec3, float]]:
-    """method -> (status, FGW position, dispatched TX power) for one network."""
+def _placements(scenario: Scenario, methods: Sequence[str],
+                more: dict[str, tuple[tuple[Vec3, ...], tuple[int, ...]]] | None = None,
+                ) -> dict[str, tuple[str, Vec3, float]]:
+    """method -> (status, FGW position, dispatched TX power) for one network.
+
+    For the several-FGW methods ``more[method]`` gets (the other FGWs, the FGW of each FAP).
+    """
     out: dict[str, tuple[str, Vec3, float]] = {}
     exact = solve(scenario, "exact") if {"exact", "centroid_exact_power"} & set(methods) else None
     centroid = _vec3(np.mean([f.position for f in scenario.faps], axis=0))
@@ -162,6 +172,11 @@ def _placements(scenario: Scenario, methods: Sequence[str]) -> dict[str, tuple[s
         if m in SOLVER_METHODS:
             p = exact if m == "exact" and exact is not None else solve(scenario, m)  # type: ignore[arg-type]
             out[m] = (str(p.status), _vec3(p.position), float(p.dispatch_tx_power_dbm))
+        elif m in GATEWAY_METHODS:
+            p = solve(scenario, "exact", gateways=GATEWAY_METHODS[m])
+            out[m] = (str(p.status), _vec3(p.position), float(p.dispatch_tx_power_dbm))
+            if more is not None:
+                more[m] = (tuple(_vec3(x) for x in p.positions[1:]), tuple(f.gateway for f in p.faps))
         elif m == "centroid_pmax":
             out[m] = ("baseline", centroid, float(scenario.radio.p_max_dbm))
         elif m == "centroid_exact_power" and exact is not None:
@@ -171,15 +186,21 @@ def _placements(scenario: Scenario, methods: Sequence[str]) -> dict[str, tuple[s
     return out
 
 
-def _served_by_model(scenario: Scenario, placed: dict[str, tuple[str, Vec3, float]]) -> dict[str, int]:
-    """method -> FAPs whose link budget meets their requirement at that method's position and power."""
+def _served_by_model(scenario: Scenario, placed: dict[str, tuple[str, Vec3, float]],
+                     more: dict[str, tuple[tuple[Vec3, ...], tuple[int, ...]]] | None = None) -> dict[str, int]:
+    """method -> FAPs whose link budget meets their requirement at that method's position and power
+    (with several FGWs: at the FGW that serves each FAP)."""
     from ..placement import PlacementProblem
 
     prob = PlacementProblem.from_scenario(scenario)
     k = k_db(scenario.radio.frequency_hz, scenario.radio.noise_dbm)
     out = {}
     for m, (_, position, power_dbm) in placed.items():
-        d = np.sqrt(((prob.positions_m - np.asarray(position)) ** 2).sum(-1))
+        if more and m in more:
+            fgws = np.array([position, *more[m][0]])
+            d = np.sqrt(((prob.positions_m - fgws[np.array(more[m][1])]) ** 2).sum(-1))
+        else:
+            d = np.sqrt(((prob.positions_m - np.asarray(position)) ** 2).sum(-1))
         snr = snr_db(power_dbm, np.maximum(d, 1e-9), k)
         out[m] = int((snr >= prob.required_snr_db - 1e-9).sum())
     return out
@@ -221,9 +242,10 @@ def plan_runs(cases: Sequence[NetworkCase], methods: Sequence[str], runs: Sequen
     clash = [g for g in given if g in ALL_METHODS]
     if clash:
         raise EvaluationError(f"given placement {clash[0]!r} has the name of a built-in method; rename it")
-    unknown = [m for m in methods if m not in ALL_METHODS]
+    unknown = [m for m in methods if m not in ALL_METHODS and m not in GATEWAY_METHODS]
     if unknown:
-        raise EvaluationError(f"unknown method {unknown[0]!r}; choose from {', '.join(ALL_METHODS)}")
+        raise EvaluationError(f"unknown method {unknown[0]!r}; choose from "
+                              f"{', '.join([*ALL_METHODS, *GATEWAY_METHODS])}")
     if not runs or min(runs) < 1:
         raise EvaluationError("runs are ns-3 RngRun numbers, 1 or more")
     names = [*methods, *given]
@@ -233,18 +255,21 @@ def plan_runs(cases: Sequence[NetworkCase], methods: Sequence[str], runs: Sequen
         setup = NetworkSetup(**{**asdict(settings.setup), "mcs_table": sc.radio.mcs_table,
                                 "frequency_hz": sc.radio.frequency_hz, "noise_dbm": sc.radio.noise_dbm})
         demand = tuple(traffic_demand_bps(sc, settings.load))
-        placed = _placements(sc, methods)
+        more: dict[str, tuple[tuple[Vec3, ...], tuple[int, ...]]] = {}
+        placed = _placements(sc, methods, more)
         for g, gp in given.items():
             placed[g] = ("given", _vec3(gp.position), gp.power_dbm)
         faps = (tuple(f.id for f in sc.faps), tuple(_vec3(f.position) for f in sc.faps))
-        per_case.append((case, setup, demand, faps, placed, _served_by_model(sc, placed)))
+        per_case.append((case, setup, demand, faps, placed, _served_by_model(sc, placed, more), more))
     planned: list[PlannedRun] = []
     for r in runs:
-        for case, setup, demand, (ids, positions), placed, served in per_case:
+        for case, setup, demand, (ids, positions), placed, served, more in per_case:
             for m in names:
                 status, pos, power = placed[m]
+                others, gateway = more.get(m, ((), ()))
                 spec = RunSpec(fap_ids=ids, fap_positions_m=positions, demand_bps=demand, fgw_position_m=pos,
-                               tx_power_dbm=power, rng_run=r, setup=setup)
+                               tx_power_dbm=power, rng_run=r, setup=setup, more_fgw_positions_m=others,
+                               fap_gateway=gateway)
                 planned.append(PlannedRun(case.name, case.n, m, r, status, spec, served[m]))
     return planned
 
