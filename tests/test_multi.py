@@ -6,6 +6,7 @@ import math
 import subprocess
 import sys
 import warnings
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -19,6 +20,7 @@ from fgwp_mav.radio import k_db
 from fgwp_mav.scenario import Placement, PlacementStatus
 from oracles import cvx_min_power_dbm
 
+REPO = Path(__file__).resolve().parents[1]
 K_DB = k_db()
 LO = np.array([-7.5, -7.5, 0.0])
 HI = np.array([7.5, 7.5, 20.0])
@@ -235,7 +237,8 @@ def test_placement_json_round_trip_with_lazy_fap_views():
 
 
 def run_cli(*args):
-    return subprocess.run([sys.executable, "-m", "fgwp_mav.cli", *args], capture_output=True, text=True, timeout=120)
+    return subprocess.run([sys.executable, "-m", "fgwp_mav.cli", *args], capture_output=True, text=True, timeout=120,
+                          cwd=REPO)
 
 
 def test_cli_solve_shows_the_assignment(tmp_path):
@@ -252,3 +255,13 @@ def test_cli_solve_shows_the_assignment(tmp_path):
     assert r.returncode == 1 and "only --method exact" in r.stderr
     r = run_cli("solve", str(path), "--gateways", "0")
     assert r.returncode != 0 and "positive integer" in r.stderr
+
+
+def test_two_gateway_example_config_saves_power():
+    r = run_cli("solve", "configs/porto-city-park-two-gateways.json", "--json")
+    assert r.returncode == 0, r.stderr
+    two = json.loads(r.stdout)
+    r = run_cli("solve", "configs/porto-city-park-two-gateways.json", "--json", "--gateways", "1")
+    one = json.loads(r.stdout)
+    assert len(two["positions"]) == 2 and len(one["positions"]) == 1
+    assert two["required_tx_power_dbm"] < one["required_tx_power_dbm"] - 6.0

@@ -97,26 +97,59 @@ class _Search:
 
     def center(self, mask: int, foreign: tuple[int, ...] = ()) -> tuple[float, NDArray[np.float64]]:
         """Exact 1-center of the FAPs in ``mask``, kept ``d`` from them and from the FAPs
-        ``foreign`` (separation only: their coverage radius is made too large to ever bind),
-        memoised; ``inf`` when no venue point keeps the separation."""
+        ``foreign`` (separation only), memoised; ``inf`` when no venue point keeps the separation.
+
+        The cell's own 1-center is solved first; only when it comes within ``d`` of a foreign
+        FAP is the cell solved again with those FAPs (a constraint the optimum already keeps
+        does not move it). The foreign FAPs enter with a coverage radius too large to ever bind.
+        """
+        own = self._own(mask)
+        if not foreign or not math.isfinite(own[0]):
+            return own
+        fidx = np.array(foreign, dtype=np.int64)
+        close = fidx[((self.P[fidx] - own[1]) ** 2).sum(-1) < (self.d * (1.0 - _SEP_RTOL)) ** 2]
+        if not len(close):
+            return own
         key = (mask, foreign)
         hit = self.memo.get(key)
         if hit is not None:
             return hit
         idx = _members(mask)
-        if foreign:
-            # s >= d / a_i for every own FAP (the separation), so a radius diam / that floor
-            # covers the whole venue at any level the cell can reach
-            floor = float(self.d / self.a[idx].min())
-            fidx = np.array(foreign, dtype=np.int64)
-            pts = np.vstack([self.P[idx], self.P[fidx]])
-            rad = np.concatenate([self.a[idx], np.full(len(fidx), self.diam / floor)])
-            r = weighted_center(pts, rad, self.lo, self.hi, self.d)
-        else:
-            r = weighted_center(self.P[idx], self.a[idx], self.lo, self.hi, self.d)
+        # s >= d / a_i for every own FAP (the separation), so a radius diam / that floor covers
+        # the whole venue at any level the cell can reach
+        floor = float(self.d / self.a[idx].min())
+        pts = np.vstack([self.P[idx], self.P[fidx]])
+        rad = np.concatenate([self.a[idx], np.full(len(fidx), self.diam / floor)])
+        r = weighted_center(pts, rad, self.lo, self.hi, self.d)
         out = (r.s if r.feasible else math.inf, r.x)
         self.memo[key] = out
         return out
+
+    def _own(self, mask: int) -> tuple[float, NDArray[np.float64]]:
+        key = (mask, ())
+        hit = self.memo.get(key)
+        if hit is not None:
+            return hit
+        idx = _members(mask)
+        out = self._single(int(idx[0])) if len(idx) == 1 else None
+        if out is None:
+            r = weighted_center(self.P[idx], self.a[idx], self.lo, self.hi, self.d)
+            out = (r.s if r.feasible else math.inf, r.x)
+        self.memo[key] = out
+        return out
+
+    def _single(self, i: int) -> tuple[float, NDArray[np.float64]] | None:
+        """A lone FAP: any venue point at exactly ``d`` from it attains the bound ``d / a_i``
+        (the separation allows no closer point). Tried towards the venue centre and along the
+        axes; None when none of those is in the venue (the 1-center solver then decides)."""
+        p = self.P[i]
+        c = 0.5 * (self.lo + self.hi) - p
+        dirs = [c / np.linalg.norm(c)] if np.linalg.norm(c) > 1e-12 else []
+        for u in [*dirs, *np.vstack([np.eye(3), -np.eye(3)])]:
+            x = p + self.d * u
+            if (x >= self.lo).all() and (x <= self.hi).all():
+                return float(self.d / self.a[i]), x
+        return None
 
     def solve_subset(self, order: list[int], incumbent: float) -> tuple[float, list[int]] | None:
         """Best assignment of the FAPs ``order`` to at most k clusters, strictly below
@@ -209,8 +242,10 @@ def _free_position(P: NDArray[np.float64], others: NDArray[np.float64], lo, hi, 
     as close to ``near`` as a small candidate grid allows; None if the grid has none."""
     g = [np.linspace(lo[ax], hi[ax], 9) for ax in range(3)]
     C = np.stack(np.meshgrid(*g, indexing="ij"), -1).reshape(-1, 3)
+    from scipy.spatial import cKDTree
+
     obst = np.vstack([P, others]) if len(others) else P
-    dmin = np.sqrt(((C[:, None, :] - obst[None, :, :]) ** 2).sum(-1)).min(axis=1)
+    dmin, _ = cKDTree(obst).query(C)
     ok = dmin >= d
     if not ok.any():
         return None
