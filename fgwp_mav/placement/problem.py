@@ -7,6 +7,8 @@ per-FAP links, the dispatch power and the status, the same way for every method.
 
 from __future__ import annotations
 
+import itertools
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Literal, overload
@@ -60,8 +62,9 @@ class PlacementProblem:
         faps = scenario.faps
         n = len(faps)
         table = MCS_TABLES[scenario.radio.mcs_table]
-        snr = np.array([f.snr_db if f.snr_db is not None else np.nan for f in faps], dtype=float)
-        demand = np.array([f.demand_bps if f.demand_bps is not None else np.nan for f in faps])
+        # one pass over the validated FAPs (None becomes nan in a float array)
+        snr = np.array([f.snr_db for f in faps], dtype=float)
+        demand = np.array([f.demand_bps for f in faps], dtype=float)
         has_demand = ~np.isnan(demand)
         mcs = np.full(n, -1, dtype=np.int64)
         over = np.zeros(n, dtype=bool)
@@ -75,7 +78,8 @@ class PlacementProblem:
             over[has_demand] = over_d
         return cls(
             ids=tuple(f.id for f in faps),
-            positions_m=np.array([f.position for f in faps], dtype=float),
+            positions_m=np.fromiter(itertools.chain.from_iterable([f.position for f in faps]), float,
+                                    3 * n).reshape(n, 3),
             required_snr_db=snr + scenario.snr_margin_db,
             required_mcs=mcs,
             demand_bps=demand,
@@ -116,7 +120,7 @@ class CertificateData:
                 )
                 for c in self.active
             ],
-            dual_weights={ids[i]: float(w) for i, w in enumerate(self.dual_weights) if w > 0},
+            dual_weights={ids[i]: float(self.dual_weights[i]) for i in np.nonzero(self.dual_weights > 0)[0]},
             lower_bound_dbm=self.lower_bound_dbm,
             gap_db=self.gap_db,
             kkt_residual=self.kkt_residual,
@@ -165,17 +169,20 @@ class MethodResult:
 
 
 class FapResults(Sequence[FapResult]):
-    """The per-FAP results as columns, with a ``FapResult`` built only when one is read.
+    """The per-FAP results as numpy columns, with a ``FapResult`` built only when one is read.
 
     The solver made every value itself, so the views are built with ``model_construct`` (no
     re-validation); a view is cached once built. Behaves as a read-only list of FapResult.
+    ``demand_bps`` is nan and ``required_mcs`` negative where the FAP gave its SNR (None in
+    the view).
     """
 
-    __slots__ = ("_cols", "_n", "_cache")
+    __slots__ = ("_ids", "_cols", "_n", "_cache")
 
-    def __init__(self, cols: dict[str, list], n: int):
+    def __init__(self, ids: tuple[str, ...], cols: dict[str, NDArray]):
+        self._ids = ids
         self._cols = cols
-        self._n = n
+        self._n = len(ids)
         self._cache: dict[int, FapResult] = {}
 
     def __len__(self) -> int:
@@ -195,7 +202,12 @@ class FapResults(Sequence[FapResult]):
             raise IndexError(f"FAP result index {i} out of range ({self._n} FAPs)")
         hit = self._cache.get(i)
         if hit is None:
-            hit = FapResult.model_construct(**{k: v[i] for k, v in self._cols.items()})
+            vals = {k: v[i].item() for k, v in self._cols.items()}
+            if math.isnan(vals["demand_bps"]):
+                vals["demand_bps"] = None
+            if vals["required_mcs"] < 0:
+                vals["required_mcs"] = None
+            hit = FapResult.model_construct(id=self._ids[i], **vals)
             self._cache[i] = hit
         return hit
 
@@ -240,26 +252,23 @@ def build_placement(problem: PlacementProblem, result: MethodResult, method: str
     dmargin = snr_disp - problem.required_snr_db
     served = dmargin >= -1e-6
     achieved_mcs = problem.table.mcs_for_snr(snr_disp - problem.snr_margin_db)
-    n = problem.n
-    has_demand = ~np.isnan(problem.demand_bps)
     shortfall = np.where(served, 0.0, np.maximum(0.0, -dmargin))
     faps = FapResults(
+        problem.ids,
         {
-            "id": list(problem.ids),
-            "gateway": gw.tolist(),
-            "demand_bps": _none_where(problem.demand_bps, has_demand),
-            "required_mcs": [None if m < 0 else m for m in problem.required_mcs.tolist()],
-            "required_snr_db": problem.required_snr_db.tolist(),
-            "distance_m": d.tolist(),
-            "snr_db": snr_at.tolist(),
-            "margin_db": margin.tolist(),
-            "dispatch_snr_db": snr_disp.tolist(),
-            "dispatch_margin_db": dmargin.tolist(),
-            "mcs": achieved_mcs.tolist(),
-            "served": served.tolist(),
-            "shortfall_db": shortfall.tolist(),
+            "gateway": gw,
+            "demand_bps": problem.demand_bps,
+            "required_mcs": problem.required_mcs,
+            "required_snr_db": problem.required_snr_db,
+            "distance_m": d,
+            "snr_db": snr_at,
+            "margin_db": margin,
+            "dispatch_snr_db": snr_disp,
+            "dispatch_margin_db": dmargin,
+            "mcs": np.asarray(achieved_mcs),
+            "served": served,
+            "shortfall_db": shortfall,
         },
-        n,
     )
     out_mask = ((problem.positions_m < problem.box_min_m) | (problem.positions_m > problem.box_max_m)).any(axis=1)
     outside = [problem.ids[i] for i in np.nonzero(out_mask)[0]]
@@ -302,9 +311,13 @@ def build_placement(problem: PlacementProblem, result: MethodResult, method: str
     else:
         status = PlacementStatus.OPTIMAL
     if status is PlacementStatus.INFEASIBLE and underserved:
+        short = np.nonzero(~served)[0]
+        if len(short) > _LISTED:  # the worst ones; every one is in ``underserved``
+            short = short[np.argsort(-shortfall[short], kind="stable")[:_LISTED]]
         warnings.append(
             "p_max is not enough; under-served: "
-            + ", ".join(f"{problem.ids[i]} ({shortfall[i]:.2f} dB short)" for i in np.nonzero(~served)[0])
+            + ", ".join(f"{problem.ids[i]} ({shortfall[i]:.2f} dB short)" for i in short)
+            + (f" and {len(underserved) - _LISTED} more" if len(underserved) > _LISTED else "")
         )
     if result.gateway_power_dbm is not None:
         gateway_power = [float(v) for v in result.gateway_power_dbm]
@@ -344,6 +357,4 @@ def build_placement(problem: PlacementProblem, result: MethodResult, method: str
     )
 
 
-def _none_where(values: NDArray[np.float64], present: NDArray[np.bool_]) -> list[float | None]:
-    """``values`` as floats, None where not ``present``."""
-    return [v if p else None for v, p in zip(values.tolist(), present.tolist())]
+_LISTED = 50  # under-served FAPs named in the warning (the worst first when there are more)
