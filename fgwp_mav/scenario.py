@@ -92,6 +92,8 @@ class Scenario(_Strict):
     min_separation_m: FiniteFloat = Field(1.0, gt=0)
     snr_margin_db: FiniteFloat = Field(0.0, ge=0)
     gateways: int = Field(1, ge=1, description="number of FGWs; each FAP is served by its nearest")
+    channel_per_gateway: bool = Field(
+        False, description="each FGW's cell on its own channel: the fair share over the cell's own FAPs")
     faps: list[Fap] = Field(min_length=1)
 
     @field_validator("faps")

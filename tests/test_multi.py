@@ -265,3 +265,62 @@ def test_two_gateway_example_config_saves_power():
     one = json.loads(r.stdout)
     assert len(two["positions"]) == 2 and len(one["positions"]) == 1
     assert two["required_tx_power_dbm"] < one["required_tx_power_dbm"] - 6.0
+
+
+def demand_scenario(points, demand, sep=1e-3, gateways=2, channel_per_gateway=True):
+    return Scenario.model_validate({
+        "venue": {"min": list(LO), "max": list(HI)},
+        "radio": {"p_min_dbm": 0.0, "p_max_dbm": 30.0},
+        "min_separation_m": sep,
+        "gateways": gateways,
+        "channel_per_gateway": channel_per_gateway,
+        "faps": [{"id": f"f{i}", "position": list(map(float, p)), "demand_bps": float(t)}
+                 for i, (p, t) in enumerate(zip(points, demand))],
+    })
+
+
+def test_channel_per_gateway_matches_brute_force_with_the_cell_fair_share():
+    from fgwp_mav.radio import VHT_160MHZ_800NS_1SS, required_snr_for_demand
+
+    rng = np.random.default_rng(21)
+    n = 7
+    points = rng.uniform(LO, HI, (n, 3))
+    demand = rng.uniform(20e6, 110e6, n)
+    table = {}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for r in range(1, n + 1):
+            snr_r, mcs_r = required_snr_for_demand(demand, r, VHT_160MHZ_800NS_1SS)  # a cell of r FAPs
+            assert (mcs_r >= 0).all()
+            for sub in itertools.combinations(range(n), r):
+                idx = list(sub)
+                table[sub] = -math.inf if r == 1 else cvx_min_power_dbm(points[idx], radii(snr_r[idx]), LO, HI)[0]
+    for k in (2, 3):
+        want = min(max(table[tuple(i for i in range(n) if lab[i] == c)] for c in set(lab))
+                   for lab in restricted_growth_strings(n, k))
+        p = solve(demand_scenario(points, demand, gateways=k))
+        assert p.status is PlacementStatus.OPTIMAL
+        assert p.required_tx_power_dbm == pytest.approx(want, abs=1e-5), k
+        cert = p.diagnostics.certificate
+        assert cert.complete and cert.gap_db <= 1e-6
+        # each FAP's MCS is the fair share over its own cell
+        sizes = np.bincount([f.gateway for f in p.faps], minlength=k)
+        for i, f in enumerate(p.faps):
+            _, mcs = required_snr_for_demand(demand[i:i + 1], int(sizes[f.gateway]), VHT_160MHZ_800NS_1SS)
+            assert f.required_mcs == int(mcs[0])
+            assert f.served
+        # a channel per cell never needs more power than one shared channel
+        shared = solve(demand_scenario(points, demand, gateways=k, channel_per_gateway=False))
+        assert p.required_tx_power_dbm <= shared.required_tx_power_dbm + 1e-9
+
+
+def test_channel_per_gateway_time_budget_gives_a_proven_bound():
+    rng = np.random.default_rng(22)
+    points = rng.uniform(LO, HI, (40, 3))
+    sc = demand_scenario(points, rng.uniform(5e6, 30e6, 40), sep=1.0, gateways=2)
+    p = solve(sc, time_budget_s=0.05)
+    cert = p.diagnostics.certificate
+    assert not cert.complete and cert.lower_bound_dbm <= p.required_tx_power_dbm + 1e-9
+    assert math.isfinite(cert.lower_bound_dbm)
+    X = np.array(p.positions)
+    assert np.sqrt(((points[:, None] - X[None]) ** 2).sum(-1)).min() >= 1.0 * (1 - 1e-6)

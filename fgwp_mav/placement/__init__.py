@@ -9,6 +9,7 @@ from ..scenario import Placement, Scenario
 from .exact import solve_exact, weighted_center
 from .gwp import solve_gwp
 from .multi import DEFAULT_TIME_BUDGET_S, solve_multi
+from .multi_channel import solve_multi_per_channel
 from .problem import MethodResult, PlacementProblem, build_placement
 from .slsqp import solve_slsqp
 
@@ -30,8 +31,9 @@ def solve(
     """Place the FGW(s) for ``scenario`` with ``method`` ("exact" (default), "slsqp" or "gwp").
 
     ``gateways`` overrides ``scenario.gateways``. With more than one FGW only "exact" applies
-    (the K-center branch and bound of ``placement.multi``, stopped after ``time_budget_s`` with
-    the best placement and a proven lower bound in the certificate).
+    (the K-center branch and bound of ``placement.multi``, or of ``placement.multi_channel`` when
+    each cell has its own channel; stopped after ``time_budget_s`` with the best placement and
+    a proven lower bound in the certificate).
     """
     try:
         run = METHODS[method]
@@ -44,7 +46,12 @@ def solve(
         raise ValueError(f"method {method!r} places one FGW; use 'exact' for {k} gateways")
     problem = PlacementProblem.from_scenario(scenario)
     t0 = time.perf_counter()
-    result = run(problem) if k == 1 else solve_multi(problem, k, time_budget_s)
+    if k == 1:  # one cell: its own channel is the shared one
+        result = run(problem)
+    elif scenario.channel_per_gateway:
+        result, problem = solve_multi_per_channel(problem, k, time_budget_s)
+    else:
+        result = solve_multi(problem, k, time_budget_s)
     elapsed = time.perf_counter() - t0
     return build_placement(problem, result, method, elapsed)
 

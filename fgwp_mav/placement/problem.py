@@ -231,9 +231,9 @@ def build_placement(problem: PlacementProblem, result: MethodResult, method: str
     if len(X) == 1:
         d = np.sqrt(((problem.positions_m - X[0]) ** 2).sum(-1))
         gw = np.zeros(problem.n, dtype=np.int64)
-    else:
+    else:  # the FGW the method assigned (the nearest one unless each cell has its own channel)
         dk = np.sqrt(((problem.positions_m[:, None, :] - X[None, :, :]) ** 2).sum(-1))
-        gw = dk.argmin(axis=1)
+        gw = dk.argmin(axis=1) if result.gateway is None else np.asarray(result.gateway, dtype=np.int64)
         d = dk[np.arange(problem.n), gw]
     with np.errstate(divide="ignore"):
         per_fap_need = 20.0 * np.log10(d) + problem.required_snr_db - problem.k_db
