@@ -14,6 +14,7 @@ to the paper's density and in the paper's own venue (a stress figure).
 from __future__ import annotations
 
 import csv
+import gc
 import math
 import time
 from dataclasses import asdict, dataclass
@@ -118,26 +119,45 @@ def scaled_scenario(n: int, rng: np.random.Generator, scale: float, min_separati
 
 
 def _interleaved(fns: dict[str, Callable[[], object]], rounds: int) -> dict[str, list[float]]:
-    """Each function once per round, in turn; per-call seconds."""
+    """Each function once per round, in turn (the order rotating from round to round); per-call
+    seconds. The garbage collector runs between calls, not inside one (as in ``time_call``), so
+    that no function pays for the garbage of another."""
     out: dict[str, list[float]] = {k: [] for k in fns}
-    for _ in range(rounds):
-        for name, fn in fns.items():
-            t0 = time.perf_counter()
-            fn()
-            out[name].append(time.perf_counter() - t0)
+    names = list(fns)
+    gc_was = gc.isenabled()
+    gc.disable()
+    try:
+        for r in range(rounds):
+            for j in range(len(names)):
+                name = names[(r + j) % len(names)]
+                gc.collect(0)
+                t0 = time.perf_counter()
+                fns[name]()
+                out[name].append(time.perf_counter() - t0)
+    finally:
+        if gc_was:
+            gc.enable()
     return out
 
 
 def run_end_to_end(seed: int = 2024, networks: int = 10, rounds: int = 20, big_networks: int = 3,
-                   big_rounds: int = 10, progress: Callable[[str, int], None] | None = None) -> list[EndToEndRow]:
-    """``solve()`` end to end against the core and SLSQP (see the module docstring)."""
+                   big_rounds: int = 10, big_n: int = 10000,
+                   progress: Callable[[str, int], None] | None = None) -> list[EndToEndRow]:
+    """``solve()`` end to end against the core and SLSQP (see the module docstring).
+
+    The large cases have ``big_n`` FAPs (and N = ``big_n`` / 10) in the paper's venue scaled to
+    its density (20 FAPs in 15 x 15 x 20 m), and ``big_n`` in the paper's venue itself.
+    """
     rng = np.random.default_rng(seed)
     rows = []
+    mid_n = max(big_n // 10, 20)
+    scale_mid, scale_big = (mid_n / 20) ** (1 / 3), (big_n / 20) ** (1 / 3)
     cases = [
         ("paper venue, with SLSQP", 20, 1.0, networks, rounds, True),
-        ("paper density (venue x 3.7)", 1000, (1000 / 20) ** (1 / 3), big_networks, big_rounds, False),
-        ("paper density (venue x 8, 120 x 120 x 160 m)", 10000, 8.0, big_networks, big_rounds, False),
-        ("stress: the paper's 15 x 15 x 20 m venue", 10000, 1.0, big_networks, big_rounds, False),
+        (f"paper density (venue x {scale_mid:.2g})", mid_n, scale_mid, big_networks, big_rounds, False),
+        (f"paper density (venue x {scale_big:.2g}, {15 * scale_big:.0f} x {15 * scale_big:.0f} x "
+         f"{20 * scale_big:.0f} m)", big_n, scale_big, big_networks, big_rounds, False),
+        ("stress: the paper's 15 x 15 x 20 m venue", big_n, 1.0, big_networks, big_rounds, False),
     ]
     for label, n, scale, nets, rnds, with_slsqp in cases:
         per: dict[str, list[float]] = {"solve": [], "core": [], "slsqp": []}

@@ -324,3 +324,18 @@ def test_channel_per_gateway_time_budget_gives_a_proven_bound():
     assert math.isfinite(cert.lower_bound_dbm)
     X = np.array(p.positions)
     assert np.sqrt(((points[:, None] - X[None]) ** 2).sum(-1)).min() >= 1.0 * (1 - 1e-6)
+
+
+def test_bench_tables_for_gateways_and_end_to_end(tmp_path):
+    from fgwp_mav.bench_multi import run_end_to_end, run_multi_bench, write_multi
+
+    rows = run_multi_bench((2, 3), (6,), networks=2, min_time_s=0.0)
+    assert [(r.k, r.n) for r in rows] == [(2, 6), (3, 6)]
+    for r in rows:
+        assert r.exact == 2 and r.gap_max_db <= 1e-6 and r.saved_min_db >= -1e-9 and r.core_median_ms > 0
+    e2e = run_end_to_end(networks=2, rounds=2, big_networks=1, big_rounds=1, big_n=300)
+    assert [r.n for r in e2e] == [20, 30, 300, 300]
+    assert e2e[0].slsqp_median_ms > 0 and e2e[0].slsqp_over_solve > 1
+    written = write_multi(rows, e2e, tmp_path)
+    md = (tmp_path / "bench-multi.md").read_text()
+    assert "| 3 | 6 |" in md and "paper venue, with SLSQP" in md and len(written) == 3
