@@ -129,3 +129,27 @@ def test_separation_on_the_way():
 def test_bad_speed():
     with pytest.raises(ValueError, match="speed"):
         phase_level([[0, 0, 0]], [[1, 0, 0]], 0.0, [[0, 0, 1]], [1.0])
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(seed=st.integers(0, 2**31 - 1), k=st.integers(2, 3))
+def test_plan_is_never_worse_than_together_and_each_phase_is_exact(seed, k):
+    rng = np.random.default_rng(seed)
+    points = rng.uniform(-8, 8, (6, 3))
+    a = rng.uniform(0.5, 3.0, 6)
+    start, end = rng.uniform(-8, 8, (k, 3)), rng.uniform(-8, 8, (k, 3))
+    speed = rng.uniform(1.0, 5.0, k)
+    plan = plan_transition(start, end, speed, points, a, 1e-3)
+    together = phase_level(start, end, speed, points, a)
+    assert plan.level_s <= together.level_s * (1 + 1e-12)
+    # replay the chosen plan phase by phase against the sampling oracle
+    cur = start.copy()
+    worst, step = 0.0, 0.0
+    for group in plan.phases:
+        nxt = cur.copy()
+        nxt[list(group)] = end[list(group)]
+        want, _, _, step_m = sampled_level(cur, nxt, speed, points, a)
+        worst, step = max(worst, want), max(step, step_m)
+        cur = nxt
+    assert plan.level_s >= worst * (1 - 1e-9)
+    assert plan.level_s <= worst + step / np.min(a) + 1e-9
