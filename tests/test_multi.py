@@ -339,3 +339,21 @@ def test_bench_tables_for_gateways_and_end_to_end(tmp_path):
     written = write_multi(rows, e2e, tmp_path)
     md = (tmp_path / "bench-multi.md").read_text()
     assert "| 3 | 6 |" in md and "paper venue, with SLSQP" in md and len(written) == 3
+
+
+def test_repair_separates_fgws_that_came_too_close():
+    # the repair path (after the search) on its own: two FGWs 0.2 m apart and one on a FAP
+    from fgwp_mav.placement.multi import _repair, _Search, _separation_violators
+
+    rng = np.random.default_rng(6)
+    P = rng.uniform(LO, HI, (10, 3))
+    a = radii(rng.uniform(11, 40, 10))
+    sr = _Search(P, a, LO, HI, 1.5, 2, deadline=math.inf)
+    X = np.array([[0.0, 0.0, 10.0], [0.2, 0.0, 10.0]])
+    X[1] = P[3]
+    X[0] = P[3] + [0.2, 0.0, 0.0]
+    Y = _repair(sr, X)
+    assert Y is not None
+    bad, close = _separation_violators(P, Y, 1.5)
+    assert not len(bad) and not close
+    assert (Y >= LO - 1e-9).all() and (Y <= HI + 1e-9).all()

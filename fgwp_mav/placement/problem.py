@@ -321,6 +321,8 @@ def build_placement(problem: PlacementProblem, result: MethodResult, method: str
         )
     if result.gateway_power_dbm is not None:
         gateway_power = [float(v) for v in result.gateway_power_dbm]
+    elif len(X) == 1:
+        gateway_power = [needed]
     else:
         cells = np.full(len(X), -np.inf)
         np.maximum.at(cells, gw, per_fap_need)
