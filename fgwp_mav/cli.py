@@ -60,20 +60,25 @@ def _print_placement(placement, console) -> None:
     from rich.table import Table
 
     x, y, z = placement.position
+    many = len(placement.positions) > 1
     console.print(
-        f"[bold]{placement.status}[/bold]  FGW at x={x:.3f} y={y:.3f} z={z:.3f} m  "
+        f"[bold]{placement.status}[/bold]  {'FGW 0' if many else 'FGW'} at x={x:.3f} y={y:.3f} z={z:.3f} m  "
         f"P_T={placement.tx_power_dbm:.4f} dBm (dispatch {placement.dispatch_tx_power_dbm:g} dBm)"
     )
+    if many:
+        for k, ((gx, gy, gz), need) in enumerate(zip(placement.positions, placement.gateway_tx_power_dbm)):
+            console.print(f"FGW {k} at x={gx:.3f} y={gy:.3f} z={gz:.3f} m, its cell needs {need:.4f} dBm")
     console.print(
         f"method {placement.method}, {placement.diagnostics.solve_time_s * 1e3:.3f} ms, "
         f"{placement.diagnostics.message}"
     )
     t = Table(show_edge=False)
-    for col in ("FAP", "Mbit/s", "need dB", "dist m", "SNR dB", "margin", "MCS", "served"):
+    for col in ("FAP",) + (("FGW",) if many else ()) + ("Mbit/s", "need dB", "dist m", "SNR dB", "margin", "MCS", "served"):
         t.add_column(col, justify="right")
     for f in placement.faps:
         t.add_row(
             f.id,
+            *((str(f.gateway),) if many else ()),
             "-" if f.demand_bps is None else f"{f.demand_bps / 1e6:g}",
             f"{f.required_snr_db:.2f}",
             f"{f.distance_m:.3f}",
@@ -94,7 +99,11 @@ def cmd_solve(args: argparse.Namespace) -> int:
     from .scenario import PlacementStatus
 
     scenario = _load_scenario(args.scenario)
-    placement = solve(scenario, method=args.method)
+    gateways = scenario.gateways if args.gateways is None else args.gateways
+    if gateways > 1 and args.method != "exact":
+        where = "--gateways" if args.gateways is not None else f"{args.scenario}: gateways"
+        raise _BadInput(f"{where} {gateways}: only --method exact places several FGWs")
+    placement = solve(scenario, method=args.method, gateways=args.gateways)
     if args.json:
         sys.stdout.write(placement.model_dump_json(indent=2) + "\n")
     else:
@@ -107,6 +116,16 @@ def cmd_solve(args: argparse.Namespace) -> int:
     }[placement.status]
 
 
+def _positive_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
+    return v
+
+
 def _int_list(text: str) -> list[int]:
     try:
         vals = [int(v) for v in text.split(",") if v.strip()]
@@ -117,17 +136,19 @@ def _int_list(text: str) -> list[int]:
     return vals
 
 
-def _method_list_of(choices, allow_all: bool = False):
-    """An argparse type: comma-separated names from ``choices`` (and ``all`` if allowed), deduplicated."""
+def _method_list_of(choices, allow_all: bool = False, more=()):
+    """An argparse type: comma-separated names from ``choices`` (and ``all`` if allowed: every one
+    of ``choices``) or from ``more`` (only by name), deduplicated."""
     def parse(text: str) -> list[str]:
         items = [t.strip() for t in text.split(",") if t.strip()]
         if allow_all and items == ["all"]:
             return list(choices)
-        bad = [t for t in items if t not in choices]
+        choices_all = [*choices, *more]
+        bad = [t for t in items if t not in choices_all]
         if bad or not items:
-            more = " or all" if allow_all else ""
+            or_all = " or all" if allow_all else ""
             raise argparse.ArgumentTypeError(
-                f"unknown method {bad[0] if bad else text!r}; choose from {', '.join(choices)}{more}")
+                f"unknown method {bad[0] if bad else text!r}; choose from {', '.join(choices_all)}{or_all}")
         return list(dict.fromkeys(items))
 
     return parse
@@ -141,6 +162,10 @@ def cmd_bench(args: argparse.Namespace) -> int:
     from .bench import run_bench, write_csv, write_markdown, write_plot
 
     console = Console(stderr=True)
+    if args.gateways or args.end_to_end:
+        _bench_gateways_and_end_to_end(args, console)
+        if args.no_methods:
+            return EXIT_OK
     methods = list(dict.fromkeys(["exact", *args.methods]))
     total = len(args.sizes) * len(methods) * args.networks
     with Progress(TextColumn("{task.description:<22}"), BarColumn(), MofNCompleteColumn(),
@@ -180,6 +205,27 @@ def cmd_bench(args: argparse.Namespace) -> int:
     written = [out / "bench.csv", out / "bench.md"] + ([] if args.no_plot or plot_note else [out / "bench.png"])
     console.print("wrote " + ", ".join(str(p) for p in written) + plot_note)
     return EXIT_OK
+
+
+def _bench_gateways_and_end_to_end(args: argparse.Namespace, console) -> None:
+    """The multi-gateway and solve()-end-to-end tables of ``fgwp-mav bench`` (bench_multi)."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from .bench_multi import run_end_to_end, run_multi_bench, write_multi
+
+    gateways = args.gateways or []
+    total = len(gateways) * len(args.gateway_sizes) * args.networks + (
+        args.networks + 9 if args.end_to_end else 0)
+    with Progress(TextColumn("{task.description:<22}"), BarColumn(), MofNCompleteColumn(),
+                  TimeElapsedColumn(), console=console, disable=args.no_progress) as prog:
+        task = prog.add_task("bench", total=total)
+        step = lambda label, k: prog.update(task, advance=k, description=label)  # noqa: E731
+        multi = run_multi_bench(gateways, args.gateway_sizes, args.networks, args.seed,
+                                min_separation_m=args.min_separation_m, progress=step) if gateways else []
+        e2e = run_end_to_end(args.seed, networks=args.networks, progress=step) if args.end_to_end else []
+    written = write_multi(multi, e2e, Path(args.out))
+    console.print(Path(written[-1]).read_text())
+    console.print("wrote " + ", ".join(str(p) for p in written))
 
 
 def cmd_bench_fleet(args: argparse.Namespace) -> int:
@@ -492,7 +538,7 @@ def _snr_range(text: str) -> tuple[float, float]:
 def build_parser() -> argparse.ArgumentParser:
     from . import __version__
     from .bench import PAPER_SIZES, SCALE_SIZES
-    from .evaluate.sweep import ALL_METHODS
+    from .evaluate.sweep import ALL_METHODS, GATEWAY_METHODS
     from .placement import METHODS
 
     p = argparse.ArgumentParser(prog="fgwp-mav", description="Flying-gateway placement (F-GWP) for flying networks.")
@@ -505,6 +551,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("scenario", help="Scenario JSON file ('-' for standard input)")
     s.add_argument("--method", choices=["exact", "slsqp", "gwp"], default="exact")
     s.add_argument("--json", action="store_true", help="print the Placement as JSON")
+    s.add_argument("--gateways", type=_positive_int, default=None,
+                   help="number of FGWs (overrides the scenario's 'gateways')")
     s.set_defaults(func=cmd_solve)
 
     b = sub.add_parser("bench", help="the paper's computational evaluation, all methods side by side")
@@ -522,6 +570,14 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--out", default="bench-out", help="folder for bench.csv, bench.md and bench.png")
     b.add_argument("--no-plot", action="store_true")
     b.add_argument("--no-progress", action="store_true")
+    b.add_argument("--gateways", type=_int_list, default=None,
+                   help="also bench K FGWs, e.g. 2,3 (bench-multi.md): time, gap, power saved vs K = 1")
+    b.add_argument("--gateway-sizes", type=_int_list, default=[10, 20, 50, 100],
+                   help="N values of the multi-gateway bench (default 10,20,50,100)")
+    b.add_argument("--end-to-end", action="store_true",
+                   help="also time solve() end to end against the core and SLSQP, and N = 10 000 (bench-multi.md)")
+    b.add_argument("--no-methods", action="store_true",
+                   help="with --gateways / --end-to-end: skip the per-method table")
     b.set_defaults(func=cmd_bench)
 
     f = sub.add_parser("bench-fleet", help="the MAVLink fleet link: receive rate, setpoint CPU, param round trips")
@@ -616,8 +672,10 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--placement", action="append", metavar="NAME=FILE",
                     help="also evaluate a placement made elsewhere (Placement JSON, or position and tx_power_dbm) "
                          "for the one --scenario (repeatable)")
-    ev.add_argument("--methods", type=_method_list_of(ALL_METHODS, allow_all=True), default="all",
-                    help="comma-separated: exact, slsqp, gwp, centroid_pmax, centroid_exact_power (default all)")
+    ev.add_argument("--methods", type=_method_list_of(ALL_METHODS, allow_all=True, more=list(GATEWAY_METHODS)),
+                    default="all",
+                    help="comma-separated: exact, slsqp, gwp, centroid_pmax, centroid_exact_power (default all); "
+                         "exact_k2, exact_k3: two or three FGWs placed exactly, each a sink")
     ev.add_argument("--runs", type=int, default=20, help="ns-3 runs per network and method: RngRun 1..RUNS (default 20)")
     ev.add_argument("--rng-seed", type=int, default=20, help="ns-3 RngSeed (default 20, as in the paper)")
     ev.add_argument("--seed", type=int, default=2024, help="seed of the bench networks (default 2024)")
