@@ -220,10 +220,13 @@ def cmd_daemon(args: argparse.Namespace) -> int:
     import asyncio
 
     from .service.daemon import run_daemon
+    from .service.startup import StartupError
 
     cfg = _service_config(args.config)
     try:
         return asyncio.run(run_daemon(cfg, live=not args.no_live and sys.stdout.isatty()))
+    except StartupError as e:
+        raise _BadInput(str(e)) from None
     except OSError as e:
         raise _BadInput(f"cannot open {cfg.mavlink.listen}: {e}") from None
 

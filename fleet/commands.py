@@ -18,6 +18,7 @@ from enum import StrEnum
 from typing import Any, Callable, Sequence
 
 from .link import Address, MavLink
+from .ratelimit import RateLimitedLog
 
 log = logging.getLogger("fleet.commands")
 
@@ -88,6 +89,7 @@ class CommandClient:
         self.counters: Counter = Counter()
         self._acks: dict[tuple[int, int, int], asyncio.Queue] = {}
         self._locks: dict[tuple[int, int, int], asyncio.Lock] = {}
+        self._warn = RateLimitedLog(log, 10.0, clock=clock)
         link.subscribe(self._on_ack, ("COMMAND_ACK",))
 
     def _on_ack(self, m: Any, addr: Address, now: float) -> None:
@@ -163,8 +165,9 @@ class CommandClient:
                                              self.clock() - t0, progress, getattr(ack, "result_param2", None),
                                              f"MAV_RESULT {result}")
                 self.counters["result_timed_out"] += 1
-                log.warning("system %d component %d: command %d timed out after %d attempt(s)",
-                            system_id, component_id, command, attempts)
+                self._warn.warning((system_id, component_id, command),
+                                   "system %d component %d: command %d timed out after %d attempt(s)",
+                                   system_id, component_id, command, attempts)
                 return CommandResult(CommandStatus.TIMED_OUT, command, system_id, component_id, attempts,
                                      self.clock() - t0, progress, None, f"no COMMAND_ACK after {attempts} attempt(s)")
             finally:

@@ -57,6 +57,7 @@ class FleetConfig:
     signing_timestamp_file: Path | None = None  # default: the key file's name + ".timestamp"
     signing_link_id: int = 0
     signing_persist_period_s: float = 60.0
+    max_demand_mbps: float = float("inf")  # a demand report above it is implausible: dropped and counted
 
 
 @dataclass(frozen=True)
@@ -86,7 +87,8 @@ class Fleet:
             signer = Signer(key, TimestampStore(ts_file), link_id=config.signing_link_id)
         self.link = MavLink(config.link, signer=signer, clock=clock)
         self.registry = Registry(config.origin, heartbeat_timeout_s=config.heartbeat_timeout_s,
-                                 demand_stale_s=config.demand_stale_s, clock=clock)
+                                 demand_stale_s=config.demand_stale_s, clock=clock,
+                                 max_demand_mbps=config.max_demand_mbps)
         self.registry.attach(self.link)
         self.params = ParamClient(self.link, flavour_of=self._flavour, timeout_s=config.param_timeout_s,
                                   retries=config.param_retries, clock=clock)

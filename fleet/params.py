@@ -23,6 +23,7 @@ from enum import IntEnum, StrEnum
 from typing import Any, Callable, Iterable
 
 from .link import Address, MavLink
+from .ratelimit import RateLimitedLog
 from .modes import Flavour
 
 log = logging.getLogger("fleet.params")
@@ -142,6 +143,7 @@ class ParamClient:
         self._waiters: dict[tuple[int, int, str], list[asyncio.Future]] = {}
         self._locks: dict[tuple[int, int, str], asyncio.Lock] = {}
         self.last_values: dict[tuple[int, int, str], tuple[float, int, float]] = {}  # raw, type, t
+        self._warn = RateLimitedLog(log, 10.0, clock=clock)
         link.subscribe(self._on_param_value, ("PARAM_VALUE",))
 
     def _on_param_value(self, m: Any, addr: Address, now: float) -> None:
@@ -211,8 +213,8 @@ class ParamClient:
                 detail = f"vehicle holds {held!r} after writing {value!r}"
             status = ParamStatus.TIMED_OUT if kept is None else ParamStatus.REJECTED
             self.counters[f"set_{status}"] += 1
-            log.warning("system %d component %d: %s = %r %s (%s)", system_id, component_id, name, value,
-                        status, detail)
+            self._warn.warning((system_id, component_id, name, status), "system %d component %d: %s = %r %s (%s)",
+                               system_id, component_id, name, value, status, detail)
             return ParamResult(status, system_id, component_id, name, value, kept, tries, self.clock() - t0, detail)
 
     async def get(self, system_id: int, component_id: int, name: str, ptype: ParamType = ParamType.REAL32, *,

@@ -9,8 +9,9 @@ Positions are kept in the venue frame (ENU metres around ``origin``) and as geod
 vehicle's target (POSITION_TARGET_GLOBAL_INT: where its own controller, e.g. the FAP placement
 algorithm, is sending it) is converted the same way. LOCAL_POSITION_NED is ignored on purpose.
 
-Implausible values (NaN, out-of-range lat/lon/alt, negative or non-finite demand) are dropped and
-counted in :attr:`Registry.counters`, and logged naming the system.
+Implausible values (NaN, out-of-range lat/lon/alt, negative or non-finite demand, a demand above
+``max_demand_mbps``) are dropped and counted in :attr:`Registry.counters`, and logged naming the
+system (rate-limited, with a count of what was suppressed).
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ from .frames import EnuPoint, GeoPoint, geodetic_to_enu, plausible_geo
 from .link import Address, MavLink
 from .modes import (MAV_AUTOPILOT_INVALID, MAV_MODE_FLAG_SAFETY_ARMED, Flavour, decode_mode,
                     flavour_of)
+from .ratelimit import RateLimitedLog
 
 log = logging.getLogger("fleet.registry")
 
@@ -145,15 +147,17 @@ class Registry:
     MESSAGE_TYPES = ("HEARTBEAT", "GLOBAL_POSITION_INT", "POSITION_TARGET_GLOBAL_INT", "NAMED_VALUE_FLOAT")
 
     def __init__(self, origin: GeoPoint, *, heartbeat_timeout_s: float = 3.0, demand_stale_s: float = 5.0,
-                 clock: Callable[[], float] = time.monotonic):
+                 clock: Callable[[], float] = time.monotonic, max_demand_mbps: float = math.inf):
         self.origin = origin
         self.heartbeat_timeout_s = heartbeat_timeout_s
         self.demand_stale_s = demand_stale_s
+        self.max_demand_mbps = max_demand_mbps  # above it a demand is implausible (channel capacity x a factor)
         self.clock = clock
         self.systems: dict[int, VehicleState] = {}
         self.counters: Counter = Counter()
         self._listeners: list[RegistryEvent] = []
-        self._last_warned: dict[tuple[int, str], float] = {}
+        self._warn = RateLimitedLog(log, 10.0, clock=clock)
+        self._event_log = RateLimitedLog(log, 1.0, clock=clock)
 
     def attach(self, link: MavLink) -> Callable[[], None]:
         return link.subscribe(self.on_message, self.MESSAGE_TYPES)
@@ -162,7 +166,7 @@ class Registry:
         self._listeners.append(listener)
 
     def _emit(self, what: str, v: VehicleState) -> None:
-        log.info("system %d %s", v.system_id, what)
+        self._event_log.info((v.system_id, what), "system %d %s", v.system_id, what)
         for fn in self._listeners:
             try:
                 fn(what, v)
@@ -188,13 +192,8 @@ class Registry:
     def _reject(self, what: str, sysid: int, reason: str) -> None:
         """Count a dropped value; log it at most every 10 s per system and kind (no log floods)."""
         self.counters[f"invalid_{what}"] += 1
-        now = self.clock()
-        key = (sysid, what)
-        last = self._last_warned.get(key)
-        if last is None or now - last >= 10.0:
-            self._last_warned[key] = now
-            log.warning("system %d: %s dropped: %s (%d so far)", sysid, what, reason,
-                        self.counters[f"invalid_{what}"])
+        self._warn.warning((sysid, what), "system %d: %s dropped: %s (%d so far)", sysid, what, reason,
+                           self.counters[f"invalid_{what}"])
 
     # --- message handlers ---
     def on_message(self, m: Any, addr: Address, now: float) -> None:
@@ -274,6 +273,10 @@ class Registry:
         value = float(m.value)
         if not math.isfinite(value) or value < 0.0:
             self._reject("demand", sysid, f"{DEMAND_NAME} = {value!r} (must be finite and >= 0)")
+            return
+        if value > self.max_demand_mbps:
+            self._reject("demand", sysid, f"{DEMAND_NAME} = {value!r} above max_demand_mbps "
+                                          f"({self.max_demand_mbps:g}: the channel's capacity x the factor)")
             return
         v = self._system(sysid)
         v.demand_mbps = Timed(value, now)

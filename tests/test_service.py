@@ -17,6 +17,7 @@ import pytest
 from fgwp_mav import Scenario, solve
 from fgwp_mav.service.config import ConfigError, ServiceConfig, load_config
 from fgwp_mav.service.daemon import Daemon
+from fgwp_mav.service.decision_log import read_decisions
 from fgwp_mav.service.planner import plan, select_faps
 from fleet.frames import GeoPoint
 from sim.demand import Constant, Piecewise
@@ -257,7 +258,8 @@ def test_decision_log_lines_are_complete_json(tmp_path):
         async with daemon_and_sim(specs, cfg) as (d, sim):
             ok, why = await converged(d, sim, cfg, 15.0)
             assert ok, why
-        lines = [json.loads(x) for x in log.read_text().splitlines()]
+        lines = list(read_decisions(log))
+        assert len(lines) == len(log.read_text().splitlines())  # every line whole and rebuilt
         acted = [e for e in lines if e.get("all_confirmed")]
         assert acted, lines[-1]
         e = acted[-1]

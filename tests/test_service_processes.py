@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from fgwp_mav.service.decision_log import read_decisions
 from fleet import Fleet, FleetConfig, LinkConfig, parse_endpoint
 from aio import free_udp_port, run, until
 from test_service import ORIGIN
@@ -178,8 +179,8 @@ def test_signed_fleet_ignores_a_keyless_injector_and_counts_it(tmp_path):
         text = urllib.request.urlopen(f"http://127.0.0.1:{metrics_port}/metrics", timeout=5).read().decode()
         assert 'fgwp_link_dropped_total{reason="unsigned"} 200' in text, text
         assert 'fgwp_link_dropped_total{reason="bad_signature"} 200' in text, text
-        lines = [json.loads(x) for x in log.read_text().splitlines()]
-        assert all((e["snapshot"].get("2") or {}).get("demand_mbps") in (None, 120.0) for e in lines)
+        lines = list(read_decisions(log))
+        assert lines and all((e["snapshot"].get("2") or {}).get("demand_mbps") in (None, 120.0) for e in lines)
         assert last_target(log) == before  # nothing moved
     finally:
         out, err = stop(daemon)

@@ -16,6 +16,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from fleet.link import parse_endpoint
 
+from ..radio import MCS_TABLES
 from ..tomlio import one_line, read_toml
 
 Vec3 = tuple[float, float, float]
@@ -54,6 +55,13 @@ class RadioCfg(_Strict):
     tx_power_component: int = Field(191, ge=1, le=255)
     mcs_table: str = "vht160"
     snr_margin_db: float = Field(0.0, ge=0)
+
+    @field_validator("mcs_table")
+    @classmethod
+    def _mcs_table(cls, v: str) -> str:
+        if v not in MCS_TABLES:
+            raise ValueError(f"{v!r} is not an MCS table (one of {', '.join(sorted(MCS_TABLES))})")
+        return v
 
     @model_validator(mode="after")
     def _range(self) -> "RadioCfg":
@@ -120,6 +128,10 @@ class PlannerCfg(_Strict):
     target_move_m: float = Field(0.5, ge=0, description="a FAP target move that triggers a plan at once")
     stale_demand: Literal["last", "exclude"] = "last"
     stale_demand_max_s: float = Field(30.0, gt=0, description="with 'last': beyond this age the FAP is excluded")
+    # plausibility gates (see docs/reliability.md): what the air says is checked before it is planned for
+    max_distance_from_venue_m: float = Field(100.0, gt=0, description="a FAP farther from the venue box is left out")
+    max_speed_m_s: float = Field(30.0, gt=0, description="a FAP jumping faster than this is left out")
+    max_demand_factor: float = Field(2.0, ge=1.0, description="a demand above this x the MCS table's top rate is dropped")
 
 
 class DispatchCfg(_Strict):
@@ -133,10 +145,26 @@ class LogCfg(_Strict):
     decision_log: str | None = "decisions.jsonl"
     level: Literal["debug", "info", "warning", "error"] = "info"
     format: Literal["text", "json"] = "text"
+    decision_log_max_mb: float = Field(64.0, gt=0, description="rotate the decision log beyond this size")
+    decision_log_keep: int = Field(5, ge=0, le=1000, description="rotated files kept (decisions.jsonl.1 ...)")
+    decision_log_full_every: int = Field(60, ge=1, description="a full snapshot line at least every N lines")
+    decision_log_buffer_lines: int = Field(10000, ge=1, description="lines held while the disk refuses them")
 
 
 class MetricsCfg(_Strict):
     listen: str | None = None  # HOST:PORT for a Prometheus text endpoint
+
+    @field_validator("listen")
+    @classmethod
+    def _host_port(cls, v: str | None) -> str | None:
+        if v is None:
+            return v
+        host, sep, port = v.rpartition(":")
+        if not sep or not host or not port.isdigit():
+            raise ValueError(f"{v!r}: expected HOST:PORT")
+        if not 1 <= int(port) <= 65535:
+            raise ValueError(f"{v!r}: port {port} is not in 1..65535")
+        return v
 
 
 class ServiceConfig(_Strict):

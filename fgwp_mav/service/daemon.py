@@ -12,7 +12,12 @@ transition, the status view and the optional metrics endpoint.
   it comes back, and the plan is redone at once), ``p_max`` also raises every FAP to ``p_max`` so
   that a returning FGW finds them reachable wherever it is. Infeasible demand: ``p_max`` and the
   smallest-shortfall position, the under-served FAPs reported. Stale demand: see the planner.
-* **Shutdown**: the FGW is switched to hold (and that is confirmed, with a timeout) before the
+* **Plausibility** (:func:`planner.implausible_position`): a FAP far from the venue or jumping
+  faster than ``max_speed_m_s`` is left out, the reason in the decision log.
+* **Planning errors** back off (1 s, 2 s, ... 30 s), logged once with a count (:mod:`backoff`).
+* **Decision log**: written by its own thread; a failing disk is an alarm of its own and control
+  goes on (:mod:`decision_log`).
+* **Shutdown** (SIGINT, SIGTERM and SIGHUP alike): the FGW is switched to hold (and that is confirmed, with a timeout) before the
   setpoint stream stops; a restart rebuilds its state from telemetry and the vehicles' parameters.
 """
 
@@ -33,10 +38,13 @@ from fleet.link import LinkConfig, parse_endpoint
 from fleet.offboard import AltitudeFrame
 from fleet.registry import VehicleSnapshot
 
+from .backoff import RepeatedFailure
 from .config import ServiceConfig
 from .decision_log import DecisionLog
 from .dispatcher import DispatchOutcome, Dispatcher, FleetPort, MavlinkPort
-from .planner import Plan, origin_of, plan, significant_change
+from .planner import Fix, Plan, next_fixes, origin_of, plan, significant_change
+from .radio_limits import max_demand_mbps
+from .startup import StartupError, check_startup, one_line_startup_error
 
 log = logging.getLogger("fgwp_mav.daemon")
 
@@ -58,6 +66,7 @@ def fleet_config(cfg: ServiceConfig) -> FleetConfig:
         command_retries=f.command_retries, setpoint_rate_hz=f.setpoint_rate_hz,
         altitude_frame=AltitudeFrame(f.altitude_frame), mode_timeout_s=cfg.dispatch.mode_timeout_s,
         signing_key_file=Path(m.signing_key_file) if m.signing_key_file else None,
+        max_demand_mbps=max_demand_mbps(cfg),
     )
 
 
@@ -89,7 +98,12 @@ class Daemon:
         self.port_factory = port_factory or (lambda fl: MavlinkPort(fl, cfg))
         self.fleet: Fleet | None = None
         self.dispatcher: Dispatcher | None = None
-        self.decisions = DecisionLog(cfg.log.decision_log)
+        lg = cfg.log
+        self.decisions = DecisionLog(lg.decision_log, max_bytes=int(lg.decision_log_max_mb * (1 << 20)),
+                                     keep=lg.decision_log_keep, full_every=lg.decision_log_full_every,
+                                     buffer_lines=lg.decision_log_buffer_lines, on_alarm=self._alarm)
+        self.fixes: dict[int, Fix] = {}  # each FAP's last plausible position (the jump gate's reference)
+        self.planning = RepeatedFailure(log, "planning", base_s=min(cfg.planner.period_s, 1.0), cap_s=30.0)
         self._transition: asyncio.Task | None = None
         self._stop = asyncio.Event()
         self._wake = asyncio.Event()
@@ -126,7 +140,7 @@ class Daemon:
                         self._transition.cancel()
             finally:
                 await self._shutdown(port)
-                self.decisions.close()
+                await asyncio.to_thread(self.decisions.close)
                 if mavsdk_port is not None:
                     await mavsdk_port.close()
 
@@ -161,33 +175,47 @@ class Daemon:
         return self.fleet.registry.snapshot()
 
     async def _planner_loop(self) -> None:
+        """Plan every ``period_s`` on absolute deadlines (no drift: N periods take N x period_s),
+        and at once on a significant change; a failing plan backs off (:class:`RepeatedFailure`)."""
         assert self.fleet is not None and self.dispatcher is not None
         cfg = self.cfg
+        period = cfg.planner.period_s
         next_t = self.clock()
         while True:
-            try:
-                await asyncio.wait_for(self._wake.wait(), 0.1)
-            except asyncio.TimeoutError:
-                pass
+            with contextlib.suppress(asyncio.TimeoutError):
+                await asyncio.wait_for(self._wake.wait(), min(0.1, max(next_t - self.clock(), 0.0)))
             self._wake.clear()
             snap = self.snapshot()
             now = self.clock()
-            reason = significant_change(cfg, self.state.last_plan, snap)
+            if not self.planning.may_run(now):
+                continue
+            reason = significant_change(cfg, self.state.last_plan, snap, self.fixes, now)
             if reason is None and now < next_t:
                 continue
-            next_t = now + cfg.planner.period_s
+            if reason is None:
+                next_t += period  # the next deadline, not now + period: a late wake-up does not accumulate
+                if next_t <= now:
+                    next_t = now + period  # fell behind by a whole period: skip, do not burst
+            else:
+                next_t = now + period
             try:
-                await self._plan_once(snap, reason or "period")
-            except Exception as e:  # a bug must not take the service down: logged, counted, alarmed
+                await self._plan_once(snap, reason or "period", now_s=now)
+            except Exception as e:  # a bug must not take the service down: logged once, counted, backed off
                 self.state.errors += 1
-                log.exception("planning failed")
-                self._alarm(f"planning failed: {e!r}")
+                if self.planning.failed(e, self.clock()):
+                    self._alarm(f"planning failed: {e!r} (retrying with back-off)")
+            else:
+                self.planning.succeeded()
 
-    async def _plan_once(self, snap: dict[int, VehicleSnapshot], reason: str) -> None:
+    async def _plan_once(self, snap: dict[int, VehicleSnapshot], reason: str, *, now_s: float | None = None) -> None:
         assert self.dispatcher is not None
         cfg = self.cfg
+        now_s = self.clock() if now_s is None else now_s
         t0 = time.perf_counter()
-        p = await asyncio.to_thread(plan, cfg, snap) if len(snap) > 200 else plan(cfg, snap)
+        fixes = self.fixes
+        p = (await asyncio.to_thread(plan, cfg, snap, fixes, now_s) if len(snap) > 200
+             else plan(cfg, snap, fixes, now_s))
+        self.fixes = next_fixes(fixes, p, snap, now_s)
         plan_ms = (time.perf_counter() - t0) * 1e3
         self.state.plans += 1
         self.state.last_plan, self.state.last_plan_s = p, self.clock()
@@ -236,9 +264,10 @@ class Daemon:
 
 def plan_summary(p: Plan, snap: dict[int, VehicleSnapshot]) -> dict[str, Any]:
     return {
-        "snapshot": {str(s): {"alive": v.alive, "mode": v.mode, "position": v.position_enu_m,
-                              "position_age_s": v.position_age_s, "target": v.target_enu_m,
-                              "demand_mbps": v.demand_mbps, "demand_age_s": v.demand_age_s}
+        # rounded (positions to 1 mm, ages to 0.1 s) so that a delta line holds only what changed
+        "snapshot": {str(s): {"alive": v.alive, "mode": v.mode, "position": _mm(v.position_enu_m),
+                              "position_age_s": _ds(v.position_age_s), "target": _mm(v.target_enu_m),
+                              "demand_mbps": v.demand_mbps, "demand_age_s": _ds(v.demand_age_s)}
                      for s, v in snap.items()},
         "faps": [f.system_id for f in p.faps],
         "excluded": {str(k): v for k, v in p.excluded.items()},
@@ -251,6 +280,14 @@ def plan_summary(p: Plan, snap: dict[int, VehicleSnapshot]) -> dict[str, Any]:
         "solve_ms": p.solve_time_s * 1e3,
         "notes": p.notes,
     }
+
+
+def _mm(p: tuple[float, float, float] | None) -> list[float] | None:
+    return None if p is None else [round(x, 3) for x in p]
+
+
+def _ds(age_s: float | None) -> float | None:
+    return None if age_s is None else round(age_s, 1)
 
 
 def outcome_summary(out: DispatchOutcome, why: str) -> dict[str, Any]:
@@ -315,6 +352,11 @@ def metrics_text(d: Daemon) -> str:
         lines += ["# TYPE fgwp_plan_age_seconds gauge", f"fgwp_plan_age_seconds {d.clock() - st.last_plan_s:.3f}"]
     if st.last_plan is not None and st.last_plan.tx_power_dbm is not None:
         lines += ["# TYPE fgwp_dispatch_power_dbm gauge", f"fgwp_dispatch_power_dbm {st.last_plan.tx_power_dbm}"]
+    dl = d.decisions
+    lines += ["# TYPE fgwp_decision_log_errors_total counter", f"fgwp_decision_log_errors_total {dl.errors}",
+              "# TYPE fgwp_decision_log_dropped_total counter", f"fgwp_decision_log_dropped_total {dl.dropped}",
+              "# TYPE fgwp_decision_log_held_lines gauge", f"fgwp_decision_log_held_lines {dl.held}",
+              "# TYPE fgwp_planning_errors_total counter", f"fgwp_planning_errors_total {st.errors}"]
     if d.fleet is not None:
         lines += ["# TYPE fgwp_vehicle_alive gauge", "# TYPE fgwp_vehicle_loss_ratio gauge",
                   "# TYPE fgwp_vehicle_last_seen_seconds gauge"]
@@ -352,9 +394,25 @@ async def serve_metrics(d: Daemon, host: str, port: int) -> None:
 
 
 async def run_daemon(cfg: ServiceConfig, *, live: bool = False) -> int:
+    """The daemon until SIGINT, SIGTERM or SIGHUP (all three: hold the FGW, then exit 0). A
+    resource it cannot have raises :class:`StartupError` (one line; the CLI exits 1)."""
+    try:
+        await asyncio.wait_for(asyncio.to_thread(check_startup, cfg), 15.0)
+    except asyncio.TimeoutError:
+        raise StartupError("start-up checks did not finish in 15 s (name resolution of a listen host?)") from None
+    try:
+        return await _run_daemon(cfg, live=live)
+    except BaseExceptionGroup as eg:  # the TaskGroup wraps what failed (e.g. a port taken since the check)
+        one = one_line_startup_error(eg)
+        if one is None:
+            raise
+        raise one from None
+
+
+async def _run_daemon(cfg: ServiceConfig, *, live: bool = False) -> int:
     d = Daemon(cfg)
     loop = asyncio.get_running_loop()
-    for sig in (signal.SIGINT, signal.SIGTERM):
+    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):  # SIGHUP: an SSH session dropped; hold too
         with contextlib.suppress(NotImplementedError, RuntimeError):
             loop.add_signal_handler(sig, d.stop)
     async with asyncio.TaskGroup() as tg:

@@ -7,6 +7,9 @@ Which FAPs are planned for:
 * alive (heartbeat within the timeout) and with a position younger than ``position_stale_s``;
   the FAP's own target (POSITION_TARGET_GLOBAL_INT: where its placement algorithm is sending it)
   is used when it is as fresh, else its position;
+* plausible: its position within ``max_distance_from_venue_m`` of the venue box, and no faster
+  than ``max_speed_m_s`` from its previous accepted fix (:class:`Fix`, kept by the caller and
+  passed in: the planner stays pure);
 * with a demand: a fresh one, or, with ``stale_demand = "last"``, the last one heard for up to
   ``stale_demand_max_s`` (then the FAP is left out); with ``"exclude"`` a stale demand leaves it
   out at once. A zero demand keeps the FAP's link at the lowest MCS.
@@ -27,6 +30,50 @@ from ..scenario import Placement, PlacementStatus, Scenario
 from .config import ServiceConfig
 
 ZERO_DEMAND_BPS = 1.0  # a FAP with no traffic still keeps its link, at MCS 0
+JUMP_SLACK_M = 2.0  # GPS noise a jump may add beyond max_speed_m_s x the time between fixes
+
+
+@dataclass(frozen=True)
+class Fix:
+    """A FAP position that passed the plausibility gates, and when it was received (the caller's
+    clock, seconds): the reference of the next jump check."""
+
+    position_enu_m: tuple[float, float, float]
+    at_s: float
+
+
+def distance_from_venue_m(cfg: ServiceConfig, position_enu_m: tuple[float, float, float]) -> float:
+    """Euclidean distance from the venue box (0 inside it)."""
+    lo, hi = cfg.venue.min, cfg.venue.max
+    return math.sqrt(sum(max(a - x, 0.0, x - b) ** 2 for x, a, b in zip(position_enu_m, lo, hi)))
+
+
+def implausible_position(cfg: ServiceConfig, position_enu_m: tuple[float, float, float], at_s: float | None,
+                         previous: Fix | None) -> str | None:
+    """Why a FAP's position cannot be believed (None: plausible): farther than
+    ``max_distance_from_venue_m`` from the venue, or a jump from ``previous`` faster than
+    ``max_speed_m_s`` (plus :data:`JUMP_SLACK_M`)."""
+    p = cfg.planner
+    far = distance_from_venue_m(cfg, position_enu_m)
+    if far > p.max_distance_from_venue_m:
+        return f"implausible position: {far:.0f} m from the venue (max_distance_from_venue_m {p.max_distance_from_venue_m:g})"
+    if previous is not None and at_s is not None:
+        jump = math.dist(position_enu_m, previous.position_enu_m)
+        dt = max(at_s - previous.at_s, 0.0)
+        if jump > p.max_speed_m_s * dt + JUMP_SLACK_M:
+            return (f"implausible jump: {jump:.1f} m in {dt:.2f} s from the last accepted fix "
+                    f"(max_speed_m_s {p.max_speed_m_s:g})")
+    return None
+
+
+def next_fixes(fixes: dict[int, Fix], p: "Plan", snapshot: dict[int, VehicleSnapshot], now_s: float) -> dict[int, Fix]:
+    """The fixes after plan ``p``: each planned FAP's reported position becomes its reference."""
+    out = dict(fixes)
+    for f in p.faps:
+        v = snapshot.get(f.system_id)
+        if v is not None and v.position_enu_m is not None and v.position_age_s is not None:
+            out[f.system_id] = Fix(tuple(v.position_enu_m), now_s - v.position_age_s)  # type: ignore[arg-type]
+    return out
 
 
 @dataclass(frozen=True)
@@ -64,8 +111,12 @@ def fap_ids(cfg: ServiceConfig, snapshot: dict[int, VehicleSnapshot]) -> list[in
     return list(ap)
 
 
-def select_faps(cfg: ServiceConfig, snapshot: dict[int, VehicleSnapshot]) -> tuple[list[PlannedFap], dict[int, str]]:
+def select_faps(cfg: ServiceConfig, snapshot: dict[int, VehicleSnapshot], fixes: dict[int, Fix] | None = None,
+                now_s: float | None = None) -> tuple[list[PlannedFap], dict[int, str]]:
+    """The FAPs to plan for, and every one left out with the reason. ``fixes`` and ``now_s``
+    (the clock the fixes are on) enable the jump gate; without them only the distance gate applies."""
     f, p = cfg.fleet, cfg.planner
+    fixes = fixes or {}
     faps, excluded = [], {}
     for sid in fap_ids(cfg, snapshot):
         v = snapshot.get(sid)
@@ -80,6 +131,14 @@ def select_faps(cfg: ServiceConfig, snapshot: dict[int, VehicleSnapshot]) -> tup
             continue
         use_target = v.target_enu_m is not None and v.target_age_s is not None and v.target_age_s <= f.position_stale_s
         pos = v.target_enu_m if use_target else v.position_enu_m
+        at_s = None if now_s is None else now_s - v.position_age_s
+        why = implausible_position(cfg, tuple(v.position_enu_m), at_s, fixes.get(sid))  # type: ignore[arg-type]
+        if why is None and use_target:
+            why = implausible_position(cfg, tuple(pos), None, None)  # type: ignore[arg-type]
+            why = why and "target: " + why
+        if why is not None:
+            excluded[sid] = why
+            continue
         if v.demand_mbps is None:
             excluded[sid] = "no demand report"
             continue
@@ -109,10 +168,12 @@ def origin_of(cfg: ServiceConfig) -> GeoPoint:
     return GeoPoint(o.lat, o.lon, o.alt)
 
 
-def plan(cfg: ServiceConfig, snapshot: dict[int, VehicleSnapshot]) -> Plan:
+def plan(cfg: ServiceConfig, snapshot: dict[int, VehicleSnapshot], fixes: dict[int, Fix] | None = None,
+         now_s: float | None = None) -> Plan:
     """The F-GWP plan for this snapshot (exact solver). Infeasible: ``p_max`` and the position
-    with the smallest shortfall, the under-served FAPs in ``placement.underserved``."""
-    faps, excluded = select_faps(cfg, snapshot)
+    with the smallest shortfall, the under-served FAPs in ``placement.underserved``. ``fixes``
+    and ``now_s``: see :func:`select_faps`."""
+    faps, excluded = select_faps(cfg, snapshot, fixes, now_s)
     if not faps:
         return Plan([], excluded, None, None, None, None, notes=["no FAP to plan for"])
     placement = solve(scenario_for(cfg, faps), method="exact")
@@ -127,12 +188,13 @@ def plan(cfg: ServiceConfig, snapshot: dict[int, VehicleSnapshot]) -> Plan:
                 placement.diagnostics.solve_time_s, notes)
 
 
-def significant_change(cfg: ServiceConfig, last: Plan | None, snapshot: dict[int, VehicleSnapshot]) -> str | None:
+def significant_change(cfg: ServiceConfig, last: Plan | None, snapshot: dict[int, VehicleSnapshot],
+                       fixes: dict[int, Fix] | None = None, now_s: float | None = None) -> str | None:
     """A reason to plan at once (before the period): the set of FAPs changed, a demand moved by
     more than ``demand_change_ratio``, a FAP target moved by more than ``target_move_m``."""
     if last is None:
         return "first plan"
-    faps, excluded = select_faps(cfg, snapshot)
+    faps, excluded = select_faps(cfg, snapshot, fixes, now_s)
     if {f.system_id for f in faps} != {f.system_id for f in last.faps}:
         return "FAP set changed"
     old = {f.system_id: f for f in last.faps}
