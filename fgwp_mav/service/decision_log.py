@@ -163,11 +163,10 @@ class DecisionLog:
         self.dropped = 0  # lines the full buffer had to drop
         self.rotations = 0
         self.last_error: str | None = None
-        self._queue: deque[dict[str, Any]] = deque()
+        self._queue: deque[list[Any]] = deque()  # [entry, lines dropped just before it]
         self._cond = threading.Condition()
         self._closing = False
         self._busy = False
-        self._dropped_since_write = 0
         self._failing = False
         self._fd: int | None = None
         self._size = 0
@@ -197,11 +196,14 @@ class DecisionLog:
             return
         norm = json.loads(json.dumps(entry, default=_default))
         with self._cond:
+            item = [norm, 0]
             if len(self._queue) >= self.buffer_lines:  # drop the oldest not in the writer's hands
-                del self._queue[1 if len(self._queue) > 1 else 0]
+                i = 1 if len(self._queue) > 1 else 0
+                gone = self._queue[i]
+                del self._queue[i]
                 self.dropped += 1
-                self._dropped_since_write += 1
-            self._queue.append(norm)
+                (self._queue[i] if i < len(self._queue) else item)[1] += gone[1] + 1  # said by the next line
+            self._queue.append(item)
             self._cond.notify()
 
     async def write(self, entry: dict[str, Any]) -> None:
@@ -279,7 +281,8 @@ class DecisionLog:
                 with self._cond:
                     if not self._queue:
                         break
-                    entry, dropped = self._queue[0], self._dropped_since_write
+                    item = self._queue[0]
+                    entry, dropped = item
                 try:
                     self._write_one(entry, dropped)
                 except OSError as e:
@@ -293,9 +296,8 @@ class DecisionLog:
                         self._cond.wait(self.retry_s)
                     continue
                 with self._cond:
-                    if self._queue and self._queue[0] is entry:
+                    if self._queue and self._queue[0] is item:
                         self._queue.popleft()
-                    self._dropped_since_write -= dropped
                     self.lines += 1
                 wrote += 1
             if wrote and self.fsync and self._fd is not None:
@@ -375,6 +377,7 @@ class DecisionLog:
                         f"lines held (up to {self.buffer_lines}), control goes on")
 
     def _alarm(self, text: str) -> None:
+        """To ``on_alarm`` (on the event loop that wrote, if any), else to the log."""
         if self.on_alarm is None:
             log.warning("%s", text)
             return
@@ -383,7 +386,7 @@ class DecisionLog:
             with contextlib.suppress(RuntimeError):
                 loop.call_soon_threadsafe(self.on_alarm, text)
                 return
-        log.warning("%s", text)
+        self.on_alarm(text)
 
 
 def _keys(d: Any) -> Any:
