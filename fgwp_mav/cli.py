@@ -277,6 +277,23 @@ def cmd_bench_service(args: argparse.Namespace) -> int:
     return EXIT_OK if not res.notes else 4
 
 
+def cmd_bench_soak(args: argparse.Namespace) -> int:
+    import asyncio
+
+    from .service.soak import markdown, run_soak, write
+
+    seconds = args.seconds if args.seconds is not None else args.minutes * 60.0
+    if seconds < 20 or not 1 <= args.faps <= 250:
+        raise _BadInput("--minutes/--seconds: at least 20 s; --faps in 1..250")
+    res = asyncio.run(run_soak(args.faps, seconds, Path(args.out), seed=args.seed, progress=True))
+    written = write(res, Path(args.out))
+    print(markdown(res))
+    print("wrote " + ", ".join(str(p) for p in written), file=sys.stderr)
+    ok = (res["links"]["below_snr_outside_windows"] == 0 and res["daemon"]["final_exit"] == 0
+          and res["decision_log"]["torn_or_unparsable"] == 0)
+    return EXIT_OK if ok else 4
+
+
 def cmd_bench_sim(args: argparse.Namespace) -> int:
     from sim.bench import markdown, run_sim_bench, write
 
@@ -508,6 +525,16 @@ def build_parser() -> argparse.ArgumentParser:
     bs.add_argument("--seconds", type=float, default=5.0, help="real seconds per case")
     bs.add_argument("--out", default="bench-out")
     bs.set_defaults(func=cmd_bench_sim)
+
+    sk = sub.add_parser("bench-soak", help="the daemon against the simulated fleet under a fault schedule, measured",
+                        description="Exit codes: 0 every check held, 1 bad arguments, 4 a link below its SNR outside "
+                                    "the documented windows, a torn decision-log line, or the daemon's exit not 0.")
+    sk.add_argument("--faps", type=int, default=100)
+    sk.add_argument("--minutes", type=float, default=5.0)
+    sk.add_argument("--seconds", type=float, help="the run's length in seconds (instead of --minutes)")
+    sk.add_argument("--seed", type=int, default=1)
+    sk.add_argument("--out", default="soak-out")
+    sk.set_defaults(func=cmd_bench_soak)
 
     dmn = sub.add_parser("daemon", help="the edge daemon: telemetry -> F-GWP -> setpoints and TX power")
     dmn.add_argument("--config", help="TOML service configuration (default: the built-in demo fleet's)")

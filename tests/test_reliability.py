@@ -388,3 +388,25 @@ def test_a_repeating_planning_error_is_logged_once_and_backs_off(monkeypatch, ca
     tracebacks = [r for r in caplog.records if r.exc_info and "planning failed" in r.getMessage()]
     assert len(tracebacks) == 1
     assert any("planning recovered after" in r.getMessage() for r in caplog.records)
+
+
+# --- part 7: the soak, as a real process (a short smoke run; docs/results-soak.md has a long one) ----
+
+
+@pytest.mark.slow
+def test_bench_soak_smoke_run_holds_every_check(tmp_path):
+    r = subprocess.run([PY, "-m", "fgwp_mav.cli", "bench-soak", "--faps", "100", "--seconds", "40", "--out",
+                        str(tmp_path)], capture_output=True, text=True, timeout=240, cwd=ROOT)
+    res = json.loads((tmp_path / "bench-soak.json").read_text())
+    assert r.returncode == 0, (r.stderr[-3000:], res["links"])
+    assert [e["name"] for e in res["events"]] == ["loss burst", "FAP lost and back", "daemon SIGKILL and restart",
+                                                  "disk-full window", "flood from a second process"]
+    assert res["links"]["below_snr_outside_windows"] == 0 and res["links"]["samples"] > 100
+    dm, dl = res["daemon"], res["decision_log"]
+    assert [run["exit"] for run in dm["runs"]] == [-9, 0] and dm["hold_confirmed_at_exit"] and dm["tracebacks"] == 0
+    assert dl["torn_or_unparsable"] == 0 and dl["completeness"] >= 0.95 and dl["entries_rebuilt"] >= 20
+    if res["decision_log"]["on_tmpfs"]:  # the disk really was full for a while: an alarm of its own
+        assert any("write failed: No space left on device" in k for k in res["alarms"]["kinds"])
+        assert res["daemon"]["metrics_at_end"].get("fgwp_planning_errors_total") == 0
+    assert res["flood_frames_sent"] > 5000 and dm["rss_mib_max"] < 400
+    assert "fgwp-mav bench-soak: 100 FAPs" in r.stdout

@@ -264,7 +264,7 @@ class Daemon:
 
 def plan_summary(p: Plan, snap: dict[int, VehicleSnapshot]) -> dict[str, Any]:
     return {
-        # rounded (positions to 1 mm, ages to 0.1 s) so that a delta line holds only what changed
+        # rounded (positions to 1 mm, ages to whole seconds) so that a delta line holds only what changed
         "snapshot": {str(s): {"alive": v.alive, "mode": v.mode, "position": _mm(v.position_enu_m),
                               "position_age_s": _ds(v.position_age_s), "target": _mm(v.target_enu_m),
                               "demand_mbps": v.demand_mbps, "demand_age_s": _ds(v.demand_age_s)}
@@ -286,8 +286,9 @@ def _mm(p: tuple[float, float, float] | None) -> list[float] | None:
     return None if p is None else [round(x, 3) for x in p]
 
 
-def _ds(age_s: float | None) -> float | None:
-    return None if age_s is None else round(age_s, 1)
+def _ds(age_s: float | None) -> int | None:
+    """Ages in whole seconds (floor): enough to tell fresh from stale, and steady while telemetry flows."""
+    return None if age_s is None else math.floor(age_s)
 
 
 def outcome_summary(out: DispatchOutcome, why: str) -> dict[str, Any]:
