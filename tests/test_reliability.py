@@ -179,6 +179,28 @@ def test_decision_log_delta_lines_rebuild_the_full_entries_and_rotate(tmp_path):
     assert apply_diff(old, dict_diff(old, new)) == new
 
 
+def test_a_torn_tail_is_cut_at_open_and_skipped_by_the_reader(tmp_path):
+    path = tmp_path / "d.jsonl"
+    path.write_text('{"kind":"full","seq":0,"t":1}\n{"kind":"delta","seq":1,"t":2,"delta":{}}\n{"kind":"fu')
+    assert [e["t"] for e in read_decisions(path)] == [1, 2]  # the torn line is not an entry
+    dl = DecisionLog(path)
+    dl.submit({"t": 3, "snapshot": {"2": {"alive": True}}})
+    assert dl.close()
+    lines = path.read_text().splitlines()
+    assert len(lines) == 3 and json.loads(lines[2])["kind"] == "full"  # the torn bytes are gone; a new run starts full
+    assert [e["t"] for e in read_decisions(path)] == [1, 2, 3]
+
+
+def test_an_oserror_inside_the_taskgroup_becomes_one_startup_line():
+    from fgwp_mav.service.startup import StartupError, one_line_startup_error
+
+    eg = ExceptionGroup("tg", [OSError(98, "Address already in use")])
+    one = one_line_startup_error(BaseExceptionGroup("outer", [eg, asyncio.CancelledError()]))
+    assert isinstance(one, StartupError) and str(one) == "cannot start: Address already in use"
+    assert one_line_startup_error(ExceptionGroup("tg", [ValueError("a bug")])) is None  # its traceback goes through
+    assert one_line_startup_error(ExceptionGroup("tg", [OSError(1, "x"), OSError(2, "y")])) is None
+
+
 @contextlib.contextmanager
 def tiny_tmpfs(tmp_path: Path, size: str = "64k"):
     mnt = tmp_path / "mnt"
