@@ -264,7 +264,7 @@ class Daemon:
 
 def plan_summary(p: Plan, snap: dict[int, VehicleSnapshot]) -> dict[str, Any]:
     return {
-        # rounded (positions to 1 mm, ages to whole seconds) so that a delta line holds only what changed
+        # rounded (positions to 1 mm, ages: see _ds) so that a delta line holds only what changed
         "snapshot": {str(s): {"alive": v.alive, "mode": v.mode, "position": _mm(v.position_enu_m),
                               "position_age_s": _ds(v.position_age_s), "target": _mm(v.target_enu_m),
                               "demand_mbps": v.demand_mbps, "demand_age_s": _ds(v.demand_age_s)}
@@ -287,8 +287,9 @@ def _mm(p: tuple[float, float, float] | None) -> list[float] | None:
 
 
 def _ds(age_s: float | None) -> int | None:
-    """Ages in whole seconds (floor): enough to tell fresh from stale, and steady while telemetry flows."""
-    return None if age_s is None else math.floor(age_s)
+    """Ages as logged: 0 while under 2 s (telemetry at 1 Hz or faster), else whole seconds (floor):
+    enough to tell fresh from stale, and steady while telemetry flows (small delta lines)."""
+    return None if age_s is None else (0 if age_s < 2.0 else math.floor(age_s))
 
 
 def outcome_summary(out: DispatchOutcome, why: str) -> dict[str, Any]:

@@ -315,6 +315,8 @@ class DecisionLog:
                             f"({self.dropped} line(s) dropped in all)")
 
     def _write_one(self, entry: dict[str, Any], dropped: int) -> None:
+        if self._fd is None:  # a rotation or a reopen failed: try again (an OSError is a failed write)
+            self._open()
         assert self._fd is not None
         body = dict(entry)
         if dropped:
