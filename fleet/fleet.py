@@ -62,6 +62,7 @@ class FleetConfig:
     signing_link_id: int = 0
     signing_persist_period_s: float = 60.0
     transport_factory: TransportFactory | None = None  # None: the real transports (tests: in memory)
+    max_demand_mbps: float = float("inf")  # a demand report above it is implausible: dropped and counted
 
 
 @dataclass(frozen=True)
@@ -93,7 +94,8 @@ class Fleet:
         link_cfg = dataclasses.replace(config.link, conflict_window_s=config.heartbeat_timeout_s)
         self.link = MavLink(link_cfg, signer=signer, clock=clock, transport_factory=config.transport_factory)
         self.registry = Registry(config.origin, heartbeat_timeout_s=config.heartbeat_timeout_s,
-                                 demand_stale_s=config.demand_stale_s, clock=clock)
+                                 demand_stale_s=config.demand_stale_s, clock=clock,
+                                 max_demand_mbps=config.max_demand_mbps)
         self.registry.attach(self.link)
         self.params = ParamClient(self.link, flavour_of=self._flavour, timeout_s=config.param_timeout_s,
                                   retries=config.param_retries, clock=clock, refuse=self.registry.identity_conflict)

@@ -17,8 +17,9 @@ re-classification. Two different AUTOPILOT_VERSION uids for one system id are an
 and :meth:`Registry.identity_conflict` refuses that system to every command path until
 :meth:`Registry.resolve_identity` (an operator's decision).
 
-Implausible values (NaN, out-of-range lat/lon/alt, negative or non-finite demand) are dropped and
-counted in :attr:`Registry.counters`, and logged naming the system.
+Implausible values (NaN, out-of-range lat/lon/alt, negative or non-finite demand, a demand above
+``max_demand_mbps``) are dropped and counted in :attr:`Registry.counters`, and logged naming the
+system (rate-limited, with a count of what was suppressed).
 """
 
 from __future__ import annotations
@@ -34,6 +35,7 @@ from .frames import EnuPoint, GeoPoint, geodetic_to_enu, plausible_geo
 from .link import Address, MavLink
 from .modes import (MAV_AUTOPILOT_INVALID, MAV_MODE_FLAG_SAFETY_ARMED, Flavour, decode_mode,
                     flavour_of)
+from .ratelimit import RateLimitedLog
 
 log = logging.getLogger("fleet.registry")
 
@@ -201,17 +203,19 @@ class Registry:
                      "AUTOPILOT_VERSION")
 
     def __init__(self, origin: GeoPoint, *, heartbeat_timeout_s: float = 3.0, demand_stale_s: float = 5.0,
-                 clock: Callable[[], float] = time.monotonic):
+                 clock: Callable[[], float] = time.monotonic, max_demand_mbps: float = math.inf):
         self.origin = origin
         self.heartbeat_timeout_s = heartbeat_timeout_s
         self.demand_stale_s = demand_stale_s
+        self.max_demand_mbps = max_demand_mbps  # above it a demand is implausible (channel capacity x a factor)
         self.clock = clock
         self.systems: dict[int, VehicleState] = {}
         self.counters: Counter = Counter()
         self._listeners: list[RegistryEvent] = []
         self.alarm_listeners: list[RegistryAlarm] = []
         self._flavour_warned: set[tuple[int, int]] = set()
-        self._last_warned: dict[tuple[int, str], float] = {}
+        self._warn = RateLimitedLog(log, 10.0, clock=clock)
+        self._event_log = RateLimitedLog(log, 1.0, clock=clock)
 
     def attach(self, link: MavLink) -> Callable[[], None]:
         return link.subscribe(self.on_message, self.MESSAGE_TYPES)
@@ -220,7 +224,7 @@ class Registry:
         self._listeners.append(listener)
 
     def _emit(self, what: str, v: VehicleState) -> None:
-        log.info("system %d %s", v.system_id, what)
+        self._event_log.info((v.system_id, what), "system %d %s", v.system_id, what)
         for fn in self._listeners:
             try:
                 fn(what, v)
@@ -270,13 +274,8 @@ class Registry:
     def _reject(self, what: str, sysid: int, reason: str) -> None:
         """Count a dropped value; log it at most every 10 s per system and kind (no log floods)."""
         self.counters[f"invalid_{what}"] += 1
-        now = self.clock()
-        key = (sysid, what)
-        last = self._last_warned.get(key)
-        if last is None or now - last >= 10.0:
-            self._last_warned[key] = now
-            log.warning("system %d: %s dropped: %s (%d so far)", sysid, what, reason,
-                        self.counters[f"invalid_{what}"])
+        self._warn.warning((sysid, what), "system %d: %s dropped: %s (%d so far)", sysid, what, reason,
+                           self.counters[f"invalid_{what}"])
 
     # --- message handlers ---
     def on_message(self, m: Any, addr: Address, now: float) -> None:
@@ -423,6 +422,10 @@ class Registry:
         value = float(m.value)
         if not math.isfinite(value) or value < 0.0:
             self._reject("demand", sysid, f"{DEMAND_NAME} = {value!r} (must be finite and >= 0)")
+            return
+        if value > self.max_demand_mbps:
+            self._reject("demand", sysid, f"{DEMAND_NAME} = {value!r} above max_demand_mbps "
+                                          f"({self.max_demand_mbps:g}: the channel's capacity x the factor)")
             return
         v = self._system(sysid)
         v.demand_mbps = Timed(value, now)

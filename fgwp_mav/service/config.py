@@ -18,6 +18,7 @@ from fleet.link import parse_endpoint
 from fleet.optional import MAVSDK_MISSING, mavsdk_installed
 from fleet.transport import LinkUrlField
 
+from ..radio import MCS_TABLES
 from ..tomlio import one_line, read_toml
 
 Vec3 = tuple[float, float, float]
@@ -56,6 +57,13 @@ class RadioCfg(_Strict):
     tx_power_component: int = Field(191, ge=1, le=255)
     mcs_table: str = "vht160"
     snr_margin_db: float = Field(0.0, ge=0)
+
+    @field_validator("mcs_table")
+    @classmethod
+    def _mcs_table(cls, v: str) -> str:
+        if v not in MCS_TABLES:
+            raise ValueError(f"{v!r} is not an MCS table (one of {', '.join(sorted(MCS_TABLES))})")
+        return v
 
     @model_validator(mode="after")
     def _range(self) -> "RadioCfg":
@@ -139,6 +147,10 @@ class PlannerCfg(_Strict):
                             "saves power_threshold_db; optimal: always to the max-margin point")
     stay_margin_db: float = Field(0.0, ge=0, description="calm: every FAP needs this margin at the FGW's position to stay")
     mcs_down_ratio: float = Field(0.1, ge=0, lt=1, description="a FAP steps down an MCS only this far below the threshold")
+    # plausibility gates (see docs/reliability.md): what the air says is checked before it is planned for
+    max_distance_from_venue_m: float = Field(100.0, gt=0, description="a FAP farther from the venue box is left out")
+    max_speed_m_s: float = Field(30.0, gt=0, description="a FAP jumping faster than this is left out")
+    max_demand_factor: float = Field(2.0, ge=1.0, description="a demand above this x the MCS table's top rate is dropped")
 
 
 class DispatchCfg(_Strict):
@@ -157,10 +169,26 @@ class LogCfg(_Strict):
     tlog_keep: int = Field(20, ge=1, description="tlog files kept in tlog_dir (the oldest are deleted)")
     tlog_min_free_mb: float = Field(200.0, ge=0, description="recording stops below this free disk space")
     tlog_mode: Literal["always", "while_armed"] = "always"
+    decision_log_max_mb: float = Field(64.0, gt=0, description="rotate the decision log beyond this size")
+    decision_log_keep: int = Field(5, ge=0, le=1000, description="rotated files kept (decisions.jsonl.1 ...)")
+    decision_log_full_every: int = Field(60, ge=1, description="a full snapshot line at least every N lines")
+    decision_log_buffer_lines: int = Field(10000, ge=1, description="lines held while the disk refuses them")
 
 
 class MetricsCfg(_Strict):
     listen: str | None = None  # HOST:PORT for a Prometheus text endpoint
+
+    @field_validator("listen")
+    @classmethod
+    def _host_port(cls, v: str | None) -> str | None:
+        if v is None:
+            return v
+        host, sep, port = v.rpartition(":")
+        if not sep or not host or not port.isdigit():
+            raise ValueError(f"{v!r}: expected HOST:PORT")
+        if not 1 <= int(port) <= 65535:
+            raise ValueError(f"{v!r}: port {port} is not in 1..65535")
+        return v
 
 
 class WebCfg(_Strict):

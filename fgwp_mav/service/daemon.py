@@ -12,9 +12,14 @@ transition, the status view and the optional metrics endpoint.
   it comes back, and the plan is redone at once), ``p_max`` also raises every FAP to ``p_max`` so
   that a returning FGW finds them reachable wherever it is. Infeasible demand: ``p_max`` and the
   smallest-shortfall position, the under-served FAPs reported. Stale demand: see the planner.
-* **Shutdown**: the FGW is switched to hold (always sent, and confirmed from a heartbeat heard
-  after the command, with a timeout) before the setpoint stream stops; a restart rebuilds its
-  state from telemetry and the vehicles' parameters.
+* **Plausibility** (:func:`planner.implausible_position`): a FAP far from the venue or jumping
+  faster than ``max_speed_m_s`` is left out, the reason in the decision log.
+* **Planning errors** back off (1 s, 2 s, ... 30 s), logged once with a count (:mod:`backoff`).
+* **Decision log**: written by its own thread; a failing disk is an alarm of its own and control
+  goes on (:mod:`decision_log`).
+* **Shutdown** (SIGINT, SIGTERM and SIGHUP alike): the FGW is switched to hold (always sent, and
+  confirmed from a heartbeat heard after the command, with a timeout) before the setpoint stream
+  stops; a restart rebuilds its state from telemetry and the vehicles' parameters.
 * **Operator override** (:mod:`safety`): a mode change of the FGW the service did not make is
   latched: no mode command from then on (not at shutdown either), the network follows the pilot
   (the power the FGW's actual position needs), hand-back by ``[safety] override_resume``.
@@ -39,14 +44,17 @@ from fleet.registry import VehicleSnapshot
 from fleet.tlog import TlogRecorder
 
 from .alarms import Alarm, AlarmLog
+from .backoff import RepeatedFailure
+from .calm import calm_plan
 from .config import ServiceConfig
 from .decision_log import DecisionLog
 from .dispatcher import DispatchOutcome, Dispatcher, FleetPort, MavlinkPort
-from .calm import calm_plan
 from .observe import RecentDecisions
-from .planner import Plan, origin_of, plan, significant_change
+from .planner import Fix, Plan, next_fixes, origin_of, plan, significant_change
 from .preflight import Preflight
+from .radio_limits import max_demand_mbps
 from .safety import FOLLOW_WAKE_M, FgwMotion, SafePort, Safety, follow_lookahead_m, follow_power_dbm
+from .startup import StartupError, check_startup, one_line_startup_error
 from .tlog_wiring import start_tlog
 
 log = logging.getLogger("fgwp_mav.daemon")
@@ -73,6 +81,7 @@ def fleet_config(cfg: ServiceConfig) -> FleetConfig:
         command_retries=f.command_retries, setpoint_rate_hz=f.setpoint_rate_hz,
         altitude_frame=AltitudeFrame(f.altitude_frame), mode_timeout_s=cfg.dispatch.mode_timeout_s,
         signing_key_file=Path(m.signing_key_file) if m.signing_key_file else None,
+        max_demand_mbps=max_demand_mbps(cfg),
     )
 
 
@@ -109,7 +118,13 @@ class Daemon:
         self.fleet: Fleet | None = None
         self.dispatcher: Dispatcher | None = None
         self.preflight: Preflight | None = None
-        self.decisions = RecentDecisions(DecisionLog(cfg.log.decision_log))  # + an in-memory ring for the views
+        lg = cfg.log
+        self.decisions = RecentDecisions(DecisionLog(  # + an in-memory ring for the views
+            lg.decision_log, max_bytes=int(lg.decision_log_max_mb * (1 << 20)), keep=lg.decision_log_keep,
+            full_every=lg.decision_log_full_every, buffer_lines=lg.decision_log_buffer_lines,
+            on_alarm=lambda text: self._alarm(text, "decision_log")))
+        self.fixes: dict[int, Fix] = {}  # each FAP's last plausible position (the jump gate's reference)
+        self.planning = RepeatedFailure(log, "planning", base_s=min(cfg.planner.period_s, 1.0), cap_s=30.0)
         self.tlog: TlogRecorder | None = None
         self.safety = Safety(cfg)
         self._transition: asyncio.Task | None = None
@@ -161,7 +176,7 @@ class Daemon:
                 if self.tlog is not None:
                     await asyncio.to_thread(self.tlog.stop)
                 unwatch()
-                self.decisions.close()
+                await asyncio.to_thread(self.decisions.close)
                 if mavsdk_port is not None:
                     await mavsdk_port.close()
 
@@ -231,38 +246,51 @@ class Daemon:
         return self.fleet.registry.snapshot()
 
     async def _planner_loop(self) -> None:
+        """Plan every ``period_s`` on absolute deadlines (no drift: N periods take N x period_s),
+        and at once on a significant change; a failing plan backs off (:class:`RepeatedFailure`)."""
         assert self.fleet is not None and self.dispatcher is not None
         cfg = self.cfg
+        period = cfg.planner.period_s
         next_t = self.clock()
         while True:
             self.state.planner_beat_s = time.monotonic()
-            try:
-                await asyncio.wait_for(self._wake.wait(), 0.1)
-            except asyncio.TimeoutError:
-                pass
+            with contextlib.suppress(asyncio.TimeoutError):
+                await asyncio.wait_for(self._wake.wait(), min(0.1, max(next_t - self.clock(), 0.0)))
             self._wake.clear()
             snap = self.snapshot()
             now = self.clock()
-            reason = significant_change(cfg, self.state.last_plan, snap)
+            if not self.planning.may_run(now):
+                continue
+            reason = significant_change(cfg, self.state.last_plan, snap, self.fixes, now)
             if reason is None and self.state.follow_moved:
                 reason = "FGW moved (operator override)"
             self.state.follow_moved = False
             if reason is None and now < next_t:
                 continue
-            next_t = now + cfg.planner.period_s
+            if reason is None:
+                next_t += period  # the next deadline, not now + period: a late wake-up does not accumulate
+                if next_t <= now:
+                    next_t = now + period  # fell behind by a whole period: skip, do not burst
+            else:
+                next_t = now + period
             try:
-                await self._plan_once(snap, reason or "period")
-            except Exception as e:  # a bug must not take the service down: logged, counted, alarmed
+                await self._plan_once(snap, reason or "period", now_s=now)
+            except Exception as e:  # a bug must not take the service down: logged once, counted, backed off
                 self.state.errors += 1
-                log.exception("planning failed")
-                self._alarm(f"planning failed: {e!r}", "planning")
+                if self.planning.failed(e, self.clock()):
+                    self._alarm(f"planning failed: {e!r} (retrying with back-off)", "planning")
+            else:
+                self.planning.succeeded()
 
-    async def _plan_once(self, snap: dict[int, VehicleSnapshot], reason: str) -> None:
+    async def _plan_once(self, snap: dict[int, VehicleSnapshot], reason: str, *, now_s: float | None = None) -> None:
         assert self.dispatcher is not None
         cfg = self.cfg
+        now_s = self.clock() if now_s is None else now_s
         t0 = time.perf_counter()
-        last = self.state.last_plan
-        p = await asyncio.to_thread(plan, cfg, snap, last) if len(snap) > 200 else plan(cfg, snap, last)
+        last, fixes = self.state.last_plan, self.fixes
+        p = (await asyncio.to_thread(plan, cfg, snap, last, "exact", fixes, now_s) if len(snap) > 200
+             else plan(cfg, snap, last, "exact", fixes, now_s))
+        self.fixes = next_fixes(fixes, p, snap, now_s)
         p, _ = calm_plan(cfg, p, self.dispatcher.target_enu)  # calm flight: move only when it buys something
         plan_ms = (time.perf_counter() - t0) * 1e3
         self.state.plans += 1
@@ -356,9 +384,10 @@ class Daemon:
 
 def plan_summary(p: Plan, snap: dict[int, VehicleSnapshot]) -> dict[str, Any]:
     return {
-        "snapshot": {str(s): {"alive": v.alive, "mode": v.mode, "position": v.position_enu_m,
-                              "position_age_s": v.position_age_s, "target": v.target_enu_m,
-                              "demand_mbps": v.demand_mbps, "demand_age_s": v.demand_age_s}
+        # rounded (positions to 1 mm, ages: see _ds) so that a delta line holds only what changed
+        "snapshot": {str(s): {"alive": v.alive, "mode": v.mode, "position": _mm(v.position_enu_m),
+                              "position_age_s": _ds(v.position_age_s), "target": _mm(v.target_enu_m),
+                              "demand_mbps": v.demand_mbps, "demand_age_s": _ds(v.demand_age_s)}
                      for s, v in snap.items()},
         "faps": [f.system_id for f in p.faps],
         "excluded": {str(k): v for k, v in p.excluded.items()},
@@ -371,6 +400,16 @@ def plan_summary(p: Plan, snap: dict[int, VehicleSnapshot]) -> dict[str, Any]:
         "solve_ms": p.solve_time_s * 1e3,
         "notes": p.notes,
     }
+
+
+def _mm(p: tuple[float, float, float] | None) -> list[float] | None:
+    return None if p is None else [round(x, 3) for x in p]
+
+
+def _ds(age_s: float | None) -> int | None:
+    """Ages as logged: 0 while under 2 s (telemetry at 1 Hz or faster), else whole seconds (floor):
+    enough to tell fresh from stale, and steady while telemetry flows (small delta lines)."""
+    return None if age_s is None else (0 if age_s < 2.0 else math.floor(age_s))
 
 
 def outcome_summary(out: DispatchOutcome, why: str) -> dict[str, Any]:
@@ -388,6 +427,22 @@ def outcome_summary(out: DispatchOutcome, why: str) -> dict[str, Any]:
 
 
 async def run_daemon(cfg: ServiceConfig, *, live: bool = False) -> int:
+    """The daemon until SIGINT, SIGTERM or SIGHUP (all three: hold the FGW, then exit 0). A
+    resource it cannot have raises :class:`StartupError` (one line; the CLI exits 1)."""
+    try:
+        await asyncio.wait_for(asyncio.to_thread(check_startup, cfg), 15.0)
+    except asyncio.TimeoutError:
+        raise StartupError("start-up checks did not finish in 15 s (name resolution of a listen host?)") from None
+    try:
+        return await _run_daemon(cfg, live=live)
+    except BaseExceptionGroup as eg:  # the TaskGroup wraps what failed (e.g. a port taken since the check)
+        one = one_line_startup_error(eg)
+        if one is None:
+            raise
+        raise one from None
+
+
+async def _run_daemon(cfg: ServiceConfig, *, live: bool = False) -> int:
     from .metrics import serve_metrics
     from .observe import Observer
     from .systemd import Notifier, supervise
@@ -395,7 +450,7 @@ async def run_daemon(cfg: ServiceConfig, *, live: bool = False) -> int:
 
     d = Daemon(cfg)
     loop = asyncio.get_running_loop()
-    for sig in (signal.SIGINT, signal.SIGTERM):
+    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):  # SIGHUP: an SSH session dropped; hold too
         with contextlib.suppress(NotImplementedError, RuntimeError):
             loop.add_signal_handler(sig, d.stop)
     obs = Observer(d)

@@ -34,6 +34,9 @@ METRIC_NAMES = (  # every family DaemonCollector can export (the Grafana dashboa
     "fgwp_alarms_active", "fgwp_vehicle_alive", "fgwp_vehicle_loss_ratio", "fgwp_vehicle_loss_ratio_10s",
     "fgwp_vehicle_last_seen_seconds", "fgwp_vehicle_tx_power_dbm", "fgwp_param_retries_total",
     "fgwp_link_dropped_total",
+    # the decision log and planning errors (service/decision_log.py, service/backoff.py)
+    "fgwp_decision_log_errors_total", "fgwp_decision_log_dropped_total", "fgwp_decision_log_held_lines",
+    "fgwp_planning_errors_total",
     # the operator-override latch (service/safety.py)
     "fgwp_operator_override", "fgwp_operator_overrides_total", "fgwp_setpoints_refused_total",
     # the preflight (service/preflight.py)
@@ -118,6 +121,12 @@ class DaemonCollector(Collector):
         yield from families_from_text(link_metrics_lines(d.fleet.link))  # per link (fleet/link_metrics.py)
         # --- metrics of other modules: add them here, as families read from the daemon, or as their
         # Prometheus text lines through families_from_text ---
+        dl = d.decisions  # the decision log's writer (service/decision_log.py)
+        yield from families_from_text([
+            "# TYPE fgwp_decision_log_errors_total counter", f"fgwp_decision_log_errors_total {dl.errors}",
+            "# TYPE fgwp_decision_log_dropped_total counter", f"fgwp_decision_log_dropped_total {dl.dropped}",
+            "# TYPE fgwp_decision_log_held_lines gauge", f"fgwp_decision_log_held_lines {dl.held}",
+            "# TYPE fgwp_planning_errors_total counter", f"fgwp_planning_errors_total {st.errors}"])
         safety = getattr(d, "safety", None)  # the operator-override latch and the setpoint rule (service/safety.py)
         if safety is not None:
             yield from families_from_text([

@@ -25,7 +25,6 @@ format), so another format needs only that function changed.
 
 from __future__ import annotations
 
-import json
 import math
 import time
 from dataclasses import dataclass, field
@@ -39,7 +38,7 @@ from fleet.tlog import MAVLINK1_MAGIC, MAVLINK2_MAGIC, read_records
 
 from .calm import calm_plan
 from .config import ServiceConfig
-from .planner import Plan, origin_of, plan, significant_change
+from .planner import Fix, Plan, next_fixes, origin_of, plan, significant_change
 
 POWER_TOLERANCE_DB = 1e-6
 POSITION_TOLERANCE_M = 1e-3
@@ -71,19 +70,20 @@ class RecordedDecision:
 
 
 def read_recorded_decisions(path: str | Path) -> list[RecordedDecision]:
-    """Today's decision log (one full JSON object per plan), in plan order (entries of a dispatch
-    are written when it ends, so the file is not)."""
+    """A run's decision log (full and delta lines, rotated files first: :func:`decision_log.read_decisions`),
+    in plan order (entries of a dispatch are written when it ends, so the file is not)."""
+    from .decision_log import read_decisions
+
     out = []
     p = Path(path)
+    if not p.exists():
+        raise ReplayError(f"{p}: no such file")
     try:
-        lines = p.read_text(encoding="utf-8").splitlines()
+        entries = list(read_decisions(p, rotated=True))
     except OSError as e:
         raise ReplayError(f"{p}: {e.strerror or e}") from None
-    for n, line in enumerate(lines, 1):
-        if not line.strip():
-            continue
+    for n, e in enumerate(entries, 1):
         try:
-            e = json.loads(line)
             tgt = e.get("fgw_target_enu_m")
             out.append(RecordedDecision(
                 t_s=float(e["t"]), snapshot_s=float(e["t"]) - float(e.get("plan_ms", 0.0)) / 1e3,
@@ -93,7 +93,9 @@ def read_recorded_decisions(path: str | Path) -> list[RecordedDecision]:
                 fgw_target_enu_m=tuple(float(x) for x in tgt) if tgt is not None else None,  # type: ignore[arg-type]
                 snapshot={int(k): v for k, v in (e.get("snapshot") or {}).items()}))
         except (ValueError, KeyError, TypeError) as err:
-            raise ReplayError(f"{p} line {n}: not a decision-log entry ({err!r})") from None
+            raise ReplayError(f"{p} entry {n}: not a decision-log entry ({err!r})") from None
+    if not out and p.stat().st_size > 0:
+        raise ReplayError(f"{p}: not a decision log (no entry could be read)")
     out.sort(key=lambda d: d.snapshot_s)
     return out
 
@@ -275,12 +277,14 @@ def replay(cfg: ServiceConfig, tlogs: Iterable[str | Path], decisions: list[Reco
     wall0 = time.monotonic()
 
     sent: dict[str, Any] = {"target": None, "power": None}  # what the daemon's dispatcher would hold
+    fixes: list[dict[int, Fix]] = [{}]  # each FAP's last plausible fix (the jump gate), as the daemon keeps it
 
     def plan_at(at_s: float, reason: str, rec: RecordedDecision | None) -> None:
         nonlocal last
         clock.now_s = at_s
         snap = registry.snapshot(at_s)
-        p = plan(cfg, snap, last, method=method)  # the previous plan: the MCS hysteresis, as the daemon
+        p = plan(cfg, snap, last, method, fixes[0], at_s)  # the previous plan (MCS hysteresis) and fixes, as the daemon
+        fixes[0] = next_fixes(fixes[0], p, snap, at_s)
         p, _ = calm_plan(cfg, p, sent["target"])  # calm flight, from where the FGW was last sent
         if would_dispatch(cfg, p, sent["target"], sent["power"]):
             sent["target"], sent["power"] = p.fgw_target_enu_m, p.tx_power_dbm
@@ -306,7 +310,7 @@ def replay(cfg: ServiceConfig, tlogs: Iterable[str | Path], decisions: list[Reco
             c = next_check_s
             next_check_s += LOOP_CHECK_S
             clock.now_s = c
-            why = significant_change(cfg, last, registry.snapshot(c))
+            why = significant_change(cfg, last, registry.snapshot(c), fixes[0], c)
             if why is None and c < next_period_s:
                 continue
             next_period_s = c + cfg.planner.period_s
