@@ -71,7 +71,7 @@ def test_a_jump_faster_than_the_max_speed_is_left_out_until_it_is_possible():
     assert select_faps(cfg, {2: snap_of(2, (11.0, 0.0, 10.0), age_s=0.0)}, prev, now_s=101.0)[0]
     # the same 40 m five seconds later is possible at 10 m/s: accepted, and becomes the reference
     snap = {2: snap_of(2, (40.0, 0.0, 10.0), age_s=0.5)}
-    p = plan(cfg, snap, prev, now_s=105.5)
+    p = plan(cfg, snap, fixes=prev, now_s=105.5)
     assert [f.system_id for f in p.faps] == [2]
     fixes = next_fixes(prev, p, snap, 105.5)
     assert fixes[2] == Fix((40.0, 0.0, 10.0), 105.0)

@@ -110,7 +110,7 @@ async def _scrape(port: int) -> dict[str, float]:
     """The daemon's Prometheus text, the unlabelled samples (empty when it does not answer)."""
     try:
         r, w = await asyncio.wait_for(asyncio.open_connection("127.0.0.1", port), 1.0)
-        w.write(b"GET /metrics HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n")
+        w.write(b"GET /metrics HTTP/1.1\r\nHost: 127.0.0.1\r\nConnection: close\r\n\r\n")
         await w.drain()
         body = await asyncio.wait_for(r.read(), 2.0)
         w.close()
