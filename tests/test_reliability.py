@@ -427,8 +427,10 @@ def test_bench_soak_smoke_run_holds_every_check(tmp_path):
     dm, dl = res["daemon"], res["decision_log"]
     assert [run["exit"] for run in dm["runs"]] == [-9, 0] and dm["hold_confirmed_at_exit"] and dm["tracebacks"] == 0
     assert dl["torn_or_unparsable"] == 0 and dl["completeness"] >= 0.95 and dl["entries_rebuilt"] >= 20
-    if res["decision_log"]["on_tmpfs"]:  # the disk really was full for a while: an alarm of its own
-        assert any("write failed: No space left on device" in k for k in res["alarms"]["kinds"])
-        assert res["daemon"]["metrics_at_end"].get("fgwp_planning_errors_total") == 0
+    at_end = res["daemon"]["metrics_at_end"]
+    if res["decision_log"]["on_tmpfs"] and at_end.get("fgwp_decision_log_errors_total", 0) > 0:
+        # the disk really refused lines for a while: an alarm of its own, and planning never failed for it
+        assert any("write failed: No space left on device" in k for k in res["alarms"]["kinds"]), res["alarms"]
+        assert at_end.get("fgwp_planning_errors_total") == 0
     assert res["flood_frames_sent"] > 5000 and dm["rss_mib_max"] < 400
     assert "fgwp-mav bench-soak: 100 FAPs" in r.stdout
