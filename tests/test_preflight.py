@@ -115,7 +115,9 @@ def test_require_keeps_a_misconfigured_fgw_on_hold(flavour, bad, tmp_path):
             assert prom(metrics_text(d)).get('fgwp_fgw_flight_blocked{system="1"}') == 1
             assert any("not flown" in a for a in d.state.alarms)
     run(main(), 60)
-    entries = [json.loads(line) for line in log.read_text().splitlines()]
+    from fgwp_mav.service.decision_log import read_decisions
+
+    entries = list(read_decisions(log))  # full and delta lines, rebuilt
     held = [e for e in entries if e["action"].startswith("none: FGW not flown: failsafe audit")]
     assert held and next(iter(bad)) in held[-1]["action"] and held[-1]["fgw_target_enu_m"] is not None
 

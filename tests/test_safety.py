@@ -214,7 +214,6 @@ async def pilot_takeover_scenario(flavour: str, *, hand_back: bool = True, follo
     specs = [VehicleSpec(1, flavour=flavour, role="fgw", start_enu_m=(-6.0, 6.0, 7.0))]
     specs += [VehicleSpec(i, flavour=flavour, start_enu_m=p, demand=Constant(d)) for i, (p, d) in enumerate(FAPS, 2)]
     # 25 Hz real = 6 Hz at the sim's speed 4: PX4 wants > 2 Hz (simulated) before OFFBOARD
-    import json
     import tempfile
     log_path = Path(tempfile.mkdtemp()) / "decisions.jsonl"
     cfg = service_cfg([2, 3, 4], fleet={"setpoint_rate_hz": 25.0}, log={"decision_log": str(log_path)})
@@ -290,7 +289,9 @@ async def pilot_takeover_scenario(flavour: str, *, hand_back: bool = True, follo
         with contextlib.suppress(asyncio.CancelledError):
             await sim_task
         sim.close()
-    entries = [json.loads(x) for x in log_path.read_text().splitlines()]
+    from fgwp_mav.service.decision_log import read_decisions
+
+    entries = list(read_decisions(log_path))  # full and delta lines, rebuilt
     latched = [e for e in entries if str(e.get("action", "")).startswith(("none: operator override", "operator override"))]
     out["decisions_latched"] = len(latched)
     if not latched or not all("would" in e and "follow_power_dbm" in e["override"] for e in latched):
@@ -338,8 +339,8 @@ def test_last_line_refuses_a_mutated_planner_target(monkeypatch):
     from fgwp_mav.service import dispatcher as dispatcher_mod
     real_plan = daemon_mod.plan
 
-    def bad_plan(cfg, snap, previous=None):
-        p = real_plan(cfg, snap, previous)
+    def bad_plan(cfg, snap, previous=None, *args, **kw):
+        p = real_plan(cfg, snap, previous, *args, **kw)
         if not p.faps:
             return p
         from dataclasses import replace

@@ -94,8 +94,9 @@ async def observer(base_port: int, n: int):
 def last_target(log: Path) -> tuple[list[float], float] | None:
     if not log.exists():
         return None
-    for line in reversed(log.read_text().splitlines()):
-        e = json.loads(line)
+    from fgwp_mav.service.decision_log import read_decisions
+
+    for e in reversed(list(read_decisions(log))):  # full and delta lines, rebuilt
         if e.get("all_confirmed") and e.get("arrived"):
             return e["fgw_target_enu_m"], e["tx_power_dbm"]
     return None

@@ -352,7 +352,7 @@ def test_replay_bad_input_is_one_line_naming_the_file(tmp_path, capsys):
     (tmp_path / "ok.tlog").write_bytes(blob)
     cases = [([str(tmp_path / "missing.tlog")], "missing.tlog"),
              ([str(tmp_path / "junk.tlog")], "no MAVLink frame at byte 8"),
-             ([str(tmp_path / "ok.tlog"), "--decisions", str(tmp_path / "d.jsonl")], "d.jsonl line 1"),
+             ([str(tmp_path / "ok.tlog"), "--decisions", str(tmp_path / "d.jsonl")], "d.jsonl entry 1"),
              ([str(tmp_path / "ok.tlog"), "--speed", "0"], "--speed")]
     for argv, needle in cases:
         assert main(["replay", *argv]) == 1, argv

@@ -236,6 +236,9 @@ class _ReplayClock:
         return self.now_s
 
 
+RUN_START_SLACK_S = 1.0  # the daemon plans as soon as its link is open: maybe before the first frame arrives
+
+
 def would_dispatch(cfg: ServiceConfig, p: Plan, target_enu_m: Any, power_dbm: float | None) -> bool:
     """Would the daemon's dispatcher send plan ``p``, given where it last sent the FGW and at what
     power (:meth:`Dispatcher.reason_to_dispatch` without the vehicles' confirmations)?"""
@@ -300,8 +303,8 @@ def replay(cfg: ServiceConfig, tlogs: Iterable[str | Path], decisions: list[Reco
             while i < len(pending) and pending[i].snapshot_s <= t_s:
                 d = pending[i]
                 i += 1
-                if res.first_s is not None and d.snapshot_s >= res.first_s:
-                    plan_at(d.snapshot_s, d.reason, d)
+                if res.first_s is not None and d.snapshot_s >= res.first_s - RUN_START_SLACK_S:
+                    plan_at(d.snapshot_s, d.reason, d)  # (a plan made before the first frame: nothing heard yet)
                 else:
                     res.decisions_outside += 1
             return
