@@ -19,27 +19,18 @@ from __future__ import annotations
 import asyncio
 import json
 import multiprocessing as mp
-import os
 import statistics
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-os.environ.setdefault("MAVLINK20", "1")
-
-from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
-
-from .fleet import Fleet, FleetConfig  # noqa: E402
-from .frames import GeoPoint  # noqa: E402
-from .link import LinkConfig, parse_endpoint  # noqa: E402
+from .codec import new_codec, parse_datagram
+from .fleet import Fleet, FleetConfig
+from .frames import GeoPoint
+from .link import LinkConfig, parse_endpoint
 
 ORIGIN = GeoPoint(41.1687, -8.6790, 100.0)
-
-
-class _Sink:
-    def write(self, b: bytes) -> None:
-        pass
 
 
 def traffic_mix(n_vehicles: int) -> list[bytes]:
@@ -47,8 +38,8 @@ def traffic_mix(n_vehicles: int) -> list[bytes]:
     GLOBAL_POSITION_INT x10, POSITION_TARGET_GLOBAL_INT x4, SYS_STATUS, NAMED_VALUE_FLOAT."""
     out = []
     for s in range(1, n_vehicles + 1):
-        ap = mavlink2.MAVLink(_Sink(), srcSystem=s, srcComponent=1)
-        cc = mavlink2.MAVLink(_Sink(), srcSystem=s, srcComponent=191)
+        ap = new_codec(s, 1)
+        cc = new_codec(s, 191)
         frames = [(ap, ap.heartbeat_encode(2, 12, 129, 6 << 16, 4)), (cc, cc.heartbeat_encode(18, 8, 0, 0, 4))]
         frames += [(ap, ap.global_position_int_encode(i * 100, 411687000 + s * 10, -86790000 + i, 110000, 10000,
                                                       0, 0, 0, 0)) for i in range(10)]
@@ -64,8 +55,7 @@ def traffic_mix(n_vehicles: int) -> list[bytes]:
 
 def decoder_alone_msgs_per_s(datagrams: list[bytes], min_time_s: float = 1.0) -> float:
     """Baseline: pymavlink's decoder alone, one datagram at a time (CPU time)."""
-    mav = mavlink2.MAVLink(_Sink())
-    mav.robust_parsing = True
+    mav = new_codec(robust_parsing=True)
     n = 0
     t0 = time.process_time()
     while time.process_time() - t0 < min_time_s:
@@ -96,10 +86,9 @@ def link_in_process_msgs_per_s(datagrams: list[bytes], n_vehicles: int, min_time
 class _Vehicle(asyncio.DatagramProtocol):
     def __init__(self, sysid: int, gcs: tuple[str, int], stats: dict[str, int], received: Any):
         self.sysid, self.gcs, self.stats, self.received = sysid, gcs, stats, received
-        self.ap = mavlink2.MAVLink(_Sink(), srcSystem=sysid, srcComponent=1)
-        self.cc = mavlink2.MAVLink(_Sink(), srcSystem=sysid, srcComponent=191)
-        self.rx = mavlink2.MAVLink(_Sink())
-        self.rx.robust_parsing = True
+        self.ap = new_codec(sysid, 1)
+        self.cc = new_codec(sysid, 191)
+        self.rx = new_codec(robust_parsing=True)
         self.txpwr = 0.0
         self.t: Any = None
 
@@ -116,8 +105,7 @@ class _Vehicle(asyncio.DatagramProtocol):
         self.send(self.ap, self.ap.global_position_int_encode(0, 411687000, -86790000, 110000, 10000, 0, 0, 0, 0))
 
     def datagram_received(self, data: bytes, addr: Any) -> None:
-        msgs = self.rx.parse_buffer(data) or []
-        self.rx.buf, self.rx.buf_index = bytearray(), 0
+        msgs, _ = parse_datagram(self.rx, data)
         for m in msgs:
             t = m.get_type()
             if t == "SET_POSITION_TARGET_GLOBAL_INT":

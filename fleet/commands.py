@@ -17,22 +17,13 @@ from dataclasses import dataclass
 from enum import StrEnum
 from typing import Any, Callable, Sequence
 
+from pymavlink.dialects.v20 import common as mavlink2
+
 from .link import Address, MavLink
 
 log = logging.getLogger("fleet.commands")
 
-MAV_RESULT_ACCEPTED = 0
-MAV_RESULT_TEMPORARILY_REJECTED = 1
-MAV_RESULT_DENIED = 2
-MAV_RESULT_UNSUPPORTED = 3
-MAV_RESULT_FAILED = 4
-MAV_RESULT_IN_PROGRESS = 5
-MAV_RESULT_CANCELLED = 6
-
-MAV_CMD_NAV_TAKEOFF = 22
-MAV_CMD_NAV_LAND = 21
-MAV_CMD_DO_SET_MODE = 176
-MAV_CMD_COMPONENT_ARM_DISARM = 400
+MAV_RESULT_CANCELLED = 6  # in MAVLink's common.xml (a long-running command cancelled), not in pymavlink's dialect
 
 
 class CommandStatus(StrEnum):
@@ -47,11 +38,11 @@ class CommandStatus(StrEnum):
 
 
 _FROM_RESULT = {
-    MAV_RESULT_ACCEPTED: CommandStatus.ACCEPTED,
-    MAV_RESULT_TEMPORARILY_REJECTED: CommandStatus.TEMPORARILY_REJECTED,
-    MAV_RESULT_DENIED: CommandStatus.DENIED,
-    MAV_RESULT_UNSUPPORTED: CommandStatus.UNSUPPORTED,
-    MAV_RESULT_FAILED: CommandStatus.FAILED,
+    mavlink2.MAV_RESULT_ACCEPTED: CommandStatus.ACCEPTED,
+    mavlink2.MAV_RESULT_TEMPORARILY_REJECTED: CommandStatus.TEMPORARILY_REJECTED,
+    mavlink2.MAV_RESULT_DENIED: CommandStatus.DENIED,
+    mavlink2.MAV_RESULT_UNSUPPORTED: CommandStatus.UNSUPPORTED,
+    mavlink2.MAV_RESULT_FAILED: CommandStatus.FAILED,
     MAV_RESULT_CANCELLED: CommandStatus.CANCELLED,
 }
 
@@ -155,11 +146,11 @@ class CommandClient:
                         if ack is None:
                             break  # resend
                         result = int(ack.result)
-                        if result == MAV_RESULT_IN_PROGRESS:
+                        if result == mavlink2.MAV_RESULT_IN_PROGRESS:
                             progress = int(getattr(ack, "progress", 255))
                             deadline = self.clock() + self.in_progress_timeout_s
                             continue
-                        if result == MAV_RESULT_TEMPORARILY_REJECTED and busy_left > 0:
+                        if result == mavlink2.MAV_RESULT_TEMPORARILY_REJECTED and busy_left > 0:
                             busy_left -= 1
                             sends_left = max(sends_left, 1)
                             await asyncio.sleep(self.busy_delay_s)

@@ -23,6 +23,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import AsyncIterator, Callable, Iterable
 
+from pymavlink.dialects.v20 import common as mavlink2
+
 from .commands import CommandClient
 from .frames import GeoPoint
 from .link import Alarm, LinkConfig, MavLink
@@ -36,7 +38,6 @@ from .transport import Transport, TransportFactory
 
 log = logging.getLogger("fleet")
 
-MAV_STATE_ACTIVE = 4
 
 
 @dataclass(frozen=True)
@@ -153,7 +154,7 @@ class Fleet:
 
     # --- background tasks ---
     def send_heartbeat(self) -> None:
-        msg = self.link.codec.heartbeat_encode(MAV_TYPE_GCS, MAV_AUTOPILOT_INVALID, 0, 0, MAV_STATE_ACTIVE)
+        msg = self.link.codec.heartbeat_encode(MAV_TYPE_GCS, MAV_AUTOPILOT_INVALID, 0, 0, mavlink2.MAV_STATE_ACTIVE)
         self.link.send(msg)
 
     async def _heartbeats(self) -> None:
@@ -196,13 +197,13 @@ class Fleet:
         """Wait until every system in ``system_ids`` is alive (and has a position, if asked).
         Returns the ones still missing at the timeout (empty: all there)."""
         want = set(system_ids)
-        deadline = self.clock() + timeout_s
-        while True:
-            missing = set()
+
+        def missing() -> set[int]:
+            out = set()
             for s in want:
                 v = self.registry.vehicle(s)
                 if v is None or not v.alive or (need_position and v.position is None):
-                    missing.add(s)
-            if not missing or self.clock() >= deadline:
-                return missing
-            await asyncio.sleep(0.02)
+                    out.add(s)
+            return out
+        await self.registry.wait_for(lambda: not missing(), timeout_s)
+        return missing()

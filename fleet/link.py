@@ -1,6 +1,6 @@
 """One asyncio MAVLink 2 endpoint for a whole fleet, over any number of links.
 
-pymavlink is the codec (parse and pack); the links are :mod:`fleet.transport`'s (UDP, TCP, serial,
+:mod:`fleet.codec` is the codec (pymavlink's, with fast paths: parse and pack); the links are :mod:`fleet.transport`'s (UDP, TCP, serial,
 in memory), all through the same receive and send path. Replies go to the link and address each
 (system, component) was last heard on:
 
@@ -25,33 +25,29 @@ from __future__ import annotations
 
 import asyncio
 import logging
-import os
 import time
 from collections import Counter, deque
 from dataclasses import dataclass, field
 from typing import Any, Callable, Iterable
 
-os.environ.setdefault("MAVLINK20", "1")  # before any pymavlink import: MAVLink 2 everywhere
+from pymavlink.dialects.v20 import common as mavlink2
 
-from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
-
-from .fastdecode import decode as fast_decode  # noqa: E402
-from .fastpack import pack as fast_pack  # noqa: E402
-from .signing import Signer, SigningKey, Verifier, timestamp_now  # noqa: E402
-from .transport import (LinkUrl, StreamFramer, Transport, TransportFactory, TransportStats,  # noqa: E402
-                        UdpTransport, open_transport, parse_link_url)
+from . import codec as mavcodec
+from .codec import Message
+from .signing import Signer, SigningKey, Verifier, timestamp_now
+from .transport import (LinkUrl, StreamFramer, Transport, TransportFactory, TransportStats, UdpTransport,
+                        open_transport, parse_link_url)
 
 log = logging.getLogger("fleet.link")
 
 Address = tuple[str, int]
-Message = Any  # a pymavlink MAVLink_message
 Handler = Callable[[Message, Address, float], None]
 RawObserver = Callable[[str, bytes, str, float], None]  # ("rx" | "tx", frame bytes, link name, t_s)
 Alarm = Callable[[str, str], None]  # (kind, text)
 
-MAV_COMP_ID_MISSIONPLANNER = 190
+MAV_COMP_ID_MISSIONPLANNER = mavlink2.MAV_COMP_ID_MISSIONPLANNER
 FORWARD_DATAGRAM_BYTES = 1200  # forwarded frames packed up to this (below any MTU) into one datagram
-MAVLINK_IFLAG_SIGNED = 0x01
+MAVLINK_IFLAG_SIGNED = mavcodec.IFLAG_SIGNED
 
 
 # --- endpoints and transports (fleet/transport.py) ----------------------------------------------
@@ -180,11 +176,6 @@ class LinkInfo:
 OWN_SYSTEM_ID = "OWN_SYSTEM_ID"  # subscribe to this pseudo-type: frames of another GCS using our system id
 
 
-class _Sink:
-    def write(self, b: bytes) -> None:  # pymavlink wants a file; we send ourselves
-        pass
-
-
 class RateLimitedLog:
     """A log line per key at most every ``every_s``; the ones in between are counted and said in
     the next line ("(12 similar suppressed)")."""
@@ -241,18 +232,15 @@ class MavLink:
         self._fwd_scheduled = False
         self._loop: asyncio.AbstractEventLoop | None = None
         self._open = False
-        self._rx = mavlink2.MAVLink(_Sink())
-        self._rx.robust_parsing = True
-        self._fwd_rx = mavlink2.MAVLink(_Sink())
-        self._tx = mavlink2.MAVLink(_Sink(), srcSystem=config.system_id, srcComponent=config.component_id)
+        self._rx = mavcodec.new_codec(robust_parsing=True)
+        self._fwd_rx = mavcodec.new_codec()
+        self._tx = mavcodec.new_codec(config.system_id, config.component_id)
         self._recent_sent: deque[bytes] = deque(maxlen=64)  # to tell our echoes from another GCS with our id
         self._log = RateLimitedLog(log, config.log_every_s, clock)
         self.key = key
         self.signer = signer if signer is not None else (Signer(key) if key is not None else None)
         if self.signer is not None:
-            self._tx.signing.secret_key = self.signer.key.secret
-            self._tx.signing.sign_outgoing = True
-            self._tx.signing.link_id = self.signer.link_id
+            mavcodec.enable_signing(self._tx, self.signer.key.secret, self.signer.link_id)
             signer_ = self.signer
             self._verifier: Verifier | None = Verifier(self.signer.key, lambda: max(signer_.last_timestamp, timestamp_now()))
         else:
@@ -426,30 +414,24 @@ class MavLink:
         peer.datagrams += 1
         self.counters["datagrams"] += 1
         rx = self._rx
-        n = len(data)
-        if n >= 12 and data[0] == 0xFD and not data[2] & 0xFE and n == data[1] + (25 if data[2] & 1 else 12):
+        msgs: list[Message] | None
+        if mavcodec.is_single_frame(data):
             # the usual datagram: exactly one MAVLink 2 frame; decode it without the byte parser
             try:
-                m = fast_decode(data)
-                msgs = [m if m is not None else rx.decode(bytearray(data))]
-            except mavlink2.MAVError as e:
-                msgs = [mavlink2.MAVLink_bad_data(bytearray(data), e.message)]
+                msgs = [mavcodec.decode_one(rx, data)]
             except Exception as e:
                 self._drop(peer, "parse_error")
                 log.debug("decode error from %s: %r", addr, e)
                 msgs = None
         else:
             try:
-                msgs = rx.parse_buffer(data)
+                msgs, left_over = mavcodec.parse_datagram(rx, data)
+                if left_over:  # a frame cut short at the end of the datagram
+                    self._drop(peer, "truncated")
             except Exception as e:  # pymavlink is robust_parsing; anything else is still ours to count
                 self._drop(peer, "parse_error")
                 log.debug("parse error from %s: %r", addr, e)
                 msgs = None
-            if rx.buf_len():  # a frame cut short at the end of the datagram
-                self._drop(peer, "truncated")
-            rx.buf = bytearray()
-            rx.buf_index = 0
-            rx.expected_length = mavlink2.HEADER_LEN_V1 + 2
         if msgs:
             info = self.links.get(link)
             for m in msgs:
@@ -476,14 +458,14 @@ class MavLink:
                     if comp.address == addr:
                         comp.bad_crc += 1
             return
-        hdr = m._header
+        hdr, crc, msgbuf = mavcodec.frame_of(m)
         sysid, compid = hdr.srcSystem, hdr.srcComponent
         if t.startswith("UNKNOWN"):
             self._drop(peer, "unknown_msg_id")
             return
         key = (sysid, compid)
         c = self.components.get(key)
-        seq, crc = hdr.seq, m._crc
+        seq = hdr.seq
         if c is not None:
             prev = c.recent.get(seq)
             if (prev is not None and prev[0] == crc and prev[2] != link
@@ -492,7 +474,7 @@ class MavLink:
                 self._duplicate(c, link, addr, now, peer, info)
                 return
         if self._verifier is not None:
-            why = self._verifier.check(m._msgbuf, sysid, compid, bool(hdr.incompat_flags & MAVLINK_IFLAG_SIGNED), hdr.msgId)
+            why = self._verifier.check(msgbuf, sysid, compid, bool(hdr.incompat_flags & MAVLINK_IFLAG_SIGNED), hdr.msgId)
             if why is not None:
                 self._drop(peer, "unsigned" if why == "unsigned" else "replayed" if why.startswith("replayed")
                            else "bad_signature")
@@ -542,7 +524,7 @@ class MavLink:
         if info is not None:
             info.frames += 1
         if self._forwards:
-            self._forward_out(m._msgbuf)
+            self._forward_out(msgbuf)
         for h in self._subs.get(t, ()):
             self._call(h, m, addr, now)
         for h in self._subs_all:
@@ -677,8 +659,8 @@ class MavLink:
     def pack(self, msg: Message) -> bytes:
         """Frame ``msg`` (our system/component ids, next sequence number, signed if keyed)."""
         if self.signer is not None:
-            self._tx.signing.timestamp = self.signer.next_timestamp()
-        buf = fast_pack(msg, self._tx)  # pymavlink's own framing when signed; advances seq
+            mavcodec.set_signing_timestamp(self._tx, self.signer.next_timestamp())
+        buf = mavcodec.pack(msg, self._tx)  # pymavlink's own framing when signed; advances seq
         self._recent_sent.append(bytes(buf))
         return buf
 

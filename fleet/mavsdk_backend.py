@@ -47,7 +47,6 @@ from __future__ import annotations
 
 import asyncio
 import ctypes
-import inspect
 import logging
 import math
 import struct
@@ -79,7 +78,7 @@ try:
 except ImportError as e:  # the optional `mavsdk` extra
     raise ModuleNotFoundError(MAVSDK_MISSING, name="mavsdk") from e
 
-from .frames import GeoPoint, geodetic_to_enu, plausible_geo
+from .frames import GeoPoint, plausible_geo
 from .modes import MAV_COMP_ID_AUTOPILOT1
 from .offboard import AltitudeFrame, ModeResult, ModeStatus
 from .params import PARAM_ID_LEN, ParamResult, ParamStatus, ParamType
@@ -109,18 +108,6 @@ _NOT_DESTROYED: list[Mavsdk] = []
 def _f32(x: float) -> float:
     """``x`` as the float32 that travels in PARAM_SET / PARAM_VALUE."""
     return struct.unpack("<f", struct.pack("<f", x))[0]
-
-
-# fleet.registry.Position is being reworked alongside this module: it is either Position(enu, geo)
-# or Position(geo, origin) with the ENU computed on first use (by fleet.frames.geodetic_to_enu in
-# both cases). Build whichever this checkout has, by keyword.
-_POSITION_TAKES_ORIGIN = "origin" in inspect.signature(Position).parameters
-
-
-def _position(geo: GeoPoint, origin: GeoPoint) -> Position:
-    if _POSITION_TAKES_ORIGIN:
-        return Position(geo=geo, origin=origin)  # type: ignore[call-arg]
-    return Position(enu=geodetic_to_enu(geo, origin), geo=geo)  # type: ignore[call-arg]
 
 
 def set_mavsdk_timeout(sdk: Mavsdk, timeout_s: float) -> None:
@@ -350,7 +337,7 @@ class MavsdkVehicle:
                 self._count("invalid_position")
                 log.debug("%s: position dropped: %s", self.url, why)
                 continue
-            self._position = Timed(_position(GeoPoint(lat, lon, alt), self.origin), now)
+            self._position = Timed(Position(GeoPoint(lat, lon, alt), self.origin), now)
             rel = float(p.relative_altitude_m)
             if math.isfinite(rel):
                 self._home_amsl_m = alt - rel
@@ -578,10 +565,6 @@ class MavsdkVehicle:
         if self._stream_started_s is None:
             self._stream_started_s = time.monotonic()
         self._target = target
-
-    def stream_age_s(self) -> float | None:
-        """Seconds since the setpoint stream started (None: no target set yet)."""
-        return None if self._stream_started_s is None else time.monotonic() - self._stream_started_s
 
     async def _change_mode(self, mode: str, want: FlightMode, call: Callable[[], Awaitable[Any]],
                            timeout_s: float | None, t0: float, fresh: bool = False) -> ModeResult:

@@ -20,17 +20,15 @@ from __future__ import annotations
 
 import asyncio
 import logging
-import os
 import time
 from collections import Counter
 from dataclasses import dataclass
 from enum import StrEnum
 from typing import Any, Callable
 
-os.environ.setdefault("MAVLINK20", "1")
-from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
+from pymavlink.dialects.v20 import common as mavlink2
 
-from .link import Address, MavLink  # noqa: E402
+from .link import Address, MavLink
 
 log = logging.getLogger("fleet.mission")
 

@@ -1,27 +1,35 @@
 """Autopilot flavours and flight modes, as data: PX4 custom modes and ArduPilot Copter modes.
 
 PX4 packs its mode in HEARTBEAT.custom_mode as ``main << 16 | sub << 24``; ArduPilot's custom_mode is
-the Copter mode number. Both set MAV_MODE_FLAG_CUSTOM_MODE_ENABLED (1) in base_mode; armed is
-MAV_MODE_FLAG_SAFETY_ARMED (128).
+the Copter mode number. Both set MAV_MODE_FLAG_CUSTOM_MODE_ENABLED in base_mode; armed is
+MAV_MODE_FLAG_SAFETY_ARMED.
+
+The MAVLink constants come from pymavlink's common dialect (the names below are those enums,
+kept here for the modules that read modes); ArduCopter's mode numbers from its ardupilotmega
+dialect (``COPTER_MODE``). PX4's custom modes are in no pymavlink dialect: they are data here
+(PX4's ``px4_custom_mode.h``).
 """
 
 from __future__ import annotations
 
 from enum import StrEnum
 
-MAV_AUTOPILOT_GENERIC = 0
-MAV_AUTOPILOT_ARDUPILOTMEGA = 3
-MAV_AUTOPILOT_INVALID = 8
-MAV_AUTOPILOT_PX4 = 12
+from pymavlink.dialects.v20 import ardupilotmega
+from pymavlink.dialects.v20 import common as mavlink2
 
-MAV_TYPE_GCS = 6
-MAV_TYPE_ONBOARD_CONTROLLER = 18
+MAV_AUTOPILOT_GENERIC = mavlink2.MAV_AUTOPILOT_GENERIC
+MAV_AUTOPILOT_ARDUPILOTMEGA = mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA
+MAV_AUTOPILOT_INVALID = mavlink2.MAV_AUTOPILOT_INVALID
+MAV_AUTOPILOT_PX4 = mavlink2.MAV_AUTOPILOT_PX4
 
-MAV_MODE_FLAG_CUSTOM_MODE_ENABLED = 1
-MAV_MODE_FLAG_SAFETY_ARMED = 128
+MAV_TYPE_GCS = mavlink2.MAV_TYPE_GCS
+MAV_TYPE_ONBOARD_CONTROLLER = mavlink2.MAV_TYPE_ONBOARD_CONTROLLER
 
-MAV_COMP_ID_AUTOPILOT1 = 1
-MAV_COMP_ID_ONBOARD_COMPUTER = 191
+MAV_MODE_FLAG_CUSTOM_MODE_ENABLED = mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+MAV_MODE_FLAG_SAFETY_ARMED = mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
+
+MAV_COMP_ID_AUTOPILOT1 = mavlink2.MAV_COMP_ID_AUTOPILOT1
+MAV_COMP_ID_ONBOARD_COMPUTER = mavlink2.MAV_COMP_ID_ONBOARD_COMPUTER
 
 
 class Flavour(StrEnum):
@@ -46,12 +54,11 @@ PX4_MAIN_OFFBOARD = 6
 PX4_MAIN_AUTO = 4
 PX4_SUB_LOITER = 3
 
-ARDUCOPTER_MODES = {0: "STABILIZE", 1: "ACRO", 2: "ALT_HOLD", 3: "AUTO", 4: "GUIDED", 5: "LOITER",
-                    6: "RTL", 7: "CIRCLE", 9: "LAND", 11: "DRIFT", 13: "SPORT", 14: "FLIP",
-                    15: "AUTOTUNE", 16: "POSHOLD", 17: "BRAKE", 18: "THROW", 19: "AVOID_ADSB",
-                    20: "GUIDED_NOGPS", 21: "SMART_RTL"}
-ARDU_GUIDED = 4
-ARDU_LOITER = 5
+ARDUCOPTER_MODES = {num: e.name.removeprefix("COPTER_MODE_") for num, e in ardupilotmega.enums["COPTER_MODE"].items()
+                    if not e.name.endswith("_ENUM_END")}  # 0: STABILIZE, 4: GUIDED, 5: LOITER, 17: BRAKE, ...
+ARDU_GUIDED = ardupilotmega.COPTER_MODE_GUIDED
+ARDU_LOITER = ardupilotmega.COPTER_MODE_LOITER
+ARDU_BRAKE = ardupilotmega.COPTER_MODE_BRAKE
 
 
 def px4_custom_mode(main: int, sub: int = 0) -> int:
@@ -94,7 +101,7 @@ def is_hold(flavour: Flavour, base_mode: int, custom_mode: int) -> bool:
     if flavour is Flavour.PX4:
         return px4_main_sub(custom_mode) == (PX4_MAIN_AUTO, PX4_SUB_LOITER)
     if flavour is Flavour.ARDUPILOT:
-        return custom_mode in (ARDU_LOITER, 17)  # LOITER or BRAKE
+        return custom_mode in (ARDU_LOITER, ARDU_BRAKE)
     return False
 
 

@@ -18,8 +18,9 @@ from dataclasses import dataclass
 from enum import StrEnum
 from typing import Callable
 
-from .commands import (MAV_CMD_COMPONENT_ARM_DISARM, MAV_CMD_DO_SET_MODE, MAV_CMD_NAV_TAKEOFF, CommandClient,
-                       CommandResult)
+from pymavlink.dialects.v20 import common as mavlink2
+
+from .commands import CommandClient, CommandResult
 from .frames import GeoPoint
 from .link import MavLink
 from .modes import MAV_COMP_ID_AUTOPILOT1, Flavour, is_hold, is_offboard, set_mode_params
@@ -27,9 +28,11 @@ from .registry import Registry
 
 log = logging.getLogger("fleet.offboard")
 
-TYPE_MASK_POSITION_ONLY = 0x0DF8
-MAV_FRAME_GLOBAL_INT = 5
-MAV_FRAME_GLOBAL_RELATIVE_ALT_INT = 6
+TYPE_MASK_POSITION_ONLY = (  # 0x0DF8: position only (velocity, acceleration, yaw and yaw rate ignored)
+    mavlink2.POSITION_TARGET_TYPEMASK_VX_IGNORE | mavlink2.POSITION_TARGET_TYPEMASK_VY_IGNORE
+    | mavlink2.POSITION_TARGET_TYPEMASK_VZ_IGNORE | mavlink2.POSITION_TARGET_TYPEMASK_AX_IGNORE
+    | mavlink2.POSITION_TARGET_TYPEMASK_AY_IGNORE | mavlink2.POSITION_TARGET_TYPEMASK_AZ_IGNORE
+    | mavlink2.POSITION_TARGET_TYPEMASK_YAW_IGNORE | mavlink2.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE)
 
 
 class AltitudeFrame(StrEnum):
@@ -99,10 +102,6 @@ class Offboard:
     def stop(self, system_id: int) -> None:
         self.streams.pop(system_id, None)
 
-    def stream_age_s(self, system_id: int) -> float | None:
-        s = self.streams.get(system_id)
-        return None if s is None else self.clock() - s.started_s
-
     def _send(self, s: SetpointStream) -> None:
         if self.registry.identity_conflict(s.system_id) is not None:  # two vehicles claim this id
             s.skipped += 1
@@ -114,9 +113,9 @@ class Offboard:
                 s.skipped += 1
                 self.counters["no_home"] += 1
                 return
-            frame, alt = MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, s.target.alt_amsl_m - v.home_amsl_m
+            frame, alt = mavlink2.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, s.target.alt_amsl_m - v.home_amsl_m
         else:
-            frame, alt = MAV_FRAME_GLOBAL_INT, s.target.alt_amsl_m
+            frame, alt = mavlink2.MAV_FRAME_GLOBAL_INT, s.target.alt_amsl_m
         t_ms = int((self.clock() - self._t0) * 1000) & 0xFFFFFFFF
         msg = self.link.codec.set_position_target_global_int_encode(
             t_ms, s.system_id, s.component_id, frame, TYPE_MASK_POSITION_ONLY,
@@ -150,16 +149,14 @@ class Offboard:
     # --- modes ---
     async def _wait_mode(self, system_id: int, check: Callable[[Flavour, int, int], bool], timeout_s: float,
                          heard_after_s: float = -float("inf")) -> bool:
-        deadline = self.clock() + timeout_s
-        while True:
+        """Does a heartbeat heard after ``heard_after_s`` pass ``check`` within ``timeout_s``?
+        Woken by the registry on each of the system's messages (no polling)."""
+        def shows_mode() -> bool:
             v = self.registry.vehicle(system_id)
             ap = v.autopilot if v else None
-            if (v is not None and ap is not None and ap.last_heartbeat_s > heard_after_s
-                    and check(v.flavour, ap.base_mode, ap.custom_mode)):
-                return True
-            if self.clock() >= deadline:
-                return False
-            await asyncio.sleep(0.02)
+            return (v is not None and ap is not None and ap.last_heartbeat_s > heard_after_s
+                    and check(v.flavour, ap.base_mode, ap.custom_mode))
+        return await self.registry.wait_for(shows_mode, timeout_s, system_id=system_id)
 
     async def _set_mode(self, system_id: int, mode: str, check: Callable[[Flavour, int, int], bool],
                         timeout_s: float | None, fresh: bool = False) -> ModeResult:
@@ -177,7 +174,7 @@ class Offboard:
             params = set_mode_params(v.flavour, mode)
         except ValueError as e:
             return ModeResult(ModeStatus.REJECTED, system_id, mode, 0.0, detail=str(e))
-        res = await self.commands.command_long(system_id, v.autopilot_component, MAV_CMD_DO_SET_MODE, params)
+        res = await self.commands.command_long(system_id, v.autopilot_component, mavlink2.MAV_CMD_DO_SET_MODE, params)
         if not res.ok:
             return ModeResult(ModeStatus.REJECTED, system_id, mode, self.clock() - t0, res, f"DO_SET_MODE {res.status}")
         ok = await self._wait_mode(system_id, check, self.mode_timeout_s if timeout_s is None else timeout_s,
@@ -214,7 +211,7 @@ class Offboard:
     async def arm(self, system_id: int, arm: bool = True) -> CommandResult:
         v = self.registry.vehicle(system_id)
         comp = v.autopilot_component if v and v.autopilot_component else MAV_COMP_ID_AUTOPILOT1
-        return await self.commands.command_long(system_id, comp, MAV_CMD_COMPONENT_ARM_DISARM, [1.0 if arm else 0.0])
+        return await self.commands.command_long(system_id, comp, mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, [1.0 if arm else 0.0])
 
     async def takeoff(self, system_id: int, altitude_rel_m: float) -> CommandResult:
         """MAV_CMD_NAV_TAKEOFF to ``altitude_rel_m`` above home (param 7; PX4 reads it as AMSL
@@ -225,4 +222,4 @@ class Offboard:
         if v is not None and v.flavour is Flavour.PX4 and v.home_amsl_m is not None:
             alt = v.home_amsl_m + altitude_rel_m  # PX4: param 7 is AMSL
         nan = float("nan")
-        return await self.commands.command_long(system_id, comp, MAV_CMD_NAV_TAKEOFF, [0.0, 0.0, 0.0, nan, nan, nan, alt])
+        return await self.commands.command_long(system_id, comp, mavlink2.MAV_CMD_NAV_TAKEOFF, [0.0, 0.0, 0.0, nan, nan, nan, alt])

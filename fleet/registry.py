@@ -19,16 +19,23 @@ and :meth:`Registry.identity_conflict` refuses that system to every command path
 
 Implausible values (NaN, out-of-range lat/lon/alt, negative or non-finite demand) are dropped and
 counted in :attr:`Registry.counters`, and logged naming the system.
+
+Waiting on state: ``await registry.wait_for(predicate, timeout_s)`` returns as soon as a message
+the registry applied (or a vehicle lost) makes ``predicate()`` true, without polling; with no one
+waiting the receive path pays one list test per message.
 """
 
 from __future__ import annotations
 
+import asyncio
 import logging
 import math
 import time
 from collections import Counter, deque
 from dataclasses import dataclass, field
 from typing import Any, Callable, Generic, TypeVar
+
+from pymavlink.dialects.v20 import common as mavlink2
 
 from .frames import EnuPoint, GeoPoint, geodetic_to_enu, plausible_geo
 from .link import Address, MavLink
@@ -40,12 +47,10 @@ log = logging.getLogger("fleet.registry")
 T = TypeVar("T")
 
 DEMAND_NAME = "DEM_MBPS"
-MAV_FRAME_GLOBAL_INT = 5  # AMSL
-MAV_FRAME_GLOBAL_RELATIVE_ALT_INT = 6  # above home
-POSITION_IGNORE_BITS = 0b111  # type_mask bits X, Y, Z
+POSITION_IGNORE_BITS = (mavlink2.POSITION_TARGET_TYPEMASK_X_IGNORE | mavlink2.POSITION_TARGET_TYPEMASK_Y_IGNORE
+                        | mavlink2.POSITION_TARGET_TYPEMASK_Z_IGNORE)
 STATUSTEXT_KEEP = 20
 STATUSTEXT_LOG_BURST = 5
-MAV_LANDED_STATE_UNDEFINED, MAV_LANDED_STATE_ON_GROUND = 0, 1
 _SEVERITY_LEVEL = (logging.CRITICAL, logging.CRITICAL, logging.CRITICAL, logging.ERROR, logging.WARNING,
                    logging.INFO, logging.INFO, logging.DEBUG)  # MAV_SEVERITY 0 (emergency) .. 7 (debug)
 
@@ -144,9 +149,9 @@ class VehicleState:
 
     @property
     def landed(self) -> bool | None:
-        if self.landed_state is None or self.landed_state == MAV_LANDED_STATE_UNDEFINED:
+        if self.landed_state is None or self.landed_state == mavlink2.MAV_LANDED_STATE_UNDEFINED:
             return None
-        return self.landed_state == MAV_LANDED_STATE_ON_GROUND
+        return self.landed_state == mavlink2.MAV_LANDED_STATE_ON_GROUND
     uid: int | None = None  # AUTOPILOT_VERSION.uid of its autopilot (0 or None: not reported)
     conflicting_uid: int | None = None  # a second uid heard for this system id
 
@@ -193,6 +198,15 @@ RegistryEvent = Callable[[str, VehicleState], None]  # ("appeared" | "lost" | "r
 RegistryAlarm = Callable[[str, str], None]  # (kind, text): "flavour_change", "identity_conflict"
 
 
+class _Waiter:
+    """One :meth:`Registry.wait_for`: its predicate, the future it resolves, the system it watches."""
+
+    __slots__ = ("predicate", "future", "system_id")
+
+    def __init__(self, predicate: Callable[[], Any], future: asyncio.Future, system_id: int | None):
+        self.predicate, self.future, self.system_id = predicate, future, system_id
+
+
 class Registry:
     """Per-vehicle state built from what the link hears."""
 
@@ -212,6 +226,8 @@ class Registry:
         self.alarm_listeners: list[RegistryAlarm] = []
         self._flavour_warned: set[tuple[int, int]] = set()
         self._last_warned: dict[tuple[int, str], float] = {}
+        self._waiters: list[_Waiter] = []
+        self._notifying = False
 
     def attach(self, link: MavLink) -> Callable[[], None]:
         return link.subscribe(self.on_message, self.MESSAGE_TYPES)
@@ -227,6 +243,46 @@ class Registry:
             except Exception:
                 self.counters["listener_error"] += 1
                 log.exception("registry listener failed")
+
+    # --- waiting on state ---
+    async def wait_for(self, predicate: Callable[[], T], timeout_s: float, *, system_id: int | None = None) -> T:
+        """Wait until ``predicate()`` is true and return its value; at the timeout (event-loop
+        seconds), its last value. It is evaluated now, then after every message the registry
+        applies (from ``system_id`` only, if given) and when a vehicle is lost: no polling. It must
+        be quick and must not block; an exception in it is raised here."""
+        value = predicate()
+        if value:
+            return value
+        future: asyncio.Future = asyncio.get_running_loop().create_future()
+        waiter = _Waiter(predicate, future, system_id)
+        self._waiters.append(waiter)
+        try:
+            done, _ = await asyncio.wait((future,), timeout=timeout_s)
+            if done:
+                return future.result()
+            return predicate()
+        finally:
+            self._waiters.remove(waiter)
+            future.cancel()
+
+    def _notify(self, system_id: int | None) -> None:
+        """A state change of ``system_id`` (None: any): resolve the waiters whose predicate holds."""
+        if self._notifying:  # a predicate that changed state itself (snapshot's timeouts): once is enough
+            return
+        self._notifying = True
+        try:
+            for w in tuple(self._waiters):
+                if w.future.done() or (system_id is not None and w.system_id is not None and w.system_id != system_id):
+                    continue
+                try:
+                    value = w.predicate()
+                except Exception as e:
+                    w.future.set_exception(e)
+                    continue
+                if value:
+                    w.future.set_result(value)
+        finally:
+            self._notifying = False
 
     def _alarm(self, kind: str, text: str) -> None:
         self.counters[f"alarm_{kind}"] += 1
@@ -251,6 +307,8 @@ class Registry:
         v = self._system(system_id)
         v.uid, v.conflicting_uid = uid, None
         log.warning("system %d: identity resolved to uid %#x", system_id, uid)
+        if self._waiters:
+            self._notify(system_id)
 
     @property
     def vehicles(self) -> dict[int, VehicleState]:
@@ -294,6 +352,8 @@ class Registry:
             self._autopilot_version(m, sysid, compid)
         else:
             self._health(t, m, sysid, compid, now)
+        if self._waiters:
+            self._notify(sysid)
 
     def _health(self, t: str, m: Any, sysid: int, compid: int, now: float) -> None:
         """Battery, GPS, sensors, landed state (the autopilot's) and status texts (any component's)."""
@@ -400,12 +460,12 @@ class Registry:
             return
         alt = float(m.alt)
         v = self._system(sysid)
-        if m.coordinate_frame == MAV_FRAME_GLOBAL_RELATIVE_ALT_INT:
+        if m.coordinate_frame == mavlink2.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT:  # above home
             if v.home_amsl_m is None or not math.isfinite(alt):
                 self._reject("target", sysid, "relative altitude before any GLOBAL_POSITION_INT (no home)")
                 return
             alt += v.home_amsl_m
-        elif m.coordinate_frame != MAV_FRAME_GLOBAL_INT:
+        elif m.coordinate_frame != mavlink2.MAV_FRAME_GLOBAL_INT:  # AMSL
             self._reject("target", sysid, f"coordinate_frame {m.coordinate_frame} not supported")
             return
         geo, why = self._geo(m.lat_int, m.lon_int, alt)
@@ -432,6 +492,7 @@ class Registry:
     def check_timeouts(self, now: float | None = None) -> None:
         """Mark components and vehicles lost whose heartbeats stopped (call periodically)."""
         now = self.clock() if now is None else now
+        lost = False
         for v in self.systems.values():
             for c in v.components.values():
                 if c.alive and now - c.last_heartbeat_s > self.heartbeat_timeout_s:
@@ -440,7 +501,10 @@ class Registry:
             if v.alive and ap is not None and not ap.alive:
                 v.alive = False
                 v.times_lost += 1
+                lost = True
                 self._emit("lost", v)
+        if lost and self._waiters:
+            self._notify(None)
 
     def snapshot(self, now: float | None = None) -> dict[int, VehicleSnapshot]:
         """Every known vehicle as plain data, ages relative to ``now``."""

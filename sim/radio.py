@@ -65,10 +65,6 @@ class LinkMonitor:
     samples: int = 0
     enabled: bool = True
 
-    def observe(self, states: list[LinkState]) -> None:
-        self.observe_arrays(np.array([s.fap_id for s in states]), np.array([s.snr_db for s in states]),
-                            np.array([s.required_snr_db for s in states]), np.array([s.served for s in states]))
-
     def observe_arrays(self, ids: np.ndarray, snr: np.ndarray, req: np.ndarray, served: np.ndarray) -> None:
         if not self.enabled or not len(ids):
             return

@@ -23,7 +23,7 @@ import numpy as np
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
 
-from fleet.fastpack import pack as fast_pack  # noqa: E402
+from fleet.codec import pack as fast_pack  # noqa: E402
 from fleet.frames import EnuPoint, GeoPoint, enu_to_geodetic, geodetic_to_enu  # noqa: E402
 from fleet.modes import MAV_COMP_ID_ONBOARD_COMPUTER, Flavour  # noqa: E402
 from fleet.params import Encoding, ParamType, decode_value, encode_value  # noqa: E402

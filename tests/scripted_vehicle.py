@@ -9,23 +9,17 @@ and reordering on the way out.
 
 from __future__ import annotations
 
-import os
 import random
 import struct
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
-os.environ.setdefault("MAVLINK20", "1")
-from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
+from pymavlink.dialects.v20 import common as mavlink2
 
-from fleet.transport import LinkUrl, Transport, UdpTransport  # noqa: E402
+from fleet.codec import new_codec
+from fleet.transport import LinkUrl, Transport, UdpTransport
 
-PX4, ARDUPILOT = 12, 3
-
-
-class _Sink:
-    def write(self, b: bytes) -> None:
-        pass
+PX4, ARDUPILOT = mavlink2.MAV_AUTOPILOT_PX4, mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA
 
 
 @dataclass
@@ -79,7 +73,7 @@ class ScriptedVehicle:
         mav.signing.timestamp = timestamp_now()
 
     def add_component(self, compid: int, mav_type: int, autopilot: int) -> Component:
-        mav = mavlink2.MAVLink(_Sink(), srcSystem=self.sysid, srcComponent=compid)
+        mav = new_codec(self.sysid, compid)
         mav.robust_parsing = True
         c = self.components[compid] = Component(compid, mav, mav_type, autopilot)
         return c

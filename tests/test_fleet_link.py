@@ -10,7 +10,7 @@ import time
 import pymap3d
 import pytest
 
-from fleet.commands import MAV_CMD_COMPONENT_ARM_DISARM, CommandStatus
+from fleet.commands import CommandStatus
 from fleet.fleet import Fleet, FleetConfig
 from fleet.frames import GeoPoint
 from fleet.link import LinkConfig, parse_endpoint
@@ -18,7 +18,7 @@ from fleet.modes import Flavour
 from fleet.offboard import ModeStatus
 from fleet.params import ParamStatus, ParamType
 from aio import run, until
-from scripted_vehicle import ARDUPILOT, PX4, Param, ScriptedVehicle, px4_int_bits
+from scripted_vehicle import ARDUPILOT, PX4, Param, ScriptedVehicle, mavlink2, px4_int_bits
 
 ORIGIN = GeoPoint(41.1687, -8.6790, 100.0)
 
@@ -241,13 +241,13 @@ def test_command_ack_in_progress_then_accepted():
     async def main():
         async with fleet_and_vehicles(1) as (fleet, (v,)):
             await _ready(fleet, [v])
-            v.command_script[MAV_CMD_COMPONENT_ARM_DISARM] = [5]  # IN_PROGRESS, then (default) nothing
-            task = asyncio.create_task(fleet.commands.command_long(1, 1, MAV_CMD_COMPONENT_ARM_DISARM, [1]))
+            v.command_script[mavlink2.MAV_CMD_COMPONENT_ARM_DISARM] = [5]  # IN_PROGRESS, then (default) nothing
+            task = asyncio.create_task(fleet.commands.command_long(1, 1, mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, [1]))
             assert await until(lambda: any(m.get_type() == "COMMAND_LONG" for m in v.received))
             await asyncio.sleep(0.7)  # beyond the 0.5 s ACK timeout: IN_PROGRESS keeps it waiting
             assert not task.done()
             mav = v.components[1].mav
-            v.send(1, mav.command_ack_encode(MAV_CMD_COMPONENT_ARM_DISARM, 0, 100, 0, 255, 190))
+            v.send(1, mav.command_ack_encode(mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, 0, 100, 0, 255, 190))
             r = await task
             assert r.status is CommandStatus.ACCEPTED and r.progress == 50 and r.attempts == 1
     run(main())
@@ -257,8 +257,8 @@ def test_command_temporarily_rejected_is_retried():
     async def main():
         async with fleet_and_vehicles(1) as (fleet, (v,)):
             await _ready(fleet, [v])
-            v.command_script[MAV_CMD_COMPONENT_ARM_DISARM] = [1, 1, 0]
-            r = await fleet.commands.command_long(1, 1, MAV_CMD_COMPONENT_ARM_DISARM, [1])
+            v.command_script[mavlink2.MAV_CMD_COMPONENT_ARM_DISARM] = [1, 1, 0]
+            r = await fleet.commands.command_long(1, 1, mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, [1])
             assert r.status is CommandStatus.ACCEPTED and r.attempts == 3
     run(main())
 
@@ -268,7 +268,7 @@ def test_command_without_ack_is_resent_with_rising_confirmation():
         async with fleet_and_vehicles(1, cfg=config(command_timeout_s=0.05, command_retries=3)) as (fleet, (v,)):
             await _ready(fleet, [v])
             v.loss = 1.0  # the vehicle hears but its replies are lost
-            r = await fleet.commands.command_long(1, 1, MAV_CMD_COMPONENT_ARM_DISARM, [1])
+            r = await fleet.commands.command_long(1, 1, mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, [1])
             assert r.status is CommandStatus.TIMED_OUT and r.attempts == 4
             confs = [m.confirmation for m in v.received if m.get_type() == "COMMAND_LONG"]
             assert confs == [0, 1, 2, 3]
@@ -279,8 +279,8 @@ def test_command_denied_is_returned_at_once():
     async def main():
         async with fleet_and_vehicles(1) as (fleet, (v,)):
             await _ready(fleet, [v])
-            v.command_script[MAV_CMD_COMPONENT_ARM_DISARM] = [2]
-            r = await fleet.commands.command_long(1, 1, MAV_CMD_COMPONENT_ARM_DISARM, [1])
+            v.command_script[mavlink2.MAV_CMD_COMPONENT_ARM_DISARM] = [2]
+            r = await fleet.commands.command_long(1, 1, mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, [1])
             assert r.status is CommandStatus.DENIED and r.attempts == 1
     run(main())
 

@@ -6,7 +6,6 @@ from __future__ import annotations
 import asyncio
 import base64
 import logging
-import os
 
 import pytest
 
@@ -143,4 +142,4 @@ def test_signed_link_verifies_with_pymavlink_as_an_independent_check(tmp_path):
     rx.signing.timestamp = 0
     msgs = rx.parse_buffer(frame)
     assert msgs and msgs[0]._signed
-    assert os.environ.get("MAVLINK20") == "1"
+    assert frame[0] == mavlink2.PROTOCOL_MARKER_V2

@@ -14,13 +14,15 @@ import time
 from pathlib import Path
 
 import pytest
-from pymavlink import mavutil
 
 from fleet import Fleet, FleetConfig, GeoPoint, LinkConfig
+from fleet.codec import import_mavutil
 from fleet.transport import parse_link_url
 from sim.fleet import SimFleet
 from sim.vehicle import VehicleSpec
 from aio import free_udp_port, run
+
+mavutil = import_mavutil()
 
 ORIGIN = GeoPoint(41.1687, -8.6790, 100.0)
 ROOT = Path(__file__).resolve().parents[1]

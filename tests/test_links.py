@@ -15,7 +15,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from pydantic import BaseModel, ValidationError
 
-from fleet.commands import MAV_CMD_COMPONENT_ARM_DISARM, CommandStatus
+from fleet.commands import CommandStatus
 from fleet.fleet import Fleet, FleetConfig
 from fleet.frames import GeoPoint
 from fleet.link import LinkConfig
@@ -372,7 +372,7 @@ def test_two_autopilot_uids_for_one_system_id_refuse_every_command():
             r = await fleet.params.set(3, 191, "WIFI_TXPWR", 9.0)
             assert r.status is ParamStatus.REFUSED and "0xa1" in r.detail
             assert v.components[191].params["WIFI_TXPWR"].value == 2.0
-            c = await fleet.commands.command_long(3, 1, MAV_CMD_COMPONENT_ARM_DISARM, [1])
+            c = await fleet.commands.command_long(3, 1, mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, [1])
             assert c.status is CommandStatus.REFUSED
             fleet.offboard.set_target(3, GeoPoint(41.1687, -8.6790, 110.0))
             assert await until(lambda: fleet.offboard.counters["refused"] >= 2)
@@ -532,7 +532,7 @@ def test_serial_line_with_every_fap_beside_the_fgw_on_udp():
 
 def test_the_fast_decoder_builds_what_pymavlink_builds():
     from fleet.bench import traffic_mix
-    from fleet.fastdecode import decode as fast_decode
+    from fleet.codec import decode_frame as fast_decode
 
     mav = mavlink2.MAVLink(None, srcSystem=7, srcComponent=191)
     extra = [mav.param_value_encode(b"WIFI_TXPWR", 12.5, 9, 3, 1), mav.command_ack_encode(176, 0, 0, 0, 255, 190),

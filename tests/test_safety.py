@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 
+from fleet.codec import new_codec
 from fgwp_mav.service import safety
 from fgwp_mav.service.config import ServiceConfig
 from fgwp_mav.service.daemon import Daemon
@@ -191,10 +192,7 @@ def test_follow_power_covers_the_position_and_the_lookahead():
 
 def send_set_mode(address: tuple[str, int], mode: str, system_id: int = 200) -> None:
     """A second ground station (its own socket and system id) commands a mode."""
-    class Sink:
-        def write(self, b: bytes) -> None:
-            pass
-    mav = mavlink2.MAVLink(Sink(), srcSystem=system_id, srcComponent=mavlink2.MAV_COMP_ID_MISSIONPLANNER)
+    mav = new_codec(system_id, mavlink2.MAV_COMP_ID_MISSIONPLANNER)
     p2, p3 = {"OFFBOARD": (6, 0), "POSCTL": (3, 0), "GUIDED": (4, 0), "LOITER": (5, 0)}[mode]
     msg = mav.command_long_encode(1, 1, mavlink2.MAV_CMD_DO_SET_MODE, 0,
                                   mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, p2, p3, 0, 0, 0, 0)

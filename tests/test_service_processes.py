@@ -151,7 +151,6 @@ def test_signed_fleet_ignores_a_keyless_injector_and_counts_it(tmp_path):
     daemon = start("daemon", "--config", str(svc), "--no-live")
     injector = textwrap.dedent(f"""
         import os, socket, time
-        os.environ["MAVLINK20"] = "1"
         from pymavlink.dialects.v20 import common as m
         s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         fake = m.MAVLink(None, 2, 191)

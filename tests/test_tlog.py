@@ -15,16 +15,16 @@ import time
 from pathlib import Path
 from typing import Any
 
-os.environ.setdefault("MAVLINK20", "1")
+from pymavlink.dialects.v20 import common as mavlink2
 
-from pymavlink import mavutil  # noqa: E402
-from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
+from fleet.codec import import_mavutil
+from fleet.tlog import (TlogConfig, TlogRecorder, encode_records, file_name, metrics_lines, read_records,
+                        split_frames)
+from fgwp_mav.service.metrics import metrics_text
+from aio import free_udp_port, run, until
+from test_service import daemon_and_sim, fap_specs, service_cfg
 
-from fleet.tlog import (TlogConfig, TlogRecorder, encode_records, file_name, metrics_lines,  # noqa: E402
-                        read_records, split_frames)
-from fgwp_mav.service.metrics import metrics_text  # noqa: E402
-from aio import free_udp_port, run, until  # noqa: E402
-from test_service import daemon_and_sim, fap_specs, service_cfg  # noqa: E402
+mavutil = import_mavutil()
 
 ROOT = Path(__file__).resolve().parents[1]
 GCS_SYSTEM, GCS_COMPONENT = 255, 190

@@ -19,7 +19,6 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import json
-import os
 import signal
 import statistics
 import subprocess
@@ -237,5 +236,4 @@ def write(r: ServiceBench, out_dir: Path) -> list[Path]:
 
 
 if __name__ == "__main__":  # pragma: no cover
-    os.environ.setdefault("MAVLINK20", "1")
     print(markdown(run_service_bench()))

@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import json
 import logging
 import math
 import signal
@@ -425,11 +424,3 @@ async def run_daemon(cfg: ServiceConfig, *, live: bool = False) -> int:
         if notifier is not None:
             notifier.close()
     return 0
-
-
-def to_json(obj: Any) -> str:
-    return json.dumps(obj, default=str)
-
-
-def _finite(x: float | None) -> bool:
-    return x is not None and math.isfinite(x)

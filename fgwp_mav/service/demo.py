@@ -79,14 +79,20 @@ async def run_demo(duration_s: float = 40.0, speed: float = 2.0, out_dir: Path =
     (out_dir / "decisions.jsonl").unlink(missing_ok=True)
     daemon = Daemon(cfg)
     box: dict[str, Any] = {}
+    started = asyncio.Event()
 
     def ready(d: Daemon) -> None:
         assert d.fleet is not None
         box["sim"] = demo_fleet(d.fleet.link.local_address, speed)
+        started.set()
 
     task = asyncio.create_task(daemon.run(ready=ready))
-    while "sim" not in box:
-        await asyncio.sleep(0.01)
+    waiting = asyncio.create_task(started.wait())
+    await asyncio.wait((task, waiting), return_when=asyncio.FIRST_COMPLETED)
+    if not started.is_set():  # the daemon ended before its link was up: its error, not a hang
+        waiting.cancel()
+        task.result()
+        raise RuntimeError("the daemon stopped before its fleet link was up")
     sim: SimFleet = box["sim"]
     await sim.start()
     obs = Observer(daemon)

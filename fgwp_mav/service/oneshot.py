@@ -27,6 +27,8 @@ import time
 from dataclasses import dataclass, field
 from typing import Any
 
+from pymavlink.dialects.v20 import common as mavlink2
+
 from fleet.fleet import Fleet
 from fleet.modes import Flavour
 
@@ -40,8 +42,6 @@ from .safety import SafePort, Safety
 EXIT_OK, EXIT_INFEASIBLE, EXIT_MISSING, EXIT_UNCONFIRMED = 0, 2, 3, 4
 EXIT_OVERRIDE = 6  # the pilot (or another ground station) took the FGW while dispatch ran
 EXIT_PREFLIGHT = 7  # the FGW is not fit to fly: not flown
-MAV_CMD_DO_REPOSITION = 192
-MAV_FRAME_GLOBAL_INT = 5
 
 
 @dataclass
@@ -54,25 +54,38 @@ class OneShotResult:
 
 
 async def _wait_heard(fleet: Fleet, cfg: ServiceConfig, timeout_s: float) -> tuple[list[int], list[str]]:
-    """FAPs heard with position and demand, and what is missing at the timeout."""
-    deadline = time.monotonic() + timeout_s
+    """FAPs heard with position and demand, and what is missing at the timeout. Listed FAPs: as
+    soon as the FGW and every one of them are heard (woken by the registry); ``auto``: after
+    listening the whole timeout (another FAP may still appear)."""
     gw = cfg.fleet.gateway
     auto = cfg.fleet.access_points == "auto"
-    while True:
-        snap = fleet.registry.snapshot()
-        ids = fap_ids(cfg, snap)
-        ready = [s for s in ids if s in snap and snap[s].alive and snap[s].position_enu_m is not None
-                 and snap[s].demand_mbps is not None]
-        missing = [f"FAP {s}" for s in ids if s not in ready]
-        g = snap.get(gw)
-        if g is None or not g.alive or g.position_enu_m is None:
-            missing.insert(0, f"FGW {gw}")
-        done = not missing and not auto and ids
-        if done or time.monotonic() >= deadline:
-            if auto and not ready:
-                missing.append("no FAP reported a demand")
-            return ready, missing
-        await asyncio.sleep(0.05)
+    registry = fleet.registry
+
+    def all_heard() -> bool:
+        g = registry.vehicle(gw)
+        if g is None or not g.alive or g.position is None:
+            return False
+        for s in fap_ids(cfg, {}):
+            v = registry.vehicle(s)
+            if v is None or not v.alive or v.position is None or v.demand_mbps is None:
+                return False
+        return True
+
+    if auto:
+        await asyncio.sleep(timeout_s)
+    else:
+        await registry.wait_for(all_heard, timeout_s)
+    snap = registry.snapshot()
+    ids = fap_ids(cfg, snap)
+    ready = [s for s in ids if s in snap and snap[s].alive and snap[s].position_enu_m is not None
+             and snap[s].demand_mbps is not None]
+    missing = [f"FAP {s}" for s in ids if s not in ready]
+    g = snap.get(gw)
+    if g is None or not g.alive or g.position_enu_m is None:
+        missing.insert(0, f"FGW {gw}")
+    if auto and not ready:
+        missing.append("no FAP reported a demand")
+    return ready, missing
 
 
 async def dispatch_once(cfg: ServiceConfig, timeout_s: float = 10.0, wait_arrival: bool = False) -> OneShotResult:
@@ -150,9 +163,10 @@ async def _hand_over(fleet: Fleet, cfg: ServiceConfig, p: Plan, arrived: bool) -
         await fleet.offboard.hold(gw, fresh=True)  # sent and confirmed afresh
     elif v.flavour is Flavour.PX4:
         g = p.fgw_target_geo
-        await fleet.commands.command_int(gw, v.autopilot_component or 1, MAV_CMD_DO_REPOSITION,
-                                         [-1.0, 1.0, 0.0, float("nan")], x=int(round(g.lat_deg * 1e7)),
-                                         y=int(round(g.lon_deg * 1e7)), z=g.alt_amsl_m, frame=MAV_FRAME_GLOBAL_INT)
+        await fleet.commands.command_int(gw, v.autopilot_component or mavlink2.MAV_COMP_ID_AUTOPILOT1,
+                                         mavlink2.MAV_CMD_DO_REPOSITION, [-1.0, 1.0, 0.0, float("nan")],
+                                         x=int(round(g.lat_deg * 1e7)), y=int(round(g.lon_deg * 1e7)),
+                                         z=g.alt_amsl_m, frame=mavlink2.MAV_FRAME_GLOBAL_INT)
     fleet.offboard.stop(gw)
 
 

@@ -35,23 +35,21 @@ from __future__ import annotations
 import asyncio
 import logging
 import math
-import os
 import time
 from collections import Counter
 from dataclasses import dataclass
 from enum import StrEnum
 from typing import Any, Callable, Literal, Sequence
 
-os.environ.setdefault("MAVLINK20", "1")
-from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
+from pymavlink.dialects.v20 import common as mavlink2
 
-from fleet.frames import GeoPoint, geodetic_to_enu, plausible_geo  # noqa: E402
-from fleet.modes import Flavour, decode_mode, flavour_of  # noqa: E402
-from fleet.offboard import ModeResult, ModeStatus  # noqa: E402
-from fleet.params import ParamResult  # noqa: E402
+from fleet.frames import GeoPoint, geodetic_to_enu, plausible_geo
+from fleet.modes import Flavour, decode_mode, flavour_of
+from fleet.offboard import ModeResult, ModeStatus
+from fleet.params import ParamResult
 
-from ..radio import MCS_TABLES, dispatch_power_dbm, k_db, required_snr_for_demand, required_tx_power_dbm  # noqa: E402
-from .config import ServiceConfig  # noqa: E402
+from ..radio import MCS_TABLES, dispatch_power_dbm, k_db, required_snr_for_demand, required_tx_power_dbm
+from .config import ServiceConfig
 
 log = logging.getLogger("fgwp_mav.safety")
 
