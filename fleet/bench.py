@@ -25,12 +25,22 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+from pymavlink.dialects.v20 import common as mavlink2
+
 from .codec import new_codec, parse_datagram
 from .fleet import Fleet, FleetConfig
 from .frames import GeoPoint
 from .link import LinkConfig, parse_endpoint
+from .modes import PX4_MAIN_OFFBOARD, px4_custom_mode
+from .offboard import TYPE_MASK_POSITION_ONLY
 
 ORIGIN = GeoPoint(41.1687, -8.6790, 100.0)
+# a PX4 quadrotor in OFFBOARD, armed; its onboard computer
+_AUTOPILOT_HEARTBEAT = (mavlink2.MAV_TYPE_QUADROTOR, mavlink2.MAV_AUTOPILOT_PX4,
+                        mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink2.MAV_MODE_FLAG_SAFETY_ARMED,
+                        px4_custom_mode(PX4_MAIN_OFFBOARD), mavlink2.MAV_STATE_ACTIVE)
+_ONBOARD_HEARTBEAT = (mavlink2.MAV_TYPE_ONBOARD_CONTROLLER, mavlink2.MAV_AUTOPILOT_INVALID, 0, 0,
+                      mavlink2.MAV_STATE_ACTIVE)
 
 
 def traffic_mix(n_vehicles: int) -> list[bytes]:
@@ -40,10 +50,10 @@ def traffic_mix(n_vehicles: int) -> list[bytes]:
     for s in range(1, n_vehicles + 1):
         ap = new_codec(s, 1)
         cc = new_codec(s, 191)
-        frames = [(ap, ap.heartbeat_encode(2, 12, 129, 6 << 16, 4)), (cc, cc.heartbeat_encode(18, 8, 0, 0, 4))]
+        frames = [(ap, ap.heartbeat_encode(*_AUTOPILOT_HEARTBEAT)), (cc, cc.heartbeat_encode(*_ONBOARD_HEARTBEAT))]
         frames += [(ap, ap.global_position_int_encode(i * 100, 411687000 + s * 10, -86790000 + i, 110000, 10000,
                                                       0, 0, 0, 0)) for i in range(10)]
-        frames += [(ap, ap.position_target_global_int_encode(i, 6, 0x0DF8, 411688000, -86791000, 20.0,
+        frames += [(ap, ap.position_target_global_int_encode(i, mavlink2.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, TYPE_MASK_POSITION_ONLY, 411688000, -86791000, 20.0,
                                                              0, 0, 0, 0, 0, 0, 0, 0)) for i in range(4)]
         frames.append((ap, ap.sys_status_encode(0, 0, 0, 500, 11000, -1, 80, 0, 0, 0, 0, 0, 0)))
         frames.append((cc, cc.named_value_float_encode(0, b"DEM_MBPS", 30.0 + s)))
@@ -100,8 +110,8 @@ class _Vehicle(asyncio.DatagramProtocol):
         codec.seq = (codec.seq + 1) % 256
 
     def heartbeat(self) -> None:
-        self.send(self.ap, self.ap.heartbeat_encode(2, 12, 129, 6 << 16, 4))
-        self.send(self.cc, self.cc.heartbeat_encode(18, 8, 0, 0, 4))
+        self.send(self.ap, self.ap.heartbeat_encode(*_AUTOPILOT_HEARTBEAT))
+        self.send(self.cc, self.cc.heartbeat_encode(*_ONBOARD_HEARTBEAT))
         self.send(self.ap, self.ap.global_position_int_encode(0, 411687000, -86790000, 110000, 10000, 0, 0, 0, 0))
 
     def datagram_received(self, data: bytes, addr: Any) -> None:
@@ -113,7 +123,7 @@ class _Vehicle(asyncio.DatagramProtocol):
             elif t in ("PARAM_SET", "PARAM_REQUEST_READ") and m.target_component == 191:
                 if t == "PARAM_SET":
                     self.txpwr = m.param_value
-                self.send(self.cc, self.cc.param_value_encode(b"WIFI_TXPWR", self.txpwr, 9, 1, 0))
+                self.send(self.cc, self.cc.param_value_encode(b"WIFI_TXPWR", self.txpwr, mavlink2.MAV_PARAM_TYPE_REAL32, 1, 0))
 
 
 def _vehicles_main(gcs: tuple[str, int], n: int, blast_s: float, run_s: float, datagrams: list[bytes],

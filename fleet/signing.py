@@ -21,10 +21,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
+from pymavlink.dialects.v20 import common as mavlink2
+
 SIGNING_EPOCH_UNIX_S = 1_420_070_400  # 2015-01-01T00:00:00Z
 TICKS_PER_S = 100_000  # 10 us units
 ONE_MINUTE_TICKS = 60 * TICKS_PER_S
-MSG_ID_RADIO_STATUS = 109
+MSG_ID_RADIO_STATUS = mavlink2.MAVLINK_MSG_ID_RADIO_STATUS  # commonly allowed unsigned
 
 
 class SigningKeyError(ValueError):

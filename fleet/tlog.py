@@ -32,15 +32,17 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Callable, Iterator, Literal
 
+from pymavlink.dialects.v20 import common as mavlink2
+
 if TYPE_CHECKING:
     from .link import MavLink
     from .registry import Registry
 
 log = logging.getLogger("fleet.tlog")
 
-MAVLINK2_MAGIC = 0xFD
-MAVLINK1_MAGIC = 0xFE
-MAVLINK2_SIGNED_FLAG = 0x01
+MAVLINK2_MAGIC = mavlink2.PROTOCOL_MARKER_V2
+MAVLINK1_MAGIC = mavlink2.PROTOCOL_MARKER_V1
+MAVLINK2_SIGNED_FLAG = mavlink2.MAVLINK_IFLAG_SIGNED
 _TS = struct.Struct(">Q")
 NAME_RE = re.compile(r"^\d{4}-\d\d-\d\dT\d\d-\d\d-\d\dZ(_\d+)?\.tlog$")
 

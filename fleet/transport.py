@@ -134,7 +134,7 @@ LinkUrlField = Annotated[LinkUrl, BeforeValidator(parse_link_url), PlainSerializ
 
 # --- stream framing ----------------------------------------------------------------------------
 
-_V2, _V1 = 0xFD, 0xFE
+_V2, _V1 = mavlink2.PROTOCOL_MARKER_V2, mavlink2.PROTOCOL_MARKER_V1
 
 
 def _crc_extra(msgid: int) -> int | None:
@@ -175,7 +175,7 @@ class StreamFramer:
             if b == _V2:
                 if n - i < 10:
                     break
-                size = 12 + buf[i + 1] + (13 if buf[i + 2] & 0x01 else 0)
+                size = 12 + buf[i + 1] + (13 if buf[i + 2] & mavlink2.MAVLINK_IFLAG_SIGNED else 0)
                 msgid = buf[i + 7] | buf[i + 8] << 8 | buf[i + 9] << 16
                 crc_end = i + 10 + buf[i + 1]
             else:
