@@ -91,11 +91,33 @@ def frame_of(m: Message) -> tuple[Any, int, bytearray]:
 
 # --- receive: one frame fast, anything else through pymavlink's parser --------------------------
 
+_FRAME_OVERHEAD = HEADER_LEN_V2 + CHECKSUM_LEN  # 12 bytes besides the payload
+_SIGNED_OVERHEAD = _FRAME_OVERHEAD + SIGNATURE_LEN  # 25
+
+
 def is_single_frame(data: bytes) -> bool:
     """Is ``data`` exactly one MAVLink 2 frame (signed or not), by its header?"""
     n = len(data)
-    return (n >= HEADER_LEN_V2 + CHECKSUM_LEN and data[0] == MAGIC_V2 and not data[2] & ~IFLAG_SIGNED
-            and n == data[1] + HEADER_LEN_V2 + CHECKSUM_LEN + (SIGNATURE_LEN if data[2] & IFLAG_SIGNED else 0))
+    return (n >= _FRAME_OVERHEAD and data[0] == MAGIC_V2 and not data[2] & ~IFLAG_SIGNED
+            and n == data[1] + (_SIGNED_OVERHEAD if data[2] & IFLAG_SIGNED else _FRAME_OVERHEAD))
+
+
+def decode_datagram(rx: Any, data: bytes) -> tuple[list[Message], int]:
+    """Every message in one datagram (or one frame from a stream) and how many bytes were left over
+    (a frame cut short): the usual datagram, exactly one MAVLink 2 frame, without the byte parser
+    (:func:`decode_one`); anything else through it (:func:`parse_datagram`). Errors other than
+    pymavlink's own (which become ``BAD_DATA`` messages) raise."""
+    n = len(data)  # is_single_frame and decode_one, inline: this runs for every datagram
+    if (n >= _FRAME_OVERHEAD and data[0] == MAGIC_V2 and not data[2] & ~IFLAG_SIGNED
+            and n == data[1] + (_SIGNED_OVERHEAD if data[2] & IFLAG_SIGNED else _FRAME_OVERHEAD)):
+        m = decode_frame(data)
+        if m is None:
+            try:
+                m = rx.decode(bytearray(data))
+            except mavlink2.MAVError as e:
+                m = mavlink2.MAVLink_bad_data(bytearray(data), e.message)
+        return [m], 0
+    return parse_datagram(rx, data)
 
 
 def decode_one(rx: Any, data: bytes) -> Message:

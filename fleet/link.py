@@ -415,23 +415,15 @@ class MavLink:
         self.counters["datagrams"] += 1
         rx = self._rx
         msgs: list[Message] | None
-        if mavcodec.is_single_frame(data):
-            # the usual datagram: exactly one MAVLink 2 frame; decode it without the byte parser
-            try:
-                msgs = [mavcodec.decode_one(rx, data)]
-            except Exception as e:
-                self._drop(peer, "parse_error")
-                log.debug("decode error from %s: %r", addr, e)
-                msgs = None
+        try:
+            msgs, left_over = mavcodec.decode_datagram(rx, data)
+        except Exception as e:  # pymavlink is robust_parsing; anything else is still ours to count
+            self._drop(peer, "parse_error")
+            log.debug("parse error from %s: %r", addr, e)
+            msgs = None
         else:
-            try:
-                msgs, left_over = mavcodec.parse_datagram(rx, data)
-                if left_over:  # a frame cut short at the end of the datagram
-                    self._drop(peer, "truncated")
-            except Exception as e:  # pymavlink is robust_parsing; anything else is still ours to count
-                self._drop(peer, "parse_error")
-                log.debug("parse error from %s: %r", addr, e)
-                msgs = None
+            if left_over:  # a frame cut short at the end of the datagram
+                self._drop(peer, "truncated")
         if msgs:
             info = self.links.get(link)
             for m in msgs:

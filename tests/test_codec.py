@@ -13,8 +13,8 @@ from pathlib import Path
 from pymavlink.dialects.v20 import common as mavlink2
 
 from fleet import LinkConfig, MavLink, SigningKey
-from fleet.codec import (Sink, decode_one, enable_signing, is_single_frame, new_codec, pack, parse_datagram,
-                         set_signing_timestamp)
+from fleet.codec import (Sink, decode_datagram, decode_one, enable_signing, is_single_frame, new_codec, pack,
+                         parse_datagram, set_signing_timestamp)
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -117,3 +117,16 @@ def test_receive_helpers_bad_crc_and_a_frame_cut_short():
     assert [m.get_type() for m in msgs] == ["HEARTBEAT"] and left == 7
     msgs, left = parse_datagram(rx, second)  # the parser started afresh: the cut frame is gone
     assert [m.get_seq() for m in msgs] == [1] and left == 0
+
+
+def test_decode_datagram_takes_the_fast_path_for_one_frame_and_the_parser_for_the_rest():
+    tx, rx = new_codec(4, 1), new_codec(robust_parsing=True)
+    one, two = (pack(tx.heartbeat_encode(2, 12, 129, 0, 4), tx) for _ in range(2))
+    msgs, left = decode_datagram(rx, one)
+    assert [m.get_type() for m in msgs] == ["HEARTBEAT"] and left == 0 and msgs[0]._msgbuf == bytearray(one)
+    bad = bytearray(one)
+    bad[-2] ^= 0xFF
+    msgs, left = decode_datagram(rx, bytes(bad))
+    assert [m.get_type() for m in msgs] == ["BAD_DATA"] and "CRC" in msgs[0].reason
+    msgs, left = decode_datagram(rx, one + two + two[:5])
+    assert [m.get_seq() for m in msgs] == [0, 1] and left == 5
