@@ -50,10 +50,12 @@ def traffic_mix(n_vehicles: int) -> list[bytes]:
     for s in range(1, n_vehicles + 1):
         ap = new_codec(s, 1)
         cc = new_codec(s, 191)
-        frames = [(ap, ap.heartbeat_encode(*_AUTOPILOT_HEARTBEAT)), (cc, cc.heartbeat_encode(*_ONBOARD_HEARTBEAT))]
+        frames = [(ap, ap.heartbeat_encode(*_AUTOPILOT_HEARTBEAT)),
+                  (cc, cc.heartbeat_encode(*_ONBOARD_HEARTBEAT))]
         frames += [(ap, ap.global_position_int_encode(i * 100, 411687000 + s * 10, -86790000 + i, 110000, 10000,
                                                       0, 0, 0, 0)) for i in range(10)]
-        frames += [(ap, ap.position_target_global_int_encode(i, mavlink2.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, TYPE_MASK_POSITION_ONLY, 411688000, -86791000, 20.0,
+        frames += [(ap, ap.position_target_global_int_encode(i, mavlink2.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
+                                                             TYPE_MASK_POSITION_ONLY, 411688000, -86791000, 20.0,
                                                              0, 0, 0, 0, 0, 0, 0, 0)) for i in range(4)]
         frames.append((ap, ap.sys_status_encode(0, 0, 0, 500, 11000, -1, 80, 0, 0, 0, 0, 0, 0)))
         frames.append((cc, cc.named_value_float_encode(0, b"DEM_MBPS", 30.0 + s)))
@@ -123,7 +125,8 @@ class _Vehicle(asyncio.DatagramProtocol):
             elif t in ("PARAM_SET", "PARAM_REQUEST_READ") and m.target_component == 191:
                 if t == "PARAM_SET":
                     self.txpwr = m.param_value
-                self.send(self.cc, self.cc.param_value_encode(b"WIFI_TXPWR", self.txpwr, mavlink2.MAV_PARAM_TYPE_REAL32, 1, 0))
+                real32 = mavlink2.MAV_PARAM_TYPE_REAL32
+                self.send(self.cc, self.cc.param_value_encode(b"WIFI_TXPWR", self.txpwr, real32, 1, 0))
 
 
 def _vehicles_main(gcs: tuple[str, int], n: int, blast_s: float, run_s: float, datagrams: list[bytes],

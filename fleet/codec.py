@@ -174,8 +174,8 @@ def pack(msg: Message, codec: Any) -> bytes:
                 values[i] = values[i].encode("ascii", "replace")
         payload = cls.unpacker.pack(*values).rstrip(b"\x00") or b"\x00"
         mid = cls.id
-        head = _HEADER.pack(MAGIC_V2, len(payload), 0, 0, codec.seq, codec.srcSystem, codec.srcComponent,
-                            mid & 0xFFFF, mid >> 16)
+        head = _HEADER.pack(MAGIC_V2, len(payload), 0, 0, codec.seq, codec.srcSystem,
+                            codec.srcComponent, mid & 0xFFFF, mid >> 16)
         body = head + payload
         crc = crc16.mcrf4xx(bytes([cls.crc_extra]), crc16.mcrf4xx(body[1:]))
         buf = body + crc.to_bytes(2, "little")
@@ -190,7 +190,8 @@ def _field_formats(cls: Any) -> list[str]:
 
 # --- the fast decoder ---------------------------------------------------------------------------
 
-_Spec = tuple[Any, bytes, int, list[int], list[int]]  # class, crc extra, payload size, order, string fields
+# class, crc extra, payload size, field order, string fields
+_Spec = tuple[Any, bytes, int, list[int], list[int]]
 _SPECS: dict[int, _Spec | None] = {}
 
 

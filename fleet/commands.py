@@ -23,7 +23,8 @@ from .link import Address, MavLink
 
 log = logging.getLogger("fleet.commands")
 
-MAV_RESULT_CANCELLED = 6  # in MAVLink's common.xml (a long-running command cancelled), not in pymavlink's dialect
+# in MAVLink's common.xml (a long-running command cancelled), not in the pymavlink dialect used
+MAV_RESULT_CANCELLED = 6
 
 
 class CommandStatus(StrEnum):

@@ -39,7 +39,6 @@ from .transport import Transport, TransportFactory
 log = logging.getLogger("fleet")
 
 
-
 @dataclass(frozen=True)
 class FleetConfig:
     """Everything the fleet link needs (units in the names; timeouts explicit)."""

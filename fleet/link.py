@@ -1,6 +1,7 @@
 """One asyncio MAVLink 2 endpoint for a whole fleet, over any number of links.
 
-:mod:`fleet.codec` is the codec (pymavlink's, with fast paths: parse and pack); the links are :mod:`fleet.transport`'s (UDP, TCP, serial,
+:mod:`fleet.codec` is the codec (pymavlink's, with fast paths: parse and pack); the links are
+:mod:`fleet.transport`'s (UDP, TCP, serial,
 in memory), all through the same receive and send path. Replies go to the link and address each
 (system, component) was last heard on:
 

@@ -174,7 +174,8 @@ class Offboard:
             params = set_mode_params(v.flavour, mode)
         except ValueError as e:
             return ModeResult(ModeStatus.REJECTED, system_id, mode, 0.0, detail=str(e))
-        res = await self.commands.command_long(system_id, v.autopilot_component, mavlink2.MAV_CMD_DO_SET_MODE, params)
+        res = await self.commands.command_long(system_id, v.autopilot_component, mavlink2.MAV_CMD_DO_SET_MODE,
+                                               params)
         if not res.ok:
             return ModeResult(ModeStatus.REJECTED, system_id, mode, self.clock() - t0, res, f"DO_SET_MODE {res.status}")
         ok = await self._wait_mode(system_id, check, self.mode_timeout_s if timeout_s is None else timeout_s,
@@ -211,7 +212,8 @@ class Offboard:
     async def arm(self, system_id: int, arm: bool = True) -> CommandResult:
         v = self.registry.vehicle(system_id)
         comp = v.autopilot_component if v and v.autopilot_component else MAV_COMP_ID_AUTOPILOT1
-        return await self.commands.command_long(system_id, comp, mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, [1.0 if arm else 0.0])
+        return await self.commands.command_long(system_id, comp, mavlink2.MAV_CMD_COMPONENT_ARM_DISARM,
+                                                [1.0 if arm else 0.0])
 
     async def takeoff(self, system_id: int, altitude_rel_m: float) -> CommandResult:
         """MAV_CMD_NAV_TAKEOFF to ``altitude_rel_m`` above home (param 7; PX4 reads it as AMSL
@@ -222,4 +224,5 @@ class Offboard:
         if v is not None and v.flavour is Flavour.PX4 and v.home_amsl_m is not None:
             alt = v.home_amsl_m + altitude_rel_m  # PX4: param 7 is AMSL
         nan = float("nan")
-        return await self.commands.command_long(system_id, comp, mavlink2.MAV_CMD_NAV_TAKEOFF, [0.0, 0.0, 0.0, nan, nan, nan, alt])
+        return await self.commands.command_long(system_id, comp, mavlink2.MAV_CMD_NAV_TAKEOFF,
+                                                [0.0, 0.0, 0.0, nan, nan, nan, alt])

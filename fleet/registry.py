@@ -245,7 +245,8 @@ class Registry:
                 log.exception("registry listener failed")
 
     # --- waiting on state ---
-    async def wait_for(self, predicate: Callable[[], T], timeout_s: float, *, system_id: int | None = None) -> T:
+    async def wait_for(self, predicate: Callable[[], T], timeout_s: float, *,
+                       system_id: int | None = None) -> T:
         """Wait until ``predicate()`` is true and return its value; at the timeout (event-loop
         seconds), its last value. It is evaluated now, then after every message the registry
         applies (from ``system_id`` only, if given) and when a vehicle is lost: no polling. It must
@@ -272,7 +273,9 @@ class Registry:
         self._notifying = True
         try:
             for w in tuple(self._waiters):
-                if w.future.done() or (system_id is not None and w.system_id is not None and w.system_id != system_id):
+                if w.future.done():
+                    continue
+                if system_id is not None and w.system_id is not None and w.system_id != system_id:
                     continue
                 try:
                     value = w.predicate()

@@ -59,7 +59,7 @@ def test_every_imported_distribution_is_declared():
         if not dists & declared:
             missing[module] = sorted(files)
     assert not missing, f"imported but not declared in pyproject.toml: {missing}"
-    assert "fastcrc" in core  # fleet/fastpack.py imports it directly
+    assert "fastcrc" in core  # fleet/codec.py imports it directly
     assert "mavsdk" not in core and extras["mavsdk"] == {"mavsdk"}
     assert "pytest-benchmark" not in declared  # nothing uses it
 
