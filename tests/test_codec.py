@@ -13,8 +13,8 @@ from pathlib import Path
 from pymavlink.dialects.v20 import common as mavlink2
 
 from fleet import LinkConfig, MavLink, SigningKey
-from fleet.codec import (Sink, decode_datagram, decode_one, enable_signing, is_single_frame, new_codec, pack,
-                         parse_datagram, set_signing_timestamp)
+from fleet.codec import (Sink, decode_datagram, decode_one, enable_signing, is_single_frame,
+                         new_codec, pack, parse_datagram, set_signing_timestamp)
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -22,8 +22,8 @@ ROOT = Path(__file__).resolve().parents[1]
 def _fresh_python(code: str) -> subprocess.CompletedProcess[str]:
     """``code`` in a new interpreter whose environment has no MAVLINK20."""
     env = {k: v for k, v in os.environ.items() if k != "MAVLINK20"}
-    return subprocess.run([sys.executable, "-c", textwrap.dedent(code)], env=env, capture_output=True, text=True,
-                          timeout=60, cwd=ROOT)
+    return subprocess.run([sys.executable, "-c", textwrap.dedent(code)], env=env,
+                          capture_output=True, text=True, timeout=60, cwd=ROOT)
 
 
 def test_frames_are_mavlink2_without_the_environment_variable():
@@ -39,7 +39,8 @@ def test_frames_are_mavlink2_without_the_environment_variable():
         other = pack(c.named_value_float_encode(0, b"DEM_MBPS", 1.0), c)
         assert "MAVLINK20" not in os.environ, "the fleet package set MAVLINK20"
         from pymavlink import mavutil
-        print(frame[0], other[0], type(link.codec).__module__.split(".")[-2], mavutil.mavlink.WIRE_PROTOCOL_VERSION)
+        dialect = type(link.codec).__module__.split(".")[-2]
+        print(frame[0], other[0], dialect, mavutil.mavlink.WIRE_PROTOCOL_VERSION)
     """)
     assert r.returncode == 0, r.stderr
     assert r.stdout.split() == [str(mavlink2.PROTOCOL_MARKER_V2)] * 2 + ["v20", "1.0"]
@@ -77,10 +78,12 @@ def test_one_sink_and_one_place_for_mavlink20():
 
 def test_pack_is_byte_identical_to_pymavlink_and_advances_seq():
     ours, ref = new_codec(7, 191), mavlink2.MAVLink(None, srcSystem=7, srcComponent=191)
-    msgs = [ours.heartbeat_encode(2, 12, 129, 6 << 16, 4), ours.named_value_float_encode(5, b"DEM_MBPS", 12.5),
+    msgs = [ours.heartbeat_encode(2, 12, 129, 6 << 16, 4),
+            ours.named_value_float_encode(5, b"DEM_MBPS", 12.5),
             ours.param_set_encode(2, 191, b"WIFI_TXPWR", 10.0, 9),
             ours.global_position_int_encode(1, 411687000, -86790000, 110000, 10000, 0, 0, 0, 0),
-            ours.autopilot_version_encode(0, 0, 0, 0, 0, [1] * 8, [2] * 8, [3] * 8, 0, 0, 1)]  # arrays: pymavlink's
+            # arrays: pymavlink's framing
+            ours.autopilot_version_encode(0, 0, 0, 0, 0, [1] * 8, [2] * 8, [3] * 8, 0, 0, 1)]
     for i, m in enumerate(msgs):
         assert pack(m, ours) == bytes(m.pack(ref)), m.get_type()
         ref.seq = (ref.seq + 1) % 256
@@ -93,7 +96,8 @@ def test_signed_packing_goes_through_pymavlink_and_verifies():
     enable_signing(ours, key, link_id=2)
     set_signing_timestamp(ours, 1000)
     frame = pack(ours.heartbeat_encode(6, 8, 0, 0, 4), ours)
-    assert frame[2] & mavlink2.MAVLINK_IFLAG_SIGNED and frame[-13] == 2  # link id leads the signature
+    assert frame[2] & mavlink2.MAVLINK_IFLAG_SIGNED
+    assert frame[-13] == 2  # the link id leads the signature
     assert is_single_frame(frame)
     rx = mavlink2.MAVLink(None)
     rx.signing.secret_key = key
@@ -106,7 +110,8 @@ def test_signed_packing_goes_through_pymavlink_and_verifies():
 def test_receive_helpers_bad_crc_and_a_frame_cut_short():
     tx = new_codec(4, 1)
     frame = pack(tx.heartbeat_encode(2, 12, 129, 0, 4), tx)
-    assert is_single_frame(frame) and not is_single_frame(frame + frame) and not is_single_frame(frame[:-1])
+    assert is_single_frame(frame)
+    assert not is_single_frame(frame + frame) and not is_single_frame(frame[:-1])
     bad = bytearray(frame)
     bad[-1] ^= 0xFF
     rx = new_codec(robust_parsing=True)
@@ -123,7 +128,8 @@ def test_decode_datagram_takes_the_fast_path_for_one_frame_and_the_parser_for_th
     tx, rx = new_codec(4, 1), new_codec(robust_parsing=True)
     one, two = (pack(tx.heartbeat_encode(2, 12, 129, 0, 4), tx) for _ in range(2))
     msgs, left = decode_datagram(rx, one)
-    assert [m.get_type() for m in msgs] == ["HEARTBEAT"] and left == 0 and msgs[0]._msgbuf == bytearray(one)
+    assert [m.get_type() for m in msgs] == ["HEARTBEAT"] and left == 0
+    assert msgs[0]._msgbuf == bytearray(one)
     bad = bytearray(one)
     bad[-2] ^= 0xFF
     msgs, left = decode_datagram(rx, bytes(bad))

@@ -21,12 +21,14 @@ CUSTOM = mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
 
 
 def heartbeat(codec, custom_mode: int = 0) -> bytes:
-    return pack(codec.heartbeat_encode(mavlink2.MAV_TYPE_QUADROTOR, mavlink2.MAV_AUTOPILOT_PX4, CUSTOM,
-                                       custom_mode, mavlink2.MAV_STATE_ACTIVE), codec)
+    msg = codec.heartbeat_encode(mavlink2.MAV_TYPE_QUADROTOR, mavlink2.MAV_AUTOPILOT_PX4, CUSTOM,
+                                 custom_mode, mavlink2.MAV_STATE_ACTIVE)
+    return pack(msg, codec)
 
 
 def position(codec) -> bytes:
-    return pack(codec.global_position_int_encode(0, 411687000, -86790000, 110000, 10000, 0, 0, 0, 0), codec)
+    msg = codec.global_position_int_encode(0, 411687000, -86790000, 110000, 10000, 0, 0, 0, 0)
+    return pack(msg, codec)
 
 
 class Counting:
@@ -107,7 +109,8 @@ def test_a_system_filter_skips_other_systems_and_an_error_is_the_waiters():
             return False
         task = asyncio.create_task(reg.wait_for(broken, 10.0))
         await _registered(reg)
-        link.datagram_received(heartbeat(new_codec(4, 1)), ("127.0.0.1", 14602))  # never raises here
+        # never raises into the receive path: the waiter gets the error
+        link.datagram_received(heartbeat(new_codec(4, 1)), ("127.0.0.1", 14602))
         with pytest.raises(ValueError, match="predicate failed"):
             await task
         assert link.counters["handler_error"] == 0 and reg._waiters == []
