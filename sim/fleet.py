@@ -1,8 +1,10 @@
 """A whole simulated fleet in one process: the FGW (system 1) and N FAPs (systems 2 ... N+1).
 
-Physics is vectorised over all vehicles (:func:`sim.motion.step`); each vehicle keeps its own
-link (a UDP socket each, or a port on one shared link: :mod:`sim.links`) and protocol state
-(:class:`sim.vehicle.SimVehicle`). Telemetry streams go out at
+Physics is vectorised over all vehicles (:func:`sim.motion.step`) on the one fleet state
+(:class:`sim.state.FleetState`, a struct of arrays); each vehicle keeps its own link (a UDP socket
+each, or a port on one shared link: :mod:`sim.links`) and protocol state
+(:class:`sim.vehicle.SimVehicle`), and receives the state and a small context
+(:class:`sim.context.SimContext`), not the fleet. Telemetry streams go out at
 their configured rates in simulated time, scripted faults fire at their simulated times, and
 the radio model (:mod:`sim.radio`) watches every FAP <-> FGW link.
 """
@@ -20,15 +22,16 @@ import numpy as np
 import pymap3d
 
 from fleet.frames import GeoPoint
-from fleet.modes import MAV_COMP_ID_ONBOARD_COMPUTER
 from fleet.transport import LinkUrl, TransportFactory, UdpTransport, open_transport
 
 from .clock import SimClock
+from .context import FleetStats, SimContext
 from .faults import FaultEvent, LinkFaults
 from .links import SharedLink
 from .motion import MotionLimits, step
 from .radio import LinkMonitor, LinkState, link_arrays, link_states
-from .vehicle import TXPWR, SimVehicle, VehicleSpec
+from .state import FleetState
+from .vehicle import SimVehicle, VehicleSpec
 
 log = logging.getLogger("sim.fleet")
 
@@ -57,13 +60,6 @@ class RadioSettings:
     mcs_table: str = "vht160"
 
 
-@dataclass
-class FleetStats:
-    steps: int = 0
-    late_steps: int = 0
-    messages_sent: int = 0
-
-
 class SimFleet:
     def __init__(self, specs: list[VehicleSpec], *, gcs: list[tuple[str, int]], origin: GeoPoint,
                  speed: float = 1.0, rates: TelemetryRates = TelemetryRates(), limits: MotionLimits = MotionLimits(),
@@ -76,7 +72,7 @@ class SimFleet:
         if any(not 1 <= s.system_id <= 255 for s in specs):
             raise ValueError("MAVLink system ids are 1..255")
         self.clock = SimClock(speed)
-        self.now_s = self.clock.now()  # read once per loop turn; vehicles use it
+        self.state = FleetState(specs, self.clock.now())  # now_s: read once per loop turn; vehicles use it
         self.origin = origin
         self.gcs_addresses = list(gcs)
         self.link_url = link  # None: a UDP socket per vehicle; else every vehicle on this one link
@@ -90,20 +86,10 @@ class SimFleet:
         self.bind_host = bind_host
         self.base_port = base_port
         self.physics_dt_s = physics_dt_s
-        n = len(specs)
-        self.pos = np.array([s.start_enu_m for s in specs], dtype=float).reshape(n, 3)
-        self.vel = np.zeros((n, 3))
-        self.target = self.pos.copy()
-        self.active = np.zeros(n, dtype=bool)
-        self.armed = np.zeros(n, dtype=bool)
-        self.landed = np.zeros(n, dtype=bool)
-        self.crashed_until = np.full(n, -np.inf)
-        self.txpwr = np.zeros(n)
-        self.demand_mbps = np.array([s.demand.value_mbps(0.0) if s.demand is not None else 0.0 for s in specs], float)
-        self.has_demand = np.array([s.demand is not None for s in specs], dtype=bool)
-        self.is_fap = np.array([s.role == "fap" for s in specs], dtype=bool)
-        self.watch: set[int] = set()  # vehicles whose rules depend on time
-        self.vehicles = [SimVehicle(s, self, i) for i, s in enumerate(specs)]
+        self.stats = FleetStats()
+        self.context = SimContext(self.clock, origin, signing_key, seed, self.gcs_addresses,
+                                  shared_link=link is not None, stats=self.stats)
+        self.vehicles = [SimVehicle(s, self.context, self.state, i) for i, s in enumerate(specs)]
         for v in self.vehicles:
             if not v.spec.airborne:
                 self.pos[v.idx, 2] = v.home_enu[2]
@@ -114,7 +100,51 @@ class SimFleet:
         self.events = sorted(events or [], key=lambda e: e.at_s)
         self._undo: list[tuple[float, Callable[[], None]]] = []
         self.monitor = LinkMonitor()
-        self.stats = FleetStats()
+
+    # --- the fleet state's arrays, by their old names ---
+    @property
+    def now_s(self) -> float:
+        return self.state.now_s
+
+    @now_s.setter
+    def now_s(self, t: float) -> None:
+        self.state.now_s = t
+
+    @property
+    def pos(self) -> np.ndarray:
+        return self.state.pos
+
+    @property
+    def vel(self) -> np.ndarray:
+        return self.state.vel
+
+    @property
+    def target(self) -> np.ndarray:
+        return self.state.target
+
+    @property
+    def armed(self) -> np.ndarray:
+        return self.state.armed
+
+    @property
+    def landed(self) -> np.ndarray:
+        return self.state.landed
+
+    @property
+    def crashed_until(self) -> np.ndarray:
+        return self.state.crashed_until
+
+    @property
+    def txpwr(self) -> np.ndarray:
+        return self.state.txpwr
+
+    @property
+    def demand_mbps(self) -> np.ndarray:
+        return self.state.demand_mbps
+
+    @property
+    def watch(self) -> set[int]:
+        return self.state.watch
 
     # --- lifecycle ---
     async def start(self) -> "SimFleet":
@@ -153,16 +183,17 @@ class SimFleet:
         fgw = self.fgw
         if fgw is None:
             return []
-        idx = np.nonzero(self.is_fap & self.has_demand & (self.crashed_until <= self.now_s))[0]
+        st = self.state
+        idx = np.nonzero(st.is_fap & st.has_demand & (st.crashed_until <= st.now_s))[0]
         if not len(idx):
             return []
-        return link_states(self.pos[fgw.idx], float(self.txpwr[fgw.idx]), [self.vehicles[i].sysid for i in idx],
-                           self.pos[idx], self.txpwr[idx], self.demand_mbps[idx] * 1e6,
+        return link_states(st.pos[fgw.idx], float(st.txpwr[fgw.idx]), [self.vehicles[i].sysid for i in idx],
+                           st.pos[idx], st.txpwr[idx], st.demand_mbps[idx] * 1e6,
                            frequency_hz=self.radio.frequency_hz, noise_dbm=self.radio.noise_dbm,
                            mcs_table=self.radio.mcs_table)
 
     def tx_powers_dbm(self) -> dict[int, float]:
-        return {v.sysid: float(v.params[MAV_COMP_ID_ONBOARD_COMPUTER][TXPWR].value) for v in self.vehicles}
+        return {v.sysid: v.tx_power_dbm for v in self.vehicles}
 
     # --- faults ---
     def _apply(self, e: FaultEvent) -> None:
@@ -210,20 +241,22 @@ class SimFleet:
         for due, fn in [u for u in self._undo if u[0] <= now]:
             fn()
             self._undo.remove((due, fn))
-        self.active = self.armed & ~self.landed & (self.crashed_until <= now)
-        self.pos, self.vel = step(self.pos, self.vel, self.target, self.active, dt, self.limits)
+        st = self.state
+        st.active = st.armed & ~st.landed & (st.crashed_until <= now)
+        st.pos, st.vel = step(st.pos, st.vel, st.target, st.active, dt, self.limits)
         self.stats.steps += 1
 
     def update_modes(self, now: float) -> None:
-        for i in list(self.watch):
+        st = self.state
+        for i in list(st.watch):
             self.vehicles[i].update(now)
         if self.monitor.enabled:
             fgw = self.fgw
-            idx = np.nonzero(self.is_fap & self.has_demand & (self.crashed_until <= now))[0]
+            idx = np.nonzero(st.is_fap & st.has_demand & (st.crashed_until <= now))[0]
             if fgw is not None and len(idx):
                 _, snr, req, _, served = link_arrays(
-                    self.pos[fgw.idx], float(self.txpwr[fgw.idx]), self.pos[idx], self.txpwr[idx],
-                    self.demand_mbps[idx] * 1e6, frequency_hz=self.radio.frequency_hz,
+                    st.pos[fgw.idx], float(st.txpwr[fgw.idx]), st.pos[idx], st.txpwr[idx],
+                    st.demand_mbps[idx] * 1e6, frequency_hz=self.radio.frequency_hz,
                     noise_dbm=self.radio.noise_dbm, mcs_table=self.radio.mcs_table)
                 self.monitor.observe_arrays(self.sysids[idx], snr, req, served)
 
@@ -260,7 +293,7 @@ class SimFleet:
         last = now
         dt_sim = max(self.physics_dt_s, 0.005 * clock.speed)  # at most ~200 real steps per second
         while True:
-            now = self.now_s = clock.now()
+            now = self.state.now_s = clock.now()
             dt = min(now - last, 0.25)
             last = now
             self.tick(now, dt)

@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
@@ -33,9 +33,14 @@ from pymavlink.dialects.v20 import common as mavlink2
 from fleet.frames import GeoPoint, geodetic_to_enu
 from fleet.modes import Flavour
 
-if TYPE_CHECKING:
-    from .vehicle import SimVehicle
+from .context import SimContext
+from .endpoint import Endpoint
+from .modes import ModeRules
+from .params import ParamServer
+from .state import VehicleState
+from .telemetry import Telemetry
 
+AUTOPILOT = mavlink2.MAV_COMP_ID_AUTOPILOT1
 FENCE = mavlink2.MAV_MISSION_TYPE_FENCE
 VERTEX_INCLUSION = mavlink2.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION
 VERTEX_EXCLUSION = mavlink2.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_EXCLUSION
@@ -129,10 +134,17 @@ class _Upload:
 
 
 class SimFence:
-    """A vehicle's fence plan, its upload/download sessions and its enforcement."""
+    """A vehicle's fence plan, its upload/download sessions and its enforcement (the mission
+    server's fence part; kept across reboots, as the autopilots keep it in storage)."""
 
-    def __init__(self, vehicle: "SimVehicle"):
-        self.v = vehicle
+    def __init__(self, ctx: SimContext, state: VehicleState, params: ParamServer, endpoint: Endpoint,
+                 telemetry: Telemetry, modes: ModeRules):
+        self.ctx = ctx
+        self.state = state
+        self.params = params
+        self.endpoint = endpoint
+        self.telemetry = telemetry
+        self.modes = modes
         self.items: list[StoredItem] = []
         self._polys: list[np.ndarray] | None = None
         self._upload: _Upload | None = None
@@ -189,7 +201,7 @@ class SimFence:
         return True
 
     def _send(self, dst: tuple[int, int], build: Any) -> None:
-        self.v.emit(1, build(self.v.codecs[1]))
+        self.endpoint.emit(AUTOPILOT, build(self.endpoint.codecs[AUTOPILOT]))
 
     def _ack(self, dst: tuple[int, int], result: int) -> None:
         self._send(dst, lambda c: c.mission_ack_encode(dst[0], dst[1], result, FENCE))
@@ -225,7 +237,7 @@ class SimFence:
         if why is not None:
             up.result = mavlink2.MAV_MISSION_INVALID_PARAM1
             self._count("upload_refused")
-            self.v.statustext(mavlink2.MAV_SEVERITY_WARNING, f"Fence upload refused: {why}"[:50])
+            self.telemetry.statustext(mavlink2.MAV_SEVERITY_WARNING, f"Fence upload refused: {why}"[:50])
         else:
             self._commit(up.items)
             self._count("upload_accepted")
@@ -239,19 +251,17 @@ class SimFence:
     # --- enforcement ---
     def polygons(self) -> list[np.ndarray]:
         if self._polys is None:
-            self._polys = inclusion_polygons(self.items, self.v.fleet.origin)
+            self._polys = inclusion_polygons(self.items, self.ctx.origin)
         return self._polys
 
     def _param(self, name: str, default: float) -> float:
-        p = self.v.params[1].get(name)
-        return float(p.value) if p is not None else default
+        return self.params.value(name, default)
 
     def breach(self, enu: np.ndarray) -> str | None:
         """What ``enu`` breaches (None: nothing, or the fence is off)."""
-        v = self.v
-        home = v.home_enu
+        home = self.state.home_enu
         rel_alt = float(enu[2] - home[2])
-        if v.rules.flavour is Flavour.PX4:
+        if self.state.rules.flavour is Flavour.PX4:
             if int(self._param("GF_ACTION", 0)) == 0:
                 return None
             top = self._param("GF_MAX_VER_DIST", 0.0)
@@ -283,28 +293,27 @@ class SimFence:
 
     def check(self) -> None:
         """Act on a new breach by the flavour's action; report it (STATUSTEXT, FENCE_STATUS)."""
-        v = self.v
-        if v.landed or not v.armed:
+        s = self.state
+        if s.landed or not s.armed:
             self.above_alt_min = False
             return
-        why = self.breach(v.position_enu)
+        why = self.breach(s.position_enu)
         if why is None:
             self.breached = False
             return
         if not self.breached:
             self.breached = True
             self.breach_count += 1
-            self.breach_time_ms = v.fleet.clock.boot_ms(v.boot_s)
+            self.breach_time_ms = self.ctx.clock.boot_ms(s.boot_s)
             self.breach_type = (mavlink2.FENCE_BREACH_MINALT if "below" in why else mavlink2.FENCE_BREACH_MAXALT
                                 if "above" in why else mavlink2.FENCE_BREACH_BOUNDARY)
             action = self._act()
-            v.statustext(mavlink2.MAV_SEVERITY_CRITICAL, f"Geofence breach: {why}"[:50])
-            v.statustext(mavlink2.MAV_SEVERITY_WARNING, f"Geofence action: {action}"[:50])
+            self.telemetry.statustext(mavlink2.MAV_SEVERITY_CRITICAL, f"Geofence breach: {why}"[:50])
+            self.telemetry.statustext(mavlink2.MAV_SEVERITY_WARNING, f"Geofence action: {action}"[:50])
             self._count("breach")
 
     def _act(self) -> str:
-        v = self.v
-        r = v.rules
+        r = self.state.rules
         if r.flavour is Flavour.PX4:
             a = int(self._param("GF_ACTION", 0))
             mode = {2: r.hold_mode, 3: "AUTO.RTL", 4: r.land_mode, 5: r.land_mode}.get(a)
@@ -313,14 +322,13 @@ class SimFence:
             mode = {1: "RTL", 2: r.land_mode, 3: "RTL", 4: "BRAKE", 5: r.land_mode}.get(a)
         if mode is None:
             return "report only"
-        v.request_mode(mode)
+        self.modes.request_mode(mode)
         return mode
 
     def send_status(self) -> None:
         """FENCE_STATUS while a fence is enabled."""
-        v = self.v
-        on = (int(self._param("GF_ACTION", 0)) != 0 if v.rules.flavour is Flavour.PX4
+        on = (int(self._param("GF_ACTION", 0)) != 0 if self.state.rules.flavour is Flavour.PX4
               else int(self._param("FENCE_ENABLE", 0)) != 0)
         if on:
-            v.emit(1, v.codecs[1].fence_status_encode(int(self.breached), self.breach_count, self.breach_type,
-                                                     self.breach_time_ms))
+            self.endpoint.emit(AUTOPILOT, self.endpoint.codecs[AUTOPILOT].fence_status_encode(
+                int(self.breached), self.breach_count, self.breach_type, self.breach_time_ms))
