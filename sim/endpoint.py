@@ -11,6 +11,7 @@ import math
 import os
 import random
 from collections.abc import Callable
+from functools import partial
 from typing import Any
 
 os.environ.setdefault("MAVLINK20", "1")
@@ -83,7 +84,7 @@ class Endpoint:
     def datagram_received(self, data: bytes, addr: Any) -> None:
         if self.ctx.clock.now() < self.state.crashed_until:
             return
-        self.pipe_in.send(data, lambda d, a=addr[:2]: self._receive(d, a))
+        self.pipe_in.send(data, partial(self._receive, addr=addr[:2]))
 
     def _receive(self, data: bytes, addr: tuple[str, int]) -> None:
         self.fleet.now_s = self.ctx.clock.now()  # between loop turns: read the clock afresh
@@ -124,7 +125,7 @@ class Endpoint:
             self._dests_until = fleet.now_s + 1.0
         if self.pipe_out.faults.active:
             for a in self._dests:
-                self.pipe_out.send(buf, lambda d, a=a: self._send_late(d, a))
+                self.pipe_out.send(buf, partial(self._send_late, addr=a))
         else:
             send = self.transport.send
             for a in self._dests:

@@ -15,8 +15,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from fleet.modes import (ARDUCOPTER_MODES, MAV_AUTOPILOT_ARDUPILOTMEGA, MAV_AUTOPILOT_PX4, Flavour,
-                         px4_custom_mode)
+from pymavlink.dialects.v20 import common as mavlink2
+
+from fleet.modes import ARDUCOPTER_MODES, Flavour, px4_custom_mode
 from fleet.params import Encoding, ParamType
 
 PX4_MODES = {
@@ -49,7 +50,7 @@ class FlavourRules:
 
     def mode_from_command(self, param1: float, param2: float, param3: float) -> str | None:
         """The mode a MAV_CMD_DO_SET_MODE asks for, or None when it names none we know."""
-        if not int(param1) & 1:  # MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+        if not int(param1) & mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
             return None
         if self.flavour is Flavour.PX4:
             want = px4_custom_mode(int(param2), int(param3) if int(param2) == 4 else 0)
@@ -62,7 +63,7 @@ class FlavourRules:
 
 
 PX4_RULES = FlavourRules(
-    flavour=Flavour.PX4, autopilot=MAV_AUTOPILOT_PX4, encoding=Encoding.BYTEWISE, modes=PX4_MODES,
+    flavour=Flavour.PX4, autopilot=mavlink2.MAV_AUTOPILOT_PX4, encoding=Encoding.BYTEWISE, modes=PX4_MODES,
     offboard_mode="OFFBOARD", hold_mode="AUTO.LOITER", takeoff_mode="AUTO.TAKEOFF", land_mode="AUTO.LAND",
     ground_mode="AUTO.READY", needs_setpoint_stream=True, takeoff_alt_amsl=True,
     params={
@@ -80,7 +81,7 @@ PX4_RULES = FlavourRules(
 )
 
 ARDUPILOT_RULES = FlavourRules(
-    flavour=Flavour.ARDUPILOT, autopilot=MAV_AUTOPILOT_ARDUPILOTMEGA, encoding=Encoding.CAST, modes=ARDU_MODES,
+    flavour=Flavour.ARDUPILOT, autopilot=mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA, encoding=Encoding.CAST, modes=ARDU_MODES,
     offboard_mode="GUIDED", hold_mode="LOITER", takeoff_mode="GUIDED", land_mode="LAND", ground_mode="STABILIZE",
     needs_setpoint_stream=False, takeoff_alt_amsl=False,
     params={

@@ -26,6 +26,8 @@ ACCEPTED = mavlink2.MAV_RESULT_ACCEPTED
 TEMPORARILY_REJECTED = mavlink2.MAV_RESULT_TEMPORARILY_REJECTED
 DENIED = mavlink2.MAV_RESULT_DENIED
 RETURN_MODES = ("AUTO.RTL", "RTL")
+POSITION_IGNORED = (mavlink2.POSITION_TARGET_TYPEMASK_X_IGNORE | mavlink2.POSITION_TARGET_TYPEMASK_Y_IGNORE
+                    | mavlink2.POSITION_TARGET_TYPEMASK_Z_IGNORE)
 
 
 class ModeRules:
@@ -177,7 +179,7 @@ class ModeRules:
     def position_target(self, m: Any) -> None:
         """SET_POSITION_TARGET_GLOBAL_INT or SET_POSITION_TARGET_LOCAL_NED (LOCAL_NED frame, in
         the vehicle's own EKF frame); only position targets are followed."""
-        if m.type_mask & 0b111:
+        if m.type_mask & POSITION_IGNORED:
             return  # not a position target
         if m.get_type() == "SET_POSITION_TARGET_GLOBAL_INT":
             self.setpoint(self.target_from_global(m.coordinate_frame, m.lat_int, m.lon_int, m.alt))
