@@ -62,11 +62,11 @@ def test_import_mavutil_selects_mavlink2_even_after_a_plain_import():
 
 def test_one_sink_and_one_place_for_mavlink20():
     """Every codec of the link writes into fleet.codec.Sink; no other Sink class and no MAVLINK20
-    outside fleet/codec.py in the fleet, the service and the tests."""
+    outside fleet/codec.py in the fleet, the service, the sim and the tests."""
     link = MavLink(LinkConfig())
     assert all(isinstance(c.file, Sink) for c in (link.codec, link._rx, link._fwd_rx))
     offenders = []
-    for top in ("fleet", "fgwp_mav", "tests"):
+    for top in ("fleet", "fgwp_mav", "sim", "tests"):
         for p in (ROOT / top).rglob("*.py"):
             if p.name in ("codec.py", "test_codec.py"):
                 continue
