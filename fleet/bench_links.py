@@ -9,10 +9,11 @@ dispatched to the registry and the clients) per CPU-second of its own:
 * ``udp+forward``: the same with one ``forward`` endpoint (a second ground station) receiving
   every frame again, unchanged;
 * ``tcp``: one TCP stream carrying every vehicle (SITL, mavlink-router in front);
-* ``pty``: one pseudo-terminal carrying every vehicle (a telemetry radio on a serial port).
+* ``pty``: one pseudo-terminal carrying every vehicle (a telemetry radio on a serial port);
+* ``udp+forward+tlog``: ``udp+forward`` with every frame also recorded by the tlog recorder
+  (:mod:`fleet.tlog`, its writer thread's CPU counted: the whole process's CPU time is measured).
 
-``observer_factory`` adds a raw frame observer to the link (e.g. a tlog writer) for a case with
-recording on; the CLI does not set it yet (recording is another module's).
+``observer_factory`` adds a further raw frame observer to the link in every case.
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ import os
 import socket
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Callable
 
 from .bench import ORIGIN, decoder_alone_msgs_per_s, traffic_mix
@@ -30,7 +32,7 @@ from .fleet import Fleet, FleetConfig
 from .link import LinkConfig, RawObserver
 from .transport import LinkUrl, parse_link_url
 
-CASES = ("udp", "udp+forward", "tcp", "pty")
+CASES = ("udp", "udp+forward", "udp+forward+tlog", "tcp", "pty")
 
 
 @dataclass
@@ -128,15 +130,26 @@ async def _case(kind: str, n: int, seconds: float, datagrams: list[bytes],
         links = (parse_link_url("tcpin://127.0.0.1:0"),)
     else:
         links = (parse_link_url("udpin://127.0.0.1:0"),)
-    if kind == "udp+forward":
+    if kind.startswith("udp+forward"):
         forward_sink = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)  # a station that reads nothing
         forward_sink.bind(("127.0.0.1", 0))
         forward = (LinkUrl("udpout", "127.0.0.1", forward_sink.getsockname()[1]),)
     cfg = FleetConfig(link=LinkConfig(links=links, forward=forward, max_datagrams_per_s_per_peer=1e12), origin=ORIGIN)
+    recorder = None
+    tlog_dir = None
     try:
         async with Fleet.open(cfg) as fleet:
             if observer_factory is not None:
                 fleet.link.raw_observers.append(observer_factory())
+            if kind.endswith("+tlog"):
+                import tempfile
+
+                from .tlog import TlogConfig, TlogRecorder
+
+                tlog_dir = tempfile.TemporaryDirectory(prefix="fgwp-bench-tlog-")
+                recorder = TlogRecorder(TlogConfig(Path(tlog_dir.name), max_mb=1e6, min_free_mb=0.0))
+                recorder.attach(fleet.link, fleet.registry)
+                recorder.start()
             if proc is None:
                 target = fleet.link.local_address
                 proc = ctx.Process(target=_blast_main, args=(kind, target, n, seconds, datagrams, info, ready, go),
@@ -151,9 +164,15 @@ async def _case(kind: str, n: int, seconds: float, datagrams: list[bytes],
             res.msgs_handled = fleet.link.counters["messages"] - m0
             res.msgs_per_cpu_s = res.msgs_handled / max(time.process_time() - c0, 1e-9)
             res.forwarded_frames = sum(i.stats.tx_frames for i in fleet.link.links.values() if i.forward)
+            if recorder is not None:
+                recorder.stop()  # inside the measured process, after the measured window
+                c = recorder.counters
+                res.note = f"{c['records']:,} tlog records, {c['dropped_queue_full']:,} dropped (queue full)"
             if res.msgs_handled == 0:
                 res.note = "nothing arrived"
     finally:
+        if tlog_dir is not None:
+            tlog_dir.cleanup()
         if proc is not None:
             proc.join(5)
             if proc.is_alive():
@@ -183,7 +202,7 @@ def markdown(r: LinksBenchResult) -> str:
     base = next((c for c in r.cases if c.name == "udp"), None)
     for c in r.cases:
         extra = ""
-        if c.name == "udp+forward" and base is not None and base.msgs_per_cpu_s:
+        if c.name.startswith("udp+forward") and base is not None and base.msgs_per_cpu_s:
             extra = f" ({c.msgs_per_cpu_s / base.msgs_per_cpu_s - 1:+.0%} against udp; {c.forwarded_frames:,} forwarded)"
         lines.append(f"| {c.name}{extra} | {c.msgs_per_cpu_s:,.0f} | {c.ratio_to_decoder:.0%} |"
                      + (f" {c.note}" if c.note else ""))

@@ -565,10 +565,12 @@ def test_bench_fleet_links_measures_every_transport_as_a_ratio(tmp_path):
     assert r.returncode == 0, r.stderr[-2000:]
     res = json.loads((tmp_path / "bench-links.json").read_text())
     cases = {c["name"]: c for c in res["cases"]}
-    assert set(cases) == {"udp", "udp+forward", "tcp", "pty"}
+    assert set(cases) == {"udp", "udp+forward", "udp+forward+tlog", "tcp", "pty"}
     for c in cases.values():
         assert c["msgs_handled"] > 100 and c["ratio_to_decoder"] > 0, c
     assert cases["udp+forward"]["forwarded_frames"] > 0 and cases["udp"]["forwarded_frames"] == 0
+    assert cases["udp+forward+tlog"]["forwarded_frames"] > 0 and "tlog records" in cases["udp+forward+tlog"]["note"]
+    assert int(cases["udp+forward+tlog"]["note"].split()[0].replace(",", "")) > 100  # the tlog really recorded
     assert "| pty |" in r.stdout
 
 

@@ -11,6 +11,7 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
 from aio import run
+from fleet.codec import new_codec
 from fleet.frames import GeoPoint
 from fleet.modes import Flavour
 from fleet.transport import memory_pair
@@ -33,11 +34,6 @@ class HandClock(SimClock):
         return self.t_s
 
 
-class _Sink:
-    def write(self, b: bytes) -> None:
-        pass
-
-
 def vehicle(spec: VehicleSpec) -> tuple[SimVehicle, FleetState, HandClock]:
     clock = HandClock()
     state = FleetState([spec], clock.now())
@@ -52,8 +48,8 @@ class Ground:
     """A ground station on the other end of the vehicle's in-memory link."""
 
     def __init__(self) -> None:
-        self.mav = mavlink2.MAVLink(_Sink(), srcSystem=255, srcComponent=190)
-        self.parser = mavlink2.MAVLink(_Sink())
+        self.mav = new_codec(255, 190)
+        self.parser = new_codec()
         self.got: list[object] = []
         self.arrived = asyncio.Event()
 

@@ -127,8 +127,7 @@ async def _scrape(port: int) -> dict[str, float]:
 
 FLOOD = textwrap.dedent("""
     import os, random, socket, sys, time
-    os.environ["MAVLINK20"] = "1"
-    from pymavlink.dialects.v20 import common as m
+    from pymavlink.dialects.v20 import common as m  # MAVLink 2 by this import alone
     port, seconds, rate, victim = int(sys.argv[1]), float(sys.argv[2]), float(sys.argv[3]), int(sys.argv[4])
     s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     rng = random.Random(7)
