@@ -44,7 +44,7 @@ class FleetConfig:
     """Everything the fleet link needs (units in the names; timeouts explicit)."""
 
     link: LinkConfig = field(default_factory=LinkConfig)
-    origin: GeoPoint = GeoPoint(41.1687, -8.6790, 100.0)
+    origin: GeoPoint = field(kw_only=True)  # the venue frame's origin: configuration, no default
     heartbeat_period_s: float = 1.0
     heartbeat_timeout_s: float = 3.0
     demand_stale_s: float = 5.0

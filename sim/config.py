@@ -47,31 +47,20 @@ from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import Field, ValidationError, field_validator, model_validator
 
-from fgwp_mav.tomlio import one_line, read_toml
+from fgwp_mav.scenario import Radio
+from fgwp_mav.types import DEMO_ORIGIN, Origin, Vec3, one_line, parse_host_port, read_toml_file
+from fgwp_mav.types import StrictModel as _Strict
 from fleet.frames import GeoPoint
 from fleet.modes import Flavour
 from fleet.transport import LinkUrlField
 
 from .demand import Constant, Piecewise, RandomWalk, Trace
 from .faults import FaultEvent, LinkFaults
-from .fleet import RadioSettings, SimFleet, TelemetryRates
+from .fleet import SimFleet, TelemetryRates
 from .motion import MotionLimits
 from .vehicle import VehicleSpec
-
-Vec3 = tuple[float, float, float]
-
-
-class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
-
-
-class Origin(_Strict):
-    lat: float = Field(41.1687, ge=-90, le=90)
-    lon: float = Field(-8.6790, ge=-180, le=180)
-    alt: float = Field(100.0, ge=-1000, le=10000)
-
 
 class DemandCfg(_Strict):
     kind: Literal["constant", "piecewise", "random_walk", "trace"] = "constant"
@@ -138,15 +127,6 @@ class FaultCfg(_Strict):
     mode: str = Field("", max_length=32, description="pilot: the mode the pilot switches to (e.g. POSCTL)")
 
 
-class RadioCfg(_Strict):
-    frequency_hz: float = Field(5.25e9, gt=0)
-    noise_dbm: float = -85.0
-    p_min_dbm: float = 0.0
-    p_max_dbm: float = 20.0
-    tx_power_step_db: float = Field(1.0, gt=0)
-    mcs_table: str = "vht160"
-
-
 class RatesCfg(_Strict):
     heartbeat_hz: float = Field(1.0, ge=0)
     position_hz: float = Field(10.0, ge=0)
@@ -165,7 +145,7 @@ class MotionCfg(_Strict):
 class SimSection(_Strict):
     gcs: str = "127.0.0.1:14550"
     flavour: Flavour = Flavour.PX4
-    origin: Origin = Origin()
+    origin: Origin = DEMO_ORIGIN  # the demo venue's, as the service's default; a real venue sets its own
     speed: float = Field(1.0, gt=0, le=1000)
     faps: int | None = Field(None, ge=0, le=249)
     scenario: str | None = None
@@ -188,7 +168,7 @@ class SimConfig(_Strict):
     fgw: VehicleCfg = VehicleCfg()
     fap: list[VehicleCfg] = []
     link: LinkCfg = LinkCfg()
-    radio: RadioCfg = RadioCfg()
+    radio: Radio = Radio()  # the scenario's radio model, as is
     rates: RatesCfg = RatesCfg()
     motion: MotionCfg = MotionCfg()
     faults: list[FaultCfg] = []
@@ -198,13 +178,6 @@ class SimConfig(_Strict):
 
 class SimConfigError(ValueError):
     """A fleet description that cannot be used (one line, naming the file and the key)."""
-
-
-def parse_hostport(text: str) -> tuple[str, int]:
-    host, _, port = text.strip().rpartition(":")
-    if not host or not port.isdigit() or not 0 < int(port) < 65536 or "," in text:
-        raise ValueError(f"{text!r}: expected HOST:PORT")
-    return host, int(port)
 
 
 def parse_gcs_list(text: str) -> list[tuple[str, int]]:
@@ -221,7 +194,7 @@ def parse_gcs_list(text: str) -> list[tuple[str, int]]:
                 raise ValueError(f"{item!r}: a ground station to send to is udpout://HOST:PORT")
             out.append(url.address)
         else:
-            out.append(parse_hostport(item))
+            out.append(parse_host_port(item))
     return out
 
 
@@ -229,7 +202,7 @@ def load_config(path: str | Path | None) -> tuple[SimConfig, Path]:
     if path is None:
         return SimConfig(), Path.cwd()
     p = Path(path)
-    data = read_toml(p, SimConfigError)
+    data = read_toml_file(p, SimConfigError)
     try:
         return SimConfig.model_validate(data), p.parent
     except ValidationError as e:
@@ -303,5 +276,5 @@ def build_fleet(cfg: SimConfig, base: Path, *, gcs: list[tuple[str, int]] | None
         raise SimConfigError("sim.origin: must be finite")
     return SimFleet(specs, gcs=gcs or parse_gcs_list(s.gcs), link=s.link, origin=GeoPoint(o.lat, o.lon, o.alt), speed=s.speed,
                     rates=TelemetryRates(**cfg.rates.model_dump()), limits=MotionLimits(**cfg.motion.model_dump()),
-                    radio=RadioSettings(radio.frequency_hz, radio.noise_dbm, radio.mcs_table), events=events,
+                    radio=radio, events=events,
                     seed=s.seed, signing_key=key, bind_host=s.bind_host, base_port=s.base_port)

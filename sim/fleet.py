@@ -21,6 +21,7 @@ from typing import Callable
 import numpy as np
 import pymap3d
 
+from fgwp_mav.scenario import Radio
 from fleet.frames import GeoPoint
 from fleet.transport import LinkUrl, TransportFactory, UdpTransport, open_transport
 
@@ -53,17 +54,10 @@ class TelemetryRates:
         return cls(heartbeat_hz=1.0, position_hz=1.0, target_hz=0.0, status_hz=0.2, demand_hz=1.0, home_hz=0.0)
 
 
-@dataclass(frozen=True)
-class RadioSettings:
-    frequency_hz: float = 5.25e9
-    noise_dbm: float = -85.0
-    mcs_table: str = "vht160"
-
-
 class SimFleet:
     def __init__(self, specs: list[VehicleSpec], *, gcs: list[tuple[str, int]], origin: GeoPoint,
                  speed: float = 1.0, rates: TelemetryRates = TelemetryRates(), limits: MotionLimits = MotionLimits(),
-                 radio: RadioSettings = RadioSettings(), events: list[FaultEvent] | None = None, seed: int = 0,
+                 radio: Radio = Radio(), events: list[FaultEvent] | None = None, seed: int = 0,
                  signing_key: bytes | None = None, bind_host: str = "127.0.0.1", base_port: int | None = None,
                  physics_dt_s: float = 0.05, unique_ids: bool = True, link: LinkUrl | None = None,
                  transport_factory: TransportFactory | None = None):

@@ -8,8 +8,7 @@ import ast
 from pathlib import Path
 
 SIM = Path(__file__).resolve().parent.parent / "sim"
-CORE = {"fgwp_mav.radio", "fgwp_mav.scenario"}
-LEGACY = {"sim.config": {"fgwp_mav.tomlio"}}  # until the config moves to pydantic-settings (issue 13, part 1)
+CORE = {"fgwp_mav.radio", "fgwp_mav.scenario", "fgwp_mav.types"}
 FLEET_USERS = {"sim.fleet", "sim.config", "sim.runner", "sim.bench"}  # may import sim.fleet
 
 
@@ -90,7 +89,7 @@ def test_sim_imports_only_fleet_and_the_pure_core() -> None:
     for p in SIM.glob("*.py"):
         mod = f"sim.{p.stem}"
         project = {i for i in _imports(p) if i.split(".")[0] == "fgwp_mav"}
-        assert project <= CORE | LEGACY.get(mod, set()), f"{mod} imports {sorted(project - CORE)}"
+        assert project <= CORE, f"{mod} imports {sorted(project - CORE)}"
 
 
 def test_no_hasattr_probing_in_sim() -> None:

@@ -1,6 +1,7 @@
-"""The service's configuration: pydantic models loaded from TOML. Unknown keys and bad values fail
-at start-up with one line naming the key; ``FGWP_<SECTION>__<KEY>`` environment variables override
-the file (e.g. ``FGWP_MAVLINK__LISTEN=udpin:0.0.0.0:14550``).
+"""The service's configuration: pydantic models loaded through pydantic-settings' sources, a TOML
+file and ``FGWP_<SECTION>__<KEY>`` environment variables over it (e.g.
+``FGWP_MAVLINK__LISTEN=udpin:0.0.0.0:14550``). Unknown keys and bad values fail at start-up with
+one line naming the key and where the value came from (the file's path or the variable's name).
 
 See ``configs/porto-city-park.toml`` for every key with its default.
 """
@@ -9,33 +10,26 @@ from __future__ import annotations
 
 import os
 import tomllib
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic.fields import FieldInfo
+from pydantic_settings import BaseSettings, EnvSettingsSource, SettingsConfigDict
+from pydantic_settings.sources.utils import parse_env_vars
 
 from fleet.link import parse_endpoint
 from fleet.optional import MAVSDK_MISSING, mavsdk_installed
 from fleet.transport import LinkUrlField
 
-from ..radio import MCS_TABLES
-from ..tomlio import one_line, read_toml
-
-Vec3 = tuple[float, float, float]
-
-
-class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
-
-
-class Origin(_Strict):
-    lat: float = Field(ge=-90, le=90)
-    lon: float = Field(ge=-180, le=180)
-    alt: float = Field(ge=-1000, le=10000, description="metres AMSL")
+from ..scenario import Radio
+from ..types import DEMO_ORIGIN, HostPort, Origin, Vec3, one_line, read_toml_file
+from ..types import StrictModel as _Strict
 
 
 class VenueCfg(_Strict):
-    origin: Origin = Origin(lat=41.1687, lon=-8.6790, alt=100.0)
+    origin: Origin = DEMO_ORIGIN  # documented default: the demo fleet's venue; a real venue sets its own
     min: Vec3 = (-7.5, -7.5, 5.0)
     max: Vec3 = (7.5, 7.5, 25.0)
 
@@ -47,29 +41,15 @@ class VenueCfg(_Strict):
         return self
 
 
-class RadioCfg(_Strict):
-    frequency_hz: float = Field(5.25e9, gt=0)
-    noise_dbm: float = -85.0
-    p_min_dbm: float = 0.0
-    p_max_dbm: float = 20.0
-    tx_power_step_db: float = Field(1.0, gt=0)
+class RadioCfg(Radio):
+    """The scenario's radio model plus what only the service needs: the TX-power parameter it sets
+    (name and component) and the SNR margin it plans with."""
+
+    model_config = ConfigDict(frozen=False)  # as every other section (the scenario's is frozen)
+
     tx_power_param: str = Field("WIFI_TXPWR", min_length=1, max_length=16)
     tx_power_component: int = Field(191, ge=1, le=255)
-    mcs_table: str = "vht160"
     snr_margin_db: float = Field(0.0, ge=0)
-
-    @field_validator("mcs_table")
-    @classmethod
-    def _mcs_table(cls, v: str) -> str:
-        if v not in MCS_TABLES:
-            raise ValueError(f"{v!r} is not an MCS table (one of {', '.join(sorted(MCS_TABLES))})")
-        return v
-
-    @model_validator(mode="after")
-    def _range(self) -> "RadioCfg":
-        if self.p_min_dbm > self.p_max_dbm:
-            raise ValueError(f"p_min_dbm ({self.p_min_dbm}) must not exceed p_max_dbm ({self.p_max_dbm})")
-        return self
 
 
 class MavlinkCfg(_Strict):
@@ -176,31 +156,20 @@ class LogCfg(_Strict):
 
 
 class MetricsCfg(_Strict):
-    listen: str | None = None  # HOST:PORT for a Prometheus text endpoint
-
-    @field_validator("listen")
-    @classmethod
-    def _host_port(cls, v: str | None) -> str | None:
-        if v is None:
-            return v
-        host, sep, port = v.rpartition(":")
-        if not sep or not host or not port.isdigit():
-            raise ValueError(f"{v!r}: expected HOST:PORT")
-        if not 1 <= int(port) <= 65535:
-            raise ValueError(f"{v!r}: port {port} is not in 1..65535")
-        return v
+    listen: HostPort | None = None  # HOST:PORT for a Prometheus text endpoint
 
 
 class WebCfg(_Strict):
-    listen: str | None = None  # HOST:PORT of the operator's page and JSON API (off when absent)
+    listen: HostPort | None = None  # HOST:PORT of the operator's page and JSON API (off when absent)
     token_file: str | None = None  # required when listen is not loopback; not world-readable
 
     @model_validator(mode="after")
     def _exposed(self) -> "WebCfg":
         if self.listen is not None:
-            from .web import is_loopback, split_listen
+            from ..types import parse_host_port
+            from .web import is_loopback
 
-            host, _ = split_listen(self.listen)
+            host, _ = parse_host_port(self.listen)
             if not is_loopback(host) and not self.token_file:
                 raise ValueError(f"listen {self.listen!r} is not loopback: set web.token_file")
         return self
@@ -239,49 +208,85 @@ class ConfigError(ValueError):
 
 
 ENV_PREFIX = "FGWP_"
+ENV_NESTED_DELIMITER = "__"
 
 
-def _env_overrides(data: dict[str, Any], environ: dict[str, str],
-                   sources: dict[tuple[str, str], str] | None = None) -> dict[str, Any]:
-    """Apply ``FGWP_<SECTION>__<KEY>`` variables; ``sources`` gets (section, key) -> variable."""
-    for k, raw in environ.items():
-        if not k.startswith(ENV_PREFIX) or "__" not in k:
-            continue
-        section, _, key = k[len(ENV_PREFIX):].lower().partition("__")
+class ServiceSettings(BaseSettings, ServiceConfig):
+    """The pydantic-settings view of :class:`ServiceConfig`: ``FGWP_`` variables, ``__`` nesting,
+    names case-insensitive. :func:`load_config` reads its sources (the TOML file, then the
+    environment over it) and validates the merged tables as a plain :class:`ServiceConfig`, so that
+    constructing a ``ServiceConfig`` in code never reads the process environment."""
+
+    model_config = SettingsConfigDict(env_prefix=ENV_PREFIX, env_nested_delimiter=ENV_NESTED_DELIMITER,
+                                      case_sensitive=False, extra="forbid", allow_inf_nan=False)
+
+
+class _EnvSource(EnvSettingsSource):
+    """The environment source over a given mapping (``load_config``'s ``environ``), a list or table
+    written as JSON or as a TOML literal (``["udpout:127.0.0.1:14551"]``, ``{ lat = 41.1 }``)."""
+
+    def __init__(self, environ: Mapping[str, str]) -> None:
+        self._environ = environ
+        super().__init__(ServiceSettings)
+
+    def _load_env_vars(self) -> Mapping[str, str | None]:
+        return parse_env_vars(self._environ, False, False, None)
+
+    def decode_complex_value(self, field_name: str, field: FieldInfo, value: Any) -> Any:
         try:
-            value: Any = tomllib.loads(f"v = {raw}")["v"]
-        except tomllib.TOMLDecodeError:
-            value = raw  # a bare string
-        data.setdefault(section, {})[key] = value
-        if sources is not None:
-            sources[(section, key)] = k
-    return data
+            return super().decode_complex_value(field_name, field, value)
+        except ValueError:
+            try:
+                return tomllib.loads(f"v = {value}")["v"]
+            except tomllib.TOMLDecodeError:
+                return value  # a bare string: the model says what it should have been
 
 
-def load_config(path: str | Path | None, environ: dict[str, str] | None = None) -> ServiceConfig:
+def _env_variables(environ: Mapping[str, str]) -> dict[tuple[str, str], str]:
+    """(section, key) -> the ``FGWP_SECTION__KEY`` variable that sets it."""
+    out: dict[tuple[str, str], str] = {}
+    for k in environ:
+        if k.upper().startswith(ENV_PREFIX) and ENV_NESTED_DELIMITER in k:
+            section, _, key = k[len(ENV_PREFIX):].lower().partition(ENV_NESTED_DELIMITER)
+            out[(section, key.partition(ENV_NESTED_DELIMITER)[0])] = k
+    return out
+
+
+def _merge(base: dict[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:
+    for k, v in over.items():
+        if isinstance(v, Mapping) and isinstance(base.get(k), dict):
+            _merge(base[k], v)
+        else:
+            base[k] = v
+    return base
+
+
+def load_config(path: str | Path | None, environ: Mapping[str, str] | None = None) -> ServiceConfig:
     """The configuration from ``path`` (None: the defaults, the embedded demo fleet) plus the
-    environment's overrides."""
+    environment's overrides (``environ``, default ``os.environ``). ``signing_key_file`` and
+    ``token_file`` set in the file are relative to the file; raises :class:`ConfigError`."""
     data: dict[str, Any] = {}
     where = "defaults"
     if path is not None:
         p = Path(path)
         where = str(p)
-        data = read_toml(p, ConfigError)
+        data = read_toml_file(p, ConfigError)
         base = p.parent
-        ml = data.get("mavlink", {})
-        if isinstance(ml, dict) and ml.get("signing_key_file"):
-            ml["signing_key_file"] = str((base / ml["signing_key_file"]).resolve())
-        wb = data.get("web", {})
-        if isinstance(wb, dict) and wb.get("token_file"):
-            wb["token_file"] = str((base / wb["token_file"]).resolve())
-    sources: dict[tuple[str, str], str] = {}
-    data = _env_overrides(data, dict(os.environ if environ is None else environ), sources)
+        for section, key in (("mavlink", "signing_key_file"), ("web", "token_file")):
+            sec = data.get(section, {})
+            if isinstance(sec, dict) and isinstance(sec.get(key), str) and sec[key]:
+                sec[key] = str((base / sec[key]).resolve())
+    env = dict(os.environ if environ is None else environ)
+    sources = _env_variables(env)
+    data = _merge(data, _EnvSource(env)())
     try:
         cfg = ServiceConfig.model_validate(data)
     except ValidationError as e:
         loc = tuple(str(x) for x in e.errors()[0]["loc"][:2])
         if loc in sources:  # the value came from the environment, not the file
             where = f"environment variable {sources[loc]}"  # type: ignore[index]
+        elif len(loc) == 1 and (names := sorted(v for (sec, _), v in sources.items() if sec == loc[0])):
+            where = f"{where} with environment variable {', '.join(names)}"  # a check across keys
         raise ConfigError(one_line(e, where)) from None
     from .secret_files import private_file_problem
 

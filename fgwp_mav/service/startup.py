@@ -19,6 +19,7 @@ from pathlib import Path
 from fleet.link import parse_endpoint
 from fleet.signing import SigningKey, SigningKeyError
 
+from ..types import parse_host_port
 from .config import ServiceConfig
 
 __all__ = ["StartupError", "check_startup", "one_line_startup_error"]
@@ -76,8 +77,8 @@ def check_listen_addresses(cfg: ServiceConfig) -> None:
         ep = parse_endpoint(cfg.mavlink.listen)
         _try_bind("mavlink.listen", cfg.mavlink.listen, ep.host, ep.port, socket.SOCK_DGRAM)
     if cfg.metrics.listen:
-        host, _, port = cfg.metrics.listen.rpartition(":")
-        _try_bind("metrics.listen", cfg.metrics.listen, host, int(port), socket.SOCK_STREAM)
+        host, port = parse_host_port(cfg.metrics.listen)
+        _try_bind("metrics.listen", cfg.metrics.listen, host, port, socket.SOCK_STREAM)
 
 
 def check_startup(cfg: ServiceConfig) -> None:

@@ -23,6 +23,7 @@ from typing import TYPE_CHECKING, Any, Awaitable, Callable
 
 from aiohttp import web
 
+from ..types import parse_host_port
 from .observe import Observer, finite_or_none, status
 
 if TYPE_CHECKING:
@@ -45,11 +46,8 @@ def is_loopback(host: str) -> bool:
 
 
 def split_listen(listen: str) -> tuple[str, int]:
-    """``HOST:PORT`` -> (host, port)."""
-    host, sep, port = listen.rpartition(":")
-    if not sep or not host or not port.isdigit() or not 0 <= int(port) <= 65535:
-        raise ValueError(f"{listen!r}: expected HOST:PORT")
-    return host.strip("[]"), int(port)
+    """``HOST:PORT`` -> (host, port); port 0 (any free port) is allowed here (``demo --web``)."""
+    return parse_host_port(listen, allow_port_0=True)
 
 
 def _static(name: str) -> bytes:
