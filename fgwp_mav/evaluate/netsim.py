@@ -29,7 +29,11 @@ import sys
 import tempfile
 import threading
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from ..scenario import Radio
 
 BOLTZMANN_J_PER_K = 1.380649e-23
 NS3_NOISE_TEMPERATURE_K = 290.0
@@ -73,6 +77,10 @@ class NetworkSetup:
             raise ValueError("duration_s must be > 0 and start_s, drain_s >= 0")
         if not 0 <= self.implementation_loss_db <= 40:
             raise ValueError(f"implementation_loss_db {self.implementation_loss_db}: must be 0..40 dB")
+
+    def with_radio(self, radio: Radio) -> NetworkSetup:
+        """This setup on the scenario's radio model, as is: its MCS table, frequency and noise floor."""
+        return replace(self, mcs_table=radio.mcs_table, frequency_hz=radio.frequency_hz, noise_dbm=radio.noise_dbm)
 
     @property
     def width_mhz(self) -> int:

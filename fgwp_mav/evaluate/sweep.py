@@ -252,8 +252,7 @@ def plan_runs(cases: Sequence[NetworkCase], methods: Sequence[str], runs: Sequen
     per_case = []
     for case in cases:
         sc = case.scenario
-        setup = NetworkSetup(**{**asdict(settings.setup), "mcs_table": sc.radio.mcs_table,
-                                "frequency_hz": sc.radio.frequency_hz, "noise_dbm": sc.radio.noise_dbm})
+        setup = NetworkSetup(**asdict(settings.setup)).with_radio(sc.radio)
         demand = tuple(traffic_demand_bps(sc, settings.load))
         more: dict[str, tuple[tuple[Vec3, ...], tuple[int, ...]]] = {}
         placed = _placements(sc, methods, more)
