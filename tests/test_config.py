@@ -50,6 +50,22 @@ def test_an_error_names_the_environment_variable_it_came_from(tmp_path):
         load_config(f, environ={"FGWP_RADIO__P_MIN_DBM": "30"})
 
 
+def test_a_nested_key_from_the_environment_names_its_own_variable():
+    f = CONFIGS / "porto-city-park.toml"
+    env = {"FGWP_VENUE__ORIGIN__LAT": "40.5", "FGWP_VENUE__ORIGIN__LON": "200"}
+    with pytest.raises(ConfigError, match="^environment variable FGWP_VENUE__ORIGIN__LON: venue.origin.lon:"):
+        load_config(f, environ=env)
+    cfg = load_config(f, environ={"FGWP_VENUE__ORIGIN__LAT": "40.5"})  # over the file's origin, key by key
+    assert (cfg.venue.origin.lat, cfg.venue.origin.lon) == (40.5, -8.679)
+
+
+def test_a_bad_file_value_is_the_file_s_even_when_the_environment_sets_its_neighbours(tmp_path):
+    f = tmp_path / "svc.toml"
+    f.write_text('[mavlink]\nlinks = ["tcpout://127.0.0.1:99999"]\n')
+    with pytest.raises(ConfigError, match=f"^{re.escape(str(f))}: mavlink.links.0:"):
+        load_config(f, environ={"FGWP_MAVLINK__SYSTEM_ID": "254"})
+
+
 def test_the_environment_overrides_the_file_with_nesting_lists_and_any_case(tmp_path):
     f = tmp_path / "svc.toml"
     f.write_text('[radio]\np_max_dbm = 30\n[fleet]\naccess_points = [2, 3]\n')

@@ -242,14 +242,23 @@ class _EnvSource(EnvSettingsSource):
                 return value  # a bare string: the model says what it should have been
 
 
-def _env_variables(environ: Mapping[str, str]) -> dict[tuple[str, str], str]:
-    """(section, key) -> the ``FGWP_SECTION__KEY`` variable that sets it."""
-    out: dict[tuple[str, str], str] = {}
+def _env_variables(environ: Mapping[str, str]) -> dict[tuple[str, ...], str]:
+    """The key path (``("venue", "origin", "lat")``) -> the ``FGWP_VENUE__ORIGIN__LAT`` variable."""
+    out: dict[tuple[str, ...], str] = {}
     for k in environ:
         if k.upper().startswith(ENV_PREFIX) and ENV_NESTED_DELIMITER in k:
-            section, _, key = k[len(ENV_PREFIX):].lower().partition(ENV_NESTED_DELIMITER)
-            out[(section, key.partition(ENV_NESTED_DELIMITER)[0])] = k
+            out[tuple(k[len(ENV_PREFIX):].lower().split(ENV_NESTED_DELIMITER))] = k
     return out
+
+
+def _provenance(loc: tuple[str, ...], where: str, variables: dict[tuple[str, ...], str]) -> str:
+    """Where the value at ``loc`` came from: the variable that set it (or a table around it), else
+    ``where`` (the file), naming the variables that set keys inside it (a check across keys)."""
+    for n in range(len(loc), 0, -1):
+        if loc[:n] in variables:
+            return f"environment variable {variables[loc[:n]]}"
+    inside = sorted(v for path, v in variables.items() if path[:len(loc)] == loc)
+    return f"{where} with environment variable {', '.join(inside)}" if loc and inside else where
 
 
 def _merge(base: dict[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:
@@ -277,16 +286,12 @@ def load_config(path: str | Path | None, environ: Mapping[str, str] | None = Non
             if isinstance(sec, dict) and isinstance(sec.get(key), str) and sec[key]:
                 sec[key] = str((base / sec[key]).resolve())
     env = dict(os.environ if environ is None else environ)
-    sources = _env_variables(env)
+    variables = _env_variables(env)
     data = _merge(data, _EnvSource(env)())
     try:
         cfg = ServiceConfig.model_validate(data)
     except ValidationError as e:
-        loc = tuple(str(x) for x in e.errors()[0]["loc"][:2])
-        if loc in sources:  # the value came from the environment, not the file
-            where = f"environment variable {sources[loc]}"  # type: ignore[index]
-        elif len(loc) == 1 and (names := sorted(v for (sec, _), v in sources.items() if sec == loc[0])):
-            where = f"{where} with environment variable {', '.join(names)}"  # a check across keys
+        where = _provenance(tuple(str(x) for x in e.errors()[0]["loc"]), where, variables)
         raise ConfigError(one_line(e, where)) from None
     from .secret_files import private_file_problem
 

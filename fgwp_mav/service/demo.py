@@ -26,6 +26,7 @@ from sim.faults import FaultEvent
 from sim.fleet import SimFleet
 from sim.vehicle import VehicleSpec
 
+from ..types import DEMO_ORIGIN
 from .config import ServiceConfig
 from .daemon import Daemon
 from .observe import Observer
@@ -54,7 +55,8 @@ def demo_fleet(gcs: tuple[str, int], speed: float) -> SimFleet:
     specs = [VehicleSpec(1, role="fgw", start_enu_m=(0.0, 0.0, 6.0))]
     specs += [VehicleSpec(s, start_enu_m=p, demand=d, moves=list(m)) for s, p, d, m in DEMO_FAPS]
     events = [FaultEvent(50.0, 5, "link", 15.0, {"loss": 0.2, "delay_s": 0.05, "jitter_s": 0.05})]
-    return SimFleet(specs, gcs=[gcs], origin=GeoPoint(41.1687, -8.6790, 100.0), speed=speed, events=events)
+    return SimFleet(specs, gcs=[gcs], origin=GeoPoint(DEMO_ORIGIN.lat, DEMO_ORIGIN.lon, DEMO_ORIGIN.alt),
+                    speed=speed, events=events)
 
 
 async def _demo_page(daemon: Daemon, obs: Observer, listen: str | None) -> WebServer | None:
