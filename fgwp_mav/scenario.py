@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from enum import StrEnum
-from typing import Annotated, Literal
+from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_serializer, field_validator, model_validator
 
@@ -20,13 +20,11 @@ from .radio import (
     DEFAULT_TX_POWER_STEP_DB,
     MCS_TABLES,
 )
-
-FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
-Vec3 = tuple[FiniteFloat, FiniteFloat, FiniteFloat]
+from .types import FiniteFloat, StrictModel, Vec3  # FiniteFloat, Vec3: also imported from here
 
 
-class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True)
+class _Strict(StrictModel):
+    model_config = ConfigDict(frozen=True)  # a scenario is a value
 
 
 class Venue(_Strict):
