@@ -21,6 +21,7 @@ demo: $(VENV)/.installed
 
 test: $(VENV)/.evaluate
 	$(BIN)/ruff check --select F,E9 fgwp_mav fleet sim tests
+	$(BIN)/lint-imports  # the layers (.importlinter)
 	$(BIN)/python -m pytest -q
 
 bench: $(VENV)/.installed
