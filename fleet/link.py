@@ -25,6 +25,7 @@ Nothing heard over the air raises: every frame that cannot be used is dropped an
 from __future__ import annotations
 
 import asyncio
+import collections
 import logging
 import time
 from collections import Counter, deque
@@ -222,6 +223,10 @@ class MavLink:
         self.components: dict[tuple[int, int], ComponentLinkStats] = {}
         self.links: dict[str, LinkInfo] = {}  # fleet links then forwards, by name (the URL)
         self.raw_observers: list[RawObserver] = []
+        # a recorder's receive tap: (link clock s, datagram or frame) appended for every frame received
+        # over a link not in rx_tap_skip (one append, no observer call: the tlog's fast path)
+        self.rx_tap: collections.deque[tuple[float, bytes]] | None = None
+        self.rx_tap_skip: frozenset[str] = frozenset()
         self.alarm_listeners: list[Alarm] = []
         self.transport_factory = transport_factory or open_transport
         self._subs: dict[str, list[Handler]] = {}
@@ -404,6 +409,9 @@ class MavLink:
     def _receive(self, data: bytes, addr: Address, link: str) -> None:
         """One datagram (UDP) or frame (streams) from ``addr`` over ``link``."""
         now = self.clock()
+        tap = self.rx_tap
+        if tap is not None and link not in self.rx_tap_skip:
+            tap.append((now, data))
         if self.raw_observers:
             self._observe("rx", data, link, now)
         peer = self._peer(addr, now)

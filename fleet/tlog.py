@@ -28,6 +28,7 @@ import threading
 import time
 from collections import Counter
 from dataclasses import dataclass
+from operator import itemgetter
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Callable, Iterator, Literal
@@ -106,14 +107,15 @@ def encode_records(items: list[tuple[float, bytes]], last_us: int = 0) -> tuple[
     return bytes(out), count, last_us
 
 
-def encode_datagrams(items: list[tuple[float, bytes]], last_us: int = 0) -> tuple[bytes, int, int, int]:
+def encode_datagrams(items: list[tuple[float, bytes]], last_us: int = 0,
+                     offset_s: float = 0.0) -> tuple[bytes, int, int, int]:
     """``(t_s, datagram)`` items as tlog records, one per whole frame (as :func:`encode_records`,
     after :func:`split_frames`): (the bytes, the record count, the last µs timestamp, junk bytes)."""
     out = bytearray()
     pack = _TS.pack
     count = junk = 0
     for t, data in items:
-        us = int(t * 1e6)
+        us = int((t + offset_s) * 1e6)
         if us < last_us:
             us = last_us
         last_us = us
@@ -210,6 +212,8 @@ class TlogRecorder:
         self._armed_systems: set[int] = set()
         self._last_unrecorded: tuple[float, bytes] | None = None
         self._queue: collections.deque[Any] = collections.deque()
+        self._rx_tap: collections.deque[tuple[float, bytes]] = collections.deque()  # the link appends here
+        self._tap_offset_s = 0.0  # wall clock - the link's clock, taken when attached
         self._max = config.queue_max_frames
         self._wake = threading.Event()
         self._stopping = False
@@ -256,7 +260,19 @@ class TlogRecorder:
         """Observe ``link``'s frames; with ``while_armed``, follow ``registry``'s armed state."""
         last_tx: list[bytes | None] = [None]
 
+        tap = self.config.mode == "always"  # while_armed needs the gate on every frame: the observer path
+        if tap:
+            self._tap_offset_s = self.wall_clock() - link.clock()
+            link.rx_tap_skip = frozenset(n for n, i in link.links.items() if i.forward)
+            link.rx_tap = self._rx_tap
+
+            def untap() -> None:
+                link.rx_tap = None
+            self._detach.append(untap)
+
         def on_raw(direction: str, data: bytes, link_name: str, t_s: float) -> None:
+            if tap and direction == "rx":
+                return  # the receive tap has it
             info = link.links.get(link_name)
             if info is not None and info.forward:
                 return  # a forward carries copies of fleet frames; what comes back is recorded as sent to the fleet
@@ -264,7 +280,8 @@ class TlogRecorder:
                 if data is last_tx[0]:
                     return  # one frame sent over several routes: one record
                 last_tx[0] = data
-            self.observe(direction, data, time.time())  # the link's clock is monotonic: UNIX time here
+            # tap mode: the link's clock (the writer adds the wall-clock offset); else UNIX time here
+            self.observe(direction, data, t_s if tap else time.time())
 
         link.raw_observers.append(on_raw)
         self._detach.append(lambda: link.raw_observers.remove(on_raw))
@@ -329,7 +346,21 @@ class TlogRecorder:
         pop = q.popleft
         for _ in range(len(q)):
             items.append(pop())
-        return items
+        tap = self._rx_tap
+        n = len(tap)
+        if not n:
+            return items
+        if n > self._max:  # the writer fell behind: the oldest beyond the bound are dropped, counted
+            for _ in range(n - self._max):
+                tap.popleft()
+            self.counters["dropped_queue_full"] += n - self._max
+            n = self._max
+        pop_rx = tap.popleft
+        received = [pop_rx() for _ in range(n)]  # the link's clock: encode_datagrams adds the offset
+        if items:  # what was sent (few frames; the link's clock too, in tap mode): in time order
+            received.extend(items)
+            received.sort(key=itemgetter(0))
+        return received
 
     def _write_batch(self) -> None:
         items = self._drain()
@@ -346,7 +377,7 @@ class TlogRecorder:
     def _write_items(self, items: list[tuple[float, bytes]]) -> None:
         if not items:
             return
-        blob, count, last_us, junk = encode_datagrams(items, self._last_us)
+        blob, count, last_us, junk = encode_datagrams(items, self._last_us, self._tap_offset_s)
         if junk:
             self.counters["junk_bytes"] += junk
         if not self._space_for(len(blob)):
