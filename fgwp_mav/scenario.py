@@ -106,6 +106,10 @@ class Scenario(_Strict):
             seen.add(f.id)
         return faps
 
+    @field_serializer("faps")
+    def _faps_as_list(self, faps: Sequence[Fap]) -> list[Fap]:
+        return list(faps)  # FAPs held as columns (fap_columns.FapColumns) dump as the list
+
 
 class PlacementStatus(StrEnum):
     OPTIMAL = "optimal"

@@ -16,6 +16,7 @@ from typing import Literal, overload
 import numpy as np
 from numpy.typing import NDArray
 
+from ..fap_columns import FapColumns
 from ..radio import MCS_TABLES, McsTable, dispatch_power_dbm, k_db, required_snr_for_demand, snr_db
 from ..scenario import ActiveConstraint, Certificate, Diagnostics, FapResult, Placement, PlacementStatus, Scenario
 
@@ -62,9 +63,16 @@ class PlacementProblem:
         faps = scenario.faps
         n = len(faps)
         table = MCS_TABLES[scenario.radio.mcs_table]
-        # one pass over the validated FAPs (None becomes nan in a float array)
-        snr = np.array([f.snr_db for f in faps], dtype=float)
-        demand = np.array([f.demand_bps for f in faps], dtype=float)
+        if isinstance(faps, FapColumns):  # by demand, checked as columns (fap_columns)
+            ids, positions = faps.ids, faps.positions_m.copy()
+            snr = np.full(n, np.nan)
+            demand = faps.demand_bps.copy()
+        else:  # one pass over the validated FAPs (None becomes nan in a float array)
+            ids = tuple(f.id for f in faps)
+            positions = np.fromiter(itertools.chain.from_iterable([f.position for f in faps]), float,
+                                    3 * n).reshape(n, 3)
+            snr = np.array([f.snr_db for f in faps], dtype=float)
+            demand = np.array([f.demand_bps for f in faps], dtype=float)
         has_demand = ~np.isnan(demand)
         mcs = np.full(n, -1, dtype=np.int64)
         over = np.zeros(n, dtype=bool)
@@ -77,9 +85,8 @@ class PlacementProblem:
             mcs[has_demand] = np.where(over_d, table.mcs[-1], dmcs)
             over[has_demand] = over_d
         return cls(
-            ids=tuple(f.id for f in faps),
-            positions_m=np.fromiter(itertools.chain.from_iterable([f.position for f in faps]), float,
-                                    3 * n).reshape(n, 3),
+            ids=ids,
+            positions_m=positions,
             required_snr_db=snr + scenario.snr_margin_db,
             required_mcs=mcs,
             demand_bps=demand,

@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 from fleet.frames import EnuPoint, GeoPoint, enu_to_geodetic
 from fleet.registry import VehicleSnapshot
 
+from ..fap_columns import scenario_from_columns
 from ..placement import solve
 from ..scenario import Placement, PlacementStatus, Scenario
 from .config import ServiceConfig
@@ -156,16 +157,19 @@ def select_faps(cfg: ServiceConfig, snapshot: dict[int, VehicleSnapshot], fixes:
 
 
 def scenario_for(cfg: ServiceConfig, faps: list[PlannedFap]) -> Scenario:
+    """The Scenario for these FAPs. Their values are checked as columns, not one pydantic model
+    per FAP (:func:`fgwp_mav.fap_columns.scenario_from_columns`: the same Scenario, and the
+    model's own ValidationError on bad data)."""
     r = cfg.radio
-    return Scenario.model_validate({
+    head = {
         "venue": {"min": cfg.venue.min, "max": cfg.venue.max},
         "radio": {"frequency_hz": r.frequency_hz, "noise_dbm": r.noise_dbm, "p_min_dbm": r.p_min_dbm,
                   "p_max_dbm": r.p_max_dbm, "tx_power_step_db": r.tx_power_step_db, "mcs_table": r.mcs_table},
         "min_separation_m": cfg.planner.min_separation_m,
         "snr_margin_db": r.snr_margin_db,
-        "faps": [{"id": f"fap{x.system_id}", "position": list(x.position_enu_m),
-                  "demand_bps": max((x.mcs_demand_mbps or x.demand_mbps) * 1e6, ZERO_DEMAND_BPS)} for x in faps],
-    })
+    }
+    return scenario_from_columns(head, [f"fap{x.system_id}" for x in faps], [x.position_enu_m for x in faps],
+                                 [max((x.mcs_demand_mbps or x.demand_mbps) * 1e6, ZERO_DEMAND_BPS) for x in faps])
 
 
 def origin_of(cfg: ServiceConfig) -> GeoPoint:
