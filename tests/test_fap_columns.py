@@ -116,3 +116,18 @@ def test_columns_are_read_only_and_index_like_a_list():
         cols[3]
     with pytest.raises(ValueError):
         cols.positions_m[0, 0] = 5.0
+
+
+def test_bench_service_measures_plan_to_wire_at_scale():
+    from fgwp_mav.service.bench import ServiceBench, markdown, plan_at_scale, scale_snapshot
+
+    cfg, snap = scale_snapshot(1000)
+    assert len(snap) == 1000 and all(cfg.venue.min[a] <= v.position_enu_m[a] <= cfg.venue.max[a]
+                                     for v in snap.values() for a in range(3))
+    res = ServiceBench()
+    plan_at_scale(res, sizes=(20, 1000), repeats=3)
+    assert [r.faps for r in res.scale] == [20, 1000] and not res.notes
+    for r in res.scale:
+        assert r.status == "optimal"
+        assert 0 < r.core_ms < r.plan_ms < r.plan_to_wire_ms and r.framing_ms > 0
+    assert "1000 FAPs" in markdown(res)

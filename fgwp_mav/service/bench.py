@@ -6,6 +6,12 @@
   loopback, 20 vehicles;
 * **daemon CPU**: the daemon with 100 vehicles sending telemetry at 10 Hz, the simulated fleet in
   another process, after the placement has converged.
+* **plan-to-wire at scale**: the same chain in one process for 20, 100 and 1 000 FAPs in the paper's
+  venue scaled to its density (20 FAPs in 15 x 15 x 20 m), from a snapshot of plain
+  ``VehicleSnapshot`` values: plan (FAP selection, the Scenario, ``solve()``) and every PARAM_SET
+  and the setpoint framed, not sent (MAVLink addresses at most 255 systems on one network, so the
+  1 000 PARAM_SETs are framed for ids cycling over 2..255: framing costs the same for any id). The
+  solver core's own time (``diagnostics.solve_time_s``) is reported apart.
 * **calm flight**: FGW moves per hour on one recorded demand trace (one FAP's demand random-walks
   around the MCS 2 threshold, 3 x 58.5 Mbit/s, one value per planning period), replayed through the
   planner with today's move rule (``move_rule = "optimal"``, no MCS hysteresis) and with the calm
@@ -29,10 +35,25 @@ from pathlib import Path
 
 from fleet.fleet import Fleet
 from fleet.params import ParamType
+from fleet.registry import Flavour, VehicleSnapshot
 
 from .config import ServiceConfig
 from .daemon import Daemon, fleet_config
 from .planner import plan
+
+
+@dataclass
+class ScaleRow:
+    """Plan-to-wire in one process for ``faps`` FAPs (see the module docstring); medians."""
+
+    faps: int
+    venue_m: tuple[float, float, float]
+    status: str
+    plan_ms: float
+    core_ms: float
+    framing_ms: float
+    plan_to_wire_ms: float
+    plan_to_wire_p95_ms: float
 
 
 @dataclass
@@ -54,6 +75,7 @@ class ServiceBench:
     path_m_per_hour_optimal: float = 0.0
     path_m_per_hour_calm: float = 0.0
     calm_trace: list[float] = field(default_factory=list, repr=False)
+    scale: list[ScaleRow] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)
 
 
@@ -201,9 +223,85 @@ def calm_flight(res: ServiceBench, period_s: float = 1.0, periods: int = 3600) -
     res.path_m_per_hour_calm = out["calm"]["path_m"] / hours
 
 
+SCALE_FAPS = (20, 100, 1000)
+
+
+def scale_snapshot(n: int, seed: int = 7) -> tuple[ServiceConfig, dict[int, VehicleSnapshot]]:
+    """``n`` armed, flying FAPs (ids 2..n+1) with fresh positions and demands, in the paper's venue
+    scaled to its density; the demands take 2-10 % of a fair share of the channel at its top MCS each."""
+    import numpy as np
+
+    from ..radio import MCS_TABLES
+
+    scale = (n / 20) ** (1 / 3)
+    lo, hi = [-7.5 * scale, -7.5 * scale, 5.0], [7.5 * scale, 7.5 * scale, 5.0 + 20.0 * scale]
+    cfg = ServiceConfig.model_validate({"venue": {"min": lo, "max": hi},
+                                        "fleet": {"access_points": list(range(2, n + 2))},
+                                        "log": {"decision_log": None}})
+    rng = np.random.default_rng(seed)
+    pos = rng.uniform(lo, hi, (n, 3))
+    share_mbps = MCS_TABLES[cfg.radio.mcs_table].capacity_bps / 1e6 / n
+    dem = rng.uniform(0.02, 0.1, n) * share_mbps
+    snap = {sid: VehicleSnapshot(sid, Flavour.PX4, "OFFBOARD", True, True, (float(pos[i, 0]), float(pos[i, 1]),
+                                                                          float(pos[i, 2])), 0.1, None, None,
+                                 float(dem[i]), 0.2, False, landed=False)
+            for i, sid in enumerate(range(2, n + 2))}
+    return cfg, snap
+
+
+def plan_at_scale(res: ServiceBench, sizes: tuple[int, ...] = SCALE_FAPS, repeats: int = 50) -> None:
+    """Plan-to-wire in one process at each size (see the module docstring)."""
+    import gc
+
+    from fleet.codec import new_codec, pack
+    from pymavlink.dialects.v20 import common as mavlink2
+
+    codec = new_codec(255, 190)
+    for n in sizes:
+        cfg, snap = scale_snapshot(n)
+        r = cfg.radio
+        param = r.tx_power_param.encode()
+        plans, cores, frames, totals = [], [], [], []
+        status = ""
+        gc_was = gc.isenabled()
+        gc.disable()  # collected between repeats, not inside one
+        try:
+            for _ in range(repeats):
+                gc.collect(0)
+                t0 = time.perf_counter()
+                p = plan(cfg, dict(snap))
+                t1 = time.perf_counter()
+                if p.tx_power_dbm is None or p.fgw_target_geo is None:
+                    res.notes.append(f"{n} FAPs: no plan: " + "; ".join(p.notes))
+                    break
+                for s in range(1, n + 2):
+                    pack(codec.param_set_encode(2 + (s - 2) % 254 if s > 1 else 1, r.tx_power_component, param,
+                                                p.tx_power_dbm, int(ParamType.REAL32)), codec)
+                g = p.fgw_target_geo
+                pack(codec.set_position_target_global_int_encode(
+                    0, cfg.fleet.gateway, 1, mavlink2.MAV_FRAME_GLOBAL_INT, 0b0000_1111_1111_1000,
+                    int(round(g.lat_deg * 1e7)), int(round(g.lon_deg * 1e7)), float(g.alt_amsl_m),
+                    0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0), codec)
+                t2 = time.perf_counter()
+                status = p.status
+                plans.append(t1 - t0)
+                cores.append(p.solve_time_s)
+                frames.append(t2 - t1)
+                totals.append(t2 - t0)
+        finally:
+            if gc_was:
+                gc.enable()
+        if totals:
+            res.scale.append(ScaleRow(n, tuple(float(b - a) for a, b in zip(cfg.venue.min, cfg.venue.max)), status,
+                                      statistics.median(plans) * 1e3, statistics.median(cores) * 1e3,
+                                      statistics.median(frames) * 1e3, statistics.median(totals) * 1e3,
+                                      sorted(totals)[int(0.95 * (len(totals) - 1))] * 1e3))
+
+
 def run_service_bench(repeats: int = 200, seconds: float = 10.0, small: int = 20, big: int = 100) -> ServiceBench:
     res = ServiceBench(vehicles_small=small, vehicles_big=big)
     asyncio.run(_small(res, repeats))
+    plan_at_scale(res, repeats=max(repeats // 4, 5))
     asyncio.run(_big(res, seconds))
     calm_flight(res)
     return res
@@ -224,6 +322,12 @@ def markdown(r: ServiceBench) -> str:
         f"| FGW moves per hour, demand dithering around an MCS threshold ({r.calm_trace_periods} periods): "
         f"today's rule / calm flight | {r.moves_per_hour_optimal:.0f} / {r.moves_per_hour_calm:.0f} "
         f"({r.path_m_per_hour_optimal:.0f} m / {r.path_m_per_hour_calm:.0f} m flown) | | calm <= 1 |",
+    ] + [
+        f"| plan-to-wire in one process, {x.faps} FAPs ({x.venue_m[0]:.0f} x {x.venue_m[1]:.0f} x {x.venue_m[2]:.0f} m, "
+        f"{x.status}): plan / of which the solver core / framing | {x.plan_to_wire_ms:.2f} ms "
+        f"({x.plan_ms:.2f} / {x.core_ms:.2f} / {x.framing_ms:.2f}) | {x.plan_to_wire_p95_ms:.2f} ms | "
+        + ("<= 5 ms |" if x.faps == 1000 else "|")
+        for x in r.scale
     ] + ([""] + [f"note: {x}" for x in r.notes] if r.notes else [])) + "\n"
 
 
