@@ -397,6 +397,7 @@ class _Solver:
         self.dummy = 2 * n + 6
         self.evaluated = 0
         self._dist_cache: tuple[tuple[int, ...], NDArray[np.float64]] | None = None
+        self.at_convex: tuple[NDArray[np.float64], ...] = ()  # (x, distances, values) at the convex optimum
 
     @property
     def table(self) -> _Table:
@@ -575,14 +576,19 @@ class _Solver:
                 best = int(np.argmin(np.where(feas, f, np.inf)))
                 x, fW = X[best], float(f[best])
                 basis = [int(c) for c in members[best] if c >= 0]
-            _, v = self.values(x)
+            dist, v = self.values(x)
             viol = (v - fW * (1 + _REL_TOL)) * self.a
-            if (x < self.lo - _LEN_TOL).any() or (x > self.hi + _LEN_TOL).any():
-                viol = np.concatenate([viol, np.stack([self.lo - x, x - self.hi], axis=1).ravel() - _LEN_TOL])
+            outside = np.stack([self.lo - x, x - self.hi], axis=1).ravel() - _LEN_TOL
+            if outside.max() > 0:
+                viol = np.concatenate([viol, outside])
+            if viol.max() <= 0:  # the optimum over W is feasible for every constraint
+                self.at_convex = (x, dist, v)
+                return x, fW, basis, it, beta
             m = len(viol)
             order = np.argsort(-viol)[:4] if m <= 64 else np.argpartition(-viol, 3)[:4]
             worst = [int(i) for i in order if viol[i] > 0]
             if not worst:
+                self.at_convex = (x, dist, v)
                 return x, fW, basis, it, beta
             add = [i if i < n else 2 * n + (i - n) for i in worst]
             codes = basis + [c for c in add if c not in basis]
@@ -607,14 +613,12 @@ class _Solver:
         gam = (g0[:, None, :] + np.maximum(sig, 0.0)[:, :, None] * g1[:, None, :]).reshape(-1, 3)[good]
         rows = _ROW_PAIRS[: 2 * len(pos)][good]
         X = P0[rows, 0, :] + np.einsum("mi,mij->mj", gam, D[rows])
-        # pick by f^2 from one matrix product (rounding far below the gaps between candidates),
-        # then the exact f of the winner
-        Pc = self.P[codes]
-        ia2 = self.inv_a[codes] ** 2
-        f2 = (((X * X).sum(-1)[:, None] - 2.0 * (X @ Pc.T) + (Pc * Pc).sum(-1)[None, :]) * ia2).max(axis=1)
+        # pick by f^2 over W from the exact differences (a few candidates times |W| <= 8 FAPs)
+        diff = X[:, None, :] - self.P[codes][None]
+        f2 = ((diff * diff).sum(-1) * (self.inv_a[codes] ** 2)).max(axis=1)
         best = int(np.argmin(f2))
         xb = X[best]
-        fb = float(np.sqrt((((xb - Pc) ** 2).sum(-1) * ia2).max()))
+        fb = float(np.sqrt(f2[best]))
         self.evaluated += len(X)
         r = rows[best]
         beta = np.concatenate([[1.0 - gam[best].sum()], gam[best]])
@@ -896,7 +900,7 @@ def _weighted_center(points_m, radius_per_s_m, box_min_m, box_max_m, min_separat
                      (hi_raw - centre) / length, min_separation_m / length)
     max_it = max_iterations or (4 * n + 60)
     x, fW, basis, iterations, beta = solver.convex(max_it)
-    dist, v = solver.values(x)
+    dist, v = solver.at_convex[1:]  # the distances convex() judged its answer by
     separation_active = bool((solver.d_min - dist).max() > 0)
     feasible = True
     message = "optimal; separation not binding (convex problem, dual certificate)"

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import itertools
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Literal, overload
 
@@ -184,13 +184,21 @@ class FapResults(Sequence[FapResult]):
     the view).
     """
 
-    __slots__ = ("_ids", "_cols", "_n", "_cache")
+    __slots__ = ("_ids", "_cols", "_n", "_cache", "_more")
 
-    def __init__(self, ids: tuple[str, ...], cols: dict[str, NDArray]):
+    def __init__(self, ids: tuple[str, ...], cols: dict[str, NDArray],
+                 more: Callable[[], dict[str, NDArray]] | None = None):
         self._ids = ids
         self._cols = cols
         self._n = len(ids)
         self._cache: dict[int, FapResult] = {}
+        self._more = more  # the columns no verdict needs, computed when a FAP is first read
+
+    def _columns(self) -> dict[str, NDArray]:
+        if self._more is not None:
+            self._cols = {**self._cols, **self._more()}
+            self._more = None
+        return self._cols
 
     def __len__(self) -> int:
         return self._n
@@ -209,7 +217,7 @@ class FapResults(Sequence[FapResult]):
             raise IndexError(f"FAP result index {i} out of range ({self._n} FAPs)")
         hit = self._cache.get(i)
         if hit is None:
-            vals = {k: v[i].item() for k, v in self._cols.items()}
+            vals = {k: v[i].item() for k, v in self._columns().items()}
             if math.isnan(vals["demand_bps"]):
                 vals["demand_bps"] = None
             if vals["required_mcs"] < 0:
@@ -253,13 +261,19 @@ def build_placement(problem: PlacementProblem, result: MethodResult, method: str
             f"{problem.p_min_dbm:g} dBm at the max-margin position"
         )
     dispatch = dispatch_power_dbm(tx, problem.tx_power_step_db, problem.p_min_dbm, problem.p_max_dbm)
-    snr_at = snr_db(tx, d, problem.k_db)
     snr_disp = snr_db(dispatch, d, problem.k_db)
-    margin = snr_at - problem.required_snr_db
     dmargin = snr_disp - problem.required_snr_db
     served = dmargin >= -1e-6
-    achieved_mcs = problem.table.mcs_for_snr(snr_disp - problem.snr_margin_db)
     shortfall = np.where(served, 0.0, np.maximum(0.0, -dmargin))
+
+    def per_fap_only() -> dict[str, NDArray]:  # no verdict below reads these
+        snr_at = snr_db(tx, d, problem.k_db)
+        return {
+            "snr_db": snr_at,
+            "margin_db": snr_at - problem.required_snr_db,
+            "mcs": np.asarray(problem.table.mcs_for_snr(snr_disp - problem.snr_margin_db)),
+        }
+
     faps = FapResults(
         problem.ids,
         {
@@ -268,14 +282,12 @@ def build_placement(problem: PlacementProblem, result: MethodResult, method: str
             "required_mcs": problem.required_mcs,
             "required_snr_db": problem.required_snr_db,
             "distance_m": d,
-            "snr_db": snr_at,
-            "margin_db": margin,
             "dispatch_snr_db": snr_disp,
             "dispatch_margin_db": dmargin,
-            "mcs": np.asarray(achieved_mcs),
             "served": served,
             "shortfall_db": shortfall,
         },
+        per_fap_only,
     )
     out_mask = ((problem.positions_m < problem.box_min_m) | (problem.positions_m > problem.box_max_m)).any(axis=1)
     outside = [problem.ids[i] for i in np.nonzero(out_mask)[0]]
