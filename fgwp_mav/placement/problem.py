@@ -17,7 +17,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ..fap_columns import FapColumns
-from ..radio import MCS_TABLES, McsTable, dispatch_power_dbm, k_db, required_snr_for_demand, snr_db
+from ..radio import MCS_TABLES, McsTable, dispatch_power_dbm, k_db, required_snr_for_demand
 from ..scenario import ActiveConstraint, Certificate, Diagnostics, FapResult, Placement, PlacementStatus, Scenario
 
 POWER_TOL_DB = 1e-9
@@ -251,7 +251,8 @@ def build_placement(problem: PlacementProblem, result: MethodResult, method: str
         gw = dk.argmin(axis=1) if result.gateway is None else np.asarray(result.gateway, dtype=np.int64)
         d = dk[np.arange(problem.n), gw]
     with np.errstate(divide="ignore"):
-        per_fap_need = 20.0 * np.log10(d) + problem.required_snr_db - problem.k_db
+        path_db = 20.0 * np.log10(d)  # once: the need and the SNRs below are made from it
+    per_fap_need = path_db + problem.required_snr_db - problem.k_db
     needed = float(per_fap_need.max())
     warnings = list(result.warnings)
     tx = float(min(max(result.tx_power_dbm, problem.p_min_dbm), problem.p_max_dbm))
@@ -261,13 +262,13 @@ def build_placement(problem: PlacementProblem, result: MethodResult, method: str
             f"{problem.p_min_dbm:g} dBm at the max-margin position"
         )
     dispatch = dispatch_power_dbm(tx, problem.tx_power_step_db, problem.p_min_dbm, problem.p_max_dbm)
-    snr_disp = snr_db(dispatch, d, problem.k_db)
+    snr_disp = (dispatch + problem.k_db) - path_db  # radio.snr_db's own operations, in its order
     dmargin = snr_disp - problem.required_snr_db
     served = dmargin >= -1e-6
     shortfall = np.where(served, 0.0, np.maximum(0.0, -dmargin))
 
     def per_fap_only() -> dict[str, NDArray]:  # no verdict below reads these
-        snr_at = snr_db(tx, d, problem.k_db)
+        snr_at = (tx + problem.k_db) - path_db
         return {
             "snr_db": snr_at,
             "margin_db": snr_at - problem.required_snr_db,
