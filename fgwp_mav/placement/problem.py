@@ -9,14 +9,15 @@ from __future__ import annotations
 
 import itertools
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Literal, overload
 
 import numpy as np
 from numpy.typing import NDArray
 
-from ..radio import MCS_TABLES, McsTable, dispatch_power_dbm, k_db, required_snr_for_demand, snr_db
+from ..fap_columns import FapColumns
+from ..radio import MCS_TABLES, McsTable, dispatch_power_dbm, k_db, required_snr_for_demand
 from ..scenario import ActiveConstraint, Certificate, Diagnostics, FapResult, Placement, PlacementStatus, Scenario
 
 POWER_TOL_DB = 1e-9
@@ -62,9 +63,16 @@ class PlacementProblem:
         faps = scenario.faps
         n = len(faps)
         table = MCS_TABLES[scenario.radio.mcs_table]
-        # one pass over the validated FAPs (None becomes nan in a float array)
-        snr = np.array([f.snr_db for f in faps], dtype=float)
-        demand = np.array([f.demand_bps for f in faps], dtype=float)
+        if isinstance(faps, FapColumns):  # by demand, checked as columns (fap_columns)
+            ids, positions = faps.ids, faps.positions_m.copy()
+            snr = np.full(n, np.nan)
+            demand = faps.demand_bps.copy()
+        else:  # one pass over the validated FAPs (None becomes nan in a float array)
+            ids = tuple(f.id for f in faps)
+            positions = np.fromiter(itertools.chain.from_iterable([f.position for f in faps]), float,
+                                    3 * n).reshape(n, 3)
+            snr = np.array([f.snr_db for f in faps], dtype=float)
+            demand = np.array([f.demand_bps for f in faps], dtype=float)
         has_demand = ~np.isnan(demand)
         mcs = np.full(n, -1, dtype=np.int64)
         over = np.zeros(n, dtype=bool)
@@ -77,9 +85,8 @@ class PlacementProblem:
             mcs[has_demand] = np.where(over_d, table.mcs[-1], dmcs)
             over[has_demand] = over_d
         return cls(
-            ids=tuple(f.id for f in faps),
-            positions_m=np.fromiter(itertools.chain.from_iterable([f.position for f in faps]), float,
-                                    3 * n).reshape(n, 3),
+            ids=ids,
+            positions_m=positions,
             required_snr_db=snr + scenario.snr_margin_db,
             required_mcs=mcs,
             demand_bps=demand,
@@ -177,13 +184,21 @@ class FapResults(Sequence[FapResult]):
     the view).
     """
 
-    __slots__ = ("_ids", "_cols", "_n", "_cache")
+    __slots__ = ("_ids", "_cols", "_n", "_cache", "_more")
 
-    def __init__(self, ids: tuple[str, ...], cols: dict[str, NDArray]):
+    def __init__(self, ids: tuple[str, ...], cols: dict[str, NDArray],
+                 more: Callable[[], dict[str, NDArray]] | None = None):
         self._ids = ids
         self._cols = cols
         self._n = len(ids)
         self._cache: dict[int, FapResult] = {}
+        self._more = more  # the columns no verdict needs, computed when a FAP is first read
+
+    def _columns(self) -> dict[str, NDArray]:
+        if self._more is not None:
+            self._cols = {**self._cols, **self._more()}
+            self._more = None
+        return self._cols
 
     def __len__(self) -> int:
         return self._n
@@ -202,7 +217,7 @@ class FapResults(Sequence[FapResult]):
             raise IndexError(f"FAP result index {i} out of range ({self._n} FAPs)")
         hit = self._cache.get(i)
         if hit is None:
-            vals = {k: v[i].item() for k, v in self._cols.items()}
+            vals = {k: v[i].item() for k, v in self._columns().items()}
             if math.isnan(vals["demand_bps"]):
                 vals["demand_bps"] = None
             if vals["required_mcs"] < 0:
@@ -236,7 +251,8 @@ def build_placement(problem: PlacementProblem, result: MethodResult, method: str
         gw = dk.argmin(axis=1) if result.gateway is None else np.asarray(result.gateway, dtype=np.int64)
         d = dk[np.arange(problem.n), gw]
     with np.errstate(divide="ignore"):
-        per_fap_need = 20.0 * np.log10(d) + problem.required_snr_db - problem.k_db
+        path_db = 20.0 * np.log10(d)  # once: the need and the SNRs below are made from it
+    per_fap_need = path_db + problem.required_snr_db - problem.k_db
     needed = float(per_fap_need.max())
     warnings = list(result.warnings)
     tx = float(min(max(result.tx_power_dbm, problem.p_min_dbm), problem.p_max_dbm))
@@ -246,13 +262,19 @@ def build_placement(problem: PlacementProblem, result: MethodResult, method: str
             f"{problem.p_min_dbm:g} dBm at the max-margin position"
         )
     dispatch = dispatch_power_dbm(tx, problem.tx_power_step_db, problem.p_min_dbm, problem.p_max_dbm)
-    snr_at = snr_db(tx, d, problem.k_db)
-    snr_disp = snr_db(dispatch, d, problem.k_db)
-    margin = snr_at - problem.required_snr_db
+    snr_disp = (dispatch + problem.k_db) - path_db  # radio.snr_db's own operations, in its order
     dmargin = snr_disp - problem.required_snr_db
     served = dmargin >= -1e-6
-    achieved_mcs = problem.table.mcs_for_snr(snr_disp - problem.snr_margin_db)
     shortfall = np.where(served, 0.0, np.maximum(0.0, -dmargin))
+
+    def per_fap_only() -> dict[str, NDArray]:  # no verdict below reads these
+        snr_at = (tx + problem.k_db) - path_db
+        return {
+            "snr_db": snr_at,
+            "margin_db": snr_at - problem.required_snr_db,
+            "mcs": np.asarray(problem.table.mcs_for_snr(snr_disp - problem.snr_margin_db)),
+        }
+
     faps = FapResults(
         problem.ids,
         {
@@ -261,14 +283,12 @@ def build_placement(problem: PlacementProblem, result: MethodResult, method: str
             "required_mcs": problem.required_mcs,
             "required_snr_db": problem.required_snr_db,
             "distance_m": d,
-            "snr_db": snr_at,
-            "margin_db": margin,
             "dispatch_snr_db": snr_disp,
             "dispatch_margin_db": dmargin,
-            "mcs": np.asarray(achieved_mcs),
             "served": served,
             "shortfall_db": shortfall,
         },
+        per_fap_only,
     )
     out_mask = ((problem.positions_m < problem.box_min_m) | (problem.positions_m > problem.box_max_m)).any(axis=1)
     outside = [problem.ids[i] for i in np.nonzero(out_mask)[0]]
