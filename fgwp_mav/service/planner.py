@@ -46,8 +46,12 @@ class Fix:
 
 def distance_from_venue_m(cfg: ServiceConfig, position_enu_m: tuple[float, float, float]) -> float:
     """Euclidean distance from the venue box (0 inside it)."""
-    lo, hi = cfg.venue.min, cfg.venue.max
-    return math.sqrt(sum(max(a - x, 0.0, x - b) ** 2 for x, a, b in zip(position_enu_m, lo, hi)))
+    (lx, ly, lz), (hx, hy, hz) = cfg.venue.min, cfg.venue.max
+    x, y, z = position_enu_m
+    dx = lx - x if x < lx else x - hx if x > hx else 0.0  # unrolled: once per FAP per plan
+    dy = ly - y if y < ly else y - hy if y > hy else 0.0
+    dz = lz - z if z < lz else z - hz if z > hz else 0.0
+    return math.sqrt(dx * dx + dy * dy + dz * dz)
 
 
 def implausible_position(cfg: ServiceConfig, position_enu_m: tuple[float, float, float], at_s: float | None,
