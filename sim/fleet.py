@@ -175,6 +175,17 @@ class SimFleet:
         return self._fgw
 
     @property
+    def fgws(self) -> list[SimVehicle]:
+        """Every FGW (role "fgw"); each FAP is served by the nearest (:meth:`links`)."""
+        return [v for v in self.vehicles if v.spec.role == "fgw"]
+
+    def _serving_fgw_idx(self, fap_idx: np.ndarray) -> np.ndarray:
+        """The state index of the FGW nearest to each FAP of ``fap_idx`` (its serving FGW)."""
+        g = np.array([v.idx for v in self.fgws])
+        d = np.linalg.norm(self.state.pos[fap_idx][:, None, :] - self.state.pos[g][None, :, :], axis=2)
+        return g[np.argmin(d, axis=1)]
+
+    @property
     def faps(self) -> list[SimVehicle]:
         return [v for v in self.vehicles if v.spec.role == "fap"]
 
@@ -187,7 +198,8 @@ class SimFleet:
         idx = np.nonzero(st.is_fap & st.has_demand & (st.crashed_until <= st.now_s))[0]
         if not len(idx):
             return []
-        return link_states(st.pos[fgw.idx], float(st.txpwr[fgw.idx]), [self.vehicles[i].sysid for i in idx],
+        g = self._serving_fgw_idx(idx)
+        return link_states(st.pos[g], st.txpwr[g], [self.vehicles[i].sysid for i in idx],  # type: ignore[arg-type]
                            st.pos[idx], st.txpwr[idx], st.demand_mbps[idx] * 1e6,
                            frequency_hz=self.radio.frequency_hz, noise_dbm=self.radio.noise_dbm,
                            mcs_table=self.radio.mcs_table)
@@ -254,8 +266,9 @@ class SimFleet:
             fgw = self.fgw
             idx = np.nonzero(st.is_fap & st.has_demand & (st.crashed_until <= now))[0]
             if fgw is not None and len(idx):
+                g = self._serving_fgw_idx(idx)
                 _, snr, req, _, served = link_arrays(
-                    st.pos[fgw.idx], float(st.txpwr[fgw.idx]), st.pos[idx], st.txpwr[idx],
+                    st.pos[g], st.txpwr[g], st.pos[idx], st.txpwr[idx],  # type: ignore[arg-type]
                     st.demand_mbps[idx] * 1e6, frequency_hz=self.radio.frequency_hz,
                     noise_dbm=self.radio.noise_dbm, mcs_table=self.radio.mcs_table)
                 self.monitor.observe_arrays(self.sysids[idx], snr, req, served)

@@ -31,10 +31,11 @@ class LinkState:
         return self.snr_db - self.required_snr_db
 
 
-def link_arrays(fgw_pos_m: np.ndarray, fgw_tx_dbm: float, fap_pos_m: np.ndarray, fap_tx_dbm: np.ndarray,
+def link_arrays(fgw_pos_m: np.ndarray, fgw_tx_dbm: float | np.ndarray, fap_pos_m: np.ndarray, fap_tx_dbm: np.ndarray,
                 demand_bps: np.ndarray, *, frequency_hz: float = 5.25e9, noise_dbm: float = -85.0,
                 mcs_table: str = "vht160") -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Vectorised links: distance, SNR, required SNR, MCS and served, one entry per FAP."""
+    """Vectorised links: distance, SNR, required SNR, MCS and served, one entry per FAP (the FGW
+    position and power may be one per FAP: its serving FGW)."""
     table = MCS_TABLES[mcs_table]
     k = k_db(frequency_hz, noise_dbm)
     d = np.linalg.norm(np.asarray(fap_pos_m, float) - np.asarray(fgw_pos_m, float), axis=1)
@@ -48,7 +49,7 @@ def link_arrays(fgw_pos_m: np.ndarray, fgw_tx_dbm: float, fap_pos_m: np.ndarray,
     return d, snr, req, mcs, served
 
 
-def link_states(fgw_pos_m: np.ndarray, fgw_tx_dbm: float, fap_ids: list[int], fap_pos_m: np.ndarray,
+def link_states(fgw_pos_m: np.ndarray, fgw_tx_dbm: float | np.ndarray, fap_ids: list[int], fap_pos_m: np.ndarray,
                 fap_tx_dbm: np.ndarray, demand_bps: np.ndarray, **kw: object) -> list[LinkState]:
     """Every FAP's link to the FGW (positions in venue metres, powers in dBm, demands in bit/s)."""
     d, snr, req, mcs, served = link_arrays(fgw_pos_m, fgw_tx_dbm, fap_pos_m, fap_tx_dbm, demand_bps, **kw)  # type: ignore[arg-type]

@@ -10,9 +10,9 @@ from __future__ import annotations
 import os
 import tomllib
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator, PrivateAttr
 
 from fleet.link import parse_endpoint
 from fleet.optional import MAVSDK_MISSING, mavsdk_installed
@@ -101,8 +101,13 @@ class MavlinkCfg(_Strict):
         return v
 
 
+_SystemId = Annotated[int, Field(ge=1, le=255)]
+
+
 class FleetCfg(_Strict):
-    gateway: int = Field(1, ge=1, le=255, description="the FGW's system id")
+    # one FGW's system id, or a list of them (several FGWs flown together, docs/multi-gateway.md);
+    # after validation ``gateway`` is the first and ``gateways`` lists them all
+    gateway: _SystemId | list[_SystemId] = Field(1, description="the FGW's system id (or ids)")
     access_points: list[int] | Literal["auto"] = [2, 3, 4]
     heartbeat_timeout_s: float = Field(3.0, gt=0)
     position_stale_s: float = Field(3.0, gt=0)
@@ -123,11 +128,25 @@ class FleetCfg(_Strict):
             raise ValueError(MAVSDK_MISSING)
         return v
 
+    _gateways: list[int] = PrivateAttr(default_factory=list)
+
+    @property
+    def gateways(self) -> list[int]:
+        """Every FGW's system id (``gateway`` is the first)."""
+        return list(self._gateways) or [int(self.gateway)]  # type: ignore[arg-type]
+
     @model_validator(mode="after")
     def _ids(self) -> "FleetCfg":
+        ids = list(self.gateway) if isinstance(self.gateway, list) else [self.gateway]
+        if not ids:
+            raise ValueError("gateway: at least one FGW system id")
+        if len(set(ids)) != len(ids):
+            raise ValueError("gateway: duplicate system ids")
+        self._gateways, self.gateway = ids, ids[0]
         if isinstance(self.access_points, list):
-            if self.gateway in self.access_points:
-                raise ValueError(f"access_points: the gateway {self.gateway} cannot also be a FAP")
+            for g in ids:
+                if g in self.access_points:
+                    raise ValueError(f"access_points: the gateway {g} cannot also be a FAP")
             if len(set(self.access_points)) != len(self.access_points):
                 raise ValueError("access_points: duplicate system ids")
         return self

@@ -63,7 +63,7 @@ def fleet_config(cfg: ServiceConfig) -> FleetConfig:
     m, f = cfg.mavlink, cfg.fleet
     allowed = None
     if f.access_points != "auto":
-        allowed = frozenset([f.gateway, *f.access_points])
+        allowed = frozenset([*f.gateways, *f.access_points])
     from pathlib import Path
 
     listen = parse_endpoint(m.listen) if m.listen else None
@@ -127,6 +127,7 @@ class Daemon:
         self.tlog: TlogRecorder | None = None
         self.safety = Safety(cfg)
         self._transition: asyncio.Task | None = None
+        self.multi: Any = None  # service/multi_fgw.MultiDispatch with several FGWs
         self._stop = asyncio.Event()
         self._wake = asyncio.Event()
 
@@ -155,6 +156,7 @@ class Daemon:
             self.safety.on_event(self._on_safety_event)
             self.safety.on_position(self._on_fgw_position)
             self.dispatcher = Dispatcher(port, self.cfg, self.clock)
+            unwatch_more = self._attach_more_fgws(fleet, port)
             fleet.registry.on_event(self._on_vehicle_event)
             self.preflight = Preflight(fleet, self.cfg, self._alarm, self.clock)
             self.preflight.start()
@@ -175,6 +177,7 @@ class Daemon:
                 if self.tlog is not None:
                     await asyncio.to_thread(self.tlog.stop)
                 unwatch()
+                unwatch_more()
                 await asyncio.to_thread(self.decisions.close)
                 if mavsdk_port is not None:
                     await mavsdk_port.close()
@@ -192,9 +195,28 @@ class Daemon:
             except asyncio.TimeoutError:
                 log.error("shutdown: FGW hold not confirmed in time")
         self.fleet.offboard.stop(gw)
+        if self.multi is not None:
+            from .multi_fgw import shutdown_more
+
+            await shutdown_more(self.multi, self.fleet, self.cfg.dispatch.mode_timeout_s + 2.0)
+
+    def _attach_more_fgws(self, fleet: Fleet, port: FleetPort) -> Callable[[], None]:
+        """Several FGWs (``[fleet] gateway = [..]``): one Safety and SafePort for each of the
+        others (service/multi_fgw.py); the first keeps the daemon's own."""
+        gws = self.cfg.fleet.gateways
+        if len(gws) < 2:
+            return lambda: None
+        from .multi_fgw import MultiDispatch, more_fgw_ports
+
+        assert self.dispatcher is not None
+        ports, safeties, unwatch = more_fgw_ports(fleet, self.cfg, self._planned_fap_positions, self._on_safety_event,
+                                                  self._wake.set)
+        self.multi = MultiDispatch(self.dispatcher, {gws[0]: port, **ports}, {gws[0]: self.safety, **safeties},
+                                   self.cfg)
+        return unwatch
 
     def _on_vehicle_event(self, what: str, v: Any) -> None:
-        if v.system_id == self.cfg.fleet.gateway:
+        if v.system_id in self.cfg.fleet.gateways:
             if what == "lost":
                 self.state.fgw_lost = True
                 self._alarm(f"FGW (system {v.system_id}) lost: policy {self.cfg.dispatch.lost_fgw_policy}",
@@ -296,10 +318,10 @@ class Daemon:
         self.state.last_plan, self.state.last_plan_s = p, self.clock()
         self.state.solve_ms = (self.state.solve_ms + [p.solve_time_s * 1e3])[-100:]
         entry: dict[str, Any] = {"t": time.time(), "reason": reason, **plan_summary(p, snap), "plan_ms": plan_ms}
-        if self.state.fgw_lost or not self.dispatcher.port.fgw_alive():
+        if self.state.fgw_lost or not self.dispatcher.port.fgw_alive() or (self.multi and not self.multi.all_alive()):
             entry["action"] = "none: FGW lost"
             if cfg.dispatch.lost_fgw_policy == "p_max" and p.faps:
-                res = await self.dispatcher._set_power([f.system_id for f in p.faps], cfg.radio.p_max_dbm)
+                res = await self.dispatcher.set_power([f.system_id for f in p.faps], cfg.radio.p_max_dbm)
                 entry["action"] = "FGW lost: FAPs to p_max"
                 entry["confirmed"] = {str(s): r.status.value for s, r in res.items()}
             await self.decisions.write(entry)
@@ -308,6 +330,9 @@ class Daemon:
         if block is not None:  # not fit to fly: no setpoint, no mode command, powers as they are
             entry["action"] = f"none: FGW not flown: {block}"
             await self.decisions.write(entry)
+            return
+        if self.multi is not None:  # several FGWs: per-FGW latches, one transition for all
+            await self._plan_multi(p, entry)
             return
         why = self.dispatcher.reason_to_dispatch(p)
         if self.safety.latched:
@@ -324,6 +349,19 @@ class Daemon:
         if self.safety.latched:  # the pilot took over meanwhile
             await self._follow(p, entry, why)
             return
+        self.state.last_reason = why
+        self._transition = asyncio.create_task(self._dispatch(p, entry, why), name="transition")
+
+    async def _plan_multi(self, p: Plan, entry: dict[str, Any]) -> None:
+        why = self.multi.reason_to_dispatch(p)
+        if why is None:
+            entry["action"] = "unchanged (hysteresis)"
+            await self.decisions.write(entry)
+            return
+        if self._transition is not None and not self._transition.done():
+            self._transition.cancel()  # a power-down in progress never lowers once cancelled
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await self._transition
         self.state.last_reason = why
         self._transition = asyncio.create_task(self._dispatch(p, entry, why), name="transition")
 
@@ -350,9 +388,9 @@ class Daemon:
             down = [s for s in uavs if s in d.power_dbm and d.power_dbm[s] >= power + step - 1e-9]
             res = {}
             if up:  # raise first: the look-ahead covers the way until the next plan
-                res.update(await d._set_power(up, power))
+                res.update(await d.set_power(up, power))
             if down and not up:  # never below what the position (plus the look-ahead) needs
-                res.update(await d._set_power(down, power))
+                res.update(await d.set_power(down, power))
             if res:
                 entry["action"] = f"operator override: power {'raised' if up else 'lowered'} to {power:g} dBm for the FGW's position"
                 entry["confirmed"] = {str(s): r.status.value for s, r in res.items()}
@@ -360,10 +398,11 @@ class Daemon:
 
     async def _dispatch(self, p: Plan, entry: dict[str, Any], why: str) -> None:
         assert self.dispatcher is not None
-        if self.safety.latched:
+        if self.safety.latched and self.multi is None:
             return
         try:
-            out = await self.dispatcher.apply(p, wait_arrival=True)  # the transition lasts until arrival
+            out = await (self.multi.apply(p) if self.multi is not None  # the transition lasts until arrival
+                         else self.dispatcher.apply(p, wait_arrival=True))
         except asyncio.CancelledError:
             entry["action"] = "cancelled by a newer plan"
             await self.decisions.write(entry)
@@ -418,6 +457,8 @@ def outcome_summary(out: DispatchOutcome, why: str) -> dict[str, Any]:
                       for s, r in {**out.power_results, **out.lowered}.items()},
         "mode": out.mode.status.value if out.mode else None, "arrived": out.arrived, "detail": out.detail,
         "all_confirmed": out.all_confirmed,
+        **({"fgw_targets_enu_m": out.targets_enu_m, "transition": out.transition,
+            "modes": {k: r.status.value for k, r in out.modes.items()}} if out.targets_enu_m else {}),
     }
 
 

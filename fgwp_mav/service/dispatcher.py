@@ -29,7 +29,8 @@ import logging
 import math
 import time
 from dataclasses import dataclass, field
-from typing import Callable, Protocol
+from enum import StrEnum
+from typing import Any, Callable, Protocol
 
 from fleet.fleet import Fleet
 from fleet.frames import EnuPoint, GeoPoint, enu_to_geodetic
@@ -108,9 +109,48 @@ class MavlinkPort:
         return bool(v and v.alive)
 
 
+class DispatchAction(StrEnum):
+    """What a dispatch did, as the decision log and ``dispatch --json`` show it (the value).
+
+    * ``unchanged``: nothing to dispatch (no plan, or no target).
+    * ``move``: the power stays; the FGW(s) fly to the new target(s).
+    * ``raise_then_move``: every UAV below the new power raised (confirmed) first, then the move.
+    * ``move_then_lower``: the move at the old power, lowered once the FGW(s) arrived.
+    * ``raise_then_move_then_lower``: some UAVs below, some above the new power: raise, move,
+      lower on arrival (several FGWs: raised to the transition's power, lowered after arrival).
+    * ``detour_<one of the four above>``: the straight path breaks the separation from a FAP, the
+      FGW goes round one waypoint with every UAV at ``p_max``, lowered on arrival.
+    * ``<one of the four above> blocked``: no path keeps the separation (with several FGWs: no
+      order of them does): nothing moves, the powers as they are (or raised), the detail says why.
+    """
+
+    UNCHANGED = "unchanged"
+    MOVE = "move"
+    RAISE_THEN_MOVE = "raise_then_move"
+    MOVE_THEN_LOWER = "move_then_lower"
+    RAISE_THEN_MOVE_THEN_LOWER = "raise_then_move_then_lower"
+    DETOUR_MOVE = "detour_move"
+    DETOUR_RAISE_THEN_MOVE = "detour_raise_then_move"
+    DETOUR_MOVE_THEN_LOWER = "detour_move_then_lower"
+    DETOUR_RAISE_THEN_MOVE_THEN_LOWER = "detour_raise_then_move_then_lower"
+    MOVE_BLOCKED = "move blocked"
+    RAISE_THEN_MOVE_BLOCKED = "raise_then_move blocked"
+    MOVE_THEN_LOWER_BLOCKED = "move_then_lower blocked"
+    RAISE_THEN_MOVE_THEN_LOWER_BLOCKED = "raise_then_move_then_lower blocked"
+    BLOCKED = MOVE_BLOCKED
+
+    def detour(self) -> "DispatchAction":
+        """The same transition by way of a detour."""
+        return DispatchAction("detour_" + self.value)
+
+    def blocked(self) -> "DispatchAction":
+        """The same transition, blocked (no safe path)."""
+        return DispatchAction(self.value + " blocked")
+
+
 @dataclass
 class DispatchOutcome:
-    action: str  # unchanged | raise_then_move | move_then_lower | move | power
+    action: DispatchAction  # see DispatchAction for every value
     power_dbm: float | None
     target_enu_m: tuple[float, float, float] | None
     power_results: dict[int, ParamResult] = field(default_factory=dict)
@@ -120,6 +160,11 @@ class DispatchOutcome:
     sent_s: float = 0.0  # plan -> every setpoint and PARAM_SET sent
     elapsed_s: float = 0.0
     detail: str = ""
+    # several FGWs (service/multi_fgw.py): each FGW's target and mode result by system id (as a
+    # string), and the transition: order flown, power held until every FGW arrived
+    targets_enu_m: dict[str, tuple[float, float, float]] = field(default_factory=dict)
+    modes: dict[str, ModeResult] = field(default_factory=dict)
+    transition: dict[str, Any] = field(default_factory=dict)
 
     @property
     def all_confirmed(self) -> bool:
@@ -146,7 +191,7 @@ class Dispatcher:
                 log.exception("phase listener failed")
 
     def uavs(self, plan: Plan) -> list[int]:
-        return [self.cfg.fleet.gateway] + [f.system_id for f in plan.faps]
+        return list(self.cfg.fleet.gateways) + [f.system_id for f in plan.faps]
 
     def reason_to_dispatch(self, plan: Plan) -> str | None:
         """None: within the hysteresis (or nothing to do)."""
@@ -182,7 +227,9 @@ class Dispatcher:
                 return False
             await asyncio.sleep(0.05)
 
-    async def _set_power(self, systems: list[int], power: float) -> dict[int, ParamResult]:
+    async def set_power(self, systems: list[int], power: float) -> dict[int, ParamResult]:
+        """Set ``power`` (dBm) on ``systems`` and remember what each vehicle holds (confirmed or
+        not); the result per system."""
         res = await self.port.set_power(systems, power)
         for s, r in res.items():
             if r.value is not None:
@@ -195,24 +242,24 @@ class Dispatcher:
         t0 = self.clock()
         power, target, geo = plan.tx_power_dbm, plan.fgw_target_enu_m, plan.fgw_target_geo
         if power is None or target is None or geo is None:
-            return DispatchOutcome("unchanged", None, None, detail="nothing to dispatch")
+            return DispatchOutcome(DispatchAction.UNCHANGED, None, None, detail="nothing to dispatch")
         uavs = self.uavs(plan)
-        out = DispatchOutcome("move", power, target)
+        out = DispatchOutcome(DispatchAction.MOVE, power, target)
         unknown = [s for s in uavs if s not in self.power_dbm]
         if unknown:  # ask the vehicles; what stays unknown goes to p_max first (always safe)
             await self.seed(unknown)
             still = [s for s in unknown if s not in self.power_dbm]
             if still:
-                out.power_results.update(await self._set_power(still, self.cfg.radio.p_max_dbm))
+                out.power_results.update(await self.set_power(still, self.cfg.radio.p_max_dbm))
         up = [s for s in uavs if self.power_dbm.get(s, -math.inf) < power - 1e-9]
         down = [s for s in uavs if self.power_dbm.get(s, math.inf) > power + 1e-9 and s in self.power_dbm]
         if up:
-            out.action = "raise_then_move" if not down else "raise_then_move_then_lower"
-            out.power_results.update(await self._set_power(up, power))  # every UAV below: raise first
+            out.action = DispatchAction.RAISE_THEN_MOVE if not down else DispatchAction.RAISE_THEN_MOVE_THEN_LOWER
+            out.power_results.update(await self.set_power(up, power))  # every UAV below: raise first
             if not all(r.ok for r in out.power_results.values()):
                 out.detail = "not every UAV confirmed the higher power; moving anyway (the rest already hold it)"
         elif down:
-            out.action = "move_then_lower"
+            out.action = DispatchAction.MOVE_THEN_LOWER
         if up:
             self._phase("raised", plan)
         start = self.port.fgw_position_enu()
@@ -220,7 +267,7 @@ class Dispatcher:
             start, target, [f.position_enu_m for f in plan.faps], self.cfg.planner.min_separation_m,
             self.cfg.venue.min, self.cfg.venue.max)
         if path is None:
-            out.action += " blocked"
+            out.action = out.action.blocked()
             out.detail = "no path keeps the minimum separation from every FAP: the FGW stays"
             log.error("%s", out.detail)
             out.elapsed_s = self.clock() - t0
@@ -229,11 +276,11 @@ class Dispatcher:
         if len(path) > 1:
             # a detour: the waypoint is outside the convexity argument, so every UAV goes to
             # p_max for the way round, and comes down once the FGW is at the target
-            out.action = "detour_" + out.action
+            out.action = out.action.detour()
             p_max = self.cfg.radio.p_max_dbm
             low = [s for s in uavs if self.power_dbm.get(s, -math.inf) < p_max - 1e-9]
             if low:
-                out.power_results.update(await self._set_power(low, p_max))
+                out.power_results.update(await self.set_power(low, p_max))
             way = path[0]
             way_geo = enu_to_geodetic(EnuPoint(*way), GeoPoint(self.cfg.venue.origin.lat, self.cfg.venue.origin.lon,
                                                                self.cfg.venue.origin.alt))
@@ -260,7 +307,7 @@ class Dispatcher:
             out.arrived = await self.wait_arrival(target, self.cfg.dispatch.arrival_timeout_s)
             if out.arrived:
                 self._phase("arrived", plan)
-                out.lowered = await self._set_power(down, power)
+                out.lowered = await self.set_power(down, power)
                 self._phase("lowered", plan)
             else:
                 out.detail = "the FGW did not arrive: the power stays up"

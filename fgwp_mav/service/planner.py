@@ -100,6 +100,9 @@ class Plan:
     tx_power_dbm: float | None  # what to dispatch (rounded up to the radio's step)
     solve_time_s: float = 0.0
     notes: list[str] = field(default_factory=list)
+    # one target per FGW, in ``cfg.fleet.gateways`` order (the first is ``fgw_target_enu_m``)
+    fgw_targets_enu_m: list[tuple[float, float, float]] = field(default_factory=list)
+    fgw_targets_geo: list[GeoPoint] = field(default_factory=list)
 
     @property
     def status(self) -> str:
@@ -109,7 +112,8 @@ class Plan:
 def fap_ids(cfg: ServiceConfig, snapshot: dict[int, VehicleSnapshot]) -> list[int]:
     ap = cfg.fleet.access_points
     if ap == "auto":
-        return sorted(s for s, v in snapshot.items() if s != cfg.fleet.gateway and v.demand_mbps is not None)
+        gws = cfg.fleet.gateways
+        return sorted(s for s, v in snapshot.items() if s not in gws and v.demand_mbps is not None)
     return list(ap)
 
 
@@ -163,6 +167,7 @@ def scenario_for(cfg: ServiceConfig, faps: list[PlannedFap]) -> Scenario:
                   "p_max_dbm": r.p_max_dbm, "tx_power_step_db": r.tx_power_step_db, "mcs_table": r.mcs_table},
         "min_separation_m": cfg.planner.min_separation_m,
         "snr_margin_db": r.snr_margin_db,
+        "gateways": len(cfg.fleet.gateways),
         "faps": [{"id": f"fap{x.system_id}", "position": list(x.position_enu_m),
                   "demand_bps": max((x.mcs_demand_mbps or x.demand_mbps) * 1e6, ZERO_DEMAND_BPS)} for x in faps],
     })
@@ -191,10 +196,10 @@ def plan(cfg: ServiceConfig, snapshot: dict[int, VehicleSnapshot], previous: Pla
         notes.append("demand exceeds capacity: " + ", ".join(placement.over_capacity))
     if placement.status is PlacementStatus.INFEASIBLE:
         notes.append("infeasible even at p_max; under-served: " + ", ".join(placement.underserved))
-    pos = tuple(float(x) for x in placement.position)
-    geo = enu_to_geodetic(EnuPoint(*pos), origin_of(cfg))
-    return Plan(faps, excluded, placement, pos, geo, float(placement.dispatch_tx_power_dbm),  # type: ignore[arg-type]
-                placement.diagnostics.solve_time_s, notes)
+    targets = [tuple(float(x) for x in q) for q in (placement.positions or [placement.position])]
+    geos = [enu_to_geodetic(EnuPoint(*q), origin_of(cfg)) for q in targets]
+    return Plan(faps, excluded, placement, targets[0], geos[0], float(placement.dispatch_tx_power_dbm),  # type: ignore[arg-type]
+                placement.diagnostics.solve_time_s, notes, targets, geos)  # type: ignore[arg-type]
 
 
 def significant_change(cfg: ServiceConfig, last: Plan | None, snapshot: dict[int, VehicleSnapshot],

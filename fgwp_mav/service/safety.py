@@ -279,9 +279,9 @@ class Safety:
     """Watches the FGW's heartbeats and positions on the link; holds the latch and the counters."""
 
     def __init__(self, cfg: ServiceConfig, *, first_sight_counts: bool = True,
-                 clock: Callable[[], float] = time.monotonic):
+                 clock: Callable[[], float] = time.monotonic, gw: int | None = None):
         self.cfg = cfg
-        self.gw = cfg.fleet.gateway
+        self.gw = cfg.fleet.gateway if gw is None else gw  # several FGWs: one Safety each
         self.clock = clock
         self.latch = OverrideLatch(resume=cfg.safety.override_resume, first_sight_counts=first_sight_counts)
         self.counters: Counter = Counter()

@@ -1,0 +1,392 @@
+"""Several FGWs flown together (``[fleet] gateway = [1, 8]``): one setpoint stream and one target
+per FGW, one common TX power, make-before-break across re-assignments.
+
+**Transition rule.** Each FAP is served by its nearest FGW. Before any FGW moves, every UAV is
+raised to the power that keeps every FAP served at every instant of the flight to the new
+targets (:func:`transition_for`, exact: :func:`~fgwp_mav.placement.transition.phase_level`);
+that power is held until the last FGW has arrived, and only then lowered to the plan's power.
+The service does not know the FGWs' speeds, so when several FGWs move they fly **one after the
+other** (every order is compared and the cheapest kept): with one FGW moving at a time the worst
+instant does not depend on the speed, so the power is exact whatever the FGWs really fly at.
+(:func:`~fgwp_mav.placement.transition.plan_transition`'s "together" plan assumes known equal
+speeds, which a real pair of FGWs does not guarantee.) An order is flown only when its paths keep
+``min_separation_m`` from every FAP and between the FGWs at every instant; with no such order the
+FGWs stay and the dispatch says so (``blocked``).
+
+**Safety per FGW.** Each FGW has its own :class:`~fgwp_mav.service.safety.Safety` (its own
+operator-override latch) and its own :class:`~fgwp_mav.service.safety.SafePort` (the setpoint
+rule, no mode command once latched). A latched FGW is left where the pilot flies it: its start and
+end are its real position, and the power follows the nearest-FGW assignment with that FGW at its
+real position (plus the pilot look-ahead of :func:`safety.follow_lookahead_m` on its distances) and
+the others at their K-center targets; the K-center is not re-solved around it.
+"""
+
+from __future__ import annotations
+
+import itertools
+import logging
+import math
+from dataclasses import dataclass
+from typing import Any, Sequence
+
+import numpy as np
+from numpy.typing import NDArray
+
+from ..placement.transition import phase_level
+from ..radio import dispatch_power_dbm, k_db
+from .config import ServiceConfig
+from .dispatcher import DispatchAction, DispatchOutcome, Dispatcher, FleetPort
+from .planner import Plan
+
+log = logging.getLogger("fgwp_mav.dispatch")
+
+Vec3 = tuple[float, float, float]
+_MAX_ORDER_MOVERS = 5  # beyond this many moving FGWs only the index order is tried
+MOVE_EPS_M = 1e-3  # an FGW closer than this to its target does not move
+
+
+@dataclass(frozen=True)
+class MultiTransition:
+    """The flight from the FGWs' positions to their targets: ``phases`` are groups of FGW
+    indices flown one group after the other; ``level_s`` the exact worst level on the way
+    (power ``20 log10``); the exact minimum FGW-FAP and FGW-FGW distances on the way."""
+
+    phases: tuple[tuple[int, ...], ...]
+    level_s: float
+    min_fgw_fap_m: float
+    min_fgw_fgw_m: float
+    separation_ok: bool
+
+    @property
+    def power_dbm(self) -> float:
+        return 20.0 * math.log10(self.level_s) if self.level_s > 0 else -math.inf
+
+
+def radius_per_s_m(cfg: ServiceConfig, required_snr_db: Sequence[float]) -> NDArray[np.float64]:
+    """``a_i = 10 ** ((K_dB - SNR_i) / 20)``: FAP i is served at power P when its FGW is within
+    ``a_i * 10 ** (P / 20)`` metres (the placement core's model)."""
+    k = k_db(cfg.radio.frequency_hz, cfg.radio.noise_dbm)
+    return 10.0 ** ((k - np.asarray(required_snr_db, dtype=float)) / 20.0)
+
+
+def served_level_s(fgw_m: NDArray[np.float64], fap_m: NDArray[np.float64], a: NDArray[np.float64],
+                   slack_m: NDArray[np.float64] | None = None) -> float:
+    """``max_i min_k (|x_k - p_i| + slack_k) / a_i``: the level that serves every FAP from its
+    nearest FGW with each FGW anywhere within ``slack_k`` of ``x_k``."""
+    if not len(fap_m):
+        return 0.0
+    d = np.linalg.norm(np.asarray(fap_m, float)[:, None, :] - np.asarray(fgw_m, float)[None, :, :], axis=2)
+    if slack_m is not None:
+        d = d + np.asarray(slack_m, float)[None, :]
+    return float((d.min(axis=1) / a).max())
+
+
+def transition_for(start_m: NDArray[np.float64], end_m: NDArray[np.float64], fap_m: NDArray[np.float64],
+                   a: NDArray[np.float64], min_separation_m: float) -> MultiTransition:
+    """The cheapest speed-independent flight from ``start_m`` to ``end_m`` (see the module
+    docstring): one FGW at a time, every order of the moving FGWs compared (exact levels and
+    separations by :func:`phase_level`); among the orders that keep the separation the lowest
+    level wins, else the lowest level is returned with ``separation_ok`` False."""
+    X0, X1 = np.asarray(start_m, float).reshape(-1, 3), np.asarray(end_m, float).reshape(-1, 3)
+    P = np.asarray(fap_m, float).reshape(-1, 3)
+    movers = [k for k in range(len(X0)) if float(np.linalg.norm(X1[k] - X0[k])) > MOVE_EPS_M]
+    orders = list(itertools.permutations(movers)) if len(movers) <= _MAX_ORDER_MOVERS else [tuple(movers)]
+    tol = min_separation_m * (1.0 - 1e-7)
+    plans = []
+    for order in orders:
+        cur, level, min_fap, min_fgw = X0.copy(), served_level_s(X0, P, a), math.inf, math.inf
+        for k in order:
+            nxt = cur.copy()
+            nxt[k] = X1[k]
+            ph = phase_level(cur, nxt, np.ones(len(X0)), P, a)
+            level, min_fap, min_fgw = max(level, ph.level_s), min(min_fap, ph.min_fgw_fap_m), min(min_fgw, ph.min_fgw_fgw_m)
+            cur = nxt
+        level = max(level, served_level_s(X1, P, a))
+        plans.append(MultiTransition(tuple((k,) for k in order), level, min_fap, min_fgw,
+                                     bool(min_fap >= tol and min_fgw >= tol)))
+    ok = [p for p in plans if p.separation_ok] or plans
+    return min(ok, key=lambda p: p.level_s)
+
+
+def match_targets(gateways: list[int], starts: dict[int, Vec3], targets: Sequence[Vec3], latched: list[int],
+                  fap_m: NDArray[np.float64], a: NDArray[np.float64],
+                  min_separation_m: float) -> tuple[dict[int, Vec3], MultiTransition]:
+    """Which FGW flies to which K-center target (the K-center's order is arbitrary): the
+    assignment whose transition keeps the separation at the lowest level, then the shortest total
+    flight. A latched FGW's end is its own position; the free FGWs share the targets left once the
+    target nearest to each latched FGW is taken out."""
+    free = [s for s in gateways if s not in latched]
+    left = list(targets)
+    for s in latched:
+        left.pop(int(np.argmin([math.dist(starts[s], t) for t in left])))
+    X0 = np.array([starts[s] for s in gateways], float)
+    best: tuple[tuple[bool, float, float], dict[int, Vec3], MultiTransition] | None = None
+    perms = itertools.permutations(left) if len(free) <= _MAX_ORDER_MOVERS else [tuple(left)]
+    for perm in perms:
+        ends = {s: starts[s] for s in latched} | dict(zip(free, perm))
+        X1 = np.array([ends[s] for s in gateways], float)
+        tr = transition_for(X0, X1, fap_m, a, min_separation_m)
+        key = (not tr.separation_ok, round(tr.level_s, 12), float(np.linalg.norm(X1 - X0, axis=1).sum()))
+        if best is None or key < best[0]:
+            best = (key, ends, tr)
+    assert best is not None
+    return best[1], best[2]
+
+
+class MultiDispatch:
+    """Dispatches a K-FGW plan through one :class:`FleetPort` per FGW (each a SafePort with its
+    own latch) and the :class:`Dispatcher`'s power bookkeeping (``set_power``, ``power_dbm``)."""
+
+    def __init__(self, d: Dispatcher, ports: dict[int, FleetPort], safeties: dict[int, Any], cfg: ServiceConfig):
+        self.d, self.ports, self.safeties, self.cfg = d, ports, safeties, cfg
+        self.targets_enu: dict[int, Vec3] = {}  # where each FGW was last sent
+        self.flying: Plan | None = None  # the plan of the transition in progress
+
+    @property
+    def gateways(self) -> list[int]:
+        return self.cfg.fleet.gateways
+
+    def latched(self) -> list[int]:
+        return [s for s in self.gateways if self.safeties[s].latched]
+
+    def all_alive(self) -> bool:
+        return all(p.fgw_alive() for p in self.ports.values())
+
+    def reason_to_dispatch(self, plan: Plan) -> str | None:
+        """None: within the hysteresis (power and every free FGW's target)."""
+        if plan.tx_power_dbm is None or len(plan.fgw_targets_enu_m) != len(self.gateways):
+            return None
+        p, d = self.cfg.planner, self.d
+        uavs = d.uavs(plan)
+        flying = self.flying
+        if flying is not None and flying.tx_power_dbm is not None:  # mid-transition: compare with its plan
+            if abs(flying.tx_power_dbm - plan.tx_power_dbm) >= max(p.power_threshold_db, 1e-9):
+                return "power change"
+            if {f.system_id for f in flying.faps} != {f.system_id for f in plan.faps}:
+                return "FAP set changed"
+        else:
+            if any(s not in d.power_dbm for s in uavs):
+                return "power unknown on some UAV"
+            if any(abs(d.power_dbm[s] - plan.tx_power_dbm) >= max(p.power_threshold_db, 1e-9) for s in uavs):
+                return "power change"
+        latched = self.latched()
+        free = [s for s in self.gateways if s not in latched]
+        sent = [self.targets_enu.get(s) for s in free]
+        if any(t is None for t in sent):
+            return "FGW move"
+        left = list(plan.fgw_targets_enu_m)  # the K-center's order is arbitrary (match_targets)
+        for s in latched:
+            pos = self.ports[s].fgw_position_enu()
+            if pos is not None:
+                left.pop(int(np.argmin([math.dist(pos, t) for t in left])))
+        for t in left:
+            if min(math.dist(t, q) for q in sent) >= max(p.move_threshold_m, 1e-9):  # type: ignore[arg-type]
+                return "FGW move"
+        for sid in free:
+            if not self.ports[sid].fgw_offboard():
+                return f"FGW {sid} not under offboard control"
+        if latched:
+            return "operator override: power follows"
+        return None
+
+    async def _wait_all(self, sids: list[int], targets: dict[int, Vec3]) -> list[int]:
+        """Wait for each of ``sids`` to reach its target; the ones that did not, in time."""
+        late = []
+        for sid in sids:
+            port = self.ports[sid]
+            if not await _wait_arrival(port, targets[sid], self.cfg.dispatch.arrival_tolerance_m,
+                                       self.cfg.dispatch.arrival_timeout_s, self.d.clock):
+                late.append(sid)
+        return late
+
+    async def apply(self, plan: Plan) -> DispatchOutcome:
+        """Raise to the transition's power, fly the FGWs (one after the other when several move),
+        hold until every FGW has arrived, then lower. Cancellable: a cancelled transition never
+        lowers the power."""
+        self.flying = plan
+        try:
+            return await self._apply(plan)
+        finally:
+            self.flying = None
+
+    async def _apply(self, plan: Plan) -> DispatchOutcome:
+        d, cfg = self.d, self.cfg
+        t0 = d.clock()
+        power = plan.tx_power_dbm
+        if power is None or len(plan.fgw_targets_enu_m) != len(self.gateways) or plan.placement is None:
+            return DispatchOutcome(DispatchAction.UNCHANGED, None, None, detail="nothing to dispatch")
+        uavs = d.uavs(plan)
+        out = DispatchOutcome(DispatchAction.MOVE, power, plan.fgw_target_enu_m)
+        unknown = [s for s in uavs if s not in d.power_dbm]
+        if unknown:  # ask the vehicles; what stays unknown goes to p_max first (always safe)
+            await d.seed(unknown)
+            still = [s for s in unknown if s not in d.power_dbm]
+            if still:
+                out.power_results.update(await d.set_power(still, cfg.radio.p_max_dbm))
+        starts = {s: self.ports[s].fgw_position_enu() for s in self.gateways}
+        if any(v is None for v in starts.values()):
+            out.action = DispatchAction.BLOCKED
+            out.detail = "an FGW's position is unknown: nothing moves, the powers stay"
+            out.elapsed_s = d.clock() - t0
+            return out
+        latched = self.latched()
+        by_id = {f.id: f for f in plan.placement.faps}
+        fap_m = np.array([f.position_enu_m for f in plan.faps], float).reshape(-1, 3)
+        a = radius_per_s_m(cfg, [by_id[f"fap{f.system_id}"].required_snr_db for f in plan.faps])
+        ends, tr = match_targets(self.gateways, starts, plan.fgw_targets_enu_m, latched, fap_m, a,  # type: ignore[arg-type]
+                                 cfg.planner.min_separation_m)
+        X1 = np.array([ends[s] for s in self.gateways], float)
+        out.targets_enu_m = {str(s): ends[s] for s in self.gateways}
+        if not tr.separation_ok:
+            out.action = DispatchAction.BLOCKED
+            out.detail = (f"no order of the FGWs keeps the minimum separation on the way (FGW-FAP "
+                          f"{tr.min_fgw_fap_m:.2f} m, FGW-FGW {tr.min_fgw_fgw_m:.2f} m from {starts} to {ends}): the FGWs stay")
+            log.error("%s", out.detail)
+            out.elapsed_s = d.clock() - t0
+            return out
+        level, final = tr.level_s, served_level_s(X1, fap_m, a)
+        if latched:  # the pilot may fly the latched FGWs anywhere within the look-ahead meanwhile
+            from .safety import follow_lookahead_m
+
+            slack = np.zeros(len(self.gateways))
+            for s in latched:
+                m = self.safeties[s].motion
+                slack[self.gateways.index(s)] = follow_lookahead_m(m.speed_m_s if m else 0.0, cfg.planner.period_s)
+            final = served_level_s(X1, fap_m, a, slack)
+            level = max(level + float(slack.max()) / float(a.min()), final) if len(a) else level
+        step, p_min, p_max = cfg.radio.tx_power_step_db, cfg.radio.p_min_dbm, cfg.radio.p_max_dbm
+        to_db = (lambda s: 20.0 * math.log10(s) if s > 0 else -math.inf)
+        end_power = max(power, dispatch_power_dbm(to_db(final), step, p_min, p_max))
+        hold = max(end_power, dispatch_power_dbm(to_db(level), step, p_min, p_max))
+        out.power_dbm = end_power
+        out.transition = {"order": [self.gateways[g[0]] for g in tr.phases], "hold_power_dbm": hold,
+                          "needed_dbm": round(to_db(level), 3), "min_fgw_fap_m": round(tr.min_fgw_fap_m, 3),
+                          "min_fgw_fgw_m": round(tr.min_fgw_fgw_m, 3), "latched": latched,
+                          "from_enu_m": {str(k): [round(x, 3) for x in v] for k, v in starts.items()}}  # type: ignore[union-attr]
+        if to_db(level) > p_max + 1e-9:
+            out.detail = f"the transition needs {to_db(level):.1f} dBm, above p_max: flown at p_max"
+        up = [s for s in uavs if d.power_dbm.get(s, -math.inf) < hold - 1e-9]
+        if up:
+            out.action = DispatchAction.RAISE_THEN_MOVE
+            out.power_results.update(await d.set_power(up, hold))
+            d._phase("raised", plan)
+        order = [self.gateways[g[0]] for g in tr.phases]
+        for s in self.gateways:
+            if s not in latched:  # where each is bound (the hysteresis compares with these)
+                self.targets_enu[s] = ends[s]  # type: ignore[assignment]
+        for s in self.gateways:  # the ones waiting their turn hold where they are
+            if s not in latched:
+                self.ports[s].set_fgw_target(_geo(cfg, ends[s] if s not in order else starts[s]))  # type: ignore[arg-type]
+        d._phase("moving", plan)
+        out.sent_s = d.clock() - t0
+        for s in self.gateways:
+            if s not in latched and not self.ports[s].fgw_offboard():
+                res = await self.ports[s].start_offboard()
+                out.mode = res if out.mode is None or res.ok is False else out.mode
+                out.modes[str(s)] = res
+        for s in order:
+            self.ports[s].set_fgw_target(_geo(cfg, ends[s]))  # type: ignore[arg-type]
+            late = await self._wait_all([s], ends)  # type: ignore[arg-type]
+            if late:
+                out.arrived = False
+                out.detail = f"FGW {s} did not arrive: the power stays at {hold:g} dBm"
+                out.elapsed_s = d.clock() - t0
+                d._phase("done", plan)
+                return out
+        late = await self._wait_all([s for s in self.gateways if s not in latched], ends)  # type: ignore[arg-type]
+        out.arrived = not late
+        if late:
+            out.detail = f"FGW(s) {late} did not arrive: the power stays at {hold:g} dBm"
+        else:
+            d._phase("arrived", plan)
+            down = [s for s in uavs if d.power_dbm.get(s, -math.inf) > end_power + 1e-9]
+            if down:
+                out.action = (DispatchAction.RAISE_THEN_MOVE_THEN_LOWER if up else DispatchAction.MOVE_THEN_LOWER)
+                out.lowered = await d.set_power(down, end_power)
+                d._phase("lowered", plan)
+        out.elapsed_s = d.clock() - t0
+        d._phase("done", plan)
+        return out
+
+
+def _geo(cfg: ServiceConfig, enu: Vec3) -> Any:
+    from fleet.frames import EnuPoint, enu_to_geodetic
+
+    from .planner import origin_of
+
+    return enu_to_geodetic(EnuPoint(*enu), origin_of(cfg))
+
+
+async def _wait_arrival(port: FleetPort, target: Vec3, tol_m: float, timeout_s: float, clock: Any) -> bool:
+    import asyncio
+
+    deadline = clock() + timeout_s
+    while True:
+        pos = port.fgw_position_enu()
+        if pos is not None and math.dist(pos, target) <= tol_m:
+            return True
+        if clock() >= deadline:
+            return False
+        await asyncio.sleep(0.05)
+
+
+def more_fgw_ports(fleet: Any, cfg: ServiceConfig, fap_positions: Any, on_event: Any,
+                   wake: Any) -> tuple[dict[int, FleetPort], dict[int, Any], Any]:
+    """A :class:`SafePort` over a pymavlink port, with its own :class:`Safety` (latch), for every
+    FGW after the first; ``on_event`` gets each latch's events, ``wake`` is called when a latched
+    FGW has moved :data:`safety.FOLLOW_WAKE_M` (the power follows it). Returns the ports, the
+    safeties and a function that detaches them all."""
+    from .dispatcher import MavlinkPort
+    from .safety import FOLLOW_WAKE_M, SafePort, Safety
+
+    ports: dict[int, FleetPort] = {}
+    safeties: dict[int, Any] = {}
+    unwatch = []
+    for sid in cfg.fleet.gateways[1:]:
+        inner = MavlinkPort(fleet, cfg)
+        inner.gw = sid
+        s = Safety(cfg, gw=sid)
+        unwatch.append(s.attach(fleet.link))
+        ports[sid] = SafePort(inner, s, fap_positions, lambda sid=sid: fleet.offboard.stop(sid))
+        s.on_event(on_event)
+        seen: dict[str, Any] = {}
+
+        def moved(m: Any, s: Any = s, seen: dict[str, Any] = seen) -> None:
+            last = seen.get("at")
+            if not s.latched:
+                seen.pop("at", None)
+            elif last is None or math.dist(m.enu_m, last) >= FOLLOW_WAKE_M:
+                seen["at"] = m.enu_m
+                wake()
+        s.on_position(moved)
+        safeties[sid] = s
+
+    def detach() -> None:
+        for u in unwatch:
+            u()
+    return ports, safeties, detach
+
+
+async def _hold_one(sid: int, port: FleetPort, safety: Any, fleet_stop: Any, timeout_s: float) -> None:
+    import asyncio
+
+    if safety.latched:
+        log.warning("shutdown: operator override of FGW %d latched: no mode command sent", sid)
+    elif port.fgw_alive():
+        try:
+            res = await asyncio.wait_for(port.hold_fgw(), timeout_s)
+            log.info("shutdown: FGW %d hold %s (%s)", sid, res.status, res.detail)
+        except asyncio.TimeoutError:
+            log.error("shutdown: FGW %d hold not confirmed in time", sid)
+    fleet_stop(sid)
+
+
+async def shutdown_more(m: MultiDispatch, fleet: Any, timeout_s: float) -> None:
+    """Hold every FGW after the first (the daemon holds the first) before its stream stops;
+    never a mode command to a latched FGW. All at once, each with ``timeout_s``."""
+    import asyncio
+
+    sids = [s for s in m.gateways[1:] if s in fleet.offboard.streams or m.ports[s].fgw_offboard()]
+    await asyncio.gather(*(_hold_one(s, m.ports[s], m.safeties[s], fleet.offboard.stop, timeout_s) for s in sids))
+    for s in m.gateways[1:]:
+        fleet.offboard.stop(s)

@@ -1,0 +1,208 @@
+"""Two FGWs flown together against the simulated fleet (real MAVLink 2 over loopback UDP).
+
+Independent views: the exact K-center of the sim's own truth, the sim's TX powers, and the sim's
+radio model at every step (each FAP served by its nearest FGW)."""
+
+from __future__ import annotations
+
+import asyncio
+import itertools
+import math
+from typing import Any
+
+import numpy as np
+import pytest
+
+from fgwp_mav import Scenario, solve
+from fgwp_mav.service.config import ConfigError, ServiceConfig, load_config
+from fgwp_mav.service.multi_fgw import served_level_s, transition_for
+from sim.demand import Constant, Piecewise
+from sim.fleet import SimFleet
+from sim.vehicle import VehicleSpec
+from aio import run, until
+from test_service import daemon_and_sim
+
+VENUE = {"min": [-60.0, -30.0, 5.0], "max": [60.0, 30.0, 40.0]}
+GWS = [1, 8]
+
+
+def cfg_for(faps: list[int], **over: Any) -> ServiceConfig:
+    data: dict[str, Any] = {"mavlink": {"listen": "udpin:127.0.0.1:0"}, "venue": VENUE,
+                            "fleet": {"gateway": GWS, "access_points": faps},
+                            "log": {"decision_log": None}, "planner": {"period_s": 0.5}}
+    for k, v in over.items():
+        data.setdefault(k, {}).update(v)
+    return ServiceConfig.model_validate(data)
+
+
+def two_clusters(flavour: str = "px4", demand_2=None, demand_4=None) -> list[VehicleSpec]:
+    """Two mirrored clusters on the x axis: {2, 3} on the west, {4, 5} on the east."""
+    return [VehicleSpec(1, flavour=flavour, role="fgw", start_enu_m=(-30.0, 0.0, 12.0)),
+            VehicleSpec(8, flavour=flavour, role="fgw", start_enu_m=(30.0, 0.0, 12.0)),
+            VehicleSpec(2, flavour=flavour, start_enu_m=(-50.0, 0.0, 10.0), demand=demand_2 or Constant(60.0)),
+            VehicleSpec(3, flavour=flavour, start_enu_m=(-14.0, 3.0, 10.0), demand=Constant(20.0)),
+            VehicleSpec(4, flavour=flavour, start_enu_m=(50.0, 0.0, 10.0), demand=demand_4 or Constant(60.0)),
+            VehicleSpec(5, flavour=flavour, start_enu_m=(14.0, -3.0, 10.0), demand=Constant(20.0))]
+
+
+def truth(sim: SimFleet, cfg: ServiceConfig):
+    sc = Scenario.model_validate({
+        "venue": VENUE, "radio": {"p_min_dbm": cfg.radio.p_min_dbm, "p_max_dbm": cfg.radio.p_max_dbm},
+        "min_separation_m": cfg.planner.min_separation_m, "gateways": 2,
+        "faps": [{"id": f"fap{v.sysid}", "position": [float(x) for x in v.position_enu],
+                  "demand_bps": max(v.demand_mbps() * 1e6, 1.0)} for v in sim.faps]})
+    return solve(sc)
+
+
+async def converged(d, sim: SimFleet, cfg: ServiceConfig, timeout_s: float, tol_m: float = 0.6) -> tuple[bool, str]:
+    """Both FGWs within ``tol_m`` of the truth's K-center targets (either matching), every UAV
+    at the dispatched common power, every FAP served by the sim's radio model."""
+    deadline = asyncio.get_running_loop().time() + timeout_s
+    why = ""
+    while asyncio.get_running_loop().time() < deadline:
+        await asyncio.sleep(0.3)
+        pl = truth(sim, cfg)
+        fgws = [sim.by_id[s].position_enu for s in GWS]
+        err = min(max(float(np.linalg.norm(f - np.array(t))) for f, t in zip(fgws, perm))
+                  for perm in itertools.permutations(pl.positions))
+        powers = set(sim.tx_powers_dbm().values())
+        served = all(ls.served for ls in sim.links())
+        why = f"FGW error {err:.2f} m, powers {powers}, plan {pl.dispatch_tx_power_dbm}, served {served}"
+        if err <= tol_m and powers == {pl.dispatch_tx_power_dbm} and served:
+            return True, why
+    return False, why
+
+
+def test_gateway_list_config_and_checks(tmp_path):
+    c = cfg_for([2, 3])
+    assert c.fleet.gateway == 1 and c.fleet.gateways == [1, 8]
+    assert ServiceConfig.model_validate({"fleet": {"gateway": 3, "access_points": [2]}}).fleet.gateways == [3]
+    f = tmp_path / "bad.toml"
+    f.write_text("[fleet]\ngateway = [1, 8]\naccess_points = [2, 8]\n")
+    with pytest.raises(ConfigError, match="gateway 8 cannot also be a FAP"):
+        load_config(f)
+    f.write_text("[fleet]\ngateway = [1, 1]\naccess_points = [2]\n")
+    with pytest.raises(ConfigError, match="duplicate"):
+        load_config(f)
+    f.write_text("[fleet]\ngateway = [1, 300]\naccess_points = [2]\n")
+    with pytest.raises(ConfigError, match="gateway"):
+        load_config(f)
+
+
+def test_transition_for_holds_the_worst_instant_one_fgw_at_a_time():
+    """A pure check: the level of the chosen order is the exact worst instant (dense sampling
+    agrees), and it exceeds both end configurations when the intermediate one is worse."""
+    fap = np.array([[-10.0, 0, 10], [0.0, 0, 10], [10.0, 0, 10]])
+    a = np.ones(3)
+    X0 = np.array([[-10.0, 0, 10], [5.0, 0, 10]])
+    X1 = np.array([[-5.0, 0, 10], [10.0, 0, 10]])
+    tr = transition_for(X0, X1, fap, a, 1.0)
+    assert tr.phases == ((0,), (1,))  # the west FGW first: FAP 0 m stays within 5 m of one FGW
+    assert tr.level_s == pytest.approx(5.0)
+    # the other order leaves the middle FAP 10 m from both: the sampled worst of that order
+    cur, worst = X0.copy(), 0.0
+    for k in (1, 0):
+        for t in np.linspace(0, 1, 201):
+            x = cur.copy()
+            x[k] = X0[k] + t * (X1[k] - X0[k])
+            worst = max(worst, served_level_s(x, fap, a))
+        cur[k] = X1[k]
+    assert worst == pytest.approx(10.0)
+    # swapped ends (a FAP changes FGW): the sampled flight never exceeds the computed level
+    X1s = np.array([[10.0, 0, 10], [-10.0, 0, 10]])
+    tr2 = transition_for(X0, X1s, fap, a, 1.0)
+    cur, worst = X0.copy(), 0.0
+    for (k,) in tr2.phases:
+        for t in np.linspace(0, 1, 401):
+            x = cur.copy()
+            x[k] = X0[k] + t * (X1s[k] - X0[k])
+            worst = max(worst, served_level_s(x, fap, a))
+        cur[k] = X1s[k]
+    assert worst <= tr2.level_s + 1e-9 and worst >= tr2.level_s - 0.1
+
+
+async def _transition_run(mutant: bool) -> list[dict]:
+    # the west and east heavy FAPs' demands fall at once: both FGWs move towards the middle FAPs,
+    # the common power falls; lowering before the second FGW arrives leaves its cell short
+    fall = Piecewise([(0.0, 150.0), (10.0, 20.0)])
+    specs = two_clusters(demand_2=fall, demand_4=Piecewise([(0.0, 150.0), (10.0, 20.0)]))
+    cfg = cfg_for([2, 3, 4, 5])
+    checks: list[dict] = []
+    async with daemon_and_sim(specs, cfg, speed=4.0) as (d, sim):
+        if mutant:  # lowers early: claims every FGW arrived as soon as its target is sent
+            async def no_wait(sids, targets):
+                return []
+            d.multi._wait_all = no_wait
+
+        # one window per transition, from its "moving" to the next one's (or the end of the run):
+        # the dispatcher's own "done" is not trusted (a mutant may claim it at once)
+        def close() -> None:
+            if checks and "unserved" not in checks[-1]:
+                checks[-1].update(unserved=dict(sim.monitor.unserved_samples), samples=sim.monitor.samples,
+                                  min_fgw_fgw_m=min_fgw_fgw[0])
+
+        def on_phase(name: str, p: Any) -> None:
+            if name == "moving":
+                close()
+                sim.monitor.reset()
+                min_fgw_fgw[0] = math.inf
+                checks.append({"start": {ls.fap_id: ls.served for ls in sim.links()}, "plan": p.tx_power_dbm,
+                               "t": sim.clock.now()})
+        min_fgw_fgw = [math.inf]
+
+        async def watch_separation() -> None:
+            while True:
+                min_fgw_fgw[0] = min(min_fgw_fgw[0], float(np.linalg.norm(sim.by_id[1].position_enu
+                                                                           - sim.by_id[8].position_enu)))
+                await asyncio.sleep(0.02)
+        d.dispatcher.on_phase = on_phase
+        w = asyncio.create_task(watch_separation())
+        try:
+            assert await until(lambda: sim.clock.now() > 28.0 and any(c["t"] > 10.0 for c in checks), 60.0), checks
+            close()
+            if not mutant:
+                ok, why = await converged(d, sim, cfg, 15.0)
+                assert ok, why
+                assert d.state.last_outcome is not None and d.state.last_outcome.all_confirmed
+        finally:
+            w.cancel()
+    return [c for c in checks if "unserved" in c]
+
+
+def test_two_fgws_make_before_break_at_every_sim_step():
+    """The transition after the demands fall: every FAP served at the start stays served at every
+    sim step (nearest FGW), the FGWs keep their separation on the way, they converge to the
+    K-center of the truth with the common power confirmed on every UAV."""
+    done = run(_transition_run(False), 90)
+    late = [c for c in done if c["t"] > 10.0]
+    assert late, done
+    for c in done:
+        broken = [f for f, n in c["unserved"].items() if n and c["start"].get(f)]
+        assert not broken, c
+        assert c["min_fgw_fgw_m"] >= 1.0 - 1e-6
+    assert sum(c["samples"] for c in done) > 20, done
+
+
+def test_the_mutant_that_lowers_early_fails_the_step_check():
+    done = run(_transition_run(True), 90)
+    broken = [(c["t"], f) for c in done if c["t"] > 10.0 for f, n in c["unserved"].items() if n and c["start"].get(f)]
+    assert broken, done
+
+
+def test_two_ardupilot_fgws_converge_and_one_override_latches_only_that_fgw():
+    async def main():
+        specs = two_clusters("ardupilot")
+        cfg = cfg_for([2, 3, 4, 5])
+        async with daemon_and_sim(specs, cfg, speed=4.0) as (d, sim):
+            ok, why = await converged(d, sim, cfg, 30.0)
+            assert ok, why
+            assert sim.by_id[1].mode == "GUIDED" and sim.by_id[8].mode == "GUIDED"
+            sim.by_id[8].pilot_take_over("LOITER", None)  # the pilot takes FGW 8 only
+            assert await until(lambda: d.multi.safeties[8].latched, 15.0)
+            assert not d.multi.safeties[1].latched and not d.safety.latched
+            assert await until(lambda: sim.by_id[8].mode == "LOITER", 5.0)
+            await asyncio.sleep(2.0)  # plans keep running: FGW 8 is never commanded back
+            assert sim.by_id[8].mode == "LOITER" and sim.by_id[1].mode == "GUIDED"
+            assert await until(lambda: all(ls.served for ls in sim.links()), 10.0)  # the power follows
+            assert len(set(sim.tx_powers_dbm().values())) == 1  # still one common power
+    run(main(), 90)
