@@ -323,8 +323,12 @@ def cmd_demo(args: argparse.Namespace) -> int:
     from .service.demo import print_summary, run_demo
 
     web = None if args.web == "off" else args.web
+    if (args.config is None) != (args.sim_config is None):
+        print("fgwp-mav demo: --config and --sim-config go together", file=sys.stderr)
+        return 1
     summary = asyncio.run(run_demo(args.duration_s, args.speed, Path(args.out), live=sys.stdout.isatty(),
-                                   web_listen=web))
+                                   web_listen=web, config=args.config and Path(args.config),
+                                   sim_config=args.sim_config and Path(args.sim_config)))
     print_summary(summary)
     return 0 if all(summary["served"].values()) else 2
 
@@ -657,6 +661,10 @@ def build_parser() -> argparse.ArgumentParser:
     dm.add_argument("--out", default="demo-out")
     dm.add_argument("--web", default="127.0.0.1:8080", help="HOST:PORT of the operator's page while the demo "
                     "runs (another port if taken; 'off': none)")
+    dm.add_argument("--config", default=None, help="a service config (e.g. configs/two-gateways.toml) instead "
+                    "of the built-in demo's; with --sim-config")
+    dm.add_argument("--sim-config", default=None, help="the sim fleet for --config (e.g. "
+                    "configs/sim-two-gateways.toml)")
     dm.set_defaults(func=cmd_demo)
 
     rp = sub.add_parser("replay", help="re-plan a recorded run (tlog) offline, beside its decision log", description=(

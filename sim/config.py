@@ -12,6 +12,7 @@ pydantic (unknown keys and bad values fail naming the key), plus the command-lin
 
     [fgw]
     position = [0.0, 0.0, 10.0]
+    # several FGWs: [[fgw]] tables instead, each after the first with its system_id
 
     [[fap]]
     system_id = 2
@@ -185,7 +186,7 @@ class SimSection(_Strict):
 
 class SimConfig(_Strict):
     sim: SimSection = SimSection()
-    fgw: VehicleCfg = VehicleCfg()
+    fgw: VehicleCfg | list[VehicleCfg] = VehicleCfg()  # [fgw], or [[fgw]] tables for several FGWs
     fap: list[VehicleCfg] = []
     link: LinkCfg = LinkCfg()
     radio: RadioCfg = RadioCfg()
@@ -277,8 +278,16 @@ def build_fleet(cfg: SimConfig, base: Path, *, gcs: list[tuple[str, int]] | None
             battery_drain_pct_per_min=c.battery_drain_pct_per_min,
         )
     centre = tuple(float(x) for x in (lo + hi) / 2)
-    specs.append(spec(1, "fgw", cfg.fgw, centre if not lone else (0.0, 0.0, 0.0)))  # type: ignore[arg-type]
-    used = {1}
+    fgws = cfg.fgw if isinstance(cfg.fgw, list) else [cfg.fgw]
+    used: set[int] = set()
+    for k, c in enumerate(fgws):  # the first is system 1 unless it says otherwise; the others must say
+        if c.system_id is None and k > 0:
+            raise SimConfigError(f"fgw.{k}.system_id: required for every FGW after the first")
+        sysid = c.system_id or 1
+        if sysid in used:
+            raise SimConfigError(f"fgw.{k}.system_id: {sysid} is already taken")
+        used.add(sysid)
+        specs.append(spec(sysid, "fgw", c, centre if not lone else (0.0, 0.0, 0.0)))  # type: ignore[arg-type]
     for k in range(n):
         c = fap_cfgs[k] if k < len(fap_cfgs) else VehicleCfg()
         sysid = c.system_id or (k + 2)

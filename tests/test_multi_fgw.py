@@ -14,6 +14,8 @@ import numpy as np
 import pytest
 
 from fgwp_mav import Scenario, solve
+from fgwp_mav.service.metrics import metrics_text
+from fgwp_mav.service.observe import status
 from fgwp_mav.service.config import ConfigError, ServiceConfig, load_config
 from fgwp_mav.service.multi_fgw import served_level_s, transition_for
 from sim.demand import Constant, Piecewise
@@ -205,4 +207,8 @@ def test_two_ardupilot_fgws_converge_and_one_override_latches_only_that_fgw():
             assert sim.by_id[8].mode == "LOITER" and sim.by_id[1].mode == "GUIDED"
             assert await until(lambda: all(ls.served for ls in sim.links()), 10.0)  # the power follows
             assert len(set(sim.tx_powers_dbm().values())) == 1  # still one common power
+            st = status(d)  # the views: both FGWs, the latch per system in the metrics
+            assert st["gateways"] == GWS and sorted(v["system_id"] for v in st["vehicles"] if v["role"] == "fgw") == GWS
+            text = metrics_text(d)
+            assert 'fgwp_operator_override{system="8"} 1.0' in text and 'fgwp_operator_override{system="1"} 0.0' in text
     run(main(), 90)

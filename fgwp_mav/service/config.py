@@ -12,7 +12,7 @@ import tomllib
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator, PrivateAttr
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_serializer, field_validator, model_validator, PrivateAttr
 
 from fleet.link import parse_endpoint
 from fleet.optional import MAVSDK_MISSING, mavsdk_installed
@@ -129,6 +129,11 @@ class FleetCfg(_Strict):
         return v
 
     _gateways: list[int] = PrivateAttr(default_factory=list)
+
+    @field_serializer("gateway")
+    def _dump_gateways(self, v: int) -> int | list[int]:
+        """Dumped as configured: the list with several FGWs (re-validation keeps them all)."""
+        return self.gateways if len(self.gateways) > 1 else v
 
     @property
     def gateways(self) -> list[int]:

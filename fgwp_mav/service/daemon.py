@@ -434,7 +434,9 @@ def plan_summary(p: Plan, snap: dict[int, VehicleSnapshot]) -> dict[str, Any]:
         "tx_power_dbm": p.tx_power_dbm,
         "required_tx_power_dbm": p.placement.required_tx_power_dbm if p.placement else None,
         "underserved": p.placement.underserved if p.placement else [],
-        "margins_db": {f.id: round(f.dispatch_margin_db, 3) for f in p.placement.faps} if p.placement else {},
+        # keyed by system id as a string, as "confirmed", "excluded" and "snapshot" are
+        "margins_db": ({f.id.removeprefix("fap"): round(f.dispatch_margin_db, 3) for f in p.placement.faps}
+                       if p.placement else {}),
         "solve_ms": p.solve_time_s * 1e3,
         "notes": p.notes,
     }

@@ -16,7 +16,7 @@ import json
 import math
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
@@ -72,10 +72,39 @@ async def _demo_page(daemon: Daemon, obs: Observer, listen: str | None) -> WebSe
     return srv
 
 
+def demo_from_configs(config: Path, sim_config: Path, decision_log: str,
+                      speed: float) -> tuple[ServiceConfig, Callable[[tuple[str, int]], SimFleet]]:
+    """The demo of a service config (any number of FGWs) and the sim config of its fleet: the
+    service listens on a free loopback port and logs to ``decision_log``; the sim runs at
+    ``speed`` and sends to the service."""
+    from sim.config import build_fleet
+    from sim.config import load_config as load_sim_config
+
+    from .config import load_config
+
+    cfg = load_config(config)
+    cfg.mavlink.listen = "udpin:127.0.0.1:0"
+    cfg.log.decision_log = decision_log
+    sim_cfg, base = load_sim_config(sim_config)
+    sim_cfg.sim.speed = speed
+    fgws = {v.system_id or 1 for v in (sim_cfg.fgw if isinstance(sim_cfg.fgw, list) else [sim_cfg.fgw])}
+    if fgws != set(cfg.fleet.gateways):
+        raise ValueError(f"{sim_config}: the sim's FGWs {sorted(fgws)} are not the service's gateway "
+                         f"{cfg.fleet.gateways} ({config})")
+    return cfg, lambda gcs: build_fleet(sim_cfg, base, gcs=[gcs])
+
+
 async def run_demo(duration_s: float = 40.0, speed: float = 2.0, out_dir: Path = Path("demo-out"),
-                   live: bool = True, web_listen: str | None = "127.0.0.1:8080") -> dict[str, Any]:
+                   live: bool = True, web_listen: str | None = "127.0.0.1:8080", config: Path | None = None,
+                   sim_config: Path | None = None) -> dict[str, Any]:
+    """The demo: the built-in fleet, or with ``config`` and ``sim_config`` a service config (one
+    or several FGWs) against the sim fleet of ``sim_config``."""
     out_dir.mkdir(parents=True, exist_ok=True)
-    cfg = demo_config(str(out_dir / "decisions.jsonl"))
+    make_fleet: Callable[[tuple[str, int]], SimFleet] = lambda gcs: demo_fleet(gcs, speed)  # noqa: E731
+    if config is not None and sim_config is not None:
+        cfg, make_fleet = demo_from_configs(config, sim_config, str(out_dir / "decisions.jsonl"), speed)
+    else:
+        cfg = demo_config(str(out_dir / "decisions.jsonl"))
     (out_dir / "decisions.jsonl").unlink(missing_ok=True)
     daemon = Daemon(cfg)
     box: dict[str, Any] = {}
@@ -83,7 +112,7 @@ async def run_demo(duration_s: float = 40.0, speed: float = 2.0, out_dir: Path =
 
     def ready(d: Daemon) -> None:
         assert d.fleet is not None
-        box["sim"] = demo_fleet(d.fleet.link.local_address, speed)
+        box["sim"] = make_fleet(d.fleet.link.local_address)
         started.set()
 
     task = asyncio.create_task(daemon.run(ready=ready))
@@ -115,6 +144,7 @@ async def run_demo(duration_s: float = 40.0, speed: float = 2.0, out_dir: Path =
     daemon.dispatcher.on_phase = on_phase
     sim_task = asyncio.create_task(sim.run())
     path: list[tuple[float, float, float]] = []
+    paths: dict[int, list[tuple[float, float, float]]] = {v.sysid: [] for v in sim.fgws}
     t0 = time.monotonic()
     live_cm = contextlib.nullcontext()
     if live:
@@ -126,6 +156,8 @@ async def run_demo(duration_s: float = 40.0, speed: float = 2.0, out_dir: Path =
                 await asyncio.sleep(0.2)
                 if sim.fgw is not None:
                     path.append(tuple(float(x) for x in sim.fgw.position_enu))  # type: ignore[arg-type]
+                for v in sim.fgws:
+                    paths[v.sysid].append(tuple(float(x) for x in v.position_enu))  # type: ignore[arg-type]
                 if watch["on"]:
                     for ls in sim.links():
                         if watch.get("served", {}).get(ls.fap_id):  # type: ignore[union-attr]
@@ -154,6 +186,8 @@ async def run_demo(duration_s: float = 40.0, speed: float = 2.0, out_dir: Path =
                        "tx_power_dbm": daemon.state.last_plan.tx_power_dbm if daemon.state.last_plan else None},
         "fgw_final_enu_m": path[-1] if path else None,
         "fgw_mode_after_stop": sim.fgw.mode if sim.fgw else None,
+        "fgws_final_enu_m": {v.sysid: (paths[v.sysid] or [None])[-1] for v in sim.fgws},  # every FGW
+        "fgws_mode_after_stop": {v.sysid: v.mode for v in sim.fgws},
         "tx_power_dbm": sim.tx_powers_dbm(),
         "served": {ls.fap_id: ls.served for ls in links},
         "margin_db": {ls.fap_id: round(ls.margin_db, 2) for ls in links},
@@ -164,14 +198,18 @@ async def run_demo(duration_s: float = 40.0, speed: float = 2.0, out_dir: Path =
     }
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2, default=str) + "\n")
     try:
-        plot_demo(sim, path, out_dir / "demo.png", daemon)
+        plot_demo(sim, path, out_dir / "demo.png", daemon, paths)
         summary["picture"] = str(out_dir / "demo.png")
     except ImportError:
         summary["picture"] = None
     return summary
 
 
-def plot_demo(sim: SimFleet, path: list[tuple[float, float, float]], png: Path, daemon: Daemon) -> None:
+def plot_demo(sim: SimFleet, path: list[tuple[float, float, float]], png: Path, daemon: Daemon,
+              paths: dict[int, list[tuple[float, float, float]]] | None = None) -> None:
+    """The venue from above and from the side: the FAPs, each one's link to its serving (nearest)
+    FGW coloured by margin, every FGW's path (``paths``, else the one FGW's ``path``) and final
+    position."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -183,24 +221,28 @@ def plot_demo(sim: SimFleet, path: list[tuple[float, float, float]], png: Path, 
     fig, axes = plt.subplots(1, 2, figsize=(12, 5.5))
     norm = colors.Normalize(vmin=-3.0, vmax=15.0)
     cmap = cm.RdYlGn
-    P = np.array(path) if path else np.zeros((0, 3))
-    fgw = sim.fgw.position_enu if sim.fgw else None
+    paths = paths if paths else ({sim.fgw.sysid: path} if sim.fgw else {})
+    fgws = sim.fgws
     for ax, (i, j), name in zip(axes, [(0, 1), (0, 2)], ["from above (east, north)", "from the side (east, up)"]):
         lo, hi = cfg.venue.min, cfg.venue.max
         ax.add_patch(plt.Rectangle((lo[i], lo[j]), hi[i] - lo[i], hi[j] - lo[j], fill=False, ls="--", color="grey"))
         for v in sim.faps:
             p = v.position_enu
             ls = links.get(v.sysid)
+            fgw = min((g.position_enu for g in fgws), key=lambda q: float(np.linalg.norm(q - p)), default=None)
             if fgw is not None and ls is not None:
                 ax.plot([p[i], fgw[i]], [p[j], fgw[j]], color=cmap(norm(ls.margin_db)), lw=2.5, zorder=1)
             ax.scatter(p[i], p[j], s=80, marker="^", color="tab:blue", zorder=3)
             ax.annotate(f"FAP {v.sysid}" + (f"\n{ls.margin_db:+.1f} dB" if ls else ""), (p[i], p[j]),
                         textcoords="offset points", xytext=(6, 4), fontsize=8)
-        if len(P):
-            ax.plot(P[:, i], P[:, j], color="black", lw=1, ls=":", label="FGW path", zorder=2)
-        if fgw is not None:
-            ax.scatter(fgw[i], fgw[j], s=160, marker="*", color="gold", edgecolor="black", zorder=4,
-                       label=f"FGW final ({sim.fgw.tx_power_dbm:g} dBm)")
+        for g in fgws:
+            name_g = "FGW" if len(fgws) == 1 else f"FGW {g.sysid}"
+            P = np.array(paths.get(g.sysid) or np.zeros((0, 3)))
+            if len(P):
+                ax.plot(P[:, i], P[:, j], color="black", lw=1, ls=":", label=f"{name_g} path", zorder=2)
+            q = g.position_enu
+            ax.scatter(q[i], q[j], s=160, marker="*", color="gold", edgecolor="black", zorder=4,
+                       label=f"{name_g} final ({g.tx_power_dbm:g} dBm)")
         ax.set_title(name)
         ax.set_aspect("equal")
         ax.set_xlabel("m")

@@ -237,14 +237,48 @@ class Dispatcher:
         return res
 
     async def apply(self, plan: Plan, wait_arrival: bool = False) -> DispatchOutcome:
-        """Dispatch ``plan`` make-before-break (see the module docstring). Cancellable at any
-        point: a cancelled power-down never lowers the power."""
+        """Dispatch ``plan`` make-before-break (see the module docstring), in named phases:
+        :meth:`_phase_raise`, :meth:`_phase_detour` (only when the straight path breaks the
+        separation), :meth:`_phase_move`, :meth:`_phase_arrive` and :meth:`_phase_lower`. Cancellable
+        at any point: a cancelled power-down never lowers the power."""
         t0 = self.clock()
         power, target, geo = plan.tx_power_dbm, plan.fgw_target_enu_m, plan.fgw_target_geo
         if power is None or target is None or geo is None:
             return DispatchOutcome(DispatchAction.UNCHANGED, None, None, detail="nothing to dispatch")
-        uavs = self.uavs(plan)
         out = DispatchOutcome(DispatchAction.MOVE, power, target)
+        uavs = self.uavs(plan)
+        down = await self._phase_raise(plan, uavs, power, out)
+        start = self.port.fgw_position_enu()
+        path = [target] if start is None else safe_path(
+            start, target, [f.position_enu_m for f in plan.faps], self.cfg.planner.min_separation_m,
+            self.cfg.venue.min, self.cfg.venue.max)
+        if path is None:
+            out.action = out.action.blocked()
+            out.detail = "no path keeps the minimum separation from every FAP: the FGW stays"
+            log.error("%s", out.detail)
+            return self._finish(plan, out, t0)
+        if len(path) > 1:
+            if not await self._phase_detour(plan, uavs, path[0], out):
+                return self._finish(plan, out, t0)
+            down = [s for s in uavs if self.power_dbm.get(s, math.inf) > power + 1e-9 and s in self.power_dbm]
+        await self._phase_move(plan, target, geo, out, t0)
+        if down or wait_arrival:
+            out.arrived = await self._phase_arrive(plan, target)
+        if down:
+            if out.arrived:
+                await self._phase_lower(plan, down, power, out)
+            else:
+                out.detail = "the FGW did not arrive: the power stays up"
+        return self._finish(plan, out, t0)
+
+    def _finish(self, plan: Plan, out: DispatchOutcome, t0: float) -> DispatchOutcome:
+        out.elapsed_s = self.clock() - t0
+        self._phase("done", plan)
+        return out
+
+    async def _phase_raise(self, plan: Plan, uavs: list[int], power: float, out: DispatchOutcome) -> list[int]:
+        """Raise: what no vehicle reports goes to ``p_max`` (always safe); every UAV below
+        ``power`` is raised (confirmed) before anything moves. The UAVs to lower later."""
         unknown = [s for s in uavs if s not in self.power_dbm]
         if unknown:  # ask the vehicles; what stays unknown goes to p_max first (always safe)
             await self.seed(unknown)
@@ -258,43 +292,35 @@ class Dispatcher:
             out.power_results.update(await self.set_power(up, power))  # every UAV below: raise first
             if not all(r.ok for r in out.power_results.values()):
                 out.detail = "not every UAV confirmed the higher power; moving anyway (the rest already hold it)"
+            self._phase("raised", plan)
         elif down:
             out.action = DispatchAction.MOVE_THEN_LOWER
-        if up:
-            self._phase("raised", plan)
-        start = self.port.fgw_position_enu()
-        path = [target] if start is None else safe_path(
-            start, target, [f.position_enu_m for f in plan.faps], self.cfg.planner.min_separation_m,
-            self.cfg.venue.min, self.cfg.venue.max)
-        if path is None:
-            out.action = out.action.blocked()
-            out.detail = "no path keeps the minimum separation from every FAP: the FGW stays"
-            log.error("%s", out.detail)
-            out.elapsed_s = self.clock() - t0
-            self._phase("done", plan)
-            return out
-        if len(path) > 1:
-            # a detour: the waypoint is outside the convexity argument, so every UAV goes to
-            # p_max for the way round, and comes down once the FGW is at the target
-            out.action = out.action.detour()
-            p_max = self.cfg.radio.p_max_dbm
-            low = [s for s in uavs if self.power_dbm.get(s, -math.inf) < p_max - 1e-9]
-            if low:
-                out.power_results.update(await self.set_power(low, p_max))
-            way = path[0]
-            way_geo = enu_to_geodetic(EnuPoint(*way), GeoPoint(self.cfg.venue.origin.lat, self.cfg.venue.origin.lon,
-                                                               self.cfg.venue.origin.alt))
-            self.port.set_fgw_target(way_geo)
-            self._phase("moving", plan)
-            if not self.port.fgw_offboard():
-                out.mode = await self.port.start_offboard()
-            if not await self.wait_arrival(way, self.cfg.dispatch.arrival_timeout_s):
-                out.detail = "the FGW did not reach the detour's waypoint: the power stays at p_max"
-                out.arrived = False
-                out.elapsed_s = self.clock() - t0
-                self._phase("done", plan)
-                return out
-            down = [s for s in uavs if self.power_dbm.get(s, math.inf) > power + 1e-9 and s in self.power_dbm]
+        return down
+
+    async def _phase_detour(self, plan: Plan, uavs: list[int], way: tuple[float, float, float],
+                            out: DispatchOutcome) -> bool:
+        """Detour: the waypoint is outside the convexity argument, so every UAV goes to ``p_max``
+        for the way round (lowered once the FGW is at the target). False: the waypoint was not
+        reached (the power stays at ``p_max``)."""
+        out.action = out.action.detour()
+        p_max = self.cfg.radio.p_max_dbm
+        low = [s for s in uavs if self.power_dbm.get(s, -math.inf) < p_max - 1e-9]
+        if low:
+            out.power_results.update(await self.set_power(low, p_max))
+        o = self.cfg.venue.origin
+        self.port.set_fgw_target(enu_to_geodetic(EnuPoint(*way), GeoPoint(o.lat, o.lon, o.alt)))
+        self._phase("moving", plan)
+        if not self.port.fgw_offboard():
+            out.mode = await self.port.start_offboard()
+        if not await self.wait_arrival(way, self.cfg.dispatch.arrival_timeout_s):
+            out.detail = "the FGW did not reach the detour's waypoint: the power stays at p_max"
+            out.arrived = False
+            return False
+        return True
+
+    async def _phase_move(self, plan: Plan, target: tuple[float, float, float], geo: GeoPoint,
+                          out: DispatchOutcome, t0: float) -> None:
+        """Move: the target to the setpoint stream, offboard (GUIDED) if the FGW is not yet."""
         self.port.set_fgw_target(geo)
         self.target_enu, self.target_geo = target, geo
         self._phase("moving", plan)
@@ -303,17 +329,15 @@ class Dispatcher:
             out.mode = await self.port.start_offboard()
             if not out.mode.ok:
                 out.detail = f"offboard: {out.mode.status} ({out.mode.detail})"
-        if down:
-            out.arrived = await self.wait_arrival(target, self.cfg.dispatch.arrival_timeout_s)
-            if out.arrived:
-                self._phase("arrived", plan)
-                out.lowered = await self.set_power(down, power)
-                self._phase("lowered", plan)
-            else:
-                out.detail = "the FGW did not arrive: the power stays up"
-        elif wait_arrival:
-            out.arrived = await self.wait_arrival(target, self.cfg.dispatch.arrival_timeout_s)
-        out.elapsed_s = self.clock() - t0
-        self._phase("done", plan)
-        return out
 
+    async def _phase_arrive(self, plan: Plan, target: tuple[float, float, float]) -> bool:
+        """Arrive: wait (``arrival_timeout_s``) for the FGW within ``arrival_tolerance_m``."""
+        arrived = await self.wait_arrival(target, self.cfg.dispatch.arrival_timeout_s)
+        if arrived:
+            self._phase("arrived", plan)
+        return arrived
+
+    async def _phase_lower(self, plan: Plan, down: list[int], power: float, out: DispatchOutcome) -> None:
+        """Lower: only once the FGW has arrived, the UAVs above ``power`` come down to it."""
+        out.lowered = await self.set_power(down, power)
+        self._phase("lowered", plan)

@@ -132,6 +132,8 @@ class DaemonCollector(Collector):
             yield from families_from_text([
                 "# TYPE fgwp_operator_override gauge",
                 f'fgwp_operator_override{{system="{d.cfg.fleet.gateway}"}} {int(safety.latched)}',
+                *[f'fgwp_operator_override{{system="{sid}"}} {int(s.latched)}'  # the other FGWs (multi_fgw)
+                  for sid, s in (getattr(getattr(d, "multi", None), "safeties", None) or {}).items() if s is not safety],
                 "# TYPE fgwp_operator_overrides_total counter", f"fgwp_operator_overrides_total {safety.latch.times}",
                 "# TYPE fgwp_setpoints_refused_total counter",
                 f"fgwp_setpoints_refused_total {safety.counters['setpoint_refused']}"])

@@ -176,12 +176,12 @@ def status(d: "Daemon", obs: Observer | None = None) -> dict[str, Any]:
         fap = placed.get(f"fap{s}")
         ls = d.fleet.vehicle_link_stats(s) if d.fleet is not None else None
         row: dict[str, Any] = {
-            "system_id": s, "role": "fgw" if s == fgw_id else "fap", "alive": v.alive,
+            "system_id": s, "role": "fgw" if s in cfg.fleet.gateways else "fap", "alive": v.alive,
             "mode": v.mode if v.alive else "lost", "armed": v.armed,
             "position_enu_m": v.position_enu_m, "position_geo": _geo(d, v.position_enu_m),
             "position_age_s": v.position_age_s, "target_enu_m": v.target_enu_m,
             "demand_mbps": v.demand_mbps, "demand_stale": v.demand_stale,
-            "tx_power_set_dbm": set_power if (s == fgw_id or s in planned) else None,
+            "tx_power_set_dbm": set_power if (s in cfg.fleet.gateways or s in planned) else None,
             "tx_power_confirmed_dbm": disp.power_dbm.get(s) if disp is not None else None,
             "margin_db": fap.dispatch_margin_db if fap is not None else None,
             "mcs": fap.mcs if fap is not None else None,
@@ -208,7 +208,8 @@ def status(d: "Daemon", obs: Observer | None = None) -> dict[str, Any]:
         "t": time.time(),
         "venue": {"min": cfg.venue.min, "max": cfg.venue.max, "origin": cfg.venue.origin.model_dump()},
         "min_separation_m": cfg.planner.min_separation_m,
-        "gateway": fgw_id,
+        "gateway": fgw_id,  # the first FGW; "gateways": all of them (several flown together)
+        "gateways": list(cfg.fleet.gateways),
         "vehicles": vehicles,
         "fgw": {"target_enu_m": disp.target_enu if disp is not None else None,
                 "path_enu_m": list(obs.fgw_path) if obs is not None else []},

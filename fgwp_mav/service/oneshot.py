@@ -130,8 +130,10 @@ async def dispatch_once(cfg: ServiceConfig, timeout_s: float = 10.0, wait_arriva
             return OneShotResult(EXIT_OVERRIDE, f"operator override: {safety.latch.reason}; the FGW's mode "
                                  "was left alone", p, summary, time.monotonic() - t0)
         summary.update(outcome_summary(out, "one-shot"))
+        hand_over = "none (operator override)"
         if safety.latch.command("hold"):  # the hand-over (hold or DO_REPOSITION) is the service's own
-            await _hand_over(fleet, cfg, p, out.arrived if out.arrived is not None else _arrived(fleet, cfg, p))
+            hand_over = await _hand_over(fleet, cfg, p, out.arrived if out.arrived is not None else _arrived(fleet, cfg, p))
+        summary["fgw"] = fgw_summary(fleet, cfg, hand_over)
         unwatch()
         reason, code = "all confirmed", EXIT_OK
         if not out.all_confirmed:
@@ -154,20 +156,39 @@ def _arrived(fleet: Fleet, cfg: ServiceConfig, p: Plan) -> bool:
     return math.dist(v.position.value.enu.as_tuple(), p.fgw_target_enu_m) <= cfg.dispatch.arrival_tolerance_m
 
 
-async def _hand_over(fleet: Fleet, cfg: ServiceConfig, p: Plan, arrived: bool) -> None:
+def fgw_summary(fleet: Fleet, cfg: ServiceConfig, hand_over: str) -> dict[str, Any]:
+    """The FGW after the dispatch, for ``--json`` and the table: system id, flavour, the mode
+    used for the move (PX4 OFFBOARD, ArduPilot GUIDED), the hand-over done, its position now."""
+    gw = cfg.fleet.gateway
+    v = fleet.registry.vehicle(gw)
+    flavour = v.flavour if v is not None else None
+    pos = v.position.value.enu.as_tuple() if v is not None and v.position is not None else None
+    return {"system_id": gw, "flavour": flavour.value if flavour is not None else None,
+            "mode_used": {Flavour.PX4: "OFFBOARD", Flavour.ARDUPILOT: "GUIDED"}.get(flavour) if flavour else None,  # type: ignore[call-overload]
+            "hand_over": hand_over, "position_after_enu_m": None if pos is None else [round(x, 3) for x in pos]}
+
+
+async def _hand_over(fleet: Fleet, cfg: ServiceConfig, p: Plan, arrived: bool) -> str:
+    """Hand the FGW over before the stream stops; what was done: "hold" (arrived),
+    "reposition" (PX4 not arrived: DO_REPOSITION to the target), "guided target" (ArduPilot
+    keeps its GUIDED target), "none" (FGW or target unknown)."""
     gw = cfg.fleet.gateway
     v = fleet.registry.vehicle(gw)
     if v is None or p.fgw_target_geo is None:
-        return
+        return "none"
+    done = "guided target"
     if arrived:
         await fleet.offboard.hold(gw, fresh=True)  # sent and confirmed afresh
+        done = "hold"
     elif v.flavour is Flavour.PX4:
+        done = "reposition"
         g = p.fgw_target_geo
         await fleet.commands.command_int(gw, v.autopilot_component or mavlink2.MAV_COMP_ID_AUTOPILOT1,
                                          mavlink2.MAV_CMD_DO_REPOSITION, [-1.0, 1.0, 0.0, float("nan")],
                                          x=int(round(g.lat_deg * 1e7)), y=int(round(g.lon_deg * 1e7)),
                                          z=g.alt_amsl_m, frame=mavlink2.MAV_FRAME_GLOBAL_INT)
     fleet.offboard.stop(gw)
+    return done
 
 
 def summary_table(res: OneShotResult) -> Any:
@@ -180,16 +201,21 @@ def summary_table(res: OneShotResult) -> Any:
     conf = s.get("confirmed", {})
     margins = s.get("margins_db", {})
     snap = s.get("snapshot", {})
+    fgw = s.get("fgw") or {}
     for sid, v in sorted(snap.items(), key=lambda kv: int(kv[0])):
         pos = v.get("position")
         role = "FGW" if res.plan and int(sid) not in [f.system_id for f in res.plan.faps] else "FAP"
+        if str(fgw.get("system_id")) == sid and fgw.get("position_after_enu_m") is not None:
+            pos = fgw["position_after_enu_m"]  # after the move, not before
         c = conf.get(sid, {})
         t.add_row(sid, role, "-" if pos is None else "(%.1f, %.1f, %.1f)" % tuple(pos),
                   "-" if v.get("demand_mbps") is None else f"{v['demand_mbps']:.1f}",
-                  "-" if f"fap{sid}" not in margins else f"{margins[f'fap{sid}']:+.2f}",
+                  "-" if sid not in margins else f"{margins[sid]:+.2f}",
                   "-" if c.get("value") is None else f"{c['value']:g} dBm", c.get("status", "-"))
     tgt = s.get("fgw_target_enu_m")
     if tgt:
         t.caption = (f"plan {s.get('status')}: FGW to ({tgt[0]:.2f}, {tgt[1]:.2f}, {tgt[2]:.2f}) m at "
-                     f"{s.get('tx_power_dbm')} dBm; action {s.get('action')}; arrived {s.get('arrived')}")
+                     f"{s.get('tx_power_dbm')} dBm; action {s.get('action')}; arrived {s.get('arrived')}"
+                     + (f"; {fgw.get('flavour')} in {fgw.get('mode_used')}, hand-over {fgw.get('hand_over')}"
+                        if fgw else ""))
     return t

@@ -42,13 +42,15 @@ function view(svg, st, i, j) {
   const id = svg.id;
   for (let g = Math.ceil(lo[i]); g <= hi[i]; g += 5) el("line", {class: "grid", x1: X([g, g, g]), x2: X([g, g, g]), y1: 0, y2: h}, svg);
   el("rect", {class: "venue", x: X(lo), y: Y(hi), width: (hi[i] - lo[i]) * PX_PER_M, height: (hi[j] - lo[j]) * PX_PER_M}, svg);
-  const fgw = st.vehicles.find(v => v.role === "fgw");
-  const fgwPos = fgw && fgw.position_enu_m;
+  // every FGW (several may be flown together); each FAP's link goes to its nearest FGW
+  const fgwList = st.vehicles.filter(v => v.role === "fgw" && v.position_enu_m);
+  const dist2 = (a, b) => a.reduce((s, x, k) => s + (x - b[k]) ** 2, 0);
   const binds = new Set((st.plan && st.plan.separation_binds) || []);
   const faps = st.vehicles.filter(v => v.role === "fap" && v.position_enu_m);
   for (const v of faps) {  // links first, under the markers
-    if (!fgwPos) continue;
+    if (!fgwList.length) continue;
     const p = v.position_enu_m;
+    const fgwPos = fgwList.reduce((b, g) => dist2(g.position_enu_m, p) < dist2(b.position_enu_m, p) ? g : b).position_enu_m;
     el("line", {id: `${id}-link-${v.system_id}`, class: "link", x1: X(p), y1: Y(p), x2: X(fgwPos), y2: Y(fgwPos),
                 stroke: v.alive ? marginColour(v.margin_db) : "#ccc", "stroke-width": 3,
                 "data-margin": v.margin_db === null ? "" : v.margin_db}, svg);
@@ -73,14 +75,16 @@ function view(svg, st, i, j) {
     el("circle", {id: `${id}-target`, class: "target", cx: x, cy: y, r: 7}, svg);
     el("path", {class: "target", d: `M${x - 10},${y} H${x + 10} M${x},${y - 10} V${y + 10}`}, svg);
   }
-  if (fgwPos) {
+  for (const fgw of fgwList) {
+    const fgwPos = fgw.position_enu_m;
+    const one = fgwList.length === 1;  // one FGW keeps its old element id
     const x = X(fgwPos), y = Y(fgwPos);
     const pts = [];
     for (let k = 0; k < 10; k++) {
       const r = k % 2 ? 4.5 : 11, a = -Math.PI / 2 + k * Math.PI / 5;
       pts.push(`${(x + r * Math.cos(a)).toFixed(1)},${(y + r * Math.sin(a)).toFixed(1)}`);
     }
-    el("polygon", {id: `${id}-fgw`, class: "fgw" + (fgw.alive ? "" : " lost"), points: pts.join(" "),
+    el("polygon", {id: one ? `${id}-fgw` : `${id}-fgw-${fgw.system_id}`, class: "fgw" + (fgw.alive ? "" : " lost"), points: pts.join(" "),
                    "data-enu": fgwPos.map(c => c.toFixed(2)).join(",")}, svg);
     const t = el("text", {x: x + 12, y: y + 14}, svg);
     t.textContent = `FGW ${fgw.system_id}` + (fgw.alive ? "" : " lost");
