@@ -212,3 +212,37 @@ def test_two_ardupilot_fgws_converge_and_one_override_latches_only_that_fgw():
             text = metrics_text(d)
             assert 'fgwp_operator_override{system="8"} 1.0' in text and 'fgwp_operator_override{system="1"} 0.0' in text
     run(main(), 90)
+
+
+def test_match_targets_never_swaps_fgws_through_each_other():
+    """Swapped targets would fly the FGWs through each other (FGW-FGW separation): the matching
+    keeps each FGW on its own side, and a swap on its own breaks the separation in every order."""
+    from fgwp_mav.service.multi_fgw import match_targets
+
+    fap = np.array([[-10.0, 5.0, 10.0], [10.0, 5.0, 10.0]])
+    a = np.ones(2)
+    starts = {1: (-6.0, 0.0, 10.0), 8: (6.0, 0.0, 10.0)}
+    targets = [(5.0, 0.0, 10.0), (-5.0, 0.0, 10.0)]  # the K-center's order: east first
+    ends, tr = match_targets([1, 8], starts, targets, [], fap, a, 1.0)
+    assert ends == {1: (-5.0, 0.0, 10.0), 8: (5.0, 0.0, 10.0)} and tr.separation_ok
+    swap = transition_for(np.array([starts[1], starts[8]]), np.array(targets), fap, a, 1.0)
+    assert not swap.separation_ok and swap.min_fgw_fgw_m < 1.0
+    # a latched FGW keeps its own position; the free one takes the target left
+    ends, _ = match_targets([1, 8], starts, targets, [8], fap, a, 1.0)
+    assert ends == {1: (-5.0, 0.0, 10.0), 8: starts[8]}
+
+
+def test_dispatch_table_shows_the_fgw_after_the_move():
+    from fgwp_mav.service.oneshot import OneShotResult, summary_table
+    from rich.console import Console
+
+    s = {"snapshot": {"1": {"position": [0.0, 0.0, 12.0]}, "2": {"position": [3.0, 0.0, 10.0], "demand_mbps": 20.0}},
+         "margins_db": {"2": 1.25}, "confirmed": {"1": {"status": "confirmed", "value": 5.0}},
+         "fgw": {"system_id": 1, "flavour": "px4", "mode_used": "OFFBOARD", "hand_over": "hold",
+                 "position_after_enu_m": [4.5, -1.0, 11.0]},
+         "fgw_target_enu_m": [4.5, -1.0, 11.0], "status": "optimal", "tx_power_dbm": 5.0, "action": "move"}
+    console = Console(width=200, record=True)
+    console.print(summary_table(OneShotResult(0, "all confirmed", None, s)))
+    text = " ".join(console.export_text().split())
+    assert "(4.5, -1.0, 11.0)" in text and "(0.0, 0.0, 12.0)" not in text
+    assert "+1.25" in text and "px4 in OFFBOARD, hand-over hold" in text

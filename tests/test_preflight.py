@@ -265,6 +265,9 @@ def test_dispatch_exits_7_when_require_finds_the_fgw_unfit(tmp_path):
         assert r.returncode == 0, r.stderr[-3000:]
         out = json.loads(r.stdout)
         assert out["all_confirmed"] and out["preflight"]["blocked"] is None
+        assert out["fgw"]["flavour"] == "ardupilot" and out["fgw"]["mode_used"] == "GUIDED"  # one key scheme:
+        assert out["fgw"]["hand_over"] in ("hold", "guided target") and out["fgw"]["position_after_enu_m"]
+        assert set(out["margins_db"]) == {str(s) for s in out["faps"]} <= set(out["confirmed"])  # system ids
         assert out["preflight"]["audit"]["findings"][0]["param"] == "SYSID_MYGCS"
         assert out["preflight"]["fence"]["mode"] == "check" and out["preflight"]["fence"]["contains_venue"] is False
     finally:
