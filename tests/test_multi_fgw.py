@@ -211,6 +211,9 @@ def test_two_ardupilot_fgws_converge_and_one_override_latches_only_that_fgw():
             assert st["gateways"] == GWS and sorted(v["system_id"] for v in st["vehicles"] if v["role"] == "fgw") == GWS
             text = metrics_text(d)
             assert 'fgwp_operator_override{system="8"} 1.0' in text and 'fgwp_operator_override{system="1"} 0.0' in text
+            # preflight per FGW: each audited (ArduPilot's defaults), one metric family, a sample each
+            assert 'fgwp_failsafe_audit_ok{system="1"}' in text and 'fgwp_failsafe_audit_ok{system="8"}' in text
+            assert text.count("# TYPE fgwp_failsafe_audit_ok gauge") == 1
     run(main(), 90)
 
 
@@ -246,3 +249,21 @@ def test_dispatch_table_shows_the_fgw_after_the_move():
     text = " ".join(console.export_text().split())
     assert "(4.5, -1.0, 11.0)" in text and "(0.0, 0.0, 12.0)" not in text
     assert "+1.25" in text and "px4 in OFFBOARD, hand-over hold" in text
+
+
+def test_an_unfit_second_fgw_is_gated_by_its_own_preflight():
+    """Preflight per FGW: FGW 8 misconfigured (it would answer another ground station) with
+    ``failsafe_policy = "require"``: its own gate names it, and no FGW is flown."""
+    async def main():
+        specs = two_clusters("ardupilot")
+        specs[0].params = {"FS_GCS_ENABLE": 1.0}  # FGW 1 fit to fly
+        specs[1].params = {"SYSID_MYGCS": 254.0, "FS_GCS_ENABLE": 1.0}
+        cfg = cfg_for([2, 3, 4, 5], safety={"failsafe_policy": "require"})
+        async with daemon_and_sim(specs, cfg, speed=4.0) as (d, sim):
+            pf = d.multi.preflights[8]
+            assert await until(lambda: pf.blocked is not None and d.state.plans >= 3, 20.0), pf.blocked
+            assert "SYSID_MYGCS" in pf.blocked and d.preflight.blocked is None, d.preflight.blocked
+            assert sim.by_id[8].mode != "GUIDED" and 8 not in d.fleet.offboard.streams
+            await asyncio.sleep(2.0)  # plans keep coming: still nothing flown
+            assert d.multi.targets_enu.get(8) is None and sim.by_id[8].mode != "GUIDED"
+    run(main(), 60)

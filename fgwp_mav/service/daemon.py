@@ -213,7 +213,15 @@ class Daemon:
                                                   self._wake.set)
         self.multi = MultiDispatch(self.dispatcher, {gws[0]: port, **ports}, {gws[0]: self.safety, **safeties},
                                    self.cfg)
-        return unwatch
+        for sid in gws[1:]:  # the audit, fence and flight gate of each FGW (the first: self.preflight)
+            self.multi.preflights[sid] = pf = Preflight(fleet, self.cfg, self._alarm, self.clock, gw=sid)
+            pf.start(identity=False)
+
+        def detach() -> None:
+            unwatch()
+            for pf in self.multi.preflights.values():
+                pf.close()
+        return detach
 
     def _on_vehicle_event(self, what: str, v: Any) -> None:
         if v.system_id in self.cfg.fleet.gateways:
@@ -327,6 +335,10 @@ class Daemon:
             await self.decisions.write(entry)
             return
         block = self.preflight.gate(snap) if self.preflight is not None else None
+        for sid, pf in (self.multi.preflights.items() if self.multi is not None else ()):
+            why_not = pf.gate(snap)  # every FGW's gate (each alarms on its own change)
+            if block is None and why_not is not None:
+                block = f"FGW {sid}: {why_not}"
         if block is not None:  # not fit to fly: no setpoint, no mode command, powers as they are
             entry["action"] = f"none: FGW not flown: {block}"
             await self.decisions.write(entry)

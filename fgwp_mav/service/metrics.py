@@ -139,7 +139,15 @@ class DaemonCollector(Collector):
                 f"fgwp_setpoints_refused_total {safety.counters['setpoint_refused']}"])
         pre = getattr(d, "preflight", None)  # the failsafe audit, fence and flight gate (service/preflight.py)
         if pre is not None:
-            yield from families_from_text(pre.metrics_lines())
+            merged: dict[str, Metric] = {}  # several FGWs: one family per metric, a sample per FGW
+            more = getattr(getattr(d, "multi", None), "preflights", None) or {}
+            for p in [pre, *more.values()]:
+                for fam in families_from_text(p.metrics_lines()):
+                    if fam.name in merged:
+                        merged[fam.name].samples.extend(fam.samples)
+                    else:
+                        merged[fam.name] = fam
+            yield from merged.values()
         tlog = getattr(d, "tlog", None)  # the tlog recorder (fleet/tlog.py), where the daemon has one
         if tlog is not None:
             from fleet.tlog import metrics_lines

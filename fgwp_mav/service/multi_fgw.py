@@ -141,6 +141,7 @@ class MultiDispatch:
         self.d, self.ports, self.safeties, self.cfg = d, ports, safeties, cfg
         self.targets_enu: dict[int, Vec3] = {}  # where each FGW was last sent
         self.flying: Plan | None = None  # the plan of the transition in progress
+        self.preflights: dict[int, Any] = {}  # the FGWs after the first: their Preflight (daemon)
 
     @property
     def gateways(self) -> list[int]:

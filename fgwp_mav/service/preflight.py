@@ -330,9 +330,9 @@ class Preflight:
     """The FGW's audit and fence, the identity watch and the fly/no-fly gate of one service."""
 
     def __init__(self, fleet: Fleet, cfg: ServiceConfig, alarm: Callable[..., None] | None = None,
-                 clock: Callable[[], float] = time.monotonic):
+                 clock: Callable[[], float] = time.monotonic, gw: int | None = None):
         self.fleet, self.cfg, self.clock = fleet, cfg, clock
-        self.gw = cfg.fleet.gateway
+        self.gw = cfg.fleet.gateway if gw is None else gw  # several FGWs: one Preflight each
         self.alarm = alarm or (lambda text, **_: log.warning("ALARM %s", text))
         self.audit: FailsafeAudit | None = None
         self.fence: FenceReport | None = None
@@ -347,9 +347,11 @@ class Preflight:
         """Alarm (once per address) on frames of another ground station using our system id."""
         self._undo.append(self.fleet.link.subscribe(self._on_own_id, (OWN_SYSTEM_ID,)))
 
-    def start(self) -> None:
-        """The daemon's way: the identity watch, and the FGW prepared whenever it (re)appears."""
-        self.watch_identity()
+    def start(self, identity: bool = True) -> None:
+        """The daemon's way: the identity watch (once per service: ``identity``), and the FGW
+        prepared whenever it (re)appears."""
+        if identity:
+            self.watch_identity()
         self.fleet.registry.on_event(self._on_vehicle_event)
         if self.fleet.registry.vehicle(self.gw) is not None:
             self._schedule()
