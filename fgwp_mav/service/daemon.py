@@ -23,6 +23,8 @@ transition, the status view and the optional metrics endpoint.
 * **Operator override** (:mod:`safety`): a mode change of the FGW the service did not make is
   latched: no mode command from then on (not at shutdown either), the network follows the pilot
   (the power the FGW's actual position needs), hand-back by ``[safety] override_resume``.
+* **Several FGWs** (``[fleet] gateway = [1, 8]``, :mod:`multi_fgw`): one setpoint stream, target,
+  latch and preflight per FGW, one common power, the transition's power held until every FGW arrived.
 """
 
 from __future__ import annotations
@@ -212,7 +214,7 @@ class Daemon:
         ports, safeties, unwatch = more_fgw_ports(fleet, self.cfg, self._planned_fap_positions, self._on_safety_event,
                                                   self._wake.set)
         self.multi = MultiDispatch(self.dispatcher, {gws[0]: port, **ports}, {gws[0]: self.safety, **safeties},
-                                   self.cfg)
+                                   self.cfg, fleet.registry)
         for sid in gws[1:]:  # the audit, fence and flight gate of each FGW (the first: self.preflight)
             self.multi.preflights[sid] = pf = Preflight(fleet, self.cfg, self._alarm, self.clock, gw=sid)
             pf.start(identity=False)

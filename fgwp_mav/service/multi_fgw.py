@@ -137,8 +137,10 @@ class MultiDispatch:
     """Dispatches a K-FGW plan through one :class:`FleetPort` per FGW (each a SafePort with its
     own latch) and the :class:`Dispatcher`'s power bookkeeping (``set_power``, ``power_dbm``)."""
 
-    def __init__(self, d: Dispatcher, ports: dict[int, FleetPort], safeties: dict[int, Any], cfg: ServiceConfig):
+    def __init__(self, d: Dispatcher, ports: dict[int, FleetPort], safeties: dict[int, Any], cfg: ServiceConfig,
+                 registry: Any = None):
         self.d, self.ports, self.safeties, self.cfg = d, ports, safeties, cfg
+        self.registry = registry  # fleet.registry.Registry: arrival waits on its events (None: polled)
         self.targets_enu: dict[int, Vec3] = {}  # where each FGW was last sent
         self.flying: Plan | None = None  # the plan of the transition in progress
         self.preflights: dict[int, Any] = {}  # the FGWs after the first: their Preflight (daemon)
@@ -193,10 +195,18 @@ class MultiDispatch:
     async def _wait_all(self, sids: list[int], targets: dict[int, Vec3]) -> list[int]:
         """Wait for each of ``sids`` to reach its target; the ones that did not, in time."""
         late = []
+        tol, timeout = self.cfg.dispatch.arrival_tolerance_m, self.cfg.dispatch.arrival_timeout_s
         for sid in sids:
-            port = self.ports[sid]
-            if not await _wait_arrival(port, targets[sid], self.cfg.dispatch.arrival_tolerance_m,
-                                       self.cfg.dispatch.arrival_timeout_s, self.d.clock):
+            port, target = self.ports[sid], targets[sid]
+
+            def there(port: FleetPort = port, target: Vec3 = target) -> bool:
+                pos = port.fgw_position_enu()
+                return pos is not None and math.dist(pos, target) <= tol
+            if self.registry is not None:  # woken by the FGW's own messages, no polling
+                ok = bool(await self.registry.wait_for(there, timeout, system_id=sid))
+            else:
+                ok = await _wait_arrival(port, target, tol, timeout, self.d.clock)
+            if not ok:
                 late.append(sid)
         return late
 
@@ -319,6 +329,7 @@ def _geo(cfg: ServiceConfig, enu: Vec3) -> Any:
 
 
 async def _wait_arrival(port: FleetPort, target: Vec3, tol_m: float, timeout_s: float, clock: Any) -> bool:
+    """The fallback for a port without a registry (as the one-FGW dispatcher waits)."""
     import asyncio
 
     deadline = clock() + timeout_s
