@@ -123,12 +123,13 @@ def test_transition_for_holds_the_worst_instant_one_fgw_at_a_time():
     assert worst <= tr2.level_s + 1e-9 and worst >= tr2.level_s - 0.1
 
 
-async def _transition_run(mutant: bool) -> list[dict]:
-    # the west and east heavy FAPs' demands fall at once: both FGWs move towards the middle FAPs,
-    # the common power falls; lowering before the second FGW arrives leaves its cell short
-    fall = Piecewise([(0.0, 150.0), (10.0, 20.0)])
-    specs = two_clusters(demand_2=fall, demand_4=Piecewise([(0.0, 150.0), (10.0, 20.0)]))
-    cfg = cfg_for([2, 3, 4, 5])
+async def _transition_run(mutant: bool, specs: list[VehicleSpec] | None = None) -> list[dict]:
+    # default: the west and east heavy FAPs' demands fall at once: both FGWs move towards the
+    # middle FAPs, the common power falls; lowering before the second FGW arrives leaves its cell short
+    if specs is None:
+        specs = two_clusters(demand_2=Piecewise([(0.0, 150.0), (10.0, 20.0)]),
+                             demand_4=Piecewise([(0.0, 150.0), (10.0, 20.0)]))
+    cfg = cfg_for(sorted(v.system_id for v in specs if v.role == "fap"))
     checks: list[dict] = []
     async with daemon_and_sim(specs, cfg, speed=4.0) as (d, sim):
         if mutant:  # lowers early: claims every FGW arrived as soon as its target is sent
@@ -136,12 +137,17 @@ async def _transition_run(mutant: bool) -> list[dict]:
                 return []
             d.multi._wait_all = no_wait
 
-        # one window per transition, from its "moving" to the next one's (or the end of the run):
-        # the dispatcher's own "done" is not trusted (a mutant may claim it at once)
+        # one window per transition, from its "moving" to its "done" when every FGW is really there
+        # (the sim's truth), else to the next "moving" or the end: a mutant may claim "done" at once
         def close() -> None:
             if checks and "unserved" not in checks[-1]:
                 checks[-1].update(unserved=dict(sim.monitor.unserved_samples), samples=sim.monitor.samples,
                                   min_fgw_fgw_m=min_fgw_fgw[0])
+
+        def really_there() -> bool:  # every FGW at its target by the sim's truth, not by telemetry
+            tol = cfg.dispatch.arrival_tolerance_m + 0.05
+            return all(float(np.linalg.norm(sim.by_id[g].position_enu - np.array(t))) <= tol
+                       for g, t in d.multi.targets_enu.items())
 
         def on_phase(name: str, p: Any) -> None:
             if name == "moving":
@@ -150,6 +156,8 @@ async def _transition_run(mutant: bool) -> list[dict]:
                 min_fgw_fgw[0] = math.inf
                 checks.append({"start": {ls.fap_id: ls.served for ls in sim.links()}, "plan": p.tx_power_dbm,
                                "t": sim.clock.now()})
+            elif name == "done" and really_there():  # else (a dispatcher claiming it early) the window stays open
+                close()
         min_fgw_fgw = [math.inf]
 
         async def watch_separation() -> None:

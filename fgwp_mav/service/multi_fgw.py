@@ -185,6 +185,8 @@ class MultiDispatch:
         for t in left:
             if min(math.dist(t, q) for q in sent) >= max(p.move_threshold_m, 1e-9):  # type: ignore[arg-type]
                 return "FGW move"
+        if flying is not None:  # the transition in progress takes (or confirms) offboard control itself
+            return None
         for sid in free:
             if not self.ports[sid].fgw_offboard():
                 return f"FGW {sid} not under offboard control"
