@@ -29,7 +29,8 @@ import logging
 import math
 import time
 from dataclasses import dataclass, field
-from typing import Callable, Protocol
+from enum import StrEnum
+from typing import Any, Callable, Protocol
 
 from fleet.fleet import Fleet
 from fleet.frames import EnuPoint, GeoPoint, enu_to_geodetic
@@ -108,9 +109,48 @@ class MavlinkPort:
         return bool(v and v.alive)
 
 
+class DispatchAction(StrEnum):
+    """What a dispatch did, as the decision log and ``dispatch --json`` show it (the value).
+
+    * ``unchanged``: nothing to dispatch (no plan, or no target).
+    * ``move``: the power stays; the FGW(s) fly to the new target(s).
+    * ``raise_then_move``: every UAV below the new power raised (confirmed) first, then the move.
+    * ``move_then_lower``: the move at the old power, lowered once the FGW(s) arrived.
+    * ``raise_then_move_then_lower``: some UAVs below, some above the new power: raise, move,
+      lower on arrival (several FGWs: raised to the transition's power, lowered after arrival).
+    * ``detour_<one of the four above>``: the straight path breaks the separation from a FAP, the
+      FGW goes round one waypoint with every UAV at ``p_max``, lowered on arrival.
+    * ``<one of the four above> blocked``: no path keeps the separation (with several FGWs: no
+      order of them does): nothing moves, the powers as they are (or raised), the detail says why.
+    """
+
+    UNCHANGED = "unchanged"
+    MOVE = "move"
+    RAISE_THEN_MOVE = "raise_then_move"
+    MOVE_THEN_LOWER = "move_then_lower"
+    RAISE_THEN_MOVE_THEN_LOWER = "raise_then_move_then_lower"
+    DETOUR_MOVE = "detour_move"
+    DETOUR_RAISE_THEN_MOVE = "detour_raise_then_move"
+    DETOUR_MOVE_THEN_LOWER = "detour_move_then_lower"
+    DETOUR_RAISE_THEN_MOVE_THEN_LOWER = "detour_raise_then_move_then_lower"
+    MOVE_BLOCKED = "move blocked"
+    RAISE_THEN_MOVE_BLOCKED = "raise_then_move blocked"
+    MOVE_THEN_LOWER_BLOCKED = "move_then_lower blocked"
+    RAISE_THEN_MOVE_THEN_LOWER_BLOCKED = "raise_then_move_then_lower blocked"
+    BLOCKED = MOVE_BLOCKED
+
+    def detour(self) -> "DispatchAction":
+        """The same transition by way of a detour."""
+        return DispatchAction("detour_" + self.value)
+
+    def blocked(self) -> "DispatchAction":
+        """The same transition, blocked (no safe path)."""
+        return DispatchAction(self.value + " blocked")
+
+
 @dataclass
 class DispatchOutcome:
-    action: str  # unchanged | raise_then_move | move_then_lower | move | power
+    action: DispatchAction  # see DispatchAction for every value
     power_dbm: float | None
     target_enu_m: tuple[float, float, float] | None
     power_results: dict[int, ParamResult] = field(default_factory=dict)
@@ -120,6 +160,11 @@ class DispatchOutcome:
     sent_s: float = 0.0  # plan -> every setpoint and PARAM_SET sent
     elapsed_s: float = 0.0
     detail: str = ""
+    # several FGWs (service/multi_fgw.py): each FGW's target and mode result by system id (as a
+    # string), and the transition: order flown, power held until every FGW arrived
+    targets_enu_m: dict[str, tuple[float, float, float]] = field(default_factory=dict)
+    modes: dict[str, ModeResult] = field(default_factory=dict)
+    transition: dict[str, Any] = field(default_factory=dict)
 
     @property
     def all_confirmed(self) -> bool:
@@ -146,7 +191,7 @@ class Dispatcher:
                 log.exception("phase listener failed")
 
     def uavs(self, plan: Plan) -> list[int]:
-        return [self.cfg.fleet.gateway] + [f.system_id for f in plan.faps]
+        return list(self.cfg.fleet.gateways) + [f.system_id for f in plan.faps]
 
     def reason_to_dispatch(self, plan: Plan) -> str | None:
         """None: within the hysteresis (or nothing to do)."""
@@ -182,7 +227,9 @@ class Dispatcher:
                 return False
             await asyncio.sleep(0.05)
 
-    async def _set_power(self, systems: list[int], power: float) -> dict[int, ParamResult]:
+    async def set_power(self, systems: list[int], power: float) -> dict[int, ParamResult]:
+        """Set ``power`` (dBm) on ``systems`` and remember what each vehicle holds (confirmed or
+        not); the result per system."""
         res = await self.port.set_power(systems, power)
         for s, r in res.items():
             if r.value is not None:
@@ -190,64 +237,90 @@ class Dispatcher:
         return res
 
     async def apply(self, plan: Plan, wait_arrival: bool = False) -> DispatchOutcome:
-        """Dispatch ``plan`` make-before-break (see the module docstring). Cancellable at any
-        point: a cancelled power-down never lowers the power."""
+        """Dispatch ``plan`` make-before-break (see the module docstring), in named phases:
+        :meth:`_phase_raise`, :meth:`_phase_detour` (only when the straight path breaks the
+        separation), :meth:`_phase_move`, :meth:`_phase_arrive` and :meth:`_phase_lower`. Cancellable
+        at any point: a cancelled power-down never lowers the power."""
         t0 = self.clock()
         power, target, geo = plan.tx_power_dbm, plan.fgw_target_enu_m, plan.fgw_target_geo
         if power is None or target is None or geo is None:
-            return DispatchOutcome("unchanged", None, None, detail="nothing to dispatch")
+            return DispatchOutcome(DispatchAction.UNCHANGED, None, None, detail="nothing to dispatch")
+        out = DispatchOutcome(DispatchAction.MOVE, power, target)
         uavs = self.uavs(plan)
-        out = DispatchOutcome("move", power, target)
-        unknown = [s for s in uavs if s not in self.power_dbm]
-        if unknown:  # ask the vehicles; what stays unknown goes to p_max first (always safe)
-            await self.seed(unknown)
-            still = [s for s in unknown if s not in self.power_dbm]
-            if still:
-                out.power_results.update(await self._set_power(still, self.cfg.radio.p_max_dbm))
-        up = [s for s in uavs if self.power_dbm.get(s, -math.inf) < power - 1e-9]
-        down = [s for s in uavs if self.power_dbm.get(s, math.inf) > power + 1e-9 and s in self.power_dbm]
-        if up:
-            out.action = "raise_then_move" if not down else "raise_then_move_then_lower"
-            out.power_results.update(await self._set_power(up, power))  # every UAV below: raise first
-            if not all(r.ok for r in out.power_results.values()):
-                out.detail = "not every UAV confirmed the higher power; moving anyway (the rest already hold it)"
-        elif down:
-            out.action = "move_then_lower"
-        if up:
-            self._phase("raised", plan)
+        down = await self._phase_raise(plan, uavs, power, out)
         start = self.port.fgw_position_enu()
         path = [target] if start is None else safe_path(
             start, target, [f.position_enu_m for f in plan.faps], self.cfg.planner.min_separation_m,
             self.cfg.venue.min, self.cfg.venue.max)
         if path is None:
-            out.action += " blocked"
+            out.action = out.action.blocked()
             out.detail = "no path keeps the minimum separation from every FAP: the FGW stays"
             log.error("%s", out.detail)
-            out.elapsed_s = self.clock() - t0
-            self._phase("done", plan)
-            return out
+            return self._finish(plan, out, t0)
         if len(path) > 1:
-            # a detour: the waypoint is outside the convexity argument, so every UAV goes to
-            # p_max for the way round, and comes down once the FGW is at the target
-            out.action = "detour_" + out.action
-            p_max = self.cfg.radio.p_max_dbm
-            low = [s for s in uavs if self.power_dbm.get(s, -math.inf) < p_max - 1e-9]
-            if low:
-                out.power_results.update(await self._set_power(low, p_max))
-            way = path[0]
-            way_geo = enu_to_geodetic(EnuPoint(*way), GeoPoint(self.cfg.venue.origin.lat, self.cfg.venue.origin.lon,
-                                                               self.cfg.venue.origin.alt))
-            self.port.set_fgw_target(way_geo)
-            self._phase("moving", plan)
-            if not self.port.fgw_offboard():
-                out.mode = await self.port.start_offboard()
-            if not await self.wait_arrival(way, self.cfg.dispatch.arrival_timeout_s):
-                out.detail = "the FGW did not reach the detour's waypoint: the power stays at p_max"
-                out.arrived = False
-                out.elapsed_s = self.clock() - t0
-                self._phase("done", plan)
-                return out
+            if not await self._phase_detour(plan, uavs, path[0], out):
+                return self._finish(plan, out, t0)
             down = [s for s in uavs if self.power_dbm.get(s, math.inf) > power + 1e-9 and s in self.power_dbm]
+        await self._phase_move(plan, target, geo, out, t0)
+        if down or wait_arrival:
+            out.arrived = await self._phase_arrive(plan, target)
+        if down:
+            if out.arrived:
+                await self._phase_lower(plan, down, power, out)
+            else:
+                out.detail = "the FGW did not arrive: the power stays up"
+        return self._finish(plan, out, t0)
+
+    def _finish(self, plan: Plan, out: DispatchOutcome, t0: float) -> DispatchOutcome:
+        out.elapsed_s = self.clock() - t0
+        self._phase("done", plan)
+        return out
+
+    async def _phase_raise(self, plan: Plan, uavs: list[int], power: float, out: DispatchOutcome) -> list[int]:
+        """Raise: what no vehicle reports goes to ``p_max`` (always safe); every UAV below
+        ``power`` is raised (confirmed) before anything moves. The UAVs to lower later."""
+        unknown = [s for s in uavs if s not in self.power_dbm]
+        if unknown:  # ask the vehicles; what stays unknown goes to p_max first (always safe)
+            await self.seed(unknown)
+            still = [s for s in unknown if s not in self.power_dbm]
+            if still:
+                out.power_results.update(await self.set_power(still, self.cfg.radio.p_max_dbm))
+        up = [s for s in uavs if self.power_dbm.get(s, -math.inf) < power - 1e-9]
+        down = [s for s in uavs if self.power_dbm.get(s, math.inf) > power + 1e-9 and s in self.power_dbm]
+        if up:
+            out.action = DispatchAction.RAISE_THEN_MOVE if not down else DispatchAction.RAISE_THEN_MOVE_THEN_LOWER
+            out.power_results.update(await self.set_power(up, power))  # every UAV below: raise first
+            if not all(r.ok for r in out.power_results.values()):
+                out.detail = "not every UAV confirmed the higher power; moving anyway (the rest already hold it)"
+            self._phase("raised", plan)
+        elif down:
+            out.action = DispatchAction.MOVE_THEN_LOWER
+        return down
+
+    async def _phase_detour(self, plan: Plan, uavs: list[int], way: tuple[float, float, float],
+                            out: DispatchOutcome) -> bool:
+        """Detour: the waypoint is outside the convexity argument, so every UAV goes to ``p_max``
+        for the way round (lowered once the FGW is at the target). False: the waypoint was not
+        reached (the power stays at ``p_max``)."""
+        out.action = out.action.detour()
+        p_max = self.cfg.radio.p_max_dbm
+        low = [s for s in uavs if self.power_dbm.get(s, -math.inf) < p_max - 1e-9]
+        if low:
+            out.power_results.update(await self.set_power(low, p_max))
+        o = self.cfg.venue.origin
+        self.port.set_fgw_target(enu_to_geodetic(EnuPoint(*way), GeoPoint(o.lat, o.lon, o.alt)))
+        self._phase("moving", plan)
+        if not self.port.fgw_offboard():
+            out.mode = await self.port.start_offboard()
+        if not await self.wait_arrival(way, self.cfg.dispatch.arrival_timeout_s):
+            out.detail = "the FGW did not reach the detour's waypoint: the power stays at p_max"
+            out.arrived = False
+            return False
+        return True
+
+    async def _phase_move(self, plan: Plan, target: tuple[float, float, float], geo: GeoPoint,
+                          out: DispatchOutcome, t0: float) -> None:
+        """Move: the target to the setpoint stream, offboard (GUIDED) if the FGW is not yet."""
         self.port.set_fgw_target(geo)
         self.target_enu, self.target_geo = target, geo
         self._phase("moving", plan)
@@ -256,17 +329,15 @@ class Dispatcher:
             out.mode = await self.port.start_offboard()
             if not out.mode.ok:
                 out.detail = f"offboard: {out.mode.status} ({out.mode.detail})"
-        if down:
-            out.arrived = await self.wait_arrival(target, self.cfg.dispatch.arrival_timeout_s)
-            if out.arrived:
-                self._phase("arrived", plan)
-                out.lowered = await self._set_power(down, power)
-                self._phase("lowered", plan)
-            else:
-                out.detail = "the FGW did not arrive: the power stays up"
-        elif wait_arrival:
-            out.arrived = await self.wait_arrival(target, self.cfg.dispatch.arrival_timeout_s)
-        out.elapsed_s = self.clock() - t0
-        self._phase("done", plan)
-        return out
 
+    async def _phase_arrive(self, plan: Plan, target: tuple[float, float, float]) -> bool:
+        """Arrive: wait (``arrival_timeout_s``) for the FGW within ``arrival_tolerance_m``."""
+        arrived = await self.wait_arrival(target, self.cfg.dispatch.arrival_timeout_s)
+        if arrived:
+            self._phase("arrived", plan)
+        return arrived
+
+    async def _phase_lower(self, plan: Plan, down: list[int], power: float, out: DispatchOutcome) -> None:
+        """Lower: only once the FGW has arrived, the UAVs above ``power`` come down to it."""
+        out.lowered = await self.set_power(down, power)
+        self._phase("lowered", plan)

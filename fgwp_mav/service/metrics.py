@@ -132,12 +132,22 @@ class DaemonCollector(Collector):
             yield from families_from_text([
                 "# TYPE fgwp_operator_override gauge",
                 f'fgwp_operator_override{{system="{d.cfg.fleet.gateway}"}} {int(safety.latched)}',
+                *[f'fgwp_operator_override{{system="{sid}"}} {int(s.latched)}'  # the other FGWs (multi_fgw)
+                  for sid, s in (getattr(getattr(d, "multi", None), "safeties", None) or {}).items() if s is not safety],
                 "# TYPE fgwp_operator_overrides_total counter", f"fgwp_operator_overrides_total {safety.latch.times}",
                 "# TYPE fgwp_setpoints_refused_total counter",
                 f"fgwp_setpoints_refused_total {safety.counters['setpoint_refused']}"])
         pre = getattr(d, "preflight", None)  # the failsafe audit, fence and flight gate (service/preflight.py)
         if pre is not None:
-            yield from families_from_text(pre.metrics_lines())
+            merged: dict[str, Metric] = {}  # several FGWs: one family per metric, a sample per FGW
+            more = getattr(getattr(d, "multi", None), "preflights", None) or {}
+            for p in [pre, *more.values()]:
+                for fam in families_from_text(p.metrics_lines()):
+                    if fam.name in merged:
+                        merged[fam.name].samples.extend(fam.samples)
+                    else:
+                        merged[fam.name] = fam
+            yield from merged.values()
         tlog = getattr(d, "tlog", None)  # the tlog recorder (fleet/tlog.py), where the daemon has one
         if tlog is not None:
             from fleet.tlog import metrics_lines
