@@ -8,6 +8,8 @@ from pathlib import Path
 
 import pytest
 
+from fgwp_mav.cli import EXIT_INFEASIBLE, EXIT_USAGE
+
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLE = ROOT / "configs" / "porto-city-park.json"
 
@@ -111,7 +113,7 @@ def test_bench_skips_a_baseline_that_would_be_too_slow(tmp_path):
 
 def test_bad_bench_arguments():
     r = run("bench", "--sizes", "2,x")
-    assert r.returncode == 2 and "comma-separated integers" in r.stderr
+    assert r.returncode == EXIT_USAGE == 64 and "comma-separated integers" in r.stderr
 
 
 def test_bench_fleet_smoke(tmp_path):
@@ -132,3 +134,17 @@ def test_bench_fleet_bad_flags_exit_1_naming_the_flag():
     r = subprocess.run([sys.executable, "-m", "fgwp_mav.cli", "bench-fleet", "--vehicles", "0"],
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 1 and "--vehicles" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_usage_error_exits_64_not_the_infeasible_2(tmp_path):
+    """argparse's usage error has its own code: 2 stays "infeasible" for solve and dispatch."""
+    for args in (("solve", "--method", "nearest", str(EXAMPLE)), ("dispatch", "--no-such-flag"),
+                 ("bench", "--networks", "0"), ("no-such-command",)):
+        r = run(*args)
+        assert r.returncode == EXIT_USAGE, (args, r.returncode, r.stderr)
+        assert "error:" in r.stderr and "Traceback" not in r.stderr
+    r = run("solve", "--help")
+    assert r.returncode == 0 and f"exits {EXIT_USAGE}" in r.stdout
+    assert "{exact,slsqp,gwp}" in r.stdout  # the choices come from fgwp_mav.placement.METHODS
+    r = run("solve", write(tmp_path, two_faps(p_max_dbm=10.0)), "--json")
+    assert r.returncode == EXIT_INFEASIBLE != EXIT_USAGE

@@ -238,7 +238,7 @@ def test_cli_bad_input_names_the_field(tmp_path: Path) -> None:
     r = _cli("evaluate", "--load", "0", "--out", str(tmp_path))
     assert r.returncode == 1 and "load 0.0" in r.stderr
     r = _cli("evaluate", "--methods", "exact,nearest", "--out", str(tmp_path))
-    assert r.returncode == 2 and "nearest" in r.stderr
+    assert r.returncode == 64 and "nearest" in r.stderr
     bad = tmp_path / "bad.json"
     bad.write_text(json.dumps({"venue": {"min": [0, 0, 0], "max": [1, 1, 1]}, "faps": [{"id": "x"}]}))
     r = _cli("evaluate", "--scenario", str(bad), "--out", str(tmp_path))
@@ -332,7 +332,7 @@ def test_evaluate_link_prints_the_curve_and_writes_csv(tmp_path: Path) -> None:
     assert rows[0] == "snr_db,table_mcs,table_phy_mbps,ns3_udp_mbps" and len(rows) == 4
     assert float(rows[1].split(",")[3]) == 0.0 and float(rows[3].split(",")[3]) > 50  # 3 dB: nothing; 5 dB: MCS 1
     r = _cli("evaluate-link", "--snr-range", "9:3")
-    assert r.returncode == 2 and "LOW must not exceed HIGH" in r.stderr
+    assert r.returncode == 64 and "LOW must not exceed HIGH" in r.stderr
 
 
 @ns3

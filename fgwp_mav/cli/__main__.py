@@ -1,0 +1,7 @@
+"""`python -m fgwp_mav.cli`."""
+
+import sys
+
+from . import main
+
+sys.exit(main())
