@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import math
 
-from fgwp_mav.service.bench import CALM_FAPS, CALM_OTHER_DEMANDS_MBPS, calm_trace
+from fgwp_mav.benchmarks.service import CALM_FAPS, CALM_OTHER_DEMANDS_MBPS, calm_trace
 from fgwp_mav.service.calm import calm_plan, hold_mcs, power_needed_dbm, replay_moves
 from fgwp_mav.service.config import ServiceConfig
 from fgwp_mav.service.planner import PlannedFap, plan

@@ -119,7 +119,7 @@ def test_columns_are_read_only_and_index_like_a_list():
 
 
 def test_bench_service_measures_plan_to_wire_at_scale():
-    from fgwp_mav.service.bench import ServiceBench, markdown, plan_at_scale, scale_snapshot
+    from fgwp_mav.benchmarks.service import ServiceBench, markdown, plan_at_scale, scale_snapshot
 
     cfg, snap = scale_snapshot(1000)
     assert len(snap) == 1000 and all(cfg.venue.min[a] <= v.position_enu_m[a] <= cfg.venue.max[a]

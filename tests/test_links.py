@@ -531,7 +531,7 @@ def test_serial_line_with_every_fap_beside_the_fgw_on_udp():
 
 
 def test_the_fast_decoder_builds_what_pymavlink_builds():
-    from fleet.bench import traffic_mix
+    from fgwp_mav.benchmarks.fleet import traffic_mix
     from fleet.codec import decode_frame as fast_decode
 
     mav = mavlink2.MAVLink(None, srcSystem=7, srcComponent=191)

@@ -327,7 +327,7 @@ def test_channel_per_gateway_time_budget_gives_a_proven_bound():
 
 
 def test_bench_tables_for_gateways_and_end_to_end(tmp_path):
-    from fgwp_mav.bench_multi import run_end_to_end, run_multi_bench, write_multi
+    from fgwp_mav.benchmarks.multi import run_end_to_end, run_multi_bench, write_multi
 
     rows = run_multi_bench((2, 3), (6,), networks=2, min_time_s=0.0)
     assert [(r.k, r.n) for r in rows] == [(2, 6), (3, 6)]

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from fgwp_mav import PlacementStatus, Scenario, solve
-from fgwp_mav.bench import random_scenario
+from fgwp_mav.benchmarks.placement import random_scenario
 from fgwp_mav.radio import k_db
 
 K = k_db()

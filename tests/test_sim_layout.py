@@ -9,7 +9,7 @@ from pathlib import Path
 
 SIM = Path(__file__).resolve().parent.parent / "sim"
 CORE = {"fgwp_mav.radio", "fgwp_mav.scenario", "fgwp_mav.types"}
-FLEET_USERS = {"sim.fleet", "sim.config", "sim.runner", "sim.bench"}  # may import sim.fleet
+FLEET_USERS = {"sim.fleet", "sim.config", "sim.runner"}  # may import sim.fleet
 
 
 def _imports(path: Path) -> set[str]:
@@ -79,7 +79,7 @@ def test_sim_imports_form_no_cycle() -> None:
 
 def test_a_vehicle_never_imports_the_fleet() -> None:
     g = _graph()
-    assert "sim.fleet" in _reachable(g, "sim.bench")  # the walk does see the fleet where it is imported
+    assert "sim.fleet" in _reachable(g, "sim.runner")  # the walk does see the fleet where it is imported
     for m in g:
         if m not in FLEET_USERS:
             assert "sim.fleet" not in _reachable(g, m) | {m}, f"{m} imports sim.fleet"

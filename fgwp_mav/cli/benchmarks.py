@@ -13,7 +13,7 @@ from .common import EXIT_OK, _BadInput
 def cmd_bench_fleet(args: argparse.Namespace) -> int:
     from rich.console import Console
 
-    from fleet.bench import markdown, run_fleet_bench, write_fleet_bench
+    from ..benchmarks.fleet import markdown, run_fleet_bench, write_fleet_bench
 
     if args.vehicles < 1 or args.vehicles > 250:
         raise _BadInput("--vehicles must be in 1..250 (MAVLink system ids)")
@@ -23,7 +23,7 @@ def cmd_bench_fleet(args: argparse.Namespace) -> int:
     if args.links:  # the receive path over each transport, as ratios to the bare decoder
         from dataclasses import asdict
 
-        from fleet import bench_links
+        from ..benchmarks import links as bench_links
 
         console.print(f"fgwp-mav bench-fleet --links: {args.vehicles} vehicles, {args.seconds:g} s per case ...")
         lres = bench_links.run_links_bench(args.vehicles, args.seconds)
@@ -42,7 +42,7 @@ def cmd_bench_fleet(args: argparse.Namespace) -> int:
 
 
 def cmd_bench_service(args: argparse.Namespace) -> int:
-    from ..service.bench import markdown, run_service_bench, write
+    from ..benchmarks.service import markdown, run_service_bench, write
 
     if args.repeats < 4 or args.seconds <= 0 or not 2 <= args.small <= 250 or not 2 <= args.big <= 250:
         raise _BadInput("--repeats >= 4, --seconds > 0, --small and --big in 2..250")
@@ -56,7 +56,7 @@ def cmd_bench_service(args: argparse.Namespace) -> int:
 def cmd_bench_soak(args: argparse.Namespace) -> int:
     import asyncio
 
-    from ..service.soak import markdown, run_soak, write
+    from ..benchmarks.soak import markdown, run_soak, write
 
     seconds = args.seconds if args.seconds is not None else args.minutes * 60.0
     if seconds < 20 or not 1 <= args.faps <= 250:
@@ -71,7 +71,7 @@ def cmd_bench_soak(args: argparse.Namespace) -> int:
 
 
 def cmd_bench_sim(args: argparse.Namespace) -> int:
-    from sim.bench import markdown, run_sim_bench, write
+    from ..benchmarks.sim import markdown, run_sim_bench, write
 
     cases = []
     for item in args.cases.split(","):

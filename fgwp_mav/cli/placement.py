@@ -74,7 +74,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
     from rich.table import Table
 
-    from ..bench import run_bench, write_csv, write_markdown, write_plot
+    from ..benchmarks.placement import run_bench, write_csv, write_markdown, write_plot
 
     console = Console(stderr=True)
     if args.gateways or args.end_to_end:
@@ -126,7 +126,7 @@ def _bench_gateways_and_end_to_end(args: argparse.Namespace, console) -> None:
     """The multi-gateway and solve()-end-to-end tables of ``fgwp-mav bench`` (bench_multi)."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-    from ..bench_multi import run_end_to_end, run_multi_bench, write_multi
+    from ..benchmarks.multi import run_end_to_end, run_multi_bench, write_multi
 
     gateways = args.gateways or []
     total = len(gateways) * len(args.gateway_sizes) * args.networks + (
@@ -145,7 +145,7 @@ def _bench_gateways_and_end_to_end(args: argparse.Namespace, console) -> None:
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Add `solve` and `bench`."""
-    from ..bench import PAPER_SIZES, SCALE_SIZES
+    from ..benchmarks.placement import PAPER_SIZES, SCALE_SIZES
     from ..placement import METHODS
 
     s = sub.add_parser("solve", help="place the FGW for a scenario JSON file", description=(

@@ -36,7 +36,7 @@ from typing import IO, Callable, Iterator, Sequence
 import numpy as np
 from pydantic import BaseModel, ConfigDict, model_validator
 
-from ..bench import random_scenario
+from ..benchmarks.placement import random_scenario
 from ..placement import solve
 from ..radio import MCS_TABLES, k_db, snr_db
 from ..scenario import FiniteFloat, Scenario

@@ -10,19 +10,18 @@ ratios to exact. Every method is timed at the same layer: its solver function on
 from __future__ import annotations
 
 import csv
-import gc
 import math
 import time
-import tracemalloc
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Sequence
 
 import numpy as np
 
-from .placement import METHODS, PlacementProblem
-from .placement.problem import MethodResult
-from .scenario import Scenario
+from ..placement import METHODS, PlacementProblem
+from ..placement.problem import MethodResult
+from ..scenario import Scenario
+from .timing import median_ci, peak_memory_bytes, time_call
 
 PAPER_SIZES = (2, 4, 6, 8, 10, 15, 20)
 SCALE_SIZES = (100, 1000, 10000)
@@ -44,52 +43,6 @@ def random_scenario(n: int, rng: np.random.Generator, min_separation_m: float = 
             ],
         }
     )
-
-
-def median_ci(samples: Sequence[float], confidence: float = 0.95) -> tuple[float, float, float]:
-    """Median and a distribution-free confidence interval (binomial order statistics)."""
-    x = np.sort(np.asarray(samples, dtype=float))
-    n = len(x)
-    med = float(np.median(x))
-    if n < 6:
-        return med, float(x[0]), float(x[-1])
-    from scipy.stats import binom
-
-    alpha = 1.0 - confidence
-    lo = int(binom.ppf(alpha / 2, n, 0.5))
-    hi = int(binom.isf(alpha / 2, n, 0.5))
-    return med, float(x[max(lo - 1, 0)]), float(x[min(hi, n - 1)])
-
-
-def time_call(fn: Callable[[], object], min_time_s: float, max_repeats: int) -> list[float]:
-    """Repeat ``fn`` until ``min_time_s`` has passed (at least once); per-call seconds."""
-    out: list[float] = []
-    start = time.perf_counter()
-    gc_was = gc.isenabled()
-    gc.disable()
-    try:
-        while True:
-            t0 = time.perf_counter()
-            fn()
-            out.append(time.perf_counter() - t0)
-            if len(out) >= max_repeats or time.perf_counter() - start >= min_time_s:
-                return out
-    finally:
-        if gc_was:
-            gc.enable()
-
-
-def peak_memory_bytes(fn: Callable[[], object]) -> int:
-    """Peak memory allocated during one call of ``fn`` (tracemalloc), above what it started with."""
-    gc.collect()
-    tracemalloc.start()
-    try:
-        base = tracemalloc.get_traced_memory()[0]
-        tracemalloc.reset_peak()
-        fn()
-        return max(0, tracemalloc.get_traced_memory()[1] - base)
-    finally:
-        tracemalloc.stop()
 
 
 @dataclass

@@ -27,12 +27,14 @@ from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink2
 
-from .codec import new_codec, parse_datagram
-from .fleet import Fleet, FleetConfig
-from .frames import GeoPoint
-from .link import LinkConfig, parse_endpoint
-from .modes import PX4_MAIN_OFFBOARD, px4_custom_mode
-from .offboard import TYPE_MASK_POSITION_ONLY
+from fleet.codec import new_codec, parse_datagram
+from fleet.fleet import Fleet, FleetConfig
+from fleet.frames import GeoPoint
+from fleet.link import LinkConfig, parse_endpoint
+from fleet.modes import PX4_MAIN_OFFBOARD, px4_custom_mode
+from fleet.offboard import TYPE_MASK_POSITION_ONLY
+
+from .timing import CpuShare, p95
 
 ORIGIN = GeoPoint(41.1687, -8.6790, 100.0)
 # a PX4 quadrotor in OFFBOARD, armed; its onboard computer
@@ -213,10 +215,10 @@ async def _udp_phases(res: FleetBenchResult, datagrams: list[bytes], seconds: fl
             if missing:
                 res.notes.append(f"vehicles never heard: {sorted(missing)}")
             go.set()
-            m0, c0, w0 = fleet.link.counters["messages"], time.process_time(), time.monotonic()
+            m0, share = fleet.link.counters["messages"], CpuShare()
             await asyncio.sleep(seconds)
             res.udp_msgs_handled = fleet.link.counters["messages"] - m0
-            cpu, wall = time.process_time() - c0, time.monotonic() - w0
+            cpu, wall = share.cpu_s(), share.wall_s()
             res.udp_msgs_per_cpu_s = res.udp_msgs_handled / cpu
             res.udp_msgs_per_wall_s = res.udp_msgs_handled / wall
             await asyncio.sleep(0.5)  # the blast is over
@@ -225,9 +227,9 @@ async def _udp_phases(res: FleetBenchResult, datagrams: list[bytes], seconds: fl
                 fleet.offboard.set_target(s, GeoPoint(41.1688, -8.6791, 120.0))
             await asyncio.sleep(0.2)
             sent0, got0 = fleet.offboard.counters["setpoints"], received.value
-            c0, w0 = time.process_time(), time.monotonic()
+            share = CpuShare()
             await asyncio.sleep(seconds)
-            cpu, wall = time.process_time() - c0, time.monotonic() - w0
+            cpu, wall = share.cpu_s(), share.wall_s()
             res.setpoint_cpu_share = cpu / wall
             res.setpoints_sent_per_vehicle_per_s = (fleet.offboard.counters["setpoints"] - sent0) / n / wall
             res.setpoints_received_per_vehicle_per_s = (received.value - got0) / n / wall
@@ -244,7 +246,7 @@ async def _udp_phases(res: FleetBenchResult, datagrams: list[bytes], seconds: fl
                     break
             rtts.sort()
             res.param_rtt_median_ms = statistics.median(rtts)
-            res.param_rtt_p95_ms = rtts[int(0.95 * (len(rtts) - 1))]
+            res.param_rtt_p95_ms = p95(rtts)
             runs = []
             for i in range(15):
                 t = time.perf_counter()

@@ -16,9 +16,9 @@ from pathlib import Path
 
 from fleet.frames import GeoPoint
 
-from .demand import Constant
-from .fleet import SimFleet, TelemetryRates, measure
-from .vehicle import VehicleSpec
+from sim.demand import Constant
+from sim.fleet import SimFleet, TelemetryRates, measure
+from sim.vehicle import VehicleSpec
 
 ORIGIN = GeoPoint(41.1687, -8.6790, 100.0)
 

@@ -49,7 +49,7 @@ from sim.faults import FaultEvent
 from sim.fleet import SimFleet
 from sim.vehicle import VehicleSpec
 
-from .decision_log import read_decisions
+from ..service.decision_log import read_decisions
 
 ORIGIN = GeoPoint(41.1687, -8.6790, 100.0)
 VENUE_MIN, VENUE_MAX = (-7.5, -7.5, 5.0), (7.5, 7.5, 25.0)

@@ -1,6 +1,6 @@
 """`fgwp-mav bench --gateways 2,3 --end-to-end`: several FGWs, and the public ``solve()`` end to end.
 
-Multi-gateway figures: the paper's venue and SNR draw (see :mod:`fgwp_mav.bench`), ten networks
+Multi-gateway figures: the paper's venue and SNR draw (see :mod:`fgwp_mav.benchmarks.placement`), ten networks
 per N; per K and N the median time of the K-center core (``solve_multi`` on the
 ``PlacementProblem``) and of ``solve()`` end to end, the largest certificate gap, how many
 searches ended (exact) and the power saved against one FGW on the same networks.
@@ -23,12 +23,13 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from .bench import VENUE_MAX, VENUE_MIN, median_ci, random_scenario, time_call
-from .placement import PlacementProblem, solve
-from .placement.exact import solve_exact
-from .placement.multi import solve_multi
-from .placement.slsqp import solve_slsqp
-from .scenario import Scenario
+from .placement import VENUE_MAX, VENUE_MIN, random_scenario
+from .timing import gc_paused, median_ci, time_call
+from ..placement import PlacementProblem, solve
+from ..placement.exact import solve_exact
+from ..placement.multi import solve_multi
+from ..placement.slsqp import solve_slsqp
+from ..scenario import Scenario
 
 GATEWAY_SIZES = (10, 20, 50, 100)
 
@@ -124,9 +125,7 @@ def _interleaved(fns: dict[str, Callable[[], object]], rounds: int) -> dict[str,
     that no function pays for the garbage of another."""
     out: dict[str, list[float]] = {k: [] for k in fns}
     names = list(fns)
-    gc_was = gc.isenabled()
-    gc.disable()
-    try:
+    with gc_paused():
         for r in range(rounds):
             for j in range(len(names)):
                 name = names[(r + j) % len(names)]
@@ -134,9 +133,6 @@ def _interleaved(fns: dict[str, Callable[[], object]], rounds: int) -> dict[str,
                 t0 = time.perf_counter()
                 fns[name]()
                 out[name].append(time.perf_counter() - t0)
-    finally:
-        if gc_was:
-            gc.enable()
     return out
 
 

@@ -27,10 +27,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
-from .bench import ORIGIN, decoder_alone_msgs_per_s, traffic_mix
-from .fleet import Fleet, FleetConfig
-from .link import LinkConfig, RawObserver
-from .transport import LinkUrl, parse_link_url
+from .fleet import ORIGIN, decoder_alone_msgs_per_s, traffic_mix
+from fleet.fleet import Fleet, FleetConfig
+from fleet.link import LinkConfig, RawObserver
+from fleet.transport import LinkUrl, parse_link_url
 
 CASES = ("udp", "udp+forward", "udp+forward+tlog", "tcp", "pty")
 
@@ -144,7 +144,7 @@ async def _case(kind: str, n: int, seconds: float, datagrams: list[bytes],
             if kind.endswith("+tlog"):
                 import tempfile
 
-                from .tlog import TlogConfig, TlogRecorder
+                from fleet.tlog import TlogConfig, TlogRecorder
 
                 tlog_dir = tempfile.TemporaryDirectory(prefix="fgwp-bench-tlog-")
                 recorder = TlogRecorder(TlogConfig(Path(tlog_dir.name), max_mb=1e6, min_free_mb=0.0))

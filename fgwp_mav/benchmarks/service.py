@@ -37,9 +37,10 @@ from fleet.fleet import Fleet
 from fleet.params import ParamType
 from fleet.registry import Flavour, VehicleSnapshot
 
-from .config import ServiceConfig
-from .daemon import Daemon, fleet_config
-from .planner import plan
+from ..service.config import ServiceConfig
+from ..service.daemon import Daemon, fleet_config
+from ..service.planner import plan
+from .timing import CpuShare, gc_paused, p95
 
 
 @dataclass
@@ -139,7 +140,7 @@ async def _small(res: ServiceBench, repeats: int) -> None:
             res.plan_ms = statistics.median(plans) * 1e3
             res.send_ms = statistics.median(sends) * 1e3
             res.plan_to_wire_ms = statistics.median(totals) * 1e3
-            res.plan_to_wire_p95_ms = sorted(totals)[int(0.95 * (len(totals) - 1))] * 1e3
+            res.plan_to_wire_p95_ms = p95(totals) * 1e3
             conf = []
             for i in range(repeats // 4):
                 t0 = time.perf_counter()
@@ -149,7 +150,7 @@ async def _small(res: ServiceBench, repeats: int) -> None:
                 if not all(x.ok for x in out.values()):
                     res.notes.append(f"run {i}: not every vehicle confirmed")
             res.all_confirmed_ms = statistics.median(conf) * 1e3
-            res.all_confirmed_p95_ms = sorted(conf)[int(0.95 * (len(conf) - 1))] * 1e3
+            res.all_confirmed_p95_ms = p95(conf) * 1e3
             fleet.offboard.stop(cfg.fleet.gateway)
     finally:
         sim.send_signal(signal.SIGINT)
@@ -171,10 +172,10 @@ async def _big(res: ServiceBench, seconds: float) -> None:
         if d.state.last_outcome is None:
             res.notes.append("the daemon never dispatched")
         assert d.fleet is not None
-        m0, c0, w0 = d.fleet.link.counters["messages"], time.process_time(), time.monotonic()
+        m0, cpu = d.fleet.link.counters["messages"], CpuShare()
         await asyncio.sleep(seconds)
-        res.daemon_cpu_share = (time.process_time() - c0) / (time.monotonic() - w0)
-        res.daemon_messages_per_s = (d.fleet.link.counters["messages"] - m0) / (time.monotonic() - w0)
+        res.daemon_cpu_share = cpu.share()
+        res.daemon_messages_per_s = (d.fleet.link.counters["messages"] - m0) / cpu.wall_s()
     finally:
         d.stop()
         with contextlib.suppress(Exception):
@@ -203,7 +204,7 @@ def calm_trace(periods: int, seed: int = 3) -> list[float]:
 
 def calm_flight(res: ServiceBench, period_s: float = 1.0, periods: int = 3600) -> None:
     """Moves per hour, today's rule against the calm rule, on the same recorded trace."""
-    from .calm import replay_moves
+    from ..service.calm import replay_moves
 
     trace = calm_trace(periods)
     demands = [{2: x, **CALM_OTHER_DEMANDS_MBPS} for x in trace]
@@ -263,9 +264,7 @@ def plan_at_scale(res: ServiceBench, sizes: tuple[int, ...] = SCALE_FAPS, repeat
         param = r.tx_power_param.encode()
         plans, cores, frames, totals = [], [], [], []
         status = ""
-        gc_was = gc.isenabled()
-        gc.disable()  # collected between repeats, not inside one
-        try:
+        with gc_paused():  # collected between repeats, not inside one
             for _ in range(repeats):
                 gc.collect(0)
                 t0 = time.perf_counter()
@@ -288,14 +287,11 @@ def plan_at_scale(res: ServiceBench, sizes: tuple[int, ...] = SCALE_FAPS, repeat
                 cores.append(p.solve_time_s)
                 frames.append(t2 - t1)
                 totals.append(t2 - t0)
-        finally:
-            if gc_was:
-                gc.enable()
         if totals:
             res.scale.append(ScaleRow(n, tuple(float(b - a) for a, b in zip(cfg.venue.min, cfg.venue.max)), status,
                                       statistics.median(plans) * 1e3, statistics.median(cores) * 1e3,
                                       statistics.median(frames) * 1e3, statistics.median(totals) * 1e3,
-                                      sorted(totals)[int(0.95 * (len(totals) - 1))] * 1e3))
+                                      p95(totals) * 1e3))
 
 
 def run_service_bench(repeats: int = 200, seconds: float = 10.0, small: int = 20, big: int = 100) -> ServiceBench:
