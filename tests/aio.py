@@ -23,9 +23,20 @@ async def until(pred: Callable[[], bool], timeout_s: float = 3.0, step_s: float 
     return pred()
 
 
-def free_udp_port() -> int:
-    """A loopback UDP port nothing listens on right now (MAVSDK's udpin cannot report an
-    ephemeral port, and the processes under test need one fixed in advance)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+def free_port(kind: socket.SocketKind = socket.SOCK_DGRAM) -> int:
+    """A loopback port (UDP, or TCP with ``socket.SOCK_STREAM``) nothing listens on right now
+    (MAVSDK's udpin cannot report an ephemeral port, and the processes under test need one fixed
+    in advance)."""
+    with socket.socket(socket.AF_INET, kind) as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+def free_udp_port() -> int:
+    """A free loopback UDP port (:func:`free_port`)."""
+    return free_port(socket.SOCK_DGRAM)
+
+
+def free_tcp_port() -> int:
+    """A free loopback TCP port (:func:`free_port`)."""
+    return free_port(socket.SOCK_STREAM)

@@ -9,6 +9,7 @@ from pathlib import Path
 import pytest
 
 from fgwp_mav.cli import EXIT_INFEASIBLE, EXIT_USAGE
+from helpers import scenario_data
 
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLE = ROOT / "configs" / "porto-city-park.json"
@@ -26,9 +27,8 @@ def write(tmp_path, data):
 
 
 def two_faps(snr=40.0, **radio):
-    return {"venue": {"min": [-7.5, -7.5, -10.0], "max": [7.5, 7.5, 10.0]}, "radio": radio,
-            "faps": [{"id": "a", "position": [-7, 0, 0], "snr_db": snr},
-                     {"id": "b", "position": [7, 0, 0], "snr_db": snr}]}
+    return scenario_data([{"id": "a", "position": [-7, 0, 0], "snr_db": snr},
+                          {"id": "b", "position": [7, 0, 0], "snr_db": snr}], radio=radio)
 
 
 def test_solve_example_table():

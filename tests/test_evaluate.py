@@ -29,16 +29,13 @@ from fgwp_mav.evaluate.sweep import (
 from fgwp_mav.placement import solve
 from fgwp_mav.radio import k_db, max_distance_m
 from fgwp_mav.scenario import Scenario
+from helpers import make_scenario
 
 REPO = Path(__file__).resolve().parents[1]
 
 
 def _scenario(faps: list[dict], p_max: float = 20.0) -> Scenario:
-    return Scenario.model_validate({
-        "venue": {"min": [-50, -50, 0], "max": [50, 50, 40]},
-        "radio": {"p_max_dbm": p_max},
-        "faps": faps,
-    })
+    return make_scenario(faps, [-50, -50, 0], [50, 50, 40], radio={"p_max_dbm": p_max})
 
 
 # --- pure parts: no ns-3 -------------------------------------------------------------------------

@@ -8,11 +8,12 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from fgwp_mav import Scenario, solve
+from fgwp_mav import solve
 from fgwp_mav.placement import exact as exact_module
 from fgwp_mav.placement.exact import dual_lower_bound_s, weighted_center
 from fgwp_mav.radio import k_db
 from oracles import cvx_min_power_dbm, sampled_min_power_dbm
+from helpers import VENUE_HI, VENUE_LO, make_scenario
 
 K = k_db()
 BOX = (np.array([-7.5, -7.5, -10.0]), np.array([7.5, 7.5, 10.0]))
@@ -26,13 +27,8 @@ def power(r):
     return 20 * math.log10(r.s)
 
 
-def scenario(faps, lo=(-7.5, -7.5, -10.0), hi=(7.5, 7.5, 10.0), sep=1.0, **radio):
-    return Scenario.model_validate({
-        "venue": {"min": list(lo), "max": list(hi)},
-        "radio": radio,
-        "min_separation_m": sep,
-        "faps": [{"id": f"f{i}", "position": list(p), **req} for i, (p, req) in enumerate(faps)],
-    })
+def scenario(faps, lo=VENUE_LO, hi=VENUE_HI, sep=1.0, **radio):
+    return make_scenario([{"position": list(p), **req} for p, req in faps], lo, hi, radio=radio, sep=sep)
 
 
 def independent_lower_bound_dbm(points, snr, lo, hi, weights):

@@ -19,8 +19,8 @@ from fleet.offboard import ModeStatus
 from fleet.params import ParamStatus, ParamType
 from aio import run, until
 from scripted_vehicle import ARDUPILOT, PX4, Param, ScriptedVehicle, mavlink2, px4_int_bits
+from helpers import ORIGIN
 
-ORIGIN = GeoPoint(41.1687, -8.6790, 100.0)
 
 
 def config(**kw) -> FleetConfig:

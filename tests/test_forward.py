@@ -15,16 +15,16 @@ from pathlib import Path
 
 import pytest
 
-from fleet import Fleet, FleetConfig, GeoPoint, LinkConfig
+from fleet import Fleet, FleetConfig, LinkConfig
 from fleet.codec import import_mavutil
 from fleet.transport import parse_link_url
 from sim.fleet import SimFleet
 from sim.vehicle import VehicleSpec
 from aio import free_udp_port, run
+from helpers import ORIGIN
 
 mavutil = import_mavutil()
 
-ORIGIN = GeoPoint(41.1687, -8.6790, 100.0)
 ROOT = Path(__file__).resolve().parents[1]
 MAVPROXY = Path(sys.executable).with_name("mavproxy.py")
 

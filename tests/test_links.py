@@ -28,8 +28,8 @@ from fgwp_mav.service.config import ConfigError, load_config
 from fgwp_mav.service.daemon import fleet_config
 from aio import run, until
 from scripted_vehicle import ARDUPILOT, PX4, Param, ScriptedVehicle, mavlink2
+from helpers import ORIGIN
 
-ORIGIN = GeoPoint(41.1687, -8.6790, 100.0)
 PX4_POSCTL = 3 << 16
 PX4_OFFBOARD = 6 << 16
 

@@ -46,10 +46,10 @@ from fleet.mavsdk_backend import MavsdkVehicle, route_mavsdk_logs, unroute_mavsd
 from fleet.modes import Flavour, px4_custom_mode
 from fleet.offboard import AltitudeFrame, ModeStatus
 from fleet.params import Encoding, ParamStatus, ParamType
+from helpers import ORIGIN
 
 pytestmark = pytest.mark.timeout(30)  # per test, also catching a hang after asyncio.run's own deadline
 
-ORIGIN = GeoPoint(41.1687, -8.6790, 100.0)
 HERE = (41.16960, -8.67820, 112.5, 12.5)  # lat, lon, alt AMSL, alt above home (home at 100 m)
 
 

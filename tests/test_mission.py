@@ -18,7 +18,6 @@ from aio import free_udp_port, run, until
 from fgwp_mav.service.config import ServiceConfig
 from fgwp_mav.service.preflight import fence_contains_venue, venue_fence_items
 from fleet.fleet import Fleet, FleetConfig
-from fleet.frames import GeoPoint
 from fleet.link import LinkConfig, parse_endpoint
 from fleet.mission import MissionItem, MissionStatus
 from fleet.params import ParamType
@@ -26,10 +25,10 @@ from sim.faults import LinkFaults
 from sim.fleet import SimFleet
 from sim.mission import inside_polygon
 from sim.vehicle import VehicleSpec
+from helpers import ORIGIN
 
 pytestmark = pytest.mark.timeout(60)
 
-ORIGIN = GeoPoint(41.1687, -8.6790, 100.0)
 FENCE = mavlink2.MAV_MISSION_TYPE_FENCE
 
 

@@ -19,6 +19,7 @@ from fgwp_mav.placement.multi import k_center
 from fgwp_mav.radio import k_db
 from fgwp_mav.scenario import Placement, PlacementStatus
 from oracles import cvx_min_power_dbm
+from helpers import make_scenario
 
 REPO = Path(__file__).resolve().parents[1]
 K_DB = k_db()
@@ -31,14 +32,8 @@ def radii(snr):
 
 
 def scenario(points, snr, sep=1.0, gateways=1, lo=LO, hi=HI, **radio):
-    return Scenario.model_validate({
-        "venue": {"min": list(lo), "max": list(hi)},
-        "radio": {"p_min_dbm": 0.0, "p_max_dbm": 30.0, **radio},
-        "min_separation_m": sep,
-        "gateways": gateways,
-        "faps": [{"id": f"f{i}", "position": list(map(float, p)), "snr_db": float(s)}
-                 for i, (p, s) in enumerate(zip(points, snr))],
-    })
+    return make_scenario([{"position": list(map(float, p)), "snr_db": float(s)} for p, s in zip(points, snr)],
+                         lo, hi, radio={"p_min_dbm": 0.0, "p_max_dbm": 30.0, **radio}, sep=sep, gateways=gateways)
 
 
 def restricted_growth_strings(n, k):

@@ -38,6 +38,7 @@ from sim.faults import FaultEvent, LinkFaults
 from sim.vehicle import VehicleSpec
 from test_service import daemon_and_sim, fap_specs, service_cfg
 from test_service_processes import PY, ROOT, start, stop
+from helpers import ORIGIN
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -308,10 +309,9 @@ def test_the_gate_names_why_the_fgw_is_not_flown():
 
 
 def test_registry_reads_battery_status_statustext_and_rate_limits_the_log():
-    from fleet.frames import GeoPoint
     from fleet.registry import STATUSTEXT_KEEP, Registry
 
-    reg = Registry(GeoPoint(41.1687, -8.6790, 100.0), clock=lambda: 0.0)
+    reg = Registry(ORIGIN, clock=lambda: 0.0)
     mav = mavlink2.MAVLink(None, srcSystem=5, srcComponent=1)
 
     def feed(msg, t=0.0):

@@ -10,12 +10,12 @@ import time
 import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 
-from fleet import Fleet, FleetConfig, GeoPoint, LinkConfig, MavLink, Registry
+from fleet import Fleet, FleetConfig, LinkConfig, MavLink, Registry
 from fleet.codec import new_codec, pack
 from fleet.modes import is_offboard, px4_custom_mode
 from aio import run
+from helpers import ORIGIN
 
-ORIGIN = GeoPoint(41.1687, -8.6790, 100.0)
 ADDR = ("127.0.0.1", 14600)
 CUSTOM = mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
 

@@ -17,15 +17,15 @@ from fgwp_mav import Scenario, solve
 from fgwp_mav.service.config import ConfigError, ServiceConfig, load_config
 from fgwp_mav.service.daemon import Daemon
 from fgwp_mav.service.decision_log import read_decisions
+from fgwp_mav.service.harness import daemon_against_sim
 from fgwp_mav.service.planner import plan, select_faps
-from fleet.frames import GeoPoint
 from sim.demand import Constant, Piecewise
 from sim.faults import FaultEvent, LinkFaults
 from sim.fleet import SimFleet
 from sim.vehicle import VehicleSpec
 from aio import free_udp_port, run, until
+from helpers import ORIGIN
 
-ORIGIN = GeoPoint(41.1687, -8.6790, 100.0)
 LO, HI = (-7.5, -7.5, 5.0), (7.5, 7.5, 25.0)
 
 
@@ -59,31 +59,14 @@ def real_time_offboard_loss(sim: SimFleet, speed: float, loss_s: float = 1.0) ->
 @contextlib.asynccontextmanager
 async def daemon_and_sim(specs: list[VehicleSpec], cfg: ServiceConfig, speed: float = 4.0, events=None,
                          signing_key: bytes | None = None):
-    d = Daemon(cfg)
-    box: dict[str, Any] = {}
+    """The demo's harness (fgwp_mav/service/harness.py) with these vehicles, at ``speed``."""
+    def make_sim(gcs: tuple[str, int]) -> SimFleet:
+        sim = SimFleet(specs, gcs=[gcs], origin=ORIGIN, speed=speed, events=events, signing_key=signing_key)
+        real_time_offboard_loss(sim, speed)
+        return sim
 
-    def ready(dd: Daemon) -> None:
-        box["sim"] = SimFleet(specs, gcs=[dd.fleet.link.local_address], origin=ORIGIN, speed=speed, events=events,
-                              signing_key=signing_key)
-        real_time_offboard_loss(box["sim"], speed)
-
-    task = asyncio.create_task(d.run(ready=ready))
-    assert await until(lambda: "sim" in box or task.done(), 5.0)
-    if task.done():
-        task.result()
-    sim: SimFleet = box["sim"]
-    await sim.start()
-    sim_task = asyncio.create_task(sim.run())
-    try:
+    async with daemon_against_sim(cfg, make_sim) as (d, sim, _task):
         yield d, sim
-    finally:
-        d.stop()
-        with contextlib.suppress(Exception):
-            await asyncio.wait_for(task, 20.0)  # shutdown holds the FGW (confirmed from a fresh heartbeat)
-        sim_task.cancel()
-        with contextlib.suppress(asyncio.CancelledError):
-            await sim_task
-        sim.close()
 
 
 def truth_placement(sim: SimFleet, cfg: ServiceConfig, exclude: set[int] = frozenset()):

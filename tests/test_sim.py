@@ -30,8 +30,8 @@ from sim.motion import MotionLimits, step
 from sim.radio import link_states
 from sim.vehicle import VehicleSpec
 from aio import free_udp_port, run, until
+from helpers import ORIGIN
 
-ORIGIN = GeoPoint(41.1687, -8.6790, 100.0)
 ROOT = Path(__file__).resolve().parents[1]
 
 

@@ -7,23 +7,16 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import signal
-import socket
 import subprocess
 import sys
 
-from fleet import Fleet, FleetConfig, GeoPoint, LinkConfig
+from fleet import Fleet, FleetConfig, LinkConfig
 from fleet.transport import LinkUrl, UdpTransport, parse_link_url
 from sim.config import SimConfig, SimConfigError, build_fleet
 from sim.runner import apply_flags
-from aio import run, until
+from aio import free_tcp_port, run, until
+from helpers import ORIGIN
 
-ORIGIN = GeoPoint(41.1687, -8.6790, 100.0)
-
-
-def free_tcp_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def test_sim_gcs_list_sends_to_every_ground_station(tmp_path):

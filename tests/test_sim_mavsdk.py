@@ -51,10 +51,10 @@ from fleet.params import ParamStatus
 from sim.faults import LinkFaults
 from sim.fleet import SimFleet
 from sim.vehicle import SimVehicle, VehicleSpec
+from helpers import ORIGIN
 
 pytestmark = pytest.mark.timeout(60)  # also catches a hang after asyncio.run's own deadline
 
-ORIGIN = GeoPoint(41.1687, -8.6790, 100.0)
 SPEED = 3.0  # simulated seconds per real second
 MAVSDK_TRY_S = 0.2  # MAVSDK's per-try timeout (default 0.5 s); loopback answers come in milliseconds
 SIM_UID = 0x5A1E000000000000  # the sim's AUTOPILOT_VERSION uid, plus the system id

@@ -12,15 +12,14 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from aio import run
 from fleet.codec import new_codec
-from fleet.frames import GeoPoint
 from fleet.modes import Flavour
 from fleet.transport import memory_pair
 from sim.clock import SimClock
 from sim.context import SimContext
 from sim.state import FleetState
 from sim.vehicle import SimVehicle, VehicleSpec
+from helpers import ORIGIN
 
-ORIGIN = GeoPoint(41.1687, -8.6790, 100.0)
 
 
 class HandClock(SimClock):

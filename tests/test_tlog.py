@@ -23,6 +23,7 @@ from fleet.tlog import (TlogConfig, TlogRecorder, encode_records, file_name, met
 from fgwp_mav.service.metrics import metrics_text
 from aio import free_udp_port, run, until
 from test_service import daemon_and_sim, fap_specs, service_cfg
+from helpers import ORIGIN
 
 mavutil = import_mavutil()
 
@@ -363,12 +364,11 @@ def test_replay_bad_input_is_one_line_naming_the_file(tmp_path, capsys):
 
 
 def test_while_armed_follows_the_registrys_armed_state_through_the_link(tmp_path):
-    from fleet.frames import GeoPoint
     from fleet.link import LinkConfig, MavLink
     from fleet.registry import Registry
 
     link = MavLink(LinkConfig())
-    registry = Registry(GeoPoint(41.1687, -8.6790, 100.0))
+    registry = Registry(ORIGIN)
     registry.attach(link)
     rec = TlogRecorder(TlogConfig(tmp_path, min_free_mb=0, mode="while_armed", flush_period_s=0.02))
     rec.attach(link, registry)

@@ -17,7 +17,7 @@ import pytest
 from fgwp_mav.service.config import ConfigError, load_config
 from fgwp_mav.service.observe import Observer, window_loss
 from fgwp_mav.service.web import WebServer, is_loopback
-from aio import run, until
+from aio import free_tcp_port, run, until
 from test_service import daemon_and_sim, fap_specs, service_cfg
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -39,14 +39,6 @@ async def served(n_faps: int = 3, token: str | None = None, speed: float = 4.0, 
             sampler.cancel()
             with contextlib.suppress(asyncio.CancelledError):
                 await sampler
-
-
-def free_tcp_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def base(srv: WebServer) -> str:

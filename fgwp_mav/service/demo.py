@@ -29,6 +29,7 @@ from sim.vehicle import VehicleSpec
 from ..types import DEMO_ORIGIN
 from .config import ServiceConfig
 from .daemon import Daemon
+from .harness import daemon_against_sim
 from .observe import Observer
 from .view import status_table
 from .web import WebServer
@@ -79,24 +80,16 @@ async def run_demo(duration_s: float = 40.0, speed: float = 2.0, out_dir: Path =
     out_dir.mkdir(parents=True, exist_ok=True)
     cfg = demo_config(str(out_dir / "decisions.jsonl"))
     (out_dir / "decisions.jsonl").unlink(missing_ok=True)
-    daemon = Daemon(cfg)
-    box: dict[str, Any] = {}
-    started = asyncio.Event()
+    async with daemon_against_sim(cfg, lambda gcs: demo_fleet(gcs, speed), ready_timeout_s=30.0,
+                                  stop_timeout_s=15.0) as (daemon, sim, task):
+        path, moving = await _watch(daemon, sim, task, duration_s, live, web_listen)
+    return _summarise(daemon, sim, path, moving, out_dir)
 
-    def ready(d: Daemon) -> None:
-        assert d.fleet is not None
-        box["sim"] = demo_fleet(d.fleet.link.local_address, speed)
-        started.set()
 
-    task = asyncio.create_task(daemon.run(ready=ready))
-    waiting = asyncio.create_task(started.wait())
-    await asyncio.wait((task, waiting), return_when=asyncio.FIRST_COMPLETED)
-    if not started.is_set():  # the daemon ended before its link was up: its error, not a hang
-        waiting.cancel()
-        task.result()
-        raise RuntimeError("the daemon stopped before its fleet link was up")
-    sim: SimFleet = box["sim"]
-    await sim.start()
+async def _watch(daemon: Daemon, sim: SimFleet, task: asyncio.Task[None], duration_s: float, live: bool,
+                 web_listen: str | None) -> tuple[list[tuple[float, float, float]], dict[int, float]]:
+    """The demo while it runs: the live view, the web page, the FGW's path and each FAP's lowest
+    margin while the FGW moves."""
     obs = Observer(daemon)
     obs_task = asyncio.create_task(obs.run())
     page = await _demo_page(daemon, obs, web_listen)
@@ -115,7 +108,6 @@ async def run_demo(duration_s: float = 40.0, speed: float = 2.0, out_dir: Path =
 
     assert daemon.dispatcher is not None
     daemon.dispatcher.on_phase = on_phase
-    sim_task = asyncio.create_task(sim.run())
     path: list[tuple[float, float, float]] = []
     t0 = time.monotonic()
     live_cm = contextlib.nullcontext()
@@ -140,13 +132,12 @@ async def run_demo(duration_s: float = 40.0, speed: float = 2.0, out_dir: Path =
         obs_task.cancel()
         with contextlib.suppress(asyncio.CancelledError):
             await obs_task
-        daemon.stop()
-        with contextlib.suppress(Exception):
-            await asyncio.wait_for(task, 15.0)
-        sim_task.cancel()
-        with contextlib.suppress(asyncio.CancelledError):
-            await sim_task
-        sim.close()
+    return path, moving
+
+
+def _summarise(daemon: Daemon, sim: SimFleet, path: list[tuple[float, float, float]], moving: dict[int, float],
+               out_dir: Path) -> dict[str, Any]:
+    """The demo's summary (also written to summary.json) and its picture, once both have stopped."""
     links = sim.links()
     summary = {
         "simulated_s": round(sim.clock.now(), 1),
