@@ -28,8 +28,8 @@ from fgwp_mav.service.config import ConfigError, load_config
 from fgwp_mav.service.daemon import fleet_config
 from aio import run, until
 from scripted_vehicle import ARDUPILOT, PX4, Param, ScriptedVehicle, mavlink2
+from helpers import ORIGIN
 
-ORIGIN = GeoPoint(41.1687, -8.6790, 100.0)
 PX4_POSCTL = 3 << 16
 PX4_OFFBOARD = 6 << 16
 
@@ -531,7 +531,7 @@ def test_serial_line_with_every_fap_beside_the_fgw_on_udp():
 
 
 def test_the_fast_decoder_builds_what_pymavlink_builds():
-    from fleet.bench import traffic_mix
+    from fgwp_mav.benchmarks.fleet import traffic_mix
     from fleet.codec import decode_frame as fast_decode
 
     mav = mavlink2.MAVLink(None, srcSystem=7, srcComponent=191)

@@ -19,6 +19,7 @@ from fgwp_mav.placement.multi import k_center
 from fgwp_mav.radio import k_db
 from fgwp_mav.scenario import Placement, PlacementStatus
 from oracles import cvx_min_power_dbm
+from helpers import make_scenario
 
 REPO = Path(__file__).resolve().parents[1]
 K_DB = k_db()
@@ -31,14 +32,8 @@ def radii(snr):
 
 
 def scenario(points, snr, sep=1.0, gateways=1, lo=LO, hi=HI, **radio):
-    return Scenario.model_validate({
-        "venue": {"min": list(lo), "max": list(hi)},
-        "radio": {"p_min_dbm": 0.0, "p_max_dbm": 30.0, **radio},
-        "min_separation_m": sep,
-        "gateways": gateways,
-        "faps": [{"id": f"f{i}", "position": list(map(float, p)), "snr_db": float(s)}
-                 for i, (p, s) in enumerate(zip(points, snr))],
-    })
+    return make_scenario([{"position": list(map(float, p)), "snr_db": float(s)} for p, s in zip(points, snr)],
+                         lo, hi, radio={"p_min_dbm": 0.0, "p_max_dbm": 30.0, **radio}, sep=sep, gateways=gateways)
 
 
 def restricted_growth_strings(n, k):
@@ -327,7 +322,7 @@ def test_channel_per_gateway_time_budget_gives_a_proven_bound():
 
 
 def test_bench_tables_for_gateways_and_end_to_end(tmp_path):
-    from fgwp_mav.bench_multi import run_end_to_end, run_multi_bench, write_multi
+    from fgwp_mav.benchmarks.multi import run_end_to_end, run_multi_bench, write_multi
 
     rows = run_multi_bench((2, 3), (6,), networks=2, min_time_s=0.0)
     assert [(r.k, r.n) for r in rows] == [(2, 6), (3, 6)]
