@@ -4,7 +4,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from fgwp_mav.placement.transition import phase_level, plan_transition, transition_power_dbm
@@ -74,6 +74,7 @@ def test_one_fgw_is_its_end_points():
 
 @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(seed=st.integers(0, 2**31 - 1), k=st.integers(1, 4), n=st.integers(1, 8))
+@example(seed=199, k=2, n=5)  # two FGWs that do not move: a zero-length phase
 def test_exact_against_dense_sampling(seed, k, n):
     rng = np.random.default_rng(seed)
     points = rng.uniform(-8, 8, (n, 3))
@@ -85,9 +86,11 @@ def test_exact_against_dense_sampling(seed, k, n):
     check_against_sampling(exact, start, end, speed, points, a)
     r = phase_level(start, end, speed, points, a)
     _, fap_m, fgw_m, step_m = sampled_level(start, end, speed, points, a)
-    assert r.min_fgw_fap_m <= fap_m + 1e-9 and r.min_fgw_fap_m >= fap_m - step_m
+    # the exact minimum is at most the sampled one, and within one sampling step below it (plus
+    # rounding: with no movement the step is ~1e-16 m)
+    assert r.min_fgw_fap_m <= fap_m + 1e-9 and r.min_fgw_fap_m >= fap_m - step_m - 1e-9
     if k > 1:
-        assert r.min_fgw_fgw_m <= fgw_m + 1e-9 and r.min_fgw_fgw_m >= fgw_m - 2 * step_m
+        assert r.min_fgw_fgw_m <= fgw_m + 1e-9 and r.min_fgw_fgw_m >= fgw_m - 2 * step_m - 1e-9
 
 
 def test_one_after_the_other_when_cheaper():
