@@ -356,15 +356,20 @@ class Daemon:
             entry["action"] = "unchanged (hysteresis)"
             await self.decisions.write(entry)
             return
-        if self._transition is not None and not self._transition.done():
-            self._transition.cancel()  # a power-down in progress never lowers once cancelled
-            with contextlib.suppress(asyncio.CancelledError, Exception):
-                await self._transition
+        await self._cancel_transition()
         if self.safety.latched:  # the pilot took over meanwhile
             await self._follow(p, entry, why)
             return
         self.state.last_reason = why
         self._transition = asyncio.create_task(self._dispatch(p, entry, why), name="transition")
+
+    async def _cancel_transition(self) -> None:
+        """Cancel the transition in progress and wait for it (a power-down in progress never lowers
+        once cancelled)."""
+        if self._transition is not None and not self._transition.done():
+            self._transition.cancel()
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await self._transition
 
     async def _plan_multi(self, p: Plan, entry: dict[str, Any]) -> None:
         why = self.multi.reason_to_dispatch(p)
@@ -372,10 +377,7 @@ class Daemon:
             entry["action"] = "unchanged (hysteresis)"
             await self.decisions.write(entry)
             return
-        if self._transition is not None and not self._transition.done():
-            self._transition.cancel()  # a power-down in progress never lowers once cancelled
-            with contextlib.suppress(asyncio.CancelledError, Exception):
-                await self._transition
+        await self._cancel_transition()
         self.state.last_reason = why
         self._transition = asyncio.create_task(self._dispatch(p, entry, why), name="transition")
 
