@@ -34,7 +34,12 @@ class FapColumns(Sequence[Fap]):
 
     __slots__ = ("ids", "positions_m", "demand_bps", "_cache")
 
-    def __init__(self, ids: tuple[str, ...], positions_m: NDArray[np.float64], demand_bps: NDArray[np.float64]):
+    def __init__(
+        self,
+        ids: tuple[str, ...],
+        positions_m: NDArray[np.float64],
+        demand_bps: NDArray[np.float64],
+    ):
         self.ids = ids
         self.positions_m = positions_m
         self.demand_bps = demand_bps
@@ -61,8 +66,13 @@ class FapColumns(Sequence[Fap]):
         hit = self._cache.get(i)
         if hit is None:
             p = self.positions_m[i]
-            hit = Fap.model_validate({"id": self.ids[i], "position": (float(p[0]), float(p[1]), float(p[2])),
-                                      "demand_bps": float(self.demand_bps[i])})
+            hit = Fap.model_validate(
+                {
+                    "id": self.ids[i],
+                    "position": (float(p[0]), float(p[1]), float(p[2])),
+                    "demand_bps": float(self.demand_bps[i]),
+                }
+            )
             self._cache[i] = hit
         return hit
 
@@ -79,14 +89,18 @@ class FapColumns(Sequence[Fap]):
         return f"FapColumns({list(self)!r})"
 
 
-def _columns_ok(ids: Sequence[Any], positions_m: NDArray[np.float64], demand_bps: NDArray[np.float64]) -> bool:
+def _columns_ok(
+    ids: Sequence[Any], positions_m: NDArray[np.float64], demand_bps: NDArray[np.float64]
+) -> bool:
     """The rules of ``Fap`` (and of ``Scenario.faps``) over every FAP at once."""
     n = len(ids)
     if n == 0 or positions_m.shape != (n, 3) or demand_bps.shape != (n,):
         return False
     if not all(type(i) is str and i for i in ids) or len(set(ids)) != n:
         return False
-    return bool(np.isfinite(positions_m).all() and np.isfinite(demand_bps).all() and (demand_bps > 0).all())
+    return bool(
+        np.isfinite(positions_m).all() and np.isfinite(demand_bps).all() and (demand_bps > 0).all()
+    )
 
 
 def scenario_from_columns(
@@ -107,10 +121,19 @@ def scenario_from_columns(
     except (TypeError, ValueError):
         pos = dem = None
     if pos is None or dem is None or not _columns_ok(ids_t, pos, dem):
-        return Scenario.model_validate({**head, "faps": [
-            {"id": i, "position": p.tolist() if isinstance(p, np.ndarray) else p, "demand_bps": d}
-            for i, p, d in zip(ids, positions_m, demand_bps)
-        ]})
+        return Scenario.model_validate(
+            {
+                **head,
+                "faps": [
+                    {
+                        "id": i,
+                        "position": p.tolist() if isinstance(p, np.ndarray) else p,
+                        "demand_bps": d,
+                    }
+                    for i, p, d in zip(ids, positions_m, demand_bps)
+                ],
+            }
+        )
     cols = FapColumns(ids_t, pos, dem)
     # the scenario-level fields and the first FAP through the models, as the validated path does
     first = Scenario.model_validate({**head, "faps": [cols[0]]})

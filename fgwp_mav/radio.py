@@ -70,12 +70,19 @@ def snr_db(tx_power_dbm: float | ArrayLike, distance_m: ArrayLike, k: float) -> 
         return np.asarray(tx_power_dbm, dtype=float) + k - 20.0 * np.log10(d)
 
 
-def max_distance_m(tx_power_dbm: float | ArrayLike, required_snr_db: ArrayLike, k: float) -> NDArray[np.float64]:
+def max_distance_m(
+    tx_power_dbm: float | ArrayLike, required_snr_db: ArrayLike, k: float
+) -> NDArray[np.float64]:
     """Radius of FAP i's sphere: ``10 ** ((K + P_T - SNR_i) / 20)`` (paper eq. 7)."""
-    return 10.0 ** ((k + np.asarray(tx_power_dbm, dtype=float) - np.asarray(required_snr_db, dtype=float)) / 20.0)
+    return 10.0 ** (
+        (k + np.asarray(tx_power_dbm, dtype=float) - np.asarray(required_snr_db, dtype=float))
+        / 20.0
+    )
 
 
-def required_tx_power_dbm(distance_m: ArrayLike, required_snr_db: ArrayLike, k: float) -> NDArray[np.float64]:
+def required_tx_power_dbm(
+    distance_m: ArrayLike, required_snr_db: ArrayLike, k: float
+) -> NDArray[np.float64]:
     """The TX power that gives exactly ``required_snr_db`` at ``distance_m``."""
     d = np.asarray(distance_m, dtype=float)
     with np.errstate(divide="ignore"):
@@ -98,7 +105,9 @@ class McsTable:
     def __post_init__(self) -> None:
         n = len(self.mcs)
         if n == 0 or len(self.min_snr_db) != n or len(self.phy_rate_bps) != n:
-            raise ValueError(f"MCS table {self.name!r}: columns must be non-empty and of equal length")
+            raise ValueError(
+                f"MCS table {self.name!r}: columns must be non-empty and of equal length"
+            )
         if any(b <= a for a, b in zip(self.phy_rate_bps, self.phy_rate_bps[1:])):
             raise ValueError(f"MCS table {self.name!r}: PHY rates must increase")
         if any(b < a for a, b in zip(self.min_snr_db, self.min_snr_db[1:])):

@@ -10,7 +10,14 @@ from collections.abc import Sequence
 from enum import StrEnum
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_serializer, field_validator, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    field_serializer,
+    field_validator,
+    model_validator,
+)
 
 from .radio import (
     DEFAULT_FREQUENCY_HZ,
@@ -91,7 +98,9 @@ class Scenario(_Strict):
     snr_margin_db: FiniteFloat = Field(0.0, ge=0)
     gateways: int = Field(1, ge=1, description="number of FGWs; each FAP is served by its nearest")
     channel_per_gateway: bool = Field(
-        False, description="each FGW's cell on its own channel: the fair share over the cell's own FAPs")
+        False,
+        description="each FGW's cell on its own channel: the fair share over the cell's own FAPs",
+    )
     faps: list[Fap] = Field(min_length=1)
 
     @field_validator("faps")
@@ -126,7 +135,9 @@ class FapResult(_Out):
     id: str
     gateway: int = Field(0, description="index in Placement.positions of the FGW serving this FAP")
     demand_bps: float | None
-    required_mcs: int | None = Field(description="MCS the demand needs (fair share); None if SNR given")
+    required_mcs: int | None = Field(
+        description="MCS the demand needs (fair share); None if SNR given"
+    )
     required_snr_db: float = Field(description="including the scenario's SNR margin")
     distance_m: float
     snr_db: float = Field(description="SNR at the position with tx_power_dbm")
@@ -199,7 +210,9 @@ class Placement(_Out):
     dispatch_tx_power_dbm: float = Field(description="tx_power_dbm rounded up to the radio's step")
     faps: Sequence[FapResult]
     underserved: list[str] = Field(description="FAPs not served at the dispatched power")
-    over_capacity: list[str] = Field(description="FAPs whose demand exceeds the MCS table's capacity")
+    over_capacity: list[str] = Field(
+        description="FAPs whose demand exceeds the MCS table's capacity"
+    )
     warnings: list[str]
     diagnostics: Diagnostics
 

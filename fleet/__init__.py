@@ -11,12 +11,47 @@ from .offboard import AltitudeFrame, ModeResult, ModeStatus, Offboard
 from .params import ParamClient, ParamResult, ParamStatus, ParamType
 from .registry import Registry, VehicleSnapshot, VehicleState
 from .signing import SigningKey, SigningKeyError
-from .transport import LinkUrl, LinkUrlField, MemoryTransport, Transport, memory_pair, parse_link_url
+from .transport import (
+    LinkUrl,
+    LinkUrlField,
+    MemoryTransport,
+    Transport,
+    memory_pair,
+    parse_link_url,
+)
 
 __all__ = [
-    "AltitudeFrame", "CommandClient", "CommandResult", "CommandStatus", "Endpoint", "EnuPoint", "Fleet",
-    "FleetConfig", "Flavour", "GeoPoint", "LinkConfig", "LinkUrl", "LinkUrlField", "MavLink", "MemoryTransport", "ModeResult", "ModeStatus",
-    "Offboard", "ParamClient", "ParamResult", "ParamStatus", "ParamType", "Registry", "SigningKey",
-    "SigningKeyError", "Transport", "VehicleSnapshot", "VehicleState", "enu_to_geodetic", "geodetic_to_enu",
-    "memory_pair", "parse_endpoint", "parse_link_url",
+    "AltitudeFrame",
+    "CommandClient",
+    "CommandResult",
+    "CommandStatus",
+    "Endpoint",
+    "EnuPoint",
+    "Fleet",
+    "FleetConfig",
+    "Flavour",
+    "GeoPoint",
+    "LinkConfig",
+    "LinkUrl",
+    "LinkUrlField",
+    "MavLink",
+    "MemoryTransport",
+    "ModeResult",
+    "ModeStatus",
+    "Offboard",
+    "ParamClient",
+    "ParamResult",
+    "ParamStatus",
+    "ParamType",
+    "Registry",
+    "SigningKey",
+    "SigningKeyError",
+    "Transport",
+    "VehicleSnapshot",
+    "VehicleState",
+    "enu_to_geodetic",
+    "geodetic_to_enu",
+    "memory_pair",
+    "parse_endpoint",
+    "parse_link_url",
 ]

@@ -69,6 +69,7 @@ def import_mavutil() -> ModuleType:
 
 # --- signing (outgoing; incoming frames are checked by fleet.signing.Verifier) -----------------
 
+
 def enable_signing(codec: Any, secret_key: bytes, link_id: int) -> None:
     """Sign every frame ``codec`` packs with ``secret_key`` on ``link_id``."""
     codec.signing.secret_key = secret_key
@@ -82,6 +83,7 @@ def set_signing_timestamp(codec: Any, timestamp: int) -> None:
 
 
 # --- the frame details of a received message (pymavlink's private attributes) -----------------
+
 
 def frame_of(m: Message) -> tuple[Any, int, bytearray]:
     """(header, CRC, raw frame bytes) of a message pymavlink or :func:`decode_frame` decoded; the
@@ -98,8 +100,12 @@ _SIGNED_OVERHEAD = _FRAME_OVERHEAD + SIGNATURE_LEN  # 25
 def is_single_frame(data: bytes) -> bool:
     """Is ``data`` exactly one MAVLink 2 frame (signed or not), by its header?"""
     n = len(data)
-    return (n >= _FRAME_OVERHEAD and data[0] == MAGIC_V2 and not data[2] & ~IFLAG_SIGNED
-            and n == data[1] + (_SIGNED_OVERHEAD if data[2] & IFLAG_SIGNED else _FRAME_OVERHEAD))
+    return (
+        n >= _FRAME_OVERHEAD
+        and data[0] == MAGIC_V2
+        and not data[2] & ~IFLAG_SIGNED
+        and n == data[1] + (_SIGNED_OVERHEAD if data[2] & IFLAG_SIGNED else _FRAME_OVERHEAD)
+    )
 
 
 def decode_datagram(rx: Any, data: bytes) -> tuple[list[Message], int]:
@@ -108,8 +114,12 @@ def decode_datagram(rx: Any, data: bytes) -> tuple[list[Message], int]:
     (:func:`decode_one`); anything else through it (:func:`parse_datagram`). Errors other than
     pymavlink's own (which become ``BAD_DATA`` messages) raise."""
     n = len(data)  # is_single_frame and decode_one, inline: this runs for every datagram
-    if (n >= _FRAME_OVERHEAD and data[0] == MAGIC_V2 and not data[2] & ~IFLAG_SIGNED
-            and n == data[1] + (_SIGNED_OVERHEAD if data[2] & IFLAG_SIGNED else _FRAME_OVERHEAD)):
+    if (
+        n >= _FRAME_OVERHEAD
+        and data[0] == MAGIC_V2
+        and not data[2] & ~IFLAG_SIGNED
+        and n == data[1] + (_SIGNED_OVERHEAD if data[2] & IFLAG_SIGNED else _FRAME_OVERHEAD)
+    ):
         m = decode_frame(data)
         if m is None:
             try:
@@ -163,7 +173,8 @@ def pack(msg: Message, codec: Any) -> bytes:
     if simple is None:
         fmts = _field_formats(cls)
         simple = _SIMPLE[cls] = all(n == 1 for n in cls.lengths) and all(
-            a == 0 or fmt.endswith("s") for a, fmt in zip(cls.array_lengths, fmts))
+            a == 0 or fmt.endswith("s") for a, fmt in zip(cls.array_lengths, fmts)
+        )
         _STRINGS[cls] = [i for i, f in enumerate(fmts) if f.endswith("s")]
     if not simple or codec.signing.sign_outgoing:
         buf = msg.pack(codec)
@@ -174,8 +185,17 @@ def pack(msg: Message, codec: Any) -> bytes:
                 values[i] = values[i].encode("ascii", "replace")
         payload = cls.unpacker.pack(*values).rstrip(b"\x00") or b"\x00"
         mid = cls.id
-        head = _HEADER.pack(MAGIC_V2, len(payload), 0, 0, codec.seq, codec.srcSystem,
-                            codec.srcComponent, mid & 0xFFFF, mid >> 16)
+        head = _HEADER.pack(
+            MAGIC_V2,
+            len(payload),
+            0,
+            0,
+            codec.seq,
+            codec.srcSystem,
+            codec.srcComponent,
+            mid & 0xFFFF,
+            mid >> 16,
+        )
         body = head + payload
         crc = crc16.mcrf4xx(bytes([cls.crc_extra]), crc16.mcrf4xx(body[1:]))
         buf = body + crc.to_bytes(2, "little")

@@ -13,9 +13,10 @@ import asyncio
 import logging
 import time
 from collections import Counter
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from enum import StrEnum
-from typing import Any, Callable, Sequence
+from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink2
 
@@ -69,9 +70,18 @@ class CommandResult:
 class CommandClient:
     """Send commands to many vehicles; one outstanding command per (target, command id)."""
 
-    def __init__(self, link: MavLink, *, timeout_s: float = 0.5, retries: int = 3,
-                 in_progress_timeout_s: float = 5.0, busy_retries: int = 3, busy_delay_s: float = 0.3,
-                 clock: Callable[[], float] = time.monotonic, refuse: Callable[[int], str | None] = lambda s: None):
+    def __init__(
+        self,
+        link: MavLink,
+        *,
+        timeout_s: float = 0.5,
+        retries: int = 3,
+        in_progress_timeout_s: float = 5.0,
+        busy_retries: int = 3,
+        busy_delay_s: float = 0.3,
+        clock: Callable[[], float] = time.monotonic,
+        refuse: Callable[[int], str | None] = lambda s: None,
+    ):
         """``refuse(system_id)``: a reason not to command that system at all (None: go ahead)."""
         self.link = link
         self.refuse = refuse
@@ -97,32 +107,64 @@ class CommandClient:
         else:
             self.counters["ack_unexpected"] += 1
 
-    async def command_long(self, system_id: int, component_id: int, command: int, params: Sequence[float] = (),
-                   **kw: Any) -> CommandResult:
+    async def command_long(
+        self,
+        system_id: int,
+        component_id: int,
+        command: int,
+        params: Sequence[float] = (),
+        **kw: Any,
+    ) -> CommandResult:
         """COMMAND_LONG with up to seven params."""
         p = [float(x) for x in params] + [0.0] * (7 - len(params))
         codec = self.link.codec
 
         def build(confirmation: int) -> Any:
-            return codec.command_long_encode(system_id, component_id, command, confirmation % 256, *p[:7])
+            return codec.command_long_encode(
+                system_id, component_id, command, confirmation % 256, *p[:7]
+            )
+
         return await self._run(system_id, component_id, command, build, **kw)
 
-    async def command_int(self, system_id: int, component_id: int, command: int, params: Sequence[float] = (),
-                  x: int = 0, y: int = 0, z: float = 0.0, frame: int = 0, **kw: Any) -> CommandResult:
+    async def command_int(
+        self,
+        system_id: int,
+        component_id: int,
+        command: int,
+        params: Sequence[float] = (),
+        x: int = 0,
+        y: int = 0,
+        z: float = 0.0,
+        frame: int = 0,
+        **kw: Any,
+    ) -> CommandResult:
         """COMMAND_INT: params 1-4, then x/y (degE7 or scaled) and z."""
         p = [float(v) for v in params] + [0.0] * (4 - len(params))
         codec = self.link.codec
 
         def build(confirmation: int) -> Any:
-            return codec.command_int_encode(system_id, component_id, frame, command, 0, 0, *p[:4], int(x), int(y), float(z))
+            return codec.command_int_encode(
+                system_id, component_id, frame, command, 0, 0, *p[:4], int(x), int(y), float(z)
+            )
+
         return await self._run(system_id, component_id, command, build, **kw)
 
-    async def _run(self, system_id: int, component_id: int, command: int, build: Callable[[int], Any], *,
-                   timeout_s: float | None = None, retries: int | None = None) -> CommandResult:
+    async def _run(
+        self,
+        system_id: int,
+        component_id: int,
+        command: int,
+        build: Callable[[int], Any],
+        *,
+        timeout_s: float | None = None,
+        retries: int | None = None,
+    ) -> CommandResult:
         why = self.refuse(system_id)
         if why is not None:
             self.counters["refused"] += 1
-            return CommandResult(CommandStatus.REFUSED, command, system_id, component_id, 0, 0.0, detail=why)
+            return CommandResult(
+                CommandStatus.REFUSED, command, system_id, component_id, 0, 0.0, detail=why
+            )
         key = (system_id, component_id, command)
         timeout = self.timeout_s if timeout_s is None else timeout_s
         sends_left = (self.retries if retries is None else retries) + 1
@@ -144,7 +186,7 @@ class CommandClient:
                     while True:
                         try:
                             ack = await asyncio.wait_for(q.get(), max(0.0, deadline - self.clock()))
-                        except asyncio.TimeoutError:
+                        except TimeoutError:
                             ack = None
                         if ack is None:
                             break  # resend
@@ -160,14 +202,36 @@ class CommandClient:
                             break
                         status = _FROM_RESULT.get(result, CommandStatus.FAILED)
                         self.counters[f"result_{status}"] += 1
-                        return CommandResult(status, command, system_id, component_id, attempts,
-                                             self.clock() - t0, progress, getattr(ack, "result_param2", None),
-                                             f"MAV_RESULT {result}")
+                        return CommandResult(
+                            status,
+                            command,
+                            system_id,
+                            component_id,
+                            attempts,
+                            self.clock() - t0,
+                            progress,
+                            getattr(ack, "result_param2", None),
+                            f"MAV_RESULT {result}",
+                        )
                 self.counters["result_timed_out"] += 1
-                self._warn.warning((system_id, component_id, command),
-                                   "system %d component %d: command %d timed out after %d attempt(s)",
-                                   system_id, component_id, command, attempts)
-                return CommandResult(CommandStatus.TIMED_OUT, command, system_id, component_id, attempts,
-                                     self.clock() - t0, progress, None, f"no COMMAND_ACK after {attempts} attempt(s)")
+                self._warn.warning(
+                    (system_id, component_id, command),
+                    "system %d component %d: command %d timed out after %d attempt(s)",
+                    system_id,
+                    component_id,
+                    command,
+                    attempts,
+                )
+                return CommandResult(
+                    CommandStatus.TIMED_OUT,
+                    command,
+                    system_id,
+                    component_id,
+                    attempts,
+                    self.clock() - t0,
+                    progress,
+                    None,
+                    f"no COMMAND_ACK after {attempts} attempt(s)",
+                )
             finally:
                 self._acks.pop(key, None)

@@ -19,9 +19,9 @@ import contextlib
 import dataclasses
 import logging
 import time
+from collections.abc import AsyncIterator, Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import AsyncIterator, Callable, Iterable
 
 from pymavlink.dialects.v20 import common as mavlink2
 
@@ -61,8 +61,12 @@ class FleetConfig:
     signing_timestamp_file: Path | None = None  # default: the key file's name + ".timestamp"
     signing_link_id: int = 0
     signing_persist_period_s: float = 60.0
-    transport_factory: TransportFactory | None = None  # None: the real transports (tests: in memory)
-    max_demand_mbps: float = float("inf")  # a demand report above it is implausible: dropped and counted
+    transport_factory: TransportFactory | None = (
+        None  # None: the real transports (tests: in memory)
+    )
+    max_demand_mbps: float = float(
+        "inf"
+    )  # a demand report above it is implausible: dropped and counted
 
 
 @dataclass(frozen=True)
@@ -88,25 +92,54 @@ class Fleet:
         signer = None
         if config.signing_key_file is not None:
             key = SigningKey.from_file(config.signing_key_file)
-            ts_file = config.signing_timestamp_file or Path(str(config.signing_key_file) + ".timestamp")
+            ts_file = config.signing_timestamp_file or Path(
+                str(config.signing_key_file) + ".timestamp"
+            )
             signer = Signer(key, TimestampStore(ts_file), link_id=config.signing_link_id)
         # an address on a link is replaced only once it has been silent for the heartbeat timeout
         link_cfg = dataclasses.replace(config.link, conflict_window_s=config.heartbeat_timeout_s)
-        self.link = MavLink(link_cfg, signer=signer, clock=clock, transport_factory=config.transport_factory)
-        self.registry = Registry(config.origin, heartbeat_timeout_s=config.heartbeat_timeout_s,
-                                 demand_stale_s=config.demand_stale_s, clock=clock,
-                                 max_demand_mbps=config.max_demand_mbps)
+        self.link = MavLink(
+            link_cfg, signer=signer, clock=clock, transport_factory=config.transport_factory
+        )
+        self.registry = Registry(
+            config.origin,
+            heartbeat_timeout_s=config.heartbeat_timeout_s,
+            demand_stale_s=config.demand_stale_s,
+            clock=clock,
+            max_demand_mbps=config.max_demand_mbps,
+        )
         self.registry.attach(self.link)
-        self.params = ParamClient(self.link, flavour_of=self._flavour, timeout_s=config.param_timeout_s,
-                                  retries=config.param_retries, clock=clock, refuse=self.registry.identity_conflict)
-        self.mission = MissionClient(self.link, timeout_s=config.param_timeout_s, retries=max(config.param_retries, 5),
-                                     clock=clock)
-        self.commands = CommandClient(self.link, timeout_s=config.command_timeout_s,
-                                      retries=config.command_retries, clock=clock,
-                                      refuse=self.registry.identity_conflict)
-        self.offboard = Offboard(self.link, self.registry, self.commands, rate_hz=config.setpoint_rate_hz,
-                                 altitude_frame=config.altitude_frame, min_stream_s=config.min_offboard_stream_s,
-                                 mode_timeout_s=config.mode_timeout_s, clock=clock)
+        self.params = ParamClient(
+            self.link,
+            flavour_of=self._flavour,
+            timeout_s=config.param_timeout_s,
+            retries=config.param_retries,
+            clock=clock,
+            refuse=self.registry.identity_conflict,
+        )
+        self.mission = MissionClient(
+            self.link,
+            timeout_s=config.param_timeout_s,
+            retries=max(config.param_retries, 5),
+            clock=clock,
+        )
+        self.commands = CommandClient(
+            self.link,
+            timeout_s=config.command_timeout_s,
+            retries=config.command_retries,
+            clock=clock,
+            refuse=self.registry.identity_conflict,
+        )
+        self.offboard = Offboard(
+            self.link,
+            self.registry,
+            self.commands,
+            rate_hz=config.setpoint_rate_hz,
+            altitude_frame=config.altitude_frame,
+            min_stream_s=config.min_offboard_stream_s,
+            mode_timeout_s=config.mode_timeout_s,
+            clock=clock,
+        )
 
     def on_alarm(self, listener: Alarm) -> None:
         """Call ``listener(kind, text)`` for every alarm of the link (address conflicts, a vehicle
@@ -120,7 +153,9 @@ class Fleet:
 
     @classmethod
     @contextlib.asynccontextmanager
-    async def open(cls, config: FleetConfig, transport: Transport | None = None) -> AsyncIterator["Fleet"]:
+    async def open(
+        cls, config: FleetConfig, transport: Transport | None = None
+    ) -> AsyncIterator[Fleet]:
         fleet = cls(config)
         await fleet.link.open(transport)
         tasks: list[asyncio.Task] = []
@@ -142,7 +177,11 @@ class Fleet:
                         t.cancel()
         except BaseExceptionGroup as eg:
             # the caller's own exception comes out as itself, not wrapped by the TaskGroup
-            if body_error is not None and len(eg.exceptions) == 1 and eg.exceptions[0] is body_error:
+            if (
+                body_error is not None
+                and len(eg.exceptions) == 1
+                and eg.exceptions[0] is body_error
+            ):
                 raise body_error from None
             raise
         finally:
@@ -155,7 +194,9 @@ class Fleet:
 
     # --- background tasks ---
     def send_heartbeat(self) -> None:
-        msg = self.link.codec.heartbeat_encode(MAV_TYPE_GCS, MAV_AUTOPILOT_INVALID, 0, 0, mavlink2.MAV_STATE_ACTIVE)
+        msg = self.link.codec.heartbeat_encode(
+            MAV_TYPE_GCS, MAV_AUTOPILOT_INVALID, 0, 0, mavlink2.MAV_STATE_ACTIVE
+        )
         self.link.send(msg)
 
     async def _heartbeats(self) -> None:
@@ -185,16 +226,21 @@ class Fleet:
         packets = sum(c.packets for c in comps)
         lost = sum(c.lost for c in comps)
         return VehicleLinkStats(
-            system_id=system_id, components=sorted(c.component_id for c in comps), packets=packets, lost=lost,
+            system_id=system_id,
+            components=sorted(c.component_id for c in comps),
+            packets=packets,
+            lost=lost,
             loss_ratio=lost / (packets + lost) if packets + lost else 0.0,
-            out_of_order=sum(c.out_of_order for c in comps), bad_crc=sum(c.bad_crc for c in comps),
+            out_of_order=sum(c.out_of_order for c in comps),
+            bad_crc=sum(c.bad_crc for c in comps),
             rejected_signature=sum(c.rejected_signature for c in comps),
             last_seen_age_s=min((c.age_s(now) for c in comps), default=None),
             address_conflict=any(c.conflict_address is not None for c in comps),
         )
 
-    async def wait_for_vehicles(self, system_ids: Iterable[int], timeout_s: float,
-                                need_position: bool = False) -> set[int]:
+    async def wait_for_vehicles(
+        self, system_ids: Iterable[int], timeout_s: float, need_position: bool = False
+    ) -> set[int]:
         """Wait until every system in ``system_ids`` is alive (and has a position, if asked).
         Returns the ones still missing at the timeout (empty: all there)."""
         want = set(system_ids)
@@ -206,5 +252,6 @@ class Fleet:
                 if v is None or not v.alive or (need_position and v.position is None):
                     out.add(s)
             return out
+
         await self.registry.wait_for(lambda: not missing(), timeout_s)
         return missing()

@@ -36,15 +36,17 @@ class EnuPoint:
 
 def geodetic_to_enu(p: GeoPoint, origin: GeoPoint) -> EnuPoint:
     """Exact WGS-84 geodetic -> ENU around ``origin`` (pymap3d)."""
-    e, n, u = pymap3d.geodetic2enu(p.lat_deg, p.lon_deg, p.alt_amsl_m,
-                                   origin.lat_deg, origin.lon_deg, origin.alt_amsl_m)
+    e, n, u = pymap3d.geodetic2enu(
+        p.lat_deg, p.lon_deg, p.alt_amsl_m, origin.lat_deg, origin.lon_deg, origin.alt_amsl_m
+    )
     return EnuPoint(float(e), float(n), float(u))
 
 
 def enu_to_geodetic(p: EnuPoint, origin: GeoPoint) -> GeoPoint:
     """Exact ENU around ``origin`` -> WGS-84 geodetic (pymap3d)."""
-    lat, lon, alt = pymap3d.enu2geodetic(p.east_m, p.north_m, p.up_m,
-                                         origin.lat_deg, origin.lon_deg, origin.alt_amsl_m)
+    lat, lon, alt = pymap3d.enu2geodetic(
+        p.east_m, p.north_m, p.up_m, origin.lat_deg, origin.lon_deg, origin.alt_amsl_m
+    )
     return GeoPoint(float(lat), float(lon), float(alt))
 
 

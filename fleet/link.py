@@ -29,16 +29,25 @@ import collections
 import logging
 import time
 from collections import Counter, deque
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
-from typing import Any, Callable, Iterable
+from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink2
 
 from . import codec as mavcodec
 from .codec import Message
 from .signing import Signer, SigningKey, Verifier, timestamp_now
-from .transport import (LinkUrl, StreamFramer, Transport, TransportFactory, TransportStats, UdpTransport,
-                        open_transport, parse_link_url)
+from .transport import (
+    LinkUrl,
+    StreamFramer,
+    Transport,
+    TransportFactory,
+    TransportStats,
+    UdpTransport,
+    open_transport,
+    parse_link_url,
+)
 
 log = logging.getLogger("fleet.link")
 
@@ -48,7 +57,9 @@ RawObserver = Callable[[str, bytes, str, float], None]  # ("rx" | "tx", frame by
 Alarm = Callable[[str, str], None]  # (kind, text)
 
 MAV_COMP_ID_MISSIONPLANNER = mavlink2.MAV_COMP_ID_MISSIONPLANNER
-FORWARD_DATAGRAM_BYTES = 1200  # forwarded frames packed up to this (below any MTU) into one datagram
+FORWARD_DATAGRAM_BYTES = (
+    1200  # forwarded frames packed up to this (below any MTU) into one datagram
+)
 MAVLINK_IFLAG_SIGNED = mavcodec.IFLAG_SIGNED
 
 
@@ -125,7 +136,9 @@ class ComponentLinkStats:
     conflict_seen_s: float = 0.0
     link: str = ""
     routes: dict[str, Route] = field(default_factory=dict)
-    recent: dict[int, tuple[int, float, str]] = field(default_factory=dict)  # seq -> (crc, t, link) accepted
+    recent: dict[int, tuple[int, float, str]] = field(
+        default_factory=dict
+    )  # seq -> (crc, t, link) accepted
 
     @property
     def loss_ratio(self) -> float:
@@ -175,7 +188,9 @@ class LinkInfo:
         return self.transport.stats
 
 
-OWN_SYSTEM_ID = "OWN_SYSTEM_ID"  # subscribe to this pseudo-type: frames of another GCS using our system id
+OWN_SYSTEM_ID = (
+    "OWN_SYSTEM_ID"  # subscribe to this pseudo-type: frames of another GCS using our system id
+)
 
 
 class RateLimitedLog:
@@ -214,8 +229,15 @@ class MavLink:
     into the receive path.
     """
 
-    def __init__(self, config: LinkConfig, *, key: SigningKey | None = None, signer: Signer | None = None,
-                 clock: Callable[[], float] = time.monotonic, transport_factory: TransportFactory | None = None):
+    def __init__(
+        self,
+        config: LinkConfig,
+        *,
+        key: SigningKey | None = None,
+        signer: Signer | None = None,
+        clock: Callable[[], float] = time.monotonic,
+        transport_factory: TransportFactory | None = None,
+    ):
         self.config = config
         self.clock = clock
         self.counters: Counter = Counter()
@@ -241,19 +263,23 @@ class MavLink:
         self._rx = mavcodec.new_codec(robust_parsing=True)
         self._fwd_rx = mavcodec.new_codec()
         self._tx = mavcodec.new_codec(config.system_id, config.component_id)
-        self._recent_sent: deque[bytes] = deque(maxlen=64)  # to tell our echoes from another GCS with our id
+        self._recent_sent: deque[bytes] = deque(
+            maxlen=64
+        )  # to tell our echoes from another GCS with our id
         self._log = RateLimitedLog(log, config.log_every_s, clock)
         self.key = key
         self.signer = signer if signer is not None else (Signer(key) if key is not None else None)
         if self.signer is not None:
             mavcodec.enable_signing(self._tx, self.signer.key.secret, self.signer.link_id)
             signer_ = self.signer
-            self._verifier: Verifier | None = Verifier(self.signer.key, lambda: max(signer_.last_timestamp, timestamp_now()))
+            self._verifier: Verifier | None = Verifier(
+                self.signer.key, lambda: max(signer_.last_timestamp, timestamp_now())
+            )
         else:
             self._verifier = None
 
     # --- lifecycle ---
-    async def open(self, transport: Transport | None = None) -> "MavLink":
+    async def open(self, transport: Transport | None = None) -> MavLink:
         """Open every configured link and forward (or only ``transport``, e.g. one end of
         :func:`fleet.transport.memory_pair`). A link that cannot be opened raises ``OSError``
         naming it; the ones already open are closed."""
@@ -265,7 +291,9 @@ class MavLink:
             else:
                 if cfg.listen is not None or cfg.peers or not cfg.links:
                     bind = cfg.listen.address if cfg.listen is not None else ("0.0.0.0", 0)
-                    udp = UdpTransport(cfg.listen, bind=bind, peers=tuple(p.address for p in cfg.peers))
+                    udp = UdpTransport(
+                        cfg.listen, bind=bind, peers=tuple(p.address for p in cfg.peers)
+                    )
                     await self._add(str(cfg.listen) if cfg.listen else "udp", udp, forward=False)
                 for url in cfg.links:
                     await self._add(str(url), self.transport_factory(url), forward=False)
@@ -316,7 +344,9 @@ class MavLink:
         return self._tx
 
     # --- subscriptions ---
-    def subscribe(self, handler: Handler, msg_types: Iterable[str] | None = None) -> Callable[[], None]:
+    def subscribe(
+        self, handler: Handler, msg_types: Iterable[str] | None = None
+    ) -> Callable[[], None]:
         """Call ``handler(msg, address, t_s)`` for each message of ``msg_types`` (all if None).
         Returns a function that unsubscribes."""
         if msg_types is None:
@@ -329,6 +359,7 @@ class MavLink:
         def undo() -> None:
             for t in types:
                 self._subs[t].remove(handler)
+
         return undo
 
     def alarm(self, kind: str, text: str, key: Any = None) -> None:
@@ -368,12 +399,21 @@ class MavLink:
                     moved.append(c)
                     self._elect(c)
         if moved:
-            self.alarm("link_down", f"link {name}: {peer} lost; "
-                       + ", ".join(f"{c.system_id}/{c.component_id} now via {c.link or 'nothing'}" for c in moved))
+            self.alarm(
+                "link_down",
+                f"link {name}: {peer} lost; "
+                + ", ".join(
+                    f"{c.system_id}/{c.component_id} now via {c.link or 'nothing'}" for c in moved
+                ),
+            )
 
     def _elect(self, c: ComponentLinkStats) -> None:
         """Reach ``c`` over its most recently heard trusted route."""
-        best = max(((n, r) for n, r in c.routes.items() if r.trusted), key=lambda nr: nr[1].last_seen_s, default=None)
+        best = max(
+            ((n, r) for n, r in c.routes.items() if r.trusted),
+            key=lambda nr: nr[1].last_seen_s,
+            default=None,
+        )
         if best is None:
             c.link = ""
         else:
@@ -387,7 +427,9 @@ class MavLink:
     def _peer(self, addr: Address, now: float) -> PeerStats:
         peer = self.peers.get(addr)
         if peer is None:
-            if len(self.peers) >= self.config.max_peers:  # a spoofed-address flood: forget the oldest
+            if (
+                len(self.peers) >= self.config.max_peers
+            ):  # a spoofed-address flood: forget the oldest
                 oldest = min(self.peers.values(), key=lambda p: p.last_seen_s)
                 del self.peers[oldest.address]
                 self.counters["peer_evicted"] += 1
@@ -446,13 +488,27 @@ class MavLink:
                 self.counters["observer_error"] += 1
                 log.exception("raw frame observer %r failed", fn)
 
-    def _handle(self, m: Message, addr: Address, now: float, peer: PeerStats, link: str = "",
-                info: LinkInfo | None = None) -> None:
+    def _handle(
+        self,
+        m: Message,
+        addr: Address,
+        now: float,
+        peer: PeerStats,
+        link: str = "",
+        info: LinkInfo | None = None,
+    ) -> None:
         t = m.get_type()
         if t == "BAD_DATA":
             reason = str(getattr(m, "reason", ""))
-            kind = ("bad_crc" if "CRC" in reason else "bad_prefix" if "prefix" in reason
-                    else "bad_length" if "length" in reason else "bad_frame")
+            kind = (
+                "bad_crc"
+                if "CRC" in reason
+                else "bad_prefix"
+                if "prefix" in reason
+                else "bad_length"
+                if "length" in reason
+                else "bad_frame"
+            )
             self._drop(peer, kind)
             if kind == "bad_crc":
                 for comp in self.components.values():
@@ -469,23 +525,36 @@ class MavLink:
         seq = hdr.seq
         if c is not None:
             prev = c.recent.get(seq)
-            if (prev is not None and prev[0] == crc and prev[2] != link
-                    and now - prev[1] <= self.config.duplicate_window_s):
+            if (
+                prev is not None
+                and prev[0] == crc
+                and prev[2] != link
+                and now - prev[1] <= self.config.duplicate_window_s
+            ):
                 # the same frame over a second link (on the same link it is a replay: see below)
                 self._duplicate(c, link, addr, now, peer, info)
                 return
         if self._verifier is not None:
-            why = self._verifier.check(msgbuf, sysid, compid, bool(hdr.incompat_flags & MAVLINK_IFLAG_SIGNED), hdr.msgId)
+            why = self._verifier.check(
+                msgbuf, sysid, compid, bool(hdr.incompat_flags & MAVLINK_IFLAG_SIGNED), hdr.msgId
+            )
             if why is not None:
-                self._drop(peer, "unsigned" if why == "unsigned" else "replayed" if why.startswith("replayed")
-                           else "bad_signature")
+                self._drop(
+                    peer,
+                    "unsigned"
+                    if why == "unsigned"
+                    else "replayed"
+                    if why.startswith("replayed")
+                    else "bad_signature",
+                )
                 if c is not None:
                     c.rejected_signature += 1
                 return
         if sysid == self.config.system_id:
             # our own frames come back from our own address, or byte for byte as we just sent them
-            if compid == self.config.component_id and (addr == self.local_address
-                                                       or bytes(m.get_msgbuf()) in self._recent_sent):
+            if compid == self.config.component_id and (
+                addr == self.local_address or bytes(m.get_msgbuf()) in self._recent_sent
+            ):
                 self._drop(peer, "own_echo")
                 return
             self._drop(peer, "own_system_id")  # another ground station with our system id
@@ -534,8 +603,15 @@ class MavLink:
     def _fresh(self, r: Route | None, now: float) -> bool:
         return r is not None and r.trusted and now - r.last_seen_s <= self.config.conflict_window_s
 
-    def _admit(self, c: ComponentLinkStats, r: Route | None, link: str, addr: Address, now: float,
-               peer: PeerStats) -> bool:
+    def _admit(
+        self,
+        c: ComponentLinkStats,
+        r: Route | None,
+        link: str,
+        addr: Address,
+        now: float,
+        peer: PeerStats,
+    ) -> bool:
         """A frame from a route not (yet) trusted: a conflicting address on the same link is
         quarantined; a new link is trusted once an identical frame confirmed it, or once the
         vehicle is heard nowhere else."""
@@ -549,9 +625,12 @@ class MavLink:
             if c.link == link:
                 c.address = addr
             self.counters["moved"] += 1
-            self.alarm("moved", f"system {c.system_id} component {c.component_id} moved from {old} to {addr} on "
-                       f"{link} (the old address silent for {self.config.conflict_window_s:.1f} s)",
-                       key=("moved", c.system_id, c.component_id))
+            self.alarm(
+                "moved",
+                f"system {c.system_id} component {c.component_id} moved from {old} to {addr} on "
+                f"{link} (the old address silent for {self.config.conflict_window_s:.1f} s)",
+                key=("moved", c.system_id, c.component_id),
+            )
             return True
         elsewhere = any(self._fresh(o, now) for n, o in c.routes.items() if n != link)
         if elsewhere:  # heard on another link right now: this one must first carry the same frames
@@ -563,27 +642,48 @@ class MavLink:
             self._elect(c)
         return True
 
-    def _quarantine(self, c: ComponentLinkStats, r: Route, link: str, addr: Address, now: float,
-                    peer: PeerStats) -> None:
+    def _quarantine(
+        self, c: ComponentLinkStats, r: Route, link: str, addr: Address, now: float, peer: PeerStats
+    ) -> None:
         """A frame for ``c`` from a second address on the same link while the first is heard."""
         self._drop(peer, "address_conflict")
-        if c.conflict_address != addr:  # a new pair: one alarm (rate-limited per component: a port sweep)
-            self.alarm("address_conflict",
-                       f"system {c.system_id} component {c.component_id} heard from {r.address} and {addr} "
-                       f"at once on {link}; frames from {addr} quarantined",
-                       key=("conflict-alarm", c.system_id, c.component_id))
+        if (
+            c.conflict_address != addr
+        ):  # a new pair: one alarm (rate-limited per component: a port sweep)
+            self.alarm(
+                "address_conflict",
+                f"system {c.system_id} component {c.component_id} heard from {r.address} and {addr} "
+                f"at once on {link}; frames from {addr} quarantined",
+                key=("conflict-alarm", c.system_id, c.component_id),
+            )
         else:
-            self._log(logging.INFO, ("conflict", c.system_id, c.component_id),
-                      "system %d component %d: still heard from %s besides %s on %s (quarantined)",
-                      c.system_id, c.component_id, addr, r.address, link)
+            self._log(
+                logging.INFO,
+                ("conflict", c.system_id, c.component_id),
+                "system %d component %d: still heard from %s besides %s on %s (quarantined)",
+                c.system_id,
+                c.component_id,
+                addr,
+                r.address,
+                link,
+            )
         c.conflict_address, c.conflict_seen_s = addr, now
 
-    def _duplicate(self, c: ComponentLinkStats, link: str, addr: Address, now: float, peer: PeerStats,
-                   info: LinkInfo | None) -> None:
+    def _duplicate(
+        self,
+        c: ComponentLinkStats,
+        link: str,
+        addr: Address,
+        now: float,
+        peer: PeerStats,
+        info: LinkInfo | None,
+    ) -> None:
         """The same frame again (over a second link): counted, dropped, and it confirms the route."""
         r = c.routes.get(link)
         if r is not None and r.address != addr and self._fresh(r, now):
-            self._quarantine(c, r, link, addr, now, peer)  # a copy from a second address: still a conflict
+            self._quarantine(
+                c, r, link, addr, now, peer
+            )  # a copy from a second address: still a conflict
             return
         self._drop(peer, "duplicate")
         c.duplicates += 1
@@ -680,7 +780,9 @@ class MavLink:
                 if c is not None and c.link:
                     return [(c.link, c.address)]
             else:
-                routes = {(c.link, c.address) for (s, _), c in comps.items() if s == system_id and c.link}
+                routes = {
+                    (c.link, c.address) for (s, _), c in comps.items() if s == system_id and c.link
+                }
                 if routes:
                     return sorted(routes)
             return self._default_routes()
@@ -707,7 +809,9 @@ class MavLink:
                 sent += 1
             except OSError as e:
                 self.counters["send_error"] += 1
-                self._log(logging.DEBUG, ("send", name), "send to %s over %s failed: %s", a, name, e)
+                self._log(
+                    logging.DEBUG, ("send", name), "send to %s over %s failed: %s", a, name, e
+                )
             if self.raw_observers:
                 self._observe("tx", buf, name, now)
         return sent

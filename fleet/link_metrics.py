@@ -13,12 +13,24 @@ from __future__ import annotations
 
 from .link import MavLink
 
-_NAMES = (("frames", "frames"), ("rx_bytes", "rx_bytes"), ("tx_frames", "tx_frames"), ("tx_bytes", "tx_bytes"),
-          ("errors", "errors"), ("reconnects", "reconnects"), ("tx_dropped", "dropped_tx"),
-          ("duplicates", "duplicates"))
+_NAMES = (
+    ("frames", "frames"),
+    ("rx_bytes", "rx_bytes"),
+    ("tx_frames", "tx_frames"),
+    ("tx_bytes", "tx_bytes"),
+    ("errors", "errors"),
+    ("reconnects", "reconnects"),
+    ("tx_dropped", "dropped_tx"),
+    ("duplicates", "duplicates"),
+)
 
 
-LINK_EVENTS = ("moved", "link_down", "forwarded_in", "alarm_suppressed")  # MavLink.counters keys, not drops
+LINK_EVENTS = (
+    "moved",
+    "link_down",
+    "forwarded_in",
+    "alarm_suppressed",
+)  # MavLink.counters keys, not drops
 
 
 def _label(text: str) -> str:
@@ -32,10 +44,17 @@ def link_metrics_lines(link: MavLink) -> list[str]:
         lines.append(f"# TYPE fgwp_link_{metric}_total counter")
         for info in link.links.values():
             st = info.stats
-            value = info.frames if metric == "frames" else info.duplicates if metric == "duplicates" else getattr(
-                st, dict(_NAMES)[metric])
+            value = (
+                info.frames
+                if metric == "frames"
+                else info.duplicates
+                if metric == "duplicates"
+                else getattr(st, dict(_NAMES)[metric])
+            )
             role = "forward" if info.forward else "fleet"
-            lines.append(f'fgwp_link_{metric}_total{{link="{_label(info.name)}",role="{role}"}} {value}')
+            lines.append(
+                f'fgwp_link_{metric}_total{{link="{_label(info.name)}",role="{role}"}} {value}'
+            )
     lines.append("# TYPE fgwp_link_events_total counter")
     for event in LINK_EVENTS:
         lines.append(f'fgwp_link_events_total{{event="{event}"}} {link.counters[event]}')
@@ -43,5 +62,7 @@ def link_metrics_lines(link: MavLink) -> list[str]:
     for info in link.links.values():
         url = info.transport.url
         up = len(info.up_peers) if url is not None and url.is_stream else 1
-        lines.append(f'fgwp_link_up{{link="{_label(info.name)}",role="{"forward" if info.forward else "fleet"}"}} {up}')
+        lines.append(
+            f'fgwp_link_up{{link="{_label(info.name)}",role="{"forward" if info.forward else "fleet"}"}} {up}'
+        )
     return lines

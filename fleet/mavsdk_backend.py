@@ -88,17 +88,25 @@ log = logging.getLogger("fleet.mavsdk")
 
 T = TypeVar("T")
 
-MAVSDK_DEFAULT_TIMEOUT_S = 0.5  # MAVSDK's per-try timeout (measured: param read = 6 tries, command = 4)
+MAVSDK_DEFAULT_TIMEOUT_S = (
+    0.5  # MAVSDK's per-try timeout (measured: param read = 6 tries, command = 4)
+)
 MAVSDK_PARAM_TRIES = 6
 
 # MAVSDK param results that mean "nobody answered" (we learnt nothing about the vehicle's value);
 # every other failure is the vehicle (or MAVSDK on its behalf) refusing the request.
-_NO_ANSWER = frozenset({MavParamResult.TIMEOUT, MavParamResult.CONNECTION_ERROR, MavParamResult.NO_SYSTEM,
-                        MavParamResult.UNKNOWN})
+_NO_ANSWER = frozenset(
+    {
+        MavParamResult.TIMEOUT,
+        MavParamResult.CONNECTION_ERROR,
+        MavParamResult.NO_SYSTEM,
+        MavParamResult.UNKNOWN,
+    }
+)
 _NO_VEHICLE_OFFBOARD = frozenset({OffboardResult.NO_SYSTEM, OffboardResult.CONNECTION_ERROR})
 _NO_VEHICLE_ACTION = frozenset({ActionResult.NO_SYSTEM, ActionResult.CONNECTION_ERROR})
 
-INT32_MIN, INT32_MAX = -(2 ** 31), 2 ** 31 - 1
+INT32_MIN, INT32_MAX = -(2**31), 2**31 - 1
 
 # MAVSDK instances close() could not destroy because a call was still running in a thread; kept
 # referenced so the garbage collector does not destroy them under that call (MAVSDK's atexit hook does).
@@ -135,8 +143,12 @@ def route_mavsdk_logs(logger: logging.Logger | None = None) -> None:
     from mavsdk import LogLevel, log_subscribe
 
     target = logger or log
-    levels = {LogLevel.DEBUG: logging.DEBUG, LogLevel.INFO: logging.INFO, LogLevel.WARN: logging.WARNING,
-              LogLevel.ERROR: logging.ERROR}
+    levels = {
+        LogLevel.DEBUG: logging.DEBUG,
+        LogLevel.INFO: logging.INFO,
+        LogLevel.WARN: logging.WARNING,
+        LogLevel.ERROR: logging.ERROR,
+    }
 
     def on_log(level: Any, message: str, file: str | None, line: int) -> bool:
         target.log(levels.get(level, logging.INFO), "mavsdk: %s (%s:%s)", message, file, line)
@@ -161,9 +173,21 @@ class MavsdkVehicle:
     deadline.
     """
 
-    def __init__(self, sdk: Mavsdk, system: System, url: str, origin: GeoPoint, *, system_id: int,
-                 autopilot: Autopilot, call_timeout_s: float, mode_timeout_s: float, min_offboard_stream_s: float,
-                 altitude_frame: AltitudeFrame, mavsdk_timeout_s: float):
+    def __init__(
+        self,
+        sdk: Mavsdk,
+        system: System,
+        url: str,
+        origin: GeoPoint,
+        *,
+        system_id: int,
+        autopilot: Autopilot,
+        call_timeout_s: float,
+        mode_timeout_s: float,
+        min_offboard_stream_s: float,
+        altitude_frame: AltitudeFrame,
+        mavsdk_timeout_s: float,
+    ):
         """Use :meth:`connect`."""
         self.url = url
         self.origin = origin
@@ -196,11 +220,19 @@ class MavsdkVehicle:
 
     # --- lifecycle ---------------------------------------------------------------------------
     @classmethod
-    async def connect(cls, url: str, origin: GeoPoint, *, timeout_s: float = 10.0,
-                      call_timeout_s: float | None = None, mavsdk_timeout_s: float | None = None,
-                      mode_timeout_s: float = 3.0, min_offboard_stream_s: float = 1.0,
-                      altitude_frame: AltitudeFrame = AltitudeFrame.AMSL,
-                      gcs_system_id: int | None = None) -> MavsdkVehicle:
+    async def connect(
+        cls,
+        url: str,
+        origin: GeoPoint,
+        *,
+        timeout_s: float = 10.0,
+        call_timeout_s: float | None = None,
+        mavsdk_timeout_s: float | None = None,
+        mode_timeout_s: float = 3.0,
+        min_offboard_stream_s: float = 1.0,
+        altitude_frame: AltitudeFrame = AltitudeFrame.AMSL,
+        gcs_system_id: int | None = None,
+    ) -> MavsdkVehicle:
         """Open ``url`` (``udpin://HOST:PORT`` or ``udpout://HOST:PORT``) and wait up to
         ``timeout_s`` for the first autopilot heartbeat on it.
 
@@ -217,7 +249,9 @@ class MavsdkVehicle:
         by default).
         """
         per_try = MAVSDK_DEFAULT_TIMEOUT_S if mavsdk_timeout_s is None else mavsdk_timeout_s
-        call_timeout = MAVSDK_PARAM_TRIES * per_try + 1.0 if call_timeout_s is None else call_timeout_s
+        call_timeout = (
+            MAVSDK_PARAM_TRIES * per_try + 1.0 if call_timeout_s is None else call_timeout_s
+        )
         cfg = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
         if gcs_system_id is not None:
             cfg.system_id = gcs_system_id
@@ -233,17 +267,28 @@ class MavsdkVehicle:
                 raise TimeoutError(f"MAVSDK did not open {url} within {call_timeout:g} s") from None
             try:
                 # first_autopilot has its own timeout; the outer one only guards against a hang
-                system = await asyncio.wait_for(sdk.first_autopilot(timeout_s=timeout_s), timeout_s + 1.0)
+                system = await asyncio.wait_for(
+                    sdk.first_autopilot(timeout_s=timeout_s), timeout_s + 1.0
+                )
             except TimeoutError:
                 system = None
             if system is None:
                 raise TimeoutError(f"no autopilot heard on {url} within {timeout_s:g} s")
             system_id = await system.get_system_id()
             autopilot = await system.autopilot_type()
-            vehicle = cls(sdk, system, url, origin, system_id=system_id, autopilot=autopilot,
-                          call_timeout_s=call_timeout, mode_timeout_s=mode_timeout_s,
-                          min_offboard_stream_s=min_offboard_stream_s, altitude_frame=altitude_frame,
-                          mavsdk_timeout_s=per_try)
+            vehicle = cls(
+                sdk,
+                system,
+                url,
+                origin,
+                system_id=system_id,
+                autopilot=autopilot,
+                call_timeout_s=call_timeout,
+                mode_timeout_s=mode_timeout_s,
+                min_offboard_stream_s=min_offboard_stream_s,
+                altitude_frame=altitude_frame,
+                mavsdk_timeout_s=per_try,
+            )
         except BaseException:
             await asyncio.shield(asyncio.to_thread(sdk.destroy))
             raise
@@ -252,8 +297,11 @@ class MavsdkVehicle:
         return vehicle
 
     def _start(self) -> None:
-        for name, coro in (("position", self._watch_position()), ("heading", self._watch_heading()),
-                           ("flight-mode", self._watch_flight_mode())):
+        for name, coro in (
+            ("position", self._watch_position()),
+            ("heading", self._watch_heading()),
+            ("flight-mode", self._watch_flight_mode()),
+        ):
             task = asyncio.create_task(coro, name=f"mavsdk-{self._system_id}-{name}")
             task.add_done_callback(self._task_done)
             self._tasks.add(task)
@@ -281,8 +329,13 @@ class MavsdkVehicle:
             bound = len(self._inflight) * MAVSDK_PARAM_TRIES * self.mavsdk_timeout_s + 1.0
             _, pending = await asyncio.wait(set(self._inflight), timeout=bound)
             if pending:
-                log.error("%s: %d MAVSDK call(s) still running %.1f s after close; the MAVSDK instance is "
-                          "left to MAVSDK's exit hook", self.url, len(pending), bound)
+                log.error(
+                    "%s: %d MAVSDK call(s) still running %.1f s after close; the MAVSDK instance is "
+                    "left to MAVSDK's exit hook",
+                    self.url,
+                    len(pending),
+                    bound,
+                )
                 _NOT_DESTROYED.append(self._sdk)
                 return
         await asyncio.to_thread(self._sdk.destroy)
@@ -331,7 +384,11 @@ class MavsdkVehicle:
     async def _watch_position(self) -> None:
         async for p in self._telemetry.subscribe_position():
             now = time.monotonic()
-            lat, lon, alt = float(p.latitude_deg), float(p.longitude_deg), float(p.absolute_altitude_m)
+            lat, lon, alt = (
+                float(p.latitude_deg),
+                float(p.longitude_deg),
+                float(p.absolute_altitude_m),
+            )
             why = plausible_geo(lat, lon, alt)
             if why is not None:
                 self._count("invalid_position")
@@ -380,6 +437,7 @@ class MavsdkVehicle:
             self._inflight.discard(t)
             if not t.cancelled():
                 t.exception()  # retrieved: a late failure is not "never retrieved"
+
         task.add_done_callback(done)
         return await asyncio.wait_for(asyncio.shield(task), max(timeout_s, 0.0))
 
@@ -390,9 +448,11 @@ class MavsdkVehicle:
             raise ValueError(f"parameter name {name!r} must have 1 to {PARAM_ID_LEN} characters")
         ptype = ParamType(ptype)
         if ptype not in (ParamType.REAL32, ParamType.INT32):
-            raise ValueError(f"{name}: MAVSDK 4.1's Param plugin handles REAL32 and INT32 parameters only, "
-                             f"not {ptype.name} (it reads other integer types as WRONG_TYPE and writes "
-                             f"integers as INT32)")
+            raise ValueError(
+                f"{name}: MAVSDK 4.1's Param plugin handles REAL32 and INT32 parameters only, "
+                f"not {ptype.name} (it reads other integer types as WRONG_TYPE and writes "
+                f"integers as INT32)"
+            )
         return ptype
 
     async def _param_plugin(self, component_id: int, timeout_s: float) -> ParamAsync:
@@ -404,7 +464,9 @@ class MavsdkVehicle:
             if plugin is None:
                 new = ParamAsync(self._system)
                 try:
-                    await self._call(lambda: new.select_component(component_id, ProtocolVersion.V1), timeout_s)
+                    await self._call(
+                        lambda: new.select_component(component_id, ProtocolVersion.V1), timeout_s
+                    )
                 except ParamError as e:
                     # mavsdk 4.1.0 reports UNKNOWN from select_component although the component is
                     # selected (checked: reads then reach that component and only it)
@@ -413,20 +475,46 @@ class MavsdkVehicle:
                 plugin = self._params[component_id] = new
             return plugin
 
-    async def _read(self, plugin: ParamAsync, name: str, ptype: ParamType, timeout_s: float) -> float | int:
+    async def _read(
+        self, plugin: ParamAsync, name: str, ptype: ParamType, timeout_s: float
+    ) -> float | int:
         if ptype is ParamType.REAL32:
             return float(await self._call(lambda: plugin.get_param_float(name), timeout_s))
         return int(await self._call(lambda: plugin.get_param_int(name), timeout_s))
 
-    def _result(self, status: ParamStatus, component_id: int, name: str, requested: float | None,
-                value: float | None, attempts: int, t0: float, detail: str) -> ParamResult:
+    def _result(
+        self,
+        status: ParamStatus,
+        component_id: int,
+        name: str,
+        requested: float | None,
+        value: float | None,
+        attempts: int,
+        t0: float,
+        detail: str,
+    ) -> ParamResult:
         if status is not ParamStatus.CONFIRMED:
             self._count(f"param_{status}")
-        return ParamResult(status, self._system_id, component_id, name, requested, value, attempts,
-                           time.monotonic() - t0, detail)
+        return ParamResult(
+            status,
+            self._system_id,
+            component_id,
+            name,
+            requested,
+            value,
+            attempts,
+            time.monotonic() - t0,
+            detail,
+        )
 
-    async def get_param(self, name: str, ptype: ParamType = ParamType.REAL32, *,
-                        component_id: int = MAV_COMP_ID_AUTOPILOT1, timeout_s: float | None = None) -> ParamResult:
+    async def get_param(
+        self,
+        name: str,
+        ptype: ParamType = ParamType.REAL32,
+        *,
+        component_id: int = MAV_COMP_ID_AUTOPILOT1,
+        timeout_s: float | None = None,
+    ) -> ParamResult:
         """Read a parameter of ``component_id`` (1: the autopilot; 191: the onboard computer).
 
         Outcomes (never raised; only a bad name or an unsupported ``ptype`` raises ValueError):
@@ -450,14 +538,31 @@ class MavsdkVehicle:
             value = await self._read(plugin, name, ptype, timeout - (time.monotonic() - t0))
         except ParamError as e:
             status = ParamStatus.TIMED_OUT if e.result in _NO_ANSWER else ParamStatus.REJECTED
-            return self._result(status, component_id, name, None, None, 1, t0, f"MAVSDK {e.result.name}")
+            return self._result(
+                status, component_id, name, None, None, 1, t0, f"MAVSDK {e.result.name}"
+            )
         except TimeoutError:
-            return self._result(ParamStatus.TIMED_OUT, component_id, name, None, None, 1, t0,
-                                f"no answer within {timeout:g} s")
+            return self._result(
+                ParamStatus.TIMED_OUT,
+                component_id,
+                name,
+                None,
+                None,
+                1,
+                t0,
+                f"no answer within {timeout:g} s",
+            )
         return self._result(ParamStatus.CONFIRMED, component_id, name, None, value, 1, t0, "read")
 
-    async def set_param(self, name: str, value: float, ptype: ParamType = ParamType.REAL32, *,
-                        component_id: int = MAV_COMP_ID_AUTOPILOT1, timeout_s: float | None = None) -> ParamResult:
+    async def set_param(
+        self,
+        name: str,
+        value: float,
+        ptype: ParamType = ParamType.REAL32,
+        *,
+        component_id: int = MAV_COMP_ID_AUTOPILOT1,
+        timeout_s: float | None = None,
+    ) -> ParamResult:
         """Write a parameter of ``component_id`` and confirm it; ``timeout_s`` (default twice
         ``call_timeout_s``) bounds the write and the read-back together.
 
@@ -498,40 +603,102 @@ class MavsdkVehicle:
                 plugin = await self._param_plugin(component_id, left())
             except ParamError as e:
                 status = ParamStatus.TIMED_OUT if e.result in _NO_ANSWER else ParamStatus.REJECTED
-                return self._result(status, component_id, name, value, None, 0, t0,
-                                    f"MAVSDK select_component: {e.result.name}")
+                return self._result(
+                    status,
+                    component_id,
+                    name,
+                    value,
+                    None,
+                    0,
+                    t0,
+                    f"MAVSDK select_component: {e.result.name}",
+                )
             except TimeoutError:
-                return self._result(ParamStatus.TIMED_OUT, component_id, name, value, None, 0, t0,
-                                    f"MAVSDK select_component: no answer within {timeout:g} s")
+                return self._result(
+                    ParamStatus.TIMED_OUT,
+                    component_id,
+                    name,
+                    value,
+                    None,
+                    0,
+                    t0,
+                    f"MAVSDK select_component: no answer within {timeout:g} s",
+                )
             try:
                 if ptype is ParamType.REAL32:
                     await self._call(lambda: plugin.set_param_float(name, float(want)), left())
                 else:
                     await self._call(lambda: plugin.set_param_int(name, int(want)), left())
-                return self._result(ParamStatus.CONFIRMED, component_id, name, value, want, 1, t0,
-                                    "confirmed by echo")
+                return self._result(
+                    ParamStatus.CONFIRMED,
+                    component_id,
+                    name,
+                    value,
+                    want,
+                    1,
+                    t0,
+                    "confirmed by echo",
+                )
             except ParamError as e:
                 first, refused = e.result.name, e.result not in _NO_ANSWER
             except TimeoutError:
                 first = f"no answer within {timeout:g} s"
             if left() <= 0:
                 status = ParamStatus.REJECTED if refused else ParamStatus.TIMED_OUT
-                return self._result(status, component_id, name, value, None, 1, t0, f"MAVSDK set: {first}")
+                return self._result(
+                    status, component_id, name, value, None, 1, t0, f"MAVSDK set: {first}"
+                )
             try:
                 held = await self._read(plugin, name, ptype, left())
             except ParamError as e:
-                status = ParamStatus.REJECTED if refused or e.result not in _NO_ANSWER else ParamStatus.TIMED_OUT
-                return self._result(status, component_id, name, value, None, 2, t0,
-                                    f"MAVSDK set: {first}; read-back: {e.result.name}")
+                status = (
+                    ParamStatus.REJECTED
+                    if refused or e.result not in _NO_ANSWER
+                    else ParamStatus.TIMED_OUT
+                )
+                return self._result(
+                    status,
+                    component_id,
+                    name,
+                    value,
+                    None,
+                    2,
+                    t0,
+                    f"MAVSDK set: {first}; read-back: {e.result.name}",
+                )
             except TimeoutError:
                 status = ParamStatus.REJECTED if refused else ParamStatus.TIMED_OUT
-                return self._result(status, component_id, name, value, None, 2, t0,
-                                    f"MAVSDK set: {first}; read-back: no answer in time")
+                return self._result(
+                    status,
+                    component_id,
+                    name,
+                    value,
+                    None,
+                    2,
+                    t0,
+                    f"MAVSDK set: {first}; read-back: no answer in time",
+                )
             if held == want:
-                return self._result(ParamStatus.CONFIRMED, component_id, name, value, held, 2, t0,
-                                    f"confirmed by read-back (MAVSDK set: {first})")
-            return self._result(ParamStatus.REJECTED, component_id, name, value, held, 2, t0,
-                                f"vehicle holds {held!r} after writing {value!r} (MAVSDK set: {first})")
+                return self._result(
+                    ParamStatus.CONFIRMED,
+                    component_id,
+                    name,
+                    value,
+                    held,
+                    2,
+                    t0,
+                    f"confirmed by read-back (MAVSDK set: {first})",
+                )
+            return self._result(
+                ParamStatus.REJECTED,
+                component_id,
+                name,
+                value,
+                held,
+                2,
+                t0,
+                f"vehicle holds {held!r} after writing {value!r} (MAVSDK set: {first})",
+            )
 
     # --- offboard ----------------------------------------------------------------------------------
     async def set_position_target(self, target: GeoPoint, *, yaw_deg: float | None = None) -> None:
@@ -554,44 +721,88 @@ class MavsdkVehicle:
             raise ValueError(f"target {target}: {why}")
         if self.altitude_frame is AltitudeFrame.RELATIVE:
             if self._home_amsl_m is None:
-                raise RuntimeError(f"system {self._system_id}: no home altitude yet (no position heard) "
-                                   "for a relative-altitude target")
-            alt, kind = target.alt_amsl_m - self._home_amsl_m, PositionGlobalYaw.AltitudeType.REL_HOME
+                raise RuntimeError(
+                    f"system {self._system_id}: no home altitude yet (no position heard) "
+                    "for a relative-altitude target"
+                )
+            alt, kind = (
+                target.alt_amsl_m - self._home_amsl_m,
+                PositionGlobalYaw.AltitudeType.REL_HOME,
+            )
         else:
             alt, kind = target.alt_amsl_m, PositionGlobalYaw.AltitudeType.AMSL
-        yaw = yaw_deg if yaw_deg is not None else (self._heading_deg if self._heading_deg is not None else 0.0)
+        yaw = (
+            yaw_deg
+            if yaw_deg is not None
+            else (self._heading_deg if self._heading_deg is not None else 0.0)
+        )
         setpoint = PositionGlobalYaw(target.lat_deg, target.lon_deg, alt, yaw, kind)
         await self._call(lambda: self._offboard.set_position_global(setpoint), self.call_timeout_s)
         if self._stream_started_s is None:
             self._stream_started_s = time.monotonic()
         self._target = target
 
-    async def _change_mode(self, mode: str, want: FlightMode, call: Callable[[], Awaitable[Any]],
-                           timeout_s: float | None, t0: float, fresh: bool = False) -> ModeResult:
+    async def _change_mode(
+        self,
+        mode: str,
+        want: FlightMode,
+        call: Callable[[], Awaitable[Any]],
+        timeout_s: float | None,
+        t0: float,
+        fresh: bool = False,
+    ) -> ModeResult:
         if self._mode == want and not fresh:
-            return ModeResult(ModeStatus.CONFIRMED, self._system_id, mode, 0.0, detail="already in mode")
+            return ModeResult(
+                ModeStatus.CONFIRMED, self._system_id, mode, 0.0, detail="already in mode"
+            )
         try:
             await self._call(call, self.call_timeout_s)
         except OffboardError as e:
             if e.result == OffboardResult.NO_SETPOINT_SET:
                 status = ModeStatus.NO_STREAM
             else:
-                status = ModeStatus.NO_VEHICLE if e.result in _NO_VEHICLE_OFFBOARD else ModeStatus.REJECTED
-            return ModeResult(status, self._system_id, mode, time.monotonic() - t0,
-                              detail=f"MAVSDK offboard.start: {e.result.name}")
+                status = (
+                    ModeStatus.NO_VEHICLE
+                    if e.result in _NO_VEHICLE_OFFBOARD
+                    else ModeStatus.REJECTED
+                )
+            return ModeResult(
+                status,
+                self._system_id,
+                mode,
+                time.monotonic() - t0,
+                detail=f"MAVSDK offboard.start: {e.result.name}",
+            )
         except ActionError as e:
-            status = ModeStatus.NO_VEHICLE if e.result in _NO_VEHICLE_ACTION else ModeStatus.REJECTED
-            return ModeResult(status, self._system_id, mode, time.monotonic() - t0,
-                              detail=f"MAVSDK action.hold: {e.result.name}")
+            status = (
+                ModeStatus.NO_VEHICLE if e.result in _NO_VEHICLE_ACTION else ModeStatus.REJECTED
+            )
+            return ModeResult(
+                status,
+                self._system_id,
+                mode,
+                time.monotonic() - t0,
+                detail=f"MAVSDK action.hold: {e.result.name}",
+            )
         except TimeoutError:
-            return ModeResult(ModeStatus.REJECTED, self._system_id, mode, time.monotonic() - t0,
-                              detail=f"no MAVSDK result within {self.call_timeout_s:g} s")
+            return ModeResult(
+                ModeStatus.REJECTED,
+                self._system_id,
+                mode,
+                time.monotonic() - t0,
+                detail=f"no MAVSDK result within {self.call_timeout_s:g} s",
+            )
         ok = await self._wait_mode(want, self.mode_timeout_s if timeout_s is None else timeout_s)
-        return ModeResult(ModeStatus.CONFIRMED if ok else ModeStatus.NOT_CONFIRMED, self._system_id, mode,
-                          time.monotonic() - t0,
-                          detail="heartbeat shows the mode" if ok else
-                          f"accepted, but the heartbeat never showed {want.name} (last: "
-                          f"{self._mode.name if self._mode is not None else 'none'})")
+        return ModeResult(
+            ModeStatus.CONFIRMED if ok else ModeStatus.NOT_CONFIRMED,
+            self._system_id,
+            mode,
+            time.monotonic() - t0,
+            detail="heartbeat shows the mode"
+            if ok
+            else f"accepted, but the heartbeat never showed {want.name} (last: "
+            f"{self._mode.name if self._mode is not None else 'none'})",
+        )
 
     async def start_offboard(self, *, timeout_s: float | None = None) -> ModeResult:
         """Switch to offboard control (MAVSDK ``offboard.start()``: DO_SET_MODE PX4 OFFBOARD, or
@@ -606,16 +817,28 @@ class MavsdkVehicle:
         self._require_open()
         t0 = time.monotonic()
         if self._stream_started_s is None:
-            return ModeResult(ModeStatus.NO_STREAM, self._system_id, "offboard", 0.0,
-                              detail="set a target first: PX4 needs setpoints before OFFBOARD")
+            return ModeResult(
+                ModeStatus.NO_STREAM,
+                self._system_id,
+                "offboard",
+                0.0,
+                detail="set a target first: PX4 needs setpoints before OFFBOARD",
+            )
         if not await self.is_connected():
-            return ModeResult(ModeStatus.NO_VEHICLE, self._system_id, "offboard", 0.0,
-                              detail="MAVSDK: no heartbeat within its 3 s timeout")
+            return ModeResult(
+                ModeStatus.NO_VEHICLE,
+                self._system_id,
+                "offboard",
+                0.0,
+                detail="MAVSDK: no heartbeat within its 3 s timeout",
+            )
         if self.autopilot == Autopilot.PX4 and self._mode != FlightMode.OFFBOARD:
             wait = self.min_offboard_stream_s - (time.monotonic() - self._stream_started_s)
             if wait > 0:
                 await asyncio.sleep(wait)
-        return await self._change_mode("offboard", FlightMode.OFFBOARD, self._offboard.start, timeout_s, t0)
+        return await self._change_mode(
+            "offboard", FlightMode.OFFBOARD, self._offboard.start, timeout_s, t0
+        )
 
     async def hold(self, *, timeout_s: float | None = None, fresh: bool = False) -> ModeResult:
         """Hold position (MAVSDK ``action.hold()``: DO_SET_MODE PX4 AUTO.LOITER), confirmed when the
@@ -626,6 +849,13 @@ class MavsdkVehicle:
         self._require_open()
         t0 = time.monotonic()
         if not await self.is_connected():
-            return ModeResult(ModeStatus.NO_VEHICLE, self._system_id, "hold", 0.0,
-                              detail="MAVSDK: no heartbeat within its 3 s timeout")
-        return await self._change_mode("hold", FlightMode.HOLD, self._action.hold, timeout_s, t0, fresh)
+            return ModeResult(
+                ModeStatus.NO_VEHICLE,
+                self._system_id,
+                "hold",
+                0.0,
+                detail="MAVSDK: no heartbeat within its 3 s timeout",
+            )
+        return await self._change_mode(
+            "hold", FlightMode.HOLD, self._action.hold, timeout_s, t0, fresh
+        )

@@ -22,9 +22,10 @@ import asyncio
 import logging
 import time
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass
 from enum import StrEnum
-from typing import Any, Callable
+from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink2
 
@@ -32,7 +33,13 @@ from .link import Address, MavLink
 
 log = logging.getLogger("fleet.mission")
 
-MISSION_MESSAGES = ("MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_ACK", "MISSION_COUNT", "MISSION_ITEM_INT")
+MISSION_MESSAGES = (
+    "MISSION_REQUEST_INT",
+    "MISSION_REQUEST",
+    "MISSION_ACK",
+    "MISSION_COUNT",
+    "MISSION_ITEM_INT",
+)
 
 
 class MissionStatus(StrEnum):
@@ -57,18 +64,42 @@ class MissionItem:
     z: float = 0.0
 
     @classmethod
-    def from_message(cls, m: Any) -> "MissionItem":
-        return cls(int(m.seq), int(m.frame), int(m.command), float(m.param1), float(m.param2), float(m.param3),
-                   float(m.param4), int(m.x), int(m.y), float(m.z))
+    def from_message(cls, m: Any) -> MissionItem:
+        return cls(
+            int(m.seq),
+            int(m.frame),
+            int(m.command),
+            float(m.param1),
+            float(m.param2),
+            float(m.param3),
+            float(m.param4),
+            int(m.x),
+            int(m.y),
+            float(m.z),
+        )
 
-    def same(self, other: "MissionItem", tol: float = 1e-4) -> bool:
+    def same(self, other: MissionItem, tol: float = 1e-4) -> bool:
         """Equal as a vehicle stores it (floats to ``tol``; NaN equals NaN)."""
+
         def eq(a: float, b: float) -> bool:
             return (a != a and b != b) or abs(a - b) <= tol
-        return (self.seq, self.frame, self.command, self.x, self.y) == (other.seq, other.frame, other.command,
-                                                                         other.x, other.y) and all(
-            eq(a, b) for a, b in ((self.param1, other.param1), (self.param2, other.param2),
-                                  (self.param3, other.param3), (self.param4, other.param4), (self.z, other.z)))
+
+        return (self.seq, self.frame, self.command, self.x, self.y) == (
+            other.seq,
+            other.frame,
+            other.command,
+            other.x,
+            other.y,
+        ) and all(
+            eq(a, b)
+            for a, b in (
+                (self.param1, other.param1),
+                (self.param2, other.param2),
+                (self.param3, other.param3),
+                (self.param4, other.param4),
+                (self.z, other.z),
+            )
+        )
 
 
 @dataclass(frozen=True)
@@ -99,8 +130,14 @@ def result_name(code: int | None) -> str:
 class MissionClient:
     """Mission-protocol transfers with many vehicles, one at a time per vehicle."""
 
-    def __init__(self, link: MavLink, *, timeout_s: float = 0.5, retries: int = 5,
-                 clock: Callable[[], float] = time.monotonic):
+    def __init__(
+        self,
+        link: MavLink,
+        *,
+        timeout_s: float = 0.5,
+        retries: int = 5,
+        clock: Callable[[], float] = time.monotonic,
+    ):
         self.link = link
         self.timeout_s = timeout_s
         self.retries = retries
@@ -131,39 +168,76 @@ class MissionClient:
                 return None
             try:
                 m = await asyncio.wait_for(q.get(), left)
-            except asyncio.TimeoutError:
+            except TimeoutError:
                 return None
             if getattr(m, "mission_type", 0) == mission_type:
                 return m
             self.counters["other_mission_type"] += 1
 
-    async def _session(self, system_id: int, component_id: int, operation: str, mission_type: int,
-                       run: Callable[[asyncio.Queue, Callable[[Any], None]], Any]) -> MissionResult:
+    async def _session(
+        self,
+        system_id: int,
+        component_id: int,
+        operation: str,
+        mission_type: int,
+        run: Callable[[asyncio.Queue, Callable[[Any], None]], Any],
+    ) -> MissionResult:
         key = (system_id, component_id)
         t0 = self.clock()
         async with self._lock(key):
             q: asyncio.Queue = asyncio.Queue()
             self._queues[key] = q
             try:
-                res: MissionResult = await run(q, lambda msg: self.link.send(msg, system_id, component_id))
+                res: MissionResult = await run(
+                    q, lambda msg: self.link.send(msg, system_id, component_id)
+                )
             finally:
                 self._queues.pop(key, None)
-        res = MissionResult(res.status, operation, system_id, component_id, mission_type, res.items, res.resent,
-                            self.clock() - t0, res.detail, res.ack)
+        res = MissionResult(
+            res.status,
+            operation,
+            system_id,
+            component_id,
+            mission_type,
+            res.items,
+            res.resent,
+            self.clock() - t0,
+            res.detail,
+            res.ack,
+        )
         self.counters[f"{operation}_{res.status}"] += 1
         if not res.ok:
-            log.warning("system %d component %d: mission %s (type %d) %s: %s", system_id, component_id, operation,
-                        mission_type, res.status, res.detail)
+            log.warning(
+                "system %d component %d: mission %s (type %d) %s: %s",
+                system_id,
+                component_id,
+                operation,
+                mission_type,
+                res.status,
+                res.detail,
+            )
         return res
 
     @staticmethod
-    def _result(status: MissionStatus, detail: str, items: tuple[MissionItem, ...] = (), resent: int = 0,
-                ack: int | None = None) -> MissionResult:
+    def _result(
+        status: MissionStatus,
+        detail: str,
+        items: tuple[MissionItem, ...] = (),
+        resent: int = 0,
+        ack: int | None = None,
+    ) -> MissionResult:
         return MissionResult(status, "", 0, 0, 0, items, resent, 0.0, detail, ack)
 
-    async def upload(self, system_id: int, component_id: int, items: list[MissionItem],
-                     mission_type: int = mavlink2.MAV_MISSION_TYPE_FENCE, *, timeout_s: float | None = None,
-                     retries: int | None = None) -> MissionResult:
+    async def upload(
+        self,
+        system_id: int,
+        component_id: int,
+        items: list[MissionItem],
+        mission_type: int = mavlink2.MAV_MISSION_TYPE_FENCE,
+        *,
+        timeout_s: float | None = None,
+        retries: int | None = None,
+    ) -> MissionResult:
         """Send ``items`` (their ``seq`` must be 0..N-1) and wait for the vehicle's MISSION_ACK."""
         items = list(items)
         if [it.seq for it in items] != list(range(len(items))):
@@ -181,8 +255,12 @@ class MissionClient:
                 m = await self._next(q, mission_type, timeout)
                 if m is None:
                     if left <= 0:
-                        return self._result(MissionStatus.TIMED_OUT, f"no answer after item {asked} "
-                                            f"({resent} resent)", tuple(items), resent)
+                        return self._result(
+                            MissionStatus.TIMED_OUT,
+                            f"no answer after item {asked} ({resent} resent)",
+                            tuple(items),
+                            resent,
+                        )
                     left, resent = left - 1, resent + 1
                     send(last)
                     continue
@@ -198,23 +276,51 @@ class MissionClient:
                         left = budget  # progress
                     asked = max(asked, seq)
                     it = items[seq]
-                    last = codec.mission_item_int_encode(system_id, component_id, it.seq, it.frame, it.command, 0, 1,
-                                                         it.param1, it.param2, it.param3, it.param4, it.x, it.y, it.z,
-                                                         mission_type)
+                    last = codec.mission_item_int_encode(
+                        system_id,
+                        component_id,
+                        it.seq,
+                        it.frame,
+                        it.command,
+                        0,
+                        1,
+                        it.param1,
+                        it.param2,
+                        it.param3,
+                        it.param4,
+                        it.x,
+                        it.y,
+                        it.z,
+                        mission_type,
+                    )
                     send(last)
                 elif t == "MISSION_ACK":
                     if m.type == mavlink2.MAV_MISSION_ACCEPTED and asked == n - 1:
-                        return self._result(MissionStatus.OK, f"{n} item(s) accepted", tuple(items), resent, m.type)
+                        return self._result(
+                            MissionStatus.OK, f"{n} item(s) accepted", tuple(items), resent, m.type
+                        )
                     if m.type == mavlink2.MAV_MISSION_ACCEPTED:
                         self.counters["early_ack"] += 1  # e.g. the ACK of an earlier transfer
                         continue
-                    return self._result(MissionStatus.REJECTED, f"vehicle answered {result_name(m.type)} after "
-                                        f"item {asked}", tuple(items), resent, m.type)
+                    return self._result(
+                        MissionStatus.REJECTED,
+                        f"vehicle answered {result_name(m.type)} after item {asked}",
+                        tuple(items),
+                        resent,
+                        m.type,
+                    )
 
         return await self._session(system_id, component_id, "upload", mission_type, run)
 
-    async def download(self, system_id: int, component_id: int, mission_type: int = mavlink2.MAV_MISSION_TYPE_FENCE,
-                       *, timeout_s: float | None = None, retries: int | None = None) -> MissionResult:
+    async def download(
+        self,
+        system_id: int,
+        component_id: int,
+        mission_type: int = mavlink2.MAV_MISSION_TYPE_FENCE,
+        *,
+        timeout_s: float | None = None,
+        retries: int | None = None,
+    ) -> MissionResult:
         """Read the vehicle's plan of ``mission_type``."""
         timeout = self.timeout_s if timeout_s is None else timeout_s
         budget = self.retries if retries is None else retries
@@ -234,35 +340,66 @@ class MissionClient:
                         m = await self._next(q, mission_type, timeout)
                         if m is None:
                             break
-                        if m.get_type() == "MISSION_ACK" and m.type != mavlink2.MAV_MISSION_ACCEPTED:
+                        if (
+                            m.get_type() == "MISSION_ACK"
+                            and m.type != mavlink2.MAV_MISSION_ACCEPTED
+                        ):
                             return m
                         if m.get_type() == want and (seq is None or int(m.seq) == seq):
                             return m
                 return None
 
-            c = await ask(codec.mission_request_list_encode(system_id, component_id, mission_type), "MISSION_COUNT")
+            c = await ask(
+                codec.mission_request_list_encode(system_id, component_id, mission_type),
+                "MISSION_COUNT",
+            )
             if c is None:
                 return self._result(MissionStatus.TIMED_OUT, "no MISSION_COUNT", resent=resent)
             if c.get_type() == "MISSION_ACK":
-                return self._result(MissionStatus.REJECTED, f"vehicle answered {result_name(c.type)}", resent=resent,
-                                    ack=c.type)
+                return self._result(
+                    MissionStatus.REJECTED,
+                    f"vehicle answered {result_name(c.type)}",
+                    resent=resent,
+                    ack=c.type,
+                )
             got: list[MissionItem] = []
             for seq in range(int(c.count)):
-                m = await ask(codec.mission_request_int_encode(system_id, component_id, seq, mission_type),
-                              "MISSION_ITEM_INT", seq)
+                m = await ask(
+                    codec.mission_request_int_encode(system_id, component_id, seq, mission_type),
+                    "MISSION_ITEM_INT",
+                    seq,
+                )
                 if m is None:
-                    return self._result(MissionStatus.TIMED_OUT, f"no item {seq} of {c.count}", tuple(got), resent)
+                    return self._result(
+                        MissionStatus.TIMED_OUT, f"no item {seq} of {c.count}", tuple(got), resent
+                    )
                 if m.get_type() == "MISSION_ACK":
-                    return self._result(MissionStatus.REJECTED, f"vehicle answered {result_name(m.type)} for item "
-                                        f"{seq}", tuple(got), resent, m.type)
+                    return self._result(
+                        MissionStatus.REJECTED,
+                        f"vehicle answered {result_name(m.type)} for item {seq}",
+                        tuple(got),
+                        resent,
+                        m.type,
+                    )
                 got.append(MissionItem.from_message(m))
-            send(codec.mission_ack_encode(system_id, component_id, mavlink2.MAV_MISSION_ACCEPTED, mission_type))
+            send(
+                codec.mission_ack_encode(
+                    system_id, component_id, mavlink2.MAV_MISSION_ACCEPTED, mission_type
+                )
+            )
             return self._result(MissionStatus.OK, f"{len(got)} item(s)", tuple(got), resent)
 
         return await self._session(system_id, component_id, "download", mission_type, run)
 
-    async def clear(self, system_id: int, component_id: int, mission_type: int = mavlink2.MAV_MISSION_TYPE_FENCE,
-                    *, timeout_s: float | None = None, retries: int | None = None) -> MissionResult:
+    async def clear(
+        self,
+        system_id: int,
+        component_id: int,
+        mission_type: int = mavlink2.MAV_MISSION_TYPE_FENCE,
+        *,
+        timeout_s: float | None = None,
+        retries: int | None = None,
+    ) -> MissionResult:
         """Remove the vehicle's plan of ``mission_type``."""
         timeout = self.timeout_s if timeout_s is None else timeout_s
         budget = self.retries if retries is None else retries
@@ -276,9 +413,17 @@ class MissionClient:
                     if m is None:
                         break
                     if m.get_type() == "MISSION_ACK":
-                        status = MissionStatus.OK if m.type == mavlink2.MAV_MISSION_ACCEPTED else MissionStatus.REJECTED
-                        return self._result(status, f"vehicle answered {result_name(m.type)}", resent=attempt,
-                                            ack=m.type)
+                        status = (
+                            MissionStatus.OK
+                            if m.type == mavlink2.MAV_MISSION_ACCEPTED
+                            else MissionStatus.REJECTED
+                        )
+                        return self._result(
+                            status,
+                            f"vehicle answered {result_name(m.type)}",
+                            resent=attempt,
+                            ack=m.type,
+                        )
             return self._result(MissionStatus.TIMED_OUT, "no MISSION_ACK", resent=budget)
 
         return await self._session(system_id, component_id, "clear", mission_type, run)

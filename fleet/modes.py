@@ -46,16 +46,35 @@ def flavour_of(autopilot: int) -> Flavour:
     return Flavour.OTHER
 
 
-PX4_MAIN_MODES = {1: "MANUAL", 2: "ALTCTL", 3: "POSCTL", 4: "AUTO", 5: "ACRO", 6: "OFFBOARD",
-                  7: "STABILIZED", 8: "RATTITUDE"}
-PX4_AUTO_SUB_MODES = {1: "READY", 2: "TAKEOFF", 3: "LOITER", 4: "MISSION", 5: "RTL", 6: "LAND",
-                      8: "FOLLOW_TARGET", 9: "PRECLAND"}
+PX4_MAIN_MODES = {
+    1: "MANUAL",
+    2: "ALTCTL",
+    3: "POSCTL",
+    4: "AUTO",
+    5: "ACRO",
+    6: "OFFBOARD",
+    7: "STABILIZED",
+    8: "RATTITUDE",
+}
+PX4_AUTO_SUB_MODES = {
+    1: "READY",
+    2: "TAKEOFF",
+    3: "LOITER",
+    4: "MISSION",
+    5: "RTL",
+    6: "LAND",
+    8: "FOLLOW_TARGET",
+    9: "PRECLAND",
+}
 PX4_MAIN_OFFBOARD = 6
 PX4_MAIN_AUTO = 4
 PX4_SUB_LOITER = 3
 
-ARDUCOPTER_MODES = {num: e.name.removeprefix("COPTER_MODE_") for num, e in ardupilotmega.enums["COPTER_MODE"].items()
-                    if not e.name.endswith("_ENUM_END")}  # 0: STABILIZE, 4: GUIDED, 5: LOITER, 17: BRAKE, ...
+ARDUCOPTER_MODES = {
+    num: e.name.removeprefix("COPTER_MODE_")
+    for num, e in ardupilotmega.enums["COPTER_MODE"].items()
+    if not e.name.endswith("_ENUM_END")
+}  # 0: STABILIZE, 4: GUIDED, 5: LOITER, 17: BRAKE, ...
 ARDU_GUIDED = ardupilotmega.COPTER_MODE_GUIDED
 ARDU_LOITER = ardupilotmega.COPTER_MODE_LOITER
 ARDU_BRAKE = ardupilotmega.COPTER_MODE_BRAKE

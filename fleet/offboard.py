@@ -14,9 +14,9 @@ import asyncio
 import logging
 import time
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass
 from enum import StrEnum
-from typing import Callable
 
 from pymavlink.dialects.v20 import common as mavlink2
 
@@ -29,10 +29,15 @@ from .registry import Registry
 log = logging.getLogger("fleet.offboard")
 
 TYPE_MASK_POSITION_ONLY = (  # 0x0DF8: position only (velocity, acceleration, yaw and yaw rate ignored)
-    mavlink2.POSITION_TARGET_TYPEMASK_VX_IGNORE | mavlink2.POSITION_TARGET_TYPEMASK_VY_IGNORE
-    | mavlink2.POSITION_TARGET_TYPEMASK_VZ_IGNORE | mavlink2.POSITION_TARGET_TYPEMASK_AX_IGNORE
-    | mavlink2.POSITION_TARGET_TYPEMASK_AY_IGNORE | mavlink2.POSITION_TARGET_TYPEMASK_AZ_IGNORE
-    | mavlink2.POSITION_TARGET_TYPEMASK_YAW_IGNORE | mavlink2.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE)
+    mavlink2.POSITION_TARGET_TYPEMASK_VX_IGNORE
+    | mavlink2.POSITION_TARGET_TYPEMASK_VY_IGNORE
+    | mavlink2.POSITION_TARGET_TYPEMASK_VZ_IGNORE
+    | mavlink2.POSITION_TARGET_TYPEMASK_AX_IGNORE
+    | mavlink2.POSITION_TARGET_TYPEMASK_AY_IGNORE
+    | mavlink2.POSITION_TARGET_TYPEMASK_AZ_IGNORE
+    | mavlink2.POSITION_TARGET_TYPEMASK_YAW_IGNORE
+    | mavlink2.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE
+)
 
 
 class AltitudeFrame(StrEnum):
@@ -75,9 +80,18 @@ class SetpointStream:
 class Offboard:
     """Setpoint streams for many vehicles and the mode changes around them."""
 
-    def __init__(self, link: MavLink, registry: Registry, commands: CommandClient, *, rate_hz: float = 10.0,
-                 altitude_frame: AltitudeFrame = AltitudeFrame.RELATIVE, min_stream_s: float = 1.0,
-                 mode_timeout_s: float = 3.0, clock: Callable[[], float] = time.monotonic):
+    def __init__(
+        self,
+        link: MavLink,
+        registry: Registry,
+        commands: CommandClient,
+        *,
+        rate_hz: float = 10.0,
+        altitude_frame: AltitudeFrame = AltitudeFrame.RELATIVE,
+        min_stream_s: float = 1.0,
+        mode_timeout_s: float = 3.0,
+        clock: Callable[[], float] = time.monotonic,
+    ):
         self.link, self.registry, self.commands = link, registry, commands
         self.rate_hz = rate_hz
         self.altitude_frame = AltitudeFrame(altitude_frame)
@@ -90,7 +104,9 @@ class Offboard:
         self._t0 = clock()
 
     # --- streams ---
-    def set_target(self, system_id: int, target: GeoPoint, component_id: int = MAV_COMP_ID_AUTOPILOT1) -> None:
+    def set_target(
+        self, system_id: int, target: GeoPoint, component_id: int = MAV_COMP_ID_AUTOPILOT1
+    ) -> None:
         """Stream ``target`` (AMSL) to the vehicle from now on; starts a stream if none runs."""
         s = self.streams.get(system_id)
         if s is None:
@@ -113,14 +129,31 @@ class Offboard:
                 s.skipped += 1
                 self.counters["no_home"] += 1
                 return
-            frame, alt = mavlink2.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, s.target.alt_amsl_m - v.home_amsl_m
+            frame, alt = (
+                mavlink2.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
+                s.target.alt_amsl_m - v.home_amsl_m,
+            )
         else:
             frame, alt = mavlink2.MAV_FRAME_GLOBAL_INT, s.target.alt_amsl_m
         t_ms = int((self.clock() - self._t0) * 1000) & 0xFFFFFFFF
         msg = self.link.codec.set_position_target_global_int_encode(
-            t_ms, s.system_id, s.component_id, frame, TYPE_MASK_POSITION_ONLY,
-            int(round(s.target.lat_deg * 1e7)), int(round(s.target.lon_deg * 1e7)), float(alt),
-            0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+            t_ms,
+            s.system_id,
+            s.component_id,
+            frame,
+            TYPE_MASK_POSITION_ONLY,
+            int(round(s.target.lat_deg * 1e7)),
+            int(round(s.target.lon_deg * 1e7)),
+            float(alt),
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+        )
         self.link.send(msg, s.system_id, s.component_id)
         s.sent += 1
         self.counters["setpoints"] += 1
@@ -147,23 +180,42 @@ class Offboard:
             await asyncio.sleep(delay)
 
     # --- modes ---
-    async def _wait_mode(self, system_id: int, check: Callable[[Flavour, int, int], bool], timeout_s: float,
-                         heard_after_s: float = -float("inf")) -> bool:
+    async def _wait_mode(
+        self,
+        system_id: int,
+        check: Callable[[Flavour, int, int], bool],
+        timeout_s: float,
+        heard_after_s: float = -float("inf"),
+    ) -> bool:
         """Does a heartbeat heard after ``heard_after_s`` pass ``check`` within ``timeout_s``?
         Woken by the registry on each of the system's messages (no polling)."""
+
         def shows_mode() -> bool:
             v = self.registry.vehicle(system_id)
             ap = v.autopilot if v else None
-            return (v is not None and ap is not None and ap.last_heartbeat_s > heard_after_s
-                    and check(v.flavour, ap.base_mode, ap.custom_mode))
+            return (
+                v is not None
+                and ap is not None
+                and ap.last_heartbeat_s > heard_after_s
+                and check(v.flavour, ap.base_mode, ap.custom_mode)
+            )
+
         return await self.registry.wait_for(shows_mode, timeout_s, system_id=system_id)
 
-    async def _set_mode(self, system_id: int, mode: str, check: Callable[[Flavour, int, int], bool],
-                        timeout_s: float | None, fresh: bool = False) -> ModeResult:
+    async def _set_mode(
+        self,
+        system_id: int,
+        mode: str,
+        check: Callable[[Flavour, int, int], bool],
+        timeout_s: float | None,
+        fresh: bool = False,
+    ) -> ModeResult:
         t0 = self.clock()
         v = self.registry.vehicle(system_id)
         if v is None or v.autopilot_component is None:
-            return ModeResult(ModeStatus.NO_VEHICLE, system_id, mode, 0.0, detail="no autopilot heartbeat heard")
+            return ModeResult(
+                ModeStatus.NO_VEHICLE, system_id, mode, 0.0, detail="no autopilot heartbeat heard"
+            )
         why = self.registry.identity_conflict(system_id)
         if why is not None:  # two vehicles claim this id: its mode says nothing of either
             return ModeResult(ModeStatus.REJECTED, system_id, mode, 0.0, detail=why)
@@ -174,28 +226,58 @@ class Offboard:
             params = set_mode_params(v.flavour, mode)
         except ValueError as e:
             return ModeResult(ModeStatus.REJECTED, system_id, mode, 0.0, detail=str(e))
-        res = await self.commands.command_long(system_id, v.autopilot_component, mavlink2.MAV_CMD_DO_SET_MODE,
-                                               params)
+        res = await self.commands.command_long(
+            system_id, v.autopilot_component, mavlink2.MAV_CMD_DO_SET_MODE, params
+        )
         if not res.ok:
-            return ModeResult(ModeStatus.REJECTED, system_id, mode, self.clock() - t0, res, f"DO_SET_MODE {res.status}")
-        ok = await self._wait_mode(system_id, check, self.mode_timeout_s if timeout_s is None else timeout_s,
-                                   t0 if fresh else -float("inf"))
+            return ModeResult(
+                ModeStatus.REJECTED,
+                system_id,
+                mode,
+                self.clock() - t0,
+                res,
+                f"DO_SET_MODE {res.status}",
+            )
+        ok = await self._wait_mode(
+            system_id,
+            check,
+            self.mode_timeout_s if timeout_s is None else timeout_s,
+            t0 if fresh else -float("inf"),
+        )
         status = ModeStatus.CONFIRMED if ok else ModeStatus.NOT_CONFIRMED
-        detail = ("a heartbeat heard after the command shows the mode" if fresh else "heartbeat shows the mode") \
-            if ok else "ACK accepted, heartbeat never showed the mode"
+        detail = (
+            (
+                "a heartbeat heard after the command shows the mode"
+                if fresh
+                else "heartbeat shows the mode"
+            )
+            if ok
+            else "ACK accepted, heartbeat never showed the mode"
+        )
         return ModeResult(status, system_id, mode, self.clock() - t0, res, detail)
 
-    async def confirm_hold(self, system_id: int, heard_after_s: float, timeout_s: float | None = None) -> bool:
+    async def confirm_hold(
+        self, system_id: int, heard_after_s: float, timeout_s: float | None = None
+    ) -> bool:
         """Does a heartbeat heard after ``heard_after_s`` (this clock) show hold, within the timeout?"""
-        return await self._wait_mode(system_id, is_hold, self.mode_timeout_s if timeout_s is None else timeout_s,
-                                     heard_after_s)
+        return await self._wait_mode(
+            system_id,
+            is_hold,
+            self.mode_timeout_s if timeout_s is None else timeout_s,
+            heard_after_s,
+        )
 
     async def start(self, system_id: int, timeout_s: float | None = None) -> ModeResult:
         """Switch to offboard control (PX4 OFFBOARD, ArduPilot GUIDED), after enough streaming."""
         s = self.streams.get(system_id)
         if s is None:
-            return ModeResult(ModeStatus.NO_STREAM, system_id, "offboard", 0.0,
-                              detail="set a target first: PX4 needs setpoints before OFFBOARD")
+            return ModeResult(
+                ModeStatus.NO_STREAM,
+                system_id,
+                "offboard",
+                0.0,
+                detail="set a target first: PX4 needs setpoints before OFFBOARD",
+            )
         v = self.registry.vehicle(system_id)
         if v is not None and v.flavour is Flavour.PX4:
             wait = self.min_stream_s - (self.clock() - s.started_s)
@@ -203,7 +285,9 @@ class Offboard:
                 await asyncio.sleep(wait)
         return await self._set_mode(system_id, "offboard", is_offboard, timeout_s)
 
-    async def hold(self, system_id: int, timeout_s: float | None = None, *, fresh: bool = False) -> ModeResult:
+    async def hold(
+        self, system_id: int, timeout_s: float | None = None, *, fresh: bool = False
+    ) -> ModeResult:
         """Hold position (PX4 AUTO.LOITER, ArduPilot LOITER), confirmed from the heartbeat.
         ``fresh``: always send the command (never "already in mode" from a cached heartbeat) and
         confirm only from a heartbeat received after it was sent."""
@@ -212,8 +296,9 @@ class Offboard:
     async def arm(self, system_id: int, arm: bool = True) -> CommandResult:
         v = self.registry.vehicle(system_id)
         comp = v.autopilot_component if v and v.autopilot_component else MAV_COMP_ID_AUTOPILOT1
-        return await self.commands.command_long(system_id, comp, mavlink2.MAV_CMD_COMPONENT_ARM_DISARM,
-                                                [1.0 if arm else 0.0])
+        return await self.commands.command_long(
+            system_id, comp, mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, [1.0 if arm else 0.0]
+        )
 
     async def takeoff(self, system_id: int, altitude_rel_m: float) -> CommandResult:
         """MAV_CMD_NAV_TAKEOFF to ``altitude_rel_m`` above home (param 7; PX4 reads it as AMSL
@@ -224,5 +309,6 @@ class Offboard:
         if v is not None and v.flavour is Flavour.PX4 and v.home_amsl_m is not None:
             alt = v.home_amsl_m + altitude_rel_m  # PX4: param 7 is AMSL
         nan = float("nan")
-        return await self.commands.command_long(system_id, comp, mavlink2.MAV_CMD_NAV_TAKEOFF,
-                                                [0.0, 0.0, 0.0, nan, nan, nan, alt])
+        return await self.commands.command_long(
+            system_id, comp, mavlink2.MAV_CMD_NAV_TAKEOFF, [0.0, 0.0, 0.0, nan, nan, nan, alt]
+        )

@@ -18,13 +18,14 @@ import math
 import struct
 import time
 from collections import Counter
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from enum import IntEnum, StrEnum
-from typing import Any, Callable, Iterable
+from typing import Any
 
 from .link import Address, MavLink
-from .ratelimit import RateLimitedLog
 from .modes import Flavour
+from .ratelimit import RateLimitedLog
 
 log = logging.getLogger("fleet.params")
 
@@ -53,8 +54,14 @@ class ParamStatus(StrEnum):
     REFUSED = "refused"  # not sent: the system's identity is in conflict (two vehicles, one id)
 
 
-_INT_FMT = {ParamType.UINT8: "<B", ParamType.INT8: "<b", ParamType.UINT16: "<H", ParamType.INT16: "<h",
-            ParamType.UINT32: "<I", ParamType.INT32: "<i"}
+_INT_FMT = {
+    ParamType.UINT8: "<B",
+    ParamType.INT8: "<b",
+    ParamType.UINT16: "<H",
+    ParamType.INT16: "<h",
+    ParamType.UINT32: "<I",
+    ParamType.INT32: "<i",
+}
 
 
 @dataclass(frozen=True)
@@ -133,9 +140,16 @@ def _name(raw: Any) -> str:
 class ParamClient:
     """Set and read parameters of many vehicles concurrently."""
 
-    def __init__(self, link: MavLink, *, flavour_of: Callable[[int], Flavour] = lambda s: Flavour.OTHER,
-                 timeout_s: float = 0.5, retries: int = 3, clock: Callable[[], float] = time.monotonic,
-                 refuse: Callable[[int], str | None] = lambda s: None):
+    def __init__(
+        self,
+        link: MavLink,
+        *,
+        flavour_of: Callable[[int], Flavour] = lambda s: Flavour.OTHER,
+        timeout_s: float = 0.5,
+        retries: int = 3,
+        clock: Callable[[], float] = time.monotonic,
+        refuse: Callable[[int], str | None] = lambda s: None,
+    ):
         """``refuse(system_id)``: a reason not to talk to that system at all (None: go ahead)."""
         self.link = link
         self.flavour_of = flavour_of
@@ -157,13 +171,15 @@ class ParamClient:
             if not fut.done():
                 fut.set_result((float(m.param_value), int(m.param_type)))
 
-    async def _wait_value(self, key: tuple[int, int, str], send: Callable[[], int], timeout_s: float):
+    async def _wait_value(
+        self, key: tuple[int, int, str], send: Callable[[], int], timeout_s: float
+    ):
         fut: asyncio.Future = asyncio.get_running_loop().create_future()
         self._waiters.setdefault(key, []).append(fut)
         try:
             send()
             return await asyncio.wait_for(fut, timeout_s)
-        except asyncio.TimeoutError:
+        except TimeoutError:
             return None
         finally:
             lst = self._waiters.get(key)
@@ -178,16 +194,27 @@ class ParamClient:
             lock = self._locks[key] = asyncio.Lock()
         return lock
 
-    async def set(self, system_id: int, component_id: int, name: str, value: float | int,
-                  ptype: ParamType = ParamType.REAL32, *, encoding: Encoding | None = None,
-                  timeout_s: float | None = None, retries: int | None = None) -> ParamResult:
+    async def set(
+        self,
+        system_id: int,
+        component_id: int,
+        name: str,
+        value: float | int,
+        ptype: ParamType = ParamType.REAL32,
+        *,
+        encoding: Encoding | None = None,
+        timeout_s: float | None = None,
+        retries: int | None = None,
+    ) -> ParamResult:
         """Write a parameter and confirm it (echo, else read-back); retry as configured."""
         if len(name) > PARAM_ID_LEN:
             raise ValueError(f"parameter name {name!r} is longer than {PARAM_ID_LEN} characters")
         why = self.refuse(system_id)
         if why is not None:
             self.counters["refused"] += 1
-            return ParamResult(ParamStatus.REFUSED, system_id, component_id, name, value, None, 0, 0.0, why)
+            return ParamResult(
+                ParamStatus.REFUSED, system_id, component_id, name, value, None, 0, 0.0, why
+            )
         enc = encoding or encoding_for(self.flavour_of(system_id))
         timeout = self.timeout_s if timeout_s is None else timeout_s
         tries = (self.retries if retries is None else retries) + 1
@@ -202,13 +229,21 @@ class ParamClient:
                 self.counters["set_sent"] += 1
                 if attempt > 1:
                     self.counters["set_retry"] += 1
-                msg = codec.param_set_encode(system_id, component_id, name.encode(), raw, int(ptype))
-                got = await self._wait_value(key, lambda: self.link.send(msg, system_id, component_id), timeout)
+                msg = codec.param_set_encode(
+                    system_id, component_id, name.encode(), raw, int(ptype)
+                )
+                got = await self._wait_value(
+                    key, lambda: self.link.send(msg, system_id, component_id), timeout
+                )
                 how = "echo"
                 if got is None:  # no echo: read it back before writing again
                     self.counters["readback"] += 1
-                    req = codec.param_request_read_encode(system_id, component_id, name.encode(), -1)
-                    got = await self._wait_value(key, lambda: self.link.send(req, system_id, component_id), timeout)
+                    req = codec.param_request_read_encode(
+                        system_id, component_id, name.encode(), -1
+                    )
+                    got = await self._wait_value(
+                        key, lambda: self.link.send(req, system_id, component_id), timeout
+                    )
                     how = "read-back"
                 if got is None:
                     detail = f"no PARAM_VALUE after {attempt} attempt(s)"
@@ -216,42 +251,100 @@ class ParamClient:
                 held = decode_value(got[0], _reported_type(got[1], ptype), enc)
                 kept = held
                 if same_value(held, value, ptype):
-                    return ParamResult(ParamStatus.CONFIRMED, system_id, component_id, name, value, held,
-                                       attempt, self.clock() - t0, f"confirmed by {how}")
+                    return ParamResult(
+                        ParamStatus.CONFIRMED,
+                        system_id,
+                        component_id,
+                        name,
+                        value,
+                        held,
+                        attempt,
+                        self.clock() - t0,
+                        f"confirmed by {how}",
+                    )
                 detail = f"vehicle holds {held!r} after writing {value!r}"
             status = ParamStatus.TIMED_OUT if kept is None else ParamStatus.REJECTED
             self.counters[f"set_{status}"] += 1
-            self._warn.warning((system_id, component_id, name, status), "system %d component %d: %s = %r %s (%s)",
-                               system_id, component_id, name, value, status, detail)
-            return ParamResult(status, system_id, component_id, name, value, kept, tries, self.clock() - t0, detail)
+            self._warn.warning(
+                (system_id, component_id, name, status),
+                "system %d component %d: %s = %r %s (%s)",
+                system_id,
+                component_id,
+                name,
+                value,
+                status,
+                detail,
+            )
+            return ParamResult(
+                status, system_id, component_id, name, value, kept, tries, self.clock() - t0, detail
+            )
 
-    async def get(self, system_id: int, component_id: int, name: str, ptype: ParamType = ParamType.REAL32, *,
-                  encoding: Encoding | None = None, timeout_s: float | None = None,
-                  retries: int | None = None) -> ParamResult:
+    async def get(
+        self,
+        system_id: int,
+        component_id: int,
+        name: str,
+        ptype: ParamType = ParamType.REAL32,
+        *,
+        encoding: Encoding | None = None,
+        timeout_s: float | None = None,
+        retries: int | None = None,
+    ) -> ParamResult:
         """Read a parameter (PARAM_REQUEST_READ by name)."""
         why = self.refuse(system_id)
         if why is not None:
             self.counters["refused"] += 1
-            return ParamResult(ParamStatus.REFUSED, system_id, component_id, name, None, None, 0, 0.0, why)
+            return ParamResult(
+                ParamStatus.REFUSED, system_id, component_id, name, None, None, 0, 0.0, why
+            )
         enc = encoding or encoding_for(self.flavour_of(system_id))
         timeout = self.timeout_s if timeout_s is None else timeout_s
         tries = (self.retries if retries is None else retries) + 1
         key = (system_id, component_id, name)
         t0 = self.clock()
         for attempt in range(1, tries + 1):
-            req = self.link.codec.param_request_read_encode(system_id, component_id, name.encode(), -1)
-            got = await self._wait_value(key, lambda: self.link.send(req, system_id, component_id), timeout)
+            req = self.link.codec.param_request_read_encode(
+                system_id, component_id, name.encode(), -1
+            )
+            got = await self._wait_value(
+                key, lambda: self.link.send(req, system_id, component_id), timeout
+            )
             if got is not None:
-                return ParamResult(ParamStatus.CONFIRMED, system_id, component_id, name, None,
-                                   decode_value(got[0], _reported_type(got[1], ptype), enc), attempt,
-                                   self.clock() - t0, "read")
-        return ParamResult(ParamStatus.TIMED_OUT, system_id, component_id, name, None, None, tries,
-                           self.clock() - t0, f"no PARAM_VALUE after {tries} request(s)")
+                return ParamResult(
+                    ParamStatus.CONFIRMED,
+                    system_id,
+                    component_id,
+                    name,
+                    None,
+                    decode_value(got[0], _reported_type(got[1], ptype), enc),
+                    attempt,
+                    self.clock() - t0,
+                    "read",
+                )
+        return ParamResult(
+            ParamStatus.TIMED_OUT,
+            system_id,
+            component_id,
+            name,
+            None,
+            None,
+            tries,
+            self.clock() - t0,
+            f"no PARAM_VALUE after {tries} request(s)",
+        )
 
-    async def set_many(self, targets: Iterable[tuple[int, int]], name: str, value: float | int,
-                       ptype: ParamType = ParamType.REAL32, **kw: Any) -> dict[tuple[int, int], ParamResult]:
+    async def set_many(
+        self,
+        targets: Iterable[tuple[int, int]],
+        name: str,
+        value: float | int,
+        ptype: ParamType = ParamType.REAL32,
+        **kw: Any,
+    ) -> dict[tuple[int, int], ParamResult]:
         """The same parameter on many (system, component) at once; every result, keyed."""
         targets = list(dict.fromkeys(targets))
         async with asyncio.TaskGroup() as tg:
-            tasks = {t: tg.create_task(self.set(t[0], t[1], name, value, ptype, **kw)) for t in targets}
+            tasks = {
+                t: tg.create_task(self.set(t[0], t[1], name, value, ptype, **kw)) for t in targets
+            }
         return {t: task.result() for t, task in tasks.items()}

@@ -12,7 +12,8 @@ from __future__ import annotations
 
 import logging
 import time
-from typing import Any, Callable, Hashable
+from collections.abc import Callable, Hashable
+from typing import Any
 
 __all__ = ["RateLimitedLog"]
 
@@ -21,8 +22,14 @@ class RateLimitedLog:
     """At most one record per key and ``period_s``; suppressed records are counted and reported
     by the next record of that key (``"... (12 similar suppressed)"``)."""
 
-    def __init__(self, logger: logging.Logger, period_s: float = 10.0, *,
-                 clock: Callable[[], float] = time.monotonic, max_keys: int = 4096):
+    def __init__(
+        self,
+        logger: logging.Logger,
+        period_s: float = 10.0,
+        *,
+        clock: Callable[[], float] = time.monotonic,
+        max_keys: int = 4096,
+    ):
         if period_s < 0:
             raise ValueError("period_s must be >= 0")
         self.logger = logger
@@ -42,7 +49,9 @@ class RateLimitedLog:
             self._suppressed[key] = self._suppressed.get(key, 0) + 1
             self.suppressed_total += 1
             return False
-        if last is None and len(self._last_s) >= self.max_keys:  # a spoofer inventing keys: forget the oldest
+        if (
+            last is None and len(self._last_s) >= self.max_keys
+        ):  # a spoofer inventing keys: forget the oldest
             oldest = next(iter(self._last_s))
             self._last_s.pop(oldest)
             self._suppressed.pop(oldest, None)

@@ -33,15 +33,21 @@ import logging
 import math
 import time
 from collections import Counter, deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Callable, Generic, TypeVar
+from typing import Any, Generic, TypeVar
 
 from pymavlink.dialects.v20 import common as mavlink2
 
 from .frames import EnuPoint, GeoPoint, geodetic_to_enu, plausible_geo
 from .link import Address, MavLink
-from .modes import (MAV_AUTOPILOT_INVALID, MAV_MODE_FLAG_SAFETY_ARMED, Flavour, decode_mode,
-                    flavour_of)
+from .modes import (
+    MAV_AUTOPILOT_INVALID,
+    MAV_MODE_FLAG_SAFETY_ARMED,
+    Flavour,
+    decode_mode,
+    flavour_of,
+)
 from .ratelimit import RateLimitedLog
 
 log = logging.getLogger("fleet.registry")
@@ -49,12 +55,23 @@ log = logging.getLogger("fleet.registry")
 T = TypeVar("T")
 
 DEMAND_NAME = "DEM_MBPS"
-POSITION_IGNORE_BITS = (mavlink2.POSITION_TARGET_TYPEMASK_X_IGNORE | mavlink2.POSITION_TARGET_TYPEMASK_Y_IGNORE
-                        | mavlink2.POSITION_TARGET_TYPEMASK_Z_IGNORE)
+POSITION_IGNORE_BITS = (
+    mavlink2.POSITION_TARGET_TYPEMASK_X_IGNORE
+    | mavlink2.POSITION_TARGET_TYPEMASK_Y_IGNORE
+    | mavlink2.POSITION_TARGET_TYPEMASK_Z_IGNORE
+)
 STATUSTEXT_KEEP = 20
 STATUSTEXT_LOG_BURST = 5
-_SEVERITY_LEVEL = (logging.CRITICAL, logging.CRITICAL, logging.CRITICAL, logging.ERROR, logging.WARNING,
-                   logging.INFO, logging.INFO, logging.DEBUG)  # MAV_SEVERITY 0 (emergency) .. 7 (debug)
+_SEVERITY_LEVEL = (
+    logging.CRITICAL,
+    logging.CRITICAL,
+    logging.CRITICAL,
+    logging.ERROR,
+    logging.WARNING,
+    logging.INFO,
+    logging.INFO,
+    logging.DEBUG,
+)  # MAV_SEVERITY 0 (emergency) .. 7 (debug)
 
 
 @dataclass(frozen=True)
@@ -145,7 +162,11 @@ class VehicleState:
     @property
     def sensors_healthy(self) -> bool | None:
         """Every present and enabled sensor healthy (None: no SYS_STATUS yet)."""
-        if self.sensors_health is None or self.sensors_present is None or self.sensors_enabled is None:
+        if (
+            self.sensors_health is None
+            or self.sensors_present is None
+            or self.sensors_enabled is None
+        ):
             return None
         return not (self.sensors_present & self.sensors_enabled & ~self.sensors_health)
 
@@ -154,12 +175,17 @@ class VehicleState:
         if self.landed_state is None or self.landed_state == mavlink2.MAV_LANDED_STATE_UNDEFINED:
             return None
         return self.landed_state == mavlink2.MAV_LANDED_STATE_ON_GROUND
+
     uid: int | None = None  # AUTOPILOT_VERSION.uid of its autopilot (0 or None: not reported)
     conflicting_uid: int | None = None  # a second uid heard for this system id
 
     @property
     def autopilot(self) -> ComponentState | None:
-        return self.components.get(self.autopilot_component) if self.autopilot_component is not None else None
+        return (
+            self.components.get(self.autopilot_component)
+            if self.autopilot_component is not None
+            else None
+        )
 
     @property
     def mode(self) -> str:
@@ -212,16 +238,34 @@ class _Waiter:
 class Registry:
     """Per-vehicle state built from what the link hears."""
 
-    MESSAGE_TYPES = ("HEARTBEAT", "GLOBAL_POSITION_INT", "POSITION_TARGET_GLOBAL_INT", "NAMED_VALUE_FLOAT",
-                     "SYS_STATUS", "BATTERY_STATUS", "GPS_RAW_INT", "EXTENDED_SYS_STATE", "STATUSTEXT",
-                     "AUTOPILOT_VERSION")
+    MESSAGE_TYPES = (
+        "HEARTBEAT",
+        "GLOBAL_POSITION_INT",
+        "POSITION_TARGET_GLOBAL_INT",
+        "NAMED_VALUE_FLOAT",
+        "SYS_STATUS",
+        "BATTERY_STATUS",
+        "GPS_RAW_INT",
+        "EXTENDED_SYS_STATE",
+        "STATUSTEXT",
+        "AUTOPILOT_VERSION",
+    )
 
-    def __init__(self, origin: GeoPoint, *, heartbeat_timeout_s: float = 3.0, demand_stale_s: float = 5.0,
-                 clock: Callable[[], float] = time.monotonic, max_demand_mbps: float = math.inf):
+    def __init__(
+        self,
+        origin: GeoPoint,
+        *,
+        heartbeat_timeout_s: float = 3.0,
+        demand_stale_s: float = 5.0,
+        clock: Callable[[], float] = time.monotonic,
+        max_demand_mbps: float = math.inf,
+    ):
         self.origin = origin
         self.heartbeat_timeout_s = heartbeat_timeout_s
         self.demand_stale_s = demand_stale_s
-        self.max_demand_mbps = max_demand_mbps  # above it a demand is implausible (channel capacity x a factor)
+        self.max_demand_mbps = (
+            max_demand_mbps  # above it a demand is implausible (channel capacity x a factor)
+        )
         self.clock = clock
         self.systems: dict[int, VehicleState] = {}
         self.counters: Counter = Counter()
@@ -249,8 +293,9 @@ class Registry:
                 log.exception("registry listener failed")
 
     # --- waiting on state ---
-    async def wait_for(self, predicate: Callable[[], T], timeout_s: float, *,
-                       system_id: int | None = None) -> T:
+    async def wait_for(
+        self, predicate: Callable[[], T], timeout_s: float, *, system_id: int | None = None
+    ) -> T:
         """Wait until ``predicate()`` is true and return its value; at the timeout (event-loop
         seconds), its last value. It is evaluated now, then after every message the registry
         applies (from ``system_id`` only, if given) and when a vehicle is lost: no polling. It must
@@ -272,7 +317,9 @@ class Registry:
 
     def _notify(self, system_id: int | None) -> None:
         """A state change of ``system_id`` (None: any): resolve the waiters whose predicate holds."""
-        if self._notifying:  # a predicate that changed state itself (snapshot's timeouts): once is enough
+        if (
+            self._notifying
+        ):  # a predicate that changed state itself (snapshot's timeouts): once is enough
             return
         self._notifying = True
         try:
@@ -306,8 +353,10 @@ class Registry:
         v = self.systems.get(system_id)
         if v is None or v.conflicting_uid is None:
             return None
-        return (f"system {system_id}: two vehicles claim this id (AUTOPILOT_VERSION uid {v.uid:#x} and "
-                f"{v.conflicting_uid:#x}); not commanded until resolved")
+        return (
+            f"system {system_id}: two vehicles claim this id (AUTOPILOT_VERSION uid {v.uid:#x} and "
+            f"{v.conflicting_uid:#x}); not commanded until resolved"
+        )
 
     def resolve_identity(self, system_id: int, uid: int) -> None:
         """An operator's decision: ``uid`` is the vehicle ``system_id`` stands for."""
@@ -335,8 +384,14 @@ class Registry:
     def _reject(self, what: str, sysid: int, reason: str) -> None:
         """Count a dropped value; log it at most every 10 s per system and kind (no log floods)."""
         self.counters[f"invalid_{what}"] += 1
-        self._warn.warning((sysid, what), "system %d: %s dropped: %s (%d so far)", sysid, what, reason,
-                           self.counters[f"invalid_{what}"])
+        self._warn.warning(
+            (sysid, what),
+            "system %d: %s dropped: %s (%d so far)",
+            sysid,
+            what,
+            reason,
+            self.counters[f"invalid_{what}"],
+        )
 
     # --- message handlers ---
     def on_message(self, m: Any, addr: Address, now: float) -> None:
@@ -363,9 +418,14 @@ class Registry:
         if t != "STATUSTEXT" and compid != (v.autopilot_component or 1):
             return
         if t == "SYS_STATUS":
-            v.sensors_present, v.sensors_enabled = m.onboard_control_sensors_present, m.onboard_control_sensors_enabled
+            v.sensors_present, v.sensors_enabled = (
+                m.onboard_control_sensors_present,
+                m.onboard_control_sensors_enabled,
+            )
             v.sensors_health = m.onboard_control_sensors_health
-            if 0 <= m.battery_remaining <= 100:  # -1 / UINT16_MAX: not known here (BATTERY_STATUS may know)
+            if (
+                0 <= m.battery_remaining <= 100
+            ):  # -1 / UINT16_MAX: not known here (BATTERY_STATUS may know)
                 v.battery_pct = float(m.battery_remaining)
             if m.voltage_battery != 0xFFFF:
                 v.battery_v = m.voltage_battery / 1000.0
@@ -391,8 +451,13 @@ class Registry:
             if now - start >= 10.0:
                 start, n = now, 0
             if n < STATUSTEXT_LOG_BURST:
-                log.log(_SEVERITY_LEVEL[min(max(st.severity, 0), 7)], "system %d says (severity %d): %s",
-                        sysid, st.severity, st.text)
+                log.log(
+                    _SEVERITY_LEVEL[min(max(st.severity, 0), 7)],
+                    "system %d says (severity %d): %s",
+                    sysid,
+                    st.severity,
+                    st.text,
+                )
             else:
                 self.counters["statustext_not_logged"] += 1
             v.statustext_log = (start, n + 1)
@@ -408,30 +473,42 @@ class Registry:
             first = v.conflicting_uid is None
             v.conflicting_uid = uid
             if first:
-                self._alarm("identity_conflict", f"system {sysid}: two AUTOPILOT_VERSION uids, {v.uid:#x} and "
-                            f"{uid:#x} (two vehicles with one system id); neither is commanded until resolved")
+                self._alarm(
+                    "identity_conflict",
+                    f"system {sysid}: two AUTOPILOT_VERSION uids, {v.uid:#x} and "
+                    f"{uid:#x} (two vehicles with one system id); neither is commanded until resolved",
+                )
 
     def _heartbeat(self, m: Any, sysid: int, compid: int, now: float) -> None:
         v = self._system(sysid)
-        if (v.known and m.autopilot != MAV_AUTOPILOT_INVALID and compid == v.autopilot_component
-                and flavour_of(m.autopilot) is not v.flavour):
+        if (
+            v.known
+            and m.autopilot != MAV_AUTOPILOT_INVALID
+            and compid == v.autopilot_component
+            and flavour_of(m.autopilot) is not v.flavour
+        ):
             # the flavour is fixed by the first autopilot heartbeat: another one is not this vehicle
             self.counters["flavour_change"] += 1
             if (sysid, m.autopilot) not in self._flavour_warned:
                 self._flavour_warned.add((sysid, m.autopilot))
-                self._alarm("flavour_change", f"system {sysid}: a heartbeat claims autopilot {m.autopilot} "
-                            f"({flavour_of(m.autopilot).value}) but the vehicle is {v.flavour.value}; not applied")
+                self._alarm(
+                    "flavour_change",
+                    f"system {sysid}: a heartbeat claims autopilot {m.autopilot} "
+                    f"({flavour_of(m.autopilot).value}) but the vehicle is {v.flavour.value}; not applied",
+                )
             return
         c = v.components.get(compid)
         if c is None:
-            c = v.components[compid] = ComponentState(compid, m.type, m.autopilot, m.base_mode, m.custom_mode,
-                                                      m.system_status, now, now)
+            c = v.components[compid] = ComponentState(
+                compid, m.type, m.autopilot, m.base_mode, m.custom_mode, m.system_status, now, now
+            )
         else:
             c.mav_type, c.autopilot, c.base_mode = m.type, m.autopilot, m.base_mode
             c.custom_mode, c.system_status, c.last_heartbeat_s = m.custom_mode, m.system_status, now
             c.alive = True
-        if c.is_autopilot and (v.autopilot_component is None or v.autopilot_component == compid
-                               or not v.alive):
+        if c.is_autopilot and (
+            v.autopilot_component is None or v.autopilot_component == compid or not v.alive
+        ):
             v.autopilot_component = compid
             v.flavour = flavour_of(m.autopilot)
             if not v.known:
@@ -441,7 +518,9 @@ class Registry:
                 v.alive = True
                 self._emit("returned", v)
 
-    def _geo(self, lat_e7: int, lon_e7: int, alt_amsl_m: float) -> tuple[GeoPoint | None, str | None]:
+    def _geo(
+        self, lat_e7: int, lon_e7: int, alt_amsl_m: float
+    ) -> tuple[GeoPoint | None, str | None]:
         lat, lon = lat_e7 * 1e-7, lon_e7 * 1e-7
         why = plausible_geo(lat, lon, alt_amsl_m)
         return (None, why) if why else (GeoPoint(lat, lon, alt_amsl_m), None)
@@ -464,7 +543,9 @@ class Registry:
         v = self._system(sysid)
         if m.coordinate_frame == mavlink2.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT:  # above home
             if v.home_amsl_m is None or not math.isfinite(alt):
-                self._reject("target", sysid, "relative altitude before any GLOBAL_POSITION_INT (no home)")
+                self._reject(
+                    "target", sysid, "relative altitude before any GLOBAL_POSITION_INT (no home)"
+                )
                 return
             alt += v.home_amsl_m
         elif m.coordinate_frame != mavlink2.MAV_FRAME_GLOBAL_INT:  # AMSL
@@ -487,8 +568,12 @@ class Registry:
             self._reject("demand", sysid, f"{DEMAND_NAME} = {value!r} (must be finite and >= 0)")
             return
         if value > self.max_demand_mbps:
-            self._reject("demand", sysid, f"{DEMAND_NAME} = {value!r} above max_demand_mbps "
-                                          f"({self.max_demand_mbps:g}: the channel's capacity x the factor)")
+            self._reject(
+                "demand",
+                sysid,
+                f"{DEMAND_NAME} = {value!r} above max_demand_mbps "
+                f"({self.max_demand_mbps:g}: the channel's capacity x the factor)",
+            )
             return
         v = self._system(sysid)
         v.demand_mbps = Timed(value, now)
@@ -520,7 +605,11 @@ class Registry:
         for s, v in self.vehicles.items():
             pos, tgt, dem = v.position, v.target, v.demand_mbps
             out[s] = VehicleSnapshot(
-                system_id=s, flavour=v.flavour, mode=v.mode, armed=v.armed, alive=v.alive,
+                system_id=s,
+                flavour=v.flavour,
+                mode=v.mode,
+                armed=v.armed,
+                alive=v.alive,
                 position_enu_m=pos.value.enu.as_tuple() if pos else None,
                 position_age_s=pos.age_s(now) if pos else None,
                 target_enu_m=tgt.value.enu.as_tuple() if tgt else None,
@@ -528,7 +617,11 @@ class Registry:
                 demand_mbps=dem.value if dem else None,
                 demand_age_s=dem.age_s(now) if dem else None,
                 demand_stale=dem is None or dem.age_s(now) > self.demand_stale_s,
-                battery_pct=v.battery_pct, battery_v=v.battery_v, gps_fix=v.gps_fix, satellites=v.satellites,
-                sensors_healthy=v.sensors_healthy, landed=v.landed,
+                battery_pct=v.battery_pct,
+                battery_v=v.battery_v,
+                gps_fix=v.gps_fix,
+                satellites=v.satellites,
+                sensors_healthy=v.sensors_healthy,
+                landed=v.landed,
             )
         return out

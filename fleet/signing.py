@@ -17,9 +17,9 @@ import binascii
 import hashlib
 import os
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
 
 from pymavlink.dialects.v20 import common as mavlink2
 
@@ -53,7 +53,7 @@ class SigningKey:
     __str__ = __repr__
 
     @classmethod
-    def from_file(cls, path: str | os.PathLike[str]) -> "SigningKey":
+    def from_file(cls, path: str | os.PathLike[str]) -> SigningKey:
         """Read a key file: 32 raw bytes, 64 hex digits, or base64 of 32 bytes."""
         p = Path(path)
         try:
@@ -121,8 +121,13 @@ class TimestampStore:
 class Signer:
     """Outgoing timestamps: strictly increasing, never behind the wall clock, persisted."""
 
-    def __init__(self, key: SigningKey, store: TimestampStore | None = None, link_id: int = 0,
-                 wall: Callable[[], float] = time.time):
+    def __init__(
+        self,
+        key: SigningKey,
+        store: TimestampStore | None = None,
+        link_id: int = 0,
+        wall: Callable[[], float] = time.time,
+    ):
         self.key = key
         self.link_id = link_id & 0xFF
         self.store = store
@@ -163,7 +168,9 @@ class Verifier:
     local_timestamp: Callable[[], int]
     streams: dict[tuple[int, int, int], int] = field(default_factory=dict)
 
-    def check(self, msgbuf: bytes, src_system: int, src_component: int, signed: bool, msg_id: int) -> str | None:
+    def check(
+        self, msgbuf: bytes, src_system: int, src_component: int, signed: bool, msg_id: int
+    ) -> str | None:
         """``None`` to accept, else the reason for rejecting (RADIO_STATUS may come unsigned)."""
         if not signed:
             return None if msg_id == MSG_ID_RADIO_STATUS else "unsigned"

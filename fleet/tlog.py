@@ -27,11 +27,12 @@ import struct
 import threading
 import time
 from collections import Counter
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
+from datetime import UTC, datetime
 from operator import itemgetter
-from datetime import datetime, timezone
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Callable, Iterator, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 from pymavlink.dialects.v20 import common as mavlink2
 
@@ -71,7 +72,11 @@ def split_frames(data: bytes) -> tuple[list[bytes], int]:
     """The whole MAVLink 1/2 frames in one datagram, by their framing (no CRC check), and the
     number of bytes that belong to none (junk, or a frame cut short)."""
     n = len(data)
-    if n >= 12 and data[0] == MAVLINK2_MAGIC and n == data[1] + (25 if data[2] & MAVLINK2_SIGNED_FLAG else 12):
+    if (
+        n >= 12
+        and data[0] == MAVLINK2_MAGIC
+        and n == data[1] + (25 if data[2] & MAVLINK2_SIGNED_FLAG else 12)
+    ):
         return [bytes(data)], 0  # the usual datagram: exactly one MAVLink 2 frame
     frames: list[bytes] = []
     i = junk = 0
@@ -88,7 +93,7 @@ def split_frames(data: bytes) -> tuple[list[bytes], int]:
         if i + size > n:  # cut short: the rest is junk
             junk += n - i
             break
-        frames.append(bytes(data[i:i + size]))
+        frames.append(bytes(data[i : i + size]))
         i += size
     return frames, junk
 
@@ -107,8 +112,9 @@ def encode_records(items: list[tuple[float, bytes]], last_us: int = 0) -> tuple[
     return bytes(out), count, last_us
 
 
-def encode_datagrams(items: list[tuple[float, bytes]], last_us: int = 0,
-                     offset_s: float = 0.0) -> tuple[bytes, int, int, int]:
+def encode_datagrams(
+    items: list[tuple[float, bytes]], last_us: int = 0, offset_s: float = 0.0
+) -> tuple[bytes, int, int, int]:
     """``(t_s, datagram)`` items as tlog records, one per whole frame (as :func:`encode_records`,
     after :func:`split_frames`): (the bytes, the record count, the last µs timestamp, junk bytes)."""
     out = bytearray()
@@ -120,7 +126,11 @@ def encode_datagrams(items: list[tuple[float, bytes]], last_us: int = 0,
             us = last_us
         last_us = us
         n = len(data)
-        if n >= 12 and data[0] == MAVLINK2_MAGIC and n == data[1] + (25 if data[2] & MAVLINK2_SIGNED_FLAG else 12):
+        if (
+            n >= 12
+            and data[0] == MAVLINK2_MAGIC
+            and n == data[1] + (25 if data[2] & MAVLINK2_SIGNED_FLAG else 12)
+        ):
             out += pack(us)
             out += data
             count += 1
@@ -161,7 +171,7 @@ def count_records(blob: bytes, pos: int) -> int:
 
 def file_name(t_s: float) -> str:
     """``2026-12-15T12-30-00Z.tlog`` for a UNIX time."""
-    return datetime.fromtimestamp(t_s, timezone.utc).strftime("%Y-%m-%dT%H-%M-%SZ") + ".tlog"
+    return datetime.fromtimestamp(t_s, UTC).strftime("%Y-%m-%dT%H-%M-%SZ") + ".tlog"
 
 
 def read_records(path: str | os.PathLike[str]) -> Iterator[tuple[int, bytes]]:
@@ -177,10 +187,12 @@ def read_records(path: str | os.PathLike[str]) -> Iterator[tuple[int, bytes]]:
             raise ValueError(f"{path}: no MAVLink frame at byte {j}")
         if j + 3 > n:
             return
-        size = data[j + 1] + (8 if magic == MAVLINK1_MAGIC else 25 if data[j + 2] & MAVLINK2_SIGNED_FLAG else 12)
+        size = data[j + 1] + (
+            8 if magic == MAVLINK1_MAGIC else 25 if data[j + 2] & MAVLINK2_SIGNED_FLAG else 12
+        )
         if j + size > n:
             return
-        yield us, data[j:j + size]
+        yield us, data[j : j + size]
         i = j + size
 
 
@@ -199,20 +211,30 @@ class TlogRecorder:
     """Feed it with :meth:`observe` (a :class:`fleet.link.MavLink` frame observer); it writes on
     its own thread. :meth:`start` / :meth:`stop` (blocking: call ``stop`` off the event loop)."""
 
-    def __init__(self, config: TlogConfig, *, alarm: Alarm | None = None,
-                 free_bytes_fn: Callable[[Path], int] = free_bytes, wall_clock: Callable[[], float] = time.time):
+    def __init__(
+        self,
+        config: TlogConfig,
+        *,
+        alarm: Alarm | None = None,
+        free_bytes_fn: Callable[[Path], int] = free_bytes,
+        wall_clock: Callable[[], float] = time.time,
+    ):
         self.config = config
         self.alarm_fn = alarm
         self.free_bytes_fn = free_bytes_fn
         self.wall_clock = wall_clock
-        self.counters: Counter = Counter()  # records, bytes, dropped_queue_full, dropped_low_disk, junk_bytes, errors, files
+        self.counters: Counter = (
+            Counter()
+        )  # records, bytes, dropped_queue_full, dropped_low_disk, junk_bytes, errors, files
         self.current_path: Path | None = None
         self.low_disk = False
         self.gate_open = config.mode == "always"
         self._armed_systems: set[int] = set()
         self._last_unrecorded: tuple[float, bytes] | None = None
         self._queue: collections.deque[Any] = collections.deque()
-        self._rx_tap: collections.deque[tuple[float, bytes]] = collections.deque()  # the link appends here
+        self._rx_tap: collections.deque[tuple[float, bytes]] = (
+            collections.deque()
+        )  # the link appends here
         self._tap_offset_s = 0.0  # wall clock - the link's clock, taken when attached
         self._max = config.queue_max_frames
         self._wake = threading.Event()
@@ -252,15 +274,20 @@ class TlogRecorder:
             if now_open and self._last_unrecorded is not None:
                 self._queue.append(self._last_unrecorded)  # the datagram that carried the arming
             self._last_unrecorded = None
-            log.info("tlog: %s", "a vehicle armed: recording" if now_open else "all disarmed: file closed")
+            log.info(
+                "tlog: %s",
+                "a vehicle armed: recording" if now_open else "all disarmed: file closed",
+            )
             if not now_open:
                 self._queue.append(None)  # end of flight: the writer closes the file
 
-    def attach(self, link: "MavLink", registry: "Registry") -> None:
+    def attach(self, link: MavLink, registry: Registry) -> None:
         """Observe ``link``'s frames; with ``while_armed``, follow ``registry``'s armed state."""
         last_tx: list[bytes | None] = [None]
 
-        tap = self.config.mode == "always"  # while_armed needs the gate on every frame: the observer path
+        tap = (
+            self.config.mode == "always"
+        )  # while_armed needs the gate on every frame: the observer path
         if tap:
             self._tap_offset_s = self.wall_clock() - link.clock()
             link.rx_tap_skip = frozenset(n for n, i in link.links.items() if i.forward)
@@ -268,6 +295,7 @@ class TlogRecorder:
 
             def untap() -> None:
                 link.rx_tap = None
+
             self._detach.append(untap)
 
         def on_raw(direction: str, data: bytes, link_name: str, t_s: float) -> None:
@@ -286,14 +314,16 @@ class TlogRecorder:
         link.raw_observers.append(on_raw)
         self._detach.append(lambda: link.raw_observers.remove(on_raw))
         if self.config.mode == "while_armed":
+
             def on_hb(m: Any, addr: Any, now: float) -> None:
                 v = registry.vehicle(m.get_srcSystem())
                 if v is not None and v.autopilot_component == m.get_srcComponent():
                     self.on_heartbeat(v.system_id, v.armed)
+
             self._detach.append(link.subscribe(on_hb, ["HEARTBEAT"]))
 
     # --- lifecycle ---
-    def start(self) -> "TlogRecorder":
+    def start(self) -> TlogRecorder:
         self._thread = threading.Thread(target=self._run, name="tlog-writer", daemon=True)
         self._thread.start()
         return self
@@ -350,13 +380,17 @@ class TlogRecorder:
         n = len(tap)
         if not n:
             return items
-        if n > self._max:  # the writer fell behind: the oldest beyond the bound are dropped, counted
+        if (
+            n > self._max
+        ):  # the writer fell behind: the oldest beyond the bound are dropped, counted
             for _ in range(n - self._max):
                 tap.popleft()
             self.counters["dropped_queue_full"] += n - self._max
             n = self._max
         pop_rx = tap.popleft
-        received = [pop_rx() for _ in range(n)]  # the link's clock: encode_datagrams adds the offset
+        received = [
+            pop_rx() for _ in range(n)
+        ]  # the link's clock: encode_datagrams adds the offset
         if items:  # what was sent (few frames; the link's clock too, in tap mode): in time order
             received.extend(items)
             received.sort(key=itemgetter(0))
@@ -371,7 +405,10 @@ class TlogRecorder:
                 start = k + 1
                 if k < len(items):
                     self._close()
-        if self._file is not None and self.wall_clock() - self._last_fsync_s >= self.config.fsync_period_s:
+        if (
+            self._file is not None
+            and self.wall_clock() - self._last_fsync_s >= self.config.fsync_period_s
+        ):
             self._fsync()
 
     def _write_items(self, items: list[tuple[float, bytes]]) -> None:
@@ -392,7 +429,9 @@ class TlogRecorder:
                 end, n = len(blob), count  # the usual batch: it fits
             else:
                 end, n = record_cut(blob, pos, room)
-            if n == 0:  # not even one record fits: rotate (a record bigger than a file gets one alone)
+            if (
+                n == 0
+            ):  # not even one record fits: rotate (a record bigger than a file gets one alone)
                 if self._file is not None and self._file_bytes:
                     self._close()
                     continue
@@ -415,8 +454,10 @@ class TlogRecorder:
             self.counters["dropped_error"] += records
             if not self._error_alarmed:
                 self._error_alarmed = True
-                self._alarm(f"cannot write {self.current_path or self.config.dir}: {e.strerror or e}; "
-                            "retrying with a new file")
+                self._alarm(
+                    f"cannot write {self.current_path or self.config.dir}: {e.strerror or e}; "
+                    "retrying with a new file"
+                )
             self._close(quiet=True)
             return False
         if self._error_alarmed:
@@ -436,8 +477,10 @@ class TlogRecorder:
         low = free - nbytes < self.config.min_free_mb * 1e6
         if low and not self.low_disk:
             self.low_disk = True
-            self._alarm(f"recording stopped: {free / 1e6:.0f} MB free in {self.config.dir}, "
-                        f"below log.tlog_min_free_mb = {self.config.min_free_mb:g}")
+            self._alarm(
+                f"recording stopped: {free / 1e6:.0f} MB free in {self.config.dir}, "
+                f"below log.tlog_min_free_mb = {self.config.min_free_mb:g}"
+            )
         elif not low and self.low_disk:
             self.low_disk = False
             self._alarm(f"recording resumed: {free / 1e6:.0f} MB free in {self.config.dir}")
@@ -462,13 +505,17 @@ class TlogRecorder:
     def _prune(self) -> None:
         """Keep at most ``keep`` of our files (by name: oldest first); never the current one."""
         try:
-            ours = sorted(p for p in self.config.dir.iterdir() if NAME_RE.match(p.name) and p != self.current_path)
+            ours = sorted(
+                p
+                for p in self.config.dir.iterdir()
+                if NAME_RE.match(p.name) and p != self.current_path
+            )
         except OSError as e:
             self.counters["errors"] += 1
             log.warning("tlog: cannot list %s: %s", self.config.dir, e.strerror or e)
             return
         extra = len(ours) + 1 - self.config.keep
-        for p in ours[:max(extra, 0)]:
+        for p in ours[: max(extra, 0)]:
             try:
                 p.unlink()
                 self.counters["files_deleted"] += 1
@@ -500,11 +547,19 @@ class TlogRecorder:
 def metrics_lines(rec: TlogRecorder) -> list[str]:
     """Prometheus text lines of a recorder's counters (names kept stable for the exporter)."""
     c = rec.counters
-    lines = ["# TYPE fgwp_tlog_records_total counter", f"fgwp_tlog_records_total {c['records']}",
-             "# TYPE fgwp_tlog_bytes_total counter", f"fgwp_tlog_bytes_total {c['bytes']}",
-             "# TYPE fgwp_tlog_dropped_total counter"]
+    lines = [
+        "# TYPE fgwp_tlog_records_total counter",
+        f"fgwp_tlog_records_total {c['records']}",
+        "# TYPE fgwp_tlog_bytes_total counter",
+        f"fgwp_tlog_bytes_total {c['bytes']}",
+        "# TYPE fgwp_tlog_dropped_total counter",
+    ]
     for reason in ("queue_full", "low_disk", "error"):
         lines.append(f'fgwp_tlog_dropped_total{{reason="{reason}"}} {c["dropped_" + reason]}')
-    lines += ["# TYPE fgwp_tlog_errors_total counter", f"fgwp_tlog_errors_total {c['errors']}",
-              "# TYPE fgwp_tlog_recording gauge", f"fgwp_tlog_recording {int(rec.recording)}"]
+    lines += [
+        "# TYPE fgwp_tlog_errors_total counter",
+        f"fgwp_tlog_errors_total {c['errors']}",
+        "# TYPE fgwp_tlog_recording gauge",
+        f"fgwp_tlog_recording {int(rec.recording)}",
+    ]
     return lines

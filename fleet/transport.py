@@ -27,8 +27,9 @@ import contextlib
 import logging
 import re
 import socket
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Annotated, Any, Callable, Literal, Protocol
+from typing import Annotated, Any, Literal, Protocol
 
 from fastcrc import crc16
 from pydantic import BeforeValidator, PlainSerializer
@@ -73,10 +74,34 @@ class LinkUrl:
         return f"{self.mode}://{host}:{self.port}"
 
 
-_BAUDS = (1200, 2400, 4800, 9600, 19200, 38400, 57600, 111100, 115200, 230400, 256000, 460800, 500000,
-          921600, 1000000, 1500000, 2000000, 3000000)
-_PYMAVLINK = {"udpin": "udpin", "udpout": "udpout", "udp": "udpin", "tcp": "tcpout", "tcpin": "tcpin",
-              "tcpout": "tcpout"}
+_BAUDS = (
+    1200,
+    2400,
+    4800,
+    9600,
+    19200,
+    38400,
+    57600,
+    111100,
+    115200,
+    230400,
+    256000,
+    460800,
+    500000,
+    921600,
+    1000000,
+    1500000,
+    2000000,
+    3000000,
+)
+_PYMAVLINK = {
+    "udpin": "udpin",
+    "udpout": "udpout",
+    "udp": "udpin",
+    "tcp": "tcpout",
+    "tcpin": "tcpin",
+    "tcpout": "tcpout",
+}
 
 
 def _host_port(text: str, rest: str, mode: str) -> tuple[str, int]:
@@ -92,9 +117,13 @@ def _serial(text: str, device: str, baud: str) -> LinkUrl:
     if not device or not device.startswith("/") and not re.fullmatch(r"COM\d+", device):
         raise ValueError(f"link {text!r}: expected a serial device path such as /dev/ttyUSB0")
     if not baud.isdigit():
-        raise ValueError(f"link {text!r}: the baud rate is required (serial://{device or '/dev/ttyUSB0'}:57600)")
+        raise ValueError(
+            f"link {text!r}: the baud rate is required (serial://{device or '/dev/ttyUSB0'}:57600)"
+        )
     if int(baud) not in _BAUDS:
-        raise ValueError(f"link {text!r}: baud {baud} is not a serial rate ({', '.join(map(str, _BAUDS[:9]))}, ...)")
+        raise ValueError(
+            f"link {text!r}: baud {baud} is not a serial rate ({', '.join(map(str, _BAUDS[:9]))}, ...)"
+        )
     return LinkUrl("serial", device=device, baud=int(baud))
 
 
@@ -108,7 +137,9 @@ def parse_link_url(text: str) -> LinkUrl:
     if not isinstance(text, str):
         raise ValueError(f"link {text!r}: expected a URL string")
     t = text.strip()
-    m = re.fullmatch(r"serial://(/?[^:,]*)(?::(\S*))?", t) or re.fullmatch(r"serial:(/[^:,]*)[:,](\S*)", t)
+    m = re.fullmatch(r"serial://(/?[^:,]*)(?::(\S*))?", t) or re.fullmatch(
+        r"serial:(/[^:,]*)[:,](\S*)", t
+    )
     if m:
         return _serial(text, m.group(1), m.group(2) or "")
     if t.startswith("/") or re.fullmatch(r"COM\d+(,\d*)?", t):
@@ -117,19 +148,25 @@ def parse_link_url(text: str) -> LinkUrl:
     scheme, sep, rest = t.partition("://")
     if sep:
         if scheme not in ("udpin", "udpout", "tcpin", "tcpout"):
-            raise ValueError(f"link {text!r}: unknown scheme {scheme!r} (udpin, udpout, tcpin, tcpout, serial)")
+            raise ValueError(
+                f"link {text!r}: unknown scheme {scheme!r} (udpin, udpout, tcpin, tcpout, serial)"
+            )
         return LinkUrl(scheme, *_host_port(text, rest, scheme))  # type: ignore[arg-type]
     scheme, sep, rest = t.partition(":")
     if sep and scheme in _PYMAVLINK:
         mode = _PYMAVLINK[scheme]
         return LinkUrl(mode, *_host_port(text, rest, mode))  # type: ignore[arg-type]
-    raise ValueError(f"link {text!r}: expected udpin://HOST:PORT, udpout://HOST:PORT, tcpin://HOST:PORT, "
-                     "tcpout://HOST:PORT or serial:///dev/DEVICE:BAUD (or pymavlink's udpin:/udpout:/tcp:/"
-                     "tcpin:/DEVICE,BAUD)")
+    raise ValueError(
+        f"link {text!r}: expected udpin://HOST:PORT, udpout://HOST:PORT, tcpin://HOST:PORT, "
+        "tcpout://HOST:PORT or serial:///dev/DEVICE:BAUD (or pymavlink's udpin:/udpout:/tcp:/"
+        "tcpin:/DEVICE,BAUD)"
+    )
 
 
 #: A pydantic field type: accepts either URL form, holds a :class:`LinkUrl`, serialises canonically.
-LinkUrlField = Annotated[LinkUrl, BeforeValidator(parse_link_url), PlainSerializer(str, return_type=str)]
+LinkUrlField = Annotated[
+    LinkUrl, BeforeValidator(parse_link_url), PlainSerializer(str, return_type=str)
+]
 
 
 # --- stream framing ----------------------------------------------------------------------------
@@ -187,18 +224,20 @@ class StreamFramer:
             if n - i < size:
                 break
             extra = _crc_extra(msgid)
-            if extra is None:  # not a message we know: noise that looked like a start (or undecodable)
+            if (
+                extra is None
+            ):  # not a message we know: noise that looked like a start (or undecodable)
                 self.unknown += 1
                 self.skipped_bytes += 1
                 i += 1
                 continue
-            crc = crc16.mcrf4xx(bytes([extra]), crc16.mcrf4xx(bytes(buf[i + 1:crc_end])))
+            crc = crc16.mcrf4xx(bytes([extra]), crc16.mcrf4xx(bytes(buf[i + 1 : crc_end])))
             if crc != buf[crc_end] | buf[crc_end + 1] << 8:
                 self.bad_crc += 1
                 self.skipped_bytes += 1
                 i += 1
                 continue
-            out.append(bytes(buf[i:i + size]))
+            out.append(bytes(buf[i : i + size]))
             i += size
         del buf[:i]
         return out
@@ -263,12 +302,16 @@ class UdpTransport:
     round trip per datagram (about half the cost of a small MAVLink message). Sends never block:
     a full socket buffer drops the datagram and counts it."""
 
-    def __init__(self, url: LinkUrl | None, *, bind: Address | None = None, peers: tuple[Address, ...] = ()):
+    def __init__(
+        self, url: LinkUrl | None, *, bind: Address | None = None, peers: tuple[Address, ...] = ()
+    ):
         self.url = url
         if bind is None:
             bind = url.address if url is not None and url.mode == "udpin" else ("0.0.0.0", 0)
         self._bind = bind
-        self._wanted_peers = list(peers) + ([url.address] if url is not None and url.mode == "udpout" else [])
+        self._wanted_peers = list(peers) + (
+            [url.address] if url is not None and url.mode == "udpout" else []
+        )
         self._peers: list[Address] = []
         self._sock: socket.socket | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -314,7 +357,9 @@ class UdpTransport:
                 data, addr = recv(65535)
             except (BlockingIOError, InterruptedError):
                 return
-            except OSError as e:  # e.g. ICMP port unreachable from a peer, reported on the next read
+            except (
+                OSError
+            ) as e:  # e.g. ICMP port unreachable from a peer, reported on the next read
                 stats.errors += 1
                 log.debug("udp %s: %s", self.url, e)
                 continue
@@ -336,7 +381,9 @@ class UdpTransport:
         except (BlockingIOError, InterruptedError):
             self.stats.dropped_tx += 1
             return
-        except OSError as e:  # unreachable network, a refused port: counted, never raised at the caller
+        except (
+            OSError
+        ) as e:  # unreachable network, a refused port: counted, never raised at the caller
             self.stats.errors += 1
             log.debug("udp %s: send to %s: %s", self.url, peer, e)
             return
@@ -358,8 +405,13 @@ class UdpTransport:
 class _Stream:
     """One connected byte stream: frames in through a :class:`StreamFramer`, bytes out."""
 
-    def __init__(self, owner: "_StreamTransport", peer: Address, reader: asyncio.StreamReader,
-                 writer: asyncio.StreamWriter):
+    def __init__(
+        self,
+        owner: _StreamTransport,
+        peer: Address,
+        reader: asyncio.StreamReader,
+        writer: asyncio.StreamWriter,
+    ):
         self.owner, self.peer, self.reader, self.writer = owner, peer, reader, writer
         self.framer = StreamFramer()
 
@@ -497,7 +549,7 @@ class _ReconnectingTransport(_StreamTransport):
             if stream is None:
                 try:
                     conn = await asyncio.wait_for(self._connect(), timeout=max(1.0, backoff))
-                except (OSError, asyncio.TimeoutError) as e:
+                except (TimeoutError, OSError) as e:
                     self.stats.errors += 1
                     log.debug("%s: reopen failed: %s; next try in %.1f s", self.url, e, backoff)
                     await asyncio.sleep(backoff)
@@ -540,7 +592,9 @@ class SerialTransport(_ReconnectingTransport):
 
         assert self.url is not None
         try:
-            return await serial_asyncio.open_serial_connection(url=self.url.device, baudrate=self.url.baud)
+            return await serial_asyncio.open_serial_connection(
+                url=self.url.device, baudrate=self.url.baud
+            )
         except serial.SerialException as e:
             raise OSError(f"{self.url.device}: {e}") from None
 
@@ -587,7 +641,12 @@ class MemoryTransport:
 
     def send(self, data: bytes, peer: Address) -> None:
         o = self.other
-        if not self.alive or o is None or peer != o.local_address or (self.drop and self.drop(data)):
+        if (
+            not self.alive
+            or o is None
+            or peer != o.local_address
+            or (self.drop and self.drop(data))
+        ):
             self.stats.dropped_tx += 1
             return
         self.stats.tx_frames += 1
@@ -609,7 +668,9 @@ class MemoryTransport:
         self.alive = False
 
 
-def memory_pair(a: Address = ("mem-a", 1), b: Address = ("mem-b", 2)) -> tuple[MemoryTransport, MemoryTransport]:
+def memory_pair(
+    a: Address = ("mem-a", 1), b: Address = ("mem-b", 2)
+) -> tuple[MemoryTransport, MemoryTransport]:
     """Two connected in-memory ends, addressed ``a`` and ``b``."""
     ta, tb = MemoryTransport(a), MemoryTransport(b)
     ta.other, tb.other = tb, ta

@@ -22,15 +22,21 @@ ARM_FORCE_MAGIC = 21196  # MAV_CMD_COMPONENT_ARM_DISARM param2: force, as PX4 an
 class CommandServer:
     """Commands to one vehicle's autopilot and their acknowledgements."""
 
-    def __init__(self, state: VehicleState, endpoint: Endpoint, modes: ModeRules, telemetry: Telemetry):
+    def __init__(
+        self, state: VehicleState, endpoint: Endpoint, modes: ModeRules, telemetry: Telemetry
+    ):
         self.state = state
         self.endpoint = endpoint
         self.modes = modes
         self.telemetry = telemetry
 
     def ack(self, comp: int, m: Any, result: int) -> None:
-        self.endpoint.emit(comp, self.endpoint.codecs[comp].command_ack_encode(
-            m.command, result, 0, 0, m.get_srcSystem(), m.get_srcComponent()))
+        self.endpoint.emit(
+            comp,
+            self.endpoint.codecs[comp].command_ack_encode(
+                m.command, result, 0, 0, m.get_srcSystem(), m.get_srcComponent()
+            ),
+        )
 
     def handle(self, comp: int, m: Any, is_int: bool) -> None:
         """A COMMAND_LONG (``is_int`` False) or COMMAND_INT for component ``comp``."""
@@ -45,15 +51,24 @@ class CommandServer:
         elif c == mavlink2.MAV_CMD_COMPONENT_ARM_DISARM:
             # MAVSDK sends unused command params as NaN (its Action.arm() has param2 = NaN); PX4
             # reads that as "not forced" (lroundf(NaN) != 21196) instead of failing on it
-            result = modes.arm(m.param1 >= 0.5, math.isfinite(m.param2) and int(m.param2) == ARM_FORCE_MAGIC)
+            result = modes.arm(
+                m.param1 >= 0.5, math.isfinite(m.param2) and int(m.param2) == ARM_FORCE_MAGIC
+            )
         elif c == mavlink2.MAV_CMD_NAV_TAKEOFF:
             result = modes.takeoff(m.param7 if not is_int else m.z)
         elif c == mavlink2.MAV_CMD_NAV_LAND:
             result = modes.land()
         elif c == mavlink2.MAV_CMD_DO_REPOSITION and is_int:
             result = modes.reposition(modes.target_from_global(m.frame, m.x, m.y, m.z))
-        elif c in (mavlink2.MAV_CMD_REQUEST_MESSAGE, mavlink2.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES):
-            want = int(m.param1) if c == mavlink2.MAV_CMD_REQUEST_MESSAGE else mavlink2.MAVLINK_MSG_ID_AUTOPILOT_VERSION
+        elif c in (
+            mavlink2.MAV_CMD_REQUEST_MESSAGE,
+            mavlink2.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES,
+        ):
+            want = (
+                int(m.param1)
+                if c == mavlink2.MAV_CMD_REQUEST_MESSAGE
+                else mavlink2.MAVLINK_MSG_ID_AUTOPILOT_VERSION
+            )
             if want == mavlink2.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
                 self.ack(AUTOPILOT, m, mavlink2.MAV_RESULT_ACCEPTED)
                 self.telemetry.autopilot_version()
@@ -62,8 +77,11 @@ class CommandServer:
                 self.ack(AUTOPILOT, m, mavlink2.MAV_RESULT_ACCEPTED)
                 self.telemetry.home()
                 return
-            result = (mavlink2.MAV_RESULT_UNSUPPORTED if c == mavlink2.MAV_CMD_REQUEST_MESSAGE and want not in (0,)
-                      else mavlink2.MAV_RESULT_ACCEPTED)
+            result = (
+                mavlink2.MAV_RESULT_UNSUPPORTED
+                if c == mavlink2.MAV_CMD_REQUEST_MESSAGE and want not in (0,)
+                else mavlink2.MAV_RESULT_ACCEPTED
+            )
         elif c == mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL:
             result = mavlink2.MAV_RESULT_ACCEPTED
         else:

@@ -63,6 +63,7 @@ from .fleet import SimFleet, TelemetryRates
 from .motion import MotionLimits
 from .vehicle import VehicleSpec
 
+
 class DemandCfg(_Strict):
     kind: Literal["constant", "piecewise", "random_walk", "trace"] = "constant"
     mbps: float | None = Field(None, ge=0)
@@ -76,8 +77,13 @@ class DemandCfg(_Strict):
     file: str | None = None
 
     @model_validator(mode="after")
-    def _fields_for_kind(self) -> "DemandCfg":
-        need = {"constant": "mbps", "piecewise": "points", "random_walk": "start_mbps", "trace": "file"}[self.kind]
+    def _fields_for_kind(self) -> DemandCfg:
+        need = {
+            "constant": "mbps",
+            "piecewise": "points",
+            "random_walk": "start_mbps",
+            "trace": "file",
+        }[self.kind]
         if getattr(self, need) is None:
             raise ValueError(f"demand kind {self.kind!r} needs {need!r}")
         return self
@@ -88,8 +94,14 @@ class DemandCfg(_Strict):
         if self.kind == "piecewise":
             return Piecewise(list(self.points or []))
         if self.kind == "random_walk":
-            return RandomWalk(float(self.start_mbps), self.sigma_mbps, self.min_mbps, self.max_mbps,  # type: ignore[arg-type]
-                              self.step_s, self.seed)
+            return RandomWalk(
+                float(self.start_mbps),
+                self.sigma_mbps,
+                self.min_mbps,
+                self.max_mbps,  # type: ignore[arg-type]
+                self.step_s,
+                self.seed,
+            )
         return Trace.from_file(base / str(self.file))
 
 
@@ -114,7 +126,9 @@ class VehicleCfg(_Strict):
     demand: DemandCfg | None = None
     moves: list[tuple[float, Vec3]] = []
     link: LinkCfg | None = None
-    params: dict[str, float] = {}  # autopilot parameters, e.g. { NAV_DLL_ACT = 2 } (a misconfigured vehicle)
+    params: dict[
+        str, float
+    ] = {}  # autopilot parameters, e.g. { NAV_DLL_ACT = 2 } (a misconfigured vehicle)
     battery_pct: float = Field(95.0, ge=0, le=100)
     battery_drain_pct_per_min: float = Field(0.5, ge=0)
 
@@ -122,10 +136,14 @@ class VehicleCfg(_Strict):
 class FaultCfg(_Strict):
     at_s: float = Field(ge=0)
     vehicle: int = Field(ge=1, le=250)
-    kind: Literal["crash", "reboot", "gps_jump", "gps_nan", "demand_spike", "link", "battery", "pilot"]
+    kind: Literal[
+        "crash", "reboot", "gps_jump", "gps_nan", "demand_spike", "link", "battery", "pilot"
+    ]
     duration_s: float = Field(0.0, ge=0)
     params: dict[str, float] = {}
-    mode: str = Field("", max_length=32, description="pilot: the mode the pilot switches to (e.g. POSCTL)")
+    mode: str = Field(
+        "", max_length=32, description="pilot: the mode the pilot switches to (e.g. POSCTL)"
+    )
 
 
 class RatesCfg(_Strict):
@@ -146,7 +164,9 @@ class MotionCfg(_Strict):
 class SimSection(_Strict):
     gcs: str = "127.0.0.1:14550"
     flavour: Flavour = Flavour.PX4
-    origin: Origin = DEMO_ORIGIN  # the demo venue's, as the service's default; a real venue sets its own
+    origin: Origin = (
+        DEMO_ORIGIN  # the demo venue's, as the service's default; a real venue sets its own
+    )
     speed: float = Field(1.0, gt=0, le=1000)
     faps: int | None = Field(None, ge=0, le=249)
     scenario: str | None = None
@@ -155,7 +175,9 @@ class SimSection(_Strict):
     base_port: int | None = Field(None, ge=1024, le=65000)
     signing_key_file: str | None = None
     default_demand_mbps: float = Field(50.0, ge=0)
-    link: LinkUrlField | None = None  # one link for the whole fleet (tcpin/tcpout/serial/udp), instead of a socket each
+    link: LinkUrlField | None = (
+        None  # one link for the whole fleet (tcpin/tcpout/serial/udp), instead of a socket each
+    )
 
     @field_validator("gcs")
     @classmethod
@@ -210,7 +232,9 @@ def load_config(path: str | Path | None) -> tuple[SimConfig, Path]:
         raise SimConfigError(one_line(e, str(p))) from None
 
 
-def build_fleet(cfg: SimConfig, base: Path, *, gcs: list[tuple[str, int]] | None = None) -> SimFleet:
+def build_fleet(
+    cfg: SimConfig, base: Path, *, gcs: list[tuple[str, int]] | None = None
+) -> SimFleet:
     """The FGW as system 1 and the FAPs as systems 2..N+1, from the config (and its scenario)."""
     s = cfg.sim
     lo, hi = np.array(cfg.venue_min), np.array(cfg.venue_max)
@@ -226,7 +250,9 @@ def build_fleet(cfg: SimConfig, base: Path, *, gcs: list[tuple[str, int]] | None
         lo, hi = np.array(sc.venue.min), np.array(sc.venue.max)
         for f in sc.faps[: (s.faps if s.faps is not None else None)]:
             mbps = f.demand_bps / 1e6 if f.demand_bps is not None else s.default_demand_mbps
-            fap_cfgs.append(VehicleCfg(position=tuple(f.position), demand=DemandCfg(kind="constant", mbps=mbps)))
+            fap_cfgs.append(
+                VehicleCfg(position=tuple(f.position), demand=DemandCfg(kind="constant", mbps=mbps))
+            )
     n = len(fap_cfgs) if fap_cfgs else (3 if s.faps is None else s.faps)
     rng = np.random.default_rng(s.seed)
     specs = []
@@ -238,22 +264,33 @@ def build_fleet(cfg: SimConfig, base: Path, *, gcs: list[tuple[str, int]] | None
 
         unknown = sorted(set(c.params) - set(rules_for(c.flavour or s.flavour).params))
         if unknown:
-            raise SimConfigError(f"system {sysid} params: {', '.join(unknown)} not simulated for "
-                                 f"{(c.flavour or s.flavour).value}")
+            raise SimConfigError(
+                f"system {sysid} params: {', '.join(unknown)} not simulated for "
+                f"{(c.flavour or s.flavour).value}"
+            )
         return VehicleSpec(
-            system_id=sysid, flavour=c.flavour or s.flavour, role=role,
+            system_id=sysid,
+            flavour=c.flavour or s.flavour,
+            role=role,
             start_enu_m=tuple(c.position) if c.position else default_pos,  # type: ignore[arg-type]
             airborne=c.airborne and not (lone and role == "fgw" and c.position is None),
             tx_power_dbm=radio.p_max_dbm if c.tx_power_dbm is None else c.tx_power_dbm,
-            tx_power_range_dbm=(radio.p_min_dbm, radio.p_max_dbm), tx_power_step_db=radio.tx_power_step_db,
-            demand=c.demand.build(base) if c.demand else None, moves=[(t, tuple(p)) for t, p in c.moves],
-            link=(c.link or cfg.link).build(), params=dict(c.params), battery_pct=c.battery_pct,
+            tx_power_range_dbm=(radio.p_min_dbm, radio.p_max_dbm),
+            tx_power_step_db=radio.tx_power_step_db,
+            demand=c.demand.build(base) if c.demand else None,
+            moves=[(t, tuple(p)) for t, p in c.moves],
+            link=(c.link or cfg.link).build(),
+            params=dict(c.params),
+            battery_pct=c.battery_pct,
             battery_drain_pct_per_min=c.battery_drain_pct_per_min,
         )
+
     centre = tuple(float(x) for x in (lo + hi) / 2)
     fgws = cfg.fgw if isinstance(cfg.fgw, list) else [cfg.fgw]
     used: set[int] = set()
-    for k, c in enumerate(fgws):  # the first is system 1 unless it says otherwise; the others must say
+    for k, c in enumerate(
+        fgws
+    ):  # the first is system 1 unless it says otherwise; the others must say
         if c.system_id is None and k > 0:
             raise SimConfigError(f"fgw.{k}.system_id: required for every FGW after the first")
         sysid = c.system_id or 1
@@ -268,7 +305,9 @@ def build_fleet(cfg: SimConfig, base: Path, *, gcs: list[tuple[str, int]] | None
             raise SimConfigError(f"fap.{k}.system_id: {sysid} is already taken")
         used.add(sysid)
         if c.demand is None:
-            c = c.model_copy(update={"demand": DemandCfg(kind="constant", mbps=s.default_demand_mbps)})
+            c = c.model_copy(
+                update={"demand": DemandCfg(kind="constant", mbps=s.default_demand_mbps)}
+            )
         default = tuple(float(x) for x in rng.uniform(lo, hi))
         specs.append(spec(sysid, "fap", c, default))  # type: ignore[arg-type]
     key = None
@@ -276,14 +315,28 @@ def build_fleet(cfg: SimConfig, base: Path, *, gcs: list[tuple[str, int]] | None
         from fleet.signing import SigningKey
 
         key = SigningKey.from_file(base / s.signing_key_file).secret
-    events = [FaultEvent(f.at_s, f.vehicle, f.kind, f.duration_s, dict(f.params), f.mode) for f in cfg.faults]
+    events = [
+        FaultEvent(f.at_s, f.vehicle, f.kind, f.duration_s, dict(f.params), f.mode)
+        for f in cfg.faults
+    ]
     for ev in events:
         if ev.vehicle not in used:
             raise SimConfigError(f"faults: vehicle {ev.vehicle} is not in the fleet")
     o = s.origin
     if not all(math.isfinite(x) for x in (o.lat, o.lon, o.alt)):
         raise SimConfigError("sim.origin: must be finite")
-    return SimFleet(specs, gcs=gcs or parse_gcs_list(s.gcs), link=s.link, origin=GeoPoint(o.lat, o.lon, o.alt), speed=s.speed,
-                    rates=TelemetryRates(**cfg.rates.model_dump()), limits=MotionLimits(**cfg.motion.model_dump()),
-                    radio=radio, events=events,
-                    seed=s.seed, signing_key=key, bind_host=s.bind_host, base_port=s.base_port)
+    return SimFleet(
+        specs,
+        gcs=gcs or parse_gcs_list(s.gcs),
+        link=s.link,
+        origin=GeoPoint(o.lat, o.lon, o.alt),
+        speed=s.speed,
+        rates=TelemetryRates(**cfg.rates.model_dump()),
+        limits=MotionLimits(**cfg.motion.model_dump()),
+        radio=radio,
+        events=events,
+        seed=s.seed,
+        signing_key=key,
+        bind_host=s.bind_host,
+        base_port=s.base_port,
+    )

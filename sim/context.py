@@ -27,7 +27,9 @@ class SimContext:
     origin: GeoPoint
     signing_key: bytes | None = None
     seed: int = 0
-    gcs_addresses: list[tuple[str, int]] = field(default_factory=list)  # telemetry's destinations (own sockets)
+    gcs_addresses: list[tuple[str, int]] = field(
+        default_factory=list
+    )  # telemetry's destinations (own sockets)
     shared_link: bool = False  # True: every vehicle on one link, telemetry to its far ends instead
     stats: FleetStats = field(default_factory=FleetStats)
 

@@ -66,7 +66,7 @@ class Trace(Piecewise):
     """A trace file: CSV rows ``t_s,mbps`` (a header line is allowed)."""
 
     @classmethod
-    def from_file(cls, path: str | Path) -> "Trace":
+    def from_file(cls, path: str | Path) -> Trace:
         pts = []
         with open(path, newline="") as f:
             for row in csv.reader(f):

@@ -32,8 +32,15 @@ ONBOARD = mavlink2.MAV_COMP_ID_ONBOARD_COMPUTER
 class Endpoint:
     """Frames in and out for one vehicle; ``handle`` gets each well-formed message."""
 
-    def __init__(self, ctx: SimContext, state: VehicleState, sysid: int, rng: random.Random, faults: LinkFaults,
-                 handle: Callable[[Any], None]):
+    def __init__(
+        self,
+        ctx: SimContext,
+        state: VehicleState,
+        sysid: int,
+        rng: random.Random,
+        faults: LinkFaults,
+        handle: Callable[[Any], None],
+    ):
         self.ctx = ctx
         self.state = state
         self.fleet = state.fleet
@@ -112,7 +119,9 @@ class Endpoint:
         if fleet.now_s >= self._dests_until:
             horizon = fleet.now_s - 10.0
             # one link: its far ends, not the --gcs list
-            dests = set(self.transport.default_peers()) if ctx.shared_link else set(ctx.gcs_addresses)
+            dests = (
+                set(self.transport.default_peers()) if ctx.shared_link else set(ctx.gcs_addresses)
+            )
             dests.update(a for a, t in self.peers.items() if t >= horizon)
             self._dests = list(dests)
             self._dests_until = fleet.now_s + 1.0

@@ -7,10 +7,13 @@ from __future__ import annotations
 
 import asyncio
 import random
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable, Literal
+from typing import Literal
 
-FaultKind = Literal["crash", "reboot", "gps_jump", "gps_nan", "demand_spike", "link", "battery", "pilot"]
+FaultKind = Literal[
+    "crash", "reboot", "gps_jump", "gps_nan", "demand_spike", "link", "battery", "pilot"
+]
 
 
 @dataclass
@@ -27,7 +30,9 @@ class LinkFaults:
 
     @property
     def active(self) -> bool:
-        return any((self.loss, self.delay_s, self.jitter_s, self.duplicate, self.reorder, self.corrupt))
+        return any(
+            (self.loss, self.delay_s, self.jitter_s, self.duplicate, self.reorder, self.corrupt)
+        )
 
 
 @dataclass

@@ -21,11 +21,17 @@ from fleet.modes import ARDUCOPTER_MODES, Flavour, px4_custom_mode
 from fleet.params import Encoding, ParamType
 
 PX4_MODES = {
-    "MANUAL": px4_custom_mode(1), "ALTCTL": px4_custom_mode(2), "POSCTL": px4_custom_mode(3),
-    "AUTO.READY": px4_custom_mode(4, 1), "AUTO.TAKEOFF": px4_custom_mode(4, 2),
-    "AUTO.LOITER": px4_custom_mode(4, 3), "AUTO.MISSION": px4_custom_mode(4, 4),
-    "AUTO.RTL": px4_custom_mode(4, 5), "AUTO.LAND": px4_custom_mode(4, 6),
-    "OFFBOARD": px4_custom_mode(6), "STABILIZED": px4_custom_mode(7),
+    "MANUAL": px4_custom_mode(1),
+    "ALTCTL": px4_custom_mode(2),
+    "POSCTL": px4_custom_mode(3),
+    "AUTO.READY": px4_custom_mode(4, 1),
+    "AUTO.TAKEOFF": px4_custom_mode(4, 2),
+    "AUTO.LOITER": px4_custom_mode(4, 3),
+    "AUTO.MISSION": px4_custom_mode(4, 4),
+    "AUTO.RTL": px4_custom_mode(4, 5),
+    "AUTO.LAND": px4_custom_mode(4, 6),
+    "OFFBOARD": px4_custom_mode(6),
+    "STABILIZED": px4_custom_mode(7),
 }
 ARDU_MODES = {name: num for num, name in ARDUCOPTER_MODES.items()}
 
@@ -63,9 +69,17 @@ class FlavourRules:
 
 
 PX4_RULES = FlavourRules(
-    flavour=Flavour.PX4, autopilot=mavlink2.MAV_AUTOPILOT_PX4, encoding=Encoding.BYTEWISE, modes=PX4_MODES,
-    offboard_mode="OFFBOARD", hold_mode="AUTO.LOITER", takeoff_mode="AUTO.TAKEOFF", land_mode="AUTO.LAND",
-    ground_mode="AUTO.READY", needs_setpoint_stream=True, takeoff_alt_amsl=True,
+    flavour=Flavour.PX4,
+    autopilot=mavlink2.MAV_AUTOPILOT_PX4,
+    encoding=Encoding.BYTEWISE,
+    modes=PX4_MODES,
+    offboard_mode="OFFBOARD",
+    hold_mode="AUTO.LOITER",
+    takeoff_mode="AUTO.TAKEOFF",
+    land_mode="AUTO.LAND",
+    ground_mode="AUTO.READY",
+    needs_setpoint_stream=True,
+    takeoff_alt_amsl=True,
     params={
         "COM_OF_LOSS_T": (1.0, ParamType.REAL32),
         "COM_OBL_RC_ACT": (0, ParamType.INT32),
@@ -76,14 +90,25 @@ PX4_RULES = FlavourRules(
         "GF_ACTION": (2, ParamType.INT32),  # hold
         "GF_MAX_HOR_DIST": (0.0, ParamType.REAL32),  # 0: off
         "GF_MAX_VER_DIST": (0.0, ParamType.REAL32),  # 0: off
-        "COM_RC_OVERRIDE": (1, ParamType.INT32),  # bit 0 auto modes; bit 1 (offboard) off by default
+        "COM_RC_OVERRIDE": (
+            1,
+            ParamType.INT32,
+        ),  # bit 0 auto modes; bit 1 (offboard) off by default
     },
 )
 
 ARDUPILOT_RULES = FlavourRules(
-    flavour=Flavour.ARDUPILOT, autopilot=mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA, encoding=Encoding.CAST, modes=ARDU_MODES,
-    offboard_mode="GUIDED", hold_mode="LOITER", takeoff_mode="GUIDED", land_mode="LAND", ground_mode="STABILIZE",
-    needs_setpoint_stream=False, takeoff_alt_amsl=False,
+    flavour=Flavour.ARDUPILOT,
+    autopilot=mavlink2.MAV_AUTOPILOT_ARDUPILOTMEGA,
+    encoding=Encoding.CAST,
+    modes=ARDU_MODES,
+    offboard_mode="GUIDED",
+    hold_mode="LOITER",
+    takeoff_mode="GUIDED",
+    land_mode="LAND",
+    ground_mode="STABILIZE",
+    needs_setpoint_stream=False,
+    takeoff_alt_amsl=False,
     params={
         "GUID_TIMEOUT": (3.0, ParamType.REAL32),
         "WPNAV_SPEED": (1000.0, ParamType.REAL32),
@@ -108,7 +133,11 @@ def rules_for(flavour: str | Flavour) -> FlavourRules:
 def px4_offboard_ready(setpoint_times_s: list[float], now_s: float) -> bool:
     """More than 1 s of setpoints at more than 2 Hz: every gap in the last second under 0.5 s,
     the stream older than 1 s, and the last setpoint under 0.5 s old."""
-    if not setpoint_times_s or now_s - setpoint_times_s[0] <= 1.0 or now_s - setpoint_times_s[-1] >= 0.5:
+    if (
+        not setpoint_times_s
+        or now_s - setpoint_times_s[0] <= 1.0
+        or now_s - setpoint_times_s[-1] >= 0.5
+    ):
         return False
     recent = [t for t in setpoint_times_s if t >= now_s - 1.0]
     if len(recent) < 3:

@@ -15,8 +15,8 @@ import asyncio
 import logging
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 import pymap3d
@@ -49,24 +49,47 @@ class TelemetryRates:
     home_hz: float = 0.2  # HOME_POSITION
 
     @classmethod
-    def reduced(cls) -> "TelemetryRates":
+    def reduced(cls) -> TelemetryRates:
         """For big fleets: 1 Hz positions, no targets or home."""
-        return cls(heartbeat_hz=1.0, position_hz=1.0, target_hz=0.0, status_hz=0.2, demand_hz=1.0, home_hz=0.0)
+        return cls(
+            heartbeat_hz=1.0,
+            position_hz=1.0,
+            target_hz=0.0,
+            status_hz=0.2,
+            demand_hz=1.0,
+            home_hz=0.0,
+        )
 
 
 class SimFleet:
-    def __init__(self, specs: list[VehicleSpec], *, gcs: list[tuple[str, int]], origin: GeoPoint,
-                 speed: float = 1.0, rates: TelemetryRates = TelemetryRates(), limits: MotionLimits = MotionLimits(),
-                 radio: Radio = Radio(), events: list[FaultEvent] | None = None, seed: int = 0,
-                 signing_key: bytes | None = None, bind_host: str = "127.0.0.1", base_port: int | None = None,
-                 physics_dt_s: float = 0.05, unique_ids: bool = True, link: LinkUrl | None = None,
-                 transport_factory: TransportFactory | None = None):
+    def __init__(
+        self,
+        specs: list[VehicleSpec],
+        *,
+        gcs: list[tuple[str, int]],
+        origin: GeoPoint,
+        speed: float = 1.0,
+        rates: TelemetryRates = TelemetryRates(),
+        limits: MotionLimits = MotionLimits(),
+        radio: Radio = Radio(),
+        events: list[FaultEvent] | None = None,
+        seed: int = 0,
+        signing_key: bytes | None = None,
+        bind_host: str = "127.0.0.1",
+        base_port: int | None = None,
+        physics_dt_s: float = 0.05,
+        unique_ids: bool = True,
+        link: LinkUrl | None = None,
+        transport_factory: TransportFactory | None = None,
+    ):
         if unique_ids and len({s.system_id for s in specs}) != len(specs):
             raise ValueError("two simulated vehicles share a system id")
         if any(not 1 <= s.system_id <= 255 for s in specs):
             raise ValueError("MAVLink system ids are 1..255")
         self.clock = SimClock(speed)
-        self.state = FleetState(specs, self.clock.now())  # now_s: read once per loop turn; vehicles use it
+        self.state = FleetState(
+            specs, self.clock.now()
+        )  # now_s: read once per loop turn; vehicles use it
         self.origin = origin
         self.gcs_addresses = list(gcs)
         self.link_url = link  # None: a UDP socket per vehicle; else every vehicle on this one link
@@ -81,8 +104,15 @@ class SimFleet:
         self.base_port = base_port
         self.physics_dt_s = physics_dt_s
         self.stats = FleetStats()
-        self.context = SimContext(self.clock, origin, signing_key, seed, self.gcs_addresses,
-                                  shared_link=link is not None, stats=self.stats)
+        self.context = SimContext(
+            self.clock,
+            origin,
+            signing_key,
+            seed,
+            self.gcs_addresses,
+            shared_link=link is not None,
+            stats=self.stats,
+        )
         self.vehicles = [SimVehicle(s, self.context, self.state, i) for i, s in enumerate(specs)]
         for v in self.vehicles:
             if not v.spec.airborne:
@@ -141,7 +171,7 @@ class SimFleet:
         return self.state.watch
 
     # --- lifecycle ---
-    async def start(self) -> "SimFleet":
+    async def start(self) -> SimFleet:
         if self.link_url is not None:
             self.shared_link = SharedLink(self.transport_factory(self.link_url))
             for v in self.vehicles:
@@ -176,7 +206,9 @@ class SimFleet:
     def _serving_fgw_idx(self, fap_idx: np.ndarray) -> np.ndarray:
         """The state index of the FGW nearest to each FAP of ``fap_idx`` (its serving FGW)."""
         g = np.array([v.idx for v in self.fgws])
-        d = np.linalg.norm(self.state.pos[fap_idx][:, None, :] - self.state.pos[g][None, :, :], axis=2)
+        d = np.linalg.norm(
+            self.state.pos[fap_idx][:, None, :] - self.state.pos[g][None, :, :], axis=2
+        )
         return g[np.argmin(d, axis=1)]
 
     @property
@@ -193,10 +225,17 @@ class SimFleet:
         if not len(idx):
             return []
         g = self._serving_fgw_idx(idx)
-        return link_states(st.pos[g], st.txpwr[g], [self.vehicles[i].sysid for i in idx],  # type: ignore[arg-type]
-                           st.pos[idx], st.txpwr[idx], st.demand_mbps[idx] * 1e6,
-                           frequency_hz=self.radio.frequency_hz, noise_dbm=self.radio.noise_dbm,
-                           mcs_table=self.radio.mcs_table)
+        return link_states(
+            st.pos[g],
+            st.txpwr[g],
+            [self.vehicles[i].sysid for i in idx],  # type: ignore[arg-type]
+            st.pos[idx],
+            st.txpwr[idx],
+            st.demand_mbps[idx] * 1e6,
+            frequency_hz=self.radio.frequency_hz,
+            noise_dbm=self.radio.noise_dbm,
+            mcs_table=self.radio.mcs_table,
+        )
 
     def tx_powers_dbm(self) -> dict[int, float]:
         return {v.sysid: v.tx_power_dbm for v in self.vehicles}
@@ -209,7 +248,9 @@ class SimFleet:
             return
         now = self.clock.now()
         until = now + e.duration_s if e.duration_s > 0 else math.inf
-        log.info("fault at %.1f s: system %d %s for %s s", now, e.vehicle, e.kind, e.duration_s or "ever")
+        log.info(
+            "fault at %.1f s: system %d %s for %s s", now, e.vehicle, e.kind, e.duration_s or "ever"
+        )
         if e.kind == "crash":
             v.crash(until)
         elif e.kind == "reboot":
@@ -217,7 +258,10 @@ class SimFleet:
         elif e.kind == "gps_jump":
             ang = v.rng.uniform(0, 2 * math.pi)
             d = float(e.params.get("jump_m", 30.0))
-            v.gps_jump, v.gps_jump_until = np.array([d * math.cos(ang), d * math.sin(ang), 0.0]), until
+            v.gps_jump, v.gps_jump_until = (
+                np.array([d * math.cos(ang), d * math.sin(ang), 0.0]),
+                until,
+            )
         elif e.kind == "gps_nan":
             v.gps_nan_until = until
         elif e.kind == "battery":  # params: pct (the charge now), drain_pct_per_min (optional)
@@ -235,8 +279,10 @@ class SimFleet:
             new = LinkFaults(**{k: float(x) for k, x in e.params.items()})
             v.pipe_out.faults = v.pipe_in.faults = new
             if math.isfinite(until):
+
                 def undo(v: SimVehicle = v, old: LinkFaults = old) -> None:
                     v.pipe_out.faults = v.pipe_in.faults = old
+
                 self._undo.append((until, undo))
 
     # --- the loop ---
@@ -262,15 +308,23 @@ class SimFleet:
             if fgw is not None and len(idx):
                 g = self._serving_fgw_idx(idx)
                 _, snr, req, _, served = link_arrays(
-                    st.pos[g], st.txpwr[g], st.pos[idx], st.txpwr[idx],  # type: ignore[arg-type]
-                    st.demand_mbps[idx] * 1e6, frequency_hz=self.radio.frequency_hz,
-                    noise_dbm=self.radio.noise_dbm, mcs_table=self.radio.mcs_table)
+                    st.pos[g],
+                    st.txpwr[g],
+                    st.pos[idx],
+                    st.txpwr[idx],  # type: ignore[arg-type]
+                    st.demand_mbps[idx] * 1e6,
+                    frequency_hz=self.radio.frequency_hz,
+                    noise_dbm=self.radio.noise_dbm,
+                    mcs_table=self.radio.mcs_table,
+                )
                 self.monitor.observe_arrays(self.sysids[idx], snr, req, served)
 
     def geodetic(self, enu: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Venue ENU (N, 3) -> latitude, longitude (degrees), altitude AMSL (m), vectorised."""
         o = self.origin
-        lat, lon, alt = pymap3d.enu2geodetic(enu[:, 0], enu[:, 1], enu[:, 2], o.lat_deg, o.lon_deg, o.alt_amsl_m)
+        lat, lon, alt = pymap3d.enu2geodetic(
+            enu[:, 0], enu[:, 1], enu[:, 2], o.lat_deg, o.lon_deg, o.alt_amsl_m
+        )
         return np.asarray(lat), np.asarray(lon), np.asarray(alt)
 
     def _positions(self, _: object) -> None:
@@ -349,8 +403,14 @@ async def measure(fleet: SimFleet, wall_s: float) -> Measured:
     c0, w0, s0 = time.process_time(), time.monotonic(), fleet.clock.now()
     n0 = fleet.stats.messages_sent
     await asyncio.sleep(wall_s)
-    m = Measured(len(fleet.vehicles), fleet.clock.speed, fleet.clock.now() - s0, time.monotonic() - w0,
-                 time.process_time() - c0, fleet.stats.messages_sent - n0)
+    m = Measured(
+        len(fleet.vehicles),
+        fleet.clock.speed,
+        fleet.clock.now() - s0,
+        time.monotonic() - w0,
+        time.process_time() - c0,
+        fleet.stats.messages_sent - n0,
+    )
     task.cancel()
     try:
         await task

@@ -15,7 +15,7 @@ from fleet.transport import Address, Receive, StateChange, Transport, TransportS
 class SharedPort:
     """One vehicle's view of the shared link (the seam's interface)."""
 
-    def __init__(self, link: "SharedLink"):
+    def __init__(self, link: SharedLink):
         self.link = link
         self.url = link.transport.url
         self.stats = TransportStats()

@@ -47,7 +47,13 @@ VERTEX_EXCLUSION = mavlink2.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_EXCLUSION
 CIRCLE_INCLUSION = mavlink2.MAV_CMD_NAV_FENCE_CIRCLE_INCLUSION
 CIRCLE_EXCLUSION = mavlink2.MAV_CMD_NAV_FENCE_CIRCLE_EXCLUSION
 RETURN_POINT = mavlink2.MAV_CMD_NAV_FENCE_RETURN_POINT
-FENCE_COMMANDS = {VERTEX_INCLUSION, VERTEX_EXCLUSION, CIRCLE_INCLUSION, CIRCLE_EXCLUSION, RETURN_POINT}
+FENCE_COMMANDS = {
+    VERTEX_INCLUSION,
+    VERTEX_EXCLUSION,
+    CIRCLE_INCLUSION,
+    CIRCLE_EXCLUSION,
+    RETURN_POINT,
+}
 MAX_FENCE_ITEMS = 84  # ArduPilot's default FENCE_TOTAL limit is in this range; more is refused
 
 ARDU_FENCE_ALT_MAX, ARDU_FENCE_CIRCLE, ARDU_FENCE_POLYGON, ARDU_FENCE_ALT_MIN = 1, 2, 4, 8
@@ -78,7 +84,7 @@ def inclusion_polygons(items: list[StoredItem], origin: GeoPoint) -> list[np.nda
             continue
         n = max(int(it.params[0]), 1)
         poly = []
-        for v in items[k:k + n]:
+        for v in items[k : k + n]:
             e = geodetic_to_enu(GeoPoint(v.x * 1e-7, v.y * 1e-7, origin.alt_amsl_m), origin)
             poly.append((e.east_m, e.north_m))
         out.append(np.array(poly))
@@ -115,8 +121,10 @@ def polygon_errors(items: list[StoredItem]) -> str | None:
             n = int(it.params[0])
             if n < 3:
                 return f"item {it.seq}: a polygon needs >= 3 vertices (param1 = {it.params[0]})"
-            group = items[k:k + n]
-            if len(group) < n or any(g.command != it.command or int(g.params[0]) != n for g in group):
+            group = items[k : k + n]
+            if len(group) < n or any(
+                g.command != it.command or int(g.params[0]) != n for g in group
+            ):
                 return f"item {it.seq}: polygon of {n} vertices cut short"
             k += n
             continue
@@ -137,8 +145,15 @@ class SimFence:
     """A vehicle's fence plan, its upload/download sessions and its enforcement (the mission
     server's fence part; kept across reboots, as the autopilots keep it in storage)."""
 
-    def __init__(self, ctx: SimContext, state: VehicleState, params: ParamServer, endpoint: Endpoint,
-                 telemetry: Telemetry, modes: ModeRules):
+    def __init__(
+        self,
+        ctx: SimContext,
+        state: VehicleState,
+        params: ParamServer,
+        endpoint: Endpoint,
+        telemetry: Telemetry,
+        modes: ModeRules,
+    ):
         self.ctx = ctx
         self.state = state
         self.params = params
@@ -181,13 +196,30 @@ class SimFence:
         elif t == "MISSION_ITEM_INT":
             self._item(src, m)
         elif t == "MISSION_REQUEST_LIST":
-            self._send(src, lambda c: c.mission_count_encode(src[0], src[1], len(self.items), FENCE))
+            self._send(
+                src, lambda c: c.mission_count_encode(src[0], src[1], len(self.items), FENCE)
+            )
         elif t in ("MISSION_REQUEST_INT", "MISSION_REQUEST"):
             seq = int(m.seq)
             if 0 <= seq < len(self.items):
                 it = self.items[seq]
-                self._send(src, lambda c: c.mission_item_int_encode(
-                    src[0], src[1], it.seq, it.frame, it.command, 0, 1, *it.params, it.x, it.y, it.z, FENCE))
+                self._send(
+                    src,
+                    lambda c: c.mission_item_int_encode(
+                        src[0],
+                        src[1],
+                        it.seq,
+                        it.frame,
+                        it.command,
+                        0,
+                        1,
+                        *it.params,
+                        it.x,
+                        it.y,
+                        it.z,
+                        FENCE,
+                    ),
+                )
             else:
                 self._ack(src, mavlink2.MAV_MISSION_INVALID_SEQUENCE)
         elif t == "MISSION_CLEAR_ALL":
@@ -226,9 +258,17 @@ class SimFence:
         if seq > expected:
             self._request(src, expected)
             return
-        up.items.append(StoredItem(seq, int(m.frame), int(m.command),
-                                   (float(m.param1), float(m.param2), float(m.param3), float(m.param4)),
-                                   int(m.x), int(m.y), float(m.z)))
+        up.items.append(
+            StoredItem(
+                seq,
+                int(m.frame),
+                int(m.command),
+                (float(m.param1), float(m.param2), float(m.param3), float(m.param4)),
+                int(m.x),
+                int(m.y),
+                float(m.z),
+            )
+        )
         if len(up.items) < up.count:
             self._request(src, len(up.items))
             return
@@ -237,7 +277,9 @@ class SimFence:
         if why is not None:
             up.result = mavlink2.MAV_MISSION_INVALID_PARAM1
             self._count("upload_refused")
-            self.telemetry.statustext(mavlink2.MAV_SEVERITY_WARNING, f"Fence upload refused: {why}"[:50])
+            self.telemetry.statustext(
+                mavlink2.MAV_SEVERITY_WARNING, f"Fence upload refused: {why}"[:50]
+            )
         else:
             self._commit(up.items)
             self._count("upload_accepted")
@@ -277,14 +319,19 @@ class SimFence:
             types = int(self._param("FENCE_TYPE", 7))
             if types & ARDU_FENCE_ALT_MAX and rel_alt > self._param("FENCE_ALT_MAX", 100.0):
                 return f"altitude {rel_alt:.1f} m above FENCE_ALT_MAX {self._param('FENCE_ALT_MAX', 100.0):g} m"
-            if types & ARDU_FENCE_ALT_MIN:  # armed only once the vehicle has climbed above it (as ArduPilot)
+            if (
+                types & ARDU_FENCE_ALT_MIN
+            ):  # armed only once the vehicle has climbed above it (as ArduPilot)
                 lo = self._param("FENCE_ALT_MIN", -10.0)
                 if rel_alt >= lo:
                     self.above_alt_min = True
                 elif self.above_alt_min:
                     return f"altitude {rel_alt:.1f} m below FENCE_ALT_MIN {lo:g} m"
             radius = self._param("FENCE_RADIUS", 300.0)
-            if types & ARDU_FENCE_CIRCLE and math.hypot(enu[0] - home[0], enu[1] - home[1]) > radius:
+            if (
+                types & ARDU_FENCE_CIRCLE
+                and math.hypot(enu[0] - home[0], enu[1] - home[1]) > radius
+            ):
                 return f"more than FENCE_RADIUS {radius:g} m from home"
             polys = self.polygons() if types & ARDU_FENCE_POLYGON else []
         if polys and not any(inside_polygon(float(enu[0]), float(enu[1]), p) for p in polys):
@@ -305,11 +352,20 @@ class SimFence:
             self.breached = True
             self.breach_count += 1
             self.breach_time_ms = self.ctx.clock.boot_ms(s.boot_s)
-            self.breach_type = (mavlink2.FENCE_BREACH_MINALT if "below" in why else mavlink2.FENCE_BREACH_MAXALT
-                                if "above" in why else mavlink2.FENCE_BREACH_BOUNDARY)
+            self.breach_type = (
+                mavlink2.FENCE_BREACH_MINALT
+                if "below" in why
+                else mavlink2.FENCE_BREACH_MAXALT
+                if "above" in why
+                else mavlink2.FENCE_BREACH_BOUNDARY
+            )
             action = self._act()
-            self.telemetry.statustext(mavlink2.MAV_SEVERITY_CRITICAL, f"Geofence breach: {why}"[:50])
-            self.telemetry.statustext(mavlink2.MAV_SEVERITY_WARNING, f"Geofence action: {action}"[:50])
+            self.telemetry.statustext(
+                mavlink2.MAV_SEVERITY_CRITICAL, f"Geofence breach: {why}"[:50]
+            )
+            self.telemetry.statustext(
+                mavlink2.MAV_SEVERITY_WARNING, f"Geofence action: {action}"[:50]
+            )
             self._count("breach")
 
     def _act(self) -> str:
@@ -327,8 +383,15 @@ class SimFence:
 
     def send_status(self) -> None:
         """FENCE_STATUS while a fence is enabled."""
-        on = (int(self._param("GF_ACTION", 0)) != 0 if self.state.rules.flavour is Flavour.PX4
-              else int(self._param("FENCE_ENABLE", 0)) != 0)
+        on = (
+            int(self._param("GF_ACTION", 0)) != 0
+            if self.state.rules.flavour is Flavour.PX4
+            else int(self._param("FENCE_ENABLE", 0)) != 0
+        )
         if on:
-            self.endpoint.emit(AUTOPILOT, self.endpoint.codecs[AUTOPILOT].fence_status_encode(
-                int(self.breached), self.breach_count, self.breach_type, self.breach_time_ms))
+            self.endpoint.emit(
+                AUTOPILOT,
+                self.endpoint.codecs[AUTOPILOT].fence_status_encode(
+                    int(self.breached), self.breach_count, self.breach_type, self.breach_time_ms
+                ),
+            )

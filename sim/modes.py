@@ -26,14 +26,19 @@ ACCEPTED = mavlink2.MAV_RESULT_ACCEPTED
 TEMPORARILY_REJECTED = mavlink2.MAV_RESULT_TEMPORARILY_REJECTED
 DENIED = mavlink2.MAV_RESULT_DENIED
 RETURN_MODES = ("AUTO.RTL", "RTL")
-POSITION_IGNORED = (mavlink2.POSITION_TARGET_TYPEMASK_X_IGNORE | mavlink2.POSITION_TARGET_TYPEMASK_Y_IGNORE
-                    | mavlink2.POSITION_TARGET_TYPEMASK_Z_IGNORE)
+POSITION_IGNORED = (
+    mavlink2.POSITION_TARGET_TYPEMASK_X_IGNORE
+    | mavlink2.POSITION_TARGET_TYPEMASK_Y_IGNORE
+    | mavlink2.POSITION_TARGET_TYPEMASK_Z_IGNORE
+)
 
 
 class ModeRules:
     """What one vehicle does when asked to change mode, arm, take off, land or go somewhere."""
 
-    def __init__(self, rules: FlavourRules, state: VehicleState, params: ParamServer, origin: GeoPoint):
+    def __init__(
+        self, rules: FlavourRules, state: VehicleState, params: ParamServer, origin: GeoPoint
+    ):
         self.rules = rules
         self.state = state
         self.params = params
@@ -43,7 +48,9 @@ class ModeRules:
     def home_amsl_m(self) -> float:
         return self.origin.alt_amsl_m + float(self.state.home_enu[2])
 
-    def target_from_global(self, frame: int, lat_int: int, lon_int: int, alt: float) -> np.ndarray | None:
+    def target_from_global(
+        self, frame: int, lat_int: int, lon_int: int, alt: float
+    ) -> np.ndarray | None:
         """A global position target in venue ENU, or None (counted) when it is unusable or fenced off."""
         if frame == mavlink2.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT:
             alt_amsl = alt + self.home_amsl_m()
@@ -52,7 +59,11 @@ class ModeRules:
         else:
             self.state.count("target_frame_unsupported")
             return None
-        if not all(math.isfinite(v) for v in (alt_amsl,)) or abs(lat_int) > 90e7 or abs(lon_int) > 180e7:
+        if (
+            not all(math.isfinite(v) for v in (alt_amsl,))
+            or abs(lat_int) > 90e7
+            or abs(lon_int) > 180e7
+        ):
             self.state.count("target_invalid")
             return None
         e = geodetic_to_enu(GeoPoint(lat_int * 1e-7, lon_int * 1e-7, alt_amsl), self.origin)
@@ -61,7 +72,11 @@ class ModeRules:
     def fenced(self, enu: np.ndarray) -> np.ndarray | None:
         spec = self.state.spec
         lo, hi = spec.geofence_min_enu_m, spec.geofence_max_enu_m
-        if lo is not None and hi is not None and ((enu < np.array(lo)).any() or (enu > np.array(hi)).any()):
+        if (
+            lo is not None
+            and hi is not None
+            and ((enu < np.array(lo)).any() or (enu > np.array(hi)).any())
+        ):
             self.state.count("geofence_refused")
             return None
         return enu
@@ -106,16 +121,26 @@ class ModeRules:
             return DENIED
         return self.request_mode(mode)
 
-    def pilot_take_over(self, mode: str, waypoint_enu_m: tuple[float, float, float] | None = None) -> int:
+    def pilot_take_over(
+        self, mode: str, waypoint_enu_m: tuple[float, float, float] | None = None
+    ) -> int:
         """The pilot switches the mode (as from the RC: the flavour's rules still apply, e.g. PX4
         refuses OFFBOARD without a live setpoint stream), then flies to ``waypoint_enu_m``."""
         s = self.state
         s.count("pilot_mode_changes")
         result = self.request_mode(mode)
-        log.info("system %d: pilot switched to %s (%s)", s.spec.system_id, mode,
-                 "accepted" if result == ACCEPTED else f"refused {result}")
-        if result == ACCEPTED and waypoint_enu_m is not None and s.mode == mode \
-                and mode not in (self.rules.land_mode, *RETURN_MODES):
+        log.info(
+            "system %d: pilot switched to %s (%s)",
+            s.spec.system_id,
+            mode,
+            "accepted" if result == ACCEPTED else f"refused {result}",
+        )
+        if (
+            result == ACCEPTED
+            and waypoint_enu_m is not None
+            and s.mode == mode
+            and mode not in (self.rules.land_mode, *RETURN_MODES)
+        ):
             s.set_target(np.asarray(waypoint_enu_m, float))
         return result
 
@@ -125,7 +150,11 @@ class ModeRules:
         if arm:
             if s.armed:
                 return ACCEPTED
-            if self.rules.flavour is Flavour.PX4 and s.mode == "OFFBOARD" and s.offboard_target is None:
+            if (
+                self.rules.flavour is Flavour.PX4
+                and s.mode == "OFFBOARD"
+                and s.offboard_target is None
+            ):
                 return DENIED
             s.armed = True
             s.armed_at_s = s.now
@@ -224,14 +253,20 @@ class ModeRules:
             if not moves:
                 s.mode = s.mode  # re-evaluate the watch list
         if r.flavour is Flavour.PX4 and s.mode == "OFFBOARD" and s.own_target is None:
-            loss_t = float(self.params.params[mavlink2.MAV_COMP_ID_AUTOPILOT1]["COM_OF_LOSS_T"].value)
+            loss_t = float(
+                self.params.params[mavlink2.MAV_COMP_ID_AUTOPILOT1]["COM_OF_LOSS_T"].value
+            )
             if now - s.last_setpoint_s > loss_t:
                 s.mode = r.hold_mode  # COM_OBL_RC_ACT default: position / hold
                 s.offboard_lost += 1
                 s.hold_here()
         pos = s.position_enu
-        if (s.mode == r.takeoff_mode and r.flavour is Flavour.PX4 and s.takeoff_target is not None
-                and abs(pos[2] - s.takeoff_target[2]) < 0.05):
+        if (
+            s.mode == r.takeoff_mode
+            and r.flavour is Flavour.PX4
+            and s.takeoff_target is not None
+            and abs(pos[2] - s.takeoff_target[2]) < 0.05
+        ):
             s.mode = r.hold_mode
         if s.mode == r.land_mode and pos[2] <= s.home_enu[2] + 0.05:
             s.landed = True

@@ -20,8 +20,14 @@ class MotionLimits:
     max_accel_m_s2: float = 4.0
 
 
-def step(pos: NDArray[np.float64], vel: NDArray[np.float64], target: NDArray[np.float64],
-         active: NDArray[np.bool_], dt_s: float, lim: MotionLimits) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+def step(
+    pos: NDArray[np.float64],
+    vel: NDArray[np.float64],
+    target: NDArray[np.float64],
+    active: NDArray[np.bool_],
+    dt_s: float,
+    lim: MotionLimits,
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Advance (N, 3) positions and velocities by ``dt_s`` towards (N, 3) targets.
 
     ``active`` False: the vehicle holds still (on the ground, crashed). Returns new arrays.

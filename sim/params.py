@@ -55,12 +55,22 @@ class ParamServer:
         ap = {name: SimParam(v, t, v) for name, (v, t) in self.rules.params.items()}
         for name, value in self.spec.params.items():
             if name not in ap:
-                raise ValueError(f"system {self.spec.system_id}: parameter {name!r} is not one the simulated "
-                                 f"{self.rules.flavour.value} vehicle has")
+                raise ValueError(
+                    f"system {self.spec.system_id}: parameter {name!r} is not one the simulated "
+                    f"{self.rules.flavour.value} vehicle has"
+                )
             ap[name].value = int(value) if ap[name].ptype is not ParamType.REAL32 else float(value)
         lo, hi = self.spec.tx_power_range_dbm
-        cc = {TXPWR: SimParam(float(self.spec.tx_power_dbm), ParamType.REAL32, float(self.spec.tx_power_dbm),
-                              lo, hi, self.spec.tx_power_step_db)}
+        cc = {
+            TXPWR: SimParam(
+                float(self.spec.tx_power_dbm),
+                ParamType.REAL32,
+                float(self.spec.tx_power_dbm),
+                lo,
+                hi,
+                self.spec.tx_power_step_db,
+            )
+        }
         return {AUTOPILOT: ap, ONBOARD: cc}
 
     @property
@@ -94,8 +104,16 @@ class ParamServer:
         p = self.params[comp][name]
         names = list(self.params[comp])
         raw = encode_value(p.value, p.ptype, self._encoding(comp))
-        self.endpoint.emit(comp, self.endpoint.codecs[comp].param_value_encode(
-            name.encode(), raw, int(p.ptype), len(names), names.index(name) if index is None else index))
+        self.endpoint.emit(
+            comp,
+            self.endpoint.codecs[comp].param_value_encode(
+                name.encode(),
+                raw,
+                int(p.ptype),
+                len(names),
+                names.index(name) if index is None else index,
+            ),
+        )
 
     def _param_read(self, comp: int, m: Any) -> None:
         names = list(self.params[comp])
@@ -120,7 +138,9 @@ class ParamServer:
         value = decode_value(float(m.param_value), p.ptype, self._encoding(comp))
         if isinstance(value, float) and not math.isfinite(value):
             self.state.count("param_rejected")
-        elif (p.low is not None and value < p.low - 1e-9) or (p.high is not None and value > p.high + 1e-9):
+        elif (p.low is not None and value < p.low - 1e-9) or (
+            p.high is not None and value > p.high + 1e-9
+        ):
             self.state.count("param_rejected")  # out of the radio's range: kept the old value
         else:
             if p.step:

@@ -31,9 +31,17 @@ class LinkState:
         return self.snr_db - self.required_snr_db
 
 
-def link_arrays(fgw_pos_m: np.ndarray, fgw_tx_dbm: float | np.ndarray, fap_pos_m: np.ndarray, fap_tx_dbm: np.ndarray,
-                demand_bps: np.ndarray, *, frequency_hz: float = 5.25e9, noise_dbm: float = -85.0,
-                mcs_table: str = "vht160") -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def link_arrays(
+    fgw_pos_m: np.ndarray,
+    fgw_tx_dbm: float | np.ndarray,
+    fap_pos_m: np.ndarray,
+    fap_tx_dbm: np.ndarray,
+    demand_bps: np.ndarray,
+    *,
+    frequency_hz: float = 5.25e9,
+    noise_dbm: float = -85.0,
+    mcs_table: str = "vht160",
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Vectorised links: distance, SNR, required SNR, MCS and served, one entry per FAP (the FGW
     position and power may be one per FAP: its serving FGW)."""
     table = MCS_TABLES[mcs_table]
@@ -49,12 +57,23 @@ def link_arrays(fgw_pos_m: np.ndarray, fgw_tx_dbm: float | np.ndarray, fap_pos_m
     return d, snr, req, mcs, served
 
 
-def link_states(fgw_pos_m: np.ndarray, fgw_tx_dbm: float | np.ndarray, fap_ids: list[int], fap_pos_m: np.ndarray,
-                fap_tx_dbm: np.ndarray, demand_bps: np.ndarray, **kw: object) -> list[LinkState]:
+def link_states(
+    fgw_pos_m: np.ndarray,
+    fgw_tx_dbm: float | np.ndarray,
+    fap_ids: list[int],
+    fap_pos_m: np.ndarray,
+    fap_tx_dbm: np.ndarray,
+    demand_bps: np.ndarray,
+    **kw: object,
+) -> list[LinkState]:
     """Every FAP's link to the FGW (positions in venue metres, powers in dBm, demands in bit/s)."""
-    d, snr, req, mcs, served = link_arrays(fgw_pos_m, fgw_tx_dbm, fap_pos_m, fap_tx_dbm, demand_bps, **kw)  # type: ignore[arg-type]
-    return [LinkState(int(i), float(di), float(s), float(r), int(m), bool(ok))
-            for i, di, s, r, m, ok in zip(fap_ids, d, snr, req, mcs, served)]
+    d, snr, req, mcs, served = link_arrays(
+        fgw_pos_m, fgw_tx_dbm, fap_pos_m, fap_tx_dbm, demand_bps, **kw
+    )  # type: ignore[arg-type]
+    return [
+        LinkState(int(i), float(di), float(s), float(r), int(m), bool(ok))
+        for i, di, s, r, m, ok in zip(fap_ids, d, snr, req, mcs, served)
+    ]
 
 
 @dataclass
@@ -66,7 +85,9 @@ class LinkMonitor:
     samples: int = 0
     enabled: bool = True
 
-    def observe_arrays(self, ids: np.ndarray, snr: np.ndarray, req: np.ndarray, served: np.ndarray) -> None:
+    def observe_arrays(
+        self, ids: np.ndarray, snr: np.ndarray, req: np.ndarray, served: np.ndarray
+    ) -> None:
         if not self.enabled or not len(ids):
             return
         self.samples += 1

@@ -15,9 +15,18 @@ from .config import SimConfig, SimConfigError, build_fleet, load_config, parse_g
 from .fleet import SimFleet
 
 
-def apply_flags(cfg: SimConfig, *, faps: int | None = None, gcs: str | None = None, flavour: str | None = None,
-                origin: str | None = None, scenario: str | None = None, speed: float | None = None,
-                seed: int | None = None, link: str | None = None) -> SimConfig:
+def apply_flags(
+    cfg: SimConfig,
+    *,
+    faps: int | None = None,
+    gcs: str | None = None,
+    flavour: str | None = None,
+    origin: str | None = None,
+    scenario: str | None = None,
+    speed: float | None = None,
+    seed: int | None = None,
+    link: str | None = None,
+) -> SimConfig:
     """Command-line flags override the config file's [sim] section."""
     s = cfg.sim.model_copy()
     upd: dict = {}
@@ -69,20 +78,30 @@ def status_line(fleet: SimFleet, rate_msgs_s: float) -> str:
     parts = [f"t={fleet.clock.now():7.1f} s"]
     if fgw is not None:
         p = fgw.position_enu
-        parts.append(f"FGW {fgw.mode} ({p[0]:.1f}, {p[1]:.1f}, {p[2]:.1f}) {fgw.tx_power_dbm:g} dBm")
+        parts.append(
+            f"FGW {fgw.mode} ({p[0]:.1f}, {p[1]:.1f}, {p[2]:.1f}) {fgw.tx_power_dbm:g} dBm"
+        )
     links = fleet.links()
     faps = fleet.faps
     if faps:
         served = sum(ls.served for ls in links)
         alive = sum(v.alive for v in faps)
         worst = min((ls.margin_db for ls in links), default=float("nan"))
-        parts.append(f"FAPs {alive}/{len(faps)} up, served {served}/{len(links)}, min margin {worst:+.1f} dB")
+        parts.append(
+            f"FAPs {alive}/{len(faps)} up, served {served}/{len(links)}, min margin {worst:+.1f} dB"
+        )
     parts.append(f"{rate_msgs_s:,.0f} msg/s out")
     return " | ".join(parts)
 
 
-async def run(cfg: SimConfig, base: Path, *, duration_s: float | None = None, status_period_s: float = 1.0,
-              out: TextIO = sys.stderr) -> int:
+async def run(
+    cfg: SimConfig,
+    base: Path,
+    *,
+    duration_s: float | None = None,
+    status_period_s: float = 1.0,
+    out: TextIO = sys.stderr,
+) -> int:
     fleet = build_fleet(cfg, base)
     await fleet.start()
     stop = asyncio.Event()
@@ -93,12 +112,20 @@ async def run(cfg: SimConfig, base: Path, *, duration_s: float | None = None, st
         except (NotImplementedError, RuntimeError):
             pass
     if fleet.link_url is not None:
-        print(f"fgwp-mav sim: {len(fleet.vehicles)} vehicles ({cfg.sim.flavour}), all on one link "
-              f"{fleet.link_url} (local {fleet.shared_link_address})", file=out, flush=True)
+        print(
+            f"fgwp-mav sim: {len(fleet.vehicles)} vehicles ({cfg.sim.flavour}), all on one link "
+            f"{fleet.link_url} (local {fleet.shared_link_address})",
+            file=out,
+            flush=True,
+        )
     else:
         ids = ", ".join(f"{v.sysid}:{v.address[1]}" for v in fleet.vehicles)
-        print(f"fgwp-mav sim: {len(fleet.vehicles)} vehicles ({cfg.sim.flavour}), sending to "
-              f"{', '.join(f'{h}:{p}' for h, p in fleet.gcs_addresses)}; system:port {ids}", file=out, flush=True)
+        print(
+            f"fgwp-mav sim: {len(fleet.vehicles)} vehicles ({cfg.sim.flavour}), sending to "
+            f"{', '.join(f'{h}:{p}' for h, p in fleet.gcs_addresses)}; system:port {ids}",
+            file=out,
+            flush=True,
+        )
     tty = out.isatty()
     t_end = None if duration_s is None else time.monotonic() + duration_s
     try:
@@ -108,13 +135,18 @@ async def run(cfg: SimConfig, base: Path, *, duration_s: float | None = None, st
             while not stop.is_set() and (t_end is None or time.monotonic() < t_end):
                 try:
                     await asyncio.wait_for(stop.wait(), status_period_s)
-                except asyncio.TimeoutError:
+                except TimeoutError:
                     pass
                 now = time.monotonic()
                 rate = (fleet.stats.messages_sent - last_n) / max(now - last_t, 1e-9)
                 last_n, last_t = fleet.stats.messages_sent, now
                 line = status_line(fleet, rate)
-                print(("\r" + line + "\x1b[K") if tty else line, end="" if tty else "\n", file=out, flush=True)
+                print(
+                    ("\r" + line + "\x1b[K") if tty else line,
+                    end="" if tty else "\n",
+                    file=out,
+                    flush=True,
+                )
             runner.cancel()
     finally:
         fleet.close()
@@ -125,6 +157,17 @@ async def run(cfg: SimConfig, base: Path, *, duration_s: float | None = None, st
 
 def main(args) -> int:
     cfg, base = load_config(args.config)
-    cfg = apply_flags(cfg, faps=args.faps, gcs=args.gcs, flavour=args.flavour, origin=args.origin,
-                      scenario=args.scenario, speed=args.speed, seed=args.seed, link=getattr(args, "link", None))
-    return asyncio.run(run(cfg, base, duration_s=args.duration_s, status_period_s=args.status_period_s))
+    cfg = apply_flags(
+        cfg,
+        faps=args.faps,
+        gcs=args.gcs,
+        flavour=args.flavour,
+        origin=args.origin,
+        scenario=args.scenario,
+        speed=args.speed,
+        seed=args.seed,
+        link=getattr(args, "link", None),
+    )
+    return asyncio.run(
+        run(cfg, base, duration_s=args.duration_s, status_period_s=args.status_period_s)
+    )

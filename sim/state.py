@@ -35,7 +35,9 @@ class FleetState:
         self.landed = np.zeros(n, dtype=bool)
         self.crashed_until = np.full(n, -np.inf)
         self.txpwr = np.zeros(n)
-        self.demand_mbps = np.array([s.demand.value_mbps(0.0) if s.demand is not None else 0.0 for s in specs], float)
+        self.demand_mbps = np.array(
+            [s.demand.value_mbps(0.0) if s.demand is not None else 0.0 for s in specs], float
+        )
         self.has_demand = np.array([s.demand is not None for s in specs], dtype=bool)
         self.is_fap = np.array([s.role == "fap" for s in specs], dtype=bool)
         self.watch: set[int] = set()  # vehicles whose rules depend on time
@@ -112,8 +114,11 @@ class VehicleState:
         fleet's watch list; others take it off (unless a FAP still has scripted moves)."""
         self._mode = m
         r = self.rules
-        timed = (m == r.land_mode or (r.flavour is Flavour.PX4 and m in ("OFFBOARD", r.takeoff_mode))
-                 or bool(self.spec.moves))
+        timed = (
+            m == r.land_mode
+            or (r.flavour is Flavour.PX4 and m in ("OFFBOARD", r.takeoff_mode))
+            or bool(self.spec.moves)
+        )
         if timed:
             self.fleet.watch.add(self.idx)
         else:

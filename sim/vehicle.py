@@ -47,8 +47,11 @@ __all__ = ["TXPWR", "SimParam", "SimVehicle", "VehicleSpec"]
 
 def _state_attr(name: str) -> property:
     """An attribute of the vehicle's :class:`VehicleState`, read and written through the vehicle."""
-    return property(lambda self: getattr(self.state, name), lambda self, v: setattr(self.state, name, v),
-                    doc=f"The vehicle state's ``{name}``.")
+    return property(
+        lambda self: getattr(self.state, name),
+        lambda self, v: setattr(self.state, name, v),
+        doc=f"The vehicle state's ``{name}``.",
+    )
 
 
 class SimVehicle:
@@ -68,7 +71,9 @@ class SimVehicle:
         self.modes = ModeRules(self.rules, self.state, self.param_server, ctx.origin)
         self.telemetry = Telemetry(ctx, self.rules, self.state, self.endpoint)
         self.commands = CommandServer(self.state, self.endpoint, self.modes, self.telemetry)
-        self.fence = SimFence(ctx, self.state, self.param_server, self.endpoint, self.telemetry, self.modes)
+        self.fence = SimFence(
+            ctx, self.state, self.param_server, self.endpoint, self.telemetry, self.modes
+        )
         self._boot(spec.airborne)
 
     def _boot(self, airborne: bool) -> None:
@@ -207,14 +212,19 @@ class SimVehicle:
             return
         if t in ("COMMAND_LONG", "COMMAND_INT"):
             self.commands.handle(comp, m, t == "COMMAND_INT")
-        elif t in ("SET_POSITION_TARGET_GLOBAL_INT", "SET_POSITION_TARGET_LOCAL_NED") and comp == AUTOPILOT:
+        elif (
+            t in ("SET_POSITION_TARGET_GLOBAL_INT", "SET_POSITION_TARGET_LOCAL_NED")
+            and comp == AUTOPILOT
+        ):
             self.modes.position_target(m)
 
     # --- mode rules ---
     def request_mode(self, mode: str) -> int:
         return self.modes.request_mode(mode)
 
-    def pilot_take_over(self, mode: str, waypoint_enu_m: tuple[float, float, float] | None = None) -> int:
+    def pilot_take_over(
+        self, mode: str, waypoint_enu_m: tuple[float, float, float] | None = None
+    ) -> int:
         """The pilot switches the mode (as from the RC: the flavour's rules still apply, e.g. PX4
         refuses OFFBOARD without a live setpoint stream), then flies to ``waypoint_enu_m``."""
         return self.modes.pilot_take_over(mode, waypoint_enu_m)

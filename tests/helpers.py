@@ -16,9 +16,15 @@ VENUE_LO = (-7.5, -7.5, -10.0)  # the solver tests' 15 x 15 x 20 m venue around 
 VENUE_HI = (7.5, 7.5, 10.0)
 
 
-def scenario_data(faps: Iterable[Mapping[str, Any]], lo: Sequence[float] = VENUE_LO, hi: Sequence[float] = VENUE_HI,
-                  *, radio: Mapping[str, Any] | None = None, sep: float | None = None,
-                  gateways: int | None = None) -> dict[str, Any]:
+def scenario_data(
+    faps: Iterable[Mapping[str, Any]],
+    lo: Sequence[float] = VENUE_LO,
+    hi: Sequence[float] = VENUE_HI,
+    *,
+    radio: Mapping[str, Any] | None = None,
+    sep: float | None = None,
+    gateways: int | None = None,
+) -> dict[str, Any]:
     """A scenario as its JSON: each FAP's fields as given (``id`` defaults to ``f0``, ``f1``, ...);
     ``min_separation_m`` and ``gateways`` only when given (else the model's defaults)."""
     data: dict[str, Any] = {"venue": {"min": list(lo), "max": list(hi)}, "radio": dict(radio or {})}
@@ -30,7 +36,11 @@ def scenario_data(faps: Iterable[Mapping[str, Any]], lo: Sequence[float] = VENUE
     return data
 
 
-def make_scenario(faps: Iterable[Mapping[str, Any]], lo: Sequence[float] = VENUE_LO,
-                  hi: Sequence[float] = VENUE_HI, **kw: Any) -> Scenario:
+def make_scenario(
+    faps: Iterable[Mapping[str, Any]],
+    lo: Sequence[float] = VENUE_LO,
+    hi: Sequence[float] = VENUE_HI,
+    **kw: Any,
+) -> Scenario:
     """:func:`scenario_data`, validated."""
     return Scenario.model_validate(scenario_data(faps, lo, hi, **kw))

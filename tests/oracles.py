@@ -20,8 +20,9 @@ def cvx_min_power_dbm(points, a, lo, hi) -> tuple[float, np.ndarray]:
     cons = [cp.norm(x - Pn[i]) <= an[i] * t for i in range(len(P))]
     cons += [x >= (np.asarray(lo) - c) / scale, x <= (np.asarray(hi) - c) / scale]
     prob = cp.Problem(cp.Minimize(t), cons)
-    prob.solve(solver=cp.CLARABEL, tol_gap_abs=1e-12, tol_gap_rel=1e-12, tol_feas=1e-12,
-               max_iter=500)
+    prob.solve(
+        solver=cp.CLARABEL, tol_gap_abs=1e-12, tol_gap_rel=1e-12, tol_feas=1e-12, max_iter=500
+    )
     s = float(t.value) * scale / np.max(a)
     p_db = 20 * np.log10(s) if s > 1e-12 else -np.inf  # a lone FAP inside the box: 0 m
     return p_db, np.asarray(x.value) * scale + c
@@ -51,12 +52,19 @@ def sampled_min_power_dbm(points, a, lo, hi, d, rng, samples=20000, polish=30) -
     vals = 20 * np.log10((dist / a).max(axis=1))
     best = float(vals.min()) if len(vals) else np.inf
     for i in np.argsort(vals)[:polish]:
+
         def pen(x):
             dd = np.sqrt(((P - x) ** 2).sum(-1))
             if (dd < d).any() or (x < lo).any() or (x > hi).any():
                 return 1e9
             return 20 * np.log10((dd / a).max())
-        r = minimize(pen, X[i], method="Nelder-Mead", options={"xatol": 1e-10, "fatol": 1e-12, "maxiter": 2000})
+
+        r = minimize(
+            pen,
+            X[i],
+            method="Nelder-Mead",
+            options={"xatol": 1e-10, "fatol": 1e-12, "maxiter": 2000},
+        )
         if r.fun < best:
             best = float(r.fun)
     return best

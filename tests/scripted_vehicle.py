@@ -11,8 +11,9 @@ from __future__ import annotations
 
 import random
 import struct
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink2
 
@@ -38,12 +39,22 @@ class Component:
 
 
 class ScriptedVehicle:
-    def __init__(self, sysid: int, gcs: tuple[str, int] | None, *, autopilot: int = PX4, key: bytes | None = None,
-                 port: int = 0, link: Transport | None = None):
+    def __init__(
+        self,
+        sysid: int,
+        gcs: tuple[str, int] | None,
+        *,
+        autopilot: int = PX4,
+        key: bytes | None = None,
+        port: int = 0,
+        link: Transport | None = None,
+    ):
         """``gcs=None``: wait to be contacted and answer whoever last sent (a udpout peer of ours).
         ``link``: the transport to speak over (default: a UDP socket on 127.0.0.1:``port``)."""
         self.port = port
-        self.link: Transport = link if link is not None else UdpTransport(LinkUrl("udpin", "127.0.0.1", port))
+        self.link: Transport = (
+            link if link is not None else UdpTransport(LinkUrl("udpin", "127.0.0.1", port))
+        )
         self.sysid, self.gcs = sysid, gcs
         self.components: dict[int, Component] = {}
         self.add_component(1, 2, autopilot)  # a quadrotor autopilot
@@ -68,6 +79,7 @@ class ScriptedVehicle:
 
     def _sign(self, mav: Any) -> None:
         from fleet.signing import timestamp_now
+
         mav.signing.secret_key = self.key
         mav.signing.sign_outgoing = True
         mav.signing.timestamp = timestamp_now()
@@ -78,7 +90,7 @@ class ScriptedVehicle:
         c = self.components[compid] = Component(compid, mav, mav_type, autopilot)
         return c
 
-    async def start(self) -> "ScriptedVehicle":
+    async def start(self) -> ScriptedVehicle:
         await self.link.start(self.datagram_received, lambda what, peer: None)
         self.started = True
         return self
@@ -121,9 +133,20 @@ class ScriptedVehicle:
 
     def position(self, lat: float, lon: float, alt_amsl_m: float, rel_alt_m: float = 10.0) -> None:
         mav = self.components[1].mav
-        self.send(1, mav.global_position_int_encode(0, int(round(lat * 1e7)), int(round(lon * 1e7)),
-                                                    int(round(alt_amsl_m * 1000)), int(round(rel_alt_m * 1000)),
-                                                    0, 0, 0, 0))
+        self.send(
+            1,
+            mav.global_position_int_encode(
+                0,
+                int(round(lat * 1e7)),
+                int(round(lon * 1e7)),
+                int(round(alt_amsl_m * 1000)),
+                int(round(rel_alt_m * 1000)),
+                0,
+                0,
+                0,
+                0,
+            ),
+        )
 
     def demand(self, mbps: float, compid: int = 191) -> None:
         mav = self.components[compid].mav
@@ -179,13 +202,24 @@ class ScriptedVehicle:
             if m.command == 176 and result == 0:
                 self.base_mode, self.custom_mode = int(m.param1), _custom_mode(c.autopilot, m)
                 self.heartbeat(1)
-            self.send(comp, c.mav.command_ack_encode(m.command, result, 50 if result == 5 else 0, 0,
-                                                     m.get_srcSystem(), m.get_srcComponent()))
+            self.send(
+                comp,
+                c.mav.command_ack_encode(
+                    m.command,
+                    result,
+                    50 if result == 5 else 0,
+                    0,
+                    m.get_srcSystem(),
+                    m.get_srcComponent(),
+                ),
+            )
 
     def _param_value(self, c: Component, name: str) -> None:
         p = c.params[name]
         idx = list(c.params).index(name)
-        self.send(c.compid, c.mav.param_value_encode(name.encode(), p.value, p.ptype, len(c.params), idx))
+        self.send(
+            c.compid, c.mav.param_value_encode(name.encode(), p.value, p.ptype, len(c.params), idx)
+        )
 
 
 def _custom_mode(autopilot: int, m: Any) -> int:

@@ -7,17 +7,23 @@ import sys
 from pathlib import Path
 
 import pytest
+from helpers import scenario_data
 
 from fgwp_mav.cli import EXIT_INFEASIBLE, EXIT_USAGE
-from helpers import scenario_data
 
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLE = ROOT / "configs" / "porto-city-park.json"
 
 
 def run(*args, stdin=None):
-    return subprocess.run([sys.executable, "-m", "fgwp_mav.cli", *args], input=stdin, capture_output=True,
-                          text=True, cwd=ROOT, timeout=300)
+    return subprocess.run(
+        [sys.executable, "-m", "fgwp_mav.cli", *args],
+        input=stdin,
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        timeout=300,
+    )
 
 
 def write(tmp_path, data):
@@ -27,8 +33,13 @@ def write(tmp_path, data):
 
 
 def two_faps(snr=40.0, **radio):
-    return scenario_data([{"id": "a", "position": [-7, 0, 0], "snr_db": snr},
-                          {"id": "b", "position": [7, 0, 0], "snr_db": snr}], radio=radio)
+    return scenario_data(
+        [
+            {"id": "a", "position": [-7, 0, 0], "snr_db": snr},
+            {"id": "b", "position": [7, 0, 0], "snr_db": snr},
+        ],
+        radio=radio,
+    )
 
 
 def test_solve_example_table():
@@ -65,11 +76,16 @@ def test_exit_3_over_capacity(tmp_path):
     "text, needle",
     [
         ('{"venue": {"min": [0,0,0], "max": [1,1,1]}, "faps": []}', "faps:"),
-        ('{"venue": {"min": [0,0,0], "max": [1,1,1]}, "faps": [{"id": "x", "position": [0,0,0]}]}', "faps.0:"),
+        (
+            '{"venue": {"min": [0,0,0], "max": [1,1,1]}, "faps": [{"id": "x", "position": [0,0,0]}]}',
+            "faps.0:",
+        ),
         ('{"venue": {"min": [0,0,0], "max": [1,1,1]}, "fap": []}', "fap"),
         ('{"venue": ', "invalid JSON"),
-        ('{"venue": {"min": [0,0,NaN], "max": [1,1,1]}, "faps": [{"id": "x", "position": [0,0,0], "snr_db": 3}]}',
-         "venue.min.2"),
+        (
+            '{"venue": {"min": [0,0,NaN], "max": [1,1,1]}, "faps": [{"id": "x", "position": [0,0,0], "snr_db": 3}]}',
+            "venue.min.2",
+        ),
     ],
 )
 def test_exit_1_bad_input_one_line(text, needle):
@@ -86,11 +102,23 @@ def test_missing_file():
 
 
 def test_bench_smoke(tmp_path):
-    r = run("bench", "--sizes", "2,4", "--networks", "3", "--out", str(tmp_path), "--no-progress",
-            "--min-time-s", "0.01")
+    r = run(
+        "bench",
+        "--sizes",
+        "2,4",
+        "--networks",
+        "3",
+        "--out",
+        str(tmp_path),
+        "--no-progress",
+        "--min-time-s",
+        "0.01",
+    )
     assert r.returncode == 0, r.stderr
     rows = list(csv.DictReader((tmp_path / "bench.csv").open()))
-    assert {(row["method"], row["n"]) for row in rows} == {(m, n) for m in ("exact", "slsqp", "gwp") for n in ("2", "4")}
+    assert {(row["method"], row["n"]) for row in rows} == {
+        (m, n) for m in ("exact", "slsqp", "gwp") for n in ("2", "4")
+    }
     for row in rows:
         assert float(row["median_ms"]) > 0 and float(row["peak_mem_kib"]) > 0
         if row["method"] == "exact":
@@ -103,10 +131,27 @@ def test_bench_smoke(tmp_path):
 
 
 def test_bench_skips_a_baseline_that_would_be_too_slow(tmp_path):
-    r = run("bench", "--sizes", "2,200", "--networks", "2", "--methods", "gwp", "--max-seconds", "0.5",
-            "--out", str(tmp_path), "--no-progress", "--no-plot", "--min-time-s", "0.01")
+    r = run(
+        "bench",
+        "--sizes",
+        "2,200",
+        "--networks",
+        "2",
+        "--methods",
+        "gwp",
+        "--max-seconds",
+        "0.5",
+        "--out",
+        str(tmp_path),
+        "--no-progress",
+        "--no-plot",
+        "--min-time-s",
+        "0.01",
+    )
     assert r.returncode == 0, r.stderr
-    rows = {(row["method"], row["n"]): row for row in csv.DictReader((tmp_path / "bench.csv").open())}
+    rows = {
+        (row["method"], row["n"]): row for row in csv.DictReader((tmp_path / "bench.csv").open())
+    }
     assert rows[("gwp", "200")]["note"].startswith("skipped")
     assert float(rows[("exact", "200")]["median_ms"]) > 0
 
@@ -118,8 +163,23 @@ def test_bad_bench_arguments():
 
 def test_bench_fleet_smoke(tmp_path):
     """A small real run: a second process plays 5 vehicles over UDP; every figure is checked."""
-    r = subprocess.run([sys.executable, "-m", "fgwp_mav.cli", "bench-fleet", "--vehicles", "5", "--seconds", "0.5",
-                        "--out", str(tmp_path)], capture_output=True, text=True, timeout=120)
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "fgwp_mav.cli",
+            "bench-fleet",
+            "--vehicles",
+            "5",
+            "--seconds",
+            "0.5",
+            "--out",
+            str(tmp_path),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert r.returncode == 0, r.stderr
     res = json.loads((tmp_path / "bench-fleet.json").read_text())
     assert res["notes"] == []
@@ -131,15 +191,23 @@ def test_bench_fleet_smoke(tmp_path):
 
 
 def test_bench_fleet_bad_flags_exit_1_naming_the_flag():
-    r = subprocess.run([sys.executable, "-m", "fgwp_mav.cli", "bench-fleet", "--vehicles", "0"],
-                       capture_output=True, text=True, timeout=60)
+    r = subprocess.run(
+        [sys.executable, "-m", "fgwp_mav.cli", "bench-fleet", "--vehicles", "0"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert r.returncode == 1 and "--vehicles" in r.stderr and "Traceback" not in r.stderr
 
 
 def test_usage_error_exits_64_not_the_infeasible_2(tmp_path):
     """argparse's usage error has its own code: 2 stays "infeasible" for solve and dispatch."""
-    for args in (("solve", "--method", "nearest", str(EXAMPLE)), ("dispatch", "--no-such-flag"),
-                 ("bench", "--networks", "0"), ("no-such-command",)):
+    for args in (
+        ("solve", "--method", "nearest", str(EXAMPLE)),
+        ("dispatch", "--no-such-flag"),
+        ("bench", "--networks", "0"),
+        ("no-such-command",),
+    ):
         r = run(*args)
         assert r.returncode == EXIT_USAGE, (args, r.returncode, r.stderr)
         assert "error:" in r.stderr and "Traceback" not in r.stderr

@@ -13,8 +13,17 @@ from pathlib import Path
 from pymavlink.dialects.v20 import common as mavlink2
 
 from fleet import LinkConfig, MavLink, SigningKey
-from fleet.codec import (Sink, decode_datagram, decode_one, enable_signing, is_single_frame,
-                         new_codec, pack, parse_datagram, set_signing_timestamp)
+from fleet.codec import (
+    Sink,
+    decode_datagram,
+    decode_one,
+    enable_signing,
+    is_single_frame,
+    new_codec,
+    pack,
+    parse_datagram,
+    set_signing_timestamp,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -22,8 +31,14 @@ ROOT = Path(__file__).resolve().parents[1]
 def _fresh_python(code: str) -> subprocess.CompletedProcess[str]:
     """``code`` in a new interpreter whose environment has no MAVLINK20."""
     env = {k: v for k, v in os.environ.items() if k != "MAVLINK20"}
-    return subprocess.run([sys.executable, "-c", textwrap.dedent(code)], env=env,
-                          capture_output=True, text=True, timeout=60, cwd=ROOT)
+    return subprocess.run(
+        [sys.executable, "-c", textwrap.dedent(code)],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=ROOT,
+    )
 
 
 def test_frames_are_mavlink2_without_the_environment_variable():
@@ -78,12 +93,14 @@ def test_one_sink_and_one_place_for_mavlink20():
 
 def test_pack_is_byte_identical_to_pymavlink_and_advances_seq():
     ours, ref = new_codec(7, 191), mavlink2.MAVLink(None, srcSystem=7, srcComponent=191)
-    msgs = [ours.heartbeat_encode(2, 12, 129, 6 << 16, 4),
-            ours.named_value_float_encode(5, b"DEM_MBPS", 12.5),
-            ours.param_set_encode(2, 191, b"WIFI_TXPWR", 10.0, 9),
-            ours.global_position_int_encode(1, 411687000, -86790000, 110000, 10000, 0, 0, 0, 0),
-            # arrays: pymavlink's framing
-            ours.autopilot_version_encode(0, 0, 0, 0, 0, [1] * 8, [2] * 8, [3] * 8, 0, 0, 1)]
+    msgs = [
+        ours.heartbeat_encode(2, 12, 129, 6 << 16, 4),
+        ours.named_value_float_encode(5, b"DEM_MBPS", 12.5),
+        ours.param_set_encode(2, 191, b"WIFI_TXPWR", 10.0, 9),
+        ours.global_position_int_encode(1, 411687000, -86790000, 110000, 10000, 0, 0, 0, 0),
+        # arrays: pymavlink's framing
+        ours.autopilot_version_encode(0, 0, 0, 0, 0, [1] * 8, [2] * 8, [3] * 8, 0, 0, 1),
+    ]
     for i, m in enumerate(msgs):
         assert pack(m, ours) == bytes(m.pack(ref)), m.get_type()
         ref.seq = (ref.seq + 1) % 256

@@ -38,24 +38,39 @@ def test_an_error_names_the_environment_variable_it_came_from(tmp_path):
     with pytest.raises(ConfigError) as e:
         load_config(f, environ={"FGWP_RADIO__MCS_TABLE": "vht999"})
     msg = str(e.value)
-    assert msg.startswith("environment variable FGWP_RADIO__MCS_TABLE: radio.mcs_table:") and "vht999" in msg
+    assert (
+        msg.startswith("environment variable FGWP_RADIO__MCS_TABLE: radio.mcs_table:")
+        and "vht999" in msg
+    )
     assert str(f) not in msg
-    with pytest.raises(ConfigError, match="^environment variable FGWP_WEB__LISTEN: web.listen: '127.0.0.1:70000': port 70000"):
+    with pytest.raises(
+        ConfigError,
+        match="^environment variable FGWP_WEB__LISTEN: web.listen: '127.0.0.1:70000': port 70000",
+    ):
         load_config(None, environ={"FGWP_WEB__LISTEN": "127.0.0.1:70000"})
-    with pytest.raises(ConfigError, match="^environment variable FGWP_MAVLINK__BOGUS: mavlink.bogus: Extra"):
+    with pytest.raises(
+        ConfigError, match="^environment variable FGWP_MAVLINK__BOGUS: mavlink.bogus: Extra"
+    ):
         load_config(None, environ={"FGWP_MAVLINK__BOGUS": "1"})
     # a check across two keys names the file and the variable that took part
-    with pytest.raises(ConfigError, match=f"^{re.escape(str(f))} with environment variable FGWP_RADIO__P_MIN_DBM: "
-                                          "radio: p_min_dbm"):
+    with pytest.raises(
+        ConfigError,
+        match=f"^{re.escape(str(f))} with environment variable FGWP_RADIO__P_MIN_DBM: "
+        "radio: p_min_dbm",
+    ):
         load_config(f, environ={"FGWP_RADIO__P_MIN_DBM": "30"})
 
 
 def test_a_nested_key_from_the_environment_names_its_own_variable():
     f = CONFIGS / "porto-city-park.toml"
     env = {"FGWP_VENUE__ORIGIN__LAT": "40.5", "FGWP_VENUE__ORIGIN__LON": "200"}
-    with pytest.raises(ConfigError, match="^environment variable FGWP_VENUE__ORIGIN__LON: venue.origin.lon:"):
+    with pytest.raises(
+        ConfigError, match="^environment variable FGWP_VENUE__ORIGIN__LON: venue.origin.lon:"
+    ):
         load_config(f, environ=env)
-    cfg = load_config(f, environ={"FGWP_VENUE__ORIGIN__LAT": "40.5"})  # over the file's origin, key by key
+    cfg = load_config(
+        f, environ={"FGWP_VENUE__ORIGIN__LAT": "40.5"}
+    )  # over the file's origin, key by key
     assert (cfg.venue.origin.lat, cfg.venue.origin.lon) == (40.5, -8.679)
 
 
@@ -68,16 +83,25 @@ def test_a_bad_file_value_is_the_file_s_even_when_the_environment_sets_its_neigh
 
 def test_the_environment_overrides_the_file_with_nesting_lists_and_any_case(tmp_path):
     f = tmp_path / "svc.toml"
-    f.write_text('[radio]\np_max_dbm = 30\n[fleet]\naccess_points = [2, 3]\n')
-    env = {"FGWP_RADIO__P_MAX_DBM": "23.5", "FGWP_MAVLINK__PEERS": '["udpout:127.0.0.1:14551"]',  # JSON
-           "FGWP_MAVLINK__LINKS": "['tcpout://127.0.0.1:5760']",  # a TOML literal, as before
-           "fgwp_log__level": "debug", "FGWP_CONFIG": "elsewhere.toml", "OTHER": "x"}
+    f.write_text("[radio]\np_max_dbm = 30\n[fleet]\naccess_points = [2, 3]\n")
+    env = {
+        "FGWP_RADIO__P_MAX_DBM": "23.5",
+        "FGWP_MAVLINK__PEERS": '["udpout:127.0.0.1:14551"]',  # JSON
+        "FGWP_MAVLINK__LINKS": "['tcpout://127.0.0.1:5760']",  # a TOML literal, as before
+        "fgwp_log__level": "debug",
+        "FGWP_CONFIG": "elsewhere.toml",
+        "OTHER": "x",
+    }
     cfg = load_config(f, environ=env)
     assert cfg.radio.p_max_dbm == 23.5 and cfg.mavlink.peers == ["udpout:127.0.0.1:14551"]
     assert str(cfg.mavlink.links[0]) == "tcpout://127.0.0.1:5760" and cfg.log.level == "debug"
     assert cfg.fleet.access_points == [2, 3]
-    assert load_config(f, environ={"FGWP_FLEET__ACCESS_POINTS": "auto"}).fleet.access_points == "auto"
-    assert type(cfg) is ServiceConfig  # constructing a ServiceConfig in code never reads the environment
+    assert (
+        load_config(f, environ={"FGWP_FLEET__ACCESS_POINTS": "auto"}).fleet.access_points == "auto"
+    )
+    assert (
+        type(cfg) is ServiceConfig
+    )  # constructing a ServiceConfig in code never reads the environment
 
 
 def test_secret_paths_in_the_file_are_relative_to_the_file(tmp_path):
@@ -106,7 +130,10 @@ def test_a_missing_or_broken_file_is_one_line(tmp_path):
 
 def test_the_scenario_radio_is_the_one_radio_model(tmp_path):
     assert issubclass(RadioCfg, Radio) and set(RadioCfg.model_fields) - set(Radio.model_fields) == {
-        "tx_power_param", "tx_power_component", "snr_margin_db"}
+        "tx_power_param",
+        "tx_power_component",
+        "snr_margin_db",
+    }
     assert SimConfig.model_fields["radio"].annotation is Radio
     f = tmp_path / "svc.toml"
     f.write_text('[radio]\nmcs_table = "vht999"\n')
@@ -119,7 +146,9 @@ def test_the_sim_refuses_p_min_above_p_max_naming_the_key(tmp_path):
     f.write_text("[radio]\np_min_dbm = 25.0\np_max_dbm = 20.0\n")
     with pytest.raises(SimConfigError) as e:
         load_sim_config(f)
-    assert str(e.value).startswith(f"{f}: radio:") and "p_min_dbm (25.0) must not exceed p_max_dbm" in str(e.value)
+    assert str(e.value).startswith(
+        f"{f}: radio:"
+    ) and "p_min_dbm (25.0) must not exceed p_max_dbm" in str(e.value)
     f.write_text('[radio]\nmcs_table = "vht999"\n')
     with pytest.raises(SimConfigError, match="radio.mcs_table"):
         load_sim_config(f)
@@ -130,8 +159,15 @@ def test_the_sim_refuses_p_min_above_p_max_naming_the_key(tmp_path):
 def test_the_evaluation_takes_the_scenario_radio_as_is():
     from fgwp_mav.evaluate.netsim import NetworkSetup
 
-    setup = NetworkSetup(duration_s=2.0).with_radio(Radio(mcs_table="vht20", frequency_hz=5.18e9, noise_dbm=-90.0))
-    assert (setup.mcs_table, setup.frequency_hz, setup.noise_dbm, setup.duration_s) == ("vht20", 5.18e9, -90.0, 2.0)
+    setup = NetworkSetup(duration_s=2.0).with_radio(
+        Radio(mcs_table="vht20", frequency_hz=5.18e9, noise_dbm=-90.0)
+    )
+    assert (setup.mcs_table, setup.frequency_hz, setup.noise_dbm, setup.duration_s) == (
+        "vht20",
+        5.18e9,
+        -90.0,
+        2.0,
+    )
 
 
 # --- the shared types -----------------------------------------------------------------------------
@@ -141,11 +177,18 @@ class _Listen(StrictModel):
     listen: HostPort
 
 
-@pytest.mark.parametrize("text, problem", [
-    ("nonsense", "expected HOST:PORT"), ("host:", "expected HOST:PORT"), (":80", "expected HOST:PORT"),
-    ("host:0", "port 0 is not in 1..65535"), ("host:65536", "port 65536"), ("a:1,b:2", "expected HOST:PORT"),
-    ("host:-1", "expected HOST:PORT"),
-])
+@pytest.mark.parametrize(
+    "text, problem",
+    [
+        ("nonsense", "expected HOST:PORT"),
+        ("host:", "expected HOST:PORT"),
+        (":80", "expected HOST:PORT"),
+        ("host:0", "port 0 is not in 1..65535"),
+        ("host:65536", "port 65536"),
+        ("a:1,b:2", "expected HOST:PORT"),
+        ("host:-1", "expected HOST:PORT"),
+    ],
+)
 def test_the_endpoint_type_refuses_what_is_not_host_port(text, problem):
     with pytest.raises(ValidationError, match=problem):
         _Listen(listen=text)
@@ -160,7 +203,10 @@ def test_the_endpoint_type_is_used_by_metrics_web_and_the_sim_gcs():
     for section in ("metrics", "web"):
         with pytest.raises(ConfigError, match=f"{section}.listen: 'x:99999': port 99999"):
             load_config(None, environ={f"FGWP_{section.upper()}__LISTEN": "x:99999"})
-    assert parse_gcs_list("127.0.0.1:14550, udpout://127.0.0.1:14560") == [("127.0.0.1", 14550), ("127.0.0.1", 14560)]
+    assert parse_gcs_list("127.0.0.1:14550, udpout://127.0.0.1:14560") == [
+        ("127.0.0.1", 14550),
+        ("127.0.0.1", 14560),
+    ]
     with pytest.raises(ValueError, match="port 0"):
         parse_gcs_list("127.0.0.1:0")
     with pytest.raises(ValidationError, match="sim.gcs"):
@@ -176,8 +222,11 @@ def test_the_origin_is_configuration_not_a_library_default():
         Origin()  # type: ignore[call-arg]
     with pytest.raises(TypeError, match="origin"):
         FleetConfig()  # type: ignore[call-arg]
-    assert {f.name for f in dataclasses.fields(FleetConfig) if f.default is dataclasses.MISSING
-            and f.default_factory is dataclasses.MISSING} == {"origin"}
+    assert {
+        f.name
+        for f in dataclasses.fields(FleetConfig)
+        if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
+    } == {"origin"}
     with pytest.raises(ValidationError, match="lat"):
         Origin(lat=91.0, lon=0.0, alt=0.0)
 
@@ -207,7 +256,9 @@ def _blocks(text: str) -> dict[str, str]:
     return out
 
 
-def _missing(model: type[BaseModel], text: str, blocks: dict[str, str] | None, path: str) -> list[str]:
+def _missing(
+    model: type[BaseModel], text: str, blocks: dict[str, str] | None, path: str
+) -> list[str]:
     """Every key of ``model`` (recursively) with no ``key =`` line, commented or not, in ``text``;
     a top-level section's keys are looked for in its own table(s)."""
     out = []
@@ -218,24 +269,32 @@ def _missing(model: type[BaseModel], text: str, blocks: dict[str, str] | None, p
             if blocks is None:  # an inline table: its keys in the same text
                 sub_text = text
             else:  # a section: its own tables and those of the sections of the same model ([fgw], [[fap]])
-                sub_text = "".join(blocks.get(other, "") for other, f in model.model_fields.items()
-                                   if sub in _models_in(f.annotation))
+                sub_text = "".join(
+                    blocks.get(other, "")
+                    for other, f in model.model_fields.items()
+                    if sub in _models_in(f.annotation)
+                )
             out += _missing(sub, sub_text, None, f"{path}{name}.")
     return out
 
 
-@pytest.mark.parametrize("model, reference", [(ServiceConfig, "porto-city-park.toml"), (SimConfig, "sim-fleet.toml")])
+@pytest.mark.parametrize(
+    "model, reference", [(ServiceConfig, "porto-city-park.toml"), (SimConfig, "sim-fleet.toml")]
+)
 def test_every_key_is_in_the_reference_config(model, reference):
     text = (CONFIGS / reference).read_text()
     blocks = _blocks(text)
     # sections appear as tables; top-level scalars in the preamble
-    top = "".join(f"{name} =\n" for name, f in model.model_fields.items() if _models_in(f.annotation)) + blocks.get("", "")
+    top = "".join(
+        f"{name} =\n" for name, f in model.model_fields.items() if _models_in(f.annotation)
+    ) + blocks.get("", "")
     assert _missing(model, top, blocks, "") == [], f"keys missing from configs/{reference}"
 
 
 def test_the_key_walker_can_fail():
     assert _missing(RadioCfg, "frequency_hz = 1\n# noise_dbm = 2\n", None, "radio.") == [
-        f"radio.{k}" for k in RadioCfg.model_fields if k not in ("frequency_hz", "noise_dbm")]
+        f"radio.{k}" for k in RadioCfg.model_fields if k not in ("frequency_hz", "noise_dbm")
+    ]
     blocks = _blocks("[venue]\norigin = { lat = 1, lon = 2 }\nmin = []\nmax = []\n")
     assert _missing(ServiceConfig, "venue =\n", blocks, "")[:1] == ["venue.origin.alt"]
 

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import make_scenario
 
 from fgwp_mav.evaluate import report
 from fgwp_mav.evaluate.netsim import FlowResult, NetworkSetup, RunResult, RunSpec
@@ -29,7 +30,6 @@ from fgwp_mav.evaluate.sweep import (
 from fgwp_mav.placement import solve
 from fgwp_mav.radio import k_db, max_distance_m
 from fgwp_mav.scenario import Scenario
-from helpers import make_scenario
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -40,14 +40,20 @@ def _scenario(faps: list[dict], p_max: float = 20.0) -> Scenario:
 
 # --- pure parts: no ns-3 -------------------------------------------------------------------------
 
+
 def test_noise_figure_makes_ns3_noise_the_scenario_noise() -> None:
     # independent: kTB at 290 K over 160 MHz is -91.934 dBm, so -85 dBm needs a 6.934 dB figure
     ktb_dbm = 10 * math.log10(1.380649e-23 * 290 * 160e6) + 30
-    assert NetworkSetup(noise_dbm=-85.0).noise_figure_db() == pytest.approx(-85.0 - ktb_dbm, abs=1e-9)
+    assert NetworkSetup(noise_dbm=-85.0).noise_figure_db() == pytest.approx(
+        -85.0 - ktb_dbm, abs=1e-9
+    )
     assert NetworkSetup(noise_dbm=-85.0).noise_figure_db() == pytest.approx(6.934, abs=1e-3)
     assert NetworkSetup(mcs_table="vht20", noise_dbm=-95.0).noise_figure_db() == pytest.approx(
-        -95.0 - (10 * math.log10(1.380649e-23 * 290 * 20e6) + 30), abs=1e-9)
-    assert NetworkSetup(implementation_loss_db=10.0).noise_figure_db() == pytest.approx(16.934, abs=1e-3)
+        -95.0 - (10 * math.log10(1.380649e-23 * 290 * 20e6) + 30), abs=1e-9
+    )
+    assert NetworkSetup(implementation_loss_db=10.0).noise_figure_db() == pytest.approx(
+        16.934, abs=1e-3
+    )
     with pytest.raises(ValueError, match="implementation_loss_db"):
         NetworkSetup(implementation_loss_db=-1.0)
     with pytest.raises(ValueError, match="mcs_table"):
@@ -57,13 +63,17 @@ def test_noise_figure_makes_ns3_noise_the_scenario_noise() -> None:
 
 
 def test_traffic_demand_is_the_fap_demand_or_load_times_the_fair_share() -> None:
-    sc = _scenario([
-        {"id": "a", "position": [1, 0, 10], "snr_db": 27.0},   # MCS 5: 468 Mbit/s
-        {"id": "b", "position": [-1, 0, 10], "snr_db": 39.9},  # MCS 8: 702 Mbit/s
-        {"id": "c", "position": [0, 1, 10], "snr_db": 11.0},   # MCS 0: 58.5 Mbit/s
-        {"id": "d", "position": [0, -1, 10], "demand_bps": 33e6},
-    ])
-    assert traffic_demand_bps(sc, 0.5) == pytest.approx([0.5 * 468e6 / 4, 0.5 * 702e6 / 4, 0.5 * 58.5e6 / 4, 33e6])
+    sc = _scenario(
+        [
+            {"id": "a", "position": [1, 0, 10], "snr_db": 27.0},  # MCS 5: 468 Mbit/s
+            {"id": "b", "position": [-1, 0, 10], "snr_db": 39.9},  # MCS 8: 702 Mbit/s
+            {"id": "c", "position": [0, 1, 10], "snr_db": 11.0},  # MCS 0: 58.5 Mbit/s
+            {"id": "d", "position": [0, -1, 10], "demand_bps": 33e6},
+        ]
+    )
+    assert traffic_demand_bps(sc, 0.5) == pytest.approx(
+        [0.5 * 468e6 / 4, 0.5 * 702e6 / 4, 0.5 * 58.5e6 / 4, 33e6]
+    )
     assert traffic_demand_bps(sc, 1.0)[3] == 33e6  # a stated demand is not scaled
     low = _scenario([{"id": "weak", "position": [1, 0, 10], "snr_db": 9.0}])
     with pytest.raises(EvaluationError, match="'weak'"):
@@ -84,7 +94,9 @@ def test_plan_runs_places_every_method_and_the_baselines_follow_their_definition
     case = bench_cases([6], 1, seed=3)[0]
     planned = plan_runs([case], ALL_METHODS, [1, 2], Settings())
     assert len(planned) == len(ALL_METHODS) * 2
-    assert [p.run for p in planned] == [1] * 5 + [2] * 5  # run-major: a partial sweep covers every method
+    assert [p.run for p in planned] == [1] * 5 + [
+        2
+    ] * 5  # run-major: a partial sweep covers every method
     by = {(p.method, p.run): p for p in planned}
     exact = solve(case.scenario, "exact")
     centroid = np.mean([f.position for f in case.scenario.faps], axis=0)
@@ -107,15 +119,28 @@ def test_plan_runs_places_every_method_and_the_baselines_follow_their_definition
 
 def _fake_result(spec: RunSpec, delivered: float = 1.0, delay_s: float = 0.002) -> RunResult:
     flows = tuple(
-        FlowResult(fap_id=i, demand_bps=d, tx_packets=1000, rx_packets=int(1000 * delivered),
-                   throughput_bps=d * delivered, mean_delay_s=delay_s)
+        FlowResult(
+            fap_id=i,
+            demand_bps=d,
+            tx_packets=1000,
+            rx_packets=int(1000 * delivered),
+            throughput_bps=d * delivered,
+            mean_delay_s=delay_s,
+        )
         for i, d in zip(spec.fap_ids, spec.demand_bps)
     )
-    return RunResult(flows=flows, offered_bps=sum(spec.demand_bps), throughput_bps=sum(spec.demand_bps) * delivered,
-                     mean_delay_s=delay_s, events_wall_s=0.1)
+    return RunResult(
+        flows=flows,
+        offered_bps=sum(spec.demand_bps),
+        throughput_bps=sum(spec.demand_bps) * delivered,
+        mean_delay_s=delay_s,
+        events_wall_s=0.1,
+    )
 
 
-def test_store_keeps_finished_runs_drops_a_torn_line_and_refuses_other_settings(tmp_path: Path) -> None:
+def test_store_keeps_finished_runs_drops_a_torn_line_and_refuses_other_settings(
+    tmp_path: Path,
+) -> None:
     planned = plan_runs(bench_cases([4], 1, seed=1), ["exact", "gwp"], [1, 2], Settings())
     store = RunStore(tmp_path, Settings())
     for p in planned[:3]:
@@ -133,7 +158,9 @@ def test_store_keeps_finished_runs_drops_a_torn_line_and_refuses_other_settings(
         peek.append(planned[3], _fake_result(planned[3].spec))
     again = RunStore(tmp_path, Settings())
     assert [again.done(p) for p in planned] == [True, True, True, False]
-    assert (tmp_path / "runs.jsonl").read_bytes().endswith(b"\n")  # the writer cuts the torn line off
+    assert (
+        (tmp_path / "runs.jsonl").read_bytes().endswith(b"\n")
+    )  # the writer cuts the torn line off
     again.append(planned[3], _fake_result(planned[3].spec))
     again.close()
     # a damaged line in the middle is skipped and counted, not fatal, and stays in the file
@@ -143,7 +170,9 @@ def test_store_keeps_finished_runs_drops_a_torn_line_and_refuses_other_settings(
     assert len(damaged.records) == 4 and damaged.unreadable_lines == 1
     assert "{not json}" in (tmp_path / "runs.jsonl").read_text()
     # a run of a changed network is not reused, even under the same key
-    moved = replace(planned[0], spec=replace(planned[0].spec, tx_power_dbm=planned[0].spec.tx_power_dbm + 1))
+    moved = replace(
+        planned[0], spec=replace(planned[0].spec, tx_power_dbm=planned[0].spec.tx_power_dbm + 1)
+    )
     assert moved.key == planned[0].key and not damaged.done(moved)
     damaged.close()
     with pytest.raises(EvaluationError, match=r"setup\.duration_s: stored 5\.0, now 2\.0"):
@@ -163,7 +192,9 @@ def test_store_keeps_finished_runs_drops_a_torn_line_and_refuses_other_settings(
     assert not (tmp_path / "runs.jsonl").exists()
 
 
-def test_run_evaluation_reports_each_failed_run_and_keeps_the_rest(tmp_path: Path, monkeypatch) -> None:
+def test_run_evaluation_reports_each_failed_run_and_keeps_the_rest(
+    tmp_path: Path, monkeypatch
+) -> None:
     import fgwp_mav.evaluate.sweep as sweep
 
     planned = plan_runs(bench_cases([4], 1, seed=1), ["exact", "gwp"], [1], Settings())
@@ -186,13 +217,19 @@ def test_run_evaluation_reports_each_failed_run_and_keeps_the_rest(tmp_path: Pat
     import importlib.util
 
     real_find_spec = importlib.util.find_spec
-    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "ns" else real_find_spec(name, *a))
+    monkeypatch.setattr(
+        importlib.util,
+        "find_spec",
+        lambda name, *a: None if name == "ns" else real_find_spec(name, *a),
+    )
     monkeypatch.setattr(sweep, "_local_results", real_local)
     with pytest.raises(EvaluationError, match=r"fgwp-mav\[evaluate\]"):
         run_evaluation(planned, RunStore(tmp_path / "none", Settings()))
     monkeypatch.setattr(importlib.util, "find_spec", real_find_spec)
     # the next call only retries the failed run
-    monkeypatch.setattr(sweep, "_local_results", lambda specs, workers: ((p, _fake_result(s)) for p, s in specs))
+    monkeypatch.setattr(
+        sweep, "_local_results", lambda specs, workers: ((p, _fake_result(s)) for p, s in specs)
+    )
     out = run_evaluation(planned, RunStore(tmp_path, Settings()))
     assert (out.ran, out.reused, out.failed) == (1, 1, [])
 
@@ -203,8 +240,11 @@ def test_summary_figures_from_known_records(tmp_path: Path) -> None:
     store = RunStore(tmp_path, Settings())
     for p in planned:
         good = p.method == "exact" or p.run == 1
-        recs.append(store.append(p, _fake_result(p.spec, delivered=1.0 if good else 0.5,
-                                                 delay_s=0.001 * p.run)))
+        recs.append(
+            store.append(
+                p, _fake_result(p.spec, delivered=1.0 if good else 0.5, delay_s=0.001 * p.run)
+            )
+        )
     store.close()
     rows = {r.method: r for r in report.summarize(recs)}
     ex, cp = rows["exact"], rows["centroid_pmax"]
@@ -227,8 +267,13 @@ def test_summary_figures_from_known_records(tmp_path: Path) -> None:
 
 
 def _cli(*args: str, cwd: Path | None = None, timeout: float = 240) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "fgwp_mav.cli", *args], capture_output=True, text=True,
-                          timeout=timeout, cwd=cwd)
+    return subprocess.run(
+        [sys.executable, "-m", "fgwp_mav.cli", *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        cwd=cwd,
+    )
 
 
 def test_cli_bad_input_names_the_field(tmp_path: Path) -> None:
@@ -237,7 +282,9 @@ def test_cli_bad_input_names_the_field(tmp_path: Path) -> None:
     r = _cli("evaluate", "--methods", "exact,nearest", "--out", str(tmp_path))
     assert r.returncode == 64 and "nearest" in r.stderr
     bad = tmp_path / "bad.json"
-    bad.write_text(json.dumps({"venue": {"min": [0, 0, 0], "max": [1, 1, 1]}, "faps": [{"id": "x"}]}))
+    bad.write_text(
+        json.dumps({"venue": {"min": [0, 0, 0], "max": [1, 1, 1]}, "faps": [{"id": "x"}]})
+    )
     r = _cli("evaluate", "--scenario", str(bad), "--out", str(tmp_path))
     assert r.returncode == 1 and "faps.0.position" in r.stderr
     # settings other than the stored runs' are refused, naming what differs
@@ -245,11 +292,36 @@ def test_cli_bad_input_names_the_field(tmp_path: Path) -> None:
     p = plan_runs(bench_cases([2], 1, seed=2024), ["exact"], [1], Settings())[0]
     store.append(p, _fake_result(p.spec))
     store.close()
-    r = _cli("evaluate", "--sizes", "2", "--networks", "1", "--runs", "1", "--load", "0.7",
-             "--out", str(tmp_path / "o"), "--report-only")
+    r = _cli(
+        "evaluate",
+        "--sizes",
+        "2",
+        "--networks",
+        "1",
+        "--runs",
+        "1",
+        "--load",
+        "0.7",
+        "--out",
+        str(tmp_path / "o"),
+        "--report-only",
+    )
     assert r.returncode == 1 and "load: stored 0.5, now 0.7" in r.stderr
-    r = _cli("evaluate", "--sizes", "2", "--networks", "1", "--runs", "1", "--methods", "exact",
-             "--out", str(tmp_path / "o"), "--report-only", "--no-plot")
+    r = _cli(
+        "evaluate",
+        "--sizes",
+        "2",
+        "--networks",
+        "1",
+        "--runs",
+        "1",
+        "--methods",
+        "exact",
+        "--out",
+        str(tmp_path / "o"),
+        "--report-only",
+        "--no-plot",
+    )
     assert r.returncode == 0, r.stderr
     assert "1 of 1 runs are in" in r.stderr and (tmp_path / "o" / "summary.md").exists()
 
@@ -265,7 +337,9 @@ def test_ns3_friis_is_the_placement_link_budget() -> None:
     from fgwp_mav.radio import free_space_path_loss_db
 
     for d, f in [(1.0, 5.25e9), (8.1, 5.25e9), (72.0, 5.25e9), (30.0, 5.18e9)]:
-        assert friis_rx_power_dbm(20.0, d, f) == pytest.approx(20.0 - float(free_space_path_loss_db(d, f)), abs=1e-9)
+        assert friis_rx_power_dbm(20.0, d, f) == pytest.approx(
+            20.0 - float(free_space_path_loss_db(d, f)), abs=1e-9
+        )
 
 
 @ns3
@@ -276,8 +350,15 @@ def test_ns3_run_delivers_in_range_loses_out_of_range_and_is_repeatable() -> Non
     setup = NetworkSetup(duration_s=0.5)
     near = float(max_distance_m(10.0, 20.0, k))  # SNR 20 dB at 10 dBm
     far = float(max_distance_m(10.0, 0.0, k))  # SNR 0 dB: below what any MCS decodes
-    spec = RunSpec(("near", "far", "mid"), ((near, 0.0, 10.0), (-far, 0.0, 10.0), (0.0, 5.0, 10.0)),
-                   (40e6, 5e6, 80e6), (0.0, 0.0, 10.0), 10.0, 1, setup)
+    spec = RunSpec(
+        ("near", "far", "mid"),
+        ((near, 0.0, 10.0), (-far, 0.0, 10.0), (0.0, 5.0, 10.0)),
+        (40e6, 5e6, 80e6),
+        (0.0, 0.0, 10.0),
+        10.0,
+        1,
+        setup,
+    )
     r = simulate(spec)
     near_f, far_f, mid_f = r.flows
     for f in (near_f, mid_f):
@@ -323,11 +404,21 @@ def test_ns3_rate_follows_the_snr() -> None:
 
 @ns3
 def test_evaluate_link_prints_the_curve_and_writes_csv(tmp_path: Path) -> None:
-    r = _cli("evaluate-link", "--snr-range", "3:5", "--csv", str(tmp_path / "c.csv"), "--duration-s", "0.05")
+    r = _cli(
+        "evaluate-link",
+        "--snr-range",
+        "3:5",
+        "--csv",
+        str(tmp_path / "c.csv"),
+        "--duration-s",
+        "0.05",
+    )
     assert r.returncode == 0, r.stderr
     rows = (tmp_path / "c.csv").read_text().splitlines()
     assert rows[0] == "snr_db,table_mcs,table_phy_mbps,ns3_udp_mbps" and len(rows) == 4
-    assert float(rows[1].split(",")[3]) == 0.0 and float(rows[3].split(",")[3]) > 50  # 3 dB: nothing; 5 dB: MCS 1
+    assert (
+        float(rows[1].split(",")[3]) == 0.0 and float(rows[3].split(",")[3]) > 50
+    )  # 3 dB: nothing; 5 dB: MCS 1
     r = _cli("evaluate-link", "--snr-range", "9:3")
     assert r.returncode == 64 and "LOW must not exceed HIGH" in r.stderr
 
@@ -335,20 +426,43 @@ def test_evaluate_link_prints_the_curve_and_writes_csv(tmp_path: Path) -> None:
 @ns3
 def test_evaluate_process_pool_end_to_end_and_resume(tmp_path: Path) -> None:
     out = tmp_path / "ev"
-    args = ["evaluate", "--sizes", "4", "--networks", "1", "--runs", "2", "--duration-s", "0.3",
-            "--workers", "2", "--out", str(out), "--no-progress"]
+    args = [
+        "evaluate",
+        "--sizes",
+        "4",
+        "--networks",
+        "1",
+        "--runs",
+        "2",
+        "--duration-s",
+        "0.3",
+        "--workers",
+        "2",
+        "--out",
+        str(out),
+        "--no-progress",
+    ]
     r = _cli(*args)
     assert r.returncode == 0, r.stderr
     assert "10 runs simulated, 0 kept" in r.stderr
-    for name in ("runs.csv", "flows.csv", "summary.csv", "summary.md", "throughput_ccdf.png", "delay_cdf.png",
-                 "power_throughput.png"):
+    for name in (
+        "runs.csv",
+        "flows.csv",
+        "summary.csv",
+        "summary.md",
+        "throughput_ccdf.png",
+        "delay_cdf.png",
+        "power_throughput.png",
+    ):
         assert (out / name).stat().st_size > 0, name
     rows = (out / "runs.csv").read_text().splitlines()
     assert len(rows) == 11
     recs = [json.loads(x) for x in (out / "runs.jsonl").read_text().splitlines()]
     assert {r["method"] for r in recs} == set(ALL_METHODS) and {r["run"] for r in recs} == {1, 2}
     exact = [r for r in recs if r["method"] == "exact"]
-    assert all(f["rx_packets"] >= 0.95 * f["tx_packets"] for r in exact for f in r["result"]["flows"])
+    assert all(
+        f["rx_packets"] >= 0.95 * f["tx_packets"] for r in exact for f in r["result"]["flows"]
+    )
     # the same command again simulates nothing
     r = _cli(*args)
     assert r.returncode == 0 and "0 runs simulated, 10 kept" in r.stderr
@@ -357,7 +471,10 @@ def test_evaluate_process_pool_end_to_end_and_resume(tmp_path: Path) -> None:
     (out / "runs.jsonl").write_text("".join(lines[:7]) + lines[7][:25])
     r = _cli(*args)
     assert r.returncode == 0 and "3 runs simulated, 7 kept" in r.stderr, r.stderr
-    again = {(x["case"], x["method"], x["run"]): x for x in map(json.loads, (out / "runs.jsonl").read_text().splitlines())}
+    again = {
+        (x["case"], x["method"], x["run"]): x
+        for x in map(json.loads, (out / "runs.jsonl").read_text().splitlines())
+    }
     for rec in recs:  # ns-3 is deterministic per RngRun: the rerun reproduces the lost runs exactly
         got = again[(rec["case"], rec["method"], rec["run"])]["result"]["flows"]
         assert [f["rx_packets"] for f in got] == [f["rx_packets"] for f in rec["result"]["flows"]]
@@ -369,19 +486,31 @@ def test_evaluate_on_a_dask_local_cluster_gives_the_local_results(tmp_path: Path
 
     from fgwp_mav.evaluate.netsim import simulate
 
-    case = NetworkCase("porto", Scenario.model_validate_json((REPO / "configs/porto-city-park.json").read_text()))
+    case = NetworkCase(
+        "porto", Scenario.model_validate_json((REPO / "configs/porto-city-park.json").read_text())
+    )
     settings = Settings(setup=NetworkSetup(duration_s=0.3))
     planned = plan_runs([case], ["exact", "centroid_pmax"], [1], settings)
-    with LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
-        out = run_evaluation(planned, RunStore(tmp_path, settings), dask_address=cluster.scheduler_address)
+    with LocalCluster(
+        n_workers=1, threads_per_worker=1, processes=True, dashboard_address=None
+    ) as cluster:
+        out = run_evaluation(
+            planned, RunStore(tmp_path, settings), dask_address=cluster.scheduler_address
+        )
     assert out.ran == 2 and not out.failed
     by = {r["method"]: r for r in out.records}
     local = simulate(planned[0].spec)
-    assert [f["rx_packets"] for f in by["exact"]["result"]["flows"]] == [f.rx_packets for f in local.flows]
+    assert [f["rx_packets"] for f in by["exact"]["result"]["flows"]] == [
+        f.rx_packets for f in local.flows
+    ]
     assert by["exact"]["served_by_model"] == 5
     with pytest.raises(EvaluationError, match="tcp://127.0.0.1:9"):
-        run_evaluation(planned, RunStore(tmp_path / "x", settings), dask_address="tcp://127.0.0.1:9",
-                       connect_timeout_s=1.0)
+        run_evaluation(
+            planned,
+            RunStore(tmp_path / "x", settings),
+            dask_address="tcp://127.0.0.1:9",
+            connect_timeout_s=1.0,
+        )
 
 
 def test_a_placement_made_elsewhere_is_evaluated_beside_the_methods(tmp_path: Path) -> None:
@@ -391,19 +520,30 @@ def test_a_placement_made_elsewhere_is_evaluated_beside_the_methods(tmp_path: Pa
     case = NetworkCase("porto", sc)
     solved = _cli("solve", str(REPO / "configs/porto-city-park.json"), "--json")
     assert solved.returncode == 0, solved.stderr
-    given = {"solved": GivenPlacement.model_validate_json(solved.stdout),
-             "mine": GivenPlacement(position=(0.0, 0.0, 15.0), tx_power_dbm=14.0)}
+    given = {
+        "solved": GivenPlacement.model_validate_json(solved.stdout),
+        "mine": GivenPlacement(position=(0.0, 0.0, 15.0), tx_power_dbm=14.0),
+    }
     planned = plan_runs([case], ["exact"], [1], Settings(), given)
     by = {p.method: p for p in planned}
     assert set(by) == {"exact", "solved", "mine"}
     assert by["solved"].spec == by["exact"].spec  # the same network, so the same ns-3 run
-    assert by["mine"].spec.fgw_position_m == (0.0, 0.0, 15.0) and by["mine"].spec.tx_power_dbm == 14.0
+    assert (
+        by["mine"].spec.fgw_position_m == (0.0, 0.0, 15.0) and by["mine"].spec.tx_power_dbm == 14.0
+    )
     assert by["mine"].status == "given"
     with pytest.raises(EvaluationError, match="'gwp'"):
         plan_runs([case], ["exact"], [1], Settings(), {"gwp": given["mine"]})
     (tmp_path / "p.json").write_text('{"position": [0, 0, 15]}')
-    r = _cli("evaluate", "--scenario", str(REPO / "configs/porto-city-park.json"),
-             "--placement", f"p={tmp_path / 'p.json'}", "--out", str(tmp_path / "o"))
+    r = _cli(
+        "evaluate",
+        "--scenario",
+        str(REPO / "configs/porto-city-park.json"),
+        "--placement",
+        f"p={tmp_path / 'p.json'}",
+        "--out",
+        str(tmp_path / "o"),
+    )
     assert r.returncode == 1 and "tx_power_dbm" in r.stderr
     r = _cli("evaluate", "--placement", f"p={tmp_path / 'p.json'}", "--out", str(tmp_path / "o"))
     assert r.returncode == 1 and "exactly one --scenario" in r.stderr
@@ -416,15 +556,37 @@ def test_a_sweep_stopped_by_sigterm_stops_its_workers_and_resumes(tmp_path: Path
     import time
 
     out = tmp_path / "ev"
-    args = [sys.executable, "-m", "fgwp_mav.cli", "evaluate", "--sizes", "6", "--networks", "2", "--runs", "3",
-            "--duration-s", "0.3", "--workers", "2", "--out", str(out), "--no-progress", "--no-plot"]
+    args = [
+        sys.executable,
+        "-m",
+        "fgwp_mav.cli",
+        "evaluate",
+        "--sizes",
+        "6",
+        "--networks",
+        "2",
+        "--runs",
+        "3",
+        "--duration-s",
+        "0.3",
+        "--workers",
+        "2",
+        "--out",
+        str(out),
+        "--no-progress",
+        "--no-plot",
+    ]
     proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     store = out / "runs.jsonl"
     deadline = time.monotonic() + 120
-    while time.monotonic() < deadline and (not store.exists() or len(store.read_text().splitlines()) < 3):
+    while time.monotonic() < deadline and (
+        not store.exists() or len(store.read_text().splitlines()) < 3
+    ):
         assert proc.poll() is None, proc.communicate()
         time.sleep(0.1)
-    children = subprocess.run(["pgrep", "-P", str(proc.pid)], capture_output=True, text=True).stdout.split()
+    children = subprocess.run(
+        ["pgrep", "-P", str(proc.pid)], capture_output=True, text=True
+    ).stdout.split()
     proc.send_signal(signal.SIGTERM)
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 130, err
@@ -432,7 +594,10 @@ def test_a_sweep_stopped_by_sigterm_stops_its_workers_and_resumes(tmp_path: Path
     assert 3 <= kept < 30
     time.sleep(0.5)
     for pid in children:  # the pool's workers are gone too, not left simulating
-        assert not os.path.exists(f"/proc/{pid}") or "zombie" in Path(f"/proc/{pid}/status").read_text().lower()
+        assert (
+            not os.path.exists(f"/proc/{pid}")
+            or "zombie" in Path(f"/proc/{pid}/status").read_text().lower()
+        )
     r = subprocess.run(args, capture_output=True, text=True, timeout=240)
     assert r.returncode == 0, r.stderr
     assert f"{30 - kept} runs simulated, {kept} kept" in r.stderr
@@ -440,19 +605,29 @@ def test_a_sweep_stopped_by_sigterm_stops_its_workers_and_resumes(tmp_path: Path
 
 # --- several FGWs (issue 16): each FGW a sink ----------------------------------------------------
 
+
 def test_plan_runs_with_two_gateways_sends_each_fap_to_its_fgw() -> None:
-    sc = _scenario([{"id": "a", "position": [-40, 0, 10], "snr_db": 20},
-                    {"id": "b", "position": [-38, 2, 10], "snr_db": 20},
-                    {"id": "c", "position": [40, 0, 10], "snr_db": 20},
-                    {"id": "d", "position": [38, -2, 10], "snr_db": 20}])
+    sc = _scenario(
+        [
+            {"id": "a", "position": [-40, 0, 10], "snr_db": 20},
+            {"id": "b", "position": [-38, 2, 10], "snr_db": 20},
+            {"id": "c", "position": [40, 0, 10], "snr_db": 20},
+            {"id": "d", "position": [38, -2, 10], "snr_db": 20},
+        ]
+    )
     planned = plan_runs([NetworkCase("two", sc)], ["exact", "exact_k2"], [1], Settings())
     by = {p.method: p for p in planned}
     two = by["exact_k2"].spec
-    assert len(two.more_fgw_positions_m) == 1 and two.fap_gateway[0] == two.fap_gateway[1] != two.fap_gateway[2]
+    assert (
+        len(two.more_fgw_positions_m) == 1
+        and two.fap_gateway[0] == two.fap_gateway[1] != two.fap_gateway[2]
+    )
     assert two.tx_power_dbm < by["exact"].spec.tx_power_dbm  # two FGWs close by need less power
     assert by["exact_k2"].served_by_model == 4
     # one FGW: the fingerprint of a run is what it was before several FGWs existed
-    assert by["exact"].spec.more_fgw_positions_m == () and "more_fgw" not in json.dumps(by["exact"].digest)
+    assert by["exact"].spec.more_fgw_positions_m == () and "more_fgw" not in json.dumps(
+        by["exact"].digest
+    )
     with pytest.raises(EvaluationError, match="exact_k2"):
         plan_runs([NetworkCase("two", sc)], ["exact_k9"], [1], Settings())
 
@@ -465,8 +640,17 @@ def test_ns3_two_gateways_each_a_sink() -> None:
     near = float(max_distance_m(10.0, 25.0, k))  # SNR 25 dB at 10 dBm
     setup = NetworkSetup(duration_s=0.3)
     faps = ((-300.0 + near, 0.0, 10.0), (300.0 - near, 0.0, 10.0))
-    spec = RunSpec(("west", "east"), faps, (20e6, 20e6), (-300.0, 0.0, 10.0), 10.0, 1, setup,
-                   more_fgw_positions_m=((300.0, 0.0, 10.0),), fap_gateway=(0, 1))
+    spec = RunSpec(
+        ("west", "east"),
+        faps,
+        (20e6, 20e6),
+        (-300.0, 0.0, 10.0),
+        10.0,
+        1,
+        setup,
+        more_fgw_positions_m=((300.0, 0.0, 10.0),),
+        fap_gateway=(0, 1),
+    )
     r = simulate(spec)
     for f in r.flows:  # each FAP reaches its own FGW; the other one is ~586 m away (SNR < 0 dB)
         assert f.rx_packets >= 0.99 * f.tx_packets > 0
@@ -479,8 +663,24 @@ def test_ns3_two_gateways_each_a_sink() -> None:
 @ns3
 def test_evaluate_compares_one_and_two_gateways(tmp_path: Path) -> None:
     out = tmp_path / "ev"
-    r = _cli("evaluate", "--sizes", "4", "--networks", "1", "--runs", "1", "--duration-s", "0.3",
-             "--methods", "exact,exact_k2", "--workers", "1", "--out", str(out), "--no-progress")
+    r = _cli(
+        "evaluate",
+        "--sizes",
+        "4",
+        "--networks",
+        "1",
+        "--runs",
+        "1",
+        "--duration-s",
+        "0.3",
+        "--methods",
+        "exact,exact_k2",
+        "--workers",
+        "1",
+        "--out",
+        str(out),
+        "--no-progress",
+    )
     assert r.returncode == 0, r.stderr
     recs = [json.loads(x) for x in (out / "runs.jsonl").read_text().splitlines()]
     assert {x["method"] for x in recs} == {"exact", "exact_k2"}

@@ -5,15 +5,15 @@ from contextlib import contextmanager
 
 import numpy as np
 import pytest
+from helpers import VENUE_HI, VENUE_LO, make_scenario
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from oracles import cvx_min_power_dbm, sampled_min_power_dbm
 
 from fgwp_mav import solve
 from fgwp_mav.placement import exact as exact_module
 from fgwp_mav.placement.exact import dual_lower_bound_s, weighted_center
 from fgwp_mav.radio import k_db
-from oracles import cvx_min_power_dbm, sampled_min_power_dbm
-from helpers import VENUE_HI, VENUE_LO, make_scenario
 
 K = k_db()
 BOX = (np.array([-7.5, -7.5, -10.0]), np.array([7.5, 7.5, 10.0]))
@@ -28,7 +28,9 @@ def power(r):
 
 
 def scenario(faps, lo=VENUE_LO, hi=VENUE_HI, sep=1.0, **radio):
-    return make_scenario([{"position": list(p), **req} for p, req in faps], lo, hi, radio=radio, sep=sep)
+    return make_scenario(
+        [{"position": list(p), **req} for p, req in faps], lo, hi, radio=radio, sep=sep
+    )
 
 
 def independent_lower_bound_dbm(points, snr, lo, hi, weights):
@@ -60,7 +62,11 @@ def test_two_faps_weighted_point():
 
 
 def test_equal_snr_is_minimum_enclosing_ball_of_regular_tetrahedron():
-    t = np.array([[1, 1, 1], [1, -1, -1], [-1, 1, -1], [-1, -1, 1]], dtype=float) * 2.0 + [0.5, -1.0, 2.0]
+    t = np.array([[1, 1, 1], [1, -1, -1], [-1, 1, -1], [-1, -1, 1]], dtype=float) * 2.0 + [
+        0.5,
+        -1.0,
+        2.0,
+    ]
     r = weighted_center(t, radii([25] * 4), *BOX, 1e-3)
     assert np.allclose(r.x, [0.5, -1.0, 2.0], atol=1e-9)
     assert power(r) == pytest.approx(20 * math.log10(2.0 * math.sqrt(3)) + 25 - K, abs=1e-9)
@@ -82,12 +88,14 @@ def instances(draw):
     rng = np.random.default_rng(seed)
     lo = rng.uniform(-10, 0, 3)
     hi = lo + rng.uniform(0.5, 20, 3)
-    shape = draw(st.sampled_from(["box", "outside", "coincident", "collinear", "coplanar", "single"]))
+    shape = draw(
+        st.sampled_from(["box", "outside", "coincident", "collinear", "coplanar", "single"])
+    )
     if shape == "outside":
         p = rng.uniform(lo - 15, hi + 15, (n, 3))
     elif shape == "coincident":
         p = rng.uniform(lo, hi, (n, 3))
-        p[n // 2:] = p[0]
+        p[n // 2 :] = p[0]
     elif shape == "collinear":
         p = rng.uniform(lo, hi, 3) + np.outer(rng.uniform(-1, 1, n), rng.normal(size=3)) * 5
     elif shape == "coplanar":
@@ -117,7 +125,9 @@ def test_exact_matches_convex_oracle_without_separation(inst):
     assert lb <= power(r) + 1e-9
     if not r.separation_active:  # (a lone FAP inside the box: the 1 um separation binds)
         assert power(r) - lb <= 1e-6
-        assert 20 * math.log10(dual_lower_bound_s(p, radii(snr), lo, hi, r.dual_weights)) == pytest.approx(lb, abs=1e-9)
+        assert 20 * math.log10(
+            dual_lower_bound_s(p, radii(snr), lo, hi, r.dual_weights)
+        ) == pytest.approx(lb, abs=1e-9)
 
 
 @settings(max_examples=80, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -142,7 +152,10 @@ def test_optimum_on_the_circle_of_two_separation_spheres():
     # with the higher-SNR FAP pinned (s = w0 d), which needs the coverage + separation subsets
     p = np.array([[0.04674285, 0.13296161, 0.21899778], [0.49651576, 0.55403559, 0.88352903]])
     snr = np.array([15.42541038, 13.65999539])
-    lo, hi = np.array([-0.02509815, -9.34175893, -0.88743913]), np.array([1.11789728, 1.39729413, 2.12733168])
+    lo, hi = (
+        np.array([-0.02509815, -9.34175893, -0.88743913]),
+        np.array([1.11789728, 1.39729413, 2.12733168]),
+    )
     r = weighted_center(p, radii(snr), lo, hi, 0.5)
     assert np.allclose(np.linalg.norm(p - r.x, axis=1), [0.5, 0.5], atol=1e-9)
     assert power(r) == pytest.approx(20 * math.log10(0.5) + snr[0] - K, abs=1e-9)
@@ -176,9 +189,56 @@ def test_fap_outside_the_box_is_warned_and_fgw_stays_inside():
 
 # found by hypothesis: the optimum is a venue corner where another FAP than the one of the subset
 # that produced the point is the tight one; the certificate must use every tight constraint
-CORNER_P = [[-21.863990751563836, -8.42411305159936, 2.6355767694875816], [-13.850272757166751, -11.199010248603981, -16.421463388007773], [11.342332118001657, -12.78816844722603, 9.744730511758192], [-14.092442323978688, 6.564022380288815, -2.2860493803043056], [1.6125736290405577, -1.8244302328680355, 2.635566043400548], [-10.647707249324206, 7.7979231834090115, 4.520544487181137], [-13.661954074267639, 9.208722062877595, -9.166270704493966], [9.497136377517414, 13.67594621880868, -14.152608414901923], [-13.172429623355361, 3.430282790735827, 2.8246327086403085], [-3.371466691330891, -1.4248087434649186, -15.280923409838744], [9.287645721229218, 14.5594501377911, 9.413940745225638], [-12.954384406323655, 3.506570254727098, 11.373258519682299], [2.9930973070816975, 0.13555681374758421, 0.8056654571798845], [-20.932566104612683, -9.412857018787612, -4.290955295298449], [13.985052813005275, 4.537924193188282, -2.7368660767005295], [-13.424707398998569, -18.06220283376433, 6.757334839088049], [-13.471418248053928, -2.227308560442026, -17.476518801846073], [-5.663606679182962, -8.953785640714807, -8.533838187096402], [-14.150622829121948, 12.646870371811634, 12.376116758005356], [-1.4745087599117888, 2.263811591958742, -8.040583344973534], [-22.0601206391031, -6.308217112047323, 6.33305341456186]]
-CORNER_A = [2.149542032843234, 5.538322818532655, 2.805032038921903, 17.562943326277708, 9.341185084427796, 1.4097493802484447, 2.3588034091814087, 3.2527245528465762, 1.2897826342682996, 9.623276425072447, 2.183460965293815, 10.461723320475752, 19.808657303989648, 0.9783671889213235, 10.330760775602037, 6.381209749180874, 2.6850521234689917, 4.6742090372072855, 1.8395721825914775, 3.0911621773997875, 1.0955673239317287]
-CORNER_LO, CORNER_HI = [-7.804219016610617, -4.633054938397098, -6.390955809299481], [0.19502864798743502, 2.1585181640008004, -2.3451295704378925]
+CORNER_P = [
+    [-21.863990751563836, -8.42411305159936, 2.6355767694875816],
+    [-13.850272757166751, -11.199010248603981, -16.421463388007773],
+    [11.342332118001657, -12.78816844722603, 9.744730511758192],
+    [-14.092442323978688, 6.564022380288815, -2.2860493803043056],
+    [1.6125736290405577, -1.8244302328680355, 2.635566043400548],
+    [-10.647707249324206, 7.7979231834090115, 4.520544487181137],
+    [-13.661954074267639, 9.208722062877595, -9.166270704493966],
+    [9.497136377517414, 13.67594621880868, -14.152608414901923],
+    [-13.172429623355361, 3.430282790735827, 2.8246327086403085],
+    [-3.371466691330891, -1.4248087434649186, -15.280923409838744],
+    [9.287645721229218, 14.5594501377911, 9.413940745225638],
+    [-12.954384406323655, 3.506570254727098, 11.373258519682299],
+    [2.9930973070816975, 0.13555681374758421, 0.8056654571798845],
+    [-20.932566104612683, -9.412857018787612, -4.290955295298449],
+    [13.985052813005275, 4.537924193188282, -2.7368660767005295],
+    [-13.424707398998569, -18.06220283376433, 6.757334839088049],
+    [-13.471418248053928, -2.227308560442026, -17.476518801846073],
+    [-5.663606679182962, -8.953785640714807, -8.533838187096402],
+    [-14.150622829121948, 12.646870371811634, 12.376116758005356],
+    [-1.4745087599117888, 2.263811591958742, -8.040583344973534],
+    [-22.0601206391031, -6.308217112047323, 6.33305341456186],
+]
+CORNER_A = [
+    2.149542032843234,
+    5.538322818532655,
+    2.805032038921903,
+    17.562943326277708,
+    9.341185084427796,
+    1.4097493802484447,
+    2.3588034091814087,
+    3.2527245528465762,
+    1.2897826342682996,
+    9.623276425072447,
+    2.183460965293815,
+    10.461723320475752,
+    19.808657303989648,
+    0.9783671889213235,
+    10.330760775602037,
+    6.381209749180874,
+    2.6850521234689917,
+    4.6742090372072855,
+    1.8395721825914775,
+    3.0911621773997875,
+    1.0955673239317287,
+]
+CORNER_LO, CORNER_HI = (
+    [-7.804219016610617, -4.633054938397098, -6.390955809299481],
+    [0.19502864798743502, 2.1585181640008004, -2.3451295704378925],
+)
 
 
 def test_certificate_at_a_corner_uses_the_tight_fap():
@@ -222,7 +282,7 @@ def dense_instances(draw):
     p = rng.uniform(lo, hi, (n, 3))
     shape = draw(st.sampled_from(["box", "box", "box", "coincident", "coplanar"]))
     if shape == "coincident":
-        p[n - n // 4:] = p[0]
+        p[n - n // 4 :] = p[0]
     elif shape == "coplanar":
         p[:, 2] = lo[2] + 0.3
     cover = draw(st.sampled_from([1.0, 3.0, 8.0]))

@@ -22,15 +22,29 @@ demand = st.floats(0.0, 900.0, allow_nan=False)
 def validated(cfg: ServiceConfig, faps: list[PlannedFap]) -> Scenario:
     """The reference: what scenario_for built before, one validated model per FAP."""
     r = cfg.radio
-    return Scenario.model_validate({
-        "venue": {"min": cfg.venue.min, "max": cfg.venue.max},
-        "radio": {"frequency_hz": r.frequency_hz, "noise_dbm": r.noise_dbm, "p_min_dbm": r.p_min_dbm,
-                  "p_max_dbm": r.p_max_dbm, "tx_power_step_db": r.tx_power_step_db, "mcs_table": r.mcs_table},
-        "min_separation_m": cfg.planner.min_separation_m,
-        "snr_margin_db": r.snr_margin_db,
-        "faps": [{"id": f"fap{x.system_id}", "position": list(x.position_enu_m),
-                  "demand_bps": max((x.mcs_demand_mbps or x.demand_mbps) * 1e6, ZERO_DEMAND_BPS)} for x in faps],
-    })
+    return Scenario.model_validate(
+        {
+            "venue": {"min": cfg.venue.min, "max": cfg.venue.max},
+            "radio": {
+                "frequency_hz": r.frequency_hz,
+                "noise_dbm": r.noise_dbm,
+                "p_min_dbm": r.p_min_dbm,
+                "p_max_dbm": r.p_max_dbm,
+                "tx_power_step_db": r.tx_power_step_db,
+                "mcs_table": r.mcs_table,
+            },
+            "min_separation_m": cfg.planner.min_separation_m,
+            "snr_margin_db": r.snr_margin_db,
+            "faps": [
+                {
+                    "id": f"fap{x.system_id}",
+                    "position": list(x.position_enu_m),
+                    "demand_bps": max((x.mcs_demand_mbps or x.demand_mbps) * 1e6, ZERO_DEMAND_BPS),
+                }
+                for x in faps
+            ],
+        }
+    )
 
 
 @st.composite
@@ -61,16 +75,25 @@ def test_fast_path_is_the_validated_scenario(faps):
     assert pf.status is pr.status
 
 
-@pytest.mark.parametrize("field, bad, where", [
-    ("position", (1.0, math.nan, 3.0), "faps.1.position.1"),
-    ("position", (1.0, 2.0, math.inf), "faps.1.position.2"),
-    ("demand", math.nan, "faps.1.demand_bps"),
-    ("demand", math.inf, "faps.1.demand_bps"),
-])
+@pytest.mark.parametrize(
+    "field, bad, where",
+    [
+        ("position", (1.0, math.nan, 3.0), "faps.1.position.1"),
+        ("position", (1.0, 2.0, math.inf), "faps.1.position.2"),
+        ("demand", math.nan, "faps.1.demand_bps"),
+        ("demand", math.inf, "faps.1.demand_bps"),
+    ],
+)
 def test_bad_service_data_raises_the_models_error(field, bad, where):
     good = PlannedFap(2, (0.0, 1.0, 10.0), False, 5.0, 0.1, False)
-    wrong = PlannedFap(3, bad if field == "position" else (1.0, 2.0, 3.0), False,
-                       bad if field == "demand" else 5.0, 0.1, False)
+    wrong = PlannedFap(
+        3,
+        bad if field == "position" else (1.0, 2.0, 3.0),
+        False,
+        bad if field == "demand" else 5.0,
+        0.1,
+        False,
+    )
     with pytest.raises(ValidationError) as e:
         scenario_for(CFG, [good, wrong])
     assert where in str(e.value)
@@ -81,14 +104,17 @@ def test_bad_service_data_raises_the_models_error(field, bad, where):
 HEAD = {"venue": {"min": [0.0, 0.0, 0.0], "max": [10.0, 10.0, 10.0]}}
 
 
-@pytest.mark.parametrize("ids, pos, dem, where", [
-    (["a", "a"], [(1.0, 1.0, 1.0), (2.0, 2.0, 2.0)], [1e6, 1e6], "duplicate FAP id 'a'"),
-    (["a", ""], [(1.0, 1.0, 1.0), (2.0, 2.0, 2.0)], [1e6, 1e6], "faps.1.id"),
-    (["a", "b"], [(1.0, 1.0, 1.0), (2.0, 2.0, 2.0)], [1e6, 0.0], "faps.1.demand_bps"),
-    (["a", "b"], [(1.0, 1.0, 1.0), (2.0, 2.0, 2.0)], [1e6, -3.0], "faps.1.demand_bps"),
-    (["a", "b"], [(1.0, 1.0, 1.0), (2.0, 2.0)], [1e6, 1e6], "faps.1.position"),
-    ([], [], [], "faps"),
-])
+@pytest.mark.parametrize(
+    "ids, pos, dem, where",
+    [
+        (["a", "a"], [(1.0, 1.0, 1.0), (2.0, 2.0, 2.0)], [1e6, 1e6], "duplicate FAP id 'a'"),
+        (["a", ""], [(1.0, 1.0, 1.0), (2.0, 2.0, 2.0)], [1e6, 1e6], "faps.1.id"),
+        (["a", "b"], [(1.0, 1.0, 1.0), (2.0, 2.0, 2.0)], [1e6, 0.0], "faps.1.demand_bps"),
+        (["a", "b"], [(1.0, 1.0, 1.0), (2.0, 2.0, 2.0)], [1e6, -3.0], "faps.1.demand_bps"),
+        (["a", "b"], [(1.0, 1.0, 1.0), (2.0, 2.0)], [1e6, 1e6], "faps.1.position"),
+        ([], [], [], "faps"),
+    ],
+)
 def test_columns_that_break_a_rule_fall_back_to_the_models_error(ids, pos, dem, where):
     with pytest.raises(ValidationError) as e:
         scenario_from_columns(HEAD, ids, pos, dem)
@@ -97,8 +123,12 @@ def test_columns_that_break_a_rule_fall_back_to_the_models_error(ids, pos, dem, 
 
 def test_scenario_level_fields_are_still_validated():
     with pytest.raises(ValidationError) as e:
-        scenario_from_columns({"venue": {"min": [0.0, 0.0, 5.0], "max": [10.0, 10.0, 5.0]}},
-                              ["a"], [(1.0, 1.0, 1.0)], [1e6])
+        scenario_from_columns(
+            {"venue": {"min": [0.0, 0.0, 5.0], "max": [10.0, 10.0, 5.0]}},
+            ["a"],
+            [(1.0, 1.0, 1.0)],
+            [1e6],
+        )
     assert "venue.max.z" in str(e.value)
     with pytest.raises(ValidationError) as e:
         scenario_from_columns({**HEAD, "min_separation_m": -1.0}, ["a"], [(1.0, 1.0, 1.0)], [1e6])
@@ -106,8 +136,9 @@ def test_scenario_level_fields_are_still_validated():
 
 
 def test_columns_are_read_only_and_index_like_a_list():
-    sc = scenario_from_columns(HEAD, ["a", "b", "c"], [(1.0, 1.0, 1.0), (2.0, 2.0, 2.0), (3.0, 3.0, 3.0)],
-                               [1e6, 2e6, 3e6])
+    sc = scenario_from_columns(
+        HEAD, ["a", "b", "c"], [(1.0, 1.0, 1.0), (2.0, 2.0, 2.0), (3.0, 3.0, 3.0)], [1e6, 2e6, 3e6]
+    )
     cols = sc.faps
     assert isinstance(cols, FapColumns)
     assert [f.id for f in cols] == ["a", "b", "c"] and cols[-1].demand_bps == 3e6
@@ -122,8 +153,11 @@ def test_bench_service_measures_plan_to_wire_at_scale():
     from fgwp_mav.benchmarks.service import ServiceBench, markdown, plan_at_scale, scale_snapshot
 
     cfg, snap = scale_snapshot(1000)
-    assert len(snap) == 1000 and all(cfg.venue.min[a] <= v.position_enu_m[a] <= cfg.venue.max[a]
-                                     for v in snap.values() for a in range(3))
+    assert len(snap) == 1000 and all(
+        cfg.venue.min[a] <= v.position_enu_m[a] <= cfg.venue.max[a]
+        for v in snap.values()
+        for a in range(3)
+    )
     res = ServiceBench()
     plan_at_scale(res, sizes=(20, 1000), repeats=3)
     assert [r.faps for r in res.scale] == [20, 1000] and not res.notes

@@ -9,13 +9,13 @@ import asyncio
 import numpy as np
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from test_fleet_link import ORIGIN
 
 from fleet.commands import CommandClient
 from fleet.link import LinkConfig, MavLink
 from fleet.params import ParamClient
 from fleet.registry import Registry
 from fleet.signing import Signer, SigningKey
-from test_fleet_link import ORIGIN
 
 FRAMES_PER_BATCH = 1000
 BATCHES = 100
@@ -25,14 +25,18 @@ def corpus(signed: bool) -> list[bytes]:
     """Valid frames of every type the fleet reads, from a few systems and components."""
     out = []
     for sysid in (1, 2, 7):
-        tx = MavLink(LinkConfig(system_id=sysid, component_id=1),
-                     signer=Signer(SigningKey(bytes(32))) if signed else None)
+        tx = MavLink(
+            LinkConfig(system_id=sysid, component_id=1),
+            signer=Signer(SigningKey(bytes(32))) if signed else None,
+        )
         c = tx.codec
         msgs = [
             c.heartbeat_encode(2, 12, 1 | 128, 6 << 16, 4),
             c.heartbeat_encode(2, 3, 1, 4, 4),
             c.global_position_int_encode(1000, 411687000, -86790000, 110000, 10000, 0, 0, 0, 0),
-            c.position_target_global_int_encode(1000, 6, 0x0DF8, 411688000, -86791000, 20.0, 0, 0, 0, 0, 0, 0, 0, 0),
+            c.position_target_global_int_encode(
+                1000, 6, 0x0DF8, 411688000, -86791000, 20.0, 0, 0, 0, 0, 0, 0, 0, 0
+            ),
             c.named_value_float_encode(1000, b"DEM_MBPS", 37.5),
             c.param_value_encode(b"WIFI_TXPWR", 12.0, 9, 1, 0),
             c.command_ack_encode(176, 0, 0, 0, 255, 190),
@@ -88,15 +92,17 @@ def _recrc(f: bytearray, rng: np.random.Generator) -> bytes:
         return bytes(f)
     crc = mavlink2.x25crc(bytes(f[1:body_end]))
     crc.accumulate(bytes([mavlink2.mavlink_map[msgid].crc_extra]))
-    f[body_end:body_end + 2] = crc.crc.to_bytes(2, "little")
+    f[body_end : body_end + 2] = crc.crc.to_bytes(2, "little")
     if signed:
-        f = f[: body_end + 2] + f[body_end + 2:]  # the signature no longer matches: rejected
+        f = f[: body_end + 2] + f[body_end + 2 :]  # the signature no longer matches: rejected
     return bytes(f)
 
 
 def _new_link(signed: bool):
-    link = MavLink(LinkConfig(max_datagrams_per_s_per_peer=1e9),
-                   signer=Signer(SigningKey(bytes(32))) if signed else None)
+    link = MavLink(
+        LinkConfig(max_datagrams_per_s_per_peer=1e9),
+        signer=Signer(SigningKey(bytes(32))) if signed else None,
+    )
     reg = Registry(ORIGIN)
     reg.attach(link)
     ParamClient(link)
@@ -108,8 +114,12 @@ FRAMES = {False: corpus(False), True: corpus(True)}
 SEEN = {"frames": 0}
 
 
-@settings(max_examples=BATCHES, deadline=None, derandomize=True,
-          suppress_health_check=[HealthCheck.too_slow])
+@settings(
+    max_examples=BATCHES,
+    deadline=None,
+    derandomize=True,
+    suppress_health_check=[HealthCheck.too_slow],
+)
 @given(seed=st.integers(0, 2**32 - 1), signed=st.booleans(), n_addr=st.integers(1, 50))
 def test_mutated_frames_never_raise_and_are_all_counted(seed, signed, n_addr):
     fuzz_batch(seed, signed, n_addr)
@@ -132,14 +142,23 @@ def fuzz_batch(seed: int, signed: bool, n_addr: int) -> None:
         for v in reg.systems.values():
             if v.position is not None:
                 g = v.position.value.geo
-                assert -90 <= g.lat_deg <= 90 and -180 <= g.lon_deg <= 180 and abs(g.alt_amsl_m) <= 20000
+                assert (
+                    -90 <= g.lat_deg <= 90
+                    and -180 <= g.lon_deg <= 180
+                    and abs(g.alt_amsl_m) <= 20000
+                )
             if v.demand_mbps is not None:
                 assert np.isfinite(v.demand_mbps.value) and v.demand_mbps.value >= 0
         # and the link still works: a clean heartbeat from a new system is heard
-        fresh = MavLink(LinkConfig(system_id=42, component_id=1),
-                        signer=Signer(SigningKey(bytes(32))) if signed else None)
-        link.datagram_received(fresh.pack(fresh.codec.heartbeat_encode(2, 12, 1, 0, 4)), ("127.0.0.1", 1))
+        fresh = MavLink(
+            LinkConfig(system_id=42, component_id=1),
+            signer=Signer(SigningKey(bytes(32))) if signed else None,
+        )
+        link.datagram_received(
+            fresh.pack(fresh.codec.heartbeat_encode(2, 12, 1, 0, 4)), ("127.0.0.1", 1)
+        )
         assert reg.vehicle(42) is not None
+
     asyncio.run(main())
 
 

@@ -9,6 +9,9 @@ import time
 
 import pymap3d
 import pytest
+from aio import run, until
+from helpers import ORIGIN
+from scripted_vehicle import ARDUPILOT, PX4, Param, ScriptedVehicle, mavlink2, px4_int_bits
 
 from fleet.commands import CommandStatus
 from fleet.fleet import Fleet, FleetConfig
@@ -17,22 +20,30 @@ from fleet.link import LinkConfig, parse_endpoint
 from fleet.modes import Flavour
 from fleet.offboard import ModeStatus
 from fleet.params import ParamStatus, ParamType
-from aio import run, until
-from scripted_vehicle import ARDUPILOT, PX4, Param, ScriptedVehicle, mavlink2, px4_int_bits
-from helpers import ORIGIN
-
 
 
 def config(**kw) -> FleetConfig:
-    link_kw = {k: kw.pop(k) for k in list(kw) if k in ("allowed_systems", "max_datagrams_per_s_per_peer", "conflict_window_s")}
-    return FleetConfig(link=LinkConfig(listen=parse_endpoint("udpin:127.0.0.1:0"), **link_kw), origin=ORIGIN, **kw)
+    link_kw = {
+        k: kw.pop(k)
+        for k in list(kw)
+        if k in ("allowed_systems", "max_datagrams_per_s_per_peer", "conflict_window_s")
+    }
+    return FleetConfig(
+        link=LinkConfig(listen=parse_endpoint("udpin:127.0.0.1:0"), **link_kw), origin=ORIGIN, **kw
+    )
 
 
 @contextlib.asynccontextmanager
-async def fleet_and_vehicles(n: int = 1, autopilot: int = PX4, cfg: FleetConfig | None = None, key: bytes | None = None):
+async def fleet_and_vehicles(
+    n: int = 1, autopilot: int = PX4, cfg: FleetConfig | None = None, key: bytes | None = None
+):
     async with Fleet.open(cfg or config()) as fleet:
-        vs = [await ScriptedVehicle(i + 1, fleet.link.local_address, autopilot=autopilot, key=key).start()
-              for i in range(n)]
+        vs = [
+            await ScriptedVehicle(
+                i + 1, fleet.link.local_address, autopilot=autopilot, key=key
+            ).start()
+            for i in range(n)
+        ]
         try:
             yield fleet, vs
         finally:
@@ -57,8 +68,13 @@ def test_vehicle_appears_on_autopilot_heartbeat_with_flavour_mode_and_components
             assert veh.flavour is Flavour.PX4 and veh.mode == "OFFBOARD" and veh.armed
             assert set(veh.components) == {1, 191} and veh.autopilot_component == 1
             # our GCS heartbeat reaches the vehicle (sent to where it was heard from)
-            assert await until(lambda: any(m.get_type() == "HEARTBEAT" and m.get_srcSystem() == 255
-                                           for m in v.received), 2.5)
+            assert await until(
+                lambda: any(
+                    m.get_type() == "HEARTBEAT" and m.get_srcSystem() == 255 for m in v.received
+                ),
+                2.5,
+            )
+
     run(main())
 
 
@@ -70,13 +86,16 @@ def test_ardupilot_modes_are_decoded():
             assert await until(lambda: fleet.registry.vehicle(1) is not None)
             assert fleet.registry.vehicle(1).flavour is Flavour.ARDUPILOT
             assert fleet.registry.vehicle(1).mode == "GUIDED"
+
     run(main())
 
 
 def test_vehicle_lost_after_heartbeat_timeout_and_back():
     async def main():
         events = []
-        async with fleet_and_vehicles(1, cfg=config(heartbeat_timeout_s=0.3, watchdog_period_s=0.05)) as (fleet, (v,)):
+        async with fleet_and_vehicles(
+            1, cfg=config(heartbeat_timeout_s=0.3, watchdog_period_s=0.05)
+        ) as (fleet, (v,)):
             fleet.registry.on_event(lambda what, veh: events.append((what, veh.system_id)))
             v.heartbeat()
             assert await until(lambda: fleet.registry.vehicle(1) is not None)
@@ -84,6 +103,7 @@ def test_vehicle_lost_after_heartbeat_timeout_and_back():
             v.heartbeat()
             assert await until(lambda: fleet.registry.vehicle(1).alive)
         assert events == [("appeared", 1), ("lost", 1), ("returned", 1)]
+
     run(main())
 
 
@@ -97,18 +117,33 @@ def test_global_position_becomes_venue_enu_and_target_uses_home_altitude():
             v.heartbeat()
             v.position(lat, lon, alt, rel_alt_m=12.5)  # home at 100 m AMSL
             mav = v.components[1].mav
-            v.send(1, mav.position_target_global_int_encode(0, 6, 0x0DF8, int(41.1688e7), int(-8.6791e7), 20.0,
-                                                            0, 0, 0, 0, 0, 0, 0, 0))
-            assert await until(lambda: (fleet.registry.vehicle(1) or None) is not None
-                               and fleet.registry.vehicle(1).target is not None)
+            v.send(
+                1,
+                mav.position_target_global_int_encode(
+                    0, 6, 0x0DF8, int(41.1688e7), int(-8.6791e7), 20.0, 0, 0, 0, 0, 0, 0, 0, 0
+                ),
+            )
+            assert await until(
+                lambda: (
+                    (fleet.registry.vehicle(1) or None) is not None
+                    and fleet.registry.vehicle(1).target is not None
+                )
+            )
             veh = fleet.registry.vehicle(1)
-            e, n, u = pymap3d.geodetic2enu(lat, lon, alt, *[ORIGIN.lat_deg, ORIGIN.lon_deg, ORIGIN.alt_amsl_m])
+            e, n, u = pymap3d.geodetic2enu(
+                lat, lon, alt, *[ORIGIN.lat_deg, ORIGIN.lon_deg, ORIGIN.alt_amsl_m]
+            )
             got = veh.position.value.enu
-            assert (got.east_m, got.north_m, got.up_m) == pytest.approx((e, n, u), abs=0.01)  # degE7 = 1 cm
+            assert (got.east_m, got.north_m, got.up_m) == pytest.approx(
+                (e, n, u), abs=0.01
+            )  # degE7 = 1 cm
             assert veh.home_amsl_m == pytest.approx(100.0)
             assert veh.target.value.geo.alt_amsl_m == pytest.approx(120.0)
             snap = fleet.registry.snapshot()[1]
-            assert 0.0 <= snap.position_age_s < 1.0 and snap.target_enu_m[2] == pytest.approx(20.0, abs=0.01)
+            assert 0.0 <= snap.position_age_s < 1.0 and snap.target_enu_m[2] == pytest.approx(
+                20.0, abs=0.01
+            )
+
     run(main())
 
 
@@ -118,17 +153,28 @@ def test_absurd_positions_and_bad_demand_are_dropped_and_counted():
             v.heartbeat()
             mav = v.components[1].mav
             v.send(1, mav.global_position_int_encode(0, int(95e7), 0, 0, 0, 0, 0, 0, 0))  # lat 95
-            v.send(1, mav.global_position_int_encode(0, int(41e7), int(-8e7), int(1e9), 0, 0, 0, 0, 0))  # 1000 km up
+            v.send(
+                1, mav.global_position_int_encode(0, int(41e7), int(-8e7), int(1e9), 0, 0, 0, 0, 0)
+            )  # 1000 km up
             v.demand(float("nan"))
             v.demand(-3.0)
             v.demand(float("inf"))
             v.demand(42.0)
-            assert await until(lambda: fleet.registry.vehicle(1) is not None
-                               and fleet.registry.vehicle(1).demand_mbps is not None)
+            assert await until(
+                lambda: (
+                    fleet.registry.vehicle(1) is not None
+                    and fleet.registry.vehicle(1).demand_mbps is not None
+                )
+            )
             c = fleet.registry.counters
             assert c["invalid_position"] == 2 and c["invalid_demand"] == 3
             veh = fleet.registry.vehicle(1)
-            assert veh.position is None and veh.demand_mbps.value == 42.0 and veh.demand_component == 191
+            assert (
+                veh.position is None
+                and veh.demand_mbps.value == 42.0
+                and veh.demand_component == 191
+            )
+
     run(main())
 
 
@@ -137,11 +183,16 @@ def test_demand_goes_stale():
         async with fleet_and_vehicles(1, cfg=config(demand_stale_s=0.2)) as (fleet, (v,)):
             v.heartbeat()
             v.demand(10.0)
-            assert await until(lambda: fleet.registry.vehicle(1) is not None
-                               and fleet.registry.vehicle(1).demand_mbps is not None)
+            assert await until(
+                lambda: (
+                    fleet.registry.vehicle(1) is not None
+                    and fleet.registry.vehicle(1).demand_mbps is not None
+                )
+            )
             assert not fleet.registry.snapshot()[1].demand_stale
             await asyncio.sleep(0.3)
             assert fleet.registry.snapshot()[1].demand_stale
+
     run(main())
 
 
@@ -152,8 +203,13 @@ async def _ready(fleet, vs):
     for v in vs:
         v.heartbeat(1)
         v.heartbeat(191)
-    assert await until(lambda: all(fleet.registry.vehicle(v.sysid) is not None
-                                   and 191 in fleet.registry.vehicle(v.sysid).components for v in vs))
+    assert await until(
+        lambda: all(
+            fleet.registry.vehicle(v.sysid) is not None
+            and 191 in fleet.registry.vehicle(v.sysid).components
+            for v in vs
+        )
+    )
 
 
 def test_param_set_confirmed_by_echo_on_component_191():
@@ -165,6 +221,7 @@ def test_param_set_confirmed_by_echo_on_component_191():
             assert r.status is ParamStatus.CONFIRMED and r.value == 13.0 and r.attempts == 1
             assert r.detail == "confirmed by echo"
             assert v.components[191].params["WIFI_TXPWR"].value == 13.0
+
     run(main())
 
 
@@ -177,29 +234,38 @@ def test_param_without_echo_is_confirmed_by_read_back():
             r = await fleet.params.set(1, 191, "WIFI_TXPWR", 7.0)
             assert r.status is ParamStatus.CONFIRMED and r.detail == "confirmed by read-back"
             assert any(m.get_type() == "PARAM_REQUEST_READ" for m in v.received)
+
     run(main())
 
 
 def test_param_rejected_reports_the_kept_value():
     async def main():
-        async with fleet_and_vehicles(1, cfg=config(param_timeout_s=0.1, param_retries=2)) as (fleet, (v,)):
+        async with fleet_and_vehicles(1, cfg=config(param_timeout_s=0.1, param_retries=2)) as (
+            fleet,
+            (v,),
+        ):
             v.components[191].params["WIFI_TXPWR"] = Param(10.0)
             v.reject_params.add("WIFI_TXPWR")
             await _ready(fleet, [v])
             r = await fleet.params.set(1, 191, "WIFI_TXPWR", 25.0)
             assert r.status is ParamStatus.REJECTED and r.value == 10.0 and r.attempts == 3
+
     run(main())
 
 
 def test_param_timeout_after_the_configured_retries():
     async def main():
-        async with fleet_and_vehicles(1, cfg=config(param_timeout_s=0.05, param_retries=2)) as (fleet, (v,)):
+        async with fleet_and_vehicles(1, cfg=config(param_timeout_s=0.05, param_retries=2)) as (
+            fleet,
+            (v,),
+        ):
             await _ready(fleet, [v])  # no such parameter: the vehicle stays silent
             t0 = time.monotonic()
             r = await fleet.params.set(1, 191, "WIFI_TXPWR", 5.0)
             assert r.status is ParamStatus.TIMED_OUT and r.attempts == 3 and r.value is None
             assert 0.25 <= time.monotonic() - t0 < 1.5  # 3 x (set + read-back) x 50 ms
             assert sum(m.get_type() == "PARAM_SET" for m in v.received) == 3
+
     run(main())
 
 
@@ -211,14 +277,21 @@ def test_integer_param_encoding_follows_the_flavour(autopilot, expected_raw):
             await _ready(fleet, [v])
             r = await fleet.params.set(1, 1, "COM_OBL_RC_ACT", 3, ParamType.INT32)
             assert r.ok and r.value == 3
-            assert v.components[1].params["COM_OBL_RC_ACT"].value == pytest.approx(expected_raw, abs=0, rel=0) \
-                or math.isclose(v.components[1].params["COM_OBL_RC_ACT"].value, expected_raw, abs_tol=1e-45)
+            assert v.components[1].params["COM_OBL_RC_ACT"].value == pytest.approx(
+                expected_raw, abs=0, rel=0
+            ) or math.isclose(
+                v.components[1].params["COM_OBL_RC_ACT"].value, expected_raw, abs_tol=1e-45
+            )
+
     run(main())
 
 
 def test_twenty_vehicles_params_set_concurrently_over_a_lossy_link():
     async def main():
-        async with fleet_and_vehicles(20, cfg=config(param_timeout_s=0.1, param_retries=6)) as (fleet, vs):
+        async with fleet_and_vehicles(20, cfg=config(param_timeout_s=0.1, param_retries=6)) as (
+            fleet,
+            vs,
+        ):
             for v in vs:
                 v.components[191].params["WIFI_TXPWR"] = Param(0.0)
             await _ready(fleet, vs)
@@ -231,6 +304,7 @@ def test_twenty_vehicles_params_set_concurrently_over_a_lossy_link():
             assert all(r.ok for r in res.values()), [r for r in res.values() if not r.ok]
             assert all(v.components[191].params["WIFI_TXPWR"].value == 17.0 for v in vs)
             assert elapsed < 3.0  # concurrent: not 20 x the retries
+
     run(main())
 
 
@@ -241,15 +315,23 @@ def test_command_ack_in_progress_then_accepted():
     async def main():
         async with fleet_and_vehicles(1) as (fleet, (v,)):
             await _ready(fleet, [v])
-            v.command_script[mavlink2.MAV_CMD_COMPONENT_ARM_DISARM] = [5]  # IN_PROGRESS, then (default) nothing
-            task = asyncio.create_task(fleet.commands.command_long(1, 1, mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, [1]))
+            v.command_script[mavlink2.MAV_CMD_COMPONENT_ARM_DISARM] = [
+                5
+            ]  # IN_PROGRESS, then (default) nothing
+            task = asyncio.create_task(
+                fleet.commands.command_long(1, 1, mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, [1])
+            )
             assert await until(lambda: any(m.get_type() == "COMMAND_LONG" for m in v.received))
             await asyncio.sleep(0.7)  # beyond the 0.5 s ACK timeout: IN_PROGRESS keeps it waiting
             assert not task.done()
             mav = v.components[1].mav
-            v.send(1, mav.command_ack_encode(mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, 0, 100, 0, 255, 190))
+            v.send(
+                1,
+                mav.command_ack_encode(mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, 0, 100, 0, 255, 190),
+            )
             r = await task
             assert r.status is CommandStatus.ACCEPTED and r.progress == 50 and r.attempts == 1
+
     run(main())
 
 
@@ -260,18 +342,23 @@ def test_command_temporarily_rejected_is_retried():
             v.command_script[mavlink2.MAV_CMD_COMPONENT_ARM_DISARM] = [1, 1, 0]
             r = await fleet.commands.command_long(1, 1, mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, [1])
             assert r.status is CommandStatus.ACCEPTED and r.attempts == 3
+
     run(main())
 
 
 def test_command_without_ack_is_resent_with_rising_confirmation():
     async def main():
-        async with fleet_and_vehicles(1, cfg=config(command_timeout_s=0.05, command_retries=3)) as (fleet, (v,)):
+        async with fleet_and_vehicles(1, cfg=config(command_timeout_s=0.05, command_retries=3)) as (
+            fleet,
+            (v,),
+        ):
             await _ready(fleet, [v])
             v.loss = 1.0  # the vehicle hears but its replies are lost
             r = await fleet.commands.command_long(1, 1, mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, [1])
             assert r.status is CommandStatus.TIMED_OUT and r.attempts == 4
             confs = [m.confirmation for m in v.received if m.get_type() == "COMMAND_LONG"]
             assert confs == [0, 1, 2, 3]
+
     run(main())
 
 
@@ -282,6 +369,7 @@ def test_command_denied_is_returned_at_once():
             v.command_script[mavlink2.MAV_CMD_COMPONENT_ARM_DISARM] = [2]
             r = await fleet.commands.command_long(1, 1, mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, [1])
             assert r.status is CommandStatus.DENIED and r.attempts == 1
+
     run(main())
 
 
@@ -298,6 +386,7 @@ def test_px4_offboard_after_one_second_of_setpoints_confirmed_from_heartbeat():
 
             def note(m):
                 stamps.setdefault("mode", time.monotonic())
+
             v.on_command = note
             t0 = time.monotonic()
             fleet.offboard.set_target(1, GeoPoint(41.1688, -8.6791, 120.0))
@@ -307,15 +396,27 @@ def test_px4_offboard_after_one_second_of_setpoints_confirmed_from_heartbeat():
             sps = [m for m in v.received if m.get_type() == "SET_POSITION_TARGET_GLOBAL_INT"]
             assert 9 <= len(sps) <= 14  # ~10 Hz for ~1 s
             last = sps[-1]
-            assert last.coordinate_frame == 6 and last.type_mask == 0x0DF8 and last.alt == pytest.approx(20.0)
+            assert (
+                last.coordinate_frame == 6
+                and last.type_mask == 0x0DF8
+                and last.alt == pytest.approx(20.0)
+            )
             assert (last.lat_int, last.lon_int) == (411688000, -86791000)
             # a new target changes what is sent without restarting the stream
             started = fleet.offboard.streams[1].started_s
             fleet.offboard.set_target(1, GeoPoint(41.1689, -8.6792, 121.0))
-            assert await until(lambda: [m for m in v.received if m.get_type() == "SET_POSITION_TARGET_GLOBAL_INT"][-1].lat_int == 411689000)
+            assert await until(
+                lambda: (
+                    [m for m in v.received if m.get_type() == "SET_POSITION_TARGET_GLOBAL_INT"][
+                        -1
+                    ].lat_int
+                    == 411689000
+                )
+            )
             assert fleet.offboard.streams[1].started_s == started
             hold = await fleet.offboard.hold(1)
             assert hold.ok and fleet.registry.vehicle(1).mode == "AUTO.LOITER"
+
     run(main())
 
 
@@ -325,10 +426,13 @@ def test_offboard_not_confirmed_when_the_heartbeat_never_shows_it():
         async with fleet_and_vehicles(1, autopilot=ARDUPILOT, cfg=cfg) as (fleet, (v,)):
             v.position(41.1687, -8.6790, 110.0)
             await _ready(fleet, [v])
-            v.on_command = lambda m: setattr(v, "heartbeat", lambda compid=1: None)  # ACKs, never shows it
+            v.on_command = lambda m: setattr(
+                v, "heartbeat", lambda compid=1: None
+            )  # ACKs, never shows it
             fleet.offboard.set_target(1, GeoPoint(41.1688, -8.6791, 120.0))
             res = await fleet.offboard.start(1)
             assert res.status is ModeStatus.NOT_CONFIRMED and res.command.ok
+
     run(main())
 
 
@@ -339,7 +443,9 @@ def test_reply_goes_to_the_component_address_and_a_second_address_is_a_conflict(
     async def main():
         async with fleet_and_vehicles(1) as (fleet, (v,)):
             await _ready(fleet, [v])
-            twin = await ScriptedVehicle(1, fleet.link.local_address).start()  # same ids, other socket
+            twin = await ScriptedVehicle(
+                1, fleet.link.local_address
+            ).start()  # same ids, other socket
             try:
                 twin.heartbeat(1)
                 assert await until(lambda: fleet.link.counters["address_conflict"] == 1)
@@ -348,6 +454,7 @@ def test_reply_goes_to_the_component_address_and_a_second_address_is_a_conflict(
                 assert fleet.link.addresses_for(1, 1) == [v.address]
             finally:
                 twin.close()
+
     run(main())
 
 
@@ -367,12 +474,16 @@ def test_garbage_unknown_systems_and_floods_are_counted_and_others_still_served(
                 bad = bytearray(good)
                 bad[-1] ^= 0xFF
                 v1.send_raw(bytes(bad))  # CRC error
-                v1.send_raw(b"\xfd\x00\x00\x00\x00\x01\x01\x39\x30\x00" + b"\x00\x00")  # msg id 12345
+                v1.send_raw(
+                    b"\xfd\x00\x00\x00\x00\x01\x01\x39\x30\x00" + b"\x00\x00"
+                )  # msg id 12345
                 for _ in range(40):  # a flood from one address (in bursts the socket buffer holds)
                     for _ in range(50):
                         v1.send_raw(good)
                     await asyncio.sleep(0.002)
-                r = await fleet.params.set(2, 191, "WIFI_TXPWR", 3.0)  # the other vehicle is unaffected
+                r = await fleet.params.set(
+                    2, 191, "WIFI_TXPWR", 3.0
+                )  # the other vehicle is unaffected
                 assert r.ok
                 await asyncio.sleep(0.1)
                 c = fleet.link.counters
@@ -383,6 +494,7 @@ def test_garbage_unknown_systems_and_floods_are_counted_and_others_still_served(
                 assert c["handler_error"] == 0
             finally:
                 stranger.close()
+
     run(main())
 
 
@@ -390,7 +502,10 @@ def test_udpout_peer_gets_our_heartbeat_first_and_answers():
     async def main():
         v = await ScriptedVehicle(4, None).start()  # listens; knows nobody yet
         try:
-            cfg = FleetConfig(link=LinkConfig(peers=(parse_endpoint(f"udpout:127.0.0.1:{v.address[1]}"),)), origin=ORIGIN)
+            cfg = FleetConfig(
+                link=LinkConfig(peers=(parse_endpoint(f"udpout:127.0.0.1:{v.address[1]}"),)),
+                origin=ORIGIN,
+            )
             async with Fleet.open(cfg) as fleet:
                 assert await until(lambda: v.gcs is not None, 2.5)  # our 1 Hz heartbeat reached it
                 v.components[191].params["WIFI_TXPWR"] = Param(1.0)
@@ -401,6 +516,7 @@ def test_udpout_peer_gets_our_heartbeat_first_and_answers():
                 assert r.ok
         finally:
             v.close()
+
     run(main())
 
 
@@ -409,7 +525,9 @@ def test_command_int_and_ardupilot_guided_arm_takeoff():
         async with fleet_and_vehicles(1, autopilot=ARDUPILOT) as (fleet, (v,)):
             v.position(41.1687, -8.6790, 100.5, rel_alt_m=0.5)
             await _ready(fleet, [v])
-            r = await fleet.commands.command_int(1, 1, 192, [-1, 1, 0, 0], x=411688000, y=-86791000, z=20.0, frame=6)
+            r = await fleet.commands.command_int(
+                1, 1, 192, [-1, 1, 0, 0], x=411688000, y=-86791000, z=20.0, frame=6
+            )
             assert r.ok  # MAV_CMD_DO_REPOSITION, acknowledged
             cmd_int = [m for m in v.received if m.get_type() == "COMMAND_INT"][-1]
             assert (cmd_int.x, cmd_int.y, cmd_int.frame) == (411688000, -86791000, 6)
@@ -419,8 +537,11 @@ def test_command_int_and_ardupilot_guided_arm_takeoff():
             assert (await fleet.offboard.arm(1)).ok
             t = await fleet.offboard.takeoff(1, 15.0)
             assert t.ok
-            takeoff = [m for m in v.received if m.get_type() == "COMMAND_LONG" and m.command == 22][-1]
+            takeoff = [m for m in v.received if m.get_type() == "COMMAND_LONG" and m.command == 22][
+                -1
+            ]
             assert takeoff.param7 == pytest.approx(15.0)  # ArduPilot: relative to home
+
     run(main())
 
 
@@ -441,4 +562,5 @@ def test_per_vehicle_link_statistics_count_sequence_gaps_as_loss():
             st = fleet.vehicle_link_stats(1)
             assert st.lost == 3 and st.loss_ratio == pytest.approx(3 / 11) and st.components == [1]
             assert 0 <= st.last_seen_age_s < 1.0 and not st.address_conflict
+
     run(main())

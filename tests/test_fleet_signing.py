@@ -8,13 +8,13 @@ import base64
 import logging
 
 import pytest
+from aio import run, until
+from scripted_vehicle import ScriptedVehicle
+from test_fleet_link import ORIGIN
 
 from fleet.fleet import Fleet, FleetConfig
 from fleet.link import LinkConfig, MavLink, parse_endpoint
 from fleet.signing import ONE_MINUTE_TICKS, Signer, SigningKey, SigningKeyError, TimestampStore
-from scripted_vehicle import ScriptedVehicle
-from aio import run, until
-from test_fleet_link import ORIGIN
 
 KEY = bytes(range(1, 33))
 OTHER_KEY = bytes(range(101, 133))
@@ -28,8 +28,11 @@ def key_file(tmp_path):
 
 
 def signed_config(key_file) -> FleetConfig:
-    return FleetConfig(link=LinkConfig(listen=parse_endpoint("udpin:127.0.0.1:0")), origin=ORIGIN,
-                       signing_key_file=key_file)
+    return FleetConfig(
+        link=LinkConfig(listen=parse_endpoint("udpin:127.0.0.1:0")),
+        origin=ORIGIN,
+        signing_key_file=key_file,
+    )
 
 
 def test_key_file_formats_and_errors_never_show_the_key(tmp_path):
@@ -57,10 +60,16 @@ def test_signed_vehicle_accepted_and_our_frames_are_signed(key_file):
                 v.heartbeat()
                 assert await until(lambda: fleet.registry.vehicle(1) is not None)
                 # the vehicle's parser checks signatures with the key: it only sees good frames
-                assert await until(lambda: any(m.get_type() == "HEARTBEAT" and m.get_srcSystem() == 255
-                                               and m._signed for m in v.received), 2.5)
+                assert await until(
+                    lambda: any(
+                        m.get_type() == "HEARTBEAT" and m.get_srcSystem() == 255 and m._signed
+                        for m in v.received
+                    ),
+                    2.5,
+                )
             finally:
                 v.close()
+
     run(main())
 
 
@@ -76,7 +85,9 @@ def test_unsigned_and_wrongly_signed_frames_are_dropped_and_counted(key_file, ca
                 plain.heartbeat()
                 wrong.heartbeat()
                 mav = plain.components[1].mav
-                plain.send(1, mav.radio_status_encode(200, 190, 100, 80, 70, 0, 0))  # allowed unsigned
+                plain.send(
+                    1, mav.radio_status_encode(200, 190, 100, 80, 70, 0, 0)
+                )  # allowed unsigned
                 good.heartbeat()
                 assert await until(lambda: fleet.registry.vehicle(3) is not None)
                 await asyncio.sleep(0.05)
@@ -87,6 +98,7 @@ def test_unsigned_and_wrongly_signed_frames_are_dropped_and_counted(key_file, ca
             finally:
                 for v in (plain, wrong, good):
                     v.close()
+
     run(main())
     text = " ".join(r.getMessage() for r in caplog.records)
     assert KEY.hex() not in text and KEY.hex()[:16] not in text
@@ -114,6 +126,7 @@ def test_replayed_frame_rejected_and_a_forged_timestamp_does_not_lock_the_stream
                 assert await until(lambda: fleet.link.components[(1, 1)].packets == before + 1)
             finally:
                 v.close()
+
     run(main())
 
 
@@ -123,6 +136,7 @@ def test_signing_timestamp_persists_and_a_restart_never_reuses_one(key_file):
             for _ in range(5):
                 fleet.send_heartbeat()
             return fleet.link.signer.last_timestamp
+
     last = run(main())
     store = TimestampStore(str(key_file) + ".timestamp")
     assert store.load() == last

@@ -14,14 +14,14 @@ import time
 from pathlib import Path
 
 import pytest
+from aio import free_udp_port, run
+from helpers import ORIGIN
 
 from fleet import Fleet, FleetConfig, LinkConfig
 from fleet.codec import import_mavutil
 from fleet.transport import parse_link_url
 from sim.fleet import SimFleet
 from sim.vehicle import VehicleSpec
-from aio import free_udp_port, run
-from helpers import ORIGIN
 
 mavutil = import_mavutil()
 
@@ -31,17 +31,27 @@ MAVPROXY = Path(sys.executable).with_name("mavproxy.py")
 
 def specs(n_faps: int = 3) -> list[VehicleSpec]:
     out = [VehicleSpec(system_id=1, role="fgw", start_enu_m=(0.0, 0.0, 10.0))]
-    out += [VehicleSpec(system_id=s, role="fap", start_enu_m=(float(s), -2.0, 8.0)) for s in range(2, 2 + n_faps)]
+    out += [
+        VehicleSpec(system_id=s, role="fap", start_enu_m=(float(s), -2.0, 8.0))
+        for s in range(2, 2 + n_faps)
+    ]
     return out
 
 
 @contextlib.asynccontextmanager
 async def fleet_with_forward(forward_commands: bool = True):
     port = free_udp_port()
-    gs = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=254, source_component=190)
-    cfg = FleetConfig(link=LinkConfig(listen=parse_link_url("udpin://127.0.0.1:0"),
-                                      forward=(parse_link_url(f"udpout://127.0.0.1:{port}"),),
-                                      forward_commands=forward_commands), origin=ORIGIN)
+    gs = mavutil.mavlink_connection(
+        f"udpin:127.0.0.1:{port}", source_system=254, source_component=190
+    )
+    cfg = FleetConfig(
+        link=LinkConfig(
+            listen=parse_link_url("udpin://127.0.0.1:0"),
+            forward=(parse_link_url(f"udpout://127.0.0.1:{port}"),),
+            forward_commands=forward_commands,
+        ),
+        origin=ORIGIN,
+    )
     async with Fleet.open(cfg) as fleet:
         sim = SimFleet(specs(), gcs=[fleet.link.local_address], origin=ORIGIN, speed=2.0)
         await sim.start()
@@ -76,39 +86,61 @@ def test_a_second_ground_station_sees_every_vehicle_and_reads_a_fap_parameter_th
             fwd = next(n for n, i in fleet.link.links.items() if i.forward)
             heard: set[bytes] = set()  # the raw frame observers see what came in from the fleet
             fleet.link.raw_observers.append(
-                lambda direction, data, name, t: heard.add(bytes(data)) if direction == "rx" and name != fwd else None)
+                lambda direction, data, name, t: (
+                    heard.add(bytes(data)) if direction == "rx" and name != fwd else None
+                )
+            )
             msgs = await asyncio.to_thread(_drain, gs, 3.0)
-            assert len(msgs) > 100 and all(bytes(m.get_msgbuf()) in heard for m in msgs[-100:])  # byte for byte
+            assert len(msgs) > 100 and all(
+                bytes(m.get_msgbuf()) in heard for m in msgs[-100:]
+            )  # byte for byte
             beats = {m.get_srcSystem() for m in msgs if m.get_type() == "HEARTBEAT"}
             assert beats >= {1, 2, 3, 4}
-            assert any(m.get_type() == "GLOBAL_POSITION_INT" for m in msgs)  # telemetry too, frames unchanged
+            assert any(
+                m.get_type() == "GLOBAL_POSITION_INT" for m in msgs
+            )  # telemetry too, frames unchanged
             assert fleet.link.links[fwd].stats.tx_frames > 20
 
             def read_param():
                 gs.mav.param_request_read_send(3, 191, b"WIFI_TXPWR", -1)
-                return _drain(gs, 5.0, lambda m: m.get_type() == "PARAM_VALUE" and m.get_srcSystem() == 3)
+                return _drain(
+                    gs, 5.0, lambda m: m.get_type() == "PARAM_VALUE" and m.get_srcSystem() == 3
+                )
+
             got = await asyncio.to_thread(read_param)
             pv = [m for m in got if m.get_type() == "PARAM_VALUE" and m.get_srcSystem() == 3]
             assert pv and pv[-1].param_id == "WIFI_TXPWR" and pv[-1].get_srcComponent() == 191
             assert pv[-1].param_value == pytest.approx(float(sim.by_id[3].tx_power_dbm))
             assert fleet.link.counters["forwarded_in"] >= 1
-            assert fleet.params.counters["set_sent"] == 0  # it was the other station's read, not ours
+            assert (
+                fleet.params.counters["set_sent"] == 0
+            )  # it was the other station's read, not ours
+
     run(main(), 40.0)
 
 
 def test_a_read_only_forward_endpoint_has_its_commands_dropped_and_counted():
     async def main():
         async with fleet_with_forward(forward_commands=False) as (fleet, sim, gs):
-            await asyncio.to_thread(_drain, gs, 1.0)  # it has heard us (mavutil answers the last sender)
+            await asyncio.to_thread(
+                _drain, gs, 1.0
+            )  # it has heard us (mavutil answers the last sender)
             before = float(sim.by_id[2].tx_power_dbm)
 
             def try_write():
                 gs.mav.param_set_send(2, 191, b"WIFI_TXPWR", 3.0, 9)
-                return _drain(gs, 1.5, lambda m: m.get_type() == "PARAM_VALUE" and m.get_srcSystem() == 2)
+                return _drain(
+                    gs, 1.5, lambda m: m.get_type() == "PARAM_VALUE" and m.get_srcSystem() == 2
+                )
+
             got = await asyncio.to_thread(try_write)
             assert not [m for m in got if m.get_type() == "PARAM_VALUE" and m.get_srcSystem() == 2]
             assert float(sim.by_id[2].tx_power_dbm) == before
-            assert fleet.link.counters["forward_dropped"] >= 1 and fleet.link.counters["forwarded_in"] == 0
+            assert (
+                fleet.link.counters["forward_dropped"] >= 1
+                and fleet.link.counters["forwarded_in"] == 0
+            )
+
     run(main(), 40.0)
 
 
@@ -116,7 +148,8 @@ def test_a_read_only_forward_endpoint_has_its_commands_dropped_and_counted():
 def test_dispatch_converges_through_mavproxy_between_the_sim_and_us(tmp_path):
     master, daemon_port = free_udp_port(), free_udp_port()
     sim_toml = tmp_path / "sim.toml"
-    sim_toml.write_text(textwrap.dedent(f"""
+    sim_toml.write_text(
+        textwrap.dedent(f"""
         [sim]
         link = "udpout://127.0.0.1:{master}"
         speed = 3.0
@@ -130,27 +163,72 @@ def test_dispatch_converges_through_mavproxy_between_the_sim_and_us(tmp_path):
         system_id = 3
         position = [6.0, -4.0, 20.0]
         demand = {{ kind = "constant", mbps = 90.0 }}
-    """))
+    """)
+    )
     svc = tmp_path / "service.toml"
-    svc.write_text(textwrap.dedent(f"""
+    svc.write_text(
+        textwrap.dedent(f"""
         [mavlink]
         listen = "udpin:127.0.0.1:{daemon_port}"
         [fleet]
         gateway = 1
         access_points = [2, 3]
         [log]
-        decision_log = "{tmp_path / 'decisions.jsonl'}"
-    """))
-    proxy = subprocess.Popen([sys.executable, str(MAVPROXY), "--master", f"udpin:127.0.0.1:{master}",
-                              "--out", f"udpout:127.0.0.1:{daemon_port}", "--daemon", "--non-interactive",
-                              "--nowait"], cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    sim = subprocess.Popen([sys.executable, "-m", "fgwp_mav.cli", "sim", "--config", str(sim_toml),
-                            "--status-period-s", "5"], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                           text=True)
+        decision_log = "{tmp_path / "decisions.jsonl"}"
+    """)
+    )
+    proxy = subprocess.Popen(
+        [
+            sys.executable,
+            str(MAVPROXY),
+            "--master",
+            f"udpin:127.0.0.1:{master}",
+            "--out",
+            f"udpout:127.0.0.1:{daemon_port}",
+            "--daemon",
+            "--non-interactive",
+            "--nowait",
+        ],
+        cwd=tmp_path,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    sim = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "fgwp_mav.cli",
+            "sim",
+            "--config",
+            str(sim_toml),
+            "--status-period-s",
+            "5",
+        ],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     try:
-        r = subprocess.run([sys.executable, "-m", "fgwp_mav.cli", "dispatch", "--config", str(svc), "--json",
-                            "--wait-arrival", "--timeout", "20"], capture_output=True, text=True, timeout=120,
-                           cwd=ROOT)
+        r = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "fgwp_mav.cli",
+                "dispatch",
+                "--config",
+                str(svc),
+                "--json",
+                "--wait-arrival",
+                "--timeout",
+                "20",
+            ],
+            capture_output=True,
+            text=True,
+            timeout=120,
+            cwd=ROOT,
+        )
         assert r.returncode == 0, r.stderr[-3000:]
         out = json.loads(r.stdout)
         assert out["all_confirmed"] and out["arrived"] and set(out["confirmed"]) == {"1", "2", "3"}

@@ -4,8 +4,8 @@ the demo): a daemon that cannot open its link raises its own error, and no fleet
 import socket
 
 import pytest
-
 from aio import run
+
 from fgwp_mav.service.config import ServiceConfig
 from fgwp_mav.service.harness import daemon_against_sim
 
@@ -14,8 +14,12 @@ def test_a_daemon_that_cannot_open_its_link_raises_its_error_and_makes_no_fleet(
     made: list[tuple[str, int]] = []
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as busy:
         busy.bind(("127.0.0.1", 0))
-        cfg = ServiceConfig.model_validate({"mavlink": {"listen": f"udpin:127.0.0.1:{busy.getsockname()[1]}"},
-                                            "fleet": {"gateway": 1, "access_points": [2]}})
+        cfg = ServiceConfig.model_validate(
+            {
+                "mavlink": {"listen": f"udpin:127.0.0.1:{busy.getsockname()[1]}"},
+                "fleet": {"gateway": 1, "access_points": [2]},
+            }
+        )
 
         async def go() -> None:
             async with daemon_against_sim(cfg, made.append):  # type: ignore[arg-type]

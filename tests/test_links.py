@@ -11,10 +11,15 @@ import os
 import tty
 
 import pytest
+from aio import run, until
+from helpers import ORIGIN
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from pydantic import BaseModel, ValidationError
+from scripted_vehicle import ARDUPILOT, PX4, Param, ScriptedVehicle, mavlink2
 
+from fgwp_mav.service.config import ConfigError, load_config
+from fgwp_mav.service.daemon import fleet_config
 from fleet.commands import CommandStatus
 from fleet.fleet import Fleet, FleetConfig
 from fleet.frames import GeoPoint
@@ -22,13 +27,16 @@ from fleet.link import LinkConfig
 from fleet.link_metrics import link_metrics_lines
 from fleet.modes import Flavour
 from fleet.params import ParamStatus
-from fleet.transport import (LinkUrl, LinkUrlField, StreamFramer, TcpClientTransport, TcpServerTransport, UdpTransport,
-                             memory_pair, parse_link_url)
-from fgwp_mav.service.config import ConfigError, load_config
-from fgwp_mav.service.daemon import fleet_config
-from aio import run, until
-from scripted_vehicle import ARDUPILOT, PX4, Param, ScriptedVehicle, mavlink2
-from helpers import ORIGIN
+from fleet.transport import (
+    LinkUrl,
+    LinkUrlField,
+    StreamFramer,
+    TcpClientTransport,
+    TcpServerTransport,
+    UdpTransport,
+    memory_pair,
+    parse_link_url,
+)
 
 PX4_POSCTL = 3 << 16
 PX4_OFFBOARD = 6 << 16
@@ -37,35 +45,41 @@ PX4_OFFBOARD = 6 << 16
 # --- URLs --------------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("text, expected", [
-    ("udpin://0.0.0.0:14550", LinkUrl("udpin", "0.0.0.0", 14550)),
-    ("udpout://127.0.0.1:14551", LinkUrl("udpout", "127.0.0.1", 14551)),
-    ("tcpin://127.0.0.1:5760", LinkUrl("tcpin", "127.0.0.1", 5760)),
-    ("tcpout://127.0.0.1:5760", LinkUrl("tcpout", "127.0.0.1", 5760)),
-    ("serial:///dev/ttyUSB0:57600", LinkUrl("serial", device="/dev/ttyUSB0", baud=57600)),
-    ("udpin:0.0.0.0:14550", LinkUrl("udpin", "0.0.0.0", 14550)),
-    ("udp:0.0.0.0:14550", LinkUrl("udpin", "0.0.0.0", 14550)),
-    ("udpout:10.0.0.2:14550", LinkUrl("udpout", "10.0.0.2", 14550)),
-    ("tcp:127.0.0.1:5760", LinkUrl("tcpout", "127.0.0.1", 5760)),
-    ("tcpin:0.0.0.0:5760", LinkUrl("tcpin", "0.0.0.0", 5760)),
-    ("/dev/ttyUSB0,57600", LinkUrl("serial", device="/dev/ttyUSB0", baud=57600)),
-    ("serial:/dev/ttyACM0:115200", LinkUrl("serial", device="/dev/ttyACM0", baud=115200)),
-])
+@pytest.mark.parametrize(
+    "text, expected",
+    [
+        ("udpin://0.0.0.0:14550", LinkUrl("udpin", "0.0.0.0", 14550)),
+        ("udpout://127.0.0.1:14551", LinkUrl("udpout", "127.0.0.1", 14551)),
+        ("tcpin://127.0.0.1:5760", LinkUrl("tcpin", "127.0.0.1", 5760)),
+        ("tcpout://127.0.0.1:5760", LinkUrl("tcpout", "127.0.0.1", 5760)),
+        ("serial:///dev/ttyUSB0:57600", LinkUrl("serial", device="/dev/ttyUSB0", baud=57600)),
+        ("udpin:0.0.0.0:14550", LinkUrl("udpin", "0.0.0.0", 14550)),
+        ("udp:0.0.0.0:14550", LinkUrl("udpin", "0.0.0.0", 14550)),
+        ("udpout:10.0.0.2:14550", LinkUrl("udpout", "10.0.0.2", 14550)),
+        ("tcp:127.0.0.1:5760", LinkUrl("tcpout", "127.0.0.1", 5760)),
+        ("tcpin:0.0.0.0:5760", LinkUrl("tcpin", "0.0.0.0", 5760)),
+        ("/dev/ttyUSB0,57600", LinkUrl("serial", device="/dev/ttyUSB0", baud=57600)),
+        ("serial:/dev/ttyACM0:115200", LinkUrl("serial", device="/dev/ttyACM0", baud=115200)),
+    ],
+)
 def test_link_urls_in_mavsdk_and_pymavlink_forms_give_one_type(text, expected):
     url = parse_link_url(text)
     assert url == expected
     assert parse_link_url(str(url)) == url  # the canonical (MAVSDK) form parses back
 
 
-@pytest.mark.parametrize("text, words", [
-    ("serial:///dev/ttyUSB0", "baud rate is required"),
-    ("/dev/ttyUSB0", "baud rate is required"),
-    ("serial:///dev/ttyUSB0:12345", "not a serial rate"),
-    ("tcpout://127.0.0.1:0", "port in 1..65535"),
-    ("udpout://host", "HOST:PORT"),
-    ("http://x:1", "unknown scheme"),
-    ("nonsense", "expected udpin://"),
-])
+@pytest.mark.parametrize(
+    "text, words",
+    [
+        ("serial:///dev/ttyUSB0", "baud rate is required"),
+        ("/dev/ttyUSB0", "baud rate is required"),
+        ("serial:///dev/ttyUSB0:12345", "not a serial rate"),
+        ("tcpout://127.0.0.1:0", "port in 1..65535"),
+        ("udpout://host", "HOST:PORT"),
+        ("http://x:1", "unknown scheme"),
+        ("nonsense", "expected udpin://"),
+    ],
+)
 def test_bad_link_urls_are_refused_naming_the_text(text, words):
     with pytest.raises(ValueError) as e:
         parse_link_url(text)
@@ -89,7 +103,11 @@ def test_a_bad_link_in_the_config_names_the_key_and_where_it_came_from(tmp_path)
     with pytest.raises(ConfigError) as e:
         load_config(p, environ={})
     msg = str(e.value)
-    assert msg.startswith(f"{p}: mavlink.links.1:") and "baud rate is required" in msg and "\n" not in msg
+    assert (
+        msg.startswith(f"{p}: mavlink.links.1:")
+        and "baud rate is required" in msg
+        and "\n" not in msg
+    )
     p.write_text('[mavlink]\nlinks = ["tcpout://127.0.0.1:5760"]\n')
     assert load_config(p, environ={}).mavlink.links == [LinkUrl("tcpout", "127.0.0.1", 5760)]
     with pytest.raises(ConfigError) as e:
@@ -102,15 +120,24 @@ def test_a_bad_link_in_the_config_names_the_key_and_where_it_came_from(tmp_path)
 
 def test_the_service_config_builds_every_link_and_forward(tmp_path):
     p = tmp_path / "c.toml"
-    p.write_text('[mavlink]\nlisten = "tcp:127.0.0.1:5760"\nlinks = ["/dev/ttyUSB0,57600"]\n'
-                 'forward = ["udpout://127.0.0.1:14551"]\nforward_commands = false\n')
+    p.write_text(
+        '[mavlink]\nlisten = "tcp:127.0.0.1:5760"\nlinks = ["/dev/ttyUSB0,57600"]\n'
+        'forward = ["udpout://127.0.0.1:14551"]\nforward_commands = false\n'
+    )
     link = fleet_config(load_config(p, environ={})).link
     assert link.listen is None  # a non-UDP listen is the one-link shorthand of links
-    assert [str(u) for u in link.links] == ["tcpout://127.0.0.1:5760", "serial:///dev/ttyUSB0:57600"]
-    assert [str(u) for u in link.forward] == ["udpout://127.0.0.1:14551"] and not link.forward_commands
+    assert [str(u) for u in link.links] == [
+        "tcpout://127.0.0.1:5760",
+        "serial:///dev/ttyUSB0:57600",
+    ]
+    assert [str(u) for u in link.forward] == [
+        "udpout://127.0.0.1:14551"
+    ] and not link.forward_commands
     p.write_text('[mavlink]\nlisten = "udpin:127.0.0.1:14550"\n')
     link = fleet_config(load_config(p, environ={})).link
-    assert str(link.listen) == "udpin://127.0.0.1:14550" and link.links == () and link.forward_commands
+    assert (
+        str(link.listen) == "udpin://127.0.0.1:14550" and link.links == () and link.forward_commands
+    )
 
 
 # --- stream framing ----------------------------------------------------------------------------
@@ -123,7 +150,9 @@ def _frames(n: int, signed_every: int = 0) -> list[bytes]:
         if i % 3 == 0:
             msg = mav.heartbeat_encode(2, 12, 1, i, 4)
         elif i % 3 == 1:
-            msg = mav.global_position_int_encode(i, 411687000 + i, -86790000, 100000, 10000, 0, 0, 0, 0)
+            msg = mav.global_position_int_encode(
+                i, 411687000 + i, -86790000, 100000, 10000, 0, 0, 0, 0
+            )
         else:
             msg = mav.named_value_float_encode(i, b"DEM_MBPS", float(i))
         out.append(bytes(msg.pack(mav)))
@@ -131,12 +160,17 @@ def _frames(n: int, signed_every: int = 0) -> list[bytes]:
 
 
 @settings(max_examples=60, deadline=None)
-@given(st.lists(st.integers(0, 10_000), max_size=12), st.lists(st.binary(max_size=12), min_size=5, max_size=5))
+@given(
+    st.lists(st.integers(0, 10_000), max_size=12),
+    st.lists(st.binary(max_size=12), min_size=5, max_size=5),
+)
 def test_stream_framing_finds_every_frame_whatever_the_cuts_and_noise(cuts, noise):
     frames = _frames(5)
     # noise between frames (it may hold start markers); no byte of noise may swallow a frame
-    stream = b"".join(noise[i].replace(b"\xfd", b"\x00").replace(b"\xfe", b"\x01") + f
-                      for i, f in enumerate(frames))
+    stream = b"".join(
+        noise[i].replace(b"\xfd", b"\x00").replace(b"\xfe", b"\x01") + f
+        for i, f in enumerate(frames)
+    )
     # leading noise as it is, start markers and all; a false start claiming a long frame holds the
     # frames after it back until enough bytes arrived to check its CRC: the trailing zeros
     stream = noise[0] + stream + bytes(300)
@@ -195,16 +229,25 @@ def memory_fleet_config(n_links: int, **kw) -> tuple[FleetConfig, list]:
     pairs = [memory_pair(("fleet", i), ("vehicle", i)) for i in range(n_links)]
     urls = tuple(LinkUrl("udpin", "mem", i + 1) for i in range(n_links))
     ends = {u: p[0] for u, p in zip(urls, pairs)}
-    return (FleetConfig(link=LinkConfig(links=urls), origin=ORIGIN, transport_factory=ends.__getitem__, **kw),
-            [p[1] for p in pairs])
+    return (
+        FleetConfig(
+            link=LinkConfig(links=urls), origin=ORIGIN, transport_factory=ends.__getitem__, **kw
+        ),
+        [p[1] for p in pairs],
+    )
 
 
 async def _ready(fleet, vs, need=(1, 191)):
     for v in vs:
         for c in need:
             v.heartbeat(c)
-    assert await until(lambda: all(fleet.registry.vehicle(v.sysid) is not None
-                                   and set(need) <= set(fleet.registry.vehicle(v.sysid).components) for v in vs))
+    assert await until(
+        lambda: all(
+            fleet.registry.vehicle(v.sysid) is not None
+            and set(need) <= set(fleet.registry.vehicle(v.sysid).components)
+            for v in vs
+        )
+    )
 
 
 def test_the_same_frame_over_two_links_is_processed_once_and_a_dead_link_fails_over():
@@ -231,8 +274,14 @@ def test_the_same_frame_over_two_links_is_processed_once_and_a_dead_link_fails_o
             text = "\n".join(link_metrics_lines(fleet.link))
             for name in ("udpin://mem:1", "udpin://mem:2"):
                 assert f'fgwp_link_frames_total{{link="{name}",role="fleet"}}' in text
-            dups = [int(x.rsplit(" ", 1)[1]) for x in text.splitlines() if x.startswith("fgwp_link_duplicates_total{")]
-            assert sum(dups) == c.duplicates + sum(o.duplicates for k, o in fleet.link.components.items() if k != (2, 191))
+            dups = [
+                int(x.rsplit(" ", 1)[1])
+                for x in text.splitlines()
+                if x.startswith("fgwp_link_duplicates_total{")
+            ]
+            assert sum(dups) == c.duplicates + sum(
+                o.duplicates for k, o in fleet.link.components.items() if k != (2, 191)
+            )
             used = c.link
             dead = end_a if used.endswith(":1") else end_b
             alarms = []
@@ -243,6 +292,7 @@ def test_the_same_frame_over_two_links_is_processed_once_and_a_dead_link_fails_o
             r = await fleet.params.set(2, 191, "WIFI_TXPWR", 7.0)
             assert r.ok and v.components[191].params["WIFI_TXPWR"].value == 7.0
             v.close()
+
     run(main())
 
 
@@ -252,13 +302,16 @@ def test_a_second_link_is_not_trusted_until_it_carries_the_same_frames():
         async with Fleet.open(cfg) as fleet:
             v = await ScriptedVehicle(2, ("fleet", 0), link=end_a).start()
             await _ready(fleet, [v])
-            intruder = await ScriptedVehicle(2, ("fleet", 1), link=end_b).start()  # same ids, other link
+            intruder = await ScriptedVehicle(
+                2, ("fleet", 1), link=end_b
+            ).start()  # same ids, other link
             intruder.custom_mode = PX4_POSCTL
             for _ in range(5):
                 intruder.heartbeat(1)
             assert await until(lambda: fleet.link.counters["unconfirmed_link"] == 5)
             assert fleet.registry.vehicle(2).mode != "POSCTL"
             assert fleet.link.components[(2, 1)].link.endswith(":1")  # still reached over the first
+
     run(main())
 
 
@@ -266,7 +319,9 @@ def test_a_second_link_is_not_trusted_until_it_carries_the_same_frames():
 
 
 def udp_config(**kw) -> FleetConfig:
-    return FleetConfig(link=LinkConfig(listen=parse_link_url("udpin://127.0.0.1:0")), origin=ORIGIN, **kw)
+    return FleetConfig(
+        link=LinkConfig(listen=parse_link_url("udpin://127.0.0.1:0")), origin=ORIGIN, **kw
+    )
 
 
 def test_spoofed_heartbeats_from_a_second_port_are_quarantined_and_never_answered():
@@ -288,7 +343,11 @@ def test_spoofed_heartbeats_from_a_second_port_are_quarantined_and_never_answere
                 assert await until(lambda: fleet.link.counters["address_conflict"] == 30)
                 assert fleet.registry.vehicle(1).mode == "OFFBOARD"  # never applied
                 conflicts = [t for k, t in alarms if k == "address_conflict"]
-                assert len(conflicts) == 1 and str(v.address) in conflicts[0] and str(spoof.address) in conflicts[0]
+                assert (
+                    len(conflicts) == 1
+                    and str(v.address) in conflicts[0]
+                    and str(spoof.address) in conflicts[0]
+                )
                 assert fleet.link.peers[spoof.address].dropped["address_conflict"] == 30
                 # never answered: our heartbeats and replies go to the first address only
                 n0 = len(v.received)
@@ -298,6 +357,7 @@ def test_spoofed_heartbeats_from_a_second_port_are_quarantined_and_never_answere
             finally:
                 v.close()
                 spoof.close()
+
     run(main())
 
 
@@ -317,6 +377,7 @@ def test_the_flavour_is_fixed_by_the_first_heartbeat():
                 assert alarms.count("flavour_change") == 1
             finally:
                 v.close()
+
     run(main())
 
 
@@ -338,6 +399,7 @@ def test_a_vehicle_rebooted_with_a_new_port_is_taken_after_the_heartbeat_timeout
                     while True:
                         new.heartbeat(1)
                         await asyncio.sleep(0.1)
+
                 task = asyncio.create_task(beat())
                 try:
                     assert await until(lambda: fleet.link.addresses_for(1, 1) == [new.address], 3.0)
@@ -348,6 +410,7 @@ def test_a_vehicle_rebooted_with_a_new_port_is_taken_after_the_heartbeat_timeout
                 assert 'fgwp_link_events_total{event="moved"} 1' in link_metrics_lines(fleet.link)
             finally:
                 new.close()
+
     run(main())
 
 
@@ -357,14 +420,19 @@ def test_two_autopilot_uids_for_one_system_id_refuse_every_command():
         async with Fleet.open(cfg) as fleet:
             alarms = []
             fleet.on_alarm(lambda kind, text: alarms.append(text))
-            v = await ScriptedVehicle(3, ("fleet", 0), link=end).start()  # e.g. two FAPs behind one radio
+            v = await ScriptedVehicle(
+                3, ("fleet", 0), link=end
+            ).start()  # e.g. two FAPs behind one radio
             v.components[191].params["WIFI_TXPWR"] = Param(0.0)
             await _ready(fleet, [v])
             assert (await fleet.params.set(3, 191, "WIFI_TXPWR", 2.0)).ok
             mav = v.components[1].mav
 
             def version(uid):
-                return mav.autopilot_version_encode(0, 0, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, uid)
+                return mav.autopilot_version_encode(
+                    0, 0, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, uid
+                )
+
             v.send(1, version(0xA1))
             v.send(1, version(0xB2))
             assert await until(lambda: fleet.registry.identity_conflict(3) is not None)
@@ -382,6 +450,7 @@ def test_two_autopilot_uids_for_one_system_id_refuse_every_command():
             fleet.offboard.stop(3)
             fleet.registry.resolve_identity(3, 0xA1)
             assert (await fleet.params.set(3, 191, "WIFI_TXPWR", 9.0)).ok
+
     run(main())
 
 
@@ -390,7 +459,9 @@ def test_two_autopilot_uids_for_one_system_id_refuse_every_command():
 
 def test_tcp_server_link_serves_clients_and_takes_a_reconnected_vehicle_at_once():
     async def main():
-        cfg = FleetConfig(link=LinkConfig(links=(parse_link_url("tcpin://127.0.0.1:0"),)), origin=ORIGIN)
+        cfg = FleetConfig(
+            link=LinkConfig(links=(parse_link_url("tcpin://127.0.0.1:0"),)), origin=ORIGIN
+        )
         async with Fleet.open(cfg) as fleet:
             port = fleet.link.local_address[1]
             url = LinkUrl("tcpout", "127.0.0.1", port)
@@ -407,10 +478,13 @@ def test_tcp_server_link_serves_clients_and_takes_a_reconnected_vehicle_at_once(
                 await _ready(fleet, [v2])
                 c = fleet.link.components[(2, 1)]
                 assert await until(lambda: c.link != "" and c.address != first)
-                assert fleet.link.counters["address_conflict"] == 0  # the old stream is gone: no conflict
+                assert (
+                    fleet.link.counters["address_conflict"] == 0
+                )  # the old stream is gone: no conflict
                 assert (await fleet.params.set(2, 191, "WIFI_TXPWR", 6.0)).ok
             finally:
                 v2.close()
+
     run(main())
 
 
@@ -422,7 +496,9 @@ def test_tcp_client_link_reconnects_with_back_off_after_a_reset():
         v.components[191].params["WIFI_TXPWR"] = Param(0.0)
         try:
             url = LinkUrl("tcpout", "127.0.0.1", server.local_address[1])
-            async with Fleet.open(FleetConfig(link=LinkConfig(links=(url,)), origin=ORIGIN)) as fleet:
+            async with Fleet.open(
+                FleetConfig(link=LinkConfig(links=(url,)), origin=ORIGIN)
+            ) as fleet:
                 assert await until(lambda: v.gcs is not None, 3.0)  # our heartbeat reached it
                 await _ready(fleet, [v])
                 assert (await fleet.params.set(4, 191, "WIFI_TXPWR", 3.0)).ok
@@ -438,6 +514,7 @@ def test_tcp_client_link_reconnects_with_back_off_after_a_reset():
                 assert r.ok
         finally:
             v.close()
+
     run(main())
 
 
@@ -465,7 +542,7 @@ class PtyLine:
             for p in self.ports:
                 p.on_receive(frame, ("line", 0))
 
-    def port(self) -> "PtyPort":
+    def port(self) -> PtyPort:
         p = PtyPort(self)
         self.ports.append(p)
         return p
@@ -501,12 +578,20 @@ def test_serial_line_with_every_fap_beside_the_fgw_on_udp():
         tty.setraw(slave)
         name = os.ttyname(slave)
         line = PtyLine(master)
-        cfg = FleetConfig(link=LinkConfig(listen=parse_link_url("udpin://127.0.0.1:0"),
-                                          links=(parse_link_url(f"serial://{name}:57600"),)), origin=ORIGIN)
+        cfg = FleetConfig(
+            link=LinkConfig(
+                listen=parse_link_url("udpin://127.0.0.1:0"),
+                links=(parse_link_url(f"serial://{name}:57600"),),
+            ),
+            origin=ORIGIN,
+        )
         try:
             async with Fleet.open(cfg) as fleet:
                 line.start()
-                faps = [await ScriptedVehicle(s, ("fleet", 0), link=line.port()).start() for s in (2, 3, 4)]
+                faps = [
+                    await ScriptedVehicle(s, ("fleet", 0), link=line.port()).start()
+                    for s in (2, 3, 4)
+                ]
                 fgw = await ScriptedVehicle(1, fleet.link.local_address).start()
                 for v in faps:
                     v.components[191].params["WIFI_TXPWR"] = Param(0.0)
@@ -515,7 +600,9 @@ def test_serial_line_with_every_fap_beside_the_fgw_on_udp():
                 for s in (2, 3, 4):
                     assert fleet.link.components[(s, 191)].link == serial_name
                 assert fleet.link.components[(1, 1)].link.startswith("udpin://")
-                results = await fleet.params.set_many([(s, 191) for s in (2, 3, 4)], "WIFI_TXPWR", 11.0)
+                results = await fleet.params.set_many(
+                    [(s, 191) for s in (2, 3, 4)], "WIFI_TXPWR", 11.0
+                )
                 assert all(r.ok for r in results.values())
                 assert all(v.components[191].params["WIFI_TXPWR"].value == 11.0 for v in faps)
                 st_ = fleet.link.links[serial_name].stats
@@ -524,6 +611,7 @@ def test_serial_line_with_every_fap_beside_the_fgw_on_udp():
         finally:
             line.close()
             os.close(slave)
+
     run(main())
 
 
@@ -535,8 +623,12 @@ def test_the_fast_decoder_builds_what_pymavlink_builds():
     from fleet.codec import decode_frame as fast_decode
 
     mav = mavlink2.MAVLink(None, srcSystem=7, srcComponent=191)
-    extra = [mav.param_value_encode(b"WIFI_TXPWR", 12.5, 9, 3, 1), mav.command_ack_encode(176, 0, 0, 0, 255, 190),
-             mav.named_value_float_encode(5, b"DEM_MBPS", 0.0), mav.heartbeat_encode(0, 0, 0, 0, 0)]
+    extra = [
+        mav.param_value_encode(b"WIFI_TXPWR", 12.5, 9, 3, 1),
+        mav.command_ack_encode(176, 0, 0, 0, 255, 190),
+        mav.named_value_float_encode(5, b"DEM_MBPS", 0.0),
+        mav.heartbeat_encode(0, 0, 0, 0, 0),
+    ]
     frames = traffic_mix(3) + [bytes(m.pack(mav)) for m in extra]
     ref = mavlink2.MAVLink(None)
     checked = 0
@@ -560,8 +652,24 @@ def test_bench_fleet_links_measures_every_transport_as_a_ratio(tmp_path):
     import subprocess
     import sys
 
-    r = subprocess.run([sys.executable, "-m", "fgwp_mav.cli", "bench-fleet", "--links", "--vehicles", "5",
-                        "--seconds", "0.5", "--out", str(tmp_path)], capture_output=True, text=True, timeout=120)
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "fgwp_mav.cli",
+            "bench-fleet",
+            "--links",
+            "--vehicles",
+            "5",
+            "--seconds",
+            "0.5",
+            "--out",
+            str(tmp_path),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert r.returncode == 0, r.stderr[-2000:]
     res = json.loads((tmp_path / "bench-links.json").read_text())
     cases = {c["name"]: c for c in res["cases"]}
@@ -569,8 +677,13 @@ def test_bench_fleet_links_measures_every_transport_as_a_ratio(tmp_path):
     for c in cases.values():
         assert c["msgs_handled"] > 100 and c["ratio_to_decoder"] > 0, c
     assert cases["udp+forward"]["forwarded_frames"] > 0 and cases["udp"]["forwarded_frames"] == 0
-    assert cases["udp+forward+tlog"]["forwarded_frames"] > 0 and "tlog records" in cases["udp+forward+tlog"]["note"]
-    assert int(cases["udp+forward+tlog"]["note"].split()[0].replace(",", "")) > 100  # the tlog really recorded
+    assert (
+        cases["udp+forward+tlog"]["forwarded_frames"] > 0
+        and "tlog records" in cases["udp+forward+tlog"]["note"]
+    )
+    assert (
+        int(cases["udp+forward+tlog"]["note"].split()[0].replace(",", "")) > 100
+    )  # the tlog really recorded
     assert "| pty |" in r.stdout
 
 
@@ -580,7 +693,9 @@ def test_a_port_sweep_raises_rate_limited_alarms_and_every_frame_is_counted():
             alarms = []
             fleet.on_alarm(lambda kind, text: alarms.append(text))
             v = await ScriptedVehicle(1, fleet.link.local_address).start()
-            spoofers = [await ScriptedVehicle(1, fleet.link.local_address).start() for _ in range(16)]
+            spoofers = [
+                await ScriptedVehicle(1, fleet.link.local_address).start() for _ in range(16)
+            ]
             try:
                 await _ready(fleet, [v], need=(1,))
                 for _ in range(5):
@@ -593,6 +708,7 @@ def test_a_port_sweep_raises_rate_limited_alarms_and_every_frame_is_counted():
                 v.close()
                 for sp in spoofers:
                     sp.close()
+
     run(main())
 
 
@@ -603,24 +719,35 @@ def test_serial_unplugged_mid_flight_the_faps_fail_over_to_udp_and_the_line_is_r
         name = os.ttyname(slave)
         line = PtyLine(master)
         serial_name = f"serial://{name}:57600"
-        cfg = FleetConfig(link=LinkConfig(listen=parse_link_url("udpin://127.0.0.1:0"),
-                                          links=(parse_link_url(serial_name),)), origin=ORIGIN)
+        cfg = FleetConfig(
+            link=LinkConfig(
+                listen=parse_link_url("udpin://127.0.0.1:0"), links=(parse_link_url(serial_name),)
+            ),
+            origin=ORIGIN,
+        )
         async with Fleet.open(cfg) as fleet:
             line.start()
             udp_url = LinkUrl("udpout", *fleet.link.local_address)
-            faps = [await ScriptedVehicle(s, ("tee", 0), link=Tee(line.port(), UdpTransport(udp_url))).start()
-                    for s in (2, 3)]
+            faps = [
+                await ScriptedVehicle(
+                    s, ("tee", 0), link=Tee(line.port(), UdpTransport(udp_url))
+                ).start()
+                for s in (2, 3)
+            ]
             for v in faps:
                 v.components[191].params["WIFI_TXPWR"] = Param(0.0)
             await _ready(fleet, faps)
             for v in faps:  # both links carry the same frames: both become routes
                 v.heartbeat(191)
-            assert await until(lambda: all(len(fleet.link.components[(s, 191)].routes) == 2 for s in (2, 3))), \
-                {s: fleet.link.components[(s, 191)].routes for s in (2, 3)}
+            assert await until(
+                lambda: all(len(fleet.link.components[(s, 191)].routes) == 2 for s in (2, 3))
+            ), {s: fleet.link.components[(s, 191)].routes for s in (2, 3)}
             for v in faps:
                 for c in fleet.link.components.values():
                     if c.system_id == v.sysid:
-                        c.link = serial_name  # reach them over the radio, as if it had been heard last
+                        c.link = (
+                            serial_name  # reach them over the radio, as if it had been heard last
+                        )
                         c.address = c.routes[serial_name].address
             line.close()  # the radio is unplugged: the daemon's serial end sees EIO / hang-up
             os.close(slave)
@@ -629,9 +756,12 @@ def test_serial_unplugged_mid_flight_the_faps_fail_over_to_udp_and_the_line_is_r
             assert all(fleet.link.components[(s, 191)].link.startswith("udpin://") for s in (2, 3))
             rs = await fleet.params.set_many([(2, 191), (3, 191)], "WIFI_TXPWR", 12.0)
             assert all(r.ok for r in rs.values())
-            assert await until(lambda: info.stats.errors >= 1, 5.0)  # reopening, with back-off, fails for now
+            assert await until(
+                lambda: info.stats.errors >= 1, 5.0
+            )  # reopening, with back-off, fails for now
             for v in faps:
                 v.close()
+
     run(main())
 
 
@@ -640,9 +770,17 @@ def test_the_daemon_refuses_a_bad_link_at_start_up_in_one_line_naming_the_variab
     import sys
 
     env = {**os.environ, "FGWP_MAVLINK__LINKS": '["serial:///dev/ttyUSB0"]'}
-    r = subprocess.run([sys.executable, "-m", "fgwp_mav.cli", "daemon", "--no-live"], capture_output=True, text=True,
-                       timeout=60, env=env, cwd=tmp_path)
+    r = subprocess.run(
+        [sys.executable, "-m", "fgwp_mav.cli", "daemon", "--no-live"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        env=env,
+        cwd=tmp_path,
+    )
     assert r.returncode == 1, r.stderr
     err = r.stderr.strip()
     assert "Traceback" not in err and len(err.splitlines()) == 1, err
-    assert "FGWP_MAVLINK__LINKS" in err and "mavlink.links.0" in err and "baud rate is required" in err
+    assert (
+        "FGWP_MAVLINK__LINKS" in err and "mavlink.links.0" in err and "baud rate is required" in err
+    )

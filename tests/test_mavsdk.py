@@ -22,8 +22,14 @@ from typing import Any
 
 import pymap3d
 import pytest
-pytest.importorskip("mavsdk.asyncio", reason="needs the mavsdk extra: pip install 'fgwp-mav[mavsdk]'")
 
+pytest.importorskip(
+    "mavsdk.asyncio", reason="needs the mavsdk extra: pip install 'fgwp-mav[mavsdk]'"
+)
+
+import aio
+from aio import free_udp_port, until
+from helpers import ORIGIN
 from mavsdk.asyncio import Autopilot, ComponentType, Configuration, Mavsdk
 from mavsdk.asyncio.plugins.action_server import ActionServerAsync, AllowableFlightModes
 from mavsdk.asyncio.plugins.action_server import FlightMode as ServerFlightMode
@@ -35,8 +41,6 @@ from mavsdk.asyncio.plugins.telemetry_server import (
     TelemetryServerAsync,
     VelocityNed,
 )
-import aio
-from aio import free_udp_port, until
 from scripted_vehicle import PX4, Param, ScriptedVehicle, px4_int_bits
 
 from fleet.fleet import Fleet, FleetConfig
@@ -46,9 +50,10 @@ from fleet.mavsdk_backend import MavsdkVehicle, route_mavsdk_logs, unroute_mavsd
 from fleet.modes import Flavour, px4_custom_mode
 from fleet.offboard import AltitudeFrame, ModeStatus
 from fleet.params import Encoding, ParamStatus, ParamType
-from helpers import ORIGIN
 
-pytestmark = pytest.mark.timeout(30)  # per test, also catching a hang after asyncio.run's own deadline
+pytestmark = pytest.mark.timeout(
+    30
+)  # per test, also catching a hang after asyncio.run's own deadline
 
 HERE = (41.16960, -8.67820, 112.5, 12.5)  # lat, lon, alt AMSL, alt above home (home at 100 m)
 
@@ -92,7 +97,9 @@ class MavsdkSim:
     action: ActionServerAsync
     position: list[float] = field(default_factory=lambda: list(HERE))
     heading_deg: float = 90.0
-    mode_requests: list[tuple[str, str]] = field(default_factory=list)  # (result, mode) per DO_SET_MODE
+    mode_requests: list[tuple[str, str]] = field(
+        default_factory=list
+    )  # (result, mode) per DO_SET_MODE
     running: bool = True
 
     async def publish(self) -> None:
@@ -100,8 +107,9 @@ class MavsdkSim:
         # still be running there when the instance is destroyed
         while self.running:
             lat, lon, alt, rel = self.position
-            await self.telemetry.publish_position(Position(lat, lon, alt, rel), VelocityNed(0.0, 0.0, 0.0),
-                                                  Heading(self.heading_deg))
+            await self.telemetry.publish_position(
+                Position(lat, lon, alt, rel), VelocityNed(0.0, 0.0, 0.0), Heading(self.heading_deg)
+            )
             await asyncio.sleep(0.1)
 
     async def watch_modes(self) -> None:
@@ -118,8 +126,13 @@ async def mavsdk_sim(url: str, system_id: int = 7):
     try:
         sc1 = await sdk.server_component()  # the autopilot, component 1
         sc191 = await sdk.server_component_by_id(191)  # a second component: heartbeats on its own
-        sim = MavsdkSim(sdk, ParamServerAsync(sc1), ParamServerAsync(sc191), TelemetryServerAsync(sc1),
-                        ActionServerAsync(sc1))
+        sim = MavsdkSim(
+            sdk,
+            ParamServerAsync(sc1),
+            ParamServerAsync(sc191),
+            TelemetryServerAsync(sc1),
+            ActionServerAsync(sc1),
+        )
         # params must be provided before a client lists them (then the indices are locked)
         await sim.params1.provide_param_float("MPC_XY_VEL", 5.0)
         await sim.params1.provide_param_int("COM_OBL_RC_ACT", 0)
@@ -138,7 +151,9 @@ async def mavsdk_sim(url: str, system_id: int = 7):
 
 
 def fleet_config(**kw: Any) -> FleetConfig:
-    return FleetConfig(link=LinkConfig(listen=parse_endpoint("udpin:127.0.0.1:0")), origin=ORIGIN, **kw)
+    return FleetConfig(
+        link=LinkConfig(listen=parse_endpoint("udpin:127.0.0.1:0")), origin=ORIGIN, **kw
+    )
 
 
 # --- a. our pymavlink fleet against the MAVSDK vehicle ------------------------------------------
@@ -149,8 +164,13 @@ def test_fleet_sees_a_mavsdk_vehicle_its_components_position_and_mode():
         async with Fleet.open(fleet_config()) as fleet:
             port = fleet.link.local_address[1]
             async with mavsdk_sim(f"udpout://127.0.0.1:{port}", system_id=7) as sim:
-                assert await until(lambda: fleet.registry.vehicle(7) is not None
-                                   and fleet.registry.vehicle(7).position is not None, 3.0)
+                assert await until(
+                    lambda: (
+                        fleet.registry.vehicle(7) is not None
+                        and fleet.registry.vehicle(7).position is not None
+                    ),
+                    3.0,
+                )
                 veh = fleet.registry.vehicle(7)
                 assert veh.alive and veh.autopilot_component == 1
                 # MAVSDK's heartbeat says MAV_TYPE_GENERIC / MAV_AUTOPILOT_GENERIC: no PX4/ArduPilot flavour
@@ -164,8 +184,12 @@ def test_fleet_sees_a_mavsdk_vehicle_its_components_position_and_mode():
                 assert veh.home_amsl_m == pytest.approx(100.0, abs=1e-3)
                 # it follows a moving vehicle
                 sim.position = [41.16990, -8.67700, 130.0, 30.0]
-                assert await until(lambda: veh.position.value.geo.alt_amsl_m == pytest.approx(130.0, abs=1e-3))
-                assert veh.position.value.enu.as_tuple() == pytest.approx(enu(41.16990, -8.67700, 130.0), abs=0.01)
+                assert await until(
+                    lambda: veh.position.value.geo.alt_amsl_m == pytest.approx(130.0, abs=1e-3)
+                )
+                assert veh.position.value.enu.as_tuple() == pytest.approx(
+                    enu(41.16990, -8.67700, 130.0), abs=0.01
+                )
                 assert 0.0 <= time.monotonic() - veh.position.at_s < 0.5
                 # the mode and armed state action_server puts in its heartbeat (PX4 encoding)
                 await sim.action.set_flight_mode(ServerFlightMode.OFFBOARD)
@@ -176,6 +200,7 @@ def test_fleet_sees_a_mavsdk_vehicle_its_components_position_and_mode():
                 # our GCS heartbeat reached MAVSDK: it knows system 255
                 ids = {await s.get_system_id() for s in await sim.sdk.get_systems()}
                 assert 255 in ids
+
     run(main())
 
 
@@ -184,8 +209,13 @@ def test_fleet_params_against_mavsdk_param_server():
         async with Fleet.open(fleet_config(param_timeout_s=0.1, param_retries=1)) as fleet:
             port = fleet.link.local_address[1]
             async with mavsdk_sim(f"udpout://127.0.0.1:{port}") as sim:
-                assert await until(lambda: fleet.registry.vehicle(7) is not None
-                                   and 191 in fleet.registry.vehicle(7).components, 3.0)
+                assert await until(
+                    lambda: (
+                        fleet.registry.vehicle(7) is not None
+                        and 191 in fleet.registry.vehicle(7).components
+                    ),
+                    3.0,
+                )
                 # a float on the companion component: confirmed by param_server's PARAM_VALUE echo
                 r = await fleet.params.set(7, 191, "WIFI_TXPWR", 13.0)
                 assert r.status is ParamStatus.CONFIRMED and r.value == 13.0 and r.attempts == 1
@@ -201,16 +231,26 @@ def test_fleet_params_against_mavsdk_param_server():
                 # (DOES_NOT_EXIST), which our client does not read, so it times out
                 t0 = time.monotonic()
                 r = await fleet.params.get(7, 1, "WIFI_TXPWR")
-                assert r.status is ParamStatus.TIMED_OUT and r.value is None and time.monotonic() - t0 < 1.0
+                assert (
+                    r.status is ParamStatus.TIMED_OUT
+                    and r.value is None
+                    and time.monotonic() - t0 < 1.0
+                )
                 r = await fleet.params.set(7, 191, "NO_SUCH", 1.0)
                 assert r.status is ParamStatus.TIMED_OUT and r.value is None
                 # a write of the wrong type is refused (PARAM_ERROR TYPE_MISMATCH, no PARAM_VALUE):
                 # our read-back finds the value kept
                 r = await fleet.params.set(7, 191, "WIFI_TXPWR", 25, ParamType.INT32)
-                assert r.status is ParamStatus.REJECTED and r.value == 13 and r.detail.startswith("vehicle holds")
+                assert (
+                    r.status is ParamStatus.REJECTED
+                    and r.value == 13
+                    and r.detail.startswith("vehicle holds")
+                )
                 assert await sim.params191.retrieve_param_float("WIFI_TXPWR") == 13.0
                 # integers: param_server is bytewise (PX4 style) only
-                r = await fleet.params.set(7, 1, "COM_OBL_RC_ACT", 3, ParamType.INT32, encoding=Encoding.BYTEWISE)
+                r = await fleet.params.set(
+                    7, 1, "COM_OBL_RC_ACT", 3, ParamType.INT32, encoding=Encoding.BYTEWISE
+                )
                 assert r.ok and r.value == 3
                 assert await sim.params1.retrieve_param_int("COM_OBL_RC_ACT") == 3
                 # a GENERIC autopilot (flavour OTHER) gets the byte-wise default too: the value the
@@ -219,6 +259,7 @@ def test_fleet_params_against_mavsdk_param_server():
                 r = await fleet.params.set(7, 1, "COM_OBL_RC_ACT", 4, ParamType.INT32)
                 assert r.ok and r.value == 4
                 assert await sim.params1.retrieve_param_int("COM_OBL_RC_ACT") == 4
+
     run(main())
 
 
@@ -248,9 +289,20 @@ class PumpedVehicle(ScriptedVehicle):
             self.heartbeat(191)
             lat, lon, alt, rel = self.where
             mav = self.components[1].mav
-            self.send(1, mav.global_position_int_encode(0, round(lat * 1e7), round(lon * 1e7),
-                                                        round(alt * 1000), round(rel * 1000),
-                                                        0, 0, 0, self.hdg_cdeg))
+            self.send(
+                1,
+                mav.global_position_int_encode(
+                    0,
+                    round(lat * 1e7),
+                    round(lon * 1e7),
+                    round(alt * 1000),
+                    round(rel * 1000),
+                    0,
+                    0,
+                    0,
+                    self.hdg_cdeg,
+                ),
+            )
             await asyncio.sleep(0.1)
 
 
@@ -264,8 +316,9 @@ async def scripted_and_mavsdk(**connect_kw: Any):
     pump = asyncio.create_task(v.pump())
     try:
         connect_kw.setdefault("mavsdk_timeout_s", 0.1)  # MAVSDK's per-try timeout: 0.5 s by default
-        async with await MavsdkVehicle.connect(f"udpin://127.0.0.1:{port}", ORIGIN, timeout_s=5.0,
-                                               **connect_kw) as mv:
+        async with await MavsdkVehicle.connect(
+            f"udpin://127.0.0.1:{port}", ORIGIN, timeout_s=5.0, **connect_kw
+        ) as mv:
             yield v, mv
     finally:
         pump.cancel()
@@ -286,7 +339,10 @@ def test_mavsdk_vehicle_connect_timeout_names_the_url_and_bad_urls_fail_clearly(
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as busy:
             busy.bind(("127.0.0.1", 0))
             with pytest.raises(ConnectionError, match="BIND_ERROR"):
-                await MavsdkVehicle.connect(f"udpin://127.0.0.1:{busy.getsockname()[1]}", ORIGIN, timeout_s=0.3)
+                await MavsdkVehicle.connect(
+                    f"udpin://127.0.0.1:{busy.getsockname()[1]}", ORIGIN, timeout_s=0.3
+                )
+
     caplog.set_level(logging.INFO, logger="fleet.mavsdk")
     route_mavsdk_logs()
     try:
@@ -295,7 +351,9 @@ def test_mavsdk_vehicle_connect_timeout_names_the_url_and_bad_urls_fail_clearly(
         unroute_mavsdk_logs()
     # MAVSDK's own log lines went to Python logging
     assert any("MAVSDK version: v4.1.0" in r.getMessage() for r in caplog.records)
-    assert any("Bind error" in r.getMessage() and r.levelno == logging.ERROR for r in caplog.records)
+    assert any(
+        "Bind error" in r.getMessage() and r.levelno == logging.ERROR for r in caplog.records
+    )
 
 
 def test_mavsdk_vehicle_position_and_params_against_the_scripted_px4():
@@ -304,13 +362,17 @@ def test_mavsdk_vehicle_position_and_params_against_the_scripted_px4():
             assert mv.system_id == 3 and mv.autopilot is Autopilot.PX4
             # position: GLOBAL_POSITION_INT -> MAVSDK telemetry -> venue ENU
             pos = await position_where(mv)
-            assert pos is not None and pos.value.enu.as_tuple() == pytest.approx(enu(*HERE[:3]), abs=0.01)
+            assert pos is not None and pos.value.enu.as_tuple() == pytest.approx(
+                enu(*HERE[:3]), abs=0.01
+            )
             assert pos.value.geo.lat_deg == pytest.approx(HERE[0], abs=1e-7)
             assert 0.0 <= time.monotonic() - pos.at_s < 0.5
             assert mv.home_amsl_m == pytest.approx(100.0, abs=1e-3)
             v.where = (41.16900, -8.68000, 105.0, 5.0)
             pos = await position_where(mv, lambda p: abs(p.value.geo.alt_amsl_m - 105.0) < 1e-3)
-            assert pos is not None and pos.value.enu.as_tuple() == pytest.approx(enu(41.169, -8.68, 105.0), abs=0.01)
+            assert pos is not None and pos.value.enu.as_tuple() == pytest.approx(
+                enu(41.169, -8.68, 105.0), abs=0.01
+            )
 
             # reads, on the autopilot and (select_component) on the companion computer
             r = await mv.get_param("MPC_XY_VEL")
@@ -318,14 +380,20 @@ def test_mavsdk_vehicle_position_and_params_against_the_scripted_px4():
             r = await mv.get_param("WIFI_TXPWR", component_id=191)
             assert r.status is ParamStatus.CONFIRMED and r.value == 10.0 and r.component_id == 191
             reads = [m for m in v.received if m.get_type() == "PARAM_REQUEST_READ"]
-            assert [(m.param_id, m.target_system, m.target_component) for m in reads[-2:]] == \
-                [("MPC_XY_VEL", 3, 1), ("WIFI_TXPWR", 3, 191)]
+            assert [(m.param_id, m.target_system, m.target_component) for m in reads[-2:]] == [
+                ("MPC_XY_VEL", 3, 1),
+                ("WIFI_TXPWR", 3, 191),
+            ]
             v.components[191].params["WIFI_TXPWR"] = Param(11.0)  # changed on board: no stale cache
             assert (await mv.get_param("WIFI_TXPWR", component_id=191)).value == 11.0
             # the autopilot does not have it and stays silent: MAVSDK gives up after 6 tries
             t0 = time.monotonic()
             r = await mv.get_param("WIFI_TXPWR")
-            assert r.status is ParamStatus.TIMED_OUT and r.value is None and r.detail == "MAVSDK TIMEOUT"
+            assert (
+                r.status is ParamStatus.TIMED_OUT
+                and r.value is None
+                and r.detail == "MAVSDK TIMEOUT"
+            )
             assert 0.5 <= time.monotonic() - t0 < 1.5  # 6 x 0.1 s
             # our own deadline comes first when it is shorter
             r = await mv.get_param("NO_SUCH", timeout_s=0.05)
@@ -333,10 +401,18 @@ def test_mavsdk_vehicle_position_and_params_against_the_scripted_px4():
 
             # writes
             r = await mv.set_param("WIFI_TXPWR", 13.0, component_id=191)
-            assert r.status is ParamStatus.CONFIRMED and r.value == 13.0 and r.detail == "confirmed by echo"
+            assert (
+                r.status is ParamStatus.CONFIRMED
+                and r.value == 13.0
+                and r.detail == "confirmed by echo"
+            )
             assert v.components[191].params["WIFI_TXPWR"].value == 13.0
             last_set = [m for m in v.received if m.get_type() == "PARAM_SET"][-1]
-            assert (last_set.param_id, last_set.target_component, last_set.param_type) == ("WIFI_TXPWR", 191, 9)
+            assert (last_set.param_id, last_set.target_component, last_set.param_type) == (
+                "WIFI_TXPWR",
+                191,
+                9,
+            )
             # refused: the vehicle echoes the value it kept (MAVSDK calls that TIMEOUT); read-back says which
             v.reject_params.add("WIFI_TXPWR")
             r = await mv.set_param("WIFI_TXPWR", 25.0, component_id=191)
@@ -347,7 +423,11 @@ def test_mavsdk_vehicle_position_and_params_against_the_scripted_px4():
             # no echo at all, but reads are answered: confirmed by read-back
             v.echo_params = False
             r = await mv.set_param("WIFI_TXPWR", 7.5, component_id=191)
-            assert r.status is ParamStatus.CONFIRMED and r.value == 7.5 and r.detail.startswith("confirmed by read-back")
+            assert (
+                r.status is ParamStatus.CONFIRMED
+                and r.value == 7.5
+                and r.detail.startswith("confirmed by read-back")
+            )
             v.echo_params = True
             # nobody answers
             r = await mv.set_param("NO_SUCH", 1.0, timeout_s=3.0)
@@ -364,6 +444,7 @@ def test_mavsdk_vehicle_position_and_params_against_the_scripted_px4():
                 await mv.get_param("COM_OBL_RC_ACT", ParamType.UINT8)
             with pytest.raises(ValueError, match="characters"):
                 await mv.set_param("A_NAME_LONGER_THAN_16", 1.0)
+
     run(main())
 
 
@@ -379,10 +460,19 @@ def test_mavsdk_vehicle_offboard_and_hold_against_the_scripted_px4():
             await mv.set_position_target(target)
 
             def setpoints(since: int = n0) -> list:
-                return [m for m in v.received[since:] if m.get_type() == "SET_POSITION_TARGET_GLOBAL_INT"]
+                return [
+                    m
+                    for m in v.received[since:]
+                    if m.get_type() == "SET_POSITION_TARGET_GLOBAL_INT"
+                ]
+
             assert await until(lambda: len(setpoints()) > 0, 1.0)
             sp = setpoints()[-1]
-            assert (sp.target_system, sp.target_component, sp.coordinate_frame) == (3, 1, 5)  # GLOBAL_INT: AMSL
+            assert (sp.target_system, sp.target_component, sp.coordinate_frame) == (
+                3,
+                1,
+                5,
+            )  # GLOBAL_INT: AMSL
             assert (sp.lat_int, sp.lon_int, sp.alt) == (411688000, -86791000, 120.0)
             assert sp.type_mask == 0x09F8  # position + yaw: MAVSDK always sends a yaw
             assert sp.yaw == pytest.approx(math.radians(90.0), abs=1e-4)  # the heading it had
@@ -415,6 +505,7 @@ def test_mavsdk_vehicle_offboard_and_hold_against_the_scripted_px4():
             res = await mv.start_offboard()
             assert res.status is ModeStatus.NOT_CONFIRMED and "HOLD" in res.detail
             assert 0.5 <= res.elapsed_s < 1.5
+
     run(main())
 
 
@@ -423,12 +514,21 @@ def test_mavsdk_vehicle_with_relative_altitude_targets():
         async with scripted_and_mavsdk(altitude_frame=AltitudeFrame.RELATIVE) as (v, mv):
             assert await until(lambda: mv.home_amsl_m is not None)
             n0 = len(v.received)
-            await mv.set_position_target(GeoPoint(41.16880, -8.67910, 120.0))  # AMSL in, 20 m above home out
-            assert await until(lambda: any(m.get_type() == "SET_POSITION_TARGET_GLOBAL_INT" for m in v.received[n0:]))
-            sp = [m for m in v.received[n0:] if m.get_type() == "SET_POSITION_TARGET_GLOBAL_INT"][-1]
+            await mv.set_position_target(
+                GeoPoint(41.16880, -8.67910, 120.0)
+            )  # AMSL in, 20 m above home out
+            assert await until(
+                lambda: any(
+                    m.get_type() == "SET_POSITION_TARGET_GLOBAL_INT" for m in v.received[n0:]
+                )
+            )
+            sp = [m for m in v.received[n0:] if m.get_type() == "SET_POSITION_TARGET_GLOBAL_INT"][
+                -1
+            ]
             assert sp.coordinate_frame == 6 and sp.alt == pytest.approx(20.0, abs=1e-3)
             with pytest.raises(ValueError, match="lat"):
                 await mv.set_position_target(GeoPoint(95.0, 0.0, 100.0))
+
     run(main())
 
 
@@ -436,11 +536,18 @@ def test_mavsdk_vehicle_against_the_mavsdk_vehicle():
     async def main():
         port = free_udp_port()
         async with mavsdk_sim(f"udpout://127.0.0.1:{port}", system_id=9) as sim:
-            async with await MavsdkVehicle.connect(f"udpin://127.0.0.1:{port}", ORIGIN, timeout_s=5.0,
-                                                   mavsdk_timeout_s=0.1, mode_timeout_s=1.5) as mv:
+            async with await MavsdkVehicle.connect(
+                f"udpin://127.0.0.1:{port}",
+                ORIGIN,
+                timeout_s=5.0,
+                mavsdk_timeout_s=0.1,
+                mode_timeout_s=1.5,
+            ) as mv:
                 assert mv.system_id == 9 and mv.autopilot is Autopilot.GENERIC
                 pos = await position_where(mv)
-                assert pos is not None and pos.value.enu.as_tuple() == pytest.approx(enu(*HERE[:3]), abs=0.01)
+                assert pos is not None and pos.value.enu.as_tuple() == pytest.approx(
+                    enu(*HERE[:3]), abs=0.01
+                )
                 # params: the companion component and the autopilot, both served by param_server
                 r = await mv.set_param("WIFI_TXPWR", 12.0, component_id=191)
                 assert r.status is ParamStatus.CONFIRMED and r.value == 12.0
@@ -449,11 +556,21 @@ def test_mavsdk_vehicle_against_the_mavsdk_vehicle():
                 assert r.ok and r.value == 5.0
                 # param_server answers PARAM_ERROR for what it does not have: an explicit refusal
                 r = await mv.get_param("WIFI_TXPWR")  # not on component 1
-                assert r.status is ParamStatus.REJECTED and r.value is None and r.detail == "MAVSDK DOES_NOT_EXIST"
+                assert (
+                    r.status is ParamStatus.REJECTED
+                    and r.value is None
+                    and r.detail == "MAVSDK DOES_NOT_EXIST"
+                )
                 r = await mv.set_param("NO_SUCH", 1.0, component_id=191)
                 assert r.status is ParamStatus.REJECTED and "DOES_NOT_EXIST" in r.detail
-                r = await mv.set_param("COM_OBL_RC_ACT", 2.0)  # an INT32 parameter written as a float
-                assert r.status is ParamStatus.REJECTED and r.value is None and "TYPE_MISMATCH" in r.detail
+                r = await mv.set_param(
+                    "COM_OBL_RC_ACT", 2.0
+                )  # an INT32 parameter written as a float
+                assert (
+                    r.status is ParamStatus.REJECTED
+                    and r.value is None
+                    and "TYPE_MISMATCH" in r.detail
+                )
                 assert await sim.params1.retrieve_param_int("COM_OBL_RC_ACT") == 0
                 r = await mv.set_param("COM_OBL_RC_ACT", 4, ParamType.INT32)
                 assert r.ok and await sim.params1.retrieve_param_int("COM_OBL_RC_ACT") == 4
@@ -469,6 +586,7 @@ def test_mavsdk_vehicle_against_the_mavsdk_vehicle():
                 assert res.status is ModeStatus.REJECTED and "COMMAND_DENIED" in res.detail
                 assert ("COMMAND_DENIED", "HOLD") in sim.mode_requests
                 assert mv.flight_mode is FlightMode.OFFBOARD
+
     run(main())
 
 
@@ -488,4 +606,5 @@ def test_close_cancels_the_subscriptions_and_waits_for_running_calls():
             with pytest.raises(RuntimeError, match="closed"):
                 await mv.get_param("MPC_XY_VEL")
             await mv.close()  # idempotent (and the context manager closes again)
+
     run(main())

@@ -12,9 +12,10 @@ import math
 
 import pymap3d
 import pytest
+from aio import free_udp_port, run, until
+from helpers import ORIGIN
 from pymavlink.dialects.v20 import common as mavlink2
 
-from aio import free_udp_port, run, until
 from fgwp_mav.service.config import ServiceConfig
 from fgwp_mav.service.preflight import fence_contains_venue, venue_fence_items
 from fleet.fleet import Fleet, FleetConfig
@@ -25,7 +26,6 @@ from sim.faults import LinkFaults
 from sim.fleet import SimFleet
 from sim.mission import inside_polygon
 from sim.vehicle import VehicleSpec
-from helpers import ORIGIN
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -33,14 +33,32 @@ FENCE = mavlink2.MAV_MISSION_TYPE_FENCE
 
 
 @contextlib.asynccontextmanager
-async def fleet_and_sim(flavour: str = "px4", link: LinkFaults | None = None, extra_gcs=(), speed: float = 4.0,
-                        start_enu=(0.0, 0.0, 12.0), params=None):
-    cfg = FleetConfig(link=LinkConfig(listen=parse_endpoint("udpin:127.0.0.1:0")), origin=ORIGIN,
-                      param_timeout_s=0.3, param_retries=8)
+async def fleet_and_sim(
+    flavour: str = "px4",
+    link: LinkFaults | None = None,
+    extra_gcs=(),
+    speed: float = 4.0,
+    start_enu=(0.0, 0.0, 12.0),
+    params=None,
+):
+    cfg = FleetConfig(
+        link=LinkConfig(listen=parse_endpoint("udpin:127.0.0.1:0")),
+        origin=ORIGIN,
+        param_timeout_s=0.3,
+        param_retries=8,
+    )
     async with Fleet.open(cfg) as fleet:
-        spec = VehicleSpec(1, flavour=flavour, role="fgw", start_enu_m=start_enu, link=link or LinkFaults(),
-                           params=dict(params or {}))
-        sim = SimFleet([spec], gcs=[fleet.link.local_address, *extra_gcs], origin=ORIGIN, speed=speed)
+        spec = VehicleSpec(
+            1,
+            flavour=flavour,
+            role="fgw",
+            start_enu_m=start_enu,
+            link=link or LinkFaults(),
+            params=dict(params or {}),
+        )
+        sim = SimFleet(
+            [spec], gcs=[fleet.link.local_address, *extra_gcs], origin=ORIGIN, speed=speed
+        )
         await sim.start()
         task = asyncio.create_task(sim.run())
         try:
@@ -56,10 +74,19 @@ async def fleet_and_sim(flavour: str = "px4", link: LinkFaults | None = None, ex
 def square(cx: float, cy: float, half_m: float) -> list[MissionItem]:
     out = []
     for seq, (x, y) in enumerate([(-1, -1), (1, -1), (1, 1), (-1, 1)]):
-        lat, lon, _ = pymap3d.enu2geodetic(cx + x * half_m, cy + y * half_m, 0.0, ORIGIN.lat_deg, ORIGIN.lon_deg,
-                                           ORIGIN.alt_amsl_m)
-        out.append(MissionItem(seq, mavlink2.MAV_FRAME_GLOBAL_INT, mavlink2.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION,
-                               4.0, x=int(round(lat * 1e7)), y=int(round(lon * 1e7))))
+        lat, lon, _ = pymap3d.enu2geodetic(
+            cx + x * half_m, cy + y * half_m, 0.0, ORIGIN.lat_deg, ORIGIN.lon_deg, ORIGIN.alt_amsl_m
+        )
+        out.append(
+            MissionItem(
+                seq,
+                mavlink2.MAV_FRAME_GLOBAL_INT,
+                mavlink2.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION,
+                4.0,
+                x=int(round(lat * 1e7)),
+                y=int(round(lon * 1e7)),
+            )
+        )
     return out
 
 
@@ -82,18 +109,29 @@ def test_fence_upload_download_clear_with_the_sim(flavour):
             await fleet.mission.upload(1, 1, items)
             bad = [MissionItem(0, 0, mavlink2.MAV_CMD_NAV_WAYPOINT)]
             r = await fleet.mission.upload(1, 1, bad)
-            assert r.status is MissionStatus.REJECTED and r.ack == mavlink2.MAV_MISSION_INVALID_PARAM1, r
+            assert (
+                r.status is MissionStatus.REJECTED and r.ack == mavlink2.MAV_MISSION_INVALID_PARAM1
+            ), r
             assert len(sim.fgw.fence.items) == 4
+
     run(main(), 40)
 
 
 def test_fence_transfers_converge_over_a_lossy_link():
     async def main():
-        async with fleet_and_sim(link=LinkFaults(loss=0.3, duplicate=0.1, reorder=0.1)) as (fleet, sim):
-            items = square(0.0, 0.0, 40.0) + [MissionItem(4, mavlink2.MAV_FRAME_GLOBAL_INT,
-                                                          mavlink2.MAV_CMD_NAV_FENCE_RETURN_POINT,
-                                                          x=int(round(ORIGIN.lat_deg * 1e7)),
-                                                          y=int(round(ORIGIN.lon_deg * 1e7)))]
+        async with fleet_and_sim(link=LinkFaults(loss=0.3, duplicate=0.1, reorder=0.1)) as (
+            fleet,
+            sim,
+        ):
+            items = square(0.0, 0.0, 40.0) + [
+                MissionItem(
+                    4,
+                    mavlink2.MAV_FRAME_GLOBAL_INT,
+                    mavlink2.MAV_CMD_NAV_FENCE_RETURN_POINT,
+                    x=int(round(ORIGIN.lat_deg * 1e7)),
+                    y=int(round(ORIGIN.lon_deg * 1e7)),
+                )
+            ]
             resent = 0
             for _ in range(2):
                 up = await fleet.mission.upload(1, 1, items, timeout_s=0.15, retries=10)
@@ -103,35 +141,49 @@ def test_fence_transfers_converge_over_a_lossy_link():
                 resent += up.resent + down.resent
             assert resent > 0  # the loss was real, and the retries made up for it
             assert [it.command for it in sim.fgw.fence.items] == [it.command for it in items]
+
     run(main(), 50)
 
 
 def test_no_vehicle_times_out_with_a_typed_result():
     async def main():
-        cfg = FleetConfig(link=LinkConfig(listen=parse_endpoint("udpin:127.0.0.1:0"),
-                                          peers=(parse_endpoint(f"udpout:127.0.0.1:{free_udp_port()}"),)),
-                          origin=ORIGIN)
+        cfg = FleetConfig(
+            link=LinkConfig(
+                listen=parse_endpoint("udpin:127.0.0.1:0"),
+                peers=(parse_endpoint(f"udpout:127.0.0.1:{free_udp_port()}"),),
+            ),
+            origin=ORIGIN,
+        )
         async with Fleet.open(cfg) as fleet:
             r = await fleet.mission.upload(7, 1, square(0, 0, 10), timeout_s=0.05, retries=2)
             assert r.status is MissionStatus.TIMED_OUT and r.resent == 2 and not r.ok
             d = await fleet.mission.download(7, 1, timeout_s=0.05, retries=1)
             assert d.status is MissionStatus.TIMED_OUT
+
     run(main(), 10)
 
 
-@pytest.mark.parametrize("flavour,param,action,mode", [
-    ("px4", "GF_ACTION", 3, "AUTO.RTL"),
-    ("ardupilot", "FENCE_ACTION", 2, "LAND"),
-])
+@pytest.mark.parametrize(
+    "flavour,param,action,mode",
+    [
+        ("px4", "GF_ACTION", 3, "AUTO.RTL"),
+        ("ardupilot", "FENCE_ACTION", 2, "LAND"),
+    ],
+)
 def test_sim_enforces_the_uploaded_fence(flavour, param, action, mode):
     """A vehicle flown out of the polygon does its fence action and reports the breach."""
+
     async def main():
         enable = {"FENCE_ENABLE": 1} if flavour == "ardupilot" else {}
-        async with fleet_and_sim(flavour, params={param: action, **enable}, speed=6.0) as (fleet, sim):
+        async with fleet_and_sim(flavour, params={param: action, **enable}, speed=6.0) as (
+            fleet,
+            sim,
+        ):
             assert (await fleet.mission.upload(1, 1, square(0.0, 0.0, 10.0))).ok
             v = sim.fgw
             assert v.fence.breach(v.position_enu) is None
             import numpy as np
+
             v.set_target(np.array([25.0, 0.0, 12.0]))  # a fly-away
             assert await until(lambda: v.mode == mode, 15.0), v.mode
             assert v.fence.breach_count == 1 and v.position_enu[0] > 10.0
@@ -142,11 +194,13 @@ def test_sim_enforces_the_uploaded_fence(flavour, param, action, mode):
             alt_param = "GF_MAX_VER_DIST" if flavour == "px4" else "FENCE_ALT_MAX"
             assert (await fleet.params.set(1, 1, alt_param, 10.0, ParamType.REAL32)).ok
             assert "altitude" in (v.fence.breach(np.array([0.0, 0.0, 12.0])) or "")
+
     run(main(), 50)
 
 
 def test_inside_polygon_rule():
     import numpy as np
+
     sq = np.array([(-1.0, -1.0), (1.0, -1.0), (1.0, 1.0), (-1.0, 1.0)])
     assert inside_polygon(0.0, 0.0, sq) and inside_polygon(1.0, 0.0, sq)
     assert not inside_polygon(1.5, 0.0, sq) and not inside_polygon(0.0, -2.0, sq)
@@ -160,27 +214,44 @@ def test_inside_polygon_rule():
 def test_against_mavsdk_geofence_both_ways():
     """MAVSDK (an independent client) uploads a fence to the sim, we download it; we upload the
     venue fence, MAVSDK downloads it."""
-    pytest.importorskip("mavsdk.asyncio", reason="needs the mavsdk extra: pip install 'fgwp-mav[mavsdk]'")
+    pytest.importorskip(
+        "mavsdk.asyncio", reason="needs the mavsdk extra: pip install 'fgwp-mav[mavsdk]'"
+    )
     from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
-    from mavsdk.asyncio.plugins.geofence import FenceType, GeofenceAsync, GeofenceData, Point, Polygon
+    from mavsdk.asyncio.plugins.geofence import (
+        FenceType,
+        GeofenceAsync,
+        GeofenceData,
+        Point,
+        Polygon,
+    )
 
     async def main():
         port = free_udp_port()
         async with fleet_and_sim(extra_gcs=[("127.0.0.1", port)]) as (fleet, sim):
-            async with Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION)) as sdk:
+            async with Mavsdk(
+                Configuration.create_with_component_type(ComponentType.GROUND_STATION)
+            ) as sdk:
                 await sdk.add_any_connection(f"udpin://127.0.0.1:{port}")
                 system = await sdk.first_autopilot(timeout_s=10)
                 gf = GeofenceAsync(system)
                 pts = []
                 for e, n in ((-30, -30), (30, -30), (30, 30), (-30, 30), (0, 45)):
-                    lat, lon, _ = pymap3d.enu2geodetic(e, n, 0.0, ORIGIN.lat_deg, ORIGIN.lon_deg, ORIGIN.alt_amsl_m)
+                    lat, lon, _ = pymap3d.enu2geodetic(
+                        e, n, 0.0, ORIGIN.lat_deg, ORIGIN.lon_deg, ORIGIN.alt_amsl_m
+                    )
                     pts.append(Point(float(lat), float(lon)))
-                await gf.upload_geofence(GeofenceData(polygons=[Polygon(pts, FenceType.INCLUSION)], circles=[]))
+                await gf.upload_geofence(
+                    GeofenceData(polygons=[Polygon(pts, FenceType.INCLUSION)], circles=[])
+                )
                 assert len(sim.fgw.fence.items) == 5
                 down = await fleet.mission.download(1, 1)
                 assert down.ok and len(down.items) == 5
-                assert all(it.command == mavlink2.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION and int(it.param1) == 5
-                           for it in down.items)
+                assert all(
+                    it.command == mavlink2.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION
+                    and int(it.param1) == 5
+                    for it in down.items
+                )
                 for it, p in zip(down.items, pts):
                     assert math.isclose(it.x * 1e-7, p.latitude_deg, abs_tol=2e-7)
                     assert math.isclose(it.y * 1e-7, p.longitude_deg, abs_tol=2e-7)
@@ -193,6 +264,7 @@ def test_against_mavsdk_geofence_both_ways():
                 for it, p in zip(items, got.polygons[0].points):
                     assert math.isclose(it.x * 1e-7, p.latitude_deg, abs_tol=2e-7)
                     assert math.isclose(it.y * 1e-7, p.longitude_deg, abs_tol=2e-7)
+
     logging.getLogger("mavsdk").setLevel(logging.WARNING)
     run(main(), 50)
 
@@ -219,20 +291,41 @@ class _OldStyleVehicle(asyncio.DatagramProtocol):
             t = m.get_type()
             if t == "MISSION_COUNT" and m.mission_type == FENCE:
                 self.count, self.got = m.count, []
-                self.send(self.mav.mission_request_encode(m.get_srcSystem(), m.get_srcComponent(), 0, FENCE), addr)
+                self.send(
+                    self.mav.mission_request_encode(
+                        m.get_srcSystem(), m.get_srcComponent(), 0, FENCE
+                    ),
+                    addr,
+                )
             elif t == "MISSION_ITEM_INT" and m.mission_type == FENCE:
                 if m.seq == len(self.got):
                     self.got.append(m)
                 if m.seq == 0 and not self.asked_twice:
                     self.asked_twice = True
-                    self.send(self.mav.mission_request_encode(m.get_srcSystem(), m.get_srcComponent(), 0, FENCE), addr)
+                    self.send(
+                        self.mav.mission_request_encode(
+                            m.get_srcSystem(), m.get_srcComponent(), 0, FENCE
+                        ),
+                        addr,
+                    )
                     continue
                 if len(self.got) < self.count:
-                    self.send(self.mav.mission_request_encode(m.get_srcSystem(), m.get_srcComponent(), len(self.got),
-                                                              FENCE), addr)
+                    self.send(
+                        self.mav.mission_request_encode(
+                            m.get_srcSystem(), m.get_srcComponent(), len(self.got), FENCE
+                        ),
+                        addr,
+                    )
                 else:
-                    self.send(self.mav.mission_ack_encode(m.get_srcSystem(), m.get_srcComponent(),
-                                                          mavlink2.MAV_MISSION_ACCEPTED, FENCE), addr)
+                    self.send(
+                        self.mav.mission_ack_encode(
+                            m.get_srcSystem(),
+                            m.get_srcComponent(),
+                            mavlink2.MAV_MISSION_ACCEPTED,
+                            FENCE,
+                        ),
+                        addr,
+                    )
 
 
 def test_upload_to_a_scripted_vehicle_answering_mission_request():
@@ -241,15 +334,23 @@ def test_upload_to_a_scripted_vehicle_answering_mission_request():
         t, veh = await loop.create_datagram_endpoint(_OldStyleVehicle, local_addr=("127.0.0.1", 0))
         try:
             port = t.get_extra_info("sockname")[1]
-            cfg = FleetConfig(link=LinkConfig(listen=parse_endpoint("udpin:127.0.0.1:0"),
-                                              peers=(parse_endpoint(f"udpout:127.0.0.1:{port}"),)), origin=ORIGIN)
+            cfg = FleetConfig(
+                link=LinkConfig(
+                    listen=parse_endpoint("udpin:127.0.0.1:0"),
+                    peers=(parse_endpoint(f"udpout:127.0.0.1:{port}"),),
+                ),
+                origin=ORIGIN,
+            )
             async with Fleet.open(cfg) as fleet:
                 items = venue_fence_items(ServiceConfig())
                 r = await fleet.mission.upload(9, 1, items)
                 assert r.ok, r
-                assert fleet.mission.counters["request_not_int"] >= 5  # 4 items + the repeated request
+                assert (
+                    fleet.mission.counters["request_not_int"] >= 5
+                )  # 4 items + the repeated request
                 assert [m.seq for m in veh.got] == [0, 1, 2, 3]
                 assert all(MissionItem.from_message(m).same(it) for m, it in zip(veh.got, items))
         finally:
             t.close()
+
     run(main(), 15)

@@ -10,16 +10,16 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import make_scenario
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from oracles import cvx_min_power_dbm
 
 from fgwp_mav import Scenario, solve
 from fgwp_mav.placement.exact import weighted_center
 from fgwp_mav.placement.multi import k_center
 from fgwp_mav.radio import k_db
 from fgwp_mav.scenario import Placement, PlacementStatus
-from oracles import cvx_min_power_dbm
-from helpers import make_scenario
 
 REPO = Path(__file__).resolve().parents[1]
 K_DB = k_db()
@@ -32,18 +32,26 @@ def radii(snr):
 
 
 def scenario(points, snr, sep=1.0, gateways=1, lo=LO, hi=HI, **radio):
-    return make_scenario([{"position": list(map(float, p)), "snr_db": float(s)} for p, s in zip(points, snr)],
-                         lo, hi, radio={"p_min_dbm": 0.0, "p_max_dbm": 30.0, **radio}, sep=sep, gateways=gateways)
+    return make_scenario(
+        [{"position": list(map(float, p)), "snr_db": float(s)} for p, s in zip(points, snr)],
+        lo,
+        hi,
+        radio={"p_min_dbm": 0.0, "p_max_dbm": 30.0, **radio},
+        sep=sep,
+        gateways=gateways,
+    )
 
 
 def restricted_growth_strings(n, k):
     """Every partition of range(n) into at most k labelled-by-first-appearance blocks."""
+
     def rec(prefix, used):
         if len(prefix) == n:
             yield prefix
             return
         for c in range(min(used + 1, k)):
             yield from rec(prefix + [c], max(used, c + 1))
+
     yield from rec([], 0)
 
 
@@ -58,7 +66,9 @@ def brute_force_db(points, snr, ks):
         for r in range(1, n + 1):
             for sub in itertools.combinations(range(n), r):
                 idx = list(sub)
-                table[sub] = -math.inf if r == 1 else cvx_min_power_dbm(points[idx], a[idx], LO, HI)[0]
+                table[sub] = (
+                    -math.inf if r == 1 else cvx_min_power_dbm(points[idx], a[idx], LO, HI)[0]
+                )
     out = {}
     for k in ks:
         best = math.inf
@@ -97,7 +107,9 @@ def test_two_far_pairs_closed_form():
     by_id = {f.id: f.gateway for f in p.faps}
     assert by_id["f0"] == by_id["f1"] != by_id["f2"] == by_id["f3"]
     # the per-FGW power need: the narrow pair needs 20 log10(1) + 20 - K
-    assert sorted(p.gateway_tx_power_dbm) == pytest.approx(sorted([20 - K_DB, 20 * math.log10(1.5) + 20 - K_DB]))
+    assert sorted(p.gateway_tx_power_dbm) == pytest.approx(
+        sorted([20 - K_DB, 20 * math.log10(1.5) + 20 - K_DB])
+    )
 
 
 @settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -113,8 +125,9 @@ def test_properties_k1_today_monotone_venue_separation(seed, n, sep):
     assert r1.feasible == one.feasible
     assert r1.s == pytest.approx(one.s, rel=1e-9)
     timeless = {"diagnostics": {"solve_time_s"}}
-    assert (solve(scenario(points, snr, sep), gateways=1).model_dump(exclude=timeless)
-            == solve(scenario(points, snr, sep)).model_dump(exclude=timeless))
+    assert solve(scenario(points, snr, sep), gateways=1).model_dump(exclude=timeless) == solve(
+        scenario(points, snr, sep)
+    ).model_dump(exclude=timeless)
     prev = math.inf
     for k in (1, 2, 3):
         p = solve(scenario(points, snr, sep), gateways=k)
@@ -150,7 +163,9 @@ def test_separation_between_fgws_and_every_fap_in_a_crowd():
         p = solve(scenario(points, snr, sep=2.5), gateways=k)
         X = np.array(p.positions)
         assert np.sqrt(((points[:, None] - X[None]) ** 2).sum(-1)).min() >= 2.5 * (1 - 1e-6)
-        assert np.sqrt(((X[:, None] - X[None]) ** 2).sum(-1))[np.triu_indices(k, 1)].min() >= 2.5 * (1 - 1e-6)
+        assert np.sqrt(((X[:, None] - X[None]) ** 2).sum(-1))[
+            np.triu_indices(k, 1)
+        ].min() >= 2.5 * (1 - 1e-6)
         assert p.diagnostics.certificate.lower_bound_dbm <= p.required_tx_power_dbm + 1e-9
 
 
@@ -181,13 +196,17 @@ def test_infeasible_when_no_point_keeps_the_separation():
 
 
 def test_over_capacity_as_for_one_gateway():
-    sc = Scenario.model_validate({
-        "venue": {"min": list(LO), "max": list(HI)},
-        "gateways": 2,
-        "faps": [{"id": "a", "position": [0, 0, 5], "demand_bps": 500e6},
-                 {"id": "b", "position": [3, 3, 10], "demand_bps": 1e6},
-                 {"id": "c", "position": [-4, 2, 12], "demand_bps": 1e6}],
-    })
+    sc = Scenario.model_validate(
+        {
+            "venue": {"min": list(LO), "max": list(HI)},
+            "gateways": 2,
+            "faps": [
+                {"id": "a", "position": [0, 0, 5], "demand_bps": 500e6},
+                {"id": "b", "position": [3, 3, 10], "demand_bps": 1e6},
+                {"id": "c", "position": [-4, 2, 12], "demand_bps": 1e6},
+            ],
+        }
+    )
     p = solve(sc)
     assert p.status is PlacementStatus.DEMAND_EXCEEDS_CAPACITY
     assert p.over_capacity == ["a"]
@@ -208,8 +227,13 @@ def test_time_budget_gives_best_and_a_proven_bound():
 
 def test_gateways_validated_and_baselines_refuse_several():
     with pytest.raises(ValueError, match="gateways"):
-        Scenario.model_validate({"venue": {"min": [0, 0, 0], "max": [1, 1, 1]}, "gateways": 0,
-                                 "faps": [{"id": "a", "position": [0, 0, 0], "snr_db": 20}]})
+        Scenario.model_validate(
+            {
+                "venue": {"min": [0, 0, 0], "max": [1, 1, 1]},
+                "gateways": 0,
+                "faps": [{"id": "a", "position": [0, 0, 0], "snr_db": 20}],
+            }
+        )
     sc = scenario(np.array([[0, 0, 5.0], [3, 3, 9.0]]), [20, 20])
     with pytest.raises(ValueError, match="one FGW"):
         solve(sc, "slsqp", gateways=2)
@@ -227,13 +251,20 @@ def test_placement_json_round_trip_with_lazy_fap_views():
     with pytest.raises(IndexError):
         p.faps[9]
     # a Placement given without positions (one FGW) gets [position]
-    one = Placement.model_validate({k: v for k, v in data.items() if k not in ("positions", "gateway_tx_power_dbm")})
+    one = Placement.model_validate(
+        {k: v for k, v in data.items() if k not in ("positions", "gateway_tx_power_dbm")}
+    )
     assert one.positions == [tuple(data["position"])]
 
 
 def run_cli(*args):
-    return subprocess.run([sys.executable, "-m", "fgwp_mav.cli", *args], capture_output=True, text=True, timeout=120,
-                          cwd=REPO)
+    return subprocess.run(
+        [sys.executable, "-m", "fgwp_mav.cli", *args],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=REPO,
+    )
 
 
 def test_cli_solve_shows_the_assignment(tmp_path):
@@ -263,15 +294,19 @@ def test_two_gateway_example_config_saves_power():
 
 
 def demand_scenario(points, demand, sep=1e-3, gateways=2, channel_per_gateway=True):
-    return Scenario.model_validate({
-        "venue": {"min": list(LO), "max": list(HI)},
-        "radio": {"p_min_dbm": 0.0, "p_max_dbm": 30.0},
-        "min_separation_m": sep,
-        "gateways": gateways,
-        "channel_per_gateway": channel_per_gateway,
-        "faps": [{"id": f"f{i}", "position": list(map(float, p)), "demand_bps": float(t)}
-                 for i, (p, t) in enumerate(zip(points, demand))],
-    })
+    return Scenario.model_validate(
+        {
+            "venue": {"min": list(LO), "max": list(HI)},
+            "radio": {"p_min_dbm": 0.0, "p_max_dbm": 30.0},
+            "min_separation_m": sep,
+            "gateways": gateways,
+            "channel_per_gateway": channel_per_gateway,
+            "faps": [
+                {"id": f"f{i}", "position": list(map(float, p)), "demand_bps": float(t)}
+                for i, (p, t) in enumerate(zip(points, demand))
+            ],
+        }
+    )
 
 
 def test_channel_per_gateway_matches_brute_force_with_the_cell_fair_share():
@@ -285,14 +320,22 @@ def test_channel_per_gateway_matches_brute_force_with_the_cell_fair_share():
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         for r in range(1, n + 1):
-            snr_r, mcs_r = required_snr_for_demand(demand, r, VHT_160MHZ_800NS_1SS)  # a cell of r FAPs
+            snr_r, mcs_r = required_snr_for_demand(
+                demand, r, VHT_160MHZ_800NS_1SS
+            )  # a cell of r FAPs
             assert (mcs_r >= 0).all()
             for sub in itertools.combinations(range(n), r):
                 idx = list(sub)
-                table[sub] = -math.inf if r == 1 else cvx_min_power_dbm(points[idx], radii(snr_r[idx]), LO, HI)[0]
+                table[sub] = (
+                    -math.inf
+                    if r == 1
+                    else cvx_min_power_dbm(points[idx], radii(snr_r[idx]), LO, HI)[0]
+                )
     for k in (2, 3):
-        want = min(max(table[tuple(i for i in range(n) if lab[i] == c)] for c in set(lab))
-                   for lab in restricted_growth_strings(n, k))
+        want = min(
+            max(table[tuple(i for i in range(n) if lab[i] == c)] for c in set(lab))
+            for lab in restricted_growth_strings(n, k)
+        )
         p = solve(demand_scenario(points, demand, gateways=k))
         assert p.status is PlacementStatus.OPTIMAL
         assert p.required_tx_power_dbm == pytest.approx(want, abs=1e-5), k
@@ -301,7 +344,9 @@ def test_channel_per_gateway_matches_brute_force_with_the_cell_fair_share():
         # each FAP's MCS is the fair share over its own cell
         sizes = np.bincount([f.gateway for f in p.faps], minlength=k)
         for i, f in enumerate(p.faps):
-            _, mcs = required_snr_for_demand(demand[i:i + 1], int(sizes[f.gateway]), VHT_160MHZ_800NS_1SS)
+            _, mcs = required_snr_for_demand(
+                demand[i : i + 1], int(sizes[f.gateway]), VHT_160MHZ_800NS_1SS
+            )
             assert f.required_mcs == int(mcs[0])
             assert f.served
         # a channel per cell never needs more power than one shared channel
@@ -327,7 +372,12 @@ def test_bench_tables_for_gateways_and_end_to_end(tmp_path):
     rows = run_multi_bench((2, 3), (6,), networks=2, min_time_s=0.0)
     assert [(r.k, r.n) for r in rows] == [(2, 6), (3, 6)]
     for r in rows:
-        assert r.exact == 2 and r.gap_max_db <= 1e-6 and r.saved_min_db >= -1e-9 and r.core_median_ms > 0
+        assert (
+            r.exact == 2
+            and r.gap_max_db <= 1e-6
+            and r.saved_min_db >= -1e-9
+            and r.core_median_ms > 0
+        )
     e2e = run_end_to_end(networks=2, rounds=2, big_networks=1, big_rounds=1, big_n=300)
     assert [r.n for r in e2e] == [20, 30, 300, 300]
     assert e2e[0].slsqp_median_ms > 0 and e2e[0].slsqp_over_solve > 1

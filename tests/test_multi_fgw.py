@@ -12,26 +12,30 @@ from typing import Any
 
 import numpy as np
 import pytest
+from aio import run, until
+from test_service import daemon_and_sim
 
 from fgwp_mav import Scenario, solve
-from fgwp_mav.service.metrics import metrics_text
-from fgwp_mav.service.observe import status
 from fgwp_mav.service.config import ConfigError, ServiceConfig, load_config
+from fgwp_mav.service.metrics import metrics_text
 from fgwp_mav.service.multi_fgw import served_level_s, transition_for
+from fgwp_mav.service.observe import status
 from sim.demand import Constant, Piecewise
 from sim.fleet import SimFleet
 from sim.vehicle import VehicleSpec
-from aio import run, until
-from test_service import daemon_and_sim
 
 VENUE = {"min": [-60.0, -30.0, 5.0], "max": [60.0, 30.0, 40.0]}
 GWS = [1, 8]
 
 
 def cfg_for(faps: list[int], **over: Any) -> ServiceConfig:
-    data: dict[str, Any] = {"mavlink": {"listen": "udpin:127.0.0.1:0"}, "venue": VENUE,
-                            "fleet": {"gateway": GWS, "access_points": faps},
-                            "log": {"decision_log": None}, "planner": {"period_s": 0.5}}
+    data: dict[str, Any] = {
+        "mavlink": {"listen": "udpin:127.0.0.1:0"},
+        "venue": VENUE,
+        "fleet": {"gateway": GWS, "access_points": faps},
+        "log": {"decision_log": None},
+        "planner": {"period_s": 0.5},
+    }
     for k, v in over.items():
         data.setdefault(k, {}).update(v)
     return ServiceConfig.model_validate(data)
@@ -39,24 +43,43 @@ def cfg_for(faps: list[int], **over: Any) -> ServiceConfig:
 
 def two_clusters(flavour: str = "px4", demand_2=None, demand_4=None) -> list[VehicleSpec]:
     """Two mirrored clusters on the x axis: {2, 3} on the west, {4, 5} on the east."""
-    return [VehicleSpec(1, flavour=flavour, role="fgw", start_enu_m=(-30.0, 0.0, 12.0)),
-            VehicleSpec(8, flavour=flavour, role="fgw", start_enu_m=(30.0, 0.0, 12.0)),
-            VehicleSpec(2, flavour=flavour, start_enu_m=(-50.0, 0.0, 10.0), demand=demand_2 or Constant(60.0)),
-            VehicleSpec(3, flavour=flavour, start_enu_m=(-14.0, 3.0, 10.0), demand=Constant(20.0)),
-            VehicleSpec(4, flavour=flavour, start_enu_m=(50.0, 0.0, 10.0), demand=demand_4 or Constant(60.0)),
-            VehicleSpec(5, flavour=flavour, start_enu_m=(14.0, -3.0, 10.0), demand=Constant(20.0))]
+    return [
+        VehicleSpec(1, flavour=flavour, role="fgw", start_enu_m=(-30.0, 0.0, 12.0)),
+        VehicleSpec(8, flavour=flavour, role="fgw", start_enu_m=(30.0, 0.0, 12.0)),
+        VehicleSpec(
+            2, flavour=flavour, start_enu_m=(-50.0, 0.0, 10.0), demand=demand_2 or Constant(60.0)
+        ),
+        VehicleSpec(3, flavour=flavour, start_enu_m=(-14.0, 3.0, 10.0), demand=Constant(20.0)),
+        VehicleSpec(
+            4, flavour=flavour, start_enu_m=(50.0, 0.0, 10.0), demand=demand_4 or Constant(60.0)
+        ),
+        VehicleSpec(5, flavour=flavour, start_enu_m=(14.0, -3.0, 10.0), demand=Constant(20.0)),
+    ]
 
 
 def truth(sim: SimFleet, cfg: ServiceConfig):
-    sc = Scenario.model_validate({
-        "venue": VENUE, "radio": {"p_min_dbm": cfg.radio.p_min_dbm, "p_max_dbm": cfg.radio.p_max_dbm},
-        "min_separation_m": cfg.planner.min_separation_m, "gateways": 2,
-        "faps": [{"id": f"fap{v.sysid}", "position": [float(x) for x in v.position_enu],
-                  "demand_bps": max(v.demand_mbps() * 1e6, 1.0)} for v in sim.faps]})
+    sc = Scenario.model_validate(
+        {
+            "venue": VENUE,
+            "radio": {"p_min_dbm": cfg.radio.p_min_dbm, "p_max_dbm": cfg.radio.p_max_dbm},
+            "min_separation_m": cfg.planner.min_separation_m,
+            "gateways": 2,
+            "faps": [
+                {
+                    "id": f"fap{v.sysid}",
+                    "position": [float(x) for x in v.position_enu],
+                    "demand_bps": max(v.demand_mbps() * 1e6, 1.0),
+                }
+                for v in sim.faps
+            ],
+        }
+    )
     return solve(sc)
 
 
-async def converged(d, sim: SimFleet, cfg: ServiceConfig, timeout_s: float, tol_m: float = 0.6) -> tuple[bool, str]:
+async def converged(
+    d, sim: SimFleet, cfg: ServiceConfig, timeout_s: float, tol_m: float = 0.6
+) -> tuple[bool, str]:
     """Both FGWs within ``tol_m`` of the truth's K-center targets (either matching), every UAV
     at the dispatched common power, every FAP served by the sim's radio model."""
     deadline = asyncio.get_running_loop().time() + timeout_s
@@ -65,8 +88,10 @@ async def converged(d, sim: SimFleet, cfg: ServiceConfig, timeout_s: float, tol_
         await asyncio.sleep(0.3)
         pl = truth(sim, cfg)
         fgws = [sim.by_id[s].position_enu for s in GWS]
-        err = min(max(float(np.linalg.norm(f - np.array(t))) for f, t in zip(fgws, perm))
-                  for perm in itertools.permutations(pl.positions))
+        err = min(
+            max(float(np.linalg.norm(f - np.array(t))) for f, t in zip(fgws, perm))
+            for perm in itertools.permutations(pl.positions)
+        )
         powers = set(sim.tx_powers_dbm().values())
         served = all(ls.served for ls in sim.links())
         why = f"FGW error {err:.2f} m, powers {powers}, plan {pl.dispatch_tx_power_dbm}, served {served}"
@@ -78,7 +103,9 @@ async def converged(d, sim: SimFleet, cfg: ServiceConfig, timeout_s: float, tol_
 def test_gateway_list_config_and_checks(tmp_path):
     c = cfg_for([2, 3])
     assert c.fleet.gateway == 1 and c.fleet.gateways == [1, 8]
-    assert ServiceConfig.model_validate({"fleet": {"gateway": 3, "access_points": [2]}}).fleet.gateways == [3]
+    assert ServiceConfig.model_validate(
+        {"fleet": {"gateway": 3, "access_points": [2]}}
+    ).fleet.gateways == [3]
     f = tmp_path / "bad.toml"
     f.write_text("[fleet]\ngateway = [1, 8]\naccess_points = [2, 8]\n")
     with pytest.raises(ConfigError, match="gateway 8 cannot also be a FAP"):
@@ -127,48 +154,70 @@ async def _transition_run(mutant: bool, specs: list[VehicleSpec] | None = None) 
     # default: the west and east heavy FAPs' demands fall at once: both FGWs move towards the
     # middle FAPs, the common power falls; lowering before the second FGW arrives leaves its cell short
     if specs is None:
-        specs = two_clusters(demand_2=Piecewise([(0.0, 150.0), (10.0, 20.0)]),
-                             demand_4=Piecewise([(0.0, 150.0), (10.0, 20.0)]))
+        specs = two_clusters(
+            demand_2=Piecewise([(0.0, 150.0), (10.0, 20.0)]),
+            demand_4=Piecewise([(0.0, 150.0), (10.0, 20.0)]),
+        )
     cfg = cfg_for(sorted(v.system_id for v in specs if v.role == "fap"))
     checks: list[dict] = []
     async with daemon_and_sim(specs, cfg, speed=4.0) as (d, sim):
         if mutant:  # lowers early: claims every FGW arrived as soon as its target is sent
+
             async def no_wait(sids, targets):
                 return []
+
             d.multi._wait_all = no_wait
 
         # one window per transition, from its "moving" to its "done" when every FGW is really there
         # (the sim's truth), else to the next "moving" or the end: a mutant may claim "done" at once
         def close() -> None:
             if checks and "unserved" not in checks[-1]:
-                checks[-1].update(unserved=dict(sim.monitor.unserved_samples), samples=sim.monitor.samples,
-                                  min_fgw_fgw_m=min_fgw_fgw[0])
+                checks[-1].update(
+                    unserved=dict(sim.monitor.unserved_samples),
+                    samples=sim.monitor.samples,
+                    min_fgw_fgw_m=min_fgw_fgw[0],
+                )
 
         def really_there() -> bool:  # every FGW at its target by the sim's truth, not by telemetry
             tol = cfg.dispatch.arrival_tolerance_m + 0.05
-            return all(float(np.linalg.norm(sim.by_id[g].position_enu - np.array(t))) <= tol
-                       for g, t in d.multi.targets_enu.items())
+            return all(
+                float(np.linalg.norm(sim.by_id[g].position_enu - np.array(t))) <= tol
+                for g, t in d.multi.targets_enu.items()
+            )
 
         def on_phase(name: str, p: Any) -> None:
             if name == "moving":
                 close()
                 sim.monitor.reset()
                 min_fgw_fgw[0] = math.inf
-                checks.append({"start": {ls.fap_id: ls.served for ls in sim.links()}, "plan": p.tx_power_dbm,
-                               "t": sim.clock.now()})
-            elif name == "done" and really_there():  # else (a dispatcher claiming it early) the window stays open
+                checks.append(
+                    {
+                        "start": {ls.fap_id: ls.served for ls in sim.links()},
+                        "plan": p.tx_power_dbm,
+                        "t": sim.clock.now(),
+                    }
+                )
+            elif (
+                name == "done" and really_there()
+            ):  # else (a dispatcher claiming it early) the window stays open
                 close()
+
         min_fgw_fgw = [math.inf]
 
         async def watch_separation() -> None:
             while True:
-                min_fgw_fgw[0] = min(min_fgw_fgw[0], float(np.linalg.norm(sim.by_id[1].position_enu
-                                                                           - sim.by_id[8].position_enu)))
+                min_fgw_fgw[0] = min(
+                    min_fgw_fgw[0],
+                    float(np.linalg.norm(sim.by_id[1].position_enu - sim.by_id[8].position_enu)),
+                )
                 await asyncio.sleep(0.02)
+
         d.dispatcher.on_phase = on_phase
         w = asyncio.create_task(watch_separation())
         try:
-            assert await until(lambda: sim.clock.now() > 28.0 and any(c["t"] > 10.0 for c in checks), 60.0), checks
+            assert await until(
+                lambda: sim.clock.now() > 28.0 and any(c["t"] > 10.0 for c in checks), 60.0
+            ), checks
             close()
             if not mutant:
                 ok, why = await converged(d, sim, cfg, 15.0)
@@ -195,7 +244,13 @@ def test_two_fgws_make_before_break_at_every_sim_step():
 
 def test_the_mutant_that_lowers_early_fails_the_step_check():
     done = run(_transition_run(True), 90)
-    broken = [(c["t"], f) for c in done if c["t"] > 10.0 for f, n in c["unserved"].items() if n and c["start"].get(f)]
+    broken = [
+        (c["t"], f)
+        for c in done
+        if c["t"] > 10.0
+        for f, n in c["unserved"].items()
+        if n and c["start"].get(f)
+    ]
     assert broken, done
 
 
@@ -213,15 +268,27 @@ def test_two_ardupilot_fgws_converge_and_one_override_latches_only_that_fgw():
             assert await until(lambda: sim.by_id[8].mode == "LOITER", 5.0)
             await asyncio.sleep(2.0)  # plans keep running: FGW 8 is never commanded back
             assert sim.by_id[8].mode == "LOITER" and sim.by_id[1].mode == "GUIDED"
-            assert await until(lambda: all(ls.served for ls in sim.links()), 10.0)  # the power follows
+            assert await until(
+                lambda: all(ls.served for ls in sim.links()), 10.0
+            )  # the power follows
             assert len(set(sim.tx_powers_dbm().values())) == 1  # still one common power
             st = status(d)  # the views: both FGWs, the latch per system in the metrics
-            assert st["gateways"] == GWS and sorted(v["system_id"] for v in st["vehicles"] if v["role"] == "fgw") == GWS
+            assert (
+                st["gateways"] == GWS
+                and sorted(v["system_id"] for v in st["vehicles"] if v["role"] == "fgw") == GWS
+            )
             text = metrics_text(d)
-            assert 'fgwp_operator_override{system="8"} 1.0' in text and 'fgwp_operator_override{system="1"} 0.0' in text
+            assert (
+                'fgwp_operator_override{system="8"} 1.0' in text
+                and 'fgwp_operator_override{system="1"} 0.0' in text
+            )
             # preflight per FGW: each audited (ArduPilot's defaults), one metric family, a sample each
-            assert 'fgwp_failsafe_audit_ok{system="1"}' in text and 'fgwp_failsafe_audit_ok{system="8"}' in text
+            assert (
+                'fgwp_failsafe_audit_ok{system="1"}' in text
+                and 'fgwp_failsafe_audit_ok{system="8"}' in text
+            )
             assert text.count("# TYPE fgwp_failsafe_audit_ok gauge") == 1
+
     run(main(), 90)
 
 
@@ -244,14 +311,29 @@ def test_match_targets_never_swaps_fgws_through_each_other():
 
 
 def test_dispatch_table_shows_the_fgw_after_the_move():
-    from fgwp_mav.service.oneshot import OneShotResult, summary_table
     from rich.console import Console
 
-    s = {"snapshot": {"1": {"position": [0.0, 0.0, 12.0]}, "2": {"position": [3.0, 0.0, 10.0], "demand_mbps": 20.0}},
-         "margins_db": {"2": 1.25}, "confirmed": {"1": {"status": "confirmed", "value": 5.0}},
-         "fgw": {"system_id": 1, "flavour": "px4", "mode_used": "OFFBOARD", "hand_over": "hold",
-                 "position_after_enu_m": [4.5, -1.0, 11.0]},
-         "fgw_target_enu_m": [4.5, -1.0, 11.0], "status": "optimal", "tx_power_dbm": 5.0, "action": "move"}
+    from fgwp_mav.service.oneshot import OneShotResult, summary_table
+
+    s = {
+        "snapshot": {
+            "1": {"position": [0.0, 0.0, 12.0]},
+            "2": {"position": [3.0, 0.0, 10.0], "demand_mbps": 20.0},
+        },
+        "margins_db": {"2": 1.25},
+        "confirmed": {"1": {"status": "confirmed", "value": 5.0}},
+        "fgw": {
+            "system_id": 1,
+            "flavour": "px4",
+            "mode_used": "OFFBOARD",
+            "hand_over": "hold",
+            "position_after_enu_m": [4.5, -1.0, 11.0],
+        },
+        "fgw_target_enu_m": [4.5, -1.0, 11.0],
+        "status": "optimal",
+        "tx_power_dbm": 5.0,
+        "action": "move",
+    }
     console = Console(width=200, record=True)
     console.print(summary_table(OneShotResult(0, "all confirmed", None, s)))
     text = " ".join(console.export_text().split())
@@ -262,6 +344,7 @@ def test_dispatch_table_shows_the_fgw_after_the_move():
 def test_an_unfit_second_fgw_is_gated_by_its_own_preflight():
     """Preflight per FGW: FGW 8 misconfigured (it would answer another ground station) with
     ``failsafe_policy = "require"``: its own gate names it, and no FGW is flown."""
+
     async def main():
         specs = two_clusters("ardupilot")
         specs[0].params = {"FS_GCS_ENABLE": 1.0}  # FGW 1 fit to fly
@@ -269,9 +352,12 @@ def test_an_unfit_second_fgw_is_gated_by_its_own_preflight():
         cfg = cfg_for([2, 3, 4, 5], safety={"failsafe_policy": "require"})
         async with daemon_and_sim(specs, cfg, speed=4.0) as (d, sim):
             pf = d.multi.preflights[8]
-            assert await until(lambda: pf.blocked is not None and d.state.plans >= 3, 20.0), pf.blocked
+            assert await until(lambda: pf.blocked is not None and d.state.plans >= 3, 20.0), (
+                pf.blocked
+            )
             assert "SYSID_MYGCS" in pf.blocked and d.preflight.blocked is None, d.preflight.blocked
             assert sim.by_id[8].mode != "GUIDED" and 8 not in d.fleet.offboard.streams
             await asyncio.sleep(2.0)  # plans keep coming: still nothing flown
             assert d.multi.targets_enu.get(8) is None and sim.by_id[8].mode != "GUIDED"
+
     run(main(), 60)

@@ -49,13 +49,19 @@ def _imported_top_level_modules() -> dict[str, set[str]]:
 
 def test_every_imported_distribution_is_declared():
     core = {_dist_name(r) for r in PROJECT["dependencies"]}
-    extras = {name: {_dist_name(r) for r in reqs} for name, reqs in PROJECT["optional-dependencies"].items()}
+    extras = {
+        name: {_dist_name(r) for r in reqs}
+        for name, reqs in PROJECT["optional-dependencies"].items()
+    }
     declared = core.union(*extras.values())
     installed = importlib.metadata.packages_distributions()
     missing = {}
     for module, files in _imported_top_level_modules().items():
-        dists = {PROVIDED_BY[module]} if module in PROVIDED_BY else {
-            d.lower().replace("_", "-") for d in installed.get(module, [module])}
+        dists = (
+            {PROVIDED_BY[module]}
+            if module in PROVIDED_BY
+            else {d.lower().replace("_", "-") for d in installed.get(module, [module])}
+        )
         if not dists & declared:
             missing[module] = sorted(files)
     assert not missing, f"imported but not declared in pyproject.toml: {missing}"
@@ -65,7 +71,9 @@ def test_every_imported_distribution_is_declared():
 
 
 def test_make_test_installs_the_mavsdk_extra():
-    assert re.search(r"pip install .*-e '\.\[[a-z,]*\bmavsdk\b[a-z,]*\]'", (ROOT / "Makefile").read_text())
+    assert re.search(
+        r"pip install .*-e '\.\[[a-z,]*\bmavsdk\b[a-z,]*\]'", (ROOT / "Makefile").read_text()
+    )
 
 
 # Runs in a child process where `import mavsdk` fails, as on a machine without the extra.
@@ -89,18 +97,27 @@ sys.exit(code)
 
 
 def test_core_works_without_mavsdk_and_the_backend_names_the_extra():
-    p = subprocess.run([sys.executable, "-c", NO_MAVSDK, str(ROOT / "configs/porto-city-park.json")],
-                       capture_output=True, text=True, timeout=120, cwd=ROOT)
+    p = subprocess.run(
+        [sys.executable, "-c", NO_MAVSDK, str(ROOT / "configs/porto-city-park.json")],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=ROOT,
+    )
     assert p.returncode == 0, p.stderr
     assert '"status": "optimal"' in p.stdout or '"status":"optimal"' in p.stdout, p.stdout[:500]
     backend = [x for x in p.stderr.splitlines() if x.startswith("backend:")]
-    assert backend and backend[0].startswith("backend: mavsdk ") and "fgwp-mav[mavsdk]" in backend[0], p.stderr
+    assert (
+        backend and backend[0].startswith("backend: mavsdk ") and "fgwp-mav[mavsdk]" in backend[0]
+    ), p.stderr
     config = [x for x in p.stderr.splitlines() if x.startswith("config:")]
     assert config and "fleet.fgw_backend" in config[0] and "fgwp-mav[mavsdk]" in config[0], p.stderr
 
 
 def test_mavsdk_backend_is_accepted_where_mavsdk_is_installed():
-    pytest.importorskip("mavsdk.asyncio", reason="needs the mavsdk extra: pip install 'fgwp-mav[mavsdk]'")
+    pytest.importorskip(
+        "mavsdk.asyncio", reason="needs the mavsdk extra: pip install 'fgwp-mav[mavsdk]'"
+    )
     assert load_config(None, {"FGWP_FLEET__FGW_BACKEND": "mavsdk"}).fleet.fgw_backend == "mavsdk"
     with pytest.raises(ConfigError, match="fgw_backend"):
         load_config(None, {"FGWP_FLEET__FGW_BACKEND": "grpc"})

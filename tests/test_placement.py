@@ -13,22 +13,35 @@ K = k_db()
 
 
 def scen(faps, sep=1.0, lo=(-7.5, -7.5, -10.0), hi=(7.5, 7.5, 10.0), **radio):
-    return Scenario.model_validate({
-        "venue": {"min": list(lo), "max": list(hi)},
-        "radio": radio,
-        "min_separation_m": sep,
-        "faps": [{"id": f"f{i}", "position": list(p), **req} for i, (p, req) in enumerate(faps)],
-    })
+    return Scenario.model_validate(
+        {
+            "venue": {"min": list(lo), "max": list(hi)},
+            "radio": radio,
+            "min_separation_m": sep,
+            "faps": [
+                {"id": f"f{i}", "position": list(p), **req} for i, (p, req) in enumerate(faps)
+            ],
+        }
+    )
 
 
 def test_issue_example_round_trip():
-    s = Scenario.model_validate({
-        "venue": {"min": [-7.5, -7.5, -10.0], "max": [7.5, 7.5, 10.0]},
-        "radio": {"frequency_hz": 5.25e9, "noise_dbm": -85.0, "p_min_dbm": 0.0, "p_max_dbm": 20.0},
-        "min_separation_m": 1.0,
-        "faps": [{"id": "fap1", "position": [1.0, 2.0, 3.0], "snr_db": 23.0},
-                 {"id": "fap2", "position": [-4.0, 0.5, 6.0], "demand_bps": 5.0e7}],
-    })
+    s = Scenario.model_validate(
+        {
+            "venue": {"min": [-7.5, -7.5, -10.0], "max": [7.5, 7.5, 10.0]},
+            "radio": {
+                "frequency_hz": 5.25e9,
+                "noise_dbm": -85.0,
+                "p_min_dbm": 0.0,
+                "p_max_dbm": 20.0,
+            },
+            "min_separation_m": 1.0,
+            "faps": [
+                {"id": "fap1", "position": [1.0, 2.0, 3.0], "snr_db": 23.0},
+                {"id": "fap2", "position": [-4.0, 0.5, 6.0], "demand_bps": 5.0e7},
+            ],
+        }
+    )
     pl = solve(s, method="exact")
     assert pl.status == "optimal" and isinstance(pl.status, str)
     fap2 = pl.faps[1]
@@ -104,8 +117,14 @@ def test_gwp_infeasible_at_p_max():
 
 
 def test_slsqp_agrees_with_exact_on_an_easy_case():
-    s = scen([((-4, 0, 0), {"snr_db": 20.0}), ((4, 1, 0), {"snr_db": 26.0}), ((0, 5, 3), {"snr_db": 15.0})],
-             p_max_dbm=30.0)
+    s = scen(
+        [
+            ((-4, 0, 0), {"snr_db": 20.0}),
+            ((4, 1, 0), {"snr_db": 26.0}),
+            ((0, 5, 3), {"snr_db": 15.0}),
+        ],
+        p_max_dbm=30.0,
+    )
     e, q = solve(s, "exact"), solve(s, "slsqp")
     assert q.status is PlacementStatus.OPTIMAL
     assert q.tx_power_dbm == pytest.approx(e.tx_power_dbm, abs=1e-3)

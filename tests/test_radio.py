@@ -48,13 +48,26 @@ def test_link_budget_is_consistent():
     assert np.allclose(max_distance_m(10.0, snr_db(10.0, d, k), k), d)
     assert np.allclose(required_tx_power_dbm(d, snr_db(7.0, d, k), k), 7.0)
     # free-space loss at 1 m and 5.25 GHz: 20 log10(4 pi f / c)
-    assert float(free_space_path_loss_db(1.0)) == pytest.approx(20 * math.log10(4 * math.pi * 5.25e9 / 299792458.0))
+    assert float(free_space_path_loss_db(1.0)) == pytest.approx(
+        20 * math.log10(4 * math.pi * 5.25e9 / 299792458.0)
+    )
 
 
 def test_vht160_table_matches_reference():
     t = VHT_160MHZ_800NS_1SS
     assert t.min_snr_db == (11, 14, 18, 20, 24, 27, 29, 34, 38, 40)
-    assert [r / 1e6 for r in t.phy_rate_bps] == [58.5, 117, 175.5, 234, 351, 468, 526.5, 585, 702, 780]
+    assert [r / 1e6 for r in t.phy_rate_bps] == [
+        58.5,
+        117,
+        175.5,
+        234,
+        351,
+        468,
+        526.5,
+        585,
+        702,
+        780,
+    ]
     assert "scan.c" in t.source
     # the narrower tables: 3 dB lower per halving; MCS 9 missing at 20 MHz
     assert MCS_TABLES["vht80"].min_snr_db[0] == 8 and MCS_TABLES["vht80"].min_snr_db[-1] == 37
@@ -85,8 +98,16 @@ def test_tables_are_data():
 
 @pytest.mark.parametrize(
     "p, step, expect",
-    [(7.2316, 1.0, 8.0), (7.0, 1.0, 7.0), (7.0 + 1e-12, 1.0, 7.0), (-3.0, 1.0, 0.0), (19.5, 1.0, 20.0),
-     (20.2, 1.0, 20.0), (7.1, 0.5, 7.5), (7.1, 0.25, 7.25)],
+    [
+        (7.2316, 1.0, 8.0),
+        (7.0, 1.0, 7.0),
+        (7.0 + 1e-12, 1.0, 7.0),
+        (-3.0, 1.0, 0.0),
+        (19.5, 1.0, 20.0),
+        (20.2, 1.0, 20.0),
+        (7.1, 0.5, 7.5),
+        (7.1, 0.25, 7.25),
+    ],
 )
 def test_dispatch_power_rounds_up_to_step(p, step, expect):
     assert dispatch_power_dbm(p, step, 0.0, 20.0) == pytest.approx(expect)

@@ -23,11 +23,21 @@ def python_example() -> str:
 def test_readme_python_example_runs(tmp_path):
     code = python_example()
     assert len(code.splitlines()) <= 20  # an entry point's example, not a program
-    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, cwd=tmp_path)
+    p = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=60, cwd=tmp_path
+    )
     assert p.returncode == 0, p.stderr
     lines = p.stdout.splitlines()
-    assert re.fullmatch(r"optimal: FGW at \(-?\d+\.\d\d, -?\d+\.\d\d, -?\d+\.\d\d\) m, \d+\.\d dBm", lines[0]), lines
-    faps = [x for x in lines if re.fullmatch(r"fap\d: MCS \d, margin [+-]\d+\.\d\d dB at the dispatched power", x)]
+    assert re.fullmatch(
+        r"optimal: FGW at \(-?\d+\.\d\d, -?\d+\.\d\d, -?\d+\.\d\d\) m, \d+\.\d dBm", lines[0]
+    ), lines
+    faps = [
+        x
+        for x in lines
+        if re.fullmatch(r"fap\d: MCS \d, margin [+-]\d+\.\d\d dB at the dispatched power", x)
+    ]
     assert len(faps) == 3, lines
-    assert all(float(x.split("margin ")[1].split()[0]) >= 0 for x in faps), lines  # every FAP served
+    assert all(float(x.split("margin ")[1].split()[0]) >= 0 for x in faps), (
+        lines
+    )  # every FAP served
     assert re.fullmatch(r"optimal within \d\.\de[+-]\d\d dB", lines[-1]), lines

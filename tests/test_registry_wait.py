@@ -8,21 +8,26 @@ import asyncio
 import time
 
 import pytest
+from aio import run
+from helpers import ORIGIN
 from pymavlink.dialects.v20 import common as mavlink2
 
 from fleet import Fleet, FleetConfig, LinkConfig, MavLink, Registry
 from fleet.codec import new_codec, pack
 from fleet.modes import is_offboard, px4_custom_mode
-from aio import run
-from helpers import ORIGIN
 
 ADDR = ("127.0.0.1", 14600)
 CUSTOM = mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
 
 
 def heartbeat(codec, custom_mode: int = 0) -> bytes:
-    msg = codec.heartbeat_encode(mavlink2.MAV_TYPE_QUADROTOR, mavlink2.MAV_AUTOPILOT_PX4, CUSTOM,
-                                 custom_mode, mavlink2.MAV_STATE_ACTIVE)
+    msg = codec.heartbeat_encode(
+        mavlink2.MAV_TYPE_QUADROTOR,
+        mavlink2.MAV_AUTOPILOT_PX4,
+        CUSTOM,
+        custom_mode,
+        mavlink2.MAV_STATE_ACTIVE,
+    )
     return pack(msg, codec)
 
 
@@ -67,6 +72,7 @@ def test_wakes_in_the_turn_of_the_heartbeat_that_makes_it_true():
         assert got is reg.vehicle(2) and pred.calls == 2
         assert latency_s < 0.05, latency_s  # the same turn: no 20-50 ms polling period in between
         assert reg._waiters == [] and link.counters["handler_error"] == 0
+
     run(main())
 
 
@@ -85,6 +91,7 @@ def test_times_out_with_the_last_value_and_evaluates_only_on_messages():
         assert 0.3 <= elapsed < 3.0
         assert pred.calls == 1 + 5 + 1  # now, each message, the timeout
         assert reg._waiters == []
+
     run(main())
 
 
@@ -107,6 +114,7 @@ def test_a_system_filter_skips_other_systems_and_an_error_is_the_waiters():
             if reg.vehicle(4) is not None:
                 raise ValueError("predicate failed")
             return False
+
         task = asyncio.create_task(reg.wait_for(broken, 10.0))
         await _registered(reg)
         # never raises into the receive path: the waiter gets the error
@@ -114,6 +122,7 @@ def test_a_system_filter_skips_other_systems_and_an_error_is_the_waiters():
         with pytest.raises(ValueError, match="predicate failed"):
             await task
         assert link.counters["handler_error"] == 0 and reg._waiters == []
+
     run(main())
 
 
@@ -136,6 +145,7 @@ def test_a_lost_vehicle_wakes_and_a_cancelled_wait_leaves_nothing_behind():
         with pytest.raises(asyncio.CancelledError):
             await task
         assert reg._waiters == []
+
     run(main())
 
 
@@ -159,4 +169,5 @@ def test_fleet_wait_for_vehicles_and_the_mode_confirmation_wake_on_the_registry(
         assert await fleet.offboard._wait_mode(2, is_offboard, 10.0, heard_after)
         assert time.monotonic() - t0 < 5.0
         assert not await fleet.offboard._wait_mode(2, lambda *a: False, 0.1)
+
     run(main())

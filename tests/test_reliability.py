@@ -19,26 +19,38 @@ import urllib.request
 from pathlib import Path
 
 import pytest
+from aio import free_udp_port, run, until
+from test_service import ORIGIN, daemon_and_sim, fap_specs, service_cfg
+from test_service_processes import observer, service_toml, sim_toml, start, stop
 
 from fgwp_mav.service.backoff import RepeatedFailure, backoff_delay_s
 from fgwp_mav.service.config import ConfigError, load_config
-from fgwp_mav.service.decision_log import (DecisionLog, apply_diff, dict_diff, read_decisions)
+from fgwp_mav.service.decision_log import DecisionLog, apply_diff, dict_diff, read_decisions
 from fgwp_mav.service.planner import Fix, implausible_position, next_fixes, plan, select_faps
 from fgwp_mav.service.radio_limits import max_demand_mbps
 from fleet.modes import Flavour
 from fleet.ratelimit import RateLimitedLog
 from fleet.registry import Registry, VehicleSnapshot
-from aio import free_udp_port, run, until
-from test_service import ORIGIN, daemon_and_sim, fap_specs, service_cfg
-from test_service_processes import observer, service_toml, sim_toml, start, stop
 
 ROOT = Path(__file__).resolve().parents[1]
 PY = sys.executable
 
 
 def snap_of(s: int, pos=(0.0, 0.0, 10.0), demand=30.0, age_s=0.1, target=None) -> VehicleSnapshot:
-    return VehicleSnapshot(s, Flavour.PX4, "AUTO.LOITER", True, True, pos, age_s, target, 0.1 if target else None,
-                           demand, 0.5, False)
+    return VehicleSnapshot(
+        s,
+        Flavour.PX4,
+        "AUTO.LOITER",
+        True,
+        True,
+        pos,
+        age_s,
+        target,
+        0.1 if target else None,
+        demand,
+        0.5,
+        False,
+    )
 
 
 # --- part 2: plausibility ------------------------------------------------------------------------
@@ -46,9 +58,12 @@ def snap_of(s: int, pos=(0.0, 0.0, 10.0), demand=30.0, age_s=0.1, target=None) -
 
 def test_a_fap_far_from_the_venue_is_left_out_with_the_reason():
     cfg = service_cfg([2, 3, 4], planner={"max_distance_from_venue_m": 100.0})
-    snap = {1: snap_of(1, demand=None), 2: snap_of(2, (3.0, 0.0, 8.0)),
-            3: snap_of(3, (-917e3, 5643e3, -3543e3)),  # what an unsigned spoofer sent
-            4: snap_of(4, (0.0, 0.0, 9.0), target=(7.5 + 150.0, 0.0, 9.0))}
+    snap = {
+        1: snap_of(1, demand=None),
+        2: snap_of(2, (3.0, 0.0, 8.0)),
+        3: snap_of(3, (-917e3, 5643e3, -3543e3)),  # what an unsigned spoofer sent
+        4: snap_of(4, (0.0, 0.0, 9.0), target=(7.5 + 150.0, 0.0, 9.0)),
+    }
     faps, excluded = select_faps(cfg, snap)
     assert [f.system_id for f in faps] == [2]
     assert excluded[3].startswith("implausible position:") and "from the venue" in excluded[3]
@@ -64,8 +79,12 @@ def test_a_jump_faster_than_the_max_speed_is_left_out_until_it_is_possible():
     cfg = service_cfg([2], planner={"max_speed_m_s": 10.0})
     prev = {2: Fix((0.0, 0.0, 10.0), at_s=100.0)}
     # 40 m in 1 s at 10 m/s (+ 2 m of GPS slack): implausible
-    assert "implausible jump: 40.0 m in 1.00 s" in implausible_position(cfg, (40.0, 0.0, 10.0), 101.0, prev[2])
-    faps, excluded = select_faps(cfg, {2: snap_of(2, (40.0, 0.0, 10.0), age_s=0.0)}, prev, now_s=101.0)
+    assert "implausible jump: 40.0 m in 1.00 s" in implausible_position(
+        cfg, (40.0, 0.0, 10.0), 101.0, prev[2]
+    )
+    faps, excluded = select_faps(
+        cfg, {2: snap_of(2, (40.0, 0.0, 10.0), age_s=0.0)}, prev, now_s=101.0
+    )
     assert faps == [] and excluded[2].startswith("implausible jump")
     # 11 m in 1 s: 10 m/s plus the slack: plausible
     assert select_faps(cfg, {2: snap_of(2, (11.0, 0.0, 10.0), age_s=0.0)}, prev, now_s=101.0)[0]
@@ -134,7 +153,9 @@ def test_rate_limited_log_counts_what_it_suppressed(caplog):
 
 def test_repeated_failure_backs_off_exponentially_and_logs_the_traceback_once(caplog):
     assert [backoff_delay_s(n, 0.5, 4.0) for n in range(6)] == [0.0, 0.5, 1.0, 2.0, 4.0, 4.0]
-    g = RepeatedFailure(logging.getLogger("t.bo"), "planning", base_s=0.5, cap_s=4.0, repeat_log_period_s=60.0)
+    g = RepeatedFailure(
+        logging.getLogger("t.bo"), "planning", base_s=0.5, cap_s=4.0, repeat_log_period_s=60.0
+    )
     with caplog.at_level(logging.INFO, "t.bo"):
         assert g.failed(ValueError("bad table"), 0.0)
         assert not g.may_run(0.4) and g.may_run(0.5)
@@ -152,23 +173,40 @@ def test_repeated_failure_backs_off_exponentially_and_logs_the_traceback_once(ca
 def test_decision_log_delta_lines_rebuild_the_full_entries_and_rotate(tmp_path):
     path = tmp_path / "d.jsonl"
     dl = DecisionLog(path, max_bytes=40_000, keep=2, full_every=10)
-    snapshot = {str(s): {"alive": True, "mode": "AUTO.LOITER", "position": [s, 0.0, 10.0], "demand_mbps": 10.0}
-                for s in range(2, 102)}
+    snapshot = {
+        str(s): {
+            "alive": True,
+            "mode": "AUTO.LOITER",
+            "position": [s, 0.0, 10.0],
+            "demand_mbps": 10.0,
+        }
+        for s in range(2, 102)
+    }
     written = []
     for i in range(120):
         snapshot["5"] = {**snapshot["5"], "position": [5.0, i * 0.01, 10.0]}  # one FAP moves
         if i == 50:
             del snapshot["7"]  # one is gone: a full line
-        e = {"t": i, "reason": "period", "snapshot": json.loads(json.dumps(snapshot)), "faps": sorted(snapshot),
-             "excluded": {"7": "lost"} if i >= 50 else {}, "tx_power_dbm": 12.0}
+        e = {
+            "t": i,
+            "reason": "period",
+            "snapshot": json.loads(json.dumps(snapshot)),
+            "faps": sorted(snapshot),
+            "excluded": {"7": "lost"} if i >= 50 else {},
+            "tx_power_dbm": 12.0,
+        }
         written.append(e)
         dl.submit(e)
     assert dl.close() and dl.errors == 0 and dl.lines == 120
     assert dl.rotations >= 2 and not (tmp_path / "d.jsonl.3").exists()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["d.jsonl", "d.jsonl.1", "d.jsonl.2"]
     kept = list(read_decisions(path, rotated=True))
-    assert kept == written[-len(kept):] and len(kept) < 120  # the oldest file was deleted
-    raw = [json.loads(x) for f in ("d.jsonl.2", "d.jsonl.1", "d.jsonl") for x in (tmp_path / f).read_text().splitlines()]
+    assert kept == written[-len(kept) :] and len(kept) < 120  # the oldest file was deleted
+    raw = [
+        json.loads(x)
+        for f in ("d.jsonl.2", "d.jsonl.1", "d.jsonl")
+        for x in (tmp_path / f).read_text().splitlines()
+    ]
     full = [len(json.dumps(r)) for r in raw if r["kind"] == "full"]
     delta = [len(json.dumps(r)) for r in raw if r["kind"] == "delta"]
     assert delta and max(delta) < min(full) / 10  # a line's size follows what changed
@@ -181,13 +219,17 @@ def test_decision_log_delta_lines_rebuild_the_full_entries_and_rotate(tmp_path):
 
 def test_a_torn_tail_is_cut_at_open_and_skipped_by_the_reader(tmp_path):
     path = tmp_path / "d.jsonl"
-    path.write_text('{"kind":"full","seq":0,"t":1}\n{"kind":"delta","seq":1,"t":2,"delta":{}}\n{"kind":"fu')
+    path.write_text(
+        '{"kind":"full","seq":0,"t":1}\n{"kind":"delta","seq":1,"t":2,"delta":{}}\n{"kind":"fu'
+    )
     assert [e["t"] for e in read_decisions(path)] == [1, 2]  # the torn line is not an entry
     dl = DecisionLog(path)
     dl.submit({"t": 3, "snapshot": {"2": {"alive": True}}})
     assert dl.close()
     lines = path.read_text().splitlines()
-    assert len(lines) == 3 and json.loads(lines[2])["kind"] == "full"  # the torn bytes are gone; a new run starts full
+    assert (
+        len(lines) == 3 and json.loads(lines[2])["kind"] == "full"
+    )  # the torn bytes are gone; a new run starts full
     assert [e["t"] for e in read_decisions(path)] == [1, 2, 3]
 
 
@@ -197,7 +239,9 @@ def test_an_oserror_inside_the_taskgroup_becomes_one_startup_line():
     eg = ExceptionGroup("tg", [OSError(98, "Address already in use")])
     one = one_line_startup_error(BaseExceptionGroup("outer", [eg, asyncio.CancelledError()]))
     assert isinstance(one, StartupError) and str(one) == "cannot start: Address already in use"
-    assert one_line_startup_error(ExceptionGroup("tg", [ValueError("a bug")])) is None  # its traceback goes through
+    assert (
+        one_line_startup_error(ExceptionGroup("tg", [ValueError("a bug")])) is None
+    )  # its traceback goes through
     assert one_line_startup_error(ExceptionGroup("tg", [OSError(1, "x"), OSError(2, "y")])) is None
 
 
@@ -205,7 +249,9 @@ def test_an_oserror_inside_the_taskgroup_becomes_one_startup_line():
 def tiny_tmpfs(tmp_path: Path, size: str = "64k"):
     mnt = tmp_path / "mnt"
     mnt.mkdir()
-    r = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(mnt)], capture_output=True)
+    r = subprocess.run(
+        ["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(mnt)], capture_output=True
+    )
     if r.returncode != 0:
         pytest.skip(f"cannot mount a tmpfs here: {r.stderr.decode().strip()}")
     try:
@@ -232,7 +278,9 @@ def test_decision_log_on_a_really_full_disk_holds_lines_never_tears_one_and_catc
     with tiny_tmpfs(tmp_path) as mnt:
         alarms: list[str] = []
         path = mnt / "d.jsonl"
-        dl = DecisionLog(path, buffer_lines=5, retry_s=0.05, full_every=1000, on_alarm=alarms.append)
+        dl = DecisionLog(
+            path, buffer_lines=5, retry_s=0.05, full_every=1000, on_alarm=alarms.append
+        )
         big = "y" * 3000
         dl.submit({"t": 0, "note": big})
         assert dl.wait_written(5.0) and dl.lines == 1
@@ -250,7 +298,14 @@ def test_decision_log_on_a_really_full_disk_holds_lines_never_tears_one_and_catc
         assert dl.wait_written(10.0)
         assert not dl.failing and dl.close() is False  # False: some were dropped (and said so)
         entries = list(read_decisions(path))
-        assert [e["t"] for e in entries] == [0, 1, 5, 6, 7, 8]  # in order; 2-4 dropped (the oldest held)
+        assert [e["t"] for e in entries] == [
+            0,
+            1,
+            5,
+            6,
+            7,
+            8,
+        ]  # in order; 2-4 dropped (the oldest held)
         assert entries[2]["dropped_before"] == 3
         assert alarms[0].startswith(f"decision log {path}: write failed: No space left on device")
         assert "writing again" in alarms[-1]
@@ -262,8 +317,13 @@ def test_decision_log_on_a_really_full_disk_holds_lines_never_tears_one_and_catc
 def _daemon_startup_line(tmp_path: Path, name: str, toml: str) -> subprocess.Popen:
     f = tmp_path / f"{name}.toml"
     f.write_text(textwrap.dedent(toml))
-    return subprocess.Popen([PY, "-m", "fgwp_mav.cli", "daemon", "--no-live", "--config", str(f)],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
+    return subprocess.Popen(
+        [PY, "-m", "fgwp_mav.cli", "daemon", "--no-live", "--config", str(f)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=ROOT,
+    )
 
 
 def test_startup_errors_are_one_line_naming_the_key_and_exit_1(tmp_path):
@@ -276,19 +336,47 @@ def test_startup_errors_are_one_line_naming_the_key_and_exit_1(tmp_path):
     log = f'[log]\ndecision_log = "{tmp_path / "d.jsonl"}"\n'
     ok_listen = f'[mavlink]\nlisten = "udpin:127.0.0.1:{free}"\n'
     cases = {
-        "metrics_nonsense": (ok_listen + log + '[metrics]\nlisten = "nonsense"\n', "metrics.listen", "HOST:PORT"),
-        "metrics_port": (ok_listen + log + '[metrics]\nlisten = "127.0.0.1:99999"\n', "metrics.listen", "99999"),
-        "metrics_host": (ok_listen + log + '[metrics]\nlisten = "no-such-host.invalid:9108"\n', "metrics.listen",
-                         "cannot resolve host"),
-        "metrics_in_use": (ok_listen + log + f'[metrics]\nlisten = "127.0.0.1:{tcp_taken.getsockname()[1]}"\n',
-                           "metrics.listen", "in use"),
-        "signing_key": (f'[mavlink]\nlisten = "udpin:127.0.0.1:{free}"\nsigning_key_file = "missing.key"\n' + log,
-                        "mavlink.signing_key_file", "missing.key"),
-        "listen_in_use": (f'[mavlink]\nlisten = "udpin:127.0.0.1:{udp_taken.getsockname()[1]}"\n' + log,
-                          "mavlink.listen", "in use"),
-        "mcs_table": (ok_listen + log + '[radio]\nmcs_table = "vht999"\n', "radio.mcs_table", "vht999"),
-        "log_dir": (ok_listen + f'[log]\ndecision_log = "{tmp_path / "nowhere" / "d.jsonl"}"\n', "log.decision_log",
-                    "does not exist"),
+        "metrics_nonsense": (
+            ok_listen + log + '[metrics]\nlisten = "nonsense"\n',
+            "metrics.listen",
+            "HOST:PORT",
+        ),
+        "metrics_port": (
+            ok_listen + log + '[metrics]\nlisten = "127.0.0.1:99999"\n',
+            "metrics.listen",
+            "99999",
+        ),
+        "metrics_host": (
+            ok_listen + log + '[metrics]\nlisten = "no-such-host.invalid:9108"\n',
+            "metrics.listen",
+            "cannot resolve host",
+        ),
+        "metrics_in_use": (
+            ok_listen + log + f'[metrics]\nlisten = "127.0.0.1:{tcp_taken.getsockname()[1]}"\n',
+            "metrics.listen",
+            "in use",
+        ),
+        "signing_key": (
+            f'[mavlink]\nlisten = "udpin:127.0.0.1:{free}"\nsigning_key_file = "missing.key"\n'
+            + log,
+            "mavlink.signing_key_file",
+            "missing.key",
+        ),
+        "listen_in_use": (
+            f'[mavlink]\nlisten = "udpin:127.0.0.1:{udp_taken.getsockname()[1]}"\n' + log,
+            "mavlink.listen",
+            "in use",
+        ),
+        "mcs_table": (
+            ok_listen + log + '[radio]\nmcs_table = "vht999"\n',
+            "radio.mcs_table",
+            "vht999",
+        ),
+        "log_dir": (
+            ok_listen + f'[log]\ndecision_log = "{tmp_path / "nowhere" / "d.jsonl"}"\n',
+            "log.decision_log",
+            "does not exist",
+        ),
     }
     try:
         procs = {k: _daemon_startup_line(tmp_path, k, toml) for k, (toml, _, _) in cases.items()}
@@ -306,8 +394,10 @@ def test_startup_errors_are_one_line_naming_the_key_and_exit_1(tmp_path):
 
 def test_config_load_rejects_unknown_mcs_tables_and_bad_metrics_addresses(tmp_path):
     f = tmp_path / "c.toml"
-    for body, key in (('[radio]\nmcs_table = "vht999"\n', "radio.mcs_table"),
-                      ('[metrics]\nlisten = "host:0"\n', "metrics.listen")):
+    for body, key in (
+        ('[radio]\nmcs_table = "vht999"\n', "radio.mcs_table"),
+        ('[metrics]\nlisten = "host:0"\n', "metrics.listen"),
+    ):
         f.write_text(body)
         with pytest.raises(ConfigError, match=key):
             load_config(f)
@@ -320,7 +410,9 @@ def test_config_load_rejects_unknown_mcs_tables_and_bad_metrics_addresses(tmp_pa
 
 def test_daemon_on_dev_full_alarms_keeps_control_and_sighup_holds_then_exits_0(tmp_path):
     port, base = free_udp_port(), 26000 + (os.getpid() % 2000) * 10
-    sim = start("sim", "--config", str(sim_toml(tmp_path, port, base, speed=2.0)), "--status-period-s", "5")
+    sim = start(
+        "sim", "--config", str(sim_toml(tmp_path, port, base, speed=2.0)), "--status-period-s", "5"
+    )
     svc = service_toml(tmp_path, port, log=Path("/dev/full"))
     metrics_port = free_udp_port()
     svc.write_text(svc.read_text() + f'\n[metrics]\nlisten = "127.0.0.1:{metrics_port}"\n')
@@ -328,7 +420,11 @@ def test_daemon_on_dev_full_alarms_keeps_control_and_sighup_holds_then_exits_0(t
 
     def metrics() -> str:
         try:
-            return urllib.request.urlopen(f"http://127.0.0.1:{metrics_port}/metrics", timeout=2).read().decode()
+            return (
+                urllib.request.urlopen(f"http://127.0.0.1:{metrics_port}/metrics", timeout=2)
+                .read()
+                .decode()
+            )
         except OSError:
             return ""
 
@@ -343,12 +439,17 @@ def test_daemon_on_dev_full_alarms_keeps_control_and_sighup_holds_then_exits_0(t
             assert not await obs.wait_for_vehicles([1, 2, 3, 4], 15.0, need_position=True)
             # control goes on with the log failing: the FGW is flown (offboard) and dispatches count
             assert await until(lambda: obs.registry.vehicle(1).mode == "OFFBOARD", 20.0)
-            assert await until(lambda: counter(metrics(), "fgwp_dispatches_total") >= 1, 20.0, step_s=0.3)
+            assert await until(
+                lambda: counter(metrics(), "fgwp_dispatches_total") >= 1, 20.0, step_s=0.3
+            )
             text = metrics()
             assert counter(text, "fgwp_decision_log_errors_total") >= 1, text
-            assert counter(text, "fgwp_planning_errors_total") == 0, text  # the disk is not a planning error
+            assert counter(text, "fgwp_planning_errors_total") == 0, (
+                text
+            )  # the disk is not a planning error
             daemon.send_signal(signal.SIGHUP)  # an SSH session dropping
             assert await until(lambda: obs.registry.vehicle(1).mode == "AUTO.LOITER", 10.0)  # held
+
     try:
         run(main(), 90)
         out, err = stop(daemon)
@@ -371,12 +472,16 @@ def test_n_plans_take_n_periods(tmp_path):
         async with daemon_and_sim(fap_specs(3, seed=3), cfg) as (d, sim):
             assert await until(lambda: d.state.dispatches >= 1, 15.0)
             await asyncio.sleep(4.0)
+
     run(main(), 60)
     t = [e["t"] for e in read_decisions(log) if e["reason"] == "period"]
     assert len(t) >= 12
     t = t[-12:]
     mean = (t[-1] - t[0]) / (len(t) - 1)
-    assert abs(mean - 0.25) < 0.25 * 0.02, (mean, t)  # within 2 % (it drifted 3.8 % on relative sleeps)
+    assert abs(mean - 0.25) < 0.25 * 0.02, (
+        mean,
+        t,
+    )  # within 2 % (it drifted 3.8 % on relative sleeps)
 
 
 def test_a_repeating_planning_error_is_logged_once_and_backs_off(monkeypatch, caplog):
@@ -402,6 +507,7 @@ def test_a_repeating_planning_error_is_logged_once_and_backs_off(monkeypatch, ca
             monkeypatch.setattr(daemon_mod, "plan", plan)
             assert await until(lambda: d.planning.in_a_row == 0, 10.0)
             return n, alarms
+
     with caplog.at_level(logging.INFO, "fgwp_mav.daemon"):
         n, alarms = run(main(), 60)
     # at 0.1 s x 2 ** k (capped at 30 s): 0, 0.1, 0.3, 0.7, 1.5 s ... about 5 tries in 2 s, not 20
@@ -417,20 +523,49 @@ def test_a_repeating_planning_error_is_logged_once_and_backs_off(monkeypatch, ca
 
 @pytest.mark.slow
 def test_bench_soak_smoke_run_holds_every_check(tmp_path):
-    r = subprocess.run([PY, "-m", "fgwp_mav.cli", "bench-soak", "--faps", "100", "--seconds", "40", "--out",
-                        str(tmp_path)], capture_output=True, text=True, timeout=240, cwd=ROOT)
+    r = subprocess.run(
+        [
+            PY,
+            "-m",
+            "fgwp_mav.cli",
+            "bench-soak",
+            "--faps",
+            "100",
+            "--seconds",
+            "40",
+            "--out",
+            str(tmp_path),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=240,
+        cwd=ROOT,
+    )
     res = json.loads((tmp_path / "bench-soak.json").read_text())
     assert r.returncode == 0, (r.stderr[-3000:], res["links"])
-    assert [e["name"] for e in res["events"]] == ["loss burst", "FAP lost and back", "daemon SIGKILL and restart",
-                                                  "disk-full window", "flood from a second process"]
+    assert [e["name"] for e in res["events"]] == [
+        "loss burst",
+        "FAP lost and back",
+        "daemon SIGKILL and restart",
+        "disk-full window",
+        "flood from a second process",
+    ]
     assert res["links"]["below_snr_outside_windows"] == 0 and res["links"]["samples"] > 100
     dm, dl = res["daemon"], res["decision_log"]
-    assert [run["exit"] for run in dm["runs"]] == [-9, 0] and dm["hold_confirmed_at_exit"] and dm["tracebacks"] == 0
-    assert dl["torn_or_unparsable"] == 0 and dl["completeness"] >= 0.95 and dl["entries_rebuilt"] >= 20
+    assert (
+        [run["exit"] for run in dm["runs"]] == [-9, 0]
+        and dm["hold_confirmed_at_exit"]
+        and dm["tracebacks"] == 0
+    )
+    assert (
+        dl["torn_or_unparsable"] == 0 and dl["completeness"] >= 0.95 and dl["entries_rebuilt"] >= 20
+    )
     at_end = res["daemon"]["metrics_at_end"]
     if res["decision_log"]["on_tmpfs"] and at_end.get("fgwp_decision_log_errors_total", 0) > 0:
         # the disk really refused lines for a while: an alarm of its own, and planning never failed for it
-        assert any("write failed: No space left on device" in k for k in res["alarms"]["kinds"]), res["alarms"]
+        assert any("write failed: No space left on device" in k for k in res["alarms"]["kinds"]), (
+            res["alarms"]
+        )
         assert at_end.get("fgwp_planning_errors_total") == 0
     assert res["flood_frames_sent"] > 5000 and dm["rss_mib_max"] < 400
     assert "fgwp-mav bench-soak: 100 FAPs" in r.stdout

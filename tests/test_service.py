@@ -12,6 +12,8 @@ from typing import Any
 
 import numpy as np
 import pytest
+from aio import free_udp_port, run, until
+from helpers import ORIGIN
 
 from fgwp_mav import Scenario, solve
 from fgwp_mav.service.config import ConfigError, ServiceConfig, load_config
@@ -23,25 +25,35 @@ from sim.demand import Constant, Piecewise
 from sim.faults import FaultEvent, LinkFaults
 from sim.fleet import SimFleet
 from sim.vehicle import VehicleSpec
-from aio import free_udp_port, run, until
-from helpers import ORIGIN
 
 LO, HI = (-7.5, -7.5, 5.0), (7.5, 7.5, 25.0)
 
 
-def fap_specs(n: int, seed: int = 1, flavour: str = "px4", link: LinkFaults | None = None, demands=None) -> list[VehicleSpec]:
+def fap_specs(
+    n: int, seed: int = 1, flavour: str = "px4", link: LinkFaults | None = None, demands=None
+) -> list[VehicleSpec]:
     rng = np.random.default_rng(seed)
-    out = [VehicleSpec(1, flavour=flavour, role="fgw", start_enu_m=(0.0, 0.0, 12.0), link=link or LinkFaults())]
+    out = [
+        VehicleSpec(
+            1, flavour=flavour, role="fgw", start_enu_m=(0.0, 0.0, 12.0), link=link or LinkFaults()
+        )
+    ]
     for i in range(2, n + 2):
         pos = tuple(float(x) for x in rng.uniform(LO, HI))
         d = demands[i] if demands and i in demands else Constant(float(rng.uniform(10, 60)))
-        out.append(VehicleSpec(i, flavour=flavour, start_enu_m=pos, demand=d, link=link or LinkFaults()))
+        out.append(
+            VehicleSpec(i, flavour=flavour, start_enu_m=pos, demand=d, link=link or LinkFaults())
+        )
     return out
 
 
 def service_cfg(faps: list[int], **over: Any) -> ServiceConfig:
-    data: dict[str, Any] = {"mavlink": {"listen": "udpin:127.0.0.1:0"}, "fleet": {"access_points": faps},
-                            "log": {"decision_log": None}, "planner": {"period_s": 0.5}}
+    data: dict[str, Any] = {
+        "mavlink": {"listen": "udpin:127.0.0.1:0"},
+        "fleet": {"access_points": faps},
+        "log": {"decision_log": None},
+        "planner": {"period_s": 0.5},
+    }
     for k, v in over.items():
         data.setdefault(k, {}).update(v)
     return ServiceConfig.model_validate(data)
@@ -57,11 +69,19 @@ def real_time_offboard_loss(sim: SimFleet, speed: float, loss_s: float = 1.0) ->
 
 
 @contextlib.asynccontextmanager
-async def daemon_and_sim(specs: list[VehicleSpec], cfg: ServiceConfig, speed: float = 4.0, events=None,
-                         signing_key: bytes | None = None):
+async def daemon_and_sim(
+    specs: list[VehicleSpec],
+    cfg: ServiceConfig,
+    speed: float = 4.0,
+    events=None,
+    signing_key: bytes | None = None,
+):
     """The demo's harness (fgwp_mav/service/harness.py) with these vehicles, at ``speed``."""
+
     def make_sim(gcs: tuple[str, int]) -> SimFleet:
-        sim = SimFleet(specs, gcs=[gcs], origin=ORIGIN, speed=speed, events=events, signing_key=signing_key)
+        sim = SimFleet(
+            specs, gcs=[gcs], origin=ORIGIN, speed=speed, events=events, signing_key=signing_key
+        )
         real_time_offboard_loss(sim, speed)
         return sim
 
@@ -72,18 +92,35 @@ async def daemon_and_sim(specs: list[VehicleSpec], cfg: ServiceConfig, speed: fl
 def truth_placement(sim: SimFleet, cfg: ServiceConfig, exclude: set[int] = frozenset()):
     """The exact placement from the simulator's own truth (not from telemetry)."""
     faps = [v for v in sim.faps if v.sysid not in exclude and v.alive]
-    sc = Scenario.model_validate({
-        "venue": {"min": cfg.venue.min, "max": cfg.venue.max},
-        "radio": {"p_min_dbm": cfg.radio.p_min_dbm, "p_max_dbm": cfg.radio.p_max_dbm},
-        "min_separation_m": cfg.planner.min_separation_m,
-        "faps": [{"id": f"fap{v.sysid}", "position": [float(x) for x in (v.own_target if v.own_target is not None else v.position_enu)],
-                  "demand_bps": max(v.demand_mbps() * 1e6, 1.0)} for v in faps],
-    })
+    sc = Scenario.model_validate(
+        {
+            "venue": {"min": cfg.venue.min, "max": cfg.venue.max},
+            "radio": {"p_min_dbm": cfg.radio.p_min_dbm, "p_max_dbm": cfg.radio.p_max_dbm},
+            "min_separation_m": cfg.planner.min_separation_m,
+            "faps": [
+                {
+                    "id": f"fap{v.sysid}",
+                    "position": [
+                        float(x)
+                        for x in (v.own_target if v.own_target is not None else v.position_enu)
+                    ],
+                    "demand_bps": max(v.demand_mbps() * 1e6, 1.0),
+                }
+                for v in faps
+            ],
+        }
+    )
     return solve(sc)
 
 
-async def converged(d: Daemon, sim: SimFleet, cfg: ServiceConfig, timeout_s: float, exclude: set[int] = frozenset(),
-                    tol_m: float = 0.5) -> tuple[bool, str]:
+async def converged(
+    d: Daemon,
+    sim: SimFleet,
+    cfg: ServiceConfig,
+    timeout_s: float,
+    exclude: set[int] = frozenset(),
+    tol_m: float = 0.5,
+) -> tuple[bool, str]:
     """The FGW within ``tol_m`` of the exact placement of the truth, every UAV at the dispatched
     power, every (included) FAP served by the sim's radio model."""
     deadline = asyncio.get_running_loop().time() + timeout_s
@@ -112,8 +149,11 @@ def test_ten_faps_converge_to_the_exact_placement_with_confirmed_power_and_serve
             assert ok, why
             assert d.state.last_outcome is not None and d.state.last_outcome.all_confirmed
             assert sim.fgw.mode == "OFFBOARD"
-            assert not sim.monitor.unserved_samples or True  # the start (all at p_max, FGW away) may be unserved
+            assert (
+                not sim.monitor.unserved_samples or True
+            )  # the start (all at p_max, FGW away) may be unserved
         assert sim.fgw.mode == "AUTO.LOITER"  # shutdown: hold before the stream stopped
+
     run(main(), 60)
 
 
@@ -136,9 +176,12 @@ def test_demand_change_fap_move_and_lost_fap_are_replanned():
             ok, why = await converged(d, sim, cfg, 8.0)  # the FAP's move (its target)
             assert ok, why
             assert await until(lambda: sim.clock.now() > 44.0, 10.0)
-            ok, why = await converged(d, sim, cfg, 8.0, exclude={6})  # re-planned without the lost FAP
+            ok, why = await converged(
+                d, sim, cfg, 8.0, exclude={6}
+            )  # re-planned without the lost FAP
             assert ok, why
             assert d.state.last_plan.excluded.get(6) == "lost (no heartbeat)"
+
     run(main(), 90)
 
 
@@ -146,30 +189,37 @@ def test_converges_over_a_lossy_jittery_link():
     async def main():
         link = LinkFaults(loss=0.2, delay_s=0.05, jitter_s=0.05)
         specs = fap_specs(10, seed=5, link=link)
-        cfg = service_cfg(list(range(2, 12)), fleet={"param_retries": 8, "param_timeout_s": 0.3,
-                                                      "command_retries": 6})
+        cfg = service_cfg(
+            list(range(2, 12)),
+            fleet={"param_retries": 8, "param_timeout_s": 0.3, "command_retries": 6},
+        )
         async with daemon_and_sim(specs, cfg, speed=3.0) as (d, sim):
             ok, why = await converged(d, sim, cfg, 30.0)
             assert ok, why
             assert sim.fgw.pipe_out.counts["dropped"] > 0 and sim.fgw.pipe_out.counts["delayed"] > 0
+
     run(main(), 90)
 
 
 def test_make_before_break_no_link_drops_during_a_transition():
     """Every FAP served at the start of a move (after any power raise) stays served at every sim
     step until the transition is over: the sim's radio model checks each step."""
+
     async def main():
         # B's demand falls (move first, lower on arrival), then rises again (raise first, then
         # move). Lowering before the FGW arrives would leave A and C short by ~7 dB at the old
         # position: the check below would see it.
         b = Piecewise([(0.0, 250.0), (12.0, 20.0), (26.0, 250.0)])
-        specs = [VehicleSpec(1, role="fgw", start_enu_m=(0.0, 0.0, 12.0)),
-                 VehicleSpec(2, start_enu_m=(-6.0, 0.0, 10.0), demand=Constant(150.0)),
-                 VehicleSpec(3, start_enu_m=(6.0, 0.0, 10.0), demand=b),
-                 VehicleSpec(4, start_enu_m=(0.0, 6.0, 10.0), demand=Constant(150.0))]
+        specs = [
+            VehicleSpec(1, role="fgw", start_enu_m=(0.0, 0.0, 12.0)),
+            VehicleSpec(2, start_enu_m=(-6.0, 0.0, 10.0), demand=Constant(150.0)),
+            VehicleSpec(3, start_enu_m=(6.0, 0.0, 10.0), demand=b),
+            VehicleSpec(4, start_enu_m=(0.0, 6.0, 10.0), demand=Constant(150.0)),
+        ]
         cfg = service_cfg([2, 3, 4])
         checks: list[dict] = []
         async with daemon_and_sim(specs, cfg, speed=3.0) as (d, sim):
+
             def on_phase(name: str, p: Any) -> None:
                 if name == "moving":
                     sim.monitor.reset()
@@ -178,6 +228,7 @@ def test_make_before_break_no_link_drops_during_a_transition():
                 elif name == "done" and checks:
                     checks[-1]["unserved"] = dict(sim.monitor.unserved_samples)
                     checks[-1]["samples"] = sim.monitor.samples
+
             d.dispatcher.on_phase = on_phase
             assert await until(lambda: sim.clock.now() > 38.0, 20.0)
             ok, why = await converged(d, sim, cfg, 10.0)
@@ -189,6 +240,7 @@ def test_make_before_break_no_link_drops_during_a_transition():
             broken = [f for f, n in c["unserved"].items() if n and c["start"].get(f)]
             assert not broken, c
         assert sum(c["samples"] for c in done) > 20  # the monitor really sampled the moves
+
     run(main(), 90)
 
 
@@ -200,6 +252,7 @@ def test_ardupilot_flavour_converges():
             ok, why = await converged(d, sim, cfg, 20.0)
             assert ok, why
             assert sim.fgw.mode == "GUIDED"
+
     run(main(), 60)
 
 
@@ -208,10 +261,29 @@ def test_planner_rules_stale_demand_and_auto():
     from fleet.registry import VehicleSnapshot
 
     def v(s, pos=(0, 0, 10), demand=30.0, age=1.0, stale=False, alive=True, target=None):
-        return VehicleSnapshot(s, Flavour.PX4, "AUTO.LOITER", True, alive, pos, 0.1, target, 0.1 if target else None,
-                               demand, age, stale)
-    snap = {1: v(1, demand=None), 2: v(2, (3, 0, 8)), 3: v(3, (-3, 0, 8), age=12.0, stale=True),
-            4: v(4, (0, 3, 8), age=40.0, stale=True), 5: v(5, alive=False), 6: v(6, (1, 1, 9), target=(2, 2, 9))}
+        return VehicleSnapshot(
+            s,
+            Flavour.PX4,
+            "AUTO.LOITER",
+            True,
+            alive,
+            pos,
+            0.1,
+            target,
+            0.1 if target else None,
+            demand,
+            age,
+            stale,
+        )
+
+    snap = {
+        1: v(1, demand=None),
+        2: v(2, (3, 0, 8)),
+        3: v(3, (-3, 0, 8), age=12.0, stale=True),
+        4: v(4, (0, 3, 8), age=40.0, stale=True),
+        5: v(5, alive=False),
+        6: v(6, (1, 1, 9), target=(2, 2, 9)),
+    }
     cfg = service_cfg([2, 3, 4, 5, 6, 7])
     faps, excl = select_faps(cfg, snap)
     assert [f.system_id for f in faps] == [2, 3, 6]
@@ -237,7 +309,9 @@ def test_service_config_errors_name_the_key(tmp_path, monkeypatch):
     with pytest.raises(ConfigError, match="mavlink.listen"):
         load_config(f)
     f.write_text("[radio]\np_max_dbm = 30\n")
-    cfg = load_config(f, environ={"FGWP_RADIO__P_MAX_DBM": "23.5", "FGWP_MAVLINK__LISTEN": "udpin:0.0.0.0:14551"})
+    cfg = load_config(
+        f, environ={"FGWP_RADIO__P_MAX_DBM": "23.5", "FGWP_MAVLINK__LISTEN": "udpin:0.0.0.0:14551"}
+    )
     assert cfg.radio.p_max_dbm == 23.5 and cfg.mavlink.listen == "udpin:0.0.0.0:14551"
     assert load_config("configs/porto-city-park.toml").fleet.access_points == [2, 3, 4]
 
@@ -255,23 +329,40 @@ def test_decision_log_lines_are_complete_json(tmp_path):
         acted = [e for e in lines if e.get("all_confirmed")]
         assert acted, lines[-1]
         e = acted[-1]
-        assert set(e["confirmed"]) == {"1", "2", "3", "4"} and all(c["status"] == "confirmed" for c in e["confirmed"].values())
-        assert e["snapshot"]["2"]["demand_mbps"] is not None and e["solve_ms"] > 0 and math.isfinite(e["sent_ms"])
+        assert set(e["confirmed"]) == {"1", "2", "3", "4"} and all(
+            c["status"] == "confirmed" for c in e["confirmed"].values()
+        )
+        assert (
+            e["snapshot"]["2"]["demand_mbps"] is not None
+            and e["solve_ms"] > 0
+            and math.isfinite(e["sent_ms"])
+        )
+
     run(main(), 60)
 
 
 def test_mavsdk_backend_for_the_fgw_converges():
-    pytest.importorskip("mavsdk.asyncio", reason="needs the mavsdk extra: pip install 'fgwp-mav[mavsdk]'")
+    pytest.importorskip(
+        "mavsdk.asyncio", reason="needs the mavsdk extra: pip install 'fgwp-mav[mavsdk]'"
+    )
 
     async def main():
         port = free_udp_port()
         specs = fap_specs(4, seed=6)
-        cfg = service_cfg(list(range(2, 6)), fleet={"fgw_backend": "mavsdk", "fgw_mavsdk_url": f"udpin://127.0.0.1:{port}"})
+        cfg = service_cfg(
+            list(range(2, 6)),
+            fleet={"fgw_backend": "mavsdk", "fgw_mavsdk_url": f"udpin://127.0.0.1:{port}"},
+        )
         d = Daemon(cfg)
         box: dict[str, Any] = {}
 
         def ready(dd: Daemon) -> None:
-            sim = SimFleet(specs, gcs=[dd.fleet.link.local_address, ("127.0.0.1", port)], origin=ORIGIN, speed=3.0)
+            sim = SimFleet(
+                specs,
+                gcs=[dd.fleet.link.local_address, ("127.0.0.1", port)],
+                origin=ORIGIN,
+                speed=3.0,
+            )
             real_time_offboard_loss(sim, 3.0)
             box["sim"] = sim
             box["start"] = asyncio.ensure_future(sim.start())
@@ -292,6 +383,7 @@ def test_mavsdk_backend_for_the_fgw_converges():
             sim_task.cancel()
             sim.close()
         assert sim.fgw.mode == "AUTO.LOITER"
+
     run(main(), 90)
 
 
@@ -299,13 +391,17 @@ def test_path_keeps_the_separation_or_detours_or_refuses():
     from fgwp_mav.service.path import safe_path, segment_clearance_m
 
     lo, hi = (-7.5, -7.5, 5.0), (7.5, 7.5, 25.0)
-    assert safe_path((-5, 0, 10), (5, 0, 10), [(0, 3, 10)], 1.0, lo, hi) == [(5.0, 0.0, 10.0)]  # clear
+    assert safe_path((-5, 0, 10), (5, 0, 10), [(0, 3, 10)], 1.0, lo, hi) == [
+        (5.0, 0.0, 10.0)
+    ]  # clear
     path = safe_path((-5, 0, 10), (5, 0, 10), [(0, 0.2, 10)], 1.0, lo, hi)  # a FAP on the way
     assert path is not None and len(path) == 2 and path[-1] == (5.0, 0.0, 10.0)
     w = path[0]
     assert segment_clearance_m((-5, 0, 10), w, [(0, 0.2, 10)])[0] >= 1.0
     assert segment_clearance_m(w, (5, 0, 10), [(0, 0.2, 10)])[0] >= 1.0
-    wall = [(0, y, z) for y in np.arange(-7.5, 7.6, 0.5) for z in np.arange(5, 25.1, 0.5)]  # no way through
+    wall = [
+        (0, y, z) for y in np.arange(-7.5, 7.6, 0.5) for z in np.arange(5, 25.1, 0.5)
+    ]  # no way through
     assert safe_path((-5, 0, 10), (5, 0, 10), wall, 1.0, lo, hi) is None
     # a FAP already too close to the start does not block leaving it
     assert safe_path((0, 0, 10), (5, 0, 10), [(0.5, 0, 10)], 1.0, lo, hi) == [(5.0, 0.0, 10.0)]
@@ -313,21 +409,30 @@ def test_path_keeps_the_separation_or_detours_or_refuses():
 
 def test_daemon_detours_around_a_fap_on_the_way():
     async def main():
-        specs = [VehicleSpec(1, role="fgw", start_enu_m=(-6.0, 0.0, 10.0)),
-                 VehicleSpec(2, start_enu_m=(0.0, 0.0, 10.0), demand=Constant(20.0)),  # right on the way
-                 VehicleSpec(3, start_enu_m=(7.0, 0.0, 10.0), demand=Constant(150.0)),
-                 VehicleSpec(4, start_enu_m=(7.0, 1.5, 11.0), demand=Constant(150.0))]
+        specs = [
+            VehicleSpec(1, role="fgw", start_enu_m=(-6.0, 0.0, 10.0)),
+            VehicleSpec(2, start_enu_m=(0.0, 0.0, 10.0), demand=Constant(20.0)),  # right on the way
+            VehicleSpec(3, start_enu_m=(7.0, 0.0, 10.0), demand=Constant(150.0)),
+            VehicleSpec(4, start_enu_m=(7.0, 1.5, 11.0), demand=Constant(150.0)),
+        ]
         cfg = service_cfg([2, 3, 4])
         closest: list[float] = []
         async with daemon_and_sim(specs, cfg, speed=3.0) as (d, sim):
+
             async def watch():
                 while True:
-                    closest.append(float(np.linalg.norm(sim.fgw.position_enu - sim.by_id[2].position_enu)))
+                    closest.append(
+                        float(np.linalg.norm(sim.fgw.position_enu - sim.by_id[2].position_enu))
+                    )
                     await asyncio.sleep(0.01)
+
             w = asyncio.create_task(watch())
             ok, why = await converged(d, sim, cfg, 25.0)
             w.cancel()
             assert ok, why
             assert d.state.last_outcome is not None
-        assert min(closest) >= 0.95  # never closer than the separation (1 m), with the motion's slack
+        assert (
+            min(closest) >= 0.95
+        )  # never closer than the separation (1 m), with the motion's slack
+
     run(main(), 60)

@@ -14,20 +14,23 @@ import time
 from pathlib import Path
 
 import numpy as np
+from aio import free_udp_port, run, until
+from test_service import ORIGIN
 
 from fgwp_mav.service.decision_log import read_decisions
 from fleet import Fleet, FleetConfig, LinkConfig, parse_endpoint
-from aio import free_udp_port, run, until
-from test_service import ORIGIN
 
 ROOT = Path(__file__).resolve().parents[1]
 PY = sys.executable
 KEY = bytes(range(7, 39))
 
 
-def sim_toml(tmp: Path, gcs_port: int, base_port: int, *, speed: float = 2.0, key: str | None = None) -> Path:
+def sim_toml(
+    tmp: Path, gcs_port: int, base_port: int, *, speed: float = 2.0, key: str | None = None
+) -> Path:
     p = tmp / "sim.toml"
-    p.write_text(textwrap.dedent(f"""
+    p.write_text(
+        textwrap.dedent(f"""
         [sim]
         gcs = "127.0.0.1:{gcs_port}"
         speed = {speed}
@@ -47,13 +50,17 @@ def sim_toml(tmp: Path, gcs_port: int, base_port: int, *, speed: float = 2.0, ke
         system_id = 4
         position = [2.0, 6.5, 12.0]
         demand = {{ kind = "constant", mbps = 60.0 }}
-    """))
+    """)
+    )
     return p
 
 
-def service_toml(tmp: Path, port: int, *, key: str | None = None, log: Path | None = None, faps="[2, 3, 4]") -> Path:
+def service_toml(
+    tmp: Path, port: int, *, key: str | None = None, log: Path | None = None, faps="[2, 3, 4]"
+) -> Path:
     p = tmp / "service.toml"
-    p.write_text(textwrap.dedent(f"""
+    p.write_text(
+        textwrap.dedent(f"""
         [mavlink]
         listen = "udpin:127.0.0.1:{port}"
         {"signing_key_file = '" + key + "'" if key else ""}
@@ -63,14 +70,21 @@ def service_toml(tmp: Path, port: int, *, key: str | None = None, log: Path | No
         [planner]
         period_s = 0.5
         [log]
-        decision_log = "{log or (tmp / 'decisions.jsonl')}"
-    """))
+        decision_log = "{log or (tmp / "decisions.jsonl")}"
+    """)
+    )
     return p
 
 
 def start(*args: str, **kw) -> subprocess.Popen:
-    return subprocess.Popen([PY, "-m", "fgwp_mav.cli", *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True, cwd=ROOT, **kw)
+    return subprocess.Popen(
+        [PY, "-m", "fgwp_mav.cli", *args],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=ROOT,
+        **kw,
+    )
 
 
 def stop(p: subprocess.Popen, sig=signal.SIGTERM) -> tuple[str, str]:
@@ -86,8 +100,15 @@ def stop(p: subprocess.Popen, sig=signal.SIGTERM) -> tuple[str, str]:
 async def observer(base_port: int, n: int):
     """Our own fleet link, talking first to each simulated vehicle's socket (udpout peers), so it
     sees what the vehicles report without being the daemon."""
-    cfg = FleetConfig(link=LinkConfig(peers=tuple(parse_endpoint(f"udpout:127.0.0.1:{base_port + s}")
-                                                  for s in range(1, n + 1)), system_id=200), origin=ORIGIN)
+    cfg = FleetConfig(
+        link=LinkConfig(
+            peers=tuple(
+                parse_endpoint(f"udpout:127.0.0.1:{base_port + s}") for s in range(1, n + 1)
+            ),
+            system_id=200,
+        ),
+        origin=ORIGIN,
+    )
     return Fleet.open(cfg)
 
 
@@ -105,7 +126,9 @@ def last_target(log: Path) -> tuple[list[float], float] | None:
 def test_daemon_killed_mid_flight_restarts_and_recovers(tmp_path):
     port, base = free_udp_port(), 20000 + (os.getpid() % 2000) * 10
     log = tmp_path / "decisions.jsonl"
-    sim = start("sim", "--config", str(sim_toml(tmp_path, port, base, speed=1.0)), "--status-period-s", "5")
+    sim = start(
+        "sim", "--config", str(sim_toml(tmp_path, port, base, speed=1.0)), "--status-period-s", "5"
+    )
     svc = service_toml(tmp_path, port, log=log)
     daemon = start("daemon", "--config", str(svc), "--no-live")
 
@@ -122,10 +145,17 @@ def test_daemon_killed_mid_flight_restarts_and_recovers(tmp_path):
             p_mid = np.array(obs.registry.snapshot()[1].position_enu_m)
             restarted = start("daemon", "--config", str(svc), "--no-live")
             try:
-                assert await until(lambda: last_target(log) is not None, 30.0), "never converged after restart"
+                assert await until(lambda: last_target(log) is not None, 30.0), (
+                    "never converged after restart"
+                )
                 target, power = last_target(log)
-                assert await until(lambda: np.linalg.norm(np.array(obs.registry.snapshot()[1].position_enu_m)
-                                                          - target) < 0.5, 3.0)
+                assert await until(
+                    lambda: (
+                        np.linalg.norm(np.array(obs.registry.snapshot()[1].position_enu_m) - target)
+                        < 0.5
+                    ),
+                    3.0,
+                )
                 assert np.linalg.norm(p_mid - target) > 0.3  # it really was stopped mid-flight
                 for s in (1, 2, 3, 4):  # every UAV holds the dispatched power (read by us)
                     r = await obs.params.get(s, 191, "WIFI_TXPWR")
@@ -133,7 +163,10 @@ def test_daemon_killed_mid_flight_restarts_and_recovers(tmp_path):
             finally:
                 out, err = stop(restarted)
             assert restarted.returncode == 0, err[-2000:]
-            assert await until(lambda: obs.registry.vehicle(1).mode == "AUTO.LOITER", 5.0)  # held on SIGTERM
+            assert await until(
+                lambda: obs.registry.vehicle(1).mode == "AUTO.LOITER", 5.0
+            )  # held on SIGTERM
+
     try:
         run(main(), 90)
     finally:
@@ -146,7 +179,13 @@ def test_signed_fleet_ignores_a_keyless_injector_and_counts_it(tmp_path):
     keyf.write_text(KEY.hex())
     keyf.chmod(0o600)  # the service refuses a world-readable key
     port, base = free_udp_port(), 22000 + (os.getpid() % 2000) * 10
-    sim = start("sim", "--config", str(sim_toml(tmp_path, port, base, speed=2.0, key=str(keyf))), "--status-period-s", "5")
+    sim = start(
+        "sim",
+        "--config",
+        str(sim_toml(tmp_path, port, base, speed=2.0, key=str(keyf))),
+        "--status-period-s",
+        "5",
+    )
     svc = service_toml(tmp_path, port, key=str(keyf))
     metrics_port = free_udp_port()
     svc.write_text(svc.read_text() + f'\n[metrics]\nlisten = "127.0.0.1:{metrics_port}"\n')
@@ -177,11 +216,17 @@ def test_signed_fleet_ignores_a_keyless_injector_and_counts_it(tmp_path):
         time.sleep(1.5)
         import urllib.request
 
-        text = urllib.request.urlopen(f"http://127.0.0.1:{metrics_port}/metrics", timeout=5).read().decode()
+        text = (
+            urllib.request.urlopen(f"http://127.0.0.1:{metrics_port}/metrics", timeout=5)
+            .read()
+            .decode()
+        )
         assert 'fgwp_link_dropped_total{reason="unsigned"} 200' in text, text
         assert 'fgwp_link_dropped_total{reason="bad_signature"} 200' in text, text
         lines = list(read_decisions(log))
-        assert lines and all((e["snapshot"].get("2") or {}).get("demand_mbps") in (None, 120.0) for e in lines)
+        assert lines and all(
+            (e["snapshot"].get("2") or {}).get("demand_mbps") in (None, 120.0) for e in lines
+        )
         assert last_target(log) == before  # nothing moved
     finally:
         out, err = stop(daemon)
@@ -191,23 +236,61 @@ def test_signed_fleet_ignores_a_keyless_injector_and_counts_it(tmp_path):
 
 def test_dispatch_one_shot_confirms_prints_json_and_names_missing_faps(tmp_path):
     port, base = free_udp_port(), 24000 + (os.getpid() % 2000) * 10
-    sim = start("sim", "--config", str(sim_toml(tmp_path, port, base, speed=3.0)), "--status-period-s", "5")
+    sim = start(
+        "sim", "--config", str(sim_toml(tmp_path, port, base, speed=3.0)), "--status-period-s", "5"
+    )
     try:
         svc = service_toml(tmp_path, port)
-        r = subprocess.run([PY, "-m", "fgwp_mav.cli", "dispatch", "--config", str(svc), "--json", "--wait-arrival",
-                            "--timeout", "10"], capture_output=True, text=True, timeout=90, cwd=ROOT)
+        r = subprocess.run(
+            [
+                PY,
+                "-m",
+                "fgwp_mav.cli",
+                "dispatch",
+                "--config",
+                str(svc),
+                "--json",
+                "--wait-arrival",
+                "--timeout",
+                "10",
+            ],
+            capture_output=True,
+            text=True,
+            timeout=90,
+            cwd=ROOT,
+        )
         assert r.returncode == 0, r.stderr[-3000:]
         out = json.loads(r.stdout)
         assert out["all_confirmed"] and out["arrived"] and out["status"] == "optimal"
         assert set(out["confirmed"]) == {"1", "2", "3", "4"}
         assert all(c["value"] == out["tx_power_dbm"] for c in out["confirmed"].values())
         svc2 = service_toml(tmp_path, port, faps="[2, 3, 4, 9]")
-        r = subprocess.run([PY, "-m", "fgwp_mav.cli", "dispatch", "--config", str(svc2), "--timeout", "1.5"],
-                           capture_output=True, text=True, timeout=60, cwd=ROOT)
+        r = subprocess.run(
+            [PY, "-m", "fgwp_mav.cli", "dispatch", "--config", str(svc2), "--timeout", "1.5"],
+            capture_output=True,
+            text=True,
+            timeout=60,
+            cwd=ROOT,
+        )
         assert r.returncode == 3 and "FAP 9" in r.stderr and "FAP 2" not in r.stderr
         svc3 = service_toml(tmp_path, port, faps='"auto"')
-        r = subprocess.run([PY, "-m", "fgwp_mav.cli", "dispatch", "--config", str(svc3), "--json", "--timeout", "2"],
-                           capture_output=True, text=True, timeout=60, cwd=ROOT)
+        r = subprocess.run(
+            [
+                PY,
+                "-m",
+                "fgwp_mav.cli",
+                "dispatch",
+                "--config",
+                str(svc3),
+                "--json",
+                "--timeout",
+                "2",
+            ],
+            capture_output=True,
+            text=True,
+            timeout=60,
+            cwd=ROOT,
+        )
         assert r.returncode == 0, r.stderr[-2000:]
         assert json.loads(r.stdout)["faps"] == [2, 3, 4]
     finally:
@@ -217,27 +300,78 @@ def test_dispatch_one_shot_confirms_prints_json_and_names_missing_faps(tmp_path)
 def test_daemon_bad_config_one_line_naming_the_key(tmp_path):
     f = tmp_path / "bad.toml"
     f.write_text("[planner]\nperiod_s = -1\n")
-    r = subprocess.run([PY, "-m", "fgwp_mav.cli", "daemon", "--config", str(f)], capture_output=True, text=True,
-                       timeout=30, cwd=ROOT)
+    r = subprocess.run(
+        [PY, "-m", "fgwp_mav.cli", "daemon", "--config", str(f)],
+        capture_output=True,
+        text=True,
+        timeout=30,
+        cwd=ROOT,
+    )
     assert r.returncode == 1 and "planner.period_s" in r.stderr and "Traceback" not in r.stderr
     assert len(r.stderr.strip().splitlines()) == 1
 
 
 def test_demo_smoke(tmp_path):
-    r = subprocess.run([PY, "-m", "fgwp_mav.cli", "demo", "--duration-s", "12", "--speed", "3", "--out", str(tmp_path)],
-                       capture_output=True, text=True, timeout=120, cwd=ROOT)
+    r = subprocess.run(
+        [
+            PY,
+            "-m",
+            "fgwp_mav.cli",
+            "demo",
+            "--duration-s",
+            "12",
+            "--speed",
+            "3",
+            "--out",
+            str(tmp_path),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=ROOT,
+    )
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
     s = json.loads((tmp_path / "summary.json").read_text())
-    assert s["dispatches"] >= 1 and all(s["served"].values()) and s["fgw_mode_after_stop"] == "AUTO.LOITER"
-    assert s["lowest_margin_while_moving_db"] and min(s["lowest_margin_while_moving_db"].values()) >= 0
+    assert (
+        s["dispatches"] >= 1
+        and all(s["served"].values())
+        and s["fgw_mode_after_stop"] == "AUTO.LOITER"
+    )
+    assert (
+        s["lowest_margin_while_moving_db"] and min(s["lowest_margin_while_moving_db"].values()) >= 0
+    )
     assert (tmp_path / "demo.png").stat().st_size > 20_000
     assert "fgwp-mav demo" in r.stdout
 
 
 def test_bench_service_smoke(tmp_path):
-    r = subprocess.run([PY, "-m", "fgwp_mav.cli", "bench-service", "--repeats", "8", "--seconds", "1", "--small", "4",
-                        "--big", "6", "--out", str(tmp_path)], capture_output=True, text=True, timeout=180, cwd=ROOT)
+    r = subprocess.run(
+        [
+            PY,
+            "-m",
+            "fgwp_mav.cli",
+            "bench-service",
+            "--repeats",
+            "8",
+            "--seconds",
+            "1",
+            "--small",
+            "4",
+            "--big",
+            "6",
+            "--out",
+            str(tmp_path),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=180,
+        cwd=ROOT,
+    )
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
     res = json.loads((tmp_path / "bench-service.json").read_text())
-    assert res["notes"] == [] and 0 < res["plan_to_wire_ms"] < 100 and 0 < res["all_confirmed_ms"] < 500
+    assert (
+        res["notes"] == []
+        and 0 < res["plan_to_wire_ms"] < 100
+        and 0 < res["all_confirmed_ms"] < 500
+    )
     assert 0 < res["daemon_cpu_share"] < 1 and res["daemon_messages_per_s"] > 50

@@ -42,7 +42,7 @@ def find_cycle(graph: dict[str, set[str]]) -> list[str] | None:
         stack.append(n)
         for m in sorted(graph.get(n, ())):
             if state.get(m) == 1:
-                return stack[stack.index(m):] + [m]
+                return stack[stack.index(m) :] + [m]
             if m not in state and (c := visit(m)) is not None:
                 return c
         state[n] = 2
@@ -72,14 +72,25 @@ def test_the_cycle_finder_finds_cycles() -> None:
 
 def test_sim_imports_form_no_cycle() -> None:
     g = _graph()
-    assert {"sim.vehicle", "sim.params", "sim.commands", "sim.modes", "sim.telemetry", "sim.mission",
-            "sim.endpoint", "sim.state", "sim.context"} <= set(g)
+    assert {
+        "sim.vehicle",
+        "sim.params",
+        "sim.commands",
+        "sim.modes",
+        "sim.telemetry",
+        "sim.mission",
+        "sim.endpoint",
+        "sim.state",
+        "sim.context",
+    } <= set(g)
     assert find_cycle(g) is None
 
 
 def test_a_vehicle_never_imports_the_fleet() -> None:
     g = _graph()
-    assert "sim.fleet" in _reachable(g, "sim.runner")  # the walk does see the fleet where it is imported
+    assert "sim.fleet" in _reachable(
+        g, "sim.runner"
+    )  # the walk does see the fleet where it is imported
     for m in g:
         if m not in FLEET_USERS:
             assert "sim.fleet" not in _reachable(g, m) | {m}, f"{m} imports sim.fleet"
@@ -94,6 +105,9 @@ def test_sim_imports_only_fleet_and_the_pure_core() -> None:
 
 def test_no_hasattr_probing_in_sim() -> None:
     for p in SIM.glob("*.py"):
-        calls = [n.lineno for n in ast.walk(ast.parse(p.read_text())) if isinstance(n, ast.Call)
-                 and isinstance(n.func, ast.Name) and n.func.id == "hasattr"]
+        calls = [
+            n.lineno
+            for n in ast.walk(ast.parse(p.read_text()))
+            if isinstance(n, ast.Call) and isinstance(n.func, ast.Name) and n.func.id == "hasattr"
+        ]
         assert not calls, f"{p.name}: hasattr at lines {calls}"

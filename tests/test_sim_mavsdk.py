@@ -28,22 +28,32 @@ import contextlib
 import logging
 import math
 import time
-from typing import Any, Awaitable, Callable
+from collections.abc import Awaitable, Callable
+from typing import Any
 
 import numpy as np
 import pytest
-pytest.importorskip("mavsdk.asyncio", reason="needs the mavsdk extra: pip install 'fgwp-mav[mavsdk]'")
 
+pytest.importorskip(
+    "mavsdk.asyncio", reason="needs the mavsdk extra: pip install 'fgwp-mav[mavsdk]'"
+)
+
+import aio
+from aio import free_udp_port, run
+from helpers import ORIGIN
 from mavsdk.asyncio import Autopilot, ComponentType, Configuration, Mavsdk, System, Vehicle
 from mavsdk.asyncio.plugins.action import ActionAsync, ActionError, ActionResult
 from mavsdk.asyncio.plugins.info import InfoAsync
-from mavsdk.asyncio.plugins.offboard import OffboardAsync, OffboardError, OffboardResult, PositionGlobalYaw
+from mavsdk.asyncio.plugins.offboard import (
+    OffboardAsync,
+    OffboardError,
+    OffboardResult,
+    PositionGlobalYaw,
+)
 from mavsdk.asyncio.plugins.param import ParamAsync, ParamError, ProtocolVersion
 from mavsdk.asyncio.plugins.param import ParamResult as MavParamResult
 from mavsdk.asyncio.plugins.telemetry import FlightMode, LandedState, TelemetryAsync
 
-import aio
-from aio import free_udp_port, run
 from fleet.frames import EnuPoint, GeoPoint, enu_to_geodetic, geodetic_to_enu
 from fleet.mavsdk_backend import MavsdkVehicle, set_mavsdk_timeout
 from fleet.offboard import ModeStatus
@@ -51,18 +61,23 @@ from fleet.params import ParamStatus
 from sim.faults import LinkFaults
 from sim.fleet import SimFleet
 from sim.vehicle import SimVehicle, VehicleSpec
-from helpers import ORIGIN
 
 pytestmark = pytest.mark.timeout(60)  # also catches a hang after asyncio.run's own deadline
 
 SPEED = 3.0  # simulated seconds per real second
-MAVSDK_TRY_S = 0.2  # MAVSDK's per-try timeout (default 0.5 s); loopback answers come in milliseconds
+MAVSDK_TRY_S = (
+    0.2  # MAVSDK's per-try timeout (default 0.5 s); loopback answers come in milliseconds
+)
 SIM_UID = 0x5A1E000000000000  # the sim's AUTOPILOT_VERSION uid, plus the system id
 
-_NOT_DESTROYED: list[Mavsdk] = []  # instances with a call still running at teardown (never destroyed)
+_NOT_DESTROYED: list[
+    Mavsdk
+] = []  # instances with a call still running at teardown (never destroyed)
 
 
-def until(pred: Callable[[], bool], timeout_s: float = 3.0, step_s: float = 0.005) -> Awaitable[bool]:
+def until(
+    pred: Callable[[], bool], timeout_s: float = 3.0, step_s: float = 0.005
+) -> Awaitable[bool]:
     """:func:`aio.until`, polling twice as often (mode changes are short-lived here)."""
     return aio.until(pred, timeout_s, step_s)
 
@@ -106,9 +121,14 @@ class Watch:
         self.latest: dict[str, Any] = {}
         self.modes: list[FlightMode] = []
         self.positions: list[tuple[float, Any]] = []  # (time.monotonic(), telemetry.Position)
-        subs = {"mode": tel.subscribe_flight_mode(), "position": tel.subscribe_position(),
-                "armed": tel.subscribe_armed(), "in_air": tel.subscribe_in_air(),
-                "landed": tel.subscribe_landed_state(), "home": tel.subscribe_home()}
+        subs = {
+            "mode": tel.subscribe_flight_mode(),
+            "position": tel.subscribe_position(),
+            "armed": tel.subscribe_armed(),
+            "in_air": tel.subscribe_in_air(),
+            "landed": tel.subscribe_landed_state(),
+            "home": tel.subscribe_home(),
+        }
         self.tasks = [asyncio.create_task(self._follow(k, g)) for k, g in subs.items()]
 
     async def _follow(self, name: str, gen: Any) -> None:
@@ -146,13 +166,21 @@ class Session:
     async def check_position(self) -> None:
         """A MAVSDK position sent after now equals the sim's true position (the vehicle is still)."""
         v, sim = self.v, self.sim
-        assert float(np.linalg.norm(sim.vel[v.idx])) < 0.01  # still: no timing error in the comparison
+        assert (
+            float(np.linalg.norm(sim.vel[v.idx])) < 0.01
+        )  # still: no timing error in the comparison
         p = await self.watch.position_after(time.monotonic())
         lat, lon, alt = (float(a[0]) for a in sim.geodetic(v.position_enu[None, :]))
-        assert abs(p.latitude_deg - lat) <= 1e-7 and abs(p.longitude_deg - lon) <= 1e-7  # 1e-7 deg: about 1 cm
-        assert p.absolute_altitude_m == pytest.approx(alt, abs=0.005)  # mm on the wire, float32 in MAVSDK
+        assert (
+            abs(p.latitude_deg - lat) <= 1e-7 and abs(p.longitude_deg - lon) <= 1e-7
+        )  # 1e-7 deg: about 1 cm
+        assert p.absolute_altitude_m == pytest.approx(
+            alt, abs=0.005
+        )  # mm on the wire, float32 in MAVSDK
         assert p.relative_altitude_m == pytest.approx(v.position_enu[2] - v.home_enu[2], abs=0.005)
-        e = geodetic_to_enu(GeoPoint(p.latitude_deg, p.longitude_deg, p.absolute_altitude_m), ORIGIN)
+        e = geodetic_to_enu(
+            GeoPoint(p.latitude_deg, p.longitude_deg, p.absolute_altitude_m), ORIGIN
+        )
         assert np.linalg.norm(np.array([e.east_m, e.north_m, e.up_m]) - v.position_enu) < 0.02
 
 
@@ -164,14 +192,18 @@ async def sim_and_mavsdk(spec: VehicleSpec, speed: float = SPEED):
     calls, watch, task, sim = Calls(), None, None, None
     try:
         set_mavsdk_timeout(sdk, MAVSDK_TRY_S)
-        await sdk.add_any_connection(f"udpin://127.0.0.1:{port}")  # listening before the vehicle talks
+        await sdk.add_any_connection(
+            f"udpin://127.0.0.1:{port}"
+        )  # listening before the vehicle talks
         sim = SimFleet([spec], gcs=[("127.0.0.1", port)], origin=ORIGIN, speed=speed)
         await sim.start()
         task = asyncio.create_task(sim.run())
         system = await sdk.first_autopilot(timeout_s=5.0)  # None on timeout
         assert system is not None, "MAVSDK heard no autopilot from the simulated vehicle"
         watch = Watch(TelemetryAsync(system))
-        assert await until(lambda: {"mode", "position", "armed", "in_air", "landed"} <= set(watch.latest), 3.0)
+        assert await until(
+            lambda: {"mode", "position", "armed", "in_air", "landed"} <= set(watch.latest), 3.0
+        )
         yield Session(sim, system, watch, calls)
     finally:
         if watch is not None:
@@ -179,7 +211,9 @@ async def sim_and_mavsdk(spec: VehicleSpec, speed: float = SPEED):
         if await calls.drain(6 * MAVSDK_TRY_S * max(1, len(calls.inflight)) + 1.0):
             sdk.destroy()
         else:
-            _NOT_DESTROYED.append(sdk)  # a call is still running: destroying now would hang it for ever
+            _NOT_DESTROYED.append(
+                sdk
+            )  # a call is still running: destroying now would hang it for ever
         if task is not None:
             task.cancel()
             with contextlib.suppress(asyncio.CancelledError):
@@ -190,7 +224,11 @@ async def sim_and_mavsdk(spec: VehicleSpec, speed: float = SPEED):
 
 def no_sim_errors(caplog: pytest.LogCaptureFixture) -> list[str]:
     """The simulator logs (and survives) any exception raised while handling a message."""
-    return [r.getMessage() for r in caplog.records if r.name.startswith("sim") and r.levelno >= logging.ERROR]
+    return [
+        r.getMessage()
+        for r in caplog.records
+        if r.name.startswith("sim") and r.levelno >= logging.ERROR
+    ]
 
 
 # --- airborne PX4: identity, parameters, telemetry, offboard start / stop / silence ----------------
@@ -221,7 +259,9 @@ def test_mavsdk_sees_px4_sets_params_reads_position_and_flies_offboard(caplog):
             # 2. parameters of the autopilot (component 1, MAVSDK's default)
             p1 = ParamAsync(system)
             assert await mav(p1.get_param_float("COM_OF_LOSS_T")) == 1.0
-            assert await mav(p1.set_param_float("COM_OF_LOSS_T", 2.0)) == MavParamResult.SUCCESS  # echo matched
+            assert (
+                await mav(p1.set_param_float("COM_OF_LOSS_T", 2.0)) == MavParamResult.SUCCESS
+            )  # echo matched
             assert v.params[1]["COM_OF_LOSS_T"].value == 2.0
             assert await mav(p1.get_param_float("COM_OF_LOSS_T")) == 2.0
             # integers: PX4 sends them byte-wise in the float field, and MAVSDK decodes them so for PX4
@@ -236,7 +276,9 @@ def test_mavsdk_sees_px4_sets_params_reads_position_and_flies_offboard(caplog):
             p191 = ParamAsync(system)
             try:
                 await mav(p191.select_component(191, ProtocolVersion.V1))
-            except ParamError as e:  # mavsdk 4.1.0 reports UNKNOWN although it did select the component
+            except (
+                ParamError
+            ) as e:  # mavsdk 4.1.0 reports UNKNOWN although it did select the component
                 assert e.result == MavParamResult.UNKNOWN
             assert await mav(p191.get_param_float("WIFI_TXPWR")) == 20.0
             assert await mav(p191.set_param_float("WIFI_TXPWR", 12.0)) == MavParamResult.SUCCESS
@@ -247,7 +289,9 @@ def test_mavsdk_sees_px4_sets_params_reads_position_and_flies_offboard(caplog):
                 await mav(p191.set_param_float("WIFI_TXPWR", 25.0))
             assert v.params[191]["WIFI_TXPWR"].value == 12.0
             assert await mav(p191.get_param_float("WIFI_TXPWR")) == 12.0
-            assert await mav(p1.get_param_float("COM_OF_LOSS_T")) == 2.0  # p1 still talks to component 1
+            assert (
+                await mav(p1.get_param_float("COM_OF_LOSS_T")) == 2.0
+            )  # p1 still talks to component 1
 
             # 3. telemetry: position equals the sim's true one
             await s.check_position()
@@ -260,15 +304,22 @@ def test_mavsdk_sees_px4_sets_params_reads_position_and_flies_offboard(caplog):
             target = (6.0, -4.0, 14.0)
             g = geo(*target)
             rel_alt = g.alt_amsl_m - v.home_amsl_m()
-            await mav(off.set_position_global(PositionGlobalYaw(g.lat_deg, g.lon_deg, rel_alt, 90.0,
-                                                                PositionGlobalYaw.AltitudeType.REL_HOME)))
+            await mav(
+                off.set_position_global(
+                    PositionGlobalYaw(
+                        g.lat_deg, g.lon_deg, rel_alt, 90.0, PositionGlobalYaw.AltitudeType.REL_HOME
+                    )
+                )
+            )
             # MAVSDK switches at once; PX4 wants > 1 s of setpoints first (TEMPORARILY_REJECTED)
             with pytest.raises(OffboardError) as err:
                 await mav(off.start())
             assert err.value.result == OffboardResult.COMMAND_DENIED
             assert v.counters.get("offboard_rejected") == 1 and v.mode == "AUTO.LOITER"
             await asyncio.sleep(s.sim.clock.real_s(1.3))
-            assert dist(v, (0.0, 0.0, 10.0)) < 0.01  # setpoints alone (in AUTO.LOITER) do not move it
+            assert (
+                dist(v, (0.0, 0.0, 10.0)) < 0.01
+            )  # setpoints alone (in AUTO.LOITER) do not move it
             assert await mav(off.start()) == OffboardResult.SUCCESS
             assert v.mode == "OFFBOARD"  # switched before it acknowledged
             assert await until(lambda: w.mode == FlightMode.OFFBOARD)
@@ -277,9 +328,15 @@ def test_mavsdk_sees_px4_sets_params_reads_position_and_flies_offboard(caplog):
             assert await until(lambda: settled(v, target), 8.0)
             assert dist(v, target) < 0.05  # 1e-7 deg on the wire: about 1 cm
             # the position stream followed the flight: fixes in between start and target
-            enus = [geodetic_to_enu(GeoPoint(p.latitude_deg, p.longitude_deg, p.absolute_altitude_m), ORIGIN)
-                    for _, p in w.positions[n0:]]
-            between = [e for e in enus if 1.0 < math.dist((e.east_m, e.north_m, e.up_m), target) < 6.0]
+            enus = [
+                geodetic_to_enu(
+                    GeoPoint(p.latitude_deg, p.longitude_deg, p.absolute_altitude_m), ORIGIN
+                )
+                for _, p in w.positions[n0:]
+            ]
+            between = [
+                e for e in enus if 1.0 < math.dist((e.east_m, e.north_m, e.up_m), target) < 6.0
+            ]
             assert len(between) >= 3
             await s.check_position()
 
@@ -297,9 +354,17 @@ def test_mavsdk_sees_px4_sets_params_reads_position_and_flies_offboard(caplog):
             target2 = (-5.0, 3.0, 12.0)
             g2 = geo(*target2)
             off2 = OffboardAsync(system)
-            await mav(off2.set_position_global(PositionGlobalYaw(g2.lat_deg, g2.lon_deg,
-                                                                 g2.alt_amsl_m - v.home_amsl_m(), 0.0,
-                                                                 PositionGlobalYaw.AltitudeType.REL_HOME)))
+            await mav(
+                off2.set_position_global(
+                    PositionGlobalYaw(
+                        g2.lat_deg,
+                        g2.lon_deg,
+                        g2.alt_amsl_m - v.home_amsl_m(),
+                        0.0,
+                        PositionGlobalYaw.AltitudeType.REL_HOME,
+                    )
+                )
+            )
             await asyncio.sleep(s.sim.clock.real_s(1.3))
             assert await mav(off2.start()) == OffboardResult.SUCCESS and v.mode == "OFFBOARD"
             assert await until(lambda: settled(v, target2), 8.0)
@@ -307,12 +372,20 @@ def test_mavsdk_sees_px4_sets_params_reads_position_and_flies_offboard(caplog):
             t_left = await s.sim_time_when(lambda: v.mode != "OFFBOARD", 3.0)
             assert t_left is not None and v.mode == "AUTO.LOITER" and v.offboard_lost == 1
             silent_for = t_left - v.last_setpoint_s
-            assert 2.0 < silent_for < 2.6  # COM_OF_LOSS_T as MAVSDK set it (2 s, not the default 1 s)
+            assert (
+                2.0 < silent_for < 2.6
+            )  # COM_OF_LOSS_T as MAVSDK set it (2 s, not the default 1 s)
             assert await until(lambda: w.mode == FlightMode.HOLD)
             assert settled(v, target2, 0.05)
-            assert w.modes[-4:] == [FlightMode.OFFBOARD, FlightMode.HOLD, FlightMode.OFFBOARD, FlightMode.HOLD]
+            assert w.modes[-4:] == [
+                FlightMode.OFFBOARD,
+                FlightMode.HOLD,
+                FlightMode.OFFBOARD,
+                FlightMode.HOLD,
+            ]
             assert await system.is_connected()
         assert not no_sim_errors(caplog)
+
     run(main())
 
 
@@ -324,10 +397,16 @@ def test_mavsdk_arms_takes_off_flies_offboard_and_lands_a_grounded_px4(caplog):
 
     async def main():
         home = (3.0, 4.0, 0.0)
-        async with sim_and_mavsdk(VehicleSpec(1, role="fgw", start_enu_m=home, airborne=False)) as s:
+        async with sim_and_mavsdk(
+            VehicleSpec(1, role="fgw", start_enu_m=home, airborne=False)
+        ) as s:
             v, mav, w, system = s.v, s.mav, s.watch, s.system
             assert v.mode == "AUTO.READY" and not v.armed
-            assert w.mode == FlightMode.READY and w.latest["armed"] is False and w.latest["in_air"] is False
+            assert (
+                w.mode == FlightMode.READY
+                and w.latest["armed"] is False
+                and w.latest["in_air"] is False
+            )
             assert w.latest["landed"] == LandedState.ON_GROUND
             await s.check_position()
             assert await until(lambda: "home" in w.latest, 3.0)
@@ -359,8 +438,13 @@ def test_mavsdk_arms_takes_off_flies_offboard_and_lands_a_grounded_px4(caplog):
             off = OffboardAsync(system)
             target = (-3.0, 6.0, 8.0)
             g = geo(*target)
-            await mav(off.set_position_global(PositionGlobalYaw(g.lat_deg, g.lon_deg, g.alt_amsl_m, 0.0,
-                                                                PositionGlobalYaw.AltitudeType.AMSL)))
+            await mav(
+                off.set_position_global(
+                    PositionGlobalYaw(
+                        g.lat_deg, g.lon_deg, g.alt_amsl_m, 0.0, PositionGlobalYaw.AltitudeType.AMSL
+                    )
+                )
+            )
             await asyncio.sleep(s.sim.clock.real_s(1.3))
             assert await mav(off.start()) == OffboardResult.SUCCESS and v.mode == "OFFBOARD"
             assert await until(lambda: settled(v, target), 8.0)
@@ -390,6 +474,7 @@ def test_mavsdk_arms_takes_off_flies_offboard_and_lands_a_grounded_px4(caplog):
             assert await until(lambda: w.latest["armed"] is False and w.latest["in_air"] is False)
             assert await until(lambda: w.latest["landed"] == LandedState.ON_GROUND)
         assert not no_sim_errors(caplog)
+
     run(main())
 
 
@@ -401,14 +486,23 @@ def test_mavsdk_vehicle_wrapper_against_the_simulated_px4(caplog):
 
     async def main():
         port = free_udp_port()
-        sim = SimFleet([VehicleSpec(1, role="fgw", start_enu_m=(0.0, 0.0, 10.0))], gcs=[("127.0.0.1", port)],
-                       origin=ORIGIN, speed=SPEED)
+        sim = SimFleet(
+            [VehicleSpec(1, role="fgw", start_enu_m=(0.0, 0.0, 10.0))],
+            gcs=[("127.0.0.1", port)],
+            origin=ORIGIN,
+            speed=SPEED,
+        )
         await sim.start()
         task = asyncio.create_task(sim.run())
         v = sim.by_id[1]
         try:
-            async with await MavsdkVehicle.connect(f"udpin://127.0.0.1:{port}", ORIGIN, timeout_s=5.0,
-                                                   mavsdk_timeout_s=MAVSDK_TRY_S, mode_timeout_s=2.0) as mv:
+            async with await MavsdkVehicle.connect(
+                f"udpin://127.0.0.1:{port}",
+                ORIGIN,
+                timeout_s=5.0,
+                mavsdk_timeout_s=MAVSDK_TRY_S,
+                mode_timeout_s=2.0,
+            ) as mv:
                 assert mv.system_id == 1 and mv.autopilot is Autopilot.PX4
                 assert await until(lambda: mv.flight_mode is FlightMode.HOLD, 3.0)
                 deadline = time.monotonic() + 3.0
@@ -420,8 +514,12 @@ def test_mavsdk_vehicle_wrapper_against_the_simulated_px4(caplog):
                 r = await mv.get_param("COM_OF_LOSS_T")
                 assert r.status is ParamStatus.CONFIRMED and r.value == 1.0
                 r = await mv.set_param("WIFI_TXPWR", 7.0, component_id=191)
-                assert r.status is ParamStatus.CONFIRMED and v.params[191]["WIFI_TXPWR"].value == 7.0
-                r = await mv.set_param("WIFI_TXPWR", 30.0, component_id=191)  # the radio's range is 0..20
+                assert (
+                    r.status is ParamStatus.CONFIRMED and v.params[191]["WIFI_TXPWR"].value == 7.0
+                )
+                r = await mv.set_param(
+                    "WIFI_TXPWR", 30.0, component_id=191
+                )  # the radio's range is 0..20
                 assert r.status is ParamStatus.REJECTED and r.value == 7.0
                 assert v.params[191]["WIFI_TXPWR"].value == 7.0
 
@@ -440,4 +538,5 @@ def test_mavsdk_vehicle_wrapper_against_the_simulated_px4(caplog):
                 await task
             sim.close()
         assert not no_sim_errors(caplog)
+
     run(main())

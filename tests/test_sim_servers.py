@@ -8,9 +8,10 @@ from __future__ import annotations
 import asyncio
 
 import numpy as np
+from aio import run
+from helpers import ORIGIN
 from pymavlink.dialects.v20 import common as mavlink2
 
-from aio import run
 from fleet.codec import new_codec
 from fleet.modes import Flavour
 from fleet.transport import memory_pair
@@ -18,8 +19,6 @@ from sim.clock import SimClock
 from sim.context import SimContext
 from sim.state import FleetState
 from sim.vehicle import SimVehicle, VehicleSpec
-from helpers import ORIGIN
-
 
 
 class HandClock(SimClock):
@@ -58,6 +57,7 @@ class Ground:
 
     async def next(self, kind: str, timeout_s: float = 5.0) -> object:
         """The first ``kind`` message not taken yet (waits for it)."""
+
         async def first() -> object:
             while True:
                 for i, m in enumerate(self.got):
@@ -65,6 +65,7 @@ class Ground:
                         return self.got.pop(i)
                 self.arrived.clear()
                 await self.arrived.wait()
+
         return await asyncio.wait_for(first(), timeout_s)
 
 
@@ -75,24 +76,39 @@ def test_the_parameter_server_snaps_checks_and_writes_the_fleet_state() -> None:
         g = Ground()
         await end_g.start(g.receive, lambda what, peer: None)
         await v.attach(end_v)
-        end_g.send(g.mav.param_set_encode(1, 191, b"WIFI_TXPWR", 7.3, mavlink2.MAV_PARAM_TYPE_REAL32).pack(g.mav),
-                   end_v.local_address)
+        end_g.send(
+            g.mav.param_set_encode(1, 191, b"WIFI_TXPWR", 7.3, mavlink2.MAV_PARAM_TYPE_REAL32).pack(
+                g.mav
+            ),
+            end_v.local_address,
+        )
         pv = await g.next("PARAM_VALUE")
         assert (pv.param_id, pv.param_value, pv.get_srcComponent()) == ("WIFI_TXPWR", 7.5, 191)  # type: ignore[attr-defined]
         assert state.txpwr[0] == 7.5 and v.counters["param_set"] == 1
-        end_g.send(g.mav.param_set_encode(1, 191, b"WIFI_TXPWR", 25.0, mavlink2.MAV_PARAM_TYPE_REAL32).pack(g.mav),
-                   end_v.local_address)
+        end_g.send(
+            g.mav.param_set_encode(
+                1, 191, b"WIFI_TXPWR", 25.0, mavlink2.MAV_PARAM_TYPE_REAL32
+            ).pack(g.mav),
+            end_v.local_address,
+        )
         pv = await g.next("PARAM_VALUE")
         assert pv.param_value == 7.5 and state.txpwr[0] == 7.5  # type: ignore[attr-defined]
         assert v.counters["param_rejected"] == 1
-        end_g.send(g.mav.command_long_encode(1, 191, mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)
-                   .pack(g.mav), end_v.local_address)
+        end_g.send(
+            g.mav.command_long_encode(
+                1, 191, mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0
+            ).pack(g.mav),
+            end_v.local_address,
+        )
         ack = await g.next("COMMAND_ACK")
         assert ack.result == mavlink2.MAV_RESULT_UNSUPPORTED  # type: ignore[attr-defined]
         v.reboot(2.0)
-        assert state.txpwr[0] == 20.0 and v.params[191]["WIFI_TXPWR"].value == 20.0  # defaults again
+        assert (
+            state.txpwr[0] == 20.0 and v.params[191]["WIFI_TXPWR"].value == 20.0
+        )  # defaults again
         assert state.crashed_until[0] == 2.0 and not v.alive
         v.detach()
+
     run(main(), 10.0)
 
 
@@ -119,7 +135,9 @@ def test_px4_offboard_needs_a_stream_and_falls_back_to_hold_when_it_stops() -> N
 
 
 def test_ardupilot_takes_off_only_armed_in_guided_and_lands_by_the_time_rules() -> None:
-    v, state, clock = vehicle(VehicleSpec(2, flavour=Flavour.ARDUPILOT, start_enu_m=(3.0, 4.0, 0.0), airborne=False))
+    v, state, clock = vehicle(
+        VehicleSpec(2, flavour=Flavour.ARDUPILOT, start_enu_m=(3.0, 4.0, 0.0), airborne=False)
+    )
     assert v.mode == "STABILIZE" and v.landed and not v.armed
     assert v.modes.takeoff(5.0) == mavlink2.MAV_RESULT_DENIED  # not armed
     assert v.modes.arm(True, False) == mavlink2.MAV_RESULT_ACCEPTED

@@ -16,12 +16,12 @@ import time
 from pathlib import Path
 
 import pytest
-
-from fgwp_mav.service.locate import config_path
-from fgwp_mav.service.systemd import Notifier, supervise
 from aio import free_udp_port, run, until
 from test_service import daemon_and_sim, fap_specs, service_cfg
 from test_service_processes import ROOT, service_toml, sim_toml, start, stop
+
+from fgwp_mav.service.locate import config_path
+from fgwp_mav.service.systemd import Notifier, supervise
 
 UNIT = ROOT / "configs" / "fgwp-mav.service"
 
@@ -50,7 +50,9 @@ def test_notifier_from_env_watchdog_only_for_this_process():
     n = Notifier.from_env({"NOTIFY_SOCKET": "@fgwp-test", "WATCHDOG_USEC": "4000000"})
     assert n is not None and n.watchdog_s == 4.0 and n.address == "\0fgwp-test"
     n.close()
-    n = Notifier.from_env({"NOTIFY_SOCKET": "/run/x", "WATCHDOG_USEC": "4000000", "WATCHDOG_PID": "1"})
+    n = Notifier.from_env(
+        {"NOTIFY_SOCKET": "/run/x", "WATCHDOG_USEC": "4000000", "WATCHDOG_PID": "1"}
+    )
     assert n is not None and n.watchdog_s is None  # the watchdog is for another process
     assert not n.notify("READY=1")  # no such socket: logged, not raised
     n.close()
@@ -86,10 +88,15 @@ def test_ready_watchdog_stopping_and_a_wedged_planner_stops_the_pings(tmp_path):
                 assert await until(lambda: bool(wedged_at), 5.0)
                 await asyncio.sleep(3 * watchdog_s)
                 pings = [t for t, m in got if m == "WATCHDOG=1"]
-                assert pings and pings[-1] <= wedged_at[0] + watchdog_s + 0.05, (pings[-3:], wedged_at)
+                assert pings and pings[-1] <= wedged_at[0] + watchdog_s + 0.05, (
+                    pings[-3:],
+                    wedged_at,
+                )
                 assert time.monotonic() - pings[-1] >= 2 * watchdog_s - 0.2  # and they stay stopped
                 d.stop()
-                assert await until(lambda: any(m.startswith("STOPPING=1") for _, m in got), 5.0), got
+                assert await until(lambda: any(m.startswith("STOPPING=1") for _, m in got), 5.0), (
+                    got
+                )
                 await asyncio.wait_for(sup, 5.0)
                 n.close()
             rx.cancel()
@@ -99,21 +106,32 @@ def test_ready_watchdog_stopping_and_a_wedged_planner_stops_the_pings(tmp_path):
 
 def test_daemon_process_notifies_ready_watchdog_and_stopping_config_from_env(tmp_path):
     port, base = free_udp_port(), 50000 + (os.getpid() % 1000) * 10
-    sim = start("sim", "--config", str(sim_toml(tmp_path, port, base, speed=2.0)), "--status-period-s", "5")
+    sim = start(
+        "sim", "--config", str(sim_toml(tmp_path, port, base, speed=2.0)), "--status-period-s", "5"
+    )
     svc = service_toml(tmp_path, port, log=tmp_path / "decisions.jsonl")
 
     async def main():
         with notify_socket(tmp_path) as (sock, path):
             got: list[tuple[float, str]] = []
             rx = asyncio.create_task(receive(sock, got))
-            env = {**os.environ, "NOTIFY_SOCKET": path, "WATCHDOG_USEC": "1000000", "FGWP_CONFIG": str(svc)}
+            env = {
+                **os.environ,
+                "NOTIFY_SOCKET": path,
+                "WATCHDOG_USEC": "1000000",
+                "FGWP_CONFIG": str(svc),
+            }
             daemon = start("daemon", "--no-live", env=env)  # no --config: $FGWP_CONFIG
             try:
                 assert await until(lambda: any(m.startswith("READY=1") for _, m in got), 20.0), got
                 assert await until(lambda: sum(m == "WATCHDOG=1" for _, m in got) >= 3, 10.0), got
-                assert await until(lambda: (tmp_path / "decisions.jsonl").exists(), 10.0)  # its config
+                assert await until(
+                    lambda: (tmp_path / "decisions.jsonl").exists(), 10.0
+                )  # its config
                 daemon.send_signal(signal.SIGTERM)
-                assert await until(lambda: any(m.startswith("STOPPING=1") for _, m in got), 10.0), got
+                assert await until(lambda: any(m.startswith("STOPPING=1") for _, m in got), 10.0), (
+                    got
+                )
                 rc = await asyncio.to_thread(daemon.wait, 20)
                 assert rc == 0, daemon.stderr.read()[-2000:]
             finally:
@@ -137,10 +155,17 @@ def test_config_found_as_option_then_env_then_etc(tmp_path):
 
 def test_unit_file_is_a_notify_service_with_a_watchdog_and_verifies(tmp_path):
     text = UNIT.read_text()
-    for line in ("Type=notify", "Restart=on-failure", "After=network-online.target",
-                 "Wants=network-online.target", "NotifyAccess=main"):
+    for line in (
+        "Type=notify",
+        "Restart=on-failure",
+        "After=network-online.target",
+        "Wants=network-online.target",
+        "NotifyAccess=main",
+    ):
         assert f"\n{line}\n" in text, line
-    assert any(ln.startswith("WatchdogSec=") and int(ln.split("=")[1]) > 0 for ln in text.splitlines())
+    assert any(
+        ln.startswith("WatchdogSec=") and int(ln.split("=")[1]) > 0 for ln in text.splitlines()
+    )
     tool = shutil.which("systemd-analyze")
     if tool is None:
         pytest.skip("no systemd-analyze here (apt-get install systemd) to verify the unit")

@@ -43,8 +43,12 @@ def exact(start, end, speed, points, a):
 def endpoints_only(start, end, speed, points, a):
     """The mutant: the single-FGW convexity argument (check the old and new positions only)."""
     P, a = np.asarray(points, dtype=float), np.asarray(a, dtype=float)
-    lev = [(np.linalg.norm(P[:, None] - np.asarray(X, dtype=float)[None], axis=-1).min(axis=1) / a).max()
-           for X in (start, end)]
+    lev = [
+        (
+            np.linalg.norm(P[:, None] - np.asarray(X, dtype=float)[None], axis=-1).min(axis=1) / a
+        ).max()
+        for X in (start, end)
+    ]
     return float(max(lev))
 
 
@@ -69,7 +73,9 @@ def test_one_fgw_is_its_end_points():
     points = rng.uniform(-5, 5, (12, 3))
     a = rng.uniform(0.5, 2.0, 12)
     start, end = rng.uniform(-5, 5, (1, 3)), rng.uniform(-5, 5, (1, 3))
-    assert exact(start, end, 3.0, points, a) == pytest.approx(endpoints_only(start, end, 3.0, points, a), rel=1e-12)
+    assert exact(start, end, 3.0, points, a) == pytest.approx(
+        endpoints_only(start, end, 3.0, points, a), rel=1e-12
+    )
 
 
 @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])

@@ -13,12 +13,12 @@ from typing import Any
 
 import aiohttp
 import pytest
+from aio import free_tcp_port, run, until
+from test_service import daemon_and_sim, fap_specs, service_cfg
 
 from fgwp_mav.service.config import ConfigError, load_config
 from fgwp_mav.service.observe import Observer, window_loss
 from fgwp_mav.service.web import WebServer, is_loopback
-from aio import free_tcp_port, run, until
-from test_service import daemon_and_sim, fap_specs, service_cfg
 
 ROOT = Path(__file__).resolve().parents[1]
 CHROMIUM, CHROMEDRIVER = Path("/usr/bin/chromium"), Path("/usr/bin/chromedriver")
@@ -49,7 +49,9 @@ def test_window_loss_is_over_the_window_not_the_lifetime():
     # 50 lost early, none in the last 10 s: the window shows 0, the lifetime would show ~5 %
     samples = [(0.0, 0, 0), (5.0, 500, 50), (20.0, 2000, 50), (25.0, 2500, 50)]
     assert window_loss(samples, 30.0, 3000, 50) == 0.0
-    assert window_loss(samples[:2], 12.0, 1000, 60) == pytest.approx(10 / 510)  # base: the sample at 5 s
+    assert window_loss(samples[:2], 12.0, 1000, 60) == pytest.approx(
+        10 / 510
+    )  # base: the sample at 5 s
     assert window_loss([], 1.0, 10, 0) is None
     assert window_loss([(0.0, 10, 0)], 0.5, 10, 0) is None  # nothing in the window
 
@@ -60,7 +62,11 @@ def test_status_api_decisions_since_read_only_and_token():
             assert await until(lambda: d.state.dispatches >= 1, 20.0)
             auth = {"Authorization": "Bearer s3cret-token"}
             async with aiohttp.ClientSession() as http:
-                for h, q in (({}, ""), ({"Authorization": "Bearer wrong"}, ""), ({}, "?token=nope")):
+                for h, q in (
+                    ({}, ""),
+                    ({"Authorization": "Bearer wrong"}, ""),
+                    ({}, "?token=nope"),
+                ):
                     async with http.get(base(srv) + "/api/status" + q, headers=h) as r:
                         assert r.status == 401, (h, q)
                 async with http.get(base(srv) + "/api/status?token=s3cret-token") as r:
@@ -72,14 +78,24 @@ def test_status_api_decisions_since_read_only_and_token():
                 assert roles == {1: "fgw", 2: "fap", 3: "fap", 4: "fap"}
                 assert st["plan"]["status"] and st["plan"]["tx_power_dbm"] is not None
                 fap = next(v for v in st["vehicles"] if v["system_id"] == 2)
-                assert fap["margin_db"] is not None and fap["mcs"] is not None and fap["position_geo"]["lat"] > 41
+                assert (
+                    fap["margin_db"] is not None
+                    and fap["mcs"] is not None
+                    and fap["position_geo"]["lat"] > 41
+                )
                 assert fap["tx_power_confirmed_dbm"] == sim.tx_powers_dbm()[2]
                 async with http.get(base(srv) + "/api/decisions", headers=auth) as r:
                     ds = (await r.json())["decisions"]
-                assert ds and all("reason" in e and "action" in e and "snapshot" not in e for e in ds)
-                async with http.get(base(srv) + f"/api/decisions?since={ds[-1]['t']}", headers=auth) as r:
+                assert ds and all(
+                    "reason" in e and "action" in e and "snapshot" not in e for e in ds
+                )
+                async with http.get(
+                    base(srv) + f"/api/decisions?since={ds[-1]['t']}", headers=auth
+                ) as r:
                     assert all(e["t"] > ds[-1]["t"] for e in (await r.json())["decisions"])
-                async with http.get(base(srv) + "/api/decisions?since=yesterday", headers=auth) as r:
+                async with http.get(
+                    base(srv) + "/api/decisions?since=yesterday", headers=auth
+                ) as r:
                     assert r.status == 400 and "since" in (await r.json())["error"]
                 for method in ("POST", "PUT", "DELETE", "PATCH"):
                     for path in ("/api/status", "/api/decisions", "/"):
@@ -87,7 +103,9 @@ def test_status_api_decisions_since_read_only_and_token():
                             assert r.status == 405, (method, path)
                 # the live stream: every status within 1 s, a new decision at once
                 decided: dict[int, float] = {}
-                d.decisions.listeners.append(lambda e: decided.setdefault(e["seq"], time.monotonic()))
+                d.decisions.listeners.append(
+                    lambda e: decided.setdefault(e["seq"], time.monotonic())
+                )
                 delays, gaps, last_at = [], [], None
                 async with http.get(base(srv) + "/api/events", headers=auth) as r:
                     assert r.headers["Content-Type"].startswith("text/event-stream")
@@ -106,8 +124,10 @@ def test_status_api_decisions_since_read_only_and_token():
                             delays.append(now - decided.pop(seq))
                 assert delays, "no decision seen on the stream"
                 assert max(gaps) < 1.0 and max(delays) < 1.0, (max(gaps), max(delays))
-                print(f"SSE: {len(gaps)} events in 4 s, largest gap {max(gaps) * 1e3:.0f} ms, "
-                      f"decision to event {min(delays) * 1e3:.1f} .. {max(delays) * 1e3:.1f} ms")
+                print(
+                    f"SSE: {len(gaps)} events in 4 s, largest gap {max(gaps) * 1e3:.0f} ms, "
+                    f"decision to event {min(delays) * 1e3:.1f} .. {max(delays) * 1e3:.1f} ms"
+                )
 
     run(main(), 60)
 
@@ -153,9 +173,18 @@ def browser(tmp_path_factory):
 
     opts = webdriver.ChromeOptions()
     opts.binary_location = str(CHROMIUM)
-    for a in ("--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-              "--disable-background-networking", "--disable-component-update", "--disable-sync",
-              "--window-size=1400,1250", f"--user-data-dir={tmp_path_factory.mktemp('chromium')}"):
+    for a in (
+        "--headless",
+        "--no-sandbox",
+        "--disable-gpu",
+        "--disable-quic",
+        "--no-first-run",
+        "--disable-background-networking",
+        "--disable-component-update",
+        "--disable-sync",
+        "--window-size=1400,1250",
+        f"--user-data-dir={tmp_path_factory.mktemp('chromium')}",
+    ):
         opts.add_argument(a)
     drv = webdriver.Chrome(service=Service(executable_path=str(CHROMEDRIVER)), options=opts)
     drv.set_page_load_timeout(30)
@@ -198,7 +227,9 @@ def test_page_in_chromium_shows_the_fleet_moves_the_fgw_and_raises_alarms(browse
 
     async def main():
         specs = fap_specs(4, seed=3)
-        specs[1].moves = [(18.0, (6.5, 6.5, 22.0))]  # FAP 2's own algorithm moves it across the venue
+        specs[1].moves = [
+            (18.0, (6.5, 6.5, 22.0))
+        ]  # FAP 2's own algorithm moves it across the venue
         events = [FaultEvent(30.0, 5, "crash", 0.0)]  # FAP 5 lost for good
         cfg = service_cfg([2, 3, 4, 5], fleet={"heartbeat_timeout_s": 1.0})
         async with daemon_and_sim(specs, cfg, speed=4.0, events=events) as (d, sim):
@@ -208,23 +239,48 @@ def test_page_in_chromium_shows_the_fleet_moves_the_fgw_and_raises_alarms(browse
                 await asyncio.to_thread(drv.get, base(srv) + "/?token=wrong")
                 assert "unauthorized" in await asyncio.to_thread(lambda: drv.page_source)
                 await asyncio.to_thread(drv.get, srv.url)
-                ids = ["#top-fap-2", "#top-fap-3", "#top-fap-4", "#top-fap-5", "#top-fgw", "#side-fgw"]
-                assert await poll(lambda: all(_enu(drv, i) for i in ids), 30.0), drv.page_source[:2000]
+                ids = [
+                    "#top-fap-2",
+                    "#top-fap-3",
+                    "#top-fap-4",
+                    "#top-fap-5",
+                    "#top-fgw",
+                    "#side-fgw",
+                ]
+                assert await poll(lambda: all(_enu(drv, i) for i in ids), 30.0), drv.page_source[
+                    :2000
+                ]
                 before = _enu(drv, "#top-fgw")
                 assert before is not None
                 # to its first target, and again when the FAP's move re-plans it: the marker follows
-                assert await poll(lambda: (e := _enu(drv, "#top-fgw")) is not None and abs(e[0] - before[0])
-                                  + abs(e[1] - before[1]) > 1.0, 40.0), (before, _enu(drv, "#top-fgw"))
+                assert await poll(
+                    lambda: (
+                        (e := _enu(drv, "#top-fgw")) is not None
+                        and abs(e[0] - before[0]) + abs(e[1] - before[1]) > 1.0
+                    ),
+                    40.0,
+                ), (before, _enu(drv, "#top-fgw"))
                 truth = sim.fgw.position_enu
                 shown = _enu(drv, "#top-fgw")
                 assert abs(shown[0] - truth[0]) + abs(shown[1] - truth[1]) < 2.0, (shown, truth)
                 # the lost FAP: an alarm at the top, 'lost' in its row (not its last mode)
-                assert await poll(lambda: "FAP (system 5) lost" in _text(drv, "#alarms .alarm.fap_lost"), 40.0)
+                assert await poll(
+                    lambda: "FAP (system 5) lost" in _text(drv, "#alarms .alarm.fap_lost"), 40.0
+                )
                 assert await poll(lambda: "lost" in _text(drv, "#row-5"), 10.0)
                 # the operator override (the real latch is i11a's; here raised as the daemon would)
-                d._alarm("FGW (system 1): the pilot switched to POSCTL; the service holds off",
-                         kind="operator_override", system_id=1, active=True)
-                assert await poll(lambda: "pilot switched" in _text(drv, "#alarms .alarm.operator_override.active"), 10.0)
+                d._alarm(
+                    "FGW (system 1): the pilot switched to POSCTL; the service holds off",
+                    kind="operator_override",
+                    system_id=1,
+                    active=True,
+                )
+                assert await poll(
+                    lambda: (
+                        "pilot switched" in _text(drv, "#alarms .alarm.operator_override.active")
+                    ),
+                    10.0,
+                )
                 assert await poll(lambda: _text(drv, "#decisions tbody tr") != "", 10.0)
                 assert await poll(lambda: "dBm" in _text(drv, "#plan-line"), 5.0)
                 shot = Path(os.environ.get("FGWP_SCREENSHOT_DIR", tmp_path)) / "web.png"
@@ -273,12 +329,16 @@ def test_metrics_keep_their_names_and_values_and_add_loss_margins_alarms():
                 task.cancel()
                 with contextlib.suppress(asyncio.CancelledError):
                     await task
-            samples = {(s.name, tuple(sorted(s.labels.items()))): s.value
-                       for fam in text_string_to_metric_families(text) for s in fam.samples}
+            samples = {
+                (s.name, tuple(sorted(s.labels.items()))): s.value
+                for fam in text_string_to_metric_families(text)
+                for s in fam.samples
+            }
             names = {n for n, _ in samples}
             # nothing dropped on a clean link; no tlog recorder configured; no audit finding on a good FGW
-            not_here = {"fgwp_link_dropped_total", "fgwp_failsafe_finding"} | {n for n in METRIC_NAMES
-                                                                              if n.startswith("fgwp_tlog_")}
+            not_here = {"fgwp_link_dropped_total", "fgwp_failsafe_finding"} | {
+                n for n in METRIC_NAMES if n.startswith("fgwp_tlog_")
+            }
             for name in set(METRIC_NAMES) - not_here:
                 assert name in names, (name, sorted(names))
             assert samples[("fgwp_vehicle_loss_ratio_10s", (("system", "2"),))] == 0.0
@@ -286,7 +346,9 @@ def test_metrics_keep_their_names_and_values_and_add_loss_margins_alarms():
             assert samples[("fgwp_plans_total", ())] >= 1
             assert samples[("fgwp_dispatch_power_dbm", ())] == d.state.last_plan.tx_power_dbm
             assert samples[("fgwp_vehicle_alive", (("system", "2"),))] == 1
-            assert samples[("fgwp_vehicle_tx_power_dbm", (("system", "3"),))] == sim.tx_powers_dbm()[3]
+            assert (
+                samples[("fgwp_vehicle_tx_power_dbm", (("system", "3"),))] == sim.tx_powers_dbm()[3]
+            )
             assert samples[("fgwp_alarms_active", (("kind", "operator_override"),))] == 1
             assert samples[("fgwp_alarms_total", (("kind", "operator_override"),))] == 1
 
@@ -304,7 +366,9 @@ def test_web_port_in_use_is_an_error_line_and_an_alarm_not_a_crash(caplog):
                 busy.bind(("127.0.0.1", 0))
                 busy.listen()
                 port = busy.getsockname()[1]
-                await asyncio.wait_for(serve_web(d, Observer(d), f"127.0.0.1:{port}"), 10.0)  # returns
+                await asyncio.wait_for(
+                    serve_web(d, Observer(d), f"127.0.0.1:{port}"), 10.0
+                )  # returns
             assert any("web page not served" in a for a in d.state.alarms)
 
     run(main(), 60)
@@ -318,9 +382,26 @@ def test_demo_prints_the_page_url_and_serves_it_while_it_runs(tmp_path):
     import time
     import urllib.request
 
-    p = subprocess.Popen([sys.executable, "-m", "fgwp_mav.cli", "demo", "--duration-s", "6", "--speed", "3",
-                          "--out", str(tmp_path), "--web", "127.0.0.1:0"], stdout=subprocess.PIPE,
-                         stderr=subprocess.PIPE, text=True, cwd=ROOT)
+    p = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "fgwp_mav.cli",
+            "demo",
+            "--duration-s",
+            "6",
+            "--speed",
+            "3",
+            "--out",
+            str(tmp_path),
+            "--web",
+            "127.0.0.1:0",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=ROOT,
+    )
     try:
         line = ""
         for line in p.stdout:  # the URL comes first, before the summary
@@ -364,9 +445,14 @@ def test_metric_lines_of_other_modules_are_carried_over():
 
     from fgwp_mav.service.metrics import families_from_text
 
-    lines = ["# TYPE fgwp_tlog_records_total counter", "fgwp_tlog_records_total 42",
-             "# TYPE fgwp_tlog_dropped_total counter", 'fgwp_tlog_dropped_total{reason="low_disk"} 3',
-             "# TYPE fgwp_tlog_recording gauge", "fgwp_tlog_recording 1"]
+    lines = [
+        "# TYPE fgwp_tlog_records_total counter",
+        "fgwp_tlog_records_total 42",
+        "# TYPE fgwp_tlog_dropped_total counter",
+        'fgwp_tlog_dropped_total{reason="low_disk"} 3',
+        "# TYPE fgwp_tlog_recording gauge",
+        "fgwp_tlog_recording 1",
+    ]
 
     class Lines(Collector):
         def collect(self):

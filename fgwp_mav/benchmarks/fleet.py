@@ -38,11 +38,20 @@ from .timing import CpuShare, p95
 
 ORIGIN = GeoPoint(41.1687, -8.6790, 100.0)
 # a PX4 quadrotor in OFFBOARD, armed; its onboard computer
-_AUTOPILOT_HEARTBEAT = (mavlink2.MAV_TYPE_QUADROTOR, mavlink2.MAV_AUTOPILOT_PX4,
-                        mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink2.MAV_MODE_FLAG_SAFETY_ARMED,
-                        px4_custom_mode(PX4_MAIN_OFFBOARD), mavlink2.MAV_STATE_ACTIVE)
-_ONBOARD_HEARTBEAT = (mavlink2.MAV_TYPE_ONBOARD_CONTROLLER, mavlink2.MAV_AUTOPILOT_INVALID, 0, 0,
-                      mavlink2.MAV_STATE_ACTIVE)
+_AUTOPILOT_HEARTBEAT = (
+    mavlink2.MAV_TYPE_QUADROTOR,
+    mavlink2.MAV_AUTOPILOT_PX4,
+    mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink2.MAV_MODE_FLAG_SAFETY_ARMED,
+    px4_custom_mode(PX4_MAIN_OFFBOARD),
+    mavlink2.MAV_STATE_ACTIVE,
+)
+_ONBOARD_HEARTBEAT = (
+    mavlink2.MAV_TYPE_ONBOARD_CONTROLLER,
+    mavlink2.MAV_AUTOPILOT_INVALID,
+    0,
+    0,
+    mavlink2.MAV_STATE_ACTIVE,
+)
 
 
 def traffic_mix(n_vehicles: int) -> list[bytes]:
@@ -52,13 +61,41 @@ def traffic_mix(n_vehicles: int) -> list[bytes]:
     for s in range(1, n_vehicles + 1):
         ap = new_codec(s, 1)
         cc = new_codec(s, 191)
-        frames = [(ap, ap.heartbeat_encode(*_AUTOPILOT_HEARTBEAT)),
-                  (cc, cc.heartbeat_encode(*_ONBOARD_HEARTBEAT))]
-        frames += [(ap, ap.global_position_int_encode(i * 100, 411687000 + s * 10, -86790000 + i, 110000, 10000,
-                                                      0, 0, 0, 0)) for i in range(10)]
-        frames += [(ap, ap.position_target_global_int_encode(i, mavlink2.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
-                                                             TYPE_MASK_POSITION_ONLY, 411688000, -86791000, 20.0,
-                                                             0, 0, 0, 0, 0, 0, 0, 0)) for i in range(4)]
+        frames = [
+            (ap, ap.heartbeat_encode(*_AUTOPILOT_HEARTBEAT)),
+            (cc, cc.heartbeat_encode(*_ONBOARD_HEARTBEAT)),
+        ]
+        frames += [
+            (
+                ap,
+                ap.global_position_int_encode(
+                    i * 100, 411687000 + s * 10, -86790000 + i, 110000, 10000, 0, 0, 0, 0
+                ),
+            )
+            for i in range(10)
+        ]
+        frames += [
+            (
+                ap,
+                ap.position_target_global_int_encode(
+                    i,
+                    mavlink2.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
+                    TYPE_MASK_POSITION_ONLY,
+                    411688000,
+                    -86791000,
+                    20.0,
+                    0,
+                    0,
+                    0,
+                    0,
+                    0,
+                    0,
+                    0,
+                    0,
+                ),
+            )
+            for i in range(4)
+        ]
         frames.append((ap, ap.sys_status_encode(0, 0, 0, 500, 11000, -1, 80, 0, 0, 0, 0, 0, 0)))
         frames.append((cc, cc.named_value_float_encode(0, b"DEM_MBPS", 30.0 + s)))
         for codec, f in frames:
@@ -79,8 +116,11 @@ def decoder_alone_msgs_per_s(datagrams: list[bytes], min_time_s: float = 1.0) ->
     return n / (time.process_time() - t0)
 
 
-def link_in_process_msgs_per_s(datagrams: list[bytes], n_vehicles: int, min_time_s: float = 1.0) -> float:
+def link_in_process_msgs_per_s(
+    datagrams: list[bytes], n_vehicles: int, min_time_s: float = 1.0
+) -> float:
     """Our receive path without sockets: decoder + accounting + registry + clients (CPU time)."""
+
     async def main() -> float:
         cfg = FleetConfig(link=LinkConfig(max_datagrams_per_s_per_peer=1e12), origin=ORIGIN)
         fleet = Fleet(cfg)
@@ -91,6 +131,7 @@ def link_in_process_msgs_per_s(datagrams: list[bytes], n_vehicles: int, min_time
             for i, d in enumerate(datagrams):
                 fleet.link.datagram_received(d, addrs[i // per % n_vehicles])
         return fleet.link.counters["messages"] / (time.process_time() - t0)
+
     return asyncio.run(main())
 
 
@@ -116,7 +157,10 @@ class _Vehicle(asyncio.DatagramProtocol):
     def heartbeat(self) -> None:
         self.send(self.ap, self.ap.heartbeat_encode(*_AUTOPILOT_HEARTBEAT))
         self.send(self.cc, self.cc.heartbeat_encode(*_ONBOARD_HEARTBEAT))
-        self.send(self.ap, self.ap.global_position_int_encode(0, 411687000, -86790000, 110000, 10000, 0, 0, 0, 0))
+        self.send(
+            self.ap,
+            self.ap.global_position_int_encode(0, 411687000, -86790000, 110000, 10000, 0, 0, 0, 0),
+        )
 
     def datagram_received(self, data: bytes, addr: Any) -> None:
         msgs, _ = parse_datagram(self.rx, data)
@@ -128,18 +172,31 @@ class _Vehicle(asyncio.DatagramProtocol):
                 if t == "PARAM_SET":
                     self.txpwr = m.param_value
                 real32 = mavlink2.MAV_PARAM_TYPE_REAL32
-                self.send(self.cc, self.cc.param_value_encode(b"WIFI_TXPWR", self.txpwr, real32, 1, 0))
+                self.send(
+                    self.cc, self.cc.param_value_encode(b"WIFI_TXPWR", self.txpwr, real32, 1, 0)
+                )
 
 
-def _vehicles_main(gcs: tuple[str, int], n: int, blast_s: float, run_s: float, datagrams: list[bytes],
-                   out: Any, ready: Any, received: Any, go: Any) -> None:
+def _vehicles_main(
+    gcs: tuple[str, int],
+    n: int,
+    blast_s: float,
+    run_s: float,
+    datagrams: list[bytes],
+    out: Any,
+    ready: Any,
+    received: Any,
+    go: Any,
+) -> None:
     async def main() -> None:
         loop = asyncio.get_running_loop()
         stats = {"blasted": 0}
         vs = []
         for i in range(n):
+
             def factory(i: int = i) -> _Vehicle:
                 return _Vehicle(i + 1, gcs, stats, received)
+
             _, v = await loop.create_datagram_endpoint(factory, local_addr=("127.0.0.1", 0))
             vs.append(v)
         for v in vs:
@@ -173,6 +230,7 @@ def _vehicles_main(gcs: tuple[str, int], n: int, blast_s: float, run_s: float, d
                 last_hb = time.monotonic()
                 for v in vs:
                     v.heartbeat()
+
     asyncio.run(main())
 
 
@@ -196,17 +254,33 @@ class FleetBenchResult:
     notes: list[str] = field(default_factory=list)
 
 
-async def _udp_phases(res: FleetBenchResult, datagrams: list[bytes], seconds: float, rate_hz: float) -> None:
+async def _udp_phases(
+    res: FleetBenchResult, datagrams: list[bytes], seconds: float, rate_hz: float
+) -> None:
     n = res.vehicles
-    cfg = FleetConfig(link=LinkConfig(listen=parse_endpoint("udpin:127.0.0.1:0")), origin=ORIGIN,
-                      setpoint_rate_hz=rate_hz, param_timeout_s=0.2, param_retries=5)
+    cfg = FleetConfig(
+        link=LinkConfig(listen=parse_endpoint("udpin:127.0.0.1:0")),
+        origin=ORIGIN,
+        setpoint_rate_hz=rate_hz,
+        param_timeout_s=0.2,
+        param_retries=5,
+    )
     ctx = mp.get_context("spawn")
     async with Fleet.open(cfg) as fleet:
         gcs = fleet.link.local_address
         # phase 1: blast, then phase 2: setpoints, then phase 3: params (the process keeps answering)
-        out, ready, go, received = ctx.Queue(), ctx.Event(), ctx.Event(), ctx.Value("q", 0, lock=False)
+        out, ready, go, received = (
+            ctx.Queue(),
+            ctx.Event(),
+            ctx.Event(),
+            ctx.Value("q", 0, lock=False),
+        )
         total_s = seconds + seconds + 2.0 + 30.0
-        proc = ctx.Process(target=_vehicles_main, args=(gcs, n, seconds, total_s, datagrams, out, ready, received, go), daemon=True)
+        proc = ctx.Process(
+            target=_vehicles_main,
+            args=(gcs, n, seconds, total_s, datagrams, out, ready, received, go),
+            daemon=True,
+        )
         proc.start()
         try:
             while not ready.is_set():
@@ -231,7 +305,9 @@ async def _udp_phases(res: FleetBenchResult, datagrams: list[bytes], seconds: fl
             await asyncio.sleep(seconds)
             cpu, wall = share.cpu_s(), share.wall_s()
             res.setpoint_cpu_share = cpu / wall
-            res.setpoints_sent_per_vehicle_per_s = (fleet.offboard.counters["setpoints"] - sent0) / n / wall
+            res.setpoints_sent_per_vehicle_per_s = (
+                (fleet.offboard.counters["setpoints"] - sent0) / n / wall
+            )
             res.setpoints_received_per_vehicle_per_s = (received.value - got0) / n / wall
             for s in range(1, n + 1):
                 fleet.offboard.stop(s)
@@ -250,7 +326,9 @@ async def _udp_phases(res: FleetBenchResult, datagrams: list[bytes], seconds: fl
             runs = []
             for i in range(15):
                 t = time.perf_counter()
-                rs = await fleet.params.set_many([(s, 191) for s in range(1, n + 1)], "WIFI_TXPWR", float(i))
+                rs = await fleet.params.set_many(
+                    [(s, 191) for s in range(1, n + 1)], "WIFI_TXPWR", float(i)
+                )
                 runs.append((time.perf_counter() - t) * 1e3)
                 bad = [k for k, r in rs.items() if not r.ok]
                 if bad:
@@ -266,7 +344,9 @@ async def _udp_phases(res: FleetBenchResult, datagrams: list[bytes], seconds: fl
                 res.notes.append("the vehicles' process did not report how much it sent")
 
 
-def run_fleet_bench(vehicles: int = 100, seconds: float = 3.0, rate_hz: float = 10.0) -> FleetBenchResult:
+def run_fleet_bench(
+    vehicles: int = 100, seconds: float = 3.0, rate_hz: float = 10.0
+) -> FleetBenchResult:
     res = FleetBenchResult(vehicles=vehicles, setpoint_rate_hz=rate_hz)
     datagrams = traffic_mix(vehicles)
     res.decoder_alone_msgs_per_s = decoder_alone_msgs_per_s(datagrams)
@@ -285,19 +365,25 @@ def write_fleet_bench(res: FleetBenchResult, out_dir: Path) -> list[Path]:
 
 
 def markdown(r: FleetBenchResult) -> str:
-    return "\n".join([
-        f"| measure ({r.vehicles} vehicles) | value | target |",
-        "|---|---:|---:|",
-        f"| pymavlink decoder alone (baseline) | {r.decoder_alone_msgs_per_s:,.0f} msg/s | |",
-        f"| our receive path, in process | {r.link_in_process_msgs_per_s:,.0f} msg/s "
-        f"({r.link_in_process_msgs_per_s / r.decoder_alone_msgs_per_s:.0%} of the decoder) | |",
-        f"| our receive path over UDP, per CPU-second | {r.udp_msgs_per_cpu_s:,.0f} msg/s | ≥ 20,000 |",
-        f"| our receive path over UDP, per wall-second | {r.udp_msgs_per_wall_s:,.0f} msg/s "
-        f"({r.udp_msgs_handled:,} of {r.udp_msgs_sent:,} sent) | |",
-        f"| setpoint streams at {r.setpoint_rate_hz:g} Hz: CPU share of one core | {r.setpoint_cpu_share:.1%} | < 10 % |",
-        f"| setpoints per vehicle per second, sent / received | {r.setpoints_sent_per_vehicle_per_s:.2f} / "
-        f"{r.setpoints_received_per_vehicle_per_s:.2f} | {r.setpoint_rate_hz:g} |",
-        f"| PARAM_SET round trip, median (p95) | {r.param_rtt_median_ms:.2f} ms ({r.param_rtt_p95_ms:.2f} ms) | ≤ 5 ms |",
-        f"| TX power of all {r.vehicles} vehicles confirmed, median of {len(r.param_all_confirmed_runs)} | "
-        f"{r.param_all_confirmed_median_ms:.1f} ms | ≤ 100 ms |",
-    ] + ([""] + [f"note: {n}" for n in r.notes] if r.notes else [])) + "\n"
+    return (
+        "\n".join(
+            [
+                f"| measure ({r.vehicles} vehicles) | value | target |",
+                "|---|---:|---:|",
+                f"| pymavlink decoder alone (baseline) | {r.decoder_alone_msgs_per_s:,.0f} msg/s | |",
+                f"| our receive path, in process | {r.link_in_process_msgs_per_s:,.0f} msg/s "
+                f"({r.link_in_process_msgs_per_s / r.decoder_alone_msgs_per_s:.0%} of the decoder) | |",
+                f"| our receive path over UDP, per CPU-second | {r.udp_msgs_per_cpu_s:,.0f} msg/s | ≥ 20,000 |",
+                f"| our receive path over UDP, per wall-second | {r.udp_msgs_per_wall_s:,.0f} msg/s "
+                f"({r.udp_msgs_handled:,} of {r.udp_msgs_sent:,} sent) | |",
+                f"| setpoint streams at {r.setpoint_rate_hz:g} Hz: CPU share of one core | {r.setpoint_cpu_share:.1%} | < 10 % |",
+                f"| setpoints per vehicle per second, sent / received | {r.setpoints_sent_per_vehicle_per_s:.2f} / "
+                f"{r.setpoints_received_per_vehicle_per_s:.2f} | {r.setpoint_rate_hz:g} |",
+                f"| PARAM_SET round trip, median (p95) | {r.param_rtt_median_ms:.2f} ms ({r.param_rtt_p95_ms:.2f} ms) | ≤ 5 ms |",
+                f"| TX power of all {r.vehicles} vehicles confirmed, median of {len(r.param_all_confirmed_runs)} | "
+                f"{r.param_all_confirmed_median_ms:.1f} ms | ≤ 100 ms |",
+            ]
+            + ([""] + [f"note: {n}" for n in r.notes] if r.notes else [])
+        )
+        + "\n"
+    )

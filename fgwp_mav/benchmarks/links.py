@@ -23,14 +23,16 @@ import multiprocessing as mp
 import os
 import socket
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
-from .fleet import ORIGIN, decoder_alone_msgs_per_s, traffic_mix
 from fleet.fleet import Fleet, FleetConfig
 from fleet.link import LinkConfig, RawObserver
 from fleet.transport import LinkUrl, parse_link_url
+
+from .fleet import ORIGIN, decoder_alone_msgs_per_s, traffic_mix
 
 CASES = ("udp", "udp+forward", "udp+forward+tlog", "tcp", "pty")
 
@@ -53,8 +55,16 @@ class LinksBenchResult:
     cases: list[LinkCase] = field(default_factory=list)
 
 
-def _blast_main(kind: str, target: Any, n: int, seconds: float, datagrams: list[bytes], info: Any,
-                ready: Any, go: Any) -> None:
+def _blast_main(
+    kind: str,
+    target: Any,
+    n: int,
+    seconds: float,
+    datagrams: list[bytes],
+    info: Any,
+    ready: Any,
+    go: Any,
+) -> None:
     """The sending process: blocking sockets / pty writes in a plain loop, as fast as it can."""
     if kind == "pty":
         master, slave = os.openpty()
@@ -112,8 +122,13 @@ def _blast_main(kind: str, target: Any, n: int, seconds: float, datagrams: list[
         u.close()
 
 
-async def _case(kind: str, n: int, seconds: float, datagrams: list[bytes],
-                observer_factory: Callable[[], RawObserver] | None) -> LinkCase:
+async def _case(
+    kind: str,
+    n: int,
+    seconds: float,
+    datagrams: list[bytes],
+    observer_factory: Callable[[], RawObserver] | None,
+) -> LinkCase:
     ctx = mp.get_context("spawn")
     info, ready, go = ctx.Queue(), ctx.Event(), ctx.Event()
     res = LinkCase(kind)
@@ -122,7 +137,11 @@ async def _case(kind: str, n: int, seconds: float, datagrams: list[bytes],
     forward: tuple[LinkUrl, ...] = ()
     proc = None
     if kind == "pty":
-        proc = ctx.Process(target=_blast_main, args=(kind, None, n, seconds, datagrams, info, ready, go), daemon=True)
+        proc = ctx.Process(
+            target=_blast_main,
+            args=(kind, None, n, seconds, datagrams, info, ready, go),
+            daemon=True,
+        )
         proc.start()
         slave = await asyncio.to_thread(info.get, True, 20)
         links = (parse_link_url(f"serial://{slave}:115200"),)
@@ -131,10 +150,15 @@ async def _case(kind: str, n: int, seconds: float, datagrams: list[bytes],
     else:
         links = (parse_link_url("udpin://127.0.0.1:0"),)
     if kind.startswith("udp+forward"):
-        forward_sink = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)  # a station that reads nothing
+        forward_sink = socket.socket(
+            socket.AF_INET, socket.SOCK_DGRAM
+        )  # a station that reads nothing
         forward_sink.bind(("127.0.0.1", 0))
         forward = (LinkUrl("udpout", "127.0.0.1", forward_sink.getsockname()[1]),)
-    cfg = FleetConfig(link=LinkConfig(links=links, forward=forward, max_datagrams_per_s_per_peer=1e12), origin=ORIGIN)
+    cfg = FleetConfig(
+        link=LinkConfig(links=links, forward=forward, max_datagrams_per_s_per_peer=1e12),
+        origin=ORIGIN,
+    )
     recorder = None
     tlog_dir = None
     try:
@@ -147,13 +171,18 @@ async def _case(kind: str, n: int, seconds: float, datagrams: list[bytes],
                 from fleet.tlog import TlogConfig, TlogRecorder
 
                 tlog_dir = tempfile.TemporaryDirectory(prefix="fgwp-bench-tlog-")
-                recorder = TlogRecorder(TlogConfig(Path(tlog_dir.name), max_mb=1e6, min_free_mb=0.0))
+                recorder = TlogRecorder(
+                    TlogConfig(Path(tlog_dir.name), max_mb=1e6, min_free_mb=0.0)
+                )
                 recorder.attach(fleet.link, fleet.registry)
                 recorder.start()
             if proc is None:
                 target = fleet.link.local_address
-                proc = ctx.Process(target=_blast_main, args=(kind, target, n, seconds, datagrams, info, ready, go),
-                                   daemon=True)
+                proc = ctx.Process(
+                    target=_blast_main,
+                    args=(kind, target, n, seconds, datagrams, info, ready, go),
+                    daemon=True,
+                )
                 proc.start()
             while not ready.is_set():
                 await asyncio.sleep(0.02)
@@ -163,7 +192,9 @@ async def _case(kind: str, n: int, seconds: float, datagrams: list[bytes],
             await asyncio.sleep(seconds)
             res.msgs_handled = fleet.link.counters["messages"] - m0
             res.msgs_per_cpu_s = res.msgs_handled / max(time.process_time() - c0, 1e-9)
-            res.forwarded_frames = sum(i.stats.tx_frames for i in fleet.link.links.values() if i.forward)
+            res.forwarded_frames = sum(
+                i.stats.tx_frames for i in fleet.link.links.values() if i.forward
+            )
             if recorder is not None:
                 recorder.stop()  # inside the measured process, after the measured window
                 c = recorder.counters
@@ -182,8 +213,12 @@ async def _case(kind: str, n: int, seconds: float, datagrams: list[bytes],
     return res
 
 
-def run_links_bench(vehicles: int = 100, seconds: float = 3.0, cases: tuple[str, ...] = CASES,
-                    observer_factory: Callable[[], RawObserver] | None = None) -> LinksBenchResult:
+def run_links_bench(
+    vehicles: int = 100,
+    seconds: float = 3.0,
+    cases: tuple[str, ...] = CASES,
+    observer_factory: Callable[[], RawObserver] | None = None,
+) -> LinksBenchResult:
     """The decoder baseline, then each case; ratios to the baseline."""
     res = LinksBenchResult(vehicles, seconds)
     datagrams = traffic_mix(vehicles)
@@ -196,14 +231,18 @@ def run_links_bench(vehicles: int = 100, seconds: float = 3.0, cases: tuple[str,
 
 
 def markdown(r: LinksBenchResult) -> str:
-    lines = [f"| receive path ({r.vehicles} vehicles, {r.seconds:g} s each) | msg per CPU-s | of the bare decoder |",
-             "|---|---:|---:|",
-             f"| pymavlink decoder alone (baseline) | {r.decoder_alone_msgs_per_s:,.0f} | 100 % |"]
+    lines = [
+        f"| receive path ({r.vehicles} vehicles, {r.seconds:g} s each) | msg per CPU-s | of the bare decoder |",
+        "|---|---:|---:|",
+        f"| pymavlink decoder alone (baseline) | {r.decoder_alone_msgs_per_s:,.0f} | 100 % |",
+    ]
     base = next((c for c in r.cases if c.name == "udp"), None)
     for c in r.cases:
         extra = ""
         if c.name.startswith("udp+forward") and base is not None and base.msgs_per_cpu_s:
             extra = f" ({c.msgs_per_cpu_s / base.msgs_per_cpu_s - 1:+.0%} against udp; {c.forwarded_frames:,} forwarded)"
-        lines.append(f"| {c.name}{extra} | {c.msgs_per_cpu_s:,.0f} | {c.ratio_to_decoder:.0%} |"
-                     + (f" {c.note}" if c.note else ""))
+        lines.append(
+            f"| {c.name}{extra} | {c.msgs_per_cpu_s:,.0f} | {c.ratio_to_decoder:.0%} |"
+            + (f" {c.note}" if c.note else "")
+        )
     return "\n".join(lines) + "\n"

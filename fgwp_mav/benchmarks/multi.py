@@ -17,19 +17,19 @@ import csv
 import gc
 import math
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Callable, Sequence
 
 import numpy as np
 
-from .placement import VENUE_MAX, VENUE_MIN, random_scenario
-from .timing import gc_paused, median_ci, time_call
 from ..placement import PlacementProblem, solve
 from ..placement.exact import solve_exact
 from ..placement.multi import solve_multi
 from ..placement.slsqp import solve_slsqp
 from ..scenario import Scenario
+from .placement import VENUE_MAX, VENUE_MIN, random_scenario
+from .timing import gc_paused, median_ci, time_call
 
 GATEWAY_SIZES = (10, 20, 50, 100)
 
@@ -76,9 +76,24 @@ def run_multi_bench(
                 r = solve_multi(prob, k, time_budget_s)
                 cert = r.multi_certificate
                 assert cert is not None
-                core.append(float(np.median(time_call(lambda: solve_multi(prob, k, time_budget_s), min_time_s, 50))))
-                full.append(float(np.median(time_call(lambda: solve(sc, gateways=k, time_budget_s=time_budget_s),
-                                                      min_time_s, 50))))
+                core.append(
+                    float(
+                        np.median(
+                            time_call(lambda: solve_multi(prob, k, time_budget_s), min_time_s, 50)
+                        )
+                    )
+                )
+                full.append(
+                    float(
+                        np.median(
+                            time_call(
+                                lambda: solve(sc, gateways=k, time_budget_s=time_budget_s),
+                                min_time_s,
+                                50,
+                            )
+                        )
+                    )
+                )
                 gaps.append(cert.gap_db)
                 exact += int(cert.complete and cert.gap_db <= 1e-6)
                 saved.append(p1 - r.tx_power_dbm)
@@ -87,9 +102,24 @@ def run_multi_bench(
                 if progress:
                     progress(f"K={k} N={n}", 1)
             med, lo, hi = (v * 1e3 for v in median_ci(core))
-            rows.append(MultiRow(k, n, networks, med, lo, hi, float(np.median(full)) * 1e3, float(max(gaps)), exact,
-                                 float(np.median(saved)), float(min(saved)), float(max(saved)),
-                                 float(np.median(rel)), float(np.median(nodes))))
+            rows.append(
+                MultiRow(
+                    k,
+                    n,
+                    networks,
+                    med,
+                    lo,
+                    hi,
+                    float(np.median(full)) * 1e3,
+                    float(max(gaps)),
+                    exact,
+                    float(np.median(saved)),
+                    float(min(saved)),
+                    float(max(saved)),
+                    float(np.median(rel)),
+                    float(np.median(nodes)),
+                )
+            )
     return rows
 
 
@@ -105,18 +135,25 @@ class EndToEndRow:
     slsqp_over_core: float
 
 
-def scaled_scenario(n: int, rng: np.random.Generator, scale: float, min_separation_m: float = 1.0) -> Scenario:
+def scaled_scenario(
+    n: int, rng: np.random.Generator, scale: float, min_separation_m: float = 1.0
+) -> Scenario:
     """N FAPs in the paper's venue scaled by ``scale`` on each axis, SNR uniform in [11, 40] dB."""
     lo = np.array(VENUE_MIN) * scale
     hi = np.array(VENUE_MAX) * scale
     pos = rng.uniform(lo, hi, (n, 3))
     snr = rng.uniform(11.0, 40.0, n)
-    return Scenario.model_validate({
-        "venue": {"min": lo.tolist(), "max": hi.tolist()},
-        "radio": {"p_min_dbm": 0.0, "p_max_dbm": 30.0},
-        "min_separation_m": min_separation_m,
-        "faps": [{"id": f"fap{i + 1}", "position": pos[i].tolist(), "snr_db": float(snr[i])} for i in range(n)],
-    })
+    return Scenario.model_validate(
+        {
+            "venue": {"min": lo.tolist(), "max": hi.tolist()},
+            "radio": {"p_min_dbm": 0.0, "p_max_dbm": 30.0},
+            "min_separation_m": min_separation_m,
+            "faps": [
+                {"id": f"fap{i + 1}", "position": pos[i].tolist(), "snr_db": float(snr[i])}
+                for i in range(n)
+            ],
+        }
+    )
 
 
 def _interleaved(fns: dict[str, Callable[[], object]], rounds: int) -> dict[str, list[float]]:
@@ -136,9 +173,15 @@ def _interleaved(fns: dict[str, Callable[[], object]], rounds: int) -> dict[str,
     return out
 
 
-def run_end_to_end(seed: int = 2024, networks: int = 10, rounds: int = 20, big_networks: int = 3,
-                   big_rounds: int = 10, big_n: int = 10000,
-                   progress: Callable[[str, int], None] | None = None) -> list[EndToEndRow]:
+def run_end_to_end(
+    seed: int = 2024,
+    networks: int = 10,
+    rounds: int = 20,
+    big_networks: int = 3,
+    big_rounds: int = 10,
+    big_n: int = 10000,
+    progress: Callable[[str, int], None] | None = None,
+) -> list[EndToEndRow]:
     """``solve()`` end to end against the core and SLSQP (see the module docstring).
 
     The large cases have ``big_n`` FAPs (and N = ``big_n`` / 10) in the paper's venue scaled to
@@ -150,9 +193,23 @@ def run_end_to_end(seed: int = 2024, networks: int = 10, rounds: int = 20, big_n
     scale_mid, scale_big = (mid_n / 20) ** (1 / 3), (big_n / 20) ** (1 / 3)
     cases = [
         ("paper venue, with SLSQP", 20, 1.0, networks, rounds, True),
-        (f"paper density (venue x {scale_mid:.2g})", mid_n, scale_mid, big_networks, big_rounds, False),
-        (f"paper density (venue x {scale_big:.2g}, {15 * scale_big:.0f} x {15 * scale_big:.0f} x "
-         f"{20 * scale_big:.0f} m)", big_n, scale_big, big_networks, big_rounds, False),
+        (
+            f"paper density (venue x {scale_mid:.2g})",
+            mid_n,
+            scale_mid,
+            big_networks,
+            big_rounds,
+            False,
+        ),
+        (
+            f"paper density (venue x {scale_big:.2g}, {15 * scale_big:.0f} x {15 * scale_big:.0f} x "
+            f"{20 * scale_big:.0f} m)",
+            big_n,
+            scale_big,
+            big_networks,
+            big_rounds,
+            False,
+        ),
         ("stress: the paper's 15 x 15 x 20 m venue", big_n, 1.0, big_networks, big_rounds, False),
     ]
     for label, n, scale, nets, rnds, with_slsqp in cases:
@@ -160,7 +217,10 @@ def run_end_to_end(seed: int = 2024, networks: int = 10, rounds: int = 20, big_n
         for _ in range(nets):
             sc = scaled_scenario(n, rng, scale)
             prob = PlacementProblem.from_scenario(sc)
-            fns: dict[str, Callable[[], object]] = {"solve": lambda: solve(sc), "core": lambda: solve_exact(prob)}
+            fns: dict[str, Callable[[], object]] = {
+                "solve": lambda: solve(sc),
+                "core": lambda: solve_exact(prob),
+            }
             if with_slsqp:
                 fns["slsqp"] = lambda: solve_slsqp(prob)
             times = _interleaved(fns, rnds)
@@ -216,8 +276,10 @@ def write_multi(rows: Sequence[MultiRow], e2e: Sequence[EndToEndRow], out: Path)
             q = "" if math.isnan(r.slsqp_median_ms) else f"{r.slsqp_median_ms:.3g}"
             ratio = "" if math.isnan(r.slsqp_over_solve) else f"{r.slsqp_over_solve:.0f}×"
             ratio_c = "" if math.isnan(r.slsqp_over_core) else f"{r.slsqp_over_core:.0f}×"
-            lines.append(f"| {r.case} | {r.n} | {r.networks} | {r.solve_median_ms:.3g} | {r.core_median_ms:.3g} | "
-                         f"{q} | {ratio} | {ratio_c} |")
+            lines.append(
+                f"| {r.case} | {r.n} | {r.networks} | {r.solve_median_ms:.3g} | {r.core_median_ms:.3g} | "
+                f"{q} | {ratio} | {ratio_c} |"
+            )
         lines.append("")
     p = out / "bench-multi.md"
     p.write_text("\n".join(lines))

@@ -12,9 +12,9 @@ from __future__ import annotations
 import csv
 import math
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Sequence
 
 import numpy as np
 
@@ -39,7 +39,8 @@ def random_scenario(n: int, rng: np.random.Generator, min_separation_m: float = 
             "radio": {"p_min_dbm": 0.0, "p_max_dbm": 30.0},
             "min_separation_m": min_separation_m,
             "faps": [
-                {"id": f"fap{i + 1}", "position": pos[i].tolist(), "snr_db": float(snr[i])} for i in range(n)
+                {"id": f"fap{i + 1}", "position": pos[i].tolist(), "snr_db": float(snr[i])}
+                for i in range(n)
             ],
         }
     )
@@ -65,13 +66,31 @@ class Row:
 
 
 CSV_FIELDS = [
-    "method", "n", "networks", "median_ms", "ci_low_ms", "ci_high_ms", "peak_mem_kib", "time_ratio",
-    "mem_ratio", "dp_median_db", "dp_min_db", "dp_max_db", "optimal", "separation_binding", "note",
+    "method",
+    "n",
+    "networks",
+    "median_ms",
+    "ci_low_ms",
+    "ci_high_ms",
+    "peak_mem_kib",
+    "time_ratio",
+    "mem_ratio",
+    "dp_median_db",
+    "dp_min_db",
+    "dp_max_db",
+    "optimal",
+    "separation_binding",
+    "note",
 ]
 
 
-def _measure(solver: Callable[[PlacementProblem], MethodResult], prob: PlacementProblem, exact: bool,
-             min_time_s: float, with_memory: bool) -> tuple[MethodResult, list[float], float | None]:
+def _measure(
+    solver: Callable[[PlacementProblem], MethodResult],
+    prob: PlacementProblem,
+    exact: bool,
+    min_time_s: float,
+    with_memory: bool,
+) -> tuple[MethodResult, list[float], float | None]:
     """One network, one method: its result, per-run seconds and (optionally) peak KiB."""
     t0 = time.perf_counter()
     result = solver(prob)
@@ -104,7 +123,10 @@ def run_bench(
     rows: list[Row] = []
     last: dict[str, tuple[int, float]] = {}  # method -> (n, median seconds) for the skip estimate
     for n in sizes:
-        problems = [PlacementProblem.from_scenario(random_scenario(n, rng, min_separation_m)) for _ in range(networks)]
+        problems = [
+            PlacementProblem.from_scenario(random_scenario(n, rng, min_separation_m))
+            for _ in range(networks)
+        ]
         by_method = {m: Row(method=m, n=n) for m in methods}
         running = []
         for m in methods:
@@ -112,7 +134,9 @@ def run_bench(
                 n0, t0 = last[m]
                 est = t0 * (n / n0) ** 1.5 * networks
                 if est > max_seconds:
-                    by_method[m].note = f"skipped: estimated {est:.0f} s for {networks} networks (> {max_seconds:g} s)"
+                    by_method[
+                        m
+                    ].note = f"skipped: estimated {est:.0f} s for {networks} networks (> {max_seconds:g} s)"
                     if progress:
                         progress(f"{m} N={n} skipped", networks)
                     continue
@@ -124,7 +148,9 @@ def run_bench(
             exact_power = math.nan
             for m in running:
                 row = by_method[m]
-                result, times, mem = _measure(METHODS[m], prob, m == "exact", min_time_s, with_memory=k < 3)
+                result, times, mem = _measure(
+                    METHODS[m], prob, m == "exact", min_time_s, with_memory=k < 3
+                )
                 per_network[m].append(float(np.median(times)))
                 if mem is not None:  # tracemalloc slows a run ~2x: slow ones on 3 networks only
                     mems[m].append(mem)
@@ -142,10 +168,16 @@ def run_bench(
         for m in running:
             row = by_method[m]
             row.networks = len(problems)
-            row.median_ms, row.ci_low_ms, row.ci_high_ms = (v * 1e3 for v in median_ci(per_network[m]))
+            row.median_ms, row.ci_low_ms, row.ci_high_ms = (
+                v * 1e3 for v in median_ci(per_network[m])
+            )
             row.peak_mem_kib = float(np.median(mems[m]))
             d = dps[m] or [0.0]
-            row.dp_median_db, row.dp_min_db, row.dp_max_db = float(np.median(d)), float(np.min(d)), float(np.max(d))
+            row.dp_median_db, row.dp_min_db, row.dp_max_db = (
+                float(np.median(d)),
+                float(np.min(d)),
+                float(np.max(d)),
+            )
             row.time_ratio = row.median_ms / exact_row.median_ms
             row.mem_ratio = row.peak_mem_kib / max(exact_row.peak_mem_kib, 1e-9)
             last[m] = (n, float(np.median(per_network[m])))
@@ -172,7 +204,11 @@ def write_markdown(rows: Sequence[Row], path: Path) -> None:
         if r.note:
             lines.append(f"| {r.method} | {r.n} | {r.note} | | | | |")
             continue
-        dp = "0" if r.method == "exact" else f"{r.dp_median_db:+.2g} ({r.dp_min_db:+.2g} … {r.dp_max_db:+.2g})"
+        dp = (
+            "0"
+            if r.method == "exact"
+            else f"{r.dp_median_db:+.2g} ({r.dp_min_db:+.2g} … {r.dp_max_db:+.2g})"
+        )
         sep = f"{r.separation_binding}/{r.networks}" if r.method == "exact" else ""
         lines.append(
             f"| {r.method} | {r.n} | {r.median_ms:.3g} ({r.ci_low_ms:.3g}–{r.ci_high_ms:.3g}) | "
@@ -200,7 +236,10 @@ def write_plot(rows: Sequence[Row], path: Path) -> None:
         hi = np.array([r.ci_high_ms for r in rs]) - med
         ax_t.errorbar(n, med, yerr=[lo, hi], marker="o", capsize=3, label=method)
         ax_m.plot(n, [r.peak_mem_kib / 1024.0 for r in rs], marker="o", label=method)
-    for ax, label in ((ax_t, "execution time (ms), median and 95 % CI"), (ax_m, "peak memory increment (MB)")):
+    for ax, label in (
+        (ax_t, "execution time (ms), median and 95 % CI"),
+        (ax_m, "peak memory increment (MB)"),
+    ):
         ax.set_xscale("log")
         ax.set_yscale("log")
         ax.set_xlabel("number of FAPs N")

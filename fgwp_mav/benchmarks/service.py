@@ -91,15 +91,33 @@ def _free_port() -> int:
 
 
 def _sim(faps: int, port: int, extra: list[str]) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "fgwp_mav.cli", "sim", "--faps", str(faps), "--gcs",
-                             f"127.0.0.1:{port}", "--status-period-s", "30", *extra],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    return subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "fgwp_mav.cli",
+            "sim",
+            "--faps",
+            str(faps),
+            "--gcs",
+            f"127.0.0.1:{port}",
+            "--status-period-s",
+            "30",
+            *extra,
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
 
 
 def _cfg(port: int, faps: int, decision_log: str | None = None) -> ServiceConfig:
-    return ServiceConfig.model_validate({"mavlink": {"listen": f"udpin:127.0.0.1:{port}"},
-                                         "fleet": {"access_points": list(range(2, faps + 2))},
-                                         "log": {"decision_log": decision_log}})
+    return ServiceConfig.model_validate(
+        {
+            "mavlink": {"listen": f"udpin:127.0.0.1:{port}"},
+            "fleet": {"access_points": list(range(2, faps + 2))},
+            "log": {"decision_log": decision_log},
+        }
+    )
 
 
 async def _small(res: ServiceBench, repeats: int) -> None:
@@ -127,8 +145,17 @@ async def _small(res: ServiceBench, repeats: int) -> None:
                     return
                 codec = fleet.link.codec
                 for s in range(1, n + 1):
-                    fleet.link.send(codec.param_set_encode(s, r.tx_power_component, r.tx_power_param.encode(),
-                                                           p.tx_power_dbm, int(ParamType.REAL32)), s, r.tx_power_component)
+                    fleet.link.send(
+                        codec.param_set_encode(
+                            s,
+                            r.tx_power_component,
+                            r.tx_power_param.encode(),
+                            p.tx_power_dbm,
+                            int(ParamType.REAL32),
+                        ),
+                        s,
+                        r.tx_power_component,
+                    )
                 fleet.offboard.set_target(cfg.fleet.gateway, p.fgw_target_geo)
                 t3 = time.perf_counter()
                 snaps.append(t1 - t0)
@@ -144,8 +171,11 @@ async def _small(res: ServiceBench, repeats: int) -> None:
             conf = []
             for i in range(repeats // 4):
                 t0 = time.perf_counter()
-                out = await fleet.params.set_many([(s, r.tx_power_component) for s in range(1, n + 1)],
-                                                  r.tx_power_param, float(i % 20))
+                out = await fleet.params.set_many(
+                    [(s, r.tx_power_component) for s in range(1, n + 1)],
+                    r.tx_power_param,
+                    float(i % 20),
+                )
                 conf.append(time.perf_counter() - t0)
                 if not all(x.ok for x in out.values()):
                     res.notes.append(f"run {i}: not every vehicle confirmed")
@@ -167,7 +197,9 @@ async def _big(res: ServiceBench, seconds: float) -> None:
     task = asyncio.create_task(d.run())
     try:
         deadline = time.monotonic() + 30
-        while time.monotonic() < deadline and (d.state.last_outcome is None or not d.state.last_outcome.all_confirmed):
+        while time.monotonic() < deadline and (
+            d.state.last_outcome is None or not d.state.last_outcome.all_confirmed
+        ):
             await asyncio.sleep(0.2)
         if d.state.last_outcome is None:
             res.notes.append("the daemon never dispatched")
@@ -214,8 +246,13 @@ def calm_flight(res: ServiceBench, period_s: float = 1.0, periods: int = 3600) -
         planner: dict = {"move_rule": rule, "period_s": period_s}
         if ratio is not None:
             planner["mcs_down_ratio"] = ratio
-        cfg = ServiceConfig.model_validate({"fleet": {"access_points": sorted(CALM_FAPS)}, "planner": planner,
-                                            "log": {"decision_log": None}})
+        cfg = ServiceConfig.model_validate(
+            {
+                "fleet": {"access_points": sorted(CALM_FAPS)},
+                "planner": planner,
+                "log": {"decision_log": None},
+            }
+        )
         out[rule] = replay_moves(cfg, CALM_FAPS, demands, (0.0, 0.0, 10.0))
     res.calm_trace_periods, res.calm_trace = periods, trace
     res.moves_per_hour_optimal = out["optimal"]["moves"] / hours
@@ -236,26 +273,47 @@ def scale_snapshot(n: int, seed: int = 7) -> tuple[ServiceConfig, dict[int, Vehi
 
     scale = (n / 20) ** (1 / 3)
     lo, hi = [-7.5 * scale, -7.5 * scale, 5.0], [7.5 * scale, 7.5 * scale, 5.0 + 20.0 * scale]
-    cfg = ServiceConfig.model_validate({"venue": {"min": lo, "max": hi},
-                                        "fleet": {"access_points": list(range(2, n + 2))},
-                                        "log": {"decision_log": None}})
+    cfg = ServiceConfig.model_validate(
+        {
+            "venue": {"min": lo, "max": hi},
+            "fleet": {"access_points": list(range(2, n + 2))},
+            "log": {"decision_log": None},
+        }
+    )
     rng = np.random.default_rng(seed)
     pos = rng.uniform(lo, hi, (n, 3))
     share_mbps = MCS_TABLES[cfg.radio.mcs_table].capacity_bps / 1e6 / n
     dem = rng.uniform(0.02, 0.1, n) * share_mbps
-    snap = {sid: VehicleSnapshot(sid, Flavour.PX4, "OFFBOARD", True, True, (float(pos[i, 0]), float(pos[i, 1]),
-                                                                          float(pos[i, 2])), 0.1, None, None,
-                                 float(dem[i]), 0.2, False, landed=False)
-            for i, sid in enumerate(range(2, n + 2))}
+    snap = {
+        sid: VehicleSnapshot(
+            sid,
+            Flavour.PX4,
+            "OFFBOARD",
+            True,
+            True,
+            (float(pos[i, 0]), float(pos[i, 1]), float(pos[i, 2])),
+            0.1,
+            None,
+            None,
+            float(dem[i]),
+            0.2,
+            False,
+            landed=False,
+        )
+        for i, sid in enumerate(range(2, n + 2))
+    }
     return cfg, snap
 
 
-def plan_at_scale(res: ServiceBench, sizes: tuple[int, ...] = SCALE_FAPS, repeats: int = 50) -> None:
+def plan_at_scale(
+    res: ServiceBench, sizes: tuple[int, ...] = SCALE_FAPS, repeats: int = 50
+) -> None:
     """Plan-to-wire in one process at each size (see the module docstring)."""
     import gc
 
-    from fleet.codec import new_codec, pack
     from pymavlink.dialects.v20 import common as mavlink2
+
+    from fleet.codec import new_codec, pack
 
     codec = new_codec(255, 190)
     for n in sizes:
@@ -274,13 +332,38 @@ def plan_at_scale(res: ServiceBench, sizes: tuple[int, ...] = SCALE_FAPS, repeat
                     res.notes.append(f"{n} FAPs: no plan: " + "; ".join(p.notes))
                     break
                 for s in range(1, n + 2):
-                    pack(codec.param_set_encode(2 + (s - 2) % 254 if s > 1 else 1, r.tx_power_component, param,
-                                                p.tx_power_dbm, int(ParamType.REAL32)), codec)
+                    pack(
+                        codec.param_set_encode(
+                            2 + (s - 2) % 254 if s > 1 else 1,
+                            r.tx_power_component,
+                            param,
+                            p.tx_power_dbm,
+                            int(ParamType.REAL32),
+                        ),
+                        codec,
+                    )
                 g = p.fgw_target_geo
-                pack(codec.set_position_target_global_int_encode(
-                    0, cfg.fleet.gateway, 1, mavlink2.MAV_FRAME_GLOBAL_INT, 0b0000_1111_1111_1000,
-                    int(round(g.lat_deg * 1e7)), int(round(g.lon_deg * 1e7)), float(g.alt_amsl_m),
-                    0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0), codec)
+                pack(
+                    codec.set_position_target_global_int_encode(
+                        0,
+                        cfg.fleet.gateway,
+                        1,
+                        mavlink2.MAV_FRAME_GLOBAL_INT,
+                        0b0000_1111_1111_1000,
+                        int(round(g.lat_deg * 1e7)),
+                        int(round(g.lon_deg * 1e7)),
+                        float(g.alt_amsl_m),
+                        0.0,
+                        0.0,
+                        0.0,
+                        0.0,
+                        0.0,
+                        0.0,
+                        0.0,
+                        0.0,
+                    ),
+                    codec,
+                )
                 t2 = time.perf_counter()
                 status = p.status
                 plans.append(t1 - t0)
@@ -288,13 +371,23 @@ def plan_at_scale(res: ServiceBench, sizes: tuple[int, ...] = SCALE_FAPS, repeat
                 frames.append(t2 - t1)
                 totals.append(t2 - t0)
         if totals:
-            res.scale.append(ScaleRow(n, tuple(float(b - a) for a, b in zip(cfg.venue.min, cfg.venue.max)), status,
-                                      statistics.median(plans) * 1e3, statistics.median(cores) * 1e3,
-                                      statistics.median(frames) * 1e3, statistics.median(totals) * 1e3,
-                                      p95(totals) * 1e3))
+            res.scale.append(
+                ScaleRow(
+                    n,
+                    tuple(float(b - a) for a, b in zip(cfg.venue.min, cfg.venue.max)),
+                    status,
+                    statistics.median(plans) * 1e3,
+                    statistics.median(cores) * 1e3,
+                    statistics.median(frames) * 1e3,
+                    statistics.median(totals) * 1e3,
+                    p95(totals) * 1e3,
+                )
+            )
 
 
-def run_service_bench(repeats: int = 200, seconds: float = 10.0, small: int = 20, big: int = 100) -> ServiceBench:
+def run_service_bench(
+    repeats: int = 200, seconds: float = 10.0, small: int = 20, big: int = 100
+) -> ServiceBench:
     res = ServiceBench(vehicles_small=small, vehicles_big=big)
     asyncio.run(_small(res, repeats))
     plan_at_scale(res, repeats=max(repeats // 4, 5))
@@ -304,27 +397,34 @@ def run_service_bench(repeats: int = 200, seconds: float = 10.0, small: int = 20
 
 
 def markdown(r: ServiceBench) -> str:
-    return "\n".join([
-        "| measure | median | p95 | target |",
-        "|---|---:|---:|---:|",
-        f"| snapshot -> plan -> every PARAM_SET and the setpoint sent, {r.vehicles_small} vehicles | "
-        f"{r.plan_to_wire_ms:.2f} ms | {r.plan_to_wire_p95_ms:.2f} ms | <= 5 ms |",
-        f"|   of which: snapshot / plan (exact) / framing and send | {r.snapshot_ms:.2f} / {r.plan_ms:.2f} / "
-        f"{r.send_ms:.2f} ms | | |",
-        f"| every TX power confirmed, {r.vehicles_small} vehicles on loopback | {r.all_confirmed_ms:.1f} ms | "
-        f"{r.all_confirmed_p95_ms:.1f} ms | <= 50 ms |",
-        f"| daemon CPU, {r.vehicles_big} vehicles at 10 Hz telemetry ({r.daemon_messages_per_s:,.0f} msg/s) | "
-        f"{r.daemon_cpu_share:.1%} of one core | | < 25 % |",
-        f"| FGW moves per hour, demand dithering around an MCS threshold ({r.calm_trace_periods} periods): "
-        f"today's rule / calm flight | {r.moves_per_hour_optimal:.0f} / {r.moves_per_hour_calm:.0f} "
-        f"({r.path_m_per_hour_optimal:.0f} m / {r.path_m_per_hour_calm:.0f} m flown) | | calm <= 1 |",
-    ] + [
-        f"| plan-to-wire in one process, {x.faps} FAPs ({x.venue_m[0]:.0f} x {x.venue_m[1]:.0f} x {x.venue_m[2]:.0f} m, "
-        f"{x.status}): plan / of which the solver core / framing | {x.plan_to_wire_ms:.2f} ms "
-        f"({x.plan_ms:.2f} / {x.core_ms:.2f} / {x.framing_ms:.2f}) | {x.plan_to_wire_p95_ms:.2f} ms | "
-        + ("<= 5 ms |" if x.faps == 1000 else "|")
-        for x in r.scale
-    ] + ([""] + [f"note: {x}" for x in r.notes] if r.notes else [])) + "\n"
+    return (
+        "\n".join(
+            [
+                "| measure | median | p95 | target |",
+                "|---|---:|---:|---:|",
+                f"| snapshot -> plan -> every PARAM_SET and the setpoint sent, {r.vehicles_small} vehicles | "
+                f"{r.plan_to_wire_ms:.2f} ms | {r.plan_to_wire_p95_ms:.2f} ms | <= 5 ms |",
+                f"|   of which: snapshot / plan (exact) / framing and send | {r.snapshot_ms:.2f} / {r.plan_ms:.2f} / "
+                f"{r.send_ms:.2f} ms | | |",
+                f"| every TX power confirmed, {r.vehicles_small} vehicles on loopback | {r.all_confirmed_ms:.1f} ms | "
+                f"{r.all_confirmed_p95_ms:.1f} ms | <= 50 ms |",
+                f"| daemon CPU, {r.vehicles_big} vehicles at 10 Hz telemetry ({r.daemon_messages_per_s:,.0f} msg/s) | "
+                f"{r.daemon_cpu_share:.1%} of one core | | < 25 % |",
+                f"| FGW moves per hour, demand dithering around an MCS threshold ({r.calm_trace_periods} periods): "
+                f"today's rule / calm flight | {r.moves_per_hour_optimal:.0f} / {r.moves_per_hour_calm:.0f} "
+                f"({r.path_m_per_hour_optimal:.0f} m / {r.path_m_per_hour_calm:.0f} m flown) | | calm <= 1 |",
+            ]
+            + [
+                f"| plan-to-wire in one process, {x.faps} FAPs ({x.venue_m[0]:.0f} x {x.venue_m[1]:.0f} x {x.venue_m[2]:.0f} m, "
+                f"{x.status}): plan / of which the solver core / framing | {x.plan_to_wire_ms:.2f} ms "
+                f"({x.plan_ms:.2f} / {x.core_ms:.2f} / {x.framing_ms:.2f}) | {x.plan_to_wire_p95_ms:.2f} ms | "
+                + ("<= 5 ms |" if x.faps == 1000 else "|")
+                for x in r.scale
+            ]
+            + ([""] + [f"note: {x}" for x in r.notes] if r.notes else [])
+        )
+        + "\n"
+    )
 
 
 def write(r: ServiceBench, out_dir: Path) -> list[Path]:

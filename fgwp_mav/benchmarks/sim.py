@@ -15,7 +15,6 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from fleet.frames import GeoPoint
-
 from sim.demand import Constant
 from sim.fleet import SimFleet, TelemetryRates, measure
 from sim.vehicle import VehicleSpec
@@ -42,15 +41,34 @@ def expected_rate(n: int, r: TelemetryRates) -> float:
     return n * per + faps * r.demand_hz  # targets: only vehicles that have one (none here)
 
 
-async def _one(n: int, speed: float, rates: TelemetryRates, wall_s: float, sink: tuple[str, int]) -> SimBenchRow:
+async def _one(
+    n: int, speed: float, rates: TelemetryRates, wall_s: float, sink: tuple[str, int]
+) -> SimBenchRow:
     specs = [VehicleSpec(1, role="fgw", start_enu_m=(0.0, 0.0, 10.0))]
-    specs += [VehicleSpec(1 + (i - 1) % 250, start_enu_m=(float(i % 30), float(i // 30), 8.0), demand=Constant(10.0))
-              for i in range(2, n + 1)]
-    fleet = SimFleet(specs, gcs=[sink], origin=ORIGIN, speed=speed, rates=rates, unique_ids=n <= 250)
+    specs += [
+        VehicleSpec(
+            1 + (i - 1) % 250,
+            start_enu_m=(float(i % 30), float(i // 30), 8.0),
+            demand=Constant(10.0),
+        )
+        for i in range(2, n + 1)
+    ]
+    fleet = SimFleet(
+        specs, gcs=[sink], origin=ORIGIN, speed=speed, rates=rates, unique_ids=n <= 250
+    )
     m = await measure(fleet, wall_s)
     name = "full" if rates == TelemetryRates() else "reduced"
-    return SimBenchRow(n, speed, name, m.wall_s, m.cpu_share, m.messages_per_sim_s, expected_rate(n, rates),
-                       fleet.stats.late_steps, fleet.stats.steps)
+    return SimBenchRow(
+        n,
+        speed,
+        name,
+        m.wall_s,
+        m.cpu_share,
+        m.messages_per_sim_s,
+        expected_rate(n, rates),
+        fleet.stats.late_steps,
+        fleet.stats.steps,
+    )
 
 
 def run_sim_bench(cases: list[tuple[int, float, str]], wall_s: float = 5.0) -> list[SimBenchRow]:
@@ -58,18 +76,32 @@ def run_sim_bench(cases: list[tuple[int, float, str]], wall_s: float = 5.0) -> l
     sink.bind(("127.0.0.1", 0))
     addr = sink.getsockname()[:2]
     try:
-        return [asyncio.run(_one(n, speed, TelemetryRates() if r == "full" else TelemetryRates.reduced(), wall_s, addr))
-                for n, speed, r in cases]
+        return [
+            asyncio.run(
+                _one(
+                    n,
+                    speed,
+                    TelemetryRates() if r == "full" else TelemetryRates.reduced(),
+                    wall_s,
+                    addr,
+                )
+            )
+            for n, speed, r in cases
+        ]
     finally:
         sink.close()
 
 
 def markdown(rows: list[SimBenchRow]) -> str:
-    out = ["| vehicles | speed | telemetry | CPU (share of one core) | messages per sim-s (expected) | late steps |",
-           "|---:|---:|---|---:|---:|---:|"]
+    out = [
+        "| vehicles | speed | telemetry | CPU (share of one core) | messages per sim-s (expected) | late steps |",
+        "|---:|---:|---|---:|---:|---:|",
+    ]
     for r in rows:
-        out.append(f"| {r.vehicles} | {r.speed:g}x | {r.rates} | {r.cpu_share:.1%} | "
-                   f"{r.messages_per_sim_s:,.0f} ({r.expected_per_sim_s:,.0f}) | {r.late_steps} of {r.physics_steps} |")
+        out.append(
+            f"| {r.vehicles} | {r.speed:g}x | {r.rates} | {r.cpu_share:.1%} | "
+            f"{r.messages_per_sim_s:,.0f} ({r.expected_per_sim_s:,.0f}) | {r.late_steps} of {r.physics_steps} |"
+        )
     return "\n".join(out) + "\n"
 
 

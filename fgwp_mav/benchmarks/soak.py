@@ -69,13 +69,17 @@ class SoakEvent:
 def fault_schedule(total_s: float) -> list[SoakEvent]:
     """The events of a run of ``total_s`` seconds (pure). Durations scale with the run, with a floor
     so that a short smoke run still sees each fault."""
+
     def d(frac: float, floor_s: float) -> float:
         return max(floor_s, frac * total_s)
-    return [SoakEvent("loss burst", 0.12 * total_s, d(0.04, 3.0)),
-            SoakEvent("FAP lost and back", 0.22 * total_s, d(0.06, 4.0)),
-            SoakEvent("daemon SIGKILL and restart", 0.38 * total_s, 2.0),
-            SoakEvent("disk-full window", 0.55 * total_s, d(0.08, 4.0)),
-            SoakEvent("flood from a second process", 0.72 * total_s, d(0.06, 3.0))]
+
+    return [
+        SoakEvent("loss burst", 0.12 * total_s, d(0.04, 3.0)),
+        SoakEvent("FAP lost and back", 0.22 * total_s, d(0.06, 4.0)),
+        SoakEvent("daemon SIGKILL and restart", 0.38 * total_s, 2.0),
+        SoakEvent("disk-full window", 0.55 * total_s, d(0.08, 4.0)),
+        SoakEvent("flood from a second process", 0.72 * total_s, d(0.06, 3.0)),
+    ]
 
 
 def fap_specs(n: int, seed: int) -> list[VehicleSpec]:
@@ -86,7 +90,11 @@ def fap_specs(n: int, seed: int) -> list[VehicleSpec]:
     top_mbps = 780.0 * 0.4 / max(n, 1)  # well inside the fair share at MCS 4-5
     for s in range(2, n + 2):
         pos = tuple(float(x) for x in rng.uniform(VENUE_MIN, VENUE_MAX))
-        out.append(VehicleSpec(s, start_enu_m=pos, demand=Constant(float(rng.uniform(0.3, 1.0)) * top_mbps)))
+        out.append(
+            VehicleSpec(
+                s, start_enu_m=pos, demand=Constant(float(rng.uniform(0.3, 1.0)) * top_mbps)
+            )
+        )
     return out
 
 
@@ -114,7 +122,7 @@ async def _scrape(port: int) -> dict[str, float]:
         await w.drain()
         body = await asyncio.wait_for(r.read(), 2.0)
         w.close()
-    except (OSError, asyncio.TimeoutError):
+    except (TimeoutError, OSError):
         return {}
     out = {}
     for line in body.decode(errors="replace").split("\r\n\r\n", 1)[-1].splitlines():
@@ -170,8 +178,11 @@ class Windows:
 def _mount_tmpfs(path: Path, size: str) -> bool:
     path.mkdir(parents=True, exist_ok=True)
     try:
-        r = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(path)], capture_output=True,
-                           timeout=10)
+        r = subprocess.run(
+            ["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(path)],
+            capture_output=True,
+            timeout=10,
+        )
     except (OSError, subprocess.TimeoutExpired):
         return False
     return r.returncode == 0
@@ -191,7 +202,8 @@ def _fill(path: Path) -> Path:
 
 
 def _service_toml(path: Path, *, port: int, metrics_port: int, faps: int, log: Path) -> Path:
-    path.write_text(textwrap.dedent(f"""
+    path.write_text(
+        textwrap.dedent(f"""
         [mavlink]
         listen = "udpin:127.0.0.1:{port}"
         [fleet]
@@ -205,12 +217,21 @@ def _service_toml(path: Path, *, port: int, metrics_port: int, faps: int, log: P
         decision_log_keep = 50
         [metrics]
         listen = "127.0.0.1:{metrics_port}"
-    """))
+    """)
+    )
     return path
 
 
-async def run_soak(faps: int, seconds: float, out_dir: Path, *, seed: int = 1, replan_window_s: float = 15.0,
-                   startup_window_s: float = 60.0, progress: bool = False) -> dict[str, Any]:
+async def run_soak(
+    faps: int,
+    seconds: float,
+    out_dir: Path,
+    *,
+    seed: int = 1,
+    replan_window_s: float = 15.0,
+    startup_window_s: float = 60.0,
+    progress: bool = False,
+) -> dict[str, Any]:
     """One soak run; the result (also what :func:`write` stores)."""
     out_dir.mkdir(parents=True, exist_ok=True)
     logfs = out_dir / "logfs"
@@ -219,23 +240,35 @@ async def run_soak(faps: int, seconds: float, out_dir: Path, *, seed: int = 1, r
     for old in logfs.glob("decisions.jsonl*"):
         old.unlink()
     port, metrics_port = _free_port(socket.SOCK_DGRAM), _free_port(socket.SOCK_STREAM)
-    toml = _service_toml(out_dir / "soak-service.toml", port=port, metrics_port=metrics_port, faps=faps, log=log_path)
+    toml = _service_toml(
+        out_dir / "soak-service.toml", port=port, metrics_port=metrics_port, faps=faps, log=log_path
+    )
     stderr_path = out_dir / "daemon-stderr.log"
     stderr_f = open(stderr_path, "w")
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
 
     def start_daemon() -> subprocess.Popen:
-        return subprocess.Popen([sys.executable, "-m", "fgwp_mav.cli", "daemon", "--no-live", "--config", str(toml)],
-                                stdout=subprocess.DEVNULL, stderr=stderr_f, env=env)
+        return subprocess.Popen(
+            [sys.executable, "-m", "fgwp_mav.cli", "daemon", "--no-live", "--config", str(toml)],
+            stdout=subprocess.DEVNULL,
+            stderr=stderr_f,
+            env=env,
+        )
 
     schedule = fault_schedule(seconds)
-    windows = Windows([("start-up", 0.0, startup_window_s)]
-                      + [(e.name, e.at_s, e.at_s + e.duration_s + replan_window_s) for e in schedule])
-    sim = SimFleet(fap_specs(faps, seed), gcs=[("127.0.0.1", port)], origin=ORIGIN, speed=1.0, seed=seed)
+    windows = Windows(
+        [("start-up", 0.0, startup_window_s)]
+        + [(e.name, e.at_s, e.at_s + e.duration_s + replan_window_s) for e in schedule]
+    )
+    sim = SimFleet(
+        fap_specs(faps, seed), gcs=[("127.0.0.1", port)], origin=ORIGIN, speed=1.0, seed=seed
+    )
     await sim.start()
     sim_task = asyncio.create_task(sim.run(), name="sim")
     daemon = start_daemon()
-    runs: list[dict[str, Any]] = [{"pid": daemon.pid, "started_s": 0.0, "plans": 0.0, "rss_mib": []}]
+    runs: list[dict[str, Any]] = [
+        {"pid": daemon.pid, "started_s": 0.0, "plans": 0.0, "rss_mib": []}
+    ]
     t0 = time.monotonic()
     samples = unserved_outside = 0
     unserved_inside: dict[str, int] = {}
@@ -257,7 +290,11 @@ async def run_soak(faps: int, seconds: float, out_dir: Path, *, seed: int = 1, r
                 info: dict[str, Any] = {**asdict(e), "started_s": round(now, 2)}
                 if e.name == "loss burst":
                     for v in sim.vehicles:
-                        sim.events.append(FaultEvent(sim.clock.now(), v.sysid, "link", e.duration_s, {"loss": 0.3}))
+                        sim.events.append(
+                            FaultEvent(
+                                sim.clock.now(), v.sysid, "link", e.duration_s, {"loss": 0.3}
+                            )
+                        )
                 elif e.name == "FAP lost and back":
                     sim.events.append(FaultEvent(sim.clock.now(), 2, "crash", e.duration_s))
                 elif e.name == "daemon SIGKILL and restart":
@@ -268,17 +305,28 @@ async def run_soak(faps: int, seconds: float, out_dir: Path, *, seed: int = 1, r
                     await asyncio.sleep(e.duration_s)
                     daemon = start_daemon()
                     last_metrics = {}
-                    runs.append({"pid": daemon.pid, "started_s": round(time.monotonic() - t0, 2), "plans": 0.0,
-                                 "rss_mib": []})
+                    runs.append(
+                        {
+                            "pid": daemon.pid,
+                            "started_s": round(time.monotonic() - t0, 2),
+                            "plans": 0.0,
+                            "rss_mib": [],
+                        }
+                    )
                 elif e.name == "disk-full window":
                     if tmpfs:
                         filler = await asyncio.to_thread(_fill, logfs)
                         active_end[e.name] = now + e.duration_s
                     else:
-                        info["skipped"] = "no tmpfs could be mounted (needs root): disk-full window not run"
+                        info["skipped"] = (
+                            "no tmpfs could be mounted (needs root): disk-full window not run"
+                        )
                 elif e.name == "flood from a second process":
-                    flood = subprocess.Popen([sys.executable, "-c", FLOOD, str(port), str(e.duration_s), "5000", "3"],
-                                             stdout=subprocess.PIPE, text=True)
+                    flood = subprocess.Popen(
+                        [sys.executable, "-c", FLOOD, str(port), str(e.duration_s), "5000", "3"],
+                        stdout=subprocess.PIPE,
+                        text=True,
+                    )
                 events_done.append(info)
                 if progress:
                     print(f"[{now:7.1f} s] {e.name}", file=sys.stderr)
@@ -289,17 +337,26 @@ async def run_soak(faps: int, seconds: float, out_dir: Path, *, seed: int = 1, r
             links = sim.links()
             bad = [ls for ls in links if not ls.served]
             samples += 1
-            if startup_open and ((not bad and last_metrics.get("fgwp_dispatches_total", 0) >= 1)
-                                 or now >= startup_window_s):
-                startup_open = False  # the start-up window ends at the first plan flown with every link served
+            if startup_open and (
+                (not bad and last_metrics.get("fgwp_dispatches_total", 0) >= 1)
+                or now >= startup_window_s
+            ):
+                startup_open = (
+                    False  # the start-up window ends at the first plan flown with every link served
+                )
                 windows.spans[0] = ("start-up", 0.0, now)
             if bad:
                 w = windows.which(now)
                 if w is None:
                     unserved_outside += 1
                     if len(worst_outside) < 20:
-                        worst_outside.append({"t_s": round(now, 2), "faps": [ls.fap_id for ls in bad][:10],
-                                              "worst_margin_db": round(min(ls.margin_db for ls in bad), 2)})
+                        worst_outside.append(
+                            {
+                                "t_s": round(now, 2),
+                                "faps": [ls.fap_id for ls in bad][:10],
+                                "worst_margin_db": round(min(ls.margin_db for ls in bad), 2),
+                            }
+                        )
                 else:
                     unserved_inside[w] = unserved_inside.get(w, 0) + 1
             if now >= next_scrape:
@@ -319,7 +376,7 @@ async def run_soak(faps: int, seconds: float, out_dir: Path, *, seed: int = 1, r
         daemon.send_signal(signal.SIGTERM)
         try:
             await asyncio.wait_for(asyncio.to_thread(daemon.wait), 30.0)
-        except asyncio.TimeoutError:
+        except TimeoutError:
             daemon.kill()
             await asyncio.to_thread(daemon.wait)
         runs[-1]["exit"] = daemon.returncode
@@ -342,9 +399,25 @@ async def run_soak(faps: int, seconds: float, out_dir: Path, *, seed: int = 1, r
         sim.close()
         stderr_f.close()
     duration_s = time.monotonic() - t0
-    result = _summarise(faps, seconds, duration_s, schedule, events_done, windows, runs, last_metrics, log_path,
-                        stderr_path, samples, unserved_outside, unserved_inside, worst_outside, tmpfs,
-                        replan_window_s, flood_sent)
+    result = _summarise(
+        faps,
+        seconds,
+        duration_s,
+        schedule,
+        events_done,
+        windows,
+        runs,
+        last_metrics,
+        log_path,
+        stderr_path,
+        samples,
+        unserved_outside,
+        unserved_inside,
+        worst_outside,
+        tmpfs,
+        replan_window_s,
+        flood_sent,
+    )
     if tmpfs:
         # keep the decision log next to the report, then give the tmpfs back
         kept = out_dir / "decisions"
@@ -355,11 +428,25 @@ async def run_soak(faps: int, seconds: float, out_dir: Path, *, seed: int = 1, r
     return result
 
 
-def _summarise(faps: int, seconds: float, duration_s: float, schedule: list[SoakEvent], events: list[dict[str, Any]],
-               windows: Windows, runs: list[dict[str, Any]], metrics: dict[str, float], log_path: Path,
-               stderr_path: Path, samples: int, unserved_outside: int, unserved_inside: dict[str, int],
-               worst_outside: list[dict[str, Any]], tmpfs: bool, replan_window_s: float,
-               flood_sent: int | None) -> dict[str, Any]:
+def _summarise(
+    faps: int,
+    seconds: float,
+    duration_s: float,
+    schedule: list[SoakEvent],
+    events: list[dict[str, Any]],
+    windows: Windows,
+    runs: list[dict[str, Any]],
+    metrics: dict[str, float],
+    log_path: Path,
+    stderr_path: Path,
+    samples: int,
+    unserved_outside: int,
+    unserved_inside: dict[str, int],
+    worst_outside: list[dict[str, Any]],
+    tmpfs: bool,
+    replan_window_s: float,
+    flood_sent: int | None,
+) -> dict[str, Any]:
     entries = list(read_decisions(log_path, rotated=True))
     raw_lines = torn = 0
     for f in sorted(log_path.parent.glob(log_path.name + "*")):
@@ -386,27 +473,61 @@ def _summarise(faps: int, seconds: float, duration_s: float, schedule: list[Soak
     rss_vals = [v for _, v in all_rss]
     sizes = [f.stat().st_size for f in log_path.parent.glob(log_path.name + "*")]
     return {
-        "faps": faps, "seconds_asked": seconds, "seconds": round(duration_s, 1),
-        "events": events, "windows": [{"name": n, "from_s": round(a, 1), "to_s": round(b, 1)} for n, a, b in windows.spans],
+        "faps": faps,
+        "seconds_asked": seconds,
+        "seconds": round(duration_s, 1),
+        "events": events,
+        "windows": [
+            {"name": n, "from_s": round(a, 1), "to_s": round(b, 1)} for n, a, b in windows.spans
+        ],
         "replan_window_s": replan_window_s,
-        "links": {"samples": samples, "below_snr_outside_windows": unserved_outside,
-                  "below_snr_inside_windows": unserved_inside, "first_outside": worst_outside},
-        "plans": {"counted_by_daemon": plans, "per_s": round(plans / duration_s, 3) if duration_s else 0.0},
-        "decision_log": {"lines": raw_lines, "entries_rebuilt": len(entries), "dropped_reported": dropped,
-                         "torn_or_unparsable": torn, "completeness": round((len(entries) + dropped) / plans, 4) if plans else None,
-                         "files": len(sizes), "bytes": sum(sizes),
-                         "bytes_per_line": round(sum(sizes) / raw_lines) if raw_lines else None,
-                         "on_tmpfs": tmpfs},
-        "daemon": {"runs": [{"pid": r["pid"], "started_s": r["started_s"], "plans": r["plans"], "exit": r.get("exit"),
-                             "rss_mib_first": r["rss_mib"][0][1] if r["rss_mib"] else None,
-                             "rss_mib_max": max((v for _, v in r["rss_mib"]), default=None),
-                             "rss_mib_last": r["rss_mib"][-1][1] if r["rss_mib"] else None} for r in runs],
-                   "rss_mib": all_rss, "rss_mib_max": max(rss_vals, default=None),
-                   "final_exit": runs[-1].get("exit"),
-                   "hold_confirmed_at_exit": "shutdown: FGW hold confirmed" in "\n".join(stderr.splitlines()[-40:]),
-                   "tracebacks": stderr.count("Traceback"),
-                   "stderr_lines": len(stderr.splitlines()),
-                   "metrics_at_end": {k: v for k, v in metrics.items() if k.startswith(("fgwp_decision_log", "fgwp_planning"))}},
+        "links": {
+            "samples": samples,
+            "below_snr_outside_windows": unserved_outside,
+            "below_snr_inside_windows": unserved_inside,
+            "first_outside": worst_outside,
+        },
+        "plans": {
+            "counted_by_daemon": plans,
+            "per_s": round(plans / duration_s, 3) if duration_s else 0.0,
+        },
+        "decision_log": {
+            "lines": raw_lines,
+            "entries_rebuilt": len(entries),
+            "dropped_reported": dropped,
+            "torn_or_unparsable": torn,
+            "completeness": round((len(entries) + dropped) / plans, 4) if plans else None,
+            "files": len(sizes),
+            "bytes": sum(sizes),
+            "bytes_per_line": round(sum(sizes) / raw_lines) if raw_lines else None,
+            "on_tmpfs": tmpfs,
+        },
+        "daemon": {
+            "runs": [
+                {
+                    "pid": r["pid"],
+                    "started_s": r["started_s"],
+                    "plans": r["plans"],
+                    "exit": r.get("exit"),
+                    "rss_mib_first": r["rss_mib"][0][1] if r["rss_mib"] else None,
+                    "rss_mib_max": max((v for _, v in r["rss_mib"]), default=None),
+                    "rss_mib_last": r["rss_mib"][-1][1] if r["rss_mib"] else None,
+                }
+                for r in runs
+            ],
+            "rss_mib": all_rss,
+            "rss_mib_max": max(rss_vals, default=None),
+            "final_exit": runs[-1].get("exit"),
+            "hold_confirmed_at_exit": "shutdown: FGW hold confirmed"
+            in "\n".join(stderr.splitlines()[-40:]),
+            "tracebacks": stderr.count("Traceback"),
+            "stderr_lines": len(stderr.splitlines()),
+            "metrics_at_end": {
+                k: v
+                for k, v in metrics.items()
+                if k.startswith(("fgwp_decision_log", "fgwp_planning"))
+            },
+        },
         "alarms": {"total": len(alarms), "kinds": kinds},
         "flood_frames_sent": flood_sent,
     }
@@ -415,24 +536,34 @@ def _summarise(faps: int, seconds: float, duration_s: float, schedule: list[Soak
 def markdown(res: dict[str, Any]) -> str:
     """The readable summary."""
     lk, dl, dm, pl = res["links"], res["decision_log"], res["daemon"], res["plans"]
-    lines = [f"# fgwp-mav bench-soak: {res['faps']} FAPs, {res['seconds']:.0f} s", "",
-             "| event | at s | for s | note |", "|---|---:|---:|---|"]
+    lines = [
+        f"# fgwp-mav bench-soak: {res['faps']} FAPs, {res['seconds']:.0f} s",
+        "",
+        "| event | at s | for s | note |",
+        "|---|---:|---:|---|",
+    ]
     for e in res["events"]:
-        lines.append(f"| {e['name']} | {e['started_s']:.1f} | {e['duration_s']:.1f} | {e.get('skipped', '')} |")
+        lines.append(
+            f"| {e['name']} | {e['started_s']:.1f} | {e['duration_s']:.1f} | {e.get('skipped', '')} |"
+        )
     rss = [r for r in dm["runs"]]
-    lines += ["",
-              f"- links below their SNR outside the documented windows: **{lk['below_snr_outside_windows']}** of "
-              f"{lk['samples']} samples (5 Hz); inside: {lk['below_snr_inside_windows'] or 'none'}",
-              f"- plans: {pl['counted_by_daemon']:.0f} ({pl['per_s']:.3f}/s)",
-              f"- decision log: {dl['entries_rebuilt']} entries rebuilt from {dl['lines']} lines in {dl['files']} file(s), "
-              f"{dl['bytes_per_line']} B/line, {dl['dropped_reported']} dropped (said in the log), "
-              f"{dl['torn_or_unparsable']} torn; completeness {dl['completeness']}",
-              "- daemon RSS MiB (first / max / last) per run: "
-              + "; ".join(f"{r['rss_mib_first']} / {r['rss_mib_max']} / {r['rss_mib_last']}" for r in rss),
-              f"- exit codes: {[r['exit'] for r in dm['runs']]} (the first SIGKILLed); hold confirmed at exit: "
-              f"{dm['hold_confirmed_at_exit']}; tracebacks in the daemon's stderr: {dm['tracebacks']}; "
-              f"stderr lines: {dm['stderr_lines']}",
-              f"- alarms: {res['alarms']['total']}"]
+    lines += [
+        "",
+        f"- links below their SNR outside the documented windows: **{lk['below_snr_outside_windows']}** of "
+        f"{lk['samples']} samples (5 Hz); inside: {lk['below_snr_inside_windows'] or 'none'}",
+        f"- plans: {pl['counted_by_daemon']:.0f} ({pl['per_s']:.3f}/s)",
+        f"- decision log: {dl['entries_rebuilt']} entries rebuilt from {dl['lines']} lines in {dl['files']} file(s), "
+        f"{dl['bytes_per_line']} B/line, {dl['dropped_reported']} dropped (said in the log), "
+        f"{dl['torn_or_unparsable']} torn; completeness {dl['completeness']}",
+        "- daemon RSS MiB (first / max / last) per run: "
+        + "; ".join(
+            f"{r['rss_mib_first']} / {r['rss_mib_max']} / {r['rss_mib_last']}" for r in rss
+        ),
+        f"- exit codes: {[r['exit'] for r in dm['runs']]} (the first SIGKILLed); hold confirmed at exit: "
+        f"{dm['hold_confirmed_at_exit']}; tracebacks in the daemon's stderr: {dm['tracebacks']}; "
+        f"stderr lines: {dm['stderr_lines']}",
+        f"- alarms: {res['alarms']['total']}",
+    ]
     for k, n in sorted(res["alarms"]["kinds"].items(), key=lambda kv: -kv[1])[:12]:
         lines.append(f"  - {n} x {k}")
     if res.get("flood_frames_sent") is not None:

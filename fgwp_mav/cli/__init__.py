@@ -8,7 +8,7 @@ common holds the exit codes, the parser class (usage errors exit 64) and the sha
 from __future__ import annotations
 
 import sys
-from typing import Sequence
+from collections.abc import Sequence
 
 from . import benchmarks, evaluate, fleet, placement, service
 from .common import (
@@ -25,19 +25,38 @@ from .common import (
     _BadInput,
 )
 
-__all__ = ["EXIT_BAD_INPUT", "EXIT_INFEASIBLE", "EXIT_OK", "EXIT_OVER_CAPACITY", "EXIT_REPLAY_DIFFERS",
-           "EXIT_RUNS_FAILED", "EXIT_SOLVER_FAILED", "EXIT_USAGE", "build_parser", "main"]
+__all__ = [
+    "EXIT_BAD_INPUT",
+    "EXIT_INFEASIBLE",
+    "EXIT_OK",
+    "EXIT_OVER_CAPACITY",
+    "EXIT_REPLAY_DIFFERS",
+    "EXIT_RUNS_FAILED",
+    "EXIT_SOLVER_FAILED",
+    "EXIT_USAGE",
+    "build_parser",
+    "main",
+]
 
 
 def build_parser() -> Parser:
     """The whole `fgwp-mav` parser; every sub-command's --help ends with the usage-error exit code."""
     from .. import __version__
 
-    p = Parser(prog="fgwp-mav", description="Flying-gateway placement (F-GWP) for flying networks.",
-               epilog=USAGE_EPILOG)
+    p = Parser(
+        prog="fgwp-mav",
+        description="Flying-gateway placement (F-GWP) for flying networks.",
+        epilog=USAGE_EPILOG,
+    )
     p.add_argument("--version", action="version", version=f"fgwp-mav {__version__}")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for group in (placement, benchmarks, service, fleet, evaluate):  # the order of `fgwp-mav --help`
+    for group in (
+        placement,
+        benchmarks,
+        service,
+        fleet,
+        evaluate,
+    ):  # the order of `fgwp-mav --help`
         group.register(sub)
     for sp in sub.choices.values():
         sp.epilog = f"{sp.epilog} {USAGE_EPILOG}" if sp.epilog else USAGE_EPILOG

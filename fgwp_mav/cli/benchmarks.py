@@ -25,7 +25,9 @@ def cmd_bench_fleet(args: argparse.Namespace) -> int:
 
         from ..benchmarks import links as bench_links
 
-        console.print(f"fgwp-mav bench-fleet --links: {args.vehicles} vehicles, {args.seconds:g} s per case ...")
+        console.print(
+            f"fgwp-mav bench-fleet --links: {args.vehicles} vehicles, {args.seconds:g} s per case ..."
+        )
         lres = bench_links.run_links_bench(args.vehicles, args.seconds)
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
@@ -33,7 +35,9 @@ def cmd_bench_fleet(args: argparse.Namespace) -> int:
         (out / "bench-links.md").write_text(bench_links.markdown(lres))
         print(bench_links.markdown(lres))
         return EXIT_OK
-    console.print(f"fgwp-mav bench-fleet: {args.vehicles} vehicles, {args.seconds:g} s per phase ...")
+    console.print(
+        f"fgwp-mav bench-fleet: {args.vehicles} vehicles, {args.seconds:g} s per phase ..."
+    )
     res = run_fleet_bench(args.vehicles, args.seconds, args.rate_hz)
     written = write_fleet_bench(res, Path(args.out))
     print(markdown(res))
@@ -44,7 +48,12 @@ def cmd_bench_fleet(args: argparse.Namespace) -> int:
 def cmd_bench_service(args: argparse.Namespace) -> int:
     from ..benchmarks.service import markdown, run_service_bench, write
 
-    if args.repeats < 4 or args.seconds <= 0 or not 2 <= args.small <= 250 or not 2 <= args.big <= 250:
+    if (
+        args.repeats < 4
+        or args.seconds <= 0
+        or not 2 <= args.small <= 250
+        or not 2 <= args.big <= 250
+    ):
         raise _BadInput("--repeats >= 4, --seconds > 0, --small and --big in 2..250")
     res = run_service_bench(args.repeats, args.seconds, args.small, args.big)
     written = write(res, Path(args.out))
@@ -65,8 +74,11 @@ def cmd_bench_soak(args: argparse.Namespace) -> int:
     written = write(res, Path(args.out))
     print(markdown(res))
     print("wrote " + ", ".join(str(p) for p in written), file=sys.stderr)
-    ok = (res["links"]["below_snr_outside_windows"] == 0 and res["daemon"]["final_exit"] == 0
-          and res["decision_log"]["torn_or_unparsable"] == 0)
+    ok = (
+        res["links"]["below_snr_outside_windows"] == 0
+        and res["daemon"]["final_exit"] == 0
+        and res["decision_log"]["torn_or_unparsable"] == 0
+    )
     return EXIT_OK if ok else 4
 
 
@@ -92,16 +104,27 @@ def cmd_bench_sim(args: argparse.Namespace) -> int:
 def register(sub: argparse._SubParsersAction) -> None:
     """Add `bench-fleet`, `bench-service`, `bench-sim` and `bench-soak`."""
 
-    f = sub.add_parser("bench-fleet", help="the MAVLink fleet link: receive rate, setpoint CPU, param round trips")
+    f = sub.add_parser(
+        "bench-fleet", help="the MAVLink fleet link: receive rate, setpoint CPU, param round trips"
+    )
     f.add_argument("--vehicles", type=int, default=100)
-    f.add_argument("--seconds", type=float, default=3.0, help="length of the receive and setpoint phases")
+    f.add_argument(
+        "--seconds", type=float, default=3.0, help="length of the receive and setpoint phases"
+    )
     f.add_argument("--rate-hz", type=float, default=10.0, help="setpoint rate per vehicle")
-    f.add_argument("--out", default="bench-out", help="folder for bench-fleet.json and bench-fleet.md")
-    f.add_argument("--links", action="store_true",
-                   help="instead: the receive path over udp, udp+forward, tcp and a pty (bench-links.json/.md)")
+    f.add_argument(
+        "--out", default="bench-out", help="folder for bench-fleet.json and bench-fleet.md"
+    )
+    f.add_argument(
+        "--links",
+        action="store_true",
+        help="instead: the receive path over udp, udp+forward, tcp and a pty (bench-links.json/.md)",
+    )
     f.set_defaults(func=cmd_bench_fleet)
 
-    bsv = sub.add_parser("bench-service", help="the daemon: plan-to-wire latency, confirmations, CPU at 100 vehicles")
+    bsv = sub.add_parser(
+        "bench-service", help="the daemon: plan-to-wire latency, confirmations, CPU at 100 vehicles"
+    )
     bsv.add_argument("--repeats", type=int, default=200)
     bsv.add_argument("--seconds", type=float, default=10.0, help="length of the CPU measurement")
     bsv.add_argument("--small", type=int, default=20, help="vehicles for the latency figures")
@@ -110,18 +133,26 @@ def register(sub: argparse._SubParsersAction) -> None:
     bsv.set_defaults(func=cmd_bench_service)
 
     bs = sub.add_parser("bench-sim", help="the simulated fleet's CPU cost at scale")
-    bs.add_argument("--cases", default="100:1:full,1000:10:reduced",
-                    help="comma-separated VEHICLES:SPEED:full|reduced (default 100:1:full,1000:10:reduced)")
+    bs.add_argument(
+        "--cases",
+        default="100:1:full,1000:10:reduced",
+        help="comma-separated VEHICLES:SPEED:full|reduced (default 100:1:full,1000:10:reduced)",
+    )
     bs.add_argument("--seconds", type=float, default=5.0, help="real seconds per case")
     bs.add_argument("--out", default="bench-out")
     bs.set_defaults(func=cmd_bench_sim)
 
-    sk = sub.add_parser("bench-soak", help="the daemon against the simulated fleet under a fault schedule, measured",
-                        description="Exit codes: 0 every check held, 1 bad arguments, 4 a link below its SNR outside "
-                                    "the documented windows, a torn decision-log line, or the daemon's exit not 0.")
+    sk = sub.add_parser(
+        "bench-soak",
+        help="the daemon against the simulated fleet under a fault schedule, measured",
+        description="Exit codes: 0 every check held, 1 bad arguments, 4 a link below its SNR outside "
+        "the documented windows, a torn decision-log line, or the daemon's exit not 0.",
+    )
     sk.add_argument("--faps", type=int, default=100)
     sk.add_argument("--minutes", type=float, default=5.0)
-    sk.add_argument("--seconds", type=float, help="the run's length in seconds (instead of --minutes)")
+    sk.add_argument(
+        "--seconds", type=float, help="the run's length in seconds (instead of --minutes)"
+    )
     sk.add_argument("--seed", type=int, default=1)
     sk.add_argument("--out", default="soak-out")
     sk.set_defaults(func=cmd_bench_soak)

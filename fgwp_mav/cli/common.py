@@ -10,7 +10,6 @@ from typing import NoReturn
 
 from pydantic import ValidationError
 
-
 EXIT_OK = 0
 EXIT_BAD_INPUT = 1
 EXIT_INFEASIBLE = 2
@@ -18,7 +17,9 @@ EXIT_OVER_CAPACITY = 3
 EXIT_SOLVER_FAILED = 4
 EXIT_RUNS_FAILED = 5
 EXIT_REPLAY_DIFFERS = 6
-EXIT_USAGE = 64  # sysexits.h EX_USAGE: an unknown option or a value its type= rejects (argparse's own is 2)
+EXIT_USAGE = (
+    64  # sysexits.h EX_USAGE: an unknown option or a value its type= rejects (argparse's own is 2)
+)
 
 USAGE_EPILOG = f"A usage error (an unknown option, a value out of its range) exits {EXIT_USAGE}."
 
@@ -51,7 +52,9 @@ def _load_json_model(path: str, model):
     try:
         data = json.loads(text)
     except json.JSONDecodeError as e:
-        raise _BadInput(f"{path}: invalid JSON at line {e.lineno} column {e.colno}: {e.msg}") from None
+        raise _BadInput(
+            f"{path}: invalid JSON at line {e.lineno} column {e.colno}: {e.msg}"
+        ) from None
     try:
         return model.model_validate(data)
     except ValidationError as e:
@@ -82,7 +85,9 @@ def _int_list(text: str) -> list[int]:
     try:
         vals = [int(v) for v in text.split(",") if v.strip()]
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
+        raise argparse.ArgumentTypeError(
+            f"expected comma-separated integers, got {text!r}"
+        ) from None
     if not vals or any(v < 1 for v in vals):
         raise argparse.ArgumentTypeError("sizes must be positive integers")
     return vals
@@ -91,6 +96,7 @@ def _int_list(text: str) -> list[int]:
 def _method_list_of(choices, allow_all: bool = False, more=()):
     """An argparse type: comma-separated names from ``choices`` (and ``all`` if allowed: every one
     of ``choices``) or from ``more`` (only by name), deduplicated."""
+
     def parse(text: str) -> list[str]:
         items = [t.strip() for t in text.split(",") if t.strip()]
         if allow_all and items == ["all"]:
@@ -100,7 +106,8 @@ def _method_list_of(choices, allow_all: bool = False, more=()):
         if bad or not items:
             or_all = " or all" if allow_all else ""
             raise argparse.ArgumentTypeError(
-                f"unknown method {bad[0] if bad else text!r}; choose from {', '.join(choices_all)}{or_all}")
+                f"unknown method {bad[0] if bad else text!r}; choose from {', '.join(choices_all)}{or_all}"
+            )
         return list(dict.fromkeys(items))
 
     return parse
@@ -117,8 +124,10 @@ def _service_config(path: str | None):
         raise _BadInput(str(e)) from None
     except ValueError as e:  # e.g. an endpoint string
         raise _BadInput(str(e).splitlines()[0]) from None
-    fmt = ('{"t":"%(asctime)s","level":"%(levelname)s","logger":"%(name)s","msg":"%(message)s"}'
-           if cfg.log.format == "json" else "%(asctime)s %(levelname)s %(name)s: %(message)s")
+    fmt = (
+        '{"t":"%(asctime)s","level":"%(levelname)s","logger":"%(name)s","msg":"%(message)s"}'
+        if cfg.log.format == "json"
+        else "%(asctime)s %(levelname)s %(name)s: %(message)s"
+    )
     logging.basicConfig(level=cfg.log.level.upper(), format=fmt)
     return cfg
-

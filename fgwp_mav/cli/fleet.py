@@ -22,12 +22,26 @@ def cmd_sim(args: argparse.Namespace) -> int:
 def register(sub: argparse._SubParsersAction) -> None:
     """Add `sim`."""
 
-    m = sub.add_parser("sim", help="run a simulated MAVLink fleet (FGW = system 1, FAPs = 2..N+1) until interrupted")
-    m.add_argument("--config", help="TOML fleet description (faults, profiles; see configs/sim-fleet.toml)")
-    m.add_argument("--faps", type=int, help="number of FAPs (0: a lone vehicle on the ground, for a MAVSDK client)")
-    m.add_argument("--gcs", help="HOST:PORT[,HOST:PORT...] the vehicles send to (default 127.0.0.1:14550)")
-    m.add_argument("--link", help="one link for the whole fleet instead of a UDP socket each: tcpin://HOST:PORT, "
-                                  "tcpout://HOST:PORT, serial:///dev/DEVICE:BAUD (e.g. a pty)")
+    m = sub.add_parser(
+        "sim",
+        help="run a simulated MAVLink fleet (FGW = system 1, FAPs = 2..N+1) until interrupted",
+    )
+    m.add_argument(
+        "--config", help="TOML fleet description (faults, profiles; see configs/sim-fleet.toml)"
+    )
+    m.add_argument(
+        "--faps",
+        type=int,
+        help="number of FAPs (0: a lone vehicle on the ground, for a MAVSDK client)",
+    )
+    m.add_argument(
+        "--gcs", help="HOST:PORT[,HOST:PORT...] the vehicles send to (default 127.0.0.1:14550)"
+    )
+    m.add_argument(
+        "--link",
+        help="one link for the whole fleet instead of a UDP socket each: tcpin://HOST:PORT, "
+        "tcpout://HOST:PORT, serial:///dev/DEVICE:BAUD (e.g. a pty)",
+    )
     m.add_argument("--flavour", choices=["px4", "ardupilot"])
     m.add_argument("--origin", help="LAT,LON,ALT of the venue origin (alt in metres AMSL)")
     m.add_argument("--scenario", help="Scenario JSON: FAPs hover at its positions with its demands")

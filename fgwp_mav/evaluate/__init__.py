@@ -21,7 +21,20 @@ from .sweep import (
 )
 
 __all__ = [
-    "ALL_METHODS", "PAPER_SIZES", "EvaluationError", "FlowResult", "NetworkCase", "NetworkSetup",
-    "PlannedRun", "RunResult", "RunSpec", "RunStore", "Settings", "bench_cases", "plan_runs",
-    "run_evaluation", "simulate", "traffic_demand_bps",
+    "ALL_METHODS",
+    "PAPER_SIZES",
+    "EvaluationError",
+    "FlowResult",
+    "NetworkCase",
+    "NetworkSetup",
+    "PlannedRun",
+    "RunResult",
+    "RunSpec",
+    "RunStore",
+    "Settings",
+    "bench_cases",
+    "plan_runs",
+    "run_evaluation",
+    "simulate",
+    "traffic_demand_bps",
 ]

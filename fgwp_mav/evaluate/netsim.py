@@ -70,17 +70,28 @@ class NetworkSetup:
 
     def __post_init__(self) -> None:
         if self.mcs_table not in CHANNELS:
-            raise ValueError(f"mcs_table {self.mcs_table!r}: ns-3 channel unknown; known: {', '.join(CHANNELS)}")
+            raise ValueError(
+                f"mcs_table {self.mcs_table!r}: ns-3 channel unknown; known: {', '.join(CHANNELS)}"
+            )
         if self.packet_size_bytes < 12 or self.packet_size_bytes > 65507:
-            raise ValueError(f"packet_size_bytes {self.packet_size_bytes}: must be 12..65507 (UDP payload)")
+            raise ValueError(
+                f"packet_size_bytes {self.packet_size_bytes}: must be 12..65507 (UDP payload)"
+            )
         if not self.duration_s > 0 or self.start_s < 0 or self.drain_s < 0:
             raise ValueError("duration_s must be > 0 and start_s, drain_s >= 0")
         if not 0 <= self.implementation_loss_db <= 40:
-            raise ValueError(f"implementation_loss_db {self.implementation_loss_db}: must be 0..40 dB")
+            raise ValueError(
+                f"implementation_loss_db {self.implementation_loss_db}: must be 0..40 dB"
+            )
 
     def with_radio(self, radio: Radio) -> NetworkSetup:
         """This setup on the scenario's radio model, as is: its MCS table, frequency and noise floor."""
-        return replace(self, mcs_table=radio.mcs_table, frequency_hz=radio.frequency_hz, noise_dbm=radio.noise_dbm)
+        return replace(
+            self,
+            mcs_table=radio.mcs_table,
+            frequency_hz=radio.frequency_hz,
+            noise_dbm=radio.noise_dbm,
+        )
 
     @property
     def width_mhz(self) -> int:
@@ -88,7 +99,9 @@ class NetworkSetup:
 
     def noise_figure_db(self) -> float:
         """The receiver noise figure that makes ns-3's noise floor ``noise_dbm`` (+ implementation loss)."""
-        ktb_dbm = 10.0 * math.log10(BOLTZMANN_J_PER_K * NS3_NOISE_TEMPERATURE_K * self.width_mhz * 1e6 * 1e3)
+        ktb_dbm = 10.0 * math.log10(
+            BOLTZMANN_J_PER_K * NS3_NOISE_TEMPERATURE_K * self.width_mhz * 1e6 * 1e3
+        )
         return self.noise_dbm - ktb_dbm + self.implementation_loss_db
 
 
@@ -191,8 +204,8 @@ def _import_ns3():
             os.dup2(err.fileno(), 2)
             os.chdir(empty)
             try:
-                from ns import ns  # type: ignore[import-not-found,import-untyped]
                 import cppyy  # type: ignore[import-not-found,import-untyped]
+                from ns import ns  # type: ignore[import-not-found,import-untyped]
             except ImportError as e:
                 raise ImportError(
                     f"ns-3 is not installed ({e}); install the evaluate extra: pip install 'fgwp-mav[evaluate]'"
@@ -236,7 +249,9 @@ def simulate(spec: RunSpec) -> RunResult:
     """Build the network of ``spec`` in ns-3, run it, and read FlowMonitor. Blocking (seconds)."""
     n = len(spec.fap_ids)
     if not (n == len(spec.fap_positions_m) == len(spec.demand_bps)) or n == 0:
-        raise ValueError("fap_ids, fap_positions_m and demand_bps must be non-empty and of equal length")
+        raise ValueError(
+            "fap_ids, fap_positions_m and demand_bps must be non-empty and of equal length"
+        )
     bad = [i for i, d in zip(spec.fap_ids, spec.demand_bps) if not (d > 0 and math.isfinite(d))]
     if bad:
         raise ValueError(f"demand_bps must be finite and > 0; not so for {', '.join(bad)}")
@@ -253,7 +268,9 @@ def simulate(spec: RunSpec) -> RunResult:
     k = 1 + len(spec.more_fgw_positions_m)
     if any(len(p) != 3 or not all(math.isfinite(c) for c in p) for p in spec.more_fgw_positions_m):
         raise ValueError("more_fgw_positions_m must be finite (x, y, z) in metres")
-    if spec.fap_gateway and (len(spec.fap_gateway) != n or any(not 0 <= g < k for g in spec.fap_gateway)):
+    if spec.fap_gateway and (
+        len(spec.fap_gateway) != n or any(not 0 <= g < k for g in spec.fap_gateway)
+    ):
         raise ValueError(f"fap_gateway must give one FGW index in 0..{k - 1} per FAP")
     with _lock:
         ns = _import_ns3()
@@ -282,7 +299,9 @@ def _run(ns, flows_cpp, spec: RunSpec, t0: float) -> RunResult:
     wifi.ConfigHtOptions("ShortGuardIntervalSupported", ns.BooleanValue(False))  # 800 ns GI
     channel = ns.YansWifiChannelHelper()
     channel.SetPropagationDelay("ns3::ConstantSpeedPropagationDelayModel")
-    channel.AddPropagationLoss("ns3::FriisPropagationLossModel", "Frequency", ns.DoubleValue(s.frequency_hz))
+    channel.AddPropagationLoss(
+        "ns3::FriisPropagationLossModel", "Frequency", ns.DoubleValue(s.frequency_hz)
+    )
     phy = ns.YansWifiPhyHelper()
     phy.SetChannel(channel.Create())
     number, width, _ = CHANNELS[s.mcs_table]
@@ -314,8 +333,9 @@ def _run(ns, flows_cpp, spec: RunSpec, t0: float) -> RunResult:
     interfaces = addresses.Assign(devices)
     ns.NeighborCacheHelper().PopulateNeighborCache()  # or flows stall on ARP at the start
 
-    sink = ns.PacketSinkHelper("ns3::UdpSocketFactory",
-                               ns.InetSocketAddress(ns.Ipv4Address.GetAny(), _PORT).ConvertTo())
+    sink = ns.PacketSinkHelper(
+        "ns3::UdpSocketFactory", ns.InetSocketAddress(ns.Ipv4Address.GetAny(), _PORT).ConvertTo()
+    )
     fgw_nodes = [0] + [n + k for k in range(1, more + 1)]
     for node in fgw_nodes:
         sink.Install(nodes.Get(node)).Start(ns.Seconds(0.0))
@@ -324,8 +344,16 @@ def _run(ns, flows_cpp, spec: RunSpec, t0: float) -> RunResult:
     stop_s = s.start_s + s.duration_s
     address_of: dict[str, int] = {}
     for i in range(n):
-        flows_cpp.StartPoissonFlow(nodes.Get(i + 1), fgw_address[gateway_of[i]], _PORT, float(spec.demand_bps[i]),
-                                   s.packet_size_bytes, s.start_s, stop_s, 10_000 + i)
+        flows_cpp.StartPoissonFlow(
+            nodes.Get(i + 1),
+            fgw_address[gateway_of[i]],
+            _PORT,
+            float(spec.demand_bps[i]),
+            s.packet_size_bytes,
+            s.start_s,
+            stop_s,
+            10_000 + i,
+        )
         address_of[str(interfaces.GetAddress(i + 1))] = i
 
     monitor_helper = ns.FlowMonitorHelper()
@@ -385,8 +413,9 @@ def _run(ns, flows_cpp, spec: RunSpec, t0: float) -> RunResult:
     )
 
 
-def link_curve(snr_values_db, setup: NetworkSetup, tx_power_dbm: float = 10.0,
-               offered_bps: float = 950e6) -> list[tuple[float, float]]:
+def link_curve(
+    snr_values_db, setup: NetworkSetup, tx_power_dbm: float = 10.0, offered_bps: float = 950e6
+) -> list[tuple[float, float]]:
     """(SNR by the link budget, ns-3 UDP throughput) of one saturated FAP at each SNR.
 
     Shows which rate ns-3's IdealWifiManager and error model reach at a given SNR, to set side by
@@ -398,6 +427,8 @@ def link_curve(snr_values_db, setup: NetworkSetup, tx_power_dbm: float = 10.0,
     out = []
     for snr in snr_values_db:
         d = float(max_distance_m(tx_power_dbm, float(snr), k))
-        spec = RunSpec(("fap",), ((d, 0.0, 10.0),), (offered_bps,), (0.0, 0.0, 10.0), tx_power_dbm, 1, setup)
+        spec = RunSpec(
+            ("fap",), ((d, 0.0, 10.0),), (offered_bps,), (0.0, 0.0, 10.0), tx_power_dbm, 1, setup
+        )
         out.append((float(snr), simulate(spec).throughput_bps))
     return out

@@ -28,10 +28,11 @@ import importlib.util
 import json
 import os
 import uuid
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import IO, Callable, Iterator, Sequence
+from typing import IO
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, model_validator
@@ -104,7 +105,10 @@ class PlannedRun:
         """
         spec = asdict(self.spec)
         spec["setup"] = _non_default_setup(spec["setup"])
-        for key in ("more_fgw_positions_m", "fap_gateway"):  # one FGW: as stored before they existed
+        for key in (
+            "more_fgw_positions_m",
+            "fap_gateway",
+        ):  # one FGW: as stored before they existed
             if not spec[key]:
                 del spec[key]
         text = json.dumps(spec, sort_keys=True, allow_nan=True)
@@ -121,10 +125,15 @@ def _comparable(settings: dict) -> dict:
     return {**settings, "setup": {**asdict(NetworkSetup()), **settings.get("setup", {})}}
 
 
-def bench_cases(sizes: Sequence[int], networks: int, seed: int, min_separation_m: float = 1.0) -> list[NetworkCase]:
+def bench_cases(
+    sizes: Sequence[int], networks: int, seed: int, min_separation_m: float = 1.0
+) -> list[NetworkCase]:
     """The bench's random networks, network k of size N drawn from ``default_rng([seed, N, k])``."""
     return [
-        NetworkCase(f"N{n}-{k + 1:02d}", random_scenario(n, np.random.default_rng([seed, n, k]), min_separation_m))
+        NetworkCase(
+            f"N{n}-{k + 1:02d}",
+            random_scenario(n, np.random.default_rng([seed, n, k]), min_separation_m),
+        )
         for n in sizes
         for k in range(networks)
     ]
@@ -158,9 +167,11 @@ def _vec3(v: Sequence[float]) -> Vec3:
     return (x, y, z)
 
 
-def _placements(scenario: Scenario, methods: Sequence[str],
-                more: dict[str, tuple[tuple[Vec3, ...], tuple[int, ...]]] | None = None,
-                ) -> dict[str, tuple[str, Vec3, float]]:
+def _placements(
+    scenario: Scenario,
+    methods: Sequence[str],
+    more: dict[str, tuple[tuple[Vec3, ...], tuple[int, ...]]] | None = None,
+) -> dict[str, tuple[str, Vec3, float]]:
     """method -> (status, FGW position, dispatched TX power) for one network.
 
     For the several-FGW methods ``more[method]`` gets (the other FGWs, the FGW of each FAP).
@@ -176,7 +187,10 @@ def _placements(scenario: Scenario, methods: Sequence[str],
             p = solve(scenario, "exact", gateways=GATEWAY_METHODS[m])
             out[m] = (str(p.status), _vec3(p.position), float(p.dispatch_tx_power_dbm))
             if more is not None:
-                more[m] = (tuple(_vec3(x) for x in p.positions[1:]), tuple(f.gateway for f in p.faps))
+                more[m] = (
+                    tuple(_vec3(x) for x in p.positions[1:]),
+                    tuple(f.gateway for f in p.faps),
+                )
         elif m == "centroid_pmax":
             out[m] = ("baseline", centroid, float(scenario.radio.p_max_dbm))
         elif m == "centroid_exact_power" and exact is not None:
@@ -186,8 +200,11 @@ def _placements(scenario: Scenario, methods: Sequence[str],
     return out
 
 
-def _served_by_model(scenario: Scenario, placed: dict[str, tuple[str, Vec3, float]],
-                     more: dict[str, tuple[tuple[Vec3, ...], tuple[int, ...]]] | None = None) -> dict[str, int]:
+def _served_by_model(
+    scenario: Scenario,
+    placed: dict[str, tuple[str, Vec3, float]],
+    more: dict[str, tuple[tuple[Vec3, ...], tuple[int, ...]]] | None = None,
+) -> dict[str, int]:
     """method -> FAPs whose link budget meets their requirement at that method's position and power
     (with several FGWs: at the FGW that serves each FAP)."""
     from ..placement import PlacementProblem
@@ -226,13 +243,22 @@ class GivenPlacement(BaseModel):
 
     @property
     def power_dbm(self) -> float:
-        power = self.dispatch_tx_power_dbm if self.dispatch_tx_power_dbm is not None else self.tx_power_dbm
+        power = (
+            self.dispatch_tx_power_dbm
+            if self.dispatch_tx_power_dbm is not None
+            else self.tx_power_dbm
+        )
         assert power is not None  # the validator asks for one of them
         return float(power)
 
 
-def plan_runs(cases: Sequence[NetworkCase], methods: Sequence[str], runs: Sequence[int],
-              settings: Settings, given: dict[str, GivenPlacement] | None = None) -> list[PlannedRun]:
+def plan_runs(
+    cases: Sequence[NetworkCase],
+    methods: Sequence[str],
+    runs: Sequence[int],
+    settings: Settings,
+    given: dict[str, GivenPlacement] | None = None,
+) -> list[PlannedRun]:
     """Every (network, method, run), ordered run-major so a partial sweep covers every method.
 
     ``given`` adds placements made elsewhere as extra methods (by name); they apply to every case,
@@ -241,11 +267,15 @@ def plan_runs(cases: Sequence[NetworkCase], methods: Sequence[str], runs: Sequen
     given = dict(given or {})
     clash = [g for g in given if g in ALL_METHODS]
     if clash:
-        raise EvaluationError(f"given placement {clash[0]!r} has the name of a built-in method; rename it")
+        raise EvaluationError(
+            f"given placement {clash[0]!r} has the name of a built-in method; rename it"
+        )
     unknown = [m for m in methods if m not in ALL_METHODS and m not in GATEWAY_METHODS]
     if unknown:
-        raise EvaluationError(f"unknown method {unknown[0]!r}; choose from "
-                              f"{', '.join([*ALL_METHODS, *GATEWAY_METHODS])}")
+        raise EvaluationError(
+            f"unknown method {unknown[0]!r}; choose from "
+            f"{', '.join([*ALL_METHODS, *GATEWAY_METHODS])}"
+        )
     if not runs or min(runs) < 1:
         raise EvaluationError("runs are ns-3 RngRun numbers, 1 or more")
     names = [*methods, *given]
@@ -259,16 +289,26 @@ def plan_runs(cases: Sequence[NetworkCase], methods: Sequence[str], runs: Sequen
         for g, gp in given.items():
             placed[g] = ("given", _vec3(gp.position), gp.power_dbm)
         faps = (tuple(f.id for f in sc.faps), tuple(_vec3(f.position) for f in sc.faps))
-        per_case.append((case, setup, demand, faps, placed, _served_by_model(sc, placed, more), more))
+        per_case.append(
+            (case, setup, demand, faps, placed, _served_by_model(sc, placed, more), more)
+        )
     planned: list[PlannedRun] = []
     for r in runs:
         for case, setup, demand, (ids, positions), placed, served, more in per_case:
             for m in names:
                 status, pos, power = placed[m]
                 others, gateway = more.get(m, ((), ()))
-                spec = RunSpec(fap_ids=ids, fap_positions_m=positions, demand_bps=demand, fgw_position_m=pos,
-                               tx_power_dbm=power, rng_run=r, setup=setup, more_fgw_positions_m=others,
-                               fap_gateway=gateway)
+                spec = RunSpec(
+                    fap_ids=ids,
+                    fap_positions_m=positions,
+                    demand_bps=demand,
+                    fgw_position_m=pos,
+                    tx_power_dbm=power,
+                    rng_run=r,
+                    setup=setup,
+                    more_fgw_positions_m=others,
+                    fap_gateway=gateway,
+                )
                 planned.append(PlannedRun(case.name, case.n, m, r, status, spec, served[m]))
     return planned
 
@@ -279,7 +319,9 @@ class RunStore:
     A line cut short by a crash is dropped (and cut off the file) when the store is opened.
     """
 
-    def __init__(self, folder: Path, settings: Settings, restart: bool = False, read_only: bool = False) -> None:
+    def __init__(
+        self, folder: Path, settings: Settings, restart: bool = False, read_only: bool = False
+    ) -> None:
         """Open (or create) the store in ``folder``.
 
         A writer takes ``folder/runs.lock`` so two sweeps cannot append to one store; a
@@ -313,7 +355,9 @@ class RunStore:
         try:
             have = json.loads(self.manifest.read_text())
         except (OSError, json.JSONDecodeError) as e:
-            raise EvaluationError(f"{self.manifest}: unreadable ({e}); use --restart or another --out") from None
+            raise EvaluationError(
+                f"{self.manifest}: unreadable ({e}); use --restart or another --out"
+            ) from None
         diff = _diff(_comparable(have.get("settings", {})), _comparable(wanted["settings"]))
         if diff:
             raise EvaluationError(
@@ -329,7 +373,9 @@ class RunStore:
             fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             fh.close()
-            raise EvaluationError(f"{self.folder}: another sweep is writing to it; wait for it or use another --out") from None
+            raise EvaluationError(
+                f"{self.folder}: another sweep is writing to it; wait for it or use another --out"
+            ) from None
         self._lock_file = fh
 
     def close(self) -> None:
@@ -364,9 +410,15 @@ class RunStore:
         if self.read_only:
             raise EvaluationError(f"{self.path}: opened read-only")
         rec = {
-            "case": planned.case, "n": planned.n, "method": planned.method, "run": planned.run,
-            "digest": planned.digest, "status": planned.status, "fgw_position_m": list(planned.spec.fgw_position_m),
-            "tx_power_dbm": planned.spec.tx_power_dbm, "served_by_model": planned.served_by_model,
+            "case": planned.case,
+            "n": planned.n,
+            "method": planned.method,
+            "run": planned.run,
+            "digest": planned.digest,
+            "status": planned.status,
+            "fgw_position_m": list(planned.spec.fgw_position_m),
+            "tx_power_dbm": planned.spec.tx_power_dbm,
+            "served_by_model": planned.served_by_model,
             "result": result.to_dict(),
         }
         line = json.dumps(rec, allow_nan=True, separators=(",", ":")) + "\n"
@@ -399,7 +451,9 @@ class Outcome:
     failed: list[tuple[tuple[str, str, int], str]]
 
 
-def _local_results(specs: list[tuple[PlannedRun, RunSpec]], workers: int) -> Iterator[tuple[PlannedRun, RunResult | BaseException]]:
+def _local_results(
+    specs: list[tuple[PlannedRun, RunSpec]], workers: int
+) -> Iterator[tuple[PlannedRun, RunResult | BaseException]]:
     import multiprocessing as mp
 
     # spawn: a worker starts clean (no inherited threads), imports ns-3 once and keeps it
@@ -420,12 +474,15 @@ def _local_results(specs: list[tuple[PlannedRun, RunSpec]], workers: int) -> Ite
                     proc.terminate()
 
 
-def _dask_results(specs: list[tuple[PlannedRun, RunSpec]], address: str,
-                  connect_timeout_s: float) -> Iterator[tuple[PlannedRun, RunResult | BaseException]]:
+def _dask_results(
+    specs: list[tuple[PlannedRun, RunSpec]], address: str, connect_timeout_s: float
+) -> Iterator[tuple[PlannedRun, RunResult | BaseException]]:
     try:
         from distributed import Client, as_completed
     except ImportError:
-        raise EvaluationError("--dask needs dask.distributed: pip install 'fgwp-mav[evaluate]'") from None
+        raise EvaluationError(
+            "--dask needs dask.distributed: pip install 'fgwp-mav[evaluate]'"
+        ) from None
     try:
         client = Client(address, timeout=f"{connect_timeout_s}s")
     except (OSError, TimeoutError) as e:
@@ -472,8 +529,10 @@ def run_evaluation(
             results = _dask_results(specs, dask_address, connect_timeout_s)
         else:
             if importlib.util.find_spec("ns") is None:  # else every run would fail the same way
-                raise EvaluationError("ns-3 is not installed here; install the evaluate extra: "
-                                      "pip install 'fgwp-mav[evaluate]'")
+                raise EvaluationError(
+                    "ns-3 is not installed here; install the evaluate extra: "
+                    "pip install 'fgwp-mav[evaluate]'"
+                )
             workers = max(1, workers or (os.cpu_count() or 1))
             results = _local_results(specs, min(workers, len(specs)))
         for p, res in results:
@@ -487,4 +546,3 @@ def run_evaluation(
                 progress(done, total, f"{p.case} {p.method} run {p.run}")
     records = [store.records[p.key] for p in planned if store.done(p)]
     return Outcome(records=records, ran=ran, reused=reused, failed=failed)
-

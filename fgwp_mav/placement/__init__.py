@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import time
-from typing import Callable, Literal
+from collections.abc import Callable
+from typing import Literal
 
 from ..scenario import Placement, Scenario
 from .exact import solve_exact, weighted_center

@@ -107,7 +107,13 @@ class _Table:
     f = 2 * axis + side (side 0: min, 1: max). The last row is a zero dummy for empty slots.
     """
 
-    def __init__(self, P: NDArray[np.float64], alpha: NDArray[np.float64], d: float, faces_val: NDArray[np.float64]):
+    def __init__(
+        self,
+        P: NDArray[np.float64],
+        alpha: NDArray[np.float64],
+        d: float,
+        faces_val: NDArray[np.float64],
+    ):
         n = len(P)
         self.n = n
         m = 2 * n + 6
@@ -135,7 +141,9 @@ def _combinations(m: int, r: int) -> NDArray[np.int64]:
     """All r-combinations of range(m) as an (count, r) array (cached, read-only)."""
     if r == 0:
         return _frozen(np.zeros((1, 0), dtype=np.int64))
-    return _frozen(np.array(list(itertools.combinations(range(m), r)), dtype=np.int64).reshape(-1, r))
+    return _frozen(
+        np.array(list(itertools.combinations(range(m), r)), dtype=np.int64).reshape(-1, r)
+    )
 
 
 def _frozen(*arrays):
@@ -154,7 +162,9 @@ class _SigTable:
 
 
 @lru_cache(maxsize=4096)
-def _subset_slots(sig: tuple[tuple[int, int], ...], must_last: bool) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+def _subset_slots(
+    sig: tuple[tuple[int, int], ...], must_last: bool
+) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
     """Candidate subsets of a working set with signature ``sig`` as positions (see _slots)."""
     pos = _padded_subsets(len(sig), must_last)
     st = _SigTable(sig)
@@ -162,7 +172,9 @@ def _subset_slots(sig: tuple[tuple[int, int], ...], must_last: bool) -> tuple[ND
     return _frozen(*_slots(np.where(pos < 0, len(sig), pos), st, dummy=len(sig)))
 
 
-def _slots(combos: NDArray[np.int64], table, dummy: int) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+def _slots(
+    combos: NDArray[np.int64], table, dummy: int
+) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
     """Turn rows of indices (``dummy`` = empty) into (point_slots (n,4), face_slots (n,3)).
 
     Keeps rows with at least one coverage constraint and at most one face per axis; a FAP appears
@@ -207,7 +219,10 @@ def _solve_gram(H: NDArray[np.float64], b0: NDArray[np.float64], dal: NDArray[np
 
 
 def _stationary_points(
-    table: _Table, pslots: NDArray[np.int64], fslots: NDArray[np.int64], degenerate_out: list | None = None
+    table: _Table,
+    pslots: NDArray[np.int64],
+    fslots: NDArray[np.int64],
+    degenerate_out: list | None = None,
 ) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
     """Stationary points of every subset at once: ``(x (m, 3), subset row (m,))``.
 
@@ -258,7 +273,9 @@ def _stationary_points(
 _CONIC_ANGLES = np.linspace(0.0, 2.0 * np.pi, 12, endpoint=False)
 
 
-def _lifted_points(table: _Table, pslots: NDArray[np.int64], fslots: NDArray[np.int64]) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
+def _lifted_points(
+    table: _Table, pslots: NDArray[np.int64], fslots: NDArray[np.int64]
+) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
     """Points where every constraint of a subset is tight, without the affine-hull condition.
 
     Needed for stationary points with affinely dependent FAPs (coplanar four, collinear three, a
@@ -296,7 +313,9 @@ def _lifted_points(table: _Table, pslots: NDArray[np.int64], fslots: NDArray[np.
         nv = Vh[one, 4, :]
         xp, qp = up[one, :3], up[one, 3]
         nx, nq = nv[:, :3], nv[:, 3]
-        roots = _quadratic_roots((nx * nx).sum(-1), 2.0 * (xp * nx).sum(-1) - nq, (xp * xp).sum(-1) - qp)
+        roots = _quadratic_roots(
+            (nx * nx).sum(-1), 2.0 * (xp * nx).sum(-1) - nq, (xp * xp).sum(-1) - qp
+        )
         for r in range(2):
             t = roots[:, r]
             sig = up[one, 4] + t * nv[:, 4]
@@ -315,7 +334,13 @@ def _lifted_points(table: _Table, pslots: NDArray[np.int64], fslots: NDArray[np.
         det = Q[:, 0, 0] * Q[:, 1, 1] - Q[:, 0, 1] ** 2
         okq = det > 1e-14
         detq = np.where(okq, det, 1.0)
-        Qi = np.stack([np.stack([Q[:, 1, 1], -Q[:, 0, 1]], -1), np.stack([-Q[:, 0, 1], Q[:, 0, 0]], -1)], -2) / detq[:, None, None]
+        Qi = (
+            np.stack(
+                [np.stack([Q[:, 1, 1], -Q[:, 0, 1]], -1), np.stack([-Q[:, 0, 1], Q[:, 0, 0]], -1)],
+                -2,
+            )
+            / detq[:, None, None]
+        )
         tc = -0.5 * (Qi @ lin[:, :, None])[:, :, 0]
         R = (tc * (Q @ tc[:, :, None])[:, :, 0]).sum(-1) - c
         okq &= R >= 0
@@ -325,17 +350,23 @@ def _lifted_points(table: _Table, pslots: NDArray[np.int64], fslots: NDArray[np.
             circ = np.stack([np.cos(_CONIC_ANGLES), np.sin(_CONIC_ANGLES)], -1)  # (12, 2)
             # t = tc + sqrt(R) L^-T e(theta)
             LiT = np.linalg.inv(L).transpose(0, 2, 1)
-            T = tc[m_ok, None, :] + np.sqrt(R[m_ok])[:, None, None] * np.einsum("mij,aj->mai", LiT, circ)
+            T = tc[m_ok, None, :] + np.sqrt(R[m_ok])[:, None, None] * np.einsum(
+                "mij,aj->mai", LiT, circ
+            )
             u = up[two[m_ok], None, :] + np.einsum("mai,mik->mak", T, N[m_ok])
             good = u[:, :, 4] >= -1e-12
             xs.append(u[:, :, :3][good])
-            rows.append(np.repeat(two[m_ok], len(_CONIC_ANGLES)).reshape(-1, len(_CONIC_ANGLES))[good])
+            rows.append(
+                np.repeat(two[m_ok], len(_CONIC_ANGLES)).reshape(-1, len(_CONIC_ANGLES))[good]
+            )
     if not xs:
         return _EMPTY3, np.zeros(0, dtype=np.int64)
     return np.vstack(xs), np.concatenate(rows)
 
 
-def _quadratic_roots(A: NDArray[np.float64], B: NDArray[np.float64], C: NDArray[np.float64]) -> NDArray[np.float64]:
+def _quadratic_roots(
+    A: NDArray[np.float64], B: NDArray[np.float64], C: NDArray[np.float64]
+) -> NDArray[np.float64]:
     """Roots of ``A s^2 + B s + C``, shape (n, 2), numerically stable; non-finite where none.
 
     With ``A = 0`` the second root is the linear one, ``-C / B``.
@@ -343,7 +374,9 @@ def _quadratic_roots(A: NDArray[np.float64], B: NDArray[np.float64], C: NDArray[
     # Callers hold np.errstate(all="ignore"). A slightly negative discriminant (rounding) is
     # taken as zero; a clearly negative one has no real root (nan).
     disc = B * B - 4.0 * A * C
-    qq = -0.5 * (B + np.copysign(np.sqrt(np.where(disc >= -1e-9 * B * B, np.maximum(disc, 0.0), np.nan)), B))
+    qq = -0.5 * (
+        B + np.copysign(np.sqrt(np.where(disc >= -1e-9 * B * B, np.maximum(disc, 0.0), np.nan)), B)
+    )
     return np.stack([qq / A, C / qq], axis=1)
 
 
@@ -397,7 +430,9 @@ class _Solver:
         self.dummy = 2 * n + 6
         self.evaluated = 0
         self._dist_cache: tuple[tuple[int, ...], NDArray[np.float64]] | None = None
-        self.at_convex: tuple[NDArray[np.float64], ...] = ()  # (x, distances, values) at the convex optimum
+        self.at_convex: tuple[
+            NDArray[np.float64], ...
+        ] = ()  # (x, distances, values) at the convex optimum
 
     @property
     def table(self) -> _Table:
@@ -471,7 +506,11 @@ class _Solver:
                     rs = R[pairs]
                 else:
                     k = np.arange(len(R))
-                    ok = (k[None, :] > pairs[:, 1:2]) & adj[pairs[:, 0]][:, k] & adj[pairs[:, 1]][:, k]
+                    ok = (
+                        (k[None, :] > pairs[:, 1:2])
+                        & adj[pairs[:, 0]][:, k]
+                        & adj[pairs[:, 1]][:, k]
+                    )
                     pi, kk = np.nonzero(ok)
                     rs = np.column_stack([R[pairs[pi, 0]], R[pairs[pi, 1]], R[kk]])
             if not len(rs):
@@ -488,12 +527,16 @@ class _Solver:
                     qs = qs[t.kind[qs[:, 0]] == COVERAGE][:1]
                     if not len(qs):
                         continue
-                rows = np.hstack([
-                    np.full((len(qs) * len(rs), 1), h),
-                    np.repeat(qs, len(rs), axis=0),
-                    np.tile(rs, (len(qs), 1)),
-                ])
-                blocks.append(np.hstack([rows, np.full((len(rows), 4 - rows.shape[1]), self.dummy)]))
+                rows = np.hstack(
+                    [
+                        np.full((len(qs) * len(rs), 1), h),
+                        np.repeat(qs, len(rs), axis=0),
+                        np.tile(rs, (len(qs), 1)),
+                    ]
+                )
+                blocks.append(
+                    np.hstack([rows, np.full((len(rows), 4 - rows.shape[1]), self.dummy)])
+                )
         if not blocks:
             return np.zeros((0, 4), dtype=np.int64)
         return np.vstack(blocks)
@@ -503,7 +546,9 @@ class _Solver:
         separation and faces."""
         c = np.asarray(codes)
         cov = c[self.table.kind[c] == COVERAGE]
-        f = (np.sqrt(((X[:, None, :] - self.P[cov][None]) ** 2).sum(-1)) * self.inv_a[cov][None]).max(axis=1)
+        f = (
+            np.sqrt(((X[:, None, :] - self.P[cov][None]) ** 2).sum(-1)) * self.inv_a[cov][None]
+        ).max(axis=1)
         self.evaluated += len(X)
         return f, self.feasible(X, codes)
 
@@ -607,10 +652,13 @@ class _Solver:
         dal = (al[:, 1:] - al[:, :1]) * v1
         g, ok = _solve_gram(H, b0, dal)
         g0, g1 = g[:, :, 0], -0.5 * g[:, :, 1]
-        sig = _quadratic_roots(-0.5 * (g1 * dal).sum(-1), -(g0 * dal).sum(-1) - al[:, 0],
-                               (g0 * b0).sum(-1))
+        sig = _quadratic_roots(
+            -0.5 * (g1 * dal).sum(-1), -(g0 * dal).sum(-1) - al[:, 0], (g0 * b0).sum(-1)
+        )
         good = (ok[:, None] & (sig >= -1e-12) & (sig < np.inf)).ravel()
-        gam = (g0[:, None, :] + np.maximum(sig, 0.0)[:, :, None] * g1[:, None, :]).reshape(-1, 3)[good]
+        gam = (g0[:, None, :] + np.maximum(sig, 0.0)[:, :, None] * g1[:, None, :]).reshape(-1, 3)[
+            good
+        ]
         rows = _ROW_PAIRS[: 2 * len(pos)][good]
         X = P0[rows, 0, :] + np.einsum("mi,mij->mj", gam, D[rows])
         # pick by f^2 over W from the exact differences (a few candidates times |W| <= 8 FAPs)
@@ -646,8 +694,11 @@ class _Solver:
         Xn = np.vstack([X, probes])
         mn = np.vstack([members, np.full((len(probes), 7), -1)])
         f, feas = self.screen(Xn, codes)
-        return (np.vstack([pool_X, Xn[feas]]), np.vstack([pool_m, mn[feas]]),
-                np.concatenate([pool_f, f[feas]]))
+        return (
+            np.vstack([pool_X, Xn[feas]]),
+            np.vstack([pool_m, mn[feas]]),
+            np.concatenate([pool_f, f[feas]]),
+        )
 
     def _tie_break(self, X, codes: list[int]) -> int:
         """Among points of equal f_W: the one with the lowest value over the FAPs that are not
@@ -689,7 +740,9 @@ class _Solver:
                     xr, fr, mem, it_r, ok = res
                     return xr, fr, mem, it + it_r, ok
                 try_region = False  # degenerate: go on incrementally
-            pool_X, pool_m, pool_f = self._admit(h, codes, len(basis), pool_X, pool_m, pool_f, x_prev)
+            pool_X, pool_m, pool_f = self._admit(
+                h, codes, len(basis), pool_X, pool_m, pool_f, x_prev
+            )
             if not len(pool_f):
                 return x_prev, float("nan"), codes, it, False
             best = int(np.argmin(pool_f))
@@ -699,9 +752,13 @@ class _Solver:
             x, fW = pool_X[best], float(pool_f[best])
             x_prev = x
             dist, v = self.values(x)
-            viol = np.concatenate([(v - fW * (1 + _REL_TOL)) * self.a,
-                                   self.d_min - dist,
-                                   np.stack([self.lo - x, x - self.hi], axis=1).ravel() - _LEN_TOL])
+            viol = np.concatenate(
+                [
+                    (v - fW * (1 + _REL_TOL)) * self.a,
+                    self.d_min - dist,
+                    np.stack([self.lo - x, x - self.hi], axis=1).ravel() - _LEN_TOL,
+                ]
+            )
             viol[codes] = -np.inf
             k = int(np.argmax(viol))
             if viol[k] <= 0:
@@ -774,7 +831,7 @@ class _Solver:
             mem = [int(c) for c in members[best] if c >= 0] or list(codes)
             return x, fW, mem, it, True
 
-    def _vertex_bound(self, core, cov, ci, s, tri: "_FreeSpace") -> float:
+    def _vertex_bound(self, core, cov, ci, s, tri: _FreeSpace) -> float:
         """``f`` (every FAP) at the best free vertex of three spheres inside ``L(s)``, or inf:
         a cheap upper bound that usually lands right next to the optimum."""
         n, t = self.n, self.table
@@ -793,7 +850,9 @@ class _Solver:
         if not len(X):
             return np.inf
         diff = X[:, None, :] - self.P[None]
-        return float((np.sqrt(np.einsum("mjk,mjk->mj", diff, diff)) * self.inv_a[None]).max(axis=1).min())
+        return float(
+            (np.sqrt(np.einsum("mjk,mjk->mj", diff, diff)) * self.inv_a[None]).max(axis=1).min()
+        )
 
     def _core(self, ci: NDArray[np.int64], s: float, extra: float) -> NDArray[np.int64]:
         """FAPs whose sphere (radius ``d + extra``) can meet ``L(s)``: within reach of every
@@ -815,9 +874,11 @@ class _Solver:
         return (np.sqrt(np.einsum("mjk,mjk->mj", diff, diff)) * self.inv_a[ci][None]).max(axis=1)
 
     def _corners(self) -> NDArray[np.float64]:
-        return np.array([[(self.lo, self.hi)[(k >> ax) & 1][ax] for ax in range(3)] for k in range(8)])
+        return np.array(
+            [[(self.lo, self.hi)[(k >> ax) & 1][ax] for ax in range(3)] for k in range(8)]
+        )
 
-    def _region_candidates(self, core, cov, ci, s, tri: "_FreeSpace", x_prev):
+    def _region_candidates(self, core, cov, ci, s, tri: _FreeSpace, x_prev):
         """Stationary points of every subset that can be optimal inside ``L(s)``: coverage
         and venue faces, with none, one free sphere, one free pair or one free triple."""
         n, t = self.n, self.table
@@ -842,8 +903,12 @@ class _Solver:
                 qs = qs[(t.kind[qs] == COVERAGE).any(axis=1)]
                 if not len(qs) or not len(struct):
                     continue
-                rows = np.hstack([np.repeat(struct, len(qs), axis=0), np.tile(qs, (len(struct), 1))])
-                blocks.append(np.hstack([rows, np.full((len(rows), 4 - rows.shape[1]), self.dummy)]))
+                rows = np.hstack(
+                    [np.repeat(struct, len(qs), axis=0), np.tile(qs, (len(struct), 1))]
+                )
+                blocks.append(
+                    np.hstack([rows, np.full((len(rows), 4 - rows.shape[1]), self.dummy)])
+                )
 
         cross(np.zeros((1, 0), dtype=np.int64), 4)
         cross(n + verts[:, None], 3)
@@ -881,23 +946,32 @@ def weighted_center(
     optimum (see the module docstring) with its active set, multipliers and dual weights.
     """
     with np.errstate(all="ignore"):
-        return _weighted_center(points_m, radius_per_s_m, box_min_m, box_max_m, min_separation_m,
-                                max_iterations)
+        return _weighted_center(
+            points_m, radius_per_s_m, box_min_m, box_max_m, min_separation_m, max_iterations
+        )
 
 
-def _weighted_center(points_m, radius_per_s_m, box_min_m, box_max_m, min_separation_m,
-                     max_iterations) -> CenterResult:
+def _weighted_center(
+    points_m, radius_per_s_m, box_min_m, box_max_m, min_separation_m, max_iterations
+) -> CenterResult:
     p_raw = np.asarray(points_m, dtype=float)
     n = len(p_raw)
     lo_raw = np.asarray(box_min_m, dtype=float)
     hi_raw = np.asarray(box_max_m, dtype=float)
     # normalise: venue centre at the origin, unit length scale, largest radius 1
     centre = 0.5 * (lo_raw + hi_raw)
-    length = float(max((hi_raw - lo_raw).max(), (p_raw.max(axis=0) - p_raw.min(axis=0)).max(), 1e-9))
+    length = float(
+        max((hi_raw - lo_raw).max(), (p_raw.max(axis=0) - p_raw.min(axis=0)).max(), 1e-9)
+    )
     a_raw = np.asarray(radius_per_s_m, dtype=float)
     a_ref = float(a_raw.max())
-    solver = _Solver((p_raw - centre) / length, a_raw / a_ref, (lo_raw - centre) / length,
-                     (hi_raw - centre) / length, min_separation_m / length)
+    solver = _Solver(
+        (p_raw - centre) / length,
+        a_raw / a_ref,
+        (lo_raw - centre) / length,
+        (hi_raw - centre) / length,
+        min_separation_m / length,
+    )
     max_it = max_iterations or (4 * n + 60)
     x, fW, basis, iterations, beta = solver.convex(max_it)
     dist, v = solver.at_convex[1:]  # the distances convex() judged its answer by
@@ -921,7 +995,11 @@ def _weighted_center(points_m, radius_per_s_m, box_min_m, box_max_m, min_separat
         active, weights, resid = _certificate(solver, separation_active)
     # multipliers of the lifted problem in venue units (metres; sigma = s^2)
     active = tuple(
-        Active(c.kind, c.index, c.multiplier / a_ref**2 * (length if c.kind.startswith("venue") else 1.0))
+        Active(
+            c.kind,
+            c.index,
+            c.multiplier / a_ref**2 * (length if c.kind.startswith("venue") else 1.0),
+        )
         for c in active
     )
     return CenterResult(
@@ -943,7 +1021,9 @@ _PROBE_DIRS = np.array(
 )
 
 
-def _sphere_probes(codes: list[int], n: int, P: NDArray[np.float64], d: float, x_prev: NDArray[np.float64]) -> NDArray[np.float64]:
+def _sphere_probes(
+    codes: list[int], n: int, P: NDArray[np.float64], d: float, x_prev: NDArray[np.float64]
+) -> NDArray[np.float64]:
     """Points on each separation sphere of the working set: towards the last point, the venue
     centre and the six axis directions. They cover the case where a FAP pinned on its sphere
     fixes ``s`` and the optimum is a whole region of the sphere (e.g. a single FAP)."""
@@ -990,7 +1070,7 @@ def _unique_rows(rows: NDArray[np.int64], m: int) -> NDArray[np.int64]:
     return out
 
 
-def _free_structures(sv: "_Solver", points: NDArray[np.int64], s_big: float) -> _FreeSpace | None:
+def _free_structures(sv: _Solver, points: NDArray[np.int64], s_big: float) -> _FreeSpace | None:
     """Triangulate the FAPs ``points`` and keep what can hold a free point (see _FreeSpace).
 
     With fewer FAPs the Voronoi cells only grow, so a local triangulation over-approximates the
@@ -1000,8 +1080,7 @@ def _free_structures(sv: "_Solver", points: NDArray[np.int64], s_big: float) -> 
     ``d`` from its FAPs, or when it is unbounded (on the hull). ``None`` when qhull refuses
     (flat or repeated FAPs): the caller falls back to the incremental method.
     """
-    from scipy.spatial import Delaunay
-    from scipy.spatial import QhullError
+    from scipy.spatial import Delaunay, QhullError
 
     if len(points) < 5:
         return None
@@ -1017,7 +1096,11 @@ def _free_structures(sv: "_Solver", points: NDArray[np.int64], s_big: float) -> 
     b, c, e = pts[S[:, 1]] - A, pts[S[:, 2]] - A, pts[S[:, 3]] - A
     cxe, exb, bxc = np.cross(c, e), np.cross(e, b), np.cross(b, c)
     det = (b * cxe).sum(-1)
-    num = (b * b).sum(-1)[:, None] * cxe + (c * c).sum(-1)[:, None] * exb + (e * e).sum(-1)[:, None] * bxc
+    num = (
+        (b * b).sum(-1)[:, None] * cxe
+        + (c * c).sum(-1)[:, None] * exb
+        + (e * e).sum(-1)[:, None] * bxc
+    )
     off = num / (2.0 * det)[:, None]
     r2 = (off * off).sum(-1)
     free = ~(r2 < (sv.d_min * (1 - 1e-9)) ** 2)  # nan/inf (flat tetrahedra): free
@@ -1035,11 +1118,15 @@ def _free_structures(sv: "_Solver", points: NDArray[np.int64], s_big: float) -> 
         return ((pts[u] - pts[v]) ** 2).sum(-1) <= d2
 
     ge = g[edges[meet(edges[:, 0], edges[:, 1])]]
-    tri_ok = meet(tri_arr[:, 0], tri_arr[:, 1]) & meet(tri_arr[:, 0], tri_arr[:, 2]) & meet(tri_arr[:, 1], tri_arr[:, 2])
+    tri_ok = (
+        meet(tri_arr[:, 0], tri_arr[:, 1])
+        & meet(tri_arr[:, 0], tri_arr[:, 2])
+        & meet(tri_arr[:, 1], tri_arr[:, 2])
+    )
     return _FreeSpace(points=points, verts=g[verts], edges=ge, tris=g[tri_arr[tri_ok]], s_big=s_big)
 
 
-def _certificate(sv: "_Solver", separation: bool):
+def _certificate(sv: _Solver, separation: bool):
     """KKT multipliers at the optimum and the dual weights.
 
     The active constraints are all those tight at ``x`` (not only the subset that produced it:
@@ -1054,9 +1141,17 @@ def _certificate(sv: "_Solver", separation: bool):
     dist, v = sv.values(x)
     f = v.max()
     cov = np.nonzero(v >= f * (1 - 1e-9))[0]
-    sep = np.nonzero(np.abs(dist - sv.d) <= 2 * _SEP_RTOL * sv.d)[0] if separation else np.zeros(0, np.int64)
-    faces = [2 * ax + side for ax in range(3) for side, bound in ((0, sv.lo[ax]), (1, sv.hi[ax]))
-             if abs(x[ax] - bound) <= 1e-10]
+    sep = (
+        np.nonzero(np.abs(dist - sv.d) <= 2 * _SEP_RTOL * sv.d)[0]
+        if separation
+        else np.zeros(0, np.int64)
+    )
+    faces = [
+        2 * ax + side
+        for ax in range(3)
+        for side, bound in ((0, sv.lo[ax]), (1, sv.hi[ax]))
+        if abs(x[ax] - bound) <= 1e-10
+    ]
     codes = np.concatenate([cov, n + sep, 2 * n + np.array(faces, dtype=np.int64)]).astype(np.int64)
     kind = t.kind[codes]
     sign = np.where(kind == COVERAGE, 2.0, np.where(kind == SEPARATION, -2.0, 0.0))
@@ -1086,7 +1181,7 @@ def _certificate(sv: "_Solver", separation: bool):
     return tuple(active), weights, float(resid)
 
 
-def _certificate_from_barycentre(basis: list[int], beta: NDArray[np.float64], sv: "_Solver"):
+def _certificate_from_barycentre(basis: list[int], beta: NDArray[np.float64], sv: _Solver):
     """The certificate when only coverage constraints are active: the stationary point is
     ``x = sum beta_t p_t`` with ``sum beta_t = 1``, so the multipliers are
     ``mu_t = beta_t / sum(beta a^2)`` (lifted problem, as in :func:`_certificate`)."""
@@ -1126,7 +1221,7 @@ def dual_lower_bound_s(
     return float(np.sqrt(num / den))
 
 
-def solve_exact(problem: "PlacementProblem") -> "MethodResult":
+def solve_exact(problem: PlacementProblem) -> MethodResult:
     """The exact F-GWP: global minimum common power and the position that attains it.
 
     The certificate stays plain data here (``CertificateData``); ``build_placement`` dresses it.
@@ -1135,14 +1230,23 @@ def solve_exact(problem: "PlacementProblem") -> "MethodResult":
 
     a = problem.radius_per_s_m
     try:
-        r = weighted_center(problem.positions_m, a, problem.box_min_m, problem.box_max_m,
-                            problem.min_separation_m)
+        r = weighted_center(
+            problem.positions_m, a, problem.box_min_m, problem.box_max_m, problem.min_separation_m
+        )
     except (RuntimeError, np.linalg.LinAlgError) as e:  # never seen; reported, not raised
-        return MethodResult(position_m=np.clip(problem.positions_m.mean(axis=0), problem.box_min_m,
-                                               problem.box_max_m),
-                            tx_power_dbm=problem.p_max_dbm, success=False, message=str(e), iterations=0)
+        return MethodResult(
+            position_m=np.clip(
+                problem.positions_m.mean(axis=0), problem.box_min_m, problem.box_max_m
+            ),
+            tx_power_dbm=problem.p_max_dbm,
+            success=False,
+            message=str(e),
+            iterations=0,
+        )
     power = 20.0 * np.log10(r.s) if r.s > 0 else -np.inf
-    s_lb = dual_lower_bound_s(problem.positions_m, a, problem.box_min_m, problem.box_max_m, r.dual_weights)
+    s_lb = dual_lower_bound_s(
+        problem.positions_m, a, problem.box_min_m, problem.box_max_m, r.dual_weights
+    )
     lb = 20.0 * np.log10(s_lb) if s_lb > 0 else -np.inf
     cert = CertificateData(
         separation=r.separation_active,

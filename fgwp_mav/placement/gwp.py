@@ -28,18 +28,36 @@ def _feasibility(problem: PlacementProblem, power_dbm: float, start: np.ndarray)
     for i in range(problem.n):
         px, py, pz = (float(c) for c in problem.positions_m[i])
         ri2 = float(r2[i])
-        cons.append({"type": "ineq", "fun": lambda z, px=px, py=py, pz=pz, ri2=ri2:
-                     z[3] + ri2 - ((z[0] - px) ** 2 + (z[1] - py) ** 2 + (z[2] - pz) ** 2)})
-        cons.append({"type": "ineq", "fun": lambda z, px=px, py=py, pz=pz:
-                     (z[0] - px) ** 2 + (z[1] - py) ** 2 + (z[2] - pz) ** 2 - d2})
+        cons.append(
+            {
+                "type": "ineq",
+                "fun": lambda z, px=px, py=py, pz=pz, ri2=ri2: (
+                    z[3] + ri2 - ((z[0] - px) ** 2 + (z[1] - py) ** 2 + (z[2] - pz) ** 2)
+                ),
+            }
+        )
+        cons.append(
+            {
+                "type": "ineq",
+                "fun": lambda z, px=px, py=py, pz=pz: (
+                    (z[0] - px) ** 2 + (z[1] - py) ** 2 + (z[2] - pz) ** 2 - d2
+                ),
+            }
+        )
     x0 = np.asarray(start, dtype=float)
     t0 = float((((problem.positions_m - x0) ** 2).sum(-1) - r2).max())
     bounds: list[tuple[float | None, float | None]] = [
         (float(lo), float(hi)) for lo, hi in zip(problem.box_min_m, problem.box_max_m)
     ]
     bounds.append((None, None))
-    res = minimize(lambda z: z[3], np.concatenate([x0, [t0]]), method="SLSQP", bounds=bounds,
-                   constraints=cons, options={"maxiter": 100})
+    res = minimize(
+        lambda z: z[3],
+        np.concatenate([x0, [t0]]),
+        method="SLSQP",
+        bounds=bounds,
+        constraints=cons,
+        options={"maxiter": 100},
+    )
     z = np.asarray(res.x, dtype=float)
     # judge the point itself, not SLSQP's t: the largest violation of the spheres and separation
     d2_all = ((problem.positions_m - z[:3]) ** 2).sum(-1)
@@ -60,9 +78,20 @@ def solve_gwp(problem: PlacementProblem) -> MethodResult:
         x = xk
         best_x, best_viol = (xk, viol) if viol < best_viol else (best_x, best_viol)
         if viol <= 1e-9:
-            return MethodResult(position_m=xk, tx_power_dbm=power, success=True,
-                                message=f"spheres meet at {power:g} dBm (step {k + 1})",
-                                iterations=k + 1, function_evaluations=nfev)
-    return MethodResult(position_m=best_x, tx_power_dbm=problem.p_max_dbm, success=True,
-                        message=f"spheres do not meet at p_max = {problem.p_max_dbm:g} dBm",
-                        iterations=steps, function_evaluations=nfev, infeasible=True)
+            return MethodResult(
+                position_m=xk,
+                tx_power_dbm=power,
+                success=True,
+                message=f"spheres meet at {power:g} dBm (step {k + 1})",
+                iterations=k + 1,
+                function_evaluations=nfev,
+            )
+    return MethodResult(
+        position_m=best_x,
+        tx_power_dbm=problem.p_max_dbm,
+        success=True,
+        message=f"spheres do not meet at p_max = {problem.p_max_dbm:g} dBm",
+        iterations=steps,
+        function_evaluations=nfev,
+        infeasible=True,
+    )

@@ -87,7 +87,9 @@ class _Search:
     d: float
     k: int
     deadline: float
-    memo: dict[tuple[int, tuple[int, ...]], tuple[float, NDArray[np.float64]]] = field(default_factory=dict)
+    memo: dict[tuple[int, tuple[int, ...]], tuple[float, NDArray[np.float64]]] = field(
+        default_factory=dict
+    )
     nodes: int = 0
     diam: float = 0.0  # twice the diagonal of the venue and the FAPs: no distance in it is larger
 
@@ -157,7 +159,9 @@ class _Search:
         k, P, a = self.k, self.P, self.a
         m = len(order)
         sub = P[order]
-        pair = np.sqrt(((sub[:, None, :] - sub[None, :, :]) ** 2).sum(-1)) / (a[order][:, None] + a[order][None, :])
+        pair = np.sqrt(((sub[:, None, :] - sub[None, :, :]) ** 2).sum(-1)) / (
+            a[order][:, None] + a[order][None, :]
+        )
         best = [incumbent, None]
         masks = [0] * k
         pos_in = [[] for _ in range(k)]  # positions (in order) of each cluster's members
@@ -216,14 +220,18 @@ def _members(mask: int) -> NDArray[np.int64]:
     return np.array(out, dtype=np.int64)
 
 
-def _levels(P: NDArray[np.float64], a: NDArray[np.float64], X: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
+def _levels(
+    P: NDArray[np.float64], a: NDArray[np.float64], X: NDArray[np.float64]
+) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
     """Per FAP: its level ``min_k |x_k - p_i| / a_i`` and the index of its nearest FGW."""
     dist = np.sqrt(((P[:, None, :] - X[None, :, :]) ** 2).sum(-1))
     g = dist.argmin(axis=1)
     return dist[np.arange(len(P)), g] / a, g
 
 
-def _separation_violators(P: NDArray[np.float64], X: NDArray[np.float64], d: float) -> tuple[NDArray[np.int64], bool]:
+def _separation_violators(
+    P: NDArray[np.float64], X: NDArray[np.float64], d: float
+) -> tuple[NDArray[np.int64], bool]:
     """FAPs closer than ``d`` to some FGW, and whether two FGWs are closer than ``d``."""
     dmin = d * (1.0 - _SEP_RTOL)
     dist = np.sqrt(((P[:, None, :] - X[None, :, :]) ** 2).sum(-1))
@@ -237,7 +245,9 @@ def _separation_violators(P: NDArray[np.float64], X: NDArray[np.float64], d: flo
     return bad, fgw_close
 
 
-def _free_position(P: NDArray[np.float64], others: NDArray[np.float64], lo, hi, d: float, near: NDArray[np.float64]) -> NDArray[np.float64] | None:
+def _free_position(
+    P: NDArray[np.float64], others: NDArray[np.float64], lo, hi, d: float, near: NDArray[np.float64]
+) -> NDArray[np.float64] | None:
     """A venue point at least ``d`` from every FAP and FGW (for an FGW that serves no FAP),
     as close to ``near`` as a small candidate grid allows; None if the grid has none."""
     g = [np.linspace(lo[ax], hi[ax], 9) for ax in range(3)]
@@ -383,7 +393,11 @@ def _k_center(sr: _Search, n: int, k: int) -> KCenterResult:
                 if ub <= lb * (1.0 + _COVER_RTOL):
                     break
             in_s = set(order)
-            cand = [i for i in np.argsort(-lev).tolist() if i not in in_s and lev[i] > lb * (1.0 + _COVER_RTOL)]
+            cand = [
+                i
+                for i in np.argsort(-lev).tolist()
+                if i not in in_s and lev[i] > lb * (1.0 + _COVER_RTOL)
+            ]
             cand += [int(i) for i in bad if int(i) not in in_s]
             if not cand:  # S cannot grow: only a separation between cells is left to repair
                 message = "separation between cells repaired after the search"
@@ -395,7 +409,11 @@ def _k_center(sr: _Search, n: int, k: int) -> KCenterResult:
         complete = False
         message = "stopped by the time budget"
     if X_best is None:
-        X_best = _recentre(sr, X) if "X" in locals() else np.tile(np.clip(P.mean(axis=0), sr.lo, sr.hi), (k, 1))
+        X_best = (
+            _recentre(sr, X)
+            if "X" in locals()
+            else np.tile(np.clip(P.mean(axis=0), sr.lo, sr.hi), (k, 1))
+        )
     repaired = False
     bad, close = _separation_violators(P, X_best, d)
     if len(bad) or close or len(X_best) < k:
@@ -406,17 +424,40 @@ def _k_center(sr: _Search, n: int, k: int) -> KCenterResult:
         repaired = True
         if Y is None:
             lev, g = _levels(P, a, X_best)
-            return KCenterResult(X_best, g, float(lev.max()), lb, _cell_levels(lev, g, k), False, complete,
-                                 True, sr.nodes, len(order),
-                                 "no placement found that keeps every separation", iterations)
+            return KCenterResult(
+                X_best,
+                g,
+                float(lev.max()),
+                lb,
+                _cell_levels(lev, g, k),
+                False,
+                complete,
+                True,
+                sr.nodes,
+                len(order),
+                "no placement found that keeps every separation",
+                iterations,
+            )
         X_best = Y
         message = message or "separation between cells repaired after the search"
     lev, g = _levels(P, a, X_best)
     s = float(lev.max())
     if not message:
-        message = ("optimal (relaxation of %d FAPs attained, %d nodes)" % (len(order), sr.nodes))
-    return KCenterResult(X_best, g, s, min(lb, s), _cell_levels(lev, g, k), True, complete, repaired,
-                         sr.nodes, len(order), message, iterations)
+        message = "optimal (relaxation of %d FAPs attained, %d nodes)" % (len(order), sr.nodes)
+    return KCenterResult(
+        X_best,
+        g,
+        s,
+        min(lb, s),
+        _cell_levels(lev, g, k),
+        True,
+        complete,
+        repaired,
+        sr.nodes,
+        len(order),
+        message,
+        iterations,
+    )
 
 
 def _cell_levels(lev: NDArray[np.float64], g: NDArray[np.int64], k: int) -> NDArray[np.float64]:
@@ -429,15 +470,28 @@ def solve_multi(problem, gateways: int, time_budget_s: float = DEFAULT_TIME_BUDG
     """The exact placement of ``gateways`` FGWs for a ``PlacementProblem`` as a MethodResult."""
     from .problem import MethodResult, MultiCertificateData
 
-    r = k_center(problem.positions_m, problem.radius_per_s_m, problem.box_min_m, problem.box_max_m,
-                 problem.min_separation_m, gateways, time_budget_s=time_budget_s)
+    r = k_center(
+        problem.positions_m,
+        problem.radius_per_s_m,
+        problem.box_min_m,
+        problem.box_max_m,
+        problem.min_separation_m,
+        gateways,
+        time_budget_s=time_budget_s,
+    )
     with np.errstate(divide="ignore"):
         power = 20.0 * math.log10(r.s) if r.s > 0 else -math.inf
         lb = 20.0 * math.log10(r.s_lower) if r.s_lower > 0 else -math.inf
         cells = np.where(r.cell_s > 0, 20.0 * np.log10(np.maximum(r.cell_s, 1e-300)), -np.inf)
     gap = power - lb if math.isfinite(lb) else (0.0 if power == lb else math.inf)
-    cert = MultiCertificateData(lower_bound_dbm=float(lb), gap_db=float(gap), complete=r.complete,
-                                repaired=r.repaired, nodes=r.nodes, relaxation_size=r.relaxation_size)
+    cert = MultiCertificateData(
+        lower_bound_dbm=float(lb),
+        gap_db=float(gap),
+        complete=r.complete,
+        repaired=r.repaired,
+        nodes=r.nodes,
+        relaxation_size=r.relaxation_size,
+    )
     return MethodResult(
         position_m=r.positions_m[0],
         positions_m=r.positions_m,

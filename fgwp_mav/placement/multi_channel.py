@@ -42,7 +42,9 @@ from .multi import (
 )
 
 
-def cell_requirements(problem, size: int) -> tuple[NDArray[np.float64], NDArray[np.int64], NDArray[np.bool_]]:
+def cell_requirements(
+    problem, size: int
+) -> tuple[NDArray[np.float64], NDArray[np.int64], NDArray[np.bool_]]:
     """Required SNR (with the margin), MCS and over-capacity of every FAP if it were in a cell of
     ``size`` FAPs (a FAP that gave its SNR keeps it; beyond capacity: the top MCS, flagged)."""
     snr = problem.required_snr_db.copy()
@@ -72,7 +74,9 @@ class ChannelResult:
     message: str
 
 
-def k_center_per_channel(problem, gateways: int, time_budget_s: float = DEFAULT_TIME_BUDGET_S) -> ChannelResult:
+def k_center_per_channel(
+    problem, gateways: int, time_budget_s: float = DEFAULT_TIME_BUDGET_S
+) -> ChannelResult:
     """The exact placement of ``gateways`` FGWs, each cell on its own channel (module docstring)."""
     with np.errstate(all="ignore"):
         return _solve(problem, int(gateways), time_budget_s)
@@ -116,13 +120,19 @@ def _solve(problem, k: int, time_budget_s: float) -> ChannelResult:
         return max(vals), Xa, vals
 
     # the incumbent: the shared-channel placement, its Voronoi cells on their own channels
-    shared = k_center(P, problem.radius_per_s_m, lo, hi, d, k, time_budget_s=max(0.1, time_budget_s / 4))
-    start_masks = [sum(1 << i for i in np.nonzero(shared.gateway == c)[0].tolist()) for c in range(k)]
+    shared = k_center(
+        P, problem.radius_per_s_m, lo, hi, d, k, time_budget_s=max(0.1, time_budget_s / 4)
+    )
+    start_masks = [
+        sum(1 << i for i in np.nonzero(shared.gateway == c)[0].tolist()) for c in range(k)
+    ]
     best = [math.inf, None, None]  # level, positions, masks
     v, X, _ = leaf(start_masks)
     if X is not None:
         best[:] = [v, X, start_masks]
-    order = np.argsort(-np.sqrt(((P - P.mean(axis=0)) ** 2).sum(-1)) * 10.0 ** (problem.required_snr_db / 20.0))
+    order = np.argsort(
+        -np.sqrt(((P - P.mean(axis=0)) ** 2).sum(-1)) * 10.0 ** (problem.required_snr_db / 20.0)
+    )
     order = [int(i) for i in order]
     masks = [0] * k
     nodes = [0]
@@ -173,21 +183,38 @@ def _solve(problem, k: int, time_budget_s: float) -> ChannelResult:
         # also a bound: no FAP's radius exceeds its radius alone in a cell, so the shared-channel
         # K-center with those radii is a relaxation
         alone = search_for(1).a
-        relaxed = k_center(P, alone, lo, hi, d, k, time_budget_s=max(0.05, time_budget_s / 10)).s_lower
+        relaxed = k_center(
+            P, alone, lo, hi, d, k, time_budget_s=max(0.05, time_budget_s / 10)
+        ).s_lower
         lower = min(s_best, max(lower, relaxed))
     if X_best is None:
-        return ChannelResult(np.tile(np.clip(P.mean(axis=0), lo, hi), (k, 1)), np.zeros(n, dtype=np.int64),
-                             math.inf, lower, np.full(k, math.inf), False, complete, nodes[0],
-                             "no placement found that keeps every separation")
+        return ChannelResult(
+            np.tile(np.clip(P.mean(axis=0), lo, hi), (k, 1)),
+            np.zeros(n, dtype=np.int64),
+            math.inf,
+            lower,
+            np.full(k, math.inf),
+            False,
+            complete,
+            nodes[0],
+            "no placement found that keeps every separation",
+        )
     gateway = np.zeros(n, dtype=np.int64)
     cells = [m for m in m_best if m]
     cell_s = np.zeros(len(X_best))
     for c, m in enumerate(cells):
         gateway[_members(m)] = c
         cell_s[c] = search_for(m.bit_count()).center(m, tuple(_members(everyone & ~m).tolist()))[0]
-    msg = ("optimal, each cell on its own channel (%d nodes)" % nodes[0] if complete and lower >= s_best * (1 - 1e-9)
-           else "stopped by the time budget" if not complete else "FGW separation left a gap")
-    return ChannelResult(X_best, gateway, float(s_best), float(lower), cell_s, True, complete, nodes[0], msg)
+    msg = (
+        "optimal, each cell on its own channel (%d nodes)" % nodes[0]
+        if complete and lower >= s_best * (1 - 1e-9)
+        else "stopped by the time budget"
+        if not complete
+        else "FGW separation left a gap"
+    )
+    return ChannelResult(
+        X_best, gateway, float(s_best), float(lower), cell_s, True, complete, nodes[0], msg
+    )
 
 
 def solve_multi_per_channel(problem, gateways: int, time_budget_s: float = DEFAULT_TIME_BUDGET_S):
@@ -204,12 +231,24 @@ def solve_multi_per_channel(problem, gateways: int, time_budget_s: float = DEFAU
             cs, cm, co = cell_requirements(problem, size)
             sel = r.gateway == c
             snr[sel], mcs[sel], over[sel] = cs[sel], cm[sel], co[sel]
-    planned = dataclasses.replace(problem, required_snr_db=snr, required_mcs=mcs, over_capacity=over)
-    power = 20.0 * math.log10(r.s) if 0 < r.s < math.inf else (math.inf if r.s == math.inf else -math.inf)
+    planned = dataclasses.replace(
+        problem, required_snr_db=snr, required_mcs=mcs, over_capacity=over
+    )
+    power = (
+        20.0 * math.log10(r.s)
+        if 0 < r.s < math.inf
+        else (math.inf if r.s == math.inf else -math.inf)
+    )
     lb = 20.0 * math.log10(r.s_lower) if 0 < r.s_lower < math.inf else power
     cells = np.where(r.cell_s > 0, 20.0 * np.log10(np.maximum(r.cell_s, 1e-300)), -np.inf)
-    cert = MultiCertificateData(lower_bound_dbm=float(lb), gap_db=float(power - lb) if math.isfinite(power) else math.inf,
-                                complete=r.complete, repaired=False, nodes=r.nodes, relaxation_size=problem.n)
+    cert = MultiCertificateData(
+        lower_bound_dbm=float(lb),
+        gap_db=float(power - lb) if math.isfinite(power) else math.inf,
+        complete=r.complete,
+        repaired=False,
+        nodes=r.nodes,
+        relaxation_size=problem.n,
+    )
     return MethodResult(
         position_m=r.positions_m[0],
         positions_m=r.positions_m,

@@ -18,7 +18,15 @@ from numpy.typing import NDArray
 
 from ..fap_columns import FapColumns
 from ..radio import MCS_TABLES, McsTable, dispatch_power_dbm, k_db, required_snr_for_demand
-from ..scenario import ActiveConstraint, Certificate, Diagnostics, FapResult, Placement, PlacementStatus, Scenario
+from ..scenario import (
+    ActiveConstraint,
+    Certificate,
+    Diagnostics,
+    FapResult,
+    Placement,
+    PlacementStatus,
+    Scenario,
+)
 
 POWER_TOL_DB = 1e-9
 
@@ -69,8 +77,9 @@ class PlacementProblem:
             demand = faps.demand_bps.copy()
         else:  # one pass over the validated FAPs (None becomes nan in a float array)
             ids = tuple(f.id for f in faps)
-            positions = np.fromiter(itertools.chain.from_iterable([f.position for f in faps]), float,
-                                    3 * n).reshape(n, 3)
+            positions = np.fromiter(
+                itertools.chain.from_iterable([f.position for f in faps]), float, 3 * n
+            ).reshape(n, 3)
             snr = np.array([f.snr_db for f in faps], dtype=float)
             demand = np.array([f.demand_bps for f in faps], dtype=float)
         has_demand = ~np.isnan(demand)
@@ -127,7 +136,9 @@ class CertificateData:
                 )
                 for c in self.active
             ],
-            dual_weights={ids[i]: float(self.dual_weights[i]) for i in np.nonzero(self.dual_weights > 0)[0]},
+            dual_weights={
+                ids[i]: float(self.dual_weights[i]) for i in np.nonzero(self.dual_weights > 0)[0]
+            },
             lower_bound_dbm=self.lower_bound_dbm,
             gap_db=self.gap_db,
             kkt_residual=self.kkt_residual,
@@ -146,8 +157,16 @@ class MultiCertificateData:
     relaxation_size: int
 
     def to_model(self) -> Certificate:
-        return Certificate(kind="k_center", active=[], dual_weights={}, lower_bound_dbm=self.lower_bound_dbm,
-                           gap_db=self.gap_db, kkt_residual=0.0, nodes=self.nodes, complete=self.complete)
+        return Certificate(
+            kind="k_center",
+            active=[],
+            dual_weights={},
+            lower_bound_dbm=self.lower_bound_dbm,
+            gap_db=self.gap_db,
+            kkt_residual=0.0,
+            nodes=self.nodes,
+            complete=self.complete,
+        )
 
 
 @dataclass
@@ -186,8 +205,12 @@ class FapResults(Sequence[FapResult]):
 
     __slots__ = ("_ids", "_cols", "_n", "_cache", "_more")
 
-    def __init__(self, ids: tuple[str, ...], cols: dict[str, NDArray],
-                 more: Callable[[], dict[str, NDArray]] | None = None):
+    def __init__(
+        self,
+        ids: tuple[str, ...],
+        cols: dict[str, NDArray],
+        more: Callable[[], dict[str, NDArray]] | None = None,
+    ):
         self._ids = ids
         self._cols = cols
         self._n = len(ids)
@@ -239,7 +262,9 @@ class FapResults(Sequence[FapResult]):
         return f"FapResults({list(self)!r})"
 
 
-def build_placement(problem: PlacementProblem, result: MethodResult, method: str, solve_time_s: float) -> Placement:
+def build_placement(
+    problem: PlacementProblem, result: MethodResult, method: str, solve_time_s: float
+) -> Placement:
     """Judge a method's result with the radio model and build the public Placement."""
     pos = np.asarray(result.position_m, dtype=float)
     X = pos[None, :] if result.positions_m is None else np.asarray(result.positions_m, dtype=float)
@@ -248,7 +273,11 @@ def build_placement(problem: PlacementProblem, result: MethodResult, method: str
         gw = np.zeros(problem.n, dtype=np.int64)
     else:  # the FGW the method assigned (the nearest one unless each cell has its own channel)
         dk = np.sqrt(((problem.positions_m[:, None, :] - X[None, :, :]) ** 2).sum(-1))
-        gw = dk.argmin(axis=1) if result.gateway is None else np.asarray(result.gateway, dtype=np.int64)
+        gw = (
+            dk.argmin(axis=1)
+            if result.gateway is None
+            else np.asarray(result.gateway, dtype=np.int64)
+        )
         d = dk[np.arange(problem.n), gw]
     with np.errstate(divide="ignore"):
         path_db = 20.0 * np.log10(d)  # once: the need and the SNRs below are made from it
@@ -261,7 +290,9 @@ def build_placement(problem: PlacementProblem, result: MethodResult, method: str
             f"the minimum power {result.tx_power_dbm:.3f} dBm is below p_min; using p_min "
             f"{problem.p_min_dbm:g} dBm at the max-margin position"
         )
-    dispatch = dispatch_power_dbm(tx, problem.tx_power_step_db, problem.p_min_dbm, problem.p_max_dbm)
+    dispatch = dispatch_power_dbm(
+        tx, problem.tx_power_step_db, problem.p_min_dbm, problem.p_max_dbm
+    )
     snr_disp = (dispatch + problem.k_db) - path_db  # radio.snr_db's own operations, in its order
     dmargin = snr_disp - problem.required_snr_db
     served = dmargin >= -1e-6
@@ -290,7 +321,9 @@ def build_placement(problem: PlacementProblem, result: MethodResult, method: str
         },
         per_fap_only,
     )
-    out_mask = ((problem.positions_m < problem.box_min_m) | (problem.positions_m > problem.box_max_m)).any(axis=1)
+    out_mask = (
+        (problem.positions_m < problem.box_min_m) | (problem.positions_m > problem.box_max_m)
+    ).any(axis=1)
     outside = [problem.ids[i] for i in np.nonzero(out_mask)[0]]
     if outside:
         warnings.append(f"FAPs outside the venue box (the FGW stays inside): {', '.join(outside)}")
@@ -302,7 +335,9 @@ def build_placement(problem: PlacementProblem, result: MethodResult, method: str
     if len(X) > 1:
         dx = np.sqrt(((X[:, None, :] - X[None, :, :]) ** 2).sum(-1))
         iu = np.triu_indices(len(X), 1)
-        close = [(int(i), int(j)) for i, j in zip(*iu) if dx[i, j] < problem.min_separation_m - 1e-6]
+        close = [
+            (int(i), int(j)) for i, j in zip(*iu) if dx[i, j] < problem.min_separation_m - 1e-6
+        ]
         if close:
             warnings.append(
                 f"FGWs closer than min_separation_m={problem.min_separation_m:g} m: "

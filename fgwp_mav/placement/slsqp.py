@@ -24,22 +24,34 @@ def _sphere_constraint(i: int, p: np.ndarray, snr: float, k: float):
     px, py, pz = float(p[0]), float(p[1]), float(p[2])
 
     def g(z: np.ndarray) -> float:  # eq. 7, squared
-        return 10.0 ** ((k + z[3] - snr) / 10.0) - ((z[0] - px) ** 2 + (z[1] - py) ** 2 + (z[2] - pz) ** 2)
+        return 10.0 ** ((k + z[3] - snr) / 10.0) - (
+            (z[0] - px) ** 2 + (z[1] - py) ** 2 + (z[2] - pz) ** 2
+        )
 
     return {"type": "ineq", "fun": g}
 
 
-def solve_slsqp(problem: PlacementProblem, *, maxiter: int = 100, ftol: float = 1e-6) -> MethodResult:
+def solve_slsqp(
+    problem: PlacementProblem, *, maxiter: int = 100, ftol: float = 1e-6
+) -> MethodResult:
     """Run the published SLSQP formulation (scipy's defaults for the stopping rule)."""
     cons = [
-        _sphere_constraint(i, problem.positions_m[i], float(problem.required_snr_db[i]), problem.k_db)
+        _sphere_constraint(
+            i, problem.positions_m[i], float(problem.required_snr_db[i]), problem.k_db
+        )
         for i in range(problem.n)
     ]
     z0 = np.concatenate([problem.positions_m.mean(axis=0), [P_T_START_DBM]])
     bounds = [(float(lo), float(hi)) for lo, hi in zip(problem.box_min_m, problem.box_max_m)]
     bounds.append((problem.p_min_dbm, problem.p_max_dbm))
-    res = minimize(lambda z: z[3], z0, method="SLSQP", bounds=bounds, constraints=cons,
-                   options={"maxiter": maxiter, "ftol": ftol})
+    res = minimize(
+        lambda z: z[3],
+        z0,
+        method="SLSQP",
+        bounds=bounds,
+        constraints=cons,
+        options={"maxiter": maxiter, "ftol": ftol},
+    )
     z = np.asarray(res.x, dtype=float)
     return MethodResult(
         position_m=z[:3],

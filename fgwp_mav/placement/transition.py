@@ -72,10 +72,14 @@ class TransitionPlan:
         return len(self.phases) <= 1
 
 
-def _roots_in(A: NDArray[np.float64], B: NDArray[np.float64], C: NDArray[np.float64], ta: float, tb: float) -> NDArray[np.float64]:
+def _roots_in(
+    A: NDArray[np.float64], B: NDArray[np.float64], C: NDArray[np.float64], ta: float, tb: float
+) -> NDArray[np.float64]:
     """Real roots of ``A t^2 + B t + C`` in ``(ta, tb)``, shape (..., 2), nan elsewhere."""
     with np.errstate(all="ignore"):
-        scale = np.maximum(np.maximum(np.abs(A) * max(tb, 1.0) ** 2, np.abs(B) * max(tb, 1.0)), np.abs(C))
+        scale = np.maximum(
+            np.maximum(np.abs(A) * max(tb, 1.0) ** 2, np.abs(B) * max(tb, 1.0)), np.abs(C)
+        )
         quad = np.abs(A) * max(tb, 1.0) ** 2 > 1e-13 * np.maximum(scale, 1e-300)
         disc = B * B - 4.0 * A * C
         sq = np.sqrt(np.where(disc >= 0, disc, np.nan))
@@ -106,7 +110,11 @@ def phase_level(
     k = len(X0)
     length = np.sqrt(((X1 - X0) ** 2).sum(-1))
     T = length / v
-    u = np.where(length[:, None] > 0, (X1 - X0) / np.where(length > 0, length, 1.0)[:, None] * v[:, None], 0.0)
+    u = np.where(
+        length[:, None] > 0,
+        (X1 - X0) / np.where(length > 0, length, 1.0)[:, None] * v[:, None],
+        0.0,
+    )
     breaks = np.unique(np.concatenate([[0.0], T]))
     duration = float(T.max()) if k else 0.0
     pairs = list(itertools.combinations(range(k), 2))
@@ -126,9 +134,21 @@ def phase_level(
         c0 = (E * E).sum(-1)
         cand = [np.full((len(P), 1), ta), np.full((len(P), 1), tb)]
         for kk, ll in pairs:
-            cand.append(_roots_in(np.full(len(P), c2[kk] - c2[ll]), c1[:, kk] - c1[:, ll], c0[:, kk] - c0[:, ll], ta, tb))
+            cand.append(
+                _roots_in(
+                    np.full(len(P), c2[kk] - c2[ll]),
+                    c1[:, kk] - c1[:, ll],
+                    c0[:, kk] - c0[:, ll],
+                    ta,
+                    tb,
+                )
+            )
         tc = np.concatenate(cand, axis=1)  # (n, m) candidate instants per FAP
-        q = c2[None, None, :] * tc[:, :, None] ** 2 + c1[:, None, :] * tc[:, :, None] + c0[:, None, :]
+        q = (
+            c2[None, None, :] * tc[:, :, None] ** 2
+            + c1[:, None, :] * tc[:, :, None]
+            + c0[:, None, :]
+        )
         g = np.sqrt(np.maximum(q.min(axis=2), 0.0)) / a[:, None]  # (n, m)
         g = np.where(np.isnan(tc), -np.inf, g)
         flat = int(np.argmax(g))
@@ -172,7 +192,12 @@ def _evaluate(phases, X0, X1, v, P, a, d) -> TransitionPlan:
         nxt[list(group)] = X1[list(group)]
         ph = phase_level(cur, nxt, v, P, a)
         if ph.level_s > level:
-            level, worst_phase, worst_t, worst_i = ph.level_s, n_phase, elapsed + ph.worst_time_s, ph.worst_fap
+            level, worst_phase, worst_t, worst_i = (
+                ph.level_s,
+                n_phase,
+                elapsed + ph.worst_time_s,
+                ph.worst_fap,
+            )
         elapsed += ph.duration_s
         min_fap, min_fgw = min(min_fap, ph.min_fgw_fap_m), min(min_fgw, ph.min_fgw_fgw_m)
         cur = nxt
@@ -217,7 +242,9 @@ def plan_transition(
     movers = [k for k in range(len(X0)) if np.any(X0[k] != X1[k])]
     plans = [_evaluate([tuple(movers)], X0, X1, v, P, a, min_separation_m)]
     if len(movers) > 1:
-        orders = (itertools.permutations(movers) if len(movers) <= _MAX_ORDERS_K else [tuple(movers)])
-        plans += [_evaluate([(k,) for k in order], X0, X1, v, P, a, min_separation_m) for order in orders]
+        orders = itertools.permutations(movers) if len(movers) <= _MAX_ORDERS_K else [tuple(movers)]
+        plans += [
+            _evaluate([(k,) for k in order], X0, X1, v, P, a, min_separation_m) for order in orders
+        ]
     ok = [p for p in plans if p.separation_ok] or plans
     return min(ok, key=lambda p: (round(p.power_dbm, 9), p.duration_s))

@@ -9,12 +9,29 @@ from __future__ import annotations
 
 import time
 from collections import Counter, deque
+from collections.abc import Iterable
 from dataclasses import asdict, dataclass
-from typing import Any, Iterable
+from typing import Any
 
-ALARM_KINDS = ("fgw_lost", "fap_lost", "operator_override", "failsafe_audit", "duplicate_id", "battery",
-               "infeasible", "decision_log", "address_conflict", "identity_conflict", "flavour_change", "link_down", "moved",
-               "tlog", "planning", "dispatch", "other")
+ALARM_KINDS = (
+    "fgw_lost",
+    "fap_lost",
+    "operator_override",
+    "failsafe_audit",
+    "duplicate_id",
+    "battery",
+    "infeasible",
+    "decision_log",
+    "address_conflict",
+    "identity_conflict",
+    "flavour_change",
+    "link_down",
+    "moved",
+    "tlog",
+    "planning",
+    "dispatch",
+    "other",
+)
 
 
 @dataclass(frozen=True)

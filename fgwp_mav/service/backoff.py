@@ -32,8 +32,15 @@ def backoff_delay_s(failures_in_a_row: int, base_s: float, cap_s: float) -> floa
 class RepeatedFailure:
     """Exponential, capped back-off and one-line-per-minute logging of a repeating error."""
 
-    def __init__(self, logger: logging.Logger, what: str, *, base_s: float = 1.0, cap_s: float = 30.0,
-                 repeat_log_period_s: float = 60.0):
+    def __init__(
+        self,
+        logger: logging.Logger,
+        what: str,
+        *,
+        base_s: float = 1.0,
+        cap_s: float = 30.0,
+        repeat_log_period_s: float = 60.0,
+    ):
         self.logger = logger
         self.what = what
         self.base_s = base_s
@@ -57,16 +64,29 @@ class RepeatedFailure:
         new = text != self._last_error
         self._last_error = text
         if new:
-            self.logger.error("%s failed (%d in a row); next try in %.1f s", self.what, self.in_a_row, delay,
-                              exc_info=e)
+            self.logger.error(
+                "%s failed (%d in a row); next try in %.1f s",
+                self.what,
+                self.in_a_row,
+                delay,
+                exc_info=e,
+            )
         else:
-            self._repeat.error(text, "%s failed again: %s (%d in a row); next try in %.1f s", self.what, text,
-                               self.in_a_row, delay)
+            self._repeat.error(
+                text,
+                "%s failed again: %s (%d in a row); next try in %.1f s",
+                self.what,
+                text,
+                self.in_a_row,
+                delay,
+            )
         return new
 
     def succeeded(self) -> None:
         if self.in_a_row:
-            self.logger.warning("%s recovered after %d failure(s) in a row", self.what, self.in_a_row)
+            self.logger.warning(
+                "%s recovered after %d failure(s) in a row", self.what, self.in_a_row
+            )
         self.in_a_row = 0
         self.retry_at_s = -math.inf
         self._last_error = None

@@ -16,10 +16,17 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import replace
-from typing import TYPE_CHECKING, Sequence
+from typing import TYPE_CHECKING
 
-from ..radio import MCS_TABLES, dispatch_power_dbm, k_db, required_snr_for_demand, required_tx_power_dbm
+from ..radio import (
+    MCS_TABLES,
+    dispatch_power_dbm,
+    k_db,
+    required_snr_for_demand,
+    required_tx_power_dbm,
+)
 from .config import ServiceConfig
 from .safety import setpoint_violation
 
@@ -29,7 +36,9 @@ if TYPE_CHECKING:
 Vec3 = tuple[float, float, float]
 
 
-def hold_mcs(cfg: ServiceConfig, faps: "list[PlannedFap]", previous: "Plan | None") -> tuple["list[PlannedFap]", list[str]]:
+def hold_mcs(
+    cfg: ServiceConfig, faps: list[PlannedFap], previous: Plan | None
+) -> tuple[list[PlannedFap], list[str]]:
     """The FAPs with the demand the MCS choice uses: a FAP that would step down an MCS while its
     demand is within ``mcs_down_ratio`` below the threshold keeps its previous (planned) demand."""
     ratio = cfg.planner.mcs_down_ratio
@@ -45,47 +54,78 @@ def hold_mcs(cfg: ServiceConfig, faps: "list[PlannedFap]", previous: "Plan | Non
             out.append(f)
             continue
         old_mbps = o.mcs_demand_mbps or o.demand_mbps
-        row_new, row_old = (int(x) for x in table.required_row([max(f.demand_mbps, 1e-6) * 1e6,
-                                                                  max(old_mbps, 1e-6) * 1e6], n))
+        row_new, row_old = (
+            int(x)
+            for x in table.required_row(
+                [max(f.demand_mbps, 1e-6) * 1e6, max(old_mbps, 1e-6) * 1e6], n
+            )
+        )
         if row_new >= 0 and row_old > row_new:
-            threshold_mbps = table.phy_rate_bps[row_old - 1] / n / 1e6  # above it, row_old is needed
+            threshold_mbps = (
+                table.phy_rate_bps[row_old - 1] / n / 1e6
+            )  # above it, row_old is needed
             if f.demand_mbps >= threshold_mbps * (1.0 - ratio):
                 out.append(replace(f, mcs_demand_mbps=o.mcs_demand_mbps or o.demand_mbps))
-                notes.append(f"FAP {f.system_id}: MCS held ({f.demand_mbps:.1f} Mbit/s is within "
-                             f"{ratio:.0%} below the {threshold_mbps:.1f} Mbit/s threshold)")
+                notes.append(
+                    f"FAP {f.system_id}: MCS held ({f.demand_mbps:.1f} Mbit/s is within "
+                    f"{ratio:.0%} below the {threshold_mbps:.1f} Mbit/s threshold)"
+                )
                 continue
         out.append(f)
     return out, notes
 
 
-def power_needed_dbm(cfg: ServiceConfig, position_enu_m: Sequence[float], faps: "list[PlannedFap]",
-                     margin_db: float) -> float:
+def power_needed_dbm(
+    cfg: ServiceConfig, position_enu_m: Sequence[float], faps: list[PlannedFap], margin_db: float
+) -> float:
     """The common power (rounded up to the step, up to p_max) that serves every FAP from
     ``position_enu_m`` with ``margin_db`` over its required SNR; p_max + 1 when none does."""
     r = cfg.radio
-    req, _ = required_snr_for_demand([max((f.mcs_demand_mbps or f.demand_mbps) * 1e6, 1.0) for f in faps], len(faps),
-                                     MCS_TABLES[r.mcs_table])
+    req, _ = required_snr_for_demand(
+        [max((f.mcs_demand_mbps or f.demand_mbps) * 1e6, 1.0) for f in faps],
+        len(faps),
+        MCS_TABLES[r.mcs_table],
+    )
     if any(not math.isfinite(float(x)) for x in req):
         return r.p_max_dbm + 1.0
-    need = required_tx_power_dbm([math.dist(position_enu_m, f.position_enu_m) for f in faps],
-                                 [float(x) + r.snr_margin_db + margin_db for x in req], k_db(r.frequency_hz, r.noise_dbm))
+    need = required_tx_power_dbm(
+        [math.dist(position_enu_m, f.position_enu_m) for f in faps],
+        [float(x) + r.snr_margin_db + margin_db for x in req],
+        k_db(r.frequency_hz, r.noise_dbm),
+    )
     raw = float(max(need))
     if raw > r.p_max_dbm + 1e-9:
         return r.p_max_dbm + 1.0
     return dispatch_power_dbm(raw, r.tx_power_step_db, r.p_min_dbm, r.p_max_dbm)
 
 
-def calm_plan(cfg: ServiceConfig, plan: "Plan", current_target_enu_m: Vec3 | None) -> tuple["Plan", str | None]:
+def calm_plan(
+    cfg: ServiceConfig, plan: Plan, current_target_enu_m: Vec3 | None
+) -> tuple[Plan, str | None]:
     """The plan to dispatch under the calm move rule, and why the FGW stays (None: it moves, or
     the rule does not apply)."""
     p = cfg.planner
-    if (p.move_rule != "calm" or current_target_enu_m is None or plan.fgw_target_enu_m is None
-            or plan.tx_power_dbm is None or plan.status != "optimal" or not plan.faps):
+    if (
+        p.move_rule != "calm"
+        or current_target_enu_m is None
+        or plan.fgw_target_enu_m is None
+        or plan.tx_power_dbm is None
+        or plan.status != "optimal"
+        or not plan.faps
+    ):
         return plan, None
     if math.dist(current_target_enu_m, plan.fgw_target_enu_m) < 1e-9:
         return plan, None
-    if setpoint_violation(current_target_enu_m, [f.position_enu_m for f in plan.faps], cfg.venue.min,
-                          cfg.venue.max, p.min_separation_m) is not None:
+    if (
+        setpoint_violation(
+            current_target_enu_m,
+            [f.position_enu_m for f in plan.faps],
+            cfg.venue.min,
+            cfg.venue.max,
+            p.min_separation_m,
+        )
+        is not None
+    ):
         return plan, None  # a FAP came too close (or the venue changed): move
     stay = power_needed_dbm(cfg, current_target_enu_m, plan.faps, p.stay_margin_db)
     if stay > cfg.radio.p_max_dbm:
@@ -103,12 +143,21 @@ def calm_plan(cfg: ServiceConfig, plan: "Plan", current_target_enu_m: Vec3 | Non
     from .planner import origin_of
 
     geo = enu_to_geodetic(EnuPoint(*current_target_enu_m), origin_of(cfg))
-    return replace(plan, fgw_target_enu_m=tuple(current_target_enu_m), fgw_target_geo=geo, tx_power_dbm=power,
-                   notes=[*plan.notes, why]), why
+    return replace(
+        plan,
+        fgw_target_enu_m=tuple(current_target_enu_m),
+        fgw_target_geo=geo,
+        tx_power_dbm=power,
+        notes=[*plan.notes, why],
+    ), why
 
 
-def replay_moves(cfg: ServiceConfig, fap_positions: dict[int, Vec3], demands: Sequence[dict[int, float]],
-                 fgw_start_enu_m: Vec3) -> dict[str, float]:
+def replay_moves(
+    cfg: ServiceConfig,
+    fap_positions: dict[int, Vec3],
+    demands: Sequence[dict[int, float]],
+    fgw_start_enu_m: Vec3,
+) -> dict[str, float]:
     """Replay a recorded demand trace (one ``{system: Mbit/s}`` per planning period) through the
     planner and the dispatch rule of ``cfg`` (the FGW at its target at once): how many times the
     FGW was moved, how far in all, and the mean dispatched power."""
@@ -123,16 +172,24 @@ def replay_moves(cfg: ServiceConfig, fap_positions: dict[int, Vec3], demands: Se
     last = None
     moves, path_m, powers = 0, 0.0, []
     for step in demands:
-        snap = {s: VehicleSnapshot(s, Flavour.PX4, "AUTO.LOITER", True, True, pos, 0.1, None, None, step[s], 0.5, False)
-                for s, pos in fap_positions.items()}
+        snap = {
+            s: VehicleSnapshot(
+                s, Flavour.PX4, "AUTO.LOITER", True, True, pos, 0.1, None, None, step[s], 0.5, False
+            )
+            for s, pos in fap_positions.items()
+        }
         p = make_plan(cfg, snap, last)
         last = p
         p, _ = calm_plan(cfg, p, target)
         if p.fgw_target_enu_m is None or p.tx_power_dbm is None:
             continue
         new = p.fgw_target_enu_m
-        dispatch = (power is None or abs(power - p.tx_power_dbm) >= max(p_cfg.power_threshold_db, 1e-9)
-                    or target is None or math.dist(target, new) >= max(p_cfg.move_threshold_m, 1e-9))
+        dispatch = (
+            power is None
+            or abs(power - p.tx_power_dbm) >= max(p_cfg.power_threshold_db, 1e-9)
+            or target is None
+            or math.dist(target, new) >= max(p_cfg.move_threshold_m, 1e-9)
+        )
         if dispatch:
             d = math.dist(target if target is not None else fgw_start_enu_m, new)
             if target is not None and d > 1e-3:
@@ -140,5 +197,9 @@ def replay_moves(cfg: ServiceConfig, fap_positions: dict[int, Vec3], demands: Se
                 path_m += d
             target, power = new, p.tx_power_dbm
         powers.append(power)
-    return {"moves": moves, "path_m": path_m, "mean_power_dbm": sum(powers) / max(len(powers), 1),
-            "periods": len(demands)}
+    return {
+        "moves": moves,
+        "path_m": path_m,
+        "mean_power_dbm": sum(powers) / max(len(powers), 1),
+        "periods": len(demands),
+    }

@@ -14,7 +14,15 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
-from pydantic import ConfigDict, Field, PrivateAttr, ValidationError, field_serializer, field_validator, model_validator
+from pydantic import (
+    ConfigDict,
+    Field,
+    PrivateAttr,
+    ValidationError,
+    field_serializer,
+    field_validator,
+    model_validator,
+)
 from pydantic.fields import FieldInfo
 from pydantic_settings import BaseSettings, EnvSettingsSource, SettingsConfigDict
 from pydantic_settings.sources.utils import parse_env_vars
@@ -29,12 +37,14 @@ from ..types import StrictModel as _Strict
 
 
 class VenueCfg(_Strict):
-    origin: Origin = DEMO_ORIGIN  # documented default: the demo fleet's venue; a real venue sets its own
+    origin: Origin = (
+        DEMO_ORIGIN  # documented default: the demo fleet's venue; a real venue sets its own
+    )
     min: Vec3 = (-7.5, -7.5, 5.0)
     max: Vec3 = (7.5, 7.5, 25.0)
 
     @model_validator(mode="after")
-    def _box(self) -> "VenueCfg":
+    def _box(self) -> VenueCfg:
         for a, b, ax in zip(self.min, self.max, "xyz"):
             if not a < b:
                 raise ValueError(f"min.{ax} ({a}) must be below max.{ax} ({b})")
@@ -55,8 +65,12 @@ class RadioCfg(Radio):
 class MavlinkCfg(_Strict):
     listen: str | None = "udpin:127.0.0.1:14550"
     peers: list[str] = []
-    links: list[LinkUrlField] = Field([], description="further links: udpin/udpout/tcpin/tcpout/serial URLs")
-    forward: list[LinkUrlField] = Field([], description="every fleet frame goes out to these, unchanged")
+    links: list[LinkUrlField] = Field(
+        [], description="further links: udpin/udpout/tcpin/tcpout/serial URLs"
+    )
+    forward: list[LinkUrlField] = Field(
+        [], description="every fleet frame goes out to these, unchanged"
+    )
     forward_commands: bool = True
     system_id: int = Field(255, ge=1, le=255)
     component_id: int = Field(190, ge=1, le=255)
@@ -69,7 +83,9 @@ class MavlinkCfg(_Strict):
         # any link but udpout: udpin is the one UDP socket that ``peers`` share; tcpin/tcpout/serial
         # make it the one-link shorthand of ``links``
         if v is not None and parse_endpoint(v).mode == "udpout":
-            raise ValueError("listen cannot be udpout (a peer we send to: put it in peers or links)")
+            raise ValueError(
+                "listen cannot be udpout (a peer we send to: put it in peers or links)"
+            )
         return v
 
     @field_validator("peers")
@@ -121,7 +137,7 @@ class FleetCfg(_Strict):
         return list(self._gateways) or [int(self.gateway)]  # type: ignore[arg-type]
 
     @model_validator(mode="after")
-    def _ids(self) -> "FleetCfg":
+    def _ids(self) -> FleetCfg:
         ids = list(self.gateway) if isinstance(self.gateway, list) else [self.gateway]
         if not ids:
             raise ValueError("gateway: at least one FGW system id")
@@ -141,20 +157,40 @@ class PlannerCfg(_Strict):
     period_s: float = Field(1.0, gt=0)
     min_separation_m: float = Field(1.0, gt=0)
     move_threshold_m: float = Field(0.3, ge=0, description="no re-dispatch for smaller FGW moves")
-    power_threshold_db: float = Field(0.5, ge=0, description="no re-dispatch for smaller power changes")
-    demand_change_ratio: float = Field(0.1, ge=0, description="a relative demand change that triggers a plan at once")
-    target_move_m: float = Field(0.5, ge=0, description="a FAP target move that triggers a plan at once")
+    power_threshold_db: float = Field(
+        0.5, ge=0, description="no re-dispatch for smaller power changes"
+    )
+    demand_change_ratio: float = Field(
+        0.1, ge=0, description="a relative demand change that triggers a plan at once"
+    )
+    target_move_m: float = Field(
+        0.5, ge=0, description="a FAP target move that triggers a plan at once"
+    )
     stale_demand: Literal["last", "exclude"] = "last"
-    stale_demand_max_s: float = Field(30.0, gt=0, description="with 'last': beyond this age the FAP is excluded")
+    stale_demand_max_s: float = Field(
+        30.0, gt=0, description="with 'last': beyond this age the FAP is excluded"
+    )
     move_rule: Literal["calm", "optimal"] = Field(
-        "calm", description="calm: the FGW moves only when its position no longer serves the plan or the move "
-                            "saves power_threshold_db; optimal: always to the max-margin point")
-    stay_margin_db: float = Field(0.0, ge=0, description="calm: every FAP needs this margin at the FGW's position to stay")
-    mcs_down_ratio: float = Field(0.1, ge=0, lt=1, description="a FAP steps down an MCS only this far below the threshold")
+        "calm",
+        description="calm: the FGW moves only when its position no longer serves the plan or the move "
+        "saves power_threshold_db; optimal: always to the max-margin point",
+    )
+    stay_margin_db: float = Field(
+        0.0, ge=0, description="calm: every FAP needs this margin at the FGW's position to stay"
+    )
+    mcs_down_ratio: float = Field(
+        0.1, ge=0, lt=1, description="a FAP steps down an MCS only this far below the threshold"
+    )
     # plausibility gates (see docs/reliability.md): what the air says is checked before it is planned for
-    max_distance_from_venue_m: float = Field(100.0, gt=0, description="a FAP farther from the venue box is left out")
-    max_speed_m_s: float = Field(30.0, gt=0, description="a FAP jumping faster than this is left out")
-    max_demand_factor: float = Field(2.0, ge=1.0, description="a demand above this x the MCS table's top rate is dropped")
+    max_distance_from_venue_m: float = Field(
+        100.0, gt=0, description="a FAP farther from the venue box is left out"
+    )
+    max_speed_m_s: float = Field(
+        30.0, gt=0, description="a FAP jumping faster than this is left out"
+    )
+    max_demand_factor: float = Field(
+        2.0, ge=1.0, description="a demand above this x the MCS table's top rate is dropped"
+    )
 
 
 class DispatchCfg(_Strict):
@@ -170,13 +206,25 @@ class LogCfg(_Strict):
     format: Literal["text", "json"] = "text"
     tlog_dir: str | None = None  # record every MAVLink frame received and sent here (.tlog files)
     tlog_max_mb: float = Field(100.0, gt=0, description="a new tlog file beyond this size")
-    tlog_keep: int = Field(20, ge=1, description="tlog files kept in tlog_dir (the oldest are deleted)")
-    tlog_min_free_mb: float = Field(200.0, ge=0, description="recording stops below this free disk space")
+    tlog_keep: int = Field(
+        20, ge=1, description="tlog files kept in tlog_dir (the oldest are deleted)"
+    )
+    tlog_min_free_mb: float = Field(
+        200.0, ge=0, description="recording stops below this free disk space"
+    )
     tlog_mode: Literal["always", "while_armed"] = "always"
-    decision_log_max_mb: float = Field(64.0, gt=0, description="rotate the decision log beyond this size")
-    decision_log_keep: int = Field(5, ge=0, le=1000, description="rotated files kept (decisions.jsonl.1 ...)")
-    decision_log_full_every: int = Field(60, ge=1, description="a full snapshot line at least every N lines")
-    decision_log_buffer_lines: int = Field(10000, ge=1, description="lines held while the disk refuses them")
+    decision_log_max_mb: float = Field(
+        64.0, gt=0, description="rotate the decision log beyond this size"
+    )
+    decision_log_keep: int = Field(
+        5, ge=0, le=1000, description="rotated files kept (decisions.jsonl.1 ...)"
+    )
+    decision_log_full_every: int = Field(
+        60, ge=1, description="a full snapshot line at least every N lines"
+    )
+    decision_log_buffer_lines: int = Field(
+        10000, ge=1, description="lines held while the disk refuses them"
+    )
 
 
 class MetricsCfg(_Strict):
@@ -184,11 +232,13 @@ class MetricsCfg(_Strict):
 
 
 class WebCfg(_Strict):
-    listen: HostPort | None = None  # HOST:PORT of the operator's page and JSON API (off when absent)
+    listen: HostPort | None = (
+        None  # HOST:PORT of the operator's page and JSON API (off when absent)
+    )
     token_file: str | None = None  # required when listen is not loopback; not world-readable
 
     @model_validator(mode="after")
-    def _exposed(self) -> "WebCfg":
+    def _exposed(self) -> WebCfg:
         if self.listen is not None:
             from ..types import parse_host_port
             from .web import is_loopback
@@ -201,17 +251,29 @@ class WebCfg(_Strict):
 
 class SafetyCfg(_Strict):
     override_resume: Literal["mode", "never"] = Field(
-        "mode", description="after an operator override: 'mode' resumes when the FGW is put back in "
-                            "OFFBOARD/GUIDED (position confirmed); 'never' until the daemon is restarted")
+        "mode",
+        description="after an operator override: 'mode' resumes when the FGW is put back in "
+        "OFFBOARD/GUIDED (position confirmed); 'never' until the daemon is restarted",
+    )
     failsafe_policy: Literal["warn", "require"] = Field(
-        "warn", description="'require': a FGW whose setpoint-loss action is none, whose GCS failsafe is off or "
-                            "whose SYSID_MYGCS is not our system_id is not flown")
+        "warn",
+        description="'require': a FGW whose setpoint-loss action is none, whose GCS failsafe is off or "
+        "whose SYSID_MYGCS is not our system_id is not flown",
+    )
     fence: Literal["off", "check", "upload"] = Field(
-        "check", description="the venue as the FGW's geofence: 'check' reads it back and reports, 'upload' sends it "
-                             "(and the altitude limits) and compares before the first setpoint")
-    fgw_battery_min_pct: float = Field(25.0, ge=0, le=100, description="below it: alarm, the FGW is sent nowhere new")
-    preflight_timeout_s: float = Field(10.0, gt=0, description="for the audit's parameter reads and the fence transfer")
-    fence_margin_m: float = Field(2.0, ge=0, description="the uploaded fence: the venue box grown by this, up and sideways")
+        "check",
+        description="the venue as the FGW's geofence: 'check' reads it back and reports, 'upload' sends it "
+        "(and the altitude limits) and compares before the first setpoint",
+    )
+    fgw_battery_min_pct: float = Field(
+        25.0, ge=0, le=100, description="below it: alarm, the FGW is sent nowhere new"
+    )
+    preflight_timeout_s: float = Field(
+        10.0, gt=0, description="for the audit's parameter reads and the fence transfer"
+    )
+    fence_margin_m: float = Field(
+        2.0, ge=0, description="the uploaded fence: the venue box grown by this, up and sideways"
+    )
 
 
 class ServiceConfig(_Strict):
@@ -241,8 +303,13 @@ class ServiceSettings(BaseSettings, ServiceConfig):
     environment over it) and validates the merged tables as a plain :class:`ServiceConfig`, so that
     constructing a ``ServiceConfig`` in code never reads the process environment."""
 
-    model_config = SettingsConfigDict(env_prefix=ENV_PREFIX, env_nested_delimiter=ENV_NESTED_DELIMITER,
-                                      case_sensitive=False, extra="forbid", allow_inf_nan=False)
+    model_config = SettingsConfigDict(
+        env_prefix=ENV_PREFIX,
+        env_nested_delimiter=ENV_NESTED_DELIMITER,
+        case_sensitive=False,
+        extra="forbid",
+        allow_inf_nan=False,
+    )
 
 
 class _EnvSource(EnvSettingsSource):
@@ -271,7 +338,7 @@ def _env_variables(environ: Mapping[str, str]) -> dict[tuple[str, ...], str]:
     out: dict[tuple[str, ...], str] = {}
     for k in environ:
         if k.upper().startswith(ENV_PREFIX) and ENV_NESTED_DELIMITER in k:
-            out[tuple(k[len(ENV_PREFIX):].lower().split(ENV_NESTED_DELIMITER))] = k
+            out[tuple(k[len(ENV_PREFIX) :].lower().split(ENV_NESTED_DELIMITER))] = k
     return out
 
 
@@ -281,7 +348,7 @@ def _provenance(loc: tuple[str, ...], where: str, variables: dict[tuple[str, ...
     for n in range(len(loc), 0, -1):
         if loc[:n] in variables:
             return f"environment variable {variables[loc[:n]]}"
-    inside = sorted(v for path, v in variables.items() if path[:len(loc)] == loc)
+    inside = sorted(v for path, v in variables.items() if path[: len(loc)] == loc)
     return f"{where} with environment variable {', '.join(inside)}" if loc and inside else where
 
 
@@ -319,10 +386,15 @@ def load_config(path: str | Path | None, environ: Mapping[str, str] | None = Non
         raise ConfigError(one_line(e, where)) from None
     from .secret_files import private_file_problem
 
-    for key, secret in (("mavlink.signing_key_file", cfg.mavlink.signing_key_file),
-                        ("web.token_file", cfg.web.token_file)):
+    for key, secret in (
+        ("mavlink.signing_key_file", cfg.mavlink.signing_key_file),
+        ("web.token_file", cfg.web.token_file),
+    ):
         if secret and (problem := private_file_problem(secret, key)):
             raise ConfigError(f"{where}: {problem}")
-    if cfg.web.token_file and not Path(cfg.web.token_file).read_text(encoding="utf-8", errors="replace").strip():
+    if (
+        cfg.web.token_file
+        and not Path(cfg.web.token_file).read_text(encoding="utf-8", errors="replace").strip()
+    ):
         raise ConfigError(f"{where}: web.token_file: {cfg.web.token_file} is empty")
     return cfg

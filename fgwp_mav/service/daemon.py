@@ -35,8 +35,9 @@ import logging
 import math
 import signal
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any
 
 from fleet.fleet import Fleet, FleetConfig
 from fleet.link import LinkConfig, parse_endpoint
@@ -49,7 +50,7 @@ from .backoff import RepeatedFailure
 from .calm import calm_plan
 from .config import ServiceConfig
 from .decision_log import DecisionLog
-from .dispatcher import DispatchOutcome, Dispatcher, FleetPort, MavlinkPort
+from .dispatcher import Dispatcher, DispatchOutcome, FleetPort, MavlinkPort
 from .observe import RecentDecisions
 from .planner import Fix, Plan, next_fixes, origin_of, plan, significant_change
 from .preflight import Preflight
@@ -70,17 +71,32 @@ def fleet_config(cfg: ServiceConfig) -> FleetConfig:
 
     listen = parse_endpoint(m.listen) if m.listen else None
     links = tuple(m.links)
-    if listen is not None and listen.mode != "udpin":  # `listen` as the one-link shorthand of any kind
+    if (
+        listen is not None and listen.mode != "udpin"
+    ):  # `listen` as the one-link shorthand of any kind
         listen, links = None, (listen, *links)
     return FleetConfig(
-        link=LinkConfig(listen=listen, links=links, forward=tuple(m.forward), forward_commands=m.forward_commands,
-                        peers=tuple(parse_endpoint(p) for p in m.peers), system_id=m.system_id,
-                        component_id=m.component_id, allowed_systems=allowed,
-                        max_datagrams_per_s_per_peer=m.max_datagrams_per_s_per_peer),
-        origin=origin_of(cfg), heartbeat_timeout_s=f.heartbeat_timeout_s, demand_stale_s=f.demand_stale_s,
-        param_timeout_s=f.param_timeout_s, param_retries=f.param_retries, command_timeout_s=f.command_timeout_s,
-        command_retries=f.command_retries, setpoint_rate_hz=f.setpoint_rate_hz,
-        altitude_frame=AltitudeFrame(f.altitude_frame), mode_timeout_s=cfg.dispatch.mode_timeout_s,
+        link=LinkConfig(
+            listen=listen,
+            links=links,
+            forward=tuple(m.forward),
+            forward_commands=m.forward_commands,
+            peers=tuple(parse_endpoint(p) for p in m.peers),
+            system_id=m.system_id,
+            component_id=m.component_id,
+            allowed_systems=allowed,
+            max_datagrams_per_s_per_peer=m.max_datagrams_per_s_per_peer,
+        ),
+        origin=origin_of(cfg),
+        heartbeat_timeout_s=f.heartbeat_timeout_s,
+        demand_stale_s=f.demand_stale_s,
+        param_timeout_s=f.param_timeout_s,
+        param_retries=f.param_retries,
+        command_timeout_s=f.command_timeout_s,
+        command_retries=f.command_retries,
+        setpoint_rate_hz=f.setpoint_rate_hz,
+        altitude_frame=AltitudeFrame(f.altitude_frame),
+        mode_timeout_s=cfg.dispatch.mode_timeout_s,
         signing_key_file=Path(m.signing_key_file) if m.signing_key_file else None,
         max_demand_mbps=max_demand_mbps(cfg),
     )
@@ -99,18 +115,27 @@ class DaemonState:
     last_reason: str = ""
     alarms: list[str] = field(default_factory=list)  # the plain-text view of the last few
     alarm_log: AlarmLog = field(default_factory=AlarmLog)  # structured, bounded (service/alarms.py)
-    planner_beat_s: float | None = None  # the planner loop's heartbeat (monotonic), for the watchdog
+    planner_beat_s: float | None = (
+        None  # the planner loop's heartbeat (monotonic), for the watchdog
+    )
     solve_ms: list[float] = field(default_factory=list)
     fgw_lost: bool = False
     stopping: bool = False
     errors: int = 0
-    follow_from_enu_m: tuple[float, float, float] | None = None  # where the last follow plan saw the FGW
+    follow_from_enu_m: tuple[float, float, float] | None = (
+        None  # where the last follow plan saw the FGW
+    )
     follow_moved: bool = False  # latched and the FGW moved FOLLOW_WAKE_M since: plan at once
 
 
 class Daemon:
-    def __init__(self, cfg: ServiceConfig, *, port_factory: Callable[[Fleet], FleetPort] | None = None,
-                 clock: Callable[[], float] = time.monotonic):
+    def __init__(
+        self,
+        cfg: ServiceConfig,
+        *,
+        port_factory: Callable[[Fleet], FleetPort] | None = None,
+        clock: Callable[[], float] = time.monotonic,
+    ):
         self.cfg = cfg
         self.clock = clock
         self.state = DaemonState()
@@ -120,12 +145,22 @@ class Daemon:
         self.dispatcher: Dispatcher | None = None
         self.preflight: Preflight | None = None
         lg = cfg.log
-        self.decisions = RecentDecisions(DecisionLog(  # + an in-memory ring for the views
-            lg.decision_log, max_bytes=int(lg.decision_log_max_mb * (1 << 20)), keep=lg.decision_log_keep,
-            full_every=lg.decision_log_full_every, buffer_lines=lg.decision_log_buffer_lines,
-            on_alarm=lambda text: self._alarm(text, "decision_log")))
-        self.fixes: dict[int, Fix] = {}  # each FAP's last plausible position (the jump gate's reference)
-        self.planning = RepeatedFailure(log, "planning", base_s=min(cfg.planner.period_s, 1.0), cap_s=30.0)
+        self.decisions = RecentDecisions(
+            DecisionLog(  # + an in-memory ring for the views
+                lg.decision_log,
+                max_bytes=int(lg.decision_log_max_mb * (1 << 20)),
+                keep=lg.decision_log_keep,
+                full_every=lg.decision_log_full_every,
+                buffer_lines=lg.decision_log_buffer_lines,
+                on_alarm=lambda text: self._alarm(text, "decision_log"),
+            )
+        )
+        self.fixes: dict[
+            int, Fix
+        ] = {}  # each FAP's last plausible position (the jump gate's reference)
+        self.planning = RepeatedFailure(
+            log, "planning", base_s=min(cfg.planner.period_s, 1.0), cap_s=30.0
+        )
         self.tlog: TlogRecorder | None = None
         self.safety = Safety(cfg)
         self._transition: asyncio.Task | None = None
@@ -137,7 +172,7 @@ class Daemon:
         self._stop.set()
 
     # --- the run ---
-    async def run(self, *, ready: Callable[["Daemon"], None] | None = None) -> None:
+    async def run(self, *, ready: Callable[[Daemon], None] | None = None) -> None:
         async with Fleet.open(fleet_config(self.cfg)) as fleet:
             self.fleet = fleet
             self.tlog = start_tlog(self.cfg, fleet, self._alarm)
@@ -154,7 +189,9 @@ class Daemon:
                 port = self.port_factory(fleet)
             gw = self.cfg.fleet.gateway
             unwatch = self.safety.attach(fleet.link)
-            port = SafePort(port, self.safety, self._planned_fap_positions, lambda: fleet.offboard.stop(gw))
+            port = SafePort(
+                port, self.safety, self._planned_fap_positions, lambda: fleet.offboard.stop(gw)
+            )
             self.safety.on_event(self._on_safety_event)
             self.safety.on_position(self._on_fgw_position)
             self.dispatcher = Dispatcher(port, self.cfg, self.clock)
@@ -162,7 +199,9 @@ class Daemon:
             fleet.registry.on_event(self._on_vehicle_event)
             self.preflight = Preflight(fleet, self.cfg, self._alarm, self.clock)
             self.preflight.start()
-            fleet.on_alarm(lambda kind, text: self._alarm(text, kind=kind))  # address/identity conflicts, links down
+            fleet.on_alarm(
+                lambda kind, text: self._alarm(text, kind=kind)
+            )  # address/identity conflicts, links down
             if ready:
                 ready(self)
             try:
@@ -192,9 +231,11 @@ class Daemon:
             log.warning("shutdown: operator override latched: no mode command sent to the FGW")
         elif port.fgw_alive() and (gw in self.fleet.offboard.streams or port.fgw_offboard()):
             try:
-                res = await asyncio.wait_for(port.hold_fgw(), self.cfg.dispatch.mode_timeout_s + 2.0)
+                res = await asyncio.wait_for(
+                    port.hold_fgw(), self.cfg.dispatch.mode_timeout_s + 2.0
+                )
                 log.info("shutdown: FGW hold %s (%s)", res.status, res.detail)
-            except asyncio.TimeoutError:
+            except TimeoutError:
                 log.error("shutdown: FGW hold not confirmed in time")
         self.fleet.offboard.stop(gw)
         if self.multi is not None:
@@ -211,32 +252,57 @@ class Daemon:
         from .multi_fgw import MultiDispatch, more_fgw_ports
 
         assert self.dispatcher is not None
-        ports, safeties, unwatch = more_fgw_ports(fleet, self.cfg, self._planned_fap_positions, self._on_safety_event,
-                                                  self._wake.set)
-        self.multi = MultiDispatch(self.dispatcher, {gws[0]: port, **ports}, {gws[0]: self.safety, **safeties},
-                                   self.cfg, fleet.registry)
-        for sid in gws[1:]:  # the audit, fence and flight gate of each FGW (the first: self.preflight)
-            self.multi.preflights[sid] = pf = Preflight(fleet, self.cfg, self._alarm, self.clock, gw=sid)
+        ports, safeties, unwatch = more_fgw_ports(
+            fleet, self.cfg, self._planned_fap_positions, self._on_safety_event, self._wake.set
+        )
+        self.multi = MultiDispatch(
+            self.dispatcher,
+            {gws[0]: port, **ports},
+            {gws[0]: self.safety, **safeties},
+            self.cfg,
+            fleet.registry,
+        )
+        for sid in gws[
+            1:
+        ]:  # the audit, fence and flight gate of each FGW (the first: self.preflight)
+            self.multi.preflights[sid] = pf = Preflight(
+                fleet, self.cfg, self._alarm, self.clock, gw=sid
+            )
             pf.start(identity=False)
 
         def detach() -> None:
             unwatch()
             for pf in self.multi.preflights.values():
                 pf.close()
+
         return detach
 
     def _on_vehicle_event(self, what: str, v: Any) -> None:
         if v.system_id in self.cfg.fleet.gateways:
             if what == "lost":
                 self.state.fgw_lost = True
-                self._alarm(f"FGW (system {v.system_id}) lost: policy {self.cfg.dispatch.lost_fgw_policy}",
-                            "fgw_lost", v.system_id, True)
+                self._alarm(
+                    f"FGW (system {v.system_id}) lost: policy {self.cfg.dispatch.lost_fgw_policy}",
+                    "fgw_lost",
+                    v.system_id,
+                    True,
+                )
             elif what == "returned":
                 self.state.fgw_lost = False
-                self._alarm(f"FGW (system {v.system_id}) back: planning again", "fgw_lost", v.system_id, False)
+                self._alarm(
+                    f"FGW (system {v.system_id}) back: planning again",
+                    "fgw_lost",
+                    v.system_id,
+                    False,
+                )
         elif what in ("lost", "returned"):
-            self._alarm(f"FAP (system {v.system_id}) " + ("lost: left out of the plan" if what == "lost" else "back"),
-                        "fap_lost", v.system_id, what == "lost")
+            self._alarm(
+                f"FAP (system {v.system_id}) "
+                + ("lost: left out of the plan" if what == "lost" else "back"),
+                "fap_lost",
+                v.system_id,
+                what == "lost",
+            )
         self._wake.set()  # a FAP lost or back: plan at once
 
     def _planned_fap_positions(self) -> list[tuple[float, float, float]]:
@@ -249,10 +315,17 @@ class Daemon:
             if self._transition is not None and not self._transition.done():
                 self._transition.cancel()  # a cancelled power-down never lowers the power
         elif what == "resumed":
-            self._alarm(f"operator hand-back: FGW (system {s.gw}) in {s.latch.last.mode if s.latch.last else '?'}, "
-                        "position confirmed: dispatching the plan again", "operator_override", s.gw, False)
+            self._alarm(
+                f"operator hand-back: FGW (system {s.gw}) in {s.latch.last.mode if s.latch.last else '?'}, "
+                "position confirmed: dispatching the plan again",
+                "operator_override",
+                s.gw,
+                False,
+            )
             if self.dispatcher is not None:
-                self.dispatcher.target_enu = None  # the FGW is wherever the pilot left it: dispatch again
+                self.dispatcher.target_enu = (
+                    None  # the FGW is wherever the pilot left it: dispatch again
+                )
         self.state.follow_from_enu_m = None
         self._wake.set()
 
@@ -263,8 +336,13 @@ class Daemon:
             self.state.follow_moved = True
             self._wake.set()
 
-    def _alarm(self, text: str, kind: str = "other", system_id: int | None = None,
-               active: bool | None = None) -> None:
+    def _alarm(
+        self,
+        text: str,
+        kind: str = "other",
+        system_id: int | None = None,
+        active: bool | None = None,
+    ) -> None:
         """Raise (``active`` True), clear (False) or report (None) an alarm of ``kind`` (see
         :data:`alarms.ALARM_KINDS`), kept in ``state.alarm_log`` and, as text, ``state.alarms``."""
         log.warning("ALARM %s", text)
@@ -306,38 +384,58 @@ class Daemon:
                 next_t = now + period
             try:
                 await self._plan_once(snap, reason or "period", now_s=now)
-            except Exception as e:  # a bug must not take the service down: logged once, counted, backed off
+            except (
+                Exception
+            ) as e:  # a bug must not take the service down: logged once, counted, backed off
                 self.state.errors += 1
                 if self.planning.failed(e, self.clock()):
                     self._alarm(f"planning failed: {e!r} (retrying with back-off)", "planning")
             else:
                 self.planning.succeeded()
 
-    async def _plan_once(self, snap: dict[int, VehicleSnapshot], reason: str, *, now_s: float | None = None) -> None:
+    async def _plan_once(
+        self, snap: dict[int, VehicleSnapshot], reason: str, *, now_s: float | None = None
+    ) -> None:
         assert self.dispatcher is not None
         cfg = self.cfg
         now_s = self.clock() if now_s is None else now_s
         t0 = time.perf_counter()
         last, fixes = self.state.last_plan, self.fixes
-        p = (await asyncio.to_thread(plan, cfg, snap, last, "exact", fixes, now_s) if len(snap) > 200
-             else plan(cfg, snap, last, "exact", fixes, now_s))
+        p = (
+            await asyncio.to_thread(plan, cfg, snap, last, "exact", fixes, now_s)
+            if len(snap) > 200
+            else plan(cfg, snap, last, "exact", fixes, now_s)
+        )
         self.fixes = next_fixes(fixes, p, snap, now_s)
-        p, _ = calm_plan(cfg, p, self.dispatcher.target_enu)  # calm flight: move only when it buys something
+        p, _ = calm_plan(
+            cfg, p, self.dispatcher.target_enu
+        )  # calm flight: move only when it buys something
         plan_ms = (time.perf_counter() - t0) * 1e3
         self.state.plans += 1
         self.state.last_plan, self.state.last_plan_s = p, self.clock()
         self.state.solve_ms = (self.state.solve_ms + [p.solve_time_s * 1e3])[-100:]
-        entry: dict[str, Any] = {"t": time.time(), "reason": reason, **plan_summary(p, snap), "plan_ms": plan_ms}
-        if self.state.fgw_lost or not self.dispatcher.port.fgw_alive() or (self.multi and not self.multi.all_alive()):
+        entry: dict[str, Any] = {
+            "t": time.time(),
+            "reason": reason,
+            **plan_summary(p, snap),
+            "plan_ms": plan_ms,
+        }
+        if (
+            self.state.fgw_lost
+            or not self.dispatcher.port.fgw_alive()
+            or (self.multi and not self.multi.all_alive())
+        ):
             entry["action"] = "none: FGW lost"
             if cfg.dispatch.lost_fgw_policy == "p_max" and p.faps:
-                res = await self.dispatcher.set_power([f.system_id for f in p.faps], cfg.radio.p_max_dbm)
+                res = await self.dispatcher.set_power(
+                    [f.system_id for f in p.faps], cfg.radio.p_max_dbm
+                )
                 entry["action"] = "FGW lost: FAPs to p_max"
                 entry["confirmed"] = {str(s): r.status.value for s, r in res.items()}
             await self.decisions.write(entry)
             return
         block = self.preflight.gate(snap) if self.preflight is not None else None
-        for sid, pf in (self.multi.preflights.items() if self.multi is not None else ()):
+        for sid, pf in self.multi.preflights.items() if self.multi is not None else ():
             why_not = pf.gate(snap)  # every FGW's gate (each alarms on its own change)
             if block is None and why_not is not None:
                 block = f"FGW {sid}: {why_not}"
@@ -392,11 +490,19 @@ class Daemon:
         power = follow_power_dbm(pos, faps, cfg, look)
         self.state.follow_from_enu_m = pos
         entry["action"] = "none: operator override"
-        entry["would"] = {"dispatch": why or "unchanged (hysteresis)", "fgw_target_enu_m": p.fgw_target_enu_m,
-                          "tx_power_dbm": p.tx_power_dbm}
-        entry["override"] = {"reason": self.safety.latch.reason, "pilot_mode": self.safety.latch.pilot_mode,
-                             "fgw_position_enu_m": pos, "lookahead_m": round(look, 3),
-                             "needed_here_dbm": follow_power_dbm(pos, faps, cfg, 0.0), "follow_power_dbm": power}
+        entry["would"] = {
+            "dispatch": why or "unchanged (hysteresis)",
+            "fgw_target_enu_m": p.fgw_target_enu_m,
+            "tx_power_dbm": p.tx_power_dbm,
+        }
+        entry["override"] = {
+            "reason": self.safety.latch.reason,
+            "pilot_mode": self.safety.latch.pilot_mode,
+            "fgw_position_enu_m": pos,
+            "lookahead_m": round(look, 3),
+            "needed_here_dbm": follow_power_dbm(pos, faps, cfg, 0.0),
+            "follow_power_dbm": power,
+        }
         if p.faps:
             uavs = d.uavs(p)
             up = [s for s in uavs if d.power_dbm.get(s, -math.inf) < power - 1e-9]
@@ -408,7 +514,9 @@ class Daemon:
             if down and not up:  # never below what the position (plus the look-ahead) needs
                 res.update(await d.set_power(down, power))
             if res:
-                entry["action"] = f"operator override: power {'raised' if up else 'lowered'} to {power:g} dBm for the FGW's position"
+                entry["action"] = (
+                    f"operator override: power {'raised' if up else 'lowered'} to {power:g} dBm for the FGW's position"
+                )
                 entry["confirmed"] = {str(s): r.status.value for s, r in res.items()}
         await self.decisions.write(entry)
 
@@ -417,8 +525,11 @@ class Daemon:
         if self.safety.latched and self.multi is None:
             return
         try:
-            out = await (self.multi.apply(p) if self.multi is not None  # the transition lasts until arrival
-                         else self.dispatcher.apply(p, wait_arrival=True))
+            out = await (
+                self.multi.apply(p)
+                if self.multi is not None  # the transition lasts until arrival
+                else self.dispatcher.apply(p, wait_arrival=True)
+            )
         except asyncio.CancelledError:
             entry["action"] = "cancelled by a newer plan"
             await self.decisions.write(entry)
@@ -432,17 +543,30 @@ class Daemon:
         self.state.last_outcome = out
         entry.update(outcome_summary(out, why))
         await self.decisions.write(entry)
-        log.info("dispatched %s: %s dBm to (%.2f, %.2f, %.2f), %s", p.status, out.power_dbm, *(out.target_enu_m or (0, 0, 0)),
-                 out.action)
+        log.info(
+            "dispatched %s: %s dBm to (%.2f, %.2f, %.2f), %s",
+            p.status,
+            out.power_dbm,
+            *(out.target_enu_m or (0, 0, 0)),
+            out.action,
+        )
 
 
 def plan_summary(p: Plan, snap: dict[int, VehicleSnapshot]) -> dict[str, Any]:
     return {
         # rounded (positions to 1 mm, ages: see _ds) so that a delta line holds only what changed
-        "snapshot": {str(s): {"alive": v.alive, "mode": v.mode, "position": _mm(v.position_enu_m),
-                              "position_age_s": _ds(v.position_age_s), "target": _mm(v.target_enu_m),
-                              "demand_mbps": v.demand_mbps, "demand_age_s": _ds(v.demand_age_s)}
-                     for s, v in snap.items()},
+        "snapshot": {
+            str(s): {
+                "alive": v.alive,
+                "mode": v.mode,
+                "position": _mm(v.position_enu_m),
+                "position_age_s": _ds(v.position_age_s),
+                "target": _mm(v.target_enu_m),
+                "demand_mbps": v.demand_mbps,
+                "demand_age_s": _ds(v.demand_age_s),
+            }
+            for s, v in snap.items()
+        },
         "faps": [f.system_id for f in p.faps],
         "excluded": {str(k): v for k, v in p.excluded.items()},
         "status": p.status,
@@ -451,8 +575,11 @@ def plan_summary(p: Plan, snap: dict[int, VehicleSnapshot]) -> dict[str, Any]:
         "required_tx_power_dbm": p.placement.required_tx_power_dbm if p.placement else None,
         "underserved": p.placement.underserved if p.placement else [],
         # keyed by system id as a string, as "confirmed", "excluded" and "snapshot" are
-        "margins_db": ({f.id.removeprefix("fap"): round(f.dispatch_margin_db, 3) for f in p.placement.faps}
-                       if p.placement else {}),
+        "margins_db": (
+            {f.id.removeprefix("fap"): round(f.dispatch_margin_db, 3) for f in p.placement.faps}
+            if p.placement
+            else {}
+        ),
         "solve_ms": p.solve_time_s * 1e3,
         "notes": p.notes,
     }
@@ -470,13 +597,27 @@ def _ds(age_s: float | None) -> int | None:
 
 def outcome_summary(out: DispatchOutcome, why: str) -> dict[str, Any]:
     return {
-        "action": out.action, "why": why, "sent_ms": out.sent_s * 1e3, "elapsed_ms": out.elapsed_s * 1e3,
-        "confirmed": {str(s): {"status": r.status.value, "value": r.value, "attempts": r.attempts}
-                      for s, r in {**out.power_results, **out.lowered}.items()},
-        "mode": out.mode.status.value if out.mode else None, "arrived": out.arrived, "detail": out.detail,
+        "action": out.action,
+        "why": why,
+        "sent_ms": out.sent_s * 1e3,
+        "elapsed_ms": out.elapsed_s * 1e3,
+        "confirmed": {
+            str(s): {"status": r.status.value, "value": r.value, "attempts": r.attempts}
+            for s, r in {**out.power_results, **out.lowered}.items()
+        },
+        "mode": out.mode.status.value if out.mode else None,
+        "arrived": out.arrived,
+        "detail": out.detail,
         "all_confirmed": out.all_confirmed,
-        **({"fgw_targets_enu_m": out.targets_enu_m, "transition": out.transition,
-            "modes": {k: r.status.value for k, r in out.modes.items()}} if out.targets_enu_m else {}),
+        **(
+            {
+                "fgw_targets_enu_m": out.targets_enu_m,
+                "transition": out.transition,
+                "modes": {k: r.status.value for k, r in out.modes.items()},
+            }
+            if out.targets_enu_m
+            else {}
+        ),
     }
 
 
@@ -489,11 +630,15 @@ async def run_daemon(cfg: ServiceConfig, *, live: bool = False) -> int:
     resource it cannot have raises :class:`StartupError` (one line; the CLI exits 1)."""
     try:
         await asyncio.wait_for(asyncio.to_thread(check_startup, cfg), 15.0)
-    except asyncio.TimeoutError:
-        raise StartupError("start-up checks did not finish in 15 s (name resolution of a listen host?)") from None
+    except TimeoutError:
+        raise StartupError(
+            "start-up checks did not finish in 15 s (name resolution of a listen host?)"
+        ) from None
     try:
         return await _run_daemon(cfg, live=live)
-    except BaseExceptionGroup as eg:  # the TaskGroup wraps what failed (e.g. a port taken since the check)
+    except (
+        BaseExceptionGroup
+    ) as eg:  # the TaskGroup wraps what failed (e.g. a port taken since the check)
         one = one_line_startup_error(eg)
         if one is None:
             raise
@@ -508,7 +653,11 @@ async def _run_daemon(cfg: ServiceConfig, *, live: bool = False) -> int:
 
     d = Daemon(cfg)
     loop = asyncio.get_running_loop()
-    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):  # SIGHUP: an SSH session dropped; hold too
+    for sig in (
+        signal.SIGINT,
+        signal.SIGTERM,
+        signal.SIGHUP,
+    ):  # SIGHUP: an SSH session dropped; hold too
         with contextlib.suppress(NotImplementedError, RuntimeError):
             loop.add_signal_handler(sig, d.stop)
     obs = Observer(d)
@@ -524,7 +673,9 @@ async def _run_daemon(cfg: ServiceConfig, *, live: bool = False) -> int:
                 extras.append(tg.create_task(status_view(d, obs), name="view"))
             if cfg.metrics.listen:
                 host, _, port = cfg.metrics.listen.rpartition(":")
-                extras.append(tg.create_task(serve_metrics(d, host, int(port), obs), name="metrics"))
+                extras.append(
+                    tg.create_task(serve_metrics(d, host, int(port), obs), name="metrics")
+                )
             if cfg.web.listen:
                 from .secret_files import read_token
                 from .web import serve_web

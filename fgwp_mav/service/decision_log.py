@@ -34,8 +34,9 @@ import stat
 import threading
 import time
 from collections import deque
+from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Any, Callable, Iterator
+from typing import Any
 
 log = logging.getLogger("fgwp_mav.decision_log")
 
@@ -71,7 +72,9 @@ def apply_diff(base: dict[str, Any], diff: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-def encode_line(entry: dict[str, Any], previous: dict[str, Any] | None, seq: int, *, full: bool) -> str:
+def encode_line(
+    entry: dict[str, Any], previous: dict[str, Any] | None, seq: int, *, full: bool
+) -> str:
     """One line (with its newline) for the JSON-normalised ``entry``: a full line, or a delta from
     ``previous``. Pure."""
     if full or previous is None:
@@ -106,7 +109,9 @@ def decode_line(obj: dict[str, Any], previous: dict[str, Any] | None) -> dict[st
     for k, d in delta.items():
         if k == REMOVED:
             continue
-        out[k] = apply_diff(out[k], d) if isinstance(out.get(k), dict) and isinstance(d, dict) else d
+        out[k] = (
+            apply_diff(out[k], d) if isinstance(out.get(k), dict) and isinstance(d, dict) else d
+        )
     out.update(body)
     return out
 
@@ -118,8 +123,11 @@ def read_decisions(path: str | Path, *, rotated: bool = False) -> Iterator[dict[
     p = Path(path)
     files = []
     if rotated:
-        olds = sorted((q for q in p.parent.glob(p.name + ".*") if q.suffix[1:].isdigit()),
-                      key=lambda q: int(q.suffix[1:]), reverse=True)
+        olds = sorted(
+            (q for q in p.parent.glob(p.name + ".*") if q.suffix[1:].isdigit()),
+            key=lambda q: int(q.suffix[1:]),
+            reverse=True,
+        )
         files.extend(olds)
     files.append(p)
     for f in files:
@@ -147,9 +155,18 @@ def read_decisions(path: str | Path, *, rotated: bool = False) -> Iterator[dict[
 class DecisionLog:
     """Append decisions from the event loop; a writer thread puts them on disk (see the module)."""
 
-    def __init__(self, path: str | Path | None, *, max_bytes: int = 64 << 20, keep: int = 5, full_every: int = 60,
-                 buffer_lines: int = 10_000, retry_s: float = 0.5, fsync: bool = True,
-                 on_alarm: Callable[[str], None] | None = None):
+    def __init__(
+        self,
+        path: str | Path | None,
+        *,
+        max_bytes: int = 64 << 20,
+        keep: int = 5,
+        full_every: int = 60,
+        buffer_lines: int = 10_000,
+        retry_s: float = 0.5,
+        fsync: bool = True,
+        on_alarm: Callable[[str], None] | None = None,
+    ):
         self.path = Path(path) if path else None
         self.max_bytes = max_bytes
         self.keep = keep
@@ -202,7 +219,9 @@ class DecisionLog:
                 gone = self._queue[i]
                 del self._queue[i]
                 self.dropped += 1
-                (self._queue[i] if i < len(self._queue) else item)[1] += gone[1] + 1  # said by the next line
+                (self._queue[i] if i < len(self._queue) else item)[1] += (
+                    gone[1] + 1
+                )  # said by the next line
             self._queue.append(item)
             self._cond.notify()
 
@@ -245,10 +264,19 @@ class DecisionLog:
             self._cond.notify_all()
         self._thread.join(timeout_s + 1.0)
         if not ok:
-            log.error("decision log %s: %d line(s) not written at shutdown (%s); %d dropped before",
-                      self.path, lost, self.last_error, self.dropped)
+            log.error(
+                "decision log %s: %d line(s) not written at shutdown (%s); %d dropped before",
+                self.path,
+                lost,
+                self.last_error,
+                self.dropped,
+            )
         elif self.dropped:
-            log.warning("decision log %s: %d line(s) were dropped while the disk refused them", self.path, self.dropped)
+            log.warning(
+                "decision log %s: %d line(s) were dropped while the disk refused them",
+                self.path,
+                self.dropped,
+            )
         if self._fd is not None:
             with contextlib.suppress(OSError):
                 os.close(self._fd)
@@ -311,19 +339,26 @@ class DecisionLog:
                 self._cond.notify_all()
             if wrote and self._failing:
                 self._failing = False
-                self._alarm(f"decision log {self.path}: writing again after {failed} failed attempt(s) "
-                            f"({self.dropped} line(s) dropped in all)")
+                self._alarm(
+                    f"decision log {self.path}: writing again after {failed} failed attempt(s) "
+                    f"({self.dropped} line(s) dropped in all)"
+                )
 
     def _write_one(self, entry: dict[str, Any], dropped: int) -> None:
-        if self._fd is None:  # a rotation or a reopen failed: try again (an OSError is a failed write)
+        if (
+            self._fd is None
+        ):  # a rotation or a reopen failed: try again (an OSError is a failed write)
             self._open()
         assert self._fd is not None
         body = dict(entry)
         if dropped:
             body["dropped_before"] = dropped
-        full = (self._previous is None or self._seq % self.full_every == 0
-                or _keys(body.get("snapshot")) != _keys(self._previous.get("snapshot"))
-                or body.get("faps") != self._previous.get("faps"))
+        full = (
+            self._previous is None
+            or self._seq % self.full_every == 0
+            or _keys(body.get("snapshot")) != _keys(self._previous.get("snapshot"))
+            or body.get("faps") != self._previous.get("faps")
+        )
         line = encode_line(body, self._previous, self._seq, full=full)
         if not full:
             whole = encode_line(body, None, self._seq, full=True)
@@ -375,8 +410,10 @@ class DecisionLog:
                 self._open()
         if not self._failing:
             self._failing = True
-            self._alarm(f"decision log {self.path}: write failed: {self.last_error}; "
-                        f"lines held (up to {self.buffer_lines}), control goes on")
+            self._alarm(
+                f"decision log {self.path}: write failed: {self.last_error}; "
+                f"lines held (up to {self.buffer_lines}), control goes on"
+            )
 
     def _alarm(self, text: str) -> None:
         """To ``on_alarm`` (on the event loop that wrote, if any), else to the log."""

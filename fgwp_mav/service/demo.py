@@ -15,8 +15,9 @@ import contextlib
 import json
 import math
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
@@ -44,20 +45,27 @@ DEMO_FAPS = [  # system id, position (ENU m), demand profile (Mbit/s against sim
 
 
 def demo_config(decision_log: str | None) -> ServiceConfig:
-    return ServiceConfig.model_validate({
-        "mavlink": {"listen": "udpin:127.0.0.1:0"},
-        "fleet": {"gateway": 1, "access_points": [s for s, *_ in DEMO_FAPS]},
-        "planner": {"period_s": 1.0},
-        "log": {"decision_log": decision_log},
-    })
+    return ServiceConfig.model_validate(
+        {
+            "mavlink": {"listen": "udpin:127.0.0.1:0"},
+            "fleet": {"gateway": 1, "access_points": [s for s, *_ in DEMO_FAPS]},
+            "planner": {"period_s": 1.0},
+            "log": {"decision_log": decision_log},
+        }
+    )
 
 
 def demo_fleet(gcs: tuple[str, int], speed: float) -> SimFleet:
     specs = [VehicleSpec(1, role="fgw", start_enu_m=(0.0, 0.0, 6.0))]
     specs += [VehicleSpec(s, start_enu_m=p, demand=d, moves=list(m)) for s, p, d, m in DEMO_FAPS]
     events = [FaultEvent(50.0, 5, "link", 15.0, {"loss": 0.2, "delay_s": 0.05, "jitter_s": 0.05})]
-    return SimFleet(specs, gcs=[gcs], origin=GeoPoint(DEMO_ORIGIN.lat, DEMO_ORIGIN.lon, DEMO_ORIGIN.alt),
-                    speed=speed, events=events)
+    return SimFleet(
+        specs,
+        gcs=[gcs],
+        origin=GeoPoint(DEMO_ORIGIN.lat, DEMO_ORIGIN.lon, DEMO_ORIGIN.alt),
+        speed=speed,
+        events=events,
+    )
 
 
 async def _demo_page(daemon: Daemon, obs: Observer, listen: str | None) -> WebServer | None:
@@ -75,8 +83,9 @@ async def _demo_page(daemon: Daemon, obs: Observer, listen: str | None) -> WebSe
     return srv
 
 
-def demo_from_configs(config: Path, sim_config: Path, decision_log: str,
-                      speed: float) -> tuple[ServiceConfig, Callable[[tuple[str, int]], SimFleet]]:
+def demo_from_configs(
+    config: Path, sim_config: Path, decision_log: str, speed: float
+) -> tuple[ServiceConfig, Callable[[tuple[str, int]], SimFleet]]:
     """The demo of a service config (any number of FGWs) and the sim config of its fleet: the
     service listens on a free loopback port and logs to ``decision_log``; the sim runs at
     ``speed`` and sends to the service."""
@@ -90,34 +99,56 @@ def demo_from_configs(config: Path, sim_config: Path, decision_log: str,
     cfg.log.decision_log = decision_log
     sim_cfg, base = load_sim_config(sim_config)
     sim_cfg.sim.speed = speed
-    fgws = {v.system_id or 1 for v in (sim_cfg.fgw if isinstance(sim_cfg.fgw, list) else [sim_cfg.fgw])}
+    fgws = {
+        v.system_id or 1 for v in (sim_cfg.fgw if isinstance(sim_cfg.fgw, list) else [sim_cfg.fgw])
+    }
     if fgws != set(cfg.fleet.gateways):
-        raise ValueError(f"{sim_config}: the sim's FGWs {sorted(fgws)} are not the service's gateway "
-                         f"{cfg.fleet.gateways} ({config})")
+        raise ValueError(
+            f"{sim_config}: the sim's FGWs {sorted(fgws)} are not the service's gateway "
+            f"{cfg.fleet.gateways} ({config})"
+        )
     return cfg, lambda gcs: build_fleet(sim_cfg, base, gcs=[gcs])
 
 
-async def run_demo(duration_s: float = 40.0, speed: float = 2.0, out_dir: Path = Path("demo-out"),
-                   live: bool = True, web_listen: str | None = "127.0.0.1:8080", config: Path | None = None,
-                   sim_config: Path | None = None) -> dict[str, Any]:
+async def run_demo(
+    duration_s: float = 40.0,
+    speed: float = 2.0,
+    out_dir: Path = Path("demo-out"),
+    live: bool = True,
+    web_listen: str | None = "127.0.0.1:8080",
+    config: Path | None = None,
+    sim_config: Path | None = None,
+) -> dict[str, Any]:
     """The demo: the built-in fleet, or with ``config`` and ``sim_config`` a service config (one
     or several FGWs) against the sim fleet of ``sim_config``."""
     out_dir.mkdir(parents=True, exist_ok=True)
     make_fleet: Callable[[tuple[str, int]], SimFleet] = lambda gcs: demo_fleet(gcs, speed)  # noqa: E731
     if config is not None and sim_config is not None:
-        cfg, make_fleet = demo_from_configs(config, sim_config, str(out_dir / "decisions.jsonl"), speed)
+        cfg, make_fleet = demo_from_configs(
+            config, sim_config, str(out_dir / "decisions.jsonl"), speed
+        )
     else:
         cfg = demo_config(str(out_dir / "decisions.jsonl"))
     (out_dir / "decisions.jsonl").unlink(missing_ok=True)
-    async with daemon_against_sim(cfg, make_fleet, ready_timeout_s=30.0,
-                                  stop_timeout_s=15.0) as (daemon, sim, task):
+    async with daemon_against_sim(cfg, make_fleet, ready_timeout_s=30.0, stop_timeout_s=15.0) as (
+        daemon,
+        sim,
+        task,
+    ):
         path, paths, moving = await _watch(daemon, sim, task, duration_s, live, web_listen)
     return _summarise(daemon, sim, path, paths, moving, out_dir)
 
 
-async def _watch(daemon: Daemon, sim: SimFleet, task: asyncio.Task[None], duration_s: float, live: bool,
-                 web_listen: str | None) -> tuple[list[tuple[float, float, float]],
-                                                  dict[int, list[tuple[float, float, float]]], dict[int, float]]:
+async def _watch(
+    daemon: Daemon,
+    sim: SimFleet,
+    task: asyncio.Task[None],
+    duration_s: float,
+    live: bool,
+    web_listen: str | None,
+) -> tuple[
+    list[tuple[float, float, float]], dict[int, list[tuple[float, float, float]]], dict[int, float]
+]:
     """The demo while it runs: the live view, the web page, the FGW's path and each FAP's lowest
     margin while the FGW moves."""
     obs = Observer(daemon)
@@ -144,6 +175,7 @@ async def _watch(daemon: Daemon, sim: SimFleet, task: asyncio.Task[None], durati
     live_cm = contextlib.nullcontext()
     if live:
         from rich.live import Live
+
         live_cm = Live(status_table(daemon, obs), refresh_per_second=4)  # type: ignore[assignment]
     try:
         with live_cm as lv:
@@ -168,25 +200,39 @@ async def _watch(daemon: Daemon, sim: SimFleet, task: asyncio.Task[None], durati
     return path, paths, moving
 
 
-def _summarise(daemon: Daemon, sim: SimFleet, path: list[tuple[float, float, float]],
-               paths: dict[int, list[tuple[float, float, float]]], moving: dict[int, float],
-               out_dir: Path) -> dict[str, Any]:
+def _summarise(
+    daemon: Daemon,
+    sim: SimFleet,
+    path: list[tuple[float, float, float]],
+    paths: dict[int, list[tuple[float, float, float]]],
+    moving: dict[int, float],
+    out_dir: Path,
+) -> dict[str, Any]:
     """The demo's summary (also written to summary.json) and its picture, once both have stopped."""
     links = sim.links()
     summary = {
         "simulated_s": round(sim.clock.now(), 1),
-        "plans": daemon.state.plans, "dispatches": daemon.state.dispatches,
-        "final_plan": {"status": daemon.state.last_plan.status if daemon.state.last_plan else None,
-                       "fgw_target_enu_m": daemon.state.last_plan.fgw_target_enu_m if daemon.state.last_plan else None,
-                       "tx_power_dbm": daemon.state.last_plan.tx_power_dbm if daemon.state.last_plan else None},
+        "plans": daemon.state.plans,
+        "dispatches": daemon.state.dispatches,
+        "final_plan": {
+            "status": daemon.state.last_plan.status if daemon.state.last_plan else None,
+            "fgw_target_enu_m": daemon.state.last_plan.fgw_target_enu_m
+            if daemon.state.last_plan
+            else None,
+            "tx_power_dbm": daemon.state.last_plan.tx_power_dbm if daemon.state.last_plan else None,
+        },
         "fgw_final_enu_m": path[-1] if path else None,
         "fgw_mode_after_stop": sim.fgw.mode if sim.fgw else None,
-        "fgws_final_enu_m": {v.sysid: (paths[v.sysid] or [None])[-1] for v in sim.fgws},  # every FGW
+        "fgws_final_enu_m": {
+            v.sysid: (paths[v.sysid] or [None])[-1] for v in sim.fgws
+        },  # every FGW
         "fgws_mode_after_stop": {v.sysid: v.mode for v in sim.fgws},
         "tx_power_dbm": sim.tx_powers_dbm(),
         "served": {ls.fap_id: ls.served for ls in links},
         "margin_db": {ls.fap_id: round(ls.margin_db, 2) for ls in links},
-        "lowest_margin_during_run_db": {k: round(v, 2) for k, v in sim.monitor.min_margin_db.items()},
+        "lowest_margin_during_run_db": {
+            k: round(v, 2) for k, v in sim.monitor.min_margin_db.items()
+        },
         "lowest_margin_while_moving_db": {k: round(v, 2) for k, v in moving.items()},
         "ever_unserved_samples": dict(sim.monitor.unserved_samples),
         "alarms": daemon.state.alarms,
@@ -200,8 +246,13 @@ def _summarise(daemon: Daemon, sim: SimFleet, path: list[tuple[float, float, flo
     return summary
 
 
-def plot_demo(sim: SimFleet, path: list[tuple[float, float, float]], png: Path, daemon: Daemon,
-              paths: dict[int, list[tuple[float, float, float]]] | None = None) -> None:
+def plot_demo(
+    sim: SimFleet,
+    path: list[tuple[float, float, float]],
+    png: Path,
+    daemon: Daemon,
+    paths: dict[int, list[tuple[float, float, float]]] | None = None,
+) -> None:
     """The venue from above and from the side: the FAPs, each one's link to its serving (nearest)
     FGW coloured by margin, every FGW's path (``paths``, else the one FGW's ``path``) and final
     position."""
@@ -218,32 +269,61 @@ def plot_demo(sim: SimFleet, path: list[tuple[float, float, float]], png: Path, 
     cmap = cm.RdYlGn
     paths = paths if paths else ({sim.fgw.sysid: path} if sim.fgw else {})
     fgws = sim.fgws
-    for ax, (i, j), name in zip(axes, [(0, 1), (0, 2)], ["from above (east, north)", "from the side (east, up)"]):
+    for ax, (i, j), name in zip(
+        axes, [(0, 1), (0, 2)], ["from above (east, north)", "from the side (east, up)"]
+    ):
         lo, hi = cfg.venue.min, cfg.venue.max
-        ax.add_patch(plt.Rectangle((lo[i], lo[j]), hi[i] - lo[i], hi[j] - lo[j], fill=False, ls="--", color="grey"))
+        ax.add_patch(
+            plt.Rectangle(
+                (lo[i], lo[j]), hi[i] - lo[i], hi[j] - lo[j], fill=False, ls="--", color="grey"
+            )
+        )
         for v in sim.faps:
             p = v.position_enu
             ls = links.get(v.sysid)
-            fgw = min((g.position_enu for g in fgws), key=lambda q: float(np.linalg.norm(q - p)), default=None)
+            fgw = min(
+                (g.position_enu for g in fgws),
+                key=lambda q: float(np.linalg.norm(q - p)),
+                default=None,
+            )
             if fgw is not None and ls is not None:
-                ax.plot([p[i], fgw[i]], [p[j], fgw[j]], color=cmap(norm(ls.margin_db)), lw=2.5, zorder=1)
+                ax.plot(
+                    [p[i], fgw[i]], [p[j], fgw[j]], color=cmap(norm(ls.margin_db)), lw=2.5, zorder=1
+                )
             ax.scatter(p[i], p[j], s=80, marker="^", color="tab:blue", zorder=3)
-            ax.annotate(f"FAP {v.sysid}" + (f"\n{ls.margin_db:+.1f} dB" if ls else ""), (p[i], p[j]),
-                        textcoords="offset points", xytext=(6, 4), fontsize=8)
+            ax.annotate(
+                f"FAP {v.sysid}" + (f"\n{ls.margin_db:+.1f} dB" if ls else ""),
+                (p[i], p[j]),
+                textcoords="offset points",
+                xytext=(6, 4),
+                fontsize=8,
+            )
         for g in fgws:
             name_g = "FGW" if len(fgws) == 1 else f"FGW {g.sysid}"
             P = np.array(paths.get(g.sysid) or np.zeros((0, 3)))
             if len(P):
-                ax.plot(P[:, i], P[:, j], color="black", lw=1, ls=":", label=f"{name_g} path", zorder=2)
+                ax.plot(
+                    P[:, i], P[:, j], color="black", lw=1, ls=":", label=f"{name_g} path", zorder=2
+                )
             q = g.position_enu
-            ax.scatter(q[i], q[j], s=160, marker="*", color="gold", edgecolor="black", zorder=4,
-                       label=f"{name_g} final ({g.tx_power_dbm:g} dBm)")
+            ax.scatter(
+                q[i],
+                q[j],
+                s=160,
+                marker="*",
+                color="gold",
+                edgecolor="black",
+                zorder=4,
+                label=f"{name_g} final ({g.tx_power_dbm:g} dBm)",
+            )
         ax.set_title(name)
         ax.set_aspect("equal")
         ax.set_xlabel("m")
         ax.grid(alpha=0.3)
     axes[0].legend(loc="lower left", fontsize=8)
-    fig.colorbar(cm.ScalarMappable(norm=norm, cmap=cmap), ax=axes, label="link margin (dB)", shrink=0.8)
+    fig.colorbar(
+        cm.ScalarMappable(norm=norm, cmap=cmap), ax=axes, label="link margin (dB)", shrink=0.8
+    )
     fig.suptitle("fgwp-mav demo: F-GWP placement on the simulated fleet")
     fig.savefig(png, dpi=110)
     plt.close(fig)
@@ -253,17 +333,32 @@ def print_summary(s: dict[str, Any]) -> None:
     from rich.console import Console
     from rich.table import Table
 
-    t = Table(title=f"fgwp-mav demo: {s['plans']} plans, {s['dispatches']} dispatches over {s['simulated_s']} simulated s")
-    for c in ("FAP", "served", "margin now (dB)", "lowest while the FGW moved (dB)", "lowest overall (dB)"):
+    t = Table(
+        title=f"fgwp-mav demo: {s['plans']} plans, {s['dispatches']} dispatches over {s['simulated_s']} simulated s"
+    )
+    for c in (
+        "FAP",
+        "served",
+        "margin now (dB)",
+        "lowest while the FGW moved (dB)",
+        "lowest overall (dB)",
+    ):
         t.add_column(c, justify="right")
     for k in sorted(s["served"]):
-        t.add_row(str(k), "yes" if s["served"][k] else "NO", f"{s['margin_db'][k]:+.2f}",
-                  f"{s['lowest_margin_while_moving_db'].get(k, math.nan):+.2f}",
-                  f"{s['lowest_margin_during_run_db'].get(k, math.nan):+.2f}")
+        t.add_row(
+            str(k),
+            "yes" if s["served"][k] else "NO",
+            f"{s['margin_db'][k]:+.2f}",
+            f"{s['lowest_margin_while_moving_db'].get(k, math.nan):+.2f}",
+            f"{s['lowest_margin_during_run_db'].get(k, math.nan):+.2f}",
+        )
     fp = s["final_plan"]
     tgt = fp.get("fgw_target_enu_m")
-    t.caption = (f"final plan {fp.get('status')}: FGW at " + ("(%.2f, %.2f, %.2f) m" % tuple(tgt) if tgt else "-")
-                 + f", {fp.get('tx_power_dbm')} dBm on every UAV; FGW after stop: {s['fgw_mode_after_stop']}; "
-                 + f"picture: {s.get('picture')}. 'Lowest overall' includes the moments between an event "
-                 + "(a demand rise, a FAP's own move) and the re-plan that answers it.")
+    t.caption = (
+        f"final plan {fp.get('status')}: FGW at "
+        + ("(%.2f, %.2f, %.2f) m" % tuple(tgt) if tgt else "-")
+        + f", {fp.get('tx_power_dbm')} dBm on every UAV; FGW after stop: {s['fgw_mode_after_stop']}; "
+        + f"picture: {s.get('picture')}. 'Lowest overall' includes the moments between an event "
+        + "(a demand rise, a FAP's own move) and the re-plan that answers it."
+    )
     Console().print(t)

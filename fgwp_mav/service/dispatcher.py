@@ -28,9 +28,10 @@ import asyncio
 import logging
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from enum import StrEnum
-from typing import Any, Callable, Protocol
+from typing import Any, Protocol
 
 from fleet.fleet import Fleet
 from fleet.frames import EnuPoint, GeoPoint, enu_to_geodetic
@@ -73,15 +74,21 @@ class MavlinkPort:
 
     async def set_power(self, systems: list[int], power_dbm: float) -> dict[int, ParamResult]:
         r = self.cfg.radio
-        res = await self.fleet.params.set_many([(s, r.tx_power_component) for s in systems], r.tx_power_param,
-                                               power_dbm, ParamType.REAL32)
+        res = await self.fleet.params.set_many(
+            [(s, r.tx_power_component) for s in systems],
+            r.tx_power_param,
+            power_dbm,
+            ParamType.REAL32,
+        )
         return {s: v for (s, _), v in res.items()}
 
     async def read_power(self, systems: list[int]) -> dict[int, ParamResult]:
         r = self.cfg.radio
         async with asyncio.TaskGroup() as tg:
-            tasks = {s: tg.create_task(self.fleet.params.get(s, r.tx_power_component, r.tx_power_param))
-                     for s in systems}
+            tasks = {
+                s: tg.create_task(self.fleet.params.get(s, r.tx_power_component, r.tx_power_param))
+                for s in systems
+            }
         return {s: t.result() for s, t in tasks.items()}
 
     def set_fgw_target(self, target: GeoPoint) -> None:
@@ -91,7 +98,9 @@ class MavlinkPort:
         return await self.fleet.offboard.start(self.gw)
 
     async def hold_fgw(self) -> ModeResult:
-        return await self.fleet.offboard.hold(self.gw, fresh=True)  # sent and confirmed afresh, never assumed
+        return await self.fleet.offboard.hold(
+            self.gw, fresh=True
+        )  # sent and confirmed afresh, never assumed
 
     def fgw_offboard(self) -> bool:
         from fleet.modes import is_offboard
@@ -139,11 +148,11 @@ class DispatchAction(StrEnum):
     RAISE_THEN_MOVE_THEN_LOWER_BLOCKED = "raise_then_move_then_lower blocked"
     BLOCKED = MOVE_BLOCKED
 
-    def detour(self) -> "DispatchAction":
+    def detour(self) -> DispatchAction:
         """The same transition by way of a detour."""
         return DispatchAction("detour_" + self.value)
 
-    def blocked(self) -> "DispatchAction":
+    def blocked(self) -> DispatchAction:
         """The same transition, blocked (no safe path)."""
         return DispatchAction(self.value + " blocked")
 
@@ -176,12 +185,16 @@ class DispatchOutcome:
 class Dispatcher:
     """Holds what every UAV was last confirmed to have (power) and where the FGW was sent."""
 
-    def __init__(self, port: FleetPort, cfg: ServiceConfig, clock: Callable[[], float] = time.monotonic):
+    def __init__(
+        self, port: FleetPort, cfg: ServiceConfig, clock: Callable[[], float] = time.monotonic
+    ):
         self.port, self.cfg, self.clock = port, cfg, clock
         self.power_dbm: dict[int, float] = {}  # confirmed, per system
         self.target_enu: tuple[float, float, float] | None = None
         self.target_geo: GeoPoint | None = None
-        self.on_phase: Callable[[str, Plan], None] | None = None  # "raised", "moving", "lowered", "done"
+        self.on_phase: Callable[[str, Plan], None] | None = (
+            None  # "raised", "moving", "lowered", "done"
+        )
 
     def _phase(self, name: str, plan: Plan) -> None:
         if self.on_phase is not None:
@@ -201,9 +214,14 @@ class Dispatcher:
         uavs = self.uavs(plan)
         if any(s not in self.power_dbm for s in uavs):
             return "power unknown on some UAV"
-        if any(abs(self.power_dbm[s] - plan.tx_power_dbm) >= max(p.power_threshold_db, 1e-9) for s in uavs):
+        if any(
+            abs(self.power_dbm[s] - plan.tx_power_dbm) >= max(p.power_threshold_db, 1e-9)
+            for s in uavs
+        ):
             return "power change"
-        if self.target_enu is None or math.dist(self.target_enu, plan.fgw_target_enu_m) >= max(p.move_threshold_m, 1e-9):
+        if self.target_enu is None or math.dist(self.target_enu, plan.fgw_target_enu_m) >= max(
+            p.move_threshold_m, 1e-9
+        ):
             return "FGW move"
         if not self.port.fgw_offboard():
             return "FGW not under offboard control"
@@ -244,14 +262,25 @@ class Dispatcher:
         t0 = self.clock()
         power, target, geo = plan.tx_power_dbm, plan.fgw_target_enu_m, plan.fgw_target_geo
         if power is None or target is None or geo is None:
-            return DispatchOutcome(DispatchAction.UNCHANGED, None, None, detail="nothing to dispatch")
+            return DispatchOutcome(
+                DispatchAction.UNCHANGED, None, None, detail="nothing to dispatch"
+            )
         out = DispatchOutcome(DispatchAction.MOVE, power, target)
         uavs = self.uavs(plan)
         down = await self._phase_raise(plan, uavs, power, out)
         start = self.port.fgw_position_enu()
-        path = [target] if start is None else safe_path(
-            start, target, [f.position_enu_m for f in plan.faps], self.cfg.planner.min_separation_m,
-            self.cfg.venue.min, self.cfg.venue.max)
+        path = (
+            [target]
+            if start is None
+            else safe_path(
+                start,
+                target,
+                [f.position_enu_m for f in plan.faps],
+                self.cfg.planner.min_separation_m,
+                self.cfg.venue.min,
+                self.cfg.venue.max,
+            )
+        )
         if path is None:
             out.action = out.action.blocked()
             out.detail = "no path keeps the minimum separation from every FAP: the FGW stays"
@@ -260,7 +289,11 @@ class Dispatcher:
         if len(path) > 1:
             if not await self._phase_detour(plan, uavs, path[0], out):
                 return self._finish(plan, out, t0)
-            down = [s for s in uavs if self.power_dbm.get(s, math.inf) > power + 1e-9 and s in self.power_dbm]
+            down = [
+                s
+                for s in uavs
+                if self.power_dbm.get(s, math.inf) > power + 1e-9 and s in self.power_dbm
+            ]
         await self._phase_move(plan, target, geo, out, t0)
         if down or wait_arrival:
             out.arrived = await self._phase_arrive(plan, target)
@@ -276,7 +309,9 @@ class Dispatcher:
         self._phase("done", plan)
         return out
 
-    async def _phase_raise(self, plan: Plan, uavs: list[int], power: float, out: DispatchOutcome) -> list[int]:
+    async def _phase_raise(
+        self, plan: Plan, uavs: list[int], power: float, out: DispatchOutcome
+    ) -> list[int]:
         """Raise: what no vehicle reports goes to ``p_max`` (always safe); every UAV below
         ``power`` is raised (confirmed) before anything moves. The UAVs to lower later."""
         unknown = [s for s in uavs if s not in self.power_dbm]
@@ -286,10 +321,20 @@ class Dispatcher:
             if still:
                 out.power_results.update(await self.set_power(still, self.cfg.radio.p_max_dbm))
         up = [s for s in uavs if self.power_dbm.get(s, -math.inf) < power - 1e-9]
-        down = [s for s in uavs if self.power_dbm.get(s, math.inf) > power + 1e-9 and s in self.power_dbm]
+        down = [
+            s
+            for s in uavs
+            if self.power_dbm.get(s, math.inf) > power + 1e-9 and s in self.power_dbm
+        ]
         if up:
-            out.action = DispatchAction.RAISE_THEN_MOVE if not down else DispatchAction.RAISE_THEN_MOVE_THEN_LOWER
-            out.power_results.update(await self.set_power(up, power))  # every UAV below: raise first
+            out.action = (
+                DispatchAction.RAISE_THEN_MOVE
+                if not down
+                else DispatchAction.RAISE_THEN_MOVE_THEN_LOWER
+            )
+            out.power_results.update(
+                await self.set_power(up, power)
+            )  # every UAV below: raise first
             if not all(r.ok for r in out.power_results.values()):
                 out.detail = "not every UAV confirmed the higher power; moving anyway (the rest already hold it)"
             self._phase("raised", plan)
@@ -297,8 +342,9 @@ class Dispatcher:
             out.action = DispatchAction.MOVE_THEN_LOWER
         return down
 
-    async def _phase_detour(self, plan: Plan, uavs: list[int], way: tuple[float, float, float],
-                            out: DispatchOutcome) -> bool:
+    async def _phase_detour(
+        self, plan: Plan, uavs: list[int], way: tuple[float, float, float], out: DispatchOutcome
+    ) -> bool:
         """Detour: the waypoint is outside the convexity argument, so every UAV goes to ``p_max``
         for the way round (lowered once the FGW is at the target). False: the waypoint was not
         reached (the power stays at ``p_max``)."""
@@ -318,8 +364,14 @@ class Dispatcher:
             return False
         return True
 
-    async def _phase_move(self, plan: Plan, target: tuple[float, float, float], geo: GeoPoint,
-                          out: DispatchOutcome, t0: float) -> None:
+    async def _phase_move(
+        self,
+        plan: Plan,
+        target: tuple[float, float, float],
+        geo: GeoPoint,
+        out: DispatchOutcome,
+        t0: float,
+    ) -> None:
         """Move: the target to the setpoint stream, offboard (GUIDED) if the FGW is not yet."""
         self.port.set_fgw_target(geo)
         self.target_enu, self.target_geo = target, geo
@@ -337,7 +389,9 @@ class Dispatcher:
             self._phase("arrived", plan)
         return arrived
 
-    async def _phase_lower(self, plan: Plan, down: list[int], power: float, out: DispatchOutcome) -> None:
+    async def _phase_lower(
+        self, plan: Plan, down: list[int], power: float, out: DispatchOutcome
+    ) -> None:
         """Lower: only once the FGW has arrived, the UAVs above ``power`` come down to it."""
         out.lowered = await self.set_power(down, power)
         self._phase("lowered", plan)

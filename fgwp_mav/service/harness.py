@@ -30,9 +30,13 @@ S = TypeVar("S", bound=SimulatedFleet)
 
 
 @contextlib.asynccontextmanager
-async def daemon_against_sim(cfg: ServiceConfig, make_sim: Callable[[tuple[str, int]], S], *,
-                             ready_timeout_s: float = 5.0,
-                             stop_timeout_s: float = 20.0) -> AsyncIterator[tuple[Daemon, S, asyncio.Task[None]]]:
+async def daemon_against_sim(
+    cfg: ServiceConfig,
+    make_sim: Callable[[tuple[str, int]], S],
+    *,
+    ready_timeout_s: float = 5.0,
+    stop_timeout_s: float = 20.0,
+) -> AsyncIterator[tuple[Daemon, S, asyncio.Task[None]]]:
     """Start a :class:`Daemon` for ``cfg``; when its fleet link is up, ``make_sim(its address)``
     makes the simulated fleet, which is started and run. Yields ``(daemon, sim, daemon_task)``.
 
@@ -51,7 +55,9 @@ async def daemon_against_sim(cfg: ServiceConfig, make_sim: Callable[[tuple[str, 
 
     task = asyncio.create_task(daemon.run(ready=ready))
     waiting = asyncio.create_task(started.wait())
-    await asyncio.wait((task, waiting), timeout=ready_timeout_s, return_when=asyncio.FIRST_COMPLETED)
+    await asyncio.wait(
+        (task, waiting), timeout=ready_timeout_s, return_when=asyncio.FIRST_COMPLETED
+    )
     if not started.is_set():
         waiting.cancel()
         if task.done():  # the daemon ended before its fleet link was up: its error, not a hang

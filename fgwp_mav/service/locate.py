@@ -4,14 +4,15 @@
 from __future__ import annotations
 
 import os
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Mapping
 
 SYSTEM_CONFIG = Path("/etc/fgwp-mav/config.toml")
 
 
-def config_path(given: str | None, environ: Mapping[str, str] | None = None,
-                system: Path = SYSTEM_CONFIG) -> str | None:
+def config_path(
+    given: str | None, environ: Mapping[str, str] | None = None, system: Path = SYSTEM_CONFIG
+) -> str | None:
     """The configuration file to load (None: the defaults)."""
     if given:
         return given

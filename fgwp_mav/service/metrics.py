@@ -15,7 +15,8 @@ from __future__ import annotations
 
 import asyncio
 import logging
-from typing import TYPE_CHECKING, Iterator
+from collections.abc import Iterator
+from typing import TYPE_CHECKING
 
 from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, generate_latest
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, Metric
@@ -29,26 +30,59 @@ if TYPE_CHECKING:
 log = logging.getLogger("fgwp_mav.metrics")
 
 METRIC_NAMES = (  # every family DaemonCollector can export (the Grafana dashboard uses only these)
-    "fgwp_plans_total", "fgwp_dispatches_total", "fgwp_errors_total", "fgwp_solve_seconds",
-    "fgwp_plan_age_seconds", "fgwp_dispatch_power_dbm", "fgwp_fap_margin_db", "fgwp_alarms_total",
-    "fgwp_alarms_active", "fgwp_vehicle_alive", "fgwp_vehicle_loss_ratio", "fgwp_vehicle_loss_ratio_10s",
-    "fgwp_vehicle_last_seen_seconds", "fgwp_vehicle_tx_power_dbm", "fgwp_param_retries_total",
+    "fgwp_plans_total",
+    "fgwp_dispatches_total",
+    "fgwp_errors_total",
+    "fgwp_solve_seconds",
+    "fgwp_plan_age_seconds",
+    "fgwp_dispatch_power_dbm",
+    "fgwp_fap_margin_db",
+    "fgwp_alarms_total",
+    "fgwp_alarms_active",
+    "fgwp_vehicle_alive",
+    "fgwp_vehicle_loss_ratio",
+    "fgwp_vehicle_loss_ratio_10s",
+    "fgwp_vehicle_last_seen_seconds",
+    "fgwp_vehicle_tx_power_dbm",
+    "fgwp_param_retries_total",
     "fgwp_link_dropped_total",
     # the decision log and planning errors (service/decision_log.py, service/backoff.py)
-    "fgwp_decision_log_errors_total", "fgwp_decision_log_dropped_total", "fgwp_decision_log_held_lines",
+    "fgwp_decision_log_errors_total",
+    "fgwp_decision_log_dropped_total",
+    "fgwp_decision_log_held_lines",
     "fgwp_planning_errors_total",
     # the operator-override latch (service/safety.py)
-    "fgwp_operator_override", "fgwp_operator_overrides_total", "fgwp_setpoints_refused_total",
+    "fgwp_operator_override",
+    "fgwp_operator_overrides_total",
+    "fgwp_setpoints_refused_total",
     # the preflight (service/preflight.py)
-    "fgwp_failsafe_audit_ok", "fgwp_failsafe_finding", "fgwp_fence_ok", "fgwp_fence_contains_venue",
-    "fgwp_fgw_flight_blocked", "fgwp_gcs_id_conflicts", "fgwp_vehicle_battery_pct", "fgwp_vehicle_battery_volts",
-    "fgwp_vehicle_gps_fix", "fgwp_vehicle_satellites", "fgwp_vehicle_sensors_healthy",
+    "fgwp_failsafe_audit_ok",
+    "fgwp_failsafe_finding",
+    "fgwp_fence_ok",
+    "fgwp_fence_contains_venue",
+    "fgwp_fgw_flight_blocked",
+    "fgwp_gcs_id_conflicts",
+    "fgwp_vehicle_battery_pct",
+    "fgwp_vehicle_battery_volts",
+    "fgwp_vehicle_gps_fix",
+    "fgwp_vehicle_satellites",
+    "fgwp_vehicle_sensors_healthy",
     # per link (fleet/link_metrics.py)
-    "fgwp_link_frames_total", "fgwp_link_rx_bytes_total", "fgwp_link_tx_frames_total", "fgwp_link_tx_bytes_total",
-    "fgwp_link_errors_total", "fgwp_link_reconnects_total", "fgwp_link_tx_dropped_total",
-    "fgwp_link_duplicates_total", "fgwp_link_up", "fgwp_link_events_total",
+    "fgwp_link_frames_total",
+    "fgwp_link_rx_bytes_total",
+    "fgwp_link_tx_frames_total",
+    "fgwp_link_tx_bytes_total",
+    "fgwp_link_errors_total",
+    "fgwp_link_reconnects_total",
+    "fgwp_link_tx_dropped_total",
+    "fgwp_link_duplicates_total",
+    "fgwp_link_up",
+    "fgwp_link_events_total",
     # the tlog recorder (fleet/tlog.py)
-    "fgwp_tlog_records_total", "fgwp_tlog_bytes_total", "fgwp_tlog_dropped_total", "fgwp_tlog_errors_total",
+    "fgwp_tlog_records_total",
+    "fgwp_tlog_bytes_total",
+    "fgwp_tlog_dropped_total",
+    "fgwp_tlog_errors_total",
     "fgwp_tlog_recording",
 )
 
@@ -56,7 +90,7 @@ METRIC_NAMES = (  # every family DaemonCollector can export (the Grafana dashboa
 class DaemonCollector(Collector):
     """Every metric, computed from the daemon (and the observer's loss window) when scraped."""
 
-    def __init__(self, d: "Daemon", obs: Observer | None = None):
+    def __init__(self, d: Daemon, obs: Observer | None = None):
         self.d = d
         self.obs = obs
 
@@ -64,16 +98,26 @@ class DaemonCollector(Collector):
         d, st = self.d, self.d.state
         yield CounterMetricFamily("fgwp_plans_total", "plans computed", value=st.plans)
         yield CounterMetricFamily("fgwp_dispatches_total", "plans dispatched", value=st.dispatches)
-        yield CounterMetricFamily("fgwp_errors_total", "planning/dispatch failures", value=st.errors)
+        yield CounterMetricFamily(
+            "fgwp_errors_total", "planning/dispatch failures", value=st.errors
+        )
         if st.solve_ms:
-            yield GaugeMetricFamily("fgwp_solve_seconds", "the last F-GWP solve time", value=st.solve_ms[-1] / 1e3)
+            yield GaugeMetricFamily(
+                "fgwp_solve_seconds", "the last F-GWP solve time", value=st.solve_ms[-1] / 1e3
+            )
         if st.last_plan_s is not None:
-            yield GaugeMetricFamily("fgwp_plan_age_seconds", "since the last plan", value=d.clock() - st.last_plan_s)
+            yield GaugeMetricFamily(
+                "fgwp_plan_age_seconds", "since the last plan", value=d.clock() - st.last_plan_s
+            )
         p = st.last_plan
         if p is not None and p.tx_power_dbm is not None:
-            yield GaugeMetricFamily("fgwp_dispatch_power_dbm", "the last plan's common TX power", value=p.tx_power_dbm)
+            yield GaugeMetricFamily(
+                "fgwp_dispatch_power_dbm", "the last plan's common TX power", value=p.tx_power_dbm
+            )
         if p is not None and p.placement is not None:
-            m = GaugeMetricFamily("fgwp_fap_margin_db", "each FAP's link margin in the last plan", labels=["system"])
+            m = GaugeMetricFamily(
+                "fgwp_fap_margin_db", "each FAP's link margin in the last plan", labels=["system"]
+            )
             for f in p.placement.faps:
                 m.add_metric([f.id.removeprefix("fap")], f.dispatch_margin_db)
             yield m
@@ -82,7 +126,9 @@ class DaemonCollector(Collector):
         for kind, n in sorted(alarms.counts.items()):
             total.add_metric([kind], n)
         yield total
-        active = GaugeMetricFamily("fgwp_alarms_active", "alarm states raised and not cleared", labels=["kind"])
+        active = GaugeMetricFamily(
+            "fgwp_alarms_active", "alarm states raised and not cleared", labels=["kind"]
+        )
         by_kind: dict[str, int] = {}
         for a in alarms.active():
             by_kind[a.kind] = by_kind.get(a.kind, 0) + 1
@@ -91,11 +137,21 @@ class DaemonCollector(Collector):
         yield active
         if d.fleet is None:
             return
-        alive = GaugeMetricFamily("fgwp_vehicle_alive", "heartbeat within the timeout", labels=["system"])
-        loss = GaugeMetricFamily("fgwp_vehicle_loss_ratio", "lost / (received + lost) since start", labels=["system"])
-        loss10 = GaugeMetricFamily("fgwp_vehicle_loss_ratio_10s", "loss ratio over the last 10 s", labels=["system"])
-        seen = GaugeMetricFamily("fgwp_vehicle_last_seen_seconds", "since the last frame", labels=["system"])
-        power = GaugeMetricFamily("fgwp_vehicle_tx_power_dbm", "confirmed TX power", labels=["system"])
+        alive = GaugeMetricFamily(
+            "fgwp_vehicle_alive", "heartbeat within the timeout", labels=["system"]
+        )
+        loss = GaugeMetricFamily(
+            "fgwp_vehicle_loss_ratio", "lost / (received + lost) since start", labels=["system"]
+        )
+        loss10 = GaugeMetricFamily(
+            "fgwp_vehicle_loss_ratio_10s", "loss ratio over the last 10 s", labels=["system"]
+        )
+        seen = GaugeMetricFamily(
+            "fgwp_vehicle_last_seen_seconds", "since the last frame", labels=["system"]
+        )
+        power = GaugeMetricFamily(
+            "fgwp_vehicle_tx_power_dbm", "confirmed TX power", labels=["system"]
+        )
         for s, v in sorted(d.fleet.registry.vehicles.items()):
             ls = d.fleet.vehicle_link_stats(s)
             alive.add_metric([str(s)], int(v.alive))
@@ -110,34 +166,60 @@ class DaemonCollector(Collector):
                 power.add_metric([str(s)], pw)
         yield from (alive, loss, loss10, seen, power)
         c = d.fleet.params.counters
-        yield CounterMetricFamily("fgwp_param_retries_total", "PARAM_SET retries", value=c["set_retry"])
-        dropped = CounterMetricFamily("fgwp_link_dropped_total", "frames dropped, by reason", labels=["reason"])
+        yield CounterMetricFamily(
+            "fgwp_param_retries_total", "PARAM_SET retries", value=c["set_retry"]
+        )
+        dropped = CounterMetricFamily(
+            "fgwp_link_dropped_total", "frames dropped, by reason", labels=["reason"]
+        )
         from fleet.link_metrics import LINK_EVENTS, link_metrics_lines
 
         for k, n in sorted(d.fleet.link.counters.items()):
             if k not in ("datagrams", "messages", "sent", *LINK_EVENTS):
                 dropped.add_metric([k], n)
         yield dropped
-        yield from families_from_text(link_metrics_lines(d.fleet.link))  # per link (fleet/link_metrics.py)
+        yield from families_from_text(
+            link_metrics_lines(d.fleet.link)
+        )  # per link (fleet/link_metrics.py)
         # --- metrics of other modules: add them here, as families read from the daemon, or as their
         # Prometheus text lines through families_from_text ---
         dl = d.decisions  # the decision log's writer (service/decision_log.py)
-        yield from families_from_text([
-            "# TYPE fgwp_decision_log_errors_total counter", f"fgwp_decision_log_errors_total {dl.errors}",
-            "# TYPE fgwp_decision_log_dropped_total counter", f"fgwp_decision_log_dropped_total {dl.dropped}",
-            "# TYPE fgwp_decision_log_held_lines gauge", f"fgwp_decision_log_held_lines {dl.held}",
-            "# TYPE fgwp_planning_errors_total counter", f"fgwp_planning_errors_total {st.errors}"])
-        safety = getattr(d, "safety", None)  # the operator-override latch and the setpoint rule (service/safety.py)
+        yield from families_from_text(
+            [
+                "# TYPE fgwp_decision_log_errors_total counter",
+                f"fgwp_decision_log_errors_total {dl.errors}",
+                "# TYPE fgwp_decision_log_dropped_total counter",
+                f"fgwp_decision_log_dropped_total {dl.dropped}",
+                "# TYPE fgwp_decision_log_held_lines gauge",
+                f"fgwp_decision_log_held_lines {dl.held}",
+                "# TYPE fgwp_planning_errors_total counter",
+                f"fgwp_planning_errors_total {st.errors}",
+            ]
+        )
+        safety = getattr(
+            d, "safety", None
+        )  # the operator-override latch and the setpoint rule (service/safety.py)
         if safety is not None:
-            yield from families_from_text([
-                "# TYPE fgwp_operator_override gauge",
-                f'fgwp_operator_override{{system="{d.cfg.fleet.gateway}"}} {int(safety.latched)}',
-                *[f'fgwp_operator_override{{system="{sid}"}} {int(s.latched)}'  # the other FGWs (multi_fgw)
-                  for sid, s in (getattr(getattr(d, "multi", None), "safeties", None) or {}).items() if s is not safety],
-                "# TYPE fgwp_operator_overrides_total counter", f"fgwp_operator_overrides_total {safety.latch.times}",
-                "# TYPE fgwp_setpoints_refused_total counter",
-                f"fgwp_setpoints_refused_total {safety.counters['setpoint_refused']}"])
-        pre = getattr(d, "preflight", None)  # the failsafe audit, fence and flight gate (service/preflight.py)
+            yield from families_from_text(
+                [
+                    "# TYPE fgwp_operator_override gauge",
+                    f'fgwp_operator_override{{system="{d.cfg.fleet.gateway}"}} {int(safety.latched)}',
+                    *[
+                        f'fgwp_operator_override{{system="{sid}"}} {int(s.latched)}'  # the other FGWs (multi_fgw)
+                        for sid, s in (
+                            getattr(getattr(d, "multi", None), "safeties", None) or {}
+                        ).items()
+                        if s is not safety
+                    ],
+                    "# TYPE fgwp_operator_overrides_total counter",
+                    f"fgwp_operator_overrides_total {safety.latch.times}",
+                    "# TYPE fgwp_setpoints_refused_total counter",
+                    f"fgwp_setpoints_refused_total {safety.counters['setpoint_refused']}",
+                ]
+            )
+        pre = getattr(
+            d, "preflight", None
+        )  # the failsafe audit, fence and flight gate (service/preflight.py)
         if pre is not None:
             merged: dict[str, Metric] = {}  # several FGWs: one family per metric, a sample per FGW
             more = getattr(getattr(d, "multi", None), "preflights", None) or {}
@@ -148,7 +230,9 @@ class DaemonCollector(Collector):
                     else:
                         merged[fam.name] = fam
             yield from merged.values()
-        tlog = getattr(d, "tlog", None)  # the tlog recorder (fleet/tlog.py), where the daemon has one
+        tlog = getattr(
+            d, "tlog", None
+        )  # the tlog recorder (fleet/tlog.py), where the daemon has one
         if tlog is not None:
             from fleet.tlog import metrics_lines
 
@@ -162,25 +246,27 @@ def families_from_text(lines: list[str]) -> Iterator[Metric]:
     yield from text_string_to_metric_families("\n".join(lines) + "\n")
 
 
-def registry_for(d: "Daemon", obs: Observer | None = None) -> CollectorRegistry:
+def registry_for(d: Daemon, obs: Observer | None = None) -> CollectorRegistry:
     reg = CollectorRegistry(auto_describe=False)
     reg.register(DaemonCollector(d, obs))
     return reg
 
 
-def metrics_text(d: "Daemon", obs: Observer | None = None) -> str:
+def metrics_text(d: Daemon, obs: Observer | None = None) -> str:
     """The Prometheus text exposition of the daemon now."""
     return generate_latest(registry_for(d, obs)).decode()
 
 
-async def serve_metrics(d: "Daemon", host: str, port: int, obs: Observer | None = None) -> None:
+async def serve_metrics(d: Daemon, host: str, port: int, obs: Observer | None = None) -> None:
     """``GET /metrics`` (and ``/``) on host:port until cancelled."""
     from aiohttp import web
 
     reg = registry_for(d, obs)
 
     async def handle(_r: web.Request) -> web.Response:
-        return web.Response(body=generate_latest(reg), headers={"Content-Type": CONTENT_TYPE_LATEST})
+        return web.Response(
+            body=generate_latest(reg), headers={"Content-Type": CONTENT_TYPE_LATEST}
+        )
 
     app = web.Application()
     app.router.add_get("/metrics", handle)
@@ -192,7 +278,9 @@ async def serve_metrics(d: "Daemon", host: str, port: int, obs: Observer | None 
             await web.TCPSite(runner, host, port).start()
         except OSError as e:
             log.error("metrics.listen %s:%d: cannot listen: %s", host, port, e.strerror or e)
-            d._alarm(f"metrics not served: metrics.listen {host}:{port}: {e.strerror or e}", "other")
+            d._alarm(
+                f"metrics not served: metrics.listen {host}:{port}: {e.strerror or e}", "other"
+            )
             return
         log.info("metrics on http://%s:%d/metrics", host, port)
         await asyncio.Event().wait()

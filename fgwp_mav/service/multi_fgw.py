@@ -26,8 +26,9 @@ from __future__ import annotations
 import itertools
 import logging
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -35,7 +36,7 @@ from numpy.typing import NDArray
 from ..placement.transition import phase_level
 from ..radio import dispatch_power_dbm, k_db
 from .config import ServiceConfig
-from .dispatcher import DispatchAction, DispatchOutcome, Dispatcher, FleetPort
+from .dispatcher import DispatchAction, Dispatcher, DispatchOutcome, FleetPort
 from .planner import Plan
 
 log = logging.getLogger("fgwp_mav.dispatch")
@@ -69,20 +70,31 @@ def radius_per_s_m(cfg: ServiceConfig, required_snr_db: Sequence[float]) -> NDAr
     return 10.0 ** ((k - np.asarray(required_snr_db, dtype=float)) / 20.0)
 
 
-def served_level_s(fgw_m: NDArray[np.float64], fap_m: NDArray[np.float64], a: NDArray[np.float64],
-                   slack_m: NDArray[np.float64] | None = None) -> float:
+def served_level_s(
+    fgw_m: NDArray[np.float64],
+    fap_m: NDArray[np.float64],
+    a: NDArray[np.float64],
+    slack_m: NDArray[np.float64] | None = None,
+) -> float:
     """``max_i min_k (|x_k - p_i| + slack_k) / a_i``: the level that serves every FAP from its
     nearest FGW with each FGW anywhere within ``slack_k`` of ``x_k``."""
     if not len(fap_m):
         return 0.0
-    d = np.linalg.norm(np.asarray(fap_m, float)[:, None, :] - np.asarray(fgw_m, float)[None, :, :], axis=2)
+    d = np.linalg.norm(
+        np.asarray(fap_m, float)[:, None, :] - np.asarray(fgw_m, float)[None, :, :], axis=2
+    )
     if slack_m is not None:
         d = d + np.asarray(slack_m, float)[None, :]
     return float((d.min(axis=1) / a).max())
 
 
-def transition_for(start_m: NDArray[np.float64], end_m: NDArray[np.float64], fap_m: NDArray[np.float64],
-                   a: NDArray[np.float64], min_separation_m: float) -> MultiTransition:
+def transition_for(
+    start_m: NDArray[np.float64],
+    end_m: NDArray[np.float64],
+    fap_m: NDArray[np.float64],
+    a: NDArray[np.float64],
+    min_separation_m: float,
+) -> MultiTransition:
     """The cheapest speed-independent flight from ``start_m`` to ``end_m`` (see the module
     docstring): one FGW at a time, every order of the moving FGWs compared (exact levels and
     separations by :func:`phase_level`); among the orders that keep the separation the lowest
@@ -90,7 +102,11 @@ def transition_for(start_m: NDArray[np.float64], end_m: NDArray[np.float64], fap
     X0, X1 = np.asarray(start_m, float).reshape(-1, 3), np.asarray(end_m, float).reshape(-1, 3)
     P = np.asarray(fap_m, float).reshape(-1, 3)
     movers = [k for k in range(len(X0)) if float(np.linalg.norm(X1[k] - X0[k])) > MOVE_EPS_M]
-    orders = list(itertools.permutations(movers)) if len(movers) <= _MAX_ORDER_MOVERS else [tuple(movers)]
+    orders = (
+        list(itertools.permutations(movers))
+        if len(movers) <= _MAX_ORDER_MOVERS
+        else [tuple(movers)]
+    )
     tol = min_separation_m * (1.0 - 1e-7)
     plans = []
     for order in orders:
@@ -99,18 +115,35 @@ def transition_for(start_m: NDArray[np.float64], end_m: NDArray[np.float64], fap
             nxt = cur.copy()
             nxt[k] = X1[k]
             ph = phase_level(cur, nxt, np.ones(len(X0)), P, a)
-            level, min_fap, min_fgw = max(level, ph.level_s), min(min_fap, ph.min_fgw_fap_m), min(min_fgw, ph.min_fgw_fgw_m)
+            level, min_fap, min_fgw = (
+                max(level, ph.level_s),
+                min(min_fap, ph.min_fgw_fap_m),
+                min(min_fgw, ph.min_fgw_fgw_m),
+            )
             cur = nxt
         level = max(level, served_level_s(X1, P, a))
-        plans.append(MultiTransition(tuple((k,) for k in order), level, min_fap, min_fgw,
-                                     bool(min_fap >= tol and min_fgw >= tol)))
+        plans.append(
+            MultiTransition(
+                tuple((k,) for k in order),
+                level,
+                min_fap,
+                min_fgw,
+                bool(min_fap >= tol and min_fgw >= tol),
+            )
+        )
     ok = [p for p in plans if p.separation_ok] or plans
     return min(ok, key=lambda p: p.level_s)
 
 
-def match_targets(gateways: list[int], starts: dict[int, Vec3], targets: Sequence[Vec3], latched: list[int],
-                  fap_m: NDArray[np.float64], a: NDArray[np.float64],
-                  min_separation_m: float) -> tuple[dict[int, Vec3], MultiTransition]:
+def match_targets(
+    gateways: list[int],
+    starts: dict[int, Vec3],
+    targets: Sequence[Vec3],
+    latched: list[int],
+    fap_m: NDArray[np.float64],
+    a: NDArray[np.float64],
+    min_separation_m: float,
+) -> tuple[dict[int, Vec3], MultiTransition]:
     """Which FGW flies to which K-center target (the K-center's order is arbitrary): the
     assignment whose transition keeps the separation at the lowest level, then the shortest total
     flight. A latched FGW's end is its own position; the free FGWs share the targets left once the
@@ -126,7 +159,11 @@ def match_targets(gateways: list[int], starts: dict[int, Vec3], targets: Sequenc
         ends = {s: starts[s] for s in latched} | dict(zip(free, perm))
         X1 = np.array([ends[s] for s in gateways], float)
         tr = transition_for(X0, X1, fap_m, a, min_separation_m)
-        key = (not tr.separation_ok, round(tr.level_s, 12), float(np.linalg.norm(X1 - X0, axis=1).sum()))
+        key = (
+            not tr.separation_ok,
+            round(tr.level_s, 12),
+            float(np.linalg.norm(X1 - X0, axis=1).sum()),
+        )
         if best is None or key < best[0]:
             best = (key, ends, tr)
     assert best is not None
@@ -137,10 +174,18 @@ class MultiDispatch:
     """Dispatches a K-FGW plan through one :class:`FleetPort` per FGW (each a SafePort with its
     own latch) and the :class:`Dispatcher`'s power bookkeeping (``set_power``, ``power_dbm``)."""
 
-    def __init__(self, d: Dispatcher, ports: dict[int, FleetPort], safeties: dict[int, Any], cfg: ServiceConfig,
-                 registry: Any = None):
+    def __init__(
+        self,
+        d: Dispatcher,
+        ports: dict[int, FleetPort],
+        safeties: dict[int, Any],
+        cfg: ServiceConfig,
+        registry: Any = None,
+    ):
         self.d, self.ports, self.safeties, self.cfg = d, ports, safeties, cfg
-        self.registry = registry  # fleet.registry.Registry: arrival waits on its events (None: polled)
+        self.registry = (
+            registry  # fleet.registry.Registry: arrival waits on its events (None: polled)
+        )
         self.targets_enu: dict[int, Vec3] = {}  # where each FGW was last sent
         self.flying: Plan | None = None  # the plan of the transition in progress
         self.preflights: dict[int, Any] = {}  # the FGWs after the first: their Preflight (daemon)
@@ -162,7 +207,9 @@ class MultiDispatch:
         p, d = self.cfg.planner, self.d
         uavs = d.uavs(plan)
         flying = self.flying
-        if flying is not None and flying.tx_power_dbm is not None:  # mid-transition: compare with its plan
+        if (
+            flying is not None and flying.tx_power_dbm is not None
+        ):  # mid-transition: compare with its plan
             if abs(flying.tx_power_dbm - plan.tx_power_dbm) >= max(p.power_threshold_db, 1e-9):
                 return "power change"
             if {f.system_id for f in flying.faps} != {f.system_id for f in plan.faps}:
@@ -170,7 +217,10 @@ class MultiDispatch:
         else:
             if any(s not in d.power_dbm for s in uavs):
                 return "power unknown on some UAV"
-            if any(abs(d.power_dbm[s] - plan.tx_power_dbm) >= max(p.power_threshold_db, 1e-9) for s in uavs):
+            if any(
+                abs(d.power_dbm[s] - plan.tx_power_dbm) >= max(p.power_threshold_db, 1e-9)
+                for s in uavs
+            ):
                 return "power change"
         latched = self.latched()
         free = [s for s in self.gateways if s not in latched]
@@ -185,7 +235,9 @@ class MultiDispatch:
         for t in left:
             if min(math.dist(t, q) for q in sent) >= max(p.move_threshold_m, 1e-9):  # type: ignore[arg-type]
                 return "FGW move"
-        if flying is not None:  # the transition in progress takes (or confirms) offboard control itself
+        if (
+            flying is not None
+        ):  # the transition in progress takes (or confirms) offboard control itself
             return None
         for sid in free:
             if not self.ports[sid].fgw_offboard():
@@ -204,6 +256,7 @@ class MultiDispatch:
             def there(port: FleetPort = port, target: Vec3 = target) -> bool:
                 pos = port.fgw_position_enu()
                 return pos is not None and math.dist(pos, target) <= tol
+
             if self.registry is not None:  # woken by the FGW's own messages, no polling
                 ok = bool(await self.registry.wait_for(there, timeout, system_id=sid))
             else:
@@ -226,8 +279,14 @@ class MultiDispatch:
         d, cfg = self.d, self.cfg
         t0 = d.clock()
         power = plan.tx_power_dbm
-        if power is None or len(plan.fgw_targets_enu_m) != len(self.gateways) or plan.placement is None:
-            return DispatchOutcome(DispatchAction.UNCHANGED, None, None, detail="nothing to dispatch")
+        if (
+            power is None
+            or len(plan.fgw_targets_enu_m) != len(self.gateways)
+            or plan.placement is None
+        ):
+            return DispatchOutcome(
+                DispatchAction.UNCHANGED, None, None, detail="nothing to dispatch"
+            )
         uavs = d.uavs(plan)
         out = DispatchOutcome(DispatchAction.MOVE, power, plan.fgw_target_enu_m)
         unknown = [s for s in uavs if s not in d.power_dbm]
@@ -246,14 +305,23 @@ class MultiDispatch:
         by_id = {f.id: f for f in plan.placement.faps}
         fap_m = np.array([f.position_enu_m for f in plan.faps], float).reshape(-1, 3)
         a = radius_per_s_m(cfg, [by_id[f"fap{f.system_id}"].required_snr_db for f in plan.faps])
-        ends, tr = match_targets(self.gateways, starts, plan.fgw_targets_enu_m, latched, fap_m, a,  # type: ignore[arg-type]
-                                 cfg.planner.min_separation_m)
+        ends, tr = match_targets(
+            self.gateways,
+            starts,
+            plan.fgw_targets_enu_m,
+            latched,
+            fap_m,
+            a,  # type: ignore[arg-type]
+            cfg.planner.min_separation_m,
+        )
         X1 = np.array([ends[s] for s in self.gateways], float)
         out.targets_enu_m = {str(s): ends[s] for s in self.gateways}
         if not tr.separation_ok:
             out.action = DispatchAction.BLOCKED
-            out.detail = (f"no order of the FGWs keeps the minimum separation on the way (FGW-FAP "
-                          f"{tr.min_fgw_fap_m:.2f} m, FGW-FGW {tr.min_fgw_fgw_m:.2f} m from {starts} to {ends}): the FGWs stay")
+            out.detail = (
+                f"no order of the FGWs keeps the minimum separation on the way (FGW-FAP "
+                f"{tr.min_fgw_fap_m:.2f} m, FGW-FGW {tr.min_fgw_fgw_m:.2f} m from {starts} to {ends}): the FGWs stay"
+            )
             log.error("%s", out.detail)
             out.elapsed_s = d.clock() - t0
             return out
@@ -264,18 +332,25 @@ class MultiDispatch:
             slack = np.zeros(len(self.gateways))
             for s in latched:
                 m = self.safeties[s].motion
-                slack[self.gateways.index(s)] = follow_lookahead_m(m.speed_m_s if m else 0.0, cfg.planner.period_s)
+                slack[self.gateways.index(s)] = follow_lookahead_m(
+                    m.speed_m_s if m else 0.0, cfg.planner.period_s
+                )
             final = served_level_s(X1, fap_m, a, slack)
             level = max(level + float(slack.max()) / float(a.min()), final) if len(a) else level
         step, p_min, p_max = cfg.radio.tx_power_step_db, cfg.radio.p_min_dbm, cfg.radio.p_max_dbm
-        to_db = (lambda s: 20.0 * math.log10(s) if s > 0 else -math.inf)
+        to_db = lambda s: 20.0 * math.log10(s) if s > 0 else -math.inf
         end_power = max(power, dispatch_power_dbm(to_db(final), step, p_min, p_max))
         hold = max(end_power, dispatch_power_dbm(to_db(level), step, p_min, p_max))
         out.power_dbm = end_power
-        out.transition = {"order": [self.gateways[g[0]] for g in tr.phases], "hold_power_dbm": hold,
-                          "needed_dbm": round(to_db(level), 3), "min_fgw_fap_m": round(tr.min_fgw_fap_m, 3),
-                          "min_fgw_fgw_m": round(tr.min_fgw_fgw_m, 3), "latched": latched,
-                          "from_enu_m": {str(k): [round(x, 3) for x in v] for k, v in starts.items()}}  # type: ignore[union-attr]
+        out.transition = {
+            "order": [self.gateways[g[0]] for g in tr.phases],
+            "hold_power_dbm": hold,
+            "needed_dbm": round(to_db(level), 3),
+            "min_fgw_fap_m": round(tr.min_fgw_fap_m, 3),
+            "min_fgw_fgw_m": round(tr.min_fgw_fgw_m, 3),
+            "latched": latched,
+            "from_enu_m": {str(k): [round(x, 3) for x in v] for k, v in starts.items()},
+        }  # type: ignore[union-attr]
         if to_db(level) > p_max + 1e-9:
             out.detail = f"the transition needs {to_db(level):.1f} dBm, above p_max: flown at p_max"
         up = [s for s in uavs if d.power_dbm.get(s, -math.inf) < hold - 1e-9]
@@ -314,7 +389,11 @@ class MultiDispatch:
             d._phase("arrived", plan)
             down = [s for s in uavs if d.power_dbm.get(s, -math.inf) > end_power + 1e-9]
             if down:
-                out.action = (DispatchAction.RAISE_THEN_MOVE_THEN_LOWER if up else DispatchAction.MOVE_THEN_LOWER)
+                out.action = (
+                    DispatchAction.RAISE_THEN_MOVE_THEN_LOWER
+                    if up
+                    else DispatchAction.MOVE_THEN_LOWER
+                )
                 out.lowered = await d.set_power(down, end_power)
                 d._phase("lowered", plan)
         out.elapsed_s = d.clock() - t0
@@ -330,7 +409,9 @@ def _geo(cfg: ServiceConfig, enu: Vec3) -> Any:
     return enu_to_geodetic(EnuPoint(*enu), origin_of(cfg))
 
 
-async def _wait_arrival(port: FleetPort, target: Vec3, tol_m: float, timeout_s: float, clock: Any) -> bool:
+async def _wait_arrival(
+    port: FleetPort, target: Vec3, tol_m: float, timeout_s: float, clock: Any
+) -> bool:
     """The fallback for a port without a registry (as the one-FGW dispatcher waits)."""
     import asyncio
 
@@ -344,8 +425,9 @@ async def _wait_arrival(port: FleetPort, target: Vec3, tol_m: float, timeout_s: 
         await asyncio.sleep(0.05)
 
 
-def more_fgw_ports(fleet: Any, cfg: ServiceConfig, fap_positions: Any, on_event: Any,
-                   wake: Any) -> tuple[dict[int, FleetPort], dict[int, Any], Any]:
+def more_fgw_ports(
+    fleet: Any, cfg: ServiceConfig, fap_positions: Any, on_event: Any, wake: Any
+) -> tuple[dict[int, FleetPort], dict[int, Any], Any]:
     """A :class:`SafePort` over a pymavlink port, with its own :class:`Safety` (latch), for every
     FGW after the first; ``on_event`` gets each latch's events, ``wake`` is called when a latched
     FGW has moved :data:`safety.FOLLOW_WAKE_M` (the power follows it). Returns the ports, the
@@ -372,16 +454,20 @@ def more_fgw_ports(fleet: Any, cfg: ServiceConfig, fap_positions: Any, on_event:
             elif last is None or math.dist(m.enu_m, last) >= FOLLOW_WAKE_M:
                 seen["at"] = m.enu_m
                 wake()
+
         s.on_position(moved)
         safeties[sid] = s
 
     def detach() -> None:
         for u in unwatch:
             u()
+
     return ports, safeties, detach
 
 
-async def _hold_one(sid: int, port: FleetPort, safety: Any, fleet_stop: Any, timeout_s: float) -> None:
+async def _hold_one(
+    sid: int, port: FleetPort, safety: Any, fleet_stop: Any, timeout_s: float
+) -> None:
     import asyncio
 
     if safety.latched:
@@ -390,7 +476,7 @@ async def _hold_one(sid: int, port: FleetPort, safety: Any, fleet_stop: Any, tim
         try:
             res = await asyncio.wait_for(port.hold_fgw(), timeout_s)
             log.info("shutdown: FGW %d hold %s (%s)", sid, res.status, res.detail)
-        except asyncio.TimeoutError:
+        except TimeoutError:
             log.error("shutdown: FGW %d hold not confirmed in time", sid)
     fleet_stop(sid)
 
@@ -401,6 +487,8 @@ async def shutdown_more(m: MultiDispatch, fleet: Any, timeout_s: float) -> None:
     import asyncio
 
     sids = [s for s in m.gateways[1:] if s in fleet.offboard.streams or m.ports[s].fgw_offboard()]
-    await asyncio.gather(*(_hold_one(s, m.ports[s], m.safeties[s], fleet.offboard.stop, timeout_s) for s in sids))
+    await asyncio.gather(
+        *(_hold_one(s, m.ports[s], m.safeties[s], fleet.offboard.stop, timeout_s) for s in sids)
+    )
     for s in m.gateways[1:]:
         fleet.offboard.stop(s)

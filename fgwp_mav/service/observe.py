@@ -13,7 +13,8 @@ import asyncio
 import math
 import time
 from collections import Counter, deque
-from typing import TYPE_CHECKING, Any, Callable, Iterable
+from collections.abc import Callable, Iterable
+from typing import TYPE_CHECKING, Any
 
 from fleet.frames import EnuPoint, enu_to_geodetic
 
@@ -27,8 +28,13 @@ PATH_POINTS = 120
 SEPARATION_BINDS_M = 0.05  # the FGW target this close to the separation radius: the circle binds
 
 
-def window_loss(samples: Iterable[tuple[float, int, int]], now_s: float, packets: int, lost: int,
-                window_s: float = LOSS_WINDOW_S) -> float | None:
+def window_loss(
+    samples: Iterable[tuple[float, int, int]],
+    now_s: float,
+    packets: int,
+    lost: int,
+    window_s: float = LOSS_WINDOW_S,
+) -> float | None:
     """The loss ratio over the last ``window_s``: ``samples`` are (t, cumulative packets, cumulative
     lost), oldest first; the base is the oldest one inside the window (else the newest one).
     None when nothing arrived or was lost in the window, or no sample is old enough to compare."""
@@ -91,7 +97,12 @@ class RecentDecisions:
 class Observer:
     """Samples the daemon for the views (start :meth:`run` as a task)."""
 
-    def __init__(self, d: "Daemon", period_s: float = SAMPLE_PERIOD_S, clock: Callable[[], float] = time.monotonic):
+    def __init__(
+        self,
+        d: Daemon,
+        period_s: float = SAMPLE_PERIOD_S,
+        clock: Callable[[], float] = time.monotonic,
+    ):
         self.d = d
         self.period_s = period_s
         self.clock = clock
@@ -114,7 +125,7 @@ class Observer:
         try:
             await asyncio.wait_for(self._changed.wait(), timeout_s)
             return True
-        except asyncio.TimeoutError:
+        except TimeoutError:
             return False
 
     def loss_10s(self, system_id: int) -> float | None:
@@ -131,17 +142,24 @@ class Observer:
         if d.fleet is not None:
             for s in list(d.fleet.registry.vehicles):
                 ls = d.fleet.vehicle_link_stats(s)
-                q = self.loss_samples.setdefault(s, deque(maxlen=int(LOSS_WINDOW_S / self.period_s) + 3))
+                q = self.loss_samples.setdefault(
+                    s, deque(maxlen=int(LOSS_WINDOW_S / self.period_s) + 3)
+                )
                 q.append((now, ls.packets, ls.lost))
             v = d.fleet.registry.snapshot().get(d.cfg.fleet.gateway)
             if v is not None and v.position_enu_m is not None:
                 if not self.fgw_path or math.dist(self.fgw_path[-1], v.position_enu_m) > 0.05:
                     self.fgw_path.append(tuple(round(x, 2) for x in v.position_enu_m))  # type: ignore[arg-type]
         st, p = d.state, d.state.last_plan
-        point: dict[str, Any] = {"t": round(time.time(), 1), "power_dbm": p.tx_power_dbm if p else None,
-                                 "plan_ms": round(st.solve_ms[-1], 2) if st.solve_ms else None}
+        point: dict[str, Any] = {
+            "t": round(time.time(), 1),
+            "power_dbm": p.tx_power_dbm if p else None,
+            "plan_ms": round(st.solve_ms[-1], 2) if st.solve_ms else None,
+        }
         if p is not None and p.placement is not None:
-            point["margins_db"] = {f.id.removeprefix("fap"): round(f.dispatch_margin_db, 2) for f in p.placement.faps}
+            point["margins_db"] = {
+                f.id.removeprefix("fap"): round(f.dispatch_margin_db, 2) for f in p.placement.faps
+            }
         self.history.append(finite_or_none(point))
         self.changed()
 
@@ -151,23 +169,29 @@ class Observer:
             await asyncio.sleep(self.period_s)
 
 
-def _geo(d: "Daemon", enu: tuple[float, float, float] | None) -> dict[str, float] | None:
+def _geo(d: Daemon, enu: tuple[float, float, float] | None) -> dict[str, float] | None:
     if enu is None or d.fleet is None:
         return None
     g = enu_to_geodetic(EnuPoint(*enu), d.fleet.registry.origin)
-    return {"lat": round(g.lat_deg, 7), "lon": round(g.lon_deg, 7), "alt_amsl_m": round(g.alt_amsl_m, 2)}
+    return {
+        "lat": round(g.lat_deg, 7),
+        "lon": round(g.lon_deg, 7),
+        "alt_amsl_m": round(g.alt_amsl_m, 2),
+    }
 
 
 EXTRA_FIELDS = ("battery_pct", "battery_v", "gps_fix", "satellites", "sensors_healthy", "landed")
 
 
-def status(d: "Daemon", obs: Observer | None = None) -> dict[str, Any]:
+def status(d: Daemon, obs: Observer | None = None) -> dict[str, Any]:
     """Everything the views show, as JSON-ready data (``GET /api/status``)."""
     cfg, st = d.cfg, d.state
     snap = d.snapshot() if d.fleet is not None else {}
     p = st.last_plan
     fgw_id = cfg.fleet.gateway
-    placed = {f.id: f for f in p.placement.faps} if p is not None and p.placement is not None else {}
+    placed = (
+        {f.id: f for f in p.placement.faps} if p is not None and p.placement is not None else {}
+    )
     planned = {f.system_id for f in p.faps} if p is not None else set()
     set_power = p.tx_power_dbm if p is not None else None
     disp = d.dispatcher
@@ -176,11 +200,17 @@ def status(d: "Daemon", obs: Observer | None = None) -> dict[str, Any]:
         fap = placed.get(f"fap{s}")
         ls = d.fleet.vehicle_link_stats(s) if d.fleet is not None else None
         row: dict[str, Any] = {
-            "system_id": s, "role": "fgw" if s in cfg.fleet.gateways else "fap", "alive": v.alive,
-            "mode": v.mode if v.alive else "lost", "armed": v.armed,
-            "position_enu_m": v.position_enu_m, "position_geo": _geo(d, v.position_enu_m),
-            "position_age_s": v.position_age_s, "target_enu_m": v.target_enu_m,
-            "demand_mbps": v.demand_mbps, "demand_stale": v.demand_stale,
+            "system_id": s,
+            "role": "fgw" if s in cfg.fleet.gateways else "fap",
+            "alive": v.alive,
+            "mode": v.mode if v.alive else "lost",
+            "armed": v.armed,
+            "position_enu_m": v.position_enu_m,
+            "position_geo": _geo(d, v.position_enu_m),
+            "position_age_s": v.position_age_s,
+            "target_enu_m": v.target_enu_m,
+            "demand_mbps": v.demand_mbps,
+            "demand_stale": v.demand_stale,
             "tx_power_set_dbm": set_power if (s in cfg.fleet.gateways or s in planned) else None,
             "tx_power_confirmed_dbm": disp.power_dbm.get(s) if disp is not None else None,
             "margin_db": fap.dispatch_margin_db if fap is not None else None,
@@ -195,24 +225,46 @@ def status(d: "Daemon", obs: Observer | None = None) -> dict[str, Any]:
     plan: dict[str, Any] | None = None
     if p is not None:
         tgt = p.fgw_target_enu_m
-        binding = [f.system_id for f in p.faps
-                   if tgt is not None and math.dist(tgt, f.position_enu_m) <= cfg.planner.min_separation_m + SEPARATION_BINDS_M]
-        plan = {"status": p.status, "tx_power_dbm": p.tx_power_dbm, "fgw_target_enu_m": tgt,
-                "fgw_target_geo": _geo(d, tgt), "age_s": d.clock() - (st.last_plan_s or 0.0),
-                "solve_ms": p.solve_time_s * 1e3, "faps": sorted(planned),
-                "excluded": {str(k): v for k, v in p.excluded.items()},
-                "underserved": p.placement.underserved if p.placement else [], "notes": p.notes,
-                "separation_binds": binding}
-    last = d.decisions.ring[-1] if isinstance(d.decisions, RecentDecisions) and d.decisions.ring else None
+        binding = [
+            f.system_id
+            for f in p.faps
+            if tgt is not None
+            and math.dist(tgt, f.position_enu_m)
+            <= cfg.planner.min_separation_m + SEPARATION_BINDS_M
+        ]
+        plan = {
+            "status": p.status,
+            "tx_power_dbm": p.tx_power_dbm,
+            "fgw_target_enu_m": tgt,
+            "fgw_target_geo": _geo(d, tgt),
+            "age_s": d.clock() - (st.last_plan_s or 0.0),
+            "solve_ms": p.solve_time_s * 1e3,
+            "faps": sorted(planned),
+            "excluded": {str(k): v for k, v in p.excluded.items()},
+            "underserved": p.placement.underserved if p.placement else [],
+            "notes": p.notes,
+            "separation_binds": binding,
+        }
+    last = (
+        d.decisions.ring[-1]
+        if isinstance(d.decisions, RecentDecisions) and d.decisions.ring
+        else None
+    )
     doc = {
         "t": time.time(),
-        "venue": {"min": cfg.venue.min, "max": cfg.venue.max, "origin": cfg.venue.origin.model_dump()},
+        "venue": {
+            "min": cfg.venue.min,
+            "max": cfg.venue.max,
+            "origin": cfg.venue.origin.model_dump(),
+        },
         "min_separation_m": cfg.planner.min_separation_m,
         "gateway": fgw_id,  # the first FGW; "gateways": all of them (several flown together)
         "gateways": list(cfg.fleet.gateways),
         "vehicles": vehicles,
-        "fgw": {"target_enu_m": disp.target_enu if disp is not None else None,
-                "path_enu_m": list(obs.fgw_path) if obs is not None else []},
+        "fgw": {
+            "target_enu_m": disp.target_enu if disp is not None else None,
+            "path_enu_m": list(obs.fgw_path) if obs is not None else [],
+        },
         "plan": plan,
         "counters": {"plans": st.plans, "dispatches": st.dispatches, "errors": st.errors},
         "last_decision": last,
@@ -223,9 +275,19 @@ def status(d: "Daemon", obs: Observer | None = None) -> dict[str, Any]:
     }
     safety = getattr(d, "safety", None)
     if safety is not None:
-        doc["override"] = ({"latched": True, "pilot_mode": safety.latch.pilot_mode, "reason": safety.latch.reason,
-                            "text": safety.alarm_text()} if safety.latched else {"latched": False})
-    pre = getattr(d, "preflight", None)  # the failsafe audit, the fence and the flight gate (service/preflight.py)
+        doc["override"] = (
+            {
+                "latched": True,
+                "pilot_mode": safety.latch.pilot_mode,
+                "reason": safety.latch.reason,
+                "text": safety.alarm_text(),
+            }
+            if safety.latched
+            else {"latched": False}
+        )
+    pre = getattr(
+        d, "preflight", None
+    )  # the failsafe audit, the fence and the flight gate (service/preflight.py)
     if pre is not None:
         doc["preflight"] = {"summary": pre.summary(), **pre.to_json()}
     return finite_or_none(doc)

@@ -53,7 +53,9 @@ class OneShotResult:
     elapsed_s: float = 0.0
 
 
-async def _wait_heard(fleet: Fleet, cfg: ServiceConfig, timeout_s: float) -> tuple[list[int], list[str]]:
+async def _wait_heard(
+    fleet: Fleet, cfg: ServiceConfig, timeout_s: float
+) -> tuple[list[int], list[str]]:
     """FAPs heard with position and demand, and what is missing at the timeout. Listed FAPs: as
     soon as the FGW and every one of them are heard (woken by the registry); ``auto``: after
     listening the whole timeout (another FAP may still appear)."""
@@ -77,8 +79,14 @@ async def _wait_heard(fleet: Fleet, cfg: ServiceConfig, timeout_s: float) -> tup
         await registry.wait_for(all_heard, timeout_s)
     snap = registry.snapshot()
     ids = fap_ids(cfg, snap)
-    ready = [s for s in ids if s in snap and snap[s].alive and snap[s].position_enu_m is not None
-             and snap[s].demand_mbps is not None]
+    ready = [
+        s
+        for s in ids
+        if s in snap
+        and snap[s].alive
+        and snap[s].position_enu_m is not None
+        and snap[s].demand_mbps is not None
+    ]
     missing = [f"FAP {s}" for s in ids if s not in ready]
     g = snap.get(gw)
     if g is None or not g.alive or g.position_enu_m is None:
@@ -88,19 +96,29 @@ async def _wait_heard(fleet: Fleet, cfg: ServiceConfig, timeout_s: float) -> tup
     return ready, missing
 
 
-async def dispatch_once(cfg: ServiceConfig, timeout_s: float = 10.0, wait_arrival: bool = False) -> OneShotResult:
+async def dispatch_once(
+    cfg: ServiceConfig, timeout_s: float = 10.0, wait_arrival: bool = False
+) -> OneShotResult:
     t0 = time.monotonic()
     async with Fleet.open(fleet_config(cfg)) as fleet:
         ready, missing = await _wait_heard(fleet, cfg, timeout_s)
         if missing:
-            return OneShotResult(EXIT_MISSING, "not heard within %g s: %s" % (timeout_s, ", ".join(missing)),
-                                 elapsed_s=time.monotonic() - t0)
+            return OneShotResult(
+                EXIT_MISSING,
+                "not heard within %g s: %s" % (timeout_s, ", ".join(missing)),
+                elapsed_s=time.monotonic() - t0,
+            )
         snap = fleet.registry.snapshot()
         p = plan(cfg, snap)
         summary = plan_summary(p, snap)
         if p.tx_power_dbm is None:
-            return OneShotResult(EXIT_MISSING, "nothing to plan: " + "; ".join(p.notes), p, summary,
-                                 time.monotonic() - t0)
+            return OneShotResult(
+                EXIT_MISSING,
+                "nothing to plan: " + "; ".join(p.notes),
+                p,
+                summary,
+                time.monotonic() - t0,
+            )
         pre = Preflight(fleet, cfg)
         pre.watch_identity()
         await pre.prepare_fgw()
@@ -109,12 +127,18 @@ async def dispatch_once(cfg: ServiceConfig, timeout_s: float = 10.0, wait_arriva
         pre.close()
         if block is not None:
             summary["action"] = "none: FGW not flown"
-            return OneShotResult(EXIT_PREFLIGHT, f"FGW not flown: {block}", p, summary, time.monotonic() - t0)
+            return OneShotResult(
+                EXIT_PREFLIGHT, f"FGW not flown: {block}", p, summary, time.monotonic() - t0
+            )
         gw = cfg.fleet.gateway
         safety = Safety(cfg, first_sight_counts=False)
         unwatch = safety.attach(fleet.link)
-        port = SafePort(MavlinkPort(fleet, cfg), safety, lambda: [f.position_enu_m for f in p.faps],
-                        lambda: fleet.offboard.stop(gw))
+        port = SafePort(
+            MavlinkPort(fleet, cfg),
+            safety,
+            lambda: [f.position_enu_m for f in p.faps],
+            lambda: fleet.offboard.stop(gw),
+        )
         d = Dispatcher(port, cfg)
         applying = asyncio.ensure_future(d.apply(p, wait_arrival=wait_arrival))
         safety.on_event(lambda what, s: applying.cancel() if what == "latched" else None)
@@ -127,17 +151,30 @@ async def dispatch_once(cfg: ServiceConfig, timeout_s: float = 10.0, wait_arriva
             unwatch()
             fleet.offboard.stop(gw)
             summary["override"] = safety.latch.reason
-            return OneShotResult(EXIT_OVERRIDE, f"operator override: {safety.latch.reason}; the FGW's mode "
-                                 "was left alone", p, summary, time.monotonic() - t0)
+            return OneShotResult(
+                EXIT_OVERRIDE,
+                f"operator override: {safety.latch.reason}; the FGW's mode was left alone",
+                p,
+                summary,
+                time.monotonic() - t0,
+            )
         summary.update(outcome_summary(out, "one-shot"))
         hand_over = "none (operator override)"
-        if safety.latch.command("hold"):  # the hand-over (hold or DO_REPOSITION) is the service's own
-            hand_over = await _hand_over(fleet, cfg, p, out.arrived if out.arrived is not None else _arrived(fleet, cfg, p))
+        if safety.latch.command(
+            "hold"
+        ):  # the hand-over (hold or DO_REPOSITION) is the service's own
+            hand_over = await _hand_over(
+                fleet, cfg, p, out.arrived if out.arrived is not None else _arrived(fleet, cfg, p)
+            )
         summary["fgw"] = fgw_summary(fleet, cfg, hand_over)
         unwatch()
         reason, code = "all confirmed", EXIT_OK
         if not out.all_confirmed:
-            bad = {s: r.status.value for s, r in {**out.power_results, **out.lowered}.items() if not r.ok}
+            bad = {
+                s: r.status.value
+                for s, r in {**out.power_results, **out.lowered}.items()
+                if not r.ok
+            }
             reason = f"not confirmed: {bad or ''} {out.detail}".strip()
             if out.mode is not None and not out.mode.ok:
                 reason += f"; offboard {out.mode.status}"
@@ -153,7 +190,10 @@ def _arrived(fleet: Fleet, cfg: ServiceConfig, p: Plan) -> bool:
     v = fleet.registry.vehicle(cfg.fleet.gateway)
     if v is None or v.position is None or p.fgw_target_enu_m is None:
         return False
-    return math.dist(v.position.value.enu.as_tuple(), p.fgw_target_enu_m) <= cfg.dispatch.arrival_tolerance_m
+    return (
+        math.dist(v.position.value.enu.as_tuple(), p.fgw_target_enu_m)
+        <= cfg.dispatch.arrival_tolerance_m
+    )
 
 
 def fgw_summary(fleet: Fleet, cfg: ServiceConfig, hand_over: str) -> dict[str, Any]:
@@ -163,9 +203,15 @@ def fgw_summary(fleet: Fleet, cfg: ServiceConfig, hand_over: str) -> dict[str, A
     v = fleet.registry.vehicle(gw)
     flavour = v.flavour if v is not None else None
     pos = v.position.value.enu.as_tuple() if v is not None and v.position is not None else None
-    return {"system_id": gw, "flavour": flavour.value if flavour is not None else None,
-            "mode_used": {Flavour.PX4: "OFFBOARD", Flavour.ARDUPILOT: "GUIDED"}.get(flavour) if flavour else None,  # type: ignore[call-overload]
-            "hand_over": hand_over, "position_after_enu_m": None if pos is None else [round(x, 3) for x in pos]}
+    return {
+        "system_id": gw,
+        "flavour": flavour.value if flavour is not None else None,
+        "mode_used": {Flavour.PX4: "OFFBOARD", Flavour.ARDUPILOT: "GUIDED"}.get(flavour)
+        if flavour
+        else None,  # type: ignore[call-overload]
+        "hand_over": hand_over,
+        "position_after_enu_m": None if pos is None else [round(x, 3) for x in pos],
+    }
 
 
 async def _hand_over(fleet: Fleet, cfg: ServiceConfig, p: Plan, arrived: bool) -> str:
@@ -183,10 +229,16 @@ async def _hand_over(fleet: Fleet, cfg: ServiceConfig, p: Plan, arrived: bool) -
     elif v.flavour is Flavour.PX4:
         done = "reposition"
         g = p.fgw_target_geo
-        await fleet.commands.command_int(gw, v.autopilot_component or mavlink2.MAV_COMP_ID_AUTOPILOT1,
-                                         mavlink2.MAV_CMD_DO_REPOSITION, [-1.0, 1.0, 0.0, float("nan")],
-                                         x=int(round(g.lat_deg * 1e7)), y=int(round(g.lon_deg * 1e7)),
-                                         z=g.alt_amsl_m, frame=mavlink2.MAV_FRAME_GLOBAL_INT)
+        await fleet.commands.command_int(
+            gw,
+            v.autopilot_component or mavlink2.MAV_COMP_ID_AUTOPILOT1,
+            mavlink2.MAV_CMD_DO_REPOSITION,
+            [-1.0, 1.0, 0.0, float("nan")],
+            x=int(round(g.lat_deg * 1e7)),
+            y=int(round(g.lon_deg * 1e7)),
+            z=g.alt_amsl_m,
+            frame=mavlink2.MAV_FRAME_GLOBAL_INT,
+        )
     fleet.offboard.stop(gw)
     return done
 
@@ -195,8 +247,18 @@ def summary_table(res: OneShotResult) -> Any:
     from rich.table import Table
 
     s = res.summary
-    t = Table(title=f"fgwp-mav dispatch: {res.reason} (exit {res.exit_code}, {res.elapsed_s:.1f} s)")
-    for col in ("system", "role", "position (m)", "demand Mbit/s", "margin dB", "TX power", "confirmed"):
+    t = Table(
+        title=f"fgwp-mav dispatch: {res.reason} (exit {res.exit_code}, {res.elapsed_s:.1f} s)"
+    )
+    for col in (
+        "system",
+        "role",
+        "position (m)",
+        "demand Mbit/s",
+        "margin dB",
+        "TX power",
+        "confirmed",
+    ):
         t.add_column(col, justify="right")
     conf = s.get("confirmed", {})
     margins = s.get("margins_db", {})
@@ -208,14 +270,24 @@ def summary_table(res: OneShotResult) -> Any:
         if str(fgw.get("system_id")) == sid and fgw.get("position_after_enu_m") is not None:
             pos = fgw["position_after_enu_m"]  # after the move, not before
         c = conf.get(sid, {})
-        t.add_row(sid, role, "-" if pos is None else "(%.1f, %.1f, %.1f)" % tuple(pos),
-                  "-" if v.get("demand_mbps") is None else f"{v['demand_mbps']:.1f}",
-                  "-" if sid not in margins else f"{margins[sid]:+.2f}",
-                  "-" if c.get("value") is None else f"{c['value']:g} dBm", c.get("status", "-"))
+        t.add_row(
+            sid,
+            role,
+            "-" if pos is None else "(%.1f, %.1f, %.1f)" % tuple(pos),
+            "-" if v.get("demand_mbps") is None else f"{v['demand_mbps']:.1f}",
+            "-" if sid not in margins else f"{margins[sid]:+.2f}",
+            "-" if c.get("value") is None else f"{c['value']:g} dBm",
+            c.get("status", "-"),
+        )
     tgt = s.get("fgw_target_enu_m")
     if tgt:
-        t.caption = (f"plan {s.get('status')}: FGW to ({tgt[0]:.2f}, {tgt[1]:.2f}, {tgt[2]:.2f}) m at "
-                     f"{s.get('tx_power_dbm')} dBm; action {s.get('action')}; arrived {s.get('arrived')}"
-                     + (f"; {fgw.get('flavour')} in {fgw.get('mode_used')}, hand-over {fgw.get('hand_over')}"
-                        if fgw else ""))
+        t.caption = (
+            f"plan {s.get('status')}: FGW to ({tgt[0]:.2f}, {tgt[1]:.2f}, {tgt[2]:.2f}) m at "
+            f"{s.get('tx_power_dbm')} dBm; action {s.get('action')}; arrived {s.get('arrived')}"
+            + (
+                f"; {fgw.get('flavour')} in {fgw.get('mode_used')}, hand-over {fgw.get('hand_over')}"
+                if fgw
+                else ""
+            )
+        )
     return t

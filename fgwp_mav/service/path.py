@@ -21,13 +21,21 @@ def segment_clearance_m(a: ArrayLike, b: ArrayLike, points: ArrayLike) -> NDArra
     return np.linalg.norm(P - (a + t[:, None] * ab), axis=1)
 
 
-def safe_path(start: ArrayLike, target: ArrayLike, faps: ArrayLike, d_m: float, box_lo: ArrayLike,
-              box_hi: ArrayLike) -> list[tuple[float, float, float]] | None:
+def safe_path(
+    start: ArrayLike,
+    target: ArrayLike,
+    faps: ArrayLike,
+    d_m: float,
+    box_lo: ArrayLike,
+    box_hi: ArrayLike,
+) -> list[tuple[float, float, float]] | None:
     """Waypoints from ``start`` to ``target`` (the last is the target), or None when neither the
     straight path nor any one-waypoint detour keeps ``d_m`` from every FAP."""
     a, b = np.asarray(start, float), np.asarray(target, float)
     P = np.asarray(faps, float).reshape(-1, 3)
-    P = P[np.linalg.norm(P - a, axis=1) >= d_m * (1 - 1e-9)]  # already too close: moving away is all we can do
+    P = P[
+        np.linalg.norm(P - a, axis=1) >= d_m * (1 - 1e-9)
+    ]  # already too close: moving away is all we can do
     tgt = tuple(float(x) for x in b)
     if not len(P) or segment_clearance_m(a, b, P).min() >= d_m * (1 - 1e-9):
         return [tgt]  # type: ignore[list-item]
@@ -43,7 +51,8 @@ def safe_path(start: ArrayLike, target: ArrayLike, faps: ArrayLike, d_m: float, 
     for r in (1.0, 2.0, 3.0, 4.0):
         for ang in np.linspace(0.0, 2 * np.pi, 8, endpoint=False):
             w = np.clip(mid + r * d_m * (np.cos(ang) * v1 + np.sin(ang) * v2), lo, hi)
-            if (segment_clearance_m(a, w, P).min() >= d_m * (1 - 1e-9)
-                    and segment_clearance_m(w, b, P).min() >= d_m * (1 - 1e-9)):
+            if segment_clearance_m(a, w, P).min() >= d_m * (1 - 1e-9) and segment_clearance_m(
+                w, b, P
+            ).min() >= d_m * (1 - 1e-9):
                 return [tuple(float(x) for x in w), tgt]  # type: ignore[list-item]
     return None

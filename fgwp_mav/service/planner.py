@@ -54,8 +54,12 @@ def distance_from_venue_m(cfg: ServiceConfig, position_enu_m: tuple[float, float
     return math.sqrt(dx * dx + dy * dy + dz * dz)
 
 
-def implausible_position(cfg: ServiceConfig, position_enu_m: tuple[float, float, float], at_s: float | None,
-                         previous: Fix | None) -> str | None:
+def implausible_position(
+    cfg: ServiceConfig,
+    position_enu_m: tuple[float, float, float],
+    at_s: float | None,
+    previous: Fix | None,
+) -> str | None:
     """Why a FAP's position cannot be believed (None: plausible): farther than
     ``max_distance_from_venue_m`` from the venue, or a jump from ``previous`` faster than
     ``max_speed_m_s`` (plus :data:`JUMP_SLACK_M`)."""
@@ -67,12 +71,16 @@ def implausible_position(cfg: ServiceConfig, position_enu_m: tuple[float, float,
         jump = math.dist(position_enu_m, previous.position_enu_m)
         dt = max(at_s - previous.at_s, 0.0)
         if jump > p.max_speed_m_s * dt + JUMP_SLACK_M:
-            return (f"implausible jump: {jump:.1f} m in {dt:.2f} s from the last accepted fix "
-                    f"(max_speed_m_s {p.max_speed_m_s:g})")
+            return (
+                f"implausible jump: {jump:.1f} m in {dt:.2f} s from the last accepted fix "
+                f"(max_speed_m_s {p.max_speed_m_s:g})"
+            )
     return None
 
 
-def next_fixes(fixes: dict[int, Fix], p: "Plan", snapshot: dict[int, VehicleSnapshot], now_s: float) -> dict[int, Fix]:
+def next_fixes(
+    fixes: dict[int, Fix], p: Plan, snapshot: dict[int, VehicleSnapshot], now_s: float
+) -> dict[int, Fix]:
     """The fixes after plan ``p``: each planned FAP's reported position becomes its reference."""
     out = dict(fixes)
     for f in p.faps:
@@ -90,7 +98,9 @@ class PlannedFap:
     demand_mbps: float
     demand_age_s: float | None
     stale_demand: bool
-    mcs_demand_mbps: float | None = None  # the demand the MCS choice uses (calm.hold_mcs); None: demand_mbps
+    mcs_demand_mbps: float | None = (
+        None  # the demand the MCS choice uses (calm.hold_mcs); None: demand_mbps
+    )
 
 
 @dataclass(frozen=True)
@@ -122,8 +132,12 @@ def fap_ids(cfg: ServiceConfig, snapshot: dict[int, VehicleSnapshot]) -> list[in
     return list(ap)
 
 
-def select_faps(cfg: ServiceConfig, snapshot: dict[int, VehicleSnapshot], fixes: dict[int, Fix] | None = None,
-                now_s: float | None = None) -> tuple[list[PlannedFap], dict[int, str]]:
+def select_faps(
+    cfg: ServiceConfig,
+    snapshot: dict[int, VehicleSnapshot],
+    fixes: dict[int, Fix] | None = None,
+    now_s: float | None = None,
+) -> tuple[list[PlannedFap], dict[int, str]]:
     """The FAPs to plan for, and every one left out with the reason. ``fixes`` and ``now_s``
     (the clock the fixes are on) enable the jump gate; without them only the distance gate applies."""
     f, p = cfg.fleet, cfg.planner
@@ -140,10 +154,18 @@ def select_faps(cfg: ServiceConfig, snapshot: dict[int, VehicleSnapshot], fixes:
         if not v.armed or v.landed:  # on the ground: nothing to serve from there
             excluded[sid] = "disarmed" if not v.armed else "landed"
             continue
-        if v.position_enu_m is None or v.position_age_s is None or v.position_age_s > f.position_stale_s:
+        if (
+            v.position_enu_m is None
+            or v.position_age_s is None
+            or v.position_age_s > f.position_stale_s
+        ):
             excluded[sid] = "no fresh position"
             continue
-        use_target = v.target_enu_m is not None and v.target_age_s is not None and v.target_age_s <= f.position_stale_s
+        use_target = (
+            v.target_enu_m is not None
+            and v.target_age_s is not None
+            and v.target_age_s <= f.position_stale_s
+        )
         pos = v.target_enu_m if use_target else v.position_enu_m
         at_s = None if now_s is None else now_s - v.position_age_s
         why = implausible_position(cfg, tuple(v.position_enu_m), at_s, fixes.get(sid))  # type: ignore[arg-type]
@@ -157,10 +179,14 @@ def select_faps(cfg: ServiceConfig, snapshot: dict[int, VehicleSnapshot], fixes:
             excluded[sid] = "no demand report"
             continue
         stale = v.demand_stale
-        if stale and (p.stale_demand == "exclude" or (v.demand_age_s or math.inf) > p.stale_demand_max_s):
+        if stale and (
+            p.stale_demand == "exclude" or (v.demand_age_s or math.inf) > p.stale_demand_max_s
+        ):
             excluded[sid] = f"demand stale ({v.demand_age_s:.1f} s old)"
             continue
-        faps.append(PlannedFap(sid, tuple(pos), use_target, float(v.demand_mbps), v.demand_age_s, stale))  # type: ignore[arg-type]
+        faps.append(
+            PlannedFap(sid, tuple(pos), use_target, float(v.demand_mbps), v.demand_age_s, stale)
+        )  # type: ignore[arg-type]
     return faps, excluded
 
 
@@ -171,14 +197,24 @@ def scenario_for(cfg: ServiceConfig, faps: list[PlannedFap]) -> Scenario:
     r = cfg.radio
     head = {
         "venue": {"min": cfg.venue.min, "max": cfg.venue.max},
-        "radio": {"frequency_hz": r.frequency_hz, "noise_dbm": r.noise_dbm, "p_min_dbm": r.p_min_dbm,
-                  "p_max_dbm": r.p_max_dbm, "tx_power_step_db": r.tx_power_step_db, "mcs_table": r.mcs_table},
+        "radio": {
+            "frequency_hz": r.frequency_hz,
+            "noise_dbm": r.noise_dbm,
+            "p_min_dbm": r.p_min_dbm,
+            "p_max_dbm": r.p_max_dbm,
+            "tx_power_step_db": r.tx_power_step_db,
+            "mcs_table": r.mcs_table,
+        },
         "min_separation_m": cfg.planner.min_separation_m,
         "snr_margin_db": r.snr_margin_db,
         "gateways": len(cfg.fleet.gateways),
     }
-    return scenario_from_columns(head, [f"fap{x.system_id}" for x in faps], [x.position_enu_m for x in faps],
-                                 [max((x.mcs_demand_mbps or x.demand_mbps) * 1e6, ZERO_DEMAND_BPS) for x in faps])
+    return scenario_from_columns(
+        head,
+        [f"fap{x.system_id}" for x in faps],
+        [x.position_enu_m for x in faps],
+        [max((x.mcs_demand_mbps or x.demand_mbps) * 1e6, ZERO_DEMAND_BPS) for x in faps],
+    )
 
 
 def origin_of(cfg: ServiceConfig) -> GeoPoint:
@@ -186,8 +222,14 @@ def origin_of(cfg: ServiceConfig) -> GeoPoint:
     return GeoPoint(o.lat, o.lon, o.alt)
 
 
-def plan(cfg: ServiceConfig, snapshot: dict[int, VehicleSnapshot], previous: Plan | None = None,
-         method: str = "exact", fixes: dict[int, Fix] | None = None, now_s: float | None = None) -> Plan:
+def plan(
+    cfg: ServiceConfig,
+    snapshot: dict[int, VehicleSnapshot],
+    previous: Plan | None = None,
+    method: str = "exact",
+    fixes: dict[int, Fix] | None = None,
+    now_s: float | None = None,
+) -> Plan:
     """The F-GWP plan for this snapshot (exact solver; replay may ask for another ``method``).
     Infeasible: ``p_max`` and the position with the smallest shortfall, the under-served FAPs in
     ``placement.underserved``. ``previous``: the last plan, for the MCS hysteresis
@@ -206,12 +248,27 @@ def plan(cfg: ServiceConfig, snapshot: dict[int, VehicleSnapshot], previous: Pla
         notes.append("infeasible even at p_max; under-served: " + ", ".join(placement.underserved))
     targets = [tuple(float(x) for x in q) for q in (placement.positions or [placement.position])]
     geos = [enu_to_geodetic(EnuPoint(*q), origin_of(cfg)) for q in targets]
-    return Plan(faps, excluded, placement, targets[0], geos[0], float(placement.dispatch_tx_power_dbm),  # type: ignore[arg-type]
-                placement.diagnostics.solve_time_s, notes, targets, geos)  # type: ignore[arg-type]
+    return Plan(
+        faps,
+        excluded,
+        placement,
+        targets[0],
+        geos[0],
+        float(placement.dispatch_tx_power_dbm),  # type: ignore[arg-type]
+        placement.diagnostics.solve_time_s,
+        notes,
+        targets,
+        geos,
+    )  # type: ignore[arg-type]
 
 
-def significant_change(cfg: ServiceConfig, last: Plan | None, snapshot: dict[int, VehicleSnapshot],
-                       fixes: dict[int, Fix] | None = None, now_s: float | None = None) -> str | None:
+def significant_change(
+    cfg: ServiceConfig,
+    last: Plan | None,
+    snapshot: dict[int, VehicleSnapshot],
+    fixes: dict[int, Fix] | None = None,
+    now_s: float | None = None,
+) -> str | None:
     """A reason to plan at once (before the period): the set of FAPs changed, a demand moved by
     more than ``demand_change_ratio``, a FAP target moved by more than ``target_move_m``."""
     if last is None:
@@ -222,7 +279,9 @@ def significant_change(cfg: ServiceConfig, last: Plan | None, snapshot: dict[int
     old = {f.system_id: f for f in last.faps}
     for f in faps:
         o = old[f.system_id]
-        if abs(f.demand_mbps - o.demand_mbps) > cfg.planner.demand_change_ratio * max(o.demand_mbps, 1e-9):
+        if abs(f.demand_mbps - o.demand_mbps) > cfg.planner.demand_change_ratio * max(
+            o.demand_mbps, 1e-9
+        ):
             return f"demand of {f.system_id} changed"
         if math.dist(f.position_enu_m, o.position_enu_m) > cfg.planner.target_move_m:
             return f"FAP {f.system_id} moved"

@@ -27,9 +27,10 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterable, Iterator
+from typing import Any
 
 from fleet.link import LinkConfig, MavLink
 from fleet.registry import Registry, VehicleSnapshot
@@ -85,13 +86,20 @@ def read_recorded_decisions(path: str | Path) -> list[RecordedDecision]:
     for n, e in enumerate(entries, 1):
         try:
             tgt = e.get("fgw_target_enu_m")
-            out.append(RecordedDecision(
-                t_s=float(e["t"]), snapshot_s=float(e["t"]) - float(e.get("plan_ms", 0.0)) / 1e3,
-                reason=str(e.get("reason", "")), action=str(e.get("action", "")), status=str(e["status"]),
-                faps=[int(x) for x in e["faps"]], tx_power_dbm=_num(e.get("tx_power_dbm")),
-                required_tx_power_dbm=_num(e.get("required_tx_power_dbm")),
-                fgw_target_enu_m=tuple(float(x) for x in tgt) if tgt is not None else None,  # type: ignore[arg-type]
-                snapshot={int(k): v for k, v in (e.get("snapshot") or {}).items()}))
+            out.append(
+                RecordedDecision(
+                    t_s=float(e["t"]),
+                    snapshot_s=float(e["t"]) - float(e.get("plan_ms", 0.0)) / 1e3,
+                    reason=str(e.get("reason", "")),
+                    action=str(e.get("action", "")),
+                    status=str(e["status"]),
+                    faps=[int(x) for x in e["faps"]],
+                    tx_power_dbm=_num(e.get("tx_power_dbm")),
+                    required_tx_power_dbm=_num(e.get("required_tx_power_dbm")),
+                    fgw_target_enu_m=tuple(float(x) for x in tgt) if tgt is not None else None,  # type: ignore[arg-type]
+                    snapshot={int(k): v for k, v in (e.get("snapshot") or {}).items()},
+                )
+            )
         except (ValueError, KeyError, TypeError) as err:
             raise ReplayError(f"{p} entry {n}: not a decision-log entry ({err!r})") from None
     if not out and p.stat().st_size > 0:
@@ -140,9 +148,17 @@ def compare(p: Plan, snap: dict[int, VehicleSnapshot], rec: RecordedDecision) ->
     else:
         dx = math.dist(p.fgw_target_enu_m, rec.fgw_target_enu_m)
     if dx is not None and dx > POSITION_TOLERANCE_M:
-        diffs.append(f"FGW target {_fmt_pos(p.fgw_target_enu_m)} vs recorded {_fmt_pos(rec.fgw_target_enu_m)} "
-                     f"({dx:.3f} m apart)")
-    return Comparison(not diffs, diffs, _diff(p.tx_power_dbm, rec.tx_power_dbm), dx, snapshot_differences(snap, rec))
+        diffs.append(
+            f"FGW target {_fmt_pos(p.fgw_target_enu_m)} vs recorded {_fmt_pos(rec.fgw_target_enu_m)} "
+            f"({dx:.3f} m apart)"
+        )
+    return Comparison(
+        not diffs,
+        diffs,
+        _diff(p.tx_power_dbm, rec.tx_power_dbm),
+        dx,
+        snapshot_differences(snap, rec),
+    )
 
 
 def snapshot_differences(snap: dict[int, VehicleSnapshot], rec: RecordedDecision) -> list[str]:
@@ -156,10 +172,17 @@ def snapshot_differences(snap: dict[int, VehicleSnapshot], rec: RecordedDecision
             out.append(f"system {s} alive {v.alive} vs recorded {r.get('alive')}")
         rp = r.get("position")
         if (rp is None) != (v.position_enu_m is None) or (
-                rp is not None and v.position_enu_m is not None and math.dist(rp, v.position_enu_m) > POSITION_TOLERANCE_M):
-            out.append(f"system {s} position {_fmt_pos(v.position_enu_m)} vs recorded {_fmt_pos(rp)}")
+            rp is not None
+            and v.position_enu_m is not None
+            and math.dist(rp, v.position_enu_m) > POSITION_TOLERANCE_M
+        ):
+            out.append(
+                f"system {s} position {_fmt_pos(v.position_enu_m)} vs recorded {_fmt_pos(rp)}"
+            )
         if r.get("demand_mbps") != v.demand_mbps:
-            out.append(f"system {s} demand {v.demand_mbps} vs recorded {r.get('demand_mbps')} Mbit/s")
+            out.append(
+                f"system {s} demand {v.demand_mbps} vs recorded {r.get('demand_mbps')} Mbit/s"
+            )
     return out
 
 
@@ -236,7 +259,9 @@ class _ReplayClock:
         return self.now_s
 
 
-RUN_START_SLACK_S = 1.0  # the daemon plans as soon as its link is open: maybe before the first frame arrives
+RUN_START_SLACK_S = (
+    1.0  # the daemon plans as soon as its link is open: maybe before the first frame arrives
+)
 
 
 def would_dispatch(cfg: ServiceConfig, p: Plan, target_enu_m: Any, power_dbm: float | None) -> bool:
@@ -247,28 +272,49 @@ def would_dispatch(cfg: ServiceConfig, p: Plan, target_enu_m: Any, power_dbm: fl
     if target_enu_m is None or power_dbm is None:
         return True
     t = cfg.planner
-    return (abs(p.tx_power_dbm - power_dbm) >= max(t.power_threshold_db, 1e-9)
-            or math.dist(target_enu_m, p.fgw_target_enu_m) >= max(t.move_threshold_m, 1e-9))
+    return abs(p.tx_power_dbm - power_dbm) >= max(t.power_threshold_db, 1e-9) or math.dist(
+        target_enu_m, p.fgw_target_enu_m
+    ) >= max(t.move_threshold_m, 1e-9)
 
 
-def replay(cfg: ServiceConfig, tlogs: Iterable[str | Path], decisions: list[RecordedDecision] | None = None, *,
-           method: str = "exact", speed: float | None = None, on_plan: Callable[[ReplayedPlan], None] | None = None,
-           sleep: Callable[[float], None] = time.sleep) -> ReplayResult:
+def replay(
+    cfg: ServiceConfig,
+    tlogs: Iterable[str | Path],
+    decisions: list[RecordedDecision] | None = None,
+    *,
+    method: str = "exact",
+    speed: float | None = None,
+    on_plan: Callable[[ReplayedPlan], None] | None = None,
+    sleep: Callable[[float], None] = time.sleep,
+) -> ReplayResult:
     """Replay ``tlogs`` under ``cfg``; plan at the ``decisions``' instants (None: on the daemon's
     own schedule). ``speed``: recorded seconds per real second (None: as fast as possible)."""
     clock = _ReplayClock()
     m, f = cfg.mavlink, cfg.fleet
     allowed = None if f.access_points == "auto" else frozenset([f.gateway, *f.access_points])
-    link = MavLink(LinkConfig(system_id=m.system_id, component_id=m.component_id, allowed_systems=allowed,
-                              max_datagrams_per_s_per_peer=1e12), clock=clock)
+    link = MavLink(
+        LinkConfig(
+            system_id=m.system_id,
+            component_id=m.component_id,
+            allowed_systems=allowed,
+            max_datagrams_per_s_per_peer=1e12,
+        ),
+        clock=clock,
+    )
     if m.signing_key_file:  # a signed fleet: check signatures as live, "now" being the replay clock
         try:
             key = SigningKey.from_file(m.signing_key_file)
         except SigningKeyError as e:
             raise ReplayError(f"mavlink.signing_key_file: {e}") from None
-        link._verifier = Verifier(key, lambda: timestamp_now(clock))  # the link's own one reads the wall clock
-    registry = Registry(origin_of(cfg), heartbeat_timeout_s=f.heartbeat_timeout_s, demand_stale_s=f.demand_stale_s,
-                        clock=clock)
+        link._verifier = Verifier(
+            key, lambda: timestamp_now(clock)
+        )  # the link's own one reads the wall clock
+    registry = Registry(
+        origin_of(cfg),
+        heartbeat_timeout_s=f.heartbeat_timeout_s,
+        demand_stale_s=f.demand_stale_s,
+        clock=clock,
+    )
     registry.attach(link)
     res = ReplayResult()
     ours = (m.system_id, m.component_id)
@@ -279,32 +325,45 @@ def replay(cfg: ServiceConfig, tlogs: Iterable[str | Path], decisions: list[Reco
     next_period_s = -math.inf
     wall0 = time.monotonic()
 
-    sent: dict[str, Any] = {"target": None, "power": None}  # what the daemon's dispatcher would hold
-    fixes: list[dict[int, Fix]] = [{}]  # each FAP's last plausible fix (the jump gate), as the daemon keeps it
+    sent: dict[str, Any] = {
+        "target": None,
+        "power": None,
+    }  # what the daemon's dispatcher would hold
+    fixes: list[dict[int, Fix]] = [
+        {}
+    ]  # each FAP's last plausible fix (the jump gate), as the daemon keeps it
 
     def plan_at(at_s: float, reason: str, rec: RecordedDecision | None) -> None:
         nonlocal last
         clock.now_s = at_s
         snap = registry.snapshot(at_s)
-        p = plan(cfg, snap, last, method, fixes[0], at_s)  # the previous plan (MCS hysteresis) and fixes, as the daemon
+        p = plan(
+            cfg, snap, last, method, fixes[0], at_s
+        )  # the previous plan (MCS hysteresis) and fixes, as the daemon
         fixes[0] = next_fixes(fixes[0], p, snap, at_s)
         p, _ = calm_plan(cfg, p, sent["target"])  # calm flight, from where the FGW was last sent
         if would_dispatch(cfg, p, sent["target"], sent["power"]):
             sent["target"], sent["power"] = p.fgw_target_enu_m, p.tx_power_dbm
         last = p
-        rp = ReplayedPlan(at_s, reason, p, snap, rec, compare(p, snap, rec) if rec is not None else None)
+        rp = ReplayedPlan(
+            at_s, reason, p, snap, rec, compare(p, snap, rec) if rec is not None else None
+        )
         res.plans.append(rp)
         if on_plan is not None:
             on_plan(rp)
 
-    def advance_to(t_s: float) -> None:  # plan at every instant up to t_s (frames at t_s come after)
+    def advance_to(
+        t_s: float,
+    ) -> None:  # plan at every instant up to t_s (frames at t_s come after)
         nonlocal i, next_check_s, next_period_s
         if decisions is not None:
             while i < len(pending) and pending[i].snapshot_s <= t_s:
                 d = pending[i]
                 i += 1
                 if res.first_s is not None and d.snapshot_s >= res.first_s - RUN_START_SLACK_S:
-                    plan_at(d.snapshot_s, d.reason, d)  # (a plan made before the first frame: nothing heard yet)
+                    plan_at(
+                        d.snapshot_s, d.reason, d
+                    )  # (a plan made before the first frame: nothing heard yet)
                 else:
                     res.decisions_outside += 1
             return
@@ -348,17 +407,28 @@ def plan_json(rp: ReplayedPlan) -> dict[str, Any]:
     """One replayed plan (beside the recorded one) as plain JSON data."""
     p = rp.plan
     out: dict[str, Any] = {
-        "t": rp.at_s, "reason": rp.reason,
-        "replayed": {"faps": [f.system_id for f in p.faps], "status": p.status, "tx_power_dbm": p.tx_power_dbm,
-                     "required_tx_power_dbm": p.placement.required_tx_power_dbm if p.placement else None,
-                     "fgw_target_enu_m": p.fgw_target_enu_m, "method": p.placement.method if p.placement else None,
-                     "excluded": {str(k): v for k, v in p.excluded.items()}},
+        "t": rp.at_s,
+        "reason": rp.reason,
+        "replayed": {
+            "faps": [f.system_id for f in p.faps],
+            "status": p.status,
+            "tx_power_dbm": p.tx_power_dbm,
+            "required_tx_power_dbm": p.placement.required_tx_power_dbm if p.placement else None,
+            "fgw_target_enu_m": p.fgw_target_enu_m,
+            "method": p.placement.method if p.placement else None,
+            "excluded": {str(k): v for k, v in p.excluded.items()},
+        },
     }
     if rp.recorded is not None and rp.comparison is not None:
         r, c = rp.recorded, rp.comparison
-        out["recorded"] = {"faps": r.faps, "status": r.status, "tx_power_dbm": r.tx_power_dbm,
-                           "required_tx_power_dbm": r.required_tx_power_dbm,
-                           "fgw_target_enu_m": r.fgw_target_enu_m, "action": r.action}
+        out["recorded"] = {
+            "faps": r.faps,
+            "status": r.status,
+            "tx_power_dbm": r.tx_power_dbm,
+            "required_tx_power_dbm": r.required_tx_power_dbm,
+            "fgw_target_enu_m": r.fgw_target_enu_m,
+            "action": r.action,
+        }
         out["match"] = c.matches
         out["differences"] = c.differences
         out["snapshot_differences"] = c.snapshot_differences
@@ -381,18 +451,33 @@ def plan_line(rp: ReplayedPlan) -> str:
 
 
 def summary_json(res: ReplayResult, method: str) -> dict[str, Any]:
-    return {"plans": len(res.plans), "compared": res.compared, "matching": res.matching,
-            "differing": res.compared - res.matching, "frames_fed": res.frames_fed, "own_frames": res.own_frames,
-            "first_t": res.first_s, "last_t": res.last_s, "decisions_outside_tlog": res.decisions_outside,
-            "method": method, "link": res.link_counters}
+    return {
+        "plans": len(res.plans),
+        "compared": res.compared,
+        "matching": res.matching,
+        "differing": res.compared - res.matching,
+        "frames_fed": res.frames_fed,
+        "own_frames": res.own_frames,
+        "first_t": res.first_s,
+        "last_t": res.last_s,
+        "decisions_outside_tlog": res.decisions_outside,
+        "method": method,
+        "link": res.link_counters,
+    }
 
 
 def summary_line(res: ReplayResult, method: str) -> str:
     span = (res.last_s - res.first_s) if res.first_s is not None and res.last_s is not None else 0.0
-    text = (f"replayed {span:.1f} s: {res.frames_fed} fleet frames ({res.own_frames} of ours skipped), "
-            f"{len(res.plans)} plans ({method})")
+    text = (
+        f"replayed {span:.1f} s: {res.frames_fed} fleet frames ({res.own_frames} of ours skipped), "
+        f"{len(res.plans)} plans ({method})"
+    )
     if res.compared:
-        text += f"; {res.matching} of {res.compared} as recorded, {res.compared - res.matching} differ"
+        text += (
+            f"; {res.matching} of {res.compared} as recorded, {res.compared - res.matching} differ"
+        )
     if res.decisions_outside:
-        text += f"; {res.decisions_outside} recorded decisions outside this tlog (other runs) ignored"
+        text += (
+            f"; {res.decisions_outside} recorded decisions outside this tlog (other runs) ignored"
+        )
     return text

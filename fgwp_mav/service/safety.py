@@ -37,9 +37,10 @@ import logging
 import math
 import time
 from collections import Counter
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from enum import StrEnum
-from typing import Any, Callable, Literal, Sequence
+from typing import Any, Literal
 
 from pymavlink.dialects.v20 import common as mavlink2
 
@@ -48,7 +49,13 @@ from fleet.modes import Flavour, decode_mode, flavour_of
 from fleet.offboard import ModeResult, ModeStatus
 from fleet.params import ParamResult
 
-from ..radio import MCS_TABLES, dispatch_power_dbm, k_db, required_snr_for_demand, required_tx_power_dbm
+from ..radio import (
+    MCS_TABLES,
+    dispatch_power_dbm,
+    k_db,
+    required_snr_for_demand,
+    required_tx_power_dbm,
+)
 from .config import ServiceConfig
 
 log = logging.getLogger("fgwp_mav.safety")
@@ -73,8 +80,11 @@ class ModeClass(StrEnum):
     RETURN_OR_LAND = "return_or_land"  # landing, return and failsafe modes
     OTHER = "other"  # a pilot's mode (POSCTL, ALT_HOLD, ...) or anything else
 
-RETURN_OR_LAND_MODES = {Flavour.PX4: frozenset({"AUTO.RTL", "AUTO.LAND", "AUTO.PRECLAND"}),
-                        Flavour.ARDUPILOT: frozenset({"RTL", "LAND", "SMART_RTL", "BRAKE"})}
+
+RETURN_OR_LAND_MODES = {
+    Flavour.PX4: frozenset({"AUTO.RTL", "AUTO.LAND", "AUTO.PRECLAND"}),
+    Flavour.ARDUPILOT: frozenset({"RTL", "LAND", "SMART_RTL", "BRAKE"}),
+}
 
 
 def classify_mode(flavour: Flavour, base_mode: int, custom_mode: int) -> tuple[str, ModeClass]:
@@ -115,8 +125,13 @@ def observation(flavour: Flavour, base_mode: int, custom_mode: int, at_s: float)
 Commanded = Literal["offboard", "hold"] | None
 
 
-def classify_mode_change(prev: ModeObservation | None, new: ModeObservation, commanded: Commanded, *,
-                         first_sight_counts: bool = True) -> str | None:
+def classify_mode_change(
+    prev: ModeObservation | None,
+    new: ModeObservation,
+    commanded: Commanded,
+    *,
+    first_sight_counts: bool = True,
+) -> str | None:
     """Is ``prev`` -> ``new`` an operator override? The reason, or None.
 
     ``commanded``: the last mode the service itself asked for. ``prev`` None: the first heartbeat
@@ -154,8 +169,12 @@ class OverrideLatch:
     times: int = 0  # overrides so far
     commanded: Commanded = None
     last: ModeObservation | None = None
-    resume_seen_s: float | None = None  # OFFBOARD/GUIDED seen while latched, waiting for a fresh position
-    offboard_accepted_s: float | None = None  # the service's offboard command ACKed, no heartbeat shows it yet
+    resume_seen_s: float | None = (
+        None  # OFFBOARD/GUIDED seen while latched, waiting for a fresh position
+    )
+    offboard_accepted_s: float | None = (
+        None  # the service's offboard command ACKed, no heartbeat shows it yet
+    )
 
     def command(self, mode: Literal["offboard", "hold"]) -> bool:
         """The service is about to command ``mode``: False (and nothing may be sent) when latched."""
@@ -166,8 +185,15 @@ class OverrideLatch:
 
     def offboard_accepted(self, at_s: float) -> None:
         """The FGW ACKed the service's offboard command (COMMAND_ACK ACCEPTED)."""
-        already = self.last is not None and self.last.mode_class is ModeClass.OFFBOARD  # e.g. a duplicate ACK
-        if not self.latched and not already and self.commanded == "offboard" and self.offboard_accepted_s is None:
+        already = (
+            self.last is not None and self.last.mode_class is ModeClass.OFFBOARD
+        )  # e.g. a duplicate ACK
+        if (
+            not self.latched
+            and not already
+            and self.commanded == "offboard"
+            and self.offboard_accepted_s is None
+        ):
             self.offboard_accepted_s = at_s
 
     @property
@@ -184,7 +210,9 @@ class OverrideLatch:
                 return None  # may have been sent before the switch: wait for a later one
             # accepted, then never shown: it switched and someone switched it away (or it never
             # took the command): either way hands off
-            prev = ModeObservation("OFFBOARD (accepted)", ModeClass.OFFBOARD, obs.armed, self.offboard_accepted_s)
+            prev = ModeObservation(
+                "OFFBOARD (accepted)", ModeClass.OFFBOARD, obs.armed, self.offboard_accepted_s
+            )
             self.offboard_accepted_s = None
         if self.latched:
             if self.resume == "mode" and obs.mode_class is ModeClass.OFFBOARD and obs.armed:
@@ -193,7 +221,9 @@ class OverrideLatch:
             else:
                 self.resume_seen_s = None
             return None
-        why = classify_mode_change(prev, obs, self.commanded, first_sight_counts=self.first_sight_counts)
+        why = classify_mode_change(
+            prev, obs, self.commanded, first_sight_counts=self.first_sight_counts
+        )
         if why is None:
             return None
         self.latched, self.reason, self.since_s, self.resume_seen_s = True, why, obs.at_s, None
@@ -218,8 +248,13 @@ class OverrideLatch:
 # --- pure rules -----------------------------------------------------------------------------------
 
 
-def setpoint_violation(target_enu_m: Sequence[float], fap_positions_enu_m: Sequence[Sequence[float]],
-                       venue_min: Sequence[float], venue_max: Sequence[float], min_separation_m: float) -> str | None:
+def setpoint_violation(
+    target_enu_m: Sequence[float],
+    fap_positions_enu_m: Sequence[Sequence[float]],
+    venue_min: Sequence[float],
+    venue_max: Sequence[float],
+    min_separation_m: float,
+) -> str | None:
     """Why a setpoint must not be sent (outside the venue box, or within ``min_separation_m`` of a
     FAP), or None."""
     for x, lo, hi, ax in zip(target_enu_m, venue_min, venue_max, "xyz"):
@@ -239,8 +274,12 @@ def follow_lookahead_m(fgw_speed_m_s: float, period_s: float) -> float:
     return max(fgw_speed_m_s, 0.0) * period_s + FOLLOW_MARGIN_M
 
 
-def follow_power_dbm(fgw_position_enu_m: Sequence[float] | None, faps: Sequence[tuple[Sequence[float], float]],
-                     cfg: ServiceConfig, lookahead_m: float) -> float:
+def follow_power_dbm(
+    fgw_position_enu_m: Sequence[float] | None,
+    faps: Sequence[tuple[Sequence[float], float]],
+    cfg: ServiceConfig,
+    lookahead_m: float,
+) -> float:
     """The common TX power the FGW's *actual* position needs, with a look-ahead sphere: the worst
     case over every point within ``lookahead_m`` of the FGW, i.e. each FAP's required SNR at its
     distance plus ``lookahead_m`` (the farthest point of the sphere from that FAP). ``faps``:
@@ -255,7 +294,9 @@ def follow_power_dbm(fgw_position_enu_m: Sequence[float] | None, faps: Sequence[
     if any(not math.isfinite(float(x)) for x in req):
         return r.p_max_dbm
     dist = [math.dist(fgw_position_enu_m, p) + lookahead_m for p, _ in faps]
-    need = required_tx_power_dbm(dist, [float(x) + r.snr_margin_db for x in req], k_db(r.frequency_hz, r.noise_dbm))
+    need = required_tx_power_dbm(
+        dist, [float(x) + r.snr_margin_db for x in req], k_db(r.frequency_hz, r.noise_dbm)
+    )
     return dispatch_power_dbm(float(max(need)), r.tx_power_step_db, r.p_min_dbm, r.p_max_dbm)
 
 
@@ -278,12 +319,20 @@ class FgwMotion:
 class Safety:
     """Watches the FGW's heartbeats and positions on the link; holds the latch and the counters."""
 
-    def __init__(self, cfg: ServiceConfig, *, first_sight_counts: bool = True,
-                 clock: Callable[[], float] = time.monotonic, gw: int | None = None):
+    def __init__(
+        self,
+        cfg: ServiceConfig,
+        *,
+        first_sight_counts: bool = True,
+        clock: Callable[[], float] = time.monotonic,
+        gw: int | None = None,
+    ):
         self.cfg = cfg
         self.gw = cfg.fleet.gateway if gw is None else gw  # several FGWs: one Safety each
         self.clock = clock
-        self.latch = OverrideLatch(resume=cfg.safety.override_resume, first_sight_counts=first_sight_counts)
+        self.latch = OverrideLatch(
+            resume=cfg.safety.override_resume, first_sight_counts=first_sight_counts
+        )
         self.counters: Counter = Counter()
         self.flavour: Flavour = Flavour.OTHER
         self.motion: FgwMotion | None = None
@@ -316,8 +365,11 @@ class Safety:
         if m.get_srcSystem() != self.gw:
             return
         if m.get_type() == "COMMAND_ACK":
-            if (m.command == mavlink2.MAV_CMD_DO_SET_MODE and m.result == mavlink2.MAV_RESULT_ACCEPTED
-                    and getattr(m, "target_system", 0) in (0, self.cfg.mavlink.system_id)):
+            if (
+                m.command == mavlink2.MAV_CMD_DO_SET_MODE
+                and m.result == mavlink2.MAV_RESULT_ACCEPTED
+                and getattr(m, "target_system", 0) in (0, self.cfg.mavlink.system_id)
+            ):
                 self.latch.offboard_accepted(now)
             return
         if m.get_type() == "HEARTBEAT":
@@ -338,7 +390,7 @@ class Safety:
                 self._heard = asyncio.Event()
             try:
                 await asyncio.wait_for(self._heard.wait(), max(deadline - loop.time(), 0.0))
-            except asyncio.TimeoutError:
+            except TimeoutError:
                 return None
         return not self.latched
 
@@ -353,8 +405,13 @@ class Safety:
     def _observe_mode(self, obs: ModeObservation) -> None:
         if self.latch.observe_mode(obs) == "latched":
             self.counters["override"] += 1
-            log.info("operator override latched: %s; from now on no mode command and %s", self.latch.reason,
-                        "only a stream of the FGW's own position" if self.flavour is Flavour.PX4 else "no setpoint")
+            log.info(
+                "operator override latched: %s; from now on no mode command and %s",
+                self.latch.reason,
+                "only a stream of the FGW's own position"
+                if self.flavour is Flavour.PX4
+                else "no setpoint",
+            )
             self._emit("latched")
 
     def _position(self, m: Any, now: float) -> None:
@@ -365,27 +422,37 @@ class Safety:
         geo = GeoPoint(lat, lon, alt)
         o = self.cfg.venue.origin
         enu = geodetic_to_enu(geo, GeoPoint(o.lat, o.lon, o.alt)).as_tuple()
-        speed = math.sqrt(m.vx ** 2 + m.vy ** 2 + m.vz ** 2) / 100.0
+        speed = math.sqrt(m.vx**2 + m.vy**2 + m.vz**2) / 100.0
         self.motion = FgwMotion(geo, enu, speed, now)
         for fn in self._position_listeners:
             fn(self.motion)
         if self.latch.observe_position(now) == "resumed":
-            log.info("operator hand-back: FGW in %s, position confirmed: planning and dispatching again",
-                        self.latch.last.mode if self.latch.last else "?")
+            log.info(
+                "operator hand-back: FGW in %s, position confirmed: planning and dispatching again",
+                self.latch.last.mode if self.latch.last else "?",
+            )
             self.counters["resumed"] += 1
             self._emit("resumed")
 
     def alarm_text(self) -> str:
-        then = ("the service resumes when the FGW is put back in OFFBOARD/GUIDED"
-                if self.latch.resume == "mode" else "override_resume = \"never\": restart the daemon to resume")
+        then = (
+            "the service resumes when the FGW is put back in OFFBOARD/GUIDED"
+            if self.latch.resume == "mode"
+            else 'override_resume = "never": restart the daemon to resume'
+        )
         return f"operator override on the FGW (system {self.gw}): {self.latch.reason}; {then}"
 
 
 class SafePort:
     """A :class:`dispatcher.FleetPort` that asks :class:`Safety` before it commands the FGW."""
 
-    def __init__(self, inner: Any, safety: Safety, fap_positions: Callable[[], list[Vec3]],
-                 stop_stream: Callable[[], None] | None = None):
+    def __init__(
+        self,
+        inner: Any,
+        safety: Safety,
+        fap_positions: Callable[[], list[Vec3]],
+        stop_stream: Callable[[], None] | None = None,
+    ):
         self.inner, self.safety, self.fap_positions = inner, safety, fap_positions
         self.stop_stream = stop_stream
         self.cfg = safety.cfg
@@ -406,8 +473,13 @@ class SafePort:
             return
         o = self.cfg.venue.origin
         enu = geodetic_to_enu(target, GeoPoint(o.lat, o.lon, o.alt)).as_tuple()
-        why = setpoint_violation(enu, self.fap_positions(), self.cfg.venue.min, self.cfg.venue.max,
-                                 self.cfg.planner.min_separation_m)
+        why = setpoint_violation(
+            enu,
+            self.fap_positions(),
+            self.cfg.venue.min,
+            self.cfg.venue.max,
+            self.cfg.planner.min_separation_m,
+        )
         if why is not None:
             s.counters["setpoint_refused"] += 1
             log.error("setpoint refused (%d so far): %s", s.counters["setpoint_refused"], why)
@@ -416,20 +488,35 @@ class SafePort:
 
     def _refused(self, mode: str) -> ModeResult:
         self.safety.counters["mode_command_refused"] += 1
-        return ModeResult(ModeStatus.REJECTED, self.safety.gw, mode, 0.0,
-                          detail=f"not sent: operator override latched ({self.safety.latch.reason})")
+        return ModeResult(
+            ModeStatus.REJECTED,
+            self.safety.gw,
+            mode,
+            0.0,
+            detail=f"not sent: operator override latched ({self.safety.latch.reason})",
+        )
 
     async def start_offboard(self) -> ModeResult:
         if self.safety.latch.offboard_pending:  # one accepted command at a time: never a second one
             self.safety.counters["offboard_pending"] += 1
             ok = await self.safety.wait_offboard_pending(self.cfg.dispatch.mode_timeout_s)
             if ok:
-                return ModeResult(ModeStatus.CONFIRMED, self.safety.gw, "offboard", 0.0,
-                                  detail="the heartbeat shows the mode (the earlier, accepted command)")
+                return ModeResult(
+                    ModeStatus.CONFIRMED,
+                    self.safety.gw,
+                    "offboard",
+                    0.0,
+                    detail="the heartbeat shows the mode (the earlier, accepted command)",
+                )
             if ok is False:
                 return self._refused("offboard")
-            return ModeResult(ModeStatus.NOT_CONFIRMED, self.safety.gw, "offboard", 0.0,
-                              detail="not sent: the last offboard command was accepted, no heartbeat shows it")
+            return ModeResult(
+                ModeStatus.NOT_CONFIRMED,
+                self.safety.gw,
+                "offboard",
+                0.0,
+                detail="not sent: the last offboard command was accepted, no heartbeat shows it",
+            )
         if not self.safety.latch.command("offboard"):
             return self._refused("offboard")
         return await self.inner.start_offboard()

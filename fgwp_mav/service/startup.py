@@ -40,7 +40,9 @@ def check_decision_log(path_text: str | None) -> None:
     try:
         fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
     except OSError as e:
-        raise StartupError(f"log.decision_log = {path_text!r}: cannot write {path}: {e.strerror or e}") from None
+        raise StartupError(
+            f"log.decision_log = {path_text!r}: cannot write {path}: {e.strerror or e}"
+        ) from None
     os.close(fd)
 
 
@@ -57,7 +59,9 @@ def _try_bind(key: str, text: str, host: str, port: int, kind: socket.SocketKind
     try:
         infos = socket.getaddrinfo(host or None, port, type=kind, flags=socket.AI_PASSIVE)
     except socket.gaierror as e:
-        raise StartupError(f"{key} = {text!r}: cannot resolve host {host!r}: {e.strerror or e}") from None
+        raise StartupError(
+            f"{key} = {text!r}: cannot resolve host {host!r}: {e.strerror or e}"
+        ) from None
     except UnicodeError:
         raise StartupError(f"{key} = {text!r}: host {host!r} is not a valid name") from None
     family, stype, proto, _, addr = infos[0]
@@ -67,7 +71,9 @@ def _try_bind(key: str, text: str, host: str, port: int, kind: socket.SocketKind
             s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as asyncio.start_server does
         s.bind(addr)
     except OSError as e:
-        raise StartupError(f"{key} = {text!r}: cannot listen on {host}:{port}: {e.strerror or e}") from None
+        raise StartupError(
+            f"{key} = {text!r}: cannot listen on {host}:{port}: {e.strerror or e}"
+        ) from None
     finally:
         s.close()
 
@@ -98,8 +104,12 @@ def leaves(e: BaseException) -> list[BaseException]:
 def one_line_startup_error(eg: BaseExceptionGroup) -> StartupError | None:
     """A :class:`StartupError` for a group whose only real failure is an ``OSError`` (or a
     StartupError); None for anything else (a bug: let its traceback through)."""
-    real = [x for x in leaves(eg) if not isinstance(x, (KeyboardInterrupt, SystemExit))
-            and type(x).__name__ != "CancelledError"]
+    real = [
+        x
+        for x in leaves(eg)
+        if not isinstance(x, (KeyboardInterrupt, SystemExit))
+        and type(x).__name__ != "CancelledError"
+    ]
     if len(real) != 1:
         return None
     e = real[0]

@@ -17,7 +17,8 @@ import logging
 import os
 import socket
 import time
-from typing import TYPE_CHECKING, Callable, Mapping
+from collections.abc import Callable, Mapping
+from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
     from .daemon import Daemon
@@ -36,7 +37,7 @@ class Notifier:
         self.sent: list[str] = []
 
     @classmethod
-    def from_env(cls, environ: Mapping[str, str] | None = None) -> "Notifier | None":
+    def from_env(cls, environ: Mapping[str, str] | None = None) -> Notifier | None:
         """The notifier systemd asked for, or None (not started by systemd with Type=notify)."""
         env = os.environ if environ is None else environ
         addr = env.get("NOTIFY_SOCKET")
@@ -61,7 +62,7 @@ class Notifier:
         self._sock.close()
 
 
-def alive(d: "Daemon", within_s: float, now_s: float | None = None) -> str | None:
+def alive(d: Daemon, within_s: float, now_s: float | None = None) -> str | None:
     """None if the planner loop and the setpoint ticker both beat within ``within_s`` (monotonic
     clock); else which one is silent."""
     now = time.monotonic() if now_s is None else now_s
@@ -74,8 +75,9 @@ def alive(d: "Daemon", within_s: float, now_s: float | None = None) -> str | Non
     return None
 
 
-async def supervise(d: "Daemon", n: Notifier, ready: asyncio.Event,
-                    clock: Callable[[], float] = time.monotonic) -> None:
+async def supervise(
+    d: Daemon, n: Notifier, ready: asyncio.Event, clock: Callable[[], float] = time.monotonic
+) -> None:
     """READY=1 when ``ready`` is set, then WATCHDOG=1 while both loops live, STOPPING=1 when the
     daemon stops; until cancelled."""
     await ready.wait()

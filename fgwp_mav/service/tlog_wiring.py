@@ -5,8 +5,8 @@ from __future__ import annotations
 
 import asyncio
 import logging
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 from fleet.fleet import Fleet
 from fleet.tlog import TlogConfig, TlogRecorder
@@ -21,8 +21,13 @@ def tlog_config(cfg: ServiceConfig) -> TlogConfig | None:
     lg = cfg.log
     if not lg.tlog_dir:
         return None
-    return TlogConfig(dir=Path(lg.tlog_dir), max_mb=lg.tlog_max_mb, keep=lg.tlog_keep,
-                      min_free_mb=lg.tlog_min_free_mb, mode=lg.tlog_mode)
+    return TlogConfig(
+        dir=Path(lg.tlog_dir),
+        max_mb=lg.tlog_max_mb,
+        keep=lg.tlog_keep,
+        min_free_mb=lg.tlog_min_free_mb,
+        mode=lg.tlog_mode,
+    )
 
 
 def start_tlog(cfg: ServiceConfig, fleet: Fleet, alarm: Callable[..., None]) -> TlogRecorder | None:
@@ -39,6 +44,10 @@ def start_tlog(cfg: ServiceConfig, fleet: Fleet, alarm: Callable[..., None]) -> 
     rec = TlogRecorder(tc, alarm=alarm_on_loop)
     rec.attach(fleet.link, fleet.registry)
     rec.start()
-    log.info("tlog: recording %s into %s (%s)", "every frame" if tc.mode == "always" else "while armed",
-             tc.dir, f"{tc.max_mb:g} MB files, {tc.keep} kept, stop below {tc.min_free_mb:g} MB free")
+    log.info(
+        "tlog: recording %s into %s (%s)",
+        "every frame" if tc.mode == "always" else "while armed",
+        tc.dir,
+        f"{tc.max_mb:g} MB files, {tc.keep} kept, stop below {tc.min_free_mb:g} MB free",
+    )
     return rec

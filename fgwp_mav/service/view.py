@@ -63,19 +63,41 @@ def render(doc: dict[str, Any]) -> Group:
     lines: list[Any] = [head, dec]
     ov = doc.get("override")
     if ov and ov.get("latched"):
-        lines.append(Text(f"OPERATOR OVERRIDE (FGW in {ov['pilot_mode']}): no mode command, power follows the FGW",
-                          style="bold white on red"))
+        lines.append(
+            Text(
+                f"OPERATOR OVERRIDE (FGW in {ov['pilot_mode']}): no mode command, power follows the FGW",
+                style="bold white on red",
+            )
+        )
     pre = doc.get("preflight")
     if pre:
         lines.append(Text(pre["summary"], style="bold red" if pre.get("blocked") else "dim"))
     active = {(a["kind"], a["system_id"], a["t"]) for a in doc.get("active_alarms", [])}
     for a in list(reversed(doc.get("alarms", [])[:3])):
         is_active = (a["kind"], a["system_id"], a["t"]) in active
-        style = "bold white on red" if is_active else ("green" if a.get("active") is False else "yellow")
+        style = (
+            "bold white on red"
+            if is_active
+            else ("green" if a.get("active") is False else "yellow")
+        )
         lines.append(Text(f"ALARM {a['kind']}: {a['text']}", style=style))
-    t = Table(box=box.SIMPLE_HEAD, padding=(0, 1), pad_edge=False, collapse_padding=True, show_edge=False)
-    for col in ("id", "role", "mode", "armed", "batt", "ENU m", "Mbit/s", "TX set/ok", "margin", "MCS",
-                "loss 10s", "heard"):
+    t = Table(
+        box=box.SIMPLE_HEAD, padding=(0, 1), pad_edge=False, collapse_padding=True, show_edge=False
+    )
+    for col in (
+        "id",
+        "role",
+        "mode",
+        "armed",
+        "batt",
+        "ENU m",
+        "Mbit/s",
+        "TX set/ok",
+        "margin",
+        "MCS",
+        "loss 10s",
+        "heard",
+    ):
         t.add_column(col, justify="right", no_wrap=True)
     for v in doc["vehicles"]:
         lost = not v["alive"]
@@ -84,14 +106,19 @@ def render(doc: dict[str, Any]) -> Group:
         bat = v.get("battery_pct")
         loss = v.get("loss_10s")
         t.add_row(
-            str(v["system_id"]), v["role"].upper(),
+            str(v["system_id"]),
+            v["role"].upper(),
             Text("LOST", style="bold red") if lost else Text(str(v["mode"])),
             "yes" if v["armed"] else "no",
             "-" if bat is None else Text(f"{bat:.0f}%", style="red" if bat < 25 else ""),
             "-" if pos is None else "{:.1f},{:.1f},{:.1f}".format(*pos),
-            "-" if v.get("demand_mbps") is None else f"{v['demand_mbps']:.1f}" + ("*" if v.get("demand_stale") else ""),
+            "-"
+            if v.get("demand_mbps") is None
+            else f"{v['demand_mbps']:.1f}" + ("*" if v.get("demand_stale") else ""),
             f"{_f(v.get('tx_power_set_dbm'), 'g')}/{_f(v.get('tx_power_confirmed_dbm'), 'g')}",
-            "-" if margin is None else Text(f"{margin:+.1f}", style="bold red" if margin < 0 else "green"),
+            "-"
+            if margin is None
+            else Text(f"{margin:+.1f}", style="bold red" if margin < 0 else "green"),
             _f(v.get("mcs"), "d"),
             "-" if loss is None else Text(f"{loss:.0%}", style="red" if loss >= 0.05 else ""),
             _f(v.get("last_heard_s"), ".1f"),
@@ -101,7 +128,7 @@ def render(doc: dict[str, Any]) -> Group:
     return Group(*lines)
 
 
-def status_table(d: "Daemon", obs: Observer | None = None) -> Group:
+def status_table(d: Daemon, obs: Observer | None = None) -> Group:
     """The view of daemon ``d`` now."""
     return render(status(d, obs))
 
@@ -109,9 +136,14 @@ def status_table(d: "Daemon", obs: Observer | None = None) -> Group:
 class _LiveLogHandler(RichHandler):
     """Log records above the live table; a dead terminal stops the view instead of a traceback."""
 
-    def __init__(self, view: "LiveView", console: Console):
-        super().__init__(console=console, show_path=False, markup=False, rich_tracebacks=False,
-                         log_time_format="%H:%M:%S")
+    def __init__(self, view: LiveView, console: Console):
+        super().__init__(
+            console=console,
+            show_path=False,
+            markup=False,
+            rich_tracebacks=False,
+            log_time_format="%H:%M:%S",
+        )
         self.view = view
 
     def handleError(self, record: logging.LogRecord) -> None:
@@ -124,8 +156,13 @@ class _LiveLogHandler(RichHandler):
 class LiveView:
     """The live view of daemon ``d``; :meth:`run` until cancelled or the terminal goes away."""
 
-    def __init__(self, d: "Daemon", obs: Observer | None = None, console: Console | None = None,
-                 period_s: float = 0.5):
+    def __init__(
+        self,
+        d: Daemon,
+        obs: Observer | None = None,
+        console: Console | None = None,
+        period_s: float = 0.5,
+    ):
         self.d, self.obs, self.period_s = d, obs, period_s
         self.console = console or Console(file=sys.stdout)
         self.gone = False
@@ -138,7 +175,9 @@ class LiveView:
         level = min((h.level for h in self._saved), default=logging.NOTSET)
         fmt = next((h.formatter for h in self._saved if h.formatter), None)
         handler.setLevel(level)
-        if fmt is not None and fmt._fmt and "%(asctime)s" not in fmt._fmt:  # a JSON format stays one
+        if (
+            fmt is not None and fmt._fmt and "%(asctime)s" not in fmt._fmt
+        ):  # a JSON format stays one
             handler.setFormatter(fmt)
         for h in self._saved:
             root.removeHandler(h)
@@ -169,8 +208,14 @@ class LiveView:
     async def run(self) -> None:
         from rich.live import Live
 
-        live = Live(status_table(self.d, self.obs), console=self.console, auto_refresh=False,
-                    transient=False, redirect_stdout=True, redirect_stderr=True)
+        live = Live(
+            status_table(self.d, self.obs),
+            console=self.console,
+            auto_refresh=False,
+            transient=False,
+            redirect_stdout=True,
+            redirect_stderr=True,
+        )
         self._live = live
         try:
             live.start(refresh=True)
@@ -197,6 +242,6 @@ class LiveView:
                     self.gone = True
 
 
-async def status_view(d: "Daemon", obs: Observer | None = None, period_s: float = 0.5) -> None:
+async def status_view(d: Daemon, obs: Observer | None = None, period_s: float = 0.5) -> None:
     """Run the live view of ``d`` in this terminal until cancelled."""
     await LiveView(d, obs, period_s=period_s).run()

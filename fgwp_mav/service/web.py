@@ -18,8 +18,9 @@ import hmac
 import ipaddress
 import json
 import logging
+from collections.abc import Awaitable, Callable
 from importlib import resources
-from typing import TYPE_CHECKING, Any, Awaitable, Callable
+from typing import TYPE_CHECKING, Any
 
 from aiohttp import web
 
@@ -58,25 +59,36 @@ def _dumps(doc: Any) -> str:
     return json.dumps(finite_or_none(doc), default=str, allow_nan=False, separators=(",", ":"))
 
 
-def make_app(d: "Daemon", obs: Observer, token: str | None = None) -> web.Application:
+def make_app(d: Daemon, obs: Observer, token: str | None = None) -> web.Application:
     """The aiohttp application for daemon ``d`` (``token``: required on every request)."""
 
     @web.middleware
-    async def auth(request: web.Request, handler: Callable[[web.Request], Awaitable[web.StreamResponse]]) -> web.StreamResponse:
-        if token is not None and not request.path.startswith("/static/"):  # the shipped JS/CSS hold no data
+    async def auth(
+        request: web.Request, handler: Callable[[web.Request], Awaitable[web.StreamResponse]]
+    ) -> web.StreamResponse:
+        if token is not None and not request.path.startswith(
+            "/static/"
+        ):  # the shipped JS/CSS hold no data
             got = request.query.get("token")
             h = request.headers.get("Authorization", "")
             if h.startswith("Bearer "):
-                got = h[len("Bearer "):].strip()
+                got = h[len("Bearer ") :].strip()
             if got is None or not hmac.compare_digest(got.encode(), token.encode()):
                 obs.counters["web_unauthorized"] += 1
-                return web.json_response({"error": "unauthorized: a bearer token or ?token= is required"},
-                                         status=401, headers={"WWW-Authenticate": "Bearer"})
+                return web.json_response(
+                    {"error": "unauthorized: a bearer token or ?token= is required"},
+                    status=401,
+                    headers={"WWW-Authenticate": "Bearer"},
+                )
         return await handler(request)
 
     async def page(_r: web.Request) -> web.Response:
-        return web.Response(body=_static("index.html"), content_type="text/html", charset="utf-8",
-                            headers={"Cache-Control": "no-cache"})
+        return web.Response(
+            body=_static("index.html"),
+            content_type="text/html",
+            charset="utf-8",
+            headers={"Cache-Control": "no-cache"},
+        )
 
     async def static(r: web.Request) -> web.Response:
         name = r.match_info["name"]
@@ -93,14 +105,21 @@ def make_app(d: "Daemon", obs: Observer, token: str | None = None) -> web.Applic
             try:
                 since = float(r.query["since"])
             except ValueError:
-                return web.json_response({"error": f"since={r.query['since']!r}: expected unix seconds"}, status=400)
+                return web.json_response(
+                    {"error": f"since={r.query['since']!r}: expected unix seconds"}, status=400
+                )
         ring = getattr(d.decisions, "since", None)
         entries = ring(since) if ring is not None else []
         return web.Response(text=_dumps({"decisions": entries}), content_type="application/json")
 
     async def events(r: web.Request) -> web.StreamResponse:
-        resp = web.StreamResponse(headers={"Content-Type": "text/event-stream", "Cache-Control": "no-cache",
-                                           "X-Accel-Buffering": "no"})
+        resp = web.StreamResponse(
+            headers={
+                "Content-Type": "text/event-stream",
+                "Cache-Control": "no-cache",
+                "X-Accel-Buffering": "no",
+            }
+        )
         await resp.prepare(r)
         try:
             while True:
@@ -122,7 +141,7 @@ def make_app(d: "Daemon", obs: Observer, token: str | None = None) -> web.Applic
 class WebServer:
     """The page on ``host:port`` for as long as it is open (``async with`` or start/close)."""
 
-    def __init__(self, d: "Daemon", obs: Observer, listen: str, token: str | None = None):
+    def __init__(self, d: Daemon, obs: Observer, listen: str, token: str | None = None):
         self.host, self.port = split_listen(listen)
         self.token = token
         self._runner = web.AppRunner(make_app(d, obs, token), access_log=None, shutdown_timeout=1.0)
@@ -142,7 +161,7 @@ class WebServer:
     async def close(self) -> None:
         await self._runner.cleanup()
 
-    async def __aenter__(self) -> "WebServer":
+    async def __aenter__(self) -> WebServer:
         await self.start()
         return self
 
@@ -150,8 +169,13 @@ class WebServer:
         await self.close()
 
 
-async def serve_web(d: "Daemon", obs: Observer, listen: str, token: str | None = None,
-                    on_url: Callable[[str], None] | None = None) -> None:
+async def serve_web(
+    d: Daemon,
+    obs: Observer,
+    listen: str,
+    token: str | None = None,
+    on_url: Callable[[str], None] | None = None,
+) -> None:
     """Serve until cancelled; the URL is logged (and given to ``on_url``) once listening. A port
     that cannot be opened is an error line and an alarm; the daemon flies on without its page."""
     srv = WebServer(d, obs, listen, token)
