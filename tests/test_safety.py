@@ -77,7 +77,7 @@ PX4 = {
     "AUTO.LAND": px4_custom_mode(4, 6),
     "AUTO.TAKEOFF": px4_custom_mode(4, 2),
 }
-ARDU = {"GUIDED": 4, "LOITER": 5, "RTL": 6, "LAND": 9, "BRAKE": 17, "SMART_RTL": 21, "ALT_HOLD": 2}
+ARDU = {"GUIDED": 4, "LOITER": 5, "RTL": 6, "LAND": 9, "BRAKE": 17, "SMART_RTL": 21, "AUTO_RTL": 27, "ALT_HOLD": 2}
 
 
 def px4(mode: str, t: float = 0.0, armed: bool = True) -> ModeObservation:
@@ -100,7 +100,7 @@ def test_classify_modes_of_both_flavours():
         assert classify_mode(Flavour.PX4, ARMED, PX4[m])[1] is ModeClass.RETURN_OR_LAND
     assert classify_mode(Flavour.PX4, ARMED, PX4["POSCTL"])[1] is ModeClass.OTHER
     assert classify_mode(Flavour.ARDUPILOT, ARMED, 4)[1] is ModeClass.OFFBOARD
-    for m in ("RTL", "LAND", "SMART_RTL", "BRAKE"):
+    for m in ("RTL", "LAND", "SMART_RTL", "AUTO_RTL", "BRAKE"):
         assert classify_mode(Flavour.ARDUPILOT, ARMED, ARDU[m])[1] is ModeClass.RETURN_OR_LAND, m
     assert classify_mode(Flavour.ARDUPILOT, ARMED, ARDU["ALT_HOLD"])[1] is ModeClass.OTHER
 

@@ -8,7 +8,7 @@ the service did not ask for is an **operator override** (:func:`classify_mode_ch
 * leaving offboard control (PX4 custom main mode != OFFBOARD, ArduPilot mode != GUIDED) for
   anything but the hold the service itself commanded;
 * entering a landing, return or failsafe mode (PX4 AUTO.RTL, AUTO.LAND, AUTO.PRECLAND; ArduPilot
-  RTL, LAND, SMART_RTL, BRAKE) or a pilot's mode (POSCTL, ALT_HOLD, ...) while armed;
+  RTL, LAND, SMART_RTL, AUTO_RTL, BRAKE) or a pilot's mode (POSCTL, ALT_HOLD, ...) while armed;
 * a disarm;
 * (the daemon, not ``dispatch``) an armed FGW first seen in such a mode: someone else flies it.
 
@@ -83,7 +83,7 @@ class ModeClass(StrEnum):
 
 RETURN_OR_LAND_MODES = {
     Flavour.PX4: frozenset({"AUTO.RTL", "AUTO.LAND", "AUTO.PRECLAND"}),
-    Flavour.ARDUPILOT: frozenset({"RTL", "LAND", "SMART_RTL", "BRAKE"}),
+    Flavour.ARDUPILOT: frozenset({"RTL", "LAND", "SMART_RTL", "AUTO_RTL", "BRAKE"}),
 }
 
 
