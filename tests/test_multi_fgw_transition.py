@@ -1,0 +1,488 @@
+"""Make-before-break across re-assignments, two FGWs against the simulated fleet (real MAVLink 2
+over loopback UDP), and the mutants that must fail it.
+
+Each scenario is checked with the pure core first (the exact transition need, both end points,
+p_max, a FAP whose nearest FGW changes on the way); then the daemon flies it against the sim and
+every physics step of the sim is recorded (a hook on ``SimFleet.tick``): the FGW positions, every
+UAV's TX power and the sim's own radio check (each FAP served by its nearest FGW). The verdict is
+taken on those samples, independently of what the dispatcher says it did.
+
+Why the need is above both end points: the dispatcher flies the FGWs one after the other (it does
+not know their speeds, see ``fgwp_mav/service/multi_fgw.py``), so between the two flights one FGW
+is at its target and the other still at its start, a configuration neither end point shows. While
+one FGW flies and the other holds, a FAP's level is ``min(convex, constant)``, whose maximum is at
+an end of that flight, so the exact need is the worst of the start, that intermediate
+configuration and the end (``placement.transition.phase_level`` computes it exactly all the same).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import pytest
+from aio import run, until
+from test_service import daemon_and_sim
+
+import fgwp_mav.service.multi_fgw as multi_fgw
+from fgwp_mav import Scenario, solve
+from fgwp_mav.placement.transition import phase_level
+from fgwp_mav.radio import MCS_TABLES, dispatch_power_dbm, k_db, required_snr_for_demand
+from fgwp_mav.service.config import ServiceConfig
+from fgwp_mav.service.multi_fgw import MultiTransition, match_targets, served_level_s
+from sim.demand import Constant
+from sim.vehicle import VehicleSpec
+
+VENUE = {"min": [-60.0, -30.0, 5.0], "max": [60.0, 30.0, 40.0]}
+GWS = [1, 8]
+P_MAX_DBM = 20.0
+
+# Scenario "re-assignment": FAP 4's demand falls; the K-center's two FGWs swap sides of the
+# network (the cheapest matching), FAPs 3 and 4 change FGW, and whichever FGW flies first leaves
+# a FAP far from both for a while. (system id, position, demand before, demand after, in Mbit/s)
+REASSIGN_FAPS = [
+    (2, (-18.0, -5.0, 10.0), 120.0, 120.0),
+    (3, (23.0, 20.0, 10.0), 30.0, 30.0),
+    (4, (0.0, -24.0, 10.0), 45.0, 5.0),
+    (5, (-31.0, 15.0, 10.0), 30.0, 30.0),
+]
+REASSIGN_SEPARATION_M = 1.0
+
+# Scenario "order": three pairs of FAPs at y = +-6 m, so the K-center's FGWs sit on the x axis and
+# fly along it. After the change FGW 1 flies to just west of FGW 8's start (x 20.3 m, FGW 8 at 21 m)
+# and FGW 8 east: FGW 1 first is 3 dB cheaper but passes 0.7 m from FGW 8; FGW 8 first keeps them
+# 11.7 m apart.
+ORDER_FAPS = [
+    (2, (32.0, -6.0, 10.0), 5.0, 45.0),
+    (3, (32.0, 6.0, 10.0), 5.0, 45.0),
+    (4, (-6.0, -6.0, 10.0), 90.0, 10.0),
+    (5, (-6.0, 6.0, 10.0), 90.0, 10.0),
+    (6, (21.0, -6.0, 10.0), 60.0, 60.0),
+    (7, (21.0, 6.0, 10.0), 60.0, 60.0),
+]
+ORDER_SEPARATION_M = 3.0
+
+
+def _db(level_s: float) -> float:
+    return 20.0 * math.log10(level_s) if level_s > 0 else -math.inf
+
+
+def _scenario(faps: list[tuple], which: int, separation_m: float) -> Scenario:
+    """The two-FGW scenario of these FAPs with their demands before (2) or after (3)."""
+    return Scenario.model_validate(
+        {
+            "venue": VENUE,
+            "radio": {"p_max_dbm": P_MAX_DBM},
+            "min_separation_m": separation_m,
+            "gateways": 2,
+            "faps": [
+                {"id": f"fap{f[0]}", "position": f[1], "demand_bps": f[which] * 1e6} for f in faps
+            ],
+        }
+    )
+
+
+def _radius_per_s_m(faps: list[tuple], which: int) -> np.ndarray:
+    demand = np.array([f[which] for f in faps]) * 1e6
+    snr, _ = required_snr_for_demand(demand, len(faps), MCS_TABLES["vht160"])
+    return 10.0 ** ((k_db() - snr) / 20.0)
+
+
+def sequential_level_s(
+    start_m: np.ndarray, end_m: np.ndarray, order: list[int], fap_m: np.ndarray, a: np.ndarray
+) -> float:
+    """The reference: the exact worst level of flying FGW ``order[0]``, then ``order[1]`` ...
+    (``placement.transition.phase_level`` per flight, the end points included)."""
+    cur, level = start_m.copy(), served_level_s(start_m, fap_m, a)
+    for k in order:
+        nxt = cur.copy()
+        nxt[k] = end_m[k]
+        level = max(level, phase_level(cur, nxt, np.ones(len(cur)), fap_m, a).level_s)
+        cur = nxt
+    return max(level, served_level_s(end_m, fap_m, a))
+
+
+@dataclass
+class Figures:
+    start_m: np.ndarray
+    end_m: np.ndarray
+    order: list[int]
+    need_dbm: float
+    start_dbm: float
+    end_dbm: float
+    plan_dbm: float
+    reassigned: list[int]  # FAPs (system ids) whose nearest FGW changes during the flight
+
+
+def pure_core(faps: list[tuple], separation_m: float) -> Figures:
+    """The scenario in the pure core: the K-centers before and after, the dispatcher's own
+    matching and order (``match_targets``), the exact need of that flight and its end points."""
+    before, after = (solve(_scenario(faps, w, separation_m)) for w in (2, 3))
+    X0 = np.array(before.positions, float)
+    P = np.array([f[1] for f in faps], float)
+    a = _radius_per_s_m(faps, 3)
+    ends, tr = match_targets(
+        GWS,
+        {1: tuple(X0[0]), 8: tuple(X0[1])},
+        [tuple(q) for q in after.positions],
+        [],
+        P,
+        a,
+        separation_m,
+    )
+    X1 = np.array([ends[s] for s in GWS], float)
+    order = [g[0] for g in tr.phases]
+    # who serves each FAP, sampled densely along the flight flown
+    nearest, cur = [], X0.copy()
+    for k in order:
+        for t in np.linspace(0.0, 1.0, 201):
+            x = cur.copy()
+            x[k] = X0[k] + t * (X1[k] - X0[k])
+            nearest.append(np.argmin(np.linalg.norm(P[:, None] - x[None], axis=2), axis=1))
+        cur[k] = X1[k]
+    nearest_a = np.array(nearest)
+    changed = [faps[i][0] for i in range(len(faps)) if len(set(nearest_a[:, i])) > 1]
+    return Figures(
+        X0,
+        X1,
+        order,
+        _db(sequential_level_s(X0, X1, order, P, a)),
+        _db(served_level_s(X0, P, a)),
+        _db(served_level_s(X1, P, a)),
+        float(after.dispatch_tx_power_dbm),
+        changed,
+    )
+
+
+@dataclass
+class Switch:
+    """A demand that steps from ``before_mbps`` to ``after_mbps`` at ``at_s`` (sim seconds), set
+    by the test once both FGWs are under offboard control and the first plan is flown."""
+
+    before_mbps: float
+    after_mbps: float
+    at_s: float = math.inf
+
+    def value_mbps(self, t_s: float) -> float:
+        return self.after_mbps if t_s >= self.at_s else self.before_mbps
+
+
+@dataclass
+class Step:
+    t_s: float
+    fgw_m: dict[int, np.ndarray]
+    power_dbm: dict[int, float]
+    served: dict[int, bool]
+    fap_m: np.ndarray
+
+
+@dataclass
+class Run:
+    steps: list[Step] = field(default_factory=list)
+    phases: list[tuple[str, float, Any]] = field(default_factory=list)
+    outcomes: list[tuple[Any, Any]] = field(default_factory=list)
+
+
+def _plans_after_change(plan: Any, faps: list[tuple]) -> bool:
+    """Whether ``plan`` plans with the demands after the change."""
+    sid, _, _, after = next(f for f in faps if f[2] != f[3])
+    return any(f.system_id == sid and abs(f.demand_mbps - after) < 0.5 for f in plan.faps)
+
+
+async def fly(
+    faps: list[tuple], separation_m: float, after_s: float = 3.0, tamper: Any = None
+) -> Run:
+    """The daemon against the sim: the FGWs start at the K-center of the demands before; once
+    both are under offboard control and no transition is in flight the demands change; every
+    sim step, every dispatch phase and outcome recorded until ``after_s`` sim seconds after the
+    transition that plans with the new demands ended. ``tamper(daemon)`` mutates the daemon
+    before the demands change."""
+    X0 = np.array(solve(_scenario(faps, 2, separation_m)).positions, float)
+    specs = [
+        VehicleSpec(1, role="fgw", start_enu_m=tuple(float(x) for x in X0[0])),
+        VehicleSpec(8, role="fgw", start_enu_m=tuple(float(x) for x in X0[1])),
+    ]
+    demands = {sid: Constant(d0) if d0 == d1 else Switch(d0, d1) for sid, _, d0, d1 in faps}
+    specs += [VehicleSpec(sid, start_enu_m=pos, demand=demands[sid]) for sid, pos, _, _ in faps]
+    switches = [x for x in demands.values() if isinstance(x, Switch)]
+    cfg = ServiceConfig.model_validate(
+        {
+            "mavlink": {"listen": "udpin:127.0.0.1:0"},
+            "venue": VENUE,
+            "fleet": {"gateway": GWS, "access_points": [f[0] for f in faps]},
+            "log": {"decision_log": None},
+            "planner": {"period_s": 0.5, "min_separation_m": separation_m},
+            "radio": {"p_max_dbm": P_MAX_DBM},
+        }
+    )
+    rec = Run()
+    fap_ids = [f[0] for f in faps]
+    async with daemon_and_sim(specs, cfg, speed=4.0) as (d, sim):
+        tick = sim.tick
+
+        def recorded_tick(now: float, dt: float) -> None:  # every physics step of the sim
+            tick(now, dt)
+            rec.steps.append(
+                Step(
+                    now,
+                    {s: sim.by_id[s].position_enu.copy() for s in GWS},
+                    sim.tx_powers_dbm(),
+                    {ls.fap_id: ls.served for ls in sim.links()},
+                    np.array([sim.by_id[s].position_enu for s in fap_ids], float),
+                )
+            )
+
+        sim.tick = recorded_tick  # type: ignore[method-assign]
+        apply = d.multi.apply
+
+        async def recorded_apply(plan: Any) -> Any:
+            out = await apply(plan)
+            rec.outcomes.append((plan, out))
+            return out
+
+        d.multi.apply = recorded_apply  # type: ignore[method-assign]
+        d.dispatcher.on_phase = lambda name, p: rec.phases.append((name, sim.clock.now(), p))
+
+        def settled() -> bool:  # both FGWs flown by the service, nothing in flight
+            return (
+                all(sim.by_id[s].mode == "OFFBOARD" for s in GWS)
+                and d.multi.flying is None
+                and any(n == "done" for n, _, _ in rec.phases)
+            )
+
+        assert await until(settled, 30.0), rec.phases
+        if tamper is not None:
+            tamper(d)
+        for sw in switches:
+            sw.at_s = sim.clock.now()
+
+        def ended() -> float | None:
+            return next(
+                (t for n, t, p in rec.phases if n == "done" and _plans_after_change(p, faps)),
+                None,
+            )
+
+        assert await until(lambda: ended() is not None, 60.0), [
+            (n, round(t, 2), [f.demand_mbps for f in p.faps]) for n, t, p in rec.phases
+        ]
+        t_end = ended()
+        assert await until(lambda: sim.clock.now() > t_end + after_s, 30.0)  # type: ignore[operator]
+    return rec
+
+
+@dataclass
+class Verdict:
+    """What the sim's samples show for the transition after the demand change."""
+
+    transition: dict
+    need_dbm: float  # the exact need of the flight flown, from the start the dispatcher saw
+    hold_dbm: float  # what the dispatcher says it held
+    min_power_in_flight_dbm: float  # the lowest power on any UAV from "moving" to the arrival
+    lowered_at_s: float | None  # the first step after "moving" with a UAV below the hold
+    arrived_at_s: float | None  # the first step with both FGWs at their targets (the sim's truth)
+    unserved: dict[int, int]  # FAP -> steps unserved from "moving" to the end (served there)
+    min_fgw_fgw_m: float  # over every step of the run
+    min_fgw_fap_m: float
+    steps: int
+
+
+def verdict(rec: Run, faps: list[tuple], arrival_tol_m: float = 0.35) -> Verdict:
+    """The transition of the first dispatch that plans with the new demands, checked on every
+    sim step from its "moving" on."""
+    new_plan, out = next(
+        (p, o) for p, o in rec.outcomes if o.transition and _plans_after_change(p, faps)
+    )
+    t_moving = next(t for n, t, p in rec.phases if n == "moving" and p is new_plan)
+    tr = out.transition
+    X0 = np.array([tr["from_enu_m"][str(s)] for s in GWS], float)
+    X1 = np.array([out.targets_enu_m[str(s)] for s in GWS], float)
+    by_id = {f.id: f for f in new_plan.placement.faps}
+    P = np.array([f.position_enu_m for f in new_plan.faps], float)
+    snr = np.array([by_id[f"fap{f.system_id}"].required_snr_db for f in new_plan.faps])
+    a = 10.0 ** ((k_db() - snr) / 20.0)
+    order = [GWS.index(s) for s in tr["order"]]
+    need = _db(sequential_level_s(X0, X1, order, P, a))
+    hold = float(tr["hold_power_dbm"])
+    steps = [s for s in rec.steps if s.t_s >= t_moving]
+    arrived = next(
+        (
+            s.t_s
+            for s in steps
+            if all(np.linalg.norm(s.fgw_m[g] - X1[i]) <= arrival_tol_m for i, g in enumerate(GWS))
+        ),
+        None,
+    )
+    in_flight = [s for s in steps if arrived is None or s.t_s <= arrived]
+    lowered = next((s.t_s for s in steps if min(s.power_dbm.values()) < hold - 1e-9), None)
+    at_start = steps[0].served
+    unserved: dict[int, int] = {}
+    for s in steps:
+        for f, ok in s.served.items():
+            if not ok and at_start.get(f):
+                unserved[f] = unserved.get(f, 0) + 1
+    fgw_fgw = min(float(np.linalg.norm(s.fgw_m[1] - s.fgw_m[8])) for s in rec.steps)
+    fgw_fap = min(
+        float(np.linalg.norm(s.fap_m - s.fgw_m[g], axis=1).min()) for s in rec.steps for g in GWS
+    )
+    return Verdict(
+        tr,
+        need,
+        hold,
+        min(min(s.power_dbm.values()) for s in in_flight),
+        lowered,
+        arrived,
+        unserved,
+        fgw_fgw,
+        fgw_fap,
+        len(steps),
+    )
+
+
+def assert_make_before_break(v: Verdict, separation_m: float) -> None:
+    assert v.steps > 100, v
+    assert not v.unserved, v  # no served FAP below its required SNR at any sim step
+    assert v.arrived_at_s is not None, v
+    assert v.min_power_in_flight_dbm >= v.need_dbm - 1e-9, v  # the exact need held in flight
+    assert v.lowered_at_s is None or v.lowered_at_s >= v.arrived_at_s, v  # lowered only after
+    assert v.min_fgw_fgw_m >= separation_m * (1 - 1e-6), v  # at every step
+    assert v.min_fgw_fap_m >= separation_m * (1 - 1e-6), v
+
+
+# --- the mutants (each replaces the dispatcher's transition computation) ---
+
+
+def endpoints_only(start_m, end_m, fap_m, a, min_separation_m) -> MultiTransition:
+    """Mutant (a): the real order and separations, but the level of the end points only."""
+    tr = real_transition_for(start_m, end_m, fap_m, a, min_separation_m)
+    level = max(served_level_s(start_m, fap_m, a), served_level_s(end_m, fap_m, a))
+    return dataclasses.replace(tr, level_s=level)
+
+
+def frozen_assignment(start_m, end_m, fap_m, a, min_separation_m) -> MultiTransition:
+    """Mutant (b): the real order and separations, the level with each FAP served all the way by
+    the FGW nearest to it at the start (its distance to that FGW is convex along each flight, so
+    the ends of the flights decide)."""
+    tr = real_transition_for(start_m, end_m, fap_m, a, min_separation_m)
+    X0, X1 = np.asarray(start_m, float), np.asarray(end_m, float)
+    P = np.asarray(fap_m, float)
+    own = np.argmin(np.linalg.norm(P[:, None] - X0[None], axis=2), axis=1)
+    cur, level = X0.copy(), float((np.linalg.norm(P - X0[own], axis=1) / a).max())
+    for (k,) in tr.phases:
+        cur[k] = X1[k]
+        level = max(level, float((np.linalg.norm(P - cur[own], axis=1) / a).max()))
+    return dataclasses.replace(tr, level_s=level)
+
+
+def blind_to_other_fgws(*args: Any, **kw: Any):
+    """Mutant (c): the phase computation reports no FGW-FGW distance, so the order (and the
+    matching) is chosen on FGW-FAP separation and power only."""
+    return dataclasses.replace(real_phase_level(*args, **kw), min_fgw_fgw_m=math.inf)
+
+
+real_transition_for = multi_fgw.transition_for
+real_phase_level = multi_fgw.phase_level
+
+
+# --- the tests ---
+
+
+def test_the_reassignment_scenario_in_the_pure_core():
+    """The figures the sim test relies on, from the pure core: the flight's exact need is at least
+    1 dB above both end points and below p_max, FAPs change FGW on the way, and the two mutants
+    hold what they claim (endpoints: below the need; frozen assignment: above it)."""
+    f = pure_core(REASSIGN_FAPS, REASSIGN_SEPARATION_M)
+    assert f.need_dbm >= max(f.start_dbm, f.end_dbm) + 1.0, f
+    assert f.need_dbm < P_MAX_DBM, f
+    assert f.reassigned, f  # FAPs 3 and 4 change FGW
+    assert f.need_dbm == pytest.approx(13.31, abs=0.01)
+    assert (round(f.start_dbm, 2), round(f.end_dbm, 2)) == (8.52, 5.25)
+    hold = max(f.plan_dbm, dispatch_power_dbm(f.need_dbm, 1.0, 0.0, P_MAX_DBM))
+    assert hold == 14.0
+    P = np.array([x[1] for x in REASSIGN_FAPS], float)
+    a = _radius_per_s_m(REASSIGN_FAPS, 3)
+    ep = endpoints_only(f.start_m, f.end_m, P, a, REASSIGN_SEPARATION_M)
+    fz = frozen_assignment(f.start_m, f.end_m, P, a, REASSIGN_SEPARATION_M)
+    assert ep.power_dbm <= f.need_dbm - 4.0  # 9 dBm held where 13.3 are needed
+    assert fz.power_dbm >= f.need_dbm + 8.0  # 21.9 dBm: above p_max
+
+
+def test_reassignment_make_before_break_at_every_sim_step():
+    """A FAP changes FGW during the flight and the flight needs 13.3 dBm, above both end points
+    (8.5 and 5.3 dBm): at every sim step every FAP is served by its nearest FGW, every UAV holds
+    at least the exact need until both FGWs are at their targets (the sim's truth), the power
+    comes down only after that, and the FGWs keep the separation from each other and the FAPs.
+    The dispatcher holds exactly the need rounded up to the radio's step."""
+    rec = run(fly(REASSIGN_FAPS, REASSIGN_SEPARATION_M), 90)
+    v = verdict(rec, REASSIGN_FAPS)
+    assert_make_before_break(v, REASSIGN_SEPARATION_M)
+    assert v.need_dbm == pytest.approx(v.transition["needed_dbm"], abs=2e-3)
+    assert v.need_dbm > 12.0, v  # the re-assignment flight, not a small correction
+    assert v.hold_dbm == dispatch_power_dbm(v.need_dbm, 1.0, 0.0, P_MAX_DBM), v
+    assert v.lowered_at_s is not None, v  # and it does come down
+
+
+def test_mutant_endpoint_powers_only_fails_the_step_check(monkeypatch):
+    """Mutant (a): the dispatcher holds max(power at the start, power at the targets). The FAP
+    left far from both FGWs between the two flights falls below its required SNR in the sim, and
+    the power held in flight is below the exact need."""
+    monkeypatch.setattr(multi_fgw, "transition_for", endpoints_only)
+    v = verdict(run(fly(REASSIGN_FAPS, REASSIGN_SEPARATION_M), 90), REASSIGN_FAPS)
+    assert v.unserved, v
+    assert v.min_power_in_flight_dbm < v.need_dbm - 1.0, v
+
+
+def test_mutant_frozen_assignment_over_holds_but_cannot_under_serve(monkeypatch):
+    """Mutant (b): the need with each FAP's FGW frozen at the start. This mutant cannot make a FAP
+    fall below its SNR: the distance to the start FGW is never below the distance to the nearest
+    FGW, so the frozen level bounds the true one from above at every instant, in every scenario.
+    What it breaks is the lowest power: here it holds p_max (its level is 21.9 dBm) where 14 dBm
+    suffice, and the check that the hold is the exact need rounded up to the step fails."""
+    monkeypatch.setattr(multi_fgw, "transition_for", frozen_assignment)
+    v = verdict(run(fly(REASSIGN_FAPS, REASSIGN_SEPARATION_M), 90), REASSIGN_FAPS)
+    assert v.hold_dbm != dispatch_power_dbm(v.need_dbm, 1.0, 0.0, P_MAX_DBM), v
+    assert v.hold_dbm == P_MAX_DBM, v
+    assert not v.unserved, v  # the upper bound holds: over-served, never under-served
+
+
+def test_fgw_order_keeps_the_fgw_fgw_separation_at_every_sim_step():
+    """The cheaper order (FGW 1 first, 3 dB less) would bring FGW 1 within 0.7 m of FGW 8; the
+    dispatcher flies FGW 8 first and the FGWs stay at least the 3 m separation apart at every
+    sim step, with make-before-break as above."""
+    f = pure_core(ORDER_FAPS, ORDER_SEPARATION_M)
+    assert f.order == [1, 0], f  # FGW 8 first
+    P = np.array([x[1] for x in ORDER_FAPS], float)
+    a = _radius_per_s_m(ORDER_FAPS, 3)
+    other = real_phase_level(f.start_m, np.array([f.end_m[0], f.start_m[1]]), np.ones(2), P, a)
+    assert other.min_fgw_fgw_m < 1.0  # FGW 1 first passes 0.7 m from FGW 8
+    assert _db(sequential_level_s(f.start_m, f.end_m, [0, 1], P, a)) <= f.need_dbm - 2.0
+    v = verdict(run(fly(ORDER_FAPS, ORDER_SEPARATION_M), 90), ORDER_FAPS)
+    assert v.transition["order"] == [8, 1], v
+    assert_make_before_break(v, ORDER_SEPARATION_M)
+
+
+def test_mutant_blind_to_fgw_fgw_separation_fails(monkeypatch):
+    """Mutant (c): the order chosen without the FGW-FGW distance flies FGW 1 first, and the sim
+    shows the FGWs closer than the separation."""
+    monkeypatch.setattr(multi_fgw, "phase_level", blind_to_other_fgws)
+    v = verdict(run(fly(ORDER_FAPS, ORDER_SEPARATION_M), 90), ORDER_FAPS)
+    assert v.transition["order"] == [1, 8], v
+    assert v.min_fgw_fgw_m < ORDER_SEPARATION_M, v
+
+
+def test_mutant_lowering_before_the_arrival_fails_the_lowered_after_check():
+    """The existing mutant of ``test_multi_fgw`` (every FGW claimed there as soon as its target is
+    sent) against this scenario: the power comes down before the FGWs are at their targets."""
+
+    def no_wait(d: Any) -> None:
+        async def arrived_at_once(sids: list[int], targets: dict) -> list[int]:
+            return []
+
+        d.multi._wait_all = arrived_at_once
+
+    rec = run(fly(REASSIGN_FAPS, REASSIGN_SEPARATION_M, after_s=15.0, tamper=no_wait), 90)
+    v = verdict(rec, REASSIGN_FAPS)
+    assert v.lowered_at_s is not None and v.arrived_at_s is not None, v
+    assert v.lowered_at_s < v.arrived_at_s, v
