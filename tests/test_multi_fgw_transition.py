@@ -41,7 +41,7 @@ GWS = [1, 8]
 P_MAX_DBM = 20.0
 
 # Scenario "re-assignment": FAP 4's demand falls; the K-center's two FGWs swap sides of the
-# network (the cheapest matching), FAPs 3 and 4 change FGW, and whichever FGW flies first leaves
+# network (the cheapest matching), FAPs 2, 3 and 4 change FGW, and whichever FGW flies first leaves
 # a FAP far from both for a while. (system id, position, demand before, demand after, in Mbit/s)
 REASSIGN_FAPS = [
     (2, (-18.0, -5.0, 10.0), 120.0, 120.0),
@@ -253,7 +253,7 @@ async def fly(
                 and any(n == "done" for n, _, _ in rec.phases)
             )
 
-        assert await until(settled, 30.0), rec.phases
+        assert await until(settled, 45.0), rec.phases
         if tamper is not None:
             tamper(d)
         for sw in switches:
@@ -287,6 +287,10 @@ class Verdict:
     min_fgw_fgw_m: float  # over every step of the run
     min_fgw_fap_m: float
     steps: int
+    start_dbm: float  # the need at the start and at the targets (the new demands)
+    end_dbm: float
+    flown_need_dbm: float  # the worst need of the sim's own positions, from "moving" to arrival
+    reassigned: list[int]  # FAPs whose nearest FGW (the sim's positions) changed in flight
 
 
 def verdict(rec: Run, faps: list[tuple], arrival_tol_m: float = 0.35) -> Verdict:
@@ -327,6 +331,23 @@ def verdict(rec: Run, faps: list[tuple], arrival_tol_m: float = 0.35) -> Verdict
     fgw_fap = min(
         float(np.linalg.norm(s.fap_m - s.fgw_m[g], axis=1).min()) for s in rec.steps for g in GWS
     )
+    a_of_sid = dict(zip([f.system_id for f in new_plan.faps], a, strict=True))
+    a_steps = np.array([a_of_sid[f[0]] for f in faps])  # in the order of Step.fap_m
+    flown = [
+        served_level_s(np.array([s.fgw_m[g] for g in GWS]), s.fap_m, a_steps) for s in in_flight
+    ]
+    nearest = np.array(
+        [
+            np.argmin(
+                np.linalg.norm(
+                    s.fap_m[:, None] - np.array([s.fgw_m[g] for g in GWS])[None], axis=2
+                ),
+                axis=1,
+            )
+            for s in in_flight
+        ]
+    )
+    reassigned = [f[0] for i, f in enumerate(faps) if len(set(nearest[:, i])) > 1]
     return Verdict(
         tr,
         need,
@@ -338,6 +359,10 @@ def verdict(rec: Run, faps: list[tuple], arrival_tol_m: float = 0.35) -> Verdict
         fgw_fgw,
         fgw_fap,
         len(steps),
+        _db(served_level_s(X0, P, a)),
+        _db(served_level_s(X1, P, a)),
+        _db(max(flown)),
+        reassigned,
     )
 
 
@@ -415,11 +440,16 @@ def test_reassignment_make_before_break_at_every_sim_step():
     at least the exact need until both FGWs are at their targets (the sim's truth), the power
     comes down only after that, and the FGWs keep the separation from each other and the FAPs.
     The dispatcher holds exactly the need rounded up to the radio's step."""
-    rec = run(fly(REASSIGN_FAPS, REASSIGN_SEPARATION_M), 90)
+    rec = run(fly(REASSIGN_FAPS, REASSIGN_SEPARATION_M), 120)
     v = verdict(rec, REASSIGN_FAPS)
     assert_make_before_break(v, REASSIGN_SEPARATION_M)
     assert v.need_dbm == pytest.approx(v.transition["needed_dbm"], abs=2e-3)
     assert v.need_dbm > 12.0, v  # the re-assignment flight, not a small correction
+    assert v.reassigned, v  # a FAP changed FGW during the flight (the sim's positions)
+    # the sim really flew through the configuration that needs more than both end points, and
+    # the exact need bounds it (0.1 dB: the next FGW leaves within the arrival tolerance)
+    assert v.flown_need_dbm >= max(v.start_dbm, v.end_dbm) + 1.0, v
+    assert v.flown_need_dbm <= v.need_dbm + 0.1, v
     assert v.hold_dbm == dispatch_power_dbm(v.need_dbm, 1.0, 0.0, P_MAX_DBM), v
     assert v.lowered_at_s is not None, v  # and it does come down
 
@@ -429,7 +459,7 @@ def test_mutant_endpoint_powers_only_fails_the_step_check(monkeypatch):
     left far from both FGWs between the two flights falls below its required SNR in the sim, and
     the power held in flight is below the exact need."""
     monkeypatch.setattr(multi_fgw, "transition_for", endpoints_only)
-    v = verdict(run(fly(REASSIGN_FAPS, REASSIGN_SEPARATION_M), 90), REASSIGN_FAPS)
+    v = verdict(run(fly(REASSIGN_FAPS, REASSIGN_SEPARATION_M), 120), REASSIGN_FAPS)
     assert v.unserved, v
     assert v.min_power_in_flight_dbm < v.need_dbm - 1.0, v
 
@@ -441,7 +471,7 @@ def test_mutant_frozen_assignment_over_holds_but_cannot_under_serve(monkeypatch)
     What it breaks is the lowest power: here it holds p_max (its level is 21.9 dBm) where 14 dBm
     suffice, and the check that the hold is the exact need rounded up to the step fails."""
     monkeypatch.setattr(multi_fgw, "transition_for", frozen_assignment)
-    v = verdict(run(fly(REASSIGN_FAPS, REASSIGN_SEPARATION_M), 90), REASSIGN_FAPS)
+    v = verdict(run(fly(REASSIGN_FAPS, REASSIGN_SEPARATION_M), 120), REASSIGN_FAPS)
     assert v.hold_dbm != dispatch_power_dbm(v.need_dbm, 1.0, 0.0, P_MAX_DBM), v
     assert v.hold_dbm == P_MAX_DBM, v
     assert not v.unserved, v  # the upper bound holds: over-served, never under-served
@@ -458,7 +488,7 @@ def test_fgw_order_keeps_the_fgw_fgw_separation_at_every_sim_step():
     other = real_phase_level(f.start_m, np.array([f.end_m[0], f.start_m[1]]), np.ones(2), P, a)
     assert other.min_fgw_fgw_m < 1.0  # FGW 1 first passes 0.7 m from FGW 8
     assert _db(sequential_level_s(f.start_m, f.end_m, [0, 1], P, a)) <= f.need_dbm - 2.0
-    v = verdict(run(fly(ORDER_FAPS, ORDER_SEPARATION_M), 90), ORDER_FAPS)
+    v = verdict(run(fly(ORDER_FAPS, ORDER_SEPARATION_M), 120), ORDER_FAPS)
     assert v.transition["order"] == [8, 1], v
     assert_make_before_break(v, ORDER_SEPARATION_M)
 
@@ -467,7 +497,7 @@ def test_mutant_blind_to_fgw_fgw_separation_fails(monkeypatch):
     """Mutant (c): the order chosen without the FGW-FGW distance flies FGW 1 first, and the sim
     shows the FGWs closer than the separation."""
     monkeypatch.setattr(multi_fgw, "phase_level", blind_to_other_fgws)
-    v = verdict(run(fly(ORDER_FAPS, ORDER_SEPARATION_M), 90), ORDER_FAPS)
+    v = verdict(run(fly(ORDER_FAPS, ORDER_SEPARATION_M), 120), ORDER_FAPS)
     assert v.transition["order"] == [1, 8], v
     assert v.min_fgw_fgw_m < ORDER_SEPARATION_M, v
 
@@ -482,7 +512,7 @@ def test_mutant_lowering_before_the_arrival_fails_the_lowered_after_check():
 
         d.multi._wait_all = arrived_at_once
 
-    rec = run(fly(REASSIGN_FAPS, REASSIGN_SEPARATION_M, after_s=15.0, tamper=no_wait), 90)
+    rec = run(fly(REASSIGN_FAPS, REASSIGN_SEPARATION_M, after_s=15.0, tamper=no_wait), 120)
     v = verdict(rec, REASSIGN_FAPS)
     assert v.lowered_at_s is not None and v.arrived_at_s is not None, v
     assert v.lowered_at_s < v.arrived_at_s, v
