@@ -516,3 +516,22 @@ def test_mutant_lowering_before_the_arrival_fails_the_lowered_after_check():
     v = verdict(rec, REASSIGN_FAPS)
     assert v.lowered_at_s is not None and v.arrived_at_s is not None, v
     assert v.lowered_at_s < v.arrived_at_s, v
+
+
+def test_a_frozen_assignment_bounds_the_exact_need_from_above():
+    """Why mutant (b) cannot under-serve, on 150 random flights (two and three FGWs, random FAPs
+    and radii): the level with each FAP's FGW frozen at the start is never below the exact level
+    of the same order, and strictly above it on many of them."""
+    rng = np.random.default_rng(16)
+    above = 0
+    for _ in range(150):
+        k, n = int(rng.integers(2, 4)), int(rng.integers(2, 8))
+        X0, X1 = rng.uniform(-30, 30, (k, 3)), rng.uniform(-30, 30, (k, 3))
+        P, a = rng.uniform(-30, 30, (n, 3)), rng.uniform(0.5, 5.0, n)
+        tr = real_transition_for(X0, X1, P, a, 0.1)
+        exact = sequential_level_s(X0, X1, [g[0] for g in tr.phases], P, a)
+        assert exact == pytest.approx(tr.level_s, rel=1e-9)
+        frozen = frozen_assignment(X0, X1, P, a, 0.1).level_s
+        assert frozen >= exact * (1 - 1e-12)
+        above += frozen > exact * (1 + 1e-9)
+    assert above > 50  # the bound is not tight: the mutant over-holds, it never under-holds
