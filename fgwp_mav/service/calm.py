@@ -160,7 +160,13 @@ def replay_moves(
 ) -> dict[str, float]:
     """Replay a recorded demand trace (one ``{system: Mbit/s}`` per planning period) through the
     planner and the dispatch rule of ``cfg`` (the FGW at its target at once): how many times the
-    FGW was moved, how far in all, and the mean dispatched power."""
+    FGW was moved, how far in all, and the mean dispatched power. With several FGWs
+    (``cfg.fleet.gateways``): :func:`multi_calm.replay_moves_multi` (the FGW moves counted in all
+    and per FGW; the first dispatch is not a move, so the start does not matter)."""
+    if len(cfg.fleet.gateways) > 1:
+        from .multi_calm import replay_moves_multi
+
+        return replay_moves_multi(cfg, fap_positions, demands)  # type: ignore[return-value]
     from fleet.modes import Flavour
     from fleet.registry import VehicleSnapshot
 

@@ -51,6 +51,7 @@ from .calm import calm_plan
 from .config import ServiceConfig
 from .decision_log import DecisionLog
 from .dispatcher import Dispatcher, DispatchOutcome, FleetPort, MavlinkPort
+from .multi_calm import calm_plan_multi
 from .observe import RecentDecisions
 from .planner import Fix, Plan, next_fixes, origin_of, plan, significant_change
 from .preflight import Preflight
@@ -410,6 +411,8 @@ class Daemon:
         p, _ = calm_plan(
             cfg, p, self.dispatcher.target_enu
         )  # calm flight: move only when it buys something
+        if self.multi is not None:  # ... with several FGWs, from where each was last sent
+            p, _ = calm_plan_multi(cfg, p, self.multi.targets_enu, self.multi.latched())
         plan_ms = (time.perf_counter() - t0) * 1e3
         self.state.plans += 1
         self.state.last_plan, self.state.last_plan_s = p, self.clock()

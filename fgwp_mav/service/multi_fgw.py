@@ -246,6 +246,26 @@ class MultiDispatch:
             return "operator override: power follows"
         return None
 
+    def _detour(
+        self,
+        starts: dict[int, Vec3],
+        X1: NDArray[np.float64],
+        fap_m: NDArray[np.float64],
+        a: NDArray[np.float64],
+        straight: MultiTransition,
+    ) -> tuple[MultiTransition, dict[int, list[Vec3]]]:
+        """The one-waypoint detours (:func:`multi_path.detour_transition`) when no straight order
+        keeps the separation: the transition and each detouring FGW's waypoints by system id
+        (``straight`` and none when no detour keeps it either)."""
+        from .multi_path import detour_transition
+
+        X0 = np.array([starts[s] for s in self.gateways], float)
+        v = self.cfg.venue
+        det = detour_transition(X0, X1, fap_m, a, self.cfg.planner.min_separation_m, v.min, v.max)
+        if det is None:
+            return straight, {}
+        return det.transition, {self.gateways[k]: w for k, w in det.waypoints.items()}
+
     async def _wait_all(self, sids: list[int], targets: dict[int, Vec3]) -> list[int]:
         """Wait for each of ``sids`` to reach its target; the ones that did not, in time."""
         late = []
@@ -316,6 +336,9 @@ class MultiDispatch:
         )
         X1 = np.array([ends[s] for s in self.gateways], float)
         out.targets_enu_m = {str(s): ends[s] for s in self.gateways}
+        waypoints: dict[int, list[Vec3]] = {}
+        if not tr.separation_ok:  # every straight order is blocked: try the detours
+            tr, waypoints = self._detour(starts, X1, fap_m, a, tr)  # type: ignore[arg-type]
         if not tr.separation_ok:
             out.action = DispatchAction.BLOCKED
             out.detail = (
@@ -351,6 +374,10 @@ class MultiDispatch:
             "latched": latched,
             "from_enu_m": {str(k): [round(x, 3) for x in v] for k, v in starts.items()},
         }  # type: ignore[union-attr]
+        if waypoints:
+            out.transition["waypoints_enu_m"] = {
+                str(s): [[round(x, 3) for x in w] for w in ws] for s, ws in waypoints.items()
+            }
         if to_db(level) > p_max + 1e-9:
             out.detail = f"the transition needs {to_db(level):.1f} dBm, above p_max: flown at p_max"
         up = [s for s in uavs if d.power_dbm.get(s, -math.inf) < hold - 1e-9]
@@ -373,8 +400,11 @@ class MultiDispatch:
                 out.mode = res if out.mode is None or res.ok is False else out.mode
                 out.modes[str(s)] = res
         for s in order:
-            self.ports[s].set_fgw_target(_geo(cfg, ends[s]))  # type: ignore[arg-type]
-            late = await self._wait_all([s], ends)  # type: ignore[arg-type]
+            for w in [*waypoints.get(s, []), ends[s]]:  # a detour's waypoint, then the target
+                self.ports[s].set_fgw_target(_geo(cfg, w))  # type: ignore[arg-type]
+                late = await self._wait_all([s], {s: w})  # type: ignore[dict-item]
+                if late:
+                    break
             if late:
                 out.arrived = False
                 out.detail = f"FGW {s} did not arrive: the power stays at {hold:g} dBm"

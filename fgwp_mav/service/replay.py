@@ -39,6 +39,7 @@ from fleet.tlog import MAVLINK1_MAGIC, MAVLINK2_MAGIC, read_records
 
 from .calm import calm_plan
 from .config import ServiceConfig
+from .multi_calm import replay_dispatch_multi
 from .planner import Fix, Plan, next_fixes, origin_of, plan, significant_change
 
 POWER_TOLERANCE_DB = 1e-6
@@ -342,7 +343,9 @@ def replay(
         )  # the previous plan (MCS hysteresis) and fixes, as the daemon
         fixes[0] = next_fixes(fixes[0], p, snap, at_s)
         p, _ = calm_plan(cfg, p, sent["target"])  # calm flight, from where the FGW was last sent
-        if would_dispatch(cfg, p, sent["target"], sent["power"]):
+        if len(cfg.fleet.gateways) > 1:  # several FGWs: their calm rule and dispatch rule
+            p, _ = replay_dispatch_multi(cfg, p, sent)
+        elif would_dispatch(cfg, p, sent["target"], sent["power"]):
             sent["target"], sent["power"] = p.fgw_target_enu_m, p.tx_power_dbm
         last = p
         rp = ReplayedPlan(

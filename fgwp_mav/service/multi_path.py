@@ -1,0 +1,168 @@
+"""Detours with several FGWs: when every order of the straight one-after-the-other flights breaks
+the separation, each moving FGW may go round one waypoint (pure, no I/O).
+
+The generalisation of :func:`~fgwp_mav.service.path.safe_path`: the FGWs fly one after the other
+(as :func:`~fgwp_mav.service.multi_fgw.transition_for`), and while FGW k flies the others hold
+(those already flown at their targets, the others where they started), so they are obstacles
+like the FAPs. FGW k flies straight when that keeps ``d`` from every FAP and every other FGW;
+otherwise one waypoint is tried on rings of radius d, 2d, 3d, 4d around the midpoint of its
+segment (eight directions each, clipped to the venue). Every leg is a phase of its own, so the
+power held is the exact per-phase level of :func:`~fgwp_mav.placement.transition.phase_level`
+on every leg, and a leg counts as safe only when that function's exact minimum distances keep
+``d``. Among the safe waypoints of a phase the lowest level wins (then the shorter way round);
+among the orders, the lowest level.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from ..placement.transition import phase_level
+from .multi_fgw import _MAX_ORDER_MOVERS, MOVE_EPS_M, MultiTransition, served_level_s
+from .path import segment_clearance_m
+
+Vec3 = tuple[float, float, float]
+RINGS = (1.0, 2.0, 3.0, 4.0)  # waypoint ring radii, in units of the separation
+DIRECTIONS = 8  # waypoints per ring
+
+
+@dataclass(frozen=True)
+class DetourTransition:
+    """The flight one FGW after the other with detours: ``transition`` as
+    :func:`~fgwp_mav.service.multi_fgw.transition_for` returns it (its ``separation_ok`` is
+    True); ``waypoints`` the waypoints of each FGW index that goes round (before its target)."""
+
+    transition: MultiTransition
+    waypoints: dict[int, list[Vec3]]
+
+
+def detour_waypoints(
+    start_m: ArrayLike, end_m: ArrayLike, d_m: float, box_lo: ArrayLike, box_hi: ArrayLike
+) -> list[NDArray[np.float64]]:
+    """The candidate waypoints of :func:`path.safe_path`: rings of radius d..4d around the
+    midpoint, perpendicular to the segment, clipped to the venue."""
+    a, b = np.asarray(start_m, float), np.asarray(end_m, float)
+    u = b - a
+    n = float(np.linalg.norm(u))
+    u = u / n if n > 1e-9 else np.array([1.0, 0.0, 0.0])
+    helper = np.array([0.0, 0.0, 1.0]) if abs(u[2]) < 0.9 else np.array([1.0, 0.0, 0.0])
+    v1 = np.cross(u, helper)
+    v1 /= np.linalg.norm(v1)
+    v2 = np.cross(u, v1)
+    mid = 0.5 * (a + b)
+    lo, hi = np.asarray(box_lo, float), np.asarray(box_hi, float)
+    return [
+        np.clip(mid + r * d_m * (math.cos(ang) * v1 + math.sin(ang) * v2), lo, hi)
+        for r in RINGS
+        for ang in np.linspace(0.0, 2 * np.pi, DIRECTIONS, endpoint=False)
+    ]
+
+
+def _route(
+    cur: NDArray[np.float64],
+    k: int,
+    end: NDArray[np.float64],
+    via: list[NDArray[np.float64]],
+    P: NDArray[np.float64],
+    a: NDArray[np.float64],
+    tol_m: float,
+) -> tuple[float, float, float] | None:
+    """FGW k from ``cur[k]`` through ``via`` to ``end`` (the others hold): (level, min FGW-FAP,
+    min FGW-FGW), exact per leg; None when a leg comes within ``tol_m``."""
+    level, min_fap, min_fgw = -math.inf, math.inf, math.inf
+    here = cur.copy()
+    for w in [*via, end]:
+        nxt = here.copy()
+        nxt[k] = w
+        ph = phase_level(here, nxt, np.ones(len(cur)), P, a)
+        if ph.min_fgw_fap_m < tol_m or ph.min_fgw_fgw_m < tol_m:
+            return None
+        level = max(level, ph.level_s)
+        min_fap, min_fgw = min(min_fap, ph.min_fgw_fap_m), min(min_fgw, ph.min_fgw_fgw_m)
+        here = nxt
+    return level, min_fap, min_fgw
+
+
+def _phase(
+    cur: NDArray[np.float64],
+    k: int,
+    end: NDArray[np.float64],
+    P: NDArray[np.float64],
+    a: NDArray[np.float64],
+    d_m: float,
+    box_lo: ArrayLike,
+    box_hi: ArrayLike,
+) -> tuple[list[Vec3], float, float, float] | None:
+    """FGW k's way while the others hold: straight when safe, else the cheapest safe waypoint."""
+    tol = d_m * (1.0 - 1e-7)
+    straight = _route(cur, k, end, [], P, a, tol)
+    if straight is not None:
+        return ([], *straight)
+    others = np.delete(cur, k, axis=0)
+    obstacles = np.vstack([P, others]) if len(others) else P
+    best: tuple[tuple[float, float], list[Vec3], tuple[float, float, float]] | None = None
+    for w in detour_waypoints(cur[k], end, d_m, box_lo, box_hi):
+        if len(obstacles) and (
+            segment_clearance_m(cur[k], w, obstacles).min() < tol
+            or segment_clearance_m(w, end, obstacles).min() < tol
+        ):
+            continue  # cheap screen before the exact legs
+        r = _route(cur, k, end, [w], P, a, tol)
+        if r is None:
+            continue
+        way = float(np.linalg.norm(w - cur[k]) + np.linalg.norm(end - w))
+        key = (round(r[0], 12), way)
+        if best is None or key < best[0]:
+            best = (key, [tuple(float(x) for x in w)], r)  # type: ignore[list-item]
+    if best is None:
+        return None
+    return (best[1], *best[2])
+
+
+def detour_transition(
+    start_m: ArrayLike,
+    end_m: ArrayLike,
+    fap_m: ArrayLike,
+    radius_per_s_m: ArrayLike,
+    min_separation_m: float,
+    box_lo: ArrayLike,
+    box_hi: ArrayLike,
+) -> DetourTransition | None:
+    """The cheapest one-after-the-other flight from ``start_m`` to ``end_m`` in which every
+    moving FGW flies straight or round one waypoint, keeping ``min_separation_m`` from every FAP
+    and every other FGW on every leg; None when no order has one."""
+    X0 = np.asarray(start_m, float).reshape(-1, 3)
+    X1 = np.asarray(end_m, float).reshape(-1, 3)
+    P = np.asarray(fap_m, float).reshape(-1, 3)
+    a = np.asarray(radius_per_s_m, float)
+    movers = [k for k in range(len(X0)) if float(np.linalg.norm(X1[k] - X0[k])) > MOVE_EPS_M]
+    orders = (
+        list(itertools.permutations(movers))
+        if len(movers) <= _MAX_ORDER_MOVERS
+        else [tuple(movers)]
+    )
+    best: DetourTransition | None = None
+    for order in orders:
+        cur, level, min_fap, min_fgw = X0.copy(), served_level_s(X0, P, a), math.inf, math.inf
+        ways: dict[int, list[Vec3]] = {}
+        for k in order:
+            ph = _phase(cur, k, X1[k], P, a, min_separation_m, box_lo, box_hi)
+            if ph is None:
+                break
+            via, lev, mf, mg = ph
+            if via:
+                ways[k] = via
+            level, min_fap, min_fgw = max(level, lev), min(min_fap, mf), min(min_fgw, mg)
+            cur = cur.copy()
+            cur[k] = X1[k]
+        else:
+            level = max(level, served_level_s(X1, P, a))
+            tr = MultiTransition(tuple((k,) for k in order), level, min_fap, min_fgw, True)
+            if best is None or level < best.transition.level_s - 1e-12:
+                best = DetourTransition(tr, ways)
+    return best

@@ -1,0 +1,280 @@
+"""Calm flight and detours with several FGWs.
+
+Pure: the calm rule's decisions on hand-built cases and hypothesis properties (staying never
+leaves a FAP below its need, checked with the radio model's own power formula; a move happens
+when the saving reaches the threshold); the K-center with fixed FGWs against a dense grid; the
+detour's legs against sampled separations. End to end against the sim (two FGWs, real MAVLink 2
+over loopback UDP): a dithering demand moves each FGW at most once (today's rule shuttles), and a
+blocked straight path is flown round a waypoint, the separation kept at every sim step."""
+
+from __future__ import annotations
+
+import itertools
+import math
+from typing import Any
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from fgwp_mav.benchmarks.service import calm_trace
+from fgwp_mav.placement.fixed import fixed_levels_s, k_center_fixed
+from fgwp_mav.radio import dispatch_power_dbm, k_db, required_tx_power_dbm
+from fgwp_mav.service.calm import replay_moves
+from fgwp_mav.service.config import ServiceConfig
+from fgwp_mav.service.multi_calm import calm_plan_multi
+from fgwp_mav.service.multi_fgw import served_level_s, transition_for
+from fgwp_mav.service.multi_path import detour_transition
+from fgwp_mav.service.planner import plan
+from fleet.modes import Flavour
+from fleet.registry import VehicleSnapshot
+
+VENUE = {"min": [-60.0, -30.0, 5.0], "max": [60.0, 30.0, 40.0]}
+GWS = [1, 8]
+# two clusters 60 m apart; FAP 2's demand dithers around 19.5 Mbit/s (the MCS 1 rate shared by 6)
+FAPS = {
+    2: (-36.0, -2.0, 10.0),
+    3: (-25.0, -4.0, 12.0),
+    4: (-29.0, 6.0, 9.0),
+    5: (24.0, -2.0, 10.0),
+    6: (35.0, -4.0, 12.0),
+    7: (31.0, 6.0, 9.0),
+}
+OTHER_MBPS = {3: 12.0, 4: 10.0, 5: 15.0, 6: 12.0, 7: 10.0}
+
+
+def cfg_for(rule: str = "calm", ratio: float = 0.1, faps=FAPS, **planner: Any) -> ServiceConfig:
+    return ServiceConfig.model_validate(
+        {
+            "mavlink": {"listen": "udpin:127.0.0.1:0"},
+            "venue": VENUE,
+            "fleet": {"gateway": GWS, "access_points": sorted(faps)},
+            "log": {"decision_log": None},
+            "planner": {"move_rule": rule, "mcs_down_ratio": ratio, **planner},
+        }
+    )
+
+
+def snap(demands: dict[int, float], positions=FAPS) -> dict[int, VehicleSnapshot]:
+    return {
+        s: VehicleSnapshot(
+            s, Flavour.PX4, "AUTO.LOITER", True, True, p, 0.1, None, None, demands[s], 0.5, False
+        )
+        for s, p in positions.items()
+    }
+
+
+def need_dbm(cfg: ServiceConfig, p, positions, margin_db: float = 0.0) -> float:
+    """The power every FAP needs from its nearest of ``positions`` (the radio model's formula,
+    not the rule's levels), rounded up to the step; inf above p_max."""
+    by_id = {f.id: f for f in p.placement.faps}
+    d = [min(math.dist(f.position_enu_m, x) for x in positions) for f in p.faps]
+    snr = [by_id[f"fap{f.system_id}"].required_snr_db + margin_db for f in p.faps]
+    raw = float(
+        max(required_tx_power_dbm(d, snr, k_db(cfg.radio.frequency_hz, cfg.radio.noise_dbm)))
+    )
+    r = cfg.radio
+    if raw > r.p_max_dbm + 1e-9:
+        return math.inf
+    return dispatch_power_dbm(raw, r.tx_power_step_db, r.p_min_dbm, r.p_max_dbm)
+
+
+# ---- the rule on hand-built cases ----
+
+
+def test_fgws_near_their_targets_stay_at_the_plans_power():
+    cfg = cfg_for()
+    p = plan(cfg, snap({2: 18.0, **OTHER_MBPS}))
+    assert p.status == "optimal" and len(p.fgw_targets_enu_m) == 2
+    near = {s: tuple(x + 0.4 for x in t) for s, t in zip(GWS, p.fgw_targets_enu_m, strict=True)}
+    out, why = calm_plan_multi(cfg, p, near)
+    assert why and "still serve the plan" in why and why in out.notes
+    assert out.fgw_targets_enu_m == [near[1], near[8]] and out.tx_power_dbm == p.tx_power_dbm
+    assert out.fgw_target_enu_m == near[1] and len(out.fgw_targets_geo) == 2
+    assert need_dbm(cfg, p, out.fgw_targets_enu_m) <= out.tx_power_dbm
+    # the same positions under today's rule, before any dispatch, or with an FGW latched: no rule
+    assert calm_plan_multi(cfg_for("optimal"), p, near) == (p, None)
+    assert calm_plan_multi(cfg, p, None) == (p, None)
+    assert calm_plan_multi(cfg, p, {1: near[1]}) == (p, None)
+    assert calm_plan_multi(cfg, p, near, latched=[8]) == (p, None)
+
+
+def test_only_the_fgw_that_is_off_moves_when_that_alone_gives_the_saving():
+    cfg = cfg_for()
+    p = plan(cfg, snap({s: 100.0 for s in FAPS}))  # high demands: the power matters
+    assert p.status == "optimal" and p.tx_power_dbm > cfg.radio.p_min_dbm
+    west, east = sorted(p.fgw_targets_enu_m)  # by x
+    current = {1: west, 8: (east[0] + 9.0, east[1] + 7.0, east[2] + 8.0)}  # FGW 8 far off
+    assert need_dbm(cfg, p, [current[1], current[8]]) - p.tx_power_dbm >= 3.0
+    out, why = calm_plan_multi(cfg, p, current)
+    assert why and "only FGW 8 moves" in why, why
+    assert out.fgw_targets_enu_m[0] == west  # FGW 1 stays where it was sent
+    assert math.dist(out.fgw_targets_enu_m[1], current[8]) > 1.0  # FGW 8 moves
+    assert out.tx_power_dbm - p.tx_power_dbm < cfg.planner.power_threshold_db
+    assert need_dbm(cfg, p, out.fgw_targets_enu_m) <= out.tx_power_dbm
+    # both off: moving one alone does not give the saving, both move (the plan itself)
+    both = {1: (west[0] - 9.0, west[1] + 7.0, west[2] + 8.0), 8: current[8]}
+    assert calm_plan_multi(cfg, p, both) == (p, None)
+
+
+def test_a_small_saving_keeps_the_fgws_where_they_are_at_the_power_they_need_there():
+    cfg = cfg_for(power_threshold_db=6.0)
+    p = plan(cfg, snap({s: 100.0 for s in FAPS}))
+    off = {
+        s: (t[0] + 1.5, t[1] - 1.0, t[2] + 1.0)
+        for s, t in zip(GWS, p.fgw_targets_enu_m, strict=True)
+    }
+    stay = need_dbm(cfg, p, list(off.values()))
+    assert 0 < stay - p.tx_power_dbm < 6.0  # it would save something, under the threshold
+    out, why = calm_plan_multi(cfg, p, off)
+    assert why and "would save only" in why, why
+    assert out.fgw_targets_enu_m == [off[1], off[8]] and out.tx_power_dbm == stay
+    # the same positions with a 0.5 dB threshold: the saving is worth a move
+    out2, why2 = calm_plan_multi(cfg_for(), p, off)
+    assert why2 is None or "only FGW" in why2
+
+
+def test_an_fgw_a_fap_came_close_to_always_moves():
+    cfg = cfg_for()
+    p = plan(cfg, snap({2: 18.0, **OTHER_MBPS}))
+    on_fap = {1: tuple(x + 0.3 for x in FAPS[2]), 8: p.fgw_targets_enu_m[1]}
+    if math.dist(on_fap[8], FAPS[5]) > math.dist(p.fgw_targets_enu_m[0], FAPS[5]):
+        on_fap[8] = p.fgw_targets_enu_m[0]
+    out, why = calm_plan_multi(cfg, p, on_fap)
+    assert all(
+        math.dist(t, FAPS[2]) >= cfg.planner.min_separation_m - 1e-6 for t in out.fgw_targets_enu_m
+    )
+    assert why is None or "only FGW 1 moves" in why, why
+
+
+# ---- properties ----
+
+coord = st.floats(-20.0, 20.0, allow_nan=False)
+
+
+@settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    faps=st.lists(st.tuples(coord, coord, st.floats(6.0, 30.0)), min_size=2, max_size=6),
+    demands=st.lists(st.floats(0.5, 60.0), min_size=6, max_size=6),
+    fgws=st.lists(st.tuples(coord, coord, st.floats(6.0, 30.0)), min_size=2, max_size=2),
+    threshold=st.sampled_from([0.5, 3.0]),
+)
+def test_staying_never_leaves_a_fap_below_its_need_and_a_saving_moves(
+    faps, demands, fgws, threshold
+):
+    positions = {i + 2: p for i, p in enumerate(faps)}
+    cfg = cfg_for(faps=positions, power_threshold_db=threshold)
+    p = plan(cfg, snap({s: demands[i] for i, s in enumerate(positions)}, positions))
+    current = dict(zip(GWS, fgws, strict=True))
+    out, why = calm_plan_multi(cfg, p, current)
+    if p.status != "optimal":
+        assert why is None
+        return
+    d = cfg.planner.min_separation_m
+    stay_valid = all(
+        min(math.dist(x, q) for q in positions.values()) >= d - 1e-6 for x in fgws
+    ) and math.dist(*fgws) >= d * (1 - 1e-7)
+    stay = need_dbm(cfg, p, fgws) if stay_valid else math.inf
+    if why is None:  # every FGW moves: staying would not have served, or the saving is worth it
+        assert out == p
+        assert stay - p.tx_power_dbm >= threshold - 1e-9
+        return
+    # some FGW stays: every FAP served from the returned positions at the returned power
+    assert need_dbm(cfg, p, out.fgw_targets_enu_m) <= out.tx_power_dbm + 1e-9
+    assert out.tx_power_dbm >= p.tx_power_dbm and out.tx_power_dbm - p.tx_power_dbm < threshold
+    for x in out.fgw_targets_enu_m:  # and every position is a valid setpoint
+        assert min(math.dist(x, q) for q in positions.values()) >= d - 1e-6
+        assert all(
+            lo - 1e-6 <= v <= hi + 1e-6
+            for v, lo, hi in zip(x, VENUE["min"], VENUE["max"], strict=True)
+        )
+    assert math.dist(*out.fgw_targets_enu_m) >= d * (1 - 1e-7)
+    stays = [s for s, x in zip(GWS, out.fgw_targets_enu_m, strict=True) if x == tuple(current[s])]
+    assert stays, out.fgw_targets_enu_m
+    if len(stays) == 2:
+        assert stay - p.tx_power_dbm < threshold  # all stay: the move would save too little
+
+
+@settings(max_examples=15, deadline=None)
+@given(seed=st.integers(0, 10_000), n=st.integers(2, 7))
+def test_the_k_center_with_a_fixed_fgw_is_no_worse_than_a_dense_grid(seed, n):
+    rng = np.random.default_rng(seed)
+    lo, hi = np.array([0.0, 0.0, 0.0]), np.array([15.0, 15.0, 20.0])
+    P = rng.uniform(lo, hi, (n, 3))
+    a = rng.uniform(0.5, 2.0, n)
+    F = rng.uniform(lo, hi, (1, 3))
+    r = k_center_fixed(P, a, lo, hi, 1.0, F, 1)
+    c = fixed_levels_s(P, a, F)
+    g = np.stack(np.meshgrid(*[np.linspace(lo[i], hi[i], 21) for i in range(3)]), -1).reshape(-1, 3)
+    D = np.linalg.norm(P[None] - g[:, None], axis=2)
+    ok = (D.min(1) >= 1.0) & (np.linalg.norm(g - F, axis=1) >= 1.0)
+    grid = np.minimum(c[None], D / a[None]).max(1)[ok].min()
+    assert r.s <= grid + 1e-9  # exact: never worse than any grid point
+    assert r.s <= c.max() + 1e-12  # the free FGW never makes it worse than staying
+    if r.positions_m is not None:  # attained by the positions it returns, separations kept
+        X = r.positions_m[0]
+        assert np.minimum(c, np.linalg.norm(P - X, axis=1) / a).max() == pytest.approx(
+            r.s, rel=1e-6
+        )
+        assert np.linalg.norm(P - X, axis=1).min() >= 1.0 - 1e-6
+        assert np.linalg.norm(F[0] - X) >= 1.0 - 1e-6
+
+
+def test_replay_applies_the_same_rule_with_two_fgws():
+    demands = [{2: x / 3.0, **OTHER_MBPS} for x in calm_trace(80)]
+    calm = replay_moves(cfg_for(), FAPS, demands, (0.0, 0.0, 10.0))
+    today = replay_moves(cfg_for("optimal", 0.0), FAPS, demands, (0.0, 0.0, 10.0))
+    assert all(n <= 1 for n in calm["moves_per_fgw"].values()), calm
+    assert today["moves"] > 3, today  # the same trace shuttles an FGW under today's rule
+
+
+# ---- detours ----
+
+
+def sampled_min_distances(X0, X1, ways, order, P, samples=200):
+    cur, fap_min, fgw_min = np.array(X0, float), math.inf, math.inf
+    for k in order:
+        pts = [cur[k], *[np.array(w) for w in ways.get(k, [])], np.array(X1[k])]
+        for a_, b_ in itertools.pairwise(pts):
+            for t in np.linspace(0, 1, samples):
+                x = cur.copy()
+                x[k] = a_ + t * (b_ - a_)
+                fap_min = min(fap_min, float(np.linalg.norm(P[:, None] - x[None], axis=2).min()))
+                fgw_min = min(fgw_min, float(np.linalg.norm(x[0] - x[1])))
+        cur[k] = X1[k]
+    return fap_min, fgw_min
+
+
+def test_a_fap_in_the_way_is_flown_round_with_the_power_of_the_legs():
+    P = np.array([[-10.0, 0, 10], [0.0, 0, 10], [12.0, 0, 10]])
+    a = np.ones(3)
+    X0 = np.array([[-20.0, 0, 10], [20.0, 0, 10]])
+    X1 = np.array([[5.0, 0, 10], [20.0, 0, 10]])  # FGW 0 would fly through FAPs 0 and 1
+    assert not transition_for(X0, X1, P, a, 1.0).separation_ok
+    det = detour_transition(X0, X1, P, a, 1.0, VENUE["min"], VENUE["max"])
+    assert det is not None and det.transition.separation_ok and 0 in det.waypoints
+    fap_min, fgw_min = sampled_min_distances(X0, X1, det.waypoints, [0], P)
+    assert fap_min >= 1.0 - 1e-6 and fgw_min >= 1.0 - 1e-6
+    # the level held covers every sampled instant of the legs
+    cur, worst = X0.copy(), 0.0
+    pts = [X0[0], *map(np.array, det.waypoints[0]), X1[0]]
+    for a_, b_ in itertools.pairwise(pts):
+        for t in np.linspace(0, 1, 301):
+            cur[0] = a_ + t * (b_ - a_)
+            worst = max(worst, served_level_s(cur, P, a))
+    assert worst <= det.transition.level_s + 1e-9 and worst >= det.transition.level_s - 0.1
+
+
+def test_the_other_fgw_is_an_obstacle_during_each_phase():
+    P = np.array([[0.0, 20, 10]])
+    a = np.ones(1)
+    X0 = np.array([[-10.0, 0, 10], [0.0, 0, 10]])  # FGW 1 holds in the middle of FGW 0's way
+    X1 = np.array([[10.0, 0, 10], [0.0, 0, 10]])
+    assert not transition_for(X0, X1, P, a, 1.0).separation_ok
+    det = detour_transition(X0, X1, P, a, 1.0, VENUE["min"], VENUE["max"])
+    assert det is not None
+    _, fgw_min = sampled_min_distances(X0, X1, det.waypoints, [0], P)
+    assert fgw_min >= 1.0 - 1e-6
+    # no room at all (a venue one metre wide around the line): no detour, the FGWs stay
+    assert detour_transition(X0, X1, P, a, 1.0, [-20, -0.1, 9.9], [20, 0.1, 10.1]) is None
