@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import itertools
 import math
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -253,7 +254,7 @@ def test_a_fap_in_the_way_is_flown_round_with_the_power_of_the_legs():
     X1 = np.array([[5.0, 0, 10], [20.0, 0, 10]])  # FGW 0 would fly through FAPs 0 and 1
     assert not transition_for(X0, X1, P, a, 1.0).separation_ok
     det = detour_transition(X0, X1, P, a, 1.0, VENUE["min"], VENUE["max"])
-    assert det is not None and det.transition.separation_ok and 0 in det.waypoints
+    assert det is not None and det.separation_ok and 0 in det.waypoints
     fap_min, fgw_min = sampled_min_distances(X0, X1, det.waypoints, [0], P)
     assert fap_min >= 1.0 - 1e-6 and fgw_min >= 1.0 - 1e-6
     # the level held covers every sampled instant of the legs
@@ -263,7 +264,7 @@ def test_a_fap_in_the_way_is_flown_round_with_the_power_of_the_legs():
         for t in np.linspace(0, 1, 301):
             cur[0] = a_ + t * (b_ - a_)
             worst = max(worst, served_level_s(cur, P, a))
-    assert worst <= det.transition.level_s + 1e-9 and worst >= det.transition.level_s - 0.1
+    assert worst <= det.level_s + 1e-9 and worst >= det.level_s - 0.1
 
 
 def test_the_other_fgw_is_an_obstacle_during_each_phase():
@@ -278,3 +279,158 @@ def test_the_other_fgw_is_an_obstacle_during_each_phase():
     assert fgw_min >= 1.0 - 1e-6
     # no room at all (a venue one metre wide around the line): no detour, the FGWs stay
     assert detour_transition(X0, X1, P, a, 1.0, [-20, -0.1, 9.9], [20, 0.1, 10.1]) is None
+
+
+# ---- end to end against the sim (two FGWs, real MAVLink 2 over loopback UDP) ----
+
+
+def sim_cfg(rule: str, ratio: float) -> ServiceConfig:
+    return cfg_for(rule, ratio, period_s=0.5)
+
+
+def sim_specs(demand_2) -> list:
+    from sim.demand import Constant
+    from sim.vehicle import VehicleSpec
+
+    return [
+        VehicleSpec(1, role="fgw", start_enu_m=(-30.0, 0.0, 12.0)),
+        VehicleSpec(8, role="fgw", start_enu_m=(30.0, 0.0, 12.0)),
+    ] + [
+        VehicleSpec(s, start_enu_m=p, demand=demand_2 if s == 2 else Constant(OTHER_MBPS[s]))
+        for s, p in FAPS.items()
+    ]
+
+
+async def _dithering_moves(rule: str, ratio: float) -> tuple[dict[int, int], list]:
+    """FAP 2's demand dithers across the MCS threshold every 2 simulated seconds for 20 s: how
+    many times each FGW was sent somewhere new after its first target (all FAPs planned)."""
+    from aio import until
+    from test_service import daemon_and_sim
+
+    from sim.demand import Piecewise
+
+    dither = Piecewise([(2.0 * i, 18.0 if i % 2 else 21.0) for i in range(11)])
+    cfg = sim_cfg(rule, ratio)
+    sent: list[dict[int, tuple]] = []
+    # speed 3: PX4 takes OFFBOARD only after 1 s of setpoints at > 2 Hz in simulated time
+    async with daemon_and_sim(sim_specs(dither), cfg, speed=3.0) as (d, sim):
+
+        def on_phase(name: str, p) -> None:
+            if name == "moving" and len(p.faps) == len(FAPS):
+                sent.append(dict(d.multi.targets_enu))
+
+        d.dispatcher.on_phase = on_phase
+        assert await until(lambda: sim.clock.now() > 22.0, 30.0)
+    moves = dict.fromkeys(GWS, 0)
+    for a_, b_ in itertools.pairwise(sent):
+        for s in GWS:
+            moves[s] += math.dist(a_[s], b_[s]) > 1e-3
+    return moves, sent
+
+
+def test_daemon_two_fgws_dithering_demand_moves_each_fgw_at_most_once():
+    from aio import run
+
+    calm, t1 = run(_dithering_moves("calm", 0.1), 120)
+    assert all(n <= 1 for n in calm.values()), (calm, t1)
+    today, t2 = run(_dithering_moves("optimal", 0.0), 120)
+    assert sum(today.values()) > 1, (today, t2)  # today's rule shuttles: the check can fail
+
+
+def _detour_run(tmp_path, mutant: bool):
+    """FGW 1 starts behind FAP 2 on the straight line to its target. ``mutant``: a dispatcher
+    that flies a blocked transition straight. Returns (arrived, (FGW 1's position, the targets),
+    the decisions, the closest FGW-FAP and FGW-FGW distances over every sim step, the
+    separation)."""
+    from aio import run, until
+    from helpers import ORIGIN
+    from test_service import real_time_offboard_loss
+
+    from fgwp_mav.service.decision_log import read_decisions
+    from fgwp_mav.service.harness import daemon_against_sim
+    from sim.demand import Constant
+    from sim.fleet import SimFleet
+    from sim.vehicle import VehicleSpec
+
+    log_path = tmp_path / "decisions.jsonl"
+    cfg = cfg_for(period_s=0.5)
+    cfg = cfg.model_copy(update={"log": cfg.log.model_copy(update={"decision_log": str(log_path)})})
+    demands = {2: 18.0, **OTHER_MBPS}
+    p = plan(cfg, snap(demands))
+    t1 = min(p.fgw_targets_enu_m, key=lambda t: t[0])  # the west target
+    p2 = np.array(FAPS[2])
+    u = (p2 - np.array(t1)) / np.linalg.norm(p2 - np.array(t1))
+    start = tuple(float(x) for x in p2 + 6.0 * u)  # FAP 2 right between FGW 1 and its target
+    specs = [
+        VehicleSpec(1, role="fgw", start_enu_m=start),
+        VehicleSpec(8, role="fgw", start_enu_m=(30.0, 0.0, 12.0)),
+    ] + [VehicleSpec(s, start_enu_m=q, demand=Constant(demands[s])) for s, q in FAPS.items()]
+    d_m = cfg.planner.min_separation_m
+    worst = {"fap": math.inf, "fgw": math.inf, "steps": 0}
+
+    def make_sim(gcs: tuple[str, int]) -> SimFleet:
+        # speed 2: PX4 takes OFFBOARD after 1 s of setpoints at > 2 Hz in *simulated* time
+        sim = SimFleet(specs, gcs=[gcs], origin=ORIGIN, speed=2.0)
+        real_time_offboard_loss(sim, 2.0)
+        fgw = [int(np.nonzero(sim.sysids == s)[0][0]) for s in GWS]
+        fap = [int(np.nonzero(sim.sysids == s)[0][0]) for s in FAPS]
+        tick = sim.tick
+
+        def watched_tick(now: float, dt: float) -> None:  # every physics step, from the first
+            tick(now, dt)
+            X, P = sim.state.pos[fgw], sim.state.pos[fap]
+            worst["fap"] = min(
+                worst["fap"], float(np.linalg.norm(X[:, None] - P[None], axis=2).min())
+            )
+            worst["fgw"] = min(worst["fgw"], float(np.linalg.norm(X[0] - X[1])))
+            worst["steps"] += 1
+
+        sim.tick = watched_tick  # type: ignore[method-assign]
+        return sim
+
+    async def main():
+        async with daemon_against_sim(cfg, make_sim) as (d, sim, _):
+            if mutant:  # "detours": the straight flight, its separation claimed kept
+                d.multi._detour = lambda X0, X1, fap_m, a: replace(
+                    transition_for(X0, X1, fap_m, a, d_m), separation_ok=True
+                )
+
+            def there() -> bool:
+                out = d.state.last_outcome
+                return (
+                    out is not None
+                    and bool(out.arrived)
+                    and len(d.multi.targets_enu) == 2
+                    and all(
+                        float(np.linalg.norm(sim.by_id[s].position_enu - np.array(t))) <= 0.5
+                        for s, t in d.multi.targets_enu.items()
+                    )
+                    and math.dist(d.multi.targets_enu[1], t1) < 0.5
+                )
+
+            ok = await until(there, 60.0)
+            return ok, sim.by_id[1].position_enu, dict(d.multi.targets_enu)
+
+    ok, at, targets = run(main(), 120)
+    return ok, (at, targets), list(read_decisions(log_path)), worst, d_m
+
+
+def test_daemon_two_fgws_fly_round_a_fap_in_the_way_keeping_the_separation_at_every_step(tmp_path):
+    """Every order of the straight flights is blocked (FAP 2 between FGW 1 and its target): FGW 1
+    flies round a waypoint; at every sim step no FGW comes within the minimum separation of a FAP
+    or of the other FGW, and both reach their targets."""
+    ok, at, entries, worst, d_m = _detour_run(tmp_path, False)
+    moves = [e for e in entries if (e.get("transition") or {}).get("order")]
+    assert ok, (at, [(e.get("action"), e.get("detail")) for e in entries[-5:]])
+    detours = [e for e in moves if "1" in e["transition"].get("waypoints_enu_m", {})]
+    assert detours, [(e.get("action"), e.get("detail"), e["transition"]) for e in moves]
+    assert detours[0]["arrived"], detours[0]
+    w = detours[0]["transition"]["waypoints_enu_m"]["1"][0]
+    assert math.dist(w, FAPS[2]) >= d_m  # the waypoint itself keeps the separation
+    assert worst["steps"] > 50, worst
+    assert worst["fap"] >= d_m - 1e-6 and worst["fgw"] >= d_m - 1e-6, worst
+
+
+def test_the_mutant_that_flies_a_blocked_path_straight_fails_the_step_check(tmp_path):
+    ok, _, _, worst, d_m = _detour_run(tmp_path, True)
+    assert worst["fap"] < d_m, worst  # it flew through FAP 2's separation: the check can fail

@@ -26,8 +26,8 @@ from __future__ import annotations
 import itertools
 import logging
 import math
-from collections.abc import Sequence
-from dataclasses import dataclass
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -50,13 +50,15 @@ MOVE_EPS_M = 1e-3  # an FGW closer than this to its target does not move
 class MultiTransition:
     """The flight from the FGWs' positions to their targets: ``phases`` are groups of FGW
     indices flown one group after the other; ``level_s`` the exact worst level on the way
-    (power ``20 log10``); the exact minimum FGW-FAP and FGW-FGW distances on the way."""
+    (power ``20 log10``); the exact minimum FGW-FAP and FGW-FGW distances on the way;
+    ``waypoints`` the detours (:mod:`multi_path`): per FGW index, the waypoints before its target."""
 
     phases: tuple[tuple[int, ...], ...]
     level_s: float
     min_fgw_fap_m: float
     min_fgw_fgw_m: float
     separation_ok: bool
+    waypoints: dict[int, list[Vec3]] = field(default_factory=dict)
 
     @property
     def power_dbm(self) -> float:
@@ -143,11 +145,14 @@ def match_targets(
     fap_m: NDArray[np.float64],
     a: NDArray[np.float64],
     min_separation_m: float,
+    detour: Callable[[NDArray[np.float64], NDArray[np.float64]], MultiTransition | None]
+    | None = None,
 ) -> tuple[dict[int, Vec3], MultiTransition]:
     """Which FGW flies to which K-center target (the K-center's order is arbitrary): the
     assignment whose transition keeps the separation at the lowest level, then the shortest total
     flight. A latched FGW's end is its own position; the free FGWs share the targets left once the
-    target nearest to each latched FGW is taken out."""
+    target nearest to each latched FGW is taken out. ``detour(start, end)``: the transition round
+    waypoints for an assignment no straight order can fly (None: none either)."""
     free = [s for s in gateways if s not in latched]
     left = list(targets)
     for s in latched:
@@ -159,6 +164,8 @@ def match_targets(
         ends = {s: starts[s] for s in latched} | dict(zip(free, perm))
         X1 = np.array([ends[s] for s in gateways], float)
         tr = transition_for(X0, X1, fap_m, a, min_separation_m)
+        if not tr.separation_ok and detour is not None:
+            tr = detour(X0, X1) or tr
         key = (
             not tr.separation_ok,
             round(tr.level_s, 12),
@@ -248,23 +255,27 @@ class MultiDispatch:
 
     def _detour(
         self,
-        starts: dict[int, Vec3],
+        X0: NDArray[np.float64],
         X1: NDArray[np.float64],
         fap_m: NDArray[np.float64],
         a: NDArray[np.float64],
-        straight: MultiTransition,
-    ) -> tuple[MultiTransition, dict[int, list[Vec3]]]:
-        """The one-waypoint detours (:func:`multi_path.detour_transition`) when no straight order
-        keeps the separation: the transition and each detouring FGW's waypoints by system id
-        (``straight`` and none when no detour keeps it either)."""
+    ) -> MultiTransition | None:
+        """The one-waypoint detours (:func:`multi_path.detour_transition`, with the arrival
+        tolerance as clearance and the radio's step) when no straight order keeps the separation."""
         from .multi_path import detour_transition
 
-        X0 = np.array([starts[s] for s in self.gateways], float)
         v = self.cfg.venue
-        det = detour_transition(X0, X1, fap_m, a, self.cfg.planner.min_separation_m, v.min, v.max)
-        if det is None:
-            return straight, {}
-        return det.transition, {self.gateways[k]: w for k, w in det.waypoints.items()}
+        return detour_transition(
+            X0,
+            X1,
+            fap_m,
+            a,
+            self.cfg.planner.min_separation_m,
+            v.min,
+            v.max,
+            clearance_m=self.cfg.dispatch.arrival_tolerance_m,
+            level_step_db=self.cfg.radio.tx_power_step_db,
+        )
 
     async def _wait_all(self, sids: list[int], targets: dict[int, Vec3]) -> list[int]:
         """Wait for each of ``sids`` to reach its target; the ones that did not, in time."""
@@ -333,12 +344,11 @@ class MultiDispatch:
             fap_m,
             a,  # type: ignore[arg-type]
             cfg.planner.min_separation_m,
+            lambda X0, X1: self._detour(X0, X1, fap_m, a),  # when every straight order is blocked
         )
         X1 = np.array([ends[s] for s in self.gateways], float)
         out.targets_enu_m = {str(s): ends[s] for s in self.gateways}
-        waypoints: dict[int, list[Vec3]] = {}
-        if not tr.separation_ok:  # every straight order is blocked: try the detours
-            tr, waypoints = self._detour(starts, X1, fap_m, a, tr)  # type: ignore[arg-type]
+        waypoints = {self.gateways[k]: w for k, w in tr.waypoints.items()}
         if not tr.separation_ok:
             out.action = DispatchAction.BLOCKED
             out.detail = (

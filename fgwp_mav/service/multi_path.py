@@ -8,16 +8,19 @@ like the FAPs. FGW k flies straight when that keeps ``d`` from every FAP and eve
 otherwise one waypoint is tried on rings of radius d, 2d, 3d, 4d around the midpoint of its
 segment (eight directions each, clipped to the venue). Every leg is a phase of its own, so the
 power held is the exact per-phase level of :func:`~fgwp_mav.placement.transition.phase_level`
-on every leg, and a leg counts as safe only when that function's exact minimum distances keep
-``d``. Among the safe waypoints of a phase the lowest level wins (then the shorter way round);
-among the orders, the lowest level.
+on every leg, and a detour's leg counts as safe only when that function's exact minimum
+distances keep ``d`` plus ``clearance_m`` (the dispatcher passes its arrival tolerance: the FGW
+turns for the next leg anywhere that close to the waypoint, and from there its straight way to
+the target stays within that distance of the planned leg). Among the safe waypoints of a phase
+the lowest power wins (the level rounded up to ``level_step_db``, the radio's step: the power
+the UAVs are really raised to), then the largest clearance, then the shorter way round; among
+the orders, the lowest level.
 """
 
 from __future__ import annotations
 
 import itertools
 import math
-from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -31,14 +34,12 @@ RINGS = (1.0, 2.0, 3.0, 4.0)  # waypoint ring radii, in units of the separation
 DIRECTIONS = 8  # waypoints per ring
 
 
-@dataclass(frozen=True)
-class DetourTransition:
-    """The flight one FGW after the other with detours: ``transition`` as
-    :func:`~fgwp_mav.service.multi_fgw.transition_for` returns it (its ``separation_ok`` is
-    True); ``waypoints`` the waypoints of each FGW index that goes round (before its target)."""
-
-    transition: MultiTransition
-    waypoints: dict[int, list[Vec3]]
+def _rounded_db(level_s: float, step_db: float) -> float:
+    """The level's power, rounded up to ``step_db`` (exact with ``step_db`` 0)."""
+    if level_s <= 0:
+        return -math.inf
+    db = 20.0 * math.log10(level_s)
+    return math.ceil(db / step_db - 1e-9) * step_db if step_db > 0 else db
 
 
 def detour_waypoints(
@@ -73,7 +74,7 @@ def _route(
     tol_m: float,
 ) -> tuple[float, float, float] | None:
     """FGW k from ``cur[k]`` through ``via`` to ``end`` (the others hold): (level, min FGW-FAP,
-    min FGW-FGW), exact per leg; None when a leg comes within ``tol_m``."""
+    min FGW-FGW), exact per leg; None when a leg comes within ``tol_m`` (of a FAP or an FGW)."""
     level, min_fap, min_fgw = -math.inf, math.inf, math.inf
     here = cur.copy()
     for w in [*via, end]:
@@ -97,15 +98,17 @@ def _phase(
     d_m: float,
     box_lo: ArrayLike,
     box_hi: ArrayLike,
+    clearance_m: float = 0.0,
+    level_step_db: float = 0.0,
 ) -> tuple[list[Vec3], float, float, float] | None:
     """FGW k's way while the others hold: straight when safe, else the cheapest safe waypoint."""
-    tol = d_m * (1.0 - 1e-7)
-    straight = _route(cur, k, end, [], P, a, tol)
+    straight = _route(cur, k, end, [], P, a, d_m * (1.0 - 1e-7))
     if straight is not None:
         return ([], *straight)
+    tol = (d_m + clearance_m) * (1.0 - 1e-7)
     others = np.delete(cur, k, axis=0)
     obstacles = np.vstack([P, others]) if len(others) else P
-    best: tuple[tuple[float, float], list[Vec3], tuple[float, float, float]] | None = None
+    best: tuple[tuple[float, float, float], list[Vec3], tuple[float, float, float]] | None = None
     for w in detour_waypoints(cur[k], end, d_m, box_lo, box_hi):
         if len(obstacles) and (
             segment_clearance_m(cur[k], w, obstacles).min() < tol
@@ -116,7 +119,7 @@ def _phase(
         if r is None:
             continue
         way = float(np.linalg.norm(w - cur[k]) + np.linalg.norm(end - w))
-        key = (round(r[0], 12), way)
+        key = (_rounded_db(r[0], level_step_db), -min(r[1], r[2]), way)
         if best is None or key < best[0]:
             best = (key, [tuple(float(x) for x in w)], r)  # type: ignore[list-item]
     if best is None:
@@ -132,10 +135,15 @@ def detour_transition(
     min_separation_m: float,
     box_lo: ArrayLike,
     box_hi: ArrayLike,
-) -> DetourTransition | None:
+    *,
+    clearance_m: float = 0.0,
+    level_step_db: float = 0.0,
+) -> MultiTransition | None:
     """The cheapest one-after-the-other flight from ``start_m`` to ``end_m`` in which every
     moving FGW flies straight or round one waypoint, keeping ``min_separation_m`` from every FAP
-    and every other FGW on every leg; None when no order has one."""
+    and every other FGW on every leg (plus ``clearance_m`` on a detour's legs); None when no
+    order has one. ``level_step_db``: see the module docstring. The transition's ``waypoints``
+    are those of each FGW index that goes round (before its target)."""
     X0 = np.asarray(start_m, float).reshape(-1, 3)
     X1 = np.asarray(end_m, float).reshape(-1, 3)
     P = np.asarray(fap_m, float).reshape(-1, 3)
@@ -146,12 +154,14 @@ def detour_transition(
         if len(movers) <= _MAX_ORDER_MOVERS
         else [tuple(movers)]
     )
-    best: DetourTransition | None = None
+    best: MultiTransition | None = None
     for order in orders:
         cur, level, min_fap, min_fgw = X0.copy(), served_level_s(X0, P, a), math.inf, math.inf
         ways: dict[int, list[Vec3]] = {}
         for k in order:
-            ph = _phase(cur, k, X1[k], P, a, min_separation_m, box_lo, box_hi)
+            ph = _phase(
+                cur, k, X1[k], P, a, min_separation_m, box_lo, box_hi, clearance_m, level_step_db
+            )
             if ph is None:
                 break
             via, lev, mf, mg = ph
@@ -162,7 +172,8 @@ def detour_transition(
             cur[k] = X1[k]
         else:
             level = max(level, served_level_s(X1, P, a))
-            tr = MultiTransition(tuple((k,) for k in order), level, min_fap, min_fgw, True)
-            if best is None or level < best.transition.level_s - 1e-12:
-                best = DetourTransition(tr, ways)
+            if best is None or level < best.level_s - 1e-12:
+                best = MultiTransition(
+                    tuple((k,) for k in order), level, min_fap, min_fgw, True, ways
+                )
     return best
