@@ -86,9 +86,12 @@ def calm_options(
     fap_m: NDArray[np.float64],
     required_snr_db: Sequence[float],
     plan_power_dbm: float,
+    threshold_db: float | None = None,
 ) -> list[CalmOption]:
-    """Every option of the rule (see the module docstring), cheapest first within each number of
-    moving FGWs: stay, each proper subset moving (to the K-center with the others fixed), all."""
+    """The options of the rule (see the module docstring) by number of moving FGWs: stay, each
+    proper subset moving (to the K-center with the others fixed), then all. With
+    ``threshold_db`` the larger subsets are not solved once a smaller one is acceptable to
+    :func:`choose` (the answer is the same; staying is then one nearest-FGW evaluation)."""
     p = cfg.planner
     k = len(current_m)
     d = p.min_separation_m
@@ -135,6 +138,10 @@ def calm_options(
                 level = float(c.max()) if len(c) else 0.0
             flight = sum(math.dist(current_m[g], pos[g]) for g in moving)
             out.append(CalmOption(moving, tuple(pos), _to_power(cfg, level), flight))  # type: ignore[arg-type]
+        if threshold_db is not None and any(
+            _acceptable(o, plan_power_dbm, threshold_db) for o in out
+        ):
+            break
     full = tuple(range(k))
     out.append(
         CalmOption(
@@ -155,13 +162,15 @@ def _nearest_levels(
     return d.min(axis=1) / a
 
 
+def _acceptable(o: CalmOption, plan_power_dbm: float, threshold_db: float) -> bool:
+    thr = max(threshold_db, 1e-9)
+    return o.power_dbm is not None and o.power_dbm - plan_power_dbm < thr - 1e-12
+
+
 def choose(options: Sequence[CalmOption], plan_power_dbm: float, threshold_db: float) -> CalmOption:
     """The option with the fewest moving FGWs whose power is less than ``threshold_db`` above the
     plan's (ties: lower power, then shorter flight); the last option (every FGW moves) otherwise."""
-    thr = max(threshold_db, 1e-9)
-    ok = [
-        o for o in options if o.power_dbm is not None and o.power_dbm - plan_power_dbm < thr - 1e-12
-    ]
+    ok = [o for o in options if _acceptable(o, plan_power_dbm, threshold_db)]
     if not ok:
         return options[-1]
     return min(ok, key=lambda o: (len(o.moving), o.power_dbm, o.flight_m))
@@ -197,7 +206,15 @@ def calm_plan_multi(
     by_id = {f.id: f for f in plan.placement.faps}
     snr = [by_id[f"fap{f.system_id}"].required_snr_db for f in plan.faps]
     fap_m = np.array([f.position_enu_m for f in plan.faps], float)
-    options = calm_options(cfg, current, new, fap_m, snr, plan.tx_power_dbm)  # type: ignore[arg-type]
+    options = calm_options(
+        cfg,
+        current,
+        new,
+        fap_m,
+        snr,
+        plan.tx_power_dbm,  # type: ignore[arg-type]
+        p.power_threshold_db,
+    )
     best = choose(options, plan.tx_power_dbm, p.power_threshold_db)
     if len(best.moving) == len(gws):
         return plan, None

@@ -10,8 +10,9 @@ other** (every order is compared and the cheapest kept): with one FGW moving at 
 instant does not depend on the speed, so the power is exact whatever the FGWs really fly at.
 (:func:`~fgwp_mav.placement.transition.plan_transition`'s "together" plan assumes known equal
 speeds, which a real pair of FGWs does not guarantee.) An order is flown only when its paths keep
-``min_separation_m`` from every FAP and between the FGWs at every instant; with no such order the
-FGWs stay and the dispatch says so (``blocked``).
+``min_separation_m`` from every FAP and between the FGWs at every instant; with no such order each
+moving FGW may go round one waypoint (:mod:`multi_path`, the power exact on every leg), and with no
+safe detour either the FGWs stay and the dispatch says so (``blocked``).
 
 **Safety per FGW.** Each FGW has its own :class:`~fgwp_mav.service.safety.Safety` (its own
 operator-override latch) and its own :class:`~fgwp_mav.service.safety.SafePort` (the setpoint
