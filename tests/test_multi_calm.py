@@ -302,25 +302,26 @@ def sim_specs(demand_2) -> list:
 
 
 async def _dithering_moves(rule: str, ratio: float) -> tuple[dict[int, int], list]:
-    """FAP 2's demand dithers across the MCS threshold every 2 simulated seconds for 20 s: how
+    """FAP 2's demand dithers across the MCS threshold every 2 simulated seconds for 16 s: how
     many times each FGW was sent somewhere new after its first target (all FAPs planned)."""
     from aio import until
     from test_service import daemon_and_sim
 
     from sim.demand import Piecewise
 
-    dither = Piecewise([(2.0 * i, 18.0 if i % 2 else 21.0) for i in range(11)])
+    dither = Piecewise([(2.0 * i, 18.0 if i % 2 else 21.0) for i in range(9)])
     cfg = sim_cfg(rule, ratio)
     sent: list[dict[int, tuple]] = []
-    # speed 3: PX4 takes OFFBOARD only after 1 s of setpoints at > 2 Hz in simulated time
-    async with daemon_and_sim(sim_specs(dither), cfg, speed=3.0) as (d, sim):
+    # speed 2: PX4 takes OFFBOARD only after 1 s of setpoints at > 2 Hz in simulated time (the
+    # stream is 10 Hz real): a refusal would leave the transition waiting for its arrival timeout
+    async with daemon_and_sim(sim_specs(dither), cfg, speed=2.0) as (d, sim):
 
         def on_phase(name: str, p) -> None:
             if name == "moving" and len(p.faps) == len(FAPS):
                 sent.append(dict(d.multi.targets_enu))
 
         d.dispatcher.on_phase = on_phase
-        assert await until(lambda: sim.clock.now() > 22.0, 30.0)
+        assert await until(lambda: sim.clock.now() > 17.0, 30.0)
     moves = dict.fromkeys(GWS, 0)
     for a_, b_ in itertools.pairwise(sent):
         for s in GWS:
@@ -331,7 +332,8 @@ async def _dithering_moves(rule: str, ratio: float) -> tuple[dict[int, int], lis
 def test_daemon_two_fgws_dithering_demand_moves_each_fgw_at_most_once():
     from aio import run
 
-    calm, t1 = run(_dithering_moves("calm", 0.1), 120)
+    # no MCS hysteresis (mcs_down_ratio 0): the move rule alone keeps the FGWs where they are
+    calm, t1 = run(_dithering_moves("calm", 0.0), 120)
     assert all(n <= 1 for n in calm.values()), (calm, t1)
     today, t2 = run(_dithering_moves("optimal", 0.0), 120)
     assert sum(today.values()) > 1, (today, t2)  # today's rule shuttles: the check can fail
@@ -434,3 +436,38 @@ def test_daemon_two_fgws_fly_round_a_fap_in_the_way_keeping_the_separation_at_ev
 def test_the_mutant_that_flies_a_blocked_path_straight_fails_the_step_check(tmp_path):
     ok, _, _, worst, d_m = _detour_run(tmp_path, True)
     assert worst["fap"] < d_m, worst  # it flew through FAP 2's separation: the check can fail
+
+
+def test_replay_of_a_two_fgw_run_reproduces_its_calm_decisions(tmp_path):
+    """A recorded two-FGW run with a dithering demand, replayed (``replay.replay``) at the
+    decision log's instants: every plan as recorded (power and FGW target, after the calm rule),
+    and at least one of them held by calm flight."""
+    from aio import run, until
+    from test_service import daemon_and_sim
+
+    from fgwp_mav.service.replay import read_recorded_decisions, replay
+    from sim.demand import Piecewise
+
+    tdir, log = tmp_path / "tlogs", tmp_path / "decisions.jsonl"
+    cfg = ServiceConfig.model_validate(
+        {
+            **sim_cfg("calm", 0.0).model_dump(),  # no MCS hysteresis: the move rule holds
+            "log": {"decision_log": str(log), "tlog_dir": str(tdir), "tlog_min_free_mb": 0},
+        }
+    )
+    dither = Piecewise([(2.0 * i, 18.0 if i % 2 else 21.0) for i in range(9)])
+
+    async def main():
+        async with daemon_and_sim(sim_specs(dither), cfg, speed=2.0) as (d, sim):
+            assert await until(lambda: sim.clock.now() > 17.0, 30.0)
+
+    run(main(), 60)
+    [tlog] = tdir.glob("*.tlog")
+    recorded = read_recorded_decisions(log)
+    assert len(recorded) >= 10
+    res = replay(cfg, [tlog], recorded)
+    assert res.compared == len(recorded)
+    bad = [(p.reason, p.comparison.differences) for p in res.plans if not p.comparison.matches]
+    assert not bad, bad[:3]
+    held = [p for p in res.plans if any(n.startswith("calm flight") for n in p.plan.notes)]
+    assert held, [p.plan.notes for p in res.plans]

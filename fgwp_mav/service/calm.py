@@ -107,6 +107,7 @@ def calm_plan(
     p = cfg.planner
     if (
         p.move_rule != "calm"
+        or len(cfg.fleet.gateways) > 1  # several FGWs: multi_calm.calm_plan_multi
         or current_target_enu_m is None
         or plan.fgw_target_enu_m is None
         or plan.tx_power_dbm is None
