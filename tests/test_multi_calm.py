@@ -116,7 +116,12 @@ def test_only_the_fgw_that_is_off_moves_when_that_alone_gives_the_saving():
     assert need_dbm(cfg, p, out.fgw_targets_enu_m) <= out.tx_power_dbm
     # both off: moving one alone does not give the saving, both move (the plan itself)
     both = {1: (west[0] - 9.0, west[1] + 7.0, west[2] + 8.0), 8: current[8]}
-    assert calm_plan_multi(cfg, p, both) == (p, None)
+    out, why = calm_plan_multi(cfg, p, both)
+    assert why is None and out.fgw_targets_enu_m == p.fgw_targets_enu_m
+    assert (
+        out.tx_power_dbm == p.tx_power_dbm
+        and "every FGW moves (staying would need" in out.notes[-1]
+    )
 
 
 def test_a_small_saving_keeps_the_fgws_where_they_are_at_the_power_they_need_there():
@@ -178,7 +183,7 @@ def test_staying_never_leaves_a_fap_below_its_need_and_a_saving_moves(
     ) and math.dist(*fgws) >= d * (1 - 1e-7)
     stay = need_dbm(cfg, p, fgws) if stay_valid else math.inf
     if why is None:  # every FGW moves: staying would not have served, or the saving is worth it
-        assert out == p
+        assert out.fgw_targets_enu_m == p.fgw_targets_enu_m and out.tx_power_dbm == p.tx_power_dbm
         assert stay - p.tx_power_dbm >= threshold - 1e-9
         return
     # some FGW stays: every FAP served from the returned positions at the returned power

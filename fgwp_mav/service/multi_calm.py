@@ -183,8 +183,8 @@ def calm_plan_multi(
     latched: Sequence[int] = (),
 ) -> tuple[Plan, str | None]:
     """The K-FGW plan to dispatch under the calm move rule, and why (some of) the FGWs stay (None:
-    every FGW moves, or the rule does not apply). ``current_targets_enu_m``: where each FGW was
-    last sent, by system id."""
+    every FGW moves, or the rule does not apply; when every FGW moves the plan's notes say why).
+    ``current_targets_enu_m``: where each FGW was last sent, by system id."""
     p, gws = cfg.planner, cfg.fleet.gateways
     if (
         p.move_rule != "calm"
@@ -216,8 +216,17 @@ def calm_plan_multi(
         p.power_threshold_db,
     )
     best = choose(options, plan.tx_power_dbm, p.power_threshold_db)
-    if len(best.moving) == len(gws):
-        return plan, None
+    if len(best.moving) == len(gws):  # the plan as it is, with the reason in its notes
+        stay = next((o for o in options if not o.moving), None)
+        if stay is None:
+            because = "staying is not possible: an FGW's position is no longer a valid setpoint"
+        elif stay.power_dbm is None:
+            because = f"staying would need more than p_max {cfg.radio.p_max_dbm:g} dBm"
+        else:
+            because = (
+                f"staying would need {stay.power_dbm:g} dBm, the plan {plan.tx_power_dbm:g} dBm"
+            )
+        return replace(plan, notes=[*plan.notes, f"calm flight: every FGW moves ({because})"]), None
     assert best.power_dbm is not None
     power = max(plan.tx_power_dbm, best.power_dbm)
     staying = [gws[g] for g in range(len(gws)) if g not in best.moving]
