@@ -10,8 +10,9 @@ other** (every order is compared and the cheapest kept): with one FGW moving at 
 instant does not depend on the speed, so the power is exact whatever the FGWs really fly at.
 (:func:`~fgwp_mav.placement.transition.plan_transition`'s "together" plan assumes known equal
 speeds, which a real pair of FGWs does not guarantee.) An order is flown only when its paths keep
-``min_separation_m`` from every FAP and between the FGWs at every instant; with no such order the
-FGWs stay and the dispatch says so (``blocked``).
+``min_separation_m`` from every FAP and between the FGWs at every instant; with no such order each
+moving FGW may go round one waypoint (:mod:`multi_path`, the power exact on every leg), and with no
+safe detour either the FGWs stay and the dispatch says so (``blocked``).
 
 **Safety per FGW.** Each FGW has its own :class:`~fgwp_mav.service.safety.Safety` (its own
 operator-override latch) and its own :class:`~fgwp_mav.service.safety.SafePort` (the setpoint
@@ -26,8 +27,8 @@ from __future__ import annotations
 import itertools
 import logging
 import math
-from collections.abc import Sequence
-from dataclasses import dataclass
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -50,13 +51,15 @@ MOVE_EPS_M = 1e-3  # an FGW closer than this to its target does not move
 class MultiTransition:
     """The flight from the FGWs' positions to their targets: ``phases`` are groups of FGW
     indices flown one group after the other; ``level_s`` the exact worst level on the way
-    (power ``20 log10``); the exact minimum FGW-FAP and FGW-FGW distances on the way."""
+    (power ``20 log10``); the exact minimum FGW-FAP and FGW-FGW distances on the way;
+    ``waypoints`` the detours (:mod:`multi_path`): per FGW index, the waypoints before its target."""
 
     phases: tuple[tuple[int, ...], ...]
     level_s: float
     min_fgw_fap_m: float
     min_fgw_fgw_m: float
     separation_ok: bool
+    waypoints: dict[int, list[Vec3]] = field(default_factory=dict)
 
     @property
     def power_dbm(self) -> float:
@@ -143,11 +146,14 @@ def match_targets(
     fap_m: NDArray[np.float64],
     a: NDArray[np.float64],
     min_separation_m: float,
+    detour: Callable[[NDArray[np.float64], NDArray[np.float64]], MultiTransition | None]
+    | None = None,
 ) -> tuple[dict[int, Vec3], MultiTransition]:
     """Which FGW flies to which K-center target (the K-center's order is arbitrary): the
     assignment whose transition keeps the separation at the lowest level, then the shortest total
     flight. A latched FGW's end is its own position; the free FGWs share the targets left once the
-    target nearest to each latched FGW is taken out."""
+    target nearest to each latched FGW is taken out. ``detour(start, end)``: the transition round
+    waypoints for an assignment no straight order can fly (None: none either)."""
     free = [s for s in gateways if s not in latched]
     left = list(targets)
     for s in latched:
@@ -159,6 +165,8 @@ def match_targets(
         ends = {s: starts[s] for s in latched} | dict(zip(free, perm))
         X1 = np.array([ends[s] for s in gateways], float)
         tr = transition_for(X0, X1, fap_m, a, min_separation_m)
+        if not tr.separation_ok and detour is not None:
+            tr = detour(X0, X1) or tr
         key = (
             not tr.separation_ok,
             round(tr.level_s, 12),
@@ -246,6 +254,30 @@ class MultiDispatch:
             return "operator override: power follows"
         return None
 
+    def _detour(
+        self,
+        X0: NDArray[np.float64],
+        X1: NDArray[np.float64],
+        fap_m: NDArray[np.float64],
+        a: NDArray[np.float64],
+    ) -> MultiTransition | None:
+        """The one-waypoint detours (:func:`multi_path.detour_transition`, with the arrival
+        tolerance as clearance and the radio's step) when no straight order keeps the separation."""
+        from .multi_path import detour_transition
+
+        v = self.cfg.venue
+        return detour_transition(
+            X0,
+            X1,
+            fap_m,
+            a,
+            self.cfg.planner.min_separation_m,
+            v.min,
+            v.max,
+            clearance_m=self.cfg.dispatch.arrival_tolerance_m,
+            level_step_db=self.cfg.radio.tx_power_step_db,
+        )
+
     async def _wait_all(self, sids: list[int], targets: dict[int, Vec3]) -> list[int]:
         """Wait for each of ``sids`` to reach its target; the ones that did not, in time."""
         late = []
@@ -313,9 +345,11 @@ class MultiDispatch:
             fap_m,
             a,  # type: ignore[arg-type]
             cfg.planner.min_separation_m,
+            lambda X0, X1: self._detour(X0, X1, fap_m, a),  # when every straight order is blocked
         )
         X1 = np.array([ends[s] for s in self.gateways], float)
         out.targets_enu_m = {str(s): ends[s] for s in self.gateways}
+        waypoints = {self.gateways[k]: w for k, w in tr.waypoints.items()}
         if not tr.separation_ok:
             out.action = DispatchAction.BLOCKED
             out.detail = (
@@ -351,6 +385,10 @@ class MultiDispatch:
             "latched": latched,
             "from_enu_m": {str(k): [round(x, 3) for x in v] for k, v in starts.items()},
         }  # type: ignore[union-attr]
+        if waypoints:
+            out.transition["waypoints_enu_m"] = {
+                str(s): [[round(x, 3) for x in w] for w in ws] for s, ws in waypoints.items()
+            }
         if to_db(level) > p_max + 1e-9:
             out.detail = f"the transition needs {to_db(level):.1f} dBm, above p_max: flown at p_max"
         up = [s for s in uavs if d.power_dbm.get(s, -math.inf) < hold - 1e-9]
@@ -373,8 +411,11 @@ class MultiDispatch:
                 out.mode = res if out.mode is None or res.ok is False else out.mode
                 out.modes[str(s)] = res
         for s in order:
-            self.ports[s].set_fgw_target(_geo(cfg, ends[s]))  # type: ignore[arg-type]
-            late = await self._wait_all([s], ends)  # type: ignore[arg-type]
+            for w in [*waypoints.get(s, []), ends[s]]:  # a detour's waypoint, then the target
+                self.ports[s].set_fgw_target(_geo(cfg, w))  # type: ignore[arg-type]
+                late = await self._wait_all([s], {s: w})  # type: ignore[dict-item]
+                if late:
+                    break
             if late:
                 out.arrived = False
                 out.detail = f"FGW {s} did not arrive: the power stays at {hold:g} dBm"
