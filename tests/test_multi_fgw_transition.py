@@ -214,7 +214,12 @@ async def fly(
             "venue": VENUE,
             "fleet": {"gateway": GWS, "access_points": [f[0] for f in faps]},
             "log": {"decision_log": None},
-            "planner": {"period_s": 0.5, "min_separation_m": separation_m},
+            # every plan moves the FGWs (calm flight, the default, is tested in test_multi_calm.py)
+            "planner": {
+                "period_s": 0.5,
+                "min_separation_m": separation_m,
+                "move_rule": "optimal",
+            },
             "radio": {"p_max_dbm": P_MAX_DBM},
         }
     )
