@@ -173,7 +173,7 @@ def pack(msg: Message, codec: Any) -> bytes:
     if simple is None:
         fmts = _field_formats(cls)
         simple = _SIMPLE[cls] = all(n == 1 for n in cls.lengths) and all(
-            a == 0 or fmt.endswith("s") for a, fmt in zip(cls.array_lengths, fmts)
+            a == 0 or fmt.endswith("s") for a, fmt in zip(cls.array_lengths, fmts, strict=True)
         )
         _STRINGS[cls] = [i for i, f in enumerate(fmts) if f.endswith("s")]
     if not simple or codec.signing.sign_outgoing:

@@ -2,8 +2,8 @@
 
 A command without an ACK in time is resent, COMMAND_LONG with ``confirmation`` + 1 each time.
 IN_PROGRESS means "keep waiting" (longer, no resend); TEMPORARILY_REJECTED means "try again later"
-(a short pause, then again, a few times). ACCEPTED means the vehicle is doing it, not that it is done:
-callers confirm the effect elsewhere (a mode from the heartbeat). Outcomes are typed
+(a short pause, then again, a few times). ACCEPTED means the vehicle is doing it, not that it is
+done: callers confirm the effect elsewhere (a mode from the heartbeat). Outcomes are typed
 (:class:`CommandResult`), never exceptions.
 """
 

@@ -37,6 +37,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from . import codec as mavcodec
 from .codec import Message
+from .listeners import notify
 from .signing import Signer, SigningKey, Verifier, timestamp_now
 from .transport import (
     LinkUrl,
@@ -245,8 +246,9 @@ class MavLink:
         self.components: dict[tuple[int, int], ComponentLinkStats] = {}
         self.links: dict[str, LinkInfo] = {}  # fleet links then forwards, by name (the URL)
         self.raw_observers: list[RawObserver] = []
-        # a recorder's receive tap: (link clock s, datagram or frame) appended for every frame received
-        # over a link not in rx_tap_skip (one append, no observer call: the tlog's fast path)
+        # a recorder's receive tap: (link clock s, datagram or frame) appended for every frame
+        # received over a link not in rx_tap_skip (one append, no observer call: the tlog's fast
+        # path)
         self.rx_tap: collections.deque[tuple[float, bytes]] | None = None
         self.rx_tap_skip: frozenset[str] = frozenset()
         self.alarm_listeners: list[Alarm] = []
@@ -373,12 +375,7 @@ class MavLink:
             if n:
                 text += f" ({n} similar suppressed)"
         log.warning("%s", text)
-        for fn in self.alarm_listeners:
-            try:
-                fn(kind, text)
-            except Exception:
-                self.counters["listener_error"] += 1
-                log.exception("alarm listener failed")
+        notify(self.alarm_listeners, (kind, text), self.counters, log, "alarm listener failed")
 
     # --- link state ---
     def _link_state(self, name: str, what: str, peer: Address) -> None:
@@ -443,7 +440,8 @@ class MavLink:
         peer.dropped[reason] += 1
 
     def datagram_received(self, data: bytes, addr: Address, link: str | None = None) -> None:
-        """Feed one datagram or frame as if it came over ``link`` (default: the first). Never raises."""
+        """Feed one datagram or frame as if it came over ``link`` (default: the first). Never
+        raises."""
         if link is None:
             link = self._fleet_links[0].name if self._fleet_links else "udp"
         self._receive(data, addr, link)
@@ -652,8 +650,8 @@ class MavLink:
         ):  # a new pair: one alarm (rate-limited per component: a port sweep)
             self.alarm(
                 "address_conflict",
-                f"system {c.system_id} component {c.component_id} heard from {r.address} and {addr} "
-                f"at once on {link}; frames from {addr} quarantined",
+                f"system {c.system_id} component {c.component_id} heard from {r.address} and "
+                f"{addr} at once on {link}; frames from {addr} quarantined",
                 key=("conflict-alarm", c.system_id, c.component_id),
             )
         else:
@@ -678,7 +676,8 @@ class MavLink:
         peer: PeerStats,
         info: LinkInfo | None,
     ) -> None:
-        """The same frame again (over a second link): counted, dropped, and it confirms the route."""
+        """The same frame again (over a second link): counted, dropped, and it confirms the
+        route."""
         r = c.routes.get(link)
         if r is not None and r.address != addr and self._fresh(r, now):
             self._quarantine(
@@ -703,9 +702,10 @@ class MavLink:
 
     # --- forwarding (a second ground station beside us) ---
     def _forward_out(self, frame: bytes) -> None:
-        """Queue ``frame`` for every forward endpoint. Frames are sent unchanged, packed several to a
-        datagram (up to :data:`FORWARD_DATAGRAM_BYTES`) and flushed at the end of the event-loop turn:
-        one send per burst instead of per frame; every MAVLink reader parses such datagrams."""
+        """Queue ``frame`` for every forward endpoint. Frames are sent unchanged, packed several to
+        a datagram (up to :data:`FORWARD_DATAGRAM_BYTES`) and flushed at the end of the event-loop
+        turn: one send per burst instead of per frame; every MAVLink reader parses such
+        datagrams."""
         buf = self._fwd_buf
         buf += frame
         if len(buf) >= FORWARD_DATAGRAM_BYTES:

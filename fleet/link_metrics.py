@@ -4,9 +4,10 @@ Names (stable; the label ``link`` is the link's URL, ``role`` is ``fleet`` or ``
 ``fgwp_link_frames_total`` (MAVLink frames decoded from it), ``fgwp_link_rx_bytes_total``,
 ``fgwp_link_tx_frames_total``, ``fgwp_link_tx_bytes_total``, ``fgwp_link_errors_total``,
 ``fgwp_link_reconnects_total``, ``fgwp_link_tx_dropped_total``, ``fgwp_link_duplicates_total``
-(frames already heard over another link) and ``fgwp_link_up`` (connected stream peers, or 1 for UDP);
-``fgwp_link_events_total{event=...}`` counts what is not a drop: a vehicle ``moved`` to a new address,
-a ``link_down``, a frame from a forward endpoint ``forwarded_in`` to the fleet, an ``alarm_suppressed``.
+(frames already heard over another link) and ``fgwp_link_up`` (connected stream peers, or 1 for
+UDP); ``fgwp_link_events_total{event=...}`` counts what is not a drop: a vehicle ``moved`` to a new
+address, a ``link_down``, a frame from a forward endpoint ``forwarded_in`` to the fleet, an
+``alarm_suppressed``.
 """
 
 from __future__ import annotations
@@ -63,6 +64,7 @@ def link_metrics_lines(link: MavLink) -> list[str]:
         url = info.transport.url
         up = len(info.up_peers) if url is not None and url.is_stream else 1
         lines.append(
-            f'fgwp_link_up{{link="{_label(info.name)}",role="{"forward" if info.forward else "fleet"}"}} {up}'
+            f'fgwp_link_up{{link="{_label(info.name)}",'
+            f'role="{"forward" if info.forward else "fleet"}"}} {up}'
         )
     return lines

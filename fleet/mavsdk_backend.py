@@ -1,7 +1,9 @@
-"""One vehicle driven through MAVSDK 4.x (the native binding, asyncio flavour), giving the same typed
-results as the pymavlink path (:mod:`fleet.registry`, :mod:`fleet.params`, :mod:`fleet.offboard`).
+"""One vehicle driven through MAVSDK 4.x (the native binding, asyncio flavour), giving the same
+typed results as the pymavlink path (:mod:`fleet.registry`, :mod:`fleet.params`,
+:mod:`fleet.offboard`).
 
-    async with await MavsdkVehicle.connect("udpin://0.0.0.0:14541", GeoPoint(41.1687, -8.6790, 100.0)) as v:
+    origin = GeoPoint(41.1687, -8.6790, 100.0)
+    async with await MavsdkVehicle.connect("udpin://0.0.0.0:14541", origin) as v:
         pos = await v.position()                      # Timed[Position] | None, venue ENU + geodetic
         r = await v.set_param("WIFI_TXPWR", 12.0, component_id=191)   # ParamResult, never raises
         await v.set_position_target(GeoPoint(41.1688, -8.6791, 120.0))  # AMSL
@@ -109,7 +111,8 @@ _NO_VEHICLE_ACTION = frozenset({ActionResult.NO_SYSTEM, ActionResult.CONNECTION_
 INT32_MIN, INT32_MAX = -(2**31), 2**31 - 1
 
 # MAVSDK instances close() could not destroy because a call was still running in a thread; kept
-# referenced so the garbage collector does not destroy them under that call (MAVSDK's atexit hook does).
+# referenced so the garbage collector does not destroy them under that call (MAVSDK's atexit hook
+# does).
 _NOT_DESTROYED: list[Mavsdk] = []
 
 
@@ -330,8 +333,8 @@ class MavsdkVehicle:
             _, pending = await asyncio.wait(set(self._inflight), timeout=bound)
             if pending:
                 log.error(
-                    "%s: %d MAVSDK call(s) still running %.1f s after close; the MAVSDK instance is "
-                    "left to MAVSDK's exit hook",
+                    "%s: %d MAVSDK call(s) still running %.1f s after close; the MAVSDK instance "
+                    "is left to MAVSDK's exit hook",
                     self.url,
                     len(pending),
                     bound,
@@ -700,9 +703,10 @@ class MavsdkVehicle:
                 f"vehicle holds {held!r} after writing {value!r} (MAVSDK set: {first})",
             )
 
-    # --- offboard ----------------------------------------------------------------------------------
+    # --- offboard ---------------------------------------------------------------------------------
     async def set_position_target(self, target: GeoPoint, *, yaw_deg: float | None = None) -> None:
-        """Stream ``target`` (geodetic, altitude AMSL) as the offboard position setpoint from now on.
+        """Stream ``target`` (geodetic, altitude AMSL) as the offboard position setpoint from now
+        on.
 
         MAVSDK sends it at about 20 Hz as SET_POSITION_TARGET_GLOBAL_INT until the vehicle is
         closed; a new target replaces what the next tick sends. With ``altitude_frame`` AMSL (the

@@ -1,7 +1,7 @@
 """Autopilot flavours and flight modes, as data: PX4 custom modes and ArduPilot Copter modes.
 
-PX4 packs its mode in HEARTBEAT.custom_mode as ``main << 16 | sub << 24``; ArduPilot's custom_mode is
-the Copter mode number. Both set MAV_MODE_FLAG_CUSTOM_MODE_ENABLED in base_mode; armed is
+PX4 packs its mode in HEARTBEAT.custom_mode as ``main << 16 | sub << 24``; ArduPilot's custom_mode
+is the Copter mode number. Both set MAV_MODE_FLAG_CUSTOM_MODE_ENABLED in base_mode; armed is
 MAV_MODE_FLAG_SAFETY_ARMED.
 
 The MAVLink constants come from pymavlink's common dialect (the names below are those enums,

@@ -28,7 +28,8 @@ from .registry import Registry
 
 log = logging.getLogger("fleet.offboard")
 
-TYPE_MASK_POSITION_ONLY = (  # 0x0DF8: position only (velocity, acceleration, yaw and yaw rate ignored)
+# 0x0DF8: position only (velocity, acceleration, yaw and yaw rate ignored)
+TYPE_MASK_POSITION_ONLY = (
     mavlink2.POSITION_TARGET_TYPEMASK_VX_IGNORE
     | mavlink2.POSITION_TARGET_TYPEMASK_VY_IGNORE
     | mavlink2.POSITION_TARGET_TYPEMASK_VZ_IGNORE
@@ -259,7 +260,8 @@ class Offboard:
     async def confirm_hold(
         self, system_id: int, heard_after_s: float, timeout_s: float | None = None
     ) -> bool:
-        """Does a heartbeat heard after ``heard_after_s`` (this clock) show hold, within the timeout?"""
+        """Does a heartbeat heard after ``heard_after_s`` (this clock) show hold, within the
+        timeout?"""
         return await self._wait_mode(
             system_id,
             is_hold,

@@ -1,7 +1,7 @@
 """Optional dependencies of the fleet link: whether they are installed, and what to say when not.
 
-The core install (``pip install fgwp-mav``: ``solve``, the fleet link, the daemon on pymavlink) works
-without them. MAVSDK is the ``mavsdk`` extra because mavsdk 4.x ships wheels only for
+The core install (``pip install fgwp-mav``: ``solve``, the fleet link, the daemon on pymavlink)
+works without them. MAVSDK is the ``mavsdk`` extra because mavsdk 4.x ships wheels only for
 manylinux_2_28 x86_64/aarch64, Windows and macOS 15 arm64, and no sdist: requiring it would make
 ``pip install fgwp-mav`` fail on 32-bit Raspberry Pi OS or an older macOS.
 """

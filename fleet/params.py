@@ -21,6 +21,7 @@ from collections import Counter
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from enum import IntEnum, StrEnum
+from functools import partial
 from typing import Any
 
 from .link import Address, MavLink
@@ -233,7 +234,7 @@ class ParamClient:
                     system_id, component_id, name.encode(), raw, int(ptype)
                 )
                 got = await self._wait_value(
-                    key, lambda: self.link.send(msg, system_id, component_id), timeout
+                    key, partial(self.link.send, msg, system_id, component_id), timeout
                 )
                 how = "echo"
                 if got is None:  # no echo: read it back before writing again
@@ -242,7 +243,7 @@ class ParamClient:
                         system_id, component_id, name.encode(), -1
                     )
                     got = await self._wait_value(
-                        key, lambda: self.link.send(req, system_id, component_id), timeout
+                        key, partial(self.link.send, req, system_id, component_id), timeout
                     )
                     how = "read-back"
                 if got is None:
@@ -307,7 +308,7 @@ class ParamClient:
                 system_id, component_id, name.encode(), -1
             )
             got = await self._wait_value(
-                key, lambda: self.link.send(req, system_id, component_id), timeout
+                key, partial(self.link.send, req, system_id, component_id), timeout
             )
             if got is not None:
                 return ParamResult(

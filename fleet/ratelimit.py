@@ -59,7 +59,10 @@ class RateLimitedLog:
         self._last_s[key] = now
         n = self._suppressed.pop(key, 0)
         if n:
-            msg = f"{msg} ({n} similar suppressed in the last {now - (now if last is None else last):.0f} s)"
+            msg = (
+                f"{msg} ({n} similar suppressed in the last "
+                f"{now - (now if last is None else last):.0f} s)"
+            )
         self.logger.log(level, msg, *args, **kw)
         return True
 

@@ -3,9 +3,10 @@
 Fed by :class:`fleet.link.MavLink` (HEARTBEAT, GLOBAL_POSITION_INT, POSITION_TARGET_GLOBAL_INT,
 NAMED_VALUE_FLOAT; for health SYS_STATUS, BATTERY_STATUS, GPS_RAW_INT, EXTENDED_SYS_STATE and
 STATUSTEXT, stored as they come: the last :data:`STATUSTEXT_KEEP` texts per vehicle are kept and
-logged, at most :data:`STATUSTEXT_LOG_BURST` per 10 s per vehicle). A vehicle appears on its first autopilot heartbeat (``autopilot`` other than
-MAV_AUTOPILOT_INVALID), is lost after ``heartbeat_timeout_s`` without one, and comes back when
-heartbeats return. Components (autopilot 1, onboard computer 191, ...) are tracked apart.
+logged, at most :data:`STATUSTEXT_LOG_BURST` per 10 s per vehicle). A vehicle appears on its first
+autopilot heartbeat (``autopilot`` other than MAV_AUTOPILOT_INVALID), is lost after
+``heartbeat_timeout_s`` without one, and comes back when heartbeats return. Components (autopilot 1,
+onboard computer 191, ...) are tracked apart.
 
 Positions are kept in the venue frame (ENU metres around ``origin``) and as geodetic points. A
 vehicle's target (POSITION_TARGET_GLOBAL_INT: where its own controller, e.g. the FAP placement
@@ -41,6 +42,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from .frames import EnuPoint, GeoPoint, geodetic_to_enu, plausible_geo
 from .link import Address, MavLink
+from .listeners import notify
 from .modes import (
     MAV_AUTOPILOT_INVALID,
     MAV_MODE_FLAG_SAFETY_ARMED,
@@ -227,7 +229,8 @@ RegistryAlarm = Callable[[str, str], None]  # (kind, text): "flavour_change", "i
 
 
 class _Waiter:
-    """One :meth:`Registry.wait_for`: its predicate, the future it resolves, the system it watches."""
+    """One :meth:`Registry.wait_for`: its predicate, the future it resolves, the system it
+    watches."""
 
     __slots__ = ("predicate", "future", "system_id")
 
@@ -285,12 +288,7 @@ class Registry:
 
     def _emit(self, what: str, v: VehicleState) -> None:
         self._event_log.info((v.system_id, what), "system %d %s", v.system_id, what)
-        for fn in self._listeners:
-            try:
-                fn(what, v)
-            except Exception:
-                self.counters["listener_error"] += 1
-                log.exception("registry listener failed")
+        notify(self._listeners, (what, v), self.counters, log, "registry listener failed")
 
     # --- waiting on state ---
     async def wait_for(
@@ -316,7 +314,8 @@ class Registry:
             future.cancel()
 
     def _notify(self, system_id: int | None) -> None:
-        """A state change of ``system_id`` (None: any): resolve the waiters whose predicate holds."""
+        """A state change of ``system_id`` (None: any): resolve the waiters whose predicate
+        holds."""
         if (
             self._notifying
         ):  # a predicate that changed state itself (snapshot's timeouts): once is enough
@@ -341,12 +340,9 @@ class Registry:
     def _alarm(self, kind: str, text: str) -> None:
         self.counters[f"alarm_{kind}"] += 1
         log.warning("%s", text)
-        for fn in self.alarm_listeners:
-            try:
-                fn(kind, text)
-            except Exception:
-                self.counters["listener_error"] += 1
-                log.exception("registry alarm listener failed")
+        notify(
+            self.alarm_listeners, (kind, text), self.counters, log, "registry alarm listener failed"
+        )
 
     def identity_conflict(self, system_id: int) -> str | None:
         """Why ``system_id`` must not be commanded (two AUTOPILOT_VERSION uids), else None."""
@@ -413,7 +409,8 @@ class Registry:
             self._notify(sysid)
 
     def _health(self, t: str, m: Any, sysid: int, compid: int, now: float) -> None:
-        """Battery, GPS, sensors, landed state (the autopilot's) and status texts (any component's)."""
+        """Battery, GPS, sensors, landed state (the autopilot's) and status texts (any
+        component's)."""
         v = self._system(sysid)
         if t != "STATUSTEXT" and compid != (v.autopilot_component or 1):
             return
@@ -476,7 +473,8 @@ class Registry:
                 self._alarm(
                     "identity_conflict",
                     f"system {sysid}: two AUTOPILOT_VERSION uids, {v.uid:#x} and "
-                    f"{uid:#x} (two vehicles with one system id); neither is commanded until resolved",
+                    f"{uid:#x} (two vehicles with one system id); neither is commanded "
+                    "until resolved",
                 )
 
     def _heartbeat(self, m: Any, sysid: int, compid: int, now: float) -> None:
@@ -494,7 +492,8 @@ class Registry:
                 self._alarm(
                     "flavour_change",
                     f"system {sysid}: a heartbeat claims autopilot {m.autopilot} "
-                    f"({flavour_of(m.autopilot).value}) but the vehicle is {v.flavour.value}; not applied",
+                    f"({flavour_of(m.autopilot).value}) but the vehicle is "
+                    f"{v.flavour.value}; not applied",
                 )
             return
         c = v.components.get(compid)

@@ -116,7 +116,8 @@ def encode_datagrams(
     items: list[tuple[float, bytes]], last_us: int = 0, offset_s: float = 0.0
 ) -> tuple[bytes, int, int, int]:
     """``(t_s, datagram)`` items as tlog records, one per whole frame (as :func:`encode_records`,
-    after :func:`split_frames`): (the bytes, the record count, the last µs timestamp, junk bytes)."""
+    after :func:`split_frames`): (the bytes, the record count, the last µs timestamp, junk
+    bytes)."""
     out = bytearray()
     pack = _TS.pack
     count = junk = 0
@@ -303,12 +304,15 @@ class TlogRecorder:
                 return  # the receive tap has it
             info = link.links.get(link_name)
             if info is not None and info.forward:
-                return  # a forward carries copies of fleet frames; what comes back is recorded as sent to the fleet
+                # a forward carries copies of fleet frames; what comes back is recorded as sent
+                # to the fleet
+                return
             if direction == "tx":
                 if data is last_tx[0]:
                     return  # one frame sent over several routes: one record
                 last_tx[0] = data
-            # tap mode: the link's clock (the writer adds the wall-clock offset); else UNIX time here
+            # tap mode: the link's clock (the writer adds the wall-clock offset); else UNIX time
+            # here
             self.observe(direction, data, t_s if tap else time.time())
 
         link.raw_observers.append(on_raw)

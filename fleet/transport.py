@@ -122,7 +122,8 @@ def _serial(text: str, device: str, baud: str) -> LinkUrl:
         )
     if int(baud) not in _BAUDS:
         raise ValueError(
-            f"link {text!r}: baud {baud} is not a serial rate ({', '.join(map(str, _BAUDS[:9]))}, ...)"
+            f"link {text!r}: baud {baud} is not a serial rate "
+            f"({', '.join(map(str, _BAUDS[:9]))}, ...)"
         )
     return LinkUrl("serial", device=device, baud=int(baud))
 
@@ -568,7 +569,8 @@ class _ReconnectingTransport(_StreamTransport):
 
 class TcpClientTransport(_ReconnectingTransport):
     """``tcpout://HOST:PORT``: connects (e.g. to SITL's 5760) and reconnects with back-off. Nobody
-    listening yet at start-up is not an error (the simulator may start after us): it keeps trying."""
+    listening yet at start-up is not an error (the simulator may start after us): it keeps
+    trying."""
 
     async def start(self, on_receive: Receive, on_state: StateChange) -> None:
         try:
