@@ -3,7 +3,8 @@ pydantic (unknown keys and bad values fail naming the key), plus the command-lin
 
     [sim]
     gcs = "127.0.0.1:14550"        # where every vehicle sends (as SITL does); several: "A:P,B:Q"
-    # link = "tcpin://127.0.0.1:5760"   # or: the whole fleet on one link (tcpin/tcpout/serial), like a radio
+    # or: the whole fleet on one link (tcpin/tcpout/serial), like a radio
+    # link = "tcpin://127.0.0.1:5760"
     flavour = "px4"                # or "ardupilot"
     origin = { lat = 41.1687, lon = -8.6790, alt = 100.0 }
     speed = 1.0                    # simulated seconds per real second
@@ -36,7 +37,8 @@ pydantic (unknown keys and bad values fail naming the key), plus the command-lin
     at_s = 45
     vehicle = 1
     kind = "pilot"
-    mode = "POSCTL"                # PX4: POSCTL, AUTO.LAND, AUTO.RTL, OFFBOARD...; ArduPilot: LOITER, RTL, GUIDED...
+    # PX4: POSCTL, AUTO.LAND, AUTO.RTL, OFFBOARD...; ArduPilot: LOITER, RTL, GUIDED...
+    mode = "POSCTL"
     params = { x = -6.0, y = -6.0, z = 14.0 }   # optional waypoint (venue ENU metres)
 """
 

@@ -34,5 +34,6 @@ class SimContext:
     stats: FleetStats = field(default_factory=FleetStats)
 
     def rng_for(self, system_id: int) -> random.Random:
-        """One vehicle's random numbers (link faults, EKF origin, GPS glitches), reproducible by seed."""
+        """One vehicle's random numbers (link faults, EKF origin, GPS glitches), reproducible by
+        seed."""
         return random.Random(self.seed * 1000 + system_id)

@@ -20,7 +20,8 @@ class Constant:
 
 @dataclass
 class Piecewise:
-    """Steps: ``points`` = [(t_s, mbps), ...] sorted by time; the value holds until the next step."""
+    """Steps: ``points`` = [(t_s, mbps), ...] sorted by time; the value holds until the next
+    step."""
 
     points: list[tuple[float, float]]
 

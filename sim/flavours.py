@@ -14,6 +14,7 @@ Rules followed (the autopilots' behaviour as documented in docs/fleet.md, "PX4 a
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from itertools import pairwise
 
 from pymavlink.dialects.v20 import common as mavlink2
 
@@ -144,4 +145,4 @@ def px4_offboard_ready(setpoint_times_s: list[float], now_s: float) -> bool:
         return False
     older = [t for t in setpoint_times_s if t < now_s - 1.0]
     pts = ([older[-1]] if older else []) + recent
-    return all(b - a < 0.5 for a, b in zip(pts, pts[1:]))
+    return all(b - a < 0.5 for a, b in pairwise(pts))

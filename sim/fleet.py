@@ -36,6 +36,10 @@ from .vehicle import SimVehicle, VehicleSpec
 
 log = logging.getLogger("sim.fleet")
 
+# the defaults of SimFleet's motion limits and radio (evaluated once, as parameter defaults are)
+DEFAULT_LIMITS = MotionLimits()
+DEFAULT_RADIO = Radio()
+
 
 @dataclass(frozen=True)
 class TelemetryRates:
@@ -70,8 +74,8 @@ class SimFleet:
         origin: GeoPoint,
         speed: float = 1.0,
         rates: TelemetryRates = TelemetryRates(),
-        limits: MotionLimits = MotionLimits(),
-        radio: Radio = Radio(),
+        limits: MotionLimits = DEFAULT_LIMITS,
+        radio: Radio = DEFAULT_RADIO,
         events: list[FaultEvent] | None = None,
         seed: int = 0,
         signing_key: bytes | None = None,
@@ -333,7 +337,7 @@ class SimFleet:
         if not alive:
             return
         lat, lon, alt = self.geodetic(np.array([v.reported_enu() for v in alive]))
-        for v, a, b, c in zip(alive, lat.tolist(), lon.tolist(), alt.tolist()):
+        for v, a, b, c in zip(alive, lat.tolist(), lon.tolist(), alt.tolist(), strict=True):
             v.send_position(a, b, c)
 
     async def run(self) -> None:

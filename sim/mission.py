@@ -111,7 +111,8 @@ def inside_polygon(x: float, y: float, poly: np.ndarray) -> bool:
 
 
 def polygon_errors(items: list[StoredItem]) -> str | None:
-    """Why a fence plan is refused (None: fine): unknown commands, polygons cut short or too small."""
+    """Why a fence plan is refused (None: fine): unknown commands, polygons cut short or too
+    small."""
     k = 0
     while k < len(items):
         it = items[k]
@@ -318,7 +319,10 @@ class SimFence:
                 return None
             types = int(self._param("FENCE_TYPE", 7))
             if types & ARDU_FENCE_ALT_MAX and rel_alt > self._param("FENCE_ALT_MAX", 100.0):
-                return f"altitude {rel_alt:.1f} m above FENCE_ALT_MAX {self._param('FENCE_ALT_MAX', 100.0):g} m"
+                return (
+                    f"altitude {rel_alt:.1f} m above FENCE_ALT_MAX "
+                    f"{self._param('FENCE_ALT_MAX', 100.0):g} m"
+                )
             if (
                 types & ARDU_FENCE_ALT_MIN
             ):  # armed only once the vehicle has climbed above it (as ArduPilot)

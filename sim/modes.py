@@ -51,7 +51,8 @@ class ModeRules:
     def target_from_global(
         self, frame: int, lat_int: int, lon_int: int, alt: float
     ) -> np.ndarray | None:
-        """A global position target in venue ENU, or None (counted) when it is unusable or fenced off."""
+        """A global position target in venue ENU, or None (counted) when it is unusable or fenced
+        off."""
         if frame == mavlink2.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT:
             alt_amsl = alt + self.home_amsl_m()
         elif frame == mavlink2.MAV_FRAME_GLOBAL_INT:

@@ -72,7 +72,7 @@ def link_states(
     )  # type: ignore[arg-type]
     return [
         LinkState(int(i), float(di), float(s), float(r), int(m), bool(ok))
-        for i, di, s, r, m, ok in zip(fap_ids, d, snr, req, mcs, served)
+        for i, di, s, r, m, ok in zip(fap_ids, d, snr, req, mcs, served, strict=True)
     ]
 
 
