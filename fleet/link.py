@@ -31,6 +31,7 @@ import time
 from collections import Counter, deque
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
+from functools import partial
 from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink2
@@ -313,11 +314,11 @@ class MavLink:
         info = LinkInfo(name, t, forward=forward)
         if forward:
             self._forward_peers[name] = set()
-            recv = lambda data, addr, n=name: self._forward_received(data, addr, n)  # noqa: E731
+            recv = partial(self._forward_received, name=name)
         else:
-            recv = lambda data, addr, n=name: self._receive(data, addr, n)  # noqa: E731
+            recv = partial(self._receive, link=name)
         try:
-            await t.start(recv, lambda what, peer, n=name: self._link_state(n, what, peer))
+            await t.start(recv, partial(self._link_state, name))
         except OSError as e:
             raise OSError(e.errno, f"cannot open link {name}: {e.strerror or e}") from None
         self.links[name] = info

@@ -18,6 +18,7 @@ MAVSDK_MISSING = (
 def mavsdk_installed() -> bool:
     """True when ``mavsdk.asyncio`` (mavsdk 4.x, the native binding) can be imported here."""
     try:
+        # imported only to learn whether it can be (F401, unused, is the point here)
         import mavsdk.asyncio  # noqa: F401
     except ImportError:
         return False
