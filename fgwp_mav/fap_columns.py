@@ -82,7 +82,7 @@ class FapColumns(Sequence[Fap]):
 
     def __eq__(self, other: object) -> bool:
         if isinstance(other, (FapColumns, list, tuple)):
-            return len(self) == len(other) and all(a == b for a, b in zip(self, other))
+            return len(self) == len(other) and all(a == b for a, b in zip(self, other, strict=True))
         return NotImplemented
 
     def __repr__(self) -> str:
@@ -130,7 +130,7 @@ def scenario_from_columns(
                         "position": p.tolist() if isinstance(p, np.ndarray) else p,
                         "demand_bps": d,
                     }
-                    for i, p, d in zip(ids, positions_m, demand_bps)
+                    for i, p, d in zip(ids, positions_m, demand_bps, strict=True)
                 ],
             }
         )

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from itertools import pairwise
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -108,9 +109,9 @@ class McsTable:
             raise ValueError(
                 f"MCS table {self.name!r}: columns must be non-empty and of equal length"
             )
-        if any(b <= a for a, b in zip(self.phy_rate_bps, self.phy_rate_bps[1:])):
+        if any(b <= a for a, b in pairwise(self.phy_rate_bps)):
             raise ValueError(f"MCS table {self.name!r}: PHY rates must increase")
-        if any(b < a for a, b in zip(self.min_snr_db, self.min_snr_db[1:])):
+        if any(b < a for a, b in pairwise(self.min_snr_db)):
             raise ValueError(f"MCS table {self.name!r}: minimum SNRs must not decrease")
 
     @property
@@ -130,7 +131,8 @@ class McsTable:
         return self.phy_rate_bps[pos] if pos >= 0 else 0.0
 
     def required_row(self, demand_bps: ArrayLike, n_faps: int) -> NDArray[np.int64]:
-        """Row of the lowest MCS with ``demand * N <= rate`` (fair share); ``-1`` beyond capacity."""
+        """Row of the lowest MCS with ``demand * N <= rate`` (fair share); ``-1`` beyond
+        capacity."""
         need = np.asarray(demand_bps, dtype=float) * n_faps
         rates = np.asarray(self.phy_rate_bps)
         # a relative tolerance of 1e-12 so that a demand of exactly rate / N is served

@@ -42,7 +42,7 @@ class Venue(_Strict):
 
     @model_validator(mode="after")
     def _min_below_max(self) -> Venue:
-        for axis, lo, hi in zip("xyz", self.min, self.max):
+        for axis, lo, hi in zip("xyz", self.min, self.max, strict=True):
             if not lo < hi:
                 raise ValueError(f"venue.min.{axis} ({lo}) must be below venue.max.{axis} ({hi})")
         return self

@@ -1,6 +1,6 @@
 """The configuration's shared types (pure; the sim imports them too): a strict base model, ``Vec3``,
-``Origin``, the ``HOST:PORT`` address an HTTP endpoint listens on or a ground station is sent to, and
-the one TOML reading and one-line error of every configuration file.
+``Origin``, the ``HOST:PORT`` address an HTTP endpoint listens on or a ground station is sent to,
+and the one TOML reading and one-line error of every configuration file.
 
 MAVLink link URLs (``udpin://``, ``tcpout://``, ``serial://``) are ``fleet.transport.LinkUrl``: the
 fleet must not import this package, so that type stays there.
@@ -24,7 +24,8 @@ class StrictModel(BaseModel):
 
 
 class Origin(StrictModel):
-    """The venue frame's origin (ENU x east, y north, z up from here). No default: it is configuration."""
+    """The venue frame's origin (ENU x east, y north, z up from here). No default: it is
+    configuration."""
 
     lat: float = Field(ge=-90, le=90)
     lon: float = Field(ge=-180, le=180)
@@ -32,7 +33,8 @@ class Origin(StrictModel):
 
 
 # the demo venue's origin (Porto City Park): named, and only the default of the configurations that
-# run the demo out of the box (the service's [venue], the sim's [sim]); the libraries take it as input
+# run the demo out of the box (the service's [venue], the sim's [sim]); the libraries take it as
+# input
 DEMO_ORIGIN = Origin(lat=41.1687, lon=-8.6790, alt=100.0)
 
 

@@ -268,7 +268,8 @@ async def _udp_phases(
     ctx = mp.get_context("spawn")
     async with Fleet.open(cfg) as fleet:
         gcs = fleet.link.local_address
-        # phase 1: blast, then phase 2: setpoints, then phase 3: params (the process keeps answering)
+        # phase 1: blast, then phase 2: setpoints, then phase 3: params (the process keeps
+        # answering)
         out, ready, go, received = (
             ctx.Queue(),
             ctx.Event(),
@@ -370,18 +371,25 @@ def markdown(r: FleetBenchResult) -> str:
             [
                 f"| measure ({r.vehicles} vehicles) | value | target |",
                 "|---|---:|---:|",
-                f"| pymavlink decoder alone (baseline) | {r.decoder_alone_msgs_per_s:,.0f} msg/s | |",
+                "| pymavlink decoder alone (baseline) | "
+                f"{r.decoder_alone_msgs_per_s:,.0f} msg/s | |",
                 f"| our receive path, in process | {r.link_in_process_msgs_per_s:,.0f} msg/s "
-                f"({r.link_in_process_msgs_per_s / r.decoder_alone_msgs_per_s:.0%} of the decoder) | |",
-                f"| our receive path over UDP, per CPU-second | {r.udp_msgs_per_cpu_s:,.0f} msg/s | ≥ 20,000 |",
-                f"| our receive path over UDP, per wall-second | {r.udp_msgs_per_wall_s:,.0f} msg/s "
-                f"({r.udp_msgs_handled:,} of {r.udp_msgs_sent:,} sent) | |",
-                f"| setpoint streams at {r.setpoint_rate_hz:g} Hz: CPU share of one core | {r.setpoint_cpu_share:.1%} | < 10 % |",
-                f"| setpoints per vehicle per second, sent / received | {r.setpoints_sent_per_vehicle_per_s:.2f} / "
+                f"({r.link_in_process_msgs_per_s / r.decoder_alone_msgs_per_s:.0%} of the "
+                "decoder) | |",
+                f"| our receive path over UDP, per CPU-second | {r.udp_msgs_per_cpu_s:,.0f} msg/s "
+                "| ≥ 20,000 |",
+                f"| our receive path over UDP, per wall-second | {r.udp_msgs_per_wall_s:,.0f} "
+                f"msg/s ({r.udp_msgs_handled:,} of {r.udp_msgs_sent:,} sent) | |",
+                f"| setpoint streams at {r.setpoint_rate_hz:g} Hz: CPU share of one core | "
+                f"{r.setpoint_cpu_share:.1%} | < 10 % |",
+                "| setpoints per vehicle per second, sent / received | "
+                f"{r.setpoints_sent_per_vehicle_per_s:.2f} / "
                 f"{r.setpoints_received_per_vehicle_per_s:.2f} | {r.setpoint_rate_hz:g} |",
-                f"| PARAM_SET round trip, median (p95) | {r.param_rtt_median_ms:.2f} ms ({r.param_rtt_p95_ms:.2f} ms) | ≤ 5 ms |",
-                f"| TX power of all {r.vehicles} vehicles confirmed, median of {len(r.param_all_confirmed_runs)} | "
-                f"{r.param_all_confirmed_median_ms:.1f} ms | ≤ 100 ms |",
+                f"| PARAM_SET round trip, median (p95) | {r.param_rtt_median_ms:.2f} ms "
+                f"({r.param_rtt_p95_ms:.2f} ms) | ≤ 5 ms |",
+                f"| TX power of all {r.vehicles} vehicles confirmed, median of "
+                f"{len(r.param_all_confirmed_runs)} | {r.param_all_confirmed_median_ms:.1f} ms "
+                "| ≤ 100 ms |",
             ]
             + ([""] + [f"note: {n}" for n in r.notes] if r.notes else [])
         )

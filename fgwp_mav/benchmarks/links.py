@@ -198,7 +198,10 @@ async def _case(
             if recorder is not None:
                 recorder.stop()  # inside the measured process, after the measured window
                 c = recorder.counters
-                res.note = f"{c['records']:,} tlog records, {c['dropped_queue_full']:,} dropped (queue full)"
+                res.note = (
+                    f"{c['records']:,} tlog records, {c['dropped_queue_full']:,} dropped "
+                    "(queue full)"
+                )
             if res.msgs_handled == 0:
                 res.note = "nothing arrived"
     finally:
@@ -232,7 +235,8 @@ def run_links_bench(
 
 def markdown(r: LinksBenchResult) -> str:
     lines = [
-        f"| receive path ({r.vehicles} vehicles, {r.seconds:g} s each) | msg per CPU-s | of the bare decoder |",
+        f"| receive path ({r.vehicles} vehicles, {r.seconds:g} s each) | msg per CPU-s | of the "
+        "bare decoder |",
         "|---|---:|---:|",
         f"| pymavlink decoder alone (baseline) | {r.decoder_alone_msgs_per_s:,.0f} | 100 % |",
     ]
@@ -240,7 +244,10 @@ def markdown(r: LinksBenchResult) -> str:
     for c in r.cases:
         extra = ""
         if c.name.startswith("udp+forward") and base is not None and base.msgs_per_cpu_s:
-            extra = f" ({c.msgs_per_cpu_s / base.msgs_per_cpu_s - 1:+.0%} against udp; {c.forwarded_frames:,} forwarded)"
+            extra = (
+                f" ({c.msgs_per_cpu_s / base.msgs_per_cpu_s - 1:+.0%} against udp; "
+                f"{c.forwarded_frames:,} forwarded)"
+            )
         lines.append(
             f"| {c.name}{extra} | {c.msgs_per_cpu_s:,.0f} | {c.ratio_to_decoder:.0%} |"
             + (f" {c.note}" if c.note else "")

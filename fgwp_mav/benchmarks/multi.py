@@ -1,7 +1,8 @@
-"""`fgwp-mav bench --gateways 2,3 --end-to-end`: several FGWs, and the public ``solve()`` end to end.
+"""`fgwp-mav bench --gateways 2,3 --end-to-end`: several FGWs, and the public ``solve()`` end to
+end.
 
-Multi-gateway figures: the paper's venue and SNR draw (see :mod:`fgwp_mav.benchmarks.placement`), ten networks
-per N; per K and N the median time of the K-center core (``solve_multi`` on the
+Multi-gateway figures: the paper's venue and SNR draw (see :mod:`fgwp_mav.benchmarks.placement`),
+ten networks per N; per K and N the median time of the K-center core (``solve_multi`` on the
 ``PlacementProblem``) and of ``solve()`` end to end, the largest certificate gap, how many
 searches ended (exact) and the power saved against one FGW on the same networks.
 
@@ -19,6 +20,7 @@ import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -72,28 +74,14 @@ def run_multi_bench(
         for k in ks:
             core, full, gaps, saved, rel, nodes = [], [], [], [], [], []
             exact = 0
-            for sc, prob, p1 in zip(scens, probs, one):
+            for sc, prob, p1 in zip(scens, probs, one, strict=True):
                 r = solve_multi(prob, k, time_budget_s)
                 cert = r.multi_certificate
                 assert cert is not None
-                core.append(
-                    float(
-                        np.median(
-                            time_call(lambda: solve_multi(prob, k, time_budget_s), min_time_s, 50)
-                        )
-                    )
-                )
-                full.append(
-                    float(
-                        np.median(
-                            time_call(
-                                lambda: solve(sc, gateways=k, time_budget_s=time_budget_s),
-                                min_time_s,
-                                50,
-                            )
-                        )
-                    )
-                )
+                core_call = partial(solve_multi, prob, k, time_budget_s)
+                core.append(float(np.median(time_call(core_call, min_time_s, 50))))
+                full_call = partial(solve, sc, gateways=k, time_budget_s=time_budget_s)
+                full.append(float(np.median(time_call(full_call, min_time_s, 50))))
                 gaps.append(cert.gap_db)
                 exact += int(cert.complete and cert.gap_db <= 1e-6)
                 saved.append(p1 - r.tx_power_dbm)
@@ -202,8 +190,8 @@ def run_end_to_end(
             False,
         ),
         (
-            f"paper density (venue x {scale_big:.2g}, {15 * scale_big:.0f} x {15 * scale_big:.0f} x "
-            f"{20 * scale_big:.0f} m)",
+            f"paper density (venue x {scale_big:.2g}, {15 * scale_big:.0f} x {15 * scale_big:.0f} "
+            f"x {20 * scale_big:.0f} m)",
             big_n,
             scale_big,
             big_networks,
@@ -218,11 +206,11 @@ def run_end_to_end(
             sc = scaled_scenario(n, rng, scale)
             prob = PlacementProblem.from_scenario(sc)
             fns: dict[str, Callable[[], object]] = {
-                "solve": lambda: solve(sc),
-                "core": lambda: solve_exact(prob),
+                "solve": partial(solve, sc),
+                "core": partial(solve_exact, prob),
             }
             if with_slsqp:
-                fns["slsqp"] = lambda: solve_slsqp(prob)
+                fns["slsqp"] = partial(solve_slsqp, prob)
             times = _interleaved(fns, rnds)
             for k, v in times.items():
                 per[k].append(float(np.median(v)))
@@ -235,41 +223,42 @@ def run_end_to_end(
     return rows
 
 
+def _write_csv(path: Path, rows: Sequence[MultiRow] | Sequence[EndToEndRow]) -> Path:
+    """``rows`` (dataclasses of one type, at least one) as a CSV file with a header; ``path``."""
+    with path.open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(asdict(rows[0])))
+        w.writeheader()
+        for r in rows:
+            w.writerow(asdict(r))
+    return path
+
+
 def write_multi(rows: Sequence[MultiRow], e2e: Sequence[EndToEndRow], out: Path) -> list[Path]:
     """bench-multi.csv / bench-solve.csv and one Markdown page with both tables."""
     out.mkdir(parents=True, exist_ok=True)
     written = []
     lines = []
     if rows:
-        p = out / "bench-multi.csv"
-        with p.open("w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=list(asdict(rows[0])))
-            w.writeheader()
-            for r in rows:
-                w.writerow(asdict(r))
-        written.append(p)
+        written.append(_write_csv(out / "bench-multi.csv", rows))
         lines += [
-            "| K | N | core median ms (95 % CI) | solve() median ms | exact | max gap dB | saved vs K = 1 dB (median, range) | relaxation FAPs | nodes |",
+            "| K | N | core median ms (95 % CI) | solve() median ms | exact | max gap dB | saved "
+            "vs K = 1 dB (median, range) | relaxation FAPs | nodes |",
             "|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
         ]
         for r in rows:
             lines.append(
-                f"| {r.k} | {r.n} | {r.core_median_ms:.3g} ({r.core_ci_low_ms:.3g}–{r.core_ci_high_ms:.3g}) | "
-                f"{r.solve_median_ms:.3g} | {r.exact}/{r.networks} | {r.gap_max_db:.1e} | "
-                f"{r.saved_median_db:.2f} ({r.saved_min_db:.2f} … {r.saved_max_db:.2f}) | "
-                f"{r.relaxation_median:g} | {r.nodes_median:g} |"
+                f"| {r.k} | {r.n} | {r.core_median_ms:.3g} "
+                f"({r.core_ci_low_ms:.3g}–{r.core_ci_high_ms:.3g}) | {r.solve_median_ms:.3g} | "
+                f"{r.exact}/{r.networks} | {r.gap_max_db:.1e} | {r.saved_median_db:.2f} "
+                f"({r.saved_min_db:.2f} … {r.saved_max_db:.2f}) | {r.relaxation_median:g} | "
+                f"{r.nodes_median:g} |"
             )
         lines.append("")
     if e2e:
-        p = out / "bench-solve.csv"
-        with p.open("w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=list(asdict(e2e[0])))
-            w.writeheader()
-            for r in e2e:
-                w.writerow(asdict(r))
-        written.append(p)
+        written.append(_write_csv(out / "bench-solve.csv", e2e))
         lines += [
-            "| case | N | networks | solve() median ms | core median ms | SLSQP median ms | SLSQP / solve() | SLSQP / core |",
+            "| case | N | networks | solve() median ms | core median ms | SLSQP median ms | SLSQP "
+            "/ solve() | SLSQP / core |",
             "|---|---:|---:|---:|---:|---:|---:|---:|",
         ]
         for r in e2e:
@@ -277,8 +266,8 @@ def write_multi(rows: Sequence[MultiRow], e2e: Sequence[EndToEndRow], out: Path)
             ratio = "" if math.isnan(r.slsqp_over_solve) else f"{r.slsqp_over_solve:.0f}×"
             ratio_c = "" if math.isnan(r.slsqp_over_core) else f"{r.slsqp_over_core:.0f}×"
             lines.append(
-                f"| {r.case} | {r.n} | {r.networks} | {r.solve_median_ms:.3g} | {r.core_median_ms:.3g} | "
-                f"{q} | {ratio} | {ratio_c} |"
+                f"| {r.case} | {r.n} | {r.networks} | {r.solve_median_ms:.3g} | "
+                f"{r.core_median_ms:.3g} | {q} | {ratio} | {ratio_c} |"
             )
         lines.append("")
     p = out / "bench-multi.md"

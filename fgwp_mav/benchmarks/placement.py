@@ -134,9 +134,10 @@ def run_bench(
                 n0, t0 = last[m]
                 est = t0 * (n / n0) ** 1.5 * networks
                 if est > max_seconds:
-                    by_method[
-                        m
-                    ].note = f"skipped: estimated {est:.0f} s for {networks} networks (> {max_seconds:g} s)"
+                    by_method[m].note = (
+                        f"skipped: estimated {est:.0f} s for {networks} networks (> "
+                        f"{max_seconds:g} s)"
+                    )
                     if progress:
                         progress(f"{m} N={n} skipped", networks)
                     continue
@@ -197,7 +198,8 @@ def write_csv(rows: Sequence[Row], path: Path) -> None:
 def write_markdown(rows: Sequence[Row], path: Path) -> None:
     """The table as Markdown (for a README or a report)."""
     lines = [
-        "| method | N | median ms (95 % CI) | × exact | peak KiB | P_T − exact dB (median, range) | sep. binding |",
+        "| method | N | median ms (95 % CI) | × exact | peak KiB | P_T − exact dB (median, range) "
+        "| sep. binding |",
         "|---|---:|---:|---:|---:|---:|---:|",
     ]
     for r in rows:

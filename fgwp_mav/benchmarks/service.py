@@ -134,7 +134,7 @@ async def _small(res: ServiceBench, repeats: int) -> None:
             await asyncio.sleep(1.5)  # demands reported
             r = cfg.radio
             snaps, plans, sends, totals = [], [], [], []
-            for i in range(repeats):
+            for _ in range(repeats):
                 t0 = time.perf_counter()
                 snap = fleet.registry.snapshot()
                 t1 = time.perf_counter()
@@ -266,7 +266,8 @@ SCALE_FAPS = (20, 100, 1000)
 
 def scale_snapshot(n: int, seed: int = 7) -> tuple[ServiceConfig, dict[int, VehicleSnapshot]]:
     """``n`` armed, flying FAPs (ids 2..n+1) with fresh positions and demands, in the paper's venue
-    scaled to its density; the demands take 2-10 % of a fair share of the channel at its top MCS each."""
+    scaled to its density; the demands take 2-10 % of a fair share of the channel at its top MCS
+    each."""
     import numpy as np
 
     from ..radio import MCS_TABLES
@@ -374,7 +375,7 @@ def plan_at_scale(
             res.scale.append(
                 ScaleRow(
                     n,
-                    tuple(float(b - a) for a, b in zip(cfg.venue.min, cfg.venue.max)),
+                    tuple(float(b - a) for a, b in zip(cfg.venue.min, cfg.venue.max, strict=True)),
                     status,
                     statistics.median(plans) * 1e3,
                     statistics.median(cores) * 1e3,
@@ -402,22 +403,27 @@ def markdown(r: ServiceBench) -> str:
             [
                 "| measure | median | p95 | target |",
                 "|---|---:|---:|---:|",
-                f"| snapshot -> plan -> every PARAM_SET and the setpoint sent, {r.vehicles_small} vehicles | "
-                f"{r.plan_to_wire_ms:.2f} ms | {r.plan_to_wire_p95_ms:.2f} ms | <= 5 ms |",
-                f"|   of which: snapshot / plan (exact) / framing and send | {r.snapshot_ms:.2f} / {r.plan_ms:.2f} / "
-                f"{r.send_ms:.2f} ms | | |",
-                f"| every TX power confirmed, {r.vehicles_small} vehicles on loopback | {r.all_confirmed_ms:.1f} ms | "
-                f"{r.all_confirmed_p95_ms:.1f} ms | <= 50 ms |",
-                f"| daemon CPU, {r.vehicles_big} vehicles at 10 Hz telemetry ({r.daemon_messages_per_s:,.0f} msg/s) | "
-                f"{r.daemon_cpu_share:.1%} of one core | | < 25 % |",
-                f"| FGW moves per hour, demand dithering around an MCS threshold ({r.calm_trace_periods} periods): "
-                f"today's rule / calm flight | {r.moves_per_hour_optimal:.0f} / {r.moves_per_hour_calm:.0f} "
-                f"({r.path_m_per_hour_optimal:.0f} m / {r.path_m_per_hour_calm:.0f} m flown) | | calm <= 1 |",
+                f"| snapshot -> plan -> every PARAM_SET and the setpoint sent, {r.vehicles_small} "
+                f"vehicles | {r.plan_to_wire_ms:.2f} ms | {r.plan_to_wire_p95_ms:.2f} "
+                "ms | <= 5 ms |",
+                f"|   of which: snapshot / plan (exact) / framing and send | {r.snapshot_ms:.2f} / "
+                f"{r.plan_ms:.2f} / {r.send_ms:.2f} ms | | |",
+                f"| every TX power confirmed, {r.vehicles_small} vehicles on loopback | "
+                f"{r.all_confirmed_ms:.1f} ms | {r.all_confirmed_p95_ms:.1f} ms | <= 50 ms |",
+                f"| daemon CPU, {r.vehicles_big} vehicles at 10 Hz telemetry "
+                f"({r.daemon_messages_per_s:,.0f} msg/s) | {r.daemon_cpu_share:.1%} of one core "
+                "| | < 25 % |",
+                "| FGW moves per hour, demand dithering around an MCS threshold "
+                f"({r.calm_trace_periods} periods): today's rule / calm flight | "
+                f"{r.moves_per_hour_optimal:.0f} / {r.moves_per_hour_calm:.0f} "
+                f"({r.path_m_per_hour_optimal:.0f} m / {r.path_m_per_hour_calm:.0f} m flown) | "
+                "| calm <= 1 |",
             ]
             + [
-                f"| plan-to-wire in one process, {x.faps} FAPs ({x.venue_m[0]:.0f} x {x.venue_m[1]:.0f} x {x.venue_m[2]:.0f} m, "
-                f"{x.status}): plan / of which the solver core / framing | {x.plan_to_wire_ms:.2f} ms "
-                f"({x.plan_ms:.2f} / {x.core_ms:.2f} / {x.framing_ms:.2f}) | {x.plan_to_wire_p95_ms:.2f} ms | "
+                f"| plan-to-wire in one process, {x.faps} FAPs ({x.venue_m[0]:.0f} x "
+                f"{x.venue_m[1]:.0f} x {x.venue_m[2]:.0f} m, {x.status}): plan / of which the "
+                f"solver core / framing | {x.plan_to_wire_ms:.2f} ms ({x.plan_ms:.2f} / "
+                f"{x.core_ms:.2f} / {x.framing_ms:.2f}) | {x.plan_to_wire_p95_ms:.2f} ms | "
                 + ("<= 5 ms |" if x.faps == 1000 else "|")
                 for x in r.scale
             ]

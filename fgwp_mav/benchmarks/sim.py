@@ -94,13 +94,15 @@ def run_sim_bench(cases: list[tuple[int, float, str]], wall_s: float = 5.0) -> l
 
 def markdown(rows: list[SimBenchRow]) -> str:
     out = [
-        "| vehicles | speed | telemetry | CPU (share of one core) | messages per sim-s (expected) | late steps |",
+        "| vehicles | speed | telemetry | CPU (share of one core) | messages per sim-s (expected) "
+        "| late steps |",
         "|---:|---:|---|---:|---:|---:|",
     ]
     for r in rows:
         out.append(
             f"| {r.vehicles} | {r.speed:g}x | {r.rates} | {r.cpu_share:.1%} | "
-            f"{r.messages_per_sim_s:,.0f} ({r.expected_per_sim_s:,.0f}) | {r.late_steps} of {r.physics_steps} |"
+            f"{r.messages_per_sim_s:,.0f} ({r.expected_per_sim_s:,.0f}) | {r.late_steps} of "
+            f"{r.physics_steps} |"
         )
     return "\n".join(out) + "\n"
 

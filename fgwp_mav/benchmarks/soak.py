@@ -4,24 +4,25 @@ outside.
 
 Fault schedule (fractions of the run; each event's window is documented in docs/reliability.md):
 
-====================  =========  ======================================================================
+====================  =========  ==================================================================
 event                 at         what
-====================  =========  ======================================================================
+====================  =========  ==================================================================
 loss burst            0.12       30 % loss on every vehicle's link, both ways
 FAP lost and back     0.22       the first FAP silent (crashed), then back where it was
 daemon SIGKILL        0.38       ``kill -9``, restarted 2 s later from the same configuration
-disk-full window      0.55       the decision log's filesystem (a small tmpfs) filled to the last byte
+disk-full window      0.55       the decision log's filesystem (a small tmpfs) filled to the last
+                                 byte
 flood                 0.72       a second process: ~5 000 frames/s (garbage, foreign heartbeats,
                                  1e12 bit/s demands claiming a FAP's system id)
-====================  =========  ======================================================================
+====================  =========  ==================================================================
 
 What is measured: the daemon's RSS over time (``/proc/PID/status``), plans per second, the
 decision log's completeness (lines read back whole vs plans counted by the daemon's metrics, lines
 dropped as reported in the log itself), links below the SNR their demand needs (the simulator's
 radio model, sampled at 5 Hz; must be 0 outside the start-up and each event's event-to-replan
 window: from the event's start to ``replan_window_s`` after its end; the start-up window ends at the
-first sample with a dispatch done and every link served, at most ``startup_window_s``), and the alarms the daemon
-raised. JSON + a readable summary.
+first sample with a dispatch done and every link served, at most ``startup_window_s``), and the
+alarms the daemon raised. JSON + a readable summary.
 """
 
 from __future__ import annotations
@@ -136,7 +137,8 @@ async def _scrape(port: int) -> dict[str, float]:
 FLOOD = textwrap.dedent("""
     import os, random, socket, sys, time
     from pymavlink.dialects.v20 import common as m  # MAVLink 2 by this import alone
-    port, seconds, rate, victim = int(sys.argv[1]), float(sys.argv[2]), float(sys.argv[3]), int(sys.argv[4])
+    port, seconds = int(sys.argv[1]), float(sys.argv[2])
+    rate, victim = float(sys.argv[3]), int(sys.argv[4])
     s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     rng = random.Random(7)
     codecs = {i: m.MAVLink(None, i, 1) for i in range(200, 216)}
@@ -154,7 +156,8 @@ FLOOD = textwrap.dedent("""
                 data = bytes(rng.getrandbits(8) for _ in range(rng.randrange(1, 280)))
             else:
                 c = codecs[200 + sent % 16]
-                data = c.heartbeat_encode(2, 12, 0, 0, 4).pack(c)[: rng.randrange(1, 20)]  # truncated
+                # truncated
+                data = c.heartbeat_encode(2, 12, 0, 0, 4).pack(c)[: rng.randrange(1, 20)]
             s.sendto(data, ("127.0.0.1", port))
             sent += 1
         time.sleep(max(0.0, sent / rate - (time.monotonic() - t0)))
@@ -544,24 +547,26 @@ def markdown(res: dict[str, Any]) -> str:
     ]
     for e in res["events"]:
         lines.append(
-            f"| {e['name']} | {e['started_s']:.1f} | {e['duration_s']:.1f} | {e.get('skipped', '')} |"
+            f"| {e['name']} | {e['started_s']:.1f} | {e['duration_s']:.1f} | "
+            f"{e.get('skipped', '')} |"
         )
     rss = [r for r in dm["runs"]]
     lines += [
         "",
-        f"- links below their SNR outside the documented windows: **{lk['below_snr_outside_windows']}** of "
-        f"{lk['samples']} samples (5 Hz); inside: {lk['below_snr_inside_windows'] or 'none'}",
+        "- links below their SNR outside the documented windows: "
+        f"**{lk['below_snr_outside_windows']}** of {lk['samples']} samples (5 Hz); inside: "
+        f"{lk['below_snr_inside_windows'] or 'none'}",
         f"- plans: {pl['counted_by_daemon']:.0f} ({pl['per_s']:.3f}/s)",
-        f"- decision log: {dl['entries_rebuilt']} entries rebuilt from {dl['lines']} lines in {dl['files']} file(s), "
-        f"{dl['bytes_per_line']} B/line, {dl['dropped_reported']} dropped (said in the log), "
-        f"{dl['torn_or_unparsable']} torn; completeness {dl['completeness']}",
+        f"- decision log: {dl['entries_rebuilt']} entries rebuilt from {dl['lines']} lines in "
+        f"{dl['files']} file(s), {dl['bytes_per_line']} B/line, {dl['dropped_reported']} dropped "
+        f"(said in the log), {dl['torn_or_unparsable']} torn; completeness {dl['completeness']}",
         "- daemon RSS MiB (first / max / last) per run: "
         + "; ".join(
             f"{r['rss_mib_first']} / {r['rss_mib_max']} / {r['rss_mib_last']}" for r in rss
         ),
-        f"- exit codes: {[r['exit'] for r in dm['runs']]} (the first SIGKILLed); hold confirmed at exit: "
-        f"{dm['hold_confirmed_at_exit']}; tracebacks in the daemon's stderr: {dm['tracebacks']}; "
-        f"stderr lines: {dm['stderr_lines']}",
+        f"- exit codes: {[r['exit'] for r in dm['runs']]} (the first SIGKILLed); hold confirmed at "
+        f"exit: {dm['hold_confirmed_at_exit']}; tracebacks in the daemon's stderr: "
+        f"{dm['tracebacks']}; stderr lines: {dm['stderr_lines']}",
         f"- alarms: {res['alarms']['total']}",
     ]
     for k, n in sorted(res["alarms"]["kinds"].items(), key=lambda kv: -kv[1])[:12]:

@@ -40,7 +40,8 @@ __all__ = [
 
 
 def build_parser() -> Parser:
-    """The whole `fgwp-mav` parser; every sub-command's --help ends with the usage-error exit code."""
+    """The whole `fgwp-mav` parser; every sub-command's --help ends with the usage-error exit
+    code."""
     from .. import __version__
 
     p = Parser(
@@ -64,7 +65,8 @@ def build_parser() -> Parser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Run `fgwp-mav` with ``argv`` (default: the process's); the exit code (EXIT_USAGE via SystemExit)."""
+    """Run `fgwp-mav` with ``argv`` (default: the process's); the exit code (EXIT_USAGE via
+    SystemExit)."""
     parser = build_parser()
     args = parser.parse_args(argv)
     try:

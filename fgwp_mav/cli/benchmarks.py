@@ -1,4 +1,5 @@
-"""`fgwp-mav bench-fleet`, `bench-service`, `bench-sim` and `bench-soak`: the measured benchmarks of the link, the daemon, the sim and a soak."""
+"""`fgwp-mav bench-fleet`, `bench-service`, `bench-sim` and `bench-soak`: the measured benchmarks of
+the link, the daemon, the sim and a soak."""
 
 from __future__ import annotations
 
@@ -26,7 +27,8 @@ def cmd_bench_fleet(args: argparse.Namespace) -> int:
         from ..benchmarks import links as bench_links
 
         console.print(
-            f"fgwp-mav bench-fleet --links: {args.vehicles} vehicles, {args.seconds:g} s per case ..."
+            f"fgwp-mav bench-fleet --links: {args.vehicles} vehicles, {args.seconds:g} s "
+            "per case ..."
         )
         lres = bench_links.run_links_bench(args.vehicles, args.seconds)
         out = Path(args.out)
@@ -118,7 +120,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     f.add_argument(
         "--links",
         action="store_true",
-        help="instead: the receive path over udp, udp+forward, tcp and a pty (bench-links.json/.md)",
+        help="instead: the receive path over udp, udp+forward, tcp and a pty "
+        "(bench-links.json/.md)",
     )
     f.set_defaults(func=cmd_bench_fleet)
 
@@ -145,8 +148,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     sk = sub.add_parser(
         "bench-soak",
         help="the daemon against the simulated fleet under a fault schedule, measured",
-        description="Exit codes: 0 every check held, 1 bad arguments, 4 a link below its SNR outside "
-        "the documented windows, a torn decision-log line, or the daemon's exit not 0.",
+        description="Exit codes: 0 every check held, 1 bad arguments, 4 a link below its SNR "
+        "outside the documented windows, a torn decision-log line, or the daemon's exit not 0.",
     )
     sk.add_argument("--faps", type=int, default=100)
     sk.add_argument("--minutes", type=float, default=5.0)

@@ -1,4 +1,5 @@
-"""What every sub-command shares: the exit codes, the parser (usage errors exit 64), one-line input errors, argparse types."""
+"""What every sub-command shares: the exit codes, the parser (usage errors exit 64), one-line input
+errors, argparse types."""
 
 from __future__ import annotations
 
@@ -106,7 +107,8 @@ def _method_list_of(choices, allow_all: bool = False, more=()):
         if bad or not items:
             or_all = " or all" if allow_all else ""
             raise argparse.ArgumentTypeError(
-                f"unknown method {bad[0] if bad else text!r}; choose from {', '.join(choices_all)}{or_all}"
+                f"unknown method {bad[0] if bad else text!r}; choose from "
+                f"{', '.join(choices_all)}{or_all}"
             )
         return list(dict.fromkeys(items))
 

@@ -175,8 +175,8 @@ def cmd_evaluate_link(args: argparse.Namespace) -> int:
     snrs = [lo + i for i in range(int(hi - lo) + 1)]
     curve = link_curve(snrs, setup)
     t = Table(
-        title=f"one saturated FAP in ns-3 ({args.mcs_table}, implementation loss {args.implementation_loss_db:g} dB) "
-        f"beside the {table.name} MCS table"
+        title=f"one saturated FAP in ns-3 ({args.mcs_table}, implementation loss "
+        f"{args.implementation_loss_db:g} dB) beside the {table.name} MCS table"
     )
     for c in ("SNR dB", "table MCS", "table PHY Mbit/s", "ns-3 UDP Mbit/s"):
         t.add_column(c, justify="right")
@@ -218,10 +218,11 @@ def register(sub: argparse._SubParsersAction) -> None:
         "evaluate",
         help="the paper's network evaluation in ns-3: throughput and delay per method",
         description=(
-            "Simulate every placement method's network in ns-3 (802.11ac, 160 MHz, Friis, IdealWifiManager, "
-            "UDP Poisson traffic from each FAP to the FGW at its demand) and compare throughput, delay and "
-            "power. Needs the evaluate extra. Finished runs are kept in OUT/runs.jsonl: run the same command "
-            "again to resume. Exit codes: 0 done, 1 bad input, 5 some runs failed (re-run to retry them)."
+            "Simulate every placement method's network in ns-3 (802.11ac, 160 MHz, Friis, "
+            "IdealWifiManager, UDP Poisson traffic from each FAP to the FGW at its demand) and "
+            "compare throughput, delay and power. Needs the evaluate extra. Finished runs are kept "
+            "in OUT/runs.jsonl: run the same command again to resume. Exit codes: 0 done, 1 bad "
+            "input, 5 some runs failed (re-run to retry them)."
         ),
     )
     ev.add_argument(
@@ -243,15 +244,15 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--placement",
         action="append",
         metavar="NAME=FILE",
-        help="also evaluate a placement made elsewhere (Placement JSON, or position and tx_power_dbm) "
-        "for the one --scenario (repeatable)",
+        help="also evaluate a placement made elsewhere (Placement JSON, or position and "
+        "tx_power_dbm) for the one --scenario (repeatable)",
     )
     ev.add_argument(
         "--methods",
         type=_method_list_of(ALL_METHODS, allow_all=True, more=list(GATEWAY_METHODS)),
         default="all",
-        help="comma-separated: exact, slsqp, gwp, centroid_pmax, centroid_exact_power (default all); "
-        "exact_k2, exact_k3: two or three FGWs placed exactly, each a sink",
+        help="comma-separated: exact, slsqp, gwp, centroid_pmax, centroid_exact_power (default "
+        "all); exact_k2, exact_k3: two or three FGWs placed exactly, each a sink",
     )
     ev.add_argument(
         "--runs",

@@ -1,10 +1,12 @@
-"""`fgwp-mav solve` and `fgwp-mav bench`: the placement, one scenario or the paper's computational evaluation."""
+"""`fgwp-mav solve` and `fgwp-mav bench`: the placement, one scenario or the paper's computational
+evaluation."""
 
 from __future__ import annotations
 
 import argparse
 import sys
 from pathlib import Path
+from typing import Any
 
 from .common import (
     EXIT_INFEASIBLE,
@@ -25,12 +27,13 @@ def _print_placement(placement, console) -> None:
     x, y, z = placement.position
     many = len(placement.positions) > 1
     console.print(
-        f"[bold]{placement.status}[/bold]  {'FGW 0' if many else 'FGW'} at x={x:.3f} y={y:.3f} z={z:.3f} m  "
-        f"P_T={placement.tx_power_dbm:.4f} dBm (dispatch {placement.dispatch_tx_power_dbm:g} dBm)"
+        f"[bold]{placement.status}[/bold]  {'FGW 0' if many else 'FGW'} at x={x:.3f} y={y:.3f} "
+        f"z={z:.3f} m  P_T={placement.tx_power_dbm:.4f} dBm (dispatch "
+        f"{placement.dispatch_tx_power_dbm:g} dBm)"
     )
     if many:
         for k, ((gx, gy, gz), need) in enumerate(
-            zip(placement.positions, placement.gateway_tx_power_dbm)
+            zip(placement.positions, placement.gateway_tx_power_dbm, strict=True)
         ):
             console.print(
                 f"FGW {k} at x={gx:.3f} y={gy:.3f} z={gz:.3f} m, its cell needs {need:.4f} dBm"
@@ -87,9 +90,22 @@ def cmd_solve(args: argparse.Namespace) -> int:
     }[placement.status]
 
 
+def _bench_progress(args: argparse.Namespace, console: Any) -> Any:
+    """The benches' progress bars on ``console`` (off with ``--no-progress``)."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    return Progress(
+        TextColumn("{task.description:<22}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        console=console,
+        disable=args.no_progress,
+    )
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
     from rich.console import Console
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
     from rich.table import Table
 
     from ..benchmarks.placement import run_bench, write_csv, write_markdown, write_plot
@@ -101,14 +117,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
             return EXIT_OK
     methods = list(dict.fromkeys(["exact", *args.methods]))
     total = len(args.sizes) * len(methods) * args.networks
-    with Progress(
-        TextColumn("{task.description:<22}"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TimeElapsedColumn(),
-        console=console,
-        disable=args.no_progress,
-    ) as prog:
+    with _bench_progress(args, console) as prog:
         task = prog.add_task("bench", total=total)
         rows = run_bench(
             sizes=args.sizes,
@@ -176,24 +185,18 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 def _bench_gateways_and_end_to_end(args: argparse.Namespace, console) -> None:
     """The multi-gateway and solve()-end-to-end tables of ``fgwp-mav bench`` (bench_multi)."""
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-
     from ..benchmarks.multi import run_end_to_end, run_multi_bench, write_multi
 
     gateways = args.gateways or []
     total = len(gateways) * len(args.gateway_sizes) * args.networks + (
         args.networks + 9 if args.end_to_end else 0
     )
-    with Progress(
-        TextColumn("{task.description:<22}"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TimeElapsedColumn(),
-        console=console,
-        disable=args.no_progress,
-    ) as prog:
+    with _bench_progress(args, console) as prog:
         task = prog.add_task("bench", total=total)
-        step = lambda label, k: prog.update(task, advance=k, description=label)  # noqa: E731
+
+        def step(label: str, k: int) -> None:
+            prog.update(task, advance=k, description=label)
+
         multi = (
             run_multi_bench(
                 gateways,
@@ -292,7 +295,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     b.add_argument(
         "--end-to-end",
         action="store_true",
-        help="also time solve() end to end against the core and SLSQP, and N = 10 000 (bench-multi.md)",
+        help="also time solve() end to end against the core and SLSQP, and N = 10 000 "
+        "(bench-multi.md)",
     )
     b.add_argument(
         "--no-methods",

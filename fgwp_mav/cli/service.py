@@ -1,4 +1,5 @@
-"""`fgwp-mav daemon`, `dispatch`, `demo` and `replay`: the edge service, one-shot, against the built-in sim, and offline."""
+"""`fgwp-mav daemon`, `dispatch`, `demo` and `replay`: the edge service, one-shot, against the
+built-in sim, and offline."""
 
 from __future__ import annotations
 
@@ -141,10 +142,11 @@ def register(sub: argparse._SubParsersAction) -> None:
         "dispatch",
         help="one shot: wait for the FAPs, plan, dispatch, confirm, exit",
         description=(
-            "Exit codes: 0 all confirmed, 1 bad configuration, 2 plan infeasible / over capacity (p_max dispatched), "
-            "3 FAPs or FGW not heard in time, 4 not everything confirmed, 6 operator override (the FGW was "
-            "switched away from offboard while dispatch ran: it stopped at once and left the mode alone), "
-            "7 the FGW not fit to fly (preflight: failsafe audit, fence, battery, landed; nothing sent)."
+            "Exit codes: 0 all confirmed, 1 bad configuration, 2 plan infeasible / over capacity "
+            "(p_max dispatched), 3 FAPs or FGW not heard in time, 4 not everything confirmed, 6 "
+            "operator override (the FGW was switched away from offboard while dispatch ran: it "
+            "stopped at once and left the mode alone), 7 the FGW not fit to fly (preflight: "
+            "failsafe audit, fence, battery, landed; nothing sent)."
         ),
     )
     dsp.add_argument("--config", help="TOML service configuration (default: as for the daemon)")
@@ -186,9 +188,10 @@ def register(sub: argparse._SubParsersAction) -> None:
         "replay",
         help="re-plan a recorded run (tlog) offline, beside its decision log",
         description=(
-            "Feed the fleet's frames of RUN.tlog through the registry and the planner (nothing is sent) and print the "
-            "plans, each beside the decision the run recorded (with --decisions: planned at those instants). "
-            "Exit codes: 0 done (all as recorded), 1 bad input, 6 some replayed plans differ from the recorded ones."
+            "Feed the fleet's frames of RUN.tlog through the registry and the planner (nothing is "
+            "sent) and print the plans, each beside the decision the run recorded (with "
+            "--decisions: planned at those instants). Exit codes: 0 done (all as recorded), 1 bad "
+            "input, 6 some replayed plans differ from the recorded ones."
         ),
     )
     rp.add_argument(

@@ -85,7 +85,8 @@ class NetworkSetup:
             )
 
     def with_radio(self, radio: Radio) -> NetworkSetup:
-        """This setup on the scenario's radio model, as is: its MCS table, frequency and noise floor."""
+        """This setup on the scenario's radio model, as is: its MCS table, frequency and noise
+        floor."""
         return replace(
             self,
             mcs_table=radio.mcs_table,
@@ -98,7 +99,8 @@ class NetworkSetup:
         return CHANNELS[self.mcs_table][1]
 
     def noise_figure_db(self) -> float:
-        """The receiver noise figure that makes ns-3's noise floor ``noise_dbm`` (+ implementation loss)."""
+        """The receiver noise figure that makes ns-3's noise floor ``noise_dbm`` (+ implementation
+        loss)."""
         ktb_dbm = 10.0 * math.log10(
             BOLTZMANN_J_PER_K * NS3_NOISE_TEMPERATURE_K * self.width_mhz * 1e6 * 1e3
         )
@@ -167,7 +169,8 @@ struct PoissonFlow {
   void Send() {
     socket->Send(ns3::Create<ns3::Packet>(size));
     ns3::Time next = ns3::Seconds(gap->GetValue());
-    if (ns3::Simulator::Now() + next < stop) ns3::Simulator::Schedule(next, &PoissonFlow::Send, this);
+    if (ns3::Simulator::Now() + next < stop)
+      ns3::Simulator::Schedule(next, &PoissonFlow::Send, this);
   }
 };
 static std::vector<std::unique_ptr<PoissonFlow>> g_flows;
@@ -208,7 +211,8 @@ def _import_ns3():
                 from ns import ns  # type: ignore[import-not-found,import-untyped]
             except ImportError as e:
                 raise ImportError(
-                    f"ns-3 is not installed ({e}); install the evaluate extra: pip install 'fgwp-mav[evaluate]'"
+                    f"ns-3 is not installed ({e}); install the evaluate extra: pip install "
+                    "'fgwp-mav[evaluate]'"
                 ) from None
             cppyy.cppdef(_CPP_FLOWS)
         finally:
@@ -252,7 +256,11 @@ def simulate(spec: RunSpec) -> RunResult:
         raise ValueError(
             "fap_ids, fap_positions_m and demand_bps must be non-empty and of equal length"
         )
-    bad = [i for i, d in zip(spec.fap_ids, spec.demand_bps) if not (d > 0 and math.isfinite(d))]
+    bad = [
+        i
+        for i, d in zip(spec.fap_ids, spec.demand_bps, strict=True)
+        if not (d > 0 and math.isfinite(d))
+    ]
     if bad:
         raise ValueError(f"demand_bps must be finite and > 0; not so for {', '.join(bad)}")
     # ns-3 aborts the whole process on a bad attribute value, so everything is checked here first

@@ -1,4 +1,5 @@
-"""What an evaluation's runs say: CSV tables, a power-versus-throughput summary, and the paper's plots.
+"""What an evaluation's runs say: CSV tables, a power-versus-throughput summary, and the paper's
+plots.
 
 Pure functions of the run records (``runs.jsonl``): nothing here runs ns-3, so a report can be
 rebuilt from a finished or half-finished sweep at any time (``fgwp-mav evaluate --report-only``).
@@ -145,7 +146,8 @@ class SummaryRow:
 
 
 def summarize(records: Sequence[dict]) -> list[SummaryRow]:
-    """Per method, for every size together and then per N: power used versus throughput delivered."""
+    """Per method, for every size together and then per N: power used versus throughput
+    delivered."""
     rows: list[SummaryRow] = []
     methods = _order({r["method"] for r in records})
     sizes = sorted({r["n"] for r in records})
@@ -253,8 +255,8 @@ def write_summary(rows: Sequence[SummaryRow], csv_path: Path, md_path: Path, tit
     lines += [
         "",
         f"delivered / sent: packets received at the FGW over packets the FAPs sent. A run has all "
-        f"FAPs served when every flow delivers at least {SERVED_RATIO:.0%} of its packets. Delay: the "
-        "mean one-way delay of the packets received at the FGW.",
+        f"FAPs served when every flow delivers at least {SERVED_RATIO:.0%} of its packets. Delay: "
+        "the mean one-way delay of the packets received at the FGW.",
     ]
     md_path.write_text("\n".join(lines) + "\n")
 
@@ -309,7 +311,7 @@ def _per_n_figure(
     from matplotlib.ticker import FuncFormatter, LogLocator, NullFormatter
 
     plt, fig, axes = _grid(len(sizes))
-    for ax, n in zip(axes, sizes):
+    for ax, n in zip(axes, sizes, strict=True):
         for m in methods:
             x = np.array(
                 [value_of(r) for r in records if r["n"] == n and r["method"] == m], dtype=float

@@ -2,9 +2,9 @@
 
 Who does what:
 
-- ``bench_cases`` (or a ``NetworkCase`` of a user's Scenario) gives the networks: the bench's random networks (venue
-  15 x 15 x 20 m, SNR uniform in 11..40 dB), each drawn from its own seed ``(seed, N, k)`` so a
-  network is the same whatever sizes are asked for, or a user's Scenario file.
+- ``bench_cases`` (or a ``NetworkCase`` of a user's Scenario) gives the networks: the bench's random
+  networks (venue 15 x 15 x 20 m, SNR uniform in 11..40 dB), each drawn from its own seed ``(seed,
+  N, k)`` so a network is the same whatever sizes are asked for, or a user's Scenario file.
 - ``plan_runs`` places the FGW for every network and method (in this process: milliseconds) and
   makes one ``RunSpec`` per (network, method, RngRun).
 - ``run_evaluation`` runs the specs not already in the store on a local process pool, or on a
@@ -152,8 +152,8 @@ def traffic_demand_bps(scenario: Scenario, load: float) -> list[float]:
         rate = table.phy_rate_for_snr_bps(f.snr_db)
         if rate <= 0:
             raise EvaluationError(
-                f"FAP {f.id!r}: snr_db {f.snr_db} is below MCS 0 of {table.name}, so it names no traffic; "
-                "give it a demand_bps"
+                f"FAP {f.id!r}: snr_db {f.snr_db} is below MCS 0 of {table.name}, so it names no "
+                "traffic; give it a demand_bps"
             )
         out.append(load * rate / n)
     return out

@@ -1172,7 +1172,7 @@ def _certificate(sv: _Solver, separation: bool):
         weights /= total
     names = {COVERAGE: "coverage", SEPARATION: "separation"}
     active = []
-    for c, k, m in zip(codes.tolist(), kind.tolist(), mult.tolist()):
+    for c, k, m in zip(codes.tolist(), kind.tolist(), mult.tolist(), strict=True):
         if k == FACE:
             ax, side = divmod(c - 2 * n, 2)
             active.append(Active("venue_min" if side == 0 else "venue_max", ax, m))
@@ -1193,7 +1193,7 @@ def _certificate_from_barycentre(basis: list[int], beta: NDArray[np.float64], sv
     weights = np.zeros(sv.n)
     weights[idx] = np.maximum(beta, 0.0)
     weights /= weights.sum()
-    active = tuple(Active("coverage", int(i), float(m)) for i, m in zip(basis, mu))
+    active = tuple(Active("coverage", int(i), float(m)) for i, m in zip(basis, mu, strict=True))
     return active, weights, resid
 
 

@@ -47,7 +47,7 @@ def _feasibility(problem: PlacementProblem, power_dbm: float, start: np.ndarray)
     x0 = np.asarray(start, dtype=float)
     t0 = float((((problem.positions_m - x0) ** 2).sum(-1) - r2).max())
     bounds: list[tuple[float | None, float | None]] = [
-        (float(lo), float(hi)) for lo, hi in zip(problem.box_min_m, problem.box_max_m)
+        (float(lo), float(hi)) for lo, hi in zip(problem.box_min_m, problem.box_max_m, strict=True)
     ]
     bounds.append((None, None))
     res = minimize(

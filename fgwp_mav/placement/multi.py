@@ -443,7 +443,7 @@ def _k_center(sr: _Search, n: int, k: int) -> KCenterResult:
     lev, g = _levels(P, a, X_best)
     s = float(lev.max())
     if not message:
-        message = "optimal (relaxation of %d FAPs attained, %d nodes)" % (len(order), sr.nodes)
+        message = f"optimal (relaxation of {len(order)} FAPs attained, {sr.nodes} nodes)"
     return KCenterResult(
         X_best,
         g,

@@ -160,7 +160,7 @@ def _solve(problem, k: int, time_budget_s: float) -> ChannelResult:
             if nb < best[0] * (1.0 - _PRUNE_RTOL):
                 options.append((nb, c))
         options.sort()
-        for j, (nb, c) in enumerate(options):
+        for nb, c in options:
             if nb >= best[0] * (1.0 - _PRUNE_RTOL):
                 break
             masks[c] |= bit
@@ -206,7 +206,7 @@ def _solve(problem, k: int, time_budget_s: float) -> ChannelResult:
         gateway[_members(m)] = c
         cell_s[c] = search_for(m.bit_count()).center(m, tuple(_members(everyone & ~m).tolist()))[0]
     msg = (
-        "optimal, each cell on its own channel (%d nodes)" % nodes[0]
+        f"optimal, each cell on its own channel ({nodes[0]} nodes)"
         if complete and lower >= s_best * (1 - 1e-9)
         else "stopped by the time budget"
         if not complete
@@ -218,7 +218,8 @@ def _solve(problem, k: int, time_budget_s: float) -> ChannelResult:
 
 
 def solve_multi_per_channel(problem, gateways: int, time_budget_s: float = DEFAULT_TIME_BUDGET_S):
-    """``(MethodResult, problem as planned)``: the requirements of each FAP follow its cell's size."""
+    """``(MethodResult, problem as planned)``: the requirements of each FAP follow its cell's
+    size."""
     from .problem import MethodResult, MultiCertificateData
 
     r = k_center_per_channel(problem, gateways, time_budget_s)

@@ -255,7 +255,7 @@ class FapResults(Sequence[FapResult]):
 
     def __eq__(self, other: object) -> bool:
         if isinstance(other, (FapResults, list, tuple)):
-            return len(self) == len(other) and all(a == b for a, b in zip(self, other))
+            return len(self) == len(other) and all(a == b for a, b in zip(self, other, strict=True))
         return NotImplemented
 
     def __repr__(self) -> str:
@@ -330,13 +330,16 @@ def build_placement(
     too_close = [problem.ids[i] for i in np.nonzero(d < problem.min_separation_m - 1e-6)[0]]
     if too_close:
         warnings.append(
-            f"FGW closer than min_separation_m={problem.min_separation_m:g} m to: {', '.join(too_close)}"
+            f"FGW closer than min_separation_m={problem.min_separation_m:g} m to: "
+            f"{', '.join(too_close)}"
         )
     if len(X) > 1:
         dx = np.sqrt(((X[:, None, :] - X[None, :, :]) ** 2).sum(-1))
         iu = np.triu_indices(len(X), 1)
         close = [
-            (int(i), int(j)) for i, j in zip(*iu) if dx[i, j] < problem.min_separation_m - 1e-6
+            (int(i), int(j))
+            for i, j in zip(*iu, strict=True)
+            if dx[i, j] < problem.min_separation_m - 1e-6
         ]
         if close:
             warnings.append(
@@ -347,7 +350,8 @@ def build_placement(
         warnings.append("FGW position is outside the venue box")
     if result.tx_power_dbm < needed - 1e-6 and method != "exact":
         warnings.append(
-            f"{method} returned {result.tx_power_dbm:.4f} dBm but its position needs {needed:.4f} dBm"
+            f"{method} returned {result.tx_power_dbm:.4f} dBm but its position needs "
+            f"{needed:.4f} dBm"
         )
     over = [problem.ids[i] for i in np.nonzero(problem.over_capacity)[0]]
     underserved = [problem.ids[i] for i in np.nonzero(~served)[0]]
@@ -356,8 +360,8 @@ def build_placement(
         status = PlacementStatus.DEMAND_EXCEEDS_CAPACITY
         warnings.append(
             f"demand exceeds the {problem.table.name} capacity "
-            f"({problem.table.capacity_bps / 1e6:g} Mbit/s shared by {problem.n} FAPs) for: {', '.join(over)}"
-            "; planned for the top MCS"
+            f"({problem.table.capacity_bps / 1e6:g} Mbit/s shared by {problem.n} FAPs) for: "
+            f"{', '.join(over)}; planned for the top MCS"
         )
     elif result.infeasible or needed > problem.p_max_dbm + 1e-6 and result.success:
         status = PlacementStatus.INFEASIBLE

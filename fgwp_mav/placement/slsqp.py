@@ -42,7 +42,9 @@ def solve_slsqp(
         for i in range(problem.n)
     ]
     z0 = np.concatenate([problem.positions_m.mean(axis=0), [P_T_START_DBM]])
-    bounds = [(float(lo), float(hi)) for lo, hi in zip(problem.box_min_m, problem.box_max_m)]
+    bounds = [
+        (float(lo), float(hi)) for lo, hi in zip(problem.box_min_m, problem.box_max_m, strict=True)
+    ]
     bounds.append((problem.p_min_dbm, problem.p_max_dbm))
     res = minimize(
         lambda z: z[3],

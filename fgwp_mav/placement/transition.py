@@ -121,7 +121,7 @@ def phase_level(
     best_s, best_t, best_i = -math.inf, 0.0, -1
     min_fap = math.inf
     min_fgw = math.inf
-    pieces = [(float(ta), float(tb)) for ta, tb in zip(breaks[:-1], breaks[1:])] or [(0.0, 0.0)]
+    pieces = [(float(ta), float(tb)) for ta, tb in itertools.pairwise(breaks)] or [(0.0, 0.0)]
     for ta, tb in pieces:
         moving = T >= tb - 1e-15 * max(tb, 1.0) if tb > 0 else np.zeros(k, dtype=bool)
         moving &= T > 0

@@ -1,6 +1,7 @@
 """A failure that repeats: logged in full once, then counted, retried later and later.
 
-    guard = RepeatedFailure(logging.getLogger("fgwp_mav.daemon"), "planning", base_s=1.0, cap_s=30.0)
+    log = logging.getLogger("fgwp_mav.daemon")
+    guard = RepeatedFailure(log, "planning", base_s=1.0, cap_s=30.0)
     if guard.may_run(now):
         try:
             work()
@@ -55,7 +56,8 @@ class RepeatedFailure:
         return now_s >= self.retry_at_s
 
     def failed(self, e: BaseException, now_s: float) -> bool:
-        """Count ``e``; True when it is new (first in a row, or a different error): the caller alarms."""
+        """Count ``e``; True when it is new (first in a row, or a different error): the caller
+        alarms."""
         self.in_a_row += 1
         self.total += 1
         delay = backoff_delay_s(self.in_a_row, self.base_s, self.cap_s)

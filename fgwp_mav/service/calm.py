@@ -8,9 +8,9 @@
   ``power_threshold_db`` against what staying would need. ``"optimal"``: today's rule (always the
   max-margin point, subject to ``move_threshold_m``).
 * **MCS hysteresis** (:func:`hold_mcs`): a FAP steps *down* an MCS only when its demand falls
-  ``mcs_down_ratio`` below the threshold between the two MCSs (the fair-share rate of the lower one);
-  steps up are immediate (they only ask for more SNR). The hold is off when the number of planned
-  FAPs changes (the fair share changes with it).
+  ``mcs_down_ratio`` below the threshold between the two MCSs (the fair-share rate of the lower
+  one); steps up are immediate (they only ask for more SNR). The hold is off when the number of
+  planned FAPs changes (the fair share changes with it).
 """
 
 from __future__ import annotations

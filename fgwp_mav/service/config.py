@@ -45,7 +45,7 @@ class VenueCfg(_Strict):
 
     @model_validator(mode="after")
     def _box(self) -> VenueCfg:
-        for a, b, ax in zip(self.min, self.max, "xyz"):
+        for a, b, ax in zip(self.min, self.max, "xyz", strict=True):
             if not a < b:
                 raise ValueError(f"min.{ax} ({a}) must be below max.{ax} ({b})")
         return self
@@ -172,8 +172,8 @@ class PlannerCfg(_Strict):
     )
     move_rule: Literal["calm", "optimal"] = Field(
         "calm",
-        description="calm: the FGW moves only when its position no longer serves the plan or the move "
-        "saves power_threshold_db; optimal: always to the max-margin point",
+        description="calm: the FGW moves only when its position no longer serves the plan or the "
+        "move saves power_threshold_db; optimal: always to the max-margin point",
     )
     stay_margin_db: float = Field(
         0.0, ge=0, description="calm: every FAP needs this margin at the FGW's position to stay"
@@ -181,7 +181,8 @@ class PlannerCfg(_Strict):
     mcs_down_ratio: float = Field(
         0.1, ge=0, lt=1, description="a FAP steps down an MCS only this far below the threshold"
     )
-    # plausibility gates (see docs/reliability.md): what the air says is checked before it is planned for
+    # plausibility gates (see docs/reliability.md): what the air says is checked before it is
+    # planned for
     max_distance_from_venue_m: float = Field(
         100.0, gt=0, description="a FAP farther from the venue box is left out"
     )
@@ -257,13 +258,13 @@ class SafetyCfg(_Strict):
     )
     failsafe_policy: Literal["warn", "require"] = Field(
         "warn",
-        description="'require': a FGW whose setpoint-loss action is none, whose GCS failsafe is off or "
-        "whose SYSID_MYGCS is not our system_id is not flown",
+        description="'require': a FGW whose setpoint-loss action is none, whose GCS failsafe is "
+        "off or whose SYSID_MYGCS is not our system_id is not flown",
     )
     fence: Literal["off", "check", "upload"] = Field(
         "check",
-        description="the venue as the FGW's geofence: 'check' reads it back and reports, 'upload' sends it "
-        "(and the altitude limits) and compares before the first setpoint",
+        description="the venue as the FGW's geofence: 'check' reads it back and reports, 'upload' "
+        "sends it (and the altitude limits) and compares before the first setpoint",
     )
     fgw_battery_min_pct: float = Field(
         25.0, ge=0, le=100, description="below it: alarm, the FGW is sent nowhere new"

@@ -24,7 +24,8 @@ transition, the status view and the optional metrics endpoint.
   latched: no mode command from then on (not at shutdown either), the network follows the pilot
   (the power the FGW's actual position needs), hand-back by ``[safety] override_resume``.
 * **Several FGWs** (``[fleet] gateway = [1, 8]``, :mod:`multi_fgw`): one setpoint stream, target,
-  latch and preflight per FGW, one common power, the transition's power held until every FGW arrived.
+  latch and preflight per FGW, one common power, the transition's power held until every FGW
+  arrived.
 """
 
 from __future__ import annotations
@@ -316,7 +317,8 @@ class Daemon:
                 self._transition.cancel()  # a cancelled power-down never lowers the power
         elif what == "resumed":
             self._alarm(
-                f"operator hand-back: FGW (system {s.gw}) in {s.latch.last.mode if s.latch.last else '?'}, "
+                f"operator hand-back: FGW (system {s.gw}) in "
+                f"{s.latch.last.mode if s.latch.last else '?'}, "
                 "position confirmed: dispatching the plan again",
                 "operator_override",
                 s.gw,
@@ -377,7 +379,8 @@ class Daemon:
             if reason is None and now < next_t:
                 continue
             if reason is None:
-                next_t += period  # the next deadline, not now + period: a late wake-up does not accumulate
+                # the next deadline, not now + period: a late wake-up does not accumulate
+                next_t += period
                 if next_t <= now:
                     next_t = now + period  # fell behind by a whole period: skip, do not burst
             else:
@@ -515,7 +518,8 @@ class Daemon:
                 res.update(await d.set_power(down, power))
             if res:
                 entry["action"] = (
-                    f"operator override: power {'raised' if up else 'lowered'} to {power:g} dBm for the FGW's position"
+                    f"operator override: power {'raised' if up else 'lowered'} to {power:g} dBm "
+                    "for the FGW's position"
                 )
                 entry["confirmed"] = {str(s): r.status.value for s, r in res.items()}
         await self.decisions.write(entry)

@@ -249,7 +249,8 @@ class DecisionLog:
         return True
 
     async def flush(self, timeout_s: float = 5.0) -> bool:
-        """Wait (off the event loop) until every queued line is on disk; False after ``timeout_s``."""
+        """Wait (off the event loop) until every queued line is on disk; False after
+        ``timeout_s``."""
         return await asyncio.to_thread(self.wait_written, timeout_s)
 
     def close(self, timeout_s: float = 2.0) -> bool:

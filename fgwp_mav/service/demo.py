@@ -16,6 +16,7 @@ import json
 import math
 import time
 from collections.abc import Callable
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -122,7 +123,7 @@ async def run_demo(
     """The demo: the built-in fleet, or with ``config`` and ``sim_config`` a service config (one
     or several FGWs) against the sim fleet of ``sim_config``."""
     out_dir.mkdir(parents=True, exist_ok=True)
-    make_fleet: Callable[[tuple[str, int]], SimFleet] = lambda gcs: demo_fleet(gcs, speed)  # noqa: E731
+    make_fleet: Callable[[tuple[str, int]], SimFleet] = partial(demo_fleet, speed=speed)
     if config is not None and sim_config is not None:
         cfg, make_fleet = demo_from_configs(
             config, sim_config, str(out_dir / "decisions.jsonl"), speed
@@ -270,7 +271,10 @@ def plot_demo(
     paths = paths if paths else ({sim.fgw.sysid: path} if sim.fgw else {})
     fgws = sim.fgws
     for ax, (i, j), name in zip(
-        axes, [(0, 1), (0, 2)], ["from above (east, north)", "from the side (east, up)"]
+        axes,
+        [(0, 1), (0, 2)],
+        ["from above (east, north)", "from the side (east, up)"],
+        strict=True,
     ):
         lo, hi = cfg.venue.min, cfg.venue.max
         ax.add_patch(
@@ -334,7 +338,8 @@ def print_summary(s: dict[str, Any]) -> None:
     from rich.table import Table
 
     t = Table(
-        title=f"fgwp-mav demo: {s['plans']} plans, {s['dispatches']} dispatches over {s['simulated_s']} simulated s"
+        title=f"fgwp-mav demo: {s['plans']} plans, {s['dispatches']} dispatches over "
+        f"{s['simulated_s']} simulated s"
     )
     for c in (
         "FAP",
@@ -356,8 +361,9 @@ def print_summary(s: dict[str, Any]) -> None:
     tgt = fp.get("fgw_target_enu_m")
     t.caption = (
         f"final plan {fp.get('status')}: FGW at "
-        + ("(%.2f, %.2f, %.2f) m" % tuple(tgt) if tgt else "-")
-        + f", {fp.get('tx_power_dbm')} dBm on every UAV; FGW after stop: {s['fgw_mode_after_stop']}; "
+        + ("({:.2f}, {:.2f}, {:.2f}) m".format(*tgt) if tgt else "-")
+        + f", {fp.get('tx_power_dbm')} dBm on every UAV; FGW after stop: "
+        f"{s['fgw_mode_after_stop']}; "
         + f"picture: {s.get('picture')}. 'Lowest overall' includes the moments between an event "
         + "(a demand rise, a FAP's own move) and the re-plan that answers it."
     )

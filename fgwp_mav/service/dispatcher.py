@@ -257,7 +257,8 @@ class Dispatcher:
     async def apply(self, plan: Plan, wait_arrival: bool = False) -> DispatchOutcome:
         """Dispatch ``plan`` make-before-break (see the module docstring), in named phases:
         :meth:`_phase_raise`, :meth:`_phase_detour` (only when the straight path breaks the
-        separation), :meth:`_phase_move`, :meth:`_phase_arrive` and :meth:`_phase_lower`. Cancellable
+        separation), :meth:`_phase_move`, :meth:`_phase_arrive` and :meth:`_phase_lower`.
+        Cancellable
         at any point: a cancelled power-down never lowers the power."""
         t0 = self.clock()
         power, target, geo = plan.tx_power_dbm, plan.fgw_target_enu_m, plan.fgw_target_geo
@@ -336,7 +337,10 @@ class Dispatcher:
                 await self.set_power(up, power)
             )  # every UAV below: raise first
             if not all(r.ok for r in out.power_results.values()):
-                out.detail = "not every UAV confirmed the higher power; moving anyway (the rest already hold it)"
+                out.detail = (
+                    "not every UAV confirmed the higher power; moving anyway (the rest "
+                    "already hold it)"
+                )
             self._phase("raised", plan)
         elif down:
             out.action = DispatchAction.MOVE_THEN_LOWER

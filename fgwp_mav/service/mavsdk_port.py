@@ -28,9 +28,7 @@ class MavsdkPort:
         self._target_task: asyncio.Task | None = None
 
     @classmethod
-    async def connect(
-        cls, fleet: Fleet, cfg: ServiceConfig, timeout_s: float = 10.0
-    ) -> MavsdkPort:
+    async def connect(cls, fleet: Fleet, cfg: ServiceConfig, timeout_s: float = 10.0) -> MavsdkPort:
         o = cfg.venue.origin
         fgw = await MavsdkVehicle.connect(
             cfg.fleet.fgw_mavsdk_url,

@@ -203,9 +203,11 @@ class DaemonCollector(Collector):
             yield from families_from_text(
                 [
                     "# TYPE fgwp_operator_override gauge",
-                    f'fgwp_operator_override{{system="{d.cfg.fleet.gateway}"}} {int(safety.latched)}',
+                    f'fgwp_operator_override{{system="{d.cfg.fleet.gateway}"}} '
+                    f"{int(safety.latched)}",
                     *[
-                        f'fgwp_operator_override{{system="{sid}"}} {int(s.latched)}'  # the other FGWs (multi_fgw)
+                        # the other FGWs (multi_fgw)
+                        f'fgwp_operator_override{{system="{sid}"}} {int(s.latched)}'
                         for sid, s in (
                             getattr(getattr(d, "multi", None), "safeties", None) or {}
                         ).items()

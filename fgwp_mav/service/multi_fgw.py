@@ -156,7 +156,7 @@ def match_targets(
     best: tuple[tuple[bool, float, float], dict[int, Vec3], MultiTransition] | None = None
     perms = itertools.permutations(left) if len(free) <= _MAX_ORDER_MOVERS else [tuple(left)]
     for perm in perms:
-        ends = {s: starts[s] for s in latched} | dict(zip(free, perm))
+        ends = {s: starts[s] for s in latched} | dict(zip(free, perm, strict=True))
         X1 = np.array([ends[s] for s in gateways], float)
         tr = transition_for(X0, X1, fap_m, a, min_separation_m)
         key = (
@@ -320,7 +320,8 @@ class MultiDispatch:
             out.action = DispatchAction.BLOCKED
             out.detail = (
                 f"no order of the FGWs keeps the minimum separation on the way (FGW-FAP "
-                f"{tr.min_fgw_fap_m:.2f} m, FGW-FGW {tr.min_fgw_fgw_m:.2f} m from {starts} to {ends}): the FGWs stay"
+                f"{tr.min_fgw_fap_m:.2f} m, FGW-FGW {tr.min_fgw_fgw_m:.2f} m from {starts} to "
+                f"{ends}): the FGWs stay"
             )
             log.error("%s", out.detail)
             out.elapsed_s = d.clock() - t0
@@ -338,7 +339,10 @@ class MultiDispatch:
             final = served_level_s(X1, fap_m, a, slack)
             level = max(level + float(slack.max()) / float(a.min()), final) if len(a) else level
         step, p_min, p_max = cfg.radio.tx_power_step_db, cfg.radio.p_min_dbm, cfg.radio.p_max_dbm
-        to_db = lambda s: 20.0 * math.log10(s) if s > 0 else -math.inf
+
+        def to_db(s: float) -> float:
+            return 20.0 * math.log10(s) if s > 0 else -math.inf
+
         end_power = max(power, dispatch_power_dbm(to_db(final), step, p_min, p_max))
         hold = max(end_power, dispatch_power_dbm(to_db(level), step, p_min, p_max))
         out.power_dbm = end_power

@@ -105,7 +105,7 @@ async def dispatch_once(
         if missing:
             return OneShotResult(
                 EXIT_MISSING,
-                "not heard within %g s: %s" % (timeout_s, ", ".join(missing)),
+                f"not heard within {timeout_s:g} s: {', '.join(missing)}",
                 elapsed_s=time.monotonic() - t0,
             )
         snap = fleet.registry.snapshot()
@@ -273,7 +273,7 @@ def summary_table(res: OneShotResult) -> Any:
         t.add_row(
             sid,
             role,
-            "-" if pos is None else "(%.1f, %.1f, %.1f)" % tuple(pos),
+            "-" if pos is None else "({:.1f}, {:.1f}, {:.1f})".format(*pos),
             "-" if v.get("demand_mbps") is None else f"{v['demand_mbps']:.1f}",
             "-" if sid not in margins else f"{margins[sid]:+.2f}",
             "-" if c.get("value") is None else f"{c['value']:g} dBm",
@@ -285,7 +285,8 @@ def summary_table(res: OneShotResult) -> Any:
             f"plan {s.get('status')}: FGW to ({tgt[0]:.2f}, {tgt[1]:.2f}, {tgt[2]:.2f}) m at "
             f"{s.get('tx_power_dbm')} dBm; action {s.get('action')}; arrived {s.get('arrived')}"
             + (
-                f"; {fgw.get('flavour')} in {fgw.get('mode_used')}, hand-over {fgw.get('hand_over')}"
+                f"; {fgw.get('flavour')} in {fgw.get('mode_used')}, hand-over "
+                f"{fgw.get('hand_over')}"
                 if fgw
                 else ""
             )

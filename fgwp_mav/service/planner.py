@@ -66,7 +66,10 @@ def implausible_position(
     p = cfg.planner
     far = distance_from_venue_m(cfg, position_enu_m)
     if far > p.max_distance_from_venue_m:
-        return f"implausible position: {far:.0f} m from the venue (max_distance_from_venue_m {p.max_distance_from_venue_m:g})"
+        return (
+            f"implausible position: {far:.0f} m from the venue (max_distance_from_venue_m "
+            f"{p.max_distance_from_venue_m:g})"
+        )
     if previous is not None and at_s is not None:
         jump = math.dist(position_enu_m, previous.position_enu_m)
         dt = max(at_s - previous.at_s, 0.0)
@@ -139,7 +142,8 @@ def select_faps(
     now_s: float | None = None,
 ) -> tuple[list[PlannedFap], dict[int, str]]:
     """The FAPs to plan for, and every one left out with the reason. ``fixes`` and ``now_s``
-    (the clock the fixes are on) enable the jump gate; without them only the distance gate applies."""
+    (the clock the fixes are on) enable the jump gate; without them only the distance gate
+    applies."""
     f, p = cfg.fleet, cfg.planner
     fixes = fixes or {}
     faps, excluded = [], {}

@@ -86,8 +86,8 @@ PX4_AUDIT: tuple[AuditRule, ...] = (
         ParamType.REAL32,
         lambda v, c: v > 5.0,
         "> 5 s",
-        "after the service stops, PX4 flies on to the last setpoint this long before its offboard-loss "
-        "action",
+        "after the service stops, PX4 flies on to the last setpoint this long before its "
+        "offboard-loss action",
         False,
     ),
     AuditRule(
@@ -95,7 +95,8 @@ PX4_AUDIT: tuple[AuditRule, ...] = (
         ParamType.INT32,
         lambda v, c: int(v) == -1,
         "-1 (disabled, older PX4)",
-        "the setpoint-loss action is none: a FGW whose service dies keeps its last setpoint for ever",
+        "the setpoint-loss action is none: a FGW whose service dies keeps its last "
+        "setpoint for ever",
         True,
     ),
     AuditRule(
@@ -111,7 +112,8 @@ PX4_AUDIT: tuple[AuditRule, ...] = (
         ParamType.INT32,
         lambda v, c: int(v) == 0,
         "0 (disabled)",
-        "the GCS-link-loss failsafe is off: a FGW that loses the service's link is not brought back",
+        "the GCS-link-loss failsafe is off: a FGW that loses the service's link is not brought "
+        "back",
         True,
     ),
     AuditRule(
@@ -154,8 +156,8 @@ ARDUPILOT_AUDIT: tuple[AuditRule, ...] = (
         ParamType.INT8,
         lambda v, c: int(v) == 0,
         "0 (disabled)",
-        "the GCS failsafe is off: a FGW in GUIDED keeps its last target for ever when the service dies "
-        "(GUIDED has no setpoint-loss action of its own)",
+        "the GCS failsafe is off: a FGW in GUIDED keeps its last target for ever when the service "
+        "dies (GUIDED has no setpoint-loss action of its own)",
         True,
     ),
     AuditRule(
@@ -163,7 +165,8 @@ ARDUPILOT_AUDIT: tuple[AuditRule, ...] = (
         ParamType.INT16,
         lambda v, c: int(v) != c.our_system_id,
         "not our [mavlink] system_id",
-        "ArduPilot takes only this system's heartbeats for its GCS failsafe and RC override: ours are ignored",
+        "ArduPilot takes only this system's heartbeats for its GCS failsafe and RC override: "
+        "ours are ignored",
         True,
     ),
     AuditRule(
@@ -560,8 +563,8 @@ class Preflight:
         self.gcs_id_conflicts[addr] = m.get_srcComponent()
         self.alarm(
             f"another ground station uses our system id {self.fleet.link.config.system_id} "
-            f"(component {m.get_srcComponent()}) from {addr[0]}:{addr[1]}: pick another [mavlink] system_id "
-            f"(and set SYSID_MYGCS on ArduPilot to it)",
+            f"(component {m.get_srcComponent()}) from {addr[0]}:{addr[1]}: pick another [mavlink] "
+            "system_id (and set SYSID_MYGCS on ArduPilot to it)",
             kind="duplicate_id",
         )
 
@@ -588,7 +591,8 @@ class Preflight:
         return v.flavour if v is not None else Flavour.OTHER
 
     async def prepare_fgw(self) -> None:
-        """Audit the FGW's failsafes and check or upload the fence (within ``preflight_timeout_s``)."""
+        """Audit the FGW's failsafes and check or upload the fence (within
+        ``preflight_timeout_s``)."""
         try:
             await asyncio.wait_for(self._prepare(), self.cfg.safety.preflight_timeout_s)
         except TimeoutError:
@@ -602,7 +606,8 @@ class Preflight:
                     f"no answer within {self.cfg.safety.preflight_timeout_s:g} s",
                 )
             self.alarm(
-                f"preflight of FGW {self.gw} not finished within {self.cfg.safety.preflight_timeout_s:g} s",
+                f"preflight of FGW {self.gw} not finished within "
+                f"{self.cfg.safety.preflight_timeout_s:g} s",
                 kind="failsafe_audit",
                 system_id=self.gw,
             )
@@ -673,10 +678,14 @@ class Preflight:
         inside, why = fence_contains_venue(down.items, self.cfg)
         alt_ok, alt_why = altitude_fence_ok(flavour, params, self.cfg)
         same = sent is None or (
-            len(down.items) == len(sent) and all(a.same(b) for a, b in zip(sent, down.items))
+            len(down.items) == len(sent)
+            and all(a.same(b) for a, b in zip(sent, down.items, strict=True))
         )
         if not same:
-            why = f"the fence read back ({len(down.items)} items) differs from the one sent ({len(sent or [])})"
+            why = (
+                f"the fence read back ({len(down.items)} items) differs from the one sent "
+                f"({len(sent or [])})"
+            )
         return FenceReport(
             mode,
             inside and alt_ok and same,
@@ -746,8 +755,8 @@ class Preflight:
                 return "landed"
             if v.battery_pct is not None and v.battery_pct < s.fgw_battery_min_pct:
                 return (
-                    f"battery {v.battery_pct:.0f}% below fgw_battery_min_pct {s.fgw_battery_min_pct:g}%: "
-                    "sent nowhere new, powers held; the pilot decides"
+                    f"battery {v.battery_pct:.0f}% below fgw_battery_min_pct "
+                    f"{s.fgw_battery_min_pct:g}%: sent nowhere new, powers held; the pilot decides"
                 )
         need_audit = s.failsafe_policy == "require"
         need_fence = s.fence == "upload"
@@ -814,7 +823,8 @@ class Preflight:
             lines.append("# TYPE fgwp_failsafe_finding gauge")
             for f in self.audit.findings:
                 lines.append(
-                    f'fgwp_failsafe_finding{{system="{gw}",param="{f.param}",blocking="{int(f.blocking)}"}} 1'
+                    f'fgwp_failsafe_finding{{system="{gw}",param="{f.param}",'
+                    f'blocking="{int(f.blocking)}"}} 1'
                 )
         if self.fence is not None:
             lines += [

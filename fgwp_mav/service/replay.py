@@ -71,8 +71,9 @@ class RecordedDecision:
 
 
 def read_recorded_decisions(path: str | Path) -> list[RecordedDecision]:
-    """A run's decision log (full and delta lines, rotated files first: :func:`decision_log.read_decisions`),
-    in plan order (entries of a dispatch are written when it ends, so the file is not)."""
+    """A run's decision log (full and delta lines, rotated files first:
+    :func:`decision_log.read_decisions`), in plan order (entries of a dispatch are written when it
+    ends, so the file is not)."""
     from .decision_log import read_decisions
 
     out = []
@@ -149,8 +150,8 @@ def compare(p: Plan, snap: dict[int, VehicleSnapshot], rec: RecordedDecision) ->
         dx = math.dist(p.fgw_target_enu_m, rec.fgw_target_enu_m)
     if dx is not None and dx > POSITION_TOLERANCE_M:
         diffs.append(
-            f"FGW target {_fmt_pos(p.fgw_target_enu_m)} vs recorded {_fmt_pos(rec.fgw_target_enu_m)} "
-            f"({dx:.3f} m apart)"
+            f"FGW target {_fmt_pos(p.fgw_target_enu_m)} vs recorded "
+            f"{_fmt_pos(rec.fgw_target_enu_m)} ({dx:.3f} m apart)"
         )
     return Comparison(
         not diffs,
@@ -195,7 +196,7 @@ def _diff(a: float | None, b: float | None) -> float | None:
 
 
 def _fmt_pos(p: Any) -> str:
-    return "-" if p is None else "(%.3f, %.3f, %.3f)" % tuple(p)
+    return "-" if p is None else "({:.3f}, {:.3f}, {:.3f})".format(*p)
 
 
 # --- the replay --------------------------------------------------------------------------------
@@ -441,7 +442,10 @@ def plan_line(rp: ReplayedPlan) -> str:
     stamp = time.strftime("%H:%M:%S", time.gmtime(rp.at_s)) + f".{int(rp.at_s * 1000) % 1000:03d}Z"
     faps = ",".join(str(f.system_id) for f in p.faps) or "-"
     pw = "-" if p.tx_power_dbm is None else f"{p.tx_power_dbm:g} dBm"
-    line = f"{stamp} {rp.reason[:22]:<22} FAPs {faps:<12} {p.status:<24} {pw:>8} -> {_fmt_pos(p.fgw_target_enu_m)}"
+    line = (
+        f"{stamp} {rp.reason[:22]:<22} FAPs {faps:<12} {p.status:<24} {pw:>8} -> "
+        f"{_fmt_pos(p.fgw_target_enu_m)}"
+    )
     c = rp.comparison
     if c is not None:
         line += "  | recorded: same" if c.matches else "  | DIFFERS: " + "; ".join(c.differences)

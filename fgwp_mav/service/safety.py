@@ -45,6 +45,7 @@ from typing import Any, Literal
 from pymavlink.dialects.v20 import common as mavlink2
 
 from fleet.frames import GeoPoint, geodetic_to_enu, plausible_geo
+from fleet.listeners import notify
 from fleet.modes import Flavour, decode_mode, flavour_of
 from fleet.offboard import ModeResult, ModeStatus
 from fleet.params import ParamResult
@@ -64,7 +65,8 @@ Vec3 = tuple[float, float, float]
 
 # the wake-up distance while latched: the planner runs again at once when the FGW has moved this far
 FOLLOW_WAKE_M = 0.5
-# the fixed part of the look-ahead radius (covers FOLLOW_WAKE_M plus the plan -> PARAM_SET round trip)
+# the fixed part of the look-ahead radius (covers FOLLOW_WAKE_M plus the plan -> PARAM_SET round
+# trip)
 FOLLOW_MARGIN_M = 1.0
 # an accepted offboard command whose mode no heartbeat shows this long after the ACK: the FGW is
 # treated as having been in offboard (a pilot may have switched it away before its next heartbeat)
@@ -177,7 +179,8 @@ class OverrideLatch:
     )
 
     def command(self, mode: Literal["offboard", "hold"]) -> bool:
-        """The service is about to command ``mode``: False (and nothing may be sent) when latched."""
+        """The service is about to command ``mode``: False (and nothing may be sent) when
+        latched."""
         if self.latched:
             return False
         self.commanded = mode
@@ -257,13 +260,16 @@ def setpoint_violation(
 ) -> str | None:
     """Why a setpoint must not be sent (outside the venue box, or within ``min_separation_m`` of a
     FAP), or None."""
-    for x, lo, hi, ax in zip(target_enu_m, venue_min, venue_max, "xyz"):
+    for x, lo, hi, ax in zip(target_enu_m, venue_min, venue_max, "xyz", strict=True):
         if not math.isfinite(x) or x < lo - VENUE_TOLERANCE_M or x > hi + VENUE_TOLERANCE_M:
             return f"setpoint {ax} = {x:.3f} m outside the venue [{lo:g}, {hi:g}]"
-    for i, f in enumerate(fap_positions_enu_m):
+    for f in fap_positions_enu_m:
         d = math.dist(target_enu_m, f)
         if d < min_separation_m - SEPARATION_TOLERANCE_M:
-            return f"setpoint {d:.2f} m from a FAP at ({f[0]:.1f}, {f[1]:.1f}, {f[2]:.1f}), under the {min_separation_m:g} m separation"
+            return (
+                f"setpoint {d:.2f} m from a FAP at ({f[0]:.1f}, {f[1]:.1f}, {f[2]:.1f}), under "
+                f"the {min_separation_m:g} m separation"
+            )
     return None
 
 
@@ -351,12 +357,7 @@ class Safety:
         self._position_listeners.append(fn)
 
     def _emit(self, what: str) -> None:
-        for fn in self._listeners:
-            try:
-                fn(what, self)
-            except Exception:
-                self.counters["listener_error"] += 1
-                log.exception("safety listener failed")
+        notify(self._listeners, (what, self), self.counters, log, "safety listener failed")
 
     def attach(self, link: Any) -> Callable[[], None]:
         return link.subscribe(self.on_message, ("HEARTBEAT", "GLOBAL_POSITION_INT", "COMMAND_ACK"))

@@ -65,7 +65,8 @@ def render(doc: dict[str, Any]) -> Group:
     if ov and ov.get("latched"):
         lines.append(
             Text(
-                f"OPERATOR OVERRIDE (FGW in {ov['pilot_mode']}): no mode command, power follows the FGW",
+                f"OPERATOR OVERRIDE (FGW in {ov['pilot_mode']}): no mode command, power "
+                "follows the FGW",
                 style="bold white on red",
             )
         )
