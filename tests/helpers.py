@@ -1,9 +1,14 @@
-"""What many test files share: the venue origin, and one scenario builder (the JSON-shaped dict
-and the validated Scenario). Free ports and asyncio deadlines are in aio.py."""
+"""What many test files share: the venue origin, one scenario builder (the JSON-shaped dict and
+the validated Scenario), a Prometheus exposition as a dict, and ``fgwp-mav`` as a real process
+(run to its end, or started and stopped). Free ports and asyncio deadlines are in aio.py."""
 
 from __future__ import annotations
 
+import signal
+import subprocess
+import sys
 from collections.abc import Iterable, Mapping, Sequence
+from pathlib import Path
 from typing import Any
 
 from fgwp_mav.scenario import Scenario
@@ -14,6 +19,9 @@ ORIGIN = GeoPoint(DEMO_ORIGIN.lat, DEMO_ORIGIN.lon, DEMO_ORIGIN.alt)  # Porto Ci
 
 VENUE_LO = (-7.5, -7.5, -10.0)  # the solver tests' 15 x 15 x 20 m venue around the origin
 VENUE_HI = (7.5, 7.5, 10.0)
+
+ROOT = Path(__file__).resolve().parents[1]  # the repository
+PY = sys.executable
 
 
 def scenario_data(
@@ -44,3 +52,50 @@ def make_scenario(
 ) -> Scenario:
     """:func:`scenario_data`, validated."""
     return Scenario.model_validate(scenario_data(faps, lo, hi, **kw))
+
+
+def prom(text: str) -> dict[str, float]:
+    """Every sample of a Prometheus exposition as 'name{a="x",b="y"}' -> value (labels sorted)."""
+    from prometheus_client.parser import text_string_to_metric_families
+
+    out = {}
+    for fam in text_string_to_metric_families(text):
+        for smp in fam.samples:
+            labels = ",".join(f'{k}="{v}"' for k, v in sorted(smp.labels.items()))
+            out[smp.name + ("{" + labels + "}" if labels else "")] = smp.value
+    return out
+
+
+def cli(*args: str, timeout_s: float = 120.0) -> subprocess.CompletedProcess[str]:
+    """``fgwp-mav ARGS`` (this Python, from the repository) run to its end; its exit code and text
+    output."""
+    return subprocess.run(
+        [PY, "-m", "fgwp_mav.cli", *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout_s,
+        cwd=ROOT,
+    )
+
+
+def start(*args: str, **kw: Any) -> subprocess.Popen[str]:
+    """``fgwp-mav ARGS`` started (this Python, from the repository), its output piped as text."""
+    return subprocess.Popen(
+        [PY, "-m", "fgwp_mav.cli", *args],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=ROOT,
+        **kw,
+    )
+
+
+def stop(p: subprocess.Popen[str], sig: int = signal.SIGTERM) -> tuple[str, str]:
+    """Send ``sig`` (if it still runs), wait up to 20 s, else kill it; its (stdout, stderr)."""
+    if p.poll() is None:
+        p.send_signal(sig)
+    try:
+        return p.communicate(timeout=20)
+    except subprocess.TimeoutExpired:
+        p.kill()
+        return p.communicate()

@@ -90,7 +90,8 @@ def test_calm_rule_stays_while_served_and_moves_when_not_or_when_it_saves_power(
 
 async def _dithering_moves(rule: str, ratio: float) -> tuple[int, list]:
     """The daemon against the sim, FAP 2's demand dithering across the MCS 2 threshold every 2
-    simulated seconds for 20 s: how many times the FGW was sent somewhere new after its first move."""
+    simulated seconds for 20 s: how many times the FGW was sent somewhere new after its first
+    move."""
 
     from aio import until
     from test_service import daemon_and_sim, service_cfg
@@ -115,7 +116,8 @@ async def _dithering_moves(rule: str, ratio: float) -> tuple[int, list]:
                 return  # a FAP not heard yet: a changing FAP set is a reason to move
             if name == "moving" and (
                 not targets
-                or max(abs(a - b) for a, b in zip(targets[-1], p.fgw_target_enu_m)) > 1e-3
+                or max(abs(a - b) for a, b in zip(targets[-1], p.fgw_target_enu_m, strict=True))
+                > 1e-3
             ):
                 targets.append(p.fgw_target_enu_m)
 

@@ -77,13 +77,15 @@ def test_exit_3_over_capacity(tmp_path):
     [
         ('{"venue": {"min": [0,0,0], "max": [1,1,1]}, "faps": []}', "faps:"),
         (
-            '{"venue": {"min": [0,0,0], "max": [1,1,1]}, "faps": [{"id": "x", "position": [0,0,0]}]}',
+            '{"venue": {"min": [0,0,0], "max": [1,1,1]}, "faps": [{"id": "x", '
+            '"position": [0,0,0]}]}',
             "faps.0:",
         ),
         ('{"venue": {"min": [0,0,0], "max": [1,1,1]}, "fap": []}', "fap"),
         ('{"venue": ', "invalid JSON"),
         (
-            '{"venue": {"min": [0,0,NaN], "max": [1,1,1]}, "faps": [{"id": "x", "position": [0,0,0], "snr_db": 3}]}',
+            '{"venue": {"min": [0,0,NaN], "max": [1,1,1]}, "faps": [{"id": "x", "position": '
+            '[0,0,0], "snr_db": 3}]}',
             "venue.min.2",
         ),
     ],

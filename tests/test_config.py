@@ -268,7 +268,9 @@ def _missing(
         for sub in _models_in(field.annotation):
             if blocks is None:  # an inline table: its keys in the same text
                 sub_text = text
-            else:  # a section: its own tables and those of the sections of the same model ([fgw], [[fap]])
+            else:
+                # a section: its own tables and those of the sections of the same model ([fgw],
+                # [[fap]])
                 sub_text = "".join(
                     blocks.get(other, "")
                     for other, f in model.model_fields.items()

@@ -1,5 +1,5 @@
-"""`fgwp-mav evaluate`: traffic, planning, the resumable store and the report (pure), then ns-3 itself,
-the sweep as a real process on a local pool, and Dask on a LocalCluster (marked ``ns3``)."""
+"""`fgwp-mav evaluate`: traffic, planning, the resumable store and the report (pure), then ns-3
+itself, the sweep as a real process on a local pool, and Dask on a LocalCluster (marked ``ns3``)."""
 
 from __future__ import annotations
 
@@ -127,7 +127,7 @@ def _fake_result(spec: RunSpec, delivered: float = 1.0, delay_s: float = 0.002) 
             throughput_bps=d * delivered,
             mean_delay_s=delay_s,
         )
-        for i, d in zip(spec.fap_ids, spec.demand_bps)
+        for i, d in zip(spec.fap_ids, spec.demand_bps, strict=True)
     )
     return RunResult(
         flows=flows,
@@ -179,7 +179,8 @@ def test_store_keeps_finished_runs_drops_a_torn_line_and_refuses_other_settings(
         RunStore(tmp_path, Settings(setup=NetworkSetup(duration_s=2.0)))
     with pytest.raises(EvaluationError, match="load"):
         RunStore(tmp_path, Settings(load=0.8))
-    # a manifest written before a setup field existed still matches while that field is at its default
+    # a manifest written before a setup field existed still matches while that field is at its
+    # default
     manifest = json.loads((tmp_path / "evaluation.json").read_text())
     del manifest["settings"]["setup"]["implementation_loss_db"]
     (tmp_path / "evaluation.json").write_text(json.dumps(manifest))

@@ -141,7 +141,8 @@ def test_exact_with_separation_beats_every_sampled_point(inst, sep):
     d = np.linalg.norm(p - r.x, axis=1)
     assert d.min() >= sep * (1 - 1e-7)
     assert np.all(r.x >= lo - 1e-9) and np.all(r.x <= hi + 1e-9)
-    # never below the relaxation without separation, never above any feasible point found by sampling
+    # never below the relaxation without separation, never above any feasible point found by
+    # sampling
     assert power(r) >= cvx_min_power_dbm(p, a, lo, hi)[0] - 1e-6
     ub = sampled_min_power_dbm(p, a, lo, hi, sep, np.random.default_rng(0), samples=3000, polish=3)
     assert power(r) <= ub + 1e-6

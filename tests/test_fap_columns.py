@@ -121,6 +121,14 @@ def test_columns_that_break_a_rule_fall_back_to_the_models_error(ids, pos, dem, 
     assert where in str(e.value)
 
 
+def test_columns_of_different_lengths_are_refused_not_cut_to_the_shortest():
+    # the fallback used to zip them, so a position missing made a valid Scenario of fewer FAPs
+    with pytest.raises(ValueError, match="shorter"):
+        scenario_from_columns(HEAD, ["a", "b"], [(1.0, 1.0, 1.0)], [1e6, 1e6])
+    with pytest.raises(ValueError, match="shorter"):
+        scenario_from_columns(HEAD, ["a", "b"], [(1.0, 1.0, 1.0), (2.0, 2.0, 2.0)], [1e6])
+
+
 def test_scenario_level_fields_are_still_validated():
     with pytest.raises(ValidationError) as e:
         scenario_from_columns(

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 from aio import free_udp_port, run
-from helpers import ORIGIN
+from helpers import ORIGIN, cli, start, stop
 
 from fleet import Fleet, FleetConfig, LinkConfig
 from fleet.codec import import_mavutil
@@ -25,7 +25,6 @@ from sim.vehicle import VehicleSpec
 
 mavutil = import_mavutil()
 
-ROOT = Path(__file__).resolve().parents[1]
 MAVPROXY = Path(sys.executable).with_name("mavproxy.py")
 
 
@@ -68,7 +67,8 @@ async def fleet_with_forward(forward_commands: bool = True):
 
 
 def _drain(gs, seconds: float, want=None) -> list:
-    """Read the ground station's socket (blocking: run in a thread) for ``seconds`` or until ``want``."""
+    """Read the ground station's socket (blocking: run in a thread) for ``seconds`` or until
+    ``want``."""
     got, end = [], time.monotonic() + seconds
     while time.monotonic() < end:
         m = gs.recv_match(blocking=True, timeout=0.1)
@@ -194,49 +194,21 @@ def test_dispatch_converges_through_mavproxy_between_the_sim_and_us(tmp_path):
         stderr=subprocess.STDOUT,
         text=True,
     )
-    sim = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "fgwp_mav.cli",
-            "sim",
-            "--config",
-            str(sim_toml),
-            "--status-period-s",
-            "5",
-        ],
-        cwd=ROOT,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
+    sim = start("sim", "--config", str(sim_toml), "--status-period-s", "5")
     try:
-        r = subprocess.run(
-            [
-                sys.executable,
-                "-m",
-                "fgwp_mav.cli",
-                "dispatch",
-                "--config",
-                str(svc),
-                "--json",
-                "--wait-arrival",
-                "--timeout",
-                "20",
-            ],
-            capture_output=True,
-            text=True,
-            timeout=120,
-            cwd=ROOT,
+        r = cli(
+            "dispatch",
+            "--config",
+            str(svc),
+            "--json",
+            "--wait-arrival",
+            "--timeout",
+            "20",
+            timeout_s=120,
         )
         assert r.returncode == 0, r.stderr[-3000:]
         out = json.loads(r.stdout)
         assert out["all_confirmed"] and out["arrived"] and set(out["confirmed"]) == {"1", "2", "3"}
     finally:
         for p in (sim, proxy):
-            p.terminate()
-            try:
-                p.communicate(timeout=15)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.communicate()
+            stop(p)

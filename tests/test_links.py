@@ -228,7 +228,7 @@ def memory_fleet_config(n_links: int, **kw) -> tuple[FleetConfig, list]:
     """A fleet on ``n_links`` in-memory links; returns the vehicle-side ends."""
     pairs = [memory_pair(("fleet", i), ("vehicle", i)) for i in range(n_links)]
     urls = tuple(LinkUrl("udpin", "mem", i + 1) for i in range(n_links))
-    ends = {u: p[0] for u, p in zip(urls, pairs)}
+    ends = {u: p[0] for u, p in zip(urls, pairs, strict=True)}
     return (
         FleetConfig(
             link=LinkConfig(links=urls), origin=ORIGIN, transport_factory=ends.__getitem__, **kw
@@ -518,7 +518,7 @@ def test_tcp_client_link_reconnects_with_back_off_after_a_reset():
     run(main())
 
 
-# --- serial: all FAPs on one line (a pty pair), the FGW on UDP -------------------------------------
+# --- serial: all FAPs on one line (a pty pair), the FGW on UDP ------------------------------------
 
 
 class PtyLine:

@@ -4,7 +4,8 @@ a. Our pymavlink Fleet against a vehicle played by MAVSDK's server-side plugins 
    Mavsdk instance with telemetry_server, param_server and action_server, connecting udpout to our
    ephemeral udpin port). It runs in the same process and event loop: MAVSDK does its I/O on its own
    threads and the asyncio flavour runs its blocking calls in executor threads, so nothing stalls.
-b. fleet.mavsdk_backend.MavsdkVehicle against the scripted pymavlink vehicle (tests/scripted_vehicle.py)
+b. fleet.mavsdk_backend.MavsdkVehicle against the scripted pymavlink vehicle
+(tests/scripted_vehicle.py)
    and against the MAVSDK vehicle.
 """
 
@@ -173,9 +174,11 @@ def test_fleet_sees_a_mavsdk_vehicle_its_components_position_and_mode():
                 )
                 veh = fleet.registry.vehicle(7)
                 assert veh.alive and veh.autopilot_component == 1
-                # MAVSDK's heartbeat says MAV_TYPE_GENERIC / MAV_AUTOPILOT_GENERIC: no PX4/ArduPilot flavour
+                # MAVSDK's heartbeat says MAV_TYPE_GENERIC / MAV_AUTOPILOT_GENERIC: no PX4/ArduPilot
+                # flavour
                 assert veh.flavour is Flavour.OTHER and veh.components[1].autopilot == 0
-                # component 191 appears from its own heartbeat, as a non-autopilot (MAV_AUTOPILOT_INVALID)
+                # component 191 appears from its own heartbeat, as a non-autopilot
+                # (MAV_AUTOPILOT_INVALID)
                 assert await until(lambda: 191 in veh.components, 2.5)
                 assert not veh.components[191].is_autopilot and veh.autopilot_component == 1
                 # position from telemetry_server (GLOBAL_POSITION_INT), in the venue frame
@@ -263,7 +266,7 @@ def test_fleet_params_against_mavsdk_param_server():
     run(main())
 
 
-# --- b. MavsdkVehicle ------------------------------------------------------------------------------
+# --- b. MavsdkVehicle -----------------------------------------------------------------------------
 
 
 class PumpedVehicle(ScriptedVehicle):
@@ -413,7 +416,8 @@ def test_mavsdk_vehicle_position_and_params_against_the_scripted_px4():
                 191,
                 9,
             )
-            # refused: the vehicle echoes the value it kept (MAVSDK calls that TIMEOUT); read-back says which
+            # refused: the vehicle echoes the value it kept (MAVSDK calls that TIMEOUT); read-back
+            # says which
             v.reject_params.add("WIFI_TXPWR")
             r = await mv.set_param("WIFI_TXPWR", 25.0, component_id=191)
             assert r.status is ParamStatus.REJECTED and r.value == 13.0 and r.attempts == 2
@@ -575,7 +579,8 @@ def test_mavsdk_vehicle_against_the_mavsdk_vehicle():
                 r = await mv.set_param("COM_OBL_RC_ACT", 4, ParamType.INT32)
                 assert r.ok and await sim.params1.retrieve_param_int("COM_OBL_RC_ACT") == 4
 
-                # offboard: action_server accepts OFFBOARD once allowed, and shows it in its heartbeat
+                # offboard: action_server accepts OFFBOARD once allowed, and shows it in its
+                # heartbeat
                 await mv.set_position_target(GeoPoint(41.16880, -8.67910, 120.0))
                 res = await mv.start_offboard()
                 assert res.status is ModeStatus.CONFIRMED, res

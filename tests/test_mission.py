@@ -100,7 +100,7 @@ def test_fence_upload_download_clear_with_the_sim(flavour):
             assert [it.seq for it in sim.fgw.fence.items] == [0, 1, 2, 3]
             down = await fleet.mission.download(1, 1)
             assert down.ok and len(down.items) == 4
-            assert all(a.same(b) for a, b in zip(items, down.items))
+            assert all(a.same(b) for a, b in zip(items, down.items, strict=True))
             assert fence_contains_venue(down.items, ServiceConfig())[0]
             clr = await fleet.mission.clear(1, 1)
             assert clr.ok and sim.fgw.fence.items == []
@@ -137,7 +137,9 @@ def test_fence_transfers_converge_over_a_lossy_link():
                 up = await fleet.mission.upload(1, 1, items, timeout_s=0.15, retries=10)
                 assert up.ok, up
                 down = await fleet.mission.download(1, 1, timeout_s=0.15, retries=10)
-                assert down.ok and all(a.same(b) for a, b in zip(items, down.items)), down
+                assert down.ok and all(a.same(b) for a, b in zip(items, down.items, strict=True)), (
+                    down
+                )
                 resent += up.resent + down.resent
             assert resent > 0  # the loss was real, and the retries made up for it
             assert [it.command for it in sim.fgw.fence.items] == [it.command for it in items]
@@ -252,7 +254,7 @@ def test_against_mavsdk_geofence_both_ways():
                     and int(it.param1) == 5
                     for it in down.items
                 )
-                for it, p in zip(down.items, pts):
+                for it, p in zip(down.items, pts, strict=True):
                     assert math.isclose(it.x * 1e-7, p.latitude_deg, abs_tol=2e-7)
                     assert math.isclose(it.y * 1e-7, p.longitude_deg, abs_tol=2e-7)
                 assert fence_contains_venue(down.items, ServiceConfig())[0]
@@ -261,7 +263,7 @@ def test_against_mavsdk_geofence_both_ways():
                 assert (await fleet.mission.upload(1, 1, items)).ok
                 got = await gf.download_geofence()
                 assert len(got.polygons) == 1 and len(got.polygons[0].points) == 4
-                for it, p in zip(items, got.polygons[0].points):
+                for it, p in zip(items, got.polygons[0].points, strict=True):
                     assert math.isclose(it.x * 1e-7, p.latitude_deg, abs_tol=2e-7)
                     assert math.isclose(it.y * 1e-7, p.longitude_deg, abs_tol=2e-7)
 
@@ -349,7 +351,10 @@ def test_upload_to_a_scripted_vehicle_answering_mission_request():
                     fleet.mission.counters["request_not_int"] >= 5
                 )  # 4 items + the repeated request
                 assert [m.seq for m in veh.got] == [0, 1, 2, 3]
-                assert all(MissionItem.from_message(m).same(it) for m, it in zip(veh.got, items))
+                assert all(
+                    MissionItem.from_message(m).same(it)
+                    for m, it in zip(veh.got, items, strict=True)
+                )
         finally:
             t.close()
 

@@ -1,4 +1,5 @@
-"""Several FGWs (placement.multi): against a brute force over every assignment, properties, edges."""
+"""Several FGWs (placement.multi): against a brute force over every assignment, properties,
+edges."""
 
 import itertools
 import json
@@ -33,7 +34,10 @@ def radii(snr):
 
 def scenario(points, snr, sep=1.0, gateways=1, lo=LO, hi=HI, **radio):
     return make_scenario(
-        [{"position": list(map(float, p)), "snr_db": float(s)} for p, s in zip(points, snr)],
+        [
+            {"position": list(map(float, p)), "snr_db": float(s)}
+            for p, s in zip(points, snr, strict=True)
+        ],
         lo,
         hi,
         radio={"p_min_dbm": 0.0, "p_max_dbm": 30.0, **radio},
@@ -303,7 +307,7 @@ def demand_scenario(points, demand, sep=1e-3, gateways=2, channel_per_gateway=Tr
             "channel_per_gateway": channel_per_gateway,
             "faps": [
                 {"id": f"f{i}", "position": list(map(float, p)), "demand_bps": float(t)}
-                for i, (p, t) in enumerate(zip(points, demand))
+                for i, (p, t) in enumerate(zip(points, demand, strict=True))
             ],
         }
     )

@@ -89,12 +89,15 @@ async def converged(
         pl = truth(sim, cfg)
         fgws = [sim.by_id[s].position_enu for s in GWS]
         err = min(
-            max(float(np.linalg.norm(f - np.array(t))) for f, t in zip(fgws, perm))
+            max(float(np.linalg.norm(f - np.array(t))) for f, t in zip(fgws, perm, strict=True))
             for perm in itertools.permutations(pl.positions)
         )
         powers = set(sim.tx_powers_dbm().values())
         served = all(ls.served for ls in sim.links())
-        why = f"FGW error {err:.2f} m, powers {powers}, plan {pl.dispatch_tx_power_dbm}, served {served}"
+        why = (
+            f"FGW error {err:.2f} m, powers {powers}, plan {pl.dispatch_tx_power_dbm}, "
+            f"served {served}"
+        )
         if err <= tol_m and powers == {pl.dispatch_tx_power_dbm} and served:
             return True, why
     return False, why
@@ -152,7 +155,8 @@ def test_transition_for_holds_the_worst_instant_one_fgw_at_a_time():
 
 async def _transition_run(mutant: bool, specs: list[VehicleSpec] | None = None) -> list[dict]:
     # default: the west and east heavy FAPs' demands fall at once: both FGWs move towards the
-    # middle FAPs, the common power falls; lowering before the second FGW arrives leaves its cell short
+    # middle FAPs, the common power falls; lowering before the second FGW arrives leaves its cell
+    # short
     if specs is None:
         specs = two_clusters(
             demand_2=Piecewise([(0.0, 150.0), (10.0, 20.0)]),
@@ -282,7 +286,8 @@ def test_two_ardupilot_fgws_converge_and_one_override_latches_only_that_fgw():
                 'fgwp_operator_override{system="8"} 1.0' in text
                 and 'fgwp_operator_override{system="1"} 0.0' in text
             )
-            # preflight per FGW: each audited (ArduPilot's defaults), one metric family, a sample each
+            # preflight per FGW: each audited (ArduPilot's defaults), one metric family, a sample
+            # each
             assert (
                 'fgwp_failsafe_audit_ok{system="1"}' in text
                 and 'fgwp_failsafe_audit_ok{system="8"}' in text

@@ -1,7 +1,7 @@
 """What the package declares against what it imports, and the core install without the mavsdk extra.
 
-Every third-party module imported by ``fgwp_mav``, ``fleet`` and ``sim`` must be a core dependency or
-an extra; mavsdk is the ``mavsdk`` extra, and without it ``solve``, the daemon's modules and the
+Every third-party module imported by ``fgwp_mav``, ``fleet`` and ``sim`` must be a core dependency
+or an extra; mavsdk is the ``mavsdk`` extra, and without it ``solve``, the daemon's modules and the
 service's configuration still work, while the MAVSDK backend says which extra to install.
 """
 

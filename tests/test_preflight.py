@@ -11,32 +11,16 @@ import math
 import os
 import signal
 import socket
-import subprocess
 import textwrap
 
 import pytest
 from aio import free_udp_port, run, until
-from prometheus_client.parser import text_string_to_metric_families
+from helpers import ORIGIN, cli, prom, start, stop
 from pymavlink.dialects.v20 import common as mavlink2
+from test_service import daemon_and_sim, fap_specs, service_cfg
 
 from fgwp_mav.service.metrics import metrics_text
 from fgwp_mav.service.observe import status
-
-
-def prom(text: str) -> dict[str, float]:
-    """Every sample of a Prometheus exposition as 'name{a="x",b="y"}' -> value (labels sorted)."""
-    out = {}
-    for fam in text_string_to_metric_families(text):
-        for smp in fam.samples:
-            labels = ",".join(f'{k}="{v}"' for k, v in sorted(smp.labels.items()))
-            out[smp.name + ("{" + labels + "}" if labels else "")] = smp.value
-    return out
-
-
-from helpers import ORIGIN
-from test_service import daemon_and_sim, fap_specs, service_cfg
-from test_service_processes import PY, ROOT, start, stop
-
 from fgwp_mav.service.preflight import AuditContext, judge
 from fleet.modes import Flavour
 from sim.demand import Constant, Piecewise
@@ -266,7 +250,8 @@ def test_health_is_tracked_and_a_low_fgw_battery_holds_it():
             assert await until(lambda: d.preflight.blocked is not None, 15.0)
             assert "battery 20%" in d.preflight.blocked
             assert any("battery" in a for a in d.state.alarms)
-            # a transition already under way goes on to its (already sent) target; nothing new after it
+            # a transition already under way goes on to its (already sent) target; nothing new after
+            # it
             assert await until(lambda: d._transition is None or d._transition.done(), 15.0)
             n = d.state.dispatches
             power = dict(d.dispatcher.power_dbm)
@@ -354,22 +339,14 @@ def test_dispatch_exits_7_when_require_finds_the_fgw_unfit(tmp_path):
         "5",
     )
     try:
-        r = subprocess.run(
-            [
-                PY,
-                "-m",
-                "fgwp_mav.cli",
-                "dispatch",
-                "--config",
-                _svc_toml(tmp_path, port, "require"),
-                "--json",
-                "--timeout",
-                "10",
-            ],
-            capture_output=True,
-            text=True,
-            timeout=90,
-            cwd=ROOT,
+        r = cli(
+            "dispatch",
+            "--config",
+            _svc_toml(tmp_path, port, "require"),
+            "--json",
+            "--timeout",
+            "10",
+            timeout_s=90,
         )
         assert r.returncode == 7, r.stderr[-3000:]
         out = json.loads(r.stdout)
@@ -379,22 +356,14 @@ def test_dispatch_exits_7_when_require_finds_the_fgw_unfit(tmp_path):
         assert [f["param"] for f in pre["audit"]["findings"]] == ["SYSID_MYGCS", "FENCE_ENABLE"]
         assert "SYSID_MYGCS" in pre["blocked"] and "SYSID_MYGCS" in r.stderr
         # the same vehicle with "warn": flown, the audit still in the JSON
-        r = subprocess.run(
-            [
-                PY,
-                "-m",
-                "fgwp_mav.cli",
-                "dispatch",
-                "--config",
-                _svc_toml(tmp_path, port, "warn"),
-                "--json",
-                "--timeout",
-                "10",
-            ],
-            capture_output=True,
-            text=True,
-            timeout=90,
-            cwd=ROOT,
+        r = cli(
+            "dispatch",
+            "--config",
+            _svc_toml(tmp_path, port, "warn"),
+            "--json",
+            "--timeout",
+            "10",
+            timeout_s=90,
         )
         assert r.returncode == 0, r.stderr[-3000:]
         out = json.loads(r.stdout)
@@ -524,8 +493,8 @@ def test_a_rebooted_fgw_is_audited_again_and_flown_only_once_handed_back():
                 lambda: d.preflight.audit is not None and d.preflight.audit.at_s > first, 20.0
             )
             assert d.preflight.audit.ok and d.fleet.registry.vehicle(1).times_lost == 1
-            # the reboot took the FGW out of offboard without the service asking: an override, so it is
-            # not flown again until someone hands it back (the pilot always wins), audit or not
+            # the reboot took the FGW out of offboard without the service asking: an override, so it
+            # is not flown again until someone hands it back (the pilot always wins), audit or not
             assert d.safety.latched
             n = d.state.dispatches
             for _ in range(

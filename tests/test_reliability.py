@@ -12,7 +12,6 @@ import os
 import signal
 import socket
 import subprocess
-import sys
 import textwrap
 import time
 import urllib.request
@@ -20,8 +19,9 @@ from pathlib import Path
 
 import pytest
 from aio import free_udp_port, run, until
+from helpers import PY, ROOT, start, stop
 from test_service import ORIGIN, daemon_and_sim, fap_specs, service_cfg
-from test_service_processes import observer, service_toml, sim_toml, start, stop
+from test_service_processes import observer, service_toml, sim_toml
 
 from fgwp_mav.service.backoff import RepeatedFailure, backoff_delay_s
 from fgwp_mav.service.config import ConfigError, load_config
@@ -31,9 +31,6 @@ from fgwp_mav.service.radio_limits import max_demand_mbps
 from fleet.modes import Flavour
 from fleet.ratelimit import RateLimitedLog
 from fleet.registry import Registry, VehicleSnapshot
-
-ROOT = Path(__file__).resolve().parents[1]
-PY = sys.executable
 
 
 def snap_of(s: int, pos=(0.0, 0.0, 10.0), demand=30.0, age_s=0.1, target=None) -> VehicleSnapshot:
@@ -119,7 +116,7 @@ def test_a_demand_beyond_the_channel_capacity_is_dropped_and_counted(caplog):
 
     with caplog.at_level(logging.WARNING, "fleet.registry"):
         reg.on_message(Demand(120.0), ("127.0.0.1", 1), 0.0)
-        for i in range(50):  # a flood of implausible demands: counted, logged once
+        for _ in range(50):  # a flood of implausible demands: counted, logged once
             reg.on_message(Demand(1e6), ("127.0.0.1", 1), 0.0)
         reg.on_message(Demand(float("nan")), ("127.0.0.1", 1), 0.0)
     assert reg.systems[2].demand_mbps.value == 120.0
@@ -161,7 +158,7 @@ def test_repeated_failure_backs_off_exponentially_and_logs_the_traceback_once(ca
         assert not g.may_run(0.4) and g.may_run(0.5)
         assert not g.failed(ValueError("bad table"), 0.5)  # the same error: no new alarm
         assert g.retry_at_s == 1.5
-        for i in range(20):
+        for _ in range(20):
             g.failed(ValueError("bad table"), 2.0)
         assert g.failed(KeyError("other"), 3.0)  # a different error is news again
         g.succeeded()
@@ -405,7 +402,7 @@ def test_config_load_rejects_unknown_mcs_tables_and_bad_metrics_addresses(tmp_pa
     assert load_config(f).radio.mcs_table == "vht20"
 
 
-# --- parts 4 and 6 in flight: a full disk, SIGHUP (real processes) ---------------------------------
+# --- parts 4 and 6 in flight: a full disk, SIGHUP (real processes) --------------------------------
 
 
 def test_daemon_on_dev_full_alarms_keeps_control_and_sighup_holds_then_exits_0(tmp_path):
@@ -461,7 +458,7 @@ def test_daemon_on_dev_full_alarms_keeps_control_and_sighup_holds_then_exits_0(t
         stop(sim, signal.SIGINT)
 
 
-# --- part 6: the planning period on absolute deadlines; part 3: planning errors back off -----------
+# --- part 6: the planning period on absolute deadlines; part 3: planning errors back off ----------
 
 
 def test_n_plans_take_n_periods(tmp_path):
@@ -518,7 +515,7 @@ def test_a_repeating_planning_error_is_logged_once_and_backs_off(monkeypatch, ca
     assert any("planning recovered after" in r.getMessage() for r in caplog.records)
 
 
-# --- part 7: the soak, as a real process (a short smoke run; docs/results-soak.md has a long one) ----
+# --- part 7: the soak, as a real process (a short smoke run; docs/results-soak.md has a long one)
 
 
 @pytest.mark.slow
@@ -562,7 +559,8 @@ def test_bench_soak_smoke_run_holds_every_check(tmp_path):
     )
     at_end = res["daemon"]["metrics_at_end"]
     if res["decision_log"]["on_tmpfs"] and at_end.get("fgwp_decision_log_errors_total", 0) > 0:
-        # the disk really refused lines for a while: an alarm of its own, and planning never failed for it
+        # the disk really refused lines for a while: an alarm of its own, and planning never failed
+        # for it
         assert any("write failed: No space left on device" in k for k in res["alarms"]["kinds"]), (
             res["alarms"]
         )

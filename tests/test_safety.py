@@ -13,26 +13,35 @@ from typing import Any
 
 import numpy as np
 import pytest
+from aio import run, until
+from helpers import prom
 from pymavlink.dialects.v20 import common as mavlink2
+from test_service import ORIGIN, converged, real_time_offboard_loss, service_cfg
 
 from fgwp_mav.service import safety
 from fgwp_mav.service.config import ServiceConfig
 from fgwp_mav.service.daemon import Daemon
 from fgwp_mav.service.metrics import metrics_text
+from fgwp_mav.service.safety import (
+    ModeClass,
+    ModeObservation,
+    OverrideLatch,
+    classify_mode,
+    classify_mode_change,
+    follow_power_dbm,
+    observation,
+    setpoint_violation,
+)
 from fgwp_mav.service.view import status_table
+from fleet import Fleet, FleetConfig, LinkConfig, parse_endpoint
 from fleet.codec import new_codec
-
-
-def prom(text: str) -> dict[str, float]:
-    """Every sample of a Prometheus exposition as 'name{a="x"}' -> value (labels sorted)."""
-    from prometheus_client.parser import text_string_to_metric_families
-
-    out = {}
-    for fam in text_string_to_metric_families(text):
-        for smp in fam.samples:
-            labels = ",".join(f'{k}="{v}"' for k, v in sorted(smp.labels.items()))
-            out[smp.name + ("{" + labels + "}" if labels else "")] = smp.value
-    return out
+from fleet.modes import Flavour, px4_custom_mode
+from sim.demand import Constant
+from sim.faults import FaultEvent
+from sim.fleet import SimFleet
+from sim.motion import MotionLimits
+from sim.radio import link_states
+from sim.vehicle import VehicleSpec
 
 
 def view_text(d) -> str:
@@ -45,28 +54,6 @@ def view_text(d) -> str:
     c.print(status_table(d))
     return c.export_text()
 
-
-from aio import run, until
-from test_service import ORIGIN, converged, real_time_offboard_loss, service_cfg
-
-from fgwp_mav.service.safety import (
-    ModeClass,
-    ModeObservation,
-    OverrideLatch,
-    classify_mode,
-    classify_mode_change,
-    follow_power_dbm,
-    observation,
-    setpoint_violation,
-)
-from fleet import Fleet, FleetConfig, LinkConfig, parse_endpoint
-from fleet.modes import Flavour, px4_custom_mode
-from sim.demand import Constant
-from sim.faults import FaultEvent
-from sim.fleet import SimFleet
-from sim.motion import MotionLimits
-from sim.radio import link_states
-from sim.vehicle import VehicleSpec
 
 ARMED = mavlink2.MAV_MODE_FLAG_SAFETY_ARMED | mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
 PX4 = {
@@ -90,7 +77,7 @@ def ardu(mode: str, t: float = 0.0, armed: bool = True) -> ModeObservation:
     return observation(Flavour.ARDUPILOT, base, ARDU[mode], t)
 
 
-# --- pure ---------------------------------------------------------------------------------------------
+# --- pure -----------------------------------------------------------------------------------------
 
 
 def test_classify_modes_of_both_flavours():
@@ -196,7 +183,8 @@ def test_follow_power_covers_the_position_and_the_lookahead():
     p0 = follow_power_dbm(here, faps, cfg, 0.0)
     p_look = follow_power_dbm(here, faps, cfg, 2.5)
     assert p_look > p0 > follow_power_dbm((0.0, 0.0, 10.0), faps, cfg, 0.0)
-    # the sim's radio model: every FAP served at p0 from here, and from anywhere within 2.5 m at p_look
+    # the sim's radio model: every FAP served at p0 from here, and from anywhere within 2.5 m at
+    # p_look
     ids, pos, dem = [2, 3, 4], np.array([f[0] for f in faps]), np.array([f[1] * 1e6 for f in faps])
     assert all(ls.served for ls in link_states(np.array(here), p0, ids, pos, np.full(3, p0), dem))
     rng = np.random.default_rng(1)
@@ -289,7 +277,13 @@ async def pilot_takeover_scenario(
         t0 = sim.clock.now()
         sim.monitor.reset()
         sim.events.append(
-            FaultEvent(t0, 1, "pilot", params=dict(zip("xyz", PILOT_WAYPOINT)), mode=pilot_mode)
+            FaultEvent(
+                t0,
+                1,
+                "pilot",
+                params=dict(zip("xyz", PILOT_WAYPOINT, strict=True)),
+                mode=pilot_mode,
+            )
         )
         assert await until(lambda: fgw.counters.get("pilot_mode_changes", 0) == 1, 3.0)
         p_start = sim.tx_powers_dbm()[1]
@@ -375,8 +369,8 @@ def test_pilot_takes_over_mid_transition_the_service_never_fights_and_the_networ
     assert not out["violations"], out
     assert out["samples"] > 50  # the radio model really looked, every sim step
     pw = out["power_dbm"]
-    # it followed the FGW: down from p_max to what the pilot's path needs (never below: the monitor),
-    # and up to the far point's 12 dBm (the take-over point needs 9-10)
+    # it followed the FGW: down from p_max to what the pilot's path needs (never below: the
+    # monitor), and up to the far point's 12 dBm (the take-over point needs 9-10)
     assert pw["lowest"] < pw["at_takeover"] and pw["end"] >= 12.0, pw
     assert out["resumed"]
     assert prom(out["metrics_after"]).get('fgwp_operator_override{system="1"}') == 0
@@ -535,7 +529,8 @@ def test_dispatch_exits_with_its_own_code_when_the_pilot_takes_over(tmp_path):
     """``fgwp-mav dispatch`` as a real process: it switches the FGW to offboard (what the operator
     asked for); the pilot takes over mid-move; it stops at once, leaves the mode, exits 6."""
     from aio import free_udp_port
-    from test_service_processes import PY, ROOT, service_toml
+    from helpers import PY, ROOT
+    from test_service_processes import service_toml
 
     from fgwp_mav.service.oneshot import EXIT_OVERRIDE
 

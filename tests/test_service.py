@@ -60,9 +60,9 @@ def service_cfg(faps: list[int], **over: Any) -> ServiceConfig:
 
 
 def real_time_offboard_loss(sim: SimFleet, speed: float, loss_s: float = 1.0) -> None:
-    """PX4's setpoint-loss failsafe after ``loss_s`` *real* seconds: the daemon streams in real time,
-    the sim runs ``speed`` times faster, and a failsafe is an operator override (the service would
-    not take the FGW back), so a loaded machine's stall must not look like one."""
+    """PX4's setpoint-loss failsafe after ``loss_s`` *real* seconds: the daemon streams in real
+    time, the sim runs ``speed`` times faster, and a failsafe is an operator override (the service
+    would not take the FGW back), so a loaded machine's stall must not look like one."""
     for v in sim.vehicles:
         if "COM_OF_LOSS_T" in v.params[1]:
             v.params[1]["COM_OF_LOSS_T"].value = loss_s * speed

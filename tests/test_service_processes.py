@@ -8,20 +8,18 @@ import json
 import os
 import signal
 import subprocess
-import sys
 import textwrap
 import time
 from pathlib import Path
 
 import numpy as np
 from aio import free_udp_port, run, until
+from helpers import PY, cli, start, stop
 from test_service import ORIGIN
 
 from fgwp_mav.service.decision_log import read_decisions
 from fleet import Fleet, FleetConfig, LinkConfig, parse_endpoint
 
-ROOT = Path(__file__).resolve().parents[1]
-PY = sys.executable
 KEY = bytes(range(7, 39))
 
 
@@ -74,27 +72,6 @@ def service_toml(
     """)
     )
     return p
-
-
-def start(*args: str, **kw) -> subprocess.Popen:
-    return subprocess.Popen(
-        [PY, "-m", "fgwp_mav.cli", *args],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        cwd=ROOT,
-        **kw,
-    )
-
-
-def stop(p: subprocess.Popen, sig=signal.SIGTERM) -> tuple[str, str]:
-    if p.poll() is None:
-        p.send_signal(sig)
-    try:
-        return p.communicate(timeout=20)
-    except subprocess.TimeoutExpired:
-        p.kill()
-        return p.communicate()
 
 
 async def observer(base_port: int, n: int):
@@ -199,9 +176,12 @@ def test_signed_fleet_ignores_a_keyless_injector_and_counts_it(tmp_path):
         wrong.signing.secret_key = bytes(32); wrong.signing.sign_outgoing = True
         wrong.signing.timestamp = int((time.time() - 1420070400) * 100000)
         for i in range(200):
-            s.sendto(fake.named_value_float_encode(0, b"DEM_MBPS", 900.0).pack(fake), ("127.0.0.1", {port}))
-            s.sendto(wrong.global_position_int_encode(0, 411000000, -86000000, 500000, 400000, 0, 0, 0, 0).pack(wrong),
-                     ("127.0.0.1", {port}))
+            demand = fake.named_value_float_encode(0, b"DEM_MBPS", 900.0)
+            s.sendto(demand.pack(fake), ("127.0.0.1", {port}))
+            pos = wrong.global_position_int_encode(
+                0, 411000000, -86000000, 500000, 400000, 0, 0, 0, 0
+            )
+            s.sendto(pos.pack(wrong), ("127.0.0.1", {port}))
             time.sleep(0.005)
     """)
     try:
@@ -241,23 +221,15 @@ def test_dispatch_one_shot_confirms_prints_json_and_names_missing_faps(tmp_path)
     )
     try:
         svc = service_toml(tmp_path, port)
-        r = subprocess.run(
-            [
-                PY,
-                "-m",
-                "fgwp_mav.cli",
-                "dispatch",
-                "--config",
-                str(svc),
-                "--json",
-                "--wait-arrival",
-                "--timeout",
-                "10",
-            ],
-            capture_output=True,
-            text=True,
-            timeout=90,
-            cwd=ROOT,
+        r = cli(
+            "dispatch",
+            "--config",
+            str(svc),
+            "--json",
+            "--wait-arrival",
+            "--timeout",
+            "10",
+            timeout_s=90,
         )
         assert r.returncode == 0, r.stderr[-3000:]
         out = json.loads(r.stdout)
@@ -265,32 +237,10 @@ def test_dispatch_one_shot_confirms_prints_json_and_names_missing_faps(tmp_path)
         assert set(out["confirmed"]) == {"1", "2", "3", "4"}
         assert all(c["value"] == out["tx_power_dbm"] for c in out["confirmed"].values())
         svc2 = service_toml(tmp_path, port, faps="[2, 3, 4, 9]")
-        r = subprocess.run(
-            [PY, "-m", "fgwp_mav.cli", "dispatch", "--config", str(svc2), "--timeout", "1.5"],
-            capture_output=True,
-            text=True,
-            timeout=60,
-            cwd=ROOT,
-        )
+        r = cli("dispatch", "--config", str(svc2), "--timeout", "1.5", timeout_s=60)
         assert r.returncode == 3 and "FAP 9" in r.stderr and "FAP 2" not in r.stderr
         svc3 = service_toml(tmp_path, port, faps='"auto"')
-        r = subprocess.run(
-            [
-                PY,
-                "-m",
-                "fgwp_mav.cli",
-                "dispatch",
-                "--config",
-                str(svc3),
-                "--json",
-                "--timeout",
-                "2",
-            ],
-            capture_output=True,
-            text=True,
-            timeout=60,
-            cwd=ROOT,
-        )
+        r = cli("dispatch", "--config", str(svc3), "--json", "--timeout", "2", timeout_s=60)
         assert r.returncode == 0, r.stderr[-2000:]
         assert json.loads(r.stdout)["faps"] == [2, 3, 4]
     finally:
@@ -300,36 +250,13 @@ def test_dispatch_one_shot_confirms_prints_json_and_names_missing_faps(tmp_path)
 def test_daemon_bad_config_one_line_naming_the_key(tmp_path):
     f = tmp_path / "bad.toml"
     f.write_text("[planner]\nperiod_s = -1\n")
-    r = subprocess.run(
-        [PY, "-m", "fgwp_mav.cli", "daemon", "--config", str(f)],
-        capture_output=True,
-        text=True,
-        timeout=30,
-        cwd=ROOT,
-    )
+    r = cli("daemon", "--config", str(f), timeout_s=30)
     assert r.returncode == 1 and "planner.period_s" in r.stderr and "Traceback" not in r.stderr
     assert len(r.stderr.strip().splitlines()) == 1
 
 
 def test_demo_smoke(tmp_path):
-    r = subprocess.run(
-        [
-            PY,
-            "-m",
-            "fgwp_mav.cli",
-            "demo",
-            "--duration-s",
-            "12",
-            "--speed",
-            "3",
-            "--out",
-            str(tmp_path),
-        ],
-        capture_output=True,
-        text=True,
-        timeout=120,
-        cwd=ROOT,
-    )
+    r = cli("demo", "--duration-s", "12", "--speed", "3", "--out", str(tmp_path), timeout_s=120)
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
     s = json.loads((tmp_path / "summary.json").read_text())
     assert (
@@ -345,27 +272,19 @@ def test_demo_smoke(tmp_path):
 
 
 def test_bench_service_smoke(tmp_path):
-    r = subprocess.run(
-        [
-            PY,
-            "-m",
-            "fgwp_mav.cli",
-            "bench-service",
-            "--repeats",
-            "8",
-            "--seconds",
-            "1",
-            "--small",
-            "4",
-            "--big",
-            "6",
-            "--out",
-            str(tmp_path),
-        ],
-        capture_output=True,
-        text=True,
-        timeout=180,
-        cwd=ROOT,
+    r = cli(
+        "bench-service",
+        "--repeats",
+        "8",
+        "--seconds",
+        "1",
+        "--small",
+        "4",
+        "--big",
+        "6",
+        "--out",
+        str(tmp_path),
+        timeout_s=180,
     )
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
     res = json.loads((tmp_path / "bench-service.json").read_text())

@@ -64,7 +64,7 @@ async def sim_and_fleet(specs, speed=1.0, events=None, **fleet_kw):
             sim.close()
 
 
-# --- pure parts ------------------------------------------------------------------------------------
+# --- pure parts -----------------------------------------------------------------------------------
 
 
 def test_motion_respects_speed_climb_and_stops_on_target():
@@ -190,7 +190,7 @@ def test_px4_ground_arm_takeoff_land_and_geofence():
     run(main())
 
 
-# --- parameters -------------------------------------------------------------------------------------
+# --- parameters -----------------------------------------------------------------------------------
 
 
 def test_params_full_protocol_tx_power_range_and_step_and_flavour_encodings():
@@ -216,7 +216,8 @@ def test_params_full_protocol_tx_power_range_and_step_and_flavour_encodings():
                 1, 191, "WIFI_TXPWR", 7.3, retries=0
             )  # snapped to the 0.5 dB step
             assert r.status is ParamStatus.REJECTED and r.value == 7.5
-            # integer parameters: PX4 byte-wise, ArduPilot cast (the client picks from the heartbeat)
+            # integer parameters: PX4 byte-wise, ArduPilot cast (the client picks from the
+            # heartbeat)
             assert (await fleet.params.set(1, 1, "COM_OBL_RC_ACT", 5, ParamType.INT32)).value == 5
             assert sim.by_id[1].params[1]["COM_OBL_RC_ACT"].value == 5
             assert (await fleet.params.set(2, 1, "SYSID_MYGCS", 250, ParamType.INT16)).value == 250
@@ -240,7 +241,7 @@ def test_params_full_protocol_tx_power_range_and_step_and_flavour_encodings():
     run(main())
 
 
-# --- telemetry, FAPs, radio -------------------------------------------------------------------------
+# --- telemetry, FAPs, radio -----------------------------------------------------------------------
 
 
 def test_fap_demand_moves_local_frames_and_served_links():
@@ -289,7 +290,7 @@ def test_fap_demand_moves_local_frames_and_served_links():
     run(main())
 
 
-# --- faults -----------------------------------------------------------------------------------------
+# --- faults ---------------------------------------------------------------------------------------
 
 
 def test_crash_reboot_gps_glitch_and_demand_spike():
@@ -348,7 +349,7 @@ def test_link_faults_lose_duplicate_and_reorder():
     run(main())
 
 
-# --- pymavlink mavutil, ArduPilot: GUIDED, takeoff, position target ----------------------------------
+# --- pymavlink mavutil, ArduPilot: GUIDED, takeoff, position target -------------------------------
 
 
 def test_pymavlink_mavutil_flies_an_ardupilot_vehicle():
@@ -443,7 +444,7 @@ def _mavutil_session(port: int, mavutil) -> None:
     m.close()
 
 
-# --- config and command -------------------------------------------------------------------------------
+# --- config and command ---------------------------------------------------------------------------
 
 
 def test_example_config_builds_and_bad_keys_are_named(tmp_path):

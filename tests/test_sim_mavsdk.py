@@ -1,8 +1,10 @@
-"""MAVSDK 4.x (the native binding, asyncio flavour) as the ground station of a simulated PX4 vehicle.
+"""MAVSDK 4.x (the native binding, asyncio flavour) as the ground station of a simulated PX4
+vehicle.
 
-The simulator (:mod:`sim`) claims to play PX4 towards a real MAVLink client. Here the client is MAVSDK
-itself, over real UDP on 127.0.0.1: MAVSDK listens (``udpin``) on a free port and the simulated vehicle
-sends its telemetry there (its GCS address), as PX4 SITL does. Checked through MAVSDK's own plugins:
+The simulator (:mod:`sim`) claims to play PX4 towards a real MAVLink client. Here the client is
+MAVSDK itself, over real UDP on 127.0.0.1: MAVSDK listens (``udpin``) on a free port and the
+simulated vehicle sends its telemetry there (its GCS address), as PX4 SITL does. Checked through
+MAVSDK's own plugins:
 
 * System / Info: an autopilot is found and identified as PX4 (heartbeat autopilot field; MAVSDK's
   ``autopilot_type()``), a multicopter with components 1 and 191, its AUTOPILOT_VERSION read.
@@ -10,15 +12,16 @@ sends its telemetry there (its GCS address), as PX4 SITL does. Checked through M
   onboard computer (component 191) through ``select_component``; a refused write; the sim's state.
 * Telemetry: position (GLOBAL_POSITION_INT) against the sim's true position, flight mode, armed,
   in-air and landed state.
-* Offboard (raw plugin): NO_SETPOINT_SET, PX4's refusal before > 1 s of setpoints, ``set_position_global``
-  + ``start`` flies the vehicle to the target, ``stop`` puts it in Hold (AUTO.LOITER) and ends the
-  stream, and silence (the plugin destroyed without ``stop``, or the vehicle's inbound link cut) makes
-  it leave OFFBOARD for AUTO.LOITER after COM_OF_LOSS_T, the value MAVSDK set.
+* Offboard (raw plugin): NO_SETPOINT_SET, PX4's refusal before > 1 s of setpoints,
+  ``set_position_global`` + ``start`` flies the vehicle to the target, ``stop`` puts it in Hold
+  (AUTO.LOITER) and ends the stream, and silence (the plugin destroyed without ``stop``, or the
+  vehicle's inbound link cut) makes it leave OFFBOARD for AUTO.LOITER after COM_OF_LOSS_T, the value
+  MAVSDK set.
 * Action: arm, takeoff (to the takeoff altitude MAVSDK set), no disarm in the air, land.
 * fleet.mavsdk_backend.MavsdkVehicle (our wrapper) against the same simulated vehicle.
 
-MAVSDK gotchas respected (see fleet/mavsdk_backend.py): udpin needs a concrete port; a MAVSDK instance
-is destroyed only once no call of it is still running in an executor thread.
+MAVSDK gotchas respected (see fleet/mavsdk_backend.py): udpin needs a concrete port; a MAVSDK
+instance is destroyed only once no call of it is still running in an executor thread.
 """
 
 from __future__ import annotations
@@ -95,8 +98,8 @@ def settled(v: SimVehicle, enu: tuple[float, float, float], tol_m: float = 0.02)
 
 
 class Calls:
-    """Runs MAVSDK plugin calls as tracked tasks, so teardown can wait for the ones still blocking in
-    an executor thread (destroying MAVSDK under them would leave them blocked for ever)."""
+    """Runs MAVSDK plugin calls as tracked tasks, so teardown can wait for the ones still blocking
+    in an executor thread (destroying MAVSDK under them would leave them blocked for ever)."""
 
     def __init__(self) -> None:
         self.inflight: set[asyncio.Task] = set()
@@ -114,8 +117,8 @@ class Calls:
 
 
 class Watch:
-    """MAVSDK Telemetry subscriptions kept running in the background: the latest value of each, every
-    flight-mode change and every position with its arrival time."""
+    """MAVSDK Telemetry subscriptions kept running in the background: the latest value of each,
+    every flight-mode change and every position with its arrival time."""
 
     def __init__(self, tel: TelemetryAsync):
         self.latest: dict[str, Any] = {}
@@ -164,7 +167,8 @@ class Session:
         return self.sim.clock.now() if await until(pred, timeout_s) else None
 
     async def check_position(self) -> None:
-        """A MAVSDK position sent after now equals the sim's true position (the vehicle is still)."""
+        """A MAVSDK position sent after now equals the sim's true position (the vehicle is
+        still)."""
         v, sim = self.v, self.sim
         assert (
             float(np.linalg.norm(sim.vel[v.idx])) < 0.01
@@ -231,7 +235,7 @@ def no_sim_errors(caplog: pytest.LogCaptureFixture) -> list[str]:
     ]
 
 
-# --- airborne PX4: identity, parameters, telemetry, offboard start / stop / silence ----------------
+# --- airborne PX4: identity, parameters, telemetry, offboard start / stop / silence ---------------
 
 
 def test_mavsdk_sees_px4_sets_params_reads_position_and_flies_offboard(caplog):
@@ -264,7 +268,8 @@ def test_mavsdk_sees_px4_sets_params_reads_position_and_flies_offboard(caplog):
             )  # echo matched
             assert v.params[1]["COM_OF_LOSS_T"].value == 2.0
             assert await mav(p1.get_param_float("COM_OF_LOSS_T")) == 2.0
-            # integers: PX4 sends them byte-wise in the float field, and MAVSDK decodes them so for PX4
+            # integers: PX4 sends them byte-wise in the float field, and MAVSDK decodes them so for
+            # PX4
             assert await mav(p1.get_param_int("SYS_AUTOSTART")) == 4001
             await mav(p1.set_param_int("NAV_DLL_ACT", 2))
             assert v.params[1]["NAV_DLL_ACT"].value == 2
@@ -284,7 +289,8 @@ def test_mavsdk_sees_px4_sets_params_reads_position_and_flies_offboard(caplog):
             assert await mav(p191.set_param_float("WIFI_TXPWR", 12.0)) == MavParamResult.SUCCESS
             assert v.params[191]["WIFI_TXPWR"].value == 12.0 and s.sim.tx_powers_dbm()[1] == 12.0
             assert float(s.sim.txpwr[v.idx]) == 12.0  # what the radio model uses
-            # out of the radio's range (0..20 dBm): the vehicle echoes the value it kept, MAVSDK fails
+            # out of the radio's range (0..20 dBm): the vehicle echoes the value it kept, MAVSDK
+            # fails
             with pytest.raises(ParamError):
                 await mav(p191.set_param_float("WIFI_TXPWR", 25.0))
             assert v.params[191]["WIFI_TXPWR"].value == 12.0
@@ -350,7 +356,8 @@ def test_mavsdk_sees_px4_sets_params_reads_position_and_flies_offboard(caplog):
             assert not await mav(off.is_active())
             assert settled(v, target, 0.05)  # holds where it was
 
-            # silence: the stream ends without stop() (the Offboard plugin destroyed; MAVSDK stays up)
+            # silence: the stream ends without stop() (the Offboard plugin destroyed; MAVSDK stays
+            # up)
             target2 = (-5.0, 3.0, 12.0)
             g2 = geo(*target2)
             off2 = OffboardAsync(system)
@@ -389,7 +396,7 @@ def test_mavsdk_sees_px4_sets_params_reads_position_and_flies_offboard(caplog):
     run(main())
 
 
-# --- on the ground: arm and take off with Action, offboard, link silence, land ------------------------
+# --- on the ground: arm and take off with Action, offboard, link silence, land --------------------
 
 
 def test_mavsdk_arms_takes_off_flies_offboard_and_lands_a_grounded_px4(caplog):
@@ -478,7 +485,7 @@ def test_mavsdk_arms_takes_off_flies_offboard_and_lands_a_grounded_px4(caplog):
     run(main())
 
 
-# --- our MavsdkVehicle wrapper against the simulated PX4 ---------------------------------------------
+# --- our MavsdkVehicle wrapper against the simulated PX4 ------------------------------------------
 
 
 def test_mavsdk_vehicle_wrapper_against_the_simulated_px4(caplog):

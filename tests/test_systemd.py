@@ -17,8 +17,9 @@ from pathlib import Path
 
 import pytest
 from aio import free_udp_port, run, until
+from helpers import ROOT, start, stop
 from test_service import daemon_and_sim, fap_specs, service_cfg
-from test_service_processes import ROOT, service_toml, sim_toml, start, stop
+from test_service_processes import service_toml, sim_toml
 
 from fgwp_mav.service.locate import config_path
 from fgwp_mav.service.systemd import Notifier, supervise

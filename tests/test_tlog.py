@@ -12,6 +12,7 @@ import signal
 import subprocess
 import sys
 import time
+from itertools import pairwise
 from pathlib import Path
 from typing import Any
 
@@ -223,9 +224,10 @@ def test_daemon_tlog_has_every_vehicle_and_our_setpoints_param_sets_and_heartbea
     # every vehicle's own sequence numbers in order (nothing reordered by the writer)
     for s in [1, *faps]:
         seqs = [m.get_seq() for m in msgs if m.get_srcSystem() == s and m.get_srcComponent() == 1]
-        back = sum(1 for a, b in zip(seqs, seqs[1:]) if (b - a) % 256 > 128)
+        back = sum(1 for a, b in pairwise(seqs) if (b - a) % 256 > 128)
         assert back == 0, (s, seqs[:20])
-    # every frame a vehicle sent while recording is there (the link counted a few more after the stop)
+    # every frame a vehicle sent while recording is there (the link counted a few more after the
+    # stop)
     for (s, c), comp in d.fleet.link.components.items():
         n = sum(1 for m in msgs if (m.get_srcSystem(), m.get_srcComponent()) == (s, c))
         assert 0 <= comp.packets - n <= 20, (s, c, comp.packets, n)
@@ -233,7 +235,8 @@ def test_daemon_tlog_has_every_vehicle_and_our_setpoints_param_sets_and_heartbea
 
 
 def test_sigkill_of_a_real_daemon_leaves_a_readable_tlog_missing_at_most_a_second(tmp_path):
-    from test_service_processes import service_toml, sim_toml, start, stop
+    from helpers import start, stop
+    from test_service_processes import service_toml, sim_toml
 
     port, base = free_udp_port(), 26000 + (os.getpid() % 2000) * 10
     tdir = tmp_path / "tlogs"
@@ -340,7 +343,8 @@ def test_replay_of_a_recorded_sim_run_matches_its_decision_log_and_not_with_anot
     res2 = replay(other, [tlog], recorded)
     assert res2.compared == len(recorded) and 0 < res2.matching < res2.compared
     assert any("power" in "".join(p.comparison.differences) for p in res2.plans)
-    # another min_separation: the same inputs, the plans differ somewhere (a FAP the FGW sat next to)
+    # another min_separation: the same inputs, the plans differ somewhere (a FAP the FGW sat next
+    # to)
     sep = load_config(cfg_path, environ={"FGWP_PLANNER__MIN_SEPARATION_M": "6.0"})
     res3 = replay(sep, [tlog], recorded)
     assert res3.matching < res3.compared

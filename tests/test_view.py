@@ -17,7 +17,8 @@ import time
 
 import pytest
 from aio import free_udp_port
-from test_service_processes import ROOT, service_toml, sim_toml, start, stop
+from helpers import ROOT, start, stop
+from test_service_processes import service_toml, sim_toml
 
 from fgwp_mav.service.alarms import Alarm, AlarmLog
 from fgwp_mav.service.config import ServiceConfig
@@ -169,7 +170,10 @@ def test_live_view_in_tmux_keeps_log_lines_above_the_table(tmp_path):
     svc = service_toml(tmp_path, port)
     session = f"fgwp-view-{os.getpid()}"
     env = f"PYTHONPATH={os.environ.get('PYTHONPATH', ROOT)}"
-    cmd = f"cd {ROOT} && env -u COLUMNS -u LINES {env} {sys.executable} -m fgwp_mav.cli daemon --config {svc}; sleep 30"
+    cmd = (
+        f"cd {ROOT} && env -u COLUMNS -u LINES {env} {sys.executable} -m fgwp_mav.cli daemon "
+        f"--config {svc}; sleep 30"
+    )
     tmux = ["tmux", "-L", session]  # a tmux server of our own
     subprocess.run(
         [*tmux, "new-session", "-d", "-s", session, "-x", "100", "-y", "45", cmd], check=True
