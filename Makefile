@@ -20,7 +20,8 @@ demo: $(VENV)/.installed
 	$(BIN)/fgwp-mav demo
 
 test: $(VENV)/.evaluate
-	$(BIN)/ruff check --select F,E9 fgwp_mav fleet sim tests
+	$(BIN)/ruff check fgwp_mav fleet sim tests  # the rules of [tool.ruff.lint] in pyproject.toml
+	$(BIN)/ruff format --check fgwp_mav fleet sim tests
 	$(BIN)/lint-imports  # the layers (.importlinter)
 	$(BIN)/python -m pytest -q
 
