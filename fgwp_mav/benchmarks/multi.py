@@ -18,7 +18,7 @@ import csv
 import gc
 import math
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import asdict, dataclass
 from functools import partial
 from pathlib import Path
@@ -233,6 +233,17 @@ def _write_csv(path: Path, rows: Sequence[MultiRow] | Sequence[EndToEndRow]) -> 
     return path
 
 
+def _markdown_table(
+    header: Sequence[str], align: str, rows: Iterable[Sequence[object]]
+) -> list[str]:
+    """A Markdown table's lines: ``header``, the alignment row (``align``: ``l`` or ``r`` per
+    column), one line per row (its cells as ``str`` gives them), and a blank line after it."""
+    out = ["| " + " | ".join(header) + " |"]
+    out.append("|" + "|".join("---:" if a == "r" else "---" for a in align) + "|")
+    out += ["| " + " | ".join(str(c) for c in row) + " |" for row in rows]
+    return [*out, ""]
+
+
 def write_multi(rows: Sequence[MultiRow], e2e: Sequence[EndToEndRow], out: Path) -> list[Path]:
     """bench-multi.csv / bench-solve.csv and one Markdown page with both tables."""
     out.mkdir(parents=True, exist_ok=True)
@@ -240,36 +251,62 @@ def write_multi(rows: Sequence[MultiRow], e2e: Sequence[EndToEndRow], out: Path)
     lines = []
     if rows:
         written.append(_write_csv(out / "bench-multi.csv", rows))
-        lines += [
-            "| K | N | core median ms (95 % CI) | solve() median ms | exact | max gap dB | saved "
-            "vs K = 1 dB (median, range) | relaxation FAPs | nodes |",
-            "|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
-        ]
-        for r in rows:
-            lines.append(
-                f"| {r.k} | {r.n} | {r.core_median_ms:.3g} "
-                f"({r.core_ci_low_ms:.3g}–{r.core_ci_high_ms:.3g}) | {r.solve_median_ms:.3g} | "
-                f"{r.exact}/{r.networks} | {r.gap_max_db:.1e} | {r.saved_median_db:.2f} "
-                f"({r.saved_min_db:.2f} … {r.saved_max_db:.2f}) | {r.relaxation_median:g} | "
-                f"{r.nodes_median:g} |"
-            )
-        lines.append("")
+        lines += _markdown_table(
+            (
+                "K",
+                "N",
+                "core median ms (95 % CI)",
+                "solve() median ms",
+                "exact",
+                "max gap dB",
+                "saved vs K = 1 dB (median, range)",
+                "relaxation FAPs",
+                "nodes",
+            ),
+            "rrrrrrrrr",
+            (
+                (
+                    r.k,
+                    r.n,
+                    f"{r.core_median_ms:.3g} ({r.core_ci_low_ms:.3g}–{r.core_ci_high_ms:.3g})",
+                    f"{r.solve_median_ms:.3g}",
+                    f"{r.exact}/{r.networks}",
+                    f"{r.gap_max_db:.1e}",
+                    f"{r.saved_median_db:.2f} ({r.saved_min_db:.2f} … {r.saved_max_db:.2f})",
+                    f"{r.relaxation_median:g}",
+                    f"{r.nodes_median:g}",
+                )
+                for r in rows
+            ),
+        )
     if e2e:
         written.append(_write_csv(out / "bench-solve.csv", e2e))
-        lines += [
-            "| case | N | networks | solve() median ms | core median ms | SLSQP median ms | SLSQP "
-            "/ solve() | SLSQP / core |",
-            "|---|---:|---:|---:|---:|---:|---:|---:|",
-        ]
-        for r in e2e:
-            q = "" if math.isnan(r.slsqp_median_ms) else f"{r.slsqp_median_ms:.3g}"
-            ratio = "" if math.isnan(r.slsqp_over_solve) else f"{r.slsqp_over_solve:.0f}×"
-            ratio_c = "" if math.isnan(r.slsqp_over_core) else f"{r.slsqp_over_core:.0f}×"
-            lines.append(
-                f"| {r.case} | {r.n} | {r.networks} | {r.solve_median_ms:.3g} | "
-                f"{r.core_median_ms:.3g} | {q} | {ratio} | {ratio_c} |"
-            )
-        lines.append("")
+        lines += _markdown_table(
+            (
+                "case",
+                "N",
+                "networks",
+                "solve() median ms",
+                "core median ms",
+                "SLSQP median ms",
+                "SLSQP / solve()",
+                "SLSQP / core",
+            ),
+            "lrrrrrrr",
+            (
+                (
+                    r.case,
+                    r.n,
+                    r.networks,
+                    f"{r.solve_median_ms:.3g}",
+                    f"{r.core_median_ms:.3g}",
+                    "" if math.isnan(r.slsqp_median_ms) else f"{r.slsqp_median_ms:.3g}",
+                    "" if math.isnan(r.slsqp_over_solve) else f"{r.slsqp_over_solve:.0f}×",
+                    "" if math.isnan(r.slsqp_over_core) else f"{r.slsqp_over_core:.0f}×",
+                )
+                for r in e2e
+            ),
+        )
     p = out / "bench-multi.md"
     p.write_text("\n".join(lines))
     written.append(p)
