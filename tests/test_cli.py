@@ -7,7 +7,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from helpers import scenario_data
+from helpers import cli, scenario_data
 
 from fgwp_mav.cli import EXIT_INFEASIBLE, EXIT_USAGE
 
@@ -165,22 +165,8 @@ def test_bad_bench_arguments():
 
 def test_bench_fleet_smoke(tmp_path):
     """A small real run: a second process plays 5 vehicles over UDP; every figure is checked."""
-    r = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "fgwp_mav.cli",
-            "bench-fleet",
-            "--vehicles",
-            "5",
-            "--seconds",
-            "0.5",
-            "--out",
-            str(tmp_path),
-        ],
-        capture_output=True,
-        text=True,
-        timeout=120,
+    r = cli(
+        "bench-fleet", "--vehicles", "5", "--seconds", "0.5", "--out", str(tmp_path), timeout_s=120
     )
     assert r.returncode == 0, r.stderr
     res = json.loads((tmp_path / "bench-fleet.json").read_text())
@@ -193,12 +179,7 @@ def test_bench_fleet_smoke(tmp_path):
 
 
 def test_bench_fleet_bad_flags_exit_1_naming_the_flag():
-    r = subprocess.run(
-        [sys.executable, "-m", "fgwp_mav.cli", "bench-fleet", "--vehicles", "0"],
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
+    r = cli("bench-fleet", "--vehicles", "0", timeout_s=60)
     assert r.returncode == 1 and "--vehicles" in r.stderr and "Traceback" not in r.stderr
 
 

@@ -12,7 +12,7 @@ import tty
 
 import pytest
 from aio import run, until
-from helpers import ORIGIN
+from helpers import ORIGIN, cli
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from pydantic import BaseModel, ValidationError
@@ -649,26 +649,17 @@ def test_the_fast_decoder_builds_what_pymavlink_builds():
 
 def test_bench_fleet_links_measures_every_transport_as_a_ratio(tmp_path):
     import json
-    import subprocess
-    import sys
 
-    r = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "fgwp_mav.cli",
-            "bench-fleet",
-            "--links",
-            "--vehicles",
-            "5",
-            "--seconds",
-            "0.5",
-            "--out",
-            str(tmp_path),
-        ],
-        capture_output=True,
-        text=True,
-        timeout=120,
+    r = cli(
+        "bench-fleet",
+        "--links",
+        "--vehicles",
+        "5",
+        "--seconds",
+        "0.5",
+        "--out",
+        str(tmp_path),
+        timeout_s=120,
     )
     assert r.returncode == 0, r.stderr[-2000:]
     res = json.loads((tmp_path / "bench-links.json").read_text())

@@ -4,14 +4,11 @@ edges."""
 import itertools
 import json
 import math
-import subprocess
-import sys
 import warnings
-from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import make_scenario
+from helpers import cli, make_scenario
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from oracles import cvx_min_power_dbm
@@ -22,7 +19,6 @@ from fgwp_mav.placement.multi import k_center
 from fgwp_mav.radio import k_db
 from fgwp_mav.scenario import Placement, PlacementStatus
 
-REPO = Path(__file__).resolve().parents[1]
 K_DB = k_db()
 LO = np.array([-7.5, -7.5, 0.0])
 HI = np.array([7.5, 7.5, 20.0])
@@ -261,37 +257,27 @@ def test_placement_json_round_trip_with_lazy_fap_views():
     assert one.positions == [tuple(data["position"])]
 
 
-def run_cli(*args):
-    return subprocess.run(
-        [sys.executable, "-m", "fgwp_mav.cli", *args],
-        capture_output=True,
-        text=True,
-        timeout=120,
-        cwd=REPO,
-    )
-
-
 def test_cli_solve_shows_the_assignment(tmp_path):
     rng = np.random.default_rng(8)
     path = tmp_path / "s.json"
     path.write_text(scenario(rng.uniform(LO, HI, (6, 3)), rng.uniform(11, 40, 6)).model_dump_json())
-    r = run_cli("solve", str(path), "--gateways", "2")
+    r = cli("solve", str(path), "--gateways", "2")
     assert r.returncode == 0, r.stderr
     assert "FGW 1 at" in r.stdout and "its cell needs" in r.stdout
-    r = run_cli("solve", str(path), "--gateways", "2", "--json")
+    r = cli("solve", str(path), "--gateways", "2", "--json")
     data = json.loads(r.stdout)
     assert len(data["positions"]) == 2 and {f["gateway"] for f in data["faps"]} == {0, 1}
-    r = run_cli("solve", str(path), "--gateways", "2", "--method", "gwp")
+    r = cli("solve", str(path), "--gateways", "2", "--method", "gwp")
     assert r.returncode == 1 and "only --method exact" in r.stderr
-    r = run_cli("solve", str(path), "--gateways", "0")
+    r = cli("solve", str(path), "--gateways", "0")
     assert r.returncode != 0 and "positive integer" in r.stderr
 
 
 def test_two_gateway_example_config_saves_power():
-    r = run_cli("solve", "configs/porto-city-park-two-gateways.json", "--json")
+    r = cli("solve", "configs/porto-city-park-two-gateways.json", "--json")
     assert r.returncode == 0, r.stderr
     two = json.loads(r.stdout)
-    r = run_cli("solve", "configs/porto-city-park-two-gateways.json", "--json", "--gateways", "1")
+    r = cli("solve", "configs/porto-city-park-two-gateways.json", "--json", "--gateways", "1")
     one = json.loads(r.stdout)
     assert len(two["positions"]) == 2 and len(one["positions"]) == 1
     assert two["required_tx_power_dbm"] < one["required_tx_power_dbm"] - 6.0

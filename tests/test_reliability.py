@@ -19,7 +19,7 @@ from pathlib import Path
 
 import pytest
 from aio import free_udp_port, run, until
-from helpers import PY, ROOT, start, stop
+from helpers import PY, ROOT, cli, start, stop
 from test_service import ORIGIN, daemon_and_sim, fap_specs, service_cfg
 from test_service_processes import observer, service_toml, sim_toml
 
@@ -520,24 +520,7 @@ def test_a_repeating_planning_error_is_logged_once_and_backs_off(monkeypatch, ca
 
 @pytest.mark.slow
 def test_bench_soak_smoke_run_holds_every_check(tmp_path):
-    r = subprocess.run(
-        [
-            PY,
-            "-m",
-            "fgwp_mav.cli",
-            "bench-soak",
-            "--faps",
-            "100",
-            "--seconds",
-            "40",
-            "--out",
-            str(tmp_path),
-        ],
-        capture_output=True,
-        text=True,
-        timeout=240,
-        cwd=ROOT,
-    )
+    r = cli("bench-soak", "--faps", "100", "--seconds", "40", "--out", str(tmp_path), timeout_s=240)
     res = json.loads((tmp_path / "bench-soak.json").read_text())
     assert r.returncode == 0, (r.stderr[-3000:], res["links"])
     assert [e["name"] for e in res["events"]] == [

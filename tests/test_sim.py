@@ -9,15 +9,13 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import math
-import subprocess
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 from aio import free_udp_port, run, until
-from helpers import ORIGIN
+from helpers import ORIGIN, cli
 
 from fgwp_mav.radio import k_db
 from fleet import Fleet, FleetConfig, GeoPoint, LinkConfig, parse_endpoint
@@ -465,55 +463,36 @@ def test_example_config_builds_and_bad_keys_are_named(tmp_path):
 
 
 def test_sim_command_runs_prints_status_and_rejects_bad_flags():
-    r = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "fgwp_mav.cli",
-            "sim",
-            "--faps",
-            "2",
-            "--duration-s",
-            "1.3",
-            "--gcs",
-            "127.0.0.1:9",
-            "--speed",
-            "2",
-            "--scenario",
-            str(ROOT / "configs" / "porto-city-park.json"),
-        ],
-        capture_output=True,
-        text=True,
-        timeout=60,
+    r = cli(
+        "sim",
+        "--faps",
+        "2",
+        "--duration-s",
+        "1.3",
+        "--gcs",
+        "127.0.0.1:9",
+        "--speed",
+        "2",
+        "--scenario",
+        str(ROOT / "configs" / "porto-city-park.json"),
+        timeout_s=60,
     )
     assert r.returncode == 0, r.stderr
     assert "3 vehicles (px4)" in r.stderr and "served 2/2" in r.stderr
-    r = subprocess.run(
-        [sys.executable, "-m", "fgwp_mav.cli", "sim", "--origin", "91,0"],
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
+    r = cli("sim", "--origin", "91,0", timeout_s=60)
     assert r.returncode == 1 and "--origin" in r.stderr and "Traceback" not in r.stderr
 
 
 def test_bench_sim_smoke(tmp_path):
-    r = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "fgwp_mav.cli",
-            "bench-sim",
-            "--cases",
-            "20:5:reduced,10:1:full",
-            "--seconds",
-            "1",
-            "--out",
-            str(tmp_path),
-        ],
-        capture_output=True,
-        text=True,
-        timeout=120,
+    r = cli(
+        "bench-sim",
+        "--cases",
+        "20:5:reduced,10:1:full",
+        "--seconds",
+        "1",
+        "--out",
+        str(tmp_path),
+        timeout_s=120,
     )
     assert r.returncode == 0, r.stderr
     import json
