@@ -31,12 +31,14 @@ import time
 from collections import Counter, deque
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
+from functools import partial
 from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink2
 
 from . import codec as mavcodec
 from .codec import Message
+from .listeners import notify
 from .signing import Signer, SigningKey, Verifier, timestamp_now
 from .transport import (
     LinkUrl,
@@ -245,8 +247,9 @@ class MavLink:
         self.components: dict[tuple[int, int], ComponentLinkStats] = {}
         self.links: dict[str, LinkInfo] = {}  # fleet links then forwards, by name (the URL)
         self.raw_observers: list[RawObserver] = []
-        # a recorder's receive tap: (link clock s, datagram or frame) appended for every frame received
-        # over a link not in rx_tap_skip (one append, no observer call: the tlog's fast path)
+        # a recorder's receive tap: (link clock s, datagram or frame) appended for every frame
+        # received over a link not in rx_tap_skip (one append, no observer call: the tlog's fast
+        # path)
         self.rx_tap: collections.deque[tuple[float, bytes]] | None = None
         self.rx_tap_skip: frozenset[str] = frozenset()
         self.alarm_listeners: list[Alarm] = []
@@ -311,11 +314,11 @@ class MavLink:
         info = LinkInfo(name, t, forward=forward)
         if forward:
             self._forward_peers[name] = set()
-            recv = lambda data, addr, n=name: self._forward_received(data, addr, n)  # noqa: E731
+            recv = partial(self._forward_received, name=name)
         else:
-            recv = lambda data, addr, n=name: self._receive(data, addr, n)  # noqa: E731
+            recv = partial(self._receive, link=name)
         try:
-            await t.start(recv, lambda what, peer, n=name: self._link_state(n, what, peer))
+            await t.start(recv, partial(self._link_state, name))
         except OSError as e:
             raise OSError(e.errno, f"cannot open link {name}: {e.strerror or e}") from None
         self.links[name] = info
@@ -373,12 +376,7 @@ class MavLink:
             if n:
                 text += f" ({n} similar suppressed)"
         log.warning("%s", text)
-        for fn in self.alarm_listeners:
-            try:
-                fn(kind, text)
-            except Exception:
-                self.counters["listener_error"] += 1
-                log.exception("alarm listener failed")
+        notify(self.alarm_listeners, (kind, text), self.counters, log, "alarm listener failed")
 
     # --- link state ---
     def _link_state(self, name: str, what: str, peer: Address) -> None:
@@ -443,7 +441,8 @@ class MavLink:
         peer.dropped[reason] += 1
 
     def datagram_received(self, data: bytes, addr: Address, link: str | None = None) -> None:
-        """Feed one datagram or frame as if it came over ``link`` (default: the first). Never raises."""
+        """Feed one datagram or frame as if it came over ``link`` (default: the first). Never
+        raises."""
         if link is None:
             link = self._fleet_links[0].name if self._fleet_links else "udp"
         self._receive(data, addr, link)
@@ -652,8 +651,8 @@ class MavLink:
         ):  # a new pair: one alarm (rate-limited per component: a port sweep)
             self.alarm(
                 "address_conflict",
-                f"system {c.system_id} component {c.component_id} heard from {r.address} and {addr} "
-                f"at once on {link}; frames from {addr} quarantined",
+                f"system {c.system_id} component {c.component_id} heard from {r.address} and "
+                f"{addr} at once on {link}; frames from {addr} quarantined",
                 key=("conflict-alarm", c.system_id, c.component_id),
             )
         else:
@@ -678,7 +677,8 @@ class MavLink:
         peer: PeerStats,
         info: LinkInfo | None,
     ) -> None:
-        """The same frame again (over a second link): counted, dropped, and it confirms the route."""
+        """The same frame again (over a second link): counted, dropped, and it confirms the
+        route."""
         r = c.routes.get(link)
         if r is not None and r.address != addr and self._fresh(r, now):
             self._quarantine(
@@ -703,9 +703,10 @@ class MavLink:
 
     # --- forwarding (a second ground station beside us) ---
     def _forward_out(self, frame: bytes) -> None:
-        """Queue ``frame`` for every forward endpoint. Frames are sent unchanged, packed several to a
-        datagram (up to :data:`FORWARD_DATAGRAM_BYTES`) and flushed at the end of the event-loop turn:
-        one send per burst instead of per frame; every MAVLink reader parses such datagrams."""
+        """Queue ``frame`` for every forward endpoint. Frames are sent unchanged, packed several to
+        a datagram (up to :data:`FORWARD_DATAGRAM_BYTES`) and flushed at the end of the event-loop
+        turn: one send per burst instead of per frame; every MAVLink reader parses such
+        datagrams."""
         buf = self._fwd_buf
         buf += frame
         if len(buf) >= FORWARD_DATAGRAM_BYTES:

@@ -12,7 +12,7 @@ import tty
 
 import pytest
 from aio import run, until
-from helpers import ORIGIN
+from helpers import ORIGIN, cli
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from pydantic import BaseModel, ValidationError
@@ -228,7 +228,7 @@ def memory_fleet_config(n_links: int, **kw) -> tuple[FleetConfig, list]:
     """A fleet on ``n_links`` in-memory links; returns the vehicle-side ends."""
     pairs = [memory_pair(("fleet", i), ("vehicle", i)) for i in range(n_links)]
     urls = tuple(LinkUrl("udpin", "mem", i + 1) for i in range(n_links))
-    ends = {u: p[0] for u, p in zip(urls, pairs)}
+    ends = {u: p[0] for u, p in zip(urls, pairs, strict=True)}
     return (
         FleetConfig(
             link=LinkConfig(links=urls), origin=ORIGIN, transport_factory=ends.__getitem__, **kw
@@ -518,7 +518,7 @@ def test_tcp_client_link_reconnects_with_back_off_after_a_reset():
     run(main())
 
 
-# --- serial: all FAPs on one line (a pty pair), the FGW on UDP -------------------------------------
+# --- serial: all FAPs on one line (a pty pair), the FGW on UDP ------------------------------------
 
 
 class PtyLine:
@@ -649,26 +649,17 @@ def test_the_fast_decoder_builds_what_pymavlink_builds():
 
 def test_bench_fleet_links_measures_every_transport_as_a_ratio(tmp_path):
     import json
-    import subprocess
-    import sys
 
-    r = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "fgwp_mav.cli",
-            "bench-fleet",
-            "--links",
-            "--vehicles",
-            "5",
-            "--seconds",
-            "0.5",
-            "--out",
-            str(tmp_path),
-        ],
-        capture_output=True,
-        text=True,
-        timeout=120,
+    r = cli(
+        "bench-fleet",
+        "--links",
+        "--vehicles",
+        "5",
+        "--seconds",
+        "0.5",
+        "--out",
+        str(tmp_path),
+        timeout_s=120,
     )
     assert r.returncode == 0, r.stderr[-2000:]
     res = json.loads((tmp_path / "bench-links.json").read_text())

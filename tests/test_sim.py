@@ -9,15 +9,13 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import math
-import subprocess
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 from aio import free_udp_port, run, until
-from helpers import ORIGIN
+from helpers import ORIGIN, cli
 
 from fgwp_mav.radio import k_db
 from fleet import Fleet, FleetConfig, GeoPoint, LinkConfig, parse_endpoint
@@ -64,7 +62,7 @@ async def sim_and_fleet(specs, speed=1.0, events=None, **fleet_kw):
             sim.close()
 
 
-# --- pure parts ------------------------------------------------------------------------------------
+# --- pure parts -----------------------------------------------------------------------------------
 
 
 def test_motion_respects_speed_climb_and_stops_on_target():
@@ -190,7 +188,7 @@ def test_px4_ground_arm_takeoff_land_and_geofence():
     run(main())
 
 
-# --- parameters -------------------------------------------------------------------------------------
+# --- parameters -----------------------------------------------------------------------------------
 
 
 def test_params_full_protocol_tx_power_range_and_step_and_flavour_encodings():
@@ -216,7 +214,8 @@ def test_params_full_protocol_tx_power_range_and_step_and_flavour_encodings():
                 1, 191, "WIFI_TXPWR", 7.3, retries=0
             )  # snapped to the 0.5 dB step
             assert r.status is ParamStatus.REJECTED and r.value == 7.5
-            # integer parameters: PX4 byte-wise, ArduPilot cast (the client picks from the heartbeat)
+            # integer parameters: PX4 byte-wise, ArduPilot cast (the client picks from the
+            # heartbeat)
             assert (await fleet.params.set(1, 1, "COM_OBL_RC_ACT", 5, ParamType.INT32)).value == 5
             assert sim.by_id[1].params[1]["COM_OBL_RC_ACT"].value == 5
             assert (await fleet.params.set(2, 1, "SYSID_MYGCS", 250, ParamType.INT16)).value == 250
@@ -240,7 +239,7 @@ def test_params_full_protocol_tx_power_range_and_step_and_flavour_encodings():
     run(main())
 
 
-# --- telemetry, FAPs, radio -------------------------------------------------------------------------
+# --- telemetry, FAPs, radio -----------------------------------------------------------------------
 
 
 def test_fap_demand_moves_local_frames_and_served_links():
@@ -289,7 +288,7 @@ def test_fap_demand_moves_local_frames_and_served_links():
     run(main())
 
 
-# --- faults -----------------------------------------------------------------------------------------
+# --- faults ---------------------------------------------------------------------------------------
 
 
 def test_crash_reboot_gps_glitch_and_demand_spike():
@@ -348,7 +347,7 @@ def test_link_faults_lose_duplicate_and_reorder():
     run(main())
 
 
-# --- pymavlink mavutil, ArduPilot: GUIDED, takeoff, position target ----------------------------------
+# --- pymavlink mavutil, ArduPilot: GUIDED, takeoff, position target -------------------------------
 
 
 def test_pymavlink_mavutil_flies_an_ardupilot_vehicle():
@@ -443,7 +442,7 @@ def _mavutil_session(port: int, mavutil) -> None:
     m.close()
 
 
-# --- config and command -------------------------------------------------------------------------------
+# --- config and command ---------------------------------------------------------------------------
 
 
 def test_example_config_builds_and_bad_keys_are_named(tmp_path):
@@ -464,55 +463,36 @@ def test_example_config_builds_and_bad_keys_are_named(tmp_path):
 
 
 def test_sim_command_runs_prints_status_and_rejects_bad_flags():
-    r = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "fgwp_mav.cli",
-            "sim",
-            "--faps",
-            "2",
-            "--duration-s",
-            "1.3",
-            "--gcs",
-            "127.0.0.1:9",
-            "--speed",
-            "2",
-            "--scenario",
-            str(ROOT / "configs" / "porto-city-park.json"),
-        ],
-        capture_output=True,
-        text=True,
-        timeout=60,
+    r = cli(
+        "sim",
+        "--faps",
+        "2",
+        "--duration-s",
+        "1.3",
+        "--gcs",
+        "127.0.0.1:9",
+        "--speed",
+        "2",
+        "--scenario",
+        str(ROOT / "configs" / "porto-city-park.json"),
+        timeout_s=60,
     )
     assert r.returncode == 0, r.stderr
     assert "3 vehicles (px4)" in r.stderr and "served 2/2" in r.stderr
-    r = subprocess.run(
-        [sys.executable, "-m", "fgwp_mav.cli", "sim", "--origin", "91,0"],
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
+    r = cli("sim", "--origin", "91,0", timeout_s=60)
     assert r.returncode == 1 and "--origin" in r.stderr and "Traceback" not in r.stderr
 
 
 def test_bench_sim_smoke(tmp_path):
-    r = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "fgwp_mav.cli",
-            "bench-sim",
-            "--cases",
-            "20:5:reduced,10:1:full",
-            "--seconds",
-            "1",
-            "--out",
-            str(tmp_path),
-        ],
-        capture_output=True,
-        text=True,
-        timeout=120,
+    r = cli(
+        "bench-sim",
+        "--cases",
+        "20:5:reduced,10:1:full",
+        "--seconds",
+        "1",
+        "--out",
+        str(tmp_path),
+        timeout_s=120,
     )
     assert r.returncode == 0, r.stderr
     import json
