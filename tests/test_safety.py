@@ -64,7 +64,16 @@ PX4 = {
     "AUTO.LAND": px4_custom_mode(4, 6),
     "AUTO.TAKEOFF": px4_custom_mode(4, 2),
 }
-ARDU = {"GUIDED": 4, "LOITER": 5, "RTL": 6, "LAND": 9, "BRAKE": 17, "SMART_RTL": 21, "AUTO_RTL": 27, "ALT_HOLD": 2}
+ARDU = {
+    "GUIDED": 4,
+    "LOITER": 5,
+    "RTL": 6,
+    "LAND": 9,
+    "BRAKE": 17,
+    "SMART_RTL": 21,
+    "AUTO_RTL": 27,
+    "ALT_HOLD": 2,
+}
 
 
 def px4(mode: str, t: float = 0.0, armed: bool = True) -> ModeObservation:

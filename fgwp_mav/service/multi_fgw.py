@@ -52,7 +52,8 @@ class MultiTransition:
     """The flight from the FGWs' positions to their targets: ``phases`` are groups of FGW
     indices flown one group after the other; ``level_s`` the exact worst level on the way
     (power ``20 log10``); the exact minimum FGW-FAP and FGW-FGW distances on the way;
-    ``waypoints`` the detours (:mod:`multi_path`): per FGW index, the waypoints before its target."""
+    ``waypoints`` the detours (:mod:`multi_path`): per FGW index, the waypoints before its
+    target."""
 
     phases: tuple[tuple[int, ...], ...]
     level_s: float
