@@ -426,12 +426,20 @@ async def _wait_arrival(
 
 
 def more_fgw_ports(
-    fleet: Any, cfg: ServiceConfig, fap_positions: Any, on_event: Any, wake: Any
+    fleet: Any,
+    cfg: ServiceConfig,
+    fap_positions: Any,
+    on_event: Any,
+    wake: Any,
+    *,
+    inner_ports: dict[int, FleetPort] | None = None,
+    first_sight_counts: bool = True,
 ) -> tuple[dict[int, FleetPort], dict[int, Any], Any]:
-    """A :class:`SafePort` over a pymavlink port, with its own :class:`Safety` (latch), for every
-    FGW after the first; ``on_event`` gets each latch's events, ``wake`` is called when a latched
-    FGW has moved :data:`safety.FOLLOW_WAKE_M` (the power follows it). Returns the ports, the
-    safeties and a function that detaches them all."""
+    """A :class:`SafePort` over a pymavlink port (or ``inner_ports[sid]``, e.g. a MAVSDK port),
+    with its own :class:`Safety` (latch), for every FGW after the first; ``on_event`` gets each
+    latch's events, ``wake`` is called when a latched FGW has moved :data:`safety.FOLLOW_WAKE_M`
+    (the power follows it); ``first_sight_counts`` as for :class:`Safety` (``False``: one-shot
+    dispatch). Returns the ports, the safeties and a function that detaches them all."""
     from .dispatcher import MavlinkPort
     from .safety import FOLLOW_WAKE_M, SafePort, Safety
 
@@ -439,9 +447,12 @@ def more_fgw_ports(
     safeties: dict[int, Any] = {}
     unwatch = []
     for sid in cfg.fleet.gateways[1:]:
-        inner = MavlinkPort(fleet, cfg)
-        inner.gw = sid
-        s = Safety(cfg, gw=sid)
+        if inner_ports is not None and sid in inner_ports:
+            inner: Any = inner_ports[sid]
+        else:
+            inner = MavlinkPort(fleet, cfg)
+            inner.gw = sid
+        s = Safety(cfg, gw=sid, first_sight_counts=first_sight_counts)
         unwatch.append(s.attach(fleet.link))
         ports[sid] = SafePort(inner, s, fap_positions, lambda sid=sid: fleet.offboard.stop(sid))
         s.on_event(on_event)

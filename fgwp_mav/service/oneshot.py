@@ -30,6 +30,7 @@ from typing import Any
 from pymavlink.dialects.v20 import common as mavlink2
 
 from fleet.fleet import Fleet
+from fleet.frames import GeoPoint
 from fleet.modes import Flavour
 
 from .config import ServiceConfig
@@ -59,14 +60,15 @@ async def _wait_heard(
     """FAPs heard with position and demand, and what is missing at the timeout. Listed FAPs: as
     soon as the FGW and every one of them are heard (woken by the registry); ``auto``: after
     listening the whole timeout (another FAP may still appear)."""
-    gw = cfg.fleet.gateway
+    gws = cfg.fleet.gateways
     auto = cfg.fleet.access_points == "auto"
     registry = fleet.registry
 
     def all_heard() -> bool:
-        g = registry.vehicle(gw)
-        if g is None or not g.alive or g.position is None:
-            return False
+        for gw in gws:
+            g = registry.vehicle(gw)
+            if g is None or not g.alive or g.position is None:
+                return False
         for s in fap_ids(cfg, {}):
             v = registry.vehicle(s)
             if v is None or not v.alive or v.position is None or v.demand_mbps is None:
@@ -88,9 +90,10 @@ async def _wait_heard(
         and snap[s].demand_mbps is not None
     ]
     missing = [f"FAP {s}" for s in ids if s not in ready]
-    g = snap.get(gw)
-    if g is None or not g.alive or g.position_enu_m is None:
-        missing.insert(0, f"FGW {gw}")
+    for gw in reversed(gws):
+        g = snap.get(gw)
+        if g is None or not g.alive or g.position_enu_m is None:
+            missing.insert(0, f"FGW {gw}")
     if auto and not ready:
         missing.append("no FAP reported a demand")
     return ready, missing
@@ -119,6 +122,10 @@ async def dispatch_once(
                 summary,
                 time.monotonic() - t0,
             )
+        if len(cfg.fleet.gateways) > 1:  # several FGWs: the daemon's transition (multi_fgw)
+            from .oneshot_multi import dispatch_several
+
+            return await dispatch_several(fleet, cfg, p, summary, t0)
         pre = Preflight(fleet, cfg)
         pre.watch_identity()
         await pre.prepare_fgw()
@@ -163,10 +170,14 @@ async def dispatch_once(
         if safety.latch.command(
             "hold"
         ):  # the hand-over (hold or DO_REPOSITION) is the service's own
-            hand_over = await _hand_over(
-                fleet, cfg, p, out.arrived if out.arrived is not None else _arrived(fleet, cfg, p)
+            arrived = (
+                out.arrived
+                if out.arrived is not None
+                else _arrived(fleet, gw, p.fgw_target_enu_m, cfg.dispatch.arrival_tolerance_m)
             )
-        summary["fgw"] = fgw_summary(fleet, cfg, hand_over)
+            hand_over = await _hand_over(fleet, gw, p.fgw_target_geo, arrived)
+        summary["fgw"] = fgw_summary(fleet, gw, hand_over)
+        summary["fgws"] = {str(gw): {**summary["fgw"], "target_enu_m": p.fgw_target_enu_m}}
         unwatch()
         reason, code = "all confirmed", EXIT_OK
         if not out.all_confirmed:
@@ -186,20 +197,19 @@ async def dispatch_once(
         return OneShotResult(code, reason, p, summary, time.monotonic() - t0)
 
 
-def _arrived(fleet: Fleet, cfg: ServiceConfig, p: Plan) -> bool:
-    v = fleet.registry.vehicle(cfg.fleet.gateway)
-    if v is None or v.position is None or p.fgw_target_enu_m is None:
+def _arrived(
+    fleet: Fleet, gw: int, target_enu_m: tuple[float, float, float] | None, tol_m: float
+) -> bool:
+    """FGW ``gw`` within ``tol_m`` of ``target_enu_m`` (by its latest position)."""
+    v = fleet.registry.vehicle(gw)
+    if v is None or v.position is None or target_enu_m is None:
         return False
-    return (
-        math.dist(v.position.value.enu.as_tuple(), p.fgw_target_enu_m)
-        <= cfg.dispatch.arrival_tolerance_m
-    )
+    return math.dist(v.position.value.enu.as_tuple(), target_enu_m) <= tol_m
 
 
-def fgw_summary(fleet: Fleet, cfg: ServiceConfig, hand_over: str) -> dict[str, Any]:
-    """The FGW after the dispatch, for ``--json`` and the table: system id, flavour, the mode
+def fgw_summary(fleet: Fleet, gw: int, hand_over: str) -> dict[str, Any]:
+    """FGW ``gw`` after the dispatch, for ``--json`` and the table: system id, flavour, the mode
     used for the move (PX4 OFFBOARD, ArduPilot GUIDED), the hand-over done, its position now."""
-    gw = cfg.fleet.gateway
     v = fleet.registry.vehicle(gw)
     flavour = v.flavour if v is not None else None
     pos = v.position.value.enu.as_tuple() if v is not None and v.position is not None else None
@@ -214,13 +224,12 @@ def fgw_summary(fleet: Fleet, cfg: ServiceConfig, hand_over: str) -> dict[str, A
     }
 
 
-async def _hand_over(fleet: Fleet, cfg: ServiceConfig, p: Plan, arrived: bool) -> str:
-    """Hand the FGW over before the stream stops; what was done: "hold" (arrived),
+async def _hand_over(fleet: Fleet, gw: int, target_geo: GeoPoint | None, arrived: bool) -> str:
+    """Hand FGW ``gw`` over before its stream stops; what was done: "hold" (arrived),
     "reposition" (PX4 not arrived: DO_REPOSITION to the target), "guided target" (ArduPilot
     keeps its GUIDED target), "none" (FGW or target unknown)."""
-    gw = cfg.fleet.gateway
     v = fleet.registry.vehicle(gw)
-    if v is None or p.fgw_target_geo is None:
+    if v is None or target_geo is None:
         return "none"
     done = "guided target"
     if arrived:
@@ -228,7 +237,7 @@ async def _hand_over(fleet: Fleet, cfg: ServiceConfig, p: Plan, arrived: bool) -
         done = "hold"
     elif v.flavour is Flavour.PX4:
         done = "reposition"
-        g = p.fgw_target_geo
+        g = target_geo
         await fleet.commands.command_int(
             gw,
             v.autopilot_component or mavlink2.MAV_COMP_ID_AUTOPILOT1,
@@ -264,11 +273,13 @@ def summary_table(res: OneShotResult) -> Any:
     margins = s.get("margins_db", {})
     snap = s.get("snapshot", {})
     fgw = s.get("fgw") or {}
+    fgws: dict[str, Any] = s.get("fgws") or ({str(fgw["system_id"]): fgw} if fgw else {})
+    faps = [f.system_id for f in res.plan.faps] if res.plan else None
     for sid, v in sorted(snap.items(), key=lambda kv: int(kv[0])):
         pos = v.get("position")
-        role = "FGW" if res.plan and int(sid) not in [f.system_id for f in res.plan.faps] else "FAP"
-        if str(fgw.get("system_id")) == sid and fgw.get("position_after_enu_m") is not None:
-            pos = fgw["position_after_enu_m"]  # after the move, not before
+        role = "FGW" if sid in fgws or (faps is not None and int(sid) not in faps) else "FAP"
+        if sid in fgws and fgws[sid].get("position_after_enu_m") is not None:
+            pos = fgws[sid]["position_after_enu_m"]  # after the move, not before
         c = conf.get(sid, {})
         t.add_row(
             sid,
@@ -280,7 +291,24 @@ def summary_table(res: OneShotResult) -> Any:
             c.get("status", "-"),
         )
     tgt = s.get("fgw_target_enu_m")
-    if tgt:
+    if len(fgws) > 1:  # several FGWs: each with its target, flavour, mode and hand-over
+        per = "; ".join(
+            f"FGW {k} to "
+            + (
+                "-"
+                if g.get("target_enu_m") is None
+                else "({:.2f}, {:.2f}, {:.2f})".format(*g["target_enu_m"])
+            )
+            + f" {g.get('flavour')} in {g.get('mode_used')}, hand-over {g.get('hand_over')}"
+            for k, g in sorted(fgws.items(), key=lambda kv: int(kv[0]))
+        )
+        order = (s.get("transition") or {}).get("order")
+        t.caption = (
+            f"plan {s.get('status')} at {s.get('tx_power_dbm')} dBm; action {s.get('action')}"
+            + (f", flown in the order {order}" if order else "")
+            + f"; arrived {s.get('arrived')}; {per}"
+        )
+    elif tgt:
         t.caption = (
             f"plan {s.get('status')}: FGW to ({tgt[0]:.2f}, {tgt[1]:.2f}, {tgt[2]:.2f}) m at "
             f"{s.get('tx_power_dbm')} dBm; action {s.get('action')}; arrived {s.get('arrived')}"

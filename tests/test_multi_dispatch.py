@@ -1,0 +1,209 @@
+"""`fgwp-mav dispatch` (one shot) with two FGWs, and the daemon's MAVSDK backend with two FGWs.
+
+The dispatch runs as a real process against the simulated fleet (real MAVLink 2 over loopback
+UDP): a PX4 FGW and an ArduPilot FGW. Independent views: the exact K-center of the sim's own
+truth, the sim's TX powers and mode-command counters, and the sim's radio check at every step
+(each FAP served by its nearest FGW)."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import itertools
+import json
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+from aio import free_udp_port, run, until
+from helpers import ORIGIN
+from test_multi_fgw import VENUE, cfg_for, truth
+from test_service import real_time_offboard_loss
+from test_service_processes import PY, ROOT
+
+from sim.demand import Constant
+from sim.faults import FaultEvent
+from sim.fleet import SimFleet
+from sim.motion import MotionLimits
+from sim.vehicle import VehicleSpec
+
+GWS = [1, 8]
+SPEED = 3.0  # simulated seconds per real second
+GCS_ID = 255  # the service's MAVLink system id (the default)
+
+
+def mixed_fleet(fgw8_start=(22.0, 8.0, 14.0)) -> list[VehicleSpec]:
+    """Two clusters on the x axis, a PX4 FGW (1) on the west and an ArduPilot FGW (8) on the
+    east, both a few metres from their K-center targets; every FAP served at 20 dBm."""
+    return [
+        VehicleSpec(1, flavour="px4", role="fgw", start_enu_m=(-26.0, -4.0, 12.0)),
+        VehicleSpec(8, flavour="ardupilot", role="fgw", start_enu_m=fgw8_start),
+        VehicleSpec(2, start_enu_m=(-44.0, 0.0, 10.0), demand=Constant(60.0)),
+        VehicleSpec(3, start_enu_m=(-20.0, 3.0, 10.0), demand=Constant(20.0)),
+        VehicleSpec(4, start_enu_m=(44.0, 0.0, 10.0), demand=Constant(60.0)),
+        VehicleSpec(5, start_enu_m=(20.0, -3.0, 10.0), demand=Constant(20.0)),
+    ]
+
+
+def service_toml(tmp: Path, port: int) -> Path:
+    p = tmp / "service.toml"
+    p.write_text(
+        textwrap.dedent(f"""
+        [venue]
+        min = {VENUE["min"]}
+        max = {VENUE["max"]}
+        [mavlink]
+        listen = "udpin:127.0.0.1:{port}"
+        [fleet]
+        gateway = {GWS}
+        access_points = [2, 3, 4, 5]
+        [dispatch]
+        arrival_timeout_s = 20.0
+        [log]
+        decision_log = "{tmp / "decisions.jsonl"}"
+    """)
+    )
+    return p
+
+
+@contextlib.asynccontextmanager
+async def sim_for(port: int, specs: list[VehicleSpec], max_speed_m_s: float = 8.0):
+    sim = SimFleet(
+        specs,
+        gcs=[("127.0.0.1", port)],
+        origin=ORIGIN,
+        speed=SPEED,
+        limits=MotionLimits(max_speed_m_s=max_speed_m_s),
+    )
+    real_time_offboard_loss(sim, SPEED, 2.0)
+    await sim.start()
+    task = asyncio.create_task(sim.run())
+    try:
+        yield sim
+    finally:
+        task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await task
+        sim.close()
+
+
+async def dispatch_process(svc: Path) -> asyncio.subprocess.Process:
+    return await asyncio.create_subprocess_exec(
+        PY,
+        "-m",
+        "fgwp_mav.cli",
+        "dispatch",
+        "--config",
+        str(svc),
+        "--json",
+        "--timeout",
+        "10",
+        cwd=ROOT,
+        stdout=asyncio.subprocess.PIPE,
+        stderr=asyncio.subprocess.PIPE,
+    )
+
+
+async def finish(proc: asyncio.subprocess.Process, timeout_s: float) -> tuple[str, str]:
+    try:
+        out, err = await asyncio.wait_for(proc.communicate(), timeout_s)
+    finally:
+        if proc.returncode is None:
+            proc.kill()
+            await proc.wait()
+    return out.decode(), err.decode()
+
+
+@pytest.mark.timeout(60)
+def test_dispatch_flies_a_px4_and_an_ardupilot_fgw_make_before_break(tmp_path):
+    """One shot, two FGWs: both end at the K-center of the sim's truth (within the arrival
+    tolerance), the common power is confirmed on every UAV and is the truth's, no FAP is below
+    its required SNR at any sim step of the run, exit 0; the JSON has both FGWs."""
+    port = free_udp_port()
+    svc = service_toml(tmp_path, port)
+    cfg = cfg_for([2, 3, 4, 5])
+
+    async def main():
+        async with sim_for(port, mixed_fleet()) as sim:
+            assert await until(lambda: sim.monitor.samples > 0, 5.0)
+            assert all(ls.served for ls in sim.links())  # served before anything is sent
+            sim.monitor.reset()
+            proc = await dispatch_process(svc)
+            out, err = await finish(proc, 45.0)
+            assert proc.returncode == 0, (proc.returncode, err[-3000:])
+            res = json.loads(out)
+            # the radio check at every step of the whole run: nobody below the required SNR
+            assert sim.monitor.samples > 20 and not sim.monitor.ever_unserved, (
+                sim.monitor.unserved_samples,
+                sim.monitor.min_margin_db,
+            )
+            pl = truth(sim, cfg)
+            tol = cfg.dispatch.arrival_tolerance_m + 0.1
+            fgws = [sim.by_id[s].position_enu for s in GWS]
+            err_m = min(
+                max(float(np.linalg.norm(f - np.array(t))) for f, t in zip(fgws, perm, strict=True))
+                for perm in itertools.permutations(pl.positions)
+            )
+            assert err_m <= tol, (err_m, pl.positions, fgws)
+            powers = sim.tx_powers_dbm()
+            assert set(powers.values()) == {res["tx_power_dbm"]} == {pl.dispatch_tx_power_dbm}
+            assert set(res["confirmed"]) == {"1", "2", "3", "4", "5", "8"}
+            assert all(c["status"] == "confirmed" for c in res["confirmed"].values())
+            assert res["all_confirmed"] and res["arrived"] and res["status"] == "optimal"
+            # the JSON: each FGW by system id, its flavour, mode, target, position, hand-over
+            f = res["fgws"]
+            assert set(f) == {"1", "8"}
+            assert (f["1"]["flavour"], f["1"]["mode_used"]) == ("px4", "OFFBOARD")
+            assert (f["8"]["flavour"], f["8"]["mode_used"]) == ("ardupilot", "GUIDED")
+            for s in ("1", "8"):
+                assert f[s]["hand_over"] == "hold"
+                assert f[s]["target_enu_m"] == pytest.approx(res["fgw_targets_enu_m"][s], abs=1e-3)
+                after = np.array(f[s]["position_after_enu_m"])
+                assert np.linalg.norm(after - f[s]["target_enu_m"]) <= tol
+                assert np.linalg.norm(sim.by_id[int(s)].position_enu - after) <= tol
+            assert sorted(res["transition"]["order"]) == GWS  # both moved, one after the other
+            assert set(res["preflight"]) == {"1", "8"}
+            # handed over: both hold (PX4 AUTO.LOITER; ArduPilot's hold), no stream left
+            assert sim.by_id[1].mode == "AUTO.LOITER" and sim.by_id[8].mode != "GUIDED"
+
+    run(main(), 55)
+
+
+@pytest.mark.timeout(60)
+def test_dispatch_exits_6_when_a_pilot_takes_fgw_8_over_mid_dispatch(tmp_path):
+    """The sim's scripted ``pilot`` event takes FGW 8 (ArduPilot) over while the dispatch flies:
+    the command exits 6 naming FGW 8, sends it no mode command afterwards (the sim's counters),
+    leaves it in the pilot's mode, and never lowers a power (a cancelled transition)."""
+    port = free_udp_port()
+    svc = service_toml(tmp_path, port)
+
+    async def main():
+        # FGW 8 far from its target and slow: it is still flying when the pilot takes it
+        specs = mixed_fleet(fgw8_start=(24.0, 20.0, 20.0))
+        async with sim_for(port, specs, max_speed_m_s=1.5) as sim:
+            fgw8 = sim.by_id[8]
+            before = dict(sim.tx_powers_dbm())
+            proc = await dispatch_process(svc)
+            try:
+                assert await until(lambda: fgw8.mode == "GUIDED", 30.0), fgw8.mode
+                sim.events.append(  # the scripted pilot event, due now
+                    FaultEvent(sim.clock.now(), 8, "pilot", mode="LOITER")
+                )
+                assert await until(lambda: fgw8.mode == "LOITER", 10.0), fgw8.mode
+                sent = fgw8.counters.get(f"set_mode_from_{GCS_ID}", 0)
+            finally:
+                out, err = await finish(proc, 30.0)
+            assert proc.returncode == 6, (proc.returncode, err[-3000:])
+            assert "operator override of FGW 8" in err
+            assert fgw8.counters.get(f"set_mode_from_{GCS_ID}", 0) == sent  # left alone
+            assert fgw8.mode == "LOITER"
+            res = json.loads(out)
+            assert set(res["override"]) == {"8"}
+            assert res["fgws"]["8"]["hand_over"] == "none (operator override)"
+            assert res["fgws"]["1"]["hand_over"] in ("hold", "none")
+            # never lowered: every UAV at least at the power it had before the dispatch
+            now = sim.tx_powers_dbm()
+            assert all(now[s] >= before[s] - 1e-9 for s in before), (before, now)
+
+    run(main(), 55)
