@@ -46,6 +46,7 @@ BRAKE 17); MAVSDK's flight mode, decoded from the heartbeat, confirms them.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import ctypes
 import logging
 import math
@@ -164,6 +165,36 @@ def unroute_mavsdk_logs() -> None:
     log_unsubscribe()
 
 
+_RECHECK_S = 0.25  # how often the systems are looked at again between MAVSDK's new-system events
+
+
+async def _autopilot_of(sdk: Mavsdk, system_id: int) -> System:
+    """The System ``system_id`` once MAVSDK knows it has an autopilot (cancel it for a timeout).
+
+    Woken by MAVSDK's new-system events; MAVSDK has no event for "this system now has an
+    autopilot" (a system first heard through another component gains it later), so the systems
+    are also looked at again every :data:`_RECHECK_S`."""
+    events = sdk.on_new_system()
+    woken: asyncio.Future[Any] = asyncio.ensure_future(anext(events))
+    try:
+        while True:
+            for system in await sdk.get_systems():
+                if (
+                    await system.get_system_id() == system_id
+                    and await system.has_autopilot()
+                    and await system.is_connected()
+                ):
+                    return system
+            await asyncio.wait({woken}, timeout=_RECHECK_S)
+            if woken.done():
+                woken = asyncio.ensure_future(anext(events))
+    finally:
+        woken.cancel()
+        with contextlib.suppress(asyncio.CancelledError, StopAsyncIteration):
+            await woken
+        await events.aclose()
+
+
 class MavsdkVehicle:
     """One vehicle (the first autopilot heard on one connection) through MAVSDK. Build with
     :meth:`connect`; leave with :meth:`close` or ``async with``.
@@ -232,9 +263,12 @@ class MavsdkVehicle:
         min_offboard_stream_s: float = 1.0,
         altitude_frame: AltitudeFrame = AltitudeFrame.AMSL,
         gcs_system_id: int | None = None,
+        system_id: int | None = None,
+        gcs_component_id: int | None = None,
     ) -> MavsdkVehicle:
         """Open ``url`` (``udpin://HOST:PORT`` or ``udpout://HOST:PORT``) and wait up to
-        ``timeout_s`` for the first autopilot heartbeat on it.
+        ``timeout_s`` for the first autopilot heartbeat on it (with ``system_id``: the autopilot
+        of that system, whatever else is heard on the URL, e.g. a router forwarding a fleet).
 
         Raises :class:`TimeoutError` naming the URL when no autopilot appears, and
         :class:`ConnectionError` when MAVSDK cannot open the URL (invalid, port in use).
@@ -255,6 +289,8 @@ class MavsdkVehicle:
         cfg = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
         if gcs_system_id is not None:
             cfg.system_id = gcs_system_id
+        if gcs_component_id is not None:
+            cfg.component_id = gcs_component_id
         sdk = await asyncio.to_thread(Mavsdk, cfg)  # starts MAVSDK's threads: about 10 ms
         try:
             if mavsdk_timeout_s is not None:
@@ -268,12 +304,18 @@ class MavsdkVehicle:
             try:
                 # first_autopilot has its own timeout; the outer one only guards against a hang
                 system = await asyncio.wait_for(
-                    sdk.first_autopilot(timeout_s=timeout_s), timeout_s + 1.0
+                    sdk.first_autopilot(timeout_s=timeout_s)
+                    if system_id is None
+                    else _autopilot_of(sdk, system_id),
+                    timeout_s + (1.0 if system_id is None else 0.0),
                 )
             except TimeoutError:
                 system = None
             if system is None:
-                raise TimeoutError(f"no autopilot heard on {url} within {timeout_s:g} s")
+                which = (
+                    "no autopilot" if system_id is None else f"no autopilot of system {system_id}"
+                )
+                raise TimeoutError(f"{which} heard on {url} within {timeout_s:g} s")
             system_id = await system.get_system_id()
             autopilot = await system.autopilot_type()
             vehicle = cls(
@@ -810,7 +852,8 @@ class MavsdkVehicle:
         reads OFFBOARD within ``timeout_s`` (default ``mode_timeout_s``).
 
         A PX4 is switched only after ``min_offboard_stream_s`` of streaming (MAVSDK itself does not
-        wait). NO_STREAM: no target set yet; NO_VEHICLE: MAVSDK has no connected system;
+        wait); a stream MAVSDK stopped meanwhile (it does on a heartbeat without OFFBOARD) is
+        started again first. NO_STREAM: no target set yet; NO_VEHICLE: MAVSDK has no connected system;
         REJECTED: MAVSDK's COMMAND_DENIED / FAILED / TIMEOUT / BUSY (in ``detail``) or our deadline;
         NOT_CONFIRMED: accepted but the heartbeat did not show it in time.
         """
@@ -832,6 +875,17 @@ class MavsdkVehicle:
                 0.0,
                 detail="MAVSDK: no heartbeat within its 3 s timeout",
             )
+        if (
+            self._mode != FlightMode.OFFBOARD
+            and self._target is not None
+            and not await self._call(self._offboard.is_active, self.call_timeout_s)
+        ):
+            # MAVSDK stops its setpoint stream on an autopilot heartbeat that does not show
+            # OFFBOARD (more than 3 s after its last start), so a target set while another FGW
+            # was being switched may no longer stream: stream it again, afresh
+            self._stream_started_s = None
+            await self.set_position_target(self._target)
+            self._count("stream_restarted")
         if self.autopilot == Autopilot.PX4 and self._mode != FlightMode.OFFBOARD:
             wait = self.min_offboard_stream_s - (time.monotonic() - self._stream_started_s)
             if wait > 0:

@@ -207,3 +207,125 @@ def test_dispatch_exits_6_when_a_pilot_takes_fgw_8_over_mid_dispatch(tmp_path):
             assert all(now[s] >= before[s] - 1e-9 for s in before), (before, now)
 
     run(main(), 55)
+
+
+@pytest.mark.timeout(60)
+def test_mavsdk_backend_flies_both_fgws_through_their_own_mavsdk():
+    """``fgw_backend = "mavsdk"`` with two FGWs: each FGW through its own MAVSDK instance and
+    System (one URL each; every vehicle is heard on both URLs, and each instance takes only its
+    own FGW), never a pymavlink setpoint stream to either; both converge to the K-center of the
+    truth with the common power confirmed on every UAV, and both are held at shutdown."""
+    pytest.importorskip(
+        "mavsdk.asyncio", reason="needs the mavsdk extra: pip install 'fgwp-mav[mavsdk]'"
+    )
+    from test_multi_fgw import converged, two_clusters
+
+    from fgwp_mav.service.daemon import Daemon
+    from fgwp_mav.service.mavsdk_port import MavsdkPort
+    from fleet.mavsdk_backend import MavsdkVehicle
+
+    set_through_mavsdk: list[tuple[int, str, float]] = []  # a spy: the real call, recorded
+    real_set_param = MavsdkVehicle.set_param
+
+    async def spy(self, name, value, *a, **kw):
+        set_through_mavsdk.append((self.system_id, name, value))
+        return await real_set_param(self, name, value, *a, **kw)
+
+    async def main():
+        urls = [f"udpin://127.0.0.1:{free_udp_port()}" for _ in GWS]
+        cfg = cfg_for(
+            [2, 3, 4, 5],
+            fleet={"fgw_backend": "mavsdk", "fgw_mavsdk_url": urls},
+        )
+        specs = two_clusters("px4")
+        d = Daemon(cfg)
+        box: dict = {}
+
+        def ready(dd: Daemon) -> None:
+            sim = SimFleet(
+                specs,
+                gcs=[
+                    dd.fleet.link.local_address,
+                    *(("127.0.0.1", int(u.rsplit(":", 1)[1])) for u in urls),
+                ],
+                origin=ORIGIN,
+                speed=SPEED,
+            )
+            real_time_offboard_loss(sim, SPEED, 2.0)
+            box["sim"] = sim
+            box["start"] = asyncio.ensure_future(sim.start())
+
+        task = asyncio.create_task(d.run(ready=ready))
+        assert await until(lambda: "start" in box, 5.0)
+        await box["start"]
+        sim: SimFleet = box["sim"]
+        sim_task = asyncio.create_task(sim.run())
+        pymavlink_streams: set[int] = set()
+
+        async def watch_streams() -> None:
+            while True:
+                if d.fleet is not None:
+                    pymavlink_streams.update(d.fleet.offboard.streams)
+                await asyncio.sleep(0.05)
+
+        w = asyncio.create_task(watch_streams())
+        try:
+            assert await until(lambda: d.multi is not None, 20.0)
+            ports = {1: d.dispatcher.port.inner, 8: d.multi.ports[8].inner}
+            assert all(isinstance(p, MavsdkPort) for p in ports.values()), ports
+            assert {s: p.fgw.system_id for s, p in ports.items()} == {1: 1, 8: 8}
+            assert {s: p.fgw.url for s, p in ports.items()} == {1: urls[0], 8: urls[1]}
+            ok, why = await converged(d, sim, cfg, 30.0)
+            assert ok, why
+            assert sim.by_id[1].mode == "OFFBOARD" and sim.by_id[8].mode == "OFFBOARD"
+            for s, p in ports.items():  # positions and the FGW's own TX power through MAVSDK
+                assert p.fgw.counters.get("positions", 0) > 0, (s, p.fgw.counters)
+                last = [v for sid, n, v in set_through_mavsdk if sid == s and n == "WIFI_TXPWR"]
+                assert last and last[-1] == sim.by_id[s].tx_power_dbm, (s, set_through_mavsdk)
+            assert not pymavlink_streams & set(GWS), pymavlink_streams
+        finally:
+            w.cancel()
+            d.stop()
+            await asyncio.wait_for(task, 20.0)
+            sim_task.cancel()
+            sim.close()
+        assert sim.by_id[1].mode == "AUTO.LOITER" and sim.by_id[8].mode == "AUTO.LOITER"
+
+    MavsdkVehicle.set_param = spy  # type: ignore[method-assign]
+    try:
+        run(main(), 55)
+    finally:
+        MavsdkVehicle.set_param = real_set_param  # type: ignore[method-assign]
+
+
+def test_fgw_mavsdk_url_one_per_fgw_named_with_its_source(tmp_path):
+    """``fgw_mavsdk_url``: a string for one FGW, a list as long as ``gateway`` for several; a
+    wrong one is a one-line error naming the key and where the value came from."""
+    pytest.importorskip(
+        "mavsdk.asyncio", reason="needs the mavsdk extra: pip install 'fgwp-mav[mavsdk]'"
+    )
+    from fgwp_mav.service.config import ConfigError, load_config
+
+    f = tmp_path / "c.toml"
+    head = '[fleet]\ngateway = [1, 8]\naccess_points = [2]\nfgw_backend = "mavsdk"\n'
+    a, b = "udpin://127.0.0.1:14541", "udpin://127.0.0.1:14542"
+    f.write_text(head + f'fgw_mavsdk_url = ["{a}", "{b}"]\n')
+    assert load_config(f, {}).fleet.fgw_mavsdk_urls == [a, b]
+    for bad, why in (
+        (f'"{a}"', "one URL for the 2 FGWs"),
+        (f'["{a}"]', "1 URL(s) for the 2 FGW(s)"),
+        (f'["{a}", "{a}"]', "the same URL twice"),
+    ):
+        f.write_text(head + f"fgw_mavsdk_url = {bad}\n")
+        with pytest.raises(ConfigError) as e:
+            load_config(f, {})
+        text = str(e.value)
+        assert text.startswith(f"{f}: fleet.fgw_mavsdk_url: ") and why in text, text
+        assert "\n" not in text
+    f.write_text(head)  # the value from the environment: the variable is named
+    env = {"FGWP_FLEET__FGW_MAVSDK_URL": f'["{a}"]'}
+    with pytest.raises(ConfigError, match="environment variable FGWP_FLEET__FGW_MAVSDK_URL"):
+        load_config(f, env)
+    # one FGW: the single string keeps working (and a one-element list too)
+    f.write_text(f'[fleet]\ngateway = 1\naccess_points = [2]\nfgw_mavsdk_url = "{a}"\n')
+    assert load_config(f, {}).fleet.fgw_mavsdk_urls == [a]

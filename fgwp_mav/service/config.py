@@ -19,6 +19,7 @@ from pydantic import (
     Field,
     PrivateAttr,
     ValidationError,
+    ValidationInfo,
     field_serializer,
     field_validator,
     model_validator,
@@ -111,7 +112,9 @@ class FleetCfg(_Strict):
     setpoint_rate_hz: float = Field(10.0, gt=2.0, le=100.0)
     altitude_frame: Literal["relative", "amsl"] = "relative"
     fgw_backend: Literal["mavlink", "mavsdk"] = "mavlink"
-    fgw_mavsdk_url: str = "udpin://127.0.0.1:14541"
+    # one MAVSDK URL per FGW with fgw_backend = "mavsdk": a string for one FGW, a list (as long as
+    # ``gateway``, in its order) for several
+    fgw_mavsdk_url: str | list[str] = "udpin://127.0.0.1:14541"
     param_timeout_s: float = Field(0.5, gt=0)
     param_retries: int = Field(3, ge=0, le=20)
     command_timeout_s: float = Field(0.5, gt=0)
@@ -123,6 +126,34 @@ class FleetCfg(_Strict):
         if v == "mavsdk" and not mavsdk_installed():
             raise ValueError(MAVSDK_MISSING)
         return v
+
+    @field_validator("fgw_mavsdk_url")
+    @classmethod
+    def _one_url_per_fgw(cls, v: str | list[str], info: ValidationInfo) -> str | list[str]:
+        """A list has one URL per FGW; several FGWs through MAVSDK need the list (one MAVSDK
+        instance and System each)."""
+        gw = info.data.get("gateway")
+        n = len(gw) if isinstance(gw, list) else 1
+        if isinstance(v, list):
+            if gw is not None and len(v) != n:
+                raise ValueError(
+                    f"{len(v)} URL(s) for the {n} FGW(s) of gateway = {gw}: one URL per FGW, "
+                    "in the order of gateway"
+                )
+            if len(set(v)) != len(v):
+                raise ValueError("the same URL twice: one MAVSDK connection per FGW")
+        elif n > 1 and info.data.get("fgw_backend") == "mavsdk":
+            raise ValueError(
+                f'one URL for the {n} FGWs of gateway = {gw} with fgw_backend = "mavsdk": '
+                "give a list, one URL per FGW, in the order of gateway"
+            )
+        return v
+
+    @property
+    def fgw_mavsdk_urls(self) -> list[str]:
+        """Each FGW's MAVSDK URL, in ``gateways`` order."""
+        v = self.fgw_mavsdk_url
+        return list(v) if isinstance(v, list) else [v]
 
     _gateways: list[int] = PrivateAttr(default_factory=list)
 

@@ -176,15 +176,15 @@ class Daemon:
         async with Fleet.open(fleet_config(self.cfg)) as fleet:
             self.fleet = fleet
             self.tlog = start_tlog(self.cfg, fleet, self._alarm)
-            mavsdk_port = None
+            mavsdk_ports: list[Any] = []  # every FGW through MAVSDK: one MavsdkPort each
             if self.cfg.fleet.fgw_backend == "mavsdk" and self._custom_port is None:
-                from .mavsdk_port import MavsdkPort
+                from .mavsdk_port import connect_all
 
                 if ready:
                     ready(self)  # the FGW must be out there before MAVSDK can find it
                     ready = None
-                mavsdk_port = await MavsdkPort.connect(fleet, self.cfg)
-                port: FleetPort = mavsdk_port
+                mavsdk_ports = await connect_all(fleet, self.cfg)
+                port: FleetPort = mavsdk_ports[0]
             else:
                 port = self.port_factory(fleet)
             gw = self.cfg.fleet.gateway
@@ -195,7 +195,7 @@ class Daemon:
             self.safety.on_event(self._on_safety_event)
             self.safety.on_position(self._on_fgw_position)
             self.dispatcher = Dispatcher(port, self.cfg, self.clock)
-            unwatch_more = self._attach_more_fgws(fleet, port)
+            unwatch_more = self._attach_more_fgws(fleet, port, {p.gw: p for p in mavsdk_ports})
             fleet.registry.on_event(self._on_vehicle_event)
             self.preflight = Preflight(fleet, self.cfg, self._alarm, self.clock)
             self.preflight.start()
@@ -220,8 +220,8 @@ class Daemon:
                 unwatch()
                 unwatch_more()
                 await asyncio.to_thread(self.decisions.close)
-                if mavsdk_port is not None:
-                    await mavsdk_port.close()
+                for mp in mavsdk_ports:
+                    await mp.close()
 
     async def _shutdown(self, port: FleetPort) -> None:
         """Hold the FGW before the stream stops (PX4 would fail-safe otherwise)."""
@@ -243,9 +243,12 @@ class Daemon:
 
             await shutdown_more(self.multi, self.fleet, self.cfg.dispatch.mode_timeout_s + 2.0)
 
-    def _attach_more_fgws(self, fleet: Fleet, port: FleetPort) -> Callable[[], None]:
+    def _attach_more_fgws(
+        self, fleet: Fleet, port: FleetPort, inner_ports: dict[int, FleetPort]
+    ) -> Callable[[], None]:
         """Several FGWs (``[fleet] gateway = [..]``): one Safety and SafePort for each of the
-        others (service/multi_fgw.py); the first keeps the daemon's own."""
+        others (service/multi_fgw.py; over ``inner_ports[sid]`` when given, e.g. MAVSDK); the
+        first keeps the daemon's own."""
         gws = self.cfg.fleet.gateways
         if len(gws) < 2:
             return lambda: None
@@ -253,7 +256,12 @@ class Daemon:
 
         assert self.dispatcher is not None
         ports, safeties, unwatch = more_fgw_ports(
-            fleet, self.cfg, self._planned_fap_positions, self._on_safety_event, self._wake.set
+            fleet,
+            self.cfg,
+            self._planned_fap_positions,
+            self._on_safety_event,
+            self._wake.set,
+            inner_ports=inner_ports,
         )
         self.multi = MultiDispatch(
             self.dispatcher,

@@ -22,31 +22,39 @@ log = logging.getLogger("fgwp_mav.mavsdk_port")
 
 
 class MavsdkPort:
-    def __init__(self, fleet: Fleet, cfg: ServiceConfig, fgw: MavsdkVehicle):
+    """One FGW (``gw``, default the first) through its own MAVSDK instance and System."""
+
+    def __init__(self, fleet: Fleet, cfg: ServiceConfig, fgw: MavsdkVehicle, gw: int | None = None):
         self.fleet, self.cfg, self.fgw = fleet, cfg, fgw
-        self.gw = cfg.fleet.gateway
+        self.gw = cfg.fleet.gateway if gw is None else gw
+        # the FGWs whose TX power this port sets through MAVSDK (its own; with several FGWs
+        # through MAVSDK, every one of them: connect_all)
+        self.fgws: dict[int, MavsdkVehicle] = {self.gw: fgw}
         self._target_task: asyncio.Task | None = None
 
     @classmethod
     async def connect(
-        cls, fleet: Fleet, cfg: ServiceConfig, timeout_s: float = 10.0
+        cls, fleet: Fleet, cfg: ServiceConfig, timeout_s: float = 10.0, gw: int | None = None
     ) -> MavsdkPort:
+        """FGW ``gw`` (default the first) on its URL of ``fgw_mavsdk_url`` (the one at its index
+        in ``gateway``); only that system's autopilot is taken, whatever else the URL hears."""
+        gws = cfg.fleet.gateways
+        gw = gws[0] if gw is None else gw
+        url = cfg.fleet.fgw_mavsdk_urls[gws.index(gw)]
         o = cfg.venue.origin
         fgw = await MavsdkVehicle.connect(
-            cfg.fleet.fgw_mavsdk_url,
+            url,
             GeoPoint(o.lat, o.lon, o.alt),
             timeout_s=timeout_s,
             mode_timeout_s=cfg.dispatch.mode_timeout_s,
             altitude_frame=AltitudeFrame(cfg.fleet.altitude_frame),
             gcs_system_id=cfg.mavlink.system_id,
+            system_id=gw,
         )
-        if fgw.system_id != cfg.fleet.gateway:
+        if fgw.system_id != gw:  # (connect takes only that system: a guard, not expected)
             await fgw.close()
-            raise ConnectionError(
-                f"{cfg.fleet.fgw_mavsdk_url}: system {fgw.system_id} answered, "
-                f"not the gateway {cfg.fleet.gateway}"
-            )
-        return cls(fleet, cfg, fgw)
+            raise ConnectionError(f"{url}: system {fgw.system_id} answered, not the gateway {gw}")
+        return cls(fleet, cfg, fgw, gw)
 
     async def close(self) -> None:
         if self._target_task is not None:
@@ -54,8 +62,10 @@ class MavsdkPort:
         await self.fgw.close()
 
     async def set_power(self, systems: list[int], power_dbm: float) -> dict[int, ParamResult]:
+        """Every FGW through MAVSDK (its own, or another FGW's in :attr:`fgws`), the FAPs
+        through the fleet link."""
         r = self.cfg.radio
-        faps = [s for s in systems if s != self.gw]
+        faps = [s for s in systems if s not in self.fgws]
         async with asyncio.TaskGroup() as tg:
             t_faps = tg.create_task(
                 self.fleet.params.set_many(
@@ -65,32 +75,30 @@ class MavsdkPort:
                     ParamType.REAL32,
                 )
             )
-            t_gw = (
-                tg.create_task(
-                    self.fgw.set_param(
+            t_gws = {
+                s: tg.create_task(
+                    self.fgws[s].set_param(
                         r.tx_power_param, power_dbm, component_id=r.tx_power_component
                     )
                 )
-                if self.gw in systems
-                else None
-            )
+                for s in systems
+                if s in self.fgws
+            }
         out = {s: v for (s, _), v in t_faps.result().items()}
-        if t_gw is not None:
-            out[self.gw] = t_gw.result()
+        out.update({s: t.result() for s, t in t_gws.items()})
         return out
 
     async def read_power(self, systems: list[int]) -> dict[int, ParamResult]:
         r = self.cfg.radio
         async with asyncio.TaskGroup() as tg:
             tasks = {
-                s: tg.create_task(self.fleet.params.get(s, r.tx_power_component, r.tx_power_param))
-                for s in systems
-                if s != self.gw
-            }
-            if self.gw in systems:
-                tasks[self.gw] = tg.create_task(
-                    self.fgw.get_param(r.tx_power_param, component_id=r.tx_power_component)
+                s: tg.create_task(
+                    self.fgws[s].get_param(r.tx_power_param, component_id=r.tx_power_component)
+                    if s in self.fgws
+                    else self.fleet.params.get(s, r.tx_power_component, r.tx_power_param)
                 )
+                for s in systems
+            }
         return {s: t.result() for s, t in tasks.items()}
 
     def set_fgw_target(self, target: GeoPoint) -> None:
@@ -135,3 +143,25 @@ class MavsdkPort:
     def fgw_alive(self) -> bool:
         v = self.fleet.registry.vehicle(self.gw)
         return bool(v and v.alive)
+
+
+async def connect_all(
+    fleet: Fleet, cfg: ServiceConfig, timeout_s: float = 10.0
+) -> list[MavsdkPort]:
+    """A :class:`MavsdkPort` for every FGW of ``gateway`` (one MAVSDK instance each), connected
+    together; none is left open when one fails."""
+    tasks = [
+        asyncio.ensure_future(MavsdkPort.connect(fleet, cfg, timeout_s, gw))
+        for gw in cfg.fleet.gateways
+    ]
+    results = await asyncio.gather(*tasks, return_exceptions=True)
+    failed = [r for r in results if isinstance(r, BaseException)]
+    if failed:
+        for r in results:
+            if isinstance(r, MavsdkPort):
+                await r.close()
+        raise failed[0]
+    ports: list[MavsdkPort] = list(results)  # type: ignore[arg-type]
+    for p in ports:  # any port sets every FGW's power through that FGW's own MAVSDK
+        p.fgws = {q.gw: q.fgw for q in ports}
+    return ports

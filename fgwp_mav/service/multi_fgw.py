@@ -372,6 +372,17 @@ class MultiDispatch:
                 res = await self.ports[s].start_offboard()
                 out.mode = res if out.mode is None or res.ok is False else out.mode
                 out.modes[str(s)] = res
+        failed = [s for s, r in out.modes.items() if not r.ok]
+        if failed:  # no FGW flown while one is not under offboard control: the next plan retries
+            out.arrived = False
+            out.detail = (
+                f"FGW(s) {', '.join(failed)} not under offboard control "
+                f"({'; '.join(f'{out.modes[s].status}: {out.modes[s].detail}' for s in failed)}): "
+                f"nothing flown, the power stays at {hold:g} dBm"
+            )
+            out.elapsed_s = d.clock() - t0
+            d._phase("done", plan)
+            return out
         for s in order:
             self.ports[s].set_fgw_target(_geo(cfg, ends[s]))  # type: ignore[arg-type]
             late = await self._wait_all([s], ends)  # type: ignore[arg-type]
