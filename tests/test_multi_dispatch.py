@@ -11,6 +11,7 @@ import asyncio
 import contextlib
 import itertools
 import json
+import math
 import textwrap
 from pathlib import Path
 
@@ -205,6 +206,49 @@ def test_dispatch_exits_6_when_a_pilot_takes_fgw_8_over_mid_dispatch(tmp_path):
             # never lowered: every UAV at least at the power it had before the dispatch
             now = sim.tx_powers_dbm()
             assert all(now[s] >= before[s] - 1e-9 for s in before), (before, now)
+
+    run(main(), 55)
+
+
+@pytest.mark.timeout(60)
+def test_dispatch_names_a_missing_fgw_and_flies_none_when_one_is_unfit(tmp_path):
+    """FGW 8 not heard: exit 3 naming it. FGW 8 on the ground (its own preflight gate): exit 7
+    naming it, and nothing is sent to any FGW (no mode command, no setpoint) nor any power."""
+    port = free_udp_port()
+    svc = service_toml(tmp_path, port)
+
+    async def main():
+        without_8 = [v for v in mixed_fleet() if v.system_id != 8]
+        async with sim_for(port, without_8):
+            proc = await asyncio.create_subprocess_exec(
+                PY,
+                "-m",
+                "fgwp_mav.cli",
+                "dispatch",
+                "--config",
+                str(svc),
+                "--timeout",
+                "1.5",
+                cwd=ROOT,
+                stdout=asyncio.subprocess.PIPE,
+                stderr=asyncio.subprocess.PIPE,
+            )
+            _, err = await finish(proc, 30.0)
+            assert proc.returncode == 3 and "FGW 8" in err and "FGW 1" not in err, err[-2000:]
+        specs = mixed_fleet()
+        specs[1].airborne = False  # FGW 8 landed, disarmed
+        async with sim_for(port, specs) as sim:
+            proc = await dispatch_process(svc)
+            out, err = await finish(proc, 30.0)
+            assert proc.returncode == 7, (proc.returncode, err[-2000:])
+            res = json.loads(out)
+            assert res["action"].startswith("none: FGW not flown: FGW 8: ")
+            assert res["preflight"]["8"]["blocked"] and res["preflight"]["1"]["blocked"] is None
+            for s in GWS:
+                v = sim.by_id[s]
+                assert not v.counters.get(f"set_mode_from_{GCS_ID}"), (s, v.counters)
+                assert v.last_setpoint_s == -math.inf, s
+            assert not any(v.counters.get("param_set") for v in sim.vehicles)
 
     run(main(), 55)
 

@@ -142,9 +142,10 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="one shot: wait for the FAPs, plan, dispatch, confirm, exit",
         description=(
             "Exit codes: 0 all confirmed, 1 bad configuration, 2 plan infeasible / over capacity (p_max dispatched), "
-            "3 FAPs or FGW not heard in time, 4 not everything confirmed, 6 operator override (the FGW was "
+            "3 FAPs or an FGW not heard in time, 4 not everything confirmed, 6 operator override (an FGW was "
             "switched away from offboard while dispatch ran: it stopped at once and left the mode alone), "
-            "7 the FGW not fit to fly (preflight: failsafe audit, fence, battery, landed; nothing sent)."
+            "7 an FGW not fit to fly (preflight: failsafe audit, fence, battery, landed; nothing sent). "
+            "With several FGWs ([fleet] gateway = [1, 8]) every FGW is flown and waited for."
         ),
     )
     dsp.add_argument("--config", help="TOML service configuration (default: as for the daemon)")
@@ -153,7 +154,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--timeout", type=float, default=10.0, help="seconds to wait for the FAPs (default 10)"
     )
     dsp.add_argument(
-        "--wait-arrival", action="store_true", help="also wait until the FGW is at its target"
+        "--wait-arrival",
+        action="store_true",
+        help="also wait until the FGW is at its target (always, with several FGWs)",
     )
     dsp.set_defaults(func=cmd_dispatch)
 

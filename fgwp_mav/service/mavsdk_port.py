@@ -3,6 +3,10 @@
 MAVSDK streams the FGW's setpoints itself (about 20 Hz) and confirms its modes from the heartbeat;
 the TX power of the FGW is set on its component ``tx_power_component`` through MAVSDK's Param
 plugin; everything else (the FAPs, the registry, the alarms) stays on the pymavlink link.
+
+Several FGWs (``gateway = [1, 8]``): one MAVSDK instance and ``System`` per FGW, each on its own URL
+of ``fgw_mavsdk_url`` (a list in the order of ``gateway``) and taking only that system's autopilot
+(:func:`connect_all`); any port sets every FGW's TX power through that FGW's own MAVSDK.
 """
 
 from __future__ import annotations

@@ -9,6 +9,8 @@ and sent nothing more to the FGW; 7 the FGW is not fit to fly (preflight, see do
 blocking failsafe finding with ``failsafe_policy = "require"``, the fence upload not confirmed with
 ``fence = "upload"``, the FGW disarmed, landed or below ``fgw_battery_min_pct``): nothing was sent
 to it and no power was changed. A power-down always waits for the FGW's arrival (make-before-break).
+With several FGWs (``[fleet] gateway = [1, 8]``) the same codes apply to any FGW and the dispatch is
+the daemon's transition for all of them: :mod:`oneshot_multi`.
 
 Taking control is what the operator asked for: ``dispatch`` may switch the FGW to offboard at its
 start, whatever mode it is in (:mod:`safety`, ``first_sight_counts=False``).
