@@ -202,7 +202,8 @@ def test_dispatch_exits_6_when_a_pilot_takes_fgw_8_over_mid_dispatch(tmp_path):
             res = json.loads(out)
             assert set(res["override"]) == {"8"}
             assert res["fgws"]["8"]["hand_over"] == "none (operator override)"
-            assert res["fgws"]["1"]["hand_over"] in ("hold", "none")
+            assert res["fgws"]["1"]["hand_over"] == "hold"  # the service's own FGW: held
+            assert sim.by_id[1].mode == "AUTO.LOITER"
             # never lowered: every UAV at least at the power it had before the dispatch
             now = sim.tx_powers_dbm()
             assert all(now[s] >= before[s] - 1e-9 for s in before), (before, now)
@@ -373,3 +374,48 @@ def test_fgw_mavsdk_url_one_per_fgw_named_with_its_source(tmp_path):
     # one FGW: the single string keeps working (and a one-element list too)
     f.write_text(f'[fleet]\ngateway = 1\naccess_points = [2]\nfgw_mavsdk_url = "{a}"\n')
     assert load_config(f, {}).fleet.fgw_mavsdk_urls == [a]
+
+
+def test_dispatch_table_shows_every_fgw_after_the_move():
+    from rich.console import Console
+
+    from fgwp_mav.service.oneshot import OneShotResult, summary_table
+
+    def fgw(sid: int, flavour: str, mode: str, after: list[float]) -> dict:
+        return {
+            "system_id": sid,
+            "flavour": flavour,
+            "mode_used": mode,
+            "hand_over": "hold",
+            "position_after_enu_m": after,
+            "target_enu_m": after,
+        }
+
+    s = {
+        "snapshot": {
+            "1": {"position": [-30.0, 0.0, 12.0]},
+            "2": {"position": [-44.0, 0.0, 10.0], "demand_mbps": 60.0},
+            "8": {"position": [30.0, 0.0, 12.0]},
+        },
+        "confirmed": {k: {"status": "confirmed", "value": 2.0} for k in ("1", "2", "8")},
+        "fgws": {
+            "1": fgw(1, "px4", "OFFBOARD", [-38.2, 0.7, 10.0]),
+            "8": fgw(8, "ardupilot", "GUIDED", [38.2, -0.7, 10.0]),
+        },
+        "fgw_target_enu_m": [-38.2, 0.7, 10.0],
+        "transition": {"order": [1, 8]},
+        "status": "optimal",
+        "tx_power_dbm": 2.0,
+        "action": "move_then_lower",
+        "arrived": True,
+    }
+    console = Console(width=250, record=True)
+    console.print(summary_table(OneShotResult(0, "all confirmed", None, s)))
+    text = " ".join(console.export_text().split())
+    assert "(-38.2, 0.7, 10.0)" in text and "(38.2, -0.7, 10.0)" in text
+    assert "(-30.0, 0.0, 12.0)" not in text and "(30.0, 0.0, 12.0)" not in text
+    assert "FGW 1 to (-38.20, 0.70, 10.00) px4 in OFFBOARD, hand-over hold" in text
+    assert "FGW 8 to (38.20, -0.70, 10.00) ardupilot in GUIDED, hand-over hold" in text
+    assert "flown in the order [1, 8]" in text
+    assert "1 │ FGW │ (-38.2, 0.7, 10.0)" in text and "8 │ FGW │ (38.2, -0.7, 10.0)" in text
+    assert "2 │ FAP │ (-44.0, 0.0, 10.0)" in text
