@@ -255,6 +255,50 @@ def test_dispatch_names_a_missing_fgw_and_flies_none_when_one_is_unfit(tmp_path)
 
 
 @pytest.mark.timeout(60)
+def test_no_fgw_is_flown_while_one_refuses_offboard_and_the_next_plan_retries():
+    """The daemon: FGW 8's first switch to offboard is refused. That transition flies no FGW
+    (FGW 1 stays where it is, the power stays raised) instead of waiting for an arrival that
+    cannot come; the next plan dispatches again and both FGWs converge."""
+    from test_multi_fgw import converged, two_clusters
+    from test_service import daemon_and_sim
+
+    from fleet.offboard import ModeResult, ModeStatus
+
+    async def main():
+        specs = two_clusters("px4")
+        specs[0].start_enu_m = (-24.0, 6.0, 14.0)  # both a few metres from their targets
+        specs[1].start_enu_m = (24.0, -6.0, 14.0)
+        cfg = cfg_for([2, 3, 4, 5])
+        async with daemon_and_sim(specs, cfg, speed=SPEED) as (d, sim):
+            assert await until(lambda: d.multi is not None, 10.0)
+            port8, refused = d.multi.ports[8], []
+            real_start = port8.start_offboard
+
+            async def refuse_once() -> ModeResult:
+                if not refused:
+                    refused.append(sim.by_id[1].position_enu.copy())
+                    return ModeResult(ModeStatus.REJECTED, 8, "offboard", 0.0, detail="test")
+                return await real_start()
+
+            port8.start_offboard = refuse_once
+            done_at: list = []  # FGW 1's position when the refused transition ended
+
+            def on_phase(name: str, _p) -> None:
+                if name == "done" and refused and not done_at:
+                    done_at.append(sim.by_id[1].position_enu.copy())
+
+            d.dispatcher.on_phase = on_phase
+            assert await until(lambda: bool(done_at), 20.0), "the refused transition never ended"
+            assert np.linalg.norm(done_at[0] - refused[0]) < 0.2, (refused, done_at)
+            entries = [e for e in d.decisions.since(None, 200) if e.get("detail")]
+            assert any("FGW(s) 8 not under offboard control" in e["detail"] for e in entries)
+            ok, why = await converged(d, sim, cfg, 30.0)  # dispatched again: both arrive
+            assert ok, why
+
+    run(main(), 55)
+
+
+@pytest.mark.timeout(60)
 def test_mavsdk_backend_flies_both_fgws_through_their_own_mavsdk():
     """``fgw_backend = "mavsdk"`` with two FGWs: each FGW through its own MAVSDK instance and
     System (one URL each; every vehicle is heard on both URLs, and each instance takes only its

@@ -374,6 +374,8 @@ class MultiDispatch:
                 out.modes[str(s)] = res
         failed = [s for s, r in out.modes.items() if not r.ok]
         if failed:  # no FGW flown while one is not under offboard control: the next plan retries
+            for s in order:  # bound where they hold (their start), so the hysteresis sees a move
+                self.targets_enu[s] = starts[s]  # type: ignore[assignment]
             out.arrived = False
             out.detail = (
                 f"FGW(s) {', '.join(failed)} not under offboard control "
