@@ -853,7 +853,9 @@ class MavsdkVehicle:
 
         A PX4 is switched only after ``min_offboard_stream_s`` of streaming (MAVSDK itself does not
         wait); a stream MAVSDK stopped meanwhile (it does on a heartbeat without OFFBOARD) is
-        started again first. NO_STREAM: no target set yet; NO_VEHICLE: MAVSDK has no connected system;
+        started again first.
+
+        NO_STREAM: no target set yet; NO_VEHICLE: MAVSDK has no connected system;
         REJECTED: MAVSDK's COMMAND_DENIED / FAILED / TIMEOUT / BUSY (in ``detail``) or our deadline;
         NOT_CONFIRMED: accepted but the heartbeat did not show it in time.
         """

@@ -142,9 +142,10 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="one shot: wait for the FAPs, plan, dispatch, confirm, exit",
         description=(
             "Exit codes: 0 all confirmed, 1 bad configuration, 2 plan infeasible / over capacity (p_max dispatched), "
-            "3 FAPs or an FGW not heard in time, 4 not everything confirmed, 6 operator override (an FGW was "
-            "switched away from offboard while dispatch ran: it stopped at once and left the mode alone), "
-            "7 an FGW not fit to fly (preflight: failsafe audit, fence, battery, landed; nothing sent). "
+            "3 FAPs or an FGW not heard in time, 4 not everything confirmed, 6 operator override "
+            "(an FGW was switched away from offboard while dispatch ran: it stopped at once and "
+            "left the mode alone), 7 an FGW not fit to fly (preflight: failsafe audit, fence, "
+            "battery, landed; nothing sent). "
             "With several FGWs ([fleet] gateway = [1, 8]) every FGW is flown and waited for."
         ),
     )
