@@ -239,6 +239,7 @@ class MavsdkVehicle:
         self._param_locks: dict[tuple[int, str], asyncio.Lock] = {}
         self._plugin_lock = asyncio.Lock()
         self._position: Timed[Position] | None = None
+        self._positioned = asyncio.Event()  # set by the first plausible position
         self._home_amsl_m: float | None = None
         self._heading_deg: float | None = None
         self._mode: FlightMode | None = None
@@ -420,6 +421,15 @@ class MavsdkVehicle:
         the NaNs MAVSDK reports before a fix, are dropped and counted)."""
         return self._position
 
+    async def wait_position(self, timeout_s: float) -> bool:
+        """Wait (woken by the position subscription) for the first plausible position; False if
+        none came within ``timeout_s``."""
+        try:
+            await asyncio.wait_for(self._positioned.wait(), timeout_s)
+        except TimeoutError:
+            return False
+        return True
+
     def _count(self, what: str) -> None:
         self.counters[what] = self.counters.get(what, 0) + 1
 
@@ -441,6 +451,7 @@ class MavsdkVehicle:
             if math.isfinite(rel):
                 self._home_amsl_m = alt - rel
             self._count("positions")
+            self._positioned.set()
 
     async def _watch_heading(self) -> None:
         async for h in self._telemetry.subscribe_heading():

@@ -47,7 +47,14 @@ def mixed_fleet(fgw8_start=(22.0, 8.0, 14.0)) -> list[VehicleSpec]:
     ]
 
 
-def service_toml(tmp: Path, port: int) -> Path:
+def service_toml(
+    tmp: Path,
+    port: int,
+    fleet_extra: str = "",
+    mavlink_extra: str = "",
+    gateway: object = GWS,
+    faps: object = (2, 3, 4, 5),
+) -> Path:
     p = tmp / "service.toml"
     p.write_text(
         textwrap.dedent(f"""
@@ -56,9 +63,11 @@ def service_toml(tmp: Path, port: int) -> Path:
         max = {VENUE["max"]}
         [mavlink]
         listen = "udpin:127.0.0.1:{port}"
+        {mavlink_extra}
         [fleet]
-        gateway = {GWS}
-        access_points = [2, 3, 4, 5]
+        gateway = {gateway}
+        access_points = {list(faps)}
+        {fleet_extra}
         [dispatch]
         arrival_timeout_s = 20.0
         [log]
@@ -69,10 +78,12 @@ def service_toml(tmp: Path, port: int) -> Path:
 
 
 @contextlib.asynccontextmanager
-async def sim_for(port: int, specs: list[VehicleSpec], max_speed_m_s: float = 8.0):
+async def sim_for(
+    port: int, specs: list[VehicleSpec], max_speed_m_s: float = 8.0, more_gcs: tuple = ()
+):
     sim = SimFleet(
         specs,
-        gcs=[("127.0.0.1", port)],
+        gcs=[("127.0.0.1", port), *more_gcs],
         origin=ORIGIN,
         speed=SPEED,
         limits=MotionLimits(max_speed_m_s=max_speed_m_s),
@@ -294,6 +305,101 @@ def test_no_fgw_is_flown_while_one_refuses_offboard_and_the_next_plan_retries():
             assert any("FGW(s) 8 not under offboard control" in e["detail"] for e in entries)
             ok, why = await converged(d, sim, cfg, 30.0)  # dispatched again: both arrive
             assert ok, why
+
+    run(main(), 55)
+
+
+@pytest.mark.timeout(60)
+def test_dispatch_flies_both_fgws_through_their_own_mavsdk(tmp_path):
+    """``fgwp-mav dispatch`` with ``fgw_backend = "mavsdk"`` and one URL per FGW: every setpoint
+    either FGW receives comes from MAVSDK (component 190; the service's pymavlink link is given
+    component 200 here, and the sim records who sent each setpoint), both end at the K-center
+    of the truth, the common power is confirmed on every UAV, both are held, exit 0."""
+    pytest.importorskip(
+        "mavsdk.asyncio", reason="needs the mavsdk extra: pip install 'fgwp-mav[mavsdk]'"
+    )
+    port, mports = free_udp_port(), [free_udp_port() for _ in GWS]
+    urls = [f"udpin://127.0.0.1:{m}" for m in mports]
+    svc = service_toml(
+        tmp_path,
+        port,
+        fleet_extra=f'fgw_backend = "mavsdk"\nfgw_mavsdk_url = {json.dumps(urls)}',
+        mavlink_extra="component_id = 200",
+    )
+    cfg = cfg_for([2, 3, 4, 5])
+
+    async def main():
+        specs = [v for v in mixed_fleet() if v.system_id != 8]
+        specs.insert(1, VehicleSpec(8, role="fgw", start_enu_m=(22.0, 8.0, 14.0)))  # PX4 too
+        more = tuple(("127.0.0.1", m) for m in mports)
+        async with sim_for(port, specs, more_gcs=more) as sim:
+            senders: dict[int, set[int]] = {s: set() for s in GWS}
+            for s in GWS:
+                modes = sim.by_id[s].modes
+                real = modes.position_target
+
+                def spy(m, s=s, real=real):
+                    senders[s].add(m.get_srcComponent())
+                    return real(m)
+
+                modes.position_target = spy
+            proc = await dispatch_process(svc)
+            out, err = await finish(proc, 45.0)
+            assert proc.returncode == 0, (proc.returncode, err[-3000:])
+            res = json.loads(out)
+            assert senders == {1: {190}, 8: {190}}, senders  # MAVSDK's, never the link's 200
+            pl = truth(sim, cfg)
+            tol = cfg.dispatch.arrival_tolerance_m + 0.1
+            fgws = [sim.by_id[s].position_enu for s in GWS]
+            err_m = min(
+                max(float(np.linalg.norm(f - np.array(t))) for f, t in zip(fgws, perm, strict=True))
+                for perm in itertools.permutations(pl.positions)
+            )
+            assert err_m <= tol, (err_m, pl.positions, fgws)
+            assert set(sim.tx_powers_dbm().values()) == {pl.dispatch_tx_power_dbm}
+            assert res["all_confirmed"] and set(res["confirmed"]) == {"1", "2", "3", "4", "5", "8"}
+            assert {k: f["hand_over"] for k, f in res["fgws"].items()} == {"1": "hold", "8": "hold"}
+            assert sim.by_id[1].mode == "AUTO.LOITER" and sim.by_id[8].mode == "AUTO.LOITER"
+
+    run(main(), 55)
+
+
+@pytest.mark.timeout(60)
+def test_dispatch_flies_one_fgw_through_mavsdk_too(tmp_path):
+    """One FGW, ``fgw_backend = "mavsdk"`` with the single URL string: the one shot drives it
+    through MAVSDK as well (every setpoint from component 190), exit 0, held at the end."""
+    pytest.importorskip(
+        "mavsdk.asyncio", reason="needs the mavsdk extra: pip install 'fgwp-mav[mavsdk]'"
+    )
+    port, mport = free_udp_port(), free_udp_port()
+    svc = service_toml(
+        tmp_path,
+        port,
+        fleet_extra=f'fgw_backend = "mavsdk"\nfgw_mavsdk_url = "udpin://127.0.0.1:{mport}"',
+        mavlink_extra="component_id = 200",
+        gateway=1,
+        faps=(2, 3),
+    )
+
+    async def main():
+        specs = [v for v in mixed_fleet() if v.system_id in (1, 2, 3)]
+        async with sim_for(port, specs, more_gcs=(("127.0.0.1", mport),)) as sim:
+            senders: set[int] = set()
+            modes = sim.by_id[1].modes
+            real = modes.position_target
+
+            def spy(m):
+                senders.add(m.get_srcComponent())
+                return real(m)
+
+            modes.position_target = spy
+            proc = await dispatch_process(svc)
+            out, err = await finish(proc, 45.0)
+            assert proc.returncode == 0, (proc.returncode, err[-3000:])
+            res = json.loads(out)
+            assert senders == {190}, senders
+            assert res["all_confirmed"] and res["fgw"]["hand_over"] in ("hold", "reposition")
+            assert set(sim.tx_powers_dbm().values()) == {res["tx_power_dbm"]}
 
     run(main(), 55)
 

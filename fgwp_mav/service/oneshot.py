@@ -24,6 +24,7 @@ persists anyway.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import math
 import time
 from dataclasses import dataclass, field
@@ -101,11 +102,35 @@ async def _wait_heard(
     return ready, missing
 
 
+async def fgw_ports(
+    fleet: Fleet, cfg: ServiceConfig, stack: contextlib.AsyncExitStack, timeout_s: float
+) -> dict[int, Any]:
+    """Every FGW's own port: pymavlink, or with ``fgw_backend = "mavsdk"`` its own MAVSDK
+    instance (connected within ``timeout_s``, closed with ``stack``)."""
+    if cfg.fleet.fgw_backend != "mavsdk":
+        ports: dict[int, Any] = {}
+        for sid in cfg.fleet.gateways:
+            ports[sid] = MavlinkPort(fleet, cfg)
+            ports[sid].gw = sid
+        return ports
+    from .mavsdk_port import connect_all
+
+    mavsdk = await connect_all(fleet, cfg, timeout_s)
+    for mp in mavsdk:
+        stack.push_async_callback(mp.close)
+    for mp in mavsdk:  # the move starts from the position MAVSDK reports
+        if not await mp.fgw.wait_position(timeout_s):
+            raise TimeoutError(
+                f"{mp.fgw.url}: no position of FGW {mp.gw} through MAVSDK within {timeout_s:g} s"
+            )
+    return {mp.gw: mp for mp in mavsdk}
+
+
 async def dispatch_once(
     cfg: ServiceConfig, timeout_s: float = 10.0, wait_arrival: bool = False
 ) -> OneShotResult:
     t0 = time.monotonic()
-    async with Fleet.open(fleet_config(cfg)) as fleet:
+    async with Fleet.open(fleet_config(cfg)) as fleet, contextlib.AsyncExitStack() as stack:
         ready, missing = await _wait_heard(fleet, cfg, timeout_s)
         if missing:
             return OneShotResult(
@@ -127,7 +152,7 @@ async def dispatch_once(
         if len(cfg.fleet.gateways) > 1:  # several FGWs: the daemon's transition (multi_fgw)
             from .oneshot_multi import dispatch_several
 
-            return await dispatch_several(fleet, cfg, p, summary, t0)
+            return await dispatch_several(fleet, cfg, p, summary, t0, stack, timeout_s)
         pre = Preflight(fleet, cfg)
         pre.watch_identity()
         await pre.prepare_fgw()
@@ -140,10 +165,14 @@ async def dispatch_once(
                 EXIT_PREFLIGHT, f"FGW not flown: {block}", p, summary, time.monotonic() - t0
             )
         gw = cfg.fleet.gateway
+        try:
+            inner = (await fgw_ports(fleet, cfg, stack, timeout_s))[gw]
+        except (TimeoutError, ConnectionError) as e:
+            return OneShotResult(EXIT_MISSING, str(e), p, summary, time.monotonic() - t0)
         safety = Safety(cfg, first_sight_counts=False)
         unwatch = safety.attach(fleet.link)
         port = SafePort(
-            MavlinkPort(fleet, cfg),
+            inner,
             safety,
             lambda: [f.position_enu_m for f in p.faps],
             lambda: fleet.offboard.stop(gw),
@@ -159,6 +188,7 @@ async def dispatch_once(
         if safety.latched:  # stop at once: no hand-over, no mode command, no setpoint
             unwatch()
             fleet.offboard.stop(gw)
+            await stack.aclose()  # a MAVSDK stream ends with its instance (no mode command)
             summary["override"] = safety.latch.reason
             return OneShotResult(
                 EXIT_OVERRIDE,
@@ -177,7 +207,7 @@ async def dispatch_once(
                 if out.arrived is not None
                 else _arrived(fleet, gw, p.fgw_target_enu_m, cfg.dispatch.arrival_tolerance_m)
             )
-            hand_over = await _hand_over(fleet, gw, p.fgw_target_geo, arrived)
+            hand_over = await _hand_over(fleet, gw, p.fgw_target_geo, arrived, inner)
         summary["fgw"] = fgw_summary(fleet, gw, hand_over)
         summary["fgws"] = {str(gw): {**summary["fgw"], "target_enu_m": p.fgw_target_enu_m}}
         unwatch()
@@ -226,16 +256,19 @@ def fgw_summary(fleet: Fleet, gw: int, hand_over: str) -> dict[str, Any]:
     }
 
 
-async def _hand_over(fleet: Fleet, gw: int, target_geo: GeoPoint | None, arrived: bool) -> str:
-    """Hand FGW ``gw`` over before its stream stops; what was done: "hold" (arrived),
-    "reposition" (PX4 not arrived: DO_REPOSITION to the target), "guided target" (ArduPilot
-    keeps its GUIDED target), "none" (FGW or target unknown)."""
+async def _hand_over(
+    fleet: Fleet, gw: int, target_geo: GeoPoint | None, arrived: bool, port: Any
+) -> str:
+    """Hand FGW ``gw`` over before its stream stops; what was done: "hold" (arrived; through
+    ``port``, the FGW's own pymavlink or MAVSDK port), "reposition" (PX4 not arrived:
+    DO_REPOSITION to the target), "guided target" (ArduPilot keeps its GUIDED target), "none"
+    (FGW or target unknown)."""
     v = fleet.registry.vehicle(gw)
     if v is None or target_geo is None:
         return "none"
     done = "guided target"
     if arrived:
-        await fleet.offboard.hold(gw, fresh=True)  # sent and confirmed afresh
+        await port.hold_fgw()  # sent and confirmed afresh
         done = "hold"
     elif v.flavour is Flavour.PX4:
         done = "reposition"

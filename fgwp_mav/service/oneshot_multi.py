@@ -18,6 +18,7 @@ setpoint streams end with the command), exit 6.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import time
 from typing import Any
 
@@ -25,10 +26,11 @@ from fleet.fleet import Fleet
 
 from .config import ServiceConfig
 from .daemon import outcome_summary
-from .dispatcher import Dispatcher, DispatchOutcome, MavlinkPort
+from .dispatcher import Dispatcher, DispatchOutcome
 from .multi_fgw import MultiDispatch, _geo, more_fgw_ports
 from .oneshot import (
     EXIT_INFEASIBLE,
+    EXIT_MISSING,
     EXIT_OK,
     EXIT_OVERRIDE,
     EXIT_PREFLIGHT,
@@ -36,6 +38,7 @@ from .oneshot import (
     OneShotResult,
     _arrived,
     _hand_over,
+    fgw_ports,
     fgw_summary,
 )
 from .planner import Plan
@@ -65,10 +68,17 @@ async def preflight_all(fleet: Fleet, cfg: ServiceConfig) -> tuple[str | None, d
 
 
 async def dispatch_several(
-    fleet: Fleet, cfg: ServiceConfig, p: Plan, summary: dict[str, Any], t0: float
+    fleet: Fleet,
+    cfg: ServiceConfig,
+    p: Plan,
+    summary: dict[str, Any],
+    t0: float,
+    stack: contextlib.AsyncExitStack,
+    timeout_s: float,
 ) -> OneShotResult:
     """Fly plan ``p`` to every FGW of ``cfg.fleet.gateways`` once (see the module's docstring);
-    ``summary`` is the plan's summary, completed here."""
+    ``summary`` is the plan's summary, completed here; ``stack`` closes the FGWs' MAVSDK
+    instances (``fgw_backend = "mavsdk"``, connected within ``timeout_s``)."""
     block, summary["preflight"] = await preflight_all(fleet, cfg)
     if block is not None:
         summary["action"] = f"none: FGW not flown: {block}"
@@ -77,6 +87,10 @@ async def dispatch_several(
         )
     gws = cfg.fleet.gateways
     first = gws[0]
+    try:
+        inner = await fgw_ports(fleet, cfg, stack, timeout_s)
+    except (TimeoutError, ConnectionError) as e:
+        return OneShotResult(EXIT_MISSING, str(e), p, summary, time.monotonic() - t0)
     applying: asyncio.Future[DispatchOutcome] | None = None
 
     def on_event(what: str, _s: Any) -> None:
@@ -88,12 +102,16 @@ async def dispatch_several(
 
     safety = Safety(cfg, first_sight_counts=False)  # taking control is what the operator asked
     unwatch = safety.attach(fleet.link)
-    port = SafePort(
-        MavlinkPort(fleet, cfg), safety, fap_positions, lambda: fleet.offboard.stop(first)
-    )
+    port = SafePort(inner[first], safety, fap_positions, lambda: fleet.offboard.stop(first))
     safety.on_event(on_event)
     ports, safeties, detach = more_fgw_ports(
-        fleet, cfg, fap_positions, on_event, lambda: None, first_sight_counts=False
+        fleet,
+        cfg,
+        fap_positions,
+        on_event,
+        lambda: None,
+        inner_ports=inner,
+        first_sight_counts=False,
     )
     multi = MultiDispatch(
         Dispatcher(port, cfg),
@@ -114,10 +132,10 @@ async def dispatch_several(
                 raise
         latched = multi.latched()
         if latched:
-            return await _after_override(fleet, cfg, p, summary, t0, multi, latched)
+            return await _after_override(fleet, cfg, p, summary, t0, multi, latched, inner)
         assert out is not None
         summary.update(outcome_summary(out, "one-shot"))
-        summary["fgws"] = await _hand_over_all(fleet, cfg, multi, out)
+        summary["fgws"] = await _hand_over_all(fleet, cfg, multi, out, inner)
         return _result(p, out, summary, t0)
     finally:
         unwatch()
@@ -132,15 +150,18 @@ async def _after_override(
     t0: float,
     multi: MultiDispatch,
     latched: list[int],
+    inner: dict[int, Any],
 ) -> OneShotResult:
     """A pilot took ``latched`` over: nothing more to them; every other FGW holds where it is."""
     fgws: dict[str, Any] = {}
     for sid in cfg.fleet.gateways:
         if sid in latched:
             fleet.offboard.stop(sid)  # no hand-over, no mode command, no setpoint
+            if hasattr(inner[sid], "close"):
+                await inner[sid].close()  # a MAVSDK stream ends with its instance
             done = "none (operator override)"
         elif multi.safeties[sid].latch.command("hold") and fleet.registry.vehicle(sid):
-            await fleet.offboard.hold(sid, fresh=True)  # the service's own FGW: a fresh hold
+            await inner[sid].hold_fgw()  # the service's own FGW: a fresh hold
             fleet.offboard.stop(sid)
             done = "hold"
         else:
@@ -165,7 +186,11 @@ def _target(multi: MultiDispatch, sid: int) -> list[float] | None:
 
 
 async def _hand_over_all(
-    fleet: Fleet, cfg: ServiceConfig, multi: MultiDispatch, out: DispatchOutcome
+    fleet: Fleet,
+    cfg: ServiceConfig,
+    multi: MultiDispatch,
+    out: DispatchOutcome,
+    inner: dict[int, Any],
 ) -> dict[str, Any]:
     """Hand every FGW over before its stream stops (as for one FGW: hold when it has arrived,
     else PX4 DO_REPOSITION to its target, ArduPilot keeps its GUIDED target)."""
@@ -179,7 +204,7 @@ async def _hand_over_all(
             fleet.offboard.stop(sid)
         elif multi.safeties[sid].latch.command("hold"):
             there = _arrived(fleet, sid, target, tol)
-            done = await _hand_over(fleet, sid, _geo(cfg, target), there)
+            done = await _hand_over(fleet, sid, _geo(cfg, target), there, inner[sid])
         fgws[str(sid)] = {
             **fgw_summary(fleet, sid, done),
             "target_enu_m": None if target is None else [round(x, 3) for x in target],
