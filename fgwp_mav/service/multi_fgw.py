@@ -415,6 +415,19 @@ class MultiDispatch:
                 res = await self.ports[s].start_offboard()
                 out.mode = res if out.mode is None or res.ok is False else out.mode
                 out.modes[str(s)] = res
+        failed = [s for s, r in out.modes.items() if not r.ok]
+        if failed:  # no FGW flown while one is not under offboard control: the next plan retries
+            for s in order:  # bound where they hold (their start), so the hysteresis sees a move
+                self.targets_enu[s] = starts[s]  # type: ignore[assignment]
+            out.arrived = False
+            out.detail = (
+                f"FGW(s) {', '.join(failed)} not under offboard control "
+                f"({'; '.join(f'{out.modes[s].status}: {out.modes[s].detail}' for s in failed)}): "
+                f"nothing flown, the power stays at {hold:g} dBm"
+            )
+            out.elapsed_s = d.clock() - t0
+            d._phase("done", plan)
+            return out
         for s in order:
             for w in [*waypoints.get(s, []), ends[s]]:  # a detour's waypoint, then the target
                 self.ports[s].set_fgw_target(_geo(cfg, w))  # type: ignore[arg-type]
@@ -472,12 +485,20 @@ async def _wait_arrival(
 
 
 def more_fgw_ports(
-    fleet: Any, cfg: ServiceConfig, fap_positions: Any, on_event: Any, wake: Any
+    fleet: Any,
+    cfg: ServiceConfig,
+    fap_positions: Any,
+    on_event: Any,
+    wake: Any,
+    *,
+    inner_ports: dict[int, FleetPort] | None = None,
+    first_sight_counts: bool = True,
 ) -> tuple[dict[int, FleetPort], dict[int, Any], Any]:
-    """A :class:`SafePort` over a pymavlink port, with its own :class:`Safety` (latch), for every
-    FGW after the first; ``on_event`` gets each latch's events, ``wake`` is called when a latched
-    FGW has moved :data:`safety.FOLLOW_WAKE_M` (the power follows it). Returns the ports, the
-    safeties and a function that detaches them all."""
+    """A :class:`SafePort` over a pymavlink port (or ``inner_ports[sid]``, e.g. a MAVSDK port),
+    with its own :class:`Safety` (latch), for every FGW after the first; ``on_event`` gets each
+    latch's events, ``wake`` is called when a latched FGW has moved :data:`safety.FOLLOW_WAKE_M`
+    (the power follows it); ``first_sight_counts`` as for :class:`Safety` (``False``: one-shot
+    dispatch). Returns the ports, the safeties and a function that detaches them all."""
     from .dispatcher import MavlinkPort
     from .safety import FOLLOW_WAKE_M, SafePort, Safety
 
@@ -485,9 +506,12 @@ def more_fgw_ports(
     safeties: dict[int, Any] = {}
     unwatch = []
     for sid in cfg.fleet.gateways[1:]:
-        inner = MavlinkPort(fleet, cfg)
-        inner.gw = sid
-        s = Safety(cfg, gw=sid)
+        if inner_ports is not None and sid in inner_ports:
+            inner: Any = inner_ports[sid]
+        else:
+            inner = MavlinkPort(fleet, cfg)
+            inner.gw = sid
+        s = Safety(cfg, gw=sid, first_sight_counts=first_sight_counts)
         unwatch.append(s.attach(fleet.link))
         ports[sid] = SafePort(inner, s, fap_positions, lambda sid=sid: fleet.offboard.stop(sid))
         s.on_event(on_event)
