@@ -18,10 +18,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 from aio import free_udp_port, run, until
-from helpers import ORIGIN
+from helpers import ORIGIN, PY, ROOT
 from test_multi_fgw import VENUE, cfg_for, truth
 from test_service import real_time_offboard_loss
-from test_service_processes import PY, ROOT
 
 from sim.demand import Constant
 from sim.faults import FaultEvent

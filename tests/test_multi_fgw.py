@@ -162,7 +162,10 @@ async def _transition_run(mutant: bool, specs: list[VehicleSpec] | None = None) 
             demand_2=Piecewise([(0.0, 150.0), (10.0, 20.0)]),
             demand_4=Piecewise([(0.0, 150.0), (10.0, 20.0)]),
         )
-    cfg = cfg_for(sorted(v.system_id for v in specs if v.role == "fap"))
+    # every plan moves the FGWs here (calm flight with several FGWs: tests/test_multi_calm.py)
+    cfg = cfg_for(
+        sorted(v.system_id for v in specs if v.role == "fap"), planner={"move_rule": "optimal"}
+    )
     checks: list[dict] = []
     async with daemon_and_sim(specs, cfg, speed=4.0) as (d, sim):
         if mutant:  # lowers early: claims every FGW arrived as soon as its target is sent
