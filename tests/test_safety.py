@@ -243,8 +243,11 @@ async def pilot_takeover_scenario(
     station puts it back in offboard control. Returns what was seen, with ``violations``."""
     pilot_mode = "POSCTL" if flavour == "px4" else "LOITER"
     specs = [VehicleSpec(1, flavour=flavour, role="fgw", start_enu_m=(-6.0, 6.0, 7.0))]
+    # FAP 2's demand falls during the override: a new plan the service must make without a
+    # mode command (a service that missed the override would re-take offboard for it)
+    demand_2 = Constant(FAPS[0][1])
     specs += [
-        VehicleSpec(i, flavour=flavour, start_enu_m=p, demand=Constant(d))
+        VehicleSpec(i, flavour=flavour, start_enu_m=p, demand=demand_2 if i == 2 else Constant(d))
         for i, (p, d) in enumerate(FAPS, 2)
     ]
     # 25 Hz real = 6 Hz at the sim's speed 4: PX4 wants > 2 Hz (simulated) before OFFBOARD
@@ -295,6 +298,7 @@ async def pilot_takeover_scenario(
             )
         )
         assert await until(lambda: fgw.counters.get("pilot_mode_changes", 0) == 1, 3.0)
+        demand_2.mbps = 60.0
         p_start = sim.tx_powers_dbm()[1]
         took = fgw.position_enu.copy()
         modes: set[str] = set()
