@@ -296,6 +296,10 @@ class Dispatcher:
                 if self.power_dbm.get(s, math.inf) > power + 1e-9 and s in self.power_dbm
             ]
         await self._phase_move(plan, target, geo, out, t0)
+        if out.mode is not None and not out.mode.ok:  # refused: nothing will move, do not wait
+            out.arrived = False
+            out.detail += ": the FGW was not flown, the power stays up (the next plan retries)"
+            return self._finish(plan, out, t0)
         if down or wait_arrival:
             out.arrived = await self._phase_arrive(plan, target)
         if down:
@@ -362,6 +366,13 @@ class Dispatcher:
         self._phase("moving", plan)
         if not self.port.fgw_offboard():
             out.mode = await self.port.start_offboard()
+            if not out.mode.ok:  # refused: nothing will move, do not wait for the waypoint
+                out.detail = (
+                    f"offboard: {out.mode.status} ({out.mode.detail}): the FGW was not flown, "
+                    "the power stays at p_max (the next plan retries)"
+                )
+                out.arrived = False
+                return False
         if not await self.wait_arrival(way, self.cfg.dispatch.arrival_timeout_s):
             out.detail = "the FGW did not reach the detour's waypoint: the power stays at p_max"
             out.arrived = False
