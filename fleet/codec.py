@@ -21,9 +21,12 @@ it (tools and tests that talk to us through mavutil).
 
 from __future__ import annotations
 
+import hashlib
 import os
 import re
 import struct
+from collections.abc import Callable, Sequence
+from functools import cache
 from types import ModuleType
 from typing import Any
 
@@ -259,3 +262,120 @@ def decode_frame(data: bytes) -> Message | None:
     m._crc = crc
     m._header = mavlink2.MAVLink_header(msgid, 0, data[3], mlen, data[4], data[5], data[6])
     return m
+
+
+# --- many PARAM_SETs of one value: one template, re-addressed per target ------------------------
+
+_PARAM_SET = mavlink2.MAVLink_param_set_message
+_PARAM_SET_EXTRA = bytes([_PARAM_SET.crc_extra])
+# frame offsets: the sequence number, and the payload's target system and component (the payload,
+# from offset 10, is param_value (float), target_system, target_component, param_id, param_type)
+_SEQ_AT, _TARGET_SYSTEM_AT, _TARGET_COMPONENT_AT = 4, 14, 15
+_ADDRESSED_FROM = (
+    6  # payload bytes from here on (param_id, param_type) are the same for every target
+)
+_LINK_AND_TIMESTAMP = struct.Struct("<BQ")
+
+
+@cache
+def _crc_byte_tables(crc_len: int, offsets: tuple[int, ...]) -> tuple[tuple[int, ...], ...]:
+    """For a CRC over ``crc_len`` bytes (MCRF4XX, the MAVLink CRC): what a byte ``b`` at each of
+    ``offsets`` contributes, ``table[k][b]``. The CRC is affine in its input, so the CRC of a
+    message is the CRC of the same message with those bytes zero, XOR the contribution of each
+    (a CRC with a zero initial value of the byte followed by as many zeros as come after it)."""
+    return tuple(
+        tuple(crc16.mcrf4xx(bytes([b]) + bytes(crc_len - 1 - k), 0) for b in range(256))
+        for k in offsets
+    )
+
+
+def pack_param_sets(
+    codec: Any,
+    targets: Sequence[tuple[int, int]],
+    param_id: bytes,
+    param_value: float,
+    param_type: int,
+    next_timestamp: Callable[[], int] | None = None,
+) -> list[bytes]:
+    """PARAM_SET(``param_id``, ``param_value``, ``param_type``) to each (target system, target
+    component) of ``targets``, framed with ``codec``'s ids, one sequence number each from
+    ``codec.seq`` on (advanced as :func:`pack` does), signed when ``codec`` signs: each frame
+    byte-for-byte what ``codec.param_set_encode(...).pack(codec)`` gives in the same state. The
+    signing timestamp of each frame is ``next_timestamp()`` (the link's signer), else the codec's
+    own, advanced by one a frame as pymavlink does. Values pymavlink cannot pack raise as there
+    (``struct.error``, ``OverflowError``)."""
+    payload = _PARAM_SET.unpacker.pack(param_value, 0, 0, param_id, param_type)
+    tail = payload[_ADDRESSED_FROM:].rstrip(b"\x00")
+    if not tail:  # the targets themselves may be trailing zeros: a length per target
+        return [
+            _pack_param_set_generic(codec, t, param_id, param_value, param_type, next_timestamp)
+            for t in targets
+        ]
+    payload = payload[:_ADDRESSED_FROM] + tail
+    signing = codec.signing
+    signed = bool(signing.sign_outgoing)
+    mid = _PARAM_SET.id
+    head = _HEADER.pack(
+        MAGIC_V2,
+        len(payload),
+        IFLAG_SIGNED if signed else 0,
+        0,
+        0,
+        codec.srcSystem,
+        codec.srcComponent,
+        mid & 0xFFFF,
+        mid >> 16,
+    )
+    template = head + payload
+    crc_len = len(template)  # every byte after the magic, and the CRC extra
+    base = crc16.mcrf4xx(_PARAM_SET_EXTRA, crc16.mcrf4xx(template[1:]))
+    seq_t, sys_t, comp_t = _crc_byte_tables(
+        crc_len, (_SEQ_AT - 1, _TARGET_SYSTEM_AT - 1, _TARGET_COMPONENT_AT - 1)
+    )
+    frame = struct.Struct(f"<{_SEQ_AT}sB{_TARGET_SYSTEM_AT - _SEQ_AT - 1}sBB{len(tail)}sH")
+    pre, mid_bytes = template[:_SEQ_AT], template[_SEQ_AT + 1 : _TARGET_SYSTEM_AT]
+    seq = codec.seq
+    out = []
+    for target_system, target_component in targets:
+        try:
+            crc = base ^ seq_t[seq] ^ sys_t[target_system] ^ comp_t[target_component]
+        except (IndexError, TypeError):  # as pymavlink's struct would say
+            raise struct.error(
+                f"PARAM_SET target ({target_system!r}, {target_component!r}): "
+                "ubyte format requires 0 <= number <= 255"
+            ) from None
+        buf = frame.pack(pre, seq, mid_bytes, target_system, target_component, tail, crc)
+        if signed:
+            buf = _sign(codec, buf, next_timestamp)
+        out.append(buf)
+        seq = (seq + 1) % 256
+    codec.seq = seq
+    return out
+
+
+def _sign(codec: Any, buf: bytes, next_timestamp: Callable[[], int] | None) -> bytes:
+    """``buf`` with the signature block pymavlink's ``sign_packet`` appends."""
+    signing = codec.signing
+    if next_timestamp is not None:
+        signing.timestamp = next_timestamp()
+    buf += _LINK_AND_TIMESTAMP.pack(signing.link_id, signing.timestamp)[:7]
+    signing.timestamp += 1
+    return buf + hashlib.sha256(signing.secret_key + buf).digest()[:6]
+
+
+def _pack_param_set_generic(
+    codec: Any,
+    target: tuple[int, int],
+    param_id: bytes,
+    param_value: float,
+    param_type: int,
+    next_timestamp: Callable[[], int] | None,
+) -> bytes:
+    """One PARAM_SET through pymavlink's encoder (payloads whose length depends on the target)."""
+    if next_timestamp is not None and codec.signing.sign_outgoing:
+        codec.signing.timestamp = next_timestamp()
+    buf = codec.param_set_encode(target[0], target[1], param_id, param_value, param_type).pack(
+        codec
+    )
+    codec.seq = (codec.seq + 1) % 256
+    return buf

@@ -29,7 +29,7 @@ import collections
 import logging
 import time
 from collections import Counter, deque
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -829,3 +829,39 @@ class MavLink:
         n = self._send_raw(self.pack(msg), routes, self.clock())
         self.counters["sent"] += n
         return n
+
+    def send_param_sets(
+        self, targets: Sequence[tuple[int, int]], param_id: bytes, value: float, param_type: int
+    ) -> list[int]:
+        """PARAM_SET(``param_id``, ``value``, ``param_type``) to each (system, component) of
+        ``targets``, framed at once by :func:`fleet.codec.pack_param_sets` (the frames :meth:`send`
+        would make one after the other, signed when keyed). The frames sent per target, counted
+        as :meth:`send` counts them (a target without a route gets no frame and no sequence
+        number)."""
+        if not self._open:
+            self.counters["send_closed"] += len(targets)
+            return [0] * len(targets)
+        routes = [self.routes_for(s, c) for s, c in targets]
+        routed = [t for t, r in zip(targets, routes, strict=True) if r]
+        frames = iter(
+            mavcodec.pack_param_sets(
+                self._tx,
+                routed,
+                param_id,
+                value,
+                param_type,
+                self.signer.next_timestamp if self.signer is not None else None,
+            )
+        )
+        now, out = self.clock(), []
+        for r in routes:
+            if not r:
+                self.counters["no_route"] += 1
+                out.append(0)
+                continue
+            buf = next(frames)
+            self._recent_sent.append(buf)
+            n = self._send_raw(buf, r, now)
+            self.counters["sent"] += n
+            out.append(n)
+        return out

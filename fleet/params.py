@@ -174,10 +174,19 @@ class ParamClient:
     async def _wait_value(
         self, key: tuple[int, int, str], send: Callable[[], int], timeout_s: float
     ):
+        fut = self._expect(key)
+        send()
+        return await self._await_value(key, fut, timeout_s)
+
+    def _expect(self, key: tuple[int, int, str]) -> asyncio.Future:
+        """A future for the next PARAM_VALUE of ``key`` (registered before the request is sent)."""
         fut: asyncio.Future = asyncio.get_running_loop().create_future()
         self._waiters.setdefault(key, []).append(fut)
+        return fut
+
+    async def _await_value(self, key: tuple[int, int, str], fut: asyncio.Future, timeout_s: float):
+        """(raw value, type) from ``fut`` (:meth:`_expect`), None after ``timeout_s``."""
         try:
-            send()
             return await asyncio.wait_for(fut, timeout_s)
         except TimeoutError:
             return None
@@ -219,65 +228,86 @@ class ParamClient:
         timeout = self.timeout_s if timeout_s is None else timeout_s
         tries = (self.retries if retries is None else retries) + 1
         key = (system_id, component_id, name)
+        t0 = self.clock()
+        async with self._lock(key):
+            return await self._set_held(
+                system_id, component_id, name, value, ptype, enc, timeout, tries, t0
+            )
+
+    async def _set_held(
+        self,
+        system_id: int,
+        component_id: int,
+        name: str,
+        value: float | int,
+        ptype: ParamType,
+        enc: Encoding,
+        timeout: float,
+        tries: int,
+        t0: float,
+        first_echo: asyncio.Future | None = None,
+    ) -> ParamResult:
+        """:meth:`set`'s write, confirm and retry, its key's lock held. ``first_echo``: the first
+        attempt's PARAM_SET was already sent (:meth:`set_many`) and this future awaits its echo."""
+        key = (system_id, component_id, name)
         raw = encode_value(value, ptype, enc)
         codec = self.link.codec
-        t0 = self.clock()
         kept: float | int | None = None
         detail = ""
-        async with self._lock(key):
-            for attempt in range(1, tries + 1):
-                self.counters["set_sent"] += 1
-                if attempt > 1:
-                    self.counters["set_retry"] += 1
+        for attempt in range(1, tries + 1):
+            self.counters["set_sent"] += 1
+            if attempt > 1:
+                self.counters["set_retry"] += 1
+            if attempt == 1 and first_echo is not None:
+                got = await self._await_value(key, first_echo, timeout)
+            else:
                 msg = codec.param_set_encode(
                     system_id, component_id, name.encode(), raw, int(ptype)
                 )
                 got = await self._wait_value(
-                    key, lambda: self.link.send(msg, system_id, component_id), timeout
+                    key, lambda m=msg: self.link.send(m, system_id, component_id), timeout
                 )
-                how = "echo"
-                if got is None:  # no echo: read it back before writing again
-                    self.counters["readback"] += 1
-                    req = codec.param_request_read_encode(
-                        system_id, component_id, name.encode(), -1
-                    )
-                    got = await self._wait_value(
-                        key, lambda: self.link.send(req, system_id, component_id), timeout
-                    )
-                    how = "read-back"
-                if got is None:
-                    detail = f"no PARAM_VALUE after {attempt} attempt(s)"
-                    continue
-                held = decode_value(got[0], _reported_type(got[1], ptype), enc)
-                kept = held
-                if same_value(held, value, ptype):
-                    return ParamResult(
-                        ParamStatus.CONFIRMED,
-                        system_id,
-                        component_id,
-                        name,
-                        value,
-                        held,
-                        attempt,
-                        self.clock() - t0,
-                        f"confirmed by {how}",
-                    )
-                detail = f"vehicle holds {held!r} after writing {value!r}"
-            status = ParamStatus.TIMED_OUT if kept is None else ParamStatus.REJECTED
-            self.counters[f"set_{status}"] += 1
-            self._warn.warning(
-                (system_id, component_id, name, status),
-                "system %d component %d: %s = %r %s (%s)",
-                system_id,
-                component_id,
-                name,
-                value,
-                status,
-                detail,
-            )
-            return ParamResult(
-                status, system_id, component_id, name, value, kept, tries, self.clock() - t0, detail
-            )
+            how = "echo"
+            if got is None:  # no echo: read it back before writing again
+                self.counters["readback"] += 1
+                req = codec.param_request_read_encode(system_id, component_id, name.encode(), -1)
+                got = await self._wait_value(
+                    key, lambda r=req: self.link.send(r, system_id, component_id), timeout
+                )
+                how = "read-back"
+            if got is None:
+                detail = f"no PARAM_VALUE after {attempt} attempt(s)"
+                continue
+            held = decode_value(got[0], _reported_type(got[1], ptype), enc)
+            kept = held
+            if same_value(held, value, ptype):
+                return ParamResult(
+                    ParamStatus.CONFIRMED,
+                    system_id,
+                    component_id,
+                    name,
+                    value,
+                    held,
+                    attempt,
+                    self.clock() - t0,
+                    f"confirmed by {how}",
+                )
+            detail = f"vehicle holds {held!r} after writing {value!r}"
+        status = ParamStatus.TIMED_OUT if kept is None else ParamStatus.REJECTED
+        self.counters[f"set_{status}"] += 1
+        self._warn.warning(
+            (system_id, component_id, name, status),
+            "system %d component %d: %s = %r %s (%s)",
+            system_id,
+            component_id,
+            name,
+            value,
+            status,
+            detail,
+        )
+        return ParamResult(
+            status, system_id, component_id, name, value, kept, tries, self.clock() - t0, detail
+        )
 
     async def get(
         self,
@@ -339,12 +369,62 @@ class ParamClient:
         name: str,
         value: float | int,
         ptype: ParamType = ParamType.REAL32,
-        **kw: Any,
+        *,
+        encoding: Encoding | None = None,
+        timeout_s: float | None = None,
+        retries: int | None = None,
     ) -> dict[tuple[int, int], ParamResult]:
-        """The same parameter on many (system, component) at once; every result, keyed."""
+        """The same parameter on many (system, component) at once; every result, keyed.
+
+        The first PARAM_SET of every target is framed in one batch and sent before anything waits
+        (:meth:`MavLink.send_param_sets`; the frames are those :meth:`set` sends); then each target
+        is confirmed and retried as :meth:`set` does. A target refused, or with a write of the
+        same parameter still under way, goes through :meth:`set` (after that write)."""
         targets = list(dict.fromkeys(targets))
+        kw: dict[str, Any] = {"encoding": encoding, "timeout_s": timeout_s, "retries": retries}
+        timeout = self.timeout_s if timeout_s is None else timeout_s
+        tries = (self.retries if retries is None else retries) + 1
+        batched: dict[tuple[int, int], Encoding] = {}
+        if len(name) <= PARAM_ID_LEN:
+            for t in targets:
+                if self.refuse(t[0]) is None and not self._lock((*t, name)).locked():
+                    batched[t] = encoding or encoding_for(self.flavour_of(t[0]))
+        groups: dict[float, list[tuple[int, int]]] = {}
+        try:
+            for t, enc in batched.items():
+                groups.setdefault(encode_value(value, ptype, enc), []).append(t)
+            for raw in groups:
+                struct.pack("<f", raw)  # what the frame cannot hold raises in set(), as before
+        except (OverflowError, struct.error, ValueError, TypeError):
+            batched, groups = {}, {}
+        held: list[asyncio.Lock] = []
+        try:
+            for t in batched:
+                lock = self._lock((*t, name))
+                await lock.acquire()  # free (checked above): taken at once
+                held.append(lock)
+        except BaseException:
+            for lock in held:
+                lock.release()
+            raise
+        t0 = self.clock()
+        echoes = {t: self._expect((*t, name)) for t in batched}
+        for raw, group in groups.items():
+            self.link.send_param_sets(group, name.encode(), raw, int(ptype))
+
+        async def confirm(t: tuple[int, int]) -> ParamResult:
+            try:
+                return await self._set_held(
+                    t[0], t[1], name, value, ptype, batched[t], timeout, tries, t0, echoes[t]
+                )
+            finally:
+                self._lock((*t, name)).release()
+
         async with asyncio.TaskGroup() as tg:
             tasks = {
-                t: tg.create_task(self.set(t[0], t[1], name, value, ptype, **kw)) for t in targets
+                t: tg.create_task(
+                    confirm(t) if t in batched else self.set(t[0], t[1], name, value, ptype, **kw)
+                )
+                for t in targets
             }
         return {t: task.result() for t, task in tasks.items()}
