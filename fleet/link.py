@@ -841,27 +841,34 @@ class MavLink:
         if not self._open:
             self.counters["send_closed"] += len(targets)
             return [0] * len(targets)
-        routes = [self.routes_for(s, c) for s, c in targets]
+        comps, default = self.components, None
+        routes = []
+        for s, c in targets:  # routes_for, with the default routes looked up once
+            k = comps.get((s, c)) if s and c else None
+            if k is not None and k.link:
+                routes.append([(k.link, k.address)])
+            elif s and c:
+                if default is None:
+                    default = self._default_routes()
+                routes.append(default)
+            else:
+                routes.append(self.routes_for(s, c))
         routed = [t for t, r in zip(targets, routes, strict=True) if r]
-        frames = iter(
-            mavcodec.pack_param_sets(
-                self._tx,
-                routed,
-                param_id,
-                value,
-                param_type,
-                self.signer.next_timestamp if self.signer is not None else None,
-            )
+        frames = mavcodec.pack_param_sets(
+            self._tx,
+            routed,
+            param_id,
+            value,
+            param_type,
+            self.signer.next_timestamp if self.signer is not None else None,
         )
-        now, out = self.clock(), []
+        self._recent_sent.extend(frames[-self._recent_sent.maxlen :])  # type: ignore[operator]
+        now, out, it = self.clock(), [], iter(frames)
+        send = self._send_raw
         for r in routes:
-            if not r:
-                self.counters["no_route"] += 1
-                out.append(0)
-                continue
-            buf = next(frames)
-            self._recent_sent.append(buf)
-            n = self._send_raw(buf, r, now)
-            self.counters["sent"] += n
-            out.append(n)
+            out.append(send(next(it), r, now) if r else 0)
+        if len(frames) < len(routes):
+            self.counters["no_route"] += len(routes) - len(frames)
+        if frames:
+            self.counters["sent"] += sum(out)
         return out

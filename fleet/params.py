@@ -13,6 +13,7 @@ casts. The encoding follows the target system's flavour unless given.
 from __future__ import annotations
 
 import asyncio
+import functools
 import logging
 import math
 import struct
@@ -160,6 +161,8 @@ class ParamClient:
         self.counters: Counter = Counter()
         self._waiters: dict[tuple[int, int, str], list[asyncio.Future]] = {}
         self._locks: dict[tuple[int, int, str], asyncio.Lock] = {}
+        # writes of each parameter holding or waiting for its lock (set_many batches only the idle)
+        self._busy: Counter = Counter()
         self.last_values: dict[tuple[int, int, str], tuple[float, int, float]] = {}  # raw, type, t
         self._warn = RateLimitedLog(log, 10.0, clock=clock)
         link.subscribe(self._on_param_value, ("PARAM_VALUE",))
@@ -191,11 +194,14 @@ class ParamClient:
         except TimeoutError:
             return None
         finally:
-            lst = self._waiters.get(key)
-            if lst and fut in lst:
-                lst.remove(fut)
-                if not lst:
-                    del self._waiters[key]
+            self._forget(key, fut)
+
+    def _forget(self, key: tuple[int, int, str], fut: asyncio.Future) -> None:
+        lst = self._waiters.get(key)
+        if lst and fut in lst:
+            lst.remove(fut)
+            if not lst:
+                del self._waiters[key]
 
     def _lock(self, key: tuple[int, int, str]) -> asyncio.Lock:
         lock = self._locks.get(key)
@@ -229,10 +235,19 @@ class ParamClient:
         tries = (self.retries if retries is None else retries) + 1
         key = (system_id, component_id, name)
         t0 = self.clock()
-        async with self._lock(key):
-            return await self._set_held(
-                system_id, component_id, name, value, ptype, enc, timeout, tries, t0
-            )
+        self._busy[key] += 1
+        try:
+            async with self._lock(key):
+                return await self._set_held(
+                    system_id, component_id, name, value, ptype, enc, timeout, tries, t0
+                )
+        finally:
+            self._idle(key)
+
+    def _idle(self, key: tuple[int, int, str]) -> None:
+        self._busy[key] -= 1
+        if not self._busy[key]:
+            del self._busy[key]
 
     async def _set_held(
         self,
@@ -384,47 +399,55 @@ class ParamClient:
         kw: dict[str, Any] = {"encoding": encoding, "timeout_s": timeout_s, "retries": retries}
         timeout = self.timeout_s if timeout_s is None else timeout_s
         tries = (self.retries if retries is None else retries) + 1
-        batched: dict[tuple[int, int], Encoding] = {}
-        if len(name) <= PARAM_ID_LEN:
-            for t in targets:
-                if self.refuse(t[0]) is None and not self._lock((*t, name)).locked():
-                    batched[t] = encoding or encoding_for(self.flavour_of(t[0]))
+        # batched: not refused, and no write of the same parameter holding or waiting for its lock
+        # (so its lock is free and taken at once, below, before anything can run in between)
+        busy, refuse = self._busy, self.refuse
+        batched = (
+            [t for t in targets if (*t, name) not in busy and refuse(t[0]) is None]
+            if len(name) <= PARAM_ID_LEN
+            else []
+        )
         groups: dict[float, list[tuple[int, int]]] = {}
+        enc_of: dict[tuple[int, int], Encoding] = {}
         try:
-            for t, enc in batched.items():
-                groups.setdefault(encode_value(value, ptype, enc), []).append(t)
+            enc_of = {t: encoding or encoding_for(self.flavour_of(t[0])) for t in batched}
+            if ptype is ParamType.REAL32:  # the frame does not depend on the encoding
+                groups[encode_value(value, ptype, Encoding.CAST)] = batched
+            else:
+                for t in batched:
+                    groups.setdefault(encode_value(value, ptype, enc_of[t]), []).append(t)
             for raw in groups:
-                struct.pack("<f", raw)  # what the frame cannot hold raises in set(), as before
-        except (OverflowError, struct.error, ValueError, TypeError):
-            batched, groups = {}, {}
-        held: list[asyncio.Lock] = []
-        try:
-            for t in batched:
-                lock = self._lock((*t, name))
-                await lock.acquire()  # free (checked above): taken at once
-                held.append(lock)
-        except BaseException:
-            for lock in held:
-                lock.release()
-            raise
+                struct.pack("<f", raw)  # what a frame cannot hold raises in set(), as before
+        except (OverflowError, struct.error, TypeError, ValueError):
+            batched, groups = [], {}
         t0 = self.clock()
-        echoes = {t: self._expect((*t, name)) for t in batched}
         for raw, group in groups.items():
-            self.link.send_param_sets(group, name.encode(), raw, int(ptype))
+            if group:
+                self.link.send_param_sets(group, name.encode(), raw, int(ptype))
+        # no PARAM_VALUE can be handled before this coroutine yields: waiting for the echoes and
+        # taking the locks (free, so without yielding) right after the sends misses nothing
+        echoes = {t: self._expect((*t, name)) for t in batched}
+        for t in batched:
+            busy[(*t, name)] += 1
+            await self._lock((*t, name)).acquire()
 
-        async def confirm(t: tuple[int, int]) -> ParamResult:
-            try:
-                return await self._set_held(
-                    t[0], t[1], name, value, ptype, batched[t], timeout, tries, t0, echoes[t]
-                )
-            finally:
-                self._lock((*t, name)).release()
+        def release(t: tuple[int, int], _: asyncio.Task) -> None:
+            # a done callback: runs even for a task cancelled before it started
+            key = (*t, name)
+            self._forget(key, echoes[t])
+            self._lock(key).release()
+            self._idle(key)
 
         async with asyncio.TaskGroup() as tg:
-            tasks = {
-                t: tg.create_task(
-                    confirm(t) if t in batched else self.set(t[0], t[1], name, value, ptype, **kw)
-                )
-                for t in targets
-            }
+            tasks = {}
+            for t in targets:
+                if t in echoes:
+                    tasks[t] = tg.create_task(
+                        self._set_held(
+                            t[0], t[1], name, value, ptype, enc_of[t], timeout, tries, t0, echoes[t]
+                        )
+                    )
+                    tasks[t].add_done_callback(functools.partial(release, t))
+                else:
+                    tasks[t] = tg.create_task(self.set(t[0], t[1], name, value, ptype, **kw))
         return {t: task.result() for t, task in tasks.items()}

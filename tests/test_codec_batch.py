@@ -238,3 +238,26 @@ def test_set_many_retries_a_batched_target_that_did_not_echo():
             assert res[(1, 191)].attempts > 1 and res[(2, 191)].attempts == 1
 
     run(main())
+
+
+def test_set_many_cancelled_at_once_leaves_no_lock_taken_and_no_waiter():
+    """Cancelled right after its batch went out, before any echo: every parameter's lock free
+    again and no echo awaited, so the next write is neither blocked nor confused."""
+
+    async def main():
+        async with fleet_and_vehicles(2, cfg=config(param_timeout_s=0.3)) as (fleet, vs):
+            for v in vs:
+                v.components[191].params["WIFI_TXPWR"] = Param(0.0)
+            await _ready(fleet, vs)
+            targets = [(v.sysid, 191) for v in vs]
+            task = asyncio.create_task(fleet.params.set_many(targets, "WIFI_TXPWR", 3.0))
+            await asyncio.sleep(0)  # the batch is out, the confirmations waiting
+            task.cancel()
+            with pytest.raises(asyncio.CancelledError):
+                await task
+            assert not fleet.params._busy and not fleet.params._waiters
+            assert not any(lk.locked() for lk in fleet.params._locks.values())
+            res = await asyncio.wait_for(fleet.params.set_many(targets, "WIFI_TXPWR", 6.0), 10)
+            assert all(r.ok and r.attempts == 1 for r in res.values()), res
+
+    run(main())

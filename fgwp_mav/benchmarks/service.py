@@ -32,6 +32,7 @@ import sys
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Any
 
 from fleet.fleet import Fleet
 from fleet.params import ParamType
@@ -55,6 +56,20 @@ class ScaleRow:
     framing_ms: float
     plan_to_wire_ms: float
     plan_to_wire_p95_ms: float
+    # the parts of plan(), each timed apart on the same snapshot in the same repeat
+    select_ms: float = 0.0
+    scenario_ms: float = 0.0
+    solve_ms: float = 0.0  # solve() end to end (core_ms is its core)
+    setpoint_ms: float = (
+        0.0  # of framing_ms: the FGW's setpoint (Offboard.set_target, a new stream)
+    )
+    # the baseline, side by side: the selection one FAP at a time, one set() task per PARAM_SET
+    # through pymavlink's encoder (set_many before the batch)
+    baseline_select_ms: float = 0.0
+    baseline_framing_ms: float = 0.0
+    baseline_plan_to_wire_ms: float = 0.0
+    baseline_plan_to_wire_p95_ms: float = 0.0
+    repeats: int = 0
 
 
 @dataclass
@@ -143,19 +158,12 @@ async def _small(res: ServiceBench, repeats: int) -> None:
                 if p.tx_power_dbm is None or p.fgw_target_geo is None:
                     res.notes.append("no plan: " + "; ".join(p.notes))
                     return
-                codec = fleet.link.codec
-                for s in range(1, n + 1):
-                    fleet.link.send(
-                        codec.param_set_encode(
-                            s,
-                            r.tx_power_component,
-                            r.tx_power_param.encode(),
-                            p.tx_power_dbm,
-                            int(ParamType.REAL32),
-                        ),
-                        s,
-                        r.tx_power_component,
-                    )
+                fleet.link.send_param_sets(  # set_many's first writes, framed in one batch
+                    [(s, r.tx_power_component) for s in range(1, n + 1)],
+                    r.tx_power_param.encode(),
+                    p.tx_power_dbm,
+                    int(ParamType.REAL32),
+                )
                 fleet.offboard.set_target(cfg.fleet.gateway, p.fgw_target_geo)
                 t3 = time.perf_counter()
                 snaps.append(t1 - t0)
@@ -305,84 +313,181 @@ def scale_snapshot(n: int, seed: int = 7) -> tuple[ServiceConfig, dict[int, Vehi
     return cfg, snap
 
 
-def plan_at_scale(
-    res: ServiceBench, sizes: tuple[int, ...] = SCALE_FAPS, repeats: int = 50
-) -> None:
-    """Plan-to-wire in one process at each size (see the module docstring)."""
+class _FrameSink:
+    """A fleet-link end that takes every frame and sends nothing (the framing is measured, not the
+    socket): the time the ``expect``-th PARAM_SET was handed to it, and an event then."""
+
+    url = None
+    local_address = ("bench", 0)
+
+    def __init__(self) -> None:
+        from fleet.transport import TransportStats
+
+        self.stats = TransportStats()
+        self.expect, self.param_sets, self.last_s = 0, 0, 0.0
+        self.done = asyncio.Event()
+
+    def reset(self, expect: int) -> None:
+        self.expect, self.param_sets, self.last_s = expect, 0, 0.0
+        self.done.clear()
+
+    async def start(self, on_receive: Any, on_state: Any) -> None:
+        pass
+
+    def send(self, data: bytes, peer: Any) -> None:
+        self.stats.tx_frames += 1
+        if data[7:10] == _PARAM_SET_ID:
+            self.param_sets += 1
+            if self.param_sets == self.expect:
+                self.last_s = time.perf_counter()
+                self.done.set()
+
+    def default_peers(self) -> list[Any]:
+        return [("vehicles", 0)]
+
+    def close(self) -> None:
+        pass
+
+
+_PARAM_SET_ID = (23).to_bytes(3, "little")
+
+
+def scale_targets(n: int) -> list[tuple[int, int]]:
+    """The FGW (system 1) and ``n`` FAPs as ``n + 1`` distinct MAVLink (system, component)
+    addresses: MAVLink has at most 255 systems on one network, so the FAPs' systems cycle over
+    2..255 and their components count the cycles (framing costs the same for any address)."""
+    return [(1, 1)] + [(2 + k % 254, 1 + k // 254) for k in range(n)]
+
+
+async def _one_by_one(params: Any, targets: list[tuple[int, int]], name: str, value: float) -> None:
+    """The baseline: ``set_many`` as it was, one ``set()`` task per target, each framing its
+    PARAM_SET through pymavlink's encoder when it starts."""
+    async with asyncio.TaskGroup() as tg:
+        for s, c in targets:
+            tg.create_task(params.set(s, c, name, value))
+
+
+async def _wire(fleet: Any, sink: _FrameSink, job: Any, n: int) -> float:
+    """Run ``job`` (a coroutine sending ``n`` PARAM_SETs) until the last one is on the wire; that
+    moment (perf_counter). The job is cancelled after (no vehicle answers)."""
+    sink.reset(n)
+    task = asyncio.ensure_future(job)
+    try:
+        await asyncio.wait_for(sink.done.wait(), 30)
+    finally:
+        task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await task
+    return sink.last_s
+
+
+async def _plan_at_scale(res: ServiceBench, sizes: tuple[int, ...], repeats: int) -> None:
     import gc
 
-    from pymavlink.dialects.v20 import common as mavlink2
+    from ..placement import solve
+    from ..service.fap_select import select_faps_one_by_one
+    from ..service.planner import scenario_for, select_faps
 
-    from fleet.codec import new_codec, pack
-
-    codec = new_codec(255, 190)
     for n in sizes:
         cfg, snap = scale_snapshot(n)
         r = cfg.radio
-        param = r.tx_power_param.encode()
-        plans, cores, frames, totals = [], [], [], []
-        status = ""
-        with gc_paused():  # collected between repeats, not inside one
-            for _ in range(repeats):
-                gc.collect(0)
-                t0 = time.perf_counter()
-                p = plan(cfg, dict(snap))
-                t1 = time.perf_counter()
-                if p.tx_power_dbm is None or p.fgw_target_geo is None:
-                    res.notes.append(f"{n} FAPs: no plan: " + "; ".join(p.notes))
-                    break
-                for s in range(1, n + 2):
-                    pack(
-                        codec.param_set_encode(
-                            2 + (s - 2) % 254 if s > 1 else 1,
-                            r.tx_power_component,
-                            param,
-                            p.tx_power_dbm,
-                            int(ParamType.REAL32),
-                        ),
-                        codec,
+        targets = scale_targets(n)
+        sink = _FrameSink()
+        async with Fleet.open(fleet_config(cfg), transport=sink) as fleet:
+            params, gw = fleet.params, cfg.fleet.gateway
+            cols: dict[str, list[float]] = {
+                k: []
+                for k in (
+                    "plan select scenario solve core framing setpoint total "
+                    "select_base framing_base total_base"
+                ).split()
+            }
+            status = ""
+            with gc_paused():  # collected between repeats, not inside one
+                for i in range(repeats):
+                    for baseline in (i % 2 == 1, i % 2 == 0):  # which goes first alternates
+                        gc.collect()
+                        t0 = time.perf_counter()
+                        p = plan(cfg, dict(snap))
+                        t1 = time.perf_counter()
+                        if p.tx_power_dbm is None or p.fgw_target_geo is None:
+                            res.notes.append(f"{n} FAPs: no plan: " + "; ".join(p.notes))
+                            return
+                        power = p.tx_power_dbm
+                        job = (
+                            _one_by_one(params, targets, r.tx_power_param, power)
+                            if baseline
+                            else params.set_many(targets, r.tx_power_param, power)
+                        )
+                        t2 = await _wire(fleet, sink, job, len(targets))
+                        fleet.offboard.stop(gw)
+                        t3 = time.perf_counter()
+                        fleet.offboard.set_target(gw, p.fgw_target_geo)  # a new stream: sent now
+                        t4 = time.perf_counter()
+                        frame_s, setpoint_s = t2 - t1, t4 - t3
+                        if baseline:
+                            cols["framing_base"].append(frame_s + setpoint_s)
+                            continue
+                        status = p.status
+                        cols["plan"].append(t1 - t0)
+                        cols["core"].append(p.solve_time_s)
+                        cols["framing"].append(frame_s + setpoint_s)
+                        cols["setpoint"].append(setpoint_s)
+                        cols["total"].append(t1 - t0 + frame_s + setpoint_s)
+                    # the parts of plan(), each timed apart on the same snapshot
+                    t0 = time.perf_counter()
+                    faps, _ = select_faps(cfg, dict(snap))
+                    t1 = time.perf_counter()
+                    select_faps_one_by_one(cfg, dict(snap))
+                    t2 = time.perf_counter()
+                    sc = scenario_for(cfg, faps)
+                    t3 = time.perf_counter()
+                    solve(sc)
+                    t4 = time.perf_counter()
+                    cols["select"].append(t1 - t0)
+                    cols["select_base"].append(t2 - t1)
+                    cols["scenario"].append(t3 - t2)
+                    cols["solve"].append(t4 - t3)
+                    # the baseline chain: today's with the selection one FAP at a time and the
+                    # framing one set() task per target (the same repeat's figures)
+                    cols["total_base"].append(
+                        cols["total"][-1]
+                        - cols["select"][-1]
+                        - cols["framing"][-1]
+                        + cols["select_base"][-1]
+                        + cols["framing_base"][-1]
                     )
-                g = p.fgw_target_geo
-                pack(
-                    codec.set_position_target_global_int_encode(
-                        0,
-                        cfg.fleet.gateway,
-                        1,
-                        mavlink2.MAV_FRAME_GLOBAL_INT,
-                        0b0000_1111_1111_1000,
-                        int(round(g.lat_deg * 1e7)),
-                        int(round(g.lon_deg * 1e7)),
-                        float(g.alt_amsl_m),
-                        0.0,
-                        0.0,
-                        0.0,
-                        0.0,
-                        0.0,
-                        0.0,
-                        0.0,
-                        0.0,
-                    ),
-                    codec,
-                )
-                t2 = time.perf_counter()
-                status = p.status
-                plans.append(t1 - t0)
-                cores.append(p.solve_time_s)
-                frames.append(t2 - t1)
-                totals.append(t2 - t0)
-        if totals:
-            res.scale.append(
-                ScaleRow(
-                    n,
-                    tuple(float(b - a) for a, b in zip(cfg.venue.min, cfg.venue.max)),
-                    status,
-                    statistics.median(plans) * 1e3,
-                    statistics.median(cores) * 1e3,
-                    statistics.median(frames) * 1e3,
-                    statistics.median(totals) * 1e3,
-                    p95(totals) * 1e3,
-                )
+            fleet.offboard.stop(gw)
+        med = {k: statistics.median(v) * 1e3 for k, v in cols.items()}
+        res.scale.append(
+            ScaleRow(
+                n,
+                tuple(float(b - a) for a, b in zip(cfg.venue.min, cfg.venue.max, strict=True)),
+                status,
+                med["plan"],
+                med["core"],
+                med["framing"],
+                med["total"],
+                p95(cols["total"]) * 1e3,
+                select_ms=med["select"],
+                scenario_ms=med["scenario"],
+                solve_ms=med["solve"],
+                setpoint_ms=med["setpoint"],
+                baseline_select_ms=med["select_base"],
+                baseline_framing_ms=med["framing_base"],
+                baseline_plan_to_wire_ms=med["total_base"],
+                baseline_plan_to_wire_p95_ms=p95(cols["total_base"]) * 1e3,
+                repeats=repeats,
             )
+        )
+
+
+def plan_at_scale(
+    res: ServiceBench, sizes: tuple[int, ...] = SCALE_FAPS, repeats: int = 50
+) -> None:
+    """Plan-to-wire in one process at each size (see the module docstring), today's chain and
+    the baseline's side by side, interleaved."""
+    asyncio.run(_plan_at_scale(res, sizes, repeats))
 
 
 def run_service_bench(
@@ -415,12 +520,35 @@ def markdown(r: ServiceBench) -> str:
                 f"({r.path_m_per_hour_optimal:.0f} m / {r.path_m_per_hour_calm:.0f} m flown) | | calm <= 1 |",
             ]
             + [
-                f"| plan-to-wire in one process, {x.faps} FAPs ({x.venue_m[0]:.0f} x {x.venue_m[1]:.0f} x {x.venue_m[2]:.0f} m, "
-                f"{x.status}): plan / of which the solver core / framing | {x.plan_to_wire_ms:.2f} ms "
-                f"({x.plan_ms:.2f} / {x.core_ms:.2f} / {x.framing_ms:.2f}) | {x.plan_to_wire_p95_ms:.2f} ms | "
+                f"| plan-to-wire in one process, {x.faps} FAPs ({x.venue_m[0]:.0f} x {x.venue_m[1]:.0f} "
+                f"x {x.venue_m[2]:.0f} m, {x.status}): plan / framing | {x.plan_to_wire_ms:.2f} ms "
+                f"({x.plan_ms:.2f} / {x.framing_ms:.2f}) | {x.plan_to_wire_p95_ms:.2f} ms | "
                 + ("<= 5 ms |" if x.faps == 1000 else "|")
                 for x in r.scale
             ]
+            + (
+                [
+                    "",
+                    "Plan-to-wire in one process: today's chain and the baseline (the selection one "
+                    "FAP at a time, one set() task per PARAM_SET through pymavlink's encoder), "
+                    "interleaved; medians (ms); the parts of plan() timed apart on the same snapshot.",
+                    "",
+                    "| FAPs | plan-to-wire | p95 | select | scenario | solve() | of which core "
+                    "| framing (of which setpoint) | baseline plan-to-wire | p95 | baseline select "
+                    "| baseline framing | repeats |",
+                    "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+                ]
+                + [
+                    f"| {x.faps} | {x.plan_to_wire_ms:.2f} | {x.plan_to_wire_p95_ms:.2f} "
+                    f"| {x.select_ms:.2f} | {x.scenario_ms:.2f} | {x.solve_ms:.2f} | {x.core_ms:.2f} "
+                    f"| {x.framing_ms:.2f} ({x.setpoint_ms:.3f}) | {x.baseline_plan_to_wire_ms:.2f} "
+                    f"| {x.baseline_plan_to_wire_p95_ms:.2f} | {x.baseline_select_ms:.2f} "
+                    f"| {x.baseline_framing_ms:.2f} | {x.repeats} |"
+                    for x in r.scale
+                ]
+                if r.scale
+                else []
+            )
             + ([""] + [f"note: {x}" for x in r.notes] if r.notes else [])
         )
         + "\n"

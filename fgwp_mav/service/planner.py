@@ -139,55 +139,57 @@ def select_faps(
     now_s: float | None = None,
 ) -> tuple[list[PlannedFap], dict[int, str]]:
     """The FAPs to plan for, and every one left out with the reason. ``fixes`` and ``now_s``
-    (the clock the fixes are on) enable the jump gate; without them only the distance gate applies."""
+    (the clock the fixes are on) enable the jump gate; without them only the distance gate applies.
+    The rules are :func:`select_fap`'s, checked over the snapshot's columns at once
+    (:func:`fgwp_mav.service.fap_select.select_faps_columns`: the same result)."""
+    from .fap_select import select_faps_columns
+
+    return select_faps_columns(cfg, snapshot, fixes, now_s)
+
+
+def select_fap(
+    cfg: ServiceConfig,
+    sid: int,
+    v: VehicleSnapshot | None,
+    fix: Fix | None,
+    now_s: float | None,
+) -> PlannedFap | str:
+    """FAP ``sid`` (``v``: its snapshot, ``fix``: its last accepted fix) through every selection
+    rule of :func:`select_faps`, in order: planned, or the reason it is left out."""
     f, p = cfg.fleet, cfg.planner
-    fixes = fixes or {}
-    faps, excluded = [], {}
-    for sid in fap_ids(cfg, snapshot):
-        v = snapshot.get(sid)
-        if v is None:
-            excluded[sid] = "never heard"
-            continue
-        if not v.alive:
-            excluded[sid] = "lost (no heartbeat)"
-            continue
-        if not v.armed or v.landed:  # on the ground: nothing to serve from there
-            excluded[sid] = "disarmed" if not v.armed else "landed"
-            continue
-        if (
-            v.position_enu_m is None
-            or v.position_age_s is None
-            or v.position_age_s > f.position_stale_s
-        ):
-            excluded[sid] = "no fresh position"
-            continue
-        use_target = (
-            v.target_enu_m is not None
-            and v.target_age_s is not None
-            and v.target_age_s <= f.position_stale_s
-        )
-        pos = v.target_enu_m if use_target else v.position_enu_m
-        at_s = None if now_s is None else now_s - v.position_age_s
-        why = implausible_position(cfg, tuple(v.position_enu_m), at_s, fixes.get(sid))  # type: ignore[arg-type]
-        if why is None and use_target:
-            why = implausible_position(cfg, tuple(pos), None, None)  # type: ignore[arg-type]
-            why = why and "target: " + why
-        if why is not None:
-            excluded[sid] = why
-            continue
-        if v.demand_mbps is None:
-            excluded[sid] = "no demand report"
-            continue
-        stale = v.demand_stale
-        if stale and (
-            p.stale_demand == "exclude" or (v.demand_age_s or math.inf) > p.stale_demand_max_s
-        ):
-            excluded[sid] = f"demand stale ({v.demand_age_s:.1f} s old)"
-            continue
-        faps.append(
-            PlannedFap(sid, tuple(pos), use_target, float(v.demand_mbps), v.demand_age_s, stale)
-        )  # type: ignore[arg-type]
-    return faps, excluded
+    if v is None:
+        return "never heard"
+    if not v.alive:
+        return "lost (no heartbeat)"
+    if not v.armed or v.landed:  # on the ground: nothing to serve from there
+        return "disarmed" if not v.armed else "landed"
+    if (
+        v.position_enu_m is None
+        or v.position_age_s is None
+        or v.position_age_s > f.position_stale_s
+    ):
+        return "no fresh position"
+    use_target = (
+        v.target_enu_m is not None
+        and v.target_age_s is not None
+        and v.target_age_s <= f.position_stale_s
+    )
+    pos = v.target_enu_m if use_target else v.position_enu_m
+    at_s = None if now_s is None else now_s - v.position_age_s
+    why = implausible_position(cfg, tuple(v.position_enu_m), at_s, fix)  # type: ignore[arg-type]
+    if why is None and use_target:
+        why = implausible_position(cfg, tuple(pos), None, None)  # type: ignore[arg-type]
+        why = why and "target: " + why
+    if why is not None:
+        return why
+    if v.demand_mbps is None:
+        return "no demand report"
+    stale = v.demand_stale
+    if stale and (
+        p.stale_demand == "exclude" or (v.demand_age_s or math.inf) > p.stale_demand_max_s
+    ):
+        return f"demand stale ({v.demand_age_s:.1f} s old)"
+    return PlannedFap(sid, tuple(pos), use_target, float(v.demand_mbps), v.demand_age_s, stale)  # type: ignore[arg-type]
 
 
 def scenario_for(cfg: ServiceConfig, faps: list[PlannedFap]) -> Scenario:
