@@ -410,10 +410,10 @@ class ParamClient:
         groups: dict[float, list[tuple[int, int]]] = {}
         enc_of: dict[tuple[int, int], Encoding] = {}
         try:
-            enc_of = {t: encoding or encoding_for(self.flavour_of(t[0])) for t in batched}
             if ptype is ParamType.REAL32:  # the frame does not depend on the encoding
                 groups[encode_value(value, ptype, Encoding.CAST)] = batched
             else:
+                enc_of = {t: encoding or encoding_for(self.flavour_of(t[0])) for t in batched}
                 for t in batched:
                     groups.setdefault(encode_value(value, ptype, enc_of[t]), []).append(t)
             for raw in groups:
@@ -424,6 +424,8 @@ class ParamClient:
         for raw, group in groups.items():
             if group:
                 self.link.send_param_sets(group, name.encode(), raw, int(ptype))
+        if not enc_of:
+            enc_of = {t: encoding or encoding_for(self.flavour_of(t[0])) for t in batched}
         # no PARAM_VALUE can be handled before this coroutine yields: waiting for the echoes and
         # taking the locks (free, so without yielding) right after the sends misses nothing
         echoes = {t: self._expect((*t, name)) for t in batched}

@@ -56,7 +56,7 @@ class ScaleRow:
     framing_ms: float
     plan_to_wire_ms: float
     plan_to_wire_p95_ms: float
-    # the parts of plan(), each timed apart on the same snapshot in the same repeat
+    # the parts of plan(), each timed apart on the same snapshot in the same repeat, CPU clock
     select_ms: float = 0.0
     scenario_ms: float = 0.0
     solve_ms: float = 0.0  # solve() end to end (core_ms is its core)
@@ -69,6 +69,11 @@ class ScaleRow:
     baseline_framing_ms: float = 0.0
     baseline_plan_to_wire_ms: float = 0.0
     baseline_plan_to_wire_p95_ms: float = 0.0
+    # the same chains on this thread's CPU clock (the machine is shared: wall time includes the
+    # moments another process had the core)
+    plan_to_wire_cpu_ms: float = 0.0
+    plan_to_wire_cpu_p95_ms: float = 0.0
+    baseline_plan_to_wire_cpu_ms: float = 0.0
     repeats: int = 0
 
 
@@ -324,11 +329,11 @@ class _FrameSink:
         from fleet.transport import TransportStats
 
         self.stats = TransportStats()
-        self.expect, self.param_sets, self.last_s = 0, 0, 0.0
+        self.expect, self.param_sets, self.last_s, self.last_cpu_s = 0, 0, 0.0, 0.0
         self.done = asyncio.Event()
 
     def reset(self, expect: int) -> None:
-        self.expect, self.param_sets, self.last_s = expect, 0, 0.0
+        self.expect, self.param_sets, self.last_s, self.last_cpu_s = expect, 0, 0.0, 0.0
         self.done.clear()
 
     async def start(self, on_receive: Any, on_state: Any) -> None:
@@ -339,7 +344,7 @@ class _FrameSink:
         if data[7:10] == _PARAM_SET_ID:
             self.param_sets += 1
             if self.param_sets == self.expect:
-                self.last_s = time.perf_counter()
+                self.last_s, self.last_cpu_s = time.perf_counter(), time.thread_time()
                 self.done.set()
 
     def default_peers(self) -> list[Any]:
@@ -367,9 +372,10 @@ async def _one_by_one(params: Any, targets: list[tuple[int, int]], name: str, va
             tg.create_task(params.set(s, c, name, value))
 
 
-async def _wire(fleet: Any, sink: _FrameSink, job: Any, n: int) -> float:
+async def _wire(fleet: Any, sink: _FrameSink, job: Any, n: int) -> tuple[float, float]:
     """Run ``job`` (a coroutine sending ``n`` PARAM_SETs) until the last one is on the wire; that
-    moment (perf_counter). The job is cancelled after (no vehicle answers)."""
+    moment (perf_counter, and this thread's CPU clock). The job is cancelled after (no vehicle
+    answers)."""
     sink.reset(n)
     task = asyncio.ensure_future(job)
     try:
@@ -378,7 +384,7 @@ async def _wire(fleet: Any, sink: _FrameSink, job: Any, n: int) -> float:
         task.cancel()
         with contextlib.suppress(asyncio.CancelledError):
             await task
-    return sink.last_s
+    return sink.last_s, sink.last_cpu_s
 
 
 async def _plan_at_scale(res: ServiceBench, sizes: tuple[int, ...], repeats: int) -> None:
@@ -399,17 +405,17 @@ async def _plan_at_scale(res: ServiceBench, sizes: tuple[int, ...], repeats: int
                 k: []
                 for k in (
                     "plan select scenario solve core framing setpoint total "
-                    "select_base framing_base total_base"
+                    "select_base framing_base total_base cpu cpu_base framing_cpu_base"
                 ).split()
             }
             status = ""
             with gc_paused():  # collected between repeats, not inside one
                 for i in range(repeats):
                     for baseline in (i % 2 == 1, i % 2 == 0):  # which goes first alternates
-                        gc.collect()
-                        t0 = time.perf_counter()
+                        gc.collect(0)
+                        c0, t0 = time.thread_time(), time.perf_counter()
                         p = plan(cfg, dict(snap))
-                        t1 = time.perf_counter()
+                        c1, t1 = time.thread_time(), time.perf_counter()
                         if p.tx_power_dbm is None or p.fgw_target_geo is None:
                             res.notes.append(f"{n} FAPs: no plan: " + "; ".join(p.notes))
                             return
@@ -419,15 +425,18 @@ async def _plan_at_scale(res: ServiceBench, sizes: tuple[int, ...], repeats: int
                             if baseline
                             else params.set_many(targets, r.tx_power_param, power)
                         )
-                        t2 = await _wire(fleet, sink, job, len(targets))
+                        t2, c2 = await _wire(fleet, sink, job, len(targets))
                         fleet.offboard.stop(gw)
-                        t3 = time.perf_counter()
+                        c3, t3 = time.thread_time(), time.perf_counter()
                         fleet.offboard.set_target(gw, p.fgw_target_geo)  # a new stream: sent now
-                        t4 = time.perf_counter()
+                        c4, t4 = time.thread_time(), time.perf_counter()
                         frame_s, setpoint_s = t2 - t1, t4 - t3
                         if baseline:
                             cols["framing_base"].append(frame_s + setpoint_s)
+                            cols["framing_cpu_base"].append(c2 - c1 + c4 - c3)
                             continue
+                        cols["cpu"].append(c1 - c0 + c2 - c1 + c4 - c3)
+                        plan_cpu_s = c1 - c0
                         status = p.status
                         cols["plan"].append(t1 - t0)
                         cols["core"].append(p.solve_time_s)
@@ -435,27 +444,31 @@ async def _plan_at_scale(res: ServiceBench, sizes: tuple[int, ...], repeats: int
                         cols["setpoint"].append(setpoint_s)
                         cols["total"].append(t1 - t0 + frame_s + setpoint_s)
                     # the parts of plan(), each timed apart on the same snapshot
-                    t0 = time.perf_counter()
-                    faps, _ = select_faps(cfg, dict(snap))
-                    t1 = time.perf_counter()
-                    select_faps_one_by_one(cfg, dict(snap))
-                    t2 = time.perf_counter()
-                    sc = scenario_for(cfg, faps)
-                    t3 = time.perf_counter()
-                    solve(sc)
-                    t4 = time.perf_counter()
-                    cols["select"].append(t1 - t0)
-                    cols["select_base"].append(t2 - t1)
-                    cols["scenario"].append(t3 - t2)
-                    cols["solve"].append(t4 - t3)
+                    clocks = []
+                    for clock in (time.perf_counter, time.thread_time):
+                        t0 = clock()
+                        faps, _ = select_faps(cfg, dict(snap))
+                        t1 = clock()
+                        select_faps_one_by_one(cfg, dict(snap))
+                        t2 = clock()
+                        sc = scenario_for(cfg, faps)
+                        t3 = clock()
+                        solve(sc)
+                        t4 = clock()
+                        clocks.append((t1 - t0, t2 - t1, t3 - t2, t4 - t3))
+                    (sel, sel_base, _, _), (sel_cpu, sel_base_cpu, scen_cpu, solve_cpu) = clocks
+                    cols["select"].append(sel_cpu)  # the parts as reported: on the CPU clock
+                    cols["select_base"].append(sel_base_cpu)
+                    cols["scenario"].append(scen_cpu)
+                    cols["solve"].append(solve_cpu)
                     # the baseline chain: today's with the selection one FAP at a time and the
-                    # framing one set() task per target (the same repeat's figures)
+                    # framing one set() task per target (the same repeat's figures, each clock)
                     cols["total_base"].append(
-                        cols["total"][-1]
-                        - cols["select"][-1]
-                        - cols["framing"][-1]
-                        + cols["select_base"][-1]
+                        cols["total"][-1] - sel - cols["framing"][-1] + sel_base
                         + cols["framing_base"][-1]
+                    )  # fmt: skip
+                    cols["cpu_base"].append(
+                        plan_cpu_s - sel_cpu + sel_base_cpu + cols["framing_cpu_base"][-1]
                     )
             fleet.offboard.stop(gw)
         med = {k: statistics.median(v) * 1e3 for k, v in cols.items()}
@@ -477,6 +490,9 @@ async def _plan_at_scale(res: ServiceBench, sizes: tuple[int, ...], repeats: int
                 baseline_framing_ms=med["framing_base"],
                 baseline_plan_to_wire_ms=med["total_base"],
                 baseline_plan_to_wire_p95_ms=p95(cols["total_base"]) * 1e3,
+                plan_to_wire_cpu_ms=med["cpu"],
+                plan_to_wire_cpu_p95_ms=p95(cols["cpu"]) * 1e3,
+                baseline_plan_to_wire_cpu_ms=med["cpu_base"],
                 repeats=repeats,
             )
         )
@@ -531,18 +547,20 @@ def markdown(r: ServiceBench) -> str:
                     "",
                     "Plan-to-wire in one process: today's chain and the baseline (the selection one "
                     "FAP at a time, one set() task per PARAM_SET through pymavlink's encoder), "
-                    "interleaved; medians (ms); the parts of plan() timed apart on the same snapshot.",
+                    "interleaved; medians (ms), wall clock and this thread's CPU clock; the parts "
+                    "of plan() timed apart on the same snapshot (CPU clock).",
                     "",
-                    "| FAPs | plan-to-wire | p95 | select | scenario | solve() | of which core "
-                    "| framing (of which setpoint) | baseline plan-to-wire | p95 | baseline select "
-                    "| baseline framing | repeats |",
-                    "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+                    "| FAPs | plan-to-wire | p95 | CPU | select | scenario | solve() "
+                    "| of which core | framing (setpoint) | baseline plan-to-wire | p95 | CPU "
+                    "| baseline select | baseline framing | repeats |",
+                    "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
                 ]
                 + [
                     f"| {x.faps} | {x.plan_to_wire_ms:.2f} | {x.plan_to_wire_p95_ms:.2f} "
-                    f"| {x.select_ms:.2f} | {x.scenario_ms:.2f} | {x.solve_ms:.2f} | {x.core_ms:.2f} "
-                    f"| {x.framing_ms:.2f} ({x.setpoint_ms:.3f}) | {x.baseline_plan_to_wire_ms:.2f} "
-                    f"| {x.baseline_plan_to_wire_p95_ms:.2f} | {x.baseline_select_ms:.2f} "
+                    f"| {x.plan_to_wire_cpu_ms:.2f} | {x.select_ms:.2f} | {x.scenario_ms:.2f} "
+                    f"| {x.solve_ms:.2f} | {x.core_ms:.2f} | {x.framing_ms:.2f} ({x.setpoint_ms:.3f}) "
+                    f"| {x.baseline_plan_to_wire_ms:.2f} | {x.baseline_plan_to_wire_p95_ms:.2f} "
+                    f"| {x.baseline_plan_to_wire_cpu_ms:.2f} | {x.baseline_select_ms:.2f} "
                     f"| {x.baseline_framing_ms:.2f} | {x.repeats} |"
                     for x in r.scale
                 ]
