@@ -44,29 +44,6 @@ _DIRECT = not hasattr(PlannedFap, "__post_init__") and "__slots__" not in vars(P
 _new = object.__new__
 
 
-def _planned(
-    sid: int,
-    pos: tuple[float, float, float],
-    from_target: bool,
-    demand_mbps: float,
-    demand_age_s: float | None,
-    stale: bool,
-) -> PlannedFap:
-    if not _DIRECT:
-        return PlannedFap(sid, pos, from_target, demand_mbps, demand_age_s, stale)
-    f = _new(PlannedFap)
-    f.__dict__.update(
-        system_id=sid,
-        position_enu_m=pos,
-        from_target=from_target,
-        demand_mbps=demand_mbps,
-        demand_age_s=demand_age_s,
-        stale_demand=stale,
-        mcs_demand_mbps=None,
-    )
-    return f
-
-
 def venue_distance_m(cfg: ServiceConfig, xyz: np.ndarray) -> np.ndarray:
     """:func:`planner.distance_from_venue_m` of each row of ``xyz`` (n x 3), the same operations."""
     lo, hi = np.asarray(cfg.venue.min, float), np.asarray(cfg.venue.max, float)
@@ -164,31 +141,22 @@ def select_faps_columns(
     ]
     at = [i for i, b in enumerate(basic) if b]
     cand: list[VehicleSnapshot] = [vs[i] for i in at]  # type: ignore[misc]
-    clear = [False] * len(ids)
+    ok: list[bool] = []
     if cand:
         try:
             ok = _clear(cfg, cand, [fixes.get(ids[i]) for i in at], now_s).tolist()
         except (TypeError, ValueError, OverflowError):  # a value no column holds: the rules decide
             ok = [False] * len(at)
-        for i, c in zip(at, ok, strict=True):
-            clear[i] = c
+    if len(at) == len(ids) and all(ok):  # the usual plan: every FAP planned from the columns
+        return [_from_columns(sid, v, stale_s) for sid, v in zip(ids, cand, strict=True)], {}
+    clear = [False] * len(ids)
+    for i, c in zip(at, ok, strict=True):
+        clear[i] = c
     faps: list[PlannedFap] = []
     excluded: dict[int, str] = {}
     for sid, v, c in zip(ids, vs, clear, strict=True):
         if c:
-            assert v is not None
-            tgt, t_age = v.target_enu_m, v.target_age_s
-            use_target = tgt is not None and t_age is not None and t_age <= stale_s
-            faps.append(
-                _planned(
-                    sid,
-                    tuple(tgt if use_target else v.position_enu_m),  # type: ignore[arg-type]
-                    use_target,
-                    float(v.demand_mbps),  # type: ignore[arg-type]
-                    v.demand_age_s,
-                    v.demand_stale,
-                )
-            )
+            faps.append(_from_columns(sid, v, stale_s))  # type: ignore[arg-type]
             continue
         r = select_fap(cfg, sid, v, fixes.get(sid), now_s)
         if isinstance(r, str):
@@ -196,6 +164,32 @@ def select_faps_columns(
         else:
             faps.append(r)
     return faps, excluded
+
+
+def _from_columns(sid: int, v: VehicleSnapshot, stale_s: float) -> PlannedFap:
+    """The PlannedFap :func:`planner.select_fap` makes of a FAP that passed every gate."""
+    tgt, t_age = v.target_enu_m, v.target_age_s
+    use_target = tgt is not None and t_age is not None and t_age <= stale_s
+    if not _DIRECT:
+        return PlannedFap(
+            sid,
+            tuple(tgt if use_target else v.position_enu_m),  # type: ignore[arg-type]
+            use_target,
+            float(v.demand_mbps),  # type: ignore[arg-type]
+            v.demand_age_s,
+            v.demand_stale,
+        )
+    f = _new(PlannedFap)
+    f.__dict__.update(
+        system_id=sid,
+        position_enu_m=tuple(tgt if use_target else v.position_enu_m),  # type: ignore[arg-type]
+        from_target=use_target,
+        demand_mbps=float(v.demand_mbps),  # type: ignore[arg-type]
+        demand_age_s=v.demand_age_s,
+        stale_demand=v.demand_stale,
+        mcs_demand_mbps=None,
+    )
+    return f
 
 
 def select_faps_one_by_one(
