@@ -280,14 +280,14 @@ class ParamClient:
                     system_id, component_id, name.encode(), raw, int(ptype)
                 )
                 got = await self._wait_value(
-                    key, lambda m=msg: self.link.send(m, system_id, component_id), timeout
+                    key, functools.partial(self.link.send, msg, system_id, component_id), timeout
                 )
             how = "echo"
             if got is None:  # no echo: read it back before writing again
                 self.counters["readback"] += 1
                 req = codec.param_request_read_encode(system_id, component_id, name.encode(), -1)
                 got = await self._wait_value(
-                    key, lambda r=req: self.link.send(r, system_id, component_id), timeout
+                    key, functools.partial(self.link.send, req, system_id, component_id), timeout
                 )
                 how = "read-back"
             if got is None:

@@ -8,10 +8,17 @@
   another process, after the placement has converged.
 * **plan-to-wire at scale**: the same chain in one process for 20, 100 and 1 000 FAPs in the paper's
   venue scaled to its density (20 FAPs in 15 x 15 x 20 m), from a snapshot of plain
-  ``VehicleSnapshot`` values: plan (FAP selection, the Scenario, ``solve()``) and every PARAM_SET
-  and the setpoint framed, not sent (MAVLink addresses at most 255 systems on one network, so the
-  1 000 PARAM_SETs are framed for ids cycling over 2..255: framing costs the same for any id). The
-  solver core's own time (``diagnostics.solve_time_s``) is reported apart.
+  ``VehicleSnapshot`` values: ``plan()`` (FAP selection, the Scenario, ``solve()``), then the
+  daemon's own calls: ``fleet.params.set_many`` (every first PARAM_SET framed in one batch) until
+  the last PARAM_SET is handed to the link's transport, and ``Offboard.set_target`` (a new stream:
+  the FGW's setpoint framed at once). The fleet link is the real one over a transport that takes
+  the frames and sends nothing (:class:`_FrameSink`: the framing is measured, not the socket).
+  MAVLink has at most 255 systems on one network, so the 1 001 targets are distinct (system,
+  component) pairs (:func:`scale_targets`; framing costs the same for any address). Beside it,
+  interleaved, the baseline: the FAP rules one FAP at a time and one ``set()`` task per target
+  framing through pymavlink's encoder (``set_many`` before the batch). Wall clock and this
+  thread's CPU clock; the parts of ``plan()`` timed apart (CPU clock), the solver core
+  (``diagnostics.solve_time_s``) apart.
 * **calm flight**: FGW moves per hour on one recorded demand trace (one FAP's demand random-walks
   around the MCS 2 threshold, 3 x 58.5 Mbit/s, one value per planning period), replayed through the
   planner with today's move rule (``move_rule = "optimal"``, no MCS hysteresis) and with the calm
@@ -24,6 +31,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import functools
 import json
 import signal
 import statistics
@@ -74,6 +82,10 @@ class ScaleRow:
     plan_to_wire_cpu_ms: float = 0.0
     plan_to_wire_cpu_p95_ms: float = 0.0
     baseline_plan_to_wire_cpu_ms: float = 0.0
+    # framing every PARAM_SET alone (CPU clock): fleet.codec.pack_param_sets, and pymavlink's
+    # encoder (param_set_encode, then fleet.codec.pack) frame by frame
+    packer_ms: float = 0.0
+    encoder_ms: float = 0.0
     repeats: int = 0
 
 
@@ -322,8 +334,8 @@ class _FrameSink:
     """A fleet-link end that takes every frame and sends nothing (the framing is measured, not the
     socket): the time the ``expect``-th PARAM_SET was handed to it, and an event then."""
 
-    url = None
-    local_address = ("bench", 0)
+    url: Any = None
+    local_address: Any = ("bench", 0)
 
     def __init__(self) -> None:
         from fleet.transport import TransportStats
@@ -372,12 +384,33 @@ async def _one_by_one(params: Any, targets: list[tuple[int, int]], name: str, va
             tg.create_task(params.set(s, c, name, value))
 
 
-async def _wire(fleet: Any, sink: _FrameSink, job: Any, n: int) -> tuple[float, float]:
-    """Run ``job`` (a coroutine sending ``n`` PARAM_SETs) until the last one is on the wire; that
-    moment (perf_counter, and this thread's CPU clock). The job is cancelled after (no vehicle
+async def _plan_and_send(
+    cfg: ServiceConfig,
+    snap: dict[int, VehicleSnapshot],
+    send: Any,
+    marks: dict[str, Any],
+    sink: _FrameSink,
+) -> None:
+    """The daemon's chain in one step, as the dispatcher awaits it: ``plan()``, then ``await
+    send(power)`` (``set_many``: every first PARAM_SET out before it waits for an echo). The
+    clocks before and after the plan, and the plan, go to ``marks``; without a plan nothing is
+    sent (``sink`` is told at once)."""
+    marks["c0"], marks["t0"] = time.thread_time(), time.perf_counter()
+    p = plan(cfg, dict(snap))
+    marks["c1"], marks["t1"] = time.thread_time(), time.perf_counter()
+    marks["plan"] = p
+    if p.tx_power_dbm is not None and p.fgw_target_geo is not None:
+        await send(p.tx_power_dbm)
+    else:
+        sink.done.set()
+
+
+async def _wire(sink: _FrameSink, chain: Any, n: int) -> tuple[float, float]:
+    """Run ``chain`` (a coroutine sending ``n`` PARAM_SETs) until the last one is on the wire;
+    that moment (perf_counter, and this thread's CPU clock). Then it is cancelled (no vehicle
     answers)."""
     sink.reset(n)
-    task = asyncio.ensure_future(job)
+    task = asyncio.ensure_future(chain)
     try:
         await asyncio.wait_for(sink.done.wait(), 30)
     finally:
@@ -390,22 +423,27 @@ async def _wire(fleet: Any, sink: _FrameSink, job: Any, n: int) -> tuple[float, 
 async def _plan_at_scale(res: ServiceBench, sizes: tuple[int, ...], repeats: int) -> None:
     import gc
 
+    from fleet.codec import new_codec, pack, pack_param_sets
+
     from ..placement import solve
     from ..service.fap_select import select_faps_one_by_one
     from ..service.planner import scenario_for, select_faps
 
+    codec, real32 = new_codec(255, 190), int(ParamType.REAL32)
     for n in sizes:
         cfg, snap = scale_snapshot(n)
         r = cfg.radio
+        param_id = r.tx_power_param.encode()
         targets = scale_targets(n)
         sink = _FrameSink()
         async with Fleet.open(fleet_config(cfg), transport=sink) as fleet:
-            params, gw = fleet.params, cfg.fleet.gateway
+            params, gw = fleet.params, cfg.fleet.gateways[0]
             cols: dict[str, list[float]] = {
                 k: []
                 for k in (
                     "plan select scenario solve core framing setpoint total "
-                    "select_base framing_base total_base cpu cpu_base framing_cpu_base"
+                    "select_base framing_base total_base cpu cpu_base framing_cpu_base "
+                    "packer encoder"
                 ).split()
             }
             status = ""
@@ -413,19 +451,18 @@ async def _plan_at_scale(res: ServiceBench, sizes: tuple[int, ...], repeats: int
                 for i in range(repeats):
                     for baseline in (i % 2 == 1, i % 2 == 0):  # which goes first alternates
                         gc.collect(0)
-                        c0, t0 = time.thread_time(), time.perf_counter()
-                        p = plan(cfg, dict(snap))
-                        c1, t1 = time.thread_time(), time.perf_counter()
+                        name, marks = r.tx_power_param, {}  # type: ignore[var-annotated]
+                        send = (
+                            functools.partial(_one_by_one, params, targets, name)
+                            if baseline
+                            else functools.partial(params.set_many, targets, name)
+                        )
+                        chain = _plan_and_send(cfg, snap, send, marks, sink)
+                        t2, c2 = await _wire(sink, chain, len(targets))
+                        p, t0, t1, c0, c1 = (marks[k] for k in ("plan", "t0", "t1", "c0", "c1"))
                         if p.tx_power_dbm is None or p.fgw_target_geo is None:
                             res.notes.append(f"{n} FAPs: no plan: " + "; ".join(p.notes))
                             return
-                        power = p.tx_power_dbm
-                        job = (
-                            _one_by_one(params, targets, r.tx_power_param, power)
-                            if baseline
-                            else params.set_many(targets, r.tx_power_param, power)
-                        )
-                        t2, c2 = await _wire(fleet, sink, job, len(targets))
                         fleet.offboard.stop(gw)
                         c3, t3 = time.thread_time(), time.perf_counter()
                         fleet.offboard.set_target(gw, p.fgw_target_geo)  # a new stream: sent now
@@ -456,6 +493,17 @@ async def _plan_at_scale(res: ServiceBench, sizes: tuple[int, ...], repeats: int
                         solve(sc)
                         t4 = clock()
                         clocks.append((t1 - t0, t2 - t1, t3 - t2, t4 - t3))
+                    # the framing alone: the batch packer, and pymavlink's encoder frame by frame
+                    c0 = time.thread_time()
+                    pack_param_sets(codec, targets, param_id, p.tx_power_dbm, real32)
+                    c1 = time.thread_time()
+                    for ts, tc in targets:
+                        pack(
+                            codec.param_set_encode(ts, tc, param_id, p.tx_power_dbm, real32), codec
+                        )
+                    c2 = time.thread_time()
+                    cols["packer"].append(c1 - c0)
+                    cols["encoder"].append(c2 - c1)
                     (sel, sel_base, _, _), (sel_cpu, sel_base_cpu, scen_cpu, solve_cpu) = clocks
                     cols["select"].append(sel_cpu)  # the parts as reported: on the CPU clock
                     cols["select_base"].append(sel_base_cpu)
@@ -472,10 +520,11 @@ async def _plan_at_scale(res: ServiceBench, sizes: tuple[int, ...], repeats: int
                     )
             fleet.offboard.stop(gw)
         med = {k: statistics.median(v) * 1e3 for k, v in cols.items()}
+        (lx, ly, lz), (hx, hy, hz) = cfg.venue.min, cfg.venue.max
         res.scale.append(
             ScaleRow(
                 n,
-                tuple(float(b - a) for a, b in zip(cfg.venue.min, cfg.venue.max, strict=True)),
+                (float(hx - lx), float(hy - ly), float(hz - lz)),
                 status,
                 med["plan"],
                 med["core"],
@@ -493,6 +542,8 @@ async def _plan_at_scale(res: ServiceBench, sizes: tuple[int, ...], repeats: int
                 plan_to_wire_cpu_ms=med["cpu"],
                 plan_to_wire_cpu_p95_ms=p95(cols["cpu"]) * 1e3,
                 baseline_plan_to_wire_cpu_ms=med["cpu_base"],
+                packer_ms=med["packer"],
+                encoder_ms=med["encoder"],
                 repeats=repeats,
             )
         )
@@ -552,8 +603,8 @@ def markdown(r: ServiceBench) -> str:
                     "",
                     "| FAPs | plan-to-wire | p95 | CPU | select | scenario | solve() "
                     "| of which core | framing (setpoint) | baseline plan-to-wire | p95 | CPU "
-                    "| baseline select | baseline framing | repeats |",
-                    "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+                    "| baseline select | baseline framing | packer / encoder alone | repeats |",
+                    "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
                 ]
                 + [
                     f"| {x.faps} | {x.plan_to_wire_ms:.2f} | {x.plan_to_wire_p95_ms:.2f} "
@@ -561,7 +612,8 @@ def markdown(r: ServiceBench) -> str:
                     f"| {x.solve_ms:.2f} | {x.core_ms:.2f} | {x.framing_ms:.2f} ({x.setpoint_ms:.3f}) "
                     f"| {x.baseline_plan_to_wire_ms:.2f} | {x.baseline_plan_to_wire_p95_ms:.2f} "
                     f"| {x.baseline_plan_to_wire_cpu_ms:.2f} | {x.baseline_select_ms:.2f} "
-                    f"| {x.baseline_framing_ms:.2f} | {x.repeats} |"
+                    f"| {x.baseline_framing_ms:.2f} | {x.packer_ms:.2f} / {x.encoder_ms:.2f} "
+                    f"| {x.repeats} |"
                     for x in r.scale
                 ]
                 if r.scale

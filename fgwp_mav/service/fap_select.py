@@ -67,9 +67,9 @@ def _clear_columns(
     f, p = cfg.fleet, cfg.planner
     n = len(cand)
     nan = math.nan
-    pos = np.fromiter(chain.from_iterable([v.position_enu_m for v in cand]), float, 3 * n)  # type: ignore[misc]
+    pos = np.fromiter(chain.from_iterable([v.position_enu_m for v in cand]), np.float64, 3 * n)  # type: ignore[misc]
     pos = pos.reshape(n, 3)
-    age = np.fromiter((v.position_age_s for v in cand), float, n)
+    age = np.fromiter((v.position_age_s for v in cand), np.float64, n)
     ok = (age <= f.position_stale_s) & np.isfinite(pos).all(axis=1)
     ok &= venue_distance_m(cfg, pos) <= p.max_distance_from_venue_m
     t_age = np.fromiter(
@@ -77,7 +77,7 @@ def _clear_columns(
             v.target_age_s if v.target_enu_m is not None and v.target_age_s is not None else nan
             for v in cand
         ),
-        float,
+        np.float64,
         n,
     )
     use_target = t_age <= f.position_stale_s
@@ -85,7 +85,7 @@ def _clear_columns(
         idx = np.flatnonzero(use_target).tolist()
         tgt = np.fromiter(
             chain.from_iterable([cand[i].target_enu_m for i in idx]),  # type: ignore[misc]
-            float,
+            np.float64,
             3 * len(idx),
         )
         tgt = tgt.reshape(-1, 3)
@@ -98,10 +98,10 @@ def _clear_columns(
             idx = np.flatnonzero(has_fix).tolist()
             prev = np.fromiter(
                 chain.from_iterable([fixes[i].position_enu_m for i in idx]),  # type: ignore[union-attr]
-                float,
+                np.float64,
                 3 * len(idx),
             ).reshape(-1, 3)
-            prev_at = np.fromiter((fixes[i].at_s for i in idx), float, len(idx))  # type: ignore[union-attr]
+            prev_at = np.fromiter((fixes[i].at_s for i in idx), np.float64, len(idx))  # type: ignore[union-attr]
             d = pos[idx] - prev
             jump = np.sqrt((d * d).sum(axis=1))
             dt = np.maximum((now_s - age[idx]) - prev_at, 0.0)
@@ -113,7 +113,7 @@ def _clear_columns(
             ok &= ~stale
         else:
             d_age = np.fromiter(
-                (nan if v.demand_age_s is None else v.demand_age_s for v in cand), float, n
+                (nan if v.demand_age_s is None else v.demand_age_s for v in cand), np.float64, n
             )
             ok &= ~stale | ((d_age != 0.0) & (d_age <= p.stale_demand_max_s))
     return ok
