@@ -175,3 +175,20 @@ def test_every_gate_edge_is_decided_as_the_rule_decides_it():
             got = select_faps_columns(cfg, {2: v}, fixes, 100.0)
             want = select_faps_one_by_one(cfg, {2: v}, fixes, 100.0)
             assert repr(got) == repr(want), (stale_demand, name, got, want)
+
+
+def test_bench_service_measures_the_chain_and_the_baseline_side_by_side():
+    from fgwp_mav.benchmarks.service import ServiceBench, markdown, plan_at_scale, scale_targets
+
+    assert len(set(scale_targets(1000))) == 1001
+    assert all(0 < s <= 255 and 0 < c <= 255 for s, c in scale_targets(1000))
+    res = ServiceBench()
+    plan_at_scale(res, sizes=(100,), repeats=3)
+    (x,) = res.scale
+    assert not res.notes and x.status == "optimal" and x.repeats == 3
+    for v in (x.select_ms, x.scenario_ms, x.solve_ms, x.baseline_select_ms, x.socket_ms):
+        assert v > 0
+    assert 0 < x.plan_to_wire_cpu_ms and 0 < x.baseline_plan_to_wire_cpu_ms
+    assert 0 < x.framing_ms and 0 < x.baseline_framing_ms and 0 < x.setpoint_ms < x.framing_ms
+    assert 0 < x.packer_ms < x.encoder_ms  # one template re-addressed, against the encoder
+    assert "baseline plan-to-wire" in markdown(res)

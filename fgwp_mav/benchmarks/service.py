@@ -34,6 +34,7 @@ import contextlib
 import functools
 import json
 import signal
+import socket
 import statistics
 import subprocess
 import sys
@@ -86,6 +87,8 @@ class ScaleRow:
     # encoder (param_set_encode, then fleet.codec.pack) frame by frame
     packer_ms: float = 0.0
     encoder_ms: float = 0.0
+    # not in the chain: those frames sent through a UDP socket on loopback, one sendto each
+    socket_ms: float = 0.0
     repeats: int = 0
 
 
@@ -420,7 +423,47 @@ async def _wire(sink: _FrameSink, chain: Any, n: int) -> tuple[float, float]:
     return sink.last_s, sink.last_cpu_s
 
 
+class _Udp:
+    """A UDP socket pair on loopback: what handing the frames to a socket costs (not in the chain:
+    the chain's transport takes them and sends nothing)."""
+
+    def __init__(self) -> None:
+        self.rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.rx.bind(("127.0.0.1", 0))
+        self.rx.setblocking(False)
+        self.tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.tx.setblocking(False)
+        self.to = self.rx.getsockname()
+
+    def send_all(self, frames: list[bytes]) -> float:
+        """CPU seconds to ``sendto`` every frame (then what arrived is read and dropped)."""
+        c0 = time.thread_time()
+        for f in frames:
+            with contextlib.suppress(BlockingIOError):  # a full buffer drops, as UDP would
+                self.tx.sendto(f, self.to)
+        c1 = time.thread_time()
+        with contextlib.suppress(BlockingIOError):
+            while True:
+                self.rx.recv(512)
+        return c1 - c0
+
+    def close(self) -> None:
+        self.rx.close()
+        self.tx.close()
+
+
 async def _plan_at_scale(res: ServiceBench, sizes: tuple[int, ...], repeats: int) -> None:
+    udp = _Udp()
+    try:
+        for n in sizes:
+            if not await _plan_at_size(res, n, repeats, udp):
+                return
+    finally:
+        udp.close()
+
+
+async def _plan_at_size(res: ServiceBench, n: int, repeats: int, udp: _Udp) -> bool:
+    """One row of :attr:`ServiceBench.scale` (False: no plan, in ``res.notes``)."""
     import gc
 
     from fleet.codec import new_codec, pack, pack_param_sets
@@ -430,123 +473,125 @@ async def _plan_at_scale(res: ServiceBench, sizes: tuple[int, ...], repeats: int
     from ..service.planner import scenario_for, select_faps
 
     codec, real32 = new_codec(255, 190), int(ParamType.REAL32)
-    for n in sizes:
-        cfg, snap = scale_snapshot(n)
-        r = cfg.radio
-        param_id = r.tx_power_param.encode()
-        targets = scale_targets(n)
-        sink = _FrameSink()
-        async with Fleet.open(fleet_config(cfg), transport=sink) as fleet:
-            params, gw = fleet.params, cfg.fleet.gateways[0]
-            cols: dict[str, list[float]] = {
-                k: []
-                for k in (
-                    "plan select scenario solve core framing setpoint total "
-                    "select_base framing_base total_base cpu cpu_base framing_cpu_base "
-                    "packer encoder"
-                ).split()
-            }
-            status = ""
-            with gc_paused():  # collected between repeats, not inside one
-                for i in range(repeats):
-                    for baseline in (i % 2 == 1, i % 2 == 0):  # which goes first alternates
-                        gc.collect(0)
-                        name, marks = r.tx_power_param, {}  # type: ignore[var-annotated]
-                        send = (
-                            functools.partial(_one_by_one, params, targets, name)
-                            if baseline
-                            else functools.partial(params.set_many, targets, name)
-                        )
-                        chain = _plan_and_send(cfg, snap, send, marks, sink)
-                        t2, c2 = await _wire(sink, chain, len(targets))
-                        p, t0, t1, c0, c1 = (marks[k] for k in ("plan", "t0", "t1", "c0", "c1"))
-                        if p.tx_power_dbm is None or p.fgw_target_geo is None:
-                            res.notes.append(f"{n} FAPs: no plan: " + "; ".join(p.notes))
-                            return
-                        fleet.offboard.stop(gw)
-                        c3, t3 = time.thread_time(), time.perf_counter()
-                        fleet.offboard.set_target(gw, p.fgw_target_geo)  # a new stream: sent now
-                        c4, t4 = time.thread_time(), time.perf_counter()
-                        frame_s, setpoint_s = t2 - t1, t4 - t3
-                        if baseline:
-                            cols["framing_base"].append(frame_s + setpoint_s)
-                            cols["framing_cpu_base"].append(c2 - c1 + c4 - c3)
-                            continue
-                        cols["cpu"].append(c1 - c0 + c2 - c1 + c4 - c3)
-                        plan_cpu_s = c1 - c0
-                        status = p.status
-                        cols["plan"].append(t1 - t0)
-                        cols["core"].append(p.solve_time_s)
-                        cols["framing"].append(frame_s + setpoint_s)
-                        cols["setpoint"].append(setpoint_s)
-                        cols["total"].append(t1 - t0 + frame_s + setpoint_s)
-                    # the parts of plan(), each timed apart on the same snapshot
-                    clocks = []
-                    for clock in (time.perf_counter, time.thread_time):
-                        t0 = clock()
-                        faps, _ = select_faps(cfg, dict(snap))
-                        t1 = clock()
-                        select_faps_one_by_one(cfg, dict(snap))
-                        t2 = clock()
-                        sc = scenario_for(cfg, faps)
-                        t3 = clock()
-                        solve(sc)
-                        t4 = clock()
-                        clocks.append((t1 - t0, t2 - t1, t3 - t2, t4 - t3))
-                    # the framing alone: the batch packer, and pymavlink's encoder frame by frame
-                    c0 = time.thread_time()
-                    pack_param_sets(codec, targets, param_id, p.tx_power_dbm, real32)
-                    c1 = time.thread_time()
-                    for ts, tc in targets:
-                        pack(
-                            codec.param_set_encode(ts, tc, param_id, p.tx_power_dbm, real32), codec
-                        )
-                    c2 = time.thread_time()
-                    cols["packer"].append(c1 - c0)
-                    cols["encoder"].append(c2 - c1)
-                    (sel, sel_base, _, _), (sel_cpu, sel_base_cpu, scen_cpu, solve_cpu) = clocks
-                    cols["select"].append(sel_cpu)  # the parts as reported: on the CPU clock
-                    cols["select_base"].append(sel_base_cpu)
-                    cols["scenario"].append(scen_cpu)
-                    cols["solve"].append(solve_cpu)
-                    # the baseline chain: today's with the selection one FAP at a time and the
-                    # framing one set() task per target (the same repeat's figures, each clock)
-                    cols["total_base"].append(
-                        cols["total"][-1] - sel - cols["framing"][-1] + sel_base
-                        + cols["framing_base"][-1]
-                    )  # fmt: skip
-                    cols["cpu_base"].append(
-                        plan_cpu_s - sel_cpu + sel_base_cpu + cols["framing_cpu_base"][-1]
+    cfg, snap = scale_snapshot(n)
+    r = cfg.radio
+    name, param_id = r.tx_power_param, r.tx_power_param.encode()
+    targets = scale_targets(n)
+    sink = _FrameSink()
+    cols: dict[str, list[float]] = {
+        k: []
+        for k in (
+            "plan select scenario solve core framing setpoint total select_base framing_base "
+            "total_base cpu cpu_base framing_cpu_base packer encoder socket"
+        ).split()
+    }
+    status = ""
+    async with Fleet.open(fleet_config(cfg), transport=sink) as fleet:
+        params, gw = fleet.params, cfg.fleet.gateways[0]
+        with gc_paused():  # collected between repeats, not inside one
+            for i in range(repeats):
+                for baseline in (i % 2 == 1, i % 2 == 0):  # which goes first alternates
+                    gc.collect(0)
+                    marks: dict[str, Any] = {}
+                    send = (
+                        functools.partial(_one_by_one, params, targets, name)
+                        if baseline
+                        else functools.partial(params.set_many, targets, name)
                     )
-            fleet.offboard.stop(gw)
-        med = {k: statistics.median(v) * 1e3 for k, v in cols.items()}
-        (lx, ly, lz), (hx, hy, hz) = cfg.venue.min, cfg.venue.max
-        res.scale.append(
-            ScaleRow(
-                n,
-                (float(hx - lx), float(hy - ly), float(hz - lz)),
-                status,
-                med["plan"],
-                med["core"],
-                med["framing"],
-                med["total"],
-                p95(cols["total"]) * 1e3,
-                select_ms=med["select"],
-                scenario_ms=med["scenario"],
-                solve_ms=med["solve"],
-                setpoint_ms=med["setpoint"],
-                baseline_select_ms=med["select_base"],
-                baseline_framing_ms=med["framing_base"],
-                baseline_plan_to_wire_ms=med["total_base"],
-                baseline_plan_to_wire_p95_ms=p95(cols["total_base"]) * 1e3,
-                plan_to_wire_cpu_ms=med["cpu"],
-                plan_to_wire_cpu_p95_ms=p95(cols["cpu"]) * 1e3,
-                baseline_plan_to_wire_cpu_ms=med["cpu_base"],
-                packer_ms=med["packer"],
-                encoder_ms=med["encoder"],
-                repeats=repeats,
-            )
+                    t2, c2 = await _wire(
+                        sink, _plan_and_send(cfg, snap, send, marks, sink), len(targets)
+                    )
+                    p, t0, t1, c0, c1 = (marks[k] for k in ("plan", "t0", "t1", "c0", "c1"))
+                    if p.tx_power_dbm is None or p.fgw_target_geo is None:
+                        res.notes.append(f"{n} FAPs: no plan: " + "; ".join(p.notes))
+                        return False
+                    fleet.offboard.stop(gw)
+                    c3, t3 = time.thread_time(), time.perf_counter()
+                    fleet.offboard.set_target(gw, p.fgw_target_geo)  # a new stream: sent now
+                    c4, t4 = time.thread_time(), time.perf_counter()
+                    frame_s, setpoint_s = t2 - t1, t4 - t3
+                    if baseline:
+                        cols["framing_base"].append(frame_s + setpoint_s)
+                        cols["framing_cpu_base"].append(c2 - c1 + c4 - c3)
+                        continue
+                    cols["cpu"].append(c1 - c0 + c2 - c1 + c4 - c3)
+                    plan_cpu_s = c1 - c0
+                    status = p.status
+                    cols["plan"].append(t1 - t0)
+                    cols["core"].append(p.solve_time_s)
+                    cols["framing"].append(frame_s + setpoint_s)
+                    cols["setpoint"].append(setpoint_s)
+                    cols["total"].append(t1 - t0 + frame_s + setpoint_s)
+                # the parts of plan(), each timed apart on the same snapshot, on both clocks
+                clocks = []
+                for clock in (time.perf_counter, time.thread_time):
+                    t0 = clock()
+                    faps, _ = select_faps(cfg, dict(snap))
+                    t1 = clock()
+                    select_faps_one_by_one(cfg, dict(snap))
+                    t2 = clock()
+                    sc = scenario_for(cfg, faps)
+                    t3 = clock()
+                    solve(sc)
+                    t4 = clock()
+                    clocks.append((t1 - t0, t2 - t1, t3 - t2, t4 - t3))
+                (sel, sel_base, _, _), (sel_cpu, sel_base_cpu, scen_cpu, solve_cpu) = clocks
+                cols["select"].append(sel_cpu)  # the parts as reported: on the CPU clock
+                cols["select_base"].append(sel_base_cpu)
+                cols["scenario"].append(scen_cpu)
+                cols["solve"].append(solve_cpu)
+                # the framing alone: the batch packer, pymavlink's encoder frame by frame, and
+                # what sending the frames through a UDP socket would add
+                power = p.tx_power_dbm
+                c0 = time.thread_time()
+                frames = pack_param_sets(codec, targets, param_id, power, real32)
+                c1 = time.thread_time()
+                for ts, tc in targets:
+                    pack(codec.param_set_encode(ts, tc, param_id, power, real32), codec)
+                c2 = time.thread_time()
+                cols["packer"].append(c1 - c0)
+                cols["encoder"].append(c2 - c1)
+                cols["socket"].append(udp.send_all(frames))
+                # the baseline chain: today's with the selection one FAP at a time and the
+                # framing one set() task per target (the same repeat's figures, each clock)
+                cols["total_base"].append(
+                    cols["total"][-1] - sel - cols["framing"][-1] + sel_base
+                    + cols["framing_base"][-1]
+                )  # fmt: skip
+                cols["cpu_base"].append(
+                    plan_cpu_s - sel_cpu + sel_base_cpu + cols["framing_cpu_base"][-1]
+                )
+        fleet.offboard.stop(gw)
+    med = {k: statistics.median(v) * 1e3 for k, v in cols.items()}
+    (lx, ly, lz), (hx, hy, hz) = cfg.venue.min, cfg.venue.max
+    res.scale.append(
+        ScaleRow(
+            n,
+            (float(hx - lx), float(hy - ly), float(hz - lz)),
+            status,
+            med["plan"],
+            med["core"],
+            med["framing"],
+            med["total"],
+            p95(cols["total"]) * 1e3,
+            select_ms=med["select"],
+            scenario_ms=med["scenario"],
+            solve_ms=med["solve"],
+            setpoint_ms=med["setpoint"],
+            baseline_select_ms=med["select_base"],
+            baseline_framing_ms=med["framing_base"],
+            baseline_plan_to_wire_ms=med["total_base"],
+            baseline_plan_to_wire_p95_ms=p95(cols["total_base"]) * 1e3,
+            plan_to_wire_cpu_ms=med["cpu"],
+            plan_to_wire_cpu_p95_ms=p95(cols["cpu"]) * 1e3,
+            baseline_plan_to_wire_cpu_ms=med["cpu_base"],
+            packer_ms=med["packer"],
+            encoder_ms=med["encoder"],
+            socket_ms=med["socket"],
+            repeats=repeats,
         )
+    )
+    return True
 
 
 def plan_at_scale(
@@ -603,8 +648,9 @@ def markdown(r: ServiceBench) -> str:
                     "",
                     "| FAPs | plan-to-wire | p95 | CPU | select | scenario | solve() "
                     "| of which core | framing (setpoint) | baseline plan-to-wire | p95 | CPU "
-                    "| baseline select | baseline framing | packer / encoder alone | repeats |",
-                    "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+                    "| baseline select | baseline framing | packer / encoder alone "
+                    "| UDP sendto (not in the chain) | repeats |",
+                    "|" + "---:|" * 17,
                 ]
                 + [
                     f"| {x.faps} | {x.plan_to_wire_ms:.2f} | {x.plan_to_wire_p95_ms:.2f} "
@@ -613,7 +659,7 @@ def markdown(r: ServiceBench) -> str:
                     f"| {x.baseline_plan_to_wire_ms:.2f} | {x.baseline_plan_to_wire_p95_ms:.2f} "
                     f"| {x.baseline_plan_to_wire_cpu_ms:.2f} | {x.baseline_select_ms:.2f} "
                     f"| {x.baseline_framing_ms:.2f} | {x.packer_ms:.2f} / {x.encoder_ms:.2f} "
-                    f"| {x.repeats} |"
+                    f"| {x.socket_ms:.2f} | {x.repeats} |"
                     for x in r.scale
                 ]
                 if r.scale
