@@ -400,10 +400,18 @@ class ParamClient:
         timeout = self.timeout_s if timeout_s is None else timeout_s
         tries = (self.retries if retries is None else retries) + 1
         # batched: not refused, and no write of the same parameter holding or waiting for its lock
-        # (so its lock is free and taken at once, below, before anything can run in between)
+        # (so its lock is free and taken at once, below, before anything can run in between);
+        # ids a frame cannot hold go through set(), which raises as it always did
         busy, refuse = self._busy, self.refuse
         batched = (
-            [t for t in targets if (*t, name) not in busy and refuse(t[0]) is None]
+            [
+                t
+                for t in targets
+                if (*t, name) not in busy
+                and 0 <= t[0] <= 255
+                and 0 <= t[1] <= 255
+                and refuse(t[0]) is None
+            ]
             if len(name) <= PARAM_ID_LEN
             else []
         )

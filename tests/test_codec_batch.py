@@ -261,3 +261,23 @@ def test_set_many_cancelled_at_once_leaves_no_lock_taken_and_no_waiter():
             assert all(r.ok and r.attempts == 1 for r in res.values()), res
 
     run(main())
+
+
+def test_set_many_with_an_id_no_frame_holds_goes_one_by_one_and_leaves_nothing_held():
+    """System 300 cannot be framed: it goes through set() as it always did (never heard: no
+    route, so nothing is framed, and it times out); the batch still writes system 1."""
+
+    async def main():
+        async with fleet_and_vehicles(1, cfg=config(param_timeout_s=0.1, param_retries=0)) as (
+            fleet,
+            vs,
+        ):
+            vs[0].components[191].params["WIFI_TXPWR"] = Param(0.0)
+            await _ready(fleet, vs)
+            res = await fleet.params.set_many([(1, 191), (300, 191)], "WIFI_TXPWR", 2.0)
+            assert res[(1, 191)].ok and res[(300, 191)].status is ParamStatus.TIMED_OUT
+            assert fleet.link.counters["no_route"] >= 1
+            assert not fleet.params._busy and not fleet.params._waiters
+            assert not any(lk.locked() for lk in fleet.params._locks.values())
+
+    run(main())
