@@ -271,9 +271,8 @@ _PARAM_SET_EXTRA = bytes([_PARAM_SET.crc_extra])
 # frame offsets: the sequence number, and the payload's target system and component (the payload,
 # from offset 10, is param_value (float), target_system, target_component, param_id, param_type)
 _SEQ_AT, _TARGET_SYSTEM_AT, _TARGET_COMPONENT_AT = 4, 14, 15
-_ADDRESSED_FROM = (
-    6  # payload bytes from here on (param_id, param_type) are the same for every target
-)
+# payload bytes from here on (param_id, param_type) are the same for every target
+_ADDRESSED_FROM = 6
 _LINK_AND_TIMESTAMP = struct.Struct("<BQ")
 
 
