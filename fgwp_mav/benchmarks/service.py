@@ -632,43 +632,45 @@ def markdown(r: ServiceBench) -> str:
                 f"({r.path_m_per_hour_optimal:.0f} m / {r.path_m_per_hour_calm:.0f} m flown) | | calm <= 1 |",
             ]
             + [
-                f"| plan-to-wire in one process, {x.faps} FAPs ({x.venue_m[0]:.0f} x {x.venue_m[1]:.0f} "
-                f"x {x.venue_m[2]:.0f} m, {x.status}): plan / framing | {x.plan_to_wire_ms:.2f} ms "
+                f"| plan-to-wire in one process, {x.faps} FAPs ({x.venue_m[0]:.0f} x "
+                f"{x.venue_m[1]:.0f} x {x.venue_m[2]:.0f} m, {x.status}): plan / framing "
+                f"| {x.plan_to_wire_ms:.2f} ms "
                 f"({x.plan_ms:.2f} / {x.framing_ms:.2f}) | {x.plan_to_wire_p95_ms:.2f} ms | "
                 + ("<= 5 ms |" if x.faps == 1000 else "|")
                 for x in r.scale
             ]
-            + (
-                [
-                    "",
-                    "Plan-to-wire in one process: today's chain and the baseline (the selection one "
-                    "FAP at a time, one set() task per PARAM_SET through pymavlink's encoder), "
-                    "interleaved; medians (ms), wall clock and this thread's CPU clock; the parts "
-                    "of plan() timed apart on the same snapshot (CPU clock).",
-                    "",
-                    "| FAPs | plan-to-wire | p95 | CPU | select | scenario | solve() "
-                    "| of which core | framing (setpoint) | baseline plan-to-wire | p95 | CPU "
-                    "| baseline select | baseline framing | packer / encoder alone "
-                    "| UDP sendto (not in the chain) | repeats |",
-                    "|" + "---:|" * 17,
-                ]
-                + [
-                    f"| {x.faps} | {x.plan_to_wire_ms:.2f} | {x.plan_to_wire_p95_ms:.2f} "
-                    f"| {x.plan_to_wire_cpu_ms:.2f} | {x.select_ms:.2f} | {x.scenario_ms:.2f} "
-                    f"| {x.solve_ms:.2f} | {x.core_ms:.2f} | {x.framing_ms:.2f} ({x.setpoint_ms:.3f}) "
-                    f"| {x.baseline_plan_to_wire_ms:.2f} | {x.baseline_plan_to_wire_p95_ms:.2f} "
-                    f"| {x.baseline_plan_to_wire_cpu_ms:.2f} | {x.baseline_select_ms:.2f} "
-                    f"| {x.baseline_framing_ms:.2f} | {x.packer_ms:.2f} / {x.encoder_ms:.2f} "
-                    f"| {x.socket_ms:.2f} | {x.repeats} |"
-                    for x in r.scale
-                ]
-                if r.scale
-                else []
-            )
+            + _scale_table(r)
             + ([""] + [f"note: {x}" for x in r.notes] if r.notes else [])
         )
         + "\n"
     )
+
+
+def _scale_table(r: ServiceBench) -> list[str]:
+    """The plan-to-wire at scale table: today's chain and the baseline side by side."""
+    if not r.scale:
+        return []
+    return [
+        "",
+        "Plan-to-wire in one process: today's chain and the baseline (the selection one FAP at a "
+        "time, one set() task per PARAM_SET through pymavlink's encoder), interleaved; medians "
+        "(ms), wall clock and this thread's CPU clock; the parts of plan() timed apart on the same "
+        "snapshot (CPU clock).",
+        "",
+        "| FAPs | plan-to-wire | p95 | CPU | select | scenario | solve() | of which core "
+        "| framing (setpoint) | baseline plan-to-wire | p95 | CPU | baseline select "
+        "| baseline framing | packer / encoder alone | UDP sendto (not in the chain) | repeats |",
+        "|" + "---:|" * 17,
+    ] + [
+        f"| {x.faps} | {x.plan_to_wire_ms:.2f} | {x.plan_to_wire_p95_ms:.2f} "
+        f"| {x.plan_to_wire_cpu_ms:.2f} | {x.select_ms:.2f} | {x.scenario_ms:.2f} "
+        f"| {x.solve_ms:.2f} | {x.core_ms:.2f} | {x.framing_ms:.2f} ({x.setpoint_ms:.3f}) "
+        f"| {x.baseline_plan_to_wire_ms:.2f} | {x.baseline_plan_to_wire_p95_ms:.2f} "
+        f"| {x.baseline_plan_to_wire_cpu_ms:.2f} | {x.baseline_select_ms:.2f} "
+        f"| {x.baseline_framing_ms:.2f} | {x.packer_ms:.2f} / {x.encoder_ms:.2f} "
+        f"| {x.socket_ms:.2f} | {x.repeats} |"
+        for x in r.scale
+    ]
 
 
 def write(r: ServiceBench, out_dir: Path) -> list[Path]:
