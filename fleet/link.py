@@ -29,7 +29,7 @@ import collections
 import logging
 import time
 from collections import Counter, deque
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from functools import partial
 from typing import Any
@@ -830,3 +830,46 @@ class MavLink:
         n = self._send_raw(self.pack(msg), routes, self.clock())
         self.counters["sent"] += n
         return n
+
+    def send_param_sets(
+        self, targets: Sequence[tuple[int, int]], param_id: bytes, value: float, param_type: int
+    ) -> list[int]:
+        """PARAM_SET(``param_id``, ``value``, ``param_type``) to each (system, component) of
+        ``targets``, framed at once by :func:`fleet.codec.pack_param_sets` (the frames :meth:`send`
+        would make one after the other, signed when keyed). The frames sent per target, counted
+        as :meth:`send` counts them (a target without a route gets no frame and no sequence
+        number)."""
+        if not self._open:
+            self.counters["send_closed"] += len(targets)
+            return [0] * len(targets)
+        comps, default = self.components, None
+        routes = []
+        for s, c in targets:  # routes_for, with the default routes looked up once
+            k = comps.get((s, c)) if s and c else None
+            if k is not None and k.link:
+                routes.append([(k.link, k.address)])
+            elif s and c:
+                if default is None:
+                    default = self._default_routes()
+                routes.append(default)
+            else:
+                routes.append(self.routes_for(s, c))
+        routed = [t for t, r in zip(targets, routes, strict=True) if r]
+        frames = mavcodec.pack_param_sets(
+            self._tx,
+            routed,
+            param_id,
+            value,
+            param_type,
+            self.signer.next_timestamp if self.signer is not None else None,
+        )
+        self._recent_sent.extend(frames[-self._recent_sent.maxlen :])  # type: ignore[operator]
+        now, out, it = self.clock(), [], iter(frames)
+        send = self._send_raw
+        for r in routes:
+            out.append(send(next(it), r, now) if r else 0)
+        if len(frames) < len(routes):
+            self.counters["no_route"] += len(routes) - len(frames)
+        if frames:
+            self.counters["sent"] += sum(out)
+        return out

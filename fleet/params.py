@@ -13,6 +13,7 @@ casts. The encoding follows the target system's flavour unless given.
 from __future__ import annotations
 
 import asyncio
+import functools
 import logging
 import math
 import struct
@@ -161,6 +162,8 @@ class ParamClient:
         self.counters: Counter = Counter()
         self._waiters: dict[tuple[int, int, str], list[asyncio.Future]] = {}
         self._locks: dict[tuple[int, int, str], asyncio.Lock] = {}
+        # writes of each parameter holding or waiting for its lock (set_many batches only the idle)
+        self._busy: Counter = Counter()
         self.last_values: dict[tuple[int, int, str], tuple[float, int, float]] = {}  # raw, type, t
         self._warn = RateLimitedLog(log, 10.0, clock=clock)
         link.subscribe(self._on_param_value, ("PARAM_VALUE",))
@@ -175,19 +178,31 @@ class ParamClient:
     async def _wait_value(
         self, key: tuple[int, int, str], send: Callable[[], int], timeout_s: float
     ):
+        fut = self._expect(key)
+        send()
+        return await self._await_value(key, fut, timeout_s)
+
+    def _expect(self, key: tuple[int, int, str]) -> asyncio.Future:
+        """A future for the next PARAM_VALUE of ``key`` (registered before the request is sent)."""
         fut: asyncio.Future = asyncio.get_running_loop().create_future()
         self._waiters.setdefault(key, []).append(fut)
+        return fut
+
+    async def _await_value(self, key: tuple[int, int, str], fut: asyncio.Future, timeout_s: float):
+        """(raw value, type) from ``fut`` (:meth:`_expect`), None after ``timeout_s``."""
         try:
-            send()
             return await asyncio.wait_for(fut, timeout_s)
         except TimeoutError:
             return None
         finally:
-            lst = self._waiters.get(key)
-            if lst and fut in lst:
-                lst.remove(fut)
-                if not lst:
-                    del self._waiters[key]
+            self._forget(key, fut)
+
+    def _forget(self, key: tuple[int, int, str], fut: asyncio.Future) -> None:
+        lst = self._waiters.get(key)
+        if lst and fut in lst:
+            lst.remove(fut)
+            if not lst:
+                del self._waiters[key]
 
     def _lock(self, key: tuple[int, int, str]) -> asyncio.Lock:
         lock = self._locks.get(key)
@@ -220,65 +235,95 @@ class ParamClient:
         timeout = self.timeout_s if timeout_s is None else timeout_s
         tries = (self.retries if retries is None else retries) + 1
         key = (system_id, component_id, name)
+        t0 = self.clock()
+        self._busy[key] += 1
+        try:
+            async with self._lock(key):
+                return await self._set_held(
+                    system_id, component_id, name, value, ptype, enc, timeout, tries, t0
+                )
+        finally:
+            self._idle(key)
+
+    def _idle(self, key: tuple[int, int, str]) -> None:
+        self._busy[key] -= 1
+        if not self._busy[key]:
+            del self._busy[key]
+
+    async def _set_held(
+        self,
+        system_id: int,
+        component_id: int,
+        name: str,
+        value: float | int,
+        ptype: ParamType,
+        enc: Encoding,
+        timeout: float,
+        tries: int,
+        t0: float,
+        first_echo: asyncio.Future | None = None,
+    ) -> ParamResult:
+        """:meth:`set`'s write, confirm and retry, its key's lock held. ``first_echo``: the first
+        attempt's PARAM_SET was already sent (:meth:`set_many`) and this future awaits its echo."""
+        key = (system_id, component_id, name)
         raw = encode_value(value, ptype, enc)
         codec = self.link.codec
-        t0 = self.clock()
         kept: float | int | None = None
         detail = ""
-        async with self._lock(key):
-            for attempt in range(1, tries + 1):
-                self.counters["set_sent"] += 1
-                if attempt > 1:
-                    self.counters["set_retry"] += 1
+        for attempt in range(1, tries + 1):
+            self.counters["set_sent"] += 1
+            if attempt > 1:
+                self.counters["set_retry"] += 1
+            if attempt == 1 and first_echo is not None:
+                got = await self._await_value(key, first_echo, timeout)
+            else:
                 msg = codec.param_set_encode(
                     system_id, component_id, name.encode(), raw, int(ptype)
                 )
                 got = await self._wait_value(
-                    key, partial(self.link.send, msg, system_id, component_id), timeout
+                    key, functools.partial(self.link.send, msg, system_id, component_id), timeout
                 )
-                how = "echo"
-                if got is None:  # no echo: read it back before writing again
-                    self.counters["readback"] += 1
-                    req = codec.param_request_read_encode(
-                        system_id, component_id, name.encode(), -1
-                    )
-                    got = await self._wait_value(
-                        key, partial(self.link.send, req, system_id, component_id), timeout
-                    )
-                    how = "read-back"
-                if got is None:
-                    detail = f"no PARAM_VALUE after {attempt} attempt(s)"
-                    continue
-                held = decode_value(got[0], _reported_type(got[1], ptype), enc)
-                kept = held
-                if same_value(held, value, ptype):
-                    return ParamResult(
-                        ParamStatus.CONFIRMED,
-                        system_id,
-                        component_id,
-                        name,
-                        value,
-                        held,
-                        attempt,
-                        self.clock() - t0,
-                        f"confirmed by {how}",
-                    )
-                detail = f"vehicle holds {held!r} after writing {value!r}"
-            status = ParamStatus.TIMED_OUT if kept is None else ParamStatus.REJECTED
-            self.counters[f"set_{status}"] += 1
-            self._warn.warning(
-                (system_id, component_id, name, status),
-                "system %d component %d: %s = %r %s (%s)",
-                system_id,
-                component_id,
-                name,
-                value,
-                status,
-                detail,
-            )
-            return ParamResult(
-                status, system_id, component_id, name, value, kept, tries, self.clock() - t0, detail
-            )
+            how = "echo"
+            if got is None:  # no echo: read it back before writing again
+                self.counters["readback"] += 1
+                req = codec.param_request_read_encode(system_id, component_id, name.encode(), -1)
+                got = await self._wait_value(
+                    key, functools.partial(self.link.send, req, system_id, component_id), timeout
+                )
+                how = "read-back"
+            if got is None:
+                detail = f"no PARAM_VALUE after {attempt} attempt(s)"
+                continue
+            held = decode_value(got[0], _reported_type(got[1], ptype), enc)
+            kept = held
+            if same_value(held, value, ptype):
+                return ParamResult(
+                    ParamStatus.CONFIRMED,
+                    system_id,
+                    component_id,
+                    name,
+                    value,
+                    held,
+                    attempt,
+                    self.clock() - t0,
+                    f"confirmed by {how}",
+                )
+            detail = f"vehicle holds {held!r} after writing {value!r}"
+        status = ParamStatus.TIMED_OUT if kept is None else ParamStatus.REJECTED
+        self.counters[f"set_{status}"] += 1
+        self._warn.warning(
+            (system_id, component_id, name, status),
+            "system %d component %d: %s = %r %s (%s)",
+            system_id,
+            component_id,
+            name,
+            value,
+            status,
+            detail,
+        )
+        return ParamResult(
+            status, system_id, component_id, name, value, kept, tries, self.clock() - t0, detail
+        )
 
     async def get(
         self,
@@ -340,12 +385,80 @@ class ParamClient:
         name: str,
         value: float | int,
         ptype: ParamType = ParamType.REAL32,
-        **kw: Any,
+        *,
+        encoding: Encoding | None = None,
+        timeout_s: float | None = None,
+        retries: int | None = None,
     ) -> dict[tuple[int, int], ParamResult]:
-        """The same parameter on many (system, component) at once; every result, keyed."""
+        """The same parameter on many (system, component) at once; every result, keyed.
+
+        The first PARAM_SET of every target is framed in one batch and sent before anything waits
+        (:meth:`MavLink.send_param_sets`; the frames are those :meth:`set` sends); then each target
+        is confirmed and retried as :meth:`set` does. A target refused, or with a write of the
+        same parameter still under way, goes through :meth:`set` (after that write)."""
         targets = list(dict.fromkeys(targets))
+        kw: dict[str, Any] = {"encoding": encoding, "timeout_s": timeout_s, "retries": retries}
+        timeout = self.timeout_s if timeout_s is None else timeout_s
+        tries = (self.retries if retries is None else retries) + 1
+        # batched: not refused, and no write of the same parameter holding or waiting for its lock
+        # (so its lock is free and taken at once, below, before anything can run in between);
+        # ids a frame cannot hold go through set(), which raises as it always did
+        busy, refuse = self._busy, self.refuse
+        batched = (
+            [
+                t
+                for t in targets
+                if (*t, name) not in busy
+                and 0 <= t[0] <= 255
+                and 0 <= t[1] <= 255
+                and refuse(t[0]) is None
+            ]
+            if len(name) <= PARAM_ID_LEN
+            else []
+        )
+        groups: dict[float, list[tuple[int, int]]] = {}
+        enc_of: dict[tuple[int, int], Encoding] = {}
+        try:
+            if ptype is ParamType.REAL32:  # the frame does not depend on the encoding
+                groups[encode_value(value, ptype, Encoding.CAST)] = batched
+            else:
+                enc_of = {t: encoding or encoding_for(self.flavour_of(t[0])) for t in batched}
+                for t in batched:
+                    groups.setdefault(encode_value(value, ptype, enc_of[t]), []).append(t)
+            for raw in groups:
+                struct.pack("<f", raw)  # what a frame cannot hold raises in set(), as before
+        except (OverflowError, struct.error, TypeError, ValueError):
+            batched, groups = [], {}
+        t0 = self.clock()
+        for raw, group in groups.items():
+            if group:
+                self.link.send_param_sets(group, name.encode(), raw, int(ptype))
+        if not enc_of:
+            enc_of = {t: encoding or encoding_for(self.flavour_of(t[0])) for t in batched}
+        # no PARAM_VALUE can be handled before this coroutine yields: waiting for the echoes and
+        # taking the locks (free, so without yielding) right after the sends misses nothing
+        echoes = {t: self._expect((*t, name)) for t in batched}
+        for t in batched:
+            busy[(*t, name)] += 1
+            await self._lock((*t, name)).acquire()
+
+        def release(t: tuple[int, int], _: asyncio.Task) -> None:
+            # a done callback: runs even for a task cancelled before it started
+            key = (*t, name)
+            self._forget(key, echoes[t])
+            self._lock(key).release()
+            self._idle(key)
+
         async with asyncio.TaskGroup() as tg:
-            tasks = {
-                t: tg.create_task(self.set(t[0], t[1], name, value, ptype, **kw)) for t in targets
-            }
+            tasks = {}
+            for t in targets:
+                if t in echoes:
+                    tasks[t] = tg.create_task(
+                        self._set_held(
+                            t[0], t[1], name, value, ptype, enc_of[t], timeout, tries, t0, echoes[t]
+                        )
+                    )
+                    tasks[t].add_done_callback(functools.partial(release, t))
+                else:
+                    tasks[t] = tg.create_task(self.set(t[0], t[1], name, value, ptype, **kw))
         return {t: task.result() for t, task in tasks.items()}
