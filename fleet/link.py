@@ -37,6 +37,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from . import codec as mavcodec
 from .codec import Message
+from .packing import pack_datagrams
 from .signing import Signer, SigningKey, Verifier, timestamp_now
 from .transport import (
     LinkUrl,
@@ -245,10 +246,13 @@ class MavLink:
         self.components: dict[tuple[int, int], ComponentLinkStats] = {}
         self.links: dict[str, LinkInfo] = {}  # fleet links then forwards, by name (the URL)
         self.raw_observers: list[RawObserver] = []
-        # a recorder's receive tap: (link clock s, datagram or frame) appended for every frame received
-        # over a link not in rx_tap_skip (one append, no observer call: the tlog's fast path)
-        self.rx_tap: collections.deque[tuple[float, bytes]] | None = None
+        # a recorder's taps (the tlog's fast path: no observer call, no tuple): for every datagram
+        # or frame received over a link not in rx_tap_skip, rx_tap gets two appends, the link
+        # clock's time (s) and then the bytes; tx_tap likewise once per frame sent to the fleet
+        # (however many routes it went over). Both may be one deque: it is then in time order.
+        self.rx_tap: collections.deque[float | bytes] | None = None
         self.rx_tap_skip: frozenset[str] = frozenset()
+        self.tx_tap: collections.deque[float | bytes] | None = None
         self.alarm_listeners: list[Alarm] = []
         self.transport_factory = transport_factory or open_transport
         self._subs: dict[str, list[Handler]] = {}
@@ -256,7 +260,9 @@ class MavLink:
         self._fleet_links: list[LinkInfo] = []
         self._forwards: list[LinkInfo] = []
         self._forward_peers: dict[str, set[Address]] = {}
-        self._fwd_buf = bytearray()
+        self._fwd_frames: list[
+            bytes
+        ] = []  # accepted frames to forward at the end of this loop turn
         self._fwd_scheduled = False
         self._loop: asyncio.AbstractEventLoop | None = None
         self._open = False
@@ -453,7 +459,8 @@ class MavLink:
         now = self.clock()
         tap = self.rx_tap
         if tap is not None and link not in self.rx_tap_skip:
-            tap.append((now, data))
+            tap.append(now)
+            tap.append(data)
         if self.raw_observers:
             self._observe("rx", data, link, now)
         peer = self._peer(addr, now)
@@ -593,8 +600,11 @@ class MavLink:
         self.counters["messages"] += 1
         if info is not None:
             info.frames += 1
-        if self._forwards:
-            self._forward_out(msgbuf)
+        if self._forwards:  # forwarded at the end of the loop turn (_flush_forward)
+            self._fwd_frames.append(msgbuf)
+            if not self._fwd_scheduled and self._loop is not None:
+                self._fwd_scheduled = True
+                self._loop.call_soon(self._flush_forward)
         for h in self._subs.get(t, ()):
             self._call(h, m, addr, now)
         for h in self._subs_all:
@@ -702,31 +712,26 @@ class MavLink:
             log.exception("handler %r failed on %s from %s", h, m.get_type(), addr)
 
     # --- forwarding (a second ground station beside us) ---
-    def _forward_out(self, frame: bytes) -> None:
-        """Queue ``frame`` for every forward endpoint. Frames are sent unchanged, packed several to a
-        datagram (up to :data:`FORWARD_DATAGRAM_BYTES`) and flushed at the end of the event-loop turn:
-        one send per burst instead of per frame; every MAVLink reader parses such datagrams."""
-        buf = self._fwd_buf
-        buf += frame
-        if len(buf) >= FORWARD_DATAGRAM_BYTES:
-            self._flush_forward()
-        elif not self._fwd_scheduled and self._loop is not None:
-            self._fwd_scheduled = True
-            self._loop.call_soon(self._flush_forward)
-
     def _flush_forward(self) -> None:
+        """Send the frames accepted during this event-loop turn to every forward endpoint:
+        unchanged, in order, packed several to a datagram (up to :data:`FORWARD_DATAGRAM_BYTES`,
+        :func:`fleet.packing.pack_datagrams`): one send per burst instead of per frame; every
+        MAVLink reader parses such datagrams."""
         self._fwd_scheduled = False
-        if not self._fwd_buf:
+        frames = self._fwd_frames
+        if not frames:
             return
-        data = bytes(self._fwd_buf)
-        self._fwd_buf.clear()
+        self._fwd_frames = []
+        datagrams = pack_datagrams(frames, FORWARD_DATAGRAM_BYTES)
         now = self.clock()
         for info in self._forwards:
             t = info.transport
-            for p in t.default_peers() or self._forward_peers[info.name]:
-                t.send(data, p)
-            if self.raw_observers:
-                self._observe("tx", data, info.name, now)
+            peers = t.default_peers() or self._forward_peers[info.name]
+            for data in datagrams:
+                for p in peers:
+                    t.send(data, p)
+                if self.raw_observers:
+                    self._observe("tx", data, info.name, now)
 
     def _forward_received(self, data: bytes, addr: Address, name: str) -> None:
         """Frames from a forward endpoint: to the fleet by target system/component (broadcast:
@@ -799,11 +804,16 @@ class MavLink:
 
     def _send_raw(self, buf: bytes, routes: list[tuple[str, Address]], now: float) -> int:
         sent = 0
+        tap = self.tx_tap
         for name, a in routes:
             info = self.links.get(name)
             if info is None:
                 self.counters["send_closed"] += 1
                 continue
+            if tap is not None:  # one record however many routes the frame goes over
+                tap.append(now)
+                tap.append(buf)
+                tap = None
             try:
                 info.transport.send(buf, a)
                 sent += 1

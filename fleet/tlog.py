@@ -5,10 +5,15 @@ followed by one raw MAVLink frame, exactly as it was received or sent.
 * One file per run (per flight with ``mode = "while_armed"``), named by its start time in UTC
   (``2026-12-15T12-30-00Z.tlog``, sortable); a new file when one reaches ``max_mb``; at most
   ``keep`` of our files in the directory (the oldest are deleted).
-* Off the event loop: the link's frame observer only appends ``(t, bytes)`` to a bounded deque
-  (full: the frame is counted as dropped, never waited for); a writer thread turns each batch into
-  whole records and writes it with one ``write`` at least every ``flush_period_s``, so a SIGKILL
-  loses at most that much and leaves a file of whole records.
+* Off the event loop: with ``mode = "always"`` the link's taps (:attr:`fleet.link.MavLink.rx_tap`,
+  ``tx_tap``) append each datagram received and each frame sent, after its time, to one deque (two
+  appends, no observer call, no tuple: nothing for the garbage collector to track); with
+  ``while_armed`` a frame observer appends ``(t, bytes)`` behind the arming gate. Nothing waits: the
+  writer bounds what it takes (beyond ``queue_max_frames`` the oldest are counted as dropped). A
+  writer thread turns each batch into whole records (:func:`encode_datagrams`: vectorised, one
+  ``b"".join`` per batch) and writes it with one ``write`` at least every ``flush_period_s``, so a
+  SIGKILL loses at most that much and leaves a file of whole records. All the frames of one
+  datagram arrived at the same instant: they share its timestamp.
 * Below ``min_free_mb`` of free disk space recording stops (alarm, records counted as dropped)
   and resumes by itself when space returns.
 
@@ -27,13 +32,15 @@ import struct
 import threading
 import time
 from collections import Counter
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from datetime import UTC, datetime
+from itertools import repeat, starmap
 from operator import itemgetter
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
 
+import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
 if TYPE_CHECKING:
@@ -113,35 +120,47 @@ def encode_records(items: list[tuple[float, bytes]], last_us: int = 0) -> tuple[
 
 
 def encode_datagrams(
-    items: list[tuple[float, bytes]], last_us: int = 0, offset_s: float = 0.0
+    times_s: Sequence[float], datagrams: Sequence[bytes], last_us: int = 0, offset_s: float = 0.0
 ) -> tuple[bytes, int, int, int]:
-    """``(t_s, datagram)`` items as tlog records, one per whole frame (as :func:`encode_records`,
-    after :func:`split_frames`): (the bytes, the record count, the last µs timestamp, junk bytes)."""
-    out = bytearray()
-    pack = _TS.pack
-    count = junk = 0
-    for t, data in items:
-        us = int((t + offset_s) * 1e6)
-        if us < last_us:
-            us = last_us
-        last_us = us
-        n = len(data)
-        if (
-            n >= 12
-            and data[0] == MAVLINK2_MAGIC
-            and n == data[1] + (25 if data[2] & MAVLINK2_SIGNED_FLAG else 12)
-        ):
-            out += pack(us)
-            out += data
-            count += 1
-            continue
-        frames, j = split_frames(data)
-        junk += j
-        for f in frames:
-            out += pack(us)
-            out += f
-            count += 1
-    return bytes(out), count, last_us, junk
+    """Datagrams (or frames) received or sent at ``times_s`` as tlog records, one per whole frame
+    (after :func:`split_frames`), every frame of a datagram stamped with the datagram's time:
+    (the bytes, the record count, the last µs timestamp, junk bytes). ``offset_s`` is added to
+    every time (the link's clock to UNIX time); timestamps never go backwards (not before
+    ``last_us`` either: a stepped clock is clamped to the previous one).
+
+    Vectorised for the usual batch (every datagram exactly one MAVLink 2 frame): the timestamps,
+    the framing check and the interleaving are done in numpy and C (``b"".join``), so the writer
+    thread holds the GIL for a few tens of nanoseconds per record; other datagrams are split in
+    Python."""
+    n = len(times_s)
+    if not n:
+        return b"", 0, last_us, 0
+    us = ((np.fromiter(times_s, np.float64, n) + offset_s) * 1e6).astype(np.int64)  # truncated
+    if us[0] < last_us:
+        us[0] = last_us
+    np.maximum.accumulate(us, out=us)
+    lengths = np.fromiter(map(len, datagrams), np.int64, n)
+    single = lengths >= 12
+    if single.any():  # the header of each (lengths >= 12: those three bytes are inside the blob)
+        blob = np.frombuffer(b"".join(datagrams), np.uint8)
+        starts = np.where(single, np.cumsum(lengths) - lengths, 0)
+        size = blob[starts + 1] + np.where(blob[starts + 2] & MAVLINK2_SIGNED_FLAG, 25, 12)
+        single &= (blob[starts] == MAVLINK2_MAGIC) & (lengths == size)
+    stamps = us.astype(">u8").view("V8").tolist()  # 8-byte big-endian bytes, one per datagram
+    parts: list[bytes] = [b""] * (2 * n)
+    parts[0::2] = stamps
+    parts[1::2] = datagrams
+    count, junk = n, 0
+    if not single.all():
+        for i in np.flatnonzero(~single).tolist():
+            frames, j = split_frames(datagrams[i])
+            junk += j
+            count += len(frames) - 1
+            if frames:  # stamp, frame, stamp, frame ...
+                parts[2 * i + 1] = stamps[i].join(frames)
+            else:
+                parts[2 * i] = parts[2 * i + 1] = b""
+    return b"".join(parts), count, int(us[-1]), junk
 
 
 def record_end(blob: bytes, pos: int) -> int:
@@ -232,9 +251,8 @@ class TlogRecorder:
         self._armed_systems: set[int] = set()
         self._last_unrecorded: tuple[float, bytes] | None = None
         self._queue: collections.deque[Any] = collections.deque()
-        self._rx_tap: collections.deque[tuple[float, bytes]] = (
-            collections.deque()
-        )  # the link appends here
+        # the link's taps append here: time (s, the link's clock), bytes, time, bytes ...
+        self._tap: collections.deque[float | bytes] = collections.deque()
         self._tap_offset_s = 0.0  # wall clock - the link's clock, taken when attached
         self._max = config.queue_max_frames
         self._wake = threading.Event()
@@ -282,45 +300,42 @@ class TlogRecorder:
                 self._queue.append(None)  # end of flight: the writer closes the file
 
     def attach(self, link: MavLink, registry: Registry) -> None:
-        """Observe ``link``'s frames; with ``while_armed``, follow ``registry``'s armed state."""
-        last_tx: list[bytes | None] = [None]
-
-        tap = (
-            self.config.mode == "always"
-        )  # while_armed needs the gate on every frame: the observer path
-        if tap:
-            self._tap_offset_s = self.wall_clock() - link.clock()
+        """Record ``link``'s frames: with ``always`` through its taps (every datagram received over
+        a fleet link, every frame sent to the fleet once however many routes it took); with
+        ``while_armed`` through a frame observer behind the gate, following ``registry``'s armed
+        state. A forward endpoint's traffic is not recorded: it carries copies of fleet frames,
+        and what comes back from it is recorded as sent to the fleet."""
+        if self.config.mode == "always":
+            self._tap_offset_s = self.wall_clock() - link.clock()  # the writer adds it
             link.rx_tap_skip = frozenset(n for n, i in link.links.items() if i.forward)
-            link.rx_tap = self._rx_tap
+            link.rx_tap = link.tx_tap = self._tap
 
             def untap() -> None:
-                link.rx_tap = None
+                link.rx_tap = link.tx_tap = None
 
             self._detach.append(untap)
+            return
+        last_tx: list[bytes | None] = [None]
 
         def on_raw(direction: str, data: bytes, link_name: str, t_s: float) -> None:
-            if tap and direction == "rx":
-                return  # the receive tap has it
             info = link.links.get(link_name)
             if info is not None and info.forward:
-                return  # a forward carries copies of fleet frames; what comes back is recorded as sent to the fleet
+                return  # copies of fleet frames; what comes back is recorded as sent to the fleet
             if direction == "tx":
                 if data is last_tx[0]:
                     return  # one frame sent over several routes: one record
                 last_tx[0] = data
-            # tap mode: the link's clock (the writer adds the wall-clock offset); else UNIX time here
-            self.observe(direction, data, t_s if tap else time.time())
+            self.observe(direction, data, time.time())
 
         link.raw_observers.append(on_raw)
         self._detach.append(lambda: link.raw_observers.remove(on_raw))
-        if self.config.mode == "while_armed":
 
-            def on_hb(m: Any, addr: Any, now: float) -> None:
-                v = registry.vehicle(m.get_srcSystem())
-                if v is not None and v.autopilot_component == m.get_srcComponent():
-                    self.on_heartbeat(v.system_id, v.armed)
+        def on_hb(m: Any, addr: Any, now: float) -> None:
+            v = registry.vehicle(m.get_srcSystem())
+            if v is not None and v.autopilot_component == m.get_srcComponent():
+                self.on_heartbeat(v.system_id, v.armed)
 
-            self._detach.append(link.subscribe(on_hb, ["HEARTBEAT"]))
+        self._detach.append(link.subscribe(on_hb, ["HEARTBEAT"]))
 
     # --- lifecycle ---
     def start(self) -> TlogRecorder:
@@ -371,50 +386,61 @@ class TlogRecorder:
                 break
         self._close()
 
-    def _drain(self) -> list[Any]:
-        q, items = self._queue, []
+    def _drain(self) -> tuple[list[Any], list[Any]]:
+        """What the observer queued (``(t, bytes)`` items and end-of-flight ``None`` markers), and
+        the taps' flat ``[t, bytes, t, bytes, ...]`` (whole pairs only; beyond
+        ``queue_max_frames`` pairs the oldest are dropped and counted: the writer fell behind)."""
+        q = self._queue
         pop = q.popleft
-        for _ in range(len(q)):
-            items.append(pop())
-        tap = self._rx_tap
-        n = len(tap)
-        if not n:
-            return items
-        if (
-            n > self._max
-        ):  # the writer fell behind: the oldest beyond the bound are dropped, counted
-            for _ in range(n - self._max):
+        items = [pop() for _ in range(len(q))]
+        tap = self._tap
+        n = len(tap) // 2  # the loop may be between a pair's two appends: whole pairs only
+        if n > self._max:
+            for _ in range(2 * (n - self._max)):
                 tap.popleft()
             self.counters["dropped_queue_full"] += n - self._max
             n = self._max
-        pop_rx = tap.popleft
-        received = [
-            pop_rx() for _ in range(n)
-        ]  # the link's clock: encode_datagrams adds the offset
-        if items:  # what was sent (few frames; the link's clock too, in tap mode): in time order
-            received.extend(items)
-            received.sort(key=itemgetter(0))
-        return received
+        flat = list(starmap(tap.popleft, repeat((), 2 * n)))  # popped in C, oldest first
+        return items, flat
 
     def _write_batch(self) -> None:
-        items = self._drain()
-        start = 0
-        for k, it in enumerate(items + [None]):
-            if it is None:  # an end-of-flight marker (or the end of the batch)
-                self._write_items(items[start:k])
-                start = k + 1
-                if k < len(items):
-                    self._close()
+        items, flat = self._drain()
+        if flat and items:  # tapped and observed at once (a recorder also fed by hand): by time
+            items = [*items, *zip(flat[0::2], flat[1::2], strict=True)]
+            self._write_items(items)
+        elif flat:  # the usual batch (mode "always"): the taps only, already in time order
+            self._write_items(None, flat[0::2], flat[1::2])
+        else:
+            start = 0
+            for k, it in enumerate([*items, None]):
+                if it is None:  # an end-of-flight marker (or the end of the batch)
+                    self._write_items(items[start:k])
+                    start = k + 1
+                    if k < len(items):
+                        self._close()
         if (
             self._file is not None
             and self.wall_clock() - self._last_fsync_s >= self.config.fsync_period_s
         ):
             self._fsync()
 
-    def _write_items(self, items: list[tuple[float, bytes]]) -> None:
-        if not items:
+    def _write_items(
+        self,
+        items: list[tuple[float, bytes] | None] | None,
+        times_s: Sequence[float] = (),
+        datagrams: Sequence[bytes] = (),
+    ) -> None:
+        """Write ``items`` (sorted by time; end-of-flight markers dropped) or ``times_s`` and
+        ``datagrams`` as records, rotating files as they fill."""
+        if items is not None:
+            pairs = sorted((it for it in items if it is not None), key=itemgetter(0))
+            times_s = [t for t, _ in pairs]
+            datagrams = [d for _, d in pairs]
+        if not times_s:
             return
-        blob, count, last_us, junk = encode_datagrams(items, self._last_us, self._tap_offset_s)
+        blob, count, last_us, junk = encode_datagrams(
+            times_s, datagrams, self._last_us, self._tap_offset_s
+        )
         if junk:
             self.counters["junk_bytes"] += junk
         if not self._space_for(len(blob)):

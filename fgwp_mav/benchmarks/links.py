@@ -14,6 +14,10 @@ dispatched to the registry and the clients) per CPU-second of its own:
   (:mod:`fleet.tlog`, its writer thread's CPU counted: the whole process's CPU time is measured).
 
 ``observer_factory`` adds a further raw frame observer to the link in every case.
+
+The machine is noisy (other processes share its cores), so the cases run interleaved: ``rounds``
+rounds of (the bare decoder, then every case), each case's figure the median of its rounds, and
+every ratio one of medians measured in the same run.
 """
 
 from __future__ import annotations
@@ -22,6 +26,7 @@ import asyncio
 import multiprocessing as mp
 import os
 import socket
+import statistics
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -39,11 +44,15 @@ CASES = ("udp", "udp+forward", "udp+forward+tlog", "tcp", "pty")
 
 @dataclass
 class LinkCase:
+    """One case over every round: its median rate, the ratios of medians, the rounds' rates."""
+
     name: str
-    msgs_handled: int = 0
-    msgs_per_cpu_s: float = 0.0
-    ratio_to_decoder: float = 0.0
-    forwarded_frames: int = 0
+    msgs_handled: int = 0  # over every round
+    msgs_per_cpu_s: float = 0.0  # the median of the rounds
+    ratio_to_decoder: float = 0.0  # median / the decoder's median
+    ratio_to_udp: float = 0.0  # median / the udp case's median (0: udp not run)
+    forwarded_frames: int = 0  # datagrams sent to the forward endpoint, over every round
+    rounds_msgs_per_cpu_s: list[float] = field(default_factory=list)
     note: str = ""
 
 
@@ -51,7 +60,9 @@ class LinkCase:
 class LinksBenchResult:
     vehicles: int
     seconds: float
-    decoder_alone_msgs_per_s: float = 0.0
+    rounds: int = 1
+    decoder_alone_msgs_per_s: float = 0.0  # the median of the rounds
+    decoder_rounds_msgs_per_s: list[float] = field(default_factory=list)
     cases: list[LinkCase] = field(default_factory=list)
 
 
@@ -128,7 +139,8 @@ async def _case(
     seconds: float,
     datagrams: list[bytes],
     observer_factory: Callable[[], RawObserver] | None,
-) -> LinkCase:
+) -> tuple[LinkCase, tuple[int, int] | None]:
+    """One round of one case: its rate, and the tlog's (records, dropped) when it records."""
     ctx = mp.get_context("spawn")
     info, ready, go = ctx.Queue(), ctx.Event(), ctx.Event()
     res = LinkCase(kind)
@@ -161,6 +173,7 @@ async def _case(
     )
     recorder = None
     tlog_dir = None
+    tlog_counts: tuple[int, int] | None = None
     try:
         async with Fleet.open(cfg) as fleet:
             if observer_factory is not None:
@@ -198,9 +211,7 @@ async def _case(
             if recorder is not None:
                 recorder.stop()  # inside the measured process, after the measured window
                 c = recorder.counters
-                res.note = f"{c['records']:,} tlog records, {c['dropped_queue_full']:,} dropped (queue full)"
-            if res.msgs_handled == 0:
-                res.note = "nothing arrived"
+                tlog_counts = (c["records"], c["dropped_queue_full"])
     finally:
         if tlog_dir is not None:
             tlog_dir.cleanup()
@@ -210,7 +221,7 @@ async def _case(
                 proc.terminate()
         if forward_sink is not None:
             forward_sink.close()
-    return res
+    return res, tlog_counts
 
 
 def run_links_bench(
@@ -218,31 +229,57 @@ def run_links_bench(
     seconds: float = 3.0,
     cases: tuple[str, ...] = CASES,
     observer_factory: Callable[[], RawObserver] | None = None,
+    rounds: int = 3,
 ) -> LinksBenchResult:
-    """The decoder baseline, then each case; ratios to the baseline."""
-    res = LinksBenchResult(vehicles, seconds)
+    """``rounds`` rounds of (the decoder baseline, then each case); each figure the median of its
+    rounds, the ratios of medians (to the decoder and to the ``udp`` case)."""
+    res = LinksBenchResult(vehicles, seconds, rounds)
     datagrams = traffic_mix(vehicles)
-    res.decoder_alone_msgs_per_s = decoder_alone_msgs_per_s(datagrams)
+    by_name = {kind: LinkCase(kind) for kind in cases}
+    tlog_records = tlog_dropped = 0
+    nothing: set[str] = set()
+    for _ in range(rounds):
+        res.decoder_rounds_msgs_per_s.append(decoder_alone_msgs_per_s(datagrams))
+        for kind in cases:
+            c, tlog_counts = asyncio.run(
+                _case(kind, vehicles, seconds, datagrams, observer_factory)
+            )
+            agg = by_name[kind]
+            agg.msgs_handled += c.msgs_handled
+            agg.forwarded_frames += c.forwarded_frames
+            agg.rounds_msgs_per_cpu_s.append(c.msgs_per_cpu_s)
+            if c.msgs_handled == 0:
+                nothing.add(kind)
+            if tlog_counts is not None:
+                tlog_records += tlog_counts[0]
+                tlog_dropped += tlog_counts[1]
+    res.decoder_alone_msgs_per_s = statistics.median(res.decoder_rounds_msgs_per_s)
+    udp = statistics.median(by_name["udp"].rounds_msgs_per_cpu_s) if "udp" in by_name else 0.0
     for kind in cases:
-        c = asyncio.run(_case(kind, vehicles, seconds, datagrams, observer_factory))
-        c.ratio_to_decoder = c.msgs_per_cpu_s / res.decoder_alone_msgs_per_s
-        res.cases.append(c)
+        agg = by_name[kind]
+        agg.msgs_per_cpu_s = statistics.median(agg.rounds_msgs_per_cpu_s)
+        agg.ratio_to_decoder = agg.msgs_per_cpu_s / res.decoder_alone_msgs_per_s
+        agg.ratio_to_udp = agg.msgs_per_cpu_s / udp if udp else 0.0
+        if kind.endswith("+tlog"):
+            agg.note = f"{tlog_records:,} tlog records, {tlog_dropped:,} dropped (queue full)"
+        if kind in nothing:
+            agg.note = (agg.note + "; " if agg.note else "") + "nothing arrived in a round"
+        res.cases.append(agg)
     return res
 
 
 def markdown(r: LinksBenchResult) -> str:
     lines = [
-        f"| receive path ({r.vehicles} vehicles, {r.seconds:g} s each) | msg per CPU-s | of the bare decoder |",
-        "|---|---:|---:|",
-        f"| pymavlink decoder alone (baseline) | {r.decoder_alone_msgs_per_s:,.0f} | 100 % |",
+        f"| receive path ({r.vehicles} vehicles, {r.seconds:g} s each, median of {r.rounds} "
+        "interleaved rounds) | msg per CPU-s | of the bare decoder | against udp |",
+        "|---|---:|---:|---:|",
+        f"| pymavlink decoder alone (baseline) | {r.decoder_alone_msgs_per_s:,.0f} | 100 % | |",
     ]
-    base = next((c for c in r.cases if c.name == "udp"), None)
     for c in r.cases:
-        extra = ""
-        if c.name.startswith("udp+forward") and base is not None and base.msgs_per_cpu_s:
-            extra = f" ({c.msgs_per_cpu_s / base.msgs_per_cpu_s - 1:+.0%} against udp; {c.forwarded_frames:,} forwarded)"
+        extra = f" ({c.forwarded_frames:,} forwarded)" if c.name.startswith("udp+forward") else ""
+        against = f"{c.ratio_to_udp:.2f}" if c.ratio_to_udp else ""
         lines.append(
-            f"| {c.name}{extra} | {c.msgs_per_cpu_s:,.0f} | {c.ratio_to_decoder:.0%} |"
+            f"| {c.name}{extra} | {c.msgs_per_cpu_s:,.0f} | {c.ratio_to_decoder:.0%} | {against} |"
             + (f" {c.note}" if c.note else "")
         )
     return "\n".join(lines) + "\n"

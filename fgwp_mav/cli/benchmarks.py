@@ -19,6 +19,8 @@ def cmd_bench_fleet(args: argparse.Namespace) -> int:
         raise _BadInput("--vehicles must be in 1..250 (MAVLink system ids)")
     if args.seconds <= 0 or args.rate_hz <= 0:
         raise _BadInput("--seconds and --rate-hz must be positive")
+    if args.rounds < 1:
+        raise _BadInput("--rounds must be at least 1")
     console = Console(stderr=True)
     if args.links:  # the receive path over each transport, as ratios to the bare decoder
         from dataclasses import asdict
@@ -26,9 +28,10 @@ def cmd_bench_fleet(args: argparse.Namespace) -> int:
         from ..benchmarks import links as bench_links
 
         console.print(
-            f"fgwp-mav bench-fleet --links: {args.vehicles} vehicles, {args.seconds:g} s per case ..."
+            f"fgwp-mav bench-fleet --links: {args.vehicles} vehicles, {args.seconds:g} s per case, "
+            f"{args.rounds} interleaved rounds ..."
         )
-        lres = bench_links.run_links_bench(args.vehicles, args.seconds)
+        lres = bench_links.run_links_bench(args.vehicles, args.seconds, rounds=args.rounds)
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
         (out / "bench-links.json").write_text(json.dumps(asdict(lres), indent=2) + "\n")
@@ -119,6 +122,12 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--links",
         action="store_true",
         help="instead: the receive path over udp, udp+forward, tcp and a pty (bench-links.json/.md)",
+    )
+    f.add_argument(
+        "--rounds",
+        type=int,
+        default=3,
+        help="with --links: interleaved rounds of every case; each figure is the median",
     )
     f.set_defaults(func=cmd_bench_fleet)
 
