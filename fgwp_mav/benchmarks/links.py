@@ -236,7 +236,7 @@ def run_links_bench(
     res = LinksBenchResult(vehicles, seconds, rounds)
     datagrams = traffic_mix(vehicles)
     by_name = {kind: LinkCase(kind) for kind in cases}
-    tlog_records = tlog_dropped = 0
+    tlog_counts_by_kind: dict[str, list[int]] = {}  # (records, dropped) over the rounds
     nothing: set[str] = set()
     for _ in range(rounds):
         res.decoder_rounds_msgs_per_s.append(decoder_alone_msgs_per_s(datagrams))
@@ -251,8 +251,9 @@ def run_links_bench(
             if c.msgs_handled == 0:
                 nothing.add(kind)
             if tlog_counts is not None:
-                tlog_records += tlog_counts[0]
-                tlog_dropped += tlog_counts[1]
+                total = tlog_counts_by_kind.setdefault(kind, [0, 0])
+                total[0] += tlog_counts[0]
+                total[1] += tlog_counts[1]
     res.decoder_alone_msgs_per_s = statistics.median(res.decoder_rounds_msgs_per_s)
     udp = statistics.median(by_name["udp"].rounds_msgs_per_cpu_s) if "udp" in by_name else 0.0
     for kind in cases:
@@ -260,8 +261,9 @@ def run_links_bench(
         agg.msgs_per_cpu_s = statistics.median(agg.rounds_msgs_per_cpu_s)
         agg.ratio_to_decoder = agg.msgs_per_cpu_s / res.decoder_alone_msgs_per_s
         agg.ratio_to_udp = agg.msgs_per_cpu_s / udp if udp else 0.0
-        if kind.endswith("+tlog"):
-            agg.note = f"{tlog_records:,} tlog records, {tlog_dropped:,} dropped (queue full)"
+        if kind in tlog_counts_by_kind:
+            records, dropped = tlog_counts_by_kind[kind]
+            agg.note = f"{records:,} tlog records, {dropped:,} dropped (queue full)"
         if kind in nothing:
             agg.note = (agg.note + "; " if agg.note else "") + "nothing arrived in a round"
         res.cases.append(agg)
