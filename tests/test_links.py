@@ -663,6 +663,8 @@ def test_bench_fleet_links_measures_every_transport_as_a_ratio(tmp_path):
             "5",
             "--seconds",
             "0.5",
+            "--rounds",
+            "2",
             "--out",
             str(tmp_path),
         ],
@@ -674,8 +676,11 @@ def test_bench_fleet_links_measures_every_transport_as_a_ratio(tmp_path):
     res = json.loads((tmp_path / "bench-links.json").read_text())
     cases = {c["name"]: c for c in res["cases"]}
     assert set(cases) == {"udp", "udp+forward", "udp+forward+tlog", "tcp", "pty"}
+    assert res["rounds"] == 2 and len(res["decoder_rounds_msgs_per_s"]) == 2
     for c in cases.values():
         assert c["msgs_handled"] > 100 and c["ratio_to_decoder"] > 0, c
+        assert len(c["rounds_msgs_per_cpu_s"]) == 2 and c["ratio_to_udp"] > 0, c
+    assert cases["udp"]["ratio_to_udp"] == 1.0
     assert cases["udp+forward"]["forwarded_frames"] > 0 and cases["udp"]["forwarded_frames"] == 0
     assert (
         cases["udp+forward+tlog"]["forwarded_frames"] > 0

@@ -13,6 +13,7 @@ dispatched to the registry and the clients) per CPU-second of its own:
 * ``udp+forward+tlog``: ``udp+forward`` with every frame also recorded by the tlog recorder
   (:mod:`fleet.tlog`, its writer thread's CPU counted: the whole process's CPU time is measured).
 
+``udp+tlog`` (the tlog without forwarding) is a further case for ``run_links_bench(cases=...)``.
 ``observer_factory`` adds a further raw frame observer to the link in every case.
 
 The machine is noisy (other processes share its cores), so the cases run interleaved: ``rounds``
