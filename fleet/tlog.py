@@ -129,9 +129,8 @@ def encode_datagrams(
     ``last_us`` either: a stepped clock is clamped to the previous one).
 
     Vectorised for the usual batch (every datagram exactly one MAVLink 2 frame): the timestamps,
-    the framing check and the interleaving are done in numpy and C (``b"".join``), so the writer
-    thread holds the GIL for a few tens of nanoseconds per record; other datagrams are split in
-    Python."""
+    the framing check and the interleaving are done in numpy and C (``b"".join``): no Python code
+    runs per record (0.2-0.3 µs of CPU each); other datagrams are split in Python."""
     n = len(times_s)
     if not n:
         return b"", 0, last_us, 0
@@ -406,15 +405,18 @@ class TlogRecorder:
     def _write_batch(self) -> None:
         items, flat = self._drain()
         if flat and items:  # tapped and observed at once (a recorder also fed by hand): by time
-            items = [*items, *zip(flat[0::2], flat[1::2], strict=True)]
-            self._write_items(items)
+            pairs = [it for it in items if it is not None]
+            pairs += zip(flat[0::2], flat[1::2], strict=True)
+            pairs.sort(key=itemgetter(0))
+            self._write_items([t for t, _ in pairs], [d for _, d in pairs])
         elif flat:  # the usual batch (mode "always"): the taps only, already in time order
-            self._write_items(None, flat[0::2], flat[1::2])
-        else:
+            self._write_items(flat[0::2], flat[1::2])
+        else:  # the observer's, in the order observed, split at the end-of-flight markers
             start = 0
             for k, it in enumerate([*items, None]):
                 if it is None:  # an end-of-flight marker (or the end of the batch)
-                    self._write_items(items[start:k])
+                    segment = items[start:k]
+                    self._write_items([t for t, _ in segment], [d for _, d in segment])
                     start = k + 1
                     if k < len(items):
                         self._close()
@@ -424,18 +426,9 @@ class TlogRecorder:
         ):
             self._fsync()
 
-    def _write_items(
-        self,
-        items: list[tuple[float, bytes] | None] | None,
-        times_s: Sequence[float] = (),
-        datagrams: Sequence[bytes] = (),
-    ) -> None:
-        """Write ``items`` (sorted by time; end-of-flight markers dropped) or ``times_s`` and
-        ``datagrams`` as records, rotating files as they fill."""
-        if items is not None:
-            pairs = sorted((it for it in items if it is not None), key=itemgetter(0))
-            times_s = [t for t, _ in pairs]
-            datagrams = [d for _, d in pairs]
+    def _write_items(self, times_s: Sequence[float], datagrams: Sequence[bytes]) -> None:
+        """Write ``datagrams``, received or sent at ``times_s``, as records (in that order),
+        rotating files as they fill."""
         if not times_s:
             return
         blob, count, last_us, junk = encode_datagrams(

@@ -205,3 +205,16 @@ def test_a_burst_forwarded_in_one_loop_turn_arrives_whole_and_in_order():
     assert len(got) >= -(-len(b"".join(sent)) // FORWARD_DATAGRAM_BYTES) > 1
     assert all(len(d) <= FORWARD_DATAGRAM_BYTES for d in got)
     assert [f for d in got for f in split_frames(d)[0]] == sent  # unchanged, in order
+
+
+def test_observed_frames_keep_their_order_when_the_wall_clock_steps_back(tmp_path):
+    rec = TlogRecorder(TlogConfig(tmp_path, min_free_mb=0))  # fed by hand (the observer's path)
+    for i, t in enumerate([T0, T0 + 1.0, T0 + 0.5, T0 + 2.0]):  # the clock stepped back once
+        rec.observe("rx", frame(i), t)
+    rec.start()
+    rec.stop()
+    [path] = tmp_path.glob("*.tlog")
+    records = list(read_records(path))
+    assert [r[1] for r in records] == [frame(i) for i in range(4)]  # as observed, not re-sorted
+    us = [int(t * 1e6) for t in (T0, T0 + 1.0, T0 + 1.0, T0 + 2.0)]  # clamped, never backwards
+    assert [r[0] for r in records] == us
