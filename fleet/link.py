@@ -260,9 +260,8 @@ class MavLink:
         self._fleet_links: list[LinkInfo] = []
         self._forwards: list[LinkInfo] = []
         self._forward_peers: dict[str, set[Address]] = {}
-        self._fwd_frames: list[
-            bytes
-        ] = []  # accepted frames to forward at the end of this loop turn
+        # the frames accepted in this event-loop turn, forwarded at its end
+        self._fwd_frames: list[bytes | bytearray] = []
         self._fwd_scheduled = False
         self._loop: asyncio.AbstractEventLoop | None = None
         self._open = False

@@ -8,7 +8,7 @@ from collections.abc import Sequence
 from itertools import accumulate
 
 
-def pack_datagrams(frames: Sequence[bytes], max_bytes: int) -> list[bytes]:
+def pack_datagrams(frames: Sequence[bytes | bytearray], max_bytes: int) -> list[bytes]:
     """``frames`` concatenated, in order and unchanged, into datagrams of at most ``max_bytes``
     each, cut only between frames (a frame longer than ``max_bytes`` goes alone). The copying and
     the cut points are computed in C (``b"".join``, ``accumulate``, ``bisect``): per datagram, not
