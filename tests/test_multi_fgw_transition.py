@@ -1,8 +1,11 @@
 """Make-before-break across re-assignments, two FGWs against the simulated fleet (real MAVLink 2
 over loopback UDP), and the mutants that must fail it.
 
-Each scenario is checked with the pure core first (the exact transition need, both end points,
-p_max, a FAP whose nearest FGW changes on the way); then the daemon flies it against the sim and
+Each scenario is checked with the pure core first, against the dispatcher's own choice (what
+``MultiDispatch`` flies: ``match_targets`` with its detours, the order of ``transition_for``): the
+exact need of that flight, both end points, p_max, a FAP whose nearest FGW changes on the way. A
+dispatcher change that makes a scenario trivial fails there, with a message saying what changed,
+before the sim tests run. Then the daemon flies it against the sim and
 every physics step of the sim is recorded (a hook on ``SimFleet.tick``): the FGW positions, every
 UAV's TX power and the sim's own radio check (each FAP served by its nearest FGW). The verdict is
 taken on those samples, independently of what the dispatcher says it did.
@@ -13,6 +16,7 @@ is at its target and the other still at its start, a configuration neither end p
 one FGW flies and the other holds, a FAP's level is ``min(convex, constant)``, whose maximum is at
 an end of that flight, so the exact need is the worst of the start, that intermediate
 configuration and the end (``placement.transition.phase_level`` computes it exactly all the same).
+A detour's legs are phases of their own (the need then includes the waypoints).
 """
 
 from __future__ import annotations
@@ -30,9 +34,15 @@ from test_service import daemon_and_sim
 import fgwp_mav.service.multi_fgw as multi_fgw
 from fgwp_mav import Scenario, solve
 from fgwp_mav.placement.transition import phase_level
-from fgwp_mav.radio import MCS_TABLES, dispatch_power_dbm, k_db, required_snr_for_demand
+from fgwp_mav.radio import dispatch_power_dbm, k_db
 from fgwp_mav.service.config import ServiceConfig
-from fgwp_mav.service.multi_fgw import MultiTransition, match_targets, served_level_s
+from fgwp_mav.service.multi_fgw import (
+    MultiDispatch,
+    MultiTransition,
+    match_targets,
+    radius_per_s_m,
+    served_level_s,
+)
 from sim.demand import Constant
 from sim.vehicle import VehicleSpec
 
@@ -40,21 +50,26 @@ VENUE = {"min": [-60.0, -30.0, 5.0], "max": [60.0, 30.0, 40.0]}
 GWS = [1, 8]
 P_MAX_DBM = 20.0
 
-# Scenario "re-assignment": FAP 4's demand falls; the K-center's two FGWs swap sides of the
-# network (the cheapest matching), FAPs 2, 3 and 4 change FGW, and whichever FGW flies first leaves
-# a FAP far from both for a while. (system id, position, demand before, demand after, in Mbit/s)
+# Scenario "re-assignment": FAP 3's demand rises; the K-center's FGWs go from the north-west
+# (FGW 1) and the south (FGW 8) to the west and the east, FAPs 3 and 5 change FGW, and FGW 1
+# flies first (the cheapest flight, 6.5 dBm): until FGW 8 has left the south, FAP 5 (north-east)
+# is far from both. The other matching flies straight too but needs 8.0 dBm or more: the
+# dispatcher chooses this flight on power.
+# (system id, position, demand before, demand after, in Mbit/s)
 REASSIGN_FAPS = [
-    (2, (-18.0, -5.0, 10.0), 120.0, 120.0),
-    (3, (23.0, 20.0, 10.0), 30.0, 30.0),
-    (4, (0.0, -24.0, 10.0), 45.0, 5.0),
-    (5, (-31.0, 15.0, 10.0), 30.0, 30.0),
+    (2, (25.0, -29.0, 10.0), 5.0, 5.0),
+    (3, (-25.0, -26.0, 10.0), 5.0, 20.0),
+    (4, (-30.0, 12.5, 10.0), 20.0, 20.0),
+    (5, (9.0, 25.0, 10.0), 10.0, 10.0),
 ]
 REASSIGN_SEPARATION_M = 1.0
 
-# Scenario "order": three pairs of FAPs at y = +-6 m, so the K-center's FGWs sit on the x axis and
-# fly along it. After the change FGW 1 flies to just west of FGW 8's start (x 20.3 m, FGW 8 at 21 m)
-# and FGW 8 east: FGW 1 first is 3 dB cheaper but passes 0.7 m from FGW 8; FGW 8 first keeps them
-# 11.7 m apart.
+# Scenario "order": three pairs of FAPs at y = +-6 m, so the K-center's FGWs sit on the x axis.
+# After the change one target is just west of FGW 8's start (x 20.3 m, FGW 8 at 21 m), the other
+# east (x 32 m). The cheapest straight flight (FGW 1 to x 20.3 m first, 7.8 dBm, the start's need)
+# passes 0.7 m from FGW 8; its safe order (FGW 8 first) needs 10.8 dBm. The dispatcher flies the
+# other matching at 7.8 dBm instead: FGW 1 to x 32 m first, round one waypoint above FGW 8 (5.9 m
+# from it at the closest), then FGW 8 0.7 m west.
 ORDER_FAPS = [
     (2, (32.0, -6.0, 10.0), 5.0, 45.0),
     (3, (32.0, 6.0, 10.0), 5.0, 45.0),
@@ -85,23 +100,43 @@ def _scenario(faps: list[tuple], which: int, separation_m: float) -> Scenario:
     )
 
 
-def _radius_per_s_m(faps: list[tuple], which: int) -> np.ndarray:
-    demand = np.array([f[which] for f in faps]) * 1e6
-    snr, _ = required_snr_for_demand(demand, len(faps), MCS_TABLES["vht160"])
-    return 10.0 ** ((k_db() - snr) / 20.0)
+def _config(faps: list[tuple], separation_m: float) -> ServiceConfig:
+    """The daemon's config for these FAPs (the pure core reads the dispatcher's parameters)."""
+    return ServiceConfig.model_validate(
+        {
+            "mavlink": {"listen": "udpin:127.0.0.1:0"},
+            "venue": VENUE,
+            "fleet": {"gateway": GWS, "access_points": [f[0] for f in faps]},
+            "log": {"decision_log": None},
+            # every plan moves the FGWs (calm flight, the default, is tested in test_multi_calm.py)
+            "planner": {
+                "period_s": 0.5,
+                "min_separation_m": separation_m,
+                "move_rule": "optimal",
+            },
+            "radio": {"p_max_dbm": P_MAX_DBM},
+        }
+    )
 
 
 def sequential_level_s(
-    start_m: np.ndarray, end_m: np.ndarray, order: list[int], fap_m: np.ndarray, a: np.ndarray
+    start_m: np.ndarray,
+    end_m: np.ndarray,
+    order: list[int],
+    fap_m: np.ndarray,
+    a: np.ndarray,
+    waypoints: dict[int, list] | None = None,
 ) -> float:
-    """The reference: the exact worst level of flying FGW ``order[0]``, then ``order[1]`` ...
-    (``placement.transition.phase_level`` per flight, the end points included)."""
+    """The reference: the exact worst level of flying FGW ``order[0]``, then ``order[1]`` ...,
+    each through its ``waypoints`` (by FGW index) if any, every leg a phase of its own
+    (``placement.transition.phase_level`` per leg, the end points included)."""
     cur, level = start_m.copy(), served_level_s(start_m, fap_m, a)
     for k in order:
-        nxt = cur.copy()
-        nxt[k] = end_m[k]
-        level = max(level, phase_level(cur, nxt, np.ones(len(cur)), fap_m, a).level_s)
-        cur = nxt
+        for w in [*(waypoints or {}).get(k, []), end_m[k]]:
+            nxt = cur.copy()
+            nxt[k] = w
+            level = max(level, phase_level(cur, nxt, np.ones(len(cur)), fap_m, a).level_s)
+            cur = nxt
     return max(level, served_level_s(end_m, fap_m, a))
 
 
@@ -110,20 +145,29 @@ class Figures:
     start_m: np.ndarray
     end_m: np.ndarray
     order: list[int]
+    waypoints: dict[int, list]  # the detours (by FGW index), as the dispatcher flies them
+    min_fgw_fgw_m: float
     need_dbm: float
     start_dbm: float
     end_dbm: float
     plan_dbm: float
     reassigned: list[int]  # FAPs (system ids) whose nearest FGW changes during the flight
+    fap_m: np.ndarray
+    a: np.ndarray  # the radii per level of the demands after (the daemon's radius_per_s_m)
 
 
 def pure_core(faps: list[tuple], separation_m: float) -> Figures:
-    """The scenario in the pure core: the K-centers before and after, the dispatcher's own
-    matching and order (``match_targets``), the exact need of that flight and its end points."""
+    """The scenario in the pure core, flown as the dispatcher flies it: the K-centers before and
+    after, the dispatcher's own matching, order and detours (``match_targets`` with
+    ``MultiDispatch._detour``, the parameters from the daemon's config), the exact need of that
+    flight and its end points. Mutants patched into ``multi_fgw`` apply here as in the daemon."""
+    cfg = _config(faps, separation_m)
     before, after = (solve(_scenario(faps, w, separation_m)) for w in (2, 3))
     X0 = np.array(before.positions, float)
     P = np.array([f[1] for f in faps], float)
-    a = _radius_per_s_m(faps, 3)
+    by_id = {f.id: f for f in after.faps}
+    a = radius_per_s_m(cfg, [by_id[f"fap{f[0]}"].required_snr_db for f in faps])
+    dispatch = MultiDispatch(None, {}, {}, cfg)  # type: ignore[arg-type]  # only its pure parts
     ends, tr = match_targets(
         GWS,
         {1: tuple(X0[0]), 8: tuple(X0[1])},
@@ -131,29 +175,36 @@ def pure_core(faps: list[tuple], separation_m: float) -> Figures:
         [],
         P,
         a,
-        separation_m,
+        cfg.planner.min_separation_m,
+        lambda A, B: dispatch._detour(A, B, P, a),
     )
     X1 = np.array([ends[s] for s in GWS], float)
     order = [g[0] for g in tr.phases]
     # who serves each FAP, sampled densely along the flight flown
     nearest, cur = [], X0.copy()
     for k in order:
-        for t in np.linspace(0.0, 1.0, 201):
-            x = cur.copy()
-            x[k] = X0[k] + t * (X1[k] - X0[k])
-            nearest.append(np.argmin(np.linalg.norm(P[:, None] - x[None], axis=2), axis=1))
-        cur[k] = X1[k]
+        for w in [*tr.waypoints.get(k, []), X1[k]]:
+            here = cur[k].copy()
+            for t in np.linspace(0.0, 1.0, 201):
+                x = cur.copy()
+                x[k] = here + t * (np.asarray(w) - here)
+                nearest.append(np.argmin(np.linalg.norm(P[:, None] - x[None], axis=2), axis=1))
+            cur[k] = w
     nearest_a = np.array(nearest)
     changed = [faps[i][0] for i in range(len(faps)) if len(set(nearest_a[:, i])) > 1]
     return Figures(
         X0,
         X1,
         order,
-        _db(sequential_level_s(X0, X1, order, P, a)),
+        dict(tr.waypoints),
+        tr.min_fgw_fgw_m,
+        _db(sequential_level_s(X0, X1, order, P, a, tr.waypoints)),
         _db(served_level_s(X0, P, a)),
         _db(served_level_s(X1, P, a)),
         float(after.dispatch_tx_power_dbm),
         changed,
+        P,
+        a,
     )
 
 
@@ -208,21 +259,7 @@ async def fly(
     demands = {sid: Constant(d0) if d0 == d1 else Switch(d0, d1) for sid, _, d0, d1 in faps}
     specs += [VehicleSpec(sid, start_enu_m=pos, demand=demands[sid]) for sid, pos, _, _ in faps]
     switches = [x for x in demands.values() if isinstance(x, Switch)]
-    cfg = ServiceConfig.model_validate(
-        {
-            "mavlink": {"listen": "udpin:127.0.0.1:0"},
-            "venue": VENUE,
-            "fleet": {"gateway": GWS, "access_points": [f[0] for f in faps]},
-            "log": {"decision_log": None},
-            # every plan moves the FGWs (calm flight, the default, is tested in test_multi_calm.py)
-            "planner": {
-                "period_s": 0.5,
-                "min_separation_m": separation_m,
-                "move_rule": "optimal",
-            },
-            "radio": {"p_max_dbm": P_MAX_DBM},
-        }
-    )
+    cfg = _config(faps, separation_m)
     rec = Run()
     fap_ids = [f[0] for f in faps]
     async with daemon_and_sim(specs, cfg, speed=4.0) as (d, sim):
@@ -313,7 +350,8 @@ def verdict(rec: Run, faps: list[tuple], arrival_tol_m: float = 0.35) -> Verdict
     snr = np.array([by_id[f"fap{f.system_id}"].required_snr_db for f in new_plan.faps])
     a = 10.0 ** ((k_db() - snr) / 20.0)
     order = [GWS.index(s) for s in tr["order"]]
-    need = _db(sequential_level_s(X0, X1, order, P, a))
+    waypoints = {GWS.index(int(s)): ws for s, ws in tr.get("waypoints_enu_m", {}).items()}
+    need = _db(sequential_level_s(X0, X1, order, P, a, waypoints))
     hold = float(tr["hold_power_dbm"])
     steps = [s for s in rec.steps if s.t_s >= t_moving]
     arrived = next(
@@ -419,29 +457,52 @@ real_phase_level = multi_fgw.phase_level
 # --- the tests ---
 
 
-def test_the_reassignment_scenario_in_the_pure_core():
-    """The figures the sim test relies on, from the pure core: the flight's exact need is at least
-    1 dB above both end points and below p_max, FAPs change FGW on the way, and the two mutants
-    hold what they claim (endpoints: below the need; frozen assignment: above it)."""
+def _mutated_core(monkeypatch: pytest.MonkeyPatch, name: str, mutant: Any, faps, sep) -> Figures:
+    """``pure_core`` with ``multi_fgw.<name>`` replaced by ``mutant`` (the matching and the order
+    then follow the mutant, as in the daemon)."""
+    with monkeypatch.context() as m:
+        m.setattr(multi_fgw, name, mutant)
+        return pure_core(faps, sep)
+
+
+def test_the_reassignment_scenario_in_the_pure_core(monkeypatch):
+    """The figures the sim tests rely on, from the dispatcher's own choice (matching, detours,
+    order): the flight's exact need is at least 1 dB above both end points and below p_max, FAPs
+    change FGW on the way, the other matching is dearer, and the two mutants fly the same flight
+    and hold what they claim (endpoints: below the need; frozen assignment: above it)."""
     f = pure_core(REASSIGN_FAPS, REASSIGN_SEPARATION_M)
-    assert f.need_dbm >= max(f.start_dbm, f.end_dbm) + 1.0, f
-    assert f.need_dbm < P_MAX_DBM, f
-    assert f.reassigned, f  # FAPs 3 and 4 change FGW
-    assert f.need_dbm == pytest.approx(13.31, abs=0.01)
-    assert (round(f.start_dbm, 2), round(f.end_dbm, 2)) == (8.52, 5.25)
+    trivial = (
+        "the dispatcher's own choice (match_targets with its detours) no longer flies this "
+        "change through a configuration that needs more than both end points: the re-assignment "
+        "scenario has become trivial, find a new one (see the module docstring)"
+    )
+    assert f.need_dbm >= max(f.start_dbm, f.end_dbm) + 1.0, (trivial, f)
+    assert f.need_dbm < P_MAX_DBM, ("the flight needs more than p_max", f)
+    assert f.reassigned == [3, 5], ("FAPs 3 and 5 should change FGW on the way", f)
+    assert f.order == [0, 1] and not f.waypoints, ("FGW 1 first, both straight", f)
+    assert f.need_dbm == pytest.approx(6.54, abs=0.01), f
+    assert (round(f.start_dbm, 2), round(f.end_dbm, 2)) == (3.83, 1.84), f
     hold = max(f.plan_dbm, dispatch_power_dbm(f.need_dbm, 1.0, 0.0, P_MAX_DBM))
-    assert hold == 14.0
-    P = np.array([x[1] for x in REASSIGN_FAPS], float)
-    a = _radius_per_s_m(REASSIGN_FAPS, 3)
-    ep = endpoints_only(f.start_m, f.end_m, P, a, REASSIGN_SEPARATION_M)
-    fz = frozen_assignment(f.start_m, f.end_m, P, a, REASSIGN_SEPARATION_M)
-    assert ep.power_dbm <= f.need_dbm - 4.0  # 9 dBm held where 13.3 are needed
-    assert fz.power_dbm >= f.need_dbm + 8.0  # 21.9 dBm: above p_max
+    assert hold == 7.0
+    # the other matching keeps the separation (straight) and needs at least 1 dB more: the
+    # dispatcher chooses this flight on power, not for want of a safe alternative
+    swapped = real_transition_for(f.start_m, f.end_m[::-1], f.fap_m, f.a, REASSIGN_SEPARATION_M)
+    assert swapped.separation_ok and swapped.power_dbm >= f.need_dbm + 1.0, swapped
+    # both mutants fly the same flight (the sim tests check their holds on it)
+    for mutant in (endpoints_only, frozen_assignment):
+        g = _mutated_core(
+            monkeypatch, "transition_for", mutant, REASSIGN_FAPS, REASSIGN_SEPARATION_M
+        )
+        assert np.allclose(g.end_m, f.end_m) and g.order == f.order, (mutant.__name__, g)
+    ep = endpoints_only(f.start_m, f.end_m, f.fap_m, f.a, REASSIGN_SEPARATION_M)
+    fz = frozen_assignment(f.start_m, f.end_m, f.fap_m, f.a, REASSIGN_SEPARATION_M)
+    assert ep.power_dbm <= f.need_dbm - 2.5  # 3.8 dBm (4 held) where 6.5 are needed
+    assert fz.power_dbm >= f.need_dbm + 2.5  # 9.5 dBm (10 held) where 7 suffice
 
 
 def test_reassignment_make_before_break_at_every_sim_step():
-    """A FAP changes FGW during the flight and the flight needs 13.3 dBm, above both end points
-    (8.5 and 5.3 dBm): at every sim step every FAP is served by its nearest FGW, every UAV holds
+    """FAPs change FGW during the flight and the flight needs 6.5 dBm, above both end points
+    (3.8 and 1.8 dBm): at every sim step every FAP is served by its nearest FGW, every UAV holds
     at least the exact need until both FGWs are at their targets (the sim's truth), the power
     comes down only after that, and the FGWs keep the separation from each other and the FAPs.
     The dispatcher holds exactly the need rounded up to the radio's step."""
@@ -449,7 +510,7 @@ def test_reassignment_make_before_break_at_every_sim_step():
     v = verdict(rec, REASSIGN_FAPS)
     assert_make_before_break(v, REASSIGN_SEPARATION_M)
     assert v.need_dbm == pytest.approx(v.transition["needed_dbm"], abs=2e-3)
-    assert v.need_dbm > 12.0, v  # the re-assignment flight, not a small correction
+    assert v.need_dbm > 6.0, v  # the re-assignment flight, not a small correction
     assert v.reassigned, v  # a FAP changed FGW during the flight (the sim's positions)
     # the sim really flew through the configuration that needs more than both end points, and
     # the exact need bounds it (0.1 dB: the next FGW leaves within the arrival tolerance)
@@ -460,9 +521,9 @@ def test_reassignment_make_before_break_at_every_sim_step():
 
 
 def test_mutant_endpoint_powers_only_fails_the_step_check(monkeypatch):
-    """Mutant (a): the dispatcher holds max(power at the start, power at the targets). The FAP
-    left far from both FGWs between the two flights falls below its required SNR in the sim, and
-    the power held in flight is below the exact need."""
+    """Mutant (a): the dispatcher holds max(power at the start, power at the targets), 4 dBm. The
+    FAP left far from both FGWs between the two flights falls below its required SNR in the sim,
+    and the power held in flight is below the exact need (6.5 dBm)."""
     monkeypatch.setattr(multi_fgw, "transition_for", endpoints_only)
     v = verdict(run(fly(REASSIGN_FAPS, REASSIGN_SEPARATION_M), 120), REASSIGN_FAPS)
     assert v.unserved, v
@@ -473,37 +534,62 @@ def test_mutant_frozen_assignment_over_holds_but_cannot_under_serve(monkeypatch)
     """Mutant (b): the need with each FAP's FGW frozen at the start. This mutant cannot make a FAP
     fall below its SNR: the distance to the start FGW is never below the distance to the nearest
     FGW, so the frozen level bounds the true one from above at every instant, in every scenario.
-    What it breaks is the lowest power: here it holds p_max (its level is 21.9 dBm) where 14 dBm
+    What it breaks is the lowest power: here it holds 10 dBm (its level is 9.5 dBm) where 7 dBm
     suffice, and the check that the hold is the exact need rounded up to the step fails."""
     monkeypatch.setattr(multi_fgw, "transition_for", frozen_assignment)
     v = verdict(run(fly(REASSIGN_FAPS, REASSIGN_SEPARATION_M), 120), REASSIGN_FAPS)
-    assert v.hold_dbm != dispatch_power_dbm(v.need_dbm, 1.0, 0.0, P_MAX_DBM), v
-    assert v.hold_dbm == P_MAX_DBM, v
+    exact_hold = dispatch_power_dbm(v.need_dbm, 1.0, 0.0, P_MAX_DBM)
+    assert v.hold_dbm != exact_hold, v
+    assert v.hold_dbm >= exact_hold + 2.0, v
     assert not v.unserved, v  # the upper bound holds: over-served, never under-served
 
 
-def test_fgw_order_keeps_the_fgw_fgw_separation_at_every_sim_step():
-    """The cheaper order (FGW 1 first, 3 dB less) would bring FGW 1 within 0.7 m of FGW 8; the
-    dispatcher flies FGW 8 first and the FGWs stay at least the 3 m separation apart at every
-    sim step, with make-before-break as above."""
+def test_the_order_scenario_in_the_pure_core(monkeypatch):
+    """The figures the order tests rely on, from the dispatcher's own choice: the cheapest straight
+    flight (FGW 1 to the target next to FGW 8, first) passes 0.7 m from FGW 8, its safe order
+    needs 3 dB more, and the dispatcher flies the other matching round a waypoint at the cheapest
+    flight's power, keeping the 3 m from FGW 8; the mutant blind to FGW-FGW distances flies the
+    straight one."""
     f = pure_core(ORDER_FAPS, ORDER_SEPARATION_M)
-    assert f.order == [1, 0], f  # FGW 8 first
-    P = np.array([x[1] for x in ORDER_FAPS], float)
-    a = _radius_per_s_m(ORDER_FAPS, 3)
-    other = real_phase_level(f.start_m, np.array([f.end_m[0], f.start_m[1]]), np.ones(2), P, a)
-    assert other.min_fgw_fgw_m < 1.0  # FGW 1 first passes 0.7 m from FGW 8
-    assert _db(sequential_level_s(f.start_m, f.end_m, [0, 1], P, a)) <= f.need_dbm - 2.0
+    near = f.end_m[::-1]  # FGW 1 to the target just west of FGW 8's start
+    first = real_phase_level(f.start_m, np.array([near[0], f.start_m[1]]), np.ones(2), f.fap_m, f.a)
+    assert first.min_fgw_fgw_m < 1.0, first  # FGW 1 first passes 0.7 m from FGW 8
+    cheapest = _db(sequential_level_s(f.start_m, near, [0, 1], f.fap_m, f.a))
+    safe_order = _db(sequential_level_s(f.start_m, near, [1, 0], f.fap_m, f.a))
+    assert safe_order >= cheapest + 2.0, (cheapest, safe_order)
+    assert f.waypoints and f.min_fgw_fgw_m >= ORDER_SEPARATION_M + 1.0, (
+        "the dispatcher's own choice should go round FGW 8 (a detour of the other matching)",
+        f,
+    )
+    assert f.need_dbm <= cheapest + 1e-9, ("the detour should cost no more than the bad order", f)
+    assert f.order == [0, 1] and list(f.waypoints) == [0], f
+    g = _mutated_core(
+        monkeypatch, "phase_level", blind_to_other_fgws, ORDER_FAPS, ORDER_SEPARATION_M
+    )
+    assert np.allclose(g.end_m, near) and g.order == [0, 1] and not g.waypoints, (
+        "the mutant blind to FGW-FGW distances should fly the cheapest straight flight",
+        g,
+    )
+
+
+def test_fgw_order_keeps_the_fgw_fgw_separation_at_every_sim_step():
+    """The cheapest straight flight (FGW 1 first, to just west of FGW 8) would bring FGW 1 within
+    0.7 m of FGW 8; the dispatcher flies FGW 1 to the other target round a waypoint above FGW 8
+    first, then FGW 8, and the FGWs stay at least the 3 m separation apart at every sim step,
+    with make-before-break as above (the need includes the detour's legs)."""
     v = verdict(run(fly(ORDER_FAPS, ORDER_SEPARATION_M), 120), ORDER_FAPS)
-    assert v.transition["order"] == [8, 1], v
+    assert v.transition["order"] == [1, 8], v
+    assert list(v.transition.get("waypoints_enu_m", {})) == ["1"], v
+    assert v.need_dbm == pytest.approx(v.transition["needed_dbm"], abs=2e-3)
     assert_make_before_break(v, ORDER_SEPARATION_M)
 
 
 def test_mutant_blind_to_fgw_fgw_separation_fails(monkeypatch):
-    """Mutant (c): the order chosen without the FGW-FGW distance flies FGW 1 first, and the sim
-    shows the FGWs closer than the separation."""
+    """Mutant (c): the matching and order chosen without the FGW-FGW distance fly FGW 1 first,
+    straight, to just west of FGW 8, and the sim shows the FGWs closer than the separation."""
     monkeypatch.setattr(multi_fgw, "phase_level", blind_to_other_fgws)
     v = verdict(run(fly(ORDER_FAPS, ORDER_SEPARATION_M), 120), ORDER_FAPS)
-    assert v.transition["order"] == [1, 8], v
+    assert v.transition["order"] == [1, 8] and "waypoints_enu_m" not in v.transition, v
     assert v.min_fgw_fgw_m < ORDER_SEPARATION_M, v
 
 
