@@ -549,7 +549,11 @@ def test_the_order_scenario_in_the_pure_core(monkeypatch):
     flight (FGW 1 to the target next to FGW 8, first) passes 0.7 m from FGW 8, its safe order
     needs 3 dB more, and the dispatcher flies the other matching round a waypoint at the cheapest
     flight's power, keeping the 3 m from FGW 8; the mutant blind to FGW-FGW distances flies the
-    straight one."""
+    straight one. (With detours in the matching no robust scenario was found in which the
+    dispatcher flies the other order of the same matching: the other matching round a waypoint
+    avoids the conflict at about the cheaper order's power; the random cases found relied on a
+    detour being refused, an FGW starting within the separation plus the arrival tolerance of a
+    FAP, and changed under centimetre perturbations.)"""
     f = pure_core(ORDER_FAPS, ORDER_SEPARATION_M)
     near = f.end_m[::-1]  # FGW 1 to the target just west of FGW 8's start
     first = real_phase_level(f.start_m, np.array([near[0], f.start_m[1]]), np.ones(2), f.fap_m, f.a)
