@@ -476,3 +476,18 @@ def test_replay_of_a_two_fgw_run_reproduces_its_calm_decisions(tmp_path):
     assert not bad, bad[:3]
     held = [p for p in res.plans if any(n.startswith("calm flight") for n in p.plan.notes)]
     assert held, [p.plan.notes for p in res.plans]
+
+
+def test_a_parked_fgw_at_the_separation_from_a_fap_does_not_refuse_the_others_detour():
+    """The K-center often parks an FGW exactly ``d`` from a FAP. Only the moving FGW's own legs
+    are held to the separation plus the arrival clearance, so FGW 0 still goes round the FAP on
+    its way while FGW 1 holds at ``d`` from another FAP."""
+    d = 1.0
+    P = np.array([[0.0, 0.0, 10.0], [0.0, 20.0, 10.0]])  # one FAP on FGW 0's way, one by FGW 1
+    a = np.ones(2)
+    X0 = np.array([[-10.0, 0, 10], [0.0, 20.0 - d, 10]])
+    X1 = np.array([[10.0, 0, 10], [0.0, 20.0 - d, 10]])
+    det = detour_transition(X0, X1, P, a, d, VENUE["min"], VENUE["max"], clearance_m=0.5)
+    assert det is not None and det.waypoints, det
+    fap_min, fgw_min = sampled_min_distances(X0, X1, det.waypoints, [0], P[:1])
+    assert fap_min >= d + 0.5 - 1e-6 and fgw_min >= d + 0.5 - 1e-6

@@ -74,17 +74,23 @@ def _route(
     tol_m: float,
 ) -> tuple[float, float, float] | None:
     """FGW k from ``cur[k]`` through ``via`` to ``end`` (the others hold): (level, min FGW-FAP,
-    min FGW-FGW), exact per leg; None when a leg comes within ``tol_m`` (of a FAP or an FGW)."""
+    min FGW-FGW), exact per leg; None when FGW k's leg comes within ``tol_m`` of a FAP or of an
+    FGW. Only the moving FGW's own legs are held to ``tol_m``: an FGW that holds (often parked by
+    the K-center exactly at the separation from a FAP) is not the flight's to keep clear, and
+    counting it would refuse every route of the others."""
     level, min_fap, min_fgw = -math.inf, math.inf, math.inf
     here = cur.copy()
+    others = np.delete(cur, k, axis=0)
     for w in [*via, end]:
         nxt = here.copy()
         nxt[k] = w
         ph = phase_level(here, nxt, np.ones(len(cur)), P, a)
-        if ph.min_fgw_fap_m < tol_m or ph.min_fgw_fgw_m < tol_m:
+        own_fap = segment_clearance_m(here[k], w, P).min() if len(P) else math.inf
+        own_fgw = segment_clearance_m(here[k], w, others).min() if len(others) else math.inf
+        if own_fap < tol_m or own_fgw < tol_m:
             return None
         level = max(level, ph.level_s)
-        min_fap, min_fgw = min(min_fap, ph.min_fgw_fap_m), min(min_fgw, ph.min_fgw_fgw_m)
+        min_fap, min_fgw = min(min_fap, own_fap), min(min_fgw, own_fgw)
         here = nxt
     return level, min_fap, min_fgw
 
