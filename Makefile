@@ -8,7 +8,7 @@ BIN := $(VENV)/bin
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -e '.[test,bench,mavsdk]'
+	$(BIN)/python -m pip install --quiet -e '.[test,bench,mavsdk,fast]'
 	touch $@
 
 # ns-3 (520 MB) and Dask for `fgwp-mav evaluate` and its tests; the demo does not need them

@@ -44,6 +44,8 @@ from typing import TYPE_CHECKING
 import numpy as np
 from numpy.typing import NDArray
 
+from . import fast
+
 if TYPE_CHECKING:
     from .problem import MethodResult, PlacementProblem
 
@@ -92,6 +94,8 @@ class CenterResult:
     kkt_residual: float
     message: str = ""
     candidates_evaluated: int = 0
+    # the weak-duality bound of :func:`dual_lower_bound_s` on these weights, when already known
+    dual_lower_bound_s: float | None = None
 
 
 _EMPTY3 = np.zeros((0, 3))
@@ -944,7 +948,18 @@ def weighted_center(
 
     ``radius_per_s_m`` is ``a_i``: FAP i's coverage radius per unit of ``s``. Returns the global
     optimum (see the module docstring) with its active set, multipliers and dual weights.
+
+    With numba (the ``fast`` extra) the common case (coverage only, neither the box nor the
+    separation binding) runs as one compiled kernel (:mod:`.fast`); every other case, and every
+    case without numba, runs the numpy path below.
     """
+    kernel = fast.kernel()
+    if kernel is not None and len(points_m):
+        r = _compiled_center(
+            kernel, points_m, radius_per_s_m, box_min_m, box_max_m, min_separation_m, max_iterations
+        )
+        if r is not None:
+            return r
     with np.errstate(all="ignore"):
         return _weighted_center(
             points_m, radius_per_s_m, box_min_m, box_max_m, min_separation_m, max_iterations
@@ -977,7 +992,7 @@ def _weighted_center(
     dist, v = solver.at_convex[1:]  # the distances convex() judged its answer by
     separation_active = bool((solver.d_min - dist).max() > 0)
     feasible = True
-    message = "optimal; separation not binding (convex problem, dual certificate)"
+    message = _CONVEX_MESSAGE
     if separation_active:
         x, fW, basis, it2, feasible = solver.nonconvex(basis, x, max_it)
         _, v = solver.values(x)
@@ -1013,6 +1028,41 @@ def _weighted_center(
         kkt_residual=resid,
         message=message,
         candidates_evaluated=solver.evaluated,
+    )
+
+
+_CONVEX_MESSAGE = "optimal; separation not binding (convex problem, dual certificate)"
+
+
+def _compiled_center(
+    kernel, points_m, radius_per_s_m, box_min_m, box_max_m, min_separation_m, max_iterations
+) -> CenterResult | None:
+    """:func:`weighted_center` by the compiled kernel of :mod:`.fast`; None when the kernel
+    leaves the case to the numpy path (see :mod:`.fast`)."""
+    P = np.ascontiguousarray(points_m, dtype=np.float64)
+    n = len(P)
+    status, x, s, basis, nb, mu, weights, resid, it, ev, lb = kernel(
+        P,
+        np.ascontiguousarray(radius_per_s_m, dtype=np.float64),
+        np.ascontiguousarray(box_min_m, dtype=np.float64),
+        np.ascontiguousarray(box_max_m, dtype=np.float64),
+        float(min_separation_m),
+        int(max_iterations or (4 * n + 60)),
+    )
+    if status != fast.OK:
+        return None
+    return CenterResult(
+        x=x,
+        s=s,
+        feasible=True,
+        separation_active=False,
+        iterations=it,
+        active=tuple(Active("coverage", i, m) for i, m in zip(basis[:nb].tolist(), mu.tolist())),
+        dual_weights=weights,
+        kkt_residual=resid,
+        message=_CONVEX_MESSAGE,
+        candidates_evaluated=ev,
+        dual_lower_bound_s=lb,
     )
 
 
@@ -1244,9 +1294,11 @@ def solve_exact(problem: PlacementProblem) -> MethodResult:
             iterations=0,
         )
     power = 20.0 * np.log10(r.s) if r.s > 0 else -np.inf
-    s_lb = dual_lower_bound_s(
-        problem.positions_m, a, problem.box_min_m, problem.box_max_m, r.dual_weights
-    )
+    s_lb = r.dual_lower_bound_s
+    if s_lb is None:
+        s_lb = dual_lower_bound_s(
+            problem.positions_m, a, problem.box_min_m, problem.box_max_m, r.dual_weights
+        )
     lb = 20.0 * np.log10(s_lb) if s_lb > 0 else -np.inf
     cert = CertificateData(
         separation=r.separation_active,

@@ -124,24 +124,26 @@ class CertificateData:
     kkt_residual: float
 
     def to_model(self, ids: tuple[str, ...]) -> Certificate:
+        """The public model. Every value is the solver's own (a kind from ``exact.Active``, a
+        FAP id of the problem, Python floats), so it is built without re-validation."""
         axes: tuple[Literal["x"], Literal["y"], Literal["z"]] = ("x", "y", "z")
-        return Certificate(
+        w = self.dual_weights
+        on = np.nonzero(w > 0)[0]
+        return Certificate.model_construct(
             kind="separation" if self.separation else "convex_dual",
             active=[
-                ActiveConstraint(
+                ActiveConstraint.model_construct(
                     kind=c.kind,
                     fap_id=ids[c.index] if c.kind in ("coverage", "separation") else None,
                     axis=axes[c.index] if c.kind.startswith("venue") else None,
-                    multiplier=c.multiplier,
+                    multiplier=float(c.multiplier),
                 )
                 for c in self.active
             ],
-            dual_weights={
-                ids[i]: float(self.dual_weights[i]) for i in np.nonzero(self.dual_weights > 0)[0]
-            },
-            lower_bound_dbm=self.lower_bound_dbm,
-            gap_db=self.gap_db,
-            kkt_residual=self.kkt_residual,
+            dual_weights=dict(zip([ids[i] for i in on.tolist()], w[on].tolist())),
+            lower_bound_dbm=float(self.lower_bound_dbm),
+            gap_db=float(self.gap_db),
+            kkt_residual=float(self.kkt_residual),
         )
 
 
@@ -296,7 +298,7 @@ def build_placement(
     snr_disp = (dispatch + problem.k_db) - path_db  # radio.snr_db's own operations, in its order
     dmargin = snr_disp - problem.required_snr_db
     served = dmargin >= -1e-6
-    shortfall = np.where(served, 0.0, np.maximum(0.0, -dmargin))
+    shortfall = np.where(served, 0.0, -dmargin)  # not served: dmargin < -1e-6, so -dmargin > 0
 
     def per_fap_only() -> dict[str, NDArray]:  # no verdict below reads these
         snr_at = (tx + problem.k_db) - path_db
@@ -343,14 +345,14 @@ def build_placement(
                 f"FGWs closer than min_separation_m={problem.min_separation_m:g} m: "
                 + ", ".join(f"{i}-{j}" for i, j in close)
             )
-    if np.any(X < problem.box_min_m - 1e-6) or np.any(X > problem.box_max_m + 1e-6):
+    if ((X < problem.box_min_m - 1e-6) | (X > problem.box_max_m + 1e-6)).any():
         warnings.append("FGW position is outside the venue box")
     if result.tx_power_dbm < needed - 1e-6 and method != "exact":
         warnings.append(
             f"{method} returned {result.tx_power_dbm:.4f} dBm but its position needs {needed:.4f} dBm"
         )
-    over = [problem.ids[i] for i in np.nonzero(problem.over_capacity)[0]]
-    underserved = [problem.ids[i] for i in np.nonzero(~served)[0]]
+    over = [problem.ids[i] for i in np.flatnonzero(problem.over_capacity).tolist()]
+    underserved = [problem.ids[i] for i in np.flatnonzero(~served).tolist()]
 
     if over:
         status = PlacementStatus.DEMAND_EXCEEDS_CAPACITY
@@ -388,12 +390,13 @@ def build_placement(
         certificate = result.certificate.to_model(problem.ids)
     else:
         certificate = None
+    positions = [tuple(x) for x in X.tolist()]
     # every value below was made here from validated input: built without re-validation
     return Placement.model_construct(
         status=status,
         method=method,
-        position=(float(X[0, 0]), float(X[0, 1]), float(X[0, 2])),
-        positions=[(float(x[0]), float(x[1]), float(x[2])) for x in X],
+        position=positions[0],
+        positions=positions,
         gateway_tx_power_dbm=gateway_power,
         tx_power_dbm=tx,
         required_tx_power_dbm=needed,
