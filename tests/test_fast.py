@@ -50,17 +50,30 @@ def reference(p, a, lo, hi, d):
         return exact_module.weighted_center(p, a, lo, hi, d)
 
 
-def assert_same_center(got, ref, length):
+def assert_same_center(got, ref, p, a, lo, hi):
+    """The same answer, and a certificate for the same FAPs (coincident FAPs with the same
+    SNR are one constraint twice: either of them may stand for it)."""
     assert got.feasible == ref.feasible
     assert got.separation_active == ref.separation_active
     if not ref.feasible:
         return
+    length = max(float((hi - lo).max()), float(np.ptp(p, axis=0).max()), 1e-9)
     assert got.s == pytest.approx(ref.s, rel=1e-9, abs=1e-300)
     assert np.abs(got.x - ref.x).max() <= 1e-7 * length
-    assert [(c.kind, c.index) for c in got.active] == [(c.kind, c.index) for c in ref.active]
+
+    def key(c):
+        if c.kind.startswith("venue"):
+            return (c.kind, c.index)
+        return (c.kind, *p[c.index].tolist(), float(a[c.index]))
+
+    assert [key(c) for c in got.active] == [key(c) for c in ref.active]
     for c, r in zip(got.active, ref.active, strict=True):
         assert c.multiplier == pytest.approx(r.multiplier, rel=1e-6, abs=1e-12)
-    np.testing.assert_allclose(got.dual_weights, ref.dual_weights, rtol=1e-6, atol=1e-9)
+    if len(np.unique(np.column_stack([p, a]), axis=0)) == len(p):
+        np.testing.assert_allclose(got.dual_weights, ref.dual_weights, rtol=1e-6, atol=1e-9)
+    assert exact_module.dual_lower_bound_s(p, a, lo, hi, got.dual_weights) == pytest.approx(
+        exact_module.dual_lower_bound_s(p, a, lo, hi, ref.dual_weights), rel=1e-9, abs=1e-300
+    )
     assert got.kkt_residual <= max(1e-9, 10 * ref.kkt_residual)
 
 
@@ -72,8 +85,7 @@ def test_kernel_and_numpy_path_agree(kernel, inst, sep):
     p, snr, lo, hi, _ = inst
     a = radii(snr)
     ref = reference(p, a, lo, hi, sep)
-    length = max(float((hi - lo).max()), float(np.ptp(p, axis=0).max()), 1e-9)
-    assert_same_center(exact_module.weighted_center(p, a, lo, hi, sep), ref, length)
+    assert_same_center(exact_module.weighted_center(p, a, lo, hi, sep), ref, p, a, lo, hi)
     compiled = exact_module._compiled_center(kernel, p, a, lo, hi, sep, None)
     if compiled is not None:  # the kernel took it: the common case, and the same answer
         assert not ref.separation_active and ref.feasible
@@ -107,7 +119,7 @@ def test_the_kernel_takes_the_paper_networks_and_hands_back_the_rest(kernel):
         )
         got = exact_module._compiled_center(kernel, *args, None)
         assert got is not None
-        assert_same_center(got, reference(*args), 20.0)
+        assert_same_center(got, reference(*args), *args[:4])
     lo, hi = np.array([-7.5, -7.5, 0.0]), np.array([7.5, 7.5, 20.0])
     one = np.array([[1.0, 2.0, 3.0]])
     beyond = np.array([[0.0, 0.0, 5.0], [40.0, 0.0, 5.0]])
@@ -115,7 +127,7 @@ def test_the_kernel_takes_the_paper_networks_and_hands_back_the_rest(kernel):
         a = np.ones(len(p))
         assert exact_module._compiled_center(kernel, p, a, lo, hi, d, None) is None
         assert_same_center(
-            exact_module.weighted_center(p, a, lo, hi, d), reference(p, a, lo, hi, d), 40.0
+            exact_module.weighted_center(p, a, lo, hi, d), reference(p, a, lo, hi, d), p, a, lo, hi
         )
     assert not exact_module.weighted_center(
         np.array([[0.0, 0.0, 10.0]]), np.ones(1), lo, hi, 30.0

@@ -1041,28 +1041,34 @@ def _compiled_center(
     leaves the case to the numpy path (see :mod:`.fast`)."""
     P = np.ascontiguousarray(points_m, dtype=np.float64)
     n = len(P)
-    status, x, s, basis, nb, mu, weights, resid, it, ev, lb = kernel(
+    out = np.empty(fast.HEAD + n)
+    status = kernel(
         P,
         np.ascontiguousarray(radius_per_s_m, dtype=np.float64),
         np.ascontiguousarray(box_min_m, dtype=np.float64),
         np.ascontiguousarray(box_max_m, dtype=np.float64),
         float(min_separation_m),
         int(max_iterations or (4 * n + 60)),
+        out,
     )
     if status != fast.OK:
         return None
+    head = out[: fast.HEAD].tolist()
+    nb = int(head[fast.OUT_NB])
+    basis = head[fast.OUT_BASIS : fast.OUT_BASIS + nb]
+    mu = head[fast.OUT_MU : fast.OUT_MU + nb]
     return CenterResult(
-        x=x,
-        s=s,
+        x=out[fast.OUT_X : fast.OUT_X + 3],
+        s=head[fast.OUT_S],
         feasible=True,
         separation_active=False,
-        iterations=it,
-        active=tuple(Active("coverage", i, m) for i, m in zip(basis[:nb].tolist(), mu.tolist())),
-        dual_weights=weights,
-        kkt_residual=resid,
+        iterations=int(head[fast.OUT_ITERATIONS]),
+        active=tuple(Active("coverage", int(i), m) for i, m in zip(basis, mu, strict=True)),
+        dual_weights=out[fast.HEAD :],
+        kkt_residual=head[fast.OUT_RESID],
         message=_CONVEX_MESSAGE,
-        candidates_evaluated=ev,
-        dual_lower_bound_s=lb,
+        candidates_evaluated=int(head[fast.OUT_EVALUATED]),
+        dual_lower_bound_s=head[fast.OUT_LB],
     )
 
 

@@ -34,6 +34,10 @@ import numpy as np
 from numpy.typing import NDArray
 
 OK, FALLBACK = 0, 1
+# the layout of the kernel's output buffer: x (3), s, basis size, basis (4), multipliers (4),
+# KKT residual, iterations, candidates evaluated, dual lower bound on s, then the n dual weights
+OUT_X, OUT_S, OUT_NB, OUT_BASIS, OUT_MU = 0, 3, 4, 5, 9
+OUT_RESID, OUT_ITERATIONS, OUT_EVALUATED, OUT_LB, HEAD = 13, 14, 15, 16, 17
 WORKING_SET = 6  # the worst FAPs at the clipped centroid that start the working set
 _REL_TOL = 1e-11  # as exact._REL_TOL
 _LEN_TOL = 1e-10  # as exact._LEN_TOL
@@ -182,11 +186,11 @@ def _coverage_step(P, alpha, inv_a, codes, w, x_out, members, beta):
     return math.sqrt(best_f2), best_r, evaluated
 
 
-def _convex_center(P_raw, a_raw, lo_raw, hi_raw, d_m, max_it):
+def _convex_center(P_raw, a_raw, lo_raw, hi_raw, d_m, max_it, out):
     """The convex phase and its certificate (see the module docstring), in venue units.
 
-    Returns ``(status, x, s, basis, nb, multipliers, dual_weights, kkt_residual, iterations,
-    evaluated, dual lower bound on s)``; with ``status == FALLBACK`` only ``status`` counts.
+    Returns the status; with :data:`OK` the answer is in ``out`` (``HEAD + n`` floats, laid out
+    as the ``OUT_*`` offsets say: one buffer, so that the call boxes no array on its way out).
     """
     n = P_raw.shape[0]
     centre = np.empty(3)
@@ -228,15 +232,14 @@ def _convex_center(P_raw, a_raw, lo_raw, hi_raw, d_m, max_it):
     evaluated = 0
     nb = 0
     fW = 0.0
-    nothing = (FALLBACK, x, 0.0, basis, 0, beta, v, 0.0, it, evaluated, 0.0)
     while True:
         it += 1
         if it > max_it:
-            return nothing
+            return FALLBACK
         fW, nb, ev = _coverage_step(P, alpha, inv_a, codes, w, x, basis, beta)
         evaluated += ev
         if nb == 0:
-            return nothing
+            return FALLBACK
         _values(P, inv_a, x, dist, v)
         for i in range(n):
             viol[i] = (v[i] - fW * (1.0 + _REL_TOL)) * a[i]
@@ -260,7 +263,7 @@ def _convex_center(P_raw, a_raw, lo_raw, hi_raw, d_m, max_it):
             if viol[h] <= 0.0:
                 break
             if h >= n:  # a venue face: the numpy path's general candidates
-                return nothing
+                return FALLBACK
             seen = False
             for t in range(nb):
                 if basis[t] == h:
@@ -270,10 +273,10 @@ def _convex_center(P_raw, a_raw, lo_raw, hi_raw, d_m, max_it):
                 w += 1
     for i in range(n):
         if d_min - dist[i] > 0.0:  # the separation binds: the non-convex phase
-            return nothing
+            return FALLBACK
     for j in range(nb):
         if beta[j] < -1e-12:
-            return nothing
+            return FALLBACK
     s_norm = v.max()
     # the certificate from the barycentre (exact._certificate_from_barycentre)
     scale = 0.0
@@ -287,7 +290,8 @@ def _convex_center(P_raw, a_raw, lo_raw, hi_raw, d_m, max_it):
             g[ax] += mu[j] * (x[ax] - P[basis[j], ax])
     g *= 2.0
     resid = math.sqrt(g[0] * g[0] + g[1] * g[1] + g[2] * g[2])
-    weights = np.zeros(n)
+    weights = out[HEAD : HEAD + n]
+    weights[:] = 0.0
     total = 0.0
     for j in range(nb):
         weights[basis[j]] = max(beta[j], 0.0)
@@ -295,9 +299,8 @@ def _convex_center(P_raw, a_raw, lo_raw, hi_raw, d_m, max_it):
         total += weights[basis[j]]
     for j in range(nb):
         weights[basis[j]] /= total
-    x_m = np.empty(3)
     for ax in range(3):
-        x_m[ax] = x[ax] * length + centre[ax]
+        out[OUT_X + ax] = x[ax] * length + centre[ax]
     for j in range(nb):
         mu[j] = mu[j] / a_ref**2
     # the dual lower bound on s (exact.dual_lower_bound_s) over the weighted FAPs, venue units
@@ -325,7 +328,16 @@ def _convex_center(P_raw, a_raw, lo_raw, hi_raw, d_m, max_it):
                 den += wj * a_raw[q] * a_raw[q]
     lb = math.sqrt(num / den) if den > 0.0 else 0.0
     s = s_norm * length / a_ref
-    return (OK, x_m, s, basis, nb, mu, weights, resid, it, evaluated, lb)
+    out[OUT_S] = s
+    out[OUT_NB] = nb
+    for j in range(4):
+        out[OUT_BASIS + j] = basis[j]
+        out[OUT_MU + j] = mu[j]
+    out[OUT_RESID] = resid
+    out[OUT_ITERATIONS] = it
+    out[OUT_EVALUATED] = evaluated
+    out[OUT_LB] = lb
+    return OK
 
 
 _lock = threading.Lock()
@@ -352,7 +364,7 @@ def _compile() -> None:
             _coverage_step = jit(_coverage_step)
             k = jit(_convex_center)
             P = np.array([[0.0, 0.0, 1.0], [2.0, 0.0, 1.0], [0.0, 3.0, 2.0], [1.0, 1.0, 4.0]])
-            k(P, np.ones(4), np.full(3, -5.0), np.full(3, 5.0), 0.1, 100)
+            k(P, np.ones(4), np.full(3, -5.0), np.full(3, 5.0), 0.1, 100, np.empty(HEAD + 4))
         except Exception as e:  # a numba that cannot compile here: the numpy path, said once
             ENABLED = False
             _log.warning(

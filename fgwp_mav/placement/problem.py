@@ -11,10 +11,11 @@ import itertools
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Literal, overload
+from typing import Any, Literal, TypeVar, overload
 
 import numpy as np
 from numpy.typing import NDArray
+from pydantic import BaseModel
 
 from ..fap_columns import FapColumns
 from ..radio import MCS_TABLES, McsTable, dispatch_power_dbm, k_db, required_snr_for_demand
@@ -29,6 +30,47 @@ from ..scenario import (
 )
 
 POWER_TOL_DB = 1e-9
+M = TypeVar("M", bound=BaseModel)
+
+_object_setattr = object.__setattr__
+_PLAIN: dict[type, bool] = {}
+
+
+def _is_plain(cls: type[BaseModel]) -> bool:
+    """No alias, private attribute, post-init hook or extra: a model whose ``model_construct``
+    with every field given only sets the four attributes that :func:`trusted` sets."""
+    return (
+        not cls.__pydantic_root_model__
+        and not cls.__pydantic_post_init__
+        and not cls.__private_attributes__
+        and cls.model_config.get("extra") != "allow"
+        and all(
+            f.alias is None and f.validation_alias is None for f in cls.__pydantic_fields__.values()
+        )
+    )
+
+
+def trusted(cls: type[M], values: dict[str, Any]) -> M:
+    """``cls.model_construct(**values)`` for values the solver made itself, every field given.
+
+    What ``model_construct`` does for such a model (pydantic 2: the instance's ``__dict__``, its
+    fields set, no extra, no private values), without its per-field loop over aliases and
+    defaults: that loop is most of what building a Placement costs at the paper's sizes. Any
+    other model, or values that are not exactly its fields, go through ``model_construct``.
+    ``tests/test_fast.py`` checks the result against ``model_construct`` and ``model_validate``.
+    """
+    plain = _PLAIN.get(cls)
+    if plain is None:
+        plain = _PLAIN[cls] = _is_plain(cls)
+    fields_set = set(values)
+    if not plain or fields_set != cls.__pydantic_fields__.keys():
+        return cls.model_construct(**values)
+    m = cls.__new__(cls)
+    _object_setattr(m, "__dict__", values)
+    _object_setattr(m, "__pydantic_fields_set__", fields_set)
+    _object_setattr(m, "__pydantic_extra__", None)
+    _object_setattr(m, "__pydantic_private__", None)
+    return m
 
 
 @dataclass(frozen=True)
@@ -128,22 +170,34 @@ class CertificateData:
         FAP id of the problem, Python floats), so it is built without re-validation."""
         axes: tuple[Literal["x"], Literal["y"], Literal["z"]] = ("x", "y", "z")
         w = self.dual_weights
-        on = np.nonzero(w > 0)[0]
-        return Certificate.model_construct(
-            kind="separation" if self.separation else "convex_dual",
-            active=[
-                ActiveConstraint.model_construct(
-                    kind=c.kind,
-                    fap_id=ids[c.index] if c.kind in ("coverage", "separation") else None,
-                    axis=axes[c.index] if c.kind.startswith("venue") else None,
-                    multiplier=float(c.multiplier),
-                )
-                for c in self.active
-            ],
-            dual_weights=dict(zip([ids[i] for i in on.tolist()], w[on].tolist())),
-            lower_bound_dbm=float(self.lower_bound_dbm),
-            gap_db=float(self.gap_db),
-            kkt_residual=float(self.kkt_residual),
+        on = (w > 0).nonzero()[0]
+        return trusted(
+            Certificate,
+            {
+                "kind": "separation" if self.separation else "convex_dual",
+                "active": [
+                    trusted(
+                        ActiveConstraint,
+                        {
+                            "kind": c.kind,
+                            "fap_id": ids[c.index]
+                            if c.kind in ("coverage", "separation")
+                            else None,
+                            "axis": axes[c.index] if c.kind.startswith("venue") else None,
+                            "multiplier": float(c.multiplier),
+                        },
+                    )
+                    for c in self.active
+                ],
+                "dual_weights": dict(
+                    zip([ids[i] for i in on.tolist()], w[on].tolist(), strict=True)
+                ),
+                "lower_bound_dbm": float(self.lower_bound_dbm),
+                "gap_db": float(self.gap_db),
+                "kkt_residual": float(self.kkt_residual),
+                "nodes": None,
+                "complete": True,
+            },
         )
 
 
@@ -271,7 +325,8 @@ def build_placement(
     pos = np.asarray(result.position_m, dtype=float)
     X = pos[None, :] if result.positions_m is None else np.asarray(result.positions_m, dtype=float)
     if len(X) == 1:
-        d = np.sqrt(((problem.positions_m - X[0]) ** 2).sum(-1))
+        diff = problem.positions_m - X[0]
+        d = np.sqrt(np.add.reduce(diff * diff, axis=1))  # ufunc calls only: (diff**2).sum(-1)
         gw = np.zeros(problem.n, dtype=np.int64)
     else:  # the FGW the method assigned (the nearest one unless each cell has its own channel)
         dk = np.sqrt(((problem.positions_m[:, None, :] - X[None, :, :]) ** 2).sum(-1))
@@ -281,10 +336,17 @@ def build_placement(
             else np.asarray(result.gateway, dtype=np.int64)
         )
         d = dk[np.arange(problem.n), gw]
-    with np.errstate(divide="ignore"):
+    if np.minimum.reduce(d) > 0.0:
         path_db = 20.0 * np.log10(d)  # once: the need and the SNRs below are made from it
-    per_fap_need = path_db + problem.required_snr_db - problem.k_db
-    needed = float(per_fap_need.max())
+    else:  # the FGW on a FAP (no separation): -inf, said quietly
+        with np.errstate(divide="ignore"):
+            path_db = 20.0 * np.log10(d)
+    if len(X) == 1:  # max(y - k) is max(y) - k exactly (rounding is monotonic)
+        per_fap_need: NDArray[np.float64] | None = None
+        needed = float(np.maximum.reduce(path_db + problem.required_snr_db)) - problem.k_db
+    else:
+        per_fap_need = path_db + problem.required_snr_db - problem.k_db
+        needed = float(per_fap_need.max())
     warnings = list(result.warnings)
     tx = float(min(max(result.tx_power_dbm, problem.p_min_dbm), problem.p_max_dbm))
     if result.tx_power_dbm < problem.p_min_dbm - POWER_TOL_DB and method == "exact":
@@ -326,10 +388,12 @@ def build_placement(
     out_mask = (
         (problem.positions_m < problem.box_min_m) | (problem.positions_m > problem.box_max_m)
     ).any(axis=1)
-    outside = [problem.ids[i] for i in np.nonzero(out_mask)[0]]
+    outside = [problem.ids[i] for i in out_mask.nonzero()[0].tolist()]
     if outside:
         warnings.append(f"FAPs outside the venue box (the FGW stays inside): {', '.join(outside)}")
-    too_close = [problem.ids[i] for i in np.nonzero(d < problem.min_separation_m - 1e-6)[0]]
+    too_close = [
+        problem.ids[i] for i in (d < problem.min_separation_m - 1e-6).nonzero()[0].tolist()
+    ]
     if too_close:
         warnings.append(
             f"FGW closer than min_separation_m={problem.min_separation_m:g} m to: {', '.join(too_close)}"
@@ -351,8 +415,8 @@ def build_placement(
         warnings.append(
             f"{method} returned {result.tx_power_dbm:.4f} dBm but its position needs {needed:.4f} dBm"
         )
-    over = [problem.ids[i] for i in np.flatnonzero(problem.over_capacity).tolist()]
-    underserved = [problem.ids[i] for i in np.flatnonzero(~served).tolist()]
+    over = [problem.ids[i] for i in problem.over_capacity.nonzero()[0].tolist()]
+    underserved = [problem.ids[i] for i in (~served).nonzero()[0].tolist()]
 
     if over:
         status = PlacementStatus.DEMAND_EXCEEDS_CAPACITY
@@ -392,28 +456,34 @@ def build_placement(
         certificate = None
     positions = [tuple(x) for x in X.tolist()]
     # every value below was made here from validated input: built without re-validation
-    return Placement.model_construct(
-        status=status,
-        method=method,
-        position=positions[0],
-        positions=positions,
-        gateway_tx_power_dbm=gateway_power,
-        tx_power_dbm=tx,
-        required_tx_power_dbm=needed,
-        dispatch_tx_power_dbm=dispatch,
-        faps=faps,
-        underserved=underserved,
-        over_capacity=over,
-        warnings=warnings,
-        diagnostics=Diagnostics.model_construct(
-            solver=method,
-            success=result.success,
-            message=result.message,
-            iterations=result.iterations,
-            solve_time_s=solve_time_s,
-            function_evaluations=result.function_evaluations,
-            certificate=certificate,
-        ),
+    return trusted(
+        Placement,
+        {
+            "status": status,
+            "method": method,
+            "position": positions[0],
+            "positions": positions,
+            "gateway_tx_power_dbm": gateway_power,
+            "tx_power_dbm": tx,
+            "required_tx_power_dbm": needed,
+            "dispatch_tx_power_dbm": dispatch,
+            "faps": faps,
+            "underserved": underserved,
+            "over_capacity": over,
+            "warnings": warnings,
+            "diagnostics": trusted(
+                Diagnostics,
+                {
+                    "solver": method,
+                    "success": result.success,
+                    "message": result.message,
+                    "iterations": result.iterations,
+                    "solve_time_s": solve_time_s,
+                    "function_evaluations": result.function_evaluations,
+                    "certificate": certificate,
+                },
+            ),
+        },
     )
 
 
