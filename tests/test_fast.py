@@ -228,3 +228,34 @@ def test_the_core_install_solves_without_numba(how):
     status, _, numba_module = out.stdout.split()
     assert status == "optimal", out.stdout
     assert numba_module == "None", out.stdout  # never imported with the kernel off
+
+
+def test_trusted_models_equal_model_construct_and_model_validate():
+    """build_placement's models made without model_construct's loop (problem.trusted) are the
+    models model_construct and model_validate make; a model it does not know goes through
+    model_construct."""
+    from pydantic import BaseModel, Field
+
+    from fgwp_mav.placement.problem import trusted
+    from fgwp_mav.scenario import ActiveConstraint, Certificate, Diagnostics, Placement
+
+    p = solve(scaled_scenario(20, np.random.default_rng(3), 1.0))
+    cert = p.diagnostics.certificate
+    for m in (p, p.diagnostics, cert, cert.active[0]):
+        cls = type(m)
+        assert cls in (Placement, Diagnostics, Certificate, ActiveConstraint)
+        values = dict(m.__dict__)
+        made = trusted(cls, dict(values))
+        assert made == cls.model_construct(**values) == m
+        assert made.model_fields_set == set(cls.model_fields)
+        assert made.model_dump() == cls.model_validate(m.model_dump()).model_dump()
+        assert made.__pydantic_extra__ is None and made.__pydantic_private__ is None
+
+    class Aliased(BaseModel):
+        value: float = Field(alias="v")
+
+    made = trusted(Aliased, {"v": 1.5})
+    assert made.value == 1.5 and made == Aliased.model_construct(v=1.5)
+    partial = trusted(ActiveConstraint, {"kind": "coverage", "multiplier": 0.5})
+    assert partial == ActiveConstraint.model_construct(kind="coverage", multiplier=0.5)
+    assert partial.model_fields_set == {"kind", "multiplier"}

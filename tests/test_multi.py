@@ -384,6 +384,7 @@ def test_bench_tables_for_gateways_and_end_to_end(tmp_path):
     written = write_multi(rows, e2e, tmp_path)
     md = (tmp_path / "bench-multi.md").read_text()
     assert "| 3 | 6 |" in md and "paper venue, with SLSQP" in md and len(written) == 3
+    assert ("compiled kernel" in md) == (e2e[0].kernel == "numba")
 
 
 def test_repair_separates_fgws_that_came_too_close():

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..placement import PlacementProblem, solve
+from ..placement import PlacementProblem, fast, solve
 from ..placement.exact import solve_exact
 from ..placement.multi import solve_multi
 from ..placement.slsqp import solve_slsqp
@@ -133,6 +133,8 @@ class EndToEndRow:
     slsqp_median_ms: float  # nan when not run
     slsqp_over_solve: float
     slsqp_over_core: float
+    kernel: str = "numpy"  # "numba": the exact solver's compiled kernel (placement.fast) ran
+    kernel_first_call_s: float = 0.0  # its compile or cache load, done before any timing
 
 
 def scaled_scenario(
@@ -187,6 +189,8 @@ def run_end_to_end(
     The large cases have ``big_n`` FAPs (and N = ``big_n`` / 10) in the paper's venue scaled to
     its density (20 FAPs in 15 x 15 x 20 m), and ``big_n`` in the paper's venue itself.
     """
+    first_call_s = fast.warm_up()  # the kernel's compile (or cache load) is in no figure
+    kernel = "numba" if fast.kernel() is not None else "numpy"
     rng = np.random.default_rng(seed)
     rows = []
     mid_n = max(big_n // 10, 20)
@@ -231,7 +235,7 @@ def run_end_to_end(
         s = float(np.median(per["solve"])) * 1e3
         c = float(np.median(per["core"])) * 1e3
         q = float(np.median(per["slsqp"])) * 1e3 if per["slsqp"] else math.nan
-        rows.append(EndToEndRow(label, n, nets, s, c, q, q / s, q / c))
+        rows.append(EndToEndRow(label, n, nets, s, c, q, q / s, q / c, kernel, first_call_s))
     return rows
 
 
@@ -280,6 +284,15 @@ def write_multi(rows: Sequence[MultiRow], e2e: Sequence[EndToEndRow], out: Path)
                 f"| {r.case} | {r.n} | {r.networks} | {r.solve_median_ms:.3g} | {r.core_median_ms:.3g} | "
                 f"{q} | {ratio} | {ratio_c} |"
             )
+        lines.append("")
+        if e2e[0].kernel == "numba":
+            lines.append(
+                "Exact solver: the compiled kernel (numba, `fgwp_mav.placement.fast`); its first "
+                f"call (compile or cache load) took {e2e[0].kernel_first_call_s:.2f} s, before "
+                "any timing."
+            )
+        else:
+            lines.append("Exact solver: the numpy path (numba not installed or turned off).")
         lines.append("")
     p = out / "bench-multi.md"
     p.write_text("\n".join(lines))

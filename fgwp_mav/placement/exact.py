@@ -45,9 +45,10 @@ import numpy as np
 from numpy.typing import NDArray
 
 from . import fast
+from .problem import CertificateData, MethodResult
 
 if TYPE_CHECKING:
-    from .problem import MethodResult, PlacementProblem
+    from .problem import PlacementProblem
 
 COVERAGE, SEPARATION, FACE = 0, 1, 2
 _REL_TOL = 1e-11  # relative tolerance on s for "violated"
@@ -1282,8 +1283,6 @@ def solve_exact(problem: PlacementProblem) -> MethodResult:
 
     The certificate stays plain data here (``CertificateData``); ``build_placement`` dresses it.
     """
-    from .problem import CertificateData, MethodResult
-
     a = problem.radius_per_s_m
     try:
         r = weighted_center(

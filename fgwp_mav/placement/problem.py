@@ -7,7 +7,6 @@ per-FAP links, the dispatch power and the status, the same way for every method.
 
 from __future__ import annotations
 
-import itertools
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -113,21 +112,24 @@ class PlacementProblem:
         faps = scenario.faps
         n = len(faps)
         table = MCS_TABLES[scenario.radio.mcs_table]
-        if isinstance(faps, FapColumns):  # by demand, checked as columns (fap_columns)
-            ids, positions = faps.ids, faps.positions_m.copy()
+        if not isinstance(faps, list) and isinstance(faps, FapColumns):  # (an ABC: checked last)
+            ids, positions = faps.ids, faps.positions_m.copy()  # by demand, checked as columns
             snr = np.full(n, np.nan)
             demand = faps.demand_bps.copy()
+            any_demand = bool((~np.isnan(demand)).any())
         else:  # one pass over the validated FAPs (None becomes nan in a float array)
-            ids = tuple(f.id for f in faps)
-            positions = np.fromiter(
-                itertools.chain.from_iterable([f.position for f in faps]), float, 3 * n
-            ).reshape(n, 3)
-            snr = np.array([f.snr_db for f in faps], dtype=float)
-            demand = np.array([f.demand_bps for f in faps], dtype=float)
-        has_demand = ~np.isnan(demand)
-        mcs = np.full(n, -1, dtype=np.int64)
+            ids, xyz, snrs, demands = zip(
+                *[(f.id, f.position, f.snr_db, f.demand_bps) for f in faps], strict=True
+            )
+            positions = np.array(xyz, dtype=float).reshape(n, 3)
+            snr = np.array(snrs, dtype=float)
+            demand = np.array(demands, dtype=float)
+            any_demand = demands.count(None) < n
+        mcs = np.empty(n, dtype=np.int64)
+        mcs.fill(-1)
         over = np.zeros(n, dtype=bool)
-        if has_demand.any():
+        if any_demand:
+            has_demand = ~np.isnan(demand)
             dsnr, dmcs = required_snr_for_demand(demand[has_demand], n, table)
             over_d = dmcs < 0
             # beyond capacity: plan for the table's top MCS (best effort) and report the FAP
