@@ -66,9 +66,12 @@ def assert_same_center(got, ref, p, a, lo, hi):
             return (c.kind, c.index)
         return (c.kind, *p[c.index].tolist(), float(a[c.index]))
 
-    assert [key(c) for c in got.active] == [key(c) for c in ref.active]
-    for c, r in zip(got.active, ref.active, strict=True):
-        assert c.multiplier == pytest.approx(r.multiplier, rel=1e-6, abs=1e-12)
+    # the same constraints, in either order (a tie between FAPs may be broken either way)
+    mine = sorted((key(c), c.multiplier) for c in got.active)
+    theirs = sorted((key(c), c.multiplier) for c in ref.active)
+    assert [k for k, _ in mine] == [k for k, _ in theirs]
+    for (_, m), (_, r) in zip(mine, theirs, strict=True):
+        assert m == pytest.approx(r, rel=1e-6, abs=1e-12)
     if len(np.unique(np.column_stack([p, a]), axis=0)) == len(p):
         np.testing.assert_allclose(got.dual_weights, ref.dual_weights, rtol=1e-6, atol=1e-9)
     assert exact_module.dual_lower_bound_s(p, a, lo, hi, got.dual_weights) == pytest.approx(
@@ -145,9 +148,19 @@ def _flat(obj, path=""):
         yield path, obj
 
 
+def _dump(placement):
+    """model_dump with the certificate's active constraints in one order (a tie between FAPs
+    may list them in either)."""
+    out = placement.model_dump()
+    cert = out["diagnostics"]["certificate"]
+    if cert is not None:
+        cert["active"].sort(key=lambda c: (c["kind"], c["fap_id"] or "", c["axis"] or ""))
+    return out
+
+
 def assert_same_placement(got, ref):
-    g = dict(_flat(got.model_dump()))
-    r = dict(_flat(ref.model_dump()))
+    g = dict(_flat(_dump(got)))
+    r = dict(_flat(_dump(ref)))
     assert g.keys() == r.keys()
     for k, v in r.items():
         if k.endswith("solve_time_s"):
@@ -167,6 +180,8 @@ def scenarios(draw):
     n = draw(st.integers(1, 24))
     rng = np.random.default_rng(draw(st.integers(0, 2**32 - 1)))
     pos = rng.uniform((-7.5, -7.5, -10.0), (7.5, 7.5, 10.0), (n, 3))
+    if draw(st.booleans()):  # some FAPs beyond the venue (warned; the FGW stays inside)
+        pos *= rng.choice([1.0, 1.6], (n, 1))
     if draw(st.booleans()):
         req = [{"snr_db": float(v)} for v in rng.uniform(11, 40, n)]
     else:  # 0.1-60 Mbit/s per FAP: beyond capacity for the largest shares
@@ -181,13 +196,14 @@ def scenarios(draw):
 
 
 @settings(max_examples=80, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(scenarios())
-def test_solve_is_the_same_with_and_without_the_kernel(kernel, scenario):
+@given(scenarios(), st.sampled_from(["exact", "exact", "gwp", "slsqp"]))
+def test_solve_is_the_same_with_and_without_the_kernel(kernel, scenario, method):
     """solve() end to end: status (optimal, infeasible, over capacity), position, powers,
-    per-FAP results, warnings and certificate, with the kernel and without it."""
-    got = solve(scenario)
+    per-FAP results, warnings and certificate, with the kernels and without them (the
+    baselines' results are judged by the same compiled verdict)."""
+    got = solve(scenario, method)
     with numpy_path():
-        ref = solve(scenario)
+        ref = solve(scenario, method)
     assert_same_placement(got, ref)
 
 

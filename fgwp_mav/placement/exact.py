@@ -37,6 +37,7 @@ instead (:func:`_lifted_points`).
 from __future__ import annotations
 
 import itertools
+import math
 from dataclasses import dataclass
 from functools import lru_cache
 from typing import TYPE_CHECKING
@@ -1298,13 +1299,13 @@ def solve_exact(problem: PlacementProblem) -> MethodResult:
             message=str(e),
             iterations=0,
         )
-    power = 20.0 * np.log10(r.s) if r.s > 0 else -np.inf
+    power = 20.0 * math.log10(r.s) if r.s > 0 else -np.inf
     s_lb = r.dual_lower_bound_s
     if s_lb is None:
         s_lb = dual_lower_bound_s(
             problem.positions_m, a, problem.box_min_m, problem.box_max_m, r.dual_weights
         )
-    lb = 20.0 * np.log10(s_lb) if s_lb > 0 else -np.inf
+    lb = 20.0 * math.log10(s_lb) if s_lb > 0 else -np.inf
     cert = CertificateData(
         separation=r.separation_active,
         active=r.active,

@@ -1,8 +1,9 @@
-"""The exact solver's convex phase as one compiled kernel (optional: numba, the ``fast`` extra).
+"""The exact solver's convex phase and the one-FGW verdict as compiled kernels (optional: numba,
+the ``fast`` extra).
 
 At the paper's sizes (a few dozen FAPs) the numpy path of :mod:`.exact` costs what its calls
-cost, not their arithmetic: some 2-5 µs each, a few hundred of them per solve. This kernel runs
-the same method in one call: the normalisation, the working set of the six worst FAPs at the
+cost, not their arithmetic: some 2-5 µs each, a few hundred of them per solve. The first kernel,
+:func:`_convex_center`, runs the same method in one call: the normalisation, the working set of the six worst FAPs at the
 clipped centroid, every subset of it solved exactly (the adjugate of the 3x3 Gram matrix and one
 quadratic per subset, as ``exact._coverage_step``), the check against every FAP and the box, the
 violators joining the working set, the certificate from the barycentric weights and the dual
@@ -13,11 +14,18 @@ FAP, a weight is negative, the iteration limit) it returns :data:`FALLBACK` havi
 nothing, and the numpy path solves the problem from the start. Both paths are tested against
 each other (``tests/test_fast.py``).
 
+A second kernel, :func:`_judge_one`, is ``build_placement``'s per-FAP verdict for one FGW (the
+distance, path loss, SNR and margin at the dispatched power, served or not, the shortfall, and
+whether any FAP is outside the venue or too close) in one pass instead of a few dozen numpy calls.
+
 numba has no wheel for 32-bit Raspberry Pi OS, so the core install does not need it: without
 numba (or with ``FGWP_MAV_NO_NUMBA=1`` in the environment) :data:`ENABLED` is False and the numpy
-path runs. The kernel is compiled on its first call (``cache=True``: later processes load it from
-numba's cache); :func:`warm_up` does that first call on purpose, so that no timed figure and no
-plan pays for it.
+path runs, and numba is never imported. The first solve that asks for the kernels starts their
+compile in a background thread and goes on with the numpy path, as every solve does until the
+kernels are ready, so no solve waits for numba: about a second in a process that finds them in
+numba's cache (``cache=True``), 10-15 s on this 2-core machine the first time after an install
+or an edit of this file. :func:`warm_up` compiles and waits; the benchmarks call it before any
+timing.
 """
 
 from __future__ import annotations
@@ -340,8 +348,52 @@ def _convex_center(P_raw, a_raw, lo_raw, hi_raw, d_m, max_it, out):
     return OK
 
 
+# bits of what _judge_one found
+FAP_OUTSIDE, TOO_CLOSE, FGW_OUTSIDE = 1, 2, 4
+
+
+def _judge_one(P, required_snr_db, x, k_db, dispatch_dbm, lo, hi, min_separation_m, cols, served):
+    """``build_placement``'s per-FAP verdict for one FGW at ``x``, in one pass: into the rows of
+    ``cols`` the distance, the path loss ``20 log10 d``, the SNR and margin at the dispatched
+    power and the shortfall, into ``served`` whether the margin holds. Returns the power the
+    position needs and the ``FAP_OUTSIDE | TOO_CLOSE | FGW_OUTSIDE`` bits (the numpy path's
+    operations, in its order)."""
+    n = P.shape[0]
+    needed = -np.inf
+    flags = 0
+    base = dispatch_dbm + k_db
+    for i in range(n):
+        e0 = P[i, 0] - x[0]
+        e1 = P[i, 1] - x[1]
+        e2 = P[i, 2] - x[2]
+        d = np.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
+        path = 20.0 * np.log10(d)
+        need = path + required_snr_db[i]
+        if need > needed or need != need:  # nan propagates, as np.maximum.reduce
+            needed = need
+        snr = base - path
+        margin = snr - required_snr_db[i]
+        ok = margin >= -1e-6
+        cols[0, i] = d
+        cols[1, i] = path
+        cols[2, i] = snr
+        cols[3, i] = margin
+        cols[4, i] = 0.0 if ok else -margin
+        served[i] = ok
+        if d < min_separation_m - 1e-6:
+            flags |= TOO_CLOSE
+        for ax in range(3):
+            if P[i, ax] < lo[ax] or P[i, ax] > hi[ax]:
+                flags |= FAP_OUTSIDE
+    for ax in range(3):
+        if x[ax] < lo[ax] - 1e-6 or x[ax] > hi[ax] + 1e-6:
+            flags |= FGW_OUTSIDE
+    return needed - k_db, flags
+
+
 _lock = threading.Lock()
-_kernel: Callable[..., tuple] | None = None
+_kernel: Callable[..., int] | None = None
+_judge: Callable[..., tuple[float, int]] | None = None
 _thread: threading.Thread | None = None
 _first_call_s: float | None = None
 _log = logging.getLogger(__name__)
@@ -349,7 +401,8 @@ _log = logging.getLogger(__name__)
 
 def _compile() -> None:
     """Import numba, compile the kernel (or load it from numba's cache) and call it once."""
-    global _kernel, _first_call_s, _next_combination, _values, _top, _coverage_step, ENABLED
+    global _kernel, _judge, _first_call_s, ENABLED
+    global _next_combination, _values, _top, _coverage_step
     with _lock:
         if _kernel is not None or not ENABLED:
             return
@@ -364,7 +417,10 @@ def _compile() -> None:
             _coverage_step = jit(_coverage_step)
             k = jit(_convex_center)
             P = np.array([[0.0, 0.0, 1.0], [2.0, 0.0, 1.0], [0.0, 3.0, 2.0], [1.0, 1.0, 4.0]])
-            k(P, np.ones(4), np.full(3, -5.0), np.full(3, 5.0), 0.1, 100, np.empty(HEAD + 4))
+            lo, hi = np.full(3, -5.0), np.full(3, 5.0)
+            k(P, np.ones(4), lo, hi, 0.1, 100, np.empty(HEAD + 4))
+            j = jit(_judge_one)
+            j(P, np.ones(4), P[0], 38.0, 10.0, lo, hi, 0.1, np.empty((5, 4)), np.empty(4, np.bool_))
         except Exception as e:  # a numba that cannot compile here: the numpy path, said once
             ENABLED = False
             _log.warning(
@@ -372,10 +428,16 @@ def _compile() -> None:
             )
             return
         _first_call_s = time.perf_counter() - t0
+        _judge = j
         _kernel = k
 
 
-def kernel() -> Callable[..., tuple] | None:
+def judge() -> Callable[..., tuple[float, int]] | None:
+    """The compiled :func:`_judge_one` when the kernels are ready (see :func:`kernel`)."""
+    return _judge if kernel() is not None else None
+
+
+def kernel() -> Callable[..., int] | None:
     """The compiled :func:`_convex_center` when it is ready, else None (the numpy path).
 
     The first ask starts its compile in a background thread (numba's cache makes that about a

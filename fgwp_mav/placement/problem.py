@@ -27,6 +27,7 @@ from ..scenario import (
     PlacementStatus,
     Scenario,
 )
+from . import fast
 
 POWER_TOL_DB = 1e-9
 M = TypeVar("M", bound=BaseModel)
@@ -326,29 +327,6 @@ def build_placement(
     """Judge a method's result with the radio model and build the public Placement."""
     pos = np.asarray(result.position_m, dtype=float)
     X = pos[None, :] if result.positions_m is None else np.asarray(result.positions_m, dtype=float)
-    if len(X) == 1:
-        diff = problem.positions_m - X[0]
-        d = np.sqrt(np.add.reduce(diff * diff, axis=1))  # ufunc calls only: (diff**2).sum(-1)
-        gw = np.zeros(problem.n, dtype=np.int64)
-    else:  # the FGW the method assigned (the nearest one unless each cell has its own channel)
-        dk = np.sqrt(((problem.positions_m[:, None, :] - X[None, :, :]) ** 2).sum(-1))
-        gw = (
-            dk.argmin(axis=1)
-            if result.gateway is None
-            else np.asarray(result.gateway, dtype=np.int64)
-        )
-        d = dk[np.arange(problem.n), gw]
-    if np.minimum.reduce(d) > 0.0:
-        path_db = 20.0 * np.log10(d)  # once: the need and the SNRs below are made from it
-    else:  # the FGW on a FAP (no separation): -inf, said quietly
-        with np.errstate(divide="ignore"):
-            path_db = 20.0 * np.log10(d)
-    if len(X) == 1:  # max(y - k) is max(y) - k exactly (rounding is monotonic)
-        per_fap_need: NDArray[np.float64] | None = None
-        needed = float(np.maximum.reduce(path_db + problem.required_snr_db)) - problem.k_db
-    else:
-        per_fap_need = path_db + problem.required_snr_db - problem.k_db
-        needed = float(per_fap_need.max())
     warnings = list(result.warnings)
     tx = float(min(max(result.tx_power_dbm, problem.p_min_dbm), problem.p_max_dbm))
     if result.tx_power_dbm < problem.p_min_dbm - POWER_TOL_DB and method == "exact":
@@ -359,10 +337,53 @@ def build_placement(
     dispatch = dispatch_power_dbm(
         tx, problem.tx_power_step_db, problem.p_min_dbm, problem.p_max_dbm
     )
-    snr_disp = (dispatch + problem.k_db) - path_db  # radio.snr_db's own operations, in its order
-    dmargin = snr_disp - problem.required_snr_db
-    served = dmargin >= -1e-6
-    shortfall = np.where(served, 0.0, -dmargin)  # not served: dmargin < -1e-6, so -dmargin > 0
+    judge = fast.judge() if len(X) == 1 else None
+    flags = -1  # every check below: the numpy path
+    per_fap_need: NDArray[np.float64] | None = None
+    if judge is not None:  # one FGW, the compiled verdict (placement.fast._judge_one)
+        cols = np.empty((5, problem.n))
+        served = np.empty(problem.n, dtype=np.bool_)
+        needed, flags = judge(
+            np.ascontiguousarray(problem.positions_m, dtype=np.float64),
+            np.ascontiguousarray(problem.required_snr_db, dtype=np.float64),
+            np.ascontiguousarray(X[0]),
+            float(problem.k_db),
+            float(dispatch),
+            np.ascontiguousarray(problem.box_min_m, dtype=np.float64),
+            np.ascontiguousarray(problem.box_max_m, dtype=np.float64),
+            float(problem.min_separation_m),
+            cols,
+            served,
+        )
+        d, path_db, snr_disp, dmargin, shortfall = cols
+        gw = np.zeros(problem.n, dtype=np.int64)
+    else:
+        if len(X) == 1:
+            diff = problem.positions_m - X[0]
+            d = np.sqrt(np.add.reduce(diff * diff, axis=1))  # ufunc calls only: (diff**2).sum(-1)
+            gw = np.zeros(problem.n, dtype=np.int64)
+        else:  # the FGW the method assigned (the nearest one unless each cell has its own channel)
+            dk = np.sqrt(((problem.positions_m[:, None, :] - X[None, :, :]) ** 2).sum(-1))
+            gw = (
+                dk.argmin(axis=1)
+                if result.gateway is None
+                else np.asarray(result.gateway, dtype=np.int64)
+            )
+            d = dk[np.arange(problem.n), gw]
+        if np.minimum.reduce(d) > 0.0:
+            path_db = 20.0 * np.log10(d)  # once: the need and the SNRs below are made from it
+        else:  # the FGW on a FAP (no separation): -inf, said quietly
+            with np.errstate(divide="ignore"):
+                path_db = 20.0 * np.log10(d)
+        if len(X) == 1:  # max(y - k) is max(y) - k exactly (rounding is monotonic)
+            needed = float(np.maximum.reduce(path_db + problem.required_snr_db)) - problem.k_db
+        else:
+            per_fap_need = path_db + problem.required_snr_db - problem.k_db
+            needed = float(per_fap_need.max())
+        snr_disp = (dispatch + problem.k_db) - path_db  # radio.snr_db's operations, in its order
+        dmargin = snr_disp - problem.required_snr_db
+        served = dmargin >= -1e-6
+        shortfall = np.where(served, 0.0, -dmargin)  # not served: dmargin < -1e-6, so -dmargin > 0
 
     def per_fap_only() -> dict[str, NDArray]:  # no verdict below reads these
         snr_at = (tx + problem.k_db) - path_db
@@ -387,15 +408,19 @@ def build_placement(
         },
         per_fap_only,
     )
-    out_mask = (
-        (problem.positions_m < problem.box_min_m) | (problem.positions_m > problem.box_max_m)
-    ).any(axis=1)
-    outside = [problem.ids[i] for i in out_mask.nonzero()[0].tolist()]
+    outside = []
+    if flags & fast.FAP_OUTSIDE:
+        out_mask = (
+            (problem.positions_m < problem.box_min_m) | (problem.positions_m > problem.box_max_m)
+        ).any(axis=1)
+        outside = [problem.ids[i] for i in out_mask.nonzero()[0].tolist()]
     if outside:
         warnings.append(f"FAPs outside the venue box (the FGW stays inside): {', '.join(outside)}")
-    too_close = [
-        problem.ids[i] for i in (d < problem.min_separation_m - 1e-6).nonzero()[0].tolist()
-    ]
+    too_close = (
+        [problem.ids[i] for i in (d < problem.min_separation_m - 1e-6).nonzero()[0].tolist()]
+        if flags & fast.TOO_CLOSE
+        else []
+    )
     if too_close:
         warnings.append(
             f"FGW closer than min_separation_m={problem.min_separation_m:g} m to: {', '.join(too_close)}"
@@ -411,7 +436,10 @@ def build_placement(
                 f"FGWs closer than min_separation_m={problem.min_separation_m:g} m: "
                 + ", ".join(f"{i}-{j}" for i, j in close)
             )
-    if ((X < problem.box_min_m - 1e-6) | (X > problem.box_max_m + 1e-6)).any():
+    if (
+        flags & fast.FGW_OUTSIDE
+        and ((X < problem.box_min_m - 1e-6) | (X > problem.box_max_m + 1e-6)).any()
+    ):
         warnings.append("FGW position is outside the venue box")
     if result.tx_power_dbm < needed - 1e-6 and method != "exact":
         warnings.append(
