@@ -98,6 +98,8 @@ class CenterResult:
     candidates_evaluated: int = 0
     # the weak-duality bound of :func:`dual_lower_bound_s` on these weights, when already known
     dual_lower_bound_s: float | None = None
+    # (FAP index, weight) of the positive dual weights by index, when already known
+    dual_weights_on: tuple[tuple[int, float], ...] | None = None
 
 
 _EMPTY3 = np.zeros((0, 3))
@@ -1059,6 +1061,9 @@ def _compiled_center(
     nb = int(head[fast.OUT_NB])
     basis = head[fast.OUT_BASIS : fast.OUT_BASIS + nb]
     mu = head[fast.OUT_MU : fast.OUT_MU + nb]
+    weights_on = sorted(
+        (int(i), w) for i, w in zip(basis, head[fast.OUT_W : fast.OUT_W + nb], strict=True) if w > 0
+    )
     return CenterResult(
         x=out[fast.OUT_X : fast.OUT_X + 3],
         s=head[fast.OUT_S],
@@ -1071,6 +1076,7 @@ def _compiled_center(
         message=_CONVEX_MESSAGE,
         candidates_evaluated=int(head[fast.OUT_EVALUATED]),
         dual_lower_bound_s=head[fast.OUT_LB],
+        dual_weights_on=tuple(weights_on),
     )
 
 
@@ -1313,6 +1319,7 @@ def solve_exact(problem: PlacementProblem) -> MethodResult:
         lower_bound_dbm=float(lb),
         gap_db=float(power - lb),
         kkt_residual=r.kkt_residual,
+        dual_weights_on=r.dual_weights_on,
     )
     return MethodResult(
         position_m=r.x,

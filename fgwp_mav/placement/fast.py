@@ -43,9 +43,10 @@ from numpy.typing import NDArray
 
 OK, FALLBACK = 0, 1
 # the layout of the kernel's output buffer: x (3), s, basis size, basis (4), multipliers (4),
-# KKT residual, iterations, candidates evaluated, dual lower bound on s, then the n dual weights
+# KKT residual, iterations, candidates evaluated, dual lower bound on s, the basis' dual weights
+# (4), then the n dual weights
 OUT_X, OUT_S, OUT_NB, OUT_BASIS, OUT_MU = 0, 3, 4, 5, 9
-OUT_RESID, OUT_ITERATIONS, OUT_EVALUATED, OUT_LB, HEAD = 13, 14, 15, 16, 17
+OUT_RESID, OUT_ITERATIONS, OUT_EVALUATED, OUT_LB, OUT_W, HEAD = 13, 14, 15, 16, 17, 21
 WORKING_SET = 6  # the worst FAPs at the clipped centroid that start the working set
 _REL_TOL = 1e-11  # as exact._REL_TOL
 _LEN_TOL = 1e-10  # as exact._LEN_TOL
@@ -345,6 +346,8 @@ def _convex_center(P_raw, a_raw, lo_raw, hi_raw, d_m, max_it, out):
     out[OUT_ITERATIONS] = it
     out[OUT_EVALUATED] = evaluated
     out[OUT_LB] = lb
+    for j in range(4):
+        out[OUT_W + j] = weights[basis[j]] if j < nb else 0.0
     return OK
 
 

@@ -167,13 +167,20 @@ class CertificateData:
     lower_bound_dbm: float
     gap_db: float
     kkt_residual: float
+    # (FAP index, weight) of the positive dual weights by index, when the solver knew them
+    dual_weights_on: tuple[tuple[int, float], ...] | None = None
 
     def to_model(self, ids: tuple[str, ...]) -> Certificate:
         """The public model. Every value is the solver's own (a kind from ``exact.Active``, a
         FAP id of the problem, Python floats), so it is built without re-validation."""
         axes: tuple[Literal["x"], Literal["y"], Literal["z"]] = ("x", "y", "z")
-        w = self.dual_weights
-        on = (w > 0).nonzero()[0]
+        if self.dual_weights_on is not None:
+            dual_weights = {ids[i]: w for i, w in self.dual_weights_on}
+        else:
+            on = (self.dual_weights > 0).nonzero()[0]
+            dual_weights = dict(
+                zip([ids[i] for i in on.tolist()], self.dual_weights[on].tolist(), strict=True)
+            )
         return trusted(
             Certificate,
             {
@@ -192,9 +199,7 @@ class CertificateData:
                     )
                     for c in self.active
                 ],
-                "dual_weights": dict(
-                    zip([ids[i] for i in on.tolist()], w[on].tolist(), strict=True)
-                ),
+                "dual_weights": dual_weights,
                 "lower_bound_dbm": float(self.lower_bound_dbm),
                 "gap_db": float(self.gap_db),
                 "kkt_residual": float(self.kkt_residual),
