@@ -3,16 +3,16 @@ the ``fast`` extra).
 
 At the paper's sizes (a few dozen FAPs) the numpy path of :mod:`.exact` costs what its calls
 cost, not their arithmetic: some 2-5 µs each, a few hundred of them per solve. The first kernel,
-:func:`_convex_center`, runs the same method in one call: the normalisation, the working set of the six worst FAPs at the
-clipped centroid, every subset of it solved exactly (the adjugate of the 3x3 Gram matrix and one
-quadratic per subset, as ``exact._coverage_step``), the check against every FAP and the box, the
-violators joining the working set, the certificate from the barycentric weights and the dual
-lower bound. It covers the common case only: coverage constraints alone, the box and the
-separation not binding at the optimum, every barycentric weight non-negative. In every other
-case (a venue face enters the working set, the optimum is closer than ``min_separation_m`` to a
-FAP, a weight is negative, the iteration limit) it returns :data:`FALLBACK` having changed
-nothing, and the numpy path solves the problem from the start. Both paths are tested against
-each other (``tests/test_fast.py``).
+:func:`_convex_center`, runs the same method in one call: the normalisation, the working set of
+the six worst FAPs at the clipped centroid, every subset of it solved exactly (the adjugate of the
+3x3 Gram matrix and one quadratic per subset, as ``exact._coverage_step``), the check against
+every FAP and the box, the violators joining the working set, the certificate from the
+barycentric weights and the dual lower bound. It covers the common case only: coverage
+constraints alone, the box and the separation not binding at the optimum, every barycentric
+weight non-negative. In every other case (a venue face enters the working set, the optimum is
+closer than ``min_separation_m`` to a FAP, a weight is negative, the iteration limit) it returns
+:data:`FALLBACK` having changed nothing, and the numpy path solves the problem from the start.
+Both paths are tested against each other (``tests/test_fast.py``).
 
 A second kernel, :func:`_judge_one`, is ``build_placement``'s per-FAP verdict for one FGW (the
 distance, path loss, SNR and margin at the dispatched power, served or not, the shortfall, and
@@ -20,12 +20,12 @@ whether any FAP is outside the venue or too close) in one pass instead of a few 
 
 numba has no wheel for 32-bit Raspberry Pi OS, so the core install does not need it: without
 numba (or with ``FGWP_MAV_NO_NUMBA=1`` in the environment) :data:`ENABLED` is False and the numpy
-path runs, and numba is never imported. The first solve that asks for the kernels starts their
+path runs, and numba is never imported. The second solve of a process starts the kernels'
 compile in a background thread and goes on with the numpy path, as every solve does until the
-kernels are ready, so no solve waits for numba: about a second in a process that finds them in
-numba's cache (``cache=True``), 10-15 s on this 2-core machine the first time after an install
-or an edit of this file. :func:`warm_up` compiles and waits; the benchmarks call it before any
-timing.
+kernels are ready, so no solve waits for numba and a one-shot ``fgwp-mav solve`` never imports
+it: about a second in a process that finds them in numba's cache (``cache=True``), 10-15 s on
+this 2-core machine the first time after an install or an edit of this file. :func:`warm_up`
+compiles and waits; the benchmarks call it before any timing.
 """
 
 from __future__ import annotations
@@ -398,6 +398,7 @@ _lock = threading.Lock()
 _kernel: Callable[..., int] | None = None
 _judge: Callable[..., tuple[float, int]] | None = None
 _thread: threading.Thread | None = None
+_asks = 0  # kernel() asks before the compile started
 _first_call_s: float | None = None
 _log = logging.getLogger(__name__)
 
@@ -436,25 +437,29 @@ def _compile() -> None:
 
 
 def judge() -> Callable[..., tuple[float, int]] | None:
-    """The compiled :func:`_judge_one` when the kernels are ready (see :func:`kernel`)."""
-    return _judge if kernel() is not None else None
+    """The compiled :func:`_judge_one` once the kernels are ready, else None (never starts
+    their compile: :func:`kernel` does)."""
+    return _judge if _kernel is not None else None
 
 
 def kernel() -> Callable[..., int] | None:
     """The compiled :func:`_convex_center` when it is ready, else None (the numpy path).
 
-    The first ask starts its compile in a background thread (numba's cache makes that about a
-    second after the first time; the first time ever it takes several), so that no solve ever
-    waits for it: solves run the numpy path until the kernel is there. :func:`warm_up` waits.
+    The second ask in a process starts the compile in a background thread, so that no solve
+    ever waits for it (solves run the numpy path until the kernels are there) and a process that
+    solves once, such as ``fgwp-mav solve``, never imports numba. :func:`warm_up` compiles and
+    waits.
     """
-    global _thread
+    global _thread, _asks
     if not ENABLED:
         return None
     if _kernel is None and _thread is None:
-        with _lock:
-            if _thread is None:
-                _thread = threading.Thread(target=_compile, name="fgwp-mav-kernel", daemon=True)
-                _thread.start()
+        _asks += 1
+        if _asks >= 2:
+            with _lock:
+                if _thread is None:
+                    _thread = threading.Thread(target=_compile, name="fgwp-mav-kernel", daemon=True)
+                    _thread.start()
     return _kernel
 
 
