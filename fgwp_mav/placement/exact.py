@@ -1062,7 +1062,11 @@ def _compiled_center(
     basis = head[fast.OUT_BASIS : fast.OUT_BASIS + nb]
     mu = head[fast.OUT_MU : fast.OUT_MU + nb]
     weights_on = sorted(
-        (int(i), w) for i, w in zip(basis, head[fast.OUT_W : fast.OUT_W + nb], strict=True) if w > 0
+        [
+            (int(i), w)
+            for i, w in zip(basis, head[fast.OUT_W : fast.OUT_W + nb], strict=True)
+            if w > 0
+        ]
     )
     return CenterResult(
         x=out[fast.OUT_X : fast.OUT_X + 3],
@@ -1070,7 +1074,7 @@ def _compiled_center(
         feasible=True,
         separation_active=False,
         iterations=int(head[fast.OUT_ITERATIONS]),
-        active=tuple(Active("coverage", int(i), m) for i, m in zip(basis, mu, strict=True)),
+        active=tuple([Active("coverage", int(i), m) for i, m in zip(basis, mu, strict=True)]),
         dual_weights=out[fast.HEAD :],
         kkt_residual=head[fast.OUT_RESID],
         message=_CONVEX_MESSAGE,

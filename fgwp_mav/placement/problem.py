@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from functools import lru_cache
 from typing import Any, Literal, TypeVar, overload
 
 import numpy as np
@@ -30,6 +31,7 @@ from ..scenario import (
 from . import fast
 
 POWER_TOL_DB = 1e-9
+_k_db = lru_cache(maxsize=64)(k_db)  # a pure function of the radio's two floats
 M = TypeVar("M", bound=BaseModel)
 
 _object_setattr = object.__setattr__
@@ -151,7 +153,7 @@ class PlacementProblem:
             p_max_dbm=scenario.radio.p_max_dbm,
             tx_power_step_db=scenario.radio.tx_power_step_db,
             min_separation_m=scenario.min_separation_m,
-            k_db=k_db(scenario.radio.frequency_hz, scenario.radio.noise_dbm),
+            k_db=_k_db(scenario.radio.frequency_hz, scenario.radio.noise_dbm),
             table=table,
             snr_margin_db=scenario.snr_margin_db,
         )
