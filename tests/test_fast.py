@@ -236,25 +236,26 @@ from fgwp_mav.placement import fast, solve
 from fgwp_mav.benchmarks.multi import scaled_scenario
 import numpy as np
 assert fast.ENABLED
-p = solve(scaled_scenario(20, np.random.default_rng(1), 1.0))
+for _ in range(3):
+    p = solve(scaled_scenario(20, np.random.default_rng(1), 1.0))
 print(p.status.value, p.diagnostics.certificate.kind, sys.modules.get("numba"))
-assert fast.kernel() is None  # the second ask: the compile starts in the background
-fast.warm_up()
-assert fast.kernel() is not None and "numba" in sys.modules
+assert fast.kernel() is None and fast.judge() is None  # nothing compiled behind our back
+assert fast.warm_up() > 0.0
+assert fast.kernel() is not None and fast.judge() is not None and "numba" in sys.modules
 """
 
 
-@pytest.mark.parametrize("how", ["not installed", "FGWP_MAV_NO_NUMBA=1", "one solve"])
+@pytest.mark.parametrize("how", ["not installed", "FGWP_MAV_NO_NUMBA=1", "until warm_up"])
 def test_the_core_install_solves_without_numba(how):
-    """Without numba (or with it turned off) solve() runs the numpy path; with it, a process
-    that solves once never imports it."""
+    """Without numba (or with it turned off) solve() runs the numpy path; with it, numba is
+    imported and the kernels used only once fast.warm_up() has run."""
     env = dict(os.environ)
     env.pop("FGWP_MAV_NO_NUMBA", None)
     code = _WITHOUT_NUMBA
     if how == "FGWP_MAV_NO_NUMBA=1":
         env["FGWP_MAV_NO_NUMBA"] = "1"
         code = code.replace('sys.modules["numba"] = None', "")
-    elif how == "one solve":
+    elif how == "until warm_up":
         code = _ONE_SOLVE
     out = subprocess.run(
         [sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120

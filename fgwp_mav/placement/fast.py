@@ -20,12 +20,13 @@ whether any FAP is outside the venue or too close) in one pass instead of a few 
 
 numba has no wheel for 32-bit Raspberry Pi OS, so the core install does not need it: without
 numba (or with ``FGWP_MAV_NO_NUMBA=1`` in the environment) :data:`ENABLED` is False and the numpy
-path runs, and numba is never imported. The second solve of a process starts the kernels'
-compile in a background thread and goes on with the numpy path, as every solve does until the
-kernels are ready, so no solve waits for numba and a one-shot ``fgwp-mav solve`` never imports
-it: about a second in a process that finds them in numba's cache (``cache=True``), 10-15 s on
-this 2-core machine the first time after an install or an edit of this file. :func:`warm_up`
-compiles and waits; the benchmarks call it before any timing.
+path runs, and numba is never imported. With numba the kernels are used once :func:`warm_up`
+has run in the process: it imports numba and compiles them, or loads them from numba's cache
+(``cache=True``: about a second on this 2-core machine; 10-15 s the first time after an install
+or an edit of this file). Nothing compiles behind a caller's back, so no solve waits for numba
+and no event loop beside one stalls while it loads; the benchmarks call :func:`warm_up` before any
+timing. A long-running caller calls it once at start, before its loops run (the service does not
+yet: its planner runs the numpy path).
 """
 
 from __future__ import annotations
@@ -397,8 +398,6 @@ def _judge_one(P, required_snr_db, x, k_db, dispatch_dbm, lo, hi, min_separation
 _lock = threading.Lock()
 _kernel: Callable[..., int] | None = None
 _judge: Callable[..., tuple[float, int]] | None = None
-_thread: threading.Thread | None = None
-_asks = 0  # kernel() asks before the compile started
 _first_call_s: float | None = None
 _log = logging.getLogger(__name__)
 
@@ -437,30 +436,19 @@ def _compile() -> None:
 
 
 def judge() -> Callable[..., tuple[float, int]] | None:
-    """The compiled :func:`_judge_one` once the kernels are ready, else None (never starts
-    their compile: :func:`kernel` does)."""
-    return _judge if _kernel is not None else None
+    """The compiled :func:`_judge_one` once :func:`warm_up` has run, else None."""
+    return _judge if ENABLED else None
 
 
 def kernel() -> Callable[..., int] | None:
-    """The compiled :func:`_convex_center` when it is ready, else None (the numpy path).
+    """The compiled :func:`_convex_center` once :func:`warm_up` has run in this process, else
+    None (the numpy path).
 
-    The second ask in a process starts the compile in a background thread, so that no solve
-    ever waits for it (solves run the numpy path until the kernels are there) and a process that
-    solves once, such as ``fgwp-mav solve``, never imports numba. :func:`warm_up` compiles and
-    waits.
+    Nothing compiles or imports numba behind a caller's back: importing numba and loading the
+    kernels holds the interpreter for about a second (10-15 s when they compile), which would
+    stall an event loop running beside a solve (the service's setpoint streams).
     """
-    global _thread, _asks
-    if not ENABLED:
-        return None
-    if _kernel is None and _thread is None:
-        _asks += 1
-        if _asks >= 2:
-            with _lock:
-                if _thread is None:
-                    _thread = threading.Thread(target=_compile, name="fgwp-mav-kernel", daemon=True)
-                    _thread.start()
-    return _kernel
+    return _kernel if ENABLED else None
 
 
 def warm_up() -> float:
