@@ -1038,11 +1038,9 @@ def _weighted_center(
 _CONVEX_MESSAGE = "optimal; separation not binding (convex problem, dual certificate)"
 
 
-def _compiled_center(
-    kernel, points_m, radius_per_s_m, box_min_m, box_max_m, min_separation_m, max_iterations
-) -> CenterResult | None:
-    """:func:`weighted_center` by the compiled kernel of :mod:`.fast`; None when the kernel
-    leaves the case to the numpy path (see :mod:`.fast`)."""
+def _run_kernel(kernel, points_m, radius_per_s_m, box_min_m, box_max_m, min_separation_m, max_it):
+    """Run the compiled convex phase (:mod:`.fast`): ``(out, head as floats, basis, multipliers,
+    positive dual weights by FAP)``, or None when it leaves the case to the numpy path."""
     P = np.ascontiguousarray(points_m, dtype=np.float64)
     n = len(P)
     out = np.empty(fast.HEAD + n)
@@ -1052,35 +1050,85 @@ def _compiled_center(
         np.ascontiguousarray(box_min_m, dtype=np.float64),
         np.ascontiguousarray(box_max_m, dtype=np.float64),
         float(min_separation_m),
-        int(max_iterations or (4 * n + 60)),
+        int(max_it or (4 * n + 60)),
         out,
     )
     if status != fast.OK:
         return None
     head = out[: fast.HEAD].tolist()
     nb = int(head[fast.OUT_NB])
-    basis = head[fast.OUT_BASIS : fast.OUT_BASIS + nb]
-    mu = head[fast.OUT_MU : fast.OUT_MU + nb]
-    weights_on = sorted(
-        [
-            (int(i), w)
-            for i, w in zip(basis, head[fast.OUT_W : fast.OUT_W + nb], strict=True)
-            if w > 0
-        ]
+    basis = [int(i) for i in head[fast.OUT_BASIS : fast.OUT_BASIS + nb]]
+    active = tuple(
+        [Active("coverage", i, m) for i, m in zip(basis, head[fast.OUT_MU :], strict=False)]
     )
+    weights_on = tuple(
+        sorted([(i, w) for i, w in zip(basis, head[fast.OUT_W :], strict=False) if w > 0])
+    )
+    return out, head, active, weights_on
+
+
+def _compiled_center(
+    kernel, points_m, radius_per_s_m, box_min_m, box_max_m, min_separation_m, max_iterations
+) -> CenterResult | None:
+    """:func:`weighted_center` by the compiled kernel of :mod:`.fast`; None when the kernel
+    leaves the case to the numpy path (see :mod:`.fast`)."""
+    got = _run_kernel(
+        kernel, points_m, radius_per_s_m, box_min_m, box_max_m, min_separation_m, max_iterations
+    )
+    if got is None:
+        return None
+    out, head, active, weights_on = got
     return CenterResult(
         x=out[fast.OUT_X : fast.OUT_X + 3],
         s=head[fast.OUT_S],
         feasible=True,
         separation_active=False,
         iterations=int(head[fast.OUT_ITERATIONS]),
-        active=tuple([Active("coverage", int(i), m) for i, m in zip(basis, mu, strict=True)]),
+        active=active,
         dual_weights=out[fast.HEAD :],
         kkt_residual=head[fast.OUT_RESID],
         message=_CONVEX_MESSAGE,
         candidates_evaluated=int(head[fast.OUT_EVALUATED]),
         dual_lower_bound_s=head[fast.OUT_LB],
-        dual_weights_on=tuple(weights_on),
+        dual_weights_on=weights_on,
+    )
+
+
+def _compiled_exact(kernel, problem: PlacementProblem) -> MethodResult | None:
+    """:func:`solve_exact` by the compiled kernel, without the intermediate CenterResult; None
+    when the kernel leaves the case to the numpy path."""
+    got = _run_kernel(
+        kernel,
+        problem.positions_m,
+        problem.radius_per_s_m,
+        problem.box_min_m,
+        problem.box_max_m,
+        problem.min_separation_m,
+        None,
+    )
+    if got is None:
+        return None
+    out, head, active, weights_on = got
+    s, s_lb = head[fast.OUT_S], head[fast.OUT_LB]
+    power = 20.0 * math.log10(s) if s > 0 else -math.inf
+    lb = 20.0 * math.log10(s_lb) if s_lb > 0 else -math.inf
+    return MethodResult(
+        position_m=out[fast.OUT_X : fast.OUT_X + 3],
+        tx_power_dbm=power,
+        success=True,
+        message=_CONVEX_MESSAGE,
+        iterations=int(head[fast.OUT_ITERATIONS]),
+        function_evaluations=int(head[fast.OUT_EVALUATED]),
+        certificate=CertificateData(
+            separation=False,
+            active=active,
+            dual_weights=out[fast.HEAD :],
+            lower_bound_dbm=lb,
+            gap_db=power - lb,
+            kkt_residual=head[fast.OUT_RESID],
+            dual_weights_on=weights_on,
+        ),
+        warnings=[],
     )
 
 
@@ -1294,6 +1342,11 @@ def solve_exact(problem: PlacementProblem) -> MethodResult:
 
     The certificate stays plain data here (``CertificateData``); ``build_placement`` dresses it.
     """
+    kernel = fast.kernel()
+    if kernel is not None and problem.n:
+        fast_result = _compiled_exact(kernel, problem)
+        if fast_result is not None:
+            return fast_result
     a = problem.radius_per_s_m
     try:
         r = weighted_center(
