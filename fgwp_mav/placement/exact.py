@@ -37,6 +37,7 @@ instead (:func:`_lifted_points`).
 from __future__ import annotations
 
 import itertools
+import math
 from dataclasses import dataclass
 from functools import lru_cache
 from typing import TYPE_CHECKING
@@ -44,8 +45,11 @@ from typing import TYPE_CHECKING
 import numpy as np
 from numpy.typing import NDArray
 
+from . import fast
+from .problem import CertificateData, MethodResult
+
 if TYPE_CHECKING:
-    from .problem import MethodResult, PlacementProblem
+    from .problem import PlacementProblem
 
 COVERAGE, SEPARATION, FACE = 0, 1, 2
 _REL_TOL = 1e-11  # relative tolerance on s for "violated"
@@ -92,6 +96,10 @@ class CenterResult:
     kkt_residual: float
     message: str = ""
     candidates_evaluated: int = 0
+    # the weak-duality bound of :func:`dual_lower_bound_s` on these weights, when already known
+    dual_lower_bound_s: float | None = None
+    # (FAP index, weight) of the positive dual weights by index, when already known
+    dual_weights_on: tuple[tuple[int, float], ...] | None = None
 
 
 _EMPTY3 = np.zeros((0, 3))
@@ -944,7 +952,18 @@ def weighted_center(
 
     ``radius_per_s_m`` is ``a_i``: FAP i's coverage radius per unit of ``s``. Returns the global
     optimum (see the module docstring) with its active set, multipliers and dual weights.
+
+    With numba (the ``fast`` extra) the common case (coverage only, neither the box nor the
+    separation binding) runs as one compiled kernel (:mod:`.fast`); every other case, and every
+    case without numba, runs the numpy path below.
     """
+    kernel = fast.kernel()
+    if kernel is not None and len(points_m):
+        r = _compiled_center(
+            kernel, points_m, radius_per_s_m, box_min_m, box_max_m, min_separation_m, max_iterations
+        )
+        if r is not None:
+            return r
     with np.errstate(all="ignore"):
         return _weighted_center(
             points_m, radius_per_s_m, box_min_m, box_max_m, min_separation_m, max_iterations
@@ -977,7 +996,7 @@ def _weighted_center(
     dist, v = solver.at_convex[1:]  # the distances convex() judged its answer by
     separation_active = bool((solver.d_min - dist).max() > 0)
     feasible = True
-    message = "optimal; separation not binding (convex problem, dual certificate)"
+    message = _CONVEX_MESSAGE
     if separation_active:
         x, fW, basis, it2, feasible = solver.nonconvex(basis, x, max_it)
         _, v = solver.values(x)
@@ -1013,6 +1032,103 @@ def _weighted_center(
         kkt_residual=resid,
         message=message,
         candidates_evaluated=solver.evaluated,
+    )
+
+
+_CONVEX_MESSAGE = "optimal; separation not binding (convex problem, dual certificate)"
+
+
+def _run_kernel(kernel, points_m, radius_per_s_m, box_min_m, box_max_m, min_separation_m, max_it):
+    """Run the compiled convex phase (:mod:`.fast`): ``(out, head as floats, basis, multipliers,
+    positive dual weights by FAP)``, or None when it leaves the case to the numpy path."""
+    P = np.ascontiguousarray(points_m, dtype=np.float64)
+    n = len(P)
+    out = np.empty(fast.HEAD + n)
+    status = kernel(
+        P,
+        np.ascontiguousarray(radius_per_s_m, dtype=np.float64),
+        np.ascontiguousarray(box_min_m, dtype=np.float64),
+        np.ascontiguousarray(box_max_m, dtype=np.float64),
+        float(min_separation_m),
+        int(max_it or (4 * n + 60)),
+        out,
+    )
+    if status != fast.OK:
+        return None
+    head = out[: fast.HEAD].tolist()
+    nb = int(head[fast.OUT_NB])
+    basis = [int(i) for i in head[fast.OUT_BASIS : fast.OUT_BASIS + nb]]
+    active = tuple(
+        [Active("coverage", i, m) for i, m in zip(basis, head[fast.OUT_MU :], strict=False)]
+    )
+    weights_on = tuple(
+        sorted([(i, w) for i, w in zip(basis, head[fast.OUT_W :], strict=False) if w > 0])
+    )
+    return out, head, active, weights_on
+
+
+def _compiled_center(
+    kernel, points_m, radius_per_s_m, box_min_m, box_max_m, min_separation_m, max_iterations
+) -> CenterResult | None:
+    """:func:`weighted_center` by the compiled kernel of :mod:`.fast`; None when the kernel
+    leaves the case to the numpy path (see :mod:`.fast`)."""
+    got = _run_kernel(
+        kernel, points_m, radius_per_s_m, box_min_m, box_max_m, min_separation_m, max_iterations
+    )
+    if got is None:
+        return None
+    out, head, active, weights_on = got
+    return CenterResult(
+        x=out[fast.OUT_X : fast.OUT_X + 3],
+        s=head[fast.OUT_S],
+        feasible=True,
+        separation_active=False,
+        iterations=int(head[fast.OUT_ITERATIONS]),
+        active=active,
+        dual_weights=out[fast.HEAD :],
+        kkt_residual=head[fast.OUT_RESID],
+        message=_CONVEX_MESSAGE,
+        candidates_evaluated=int(head[fast.OUT_EVALUATED]),
+        dual_lower_bound_s=head[fast.OUT_LB],
+        dual_weights_on=weights_on,
+    )
+
+
+def _compiled_exact(kernel, problem: PlacementProblem) -> MethodResult | None:
+    """:func:`solve_exact` by the compiled kernel, without the intermediate CenterResult; None
+    when the kernel leaves the case to the numpy path."""
+    got = _run_kernel(
+        kernel,
+        problem.positions_m,
+        problem.radius_per_s_m,
+        problem.box_min_m,
+        problem.box_max_m,
+        problem.min_separation_m,
+        None,
+    )
+    if got is None:
+        return None
+    out, head, active, weights_on = got
+    s, s_lb = head[fast.OUT_S], head[fast.OUT_LB]
+    power = 20.0 * math.log10(s) if s > 0 else -math.inf
+    lb = 20.0 * math.log10(s_lb) if s_lb > 0 else -math.inf
+    return MethodResult(
+        position_m=out[fast.OUT_X : fast.OUT_X + 3],
+        tx_power_dbm=power,
+        success=True,
+        message=_CONVEX_MESSAGE,
+        iterations=int(head[fast.OUT_ITERATIONS]),
+        function_evaluations=int(head[fast.OUT_EVALUATED]),
+        certificate=CertificateData(
+            separation=False,
+            active=active,
+            dual_weights=out[fast.HEAD :],
+            lower_bound_dbm=lb,
+            gap_db=power - lb,
+            kkt_residual=head[fast.OUT_RESID],
+            dual_weights_on=weights_on,
+        ),
+        warnings=[],
     )
 
 
@@ -1226,8 +1342,11 @@ def solve_exact(problem: PlacementProblem) -> MethodResult:
 
     The certificate stays plain data here (``CertificateData``); ``build_placement`` dresses it.
     """
-    from .problem import CertificateData, MethodResult
-
+    kernel = fast.kernel()
+    if kernel is not None and problem.n:
+        fast_result = _compiled_exact(kernel, problem)
+        if fast_result is not None:
+            return fast_result
     a = problem.radius_per_s_m
     try:
         r = weighted_center(
@@ -1243,11 +1362,13 @@ def solve_exact(problem: PlacementProblem) -> MethodResult:
             message=str(e),
             iterations=0,
         )
-    power = 20.0 * np.log10(r.s) if r.s > 0 else -np.inf
-    s_lb = dual_lower_bound_s(
-        problem.positions_m, a, problem.box_min_m, problem.box_max_m, r.dual_weights
-    )
-    lb = 20.0 * np.log10(s_lb) if s_lb > 0 else -np.inf
+    power = 20.0 * math.log10(r.s) if r.s > 0 else -np.inf
+    s_lb = r.dual_lower_bound_s
+    if s_lb is None:
+        s_lb = dual_lower_bound_s(
+            problem.positions_m, a, problem.box_min_m, problem.box_max_m, r.dual_weights
+        )
+    lb = 20.0 * math.log10(s_lb) if s_lb > 0 else -np.inf
     cert = CertificateData(
         separation=r.separation_active,
         active=r.active,
@@ -1255,6 +1376,7 @@ def solve_exact(problem: PlacementProblem) -> MethodResult:
         lower_bound_dbm=float(lb),
         gap_db=float(power - lb),
         kkt_residual=r.kkt_residual,
+        dual_weights_on=r.dual_weights_on,
     )
     return MethodResult(
         position_m=r.x,

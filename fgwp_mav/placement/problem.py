@@ -7,14 +7,15 @@ per-FAP links, the dispatch power and the status, the same way for every method.
 
 from __future__ import annotations
 
-import itertools
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Literal, overload
+from functools import lru_cache
+from typing import Any, Literal, TypeVar, overload
 
 import numpy as np
 from numpy.typing import NDArray
+from pydantic import BaseModel
 
 from ..fap_columns import FapColumns
 from ..radio import MCS_TABLES, McsTable, dispatch_power_dbm, k_db, required_snr_for_demand
@@ -27,8 +28,51 @@ from ..scenario import (
     PlacementStatus,
     Scenario,
 )
+from . import fast
 
 POWER_TOL_DB = 1e-9
+_k_db = lru_cache(maxsize=64)(k_db)  # a pure function of the radio's two floats
+M = TypeVar("M", bound=BaseModel)
+
+_object_setattr = object.__setattr__
+_PLAIN: dict[type, bool] = {}
+
+
+def _is_plain(cls: type[BaseModel]) -> bool:
+    """No alias, private attribute, post-init hook or extra: a model whose ``model_construct``
+    with every field given only sets the four attributes that :func:`trusted` sets."""
+    return (
+        not cls.__pydantic_root_model__
+        and not cls.__pydantic_post_init__
+        and not cls.__private_attributes__
+        and cls.model_config.get("extra") != "allow"
+        and all(
+            f.alias is None and f.validation_alias is None for f in cls.__pydantic_fields__.values()
+        )
+    )
+
+
+def trusted(cls: type[M], values: dict[str, Any]) -> M:
+    """``cls.model_construct(**values)`` for values the solver made itself, every field given.
+
+    What ``model_construct`` does for such a model (pydantic 2: the instance's ``__dict__``, its
+    fields set, no extra, no private values), without its per-field loop over aliases and
+    defaults: that loop is most of what building a Placement costs at the paper's sizes. Any
+    other model, or values that are not exactly its fields, go through ``model_construct``.
+    ``tests/test_fast.py`` checks the result against ``model_construct`` and ``model_validate``.
+    """
+    plain = _PLAIN.get(cls)
+    if plain is None:
+        plain = _PLAIN[cls] = _is_plain(cls)
+    fields_set = set(values)
+    if not plain or fields_set != cls.__pydantic_fields__.keys():
+        return cls.model_construct(**values)
+    m = cls.__new__(cls)
+    _object_setattr(m, "__dict__", values)
+    _object_setattr(m, "__pydantic_fields_set__", fields_set)
+    _object_setattr(m, "__pydantic_extra__", None)
+    _object_setattr(m, "__pydantic_private__", None)
+    return m
 
 
 @dataclass(frozen=True)
@@ -71,21 +115,24 @@ class PlacementProblem:
         faps = scenario.faps
         n = len(faps)
         table = MCS_TABLES[scenario.radio.mcs_table]
-        if isinstance(faps, FapColumns):  # by demand, checked as columns (fap_columns)
-            ids, positions = faps.ids, faps.positions_m.copy()
+        if not isinstance(faps, list) and isinstance(faps, FapColumns):  # (an ABC: checked last)
+            ids, positions = faps.ids, faps.positions_m.copy()  # by demand, checked as columns
             snr = np.full(n, np.nan)
             demand = faps.demand_bps.copy()
+            any_demand = bool((~np.isnan(demand)).any())
         else:  # one pass over the validated FAPs (None becomes nan in a float array)
-            ids = tuple(f.id for f in faps)
-            positions = np.fromiter(
-                itertools.chain.from_iterable([f.position for f in faps]), float, 3 * n
-            ).reshape(n, 3)
-            snr = np.array([f.snr_db for f in faps], dtype=float)
-            demand = np.array([f.demand_bps for f in faps], dtype=float)
-        has_demand = ~np.isnan(demand)
-        mcs = np.full(n, -1, dtype=np.int64)
+            ids, xyz, snrs, demands = zip(
+                *[(f.id, f.position, f.snr_db, f.demand_bps) for f in faps], strict=True
+            )
+            positions = np.array(xyz, dtype=float).reshape(n, 3)
+            snr = np.array(snrs, dtype=float)
+            demand = np.array(demands, dtype=float)
+            any_demand = demands.count(None) < n
+        mcs = np.empty(n, dtype=np.int64)
+        mcs.fill(-1)
         over = np.zeros(n, dtype=bool)
-        if has_demand.any():
+        if any_demand:
+            has_demand = ~np.isnan(demand)
             dsnr, dmcs = required_snr_for_demand(demand[has_demand], n, table)
             over_d = dmcs < 0
             # beyond capacity: plan for the table's top MCS (best effort) and report the FAP
@@ -106,7 +153,7 @@ class PlacementProblem:
             p_max_dbm=scenario.radio.p_max_dbm,
             tx_power_step_db=scenario.radio.tx_power_step_db,
             min_separation_m=scenario.min_separation_m,
-            k_db=k_db(scenario.radio.frequency_hz, scenario.radio.noise_dbm),
+            k_db=_k_db(scenario.radio.frequency_hz, scenario.radio.noise_dbm),
             table=table,
             snr_margin_db=scenario.snr_margin_db,
         )
@@ -122,26 +169,45 @@ class CertificateData:
     lower_bound_dbm: float
     gap_db: float
     kkt_residual: float
+    # (FAP index, weight) of the positive dual weights by index, when the solver knew them
+    dual_weights_on: tuple[tuple[int, float], ...] | None = None
 
     def to_model(self, ids: tuple[str, ...]) -> Certificate:
+        """The public model. Every value is the solver's own (a kind from ``exact.Active``, a
+        FAP id of the problem, Python floats), so it is built without re-validation."""
         axes: tuple[Literal["x"], Literal["y"], Literal["z"]] = ("x", "y", "z")
-        return Certificate(
-            kind="separation" if self.separation else "convex_dual",
-            active=[
-                ActiveConstraint(
-                    kind=c.kind,
-                    fap_id=ids[c.index] if c.kind in ("coverage", "separation") else None,
-                    axis=axes[c.index] if c.kind.startswith("venue") else None,
-                    multiplier=c.multiplier,
-                )
-                for c in self.active
-            ],
-            dual_weights={
-                ids[i]: float(self.dual_weights[i]) for i in np.nonzero(self.dual_weights > 0)[0]
+        if self.dual_weights_on is not None:
+            dual_weights = {ids[i]: w for i, w in self.dual_weights_on}
+        else:
+            on = (self.dual_weights > 0).nonzero()[0]
+            dual_weights = dict(
+                zip([ids[i] for i in on.tolist()], self.dual_weights[on].tolist(), strict=True)
+            )
+        return trusted(
+            Certificate,
+            {
+                "kind": "separation" if self.separation else "convex_dual",
+                "active": [
+                    trusted(
+                        ActiveConstraint,
+                        {
+                            "kind": c.kind,
+                            "fap_id": ids[c.index]
+                            if c.kind in ("coverage", "separation")
+                            else None,
+                            "axis": axes[c.index] if c.kind.startswith("venue") else None,
+                            "multiplier": float(c.multiplier),
+                        },
+                    )
+                    for c in self.active
+                ],
+                "dual_weights": dual_weights,
+                "lower_bound_dbm": float(self.lower_bound_dbm),
+                "gap_db": float(self.gap_db),
+                "kkt_residual": float(self.kkt_residual),
+                "nodes": None,
+                "complete": True,
             },
-            lower_bound_dbm=self.lower_bound_dbm,
-            gap_db=self.gap_db,
-            kkt_residual=self.kkt_residual,
         )
 
 
@@ -268,21 +334,6 @@ def build_placement(
     """Judge a method's result with the radio model and build the public Placement."""
     pos = np.asarray(result.position_m, dtype=float)
     X = pos[None, :] if result.positions_m is None else np.asarray(result.positions_m, dtype=float)
-    if len(X) == 1:
-        d = np.sqrt(((problem.positions_m - X[0]) ** 2).sum(-1))
-        gw = np.zeros(problem.n, dtype=np.int64)
-    else:  # the FGW the method assigned (the nearest one unless each cell has its own channel)
-        dk = np.sqrt(((problem.positions_m[:, None, :] - X[None, :, :]) ** 2).sum(-1))
-        gw = (
-            dk.argmin(axis=1)
-            if result.gateway is None
-            else np.asarray(result.gateway, dtype=np.int64)
-        )
-        d = dk[np.arange(problem.n), gw]
-    with np.errstate(divide="ignore"):
-        path_db = 20.0 * np.log10(d)  # once: the need and the SNRs below are made from it
-    per_fap_need = path_db + problem.required_snr_db - problem.k_db
-    needed = float(per_fap_need.max())
     warnings = list(result.warnings)
     tx = float(min(max(result.tx_power_dbm, problem.p_min_dbm), problem.p_max_dbm))
     if result.tx_power_dbm < problem.p_min_dbm - POWER_TOL_DB and method == "exact":
@@ -293,10 +344,53 @@ def build_placement(
     dispatch = dispatch_power_dbm(
         tx, problem.tx_power_step_db, problem.p_min_dbm, problem.p_max_dbm
     )
-    snr_disp = (dispatch + problem.k_db) - path_db  # radio.snr_db's own operations, in its order
-    dmargin = snr_disp - problem.required_snr_db
-    served = dmargin >= -1e-6
-    shortfall = np.where(served, 0.0, np.maximum(0.0, -dmargin))
+    judge = fast.judge() if len(X) == 1 else None
+    flags = -1  # every check below: the numpy path
+    per_fap_need: NDArray[np.float64] | None = None
+    if judge is not None:  # one FGW, the compiled verdict (placement.fast._judge_one)
+        cols = np.empty((5, problem.n))
+        served = np.empty(problem.n, dtype=np.bool_)
+        needed, flags = judge(
+            np.ascontiguousarray(problem.positions_m, dtype=np.float64),
+            np.ascontiguousarray(problem.required_snr_db, dtype=np.float64),
+            np.ascontiguousarray(X[0]),
+            float(problem.k_db),
+            float(dispatch),
+            np.ascontiguousarray(problem.box_min_m, dtype=np.float64),
+            np.ascontiguousarray(problem.box_max_m, dtype=np.float64),
+            float(problem.min_separation_m),
+            cols,
+            served,
+        )
+        d, path_db, snr_disp, dmargin, shortfall = cols
+        gw = np.zeros(problem.n, dtype=np.int64)
+    else:
+        if len(X) == 1:
+            diff = problem.positions_m - X[0]
+            d = np.sqrt(np.add.reduce(diff * diff, axis=1))  # ufunc calls only: (diff**2).sum(-1)
+            gw = np.zeros(problem.n, dtype=np.int64)
+        else:  # the FGW the method assigned (the nearest one unless each cell has its own channel)
+            dk = np.sqrt(((problem.positions_m[:, None, :] - X[None, :, :]) ** 2).sum(-1))
+            gw = (
+                dk.argmin(axis=1)
+                if result.gateway is None
+                else np.asarray(result.gateway, dtype=np.int64)
+            )
+            d = dk[np.arange(problem.n), gw]
+        if np.minimum.reduce(d) > 0.0:
+            path_db = 20.0 * np.log10(d)  # once: the need and the SNRs below are made from it
+        else:  # the FGW on a FAP (no separation): -inf, said quietly
+            with np.errstate(divide="ignore"):
+                path_db = 20.0 * np.log10(d)
+        if len(X) == 1:  # max(y - k) is max(y) - k exactly (rounding is monotonic)
+            needed = float(np.maximum.reduce(path_db + problem.required_snr_db)) - problem.k_db
+        else:
+            per_fap_need = path_db + problem.required_snr_db - problem.k_db
+            needed = float(per_fap_need.max())
+        snr_disp = (dispatch + problem.k_db) - path_db  # radio.snr_db's operations, in its order
+        dmargin = snr_disp - problem.required_snr_db
+        served = dmargin >= -1e-6
+        shortfall = np.where(served, 0.0, -dmargin)  # not served: dmargin < -1e-6, so -dmargin > 0
 
     def per_fap_only() -> dict[str, NDArray]:  # no verdict below reads these
         snr_at = (tx + problem.k_db) - path_db
@@ -321,13 +415,19 @@ def build_placement(
         },
         per_fap_only,
     )
-    out_mask = (
-        (problem.positions_m < problem.box_min_m) | (problem.positions_m > problem.box_max_m)
-    ).any(axis=1)
-    outside = [problem.ids[i] for i in np.nonzero(out_mask)[0]]
+    outside = []
+    if flags & fast.FAP_OUTSIDE:
+        out_mask = (
+            (problem.positions_m < problem.box_min_m) | (problem.positions_m > problem.box_max_m)
+        ).any(axis=1)
+        outside = [problem.ids[i] for i in out_mask.nonzero()[0].tolist()]
     if outside:
         warnings.append(f"FAPs outside the venue box (the FGW stays inside): {', '.join(outside)}")
-    too_close = [problem.ids[i] for i in np.nonzero(d < problem.min_separation_m - 1e-6)[0]]
+    too_close = (
+        [problem.ids[i] for i in (d < problem.min_separation_m - 1e-6).nonzero()[0].tolist()]
+        if flags & fast.TOO_CLOSE
+        else []
+    )
     if too_close:
         warnings.append(
             f"FGW closer than min_separation_m={problem.min_separation_m:g} m to: "
@@ -346,15 +446,18 @@ def build_placement(
                 f"FGWs closer than min_separation_m={problem.min_separation_m:g} m: "
                 + ", ".join(f"{i}-{j}" for i, j in close)
             )
-    if np.any(X < problem.box_min_m - 1e-6) or np.any(X > problem.box_max_m + 1e-6):
+    if (
+        flags & fast.FGW_OUTSIDE
+        and ((X < problem.box_min_m - 1e-6) | (X > problem.box_max_m + 1e-6)).any()
+    ):
         warnings.append("FGW position is outside the venue box")
     if result.tx_power_dbm < needed - 1e-6 and method != "exact":
         warnings.append(
             f"{method} returned {result.tx_power_dbm:.4f} dBm but its position needs "
             f"{needed:.4f} dBm"
         )
-    over = [problem.ids[i] for i in np.nonzero(problem.over_capacity)[0]]
-    underserved = [problem.ids[i] for i in np.nonzero(~served)[0]]
+    over = [problem.ids[i] for i in problem.over_capacity.nonzero()[0].tolist()]
+    underserved = [problem.ids[i] for i in (~served).nonzero()[0].tolist()]
 
     if over:
         status = PlacementStatus.DEMAND_EXCEEDS_CAPACITY
@@ -392,29 +495,36 @@ def build_placement(
         certificate = result.certificate.to_model(problem.ids)
     else:
         certificate = None
+    positions = [tuple(x) for x in X.tolist()]
     # every value below was made here from validated input: built without re-validation
-    return Placement.model_construct(
-        status=status,
-        method=method,
-        position=(float(X[0, 0]), float(X[0, 1]), float(X[0, 2])),
-        positions=[(float(x[0]), float(x[1]), float(x[2])) for x in X],
-        gateway_tx_power_dbm=gateway_power,
-        tx_power_dbm=tx,
-        required_tx_power_dbm=needed,
-        dispatch_tx_power_dbm=dispatch,
-        faps=faps,
-        underserved=underserved,
-        over_capacity=over,
-        warnings=warnings,
-        diagnostics=Diagnostics.model_construct(
-            solver=method,
-            success=result.success,
-            message=result.message,
-            iterations=result.iterations,
-            solve_time_s=solve_time_s,
-            function_evaluations=result.function_evaluations,
-            certificate=certificate,
-        ),
+    return trusted(
+        Placement,
+        {
+            "status": status,
+            "method": method,
+            "position": positions[0],
+            "positions": positions,
+            "gateway_tx_power_dbm": gateway_power,
+            "tx_power_dbm": tx,
+            "required_tx_power_dbm": needed,
+            "dispatch_tx_power_dbm": dispatch,
+            "faps": faps,
+            "underserved": underserved,
+            "over_capacity": over,
+            "warnings": warnings,
+            "diagnostics": trusted(
+                Diagnostics,
+                {
+                    "solver": method,
+                    "success": result.success,
+                    "message": result.message,
+                    "iterations": result.iterations,
+                    "solve_time_s": solve_time_s,
+                    "function_evaluations": result.function_evaluations,
+                    "certificate": certificate,
+                },
+            ),
+        },
     )
 
 
