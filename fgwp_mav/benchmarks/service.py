@@ -113,6 +113,10 @@ class ServiceBench:
     calm_trace: list[float] = field(default_factory=list, repr=False)
     scale: list[ScaleRow] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)
+    # [planner] solver_kernel of the run: "numba" loads the compiled kernels before any timing,
+    # as the daemon does at start-up
+    solver_kernel: str = "numpy"
+    kernel_warm_up_s: float = 0.0
 
 
 def _free_port() -> int:
@@ -604,9 +608,20 @@ def plan_at_scale(
 
 
 def run_service_bench(
-    repeats: int = 200, seconds: float = 10.0, small: int = 20, big: int = 100
+    repeats: int = 200,
+    seconds: float = 10.0,
+    small: int = 20,
+    big: int = 100,
+    solver_kernel: str = "numpy",
 ) -> ServiceBench:
-    res = ServiceBench(vehicles_small=small, vehicles_big=big)
+    """Every figure of the module docstring. ``solver_kernel = "numba"``: as the daemon with that
+    key, the compiled kernels are loaded first (:func:`fgwp_mav.service.daemon.warm_solver_kernel`)
+    and every solve of the run uses them."""
+    res = ServiceBench(vehicles_small=small, vehicles_big=big, solver_kernel=solver_kernel)
+    if solver_kernel == "numba":
+        from ..service.daemon import warm_solver_kernel
+
+        res.kernel_warm_up_s = asyncio.run(warm_solver_kernel())
     asyncio.run(_small(res, repeats))
     plan_at_scale(res, repeats=max(repeats // 4, 5))
     asyncio.run(_big(res, seconds))
@@ -663,7 +678,13 @@ def _scale_table(r: ServiceBench) -> list[str]:
         "Plan-to-wire in one process: today's chain and the baseline (the selection one FAP at a "
         "time, one set() task per PARAM_SET through pymavlink's encoder), interleaved; medians "
         "(ms), wall clock and this thread's CPU clock; the parts of plan() timed apart on the same "
-        "snapshot (CPU clock).",
+        "snapshot (CPU clock). Solver: "
+        + (
+            f'the compiled kernels (`[planner] solver_kernel = "numba"`, loaded in '
+            f"{r.kernel_warm_up_s:.2f} s before any timing)."
+            if r.solver_kernel == "numba"
+            else 'the numpy path (`[planner] solver_kernel = "numpy"`, the default).'
+        ),
         "",
         "| FAPs | plan-to-wire | p95 | CPU | select | scenario | solve() | of which core "
         "| framing (setpoint) | baseline plan-to-wire | p95 | CPU | baseline select "

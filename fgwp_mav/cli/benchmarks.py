@@ -59,7 +59,14 @@ def cmd_bench_service(args: argparse.Namespace) -> int:
         or not 2 <= args.big <= 250
     ):
         raise _BadInput("--repeats >= 4, --seconds > 0, --small and --big in 2..250")
-    res = run_service_bench(args.repeats, args.seconds, args.small, args.big)
+    from ..service.startup import StartupError
+
+    try:
+        res = run_service_bench(
+            args.repeats, args.seconds, args.small, args.big, solver_kernel=args.solver_kernel
+        )
+    except StartupError as e:
+        raise _BadInput(str(e)) from None
     written = write(res, Path(args.out))
     print(markdown(res))
     print("wrote " + ", ".join(str(p) for p in written), file=sys.stderr)
@@ -140,6 +147,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     bsv.add_argument("--seconds", type=float, default=10.0, help="length of the CPU measurement")
     bsv.add_argument("--small", type=int, default=20, help="vehicles for the latency figures")
     bsv.add_argument("--big", type=int, default=100, help="vehicles for the CPU figure")
+    bsv.add_argument(
+        "--solver-kernel",
+        choices=("numpy", "numba"),
+        default="numpy",
+        help="as [planner] solver_kernel: numba loads the compiled kernels before any timing",
+    )
     bsv.add_argument("--out", default="bench-out")
     bsv.set_defaults(func=cmd_bench_service)
 

@@ -25,8 +25,8 @@ has run in the process: it imports numba and compiles them, or loads them from n
 (``cache=True``: about a second on this 2-core machine; 10-15 s the first time after an install
 or an edit of this file). Nothing compiles behind a caller's back, so no solve waits for numba
 and no event loop beside one stalls while it loads; the benchmarks call :func:`warm_up` before any
-timing. A long-running caller calls it once at start, before its loops run (the service does not
-yet: its planner runs the numpy path).
+timing. A long-running caller calls it once at start, before its loops run (the daemon does with
+``[planner] solver_kernel = "numba"``).
 """
 
 from __future__ import annotations

@@ -212,6 +212,11 @@ class PlannerCfg(_Strict):
     mcs_down_ratio: float = Field(
         0.1, ge=0, lt=1, description="a FAP steps down an MCS only this far below the threshold"
     )
+    solver_kernel: Literal["numpy", "numba"] = Field(
+        "numpy",
+        description="numba: the exact solver's compiled kernels (the 'fast' extra), loaded once at "
+        "start-up (about 1 s, 10-15 s the first time after an install); numpy: no numba",
+    )
     # plausibility gates (see docs/reliability.md): what the air says is checked before it is
     # planned for
     max_distance_from_venue_m: float = Field(

@@ -649,6 +649,8 @@ async def run_daemon(cfg: ServiceConfig, *, live: bool = False) -> int:
         raise StartupError(
             "start-up checks did not finish in 15 s (name resolution of a listen host?)"
         ) from None
+    if cfg.planner.solver_kernel == "numba":
+        await warm_solver_kernel()
     try:
         return await _run_daemon(cfg, live=live)
     except (
@@ -658,6 +660,24 @@ async def run_daemon(cfg: ServiceConfig, *, live: bool = False) -> int:
         if one is None:
             raise
         raise one from None
+
+
+async def warm_solver_kernel() -> float:
+    """``[planner] solver_kernel = "numba"``: load (or compile) the exact solver's kernels now,
+    before any setpoint stream runs (it holds the interpreter for about a second, 10-15 s the
+    first time after an install); every later solve of the process uses them. The seconds it
+    took; :class:`StartupError` when numba is missing or cannot compile here."""
+    from ..placement import fast
+
+    took_s = await asyncio.to_thread(fast.warm_up)
+    if fast.kernel() is None:
+        raise StartupError(
+            'planner.solver_kernel = "numba": the compiled kernels are not available (numba not '
+            "installed: pip install 'fgwp-mav[fast]'; FGWP_MAV_NO_NUMBA set; or numba cannot "
+            'compile here); use "numpy"'
+        )
+    log.info("the exact solver's compiled kernels are ready (%.2f s)", took_s)
+    return took_s
 
 
 async def _run_daemon(cfg: ServiceConfig, *, live: bool = False) -> int:
