@@ -115,6 +115,8 @@ def scenario_from_columns(
     radio, ...); it must not hold ``faps``. Raises the model's ``ValidationError`` on bad input.
     """
     ids_t = tuple(ids)
+    pos: NDArray[np.float64] | None
+    dem: NDArray[np.float64] | None
     try:
         pos = np.array(positions_m, dtype=float).reshape(len(ids_t), 3)
         dem = np.array(demand_bps, dtype=float).reshape(len(ids_t))

@@ -97,7 +97,10 @@ def k_center_fixed(
         rad = np.concatenate([a[own], np.full(len(sep), big)])
         if free == 1:
             r = weighted_center(pts, rad, lo, hi, d)
-            out = (float(r.s) if r.feasible else math.inf, np.asarray(r.x, float).reshape(1, 3))
+            out: tuple[float, NDArray[np.float64] | None] = (
+                float(r.s) if r.feasible else math.inf,
+                np.asarray(r.x, float).reshape(1, 3),
+            )
         else:
             kr = k_center(pts, rad, lo, hi, d, free, time_budget_s=time_budget_s)
             out = (float(kr.s) if kr.feasible else math.inf, np.asarray(kr.positions_m, float))

@@ -36,6 +36,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -162,9 +163,11 @@ class _Search:
         pair = np.sqrt(((sub[:, None, :] - sub[None, :, :]) ** 2).sum(-1)) / (
             a[order][:, None] + a[order][None, :]
         )
-        best = [incumbent, None]
+        best: list[Any] = [incumbent, None]  # [level, cluster masks or None]
         masks = [0] * k
-        pos_in = [[] for _ in range(k)]  # positions (in order) of each cluster's members
+        pos_in: list[list[int]] = [
+            [] for _ in range(k)
+        ]  # positions (in order) of each cluster's members
         bits = [1 << i for i in order]
         in_s = 0
         for b in bits:
@@ -384,8 +387,8 @@ def _k_center(sr: _Search, n: int, k: int) -> KCenterResult:
             Y = _recentre(sr, X)
             ybad, yclose = _separation_violators(P, Y, d)
             if len(ybad) or yclose:
-                Y = _repair(sr, Y) if len(Y) == k else None
-                Y = X if Y is None else Y
+                R = _repair(sr, Y) if len(Y) == k else None
+                Y = X if R is None else R
                 ybad, yclose = _separation_violators(P, Y, d)
             yl, _ = _levels(P, a, Y)
             if not len(ybad) and not yclose and len(Y) == k and yl.max() < ub:
@@ -420,9 +423,9 @@ def _k_center(sr: _Search, n: int, k: int) -> KCenterResult:
         while len(X_best) < k:
             x = _free_position(P, X_best, sr.lo, sr.hi, d, X_best.mean(axis=0))
             X_best = np.vstack([X_best, x if x is not None else X_best.mean(axis=0)])
-        Y = _repair(sr, X_best)
+        R = _repair(sr, X_best)
         repaired = True
-        if Y is None:
+        if R is None:
             lev, g = _levels(P, a, X_best)
             return KCenterResult(
                 X_best,
@@ -438,7 +441,7 @@ def _k_center(sr: _Search, n: int, k: int) -> KCenterResult:
                 "no placement found that keeps every separation",
                 iterations,
             )
-        X_best = Y
+        X_best = R
         message = message or "separation between cells repaired after the search"
     lev, g = _levels(P, a, X_best)
     s = float(lev.max())

@@ -26,6 +26,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -87,7 +88,7 @@ def _solve(problem, k: int, time_budget_s: float) -> ChannelResult:
     n = problem.n
     lo, hi, d = problem.box_min_m, problem.box_max_m, problem.min_separation_m
     deadline = time.perf_counter() + time_budget_s
-    radius = {}
+    radius: dict[int, _Search] = {}  # by cell size
 
     def search_for(size: int) -> _Search:
         sr = radius.get(size)
@@ -126,14 +127,16 @@ def _solve(problem, k: int, time_budget_s: float) -> ChannelResult:
     start_masks = [
         sum(1 << i for i in np.nonzero(shared.gateway == c)[0].tolist()) for c in range(k)
     ]
-    best = [math.inf, None, None]  # level, positions, masks
+    best: list[Any] = [math.inf, None, None]  # level, positions, masks
     v, X, _ = leaf(start_masks)
     if X is not None:
         best[:] = [v, X, start_masks]
-    order = np.argsort(
-        -np.sqrt(((P - P.mean(axis=0)) ** 2).sum(-1)) * 10.0 ** (problem.required_snr_db / 20.0)
-    )
-    order = [int(i) for i in order]
+    order = [
+        int(i)
+        for i in np.argsort(
+            -np.sqrt(((P - P.mean(axis=0)) ** 2).sum(-1)) * 10.0 ** (problem.required_snr_db / 20.0)
+        )
+    ]
     masks = [0] * k
     nodes = [0]
     frontier = [math.inf]  # smallest bound of a subtree the time budget left unexplored
@@ -177,6 +180,9 @@ def _solve(problem, k: int, time_budget_s: float) -> ChannelResult:
         dfs(0, 0, 0.0)
     except _Timeout:
         complete = False
+    s_best: float
+    X_best: NDArray[np.float64] | None
+    m_best: list[int] | None
     s_best, X_best, m_best = best
     lower = min(s_best, frontier[0], unresolved[0])
     if not complete:
@@ -199,6 +205,7 @@ def _solve(problem, k: int, time_budget_s: float) -> ChannelResult:
             nodes[0],
             "no placement found that keeps every separation",
         )
+    assert m_best is not None  # set together with X_best, never None with it
     gateway = np.zeros(n, dtype=np.int64)
     cells = [m for m in m_best if m]
     cell_s = np.zeros(len(X_best))

@@ -11,7 +11,7 @@ import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from functools import lru_cache
-from typing import Any, Literal, TypeVar, overload
+from typing import Any, Literal, TypeVar, cast, overload
 
 import numpy as np
 from numpy.typing import NDArray
@@ -417,9 +417,14 @@ def build_placement(
     )
     outside = []
     if flags & fast.FAP_OUTSIDE:
-        out_mask = (
-            (problem.positions_m < problem.box_min_m) | (problem.positions_m > problem.box_max_m)
-        ).any(axis=1)
+        # cast: numpy's stubs type ``ndarray.any(axis=...)`` as a scalar np.bool
+        out_mask = cast(
+            NDArray[np.bool_],
+            (
+                (problem.positions_m < problem.box_min_m)
+                | (problem.positions_m > problem.box_max_m)
+            ).any(axis=1),
+        )
         outside = [problem.ids[i] for i in out_mask.nonzero()[0].tolist()]
     if outside:
         warnings.append(f"FAPs outside the venue box (the FGW stays inside): {', '.join(outside)}")
@@ -486,6 +491,7 @@ def build_placement(
     elif len(X) == 1:
         gateway_power = [needed]
     else:
+        assert per_fap_need is not None  # set on the numpy path whenever len(X) > 1
         cells = np.full(len(X), -np.inf)
         np.maximum.at(cells, gw, per_fap_need)
         gateway_power = cells.tolist()
