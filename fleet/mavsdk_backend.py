@@ -904,7 +904,9 @@ class MavsdkVehicle:
             await self.set_position_target(self._target)
             self._count("stream_restarted")
         if self.autopilot == Autopilot.PX4 and self._mode != FlightMode.OFFBOARD:
-            wait = self.min_offboard_stream_s - (time.monotonic() - self._stream_started_s)
+            started = self._stream_started_s
+            assert started is not None  # checked above, or set again by set_position_target
+            wait = self.min_offboard_stream_s - (time.monotonic() - started)
             if wait > 0:
                 await asyncio.sleep(wait)
         return await self._change_mode(

@@ -184,13 +184,15 @@ class MissionClient:
     ) -> MissionResult:
         key = (system_id, component_id)
         t0 = self.clock()
+
+        def send(msg: Any) -> None:
+            self.link.send(msg, system_id, component_id)
+
         async with self._lock(key):
             q: asyncio.Queue = asyncio.Queue()
             self._queues[key] = q
             try:
-                res: MissionResult = await run(
-                    q, lambda msg: self.link.send(msg, system_id, component_id)
-                )
+                res: MissionResult = await run(q, send)
             finally:
                 self._queues.pop(key, None)
         res = MissionResult(

@@ -169,7 +169,12 @@ class Verifier:
     streams: dict[tuple[int, int, int], int] = field(default_factory=dict)
 
     def check(
-        self, msgbuf: bytes, src_system: int, src_component: int, signed: bool, msg_id: int
+        self,
+        msgbuf: bytes | bytearray,
+        src_system: int,
+        src_component: int,
+        signed: bool,
+        msg_id: int,
     ) -> str | None:
         """``None`` to accept, else the reason for rejecting (RADIO_STATUS may come unsigned)."""
         if not signed:

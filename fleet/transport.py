@@ -29,7 +29,7 @@ import re
 import socket
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Annotated, Any, Literal, Protocol
+from typing import Annotated, Any, Literal, Protocol, cast
 
 from fastcrc import crc16
 from pydantic import BeforeValidator, PlainSerializer
@@ -330,7 +330,8 @@ class UdpTransport:
             self._peers = []
             for host, port in self._wanted_peers:
                 pi = await loop.getaddrinfo(host, port, family=family, type=socket.SOCK_DGRAM)
-                self._peers.append((pi[0][4][0], pi[0][4][1]))
+                # an AF_INET/AF_INET6 sockaddr: (host, port, ...)
+                self._peers.append(cast(Address, (pi[0][4][0], pi[0][4][1])))
         except socket.gaierror as e:
             raise OSError(e.errno, f"cannot resolve: {e.strerror}") from None
         sock = socket.socket(family, socket.SOCK_DGRAM)

@@ -47,7 +47,7 @@ from __future__ import annotations
 import json
 import math
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, cast
 
 import numpy as np
 from pydantic import Field, ValidationError, field_validator, model_validator
@@ -92,15 +92,17 @@ class DemandCfg(_Strict):
 
     def build(self, base: Path) -> Any:
         if self.kind == "constant":
-            return Constant(float(self.mbps))  # type: ignore[arg-type]
+            assert self.mbps is not None  # _fields_for_kind requires it for this kind
+            return Constant(float(self.mbps))
         if self.kind == "piecewise":
             return Piecewise(list(self.points or []))
         if self.kind == "random_walk":
+            assert self.start_mbps is not None  # _fields_for_kind requires it for this kind
             return RandomWalk(
                 float(self.start_mbps),
                 self.sigma_mbps,
                 self.min_mbps,
-                self.max_mbps,  # type: ignore[arg-type]
+                self.max_mbps,
                 self.step_s,
                 self.seed,
             )
@@ -280,7 +282,7 @@ def build_fleet(
             tx_power_range_dbm=(radio.p_min_dbm, radio.p_max_dbm),
             tx_power_step_db=radio.tx_power_step_db,
             demand=c.demand.build(base) if c.demand else None,
-            moves=[(t, tuple(p)) for t, p in c.moves],
+            moves=[(t, cast(tuple[float, float, float], tuple(p))) for t, p in c.moves],
             link=(c.link or cfg.link).build(),
             params=dict(c.params),
             battery_pct=c.battery_pct,

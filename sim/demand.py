@@ -68,7 +68,7 @@ class Trace(Piecewise):
 
     @classmethod
     def from_file(cls, path: str | Path) -> Trace:
-        pts = []
+        pts: list[tuple[float, float]] = []
         with open(path, newline="") as f:
             for row in csv.reader(f):
                 if not row or row[0].strip().startswith("#"):

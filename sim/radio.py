@@ -11,6 +11,7 @@ transition.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -64,12 +65,12 @@ def link_states(
     fap_pos_m: np.ndarray,
     fap_tx_dbm: np.ndarray,
     demand_bps: np.ndarray,
-    **kw: object,
+    **kw: Any,  # link_arrays' keywords
 ) -> list[LinkState]:
     """Every FAP's link to the FGW (positions in venue metres, powers in dBm, demands in bit/s)."""
     d, snr, req, mcs, served = link_arrays(
         fgw_pos_m, fgw_tx_dbm, fap_pos_m, fap_tx_dbm, demand_bps, **kw
-    )  # type: ignore[arg-type]
+    )
     return [
         LinkState(int(i), float(di), float(s), float(r), int(m), bool(ok))
         for i, di, s, r, m, ok in zip(fap_ids, d, snr, req, mcs, served, strict=True)

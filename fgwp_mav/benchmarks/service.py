@@ -188,7 +188,7 @@ async def _small(res: ServiceBench, repeats: int) -> None:
                     p.tx_power_dbm,
                     int(ParamType.REAL32),
                 )
-                fleet.offboard.set_target(cfg.fleet.gateway, p.fgw_target_geo)
+                fleet.offboard.set_target(cfg.fleet.gateways[0], p.fgw_target_geo)
                 t3 = time.perf_counter()
                 snaps.append(t1 - t0)
                 plans.append(t2 - t1)
@@ -213,7 +213,7 @@ async def _small(res: ServiceBench, repeats: int) -> None:
                     res.notes.append(f"run {i}: not every vehicle confirmed")
             res.all_confirmed_ms = statistics.median(conf) * 1e3
             res.all_confirmed_p95_ms = p95(conf) * 1e3
-            fleet.offboard.stop(cfg.fleet.gateway)
+            fleet.offboard.stop(cfg.fleet.gateways[0])
     finally:
         sim.send_signal(signal.SIGINT)
         with contextlib.suppress(subprocess.TimeoutExpired):

@@ -40,7 +40,7 @@ import textwrap
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -90,7 +90,9 @@ def fap_specs(n: int, seed: int) -> list[VehicleSpec]:
     out = [VehicleSpec(1, role="fgw", start_enu_m=(0.0, 0.0, 15.0))]
     top_mbps = 780.0 * 0.4 / max(n, 1)  # well inside the fair share at MCS 4-5
     for s in range(2, n + 2):
-        pos = tuple(float(x) for x in rng.uniform(VENUE_MIN, VENUE_MAX))
+        pos = cast(
+            tuple[float, float, float], tuple(float(x) for x in rng.uniform(VENUE_MIN, VENUE_MAX))
+        )
         out.append(
             VehicleSpec(
                 s, start_enu_m=pos, demand=Constant(float(rng.uniform(0.3, 1.0)) * top_mbps)
