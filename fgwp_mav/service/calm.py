@@ -18,7 +18,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import replace
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, cast
 
 from ..radio import (
     MCS_TABLES,
@@ -146,7 +146,7 @@ def calm_plan(
     geo = enu_to_geodetic(EnuPoint(*current_target_enu_m), origin_of(cfg))
     return replace(
         plan,
-        fgw_target_enu_m=tuple(current_target_enu_m),
+        fgw_target_enu_m=cast(Vec3, tuple(current_target_enu_m)),
         fgw_target_geo=geo,
         tx_power_dbm=power,
         notes=[*plan.notes, why],

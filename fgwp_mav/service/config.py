@@ -12,7 +12,7 @@ import os
 import tomllib
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Literal, cast
 
 from pydantic import (
     ConfigDict,
@@ -161,6 +161,12 @@ class FleetCfg(_Strict):
     def _dump_gateways(self, v: int) -> int | list[int]:
         """Dumped as configured: the list with several FGWs (re-validation keeps them all)."""
         return self.gateways if len(self.gateways) > 1 else v
+
+    @property
+    def gateway_id(self) -> int:
+        """``gateway`` as read after validation: the first FGW's system id, always an int
+        (``_ids`` below keeps the list in ``gateways``; the list form is input only)."""
+        return cast(int, self.gateway)
 
     @property
     def gateways(self) -> list[int]:

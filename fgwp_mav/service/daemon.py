@@ -189,7 +189,7 @@ class Daemon:
                 port: FleetPort = mavsdk_ports[0]
             else:
                 port = self.port_factory(fleet)
-            gw = self.cfg.fleet.gateway
+            gw = self.cfg.fleet.gateway_id
             unwatch = self.safety.attach(fleet.link)
             port = SafePort(
                 port, self.safety, self._planned_fap_positions, lambda: fleet.offboard.stop(gw)
@@ -228,7 +228,7 @@ class Daemon:
     async def _shutdown(self, port: FleetPort) -> None:
         """Hold the FGW before the stream stops (PX4 would fail-safe otherwise)."""
         assert self.fleet is not None
-        gw = self.cfg.fleet.gateway
+        gw = self.cfg.fleet.gateway_id
         if self.safety.latched:
             log.warning("shutdown: operator override latched: no mode command sent to the FGW")
         elif port.fgw_alive() and (gw in self.fleet.offboard.streams or port.fgw_offboard()):

@@ -70,7 +70,7 @@ class MavlinkPort:
 
     def __init__(self, fleet: Fleet, cfg: ServiceConfig):
         self.fleet, self.cfg = fleet, cfg
-        self.gw = cfg.fleet.gateway
+        self.gw = cfg.fleet.gateway_id
 
     async def set_power(self, systems: list[int], power_dbm: float) -> dict[int, ParamResult]:
         r = self.cfg.radio

@@ -30,7 +30,7 @@ class MavsdkPort:
 
     def __init__(self, fleet: Fleet, cfg: ServiceConfig, fgw: MavsdkVehicle, gw: int | None = None):
         self.fleet, self.cfg, self.fgw = fleet, cfg, fgw
-        self.gw = cfg.fleet.gateway if gw is None else gw
+        self.gw = cfg.fleet.gateway_id if gw is None else gw
         # the FGWs whose TX power this port sets through MAVSDK (its own; with several FGWs
         # through MAVSDK, every one of them: connect_all)
         self.fgws: dict[int, MavsdkVehicle] = {self.gw: fgw}

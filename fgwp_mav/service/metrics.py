@@ -203,7 +203,7 @@ class DaemonCollector(Collector):
             yield from families_from_text(
                 [
                     "# TYPE fgwp_operator_override gauge",
-                    f'fgwp_operator_override{{system="{d.cfg.fleet.gateway}"}} '
+                    f'fgwp_operator_override{{system="{d.cfg.fleet.gateway_id}"}} '
                     f"{int(safety.latched)}",
                     *[
                         # the other FGWs (multi_fgw)

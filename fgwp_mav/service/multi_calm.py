@@ -27,7 +27,7 @@ import itertools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, cast
 
 import numpy as np
 from numpy.typing import NDArray
@@ -199,7 +199,7 @@ def calm_plan_multi(
         or len(plan.fgw_targets_enu_m) != len(gws)
     ):
         return plan, None
-    current = [tuple(map(float, current_targets_enu_m[s])) for s in gws]
+    current = [cast(Vec3, tuple(map(float, current_targets_enu_m[s]))) for s in gws]
     new = match_plan_targets(current, plan.fgw_targets_enu_m)  # type: ignore[arg-type]
     if all(math.dist(c, t) <= MOVE_EPS_M for c, t in zip(current, new, strict=True)):
         return plan, None
@@ -246,7 +246,7 @@ def calm_plan_multi(
 
     from .planner import origin_of
 
-    targets = [tuple(q) for q in best.positions_m]
+    targets = [cast(Vec3, tuple(q)) for q in best.positions_m]
     geos = [enu_to_geodetic(EnuPoint(*q), origin_of(cfg)) for q in targets]
     return replace(
         plan,

@@ -108,7 +108,7 @@ class Observer:
         self.clock = clock
         self.loss_samples: dict[int, deque[tuple[float, int, int]]] = {}
         self.history: deque[dict[str, Any]] = deque(maxlen=HISTORY_POINTS)
-        self.fgw_path: deque[EnuPoint | tuple[float, float, float]] = deque(maxlen=PATH_POINTS)
+        self.fgw_path: deque[tuple[float, float, float]] = deque(maxlen=PATH_POINTS)
         self.counters: Counter[str] = Counter()
         self._changed = asyncio.Event()
         decisions = getattr(d, "decisions", None)
@@ -146,7 +146,7 @@ class Observer:
                     s, deque(maxlen=int(LOSS_WINDOW_S / self.period_s) + 3)
                 )
                 q.append((now, ls.packets, ls.lost))
-            v = d.fleet.registry.snapshot().get(d.cfg.fleet.gateway)
+            v = d.fleet.registry.snapshot().get(d.cfg.fleet.gateway_id)
             if v is not None and v.position_enu_m is not None:
                 if not self.fgw_path or math.dist(self.fgw_path[-1], v.position_enu_m) > 0.05:
                     self.fgw_path.append(tuple(round(x, 2) for x in v.position_enu_m))  # type: ignore[arg-type]
@@ -188,7 +188,7 @@ def status(d: Daemon, obs: Observer | None = None) -> dict[str, Any]:
     cfg, st = d.cfg, d.state
     snap = d.snapshot() if d.fleet is not None else {}
     p = st.last_plan
-    fgw_id = cfg.fleet.gateway
+    fgw_id = cfg.fleet.gateway_id
     placed = (
         {f.id: f for f in p.placement.faps} if p is not None and p.placement is not None else {}
     )

@@ -164,7 +164,7 @@ async def dispatch_once(
             return OneShotResult(
                 EXIT_PREFLIGHT, f"FGW not flown: {block}", p, summary, time.monotonic() - t0
             )
-        gw = cfg.fleet.gateway
+        gw = cfg.fleet.gateway_id
         try:
             inner = (await fgw_ports(fleet, cfg, stack, timeout_s))[gw]
         except (TimeoutError, ConnectionError) as e:

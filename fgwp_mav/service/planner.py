@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import cast
 
 from fleet.frames import EnuPoint, GeoPoint, enu_to_geodetic
 from fleet.registry import VehicleSnapshot
@@ -251,7 +252,11 @@ def plan(
         notes.append("demand exceeds capacity: " + ", ".join(placement.over_capacity))
     if placement.status is PlacementStatus.INFEASIBLE:
         notes.append("infeasible even at p_max; under-served: " + ", ".join(placement.underserved))
-    targets = [tuple(float(x) for x in q) for q in (placement.positions or [placement.position])]
+    # the Placement's points are validated 3-tuples: tuple() keeps their three floats
+    targets = [
+        cast(tuple[float, float, float], tuple(float(x) for x in q))
+        for q in (placement.positions or [placement.position])
+    ]
     geos = [enu_to_geodetic(EnuPoint(*q), origin_of(cfg)) for q in targets]
     return Plan(
         faps,
@@ -264,7 +269,7 @@ def plan(
         notes,
         targets,
         geos,
-    )  # type: ignore[arg-type]
+    )
 
 
 def significant_change(

@@ -506,7 +506,7 @@ class Preflight:
         gw: int | None = None,
     ):
         self.fleet, self.cfg, self.clock = fleet, cfg, clock
-        self.gw = cfg.fleet.gateway if gw is None else gw  # several FGWs: one Preflight each
+        self.gw = cfg.fleet.gateway_id if gw is None else gw  # several FGWs: one Preflight each
         self.alarm = alarm or (lambda text, **_: log.warning("ALARM %s", text))
         self.audit: FailsafeAudit | None = None
         self.fence: FenceReport | None = None
@@ -716,8 +716,8 @@ class Preflight:
         mismatch = [
             n
             for n, (value, ptype) in want.items()
-            if rep.params.get(n) is None or not same_value(rep.params[n], value, ptype)
-        ]  # type: ignore[arg-type]
+            if (got := rep.params.get(n)) is None or not same_value(got, value, ptype)
+        ]
         if set_failed or mismatch:
             rep = FenceReport(
                 "upload",

@@ -85,21 +85,21 @@ def read_recorded_decisions(path: str | Path) -> list[RecordedDecision]:
         entries = list(read_decisions(p, rotated=True))
     except OSError as e:
         raise ReplayError(f"{p}: {e.strerror or e}") from None
-    for n, e in enumerate(entries, 1):
+    for n, entry in enumerate(entries, 1):
         try:
-            tgt = e.get("fgw_target_enu_m")
+            tgt = entry.get("fgw_target_enu_m")
             out.append(
                 RecordedDecision(
-                    t_s=float(e["t"]),
-                    snapshot_s=float(e["t"]) - float(e.get("plan_ms", 0.0)) / 1e3,
-                    reason=str(e.get("reason", "")),
-                    action=str(e.get("action", "")),
-                    status=str(e["status"]),
-                    faps=[int(x) for x in e["faps"]],
-                    tx_power_dbm=_num(e.get("tx_power_dbm")),
-                    required_tx_power_dbm=_num(e.get("required_tx_power_dbm")),
+                    t_s=float(entry["t"]),
+                    snapshot_s=float(entry["t"]) - float(entry.get("plan_ms", 0.0)) / 1e3,
+                    reason=str(entry.get("reason", "")),
+                    action=str(entry.get("action", "")),
+                    status=str(entry["status"]),
+                    faps=[int(x) for x in entry["faps"]],
+                    tx_power_dbm=_num(entry.get("tx_power_dbm")),
+                    required_tx_power_dbm=_num(entry.get("required_tx_power_dbm")),
                     fgw_target_enu_m=tuple(float(x) for x in tgt) if tgt is not None else None,  # type: ignore[arg-type]
-                    snapshot={int(k): v for k, v in (e.get("snapshot") or {}).items()},
+                    snapshot={int(k): v for k, v in (entry.get("snapshot") or {}).items()},
                 )
             )
         except (ValueError, KeyError, TypeError) as err:
@@ -293,7 +293,7 @@ def replay(
     own schedule). ``speed``: recorded seconds per real second (None: as fast as possible)."""
     clock = _ReplayClock()
     m, f = cfg.mavlink, cfg.fleet
-    allowed = None if f.access_points == "auto" else frozenset([f.gateway, *f.access_points])
+    allowed = None if f.access_points == "auto" else frozenset([*f.gateways, *f.access_points])
     link = MavLink(
         LinkConfig(
             system_id=m.system_id,

@@ -334,7 +334,7 @@ class Safety:
         gw: int | None = None,
     ):
         self.cfg = cfg
-        self.gw = cfg.fleet.gateway if gw is None else gw  # several FGWs: one Safety each
+        self.gw = cfg.fleet.gateway_id if gw is None else gw  # several FGWs: one Safety each
         self.clock = clock
         self.latch = OverrideLatch(
             resume=cfg.safety.override_resume, first_sight_counts=first_sight_counts
