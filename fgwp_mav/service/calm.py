@@ -177,7 +177,8 @@ def replay_moves(
     target: Vec3 | None = None
     power: float | None = None
     last = None
-    moves, path_m, powers = 0, 0.0, []
+    moves, path_m = 0, 0.0
+    powers: list[float] = []
     for step in demands:
         snap = {
             s: VehicleSnapshot(
@@ -203,6 +204,7 @@ def replay_moves(
                 moves += 1
                 path_m += d
             target, power = new, p.tx_power_dbm
+        assert power is not None  # no power yet is a dispatch, which sets it
         powers.append(power)
     return {
         "moves": moves,

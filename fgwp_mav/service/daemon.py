@@ -76,7 +76,8 @@ def fleet_config(cfg: ServiceConfig) -> FleetConfig:
     if (
         listen is not None and listen.mode != "udpin"
     ):  # `listen` as the one-link shorthand of any kind
-        listen, links = None, (listen, *links)
+        links = (listen, *links)
+        listen = None
     return FleetConfig(
         link=LinkConfig(
             listen=listen,

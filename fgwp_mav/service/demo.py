@@ -158,13 +158,13 @@ async def _watch(
     # the lowest margin of each FAP while the FGW moves (make-before-break), apart from the
     # moments between an event (a demand rise, a FAP's own move) and the re-plan that answers it
     moving: dict[int, float] = {}
-    watch = {"on": False}
+    watch: dict[str, Any] = {"on": False}  # "served": each FAP served when the move began
 
     def on_phase(name: str, _p: Any) -> None:
         if name == "moving":
             watch["on"] = True
             start = {ls.fap_id: ls.served for ls in sim.links()}
-            watch["served"] = start  # type: ignore[assignment]
+            watch["served"] = start
         elif name == "done":
             watch["on"] = False
 
@@ -188,7 +188,7 @@ async def _watch(
                     paths[v.sysid].append(tuple(float(x) for x in v.position_enu))  # type: ignore[arg-type]
                 if watch["on"]:
                     for ls in sim.links():
-                        if watch.get("served", {}).get(ls.fap_id):  # type: ignore[union-attr]
+                        if watch.get("served", {}).get(ls.fap_id):
                             moving[ls.fap_id] = min(moving.get(ls.fap_id, math.inf), ls.margin_db)
                 if lv is not None:
                     lv.update(status_table(daemon, obs))
@@ -225,7 +225,7 @@ def _summarise(
         "fgw_final_enu_m": path[-1] if path else None,
         "fgw_mode_after_stop": sim.fgw.mode if sim.fgw else None,
         "fgws_final_enu_m": {
-            v.sysid: (paths[v.sysid] or [None])[-1] for v in sim.fgws
+            v.sysid: paths[v.sysid][-1] if paths[v.sysid] else None for v in sim.fgws
         },  # every FGW
         "fgws_mode_after_stop": {v.sysid: v.mode for v in sim.fgws},
         "tx_power_dbm": sim.tx_powers_dbm(),

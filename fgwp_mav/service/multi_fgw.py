@@ -328,12 +328,13 @@ class MultiDispatch:
             still = [s for s in unknown if s not in d.power_dbm]
             if still:
                 out.power_results.update(await d.set_power(still, cfg.radio.p_max_dbm))
-        starts = {s: self.ports[s].fgw_position_enu() for s in self.gateways}
-        if any(v is None for v in starts.values()):
+        known = {s: self.ports[s].fgw_position_enu() for s in self.gateways}
+        if any(v is None for v in known.values()):
             out.action = DispatchAction.BLOCKED
             out.detail = "an FGW's position is unknown: nothing moves, the powers stay"
             out.elapsed_s = d.clock() - t0
             return out
+        starts = {s: v for s, v in known.items() if v is not None}  # every one, known above
         latched = self.latched()
         by_id = {f.id: f for f in plan.placement.faps}
         fap_m = np.array([f.position_enu_m for f in plan.faps], float).reshape(-1, 3)
@@ -389,7 +390,7 @@ class MultiDispatch:
             "min_fgw_fgw_m": round(tr.min_fgw_fgw_m, 3),
             "latched": latched,
             "from_enu_m": {str(k): [round(x, 3) for x in v] for k, v in starts.items()},
-        }  # type: ignore[union-attr]
+        }
         if waypoints:
             out.transition["waypoints_enu_m"] = {
                 str(s): [[round(x, 3) for x in w] for w in ws] for s, ws in waypoints.items()
@@ -513,7 +514,11 @@ def more_fgw_ports(
             inner.gw = sid
         s = Safety(cfg, gw=sid, first_sight_counts=first_sight_counts)
         unwatch.append(s.attach(fleet.link))
-        ports[sid] = SafePort(inner, s, fap_positions, lambda sid=sid: fleet.offboard.stop(sid))
+
+        def stop_stream(sid: int = sid) -> None:
+            fleet.offboard.stop(sid)
+
+        ports[sid] = SafePort(inner, s, fap_positions, stop_stream)
         s.on_event(on_event)
         seen: dict[str, Any] = {}
 

@@ -179,7 +179,12 @@ async def dispatch_once(
         )
         d = Dispatcher(port, cfg)
         applying = asyncio.ensure_future(d.apply(p, wait_arrival=wait_arrival))
-        safety.on_event(lambda what, s: applying.cancel() if what == "latched" else None)
+
+        def cancel_on_latch(what: str, s: Safety) -> None:
+            if what == "latched":
+                applying.cancel()
+
+        safety.on_event(cancel_on_latch)
         try:
             out = await applying
         except asyncio.CancelledError:
