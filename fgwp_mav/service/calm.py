@@ -18,7 +18,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import replace
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, cast
 
 from ..radio import (
     MCS_TABLES,
@@ -146,7 +146,7 @@ def calm_plan(
     geo = enu_to_geodetic(EnuPoint(*current_target_enu_m), origin_of(cfg))
     return replace(
         plan,
-        fgw_target_enu_m=tuple(current_target_enu_m),
+        fgw_target_enu_m=cast(Vec3, tuple(current_target_enu_m)),
         fgw_target_geo=geo,
         tx_power_dbm=power,
         notes=[*plan.notes, why],
@@ -177,7 +177,8 @@ def replay_moves(
     target: Vec3 | None = None
     power: float | None = None
     last = None
-    moves, path_m, powers = 0, 0.0, []
+    moves, path_m = 0, 0.0
+    powers: list[float] = []
     for step in demands:
         snap = {
             s: VehicleSnapshot(
@@ -203,6 +204,7 @@ def replay_moves(
                 moves += 1
                 path_m += d
             target, power = new, p.tx_power_dbm
+        assert power is not None  # no power yet is a dispatch, which sets it
         powers.append(power)
     return {
         "moves": moves,

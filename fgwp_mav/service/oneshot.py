@@ -164,7 +164,7 @@ async def dispatch_once(
             return OneShotResult(
                 EXIT_PREFLIGHT, f"FGW not flown: {block}", p, summary, time.monotonic() - t0
             )
-        gw = cfg.fleet.gateway
+        gw = cfg.fleet.gateway_id
         try:
             inner = (await fgw_ports(fleet, cfg, stack, timeout_s))[gw]
         except (TimeoutError, ConnectionError) as e:
@@ -179,7 +179,12 @@ async def dispatch_once(
         )
         d = Dispatcher(port, cfg)
         applying = asyncio.ensure_future(d.apply(p, wait_arrival=wait_arrival))
-        safety.on_event(lambda what, s: applying.cancel() if what == "latched" else None)
+
+        def cancel_on_latch(what: str, s: Safety) -> None:
+            if what == "latched":
+                applying.cancel()
+
+        safety.on_event(cancel_on_latch)
         try:
             out = await applying
         except asyncio.CancelledError:
