@@ -22,6 +22,7 @@ demo: $(VENV)/.installed
 test: $(VENV)/.evaluate
 	$(BIN)/ruff check fgwp_mav fleet sim tests  # the rules of [tool.ruff.lint] in pyproject.toml
 	$(BIN)/ruff format --check fgwp_mav fleet sim tests
+	$(BIN)/mypy  # the packages of [tool.mypy] in pyproject.toml
 	$(BIN)/lint-imports  # the layers (.importlinter)
 	$(BIN)/python -m pytest -q
 
@@ -32,4 +33,4 @@ evaluate: $(VENV)/.evaluate
 	$(BIN)/fgwp-mav evaluate --out evaluate-out
 
 clean:
-	rm -rf $(VENV) bench-out demo-out evaluate-out .pytest_cache .hypothesis
+	rm -rf $(VENV) bench-out demo-out evaluate-out .pytest_cache .hypothesis .mypy_cache .ruff_cache

@@ -476,6 +476,11 @@ def test_replay_of_a_two_fgw_run_reproduces_its_calm_decisions(tmp_path):
     assert not bad, bad[:3]
     held = [p for p in res.plans if any(n.startswith("calm flight") for n in p.plan.notes)]
     assert held, [p.plan.notes for p in res.plans]
+    # every FGW's frames reach the replayed registry, not only the first FGW's (a replay that
+    # allowed only `gateway` dropped FGW 8 as an unknown system)
+    heard = [sorted(p.snapshot) for p in res.plans if p.snapshot]  # the first may precede any frame
+    assert heard and all({1, 8} <= set(h) for h in heard), heard
+    assert not res.link_counters.get("unknown_system"), res.link_counters
 
 
 def test_a_parked_fgw_at_the_separation_from_a_fap_does_not_refuse_the_others_detour():
