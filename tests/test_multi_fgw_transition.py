@@ -525,6 +525,8 @@ def test_mutant_endpoint_powers_only_fails_the_step_check(monkeypatch):
     FAP left far from both FGWs between the two flights falls below its required SNR in the sim,
     and the power held in flight is below the exact need (6.5 dBm)."""
     monkeypatch.setattr(multi_fgw, "transition_for", endpoints_only)
+    # nor the curved-leg bound (which alone would serve this flight: it is an upper bound)
+    monkeypatch.setattr(multi_fgw, "climb_level_s", lambda *a, **k: 0.0)
     v = verdict(run(fly(REASSIGN_FAPS, REASSIGN_SEPARATION_M), 120), REASSIGN_FAPS)
     assert v.unserved, v
     assert v.min_power_in_flight_dbm < v.need_dbm - 1.0, v

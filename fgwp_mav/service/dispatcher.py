@@ -268,8 +268,15 @@ class Dispatcher:
             )
         out = DispatchOutcome(DispatchAction.MOVE, power, target)
         uavs = self.uavs(plan)
-        down = await self._phase_raise(plan, uavs, power, out)
         start = self.port.fgw_position_enu()
+        hold = power if start is None else max(power, self._climb_hold_dbm(plan, start, target))
+        await self._phase_raise(plan, uavs, hold, out)
+        # above the plan's power (held for the way, or higher before): lowered once arrived
+        down = [s for s in uavs if s in self.power_dbm and self.power_dbm[s] > power + 1e-9]
+        if down and out.action is DispatchAction.RAISE_THEN_MOVE:
+            out.action = DispatchAction.RAISE_THEN_MOVE_THEN_LOWER
+        elif down and out.action is DispatchAction.MOVE:
+            out.action = DispatchAction.MOVE_THEN_LOWER
         path = (
             [target]
             if start is None
@@ -308,6 +315,28 @@ class Dispatcher:
             else:
                 out.detail = "the FGW did not arrive: the power stays up"
         return self._finish(plan, out, t0)
+
+    def _climb_hold_dbm(
+        self,
+        plan: Plan,
+        start: tuple[float, float, float],
+        target: tuple[float, float, float],
+    ) -> float:
+        """The power that keeps every FAP served wherever the FGW is on its way, when it does not
+        fly the straight segment: PX4 and ArduPilot (and the sim) limit the horizontal and the
+        vertical speed apart, so a move that climbs or descends is curved, each of its horizontal
+        and vertical progress monotone. Its position is then an affine function of the two
+        progresses over the unit square, every FAP's distance is convex in them, and the worst
+        is at a corner: the two ends (the plan's power and today's serve them) or the two mixed
+        corners (the start's horizontal position at the target's height, and the reverse), whose
+        need this is (up to ``p_max``)."""
+        from .calm import power_needed_dbm
+
+        if not plan.faps:
+            return -math.inf
+        corners = [(start[0], start[1], target[2]), (target[0], target[1], start[2])]
+        need = max(power_needed_dbm(self.cfg, c, list(plan.faps), 0.0) for c in corners)
+        return min(need, self.cfg.radio.p_max_dbm)
 
     def _finish(self, plan: Plan, out: DispatchOutcome, t0: float) -> DispatchOutcome:
         out.elapsed_s = self.clock() - t0

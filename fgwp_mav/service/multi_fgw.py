@@ -92,6 +92,52 @@ def served_level_s(
     return float((d.min(axis=1) / a).max())
 
 
+def climb_level_s(
+    start_m: NDArray[np.float64],
+    end_m: NDArray[np.float64],
+    phases: tuple[tuple[int, ...], ...],
+    waypoints: dict[int, list],
+    fap_m: NDArray[np.float64],
+    a: NDArray[np.float64],
+) -> float:
+    """An upper bound of the level on the way when the FGWs do not fly straight legs: PX4,
+    ArduPilot and the sim limit the horizontal and the vertical speed apart, so a leg that climbs
+    is curved, its horizontal and vertical progress each monotone. An FGW on such a leg from u to
+    w is then an affine function of the two progresses over the unit square, its distance to a
+    FAP convex in them, so at most the largest of its distances from the four corners (u, w, u's
+    horizontal position at w's height, w's at u's). Per phase (``phases``, in flight order; a
+    detour's ``waypoints`` per FGW index flown as legs), FAP i's level is at most the smallest,
+    over the FGWs, of that bound for a moving FGW and of the distance of one that holds, over
+    ``a_i``; the largest over the phases and FAPs is returned."""
+    P = np.asarray(fap_m, float).reshape(-1, 3)
+    if not len(P):
+        return 0.0
+    cur = np.asarray(start_m, float).reshape(-1, 3).copy()
+    X1 = np.asarray(end_m, float).reshape(-1, 3)
+    r = np.asarray(a, float)
+    worst = 0.0
+    for ph in phases:
+        legs = (
+            [[*waypoints.get(ph[0], []), X1[ph[0]]]]
+            if len(ph) == 1
+            else [[X1[k]] for k in ph]  # several together: each straight to its target
+        )
+        steps = max(len(leg) for leg in legs)
+        for n in range(steps):
+            d = np.linalg.norm(P[:, None, :] - cur[None, :, :], axis=2)  # holding FGWs
+            nxt = cur.copy()
+            for k, leg in zip(ph, legs, strict=True):
+                if n >= len(leg):
+                    continue
+                u, w = cur[k], np.asarray(leg[n], float)
+                corners = np.array([u, w, [u[0], u[1], w[2]], [w[0], w[1], u[2]]])
+                d[:, k] = np.linalg.norm(P[:, None, :] - corners[None, :, :], axis=2).max(axis=1)
+                nxt[k] = w
+            worst = max(worst, float((d.min(axis=1) / r).max()))
+            cur = nxt
+    return worst
+
+
 def transition_for(
     start_m: NDArray[np.float64],
     end_m: NDArray[np.float64],
@@ -362,7 +408,10 @@ class MultiDispatch:
             log.error("%s", out.detail)
             out.elapsed_s = d.clock() - t0
             return out
-        level, final = tr.level_s, served_level_s(X1, fap_m, a)
+        X0 = np.array([starts[s] for s in self.gateways], float)
+        # the legs are curved when they climb: hold what any monotone way needs, too
+        level = max(tr.level_s, climb_level_s(X0, X1, tr.phases, tr.waypoints, fap_m, a))
+        final = served_level_s(X1, fap_m, a)
         if latched:  # the pilot may fly the latched FGWs anywhere within the look-ahead meanwhile
             from .safety import follow_lookahead_m
 
