@@ -99,7 +99,10 @@ async def sim_for(
         sim.close()
 
 
-async def dispatch_process(svc: Path) -> asyncio.subprocess.Process:
+async def dispatch_process(
+    svc: Path, args: tuple[str, ...] = ("--json", "--timeout", "10")
+) -> asyncio.subprocess.Process:
+    """``fgwp-mav dispatch --config svc`` with ``args`` (default: JSON, a 10 s wait)."""
     return await asyncio.create_subprocess_exec(
         PY,
         "-m",
@@ -107,13 +110,25 @@ async def dispatch_process(svc: Path) -> asyncio.subprocess.Process:
         "dispatch",
         "--config",
         str(svc),
-        "--json",
-        "--timeout",
-        "10",
+        *args,
         cwd=ROOT,
         stdout=asyncio.subprocess.PIPE,
         stderr=asyncio.subprocess.PIPE,
     )
+
+
+def assert_fgws_at_truth(sim: SimFleet, cfg):
+    """Every FGW within the arrival tolerance (+ 0.1 m) of a K-center position of the sim's
+    truth (in whichever order they were matched); that placement."""
+    pl = truth(sim, cfg)
+    tol = cfg.dispatch.arrival_tolerance_m + 0.1
+    fgws = [sim.by_id[s].position_enu for s in GWS]
+    err_m = min(
+        max(float(np.linalg.norm(f - np.array(t))) for f, t in zip(fgws, perm, strict=True))
+        for perm in itertools.permutations(pl.positions)
+    )
+    assert err_m <= tol, (err_m, pl.positions, fgws)
+    return pl
 
 
 async def finish(proc: asyncio.subprocess.Process, timeout_s: float) -> tuple[str, str]:
@@ -149,14 +164,8 @@ def test_dispatch_flies_a_px4_and_an_ardupilot_fgw_make_before_break(tmp_path):
                 sim.monitor.unserved_samples,
                 sim.monitor.min_margin_db,
             )
-            pl = truth(sim, cfg)
+            pl = assert_fgws_at_truth(sim, cfg)
             tol = cfg.dispatch.arrival_tolerance_m + 0.1
-            fgws = [sim.by_id[s].position_enu for s in GWS]
-            err_m = min(
-                max(float(np.linalg.norm(f - np.array(t))) for f, t in zip(fgws, perm, strict=True))
-                for perm in itertools.permutations(pl.positions)
-            )
-            assert err_m <= tol, (err_m, pl.positions, fgws)
             powers = sim.tx_powers_dbm()
             assert set(powers.values()) == {res["tx_power_dbm"]} == {pl.dispatch_tx_power_dbm}
             assert set(res["confirmed"]) == {"1", "2", "3", "4", "5", "8"}
@@ -231,19 +240,7 @@ def test_dispatch_names_a_missing_fgw_and_flies_none_when_one_is_unfit(tmp_path)
     async def main():
         without_8 = [v for v in mixed_fleet() if v.system_id != 8]
         async with sim_for(port, without_8):
-            proc = await asyncio.create_subprocess_exec(
-                PY,
-                "-m",
-                "fgwp_mav.cli",
-                "dispatch",
-                "--config",
-                str(svc),
-                "--timeout",
-                "1.5",
-                cwd=ROOT,
-                stdout=asyncio.subprocess.PIPE,
-                stderr=asyncio.subprocess.PIPE,
-            )
+            proc = await dispatch_process(svc, ("--timeout", "1.5"))
             _, err = await finish(proc, 30.0)
             assert proc.returncode == 3 and "FGW 8" in err and "FGW 1" not in err, err[-2000:]
         specs = mixed_fleet()
@@ -347,14 +344,7 @@ def test_dispatch_flies_both_fgws_through_their_own_mavsdk(tmp_path):
             assert proc.returncode == 0, (proc.returncode, err[-3000:])
             res = json.loads(out)
             assert senders == {1: {190}, 8: {190}}, senders  # MAVSDK's, never the link's 200
-            pl = truth(sim, cfg)
-            tol = cfg.dispatch.arrival_tolerance_m + 0.1
-            fgws = [sim.by_id[s].position_enu for s in GWS]
-            err_m = min(
-                max(float(np.linalg.norm(f - np.array(t))) for f, t in zip(fgws, perm, strict=True))
-                for perm in itertools.permutations(pl.positions)
-            )
-            assert err_m <= tol, (err_m, pl.positions, fgws)
+            pl = assert_fgws_at_truth(sim, cfg)
             assert set(sim.tx_powers_dbm().values()) == {pl.dispatch_tx_power_dbm}
             assert res["all_confirmed"] and set(res["confirmed"]) == {"1", "2", "3", "4", "5", "8"}
             assert {k: f["hand_over"] for k, f in res["fgws"].items()} == {"1": "hold", "8": "hold"}
