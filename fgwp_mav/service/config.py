@@ -163,6 +163,14 @@ class FleetCfg(_Strict):
         return self.gateways if len(self.gateways) > 1 else v
 
     @property
+    def allowed_systems(self) -> frozenset[int] | None:
+        """The systems the fleet link accepts frames from: every FGW and every FAP; None (any)
+        with ``access_points = "auto"``. The daemon and the replay both read it."""
+        if self.access_points == "auto":
+            return None
+        return frozenset([*self.gateways, *self.access_points])
+
+    @property
     def gateway_id(self) -> int:
         """``gateway`` as read after validation: the first FGW's system id, always an int
         (``_ids`` below keeps the list in ``gateways``; the list form is input only)."""

@@ -66,9 +66,6 @@ log = logging.getLogger("fgwp_mav.daemon")
 
 def fleet_config(cfg: ServiceConfig) -> FleetConfig:
     m, f = cfg.mavlink, cfg.fleet
-    allowed = None
-    if f.access_points != "auto":
-        allowed = frozenset([*f.gateways, *f.access_points])
     from pathlib import Path
 
     listen = parse_endpoint(m.listen) if m.listen else None
@@ -87,7 +84,7 @@ def fleet_config(cfg: ServiceConfig) -> FleetConfig:
             peers=tuple(parse_endpoint(p) for p in m.peers),
             system_id=m.system_id,
             component_id=m.component_id,
-            allowed_systems=allowed,
+            allowed_systems=f.allowed_systems,
             max_datagrams_per_s_per_peer=m.max_datagrams_per_s_per_peer,
         ),
         origin=origin_of(cfg),

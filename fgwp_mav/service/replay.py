@@ -293,12 +293,11 @@ def replay(
     own schedule). ``speed``: recorded seconds per real second (None: as fast as possible)."""
     clock = _ReplayClock()
     m, f = cfg.mavlink, cfg.fleet
-    allowed = None if f.access_points == "auto" else frozenset([*f.gateways, *f.access_points])
     link = MavLink(
         LinkConfig(
             system_id=m.system_id,
             component_id=m.component_id,
-            allowed_systems=allowed,
+            allowed_systems=f.allowed_systems,
             max_datagrams_per_s_per_peer=1e12,
         ),
         clock=clock,
