@@ -270,13 +270,7 @@ class Dispatcher:
         uavs = self.uavs(plan)
         start = self.port.fgw_position_enu()
         hold = power if start is None else max(power, self._climb_hold_dbm(plan, start, target))
-        await self._phase_raise(plan, uavs, hold, out)
-        # above the plan's power (held for the way, or higher before): lowered once arrived
-        down = [s for s in uavs if s in self.power_dbm and self.power_dbm[s] > power + 1e-9]
-        if down and out.action is DispatchAction.RAISE_THEN_MOVE:
-            out.action = DispatchAction.RAISE_THEN_MOVE_THEN_LOWER
-        elif down and out.action is DispatchAction.MOVE:
-            out.action = DispatchAction.MOVE_THEN_LOWER
+        down = await self._phase_raise(plan, uavs, hold, power, out)
         path = (
             [target]
             if start is None
@@ -297,11 +291,7 @@ class Dispatcher:
         if len(path) > 1:
             if not await self._phase_detour(plan, uavs, path[0], out):
                 return self._finish(plan, out, t0)
-            down = [
-                s
-                for s in uavs
-                if self.power_dbm.get(s, math.inf) > power + 1e-9 and s in self.power_dbm
-            ]
+            down = self._above(uavs, power)
         await self._phase_move(plan, target, geo, out, t0)
         if out.mode is not None and not out.mode.ok:  # refused: nothing will move, do not wait
             out.arrived = False
@@ -343,37 +333,38 @@ class Dispatcher:
         self._phase("done", plan)
         return out
 
+    def _above(self, uavs: list[int], power: float) -> list[int]:
+        """The UAVs known to hold more than ``power``: lowered to it once the FGW has arrived."""
+        return [s for s in uavs if s in self.power_dbm and self.power_dbm[s] > power + 1e-9]
+
     async def _phase_raise(
-        self, plan: Plan, uavs: list[int], power: float, out: DispatchOutcome
+        self, plan: Plan, uavs: list[int], hold: float, power: float, out: DispatchOutcome
     ) -> list[int]:
         """Raise: what no vehicle reports goes to ``p_max`` (always safe); every UAV below
-        ``power`` is raised (confirmed) before anything moves. The UAVs to lower later."""
+        ``hold`` (the plan's ``power``, or more for a climbing way: :meth:`_climb_hold_dbm`) is
+        raised (confirmed) before anything moves. The UAVs above ``power`` after that: to lower
+        once arrived."""
         unknown = [s for s in uavs if s not in self.power_dbm]
         if unknown:  # ask the vehicles; what stays unknown goes to p_max first (always safe)
             await self.seed(unknown)
             still = [s for s in unknown if s not in self.power_dbm]
             if still:
                 out.power_results.update(await self.set_power(still, self.cfg.radio.p_max_dbm))
-        up = [s for s in uavs if self.power_dbm.get(s, -math.inf) < power - 1e-9]
-        down = [
-            s
-            for s in uavs
-            if self.power_dbm.get(s, math.inf) > power + 1e-9 and s in self.power_dbm
-        ]
+        up = [s for s in uavs if self.power_dbm.get(s, -math.inf) < hold - 1e-9]
+        if up:
+            out.power_results.update(await self.set_power(up, hold))  # every UAV below: raise first
+            if not all(r.ok for r in out.power_results.values()):
+                out.detail = (
+                    "not every UAV confirmed the higher power; moving anyway (the rest "
+                    "already hold it)"
+                )
+        down = self._above(uavs, power)  # after the raise: a climbing way's hold comes down too
         if up:
             out.action = (
                 DispatchAction.RAISE_THEN_MOVE
                 if not down
                 else DispatchAction.RAISE_THEN_MOVE_THEN_LOWER
             )
-            out.power_results.update(
-                await self.set_power(up, power)
-            )  # every UAV below: raise first
-            if not all(r.ok for r in out.power_results.values()):
-                out.detail = (
-                    "not every UAV confirmed the higher power; moving anyway (the rest "
-                    "already hold it)"
-                )
             self._phase("raised", plan)
         elif down:
             out.action = DispatchAction.MOVE_THEN_LOWER
