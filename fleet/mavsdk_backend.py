@@ -205,6 +205,19 @@ class MavsdkVehicle:
     Background tasks (all cancelled by :meth:`close`): the position, heading and flight-mode
     subscriptions of MAVSDK's Telemetry plugin. No call blocks the event loop; every call has a
     deadline.
+
+    Concurrency: :meth:`set_position_target`, :meth:`start_offboard` and :meth:`hold`, called from
+    several coroutines on one vehicle, behave as if called one after the other in the order they
+    were called (one ``asyncio.Lock`` per vehicle, held for the whole operation, including
+    ``start_offboard``'s stream restart, its PX4 stream wait and the wait for the heartbeat). So
+    the target set last is the one streamed, and the mode asked for last is the last mode command
+    sent (a hold asked during a ``start_offboard`` goes out after its offboard command). A caller
+    may wait for its turn up to a whole ``start_offboard`` (``min_offboard_stream_s`` + 3 x
+    ``call_timeout_s`` + ``mode_timeout_s`` at worst); its own deadlines start when its turn
+    comes. A caller that stops waiting (cancelled, or past its deadline) leaves its MAVSDK call
+    running in its thread; the next offboard or mode call starts only once that one ended (within
+    its own deadline, else TimeoutError / REJECTED), so MAVSDK gets them in order too. Parameter
+    calls are independent of these (one at a time per parameter).
     """
 
     def __init__(
@@ -247,8 +260,12 @@ class MavsdkVehicle:
         self._heading_deg: float | None = None
         self._mode: FlightMode | None = None
         self._mode_changed = asyncio.Condition()
-        self._stream_started_s: float | None = None
+        self._stream_started_s: float | None = None  # set with _target, after MAVSDK took it
         self._target: GeoPoint | None = None
+        # one offboard/mode operation at a time (set_position_target, start_offboard, hold): see
+        # "Concurrency" in the class docstring
+        self._command_lock = asyncio.Lock()
+        self._last_command: asyncio.Task | None = None  # the last call of _call_in_order
         self._tasks: set[asyncio.Task] = set()
         self._inflight: set[asyncio.Task] = set()
         self._closed = False
@@ -481,12 +498,11 @@ class MavsdkVehicle:
         if self._closed:
             raise RuntimeError(f"{self.url}: vehicle closed")
 
-    async def _call(self, make: Callable[[], Awaitable[T]], timeout_s: float) -> T:
-        """Run one MAVSDK plugin call with a deadline. Past it we stop waiting (TimeoutError), but
-        the call goes on in its executor thread until MAVSDK's own timeout; it stays tracked so
-        :meth:`close` can wait for it."""
+    def _submit(self, make: Callable[[], Awaitable[T]]) -> asyncio.Task[T]:
+        """Start one MAVSDK plugin call, tracked until it ends in its executor thread (so that
+        :meth:`close` can wait for it)."""
         self._require_open()
-        task: asyncio.Task = asyncio.ensure_future(make())
+        task: asyncio.Task[T] = asyncio.ensure_future(make())
         self._inflight.add(task)
 
         def done(t: asyncio.Task) -> None:
@@ -495,7 +511,35 @@ class MavsdkVehicle:
                 t.exception()  # retrieved: a late failure is not "never retrieved"
 
         task.add_done_callback(done)
+        return task
+
+    async def _call(self, make: Callable[[], Awaitable[T]], timeout_s: float) -> T:
+        """Run one MAVSDK plugin call with a deadline. Past it we stop waiting (TimeoutError), but
+        the call goes on in its executor thread until MAVSDK's own timeout; it stays tracked so
+        :meth:`close` can wait for it."""
+        task = self._submit(make)
         return await asyncio.wait_for(asyncio.shield(task), max(timeout_s, 0.0))
+
+    async def _call_in_order(self, make: Callable[[], Awaitable[T]], timeout_s: float) -> T:
+        """:meth:`_call` for the offboard and mode calls (setpoint, ``is_active``, ``start``,
+        ``hold``), made only under :attr:`_command_lock`: it starts only once the previous such
+        call has ended in its thread, within the same deadline. A caller that stopped waiting
+        (cancelled, or past its deadline) releases the lock while its call still runs; without
+        this the next call could overtake it in MAVSDK (an old setpoint landing after a new
+        one)."""
+        t0 = time.monotonic()
+        prev = self._last_command
+        if prev is not None and not prev.done():
+            self._count("waited_for_previous_call")
+            await asyncio.wait({prev}, timeout=max(timeout_s, 0.0))
+            if not prev.done():
+                raise TimeoutError(
+                    f"the previous MAVSDK offboard/mode call still running after {timeout_s:g} s"
+                )
+        task = self._submit(make)
+        self._last_command = task
+        left = timeout_s - (time.monotonic() - t0)
+        return await asyncio.wait_for(asyncio.shield(task), max(left, 0.0))
 
     # --- parameters ------------------------------------------------------------------------------
     def _check_param(self, name: str, ptype: ParamType) -> ParamType:
@@ -770,12 +814,25 @@ class MavsdkVehicle:
 
         MAVSDK always commands a yaw (type mask 0x09F8): ``yaw_deg`` (degrees from north), else
         the vehicle's latest heading, else 0 (north) when no heading was heard yet.
-        Raises ValueError for an implausible target and MAVSDK's OffboardError if it refuses.
+        Raises ValueError for an implausible target, MAVSDK's OffboardError if it refuses and
+        TimeoutError past ``call_timeout_s`` (the target then stays what it was).
+
+        Waits for its turn behind a :meth:`start_offboard` or :meth:`hold` under way (see the class
+        docstring): a target set during a stream restart is the one streamed afterwards.
         """
         self._require_open()
         why = plausible_geo(target.lat_deg, target.lon_deg, target.alt_amsl_m)
         if why is not None:
             raise ValueError(f"target {target}: {why}")
+        async with self._command_lock:
+            await self._stream(target, yaw_deg)
+
+    async def _stream(
+        self, target: GeoPoint, yaw_deg: float | None, *, restart: bool = False
+    ) -> float:
+        """Send ``target`` to MAVSDK's stream; the stream's start time (now when ``restart`` or
+        when none was running). The state changes only once MAVSDK took the setpoint. Called
+        under :attr:`_command_lock` (by :meth:`set_position_target` and :meth:`start_offboard`)."""
         if self.altitude_frame is AltitudeFrame.RELATIVE:
             if self._home_amsl_m is None:
                 raise RuntimeError(
@@ -794,10 +851,35 @@ class MavsdkVehicle:
             else (self._heading_deg if self._heading_deg is not None else 0.0)
         )
         setpoint = PositionGlobalYaw(target.lat_deg, target.lon_deg, alt, yaw, kind)
-        await self._call(lambda: self._offboard.set_position_global(setpoint), self.call_timeout_s)
-        if self._stream_started_s is None:
-            self._stream_started_s = time.monotonic()
+        await self._call_in_order(
+            lambda: self._offboard.set_position_global(setpoint), self.call_timeout_s
+        )
+        started = self._stream_started_s
+        if restart or started is None:
+            started = self._stream_started_s = time.monotonic()
         self._target = target
+        return started
+
+    def _failed(self, mode: str, what: str, e: Exception, t0: float) -> ModeResult:
+        """A MAVSDK failure (``e``) of the call ``what`` on the way to ``mode``, as a ModeResult."""
+        if isinstance(e, OffboardError):
+            if e.result == OffboardResult.NO_SETPOINT_SET:
+                status = ModeStatus.NO_STREAM
+            elif e.result in _NO_VEHICLE_OFFBOARD:
+                status = ModeStatus.NO_VEHICLE
+            else:
+                status = ModeStatus.REJECTED
+            detail = f"MAVSDK {what}: {e.result.name}"
+        elif isinstance(e, ActionError):
+            status = (
+                ModeStatus.NO_VEHICLE if e.result in _NO_VEHICLE_ACTION else ModeStatus.REJECTED
+            )
+            detail = f"MAVSDK {what}: {e.result.name}"
+        else:  # TimeoutError: our deadline, or the previous call still running
+            status = ModeStatus.REJECTED
+            why = f" ({e})" if str(e) else ""
+            detail = f"MAVSDK {what}: no MAVSDK result within {self.call_timeout_s:g} s{why}"
+        return ModeResult(status, self._system_id, mode, time.monotonic() - t0, detail=detail)
 
     async def _change_mode(
         self,
@@ -808,47 +890,17 @@ class MavsdkVehicle:
         t0: float,
         fresh: bool = False,
     ) -> ModeResult:
+        """Send the mode command ``call`` and confirm ``want`` from the heartbeat. Called under
+        :attr:`_command_lock`."""
         if self._mode == want and not fresh:
             return ModeResult(
                 ModeStatus.CONFIRMED, self._system_id, mode, 0.0, detail="already in mode"
             )
+        what = "offboard.start" if mode == "offboard" else "action.hold"
         try:
-            await self._call(call, self.call_timeout_s)
-        except OffboardError as e:
-            if e.result == OffboardResult.NO_SETPOINT_SET:
-                status = ModeStatus.NO_STREAM
-            else:
-                status = (
-                    ModeStatus.NO_VEHICLE
-                    if e.result in _NO_VEHICLE_OFFBOARD
-                    else ModeStatus.REJECTED
-                )
-            return ModeResult(
-                status,
-                self._system_id,
-                mode,
-                time.monotonic() - t0,
-                detail=f"MAVSDK offboard.start: {e.result.name}",
-            )
-        except ActionError as e:
-            status = (
-                ModeStatus.NO_VEHICLE if e.result in _NO_VEHICLE_ACTION else ModeStatus.REJECTED
-            )
-            return ModeResult(
-                status,
-                self._system_id,
-                mode,
-                time.monotonic() - t0,
-                detail=f"MAVSDK action.hold: {e.result.name}",
-            )
-        except TimeoutError:
-            return ModeResult(
-                ModeStatus.REJECTED,
-                self._system_id,
-                mode,
-                time.monotonic() - t0,
-                detail=f"no MAVSDK result within {self.call_timeout_s:g} s",
-            )
+            await self._call_in_order(call, self.call_timeout_s)
+        except (OffboardError, ActionError, TimeoutError) as e:
+            return self._failed(mode, what, e, t0)
         ok = await self._wait_mode(want, self.mode_timeout_s if timeout_s is None else timeout_s)
         return ModeResult(
             ModeStatus.CONFIRMED if ok else ModeStatus.NOT_CONFIRMED,
@@ -868,67 +920,73 @@ class MavsdkVehicle:
 
         A PX4 is switched only after ``min_offboard_stream_s`` of streaming (MAVSDK itself does not
         wait); a stream MAVSDK stopped meanwhile (it does on a heartbeat without OFFBOARD) is
-        started again first.
+        started again first, with the target set last.
 
-        NO_STREAM: no target set yet; NO_VEHICLE: MAVSDK has no connected system;
-        REJECTED: MAVSDK's COMMAND_DENIED / FAILED / TIMEOUT / BUSY (in ``detail``) or our deadline;
-        NOT_CONFIRMED: accepted but the heartbeat did not show it in time.
+        NO_STREAM: no target set yet; NO_VEHICLE: MAVSDK has no connected system (or says so when
+        the stream is restarted); REJECTED: MAVSDK's COMMAND_DENIED / FAILED / TIMEOUT / BUSY (in
+        ``detail``) or our deadline, for the mode command or for restarting the stream;
+        NOT_CONFIRMED: accepted but the heartbeat did not show it in time. Never raises for what
+        MAVSDK or the vehicle do. Holds the command lock throughout (see the class docstring).
         """
         self._require_open()
         t0 = time.monotonic()
-        if self._stream_started_s is None:
-            return ModeResult(
-                ModeStatus.NO_STREAM,
-                self._system_id,
-                "offboard",
-                0.0,
-                detail="set a target first: PX4 needs setpoints before OFFBOARD",
+        async with self._command_lock:
+            target, started = self._target, self._stream_started_s
+            if target is None or started is None:
+                return ModeResult(
+                    ModeStatus.NO_STREAM,
+                    self._system_id,
+                    "offboard",
+                    0.0,
+                    detail="set a target first: PX4 needs setpoints before OFFBOARD",
+                )
+            if not await self.is_connected():
+                return ModeResult(
+                    ModeStatus.NO_VEHICLE,
+                    self._system_id,
+                    "offboard",
+                    0.0,
+                    detail="MAVSDK: no heartbeat within its 3 s timeout",
+                )
+            if self._mode != FlightMode.OFFBOARD:
+                # MAVSDK stops its setpoint stream on an autopilot heartbeat that does not show
+                # OFFBOARD (more than 3 s after its last start), so a target set while another FGW
+                # was being switched may no longer stream: stream it again, afresh
+                try:
+                    active = await self._call_in_order(
+                        self._offboard.is_active, self.call_timeout_s
+                    )
+                    if not active:
+                        started = await self._stream(target, None, restart=True)
+                        self._count("stream_restarted")
+                except (OffboardError, TimeoutError) as e:
+                    return self._failed("offboard", "restarting the setpoint stream", e, t0)
+            if self.autopilot == Autopilot.PX4 and self._mode != FlightMode.OFFBOARD:
+                wait = self.min_offboard_stream_s - (time.monotonic() - started)
+                if wait > 0:
+                    await asyncio.sleep(wait)
+            return await self._change_mode(
+                "offboard", FlightMode.OFFBOARD, self._offboard.start, timeout_s, t0
             )
-        if not await self.is_connected():
-            return ModeResult(
-                ModeStatus.NO_VEHICLE,
-                self._system_id,
-                "offboard",
-                0.0,
-                detail="MAVSDK: no heartbeat within its 3 s timeout",
-            )
-        if (
-            self._mode != FlightMode.OFFBOARD
-            and self._target is not None
-            and not await self._call(self._offboard.is_active, self.call_timeout_s)
-        ):
-            # MAVSDK stops its setpoint stream on an autopilot heartbeat that does not show
-            # OFFBOARD (more than 3 s after its last start), so a target set while another FGW
-            # was being switched may no longer stream: stream it again, afresh
-            self._stream_started_s = None
-            await self.set_position_target(self._target)
-            self._count("stream_restarted")
-        if self.autopilot == Autopilot.PX4 and self._mode != FlightMode.OFFBOARD:
-            started = self._stream_started_s
-            assert started is not None  # checked above, or set again by set_position_target
-            wait = self.min_offboard_stream_s - (time.monotonic() - started)
-            if wait > 0:
-                await asyncio.sleep(wait)
-        return await self._change_mode(
-            "offboard", FlightMode.OFFBOARD, self._offboard.start, timeout_s, t0
-        )
 
     async def hold(self, *, timeout_s: float | None = None, fresh: bool = False) -> ModeResult:
         """Hold position (MAVSDK ``action.hold()``: DO_SET_MODE PX4 AUTO.LOITER), confirmed when the
         flight mode reads HOLD. MAVSDK keeps streaming the last setpoint meanwhile (as the
         pymavlink Offboard does); ``start_offboard()`` goes back to it. Results as for
         :meth:`start_offboard` (COMMAND_DENIED etc. -> REJECTED). ``fresh``: sent even when the
-        flight mode already reads HOLD (the caller confirms it from a fresh heartbeat)."""
+        flight mode already reads HOLD (the caller confirms it from a fresh heartbeat). Waits for
+        its turn behind a :meth:`start_offboard` under way, so the hold is the mode sent last."""
         self._require_open()
         t0 = time.monotonic()
-        if not await self.is_connected():
-            return ModeResult(
-                ModeStatus.NO_VEHICLE,
-                self._system_id,
-                "hold",
-                0.0,
-                detail="MAVSDK: no heartbeat within its 3 s timeout",
+        async with self._command_lock:
+            if not await self.is_connected():
+                return ModeResult(
+                    ModeStatus.NO_VEHICLE,
+                    self._system_id,
+                    "hold",
+                    0.0,
+                    detail="MAVSDK: no heartbeat within its 3 s timeout",
+                )
+            return await self._change_mode(
+                "hold", FlightMode.HOLD, self._action.hold, timeout_s, t0, fresh
             )
-        return await self._change_mode(
-            "hold", FlightMode.HOLD, self._action.hold, timeout_s, t0, fresh
-        )

@@ -513,6 +513,46 @@ def test_mavsdk_vehicle_offboard_and_hold_against_the_scripted_px4():
     run(main())
 
 
+def test_mavsdk_vehicle_concurrent_offboard_calls_against_the_scripted_px4():
+    """Against MAVSDK itself: two start_offboard, a new target and a hold at once on one vehicle
+    end as if called one after the other, in that order (no deadlock, every mode call a
+    ModeResult): the hold is the last mode command, the new target the one streamed. On the
+    code before the per-vehicle lock the hold went out during the PX4 stream wait and the
+    OFFBOARD after it undid it (tests/test_mavsdk_concurrency.py drives each interleaving)."""
+
+    async def main():
+        async with scripted_and_mavsdk(mode_timeout_s=1.0, min_offboard_stream_s=0.3) as (v, mv):
+            assert await until(lambda: mv.flight_mode is not None)
+            modes: list[int] = []  # PX4 main mode of each DO_SET_MODE (6 OFFBOARD, 4 AUTO)
+            v.on_command = lambda m: modes.append(int(m.param2)) if m.command == 176 else None
+            await mv.set_position_target(GeoPoint(41.16880, -8.67910, 120.0))
+            later = GeoPoint(41.16890, -8.67920, 121.0)
+            # tasks start in the order they were created (the first takes the lock at once)
+            ra, rb, _, rh = await asyncio.gather(
+                asyncio.create_task(mv.start_offboard()),
+                asyncio.create_task(mv.start_offboard()),
+                asyncio.create_task(mv.set_position_target(later)),
+                asyncio.create_task(mv.hold(fresh=True)),
+            )
+            assert ra.status is ModeStatus.CONFIRMED, ra
+            assert rb.status is ModeStatus.CONFIRMED and rb.detail == "already in mode", rb
+            assert rh.status is ModeStatus.CONFIRMED, rh
+            assert modes == [6, 4]
+            assert v.custom_mode == px4_custom_mode(4, 3) and mv.flight_mode is FlightMode.HOLD
+            assert mv.target == later
+            n = len(v.received)
+            assert await until(
+                lambda: any(
+                    m.get_type() == "SET_POSITION_TARGET_GLOBAL_INT" for m in v.received[n:]
+                ),
+                1.0,
+            )
+            sp = [m for m in v.received if m.get_type() == "SET_POSITION_TARGET_GLOBAL_INT"][-1]
+            assert (sp.lat_int, sp.lon_int) == (411689000, -86792000)
+
+    run(main())
+
+
 def test_mavsdk_vehicle_with_relative_altitude_targets():
     async def main():
         async with scripted_and_mavsdk(altitude_frame=AltitudeFrame.RELATIVE) as (v, mv):
