@@ -103,6 +103,7 @@ class Offboard:
         self.counters: Counter = Counter()
         self.ticked_s: float | None = None
         self._t0 = clock()
+        self._mode_locks: dict[int, asyncio.Lock] = {}
 
     # --- streams ---
     def set_target(
@@ -269,31 +270,51 @@ class Offboard:
             heard_after_s,
         )
 
+    def _mode_lock(self, system_id: int) -> asyncio.Lock:
+        """One mode change at a time per vehicle: :meth:`start` and :meth:`hold` on one system
+        behave as if called one after the other (a hold asked while ``start`` waits for the PX4
+        stream goes out after its OFFBOARD, so the mode asked for last is the one sent last)."""
+        return self._mode_locks.setdefault(system_id, asyncio.Lock())
+
     async def start(self, system_id: int, timeout_s: float | None = None) -> ModeResult:
-        """Switch to offboard control (PX4 OFFBOARD, ArduPilot GUIDED), after enough streaming."""
-        s = self.streams.get(system_id)
-        if s is None:
-            return ModeResult(
-                ModeStatus.NO_STREAM,
-                system_id,
-                "offboard",
-                0.0,
-                detail="set a target first: PX4 needs setpoints before OFFBOARD",
-            )
-        v = self.registry.vehicle(system_id)
-        if v is not None and v.flavour is Flavour.PX4:
-            wait = self.min_stream_s - (self.clock() - s.started_s)
-            if wait > 0:
+        """Switch to offboard control (PX4 OFFBOARD, ArduPilot GUIDED), after enough streaming.
+
+        NO_STREAM when no stream runs, also when it was stopped (:meth:`stop`) while a PX4 waited
+        for ``min_stream_s`` of it; a stream started afresh meanwhile is waited for afresh. Waits
+        for its turn behind a mode change of the same vehicle under way (:meth:`_mode_lock`)."""
+        async with self._mode_lock(system_id):
+            waited: SetpointStream | None = None
+            while True:
+                s = self.streams.get(system_id)
+                if s is None:
+                    return ModeResult(
+                        ModeStatus.NO_STREAM,
+                        system_id,
+                        "offboard",
+                        0.0,
+                        detail="the setpoint stream was stopped while PX4 waited for it"
+                        if waited is not None
+                        else "set a target first: PX4 needs setpoints before OFFBOARD",
+                    )
+                v = self.registry.vehicle(system_id)
+                if s is waited or v is None or v.flavour is not Flavour.PX4:
+                    break
+                wait = self.min_stream_s - (self.clock() - s.started_s)
+                if wait <= 0:
+                    break
                 await asyncio.sleep(wait)
-        return await self._set_mode(system_id, "offboard", is_offboard, timeout_s)
+                waited = s
+            return await self._set_mode(system_id, "offboard", is_offboard, timeout_s)
 
     async def hold(
         self, system_id: int, timeout_s: float | None = None, *, fresh: bool = False
     ) -> ModeResult:
         """Hold position (PX4 AUTO.LOITER, ArduPilot LOITER), confirmed from the heartbeat.
         ``fresh``: always send the command (never "already in mode" from a cached heartbeat) and
-        confirm only from a heartbeat received after it was sent."""
-        return await self._set_mode(system_id, "hold", is_hold, timeout_s, fresh)
+        confirm only from a heartbeat received after it was sent. Waits for its turn behind a
+        :meth:`start` of the same vehicle under way (:meth:`_mode_lock`)."""
+        async with self._mode_lock(system_id):
+            return await self._set_mode(system_id, "hold", is_hold, timeout_s, fresh)
 
     async def arm(self, system_id: int, arm: bool = True) -> CommandResult:
         v = self.registry.vehicle(system_id)

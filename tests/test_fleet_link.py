@@ -436,6 +436,85 @@ def test_offboard_not_confirmed_when_the_heartbeat_never_shows_it():
     run(main())
 
 
+def test_px4_offboard_not_sent_when_the_stream_stops_during_its_wait():
+    """The stream stopped (``Offboard.stop``: the override latch of a non-PX4, a shutdown) while
+    ``start`` waited for PX4's second of setpoints: NO_STREAM, and no DO_SET_MODE goes out (PX4
+    would switch to OFFBOARD with no setpoint coming)."""
+
+    async def main():
+        async with fleet_and_vehicles(1, cfg=config(min_offboard_stream_s=0.3)) as (fleet, (v,)):
+            v.position(41.1687, -8.6790, 110.0, rel_alt_m=10.0)
+            await _ready(fleet, [v])
+            assert await until(lambda: fleet.registry.vehicle(1).home_amsl_m is not None)
+            sent: list[int] = []
+            v.on_command = lambda m: sent.append(int(m.command))
+            fleet.offboard.set_target(1, GeoPoint(41.1688, -8.6791, 120.0))
+            start = asyncio.create_task(fleet.offboard.start(1))
+            # callbacks run in the order they were scheduled: start's first step (up to its wait
+            # for the stream) runs before the stop
+            asyncio.get_running_loop().call_soon(fleet.offboard.stop, 1)
+            res = await start
+            assert res.status is ModeStatus.NO_STREAM and "stopped" in res.detail, res
+            assert mavlink2.MAV_CMD_DO_SET_MODE not in sent
+
+    run(main())
+
+
+def test_px4_offboard_waits_afresh_for_a_stream_started_again_during_its_wait():
+    """The stream stopped and started again while ``start`` waited: PX4 gets ``min_stream_s`` of
+    the new stream before the DO_SET_MODE, not the rest of the old one's."""
+
+    async def main():
+        async with fleet_and_vehicles(1, cfg=config(min_offboard_stream_s=0.3)) as (fleet, (v,)):
+            v.position(41.1687, -8.6790, 110.0, rel_alt_m=10.0)
+            await _ready(fleet, [v])
+            assert await until(lambda: fleet.registry.vehicle(1).home_amsl_m is not None)
+            sent_s: list[float] = []
+            v.on_command = lambda m: sent_s.append(time.monotonic())
+            target = GeoPoint(41.1688, -8.6791, 120.0)
+            fleet.offboard.set_target(1, target)
+            fleet.offboard.streams[1].started_s -= 0.2  # 0.1 s of it left to wait for
+            restarted_s: list[float] = []
+
+            def again() -> None:
+                fleet.offboard.stop(1)
+                fleet.offboard.set_target(1, target)
+                restarted_s.append(time.monotonic())
+
+            start = asyncio.create_task(fleet.offboard.start(1))
+            asyncio.get_running_loop().call_soon(again)  # start's first step runs first
+            res = await start
+            assert res.ok, res
+            assert sent_s and sent_s[0] - restarted_s[0] >= 0.3
+
+    run(main())
+
+
+def test_px4_hold_asked_during_the_offboard_wait_is_the_last_mode_sent():
+    """A hold asked while ``start`` waits for PX4's second of setpoints goes out after the OFFBOARD,
+    not before it (which the OFFBOARD would undo): the mode asked for last is the one the FGW is
+    left in, as if the two calls were serialised."""
+
+    async def main():
+        async with fleet_and_vehicles(1, cfg=config(min_offboard_stream_s=0.3)) as (fleet, (v,)):
+            v.position(41.1687, -8.6790, 110.0, rel_alt_m=10.0)
+            await _ready(fleet, [v])
+            assert await until(lambda: fleet.registry.vehicle(1).home_amsl_m is not None)
+            modes: list[int] = []  # PX4 main mode of each DO_SET_MODE (6 OFFBOARD, 4 AUTO)
+            v.on_command = lambda m: modes.append(int(m.param2))
+            fleet.offboard.set_target(1, GeoPoint(41.1688, -8.6791, 120.0))
+            # tasks run their first step in the order they were created: start is waiting for
+            # the stream when the hold is asked
+            start = asyncio.create_task(fleet.offboard.start(1))
+            hold = asyncio.create_task(fleet.offboard.hold(1, fresh=True))
+            rs, rh = await asyncio.gather(start, hold)
+            assert rs.ok and rh.ok, (rs, rh)
+            assert modes == [6, 4]
+            assert fleet.registry.vehicle(1).mode == "AUTO.LOITER"
+
+    run(main())
+
+
 # --- routing and bad input ------------------------------------------------------------------------
 
 
