@@ -65,6 +65,64 @@ FORWARD_DATAGRAM_BYTES = (
 )
 MAVLINK_IFLAG_SIGNED = mavcodec.IFLAG_SIGNED
 
+# --- the read-only mode (a dry run): what may still go out to the fleet ---------------------------
+
+# the messages a read-only link still sends: our GCS heartbeat and the read side of the parameter
+# and mission protocols (a fence download ends with our MISSION_ACK); nothing here changes a vehicle
+READ_ONLY_MSG_IDS = frozenset(
+    {
+        mavlink2.MAVLINK_MSG_ID_HEARTBEAT,
+        mavlink2.MAVLINK_MSG_ID_PARAM_REQUEST_READ,
+        mavlink2.MAVLINK_MSG_ID_PARAM_REQUEST_LIST,
+        mavlink2.MAVLINK_MSG_ID_MISSION_REQUEST_LIST,
+        mavlink2.MAVLINK_MSG_ID_MISSION_REQUEST_INT,
+        mavlink2.MAVLINK_MSG_ID_MISSION_REQUEST,
+        mavlink2.MAVLINK_MSG_ID_MISSION_ACK,
+    }
+)
+# COMMAND_LONG / COMMAND_INT pass only with one of these commands (requests for a message)
+READ_ONLY_COMMANDS = frozenset(
+    {
+        mavlink2.MAV_CMD_REQUEST_MESSAGE,
+        mavlink2.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES,
+        mavlink2.MAV_CMD_REQUEST_PROTOCOL_VERSION,
+    }
+)
+_COMMAND_MSG_IDS = (mavlink2.MAVLINK_MSG_ID_COMMAND_LONG, mavlink2.MAVLINK_MSG_ID_COMMAND_INT)
+_COMMAND_OFFSET = 28  # the uint16 command in both payloads (after seven 4-byte fields)
+
+
+def frame_message_id(buf: bytes | bytearray) -> tuple[int, int | None]:
+    """A MAVLink 1 or 2 frame's message id, and for COMMAND_LONG / COMMAND_INT its command (MAVLink
+    2 trims trailing zero bytes of the payload: a missing byte reads 0); -1 when not a frame."""
+    if len(buf) >= 10 and buf[0] == 0xFD:
+        msg_id, payload, n = buf[7] | buf[8] << 8 | buf[9] << 16, 10, buf[1]
+    elif len(buf) >= 6 and buf[0] == 0xFE:
+        msg_id, payload, n = buf[5], 6, buf[1]
+    else:
+        return -1, None
+    if msg_id not in _COMMAND_MSG_IDS:
+        return msg_id, None
+    body = bytes(buf[payload : payload + n]) + bytes(_COMMAND_OFFSET + 2)
+    return msg_id, body[_COMMAND_OFFSET] | body[_COMMAND_OFFSET + 1] << 8
+
+
+def read_only_refuses(buf: bytes | bytearray) -> str | None:
+    """Why a read-only link does not send the frame ``buf`` (the message's name, with the command
+    for COMMAND_LONG / COMMAND_INT), or None when it may go: a message of
+    :data:`READ_ONLY_MSG_IDS`, or a command of :data:`READ_ONLY_COMMANDS`."""
+    msg_id, command = frame_message_id(buf)
+    if msg_id in READ_ONLY_MSG_IDS:
+        return None
+    if command is not None and command in READ_ONLY_COMMANDS:
+        return None
+    cls = mavlink2.mavlink_map.get(msg_id)
+    name = cls.msgname if cls is not None else f"message id {msg_id}"
+    if command is not None:
+        enum = mavlink2.enums["MAV_CMD"].get(command)
+        name += f" {enum.name if enum is not None else command}"
+    return name
+
 
 # --- endpoints and transports (fleet/transport.py) ----------------------------------------------
 
@@ -165,6 +223,9 @@ class LinkConfig:
     links: tuple[Endpoint, ...] = ()
     forward: tuple[Endpoint, ...] = ()  # every frame from the fleet goes out to these, unchanged
     forward_commands: bool = True  # False: what comes back from a forward endpoint is dropped
+    # True (a dry run): every frame of ours outside READ_ONLY_MSG_IDS / READ_ONLY_COMMANDS is
+    # refused at the send path and counted (``counters["read_only_refused"]``, ``refused``)
+    read_only: bool = False
     system_id: int = 255
     component_id: int = MAV_COMP_ID_MISSIONPLANNER
     allowed_systems: frozenset[int] | None = None  # None: every system id heard
@@ -248,6 +309,7 @@ class MavLink:
         self.components: dict[tuple[int, int], ComponentLinkStats] = {}
         self.links: dict[str, LinkInfo] = {}  # fleet links then forwards, by name (the URL)
         self.raw_observers: list[RawObserver] = []
+        self.refused: Counter = Counter()  # read-only mode: the frames refused, by message name
         # a recorder's taps (the tlog's fast path: no observer call, no tuple): for every datagram
         # or frame received over a link not in rx_tap_skip, rx_tap gets two appends, the link
         # clock's time (s) and then the bytes; tx_tap likewise once per frame sent to the fleet
@@ -757,7 +819,7 @@ class MavLink:
                 self.counters["forward_no_route"] += 1
                 continue
             self.counters["forwarded_in"] += 1
-            self._send_raw(frame, routes, now)
+            self._send_raw(frame, routes, now, forwarded=True)
 
     # --- send path ---
     def pack(self, msg: Message) -> bytes:
@@ -800,7 +862,30 @@ class MavLink:
     def broadcast_addresses(self) -> list[Address]:
         return self.addresses_for(0, 0)
 
-    def _send_raw(self, buf: bytes, routes: list[tuple[str, Address]], now: float) -> int:
+    def _send_raw(
+        self,
+        buf: bytes,
+        routes: list[tuple[str, Address]],
+        now: float,
+        *,
+        forwarded: bool = False,
+    ) -> int:
+        """The one way a frame goes out to the fleet (``send``, ``send_param_sets``, forwarded
+        frames). A read-only link refuses every frame of ours that could change a vehicle
+        (:func:`read_only_refuses`; counted, logged, 0 sent); frames forwarded from a second ground
+        station are the operator's own (``forward_commands`` decides about those)."""
+        if self.config.read_only and not forwarded:
+            why = read_only_refuses(buf)
+            if why is not None:
+                self.counters["read_only_refused"] += 1
+                self.refused[why] += 1
+                self._log(
+                    logging.WARNING,
+                    ("read_only", why),
+                    "read-only link (dry run): %s not sent",
+                    why,
+                )
+                return 0
         sent = 0
         tap = self.tx_tap
         for name, a in routes:
