@@ -54,6 +54,7 @@ class ParamStatus(StrEnum):
     REJECTED = "rejected"
     TIMED_OUT = "timed_out"
     REFUSED = "refused"  # not sent: the system's identity is in conflict (two vehicles, one id)
+    DRY_RUN = "dry_run"  # not sent: a dry run (the service's, fgwp_mav/service/dry_run.py)
 
 
 _INT_FMT = {

@@ -249,6 +249,11 @@ class DispatchCfg(_Strict):
     arrival_timeout_s: float = Field(60.0, gt=0)
     mode_timeout_s: float = Field(3.0, gt=0)
     lost_fgw_policy: Literal["hold", "p_max"] = "hold"
+    dry_run: bool = Field(
+        False,
+        description="plan, read and show everything, command nothing: the fleet link refuses "
+        "every frame that could change a vehicle, and each plan is logged as what it would do",
+    )
 
 
 class LogCfg(_Strict):
@@ -338,6 +343,35 @@ class ServiceConfig(_Strict):
     metrics: MetricsCfg = MetricsCfg()
     web: WebCfg = WebCfg()
     safety: SafetyCfg = SafetyCfg()
+
+    @model_validator(mode="after")
+    def _dry_run_backend(self) -> ServiceConfig:
+        problem = dry_run_problem(self)
+        if problem is not None:
+            raise ValueError(problem)
+        return self
+
+
+def dry_run_problem(cfg: ServiceConfig) -> str | None:
+    """Why ``cfg`` cannot run dry (None: it can). MAVSDK commands the FGW over its own connection,
+    past the fleet link's read-only send path, so a dry run refuses ``fgw_backend = "mavsdk"``."""
+    if cfg.dispatch.dry_run and cfg.fleet.fgw_backend == "mavsdk":
+        return (
+            'dispatch.dry_run: not with fleet.fgw_backend = "mavsdk" (MAVSDK commands the FGW past '
+            'the read-only fleet link); set fgw_backend = "mavlink" for the dry run'
+        )
+    return None
+
+
+def with_dry_run(cfg: ServiceConfig) -> ServiceConfig:
+    """``cfg`` with ``[dispatch] dry_run = true`` (``--dry-run``); :class:`ConfigError` when it
+    cannot run dry (:func:`dry_run_problem`)."""
+    out = cfg.model_copy(deep=True)
+    out.dispatch.dry_run = True
+    problem = dry_run_problem(out)
+    if problem is not None:
+        raise ConfigError(problem)
+    return out
 
 
 class ConfigError(ValueError):

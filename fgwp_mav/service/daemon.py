@@ -81,6 +81,7 @@ def fleet_config(cfg: ServiceConfig) -> FleetConfig:
             links=links,
             forward=tuple(m.forward),
             forward_commands=m.forward_commands,
+            read_only=cfg.dispatch.dry_run,  # a dry run: nothing that changes a vehicle goes out
             peers=tuple(parse_endpoint(p) for p in m.peers),
             system_id=m.system_id,
             component_id=m.component_id,
@@ -126,6 +127,7 @@ class DaemonState:
         None  # where the last follow plan saw the FGW
     )
     follow_moved: bool = False  # latched and the FGW moved FOLLOW_WAKE_M since: plan at once
+    would: str = ""  # a dry run: the last "dry run: would fly ..." line
 
 
 class Daemon:
@@ -227,6 +229,9 @@ class Daemon:
         """Hold the FGW before the stream stops (PX4 would fail-safe otherwise)."""
         assert self.fleet is not None
         gw = self.cfg.fleet.gateway_id
+        if self.cfg.dispatch.dry_run:  # nothing was flown: no stream to hand over, no mode command
+            log.info("shutdown: dry run: no hold sent (the FGW was never commanded)")
+            return
         if self.safety.latched:
             log.warning("shutdown: operator override latched: no mode command sent to the FGW")
         elif port.fgw_alive() and (gw in self.fleet.offboard.streams or port.fgw_offboard()):
@@ -417,11 +422,21 @@ class Daemon:
             else plan(cfg, snap, last, "exact", fixes, now_s)
         )
         self.fixes = next_fixes(fixes, p, snap, now_s)
+        dry = cfg.dispatch.dry_run  # a dry run: from where the last plan would have sent the FGW
         p, _ = calm_plan(
-            cfg, p, self.dispatcher.target_enu
+            cfg,
+            p,
+            self.dispatcher.would_targets_enu.get(cfg.fleet.gateway_id)
+            if dry
+            else self.dispatcher.target_enu,
         )  # calm flight: move only when it buys something
         if self.multi is not None:  # ... with several FGWs, from where each was last sent
-            p, _ = calm_plan_multi(cfg, p, self.multi.targets_enu, self.multi.latched())
+            p, _ = calm_plan_multi(
+                cfg,
+                p,
+                self.dispatcher.would_targets_enu if dry else self.multi.targets_enu,
+                self.multi.latched(),
+            )
         plan_ms = (time.perf_counter() - t0) * 1e3
         self.state.plans += 1
         self.state.last_plan, self.state.last_plan_s = p, self.clock()
@@ -432,6 +447,8 @@ class Daemon:
             **plan_summary(p, snap),
             "plan_ms": plan_ms,
         }
+        if dry:
+            entry["dry_run"] = True
         if (
             self.state.fgw_lost
             or not self.dispatcher.port.fgw_alive()
@@ -482,7 +499,11 @@ class Daemon:
                 await self._transition
 
     async def _plan_multi(self, p: Plan, entry: dict[str, Any]) -> None:
-        why = self.multi.reason_to_dispatch(p)
+        why = (
+            self.dispatcher.reason_to_dispatch(p)  # a dry run: against what it would have sent
+            if self.cfg.dispatch.dry_run and self.dispatcher is not None
+            else self.multi.reason_to_dispatch(p)
+        )
         if why is None:
             entry["action"] = "unchanged (hysteresis)"
             await self.decisions.write(entry)
@@ -541,6 +562,7 @@ class Daemon:
             out = await (
                 self.multi.apply(p)
                 if self.multi is not None  # the transition lasts until arrival
+                and not self.cfg.dispatch.dry_run  # a dry run: the dispatcher's would, for all
                 else self.dispatcher.apply(p, wait_arrival=True)
             )
         except asyncio.CancelledError:
@@ -556,6 +578,10 @@ class Daemon:
         self.state.last_outcome = out
         entry.update(outcome_summary(out, why))
         await self.decisions.write(entry)
+        if out.dry_run:
+            self.state.would = out.detail
+            log.info("%s", out.detail)
+            return
         log.info(
             "dispatched %s: %s dBm to (%.2f, %.2f, %.2f), %s",
             p.status,
@@ -609,7 +635,11 @@ def _ds(age_s: float | None) -> int | None:
 
 
 def outcome_summary(out: DispatchOutcome, why: str) -> dict[str, Any]:
+    """The decision log's (and ``dispatch --json``'s) view of one dispatch; a dry run's adds
+    ``"dry_run": true`` and ``"would"`` (what it would have sent, :mod:`dry_run`)."""
+    dry = {"dry_run": True, "would": {"text": out.detail, **out.would}} if out.dry_run else {}
     return {
+        **dry,
         "action": out.action,
         "why": why,
         "sent_ms": out.sent_s * 1e3,

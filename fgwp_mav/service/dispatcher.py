@@ -36,7 +36,7 @@ from typing import Any, Protocol
 from fleet.fleet import Fleet
 from fleet.frames import EnuPoint, GeoPoint, enu_to_geodetic
 from fleet.offboard import ModeResult
-from fleet.params import ParamResult, ParamType
+from fleet.params import ParamResult, ParamStatus, ParamType
 
 from .config import ServiceConfig
 from .path import safe_path
@@ -174,6 +174,9 @@ class DispatchOutcome:
     targets_enu_m: dict[str, tuple[float, float, float]] = field(default_factory=dict)
     modes: dict[str, ModeResult] = field(default_factory=dict)
     transition: dict[str, Any] = field(default_factory=dict)
+    # a dry run (service/dry_run.py): nothing was sent; ``would`` says what would have been
+    dry_run: bool = False
+    would: dict[str, Any] = field(default_factory=dict)
 
     @property
     def all_confirmed(self) -> bool:
@@ -195,6 +198,11 @@ class Dispatcher:
         self.on_phase: Callable[[str, Plan], None] | None = (
             None  # "raised", "moving", "lowered", "done"
         )
+        # a dry run: apply() and set_power() send nothing (service/dry_run.py); the last plan it
+        # would have dispatched, for its hysteresis
+        self.dry_run = cfg.dispatch.dry_run
+        self.would_power_dbm: float | None = None
+        self.would_targets_enu: dict[int, tuple[float, float, float]] = {}
 
     def _phase(self, name: str, plan: Plan) -> None:
         if self.on_phase is not None:
@@ -208,6 +216,10 @@ class Dispatcher:
 
     def reason_to_dispatch(self, plan: Plan) -> str | None:
         """None: within the hysteresis (or nothing to do)."""
+        if self.dry_run:
+            from .dry_run import would_reason
+
+            return would_reason(self, plan)
         if plan.tx_power_dbm is None or plan.fgw_target_enu_m is None:
             return None
         p = self.cfg.planner
@@ -247,7 +259,26 @@ class Dispatcher:
 
     async def set_power(self, systems: list[int], power: float) -> dict[int, ParamResult]:
         """Set ``power`` (dBm) on ``systems`` and remember what each vehicle holds (confirmed or
-        not); the result per system."""
+        not); the result per system. A dry run sends nothing: every result is ``dry_run`` (not
+        confirmed), and what each vehicle holds stays as it was."""
+        if self.dry_run:
+            name = self.cfg.radio.tx_power_param
+            comp = self.cfg.radio.tx_power_component
+            log.info("dry run: would set %s to %g dBm on %s", name, power, systems)
+            return {
+                s: ParamResult(
+                    ParamStatus.DRY_RUN,
+                    s,
+                    comp,
+                    name,
+                    power,
+                    self.power_dbm.get(s),
+                    0,
+                    0.0,
+                    "dry run: not sent",
+                )
+                for s in systems
+            }
         res = await self.port.set_power(systems, power)
         for s, r in res.items():
             if r.value is not None:
@@ -259,7 +290,12 @@ class Dispatcher:
         :meth:`_phase_raise`, :meth:`_phase_detour` (only when the straight path breaks the
         separation), :meth:`_phase_move`, :meth:`_phase_arrive` and :meth:`_phase_lower`.
         Cancellable
-        at any point: a cancelled power-down never lowers the power."""
+        at any point: a cancelled power-down never lowers the power. A dry run sends nothing and
+        returns what it would do (:func:`dry_run.would_dispatch`)."""
+        if self.dry_run:
+            from .dry_run import would_dispatch
+
+            return await would_dispatch(self, plan)
         t0 = self.clock()
         power, target, geo = plan.tx_power_dbm, plan.fgw_target_enu_m, plan.fgw_target_geo
         if power is None or target is None or geo is None:

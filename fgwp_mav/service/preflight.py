@@ -32,7 +32,7 @@ import logging
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink2
@@ -621,6 +621,9 @@ class Preflight:
         self.audit = None
         self.fence = None
         mode = self.cfg.safety.fence
+        if mode == "upload" and self.cfg.dispatch.dry_run:  # a dry run writes nothing: download
+            log.info("FGW %d: dry run: the fence would be uploaded; checking it instead", self.gw)
+            mode = "check"
         if mode == "upload":  # first, so that the audit judges the fence as it will fly
             await self._fence(flavour, mode)
         values = await self._read(audit_params(flavour))
@@ -640,6 +643,10 @@ class Preflight:
             )
         if mode == "check":
             await self._fence(flavour, mode)
+            if self.cfg.safety.fence == "upload" and self.fence is not None:  # a dry run
+                self.fence = replace(
+                    self.fence, detail="dry run: not uploaded; on the FGW now: " + self.fence.detail
+                )
 
     async def _fence(self, flavour: Flavour, mode: str) -> None:
         self.fence = await (
@@ -759,7 +766,8 @@ class Preflight:
                     f"{s.fgw_battery_min_pct:g}%: sent nowhere new, powers held; the pilot decides"
                 )
         need_audit = s.failsafe_policy == "require"
-        need_fence = s.fence == "upload"
+        # a dry run does not upload (it checks): the fence it would upload is not waited for
+        need_fence = s.fence == "upload" and not self.cfg.dispatch.dry_run
         if (need_audit or need_fence) and not self.prepared.is_set():
             return "preflight not finished (failsafe audit / fence)"
         if need_audit and self.audit is not None and self.audit.blocking:
