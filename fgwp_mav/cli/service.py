@@ -7,8 +7,22 @@ import argparse
 import json
 import sys
 from pathlib import Path
+from typing import Any
 
 from .common import EXIT_OK, EXIT_REPLAY_DIFFERS, _BadInput, _service_config
+
+
+def _dry_run(cfg: Any, dry_run: bool) -> Any:
+    """``cfg`` with ``[dispatch] dry_run = true`` when ``--dry-run`` was given (one line and exit 1
+    when it cannot run dry: ``fgw_backend = "mavsdk"``)."""
+    if not dry_run:
+        return cfg
+    from ..service.config import ConfigError, with_dry_run
+
+    try:
+        return with_dry_run(cfg)
+    except ConfigError as e:
+        raise _BadInput(str(e)) from None
 
 
 def cmd_daemon(args: argparse.Namespace) -> int:
@@ -18,7 +32,7 @@ def cmd_daemon(args: argparse.Namespace) -> int:
     from ..service.locate import config_path
     from ..service.startup import StartupError
 
-    cfg = _service_config(config_path(args.config))
+    cfg = _dry_run(_service_config(config_path(args.config)), args.dry_run)
     try:
         return asyncio.run(run_daemon(cfg, live=not args.no_live and sys.stdout.isatty()))
     except StartupError as e:
@@ -36,7 +50,7 @@ def cmd_dispatch(args: argparse.Namespace) -> int:
     from ..service.locate import config_path
     from ..service.oneshot import dispatch_once, summary_table
 
-    cfg = _service_config(config_path(args.config))
+    cfg = _dry_run(_service_config(config_path(args.config)), args.dry_run)
     if args.timeout <= 0:
         raise _BadInput("--timeout must be positive")
     try:
@@ -136,6 +150,12 @@ def register(sub: argparse._SubParsersAction) -> None:
         "/etc/fgwp-mav/config.toml if it exists, else the built-in demo fleet's)",
     )
     dmn.add_argument("--no-live", action="store_true", help="no live status view (logs only)")
+    dmn.add_argument(
+        "--dry-run",
+        action="store_true",
+        help="plan, read and show everything, command nothing ([dispatch] dry_run = true): no "
+        "setpoint, mode command, PARAM_SET or fence upload is sent",
+    )
     dmn.set_defaults(func=cmd_daemon)
 
     dsp = sub.add_parser(
@@ -160,6 +180,12 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--wait-arrival",
         action="store_true",
         help="also wait until the FGW is at its target (always, with several FGWs)",
+    )
+    dsp.add_argument(
+        "--dry-run",
+        action="store_true",
+        help="plan once and print what it would do, send no command (exit 0, or 2 infeasible, "
+        "7 not fit to fly)",
     )
     dsp.set_defaults(func=cmd_dispatch)
 

@@ -149,6 +149,8 @@ async def dispatch_once(
                 summary,
                 time.monotonic() - t0,
             )
+        if cfg.dispatch.dry_run:  # plan, read, report: nothing that changes a vehicle is sent
+            return await _dry_run_once(fleet, cfg, p, summary, t0)
         if len(cfg.fleet.gateways) > 1:  # several FGWs: the daemon's transition (multi_fgw)
             from .oneshot_multi import dispatch_several
 
@@ -234,6 +236,57 @@ async def dispatch_once(
         return OneShotResult(code, reason, p, summary, time.monotonic() - t0)
 
 
+async def _dry_run_once(
+    fleet: Fleet, cfg: ServiceConfig, p: Plan, summary: dict[str, Any], t0: float
+) -> OneShotResult:
+    """``dispatch --dry-run`` (one FGW or several): every FGW's preflight (its parameter reads and
+    fence download), then what the dispatch would do (:func:`dry_run.would_dispatch`: the powers
+    read from the vehicles, nothing sent), no hand-over. Exit 7 when an FGW would not be flown,
+    2 when the plan is infeasible, else 0."""
+    summary["dry_run"] = True
+    gws = cfg.fleet.gateways
+    pres = {sid: Preflight(fleet, cfg, gw=sid) for sid in gws}
+    pres[gws[0]].watch_identity()
+    await asyncio.gather(*(pre.prepare_fgw() for pre in pres.values()))
+    snap = fleet.registry.snapshot()
+    blocks = {sid: pre.gate(snap) for sid, pre in pres.items()}
+    summary["preflight"] = (
+        pres[gws[0]].to_json()
+        if len(gws) == 1
+        else {str(sid): pre.to_json() for sid, pre in pres.items()}
+    )
+    for pre in pres.values():
+        pre.close()
+    blocked = {sid: why for sid, why in blocks.items() if why is not None}
+    if blocked:
+        summary["action"] = "none: FGW not flown"
+        why = "; ".join(f"FGW {sid}: {w}" for sid, w in blocked.items())
+        return OneShotResult(
+            EXIT_PREFLIGHT,
+            f"dry run: would not fly: {why}",
+            p,
+            summary,
+            time.monotonic() - t0,
+        )
+    port = MavlinkPort(fleet, cfg)
+    d = Dispatcher(port, cfg)
+    out = await d.apply(p)  # the dry run's would: nothing sent
+    summary.update(outcome_summary(out, "one-shot"))
+    summary["fgws"] = {}
+    for sid in gws:
+        summary["fgws"][str(sid)] = {
+            **fgw_summary(fleet, sid, "none (dry run)"),
+            "target_enu_m": out.would.get("fgw_targets_enu_m", {}).get(str(sid)),
+        }
+    if len(gws) == 1:
+        summary["fgw"] = {
+            k: v for k, v in summary["fgws"][str(gws[0])].items() if k != "target_enu_m"
+        }
+    code = EXIT_OK if p.status == "optimal" else EXIT_INFEASIBLE
+    reason = out.detail + ("" if code == EXIT_OK else f"; plan {p.status}: " + "; ".join(p.notes))
+    return OneShotResult(code, reason, p, summary, time.monotonic() - t0)
+
+
 def _arrived(
     fleet: Fleet, gw: int, target_enu_m: tuple[float, float, float] | None, tol_m: float
 ) -> bool:
@@ -297,7 +350,8 @@ def summary_table(res: OneShotResult) -> Any:
 
     s = res.summary
     t = Table(
-        title=f"fgwp-mav dispatch: {res.reason} (exit {res.exit_code}, {res.elapsed_s:.1f} s)"
+        title=("DRY RUN (nothing sent) " if s.get("dry_run") else "")
+        + f"fgwp-mav dispatch: {res.reason} (exit {res.exit_code}, {res.elapsed_s:.1f} s)"
     )
     for col in (
         "system",
