@@ -273,6 +273,12 @@ def status(d: Daemon, obs: Observer | None = None) -> dict[str, Any]:
         "history": list(obs.history) if obs is not None else [],
         "stopping": st.stopping,
     }
+    if cfg.dispatch.dry_run:  # the views' DRY RUN banner: what it would do, and what was refused
+        link = d.fleet.link if d.fleet is not None else None
+        doc["dry_run"] = {
+            "would": getattr(st, "would", ""),
+            "refused_frames": int(link.counters["read_only_refused"]) if link is not None else 0,
+        }
     safety = getattr(d, "safety", None)
     if safety is not None:
         doc["override"] = (

@@ -61,6 +61,20 @@ def render(doc: dict[str, Any]) -> Group:
     else:
         dec.append("-")
     lines: list[Any] = [head, dec]
+    dry = doc.get("dry_run")
+    if dry:
+        lines.append(
+            Text(
+                "DRY RUN: nothing is sent to the fleet; "
+                + (dry.get("would") or "no plan dispatched yet")
+                + (
+                    f" (refused frames: {dry['refused_frames']})"
+                    if dry.get("refused_frames")
+                    else ""
+                ),
+                style="bold black on yellow",
+            )
+        )
     ov = doc.get("override")
     if ov and ov.get("latched"):
         lines.append(

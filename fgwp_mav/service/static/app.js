@@ -198,6 +198,12 @@ function render(st) {
     ? `plan ${p.status}: ${fmt(p.tx_power_dbm, 0)} dBm, FGW to (${(p.fgw_target_enu_m || []).map(c => c.toFixed(1)).join(", ")}) m, ` +
       `${st.counters.plans} plans, ${st.counters.dispatches} dispatches, plan age ${fmt(p.age_s)} s`
     : "no plan yet";
+  const dry = document.getElementById("dry-run");
+  dry.hidden = !st.dry_run;
+  if (st.dry_run) {
+    dry.textContent = "DRY RUN: nothing is sent to the fleet; " + (st.dry_run.would || "no plan dispatched yet") +
+      (st.dry_run.refused_frames ? ` (refused frames: ${st.dry_run.refused_frames})` : "");
+  }
   alarms(st);
   view(document.getElementById("top"), st, 0, 1);
   view(document.getElementById("side"), st, 0, 2);
