@@ -9,6 +9,7 @@ from __future__ import annotations
 import logging
 import math
 import random
+from collections import Counter
 from collections.abc import Callable
 from functools import partial
 from typing import Any
@@ -55,6 +56,8 @@ class Endpoint:
                 c.signing.sign_outgoing = True
         self.transport: Any = None
         self.peers: dict[tuple[str, int], float] = {}
+        # every well-formed message heard, by type, whoever it is for (the dry-run tests read it)
+        self.received: Counter[str] = Counter()
         self.pipe_out = FaultyPipe(faults, rng, lambda: ctx.clock.speed)
         self.pipe_in = FaultyPipe(faults, rng, lambda: ctx.clock.speed)
         self._dests: list[tuple[str, int]] = []
@@ -97,6 +100,7 @@ class Endpoint:
             if m.get_type() in ("BAD_DATA",) or m.get_type().startswith("UNKNOWN"):
                 self.state.count("bad_in")
                 continue
+            self.received[m.get_type()] += 1
             if addr not in self.peers:
                 self._dests_until = -math.inf  # a new peer: send to it from now on
             self.peers[addr] = self.fleet.now_s
