@@ -225,18 +225,36 @@ def test_daemon_dry_run_plans_reads_and_shows_but_sends_no_command(tmp_path):
             assert np.allclose(sim.fgw.position_enu, fgw_at, atol=0.05) and sim.fgw.mode == mode
             assert d.fleet is not None and d.fleet.link.counters["read_only_refused"] == 0
             assert d.dispatcher is not None and d.dispatcher.target_enu is None
-        assert sim.fgw.mode == mode  # no hold at shutdown either
-        assert commands_received(sim) == {}
-        return st
+            # the pilot takes the FGW and flies it away: the power follows the FGW's position,
+            # which a dry run only says (set_power sends nothing, waits for no echo)
+            fgw_pilot = sim.fgw.pilot_take_over("POSCTL", (6.0, 6.0, 24.0))
+            assert fgw_pilot == 0 and await until(lambda: d.safety.latched, 10.0)
+            assert await until(
+                lambda: any(
+                    str(e.get("action", "")).startswith("operator override: power")
+                    for e in d.decisions.ring
+                ),
+                20.0,
+            ), [e.get("action") for e in d.decisions.ring]
+            assert commands_received(sim) == {}
+            assert sim.tx_powers_dbm() == powers
+            assert d.fleet.link.counters["read_only_refused"] == 0
+        assert commands_received(sim) == {}  # no hold at shutdown either
+        assert d.fleet.link.counters["read_only_refused"] == 0
+        follow = [
+            e for e in d.decisions.ring if str(e.get("action", "")).startswith("operator override")
+        ]
+        return st, follow
 
-    st = run(main(), 90)
+    st, follow = run(main(), 90)
+    assert {v for e in follow for v in e["confirmed"].values()} == {"dry_run"}
     p = st["plan"]
     assert st["dry_run"]["would"].startswith("dry run: would fly FGW 1 to (")
     assert f"set WIFI_TXPWR to {p['tx_power_dbm']:g} dBm on" in st["dry_run"]["would"]
     assert st["dry_run"]["refused_frames"] == 0
-    dispatched = [e for e in _decisions(log) if "would" in e]
+    dispatched = [e for e in _decisions(log) if "dry_run_would" in e]
     assert dispatched and all(e.get("dry_run") is True for e in _decisions(log))
-    w = dispatched[-1]["would"]
+    w = dispatched[-1]["dry_run_would"]
     assert w["text"].startswith("dry run: would fly FGW 1 to (")
     assert w["fgw_targets_enu_m"]["1"] == pytest.approx(dispatched[-1]["fgw_target_enu_m"])
     assert w["tx_power_dbm"] == dispatched[-1]["tx_power_dbm"]
@@ -303,11 +321,11 @@ def test_dispatch_dry_run_prints_the_plan_as_json_and_sends_no_command(tmp_path)
     assert code == doc["exit_code"] == (0 if doc["status"] == "optimal" else 2), err
     assert doc["dry_run"] is True
     assert doc["reason"].startswith("dry run: would fly FGW 1 to (")
-    assert doc["would"]["text"] == doc["reason"].split("; plan ")[0]
-    assert doc["would"]["fgw_targets_enu_m"]["1"] == pytest.approx(doc["fgw_target_enu_m"])
+    assert doc["dry_run_would"]["text"] == doc["reason"].split("; plan ")[0]
+    assert doc["dry_run_would"]["fgw_targets_enu_m"]["1"] == pytest.approx(doc["fgw_target_enu_m"])
     assert doc["fgw"]["hand_over"] == "none (dry run)"
     assert doc["confirmed"] == {} and doc["mode"] is None
-    assert math.isclose(doc["would"]["tx_power_dbm"], doc["tx_power_dbm"])
+    assert math.isclose(doc["dry_run_would"]["tx_power_dbm"], doc["tx_power_dbm"])
 
 
 def test_dry_run_refuses_the_mavsdk_backend_in_one_line(tmp_path):

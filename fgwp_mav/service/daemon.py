@@ -190,6 +190,15 @@ class Daemon:
             else:
                 port = self.port_factory(fleet)
             gw = self.cfg.fleet.gateway_id
+            dry_ports: dict[int, FleetPort] = {}
+            if self.cfg.dispatch.dry_run:  # every FGW's port reads and sends nothing (dry_run.py)
+                from .dry_run import DryRunPort
+
+                port = DryRunPort(port, gw, self.cfg)
+                for sid in self.cfg.fleet.gateways[1:]:
+                    inner = MavlinkPort(fleet, self.cfg)
+                    inner.gw = sid
+                    dry_ports[sid] = DryRunPort(inner, sid, self.cfg)
             unwatch = self.safety.attach(fleet.link)
             port = SafePort(
                 port, self.safety, self._planned_fap_positions, lambda: fleet.offboard.stop(gw)
@@ -197,7 +206,9 @@ class Daemon:
             self.safety.on_event(self._on_safety_event)
             self.safety.on_position(self._on_fgw_position)
             self.dispatcher = Dispatcher(port, self.cfg, self.clock)
-            unwatch_more = self._attach_more_fgws(fleet, port, {p.gw: p for p in mavsdk_ports})
+            unwatch_more = self._attach_more_fgws(
+                fleet, port, dry_ports or {p.gw: p for p in mavsdk_ports}
+            )
             fleet.registry.on_event(self._on_vehicle_event)
             self.preflight = Preflight(fleet, self.cfg, self._alarm, self.clock)
             self.preflight.start()
@@ -636,8 +647,10 @@ def _ds(age_s: float | None) -> int | None:
 
 def outcome_summary(out: DispatchOutcome, why: str) -> dict[str, Any]:
     """The decision log's (and ``dispatch --json``'s) view of one dispatch; a dry run's adds
-    ``"dry_run": true`` and ``"would"`` (what it would have sent, :mod:`dry_run`)."""
-    dry = {"dry_run": True, "would": {"text": out.detail, **out.would}} if out.dry_run else {}
+    ``"dry_run": true`` and ``"dry_run_would"`` (what it would have sent, :mod:`dry_run`)."""
+    dry = (
+        {"dry_run": True, "dry_run_would": {"text": out.detail, **out.would}} if out.dry_run else {}
+    )
     return {
         **dry,
         "action": out.action,

@@ -14,7 +14,7 @@ Two layers keep a dry run from changing a vehicle:
 
 What it would do is one line (:func:`would_text`), e.g. ``dry run: would fly FGW 1 to (1.20,
 -0.40, 12.00) m and set WIFI_TXPWR to 5 dBm on 1, 2, 3 (raise_then_move)``, in the decision log
-(``"dry_run": true``, ``"would"``), ``dispatch --json`` and the status view.
+(``"dry_run": true``, ``"dry_run_would"``), ``dispatch --json`` and the status view.
 """
 
 from __future__ import annotations
@@ -180,3 +180,70 @@ def would_reason(d: Dispatcher, plan: Plan) -> str | None:
         if was is None or math.dist(was, t) >= max(p.move_threshold_m, 1e-9):
             return "FGW move"
     return None
+
+
+class DryRunPort:
+    """A :class:`~fgwp_mav.service.dispatcher.FleetPort` that reads through ``inner`` and sends
+    nothing: a setpoint is remembered, not streamed (no SET_POSITION_TARGET_*); a mode command is
+    answered at once as not sent; a power is not set (every result ``dry_run``). What wraps it
+    (the daemon's :class:`~fgwp_mav.service.safety.SafePort`, e.g. its PX4 hold-where-it-is stream
+    on an operator override) therefore sends nothing either, and waits for no acknowledgement."""
+
+    def __init__(self, inner: Any, gw: int, cfg: Any):
+        self.inner, self.gw, self.cfg = inner, gw, cfg
+        self.target: Any = None  # the last setpoint it would have streamed (a GeoPoint)
+        self.would: list[str] = []  # what it would have sent, oldest first (the last 100)
+
+    def _note(self, text: str) -> None:
+        import logging
+
+        logging.getLogger("fgwp_mav.dry_run").debug("dry run: FGW %d: would %s", self.gw, text)
+        self.would = [*self.would[-99:], text]
+
+    async def set_power(self, systems: list[int], power_dbm: float) -> dict[int, Any]:
+        from fleet.params import ParamResult, ParamStatus
+
+        r = self.cfg.radio
+        self._note(f"set {r.tx_power_param} to {power_dbm:g} dBm on {_ids(systems)}")
+        return {
+            s: ParamResult(
+                ParamStatus.DRY_RUN,
+                s,
+                r.tx_power_component,
+                r.tx_power_param,
+                power_dbm,
+                None,
+                0,
+                0.0,
+                "dry run: not sent",
+            )
+            for s in systems
+        }
+
+    async def read_power(self, systems: list[int]) -> dict[int, Any]:
+        return dict(await self.inner.read_power(systems))
+
+    def set_fgw_target(self, target: Any) -> None:
+        self.target = target
+        self._note(f"stream the setpoint {target}")
+
+    def _not_sent(self, mode: str) -> Any:
+        from fleet.offboard import ModeResult, ModeStatus
+
+        self._note(f"switch to {mode}")
+        return ModeResult(ModeStatus.REJECTED, self.gw, mode, 0.0, detail="dry run: not sent")
+
+    async def start_offboard(self) -> Any:
+        return self._not_sent("offboard")
+
+    async def hold_fgw(self) -> Any:
+        return self._not_sent("hold")
+
+    def fgw_offboard(self) -> bool:
+        return bool(self.inner.fgw_offboard())
+
+    def fgw_position_enu(self) -> tuple[float, float, float] | None:
+        return self.inner.fgw_position_enu()  # type: ignore[no-any-return]
+
+    def fgw_alive(self) -> bool:
+        return bool(self.inner.fgw_alive())

@@ -268,9 +268,10 @@ async def _dry_run_once(
             summary,
             time.monotonic() - t0,
         )
-    port = MavlinkPort(fleet, cfg)
-    d = Dispatcher(port, cfg)
-    out = await d.apply(p)  # the dry run's would: nothing sent
+    from .dry_run import DryRunPort
+
+    d = Dispatcher(DryRunPort(MavlinkPort(fleet, cfg), cfg.fleet.gateway_id, cfg), cfg)
+    out = await d.apply(p)  # the dry run's would: read, nothing sent
     summary.update(outcome_summary(out, "one-shot"))
     summary["fgws"] = {}
     for sid in gws:
