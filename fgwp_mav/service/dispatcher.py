@@ -36,7 +36,7 @@ from typing import Any, Protocol
 from fleet.fleet import Fleet
 from fleet.frames import EnuPoint, GeoPoint, enu_to_geodetic
 from fleet.offboard import ModeResult
-from fleet.params import ParamResult, ParamStatus, ParamType
+from fleet.params import ParamResult, ParamType
 
 from .config import ServiceConfig
 from .path import safe_path
@@ -259,26 +259,8 @@ class Dispatcher:
 
     async def set_power(self, systems: list[int], power: float) -> dict[int, ParamResult]:
         """Set ``power`` (dBm) on ``systems`` and remember what each vehicle holds (confirmed or
-        not); the result per system. A dry run sends nothing: every result is ``dry_run`` (not
-        confirmed), and what each vehicle holds stays as it was."""
-        if self.dry_run:
-            name = self.cfg.radio.tx_power_param
-            comp = self.cfg.radio.tx_power_component
-            log.info("dry run: would set %s to %g dBm on %s", name, power, systems)
-            return {
-                s: ParamResult(
-                    ParamStatus.DRY_RUN,
-                    s,
-                    comp,
-                    name,
-                    power,
-                    self.power_dbm.get(s),
-                    0,
-                    0.0,
-                    "dry run: not sent",
-                )
-                for s in systems
-            }
+        not); the result per system. In a dry run the port is a :class:`dry_run.DryRunPort`:
+        nothing is sent, every result is ``dry_run`` and what each vehicle holds stays as it was."""
         res = await self.port.set_power(systems, power)
         for s, r in res.items():
             if r.value is not None:
