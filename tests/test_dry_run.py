@@ -343,3 +343,39 @@ def test_dry_run_refuses_the_mavsdk_backend_in_one_line(tmp_path):
     with pytest.raises(ConfigError, match="mavsdk"):
         with_dry_run(cfg)
     assert with_dry_run(load_config(None, environ={})).dispatch.dry_run
+
+
+def test_daemon_dry_run_with_two_fgws_names_both_and_sends_no_command():
+    """Two FGWs (PX4 and ArduPilot): the would-line names both targets and the common power; no
+    vehicle received a command, neither FGW moved, no power changed, nothing was even tried."""
+    from test_multi_dispatch import mixed_fleet
+    from test_multi_fgw import cfg_for
+
+    from fgwp_mav.service.harness import daemon_against_sim
+
+    cfg = cfg_for([2, 3, 4, 5], dispatch={"dry_run": True})
+
+    async def main():
+        def make_sim(gcs):
+            return SimFleet(mixed_fleet(), gcs=[gcs], origin=ORIGIN, speed=2.0)
+
+        async with daemon_against_sim(cfg, make_sim) as (d, sim, _task):
+            powers = sim.tx_powers_dbm()
+            at = {s: sim.by_id[s].position_enu.copy() for s in (1, 8)}
+            assert await until(lambda: bool(d.state.would), 20.0), d.state
+            plans = d.state.plans
+            assert await until(lambda: d.state.plans >= plans + 3, 20.0)
+            would = d.state.would
+            assert commands_received(sim) == {}
+            assert sim.tx_powers_dbm() == powers
+            for s in (1, 8):
+                assert np.allclose(sim.by_id[s].position_enu, at[s], atol=0.05)
+            assert d.fleet is not None and d.fleet.link.counters["read_only_refused"] == 0
+            last = [e for e in d.decisions.ring if "dry_run_would" in e][-1]
+        assert commands_received(sim) == {}
+        return would, last
+
+    would, last = run(main(), 90)
+    assert would.startswith("dry run: would fly FGW 1 to (") and ", FGW 8 to (" in would
+    assert set(last["dry_run_would"]["fgw_targets_enu_m"]) == {"1", "8"}
+    assert last["dry_run"] is True and last["confirmed"] == {}
