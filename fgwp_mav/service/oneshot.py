@@ -401,12 +401,12 @@ def summary_table(res: OneShotResult) -> Any:
         t.caption = (
             f"plan {s.get('status')} at {s.get('tx_power_dbm')} dBm; action {s.get('action')}"
             + (f", flown in the order {order}" if order else "")
-            + f"; arrived {s.get('arrived')}; {per}"
+            + f"; arrived {_arrived_text(s)}; {per}"
         )
     elif tgt:
         t.caption = (
             f"plan {s.get('status')}: FGW to ({tgt[0]:.2f}, {tgt[1]:.2f}, {tgt[2]:.2f}) m at "
-            f"{s.get('tx_power_dbm')} dBm; action {s.get('action')}; arrived {s.get('arrived')}"
+            f"{s.get('tx_power_dbm')} dBm; action {s.get('action')}; arrived {_arrived_text(s)}"
             + (
                 f"; {fgw.get('flavour')} in {fgw.get('mode_used')}, hand-over "
                 f"{fgw.get('hand_over')}"
@@ -415,3 +415,12 @@ def summary_table(res: OneShotResult) -> Any:
             )
         )
     return t
+
+
+def _arrived_text(summary: dict) -> str:
+    """The summary's ``arrived`` for the caption: yes, no, or why not known (a dry run flies
+    nothing; no move was needed)."""
+    arrived = summary.get("arrived")
+    if arrived is None:
+        return "- (dry run: not flown)" if summary.get("dry_run") else "-"
+    return "yes" if arrived else "no"
