@@ -16,15 +16,23 @@ $(VENV)/.evaluate: $(VENV)/.installed
 	$(BIN)/python -m pip install --quiet -e '.[evaluate]'
 	touch $@
 
+# MAVProxy, an independent peer in tests/test_forward.py. Without its dependencies: they pull
+# vtk and OpenCV (850 MB) for map and camera modules that a headless relay never loads; the two
+# it does import come separately
+$(VENV)/.peers: $(VENV)/.installed
+	$(BIN)/python -m pip install --quiet --no-deps 'MAVProxy>=1.8.70,<1.9'
+	$(BIN)/python -m pip install --quiet 'pynmeagps>=1.0' 'defusedxml>=0.7'
+	touch $@
+
 demo: $(VENV)/.installed
 	$(BIN)/fgwp-mav demo
 
-test: $(VENV)/.evaluate
+test: $(VENV)/.evaluate $(VENV)/.peers
 	$(BIN)/ruff check fgwp_mav fleet sim tests  # the rules of [tool.ruff.lint] in pyproject.toml
 	$(BIN)/ruff format --check fgwp_mav fleet sim tests
 	$(BIN)/mypy  # the packages of [tool.mypy] in pyproject.toml
 	$(BIN)/lint-imports  # the layers (.importlinter)
-	$(BIN)/python -m pytest -q
+	FGWP_MAV_REQUIRE_PEERS=1 $(BIN)/python -m pytest -q  # no skip for a missing MAVProxy
 
 bench: $(VENV)/.installed
 	$(BIN)/fgwp-mav bench --out bench-out

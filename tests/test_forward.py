@@ -7,6 +7,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import json
+import os
 import subprocess
 import sys
 import textwrap
@@ -144,8 +145,12 @@ def test_a_read_only_forward_endpoint_has_its_commands_dropped_and_counted():
     run(main(), 40.0)
 
 
-@pytest.mark.skipif(not MAVPROXY.exists(), reason="mavproxy.py is not installed beside this Python")
+@pytest.mark.skipif(
+    not MAVPROXY.exists() and not os.environ.get("FGWP_MAV_REQUIRE_PEERS"),
+    reason="mavproxy.py is not installed beside this Python (`make test` installs it)",
+)
 def test_dispatch_converges_through_mavproxy_between_the_sim_and_us(tmp_path):
+    assert MAVPROXY.exists(), f"FGWP_MAV_REQUIRE_PEERS is set but {MAVPROXY} is missing"
     master, daemon_port = free_udp_port(), free_udp_port()
     sim_toml = tmp_path / "sim.toml"
     sim_toml.write_text(
