@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import random
 import socket
 import time
 from collections.abc import Awaitable, Callable
@@ -36,6 +37,28 @@ def free_port(kind: socket.SocketKind = socket.SOCK_DGRAM) -> int:
 def free_udp_port() -> int:
     """A free loopback UDP port (:func:`free_port`)."""
     return free_port(socket.SOCK_DGRAM)
+
+
+def free_udp_port_block(n: int) -> int:
+    """A base port B with B + 1 .. B + n all free loopback UDP ports right now, below the
+    kernel's ephemeral range (32768 and up), so no socket bound to port 0 meanwhile takes one:
+    for a simulated fleet whose vehicles listen on B + system id."""
+    rng = random.Random()
+    for _ in range(200):
+        base = rng.randrange(20000, 32000 - n)
+        socks: list[socket.socket] = []
+        try:
+            for k in range(1, n + 1):
+                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                socks.append(s)
+                s.bind(("127.0.0.1", base + k))
+            return base
+        except OSError:
+            continue
+        finally:
+            for s in socks:
+                s.close()
+    raise RuntimeError(f"no block of {n} free UDP ports below 32000")
 
 
 def free_tcp_port() -> int:

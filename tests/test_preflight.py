@@ -8,7 +8,6 @@ from __future__ import annotations
 import asyncio
 import json
 import math
-import os
 import signal
 import socket
 import textwrap
@@ -290,14 +289,13 @@ def test_a_disarmed_fap_is_not_planned_for():
     run(main(), 40)
 
 
-def _sim_toml(tmp, gcs_port: int, base: int, fgw_params: str) -> str:
+def _sim_toml(tmp, gcs_port: int, fgw_params: str) -> str:
     p = tmp / "sim.toml"
     p.write_text(
         textwrap.dedent(f"""
         [sim]
         gcs = "127.0.0.1:{gcs_port}"
         speed = 3.0
-        base_port = {base}
         flavour = "ardupilot"
         [fgw]
         position = [0.0, 0.0, 10.0]
@@ -330,11 +328,11 @@ def _svc_toml(tmp, port: int, policy: str) -> str:
 
 
 def test_dispatch_exits_7_when_require_finds_the_fgw_unfit(tmp_path):
-    port, base = free_udp_port(), 26000 + (os.getpid() % 2000) * 10
+    port = free_udp_port()
     sim = start(
         "sim",
         "--config",
-        _sim_toml(tmp_path, port, base, "{ SYSID_MYGCS = 254, FS_GCS_ENABLE = 1 }"),
+        _sim_toml(tmp_path, port, "{ SYSID_MYGCS = 254, FS_GCS_ENABLE = 1 }"),
         "--status-period-s",
         "5",
     )

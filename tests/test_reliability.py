@@ -18,7 +18,7 @@ import urllib.request
 from pathlib import Path
 
 import pytest
-from aio import free_udp_port, run, until
+from aio import free_udp_port, free_udp_port_block, run, until
 from helpers import PY, ROOT, cli, start, stop
 from test_service import ORIGIN, daemon_and_sim, fap_specs, service_cfg
 from test_service_processes import observer, service_toml, sim_toml
@@ -406,9 +406,13 @@ def test_config_load_rejects_unknown_mcs_tables_and_bad_metrics_addresses(tmp_pa
 
 
 def test_daemon_on_dev_full_alarms_keeps_control_and_sighup_holds_then_exits_0(tmp_path):
-    port, base = free_udp_port(), 26000 + (os.getpid() % 2000) * 10
+    port, base = free_udp_port(), free_udp_port_block(4)  # the observer talks to B + id
     sim = start(
-        "sim", "--config", str(sim_toml(tmp_path, port, base, speed=2.0)), "--status-period-s", "5"
+        "sim",
+        "--config",
+        str(sim_toml(tmp_path, port, base_port=base, speed=2.0)),
+        "--status-period-s",
+        "5",
     )
     svc = service_toml(tmp_path, port, log=Path("/dev/full"))
     metrics_port = free_udp_port()

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import asyncio
 import json
-import os
 import signal
 import subprocess
 import textwrap
@@ -13,7 +12,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from aio import free_udp_port, run, until
+from aio import free_udp_port, free_udp_port_block, run, until
 from helpers import PY, cli, start, stop
 from test_service import ORIGIN
 
@@ -24,15 +23,23 @@ KEY = bytes(range(7, 39))
 
 
 def sim_toml(
-    tmp: Path, gcs_port: int, base_port: int, *, speed: float = 2.0, key: str | None = None
+    tmp: Path,
+    gcs_port: int,
+    *,
+    base_port: int | None = None,
+    speed: float = 2.0,
+    key: str | None = None,
 ) -> Path:
+    """The sim's config: an FGW and three FAPs sending to ``gcs_port``. Each vehicle listens on
+    ``base_port`` + its system id, or (None) on an ephemeral port: a fixed port may already be
+    held by another process."""
     p = tmp / "sim.toml"
     p.write_text(
         textwrap.dedent(f"""
         [sim]
         gcs = "127.0.0.1:{gcs_port}"
         speed = {speed}
-        base_port = {base_port}
+        {"" if base_port is None else f"base_port = {base_port}"}
         {"signing_key_file = '" + key + "'" if key else ""}
         [fgw]
         position = [0.0, 0.0, 6.0]
@@ -101,10 +108,14 @@ def last_target(log: Path) -> tuple[list[float], float] | None:
 
 
 def test_daemon_killed_mid_flight_restarts_and_recovers(tmp_path):
-    port, base = free_udp_port(), 20000 + (os.getpid() % 2000) * 10
+    port, base = free_udp_port(), free_udp_port_block(4)  # the observer talks to B + id
     log = tmp_path / "decisions.jsonl"
     sim = start(
-        "sim", "--config", str(sim_toml(tmp_path, port, base, speed=1.0)), "--status-period-s", "5"
+        "sim",
+        "--config",
+        str(sim_toml(tmp_path, port, base_port=base, speed=1.0)),
+        "--status-period-s",
+        "5",
     )
     svc = service_toml(tmp_path, port, log=log)
     daemon = start("daemon", "--config", str(svc), "--no-live")
@@ -155,11 +166,11 @@ def test_signed_fleet_ignores_a_keyless_injector_and_counts_it(tmp_path):
     keyf = tmp_path / "fleet.key"
     keyf.write_text(KEY.hex())
     keyf.chmod(0o600)  # the service refuses a world-readable key
-    port, base = free_udp_port(), 22000 + (os.getpid() % 2000) * 10
+    port = free_udp_port()
     sim = start(
         "sim",
         "--config",
-        str(sim_toml(tmp_path, port, base, speed=2.0, key=str(keyf))),
+        str(sim_toml(tmp_path, port, speed=2.0, key=str(keyf))),
         "--status-period-s",
         "5",
     )
@@ -215,9 +226,9 @@ def test_signed_fleet_ignores_a_keyless_injector_and_counts_it(tmp_path):
 
 
 def test_dispatch_one_shot_confirms_prints_json_and_names_missing_faps(tmp_path):
-    port, base = free_udp_port(), 24000 + (os.getpid() % 2000) * 10
+    port = free_udp_port()
     sim = start(
-        "sim", "--config", str(sim_toml(tmp_path, port, base, speed=3.0)), "--status-period-s", "5"
+        "sim", "--config", str(sim_toml(tmp_path, port, speed=3.0)), "--status-period-s", "5"
     )
     try:
         svc = service_toml(tmp_path, port)

@@ -106,9 +106,9 @@ def test_ready_watchdog_stopping_and_a_wedged_planner_stops_the_pings(tmp_path):
 
 
 def test_daemon_process_notifies_ready_watchdog_and_stopping_config_from_env(tmp_path):
-    port, base = free_udp_port(), 50000 + (os.getpid() % 1000) * 10
+    port = free_udp_port()
     sim = start(
-        "sim", "--config", str(sim_toml(tmp_path, port, base, speed=2.0)), "--status-period-s", "5"
+        "sim", "--config", str(sim_toml(tmp_path, port, speed=2.0)), "--status-period-s", "5"
     )
     svc = service_toml(tmp_path, port, log=tmp_path / "decisions.jsonl")
 

@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import signal
 import subprocess
 import sys
@@ -238,14 +237,14 @@ def test_sigkill_of_a_real_daemon_leaves_a_readable_tlog_missing_at_most_a_secon
     from helpers import start, stop
     from test_service_processes import service_toml, sim_toml
 
-    port, base = free_udp_port(), 26000 + (os.getpid() % 2000) * 10
+    port = free_udp_port()
     tdir = tmp_path / "tlogs"
     svc = service_toml(tmp_path, port)
     svc.write_text(
         svc.read_text() + f'tlog_dir = "{tdir}"\ntlog_min_free_mb = 0\n'
     )  # [log] is the last table
     sim = start(
-        "sim", "--config", str(sim_toml(tmp_path, port, base, speed=1.0)), "--status-period-s", "5"
+        "sim", "--config", str(sim_toml(tmp_path, port, speed=1.0)), "--status-period-s", "5"
     )
     daemon = start("daemon", "--config", str(svc), "--no-live")
 

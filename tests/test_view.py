@@ -163,9 +163,9 @@ def test_render_colours_lost_negative_margin_and_alarms_and_fits_100_columns():
 
 @pytest.mark.skipif(shutil.which("tmux") is None, reason="needs tmux: sudo apt-get install -y tmux")
 def test_live_view_in_tmux_keeps_log_lines_above_the_table(tmp_path):
-    port, base = free_udp_port(), 30000 + (os.getpid() % 1000) * 10
+    port = free_udp_port()
     sim = start(
-        "sim", "--config", str(sim_toml(tmp_path, port, base, speed=2.0)), "--status-period-s", "5"
+        "sim", "--config", str(sim_toml(tmp_path, port, speed=2.0)), "--status-period-s", "5"
     )
     svc = service_toml(tmp_path, port)
     session = f"fgwp-view-{os.getpid()}"
@@ -216,10 +216,10 @@ def test_live_view_in_tmux_keeps_log_lines_above_the_table(tmp_path):
 def test_terminal_gone_no_traceback_the_daemon_carries_on_and_stops_cleanly(tmp_path):
     """The SSH drop: the pty's far end closes (EIO on stdout). The view stops, the log goes back to
     stderr (a file here), planning goes on, SIGTERM still stops it cleanly."""
-    port, base = free_udp_port(), 40000 + (os.getpid() % 1000) * 10
+    port = free_udp_port()
     log = tmp_path / "decisions.jsonl"
     sim = start(
-        "sim", "--config", str(sim_toml(tmp_path, port, base, speed=2.0)), "--status-period-s", "5"
+        "sim", "--config", str(sim_toml(tmp_path, port, speed=2.0)), "--status-period-s", "5"
     )
     svc = service_toml(tmp_path, port, log=log)
     master, slave = pty.openpty()
