@@ -80,6 +80,39 @@ def test_motion_respects_speed_climb_and_stops_on_target():
     assert np.allclose(held, 0.0)  # inactive (landed, crashed): stays
 
 
+def test_a_climbing_move_is_curved_but_monotone_on_each_axis_and_never_overshoots():
+    """Horizontal and vertical motion limited apart (speed and acceleration): from rest, the
+    horizontal progress along the line to the target and the height are each monotone, so the
+    way stays in the rectangle of the two (what the dispatcher's power and separation rules
+    assume), and it stops on the target. One shared acceleration budget overshot by metres."""
+    rng = np.random.default_rng(7)
+    lim = MotionLimits()
+    curved = 0
+    for _ in range(200):
+        a, b = rng.uniform(-25, 25, 3), rng.uniform(-25, 25, 3)
+        pos, vel = a[None].copy(), np.zeros((1, 3))
+        u = (b - a)[:2] / np.linalg.norm((b - a)[:2])
+        s_prev, z_prev, off_line = 0.0, float(a[2]), 0.0
+        for _ in range(1000):
+            pos, vel = step(pos, vel, b[None], np.array([True]), 0.05, lim)
+            p = pos[0]
+            s = float((p[:2] - a[:2]) @ u)  # horizontal progress along the line
+            side = float(np.linalg.norm(p[:2] - a[:2] - s * u))
+            assert side <= 1e-9, (a, b, p)  # on the horizontal line
+            assert s_prev - 1e-9 <= s <= float(np.linalg.norm((b - a)[:2])) + 1e-9, (a, b, p)
+            lo, hi = min(z_prev, float(b[2])), max(z_prev, float(b[2]))
+            assert lo - 1e-9 <= p[2] <= hi + 1e-9, (a, b, p)  # towards b's height, never past
+            # how far the way is from the straight segment (the curve)
+            t = s / float(np.linalg.norm((b - a)[:2]))
+            off_line = max(off_line, abs(float(p[2]) - float(a[2] + t * (b - a)[2])))
+            s_prev, z_prev = s, float(p[2])
+            if np.array_equal(p, b):
+                break
+        assert np.array_equal(pos[0], b) and np.allclose(vel, 0.0), (a, b, pos)
+        curved += off_line > 1.0
+    assert curved > 50  # the ways are curved (not the straight segment)
+
+
 def test_link_model_matches_the_placement_core_golden_values():
     k = k_db(5.25e9, -85.0)
     st = link_states(
