@@ -1,6 +1,18 @@
 """The FGW's way to its new position, keeping the minimum separation from every FAP (pure).
 
-The straight segment is used when it keeps ``d`` from every FAP; otherwise one waypoint is
+**A leg is not flown straight when it climbs.** PX4, ArduPilot and the sim limit the horizontal
+and the vertical motion apart, so a leg from A to B that climbs or descends is curved: its
+horizontal progress (along the horizontal segment A_h-B_h) and its vertical progress (from A_z to
+B_z) are each monotone but not in step. Wherever the FGW is on the way, it is in the rectangle
+spanned by A, B and the two mixed corners (A's horizontal position at B's height, and the
+reverse): the product of the horizontal segment and the vertical interval, two orthogonal
+directions. The clearance of the leg from a FAP is the FAP's distance to that rectangle
+(:func:`~fgwp_mav.placement.legs.leg_clearance_m`),
+``d^2 = dist^2(P_h, [A_h, B_h]) + dist^2(P_z, [A_z, B_z])``; on a level or a vertical leg the
+rectangle is the segment and the figure is the straight segment's (:func:`segment_clearance_m`),
+to the bit.
+
+The straight leg is used when its clearance keeps ``d`` from every FAP; otherwise one waypoint is
 searched around the segment's midpoint (rings of radius d, 2d, 3d, 4d, eight directions each,
 inside the venue) such that both legs keep the separation. FAPs already closer than ``d`` to the
 start are not held against the path (the FGW can only move away from them).
@@ -9,16 +21,11 @@ start are not held against the path (the FGW can only move away from them).
 from __future__ import annotations
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 
+from ..placement.legs import leg_clearance_m, legs_clearance_m, segment_clearance_m
 
-def segment_clearance_m(a: ArrayLike, b: ArrayLike, points: ArrayLike) -> NDArray[np.float64]:
-    """Distance from each point to the segment a-b."""
-    a, b, P = np.asarray(a, float), np.asarray(b, float), np.asarray(points, float).reshape(-1, 3)
-    ab = b - a
-    L2 = float(ab @ ab)
-    t = np.zeros(len(P)) if L2 == 0 else np.clip((P - a) @ ab / L2, 0.0, 1.0)
-    return np.linalg.norm(P - (a + t[:, None] * ab), axis=1)
+__all__ = ["leg_clearance_m", "legs_clearance_m", "safe_path", "segment_clearance_m"]
 
 
 def safe_path(
@@ -30,14 +37,16 @@ def safe_path(
     box_hi: ArrayLike,
 ) -> list[tuple[float, float, float]] | None:
     """Waypoints from ``start`` to ``target`` (the last is the target), or None when neither the
-    straight path nor any one-waypoint detour keeps ``d_m`` from every FAP."""
+    straight leg nor any one-waypoint detour keeps ``d_m`` from every FAP (each leg's clearance:
+    :func:`leg_clearance_m`)."""
     a, b = np.asarray(start, float), np.asarray(target, float)
     P = np.asarray(faps, float).reshape(-1, 3)
     P = P[
         np.linalg.norm(P - a, axis=1) >= d_m * (1 - 1e-9)
     ]  # already too close: moving away is all we can do
     tgt = tuple(float(x) for x in b)
-    if not len(P) or segment_clearance_m(a, b, P).min() >= d_m * (1 - 1e-9):
+    tol = d_m * (1 - 1e-9)
+    if not len(P) or leg_clearance_m(a, b, P).min() >= tol:
         return [tgt]  # type: ignore[list-item]
     u = b - a
     n = np.linalg.norm(u)
@@ -51,8 +60,6 @@ def safe_path(
     for r in (1.0, 2.0, 3.0, 4.0):
         for ang in np.linspace(0.0, 2 * np.pi, 8, endpoint=False):
             w = np.clip(mid + r * d_m * (np.cos(ang) * v1 + np.sin(ang) * v2), lo, hi)
-            if segment_clearance_m(a, w, P).min() >= d_m * (1 - 1e-9) and segment_clearance_m(
-                w, b, P
-            ).min() >= d_m * (1 - 1e-9):
+            if leg_clearance_m(a, w, P).min() >= tol and leg_clearance_m(w, b, P).min() >= tol:
                 return [tuple(float(x) for x in w), tgt]  # type: ignore[list-item]
     return None
