@@ -218,3 +218,205 @@ def test_two_legs_flown_together_keep_at_least_the_distance_of_their_rectangles(
     assert bound <= d.min() * (1 + 1e-9) + 1e-9
     for q in (A2, B2):
         assert bound <= leg_clearance_m(A1, B1, q)[0] + 1e-9
+
+
+# --- several FGWs: the same climb, a second FGW holding over its own cluster -------------------
+
+GWS = [1, 20]
+MULTI_VENUE = {"min": [-15.0, -15.0, 5.0], "max": [45.0, 15.0, 25.0]}
+EAST = [(33.0, 3.0, 10.0), (33.0, -3.0, 10.0), (27.0, 3.0, 10.0), (27.0, -3.0, 10.0)]
+MULTI_FAPS = FAPS + [(i + 7, p, 60.0) for i, p in enumerate(EAST)]
+FGW20_START = (30.0, 0.0, 10.0)  # already at its K-center position
+
+
+def _multi_cfg() -> Any:
+    return service_cfg(
+        [s for s, _, _ in MULTI_FAPS],
+        venue=MULTI_VENUE,
+        fleet={"gateway": GWS},
+        planner={"min_separation_m": SEPARATION_M, "move_rule": "optimal"},
+    )
+
+
+def _multi_targets() -> np.ndarray:
+    sc = Scenario.model_validate(
+        {
+            "venue": MULTI_VENUE,
+            "min_separation_m": SEPARATION_M,
+            "gateways": 2,
+            "faps": [
+                {"id": f"fap{s}", "position": p, "demand_bps": m * 1e6} for s, p, m in MULTI_FAPS
+            ],
+        }
+    )
+    return np.array(solve(sc).positions, float)
+
+
+def test_the_several_fgw_scenario_in_the_pure_core():
+    """The K-center leaves FGW 20 where it is and sends FGW 1 up the same climb: the straight
+    order is refused on the rectangle (1.5 m from FAP 2, the segment keeps 3.97 m), and the
+    detour's first leg keeps d, its leg from the waypoint d plus the arrival tolerance."""
+    from fgwp_mav.service.multi_fgw import radius_per_s_m, transition_for
+    from fgwp_mav.service.multi_path import detour_transition
+
+    targets = _multi_targets()
+    assert {tuple(np.round(t, 6)) for t in targets} == {(0.0, 0.0, 20.0), FGW20_START}, targets
+    cfg = _multi_cfg()
+    X0 = np.array([START, FGW20_START])
+    X1 = np.array([(0.0, 0.0, 20.0), FGW20_START])
+    P = np.array([p for _, p, _ in MULTI_FAPS], float)
+    a = radius_per_s_m(cfg, [20.0] * len(P))
+    tr = transition_for(X0, X1, P, a, SEPARATION_M)
+    assert not tr.separation_ok and tr.min_fgw_fap_m == pytest.approx(1.5), tr
+    det = detour_transition(
+        X0, X1, P, a, SEPARATION_M, MULTI_VENUE["min"], MULTI_VENUE["max"], clearance_m=0.3
+    )
+    assert det is not None and det.separation_ok and list(det.waypoints) == [0], det
+    (w,) = det.waypoints[0]
+    assert leg_clearance_m(START, w, P).min() >= SEPARATION_M
+    assert leg_clearance_m(w, X1[0], P).min() >= SEPARATION_M + 0.3
+
+
+async def _fly_multi() -> tuple[np.ndarray, np.ndarray, list[Any]]:
+    """The daemon with two FGWs against the sim: every physics step's distances from each FGW
+    to each FAP and between the FGWs, and the transitions dispatched, until both are at their
+    K-center targets."""
+    specs = [
+        VehicleSpec(1, role="fgw", start_enu_m=START),
+        VehicleSpec(20, role="fgw", start_enu_m=FGW20_START),
+    ]
+    specs += [VehicleSpec(s, start_enu_m=p, demand=Constant(m)) for s, p, m in MULTI_FAPS]
+    targets = _multi_targets()
+    fap_ids = [s for s, _, _ in MULTI_FAPS]
+    to_fap: list[np.ndarray] = []
+    between: list[float] = []
+    outcomes: list[Any] = []
+    async with daemon_and_sim(specs, _multi_cfg(), speed=3.0) as (d, sim):
+        tick = sim.tick
+
+        def recorded_tick(now: float, dt: float) -> None:  # every physics step of the sim
+            tick(now, dt)
+            g = np.array([sim.by_id[s].position_enu for s in GWS])
+            f = np.array([sim.by_id[s].position_enu for s in fap_ids])
+            to_fap.append(np.linalg.norm(g[:, None] - f[None], axis=2))
+            between.append(float(np.linalg.norm(g[0] - g[1])))
+
+        sim.tick = recorded_tick  # type: ignore[method-assign]
+        assert d.multi is not None
+        apply = d.multi.apply
+
+        async def recorded_apply(plan: Any) -> Any:
+            out = await apply(plan)
+            outcomes.append(out)
+            return out
+
+        d.multi.apply = recorded_apply  # type: ignore[method-assign]
+
+        def there() -> bool:
+            g = [sim.by_id[s].position_enu for s in GWS]
+            return all(min(np.linalg.norm(x - t) for t in targets) <= 0.05 for x in g) and bool(
+                outcomes
+            )
+
+        assert await until(there, 60.0), ([sim.by_id[s].position_enu for s in GWS], outcomes)
+    return np.array(to_fap), np.array(between), outcomes
+
+
+def test_several_fgws_a_climbing_leg_keeps_the_separation_at_every_sim_step():
+    """FGW 1 goes round a waypoint (its straight climb's rectangle comes within 1.5 m of FAP 2)
+    and at every physics step each FGW is at least the separation from every FAP and from the
+    other FGW."""
+    to_fap, between, outcomes = run(_fly_multi(), 120)
+    assert len(to_fap) > 100
+    assert float(to_fap.min()) >= SEPARATION_M, float(to_fap.min())
+    assert float(between.min()) >= SEPARATION_M
+    tr = outcomes[0].transition
+    assert list(tr.get("waypoints_enu_m", {})) == ["1"], outcomes[0]
+
+
+def test_several_fgws_the_mutant_judging_the_straight_segment_breaks_the_separation(
+    monkeypatch,
+):
+    """Mutant: the legs' clearance the straight segment's again (the detours and the phases'
+    minima): FGW 1 flies straight and the sim's way comes within the separation of FAP 2."""
+    import fgwp_mav.placement.transition as transition_mod
+    import fgwp_mav.service.multi_path as multi_path_mod
+
+    monkeypatch.setattr(transition_mod, "leg_clearance_m", segment_clearance_m)
+    monkeypatch.setattr(multi_path_mod, "leg_clearance_m", segment_clearance_m)
+    to_fap, _, outcomes = run(_fly_multi(), 120)
+    assert "waypoints_enu_m" not in outcomes[0].transition, outcomes[0]
+    assert float(to_fap[:, 0, 0].min()) < SEPARATION_M - 0.3, float(to_fap[:, 0, 0].min())
+
+
+def _monotone_way(A: np.ndarray, B: np.ndarray, rng: np.random.Generator, n: int = 60):
+    """A random monotone way from A to B: horizontal and vertical progress apart, each sorted."""
+    s, r = np.sort(rng.uniform(0, 1, n)), np.sort(rng.uniform(0, 1, n))
+    w = np.empty((n + 2, 3))
+    w[1:-1, :2] = A[:2] + s[:, None] * (B - A)[:2]
+    w[1:-1, 2] = A[2] + r * (B - A)[2]
+    w[0], w[-1] = A, B
+    return w
+
+
+def test_phase_level_holds_climbing_legs_to_their_rectangles():
+    """``placement.transition.phase_level``'s minimum distances against sampled monotone ways:
+    one FGW moving (the others points) and several moving together, each on its own random
+    monotone way at any speed; never closer than the figures. At least one leg climbs."""
+    from fgwp_mav.placement.transition import phase_level
+
+    rng = np.random.default_rng(11)
+    for _ in range(150):
+        k, n = int(rng.integers(2, 4)), int(rng.integers(1, 6))
+        X0, X1 = rng.uniform(-20, 20, (k, 3)), rng.uniform(-20, 20, (k, 3))
+        P = rng.uniform(-20, 20, (n, 3))
+        if rng.uniform() < 0.5:  # one FGW moving, the others hold
+            mover = int(rng.integers(k))
+            X1 = X0.copy()
+            X1[mover] = rng.uniform(-20, 20, 3)
+        ph = phase_level(X0, X1, np.ones(k), P, np.ones(n), curved_legs=True)
+        ways = [_monotone_way(X0[i], X1[i], rng) for i in range(k)]
+        fap = min(float(np.linalg.norm(P[:, None] - w[None], axis=2).min()) for w in ways)
+        assert ph.min_fgw_fap_m <= fap * (1 + 1e-9) + 1e-9, (ph, fap)
+        for i in range(k):
+            for j in range(i + 1, k):
+                # any instant of one against any instant of the other (any speeds)
+                d = float(np.linalg.norm(ways[i][:, None] - ways[j][None], axis=2).min())
+                assert ph.min_fgw_fgw_m <= d * (1 + 1e-9) + 1e-9, (ph, d)
+
+
+def test_level_and_vertical_legs_keep_the_exact_straight_figures(monkeypatch):
+    """On level and vertical legs ``phase_level`` does not consult the rectangles at all (the
+    figures are the exact ones of the straight flights, as before), and its FGW-FAP figure is
+    the segments' clearance."""
+    import fgwp_mav.placement.transition as transition_mod
+
+    def never(*a: Any, **k: Any) -> Any:
+        raise AssertionError("a rectangle on a straight leg")
+
+    monkeypatch.setattr(transition_mod, "leg_clearance_m", never)
+    monkeypatch.setattr(transition_mod, "legs_clearance_m", never)
+    rng = np.random.default_rng(12)
+    for _ in range(100):
+        k, n = int(rng.integers(2, 4)), int(rng.integers(1, 6))
+        X0, P = rng.uniform(-20, 20, (k, 3)), rng.uniform(-20, 20, (n, 3))
+        X1 = rng.uniform(-20, 20, (k, 3))
+        vertical = rng.uniform(size=k) < 0.5
+        X1[vertical, :2] = X0[vertical, :2]
+        X1[~vertical, 2] = X0[~vertical, 2]
+        ph = transition_mod.phase_level(X0, X1, np.ones(k), P, np.ones(n), curved_legs=True)
+        seg = min(float(segment_clearance_m(X0[i], X1[i], P).min()) for i in range(k))
+        assert ph.min_fgw_fap_m == pytest.approx(seg, rel=1e-9, abs=1e-9)
+
+
+def test_plan_transition_judges_a_climbing_leg_on_its_rectangle():
+    """``plan_transition(curved_legs=True)``: the one-FGW climb past FAP 2 breaks the separation
+    (1.5 m), though its straight flight (the model without ``curved_legs``) keeps 3.97 m."""
+    from fgwp_mav.placement.transition import plan_transition
+
+    P = np.array([p for _, p, _ in FAPS], float)
+    X0, X1 = np.array([START]), np.array([(0.0, 0.0, 20.0)])
+    straight = plan_transition(X0, X1, 1.0, P, np.ones(len(P)), SEPARATION_M)
+    curved = plan_transition(X0, X1, 1.0, P, np.ones(len(P)), SEPARATION_M, curved_legs=True)
+    assert straight.separation_ok and straight.min_fgw_fap_m == pytest.approx(3.972986, abs=1e-6)
+    assert not curved.separation_ok and curved.min_fgw_fap_m == pytest.approx(1.5)

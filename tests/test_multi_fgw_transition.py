@@ -67,9 +67,11 @@ REASSIGN_SEPARATION_M = 1.0
 # Scenario "order": three pairs of FAPs at y = +-6 m, so the K-center's FGWs sit on the x axis.
 # After the change one target is just west of FGW 8's start (x 20.3 m, FGW 8 at 21 m), the other
 # east (x 32 m). The cheapest straight flight (FGW 1 to x 20.3 m first, 7.8 dBm, the start's need)
-# passes 0.7 m from FGW 8; its safe order (FGW 8 first) needs 10.8 dBm. The dispatcher flies the
-# other matching at 7.8 dBm instead: FGW 1 to x 32 m first, round one waypoint above FGW 8 (5.9 m
-# from it at the closest), then FGW 8 0.7 m west.
+# passes 0.7 m from FGW 8; its safe order (FGW 8 first) needs 10.8 dBm, and the dispatcher flies
+# it. (The other matching, FGW 1 to x 32 m round a waypoint 12 m above FGW 8, would cost 7.8 dBm,
+# but its leg down from the waypoint is curved, and the rectangle of its monotone ways holds FGW 8
+# itself: an autopilot that descends first flies into it. The dispatcher judges a leg on that
+# rectangle, placement.legs.leg_clearance_m.)
 ORDER_FAPS = [
     (2, (32.0, -6.0, 10.0), 5.0, 45.0),
     (3, (32.0, 6.0, 10.0), 5.0, 45.0),
@@ -548,27 +550,30 @@ def test_mutant_frozen_assignment_over_holds_but_cannot_under_serve(monkeypatch)
 
 def test_the_order_scenario_in_the_pure_core(monkeypatch):
     """The figures the order tests rely on, from the dispatcher's own choice: the cheapest straight
-    flight (FGW 1 to the target next to FGW 8, first) passes 0.7 m from FGW 8, its safe order
-    needs 3 dB more, and the dispatcher flies the other matching round a waypoint at the cheapest
-    flight's power, keeping the 3 m from FGW 8; the mutant blind to FGW-FGW distances flies the
-    straight one. (With detours in the matching no robust scenario was found in which the
-    dispatcher flies the other order of the same matching: the other matching round a waypoint
-    avoids the conflict at about the cheaper order's power; the random cases found relied on a
-    detour being refused, an FGW starting within the separation plus the arrival tolerance of a
-    FAP, and changed under centimetre perturbations.)"""
+    flight (FGW 1 to the target next to FGW 8, first) passes 0.7 m from FGW 8, and the dispatcher
+    flies the safe order of the same matching (FGW 8 first), 3 dB dearer, keeping the 3 m from
+    FGW 8; the other matching's detour over FGW 8 is refused (its leg down from the waypoint is
+    curved, and the rectangle of its ways holds FGW 8); the mutant blind to FGW-FGW distances flies
+    the cheapest straight flight."""
+    from fgwp_mav.placement.legs import leg_clearance_m
+
     f = pure_core(ORDER_FAPS, ORDER_SEPARATION_M)
-    near = f.end_m[::-1]  # FGW 1 to the target just west of FGW 8's start
+    near = f.end_m  # FGW 1 to the target just west of FGW 8's start
+    assert near[0][0] == pytest.approx(20.305, abs=0.01) and near[1][0] == pytest.approx(32.0), (
+        "the dispatcher's own choice should send FGW 1 to the target next to FGW 8",
+        f,
+    )
     first = real_phase_level(f.start_m, np.array([near[0], f.start_m[1]]), np.ones(2), f.fap_m, f.a)
     assert first.min_fgw_fgw_m < 1.0, first  # FGW 1 first passes 0.7 m from FGW 8
     cheapest = _db(sequential_level_s(f.start_m, near, [0, 1], f.fap_m, f.a))
     safe_order = _db(sequential_level_s(f.start_m, near, [1, 0], f.fap_m, f.a))
     assert safe_order >= cheapest + 2.0, (cheapest, safe_order)
-    assert f.waypoints and f.min_fgw_fgw_m >= ORDER_SEPARATION_M + 1.0, (
-        "the dispatcher's own choice should go round FGW 8 (a detour of the other matching)",
-        f,
-    )
-    assert f.need_dbm <= cheapest + 1e-9, ("the detour should cost no more than the bad order", f)
-    assert f.order == [0, 1] and list(f.waypoints) == [0], f
+    assert f.order == [1, 0] and not f.waypoints, ("FGW 8 first, both straight", f)
+    assert f.need_dbm == pytest.approx(safe_order, abs=1e-9), f
+    assert f.min_fgw_fgw_m >= ORDER_SEPARATION_M, f
+    # the detour of the other matching the dispatcher flew before it judged legs on their
+    # rectangles: down from 12 m above FGW 8 to x 32 m, a way that descends first meets FGW 8
+    assert leg_clearance_m((13.0, 0.0, 22.0), (32.0, 0.0, 10.0), f.start_m[1:])[0] == 0.0
     g = _mutated_core(
         monkeypatch, "phase_level", blind_to_other_fgws, ORDER_FAPS, ORDER_SEPARATION_M
     )
@@ -580,12 +585,12 @@ def test_the_order_scenario_in_the_pure_core(monkeypatch):
 
 def test_fgw_order_keeps_the_fgw_fgw_separation_at_every_sim_step():
     """The cheapest straight flight (FGW 1 first, to just west of FGW 8) would bring FGW 1 within
-    0.7 m of FGW 8; the dispatcher flies FGW 1 to the other target round a waypoint above FGW 8
-    first, then FGW 8, and the FGWs stay at least the 3 m separation apart at every sim step,
-    with make-before-break as above (the need includes the detour's legs)."""
+    0.7 m of FGW 8; the dispatcher flies FGW 8 first, then FGW 1, and the FGWs stay at least the
+    3 m separation apart at every sim step, with make-before-break as above (the need of that
+    order, 10.8 dBm)."""
     v = verdict(run(fly(ORDER_FAPS, ORDER_SEPARATION_M), 120), ORDER_FAPS)
-    assert v.transition["order"] == [1, 8], v
-    assert list(v.transition.get("waypoints_enu_m", {})) == ["1"], v
+    assert v.transition["order"] == [8, 1], v
+    assert "waypoints_enu_m" not in v.transition, v
     assert v.need_dbm == pytest.approx(v.transition["needed_dbm"], abs=2e-3)
     assert_make_before_break(v, ORDER_SEPARATION_M)
 

@@ -20,6 +20,17 @@ instants, evaluated exactly.
 :func:`plan_transition` compares moving the FGWs together with moving them one after the other
 (every order), keeps the plans whose paths keep the separation (FGW-FAP and FGW-FGW, exact
 minima of the same piecewise quadratics) and returns the cheapest.
+
+**Separation on a leg that climbs.** PX4, ArduPilot and the sim limit the horizontal and the
+vertical motion apart, so a leg that climbs (or descends) while it moves horizontally is curved,
+somewhere in the rectangle of its horizontal segment and its vertical interval
+(:mod:`.legs`). Its FGW-FAP distance is then the distance to that rectangle
+(:func:`~.legs.leg_clearance_m`), and its distance to another FGW, holding or moving in the same
+phase, the distance between the two rectangles (:func:`~.legs.legs_clearance_m`: whatever the
+speeds and the curves; with one FGW moving at a time, as the service flies, the other is a
+point). Level and vertical legs are straight and keep the exact figures above. The rectangles
+are used with ``curved_legs`` (:func:`phase_level`, :func:`plan_transition`), as the service
+judges every flight; without it the figures are those of straight flights at the given speeds.
 """
 
 from __future__ import annotations
@@ -30,6 +41,8 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
+
+from .legs import leg_clearance_m, legs_clearance_m
 
 _MAX_ORDERS_K = 5  # beyond this many moving FGWs only "together" and the given order are tried
 
@@ -42,8 +55,8 @@ class PhaseLevel:
     worst_time_s: float  # an instant (from the phase's start) where it is reached
     worst_fap: int
     duration_s: float
-    min_fgw_fap_m: float
-    min_fgw_fgw_m: float
+    min_fgw_fap_m: float  # the closest FGW-FAP distance (curved_legs: a climbing leg's rectangle)
+    min_fgw_fgw_m: float  # the closest FGW-FGW distance (curved_legs: the legs' rectangles)
 
 
 @dataclass(frozen=True)
@@ -96,10 +109,16 @@ def phase_level(
     speed_m_s: NDArray[np.float64],
     points_m: NDArray[np.float64],
     radius_per_s_m: NDArray[np.float64],
+    *,
+    curved_legs: bool = False,
 ) -> PhaseLevel:
     """The exact worst level while every FGW flies from ``start_m[k]`` to ``end_m[k]`` at
     ``speed_m_s[k]`` (all leaving at once; an FGW with ``start == end`` holds), with the exact
-    minimum FGW-FAP and FGW-FGW distances on the way (see the module docstring)."""
+    minimum FGW-FAP and FGW-FGW distances on the way (see the module docstring). With
+    ``curved_legs`` (how the service judges a flight: PX4, ArduPilot and the sim do not fly a
+    climbing leg straight) a leg that climbs while it moves horizontally is held to its
+    rectangle instead, its figures lower bounds of every monotone way's (the module docstring);
+    level and vertical legs keep the exact figures."""
     X0 = np.asarray(start_m, dtype=float).reshape(-1, 3)
     X1 = np.asarray(end_m, dtype=float).reshape(-1, 3)
     v = np.broadcast_to(np.asarray(speed_m_s, dtype=float), (len(X0),))
@@ -167,6 +186,13 @@ def phase_level(
             t_star = float(np.clip(-(e @ w) / ww, ta, tb)) if ww > 0 else ta
             r = e + w * t_star
             min_fgw = min(min_fgw, float(np.sqrt(r @ r)))
+    # legs that climb while they move horizontally are curved: their rectangles
+    climbs = ((X1 - X0)[:, :2] != 0).any(axis=1) & ((X1 - X0)[:, 2] != 0) & curved_legs
+    for kk in np.nonzero(climbs)[0] if len(P) else ():
+        min_fap = min(min_fap, float(leg_clearance_m(X0[kk], X1[kk], P).min()))
+    for kk, ll in pairs:
+        if climbs[kk] or climbs[ll]:
+            min_fgw = min(min_fgw, legs_clearance_m(X0[kk], X1[kk], X0[ll], X1[ll]))
     return PhaseLevel(best_s, best_t, best_i, duration, min_fap, min_fgw)
 
 
@@ -182,7 +208,7 @@ def transition_power_dbm(
     return 20.0 * math.log10(s) if s > 0 else -math.inf
 
 
-def _evaluate(phases, X0, X1, v, P, a, d) -> TransitionPlan:
+def _evaluate(phases, X0, X1, v, P, a, d, curved_legs=False) -> TransitionPlan:
     cur = X0.copy()
     level, worst_phase, worst_t, worst_i = -math.inf, 0, 0.0, -1
     elapsed = 0.0
@@ -190,7 +216,7 @@ def _evaluate(phases, X0, X1, v, P, a, d) -> TransitionPlan:
     for n_phase, group in enumerate(phases):
         nxt = cur.copy()
         nxt[list(group)] = X1[list(group)]
-        ph = phase_level(cur, nxt, v, P, a)
+        ph = phase_level(cur, nxt, v, P, a, curved_legs=curved_legs)
         if ph.level_s > level:
             level, worst_phase, worst_t, worst_i = (
                 ph.level_s,
@@ -223,6 +249,8 @@ def plan_transition(
     points_m: NDArray[np.float64],
     radius_per_s_m: NDArray[np.float64],
     min_separation_m: float,
+    *,
+    curved_legs: bool = False,
 ) -> TransitionPlan:
     """The cheapest way to fly the FGWs to ``end_m``: together, or one after the other.
 
@@ -230,7 +258,9 @@ def plan_transition(
     (an FGW within ``min_separation_m`` of a FAP or of another FGW at some instant) are kept
     only when no plan keeps it (then ``separation_ok`` is False and the caller must not fly
     it). Among the rest the lowest power wins; on a tie (1e-9 dB) the shorter plan. With more
-    than five moving FGWs only "together" and the index order are compared.
+    than five moving FGWs only "together" and the index order are compared. ``curved_legs``:
+    the separation of a climbing leg judged on its rectangle (:func:`phase_level`), as PX4,
+    ArduPilot and the sim fly it.
     """
     X0 = np.asarray(start_m, dtype=float).reshape(-1, 3)
     X1 = np.asarray(end_m, dtype=float).reshape(-1, 3)
@@ -240,11 +270,12 @@ def plan_transition(
     P = np.asarray(points_m, dtype=float).reshape(-1, 3)
     a = np.asarray(radius_per_s_m, dtype=float)
     movers = [k for k in range(len(X0)) if np.any(X0[k] != X1[k])]
-    plans = [_evaluate([tuple(movers)], X0, X1, v, P, a, min_separation_m)]
+    plans = [_evaluate([tuple(movers)], X0, X1, v, P, a, min_separation_m, curved_legs)]
     if len(movers) > 1:
         orders = itertools.permutations(movers) if len(movers) <= _MAX_ORDERS_K else [tuple(movers)]
         plans += [
-            _evaluate([(k,) for k in order], X0, X1, v, P, a, min_separation_m) for order in orders
+            _evaluate([(k,) for k in order], X0, X1, v, P, a, min_separation_m, curved_legs)
+            for order in orders
         ]
     ok = [p for p in plans if p.separation_ok] or plans
     return min(ok, key=lambda p: (round(p.power_dbm, 9), p.duration_s))

@@ -147,8 +147,9 @@ def transition_for(
 ) -> MultiTransition:
     """The cheapest speed-independent flight from ``start_m`` to ``end_m`` (see the module
     docstring): one FGW at a time, every order of the moving FGWs compared (exact levels and
-    separations by :func:`phase_level`); among the orders that keep the separation the lowest
-    level wins, else the lowest level is returned with ``separation_ok`` False."""
+    separations by :func:`phase_level`, a climbing leg's separation on its rectangle:
+    ``curved_legs``); among the orders that keep the separation the lowest level wins, else the
+    lowest level is returned with ``separation_ok`` False."""
     X0, X1 = np.asarray(start_m, float).reshape(-1, 3), np.asarray(end_m, float).reshape(-1, 3)
     P = np.asarray(fap_m, float).reshape(-1, 3)
     movers = [k for k in range(len(X0)) if float(np.linalg.norm(X1[k] - X0[k])) > MOVE_EPS_M]
@@ -164,7 +165,7 @@ def transition_for(
         for k in order:
             nxt = cur.copy()
             nxt[k] = X1[k]
-            ph = phase_level(cur, nxt, np.ones(len(X0)), P, a)
+            ph = phase_level(cur, nxt, np.ones(len(X0)), P, a, curved_legs=True)
             level, min_fap, min_fgw = (
                 max(level, ph.level_s),
                 min(min_fap, ph.min_fgw_fap_m),

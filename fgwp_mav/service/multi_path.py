@@ -8,10 +8,13 @@ like the FAPs. FGW k flies straight when that keeps ``d`` from every FAP and eve
 otherwise one waypoint is tried on rings of radius d, 2d, 3d, 4d around the midpoint of its
 segment (eight directions each, clipped to the venue). Every leg is a phase of its own, so the
 power held is the exact per-phase level of :func:`~fgwp_mav.placement.transition.phase_level`
-on every leg, and a detour's leg counts as safe only when that function's exact minimum
-distances keep ``d`` plus ``clearance_m`` (the dispatcher passes its arrival tolerance: the FGW
-turns for the next leg anywhere that close to the waypoint, and from there its straight way to
-the target stays within that distance of the planned leg). Among the safe waypoints of a phase
+on every leg. A leg's clearance is the moving FGW's distance to the rectangle of every monotone
+way along it (:func:`~fgwp_mav.placement.legs.leg_clearance_m`: PX4, ArduPilot and the sim fly a
+leg that climbs on a curved way), from every FAP and every holding FGW, and a detour's leg
+counts as safe only when it keeps ``d`` plus ``clearance_m`` (the dispatcher passes its arrival
+tolerance: the FGW turns for the next leg anywhere that close to the waypoint, and from there
+every point of its way stays within that distance of the planned leg's rectangle). Among the
+safe waypoints of a phase
 the lowest power wins (the level rounded up to ``level_step_db``, the radio's step: the power
 the UAVs are really raised to), then the largest clearance, then the shorter way round; among
 the orders, the lowest level.
@@ -27,7 +30,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from ..placement.transition import phase_level
 from .multi_fgw import _MAX_ORDER_MOVERS, MOVE_EPS_M, MultiTransition, served_level_s
-from .path import segment_clearance_m
+from .path import leg_clearance_m
 
 Vec3 = tuple[float, float, float]
 RINGS = (1.0, 2.0, 3.0, 4.0)  # waypoint ring radii, in units of the separation
@@ -71,23 +74,27 @@ def _route(
     via: list[NDArray[np.float64]],
     P: NDArray[np.float64],
     a: NDArray[np.float64],
+    first_tol_m: float,
     tol_m: float,
 ) -> tuple[float, float, float] | None:
     """FGW k from ``cur[k]`` through ``via`` to ``end`` (the others hold): (level, min FGW-FAP,
-    min FGW-FGW), exact per leg; None when FGW k's leg comes within ``tol_m`` of a FAP or of an
-    FGW. Only the moving FGW's own legs are held to ``tol_m``: an FGW that holds (often parked by
-    the K-center exactly at the separation from a FAP) is not the flight's to keep clear, and
-    counting it would refuse every route of the others."""
+    min FGW-FGW), exact per leg; None when FGW k's first leg (from its actual position) comes
+    within ``first_tol_m`` of a FAP or of an FGW, or a leg from a waypoint within ``tol_m``
+    (each leg's clearance: its rectangle, :func:`leg_clearance_m`). Only the moving FGW's own
+    legs are held to them: an FGW that holds (often parked by the K-center exactly at the
+    separation from a FAP) is not the flight's to keep clear, and counting it would refuse every
+    route of the others."""
     level, min_fap, min_fgw = -math.inf, math.inf, math.inf
     here = cur.copy()
     others = np.delete(cur, k, axis=0)
-    for w in [*via, end]:
+    for n, w in enumerate([*via, end]):
         nxt = here.copy()
         nxt[k] = w
-        ph = phase_level(here, nxt, np.ones(len(cur)), P, a)
-        own_fap = segment_clearance_m(here[k], w, P).min() if len(P) else math.inf
-        own_fgw = segment_clearance_m(here[k], w, others).min() if len(others) else math.inf
-        if own_fap < tol_m or own_fgw < tol_m:
+        ph = phase_level(here, nxt, np.ones(len(cur)), P, a, curved_legs=True)
+        own_fap = leg_clearance_m(here[k], w, P).min() if len(P) else math.inf
+        own_fgw = leg_clearance_m(here[k], w, others).min() if len(others) else math.inf
+        tol = first_tol_m if n == 0 else tol_m
+        if own_fap < tol or own_fgw < tol:
             return None
         level = max(level, ph.level_s)
         min_fap, min_fgw = min(min_fap, own_fap), min(min_fgw, own_fgw)
@@ -108,7 +115,8 @@ def _phase(
     level_step_db: float = 0.0,
 ) -> tuple[list[Vec3], float, float, float] | None:
     """FGW k's way while the others hold: straight when safe, else the cheapest safe waypoint."""
-    straight = _route(cur, k, end, [], P, a, d_m * (1.0 - 1e-7))
+    first = d_m * (1.0 - 1e-7)
+    straight = _route(cur, k, end, [], P, a, first, first)
     if straight is not None:
         return ([], *straight)
     tol = (d_m + clearance_m) * (1.0 - 1e-7)
@@ -117,11 +125,11 @@ def _phase(
     best: tuple[tuple[float, float, float], list[Vec3], tuple[float, float, float]] | None = None
     for w in detour_waypoints(cur[k], end, d_m, box_lo, box_hi):
         if len(obstacles) and (
-            segment_clearance_m(cur[k], w, obstacles).min() < tol
-            or segment_clearance_m(w, end, obstacles).min() < tol
+            leg_clearance_m(cur[k], w, obstacles).min() < tol
+            or leg_clearance_m(w, end, obstacles).min() < tol
         ):
             continue  # cheap screen before the exact legs
-        r = _route(cur, k, end, [w], P, a, tol)
+        r = _route(cur, k, end, [w], P, a, tol, tol)
         if r is None:
             continue
         way = float(np.linalg.norm(w - cur[k]) + np.linalg.norm(end - w))
