@@ -188,8 +188,8 @@ def phase_level(
             min_fgw = min(min_fgw, float(np.sqrt(r @ r)))
     # legs that climb while they move horizontally are curved: their rectangles
     climbs = ((X1 - X0)[:, :2] != 0).any(axis=1) & ((X1 - X0)[:, 2] != 0) & curved_legs
-    for kk in np.nonzero(climbs)[0] if len(P) else ():
-        min_fap = min(min_fap, float(leg_clearance_m(X0[kk], X1[kk], P).min()))
+    for c in np.nonzero(climbs)[0].tolist() if len(P) else []:
+        min_fap = min(min_fap, float(leg_clearance_m(X0[c], X1[c], P).min()))
     for kk, ll in pairs:
         if climbs[kk] or climbs[ll]:
             min_fgw = min(min_fgw, legs_clearance_m(X0[kk], X1[kk], X0[ll], X1[ll]))
