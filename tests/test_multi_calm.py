@@ -21,6 +21,7 @@ from hypothesis import strategies as st
 
 from fgwp_mav.benchmarks.service import calm_trace
 from fgwp_mav.placement.fixed import fixed_levels_s, k_center_fixed
+from fgwp_mav.placement.legs import leg_clearance_m
 from fgwp_mav.radio import dispatch_power_dbm, k_db, required_tx_power_dbm
 from fgwp_mav.service.calm import replay_moves
 from fgwp_mav.service.config import ServiceConfig
@@ -496,3 +497,26 @@ def test_a_parked_fgw_at_the_separation_from_a_fap_does_not_refuse_the_others_de
     assert det is not None and det.waypoints, det
     fap_min, fgw_min = sampled_min_distances(X0, X1, det.waypoints, [0], P[:1])
     assert fap_min >= d + 0.5 - 1e-6 and fgw_min >= d + 0.5 - 1e-6
+
+
+def test_an_fgw_starting_within_the_arrival_tolerance_of_the_separation_can_still_detour():
+    """Only a leg that starts at a waypoint needs the arrival tolerance on top of the
+    separation (the FGW turns for the next leg anywhere that close to the waypoint); the first
+    leg starts where the FGW really is, so it keeps ``d``. FGW 0 starts 2.15 m from FAP 0
+    (``d`` 2 m, tolerance 0.3 m) with FAP 1 on its straight way: it goes round, its first leg
+    keeps 2 m, its leg from the waypoint 2.3 m. Held to 2.3 m from its start, it could never
+    leave."""
+    d, tol = 2.0, 0.3
+    P = np.array([[-2.15, 0.0, 10.0], [5.0, 0.0, 10.0]])  # behind the start, and in the way
+    a = np.ones(2)
+    X0 = np.array([[0.0, 0.0, 10.0], [0.0, 25.0, 10.0]])
+    X1 = np.array([[10.0, 0.0, 10.0], [0.0, 25.0, 10.0]])
+    assert not transition_for(X0, X1, P, a, d).separation_ok
+    det = detour_transition(X0, X1, P, a, d, VENUE["min"], VENUE["max"], clearance_m=tol)
+    assert det is not None and det.separation_ok and list(det.waypoints) == [0], det
+    (w,) = det.waypoints[0]
+    obstacles = np.vstack([P, X0[1:]])
+    assert leg_clearance_m(X0[0], w, obstacles).min() >= d * (1 - 1e-9)
+    assert leg_clearance_m(w, X1[0], obstacles).min() >= (d + tol) * (1 - 1e-9)
+    fap_min, fgw_min = sampled_min_distances(X0, X1, det.waypoints, [0], P)
+    assert fap_min >= d * (1 - 1e-9) and fgw_min >= d + tol

@@ -10,11 +10,13 @@ segment (eight directions each, clipped to the venue). Every leg is a phase of i
 power held is the exact per-phase level of :func:`~fgwp_mav.placement.transition.phase_level`
 on every leg. A leg's clearance is the moving FGW's distance to the rectangle of every monotone
 way along it (:func:`~fgwp_mav.placement.legs.leg_clearance_m`: PX4, ArduPilot and the sim fly a
-leg that climbs on a curved way), from every FAP and every holding FGW, and a detour's leg
-counts as safe only when it keeps ``d`` plus ``clearance_m`` (the dispatcher passes its arrival
-tolerance: the FGW turns for the next leg anywhere that close to the waypoint, and from there
-every point of its way stays within that distance of the planned leg's rectangle). Among the
-safe waypoints of a phase
+leg that climbs on a curved way), from every FAP and every holding FGW. The first leg, from the
+FGW's actual position, keeps ``d``; a leg that starts at a waypoint keeps ``d`` plus
+``clearance_m`` (the dispatcher passes its arrival tolerance: the FGW turns for the next leg
+anywhere that close to the waypoint, and from there every point of its way stays within that
+distance of the planned leg's rectangle). Holding the first leg to the tolerance as well would
+keep an FGW that starts between ``d`` and ``d + clearance_m`` from a FAP from ever going round
+(the straight flight from there keeps ``d`` only). Among the safe waypoints of a phase
 the lowest power wins (the level rounded up to ``level_step_db``, the radio's step: the power
 the UAVs are really raised to), then the largest clearance, then the shorter way round; among
 the orders, the lowest level.
@@ -115,21 +117,21 @@ def _phase(
     level_step_db: float = 0.0,
 ) -> tuple[list[Vec3], float, float, float] | None:
     """FGW k's way while the others hold: straight when safe, else the cheapest safe waypoint."""
-    first = d_m * (1.0 - 1e-7)
+    first = d_m * (1.0 - 1e-7)  # from the FGW's actual position
     straight = _route(cur, k, end, [], P, a, first, first)
     if straight is not None:
         return ([], *straight)
-    tol = (d_m + clearance_m) * (1.0 - 1e-7)
+    tol = (d_m + clearance_m) * (1.0 - 1e-7)  # from a waypoint, reached within clearance_m
     others = np.delete(cur, k, axis=0)
     obstacles = np.vstack([P, others]) if len(others) else P
     best: tuple[tuple[float, float, float], list[Vec3], tuple[float, float, float]] | None = None
     for w in detour_waypoints(cur[k], end, d_m, box_lo, box_hi):
         if len(obstacles) and (
-            leg_clearance_m(cur[k], w, obstacles).min() < tol
+            leg_clearance_m(cur[k], w, obstacles).min() < first
             or leg_clearance_m(w, end, obstacles).min() < tol
         ):
             continue  # cheap screen before the exact legs
-        r = _route(cur, k, end, [w], P, a, tol, tol)
+        r = _route(cur, k, end, [w], P, a, first, tol)
         if r is None:
             continue
         way = float(np.linalg.norm(w - cur[k]) + np.linalg.norm(end - w))
@@ -155,7 +157,7 @@ def detour_transition(
 ) -> MultiTransition | None:
     """The cheapest one-after-the-other flight from ``start_m`` to ``end_m`` in which every
     moving FGW flies straight or round one waypoint, keeping ``min_separation_m`` from every FAP
-    and every other FGW on every leg (plus ``clearance_m`` on a detour's legs); None when no
+    and every other FGW on every leg (plus ``clearance_m`` on a leg from a waypoint); None when no
     order has one. ``level_step_db``: see the module docstring. The transition's ``waypoints``
     are those of each FGW index that goes round (before its target)."""
     X0 = np.asarray(start_m, float).reshape(-1, 3)
