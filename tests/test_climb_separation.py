@@ -26,7 +26,12 @@ from test_service import daemon_and_sim, service_cfg
 import fgwp_mav.service.dispatcher as dispatcher_mod
 import fgwp_mav.service.path as path_mod
 from fgwp_mav import Scenario, solve
-from fgwp_mav.placement.legs import leg_clearance_m, legs_clearance_m, segment_clearance_m
+from fgwp_mav.placement.legs import (
+    leg_clearance_m,
+    leg_from_clearance_m,
+    legs_clearance_m,
+    segment_clearance_m,
+)
 from fgwp_mav.service.path import safe_path
 from sim.demand import Constant
 from sim.motion import MotionLimits, step
@@ -140,6 +145,10 @@ def test_a_climbing_move_keeps_the_separation_at_every_sim_step():
     closest = float(np.min(gaps))
     assert closest >= SEPARATION_M, (closest, paths)
     assert np.allclose(paths[0][0], START, atol=0.05) and len(paths[0][1]) == 2, paths[0]
+    # the leg from the waypoint keeps d from anywhere within the arrival tolerance (0.3 m) of it
+    P = np.array([p for _, p, _ in FAPS], float)
+    w, target = paths[0][1]
+    assert leg_from_clearance_m(w, target, P, 0.3).min() >= SEPARATION_M * (1 - 1e-9), paths[0]
 
 
 def test_the_mutant_judging_the_straight_segment_breaks_the_separation(monkeypatch):
@@ -420,3 +429,27 @@ def test_plan_transition_judges_a_climbing_leg_on_its_rectangle():
     curved = plan_transition(X0, X1, 1.0, P, np.ones(len(P)), SEPARATION_M, curved_legs=True)
     assert straight.separation_ok and straight.min_fgw_fap_m == pytest.approx(3.972986, abs=1e-6)
     assert not curved.separation_ok and curved.min_fgw_fap_m == pytest.approx(1.5)
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    a=point,
+    b=point,
+    p=st.lists(point, min_size=1, max_size=5),
+    tol=st.floats(0.0, 3.0),
+    seed=st.integers(0, 2**31),
+)
+def test_a_leg_from_anywhere_near_its_start_keeps_at_least_its_from_clearance(a, b, p, tol, seed):
+    """``leg_from_clearance_m`` against random monotone ways to b from random starts within
+    ``tol`` of a: never closer; at most the planned leg's clearance, equal with ``tol`` 0."""
+    A, B, P = np.array(a), np.array(b), np.array(p)
+    bound = leg_from_clearance_m(A, B, P, tol)
+    assert np.all(bound <= leg_clearance_m(A, B, P) + 1e-9)
+    assert np.allclose(leg_from_clearance_m(A, B, P, 0.0), leg_clearance_m(A, B, P), atol=1e-9)
+    rng = np.random.default_rng(seed)
+    for _ in range(5):
+        e = rng.normal(size=3)
+        e *= tol * rng.uniform() ** (1 / 3) / max(float(np.linalg.norm(e)), 1e-12)
+        way = _monotone_way(A + e, B, rng)
+        closest = np.linalg.norm(P[:, None, :] - way[None], axis=2).min(axis=1)
+        assert np.all(bound <= closest + 1e-9), (bound, closest, e)

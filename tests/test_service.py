@@ -407,6 +407,23 @@ def test_path_keeps_the_separation_or_detours_or_refuses():
     assert safe_path((0, 0, 10), (5, 0, 10), [(0.5, 0, 10)], 1.0, lo, hi) == [(5.0, 0.0, 10.0)]
 
 
+def test_the_leg_from_the_waypoint_is_judged_from_anywhere_within_the_arrival_tolerance():
+    """The dispatcher sends the target once the FGW is within ``arrival_tolerance_m`` of the
+    waypoint, so the leg from the waypoint must keep the separation from anywhere that close to
+    it (``leg_from_clearance_m``); the first leg, from where the FGW really is, the separation."""
+    from fgwp_mav.placement.legs import leg_clearance_m, leg_from_clearance_m
+    from fgwp_mav.service.path import safe_path
+
+    lo, hi = (-7.5, -7.5, 5.0), (7.5, 7.5, 25.0)
+    a, b, fap = (-5.0, 0.0, 10.0), (5.0, 0.0, 10.0), [(0.0, 0.2, 10.0)]
+    bare = safe_path(a, b, fap, 1.0, lo, hi)  # the first waypoint that keeps 1 m as planned
+    assert bare is not None and leg_from_clearance_m(bare[0], b, fap, 0.3)[0] < 1.0
+    path = safe_path(a, b, fap, 1.0, lo, hi, 0.3)
+    assert path is not None and len(path) == 2 and path[-1] == b and path[0] != bare[0]
+    assert leg_clearance_m(a, path[0], fap)[0] >= 1.0
+    assert leg_from_clearance_m(path[0], b, fap, 0.3)[0] >= 1.0 * (1 - 1e-9)
+
+
 def test_daemon_detours_around_a_fap_on_the_way():
     async def main():
         specs = [

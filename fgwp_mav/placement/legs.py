@@ -10,6 +10,8 @@ directions. A point's distance to it is therefore
 clearance of the leg, at most the straight segment's (:func:`segment_clearance_m`), the same to
 the bit on a level or a vertical leg (the rectangle is then the segment). Two legs flown at the
 same time: the distance between their rectangles (:func:`legs_clearance_m`), whatever the speeds.
+A leg that starts anywhere within a tolerance of its planned start (the FGW turned for it there):
+:func:`leg_from_clearance_m`.
 """
 
 from __future__ import annotations
@@ -88,3 +90,36 @@ def legs_clearance_m(a1: ArrayLike, b1: ArrayLike, a2: ArrayLike, b2: ArrayLike)
     lo2, hi2 = sorted((float(a2[2]), float(b2[2])))
     dz = max(0.0, lo2 - hi1, lo1 - hi2)
     return float(np.hypot(dh, dz))
+
+
+def leg_from_clearance_m(
+    a: ArrayLike, b: ArrayLike, points: ArrayLike, tol_m: float
+) -> NDArray[np.float64]:
+    """Distance from each point to every monotone way to ``b`` from anywhere within ``tol_m`` of
+    ``a`` (a leg that starts where the FGW turned, anywhere that close to its waypoint), at most
+    :func:`leg_clearance_m` and equal to it with ``tol_m`` 0. From ``a + e`` the way's point at
+    horizontal progress ``s`` and vertical progress ``r`` is the planned one moved by
+    ``((1 - s) e_h, (1 - r) e_z)``: horizontally in the convex hull of the disk of radius
+    ``tol_m`` round ``a_h`` and ``b_h`` (the union of the disks of radius ``(1 - s) tol_m`` along
+    the segment), vertically in the hull of ``[a_z - tol_m, a_z + tol_m]`` and ``b_z``; the
+    distance to the product of the two (a superset: each deviation up to ``tol_m``) is returned.
+    So the margin shrinks to nothing at ``b``, where the FGW stops on the target."""
+    a, b, P = np.asarray(a, float), np.asarray(b, float), np.asarray(points, float).reshape(-1, 3)
+    t = float(tol_m)
+    u = P[:, :2] - a[:2]
+    v = b[:2] - a[:2]
+    L = float(np.hypot(v[0], v[1]))
+    if L <= t:  # the hull is the disk
+        dh = np.maximum(np.hypot(u[:, 0], u[:, 1]) - t, 0.0)
+    else:
+        # min over lam in [0, 1] of |u - lam v| - (1 - lam) t (convex): the stationary point
+        # where the way's direction makes the angle acos(t / L) with v, clipped
+        along = u @ v / L
+        across = np.abs(u[:, 0] * v[1] - u[:, 1] * v[0]) / L
+        c = t / L
+        lam = np.clip((along - c * across / np.sqrt(1.0 - c * c)) / L, 0.0, 1.0)
+        off = u - lam[:, None] * v
+        dh = np.maximum(np.hypot(off[:, 0], off[:, 1]) - (1.0 - lam) * t, 0.0)
+    lo, hi = min(float(a[2]) - t, float(b[2])), max(float(a[2]) + t, float(b[2]))
+    dz = np.maximum(np.maximum(lo - P[:, 2], P[:, 2] - hi), 0.0)
+    return np.hypot(dh, dz)

@@ -13,7 +13,9 @@ least the smaller of its two end SNRs, both of which serve it.
 **Separation on the way** (:mod:`path`): the straight path is used when it keeps the minimum
 separation from every FAP; otherwise the FGW goes round through one waypoint, with every UAV at
 ``p_max`` for the way round (the waypoint is outside the convexity argument); with no safe path
-it stays where it is and the dispatch says so.
+it stays where it is and the dispatch says so. A leg's clearance is judged on the rectangle of
+every monotone way along it (a leg that climbs is curved), the leg from the waypoint from
+anywhere within the arrival tolerance of it (the FGW turns for the target anywhere that close).
 
 **Hysteresis**: no re-dispatch when the FGW would move less than ``move_threshold_m`` and the power
 would change by less than ``power_threshold_db``.
@@ -281,6 +283,7 @@ class Dispatcher:
                 self.cfg.planner.min_separation_m,
                 self.cfg.venue.min,
                 self.cfg.venue.max,
+                self.cfg.dispatch.arrival_tolerance_m,  # clearance_m: it turns that close
             )
         )
         if path is None:

@@ -14,8 +14,13 @@ to the bit.
 
 The straight leg is used when its clearance keeps ``d`` from every FAP; otherwise one waypoint is
 searched around the segment's midpoint (rings of radius d, 2d, 3d, 4d, eight directions each,
-inside the venue) such that both legs keep the separation. FAPs already closer than ``d`` to the
-start are not held against the path (the FGW can only move away from them).
+inside the venue) such that both legs keep the separation. The first leg starts where the FGW
+really is; the leg from the waypoint starts wherever the FGW turned for the target, anywhere
+within ``clearance_m`` of it (the dispatcher passes its arrival tolerance), so it is judged on
+every way from there (:func:`~fgwp_mav.placement.legs.leg_from_clearance_m`: the margin is
+``clearance_m`` at the waypoint and none at the target, where the FGW stops). FAPs already closer
+than ``d`` to the start are not held against the first leg (the FGW can only move away from
+them); the leg from the waypoint keeps every FAP clear.
 """
 
 from __future__ import annotations
@@ -23,9 +28,20 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike
 
-from ..placement.legs import leg_clearance_m, legs_clearance_m, segment_clearance_m
+from ..placement.legs import (
+    leg_clearance_m,
+    leg_from_clearance_m,
+    legs_clearance_m,
+    segment_clearance_m,
+)
 
-__all__ = ["leg_clearance_m", "legs_clearance_m", "safe_path", "segment_clearance_m"]
+__all__ = [
+    "leg_clearance_m",
+    "leg_from_clearance_m",
+    "legs_clearance_m",
+    "safe_path",
+    "segment_clearance_m",
+]
 
 
 def safe_path(
@@ -35,14 +51,16 @@ def safe_path(
     d_m: float,
     box_lo: ArrayLike,
     box_hi: ArrayLike,
+    clearance_m: float = 0.0,
 ) -> list[tuple[float, float, float]] | None:
     """Waypoints from ``start`` to ``target`` (the last is the target), or None when neither the
     straight leg nor any one-waypoint detour keeps ``d_m`` from every FAP (each leg's clearance:
-    :func:`leg_clearance_m`)."""
+    :func:`leg_clearance_m`; the leg from the waypoint from anywhere within ``clearance_m`` of it,
+    :func:`leg_from_clearance_m`; see the module docstring)."""
     a, b = np.asarray(start, float), np.asarray(target, float)
-    P = np.asarray(faps, float).reshape(-1, 3)
-    P = P[
-        np.linalg.norm(P - a, axis=1) >= d_m * (1 - 1e-9)
+    every = np.asarray(faps, float).reshape(-1, 3)
+    P = every[
+        np.linalg.norm(every - a, axis=1) >= d_m * (1 - 1e-9)
     ]  # already too close: moving away is all we can do
     tgt = tuple(float(x) for x in b)
     tol = d_m * (1 - 1e-9)
@@ -60,6 +78,9 @@ def safe_path(
     for r in (1.0, 2.0, 3.0, 4.0):
         for ang in np.linspace(0.0, 2 * np.pi, 8, endpoint=False):
             w = np.clip(mid + r * d_m * (np.cos(ang) * v1 + np.sin(ang) * v2), lo, hi)
-            if leg_clearance_m(a, w, P).min() >= tol and leg_clearance_m(w, b, P).min() >= tol:
+            if (
+                leg_clearance_m(a, w, P).min() >= tol
+                and leg_from_clearance_m(w, b, every, clearance_m).min() >= tol
+            ):
                 return [tuple(float(x) for x in w), tgt]  # type: ignore[list-item]
     return None
