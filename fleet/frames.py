@@ -54,17 +54,26 @@ def enu_to_geodetic(p: EnuPoint, origin: GeoPoint) -> GeoPoint:
 MAX_ABS_ALT_M = 20_000.0
 
 
-def plausible_geo(lat_deg: float, lon_deg: float, alt_amsl_m: float) -> str | None:
-    """``None`` when a reported position is usable, else the reason (names the field)."""
+def implausible_geo_field(
+    lat_deg: float, lon_deg: float, alt_amsl_m: float
+) -> tuple[str, str] | None:
+    """``None`` when a reported position is usable, else (the field at fault: ``lat``, ``lon`` or
+    ``alt``, the reason naming it)."""
     for name, v in (("lat", lat_deg), ("lon", lon_deg), ("alt", alt_amsl_m)):
         if not math.isfinite(v):
-            return f"{name} is not finite"
+            return name, f"{name} is not finite"
     if not -90.0 <= lat_deg <= 90.0:
-        return f"lat {lat_deg:.7f} out of [-90, 90]"
+        return "lat", f"lat {lat_deg:.7f} out of [-90, 90]"
     if not -180.0 <= lon_deg <= 180.0:
-        return f"lon {lon_deg:.7f} out of [-180, 180]"
+        return "lon", f"lon {lon_deg:.7f} out of [-180, 180]"
     if abs(alt_amsl_m) > MAX_ABS_ALT_M:
-        return f"alt {alt_amsl_m:.1f} m beyond +/-{MAX_ABS_ALT_M:.0f} m"
+        return "alt", f"alt {alt_amsl_m:.1f} m beyond +/-{MAX_ABS_ALT_M:.0f} m"
     if lat_deg == 0.0 and lon_deg == 0.0:
-        return "lat/lon are both 0 (no fix)"
+        return "lat", "lat/lon are both 0 (no fix)"
     return None
+
+
+def plausible_geo(lat_deg: float, lon_deg: float, alt_amsl_m: float) -> str | None:
+    """``None`` when a reported position is usable, else the reason (names the field)."""
+    bad = implausible_geo_field(lat_deg, lon_deg, alt_amsl_m)
+    return None if bad is None else bad[1]

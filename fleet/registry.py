@@ -18,9 +18,16 @@ re-classification. Two different AUTOPILOT_VERSION uids for one system id are an
 and :meth:`Registry.identity_conflict` refuses that system to every command path until
 :meth:`Registry.resolve_identity` (an operator's decision).
 
-Implausible values (NaN, out-of-range lat/lon/alt, negative or non-finite demand, a demand above
-``max_demand_mbps``) are dropped and counted in :attr:`Registry.counters`, and logged naming the
-system (rate-limited, with a count of what was suppressed).
+Implausible values (NaN, out-of-range lat/lon/alt, a home altitude (``relative_alt``) beyond
++/-20 km, negative or non-finite demand, a demand above ``max_demand_mbps``) are dropped, counted
+in :attr:`Registry.counters` (by kind) and :attr:`Registry.invalid` (by message and field: the
+daemon's ``fgwp_input_invalid_total``), and logged naming the message and field, the system and
+the address it came from (rate-limited per system, message and field, with a count of what was
+suppressed). So are enum values outside their enum (EXTENDED_SYS_STATE.landed_state,
+GPS_RAW_INT.fix_type: the last valid value is kept; a fix_type of 200 is no 3D fix). Status texts
+are logged with their control characters escaped (a text is the vehicle's, not a line of our
+log); one that was not UTF-8 or held control characters, or a severity outside MAV_SEVERITY, is
+counted the same way.
 
 Waiting on state: ``await registry.wait_for(predicate, timeout_s)`` returns as soon as a message
 the registry applied (or a vehicle lost) makes ``predicate()`` true, without polling; with no one
@@ -40,7 +47,7 @@ from typing import Any, Generic, TypeVar
 
 from pymavlink.dialects.v20 import common as mavlink2
 
-from .frames import EnuPoint, GeoPoint, geodetic_to_enu, plausible_geo
+from .frames import MAX_ABS_ALT_M, EnuPoint, GeoPoint, geodetic_to_enu, implausible_geo_field
 from .link import Address, MavLink
 from .listeners import notify
 from .modes import (
@@ -238,6 +245,21 @@ class _Waiter:
         self.predicate, self.future, self.system_id = predicate, future, system_id
 
 
+def where(addr: Any) -> str:
+    """A peer's address as logged: ``HOST:PORT`` (anything else as it is)."""
+    if isinstance(addr, tuple) and len(addr) >= 2:
+        return f"{addr[0]}:{addr[1]}"
+    return str(addr)
+
+
+def printable(text: str) -> str:
+    """``text`` with every non-printable character escaped (``\\x1b``, ``\\n``): what a vehicle
+    says goes into one log line, never a terminal escape or a forged second line."""
+    if text.isprintable():
+        return text
+    return "".join(c if c.isprintable() else repr(c)[1:-1] for c in text)
+
+
 class Registry:
     """Per-vehicle state built from what the link hears."""
 
@@ -272,6 +294,7 @@ class Registry:
         self.clock = clock
         self.systems: dict[int, VehicleState] = {}
         self.counters: Counter = Counter()
+        self.invalid: Counter[tuple[str, str]] = Counter()  # (message, field) -> invalid values
         self._listeners: list[RegistryEvent] = []
         self.alarm_listeners: list[RegistryAlarm] = []
         self._flavour_warned: set[tuple[int, int]] = set()
@@ -377,16 +400,24 @@ class Registry:
             v = self.systems[sysid] = VehicleState(sysid)
         return v
 
-    def _reject(self, what: str, sysid: int, reason: str) -> None:
-        """Count a dropped value; log it at most every 10 s per system and kind (no log floods)."""
+    def _reject(
+        self, what: str, sysid: int, reason: str, message: str, fld: str, addr: Address
+    ) -> None:
+        """Count a dropped value (by kind, and by message and field); log it naming the message
+        and field, the system and its address, at most every 10 s per system, message and field
+        (no log floods)."""
         self.counters[f"invalid_{what}"] += 1
+        self.invalid[(message, fld)] += 1
         self._warn.warning(
-            (sysid, what),
-            "system %d: %s dropped: %s (%d so far)",
+            (sysid, message, fld),
+            "%s.%s from system %d at %s: %s dropped: %s (%d so far)",
+            message,
+            fld,
             sysid,
+            where(addr),
             what,
             reason,
-            self.counters[f"invalid_{what}"],
+            self.invalid[(message, fld)],
         )
 
     # --- message handlers ---
@@ -396,19 +427,19 @@ class Registry:
         if t == "HEARTBEAT":
             self._heartbeat(m, sysid, compid, now)
         elif t == "GLOBAL_POSITION_INT":
-            self._position(m, sysid, now)
+            self._position(m, sysid, now, addr)
         elif t == "POSITION_TARGET_GLOBAL_INT":
-            self._target(m, sysid, now)
+            self._target(m, sysid, now, addr)
         elif t == "NAMED_VALUE_FLOAT":
-            self._named_value(m, sysid, compid, now)
+            self._named_value(m, sysid, compid, now, addr)
         elif t == "AUTOPILOT_VERSION":
             self._autopilot_version(m, sysid, compid)
         else:
-            self._health(t, m, sysid, compid, now)
+            self._health(t, m, sysid, compid, now, addr)
         if self._waiters:
             self._notify(sysid)
 
-    def _health(self, t: str, m: Any, sysid: int, compid: int, now: float) -> None:
+    def _health(self, t: str, m: Any, sysid: int, compid: int, now: float, addr: Address) -> None:
         """Battery, GPS, sensors, landed state (the autopilot's) and status texts (any
         component's)."""
         v = self._system(sysid)
@@ -434,15 +465,42 @@ class Registry:
                 if cells:
                     v.battery_v = sum(cells) / 1000.0
         elif t == "GPS_RAW_INT":
+            if not 0 <= m.fix_type < mavlink2.GPS_FIX_TYPE_ENUM_END:
+                self._reject(
+                    "gps_fix",
+                    sysid,
+                    f"fix_type {m.fix_type} is no GPS_FIX_TYPE (the last fix is kept)",
+                    t,
+                    "fix_type",
+                    addr,
+                )
+                return
             v.gps_fix = int(m.fix_type)
             v.satellites = int(m.satellites_visible) if m.satellites_visible != 255 else None
         elif t == "EXTENDED_SYS_STATE":
+            if not 0 <= m.landed_state < mavlink2.MAV_LANDED_STATE_ENUM_END:
+                self._reject(
+                    "landed_state",
+                    sysid,
+                    f"landed_state {m.landed_state} is no MAV_LANDED_STATE (the last one is kept)",
+                    t,
+                    "landed_state",
+                    addr,
+                )
+                return
             v.landed_state = int(m.landed_state)
         elif t == "STATUSTEXT":
             text = m.text
             if isinstance(text, (bytes, bytearray)):
                 text = text.decode("utf-8", "replace")
-            st = StatusText(int(m.severity), text.rstrip("\x00"), now)
+            text = text.rstrip("\x00")
+            if not 0 <= m.severity < mavlink2.MAV_SEVERITY_ENUM_END:
+                self.counters["invalid_statustext"] += 1
+                self.invalid[(t, "severity")] += 1  # logged below, at the nearest level
+            if "\ufffd" in text or not text.isprintable():
+                self.counters["invalid_statustext"] += 1
+                self.invalid[(t, "text")] += 1  # not UTF-8, or control characters: escaped below
+            st = StatusText(int(m.severity), text, now)
             v.statustexts.append(st)
             start, n = v.statustext_log
             if now - start >= 10.0:
@@ -450,10 +508,11 @@ class Registry:
             if n < STATUSTEXT_LOG_BURST:
                 log.log(
                     _SEVERITY_LEVEL[min(max(st.severity, 0), 7)],
-                    "system %d says (severity %d): %s",
+                    "system %d at %s says (STATUSTEXT, severity %d): %s",
                     sysid,
+                    where(addr),
                     st.severity,
-                    st.text,
+                    printable(st.text),
                 )
             else:
                 self.counters["statustext_not_logged"] += 1
@@ -519,22 +578,36 @@ class Registry:
 
     def _geo(
         self, lat_e7: int, lon_e7: int, alt_amsl_m: float
-    ) -> tuple[GeoPoint | None, str | None]:
+    ) -> tuple[GeoPoint | None, tuple[str, str] | None]:
+        """The point, or None and (the field at fault, why)."""
         lat, lon = lat_e7 * 1e-7, lon_e7 * 1e-7
-        why = plausible_geo(lat, lon, alt_amsl_m)
-        return (None, why) if why else (GeoPoint(lat, lon, alt_amsl_m), None)
+        bad = implausible_geo_field(lat, lon, alt_amsl_m)
+        return (None, bad) if bad else (GeoPoint(lat, lon, alt_amsl_m), None)
 
-    def _position(self, m: Any, sysid: int, now: float) -> None:
+    def _position(self, m: Any, sysid: int, now: float, addr: Address) -> None:
         alt = m.alt * 1e-3
-        geo, why = self._geo(m.lat, m.lon, alt)
+        geo, bad = self._geo(m.lat, m.lon, alt)
         if geo is None:
-            self._reject("position", sysid, why or "")
+            fld, why = bad or ("lat", "")
+            self._reject("position", sysid, why, "GLOBAL_POSITION_INT", fld, addr)
             return
         v = self._system(sysid)
         v.position = Timed(Position(geo, self.origin), now)
-        v.home_amsl_m = alt - m.relative_alt * 1e-3
+        home_amsl_m = alt - m.relative_alt * 1e-3
+        if abs(home_amsl_m) > MAX_ABS_ALT_M:  # the setpoints' relative altitudes come from it
+            self._reject(
+                "home",
+                sysid,
+                f"relative_alt {m.relative_alt * 1e-3:.1f} m puts home at {home_amsl_m:.1f} m "
+                f"AMSL, beyond +/-{MAX_ABS_ALT_M:.0f} m (the last home is kept)",
+                "GLOBAL_POSITION_INT",
+                "relative_alt",
+                addr,
+            )
+            return
+        v.home_amsl_m = home_amsl_m
 
-    def _target(self, m: Any, sysid: int, now: float) -> None:
+    def _target(self, m: Any, sysid: int, now: float, addr: Address) -> None:
         if m.type_mask & POSITION_IGNORE_BITS:
             self.counters["target_not_position"] += 1
             return
@@ -543,20 +616,36 @@ class Registry:
         if m.coordinate_frame == mavlink2.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT:  # above home
             if v.home_amsl_m is None or not math.isfinite(alt):
                 self._reject(
-                    "target", sysid, "relative altitude before any GLOBAL_POSITION_INT (no home)"
+                    "target",
+                    sysid,
+                    "relative altitude before any GLOBAL_POSITION_INT (no home)"
+                    if v.home_amsl_m is None
+                    else "alt is not finite",
+                    "POSITION_TARGET_GLOBAL_INT",
+                    "alt",
+                    addr,
                 )
                 return
             alt += v.home_amsl_m
         elif m.coordinate_frame != mavlink2.MAV_FRAME_GLOBAL_INT:  # AMSL
-            self._reject("target", sysid, f"coordinate_frame {m.coordinate_frame} not supported")
+            self._reject(
+                "target",
+                sysid,
+                f"coordinate_frame {m.coordinate_frame} not supported",
+                "POSITION_TARGET_GLOBAL_INT",
+                "coordinate_frame",
+                addr,
+            )
             return
-        geo, why = self._geo(m.lat_int, m.lon_int, alt)
+        geo, bad = self._geo(m.lat_int, m.lon_int, alt)
         if geo is None:
-            self._reject("target", sysid, why or "")
+            fld, why = bad or ("lat", "")
+            fld = {"lat": "lat_int", "lon": "lon_int"}.get(fld, fld)
+            self._reject("target", sysid, why, "POSITION_TARGET_GLOBAL_INT", fld, addr)
             return
         v.target = Timed(Position(geo, self.origin), now)
 
-    def _named_value(self, m: Any, sysid: int, compid: int, now: float) -> None:
+    def _named_value(self, m: Any, sysid: int, compid: int, now: float, addr: Address) -> None:
         name = m.name
         if isinstance(name, (bytes, bytearray)):
             name = name.decode("ascii", "replace")
@@ -564,7 +653,14 @@ class Registry:
             return
         value = float(m.value)
         if not math.isfinite(value) or value < 0.0:
-            self._reject("demand", sysid, f"{DEMAND_NAME} = {value!r} (must be finite and >= 0)")
+            self._reject(
+                "demand",
+                sysid,
+                f"{DEMAND_NAME} = {value!r} (must be finite and >= 0)",
+                "NAMED_VALUE_FLOAT",
+                "value",
+                addr,
+            )
             return
         if value > self.max_demand_mbps:
             self._reject(
@@ -572,6 +668,9 @@ class Registry:
                 sysid,
                 f"{DEMAND_NAME} = {value!r} above max_demand_mbps "
                 f"({self.max_demand_mbps:g}: the channel's capacity x the factor)",
+                "NAMED_VALUE_FLOAT",
+                "value",
+                addr,
             )
             return
         v = self._system(sysid)
