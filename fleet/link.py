@@ -568,6 +568,19 @@ class MavLink:
         allowed = self.config.allowed_systems
         if allowed is not None and sysid not in allowed:
             self._drop(peer, "unknown_system")
+            self._log(
+                logging.WARNING,
+                ("unknown_system", sysid),
+                "%s from system %d at %s:%s over %s dropped: system %d is not in the fleet's "
+                "configuration (gateway, access_points); %d such frames so far",
+                t,
+                sysid,
+                addr[0],
+                addr[1],
+                link,
+                sysid,
+                self.counters["unknown_system"],
+            )
             return
         if c is None:
             c = self.components[key] = ComponentLinkStats(sysid, compid, addr, now, now, link=link)
