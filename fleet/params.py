@@ -8,6 +8,13 @@ or timed out.
 
 Integer parameters travel in the float field: PX4 copies the integer's bytes (byte-wise), ArduPilot
 casts. The encoding follows the target system's flavour unless given.
+
+A PARAM_VALUE whose value cannot be a value (NaN or infinite for a REAL32, or for anything
+ArduPilot casts) is not an answer: it is dropped, counted (``counters["invalid_value"]`` and
+:attr:`ParamClient.invalid`, the daemon's ``fgwp_input_invalid_total``) and logged naming the
+parameter, the system, component and address; the write is retried, and times out with that
+reason. (Taken as a value, a NaN TX power compares as neither below nor above any power: the
+UAV would never be raised.)
 """
 
 from __future__ import annotations
@@ -24,6 +31,8 @@ from dataclasses import dataclass
 from enum import IntEnum, StrEnum
 from functools import partial
 from typing import Any
+
+from pymavlink.dialects.v20 import common as mavlink2
 
 from .link import Address, MavLink
 from .modes import Flavour
@@ -124,6 +133,9 @@ def same_value(a: float | int, b: float | int, ptype: ParamType) -> bool:
     return int(a) == int(b)
 
 
+_FLOAT_TYPES = (mavlink2.MAV_PARAM_TYPE_REAL32, mavlink2.MAV_PARAM_TYPE_REAL64)
+
+
 def _reported_type(reported: int, asked: ParamType) -> ParamType:
     """Decode with the type the vehicle says it holds (a write of the wrong type is answered
     with the old value in its own type); fall back to the type asked for."""
@@ -165,15 +177,44 @@ class ParamClient:
         # writes of each parameter holding or waiting for its lock (set_many batches only the idle)
         self._busy: Counter = Counter()
         self.last_values: dict[tuple[int, int, str], tuple[float, int, float]] = {}  # raw, type, t
+        self.invalid: Counter[tuple[str, str]] = Counter()  # (message, field) -> values dropped
+        self.last_invalid: dict[tuple[int, int, str], str] = {}  # why the last answer was unusable
         self._warn = RateLimitedLog(log, 10.0, clock=clock)
         link.subscribe(self._on_param_value, ("PARAM_VALUE",))
 
     def _on_param_value(self, m: Any, addr: Address, now: float) -> None:
         key = (m.get_srcSystem(), m.get_srcComponent(), _name(m.param_id))
+        raw = float(m.param_value)
+        if not math.isfinite(raw) and (
+            int(m.param_type) in _FLOAT_TYPES
+            or encoding_for(self.flavour_of(key[0])) is Encoding.CAST
+        ):
+            why = f"param_value {raw!r} is not finite (param_type {int(m.param_type)})"
+            self.counters["invalid_value"] += 1
+            self.invalid[("PARAM_VALUE", "param_value")] += 1
+            self.last_invalid[key] = why
+            self._warn.warning(
+                ("invalid", key),
+                "PARAM_VALUE.param_value from system %d component %d at %s:%s: %s: %s dropped "
+                "(%d so far)",
+                key[0],
+                key[1],
+                addr[0],
+                addr[1],
+                key[2],
+                why,
+                self.counters["invalid_value"],
+            )
+            return
         self.last_values[key] = (float(m.param_value), int(m.param_type), now)
         for fut in self._waiters.pop(key, ()):
             if not fut.done():
                 fut.set_result((float(m.param_value), int(m.param_type)))
+
+    def _invalid_note(self, key: tuple[int, int, str]) -> str:
+        """What a timeout's detail adds when answers came but none was usable."""
+        why = self.last_invalid.pop(key, None)
+        return f" with a usable value (the last answer: {why})" if why else ""
 
     async def _wait_value(
         self, key: tuple[int, int, str], send: Callable[[], int], timeout_s: float
@@ -292,7 +333,7 @@ class ParamClient:
                 )
                 how = "read-back"
             if got is None:
-                detail = f"no PARAM_VALUE after {attempt} attempt(s)"
+                detail = f"no PARAM_VALUE after {attempt} attempt(s)" + self._invalid_note(key)
                 continue
             held = decode_value(got[0], _reported_type(got[1], ptype), enc)
             kept = held
@@ -376,7 +417,7 @@ class ParamClient:
             None,
             tries,
             self.clock() - t0,
-            f"no PARAM_VALUE after {tries} request(s)",
+            f"no PARAM_VALUE after {tries} request(s)" + self._invalid_note(key),
         )
 
     async def set_many(
