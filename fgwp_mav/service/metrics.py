@@ -7,7 +7,10 @@ The names of the former hand-written exposition are kept (``fgwp_plans_total``,
 ``fgwp_dispatch_power_dbm``, ``fgwp_vehicle_alive``, ``fgwp_vehicle_loss_ratio`` (lifetime),
 ``fgwp_vehicle_last_seen_seconds``, ``fgwp_param_retries_total``, ``fgwp_link_dropped_total``);
 added: ``fgwp_vehicle_loss_ratio_10s``, ``fgwp_fap_margin_db``, ``fgwp_vehicle_tx_power_dbm``,
-``fgwp_alarms_total``, ``fgwp_alarms_active``, ``fgwp_errors_total``.
+``fgwp_alarms_total``, ``fgwp_alarms_active``, ``fgwp_errors_total``,
+``fgwp_input_invalid_total`` (values heard from the fleet that were not valid, by message and
+field: the registry's and the parameter client's; dropped, or for a status text logged escaped)
+and ``fgwp_web_rejected_total`` (requests of the operator's page refused, by reason).
 ``configs/grafana-fgwp-mav.json`` is a dashboard for them.
 """
 
@@ -46,6 +49,8 @@ METRIC_NAMES = (  # every family DaemonCollector can export (the Grafana dashboa
     "fgwp_vehicle_tx_power_dbm",
     "fgwp_param_retries_total",
     "fgwp_link_dropped_total",
+    "fgwp_input_invalid_total",
+    "fgwp_web_rejected_total",
     # the decision log and planning errors (service/decision_log.py, service/backoff.py)
     "fgwp_decision_log_errors_total",
     "fgwp_decision_log_dropped_total",
@@ -126,6 +131,15 @@ class DaemonCollector(Collector):
         for kind, n in sorted(alarms.counts.items()):
             total.add_metric([kind], n)
         yield total
+        if self.obs is not None:
+            web = CounterMetricFamily(
+                "fgwp_web_rejected_total",
+                "requests of the operator's page refused, by reason",
+                labels=["reason"],
+            )
+            for reason in ("web_unauthorized", "web_bad_request"):
+                web.add_metric([reason.removeprefix("web_")], self.obs.counters[reason])
+            yield web
         active = GaugeMetricFamily(
             "fgwp_alarms_active", "alarm states raised and not cleared", labels=["kind"]
         )
@@ -169,6 +183,14 @@ class DaemonCollector(Collector):
         yield CounterMetricFamily(
             "fgwp_param_retries_total", "PARAM_SET retries", value=c["set_retry"]
         )
+        rejected = CounterMetricFamily(
+            "fgwp_input_invalid_total",
+            "values heard from the fleet that were not valid, by message and field",
+            labels=["message", "field"],
+        )
+        for (msg, fld), n in sorted((d.fleet.registry.invalid + d.fleet.params.invalid).items()):
+            rejected.add_metric([msg, fld], n)
+        yield rejected
         dropped = CounterMetricFamily(
             "fgwp_link_dropped_total", "frames dropped, by reason", labels=["reason"]
         )

@@ -18,11 +18,14 @@ import hmac
 import ipaddress
 import json
 import logging
+import math
 from collections.abc import Awaitable, Callable
 from importlib import resources
 from typing import TYPE_CHECKING, Any
 
 from aiohttp import web
+
+from fleet.ratelimit import RateLimitedLog
 
 from ..types import parse_host_port
 from .observe import Observer, finite_or_none, status
@@ -61,6 +64,7 @@ def _dumps(doc: Any) -> str:
 
 def make_app(d: Daemon, obs: Observer, token: str | None = None) -> web.Application:
     """The aiohttp application for daemon ``d`` (``token``: required on every request)."""
+    bad_request_log = RateLimitedLog(log, 10.0)  # a bad request: one line per client and field
 
     @web.middleware
     async def auth(
@@ -102,11 +106,22 @@ def make_app(d: Daemon, obs: Observer, token: str | None = None) -> web.Applicat
     async def api_decisions(r: web.Request) -> web.Response:
         since: float | None = None
         if "since" in r.query:
+            text = r.query["since"]
             try:
-                since = float(r.query["since"])
+                since = float(text)
             except ValueError:
+                since = math.nan
+            if not math.isfinite(since):  # "nan" and "inf" parse, and match nothing, silently
+                obs.counters["web_bad_request"] += 1
+                bad_request_log.warning(
+                    ("since", r.remote),
+                    "GET /api/decisions from %s: query parameter since=%r: expected finite unix "
+                    "seconds (400)",
+                    r.remote,
+                    text[:80],
+                )
                 return web.json_response(
-                    {"error": f"since={r.query['since']!r}: expected unix seconds"}, status=400
+                    {"error": f"since={text[:80]!r}: expected finite unix seconds"}, status=400
                 )
         ring = getattr(d.decisions, "since", None)
         entries = ring(since) if ring is not None else []
