@@ -192,9 +192,12 @@ def file_name(t_s: float) -> str:
     return datetime.fromtimestamp(t_s, UTC).strftime("%Y-%m-%dT%H-%M-%SZ") + ".tlog"
 
 
-def read_records(path: str | os.PathLike[str]) -> Iterator[tuple[int, bytes]]:
+def read_records(
+    path: str | os.PathLike[str], on_cut: Callable[[int, int], None] | None = None
+) -> Iterator[tuple[int, bytes]]:
     """Every ``(t_us, frame)`` of a tlog written here (one whole frame per record). A record cut
-    short at the end of the file (a crash mid-write elsewhere) ends the iteration."""
+    short at the end of the file (a crash mid-write elsewhere) ends the iteration, with a warning
+    naming the file and the byte it starts at, and ``on_cut(that byte, the bytes left)``."""
     data = Path(path).read_bytes()
     i, n = 0, len(data)
     while i + 8 < n:
@@ -204,14 +207,23 @@ def read_records(path: str | os.PathLike[str]) -> Iterator[tuple[int, bytes]]:
         if magic not in (MAVLINK1_MAGIC, MAVLINK2_MAGIC):
             raise ValueError(f"{path}: no MAVLink frame at byte {j}")
         if j + 3 > n:
-            return
+            break
         size = data[j + 1] + (
             8 if magic == MAVLINK1_MAGIC else 25 if data[j + 2] & MAVLINK2_SIGNED_FLAG else 12
         )
         if j + size > n:
-            return
+            break
         yield us, data[j : j + size]
         i = j + size
+    if i < n:
+        log.warning(
+            "%s: the last record, at byte %d, is cut short (%d bytes of it in the file): ignored",
+            path,
+            i,
+            n - i,
+        )
+        if on_cut is not None:
+            on_cut(i, n - i)
 
 
 def free_bytes(path: Path) -> int:

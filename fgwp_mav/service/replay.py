@@ -41,6 +41,7 @@ from .calm import calm_plan
 from .config import ServiceConfig
 from .multi_calm import replay_dispatch_multi
 from .planner import Fix, Plan, next_fixes, origin_of, plan, significant_change
+from .radio_limits import max_demand_mbps
 
 POWER_TOLERANCE_DB = 1e-6
 POSITION_TOLERANCE_M = 1e-3
@@ -221,6 +222,7 @@ class ReplayResult:
     first_s: float | None = None
     last_s: float | None = None
     decisions_outside: int = 0  # recorded decisions outside the tlog's time span (other runs)
+    cut_records: int = 0  # tlog records cut short at a file's end (a crash mid-write): ignored
     link_counters: dict[str, int] = field(default_factory=dict)
 
     @property
@@ -232,11 +234,14 @@ class ReplayResult:
         return sum(1 for p in self.plans if p.comparison is not None and p.comparison.matches)
 
 
-def tlog_records(paths: Iterable[str | Path]) -> Iterator[tuple[float, bytes]]:
-    """``(t_s, frame)`` of each tlog in turn (rotated files of one run: give them in order)."""
+def tlog_records(
+    paths: Iterable[str | Path], on_cut: Callable[[int, int], None] | None = None
+) -> Iterator[tuple[float, bytes]]:
+    """``(t_s, frame)`` of each tlog in turn (rotated files of one run: give them in order); a
+    file's last record cut short: ``on_cut(byte, bytes left)`` (:func:`fleet.tlog.read_records`)."""
     for path in paths:
         try:
-            for us, frame in read_records(path):
+            for us, frame in read_records(path, on_cut):
                 yield us / 1e6, frame
         except OSError as e:
             raise ReplayError(f"{path}: {e.strerror or e}") from None
@@ -315,6 +320,7 @@ def replay(
         heartbeat_timeout_s=f.heartbeat_timeout_s,
         demand_stale_s=f.demand_stale_s,
         clock=clock,
+        max_demand_mbps=max_demand_mbps(cfg),  # as the daemon's: the same demands dropped
     )
     registry.attach(link)
     res = ReplayResult()
@@ -381,7 +387,10 @@ def replay(
             next_period_s = c + cfg.planner.period_s
             plan_at(c, why or "period", None)
 
-    for t_s, frame in tlog_records(tlogs):
+    def cut(_at: int, _left: int) -> None:
+        res.cut_records += 1
+
+    for t_s, frame in tlog_records(tlogs, cut):
         if res.first_s is None:
             res.first_s = t_s
             next_check_s = t_s
@@ -467,6 +476,7 @@ def summary_json(res: ReplayResult, method: str) -> dict[str, Any]:
         "first_t": res.first_s,
         "last_t": res.last_s,
         "decisions_outside_tlog": res.decisions_outside,
+        "cut_records": res.cut_records,
         "method": method,
         "link": res.link_counters,
     }
@@ -482,6 +492,8 @@ def summary_line(res: ReplayResult, method: str) -> str:
         text += (
             f"; {res.matching} of {res.compared} as recorded, {res.compared - res.matching} differ"
         )
+    if res.cut_records:
+        text += f"; {res.cut_records} tlog record(s) cut short at a file's end ignored"
     if res.decisions_outside:
         text += (
             f"; {res.decisions_outside} recorded decisions outside this tlog (other runs) ignored"
