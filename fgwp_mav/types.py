@@ -77,10 +77,14 @@ def read_toml_file(path: Path, error: type[Exception]) -> dict[str, Any]:
         raise error(f"{path}: {e.strerror or e}") from None
     except tomllib.TOMLDecodeError as e:
         raise error(f"{path}: {e}") from None
+    except UnicodeDecodeError as e:  # TOML is UTF-8
+        raise error(f"{path}: not UTF-8 (byte {e.start}: {e.object[e.start]:#04x})") from None
 
 
 def one_line(e: ValidationError, where: str) -> str:
     """``<where>: <dotted.key>: <message>`` for the first error."""
     err = e.errors()[0]
-    loc = ".".join(str(x) for x in err["loc"]) or "(top)"
+    # the keys and indices, without pydantic's names of union members ("list[constrained-int]")
+    keys = [str(x) for x in err["loc"] if isinstance(x, int) or str(x).isidentifier()]
+    loc = ".".join(keys) or "(top)"
     return f"{where}: {loc}: {err['msg'].removeprefix('Value error, ')}"

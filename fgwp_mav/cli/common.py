@@ -50,6 +50,8 @@ def _load_json_model(path: str, model):
         text = sys.stdin.read() if path == "-" else Path(path).read_text()
     except OSError as e:
         raise _BadInput(f"{path}: {e.strerror or e}") from None
+    except UnicodeDecodeError as e:  # JSON is UTF-8
+        raise _BadInput(f"{path}: not UTF-8 (byte {e.start}: {e.object[e.start]:#04x})") from None
     try:
         data = json.loads(text)
     except json.JSONDecodeError as e:

@@ -105,7 +105,7 @@ class FleetCfg(_Strict):
     # one FGW's system id, or a list of them (several FGWs flown together, docs/multi-gateway.md);
     # after validation ``gateway`` is the first and ``gateways`` lists them all
     gateway: _SystemId | list[_SystemId] = Field(1, description="the FGW's system id (or ids)")
-    access_points: list[int] | Literal["auto"] = [2, 3, 4]
+    access_points: list[_SystemId] | Literal["auto"] = [2, 3, 4]
     heartbeat_timeout_s: float = Field(3.0, gt=0)
     position_stale_s: float = Field(3.0, gt=0)
     demand_stale_s: float = Field(5.0, gt=0)
@@ -339,6 +339,21 @@ class ServiceConfig(_Strict):
     web: WebCfg = WebCfg()
     safety: SafetyCfg = SafetyCfg()
 
+    @model_validator(mode="after")
+    def _own_id(self) -> ServiceConfig:
+        """The service's own system id is none of the fleet's: the link drops every frame carrying
+        it as another ground station's (or our own echo), so that UAV would never be heard."""
+        own, f = self.mavlink.system_id, self.fleet
+        if own in f.gateways:
+            raise ValueError(
+                f"mavlink.system_id {own} is also the FGW's (fleet.gateway): use another id"
+            )
+        if isinstance(f.access_points, list) and own in f.access_points:
+            raise ValueError(
+                f"mavlink.system_id {own} is also a FAP's (fleet.access_points): use another id"
+            )
+        return self
+
 
 class ConfigError(ValueError):
     """A configuration that cannot be used: one line naming the file and the key."""
@@ -400,7 +415,7 @@ def _provenance(loc: tuple[str, ...], where: str, variables: dict[tuple[str, ...
         if loc[:n] in variables:
             return f"environment variable {variables[loc[:n]]}"
     inside = sorted(v for path, v in variables.items() if path[: len(loc)] == loc)
-    return f"{where} with environment variable {', '.join(inside)}" if loc and inside else where
+    return f"{where} with environment variable {', '.join(inside)}" if inside else where
 
 
 def _merge(base: dict[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:
