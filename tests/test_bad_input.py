@@ -560,6 +560,56 @@ def test_after_the_random_frames_the_daemon_plans_with_a_good_report_and_counted
     assert _counted(live) >= counted0 + 4
 
 
+FGW_FRAMES = st.lists(
+    st.tuples(st.sampled_from([1, TX_COMPONENT]), st.one_of([_message(t) for t in READ_MESSAGES])),
+    min_size=1,
+    max_size=20,
+)
+
+
+@settings(
+    max_examples=100,
+    deadline=None,
+    suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture],
+)
+@given(frames=FGW_FRAMES)
+def test_random_field_values_from_the_fgws_own_address_never_crash(live, frames):
+    """The FGW's frames reach what only the FGW's do (the operator-override latch, the offboard
+    mode confirmation, the preflight): random values sent from the sim's FGW socket itself (the
+    last test of the daemon: a latched override or an identity conflict are what it may leave)."""
+
+    async def body():
+        n0 = datagrams(live)
+        for comp, msg in frames:
+            live.sim.fgw.endpoint.emit(comp, msg)
+        await settled(live, len(frames), n0)
+        live.assert_running()
+
+    live.call(body)
+
+
+def test_after_the_fgws_random_frames_its_good_telemetry_is_used_again(live):
+    """After the hypothesis test above (file order): the sim's own telemetry of the FGW, still
+    flowing, is what the registry holds again."""
+
+    async def body():
+        reg, fgw = live.d.fleet.registry, live.sim.fgw
+
+        def near_truth() -> bool:
+            v = reg.systems.get(1)
+            return (
+                v is not None
+                and v.position is not None
+                and math.dist(v.position.value.enu.as_tuple(), tuple(fgw.position_enu)) < 1.0
+            )
+
+        assert await until(near_truth, 10.0)
+        assert await until(lambda: (v := reg.systems[1]).alive and v.home_amsl_m is not None, 10.0)
+        live.assert_running()
+
+    live.call(body)
+
+
 # --- tlogs for `fgwp-mav replay` -----------------------------------------------------------------
 
 
