@@ -119,7 +119,9 @@ def decode_line(obj: dict[str, Any], previous: dict[str, Any] | None) -> dict[st
 def read_decisions(path: str | Path, *, rotated: bool = False) -> Iterator[dict[str, Any]]:
     """Every decision of the log at ``path`` as a full entry (without ``kind``/``seq``), in order.
     ``rotated``: first the rotated files (``path.N`` ... ``path.1``), oldest first. A torn or
-    unparsable line is skipped, and so are delta lines until the next full one."""
+    unparsable line (not JSON, not UTF-8, not an object) is skipped, and so are delta lines until
+    the next full one; each file's skipped lines are one warning naming the file, how many and the
+    first one's line number."""
     p = Path(path)
     files = []
     if rotated:
@@ -133,23 +135,39 @@ def read_decisions(path: str | Path, *, rotated: bool = False) -> Iterator[dict[
     for f in files:
         previous: dict[str, Any] | None = None
         try:
-            fh = open(f, encoding="utf-8")
+            fh = open(f, encoding="utf-8", errors="replace")  # not UTF-8: not JSON, skipped
         except FileNotFoundError:
             continue
+        skipped: dict[str, int] = {}
+        first = 0
         with fh:
-            for raw in fh:
+            for n, raw in enumerate(fh, 1):
+                why = None
+                e = None
                 if not raw.endswith("\n"):
-                    break  # a torn last line (not written by this log)
-                try:
-                    obj = json.loads(raw)
-                except json.JSONDecodeError:
-                    previous = None
-                    continue
-                e = decode_line(obj, previous)
-                if e is None:
+                    why = "torn last line"  # not written by this log
+                else:
+                    try:
+                        obj = json.loads(raw)
+                        e = decode_line(obj, previous)
+                        if e is None:
+                            why = "delta line without its full line"
+                    except (json.JSONDecodeError, AttributeError, TypeError, ValueError):
+                        why, previous = "not a decision-log line", None
+                if why is not None:
+                    skipped[why] = skipped.get(why, 0) + 1
+                    first = first or n
                     continue
                 previous = e
-                yield e
+                yield e  # type: ignore[misc]
+        if skipped:
+            log.warning(
+                "%s: %d line(s) skipped from line %d on (%s)",
+                f,
+                sum(skipped.values()),
+                first,
+                ", ".join(f"{k}: {v}" for k, v in skipped.items()),
+            )
 
 
 class DecisionLog:
