@@ -444,6 +444,12 @@ def load_config(path: str | Path | None, environ: Mapping[str, str] | None = Non
                 sec[key] = str((base / sec[key]).resolve())
     env = dict(os.environ if environ is None else environ)
     variables = _env_variables(env)
+    for key_path, name in sorted(variables.items()):  # a misspelt section is not ignored
+        if key_path[0] not in ServiceConfig.model_fields:
+            raise ConfigError(
+                f"environment variable {name}: {key_path[0]}: not a section of the configuration "
+                f"({', '.join(ServiceConfig.model_fields)})"
+            )
     data = _merge(data, _EnvSource(env)())
     try:
         cfg = ServiceConfig.model_validate(data)
