@@ -701,6 +701,12 @@ def test_a_scenario_file_not_utf8_is_one_line_naming_the_file_and_the_byte(tmp_p
             "be less than or equal to 255",
         ),
         (
+            b"",
+            {"FGWP_PLANER__PERIOD_S": "0.5", "FGWP_MAV_NO_NUMBA": "1"},
+            "environment variable FGWP_PLANER__PERIOD_S: planer: not a section of the "
+            "configuration (venue, radio, mavlink, fleet, planner,",
+        ),
+        (
             b"[mavlink]\nsystem_id = 3\n",
             {},
             "{path}: (top): mavlink.system_id 3 is also a FAP's (fleet.access_points)",
@@ -717,7 +723,8 @@ def test_a_bad_configuration_is_one_line_naming_the_key_and_where_it_came_from(
     tmp_path, toml, env, needle
 ):
     """A system id beyond 255 can never be heard; the service's own id on a UAV makes the link
-    drop that UAV's every frame as another ground station's; a file that is not UTF-8."""
+    drop that UAV's every frame as another ground station's; a misspelt section in a variable
+    was ignored (the operator's setting silently lost); a file that is not UTF-8."""
     from fgwp_mav.service.config import ConfigError, load_config
 
     path = tmp_path / "site.toml"
@@ -725,3 +732,26 @@ def test_a_bad_configuration_is_one_line_naming_the_key_and_where_it_came_from(
     with pytest.raises(ConfigError) as e:
         load_config(path, env)
     assert needle.format(path=path) in str(e.value), str(e.value)
+
+
+def test_a_decision_log_with_torn_foreign_and_non_utf8_lines_is_read_around_them(tmp_path, caplog):
+    """A replay's --decisions file: every readable entry is kept, the rest is one warning naming
+    the file, the count and the first line (not UTF-8 was a traceback; a JSON line that is not an
+    object, or a delta that is not one, was an AttributeError)."""
+    import json
+
+    from fgwp_mav.service.decision_log import read_decisions
+
+    good = {"t": 1.0, "status": "optimal", "faps": [2], "snapshot": {}}
+    path = tmp_path / "decisions.jsonl"
+    path.write_bytes(
+        json.dumps(good).encode()
+        + b"\n\xff\xfe not utf-8\n[1, 2]\n3\n"
+        + b'{"kind": "delta", "delta": 5}\n'
+        + json.dumps({**good, "t": 2.0}).encode()
+        + b'\n{"t": 3'
+    )
+    caplog.set_level(logging.WARNING)
+    assert [e["t"] for e in read_decisions(path)] == [1.0, 2.0]
+    lines = logged(caplog, str(path), "5 line(s) skipped from line 2")
+    assert lines and "torn last line: 1" in lines[0], [r.getMessage() for r in caplog.records]
