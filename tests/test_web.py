@@ -335,11 +335,12 @@ def test_metrics_keep_their_names_and_values_and_add_loss_margins_alarms():
                 for s in fam.samples
             }
             names = {n for n, _ in samples}
-            # nothing dropped on a clean link, no invalid value from a good fleet; no tlog
-            # recorder configured; no audit finding on a good FGW
+            # nothing dropped on a clean link, no invalid value or FAP left out in a good fleet;
+            # no tlog recorder configured; no audit finding on a good FGW
             not_here = {
                 "fgwp_link_dropped_total",
                 "fgwp_input_invalid_total",
+                "fgwp_fap_excluded",
                 "fgwp_failsafe_finding",
             } | {n for n in METRIC_NAMES if n.startswith("fgwp_tlog_")}
             for name in set(METRIC_NAMES) - not_here:

@@ -54,7 +54,15 @@ from .decision_log import DecisionLog
 from .dispatcher import Dispatcher, DispatchOutcome, FleetPort, MavlinkPort
 from .multi_calm import calm_plan_multi
 from .observe import RecentDecisions
-from .planner import Fix, Plan, next_fixes, origin_of, plan, significant_change
+from .planner import (
+    Fix,
+    Plan,
+    next_fixes,
+    origin_of,
+    plan,
+    reason_class,
+    significant_change,
+)
 from .preflight import Preflight
 from .radio_limits import max_demand_mbps
 from .safety import FOLLOW_WAKE_M, FgwMotion, SafePort, Safety, follow_lookahead_m, follow_power_dbm
@@ -162,6 +170,7 @@ class Daemon:
             log, "planning", base_s=min(cfg.planner.period_s, 1.0), cap_s=30.0
         )
         self.tlog: TlogRecorder | None = None
+        self._excluded: dict[int, str] = {}  # FAP -> the class of why the last plan left it out
         self.safety = Safety(cfg)
         self._transition: asyncio.Task | None = None
         self.multi: Any = None  # service/multi_fgw.MultiDispatch with several FGWs
@@ -417,6 +426,7 @@ class Daemon:
             else plan(cfg, snap, last, "exact", fixes, now_s)
         )
         self.fixes = next_fixes(fixes, p, snap, now_s)
+        self._log_exclusions(p)
         p, _ = calm_plan(
             cfg, p, self.dispatcher.target_enu
         )  # calm flight: move only when it buys something
@@ -472,6 +482,17 @@ class Daemon:
             return
         self.state.last_reason = why
         self._transition = asyncio.create_task(self._dispatch(p, entry, why), name="transition")
+
+    def _log_exclusions(self, p: Plan) -> None:
+        """A line when a FAP is left out of the plan for a new reason (an implausible position,
+        a stale demand, ...), and when it is planned again: not once per plan."""
+        now = {s: reason_class(why) for s, why in p.excluded.items()}
+        for s, c in sorted(now.items()):
+            if self._excluded.get(s) != c:
+                log.warning("FAP %d left out of the plan: %s", s, p.excluded[s])
+        for s in sorted(self._excluded.keys() - now.keys()):
+            log.info("FAP %d planned again (was: %s)", s, self._excluded[s])
+        self._excluded = now
 
     async def _cancel_transition(self) -> None:
         """Cancel the transition in progress and wait for it (a power-down in progress never lowers

@@ -10,7 +10,9 @@ added: ``fgwp_vehicle_loss_ratio_10s``, ``fgwp_fap_margin_db``, ``fgwp_vehicle_t
 ``fgwp_alarms_total``, ``fgwp_alarms_active``, ``fgwp_errors_total``,
 ``fgwp_input_invalid_total`` (values heard from the fleet that were not valid, by message and
 field: the registry's and the parameter client's; dropped, or for a status text logged escaped)
-and ``fgwp_web_rejected_total`` (requests of the operator's page refused, by reason).
+``fgwp_web_rejected_total`` (requests of the operator's page refused, by reason) and
+``fgwp_fap_excluded`` (each FAP left out of the last plan, by why: an implausible position, a
+stale demand, ...).
 ``configs/grafana-fgwp-mav.json`` is a dashboard for them.
 """
 
@@ -51,6 +53,7 @@ METRIC_NAMES = (  # every family DaemonCollector can export (the Grafana dashboa
     "fgwp_link_dropped_total",
     "fgwp_input_invalid_total",
     "fgwp_web_rejected_total",
+    "fgwp_fap_excluded",
     # the decision log and planning errors (service/decision_log.py, service/backoff.py)
     "fgwp_decision_log_errors_total",
     "fgwp_decision_log_dropped_total",
@@ -126,6 +129,18 @@ class DaemonCollector(Collector):
             for f in p.placement.faps:
                 m.add_metric([f.id.removeprefix("fap")], f.dispatch_margin_db)
             yield m
+        if p is not None:
+            from .planner import reason_class
+
+            ex = GaugeMetricFamily(
+                "fgwp_fap_excluded",
+                "FAPs left out of the last plan (1), by why (an implausible position, a stale "
+                "demand, ...)",
+                labels=["system", "reason"],
+            )
+            for s, why in sorted(p.excluded.items()):
+                ex.add_metric([str(s), reason_class(why)], 1)
+            yield ex
         alarms = st.alarm_log
         total = CounterMetricFamily("fgwp_alarms_total", "alarms raised, by kind", labels=["kind"])
         for kind, n in sorted(alarms.counts.items()):

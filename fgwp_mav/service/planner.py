@@ -196,6 +196,20 @@ def select_fap(
     return PlannedFap(sid, tuple(pos), use_target, float(v.demand_mbps), v.demand_age_s, stale)  # type: ignore[arg-type]
 
 
+def reason_class(why: str) -> str:
+    """A reason a FAP is left out, without its numbers (a metric's label): ``"implausible
+    position: 4975 m from the venue (...)"`` -> ``"implausible position"``, ``"demand stale (6.2 s
+    old)"`` -> ``"demand stale"``, ``"target: implausible jump: ..."`` -> ``"target: implausible
+    jump"``."""
+    out = []
+    for part in why.split(": "):
+        part = part.split(" (")[0].strip()
+        if not part or part[0].isdigit() or part[0] == "-":
+            break
+        out.append(part)
+    return ": ".join(out) or why
+
+
 def scenario_for(cfg: ServiceConfig, faps: list[PlannedFap]) -> Scenario:
     """The Scenario for these FAPs. Their values are checked as columns, not one pydantic model
     per FAP (:func:`fgwp_mav.fap_columns.scenario_from_columns`: the same Scenario, and the
