@@ -316,6 +316,36 @@ def test_an_unknown_system_and_a_fap_claiming_the_fgw_id_are_dropped_named_and_c
         assert after.get(key, 0) >= before.get(key, 0) + n, reason
 
 
+def test_a_fap_reported_far_from_the_venue_is_left_out_said_and_shown_then_planned_again(
+    live, caplog
+):
+    """A position that is a position (it passes the registry) but 5 km above the venue: the
+    planner's gate leaves the FAP out; that must be a log line naming the FAP and why, and a
+    metric, not only a field of the decision log."""
+    sid = INJECTED[7]
+    caplog.set_level(logging.INFO)
+    gauge = f'fgwp_fap_excluded{{reason="implausible position",system="{sid}"}}'
+
+    async def body():
+        fap = await fap_up(live, sid)
+        fap.enu_m = (0.0, 0.0, 5000.0)
+        assert await until(
+            lambda: "implausible position" in live.d.state.last_plan.excluded.get(sid, ""), 10.0
+        )
+        seen = prom(metrics_text(live.d, live.obs)).get(gauge)
+        fap.enu_m = GOOD_ENU_M
+        assert await until(lambda: planned(live, sid) is not None, 10.0)
+        live.assert_running()
+        return seen
+
+    assert live.call(body) == 1.0
+    assert gauge not in live.metrics()
+    assert logged(
+        caplog, f"FAP {sid} left out of the plan: implausible position", "m from the venue"
+    )
+    assert logged(caplog, f"FAP {sid} planned again (was: implausible position)")
+
+
 def test_enum_values_out_of_range_are_not_believed_named_and_counted(live, caplog):
     sid = INJECTED[4]
     caplog.set_level(logging.WARNING)
