@@ -309,7 +309,9 @@ def scale_snapshot(n: int, seed: int = 7) -> tuple[ServiceConfig, dict[int, Vehi
     cfg = ServiceConfig.model_validate(
         {
             "venue": {"min": lo, "max": hi},
-            "fleet": {"access_points": list(range(2, n + 2))},
+            # "auto": every vehicle with a demand but the FGW (ids beyond 255 are no MAVLink system
+            # a config may name; the bench's are distinct (system, component) pairs on the wire)
+            "fleet": {"access_points": "auto"},
             "log": {"decision_log": None},
         }
     )
