@@ -322,6 +322,8 @@ class Daemon:
             self._alarm(s.alarm_text(), "operator_override", s.gw, True)
             if self._transition is not None and not self._transition.done():
                 self._transition.cancel()  # a cancelled power-down never lowers the power
+        elif what == "crossed":  # our own late offboard command, not the pilot's hand-back
+            self._alarm(s.crossing_text(), "operator_override", s.gw, True)
         elif what == "resumed":
             self._alarm(
                 f"operator hand-back: FGW (system {s.gw}) in "

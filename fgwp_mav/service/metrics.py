@@ -54,6 +54,7 @@ METRIC_NAMES = (  # every family DaemonCollector can export (the Grafana dashboa
     # the operator-override latch (service/safety.py)
     "fgwp_operator_override",
     "fgwp_operator_overrides_total",
+    "fgwp_offboard_crossings_total",
     "fgwp_setpoints_refused_total",
     # the preflight (service/preflight.py)
     "fgwp_failsafe_audit_ok",
@@ -215,6 +216,19 @@ class DaemonCollector(Collector):
                     ],
                     "# TYPE fgwp_operator_overrides_total counter",
                     f"fgwp_operator_overrides_total {safety.latch.times}",
+                    # our offboard command landed after the pilot's switch (every FGW's latch)
+                    "# TYPE fgwp_offboard_crossings_total counter",
+                    "fgwp_offboard_crossings_total "
+                    + str(
+                        safety.latch.crossings
+                        + sum(
+                            s.latch.crossings
+                            for s in (
+                                getattr(getattr(d, "multi", None), "safeties", None) or {}
+                            ).values()
+                            if s is not safety
+                        )
+                    ),
                     "# TYPE fgwp_setpoints_refused_total counter",
                     f"fgwp_setpoints_refused_total {safety.counters['setpoint_refused']}",
                 ]

@@ -21,6 +21,14 @@ stream). ArduPilot gets no setpoint at all. The latch opens again only with
 back in OFFBOARD / GUIDED and a GLOBAL_POSITION_INT received *after* that heartbeat confirms
 where it is; with ``"never"`` only a restart of the daemon clears it.
 
+**The crossing race.** The service's own offboard command may land *after* the pilot's switch
+(sent, latched meanwhile, then the autopilot takes it). The latch remembers that command until it
+is resolved (a heartbeat shows it before any latch, it is refused, or its window is over: the
+attempt's end + ``mode_timeout_s`` + :data:`OFFBOARD_ACK_GRACE_S`, or a late ACK + that grace).
+An OFFBOARD/GUIDED heartbeat while latched and that command outstanding is the service's doing,
+not a hand-back: the latch stays, the alarm says so ("crossed"), and that OFFBOARD never counts
+as a hand-back until the FGW has been seen in another mode again.
+
 A last-line rule holds whatever the planner says: no setpoint outside the venue box or within
 ``min_separation_m`` of a planned FAP (:func:`setpoint_violation`): refused, logged, counted.
 The one exception is the latched PX4 stream of the FGW's current position (a hold where it
@@ -44,6 +52,7 @@ from typing import Any, Literal
 
 from pymavlink.dialects.v20 import common as mavlink2
 
+from fleet.commands import CommandStatus
 from fleet.frames import GeoPoint, geodetic_to_enu, plausible_geo
 from fleet.listeners import notify
 from fleet.modes import Flavour, decode_mode, flavour_of
@@ -177,6 +186,14 @@ class OverrideLatch:
     offboard_accepted_s: float | None = (
         None  # the service's offboard command ACKed, no heartbeat shows it yet
     )
+    # the crossing race: the service's last offboard command, sent and not yet resolved (shown by
+    # a heartbeat before any latch, refused, or its window over). None: none outstanding; inf:
+    # the attempt still runs; else the end of its window (see offboard_done)
+    offboard_open_until_s: float | None = None
+    offboard_timeout_s: float = 3.0  # the command's own timeout ([dispatch] mode_timeout_s)
+    crossed: bool = False  # latched, and the FGW is in OFFBOARD/GUIDED because of that command
+    crossed_from: str = ""  # the pilot's mode the late command undid
+    crossings: int = 0  # the service's offboard command crossed the pilot's switch, so far
 
     def command(self, mode: Literal["offboard", "hold"]) -> bool:
         """The service is about to command ``mode``: False (and nothing may be sent) when
@@ -184,10 +201,35 @@ class OverrideLatch:
         if self.latched:
             return False
         self.commanded = mode
+        if mode == "offboard":
+            self.offboard_open_until_s = math.inf  # in flight until offboard_done
         return True
+
+    def offboard_done(self, at_s: float, *, never_landing: bool = False) -> None:
+        """The service's offboard attempt ended at ``at_s`` (returned, or cancelled by the latch).
+        ``never_landing``: the command was refused (a NACK) or never sent, it cannot land. Else it
+        may still be on its way (a copy in flight, a slow autopilot): its window stays open
+        ``offboard_timeout_s`` + :data:`OFFBOARD_ACK_GRACE_S` longer (a heartbeat shows a mode
+        change within that grace)."""
+        if self.offboard_open_until_s is None:
+            return
+        if never_landing:
+            self.offboard_open_until_s = None
+        else:
+            self.offboard_open_until_s = at_s + self.offboard_timeout_s + OFFBOARD_ACK_GRACE_S
+
+    @property
+    def offboard_in_flight(self) -> bool:
+        """An offboard command of the service's, sent and not yet resolved: an OFFBOARD/GUIDED
+        heartbeat after a latch, within its window, is that command landing late."""
+        return self.offboard_open_until_s is not None
 
     def offboard_accepted(self, at_s: float) -> None:
         """The FGW ACKed the service's offboard command (COMMAND_ACK ACCEPTED)."""
+        if self.offboard_open_until_s is not None:  # it lands now: a heartbeat shows it soon
+            self.offboard_open_until_s = max(
+                self.offboard_open_until_s, at_s + OFFBOARD_ACK_GRACE_S
+            )
         already = (
             self.last is not None and self.last.mode_class is ModeClass.OFFBOARD
         )  # e.g. a duplicate ACK
@@ -204,10 +246,14 @@ class OverrideLatch:
         """An offboard command accepted whose mode no heartbeat has shown yet: no second one."""
         return self.offboard_accepted_s is not None
 
-    def observe_mode(self, obs: ModeObservation) -> Literal["latched"] | None:
+    def observe_mode(self, obs: ModeObservation) -> Literal["latched", "crossed"] | None:
         prev, self.last = self.last, obs
+        if self.offboard_open_until_s is not None and obs.at_s > self.offboard_open_until_s:
+            self.offboard_open_until_s = None  # its window is over: it will not land now
         if obs.mode_class is ModeClass.OFFBOARD:
             self.offboard_accepted_s = None
+            if not self.latched:
+                self.offboard_open_until_s = None  # shown: resolved
         elif self.offboard_accepted_s is not None and not self.latched:
             if obs.at_s - self.offboard_accepted_s < OFFBOARD_ACK_GRACE_S:
                 return None  # may have been sent before the switch: wait for a later one
@@ -218,6 +264,19 @@ class OverrideLatch:
             )
             self.offboard_accepted_s = None
         if self.latched:
+            if obs.mode_class is ModeClass.OFFBOARD and self.offboard_in_flight:
+                # the crossing race: our command landed after the pilot's switch; the FGW is in
+                # OFFBOARD/GUIDED because of the service, which is not the pilot's hand-back
+                self.resume_seen_s = None
+                if self.crossed:
+                    return None
+                self.crossed, self.crossed_from = True, prev.mode if prev else "?"
+                self.crossings += 1
+                return "crossed"
+            if obs.mode_class is not ModeClass.OFFBOARD:
+                self.crossed = False  # the pilot switched again: a later OFFBOARD is theirs
+            elif self.crossed:
+                return None  # still the OFFBOARD the service caused, the window over or not
             if self.resume == "mode" and obs.mode_class is ModeClass.OFFBOARD and obs.armed:
                 if self.resume_seen_s is None:
                     self.resume_seen_s = obs.at_s
@@ -239,6 +298,7 @@ class OverrideLatch:
         than the heartbeat that showed OFFBOARD/GUIDED."""
         if self.latched and self.resume_seen_s is not None and at_s > self.resume_seen_s:
             self.latched, self.resume_seen_s = False, None
+            self.crossed, self.offboard_open_until_s = False, None
             self.commanded = "offboard"  # the pilot chose it; leaving it again is an override
             return "resumed"
         return None
@@ -339,6 +399,7 @@ class Safety:
         self.latch = OverrideLatch(
             resume=cfg.safety.override_resume, first_sight_counts=first_sight_counts
         )
+        self.latch.offboard_timeout_s = cfg.dispatch.mode_timeout_s
         self.counters: Counter = Counter()
         self.flavour: Flavour = Flavour.OTHER
         self.motion: FgwMotion | None = None
@@ -404,7 +465,12 @@ class Safety:
                 self._heard = None
 
     def _observe_mode(self, obs: ModeObservation) -> None:
-        if self.latch.observe_mode(obs) == "latched":
+        what = self.latch.observe_mode(obs)
+        if what == "crossed":
+            self.counters["offboard_crossed"] += 1
+            log.warning("%s", self.crossing_text())
+            self._emit("crossed")
+        if what == "latched":
             self.counters["override"] += 1
             log.info(
                 "operator override latched: %s; from now on no mode command and %s",
@@ -435,6 +501,16 @@ class Safety:
             self.counters["resumed"] += 1
             self._emit("resumed")
 
+    def crossing_text(self) -> str:
+        """The alarm when the service's own offboard command landed after the pilot's switch."""
+        mode = self.latch.last.mode if self.latch.last else "OFFBOARD"
+        return (
+            f"operator override on the FGW (system {self.gw}): our {mode} command crossed the "
+            f"pilot's switch to {self.latch.crossed_from}: the FGW is in {mode} because of the "
+            "service; it holds where it is; switch again to take it, or out and back to "
+            f"{mode} to hand it back"
+        )
+
     def alarm_text(self) -> str:
         then = (
             "the service resumes when the FGW is put back in OFFBOARD/GUIDED"
@@ -442,6 +518,28 @@ class Safety:
             else 'override_resume = "never": restart the daemon to resume'
         )
         return f"operator override on the FGW (system {self.gw}): {self.latch.reason}; {then}"
+
+
+def offboard_cannot_land(res: ModeResult) -> bool:
+    """Is the offboard attempt ``res`` resolved for good: never sent (no stream, no vehicle) or
+    refused by the autopilot (a NACK)? A timeout (no ACK) or MAVSDK's REJECTED (its own timeout
+    among them) may still land."""
+    if res.status in (ModeStatus.NO_STREAM, ModeStatus.NO_VEHICLE):
+        return True
+    c = res.command
+    return (
+        res.status is ModeStatus.REJECTED
+        and c is not None
+        and c.status
+        in (
+            CommandStatus.DENIED,
+            CommandStatus.UNSUPPORTED,
+            CommandStatus.FAILED,
+            CommandStatus.CANCELLED,
+            CommandStatus.TEMPORARILY_REJECTED,
+            CommandStatus.REFUSED,
+        )
+    )
 
 
 class SafePort:
@@ -520,7 +618,14 @@ class SafePort:
             )
         if not self.safety.latch.command("offboard"):
             return self._refused("offboard")
-        return await self.inner.start_offboard()
+        res: ModeResult | None = None
+        try:
+            res = await self.inner.start_offboard()
+            return res
+        finally:  # also when cancelled (the latch cancels the transition): it may still land
+            self.safety.latch.offboard_done(
+                self.safety.clock(), never_landing=res is not None and offboard_cannot_land(res)
+            )
 
     async def hold_fgw(self) -> ModeResult:
         if not self.safety.latch.command("hold"):
@@ -538,7 +643,7 @@ class SafePort:
 
     # --- while latched: PX4 holds where it is, ArduPilot gets nothing ---
     def _on_event(self, what: str, s: Safety) -> None:
-        if what != "latched":
+        if what not in ("latched", "crossed"):  # crossed: in OFFBOARD it holds where it is
             return
         if s.flavour is Flavour.PX4 and s.motion is not None:
             self.inner.set_fgw_target(s.motion.geo)
