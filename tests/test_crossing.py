@@ -136,6 +136,52 @@ def test_which_offboard_results_can_no_longer_land():
     assert not offboard_cannot_land(res(ModeStatus.NOT_CONFIRMED, CommandStatus.ACCEPTED))
 
 
+def test_safe_port_opens_the_window_and_closes_it_at_the_attempts_end():
+    """SafePort.start_offboard: the window is open while the attempt runs, closed by a NACK,
+    left open ``mode_timeout_s`` + 1 s after a timeout or a cancellation (it may still land)."""
+    from fgwp_mav.service.safety import SafePort, Safety
+
+    now = [100.0]
+    safety = Safety(service_cfg([2], dispatch={"mode_timeout_s": 2.5}), clock=lambda: now[0])
+
+    class Inner:
+        result: ModeResult | None = None
+        seen_in_flight: bool | None = None
+        gate = asyncio.Event()
+
+        async def start_offboard(self) -> ModeResult:
+            self.seen_in_flight = safety.latch.offboard_in_flight
+            if self.result is None:
+                await self.gate.wait()  # never set: cancelled by the test
+            assert self.result is not None
+            return self.result
+
+    def res(cmd: CommandStatus) -> ModeResult:
+        return ModeResult(
+            ModeStatus.REJECTED, 1, "offboard", 0.1, CommandResult(cmd, 176, 1, 1, 1, 0.1)
+        )
+
+    async def main() -> None:
+        inner = Inner()
+        port = SafePort(inner, safety, lambda: [])
+        inner.result = res(CommandStatus.DENIED)
+        await port.start_offboard()
+        assert inner.seen_in_flight and not safety.latch.offboard_in_flight  # refused: resolved
+        inner.result = res(CommandStatus.TIMED_OUT)
+        await port.start_offboard()
+        assert safety.latch.offboard_open_until_s == 100.0 + 2.5 + 1.0  # may still land
+        inner.result, inner.seen_in_flight = None, None
+        t = asyncio.ensure_future(port.start_offboard())
+        assert await until(lambda: inner.seen_in_flight is not None, 1.0)  # sent, in flight
+        now[0] = 110.0
+        t.cancel()  # the latch cancels the transition
+        with contextlib.suppress(asyncio.CancelledError):
+            await t
+        assert safety.latch.offboard_open_until_s == 110.0 + 2.5 + 1.0
+
+    run(main(), 10)
+
+
 # --- the daemon against the simulator ------------------------------------------------------------
 
 
