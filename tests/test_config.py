@@ -304,3 +304,19 @@ def test_the_key_walker_can_fail():
 def test_the_reference_configs_load():
     assert load_config(CONFIGS / "porto-city-park.toml", environ={}).fleet.gateway == 1
     assert load_sim_config(CONFIGS / "sim-fleet.toml")[0].sim.seed == 7
+
+
+# --- the safety rules' own keys -------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("separation_m", [0.0, -1.0])
+def test_a_separation_that_would_switch_the_rule_off_is_refused(separation_m):
+    """``min_separation_m`` 0 (or less) would let every setpoint through the last-line check."""
+    with pytest.raises(ValidationError, match="min_separation_m"):
+        ServiceConfig.model_validate({"planner": {"min_separation_m": separation_m}})
+    assert ServiceConfig.model_validate({"planner": {"min_separation_m": 0.5}})
+
+
+def test_a_venue_box_must_have_a_volume():
+    with pytest.raises(ValidationError, match=r"min\.z \(25\.0\) must be below max\.z"):
+        ServiceConfig.model_validate({"venue": {"min": [-1, -1, 25], "max": [1, 1, 25]}})
