@@ -32,12 +32,12 @@ ROOT = Path(__file__).resolve().parents[2]
 PY = sys.executable
 
 # the test files (or node ids) that cover each rule, fast unit tests first
-SAFETY = ["tests/test_safety.py", "tests/test_offboard_refused.py"]
-SETPOINT = ["tests/test_safety.py"]
-FOLLOW = ["tests/test_safety.py"]
+SAFETY = ["tests/test_safety_units.py", "tests/test_safety.py", "tests/test_offboard_refused.py"]
+SETPOINT = ["tests/test_safety_units.py", "tests/test_safety.py"]
+FOLLOW = ["tests/test_safety_units.py", "tests/test_safety.py"]
 DISPATCH = [
-    "tests/test_climb_hold.py",
     "tests/test_dispatcher_safety.py",
+    "tests/test_climb_hold.py",
     "tests/test_service.py::test_path_keeps_the_separation_or_detours_or_refuses",
     "tests/test_service.py::test_make_before_break_no_link_drops_during_a_transition",
     "tests/test_service.py::test_daemon_detours_around_a_fap_on_the_way",
@@ -59,14 +59,14 @@ MULTI = [
 MULTI_PATH = [
     "tests/test_multi_calm.py::test_a_fap_in_the_way_is_flown_round_with_the_power_of_the_legs",
     "tests/test_multi_calm.py::test_the_other_fgw_is_an_obstacle_during_each_phase",
-    "tests/test_multi_fgw_safety.py",
+    "tests/test_dispatcher_safety.py",
     "tests/test_multi_calm.py",
 ]
 ONESHOT = [
     "tests/test_safety.py::test_dispatch_exits_with_its_own_code_when_the_pilot_takes_over",
     "tests/test_multi_dispatch.py",
 ]
-FLEET = ["tests/test_safety.py", "tests/test_fleet_link.py"]
+FLEET = ["tests/test_safety_units.py", "tests/test_safety.py", "tests/test_fleet_link.py"]
 CONFIG = ["tests/test_config.py", "tests/test_safety.py"]
 
 
@@ -535,8 +535,9 @@ MUTANTS: list[Mutant] = [
         "        late = await self._wait_all([s for s in self.gateways if s not in latched],"
         " ends)  # type: ignore[arg-type]",
         "        late = []",
-        "several FGWs lowered before the last arrived",
+        "several FGWs lowered without the final check that all are there",
         MULTI,
+        "the flight loop already waits for each moving FGW's arrival, one after the other",
     ),
     m(
         "M06",
@@ -664,13 +665,16 @@ def _forget_bytecode(path: Path) -> None:
         pyc.unlink(missing_ok=True)
 
 
-def run_mutant(mu: Mutant, timeout_s: float) -> tuple[str, str, float]:
-    """Apply ``mu``, run its tests, restore the file: (status, by which test, seconds)."""
+def run_mutant(
+    mu: Mutant, timeout_s: float, tests_over: list[str] | None = None
+) -> tuple[str, str, float]:
+    """Apply ``mu``, run its tests (or ``tests_over``), restore the file: (status, by which
+    test, seconds)."""
     path = ROOT / mu.file
     original = path.read_text()
     if original.count(mu.old) != 1:
         return "stale", f"its text occurs {original.count(mu.old)} times in {mu.file}", 0.0
-    tests = [t for t in mu.tests if (ROOT / t.split("::")[0]).exists()]
+    tests = [t for t in (tests_over or mu.tests) if (ROOT / t.split("::")[0]).exists()]
     env = dict(os.environ, PYTHONPATH=str(ROOT), PYTHONDONTWRITEBYTECODE="1")
     t0 = time.monotonic()
     path.write_text(original.replace(mu.old, mu.new))
@@ -708,6 +712,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("ids", nargs="*", help="only these mutants (default: all)")
     ap.add_argument("--check", action="store_true", help="only check every mutant still applies")
     ap.add_argument("--timeout", type=float, default=600.0, help="per mutant, seconds")
+    ap.add_argument(
+        "--tests", nargs="+", help="run these test files instead of each mutant's own (a new test)"
+    )
     args = ap.parse_args(argv)
     chosen = [mu for mu in MUTANTS if not args.ids or mu.id in args.ids]
     if args.check:
@@ -723,7 +730,7 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     t_all = time.monotonic()
     for mu in chosen:
-        status, by, took = run_mutant(mu, args.timeout)
+        status, by, took = run_mutant(mu, args.timeout, args.tests)
         rows.append((mu, status, by, took))
         print(f"{mu.id} {status:9s} {took:6.1f} s  {mu.what}  {by}", file=sys.stderr, flush=True)
     print("| mutant | rule | file | change | result | killed by | s |")
