@@ -579,10 +579,19 @@ def test_dispatch_exits_with_its_own_code_when_the_pilot_takes_over(tmp_path):
         )
         try:
             fgw = sim.fgw
-            assert await until(lambda: fgw.mode == "OFFBOARD", 30.0), fgw.mode
+            start = fgw.position_enu.copy()
+            # mid-move: 2.5 m on its way at 1 m/s, so the FGW's 1 Hz heartbeats have shown
+            # dispatch the offboard mode and it is waiting for the arrival
+            assert await until(
+                lambda: fgw.mode == "OFFBOARD" and np.linalg.norm(fgw.position_enu - start) > 2.5,
+                30.0,
+            ), (fgw.mode, fgw.position_enu)
             sent = fgw.counters.get("set_mode_from_255", 0)
             fgw.pilot_take_over("POSCTL", (-6.0, -6.0, 12.0))
+            took_over = asyncio.get_running_loop().time()
             out, err = await asyncio.wait_for(proc.communicate(), 30.0)
+            # at once: not after the arrival timeout (60 s) of a move the pilot has cancelled
+            assert asyncio.get_running_loop().time() - took_over < 10.0
             assert proc.returncode == EXIT_OVERRIDE, (proc.returncode, err.decode()[-2000:])
             assert "operator override" in err.decode()
             assert (
