@@ -20,8 +20,8 @@ $(VENV)/.evaluate: $(VENV)/.installed
 # vtk and OpenCV (850 MB) for map and camera modules that a headless relay never loads; the two
 # it does import come separately
 $(VENV)/.peers: $(VENV)/.installed
-	$(BIN)/python -m pip install --quiet --no-deps 'MAVProxy>=1.8.70,<1.9'
 	$(BIN)/python -m pip install --quiet 'pynmeagps>=1.0' 'defusedxml>=0.7'
+	$(BIN)/python -m pip install --quiet --no-deps 'MAVProxy>=1.8.70,<1.9'
 	touch $@
 
 demo: $(VENV)/.installed
