@@ -127,9 +127,15 @@ async def _dithering_moves(rule: str, ratio: float) -> tuple[int, list]:
 
 
 def test_daemon_demand_dithering_at_most_one_move_and_today_shuttles():
+    import asyncio
+
     from aio import run
 
-    calm, t1 = run(_dithering_moves("calm", 0.1), 120)
+    async def both() -> list:
+        # the two rules side by side, each its own daemon and sim on its own ports (nothing
+        # shared): the same 22 simulated seconds each, in the wall time of one
+        return await asyncio.gather(_dithering_moves("calm", 0.1), _dithering_moves("optimal", 0.0))
+
+    (calm, t1), (today, t2) = run(both(), 120)
     assert calm <= 1, t1
-    today, t2 = run(_dithering_moves("optimal", 0.0), 120)
     assert today > 1, t2  # the same demand under today's rule: the check can fail

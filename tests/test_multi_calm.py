@@ -335,12 +335,18 @@ async def _dithering_moves(rule: str, ratio: float) -> tuple[dict[int, int], lis
 
 
 def test_daemon_two_fgws_dithering_demand_moves_each_fgw_at_most_once():
+    import asyncio
+
     from aio import run
 
+    async def both() -> list:
+        # the two rules side by side, each its own daemon and sim on its own ports (nothing
+        # shared): the same 17 simulated seconds each, in the wall time of one
+        return await asyncio.gather(_dithering_moves("calm", 0.0), _dithering_moves("optimal", 0.0))
+
     # no MCS hysteresis (mcs_down_ratio 0): the move rule alone keeps the FGWs where they are
-    calm, t1 = run(_dithering_moves("calm", 0.0), 120)
+    (calm, t1), (today, t2) = run(both(), 120)
     assert all(n <= 1 for n in calm.values()), (calm, t1)
-    today, t2 = run(_dithering_moves("optimal", 0.0), 120)
     assert sum(today.values()) > 1, (today, t2)  # today's rule shuttles: the check can fail
 
 

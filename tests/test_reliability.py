@@ -520,7 +520,9 @@ def test_a_repeating_planning_error_is_logged_once_and_backs_off(monkeypatch, ca
 
 @pytest.mark.slow
 def test_bench_soak_smoke_run_holds_every_check(tmp_path):
-    r = cli("bench-soak", "--faps", "100", "--seconds", "40", "--out", str(tmp_path), timeout_s=240)
+    # 30 s: the shortest run whose faults stay apart (the loss burst's 3 s floor ends at
+    # 0.12 T + 3, the FAP's loss starts at 0.22 T: T >= 30), checked below
+    r = cli("bench-soak", "--faps", "100", "--seconds", "30", "--out", str(tmp_path), timeout_s=240)
     res = json.loads((tmp_path / "bench-soak.json").read_text())
     assert r.returncode == 0, (r.stderr[-3000:], res["links"])
     assert [e["name"] for e in res["events"]] == [
@@ -530,6 +532,10 @@ def test_bench_soak_smoke_run_holds_every_check(tmp_path):
         "disk-full window",
         "flood from a second process",
     ]
+    from itertools import pairwise
+
+    ev = res["events"]  # each fault over before the next begins
+    assert all(a["at_s"] + a["duration_s"] <= b["at_s"] for a, b in pairwise(ev)), ev
     assert res["links"]["below_snr_outside_windows"] == 0 and res["links"]["samples"] > 100
     dm, dl = res["daemon"], res["decision_log"]
     assert (
