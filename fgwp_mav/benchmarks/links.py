@@ -76,8 +76,12 @@ def _blast_main(
     info: Any,
     ready: Any,
     go: Any,
+    done: Any,
+    stop: Any,
 ) -> None:
-    """The sending process: blocking sockets / pty writes in a plain loop, as fast as it can."""
+    """The sending process: blocking sockets / pty writes in a plain loop, as fast as it can.
+    ``done`` is set when the last write is through; a TCP or pty sender then keeps its end open
+    until ``stop`` (the receiver closed its link first), at most 5 s."""
     if kind == "pty":
         master, slave = os.openpty()
         import tty
@@ -93,7 +97,8 @@ def _blast_main(
             os.write(master, blob)  # blocks when the line is full, as a radio's buffer would
             sent += len(datagrams)
         info.put(sent)
-        time.sleep(1.0)
+        done.set()
+        stop.wait(5)
         os.close(master)
         os.close(slave)
         return
@@ -108,7 +113,8 @@ def _blast_main(
             s.sendall(blob)
             sent += len(datagrams)
         info.put(sent)
-        time.sleep(1.0)
+        done.set()
+        stop.wait(5)
         s.close()
         return
     socks = []
@@ -130,6 +136,7 @@ def _blast_main(
         sent += len(datagrams)
         time.sleep(0)  # let the receiver have the core now and then (2 cores, shared)
     info.put(sent)
+    done.set()
     for u in socks:
         u.close()
 
@@ -143,7 +150,7 @@ async def _case(
 ) -> tuple[LinkCase, tuple[int, int] | None]:
     """One round of one case: its rate, and the tlog's (records, dropped) when it records."""
     ctx = mp.get_context("spawn")
-    info, ready, go = ctx.Queue(), ctx.Event(), ctx.Event()
+    info, ready, go, done, stop = ctx.Queue(), ctx.Event(), ctx.Event(), ctx.Event(), ctx.Event()
     res = LinkCase(kind)
     forward_sink = None
     links: tuple[LinkUrl, ...] = ()
@@ -152,7 +159,7 @@ async def _case(
     if kind == "pty":
         proc = ctx.Process(
             target=_blast_main,
-            args=(kind, None, n, seconds, datagrams, info, ready, go),
+            args=(kind, None, n, seconds, datagrams, info, ready, go, done, stop),
             daemon=True,
         )
         proc.start()
@@ -194,7 +201,7 @@ async def _case(
                 target = fleet.link.local_address
                 proc = ctx.Process(
                     target=_blast_main,
-                    args=(kind, target, n, seconds, datagrams, info, ready, go),
+                    args=(kind, target, n, seconds, datagrams, info, ready, go, done, stop),
                     daemon=True,
                 )
                 proc.start()
@@ -213,7 +220,11 @@ async def _case(
                 recorder.stop()  # inside the measured process, after the measured window
                 c = recorder.counters
                 tlog_counts = (c["records"], c["dropped_queue_full"])
+            # still reading until the sender's last write is through: a full pty would block it
+            # (and its process) until the join below gave up
+            await asyncio.to_thread(done.wait, 5)
     finally:
+        stop.set()  # the link is closed: the sender may close its end
         if tlog_dir is not None:
             tlog_dir.cleanup()
         if proc is not None:
