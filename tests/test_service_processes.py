@@ -282,6 +282,8 @@ def test_bench_service_smoke(tmp_path):
         "4",
         "--big",
         "6",
+        "--calm-periods",
+        "600",  # 10 minutes of the calm-flight trace (an hour in a real run)
         "--out",
         str(tmp_path),
         timeout_s=180,
@@ -294,3 +296,5 @@ def test_bench_service_smoke(tmp_path):
         and 0 < res["all_confirmed_ms"] < 500
     )
     assert 0 < res["daemon_cpu_share"] < 1 and res["daemon_messages_per_s"] > 50
+    assert res["calm_trace_periods"] == 600 and len(res["calm_trace"]) == 600
+    assert res["moves_per_hour_calm"] < res["moves_per_hour_optimal"]  # today's rule shuttles

@@ -613,10 +613,12 @@ def run_service_bench(
     small: int = 20,
     big: int = 100,
     solver_kernel: str = "numpy",
+    calm_periods: int = 3600,
 ) -> ServiceBench:
     """Every figure of the module docstring. ``solver_kernel = "numba"``: as the daemon with that
     key, the compiled kernels are loaded first (:func:`fgwp_mav.service.daemon.warm_solver_kernel`)
-    and every solve of the run uses them."""
+    and every solve of the run uses them. ``calm_periods``: the calm-flight trace's length in
+    planning periods of 1 s (3600: an hour; the figures are per hour whatever its length)."""
     res = ServiceBench(vehicles_small=small, vehicles_big=big, solver_kernel=solver_kernel)
     if solver_kernel == "numba":
         from ..service.daemon import warm_solver_kernel
@@ -625,7 +627,7 @@ def run_service_bench(
     asyncio.run(_small(res, repeats))
     plan_at_scale(res, repeats=max(repeats // 4, 5))
     asyncio.run(_big(res, seconds))
-    calm_flight(res)
+    calm_flight(res, periods=calm_periods)
     return res
 
 

@@ -57,13 +57,21 @@ def cmd_bench_service(args: argparse.Namespace) -> int:
         or args.seconds <= 0
         or not 2 <= args.small <= 250
         or not 2 <= args.big <= 250
+        or args.calm_periods < 1
     ):
-        raise _BadInput("--repeats >= 4, --seconds > 0, --small and --big in 2..250")
+        raise _BadInput(
+            "--repeats >= 4, --seconds > 0, --small and --big in 2..250, --calm-periods >= 1"
+        )
     from ..service.startup import StartupError
 
     try:
         res = run_service_bench(
-            args.repeats, args.seconds, args.small, args.big, solver_kernel=args.solver_kernel
+            args.repeats,
+            args.seconds,
+            args.small,
+            args.big,
+            solver_kernel=args.solver_kernel,
+            calm_periods=args.calm_periods,
         )
     except StartupError as e:
         raise _BadInput(str(e)) from None
@@ -147,6 +155,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     bsv.add_argument("--seconds", type=float, default=10.0, help="length of the CPU measurement")
     bsv.add_argument("--small", type=int, default=20, help="vehicles for the latency figures")
     bsv.add_argument("--big", type=int, default=100, help="vehicles for the CPU figure")
+    bsv.add_argument(
+        "--calm-periods",
+        type=int,
+        default=3600,
+        help="planning periods (1 s) of the calm-flight trace (default 3600: an hour)",
+    )
     bsv.add_argument(
         "--solver-kernel",
         choices=("numpy", "numba"),
