@@ -256,7 +256,9 @@ def test_daemon_bad_config_one_line_naming_the_key(tmp_path):
 
 
 def test_demo_smoke(tmp_path):
-    r = cli("demo", "--duration-s", "12", "--speed", "3", "--out", str(tmp_path), timeout_s=120)
+    # 10 s at speed 3: 30 simulated s, the first placement and the demand rise at 20 s re-planned
+    # (raise, move, lower) with some 3 s to spare; the FAP's own move at 35 s is not reached
+    r = cli("demo", "--duration-s", "10", "--speed", "3", "--out", str(tmp_path), timeout_s=120)
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
     s = json.loads((tmp_path / "summary.json").read_text())
     assert (
