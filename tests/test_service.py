@@ -218,7 +218,7 @@ def test_make_before_break_no_link_drops_during_a_transition():
         ]
         cfg = service_cfg([2, 3, 4])
         checks: list[dict] = []
-        async with daemon_and_sim(specs, cfg, speed=3.0) as (d, sim):
+        async with daemon_and_sim(specs, cfg, speed=4.0) as (d, sim):
 
             def on_phase(name: str, p: Any) -> None:
                 if name == "moving":
