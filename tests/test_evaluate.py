@@ -567,7 +567,7 @@ def test_a_sweep_stopped_by_sigterm_stops_its_workers_and_resumes(tmp_path: Path
         "--networks",
         "2",
         "--runs",
-        "3",
+        "2",  # 2 networks x 5 methods x 2 runs: 20 runs, cut after the third
         "--duration-s",
         "0.3",
         "--workers",
@@ -592,7 +592,7 @@ def test_a_sweep_stopped_by_sigterm_stops_its_workers_and_resumes(tmp_path: Path
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 130, err
     kept = len(store.read_text().splitlines())
-    assert 3 <= kept < 30
+    assert 3 <= kept < 20
     time.sleep(0.5)
     for pid in children:  # the pool's workers are gone too, not left simulating
         assert (
@@ -601,7 +601,7 @@ def test_a_sweep_stopped_by_sigterm_stops_its_workers_and_resumes(tmp_path: Path
         )
     r = subprocess.run(args, capture_output=True, text=True, timeout=240)
     assert r.returncode == 0, r.stderr
-    assert f"{30 - kept} runs simulated, {kept} kept" in r.stderr
+    assert f"{20 - kept} runs simulated, {kept} kept" in r.stderr
 
 
 # --- several FGWs (issue 16): each FGW a sink ----------------------------------------------------

@@ -390,7 +390,7 @@ def test_demo_prints_the_page_url_and_serves_it_while_it_runs(tmp_path):
             "fgwp_mav.cli",
             "demo",
             "--duration-s",
-            "6",
+            "4",  # the page is read in the first seconds (the vehicles are heard within one)
             "--speed",
             "3",
             "--out",
