@@ -12,6 +12,7 @@ from __future__ import annotations
 import itertools
 import math
 from dataclasses import replace
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -293,6 +294,20 @@ def sim_cfg(rule: str, ratio: float) -> ServiceConfig:
     return cfg_for(rule, ratio, period_s=0.5)
 
 
+def recording_cfg(rule: str, ratio: float, rec: Path) -> ServiceConfig:
+    """``sim_cfg`` with the decision log and the tlog written under ``rec``."""
+    return ServiceConfig.model_validate(
+        {
+            **sim_cfg(rule, ratio).model_dump(),
+            "log": {
+                "decision_log": str(rec / "decisions.jsonl"),
+                "tlog_dir": str(rec / "tlogs"),
+                "tlog_min_free_mb": 0,
+            },
+        }
+    )
+
+
 def sim_specs(demand_2) -> list:
     from sim.demand import Constant
     from sim.vehicle import VehicleSpec
@@ -306,16 +321,19 @@ def sim_specs(demand_2) -> list:
     ]
 
 
-async def _dithering_moves(rule: str, ratio: float) -> tuple[dict[int, int], list]:
+async def _dithering_moves(
+    rule: str, ratio: float, rec: Path | None = None
+) -> tuple[dict[int, int], list]:
     """FAP 2's demand dithers across the MCS threshold every 2 simulated seconds for 16 s: how
-    many times each FGW was sent somewhere new after its first target (all FAPs planned)."""
+    many times each FGW was sent somewhere new after its first target (all FAPs planned).
+    ``rec``: the run's decision log and tlog are written there (``recording_cfg``)."""
     from aio import until
     from test_service import daemon_and_sim
 
     from sim.demand import Piecewise
 
     dither = Piecewise([(2.0 * i, 18.0 if i % 2 else 21.0) for i in range(9)])
-    cfg = sim_cfg(rule, ratio)
+    cfg = sim_cfg(rule, ratio) if rec is None else recording_cfg(rule, ratio, rec)
     sent: list[dict[int, tuple]] = []
     # speed 2: PX4 takes OFFBOARD only after 1 s of setpoints at > 2 Hz in simulated time (the
     # stream is 10 Hz real): a refusal would leave the transition waiting for its arrival timeout
@@ -334,19 +352,42 @@ async def _dithering_moves(rule: str, ratio: float) -> tuple[dict[int, int], lis
     return moves, sent
 
 
-def test_daemon_two_fgws_dithering_demand_moves_each_fgw_at_most_once():
+@pytest.fixture(scope="module")
+def dithering_runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+    """The dithering demand flown under the calm rule and under today's rule side by side (each
+    its own daemon and sim on its own ports: the same 17 simulated seconds each, in the wall time
+    of one), no MCS hysteresis (mcs_down_ratio 0): the move rule alone keeps the FGWs where they
+    are. The calm run records its decision log and tlog (``recording_cfg``). The dithering test
+    reads both runs' moves, the replay test replays the calm run's recording; neither changes a
+    run. A run that failed is its exception, raised by the test that reads it."""
     import asyncio
 
     from aio import run
 
-    async def both() -> list:
-        # the two rules side by side, each its own daemon and sim on its own ports (nothing
-        # shared): the same 17 simulated seconds each, in the wall time of one
-        return await asyncio.gather(_dithering_moves("calm", 0.0), _dithering_moves("optimal", 0.0))
+    rec = tmp_path_factory.mktemp("calm-run")
 
-    # no MCS hysteresis (mcs_down_ratio 0): the move rule alone keeps the FGWs where they are
-    (calm, t1), (today, t2) = run(both(), 120)
+    async def both() -> list:
+        return await asyncio.gather(
+            _dithering_moves("calm", 0.0, rec),
+            _dithering_moves("optimal", 0.0),
+            return_exceptions=True,
+        )
+
+    calm, today = run(both(), 120)
+    return {"calm": calm, "optimal": today, "rec": rec}
+
+
+def _run_of(runs: dict[str, Any], rule: str) -> Any:
+    out = runs[rule]
+    if isinstance(out, BaseException):
+        raise out
+    return out
+
+
+def test_daemon_two_fgws_dithering_demand_moves_each_fgw_at_most_once(dithering_runs):
+    calm, t1 = _run_of(dithering_runs, "calm")
     assert all(n <= 1 for n in calm.values()), (calm, t1)
+    today, t2 = _run_of(dithering_runs, "optimal")
     assert sum(today.values()) > 1, (today, t2)  # today's rule shuttles: the check can fail
 
 
@@ -449,30 +490,16 @@ def test_the_mutant_that_flies_a_blocked_path_straight_fails_the_step_check(tmp_
     assert worst["fap"] < d_m, worst  # it flew through FAP 2's separation: the check can fail
 
 
-def test_replay_of_a_two_fgw_run_reproduces_its_calm_decisions(tmp_path):
-    """A recorded two-FGW run with a dithering demand, replayed (``replay.replay``) at the
-    decision log's instants: every plan as recorded (power and FGW target, after the calm rule),
-    and at least one of them held by calm flight."""
-    from aio import run, until
-    from test_service import daemon_and_sim
-
+def test_replay_of_a_two_fgw_run_reproduces_its_calm_decisions(dithering_runs):
+    """A recorded two-FGW run with a dithering demand (the calm run of ``dithering_runs``),
+    replayed (``replay.replay``) at the decision log's instants: every plan as recorded (power and
+    FGW target, after the calm rule), and at least one of them held by calm flight."""
     from fgwp_mav.service.replay import read_recorded_decisions, replay
-    from sim.demand import Piecewise
 
-    tdir, log = tmp_path / "tlogs", tmp_path / "decisions.jsonl"
-    cfg = ServiceConfig.model_validate(
-        {
-            **sim_cfg("calm", 0.0).model_dump(),  # no MCS hysteresis: the move rule holds
-            "log": {"decision_log": str(log), "tlog_dir": str(tdir), "tlog_min_free_mb": 0},
-        }
-    )
-    dither = Piecewise([(2.0 * i, 18.0 if i % 2 else 21.0) for i in range(9)])
-
-    async def main():
-        async with daemon_and_sim(sim_specs(dither), cfg, speed=2.0) as (d, sim):
-            assert await until(lambda: sim.clock.now() > 17.0, 30.0)
-
-    run(main(), 60)
+    _run_of(dithering_runs, "calm")  # the recorded run itself ended well
+    rec = dithering_runs["rec"]
+    cfg = recording_cfg("calm", 0.0, rec)  # no MCS hysteresis: the move rule holds
+    tdir, log = rec / "tlogs", rec / "decisions.jsonl"
     [tlog] = tdir.glob("*.tlog")
     recorded = read_recorded_decisions(log)
     assert len(recorded) >= 10
