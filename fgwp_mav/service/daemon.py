@@ -370,7 +370,10 @@ class Daemon:
         cfg = self.cfg
         period = cfg.planner.period_s
         next_t = self.clock()
-        while True:
+        # not ``while True``: Python 3.11's wait_for returns the result instead of raising when a
+        # cancel meets the wake-up in the same turn (the cancel is lost), so the stop is checked
+        # here too, or a lost cancel at shutdown keeps this loop (and the FGW's hold) waiting
+        while not self._stop.is_set():
             self.state.planner_beat_s = time.monotonic()
             with contextlib.suppress(asyncio.TimeoutError):
                 await asyncio.wait_for(self._wake.wait(), min(0.1, max(next_t - self.clock(), 0.0)))
