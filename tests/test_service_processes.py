@@ -267,7 +267,9 @@ def test_daemon_bad_config_one_line_naming_the_key(tmp_path):
 
 
 def test_demo_smoke(tmp_path):
-    r = cli("demo", "--duration-s", "12", "--speed", "3", "--out", str(tmp_path), timeout_s=120)
+    # 10 s at speed 3: 30 simulated s, the first placement and the demand rise at 20 s re-planned
+    # (raise, move, lower) with some 3 s to spare; the FAP's own move at 35 s is not reached
+    r = cli("demo", "--duration-s", "10", "--speed", "3", "--out", str(tmp_path), timeout_s=120)
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
     s = json.loads((tmp_path / "summary.json").read_text())
     assert (
@@ -293,6 +295,8 @@ def test_bench_service_smoke(tmp_path):
         "4",
         "--big",
         "6",
+        "--calm-periods",
+        "600",  # 10 minutes of the calm-flight trace (an hour in a real run)
         "--out",
         str(tmp_path),
         timeout_s=180,
@@ -305,3 +309,5 @@ def test_bench_service_smoke(tmp_path):
         and 0 < res["all_confirmed_ms"] < 500
     )
     assert 0 < res["daemon_cpu_share"] < 1 and res["daemon_messages_per_s"] > 50
+    assert res["calm_trace_periods"] == 600 and len(res["calm_trace"]) == 600
+    assert res["moves_per_hour_calm"] < res["moves_per_hour_optimal"]  # today's rule shuttles
