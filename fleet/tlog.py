@@ -481,14 +481,14 @@ class TlogRecorder:
                 self._open(_TS.unpack_from(chunk, 0)[0] / 1e6)
             self._file.write(chunk)  # one write of whole records (unbuffered file)
         except OSError as e:
-            self.counters["errors"] += 1
-            self.counters["dropped_error"] += records
-            if not self._error_alarmed:
+            if not self._error_alarmed:  # the alarm first: whoever sees the count sees the alarm
                 self._error_alarmed = True
                 self._alarm(
                     f"cannot write {self.current_path or self.config.dir}: {e.strerror or e}; "
                     "retrying with a new file"
                 )
+            self.counters["errors"] += 1
+            self.counters["dropped_error"] += records
             self._close(quiet=True)
             return False
         if self._error_alarmed:
