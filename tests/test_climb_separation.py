@@ -90,17 +90,20 @@ def test_the_scenario_in_the_pure_core():
     assert round_way >= SEPARATION_M, round_way
 
 
-async def _fly_daemon() -> tuple[list[np.ndarray], list[Any], np.ndarray]:
+async def _fly_daemon(
+    decision_log: str | None = None, track: list[np.ndarray] | None = None
+) -> tuple[list[np.ndarray], list[Any], np.ndarray]:
     """The daemon against the sim from START: every physics step's distances from the FGW to
     each FAP, and every path the dispatcher computed (its start and waypoints), until the FGW is
-    at its placement. (A dispatch is re-planned from where the FGW is at the next planner period
-    while the powers differ from the plan's.)"""
+    at its placement (and, with a ``decision_log``, the dispatch written to it and three plans
+    more). ``track``: every physics step's FGW position is appended to it."""
     specs = [VehicleSpec(1, role="fgw", start_enu_m=START)]
     specs += [VehicleSpec(s, start_enu_m=p, demand=Constant(m)) for s, p, m in FAPS]
     cfg = service_cfg(
         [s for s, _, _ in FAPS],
         venue=VENUE,
         planner={"min_separation_m": SEPARATION_M, "move_rule": "optimal"},
+        log={"decision_log": decision_log},
     )
     target = _placement()
     gaps: list[np.ndarray] = []
@@ -112,6 +115,8 @@ async def _fly_daemon() -> tuple[list[np.ndarray], list[Any], np.ndarray]:
         def recorded_tick(now: float, dt: float) -> None:  # every physics step of the sim
             tick(now, dt)
             fgw = sim.by_id[1].position_enu
+            if track is not None:
+                track.append(fgw.copy())
             gaps.append(
                 np.array([np.linalg.norm(fgw - sim.by_id[s].position_enu) for s in fap_ids])
             )
@@ -131,6 +136,10 @@ async def _fly_daemon() -> tuple[list[np.ndarray], list[Any], np.ndarray]:
                 return bool(np.linalg.norm(sim.by_id[1].position_enu - target) <= 0.05)
 
             assert await until(there, 40.0), (sim.by_id[1].position_enu, paths)
+            if decision_log is not None:  # the dispatch done and written, and three plans more
+                assert await until(lambda: d.state.dispatches >= 1, 20.0), paths
+                plans = d.state.plans
+                assert await until(lambda: d.state.plans >= plans + 3, 20.0)
         finally:
             dispatcher_mod.safe_path = real_safe_path
     return gaps, paths, target
@@ -149,6 +158,49 @@ def test_a_climbing_move_keeps_the_separation_at_every_sim_step():
     P = np.array([p for _, p, _ in FAPS], float)
     w, target = paths[0][1]
     assert leg_from_clearance_m(w, target, P, 0.3).min() >= SEPARATION_M * (1 - 1e-9), paths[0]
+
+
+def _one_dispatch_flown(tmp_path: Any) -> tuple[list[dict], list[Any], list[np.ndarray]]:
+    """The climb round the waypoint against the sim with a decision log: every decision, every
+    path computed and the FGW's track."""
+    from fgwp_mav.service.decision_log import read_decisions
+
+    log, track = tmp_path / "decisions.jsonl", []
+    _, paths, _ = run(_fly_daemon(str(log), track), 90)
+    return list(read_decisions(log)), paths, track
+
+
+def test_a_detour_that_climbs_is_one_dispatch_flown_as_planned(tmp_path):
+    """While the FGW goes round the waypoint (every UAV at ``p_max``, the plan's power lower)
+    the planner runs every period; the hysteresis compares each new plan with the transition's
+    (its target, its final power), not with the powers held on the way: exactly one dispatch in
+    the decision log, none cancelled, one path computed (from the start), and the FGW flies it
+    (through the waypoint's arrival tolerance, then to the target)."""
+    decisions, paths, track = _one_dispatch_flown(tmp_path)
+    dispatched = [e for e in decisions if "why" in e]  # outcome_summary's entries
+    cancelled = [e for e in decisions if e.get("action") == "cancelled by a newer plan"]
+    assert len(dispatched) == 1 and not cancelled, [e.get("action") for e in decisions]
+    assert dispatched[0]["action"].startswith("detour_") and dispatched[0]["arrived"], dispatched
+    assert len(paths) == 1 and np.allclose(paths[0][0], START, atol=0.05), paths
+    w, target = (np.asarray(x, float) for x in paths[0][1])
+    T = np.array(track)
+    turned = int(np.argmin(np.linalg.norm(T - w, axis=1)))
+    assert float(np.linalg.norm(T[turned] - w)) <= 0.3 + 0.05, (T[turned], w)  # via the waypoint
+    assert float(np.linalg.norm(T[-1] - target)) <= 0.05
+    assert len([e for e in decisions if e.get("action") == "unchanged (hysteresis)"]) >= 3
+
+
+def test_the_mutant_comparing_with_the_held_powers_re_plans_every_period(tmp_path, monkeypatch):
+    """Mutant: no mid-transition guard (the plan compared with the powers held round the
+    detour, ``p_max``): the transition is cancelled and re-dispatched from wherever the FGW is."""
+    monkeypatch.setattr(
+        dispatcher_mod.Dispatcher,
+        "_reason_mid_flight",
+        lambda self, flying, plan: self._reason_at_rest(plan),
+    )
+    decisions, paths, _ = _one_dispatch_flown(tmp_path)
+    cancelled = [e for e in decisions if e.get("action") == "cancelled by a newer plan"]
+    assert cancelled and len(paths) >= 2, [e.get("action") for e in decisions]
 
 
 def test_the_mutant_judging_the_straight_segment_breaks_the_separation(monkeypatch):

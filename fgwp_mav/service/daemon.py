@@ -6,7 +6,9 @@ transition, the status view and the optional metrics endpoint.
 * The planner runs every ``period_s``, and at once on a significant change (the set of FAPs, a
   demand, a FAP target; see :func:`planner.significant_change`).
 * A new plan outside the hysteresis cancels the transition in progress (a cancelled power-down
-  never lowers the power) and starts its own, make-before-break (:mod:`dispatcher`).
+  never lowers the power) and starts its own, make-before-break (:mod:`dispatcher`). While a
+  transition is under way the hysteresis compares with its plan (target, final power, FAPs),
+  not with the powers held on the way, so a detour or a climb is not re-planned every period.
 * **Degradation**: a lost FAP is left out and the plan redone; a lost FGW raises an alarm and,
   by ``lost_fgw_policy``: ``hold`` keeps every power and the last target (the FGW picks it up when
   it comes back, and the plan is redone at once), ``p_max`` also raises every FAP to ``p_max`` so
@@ -449,7 +451,7 @@ class Daemon:
             p,
             self.dispatcher.would_targets_enu.get(cfg.fleet.gateway_id)
             if dry
-            else self.dispatcher.target_enu,
+            else self.dispatcher.bound_enu,  # mid-transition: its target, not the one it left
         )  # calm flight: move only when it buys something
         if self.multi is not None:  # ... with several FGWs, from where each was last sent
             p, _ = calm_plan_multi(

@@ -18,7 +18,11 @@ every monotone way along it (a leg that climbs is curved), the leg from the wayp
 anywhere within the arrival tolerance of it (the FGW turns for the target anywhere that close).
 
 **Hysteresis**: no re-dispatch when the FGW would move less than ``move_threshold_m`` and the power
-would change by less than ``power_threshold_db``.
+would change by less than ``power_threshold_db``. While a transition is under way (``flying``) a new
+plan is compared with that transition's plan (its target and its final power, and its FAPs), not
+with the powers held on the way (``p_max`` round a detour, a climb's hold): the way is not
+re-planned from wherever the moving FGW is at every period (a plan started while the FGW has
+velocity is not held to the rectangle its leg was judged on), only on a real change.
 
 The dispatcher talks to the fleet through a small :class:`FleetPort`, so the FGW may be driven by
 the pymavlink fleet link or by MAVSDK.
@@ -197,6 +201,7 @@ class Dispatcher:
         self.power_dbm: dict[int, float] = {}  # confirmed, per system
         self.target_enu: tuple[float, float, float] | None = None
         self.target_geo: GeoPoint | None = None
+        self.flying: Plan | None = None  # the plan of the transition in progress (apply)
         self.on_phase: Callable[[str, Plan], None] | None = (
             None  # "raised", "moving", "lowered", "done"
         )
@@ -216,14 +221,30 @@ class Dispatcher:
     def uavs(self, plan: Plan) -> list[int]:
         return list(self.cfg.fleet.gateways) + [f.system_id for f in plan.faps]
 
+    @property
+    def bound_enu(self) -> tuple[float, float, float] | None:
+        """Where the FGW is bound: the target of the transition in progress (a detour's FGW is
+        still on its way to the waypoint), else where it was last sent."""
+        f = self.flying
+        return f.fgw_target_enu_m if f is not None and f.fgw_target_enu_m else self.target_enu
+
     def reason_to_dispatch(self, plan: Plan) -> str | None:
-        """None: within the hysteresis (or nothing to do)."""
+        """None: within the hysteresis (or nothing to do). While a transition is under way, the
+        plan is compared with the transition's (:meth:`_reason_mid_flight`)."""
         if self.dry_run:
             from .dry_run import would_reason
 
             return would_reason(self, plan)
         if plan.tx_power_dbm is None or plan.fgw_target_enu_m is None:
             return None
+        if self.flying is not None:
+            return self._reason_mid_flight(self.flying, plan)
+        return self._reason_at_rest(plan)
+
+    def _reason_at_rest(self, plan: Plan) -> str | None:
+        """No transition under way: the plan against what every UAV holds and where the FGW was
+        sent."""
+        assert plan.tx_power_dbm is not None and plan.fgw_target_enu_m is not None
         p = self.cfg.planner
         uavs = self.uavs(plan)
         if any(s not in self.power_dbm for s in uavs):
@@ -239,6 +260,26 @@ class Dispatcher:
             return "FGW move"
         if not self.port.fgw_offboard():
             return "FGW not under offboard control"
+        return None
+
+    def _reason_mid_flight(self, flying: Plan, plan: Plan) -> str | None:
+        """A transition is under way (``flying``, its plan): only a real change cancels it: its
+        target moved by at least ``move_threshold_m``, a different final power (at least
+        ``power_threshold_db``), or a different set of FAPs. The powers held on the way (a
+        detour's ``p_max``, a climb's hold) are the transition's own, not a change; the FGW's
+        mode is the transition's to take (it starts offboard control itself)."""
+        assert plan.tx_power_dbm is not None and plan.fgw_target_enu_m is not None
+        p = self.cfg.planner
+        if flying.tx_power_dbm is None or flying.fgw_target_enu_m is None:
+            return "FGW move"  # nothing was flown: anything is a change
+        if abs(flying.tx_power_dbm - plan.tx_power_dbm) >= max(p.power_threshold_db, 1e-9):
+            return "power change"
+        if {f.system_id for f in flying.faps} != {f.system_id for f in plan.faps}:
+            return "FAP set changed"
+        if math.dist(flying.fgw_target_enu_m, plan.fgw_target_enu_m) >= max(
+            p.move_threshold_m, 1e-9
+        ):
+            return "FGW move"
         return None
 
     async def seed(self, systems: list[int]) -> None:
@@ -280,6 +321,13 @@ class Dispatcher:
             from .dry_run import would_dispatch
 
             return await would_dispatch(self, plan)
+        self.flying = plan
+        try:
+            return await self._apply(plan, wait_arrival)
+        finally:
+            self.flying = None
+
+    async def _apply(self, plan: Plan, wait_arrival: bool) -> DispatchOutcome:
         t0 = self.clock()
         power, target, geo = plan.tx_power_dbm, plan.fgw_target_enu_m, plan.fgw_target_geo
         if power is None or target is None or geo is None:
