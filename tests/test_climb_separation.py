@@ -316,7 +316,8 @@ def _multi_targets() -> np.ndarray:
 def test_the_several_fgw_scenario_in_the_pure_core():
     """The K-center leaves FGW 20 where it is and sends FGW 1 up the same climb: the straight
     order is refused on the rectangle (1.5 m from FAP 2, the segment keeps 3.97 m), and the
-    detour's first leg keeps d, its leg from the waypoint d plus the arrival tolerance."""
+    detour's first leg keeps d, its leg from the waypoint d from anywhere within the arrival
+    tolerance of the waypoint."""
     from fgwp_mav.service.multi_fgw import radius_per_s_m, transition_for
     from fgwp_mav.service.multi_path import detour_transition
 
@@ -335,7 +336,7 @@ def test_the_several_fgw_scenario_in_the_pure_core():
     assert det is not None and det.separation_ok and list(det.waypoints) == [0], det
     (w,) = det.waypoints[0]
     assert leg_clearance_m(START, w, P).min() >= SEPARATION_M
-    assert leg_clearance_m(w, X1[0], P).min() >= SEPARATION_M + 0.3
+    assert leg_from_clearance_m(w, X1[0], P, 0.3).min() >= SEPARATION_M * (1 - 1e-7)
 
 
 async def _fly_multi() -> tuple[np.ndarray, np.ndarray, list[Any]]:
@@ -398,12 +399,15 @@ def test_several_fgws_a_climbing_leg_keeps_the_separation_at_every_sim_step():
 def test_several_fgws_the_mutant_judging_the_straight_segment_breaks_the_separation(
     monkeypatch,
 ):
-    """Mutant: the legs' clearance the straight segment's again (the detours and the phases'
-    minima): FGW 1 flies straight and the sim's way comes within the separation of FAP 2."""
+    """Mutant: the legs' clearance the straight segment's again (the detours, the straight
+    orders' own legs and the phases' minima): FGW 1 flies straight and the sim's way comes
+    within the separation of FAP 2."""
     import fgwp_mav.placement.transition as transition_mod
+    import fgwp_mav.service.multi_fgw as multi_fgw_mod
     import fgwp_mav.service.multi_path as multi_path_mod
 
     monkeypatch.setattr(transition_mod, "leg_clearance_m", segment_clearance_m)
+    monkeypatch.setattr(multi_fgw_mod, "leg_clearance_m", segment_clearance_m)
     monkeypatch.setattr(multi_path_mod, "leg_clearance_m", segment_clearance_m)
     to_fap, _, outcomes = run(_fly_multi(), 120)
     assert "waypoints_enu_m" not in outcomes[0].transition, outcomes[0]

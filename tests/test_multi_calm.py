@@ -21,7 +21,7 @@ from hypothesis import strategies as st
 
 from fgwp_mav.benchmarks.service import calm_trace
 from fgwp_mav.placement.fixed import fixed_levels_s, k_center_fixed
-from fgwp_mav.placement.legs import leg_clearance_m
+from fgwp_mav.placement.legs import leg_clearance_m, leg_from_clearance_m
 from fgwp_mav.radio import dispatch_power_dbm, k_db, required_tx_power_dbm
 from fgwp_mav.service.calm import replay_moves
 from fgwp_mav.service.config import ServiceConfig
@@ -504,8 +504,8 @@ def test_an_fgw_starting_within_the_arrival_tolerance_of_the_separation_can_stil
     separation (the FGW turns for the next leg anywhere that close to the waypoint); the first
     leg starts where the FGW really is, so it keeps ``d``. FGW 0 starts 2.15 m from FAP 0
     (``d`` 2 m, tolerance 0.3 m) with FAP 1 on its straight way: it goes round, its first leg
-    keeps 2 m, its leg from the waypoint 2.3 m. Held to 2.3 m from its start, it could never
-    leave."""
+    keeps 2 m, its leg from the waypoint 2 m from anywhere within 0.3 m of the waypoint
+    (``leg_from_clearance_m``). Held to 2.3 m from its start, it could never leave."""
     d, tol = 2.0, 0.3
     P = np.array([[-2.15, 0.0, 10.0], [5.0, 0.0, 10.0]])  # behind the start, and in the way
     a = np.ones(2)
@@ -517,6 +517,6 @@ def test_an_fgw_starting_within_the_arrival_tolerance_of_the_separation_can_stil
     (w,) = det.waypoints[0]
     obstacles = np.vstack([P, X0[1:]])
     assert leg_clearance_m(X0[0], w, obstacles).min() >= d * (1 - 1e-9)
-    assert leg_clearance_m(w, X1[0], obstacles).min() >= (d + tol) * (1 - 1e-9)
+    assert leg_from_clearance_m(w, X1[0], obstacles, tol).min() >= d * (1 - 1e-7)
     fap_min, fgw_min = sampled_min_distances(X0, X1, det.waypoints, [0], P)
     assert fap_min >= d * (1 - 1e-9) and fgw_min >= d + tol

@@ -388,7 +388,7 @@ def test_mavsdk_backend_for_the_fgw_converges():
 
 
 def test_path_keeps_the_separation_or_detours_or_refuses():
-    from fgwp_mav.service.path import safe_path, segment_clearance_m
+    from fgwp_mav.service.path import leg_clearance_m, safe_path, segment_clearance_m
 
     lo, hi = (-7.5, -7.5, 5.0), (7.5, 7.5, 25.0)
     assert safe_path((-5, 0, 10), (5, 0, 10), [(0, 3, 10)], 1.0, lo, hi) == [
@@ -403,8 +403,17 @@ def test_path_keeps_the_separation_or_detours_or_refuses():
         (0, y, z) for y in np.arange(-7.5, 7.6, 0.5) for z in np.arange(5, 25.1, 0.5)
     ]  # no way through
     assert safe_path((-5, 0, 10), (5, 0, 10), wall, 1.0, lo, hi) is None
-    # a FAP already too close to the start does not block leaving it
-    assert safe_path((0, 0, 10), (5, 0, 10), [(0.5, 0, 10)], 1.0, lo, hi) == [(5.0, 0.0, 10.0)]
+    # a FAP already too close to the start (0.5 m, in the way): the straight leg would fly
+    # through it (this test once accepted that, the FAP dropped from the check); now the first
+    # leg never comes closer to it than 0.5 m (sideways, round a waypoint off the start), and
+    # the leg from the waypoint keeps the separation
+    fap = [(0.5, 0, 10)]
+    path = safe_path((0, 0, 10), (5, 0, 10), fap, 1.0, lo, hi)
+    assert path is not None and len(path) == 2 and path[-1] == (5.0, 0.0, 10.0), path
+    assert leg_clearance_m((0, 0, 10), path[0], fap)[0] >= 0.5 - 1e-6
+    assert leg_clearance_m(path[0], (5, 0, 10), fap)[0] >= 1.0 * (1 - 1e-9)
+    # ... and leaving it straight away from it is fine
+    assert safe_path((0, 0, 10), (5, 0, 10), [(-0.5, 0, 10)], 1.0, lo, hi) == [(5.0, 0.0, 10.0)]
 
 
 def test_the_leg_from_the_waypoint_is_judged_from_anywhere_within_the_arrival_tolerance():

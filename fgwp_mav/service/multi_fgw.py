@@ -38,6 +38,7 @@ from ..placement.transition import phase_level
 from ..radio import dispatch_power_dbm, k_db
 from .config import ServiceConfig
 from .dispatcher import DispatchAction, Dispatcher, DispatchOutcome, FleetPort
+from .path import first_leg_tolerance_m, leg_clearance_m
 from .planner import Plan
 
 log = logging.getLogger("fgwp_mav.dispatch")
@@ -149,7 +150,11 @@ def transition_for(
     docstring): one FGW at a time, every order of the moving FGWs compared (exact levels and
     separations by :func:`phase_level`, a climbing leg's separation on its rectangle:
     ``curved_legs``); among the orders that keep the separation the lowest level wins, else the
-    lowest level is returned with ``separation_ok`` False."""
+    lowest level is returned with ``separation_ok`` False. The separation from the FAPs is each
+    moving FGW's own leg's (:func:`leg_clearance_m`, its rectangle) FAP by FAP: ``d``, or, for a
+    FAP already closer than ``d`` to that FGW's start, never closer than it is
+    (:func:`path.first_leg_tolerance_m`; an FGW that holds is not the flight's to keep clear);
+    ``min_fgw_fap_m`` reports the true minimum on the way all the same."""
     X0, X1 = np.asarray(start_m, float).reshape(-1, 3), np.asarray(end_m, float).reshape(-1, 3)
     P = np.asarray(fap_m, float).reshape(-1, 3)
     movers = [k for k in range(len(X0)) if float(np.linalg.norm(X1[k] - X0[k])) > MOVE_EPS_M]
@@ -159,6 +164,17 @@ def transition_for(
         else [tuple(movers)]
     )
     tol = min_separation_m * (1.0 - 1e-7)
+    # each moving FGW's own leg, FAP by FAP: d, or no closer than it already is (path.py)
+    legs_ok = {
+        k: not len(P)
+        or bool(
+            np.all(
+                leg_clearance_m(X0[k], X1[k], P)
+                >= first_leg_tolerance_m(X0[k], P, min_separation_m, 1e-7)
+            )
+        )
+        for k in movers
+    }
     plans = []
     for order in orders:
         cur, level, min_fap, min_fgw = X0.copy(), served_level_s(X0, P, a), math.inf, math.inf
@@ -179,7 +195,7 @@ def transition_for(
                 level,
                 min_fap,
                 min_fgw,
-                bool(min_fap >= tol and min_fgw >= tol),
+                bool(all(legs_ok[k] for k in order) and min_fgw >= tol),
             )
         )
     ok = [p for p in plans if p.separation_ok] or plans
@@ -355,6 +371,30 @@ class MultiDispatch:
         finally:
             self.flying = None
 
+    def _first_setpoint_on_its_way(
+        self, order: list[int], latched: list[int], starts: dict[int, Vec3], plan: Plan
+    ) -> int | None:
+        """The first FGW of the flight when it is not under offboard control yet and its start
+        is inside the separation from a FAP (it came there, or was flown there by hand): the
+        setpoint that holds it where it is would be refused (:func:`safety.setpoint_violation`),
+        PX4 would get no stream and the FGW could never leave. That one FGW's stream starts at
+        the first point of its way instead (its first leg is the flight's first, checked never
+        to come closer to the FAP), and it is switched to offboard last, only when every other
+        FGW was (no FGW flown while one is not under offboard control). None otherwise."""
+        from .safety import setpoint_violation
+
+        if not order or order[0] in latched or self.ports[order[0]].fgw_offboard():
+            return None
+        v = self.cfg.venue
+        why = setpoint_violation(
+            starts[order[0]],
+            [f.position_enu_m for f in plan.faps],
+            v.min,
+            v.max,
+            self.cfg.planner.min_separation_m,
+        )
+        return order[0] if why is not None else None
+
     async def _apply(self, plan: Plan) -> DispatchOutcome:
         d, cfg = self.d, self.cfg
         t0 = d.clock()
@@ -456,13 +496,19 @@ class MultiDispatch:
         for s in self.gateways:
             if s not in latched:  # where each is bound (the hysteresis compares with these)
                 self.targets_enu[s] = ends[s]  # type: ignore[assignment]
+        early = self._first_setpoint_on_its_way(order, latched, starts, plan)
         for s in self.gateways:  # the ones waiting their turn hold where they are
             if s not in latched:
-                self.ports[s].set_fgw_target(_geo(cfg, ends[s] if s not in order else starts[s]))  # type: ignore[arg-type]
+                first = ends[s] if s not in order else starts[s]
+                if s == early:  # its start is inside the separation: the first point of its way
+                    first = [*waypoints.get(s, []), ends[s]][0]
+                self.ports[s].set_fgw_target(_geo(cfg, first))  # type: ignore[arg-type]
         d._phase("moving", plan)
         out.sent_s = d.clock() - t0
-        for s in self.gateways:
+        for s in [g for g in self.gateways if g != early] + ([early] if early is not None else []):
             if s not in latched and not self.ports[s].fgw_offboard():
+                if s == early and any(not r.ok for r in out.modes.values()):
+                    continue  # the others are not all flown: it is not started either
                 res = await self.ports[s].start_offboard()
                 out.mode = res if out.mode is None or res.ok is False else out.mode
                 out.modes[str(s)] = res

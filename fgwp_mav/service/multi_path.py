@@ -6,17 +6,22 @@ The generalisation of :func:`~fgwp_mav.service.path.safe_path`: the FGWs fly one
 (those already flown at their targets, the others where they started), so they are obstacles
 like the FAPs. FGW k flies straight when that keeps ``d`` from every FAP and every other FGW;
 otherwise one waypoint is tried on rings of radius d, 2d, 3d, 4d around the midpoint of its
-segment (eight directions each, clipped to the venue). Every leg is a phase of its own, so the
+segment, then around its start (eight directions each, clipped to the venue:
+:func:`~fgwp_mav.service.path.detour_waypoints`). Every leg is a phase of its own, so the
 power held is the exact per-phase level of :func:`~fgwp_mav.placement.transition.phase_level`
 on every leg. A leg's clearance is the moving FGW's distance to the rectangle of every monotone
 way along it (:func:`~fgwp_mav.placement.legs.leg_clearance_m`: PX4, ArduPilot and the sim fly a
 leg that climbs on a curved way), from every FAP and every holding FGW. The first leg, from the
-FGW's actual position, keeps ``d``; a leg that starts at a waypoint keeps ``d`` plus
-``clearance_m`` (the dispatcher passes its arrival tolerance: the FGW turns for the next leg
-anywhere that close to the waypoint, and from there every point of its way stays within that
-distance of the planned leg's rectangle). Holding the first leg to the tolerance as well would
-keep an FGW that starts between ``d`` and ``d + clearance_m`` from a FAP from ever going round
-(the straight flight from there keeps ``d`` only). Among the safe waypoints of a phase
+FGW's actual position, keeps ``d`` (a FAP already closer than ``d`` to the start: never closer
+than it is, :func:`~fgwp_mav.service.path.first_leg_tolerance_m`, so an FGW inside the
+separation can move away); a leg that starts at a waypoint keeps ``d`` from every way from
+anywhere within ``clearance_m`` of the waypoint
+(:func:`~fgwp_mav.placement.legs.leg_from_clearance_m`; the dispatcher passes its arrival
+tolerance: the FGW turns for the next leg anywhere that close), the margin ``clearance_m`` at
+the waypoint and none at the target, where the FGW stops (a target parked exactly ``d`` from a
+FAP can be flown into round a waypoint). Holding the first leg to the tolerance as well would
+keep an FGW that starts between ``d`` and ``d + clearance_m`` from a FAP from ever going round.
+Among the safe waypoints of a phase
 the lowest power wins (the level rounded up to ``level_step_db``, the radio's step: the power
 the UAVs are really raised to), then the largest clearance, then the shorter way round; among
 the orders, the lowest level.
@@ -32,11 +37,14 @@ from numpy.typing import ArrayLike, NDArray
 
 from ..placement.transition import phase_level
 from .multi_fgw import _MAX_ORDER_MOVERS, MOVE_EPS_M, MultiTransition, served_level_s
-from .path import leg_clearance_m
+from .path import (
+    detour_waypoints,
+    first_leg_tolerance_m,
+    leg_clearance_m,
+    leg_from_clearance_m,
+)
 
 Vec3 = tuple[float, float, float]
-RINGS = (1.0, 2.0, 3.0, 4.0)  # waypoint ring radii, in units of the separation
-DIRECTIONS = 8  # waypoints per ring
 
 
 def _rounded_db(level_s: float, step_db: float) -> float:
@@ -47,28 +55,6 @@ def _rounded_db(level_s: float, step_db: float) -> float:
     return math.ceil(db / step_db - 1e-9) * step_db if step_db > 0 else db
 
 
-def detour_waypoints(
-    start_m: ArrayLike, end_m: ArrayLike, d_m: float, box_lo: ArrayLike, box_hi: ArrayLike
-) -> list[NDArray[np.float64]]:
-    """The candidate waypoints of :func:`path.safe_path`: rings of radius d..4d around the
-    midpoint, perpendicular to the segment, clipped to the venue."""
-    a, b = np.asarray(start_m, float), np.asarray(end_m, float)
-    u = b - a
-    n = float(np.linalg.norm(u))
-    u = u / n if n > 1e-9 else np.array([1.0, 0.0, 0.0])
-    helper = np.array([0.0, 0.0, 1.0]) if abs(u[2]) < 0.9 else np.array([1.0, 0.0, 0.0])
-    v1 = np.cross(u, helper)
-    v1 /= np.linalg.norm(v1)
-    v2 = np.cross(u, v1)
-    mid = 0.5 * (a + b)
-    lo, hi = np.asarray(box_lo, float), np.asarray(box_hi, float)
-    return [
-        np.clip(mid + r * d_m * (math.cos(ang) * v1 + math.sin(ang) * v2), lo, hi)
-        for r in RINGS
-        for ang in np.linspace(0.0, 2 * np.pi, DIRECTIONS, endpoint=False)
-    ]
-
-
 def _route(
     cur: NDArray[np.float64],
     k: int,
@@ -76,32 +62,62 @@ def _route(
     via: list[NDArray[np.float64]],
     P: NDArray[np.float64],
     a: NDArray[np.float64],
-    first_tol_m: float,
-    tol_m: float,
+    d_m: float,
+    clearance_m: float,
 ) -> tuple[float, float, float] | None:
     """FGW k from ``cur[k]`` through ``via`` to ``end`` (the others hold): (level, min FGW-FAP,
-    min FGW-FGW), exact per leg; None when FGW k's first leg (from its actual position) comes
-    within ``first_tol_m`` of a FAP or of an FGW, or a leg from a waypoint within ``tol_m``
-    (each leg's clearance: its rectangle, :func:`leg_clearance_m`). Only the moving FGW's own
-    legs are held to them: an FGW that holds (often parked by the K-center exactly at the
-    separation from a FAP) is not the flight's to keep clear, and counting it would refuse every
-    route of the others."""
+    min FGW-FGW), exact per leg; None when a leg comes too close (:func:`_legs_ok`). Only the
+    moving FGW's own legs are held to the separation: an FGW that holds (often parked by the
+    K-center exactly at the separation from a FAP) is not the flight's to keep clear, and
+    counting it would refuse every route of the others."""
     level, min_fap, min_fgw = -math.inf, math.inf, math.inf
     here = cur.copy()
     others = np.delete(cur, k, axis=0)
-    for n, w in enumerate([*via, end]):
+    if not _legs_ok(cur[k], [*via, end], P, others, d_m, clearance_m):
+        return None
+    for w in [*via, end]:
         nxt = here.copy()
         nxt[k] = w
         ph = phase_level(here, nxt, np.ones(len(cur)), P, a, curved_legs=True)
         own_fap = leg_clearance_m(here[k], w, P).min() if len(P) else math.inf
         own_fgw = leg_clearance_m(here[k], w, others).min() if len(others) else math.inf
-        tol = first_tol_m if n == 0 else tol_m
-        if own_fap < tol or own_fgw < tol:
-            return None
         level = max(level, ph.level_s)
         min_fap, min_fgw = min(min_fap, own_fap), min(min_fgw, own_fgw)
         here = nxt
     return level, min_fap, min_fgw
+
+
+def _legs_ok(
+    start: NDArray[np.float64],
+    way: list[NDArray[np.float64]],
+    P: NDArray[np.float64],
+    others: NDArray[np.float64],
+    d_m: float,
+    clearance_m: float,
+) -> bool:
+    """The separation of a moving FGW's legs from ``start`` through ``way``, every other FGW
+    holding: the first leg (from where the FGW really is, its rectangle,
+    :func:`leg_clearance_m`) keeps ``d_m`` from every FGW and from every FAP, except that a FAP
+    already within ``d_m`` of the start is only never come closer to
+    (:func:`path.first_leg_tolerance_m`); a leg from a waypoint (turned for anywhere within
+    ``clearance_m`` of it) keeps ``d_m`` from every way from there
+    (:func:`leg_from_clearance_m`: ``clearance_m`` more at the waypoint, none at its end)."""
+    tol = d_m * (1.0 - 1e-7)
+    here = start
+    for n, w in enumerate(way):
+        if n == 0:
+            if len(P) and np.any(
+                leg_clearance_m(here, w, P) < first_leg_tolerance_m(here, P, d_m, 1e-7)
+            ):
+                return False
+            if len(others) and leg_clearance_m(here, w, others).min() < tol:
+                return False
+        else:
+            obstacles = np.vstack([P, others]) if len(others) else P
+            if len(obstacles) and leg_from_clearance_m(here, w, obstacles, clearance_m).min() < tol:
+                return False
+        here = w
+    return True
 
 
 def _phase(
@@ -117,21 +133,15 @@ def _phase(
     level_step_db: float = 0.0,
 ) -> tuple[list[Vec3], float, float, float] | None:
     """FGW k's way while the others hold: straight when safe, else the cheapest safe waypoint."""
-    first = d_m * (1.0 - 1e-7)  # from the FGW's actual position
-    straight = _route(cur, k, end, [], P, a, first, first)
+    straight = _route(cur, k, end, [], P, a, d_m, clearance_m)
     if straight is not None:
         return ([], *straight)
-    tol = (d_m + clearance_m) * (1.0 - 1e-7)  # from a waypoint, reached within clearance_m
     others = np.delete(cur, k, axis=0)
-    obstacles = np.vstack([P, others]) if len(others) else P
     best: tuple[tuple[float, float, float], list[Vec3], tuple[float, float, float]] | None = None
     for w in detour_waypoints(cur[k], end, d_m, box_lo, box_hi):
-        if len(obstacles) and (
-            leg_clearance_m(cur[k], w, obstacles).min() < first
-            or leg_clearance_m(w, end, obstacles).min() < tol
-        ):
-            continue  # cheap screen before the exact legs
-        r = _route(cur, k, end, [w], P, a, first, tol)
+        if not _legs_ok(cur[k], [w, end], P, others, d_m, clearance_m):
+            continue  # the cheap screen before the exact levels of the legs
+        r = _route(cur, k, end, [w], P, a, d_m, clearance_m)
         if r is None:
             continue
         way = float(np.linalg.norm(w - cur[k]) + np.linalg.norm(end - w))
@@ -157,7 +167,8 @@ def detour_transition(
 ) -> MultiTransition | None:
     """The cheapest one-after-the-other flight from ``start_m`` to ``end_m`` in which every
     moving FGW flies straight or round one waypoint, keeping ``min_separation_m`` from every FAP
-    and every other FGW on every leg (plus ``clearance_m`` on a leg from a waypoint); None when no
+    and every other FGW on every leg (a leg from a waypoint from anywhere within ``clearance_m``
+    of it; a FAP already closer to the start: never closer); None when no
     order has one. ``level_step_db``: see the module docstring. The transition's ``waypoints``
     are those of each FGW index that goes round (before its target)."""
     X0 = np.asarray(start_m, float).reshape(-1, 3)
