@@ -202,6 +202,7 @@ class Dispatcher:
         self.target_enu: tuple[float, float, float] | None = None
         self.target_geo: GeoPoint | None = None
         self.flying: Plan | None = None  # the plan of the transition in progress (apply)
+        self.flying_offboard = False  # ... which has had the FGW under offboard control
         self.on_phase: Callable[[str, Plan], None] | None = (
             None  # "raised", "moving", "lowered", "done"
         )
@@ -265,9 +266,11 @@ class Dispatcher:
     def _reason_mid_flight(self, flying: Plan, plan: Plan) -> str | None:
         """A transition is under way (``flying``, its plan): only a real change cancels it: its
         target moved by at least ``move_threshold_m``, a different final power (at least
-        ``power_threshold_db``), or a different set of FAPs. The powers held on the way (a
-        detour's ``p_max``, a climb's hold) are the transition's own, not a change; the FGW's
-        mode is the transition's to take (it starts offboard control itself)."""
+        ``power_threshold_db``), a different set of FAPs, or the FGW out of offboard control
+        after the transition had it there (a mode change the override latch did not take). The
+        powers held on the way (a detour's ``p_max``, a climb's hold) are the transition's own,
+        not a change; until it has the FGW under offboard control, the mode is the transition's
+        to take (it starts offboard control itself)."""
         assert plan.tx_power_dbm is not None and plan.fgw_target_enu_m is not None
         p = self.cfg.planner
         if flying.tx_power_dbm is None or flying.fgw_target_enu_m is None:
@@ -280,6 +283,8 @@ class Dispatcher:
             p.move_threshold_m, 1e-9
         ):
             return "FGW move"
+        if self.flying_offboard and not self.port.fgw_offboard():
+            return "FGW not under offboard control"
         return None
 
     async def seed(self, systems: list[int]) -> None:
@@ -321,7 +326,7 @@ class Dispatcher:
             from .dry_run import would_dispatch
 
             return await would_dispatch(self, plan)
-        self.flying = plan
+        self.flying, self.flying_offboard = plan, False
         try:
             return await self._apply(plan, wait_arrival)
         finally:
@@ -462,6 +467,7 @@ class Dispatcher:
                 )
                 out.arrived = False
                 return False
+        self.flying_offboard = True
         if not await self.wait_arrival(way, self.cfg.dispatch.arrival_timeout_s):
             out.detail = "the FGW did not reach the detour's waypoint: the power stays at p_max"
             out.arrived = False
@@ -485,6 +491,8 @@ class Dispatcher:
             out.mode = await self.port.start_offboard()
             if not out.mode.ok:
                 out.detail = f"offboard: {out.mode.status} ({out.mode.detail})"
+                return
+        self.flying_offboard = True
 
     async def _phase_arrive(self, plan: Plan, target: tuple[float, float, float]) -> bool:
         """Arrive: wait (``arrival_timeout_s``) for the FGW within ``arrival_tolerance_m``."""
