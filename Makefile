@@ -32,7 +32,8 @@ test: $(VENV)/.evaluate $(VENV)/.peers
 	$(BIN)/ruff format --check fgwp_mav fleet sim tests
 	$(BIN)/mypy  # the packages of [tool.mypy] in pyproject.toml
 	$(BIN)/lint-imports  # the layers (.importlinter)
-	FGWP_MAV_REQUIRE_PEERS=1 $(BIN)/python -m pytest -q  # no skip for a missing MAVProxy
+	# every core, a test file per worker (module fixtures run once); no skip for a missing MAVProxy
+	FGWP_MAV_REQUIRE_PEERS=1 $(BIN)/python -m pytest -q -n auto --dist loadfile
 
 bench: $(VENV)/.installed
 	$(BIN)/fgwp-mav bench --out bench-out
