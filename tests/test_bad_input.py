@@ -34,6 +34,7 @@ from fgwp_mav.service.harness import daemon_against_sim
 from fgwp_mav.service.metrics import metrics_text
 from fgwp_mav.service.observe import Observer
 from fgwp_mav.service.web import WebServer
+from fleet.registry import Registry
 from sim.fleet import SimFleet
 
 INJECTED = list(range(9, 17))  # FAP system ids the tests inject (the sim flies 1, 2 and 3)
@@ -443,17 +444,9 @@ def test_truncated_oversized_and_hostile_http_requests_are_refused_and_counted(l
 
 # --- random field values in valid-CRC frames of every message the service reads -------------------
 
+# the registry's own list (a message it starts reading is fuzzed too), then the protocols' replies
 READ_MESSAGES = (
-    "HEARTBEAT",
-    "GLOBAL_POSITION_INT",
-    "POSITION_TARGET_GLOBAL_INT",
-    "NAMED_VALUE_FLOAT",
-    "SYS_STATUS",
-    "BATTERY_STATUS",
-    "GPS_RAW_INT",
-    "EXTENDED_SYS_STATE",
-    "STATUSTEXT",
-    "AUTOPILOT_VERSION",
+    *Registry.MESSAGE_TYPES,
     "PARAM_VALUE",
     "COMMAND_ACK",
     "MISSION_REQUEST_INT",

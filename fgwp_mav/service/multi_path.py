@@ -136,12 +136,9 @@ def _phase(
     straight = _route(cur, k, end, [], P, a, d_m, clearance_m)
     if straight is not None:
         return ([], *straight)
-    others = np.delete(cur, k, axis=0)
     best: tuple[tuple[float, float, float], list[Vec3], tuple[float, float, float]] | None = None
     for w in detour_waypoints(cur[k], end, d_m, box_lo, box_hi):
-        if not _legs_ok(cur[k], [w, end], P, others, d_m, clearance_m):
-            continue  # the cheap screen before the exact levels of the legs
-        r = _route(cur, k, end, [w], P, a, d_m, clearance_m)
+        r = _route(cur, k, end, [w], P, a, d_m, clearance_m)  # its legs' check first, then levels
         if r is None:
             continue
         way = float(np.linalg.norm(w - cur[k]) + np.linalg.norm(end - w))
