@@ -14,6 +14,8 @@ from typing import Any
 from fgwp_mav.scenario import Scenario
 from fgwp_mav.types import DEMO_ORIGIN
 from fleet.frames import GeoPoint
+from fleet.offboard import ModeResult, ModeStatus
+from fleet.params import ParamResult, ParamStatus
 
 ORIGIN = GeoPoint(DEMO_ORIGIN.lat, DEMO_ORIGIN.lon, DEMO_ORIGIN.alt)  # Porto City Park, 100 m AMSL
 
@@ -99,3 +101,31 @@ def stop(p: subprocess.Popen[str], sig: int = signal.SIGTERM) -> tuple[str, str]
     except subprocess.TimeoutExpired:
         p.kill()
         return p.communicate()
+
+
+def confirmed_power(
+    system: int, value_dbm: float | None, requested_dbm: float | None = None
+) -> ParamResult:
+    """A UAV's confirmed ``WIFI_TXPWR`` (component 191) at ``value_dbm``: a read
+    (``requested_dbm`` None) or the echo of a write, first attempt."""
+    return ParamResult(
+        ParamStatus.CONFIRMED, system, 191, "WIFI_TXPWR", requested_dbm, value_dbm, 1, 0.0
+    )
+
+
+class ConfirmingPort:
+    """What every fake ``dispatcher.FleetPort`` of the pure dispatcher tests shares: each mode
+    command confirmed at once, the FGW alive and under offboard control. A test's port adds the
+    powers, the setpoint and the FGW's flight."""
+
+    async def start_offboard(self) -> ModeResult:
+        return ModeResult(ModeStatus.CONFIRMED, 1, "offboard", 0.0)
+
+    async def hold_fgw(self) -> ModeResult:
+        return ModeResult(ModeStatus.CONFIRMED, 1, "hold", 0.0)
+
+    def fgw_offboard(self) -> bool:
+        return True
+
+    def fgw_alive(self) -> bool:
+        return True

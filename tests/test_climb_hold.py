@@ -9,14 +9,13 @@ import asyncio
 import math
 
 import pytest
+from helpers import ConfirmingPort, confirmed_power
 
 from fgwp_mav.service.calm import power_needed_dbm
 from fgwp_mav.service.config import ServiceConfig
 from fgwp_mav.service.dispatcher import Dispatcher
 from fgwp_mav.service.planner import Plan, PlannedFap
 from fleet.frames import GeoPoint
-from fleet.offboard import ModeResult, ModeStatus
-from fleet.params import ParamResult, ParamStatus
 
 START = (-20.0, 0.0, 10.0)
 TARGET = (20.0, 0.0, 40.0)
@@ -50,7 +49,7 @@ def cfg() -> ServiceConfig:
     )
 
 
-class CurvedFlight:
+class CurvedFlight(ConfirmingPort):
     """A FleetPort whose FGW flies WAY once it has a target, one point per position read; it
     records, at every position it reports, the lowest power any UAV holds there."""
 
@@ -64,33 +63,14 @@ class CurvedFlight:
         out = {}
         for s in systems:
             self.powers[s] = power_dbm
-            out[s] = ParamResult(
-                ParamStatus.CONFIRMED, s, 191, "WIFI_TXPWR", power_dbm, power_dbm, 1, 0.0
-            )
+            out[s] = confirmed_power(s, power_dbm, power_dbm)
         return out
 
     async def read_power(self, systems):
-        return {
-            s: ParamResult(
-                ParamStatus.CONFIRMED, s, 191, "WIFI_TXPWR", None, self.powers[s], 1, 0.0
-            )
-            for s in systems
-        }
+        return {s: confirmed_power(s, self.powers[s]) for s in systems}
 
     def set_fgw_target(self, target: GeoPoint) -> None:
         self.way = list(WAY)
-
-    async def start_offboard(self) -> ModeResult:
-        return ModeResult(ModeStatus.CONFIRMED, 1, "offboard", 0.0)
-
-    async def hold_fgw(self) -> ModeResult:
-        return ModeResult(ModeStatus.CONFIRMED, 1, "hold", 0.0)
-
-    def fgw_offboard(self) -> bool:
-        return True
-
-    def fgw_alive(self) -> bool:
-        return True
 
     def fgw_position_enu(self):
         if self.way:

@@ -13,6 +13,7 @@ import math
 
 import numpy as np
 import pytest
+from helpers import ConfirmingPort, confirmed_power
 from test_service import ORIGIN
 
 from fgwp_mav.service.calm import power_needed_dbm
@@ -22,7 +23,6 @@ from fgwp_mav.service.multi_path import detour_waypoints
 from fgwp_mav.service.path import safe_path, segment_clearance_m
 from fgwp_mav.service.planner import Plan, PlannedFap
 from fleet.frames import EnuPoint, GeoPoint, enu_to_geodetic, geodetic_to_enu
-from fleet.offboard import ModeResult, ModeStatus
 from fleet.params import ParamResult, ParamStatus
 
 Vec3 = tuple[float, float, float]
@@ -39,7 +39,7 @@ def cfg(**dispatch: float) -> ServiceConfig:
     )
 
 
-class FlyingPort:
+class FlyingPort(ConfirmingPort):
     """A FleetPort whose FGW flies ``step_m`` towards its setpoint per position read (``stuck``:
     not at all). It records every power change with the FGW's position then, every setpoint, and
     at every position read the lowest power any UAV holds."""
@@ -63,18 +63,13 @@ class FlyingPort:
     async def set_power(self, systems: list[int], power_dbm: float) -> dict[int, ParamResult]:
         self.events.append(("power", tuple(systems), power_dbm, self.pos))
         self.powers.update({s: power_dbm for s in systems})
-        return {
-            s: ParamResult(ParamStatus.CONFIRMED, s, 191, "WIFI_TXPWR", power_dbm, power_dbm, 1, 0)
-            for s in systems
-        }
+        return {s: confirmed_power(s, power_dbm, power_dbm) for s in systems}
 
     async def read_power(self, systems: list[int]) -> dict[int, ParamResult]:
         return {
             s: ParamResult(ParamStatus.TIMED_OUT, s, 191, "WIFI_TXPWR", None, None, 3, 1.0)
             if s in self.unknown
-            else ParamResult(
-                ParamStatus.CONFIRMED, s, 191, "WIFI_TXPWR", None, self.powers[s], 1, 0
-            )
+            else confirmed_power(s, self.powers[s])
             for s in systems
         }
 
@@ -83,18 +78,6 @@ class FlyingPort:
         enu = geodetic_to_enu(target, GeoPoint(o.lat, o.lon, o.alt)).as_tuple()
         self.setpoint = enu
         self.events.append(("setpoint", enu))
-
-    async def start_offboard(self) -> ModeResult:
-        return ModeResult(ModeStatus.CONFIRMED, 1, "offboard", 0.0)
-
-    async def hold_fgw(self) -> ModeResult:
-        return ModeResult(ModeStatus.CONFIRMED, 1, "hold", 0.0)
-
-    def fgw_offboard(self) -> bool:
-        return True
-
-    def fgw_alive(self) -> bool:
-        return True
 
     def fgw_position_enu(self) -> Vec3:
         if self.setpoint is not None and not self.stuck:

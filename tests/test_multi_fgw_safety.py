@@ -12,6 +12,8 @@ import asyncio
 import math
 from types import SimpleNamespace
 
+from helpers import ConfirmingPort, confirmed_power
+
 from fgwp_mav.radio import k_db, required_tx_power_dbm
 from fgwp_mav.service.config import ServiceConfig
 from fgwp_mav.service.dispatcher import Dispatcher
@@ -19,8 +21,7 @@ from fgwp_mav.service.multi_fgw import MultiDispatch
 from fgwp_mav.service.planner import Plan, PlannedFap
 from fgwp_mav.service.safety import follow_lookahead_m
 from fleet.frames import GeoPoint, geodetic_to_enu
-from fleet.offboard import ModeResult, ModeStatus
-from fleet.params import ParamResult, ParamStatus
+from fleet.params import ParamResult
 
 Vec3 = tuple[float, float, float]
 FAP_A: Vec3 = (0.0, 0.0, 10.0)
@@ -36,19 +37,13 @@ class Powers:
 
     async def set_power(self, systems: list[int], power_dbm: float) -> dict[int, ParamResult]:
         self.dbm.update({s: power_dbm for s in systems})
-        return {
-            s: ParamResult(ParamStatus.CONFIRMED, s, 191, "WIFI_TXPWR", power_dbm, power_dbm, 1, 0)
-            for s in systems
-        }
+        return {s: confirmed_power(s, power_dbm, power_dbm) for s in systems}
 
     async def read_power(self, systems: list[int]) -> dict[int, ParamResult]:
-        return {
-            s: ParamResult(ParamStatus.CONFIRMED, s, 191, "WIFI_TXPWR", None, self.dbm[s], 1, 0)
-            for s in systems
-        }
+        return {s: confirmed_power(s, self.dbm[s]) for s in systems}
 
 
-class FgwPort:
+class FgwPort(ConfirmingPort):
     """One FGW that flies ``step_m`` towards its setpoint per position read (``flies`` False: a
     latched FGW the service does not fly). Records (its position, the lowest power) at every
     read once it has a setpoint (the flight)."""
@@ -69,17 +64,8 @@ class FgwPort:
         o = self.cfg.venue.origin
         self.setpoint = geodetic_to_enu(target, GeoPoint(o.lat, o.lon, o.alt)).as_tuple()
 
-    async def start_offboard(self) -> ModeResult:
-        return ModeResult(ModeStatus.CONFIRMED, 1, "offboard", 0.0)
-
-    async def hold_fgw(self) -> ModeResult:
-        return ModeResult(ModeStatus.CONFIRMED, 1, "hold", 0.0)
-
     def fgw_offboard(self) -> bool:
         return self.flies
-
-    def fgw_alive(self) -> bool:
-        return True
 
     def fgw_position_enu(self) -> Vec3:
         if self.flies and self.setpoint is not None:
