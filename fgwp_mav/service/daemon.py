@@ -451,13 +451,9 @@ class Daemon:
         self.fixes = next_fixes(fixes, p, snap, now_s)
         self._log_exclusions(p)
         dry = cfg.dispatch.dry_run  # a dry run: from where the last plan would have sent the FGW
-        p, _ = calm_plan(
-            cfg,
-            p,
-            self.dispatcher.would_targets_enu.get(cfg.fleet.gateway_id)
-            if dry
-            else self.dispatcher.bound_enu,  # mid-transition: its target, not the one it left
-        )  # calm flight: move only when it buys something
+        # calm flight: move only when it buys something, from where the FGW is bound (mid-
+        # transition: its target, not the one it left; a dry run: where it would have been sent)
+        p, _ = calm_plan(cfg, p, self.dispatcher.bound_enu)
         if self.multi is not None:  # ... with several FGWs, from where each was last sent
             p, _ = calm_plan_multi(
                 cfg,

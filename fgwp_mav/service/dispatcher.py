@@ -225,7 +225,10 @@ class Dispatcher:
     @property
     def bound_enu(self) -> tuple[float, float, float] | None:
         """Where the FGW is bound: the target of the transition in progress (a detour's FGW is
-        still on its way to the waypoint), else where it was last sent."""
+        still on its way to the waypoint), else where it was last sent; in a dry run, where the
+        last plan would have sent it."""
+        if self.dry_run:
+            return self.would_targets_enu.get(self.cfg.fleet.gateway_id)
         f = self.flying
         return f.fgw_target_enu_m if f is not None and f.fgw_target_enu_m else self.target_enu
 
