@@ -95,6 +95,8 @@ MAVSDK_DEFAULT_TIMEOUT_S = (
     0.5  # MAVSDK's per-try timeout (measured: param read = 6 tries, command = 4)
 )
 MAVSDK_PARAM_TRIES = 6
+VELOCITY_MAX_AGE_S = 2.0  # an older velocity is not the vehicle's speed now
+MAX_PLAUSIBLE_SPEED_M_S = 200.0  # a multicopter's velocity estimate beyond this is bad input
 
 # MAVSDK param results that mean "nobody answered" (we learnt nothing about the vehicle's value);
 # every other failure is the vehicle (or MAVSDK on its behalf) refusing the request.
@@ -258,6 +260,7 @@ class MavsdkVehicle:
         self._positioned = asyncio.Event()  # set by the first plausible position
         self._home_amsl_m: float | None = None
         self._heading_deg: float | None = None
+        self._velocity_ned: Timed[tuple[float, float, float]] | None = None
         self._mode: FlightMode | None = None
         self._mode_changed = asyncio.Condition()
         self._stream_started_s: float | None = None  # set with _target, after MAVSDK took it
@@ -363,6 +366,7 @@ class MavsdkVehicle:
         for name, coro in (
             ("position", self._watch_position()),
             ("heading", self._watch_heading()),
+            ("velocity", self._watch_velocity()),
             ("flight-mode", self._watch_flight_mode()),
         ):
             task = asyncio.create_task(coro, name=f"mavsdk-{self._system_id}-{name}")
@@ -477,6 +481,22 @@ class MavsdkVehicle:
         async for h in self._telemetry.subscribe_heading():
             if math.isfinite(h.heading_deg):
                 self._heading_deg = float(h.heading_deg)
+
+    async def _watch_velocity(self) -> None:
+        async for v in self._telemetry.subscribe_velocity_ned():
+            vel = (float(v.north_m_s), float(v.east_m_s), float(v.down_m_s))
+            if all(math.isfinite(x) and abs(x) < MAX_PLAUSIBLE_SPEED_M_S for x in vel):
+                self._velocity_ned = Timed(vel, time.monotonic())
+            else:
+                self._count("invalid_velocity")
+
+    def speed_m_s(self, max_age_s: float = VELOCITY_MAX_AGE_S) -> float | None:
+        """The vehicle's own ground speed in 3-D (MAVSDK Telemetry ``velocity_ned``, from
+        GLOBAL_POSITION_INT), None when none came within ``max_age_s``."""
+        v = self._velocity_ned
+        if v is None or time.monotonic() - v.at_s > max_age_s:
+            return None
+        return math.sqrt(sum(x * x for x in v.value))
 
     async def _watch_flight_mode(self) -> None:
         async for m in self._telemetry.subscribe_flight_mode():

@@ -105,14 +105,27 @@ class Timed(Generic[T]):
 
 class Position:
     """A position in both frames; the venue (ENU) one is computed when first asked for, so the
-    receive path only stores what arrived."""
+    receive path only stores what arrived. ``velocity_ned_m_s``: the vehicle's own velocity
+    estimate that came with it (GLOBAL_POSITION_INT's vx, vy, vz), None when none came."""
 
-    __slots__ = ("geo", "_origin", "_enu")
+    __slots__ = ("geo", "_origin", "_enu", "velocity_ned_m_s")
 
-    def __init__(self, geo: GeoPoint, origin: GeoPoint):
+    def __init__(
+        self,
+        geo: GeoPoint,
+        origin: GeoPoint,
+        velocity_ned_m_s: tuple[float, float, float] | None = None,
+    ):
         self.geo = geo
         self._origin = origin
         self._enu: EnuPoint | None = None
+        self.velocity_ned_m_s = velocity_ned_m_s
+
+    @property
+    def speed_m_s(self) -> float | None:
+        """The vehicle's reported ground speed in 3-D (m/s), None when it reported no velocity."""
+        v = self.velocity_ned_m_s
+        return None if v is None else math.sqrt(v[0] ** 2 + v[1] ** 2 + v[2] ** 2)
 
     @property
     def enu(self) -> EnuPoint:
@@ -592,7 +605,7 @@ class Registry:
             self._reject("position", sysid, why, "GLOBAL_POSITION_INT", fld, addr)
             return
         v = self._system(sysid)
-        v.position = Timed(Position(geo, self.origin), now)
+        v.position = Timed(Position(geo, self.origin, (m.vx * 1e-2, m.vy * 1e-2, m.vz * 1e-2)), now)
         home_amsl_m = alt - m.relative_alt * 1e-3
         if abs(home_amsl_m) > MAX_ABS_ALT_M:  # the setpoints' relative altitudes come from it
             self._reject(

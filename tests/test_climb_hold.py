@@ -72,6 +72,9 @@ class CurvedFlight(ConfirmingPort):
     def set_fgw_target(self, target: GeoPoint) -> None:
         self.way = list(WAY)
 
+    def fgw_speed_m_s(self):
+        return 0.0  # each position of its way is a stop
+
     def fgw_position_enu(self):
         if self.way:
             self.pos = self.way.pop(0)

@@ -79,6 +79,10 @@ class FlyingPort(ConfirmingPort):
         self.setpoint = enu
         self.events.append(("setpoint", enu))
 
+    def fgw_speed_m_s(self) -> float:
+        """At rest on its setpoint (it steps onto it), else moving."""
+        return 0.0 if self.setpoint is None or math.dist(self.pos, self.setpoint) < 1e-9 else 1.0
+
     def fgw_position_enu(self) -> Vec3:
         if self.setpoint is not None and not self.stuck:
             d = math.dist(self.pos, self.setpoint)

@@ -276,6 +276,7 @@ class PumpedVehicle(ScriptedVehicle):
     frozen_mode: tuple[int, int] | None = None
     where: tuple[float, float, float, float] = HERE
     hdg_cdeg: int = 9000
+    velocity_ned_cm_s: tuple[int, int, int] = (0, 0, 0)
 
     def heartbeat(self, compid: int = 1) -> None:
         if self.frozen_mode is not None and compid == 1:
@@ -300,9 +301,7 @@ class PumpedVehicle(ScriptedVehicle):
                     round(lon * 1e7),
                     round(alt * 1000),
                     round(rel * 1000),
-                    0,
-                    0,
-                    0,
+                    *self.velocity_ned_cm_s,
                     self.hdg_cdeg,
                 ),
             )
@@ -371,6 +370,15 @@ def test_mavsdk_vehicle_position_and_params_against_the_scripted_px4():
             assert pos.value.geo.lat_deg == pytest.approx(HERE[0], abs=1e-7)
             assert 0.0 <= time.monotonic() - pos.at_s < 0.5
             assert mv.home_amsl_m == pytest.approx(100.0, abs=1e-3)
+            # its speed (velocity_ned, from GLOBAL_POSITION_INT's vx, vy, vz): what a detour's
+            # waypoint waits on before the next leg
+            v.velocity_ned_cm_s = (120, -50, 30)
+            want = math.sqrt(1.2**2 + 0.5**2 + 0.3**2)
+            deadline = time.monotonic() + 3.0
+            while abs((mv.speed_m_s() or 0.0) - want) > 1e-3 and time.monotonic() < deadline:
+                await asyncio.sleep(0.01)
+            assert mv.speed_m_s() == pytest.approx(want, abs=1e-3)
+            assert mv.speed_m_s(max_age_s=0.0) is None  # an old velocity is not its speed now
             v.where = (41.16900, -8.68000, 105.0, 5.0)
             pos = await position_where(mv, lambda p: abs(p.value.geo.alt_amsl_m - 105.0) < 1e-3)
             assert pos is not None and pos.value.enu.as_tuple() == pytest.approx(

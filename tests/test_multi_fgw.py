@@ -170,7 +170,7 @@ async def _transition_run(mutant: bool, specs: list[VehicleSpec] | None = None) 
     async with daemon_and_sim(specs, cfg, speed=4.0) as (d, sim):
         if mutant:  # lowers early: claims every FGW arrived as soon as its target is sent
 
-            async def no_wait(sids, targets):
+            async def no_wait(sids, targets, **_):
                 return []
 
             d.multi._wait_all = no_wait

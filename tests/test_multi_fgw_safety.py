@@ -67,6 +67,10 @@ class FgwPort(ConfirmingPort):
     def fgw_offboard(self) -> bool:
         return self.flies
 
+    def fgw_speed_m_s(self) -> float:
+        """At rest on its setpoint (it steps onto it), else moving."""
+        return 0.0 if self.setpoint is None or math.dist(self.pos, self.setpoint) < 1e-9 else 1.0
+
     def fgw_position_enu(self) -> Vec3:
         if self.flies and self.setpoint is not None:
             d = math.dist(self.pos, self.setpoint)

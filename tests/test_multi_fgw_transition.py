@@ -609,7 +609,7 @@ def test_mutant_lowering_before_the_arrival_fails_the_lowered_after_check():
     sent) against this scenario: the power comes down before the FGWs are at their targets."""
 
     def no_wait(d: Any) -> None:
-        async def arrived_at_once(sids: list[int], targets: dict) -> list[int]:
+        async def arrived_at_once(sids: list[int], targets: dict, **_: Any) -> list[int]:
             return []
 
         d.multi._wait_all = arrived_at_once

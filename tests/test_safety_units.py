@@ -78,6 +78,9 @@ class InnerPort:
     def fgw_position_enu(self) -> tuple[float, float, float] | None:
         return None
 
+    def fgw_speed_m_s(self) -> float | None:
+        return None
+
     def fgw_alive(self) -> bool:
         return True
 

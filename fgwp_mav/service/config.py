@@ -246,6 +246,13 @@ class PlannerCfg(_Strict):
 
 class DispatchCfg(_Strict):
     arrival_tolerance_m: float = Field(0.3, gt=0)
+    waypoint_settle_speed_m_s: float = Field(
+        0.25,
+        gt=0,
+        description="at a detour's waypoint the next leg is sent only once the FGW is within "
+        "arrival_tolerance_m and its own speed estimate is at most this: a FGW that turns "
+        "at speed carries on past the waypoint, off the legs the separation was checked on",
+    )
     arrival_timeout_s: float = Field(60.0, gt=0)
     mode_timeout_s: float = Field(3.0, gt=0)
     lost_fgw_policy: Literal["hold", "p_max"] = "hold"

@@ -216,7 +216,7 @@ class Daemon:
             )
             self.safety.on_event(self._on_safety_event)
             self.safety.on_position(self._on_fgw_position)
-            self.dispatcher = Dispatcher(port, self.cfg, self.clock)
+            self.dispatcher = Dispatcher(port, self.cfg, self.clock, registry=fleet.registry)
             unwatch_more = self._attach_more_fgws(
                 fleet, port, dry_ports or {p.gw: p for p in mavsdk_ports}
             )

@@ -68,6 +68,10 @@ class FleetPort(Protocol):
 
     def fgw_position_enu(self) -> tuple[float, float, float] | None: ...
 
+    def fgw_speed_m_s(self) -> float | None:
+        """The FGW's own speed estimate (m/s) with its latest position; None: it reports none."""
+        ...
+
     def fgw_alive(self) -> bool: ...
 
 
@@ -119,9 +123,37 @@ class MavlinkPort:
         v = self.fleet.registry.vehicle(self.gw)
         return v.position.value.enu.as_tuple() if v and v.position else None
 
+    def fgw_speed_m_s(self) -> float | None:
+        v = self.fleet.registry.vehicle(self.gw)
+        return v.position.value.speed_m_s if v and v.position else None
+
     def fgw_alive(self) -> bool:
         v = self.fleet.registry.vehicle(self.gw)
         return bool(v and v.alive)
+
+
+def at_point(
+    port: FleetPort,
+    point: tuple[float, float, float],
+    tol_m: float,
+    settle_speed_m_s: float | None = None,
+) -> bool:
+    """The FGW is within ``tol_m`` of ``point`` (and, with ``settle_speed_m_s``, its own speed
+    estimate is at most that: a FGW turned for the next leg at speed carries on past the point,
+    v^2 / 2a beyond it, off the legs the separation was checked on; no speed reported is not
+    settled)."""
+    pos = port.fgw_position_enu()
+    if pos is None or math.dist(pos, point) > tol_m:
+        return False
+    if settle_speed_m_s is None:
+        return True
+    speed = port.fgw_speed_m_s()
+    return speed is not None and speed <= settle_speed_m_s
+
+
+def _speed_text(port: FleetPort) -> str:
+    s = port.fgw_speed_m_s()
+    return "not reported" if s is None else f"{s:.2f} m/s"
 
 
 class DispatchAction(StrEnum):
@@ -195,9 +227,16 @@ class Dispatcher:
     """Holds what every UAV was last confirmed to have (power) and where the FGW was sent."""
 
     def __init__(
-        self, port: FleetPort, cfg: ServiceConfig, clock: Callable[[], float] = time.monotonic
+        self,
+        port: FleetPort,
+        cfg: ServiceConfig,
+        clock: Callable[[], float] = time.monotonic,
+        *,
+        registry: Any = None,
     ):
         self.port, self.cfg, self.clock = port, cfg, clock
+        # fleet.registry.Registry: arrival waits are woken by the FGW's own messages (None: polled)
+        self.registry = registry
         self.power_dbm: dict[int, float] = {}  # confirmed, per system
         self.target_enu: tuple[float, float, float] | None = None
         self.target_geo: GeoPoint | None = None
@@ -297,12 +336,24 @@ class Dispatcher:
             if r.ok and r.value is not None:
                 self.power_dbm[s] = float(r.value)
 
-    async def wait_arrival(self, target: tuple[float, float, float], timeout_s: float) -> bool:
-        tol = self.cfg.dispatch.arrival_tolerance_m
+    async def wait_arrival(
+        self, target: tuple[float, float, float], timeout_s: float, *, settle: bool = False
+    ) -> bool:
+        """Wait for the FGW within ``arrival_tolerance_m`` of ``target`` (``settle``: a detour's
+        waypoint, and its speed at most ``waypoint_settle_speed_m_s``, :func:`at_point`)."""
+        c = self.cfg.dispatch
+        speed = c.waypoint_settle_speed_m_s if settle else None
+        if self.registry is not None:
+            return bool(
+                await self.registry.wait_for(
+                    lambda: at_point(self.port, target, c.arrival_tolerance_m, speed),
+                    timeout_s,
+                    system_id=self.cfg.fleet.gateway_id,
+                )
+            )
         deadline = self.clock() + timeout_s
         while True:
-            pos = self.port.fgw_position_enu()
-            if pos is not None and math.dist(pos, target) <= tol:
+            if at_point(self.port, target, c.arrival_tolerance_m, speed):
                 return True
             if self.clock() >= deadline:
                 return False
@@ -471,8 +522,13 @@ class Dispatcher:
                 out.arrived = False
                 return False
         self.flying_offboard = True
-        if not await self.wait_arrival(way, self.cfg.dispatch.arrival_timeout_s):
-            out.detail = "the FGW did not reach the detour's waypoint: the power stays at p_max"
+        if not await self.wait_arrival(way, self.cfg.dispatch.arrival_timeout_s, settle=True):
+            out.detail = (
+                "the FGW did not reach the detour's waypoint (within "
+                f"{self.cfg.dispatch.arrival_tolerance_m:g} m, at most "
+                f"{self.cfg.dispatch.waypoint_settle_speed_m_s:g} m/s; speed now "
+                f"{_speed_text(self.port)}): the power stays at p_max"
+            )
             out.arrived = False
             return False
         return True

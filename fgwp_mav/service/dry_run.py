@@ -245,5 +245,8 @@ class DryRunPort:
     def fgw_position_enu(self) -> tuple[float, float, float] | None:
         return self.inner.fgw_position_enu()  # type: ignore[no-any-return]
 
+    def fgw_speed_m_s(self) -> float | None:
+        return self.inner.fgw_speed_m_s()  # type: ignore[no-any-return]
+
     def fgw_alive(self) -> bool:
         return bool(self.inner.fgw_alive())

@@ -144,6 +144,9 @@ class MavsdkPort:
         p = self.fgw._position
         return p.value.enu.as_tuple() if p is not None else None
 
+    def fgw_speed_m_s(self) -> float | None:
+        return self.fgw.speed_m_s()
+
     def fgw_alive(self) -> bool:
         v = self.fleet.registry.vehicle(self.gw)
         return bool(v and v.alive)

@@ -37,7 +37,7 @@ from numpy.typing import NDArray
 from ..placement.transition import phase_level
 from ..radio import dispatch_power_dbm, k_db
 from .config import ServiceConfig
-from .dispatcher import DispatchAction, Dispatcher, DispatchOutcome, FleetPort
+from .dispatcher import DispatchAction, Dispatcher, DispatchOutcome, FleetPort, at_point
 from .path import first_leg_tolerance_m, leg_clearance_m
 from .planner import Plan
 
@@ -342,21 +342,26 @@ class MultiDispatch:
             level_step_db=self.cfg.radio.tx_power_step_db,
         )
 
-    async def _wait_all(self, sids: list[int], targets: dict[int, Vec3]) -> list[int]:
-        """Wait for each of ``sids`` to reach its target; the ones that did not, in time."""
+    async def _wait_all(
+        self, sids: list[int], targets: dict[int, Vec3], *, settle: bool = False
+    ) -> list[int]:
+        """Wait for each of ``sids`` to reach its target (``settle``: a detour's waypoint, and
+        its speed at most ``waypoint_settle_speed_m_s``, :func:`dispatcher.at_point`); the ones
+        that did not, in time."""
         late = []
-        tol, timeout = self.cfg.dispatch.arrival_tolerance_m, self.cfg.dispatch.arrival_timeout_s
+        c = self.cfg.dispatch
+        tol, timeout = c.arrival_tolerance_m, c.arrival_timeout_s
+        speed = c.waypoint_settle_speed_m_s if settle else None
         for sid in sids:
             port, target = self.ports[sid], targets[sid]
 
             def there(port: FleetPort = port, target: Vec3 = target) -> bool:
-                pos = port.fgw_position_enu()
-                return pos is not None and math.dist(pos, target) <= tol
+                return at_point(port, target, tol, speed)
 
             if self.registry is not None:  # woken by the FGW's own messages, no polling
                 ok = bool(await self.registry.wait_for(there, timeout, system_id=sid))
             else:
-                ok = await _wait_arrival(port, target, tol, timeout, self.d.clock)
+                ok = await _wait_arrival(port, target, tol, timeout, self.d.clock, speed)
             if not ok:
                 late.append(sid)
         return late
@@ -526,9 +531,11 @@ class MultiDispatch:
             d._phase("done", plan)
             return out
         for s in order:
-            for w in [*waypoints.get(s, []), ends[s]]:  # a detour's waypoint, then the target
+            legs = [*waypoints.get(s, []), ends[s]]  # a detour's waypoint, then the target
+            for i, w in enumerate(legs):
                 self.ports[s].set_fgw_target(_geo(cfg, w))  # type: ignore[arg-type]
-                late = await self._wait_all([s], {s: w})  # type: ignore[dict-item]
+                way = i < len(legs) - 1  # at a waypoint it settles before it turns
+                late = await self._wait_all([s], {s: w}, settle=way)  # type: ignore[dict-item]
                 if late:
                     break
             if late:
@@ -566,15 +573,19 @@ def _geo(cfg: ServiceConfig, enu: Vec3) -> Any:
 
 
 async def _wait_arrival(
-    port: FleetPort, target: Vec3, tol_m: float, timeout_s: float, clock: Any
+    port: FleetPort,
+    target: Vec3,
+    tol_m: float,
+    timeout_s: float,
+    clock: Any,
+    settle_speed_m_s: float | None = None,
 ) -> bool:
     """The fallback for a port without a registry (as the one-FGW dispatcher waits)."""
     import asyncio
 
     deadline = clock() + timeout_s
     while True:
-        pos = port.fgw_position_enu()
-        if pos is not None and math.dist(pos, target) <= tol_m:
+        if at_point(port, target, tol_m, settle_speed_m_s):
             return True
         if clock() >= deadline:
             return False

@@ -179,7 +179,7 @@ async def dispatch_once(
             lambda: [f.position_enu_m for f in p.faps],
             lambda: fleet.offboard.stop(gw),
         )
-        d = Dispatcher(port, cfg)
+        d = Dispatcher(port, cfg, registry=fleet.registry)
         applying = asyncio.ensure_future(d.apply(p, wait_arrival=wait_arrival))
 
         def cancel_on_latch(what: str, s: Safety) -> None:

@@ -638,6 +638,9 @@ class SafePort:
     def fgw_position_enu(self) -> tuple[float, float, float] | None:
         return self.inner.fgw_position_enu()
 
+    def fgw_speed_m_s(self) -> float | None:
+        return self.inner.fgw_speed_m_s()
+
     def fgw_alive(self) -> bool:
         return bool(self.inner.fgw_alive())
 
