@@ -58,9 +58,7 @@ def _turns(sim: Any, sid: int, turns: list, last: dict) -> None:
     last[sid] = t
 
 
-async def _fly(
-    multi: bool, settle_m_s: float, speed: float = 3.0
-) -> tuple[np.ndarray, list, list]:
+async def _fly(multi: bool, settle_m_s: float, speed: float = 3.0) -> tuple[np.ndarray, list, list]:
     """Every physics step's distance from each FGW to each FAP, the turns, the outcomes."""
     if multi:
         specs = [
