@@ -648,7 +648,8 @@ def test_close_cancels_the_subscriptions_and_waits_for_running_calls():
         async with scripted_and_mavsdk() as (_, mv):
             assert await position_where(mv) is not None
             tasks = set(mv._tasks)
-            assert len(tasks) == 3 and not any(t.done() for t in tasks)
+            # position, heading, velocity, flight mode
+            assert len(tasks) == 4 and not any(t.done() for t in tasks)
             r = await mv.get_param("NO_SUCH", timeout_s=0.05)  # MAVSDK keeps trying for 0.6 s
             assert r.status is ParamStatus.TIMED_OUT and len(mv._inflight) == 1
             t0 = time.monotonic()
