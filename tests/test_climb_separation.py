@@ -509,3 +509,92 @@ def test_a_leg_from_anywhere_near_its_start_keeps_at_least_its_from_clearance(a,
         way = _monotone_way(A + e, B, rng)
         closest = np.linalg.norm(P[:, None, :] - way[None], axis=2).min(axis=1)
         assert np.all(bound <= closest + 1e-9), (bound, closest, e)
+
+
+# --- the way down (or up) first: more waypoints ------------------------------------------------
+
+# From high in a corner of the venue to the placement among three FAPs stacked at different
+# heights: the straight leg and every ring waypoint (round the midpoint and the start, in the plane
+# across the segment) pass a FAP's separation on some leg's rectangle; straight down first, then
+# level to the target, keeps it. With the ring waypoints only (the old candidates) the FGW could
+# not move at all; over random venues 11 of 819 moves had no path so, 1 with the new candidates
+# (the corners and the rings at the start's and the target's heights).
+DOWN_START = (1.58, 7.36, 24.0)
+DOWN_FAPS = [
+    (2, (-3.05, 2.04, 5.68), 31.6),
+    (3, (-1.44, 1.17, 10.07), 108.9),
+    (4, (-2.28, 1.64, 16.8), 21.2),
+]
+VENUE_LO, VENUE_HI = (-7.5, -7.5, 5.0), (7.5, 7.5, 25.0)
+N_RINGS = 2 * len(path_mod.RINGS) * path_mod.DIRECTIONS  # round the midpoint, round the start
+
+
+def _rings_only(a: Any, b: Any, d_m: float, lo: Any, hi: Any) -> list:
+    """The mutant: the old candidates, the rings round the midpoint and the start only."""
+    return real_detour_waypoints(a, b, d_m, lo, hi)[:N_RINGS]
+
+
+real_detour_waypoints = path_mod.detour_waypoints
+
+
+def _down_target() -> tuple[np.ndarray, tuple]:
+    faps = [{"id": f"f{s}", "position": list(p), "demand_bps": m * 1e6} for s, p, m in DOWN_FAPS]
+    sc = Scenario.model_validate({"venue": {"min": VENUE_LO, "max": VENUE_HI}, "faps": faps})
+    return np.array([p for _, p, _ in DOWN_FAPS]), solve(sc).position
+
+
+def test_straight_down_first_then_level_when_no_ring_waypoint_serves(monkeypatch):
+    P, target = _down_target()
+    way = safe_path(DOWN_START, target, P, 1.0, VENUE_LO, VENUE_HI, 0.3)
+    assert way is not None and len(way) == 2, way
+    w = way[0]
+    assert w == pytest.approx((DOWN_START[0], DOWN_START[1], target[2]))  # straight down first
+    assert leg_clearance_m(DOWN_START, w, P).min() >= 1.0 * (1 - 1e-9)
+    assert leg_from_clearance_m(w, target, P, 0.3).min() >= 1.0 * (1 - 1e-9)
+    assert leg_clearance_m(DOWN_START, target, P).min() < 1.0  # the straight leg is refused
+    monkeypatch.setattr(path_mod, "detour_waypoints", _rings_only)  # the mutant: no way at all
+    assert safe_path(DOWN_START, target, P, 1.0, VENUE_LO, VENUE_HI, 0.3) is None
+
+
+def test_random_venues_leave_almost_no_move_without_a_path():
+    """The paper's venue, 3 to 8 FAPs 2 m apart or more, demands 10-150 Mbit/s, the exact
+    placement, three random starts outside every separation: a path for all but a few moves
+    (11 of 819 had none with the ring waypoints only, 1 with the new candidates)."""
+    rng = np.random.default_rng(7)
+    lo, hi = np.array(VENUE_LO), np.array(VENUE_HI)
+    moves = blocked = rings_blocked = 0
+    for _ in range(300):
+        n = int(rng.integers(3, 9))
+        P = rng.uniform(lo, hi, (n, 3))
+        if min(np.linalg.norm(P[i] - P[j]) for i in range(n) for j in range(i)) < 2.0:
+            continue
+        faps = [
+            {"id": f"f{i}", "position": P[i].tolist(), "demand_bps": float(rng.uniform(1e7, 1.5e8))}
+            for i in range(n)
+        ]
+        sc = Scenario.model_validate({"venue": {"min": VENUE_LO, "max": VENUE_HI}, "faps": faps})
+        target = solve(sc).position
+        if target is None:
+            continue
+        for _ in range(3):
+            s = rng.uniform(lo, hi)
+            if np.linalg.norm(P - s, axis=1).min() < 1.0:
+                continue
+            moves += 1
+            blocked += safe_path(s, target, P, 1.0, lo, hi, 0.3) is None
+            with pytest.MonkeyPatch.context() as m:
+                m.setattr(path_mod, "detour_waypoints", _rings_only)
+                rings_blocked += safe_path(s, target, P, 1.0, lo, hi, 0.3) is None
+    assert moves > 500
+    assert blocked <= 0.005 * moves, (blocked, moves)
+    assert rings_blocked >= 5 * max(blocked, 1), (rings_blocked, blocked)  # the mutant: 11
+
+
+def test_straight_down_first_is_flown_keeping_the_separation():
+    """Against the sim: the FGW goes down, then across, and arrives, at every physics step at
+    least the separation from every FAP (less 5 cm of the motion's slack)."""
+    from test_inside_separation import _fly_one
+
+    gaps, paths = run(_fly_one(DOWN_START, DOWN_FAPS), 90)
+    assert paths and paths[0][1] is not None and len(paths[0][1]) == 2, paths
+    assert float(gaps.min()) >= 1.0 - 0.05, float(gaps.min())

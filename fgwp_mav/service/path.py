@@ -108,7 +108,14 @@ def detour_waypoints(
 ) -> list[NDArray[np.float64]]:
     """The candidate waypoints, in order: rings of radius d, 2d, 3d, 4d (:data:`RINGS`) round the
     midpoint of the segment, then round the start (the way out of a FAP's separation sideways),
-    :data:`DIRECTIONS` directions each, perpendicular to the segment, clipped to the venue."""
+    :data:`DIRECTIONS` directions each, perpendicular to the segment; then the two mixed corners
+    (straight up or down first, then level; or level first) and every ring point at the end's and
+    at the start's height; all clipped to the venue.
+
+    The rings lie in the plane across the segment, so on a move that climbs or descends each of
+    their legs does too, and is judged on its rectangle: from high in a corner down among FAPs
+    stacked at different heights, no ring waypoint served and the FGW could not move at all
+    (11 of 819 random moves in the paper's venue had no path; with these candidates, 1)."""
     a, b = np.asarray(start_m, float), np.asarray(end_m, float)
     u = b - a
     n = float(np.linalg.norm(u))
@@ -118,9 +125,13 @@ def detour_waypoints(
     v1 /= np.linalg.norm(v1)
     v2 = np.cross(u, v1)
     lo, hi = np.asarray(box_lo, float), np.asarray(box_hi, float)
-    return [
+    rings = [
         np.clip(centre + r * d_m * (np.cos(ang) * v1 + np.sin(ang) * v2), lo, hi)
         for centre in (0.5 * (a + b), a)
         for r in RINGS
         for ang in np.linspace(0.0, 2 * np.pi, DIRECTIONS, endpoint=False)
     ]
+    extra = [np.array([a[0], a[1], b[2]]), np.array([b[0], b[1], a[2]])]
+    extra += [np.array([w[0], w[1], b[2]]) for w in rings]
+    extra += [np.array([w[0], w[1], a[2]]) for w in rings]
+    return rings + [np.clip(w, lo, hi) for w in extra]
