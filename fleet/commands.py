@@ -185,7 +185,8 @@ class CommandClient:
                     deadline = self.clock() + timeout
                     while True:
                         try:
-                            ack = await asyncio.wait_for(q.get(), max(0.0, deadline - self.clock()))
+                            async with asyncio.timeout(max(0.0, deadline - self.clock())):
+                                ack = await q.get()
                         except TimeoutError:
                             ack = None
                         if ack is None:

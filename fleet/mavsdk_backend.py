@@ -320,19 +320,20 @@ class MavsdkVehicle:
             if mavsdk_timeout_s is not None:
                 set_mavsdk_timeout(sdk, mavsdk_timeout_s)
             try:
-                await asyncio.wait_for(sdk.add_any_connection(url), call_timeout)
+                async with asyncio.timeout(call_timeout):
+                    await sdk.add_any_connection(url)
             except MavsdkConnectionError as e:
                 raise ConnectionError(f"MAVSDK could not open {url!r}: {e}") from e
             except TimeoutError:
                 raise TimeoutError(f"MAVSDK did not open {url} within {call_timeout:g} s") from None
             try:
                 # first_autopilot has its own timeout; the outer one only guards against a hang
-                system = await asyncio.wait_for(
-                    sdk.first_autopilot(timeout_s=timeout_s)
-                    if system_id is None
-                    else _autopilot_of(sdk, system_id),
-                    timeout_s + (1.0 if system_id is None else 0.0),
-                )
+                async with asyncio.timeout(timeout_s + (1.0 if system_id is None else 0.0)):
+                    system = await (
+                        sdk.first_autopilot(timeout_s=timeout_s)
+                        if system_id is None
+                        else _autopilot_of(sdk, system_id)
+                    )
             except TimeoutError:
                 system = None
             if system is None:
@@ -449,7 +450,8 @@ class MavsdkVehicle:
         """Wait (woken by the position subscription) for the first plausible position; False if
         none came within ``timeout_s``."""
         try:
-            await asyncio.wait_for(self._positioned.wait(), timeout_s)
+            async with asyncio.timeout(timeout_s):
+                await self._positioned.wait()
         except TimeoutError:
             return False
         return True
@@ -538,7 +540,8 @@ class MavsdkVehicle:
         the call goes on in its executor thread until MAVSDK's own timeout; it stays tracked so
         :meth:`close` can wait for it."""
         task = self._submit(make)
-        return await asyncio.wait_for(asyncio.shield(task), max(timeout_s, 0.0))
+        async with asyncio.timeout(max(timeout_s, 0.0)):
+            return await asyncio.shield(task)
 
     async def _call_in_order(self, make: Callable[[], Awaitable[T]], timeout_s: float) -> T:
         """:meth:`_call` for the offboard and mode calls (setpoint, ``is_active``, ``start``,
@@ -559,7 +562,8 @@ class MavsdkVehicle:
         task = self._submit(make)
         self._last_command = task
         left = timeout_s - (time.monotonic() - t0)
-        return await asyncio.wait_for(asyncio.shield(task), max(left, 0.0))
+        async with asyncio.timeout(max(left, 0.0)):
+            return await asyncio.shield(task)
 
     # --- parameters ------------------------------------------------------------------------------
     def _check_param(self, name: str, ptype: ParamType) -> ParamType:

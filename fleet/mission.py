@@ -167,7 +167,8 @@ class MissionClient:
             if left <= 0:
                 return None
             try:
-                m = await asyncio.wait_for(q.get(), left)
+                async with asyncio.timeout(left):
+                    m = await q.get()
             except TimeoutError:
                 return None
             if getattr(m, "mission_type", 0) == mission_type:

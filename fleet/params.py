@@ -233,7 +233,8 @@ class ParamClient:
     async def _await_value(self, key: tuple[int, int, str], fut: asyncio.Future, timeout_s: float):
         """(raw value, type) from ``fut`` (:meth:`_expect`), None after ``timeout_s``."""
         try:
-            return await asyncio.wait_for(fut, timeout_s)
+            async with asyncio.timeout(timeout_s):
+                return await fut
         except TimeoutError:
             return None
         finally:

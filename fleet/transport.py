@@ -550,7 +550,8 @@ class _ReconnectingTransport(_StreamTransport):
         while not self._closed:
             if stream is None:
                 try:
-                    conn = await asyncio.wait_for(self._connect(), timeout=max(1.0, backoff))
+                    async with asyncio.timeout(max(1.0, backoff)):
+                        conn = await self._connect()
                 except (TimeoutError, OSError) as e:
                     self.stats.errors += 1
                     log.debug("%s: reopen failed: %s; next try in %.1f s", self.url, e, backoff)

@@ -134,7 +134,8 @@ async def run(
             last_n, last_t = fleet.stats.messages_sent, time.monotonic()
             while not stop.is_set() and (t_end is None or time.monotonic() < t_end):
                 try:
-                    await asyncio.wait_for(stop.wait(), status_period_s)
+                    async with asyncio.timeout(status_period_s):
+                        await stop.wait()
                 except TimeoutError:
                     pass
                 now = time.monotonic()

@@ -258,9 +258,8 @@ class Daemon:
             log.warning("shutdown: operator override latched: no mode command sent to the FGW")
         elif port.fgw_alive() and (gw in self.fleet.offboard.streams or port.fgw_offboard()):
             try:
-                res = await asyncio.wait_for(
-                    port.hold_fgw(), self.cfg.dispatch.mode_timeout_s + 2.0
-                )
+                async with asyncio.timeout(self.cfg.dispatch.mode_timeout_s + 2.0):
+                    res = await port.hold_fgw()
                 log.info("shutdown: FGW hold %s (%s)", res.status, res.detail)
             except TimeoutError:
                 log.error("shutdown: FGW hold not confirmed in time")
@@ -404,8 +403,9 @@ class Daemon:
         # here too, or a lost cancel at shutdown keeps this loop (and the FGW's hold) waiting
         while not self._stop.is_set():
             self.state.planner_beat_s = time.monotonic()
-            with contextlib.suppress(asyncio.TimeoutError):
-                await asyncio.wait_for(self._wake.wait(), min(0.1, max(next_t - self.clock(), 0.0)))
+            with contextlib.suppress(TimeoutError):
+                async with asyncio.timeout(min(0.1, max(next_t - self.clock(), 0.0))):
+                    await self._wake.wait()
             self._wake.clear()
             snap = self.snapshot()
             now = self.clock()
@@ -709,7 +709,8 @@ async def run_daemon(cfg: ServiceConfig, *, live: bool = False) -> int:
     """The daemon until SIGINT, SIGTERM or SIGHUP (all three: hold the FGW, then exit 0). A
     resource it cannot have raises :class:`StartupError` (one line; the CLI exits 1)."""
     try:
-        await asyncio.wait_for(asyncio.to_thread(check_startup, cfg), 15.0)
+        async with asyncio.timeout(15.0):
+            await asyncio.to_thread(check_startup, cfg)
     except TimeoutError:
         raise StartupError(
             "start-up checks did not finish in 15 s (name resolution of a listen host?)"

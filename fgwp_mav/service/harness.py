@@ -75,7 +75,8 @@ async def daemon_against_sim(
     finally:
         daemon.stop()
         with contextlib.suppress(Exception):
-            await asyncio.wait_for(task, stop_timeout_s)
+            async with asyncio.timeout(stop_timeout_s):
+                await task
         sim_task.cancel()
         with contextlib.suppress(asyncio.CancelledError):
             await sim_task

@@ -656,7 +656,8 @@ async def _hold_one(
         log.warning("shutdown: operator override of FGW %d latched: no mode command sent", sid)
     elif port.fgw_alive():
         try:
-            res = await asyncio.wait_for(port.hold_fgw(), timeout_s)
+            async with asyncio.timeout(timeout_s):
+                res = await port.hold_fgw()
             log.info("shutdown: FGW %d hold %s (%s)", sid, res.status, res.detail)
         except TimeoutError:
             log.error("shutdown: FGW %d hold not confirmed in time", sid)

@@ -123,7 +123,8 @@ class Observer:
     async def wait_change(self, timeout_s: float) -> bool:
         """Until the next sample or decision, at most ``timeout_s``; False on the timeout."""
         try:
-            await asyncio.wait_for(self._changed.wait(), timeout_s)
+            async with asyncio.timeout(timeout_s):
+                await self._changed.wait()
             return True
         except TimeoutError:
             return False

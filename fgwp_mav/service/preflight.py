@@ -594,7 +594,8 @@ class Preflight:
         """Audit the FGW's failsafes and check or upload the fence (within
         ``preflight_timeout_s``)."""
         try:
-            await asyncio.wait_for(self._prepare(), self.cfg.safety.preflight_timeout_s)
+            async with asyncio.timeout(self.cfg.safety.preflight_timeout_s):
+                await self._prepare()
         except TimeoutError:
             if self.audit is None:
                 self.audit = judge(self.gw, self._flavour(), {}, self._ctx(), self.clock())

@@ -451,7 +451,8 @@ class Safety:
             if self._heard is None:
                 self._heard = asyncio.Event()
             try:
-                await asyncio.wait_for(self._heard.wait(), max(deadline - loop.time(), 0.0))
+                async with asyncio.timeout(max(deadline - loop.time(), 0.0)):
+                    await self._heard.wait()
             except TimeoutError:
                 return None
         return not self.latched
