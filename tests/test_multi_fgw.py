@@ -29,10 +29,15 @@ GWS = [1, 8]
 
 
 def cfg_for(faps: list[int], **over: Any) -> ServiceConfig:
+    """Two FGWs (``GWS``) and ``faps``; the setpoints at 25 Hz of real time, 6 Hz of the sim's
+    (speed 4): PX4 takes OFFBOARD only after 1 s of more than 2 Hz (simulated), which the default
+    10 Hz (2.5 Hz simulated: 2 or 3 setpoints in a simulated second) meets only half the time, and
+    the 0.3 s between the retries of one DO_SET_MODE keep the same phase of the stream, so a
+    switch refused once is refused on every retry and no FGW is flown by that plan."""
     data: dict[str, Any] = {
         "mavlink": {"listen": "udpin:127.0.0.1:0"},
         "venue": VENUE,
-        "fleet": {"gateway": GWS, "access_points": faps},
+        "fleet": {"gateway": GWS, "access_points": faps, "setpoint_rate_hz": 25.0},
         "log": {"decision_log": None},
         "planner": {"period_s": 0.5},
     }
