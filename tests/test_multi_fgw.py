@@ -20,7 +20,7 @@ from fgwp_mav.service.config import ConfigError, ServiceConfig, load_config
 from fgwp_mav.service.metrics import metrics_text
 from fgwp_mav.service.multi_fgw import served_level_s, transition_for
 from fgwp_mav.service.observe import status
-from sim.demand import Constant, Piecewise
+from sim.demand import Constant
 from sim.fleet import SimFleet
 from sim.vehicle import VehicleSpec
 
@@ -158,20 +158,25 @@ def test_transition_for_holds_the_worst_instant_one_fgw_at_a_time():
     assert worst <= tr2.level_s + 1e-9 and worst >= tr2.level_s - 0.1
 
 
-async def _transition_run(mutant: bool, specs: list[VehicleSpec] | None = None) -> list[dict]:
-    # default: the west and east heavy FAPs' demands fall at once: both FGWs move towards the
-    # middle FAPs, the common power falls; lowering before the second FGW arrives leaves its cell
-    # short
-    if specs is None:
-        specs = two_clusters(
-            demand_2=Piecewise([(0.0, 150.0), (10.0, 20.0)]),
-            demand_4=Piecewise([(0.0, 150.0), (10.0, 20.0)]),
-        )
+HEAVY_MBPS, LIGHT_MBPS = 150.0, 20.0  # FAPs 2 and 4 before and after their demands fall
+FLOWN_M = 10.0  # the flight after the fall: each FGW from 47.9 m to 32.0 m from the middle
+
+
+async def _transition_run(mutant: bool) -> list[dict]:
+    """The two clusters with FAPs 2 and 4 at ``HEAVY_MBPS``: the FGWs fly out to them (7 dBm).
+    Once both are really there (the sim's truth) and every FAP is served at the plan's power, the
+    test drops both demands to ``LIGHT_MBPS`` at once (an event, not a sim time): the K-center
+    moves both FGWs about 16 m back towards the middle FAPs 3 and 5 and the common power falls to
+    1 dBm, so lowering before the FGWs arrive leaves 3 and 5 short for every step of that flight.
+    One window per transition (its "moving" to when every FGW is really at its target and the
+    transition is over, else to the next "moving"), with what the sim saw in it; the run ends when
+    the window of a plan made after the fall that lowered the power has closed."""
+    demand_2, demand_4 = Constant(HEAVY_MBPS), Constant(HEAVY_MBPS)
+    specs = two_clusters(demand_2=demand_2, demand_4=demand_4)
     # every plan moves the FGWs here (calm flight with several FGWs: tests/test_multi_calm.py)
-    cfg = cfg_for(
-        sorted(v.system_id for v in specs if v.role == "fap"), planner={"move_rule": "optimal"}
-    )
+    cfg = cfg_for([2, 3, 4, 5], planner={"move_rule": "optimal"})
     checks: list[dict] = []
+    fallen = asyncio.Event()  # a window of a plan made after the fall closed, having lowered
     async with daemon_and_sim(specs, cfg, speed=4.0) as (d, sim):
         if mutant:  # lowers early: claims every FGW arrived as soon as its target is sent
 
@@ -180,57 +185,90 @@ async def _transition_run(mutant: bool, specs: list[VehicleSpec] | None = None) 
 
             d.multi._wait_all = no_wait
 
-        # one window per transition, from its "moving" to its "done" when every FGW is really there
-        # (the sim's truth), else to the next "moving" or the end: a mutant may claim "done" at once
-        def close() -> None:
-            if checks and "unserved" not in checks[-1]:
-                checks[-1].update(
-                    unserved=dict(sim.monitor.unserved_samples),
-                    samples=sim.monitor.samples,
-                    min_fgw_fgw_m=min_fgw_fgw[0],
-                )
+        def fgw_at() -> dict[int, np.ndarray]:
+            return {g: sim.by_id[g].position_enu.copy() for g in GWS}
 
         def really_there() -> bool:  # every FGW at its target by the sim's truth, not by telemetry
             tol = cfg.dispatch.arrival_tolerance_m + 0.05
-            return all(
+            return len(d.multi.targets_enu) == len(GWS) and all(
                 float(np.linalg.norm(sim.by_id[g].position_enu - np.array(t))) <= tol
                 for g, t in d.multi.targets_enu.items()
             )
+
+        def close() -> None:
+            c = checks[-1] if checks else None
+            if c is None or "unserved" in c:
+                return
+            c.update(
+                unserved=dict(sim.monitor.unserved_samples),
+                samples=sim.monitor.samples,
+                min_fgw_fgw_m=min_fgw_fgw[0],
+                flown_m=max(
+                    float(np.linalg.norm(sim.by_id[g].position_enu - c["from"][g])) for g in GWS
+                ),
+                t_end=sim.clock.now(),
+            )
+            if c["after_fall"] and c["lowered_t"] is not None:
+                fallen.set()
 
         def on_phase(name: str, p: Any) -> None:
             if name == "moving":
                 close()
                 sim.monitor.reset()
                 min_fgw_fgw[0] = math.inf
+                demands = {f.system_id: f.demand_mbps for f in p.faps}
                 checks.append(
                     {
                         "start": {ls.fap_id: ls.served for ls in sim.links()},
                         "plan": p.tx_power_dbm,
                         "t": sim.clock.now(),
+                        "from": fgw_at(),
+                        # the plan saw both demands fall (the event the run waits for)
+                        "after_fall": all(demands.get(s, math.inf) <= LIGHT_MBPS for s in (2, 4)),
+                        "lowered_t": None,
+                        "lowered_far_m": None,
+                        "tol_m": cfg.dispatch.arrival_tolerance_m + 0.05,  # as really_there
                     }
                 )
-            elif (
-                name == "done" and really_there()
-            ):  # else (a dispatcher claiming it early) the window stays open
-                close()
+            elif name == "lowered" and checks and "unserved" not in checks[-1]:
+                tgt = d.multi.targets_enu
+                checks[-1]["lowered_t"] = sim.clock.now()
+                # how far the farthest FGW still was from its target when the power came down
+                checks[-1]["lowered_far_m"] = max(
+                    float(np.linalg.norm(sim.by_id[g].position_enu - np.array(tgt[g]))) for g in GWS
+                )
+            elif name == "done" and really_there():
+                close()  # else (a dispatcher claiming it early) the window stays open
 
         min_fgw_fgw = [math.inf]
 
-        async def watch_separation() -> None:
+        async def watch() -> None:  # every 20 ms (real): the FGW-FGW distance; a window whose
+            # transition is over closes when the FGWs are really there (the mutant's "done" is not)
             while True:
                 min_fgw_fgw[0] = min(
                     min_fgw_fgw[0],
                     float(np.linalg.norm(sim.by_id[1].position_enu - sim.by_id[8].position_enu)),
                 )
+                if d.multi.flying is None and really_there():
+                    close()
                 await asyncio.sleep(0.02)
 
+        def settled() -> bool:  # the FGWs at the heavy FAPs' K-center, every FAP served
+            last = d.state.last_plan
+            return (
+                last is not None
+                and d.multi.flying is None
+                and really_there()
+                and set(sim.tx_powers_dbm().values()) == {last.tx_power_dbm}
+                and all(ls.served for ls in sim.links())
+            )
+
         d.dispatcher.on_phase = on_phase
-        w = asyncio.create_task(watch_separation())
+        w = asyncio.create_task(watch())
         try:
-            assert await until(
-                lambda: sim.clock.now() > 28.0 and any(c["t"] > 10.0 for c in checks), 60.0
-            ), checks
-            close()
+            assert await until(settled, 30.0), checks
+            demand_2.mbps = demand_4.mbps = LIGHT_MBPS  # the fall, now that nothing is in flight
+            await asyncio.wait_for(fallen.wait(), 30.0)
             if not mutant:
                 ok, why = await converged(d, sim, cfg, 15.0)
                 assert ok, why
@@ -240,13 +278,27 @@ async def _transition_run(mutant: bool, specs: list[VehicleSpec] | None = None) 
     return [c for c in checks if "unserved" in c]
 
 
+def _after_fall(done: list[dict]) -> dict:
+    """The window of the transition after the fall: planned after it, the power lowered in it,
+    an FGW flown at least ``FLOWN_M`` in it, every FAP served when it started (the scenario's
+    premise, checked, not assumed: a plan that saw only one demand fall may have moved the other
+    FGW already, in a window of its own)."""
+    after = [c for c in done if c["after_fall"] and c["lowered_t"] is not None]
+    assert after, done
+    c = after[-1]
+    assert c["plan"] < 7.0 and c["flown_m"] >= FLOWN_M, c
+    assert all(c["start"].values()), c  # every FAP served when it started
+    return c
+
+
 def test_two_fgws_make_before_break_at_every_sim_step():
-    """The transition after the demands fall: every FAP served at the start stays served at every
-    sim step (nearest FGW), the FGWs keep their separation on the way, they converge to the
-    K-center of the truth with the common power confirmed on every UAV."""
+    """The transition after the demands fall: the FGWs fly back (``FLOWN_M`` at least), the power
+    is lowered only once both are really at their targets, every FAP served at the start stays
+    served at every sim step (nearest FGW), the FGWs keep their separation on the way, they
+    converge to the K-center of the truth with the common power confirmed on every UAV."""
     done = run(_transition_run(False), 90)
-    late = [c for c in done if c["t"] > 10.0]
-    assert late, done
+    c = _after_fall(done)
+    assert c["lowered_far_m"] <= c["tol_m"], c  # lowered only once both were really there
     for c in done:
         broken = [f for f, n in c["unserved"].items() if n and c["start"].get(f)]
         assert not broken, c
@@ -255,15 +307,14 @@ def test_two_fgws_make_before_break_at_every_sim_step():
 
 
 def test_the_mutant_that_lowers_early_fails_the_step_check():
+    """The dispatcher that claims every FGW arrived once its target is sent: in the transition
+    after the fall it lowers while an FGW is still ``FLOWN_M`` or more from its target, and the
+    step check sees a FAP served at the start fall short (3 or 5, far from their FGW)."""
     done = run(_transition_run(True), 90)
-    broken = [
-        (c["t"], f)
-        for c in done
-        if c["t"] > 10.0
-        for f, n in c["unserved"].items()
-        if n and c["start"].get(f)
-    ]
-    assert broken, done
+    c = _after_fall(done)
+    assert c["lowered_far_m"] >= FLOWN_M, c  # it did lower early (the mutant is in effect)
+    broken = [f for f, n in c["unserved"].items() if n and c["start"].get(f)]
+    assert broken, c
 
 
 def test_two_ardupilot_fgws_converge_and_one_override_latches_only_that_fgw():
