@@ -9,9 +9,11 @@ Kills mutants M03, M04 and M07 of ``tests/mutation/safety_mutants.py`` (see docs
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import math
 from types import SimpleNamespace
 
+import pytest
 from helpers import ConfirmingPort, confirmed_power
 
 from fgwp_mav.radio import k_db, required_tx_power_dbm
@@ -153,3 +155,111 @@ def test_a_transition_no_order_or_detour_keeps_the_separation_in_is_not_flown():
     assert out.action.value.endswith("blocked"), out
     assert ports[1].setpoint is None and ports[8].setpoint is None  # nothing flown
     assert set(powers.dbm.values()) == {15.0}  # nothing lowered
+
+
+def _swallows_one_cancel():
+    """An arrival wait that loses the first cancel (as Python 3.11's ``asyncio.wait_for`` does when
+    the result it awaited lands in the same turn) and then reports every FGW there."""
+    lost = asyncio.Event()
+
+    async def wait_all(sids, targets):
+        if not lost.is_set():
+            try:
+                await asyncio.sleep(3600)  # the flight ...
+            except asyncio.CancelledError:
+                lost.set()  # ... and the cancel lost with the arrival
+        return []
+
+    return wait_all, lost
+
+
+def test_a_transition_whose_cancel_was_swallowed_never_lowers():
+    """FGW 1 flies from 20 m to 3 m from FAP A, every UAV at p_max, the plan at p_min: a newer
+    plan cancels the transition during the flight, the arrival wait loses that cancel and reports
+    the FGW there; the transition must end cancelled with every power still at p_max."""
+    at_8 = (-10.0, 0.0, 10.0)
+    probe = ServiceConfig()
+    cfg, multi, ports, powers = two_fgws((20.0, 0.0, 10.0), at_8, probe.radio.p_max_dbm, False)
+    multi._wait_all, lost = _swallows_one_cancel()
+    moving = asyncio.Event()
+    multi.d.on_phase = lambda name, plan: moving.set() if name == "moving" else None
+
+    async def main() -> None:
+        task = asyncio.create_task(
+            multi.apply(plan_for(FAP_A, [(3.0, 0.0, 10.0), at_8], cfg.radio.p_min_dbm))
+        )
+        await moving.wait()
+        await asyncio.sleep(0)  # into the arrival wait
+        task.cancel()
+        with pytest.raises(asyncio.CancelledError):
+            await task
+        assert lost.is_set()  # the cancel was lost on the way: the guard, not the wait, stopped it
+
+    asyncio.run(asyncio.wait_for(main(), 10.0))
+    assert ports[1].setpoint is not None  # it was flown
+    assert set(powers.dbm.values()) == {cfg.radio.p_max_dbm}, powers.dbm  # and nothing lowered
+
+
+def test_the_planner_cancels_again_a_transition_that_swallowed_its_cancel():
+    """The planner cancels the transition in progress and waits for it before the next one: a
+    transition that lost the cancel would fly on to its end (up to ``arrival_timeout_s``) with
+    nothing re-planned meanwhile. It is cancelled again and ends within a second."""
+    from fgwp_mav.service.daemon import CANCEL_AGAIN_S, Daemon
+
+    d = Daemon(ServiceConfig.model_validate({"log": {"decision_log": None}}))
+    wait_all, lost = _swallows_one_cancel()
+
+    async def transition() -> None:
+        await wait_all([1], {})  # loses the first cancel
+        await asyncio.sleep(3600)  # the rest of the flight
+
+    async def main() -> float:
+        d._transition = asyncio.create_task(transition())
+        await asyncio.sleep(0)
+        loop = asyncio.get_running_loop()
+        t0 = loop.time()
+        await asyncio.wait_for(d._cancel_transition(), 10.0)
+        assert lost.is_set() and d._transition.cancelled()
+        return loop.time() - t0
+
+    took_s = asyncio.run(main())
+    assert took_s < CANCEL_AGAIN_S + 0.5, took_s
+
+
+def test_one_fgw_whose_cancel_was_swallowed_never_lowers():
+    """The same for the one-FGW dispatcher: the arrival wait loses the cancel and reports the FGW
+    there; the transition ends cancelled with every power still at p_max."""
+    from fleet.frames import EnuPoint, enu_to_geodetic
+
+    probe = ServiceConfig()
+    cfg, multi, ports, powers = two_fgws(
+        (20.0, 0.0, 10.0), (-10.0, 0.0, 10.0), probe.radio.p_max_dbm, False
+    )
+    d = multi.d
+    wait_all, lost = _swallows_one_cancel()
+
+    async def wait_arrival(target, timeout_s):
+        return not await wait_all([1], {})
+
+    d.wait_arrival = wait_arrival  # type: ignore[method-assign]
+    moving = asyncio.Event()
+    d.on_phase = lambda name, plan: moving.set() if name == "moving" else None
+    target = (3.0, 0.0, 10.0)
+    o = cfg.venue.origin
+    p = dataclasses.replace(
+        plan_for(FAP_A, [target], cfg.radio.p_min_dbm),
+        fgw_target_geo=enu_to_geodetic(EnuPoint(*target), GeoPoint(o.lat, o.lon, o.alt)),
+    )
+
+    async def main() -> None:
+        task = asyncio.create_task(d.apply(p, wait_arrival=True))
+        await moving.wait()
+        await asyncio.sleep(0)
+        task.cancel()
+        with pytest.raises(asyncio.CancelledError):
+            await task
+        assert lost.is_set()
+
+    asyncio.run(asyncio.wait_for(main(), 10.0))
+    assert ports[1].setpoint is not None
+    assert set(powers.dbm.values()) == {cfg.radio.p_max_dbm}, powers.dbm

@@ -72,6 +72,7 @@ from .startup import StartupError, check_startup, one_line_startup_error
 from .tlog_wiring import start_tlog
 
 log = logging.getLogger("fgwp_mav.daemon")
+CANCEL_AGAIN_S = 0.5  # a transition still running this long after its cancel is cancelled again
 
 
 def fleet_config(cfg: ServiceConfig) -> FleetConfig:
@@ -527,11 +528,19 @@ class Daemon:
 
     async def _cancel_transition(self) -> None:
         """Cancel the transition in progress and wait for it (a power-down in progress never lowers
-        once cancelled)."""
-        if self._transition is not None and not self._transition.done():
-            self._transition.cancel()
-            with contextlib.suppress(asyncio.CancelledError, Exception):
-                await self._transition
+        once cancelled). Cancelled again every :data:`CANCEL_AGAIN_S` until it ends: Python 3.11's
+        ``asyncio.wait_for`` loses a cancel that lands in the same turn as the result it awaited
+        (a command's ACK, a parameter's echo), and the transition would fly on to its end (up to
+        ``arrival_timeout_s``) with the planner waiting here, re-planning nothing meanwhile (its
+        lowering is refused all the same: :func:`dispatcher.refuse_if_cancelled`)."""
+        t = self._transition
+        if t is None or t.done():
+            return
+        while not t.done():
+            t.cancel()
+            await asyncio.wait({t}, timeout=CANCEL_AGAIN_S)
+        with contextlib.suppress(asyncio.CancelledError, Exception):
+            await t
 
     async def _plan_multi(self, p: Plan, entry: dict[str, Any]) -> None:
         why = (

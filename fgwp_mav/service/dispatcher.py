@@ -51,6 +51,17 @@ from .planner import Plan
 log = logging.getLogger("fgwp_mav.dispatch")
 
 
+def refuse_if_cancelled() -> None:
+    """Raise :class:`asyncio.CancelledError` when the running task has a cancel pending. Python
+    3.11's ``asyncio.wait_for`` returns what it awaited, instead of raising, when a cancel lands
+    in the same turn as that result (a command's ACK, a parameter's echo): the cancel is lost and
+    a transition would go on as if never cancelled (``Task.cancelling()`` still counts it). Called
+    just before the power comes down, so a cancelled transition never lowers."""
+    task = asyncio.current_task()
+    if task is not None and task.cancelling():
+        raise asyncio.CancelledError("a cancel an await swallowed: not lowering")
+
+
 class FleetPort(Protocol):
     """What the dispatcher needs from the fleet."""
 
@@ -507,6 +518,8 @@ class Dispatcher:
     async def _phase_lower(
         self, plan: Plan, down: list[int], power: float, out: DispatchOutcome
     ) -> None:
-        """Lower: only once the FGW has arrived, the UAVs above ``power`` come down to it."""
+        """Lower: only once the FGW has arrived, the UAVs above ``power`` come down to it (never
+        in a transition that was cancelled: :func:`refuse_if_cancelled`)."""
+        refuse_if_cancelled()
         out.lowered = await self.set_power(down, power)
         self._phase("lowered", plan)

@@ -37,7 +37,7 @@ from numpy.typing import NDArray
 from ..placement.transition import phase_level
 from ..radio import dispatch_power_dbm, k_db
 from .config import ServiceConfig
-from .dispatcher import DispatchAction, Dispatcher, DispatchOutcome, FleetPort
+from .dispatcher import DispatchAction, Dispatcher, DispatchOutcome, FleetPort, refuse_if_cancelled
 from .path import first_leg_tolerance_m, leg_clearance_m
 from .planner import Plan
 
@@ -550,6 +550,7 @@ class MultiDispatch:
                     if up
                     else DispatchAction.MOVE_THEN_LOWER
                 )
+                refuse_if_cancelled()  # a cancel swallowed on the way never lowers
                 out.lowered = await d.set_power(down, end_power)
                 d._phase("lowered", plan)
         out.elapsed_s = d.clock() - t0

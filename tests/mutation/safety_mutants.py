@@ -532,6 +532,15 @@ MUTANTS: list[Mutant] = [
         DISPATCH,
     ),
     m(
+        "D07",
+        "power",
+        D,
+        "        refuse_if_cancelled()\n        out.lowered = await self.set_power(down, power)",
+        "        out.lowered = await self.set_power(down, power)",
+        "one FGW: a transition whose cancel an await lost lowers",
+        ["tests/test_multi_fgw_safety.py", *DISPATCH],
+    ),
+    m(
         "M04",
         "power",
         MF,
@@ -569,6 +578,25 @@ MUTANTS: list[Mutant] = [
         "            level = max(level, final) if len(a) else level",
         "a latched FGW's look-ahead left out of the transition's hold",
         MULTI,
+    ),
+    m(
+        "M08",
+        "power",
+        MF,
+        "                refuse_if_cancelled()  # a cancel swallowed on the way never lowers\n",
+        "",
+        "several FGWs: a transition whose cancel an await lost lowers",
+        MULTI,
+    ),
+    m(
+        "M09",
+        "power",
+        DM,
+        "        while not t.done():\n            t.cancel()\n"
+        "            await asyncio.wait({t}, timeout=CANCEL_AGAIN_S)\n",
+        "        t.cancel()\n        await asyncio.wait({t})\n",
+        "the planner waits to its end for a transition that lost its cancel (nothing re-planned)",
+        ["tests/test_multi_fgw_safety.py"],
     ),
     # --- when in doubt hold and raise the power (and say why) -----------------------------------
     m(
