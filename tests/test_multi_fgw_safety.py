@@ -166,7 +166,7 @@ def _swallows_one_cancel():
     the result it awaited lands in the same turn) and then reports every FGW there."""
     lost = asyncio.Event()
 
-    async def wait_all(sids, targets):
+    async def wait_all(sids, targets, **_):
         if not lost.is_set():
             try:
                 await asyncio.sleep(3600)  # the flight ...

@@ -113,7 +113,9 @@ async def _fly(multi: bool, settle_m_s: float, speed: float = 3.0) -> tuple[np.n
 
 @pytest.mark.parametrize("multi", [False, True], ids=["one_fgw", "two_fgws"])
 def test_the_fgw_settles_at_the_waypoint_and_keeps_the_separation(multi):
-    gaps, turns, outcomes = run(_fly(multi, SETTLE_M_S), 120)
+    # two FGWs in real time, as the mutant's test: at 3x the stream's period (sim seconds) lets
+    # it brake before it turns either way, so a dispatcher without the settle would pass
+    gaps, turns, outcomes = run(_fly(multi, SETTLE_M_S, speed=1.0 if multi else 3.0), 120)
     assert outcomes and outcomes[-1].arrived
     if multi:
         assert outcomes[-1].transition.get("waypoints_enu_m"), outcomes[-1]

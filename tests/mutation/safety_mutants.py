@@ -498,8 +498,8 @@ MUTANTS: list[Mutant] = [
         "D03",
         "power",
         D,
-        "            if pos is not None and math.dist(pos, target) <= tol:",
-        "            if pos is not None and math.dist(pos, target) <= 100 * tol:",
+        "    if pos is None or math.dist(pos, point) > tol_m:",
+        "    if pos is None or math.dist(pos, point) > 100 * tol_m:",
         "arrival 100 x the tolerance away",
         DISPATCH,
     ),
@@ -564,7 +564,8 @@ MUTANTS: list[Mutant] = [
         "M06",
         "power",
         MF,
-        "                late = await self._wait_all([s], {s: w})  # type: ignore[dict-item]",
+        "                late = await self._wait_all([s], {s: w}, settle=way)"
+        "  # type: ignore[dict-item]",
         "                late = []",
         "the next FGW flies before the one before it arrived",
         MULTI,
@@ -694,6 +695,35 @@ MUTANTS: list[Mutant] = [
         "",
         "a refused setpoint not logged with its reason",
         SETPOINT,
+    ),
+    m(
+        "W01",
+        "separation",
+        D,
+        "    speed = port.fgw_speed_m_s()\n"
+        "    return speed is not None and speed <= settle_speed_m_s",
+        "    return True",
+        "the next leg sent at a waypoint while the FGW is still fast (it carries on past it)",
+        ["tests/test_waypoint_settle.py"],
+    ),
+    m(
+        "W02",
+        "separation",
+        MF,
+        "                way = i < len(legs) - 1  # at a waypoint it settles before it turns",
+        "                way = False",
+        "several FGWs: the next leg sent at a waypoint while the FGW is still fast",
+        ["tests/test_waypoint_settle.py"],
+    ),
+    m(
+        "W03",
+        "separation",
+        D,
+        "        if not await self.wait_arrival("
+        "way, self.cfg.dispatch.arrival_timeout_s, settle=True):",
+        "        if not await self.wait_arrival(way, self.cfg.dispatch.arrival_timeout_s):",
+        "one FGW: the target sent at the detour's waypoint while the FGW is still fast",
+        ["tests/test_waypoint_settle.py"],
     ),
 ]
 
