@@ -85,7 +85,7 @@ async def daemon_and_sim(
         real_time_offboard_loss(sim, speed)
         return sim
 
-    async with daemon_against_sim(cfg, make_sim) as (d, sim, _task):
+    async with daemon_against_sim(cfg, make_sim, speed=speed) as (d, sim, _task):
         yield d, sim
 
 

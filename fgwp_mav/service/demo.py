@@ -131,7 +131,9 @@ async def run_demo(
     else:
         cfg = demo_config(str(out_dir / "decisions.jsonl"))
     (out_dir / "decisions.jsonl").unlink(missing_ok=True)
-    async with daemon_against_sim(cfg, make_fleet, ready_timeout_s=30.0, stop_timeout_s=15.0) as (
+    async with daemon_against_sim(
+        cfg, make_fleet, speed=speed, ready_timeout_s=30.0, stop_timeout_s=15.0
+    ) as (
         daemon,
         sim,
         task,

@@ -28,12 +28,25 @@ class SimulatedFleet(Protocol):
 
 S = TypeVar("S", bound=SimulatedFleet)
 
+MAX_SETPOINT_RATE_HZ = 100.0  # the config's own limit
+
+
+def scaled_for_speed(cfg: ServiceConfig, speed: float) -> ServiceConfig:
+    """``cfg`` (a copy) streaming setpoints at its rate times ``speed`` (a sim faster than real
+    time), at most :data:`MAX_SETPOINT_RATE_HZ`; ``cfg`` itself when ``speed`` is 1 or less."""
+    if speed <= 1.0:
+        return cfg
+    out = cfg.model_copy(deep=True)
+    out.fleet.setpoint_rate_hz = min(cfg.fleet.setpoint_rate_hz * speed, MAX_SETPOINT_RATE_HZ)
+    return out
+
 
 @contextlib.asynccontextmanager
 async def daemon_against_sim(
     cfg: ServiceConfig,
     make_sim: Callable[[tuple[str, int]], S],
     *,
+    speed: float = 1.0,
     ready_timeout_s: float = 5.0,
     stop_timeout_s: float = 20.0,
 ) -> AsyncIterator[tuple[Daemon, S, asyncio.Task[None]]]:
@@ -43,7 +56,14 @@ async def daemon_against_sim(
     If the daemon ends before its link is up, its error is raised (or a RuntimeError when it ended
     without one); if the link is not up within ``ready_timeout_s``, TimeoutError. On exit the
     daemon is stopped first and given ``stop_timeout_s`` to end (its shutdown holds the FGW,
-    confirmed from the sim's fresh heartbeat), then the sim is cancelled and closed."""
+    confirmed from the sim's fresh heartbeat), then the sim is cancelled and closed.
+
+    ``speed``: the sim's time runs that many times faster than the daemon's. The daemon streams
+    setpoints in real time, so the sim would see ``setpoint_rate_hz / speed`` in its own time (at
+    4x the default 10 Hz is 2.5 Hz, and the sim's PX4, which wants more than 2 Hz over its last
+    second, refused OFFBOARD about half the time); the daemon here streams at the configured rate
+    times ``speed`` (at most 100 Hz), so the sim sees the configured rate."""
+    cfg = scaled_for_speed(cfg, speed)
     daemon = Daemon(cfg)
     box: dict[str, S] = {}
     started = asyncio.Event()
