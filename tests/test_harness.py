@@ -1,5 +1,6 @@
 """fgwp_mav/service/harness.py's failure paths (its happy path is every daemon_and_sim test and
-the demo): a daemon that cannot open its link raises its own error, and no fleet is made."""
+the demo): a daemon that cannot open its link raises its own error, and no fleet is made; and a
+sim faster than real time gets the setpoint stream scaled to its speed."""
 
 import socket
 
@@ -7,7 +8,7 @@ import pytest
 from aio import run
 
 from fgwp_mav.service.config import ServiceConfig
-from fgwp_mav.service.harness import daemon_against_sim
+from fgwp_mav.service.harness import daemon_against_sim, scaled_for_speed
 
 
 def test_a_daemon_that_cannot_open_its_link_raises_its_error_and_makes_no_fleet() -> None:
@@ -28,3 +29,13 @@ def test_a_daemon_that_cannot_open_its_link_raises_its_error_and_makes_no_fleet(
         with pytest.raises(OSError):
             run(go(), 20.0)
     assert made == []
+
+
+def test_a_faster_sim_gets_the_setpoint_stream_at_the_configured_rate_in_its_own_time():
+    cfg = ServiceConfig.model_validate({"fleet": {"access_points": [2]}})
+    assert cfg.fleet.setpoint_rate_hz == 10.0
+    assert scaled_for_speed(cfg, 1.0) is cfg
+    fast = scaled_for_speed(cfg, 4.0)
+    assert fast.fleet.setpoint_rate_hz == 40.0 and cfg.fleet.setpoint_rate_hz == 10.0
+    assert fast.fleet.access_points == cfg.fleet.access_points
+    assert scaled_for_speed(cfg, 20.0).fleet.setpoint_rate_hz == 100.0  # the config's limit
