@@ -186,6 +186,7 @@ def browser(tmp_path_factory):
         f"--user-data-dir={tmp_path_factory.mktemp('chromium')}",
     ):
         opts.add_argument(a)
+    opts.set_capability("goog:loggingPrefs", {"browser": "ALL"})  # the console, for _page_report
     drv = webdriver.Chrome(service=Service(executable_path=str(CHROMEDRIVER)), options=opts)
     drv.set_page_load_timeout(30)
     yield drv
@@ -209,6 +210,39 @@ def _text(drv, css: str) -> str:
         return " | ".join(e.text for e in drv.find_elements("css selector", css))
     except StaleElementReferenceException:
         return ""
+
+
+def _page_report(drv, d, sim) -> str:
+    """What a failed browser check needs: the sim's truth of the FGW, the daemon's last decisions
+    and alarms, the page's connection state and the last status it rendered, its console."""
+    lines = [f"sim truth: FGW at {tuple(round(x, 2) for x in sim.fgw.position_enu)}"]
+    st = d.state
+    lines.append(
+        f"daemon: plans={st.plans} dispatches={st.dispatches} errors={st.errors} "
+        f"last_reason={st.last_reason!r} fgw_target="
+        f"{st.last_plan.fgw_target_enu_m if st.last_plan is not None else None}"
+    )
+    ring = list(d.decisions.ring)
+    acted = [e for e in ring[:-6] if not str(e.get("action", "")).startswith("unchanged")]
+    for e in acted[:6] + ring[-6:]:  # the first that acted, and the last ones
+        lines.append(
+            "  decision "
+            + json.dumps({k: e.get(k) for k in ("seq", "t", "reason", "action", "status", "why")})
+        )
+    lines += [f"  alarm {a}" for a in st.alarms[-6:]]
+    try:
+        page = drv.execute_script(
+            "return {updated: document.body.dataset.updated || null,"
+            " now: Date.now() / 1000,"
+            " conn: (document.getElementById('conn') || {}).textContent,"
+            " fgw: (document.getElementById('top-fgw') || {getAttribute: () => null})"
+            ".getAttribute('data-enu')};"
+        )
+        lines.append(f"page: {page}")
+        lines += [f"  console {e['level']} {e['message'][:300]}" for e in drv.get_log("browser")]
+    except Exception as e:  # the browser itself failed: say so, the rest is still worth reading
+        lines.append(f"page: unreadable ({type(e).__name__}: {e})")
+    return "\n".join(lines)
 
 
 @pytest.mark.browser
@@ -247,9 +281,9 @@ def test_page_in_chromium_shows_the_fleet_moves_the_fgw_and_raises_alarms(browse
                     "#top-fgw",
                     "#side-fgw",
                 ]
-                assert await poll(lambda: all(_enu(drv, i) for i in ids), 30.0), drv.page_source[
-                    :2000
-                ]
+                assert await poll(lambda: all(_enu(drv, i) for i in ids), 30.0), (
+                    drv.page_source[:2000] + "\n" + _page_report(drv, d, sim)
+                )
                 before = _enu(drv, "#top-fgw")
                 assert before is not None
                 # to its first target, and again when the FAP's move re-plans it: the marker follows
@@ -259,10 +293,12 @@ def test_page_in_chromium_shows_the_fleet_moves_the_fgw_and_raises_alarms(browse
                         and abs(e[0] - before[0]) + abs(e[1] - before[1]) > 1.0
                     ),
                     40.0,
-                ), (before, _enu(drv, "#top-fgw"))
+                ), f"marker {before} -> {_enu(drv, '#top-fgw')}\n{_page_report(drv, d, sim)}"
                 truth = sim.fgw.position_enu
                 shown = _enu(drv, "#top-fgw")
-                assert abs(shown[0] - truth[0]) + abs(shown[1] - truth[1]) < 2.0, (shown, truth)
+                assert abs(shown[0] - truth[0]) + abs(shown[1] - truth[1]) < 2.0, (
+                    f"marker {shown}\n{_page_report(drv, d, sim)}"
+                )
                 # the lost FAP: an alarm at the top, 'lost' in its row (not its last mode)
                 assert await poll(
                     lambda: "FAP (system 5) lost" in _text(drv, "#alarms .alarm.fap_lost"), 40.0
