@@ -217,6 +217,8 @@ def _page_report(drv, d, sim) -> str:
     and alarms, the page's connection state and the last status it rendered, its console."""
     lines = [f"sim truth: FGW at {tuple(round(x, 2) for x in sim.fgw.position_enu)}"]
     st = d.state
+    seen = d.snapshot().get(d.cfg.fleet.gateway_id) if d.fleet is not None else None
+    lines.append(f"daemon's telemetry: FGW at {seen.position_enu_m if seen is not None else None}")
     lines.append(
         f"daemon: plans={st.plans} dispatches={st.dispatches} errors={st.errors} "
         f"last_reason={st.last_reason!r} fgw_target="
