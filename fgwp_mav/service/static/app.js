@@ -217,13 +217,46 @@ function render(st) {
   document.body.dataset.updated = String(st.t);
 }
 
-function connect() {
+// The server sends the status at least every 0.5 s (web.SSE_MAX_GAP_S). An EventSource only
+// reconnects by itself when the connection fails: a stream that stays open but stops delivering
+// (a stalled server, a buffering proxy, a half-open connection), or an EventSource that gave up
+// (an HTTP error on its reconnect), would leave the page showing an old fleet as "live". So: no
+// event for STALE_AFTER_S -> the page says "stale" (and greys the views) and opens a new stream.
+const STALE_AFTER_S = 5;
+let stream = null, streamSinceMs = 0, lastEventMs = Date.now(), reconnects = 0;
+function setConn(text, cls) {
   const conn = document.getElementById("conn");
-  const es = new EventSource(q("api/events"));
-  es.onopen = () => { conn.textContent = "live"; conn.className = "conn on"; };
-  es.onmessage = ev => { try { render(JSON.parse(ev.data)); } catch (e) { console.error(e); } };
-  es.onerror = () => { conn.textContent = "reconnecting"; conn.className = "conn off"; };
+  conn.textContent = text;
+  conn.className = "conn " + cls;
+}
+function connect() {
+  if (stream) stream.close();
+  const es = stream = new EventSource(q("api/events"));
+  streamSinceMs = Date.now();  // a new stream gets STALE_AFTER_S for its first event
+  es.onmessage = ev => {
+    if (es !== stream) return;  // a late event of a stream already replaced
+    lastEventMs = Date.now();
+    delete document.body.dataset.stale;
+    try {
+      render(JSON.parse(ev.data));
+      setConn("live", "on");
+    } catch (e) {  // a status the page cannot draw: say so, not "live" over an old picture
+      console.error(e);
+      setConn("not shown: " + e.message, "off");
+    }
+  };
+  es.onerror = () => { if (es === stream) setConn("reconnecting", "off"); };
+}
+function watchStream() {
+  const now = Date.now(), gap_s = (now - lastEventMs) / 1000;
+  if ((now - Math.max(lastEventMs, streamSinceMs)) / 1000 < STALE_AFTER_S) return;
+  setConn(`stale: no update for ${Math.round(gap_s)} s, reconnecting`, "off stale");
+  document.body.dataset.stale = String(Math.round(gap_s));
+  document.body.dataset.reconnects = String(++reconnects);
+  connect();
 }
 drawScale();
 decisions();
 connect();
+setInterval(watchStream, 1000);
+document.addEventListener("visibilitychange", () => { if (!document.hidden) watchStream(); });
