@@ -64,3 +64,33 @@ def free_udp_port_block(n: int) -> int:
 def free_tcp_port() -> int:
     """A free loopback TCP port (:func:`free_port`)."""
     return free_port(socket.SOCK_STREAM)
+
+
+class LoopStalls:
+    """How late the event loop woke a short sleep, while :meth:`run` runs as a task: a loaded
+    machine's stall of the whole process (the daemon, the sim and the web server share the loop),
+    for a failure message to say whether one happened and when."""
+
+    def __init__(self, step_s: float = 0.05, report_over_s: float = 0.5):
+        self.step_s = step_s
+        self.report_over_s = report_over_s
+        self.longest_s = 0.0
+        self.started_s = time.monotonic()
+        self.stalls: list[
+            tuple[float, float]
+        ] = []  # (seconds since the start, stall), the long ones
+
+    async def run(self) -> None:
+        while True:
+            t0 = time.monotonic()
+            await asyncio.sleep(self.step_s)
+            late_s = time.monotonic() - t0 - self.step_s
+            self.longest_s = max(self.longest_s, late_s)
+            if late_s > self.report_over_s:
+                self.stalls.append((round(t0 - self.started_s, 2), round(late_s, 2)))
+
+    def summary(self) -> str:
+        return (
+            f"event loop: longest stall {self.longest_s:.2f} s; over {self.report_over_s:g} s "
+            f"(at s since start, stall s): {self.stalls[:10] or 'none'}"
+        )

@@ -6,6 +6,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import json
+import math
 import os
 import time
 from pathlib import Path
@@ -13,7 +14,7 @@ from typing import Any
 
 import aiohttp
 import pytest
-from aio import free_tcp_port, run, until
+from aio import LoopStalls, free_tcp_port, run, until
 from test_service import daemon_and_sim, fap_specs, service_cfg
 
 from fgwp_mav.service.config import ConfigError, load_config
@@ -194,28 +195,35 @@ def browser(tmp_path_factory):
 
 
 def _enu(drv, css: str) -> tuple[float, ...] | None:
-    from selenium.common.exceptions import NoSuchElementException, StaleElementReferenceException
-
-    try:
-        raw = drv.find_element("css selector", css).get_attribute("data-enu")
-    except (NoSuchElementException, StaleElementReferenceException):
-        return None
+    """The ``data-enu`` of the element ``css`` (None: none there), read in one script: the page
+    redraws its SVG on every event, and an element found in one WebDriver call and read in the
+    next may be gone by then (stale) on a loaded machine, which would read as "no marker"."""
+    raw = drv.execute_script(
+        "const e = document.querySelector(arguments[0]);"
+        "return e ? e.getAttribute('data-enu') : null;",
+        css,
+    )
     return tuple(float(x) for x in raw.split(",")) if raw else None
 
 
 def _text(drv, css: str) -> str:
-    from selenium.common.exceptions import StaleElementReferenceException
+    """The text of every element ``css``, joined by `` | ``, read in one script (see :func:`_enu`:
+    the alarms and the decisions are redrawn on every event)."""
+    return drv.execute_script(
+        "return Array.from(document.querySelectorAll(arguments[0]), e => e.innerText).join(' | ');",
+        css,
+    )
 
-    try:
-        return " | ".join(e.text for e in drv.find_elements("css selector", css))
-    except StaleElementReferenceException:
-        return ""
 
-
-def _page_report(drv, d, sim) -> str:
+def _page_report(drv, d, sim, stalls: LoopStalls | None = None) -> str:
     """What a failed browser check needs: the sim's truth of the FGW, the daemon's last decisions
     and alarms, the page's connection state and the last status it rendered, its console."""
-    lines = [f"sim truth: FGW at {tuple(round(x, 2) for x in sim.fgw.position_enu)}"]
+    fgw = sim.fgw
+    lines = [
+        f"sim truth: FGW at {tuple(round(float(x), 2) for x in fgw.position_enu)}, mode "
+        f"{fgw.mode}, offboard-loss failsafes {fgw.offboard_lost}, late sim steps "
+        f"{sim.stats.late_steps}"
+    ]
     st = d.state
     seen = d.snapshot().get(d.cfg.fleet.gateway_id) if d.fleet is not None else None
     lines.append(f"daemon's telemetry: FGW at {seen.position_enu_m if seen is not None else None}")
@@ -232,6 +240,14 @@ def _page_report(drv, d, sim) -> str:
             + json.dumps({k: e.get(k) for k in ("seq", "t", "reason", "action", "status", "why")})
         )
     lines += [f"  alarm {a}" for a in st.alarms[-6:]]
+    if stalls is not None:
+        lines.append(stalls.summary())
+    safety = d.safety
+    lines.append(
+        f"override latch: {safety.latch.reason or '-'} (pilot mode {safety.latch.pilot_mode})"
+        if safety.latched
+        else "override latch: open"
+    )
     try:
         page = drv.execute_script(
             "return {updated: document.body.dataset.updated || null,"
@@ -262,15 +278,29 @@ def test_page_in_chromium_shows_the_fleet_moves_the_fgw_and_raises_alarms(browse
         return await asyncio.to_thread(pred)
 
     async def main():
+        stalls = LoopStalls()
+        watch = asyncio.create_task(stalls.run())
+        try:
+            await flown(stalls)
+        finally:
+            watch.cancel()
+            print(stalls.summary())
+
+    async def flown(stalls: LoopStalls):
         specs = fap_specs(4, seed=3)
-        specs[1].moves = [
-            (18.0, (6.5, 6.5, 22.0))
-        ]  # FAP 2's own algorithm moves it across the venue
+        # FAP 2's own algorithm moves it across the venue when the test says so (below), once the
+        # page shows the FGW at its first target: however long the page took to load, the FGW
+        # then moves while the page is watched (at a fixed time it might have moved before)
+        specs[1].moves = [(1e9, (6.5, 6.5, 22.0))]
         events = [FaultEvent(30.0, 5, "crash", 0.0)]  # FAP 5 lost for good
         cfg = service_cfg([2, 3, 4, 5], fleet={"heartbeat_timeout_s": 1.0})
         async with daemon_and_sim(specs, cfg, speed=4.0, events=events) as (d, sim):
             obs = Observer(d, period_s=0.5)
             sampler = asyncio.create_task(obs.run())
+
+            def report() -> str:
+                return _page_report(drv, d, sim, stalls)
+
             async with WebServer(d, obs, "127.0.0.1:0", token="browser-token") as srv:
                 await asyncio.to_thread(drv.get, base(srv) + "/?token=wrong")
                 assert "unauthorized" in await asyncio.to_thread(lambda: drv.page_source)
@@ -284,23 +314,38 @@ def test_page_in_chromium_shows_the_fleet_moves_the_fgw_and_raises_alarms(browse
                     "#side-fgw",
                 ]
                 assert await poll(lambda: all(_enu(drv, i) for i in ids), 30.0), (
-                    drv.page_source[:2000] + "\n" + _page_report(drv, d, sim)
+                    drv.page_source[:2000] + "\n" + report()
                 )
+
+                def truth_xy() -> tuple[float, float]:
+                    return float(sim.fgw.position_enu[0]), float(sim.fgw.position_enu[1])
+
+                def shows_truth(tol_m: float) -> bool:  # the marker where the sim has the FGW
+                    e = _enu(drv, "#top-fgw")
+                    return e is not None and math.dist(e[:2], truth_xy()) < tol_m
+
+                # to its first target: the sim's FGW there, and the marker with it
+                start_xy = tuple(specs[0].start_enu_m[:2])
+                assert await poll(
+                    lambda: (
+                        (tgt := d.dispatcher.target_enu) is not None
+                        and math.dist(tgt[:2], start_xy) > 1.0
+                        and math.dist(truth_xy(), tgt[:2]) < 0.2
+                        and shows_truth(0.5)
+                    ),
+                    40.0,
+                ), f"first target: marker {_enu(drv, '#top-fgw')}\n{report()}"
                 before = _enu(drv, "#top-fgw")
-                assert before is not None
-                # to its first target, and again when the FAP's move re-plans it: the marker follows
+                # ... and again when the FAP's move re-plans it: the marker follows
+                sim.by_id[2].spec.moves[0] = (0.0, sim.by_id[2].spec.moves[0][1])  # due now
                 assert await poll(
                     lambda: (
                         (e := _enu(drv, "#top-fgw")) is not None
-                        and abs(e[0] - before[0]) + abs(e[1] - before[1]) > 1.0
+                        and math.dist(e[:2], before[:2]) > 1.0
+                        and shows_truth(2.0)
                     ),
                     40.0,
-                ), f"marker {before} -> {_enu(drv, '#top-fgw')}\n{_page_report(drv, d, sim)}"
-                truth = sim.fgw.position_enu
-                shown = _enu(drv, "#top-fgw")
-                assert abs(shown[0] - truth[0]) + abs(shown[1] - truth[1]) < 2.0, (
-                    f"marker {shown}\n{_page_report(drv, d, sim)}"
-                )
+                ), f"marker {before} -> {_enu(drv, '#top-fgw')}\n{report()}"
                 # the lost FAP: an alarm at the top, 'lost' in its row (not its last mode)
                 assert await poll(
                     lambda: "FAP (system 5) lost" in _text(drv, "#alarms .alarm.fap_lost"), 40.0
@@ -328,6 +373,121 @@ def test_page_in_chromium_shows_the_fleet_moves_the_fgw_and_raises_alarms(browse
             sampler.cancel()
 
     run(main(), 150)
+
+
+class StallingObserver(Observer):
+    """An Observer whose change never comes while ``stalled``: every /api/events stream then sends
+    its first status and stays open without another (a stalled stream, as a hung handler or a
+    buffering proxy would leave it). Counts the streams that stalled."""
+
+    stalled = True
+    streams_stalled = 0
+
+    async def wait_change(self, timeout_s: float) -> bool:
+        if self.stalled:
+            self.streams_stalled += 1
+            await asyncio.Event().wait()  # until the server closes the stream
+        return await super().wait_change(timeout_s)
+
+
+def _page_state(drv) -> dict[str, Any]:
+    return drv.execute_script(
+        "const b = document.body.dataset, c = document.getElementById('conn');"
+        "return {updated: b.updated || null, stale: b.stale || null,"
+        " reconnects: b.reconnects || null, conn: c.textContent, cls: c.className};"
+    )
+
+
+@pytest.mark.browser
+def test_page_says_stale_and_reconnects_when_the_event_stream_stalls(browser):
+    drv = browser
+
+    async def poll(pred, timeout_s: float) -> bool:  # selenium is blocking: off the event loop
+        deadline = asyncio.get_running_loop().time() + timeout_s
+        while asyncio.get_running_loop().time() < deadline:
+            if await asyncio.to_thread(pred):
+                return True
+            await asyncio.sleep(0.1)
+        return await asyncio.to_thread(pred)
+
+    async def main():
+        specs = fap_specs(2, seed=3)
+        async with daemon_and_sim(specs, service_cfg([2, 3])) as (d, sim):
+            obs = StallingObserver(d, period_s=0.5)
+            sampler = asyncio.create_task(obs.run())
+            try:
+                async with WebServer(d, obs, "127.0.0.1:0") as srv:
+                    await asyncio.to_thread(drv.get, srv.url)
+                    state: dict[str, Any] = {}
+
+                    def page(pred) -> bool:
+                        state.update(_page_state(drv))
+                        return pred(state)
+
+                    # the first status of the stream is drawn, then nothing more comes
+                    assert await poll(lambda: page(lambda p: p["updated"] is not None), 30.0), state
+                    first = state["updated"]
+                    assert state["conn"] == "live" and state["stale"] is None, state
+                    # every text the connection badge shows from now on (the "stale" one lasts
+                    # only until the new stream's first event: too short to be polled for)
+                    await asyncio.to_thread(
+                        drv.execute_script,
+                        "const c = document.getElementById('conn'); window.connSeen = [];"
+                        "new MutationObserver(() => window.connSeen.push(c.textContent))"
+                        ".observe(c, {childList: true, characterData: true, subtree: true});",
+                    )
+                    # no event for STALE_AFTER_S (5 s): the page says so, opens a new stream and
+                    # draws its first status
+                    assert await poll(
+                        lambda: page(
+                            lambda p: (
+                                p["reconnects"] is not None
+                                and p["updated"] != first
+                                and p["stale"] is None
+                            )
+                        ),
+                        30.0,
+                    ), (state, first)
+                    seen = await asyncio.to_thread(drv.execute_script, "return window.connSeen;")
+                    stale = [t for t in seen if t.startswith("stale: no update for")]
+                    assert stale and int(stale[0].split()[4]) >= 5, seen
+                    assert "live" in seen[seen.index(stale[0]) :], seen  # the new stream's status
+                    assert obs.streams_stalled >= 2, (obs.streams_stalled, state)
+                    # the stream flows again (the next new stream): live, and over more than
+                    # STALE_AFTER_S of the daemon's statuses, not stale again, no new stream
+                    obs.stalled = False
+                    per_stream: dict[Any, set[str]] = {}
+
+                    def flowing(p: dict[str, Any]) -> bool:  # a stalled stream draws one status
+                        if p["stale"] is not None:
+                            return False
+                        per_stream.setdefault(p["reconnects"], set()).add(p["updated"])
+                        return len(per_stream[p["reconnects"]]) >= 3
+
+                    assert await poll(lambda: page(flowing), 30.0), (state, per_stream)
+                    n = obs.streams_stalled
+                    reconnects, flowing_t = state["reconnects"], float(state["updated"])
+                    await asyncio.to_thread(drv.execute_script, "window.connSeen = [];")
+                    calm: list[dict[str, Any]] = []
+
+                    def calm_for_7_s(p: dict[str, Any]) -> bool:
+                        calm.append(dict(p))
+                        return float(p["updated"]) - flowing_t > 7.0
+
+                    assert await poll(lambda: page(calm_for_7_s), 30.0), state
+                    assert all(
+                        p["conn"] == "live" and p["stale"] is None and p["reconnects"] == reconnects
+                        for p in calm
+                    ), calm
+                    assert obs.streams_stalled == n, (obs.streams_stalled, n)
+                    seen = await asyncio.to_thread(drv.execute_script, "return window.connSeen;")
+                    assert seen and set(seen) == {"live"}, seen
+            finally:
+                sampler.cancel()
+                with contextlib.suppress(asyncio.CancelledError):
+                    await sampler
+
+    run(main(), 120)
 
 
 def test_metrics_keep_their_names_and_values_and_add_loss_margins_alarms():
