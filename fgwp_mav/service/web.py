@@ -4,7 +4,8 @@
 * ``GET /api/status`` everything the page shows (:func:`observe.status`);
 * ``GET /api/decisions?since=UNIX_S`` the last decisions (reason, action, result), newest last;
 * ``GET /api/events`` the status as server-sent events: at once on a plan or a sample (once a
-  second), and at least every 0.5 s.
+  second), and at least every 0.5 s (:data:`SSE_MAX_GAP_S`; the page, static/app.js, calls a
+  stream without an event for 5 s stale, says so, and opens a new one).
 
 Nothing here changes anything: every other method is 405. With a token (required when ``listen``
 is not loopback) the page and every API request need ``Authorization: Bearer TOKEN`` or
