@@ -226,7 +226,11 @@ def _page_report(drv, d, sim, stalls: LoopStalls | None = None) -> str:
     ]
     st = d.state
     seen = d.snapshot().get(d.cfg.fleet.gateway_id) if d.fleet is not None else None
-    lines.append(f"daemon's telemetry: FGW at {seen.position_enu_m if seen is not None else None}")
+    lines.append(
+        f"daemon's telemetry: FGW at {seen.position_enu_m if seen is not None else None}, mode "
+        f"{seen.mode if seen is not None else None}, offboard "
+        f"{d.dispatcher.port.fgw_offboard() if d.dispatcher is not None else None}"
+    )
     lines.append(
         f"daemon: plans={st.plans} dispatches={st.dispatches} errors={st.errors} "
         f"last_reason={st.last_reason!r} fgw_target="
@@ -237,7 +241,15 @@ def _page_report(drv, d, sim, stalls: LoopStalls | None = None) -> str:
     for e in acted[:6] + ring[-6:]:  # the first that acted, and the last ones
         lines.append(
             "  decision "
-            + json.dumps({k: e.get(k) for k in ("seq", "t", "reason", "action", "status", "why")})
+            + json.dumps(
+                {
+                    k: e.get(k)
+                    for k in ("seq", "t", "reason", "action", "status", "why", "mode", "arrived")
+                    + ("sent_ms", "elapsed_ms", "detail", "fgw_target_enu_m", "tx_power_dbm")
+                    if k in e
+                },
+                default=str,
+            )
         )
     lines += [f"  alarm {a}" for a in st.alarms[-6:]]
     if stalls is not None:
@@ -293,7 +305,15 @@ def test_page_in_chromium_shows_the_fleet_moves_the_fgw_and_raises_alarms(browse
         # then moves while the page is watched (at a fixed time it might have moved before)
         specs[1].moves = [(1e9, (6.5, 6.5, 22.0))]
         events = [FaultEvent(30.0, 5, "crash", 0.0)]  # FAP 5 lost for good
-        cfg = service_cfg([2, 3, 4, 5], fleet={"heartbeat_timeout_s": 1.0})
+        # 25 Hz real = 6.25 Hz at the sim's speed 4: PX4 takes OFFBOARD only after setpoints at
+        # > 2 Hz *simulated* (at least 3 in its last second). The default 10 Hz is 2.5 Hz there:
+        # 2 or 3 in a second by the phase of the request against the stream, and the planner's
+        # 0.5 s grid and the stream's 0.1 s one keep that phase for the whole run: a run whose
+        # phase was wrong had every offboard request refused, and the FGW never left its start
+        # (the CI failure; 3 runs in 14 here, whatever the load)
+        cfg = service_cfg(
+            [2, 3, 4, 5], fleet={"heartbeat_timeout_s": 1.0, "setpoint_rate_hz": 25.0}
+        )
         async with daemon_and_sim(specs, cfg, speed=4.0, events=events) as (d, sim):
             obs = Observer(d, period_s=0.5)
             sampler = asyncio.create_task(obs.run())
