@@ -98,6 +98,18 @@ def test_status_api_decisions_since_read_only_and_token():
                     base(srv) + "/api/decisions?since=yesterday", headers=auth
                 ) as r:
                     assert r.status == 400 and "since" in (await r.json())["error"]
+                # by number, in the order written (a dispatch's entry comes after the plans made
+                # meanwhile, with its own plan's older t): exactly the ones after seq N
+                seqs = [e["seq"] for e in ds]
+                n = seqs[len(seqs) // 2]
+                async with http.get(base(srv) + f"/api/decisions?after_seq={n}", headers=auth) as r:
+                    later = [e["seq"] for e in (await r.json())["decisions"]]
+                assert later and later == sorted(later) and later[0] == n + 1, (n, later)
+                for bad in ("-1", "two", "1.5"):
+                    async with http.get(
+                        base(srv) + f"/api/decisions?after_seq={bad}", headers=auth
+                    ) as r:
+                        assert r.status == 400 and "after_seq" in (await r.json())["error"], bad
                 for method in ("POST", "PUT", "DELETE", "PATCH"):
                     for path in ("/api/status", "/api/decisions", "/"):
                         async with http.request(method, base(srv) + path, headers=auth) as r:
@@ -508,6 +520,48 @@ def test_page_says_stale_and_reconnects_when_the_event_stream_stalls(browser):
                     await sampler
 
     run(main(), 120)
+
+
+@pytest.mark.browser
+def test_page_says_when_a_dispatch_was_refused_offboard_and_nothing_flew(browser):
+    drv = browser
+
+    async def main():
+        # 2.5 Hz real = 0.625 Hz at the sim's speed 4: PX4 wants > 2 Hz (simulated) before
+        # OFFBOARD, so every switch is refused and the FGW stays where it is
+        specs = fap_specs(2, seed=3)
+        cfg = service_cfg([2, 3], fleet={"setpoint_rate_hz": 2.5})
+        async with daemon_and_sim(specs, cfg, speed=4.0) as (d, sim):
+            obs = Observer(d, period_s=0.5)
+            sampler = asyncio.create_task(obs.run())
+            try:
+                async with WebServer(d, obs, "127.0.0.1:0") as srv:
+                    await asyncio.to_thread(drv.get, srv.url)
+                    assert await until(
+                        lambda: any(e.get("mode") == "rejected" for e in d.decisions.ring), 30.0
+                    ), list(d.decisions.ring)[-3:]
+                    assert sim.fgw.mode != "OFFBOARD" and sim.fgw.counters["offboard_rejected"] >= 1
+                    # the refused dispatch's row says that nothing flew (not just what was planned)
+                    deadline = time.monotonic() + 20.0
+                    text = ""
+                    while time.monotonic() < deadline:
+                        text = await asyncio.to_thread(_text, drv, "#decisions tbody tr.refused")
+                        if "offboard rejected: the FGW was not flown" in text:
+                            break
+                        await asyncio.sleep(0.2)
+                    assert "offboard rejected: the FGW was not flown" in text, (
+                        text,
+                        await asyncio.to_thread(_text, drv, "#decisions tbody tr"),
+                    )
+                    # a row of a plan within the hysteresis is no refusal
+                    plain = await asyncio.to_thread(_text, drv, "#decisions tbody tr:not(.refused)")
+                    assert "not flown" not in plain, plain
+            finally:
+                sampler.cancel()
+                with contextlib.suppress(asyncio.CancelledError):
+                    await sampler
+
+    run(main(), 90)
 
 
 def test_metrics_keep_their_names_and_values_and_add_loss_margins_alarms():

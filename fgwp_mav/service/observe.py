@@ -89,8 +89,16 @@ class RecentDecisions:
         await self._inner.write(entry)
 
     def since(self, t: float | None = None, limit: int = 100) -> list[dict[str, Any]]:
-        """The entries after wall-clock time ``t`` (all kept with None), newest last."""
+        """The entries after wall-clock time ``t`` (all kept with None), newest last. An entry's
+        ``t`` is when its plan was made, and a dispatch's entry is written when the dispatch ends,
+        after the entries of the plans made meanwhile: to follow the log, use :meth:`after`."""
         out = [e for e in self.ring if t is None or float(e.get("t", 0.0)) > t]
+        return out[-limit:]
+
+    def after(self, seq: int, limit: int = 100) -> list[dict[str, Any]]:
+        """The entries written after the one numbered ``seq`` (in the order written), newest
+        last: what a reader that has seen up to ``seq`` has not seen."""
+        out = [e for e in self.ring if int(e["seq"]) > seq]
         return out[-limit:]
 
 

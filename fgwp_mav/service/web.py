@@ -3,6 +3,8 @@
 * ``GET /`` the page (static files shipped in the package: plain JS and SVG, no build step);
 * ``GET /api/status`` everything the page shows (:func:`observe.status`);
 * ``GET /api/decisions?since=UNIX_S`` the last decisions (reason, action, result), newest last;
+  ``?after_seq=N`` the ones written after number ``N`` (what the page follows: a dispatch's
+  entry is written when it ends, after those of the plans made meanwhile, with an older ``t``);
 * ``GET /api/events`` the status as server-sent events: at once on a plan or a sample (once a
   second), and at least every 0.5 s (:data:`SSE_MAX_GAP_S`; the page, static/app.js, calls a
   stream without an event for 5 s stale, says so, and opens a new one).
@@ -29,7 +31,7 @@ from aiohttp import web
 from fleet.ratelimit import RateLimitedLog
 
 from ..types import parse_host_port
-from .observe import Observer, finite_or_none, status
+from .observe import Observer, RecentDecisions, finite_or_none, status
 
 if TYPE_CHECKING:
     from .daemon import Daemon
@@ -124,8 +126,32 @@ def make_app(d: Daemon, obs: Observer, token: str | None = None) -> web.Applicat
                 return web.json_response(
                     {"error": f"since={text[:80]!r}: expected finite unix seconds"}, status=400
                 )
-        ring = getattr(d.decisions, "since", None)
-        entries = ring(since) if ring is not None else []
+        after_seq: int | None = None
+        if "after_seq" in r.query:
+            text = r.query["after_seq"]
+            try:
+                after_seq = int(text)
+            except ValueError:
+                after_seq = -1
+            if after_seq < 0:
+                obs.counters["web_bad_request"] += 1
+                bad_request_log.warning(
+                    ("after_seq", r.remote),
+                    "GET /api/decisions from %s: query parameter after_seq=%r: expected a "
+                    "decision number, 0 or more (400)",
+                    r.remote,
+                    text[:80],
+                )
+                return web.json_response(
+                    {"error": f"after_seq={text[:80]!r}: expected a decision number, 0 or more"},
+                    status=400,
+                )
+        decisions = d.decisions
+        if after_seq is not None and isinstance(decisions, RecentDecisions):
+            entries = decisions.after(after_seq)
+        else:
+            ring = getattr(decisions, "since", None)
+            entries = ring(since) if ring is not None else []
         return web.Response(text=_dumps({"decisions": entries}), content_type="application/json")
 
     async def events(r: web.Request) -> web.StreamResponse:

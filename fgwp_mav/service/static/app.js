@@ -171,20 +171,29 @@ function alarms(st) {
   }
 }
 
-let lastSeq = 0, lastT = null;
+// followed by number (seq, the order written), not by time: a dispatch's entry is written when it
+// ends, after the entries of the plans made meanwhile, and carries its plan's (older) time
+let lastSeq = 0;
 const shown = [];
 async function decisions() {
-  const r = await fetch(q("api/decisions", lastT === null ? {} : {since: lastT}));
+  const r = await fetch(q("api/decisions", {after_seq: lastSeq}));
   if (!r.ok) return;
   const doc = await r.json();
-  for (const e of doc.decisions) { shown.push(e); lastT = e.t; lastSeq = Math.max(lastSeq, e.seq || 0); }
+  for (const e of doc.decisions) {
+    if ((e.seq || 0) <= lastSeq) continue;  // two fetches crossing: each entry once
+    shown.push(e); lastSeq = e.seq;
+  }
   shown.splice(0, Math.max(0, shown.length - 15));
   const tb = document.querySelector("#decisions tbody");
   tb.replaceChildren();
   for (const e of shown.slice().reverse()) {
     const tr = document.createElement("tr");
     const tgt = e.fgw_target_enu_m ? e.fgw_target_enu_m.map(c => c.toFixed(1)).join(", ") : "-";
-    for (const c of [new Date(e.t * 1000).toLocaleTimeString(), e.reason + (e.why ? ` (${e.why})` : ""), e.action,
+    // a dispatch whose switch to offboard failed flew nothing: say so, not just the action planned
+    const refused = e.mode !== undefined && e.mode !== null && e.mode !== "confirmed";
+    if (refused) { tr.className = "refused"; tr.title = e.detail || ""; }
+    const action = e.action + (refused ? ` (offboard ${e.mode}: the FGW was not flown)` : "");
+    for (const c of [new Date(e.t * 1000).toLocaleTimeString(), e.reason + (e.why ? ` (${e.why})` : ""), action,
                      e.status, fmt(e.tx_power_dbm, 0), tgt, fmt(e.plan_ms, 1)]) {
       const td = document.createElement("td"); td.textContent = c === undefined ? "-" : c; tr.appendChild(td);
     }
