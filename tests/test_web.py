@@ -6,6 +6,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import json
+import math
 import os
 import time
 from pathlib import Path
@@ -13,7 +14,7 @@ from typing import Any
 
 import aiohttp
 import pytest
-from aio import free_tcp_port, run, until
+from aio import LoopStalls, free_tcp_port, run, until
 from test_service import daemon_and_sim, fap_specs, service_cfg
 
 from fgwp_mav.service.config import ConfigError, load_config
@@ -97,6 +98,18 @@ def test_status_api_decisions_since_read_only_and_token():
                     base(srv) + "/api/decisions?since=yesterday", headers=auth
                 ) as r:
                     assert r.status == 400 and "since" in (await r.json())["error"]
+                # by number, in the order written (a dispatch's entry comes after the plans made
+                # meanwhile, with its own plan's older t): exactly the ones after seq N
+                seqs = [e["seq"] for e in ds]
+                n = seqs[len(seqs) // 2]
+                async with http.get(base(srv) + f"/api/decisions?after_seq={n}", headers=auth) as r:
+                    later = [e["seq"] for e in (await r.json())["decisions"]]
+                assert later and later == sorted(later) and later[0] == n + 1, (n, later)
+                for bad in ("-1", "two", "1.5"):
+                    async with http.get(
+                        base(srv) + f"/api/decisions?after_seq={bad}", headers=auth
+                    ) as r:
+                        assert r.status == 400 and "after_seq" in (await r.json())["error"], bad
                 for method in ("POST", "PUT", "DELETE", "PATCH"):
                     for path in ("/api/status", "/api/decisions", "/"):
                         async with http.request(method, base(srv) + path, headers=auth) as r:
@@ -186,6 +199,7 @@ def browser(tmp_path_factory):
         f"--user-data-dir={tmp_path_factory.mktemp('chromium')}",
     ):
         opts.add_argument(a)
+    opts.set_capability("goog:loggingPrefs", {"browser": "ALL"})  # the console, for _page_report
     drv = webdriver.Chrome(service=Service(executable_path=str(CHROMEDRIVER)), options=opts)
     drv.set_page_load_timeout(30)
     yield drv
@@ -193,22 +207,84 @@ def browser(tmp_path_factory):
 
 
 def _enu(drv, css: str) -> tuple[float, ...] | None:
-    from selenium.common.exceptions import NoSuchElementException, StaleElementReferenceException
-
-    try:
-        raw = drv.find_element("css selector", css).get_attribute("data-enu")
-    except (NoSuchElementException, StaleElementReferenceException):
-        return None
+    """The ``data-enu`` of the element ``css`` (None: none there), read in one script: the page
+    redraws its SVG on every event, and an element found in one WebDriver call and read in the
+    next may be gone by then (stale) on a loaded machine, which would read as "no marker"."""
+    raw = drv.execute_script(
+        "const e = document.querySelector(arguments[0]);"
+        "return e ? e.getAttribute('data-enu') : null;",
+        css,
+    )
     return tuple(float(x) for x in raw.split(",")) if raw else None
 
 
 def _text(drv, css: str) -> str:
-    from selenium.common.exceptions import StaleElementReferenceException
+    """The text of every element ``css``, joined by `` | ``, read in one script (see :func:`_enu`:
+    the alarms and the decisions are redrawn on every event)."""
+    return drv.execute_script(
+        "return Array.from(document.querySelectorAll(arguments[0]), e => e.innerText).join(' | ');",
+        css,
+    )
 
+
+def _page_report(drv, d, sim, stalls: LoopStalls | None = None) -> str:
+    """What a failed browser check needs: the sim's truth of the FGW, the daemon's last decisions
+    and alarms, the page's connection state and the last status it rendered, its console."""
+    fgw = sim.fgw
+    lines = [
+        f"sim truth: FGW at {tuple(round(float(x), 2) for x in fgw.position_enu)}, mode "
+        f"{fgw.mode}, offboard-loss failsafes {fgw.offboard_lost}, late sim steps "
+        f"{sim.stats.late_steps}"
+    ]
+    st = d.state
+    seen = d.snapshot().get(d.cfg.fleet.gateway_id) if d.fleet is not None else None
+    lines.append(
+        f"daemon's telemetry: FGW at {seen.position_enu_m if seen is not None else None}, mode "
+        f"{seen.mode if seen is not None else None}, offboard "
+        f"{d.dispatcher.port.fgw_offboard() if d.dispatcher is not None else None}"
+    )
+    lines.append(
+        f"daemon: plans={st.plans} dispatches={st.dispatches} errors={st.errors} "
+        f"last_reason={st.last_reason!r} fgw_target="
+        f"{st.last_plan.fgw_target_enu_m if st.last_plan is not None else None}"
+    )
+    ring = list(d.decisions.ring)
+    acted = [e for e in ring[:-6] if not str(e.get("action", "")).startswith("unchanged")]
+    for e in acted[:6] + ring[-6:]:  # the first that acted, and the last ones
+        lines.append(
+            "  decision "
+            + json.dumps(
+                {
+                    k: e.get(k)
+                    for k in ("seq", "t", "reason", "action", "status", "why", "mode", "arrived")
+                    + ("sent_ms", "elapsed_ms", "detail", "fgw_target_enu_m", "tx_power_dbm")
+                    if k in e
+                },
+                default=str,
+            )
+        )
+    lines += [f"  alarm {a}" for a in st.alarms[-6:]]
+    if stalls is not None:
+        lines.append(stalls.summary())
+    safety = d.safety
+    lines.append(
+        f"override latch: {safety.latch.reason or '-'} (pilot mode {safety.latch.pilot_mode})"
+        if safety.latched
+        else "override latch: open"
+    )
     try:
-        return " | ".join(e.text for e in drv.find_elements("css selector", css))
-    except StaleElementReferenceException:
-        return ""
+        page = drv.execute_script(
+            "return {updated: document.body.dataset.updated || null,"
+            " now: Date.now() / 1000,"
+            " conn: (document.getElementById('conn') || {}).textContent,"
+            " fgw: (document.getElementById('top-fgw') || {getAttribute: () => null})"
+            ".getAttribute('data-enu')};"
+        )
+        lines.append(f"page: {page}")
+        lines += [f"  console {e['level']} {e['message'][:300]}" for e in drv.get_log("browser")]
+    except Exception as e:  # the browser itself failed: say so, the rest is still worth reading
+        lines.append(f"page: unreadable ({type(e).__name__}: {e})")
+    return "\n".join(lines)
 
 
 @pytest.mark.browser
@@ -226,15 +302,37 @@ def test_page_in_chromium_shows_the_fleet_moves_the_fgw_and_raises_alarms(browse
         return await asyncio.to_thread(pred)
 
     async def main():
+        stalls = LoopStalls()
+        watch = asyncio.create_task(stalls.run())
+        try:
+            await flown(stalls)
+        finally:
+            watch.cancel()
+            print(stalls.summary())
+
+    async def flown(stalls: LoopStalls):
         specs = fap_specs(4, seed=3)
-        specs[1].moves = [
-            (18.0, (6.5, 6.5, 22.0))
-        ]  # FAP 2's own algorithm moves it across the venue
+        # FAP 2's own algorithm moves it across the venue when the test says so (below), once the
+        # page shows the FGW at its first target: however long the page took to load, the FGW
+        # then moves while the page is watched (at a fixed time it might have moved before)
+        specs[1].moves = [(1e9, (6.5, 6.5, 22.0))]
         events = [FaultEvent(30.0, 5, "crash", 0.0)]  # FAP 5 lost for good
-        cfg = service_cfg([2, 3, 4, 5], fleet={"heartbeat_timeout_s": 1.0})
+        # 25 Hz real = 6.25 Hz at the sim's speed 4: PX4 takes OFFBOARD only after setpoints at
+        # > 2 Hz *simulated* (at least 3 in its last second). The default 10 Hz is 2.5 Hz there:
+        # 2 or 3 in a second by the phase of the request against the stream, and the planner's
+        # 0.5 s grid and the stream's 0.1 s one keep that phase for the whole run: a run whose
+        # phase was wrong had every offboard request refused, and the FGW never left its start
+        # (the CI failure; 3 runs in 14 here, whatever the load)
+        cfg = service_cfg(
+            [2, 3, 4, 5], fleet={"heartbeat_timeout_s": 1.0, "setpoint_rate_hz": 25.0}
+        )
         async with daemon_and_sim(specs, cfg, speed=4.0, events=events) as (d, sim):
             obs = Observer(d, period_s=0.5)
             sampler = asyncio.create_task(obs.run())
+
+            def report() -> str:
+                return _page_report(drv, d, sim, stalls)
+
             async with WebServer(d, obs, "127.0.0.1:0", token="browser-token") as srv:
                 await asyncio.to_thread(drv.get, base(srv) + "/?token=wrong")
                 assert "unauthorized" in await asyncio.to_thread(lambda: drv.page_source)
@@ -247,22 +345,39 @@ def test_page_in_chromium_shows_the_fleet_moves_the_fgw_and_raises_alarms(browse
                     "#top-fgw",
                     "#side-fgw",
                 ]
-                assert await poll(lambda: all(_enu(drv, i) for i in ids), 30.0), drv.page_source[
-                    :2000
-                ]
+                assert await poll(lambda: all(_enu(drv, i) for i in ids), 30.0), (
+                    drv.page_source[:2000] + "\n" + report()
+                )
+
+                def truth_xy() -> tuple[float, float]:
+                    return float(sim.fgw.position_enu[0]), float(sim.fgw.position_enu[1])
+
+                def shows_truth(tol_m: float) -> bool:  # the marker where the sim has the FGW
+                    e = _enu(drv, "#top-fgw")
+                    return e is not None and math.dist(e[:2], truth_xy()) < tol_m
+
+                # to its first target: the sim's FGW there, and the marker with it
+                start_xy = tuple(specs[0].start_enu_m[:2])
+                assert await poll(
+                    lambda: (
+                        (tgt := d.dispatcher.target_enu) is not None
+                        and math.dist(tgt[:2], start_xy) > 1.0
+                        and math.dist(truth_xy(), tgt[:2]) < 0.2
+                        and shows_truth(0.5)
+                    ),
+                    40.0,
+                ), f"first target: marker {_enu(drv, '#top-fgw')}\n{report()}"
                 before = _enu(drv, "#top-fgw")
-                assert before is not None
-                # to its first target, and again when the FAP's move re-plans it: the marker follows
+                # ... and again when the FAP's move re-plans it: the marker follows
+                sim.by_id[2].spec.moves[0] = (0.0, sim.by_id[2].spec.moves[0][1])  # due now
                 assert await poll(
                     lambda: (
                         (e := _enu(drv, "#top-fgw")) is not None
-                        and abs(e[0] - before[0]) + abs(e[1] - before[1]) > 1.0
+                        and math.dist(e[:2], before[:2]) > 1.0
+                        and shows_truth(2.0)
                     ),
                     40.0,
-                ), (before, _enu(drv, "#top-fgw"))
-                truth = sim.fgw.position_enu
-                shown = _enu(drv, "#top-fgw")
-                assert abs(shown[0] - truth[0]) + abs(shown[1] - truth[1]) < 2.0, (shown, truth)
+                ), f"marker {before} -> {_enu(drv, '#top-fgw')}\n{report()}"
                 # the lost FAP: an alarm at the top, 'lost' in its row (not its last mode)
                 assert await poll(
                     lambda: "FAP (system 5) lost" in _text(drv, "#alarms .alarm.fap_lost"), 40.0
@@ -290,6 +405,163 @@ def test_page_in_chromium_shows_the_fleet_moves_the_fgw_and_raises_alarms(browse
             sampler.cancel()
 
     run(main(), 150)
+
+
+class StallingObserver(Observer):
+    """An Observer whose change never comes while ``stalled``: every /api/events stream then sends
+    its first status and stays open without another (a stalled stream, as a hung handler or a
+    buffering proxy would leave it). Counts the streams that stalled."""
+
+    stalled = True
+    streams_stalled = 0
+
+    async def wait_change(self, timeout_s: float) -> bool:
+        if self.stalled:
+            self.streams_stalled += 1
+            await asyncio.Event().wait()  # until the server closes the stream
+        return await super().wait_change(timeout_s)
+
+
+def _page_state(drv) -> dict[str, Any]:
+    return drv.execute_script(
+        "const b = document.body.dataset, c = document.getElementById('conn');"
+        "return {updated: b.updated || null, stale: b.stale || null,"
+        " reconnects: b.reconnects || null, conn: c.textContent, cls: c.className};"
+    )
+
+
+@pytest.mark.browser
+def test_page_says_stale_and_reconnects_when_the_event_stream_stalls(browser):
+    drv = browser
+
+    async def poll(pred, timeout_s: float) -> bool:  # selenium is blocking: off the event loop
+        deadline = asyncio.get_running_loop().time() + timeout_s
+        while asyncio.get_running_loop().time() < deadline:
+            if await asyncio.to_thread(pred):
+                return True
+            await asyncio.sleep(0.1)
+        return await asyncio.to_thread(pred)
+
+    async def main():
+        specs = fap_specs(2, seed=3)
+        async with daemon_and_sim(specs, service_cfg([2, 3])) as (d, sim):
+            obs = StallingObserver(d, period_s=0.5)
+            sampler = asyncio.create_task(obs.run())
+            try:
+                async with WebServer(d, obs, "127.0.0.1:0") as srv:
+                    await asyncio.to_thread(drv.get, srv.url)
+                    state: dict[str, Any] = {}
+
+                    def page(pred) -> bool:
+                        state.update(_page_state(drv))
+                        return pred(state)
+
+                    # the first status of the stream is drawn, then nothing more comes
+                    assert await poll(lambda: page(lambda p: p["updated"] is not None), 30.0), state
+                    first = state["updated"]
+                    assert state["conn"] == "live" and state["stale"] is None, state
+                    # every text the connection badge shows from now on (the "stale" one lasts
+                    # only until the new stream's first event: too short to be polled for)
+                    await asyncio.to_thread(
+                        drv.execute_script,
+                        "const c = document.getElementById('conn'); window.connSeen = [];"
+                        "new MutationObserver(() => window.connSeen.push(c.textContent))"
+                        ".observe(c, {childList: true, characterData: true, subtree: true});",
+                    )
+                    # no event for STALE_AFTER_S (5 s): the page says so, opens a new stream and
+                    # draws its first status
+                    assert await poll(
+                        lambda: page(
+                            lambda p: (
+                                p["reconnects"] is not None
+                                and p["updated"] != first
+                                and p["stale"] is None
+                            )
+                        ),
+                        30.0,
+                    ), (state, first)
+                    seen = await asyncio.to_thread(drv.execute_script, "return window.connSeen;")
+                    stale = [t for t in seen if t.startswith("stale: no update for")]
+                    assert stale and int(stale[0].split()[4]) >= 5, seen
+                    assert "live" in seen[seen.index(stale[0]) :], seen  # the new stream's status
+                    assert obs.streams_stalled >= 2, (obs.streams_stalled, state)
+                    # the stream flows again (the next new stream): live, and over more than
+                    # STALE_AFTER_S of the daemon's statuses, not stale again, no new stream
+                    obs.stalled = False
+                    per_stream: dict[Any, set[str]] = {}
+
+                    def flowing(p: dict[str, Any]) -> bool:  # a stalled stream draws one status
+                        if p["stale"] is not None:
+                            return False
+                        per_stream.setdefault(p["reconnects"], set()).add(p["updated"])
+                        return len(per_stream[p["reconnects"]]) >= 3
+
+                    assert await poll(lambda: page(flowing), 30.0), (state, per_stream)
+                    n = obs.streams_stalled
+                    reconnects, flowing_t = state["reconnects"], float(state["updated"])
+                    await asyncio.to_thread(drv.execute_script, "window.connSeen = [];")
+                    calm: list[dict[str, Any]] = []
+
+                    def calm_for_7_s(p: dict[str, Any]) -> bool:
+                        calm.append(dict(p))
+                        return float(p["updated"]) - flowing_t > 7.0
+
+                    assert await poll(lambda: page(calm_for_7_s), 30.0), state
+                    assert all(
+                        p["conn"] == "live" and p["stale"] is None and p["reconnects"] == reconnects
+                        for p in calm
+                    ), calm
+                    assert obs.streams_stalled == n, (obs.streams_stalled, n)
+                    seen = await asyncio.to_thread(drv.execute_script, "return window.connSeen;")
+                    assert seen and set(seen) == {"live"}, seen
+            finally:
+                sampler.cancel()
+                with contextlib.suppress(asyncio.CancelledError):
+                    await sampler
+
+    run(main(), 120)
+
+
+@pytest.mark.browser
+def test_page_says_when_a_dispatch_was_refused_offboard_and_nothing_flew(browser):
+    drv = browser
+
+    async def main():
+        # 2.5 Hz real = 0.625 Hz at the sim's speed 4: PX4 wants > 2 Hz (simulated) before
+        # OFFBOARD, so every switch is refused and the FGW stays where it is
+        specs = fap_specs(2, seed=3)
+        cfg = service_cfg([2, 3], fleet={"setpoint_rate_hz": 2.5})
+        async with daemon_and_sim(specs, cfg, speed=4.0) as (d, sim):
+            obs = Observer(d, period_s=0.5)
+            sampler = asyncio.create_task(obs.run())
+            try:
+                async with WebServer(d, obs, "127.0.0.1:0") as srv:
+                    await asyncio.to_thread(drv.get, srv.url)
+                    assert await until(
+                        lambda: any(e.get("mode") == "rejected" for e in d.decisions.ring), 30.0
+                    ), list(d.decisions.ring)[-3:]
+                    assert sim.fgw.mode != "OFFBOARD" and sim.fgw.counters["offboard_rejected"] >= 1
+                    # the refused dispatch's row says that nothing flew (not just what was planned)
+                    deadline = time.monotonic() + 20.0
+                    text = ""
+                    while time.monotonic() < deadline:
+                        text = await asyncio.to_thread(_text, drv, "#decisions tbody tr.refused")
+                        if "offboard rejected: the FGW was not flown" in text:
+                            break
+                        await asyncio.sleep(0.2)
+                    assert "offboard rejected: the FGW was not flown" in text, (
+                        text,
+                        await asyncio.to_thread(_text, drv, "#decisions tbody tr"),
+                    )
+                    # a row of a plan within the hysteresis is no refusal
+                    plain = await asyncio.to_thread(_text, drv, "#decisions tbody tr:not(.refused)")
+                    assert "not flown" not in plain, plain
+            finally:
+                sampler.cancel()
+                with contextlib.suppress(asyncio.CancelledError):
+                    await sampler
+
+    run(main(), 90)
 
 
 def test_metrics_keep_their_names_and_values_and_add_loss_margins_alarms():
