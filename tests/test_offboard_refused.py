@@ -44,8 +44,15 @@ def test_one_fgw_refused_offboard_is_not_waited_for_and_the_next_plan_retries(mo
             assert np.linalg.norm(done[0][1] - start) < 0.2  # it was not flown
             out = d.state.last_outcome
             assert out is not None and not out.arrived and "not flown" in out.detail, out
+            # the operator is told at once, by an alarm, not only by the decision log
+            [raised] = [a for a in d.state.alarm_log.active() if a.kind == "offboard_refused"]
+            assert raised.system_id == 1 and "refused by the test" in raised.text, raised
             ok, why = await converged(d, sim, cfg, 30.0)  # the next plan retries and arrives
             assert ok, why
             assert sim.fgw.mode == "OFFBOARD"
+            # ... and cleared once the FGW is flown; raised once, not at every retry
+            assert not [a for a in d.state.alarm_log.active() if a.kind == "offboard_refused"]
+            seen = [a for a in d.state.alarm_log.recent(200) if a.kind == "offboard_refused"]
+            assert [a.active for a in seen] == [True, False], seen
 
     run(main(), 60)

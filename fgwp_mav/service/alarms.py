@@ -30,6 +30,7 @@ ALARM_KINDS = (
     "tlog",
     "planning",
     "dispatch",
+    "offboard_refused",
     "other",
 )
 

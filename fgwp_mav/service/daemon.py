@@ -152,6 +152,7 @@ class Daemon:
         self.cfg = cfg
         self.clock = clock
         self.state = DaemonState()
+        self._offboard_refused: set[int] = set()  # FGWs whose refusal of offboard is alarmed
         self._custom_port = port_factory
         self.port_factory = port_factory or (lambda fl: MavlinkPort(fl, cfg))
         self.fleet: Fleet | None = None
@@ -620,6 +621,7 @@ class Daemon:
             return
         self.state.dispatches += 1
         self.state.last_outcome = out
+        self._note_offboard(out)
         entry.update(outcome_summary(out, why))
         await self.decisions.write(entry)
         if out.dry_run:
@@ -633,6 +635,42 @@ class Daemon:
             *(out.target_enu_m or (0, 0, 0)),
             out.action,
         )
+
+    def _note_offboard(self, out: DispatchOutcome) -> None:
+        """An alarm (``offboard_refused``) when an FGW refuses offboard control: the transition
+        then flies nothing and keeps the power up, and every later plan retries, so without it
+        the operator would see only the decision log. Raised once per FGW, cleared when that FGW
+        is under offboard control in a later dispatch (a mode confirmed, or the transition
+        arrived). The override latch's own refusals are not the vehicle's and do not count."""
+        if out.dry_run:
+            return
+        results = ([out.mode] if out.mode is not None else []) + list(out.modes.values())
+        refused = {
+            r.system_id: r
+            for r in results
+            if not r.ok and not r.detail.startswith("not sent: operator override")
+        }
+        for sid, r in refused.items():
+            if sid not in self._offboard_refused:
+                self._offboard_refused.add(sid)
+                self._alarm(
+                    f"FGW (system {sid}) refused offboard control ({r.status}: {r.detail}): "
+                    "not flown, the power stays up; every plan retries (check its setpoint "
+                    "stream, its pre-arm state and its RC)",
+                    kind="offboard_refused",
+                    system_id=sid,
+                    active=True,
+                )
+        flown = {r.system_id for r in results if r.ok}
+        for sid in sorted(self._offboard_refused - set(refused)):
+            if sid in flown or out.arrived:
+                self._offboard_refused.discard(sid)
+                self._alarm(
+                    f"FGW (system {sid}) under offboard control again",
+                    kind="offboard_refused",
+                    system_id=sid,
+                    active=False,
+                )
 
 
 def plan_summary(p: Plan, snap: dict[int, VehicleSnapshot]) -> dict[str, Any]:
