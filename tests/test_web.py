@@ -523,14 +523,22 @@ def test_page_says_stale_and_reconnects_when_the_event_stream_stalls(browser):
 
 
 @pytest.mark.browser
-def test_page_says_when_a_dispatch_was_refused_offboard_and_nothing_flew(browser):
+def test_page_says_when_a_dispatch_was_refused_offboard_and_nothing_flew(browser, monkeypatch):
+    from fgwp_mav.service import safety
+    from fleet.offboard import ModeResult, ModeStatus
+
     drv = browser
 
+    async def refused(self) -> ModeResult:  # the vehicle refuses every switch to offboard
+        return ModeResult(
+            ModeStatus.REJECTED, 1, "offboard", 0.0, detail="DO_SET_MODE temporarily_rejected"
+        )
+
+    monkeypatch.setattr(safety.SafePort, "start_offboard", refused)
+
     async def main():
-        # 2.5 Hz real = 0.625 Hz at the sim's speed 4: PX4 wants > 2 Hz (simulated) before
-        # OFFBOARD, so every switch is refused and the FGW stays where it is
         specs = fap_specs(2, seed=3)
-        cfg = service_cfg([2, 3], fleet={"setpoint_rate_hz": 2.5})
+        cfg = service_cfg([2, 3])
         async with daemon_and_sim(specs, cfg, speed=4.0) as (d, sim):
             obs = Observer(d, period_s=0.5)
             sampler = asyncio.create_task(obs.run())
@@ -540,7 +548,7 @@ def test_page_says_when_a_dispatch_was_refused_offboard_and_nothing_flew(browser
                     assert await until(
                         lambda: any(e.get("mode") == "rejected" for e in d.decisions.ring), 30.0
                     ), list(d.decisions.ring)[-3:]
-                    assert sim.fgw.mode != "OFFBOARD" and sim.fgw.counters["offboard_rejected"] >= 1
+                    assert sim.fgw.mode != "OFFBOARD"
                     # the refused dispatch's row says that nothing flew (not just what was planned)
                     deadline = time.monotonic() + 20.0
                     text = ""
