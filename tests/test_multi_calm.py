@@ -507,7 +507,17 @@ def test_replay_of_a_two_fgw_run_reproduces_its_calm_decisions(dithering_runs):
     res = replay(cfg, [tlog], recorded)
     assert res.compared == len(recorded)
     bad = [(p.reason, p.comparison.differences) for p in res.plans if not p.comparison.matches]
-    assert not bad, bad[:3]
+    if bad:  # what the recorded run's dispatches did (a refused or unconfirmed mode leaves the
+        # daemon's targets where the FGWs held, which the replay's model of them does not know)
+        import json
+
+        entries = [json.loads(x) for x in log.read_text().splitlines() if x.strip()]
+        dispatches = [
+            (e.get("t"), e.get("action"), e.get("mode"), e.get("modes"), e.get("arrived"))
+            for e in entries
+            if e.get("action") not in (None, "unchanged")
+        ]
+        raise AssertionError((bad[:3], dispatches[:12]))
     held = [p for p in res.plans if any(n.startswith("calm flight") for n in p.plan.notes)]
     assert held, [p.plan.notes for p in res.plans]
     # every FGW's frames reach the replayed registry, not only the first FGW's (a replay that
