@@ -1,13 +1,15 @@
 """What many test files share: the venue origin, one scenario builder (the JSON-shaped dict and
-the validated Scenario), a Prometheus exposition as a dict, and ``fgwp-mav`` as a real process
-(run to its end, or started and stopped). Free ports and asyncio deadlines are in aio.py."""
+the validated Scenario), a Prometheus exposition as a dict, ``fgwp-mav`` as a real process
+(run to its end, or started and stopped), the fake ``FleetPort`` of the pure dispatcher tests,
+and the recorders of the sim tests (every physics step, every transition). Free ports and asyncio
+deadlines are in aio.py."""
 
 from __future__ import annotations
 
 import signal
 import subprocess
 import sys
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Awaitable, Callable, Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -129,3 +131,41 @@ class ConfirmingPort:
 
     def fgw_alive(self) -> bool:
         return True
+
+
+# --- the sim tests' recorders -------------------------------------------------------------------
+
+
+def after_each_step(sim: Any, record: Callable[[float], None]) -> None:
+    """``record(now)`` after every physics step of ``sim`` (a ``sim.fleet.SimFleet``; its own
+    ``tick`` first), from the next step on."""
+    tick = sim.tick
+
+    def recorded_tick(now: float, dt: float) -> None:
+        tick(now, dt)
+        record(now)
+
+    sim.tick = recorded_tick
+
+
+def after_each_apply(multi: Any, record: Callable[[Any, Any], None]) -> None:
+    """``record(plan, outcome)`` after every transition of ``multi`` (a
+    ``service.multi_fgw.MultiDispatch``) that ends (a cancelled one records nothing)."""
+    apply: Callable[[Any], Awaitable[Any]] = multi.apply
+
+    async def recorded_apply(plan: Any) -> Any:
+        out = await apply(plan)
+        record(plan, out)
+        return out
+
+    multi.apply = recorded_apply
+
+
+def fgw_fap_distances_m(sim: Any, fgws: Sequence[int], faps: Sequence[int]) -> Any:
+    """The sim's truth: the distance from each of ``fgws`` (rows) to each of ``faps`` (columns),
+    in metres, as a numpy array."""
+    import numpy as np
+
+    g = np.array([sim.by_id[s].position_enu for s in fgws])
+    f = np.array([sim.by_id[s].position_enu for s in faps])
+    return np.linalg.norm(g[:, None] - f[None], axis=2)

@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 import pytest
 from aio import run, until
+from helpers import after_each_apply, after_each_step, fgw_fap_distances_m
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from test_service import daemon_and_sim, service_cfg
@@ -110,18 +111,13 @@ async def _fly_daemon(
     paths: list[Any] = []
     fap_ids = [s for s, _, _ in FAPS]
     async with daemon_and_sim(specs, cfg, speed=3.0) as (d, sim):
-        tick = sim.tick
 
-        def recorded_tick(now: float, dt: float) -> None:  # every physics step of the sim
-            tick(now, dt)
-            fgw = sim.by_id[1].position_enu
+        def record(_t: float) -> None:  # every physics step of the sim
             if track is not None:
-                track.append(fgw.copy())
-            gaps.append(
-                np.array([np.linalg.norm(fgw - sim.by_id[s].position_enu) for s in fap_ids])
-            )
+                track.append(sim.by_id[1].position_enu.copy())
+            gaps.append(fgw_fap_distances_m(sim, [1], fap_ids)[0])
 
-        sim.tick = recorded_tick  # type: ignore[method-assign]
+        after_each_step(sim, record)
         real_safe_path = dispatcher_mod.safe_path
 
         def recorded_safe_path(start: Any, *a: Any) -> Any:
@@ -354,25 +350,15 @@ async def _fly_multi() -> tuple[np.ndarray, np.ndarray, list[Any]]:
     between: list[float] = []
     outcomes: list[Any] = []
     async with daemon_and_sim(specs, _multi_cfg(), speed=3.0) as (d, sim):
-        tick = sim.tick
 
-        def recorded_tick(now: float, dt: float) -> None:  # every physics step of the sim
-            tick(now, dt)
-            g = np.array([sim.by_id[s].position_enu for s in GWS])
-            f = np.array([sim.by_id[s].position_enu for s in fap_ids])
-            to_fap.append(np.linalg.norm(g[:, None] - f[None], axis=2))
-            between.append(float(np.linalg.norm(g[0] - g[1])))
+        def record(_t: float) -> None:  # every physics step of the sim
+            to_fap.append(fgw_fap_distances_m(sim, GWS, fap_ids))
+            a, b = (sim.by_id[s].position_enu for s in GWS)
+            between.append(float(np.linalg.norm(a - b)))
 
-        sim.tick = recorded_tick  # type: ignore[method-assign]
+        after_each_step(sim, record)
         assert d.multi is not None
-        apply = d.multi.apply
-
-        async def recorded_apply(plan: Any) -> Any:
-            out = await apply(plan)
-            outcomes.append(out)
-            return out
-
-        d.multi.apply = recorded_apply  # type: ignore[method-assign]
+        after_each_apply(d.multi, lambda _p, out: outcomes.append(out))
 
         def there() -> bool:
             g = [sim.by_id[s].position_enu for s in GWS]

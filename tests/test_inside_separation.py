@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 import pytest
 from aio import run, until
+from helpers import after_each_apply, after_each_step, fgw_fap_distances_m
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from test_service import daemon_and_sim, service_cfg
@@ -212,16 +213,8 @@ async def _fly_one(start: tuple, faps: list) -> tuple[np.ndarray, list[Any]]:
     gaps: list[np.ndarray] = []
     paths: list[Any] = []
     async with daemon_and_sim(specs, cfg, speed=3.0) as (d, sim):
-        tick = sim.tick
-
-        def recorded_tick(now: float, dt: float) -> None:
-            tick(now, dt)
-            g = sim.by_id[1].position_enu
-            gaps.append(
-                np.array([np.linalg.norm(g - sim.by_id[s].position_enu) for s, _, _ in faps])
-            )
-
-        sim.tick = recorded_tick  # type: ignore[method-assign]
+        fap_ids = [s for s, _, _ in faps]
+        after_each_step(sim, lambda _t: gaps.append(fgw_fap_distances_m(sim, [1], fap_ids)[0]))
         real = dispatcher_mod.safe_path
 
         def recorded(start: Any, *a: Any) -> Any:
@@ -292,24 +285,9 @@ async def _fly_multi(outcomes_enough: int = 0) -> tuple[np.ndarray, list[Any]]:
     to_fap: list[np.ndarray] = []
     outcomes: list[Any] = []
     async with daemon_and_sim(specs, cfg, speed=3.0) as (d, sim):
-        tick = sim.tick
-
-        def recorded_tick(now: float, dt: float) -> None:
-            tick(now, dt)
-            g = np.array([sim.by_id[s].position_enu for s in GWS])
-            f = np.array([sim.by_id[s].position_enu for s in fap_ids])
-            to_fap.append(np.linalg.norm(g[:, None] - f[None], axis=2))
-
-        sim.tick = recorded_tick  # type: ignore[method-assign]
+        after_each_step(sim, lambda _t: to_fap.append(fgw_fap_distances_m(sim, GWS, fap_ids)))
         assert d.multi is not None
-        apply = d.multi.apply
-
-        async def recorded_apply(plan: Any) -> Any:
-            out = await apply(plan)
-            outcomes.append(out)
-            return out
-
-        d.multi.apply = recorded_apply  # type: ignore[method-assign]
+        after_each_apply(d.multi, lambda _p, out: outcomes.append(out))
 
         def done() -> bool:
             if outcomes_enough:

@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from helpers import after_each_step
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -429,10 +430,8 @@ def _detour_run(tmp_path, mutant: bool):
         real_time_offboard_loss(sim, 2.0)
         fgw = [int(np.nonzero(sim.sysids == s)[0][0]) for s in GWS]
         fap = [int(np.nonzero(sim.sysids == s)[0][0]) for s in FAPS]
-        tick = sim.tick
 
-        def watched_tick(now: float, dt: float) -> None:  # every physics step, from the first
-            tick(now, dt)
+        def watch(_t: float) -> None:  # every physics step, from the first
             X, P = sim.state.pos[fgw], sim.state.pos[fap]
             worst["fap"] = min(
                 worst["fap"], float(np.linalg.norm(X[:, None] - P[None], axis=2).min())
@@ -440,7 +439,7 @@ def _detour_run(tmp_path, mutant: bool):
             worst["fgw"] = min(worst["fgw"], float(np.linalg.norm(X[0] - X[1])))
             worst["steps"] += 1
 
-        sim.tick = watched_tick  # type: ignore[method-assign]
+        after_each_step(sim, watch)
         return sim
 
     async def main():

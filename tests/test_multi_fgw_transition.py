@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 import pytest
 from aio import run, until
+from helpers import after_each_apply, after_each_step
 from test_service import daemon_and_sim
 
 import fgwp_mav.service.multi_fgw as multi_fgw
@@ -265,10 +266,8 @@ async def fly(
     rec = Run()
     fap_ids = [f[0] for f in faps]
     async with daemon_and_sim(specs, cfg, speed=4.0) as (d, sim):
-        tick = sim.tick
 
-        def recorded_tick(now: float, dt: float) -> None:  # every physics step of the sim
-            tick(now, dt)
+        def record(now: float) -> None:  # every physics step of the sim
             rec.steps.append(
                 Step(
                     now,
@@ -279,15 +278,8 @@ async def fly(
                 )
             )
 
-        sim.tick = recorded_tick  # type: ignore[method-assign]
-        apply = d.multi.apply
-
-        async def recorded_apply(plan: Any) -> Any:
-            out = await apply(plan)
-            rec.outcomes.append((plan, out))
-            return out
-
-        d.multi.apply = recorded_apply  # type: ignore[method-assign]
+        after_each_step(sim, record)
+        after_each_apply(d.multi, lambda plan, out: rec.outcomes.append((plan, out)))
         d.dispatcher.on_phase = lambda name, p: rec.phases.append((name, sim.clock.now(), p))
 
         def settled() -> bool:  # both FGWs flown by the service, nothing in flight

@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 import pytest
 from aio import run, until
+from helpers import after_each_apply, after_each_step, fgw_fap_distances_m
 from test_dispatcher_safety import FlyingPort, fap, plan_to
 from test_dispatcher_safety import cfg as dispatcher_cfg
 from test_inside_separation import (
@@ -81,28 +82,17 @@ async def _fly(multi: bool, settle_m_s: float, speed: float = 3.0) -> tuple[np.n
     turns: list[tuple[int, float, tuple]] = []
     last: dict[int, Any] = {}
     async with daemon_and_sim(specs, cfg, speed=speed) as (d, sim):
-        tick = sim.tick
 
-        def recorded_tick(now: float, dt: float) -> None:
-            tick(now, dt)
-            g = np.array([sim.by_id[s].position_enu for s in gws])
-            f = np.array([sim.by_id[s].position_enu for s in fap_ids])
-            gaps.append(np.linalg.norm(g[:, None] - f[None], axis=2))
+        def record(_t: float) -> None:
+            gaps.append(fgw_fap_distances_m(sim, gws, fap_ids))
             for s in gws:
                 _turns(sim, s, turns, last)
 
-        sim.tick = recorded_tick  # type: ignore[method-assign]
+        after_each_step(sim, record)
         outcomes: list[Any] = []
         if multi:
             assert d.multi is not None
-            apply = d.multi.apply
-
-            async def recorded_apply(plan: Any) -> Any:
-                out = await apply(plan)
-                outcomes.append(out)
-                return out
-
-            d.multi.apply = recorded_apply  # type: ignore[method-assign]
+            after_each_apply(d.multi, lambda _p, out: outcomes.append(out))
             assert await until(lambda: any(o.arrived for o in outcomes), 40.0), outcomes
         else:
             out = lambda: d.state.last_outcome  # noqa: E731
