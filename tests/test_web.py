@@ -287,19 +287,22 @@ def _page_report(drv, d, sim, stalls: LoopStalls | None = None) -> str:
     return "\n".join(lines)
 
 
+async def poll(pred, timeout_s: float) -> bool:
+    """Until ``pred()`` (a selenium read: blocking, so off the event loop) is true, at most
+    ``timeout_s``; its last value."""
+    deadline = asyncio.get_running_loop().time() + timeout_s
+    while asyncio.get_running_loop().time() < deadline:
+        if await asyncio.to_thread(pred):
+            return True
+        await asyncio.sleep(0.1)
+    return await asyncio.to_thread(pred)
+
+
 @pytest.mark.browser
 def test_page_in_chromium_shows_the_fleet_moves_the_fgw_and_raises_alarms(browser, tmp_path):
     from sim.faults import FaultEvent
 
     drv = browser
-
-    async def poll(pred, timeout_s: float) -> bool:  # selenium is blocking: off the event loop
-        deadline = asyncio.get_running_loop().time() + timeout_s
-        while asyncio.get_running_loop().time() < deadline:
-            if await asyncio.to_thread(pred):
-                return True
-            await asyncio.sleep(0.1)
-        return await asyncio.to_thread(pred)
 
     async def main():
         stalls = LoopStalls()
@@ -434,14 +437,6 @@ def _page_state(drv) -> dict[str, Any]:
 def test_page_says_stale_and_reconnects_when_the_event_stream_stalls(browser):
     drv = browser
 
-    async def poll(pred, timeout_s: float) -> bool:  # selenium is blocking: off the event loop
-        deadline = asyncio.get_running_loop().time() + timeout_s
-        while asyncio.get_running_loop().time() < deadline:
-            if await asyncio.to_thread(pred):
-                return True
-            await asyncio.sleep(0.1)
-        return await asyncio.to_thread(pred)
-
     async def main():
         specs = fap_specs(2, seed=3)
         async with daemon_and_sim(specs, service_cfg([2, 3])) as (d, sim):
@@ -550,15 +545,11 @@ def test_page_says_when_a_dispatch_was_refused_offboard_and_nothing_flew(browser
                     ), list(d.decisions.ring)[-3:]
                     assert sim.fgw.mode != "OFFBOARD"
                     # the refused dispatch's row says that nothing flew (not just what was planned)
-                    deadline = time.monotonic() + 20.0
-                    text = ""
-                    while time.monotonic() < deadline:
-                        text = await asyncio.to_thread(_text, drv, "#decisions tbody tr.refused")
-                        if "offboard rejected: the FGW was not flown" in text:
-                            break
-                        await asyncio.sleep(0.2)
-                    assert "offboard rejected: the FGW was not flown" in text, (
-                        text,
+                    refused = "offboard rejected: the FGW was not flown"
+                    assert await poll(
+                        lambda: refused in _text(drv, "#decisions tbody tr.refused"), 20.0
+                    ), (
+                        await asyncio.to_thread(_text, drv, "#decisions tbody tr.refused"),
                         await asyncio.to_thread(_text, drv, "#decisions tbody tr"),
                     )
                     # a row of a plan within the hysteresis is no refusal

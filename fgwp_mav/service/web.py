@@ -106,6 +106,21 @@ def make_app(d: Daemon, obs: Observer, token: str | None = None) -> web.Applicat
     async def api_status(_r: web.Request) -> web.Response:
         return web.Response(text=_dumps(status(d, obs)), content_type="application/json")
 
+    def bad_query(r: web.Request, name: str, text: str, expected: str) -> web.Response:
+        """A query parameter of /api/decisions that cannot be used: counted, logged (rate
+        limited, per parameter and peer), 400 with the parameter, its value and what was
+        expected."""
+        obs.counters["web_bad_request"] += 1
+        bad_request_log.warning(
+            (name, r.remote),
+            f"GET /api/decisions from %s: query parameter {name}=%r: expected {expected} (400)",
+            r.remote,
+            text[:80],
+        )
+        return web.json_response(
+            {"error": f"{name}={text[:80]!r}: expected {expected}"}, status=400
+        )
+
     async def api_decisions(r: web.Request) -> web.Response:
         since: float | None = None
         if "since" in r.query:
@@ -115,17 +130,7 @@ def make_app(d: Daemon, obs: Observer, token: str | None = None) -> web.Applicat
             except ValueError:
                 since = math.nan
             if not math.isfinite(since):  # "nan" and "inf" parse, and match nothing, silently
-                obs.counters["web_bad_request"] += 1
-                bad_request_log.warning(
-                    ("since", r.remote),
-                    "GET /api/decisions from %s: query parameter since=%r: expected finite unix "
-                    "seconds (400)",
-                    r.remote,
-                    text[:80],
-                )
-                return web.json_response(
-                    {"error": f"since={text[:80]!r}: expected finite unix seconds"}, status=400
-                )
+                return bad_query(r, "since", text, "finite unix seconds")
         after_seq: int | None = None
         if "after_seq" in r.query:
             text = r.query["after_seq"]
@@ -134,18 +139,7 @@ def make_app(d: Daemon, obs: Observer, token: str | None = None) -> web.Applicat
             except ValueError:
                 after_seq = -1
             if after_seq < 0:
-                obs.counters["web_bad_request"] += 1
-                bad_request_log.warning(
-                    ("after_seq", r.remote),
-                    "GET /api/decisions from %s: query parameter after_seq=%r: expected a "
-                    "decision number, 0 or more (400)",
-                    r.remote,
-                    text[:80],
-                )
-                return web.json_response(
-                    {"error": f"after_seq={text[:80]!r}: expected a decision number, 0 or more"},
-                    status=400,
-                )
+                return bad_query(r, "after_seq", text, "a decision number, 0 or more")
         decisions = d.decisions
         if after_seq is not None and isinstance(decisions, RecentDecisions):
             entries = decisions.after(after_seq)
