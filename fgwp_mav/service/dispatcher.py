@@ -162,6 +162,37 @@ def at_point(
     return speed is not None and speed <= settle_speed_m_s
 
 
+async def wait_at_point(
+    port: FleetPort,
+    point: tuple[float, float, float],
+    tol_m: float,
+    timeout_s: float,
+    *,
+    settle_speed_m_s: float | None = None,
+    registry: Any = None,
+    system_id: int | None = None,
+    clock: Callable[[], float] = time.monotonic,
+) -> bool:
+    """Wait (at most ``timeout_s``) for :func:`at_point`: woken by ``registry``'s messages from
+    ``system_id`` (a ``fleet.registry.Registry``), or without one polled every 50 ms on
+    ``clock``. False at the timeout."""
+    if registry is not None:
+        return bool(
+            await registry.wait_for(
+                lambda: at_point(port, point, tol_m, settle_speed_m_s),
+                timeout_s,
+                system_id=system_id,
+            )
+        )
+    deadline = clock() + timeout_s
+    while True:
+        if at_point(port, point, tol_m, settle_speed_m_s):
+            return True
+        if clock() >= deadline:
+            return False
+        await asyncio.sleep(0.05)
+
+
 def _speed_text(port: FleetPort) -> str:
     s = port.fgw_speed_m_s()
     return "not reported" if s is None else f"{s:.2f} m/s"
@@ -353,22 +384,16 @@ class Dispatcher:
         """Wait for the FGW within ``arrival_tolerance_m`` of ``target`` (``settle``: a detour's
         waypoint, and its speed at most ``waypoint_settle_speed_m_s``, :func:`at_point`)."""
         c = self.cfg.dispatch
-        speed = c.waypoint_settle_speed_m_s if settle else None
-        if self.registry is not None:
-            return bool(
-                await self.registry.wait_for(
-                    lambda: at_point(self.port, target, c.arrival_tolerance_m, speed),
-                    timeout_s,
-                    system_id=self.cfg.fleet.gateway_id,
-                )
-            )
-        deadline = self.clock() + timeout_s
-        while True:
-            if at_point(self.port, target, c.arrival_tolerance_m, speed):
-                return True
-            if self.clock() >= deadline:
-                return False
-            await asyncio.sleep(0.05)
+        return await wait_at_point(
+            self.port,
+            target,
+            c.arrival_tolerance_m,
+            timeout_s,
+            settle_speed_m_s=c.waypoint_settle_speed_m_s if settle else None,
+            registry=self.registry,
+            system_id=self.cfg.fleet.gateway_id,
+            clock=self.clock,
+        )
 
     async def set_power(self, systems: list[int], power: float) -> dict[int, ParamResult]:
         """Set ``power`` (dBm) on ``systems`` and remember what each vehicle holds (confirmed or

@@ -42,8 +42,8 @@ from .dispatcher import (
     Dispatcher,
     DispatchOutcome,
     FleetPort,
-    at_point,
     refuse_if_cancelled,
+    wait_at_point,
 )
 from .path import first_leg_tolerance_m, leg_clearance_m
 from .planner import Plan
@@ -360,15 +360,16 @@ class MultiDispatch:
         tol, timeout = c.arrival_tolerance_m, c.arrival_timeout_s
         speed = c.waypoint_settle_speed_m_s if settle else None
         for sid in sids:
-            port, target = self.ports[sid], targets[sid]
-
-            def there(port: FleetPort = port, target: Vec3 = target) -> bool:
-                return at_point(port, target, tol, speed)
-
-            if self.registry is not None:  # woken by the FGW's own messages, no polling
-                ok = bool(await self.registry.wait_for(there, timeout, system_id=sid))
-            else:
-                ok = await _wait_arrival(port, target, tol, timeout, self.d.clock, speed)
+            ok = await wait_at_point(
+                self.ports[sid],
+                targets[sid],
+                tol,
+                timeout,
+                settle_speed_m_s=speed,
+                registry=self.registry,  # woken by the FGW's own messages, no polling
+                system_id=sid,
+                clock=self.d.clock,
+            )
             if not ok:
                 late.append(sid)
         return late
@@ -578,26 +579,6 @@ def _geo(cfg: ServiceConfig, enu: Vec3) -> Any:
     from .planner import origin_of
 
     return enu_to_geodetic(EnuPoint(*enu), origin_of(cfg))
-
-
-async def _wait_arrival(
-    port: FleetPort,
-    target: Vec3,
-    tol_m: float,
-    timeout_s: float,
-    clock: Any,
-    settle_speed_m_s: float | None = None,
-) -> bool:
-    """The fallback for a port without a registry (as the one-FGW dispatcher waits)."""
-    import asyncio
-
-    deadline = clock() + timeout_s
-    while True:
-        if at_point(port, target, tol_m, settle_speed_m_s):
-            return True
-        if clock() >= deadline:
-            return False
-        await asyncio.sleep(0.05)
 
 
 def more_fgw_ports(
